@@ -132,13 +132,15 @@ def conflict_levels(layout: Layout, order: np.ndarray, block: int = 128) -> list
 
 
 class FastPlan:
-    """Stencils and batches for one layout, reusable for the forward and the reverse sweep.
+    """Batches and stencils for one layout, reusable for the forward and the reverse sweep.
 
-    Metaballs are stored in batch order. Per metaball, ``read`` holds its disc elements
-    (footprint first, then ring, then padding that points one matrix size further, into a zero
-    block appended for the sweep), ``weight`` the Eq. 3 weights (T_p w_fp / sum w_fp + S_p w_disc /
-    sum w_disc), and ``write_w`` the footprint coverage of the leading columns. Eq. 3 is then one
-    weighted sum per level and the write-back one blend of those leading columns.
+    Metaballs are stored in batch order. Stencils are kept per class (footprint radius and
+    sub-element phase, a few hundred classes): ``off`` the flat element offsets (footprint
+    first, then ring, then padding that points one matrix size further, into a zero block
+    appended for the sweep), the normalised footprint and disc weights and the raw footprint
+    coverage. Each batch gathers its metaballs' rows of these small tables, so nothing of the
+    size of all stencils together is built; Eq. 3 is then one or two weighted sums per batch and
+    the write-back one blend of the leading (footprint) columns.
     """
 
     def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray):
@@ -147,42 +149,29 @@ class FastPlan:
         self.n_batches = len(levels)
         n_phase = PHASES * PHASES
         codes, cls = np.unique(layout.fp_key * n_phase + layout.phase, return_inverse=True)
-        tab = _stencil_tables(layout, codes // n_phase, codes % n_phase)
-        off, w_fp, w_disc, n_fp, n_disc, raw_fp = tab
+        off, w_fp, w_disc, n_fp, n_disc, raw_fp = _stencil_tables(
+            layout, codes // n_phase, codes % n_phase)
         entries = int(n_disc[cls].sum())
         if entries > MAX_STENCIL_ENTRIES:
             raise ValueError(
                 f"first pass would touch {entries} matrix entries (footprints up to "
                 f"{n_fp.max()} elements); raise pixel_size or lower scale"
             )
-        cells = layout.shape[0] * layout.shape[1]
         perm = np.concatenate(levels) if levels else np.zeros(0, np.int64)
-        c = cls[perm]
         self.perm = perm
-        self.cells = cells
-        uniform = np.ptp(trans) == 0 and np.ptp(scatter) == 0
-        table_w = (w_fp * trans[0] + w_disc * scatter[0]) if uniform and len(trans) else None
+        self.cells = layout.shape[0] * layout.shape[1]
+        c = cls[perm]
+        self.cls, self.centre = c, layout.center_flat[perm][:, None]
+        self.off, self.w_fp, self.w_disc, self.raw_fp = off, w_fp, w_disc, raw_fp
+        self.trans, self.scatter = trans[perm], scatter[perm]
+        # One light-independent weight table when every metaball has the same e and albedo.
+        self.uniform = bool(len(trans)) and np.ptp(trans) == 0 and np.ptp(scatter) == 0
+        self.table_w = w_fp * trans[0] + w_disc * scatter[0] if self.uniform else None
         bounds = np.cumsum([0] + [len(lv) for lv in levels])
         rw = np.maximum.reduceat(n_disc[c], bounds[:-1]) if levels else []
         ww = np.maximum.reduceat(n_fp[c], bounds[:-1]) if levels else []
-        self.chunks = []
-        first = 0
-        for last in range(1, len(levels) + 1):  # close a chunk every ~CHUNK metaballs
-            if last < len(levels) and bounds[last] - bounds[first] < CHUNK:
-                continue
-            a, b = bounds[first], bounds[last]
-            cc, pp = c[a:b], perm[a:b]
-            width, fpw = int(n_disc[cc].max()), int(n_fp[cc].max())
-            read = layout.center_flat[pp, None] + off[cc, :width]  # pads land in [size, 2 size)
-            if table_w is not None:
-                weight = table_w[cc, :width]
-            else:
-                weight = w_fp[cc, :width] * trans[pp, None] + w_disc[cc, :width] * scatter[pp, None]
-            slices = [(slice(bounds[k] - a, bounds[k + 1] - a), int(rw[k]), int(ww[k]))
-                      for k in range(first, last)]
-            self.chunks.append(_Chunk(a, read, weight, raw_fp[cc, :fpw],
-                                      lambda cc=cc, fpw=fpw: w_fp[cc, :fpw], trans[pp], slices))
-            first = last
+        self.batches = [(int(bounds[k]), int(bounds[k + 1]), int(rw[k]), int(ww[k]))
+                        for k in range(len(levels))]
 
     def _work(self, matrix):
         """The matrix followed by as many zeros: stencil padding reads and writes there."""
@@ -190,10 +179,19 @@ class FastPlan:
         work[: self.cells] = matrix
         return work
 
-    def _order(self, reverse):
-        for ch in reversed(self.chunks) if reverse else self.chunks:
-            for sl in reversed(ch.slices) if reverse else ch.slices:
-                yield ch, sl
+    def _stencils(self, reverse):
+        """Per batch: (slice into batch order, class rows, element indices, disc width,
+        footprint width)."""
+        for a, b, rw, ww in reversed(self.batches) if reverse else self.batches:
+            cc = self.cls[a:b]
+            yield slice(a, b), cc, self.centre[a:b] + self.off[cc, :rw], rw, ww
+
+    def _eq3(self, v, rows, cc, rw, ww):
+        """I_p = T_p * footprint mean + S_p * disc mean, from the gathered values ``v``."""
+        if self.uniform:
+            return np.einsum("ij,ij->i", v, self.table_w[cc, :rw])
+        return (np.einsum("ij,ij->i", v[:, :ww], self.w_fp[cc, :ww]) * self.trans[rows]
+                + np.einsum("ij,ij->i", v, self.w_disc[cc, :rw]) * self.scatter[rows])
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None):
         """Run Eq. 3 over all batches, updating ``matrix`` (flat, rows x cols) in place; returns
@@ -203,15 +201,14 @@ class FastPlan:
             return self._sweep_with_beam(matrix, direct, reverse)
         value = np.zeros(len(self.perm), DTYPE)
         work = self._work(matrix)
-        for ch, (rows, rw, ww) in self._order(reverse):
-            idx = ch.read[rows, :rw]
+        for rows, cc, idx, rw, ww in self._stencils(reverse):
             v = work[idx]
-            got = np.einsum("ij,ij->i", v, ch.weight[rows, :rw])
+            got = self._eq3(v, rows, cc, rw, ww)
             old = v[:, :ww]
             # Columns past a metaball's own footprint have weight 0 and write back what they
-            # read: no other metaball of the level touches them.
-            work[idx[:, :ww]] = old + ch.write_w[rows, :ww] * (got[:, None] - old)
-            value[ch.start + rows.start : ch.start + rows.stop] = got
+            # read: no other metaball of the batch touches them.
+            work[idx[:, :ww]] = old + self.raw_fp[cc, :ww] * (got[:, None] - old)
+            value[rows] = got
         matrix[:] = work[: self.cells]
         out = np.empty(len(value))
         out[self.perm] = value
@@ -225,43 +222,21 @@ class FastPlan:
         both[: self.cells, 1] = direct
         value = np.zeros((len(self.perm), 2), DTYPE)
         arriving = np.zeros(len(self.perm), DTYPE)
-        for ch, (rows, rw, ww) in self._order(reverse):
-            idx = ch.read[rows, :rw]
+        for rows, cc, idx, rw, ww in self._stencils(reverse):
             v = both[idx]
-            fp_w = ch.write_w[rows, :ww]
-            mean_fp = np.einsum("ijk,ij->ik", v[:, :ww], ch.fp_mean[rows, :ww])
-            got = np.stack([np.einsum("ij,ij->i", v[..., 0], ch.weight[rows, :rw]),
-                            mean_fp[:, 1] * ch.trans[rows]], axis=1)
+            mean_fp = np.einsum("ijk,ij->ik", v[:, :ww], self.w_fp[cc, :ww])
+            got = np.stack([self._eq3(v[..., 0], rows, cc, rw, ww),
+                            mean_fp[:, 1] * self.trans[rows]], axis=1)
             old = v[:, :ww]
-            both[idx[:, :ww]] = old + fp_w[..., None] * (got[:, None, :] - old)
-            g = slice(ch.start + rows.start, ch.start + rows.stop)
-            value[g] = got
-            arriving[g] = mean_fp[:, 0]
+            both[idx[:, :ww]] = old + self.raw_fp[cc, :ww, None] * (got[:, None, :] - old)
+            value[rows] = got
+            arriving[rows] = mean_fp[:, 0]
         matrix[:] = both[: self.cells, 0]
         direct[:] = both[: self.cells, 1]
         out = np.empty((len(value), 3))
         out[self.perm, :2] = value
         out[self.perm, 2] = arriving
         return out[:, 0], out[:, 1], out[:, 2]
-
-
-#: Metaballs per padded block of the fast plan (each block is padded to its own widest stencil).
-CHUNK = 4096
-
-
-class _Chunk:
-    """Consecutive levels of a plan, padded to their own widest stencil."""
-
-    def __init__(self, start, read, weight, write_w, fp_mean, trans, slices):
-        self.start, self.read, self.weight, self.write_w = start, read, weight, write_w
-        self._fp_mean, self.trans, self.slices = fp_mean, trans, slices
-
-    @property
-    def fp_mean(self):
-        """Normalised footprint weights (for the unscattered beam), built on first use."""
-        if callable(self._fp_mean):
-            self._fp_mean = self._fp_mean()
-        return self._fp_mean
 
 
 def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
