@@ -201,14 +201,18 @@ class FastPlan:
             return self._sweep_with_beam(matrix, direct, reverse)
         value = np.zeros(len(self.perm), DTYPE)
         work = self._work(matrix)
+        raw_fp, table_w = self.raw_fp, self.table_w
         for rows, cc, idx, rw, ww in self._stencils(reverse):
             v = work[idx]
-            got = self._eq3(v, rows, cc, rw, ww)
+            if table_w is not None:
+                got = np.einsum("ij,ij->i", v, table_w[cc, :rw], out=value[rows])
+            else:
+                got = self._eq3(v, rows, cc, rw, ww)
+                value[rows] = got
             old = v[:, :ww]
             # Columns past a metaball's own footprint have weight 0 and write back what they
             # read: no other metaball of the batch touches them.
-            work[idx[:, :ww]] = old + self.raw_fp[cc, :ww] * (got[:, None] - old)
-            value[rows] = got
+            work[idx[:, :ww]] = old + raw_fp[cc, :ww] * (got[:, None] - old)
         matrix[:] = work[: self.cells]
         out = np.empty(len(value))
         out[self.perm] = value
