@@ -28,6 +28,11 @@ SUN = cm.DirectionalLight((0.35, 0.25, -1.0), 1.0, (1.0, 0.96, 0.9))
 SKY = cm.Ambient(0.3, (0.6, 0.75, 1.0))
 
 
+#: Fastest wall time of the last timed() call, ms (beside the median on a machine shared with
+#: other jobs, where the median is mostly the neighbours' load).
+LAST_MIN_MS = [0.0]
+
+
 def timed(fn, repeats):
     wall, cpu, out = [], [], None
     for _ in range(repeats):
@@ -35,6 +40,7 @@ def timed(fn, repeats):
         out = fn()
         wall.append(time.perf_counter() - w)
         cpu.append(time.process_time() - c)
+    LAST_MIN_MS[0] = float(np.min(wall)) * 1e3
     return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3, out
 
 
@@ -56,32 +62,34 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer repeats, no 96k cloud")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
-    reps = 3 if args.quick else 7
+    reps = 3 if args.quick else 11
     report = {"machine": f"{platform.processor() or platform.machine()}, numpy {np.__version__}",
               "scaling": [], "scale_factor": []}
     print(f"# first pass, sun + ambient, scale 0.5 (~5-element footprints); {report['machine']}")
-    print(f"{'N':>7} {'wall ms':>9} {'cpu ms':>8} {'batches':>8} {'matrix':>11} {'peak MB':>8}")
+    print(f"{'N':>7} {'wall ms':>9} {'fastest':>8} {'cpu ms':>8} {'batches':>8} {'matrix':>11} {'peak MB':>8}")
     sizes = [2_000, 6_000, 24_000] + ([] if args.quick else [96_000])
     clouds = {n: shapes.cumulus(n, seed=1) for n in sizes}
     for n, mb in clouds.items():
         def run(mb=mb):
             return cm.first_pass(mb, [SUN], ambient=SKY, scale=0.5)
         wall, cpu, res = timed(run, reps if n <= 24_000 else 3)
+        fastest = LAST_MIN_MS[0]
         mem = peak_mb(run)
         shape = "x".join(map(str, res.matrix_shape))
-        print(f"{n:>7} {wall:>9.1f} {cpu:>8.1f} {res.parts[0].n_batches:>8} {shape:>11} {mem:>8.1f}")
-        report["scaling"].append(dict(n=n, wall_ms=wall, cpu_ms=cpu, batches=res.parts[0].n_batches,
+        print(f"{n:>7} {wall:>9.1f} {fastest:>8.1f} {cpu:>8.1f} {res.parts[0].n_batches:>8} {shape:>11} {mem:>8.1f}")
+        report["scaling"].append(dict(n=n, wall_ms=wall, fastest_ms=fastest, cpu_ms=cpu, batches=res.parts[0].n_batches,
                                       matrix=res.matrix_shape, peak_mb=mem,
                                       parts_ms={k: round(v, 2) for k, v in res.timings.items()}))
 
     mb = clouds[24_000]
     fast_ms, _, fast = timed(lambda: cm.first_pass(mb, [SUN], ambient=SKY, scale=0.5), reps)
+    fast_min = LAST_MIN_MS[0]
     ref_ms, _, ref = timed(lambda: cm.first_pass(mb, [SUN], ambient=SKY, scale=0.5,
                                                  method="reference"), 1)
     diff = float(np.abs(fast.intensity - ref.intensity).max() / np.abs(ref.intensity).max())
-    print(f"\n24k: fast {fast_ms:.1f} ms, reference {ref_ms:.0f} ms, "
+    print(f"\n24k: fast {fast_ms:.1f} ms (median; fastest {fast_min:.1f}), reference {ref_ms:.0f} ms, "
           f"speed-up {ref_ms / fast_ms:.1f}x, max |fast - reference| / max = {diff:.2e}")
-    report["reference_24k"] = dict(fast_ms=fast_ms, reference_ms=ref_ms,
+    report["reference_24k"] = dict(fast_ms=fast_ms, fast_min_ms=fast_min, reference_ms=ref_ms,
                                    speedup=ref_ms / fast_ms, max_rel_diff=diff)
     from benchmarks.refs import harris_lastra as hl
 
