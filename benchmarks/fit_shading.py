@@ -25,8 +25,8 @@ import time
 import numpy as np
 
 import cloudmatrix as cm
-from cloudmatrix.composite import TAU_CUTOFF
-from cloudmatrix.optics import henyey_greenstein, peak_optical_depth
+from cloudmatrix.composite import billboard_tiles
+from cloudmatrix.optics import henyey_greenstein
 
 from . import evaluate as ev
 from .refs import scene
@@ -67,27 +67,14 @@ def enclosed_colours(mb, res, enc, cos) -> np.ndarray:
 def contribution_matrix(mb: cm.Metaballs, cam: cm.Camera) -> np.ndarray:
     """(blocks, N): the 8x8 block mean of ``composite(colours=c)`` is ``W @ c`` (one channel).
     The same billboards and order as cloudmatrix.composite, accumulated front to back."""
-    px, py, depth, scale = cam.project(mb.centers)
-    sigma_px = mb.sigma * scale
-    tau0 = peak_optical_depth(mb.density, mb.radii)
-    reach = sigma_px * np.sqrt(2.0 * np.log(np.maximum(tau0, TAU_CUTOFF * 1.0001) / TAU_CUTOFF))
     hb, wb = cam.height // BLOCK, cam.width // BLOCK
     trans = np.ones((cam.height, cam.width))
     out = np.zeros((hb * wb, len(mb)))
-    visible = (depth > 0) & (tau0 > 0) & np.isfinite(px) & np.isfinite(py)
-    back_to_front = np.flatnonzero(visible)[np.argsort(-depth[visible], kind="stable")]
-    for i in back_to_front[::-1]:
-        x0, x1 = int(max(np.floor(px[i] - reach[i]), 0)), int(min(np.ceil(px[i] + reach[i]), cam.width))
-        y0, y1 = int(max(np.floor(py[i] - reach[i]), 0)), int(min(np.ceil(py[i] + reach[i]), cam.height))
-        if x0 >= x1 or y0 >= y1:
-            continue
-        xs = np.arange(x0, x1) + 0.5 - px[i]
-        ys = np.arange(y0, y1) + 0.5 - py[i]
-        b2 = ys[:, None] ** 2 + xs[None, :] ** 2
-        alpha = 1.0 - np.exp(-tau0[i] * np.exp(-b2 / (2.0 * sigma_px[i] ** 2)))
-        tile = trans[y0:y1, x0:x1]
+    for i, (ys, xs), alpha in billboard_tiles(mb, cam, front_to_back=True):
+        tile = trans[ys, xs]
         contrib = alpha * tile
         tile *= 1.0 - alpha
+        y0, y1, x0, x1 = ys.start, ys.stop, xs.start, xs.stop
         rows = np.arange(y0, y1) // BLOCK
         cols = np.arange(x0, x1) // BLOCK
         ok_r, ok_c = rows < hb, cols < wb

@@ -130,6 +130,26 @@ def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh
     return (colour * metaballs.albedo[:, None]).astype(np.float32)
 
 
+def billboard_tiles(metaballs: Metaballs, camera: Camera, front_to_back: bool = False):
+    """Each visible billboard's pixels, back to front (or front to back): yields (metaball index,
+    (row slice, column slice), opacity tile), opacity 1 - exp(-tau0 exp(-b^2 / 2 sigma^2))."""
+    px, py, depth, scale = camera.project(metaballs.centers)
+    sigma_px = metaballs.sigma * scale
+    tau0 = peak_optical_depth(metaballs.density, metaballs.radii)
+    reach = sigma_px * np.sqrt(2.0 * np.log(np.maximum(tau0, TAU_CUTOFF * 1.0001) / TAU_CUTOFF))
+    visible = (depth > 0) & (tau0 > 0) & np.isfinite(px) & np.isfinite(py)
+    order = np.flatnonzero(visible)[np.argsort(-depth[visible], kind="stable")]
+    for i in order[::-1] if front_to_back else order:
+        x0, x1 = int(max(np.floor(px[i] - reach[i]), 0)), int(min(np.ceil(px[i] + reach[i]), camera.width))
+        y0, y1 = int(max(np.floor(py[i] - reach[i]), 0)), int(min(np.ceil(py[i] + reach[i]), camera.height))
+        if x0 >= x1 or y0 >= y1:
+            continue
+        xs = np.arange(x0, x1) + 0.5 - px[i]
+        ys = np.arange(y0, y1) + 0.5 - py[i]
+        b2 = ys[:, None] ** 2 + xs[None, :] ** 2
+        yield i, (slice(y0, y1), slice(x0, x1)), 1.0 - np.exp(-tau0[i] * np.exp(-b2 / (2.0 * sigma_px[i] ** 2)))
+
+
 def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
               phase="rayleigh", g=0.0, colours=None) -> np.ndarray:
     """Render the lit metaballs as Gaussian billboards. Returns (H, W, 4) float32 premultiplied
@@ -140,22 +160,9 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
         )
     if colours is None:
         colours = shade(metaballs, result, camera.position, phase=phase, g=g)
-    px, py, depth, scale = camera.project(metaballs.centers)
-    sigma_px = metaballs.sigma * scale
-    tau0 = peak_optical_depth(metaballs.density, metaballs.radii)
-    reach = sigma_px * np.sqrt(2.0 * np.log(np.maximum(tau0, TAU_CUTOFF * 1.0001) / TAU_CUTOFF))
     img = np.zeros((camera.height, camera.width, 4))
-    visible = (depth > 0) & (tau0 > 0) & np.isfinite(px) & np.isfinite(py)
-    for i in np.flatnonzero(visible)[np.argsort(-depth[visible], kind="stable")]:
-        x0, x1 = int(max(np.floor(px[i] - reach[i]), 0)), int(min(np.ceil(px[i] + reach[i]), camera.width))
-        y0, y1 = int(max(np.floor(py[i] - reach[i]), 0)), int(min(np.ceil(py[i] + reach[i]), camera.height))
-        if x0 >= x1 or y0 >= y1:
-            continue
-        xs = np.arange(x0, x1) + 0.5 - px[i]
-        ys = np.arange(y0, y1) + 0.5 - py[i]
-        b2 = ys[:, None] ** 2 + xs[None, :] ** 2
-        alpha = 1.0 - np.exp(-tau0[i] * np.exp(-b2 / (2.0 * sigma_px[i] ** 2)))
-        tile = img[y0:y1, x0:x1]
+    for i, (ys, xs), alpha in billboard_tiles(metaballs, camera):
+        tile = img[ys, xs]
         tile *= (1.0 - alpha)[..., None]
         tile[..., :3] += alpha[..., None] * colours[i]
         tile[..., 3] += alpha
