@@ -352,7 +352,7 @@ def run(out_dir: str, fit_only: bool = False, suns=None):
         evaluate_model(truth, fits["flat"], 0.5, intensity_fn=flat_light))
     add("cloudmatrix split", "auto pixel size and scale from the camera",
         evaluate_model(truth, best, 0.5, auto=True))
-    add("cloudmatrix enclosed split", "fast, scale 0.5, + 6 enclosure sweeps",
+    add("cloudmatrix enclosed split", "experiment, not shipped: + 6 enclosure sweeps",
         evaluate_enclosed(truth, 0.5))
     add("harris & lastra 2001", "CPU, HG 0.85 forward + HG to the eye", harris_lastra(truth))
     bl = dict(forward_fraction=None, ring_factor=None, phase="hg", g=0.85, gain=1.0)
