@@ -603,14 +603,6 @@ def metaball_field(points, c, r, s, neg) -> np.ndarray:
     return f
 
 
-def _grid(lo, hi, s):
-    axes = [np.arange(a + s / 2, b, s) for a, b in zip(lo, hi, strict=True)]
-    if any(len(a) == 0 for a in axes):
-        axes = [np.array([(a + b) / 2]) for a, b in zip(lo, hi, strict=True)]
-    g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    return g
-
-
 def _drop_isolated(inside: np.ndarray) -> np.ndarray:
     """``inside`` (3D bool) without cells that have no inside neighbour (26-connected)."""
     p = np.pad(inside, 1)
@@ -651,6 +643,13 @@ def from_metaball(src, depsgraph, props, frame: int) -> Sample:
 
 
 def _mesh_triangles(src, depsgraph):
+    """World-space vertices (nv, 3) and triangles (nt, 3) of the evaluated mesh."""
+    local, tris, mat = _mesh_local(src, depsgraph)
+    return _xform(mat, local), tris
+
+
+def _mesh_local(src, depsgraph):
+    """Object-space vertices, triangles and the object's world matrix (4 x 4)."""
     ev = evaluated(src, depsgraph)
     me = ev.to_mesh()
     try:
@@ -664,8 +663,7 @@ def _mesh_triangles(src, depsgraph):
         me.loop_triangles.foreach_get("vertices", tris)
     finally:
         ev.to_mesh_clear()
-    verts = _xform(_mat(ev.matrix_world), co.reshape(nv, 3).astype(np.float64))
-    return verts, tris.reshape(nt, 3)
+    return co.reshape(nv, 3).astype(np.float64), tris.reshape(nt, 3), _mat(ev.matrix_world)
 
 
 def _signed_volume(verts, tris) -> float:
@@ -718,32 +716,42 @@ def _input_key(*arrays_and_values) -> bytes:
 
 
 def from_mesh(src, depsgraph, props, frame: int) -> Sample:
-    verts, tris = _mesh_triangles(src, depsgraph)
-    key = _input_key(verts, tris, props.resolved_spacing, props.radius_scale)
+    local, tris, mat = _mesh_local(src, depsgraph)
+    key = _input_key(_xform(mat, local), tris, props.resolved_spacing, props.radius_scale)
     hit = _fill_cache.get(("MESH", src.name))
     if hit is not None and hit[0] == key:  # unchanged mesh: no BVH, no ray casts
         return hit[1]
-    smp = _fill_mesh(src, verts, tris, props)
+    smp = _fill_mesh(src, local, tris, mat, props)
     _fill_cache[("MESH", src.name)] = (key, smp)
     return smp
 
 
-def _fill_mesh(src, verts, tris, props) -> Sample:
-    lo, hi = verts.min(0), verts.max(0)
-    span = float(np.max(hi - lo))
+def _anchored_axis(lo: float, hi: float, s: float) -> np.ndarray:
+    """Lattice coordinates (k + 1/2) s inside [lo, hi], k integer: anchored at the object's
+    origin, so a deforming mesh keeps the points of its unchanged parts; the middle if none."""
+    k = np.arange(np.ceil(lo / s - 0.5), np.floor(hi / s - 0.5) + 1)
+    return (k + 0.5) * s if len(k) else np.array([(lo + hi) / 2])
+
+
+def _fill_mesh(src, local, tris, mat, props) -> Sample:
+    """Lattice points inside the mesh, ``resolved_spacing`` apart in world units. The lattice
+    lives in the object's space (it moves, turns and scales with the object) and is anchored at
+    its origin, not at its bounds."""
+    world = _xform(mat, local)
+    span = float(np.max(world.max(0) - world.min(0)))
     sp = props.resolved_spacing if props.resolved_spacing > 0 else span / 16
+    axis_scale = np.maximum(np.linalg.norm(mat[:3, :3], axis=0), 1e-30)
+    step = sp / axis_scale  # object-space spacing per axis
+    lo, hi = local.min(0), local.max(0)
     # a tiny irrational offset keeps columns off edges and vertices of axis-aligned meshes
-    jitter = sp * 1e-3 * np.array([0.7071, 0.5773, 0.0])
-    g = _grid(lo, hi, sp)
-    xs = np.unique(g[:, 0]) + jitter[0]
-    ys = np.unique(g[:, 1]) + jitter[1]
-    zs = np.unique(g[:, 2])
+    jitter = step * 1e-3 * np.array([0.7071, 0.5773, 0.0])
+    xs, ys, zs = (_anchored_axis(lo[i], hi[i], step[i]) + jitter[i] for i in range(3))
     cols = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
-    inside = inside_mesh(verts, tris, cols, zs)
+    inside = inside_mesh(local, tris, cols, zs)
     ci, zi = np.nonzero(inside)
     if not len(ci):
         raise SourceError(f"Mesh '{src.name}' encloses no volume at this spacing ({sp:g})")
-    pts = np.column_stack([cols[ci], zs[zi]])
+    pts = _xform(mat, np.column_stack([cols[ci], zs[zi]]))
     return Sample(pts, np.full(len(pts), sp * props.radius_scale), np.ones(len(pts)), "MESH")
 
 

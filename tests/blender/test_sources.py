@@ -385,3 +385,46 @@ def test_metaball_fill_lattice_is_anchored_to_the_object(ext, lit):
     inside[4, 4, 4] = True  # a lone cell
     kept = ext.blender.sources._drop_isolated(inside)
     assert kept[1:3, 1:3, 1:3].all() and kept.sum() == 8
+
+
+def _points(cloud):
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    pts = h.positions(cloud).astype(np.float64)
+    return pts[np.lexsort(pts.T[::-1])]
+
+
+def test_mesh_fill_keeps_its_lattice_where_the_mesh_does_not_change(ext, lit):
+    """The fill lattice is anchored at the object's origin, not at its bounds: stretching one
+    side of the mesh leaves the points of the other side where they were (no swimming)."""
+    src = h.add_mesh_sphere(radius=2.0)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    before = _points(cloud)
+    co = np.zeros(len(src.data.vertices) * 3, np.float32)
+    src.data.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    co[co[:, 0] < -0.5, 0] -= 0.77  # pull the -x side out
+    src.data.vertices.foreach_set("co", co.ravel())
+    src.data.update()
+    after = _points(cloud)
+    assert len(after) > len(before)
+    keep_b, keep_a = before[before[:, 0] > 0.5], after[after[:, 0] > 0.5]
+    assert len(keep_b) > 20 and len(keep_a) == len(keep_b)
+    assert np.abs(keep_a - keep_b).max() < 1e-5
+
+
+def test_mesh_fill_lattice_moves_and_turns_with_the_object(ext, lit):
+    src = h.add_mesh_sphere(radius=2.0)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    before = _points(cloud)
+    src.location = (0.37, -0.21, 0.5)
+    src.rotation_euler = (0.0, 0.0, np.radians(30.0))
+    bpy.context.view_layer.update()
+    after = _points(cloud)
+    c, s = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    moved = before @ rot.T + (0.37, -0.21, 0.5)
+    moved = moved[np.lexsort(moved.T[::-1])]
+    assert len(after) == len(before)
+    assert np.abs(after - moved).max() < 1e-4
