@@ -280,10 +280,10 @@ def _extent(src, kind, depsgraph, props):
         return w.min(0) - vox, w.max(0) + vox, float(active.sum()) * vox**3, 0
     if kind == "METABALL":
         c, r, s, neg, thr, m = _metaball_elements(src, depsgraph)
-        c, r = _xform(m, c), r * _mean_scale(m)
-        lo, hi = (c - r[:, None]).min(0), (c + r[:, None]).max(0)
-        # a field at threshold 0.6 reaches ~0.58 of the element radius: estimate the filled volume
-        vol = float(np.sum(4.0 / 3.0 * math.pi * (0.6 * r[~neg]) ** 3))
+        scale = _mean_scale(m)
+        cw, rw = _xform(m, c), r * scale
+        lo, hi = (cw - rw[:, None]).min(0), (cw + rw[:, None]).max(0)
+        vol = _metaball_volume(c, r, s, neg, thr) * scale**3
         return lo, hi, max(vol, 1e-12), 0
     if kind == "MESH":
         verts, tris = _mesh_triangles(src, depsgraph)
@@ -601,6 +601,30 @@ def metaball_field(points, c, r, s, neg) -> np.ndarray:
             acc += (t * t * t) @ sg[sl]
         f[grp] = acc
     return f
+
+
+#: lattice points used to measure a metaball object's filled volume (once, at convert / refit)
+VOLUME_SAMPLES = 32_768
+
+
+def _metaball_volume(c, r, s, neg, thr) -> float:
+    """Object-space volume where the field reaches the threshold, counted on a lattice of about
+    VOLUME_SAMPLES points over the elements' bounds: overlapping elements count once, and their
+    summed fields (which reach beyond each element's own surface) are included."""
+    pos = ~neg
+    if not pos.any():
+        return 0.0
+    lo, hi = (c[pos] - r[pos, None]).min(0), (c[pos] + r[pos, None]).max(0)
+    span = np.maximum(hi - lo, 1e-12)
+    h = float(np.prod(span) / VOLUME_SAMPLES) ** (1.0 / 3.0)
+    n = np.maximum(np.ceil(span / h).astype(np.int64), 2)
+    step = span / n
+    axes = [lo[i] + (np.arange(n[i]) + 0.5) * step[i] for i in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    inside = int((metaball_field(pts, c, r, s, neg) >= thr).sum())
+    if inside == 0:  # thinner than the lattice: a field at threshold 0.6 reaches ~0.58 r
+        return float(np.sum(4.0 / 3.0 * math.pi * (0.6 * r[pos]) ** 3))
+    return inside * float(np.prod(step))
 
 
 def _drop_isolated(inside: np.ndarray) -> np.ndarray:

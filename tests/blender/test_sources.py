@@ -428,3 +428,24 @@ def test_mesh_fill_lattice_moves_and_turns_with_the_object(ext, lit):
     moved = moved[np.lexsort(moved.T[::-1])]
     assert len(after) == len(before)
     assert np.abs(after - moved).max() < 1e-4
+
+
+def test_metaball_fill_budget_counts_overlapping_elements_once(ext, lit):
+    """40 heavily overlapping elements: the filled volume is measured on the field, not summed
+    per element, so a fixed budget gives about that many metaballs (not a fortieth)."""
+    rng = np.random.default_rng(3)
+    mb = bpy.data.metaballs.new("Clump")
+    for c in rng.uniform(-0.4, 0.4, size=(40, 3)):
+        el = mb.elements.new()
+        el.co, el.radius = tuple(c), 1.0
+    src = bpy.data.objects.new("Clump", mb)
+    lit.collection.objects.link(src)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    cloud.cloudmatrix.metaball_mode = "FILL"
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    for budget in (300, 1200):
+        cloud.cloudmatrix.budget = budget
+        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+        n = len(cloud.data.vertices)
+        assert 0.7 * budget < n < 1.4 * budget, (budget, n)
