@@ -316,16 +316,21 @@ def test_volume_fixed_budget_holds(ext, lit, tmp_path):
     assert 0.8 * 150 <= n <= 1.1 * 150, n
 
 
+def _metaball_object(scene, name, centres, radius):
+    mb = bpy.data.metaballs.new(name)
+    for c in centres:
+        el = mb.elements.new()
+        el.co, el.radius = tuple(c), radius
+    ob = bpy.data.objects.new(name, mb)
+    scene.collection.objects.link(ob)
+    return ob
+
+
 def test_metaball_fill_with_thousands_of_elements_is_fast(ext, lit):
     import time
 
     rng = np.random.default_rng(1)
-    mb = bpy.data.metaballs.new("Many")
-    for c in rng.normal(size=(3000, 3)) * (3.0, 2.0, 1.0):
-        el = mb.elements.new()
-        el.co, el.radius = tuple(c), 0.6
-    src = bpy.data.objects.new("Many", mb)
-    lit.collection.objects.link(src)
+    src = _metaball_object(lit, "Many", rng.normal(size=(3000, 3)) * (3.0, 2.0, 1.0), 0.6)
     # more than FILL_MAX_ELEMENTS: convert defaults to one metaball per element
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
@@ -434,12 +439,7 @@ def test_metaball_fill_budget_counts_overlapping_elements_once(ext, lit):
     """40 heavily overlapping elements: the filled volume is measured on the field, not summed
     per element, so a fixed budget gives about that many metaballs (not a fortieth)."""
     rng = np.random.default_rng(3)
-    mb = bpy.data.metaballs.new("Clump")
-    for c in rng.uniform(-0.4, 0.4, size=(40, 3)):
-        el = mb.elements.new()
-        el.co, el.radius = tuple(c), 1.0
-    src = bpy.data.objects.new("Clump", mb)
-    lit.collection.objects.link(src)
+    src = _metaball_object(lit, "Clump", rng.uniform(-0.4, 0.4, size=(40, 3)), 1.0)
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     cloud.cloudmatrix.metaball_mode = "FILL"
