@@ -151,12 +151,17 @@ def test_mesh_budget_fixed_override(ext, lit):
     src = h.add_mesh_sphere(radius=2.0)
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
+    _check_fixed_budget(cloud, (200, 1500), 0.5, 1.6)
+
+
+def _check_fixed_budget(cloud, budgets, low, high):
+    """With a fixed budget, each relight gives between low and high times that many metaballs."""
     cloud.cloudmatrix.budget_mode = "FIXED"
-    for budget in (200, 1500):
+    for budget in budgets:
         cloud.cloudmatrix.budget = budget
         assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
         n = len(cloud.data.vertices)
-        assert 0.5 * budget < n < 1.6 * budget, (budget, n)
+        assert low * budget < n < high * budget, (budget, n)
 
 
 def test_auto_budget_follows_projected_size(ext, lit):
@@ -443,9 +448,4 @@ def test_metaball_fill_budget_counts_overlapping_elements_once(ext, lit):
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     cloud.cloudmatrix.metaball_mode = "FILL"
-    cloud.cloudmatrix.budget_mode = "FIXED"
-    for budget in (300, 1200):
-        cloud.cloudmatrix.budget = budget
-        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-        n = len(cloud.data.vertices)
-        assert 0.7 * budget < n < 1.4 * budget, (budget, n)
+    _check_fixed_budget(cloud, (300, 1200), 0.7, 1.4)
