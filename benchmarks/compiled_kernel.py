@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import cloudmatrix as cm  # noqa: E402
 from cloudmatrix import shapes, sweep  # noqa: E402
 from cloudmatrix.first_pass import _element_size  # noqa: E402
-from cloudmatrix.layout import PHASES, make_layout  # noqa: E402
+from cloudmatrix.layout import make_layout  # noqa: E402
 from cloudmatrix.optics import hg_forward_fraction  # noqa: E402
 
 SOURCE = Path(__file__).resolve().parent / "kernel" / "sweep_loop.c"
@@ -56,9 +56,7 @@ def main():
     t0 = time.perf_counter()
     elem = _element_size(SUN, mb, cm.default_pixel_size(mb), 0.5)
     lay = make_layout(mb.centers, mb.radii, SUN, elem, float(np.tan(np.radians(15))))
-    codes, cls = np.unique(lay.fp_key * PHASES**2 + lay.phase, return_inverse=True)
-    off, w_fp, w_disc, n_fp, n_disc, raw_fp = sweep._stencil_tables(lay, codes // PHASES**2,
-                                                                    codes % PHASES**2)
+    cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = sweep.class_tables(lay)
     tables_ms = (time.perf_counter() - t0) * 1e3
     cells = lay.shape[0] * lay.shape[1]
     args = [np.ascontiguousarray(x) for x in (off, w_fp, w_disc, raw_fp)]
@@ -71,7 +69,11 @@ def main():
             print("no C compiler found: nothing measured")
             return
 
-        def c_sweep(matrix, order):
+        orders = {False: np.ascontiguousarray(lay.order, dtype=np.int64),
+                  True: np.ascontiguousarray(lay.order[::-1], dtype=np.int64)}
+
+        def c_sweep(matrix, reverse):
+            order = orders[reverse]
             work = np.zeros(2 * cells)
             work[:cells] = matrix
             value = np.zeros(len(mb))
@@ -85,20 +87,15 @@ def main():
             matrix[:] = work[:cells]
             return value
 
-        def numpy_sweep(matrix, order):
-            return plan.sweep(matrix, reverse=order is not lay.order)
-
-        order_fwd = np.ascontiguousarray(lay.order, dtype=np.int64)
-        order_rev = np.ascontiguousarray(lay.order[::-1], dtype=np.int64)
         results = {}
-        for name, run in (("C loop", c_sweep), ("NumPy fast", numpy_sweep)):
+        for name, run in (("C loop", c_sweep), ("NumPy fast", plan.sweep)):
             times = []
             for _ in range(7):
                 t = time.perf_counter()
                 m = np.ones(cells)
-                sun = run(m, order_fwd if run is c_sweep else lay.order)
+                sun = run(m, False)
                 diff = np.maximum(SKY_STRENGTH - SUN.strength * m, 0.0) / SKY_STRENGTH
-                sky = run(diff, order_rev if run is c_sweep else None)
+                sky = run(diff, True)
                 times.append((time.perf_counter() - t) * 1e3)
             results[name] = (sun, sky)
             print(f"{name:>10}: two sweeps (sun, sky in reverse) {np.median(times):7.1f} ms median, "

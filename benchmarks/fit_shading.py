@@ -95,8 +95,10 @@ def check_linear(name="cumulus_a", sun="side"):
     return float(np.abs(w @ col[:, 0] - ref).max() / ref.max())
 
 
-def _beam(mb, direction, **kw):
-    res = cm.first_pass(mb, [cm.DirectionalLight(direction)], scale=SCALE, direct=True, **kw)
+def first_pass_beam(mb, direction):
+    """(I, D) per metaball: the shipped first pass's light after each metaball and its
+    unscattered beam, one sun along ``direction``."""
+    res = cm.first_pass(mb, [cm.DirectionalLight(direction)], scale=SCALE, direct=True)
     p = res.parts[0]
     return p.rgb[:, 0].astype(np.float64), p.direct[:, 0].astype(np.float64)
 
@@ -104,9 +106,10 @@ def _beam(mb, direction, **kw):
 SCALE = 0.5  # the table's first-pass scale
 
 
-def gather(clouds=CUMULUS, suns=ev.SUNS):
+def gather(clouds=CUMULUS, suns=ev.SUNS, beam=first_pass_beam):
     """Per cloud: W, the enclosure, and per sun the truth blocks, mask and first-pass features
-    (I: light after each metaball, D: unscattered beam, Drev: beam from the opposite side)."""
+    (I: light after each metaball, D: unscattered beam, Drev: beam from the opposite side);
+    ``beam(mb, direction)`` gives (I, D)."""
     truth = ev.load_truth()
     data = {}
     for name in clouds:
@@ -120,8 +123,8 @@ def gather(clouds=CUMULUS, suns=ev.SUNS):
             d = scene.sun_direction(sun)
             rgba = truth[(name, sun)][0]
             f = {}
-            f["I"], f["D"] = _beam(mb, d)
-            _, f["Drev"] = _beam(mb, -d)
+            f["I"], f["D"] = beam(mb, d)
+            _, f["Drev"] = beam(mb, -d)
             per[sun] = dict(truth=scene.luminance_blocks(rgba).ravel(),
                             mask=scene.cloud_blocks(rgba).ravel(), cos=ev.view_cos(sun), f=f)
         data[name] = dict(w=contribution_matrix(mb, cam), enc=enc, albedo=mb.albedo, suns=per,

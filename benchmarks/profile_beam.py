@@ -23,8 +23,9 @@ import numpy as np
 
 import cloudmatrix as cm
 from cloudmatrix.first_pass import _element_size
-from cloudmatrix.layout import coverage, make_layout
+from cloudmatrix.layout import make_layout
 from cloudmatrix.optics import peak_optical_depth
+from cloudmatrix.sweep import stencil_window
 
 from . import fit_shading as fs
 from .first_pass_accuracy import metaballs as study_cloud
@@ -38,19 +39,14 @@ def profile_beam(mb: cm.Metaballs, light, *, pixel_size=None, scale=0.5) -> np.n
     grid = np.ones(lay.shape)
     tau0 = peak_optical_depth(mb.density, mb.radii)
     sigma = np.maximum(0.5 * mb.radii / elem, 1e-6)  # in elements
-    ox, oy = lay.offset()
     out = np.zeros(len(mb))
     for p in lay.order:
-        reach = int(lay.reach(lay.fp_key[p]))
-        r0, c0 = lay.row[p] - reach, lay.col[p] - reach
-        win = grid[r0 : r0 + 2 * reach + 1, c0 : c0 + 2 * reach + 1]
-        dy, dx = np.mgrid[-reach : reach + 1, -reach : reach + 1]
-        dist = np.hypot(dx - ox[p], dy - oy[p])
-        w = coverage(float(lay.footprint_radius(lay.fp_key[p])), dist)
-        w[reach, reach] = 1.0
+        box, dist, w, _ = stencil_window(lay, p)
+        win = grid[box]
         tau = np.exp(-(dist**2) / (2 * sigma[p] ** 2)) * (w > 0)
         tau *= tau0[p] * 2 * np.pi * sigma[p] ** 2 / (w * tau).sum()  # whole column mass
-        out[p] = win[reach, reach] * np.exp(-tau[reach, reach] / 2)
+        centre = dist.shape[0] // 2
+        out[p] = win[centre, centre] * np.exp(-tau[centre, centre] / 2)
         win *= 1.0 - w * (1.0 - np.exp(-tau))
     return out
 
@@ -77,15 +73,12 @@ def shadow_errors():
 
 def image_errors():
     print("2. image error with the profile beam as D (I: the paper's Eq. 3 light, unchanged)")
-    shipped_beam = fs._beam
-
-    def with_profile(mb, direction, **kw):
-        total, _ = shipped_beam(mb, direction, **kw)
+    def with_profile(mb, direction):
+        total, _ = fs.first_pass_beam(mb, direction)
         return total, profile_beam(mb, cm.DirectionalLight(direction), scale=fs.SCALE)
 
-    for label, beam in (("shipped beam", shipped_beam), ("profile beam", with_profile)):
-        fs._beam = beam
-        data = fs.gather()
+    for label, beam in (("shipped beam", fs.first_pass_beam), ("profile beam", with_profile)):
+        data = fs.gather(beam=beam)
         print(f"  -- {label}")
         fs.upper_bounds(data)
         cols = fs._columns(data, False)
@@ -93,7 +86,6 @@ def image_errors():
             g, a0, a1 = fs.fit_two_lobes(cols, free, 4)
             print(fs.table(fs._errors(cols, a0, a1, g),
                            f"split{' + beam gain' if free else ''}, L4: g={g:.2f} a0={a0:.2f} a1={a1:.2f}"))
-    fs._beam = shipped_beam
 
 
 if __name__ == "__main__":

@@ -37,6 +37,23 @@ def _weights(r_fp, r_read, dist, centre):
 # --------------------------------------------------------------------------- reference
 
 
+def stencil_window(layout: Layout, p: int):
+    """Metaball ``p``'s square of the (rows x cols) matrix: (the (row, column) slices, each
+    element's distance from the centre in elements, footprint and disc coverage), all
+    (2 reach + 1)^2."""
+    key = layout.fp_key[p]
+    reach = int(layout.reach(key))
+    r0, c0 = layout.row[p] - reach, layout.col[p] - reach
+    box = (slice(r0, r0 + 2 * reach + 1), slice(c0, c0 + 2 * reach + 1))
+    ox, oy = layout.offset(layout.phase[p])
+    dy, dx = np.mgrid[-reach : reach + 1, -reach : reach + 1]
+    dist = np.hypot(dx - ox, dy - oy)
+    w_fp, w_disc = _weights(float(layout.footprint_radius(key)), float(layout.read_radius(key)),
+                            dist.ravel(), (2 * reach + 1) * reach + reach)
+    return box, dist, w_fp.reshape(dist.shape), w_disc.reshape(dist.shape)
+
+
+
 def reference_sweep(layout: Layout, matrix: np.ndarray, trans, scatter, order,
                     direct: np.ndarray | None = None):
     """Sequential loop straight from the paper. Returns I_p per metaball (input order).
@@ -49,24 +66,16 @@ def reference_sweep(layout: Layout, matrix: np.ndarray, trans, scatter, order,
     out = np.zeros(len(layout.row))
     out_d = np.zeros(len(layout.row))
     out_in = np.zeros(len(layout.row))
-    ox_all, oy_all = layout.offset()
     for p in order:
-        r_fp = float(layout.footprint_radius(layout.fp_key[p]))
-        r_read = float(layout.read_radius(layout.fp_key[p]))
-        reach = int(layout.reach(layout.fp_key[p]))
-        r0, c0 = layout.row[p] - reach, layout.col[p] - reach
-        window = grid[r0 : r0 + 2 * reach + 1, c0 : c0 + 2 * reach + 1]
-        dy, dx = np.mgrid[-reach : reach + 1, -reach : reach + 1]
-        dist = np.hypot(dx - ox_all[p], dy - oy_all[p]).ravel()
-        w_fp, w_disc = _weights(r_fp, r_read, dist, (2 * reach + 1) * reach + reach)
-        w_fp, w_disc = w_fp.reshape(window.shape), w_disc.reshape(window.shape)
+        box, dist, w_fp, w_disc = stencil_window(layout, p)
+        window = grid[box]
         i_prev = (window * w_fp).sum() / w_fp.sum()
         i_k = (window * w_disc).sum() / w_disc.sum()
         value = i_prev * trans[p] + i_k * scatter[p]
         window += w_fp * (value - window)
         out[p] = value
         if beam is not None:
-            bw = beam[r0 : r0 + 2 * reach + 1, c0 : c0 + 2 * reach + 1]
+            bw = beam[box]
             d_p = (bw * w_fp).sum() / w_fp.sum() * trans[p]
             bw += w_fp * (d_p - bw)
             out_d[p] = d_p
@@ -147,10 +156,7 @@ class FastPlan:
         self.layout = layout
         levels = conflict_levels(layout, layout.order)
         self.n_batches = len(levels)
-        n_phase = PHASES * PHASES
-        codes, cls = np.unique(layout.fp_key * n_phase + layout.phase, return_inverse=True)
-        off, w_fp, w_disc, n_fp, n_disc, raw_fp = _stencil_tables(
-            layout, codes // n_phase, codes % n_phase)
+        cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = class_tables(layout)
         entries = int(n_disc[cls].sum())
         if entries > MAX_STENCIL_ENTRIES:
             raise ValueError(
@@ -164,9 +170,9 @@ class FastPlan:
         self.cls, self.centre = c, layout.center_flat[perm][:, None]
         self.off, self.w_fp, self.w_disc, self.raw_fp = off, w_fp, w_disc, raw_fp
         self.trans, self.scatter = trans[perm], scatter[perm]
-        # One light-independent weight table when every metaball has the same e and albedo.
-        self.uniform = bool(len(trans)) and np.ptp(trans) == 0 and np.ptp(scatter) == 0
-        self.table_w = w_fp * trans[0] + w_disc * scatter[0] if self.uniform else None
+        # One combined weight table when every metaball has the same e and albedo.
+        uniform = bool(len(trans)) and np.ptp(trans) == 0 and np.ptp(scatter) == 0
+        self.table_w = w_fp * trans[0] + w_disc * scatter[0] if uniform else None
         bounds = np.cumsum([0] + [len(lv) for lv in levels])
         rw = np.maximum.reduceat(n_disc[c], bounds[:-1]) if levels else []
         ww = np.maximum.reduceat(n_fp[c], bounds[:-1]) if levels else []
@@ -188,7 +194,7 @@ class FastPlan:
 
     def _eq3(self, v, rows, cc, rw, ww):
         """I_p = T_p * footprint mean + S_p * disc mean, from the gathered values ``v``."""
-        if self.uniform:
+        if self.table_w is not None:
             return np.einsum("ij,ij->i", v, self.table_w[cc, :rw])
         return (np.einsum("ij,ij->i", v[:, :ww], self.w_fp[cc, :ww]) * self.trans[rows]
                 + np.einsum("ij,ij->i", v, self.w_disc[cc, :rw]) * self.scatter[rows])
@@ -201,18 +207,14 @@ class FastPlan:
             return self._sweep_with_beam(matrix, direct, reverse)
         value = np.zeros(len(self.perm), DTYPE)
         work = self._work(matrix)
-        raw_fp, table_w = self.raw_fp, self.table_w
         for rows, cc, idx, rw, ww in self._stencils(reverse):
             v = work[idx]
-            if table_w is not None:
-                got = np.einsum("ij,ij->i", v, table_w[cc, :rw], out=value[rows])
-            else:
-                got = self._eq3(v, rows, cc, rw, ww)
-                value[rows] = got
+            got = self._eq3(v, rows, cc, rw, ww)
             old = v[:, :ww]
             # Columns past a metaball's own footprint have weight 0 and write back what they
             # read: no other metaball of the batch touches them.
-            work[idx[:, :ww]] = old + raw_fp[cc, :ww] * (got[:, None] - old)
+            work[idx[:, :ww]] = old + self.raw_fp[cc, :ww] * (got[:, None] - old)
+            value[rows] = got
         matrix[:] = work[: self.cells]
         out = np.empty(len(value))
         out[self.perm] = value
@@ -241,6 +243,14 @@ class FastPlan:
         out[self.perm, :2] = value
         out[self.perm, 2] = arriving
         return out[:, 0], out[:, 1], out[:, 2]
+
+
+def class_tables(layout: Layout):
+    """Each metaball's stencil class (footprint radius key and sub-element phase) in input order,
+    and the classes' tables (:func:`_stencil_tables`)."""
+    n_phase = PHASES * PHASES
+    codes, cls = np.unique(layout.fp_key * n_phase + layout.phase, return_inverse=True)
+    return cls, _stencil_tables(layout, codes // n_phase, codes % n_phase)
 
 
 def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
