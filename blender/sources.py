@@ -741,11 +741,12 @@ def _input_key(*arrays_and_values) -> bytes:
 
 def from_mesh(src, depsgraph, props, frame: int) -> Sample:
     local, tris, mat = _mesh_local(src, depsgraph)
-    key = _input_key(_xform(mat, local), tris, props.resolved_spacing, props.radius_scale)
+    world = _xform(mat, local)
+    key = _input_key(world, tris, props.resolved_spacing, props.radius_scale)
     hit = _fill_cache.get(("MESH", src.name))
     if hit is not None and hit[0] == key:  # unchanged mesh: no BVH, no ray casts
         return hit[1]
-    smp = _fill_mesh(src, local, tris, mat, props)
+    smp = _fill_mesh(src, local, world, tris, mat, props)
     _fill_cache[("MESH", src.name)] = (key, smp)
     return smp
 
@@ -757,11 +758,11 @@ def _anchored_axis(lo: float, hi: float, s: float) -> np.ndarray:
     return (k + 0.5) * s if len(k) else np.array([(lo + hi) / 2])
 
 
-def _fill_mesh(src, local, tris, mat, props) -> Sample:
-    """Lattice points inside the mesh, ``resolved_spacing`` apart in world units. The lattice
-    lives in the object's space (it moves, turns and scales with the object) and is anchored at
-    its origin, not at its bounds."""
-    world = _xform(mat, local)
+def _fill_mesh(src, local, world, tris, mat, props) -> Sample:
+    """Lattice points inside the mesh (vertices ``local`` in object space, ``world`` the same
+    through ``mat``), ``resolved_spacing`` apart in world units. The lattice lives in the
+    object's space (it moves, turns and scales with the object) and is anchored at its origin,
+    not at its bounds."""
     span = float(np.max(world.max(0) - world.min(0)))
     sp = props.resolved_spacing if props.resolved_spacing > 0 else span / 16
     axis_scale = np.maximum(np.linalg.norm(mat[:3, :3], axis=0), 1e-30)
