@@ -219,26 +219,14 @@ def fit(truth, log) -> dict:
 # ----------------------------------------------------------------------------- evaluation
 
 
-def evaluate_model(truth, model, scale, method="fast", clouds=TEST, intensity_fn=None,
-                   auto=False):
-    """Errors of one model over clouds x suns; ``auto``: pixel size and scale from the camera
-    (cloudmatrix.lod), ``scale`` ignored."""
-    errs, fp, comp = [], [], []
-    per = {}
+def _score(truth, clouds, render) -> dict:
+    """Errors over clouds x suns of ``render(name, sun)`` -> (linear RGBA image in physical
+    units, first-pass seconds, composite seconds), with the median times."""
+    errs, fp, comp, per = [], [], [], {}
     for name, sun in itertools.product(clouds, SUNS):
         if (name, sun) not in truth:
             continue
-        intensity = intensity_fn(name, sun) if intensity_fn else None
-        pixel = None
-        if auto:
-            plan = cm.lod.plan_for_camera(metaballs(name), camera(name))
-            pixel, scale = plan.pixel_size, plan.scale
-        total, beam, t_fp, t_c = unit_phase_images(
-            name, sun, scale=scale, method=method, forward_fraction=model["forward_fraction"],
-            ring_factor=model["ring_factor"], sample_depth=model.get("sample_depth", 1.0),
-            intensity=intensity, pixel_size=pixel)
-        img = total.copy()
-        img[..., :3] = model_image(model, sun, total, beam)
+        img, t_fp, t_c = render(name, sun)
         e = scene.block_error(img, truth[(name, sun)][0])["mae_rel"]
         errs.append(e)
         per[f"{name}/{sun}"] = e
@@ -248,16 +236,34 @@ def evaluate_model(truth, model, scale, method="fast", clouds=TEST, intensity_fn
                 first_pass_s=float(np.median(fp)), frame_s=float(np.median(fp) + np.median(comp)))
 
 
+def evaluate_model(truth, model, scale, method="fast", clouds=TEST, intensity_fn=None,
+                   auto=False):
+    """Errors of one model over clouds x suns; ``auto``: pixel size and scale from the camera
+    (cloudmatrix.lod), ``scale`` ignored."""
+    def render(name, sun):
+        intensity = intensity_fn(name, sun) if intensity_fn else None
+        pixel, s = None, scale
+        if auto:
+            plan = cm.lod.plan_for_camera(metaballs(name), camera(name))
+            pixel, s = plan.pixel_size, plan.scale
+        total, beam, t_fp, t_c = unit_phase_images(
+            name, sun, scale=s, method=method, forward_fraction=model["forward_fraction"],
+            ring_factor=model["ring_factor"], sample_depth=model.get("sample_depth", 1.0),
+            intensity=intensity, pixel_size=pixel)
+        img = total.copy()
+        img[..., :3] = model_image(model, sun, total, beam)
+        return img, t_fp, t_c
+
+    return _score(truth, clouds, render)
+
+
 def evaluate_enclosed(truth, scale, clouds=TEST):
     """The enclosure-weighted split of benchmarks/fit_shading.py (not shipped; constants fitted on
     cumulus_a): the shipped first pass, the geometry's enclosure (six sweeps, counted in the frame
     time) and the two lobes at the study's orthographic cos(theta)."""
     from .fit_shading import enclosed_colours, enclosure
 
-    errs, fp, comp, per = [], [], [], {}
-    for name, sun in itertools.product(clouds, SUNS):
-        if (name, sun) not in truth:
-            continue
+    def render(name, sun):
         mb = metaballs(name)
         light = cm.DirectionalLight(scene.sun_direction(sun))
         pixel = float(np.median(mb.radii)) / 10.0
@@ -269,13 +275,9 @@ def evaluate_enclosed(truth, scale, clouds=TEST):
         img = cm.composite(mb, res, camera(name), colours=enclosed_colours(mb, res, enc, view_cos(sun)))
         t2 = time.perf_counter()
         img[..., :3] /= 4 * math.pi
-        e = scene.block_error(img, truth[(name, sun)][0])["mae_rel"]
-        errs.append(e)
-        per[f"{name}/{sun}"] = e
-        fp.append(t1 - t0)
-        comp.append(t2 - t1)
-    return dict(mean_err=float(np.mean(errs)), max_err=float(np.max(errs)), per_image=per,
-                first_pass_s=float(np.median(fp)), frame_s=float(np.median(fp) + np.median(comp)))
+        return img, t1 - t0, t2 - t1
+
+    return _score(truth, clouds, render)
 
 
 def harris_lastra(truth, clouds=TEST):
