@@ -153,7 +153,6 @@ class FastPlan:
     """
 
     def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray):
-        self.layout = layout
         levels = conflict_levels(layout, layout.order)
         self.n_batches = len(levels)
         cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = class_tables(layout)
