@@ -257,29 +257,6 @@ def evaluate_model(truth, model, scale, method="fast", clouds=TEST, intensity_fn
     return _score(truth, clouds, render)
 
 
-def evaluate_enclosed(truth, scale, clouds=TEST):
-    """The enclosure-weighted split of benchmarks/fit_shading.py (not shipped; constants fitted on
-    cumulus_a): the shipped first pass, the geometry's enclosure (six sweeps, counted in the frame
-    time) and the two lobes at the study's orthographic cos(theta)."""
-    from .fit_shading import enclosed_colours, enclosure
-
-    def render(name, sun):
-        mb = metaballs(name)
-        light = cm.DirectionalLight(scene.sun_direction(sun))
-        pixel = float(np.median(mb.radii)) / 10.0
-        t0 = time.perf_counter()
-        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=scale,
-                            **cm.presets.PHYSICAL_FIRST_PASS)
-        enc = enclosure(mb, pixel_size=pixel, scale=scale)
-        t1 = time.perf_counter()
-        img = cm.composite(mb, res, camera(name), colours=enclosed_colours(mb, res, enc, view_cos(sun)))
-        t2 = time.perf_counter()
-        img[..., :3] /= 4 * math.pi
-        return img, t1 - t0, t2 - t1
-
-    return _score(truth, clouds, render)
-
-
 def harris_lastra(truth, clouds=TEST):
     from .refs import harris_lastra as hl
 
@@ -354,8 +331,6 @@ def run(out_dir: str, fit_only: bool = False, suns=None):
         evaluate_model(truth, fits["flat"], 0.5, intensity_fn=flat_light))
     add("cloudmatrix split", "auto pixel size and scale from the camera",
         evaluate_model(truth, best, 0.5, auto=True))
-    add("cloudmatrix enclosed split", "experiment, not shipped: + 6 enclosure sweeps",
-        evaluate_enclosed(truth, 0.5))
     add("harris & lastra 2001", "CPU, HG 0.85 forward + HG to the eye", harris_lastra(truth))
     bl = dict(forward_fraction=None, ring_factor=None, phase="hg", g=0.85, gain=1.0)
     add("beer-lambert single", "exact transmittance, HG 0.85",
@@ -447,8 +422,7 @@ def sun_chart(rows, path):
     fig.savefig(path)
 
 
-_FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix enclosed split": "tab:pink",
-           "cloudmatrix hg": "tab:cyan",
+_FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix hg": "tab:cyan",
            "cloudmatrix split, first pass refit": "tab:olive",
            "cloudmatrix paper": "tab:red", "no self-shadowing": "tab:gray",
            "harris & lastra 2001": "tab:orange", "beer-lambert single": "tab:brown",
