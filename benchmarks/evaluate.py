@@ -31,6 +31,7 @@ import numpy as np
 import cloudmatrix as cm
 from cloudmatrix import optics
 
+from . import brute_force
 from .refs import cache, scene
 from .refs.clouds import CUMULUS, make_cloud
 
@@ -295,7 +296,7 @@ def fit_flat(truth) -> dict:
 
 def beer_lambert(name, sun):
     mb = metaballs(name)
-    return cm.brute_force.direct(mb, [cm.DirectionalLight(scene.sun_direction(sun))]).transmittance[0]
+    return brute_force.direct(mb, [cm.DirectionalLight(scene.sun_direction(sun))]).transmittance[0]
 
 
 def run(out_dir: str, fit_only: bool = False, suns=None):

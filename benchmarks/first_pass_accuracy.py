@@ -19,6 +19,7 @@ import numpy as np
 
 import cloudmatrix as cm
 
+from . import brute_force
 from .refs.clouds import make_cloud
 
 
@@ -32,7 +33,7 @@ def beam_error(mb, light, **kw):
     res = cm.first_pass(mb, [light], direct=True, sample_depth=0.5, forward_fraction=0.0, **kw)
     ms = (time.perf_counter() - t0) * 1e3
     d = res.parts[0].direct[:, 0].astype(np.float64)
-    exact = cm.brute_force.direct(mb, [light]).direct[:, 0] / light.intensity
+    exact = brute_force.direct(mb, [light]).direct[:, 0] / light.intensity
     if isinstance(light, cm.PointLight):  # compare transmittance, not the 1/d^2 falloff
         dist = np.linalg.norm(mb.centers - light.position, axis=1)
         fall = 1.0 / np.maximum(dist, mb.radii) ** 2

@@ -3,7 +3,7 @@
 Pure NumPy; imports no bpy, so it runs in tests, scripts and inside Blender alike.
 """
 
-from . import brute_force, lod, presets, shapes
+from . import lod, presets, shapes
 from .composite import Camera, SplitPhase, composite, shade
 from .first_pass import FirstPassResult, LightPart, default_pixel_size, first_pass
 from .lights import Ambient, DirectionalLight, PointLight
@@ -17,7 +17,6 @@ __all__ = [
     "LightPart",
     "Metaballs",
     "SplitPhase",
-    "brute_force",
     "composite",
     "PointLight",
     "default_pixel_size",

@@ -11,11 +11,6 @@ import numpy as np
 #: Rec. 709 luminance weights, used to compare the strength of coloured lights.
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 
-# Gauss-Legendre nodes on [0, 1] for the footprint average (u = (b / radius)^2 is uniform in area).
-_GL_X, _GL_W = np.polynomial.legendre.leggauss(24)
-_GL_U = 0.5 * (_GL_X + 1.0)
-_GL_W = 0.5 * _GL_W
-
 
 def luminance(rgb) -> np.ndarray:
     """Luminance of RGB values along the last axis."""
@@ -26,17 +21,6 @@ def peak_optical_depth(density, radius) -> np.ndarray:
     """Optical depth straight through the centre of a metaball: density * sigma * sqrt(2 pi)."""
     sigma = 0.5 * np.asarray(radius, dtype=np.float64)
     return np.asarray(density, dtype=np.float64) * sigma * np.sqrt(2.0 * np.pi)
-
-
-def footprint_transmittance(tau0) -> np.ndarray:
-    """Mean transmittance over the footprint disc (radius = 2 sigma) for peak optical depth tau0,
-    if the blob's light-blocking were spread with its true Gaussian profile. At impact parameter b
-    the optical depth is tau0 * exp(-b^2 / (2 sigma^2)) = tau0 * exp(-2u), u = (b / radius)^2,
-    uniform over the disc's area. (Kept for comparison; the first pass uses
-    :func:`extinction_ratio`.)"""
-    tau0 = np.asarray(tau0, dtype=np.float64)
-    profile = np.exp(-2.0 * _GL_U)
-    return np.exp(-tau0[..., None] * profile) @ _GL_W
 
 
 def extinction_ratio(density, radius) -> np.ndarray:

@@ -24,7 +24,13 @@ def test_zip_layout_and_manifest(ext_zip):
         "cloudmatrix/__init__.py",
     ):
         assert need in names
-    assert not any(n.startswith(("tests/", ".venv/")) or "__pycache__" in n for n in names)
+    # only what the add-on runs: no tests, tools, sample scenes, benchmarks (nor the O(N^2)
+    # brute-force reference back in the core)
+    top = {n.split("/")[0] for n in names}
+    assert top <= {"__init__.py", "blender_manifest.toml", "blender", "operators", "panels",
+                   "cloudmatrix", "wheels"}, top
+    assert "cloudmatrix/brute_force.py" not in names
+    assert not any("__pycache__" in n for n in names)
     assert manifest["id"] == "cloudmatrix"
     assert manifest["blender_version_min"] == "5.0.0"
     assert manifest["license"] == ["SPDX:GPL-3.0-or-later"]

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import cloudmatrix as cm
+from benchmarks import brute_force
 from cloudmatrix import optics
 
 
@@ -14,6 +15,15 @@ def test_extinction_ratio_round_trip():
     np.testing.assert_allclose(optics.extinction_ratio(d, r), e, atol=1e-9)
 
 
+def _true_profile_disc_transmittance(tau0):
+    """Mean transmittance over the footprint disc (radius 2 sigma) with the blob's Gaussian
+    profile: tau(b) = tau0 exp(-2u), u = (b / radius)^2 uniform over the disc's area (the first
+    pass's first choice of e, docs/algorithm.md)."""
+    x, w = np.polynomial.legendre.leggauss(24)
+    u = 0.5 * (x + 1.0)
+    return float(np.exp(-tau0 * np.exp(-2.0 * u)) @ (0.5 * w))
+
+
 def test_footprint_carries_the_whole_column_mass():
     # Column mass of a Gaussian: 2 pi sigma^2 tau0; over a disc of radius 2 sigma: tau0 / 2.
     tau0 = 0.8
@@ -21,7 +31,7 @@ def test_footprint_carries_the_whole_column_mass():
     assert optics.extinction_ratio(d, 1.0) == pytest.approx(1 - np.exp(-tau0 / 2), rel=1e-12)
     # The true-profile disc mean misses the 14 % of the mass beyond 2 sigma (thin limit).
     thin = 1e-4 / (0.5 * np.sqrt(2 * np.pi))
-    blocked = 1 - optics.footprint_transmittance(optics.peak_optical_depth(thin, 1.0))
+    blocked = 1 - _true_profile_disc_transmittance(optics.peak_optical_depth(thin, 1.0))
     assert blocked / optics.extinction_ratio(thin, 1.0) == pytest.approx(1 - np.exp(-2), rel=1e-3)
 
 
@@ -79,11 +89,11 @@ def test_composite_order_matters():
 
 def test_brute_force_transmittance_single_and_pair():
     mb = cm.Metaballs([[0, 0, 0]], [1.0], density=2.0)
-    bf = cm.brute_force.direct(mb, [cm.DirectionalLight((0, 0, -1))])
+    bf = brute_force.direct(mb, [cm.DirectionalLight((0, 0, -1))])
     tau0 = optics.peak_optical_depth(2.0, 1.0)
     assert bf.transmittance[0][0] == pytest.approx(np.exp(-tau0 / 2), rel=1e-6)
     pair = cm.Metaballs([[0, 0, 0], [0, 0, 5.0]], [1.0, 1.0], density=2.0)
-    bf = cm.brute_force.direct(pair, [cm.DirectionalLight((0, 0, -1))])
+    bf = brute_force.direct(pair, [cm.DirectionalLight((0, 0, -1))])
     assert bf.transmittance[0][0] == pytest.approx(np.exp(-1.5 * tau0), rel=1e-5)
     assert bf.transmittance[0][1] == pytest.approx(np.exp(-0.5 * tau0), rel=1e-5)
 
@@ -92,13 +102,13 @@ def test_recording_matrix_tracks_brute_force_ordering():
     mb = cm.shapes.cumulus(1200, seed=2)
     sun = cm.DirectionalLight((0.2, 0.1, -1))
     rm = cm.first_pass(mb, [sun], forward_fraction=0.0).parts[0].scalar
-    bf = cm.brute_force.direct(mb, [sun]).transmittance[0]
+    bf = brute_force.direct(mb, [sun]).transmittance[0]
     assert np.corrcoef(rm, bf)[0, 1] > 0.8
 
 
 def test_first_order_scattering_adds_light():
     mb = cm.shapes.box(150, (2, 2, 2), seed=1, extinction=0.5)
     sun = cm.DirectionalLight((0, 0, -1))
-    res = cm.brute_force.first_order(mb, [sun], scatterers=150)
+    res = brute_force.first_order(mb, [sun], scatterers=150)
     assert res.scattered.shape == (150, 3) and (res.scattered > 0).all()
     assert res.scattered[:, 0].mean() < res.direct[:, 0].mean()

@@ -3,7 +3,8 @@
 ``direct`` integrates the density of every metaball analytically along the ray from each
 metaball centre to each light (no recording matrix, no ordering). ``first_order`` adds light
 scattered once by the other metaballs, marched through a voxelised density field. Both are
-slow (O(N^2)) and meant for measuring the recording matrix, not for production.
+slow (O(N^2)) and meant for measuring the recording matrix (tests/core, benchmarks), so they live
+here and not in the add-on.
 """
 
 from __future__ import annotations
@@ -12,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .lights import Ambient, PointLight
-from .metaballs import Metaballs
-from .optics import henyey_greenstein
+from cloudmatrix.lights import Ambient, PointLight
+from cloudmatrix.metaballs import Metaballs
+from cloudmatrix.optics import henyey_greenstein
 
 _SQRT2 = np.sqrt(2.0)
 
