@@ -19,7 +19,6 @@ EXT_ID = "cloudmatrix"
 EXT_MODULE = f"bl_ext.user_default.{EXT_ID}"
 #: marks an extension folder that ``ensure_addon`` copied from the source tree (refreshed each run)
 SOURCE_MARK = ".cloudmatrix_source_copy"
-CODE = ("__init__.py", "blender", "operators", "panels", "cloudmatrix")
 
 if "BLENDER_USER_RESOURCES" not in os.environ and "bpy" not in sys.modules:
     # keep installs out of ~/.config/blender; a caller may set its own folder first
@@ -31,6 +30,7 @@ import numpy as np  # noqa: E402
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+import extension_files  # noqa: E402
 
 # --------------------------------------------------------------------------- the add-on
 
@@ -38,20 +38,13 @@ if str(ROOT) not in sys.path:
 def _copy_source(dst: Path) -> None:
     """The working tree's extension code into ``dst`` (a manifest without wheels: the venv that
     runs bpy already has OpenEXR)."""
-    from tools import build_extension as be
-
     if dst.exists():
         shutil.rmtree(dst)
     dst.mkdir(parents=True)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*_test.py", ".*")
-    for name in CODE:
-        s = ROOT / name
-        if s.is_dir():
-            shutil.copytree(s, dst / name, ignore=ignore)
-        else:
-            shutil.copy2(s, dst / name)
+    extension_files.copy_code(dst)
     text = (ROOT / "blender_manifest.toml").read_text()
-    (dst / "blender_manifest.toml").write_text(be.manifest_text(text, [be.host_platform()], []))
+    manifest = extension_files.manifest_text(text, [extension_files.host_platform()], [])
+    (dst / "blender_manifest.toml").write_text(manifest)
     (dst / SOURCE_MARK).write_text(str(ROOT))
 
 

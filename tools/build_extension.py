@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import platform
 import re
 import shutil
 import subprocess
@@ -28,7 +27,8 @@ import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CODE = ("__init__.py", "blender", "operators", "panels", "cloudmatrix")
+sys.path.insert(0, str(ROOT))
+from extension_files import copy_code, host_platform, manifest_text  # noqa: E402
 
 #: wheel platform tag fragment -> Blender platform name
 WHEEL_PLATFORMS = {
@@ -41,13 +41,6 @@ WHEEL_PLATFORMS = {
 BLENDER_PLATFORMS = {"linux-x64", "linux-arm64", "windows-x64", "macos-arm64", "macos-x64"}
 SEMVER = re.compile(r"^\d+\.\d+\.\d+$")
 ID_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
-
-
-def host_platform() -> str:
-    m = platform.machine().lower()
-    arch = "arm64" if m in {"arm64", "aarch64"} else "x64"
-    osname = {"linux": "linux", "darwin": "macos", "win32": "windows"}.get(sys.platform, "linux")
-    return f"{osname}-{arch}"
 
 
 def wheel_platform(name: str) -> str | None:
@@ -158,20 +151,6 @@ def blender_ext_cli() -> Path | None:
     return found[-1] if found else None
 
 
-def manifest_text(src: str, plats: list[str], wheels: list[str]) -> str:
-    """The manifest with ``platforms`` and ``wheels`` replaced (comments elsewhere kept)."""
-
-    def block(key, items):
-        body = "".join(f'  "{x}",\n' for x in items)
-        return f"{key} = [\n{body}]\n"
-
-    out = re.sub(r"(?ms)^platforms\s*=\s*\[.*?\]\s*\n", lambda _m: block("platforms", plats), src)
-    out = re.sub(r"(?ms)^wheels\s*=\s*\[.*?\]\s*\n", lambda _m: block("wheels", wheels), out)
-    if not wheels:
-        out = re.sub(r"(?ms)^wheels\s*=\s*\[\s*\]\s*\n", "", out)
-    return out
-
-
 def stage(args) -> tuple[Path, dict]:
     src_text = (ROOT / "blender_manifest.toml").read_text()
     manifest = tomllib.loads(src_text)
@@ -188,16 +167,10 @@ def stage(args) -> tuple[Path, dict]:
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*_test.py", ".*")
     core = Path(args.core) if args.core else ROOT / "cloudmatrix"
     if not (core / "__init__.py").is_file():
         raise SystemExit(f"core package not found: {core}/__init__.py")
-    for name in CODE:
-        s = core if name == "cloudmatrix" else ROOT / name
-        if s.is_dir():
-            shutil.copytree(s, out / name, ignore=ignore)
-        else:
-            shutil.copy2(s, out / name)
+    copy_code(out, core)
     if wheels:
         (out / "wheels").mkdir()
         cache = Path(args.wheels_cache)
