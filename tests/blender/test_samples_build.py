@@ -1,9 +1,10 @@
 """Every sample scene builds from nothing (``--quick`` size), saves a .blend that reopens with its
-clouds, and its clouds are lit from the sun's side."""
+clouds, and its clouds are lit by the scene's sun."""
 
 from __future__ import annotations
 
 import importlib
+import math
 
 import bl_helpers as h
 import bpy
@@ -27,6 +28,20 @@ def _sun_direction(scene) -> np.ndarray:
     return -np.array(sun.matrix_world)[:3, 2]  # light travel
 
 
+def _core_sun_light(ext, cloud, travel) -> np.ndarray:
+    """(N,) the core's first pass on the cloud's own metaballs (its attributes) for one sun
+    travelling along ``travel`` (world space), at the cloud's matrix resolution."""
+    core, props = ext.cloudmatrix, cloud.cloudmatrix
+    radius = h.attr(cloud, "cm_radius").astype(np.float64)
+    tau = h.attr(cloud, "cm_tau").astype(np.float64)
+    mb = core.Metaballs(h.positions(cloud).astype(np.float64), radius,
+                        density=tau / (0.5 * radius * math.sqrt(2 * math.pi)))
+    local = np.linalg.solve(np.array(cloud.matrix_world)[:3, :3], travel)  # into object space
+    pixel = ext.blender.lighting.pixel_size_for(props, mb.centers, mb.radii)
+    res = core.first_pass(mb, [core.DirectionalLight(local)], scale=props.scale, pixel_size=pixel)
+    return res.parts[0].scalar
+
+
 @pytest.mark.parametrize("name", SCENES)
 def test_sample_builds_saves_and_reopens(ext, name, tmp_path):
     module = importlib.import_module(f"sample_scenes.{name}")
@@ -45,10 +60,13 @@ def test_sample_builds_saves_and_reopens(ext, name, tmp_path):
         p = h.positions(cloud) @ np.array(cloud.matrix_world)[:3, :3].T
         light = h.attr(cloud, "cm_light", 3).mean(1)
         assert len(p) > 50 and np.isfinite(light).all() and light.max() > 0.1
-        # the side toward the sun (against the light's travel) gets more light
-        toward_sun = -(p @ travel)
-        corr = float(np.corrcoef(toward_sun, light)[0, 1])
-        assert corr > 0.2, (cloud_name, corr)
+        # Lit by the scene's sun: the cloud's light follows the core's shadows for the sun read
+        # here from the Sun object's own matrix (corr 0.999 and more). Catches the glue reading
+        # the sun from the other side (a sign: corr -0.2 to -0.7), with x and y swapped (0.14 to
+        # 0.985) or from the transposed rotation (0.1 to 0.62), each checked on every scene;
+        # the old "corr > 0.2 with the sunward axis" let the last two through on 4 of 5 / 1 of 5.
+        corr = float(np.corrcoef(_core_sun_light(ext, cloud, travel), light)[0, 1])
+        assert corr > 0.99, (cloud_name, corr)
     if name == "smoke":  # the VDB sequence is stored next to the .blend, by a relative path
         vol = bpy.data.objects["Smoke Puff"].data
         assert vol.filepath.startswith("//smoke_vdb/"), vol.filepath
