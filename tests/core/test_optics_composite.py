@@ -79,12 +79,19 @@ def test_composite_two_metaballs_back_to_front():
 
 
 def test_composite_order_matters():
+    """The nearer billboard covers the farther one, seen from either side. Catches blending in
+    the wrong order (nearest first, input order, or depth with the wrong sign): each of these
+    swaps the two expected pixels on at least one side."""
     mb, res, cam = two_in_a_row()
     flipped = cm.Camera((0, 12, 0), (0, 0, 0), width=41, height=41, ortho_width=4.0)
-    a = cm.composite(mb, res, cam)[20, 20]
-    b = cm.composite(mb, res, flipped)[20, 20]
-    assert a[3] == pytest.approx(b[3])
-    assert not np.isclose(a[0], b[0])  # the nearer metaball dominates
+    a_y2, a_y0 = 1 - np.exp(-optics.peak_optical_depth(mb.density, mb.radii))
+    red_y2_blue_y0 = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    from_minus_y = cm.composite(mb, res, cam, colours=red_y2_blue_y0)[20, 20]
+    from_plus_y = cm.composite(mb, res, flipped, colours=red_y2_blue_y0)[20, 20]
+    # from -Y the blue y = 0 metaball is in front and dims the red one; from +Y the other way
+    np.testing.assert_allclose(from_minus_y[[0, 2]], [a_y2 * (1 - a_y0), a_y0], rtol=1e-5)
+    np.testing.assert_allclose(from_plus_y[[0, 2]], [a_y2, a_y0 * (1 - a_y2)], rtol=1e-5)
+    assert from_minus_y[3] == pytest.approx(from_plus_y[3])
 
 
 def test_brute_force_transmittance_single_and_pair():
@@ -99,11 +106,18 @@ def test_brute_force_transmittance_single_and_pair():
 
 
 def test_recording_matrix_tracks_brute_force_ordering():
+    """The recording matrix's shadows against the exact transmittance of the Gaussian field, a
+    slanted sun. Measured: 37 % mean error (footprint averaging, docs/evaluation.md), corr 0.94.
+    Catches a sweep from the other side (error 169 %, corr -0.28), x and y swapped in the
+    light's direction (60 %, 0.83) or only in the matrix's basis (56 %, 0.85), a mirrored sun
+    (102 %, 0.42); the old corr > 0.8 let both swaps through. (A swap in the processing order
+    alone, 40 %, 0.93, is too close to tell here.)"""
     mb = cm.shapes.cumulus(1200, seed=2)
-    sun = cm.DirectionalLight((0.2, 0.1, -1))
+    sun = cm.DirectionalLight((0.8, 0.2, -1))
     rm = cm.first_pass(mb, [sun], forward_fraction=0.0).parts[0].scalar
     bf = brute_force.direct(mb, [sun]).transmittance[0]
-    assert np.corrcoef(rm, bf)[0, 1] > 0.8
+    assert np.abs(rm - bf).mean() / bf.mean() < 0.45
+    assert np.corrcoef(rm, bf)[0, 1] > 0.9
 
 
 def test_first_order_scattering_adds_light():
