@@ -183,6 +183,22 @@ def render_settings(scene, size=(480, 270), samples=4, exposure=0.0, look="AgX -
     scene.cycles.samples = max(samples, 16)
 
 
+#: ``--quick`` builds a tenth of the metaballs, each ten times the volume (the same cloud, coarser)
+QUICK_FEWER = 10
+
+
+def sample_size(n: int, radius: float, quick: bool) -> tuple[int, float]:
+    """Metaball count and mean radius of a sample cloud, thinned for ``--quick``."""
+    return (n // QUICK_FEWER, radius * QUICK_FEWER ** (1 / 3)) if quick else (n, radius)
+
+
+def sample_render(scene, quick: bool, *, animated: bool) -> None:
+    """The samples' render settings: stills 640 x 360 at 4 samples, animations 480 x 270 at 2;
+    ``--quick`` 96 x 54 at 1."""
+    size, samples = ((480, 270), 2) if animated else ((640, 360), 4)
+    render_settings(scene, size=(96, 54) if quick else size, samples=1 if quick else samples)
+
+
 def metaball_object(scene, name, centers, radii, *, resolution=2.0, hidden=True):
     """A Blender metaball object with one ball element per row of ``centers`` (world space, at
     the object origin). ``radii`` are the *element* radii. ``hidden``: not drawn or rendered as

@@ -73,7 +73,7 @@ def build(out_dir, quick: bool = False) -> Path:
     # not aligned with an axis: the FILL lattice then has no rows at exactly equal depth, whose
     # blending order EEVEE leaves undefined (see docs/rendering.md, "Identical frames")
     c.add_camera(scene, location=(-3.3, -34.7, 4.6), target=(0.5, 0.0, 3.2), lens=34)
-    c.render_settings(scene, size=(96, 54) if quick else (480, 270), samples=1 if quick else 2)
+    c.sample_render(scene, quick, animated=True)
     scene.frame_set(f0)
     c.convert(src, budget_mode="FIXED", budget=800 if quick else 8000, extinction=0.35,
               scale=0.5)

@@ -20,15 +20,14 @@ TITLE = "Close-up cumulus, ~24 000 metaballs (Fig. 3)"
 def build(out_dir, quick: bool = False) -> Path:
     import cloudmatrix as cm
 
-    n = 2400 if quick else 24_000
+    n, radius = c.sample_size(24_000, 0.35, quick)
     scene = c.empty_scene(NAME)
-    cloud = cm.shapes.cumulus(n, seed=3, radius=0.35 * (10 ** (1 / 3) if quick else 1.0),
-                              width=24.0, height=8.4)
+    cloud = cm.shapes.cumulus(n, seed=3, radius=radius, width=24.0, height=8.4)
     c.add_sun(scene, azimuth_deg=-60, elevation_deg=40, energy=2.5, color=(1.0, 0.97, 0.92))
     c.set_sky(scene, zenith=(0.08, 0.20, 0.60), horizon=(0.50, 0.62, 0.80),
               ambient=(0.45, 0.55, 0.75), ambient_strength=0.35)
     c.add_camera(scene, location=(-2.0, -30.0, 4.0), target=(0.0, 0.0, 3.5), lens=32)
-    c.render_settings(scene, size=(96, 54) if quick else (640, 360), samples=1 if quick else 4)
+    c.sample_render(scene, quick, animated=False)
     scene.frame_start = scene.frame_end = scene.frame_current = 1
     c.elements_cloud(scene, "Cumulus", cloud.centers, cloud.radii, extinction=0.35, albedo=0.99,
                      scale=0.5)

@@ -115,7 +115,7 @@ def build(out_dir, quick: bool = False) -> Path:
               ambient=(0.45, 0.55, 0.75), ambient_strength=0.35)
     # off-axis camera: the volume's metaballs sit on a voxel lattice (no rows at equal depth)
     c.add_camera(scene, location=(-3.1, -29.7, 5.7), target=(0.3, 0.0, 4.4), lens=35)
-    c.render_settings(scene, size=(96, 54) if quick else (480, 270), samples=1 if quick else 2)
+    c.sample_render(scene, quick, animated=True)
 
     # particles
     emitter = add_emitter(scene, quick)

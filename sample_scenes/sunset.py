@@ -25,11 +25,10 @@ CLOUDS = ((-34, 30, 4, 1.0, 11), (-6, 58, 7, 1.25, 12), (22, 18, 3, 0.8, 13),
 def build(out_dir, quick: bool = False) -> Path:
     import cloudmatrix as cm
 
-    per = 720 if quick else 7_200
     scene = c.empty_scene(NAME)
     centers, radii = [], []
     for x, y, z, s, seed in CLOUDS:
-        r = 0.45 * s * (10 ** (1 / 3) if quick else 1.0)
+        per, r = c.sample_size(7_200, 0.45 * s, quick)
         cl = cm.shapes.cumulus(per, seed=seed, radius=r, width=22.0 * s, height=7.0 * s)
         centers.append(cl.centers + np.array([x, y, z]))
         radii.append(cl.radii)
@@ -38,7 +37,7 @@ def build(out_dir, quick: bool = False) -> Path:
               ambient=(0.35, 0.25, 0.50), ambient_strength=0.4)
     c.add_camera(scene, location=(0.0, -45.0, 6.0), target=(4.0, 40.0, 9.0), lens=26,
                  clip_end=2000)
-    c.render_settings(scene, size=(96, 54) if quick else (640, 360), samples=1 if quick else 4)
+    c.sample_render(scene, quick, animated=False)
     scene.frame_start = scene.frame_end = scene.frame_current = 1
     c.elements_cloud(scene, "Cloudscape", np.concatenate(centers), np.concatenate(radii),
                      extinction=0.3, albedo=0.99, scale=0.5)
