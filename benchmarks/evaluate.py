@@ -13,7 +13,8 @@ image. CloudMatrix's images are in the same physical units (light x albedo x pha
 ONE gain; the gain and every other free constant are fitted on cumulus_a (all five suns, minimising
 the worst sun's error) and evaluated on cumulus_b and cumulus_c only.
 
-Writes OUT/speed_accuracy.png, OUT/evaluation.json and OUT/evaluation.md, and prints the table.
+Writes OUT/speed_accuracy.png, OUT/error_by_sun.png, OUT/evaluation.json and
+OUT/evaluation_table.md, and prints the table.
 """
 
 from __future__ import annotations

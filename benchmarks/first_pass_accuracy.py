@@ -1,6 +1,6 @@
 """Where the recording matrix's shadows are right: the unscattered beam of the first pass against
 the exact transmittance of the Gaussian field (Eq. 1 without scattering, brute_force.direct), per
-metaball. Prints figures and draws docs/first_pass_accuracy.png (no pass/fail).
+metaball. Prints figures and writes OUT/first_pass_accuracy.png and .json (no pass/fail).
 
     .venv/bin/python -m benchmarks.first_pass_accuracy [--out docs]
 
