@@ -7,12 +7,14 @@ attributes ``cloudmatrix_count`` (N), ``cloudmatrix_signature`` and ``cloudmatri
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
 lights and ambient at that frame (``lighting.frame_signature``); then a render loads it instead of
 sampling the source and running the first pass, so any frame renders the same in any process on any
-machine that has the .blend and its cache folder. Source edits after a bake are not detected: bake
-again (or clear the bake).
+machine that has the .blend and its cache folder. Source edits after a bake do not change the
+signature: they mark the bake stale (:func:`stale_reason`, shown in the panels); bake again or
+delete the bake.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 
@@ -127,6 +129,7 @@ def clear(cloud) -> int:
             os.rmdir(d)
     props = cloud.cloudmatrix
     props.baked_start, props.baked_end = 0, -1
+    props.baked_settings, props.bake_stale = "", False
     return removed
 
 
@@ -157,4 +160,113 @@ def bake_steps(context, cloud, start: int, end: int):
                 yield i + 1, total
     finally:
         props.baked_start, props.baked_end = start, done_end
+        props.baked_settings = settings_digest(cloud, scene)
         scene.frame_set(old_frame)
+
+
+# --------------------------------------------------------------------------- bake all, stale bakes
+
+#: cloud settings that do not change what a bake holds (the rest, present and future, do)
+NOT_BAKED = frozenset(
+    {
+        "rna_type",
+        "name",
+        "use_light",
+        "live",
+        "hide_source",
+        "cache_dir",
+        "bake_start",
+        "bake_end",
+        "use_scene_range",
+        "baked_start",
+        "baked_end",
+        "baked_settings",
+        "bake_stale",
+    }
+)
+
+
+def is_baked(cloud) -> bool:
+    props = cloud.cloudmatrix
+    return props.baked_end >= props.baked_start
+
+
+def bake_range(cloud, scene) -> tuple[int, int]:
+    """The frames a bake of ``cloud`` covers: the scene's range or the cloud's own."""
+    props = cloud.cloudmatrix
+    if props.use_scene_range:
+        return scene.frame_start, scene.frame_end
+    return props.bake_start, props.bake_end
+
+
+def _value(v):
+    if isinstance(v, float):
+        return round(v, 6)
+    if isinstance(v, bpy.types.ID):
+        return v.name
+    if hasattr(v, "__len__") and not isinstance(v, str):
+        return tuple(_value(x) for x in v)
+    return v
+
+
+def settings_digest(cloud, scene) -> str:
+    """Hash of what a bake was made from, frame-independent: every cloud setting but
+    :data:`NOT_BAKED`, the sky settings, and which lights count (not where they are: an animated
+    light moves, and the frame signature already keeps a moved light's frames from the cache)."""
+    props = cloud.cloudmatrix
+    vals = [(k, _value(getattr(props, k))) for k in sorted(props.bl_rna.properties.keys())]
+    vals = [kv for kv in vals if kv[0] not in NOT_BAKED]
+    sp = scene.cloudmatrix
+    vals.append(("sky", sp.ambient_mode, _value(sp.ambient_color), _value(sp.ambient_strength)))
+    lights = sorted(
+        (ob.name, ob.data.type)
+        for ob in scene.objects
+        if ob.type == "LIGHT" and ob.cloudmatrix.use_light and not ob.hide_render
+    )
+    vals.append(("lights", tuple(lights)))
+    return hashlib.blake2b(repr(vals).encode(), digest_size=12).hexdigest()
+
+
+def stale_reason(cloud, scene) -> str:
+    """Why the cloud's bake no longer matches it ('' when it matches or there is no bake)."""
+    props = cloud.cloudmatrix
+    if not is_baked(cloud):
+        return ""
+    if props.bake_stale:
+        return "the source changed after the bake"
+    if props.baked_settings and props.baked_settings != settings_digest(cloud, scene):
+        return "settings or lights changed after the bake"
+    return ""
+
+
+def note_source_edits(clouds, depsgraph) -> None:
+    """Mark a baked cloud stale when its source's geometry or transform was edited (depsgraph
+    updates; a frame change sends none, so playback does not mark anything)."""
+    edited = {
+        u.id.original.name
+        for u in depsgraph.updates
+        if isinstance(u.id, bpy.types.Object) and (u.is_updated_geometry or u.is_updated_transform)
+    }
+    if not edited:
+        return
+    for cloud in clouds:
+        props = cloud.cloudmatrix
+        src = props.source
+        if src is not None and src.name in edited and is_baked(cloud) and not props.bake_stale:
+            props.bake_stale = True
+
+
+def bake_all_steps(context, clouds):
+    """Generator: bake each cloud over its :func:`bake_range` one after another, yielding
+    (frames done, frames in all); closing it keeps what was written (see :func:`bake_steps`)."""
+    ranges = [bake_range(c, context.scene) for c in clouds]
+    total = sum(max(0, e - s + 1) for s, e in ranges)
+    done = 0
+    for cloud, (start, end) in zip(clouds, ranges, strict=True):
+        steps = bake_steps(context, cloud, start, end)
+        try:
+            for _i, _n in steps:
+                done += 1
+                yield done, total
+        finally:
+            steps.close()

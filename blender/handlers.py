@@ -21,7 +21,7 @@ import time
 import bpy
 from bpy.app.handlers import persistent
 
-from . import lighting, nodes, sources
+from . import bake, lighting, nodes, sources
 
 _suspend = 0
 _pending = False
@@ -126,6 +126,7 @@ def on_depsgraph_update(scene, depsgraph):
     cl = lighting.clouds(scene)
     if not cl:
         return
+    bake.note_source_edits(cl, depsgraph)
     srcs = {c.cloudmatrix.source.name for c in cl if c.cloudmatrix.source}
     for upd in depsgraph.updates:
         if _is_trigger(upd.id.original if upd.id.is_evaluated else upd.id, srcs):

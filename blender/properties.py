@@ -38,19 +38,23 @@ SPLIT_RING_FACTOR = cm.presets.PHYSICAL_FIRST_PASS["ring_factor"]
 PHASE_MODELS = (
     (
         "SPLIT",
-        "Physical (split)",
-        "Unscattered light gets the medium's forward Henyey-Greenstein lobe, scattered light a "
-        "broader one (cloudmatrix.SplitPhase)",
+        "Physical",
+        "Light that has not scattered yet keeps the strong forward scattering of cloud droplets, "
+        "light that has scattered spreads more broadly",
     ),
-    ("RAYLEIGH", "Rayleigh (paper)", "Rayleigh phase on all light (Eq. 4 of the paper)"),
+    (
+        "RAYLEIGH",
+        "Rayleigh",
+        "Rayleigh scattering for all light: a simpler, flatter look",
+    ),
 )
 
 SOURCE_KINDS = (
-    ("AUTO", "Auto", "Particles if the object has a particle system, else by object type"),
-    ("PARTICLES", "Particles", "Alive particles of a particle system; size is the radius"),
-    ("VOLUME", "Volume", "Density grid of an OpenVDB volume (also animated sequences)"),
-    ("METABALL", "Metaball", "Blender metaball object: its elements' field, filled"),
-    ("MESH", "Mesh", "Closed mesh, filled inside"),
+    ("AUTO", "Auto", "Particles if the object has a particle system, else its object type"),
+    ("PARTICLES", "Particles", "The living particles of a particle system, sized by particle size"),
+    ("VOLUME", "Volume", "The density grid of an OpenVDB volume, also an animated sequence"),
+    ("METABALL", "Metaball", "The inside of a metaball object"),
+    ("MESH", "Mesh", "The inside of a closed mesh"),
 )
 
 
@@ -68,31 +72,41 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     # --- light objects ---
     use_light: BoolProperty(
         name="Light Clouds",
-        description="This Sun or Point light lights CloudMatrix clouds",
+        description="This Sun or Point light lights CloudMatrix clouds (Spot and Area lights "
+        "never do)",
         default=True,
         update=_changed,
     )
 
     # --- cloud objects ---
-    is_cloud: BoolProperty(name="Is Cloud", default=False, options={"HIDDEN"})
+    is_cloud: BoolProperty(
+        name="Is Cloud",
+        description="This object is a CloudMatrix cloud",
+        default=False,
+        options={"HIDDEN"},
+    )
     source: PointerProperty(
         name="Source",
         type=bpy.types.Object,
-        description="Object the cloud is made from (never changed or deleted by CloudMatrix)",
+        description="Object the cloud is made from; CloudMatrix never changes or deletes it",
         poll=_poll_source,
         update=_changed,
     )
     source_kind: EnumProperty(
-        name="Source Kind", items=SOURCE_KINDS, default="AUTO", update=_changed
+        name="Source Kind",
+        description="How the source object is read",
+        items=SOURCE_KINDS,
+        default="AUTO",
+        update=_changed,
     )
     particle_system: StringProperty(
         name="Particle System",
-        description="Name of the particle system (empty: the first one)",
+        description="Particle system the cloud follows; empty for the first one",
         update=_changed,
     )
     density_grid: StringProperty(
         name="Density Grid",
-        description="Name of the volume grid that holds density",
+        description="Grid of the volume that holds the density",
         default="density",
         update=_changed,
     )
@@ -106,7 +120,7 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     density_threshold: FloatProperty(
         name="Density Threshold",
-        description="Volume blocks with a lower mean density get no metaball",
+        description="Parts of the volume thinner than this stay empty",
         default=0.01,
         min=0.0,
         update=_changed,
@@ -114,15 +128,16 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     metaball_mode: EnumProperty(
         name="Metaball Mode",
         items=(
-            ("FILL", "Fill", "Fill the metaball surface with small metaballs (budget spacing)"),
-            ("ELEMENTS", "Elements", "One metaball per element"),
+            ("FILL", "Fill", "Fill the metaball's shape with small metaballs, as many as the budget"),
+            ("ELEMENTS", "Elements", "One metaball for each element"),
         ),
+        description="How a metaball source becomes cloud metaballs",
         default="FILL",
         update=_changed,
     )
     radius_scale: FloatProperty(
         name="Radius Scale",
-        description="Multiplier on every metaball radius",
+        description="Multiplier on the size of every metaball",
         default=1.0,
         min=0.0,
         soft_max=4.0,
@@ -147,14 +162,15 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     phase_model: EnumProperty(
         name="Phase Model",
-        description="How pass two scatters each metaball's light toward the camera",
+        description="How the cloud scatters light toward the camera",
         items=PHASE_MODELS,
         default="SPLIT",
         update=_changed,
     )
     direct_g: FloatProperty(
-        name="Direct g",
-        description="Henyey-Greenstein g of the medium, for the unscattered (direct) beam",
+        name="Direct Anisotropy",
+        description="Forward scattering of light that has not scattered yet: 0 scatters evenly, "
+        "toward 1 more light goes straight on",
         default=SPLIT_DIRECT_G,
         min=-0.99,
         max=0.99,
@@ -163,8 +179,8 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         update=_changed,
     )
     diffuse_g: FloatProperty(
-        name="Diffuse g",
-        description="Henyey-Greenstein g for light that has already scattered (a broader lobe)",
+        name="Diffuse Anisotropy",
+        description="Forward scattering of light that has already scattered inside the cloud",
         default=SPLIT_DIFFUSE_G,
         min=-0.99,
         max=0.99,
@@ -174,8 +190,7 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     diffuse_gain: FloatProperty(
         name="Diffuse Gain",
-        description="Multiplier on the already-scattered light (it makes up for the light Eq. 3 "
-        "drops out of the beam; fitted against a path tracer)",
+        description="Brightness of the light that has already scattered inside the cloud",
         default=SPLIT_DIFFUSE_GAIN,
         min=0.0,
         soft_max=100.0,
@@ -183,16 +198,16 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     sample_depth: FloatProperty(
         name="Sample Depth",
-        description="Where inside a metaball its light is taken for pass two: 1 = after it (the "
-        "paper's I_p), 0 = as it arrives",
+        description="Where inside each metaball its light is read: 1 after passing through it, 0 as "
+        "it arrives",
         default=SPLIT_SAMPLE_DEPTH,
         min=0.0,
         max=1.0,
         update=_changed,
     )
     phase_weight: FloatProperty(
-        name="Rayleigh Phase",
-        description="1: Rayleigh phase toward the camera (Eq. 4 of the paper); 0: isotropic",
+        name="Rayleigh Amount",
+        description="1 scatters as Rayleigh, 0 evenly in all directions",
         default=1.0,
         min=0.0,
         max=1.0,
@@ -200,7 +215,7 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     scale: FloatProperty(
         name="Scale Factor",
-        description="Scaling factor of the recording matrix (the paper uses 0.5); lower is faster",
+        description="Size of the light matrix against the metaballs: lower is faster and coarser",
         default=0.5,
         min=0.05,
         max=1.0,
@@ -212,34 +227,44 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
             (
                 "AUTO",
                 "Auto",
-                "One element per render pixel at the cloud's distance (at convert/refit)",
+                "One element per render pixel at the cloud's distance, set at convert and refit",
             ),
-            ("CUSTOM", "Custom", "Elements across the cloud's largest extent"),
+            ("CUSTOM", "Custom", "A set number of elements across the cloud"),
         ),
+        description="How fine the matrix that carries light through the cloud is",
         default="AUTO",
         update=_changed,
     )
-    matrix_resolution: IntProperty(name="Elements", default=256, min=8, max=4096, update=_changed)
+    matrix_resolution: IntProperty(
+        name="Elements",
+        description="Matrix elements across the cloud's largest extent",
+        default=256,
+        min=8,
+        max=4096,
+        update=_changed,
+    )
     budget_mode: EnumProperty(
         name="Budget",
         items=(
-            ("AUTO", "Auto", "No more metaballs than the camera can resolve (min pixel radius)"),
-            ("FIXED", "Fixed", "Use the given number of metaballs"),
+            ("AUTO", "Auto", "No more metaballs than the camera can tell apart"),
+            ("FIXED", "Fixed", "A set number of metaballs"),
         ),
+        description="How many metaballs the cloud has",
         default="AUTO",
         update=_changed,
     )
     budget: IntProperty(
         name="Metaballs",
-        description="Metaball count for a fixed budget",
+        description="Number of metaballs",
         default=5000,
         min=1,
         max=1_000_000,
         update=_changed,
     )
     min_pixels: FloatProperty(
-        name="Min Radius (px)",
-        description="Auto budget: smallest metaball radius worth drawing, in render pixels",
+        name="Min Radius",
+        description="Smallest metaball radius worth drawing, in render pixels",
+        subtype="PIXEL",
         default=4.0,
         min=0.5,
         soft_max=50.0,
@@ -247,7 +272,7 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     max_metaballs: IntProperty(
         name="Max Metaballs",
-        description="Upper limit of the auto budget",
+        description="Most metaballs the automatic budget gives",
         default=20000,
         min=1,
         max=1_000_000,
@@ -255,7 +280,8 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     live: BoolProperty(
         name="Live",
-        description="Relight in the viewport when lights, source or frame change (renders always relight)",
+        description="Relight in the viewport as lights, the source or the frame change; renders "
+        "always relight",
         default=True,
         update=_changed,
     )
@@ -277,27 +303,38 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         name="Cache Folder",
         subtype="DIR_PATH",
         default="//cloudmatrix_cache/",
-        description="Folder of the OpenEXR cache, relative to the .blend (//)",
+        description="Folder of the baked frames; // is the folder of the saved .blend file",
     )
-    bake_start: IntProperty(name="Start", default=1)
-    bake_end: IntProperty(name="End", default=250)
+    bake_start: IntProperty(name="Start", description="First frame to bake", default=1)
+    bake_end: IntProperty(name="End", description="Last frame to bake", default=250)
+    # Off in files from before it existed (they keep their range); Convert turns it on.
+    use_scene_range: BoolProperty(
+        name="Scene Frame Range",
+        description="Bake the scene's frame range instead of the range set here",
+        default=False,
+    )
     baked_start: IntProperty(options={"HIDDEN"})
     baked_end: IntProperty(default=-1, options={"HIDDEN"})
+    # what the bake was made from (bake.settings_digest) and whether the source changed since
+    baked_settings: StringProperty(options={"HIDDEN"})
+    bake_stale: BoolProperty(default=False, options={"HIDDEN"})
 
 
 class CloudMatrixSceneProperties(bpy.types.PropertyGroup):
     ambient_mode: EnumProperty(
-        name="Ambient",
+        name="Sky",
+        description="Where the light from the sky that clouds get comes from",
         items=(
-            ("WORLD", "World", "Ambient colour from the world background colour"),
-            ("CUSTOM", "Custom", "Ambient colour set here"),
-            ("NONE", "None", "No ambient term"),
+            ("WORLD", "World", "The world's background colour and strength"),
+            ("CUSTOM", "Custom", "A colour set here"),
+            ("NONE", "None", "No sky light, only Sun and Point lights"),
         ),
         default="WORLD",
         update=_changed,
     )
     ambient_color: FloatVectorProperty(
-        name="Ambient Color",
+        name="Sky Color",
+        description="Colour of the sky light",
         subtype="COLOR",
         size=3,
         min=0.0,
@@ -305,11 +342,16 @@ class CloudMatrixSceneProperties(bpy.types.PropertyGroup):
         update=_changed,
     )
     ambient_strength: FloatProperty(
-        name="Ambient Strength", default=1.0, min=0.0, soft_max=10.0, update=_changed
+        name="Sky Strength",
+        description="Multiplier on the sky light",
+        default=1.0,
+        min=0.0,
+        soft_max=10.0,
+        update=_changed,
     )
     throttle_ms: IntProperty(
-        name="Live Throttle (ms)",
-        description="Least time between two live relights while a light is moved",
+        name="Live Throttle",
+        description="Least time between two live relights while a light moves, in milliseconds",
         default=100,
         min=0,
         max=5000,

@@ -2,7 +2,7 @@
 
 import bpy
 
-from .bake import CLOUDMATRIX_OT_bake
+from .bake import CLOUDMATRIX_OT_bake, CLOUDMATRIX_OT_delete_bake
 from .clear_bake import CLOUDMATRIX_OT_clear_bake
 from .convert import CLOUDMATRIX_OT_convert
 from .relight import CLOUDMATRIX_OT_relight
@@ -13,6 +13,7 @@ classes = (
     CLOUDMATRIX_OT_relight,
     CLOUDMATRIX_OT_use_selected_lights,
     CLOUDMATRIX_OT_bake,
+    CLOUDMATRIX_OT_delete_bake,
     CLOUDMATRIX_OT_clear_bake,
 )
 

@@ -1,26 +1,11 @@
-"""``cloudmatrix.clear_bake``: delete a cloud's cached frames."""
+"""``cloudmatrix.clear_bake``: the old name of ``cloudmatrix.delete_bake``, kept for scripts and
+keymaps that use it (hidden from the search menu)."""
 
 import bpy
 
-from ._common import target_clouds
+from .bake import DeleteBake
 
 
-class CLOUDMATRIX_OT_clear_bake(bpy.types.Operator):
-    """Delete the baked OpenEXR frames of the selected clouds"""
-
+class CLOUDMATRIX_OT_clear_bake(DeleteBake, bpy.types.Operator):
     bl_idname = "cloudmatrix.clear_bake"
-    bl_label = "Clear Bake"
-    bl_options = {"REGISTER", "UNDO"}
-
-    def execute(self, context):
-        from ..blender import bake, lighting
-
-        clouds = target_clouds(context)
-        if not clouds:
-            self.report({"ERROR"}, "Clear Bake: no cloud selected")
-            return {"CANCELLED"}
-        n = sum(bake.clear(c) for c in clouds)
-        for c in clouds:
-            lighting.forget(c)
-        self.report({"INFO"}, f"Removed {n} cached frame(s)")
-        return {"FINISHED"}
+    bl_options = {"REGISTER", "UNDO", "INTERNAL"}

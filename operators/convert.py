@@ -4,38 +4,59 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..blender.properties import SOURCE_KINDS
+from ._common import convert_problem, in_ui
 
 
 class CLOUDMATRIX_OT_convert(bpy.types.Operator):
-    """Make a CloudMatrix cloud from the active object (particles, volume, metaball or mesh).
-    The source object is linked, never changed"""
-
     bl_idname = "cloudmatrix.convert"
     bl_label = "Convert to Cloud"
+    bl_description = (
+        "Make a lit cloud from the active particles, volume, metaball or mesh; the source is "
+        "linked, never changed"
+    )
     bl_options = {"REGISTER", "UNDO"}
 
-    source: StringProperty(name="Source", description="Object name (empty: the active object)")
-    kind: EnumProperty(name="Kind", items=SOURCE_KINDS, default="AUTO")
-    particle_system: StringProperty(name="Particle System", description="Empty: the first one")
+    source: StringProperty(
+        name="Source", description="Name of the object to convert; empty for the active object"
+    )
+    kind: EnumProperty(
+        name="Kind", description="How the source is read", items=SOURCE_KINDS, default="AUTO"
+    )
+    particle_system: StringProperty(
+        name="Particle System",
+        description="Particle system the cloud follows; empty for the first one",
+    )
     metaball_mode: EnumProperty(
         name="Metaball Mode",
         items=(
-            ("AUTO", "Auto", "Fill up to 500 elements, one metaball per element above"),
-            ("FILL", "Fill", "Fill the metaball surface with small metaballs (budget spacing)"),
-            ("ELEMENTS", "Elements", "One metaball per element"),
+            ("AUTO", "Auto", "Fill up to 500 elements, one metaball for each element above"),
+            (
+                "FILL",
+                "Fill",
+                "Fill the metaball's shape with small metaballs, as many as the budget",
+            ),
+            ("ELEMENTS", "Elements", "One metaball for each element"),
         ),
+        description="How a metaball source becomes cloud metaballs",
         default="AUTO",
     )
     hide_source: BoolProperty(
         name="Hide Source",
-        description="Hide the source from the render with ray visibility (it stays evaluated, "
-        "so animation renders follow it; 'Disable in Renders' would not)",
+        description="Hide the source from renders through its ray visibility; it stays "
+        "evaluated, so animation renders still follow it",
         default=False,
     )
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None
+        if context.scene is None:
+            return False
+        if not in_ui(context):  # a script may name its source with source=
+            return True
+        problem = convert_problem(context.active_object)
+        if problem:
+            cls.poll_message_set(problem)
+        return not problem
 
     def execute(self, context):
         from ..blender import lighting, sources
@@ -61,6 +82,7 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
             detail = str(e.__cause__ or e)
             self.report({"ERROR"}, f"Cannot convert '{src.name}': {detail}")
             return {"CANCELLED"}
+        cloud.cloudmatrix.use_scene_range = True  # new clouds bake the scene's frame range
         for ob in context.view_layer.objects:
             if ob.select_get():
                 ob.select_set(False)

@@ -7,15 +7,22 @@ from ._common import target_clouds
 
 
 class CLOUDMATRIX_OT_relight(bpy.types.Operator):
-    """Relight the selected clouds now (Refit: recompute the metaball budget and matrix size
-    from the current camera)"""
-
     bl_idname = "cloudmatrix.relight"
     bl_label = "Relight"
+    bl_description = (
+        "Relight the selected clouds now; Refit also sets their metaball count and matrix size "
+        "for the current camera"
+    )
     bl_options = {"REGISTER", "UNDO"}
 
-    refit: BoolProperty(name="Refit to Camera", default=False)
-    all_clouds: BoolProperty(name="All Clouds", default=False)
+    refit: BoolProperty(
+        name="Refit to Camera",
+        description="Set the metaball count and matrix size for the current camera",
+        default=False,
+    )
+    all_clouds: BoolProperty(
+        name="All Clouds", description="Relight every cloud in the scene", default=False
+    )
 
     @classmethod
     def poll(cls, context):

@@ -4,10 +4,9 @@ import bpy
 
 
 class CLOUDMATRIX_OT_use_selected_lights(bpy.types.Operator):
-    """Let exactly the selected Sun and Point lights light the clouds"""
-
     bl_idname = "cloudmatrix.use_selected_lights"
     bl_label = "Use Selected Lights"
+    bl_description = "Let exactly the selected Sun and Point lights light the clouds"
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):

@@ -1,16 +1,20 @@
-"""Panels: the cloud's Object properties panel and the "CloudMatrix" tab in the 3D View sidebar."""
+"""Panels and menus: the cloud's Object properties sub-panels, a light's CloudMatrix panel, the
+"CloudMatrix" tab in the 3D View sidebar and Object > CloudMatrix."""
 
 import bpy
 
-from .object_panel import CLOUDMATRIX_PT_object, CLOUDMATRIX_PT_object_bake
-from .sidebar import CLOUDMATRIX_PT_sidebar, CLOUDMATRIX_PT_sidebar_lights
+from . import light_panel, menu, object_panel, sidebar
 
-classes = (
-    CLOUDMATRIX_PT_object,
-    CLOUDMATRIX_PT_object_bake,
-    CLOUDMATRIX_PT_sidebar,
-    CLOUDMATRIX_PT_sidebar_lights,
-)
+classes = object_panel.CLASSES + light_panel.CLASSES + sidebar.CLASSES + menu.CLASSES
 
-# Blender's own helper: registers in this order, unregisters in reverse.
-register, unregister = bpy.utils.register_classes_factory(classes)
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
+
+def register() -> None:
+    _register_classes()  # in this order (parents before their sub-panels)
+    bpy.types.VIEW3D_MT_object.append(menu.draw_object_menu)
+
+
+def unregister() -> None:
+    bpy.types.VIEW3D_MT_object.remove(menu.draw_object_menu)
+    _unregister_classes()  # in reverse

@@ -1,44 +1,108 @@
-"""Properties editor > Object: settings, stats and bake of the active cloud."""
+"""Properties editor > Object: the active cloud in sub-panels, Blender-style (label | value split).
+
+CloudMatrix (summary, warnings, Relight / Bake) > Source, Shading (> Advanced, closed), Detail,
+Lighting, Bake. Settings a bake holds are greyed out while the cloud is baked.
+"""
 
 import bpy
 
-from .draw import draw_bake, draw_cloud_settings, draw_stats
+from . import draw
 
 
-def _cloud(context):
-    ob = context.object
-    return ob if ob is not None and ob.type == "MESH" and ob.cloudmatrix.is_cloud else None
-
-
-class CLOUDMATRIX_PT_object(bpy.types.Panel):
-    bl_label = "CloudMatrix Cloud"
-    bl_idname = "CLOUDMATRIX_PT_object"
+class CloudPanel:
     bl_space_type = "PROPERTIES"
     bl_region_type = "WINDOW"
     bl_context = "object"
 
     @classmethod
     def poll(cls, context):
-        return _cloud(context) is not None
+        return draw.active_cloud(context) is not None
+
+
+class CLOUDMATRIX_PT_object(CloudPanel, bpy.types.Panel):
+    bl_label = "CloudMatrix"
+    bl_idname = "CLOUDMATRIX_PT_object"
 
     def draw(self, context):
-        cloud = _cloud(context)
-        draw_cloud_settings(self.layout, cloud)
-        draw_stats(self.layout, cloud)
+        cloud = draw.active_cloud(context)
+        draw.draw_summary(self.layout, cloud, context.scene)
+        draw.draw_main_buttons(self.layout, cloud)
 
 
-class CLOUDMATRIX_PT_object_bake(bpy.types.Panel):
-    bl_label = "Bake"
-    bl_idname = "CLOUDMATRIX_PT_object_bake"
+class CloudSubPanel(CloudPanel):
     bl_parent_id = "CLOUDMATRIX_PT_object"
-    bl_space_type = "PROPERTIES"
-    bl_region_type = "WINDOW"
-    bl_context = "object"
+
+
+def _baked_setting(layout, cloud):
+    """Settings a bake holds are greyed out until the bake is deleted."""
+    layout.enabled = draw.settings_enabled(cloud)
+    return layout
+
+
+class CLOUDMATRIX_PT_source(CloudSubPanel, bpy.types.Panel):
+    bl_label = "Source"
+    bl_idname = "CLOUDMATRIX_PT_source"
+
+    def draw(self, context):
+        cloud = draw.active_cloud(context)
+        draw.draw_source(_baked_setting(self.layout, cloud), cloud)
+
+
+class CLOUDMATRIX_PT_shading(CloudSubPanel, bpy.types.Panel):
+    bl_label = "Shading"
+    bl_idname = "CLOUDMATRIX_PT_shading"
+
+    def draw(self, context):
+        cloud = draw.active_cloud(context)
+        draw.draw_shading(_baked_setting(self.layout, cloud), cloud)
+
+
+class CLOUDMATRIX_PT_advanced(CloudSubPanel, bpy.types.Panel):
+    bl_label = "Advanced"
+    bl_idname = "CLOUDMATRIX_PT_advanced"
+    bl_parent_id = "CLOUDMATRIX_PT_shading"
     bl_options = {"DEFAULT_CLOSED"}
 
-    @classmethod
-    def poll(cls, context):
-        return _cloud(context) is not None
+    def draw(self, context):
+        cloud = draw.active_cloud(context)
+        draw.draw_advanced(_baked_setting(self.layout, cloud), cloud)
+
+
+class CLOUDMATRIX_PT_detail(CloudSubPanel, bpy.types.Panel):
+    bl_label = "Detail"
+    bl_idname = "CLOUDMATRIX_PT_detail"
 
     def draw(self, context):
-        draw_bake(self.layout, _cloud(context))
+        cloud = draw.active_cloud(context)
+        draw.draw_detail(_baked_setting(self.layout, cloud), cloud)
+
+
+class CLOUDMATRIX_PT_lighting(CloudSubPanel, bpy.types.Panel):
+    """Not greyed out when baked: lights and sky are the scene's; a change shows as a stale bake."""
+
+    bl_label = "Lighting"
+    bl_idname = "CLOUDMATRIX_PT_lighting"
+
+    def draw(self, context):
+        draw.draw_lighting(self.layout, draw.active_cloud(context), context.scene)
+
+
+class CLOUDMATRIX_PT_object_bake(CloudSubPanel, bpy.types.Panel):
+    """draw_bake greys out its own settings, not its buttons."""
+
+    bl_label = "Bake"
+    bl_idname = "CLOUDMATRIX_PT_object_bake"
+
+    def draw(self, context):
+        draw.draw_bake(self.layout, draw.active_cloud(context), context.scene)
+
+
+CLASSES = (
+    CLOUDMATRIX_PT_object,
+    CLOUDMATRIX_PT_source,
+    CLOUDMATRIX_PT_shading,
+    CLOUDMATRIX_PT_advanced,
+    CLOUDMATRIX_PT_detail,
+    CLOUDMATRIX_PT_lighting,
+    CLOUDMATRIX_PT_object_bake,
+)

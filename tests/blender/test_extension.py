@@ -106,66 +106,7 @@ def test_two_clouds_share_one_group(ext, fresh_scene):
     assert fresh_scene.cycles.transparent_max_bounces >= 64  # raised for Cycles on convert
 
 
-class _Layout:
-    """Stands in for UILayout: every prop must exist on its data (catches typos in panels)."""
-
-    def __init__(self):
-        self.props = []
-
-    def _self(self, *a, **k):
-        return self
-
-    column = row = box = split = _self
-
-    def prop(self, data, name, **k):
-        assert name in data.bl_rna.properties, name
-        self.props.append(name)
-
-    def prop_search(self, data, name, search_data, search_name, **k):
-        assert name in data.bl_rna.properties and hasattr(search_data, search_name)
-
-    def operator(self, idname, **k):
-        mod, op = idname.split(".")
-        getattr(getattr(bpy.ops, mod), op).get_rna_type()  # raises for an unknown operator
-
-        class _Op:
-            pass
-
-        return _Op()
-
-    def label(self, **k):
-        pass
-
-    def separator(self, **k):
-        pass
-
-
-def test_panels_draw_existing_properties(ext, fresh_scene, tmp_path):
-    draw = sys.modules["bl_ext.user_default.cloudmatrix.panels.draw"]
-    h.add_sun()
-    vdb = h.write_vdb(tmp_path / "v.vdb")
-    for src in (h.add_particles(), h.add_volume("V", vdb), h.add_metaball(), h.add_mesh_sphere()):
-        fresh_scene.frame_set(1)
-        assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
-        cloud = h.cloud_of(src.name)
-        for mode, model in (("AUTO", "SPLIT"), ("FIXED", "RAYLEIGH")):
-            cloud.cloudmatrix.budget_mode = mode
-            cloud.cloudmatrix.phase_model = model
-            lay = _Layout()
-            draw.draw_cloud_settings(lay, cloud)
-            draw.draw_stats(lay, cloud)
-            draw.draw_bake(lay, cloud)
-            assert "albedo" in lay.props and "scale" in lay.props
-            split_props = {"direct_g", "diffuse_g", "diffuse_gain", "sample_depth"}
-            if model == "SPLIT":  # the split model's box, and no Rayleigh weight
-                assert split_props <= set(lay.props) and "phase_weight" not in lay.props
-            else:
-                assert not split_props & set(lay.props) and "phase_weight" in lay.props
-    draw.draw_lights(_Layout(), fresh_scene)
-    for cls in ("CLOUDMATRIX_PT_sidebar", "CLOUDMATRIX_PT_object"):
-        assert hasattr(bpy.types, cls)
-        assert getattr(bpy.types, cls).bl_space_type in {"VIEW_3D", "PROPERTIES"}
-    assert bpy.types.CLOUDMATRIX_PT_sidebar.bl_category == "CloudMatrix"
+# The panels are drawn headless for every source kind in test_ui.py.
 
 
 # ----------------------------------------------------------------------------- bake
