@@ -161,6 +161,15 @@ def test_sub_panels_draw_each_source_kind(ext, fresh_scene, tmp_path):
         assert cloud.name in side.labels and f"Metaballs: {n}" in side.labels
         assert ("cloudmatrix.relight", None) in side.ops
     _activate(cloud)
+    cloud.cloudmatrix.source.hide_render = True  # a still mesh: fine, but worth knowing
+    summary = draw_panel(_mod("panels.object_panel").CLOUDMATRIX_PT_object).labels
+    assert "Source disabled in renders (fine while it does not move)" in summary
+    particles = h.cloud_of("Emitter")
+    particles.cloudmatrix.source.hide_render = True  # particles move: their renders would not
+    _activate(particles)
+    summary = draw_panel(_mod("panels.object_panel").CLOUDMATRIX_PT_object).labels
+    assert "Source disabled in renders: its animation will not render" in summary
+    _activate(cloud)
     cloud.cloudmatrix.phase_model = "RAYLEIGH"  # the Rayleigh amount replaces the anisotropy
     shading = draw_panel(_mod("panels.object_panel").CLOUDMATRIX_PT_shading)
     assert "phase_weight" in shading.props and "direct_g" not in shading.props
@@ -360,14 +369,15 @@ def test_bake_all_bakes_every_cloud_over_the_scene_range(ext, two_saved_clouds):
     active cloud, and a range of 1-250 for clouds made before the range changed); Delete All
     Bakes removes them all."""
     scene, clouds, tmp = two_saved_clouds
+    scene.frame_end = 4  # the scene's range changed after convert: the bake follows it
     _activate(clouds[0])
     assert bpy.ops.cloudmatrix.bake(all_clouds=True) == {"FINISHED"}
     names = sorted(f.name for f in (tmp / "cloudmatrix_cache").glob("*.exr"))
-    assert names == [f"A_Cloud_{f:05d}.exr" for f in (2, 3)] + [
-        f"Emitter_Cloud_{f:05d}.exr" for f in (2, 3)
+    assert names == [f"A_Cloud_{f:05d}.exr" for f in (2, 3, 4)] + [
+        f"Emitter_Cloud_{f:05d}.exr" for f in (2, 3, 4)
     ]
     for c in clouds:
-        assert (c.cloudmatrix.baked_start, c.cloudmatrix.baked_end) == (2, 3)
+        assert (c.cloudmatrix.baked_start, c.cloudmatrix.baked_end) == (2, 4)
     # baked settings are greyed out, the bake panel offers Delete Bake
     drawn = _draw_all(_object_panels())
     for idname in ("CLOUDMATRIX_PT_source", "CLOUDMATRIX_PT_shading", "CLOUDMATRIX_PT_detail"):
@@ -376,7 +386,7 @@ def test_bake_all_bakes_every_cloud_over_the_scene_range(ext, two_saved_clouds):
     bake_panel = drawn["CLOUDMATRIX_PT_object_bake"]
     assert "cache_dir" in bake_panel.disabled_props
     assert ("cloudmatrix.delete_bake", "Delete Bake") in bake_panel.ops
-    assert "Baked frames 2-3" in bake_panel.labels
+    assert "Baked frames 2-4" in bake_panel.labels
     assert bpy.ops.cloudmatrix.delete_bake(all_clouds=True) == {"FINISHED"}
     assert not (tmp / "cloudmatrix_cache").exists()
     assert not any(c.cloudmatrix.baked_end >= c.cloudmatrix.baked_start for c in clouds)
