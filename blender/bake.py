@@ -129,7 +129,7 @@ def clear(cloud) -> int:
             os.rmdir(d)
     props = cloud.cloudmatrix
     props.baked_start, props.baked_end = 0, -1
-    props.baked_settings, props.bake_stale = "", False
+    props.baked_settings, props.baked_source, props.bake_stale = "", "", False
     return removed
 
 
@@ -160,8 +160,9 @@ def bake_steps(context, cloud, start: int, end: int):
                 yield i + 1, total
     finally:
         props.baked_start, props.baked_end = start, done_end
-        props.baked_settings = settings_digest(cloud, scene)
         scene.frame_set(old_frame)
+        props.baked_settings = settings_digest(cloud, scene)
+        props.baked_source = source_fingerprint(props.source)
 
 
 # --------------------------------------------------------------------------- bake all, stale bakes
@@ -181,6 +182,7 @@ NOT_BAKED = frozenset(
         "baked_start",
         "baked_end",
         "baked_settings",
+        "baked_source",
         "bake_stale",
     }
 )
@@ -202,6 +204,8 @@ def bake_range(cloud, scene) -> tuple[int, int]:
 def _value(v):
     if isinstance(v, float):
         return round(v, 6)
+    if isinstance(v, (set, frozenset)):
+        return tuple(sorted(v))  # enum flags: sorted, so the hash is the same in any process
     if isinstance(v, bpy.types.ID):
         return v.name
     if hasattr(v, "__len__") and not isinstance(v, str):
@@ -239,21 +243,82 @@ def stale_reason(cloud, scene) -> str:
     return ""
 
 
+#: RNA properties that only change what the editors show, not what a source gives a cloud
+_VIEW_ONLY = frozenset(
+    {"select", "hide", "show_viewport", "show_in_editmode", "show_on_cage", "show_expanded"}
+    | {"is_active", "rna_type"}
+)
+
+
+def _rna_values(struct) -> tuple:
+    """The plain (number, string, enum, bool) settings of an RNA struct, e.g. particle settings,
+    without the ID's own bookkeeping (users, tags) and :data:`_VIEW_ONLY`."""
+    skip = _VIEW_ONLY | set(bpy.types.ID.bl_rna.properties.keys())
+    out = []
+    for p in struct.bl_rna.properties:
+        if p.type in {"POINTER", "COLLECTION"} or p.identifier in skip:
+            continue
+        out.append((p.identifier, _value(getattr(struct, p.identifier))))
+    return tuple(out)
+
+
+def _array_hash(collection, attr: str, width: int) -> str:
+    a = np.zeros(len(collection) * width, np.float32)
+    if len(a):
+        collection.foreach_get(attr, a)
+    return hashlib.blake2b(a.tobytes(), digest_size=8).hexdigest()
+
+
+def source_fingerprint(src) -> str:
+    """Hash of what the user can edit in a source (its own data, not the frame's evaluation):
+    mesh vertices and faces, modifiers, particle settings, the VDB file and sequence, metaball
+    elements, and the transform of a source that is not animated (an animated one moves by
+    itself). '' without a source."""
+    if src is None:
+        return ""
+    from . import sources
+
+    data = src.data
+    vals = [src.type, tuple(_rna_values(m) for m in src.modifiers)]
+    if not sources.is_animated(src):
+        vals.append(_value(src.matrix_world))
+    if src.type == "MESH":
+        vals += [len(data.polygons), _array_hash(data.vertices, "co", 3)]
+        vals += [(ps.seed, _rna_values(ps.settings)) for ps in src.particle_systems]
+    elif src.type == "VOLUME":
+        vals += [_rna_values(data)]
+    elif src.type == "META":
+        vals += [_rna_values(data), tuple(_rna_values(e) for e in data.elements)]
+    return hashlib.blake2b(repr(vals).encode(), digest_size=12).hexdigest()
+
+
 def note_source_edits(clouds, depsgraph) -> None:
-    """Mark a baked cloud stale when its source's geometry or transform was edited (depsgraph
-    updates; a frame change sends none, so playback does not mark anything)."""
-    edited = {
-        u.id.original.name
-        for u in depsgraph.updates
-        if isinstance(u.id, bpy.types.Object) and (u.is_updated_geometry or u.is_updated_transform)
-    }
-    if not edited:
+    """Mark a baked cloud stale when an update touched its source and the source's
+    :func:`source_fingerprint` no longer matches the bake's (a frame change sends no update, so
+    playback marks nothing; hiding and showing the source changes no fingerprint)."""
+    touched = {u.id.original.name for u in depsgraph.updates}
+    if not touched:
         return
     for cloud in clouds:
         props = cloud.cloudmatrix
         src = props.source
-        if src is not None and src.name in edited and is_baked(cloud) and not props.bake_stale:
+        if src is None or props.bake_stale or not props.baked_source or not is_baked(cloud):
+            continue
+        ids = {src.name, getattr(src.data, "name", "")}
+        ids |= {ps.settings.name for ps in getattr(src, "particle_systems", ())}
+        if ids & touched and source_fingerprint(src) != props.baked_source:
             props.bake_stale = True
+
+
+def refresh_source_fingerprints() -> None:
+    """On file load: take each fresh bake's source fingerprint anew. Opening a file may fill in
+    settings that a new datablock lacked (seen: a particle setting that reads 0 until saved and
+    opened), which would otherwise look like an edit; an edit before saving already set
+    ``bake_stale``, which is saved."""
+    for ob in bpy.data.objects:
+        props = ob.cloudmatrix
+        if props.is_cloud and props.baked_source and not props.bake_stale and is_baked(ob):
+            props.baked_source = source_fingerprint(props.source)
 
 
 def bake_all_steps(context, clouds):

@@ -147,6 +147,7 @@ def on_load_post(*_args):
     sources.clear_caches()
     _reported.clear()
     nodes.upgrade_all()
+    bake.refresh_source_fingerprints()
 
 
 HANDLERS = (

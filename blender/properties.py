@@ -315,8 +315,10 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     baked_start: IntProperty(options={"HIDDEN"})
     baked_end: IntProperty(default=-1, options={"HIDDEN"})
-    # what the bake was made from (bake.settings_digest) and whether the source changed since
+    # what the bake was made from (bake.settings_digest, bake.source_fingerprint) and whether
+    # the source changed since
     baked_settings: StringProperty(options={"HIDDEN"})
+    baked_source: StringProperty(options={"HIDDEN"})
     bake_stale: BoolProperty(default=False, options={"HIDDEN"})
 
 

@@ -441,8 +441,15 @@ def test_stale_bake_is_marked(ext, two_saved_clouds):
     sun.rotation_euler = h.sun_from((1, 0, 1))
     scene.frame_set(2)
     assert ext.blender.lighting.STATS[cloud.name]["status"] == "baked frame 2"
-    # an edited source (through the depsgraph update the edit sends)
+    # hiding and showing the source sends updates but edits nothing
     src = cloud.cloudmatrix.source
+    for hidden in (True, False):
+        src.hide_viewport = hidden
+        bpy.context.view_layer.update()
+    src.select_set(True)
+    bpy.context.view_layer.update()
+    assert not cloud.cloudmatrix.bake_stale
+    # an edited source (through the depsgraph update the edit sends)
     src.location.x += 0.5
     bpy.context.view_layer.update()
     assert cloud.cloudmatrix.bake_stale
@@ -452,12 +459,39 @@ def test_stale_bake_is_marked(ext, two_saved_clouds):
     assert not cloud.cloudmatrix.bake_stale and bake.stale_reason(cloud, scene) == ""
 
 
-def test_playback_does_not_mark_a_bake_stale(ext, two_saved_clouds):
-    """Frame changes move an animated source without an edit: no stale mark."""
+def test_source_data_edits_mark_the_bake_stale(ext, two_saved_clouds):
+    """Edits to a source's data (mesh vertices, particle settings) mark the bake stale: a render
+    would otherwise go on reading the old bake, since the frame signature does not see them."""
+    scene, clouds, tmp = two_saved_clouds
+    assert bpy.ops.cloudmatrix.bake(all_clouds=True) == {"FINISHED"}
+    ball, emitter = (c.cloudmatrix.source for c in clouds)
+    ball.data.vertices[0].co.x += 0.3
+    ball.data.update()
+    bpy.context.view_layer.update()
+    assert [c.cloudmatrix.bake_stale for c in clouds] == [True, False]
+    emitter.particle_systems[0].settings.particle_size *= 2.0
+    bpy.context.view_layer.update()
+    assert [c.cloudmatrix.bake_stale for c in clouds] == [True, True]
+
+
+def test_playback_and_reopening_do_not_mark_a_bake_stale(ext, two_saved_clouds):
+    """Frame changes move an animated source without an edit, and a reopened file recomputes the
+    same digests (no set order or session value in them): no stale mark either way."""
     scene, clouds, tmp = two_saved_clouds
     assert bpy.ops.cloudmatrix.bake(all_clouds=True) == {"FINISHED"}
     for f in (2, 3, 2):
         scene.frame_set(f)
+    assert not any(c.cloudmatrix.bake_stale for c in clouds)
+    assert all(ext.blender.bake.stale_reason(c, scene) == "" for c in clouds)
+    bpy.ops.wm.save_mainfile()
+    bpy.ops.wm.open_mainfile(filepath=str(tmp / "two.blend"))
+    scene = bpy.context.scene
+    clouds = [bpy.data.objects["A Cloud"], bpy.data.objects["Emitter Cloud"]]
+    for c in clouds:  # an update that touches each source: the fingerprints are compared
+        c.cloudmatrix.source.hide_viewport = True
+        bpy.context.view_layer.update()
+        c.cloudmatrix.source.hide_viewport = False
+        bpy.context.view_layer.update()
     assert not any(c.cloudmatrix.bake_stale for c in clouds)
     assert all(ext.blender.bake.stale_reason(c, scene) == "" for c in clouds)
 
