@@ -37,7 +37,7 @@ def bake_problem(context, all_clouds: bool = False) -> str:
 
 class CLOUDMATRIX_OT_bake(bpy.types.Operator):
     bl_idname = "cloudmatrix.bake"
-    bl_label = "Bake"
+    bl_label = "Bake Cloud"
     bl_description = (
         "Bake the cloud's lighting over its frame range to files next to the .blend, so renders "
         "read them on any machine"

@@ -253,7 +253,8 @@ def draw_light_list(layout, scene) -> None:
         problem = light_problem(ob)
         row.active = not problem
         row.prop(ob.cloudmatrix, "use_light", text=ob.name)
-        row.label(text=problem or ob.data.type.title())
+        off = ob.data.type in LIGHT_TYPES and not ob.cloudmatrix.use_light  # the box says it
+        row.label(text=ob.data.type.title() if off or not problem else problem)
     layout.operator("cloudmatrix.use_selected_lights", icon="RESTRICT_SELECT_OFF")
 
 

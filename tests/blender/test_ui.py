@@ -525,3 +525,5 @@ def test_old_file_opens_with_its_settings(ext, tmp_path):
     assert "phase_weight" in drawn["CLOUDMATRIX_PT_shading"].props
     assert "matrix_resolution" in drawn["CLOUDMATRIX_PT_detail"].props
     assert drawn["CLOUDMATRIX_PT_source"].enabled is True
+    assert bpy.ops.cloudmatrix.relight(all_clouds=True) == {"FINISHED"}  # and it still lights
+    assert len(cloud.data.vertices) > 0
