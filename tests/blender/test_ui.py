@@ -246,6 +246,10 @@ def test_convert_greys_out_with_the_reason(ext, fresh_scene):
         assert convert() == {"FINISHED"}
         assert bpy.context.active_object.cloudmatrix.is_cloud
         assert "is already a cloud" in _poll_error(convert)
+    _activate(None)  # the sidebar offers Convert and says what to select
+    side = draw_panel(_mod("panels.sidebar").CLOUDMATRIX_PT_sidebar)
+    assert ("cloudmatrix.convert", None) in side.ops
+    assert "Select particles, a volume, a metaball or a mesh" in side.labels
     _activate(cam)  # outside an editor (a script): the source is named, poll passes
     assert convert.poll()
     assert convert(source="Ball") == {"FINISHED"}
