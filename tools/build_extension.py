@@ -1,23 +1,28 @@
-"""Build the installable CloudMatrix extension zip.
+"""Build the installable CloudMatrix extension zips, one per Blender platform.
 
-    .venv/bin/python tools/build_extension.py [--platform linux-x64] [--out dist] [--no-wheels]
+    .venv/bin/python tools/build_extension.py [--platform linux-x64 | --all-platforms]
+                                              [--out dist] [--no-wheels] [--offline]
 
-1. Reads ``blender_manifest.toml``; picks the wheels of the target platform (host by default).
-2. Fetches missing wheels with ``pip download`` by pinned name into ``build/wheels/`` (a cache:
-   later builds are offline).
-3. Stages manifest (only that platform and its wheels), ``__init__.py``, ``blender/``,
+1. Reads ``blender_manifest.toml`` (its ``platforms``) and the pins of the bundled wheels
+   (``BUNDLED``: OpenEXR, numba, llvmlite) from ``requirements.txt``.
+2. Finds each platform's wheels in ``build/wheels/`` or fetches them once with ``pip download``
+   (pinned name, ``--only-binary``, that platform's tag, CPython 3.11): unmodified PyPI wheels.
+3. Stages manifest (the chosen platforms and their wheels), ``__init__.py``, ``blender/``,
    ``operators/``, ``panels/``, the core ``cloudmatrix/`` and ``wheels/`` in ``build/stage/``.
-4. Validates and builds with Blender's own extension CLI (``blender_ext.py`` shipped in the
-   ``bpy`` package: ``validate`` and ``build``); without it, an equivalent manifest check in Python
-   and a plain zip.
+4. Builds with Blender's own extension CLI (``blender_ext.py`` shipped in the ``bpy`` package:
+   ``build --split-platforms``, one zip per platform holding only its own wheels) and checks every
+   zip with its ``validate``; without the CLI, a manifest check in Python and plain zips.
 
-Writes ``dist/cloudmatrix-<version>.zip`` and prints its path.
+Default: the host platform only (what the tests install). ``--all-platforms``: every platform of
+the manifest. Writes ``dist/cloudmatrix-<version>-<platform>.zip`` and prints each path (the host's
+last), with its size.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import platform
 import re
 import shutil
@@ -29,16 +34,32 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CODE = ("__init__.py", "blender", "operators", "panels", "cloudmatrix")
+PYTHON = "3.11"
 
-#: wheel platform tag fragment -> Blender platform name
-WHEEL_PLATFORMS = {
-    "manylinux_2_28_x86_64": "linux-x64",
-    "manylinux_2_28_aarch64": "linux-arm64",
-    "win_amd64": "windows-x64",
-    "macosx_11_0_arm64": "macos-arm64",
-    "macosx_10_15_x86_64": "macos-x64",
+#: distributions bundled as wheels; their versions are the pins in requirements.txt
+BUNDLED = ("OpenEXR", "numba", "llvmlite")
+#: Blender platform -> ``pip download --platform`` tag (pip also takes older glibc / macOS wheels)
+PIP_PLATFORMS = {
+    "linux-x64": "manylinux_2_28_x86_64",
+    "linux-arm64": "manylinux_2_28_aarch64",
+    "windows-x64": "win_amd64",
+    "macos-arm64": "macosx_12_0_arm64",
+    "macos-x64": "macosx_10_15_x86_64",
 }
-BLENDER_PLATFORMS = {"linux-x64", "linux-arm64", "windows-x64", "macos-arm64", "macos-x64"}
+#: pinned wheels that do not exist for a platform: numba 0.68.1 and llvmlite 0.50.0 publish no
+#: macOS x86-64 wheel (``pip download --no-deps --only-binary=:all: --platform macosx_15_0_x86_64
+#: --python-version 3.11 numba==0.68.1`` finds none); that zip runs the core's NumPy path
+MISSING = {"macos-x64": {"numba", "llvmlite"}}
+#: wheel platform tag: operating system prefix / machine suffix -> Blender's names
+_WHEEL_OS = (
+    ("manylinux", "linux"),
+    ("musllinux", "linux"),
+    ("linux", "linux"),
+    ("win", "windows"),
+    ("macosx", "macos"),
+)
+_WHEEL_ARCH = (("x86_64", "x64"), ("amd64", "x64"), ("aarch64", "arm64"), ("arm64", "arm64"))
+BLENDER_PLATFORMS = set(PIP_PLATFORMS)
 SEMVER = re.compile(r"^\d+\.\d+\.\d+$")
 ID_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 
@@ -51,14 +72,23 @@ def host_platform() -> str:
 
 
 def wheel_platform(name: str) -> str | None:
-    """Blender platform of a wheel file name; None for a pure-Python (any) wheel."""
-    tag = name[:-4].split("-")[-1]
-    if tag == "any":
+    """Blender platform of a wheel file name; None for a pure-Python (any) wheel.
+
+    A compressed tag set (``manylinux_2_27_x86_64.manylinux_2_28_x86_64``) names one platform.
+    """
+    tags = name[:-4].split("-")[-1].split(".")
+    if tags == ["any"]:
         return None
-    for frag, plat in WHEEL_PLATFORMS.items():
-        if frag in tag:
-            return plat
-    raise SystemExit(f"wheel {name}: unknown platform tag {tag!r} (add it to WHEEL_PLATFORMS)")
+    found = set()
+    for tag in tags:
+        osname = next((b for w, b in _WHEEL_OS if tag.startswith(w)), None)
+        arch = next((b for w, b in _WHEEL_ARCH if tag.endswith(w)), None)
+        if osname is None or arch is None:
+            raise SystemExit(f"wheel {name}: unknown platform tag {tag!r} (see _WHEEL_OS/_ARCH)")
+        found.add(f"{osname}-{arch}")
+    if len(found) != 1:
+        raise SystemExit(f"wheel {name}: tags name several platforms {sorted(found)}")
+    return found.pop()
 
 
 def wheel_spec(name: str) -> tuple[str, str, str, str]:
@@ -67,14 +97,41 @@ def wheel_spec(name: str) -> tuple[str, str, str, str]:
     return parts[0], parts[1], parts[2], parts[-1]
 
 
-def fetch_wheel(name: str, cache: Path, offline: bool) -> Path:
-    path = cache / name
-    if path.is_file():
-        return path
+def pins(path: Path = ROOT / "requirements.txt") -> dict[str, str]:
+    """``{distribution: version}`` of every ``name==version`` line (names as written)."""
+    out = {}
+    for line in path.read_text().splitlines():
+        m = re.match(r"^\s*([A-Za-z0-9_.-]+)==([^\s#;]+)", line)
+        if m:
+            out[m.group(1)] = m.group(2)
+    return out
+
+
+def _normal(dist: str) -> str:
+    return re.sub(r"[-_.]+", "_", dist).lower()
+
+
+def cached_wheel(dist: str, version: str, plat: str, cache: Path) -> Path | None:
+    """The cached wheel of ``dist==version`` for CPython 3.11 on ``plat``, if there is one."""
+    if not cache.is_dir():
+        return None
+    py = "cp" + PYTHON.replace(".", "")
+    for p in sorted(cache.glob("*.whl")):
+        d, v, tag, _plat = wheel_spec(p.name)
+        if _normal(d) == _normal(dist) and v == version and tag in (py, "py3", "py2.py3"):
+            if wheel_platform(p.name) in (plat, None):
+                return p
+    return None
+
+
+def fetch_wheel(dist: str, version: str, plat: str, cache: Path, offline: bool) -> Path:
+    """The wheel from the cache, fetched once by pinned name with ``pip download``."""
+    found = cached_wheel(dist, version, plat, cache)
+    if found is not None:
+        return found
     if offline:
-        raise SystemExit(f"wheel {name} is not in {cache} and --offline was given")
+        raise SystemExit(f"no {dist}=={version} wheel for {plat} in {cache} and --offline given")
     cache.mkdir(parents=True, exist_ok=True)
-    dist, ver, py, plat = wheel_spec(name)
     cmd = [
         sys.executable,
         "-m",
@@ -84,25 +141,35 @@ def fetch_wheel(name: str, cache: Path, offline: bool) -> Path:
         "--only-binary=:all:",
         "-d",
         str(cache),
-        f"{dist}=={ver}",
+        f"{dist}=={version}",
+        "--platform",
+        PIP_PLATFORMS[plat],
+        "--python-version",
+        PYTHON,
+        "--implementation",
+        "cp",
     ]
-    if plat != "any":
-        cmd += [
-            "--platform",
-            plat,
-            "--python-version",
-            py.removeprefix("cp"),
-            "--implementation",
-            "cp",
-        ]
-    print("fetching", name, flush=True)
+    print(f"fetching {dist}=={version} for {plat}", file=sys.stderr, flush=True)
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    if not path.is_file():  # pip normalises names (OpenEXR -> openexr); find it case-insensitively
-        for p in cache.iterdir():
-            if p.name.lower() == name.lower():
-                return p
-        raise SystemExit(f"pip did not produce {name} in {cache}")
-    return path
+    found = cached_wheel(dist, version, plat, cache)
+    if found is None:
+        raise SystemExit(f"pip did not produce a {dist}=={version} wheel for {plat} in {cache}")
+    return found
+
+
+def platform_wheels(plat: str, cache: Path, offline: bool) -> list[Path]:
+    """The bundled wheels of one platform (numba and llvmlite together or not at all)."""
+    pinned = {_normal(k): v for k, v in pins().items()}
+    out = []
+    for dist in BUNDLED:
+        if dist in MISSING.get(plat, ()):
+            continue
+        if _normal(dist) not in pinned:
+            raise SystemExit(
+                f"{dist} is bundled but not pinned (name==version) in requirements.txt"
+            )
+        out.append(fetch_wheel(dist, pinned[_normal(dist)], plat, cache, offline))
+    return out
 
 
 def check_manifest(m: dict) -> list[str]:
@@ -172,18 +239,31 @@ def manifest_text(src: str, plats: list[str], wheels: list[str]) -> str:
     return out
 
 
-def stage(args) -> tuple[Path, dict]:
+def target_platforms(args, manifest: dict) -> list[str]:
+    listed = list(manifest.get("platforms", []))
+    if args.all_platforms:
+        return listed
+    plat = args.platform or host_platform()
+    if listed and plat not in listed:
+        raise SystemExit(f"platform {plat} is not in the manifest's platforms {listed}")
+    return [plat]
+
+
+def _place(src: Path, dst: Path) -> None:
+    """Hard-link a cached wheel into the stage (same file system), else copy it."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def stage(args) -> tuple[Path, dict, dict[str, list[str]]]:
+    """Stage the sources; returns (folder, staged manifest, {platform: its wheel names})."""
     src_text = (ROOT / "blender_manifest.toml").read_text()
     manifest = tomllib.loads(src_text)
-    plat = args.platform or host_platform()
-    if plat not in manifest.get("platforms", [plat]):
-        raise SystemExit(f"platform {plat} is not in the manifest's platforms")
-    wheels = []
-    if not args.no_wheels:
-        for w in manifest.get("wheels", []):
-            wp = wheel_platform(Path(w).name)
-            if wp is None or wp == plat:
-                wheels.append(Path(w).name)
+    plats = target_platforms(args, manifest)
+    cache = Path(args.wheels_cache)
+    wheels = {p: [] if args.no_wheels else platform_wheels(p, cache, args.offline) for p in plats}
     out = ROOT / "build" / "stage" / manifest["id"]
     if out.exists():
         shutil.rmtree(out)
@@ -198,66 +278,103 @@ def stage(args) -> tuple[Path, dict]:
             shutil.copytree(s, out / name, ignore=ignore)
         else:
             shutil.copy2(s, out / name)
-    if wheels:
+    names = sorted({w.name for ws in wheels.values() for w in ws})
+    if names:
         (out / "wheels").mkdir()
-        cache = Path(args.wheels_cache)
-        for w in wheels:
-            shutil.copy2(fetch_wheel(w, cache, args.offline), out / "wheels" / w)
-    text = manifest_text(src_text, [plat], [f"./wheels/{w}" for w in wheels])
+        for ws in wheels.values():
+            for w in ws:
+                if not (out / "wheels" / w.name).exists():
+                    _place(w, out / "wheels" / w.name)
+    text = manifest_text(src_text, plats, [f"./wheels/{w}" for w in names])
     (out / "blender_manifest.toml").write_text(text)
     staged = tomllib.loads(text)
     errs = check_manifest(staged)
     if errs:
         raise SystemExit("manifest errors:\n  " + "\n  ".join(errs))
-    return out, staged
+    return out, staged, {p: [w.name for w in ws] for p, ws in wheels.items()}
 
 
-def build(args) -> Path:
-    out, m = stage(args)
-    dist = Path(args.out)
-    dist.mkdir(parents=True, exist_ok=True)
-    target = dist / f"{m['id']}-{m['version']}.zip"
-    if target.exists():
-        target.unlink()
-    cli = None if args.no_blender_cli else blender_ext_cli()
-    if cli is not None:
-        run = [sys.executable, str(cli)]
-        subprocess.run(run + ["validate", str(out)], check=True)
-        subprocess.run(
-            run + ["build", "--source-dir", str(out), "--output-filepath", str(target)],
-            check=True,
-            stdout=None if args.verbose else subprocess.DEVNULL,
-        )
-    else:
-        print("blender_ext.py not found: plain zip (manifest checked in Python)")
-        with zipfile.ZipFile(target, "w", zipfile.ZIP_DEFLATED) as z:
+def zip_name(m: dict, plat: str) -> str:
+    """The file name Blender's ``build --split-platforms`` gives a platform's zip."""
+    return f"{m['id']}-{m['version']}-{plat.replace('-', '_')}.zip"
+
+
+def _plain_zips(out: Path, dist: Path, m: dict, wheels: dict[str, list[str]]) -> None:
+    """Without Blender's CLI: one zip per platform with only that platform's wheels."""
+    print("blender_ext.py not found: plain zips (manifest checked in Python)", file=sys.stderr)
+    for plat, own in wheels.items():
+        with zipfile.ZipFile(dist / zip_name(m, plat), "w", zipfile.ZIP_DEFLATED) as z:
             for p in sorted(out.rglob("*")):
-                if p.is_file():
-                    z.write(p, p.relative_to(out).as_posix())
-    with zipfile.ZipFile(target) as z:
+                rel = p.relative_to(out).as_posix()
+                if p.is_file() and (not rel.startswith("wheels/") or p.name in own):
+                    z.write(p, rel)
+
+
+def check_zip(path: Path, plat: str, own: list[str]) -> None:
+    """The zip holds the code and exactly this platform's wheels."""
+    with zipfile.ZipFile(path) as z:
         names = set(z.namelist())
     for need in ("blender_manifest.toml", "__init__.py", "cloudmatrix/__init__.py"):
         if need not in names:
-            raise SystemExit(f"{target}: {need} missing from the zip")
-    return target
+            raise SystemExit(f"{path}: {need} missing from the zip")
+    inside = sorted(n.removeprefix("wheels/") for n in names if n.startswith("wheels/"))
+    if inside != sorted(own):
+        raise SystemExit(f"{path}: wheels {inside}, expected {sorted(own)} for {plat}")
+    if bad := [w for w in inside if wheel_platform(w) not in (plat, None)]:
+        raise SystemExit(f"{path}: wheels of another platform: {bad}")
 
 
-def main(argv=None) -> int:
+def build(args) -> list[Path]:
+    """Build (and validate) one zip per target platform; returns their paths, the host's last."""
+    out, m, wheels = stage(args)
+    dist = Path(args.out)
+    dist.mkdir(parents=True, exist_ok=True)
+    targets = {p: dist / zip_name(m, p) for p in wheels}
+    for t in targets.values():
+        if t.exists():
+            t.unlink()
+    cli = None if args.no_blender_cli else blender_ext_cli()
+    if cli is not None:
+        run = [sys.executable, str(cli)]
+        quiet = None if args.verbose else subprocess.DEVNULL
+        subprocess.run(run + ["validate", str(out)], check=True, stdout=quiet)
+        cmd = ["build", "--split-platforms", "--source-dir", str(out), "--output-dir", str(dist)]
+        subprocess.run(run + cmd, check=True, stdout=quiet)
+        for t in targets.values():  # Blender's validator on each finished zip
+            subprocess.run(run + ["validate", str(t)], check=True, stdout=quiet)
+    else:
+        _plain_zips(out, dist, m, wheels)
+    for plat, t in targets.items():
+        check_zip(t, plat, wheels[plat])
+    host = host_platform()
+    return sorted(targets.values(), key=lambda t: t == targets.get(host))
+
+
+def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--platform", help="Blender platform (default: this machine's)")
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--platform", help="Blender platform (default: this machine's)")
+    which.add_argument(
+        "--all-platforms", action="store_true", help="one zip for every platform of the manifest"
+    )
     ap.add_argument("--out", default=str(ROOT / "dist"), help="output folder (default dist/)")
     ap.add_argument("--wheels-cache", default=str(ROOT / "build" / "wheels"))
     ap.add_argument("--offline", action="store_true", help="never run pip download")
     ap.add_argument(
         "--no-wheels",
         action="store_true",
-        help="bundle no wheels (for a Python that already has OpenEXR)",
+        help="bundle no wheels (for a Python that already has OpenEXR and, optionally, numba)",
     )
     ap.add_argument("--core", help="core package folder (default: ./cloudmatrix)")
     ap.add_argument("--no-blender-cli", action="store_true", help="skip blender_ext.py")
     ap.add_argument("--verbose", action="store_true")
-    args = ap.parse_args(argv)
-    print(build(args))
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    for path in build(parse_args(argv)):
+        print(f"{path.stat().st_size / 2**20:7.1f} MiB  {path}", file=sys.stderr)
+        print(path)
     return 0
 
 

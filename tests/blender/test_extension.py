@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 import tomllib
 import zipfile
+from pathlib import Path
 
 import bl_helpers as h
 import bpy
@@ -224,3 +225,58 @@ def test_bake_needs_a_saved_file(ext, fresh_scene):
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     with pytest.raises(RuntimeError, match=r"Bake 'Ball Cloud': save the .blend first"):
         bpy.ops.cloudmatrix.bake()
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _build_tool():
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    from tools import build_extension
+
+    return build_extension
+
+
+def _fake_wheels(folder, be):
+    """Tiny stand-ins, named as pip names the pinned wheels, for every platform that has them."""
+    pinned = {be._normal(k): v for k, v in be.pins().items()}
+    folder.mkdir()
+    for plat, tag in be.PIP_PLATFORMS.items():
+        for dist in be.BUNDLED:
+            if dist not in be.MISSING.get(plat, ()):
+                name = f"{dist.lower()}-{pinned[be._normal(dist)]}-cp311-cp311-{tag}.whl"
+                with zipfile.ZipFile(folder / name, "w") as z:
+                    z.writestr(f"{dist.lower()}/__init__.py", "")
+
+
+def test_split_build_gives_each_platform_its_own_wheels(tmp_path):
+    """--all-platforms: one zip per manifest platform through Blender's split build and validator,
+    each holding only its own OpenEXR/numba/llvmlite wheels (catches a zip that ships another
+    platform's wheels, or a numba without its llvmlite); macos-x64 has no numba wheel."""
+    be = _build_tool()
+    _fake_wheels(tmp_path / "wheels", be)
+    argv = ["--all-platforms", "--offline", "--wheels-cache", str(tmp_path / "wheels")]
+    zips = be.build(be.parse_args([*argv, "--out", str(tmp_path / "dist")]))
+    manifest = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
+    expect_names = sorted(be.zip_name(manifest, p) for p in manifest["platforms"])
+    assert sorted(z.name for z in zips) == expect_names
+    for z in zips:
+        plat = z.stem.rsplit("-", 1)[1].replace("_", "-")
+        with zipfile.ZipFile(z) as f:
+            inside = [n.split("/")[1] for n in f.namelist() if n.startswith("wheels/")]
+            generated = tomllib.loads(f.read("blender_manifest.toml").decode())["build"]
+        assert generated["generated"]["platforms"] == [plat]
+        dists = sorted(w.split("-")[0] for w in inside)
+        assert dists == (["openexr"] if plat == "macos-x64" else ["llvmlite", "numba", "openexr"])
+        assert {be.wheel_platform(w) for w in inside} == {plat}
+
+
+def test_wheel_platform_reads_compressed_tags():
+    """pip names llvmlite's Linux wheel with two tags; both must map to one Blender platform."""
+    be = _build_tool()
+    name = "llvmlite-0.50.0-cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64.whl"
+    assert be.wheel_platform(name) == "linux-x64"
+    assert be.wheel_platform("numba-0.68.1-cp311-cp311-macosx_12_0_arm64.whl") == "macos-arm64"
+    assert be.wheel_platform("x-1.0-py3-none-any.whl") is None
+    assert be.pins()["numba"] and be.pins()["llvmlite"]  # bundled versions come from the pins
