@@ -25,7 +25,7 @@ import cloudmatrix as cm
 from cloudmatrix.first_pass import _element_size
 from cloudmatrix.layout import make_layout
 from cloudmatrix.optics import peak_optical_depth
-from cloudmatrix.sweep import stencil_window
+from cloudmatrix.sweep import _stencil_window
 
 from . import fit_shading as fs
 from .first_pass_accuracy import metaballs as study_cloud
@@ -41,7 +41,7 @@ def profile_beam(mb: cm.Metaballs, light, *, pixel_size=None, scale=0.5) -> np.n
     sigma = np.maximum(0.5 * mb.radii / elem, 1e-6)  # in elements
     out = np.zeros(len(mb))
     for p in lay.order:
-        box, dist, w, _ = stencil_window(lay, p)
+        box, dist, w, _ = _stencil_window(lay, p)
         win = grid[box]
         tau = np.exp(-(dist**2) / (2 * sigma[p] ** 2)) * (w > 0)
         tau *= tau0[p] * 2 * np.pi * sigma[p] ** 2 / (w * tau).sum()  # whole column mass

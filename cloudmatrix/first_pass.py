@@ -7,11 +7,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import kernels
 from .layout import Layout, make_layout
 from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction
-from .sweep import DTYPE, FastPlan, reference_sweep
+from .sweep import DTYPE, FastPlan, LoopPlan, reference_sweep
 
 METHODS = ("fast", "reference")
 
@@ -43,6 +44,7 @@ class FirstPassResult:
     method: str
     forward_fraction: float
     timings: dict[str, float] = field(default_factory=dict)
+    kernel: str = "numpy"                  # what swept: "numba", "numpy" or "reference" (the loop)
 
 
 def _check_lights(lights) -> list:
@@ -72,11 +74,16 @@ def _element_size(light, metaballs, pixel_size, scale) -> float:
 
 
 class _Sweeper:
-    """Runs the forward and reverse sweeps of one light with the chosen method."""
+    """Runs the forward and reverse sweeps of one light with the chosen method and kernel."""
 
-    def __init__(self, layout: Layout, trans, scatter, method):
+    def __init__(self, layout: Layout, trans, scatter, method, kernel):
         self.layout, self.trans, self.scatter, self.method = layout, trans, scatter, method
-        self.plan = FastPlan(layout, trans, scatter) if method == "fast" else None
+        if method == "reference":
+            self.plan = None
+        elif kernel == "numba":
+            self.plan = LoopPlan(layout, trans, scatter, kernels._loop())
+        else:
+            self.plan = FastPlan(layout, trans, scatter)
 
     def run(self, matrix, reverse=False, direct=None):
         if self.plan is not None:
@@ -119,7 +126,8 @@ def first_pass(
     share of a Henyey-Greenstein lobe with ``phase_g`` inside ``cone_deg``).
     ring_factor: ring width as a share of the footprint radius, at least one element (default
     tan(cone_deg): the forward cone's spread over one metaball radius upstream).
-    method: "fast" (batched, same result as the loop) or "reference" (the paper's plain loop).
+    method: "fast" (same result as the loop, swept by the kernel of :mod:`cloudmatrix.kernels`:
+    numba's compiled loop or the batched NumPy path) or "reference" (the paper's plain loop).
     direct: also sweep the unscattered beam (Eq. 3 without its scattering term) so that pass
     two can give it the true single-scattering phase (``LightPart.direct``); ~1.5x the sweep.
     sample_depth: where inside a metaball its light is taken for pass two: 1 = after it (the
@@ -153,12 +161,13 @@ def first_pass(
     if not (np.isfinite(pixel_size) and pixel_size > 0):
         raise ValueError(f"pixel_size = {pixel_size}: must be > 0")
 
+    kernel = kernels.active() if method == "fast" else "reference"
     n = len(metaballs)
     if n == 0:
         empty = np.zeros((0, 3), np.float32)
         return FirstPassResult(empty, [], None if ambient is None else empty, (0, 0),
                                pixel_size / scale, method, float(forward_fraction),
-                               {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0})
+                               {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0}, kernel)
     trans = 1.0 - metaballs.extinction
     scatter = metaballs.extinction * metaballs.albedo * forward_fraction
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
@@ -173,7 +182,7 @@ def first_pass(
         t0 = time.perf_counter()
         elem = _element_size(light, metaballs, pixel_size, scale)
         layout = make_layout(metaballs.centers, metaballs.radii, light, elem, ring_factor)
-        sweeper = _Sweeper(layout, trans, scatter, method)
+        sweeper = _Sweeper(layout, trans, scatter, method, kernel)
         t1 = time.perf_counter()
         matrix = np.ones(layout.shape[0] * layout.shape[1], DTYPE)
         beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
@@ -211,7 +220,7 @@ def first_pass(
     if ambient is not None:
         t0 = time.perf_counter()
         ambient_rgb = _ambient(metaballs, ambient, dominant, total_lum, trans, scatter,
-                               pixel_size, scale, ring_factor, method)
+                               pixel_size, scale, ring_factor, method, kernel)
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
 
@@ -222,12 +231,12 @@ def first_pass(
         rgb_total.astype(np.float32), parts, None if ambient_rgb is None else
         ambient_rgb.astype(np.float32), shape,
         first.layout.element_size if first else pixel_size / scale,
-        method, float(forward_fraction), timings,
+        method, float(forward_fraction), timings, kernel,
     )
 
 
 def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size, scale,
-             ring_factor, method) -> np.ndarray:
+             ring_factor, method, kernel) -> np.ndarray:
     """The paper's supplementary sweep: the differences between the sky and what the dominant
     sun left on the far side, swept back toward the sun; capped so the sky never lifts a
     metaball above the sky's own strength."""
@@ -239,7 +248,7 @@ def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size
         sky = DirectionalLight(SKY_DIRECTION)
         layout = make_layout(metaballs.centers, metaballs.radii, sky,
                              pixel_size / scale, ring_factor)
-        sweeper = _Sweeper(layout, trans, scatter, method)
+        sweeper = _Sweeper(layout, trans, scatter, method, kernel)
         value = sweeper.run(np.ones(layout.shape[0] * layout.shape[1], DTYPE))
     else:
         sweeper, matrix, strength = dominant

@@ -37,7 +37,7 @@ def _weights(r_fp, r_read, dist, centre):
 # --------------------------------------------------------------------------- reference
 
 
-def stencil_window(layout: Layout, p: int):
+def _stencil_window(layout: Layout, p: int):
     """Metaball ``p``'s square of the (rows x cols) matrix: (the (row, column) slices, each
     element's distance from the centre in elements, footprint and disc coverage), all
     (2 reach + 1)^2."""
@@ -67,7 +67,7 @@ def reference_sweep(layout: Layout, matrix: np.ndarray, trans, scatter, order,
     out_d = np.zeros(len(layout.row))
     out_in = np.zeros(len(layout.row))
     for p in order:
-        box, dist, w_fp, w_disc = stencil_window(layout, p)
+        box, dist, w_fp, w_disc = _stencil_window(layout, p)
         window = grid[box]
         i_prev = (window * w_fp).sum() / w_fp.sum()
         i_k = (window * w_disc).sum() / w_disc.sum()
@@ -155,13 +155,7 @@ class FastPlan:
     def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray):
         levels = conflict_levels(layout, layout.order)
         self.n_batches = len(levels)
-        cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = class_tables(layout)
-        entries = int(n_disc[cls].sum())
-        if entries > MAX_STENCIL_ENTRIES:
-            raise ValueError(
-                f"first pass would touch {entries} matrix entries (footprints up to "
-                f"{n_fp.max()} elements); raise pixel_size or lower scale"
-            )
+        cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = _class_tables(layout)
         perm = np.concatenate(levels) if levels else np.zeros(0, np.int64)
         self.perm = perm
         self.cells = layout.shape[0] * layout.shape[1]
@@ -244,12 +238,48 @@ class FastPlan:
         return out[:, 0], out[:, 1], out[:, 2]
 
 
-def class_tables(layout: Layout):
+class LoopPlan:
+    """The paper's sequential loop in processing order, compiled (``loop``: the numba kernels of
+    :mod:`cloudmatrix._numba_sweep`), over the same class tables as :class:`FastPlan`; no
+    conflict schedule. Same ``sweep`` contract as :meth:`FastPlan.sweep`."""
+
+    def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray, loop):
+        self.loop, self.n_batches = loop, len(layout.order)  # one metaball a step
+        self.cls, self.tables = _class_tables(layout)
+        self.centre = np.ascontiguousarray(layout.center_flat, dtype=np.int64)
+        self.orders = {False: np.ascontiguousarray(layout.order, dtype=np.int64)}
+        self.orders[True] = self.orders[False][::-1].copy()
+        self.trans = np.ascontiguousarray(trans, dtype=DTYPE)
+        self.scatter = np.ascontiguousarray(scatter, dtype=DTYPE)
+
+    def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None):
+        off, w_fp, w_disc, n_fp, n_disc, raw_fp = self.tables
+        stencils = (self.orders[reverse], self.centre, self.cls, off, w_fp, w_disc, raw_fp,
+                    n_fp, n_disc, self.trans, self.scatter)
+        value = np.zeros(len(self.cls), DTYPE)
+        if direct is None:
+            self.loop.sweep(matrix, *stencils, value)
+            return value
+        beam, arriving = np.zeros_like(value), np.zeros_like(value)
+        self.loop.sweep_with_beam(matrix, direct, *stencils, value, beam, arriving)
+        return value, beam, arriving
+
+
+def _class_tables(layout: Layout):
     """Each metaball's stencil class (footprint radius key and sub-element phase) in input order,
-    and the classes' tables (:func:`_stencil_tables`)."""
+    and the classes' tables (:func:`_stencil_tables`). Refuses a first pass that would touch
+    more than MAX_STENCIL_ENTRIES matrix entries."""
     n_phase = PHASES * PHASES
     codes, cls = np.unique(layout.fp_key * n_phase + layout.phase, return_inverse=True)
-    return cls, _stencil_tables(layout, codes // n_phase, codes % n_phase)
+    tables = _stencil_tables(layout, codes // n_phase, codes % n_phase)
+    n_fp, n_disc = tables[3], tables[4]
+    entries = int(n_disc[cls].sum())
+    if entries > MAX_STENCIL_ENTRIES:
+        raise ValueError(
+            f"first pass would touch {entries} matrix entries (footprints up to "
+            f"{n_fp.max()} elements); raise pixel_size or lower scale"
+        )
+    return cls, tables
 
 
 def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):

@@ -1,22 +1,43 @@
-"""The first pass: the batched sweep against the paper's loop, and physical properties."""
+"""The first pass: both fast kernels against the paper's loop, and physical properties."""
+
+import os
 
 import numpy as np
 import pytest
 
 import cloudmatrix as cm
-from cloudmatrix import shapes
+from cloudmatrix import kernels, shapes
+
+KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    not kernels.available(), reason="numba cannot be imported here"))]
 
 
-def assert_same(fast, ref, rtol=1e-5, floor=1e-6):
+@pytest.fixture(params=KERNELS)
+def kernel(request):
+    """Runs a test once per fast kernel; the choice of the environment comes back after it."""
+    kernels.select(request.param)
+    yield request.param
+    kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
+
+
+def assert_same(fast, ref, rtol=1e-9, floor=1e-9):
     """Agreement relative to each value, with a floor at ``floor`` times the largest value."""
     floor = floor * max(float(np.abs(ref).max()), 1e-30)
     err = np.abs(fast - ref) / np.maximum(np.abs(ref), floor)
     assert err.max() <= rtol, f"max relative difference {err.max():.3g}"
 
 
-def both(mb, lights, **kw):
-    return (cm.first_pass(mb, lights, method="fast", **kw),
-            cm.first_pass(mb, lights, method="reference", **kw))
+def both(mb, lights, kernel, **kw):
+    """The fast path on the selected kernel and the reference loop; checks that the kernel asked
+    for is the one that ran (a fallback taken silently would test the other kernel twice) and
+    that every light's float64 matrix value per metaball and final matrix agree."""
+    fast = cm.first_pass(mb, lights, method="fast", **kw)
+    ref = cm.first_pass(mb, lights, method="reference", **kw)
+    assert fast.kernel == kernel and ref.kernel == "reference"
+    for pf, pr in zip(fast.parts, ref.parts, strict=True):
+        assert_same(pf.scalar, pr.scalar)
+        assert_same(pf.matrix, pr.matrix)
+    return fast, ref
 
 
 def _flat(seed):
@@ -49,38 +70,41 @@ SKY = cm.Ambient(0.3, (0.6, 0.7, 1.0))
 
 
 @pytest.mark.parametrize("name", sorted(CLOUDS))
-def test_fast_matches_reference(name):
+def test_fast_matches_reference(name, kernel):
     mb = CLOUDS[name](1)
-    fast, ref = both(mb, [SUN], ambient=SKY, scale=0.5)
+    fast, ref = both(mb, [SUN], kernel, ambient=SKY, scale=0.5)
     assert_same(fast.intensity, ref.intensity)
     assert_same(fast.ambient, ref.ambient)
-    assert fast.parts[0].n_batches < len(mb)  # really batched
+    if kernel == "numpy":
+        assert fast.parts[0].n_batches < len(mb)  # really batched
+    else:
+        assert fast.parts[0].n_batches == len(mb)  # the loop itself, one metaball a step
 
 
 @pytest.mark.parametrize("direction", [(0, 0, -1), (1, 0, 0), (0, -1, 0), (-1, -1, -1)])
-def test_lights_along_axes(direction):
+def test_lights_along_axes(direction, kernel):
     mb = shapes.box(800, seed=4)
-    fast, ref = both(mb, [cm.DirectionalLight(direction)], ambient=SKY)
+    fast, ref = both(mb, [cm.DirectionalLight(direction)], kernel, ambient=SKY)
     assert_same(fast.intensity, ref.intensity)
     assert np.isfinite(fast.intensity).all()
 
 
-def test_several_lights_and_point_light_inside():
+def test_several_lights_and_point_light_inside(kernel):
     mb = shapes.box(1000, seed=2)
     lights = [SUN, cm.DirectionalLight((-1, 0.2, 0.1), 0.5, (1.0, 0.5, 0.2)),
               cm.PointLight((0.1, 0.2, 0.0), 4.0, (0.8, 0.8, 1.0))]
-    fast, ref = both(mb, lights, ambient=SKY)
+    fast, ref = both(mb, lights, kernel, ambient=SKY, direct=True)
     assert_same(fast.intensity, ref.intensity)
     for pf, pr in zip(fast.parts, ref.parts, strict=True):
         assert_same(pf.rgb, pr.rgb)
 
 
-def test_tiny_footprints_and_huge_scale_factor():
+def test_tiny_footprints_and_huge_scale_factor(kernel):
     mb = shapes.box(600, seed=5)
-    fast, ref = both(mb, [SUN], ambient=SKY, scale=0.01)  # footprints far below one element
+    fast, ref = both(mb, [SUN], kernel, ambient=SKY, scale=0.01)  # footprints below one element
     assert fast.matrix_shape[0] * fast.matrix_shape[1] < 200
     assert_same(fast.intensity, ref.intensity)
-    fast, ref = both(mb, [SUN], scale=3.0)
+    fast, ref = both(mb, [SUN], kernel, scale=3.0)
     assert_same(fast.intensity, ref.intensity)
 
 
@@ -220,11 +244,12 @@ def test_sub_element_motion_changes_shadow_smoothly():
     assert np.abs(np.diff(lit)).max() < 0.15 * total
 
 
-def test_unscattered_beam_matches_reference_and_is_beer_lambert_on_a_column():
+def test_unscattered_beam_matches_reference_and_is_beer_lambert_on_a_column(kernel):
     mb = CLOUDS["cumulus"](2)
-    fast = cm.first_pass(mb, [SUN], direct=True, scale=0.5)
-    ref = cm.first_pass(mb, [SUN], direct=True, scale=0.5, method="reference")
+    fast, ref = both(mb, [SUN], kernel, ambient=SKY, direct=True, scale=0.5)
     assert_same(fast.parts[0].direct, ref.parts[0].direct)
+    assert_same(fast.ambient, ref.ambient)
+    fast = cm.first_pass(mb, [SUN], direct=True, scale=0.5)
     assert_same(fast.intensity, cm.first_pass(mb, [SUN], scale=0.5).intensity)
     assert (fast.parts[0].direct <= fast.parts[0].rgb + 1e-7).all()
     col = shapes.column(10, extinction=0.3)
@@ -236,11 +261,10 @@ def test_unscattered_beam_matches_reference_and_is_beer_lambert_on_a_column():
     assert (0.7 < down[1:] / down[:-1]).all() and (down[1:] / down[:-1] < 0.76).all()
 
 
-def test_sample_depth_takes_the_light_arriving_at_each_metaball():
+def test_sample_depth_takes_the_light_arriving_at_each_metaball(kernel):
     mb = CLOUDS["cumulus"](3)
     after = cm.first_pass(mb, [SUN], scale=0.5, direct=True)
-    arriving = cm.first_pass(mb, [SUN], scale=0.5, direct=True, sample_depth=0.0)
-    ref = cm.first_pass(mb, [SUN], scale=0.5, direct=True, sample_depth=0.0, method="reference")
+    arriving, ref = both(mb, [SUN], kernel, scale=0.5, direct=True, sample_depth=0.0)
     assert_same(arriving.intensity, ref.intensity)
     assert_same(arriving.parts[0].direct, ref.parts[0].direct)
     assert (arriving.intensity >= after.intensity - 1e-9).all()

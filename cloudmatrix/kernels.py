@@ -1,0 +1,93 @@
+"""Which kernel sweeps the first pass: numba's compiled loop, or the pure NumPy fast path.
+
+Both give the paper's sequential result (tests hold each to the reference loop). "numba" runs
+the loop itself, metaball by metaball in processing order; "numpy" batches metaballs that cannot
+interact (:class:`cloudmatrix.sweep.FastPlan`). numba is optional: "auto" (the default) uses it
+when it can be imported and falls back to NumPy otherwise. The environment variable
+``CLOUDMATRIX_KERNEL`` (auto, numba or numpy) sets the choice at import; :func:`select` changes it.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+NAMES = ("auto", "numba", "numpy")
+ENV_VAR = "CLOUDMATRIX_KERNEL"
+
+_numba_error: list[str | None] = []  # filled on the first import attempt: [None] or [reason]
+
+
+def _check_name(name, where: str) -> str:
+    choice = str(name).strip().lower()
+    if choice not in NAMES:
+        raise ValueError(f"{where} = {name!r}: expected one of {', '.join(NAMES)}")
+    return choice
+
+
+_choice = _check_name(os.environ.get(ENV_VAR, "") or "auto", ENV_VAR)
+
+
+def available() -> bool:
+    """Whether numba can be imported here (imports it on the first call)."""
+    if not _numba_error:
+        try:
+            import numba  # noqa: F401
+        except (ImportError, OSError) as exc:  # not installed, or its llvmlite library fails
+            _numba_error.append(f"{type(exc).__name__}: {exc}")
+        else:
+            _numba_error.append(None)
+    return _numba_error[0] is None
+
+
+def _require_numba(what: str) -> None:
+    if not available():
+        raise ImportError(
+            f"{what} asks for the numba kernel, but numba cannot be imported "
+            f"({_numba_error[0]}); install numba (see requirements.txt) or choose 'auto' or "
+            "'numpy'"
+        )
+
+
+def select(name: str) -> str:
+    """Choose the kernel: "auto", "numba" or "numpy". Returns the kernel that will run."""
+    global _choice
+    choice = _check_name(name, "kernel")
+    if choice == "numba":
+        _require_numba(f"select({name!r})")
+    _choice = choice
+    return active()
+
+
+def active() -> str:
+    """The kernel the next first pass runs: "numba" or "numpy"."""
+    if _choice == "numba":
+        _require_numba(f"{ENV_VAR}=numba")
+        return "numba"
+    if _choice == "auto" and available():
+        return "numba"
+    return "numpy"
+
+
+def _loop():
+    """The compiled loops (module :mod:`cloudmatrix._numba_sweep`)."""
+    from . import _numba_sweep
+
+    return _numba_sweep
+
+
+def warm_up() -> float:
+    """Compile the numba kernels (or load them from numba's cache) by lighting a tiny cloud with
+    everything the first pass can sweep; returns the seconds it took (0.0 on "numpy")."""
+    if active() != "numba":
+        return 0.0
+    from .first_pass import first_pass
+    from .lights import Ambient, DirectionalLight
+    from .metaballs import Metaballs
+
+    t0 = time.perf_counter()
+    cloud = Metaballs([[0.0, 0.0, 0.0], [0.1, 0.0, 0.5]], [0.5, 0.4])
+    sun = DirectionalLight((0.2, 0.1, -1.0))
+    first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)
+    first_pass(cloud, [sun])
+    return time.perf_counter() - t0

@@ -1,0 +1,103 @@
+"""Kernel choice: the core without numba, CLOUDMATRIX_KERNEL, select() and warm_up().
+
+Each case that depends on what is importable or on the environment at import runs in a fresh
+interpreter, so the test process's own choice and imports do not leak in.
+"""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cloudmatrix import kernels
+
+ROOT = Path(__file__).resolve().parents[2]
+needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
+
+#: Makes ``import numba`` fail, as on a platform without a numba wheel.
+BLOCK_NUMBA = "import sys; sys.modules['numba'] = None\n"
+
+#: Lights a small cloud with sun, sky and beam; prints the kernel that ran.
+LIGHT = """
+import cloudmatrix as cm
+from cloudmatrix import kernels
+cloud = cm.shapes.box(200, seed=1)
+res = cm.first_pass(cloud, [cm.DirectionalLight((0.3, 0.1, -1))], ambient=cm.Ambient(0.3),
+                    direct=True)
+assert res.intensity.shape == (200, 3) and res.intensity.min() > 0
+print(res.kernel, kernels.active(), kernels.available(), kernels.warm_up() > 0)
+"""
+
+
+def run_python(code, kernel_env=None):
+    env = {k: v for k, v in os.environ.items() if k != kernels.ENV_VAR}
+    if kernel_env is not None:
+        env[kernels.ENV_VAR] = kernel_env
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_core_runs_on_numpy_when_numba_cannot_be_imported():
+    """Catches a core that imports numba unguarded (no windows-arm64 wheel: the add-on would
+    not load) or that picks numba on "auto" without checking it imports."""
+    out = run_python(BLOCK_NUMBA + LIGHT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["numpy", "numpy", "False", "False"]
+
+
+def test_forcing_numba_without_numba_says_what_to_do():
+    """Catches a forced numba that silently falls back (tests would run NumPy twice) or that
+    fails with numba's bare ImportError instead of naming the choice and the way out."""
+    code = BLOCK_NUMBA + """
+from cloudmatrix import kernels
+try:
+    kernels.select("numba")
+except ImportError as exc:
+    print(exc)
+"""
+    out = run_python(code)
+    assert out.returncode == 0, out.stderr
+    assert "numba cannot be imported" in out.stdout and "'numpy'" in out.stdout
+    forced = run_python(BLOCK_NUMBA + LIGHT, kernel_env="numba")
+    assert forced.returncode != 0
+    assert "CLOUDMATRIX_KERNEL=numba" in forced.stderr and "install numba" in forced.stderr
+
+
+@needs_numba
+@pytest.mark.parametrize("env, expected", [("numpy", "numpy"), ("numba", "numba"),
+                                           ("auto", "numba"), ("", "numba"), (" NumPy ", "numpy")])
+def test_environment_variable_forces_each_path(env, expected):
+    """Catches CLOUDMATRIX_KERNEL being ignored (the tests of the NumPy path would then run
+    numba) and auto not preferring numba where it imports; warm_up compiles only for numba."""
+    out = run_python(LIGHT, kernel_env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [expected, expected, "True", str(expected == "numba")]
+
+
+def test_unknown_kernel_names_are_refused():
+    """Catches a misspelt choice that silently runs some kernel."""
+    out = run_python("import cloudmatrix", kernel_env="fortran")
+    assert out.returncode != 0
+    assert "CLOUDMATRIX_KERNEL = 'fortran'" in out.stderr and "auto, numba, numpy" in out.stderr
+    with pytest.raises(ValueError, match="kernel = 'cuda'"):
+        kernels.select("cuda")
+
+
+@needs_numba
+def test_select_switches_the_kernel_in_process():
+    """Catches select() changing a flag that first_pass does not read."""
+    import cloudmatrix as cm
+
+    cloud = cm.shapes.box(100, seed=2)
+    sun = cm.DirectionalLight((0, 0, -1))
+    try:
+        assert kernels.select("numpy") == "numpy"
+        assert cm.first_pass(cloud, [sun]).kernel == "numpy"
+        assert kernels.select("numba") == "numba"
+        assert kernels.warm_up() > 0.0
+        assert cm.first_pass(cloud, [sun]).kernel == "numba"
+        assert cm.first_pass(cloud, [sun], method="reference").kernel == "reference"
+    finally:
+        kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
