@@ -1,14 +1,20 @@
 """CloudMatrix: recording-matrix lighting for animated metaball clouds (Blender extension).
 
-Layout: ``cloudmatrix/`` is the pure-NumPy core (no bpy); ``blender/`` is the glue (properties,
-node builders, sources, lighting, handlers, bake cache); ``operators/`` and ``panels/`` are the UI.
+Layout: ``cloudmatrix/`` is the pure-NumPy core (no bpy; numba its optional accelerator);
+``blender/`` is the glue (properties, node builders, sources, lighting, handlers, bake cache, the
+compiled kernel's setup); ``operators/`` and ``panels/`` are the UI.
 """
 
-from . import operators, panels
-from .blender import handlers, properties
+from .blender import kernel_setup
+
+kernel_setup.use_user_cache()  # before anything imports numba
+
+from . import operators, panels  # noqa: E402
+from .blender import handlers, properties  # noqa: E402
 
 
 def register() -> None:
+    kernel_setup.register()
     properties.register()
     operators.register()
     panels.register()
@@ -20,3 +26,4 @@ def unregister() -> None:
     panels.unregister()
     operators.unregister()
     properties.unregister()
+    kernel_setup.unregister()
