@@ -1,14 +1,15 @@
 """OpenEXR bake cache: one file per cloud and frame, next to the .blend (relative ``//`` folder).
 
 A file holds every per-point array that a render needs (positions and the ``nodes.POINT_*``
-attributes) as float32 channels of a ``H x W`` scanline image (``W = min(N, 4096)``), plus header
+attributes; the per-cloud constants are modifier inputs, set from the cloud's settings) as float32 channels of a ``H x W`` scanline image (``W = min(N, 4096)``), plus header
 attributes ``cloudmatrix_count`` (N), ``cloudmatrix_signature`` and ``cloudmatrix_version``.
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
 lights and ambient at that frame (``lighting.frame_signature``); then a render loads it instead of
 sampling the source and running the first pass, so any frame renders the same in any process on any
 machine that has the .blend and its cache folder. Source edits after a bake are not detected: bake
-again (or clear the bake).
+again (or clear the bake). A file of another format version is never read: the frame is lit live
+and the problem is reported (printed once, and in the cloud's status) until it is baked again.
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ import numpy as np
 from . import nodes
 
 #: 2: the split phase model's channels (cm_split, cm_g_*, cm_diffuse_gain, cm_direct.*)
-FORMAT_VERSION = 2
+#: 3: no per-cloud constants (cm_albedo, cm_phase, cm_split, cm_g_*, cm_diffuse_gain): 17 channels
+FORMAT_VERSION = 3
 WIDTH = 4096
 CHANNELS = (
     [("P", i) for i in range(3)]
@@ -30,6 +32,9 @@ CHANNELS = (
     + [(n, i) for n in nodes.POINT_VECTORS for i in range(3)]
 )
 _AXES = "xyz"
+#: cloud name -> why its cache was not read at the last frame that had a file (a stale format)
+PROBLEMS: dict[str, str] = {}
+_printed: set[str] = set()
 
 
 def _channel_name(name: str, i: int | None) -> str:
@@ -94,9 +99,11 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
     try:
         f = OpenEXR.File(path)
         hdr = f.header()
-        if hdr.get("cloudmatrix_signature") != signature:
+        version = hdr.get("cloudmatrix_version")
+        if version != FORMAT_VERSION:
+            _stale(cloud, frame, path, version)
             return None
-        if hdr.get("cloudmatrix_version") != FORMAT_VERSION:
+        if hdr.get("cloudmatrix_signature") != signature:
             return None
         n = int(hdr["cloudmatrix_count"])
         ch = f.channels()
@@ -111,6 +118,17 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         print(f"CloudMatrix: cannot read cache {path}: {e}")
         return None
     return out
+
+
+def _stale(cloud, frame: int, path: str, version) -> None:
+    msg = (
+        f"baked frame {frame} is cache format {version}, this version reads {FORMAT_VERSION}: "
+        "lit live; bake again (or clear the bake)"
+    )
+    PROBLEMS[cloud.name] = msg
+    if path not in _printed:
+        _printed.add(path)
+        print(f"CloudMatrix: cloud '{cloud.name}': {msg} ({path})")
 
 
 def clear(cloud) -> int:

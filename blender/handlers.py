@@ -9,7 +9,8 @@
 - ``depsgraph_update_post`` (viewport only; never while rendering): when a light, the world or a
   cloud's source changed, a relight is *scheduled* on a timer, at most one per ``throttle_ms``.
   The timer runs outside depsgraph evaluation, so writing attributes there is safe.
-- ``load_post``: upgrades old node groups/materials, forgets cached state; ``undo_post`` /
+- ``load_post``: upgrades old node groups/materials, sets every cloud's modifier constants from
+  its settings (a file from before they were modifier inputs), forgets cached state; ``undo_post`` /
   ``redo_post`` forget cached state.
 """
 
@@ -146,6 +147,7 @@ def on_load_post(*_args):
     sources.clear_caches()
     _reported.clear()
     nodes.upgrade_all()
+    lighting.sync_constants()
 
 
 HANDLERS = (

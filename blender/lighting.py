@@ -175,9 +175,35 @@ def _cloud_matrix(cloud, depsgraph=None) -> np.ndarray:
     return np.array(_evaluated(cloud, depsgraph).matrix_world, dtype=np.float64)
 
 
+def cloud_constants(props) -> dict:
+    """The per-cloud constants of the shader (``nodes.CLOUD_CONSTANTS``) from a cloud's settings."""
+    ph = phase_settings(props)
+    return {
+        "cm_albedo": float(props.albedo),
+        "cm_phase": ph["phase_weight"],
+        "cm_split": ph["split"],
+        "cm_g_direct": ph["direct_g"],
+        "cm_g_diffuse": ph["diffuse_g"],
+        "cm_diffuse_gain": ph["diffuse_gain"],
+    }
+
+
+def sync_constants() -> None:
+    """Every cloud's modifier inputs from its settings (on load: an upgraded group starts at its
+    socket defaults). Changes nothing where they already agree."""
+    for ob in bpy.data.objects:
+        if ob.type == "MESH" and ob.cloudmatrix.is_cloud and not ob.library:
+            nodes.set_constants(ob, cloud_constants(ob.cloudmatrix))
+
+
 def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
-    """Write a full cloud state: ``P`` (N,3) world positions and every ``nodes.POINT_*`` attribute."""
+    """Write a full cloud state: ``P`` (N,3) world positions and every ``nodes.POINT_*`` attribute;
+    the per-cloud constants go to the modifier (``nodes.set_constants``)."""
+    nodes.set_constants(cloud, cloud_constants(cloud.cloudmatrix))
     mesh = cloud.data
+    for name in nodes.OBSOLETE_POINT_FLOATS:  # a version-2 file kept them per point
+        if name in mesh.attributes:
+            mesh.attributes.remove(mesh.attributes[name])
     pw = np.asarray(arrays["P"], np.float64).reshape(-1, 3)
     n = len(pw)
     if len(mesh.vertices) != n:
@@ -222,26 +248,37 @@ def pixel_size_for(props, centers, radii) -> float:
     return max(px, extent * props.scale / 4096.0)  # keep the matrix at most 4096 elements wide
 
 
-def light_cloud(props, smp: sources.Sample, lights, ambient) -> tuple[dict, object]:
-    """Run the first pass on a sample: (arrays for :func:`write_cloud`, cm result)."""
+def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
+    """(metaballs, keyword arguments of ``cm.first_pass``) for a cloud's sample, as the add-on
+    lights it (benchmarks run the core's reference loop on the same inputs)."""
     w = np.clip(smp.weights, 0.0, None)
     mb = cm.Metaballs(smp.centers, smp.radii, extinction=props.extinction, albedo=props.albedo)
     if np.any(w != 1.0):  # weighted (volumes): optical depth scales with the density
         mb = cm.Metaballs(smp.centers, smp.radii, density=mb.density * w, albedo=props.albedo)
-    n = len(mb)
     ph = phase_settings(props)
     split = ph["split"] > 0
-    res = cm.first_pass(
-        mb,
-        lights,
-        ambient=ambient,
-        pixel_size=pixel_size_for(props, smp.centers, smp.radii),
-        scale=props.scale,
-        direct=split,
-        sample_depth=ph["sample_depth"],
-        forward_fraction=properties.SPLIT_FORWARD_FRACTION if split else None,
-        ring_factor=properties.SPLIT_RING_FACTOR if split else None,
-    )
+    kwargs = {
+        "pixel_size": pixel_size_for(props, smp.centers, smp.radii),
+        "scale": props.scale,
+        "direct": split,
+        "sample_depth": ph["sample_depth"],
+        "forward_fraction": properties.SPLIT_FORWARD_FRACTION if split else None,
+        "ring_factor": properties.SPLIT_RING_FACTOR if split else None,
+    }
+    return mb, kwargs
+
+
+def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tuple[dict, object]:
+    """Run the first pass on a sample: (arrays for :func:`write_cloud`, cm result).
+
+    ``timings`` (a dict, optional) gets ``first_pass_ms`` and ``pack_ms``.
+    """
+    t0 = time.perf_counter()
+    mb, kwargs = first_pass_inputs(props, smp)
+    n = len(mb)
+    split = kwargs["direct"]
+    res = cm.first_pass(mb, lights, ambient=ambient, **kwargs)
+    t1 = time.perf_counter()
     light = np.zeros((n, 3), np.float32)
     direct = np.zeros((n, 3), np.float32)
     ldir = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (n, 1))
@@ -269,17 +306,14 @@ def light_cloud(props, smp: sources.Sample, lights, ambient) -> tuple[dict, obje
         "P": smp.centers,
         "cm_radius": smp.radii,
         "cm_tau": mb.density * mb.sigma * math.sqrt(2.0 * math.pi),  # peak optical depth
-        "cm_albedo": np.full(n, props.albedo),
-        "cm_phase": np.full(n, ph["phase_weight"]),
-        "cm_split": np.full(n, ph["split"]),
-        "cm_g_direct": np.full(n, ph["direct_g"]),
-        "cm_g_diffuse": np.full(n, ph["diffuse_g"]),
-        "cm_diffuse_gain": np.full(n, ph["diffuse_gain"]),
         "cm_light": light,
         "cm_direct": direct,
         "cm_light_dir": ldir,
         "cm_ambient": amb.reshape(n, 3),
     }
+    if timings is not None:
+        timings["first_pass_ms"] = (t1 - t0) * 1e3
+        timings["pack_ms"] = (time.perf_counter() - t1) * 1e3
     return arrays, res
 
 
@@ -312,6 +346,13 @@ def frame_signature(cloud, scene, depsgraph):
     return lights, ambient, sig
 
 
+def _live_status(cloud, lights) -> str:
+    stale = bake.PROBLEMS.get(cloud.name)
+    if stale:
+        return stale
+    return "ok" if lights else "no Sun/Point light counts: ambient only"
+
+
 def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, refit=False) -> str:
     """Bring one cloud up to date for the scene's current frame.
 
@@ -330,6 +371,7 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
         lights, ambient, sig = frame_signature(cloud, scene, depsgraph)
         state = _STATE.setdefault(cloud.session_uid, {})
 
+        bake.PROBLEMS.pop(cloud.name, None)
         if use_cache:
             arrays = bake.read_frame(cloud, frame, sig)
             if arrays is not None:
@@ -339,21 +381,27 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
                 stats.update(count=len(arrays["P"]), status=f"baked frame {frame}", frame=frame)
                 return "cache"
 
+        t_src = time.perf_counter()
         smp = sources.sample(props, depsgraph, frame)
         key = (smp.key(), sig)
         if not force and state.get("key") == key:
             return "skipped"
-        arrays, res = light_cloud(props, smp, lights, ambient)
+        timings = {"source_ms": (time.perf_counter() - t_src) * 1e3}
+        arrays, res = light_cloud(props, smp, lights, ambient, timings)
+        t_write = time.perf_counter()
         write_cloud(cloud, arrays, depsgraph)
+        timings["write_ms"] = (time.perf_counter() - t_write) * 1e3
         state["key"] = key
-        ms = float(res.timings.get("total", (time.perf_counter() - t0) * 1e3))
+        ms = float(res.timings.get("total", timings["first_pass_ms"]))
         stats.update(
             count=len(smp),
             matrix="x".join(str(v) for v in res.matrix_shape),
             ms=ms,
-            status="ok" if lights else "no Sun/Point light counts: ambient only",
+            kernel=res.kernel,
+            status=_live_status(cloud, lights),
             frame=frame,
             total_ms=(time.perf_counter() - t0) * 1e3,
+            **timings,
         )
         return "relit"
     except (SourceError, ValueError) as e:

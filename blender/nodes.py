@@ -5,20 +5,24 @@ and rebuilt in place when the stored version is older than ``VERSION`` (users ke
 an old .blend is upgraded, not duplicated).
 
 Per-point attributes written by ``lighting.py`` (point domain on the cloud mesh, reaching the shader as
-``INSTANCER`` attributes because the instances are not realized):
+``INSTANCER`` attributes because the instances are not realized): only what changes per metaball.
 
 - ``cm_radius``   float, world units: metaball radius (billboard half-size is ``2 * radius`` = 4 sigma)
 - ``cm_tau``      float: optical depth through the metaball centre, ``density * sigma * sqrt(2 pi)``
+- ``cm_light``    vector, linear RGB: light on the metaball from the direct lights, before phase
+- ``cm_direct``   vector, linear RGB: the unscattered share of ``cm_light`` (zeros for Rayleigh)
+- ``cm_light_dir`` vector, unit: travel direction of the dominant light at the metaball
+- ``cm_ambient``  vector, linear RGB: ambient term, added without phase (times albedo, as cm.shade)
+
+Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
+:func:`set_constants`, saved with the modifier), stored on the points by the group:
+
 - ``cm_albedo``   float in [0, 1]
 - ``cm_phase``    float in [0, 1]: Rayleigh weight (1 = Eq. 4 of the paper, 0 = isotropic)
 - ``cm_split``    float, 1 = split phase model (``cm.SplitPhase``), 0 = Rayleigh (Eq. 4)
 - ``cm_g_direct`` float: Henyey-Greenstein g of the unscattered beam (split model)
 - ``cm_g_diffuse`` float: Henyey-Greenstein g of the already-scattered light (split model)
 - ``cm_diffuse_gain`` float: gain on the already-scattered light (split model)
-- ``cm_light``    vector, linear RGB: light on the metaball from the direct lights, before phase
-- ``cm_direct``   vector, linear RGB: the unscattered share of ``cm_light`` (zeros for Rayleigh)
-- ``cm_light_dir`` vector, unit: travel direction of the dominant light at the metaball
-- ``cm_ambient``  vector, linear RGB: ambient term, added without phase (times albedo, as cm.shade)
 
 The billboard quad carries ``cm_uv`` (corner domain, [0, 1]^2) read as a ``GEOMETRY`` attribute.
 """
@@ -27,8 +31,11 @@ from __future__ import annotations
 
 import bpy
 
+from . import properties
+
 #: 2: split phase model (cm_split, cm_direct, cm_g_*, cm_diffuse_gain; packs, see SHADER_PACKS)
-VERSION = 2
+#: 3: the per-cloud constants are modifier inputs (CLOUD_CONSTANTS), no longer mesh attributes
+VERSION = 3
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -38,21 +45,23 @@ MODIFIER_NAME = "CloudMatrix Billboards"
 #: billboard side length in units of the metaball radius (half-size 2 r = 4 sigma)
 QUAD_SIZE = 4.0
 
-POINT_FLOATS = (
-    "cm_radius",
-    "cm_tau",
-    "cm_albedo",
-    "cm_phase",
-    "cm_split",
-    "cm_g_direct",
-    "cm_g_diffuse",
-    "cm_diffuse_gain",
-)
+POINT_FLOATS = ("cm_radius", "cm_tau")
 POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct")
+#: per-cloud constants: (attribute the group stores on the points, modifier input, default)
+CLOUD_CONSTANTS = (
+    ("cm_albedo", "Albedo", 0.99),
+    ("cm_phase", "Rayleigh Phase", 0.0),
+    ("cm_split", "Split Phase", 1.0),
+    ("cm_g_direct", "Direct g", properties.SPLIT_DIRECT_G),
+    ("cm_g_diffuse", "Diffuse g", properties.SPLIT_DIFFUSE_G),
+    ("cm_diffuse_gain", "Diffuse Gain", properties.SPLIT_DIFFUSE_GAIN),
+)
+#: point attributes of version 2 files that are modifier inputs now (removed on the next write)
+OBSOLETE_POINT_FLOATS = tuple(name for name, _label, _default in CLOUD_CONSTANTS)
 
-#: vectors the node group packs from per-point floats for the shader (x, y, z), because EEVEE
-#: allows a material at most 8 instancer (uniform) attributes; the shader reads these packs plus
-#: cm_light, cm_light_dir, cm_ambient, cm_direct and cm_split (7 in all)
+#: vectors the node group packs for the shader (x, y, z) from per-point floats and modifier inputs,
+#: because EEVEE allows a material at most 8 instancer (uniform) attributes; the shader reads these
+#: packs plus cm_light, cm_light_dir, cm_ambient, cm_direct and cm_split (7 in all)
 SHADER_PACKS = {
     "cm_pack_optics": ("cm_tau", "cm_albedo", "cm_phase"),
     "cm_pack_hg": ("cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain"),
@@ -76,6 +85,9 @@ def _build_group(ng, material) -> None:
     ng.is_modifier = True
     ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
     ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    for _name, label, default in CLOUD_CONSTANTS:
+        sock = ng.interface.new_socket(label, in_out="INPUT", socket_type="NodeSocketFloat")
+        sock.default_value = default
     n = ng.nodes
     gin = n.new("NodeGroupInput")
     gin.location = (-900, 0)
@@ -128,26 +140,36 @@ def _build_group(ng, material) -> None:
     align.axis = "Z"
     _link(ng, to_cam, "Vector", align, "Vector")
 
-    # Pack the per-point scalars the shader reads into vectors (see SHADER_PACKS): EEVEE gives a
-    # material at most GPU_MAX_UNIFORM_ATTR = 8 instancer attributes.
+    # Pack the scalars the shader reads into vectors (see SHADER_PACKS): EEVEE gives a material at
+    # most GPU_MAX_UNIFORM_ATTR = 8 instancer attributes. Per-point floats come from the mesh,
+    # per-cloud constants from the modifier's inputs.
+    inputs = {name: label for name, label, _default in CLOUD_CONSTANTS}
+
+    def store(points, name, data_type, value_node, value_out, x, y):
+        st = n.new("GeometryNodeStoreNamedAttribute")
+        st.location = (x, y)
+        st.data_type = data_type
+        st.domain = "POINT"
+        st.inputs["Name"].default_value = name
+        _link(ng, points, "Geometry", st, "Geometry")
+        _link(ng, value_node, value_out, st, "Value")
+        return st
+
     points = gin
     for i, (packed, names) in enumerate(SHADER_PACKS.items()):
         comb = n.new("ShaderNodeCombineXYZ")
         comb.location = (-300 + 200 * i, 600)
         for j, (axis, name) in enumerate(zip("XYZ", names, strict=True)):
+            if name in inputs:
+                _link(ng, gin, inputs[name], comb, axis)
+                continue
             a = n.new("GeometryNodeInputNamedAttribute")
             a.location = (-500 + 200 * i, 700 - 120 * j)
             a.data_type = "FLOAT"
             a.inputs["Name"].default_value = name
             _link(ng, a, "Attribute", comb, axis)
-        st = n.new("GeometryNodeStoreNamedAttribute")
-        st.location = (-100 + 200 * i, 500)
-        st.data_type = "FLOAT_VECTOR"
-        st.domain = "POINT"
-        st.inputs["Name"].default_value = packed
-        _link(ng, points, "Geometry", st, "Geometry")
-        _link(ng, comb, "Vector", st, "Value")
-        points = st
+        points = store(points, packed, "FLOAT_VECTOR", comb, "Vector", -100 + 200 * i, 500)
+    points = store(points, "cm_split", "FLOAT", gin, inputs["cm_split"], 300, 500)
 
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
@@ -380,6 +402,34 @@ def ensure_modifier(obj: bpy.types.Object) -> bpy.types.Modifier:
     if mod.node_group != ng:
         mod.node_group = ng
     return mod
+
+
+def set_constants(obj: bpy.types.Object, values: dict) -> bool:
+    """Set the cloud's modifier inputs (``CLOUD_CONSTANTS`` by attribute name); True if any
+    changed (then the object is tagged for re-evaluation; unchanged values tag nothing)."""
+    mod = ensure_modifier(obj)
+    items = mod.node_group.interface.items_tree
+    changed = False
+    for name, label, _default in CLOUD_CONSTANTS:
+        ident = items[label].identifier
+        value = float(values[name])
+        if mod.get(ident) != value:
+            mod[ident] = value
+            changed = True
+    if changed:
+        obj.update_tag()
+    return changed
+
+
+def get_constants(obj: bpy.types.Object) -> dict:
+    """The cloud's modifier inputs by attribute name (defaults where the modifier has none)."""
+    mod = obj.modifiers.get(MODIFIER_NAME)
+    items = mod.node_group.interface.items_tree if mod is not None and mod.node_group else {}
+    out = {}
+    for name, label, default in CLOUD_CONSTANTS:
+        ident = items[label].identifier if label in items else None
+        out[name] = float(mod.get(ident, default)) if ident is not None else default
+    return out
 
 
 def upgrade_all() -> None:

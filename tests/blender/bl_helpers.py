@@ -166,3 +166,15 @@ def read_exr(path) -> np.ndarray:
     import OpenEXR
 
     return np.array(OpenEXR.File(str(path)).channels()["RGBA"].pixels)
+
+
+def instance_attr(ob, name, width=1) -> np.ndarray:
+    """An attribute of the evaluated billboard instances: what the shader reads as ``INSTANCER``
+    (per-point values and the modifier's per-cloud constants, as the node group stores them)."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    geometry = ob.evaluated_get(dg).evaluated_geometry()  # keep it: the point cloud lives in it
+    pc = geometry.instances_pointcloud()
+    n = len(pc.points)
+    out = np.zeros(n * width, np.float32)
+    pc.attributes[name].data.foreach_get("value" if width == 1 else "vector", out)
+    return out.reshape(n, width) if width > 1 else out

@@ -37,10 +37,24 @@ def test_split_is_the_default_and_writes_its_attributes(ext, ball):
     assert direct.shape == (n, 3)
     assert direct.max() > 0 and (direct <= light + 1e-6).all() and (direct >= 0).all()
     assert direct.sum() < light.sum()  # some light has scattered
-    np.testing.assert_array_equal(h.attr(cloud, "cm_split"), 1.0)
-    np.testing.assert_allclose(h.attr(cloud, "cm_g_direct"), p.direct_g, rtol=1e-6)
-    np.testing.assert_allclose(h.attr(cloud, "cm_g_diffuse"), p.diffuse_g, rtol=1e-6)
-    np.testing.assert_allclose(h.attr(cloud, "cm_diffuse_gain"), p.diffuse_gain, rtol=1e-6)
+    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
+                     gain=p.diffuse_gain)
+
+
+def _check_constants(ext, cloud, *, split, phase, g_direct, g_diffuse, gain, mesh_clean=True):
+    """The per-cloud constants reach the shader from the modifier's inputs (the instances carry
+    them) and are not per-point mesh attributes (catches a relight that still broadcasts them)."""
+    n = len(cloud.data.vertices)
+    np.testing.assert_array_equal(h.instance_attr(cloud, "cm_split"), np.full(n, split))
+    optics = h.instance_attr(cloud, "cm_pack_optics", 3)
+    np.testing.assert_allclose(optics[:, 0], h.attr(cloud, "cm_tau"), rtol=1e-6)
+    np.testing.assert_allclose(optics[:, 1], cloud.cloudmatrix.albedo, rtol=1e-6)
+    np.testing.assert_allclose(optics[:, 2], phase, rtol=1e-6)
+    expect = np.broadcast_to(np.float32((g_direct, g_diffuse, gain)), (n, 3))
+    np.testing.assert_allclose(h.instance_attr(cloud, "cm_pack_hg", 3), expect, rtol=1e-6)
+    if mesh_clean:
+        mesh_attrs = set(cloud.data.attributes.keys())
+        assert not mesh_attrs & set(ext.blender.nodes.OBSOLETE_POINT_FLOATS), mesh_attrs
 
 
 def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
@@ -56,9 +70,9 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
     assert handlers.flush_pending() == {cloud.name: "relit"}
     ray_sig = _sig(ext, cloud)
     assert ray_sig != split_sig
-    np.testing.assert_array_equal(h.attr(cloud, "cm_split"), 0.0)
     np.testing.assert_array_equal(h.attr(cloud, "cm_direct", 3), 0.0)
-    np.testing.assert_allclose(h.attr(cloud, "cm_phase"), cloud.cloudmatrix.phase_weight)
+    _check_constants(ext, cloud, split=0.0, phase=cloud.cloudmatrix.phase_weight, g_direct=0.0,
+                     g_diffuse=0.0, gain=0.0)
     # both models share the paper's first pass (cloudmatrix.presets): the same light
     np.testing.assert_allclose(h.attr(cloud, "cm_light", 3), split_light, rtol=1e-5, atol=1e-7)
 
@@ -69,7 +83,9 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
     cloud.cloudmatrix.phase_model = "SPLIT"
     assert handlers.flush_pending() == {cloud.name: "relit"}
     assert _sig(ext, cloud) not in (ray_sig, split_sig)  # direct_g is 0.6 now
-    np.testing.assert_allclose(h.attr(cloud, "cm_g_direct"), 0.6, rtol=1e-6)
+    p = cloud.cloudmatrix
+    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=0.6, g_diffuse=p.diffuse_g,
+                     gain=p.diffuse_gain)
     # and in the split model each of its settings counts
     for name, value in (("diffuse_g", 0.3), ("diffuse_gain", 1.2), ("sample_depth", 0.5)):
         before = _sig(ext, cloud)
@@ -84,10 +100,11 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
 
 def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path):
     cloud = ball
-    bake, lighting = ext.blender.bake, ext.blender.lighting
-    assert bake.FORMAT_VERSION >= 2
+    bake, lighting, nodes = ext.blender.bake, ext.blender.lighting, ext.blender.nodes
+    assert bake.FORMAT_VERSION >= 3
     names = {name for name, _ in bake.CHANNELS}
-    assert {"cm_direct", "cm_split", "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain"} <= names
+    assert "cm_direct" in names
+    assert not names & set(nodes.OBSOLETE_POINT_FLOATS)  # per-cloud constants: not in the files
     scene = bpy.context.scene
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "phase.blend"))
     cloud = bpy.data.objects[cloud.name]
@@ -104,18 +121,51 @@ def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path
     cloud.cloudmatrix.phase_model = "SPLIT"
     scene.frame_set(1)
     assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
-    # a file of the previous format (no split channels) is not read, even with the signature
+    # the constants of a baked frame come from the settings (modifier inputs), not the file
+    p = cloud.cloudmatrix
+    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
+                     gain=p.diffuse_gain)
+
+
+def test_old_cache_format_is_reported_and_lit_live(ext, ball, tmp_path):
+    """A version-2 file (constants per point, 23 channels) with a matching signature is never read
+    as version 3: the frame is lit live and the status says to bake again."""
+    cloud = ball
+    bake, lighting = ext.blender.bake, ext.blender.lighting
+    scene = bpy.context.scene
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "old_cache.blend"))
+    cloud = bpy.data.objects[cloud.name]
+    assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}
     sig = _sig(ext, cloud)
     arrays = lighting.read_cloud(cloud)
-    old = bake.FORMAT_VERSION
-    bake.FORMAT_VERSION = 1
+    live_light = arrays["cm_light"].copy()
+    n = len(arrays["P"])
+    # what a version-2 bake wrote: the constants as channels (junk here, to catch a misread)
+    old_channels = bake.CHANNELS + [(name, None) for name in OLD_CONSTANT_CHANNELS]
+    arrays.update({name: np.full(n, 7.0, np.float32) for name in OLD_CONSTANT_CHANNELS})
+    arrays["cm_light"] = np.full((n, 3), 9.0, np.float32)
+    keep = bake.CHANNELS, bake.FORMAT_VERSION
+    bake.CHANNELS, bake.FORMAT_VERSION = old_channels, 2
     try:
         bake.write_frame(cloud, 1, arrays, sig)
     finally:
-        bake.FORMAT_VERSION = old
+        bake.CHANNELS, bake.FORMAT_VERSION = keep
     assert bake.read_frame(cloud, 1, sig) is None
-    bake.write_frame(cloud, 1, arrays, sig)
-    assert bake.read_frame(cloud, 1, sig) is not None
+    lighting.forget()
+    scene.frame_set(1)
+    status = lighting.STATS[cloud.name]["status"]
+    assert "cache format 2" in status and "bake again" in status, status
+    np.testing.assert_allclose(h.attr(cloud, "cm_light", 3), live_light, rtol=1e-6)
+    assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}  # re-baked
+    lighting.forget()
+    scene.frame_set(1)
+    assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
+
+
+#: the per-point constant channels of bake format 2
+OLD_CONSTANT_CHANNELS = (
+    "cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain"
+)
 
 
 def _attribute_names(mat):
@@ -140,9 +190,11 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     }
     assert len(inst) <= 8, inst
     written = set(nodes.POINT_FLOATS) | set(nodes.POINT_VECTORS) | set(nodes.SHADER_PACKS)
+    written.add("cm_split")  # stored by the group from the modifier input
     assert inst <= written, inst - written
+    constants = {name for name, _label, _default in nodes.CLOUD_CONSTANTS}
     for names in nodes.SHADER_PACKS.values():
-        assert set(names) <= set(nodes.POINT_FLOATS)
+        assert set(names) <= set(nodes.POINT_FLOATS) | constants
 
 
 def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
@@ -155,9 +207,18 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
     for node in list(mat.node_tree.nodes):  # make it look like version 1
         if node.bl_idname == "ShaderNodeAttribute" and node.attribute_name in SPLIT_ATTRS:
             mat.node_tree.nodes.remove(node)
+    cloud = bpy.data.objects["Ball Cloud"]
+    cloud.cloudmatrix.phase_model = "RAYLEIGH"
+    cloud.cloudmatrix.albedo = 0.5
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     mat[nodes.VERSION_KEY] = 1
     ng[nodes.VERSION_KEY] = 1
     assert not SPLIT_ATTRS & _attribute_names(mat)
+    # a group from before the constants were modifier inputs: no such sockets, constants per point
+    for item in [i for i in ng.interface.items_tree if i.name != "Geometry"]:
+        ng.interface.remove(item)
+    for name in nodes.OBSOLETE_POINT_FLOATS:
+        cloud.data.attributes.new(name, "FLOAT", "POINT")
     blend = tmp_path / "old.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     bpy.ops.wm.open_mainfile(filepath=str(blend))  # load_post upgrades
@@ -170,6 +231,12 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
     assert len(ng) == 1 and ng[0][nodes.VERSION_KEY] == nodes.VERSION
     cloud = bpy.data.objects["Ball Cloud"]
     assert cloud.data.materials[0] == mat
+    # load_post gave the upgraded modifier the cloud's constants, not the sockets' defaults
+    kw = {"split": 0.0, "phase": cloud.cloudmatrix.phase_weight, "g_direct": 0.0,
+          "g_diffuse": 0.0, "gain": 0.0}
+    _check_constants(ext, cloud, mesh_clean=False, **kw)
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}  # the next write drops the old attributes
+    _check_constants(ext, cloud, **kw)
 
 
 def cloudmatrix_default_depth(ext) -> float:

@@ -42,7 +42,11 @@ def _expected_image(cloud, scene):
     p = h.positions(cloud).astype(np.float64)
     radius = h.attr(cloud, "cm_radius").astype(np.float64)
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
-    albedo = h.attr(cloud, "cm_albedo").astype(np.float64)
+    # the per-cloud constants as the node group stores them on the instances (modifier inputs)
+    optics = h.instance_attr(cloud, "cm_pack_optics", 3).astype(np.float64)  # tau, albedo, phase
+    g_direct, g_diffuse, gain = h.instance_attr(cloud, "cm_pack_hg", 3).astype(np.float64).T
+    np.testing.assert_allclose(optics[:, 0], tau, rtol=1e-6)
+    albedo, w = optics[:, 1], optics[:, 2]
     density = tau / (0.5 * radius * math.sqrt(2 * math.pi))
     mb = cm.Metaballs(p, radius, density=density, albedo=albedo)
     cam = _core_camera(scene)
@@ -50,12 +54,11 @@ def _expected_image(cloud, scene):
     to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
     cos = np.einsum("ij,ij->i", h.attr(cloud, "cm_light_dir", 3), to_eye)
     light, direct = h.attr(cloud, "cm_light", 3), h.attr(cloud, "cm_direct", 3)
-    w = h.attr(cloud, "cm_phase")
     rayleigh = light * (1 + w * (0.75 * (1 + cos**2) - 1))[:, None]
-    split = direct * _hg(cos, h.attr(cloud, "cm_g_direct"))[:, None] + (light - direct) * (
-        h.attr(cloud, "cm_diffuse_gain") * _hg(cos, h.attr(cloud, "cm_g_diffuse"))
+    split = direct * _hg(cos, g_direct)[:, None] + (light - direct) * (
+        gain * _hg(cos, g_diffuse)
     )[:, None]
-    s = h.attr(cloud, "cm_split")[:, None]
+    s = h.instance_attr(cloud, "cm_split")[:, None]
     colour = albedo[:, None] * (s * split + (1 - s) * rayleigh + h.attr(cloud, "cm_ambient", 3))
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     return cm.composite(mb, res, cam, colours=colour.astype(np.float32))

@@ -1,0 +1,195 @@
+"""The Blender path end to end: turn the sun, ``bpy.ops.cloudmatrix.relight``, against the core's
+reference loop on the same metaballs in the same run.
+
+    .venv/bin/python benchmarks/bench_relight.py [--repeat 7] [--budget 24000] [--quick]
+
+With the PyPI ``bpy`` module and the extension zip built and installed into a temporary user folder
+(as ``tests/blender`` does). The scene is the demo (``sample_scenes/animation.py``): its metaball
+cumulus filled at a fixed budget of ``--budget`` metaballs (FILL mode, ~24 000), and at the demo's
+own 8 000. Per case: the relight's wall time (the operator call) and its breakdown from the
+add-on's stats (source read, first pass, attribute packing, attribute write), fastest and median of
+``--repeat`` relights, each after turning the sun by one degree; the core's reference loop
+(``cm.first_pass(method="reference")``, the paper's plain loop) on the same metaballs and settings;
+and the ratio reference / relight (target >= 40x at 24k). For the 24k cloud also a frame change
+that reads a baked frame (target: under a tenth of the relight). Prints a table and writes
+``docs/bench_relight.json``. Machine speed wanders: compare ratios from one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="cloudmatrix-bench-"))
+sys.path.insert(0, str(ROOT))
+
+import bpy  # noqa: E402
+
+from sample_scenes import _common as c  # noqa: E402
+from sample_scenes import animation  # noqa: E402
+
+OUT_JSON = ROOT / "docs" / "bench_relight.json"
+
+
+def install(tmp: Path):
+    """Build the zip for this platform (wheels bundled, as the tests) and install it."""
+    cmd = [sys.executable, str(ROOT / "tools" / "build_extension.py"), "--out", str(tmp / "dist")]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
+    return c.ensure_addon(r.stdout.strip().splitlines()[-1])
+
+
+def fastest_median(values) -> dict:
+    return {"fastest": min(values), "median": statistics.median(values)}
+
+
+def turn_sun(sun, degrees: float) -> None:
+    sun.rotation_euler.z += math.radians(degrees)
+    bpy.context.view_layer.update()
+
+
+PARTS = ("source_ms", "first_pass_ms", "pack_ms", "write_ms")
+
+
+def time_relights(ext, cloud, sun, repeat: int) -> dict:
+    """``repeat`` relights, each after a one-degree turn of the sun: wall ms and breakdown."""
+    stats = ext.blender.lighting.STATS
+    walls, parts = [], {k: [] for k in (*PARTS, "update_ms")}
+    for _ in range(repeat):
+        turn_sun(sun, 1.0)
+        t0 = time.perf_counter()
+        if bpy.ops.cloudmatrix.relight(all_clouds=True) != {"FINISHED"}:
+            raise RuntimeError(f"relight failed: {stats[cloud.name].get('status')}")
+        walls.append((time.perf_counter() - t0) * 1e3)
+        st = stats[cloud.name]
+        for k in PARTS:
+            parts[k].append(st[k])
+        parts["update_ms"].append(st["total_ms"])
+    out = {"relight_ms": fastest_median(walls)}
+    out.update({k: fastest_median(v) for k, v in parts.items()})
+    out["kernel"] = stats[cloud.name].get("kernel", "numpy")
+    out["count"] = stats[cloud.name]["count"]
+    out["matrix"] = stats[cloud.name]["matrix"]
+    return out
+
+
+def time_reference(ext, cloud, repeat: int) -> dict:
+    """The core's reference loop on the metaballs and settings the relight used."""
+    lighting, sources = ext.blender.lighting, ext.blender.sources
+    scene = bpy.context.scene
+    dg = bpy.context.evaluated_depsgraph_get()
+    props = cloud.cloudmatrix
+    lights, ambient, _sig = lighting.frame_signature(cloud, scene, dg)
+    smp = sources.sample(props, dg, scene.frame_current)
+    mb, kwargs = lighting.first_pass_inputs(props, smp)
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        lighting.cm.first_pass(mb, lights, ambient=ambient, method="reference", **kwargs)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return {"reference_ms": fastest_median(times), "count": len(mb)}
+
+
+def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
+    """Bake frames 1-2 and time frame changes that read them (the frame handler loads the cache)."""
+    scene = bpy.context.scene
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "bench_relight.blend"))
+    cloud = bpy.data.objects[cloud.name]
+    for ob in bpy.context.view_layer.objects:
+        ob.select_set(ob == cloud)
+    bpy.context.view_layer.objects.active = cloud
+    if bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=2) != {"FINISHED"}:
+        raise RuntimeError("bake failed")
+    times = []
+    for i in range(repeat):
+        frame = 1 + (i + 1) % 2
+        t0 = time.perf_counter()
+        scene.frame_set(frame)
+        times.append((time.perf_counter() - t0) * 1e3)
+        status = ext.blender.lighting.STATS[cloud.name]["status"]
+        if status != f"baked frame {frame}":
+            raise RuntimeError(f"frame {frame} did not read the bake: {status}")
+    return {"baked_frame_ms": fastest_median(times)}
+
+
+def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
+    props = cloud.cloudmatrix
+    props.budget_mode, props.budget = "FIXED", budget
+    bpy.context.scene.frame_set(1)
+    bpy.ops.cloudmatrix.relight(all_clouds=True)  # resolve the budget, compile, warm caches
+    row = {"case": label, "budget": budget}
+    row.update(time_relights(ext, cloud, sun, args.repeat))
+    row.update(time_reference(ext, cloud, args.ref_repeat))
+    for k in ("fastest", "median"):
+        row[f"ratio_{k}"] = row["reference_ms"][k] / row["relight_ms"][k]
+    if baked:
+        row.update(time_baked_frames(ext, cloud, args.repeat, tmp))
+        row["baked_over_relight"] = row["baked_frame_ms"]["median"] / row["relight_ms"]["median"]
+    return row
+
+
+def print_table(rows) -> None:
+    def fm(d):
+        return f"{d['fastest']:8.1f} {d['median']:8.1f}"
+
+    head = ["relight", "source", "1st pass", "pack", "write", "reference"]
+    print(f"{'case':<14}{'N':>7}  " + "".join(f"{h:>18}" for h in head) + f"{'ratio':>14}")
+    print(f"{'':<21}  " + "      fastest   median" * len(head) + "  fast/median")
+    for r in rows:
+        cols = [r["relight_ms"], r["source_ms"], r["first_pass_ms"], r["pack_ms"], r["write_ms"]]
+        line = f"{r['case']:<14}{r['count']:>7}  " + " ".join(fm(x) for x in cols)
+        line += " " + fm(r["reference_ms"])
+        line += f"  {r['ratio_fastest']:5.1f}x/{r['ratio_median']:5.1f}x"
+        print(line)
+        if "baked_frame_ms" in r:
+            b = r["baked_frame_ms"]
+            print(f"{'':<14}baked frame change: fastest {b['fastest']:.1f} ms, median "
+                  f"{b['median']:.1f} ms = {r['baked_over_relight']:.3f} of the relight (median)")
+    print("ms, wall clock; kernel:", rows[0]["kernel"])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeat", type=int, default=7, help="relights per case (default 7)")
+    ap.add_argument("--ref-repeat", type=int, default=1, help="reference loops per case")
+    ap.add_argument("--budget", type=int, default=24000, help="metaballs of the big case")
+    ap.add_argument("--quick", action="store_true", help="small budgets, 3 repeats (a smoke run)")
+    ap.add_argument("--json", type=Path, default=OUT_JSON)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.repeat, args.budget = 3, 2000
+    tmp = Path(tempfile.mkdtemp(prefix="cloudmatrix-bench-relight-"))
+    ext = install(tmp)
+    animation.build(tmp, quick=False)
+    cloud = bpy.data.objects["Drifting Cumulus Cloud"]
+    sun = bpy.data.objects["Sun"]
+    sun.animation_data_clear()  # the demo keys the sun per frame; here the benchmark turns it
+    demo_budget = 800 if args.quick else cloud.cloudmatrix.budget
+    rows = [
+        run_case(ext, "demo", cloud, sun, demo_budget, args, tmp),
+        run_case(ext, f"demo@{args.budget}", cloud, sun, args.budget, args, tmp, baked=True),
+    ]
+    print_table(rows)
+    if not args.quick:
+        doc = {
+            "command": "python benchmarks/bench_relight.py " + " ".join(argv or sys.argv[1:]),
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+            "bpy": bpy.app.version_string,
+            "rows": rows,
+        }
+        args.json.write_text(json.dumps(doc, indent=1) + "\n")
+        print("wrote", args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
