@@ -109,16 +109,17 @@ def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
     bpy.context.view_layer.objects.active = cloud
     if bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=2) != {"FINISHED"}:
         raise RuntimeError("bake failed")
-    times = []
+    times, handler = [], []
     for i in range(repeat):
         frame = 1 + (i + 1) % 2
         t0 = time.perf_counter()
         scene.frame_set(frame)
         times.append((time.perf_counter() - t0) * 1e3)
-        status = ext.blender.lighting.STATS[cloud.name]["status"]
-        if status != f"baked frame {frame}":
-            raise RuntimeError(f"frame {frame} did not read the bake: {status}")
-    return {"baked_frame_ms": fastest_median(times)}
+        st = ext.blender.lighting.STATS[cloud.name]
+        if st["status"] != f"baked frame {frame}":
+            raise RuntimeError(f"frame {frame} did not read the bake: {st['status']}")
+        handler.append(st["total_ms"])
+    return {"baked_frame_ms": fastest_median(times), "baked_update_ms": fastest_median(handler)}
 
 
 def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
@@ -152,8 +153,10 @@ def print_table(rows) -> None:
         print(line)
         if "baked_frame_ms" in r:
             b = r["baked_frame_ms"]
-            print(f"{'':<14}baked frame change: fastest {b['fastest']:.1f} ms, median "
-                  f"{b['median']:.1f} ms = {r['baked_over_relight']:.3f} of the relight (median)")
+            u = r["baked_update_ms"]
+            print(f"{'':<14}baked frame change (frame_set): fastest {b['fastest']:.1f} ms, median "
+                  f"{b['median']:.1f} ms = {r['baked_over_relight']:.3f} of the relight (median); "
+                  f"its cache read + write {u['fastest']:.1f} / {u['median']:.1f} ms")
     print("ms, wall clock; kernel:", rows[0]["kernel"])
 
 

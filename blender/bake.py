@@ -1,8 +1,10 @@
 """OpenEXR bake cache: one file per cloud and frame, next to the .blend (relative ``//`` folder).
 
 A file holds every per-point array that a render needs (positions and the ``nodes.POINT_*``
-attributes; the per-cloud constants are modifier inputs, set from the cloud's settings) as float32 channels of a ``H x W`` scanline image (``W = min(N, 4096)``), plus header
-attributes ``cloudmatrix_count`` (N), ``cloudmatrix_signature`` and ``cloudmatrix_version``.
+attributes; the per-cloud constants are modifier inputs, set from the cloud's settings) as
+uncompressed (``COMPRESSION``) float32 channels of a ``H x W`` scanline image
+(``W = min(N, 4096)``), plus header attributes ``cloudmatrix_count`` (N),
+``cloudmatrix_signature`` and ``cloudmatrix_version``.
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
 lights and ambient at that frame (``lighting.frame_signature``); then a render loads it instead of
@@ -32,6 +34,10 @@ CHANNELS = (
     + [(n, i) for n in nodes.POINT_VECTORS for i in range(3)]
 )
 _AXES = "xyz"
+#: Uncompressed: a 24 000-metaball frame is 1.6 MiB (68 bytes a metaball) and reads in about 1 ms;
+#: ZIP halved the file but its decoding took 19-24 ms, a tenth of a relight on its own (measured
+#: with benchmarks/bench_relight.py's cloud). Any compression reads back: it is in the header.
+COMPRESSION = "NO_COMPRESSION"
 #: cloud name -> why its cache was not read at the last frame that had a file (a stale format)
 PROBLEMS: dict[str, str] = {}
 _printed: set[str] = set()
@@ -72,7 +78,7 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
         img[:n] = col.ravel()
         chans[_channel_name(name, i)] = img.reshape(h, w)
     header = {
-        "compression": OpenEXR.ZIP_COMPRESSION,
+        "compression": getattr(OpenEXR, COMPRESSION),
         "type": OpenEXR.scanlineimage,
         "cloudmatrix_count": int(n),
         "cloudmatrix_signature": signature,

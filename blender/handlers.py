@@ -7,8 +7,11 @@
   up by the render of that frame (Blender re-evaluates after post handlers); nothing here calls
   ``depsgraph.update()`` or ``view_layer.update()``.
 - ``depsgraph_update_post`` (viewport only; never while rendering): when a light, the world or a
-  cloud's source changed, a relight is *scheduled* on a timer, at most one per ``throttle_ms``.
-  The timer runs outside depsgraph evaluation, so writing attributes there is safe.
+  cloud's source changed, a relight is *scheduled* on a timer (:func:`live_delay`): a relight that
+  takes no longer than ``throttle_ms`` runs on every such update (dragging the sun relights at
+  every step); a slower one waits until ``throttle_ms`` after the previous one ended, so the
+  viewport keeps drawing between slow relights. The timer runs outside depsgraph evaluation, so
+  writing attributes there is safe.
 - ``load_post``: upgrades old node groups/materials, sets every cloud's modifier constants from
   its settings (a file from before they were modifier inputs), forgets cached state; ``undo_post`` /
   ``redo_post`` forget cached state.
@@ -26,7 +29,8 @@ from . import lighting, nodes, sources
 
 _suspend = 0
 _pending = False
-_last_run = 0.0
+_last_end = 0.0  # perf_counter seconds when the last live relight ended
+_last_cost = 0.0  # seconds the last live relight took
 _reported: set[str] = set()
 
 
@@ -86,22 +90,35 @@ def request_update() -> None:
 
 def flush_pending() -> dict:
     """Run a scheduled live relight now (what the timer does); for scripts and tests."""
-    global _pending, _last_run
+    global _pending, _last_end, _last_cost
     _pending = False
-    _last_run = time.perf_counter()
     ctx = bpy.context
     scene = ctx.scene
     if scene is None:
         return {}
-    return update_scene(scene, ctx.evaluated_depsgraph_get(), live_only=True)
+    t0 = time.perf_counter()
+    try:
+        return update_scene(scene, ctx.evaluated_depsgraph_get(), live_only=True)
+    finally:
+        _last_end = time.perf_counter()
+        _last_cost = _last_end - t0
+
+
+def live_delay(now: float, throttle_s: float, last_end: float, last_cost: float) -> float:
+    """Seconds before the next live relight may run: none when the last one fitted in the
+    throttle (``last_cost <= throttle_s``), so it relights on every update; otherwise the rest of
+    ``throttle_s`` after the last one ended."""
+    if last_cost <= throttle_s:
+        return 0.0
+    return max(0.0, last_end + throttle_s - now)
 
 
 def _timer():
     if _rendering():
         return 0.25  # try again after the render
     scene = bpy.context.scene
-    wait = (scene.cloudmatrix.throttle_ms / 1000.0) if scene else 0.1
-    left = _last_run + wait - time.perf_counter()
+    throttle = (scene.cloudmatrix.throttle_ms / 1000.0) if scene else 0.1
+    left = live_delay(time.perf_counter(), throttle, _last_end, _last_cost)
     if left > 0:
         return left
     flush_pending()

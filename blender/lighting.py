@@ -170,9 +170,17 @@ def get_attr(mesh, name: str, width: int) -> np.ndarray:
     return out.reshape(n, width) if width > 1 else out
 
 
-def _cloud_matrix(cloud, depsgraph=None) -> np.ndarray:
-    """The cloud's world matrix as evaluated (an animation render does not update the original)."""
-    return np.array(_evaluated(cloud, depsgraph).matrix_world, dtype=np.float64)
+def _cloud_matrix(cloud, depsgraph=None, inverted=False) -> np.ndarray:
+    """The cloud's world matrix as evaluated (an animation render does not update the original),
+    or its inverse (mathutils': numpy's 4x4 inverse cost milliseconds on a busy machine)."""
+    m = _evaluated(cloud, depsgraph).matrix_world
+    return np.array(m.inverted_safe() if inverted else m, dtype=np.float64)
+
+
+def _positions(mesh):
+    """The mesh's ``position`` attribute: its ``foreach_set/get`` is a plain copy, while
+    ``mesh.vertices.foreach_set("co")`` goes vertex by vertex (14 ms against 0.02 ms at 24k)."""
+    return mesh.attributes["position"].data
 
 
 def cloud_constants(props) -> dict:
@@ -209,9 +217,10 @@ def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
     if len(mesh.vertices) != n:
         mesh.clear_geometry()
         mesh.vertices.add(n)
-    inv = np.linalg.inv(_cloud_matrix(cloud, depsgraph))
+    inv = _cloud_matrix(cloud, depsgraph, inverted=True)
     local = pw @ inv[:3, :3].T + inv[:3, 3]
-    mesh.vertices.foreach_set("co", local.astype(np.float32).ravel())
+    if n:  # an empty mesh has no position attribute
+        _positions(mesh).foreach_set("vector", local.astype(np.float32).ravel())
     for name in nodes.POINT_FLOATS:
         _set_attr(mesh, name, arrays[name], "FLOAT")
     for name in nodes.POINT_VECTORS:
@@ -224,7 +233,8 @@ def read_cloud(cloud, depsgraph=None) -> dict:
     mesh = cloud.data
     n = len(mesh.vertices)
     co = np.zeros(n * 3, np.float32)
-    mesh.vertices.foreach_get("co", co)
+    if n:
+        _positions(mesh).foreach_get("vector", co)
     m = _cloud_matrix(cloud, depsgraph)
     out = {"P": (co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)}
     for name in nodes.POINT_FLOATS:
@@ -378,7 +388,12 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
                 if force or state.get("key") != ("cache", frame, sig):
                     write_cloud(cloud, arrays, depsgraph)
                     state["key"] = ("cache", frame, sig)
-                stats.update(count=len(arrays["P"]), status=f"baked frame {frame}", frame=frame)
+                stats.update(
+                    count=len(arrays["P"]),
+                    status=f"baked frame {frame}",
+                    frame=frame,
+                    total_ms=(time.perf_counter() - t0) * 1e3,
+                )
                 return "cache"
 
         t_src = time.perf_counter()

@@ -309,7 +309,8 @@ class CloudMatrixSceneProperties(bpy.types.PropertyGroup):
     )
     throttle_ms: IntProperty(
         name="Live Throttle (ms)",
-        description="Least time between two live relights while a light is moved",
+        description="Live relights that take longer than this wait this long after the previous "
+        "one while a light is moved; faster ones run at every move",
         default=100,
         min=0,
         max=5000,

@@ -72,6 +72,34 @@ def test_live_relight_when_sun_moves_and_skip_otherwise(ext, ball):
     assert _lit_side_corr(cloud, (1, 0, 0)) < -0.5
 
 
+def test_dragging_the_sun_relights_on_every_update(ext, ball, monkeypatch):
+    """While the sun is dragged, a cloud whose relight fits inside the throttle relights at every
+    depsgraph update (the old throttle skipped every update within throttle_ms of the last
+    relight, however fast it was). The timer Blender runs is called directly: timers do not run
+    in the bpy module."""
+    cloud, sun = ball
+    handlers = ext.blender.handlers
+    scene = bpy.context.scene
+    scene.cloudmatrix.throttle_ms = 5000  # far longer than this small cloud's relight
+    seen = []
+    for step in range(4):  # one drag step each: sun turned, depsgraph updated, timer fired
+        sun.rotation_euler = h.sun_from((math.cos(step), math.sin(step), 0.3))
+        bpy.context.view_layer.update()
+        assert handlers._timer() is None, f"step {step}: the relight was put off"
+        seen.append(h.attr(cloud, "cm_light", 3).copy())
+        assert ext.blender.lighting.STATS[cloud.name]["status"] == "ok"
+    for a, b in zip(seen[:-1], seen[1:], strict=True):
+        assert np.abs(a - b).max() > 1e-3  # each step lit the cloud anew
+    # a cloud slower than the throttle still waits for it after its last relight
+    monkeypatch.setattr(handlers, "_last_cost", 10.0)
+    sun.rotation_euler = h.sun_from((1, 1, 1))
+    bpy.context.view_layer.update()
+    assert 0 < handlers._timer() <= 5.0
+    assert handlers.live_delay(100.0, 0.1, 99.0, 0.5) == 0.0  # slow, but its throttle has passed
+    assert handlers.live_delay(100.0, 0.1, 99.95, 0.5) == pytest.approx(0.05)
+    assert handlers.live_delay(100.0, 0.1, 99.95, 0.05) == 0.0  # fast: no wait
+
+
 def test_settings_and_light_choice(ext, ball):
     cloud, sun = ball
     before = _lum(cloud).mean()
