@@ -387,10 +387,16 @@ def ensure_group() -> bpy.types.GeometryNodeTree:
     if ng is None:
         ng = bpy.data.node_groups.new(GROUP_NAME, "GeometryNodeTree")
         ng[TAG] = "billboard_group"
-    if not _up_to_date(ng) or not ng.nodes:
+    if not _up_to_date(ng) or not ng.nodes or not _has_constant_inputs(ng):
         _build_group(ng, mat)
         ng[VERSION_KEY] = VERSION
     return ng
+
+
+def _has_constant_inputs(ng) -> bool:
+    """Every ``CLOUD_CONSTANTS`` input is there (a user may have removed or renamed one)."""
+    items = ng.interface.items_tree
+    return all(label in items for _name, label, _default in CLOUD_CONSTANTS)
 
 
 def ensure_modifier(obj: bpy.types.Object) -> bpy.types.Modifier:

@@ -98,6 +98,18 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
     assert h.attr(cloud, "cm_light", 3).sum() > split_light.sum()
 
 
+def test_a_removed_constant_input_is_rebuilt_not_a_crash(ext, ball):
+    """A user who deletes or renames one of the group's constant inputs gets the group rebuilt at
+    the next relight, not a KeyError in the relight (or in a render's frame handler)."""
+    nodes = ext.blender.nodes
+    ng = nodes.ensure_group()
+    ng.interface.items_tree["Diffuse Gain"].name = "renamed by the user"
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    p = ball.cloudmatrix
+    _check_constants(ext, ball, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
+                     gain=p.diffuse_gain)
+
+
 def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path):
     cloud = ball
     bake, lighting, nodes = ext.blender.bake, ext.blender.lighting, ext.blender.nodes
