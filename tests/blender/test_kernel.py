@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import bl_helpers as h
@@ -73,3 +75,27 @@ def test_warm_up_runs_off_the_main_thread_and_reports(ext):
     assert msg is not None and "failed" not in msg
     kernels = sys.modules[CORE + ".kernels"]
     assert ("numba kernel ready in" in msg) == (kernels.active() == "numba")
+
+
+def test_bundled_numba_wheels_install_and_import(ext, ext_zip):
+    """Blender installs the zip's numba and llvmlite wheels into the extensions' site-packages,
+    and that numba imports and compiles (catches a wheel of another platform or Python, or a
+    llvmlite without its library)."""
+    with zipfile.ZipFile(ext_zip) as z:
+        wheels = [n for n in z.namelist() if n.startswith("wheels/")]
+    if not any(Path(w).name.startswith("numba-") for w in wheels):
+        pytest.skip("the zip was built without wheels (offline build)")
+    local = Path(bpy.utils.user_resource("EXTENSIONS", path=".local"))
+    site = (
+        local / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
+    )
+    assert (site / "numba" / "__init__.py").is_file() and (
+        site / "llvmlite" / "__init__.py"
+    ).is_file()
+    code = (
+        "import sys; sys.path.insert(0, sys.argv[1]); import numba; "
+        "f = numba.njit(lambda x: x + 1); assert f(1) == 2; print(numba.__file__)"
+    )
+    r = subprocess.run([sys.executable, "-c", code, str(site)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert Path(r.stdout.strip()).is_relative_to(site)
