@@ -298,16 +298,15 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
         light += rgb
         if split and part.direct is not None:
             direct += np.asarray(part.direct, np.float32).reshape(n, 3)
-        L = part.light
-        if isinstance(L, cm.PointLight):
-            d = smp.centers - np.asarray(L.position, np.float64)
-            d /= np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
-        else:
-            d = np.broadcast_to(np.asarray(L.direction, np.float64), (n, 3))
-            d = d / max(np.linalg.norm(d[0]), 1e-12)
         lum = rgb.sum(1)
         win = lum > best
-        ldir[win] = d[win]
+        L = part.light
+        if isinstance(L, cm.PointLight):
+            d = smp.centers[win] - np.asarray(L.position, np.float64)
+            ldir[win] = d / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
+        else:  # one direction for every metaball: no (N, 3) array to build
+            d = np.asarray(L.direction, np.float64)
+            ldir[win] = d / max(np.linalg.norm(d), 1e-12)
         best = np.where(win, lum, best)
     amb = (
         np.zeros((n, 3), np.float32) if res.ambient is None else np.asarray(res.ambient, np.float32)
