@@ -118,7 +118,7 @@ def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
         st = ext.blender.lighting.STATS[cloud.name]
         if st["status"] != f"baked frame {frame}":
             raise RuntimeError(f"frame {frame} did not read the bake: {st['status']}")
-        handler.append(st["total_ms"])
+        handler.append(st["cache_ms"])
     return {"baked_frame_ms": fastest_median(times), "baked_update_ms": fastest_median(handler)}
 
 

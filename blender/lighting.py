@@ -391,7 +391,7 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
                     count=len(arrays["P"]),
                     status=f"baked frame {frame}",
                     frame=frame,
-                    total_ms=(time.perf_counter() - t0) * 1e3,
+                    cache_ms=(time.perf_counter() - t0) * 1e3,
                 )
                 return "cache"
 

@@ -70,7 +70,10 @@ def draw_stats(layout, cloud) -> None:
     col.label(text=f"Metaballs: {st.get('count', len(cloud.data.vertices))}")
     col.label(text=f"Matrix: {st.get('matrix', '-')}")
     ms = st.get("ms")
-    col.label(text=f"First pass: {ms:.1f} ms" if ms is not None else "First pass: -")
+    kernel = f" ({st['kernel']})" if "kernel" in st else ""
+    col.label(text=f"First pass: {ms:.1f} ms{kernel}" if ms is not None else "First pass: -")
+    if "total_ms" in st:  # the last relight, end to end, and its source read
+        col.label(text=f"Relight: {st['total_ms']:.1f} ms (source {st['source_ms']:.1f} ms)")
     status = st.get("status")
     if status and status != "ok":
         col.label(text=status, icon="ERROR" if "Cloud '" in status else "INFO")
