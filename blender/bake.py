@@ -1,15 +1,18 @@
 """OpenEXR bake cache: one file per cloud and frame, next to the .blend (relative ``//`` folder).
 
 A file holds every per-point array that a render needs (positions and the ``nodes.POINT_*``
-attributes) as float32 channels of a ``H x W`` scanline image (``W = min(N, 4096)``), plus header
-attributes ``cloudmatrix_count`` (N), ``cloudmatrix_signature`` and ``cloudmatrix_version``.
+attributes; the per-cloud constants are modifier inputs, set from the cloud's settings) as
+uncompressed (``COMPRESSION``) float32 channels of a ``H x W`` scanline image
+(``W = min(N, 4096)``), plus header attributes ``cloudmatrix_count`` (N),
+``cloudmatrix_signature`` and ``cloudmatrix_version``.
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
 lights and ambient at that frame (``lighting.frame_signature``); then a render loads it instead of
 sampling the source and running the first pass, so any frame renders the same in any process on any
 machine that has the .blend and its cache folder. Source edits after a bake do not change the
 signature: they mark the bake stale (:func:`stale_reason`, shown in the panels); bake again or
-delete the bake.
+delete the bake. A file of another format version is never read: the frame is
+lit live and the problem is reported (printed once, and in the cloud's status) until it is baked again.
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ import numpy as np
 from . import nodes
 
 #: 2: the split phase model's channels (cm_split, cm_g_*, cm_diffuse_gain, cm_direct.*)
-FORMAT_VERSION = 2
+#: 3: no per-cloud constants (cm_albedo, cm_phase, cm_split, cm_g_*, cm_diffuse_gain): 17 channels
+FORMAT_VERSION = 3
 WIDTH = 4096
 CHANNELS = (
     [("P", i) for i in range(3)]
@@ -32,6 +36,13 @@ CHANNELS = (
     + [(n, i) for n in nodes.POINT_VECTORS for i in range(3)]
 )
 _AXES = "xyz"
+#: Uncompressed: a 24 000-metaball frame is 1.6 MiB (68 bytes a metaball) and reads in about 1 ms;
+#: ZIP halved the file but its decoding took 19-24 ms, a tenth of a relight on its own (measured
+#: with benchmarks/bench_relight.py's cloud). Any compression reads back: it is in the header.
+COMPRESSION = "NO_COMPRESSION"
+#: cloud name -> why its cache was not read at the last frame that had a file (a stale format)
+PROBLEMS: dict[str, str] = {}
+_printed: set[str] = set()
 
 
 def _channel_name(name: str, i: int | None) -> str:
@@ -69,7 +80,7 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
         img[:n] = col.ravel()
         chans[_channel_name(name, i)] = img.reshape(h, w)
     header = {
-        "compression": OpenEXR.ZIP_COMPRESSION,
+        "compression": getattr(OpenEXR, COMPRESSION),
         "type": OpenEXR.scanlineimage,
         "cloudmatrix_count": int(n),
         "cloudmatrix_signature": signature,
@@ -96,9 +107,11 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
     try:
         f = OpenEXR.File(path)
         hdr = f.header()
-        if hdr.get("cloudmatrix_signature") != signature:
+        version = hdr.get("cloudmatrix_version")
+        if version != FORMAT_VERSION:
+            _stale(cloud, frame, path, version)
             return None
-        if hdr.get("cloudmatrix_version") != FORMAT_VERSION:
+        if hdr.get("cloudmatrix_signature") != signature:
             return None
         n = int(hdr["cloudmatrix_count"])
         ch = f.channels()
@@ -113,6 +126,17 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         print(f"CloudMatrix: cannot read cache {path}: {e}")
         return None
     return out
+
+
+def _stale(cloud, frame: int, path: str, version) -> None:
+    msg = (
+        f"baked frame {frame} is cache format {version}, this version reads {FORMAT_VERSION}: "
+        "lit live; bake again (or clear the bake)"
+    )
+    PROBLEMS[cloud.name] = msg
+    if path not in _printed:
+        _printed.add(path)
+        print(f"CloudMatrix: cloud '{cloud.name}': {msg} ({path})")
 
 
 def clear(cloud) -> int:

@@ -353,7 +353,8 @@ class CloudMatrixSceneProperties(bpy.types.PropertyGroup):
     )
     throttle_ms: IntProperty(
         name="Live Throttle",
-        description="Least time between two live relights while a light moves, in milliseconds",
+        description="Live relights slower than this many milliseconds wait this long after the "
+        "previous one while a light moves; faster ones run at every move",
         default=100,
         min=0,
         max=5000,

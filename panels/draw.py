@@ -240,6 +240,12 @@ def draw_detail(layout, cloud) -> None:
     info = layout.column(align=True)
     info.label(text=f"Metaballs: {metaball_count(cloud)}")
     info.label(text=f"Matrix: {st.get('matrix', '-')}")
+    ms = st.get("ms")
+    if ms is not None:
+        kernel = f" ({st['kernel']})" if "kernel" in st else ""
+        info.label(text=f"First Pass: {ms:.1f} ms{kernel}")
+    if "total_ms" in st:  # the last relight, end to end, and its source read
+        info.label(text=f"Relight: {st['total_ms']:.1f} ms (source {st['source_ms']:.1f} ms)")
     layout.operator("cloudmatrix.relight", text="Refit to Camera", icon="CAMERA_DATA").refit = True
 
 
