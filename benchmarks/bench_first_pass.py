@@ -1,47 +1,69 @@
-"""First-pass speed: prints measured figures (no pass/fail).
+"""First-pass speed of the shipped model on both kernels against the paper's loop (no pass/fail).
 
     .venv/bin/python benchmarks/bench_first_pass.py [--quick] [--json docs/bench_first_pass.json]
 
-Cloud: a cumulus of N metaballs (cloudmatrix.shapes.cumulus), one sun plus ambient, default
-pixel size (median metaball 10 px in radius) at scale 0.5, so footprints are ~5 elements in
-radius, as in the paper's figures. Times are medians over repeats in one process.
+What the add-on runs: ``first_pass(**presets.PHYSICAL_FIRST_PASS)`` (the unscattered beam tracked
+too) with one sun and the sky (Ambient), default pixel size (median metaball 10 px in radius) at
+scale 0.5, so footprints are ~5 elements in radius, as in the paper's figures. Two 24 000-metaball
+clouds: ``shapes.cumulus(24000)`` and the same cumulus squeezed to half its size (a compact,
+denser cloud: neighbours half as far apart, twice the metaballs along each light path). Each is
+lit by the numba kernel, the NumPy fast path and the reference loop in the same run; ratio =
+reference / fast, for the fastest and for the median run. Then sizes 2k-200k on numba (linear
+growth), the scaling factor, numba's first compile and its load from the cache.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
+import subprocess
 import sys
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 import cloudmatrix as cm  # noqa: E402
-from cloudmatrix import shapes  # noqa: E402
+from cloudmatrix import kernels, presets, shapes  # noqa: E402
 
 SUN = cm.DirectionalLight((0.35, 0.25, -1.0), 1.0, (1.0, 0.96, 0.9))
 SKY = cm.Ambient(0.3, (0.6, 0.75, 1.0))
+SCALE = 0.5
 
 
-#: Fastest wall time of the last timed() call, ms (beside the median on a machine shared with
-#: other jobs, where the median is mostly the neighbours' load).
-LAST_MIN_MS = [0.0]
+def clouds(n):
+    """The benchmark's two clouds of n metaballs: the cumulus and the compact one."""
+    width = 24.0 * (n / 24_000) ** (1 / 3)  # shapes.cumulus's own default width
+    return {"cumulus": shapes.cumulus(n, seed=1),
+            "compact": shapes.cumulus(n, seed=1, width=0.5 * width)}
+
+
+def light(mb, method="fast", scale=SCALE):
+    return cm.first_pass(mb, [SUN], ambient=SKY, scale=scale, method=method,
+                         **presets.PHYSICAL_FIRST_PASS)
 
 
 def timed(fn, repeats):
-    wall, cpu, out = [], [], None
+    """(fastest ms, median ms, the last result) over ``repeats`` runs."""
+    wall, out = [], None
     for _ in range(repeats):
-        w, c = time.perf_counter(), time.process_time()
+        t = time.perf_counter()
         out = fn()
-        wall.append(time.perf_counter() - w)
-        cpu.append(time.process_time() - c)
-    LAST_MIN_MS[0] = float(np.min(wall)) * 1e3
-    return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3, out
+        wall.append(time.perf_counter() - t)
+    return float(np.min(wall)) * 1e3, float(np.median(wall)) * 1e3, out
+
+
+def max_rel_diff(res, ref):
+    """Largest difference of intensities and beams, relative to the largest value."""
+    return max(float(np.abs(a - b).max() / np.abs(b).max()) for a, b in
+               ((res.intensity, ref.intensity), (res.parts[0].direct, ref.parts[0].direct)))
 
 
 def peak_mb(fn):
@@ -52,63 +74,111 @@ def peak_mb(fn):
     return peak / 2**20
 
 
-def rel_error(a, b):
-    """Mean absolute difference of the intensities relative to their mean."""
-    return float(np.abs(a - b).mean() / np.abs(b).mean())
+def against_reference(reps, ref_reps, names):
+    """Both kernels and the loop on the two 24k clouds."""
+    rows = []
+    print("\n# 24 000 metaballs: kernel vs the paper's loop (ratio = reference / fast)")
+    print(f"{'cloud':>8} {'kernel':>9} {'fastest':>9} {'median':>9} {'x fastest':>10} "
+          f"{'x median':>9} {'max diff':>9}  parts ms (fastest run)")
+    for cloud, mb in clouds(24_000).items():
+        ref_min, ref_med, ref = timed(lambda mb=mb: light(mb, "reference"), ref_reps)
+        print(f"{cloud:>8} {'reference':>9} {ref_min:>9.0f} {ref_med:>9.0f}")
+        for name in names:
+            kernels.select(name)
+            fast_min, fast_med, res = timed(lambda mb=mb: light(mb), reps)
+            diff = max_rel_diff(res, ref)
+            parts = {k: round(v, 1) for k, v in res.timings.items()}
+            print(f"{cloud:>8} {name:>9} {fast_min:>9.1f} {fast_med:>9.1f} "
+                  f"{ref_min / fast_min:>10.0f} {ref_med / fast_med:>9.0f} {diff:>9.1e}  {parts}")
+            rows.append(dict(cloud=cloud, kernel=res.kernel, fastest_ms=fast_min,
+                             median_ms=fast_med, reference_fastest_ms=ref_min,
+                             reference_median_ms=ref_med, ratio_fastest=ref_min / fast_min,
+                             ratio_median=ref_med / fast_med, max_rel_diff=diff,
+                             matrix=res.matrix_shape, batches=res.parts[0].n_batches,
+                             parts_ms=parts))
+    kernels.select("auto")
+    return rows
+
+
+def scaling(sizes, reps):
+    """The numba kernel from 2k to 200k metaballs, both clouds."""
+    rows = []
+    print("\n# numba kernel, growth with N (ms per 1 000 metaballs should stay flat)")
+    print(f"{'N':>8} {'cloud':>8} {'fastest':>9} {'median':>9} {'ms/1k':>7} {'matrix':>11} "
+          f"{'peak MB':>8}")
+    for n in sizes:
+        for cloud, mb in clouds(n).items():
+            fast_min, fast_med, res = timed(lambda mb=mb: light(mb), reps if n <= 24_000 else 3)
+            mem = peak_mb(lambda mb=mb: light(mb))
+            shape = "x".join(map(str, res.matrix_shape))
+            print(f"{n:>8} {cloud:>8} {fast_min:>9.1f} {fast_med:>9.1f} "
+                  f"{fast_min / n * 1e3:>7.2f} {shape:>11} {mem:>8.1f}")
+            rows.append(dict(n=n, cloud=cloud, kernel=res.kernel, fastest_ms=fast_min,
+                             median_ms=fast_med, ms_per_1k=fast_min / n * 1e3,
+                             matrix=res.matrix_shape, peak_mb=mem,
+                             parts_ms={k: round(v, 2) for k, v in res.timings.items()}))
+    return rows
+
+
+def scale_factor(reps):
+    """The paper's scaling factor as the speed/accuracy knob (24k cumulus, numba)."""
+    rows = []
+    print("\n# the paper's scaling factor (24k cumulus, numba; error vs scale 1.0)")
+    print(f"{'scale':>6} {'footprint':>9} {'fastest':>9} {'median':>9} {'mean rel err':>13}")
+    mb = clouds(24_000)["cumulus"]
+    full = light(mb, scale=1.0)
+    for scale in (1.0, 0.5, 0.35, 0.25, 0.125):
+        fast_min, fast_med, res = timed(lambda s=scale: light(mb, scale=s), reps)
+        err = float(np.abs(res.intensity - full.intensity).mean() / np.abs(full.intensity).mean())
+        print(f"{scale:>6} {10 * scale:>8.1f}e {fast_min:>9.1f} {fast_med:>9.1f} {err:>13.4f}")
+        rows.append(dict(scale=scale, footprint_elements=10 * scale, fastest_ms=fast_min,
+                         median_ms=fast_med, mean_rel_err_vs_scale1=err))
+    return rows
+
+
+WARM = ("import time; t = time.perf_counter(); from cloudmatrix import kernels; "
+        "print(kernels.warm_up(), time.perf_counter() - t)")
+
+
+def compile_times():
+    """numba's first compile (an empty cache folder) and the load from that cache, each in a
+    fresh interpreter: (warm_up seconds, with the import of numba and the core) each."""
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache, CLOUDMATRIX_KERNEL="numba")
+        got = []
+        for _ in range(2):
+            out = subprocess.run([sys.executable, "-c", WARM], cwd=ROOT, env=env, check=True,
+                                 capture_output=True, text=True).stdout.split()
+            got.append([float(x) for x in out])
+    (first, first_all), (cached, cached_all) = got
+    print(f"\nnumba: first compile {first:.2f} s (with imports {first_all:.2f} s), "
+          f"from the cache {cached:.2f} s (with imports {cached_all:.2f} s)")
+    return dict(first_compile_s=first, first_with_imports_s=first_all, cached_load_s=cached,
+                cached_with_imports_s=cached_all)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repeats, no 96k cloud")
+    ap.add_argument("--quick", action="store_true",
+                    help="fewer repeats, one reference run, sizes 2k, 24k and 200k only")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
-    reps = 3 if args.quick else 11
-    report = {"machine": f"{platform.processor() or platform.machine()}, numpy {np.__version__}",
-              "scaling": [], "scale_factor": []}
-    print(f"# first pass, sun + ambient, scale 0.5 (~5-element footprints); {report['machine']}")
-    print(f"{'N':>7} {'wall ms':>9} {'fastest':>8} {'cpu ms':>8} {'batches':>8} {'matrix':>11} {'peak MB':>8}")
-    sizes = [2_000, 6_000, 24_000] + ([] if args.quick else [96_000])
-    clouds = {n: shapes.cumulus(n, seed=1) for n in sizes}
-    for n, mb in clouds.items():
-        def run(mb=mb):
-            return cm.first_pass(mb, [SUN], ambient=SKY, scale=0.5)
-        wall, cpu, res = timed(run, reps if n <= 24_000 else 3)
-        fastest = LAST_MIN_MS[0]
-        mem = peak_mb(run)
-        shape = "x".join(map(str, res.matrix_shape))
-        print(f"{n:>7} {wall:>9.1f} {fastest:>8.1f} {cpu:>8.1f} {res.parts[0].n_batches:>8} {shape:>11} {mem:>8.1f}")
-        report["scaling"].append(dict(n=n, wall_ms=wall, fastest_ms=fastest, cpu_ms=cpu, batches=res.parts[0].n_batches,
-                                      matrix=res.matrix_shape, peak_mb=mem,
-                                      parts_ms={k: round(v, 2) for k, v in res.timings.items()}))
-
-    mb = clouds[24_000]
-    fast_ms, _, fast = timed(lambda: cm.first_pass(mb, [SUN], ambient=SKY, scale=0.5), reps)
-    fast_min = LAST_MIN_MS[0]
-    ref_ms, _, ref = timed(lambda: cm.first_pass(mb, [SUN], ambient=SKY, scale=0.5,
-                                                 method="reference"), 1)
-    diff = float(np.abs(fast.intensity - ref.intensity).max() / np.abs(ref.intensity).max())
-    print(f"\n24k: fast {fast_ms:.1f} ms (median; fastest {fast_min:.1f}), reference {ref_ms:.0f} ms, "
-          f"speed-up {ref_ms / fast_ms:.1f}x, max |fast - reference| / max = {diff:.2e}")
-    report["reference_24k"] = dict(fast_ms=fast_ms, fast_min_ms=fast_min, reference_ms=ref_ms,
-                                   speedup=ref_ms / fast_ms, max_rel_diff=diff)
-    from benchmarks.refs import harris_lastra as hl
-
-    elem = cm.default_pixel_size(mb) / 0.5
-    hl_ms, _, _ = timed(lambda: hl.first_pass(mb.centers, mb.radii, mb.density, SUN.direction,
-                                              elem), 3)
-    print(f"24k: Harris & Lastra 2001 first pass (CPU reimplementation, sun only, same element "
-          f"size): {hl_ms:.0f} ms")
-    report["harris_lastra_24k_ms"] = hl_ms
-
-    print("\n# the paper's scaling factor as the speed/accuracy knob (24k, error vs scale 1.0)")
-    print(f"{'scale':>6} {'footprint':>9} {'wall ms':>9} {'mean rel err':>13}")
-    full = cm.first_pass(mb, [SUN], ambient=SKY, scale=1.0)
-    for scale in (1.0, 0.5, 0.35, 0.25, 0.125):
-        wall, _, res = timed(lambda s=scale: cm.first_pass(mb, [SUN], ambient=SKY, scale=s), reps)
-        err = rel_error(res.intensity, full.intensity)
-        print(f"{scale:>6} {10 * scale:>8.1f}e {wall:>9.1f} {err:>13.4f}")
-        report["scale_factor"].append(dict(scale=scale, footprint_elements=10 * scale,
-                                           wall_ms=wall, mean_rel_err_vs_scale1=err))
+    reps, ref_reps = (3, 1) if args.quick else (11, 3)
+    sizes = [2_000, 24_000, 200_000] if args.quick else [2_000, 6_000, 24_000, 60_000, 100_000,
+                                                          200_000]
+    names = ["numba", "numpy"] if kernels.available() else ["numpy"]
+    report = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                         f"numpy {np.__version__}", "quick": args.quick,
+              "config": "first_pass(**PHYSICAL_FIRST_PASS), sun + Ambient, scale 0.5"}
+    print(f"# first pass, shipped model, sun + sky, scale 0.5 (~5-element footprints); "
+          f"{report['machine']}; kernels: {', '.join(names)}")
+    if kernels.available():
+        report["compile"] = compile_times()
+        report["warm_up_s"] = kernels.warm_up()
+    report["against_reference"] = against_reference(reps, ref_reps, names)
+    if kernels.available():
+        report["scaling"] = scaling(sizes, reps)
+        report["scale_factor"] = scale_factor(reps)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"\nprocess peak RSS {rss:.0f} MB")
     report["peak_rss_mb"] = rss

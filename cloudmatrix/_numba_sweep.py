@@ -3,7 +3,9 @@
 The paper's loop over the per-class stencil tables of :func:`cloudmatrix.sweep._class_tables`:
 per metaball in processing order, the footprint and disc means, Eq. 3, then the coverage blend
 over the footprint. Live stencil entries come first in each table row (footprint, then ring), so
-the loops stop at the class's counts and never touch the padding.
+the loops stop at the class's counts and never touch the padding. Per-metaball arrays come in
+processing order (rank r is the r-th metaball swept forward), so the loop streams through them
+and only the matrix is read at scattered places.
 """
 
 from __future__ import annotations
@@ -12,14 +14,15 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def sweep(matrix, order, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, trans, scatter,
-          value):
-    """Eq. 3 for every metaball of ``order``, in that order; ``matrix`` (flat) updated in place,
-    I_p written to ``value`` (input order)."""
-    for r in range(order.shape[0]):
-        p = order[r]
-        c = cls[p]
-        base = centre[p]
+def sweep(matrix, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, trans, scatter, value,
+          reverse):
+    """Eq. 3 for every rank, first to last (last to first if ``reverse``); ``matrix`` (flat)
+    updated in place, I_p written to ``value`` (by rank)."""
+    n = centre.shape[0]
+    for i in range(n):
+        r = n - 1 - i if reverse else i
+        c = cls[r]
+        base = centre[r]
         nf = n_fp[c]
         fp = 0.0
         disc = 0.0
@@ -29,42 +32,43 @@ def sweep(matrix, order, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, t
             disc += v * w_disc[c, k]
         for k in range(nf, n_disc[c]):
             disc += matrix[base + off[c, k]] * w_disc[c, k]
-        got = fp * trans[p] + disc * scatter[p]
+        got = fp * trans[r] + disc * scatter[r]
         for k in range(nf):
             e = base + off[c, k]
             matrix[e] += raw_fp[c, k] * (got - matrix[e])
-        value[p] = got
+        value[r] = got
 
 
 @njit(cache=True, nogil=True)
-def sweep_with_beam(matrix, beam, order, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc,
-                    trans, scatter, value, value_beam, arriving):
-    """:func:`sweep` plus the unscattered beam in ``beam`` (Eq. 3 without its scattering term):
-    D_p to ``value_beam`` and the light arriving at p (the footprint mean, I_{p-1}) to
-    ``arriving``."""
-    for r in range(order.shape[0]):
-        p = order[r]
-        c = cls[p]
-        base = centre[p]
+def sweep_with_beam(both, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, trans, scatter,
+                    value, reverse):
+    """:func:`sweep` over ``both`` (cells, 2): the matrix beside the unscattered beam (Eq. 3
+    without its scattering term), one cache line for the two. ``value`` (ranks, 3) gets I_p,
+    D_p and the light arriving at p (the footprint mean, I_{p-1})."""
+    n = centre.shape[0]
+    for i in range(n):
+        r = n - 1 - i if reverse else i
+        c = cls[r]
+        base = centre[r]
         nf = n_fp[c]
         fp = 0.0
         fp_beam = 0.0
         disc = 0.0
         for k in range(nf):
             e = base + off[c, k]
-            v = matrix[e]
+            v = both[e, 0]
             fp += v * w_fp[c, k]
-            fp_beam += beam[e] * w_fp[c, k]
+            fp_beam += both[e, 1] * w_fp[c, k]
             disc += v * w_disc[c, k]
         for k in range(nf, n_disc[c]):
-            disc += matrix[base + off[c, k]] * w_disc[c, k]
-        got = fp * trans[p] + disc * scatter[p]
-        got_beam = fp_beam * trans[p]
+            disc += both[base + off[c, k], 0] * w_disc[c, k]
+        got = fp * trans[r] + disc * scatter[r]
+        got_beam = fp_beam * trans[r]
         for k in range(nf):
             e = base + off[c, k]
             w = raw_fp[c, k]
-            matrix[e] += w * (got - matrix[e])
-            beam[e] += w * (got_beam - beam[e])
-        value[p] = got
-        value_beam[p] = got_beam
-        arriving[p] = fp
+            both[e, 0] += w * (got - both[e, 0])
+            both[e, 1] += w * (got_beam - both[e, 1])
+        value[r, 0] = got
+        value[r, 1] = got_beam
+        value[r, 2] = fp

@@ -245,24 +245,29 @@ class LoopPlan:
 
     def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray, loop):
         self.loop, self.n_batches = loop, len(layout.order)  # one metaball a step
-        self.cls, self.tables = _class_tables(layout)
-        self.centre = np.ascontiguousarray(layout.center_flat, dtype=np.int64)
-        self.orders = {False: np.ascontiguousarray(layout.order, dtype=np.int64)}
-        self.orders[True] = self.orders[False][::-1].copy()
-        self.trans = np.ascontiguousarray(trans, dtype=DTYPE)
-        self.scatter = np.ascontiguousarray(scatter, dtype=DTYPE)
+        cls, self.tables = _class_tables(layout)
+        self.order = layout.order
+        # Per-metaball data by rank (processing order), so the loop streams through it.
+        self.ranked = (np.ascontiguousarray(layout.center_flat[self.order], dtype=np.int64),
+                       np.ascontiguousarray(cls[self.order], dtype=np.int64))
+        self.trans = np.ascontiguousarray(trans[self.order], dtype=DTYPE)
+        self.scatter = np.ascontiguousarray(scatter[self.order], dtype=DTYPE)
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None):
         off, w_fp, w_disc, n_fp, n_disc, raw_fp = self.tables
-        stencils = (self.orders[reverse], self.centre, self.cls, off, w_fp, w_disc, raw_fp,
-                    n_fp, n_disc, self.trans, self.scatter)
-        value = np.zeros(len(self.cls), DTYPE)
+        stencils = (*self.ranked, off, w_fp, w_disc, raw_fp, n_fp, n_disc, self.trans,
+                    self.scatter)
         if direct is None:
-            self.loop.sweep(matrix, *stencils, value)
-            return value
-        beam, arriving = np.zeros_like(value), np.zeros_like(value)
-        self.loop.sweep_with_beam(matrix, direct, *stencils, value, beam, arriving)
-        return value, beam, arriving
+            ranked = np.zeros(len(self.order), DTYPE)
+            self.loop.sweep(matrix, *stencils, ranked, reverse)
+        else:
+            both = np.stack([matrix, direct], axis=1)
+            ranked = np.zeros((len(self.order), 3), DTYPE)
+            self.loop.sweep_with_beam(both, *stencils, ranked, reverse)
+            matrix[:], direct[:] = both[:, 0], both[:, 1]
+        out = np.empty_like(ranked)
+        out[self.order] = ranked
+        return out if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
 
 def _class_tables(layout: Layout):
@@ -270,7 +275,9 @@ def _class_tables(layout: Layout):
     and the classes' tables (:func:`_stencil_tables`). Refuses a first pass that would touch
     more than MAX_STENCIL_ENTRIES matrix entries."""
     n_phase = PHASES * PHASES
-    codes, cls = np.unique(layout.fp_key * n_phase + layout.phase, return_inverse=True)
+    code = layout.fp_key * n_phase + layout.phase
+    present = np.bincount(code) > 0  # np.unique(code, return_inverse=True), without its sort
+    codes, cls = np.flatnonzero(present), (np.cumsum(present) - 1)[code]
     tables = _stencil_tables(layout, codes // n_phase, codes % n_phase)
     n_fp, n_disc = tables[3], tables[4]
     entries = int(n_disc[cls].sum())
@@ -289,16 +296,16 @@ def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     dy, dx = np.mgrid[-reach : reach + 1, -reach : reach + 1]
     dy, dx = dy.ravel(), dx.ravel()
     centre = (2 * reach + 1) * reach + reach
-    ox, oy = layout.offset(phases)
-    dist = np.hypot(dx[None, :] - ox[:, None], dy[None, :] - oy[:, None])
+    phase_set, by_phase = np.unique(phases, return_inverse=True)
+    ox, oy = layout.offset(phase_set)
+    dist = np.hypot(dx[None, :] - ox[:, None], dy[None, :] - oy[:, None])  # per phase
     w_fp, w_disc = _weights(layout.footprint_radius(keys)[:, None],
-                            layout.read_radius(keys)[:, None], dist, centre)
+                            layout.read_radius(keys)[:, None], dist[by_phase], centre)
     in_fp, in_disc = w_fp > 0, w_disc > 0
-    rank = np.where(in_fp, 0, np.where(in_disc, 1, 2)) * (4 * reach * reach + 8) + dist
-    order = np.argsort(rank, axis=1, kind="stable")
     n_fp, n_disc = in_fp.sum(axis=1), in_disc.sum(axis=1)
     width = int(n_disc.max())
-    order = order[:, :width]
+    order = _footprint_then_ring(dist, by_phase, in_fp, in_disc & ~in_fp, width,
+                                 4 * reach * reach + 8)
     live = np.arange(width)[None, :] < n_disc[:, None]
     flat = (dy * layout.shape[1] + dx)[order]
     off = np.where(live, flat, layout.shape[0] * layout.shape[1])  # pads: one matrix further
@@ -308,3 +315,19 @@ def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     wd /= wd.sum(axis=1, keepdims=True)
     raw_fp = np.take_along_axis(w_fp, order, axis=1) * (np.arange(width)[None, :] < n_fp[:, None])
     return off, wf, wd, n_fp, n_disc, raw_fp
+
+
+def _footprint_then_ring(dist, by_phase, in_fp, in_ring, width, big):
+    """Each class's stencil elements (rows of ``in_fp``, ``in_ring``): the footprint, then the
+    ring, each nearest first, ties by element index, padded with element 0 to ``width``. The
+    order of a stable argsort of ``category * big + distance`` per class (the ring's key rounded
+    the same way), sorted once per sub-element phase (``dist`` rows) instead of once per class."""
+    near = np.argsort(dist, axis=1, kind="stable")[by_phase]
+    near_ring = np.argsort(big + dist, axis=1, kind="stable")[by_phase]
+    rows = np.arange(len(by_phase))[:, None]
+    keep = np.concatenate([in_fp[rows, near], in_ring[rows, near_ring]], axis=1)
+    picked = np.concatenate([near, near_ring], axis=1)
+    r, c = np.nonzero(keep)
+    order = np.zeros((len(by_phase), width), np.int64)
+    order[r, (np.cumsum(keep, axis=1) - 1)[r, c]] = picked[r, c]
+    return order
