@@ -51,13 +51,15 @@ def light(mb, method="fast", scale=SCALE):
 
 
 def timed(fn, repeats):
-    """(fastest ms, median ms, the last result) over ``repeats`` runs."""
-    wall, out = [], None
+    """(fastest ms, median ms, the fastest run's result) over ``repeats`` runs."""
+    wall, best = [], None
     for _ in range(repeats):
         t = time.perf_counter()
         out = fn()
         wall.append(time.perf_counter() - t)
-    return float(np.min(wall)) * 1e3, float(np.median(wall)) * 1e3, out
+        if wall[-1] == min(wall):
+            best = out
+    return float(np.min(wall)) * 1e3, float(np.median(wall)) * 1e3, best
 
 
 def max_rel_diff(res, ref):

@@ -1,6 +1,7 @@
 """CloudMatrix core: recording-matrix lighting of metaball clouds (Wu, Allgöwer, Nüesch).
 
-Pure NumPy; imports no bpy, so it runs in tests, scripts and inside Blender alike.
+NumPy (numba, where it imports, compiles the first pass: cloudmatrix.kernels); imports no bpy, so
+it runs in tests, scripts and inside Blender alike.
 """
 
 from . import brute_force, lod, presets, shapes

@@ -88,6 +88,5 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     cloud = Metaballs([[0.0, 0.0, 0.0], [0.1, 0.0, 0.5]], [0.5, 0.4])
     sun = DirectionalLight((0.2, 0.1, -1.0))
-    first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)
-    first_pass(cloud, [sun])
+    first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)  # the sky sweeps without beam
     return time.perf_counter() - t0
