@@ -99,6 +99,17 @@ def test_several_lights_and_point_light_inside(kernel):
         assert_same(pf.rgb, pr.rgb)
 
 
+def test_sky_without_a_sun_matches_reference(kernel):
+    """The sky swept from above on its own layout (no sun, or only a point light): a kernel that
+    swept it in the wrong direction or reused the point light's matrix would differ."""
+    mb = shapes.cumulus(1500, seed=6)
+    fast, ref = both(mb, [], kernel, ambient=SKY, scale=0.5)
+    assert_same(fast.ambient, ref.ambient)
+    fast, ref = both(mb, [cm.PointLight((0.0, 0.0, 2.0), 3.0)], kernel, ambient=SKY, direct=True)
+    assert_same(fast.intensity, ref.intensity)
+    assert_same(fast.parts[0].direct, ref.parts[0].direct)
+
+
 def test_tiny_footprints_and_huge_scale_factor(kernel):
     mb = shapes.box(600, seed=5)
     fast, ref = both(mb, [SUN], kernel, ambient=SKY, scale=0.01)  # footprints below one element
