@@ -74,11 +74,12 @@ def _element_size(light, metaballs, pixel_size, scale) -> float:
 
 
 class _Sweeper:
-    """Runs the forward and reverse sweeps of one light with the chosen method and kernel."""
+    """Runs the forward and reverse sweeps of one light with the chosen kernel ("numba",
+    "numpy" or "reference")."""
 
-    def __init__(self, layout: Layout, trans, scatter, method, kernel):
-        self.layout, self.trans, self.scatter, self.method = layout, trans, scatter, method
-        if method == "reference":
+    def __init__(self, layout: Layout, trans, scatter, kernel):
+        self.layout, self.trans, self.scatter = layout, trans, scatter
+        if kernel == "reference":
             self.plan = None
         elif kernel == "numba":
             self.plan = LoopPlan(layout, trans, scatter, kernels._loop())
@@ -182,7 +183,7 @@ def first_pass(
         t0 = time.perf_counter()
         elem = _element_size(light, metaballs, pixel_size, scale)
         layout = make_layout(metaballs.centers, metaballs.radii, light, elem, ring_factor)
-        sweeper = _Sweeper(layout, trans, scatter, method, kernel)
+        sweeper = _Sweeper(layout, trans, scatter, kernel)
         t1 = time.perf_counter()
         matrix = np.ones(layout.shape[0] * layout.shape[1], DTYPE)
         beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
@@ -220,7 +221,7 @@ def first_pass(
     if ambient is not None:
         t0 = time.perf_counter()
         ambient_rgb = _ambient(metaballs, ambient, dominant, total_lum, trans, scatter,
-                               pixel_size, scale, ring_factor, method, kernel)
+                               pixel_size, scale, ring_factor, kernel)
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
 
@@ -236,7 +237,7 @@ def first_pass(
 
 
 def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size, scale,
-             ring_factor, method, kernel) -> np.ndarray:
+             ring_factor, kernel) -> np.ndarray:
     """The paper's supplementary sweep: the differences between the sky and what the dominant
     sun left on the far side, swept back toward the sun; capped so the sky never lifts a
     metaball above the sky's own strength."""
@@ -248,7 +249,7 @@ def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size
         sky = DirectionalLight(SKY_DIRECTION)
         layout = make_layout(metaballs.centers, metaballs.radii, sky,
                              pixel_size / scale, ring_factor)
-        sweeper = _Sweeper(layout, trans, scatter, method, kernel)
+        sweeper = _Sweeper(layout, trans, scatter, kernel)
         value = sweeper.run(np.ones(layout.shape[0] * layout.shape[1], DTYPE))
     else:
         sweeper, matrix, strength = dominant
