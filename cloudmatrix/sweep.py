@@ -289,9 +289,35 @@ def _class_tables(layout: Layout):
     return cls, tables
 
 
+#: Stencils of the last few class sets. A relight of the same cloud meets the same classes
+#: (radius keys and phases) frame after frame; only the flat offsets follow the matrix width.
+_STENCILS: dict = {}
+_STENCILS_KEPT = 8
+
+
 def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     """Per class (radius key, sub-element phase): flat element offsets sorted footprint first,
     the normalised footprint and disc weights, and the footprint and disc counts."""
+    r_fp, r_read = layout.footprint_radius(keys), layout.read_radius(keys)
+    ox, oy = layout.offset(phases)
+    reach = layout.reach(keys)
+    # Keyed on everything the stencils are made of, so a changed layout rule cannot hit.
+    key = tuple(np.asarray(a).tobytes() for a in (r_fp, r_read, ox, oy, reach))
+    local = _STENCILS.get(key)
+    if local is None:
+        local = _local_stencils(layout, keys, phases)
+        while len(_STENCILS) >= _STENCILS_KEPT:
+            _STENCILS.pop(next(iter(_STENCILS)), None)
+        _STENCILS[key] = local
+    dy, dx, wf, wd, n_fp, n_disc, raw_fp = local
+    live = np.arange(dy.shape[1])[None, :] < n_disc[:, None]
+    off = np.where(live, dy * layout.shape[1] + dx, layout.shape[0] * layout.shape[1])
+    return off, wf, wd, n_fp, n_disc, raw_fp  # pads of ``off``: one matrix further
+
+
+def _local_stencils(layout: Layout, keys: np.ndarray, phases: np.ndarray):
+    """:func:`_stencil_tables` before the matrix width is known: each entry's (dy, dx) from the
+    centre element instead of its flat offset; arrays read-only (they are shared)."""
     reach = int(layout.reach(keys).max())
     dy, dx = np.mgrid[-reach : reach + 1, -reach : reach + 1]
     dy, dx = dy.ravel(), dx.ravel()
@@ -307,14 +333,15 @@ def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     order = _footprint_then_ring(dist, by_phase, in_fp, in_disc & ~in_fp, width,
                                  4 * reach * reach + 8)
     live = np.arange(width)[None, :] < n_disc[:, None]
-    flat = (dy * layout.shape[1] + dx)[order]
-    off = np.where(live, flat, layout.shape[0] * layout.shape[1])  # pads: one matrix further
     wf = np.take_along_axis(w_fp, order, axis=1) * live
     wd = np.take_along_axis(w_disc, order, axis=1) * live
     wf /= wf.sum(axis=1, keepdims=True)
     wd /= wd.sum(axis=1, keepdims=True)
     raw_fp = np.take_along_axis(w_fp, order, axis=1) * (np.arange(width)[None, :] < n_fp[:, None])
-    return off, wf, wd, n_fp, n_disc, raw_fp
+    local = (dy[order], dx[order], wf, wd, n_fp, n_disc, raw_fp)
+    for a in local:
+        a.setflags(write=False)
+    return local
 
 
 def _footprint_then_ring(dist, by_phase, in_fp, in_ring, width, big):

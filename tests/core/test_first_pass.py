@@ -110,6 +110,17 @@ def test_sky_without_a_sun_matches_reference(kernel):
     assert_same(fast.parts[0].direct, ref.parts[0].direct)
 
 
+def test_stencils_follow_ring_factor_and_scale_on_a_relit_cloud(kernel):
+    """The same cloud lit again with another ring, scale or sun: stencils kept from the last
+    frame (the class tables' cache) must not be reused where the ring or radii differ, and a
+    reused one must take the new matrix width."""
+    mb = shapes.cumulus(800, seed=7)
+    for ring, scale, sun in ((0.1, 0.5, SUN), (0.6, 0.5, SUN), (0.6, 0.7, SUN),
+                             (0.6, 0.7, cm.DirectionalLight((1.0, 0.2, -0.1)))):
+        fast, ref = both(mb, [sun], kernel, ambient=SKY, ring_factor=ring, scale=scale)
+        assert_same(fast.intensity, ref.intensity)
+
+
 def test_tiny_footprints_and_huge_scale_factor(kernel):
     mb = shapes.box(600, seed=5)
     fast, ref = both(mb, [SUN], kernel, ambient=SKY, scale=0.01)  # footprints below one element
