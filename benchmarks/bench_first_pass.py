@@ -50,16 +50,28 @@ def light(mb, method="fast", scale=SCALE):
                          **presets.PHYSICAL_FIRST_PASS)
 
 
-def timed(fn, repeats):
-    """(fastest ms, median ms, the fastest run's result) over ``repeats`` runs."""
-    wall, best = [], None
-    for _ in range(repeats):
+class Runs:
+    """Wall times of one case, gathered over rounds that interleave the cases, so a neighbour's
+    load spreads over all of them; keeps the fastest run's result."""
+
+    def __init__(self):
+        self.ms, self.best = [], None
+
+    def run(self, fn):
         t = time.perf_counter()
         out = fn()
-        wall.append(time.perf_counter() - t)
-        if wall[-1] == min(wall):
-            best = out
-    return float(np.min(wall)) * 1e3, float(np.median(wall)) * 1e3, best
+        ms = (time.perf_counter() - t) * 1e3
+        if not self.ms or ms < min(self.ms):
+            self.best = out
+        self.ms.append(ms)
+
+    @property
+    def fastest(self):
+        return float(np.min(self.ms))
+
+    @property
+    def median(self):
+        return float(np.median(self.ms))
 
 
 def max_rel_diff(res, ref):
@@ -77,64 +89,79 @@ def peak_mb(fn):
 
 
 def against_reference(reps, ref_reps, names):
-    """Both kernels and the loop on the two 24k clouds."""
+    """Both kernels and the loop on the two 24k clouds; each round one reference run, then a
+    share of each kernel's runs."""
     rows = []
     print("\n# 24 000 metaballs: kernel vs the paper's loop (ratio = reference / fast)")
     print(f"{'cloud':>8} {'kernel':>9} {'fastest':>9} {'median':>9} {'x fastest':>10} "
           f"{'x median':>9} {'max diff':>9}  parts ms (fastest run)")
     for cloud, mb in clouds(24_000).items():
-        ref_min, ref_med, ref = timed(lambda mb=mb: light(mb, "reference"), ref_reps)
-        print(f"{cloud:>8} {'reference':>9} {ref_min:>9.0f} {ref_med:>9.0f}")
-        for name in names:
-            kernels.select(name)
-            fast_min, fast_med, res = timed(lambda mb=mb: light(mb), reps)
-            diff = max_rel_diff(res, ref)
+        ref, fast = Runs(), {name: Runs() for name in names}
+        for _ in range(ref_reps):
+            ref.run(lambda mb=mb: light(mb, "reference"))
+            for name in names:
+                kernels.select(name)
+                for _ in range(-(-reps // ref_reps)):
+                    fast[name].run(lambda mb=mb: light(mb))
+        print(f"{cloud:>8} {'reference':>9} {ref.fastest:>9.0f} {ref.median:>9.0f}")
+        for name, runs in fast.items():
+            res = runs.best
+            diff = max_rel_diff(res, ref.best)
             parts = {k: round(v, 1) for k, v in res.timings.items()}
-            print(f"{cloud:>8} {name:>9} {fast_min:>9.1f} {fast_med:>9.1f} "
-                  f"{ref_min / fast_min:>10.0f} {ref_med / fast_med:>9.0f} {diff:>9.1e}  {parts}")
-            rows.append(dict(cloud=cloud, kernel=res.kernel, fastest_ms=fast_min,
-                             median_ms=fast_med, reference_fastest_ms=ref_min,
-                             reference_median_ms=ref_med, ratio_fastest=ref_min / fast_min,
-                             ratio_median=ref_med / fast_med, max_rel_diff=diff,
-                             matrix=res.matrix_shape, batches=res.parts[0].n_batches,
-                             parts_ms=parts))
+            x_min, x_med = ref.fastest / runs.fastest, ref.median / runs.median
+            print(f"{cloud:>8} {name:>9} {runs.fastest:>9.1f} {runs.median:>9.1f} "
+                  f"{x_min:>10.0f} {x_med:>9.0f} {diff:>9.1e}  {parts}")
+            rows.append(dict(cloud=cloud, kernel=res.kernel, fastest_ms=runs.fastest,
+                             median_ms=runs.median, reference_fastest_ms=ref.fastest,
+                             reference_median_ms=ref.median, ratio_fastest=x_min,
+                             ratio_median=x_med, max_rel_diff=diff, matrix=res.matrix_shape,
+                             batches=res.parts[0].n_batches, parts_ms=parts))
     kernels.select("auto")
     return rows
 
 
 def scaling(sizes, reps):
-    """The numba kernel from 2k to 200k metaballs, both clouds."""
+    """The numba kernel from 2k to 200k metaballs, both clouds, all sizes in every round."""
+    cases = {(n, cloud): mb for n in sizes for cloud, mb in clouds(n).items()}
+    runs = {case: Runs() for case in cases}
+    for _ in range(reps):
+        for case, mb in cases.items():
+            runs[case].run(lambda mb=mb: light(mb))
     rows = []
     print("\n# numba kernel, growth with N (ms per 1 000 metaballs should stay flat)")
     print(f"{'N':>8} {'cloud':>8} {'fastest':>9} {'median':>9} {'ms/1k':>7} {'matrix':>11} "
           f"{'peak MB':>8}")
-    for n in sizes:
-        for cloud, mb in clouds(n).items():
-            fast_min, fast_med, res = timed(lambda mb=mb: light(mb), reps if n <= 24_000 else 3)
-            mem = peak_mb(lambda mb=mb: light(mb))
-            shape = "x".join(map(str, res.matrix_shape))
-            print(f"{n:>8} {cloud:>8} {fast_min:>9.1f} {fast_med:>9.1f} "
-                  f"{fast_min / n * 1e3:>7.2f} {shape:>11} {mem:>8.1f}")
-            rows.append(dict(n=n, cloud=cloud, kernel=res.kernel, fastest_ms=fast_min,
-                             median_ms=fast_med, ms_per_1k=fast_min / n * 1e3,
-                             matrix=res.matrix_shape, peak_mb=mem,
-                             parts_ms={k: round(v, 2) for k, v in res.timings.items()}))
+    for (n, cloud), mb in cases.items():
+        r = runs[n, cloud]
+        mem = peak_mb(lambda mb=mb: light(mb))
+        shape = "x".join(map(str, r.best.matrix_shape))
+        print(f"{n:>8} {cloud:>8} {r.fastest:>9.1f} {r.median:>9.1f} "
+              f"{r.fastest / n * 1e3:>7.2f} {shape:>11} {mem:>8.1f}")
+        rows.append(dict(n=n, cloud=cloud, kernel=r.best.kernel, fastest_ms=r.fastest,
+                         median_ms=r.median, ms_per_1k=r.fastest / n * 1e3,
+                         matrix=r.best.matrix_shape, peak_mb=mem,
+                         parts_ms={k: round(v, 2) for k, v in r.best.timings.items()}))
     return rows
 
 
 def scale_factor(reps):
     """The paper's scaling factor as the speed/accuracy knob (24k cumulus, numba)."""
+    scales = (1.0, 0.5, 0.35, 0.25, 0.125)
+    mb = clouds(24_000)["cumulus"]
+    runs = {s: Runs() for s in scales}
+    for _ in range(reps):
+        for s in scales:
+            runs[s].run(lambda s=s: light(mb, scale=s))
+    full = runs[1.0].best
     rows = []
     print("\n# the paper's scaling factor (24k cumulus, numba; error vs scale 1.0)")
     print(f"{'scale':>6} {'footprint':>9} {'fastest':>9} {'median':>9} {'mean rel err':>13}")
-    mb = clouds(24_000)["cumulus"]
-    full = light(mb, scale=1.0)
-    for scale in (1.0, 0.5, 0.35, 0.25, 0.125):
-        fast_min, fast_med, res = timed(lambda s=scale: light(mb, scale=s), reps)
-        err = float(np.abs(res.intensity - full.intensity).mean() / np.abs(full.intensity).mean())
-        print(f"{scale:>6} {10 * scale:>8.1f}e {fast_min:>9.1f} {fast_med:>9.1f} {err:>13.4f}")
-        rows.append(dict(scale=scale, footprint_elements=10 * scale, fastest_ms=fast_min,
-                         median_ms=fast_med, mean_rel_err_vs_scale1=err))
+    for s, r in runs.items():
+        err = float(np.abs(r.best.intensity - full.intensity).mean()
+                    / np.abs(full.intensity).mean())
+        print(f"{s:>6} {10 * s:>8.1f}e {r.fastest:>9.1f} {r.median:>9.1f} {err:>13.4f}")
+        rows.append(dict(scale=s, footprint_elements=10 * s, fastest_ms=r.fastest,
+                         median_ms=r.median, mean_rel_err_vs_scale1=err))
     return rows
 
 
@@ -165,7 +192,7 @@ def main(argv=None):
                     help="fewer repeats, one reference run, sizes 2k, 24k and 200k only")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
-    reps, ref_reps = (3, 1) if args.quick else (11, 3)
+    reps, ref_reps = (3, 1) if args.quick else (12, 3)
     sizes = [2_000, 24_000, 200_000] if args.quick else [2_000, 6_000, 24_000, 60_000, 100_000,
                                                           200_000]
     names = ["numba", "numpy"] if kernels.available() else ["numpy"]
