@@ -307,7 +307,7 @@ def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     if local is None:
         local = _local_stencils(layout, keys, phases)
         while len(_STENCILS) >= _STENCILS_KEPT:
-            _STENCILS.pop(next(iter(_STENCILS)), None)
+            _STENCILS.pop(next(iter(_STENCILS), None), None)  # oldest; safe beside a thread
         _STENCILS[key] = local
     dy, dx, wf, wd, n_fp, n_disc, raw_fp = local
     live = np.arange(dy.shape[1])[None, :] < n_disc[:, None]
