@@ -1,9 +1,10 @@
 """CloudMatrix core: recording-matrix lighting of metaball clouds (Wu, Allgöwer, Nüesch).
 
-Pure NumPy; imports no bpy, so it runs in tests, scripts and inside Blender alike.
+NumPy (numba, where it imports, compiles the first pass: cloudmatrix.kernels); imports no bpy, so
+it runs in tests, scripts and inside Blender alike.
 """
 
-from . import lod, presets, shapes
+from . import kernels, lod, presets, shapes
 from .composite import Camera, SplitPhase, composite, shade
 from .first_pass import FirstPassResult, LightPart, default_pixel_size, first_pass
 from .lights import Ambient, DirectionalLight, PointLight
@@ -21,6 +22,7 @@ __all__ = [
     "PointLight",
     "default_pixel_size",
     "first_pass",
+    "kernels",
     "lod",
     "presets",
     "shade",

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 
 NAMES = ("auto", "numba", "numpy")
 ENV_VAR = "CLOUDMATRIX_KERNEL"
@@ -25,7 +26,17 @@ def _check_name(name, where: str) -> str:
     return choice
 
 
-_choice = _check_name(os.environ.get(ENV_VAR, "") or "auto", ENV_VAR)
+def _choice_from_environment() -> str:
+    """The choice ENV_VAR asks for; a misspelt value warns and means "auto", so a typo on a
+    render node neither stops the add-on from registering nor silently forces a kernel."""
+    try:
+        return _check_name(os.environ.get(ENV_VAR, "") or "auto", ENV_VAR)
+    except ValueError as exc:
+        warnings.warn(f"{exc}; using 'auto'", RuntimeWarning, stacklevel=2)
+        return "auto"
+
+
+_choice = _choice_from_environment()
 
 
 def available() -> bool:
@@ -88,6 +99,5 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     cloud = Metaballs([[0.0, 0.0, 0.0], [0.1, 0.0, 0.5]], [0.5, 0.4])
     sun = DirectionalLight((0.2, 0.1, -1.0))
-    first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)
-    first_pass(cloud, [sun])
+    first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)  # the sky sweeps without beam
     return time.perf_counter() - t0

@@ -15,7 +15,6 @@ page that still lists a function the code has dropped.
 from __future__ import annotations
 
 import ast
-import importlib.util
 import inspect
 import re
 import types
@@ -26,9 +25,6 @@ import pytest
 import cloudmatrix as cm
 
 API_MD = Path(__file__).resolve().parents[2] / "docs" / "api.md"
-#: submodules documented before their branch is merged (cloudmatrix.kernels); once the module
-#: exists it is checked like any other, so the entry can then be deleted
-PENDING_MODULES = ("kernels",)
 
 _SIGNATURE = re.compile(r"^(cm(?:\.\w+)+)\(", re.M)
 _MENTION = re.compile(r"(?<![\w.])(cm(?:\.\w+)+)(?![\w(])")
@@ -188,18 +184,11 @@ def _resolve(qual: str):
     return obj
 
 
-def _pending(qual: str) -> bool:
-    module = qual.split(".")[1]
-    return module in PENDING_MODULES and importlib.util.find_spec(f"cloudmatrix.{module}") is None
-
-
 def test_nothing_documented_is_gone_from_the_code():
     _, signatures, mentions = documented()
     public = public_api()
     gone = []
     for qual in sorted(set(signatures) | mentions):
-        if _pending(qual):
-            continue
         try:
             _resolve(qual)
         except AttributeError:

@@ -77,10 +77,13 @@ def test_environment_variable_forces_each_path(env, expected):
 
 
 def test_unknown_kernel_names_are_refused():
-    """Catches a misspelt choice that silently runs some kernel."""
-    out = run_python("import cloudmatrix", kernel_env="fortran")
-    assert out.returncode != 0
+    """Catches a misspelt choice that silently runs some kernel: the environment variable warns
+    with the accepted names and falls back to auto (an add-on must still register), select()
+    refuses."""
+    out = run_python("import cloudmatrix; print(cloudmatrix.kernels._choice)", kernel_env="fortran")
+    assert out.returncode == 0, out.stderr
     assert "CLOUDMATRIX_KERNEL = 'fortran'" in out.stderr and "auto, numba, numpy" in out.stderr
+    assert "using 'auto'" in out.stderr and out.stdout.split() == ["auto"]
     with pytest.raises(ValueError, match="kernel = 'cuda'"):
         kernels.select("cuda")
 
