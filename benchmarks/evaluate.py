@@ -239,13 +239,14 @@ def _score(truth, clouds, render) -> dict:
 def evaluate_model(truth, model, scale, method="fast", clouds=TEST, intensity_fn=None,
                    auto=False):
     """Errors of one model over clouds x suns; ``auto``: pixel size and scale from the camera
-    (cloudmatrix.lod), ``scale`` ignored."""
+    (cloudmatrix.budget), ``scale`` ignored."""
     def render(name, sun):
         intensity = intensity_fn(name, sun) if intensity_fn else None
         pixel, s = None, scale
         if auto:
-            plan = cm.lod.plan_for_camera(metaballs(name), camera(name))
-            pixel, s = plan.pixel_size, plan.scale
+            mb = metaballs(name)
+            pixel = cm.budget.pixel_size_at(mb.centers, camera(name))
+            s = cm.budget.choose_scale(mb.radii, pixel)
         total, beam, t_fp, t_c = unit_phase_images(
             name, sun, scale=s, method=method, forward_fraction=model["forward_fraction"],
             ring_factor=model["ring_factor"], sample_depth=model.get("sample_depth", 1.0),

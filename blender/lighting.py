@@ -208,6 +208,14 @@ def read_cloud(cloud, depsgraph=None) -> dict:
     return out
 
 
+def empty_arrays() -> dict:
+    """A cloud state with no points (particles not born yet)."""
+    out = {"P": np.zeros((0, 3))}
+    out.update({name: np.zeros(0) for name in nodes.POINT_FLOATS})
+    out.update({name: np.zeros((0, 3)) for name in nodes.POINT_VECTORS})
+    return out
+
+
 # --------------------------------------------------------------------------- first pass
 
 
@@ -343,6 +351,12 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
         key = (smp.key(), sig)
         if not force and state.get("key") == key:
             return "skipped"
+        if not len(smp):  # particles not born yet: an empty cloud until they are
+            write_cloud(cloud, empty_arrays(), depsgraph)
+            state["key"] = key
+            stats.update(count=0, matrix="-", ms=0.0, status=f"no particles alive at frame "
+                         f"{frame}", frame=frame)
+            return "relit"
         arrays, res = light_cloud(props, smp, lights, ambient)
         write_cloud(cloud, arrays, depsgraph)
         state["key"] = key

@@ -265,11 +265,12 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     measured_for: StringProperty(options={"HIDDEN"})
     measured_volume: FloatProperty(options={"HIDDEN"})
     measured_count: IntProperty(options={"HIDDEN"})
+    measured_radius: FloatProperty(options={"HIDDEN"})
     measured_view: FloatProperty(options={"HIDDEN"})
     measured_extent: FloatProperty(default=1.0, options={"HIDDEN"})
     resolved_for: StringProperty(options={"HIDDEN"})
     resolved_spacing: FloatProperty(options={"HIDDEN"})
-    resolved_stride: IntProperty(default=1, options={"HIDDEN"})
+    resolved_cap: IntProperty(default=1, options={"HIDDEN"})
     resolved_pixel_size: FloatProperty(options={"HIDDEN"})
 
     # --- bake cache ---

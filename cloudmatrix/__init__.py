@@ -3,7 +3,7 @@
 Pure NumPy; imports no bpy, so it runs in tests, scripts and inside Blender alike.
 """
 
-from . import brute_force, lod, presets, shapes
+from . import brute_force, budget, fill, presets, shapes
 from .composite import Camera, SplitPhase, composite, shade
 from .first_pass import FirstPassResult, LightPart, default_pixel_size, first_pass
 from .lights import Ambient, DirectionalLight, PointLight
@@ -18,11 +18,12 @@ __all__ = [
     "Metaballs",
     "SplitPhase",
     "brute_force",
+    "budget",
     "composite",
     "PointLight",
     "default_pixel_size",
+    "fill",
     "first_pass",
-    "lod",
     "presets",
     "shade",
     "shapes",

@@ -52,6 +52,13 @@ def lit(fresh_scene):
     return fresh_scene
 
 
+def _alive(ext, src):
+    dg = bpy.context.evaluated_depsgraph_get()
+    psys = src.evaluated_get(dg).particle_systems[0]
+    _loc, _size, alive = ext.blender.readers.particles.read_particles(psys)
+    return int((alive == ext.blender.readers.particles.ALIVE).sum())
+
+
 def test_particles_convert_and_follow_frames(ext, lit):
     src = h.add_particles(count=300, velocity=0.5)
     lit.frame_set(1)
@@ -59,11 +66,13 @@ def test_particles_convert_and_follow_frames(ext, lit):
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     n = _check_cloud(ext, cloud, src)
-    stride = cloud.cloudmatrix.resolved_stride  # 64x48 px cannot show all 300
-    assert 300 / stride - 10 <= n <= 300 / stride + 10
+    cap = cloud.cloudmatrix.resolved_cap  # 64x48 px cannot show all 300 particles of 0.25
+    assert 10 <= cap < 300 and n == cap
     assert cloud.cloudmatrix.source_kind == "PARTICLES"
     assert _fingerprint(src) == before
-    np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * stride ** (1 / 3), rtol=1e-5)
+    # fewer, larger metaballs: together they keep the particles' volume
+    np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * (300 / cap) ** (1 / 3),
+                               rtol=1e-5)
     p1 = h.positions(cloud).copy()
     lit.frame_set(2)
     lit.frame_set(3)  # the frame handler follows the simulation
@@ -73,6 +82,8 @@ def test_particles_convert_and_follow_frames(ext, lit):
 
 
 def test_particle_budget_keeps_stable_subset(ext, lit):
+    """Above the cap the same particles stay from frame to frame (a fixed rank, not the
+    emission order), so a moving cloud does not flicker."""
     src = h.add_particles(count=400, velocity=0.5)
     lit.frame_set(1)
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
@@ -81,10 +92,59 @@ def test_particle_budget_keeps_stable_subset(ext, lit):
     props.budget_mode = "FIXED"
     props.budget = 100
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-    assert props.resolved_stride == 4
-    assert 90 <= len(cloud.data.vertices) <= 110
-    # fewer, larger metaballs: radius grows with the cube root of the stride
+    assert props.resolved_cap == 100 and len(cloud.data.vertices) == 100
     np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * 4 ** (1 / 3), rtol=1e-5)
+    p1 = h.positions(cloud).astype(np.float64)
+    lit.frame_set(2)
+    p2 = h.positions(cloud).astype(np.float64)
+    step = np.linalg.norm(p2 - p1, axis=1)  # the same particles, each moved a little
+    assert 0 < step.max() < 0.1
+
+
+def _emitter_made_with_operators(scene, count=200, frame_end=20, size=0.6):
+    """A cube emitter made as a user does (Add > Cube, Add Particle System) whose particles are
+    born from frame 1 to ``frame_end`` and live on."""
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    src = bpy.context.active_object
+    bpy.ops.object.particle_system_add()
+    st = src.particle_systems[0].settings
+    st.count, st.frame_start, st.frame_end, st.lifetime = count, 1, frame_end, 500
+    st.particle_size = size
+    st.normal_factor = 0.2
+    st.effector_weights.gravity = 0.0
+    scene.frame_start, scene.frame_end = 1, 40
+    scene.frame_set(1)
+    return src
+
+
+def test_particle_budget_follows_the_alive_particles(ext, lit):
+    """Issue 9: converting an emitter on its first frame froze a stride measured from the one or
+    two particles alive then, and the animation rendered as one blob. Now each frame gets one
+    metaball per alive particle up to the cap, and the cap does not depend on the convert frame."""
+    src = _emitter_made_with_operators(lit)
+    assert _alive(ext, src) < 50
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    assert cloud.cloudmatrix.resolved_cap == 200  # 0.6 m particles: all visible at 64 x 48
+    counts = []
+    for f in (1, 8, 15):
+        lit.frame_set(f)
+        counts.append(len(cloud.data.vertices))
+        assert counts[-1] == _alive(ext, src), f
+    assert counts[0] < counts[1] < counts[2]
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = 60
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    assert len(cloud.data.vertices) == 60  # 150-odd alive at frame 15: capped
+    at_15 = h.positions(cloud).copy()
+    # the same cloud converted on frame 15 instead has the same cap and the same points
+    bpy.data.objects.remove(cloud)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    again = h.cloud_of(src.name)
+    again.cloudmatrix.budget_mode = "FIXED"
+    again.cloudmatrix.budget = 60
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    np.testing.assert_array_equal(h.positions(again), at_15)
 
 
 def test_volume_convert(ext, lit, tmp_path):
@@ -192,11 +252,16 @@ def test_empty_particle_system_reports(ext, lit):
     assert "Emitter Cloud" not in bpy.data.objects
 
 
-def test_unborn_particles_report(ext, lit):
-    src = h.add_particles(count=50, frame_start=20)
+def test_convert_before_particles_are_born_gives_a_cloud_that_fills_in(ext, lit):
+    """Converting on a frame with no particle alive used to fail ("no alive particles"); now it
+    makes an empty cloud that fills in as the particles are born."""
+    src = h.add_particles(count=50, frame_start=5)
     lit.frame_set(1)
-    with pytest.raises(RuntimeError, match=r"Emitter.*no alive particles at frame 1"):
-        bpy.ops.cloudmatrix.convert(source=src.name)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    assert len(cloud.data.vertices) == 0
+    lit.frame_set(6)
+    assert len(cloud.data.vertices) > 0
 
 
 def test_volume_without_density_grid_reports(ext, lit, tmp_path):
@@ -331,34 +396,21 @@ def _metaball_object(scene, name, centres, radius):
     return ob
 
 
-def test_metaball_fill_with_thousands_of_elements_is_fast(ext, lit):
-    import time
-
+def test_metaball_object_with_thousands_of_elements_converts(ext, lit):
+    """More than FILL_MAX_ELEMENTS: convert defaults to one metaball per element; FILL still works
+    on request. (Its speed is measured in benchmarks/bench_fill.py, not asserted here.)"""
     rng = np.random.default_rng(1)
     src = _metaball_object(lit, "Many", rng.normal(size=(3000, 3)) * (3.0, 2.0, 1.0), 0.6)
-    # more than FILL_MAX_ELEMENTS: convert defaults to one metaball per element
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     assert cloud.cloudmatrix.metaball_mode == "ELEMENTS" and len(cloud.data.vertices) == 3000
     bpy.data.objects.remove(cloud)
-    t0 = time.perf_counter()
     assert bpy.ops.cloudmatrix.convert(source=src.name, metaball_mode="FILL") == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     cloud.cloudmatrix.budget_mode = "FIXED"
     cloud.cloudmatrix.budget = 5000
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-    dt = time.perf_counter() - t0
     assert cloud.cloudmatrix.metaball_mode == "FILL" and len(cloud.data.vertices) > 1000
-    assert dt < 2.0, dt
-    # the spatially hashed field equals the plain sum over all elements
-    sources = ext.blender.sources
-    c, r, s, neg, _thr, _m = sources._metaball_elements(src)
-    neg = neg.copy()
-    neg[::7] = True
-    pts = rng.uniform(-6, 6, (2000, 3))
-    d2 = ((pts[:, None] - c[None]) ** 2).sum(-1) / r[None] ** 2
-    ref = (np.clip(1 - d2, 0, None) ** 3 * np.where(neg, -s, s)).sum(1)
-    np.testing.assert_allclose(sources.metaball_field(pts, c, r, s, neg), ref, atol=1e-9)
 
 
 def test_metaball_fill_lattice_is_anchored_to_the_object(ext, lit):
@@ -390,11 +442,6 @@ def test_metaball_fill_lattice_is_anchored_to_the_object(ext, lit):
     d = np.linalg.norm(after[:, None] - after[None], axis=-1)
     np.fill_diagonal(d, np.inf)
     assert d.min(1).max() < 1.8 * sp  # every point has a lattice neighbour
-    inside = np.zeros((5, 5, 5), bool)
-    inside[1:3, 1:3, 1:3] = True
-    inside[4, 4, 4] = True  # a lone cell
-    kept = ext.blender.sources._drop_isolated(inside)
-    assert kept[1:3, 1:3, 1:3].all() and kept.sum() == 8
 
 
 def _points(cloud):

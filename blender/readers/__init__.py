@@ -1,0 +1,123 @@
+"""Blender readers: one module per source kind, each turning a scene object into plain arrays.
+
+Every reader module has ``measure(src, depsgraph, props) -> Extent`` (what the budget needs, read
+at convert / refit) and ``read(src, depsgraph, props, frame) -> Sample`` (the frame's metaballs,
+world space). Both read the *evaluated* object of the depsgraph they are given (see
+:func:`evaluated`), raise :class:`SourceError` naming the object, and never change the source.
+The fills and budget rules they call live in the bpy-free core (``cloudmatrix.fill``,
+``cloudmatrix.budget``). A new source kind is a new module here plus one line in
+``blender/sources.py``'s ``READERS``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class SourceError(ValueError):
+    """A source that cannot become a cloud; the message names the object."""
+
+
+@dataclass
+class Sample:
+    centers: np.ndarray  # (N, 3) float64, world space
+    radii: np.ndarray  # (N,) float64 > 0, world units
+    weights: np.ndarray  # (N,) float64 >= 0: optical-depth multiplier (1 = the cloud's extinction)
+    kind: str
+
+    @classmethod
+    def empty(cls, kind: str) -> Sample:
+        return cls(np.zeros((0, 3)), np.zeros(0), np.zeros(0), kind)
+
+    def key(self) -> bytes:
+        h = hashlib.blake2b(digest_size=16)
+        for a in (self.centers, self.radii, self.weights):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.digest()
+
+    def __len__(self) -> int:
+        return len(self.radii)
+
+
+@dataclass
+class Extent:
+    """What the budget needs of a source, world space: its box, its volume (units^3), and for
+    particles the particle count and the particles' radius (both frame-independent)."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    volume: float
+    count: int = 0
+    radius: float = 0.0
+
+
+def matrix(m) -> np.ndarray:
+    return np.array(m, dtype=np.float64)
+
+
+def xform(m: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ m[:3, :3].T + m[:3, 3]
+
+
+def mean_scale(m: np.ndarray) -> float:
+    return float(abs(np.linalg.det(m[:3, :3])) ** (1.0 / 3.0))
+
+
+def is_animated(ob) -> bool:
+    """Whether ``ob`` may change over time: keyframes/drivers on it, its data or a parent,
+    constraints, particle systems, or a VDB sequence."""
+    seen = set()
+    while ob is not None and ob.name not in seen:
+        seen.add(ob.name)
+        for id_ in (ob, getattr(ob, "data", None)):
+            ad = getattr(id_, "animation_data", None)
+            if ad is not None and (ad.action is not None or len(ad.drivers) or len(ad.nla_tracks)):
+                return True
+        if len(ob.constraints) or len(getattr(ob, "particle_systems", ())):
+            return True
+        if ob.type == "VOLUME" and ob.data.is_sequence:
+            return True
+        ob = ob.parent
+    return False
+
+
+HIDDEN_IN_RENDER = (
+    "is disabled in renders (Disable in Renders), so an animation render does not evaluate it "
+    "and the cloud cannot follow its animation; hide it with ray visibility instead (Convert "
+    "with 'Hide Source', or Object > Visibility > Ray Visibility), or bake the cloud"
+)
+
+
+def _in_render(ob, depsgraph) -> bool:
+    """Whether a render's depsgraph evaluates ``ob`` (not so when it is disabled in renders,
+    directly or through its collection; it may still hold an unanimated copy of it)."""
+    return any(o.original == ob for o in depsgraph.objects)
+
+
+def evaluated(ob, depsgraph):
+    """``ob`` as ``depsgraph`` evaluated it (the original without a depsgraph).
+
+    A render's depsgraph does not evaluate an object disabled in renders: then the original is
+    used, which is right for a static object and stale for an animated one, so that case raises
+    :class:`SourceError`.
+    """
+    if depsgraph is None:
+        return ob
+    if depsgraph.mode != "RENDER" or _in_render(ob, depsgraph):
+        return ob.evaluated_get(depsgraph)
+    if is_animated(ob):
+        raise SourceError(f"Source '{ob.name}' {HIDDEN_IN_RENDER}")
+    return ob
+
+
+def input_key(*arrays_and_values) -> bytes:
+    """Hash of arrays and plain values (a fill cache's key)."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays_and_values:
+        h.update(
+            np.ascontiguousarray(a).tobytes() if isinstance(a, np.ndarray) else repr(a).encode()
+        )
+    return h.digest()

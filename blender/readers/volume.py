@@ -1,0 +1,133 @@
+"""Volume objects (OpenVDB) -> metaballs on a lattice in the grid's own index space.
+
+H5 (fluid domains, grid choice, material optics) hooks in here: ``read_density`` takes the grid
+name; ``read`` turns densities into weights in one line (``weights = ...``).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import bpy
+import numpy as np
+
+from ...cloudmatrix import budget, fill
+from . import Extent, Sample, SourceError, evaluated, matrix, mean_scale, xform
+
+
+def import_openvdb():
+    """Blender's bundled ``openvdb`` module (OpenVDB 12, nanobind)."""
+    try:
+        import openvdb
+    except ImportError:
+        scripts = bpy.utils.system_resource("SCRIPTS")
+        py = f"python{sys.version_info.major}.{sys.version_info.minor}"
+        path = os.path.join(os.path.dirname(scripts), "python", "lib", py, "site-packages")
+        if path not in sys.path:
+            sys.path.append(path)
+        import openvdb
+    return openvdb
+
+
+def volume_filepath(src, depsgraph) -> str:
+    """Absolute path of the VDB file shown at the current frame (sequences resolved by Blender)."""
+    vol = src.data
+    ev = evaluated(src, depsgraph).data
+    path = ""
+    try:
+        path = ev.grids.frame_filepath
+    except (AttributeError, RuntimeError):
+        path = ""
+    if not path:
+        path = vol.filepath
+    if not path:
+        raise SourceError(f"Volume '{src.name}' has no OpenVDB file")
+    return bpy.path.abspath(path, library=vol.library)
+
+
+
+_density_cache: dict = {}
+
+
+def read_density(src, depsgraph, grid_name: str):
+    """(density [i, j, k] float32, index of arr[0, 0, 0], index->world 4x4, key) of a volume's grid.
+
+    Indices are the grid's own (absolute) voxel indices, so a lattice anchored on them stays put
+    from frame to frame. Cached per object, file, modification time and grid.
+    """
+    path = volume_filepath(src, depsgraph)
+    if not os.path.isfile(path):
+        raise SourceError(f"Volume '{src.name}': file not found: {path}")
+    mw = matrix(evaluated(src, depsgraph).matrix_world)
+    key = (path, os.path.getmtime(path), grid_name)
+    hit = _density_cache.get(src.name)
+    if hit is None or hit[0] != key:
+        vdb = import_openvdb()
+        try:
+            metas = vdb.readAllGridMetadata(path)
+        except Exception as e:  # openvdb raises its own types
+            raise SourceError(f"Volume '{src.name}': cannot read {path}: {e}") from e
+        names = [g.name for g in metas]
+        if grid_name not in names:
+            raise SourceError(
+                f"Volume '{src.name}' has no '{grid_name}' grid "
+                f"(grids: {', '.join(names) or 'none'})"
+            )
+        grid = vdb.read(path, grid_name)
+        lo, hi = grid.evalActiveVoxelBoundingBox()
+        lo, hi = np.array(lo), np.array(hi)
+        if np.any(hi < lo):
+            raise SourceError(f"Volume '{src.name}': grid '{grid_name}' is empty")
+        arr = np.zeros(tuple(hi - lo + 1), np.float32)
+        try:
+            grid.copyToArray(arr, ijk=tuple(int(v) for v in lo))
+        except TypeError as e:
+            raise SourceError(f"Volume '{src.name}': grid '{grid_name}' is not a float grid") from e
+        t = grid.transform
+        o = np.array(t.indexToWorld((0.0, 0.0, 0.0)))
+        axes = [np.array(t.indexToWorld(tuple(float(v) for v in e))) - o for e in np.eye(3)]
+        local = np.eye(4)
+        local[:3, :3] = np.stack(axes, axis=1)
+        local[:3, 3] = o  # absolute index -> volume object space
+        _density_cache[src.name] = hit = (key, arr, lo.astype(np.int64), local)
+    _, arr, origin, local = hit
+    return arr, origin, mw @ local, key
+
+
+
+def measure(src, depsgraph, props) -> Extent:
+    arr, origin, i2w, _ = read_density(src, depsgraph, props.density_grid)
+    active = arr > props.density_threshold
+    if not active.any():
+        raise SourceError(
+            f"Volume '{src.name}': grid '{props.density_grid}' has no density "
+            f"above {props.density_threshold:g}"
+        )
+    vox = mean_scale(i2w)
+    w = xform(i2w, (np.argwhere(active) + origin).astype(float))
+    return Extent(w.min(0) - vox, w.max(0) + vox, float(active.sum()) * vox**3)
+
+
+def read(src, depsgraph, props, frame: int) -> Sample:
+    """This frame's density on a lattice whose step follows the frame's own active volume
+    (``budget.volume_block``: the resolved spacing, coarsened on a fixed ladder above the cap),
+    so a volume that grows fills in and never exceeds the cap."""
+    arr, origin, i2w, _ = read_density(src, depsgraph, props.density_grid)
+    thr = props.density_threshold
+    vox = mean_scale(i2w)
+    active = arr > thr
+    if not active.any():
+        raise SourceError(f"Volume '{src.name}': no density above {thr:g} at frame {frame}")
+    cap = props.resolved_cap
+    k = budget.volume_block(props.resolved_spacing / vox, int(active.sum()), cap)
+    ijk, dens, k = fill.fill_volume(arr, origin, k, budget.CAP_TOLERANCE * cap, thr,
+                                    budget.CAP_STEP)
+    centers = xform(i2w, ijk)
+    radii = np.full(len(centers), vox * k * props.radius_scale)
+    weights = dens / props.density_reference
+    return Sample(centers, radii, weights, "VOLUME")
+
+
+def clear_cache() -> None:
+    _density_cache.clear()

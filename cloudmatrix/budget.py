@@ -1,0 +1,134 @@
+"""How many metaballs a cloud gets: the one place that decides it (bpy-free).
+
+A cloud's budget has two inputs: the most metaballs a frame may have (``cap``: the fixed budget,
+or the auto budget's maximum) and, in Auto mode, the smallest metaball worth drawing
+(``min_radius``: ``min_pixels`` render pixels at the cloud's distance from the camera). From them:
+
+- fill sources (volume, mesh, metaball object) get a lattice *spacing*: the source's volume shared
+  among ``min(cap, volume / min_radius^3)`` metaballs, never finer than ``min_radius``;
+- particles get one metaball per alive particle, up to :func:`particle_cap`; above it a fixed,
+  hash-ranked subset of the alive particles, each grown to keep their total volume
+  (:func:`particle_subset`), decided again on every frame from the particles alive then.
+
+For a camera given as a ``cm.Camera`` (scripts, benchmarks), :func:`pixel_size_at` and
+:func:`choose_scale` give the matrix element size and scaling factor the camera can resolve.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: a frame of an evolving volume may exceed the cap by this much before its lattice coarsens
+CAP_TOLERANCE = 1.1
+#: coarsening ladder of an evolving volume: spacing steps of 2^(1/9) (the lattice changes only
+#: when the volume has grown noticeably, and then by a small step)
+CAP_STEP = 2.0 ** (1.0 / 9.0)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """cap: most metaballs a frame may have. min_radius: smallest useful metaball radius (world
+    units; None in Fixed mode or without a camera)."""
+
+    cap: int
+    min_radius: float | None = None
+
+
+def make_budget(mode: str, fixed: int, max_count: int, min_pixels: float,
+                pixel_size: float | None) -> Budget:
+    """The budget of a cloud from its settings: ``mode`` FIXED (``fixed`` metaballs) or AUTO (at
+    most ``max_count``, none smaller than ``min_pixels`` pixels of ``pixel_size`` world units)."""
+    if mode == "FIXED":
+        return Budget(max(1, int(fixed)))
+    r_min = min_pixels * pixel_size if pixel_size else None
+    return Budget(max(1, int(max_count)), r_min)
+
+
+def fill_count(volume: float, budget: Budget) -> int:
+    """Metaballs for a fill of ``volume`` (world units^3)."""
+    if budget.min_radius:
+        return int(min(budget.cap, max(1, volume / budget.min_radius**3)))
+    return budget.cap
+
+
+def fill_spacing(volume: float, budget: Budget) -> float:
+    """World lattice spacing of a fill of ``volume``: ``fill_count`` metaballs' share, never
+    finer than ``min_radius``."""
+    s = (max(volume, 1e-30) / max(fill_count(volume, budget), 1)) ** (1.0 / 3.0)
+    return max(s, budget.min_radius) if budget.min_radius else s
+
+
+def volume_block(base_vox: float, active_voxels: int, cap: int) -> float:
+    """Lattice step in voxels for one frame of a volume with ``active_voxels`` above the
+    threshold: the smallest step on a fixed ladder (CAP_STEP^j voxels) whose count stays under
+    ``cap`` x CAP_TOLERANCE, and never finer than ``base_vox`` (Auto's smallest useful metaball;
+    0: none). The ladder does not depend on any earlier frame, so every frame is decided alone
+    (any process renders it the same) and the lattice changes only when the count crosses a rung.
+    """
+    k = base_vox if base_vox > 0 else 1.0
+    ratio = max(active_voxels, 1) / k**3 / (CAP_TOLERANCE * cap)
+    j = math.ceil(math.log(ratio) / (3.0 * math.log(CAP_STEP)) - 1e-9)
+    return k * CAP_STEP ** (max(j, 0) if base_vox > 0 else j)
+
+
+def particle_cap(budget: Budget, total: int, radius: float) -> int:
+    """Most metaballs of a particle system of ``total`` particles of ``radius`` (the settings'
+    size x radius scale; neither depends on the frame): the budget's cap, and in Auto mode no
+    more than the particles' whole volume makes in metaballs of ``min_radius`` (particles
+    smaller than the camera can show are merged, not drawn one by one)."""
+    n = min(budget.cap, max(int(total), 1))
+    if budget.min_radius and 0 < radius < budget.min_radius:
+        n = min(n, max(1, int(total * (radius / budget.min_radius) ** 3)))
+    return max(1, n)
+
+
+def _rank(ids: np.ndarray) -> np.ndarray:
+    """A fixed pseudo-random rank in [0, 1) per particle index (splitmix64 finaliser): the same
+    in any process, and unrelated to the emission order."""
+    x = (np.asarray(ids, np.uint64) + np.uint64(0x9E3779B97F4A7C15)) & np.uint64(2**64 - 1)
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        x = x ^ (x >> np.uint64(31))
+    return (x >> np.uint64(11)).astype(np.float64) / float(2**53)
+
+
+def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int) -> tuple[np.ndarray, float]:
+    """Which alive particles become metaballs this frame, and their radius factor.
+
+    ids: (N,) indices of the alive particles; radii: (N,). All of them up to ``cap``; above, the
+    ``cap`` with the lowest fixed rank, each radius grown by a common factor that keeps the total
+    volume (sum of r^3). A particle kept at some count stays kept while the count falls, and
+    births replace members one at a time, so the subset changes smoothly over an animation.
+    Returns (positions into ids, sorted; factor).
+    """
+    n = len(ids)
+    if n <= cap:
+        return np.arange(n), 1.0
+    keep = np.sort(np.argpartition(_rank(ids), cap - 1)[:cap])
+    kept = float(np.sum(radii[keep] ** 3))
+    factor = (float(np.sum(radii**3)) / kept) ** (1.0 / 3.0) if kept > 0 else 1.0
+    return keep, factor
+
+
+# --------------------------------------------------------------------------- matrix from a camera
+
+
+def pixel_size_at(centers, camera) -> float:
+    """World size of one pixel of ``camera`` (a ``cm.Camera``) at the median depth of the
+    ``centers`` (N, 3) in front of it."""
+    _, _, depth, scale = camera.project(np.asarray(centers, np.float64))
+    visible = (depth > 0) & np.isfinite(scale)
+    if not visible.any():
+        raise ValueError("no metaball is in front of the camera")
+    return float(1.0 / np.median(scale[visible]))
+
+
+def choose_scale(radii, pixel_size: float, target_elements: float = 5.0) -> float:
+    """Scaling factor giving the median footprint ``target_elements`` elements in radius, never
+    finer than the screen (scale <= 1: finer than a pixel adds nothing the camera can show)."""
+    median_px = float(np.median(radii)) / pixel_size
+    return float(min(1.0, target_elements / max(median_px, 1e-9)))

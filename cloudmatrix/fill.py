@@ -1,0 +1,376 @@
+"""Sources -> metaball positions: the metaball-object field, lattices, volume and mesh fills.
+
+Pure NumPy (no bpy): the Blender readers in ``blender/readers/`` turn scene objects into the plain
+arrays these functions take. How many metaballs a fill gets (its spacing) is decided in
+:mod:`cloudmatrix.budget`.
+
+Lattices are anchored at whole multiples of the spacing in the source's own space (the object's
+origin, or the volume grid's index origin), never at the source's bounds: a source that grows at
+one end keeps its lattice points elsewhere, so a fill does not swim from frame to frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# --------------------------------------------------------------------------- metaball elements
+
+#: Blender's metaball element types (``MetaElement.type``), in the order of the codes used here
+ELEMENT_TYPES = ("BALL", "CAPSULE", "PLANE", "ELLIPSOID", "CUBE")
+#: Blender clamps an element's stiffness to this before polygonising (mball_tessellate.cc)
+MAX_STIFFNESS = 10.0
+#: most (point, element) pairs evaluated at once by :func:`metaball_field` (bounds its memory)
+FIELD_CHUNK = 1 << 20
+#: lattice points used to measure a metaball object's filled volume (once, at convert / refit)
+VOLUME_SAMPLES = 32_768
+
+
+def quaternion_matrices(quats) -> np.ndarray:
+    """(N, 3, 3) rotation matrices of (N, 4) unit quaternions (w, x, y, z)."""
+    q = np.asarray(quats, np.float64).reshape(-1, 4)
+    q = q / np.maximum(np.linalg.norm(q, axis=1), 1e-30)[:, None]
+    w, x, y, z = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
+
+
+@dataclass
+class MetaElements:
+    """A metaball object's elements in its own (object) space, as Blender polygonises them.
+
+    co: (N, 3) centres. radius: (N,) > 0. stiffness: (N,) > 0 (clamped to MAX_STIFFNESS).
+    negative: (N,) bool, the element subtracts. types: (N,) codes into ELEMENT_TYPES.
+    size: (N, 3) the elements' size_x/y/z. rotation: (N, 3, 3) element space -> object space.
+    threshold: the object's threshold: the surface is where the summed field equals it.
+    """
+
+    co: np.ndarray
+    radius: np.ndarray
+    stiffness: np.ndarray
+    negative: np.ndarray
+    types: np.ndarray
+    size: np.ndarray
+    rotation: np.ndarray
+    threshold: float
+
+    @classmethod
+    def balls(cls, co, radius, stiffness=2.0, negative=False, threshold=0.6) -> MetaElements:
+        """Ball elements, unrotated (the default element)."""
+        co = np.asarray(co, np.float64).reshape(-1, 3)
+        n = len(co)
+        return cls(
+            co,
+            np.broadcast_to(np.asarray(radius, np.float64), (n,)).copy(),
+            np.broadcast_to(np.asarray(stiffness, np.float64), (n,)).copy(),
+            np.broadcast_to(np.asarray(negative, bool), (n,)).copy(),
+            np.zeros(n, np.int64),
+            np.ones((n, 3)),
+            np.tile(np.eye(3), (n, 1, 1)),
+            float(threshold),
+        )
+
+    def __post_init__(self):
+        self.stiffness = np.minimum(np.asarray(self.stiffness, np.float64), MAX_STIFFNESS)
+
+    def __len__(self) -> int:
+        return len(self.radius)
+
+    def signed_stiffness(self) -> np.ndarray:
+        return np.where(self.negative, -self.stiffness, self.stiffness)
+
+    def shape_terms(self) -> tuple[np.ndarray, np.ndarray]:
+        """(expand, stretch), each (N, 3), in element space: the field of a point v is that of a
+        ball at ``max(|v| - expand, 0) / stretch`` (per axis). Capsule, plane and cube are balls
+        swept along x, xy and xyz by size_x/y/z; an ellipsoid is a ball scaled by them."""
+        t = self.types
+        expand = np.zeros((len(t), 3))
+        stretch = np.ones((len(t), 3))
+        swept = {1: (True, False, False), 2: (True, True, False), 4: (True, True, True)}
+        for code, axes in swept.items():
+            sel = t == code
+            expand[sel] = self.size[sel] * np.array(axes)
+        ell = t == 3
+        stretch[ell] = self.size[ell]
+        return expand, np.maximum(stretch, 1e-30)
+
+    def half_extents(self) -> np.ndarray:
+        """(N, 3) half size of each element's field box in element space (Blender's box)."""
+        expand, stretch = self.shape_terms()
+        return self.radius[:, None] * stretch + expand
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (N, 3): object-space box of each element's field (rotation included)."""
+        half = np.einsum("nij,nj->ni", np.abs(self.rotation), self.half_extents())
+        return self.co - half, self.co + half
+
+    def lone_surface(self) -> np.ndarray:
+        """(N,) distance from the centre, in radii, where a lone element's field reaches the
+        threshold: (1 - d^2)^3 stiffness = threshold (0 where it never does)."""
+        ratio = np.clip(self.threshold / np.maximum(self.stiffness, 1e-30), 0.0, 1.0)
+        return np.sqrt(1.0 - np.cbrt(ratio))
+
+    def subset(self, sel) -> MetaElements:
+        return MetaElements(
+            self.co[sel], self.radius[sel], self.stiffness[sel], self.negative[sel],
+            self.types[sel], self.size[sel], self.rotation[sel], self.threshold,
+        )
+
+
+def _ball_field(pc, cc, inv_r2, sign) -> np.ndarray:
+    """Field of unrotated ball elements at points ``pc``: one matrix product per chunk."""
+    acc = np.zeros(len(pc))
+    p2 = (pc**2).sum(1)[:, None]
+    c2 = (cc**2).sum(1)
+    step = max(1, FIELD_CHUNK // max(len(pc), 1))
+    for e0 in range(0, len(cc), step):
+        sl = slice(e0, e0 + step)
+        d2 = p2 + c2[None, sl] - 2.0 * pc @ cc[sl].T
+        t = np.clip(1.0 - d2 * inv_r2[None, sl], 0.0, None)
+        acc += (t * t * t) @ sign[sl]
+    return acc
+
+
+def _shaped_field(pc, cc, inv_r2, sign, rot, expand, stretch) -> np.ndarray:
+    """Field of rotated / swept / stretched elements at points ``pc`` (Blender's densfunc)."""
+    acc = np.zeros(len(pc))
+    step = max(1, FIELD_CHUNK // max(len(pc), 1))
+    for e0 in range(0, len(cc), step):
+        sl = slice(e0, e0 + step)
+        d = pc[:, None, :] - cc[None, sl, :]
+        v = np.einsum("mkj,kji->mki", d, rot[sl])  # into element space: R^T d
+        v = np.maximum(np.abs(v) - expand[None, sl], 0.0) / stretch[None, sl]
+        t = np.clip(1.0 - (v**2).sum(-1) * inv_r2[None, sl], 0.0, None)
+        acc += (t * t * t) @ sign[sl]
+    return acc
+
+
+def metaball_field(points, el: MetaElements) -> np.ndarray:
+    """Blender's metaball field at object-space ``points`` (M, 3): the sum over elements of
+    +-stiffness * (1 - d^2 / R^2)^3 where d is measured in the element's own shape (ball,
+    ellipsoid, capsule, plane, cube), 0 beyond R. The surface is where it equals the threshold.
+
+    Points are grouped into cells of a spatial hash; each cell only sees the elements whose box
+    reaches it, in chunks of at most FIELD_CHUNK pairs: the time is about (points x elements near
+    them) and the memory is bounded whatever the element count.
+    """
+    points = np.asarray(points, np.float64)
+    f = np.zeros(len(points))
+    if not len(points) or not len(el):
+        return f
+    sign = el.signed_stiffness()
+    inv_r2 = 1.0 / np.maximum(el.radius, 1e-30) ** 2
+    expand, stretch = el.shape_terms()
+    plain = el.types == 0  # a ball: no rotation, sweep or stretch to apply
+    elo, ehi = el.bounds()
+    cells = _hash_cells(points, float(np.median(el.half_extents().max(1))))
+    for grp in cells:
+        p = points[grp]
+        glo, ghi = p.min(0), p.max(0)
+        near = np.all((ehi >= glo) & (elo <= ghi), axis=1)
+        if not near.any():
+            continue
+        mid = (glo + ghi) / 2
+        pc = p - mid
+        b = np.flatnonzero(near & plain)
+        s = np.flatnonzero(near & ~plain)
+        acc = _ball_field(pc, el.co[b] - mid, inv_r2[b], sign[b]) if len(b) else 0.0
+        if len(s):
+            acc = acc + _shaped_field(
+                pc, el.co[s] - mid, inv_r2[s], sign[s], el.rotation[s], expand[s],
+                stretch[s],
+            )
+        f[grp] = acc
+    return f
+
+
+def _hash_cells(points: np.ndarray, typical: float) -> list[np.ndarray]:
+    """Point indices grouped into cells of ~4096 points, not much smaller than ``typical``."""
+    plo, phi = points.min(0), points.max(0)
+    span = np.maximum(phi - plo, 1e-12)
+    h = max(float(np.prod(span) * 4096 / len(points)) ** (1 / 3), typical, 1e-9)
+    cell = np.floor((points - plo) / h).astype(np.int64)
+    dims = cell.max(0) + 1
+    flat = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(flat, kind="stable")
+    return np.split(order, np.flatnonzero(np.diff(flat[order])) + 1)
+
+
+def positive_bounds(el: MetaElements) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) object-space box of the positive elements' fields (where a surface can be)."""
+    pos = ~el.negative
+    lo, hi = el.bounds()
+    return lo[pos].min(0), hi[pos].max(0)
+
+
+def metaball_volume(el: MetaElements) -> float:
+    """Object-space volume where the field reaches the threshold, counted on a lattice of about
+    VOLUME_SAMPLES points over the positive elements' boxes: overlapping elements count once, and
+    their summed fields (which reach beyond each element's own surface) are included."""
+    pos = ~el.negative
+    if not pos.any():
+        return 0.0
+    lo, hi = positive_bounds(el)
+    span = np.maximum(hi - lo, 1e-12)
+    h = float(np.prod(span) / VOLUME_SAMPLES) ** (1.0 / 3.0)
+    n = np.maximum(np.ceil(span / h).astype(np.int64), 2)
+    step = span / n
+    axes = [lo[i] + (np.arange(n[i]) + 0.5) * step[i] for i in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    inside = int((metaball_field(pts, el) >= el.threshold).sum())
+    if inside == 0:  # thinner than the lattice: the lone elements' own volumes
+        return float(np.sum(4.0 / 3.0 * math.pi * element_radius(el.subset(pos)) ** 3))
+    return inside * float(np.prod(step))
+
+
+def element_radius(el: MetaElements) -> np.ndarray:
+    """(N,) radius of a sphere of about the volume of each lone element's surface (object
+    space): one metaball per element (Elements mode)."""
+    expand, stretch = el.shape_terms()
+    half = (el.radius * el.lone_surface())[:, None] * stretch + expand
+    return np.cbrt(np.prod(half, axis=1))
+
+
+def drop_isolated(inside: np.ndarray) -> np.ndarray:
+    """``inside`` (3D bool) without cells that have no inside neighbour (26-connected)."""
+    p = np.pad(inside, 1)
+    nb = np.zeros(inside.shape, np.int16)
+    nx, ny, nz = inside.shape
+    for dx in (0, 1, 2):
+        for dy in (0, 1, 2):
+            for dz in (0, 1, 2):
+                if (dx, dy, dz) != (1, 1, 1):
+                    nb += p[dx : dx + nx, dy : dy + ny, dz : dz + nz]
+    kept = inside & (nb > 0)
+    return kept if kept.any() else inside
+
+
+def fill_metaball(el: MetaElements, spacing: float) -> np.ndarray:
+    """(M, 3) object-space lattice points (``spacing`` apart, anchored at the origin) where the
+    field reaches the threshold, without lone points; empty if it never does."""
+    lo, hi = positive_bounds(el)
+    i0, i1 = np.floor(lo / spacing).astype(np.int64), np.ceil(hi / spacing).astype(np.int64)
+    axes = [(np.arange(a, b) + 0.5) * spacing for a, b in zip(i0, i1, strict=True)]
+    shape = tuple(len(a) for a in axes)
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    inside = (metaball_field(pts, el) >= el.threshold).reshape(shape)
+    if not inside.any():
+        return pts[:0]
+    return pts[drop_isolated(inside).ravel()]  # a lone lattice point shows as a speck
+
+
+# --------------------------------------------------------------------------- volumes
+
+
+def trilinear(a: np.ndarray, u: np.ndarray, ap: np.ndarray | None = None) -> np.ndarray:
+    """Trilinear interpolation of ``a`` (values at integer nodes) at points ``u`` (M, 3), 0 outside.
+    ``ap``: ``a`` already padded by one (to reuse)."""
+    ap = np.pad(a, 1) if ap is None else ap
+    u = u + 1.0
+    i0 = np.floor(u).astype(np.int64)
+    t = u - i0
+    lim = np.array(ap.shape) - 1
+    out = np.zeros(len(u))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                idx = np.minimum(np.maximum(i0 + (dx, dy, dz), 0), lim)
+                w = (
+                    (t[:, 0] if dx else 1 - t[:, 0])
+                    * (t[:, 1] if dy else 1 - t[:, 1])
+                    * (t[:, 2] if dz else 1 - t[:, 2])
+                )
+                out += w * ap[idx[:, 0], idx[:, 1], idx[:, 2]]
+    return out
+
+
+def box_mean(arr: np.ndarray, centres: np.ndarray, k: float) -> np.ndarray:
+    """Exact mean of voxel density (piecewise constant, voxel i spans [i - 1/2, i + 1/2]) over
+    cubes of side ``k`` voxels centred at ``centres`` (array index units); 0 outside the array."""
+    integ = np.zeros(tuple(np.array(arr.shape) + 1))
+    integ[1:, 1:, 1:] = arr.astype(np.float64).cumsum(0).cumsum(1).cumsum(2)
+    lo = np.clip(centres + 0.5 - k / 2.0, 0, np.array(arr.shape))
+    hi = np.clip(centres + 0.5 + k / 2.0, 0, np.array(arr.shape))
+    total = np.zeros(len(centres))
+    ip = np.pad(integ, 1)
+    # the integral image is trilinear inside each voxel: interpolating it is exact
+    for bits in range(8):
+        corner = np.where([(bits >> a) & 1 for a in range(3)], hi, lo)
+        sign = (-1) ** (3 - bin(bits).count("1"))
+        total += sign * trilinear(integ, corner, ip)
+    return total / k**3
+
+
+def volume_lattice(arr, origin, alo, ahi, k: float, thr: float):
+    """Lattice points at whole multiples of ``k`` in the grid's own index space (anchored to the
+    volume, so the lattice does not move when the density's bounding box changes from frame to
+    frame) between ``alo`` and ``ahi``: (index into arr, absolute index, density above thr)."""
+    axes = [
+        np.arange(math.ceil(a / k), math.floor(b / k) + 1) * k
+        for a, b in zip(alo, ahi, strict=True)
+    ]
+    if any(len(a) == 0 for a in axes):
+        axes = [np.array([(a + b) / 2.0]) for a, b in zip(alo, ahi, strict=True)]
+    ijk = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    rel = ijk - origin
+    # point samples: the count follows the volume (volume / spacing^3)
+    return rel, ijk, trilinear(arr, rel) > thr
+
+
+def fill_volume(arr, origin, k: float, cap: float, thr: float, step: float):
+    """Metaball sites of a density grid ``arr`` (origin: absolute index of arr[0, 0, 0]) on a
+    lattice ``k`` voxels apart, coarsened by ``step`` until at most ``cap`` sites remain.
+
+    Returns (absolute index (M, 3), mean density of the k-cube around each (M,), final k); at
+    least the densest voxel where the lattice misses a thin wisp.
+    """
+    nz = np.argwhere(arr > thr)
+    alo, ahi = nz.min(0) + origin - 1, nz.max(0) + origin + 1
+    for _ in range(64):  # the ladder's estimate is a volume ratio: check the actual count
+        rel, ijk, sel = volume_lattice(arr, origin, alo, ahi, k, thr)
+        if sel.sum() <= cap:
+            break
+        k *= step
+    if not sel.any():  # a wisp thinner than the lattice: take its densest voxel
+        rel = np.array([np.unravel_index(np.argmax(arr), arr.shape)], float)
+        ijk = rel + origin
+        sel = np.array([True])
+    rel, ijk = rel[sel], ijk[sel]
+    w = box_mean(arr, rel, k) if k >= 1.0 else trilinear(arr, rel)
+    keep = w > 0
+    return ijk[keep], w[keep], k
+
+
+# --------------------------------------------------------------------------- meshes
+
+
+def signed_volume(verts, tris) -> float:
+    """Enclosed volume of a closed triangle mesh (absolute value)."""
+    a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
+    return abs(float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) / 6.0)
+
+
+def anchored_axis(lo: float, hi: float, s: float) -> np.ndarray:
+    """Lattice coordinates (k + 1/2) s inside [lo, hi], k integer: anchored at the object's
+    origin, so a deforming mesh keeps the points of its unchanged parts; the middle if none."""
+    k = np.arange(np.ceil(lo / s - 0.5), np.floor(hi / s - 0.5) + 1)
+    return (k + 0.5) * s if len(k) else np.array([(lo + hi) / 2])
+
+
+def mesh_lattice(local: np.ndarray, step: np.ndarray):
+    """Ray columns and heights of the fill lattice of a mesh with object-space vertices
+    ``local``: (cols (C, 2) x, y; zs (Z,)), ``step`` (3,) apart. A tiny irrational offset keeps
+    columns off the edges and vertices of axis-aligned meshes."""
+    lo, hi = local.min(0), local.max(0)
+    jitter = step * 1e-3 * np.array([0.7071, 0.5773, 0.0])
+    xs, ys, zs = (anchored_axis(lo[i], hi[i], step[i]) + jitter[i] for i in range(3))
+    cols = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    return cols, zs

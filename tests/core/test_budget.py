@@ -1,0 +1,77 @@
+"""cloudmatrix.budget: the one place that decides how many metaballs a cloud gets."""
+
+import numpy as np
+import pytest
+
+import cloudmatrix as cm
+from cloudmatrix import budget
+
+
+def test_auto_fill_spacing_never_finer_than_the_camera_shows():
+    b = budget.make_budget("AUTO", 5000, 20000, min_pixels=4, pixel_size=0.05)
+    assert b.min_radius == pytest.approx(0.2)
+    assert budget.fill_spacing(1.0, b) == pytest.approx(0.2, rel=0.01)  # 125 metaballs, not 20000
+    assert budget.fill_count(1000.0, b) == 20000  # a big source hits the cap
+    fixed = budget.make_budget("FIXED", 1000, 20000, 4, 0.05)
+    assert fixed.min_radius is None
+    assert budget.fill_spacing(8.0, fixed) == pytest.approx(0.2)
+
+
+def test_particle_cap_from_camera_and_particle_size():
+    """Particles smaller than the smallest useful metaball are merged: the cap holds their
+    volume in metaballs of min_radius. It depends on the particle count and size, not on how
+    many are alive (so not on the frame a cloud was converted on)."""
+    b = budget.make_budget("AUTO", 0, 20000, min_pixels=4, pixel_size=0.1)  # r_min 0.4
+    assert budget.particle_cap(b, 1000, 0.4) == 1000  # all visible: one each
+    assert budget.particle_cap(b, 1000, 0.2) == 125
+    assert budget.particle_cap(budget.Budget(300), 1000, 0.01) == 300  # fixed: the budget
+
+
+def test_particle_subset_changes_smoothly_as_particles_are_born():
+    """Kept particles stay kept while the count rises (births replace members one at a time),
+    and the kept volume equals the alive volume."""
+    radii = np.full(5000, 0.1)
+    prev = None
+    for alive in (100, 1000, 1001, 1010, 3000):
+        ids = np.arange(alive)
+        keep, factor = budget.particle_subset(ids, radii[:alive], 500)
+        assert len(keep) == min(alive, 500)
+        assert np.sum((radii[keep] * factor) ** 3) == pytest.approx(np.sum(radii[:alive] ** 3))
+        if prev is not None and alive - prev[0] <= 10:
+            assert len(set(keep) - set(prev[1])) <= alive - prev[0]  # at most one per birth
+        prev = (alive, ids[keep])
+
+
+def test_particle_rank_is_the_same_in_any_process():
+    keep, _ = budget.particle_subset(np.arange(20), np.ones(20), 5)
+    assert keep.tolist() == budget.particle_subset(np.arange(20), np.ones(20), 5)[0].tolist()
+    assert keep.tolist() != [0, 1, 2, 3, 4]  # not the emission order
+
+
+def test_volume_ladder_is_decided_per_frame():
+    """A frame's lattice step depends on that frame alone: the same active volume gives the same
+    step whatever came before; a volume grown 3.4x coarsens, keeping the count under the cap."""
+    small = budget.volume_block(0.0, 4000, cap=150)
+    assert small == budget.volume_block(0.0, 4000, cap=150)
+    count = 4000 / small**3
+    assert 150 * budget.CAP_TOLERANCE / budget.CAP_STEP**3 < count <= 150 * budget.CAP_TOLERANCE
+    grown = budget.volume_block(0.0, 13600, cap=150)
+    assert grown > small and 13600 / grown**3 <= 150 * budget.CAP_TOLERANCE
+    assert budget.volume_block(3.0, 10, cap=150) == 3.0  # never finer than Auto's min radius
+
+
+def test_pixel_size_follows_distance_and_resolution():
+    mb = cm.shapes.box(200, (2, 2, 2), seed=1)
+    near = cm.Camera((0, -10, 0), (0, 0, 0), fov_deg=40, width=200, height=100)
+    far = cm.Camera((0, -40, 0), (0, 0, 0), fov_deg=40, width=200, height=100)
+    big = cm.Camera((0, -10, 0), (0, 0, 0), fov_deg=40, width=400, height=200)
+    p = budget.pixel_size_at(mb.centers, near)
+    assert p == pytest.approx(10 * 2 * np.tan(np.radians(20)) / 200, rel=0.05)
+    assert budget.pixel_size_at(mb.centers, far) == pytest.approx(4 * p, rel=0.05)
+    assert budget.pixel_size_at(mb.centers, big) == pytest.approx(p / 2, rel=1e-6)
+
+
+def test_scale_never_finer_than_the_screen():
+    mb = cm.shapes.box(200, seed=1, radius=0.3)
+    assert budget.choose_scale(mb.radii, pixel_size=0.3 / 10) == pytest.approx(0.5, rel=0.1)
+    assert budget.choose_scale(mb.radii, pixel_size=0.3 / 2) == 1.0  # 2-px metaballs: full res
