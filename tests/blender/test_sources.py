@@ -496,3 +496,45 @@ def test_metaball_fill_budget_counts_overlapping_elements_once(ext, lit):
     cloud = h.cloud_of(src.name)
     cloud.cloudmatrix.metaball_mode = "FILL"
     _check_fixed_budget(cloud, (300, 1200), 0.7, 1.4)
+
+
+def _polygonised_bounds(ob):
+    """World bounds of the mesh Blender polygonises for a metaball object (render resolution)."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    ev = ob.evaluated_get(dg)
+    me = ev.to_mesh()
+    co = np.zeros(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    ev.to_mesh_clear()
+    w = co.reshape(-1, 3) @ np.array(ev.matrix_world)[:3, :3].T + np.array(ev.matrix_world)[:3, 3]
+    return w.min(0), w.max(0)
+
+
+@pytest.mark.parametrize("kind", ["BALL", "ELLIPSOID", "CAPSULE", "PLANE", "CUBE"])
+def test_metaball_fill_matches_the_surface_blender_draws(ext, lit, kind):
+    """Issue 9: element type and size_x/y/z were ignored (every element a ball): a flat ellipsoid
+    base came out rounded and too low. The fill's bounds now match the bounds of the mesh Blender
+    polygonises, for every element type, rotated and scaled with its object, within a spacing."""
+    bpy.ops.object.metaball_add(type=kind, radius=1.0, location=(0.5, 0.0, 1.0))
+    ob = bpy.context.active_object
+    ob.data.resolution = ob.data.render_resolution = 0.04
+    el = ob.data.elements[0]
+    el.radius = 2.0
+    el.size_x, el.size_y, el.size_z = 1.5, 1.0, 0.3  # a flat ellipsoid base for ELLIPSOID
+    el.rotation = (np.cos(0.3), 0.0, 0.0, np.sin(0.3))  # turned 34 degrees about z
+    ob.scale = (1.0, 1.2, 1.0)
+    bpy.context.view_layer.update()
+    lo, hi = _polygonised_bounds(ob)
+    assert bpy.ops.cloudmatrix.convert(source=ob.name) == {"FINISHED"}
+    cloud = h.cloud_of(ob.name)
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = 4000
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    sp = cloud.cloudmatrix.resolved_spacing
+    pts = h.positions(cloud).astype(np.float64)
+    # lattice points lie inside the surface, at most one spacing (x the y scale) in from it
+    tol = 1.2 * sp + 0.04
+    np.testing.assert_array_less(lo - 0.04, pts.min(0))
+    np.testing.assert_array_less(pts.max(0), hi + 0.04)
+    np.testing.assert_allclose(pts.min(0), lo, atol=tol)
+    np.testing.assert_allclose(pts.max(0), hi, atol=tol)
