@@ -388,23 +388,6 @@ def forget(cloud=None) -> None:
         _STATE.pop(cloud.session_uid, None)
 
 
-#: ray visibility switched off by ``make_cloud(hide_source=True)``: the source stays in the render's
-#: dependency graph (so an animation render evaluates it), but no ray sees it
-RAY_VISIBILITY = (
-    "visible_camera",
-    "visible_shadow",
-    "visible_diffuse",
-    "visible_glossy",
-    "visible_transmission",
-    "visible_volume_scatter",
-)
-
-
-def hide_from_rays(ob) -> None:
-    for name in RAY_VISIBILITY:
-        setattr(ob, name, False)
-
-
 def make_cloud(
     context,
     source,
@@ -416,8 +399,8 @@ def make_cloud(
     """Create a cloud object for ``source``, set up and lit; raises CloudError.
 
     ``metaball_mode`` (metaball sources): FILL, ELEMENTS, or AUTO (ELEMENTS above
-    ``sources.FILL_MAX_ELEMENTS`` elements). ``hide_source``: hide the source from the render with
-    ray visibility (the only change made to it; it stays evaluated by animation renders).
+    ``sources.FILL_MAX_ELEMENTS`` elements). ``hide_source``: the cloud's *Hide Source* on
+    (``source_visibility``: every engine and the viewport, reversible; it stays evaluated).
     """
     scene = context.scene
     kind = sources.detect_kind(source, kind)
@@ -449,6 +432,5 @@ def make_cloud(
         bpy.data.objects.remove(cloud)
         bpy.data.meshes.remove(mesh)
         raise
-    if hide_source:
-        hide_from_rays(source)
+    props.hide_source = hide_source
     return cloud

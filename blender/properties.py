@@ -60,6 +60,14 @@ def _changed(self, context):
     handlers.request_update()
 
 
+def _hide_source_changed(self, context):
+    from . import source_visibility
+
+    cloud = self.id_data
+    scene = context.scene if context is not None and context.scene else bpy.context.scene
+    source_visibility.apply(cloud, scene)
+
+
 def _poll_source(self, obj):
     return not obj.cloudmatrix.is_cloud and obj.type in {"MESH", "VOLUME", "META"}
 
@@ -120,6 +128,14 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         default="FILL",
         update=_changed,
     )
+    hide_source: BoolProperty(
+        name="Hide Source",
+        description="Hide the source in renders (every engine, particle instances too) and the "
+        "viewport; it stays evaluated, so the cloud follows its animation. Off restores it",
+        default=False,
+        update=_hide_source_changed,
+    )
+    hidden_state: StringProperty(options={"HIDDEN"})
     radius_scale: FloatProperty(
         name="Radius Scale",
         description="Multiplier on every metaball radius",

@@ -28,8 +28,9 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
     )
     hide_source: BoolProperty(
         name="Hide Source",
-        description="Hide the source from the render with ray visibility (it stays evaluated, "
-        "so animation renders follow it; 'Disable in Renders' would not)",
+        description="Hide the source in every render engine (particle instances too) and the "
+        "viewport; it stays evaluated, so animation renders follow it. The cloud's Hide Source "
+        "off restores it",
         default=False,
     )
 

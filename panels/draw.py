@@ -9,6 +9,7 @@ def draw_cloud_settings(layout, cloud) -> None:
     col.use_property_split = True
     col.use_property_decorate = False
     col.prop(p, "source")
+    col.prop(p, "hide_source")
     col.prop(p, "source_kind")
     kind = p.source_kind
     if p.source is not None and kind == "AUTO":

@@ -538,3 +538,67 @@ def test_metaball_fill_matches_the_surface_blender_draws(ext, lit, kind):
     np.testing.assert_array_less(pts.max(0), hi + 0.04)
     np.testing.assert_allclose(pts.min(0), lo, atol=tol)
     np.testing.assert_allclose(pts.max(0), hi, atol=tol)
+
+
+def _instancing_emitter(scene):
+    """An emitter made with Blender's operators whose particles render as 0.5 m spheres (Render
+    As Object); the instanced sphere itself sits out of view."""
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=1.0, location=(0.0, 0.0, -40.0))
+    ball = bpy.context.active_object
+    src = _emitter_made_with_operators(scene, count=60, frame_end=5, size=0.5)
+    st = src.particle_systems[0].settings
+    st.render_type, st.instance_object = "OBJECT", ball
+    scene.frame_set(1)
+    scene.frame_set(6)
+    return src
+
+
+def _instances_of(src) -> int:
+    dg = bpy.context.evaluated_depsgraph_get()
+    return sum(1 for i in dg.object_instances
+               if i.is_instance and i.parent is not None and i.parent.original == src)
+
+
+def _source_alpha(scene, tmp_path, name) -> float:
+    """Peak alpha of an EEVEE render of the source alone (clouds disabled in renders)."""
+    return float(h.render_still(scene, tmp_path / f"{name}.exr")[..., 3].max())
+
+
+def test_hide_source_hides_instanced_particles_and_is_reversible(ext, lit, tmp_path):
+    """Issue 9: Hide Source left object-instanced particles visible in EEVEE (spheres over the
+    cloud). Now nothing of the source renders in EEVEE, its instances are gone from the
+    evaluated scene, the cloud still follows its particles, and Hide Source off restores all."""
+    src = _instancing_emitter(lit)
+    assert _instances_of(src) > 0
+    h.setup_render(lit, engine="BLENDER_EEVEE", samples=1, res=(32, 24))
+    shown = _source_alpha(lit, tmp_path, "shown")
+    assert shown > 0.5  # the test can fail: the spheres do render
+    assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    assert _instances_of(src) == 0 and not src.visible_camera and src.hide_get()
+    cloud.hide_render = True
+    assert _source_alpha(lit, tmp_path, "hidden") < 0.01
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = 1000  # one metaball per alive particle
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    n6 = len(cloud.data.vertices)
+    lit.frame_set(3)
+    assert 0 < len(cloud.data.vertices) < n6  # still evaluated: the cloud follows the births
+    cloud.cloudmatrix.hide_source = False
+    assert _instances_of(src) > 0 and src.visible_camera and not src.hide_get()
+    assert src.particle_systems[0].settings.render_type == "OBJECT"
+    assert _source_alpha(lit, tmp_path, "restored") == pytest.approx(shown, abs=0.05)
+
+
+def test_undo_of_a_hiding_convert_shows_the_source_again(ext, lit):
+    bpy.ops.ed.undo_push(message="start")  # background mode starts without an undo stack
+    src = _instancing_emitter(lit)
+    bpy.ops.ed.undo_push(message="emitter")
+    res = bpy.ops.cloudmatrix.convert("EXEC_DEFAULT", True, source=src.name, hide_source=True)
+    assert res == {"FINISHED"}
+    name = src.name
+    bpy.ops.ed.undo()
+    src = bpy.data.objects[name]
+    assert "Cube Cloud" not in bpy.data.objects
+    assert src.visible_camera and not src.hide_get()
+    assert src.particle_systems[0].settings.render_type == "OBJECT"
