@@ -9,6 +9,8 @@
 - ``depsgraph_update_post`` (viewport only; never while rendering): when a light, the world or a
   cloud's source changed, a relight is *scheduled* on a timer, at most one per ``throttle_ms``.
   The timer runs outside depsgraph evaluation, so writing attributes there is safe.
+- ``render_init``: prints warnings a render should not start silently with (no light counts;
+  in ``-b`` an unbaked particle simulation, naming the system).
 - ``load_post``: upgrades old node groups/materials, forgets cached state; ``undo_post`` /
   ``redo_post`` forget cached state.
 """
@@ -134,6 +136,16 @@ def on_depsgraph_update(scene, depsgraph):
 
 
 @persistent
+def on_render_init(scene, *_args):
+    """Console warnings a render should not start silently with (no light; in ``-b`` an
+    unbaked particle simulation)."""
+    from . import render_checks
+
+    for msg in render_checks.render_warnings(scene, bpy.app.background):
+        print(f"CloudMatrix WARNING: {msg}")
+
+
+@persistent
 def on_undo(*_args):
     """Undo/redo swaps data under the cached state: recompute on the next update."""
     lighting.forget()
@@ -152,6 +164,7 @@ HANDLERS = (
     (bpy.app.handlers.frame_change_post, on_frame_change),
     (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update),
     (bpy.app.handlers.load_post, on_load_post),
+    (bpy.app.handlers.render_init, on_render_init),
     (bpy.app.handlers.undo_post, on_undo),
     (bpy.app.handlers.redo_post, on_undo),
 )

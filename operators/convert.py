@@ -34,12 +34,22 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
         default=False,
     )
 
+    if_exists: EnumProperty(
+        name="If a Cloud Exists",
+        description="What to do when the source already has a cloud",
+        items=(
+            ("SELECT", "Select It", "Select the source's existing cloud, make no new one"),
+            ("NEW", "Make Another", "Make one more cloud of the same source"),
+        ),
+        default="SELECT",
+    )
+
     @classmethod
     def poll(cls, context):
         return context.scene is not None
 
     def execute(self, context):
-        from ..blender import lighting, sources
+        from ..blender import lighting, render_checks, sources
 
         src = bpy.data.objects.get(self.source) if self.source else context.active_object
         if src is None:
@@ -49,6 +59,15 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
         if src.cloudmatrix.is_cloud:
             self.report({"ERROR"}, f"'{src.name}' is already a cloud")
             return {"CANCELLED"}
+        existing = [c for c in lighting.clouds(context.scene) if c.cloudmatrix.source == src]
+        if existing and self.if_exists == "SELECT":
+            _select(context, existing[0])
+            self.report(
+                {"INFO"},
+                f"'{src.name}' already has the cloud '{existing[0].name}': selected it "
+                "(Convert with 'Make Another' for a second one)",
+            )
+            return {"FINISHED"}
         try:
             cloud = lighting.make_cloud(
                 context,
@@ -62,14 +81,13 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
             detail = str(e.__cause__ or e)
             self.report({"ERROR"}, f"Cannot convert '{src.name}': {detail}")
             return {"CANCELLED"}
-        for ob in context.view_layer.objects:
-            if ob.select_get():
-                ob.select_set(False)
-        if cloud.name in context.view_layer.objects:
-            cloud.select_set(True)
-            context.view_layer.objects.active = cloud
+        _select(context, cloud)
         if src.hide_render and sources.is_animated(src):
             self.report({"WARNING"}, f"'{src.name}' {sources.HIDDEN_IN_RENDER}")
+        no_light = render_checks.no_light_warning(context.scene)
+        if no_light:
+            self.report({"WARNING"}, f"Cloud '{cloud.name}': {no_light}")
+            print(f"CloudMatrix WARNING: Cloud '{cloud.name}': {no_light}")
         st = lighting.STATS.get(cloud.name, {})
         self.report(
             {"INFO"},
@@ -77,3 +95,13 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
             f"first pass {st.get('ms', 0.0):.1f} ms",
         )
         return {"FINISHED"}
+
+
+def _select(context, cloud) -> None:
+    """Make ``cloud`` the only selected and the active object."""
+    for ob in context.view_layer.objects:
+        if ob.select_get():
+            ob.select_set(False)
+    if cloud.name in context.view_layer.objects:
+        cloud.select_set(True)
+        context.view_layer.objects.active = cloud

@@ -602,3 +602,68 @@ def test_undo_of_a_hiding_convert_shows_the_source_again(ext, lit):
     assert "Cube Cloud" not in bpy.data.objects
     assert src.visible_camera and not src.hide_get()
     assert src.particle_systems[0].settings.render_type == "OBJECT"
+
+
+# ----------------------------------------------------------------------------- clear answers
+
+
+def test_hair_particle_system_is_refused_by_name(ext, lit):
+    """Issue 9: a hair system got "no alive particles"; now it is named as unsupported."""
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    src = bpy.context.active_object
+    bpy.ops.object.particle_system_add()
+    src.particle_systems[0].settings.type = "HAIR"
+    with pytest.raises(RuntimeError, match=r"'ParticleSystem' on 'Cube'.*hair particle systems "
+                       r"are not supported"):
+        bpy.ops.cloudmatrix.convert(source=src.name)
+    assert "Cube Cloud" not in bpy.data.objects
+
+
+def test_second_convert_selects_the_existing_cloud_unless_asked(ext, lit):
+    """Issue 9: converting the same source twice silently made a second, overlapping cloud."""
+    src = h.add_mesh_sphere()
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    bpy.context.view_layer.objects.active = src
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    clouds = ext.blender.lighting.clouds(lit)
+    assert clouds == [cloud] and bpy.context.view_layer.objects.active == cloud
+    assert bpy.ops.cloudmatrix.convert(source=src.name, if_exists="NEW") == {"FINISHED"}
+    assert len(ext.blender.lighting.clouds(lit)) == 2
+
+
+def test_no_light_warns_on_convert_and_on_render(ext, fresh_scene, capfd, tmp_path):
+    """Issue 9: a scene with no usable light said so only in the panel."""
+    h.look_at(fresh_scene.camera)
+    src = h.add_mesh_sphere()
+    capfd.readouterr()
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "Warning: Cloud 'Ball Cloud': no Sun or Point light" in out  # the Info report
+    assert "CloudMatrix WARNING: Cloud 'Ball Cloud': no Sun or Point light" in out  # console
+    h.setup_render(fresh_scene, engine="BLENDER_WORKBENCH", res=(8, 6))
+    h.render_still(fresh_scene, tmp_path / "dark.exr")
+    assert "CloudMatrix WARNING: no Sun or Point light" in capfd.readouterr().out
+    h.add_sun()
+    h.render_still(fresh_scene, tmp_path / "lit.exr")
+    assert "no Sun or Point light" not in capfd.readouterr().out
+
+
+def test_background_render_of_an_unbaked_simulation_warns(ext, lit, capfd, tmp_path):
+    """Issue 9: a -b render of an unbaked particle simulation showed the particles unsimulated
+    and nothing warned. (The bpy module runs in background mode, as ``blender -b`` does.)"""
+    assert bpy.app.background
+    src = _emitter_made_with_operators(lit, count=30, frame_end=3)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    h.setup_render(lit, engine="BLENDER_WORKBENCH", res=(8, 6))
+    capfd.readouterr()
+    h.render_still(lit, tmp_path / "unbaked.exr")
+    out = capfd.readouterr().out
+    assert "particle system 'ParticleSystem' on 'Cube' is not baked" in out
+    cache = src.particle_systems[0].point_cache
+    lit.frame_end = 5
+    with bpy.context.temp_override(point_cache=cache):
+        assert bpy.ops.ptcache.bake(bake=True) == {"FINISHED"}
+    assert cache.is_baked
+    h.render_still(lit, tmp_path / "baked.exr")
+    assert "is not baked" not in capfd.readouterr().out
