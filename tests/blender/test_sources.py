@@ -667,3 +667,27 @@ def test_background_render_of_an_unbaked_simulation_warns(ext, lit, capfd, tmp_p
     assert cache.is_baked
     h.render_still(lit, tmp_path / "baked.exr")
     assert "is not baked" not in capfd.readouterr().out
+
+
+def test_growing_volume_fills_in_whatever_frame_it_was_converted_on(ext, lit, tmp_path):
+    """A volume that grows: converted on its tiny first frame, a later frame gets as many
+    metaballs as it would have if converted there (the step is decided per frame, not frozen
+    from the convert frame's volume), and never more than the cap."""
+    for f, r in ((1, 2), (2, 6), (3, 12)):
+        h.write_vdb(tmp_path / f"g_{f:04d}.vdb", radius_vox=r)
+    src = h.add_volume("Grow", tmp_path / "g_0001.vdb", sequence=True, frames=3)
+    runs = []
+    for convert_on in (1, 3):
+        lit.frame_set(convert_on)
+        assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+        cloud = h.cloud_of(src.name)
+        cloud.cloudmatrix.max_metaballs = 300  # Auto: 4 px metaballs, at most 300
+        counts = []
+        for f in (1, 2, 3):
+            lit.frame_set(f)
+            counts.append(len(cloud.data.vertices))
+        runs.append((counts, h.positions(cloud).copy()))
+        bpy.data.objects.remove(cloud)
+    (counts, at_3), (counts_b, at_3b) = runs
+    assert counts == counts_b and counts[0] < counts[1] < counts[2] <= 300 * 1.1, counts
+    np.testing.assert_array_equal(at_3, at_3b)
