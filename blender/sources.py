@@ -121,6 +121,16 @@ def resolve_signature(props, scene) -> str:
     return hashlib.blake2b(repr(vals).encode(), digest_size=8).hexdigest()
 
 
+def _particle_settings(props) -> tuple:
+    """(count, size) of the cloud's particle system settings: a change measures again."""
+    src = props.source
+    systems = getattr(src, "particle_systems", None)
+    if not systems:
+        return ()
+    psys = systems.get(props.particle_system) if props.particle_system else systems[0]
+    return () if psys is None else (psys.settings.count, round(psys.settings.particle_size, 6))
+
+
 def measure_signature(props) -> str:
     """Hash of what the stored measurement of the source depends on (not the frame)."""
     vals = (
@@ -130,6 +140,7 @@ def measure_signature(props) -> str:
         props.density_grid,
         round(props.density_threshold, 6),
         round(props.radius_scale, 6),
+        _particle_settings(props),
     )
     return hashlib.blake2b(repr(vals).encode(), digest_size=8).hexdigest()
 

@@ -145,6 +145,11 @@ def test_particle_budget_follows_the_alive_particles(ext, lit):
     again.cloudmatrix.budget = 60
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     np.testing.assert_array_equal(h.positions(again), at_15)
+    # a particle setting the cap depends on measures again (no stale cap)
+    again.cloudmatrix.budget_mode = "AUTO"
+    src.particle_systems[0].settings.particle_size = 0.1  # now smaller than 4 px: merged
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    assert again.cloudmatrix.resolved_cap < 200
 
 
 def test_volume_convert(ext, lit, tmp_path):
