@@ -49,7 +49,9 @@ class MetaElements:
 
     co: (N, 3) centres. radius: (N,) > 0. stiffness: (N,) > 0 (clamped to MAX_STIFFNESS).
     negative: (N,) bool, the element subtracts. types: (N,) codes into ELEMENT_TYPES.
-    size: (N, 3) the elements' size_x/y/z. rotation: (N, 3, 3) element space -> object space.
+    size: (N, 3) the elements' size_x/y/z. rotation: (N, 3, 3) element space -> object space (the
+    element's rotation; for an element of another object of the metaball's family, that object's
+    transform too, which may scale it).
     threshold: the object's threshold: the surface is where the summed field equals it.
     """
 
@@ -139,14 +141,15 @@ def _ball_field(pc, cc, inv_r2, sign) -> np.ndarray:
     return acc
 
 
-def _shaped_field(pc, cc, inv_r2, sign, rot, expand, stretch) -> np.ndarray:
-    """Field of rotated / swept / stretched elements at points ``pc`` (Blender's densfunc)."""
+def _shaped_field(pc, cc, inv_r2, sign, inv_map, expand, stretch) -> np.ndarray:
+    """Field of rotated / swept / stretched elements at points ``pc`` (Blender's densfunc);
+    ``inv_map``: (K, 3, 3) object space -> element space."""
     acc = np.zeros(len(pc))
     step = max(1, FIELD_CHUNK // max(len(pc), 1))
     for e0 in range(0, len(cc), step):
         sl = slice(e0, e0 + step)
         d = pc[:, None, :] - cc[None, sl, :]
-        v = np.einsum("mkj,kji->mki", d, rot[sl])  # into element space: R^T d
+        v = np.einsum("mkj,kij->mki", d, inv_map[sl])  # into element space
         v = np.maximum(np.abs(v) - expand[None, sl], 0.0) / stretch[None, sl]
         t = np.clip(1.0 - (v**2).sum(-1) * inv_r2[None, sl], 0.0, None)
         acc += (t * t * t) @ sign[sl]
@@ -169,7 +172,10 @@ def metaball_field(points, el: MetaElements) -> np.ndarray:
     sign = el.signed_stiffness()
     inv_r2 = 1.0 / np.maximum(el.radius, 1e-30) ** 2
     expand, stretch = el.shape_terms()
-    plain = el.types == 0  # a ball: no rotation, sweep or stretch to apply
+    gram = np.einsum("nji,njk->nik", el.rotation, el.rotation)
+    rigid = np.all(np.abs(gram - np.eye(3)) < 1e-9, axis=(1, 2))
+    plain = (el.types == 0) & rigid  # a ball under a rotation: nothing to apply
+    inv_map = np.linalg.inv(el.rotation)
     elo, ehi = el.bounds()
     cells = _hash_cells(points, float(np.median(el.half_extents().max(1))))
     for grp in cells:
@@ -185,7 +191,7 @@ def metaball_field(points, el: MetaElements) -> np.ndarray:
         acc = _ball_field(pc, el.co[b] - mid, inv_r2[b], sign[b]) if len(b) else 0.0
         if len(s):
             acc = acc + _shaped_field(
-                pc, el.co[s] - mid, inv_r2[s], sign[s], el.rotation[s], expand[s],
+                pc, el.co[s] - mid, inv_r2[s], sign[s], inv_map[s], expand[s],
                 stretch[s],
             )
         f[grp] = acc

@@ -26,32 +26,85 @@ def _floats(els, name: str, width: int) -> np.ndarray:
     return out.reshape(-1, width).astype(np.float64) if width > 1 else out.astype(np.float64)
 
 
-def elements(src, depsgraph=None) -> tuple[fill.MetaElements, np.ndarray]:
-    """(the evaluated metaball's visible elements in object space, its world matrix 4 x 4)."""
-    ev = evaluated(src, depsgraph)
-    mb = ev.data
-    els = mb.elements
-    if not len(els):
-        raise SourceError(f"Metaball '{src.name}' has no elements")
+def family_name(name: str) -> str:
+    """Blender's family of a metaball object: its name without a trailing '.NNN'."""
+    base, dot, num = name.rpartition(".")
+    return base if dot and num.isdigit() else name
+
+
+def is_basis(ob) -> bool:
+    """Blender polygonises a family in its basis object: the one whose name ends in no digit."""
+    return not ob.name[-1:].isdigit()
+
+
+def _family(src, depsgraph) -> list:
+    """The visible metaball objects of ``src``'s family other than itself (evaluated)."""
+    import bpy
+
+    pool = depsgraph.objects if depsgraph is not None else bpy.context.scene.objects
+    fam = family_name(src.name)
+    out = []
+    for ob in pool:
+        orig = getattr(ob, "original", ob)
+        if ob.type != "META" or orig == src or family_name(orig.name) != fam:
+            continue
+        if depsgraph is None and not ob.visible_get():
+            continue
+        out.append(ob)
+    return out
+
+
+def _object_elements(ob, to_basis: np.ndarray) -> fill.MetaElements | None:
+    """The visible elements of one metaball object, mapped by ``to_basis`` (4 x 4) into the
+    basis object's space."""
+    els = ob.data.elements
     n = len(els)
+    if not n:
+        return None
     neg = np.zeros(n, bool)
     hide = np.zeros(n, bool)
     els.foreach_get("use_negative", neg)
     els.foreach_get("hide", hide)
-    types = np.array([fill.ELEMENT_TYPES.index(e.type) for e in els], np.int64)
+    lin = to_basis[:3, :3]
     el = fill.MetaElements(
-        co=_floats(els, "co", 3),
+        co=xform(to_basis, _floats(els, "co", 3)),
         radius=_floats(els, "radius", 1),
         stiffness=_floats(els, "stiffness", 1),
         negative=neg,
-        types=types,
+        types=np.array([fill.ELEMENT_TYPES.index(e.type) for e in els], np.int64),
         size=np.column_stack([_floats(els, f"size_{a}", 1) for a in "xyz"]),
-        rotation=fill.quaternion_matrices(_floats(els, "rotation", 4)),
-        threshold=float(mb.threshold),
-    ).subset(~hide)
+        rotation=lin[None] @ fill.quaternion_matrices(_floats(els, "rotation", 4)),
+        threshold=0.0,
+    )
+    return el.subset(~hide)
+
+
+def elements(src, depsgraph=None) -> tuple[fill.MetaElements, np.ndarray]:
+    """(the elements Blender polygonises for the evaluated metaball ``src``, in its object space:
+    its own visible elements and, for a family's basis, those of the other visible members;
+    its world matrix 4 x 4)."""
+    ev = evaluated(src, depsgraph)
+    m = matrix(ev.matrix_world)
+    members = _family(src, depsgraph) if is_basis(src) else []
+    if not is_basis(src) and any(is_basis(o) for o in _family(src, depsgraph)):
+        raise SourceError(
+            f"Metaball '{src.name}' is drawn as part of '{family_name(src.name)}' (Blender joins "
+            "metaball objects named Meta, Meta.001, ... into the first one): convert that one"
+        )
+    inv = np.linalg.inv(m)
+    parts = [_object_elements(ev, np.eye(4))]
+    parts += [_object_elements(ob, inv @ matrix(ob.matrix_world)) for ob in members]
+    parts = [p for p in parts if p is not None and len(p)]
+    if not parts:
+        raise SourceError(f"Metaball '{src.name}' has no elements")
+    el = fill.MetaElements(
+        *(np.concatenate([getattr(p, f) for p in parts]) for f in
+          ("co", "radius", "stiffness", "negative", "types", "size", "rotation")),
+        threshold=float(ev.data.threshold),
+    )
     if not (~el.negative).any():
         raise SourceError(f"Metaball '{src.name}' has no visible positive element")
-    return el, matrix(ev.matrix_world)
+    return el, m
 
 
 def measure(src, depsgraph, props) -> Extent:

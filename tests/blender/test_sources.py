@@ -696,3 +696,30 @@ def test_growing_volume_fills_in_whatever_frame_it_was_converted_on(ext, lit, tm
     (counts, at_3), (counts_b, at_3b) = runs
     assert counts == counts_b and counts[0] < counts[1] < counts[2] <= 300 * 1.1, counts
     np.testing.assert_array_equal(at_3, at_3b)
+
+
+def test_metaball_family_is_filled_as_blender_joins_it(ext, lit):
+    """Blender draws 'Mball' and 'Mball.001' as one surface in the basis 'Mball': its cloud fills
+    both (the member moved, turned and scaled), and converting the member alone is refused."""
+    bpy.ops.object.metaball_add(type="BALL", radius=1.0, location=(0.0, 0.0, 0.0))
+    basis = bpy.context.active_object
+    bpy.ops.object.metaball_add(type="CAPSULE", radius=1.0, location=(2.5, 0.0, 0.5))
+    member = bpy.context.active_object
+    member.rotation_euler = (0.0, 0.0, 0.6)
+    member.scale = (1.3, 1.3, 1.3)
+    assert (basis.name, member.name) == ("Mball", "Mball.001")
+    basis.data.resolution = basis.data.render_resolution = 0.04
+    bpy.context.view_layer.update()
+    lo, hi = _polygonised_bounds(basis)
+    assert hi[0] > 3.0  # Blender's basis mesh holds the member's capsule
+    assert bpy.ops.cloudmatrix.convert(source=basis.name) == {"FINISHED"}
+    cloud = h.cloud_of(basis.name)
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = 4000
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    sp = cloud.cloudmatrix.resolved_spacing
+    pts = h.positions(cloud).astype(np.float64)
+    np.testing.assert_allclose(pts.min(0), lo, atol=1.2 * sp + 0.04)
+    np.testing.assert_allclose(pts.max(0), hi, atol=1.2 * sp + 0.04)
+    with pytest.raises(RuntimeError, match=r"'Mball.001' is drawn as part of 'Mball'"):
+        bpy.ops.cloudmatrix.convert(source=member.name)

@@ -104,3 +104,13 @@ def test_metaball_volume_counts_overlaps_once():
     one = fill.MetaElements.balls([(0, 0, 0)], 2.0)
     assert fill.metaball_volume(one) == pytest.approx(4 / 3 * np.pi * 1.15**3, rel=0.03)
     assert fill.metaball_volume(el) < 0.01
+
+
+def test_scaled_element_field_follows_its_map():
+    """An element of a family member scaled 1.5x: the field is that of a 1.5x larger element."""
+    el = fill.MetaElements.balls([(0, 0, 0)], 2.0)
+    big = fill.MetaElements.balls([(0, 0, 0)], 3.0)
+    el.rotation[:] = 1.5 * np.eye(3)
+    pts = np.random.default_rng(2).uniform(-4, 4, (500, 3))
+    np.testing.assert_allclose(fill.metaball_field(pts, el), fill.metaball_field(pts, big),
+                               atol=1e-12)
