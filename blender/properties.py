@@ -136,6 +136,14 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         update=_hide_source_changed,
     )
     hidden_state: StringProperty(options={"HIDDEN"})
+    same_look_at_any_detail: BoolProperty(
+        name="Same Look at Any Detail",
+        description="A metaball's optical depth grows with its size, so the cloud's total "
+        "density does not change with the metaball budget (Extinction then holds for a fill of "
+        "5000 metaballs, or one metaball per particle)",
+        default=False,
+        update=_changed,
+    )
     radius_scale: FloatProperty(
         name="Radius Scale",
         description="Multiplier on every metaball radius",
@@ -287,6 +295,7 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     resolved_for: StringProperty(options={"HIDDEN"})
     resolved_spacing: FloatProperty(options={"HIDDEN"})
     resolved_cap: IntProperty(default=1, options={"HIDDEN"})
+    resolved_ref_radius: FloatProperty(options={"HIDDEN"})
     resolved_pixel_size: FloatProperty(options={"HIDDEN"})
 
     # --- bake cache ---

@@ -186,9 +186,12 @@ def resolve(props, scene, depsgraph, *, remeasure: bool = False) -> None:
     kind = detect_kind(props.source, props.source_kind)
     b = cloud_budget(props, scene)
     props.resolved_cap = b.cap
+    # the radius that keeps the cloud's extinction ratio (budget.detail_weights)
+    props.resolved_ref_radius = budget.reference_radius(props.measured_volume, props.radius_scale)
     if kind == "PARTICLES":
         props.resolved_cap = budget.particle_cap(b, props.measured_count, props.measured_radius)
         props.resolved_spacing = 0.0
+        props.resolved_ref_radius = props.measured_radius  # one metaball per particle: as set
     elif kind == "VOLUME":  # each frame picks its step on the ladder (budget.volume_block)
         props.resolved_spacing = b.min_radius or 0.0
     else:
@@ -219,6 +222,10 @@ def sample(props, depsgraph, frame: int) -> Sample:
     if bad.any():  # drop zero-size particles, keep the rest
         keep = ~bad
         smp = Sample(smp.centers[keep], smp.radii[keep], smp.weights[keep], smp.kind)
+    elements = kind == "METABALL" and props.metaball_mode == "ELEMENTS"  # no detail setting
+    if props.same_look_at_any_detail and not elements:  # a new Sample: readers cache theirs
+        w = smp.weights * budget.detail_weights(smp.radii, props.resolved_ref_radius)
+        smp = Sample(smp.centers, smp.radii, w, smp.kind)
     return smp
 
 

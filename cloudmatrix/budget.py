@@ -114,6 +114,30 @@ def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int) -> tuple[np.nd
     return keep, factor
 
 
+#: the detail at which a fill's metaballs have exactly the cloud's extinction ratio: a fill of
+#: this many metaballs (the default fixed budget); coarser fills get proportionally more
+REFERENCE_COUNT = 5000
+
+
+def reference_radius(volume: float, radius_scale: float = 1.0) -> float:
+    """Radius of a metaball in a REFERENCE_COUNT fill of ``volume`` (independent of the budget)."""
+    return (max(volume, 1e-30) / REFERENCE_COUNT) ** (1.0 / 3.0) * radius_scale
+
+
+def detail_weights(radii: np.ndarray, ref_radius: float) -> np.ndarray:
+    """Optical-depth multipliers that make the look independent of the detail setting.
+
+    A metaball stands for the medium around it, so its peak optical depth should grow with its
+    size (tau ~ extinction coefficient x path length ~ r) rather than stay at the extinction
+    ratio's: then the total optical mass, sum of tau r^2 ~ sum of r^3 ~ the filled volume, is the
+    same at any budget. ``ref_radius``: the radius that keeps the cloud's own extinction ratio;
+    0 (files resolved before this rule): no change.
+    """
+    if ref_radius <= 0:
+        return np.ones(len(radii))
+    return np.asarray(radii, np.float64) / ref_radius
+
+
 # --------------------------------------------------------------------------- matrix from a camera
 
 

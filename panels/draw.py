@@ -28,6 +28,7 @@ def draw_cloud_settings(layout, cloud) -> None:
     elif kind == "METABALL":
         col.prop(p, "metaball_mode")
     col.prop(p, "radius_scale")
+    col.prop(p, "same_look_at_any_detail")
 
     col.separator()
     col.prop(p, "albedo", slider=True)

@@ -723,3 +723,35 @@ def test_metaball_family_is_filled_as_blender_joins_it(ext, lit):
     np.testing.assert_allclose(pts.max(0), hi, atol=1.2 * sp + 0.04)
     with pytest.raises(RuntimeError, match=r"'Mball.001' is drawn as part of 'Mball'"):
         bpy.ops.cloudmatrix.convert(source=member.name)
+
+
+def _optical_mass(cloud) -> float:
+    """Sum of peak optical depth x radius^2 over the cloud's metaballs (issue 11's measure)."""
+    tau = h.attr(cloud, "cm_tau").astype(np.float64)
+    return float(np.sum(tau * h.attr(cloud, "cm_radius").astype(np.float64) ** 2))
+
+
+@pytest.mark.parametrize("kind", ["volume", "mesh", "particles"])
+def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
+    """Issue 11: the same fog VDB at budgets 1 000 and 8 000 doubled its total optical mass
+    (each metaball kept the extinction ratio whatever its size). With Same Look at Any Detail a
+    metaball's optical depth grows with its size: the mass is the same at any budget, within 2 %
+    (measured: volume +0.7 %, mesh +0.1 %, particles exact; off: x1.86, x2.0, x2.0)."""
+    if kind == "volume":
+        src = h.add_volume("Fog", h.write_vdb(tmp_path / "fog.vdb", radius_vox=15))
+    elif kind == "mesh":
+        src = h.add_mesh_sphere(radius=2.0)
+    else:
+        src = h.add_particles(count=10000, size=0.05)
+        lit.frame_set(1)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    cloud.cloudmatrix.same_look_at_any_detail = True
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    masses = []
+    for n in (1000, 8000):
+        cloud.cloudmatrix.budget = n
+        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+        assert 0.7 * n < len(cloud.data.vertices) < 1.3 * n
+        masses.append(_optical_mass(cloud))
+    assert masses[1] == pytest.approx(masses[0], rel=0.02), masses
