@@ -89,9 +89,15 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
             self.report({"WARNING"}, f"Cloud '{cloud.name}': {no_light}")
             print(f"CloudMatrix WARNING: Cloud '{cloud.name}': {no_light}")
         st = lighting.STATS.get(cloud.name, {})
+        props = cloud.cloudmatrix
+        grows = (
+            f" (one per alive particle, up to {props.resolved_cap})"
+            if props.source_kind == "PARTICLES"
+            else ""
+        )
         self.report(
             {"INFO"},
-            f"Cloud '{cloud.name}': {st.get('count', 0)} metaballs, "
+            f"Cloud '{cloud.name}': {st.get('count', 0)} metaballs{grows}, "
             f"first pass {st.get('ms', 0.0):.1f} ms",
         )
         return {"FINISHED"}
