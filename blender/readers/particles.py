@@ -81,8 +81,8 @@ def unbaked_warning(src, depsgraph, props) -> str | None:
         psys = particle_system(src, depsgraph, props.particle_system)
     except SourceError:
         return None
-    if psys.point_cache.is_baked:
-        return None
+    if psys.point_cache.is_baked or psys.settings.physics_type == "NO":
+        return None  # baked, or nothing to simulate
     return (
         f"particle system '{psys.name}' on '{src.name}' is not baked: a background (-b) render "
         "may show its particles unsimulated; bake it (Particle Properties > Cache > Bake)"
