@@ -11,6 +11,8 @@
   The timer runs outside depsgraph evaluation, so writing attributes there is safe.
 - ``render_init``: prints warnings a render should not start silently with (no light counts;
   in ``-b`` an unbaked particle simulation, naming the system).
+- a source hidden by a cloud that was since deleted gets its visibility back (on the next
+  viewport update, through a timer; and on load: ``source_visibility.restore_unclaimed``).
 - ``load_post``: upgrades old node groups/materials, forgets cached state; ``undo_post`` /
   ``redo_post`` forget cached state.
 """
@@ -121,10 +123,23 @@ def _is_trigger(id_, sources: set[str]) -> bool:
     return False
 
 
+def _restore_hidden_sources():
+    from . import source_visibility
+
+    scene = bpy.context.scene
+    if scene is not None:
+        source_visibility.restore_unclaimed(scene)
+    return None
+
+
 @persistent
 def on_depsgraph_update(scene, depsgraph):
     if _rendering() or _suspend:
         return
+    from . import source_visibility
+
+    if source_visibility.unclaimed() and not bpy.app.timers.is_registered(_restore_hidden_sources):
+        bpy.app.timers.register(_restore_hidden_sources, first_interval=0.0)  # a deleted cloud
     cl = lighting.clouds(scene)
     if not cl:
         return
@@ -153,6 +168,10 @@ def on_undo(*_args):
 
 @persistent
 def on_load_post(*_args):
+    from . import source_visibility
+
+    if bpy.context.scene is not None:
+        source_visibility.restore_unclaimed(bpy.context.scene)
     lighting.forget()
     lighting.STATS.clear()
     sources.clear_caches()
@@ -181,6 +200,7 @@ def unregister() -> None:
     for lst, fn in reversed(HANDLERS):
         while fn in lst:
             lst.remove(fn)
-    if bpy.app.timers.is_registered(_timer):
-        bpy.app.timers.unregister(_timer)
+    for fn in (_timer, _restore_hidden_sources):
+        if bpy.app.timers.is_registered(fn):
+            bpy.app.timers.unregister(fn)
     _pending = False

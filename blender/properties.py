@@ -135,7 +135,6 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         default=False,
         update=_hide_source_changed,
     )
-    hidden_state: StringProperty(options={"HIDDEN"})
     same_look_at_any_detail: BoolProperty(
         name="Same Look at Any Detail",
         description="A metaball's optical depth grows with its size, so the cloud's total "

@@ -1,7 +1,9 @@
 """Hide Source: the source disappears from every engine and the viewport, and stays evaluated.
 
-What is switched, each value saved on the cloud first (``hidden_state``) and restored by
-:func:`show` (the cloud's *Hide Source* off) or by undoing the convert:
+What is switched, each value saved first on the source itself (the ID property
+``STATE_KEY``, so the record outlives the cloud) and restored by :func:`show` (the cloud's *Hide
+Source* off), by undoing the convert, or by :func:`restore_unclaimed` once no cloud hides the
+source any more (the cloud was deleted: on the next viewport update, and on file load):
 
 - ray visibility (camera, shadow, diffuse, glossy, transmission, volume scatter), which Cycles
   and EEVEE both honour (*Show Emitter* is left alone: with it off a render's depsgraph no longer
@@ -10,7 +12,7 @@ What is switched, each value saved on the cloud first (``hidden_state``) and res
   evaluated, so a live cloud follows it);
 - particle instances (Render As Object / Collection, or any other render type): the systems'
   ``render_type`` becomes NONE, which keeps them simulated. Their settings may be shared with
-  another emitter, which then loses its instances too until Hide Source is off.
+  another emitter, which then loses its instances too until the source is shown again.
 
 *Disable in Renders* (``hide_render``) is never used: a render's depsgraph does not evaluate an
 object disabled in renders, so an animation render would not follow it.
@@ -19,6 +21,11 @@ object disabled in renders, so an animation render would not follow it.
 from __future__ import annotations
 
 import json
+
+import bpy
+
+#: ID property on a hidden source: its visibility before Hide Source (JSON)
+STATE_KEY = "cloudmatrix_hidden"
 
 RAY_VISIBILITY = (
     "visible_camera",
@@ -37,7 +44,6 @@ def _layers(ob, scene) -> list:
 
 def _state(ob, scene) -> dict:
     return {
-        "object": ob.name,
         "rays": {name: bool(getattr(ob, name)) for name in RAY_VISIBILITY},
         "viewport": {vl.name: bool(ob.hide_get(view_layer=vl)) for vl in _layers(ob, scene)},
         "particles": {
@@ -47,13 +53,17 @@ def _state(ob, scene) -> dict:
     }
 
 
+def is_hidden(ob) -> bool:
+    return STATE_KEY in ob.keys()
+
+
 def hide(cloud, scene) -> None:
-    """Hide the cloud's source (no-op when already hidden by this cloud)."""
-    props = cloud.cloudmatrix
-    ob = props.source
-    if ob is None or props.hidden_state:
+    """Hide the cloud's source (its first hider saves the original visibility)."""
+    ob = cloud.cloudmatrix.source
+    if ob is None:
         return
-    props.hidden_state = json.dumps(_state(ob, scene))
+    if not is_hidden(ob):
+        ob[STATE_KEY] = json.dumps(_state(ob, scene))
     for name in RAY_VISIBILITY:
         setattr(ob, name, False)
     for vl in _layers(ob, scene):
@@ -62,18 +72,20 @@ def hide(cloud, scene) -> None:
         ps.settings.render_type = "NONE"
 
 
-def show(cloud, scene) -> None:
-    """Give the source back the visibility it had before :func:`hide`."""
-    import bpy
+def _claimed(ob) -> bool:
+    """Whether a cloud still hides ``ob``."""
+    return any(
+        c.cloudmatrix.is_cloud and c.cloudmatrix.hide_source and c.cloudmatrix.source == ob
+        for c in bpy.data.objects
+    )
 
-    props = cloud.cloudmatrix
-    if not props.hidden_state:
+
+def restore(ob, scene) -> None:
+    """Give ``ob`` back the visibility saved when it was hidden."""
+    if not is_hidden(ob):
         return
-    state = json.loads(props.hidden_state)
-    props.hidden_state = ""
-    ob = bpy.data.objects.get(state["object"])
-    if ob is None:
-        return
+    state = json.loads(ob[STATE_KEY])
+    del ob[STATE_KEY]
     for name, value in state["rays"].items():
         setattr(ob, name, value)
     for vl in _layers(ob, scene):
@@ -83,6 +95,27 @@ def show(cloud, scene) -> None:
         settings = bpy.data.particles.get(name)
         if settings is not None:
             settings.render_type = render_type
+
+
+def show(cloud, scene) -> None:
+    """Show the cloud's source again, unless another cloud still hides it."""
+    ob = cloud.cloudmatrix.source
+    if ob is not None and not _claimed(ob):
+        restore(ob, scene)
+
+
+def unclaimed() -> list:
+    """Sources hidden by a cloud that no longer exists (or no longer hides them)."""
+    return [ob for ob in bpy.data.objects if is_hidden(ob) and not _claimed(ob)]
+
+
+def restore_unclaimed(scene) -> list[str]:
+    """Restore every source whose hiding cloud is gone; returns their names."""
+    names = []
+    for ob in unclaimed():
+        restore(ob, scene)
+        names.append(ob.name)
+    return names
 
 
 def apply(cloud, scene) -> None:

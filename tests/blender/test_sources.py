@@ -755,3 +755,21 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
         assert 0.7 * n < len(cloud.data.vertices) < 1.3 * n
         masses.append(_optical_mass(cloud))
     assert masses[1] == pytest.approx(masses[0], rel=0.02), masses
+
+
+def test_deleting_a_hiding_cloud_shows_the_source_again(ext, lit, tmp_path):
+    """Hiding is undone with the cloud: once no cloud hides a source, its saved visibility comes
+    back (the viewport does it on its next update; a file opened later does it on load)."""
+    src = _instancing_emitter(lit)
+    assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
+    bpy.data.objects.remove(h.cloud_of(src.name))
+    assert not src.visible_camera  # until the handler's timer (or a load) runs
+    blend = tmp_path / "orphan.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    assert ext.blender.source_visibility.restore_unclaimed(lit) == [src.name]
+    assert src.visible_camera and not src.hide_get()
+    assert src.particle_systems[0].settings.render_type == "OBJECT"
+    name = src.name
+    bpy.ops.wm.open_mainfile(filepath=str(blend))  # the saved file still has it hidden
+    src = bpy.data.objects[name]
+    assert src.visible_camera and src.particle_systems[0].settings.render_type == "OBJECT"
