@@ -293,7 +293,7 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     measured_extent: FloatProperty(default=1.0, options={"HIDDEN"})
     resolved_for: StringProperty(options={"HIDDEN"})
     resolved_spacing: FloatProperty(options={"HIDDEN"})
-    resolved_cap: IntProperty(default=1, options={"HIDDEN"})
+    resolved_cap: IntProperty(default=0, options={"HIDDEN"})  # 0: not resolved yet
     resolved_ref_radius: FloatProperty(options={"HIDDEN"})
     resolved_pixel_size: FloatProperty(options={"HIDDEN"})
 

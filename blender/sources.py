@@ -147,8 +147,8 @@ def measure_signature(props) -> str:
 
 def needs_resolve(props, scene) -> bool:
     """A budget input changed since the last resolve (the camera and the frame are not inputs)."""
-    if props.resolved_for != resolve_signature(props, scene):
-        return True
+    if props.resolved_cap <= 0 or props.resolved_for != resolve_signature(props, scene):
+        return True  # (no cap: a file from before the cap was stored)
     return bool(props.measured_for) and props.measured_for != measure_signature(props)
 
 
