@@ -143,7 +143,7 @@ def on_depsgraph_update(scene, depsgraph):
     cl = lighting.clouds(scene)
     if not cl:
         return
-    srcs = {c.cloudmatrix.source.name for c in cl if c.cloudmatrix.source}
+    srcs = sources.trigger_names(scene, [c.cloudmatrix.source for c in cl])
     for upd in depsgraph.updates:
         if _is_trigger(upd.id.original if upd.id.is_evaluated else upd.id, srcs):
             request_update()

@@ -229,6 +229,18 @@ def sample(props, depsgraph, frame: int) -> Sample:
     return smp
 
 
+def trigger_names(scene, srcs) -> set[str]:
+    """Names of the objects whose change should relight clouds of ``srcs``: the sources, and
+    the other members of a metaball source's family (Blender joins them into its surface)."""
+    names = {s.name for s in srcs if s is not None}
+    families = {metaball_reader.family_name(s.name) for s in srcs if s is not None and
+                s.type == "META"}
+    if families:
+        names |= {o.name for o in scene.objects
+                  if o.type == "META" and metaball_reader.family_name(o.name) in families}
+    return names
+
+
 def clear_caches() -> None:
     """Forget cached VDB reads and mesh fills (on file load)."""
     volume_reader.clear_cache()

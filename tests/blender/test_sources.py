@@ -723,6 +723,12 @@ def test_metaball_family_is_filled_as_blender_joins_it(ext, lit):
     np.testing.assert_allclose(pts.max(0), hi, atol=1.2 * sp + 0.04)
     with pytest.raises(RuntimeError, match=r"'Mball.001' is drawn as part of 'Mball'"):
         bpy.ops.cloudmatrix.convert(source=member.name)
+    # moving the member relights the basis's cloud live
+    assert ext.blender.sources.trigger_names(lit, [basis]) == {"Mball", "Mball.001"}
+    member.location.x += 1.0
+    bpy.context.view_layer.update()
+    assert ext.blender.handlers.flush_pending() == {cloud.name: "relit"}
+    assert h.positions(cloud)[:, 0].max() > pts[:, 0].max() + 0.5
 
 
 def _optical_mass(cloud) -> float:
