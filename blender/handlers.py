@@ -12,6 +12,10 @@
   every step); a slower one waits until ``throttle_ms`` after the previous one ended, so the
   viewport keeps drawing between slow relights. The timer runs outside depsgraph evaluation, so
   writing attributes there is safe.
+- ``render_init``: prints warnings a render should not start silently with (no light counts;
+  in ``-b`` an unbaked particle simulation, naming the system).
+- a source hidden by a cloud that was since deleted gets its visibility back (on the next
+  viewport update, through a timer; and on load: ``source_visibility.restore_unclaimed``).
 - ``load_post``: upgrades old node groups/materials, sets every cloud's modifier constants from
   its settings (a file from before they were modifier inputs), forgets cached state; ``undo_post`` /
   ``redo_post`` forget cached state.
@@ -137,19 +141,42 @@ def _is_trigger(id_, sources: set[str]) -> bool:
     return False
 
 
+def _restore_hidden_sources():
+    from . import source_visibility
+
+    scene = bpy.context.scene
+    if scene is not None:
+        source_visibility.restore_unclaimed(scene)
+    return None
+
+
 @persistent
 def on_depsgraph_update(scene, depsgraph):
     if _rendering() or _suspend:
         return
+    from . import source_visibility
+
+    if source_visibility.unclaimed() and not bpy.app.timers.is_registered(_restore_hidden_sources):
+        bpy.app.timers.register(_restore_hidden_sources, first_interval=0.0)  # a deleted cloud
     cl = lighting.clouds(scene)
     if not cl:
         return
     bake.note_source_edits(cl, depsgraph)
-    srcs = {c.cloudmatrix.source.name for c in cl if c.cloudmatrix.source}
+    srcs = sources.trigger_names(scene, [c.cloudmatrix.source for c in cl])
     for upd in depsgraph.updates:
         if _is_trigger(upd.id.original if upd.id.is_evaluated else upd.id, srcs):
             request_update()
             return
+
+
+@persistent
+def on_render_init(scene, *_args):
+    """Console warnings a render should not start silently with (no light; in ``-b`` an
+    unbaked particle simulation)."""
+    from . import render_checks
+
+    for msg in render_checks.render_warnings(scene, bpy.app.background):
+        print(f"CloudMatrix WARNING: {msg}")
 
 
 @persistent
@@ -160,6 +187,10 @@ def on_undo(*_args):
 
 @persistent
 def on_load_post(*_args):
+    from . import source_visibility
+
+    if bpy.context.scene is not None:
+        source_visibility.restore_unclaimed(bpy.context.scene)
     lighting.forget()
     lighting.STATS.clear()
     sources.clear_caches()
@@ -173,6 +204,7 @@ HANDLERS = (
     (bpy.app.handlers.frame_change_post, on_frame_change),
     (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update),
     (bpy.app.handlers.load_post, on_load_post),
+    (bpy.app.handlers.render_init, on_render_init),
     (bpy.app.handlers.undo_post, on_undo),
     (bpy.app.handlers.redo_post, on_undo),
 )
@@ -189,6 +221,7 @@ def unregister() -> None:
     for lst, fn in reversed(HANDLERS):
         while fn in lst:
             lst.remove(fn)
-    if bpy.app.timers.is_registered(_timer):
-        bpy.app.timers.unregister(_timer)
+    for fn in (_timer, _restore_hidden_sources):
+        if bpy.app.timers.is_registered(fn):
+            bpy.app.timers.unregister(fn)
     _pending = False

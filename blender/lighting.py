@@ -244,6 +244,14 @@ def read_cloud(cloud, depsgraph=None) -> dict:
     return out
 
 
+def empty_arrays() -> dict:
+    """A cloud state with no points (particles not born yet)."""
+    out = {"P": np.zeros((0, 3))}
+    out.update({name: np.zeros(0) for name in nodes.POINT_FLOATS})
+    out.update({name: np.zeros((0, 3)) for name in nodes.POINT_VECTORS})
+    return out
+
+
 # --------------------------------------------------------------------------- first pass
 
 
@@ -401,6 +409,12 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
         if not force and state.get("key") == key:
             return "skipped"
         timings = {"source_ms": (time.perf_counter() - t_src) * 1e3}
+        if not len(smp):  # particles not born yet: an empty cloud until they are
+            write_cloud(cloud, empty_arrays(), depsgraph)
+            state["key"] = key
+            stats.update(count=0, matrix="-", ms=0.0, status=f"no particles alive at frame "
+                         f"{frame}", frame=frame)
+            return "relit"
         arrays, res = light_cloud(props, smp, lights, ambient, timings)
         t_write = time.perf_counter()
         write_cloud(cloud, arrays, depsgraph)
@@ -436,23 +450,6 @@ def forget(cloud=None) -> None:
         _STATE.pop(cloud.session_uid, None)
 
 
-#: ray visibility switched off by ``make_cloud(hide_source=True)``: the source stays in the render's
-#: dependency graph (so an animation render evaluates it), but no ray sees it
-RAY_VISIBILITY = (
-    "visible_camera",
-    "visible_shadow",
-    "visible_diffuse",
-    "visible_glossy",
-    "visible_transmission",
-    "visible_volume_scatter",
-)
-
-
-def hide_from_rays(ob) -> None:
-    for name in RAY_VISIBILITY:
-        setattr(ob, name, False)
-
-
 def make_cloud(
     context,
     source,
@@ -464,8 +461,8 @@ def make_cloud(
     """Create a cloud object for ``source``, set up and lit; raises CloudError.
 
     ``metaball_mode`` (metaball sources): FILL, ELEMENTS, or AUTO (ELEMENTS above
-    ``sources.FILL_MAX_ELEMENTS`` elements). ``hide_source``: hide the source from the render with
-    ray visibility (the only change made to it; it stays evaluated by animation renders).
+    ``sources.FILL_MAX_ELEMENTS`` elements). ``hide_source``: the cloud's *Hide Source* on
+    (``source_visibility``: every engine and the viewport, reversible; it stays evaluated).
     """
     scene = context.scene
     kind = sources.detect_kind(source, kind)
@@ -497,6 +494,5 @@ def make_cloud(
         bpy.data.objects.remove(cloud)
         bpy.data.meshes.remove(mesh)
         raise
-    if hide_source:
-        hide_from_rays(source)
+    props.hide_source = hide_source
     return cloud

@@ -64,6 +64,14 @@ def _changed(self, context):
     handlers.request_update()
 
 
+def _hide_source_changed(self, context):
+    from . import source_visibility
+
+    cloud = self.id_data
+    scene = context.scene if context is not None and context.scene else bpy.context.scene
+    source_visibility.apply(cloud, scene)
+
+
 def _poll_source(self, obj):
     return not obj.cloudmatrix.is_cloud and obj.type in {"MESH", "VOLUME", "META"}
 
@@ -133,6 +141,21 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         ),
         description="How a metaball source becomes cloud metaballs",
         default="FILL",
+        update=_changed,
+    )
+    hide_source: BoolProperty(
+        name="Hide Source",
+        description="Hide the source in renders (every engine, particle instances too) and the "
+        "viewport; it stays evaluated, so the cloud follows its animation. Off restores it",
+        default=False,
+        update=_hide_source_changed,
+    )
+    same_look_at_any_detail: BoolProperty(
+        name="Same Look at Any Detail",
+        description="A metaball's optical depth grows with its size, so the cloud's total "
+        "density does not change with the metaball budget (Extinction then holds for a fill of "
+        "5000 metaballs, or one metaball per particle)",
+        default=False,
         update=_changed,
     )
     radius_scale: FloatProperty(
@@ -291,11 +314,13 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     measured_for: StringProperty(options={"HIDDEN"})
     measured_volume: FloatProperty(options={"HIDDEN"})
     measured_count: IntProperty(options={"HIDDEN"})
+    measured_radius: FloatProperty(options={"HIDDEN"})
     measured_view: FloatProperty(options={"HIDDEN"})
     measured_extent: FloatProperty(default=1.0, options={"HIDDEN"})
     resolved_for: StringProperty(options={"HIDDEN"})
     resolved_spacing: FloatProperty(options={"HIDDEN"})
-    resolved_stride: IntProperty(default=1, options={"HIDDEN"})
+    resolved_cap: IntProperty(default=0, options={"HIDDEN"})  # 0: not resolved yet
+    resolved_ref_radius: FloatProperty(options={"HIDDEN"})
     resolved_pixel_size: FloatProperty(options={"HIDDEN"})
 
     # --- bake cache ---

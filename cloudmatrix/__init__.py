@@ -4,7 +4,7 @@ NumPy (numba, where it imports, compiles the first pass: cloudmatrix.kernels); i
 it runs in tests, scripts and inside Blender alike.
 """
 
-from . import kernels, lod, presets, shapes
+from . import budget, fill, kernels, presets, shapes
 from .composite import Camera, SplitPhase, composite, shade
 from .first_pass import FirstPassResult, LightPart, default_pixel_size, first_pass
 from .lights import Ambient, DirectionalLight, PointLight
@@ -18,12 +18,13 @@ __all__ = [
     "LightPart",
     "Metaballs",
     "SplitPhase",
+    "budget",
     "composite",
     "PointLight",
     "default_pixel_size",
+    "fill",
     "first_pass",
     "kernels",
-    "lod",
     "presets",
     "shade",
     "shapes",

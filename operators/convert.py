@@ -42,9 +42,20 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
     )
     hide_source: BoolProperty(
         name="Hide Source",
-        description="Hide the source from renders through its ray visibility; it stays "
-        "evaluated, so animation renders still follow it",
+        description="Hide the source in every render engine (particle instances too) and the "
+        "viewport; it stays evaluated, so animation renders follow it; turning the cloud's Hide "
+        "Source off restores it",
         default=False,
+    )
+
+    if_exists: EnumProperty(
+        name="If a Cloud Exists",
+        description="What to do when the source already has a cloud",
+        items=(
+            ("SELECT", "Select It", "Select the source's existing cloud, make no new one"),
+            ("NEW", "Make Another", "Make one more cloud of the same source"),
+        ),
+        default="SELECT",
     )
 
     @classmethod
@@ -59,7 +70,7 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
         return not problem
 
     def execute(self, context):
-        from ..blender import lighting, sources
+        from ..blender import lighting, render_checks, sources
 
         src = bpy.data.objects.get(self.source) if self.source else context.active_object
         if src is None:
@@ -69,6 +80,15 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
         if src.cloudmatrix.is_cloud:
             self.report({"ERROR"}, f"'{src.name}' is already a cloud")
             return {"CANCELLED"}
+        existing = [c for c in lighting.clouds(context.scene) if c.cloudmatrix.source == src]
+        if existing and self.if_exists == "SELECT":
+            _select(context, existing[0])
+            self.report(
+                {"INFO"},
+                f"'{src.name}' already has the cloud '{existing[0].name}': selected it "
+                "(Convert with 'Make Another' for a second one)",
+            )
+            return {"FINISHED"}
         try:
             cloud = lighting.make_cloud(
                 context,
@@ -83,18 +103,33 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
             self.report({"ERROR"}, f"Cannot convert '{src.name}': {detail}")
             return {"CANCELLED"}
         cloud.cloudmatrix.use_scene_range = True  # new clouds bake the scene's frame range
-        for ob in context.view_layer.objects:
-            if ob.select_get():
-                ob.select_set(False)
-        if cloud.name in context.view_layer.objects:
-            cloud.select_set(True)
-            context.view_layer.objects.active = cloud
+        _select(context, cloud)
         if src.hide_render and sources.is_animated(src):
             self.report({"WARNING"}, f"'{src.name}' {sources.HIDDEN_IN_RENDER}")
+        no_light = render_checks.no_light_warning(context.scene)
+        if no_light:
+            self.report({"WARNING"}, f"Cloud '{cloud.name}': {no_light}")
+            print(f"CloudMatrix WARNING: Cloud '{cloud.name}': {no_light}")
         st = lighting.STATS.get(cloud.name, {})
+        props = cloud.cloudmatrix
+        grows = (
+            f" (one per alive particle, up to {props.resolved_cap})"
+            if props.source_kind == "PARTICLES"
+            else ""
+        )
         self.report(
             {"INFO"},
-            f"Cloud '{cloud.name}': {st.get('count', 0)} metaballs, "
+            f"Cloud '{cloud.name}': {st.get('count', 0)} metaballs{grows}, "
             f"first pass {st.get('ms', 0.0):.1f} ms",
         )
         return {"FINISHED"}
+
+
+def _select(context, cloud) -> None:
+    """Make ``cloud`` the only selected and the active object."""
+    for ob in context.view_layer.objects:
+        if ob.select_get():
+            ob.select_set(False)
+    if cloud.name in context.view_layer.objects:
+        cloud.select_set(True)
+        context.view_layer.objects.active = cloud

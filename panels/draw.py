@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import bpy
 
-#: the cloud setting that hides the source from renders (added to ``Object.cloudmatrix`` with the
-#: source rework); drawn in the Source sub-panel as soon as it exists
-HIDE_SOURCE_PROP = "hide_source"
 LIGHT_TYPES = {"SUN", "POINT"}
 _KIND_ICONS = {
     "PARTICLES": "PARTICLES",
@@ -190,8 +187,7 @@ def draw_source(layout, cloud) -> None:
     elif kind == "METABALL":
         col.prop(p, "metaball_mode")
     col.prop(p, "radius_scale")
-    if HIDE_SOURCE_PROP in p.bl_rna.properties:
-        col.prop(p, HIDE_SOURCE_PROP)
+    col.prop(p, "hide_source")
 
 
 def draw_shading(layout, cloud) -> None:
@@ -231,6 +227,7 @@ def draw_detail(layout, cloud) -> None:
     else:
         col.prop(p, "min_pixels")
         col.prop(p, "max_metaballs")
+    col.prop(p, "same_look_at_any_detail")
     col.separator()
     col.prop(p, "scale")
     col.prop(p, "matrix_mode")

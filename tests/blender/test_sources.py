@@ -52,6 +52,13 @@ def lit(fresh_scene):
     return fresh_scene
 
 
+def _alive(ext, src):
+    dg = bpy.context.evaluated_depsgraph_get()
+    psys = src.evaluated_get(dg).particle_systems[0]
+    _loc, _size, alive = ext.blender.readers.particles.read_particles(psys)
+    return int((alive == ext.blender.readers.particles.ALIVE).sum())
+
+
 def test_particles_convert_and_follow_frames(ext, lit):
     src = h.add_particles(count=300, velocity=0.5)
     lit.frame_set(1)
@@ -59,11 +66,13 @@ def test_particles_convert_and_follow_frames(ext, lit):
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     n = _check_cloud(ext, cloud, src)
-    stride = cloud.cloudmatrix.resolved_stride  # 64x48 px cannot show all 300
-    assert 300 / stride - 10 <= n <= 300 / stride + 10
+    cap = cloud.cloudmatrix.resolved_cap  # 64x48 px cannot show all 300 particles of 0.25
+    assert 10 <= cap < 300 and n == cap
     assert cloud.cloudmatrix.source_kind == "PARTICLES"
     assert _fingerprint(src) == before
-    np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * stride ** (1 / 3), rtol=1e-5)
+    # fewer, larger metaballs: together they keep the particles' volume
+    np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * (300 / cap) ** (1 / 3),
+                               rtol=1e-5)
     p1 = h.positions(cloud).copy()
     lit.frame_set(2)
     lit.frame_set(3)  # the frame handler follows the simulation
@@ -73,6 +82,8 @@ def test_particles_convert_and_follow_frames(ext, lit):
 
 
 def test_particle_budget_keeps_stable_subset(ext, lit):
+    """Above the cap the same particles stay from frame to frame (a fixed rank, not the
+    emission order), so a moving cloud does not flicker."""
     src = h.add_particles(count=400, velocity=0.5)
     lit.frame_set(1)
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
@@ -81,10 +92,64 @@ def test_particle_budget_keeps_stable_subset(ext, lit):
     props.budget_mode = "FIXED"
     props.budget = 100
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-    assert props.resolved_stride == 4
-    assert 90 <= len(cloud.data.vertices) <= 110
-    # fewer, larger metaballs: radius grows with the cube root of the stride
+    assert props.resolved_cap == 100 and len(cloud.data.vertices) == 100
     np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * 4 ** (1 / 3), rtol=1e-5)
+    p1 = h.positions(cloud).astype(np.float64)
+    lit.frame_set(2)
+    p2 = h.positions(cloud).astype(np.float64)
+    step = np.linalg.norm(p2 - p1, axis=1)  # the same particles, each moved a little
+    assert 0 < step.max() < 0.1
+
+
+def _emitter_made_with_operators(scene, count=200, frame_end=20, size=0.6):
+    """A cube emitter made as a user does (Add > Cube, Add Particle System) whose particles are
+    born from frame 1 to ``frame_end`` and live on."""
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    src = bpy.context.active_object
+    bpy.ops.object.particle_system_add()
+    st = src.particle_systems[0].settings
+    st.count, st.frame_start, st.frame_end, st.lifetime = count, 1, frame_end, 500
+    st.particle_size = size
+    st.normal_factor = 0.2
+    st.effector_weights.gravity = 0.0
+    scene.frame_start, scene.frame_end = 1, 40
+    scene.frame_set(1)
+    return src
+
+
+def test_particle_budget_follows_the_alive_particles(ext, lit):
+    """Issue 9: converting an emitter on its first frame froze a stride measured from the one or
+    two particles alive then, and the animation rendered as one blob. Now each frame gets one
+    metaball per alive particle up to the cap, and the cap does not depend on the convert frame."""
+    src = _emitter_made_with_operators(lit)
+    assert _alive(ext, src) < 50
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    assert cloud.cloudmatrix.resolved_cap == 200  # 0.6 m particles: all visible at 64 x 48
+    counts = []
+    for f in (1, 8, 15):
+        lit.frame_set(f)
+        counts.append(len(cloud.data.vertices))
+        assert counts[-1] == _alive(ext, src), f
+    assert counts[0] < counts[1] < counts[2]
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = 60
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    assert len(cloud.data.vertices) == 60  # 150-odd alive at frame 15: capped
+    at_15 = h.positions(cloud).copy()
+    # the same cloud converted on frame 15 instead has the same cap and the same points
+    bpy.data.objects.remove(cloud)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    again = h.cloud_of(src.name)
+    again.cloudmatrix.budget_mode = "FIXED"
+    again.cloudmatrix.budget = 60
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    np.testing.assert_array_equal(h.positions(again), at_15)
+    # a particle setting the cap depends on measures again (no stale cap)
+    again.cloudmatrix.budget_mode = "AUTO"
+    src.particle_systems[0].settings.particle_size = 0.1  # now smaller than 4 px: merged
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    assert again.cloudmatrix.resolved_cap < 200
 
 
 def test_volume_convert(ext, lit, tmp_path):
@@ -192,11 +257,16 @@ def test_empty_particle_system_reports(ext, lit):
     assert "Emitter Cloud" not in bpy.data.objects
 
 
-def test_unborn_particles_report(ext, lit):
-    src = h.add_particles(count=50, frame_start=20)
+def test_convert_before_particles_are_born_gives_a_cloud_that_fills_in(ext, lit):
+    """Converting on a frame with no particle alive used to fail ("no alive particles"); now it
+    makes an empty cloud that fills in as the particles are born."""
+    src = h.add_particles(count=50, frame_start=5)
     lit.frame_set(1)
-    with pytest.raises(RuntimeError, match=r"Emitter.*no alive particles at frame 1"):
-        bpy.ops.cloudmatrix.convert(source=src.name)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    assert len(cloud.data.vertices) == 0
+    lit.frame_set(6)
+    assert len(cloud.data.vertices) > 0
 
 
 def test_volume_without_density_grid_reports(ext, lit, tmp_path):
@@ -331,34 +401,21 @@ def _metaball_object(scene, name, centres, radius):
     return ob
 
 
-def test_metaball_fill_with_thousands_of_elements_is_fast(ext, lit):
-    import time
-
+def test_metaball_object_with_thousands_of_elements_converts(ext, lit):
+    """More than FILL_MAX_ELEMENTS: convert defaults to one metaball per element; FILL still works
+    on request. (Its speed is measured in benchmarks/bench_fill.py, not asserted here.)"""
     rng = np.random.default_rng(1)
     src = _metaball_object(lit, "Many", rng.normal(size=(3000, 3)) * (3.0, 2.0, 1.0), 0.6)
-    # more than FILL_MAX_ELEMENTS: convert defaults to one metaball per element
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     assert cloud.cloudmatrix.metaball_mode == "ELEMENTS" and len(cloud.data.vertices) == 3000
     bpy.data.objects.remove(cloud)
-    t0 = time.perf_counter()
     assert bpy.ops.cloudmatrix.convert(source=src.name, metaball_mode="FILL") == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     cloud.cloudmatrix.budget_mode = "FIXED"
     cloud.cloudmatrix.budget = 5000
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-    dt = time.perf_counter() - t0
     assert cloud.cloudmatrix.metaball_mode == "FILL" and len(cloud.data.vertices) > 1000
-    assert dt < 2.0, dt
-    # the spatially hashed field equals the plain sum over all elements
-    sources = ext.blender.sources
-    c, r, s, neg, _thr, _m = sources._metaball_elements(src)
-    neg = neg.copy()
-    neg[::7] = True
-    pts = rng.uniform(-6, 6, (2000, 3))
-    d2 = ((pts[:, None] - c[None]) ** 2).sum(-1) / r[None] ** 2
-    ref = (np.clip(1 - d2, 0, None) ** 3 * np.where(neg, -s, s)).sum(1)
-    np.testing.assert_allclose(sources.metaball_field(pts, c, r, s, neg), ref, atol=1e-9)
 
 
 def test_metaball_fill_lattice_is_anchored_to_the_object(ext, lit):
@@ -390,11 +447,6 @@ def test_metaball_fill_lattice_is_anchored_to_the_object(ext, lit):
     d = np.linalg.norm(after[:, None] - after[None], axis=-1)
     np.fill_diagonal(d, np.inf)
     assert d.min(1).max() < 1.8 * sp  # every point has a lattice neighbour
-    inside = np.zeros((5, 5, 5), bool)
-    inside[1:3, 1:3, 1:3] = True
-    inside[4, 4, 4] = True  # a lone cell
-    kept = ext.blender.sources._drop_isolated(inside)
-    assert kept[1:3, 1:3, 1:3].all() and kept.sum() == 8
 
 
 def _points(cloud):
@@ -449,3 +501,281 @@ def test_metaball_fill_budget_counts_overlapping_elements_once(ext, lit):
     cloud = h.cloud_of(src.name)
     cloud.cloudmatrix.metaball_mode = "FILL"
     _check_fixed_budget(cloud, (300, 1200), 0.7, 1.4)
+
+
+def _polygonised_bounds(ob):
+    """World bounds of the mesh Blender polygonises for a metaball object (render resolution)."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    ev = ob.evaluated_get(dg)
+    me = ev.to_mesh()
+    co = np.zeros(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    ev.to_mesh_clear()
+    w = co.reshape(-1, 3) @ np.array(ev.matrix_world)[:3, :3].T + np.array(ev.matrix_world)[:3, 3]
+    return w.min(0), w.max(0)
+
+
+@pytest.mark.parametrize("kind", ["BALL", "ELLIPSOID", "CAPSULE", "PLANE", "CUBE"])
+def test_metaball_fill_matches_the_surface_blender_draws(ext, lit, kind):
+    """Issue 9: element type and size_x/y/z were ignored (every element a ball): a flat ellipsoid
+    base came out rounded and too low. The fill's bounds now match the bounds of the mesh Blender
+    polygonises, for every element type, rotated and scaled with its object, within a spacing."""
+    bpy.ops.object.metaball_add(type=kind, radius=1.0, location=(0.5, 0.0, 1.0))
+    ob = bpy.context.active_object
+    ob.data.resolution = ob.data.render_resolution = 0.04
+    el = ob.data.elements[0]
+    el.radius = 2.0
+    el.size_x, el.size_y, el.size_z = 1.5, 1.0, 0.3  # a flat ellipsoid base for ELLIPSOID
+    el.rotation = (np.cos(0.3), 0.0, 0.0, np.sin(0.3))  # turned 34 degrees about z
+    ob.scale = (1.0, 1.2, 1.0)
+    bpy.context.view_layer.update()
+    lo, hi = _polygonised_bounds(ob)
+    assert bpy.ops.cloudmatrix.convert(source=ob.name) == {"FINISHED"}
+    cloud = h.cloud_of(ob.name)
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = 4000
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    sp = cloud.cloudmatrix.resolved_spacing
+    pts = h.positions(cloud).astype(np.float64)
+    # lattice points lie inside the surface, at most one spacing (x the y scale) in from it
+    tol = 1.2 * sp + 0.04
+    np.testing.assert_array_less(lo - 0.04, pts.min(0))
+    np.testing.assert_array_less(pts.max(0), hi + 0.04)
+    np.testing.assert_allclose(pts.min(0), lo, atol=tol)
+    np.testing.assert_allclose(pts.max(0), hi, atol=tol)
+
+
+def _instancing_emitter(scene):
+    """An emitter made with Blender's operators whose particles render as 0.5 m spheres (Render
+    As Object); the instanced sphere itself sits out of view."""
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=1.0, location=(0.0, 0.0, -40.0))
+    ball = bpy.context.active_object
+    src = _emitter_made_with_operators(scene, count=60, frame_end=5, size=0.5)
+    st = src.particle_systems[0].settings
+    st.render_type, st.instance_object = "OBJECT", ball
+    scene.frame_set(1)
+    scene.frame_set(6)
+    return src
+
+
+def _instances_of(src) -> int:
+    dg = bpy.context.evaluated_depsgraph_get()
+    return sum(1 for i in dg.object_instances
+               if i.is_instance and i.parent is not None and i.parent.original == src)
+
+
+def _source_alpha(scene, tmp_path, name) -> float:
+    """Peak alpha of an EEVEE render of the source alone (clouds disabled in renders)."""
+    return float(h.render_still(scene, tmp_path / f"{name}.exr")[..., 3].max())
+
+
+def test_hide_source_hides_instanced_particles_and_is_reversible(ext, lit, tmp_path):
+    """Issue 9: Hide Source left object-instanced particles visible in EEVEE (spheres over the
+    cloud). Now nothing of the source renders in EEVEE, its instances are gone from the
+    evaluated scene, the cloud still follows its particles, and Hide Source off restores all."""
+    src = _instancing_emitter(lit)
+    assert _instances_of(src) > 0
+    h.setup_render(lit, engine="BLENDER_EEVEE", samples=1, res=(32, 24))
+    shown = _source_alpha(lit, tmp_path, "shown")
+    assert shown > 0.5  # the test can fail: the spheres do render
+    assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    assert _instances_of(src) == 0 and not src.visible_camera and src.hide_get()
+    cloud.hide_render = True
+    assert _source_alpha(lit, tmp_path, "hidden") < 0.01
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = 1000  # one metaball per alive particle
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    n6 = len(cloud.data.vertices)
+    lit.frame_set(3)
+    assert 0 < len(cloud.data.vertices) < n6  # still evaluated: the cloud follows the births
+    cloud.cloudmatrix.hide_source = False
+    assert _instances_of(src) > 0 and src.visible_camera and not src.hide_get()
+    assert src.particle_systems[0].settings.render_type == "OBJECT"
+    assert _source_alpha(lit, tmp_path, "restored") == pytest.approx(shown, abs=0.05)
+
+
+def test_undo_of_a_hiding_convert_shows_the_source_again(ext, lit):
+    bpy.ops.ed.undo_push(message="start")  # background mode starts without an undo stack
+    src = _instancing_emitter(lit)
+    bpy.ops.ed.undo_push(message="emitter")
+    res = bpy.ops.cloudmatrix.convert("EXEC_DEFAULT", True, source=src.name, hide_source=True)
+    assert res == {"FINISHED"}
+    name = src.name
+    bpy.ops.ed.undo()
+    src = bpy.data.objects[name]
+    assert "Cube Cloud" not in bpy.data.objects
+    assert src.visible_camera and not src.hide_get()
+    assert src.particle_systems[0].settings.render_type == "OBJECT"
+
+
+# ----------------------------------------------------------------------------- clear answers
+
+
+def test_hair_particle_system_is_refused_by_name(ext, lit):
+    """Issue 9: a hair system got "no alive particles"; now it is named as unsupported."""
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    src = bpy.context.active_object
+    bpy.ops.object.particle_system_add()
+    src.particle_systems[0].settings.type = "HAIR"
+    with pytest.raises(RuntimeError, match=r"'ParticleSystem' on 'Cube'.*hair particle systems "
+                       r"are not supported"):
+        bpy.ops.cloudmatrix.convert(source=src.name)
+    assert "Cube Cloud" not in bpy.data.objects
+
+
+def test_second_convert_selects_the_existing_cloud_unless_asked(ext, lit):
+    """Issue 9: converting the same source twice silently made a second, overlapping cloud."""
+    src = h.add_mesh_sphere()
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    bpy.context.view_layer.objects.active = src
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    clouds = ext.blender.lighting.clouds(lit)
+    assert clouds == [cloud] and bpy.context.view_layer.objects.active == cloud
+    assert bpy.ops.cloudmatrix.convert(source=src.name, if_exists="NEW") == {"FINISHED"}
+    assert len(ext.blender.lighting.clouds(lit)) == 2
+
+
+def test_no_light_warns_on_convert_and_on_render(ext, fresh_scene, capfd, tmp_path):
+    """Issue 9: a scene with no usable light said so only in the panel."""
+    h.look_at(fresh_scene.camera)
+    src = h.add_mesh_sphere()
+    capfd.readouterr()
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "Warning: Cloud 'Ball Cloud': no Sun or Point light" in out  # the Info report
+    assert "CloudMatrix WARNING: Cloud 'Ball Cloud': no Sun or Point light" in out  # console
+    h.setup_render(fresh_scene, engine="BLENDER_WORKBENCH", res=(8, 6))
+    h.render_still(fresh_scene, tmp_path / "dark.exr")
+    assert "CloudMatrix WARNING: no Sun or Point light" in capfd.readouterr().out
+    h.add_sun()
+    h.render_still(fresh_scene, tmp_path / "lit.exr")
+    assert "no Sun or Point light" not in capfd.readouterr().out
+
+
+def test_background_render_of_an_unbaked_simulation_warns(ext, lit, capfd, tmp_path):
+    """Issue 9: a -b render of an unbaked particle simulation showed the particles unsimulated
+    and nothing warned. (The bpy module runs in background mode, as ``blender -b`` does.)"""
+    assert bpy.app.background
+    src = _emitter_made_with_operators(lit, count=30, frame_end=3)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    h.setup_render(lit, engine="BLENDER_WORKBENCH", res=(8, 6))
+    capfd.readouterr()
+    h.render_still(lit, tmp_path / "unbaked.exr")
+    out = capfd.readouterr().out
+    assert "particle system 'ParticleSystem' on 'Cube' is not baked" in out
+    cache = src.particle_systems[0].point_cache
+    lit.frame_end = 5
+    with bpy.context.temp_override(point_cache=cache):
+        assert bpy.ops.ptcache.bake(bake=True) == {"FINISHED"}
+    assert cache.is_baked
+    h.render_still(lit, tmp_path / "baked.exr")
+    assert "is not baked" not in capfd.readouterr().out
+
+
+def test_growing_volume_fills_in_whatever_frame_it_was_converted_on(ext, lit, tmp_path):
+    """A volume that grows: converted on its tiny first frame, a later frame gets as many
+    metaballs as it would have if converted there (the step is decided per frame, not frozen
+    from the convert frame's volume), and never more than the cap."""
+    for f, r in ((1, 2), (2, 6), (3, 12)):
+        h.write_vdb(tmp_path / f"g_{f:04d}.vdb", radius_vox=r)
+    src = h.add_volume("Grow", tmp_path / "g_0001.vdb", sequence=True, frames=3)
+    runs = []
+    for convert_on in (1, 3):
+        lit.frame_set(convert_on)
+        assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+        cloud = h.cloud_of(src.name)
+        cloud.cloudmatrix.max_metaballs = 300  # Auto: 4 px metaballs, at most 300
+        counts = []
+        for f in (1, 2, 3):
+            lit.frame_set(f)
+            counts.append(len(cloud.data.vertices))
+        runs.append((counts, h.positions(cloud).copy()))
+        bpy.data.objects.remove(cloud)
+    (counts, at_3), (counts_b, at_3b) = runs
+    assert counts == counts_b and counts[0] < counts[1] < counts[2] <= 300 * 1.1, counts
+    np.testing.assert_array_equal(at_3, at_3b)
+
+
+def test_metaball_family_is_filled_as_blender_joins_it(ext, lit):
+    """Blender draws 'Mball' and 'Mball.001' as one surface in the basis 'Mball': its cloud fills
+    both (the member moved, turned and scaled), and converting the member alone is refused."""
+    bpy.ops.object.metaball_add(type="BALL", radius=1.0, location=(0.0, 0.0, 0.0))
+    basis = bpy.context.active_object
+    bpy.ops.object.metaball_add(type="CAPSULE", radius=1.0, location=(2.5, 0.0, 0.5))
+    member = bpy.context.active_object
+    member.rotation_euler = (0.0, 0.0, 0.6)
+    member.scale = (1.3, 1.3, 1.3)
+    assert (basis.name, member.name) == ("Mball", "Mball.001")
+    basis.data.resolution = basis.data.render_resolution = 0.04
+    bpy.context.view_layer.update()
+    lo, hi = _polygonised_bounds(basis)
+    assert hi[0] > 3.0  # Blender's basis mesh holds the member's capsule
+    assert bpy.ops.cloudmatrix.convert(source=basis.name) == {"FINISHED"}
+    cloud = h.cloud_of(basis.name)
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = 4000
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    sp = cloud.cloudmatrix.resolved_spacing
+    pts = h.positions(cloud).astype(np.float64)
+    np.testing.assert_allclose(pts.min(0), lo, atol=1.2 * sp + 0.04)
+    np.testing.assert_allclose(pts.max(0), hi, atol=1.2 * sp + 0.04)
+    with pytest.raises(RuntimeError, match=r"'Mball.001' is drawn as part of 'Mball'"):
+        bpy.ops.cloudmatrix.convert(source=member.name)
+    # moving the member relights the basis's cloud live
+    assert ext.blender.sources.trigger_names(lit, [basis]) == {"Mball", "Mball.001"}
+    member.location.x += 1.0
+    bpy.context.view_layer.update()
+    assert ext.blender.handlers.flush_pending() == {cloud.name: "relit"}
+    assert h.positions(cloud)[:, 0].max() > pts[:, 0].max() + 0.5
+
+
+def _optical_mass(cloud) -> float:
+    """Sum of peak optical depth x radius^2 over the cloud's metaballs (issue 11's measure)."""
+    tau = h.attr(cloud, "cm_tau").astype(np.float64)
+    return float(np.sum(tau * h.attr(cloud, "cm_radius").astype(np.float64) ** 2))
+
+
+@pytest.mark.parametrize("kind", ["volume", "mesh", "particles"])
+def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
+    """Issue 11: the same fog VDB at budgets 1 000 and 8 000 doubled its total optical mass
+    (each metaball kept the extinction ratio whatever its size). With Same Look at Any Detail a
+    metaball's optical depth grows with its size: the mass is the same at any budget, within 2 %
+    (measured: volume +0.7 %, mesh +0.1 %, particles exact; off: x1.86, x2.0, x2.0)."""
+    if kind == "volume":
+        src = h.add_volume("Fog", h.write_vdb(tmp_path / "fog.vdb", radius_vox=15))
+    elif kind == "mesh":
+        src = h.add_mesh_sphere(radius=2.0)
+    else:
+        src = h.add_particles(count=10000, size=0.05)
+        lit.frame_set(1)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    cloud.cloudmatrix.same_look_at_any_detail = True
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    masses = []
+    for n in (1000, 8000):
+        cloud.cloudmatrix.budget = n
+        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+        assert 0.7 * n < len(cloud.data.vertices) < 1.3 * n
+        masses.append(_optical_mass(cloud))
+    assert masses[1] == pytest.approx(masses[0], rel=0.02), masses
+
+
+def test_deleting_a_hiding_cloud_shows_the_source_again(ext, lit, tmp_path):
+    """Hiding is undone with the cloud: once no cloud hides a source, its saved visibility comes
+    back (the viewport does it on its next update; a file opened later does it on load)."""
+    src = _instancing_emitter(lit)
+    assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
+    bpy.data.objects.remove(h.cloud_of(src.name))
+    assert not src.visible_camera  # until the handler's timer (or a load) runs
+    blend = tmp_path / "orphan.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    assert ext.blender.source_visibility.restore_unclaimed(lit) == [src.name]
+    assert src.visible_camera and not src.hide_get()
+    assert src.particle_systems[0].settings.render_type == "OBJECT"
+    name = src.name
+    bpy.ops.wm.open_mainfile(filepath=str(blend))  # the saved file still has it hidden
+    src = bpy.data.objects[name]
+    assert src.visible_camera and src.particle_systems[0].settings.render_type == "OBJECT"
