@@ -17,6 +17,9 @@ METHODS = ("fast", "reference")
 
 #: Direction the sky light is swept from when no dominant light is given (straight down).
 SKY_DIRECTION = (0.0, 0.0, -1.0)
+#: Default soft order: a nearer metaball's shadow fades in over this share of the median radius
+#: of depth (docs/algorithm.md, "Smooth under a turning light").
+ORDER_SOFTNESS = 0.25
 
 
 @dataclass
@@ -82,7 +85,8 @@ class _Sweeper:
         if self.plan is not None:
             return self.plan.sweep(matrix, reverse, direct)
         order = self.layout.order[::-1] if reverse else self.layout.order
-        return reference_sweep(self.layout, matrix, self.trans, self.scatter, order, direct)
+        return reference_sweep(self.layout, matrix, self.trans, self.scatter, order, direct,
+                               reverse)
 
 
 def _falloff(light, metaballs) -> np.ndarray:
@@ -106,6 +110,7 @@ def first_pass(
     cone_deg: float = 15.0,
     direct: bool = False,
     sample_depth: float = 1.0,
+    order_softness: float = ORDER_SOFTNESS,
 ) -> FirstPassResult:
     """Light every metaball by the recording-matrix method.
 
@@ -124,6 +129,9 @@ def first_pass(
     two can give it the true single-scattering phase (``LightPart.direct``); ~1.5x the sweep.
     sample_depth: where inside a metaball its light is taken for pass two: 1 = after it (the
     paper's I_p, also what the matrix carries on), 0 = as it arrives (I_{p-1}).
+    order_softness: depth, in median metaball radii, over which a metaball nearer the light
+    shades the next one in full (0 = the paper's sharp order; then a turning light flickers
+    where neighbours trade places in the order).
     """
     t_start = time.perf_counter()
     if not isinstance(metaballs, Metaballs):
@@ -139,6 +147,8 @@ def first_pass(
         ring_factor = float(np.tan(np.radians(min(cone_deg, 89.0))))
     if not 0.0 <= sample_depth <= 1.0:
         raise ValueError(f"sample_depth = {sample_depth}: must be in [0, 1]")
+    if not (np.isfinite(order_softness) and order_softness >= 0):
+        raise ValueError(f"order_softness = {order_softness}: must be >= 0")
     if not (np.isfinite(ring_factor) and ring_factor >= 0):
         raise ValueError(f"ring_factor = {ring_factor}: must be >= 0")
     if forward_fraction is None:
@@ -161,6 +171,7 @@ def first_pass(
                                {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0})
     trans = 1.0 - metaballs.extinction
     scatter = metaballs.extinction * metaballs.albedo * forward_fraction
+    soft_depth = order_softness * float(np.median(metaballs.radii))
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
     ranked = sorted(range(len(lights)), key=lambda i: -lights[i].strength)
     timings = {"setup": 0.0, "sweep": 0.0, "ambient": 0.0}
@@ -172,7 +183,8 @@ def first_pass(
         light = lights[i]
         t0 = time.perf_counter()
         elem = _element_size(light, metaballs, pixel_size, scale)
-        layout = make_layout(metaballs.centers, metaballs.radii, light, elem, ring_factor)
+        layout = make_layout(metaballs.centers, metaballs.radii, light, elem, ring_factor,
+                             soft_depth)
         sweeper = _Sweeper(layout, trans, scatter, method)
         t1 = time.perf_counter()
         matrix = np.ones(layout.shape[0] * layout.shape[1], DTYPE)
@@ -211,7 +223,7 @@ def first_pass(
     if ambient is not None:
         t0 = time.perf_counter()
         ambient_rgb = _ambient(metaballs, ambient, dominant, total_lum, trans, scatter,
-                               pixel_size, scale, ring_factor, method)
+                               pixel_size, scale, ring_factor, method, soft_depth)
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
 
@@ -227,7 +239,7 @@ def first_pass(
 
 
 def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size, scale,
-             ring_factor, method) -> np.ndarray:
+             ring_factor, method, soft_depth) -> np.ndarray:
     """The paper's supplementary sweep: the differences between the sky and what the dominant
     sun left on the far side, swept back toward the sun; capped so the sky never lifts a
     metaball above the sky's own strength."""
@@ -238,7 +250,7 @@ def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size
     if dominant is None:  # no sun: the sky is swept from above like a sun of its own
         sky = DirectionalLight(SKY_DIRECTION)
         layout = make_layout(metaballs.centers, metaballs.radii, sky,
-                             pixel_size / scale, ring_factor)
+                             pixel_size / scale, ring_factor, soft_depth)
         sweeper = _Sweeper(layout, trans, scatter, method)
         value = sweeper.run(np.ones(layout.shape[0] * layout.shape[1], DTYPE))
     else:

@@ -2,11 +2,18 @@
 
 A layout fixes the discretisation shared by the fast and the reference sweeps: the matrix shape,
 each metaball's centre element (the element containing its projected centre) and where inside it
-the centre lies (one of PHASES x PHASES sub-positions), its footprint radius in elements
-(quantised to 1/QUANT element), its read radius (footprint plus ring) and the processing order
-(nearest to the light first). Footprints are anti-aliased: an element's weight is the share of it
-the disc covers, approximated by ``clip(radius + 0.5 - distance, 0, 1)``, so a metaball gliding
-across the matrix changes what it reads and writes smoothly instead of a whole element at a time.
+the centre lies (a sub-position on a PHASES x PHASES grid, coarser for big footprints, see
+:func:`phase_steps`), its footprint radius in elements (quantised to 1/QUANT element), its read
+radius (footprint plus ring) and the processing order (nearest to the light first). Footprints are
+anti-aliased: an element's weight is the share of it the disc covers, approximated by
+``clip(radius + 0.5 - distance, 0, 1)``, so a metaball gliding across the matrix changes what it
+reads and writes smoothly instead of a whole element at a time.
+
+A turning sun must change the lighting smoothly (docs/algorithm.md, "Smooth under a turning
+light"): the matrix axes turn continuously with the light (:func:`light_basis`), centres snap to
+1/16 element where footprints are small, and ``soft_depth`` lets the sweep fade in the shadow of a
+metaball that is barely nearer the light, so two neighbours trading places in the processing
+order change nothing at the moment they trade.
 """
 
 from __future__ import annotations
@@ -19,8 +26,12 @@ from .lights import DirectionalLight, PointLight
 
 #: Footprint radii are quantised to 1/QUANT of an element.
 QUANT = 4
-#: Sub-element positions of a centre per axis.
-PHASES = 4
+#: Sub-element positions of a centre per axis (the finest grid; big footprints use a coarser one).
+PHASES = 16
+#: A footprint of radius r elements snaps its centre to about 1 / (PHASE_DETAIL / r) element: a
+#: snap then moves the footprint's rim by the same small share of its radius whatever its size
+#: (1/36 here), and a big footprint needs few classes.
+PHASE_DETAIL = 36.0
 #: Largest distance of a quantised centre from its element's centre, per axis.
 MAX_OFFSET = 0.5 - 0.5 / PHASES
 #: Largest footprint radius in elements; bigger metaballs are clipped to it.
@@ -46,6 +57,7 @@ class Layout:
     order: np.ndarray        # (N,) processing order, nearest to the light first
     distance: np.ndarray     # (N,) distance to the light plane (sun) or the light (point)
     element_size: float      # world units (sun) or tangent units at unit distance (point)
+    soft_depth: float = 0.0  # world units over which a nearer metaball's shadow fades in (0: sharp)
 
     @property
     def center_flat(self) -> np.ndarray:
@@ -76,23 +88,45 @@ def coverage(radius, distance):
     return np.clip(radius + 0.5 - distance, 0.0, 1.0)
 
 
-def _snap(u: np.ndarray, lo: int = 0, hi: int | None = None):
-    """Element index and sub-element phase of element-unit coordinates."""
+def phase_steps(key) -> np.ndarray:
+    """Sub-positions per axis for footprints of radius key / QUANT elements: a power of two, at
+    most PHASES, about PHASE_DETAIL / radius."""
+    r = np.maximum(np.asarray(key, dtype=np.float64) / QUANT, 1e-9)
+    exp = np.clip(np.round(np.log2(PHASE_DETAIL / r)), 0, np.log2(PHASES))
+    return (2 ** exp).astype(np.int64)
+
+
+def _snap(u: np.ndarray, steps: np.ndarray, lo: int = 0, hi: int | None = None):
+    """Element index and sub-element phase of element-unit coordinates. Phases are positions on
+    the PHASES grid; with fewer ``steps`` per element a centre takes the fine position next to
+    the centre of its coarse bin (at most half a fine step off)."""
     cell = np.floor(u)
     if hi is not None:
         cell = np.clip(cell, lo, hi)
     frac = np.clip(u - cell, 0.0, 1.0 - 1e-12)
-    return cell.astype(np.int64), np.minimum((frac * PHASES).astype(np.int64), PHASES - 1)
+    coarse = np.minimum((frac * steps).astype(np.int64), steps - 1)
+    stride = PHASES // steps
+    return cell.astype(np.int64), coarse * stride + stride // 2
 
 
 def light_basis(direction) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors spanning the plane perpendicular to ``direction`` (robust on any axis)."""
+    """Two unit vectors spanning the plane perpendicular to ``direction``: the world x and y axes
+    turned by the smallest rotation that takes straight down (0, 0, -1) onto ``direction``.
+
+    They turn continuously with the light (a basis picked from the light's smallest component
+    jumped by up to 90 degrees where two components crossed, and every footprint jumped with it);
+    the one direction where this rotation is undefined, straight up, uses fixed axes.
+    """
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
-    helper = np.eye(3)[int(np.argmin(np.abs(d)))]
-    u = np.cross(d, helper)
-    u /= np.linalg.norm(u)
-    return u, np.cross(d, u)
+    c = -d[2]  # cos of the angle between straight down and d
+    if c < -1.0 + 1e-9:  # straight up
+        return np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0])
+    axis = np.array([d[1], -d[0], 0.0])  # (0, 0, -1) x d
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
+                  [-axis[1], axis[0], 0.0]])
+    rot = np.eye(3) + k + k @ k / (1.0 + c)  # Rodrigues for unit vectors: a -> d
+    return rot[:, 0], rot[:, 1]
 
 
 def _quantise(radius_elements: np.ndarray, cap: float = MAX_FOOTPRINT) -> np.ndarray:
@@ -113,7 +147,8 @@ def _check_size(rows: int, cols: int, what: str) -> None:
         )
 
 
-def directional_layout(centers, radii, light: DirectionalLight, element_size, ring_factor):
+def directional_layout(centers, radii, light: DirectionalLight, element_size, ring_factor,
+                       soft_depth=0.0):
     """Orthographic matrix perpendicular to a sun, just large enough for every read disc."""
     u, v = light_basis(light.direction)
     x = centers @ u / element_size
@@ -121,13 +156,15 @@ def directional_layout(centers, radii, light: DirectionalLight, element_size, ri
     depth = centers @ light.direction
     key = _quantise(radii / element_size)
     none = np.empty(0, np.int64)
-    lay = Layout((0, 0), none, none, none, key, ring_factor, none, depth, element_size)
+    lay = Layout((0, 0), none, none, none, key, ring_factor, none, depth, element_size,
+                 float(soft_depth))
     reach = lay.reach() + 1.0
     # Anchored to the cloud itself, so moving the cloud moves the grid with it.
     x0 = np.min(x - reach) if len(x) else 0.0
     y0 = np.min(y - reach) if len(y) else 0.0
-    col, px = _snap(x - x0)
-    row, py = _snap(y - y0)
+    steps = phase_steps(key)
+    col, px = _snap(x - x0, steps)
+    row, py = _snap(y - y0, steps)
     cols = int(np.max(col + reach)) + 2 if len(x) else 1
     rows = int(np.max(row + reach)) + 2 if len(y) else 1
     _check_size(rows, cols, f"element size {element_size:.4g}")
@@ -140,7 +177,7 @@ def directional_layout(centers, radii, light: DirectionalLight, element_size, ri
 _FACE_AXES = ((0, 1, 2), (1, 2, 0), (2, 0, 1))
 
 
-def point_layout(centers, radii, light: PointLight, element_size, ring_factor):
+def point_layout(centers, radii, light: PointLight, element_size, ring_factor, soft_depth=0.0):
     """Six perspective matrices (a cube map around the light), stacked as rows of one matrix.
 
     ``element_size`` is the tangent-plane size of an element at unit distance. Each face is padded
@@ -166,19 +203,22 @@ def point_layout(centers, radii, light: PointLight, element_size, ring_factor):
     h = 2.0 / res
     key = _quantise(radii / depth / h, MAX_FOOTPRINT_POINT)
     none = np.empty(0, np.int64)
-    lay = Layout((0, 0), none, none, none, key, ring_factor, none, dist, h)
+    lay = Layout((0, 0), none, none, none, key, ring_factor, none, dist, h, float(soft_depth))
     margin = int(np.max(lay.reach())) + 1 if n else 1
     pad = res + 2 * margin
     _check_size(6 * pad, pad, f"cube face {res} elements")
-    col, px = _snap((a + 1.0) / h, 0, res - 1)
-    row, py = _snap((b + 1.0) / h, 0, res - 1)
+    steps = phase_steps(key)
+    col, px = _snap((a + 1.0) / h, steps, 0, res - 1)
+    row, py = _snap((b + 1.0) / h, steps, 0, res - 1)
     lay.shape, lay.phase = (6 * pad, pad), px + PHASES * py
     lay.col, lay.row = margin + col, face * pad + margin + row
     lay.order = _processing_order(dist, face * 4.0 + a, b, radii)
     return lay
 
 
-def make_layout(centers, radii, light, element_size, ring_factor) -> Layout:
+def make_layout(centers, radii, light, element_size, ring_factor, soft_depth=0.0) -> Layout:
+    """``soft_depth``: world depth over which the sweep fades in a nearer metaball's shadow
+    (:attr:`Layout.soft_depth`; 0 = the paper's sharp order)."""
     if isinstance(light, PointLight):
-        return point_layout(centers, radii, light, element_size, ring_factor)
-    return directional_layout(centers, radii, light, element_size, ring_factor)
+        return point_layout(centers, radii, light, element_size, ring_factor, soft_depth)
+    return directional_layout(centers, radii, light, element_size, ring_factor, soft_depth)

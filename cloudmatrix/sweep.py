@@ -9,6 +9,13 @@ forward onto the path.
 The fast path sweeps together metaballs that touch no common cell of a coarse grid over the
 matrix; metaballs whose stencils could overlap keep their processing order, so the result is that
 of the sequential loop.
+
+Soft order (``Layout.soft_depth`` = h > 0, docs/algorithm.md "Smooth under a turning light"):
+each element also keeps the recent writers' log light change, decayed with depth, and a metaball
+at depth z sees every writer k's darkening only in part, 1 - exp(-(z - z_k) / h); it writes its
+result with the unseen part applied again, so what lies further behind sees them all. Two
+neighbours at equal depth then see none of each other, and when a turning light swaps their
+order nothing jumps. h -> 0 is the paper's sharp order.
 """
 
 from __future__ import annotations
@@ -22,6 +29,33 @@ CELL = 6
 #: One float per element, as in the paper; double precision so that the batched sweep and the
 #: loop agree to ~1e-12 even where the sky part is a small difference (float32 gave 4e-4 there).
 DTYPE = np.float64
+#: Keeps the soft order's light ratios finite where the light is zero.
+SOFT_EPS = 1e-9
+#: Depths (in soft_depth) past which a writer's change counts in full.
+SOFT_REACH = 40.0
+#: Most log brightening the soft order undoes (a factor of 2): brightening is the ring's
+#: scattered light filling a darker element, and undone without a limit it grows without one
+#: where the light is near zero (the sky's sweep of differences).
+SOFT_MAX_BRIGHTENING = float(np.log(2.0))
+
+
+def soft_seen(v, logs, at, z, h):
+    """Soft order: what a metaball at sweep depth ``z`` sees of elements holding light ``v`` and
+    the recent writers' log light change ``logs`` (referred to depth ``at``). Returns (seen, the
+    change referred to ``z``, the part undone)."""
+    # Past SOFT_REACH depths a change counts in full (exp(-40) ~ 4e-18; slow subnormals avoided).
+    decayed = logs * np.exp(np.clip((at - z) / h, -SOFT_REACH, 0.0))
+    undone = np.minimum(decayed, SOFT_MAX_BRIGHTENING)
+    return (v + SOFT_EPS) * np.exp(-undone) - SOFT_EPS, decayed, undone
+
+
+def soft_write(v, w, value, decayed, undone):
+    """Soft order: blend ``v`` toward ``value`` as seen from far behind (the undone darkening
+    applied again) with weight ``w``; returns (new light, new log change)."""
+    far = (value + SOFT_EPS) * np.exp(undone) - SOFT_EPS
+    far = np.minimum(far, 1.0)  # re-applied brightening: never above the incident light
+    new = v + w * (far - v)
+    return new, decayed + np.log((new + SOFT_EPS) / (v + SOFT_EPS))
 
 
 def _weights(r_fp, r_read, dist, centre):
@@ -55,31 +89,49 @@ def stencil_window(layout: Layout, p: int):
 
 
 def reference_sweep(layout: Layout, matrix: np.ndarray, trans, scatter, order,
-                    direct: np.ndarray | None = None):
-    """Sequential loop straight from the paper. Returns I_p per metaball (input order).
+                    direct: np.ndarray | None = None, reverse: bool = False):
+    """Sequential loop straight from the paper (with the soft order where
+    ``layout.soft_depth`` > 0). Returns I_p per metaball (input order).
 
     direct: optional second matrix carrying only the unscattered beam (Eq. 3 without its
-    scattering term); then returns (I_p, D_p, I_{p-1}), I_{p-1} the light arriving at p."""
+    scattering term); then returns (I_p, D_p, I_{p-1}), I_{p-1} the light arriving at p.
+    reverse: ``order`` runs away from the light (the sky's sweep), so depth counts the other way."""
     rows, cols = layout.shape
     grid = matrix.reshape(rows, cols)
     beam = None if direct is None else direct.reshape(rows, cols)
+    h, sign = layout.soft_depth, (-1.0 if reverse else 1.0)
+    logs, logs_beam = np.zeros((rows, cols)), np.zeros((rows, cols))
+    at = np.full((rows, cols), -np.inf)
     out = np.zeros(len(layout.row))
     out_d = np.zeros(len(layout.row))
     out_in = np.zeros(len(layout.row))
     for p in order:
         box, dist, w_fp, w_disc = stencil_window(layout, p)
         window = grid[box]
-        i_prev = (window * w_fp).sum() / w_fp.sum()
-        i_k = (window * w_disc).sum() / w_disc.sum()
+        z = sign * layout.distance[p]
+        seen = window
+        if h > 0:
+            seen, decayed, undone = soft_seen(window, logs[box], at[box], z, h)
+        i_prev = (seen * w_fp).sum() / w_fp.sum()
+        i_k = (seen * w_disc).sum() / w_disc.sum()
         value = i_prev * trans[p] + i_k * scatter[p]
-        window += w_fp * (value - window)
-        out[p] = value
         if beam is not None:
             bw = beam[box]
-            d_p = (bw * w_fp).sum() / w_fp.sum() * trans[p]
-            bw += w_fp * (d_p - bw)
+            if h > 0:
+                b_seen, b_decayed, b_undone = soft_seen(bw, logs_beam[box], at[box], z, h)
+                d_p = (b_seen * w_fp).sum() / w_fp.sum() * trans[p]
+                bw[...], logs_beam[box] = soft_write(bw, w_fp, d_p, b_decayed, b_undone)
+            else:
+                d_p = (bw * w_fp).sum() / w_fp.sum() * trans[p]
+                bw += w_fp * (d_p - bw)
             out_d[p] = d_p
             out_in[p] = i_prev
+        if h > 0:
+            window[...], logs[box] = soft_write(window, w_fp, value, decayed, undone)
+            at[box] = z
+        else:
+            window += w_fp * (value - window)
+        out[p] = value
     return out if beam is None else (out, out_d, out_in)
 
 
@@ -169,6 +221,7 @@ class FastPlan:
         self.cls, self.centre = c, layout.center_flat[perm][:, None]
         self.off, self.w_fp, self.w_disc, self.raw_fp = off, w_fp, w_disc, raw_fp
         self.trans, self.scatter = trans[perm], scatter[perm]
+        self.depth, self.soft_depth = layout.distance[perm], layout.soft_depth
         # One combined weight table when every metaball has the same e and albedo.
         uniform = bool(len(trans)) and np.ptp(trans) == 0 and np.ptp(scatter) == 0
         self.table_w = w_fp * trans[0] + w_disc * scatter[0] if uniform else None
@@ -202,6 +255,8 @@ class FastPlan:
         """Run Eq. 3 over all batches, updating ``matrix`` (flat, rows x cols) in place; returns
         I_p in input order. With ``direct`` (a second matrix), also sweeps the
         unscattered beam and returns (I_p, D_p, I_{p-1})."""
+        if self.soft_depth > 0:
+            return self._sweep_soft(matrix, direct, reverse)
         if direct is not None:
             return self._sweep_with_beam(matrix, direct, reverse)
         value = np.zeros(len(self.perm), DTYPE)
@@ -242,6 +297,38 @@ class FastPlan:
         out[self.perm, :2] = value
         out[self.perm, 2] = arriving
         return out[:, 0], out[:, 1], out[:, 2]
+
+    def _sweep_soft(self, matrix, direct, reverse):
+        """The soft order (see the module docstring), with or without the beam: per matrix the
+        light and its recent log change, and one depth matrix shared by both."""
+        h, sign = self.soft_depth, (-1.0 if reverse else 1.0)
+        mats = [matrix] if direct is None else [matrix, direct]
+        light = [self._work(m) for m in mats]
+        logs = [np.zeros(2 * self.cells) for _ in mats]
+        at = np.full(2 * self.cells, -np.inf)
+        value = np.zeros((len(self.perm), 3), DTYPE)
+        for rows, cc, idx, rw, ww in self._stencils(reverse):
+            z = sign * self.depth[rows][:, None]
+            fp, w = idx[:, :ww], self.raw_fp[cc, :ww]
+            got = []
+            for k in range(len(mats)):
+                seen, decayed, undone = soft_seen(light[k][idx], logs[k][idx], at[idx], z, h)
+                if k == 0:
+                    got.append(self._eq3(seen, rows, cc, rw, ww))
+                    value[rows, 2] = np.einsum("ij,ij->i", seen[:, :ww], self.w_fp[cc, :ww])
+                else:  # the beam: T_p times its footprint mean
+                    got.append(np.einsum("ij,ij->i", seen[:, :ww], self.w_fp[cc, :ww])
+                               * self.trans[rows])
+                new, log_new = soft_write(light[k][fp], w, got[k][:, None], decayed[:, :ww],
+                                          undone[:, :ww])
+                light[k][fp], logs[k][fp] = new, log_new
+                value[rows, k] = got[k]
+            at[fp] = z
+        out = np.empty((len(value), 3))
+        out[self.perm] = value
+        for m, work in zip(mats, light, strict=True):
+            m[:] = work[: self.cells]
+        return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
 
 def class_tables(layout: Layout):

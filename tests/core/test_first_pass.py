@@ -119,7 +119,12 @@ def test_coincident_metaballs_are_defined_and_order_free():
     b = cm.first_pass(mb.subset([2, 0, 3, 1]), [SUN]).intensity[:, 0]
     assert np.isfinite(a).all()
     np.testing.assert_allclose(np.sort(a), np.sort(b))
-    assert len(np.unique(a[:3])) == 3  # stacked duplicates shade each other
+    # Soft order: duplicates at one depth see none of each other (whichever the sort puts
+    # first), and the metaball behind them sees all three.
+    np.testing.assert_allclose(a[:3], a[0], rtol=1e-6)
+    assert a[3] < a[0] - 0.2
+    sharp = cm.first_pass(mb, [SUN], order_softness=0.0).intensity[:, 0]
+    assert len(np.unique(sharp[:3])) == 3  # the paper's sharp order: the sort decides
 
 
 def test_moving_the_cloud_changes_nothing():
