@@ -8,6 +8,7 @@ opacity: E = E_behind * (1 - alpha) + colour * alpha.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,11 @@ from .optics import henyey_greenstein, peak_optical_depth, rayleigh
 
 #: Billboards stop where their optical depth drops below this.
 TAU_CUTOFF = 1e-3
+#: Near fade: a billboard closer to the camera than NEAR_FADE[0] radii is gone, beyond
+#: NEAR_FADE[1] radii whole (a smoothstep between), so a camera inside the cloud sees no wall.
+NEAR_FADE = (1.0, 2.0)
+#: Compositing kernels of :func:`composite`.
+KERNELS = ("auto", "numba", "numpy")
 
 
 @dataclass
@@ -130,40 +136,162 @@ def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh
     return (colour * metaballs.albedo[:, None]).astype(np.float32)
 
 
-def billboard_tiles(metaballs: Metaballs, camera: Camera, front_to_back: bool = False):
-    """Each visible billboard's pixels, back to front (or front to back): yields (metaball index,
-    (row slice, column slice), opacity tile), opacity 1 - exp(-tau0 exp(-b^2 / 2 sigma^2))."""
+def near_fade(distance, radius):
+    """Opacity scale of a billboard ``distance`` from the camera: 0 closer than NEAR_FADE[0]
+    radii, 1 beyond NEAR_FADE[1] radii, a smoothstep between (docs/algorithm.md, "Camera in the
+    cloud"). The node group applies the same rule."""
+    lo, hi = NEAR_FADE
+    t = np.clip((np.asarray(distance) / np.asarray(radius) - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _billboards(metaballs: Metaballs, camera: Camera):
+    """Visible billboards back to front: (indices, pixel x, pixel y, sigma px, peak optical depth
+    after the near fade, reach px)."""
     px, py, depth, scale = camera.project(metaballs.centers)
     sigma_px = metaballs.sigma * scale
-    tau0 = peak_optical_depth(metaballs.density, metaballs.radii)
+    dist = np.linalg.norm(metaballs.centers - camera.position, axis=1)
+    tau0 = peak_optical_depth(metaballs.density, metaballs.radii) * near_fade(dist, metaballs.radii)
     reach = sigma_px * np.sqrt(2.0 * np.log(np.maximum(tau0, TAU_CUTOFF * 1.0001) / TAU_CUTOFF))
     visible = (depth > 0) & (tau0 > 0) & np.isfinite(px) & np.isfinite(py)
     order = np.flatnonzero(visible)[np.argsort(-depth[visible], kind="stable")]
-    for i in order[::-1] if front_to_back else order:
-        x0, x1 = int(max(np.floor(px[i] - reach[i]), 0)), int(min(np.ceil(px[i] + reach[i]), camera.width))
-        y0, y1 = int(max(np.floor(py[i] - reach[i]), 0)), int(min(np.ceil(py[i] + reach[i]), camera.height))
-        if x0 >= x1 or y0 >= y1:
+    return order, px[order], py[order], sigma_px[order], tau0[order], reach[order]
+
+
+def _bounds(p, reach, size):
+    """Pixel range [lo, hi) a billboard touches along one image axis."""
+    lo = np.maximum(np.floor(p - reach), 0).astype(np.int64)
+    hi = np.minimum(np.ceil(p + reach), size).astype(np.int64)
+    return lo, hi
+
+
+def billboard_tiles(metaballs: Metaballs, camera: Camera, front_to_back: bool = False):
+    """Each visible billboard's pixels, back to front (or front to back): yields (metaball index,
+    (row slice, column slice), opacity tile), opacity 1 - exp(-tau0 exp(-b^2 / 2 sigma^2))."""
+    order, px, py, sigma, tau0, reach = _billboards(metaballs, camera)
+    x0, x1 = _bounds(px, reach, camera.width)
+    y0, y1 = _bounds(py, reach, camera.height)
+    ks = range(len(order) - 1, -1, -1) if front_to_back else range(len(order))
+    for k in ks:
+        if x0[k] >= x1[k] or y0[k] >= y1[k]:
             continue
-        xs = np.arange(x0, x1) + 0.5 - px[i]
-        ys = np.arange(y0, y1) + 0.5 - py[i]
+        xs = np.arange(x0[k], x1[k]) + 0.5 - px[k]
+        ys = np.arange(y0[k], y1[k]) + 0.5 - py[k]
         b2 = ys[:, None] ** 2 + xs[None, :] ** 2
-        yield i, (slice(y0, y1), slice(x0, x1)), 1.0 - np.exp(-tau0[i] * np.exp(-b2 / (2.0 * sigma_px[i] ** 2)))
+        alpha = 1.0 - np.exp(-tau0[k] * np.exp(-b2 / (2.0 * sigma[k] ** 2)))
+        yield order[k], (slice(y0[k], y1[k]), slice(x0[k], x1[k])), alpha
+
+
+#: Most (billboard, pixel) entries the NumPy kernel handles at once.
+CHUNK_ENTRIES = 1 << 21
+
+
+def _splat_numpy(img, bb, colours):
+    """Back-to-front "over" of every billboard without a Python loop per billboard: runs of
+    billboards (about CHUNK_ENTRIES pixels each), back to front, each composited as one layer."""
+    order, px, py, sigma, tau0, reach = bb
+    h, w = img.shape[:2]
+    x0, x1 = _bounds(px, reach, w)
+    y0, y1 = _bounds(py, reach, h)
+    bw, bh = np.maximum(x1 - x0, 0), np.maximum(y1 - y0, 0)
+    count = bw * bh
+    ends = np.cumsum(count)
+    cuts = np.searchsorted(ends, np.arange(CHUNK_ENTRIES, ends[-1] if len(ends) else 0,
+                                           CHUNK_ENTRIES), side="right")
+    flat = img.reshape(h * w, 4)
+    for ks in np.split(np.arange(len(order)), cuts):
+        if not count[ks].sum():
+            continue
+        rgb, depth = _layer(ks, count, x0, y0, bw, px, py, sigma, tau0, colours[order], h * w, w)
+        behind = np.exp(-depth)
+        flat[:, :3] = flat[:, :3] * behind[:, None] + rgb
+        flat[:, 3] = 1.0 - (1.0 - flat[:, 3]) * behind
+
+
+def _layer(ks, count, x0, y0, bw, px, py, sigma, tau0, colours, n_pixels, w):
+    """Billboards ``ks`` (back to front) as one layer: (premultiplied RGB, optical depth) per
+    pixel. Per pixel, each billboard adds colour x opacity x the transmittance of the billboards
+    in front of it (their optical depths summed front to back after one sort)."""
+    ks = ks[::-1]  # front first: a stable sort by pixel keeps that order inside each pixel
+    cnt = count[ks]
+    k = np.repeat(ks, cnt)  # the billboard of each (billboard, pixel) entry
+    local = np.arange(len(k)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    wk = np.maximum(bw[k], 1)
+    y, x = y0[k] + local // wk, x0[k] + local % wk
+    pixel = y * w + x
+    key = pixel.astype(np.int16 if n_pixels < 32768 else np.int32)  # int16: a radix sort
+    by_pixel = np.argsort(key, kind="stable")
+    k, pixel, x, y = k[by_pixel], pixel[by_pixel], x[by_pixel], y[by_pixel]
+    b2 = (y + 0.5 - py[k]) ** 2 + (x + 0.5 - px[k]) ** 2
+    depth = tau0[k] * np.exp(-b2 / (2.0 * sigma[k] ** 2))  # -log(1 - opacity)
+    run = np.cumsum(depth)
+    first = np.flatnonzero(np.r_[True, pixel[1:] != pixel[:-1]])
+    before = run - depth - np.repeat(run[first] - depth[first], np.diff(np.r_[first, len(k)]))
+    weight = -np.expm1(-depth) * np.exp(-before)
+    rgb = np.stack([np.bincount(pixel, weight * colours[k, c], n_pixels) for c in range(3)], 1)
+    return rgb, np.bincount(pixel, depth, n_pixels)
+
+
+def _splat_loop(img, bb, colours):
+    """The same as a plain loop (compiled with numba when it is installed)."""
+    order, px, py, sigma, tau0, reach = bb
+    h, w = img.shape[:2]
+    for k in range(len(order)):
+        x0, x1 = max(int(np.floor(px[k] - reach[k])), 0), min(int(np.ceil(px[k] + reach[k])), w)
+        y0, y1 = max(int(np.floor(py[k] - reach[k])), 0), min(int(np.ceil(py[k] + reach[k])), h)
+        inv = 1.0 / (2.0 * sigma[k] ** 2)
+        c = colours[order[k]]
+        for y in range(y0, y1):
+            dy2 = (y + 0.5 - py[k]) ** 2
+            for x in range(x0, x1):
+                a = 1.0 - np.exp(-tau0[k] * np.exp(-(dy2 + (x + 0.5 - px[k]) ** 2) * inv))
+                for ch in range(3):
+                    img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * c[ch]
+                img[y, x, 3] = img[y, x, 3] * (1.0 - a) + a
+
+
+_COMPILED = {}
+
+
+def _compiled_loop():
+    """:func:`_splat_loop` compiled by numba (cached in the user's numba cache), or None."""
+    if "loop" not in _COMPILED:
+        try:
+            import numba
+        except ImportError:
+            _COMPILED["loop"] = None
+        else:
+            _COMPILED["loop"] = numba.njit(cache=True, nogil=True)(_splat_loop)
+    return _COMPILED["loop"]
 
 
 def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
-              phase="rayleigh", g=0.0, colours=None) -> np.ndarray:
+              phase="rayleigh", g=0.0, colours=None, kernel: str = "auto") -> np.ndarray:
     """Render the lit metaballs as Gaussian billboards. Returns (H, W, 4) float32 premultiplied
-    linear RGBA, row 0 at the top; composite over a background B as RGB + (1 - A) * B."""
+    linear RGBA, row 0 at the top; composite over a background B as RGB + (1 - A) * B.
+
+    Billboards closer to the camera than about their radius fade out (:func:`near_fade`).
+    kernel: "numba" (compiled loop; an error without numba), "numpy" (sorted, all billboards
+    at once) or "auto" (numba where it imports, else numpy; ``CLOUDMATRIX_KERNEL`` =
+    numba/numpy in the environment overrides it). All agree to ~1e-9."""
     if len(result.intensity) != len(metaballs):
         raise ValueError(
             f"composite: result has {len(result.intensity)} metaballs, the cloud {len(metaballs)}"
         )
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel = {kernel!r}: expected one of {KERNELS}")
     if colours is None:
         colours = shade(metaballs, result, camera.position, phase=phase, g=g)
+    colours = np.ascontiguousarray(colours, dtype=np.float64)
     img = np.zeros((camera.height, camera.width, 4))
-    for i, (ys, xs), alpha in billboard_tiles(metaballs, camera):
-        tile = img[ys, xs]
-        tile *= (1.0 - alpha)[..., None]
-        tile[..., :3] += alpha[..., None] * colours[i]
-        tile[..., 3] += alpha
+    bb = _billboards(metaballs, camera)
+    if kernel == "auto":
+        kernel = os.environ.get("CLOUDMATRIX_KERNEL", "auto")
+    loop = _compiled_loop() if kernel in ("auto", "numba") else None
+    if kernel == "numba" and loop is None:
+        raise ValueError("kernel = 'numba': numba is not installed (use 'numpy' or 'auto')")
+    if loop is not None:
+        loop(img, bb, colours)
+    else:
+        _splat_numpy(img, bb, colours)
     return img.astype(np.float32)

@@ -1,0 +1,109 @@
+"""The CPU compositor: its kernels against the loop it replaced, and the near fade."""
+
+import numpy as np
+import pytest
+
+import cloudmatrix as cm
+from cloudmatrix import shapes
+from cloudmatrix.composite import TAU_CUTOFF, near_fade
+from cloudmatrix.optics import peak_optical_depth
+
+try:
+    import numba  # noqa: F401
+    KERNELS = ["numpy", "numba"]
+except ImportError:
+    KERNELS = ["numpy"]
+
+
+def slow_composite(mb, colours, cam):
+    """The compositor before the kernels (one NumPy tile per billboard, back to front), kept
+    here as the reference; no near fade, so only for cameras well away from the cloud."""
+    px, py, depth, scale = cam.project(mb.centers)
+    sigma = mb.sigma * scale
+    tau0 = peak_optical_depth(mb.density, mb.radii)
+    reach = sigma * np.sqrt(2.0 * np.log(np.maximum(tau0, TAU_CUTOFF * 1.0001) / TAU_CUTOFF))
+    img = np.zeros((cam.height, cam.width, 4))
+    for i in np.argsort(-depth, kind="stable"):
+        if depth[i] <= 0:
+            continue
+        x0, x1 = max(int(np.floor(px[i] - reach[i])), 0), min(int(np.ceil(px[i] + reach[i])),
+                                                              cam.width)
+        y0, y1 = max(int(np.floor(py[i] - reach[i])), 0), min(int(np.ceil(py[i] + reach[i])),
+                                                              cam.height)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        b2 = ((np.arange(y0, y1) + 0.5 - py[i])[:, None] ** 2
+              + (np.arange(x0, x1) + 0.5 - px[i])[None, :] ** 2)
+        alpha = 1.0 - np.exp(-tau0[i] * np.exp(-b2 / (2.0 * sigma[i] ** 2)))
+        tile = img[y0:y1, x0:x1]
+        tile *= (1.0 - alpha)[..., None]
+        tile[..., :3] += alpha[..., None] * colours[i]
+        tile[..., 3] += alpha
+    return img
+
+
+@pytest.fixture(scope="module")
+def lit():
+    mb = shapes.cumulus(800, seed=3)
+    return mb, cm.first_pass(mb, [cm.DirectionalLight((0.3, -0.2, -1.0))], ambient=cm.Ambient(0.3))
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+@pytest.mark.parametrize("size", [(64, 48), (40, 90)])
+def test_kernels_give_the_old_image(lit, kernel, size):
+    """Catches a kernel that drops, reorders or misplaces billboards (partly off-screen ones
+    included: the camera frames the cloud tightly)."""
+    mb, res = lit
+    ext = float(np.ptp(mb.centers[:, 0]))
+    cam = cm.Camera((0.2 * ext, -1.1 * ext, 0.3 * ext), (0, 0, 0.1 * ext), width=size[0],
+                    height=size[1])
+    colours = cm.shade(mb, res, cam.position)
+    img = cm.composite(mb, res, cam, kernel=kernel)
+    ref = slow_composite(mb, colours.astype(np.float64), cam)
+    assert ref[..., 3].max() > 0.9 and (ref[..., 3] == 0).any()  # dense and empty pixels
+    np.testing.assert_allclose(img, ref, atol=1e-6, rtol=0)
+
+
+def test_auto_kernel_and_environment_override(lit, monkeypatch):
+    mb, res = lit
+    cam = cm.Camera((0, -20, 3), (0, 0, 0), width=32, height=32)
+    base = cm.composite(mb, res, cam, kernel="numpy")
+    monkeypatch.setenv("CLOUDMATRIX_KERNEL", "numpy")
+    np.testing.assert_array_equal(cm.composite(mb, res, cam), base)
+    with pytest.raises(ValueError, match="kernel"):
+        cm.composite(mb, res, cam, kernel="gpu")
+
+
+def test_near_fade_rule():
+    r = 0.5
+    d = np.array([0.0, 0.5, 0.75, 1.0, 1.5])
+    f = near_fade(d, r)
+    assert f[0] == 0 and f[1] == 0 and f[2] == pytest.approx(0.5) and f[3] == f[4] == 1
+    assert np.all(np.diff(near_fade(np.linspace(0, 2, 50), r)) >= 0)
+
+
+def test_camera_at_a_metaball_does_not_see_it_as_a_wall():
+    """A camera at a billboard's centre saw it filling the view with its full opacity."""
+    mb = cm.Metaballs([[0.0, 0.0, 0.0]], [1.0], extinction=0.9)
+    res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))])
+    inside = cm.composite(mb, res, cm.Camera((0, -0.3, 0), (0, 1, 0), width=16, height=16))
+    outside = cm.composite(mb, res, cm.Camera((0, -3.0, 0), (0, 1, 0), width=16, height=16))
+    assert inside[..., 3].max() == 0.0 and outside[..., 3].max() > 0.5
+
+
+def test_camera_flying_through_the_cloud_does_not_pop():
+    """Ten frames of a camera flying through a cloud (straight through one metaball), each frame
+    split in four: no quarter step carries half of its frame's change. Without the fade a
+    billboard filled the view as the camera neared it and vanished in one step as it passed
+    (a quarter step carried up to 88 % of a frame's change)."""
+    mb = shapes.cumulus(1500, seed=2)
+    res = cm.first_pass(mb, [cm.DirectionalLight((0.3, -0.2, -1.0))], ambient=cm.Ambient(0.3))
+    i = np.argmin(np.linalg.norm(mb.centers - mb.centers.mean(0), axis=1))
+    p, r = mb.centers[i], mb.radii[i]
+    frames = []
+    for y in np.linspace(-2.5 * r, 2.5 * r, 41):
+        cam = cm.Camera(p + (0, y, 0), p + (0, y + 1, 0), width=64, height=48, fov_deg=60)
+        img = cm.composite(mb, res, cam)
+        frames.append(img[..., :3].sum(-1) + (1 - img[..., 3]) * 0.5)  # over a grey sky
+    steps = np.abs(np.diff(np.array(frames), axis=0)).mean((1, 2)).reshape(10, 4)
+    assert (steps.max(1) / steps.sum(1)).max() < 0.5
