@@ -27,8 +27,11 @@ from __future__ import annotations
 
 import bpy
 
+from ..cloudmatrix.composite import NEAR_FADE
+
 #: 2: split phase model (cm_split, cm_direct, cm_g_*, cm_diffuse_gain; packs, see SHADER_PACKS)
-VERSION = 2
+#: 3: near fade (billboards the camera is inside fade out, as cm.composite.near_fade)
+VERSION = 3
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -128,9 +131,10 @@ def _build_group(ng, material) -> None:
     align.axis = "Z"
     _link(ng, to_cam, "Vector", align, "Vector")
 
+    points = _near_fade(ng, gin, to_cam, radius)
+
     # Pack the per-point scalars the shader reads into vectors (see SHADER_PACKS): EEVEE gives a
     # material at most GPU_MAX_UNIFORM_ATTR = 8 instancer attributes.
-    points = gin
     for i, (packed, names) in enumerate(SHADER_PACKS.items()):
         comb = n.new("ShaderNodeCombineXYZ")
         comb.location = (-300 + 200 * i, 600)
@@ -156,6 +160,46 @@ def _build_group(ng, material) -> None:
     _link(ng, align, "Rotation", inst, "Rotation")
     _link(ng, size, "Value", inst, "Scale")
     _link(ng, inst, "Instances", gout, "Geometry")
+
+
+def _near_fade(ng, geometry, to_cam, radius):
+    """Store ``cm_tau`` x smoothstep(|to camera| / cm_radius, NEAR_FADE) on the points: a
+    billboard closer than about its radius fades out (cm.composite.near_fade, the same rule), so
+    a camera inside the cloud sees no wall of billboards and nothing pops as it flies through."""
+    n = ng.nodes
+    dist = n.new("ShaderNodeVectorMath")
+    dist.location = (-500, -700)
+    dist.operation = "LENGTH"
+    _link(ng, to_cam, "Vector", dist, 0)
+    ratio = n.new("ShaderNodeMath")
+    ratio.location = (-300, -700)
+    ratio.operation = "DIVIDE"
+    _link(ng, dist, "Value", ratio, 0)
+    _link(ng, radius, "Attribute", ratio, 1)
+    ramp = n.new("ShaderNodeMapRange")
+    ramp.location = (-100, -700)
+    ramp.data_type = "FLOAT"
+    ramp.interpolation_type = "SMOOTHSTEP"
+    ramp.clamp = True
+    ramp.inputs["From Min"].default_value, ramp.inputs["From Max"].default_value = NEAR_FADE
+    _link(ng, ratio, "Value", ramp, "Value")
+    tau = n.new("GeometryNodeInputNamedAttribute")
+    tau.location = (-100, -550)
+    tau.data_type = "FLOAT"
+    tau.inputs["Name"].default_value = "cm_tau"
+    faded = n.new("ShaderNodeMath")
+    faded.location = (100, -600)
+    faded.operation = "MULTIPLY"
+    _link(ng, tau, "Attribute", faded, 0)
+    _link(ng, ramp, "Result", faded, 1)
+    store = n.new("GeometryNodeStoreNamedAttribute")
+    store.location = (300, -600)
+    store.data_type = "FLOAT"
+    store.domain = "POINT"
+    store.inputs["Name"].default_value = "cm_tau"
+    _link(ng, geometry, "Geometry", store, "Geometry")
+    _link(ng, faded, "Value", store, "Value")
+    return store
 
 
 def _build_material(mat) -> None:
