@@ -233,18 +233,22 @@ def _layer(ks, count, x0, y0, bw, px, py, sigma, tau0, colours, n_pixels, w):
 
 
 def _splat_loop(img, bb, colours):
-    """The same as a plain loop (compiled with numba when it is installed)."""
+    """The same as a plain loop (compiled with numba when it is installed). The Gaussian is
+    separable: exp(-(dx^2 + dy^2) / 2 sigma^2) is a column factor times a row factor."""
     order, px, py, sigma, tau0, reach = bb
     h, w = img.shape[:2]
+    column = np.empty(w)
     for k in range(len(order)):
         x0, x1 = max(int(np.floor(px[k] - reach[k])), 0), min(int(np.ceil(px[k] + reach[k])), w)
         y0, y1 = max(int(np.floor(py[k] - reach[k])), 0), min(int(np.ceil(py[k] + reach[k])), h)
         inv = 1.0 / (2.0 * sigma[k] ** 2)
         c = colours[order[k]]
+        for x in range(x0, x1):
+            column[x] = np.exp(-((x + 0.5 - px[k]) ** 2) * inv)
         for y in range(y0, y1):
-            dy2 = (y + 0.5 - py[k]) ** 2
+            row = tau0[k] * np.exp(-((y + 0.5 - py[k]) ** 2) * inv)
             for x in range(x0, x1):
-                a = 1.0 - np.exp(-tau0[k] * np.exp(-(dy2 + (x + 0.5 - px[k]) ** 2) * inv))
+                a = 1.0 - np.exp(-row * column[x])
                 for ch in range(3):
                     img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * c[ch]
                 img[y, x, 3] = img[y, x, 3] * (1.0 - a) + a
