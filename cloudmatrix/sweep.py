@@ -42,18 +42,18 @@ SOFT_MAX_BRIGHTENING = float(np.log(2.0))
 def soft_seen(v, logs, at, z, h):
     """Soft order: what a metaball at sweep depth ``z`` sees of elements holding light ``v`` and
     the recent writers' log light change ``logs`` (referred to depth ``at``). Returns (seen, the
-    change referred to ``z``, the part undone)."""
+    change referred to ``z``, exp of the part undone)."""
     # Past SOFT_REACH depths a change counts in full (exp(-40) ~ 4e-18; slow subnormals avoided).
     decayed = logs * np.exp(np.clip((at - z) / h, -SOFT_REACH, 0.0))
-    undone = np.minimum(decayed, SOFT_MAX_BRIGHTENING)
-    return (v + SOFT_EPS) * np.exp(-undone) - SOFT_EPS, decayed, undone
+    gain = np.exp(np.minimum(decayed, SOFT_MAX_BRIGHTENING))
+    return (v + SOFT_EPS) / gain - SOFT_EPS, decayed, gain
 
 
-def soft_write(v, w, value, decayed, undone):
-    """Soft order: blend ``v`` toward ``value`` as seen from far behind (the undone darkening
-    applied again) with weight ``w``; returns (new light, new log change)."""
-    far = (value + SOFT_EPS) * np.exp(undone) - SOFT_EPS
-    far = np.minimum(far, 1.0)  # re-applied brightening: never above the incident light
+def soft_write(v, w, value, decayed, gain):
+    """Soft order: blend ``v`` toward ``value`` as seen from far behind (the undone change
+    applied again: ``gain``, from :func:`soft_seen`) with weight ``w``; returns (new light, new
+    log change)."""
+    far = np.minimum((value + SOFT_EPS) * gain - SOFT_EPS, 1.0)  # never above the incident light
     new = v + w * (far - v)
     return new, decayed + np.log((new + SOFT_EPS) / (v + SOFT_EPS))
 
@@ -111,23 +111,23 @@ def reference_sweep(layout: Layout, matrix: np.ndarray, trans, scatter, order,
         z = sign * layout.distance[p]
         seen = window
         if h > 0:
-            seen, decayed, undone = soft_seen(window, logs[box], at[box], z, h)
+            seen, decayed, gain = soft_seen(window, logs[box], at[box], z, h)
         i_prev = (seen * w_fp).sum() / w_fp.sum()
         i_k = (seen * w_disc).sum() / w_disc.sum()
         value = i_prev * trans[p] + i_k * scatter[p]
         if beam is not None:
             bw = beam[box]
             if h > 0:
-                b_seen, b_decayed, b_undone = soft_seen(bw, logs_beam[box], at[box], z, h)
+                b_seen, b_decayed, b_gain = soft_seen(bw, logs_beam[box], at[box], z, h)
                 d_p = (b_seen * w_fp).sum() / w_fp.sum() * trans[p]
-                bw[...], logs_beam[box] = soft_write(bw, w_fp, d_p, b_decayed, b_undone)
+                bw[...], logs_beam[box] = soft_write(bw, w_fp, d_p, b_decayed, b_gain)
             else:
                 d_p = (bw * w_fp).sum() / w_fp.sum() * trans[p]
                 bw += w_fp * (d_p - bw)
             out_d[p] = d_p
             out_in[p] = i_prev
         if h > 0:
-            window[...], logs[box] = soft_write(window, w_fp, value, decayed, undone)
+            window[...], logs[box] = soft_write(window, w_fp, value, decayed, gain)
             at[box] = z
         else:
             window += w_fp * (value - window)
@@ -312,7 +312,7 @@ class FastPlan:
             fp, w = idx[:, :ww], self.raw_fp[cc, :ww]
             got = []
             for k in range(len(mats)):
-                seen, decayed, undone = soft_seen(light[k][idx], logs[k][idx], at[idx], z, h)
+                seen, decayed, gain = soft_seen(light[k][idx], logs[k][idx], at[idx], z, h)
                 if k == 0:
                     got.append(self._eq3(seen, rows, cc, rw, ww))
                     value[rows, 2] = np.einsum("ij,ij->i", seen[:, :ww], self.w_fp[cc, :ww])
@@ -320,7 +320,7 @@ class FastPlan:
                     got.append(np.einsum("ij,ij->i", seen[:, :ww], self.w_fp[cc, :ww])
                                * self.trans[rows])
                 new, log_new = soft_write(light[k][fp], w, got[k][:, None], decayed[:, :ww],
-                                          undone[:, :ww])
+                                          gain[:, :ww])
                 light[k][fp], logs[k][fp] = new, log_new
                 value[rows, k] = got[k]
             at[fp] = z
