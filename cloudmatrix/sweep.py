@@ -339,11 +339,15 @@ class LoopPlan:
                        np.ascontiguousarray(cls[self.order], dtype=np.int64))
         self.trans = np.ascontiguousarray(trans[self.order], dtype=DTYPE)
         self.scatter = np.ascontiguousarray(scatter[self.order], dtype=DTYPE)
+        self.depth = np.ascontiguousarray(layout.distance[self.order], dtype=DTYPE)
+        self.soft_depth = float(layout.soft_depth)
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None):
         off, w_fp, w_disc, n_fp, n_disc, raw_fp = self.tables
         stencils = (*self.ranked, off, w_fp, w_disc, raw_fp, n_fp, n_disc, self.trans,
                     self.scatter)
+        if self.soft_depth > 0:
+            return self._sweep_soft(matrix, direct, reverse, stencils)
         if direct is None:
             ranked = np.zeros(len(self.order), DTYPE)
             self.loop.sweep(matrix, *stencils, ranked, reverse)
@@ -355,6 +359,24 @@ class LoopPlan:
         out = np.empty_like(ranked)
         out[self.order] = ranked
         return out if direct is None else (out[:, 0], out[:, 1], out[:, 2])
+
+    def _sweep_soft(self, matrix, direct, reverse, stencils):
+        """The soft order (module docstring): light and beam side by side, with their log
+        changes and one depth per element."""
+        mats = matrix[:, None] if direct is None else np.stack([matrix, direct], axis=1)
+        mats = np.ascontiguousarray(mats, dtype=DTYPE)
+        logs = np.zeros_like(mats)
+        ranked = np.zeros((len(self.order), 3), DTYPE)
+        gains = np.zeros((max(int(self.tables[3].max(initial=0)), 1), mats.shape[1]), DTYPE)
+        self.loop.sweep_soft(mats, logs, self.depth, self.soft_depth, *stencils, ranked, reverse,
+                             SOFT_EPS, SOFT_MAX_BRIGHTENING, gains)
+        matrix[:] = mats[:, 0]
+        out = np.empty_like(ranked)
+        out[self.order] = ranked
+        if direct is None:
+            return out[:, 0]
+        direct[:] = mats[:, 1]
+        return out[:, 0], out[:, 1], out[:, 2]
 
 
 def _class_tables(layout: Layout):
