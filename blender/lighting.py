@@ -15,6 +15,7 @@ import bpy
 import numpy as np
 
 from .. import cloudmatrix as cm
+from ..cloudmatrix import volume_optics  # H5 (issue 9)
 from . import bake, nodes, properties, sources
 from .sources import SourceError
 
@@ -225,11 +226,17 @@ def pixel_size_for(props, centers, radii) -> float:
 def light_cloud(props, smp: sources.Sample, lights, ambient) -> tuple[dict, object]:
     """Run the first pass on a sample: (arrays for :func:`write_cloud`, cm result)."""
     w = np.clip(smp.weights, 0.0, None)
-    mb = cm.Metaballs(smp.centers, smp.radii, extinction=props.extinction, albedo=props.albedo)
-    if np.any(w != 1.0):  # weighted (volumes): optical depth scales with the density
-        mb = cm.Metaballs(smp.centers, smp.radii, density=mb.density * w, albedo=props.albedo)
+    albedo = props.albedo if smp.albedo is None else smp.albedo  # H5: the source's material
+    mb = cm.Metaballs(smp.centers, smp.radii, extinction=props.extinction, albedo=albedo)
+    if smp.density is not None:  # H5 (issue 9): extinction from the source's material
+        mb = cm.Metaballs(smp.centers, smp.radii, density=smp.density, albedo=albedo)
+    elif np.any(w != 1.0):  # weighted (volumes): optical depth scales with the density
+        mb = cm.Metaballs(smp.centers, smp.radii, density=mb.density * w, albedo=albedo)
     n = len(mb)
     ph = phase_settings(props)
+    if smp.g is not None and ph["split"] > 0:  # H5: the material's anisotropy
+        ph["direct_g"], ph["diffuse_g"] = volume_optics.split_lobes(
+            smp.g, properties.SPLIT_DIRECT_G, properties.SPLIT_DIFFUSE_G)
     split = ph["split"] > 0
     res = cm.first_pass(
         mb,
@@ -269,7 +276,7 @@ def light_cloud(props, smp: sources.Sample, lights, ambient) -> tuple[dict, obje
         "P": smp.centers,
         "cm_radius": smp.radii,
         "cm_tau": mb.density * mb.sigma * math.sqrt(2.0 * math.pi),  # peak optical depth
-        "cm_albedo": np.full(n, props.albedo),
+        "cm_albedo": np.full(n, albedo),
         "cm_phase": np.full(n, ph["phase_weight"]),
         "cm_split": np.full(n, ph["split"]),
         "cm_g_direct": np.full(n, ph["direct_g"]),
@@ -398,6 +405,7 @@ def make_cloud(
     particle_system: str = "",
     metaball_mode: str = "AUTO",
     hide_source: bool = False,
+    settings: dict | None = None,
 ) -> bpy.types.Object:
     """Create a cloud object for ``source``, set up and lit; raises CloudError.
 
@@ -421,6 +429,8 @@ def make_cloud(
         many = sources.metaball_elements_count(source) > sources.FILL_MAX_ELEMENTS
         metaball_mode = "ELEMENTS" if many else "FILL"
     props.metaball_mode = metaball_mode
+    for name, value in (settings or {}).items():  # H5 (issue 9): grid, multiplier, material
+        setattr(props, name, value)
     props.bake_start, props.bake_end = scene.frame_start, scene.frame_end
     cloud.visible_shadow = False
     mesh.materials.append(nodes.ensure_material())

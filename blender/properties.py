@@ -49,6 +49,7 @@ SOURCE_KINDS = (
     ("AUTO", "Auto", "Particles if the object has a particle system, else by object type"),
     ("PARTICLES", "Particles", "Alive particles of a particle system; size is the radius"),
     ("VOLUME", "Volume", "Density grid of an OpenVDB volume (also animated sequences)"),
+    ("FLUID", "Fluid Domain", "Baked OpenVDB cache of a gas (smoke, fire) fluid domain"),  # H5
     ("METABALL", "Metaball", "Blender metaball object: its elements' field, filled"),
     ("MESH", "Mesh", "Closed mesh, filled inside"),
 )
@@ -58,6 +59,24 @@ def _changed(self, context):
     from . import handlers
 
     handlers.request_update()
+
+
+def _grid_items(self, context):  # H5 (issue 9)
+    from . import grid_choice
+
+    return grid_choice.cloud_grid_items(self, context)
+
+
+def _get_grid(self):
+    from . import grid_choice
+
+    return grid_choice.get_cloud_grid(self)
+
+
+def _set_grid(self, value):
+    from . import grid_choice
+
+    grid_choice.set_cloud_grid(self, value)
 
 
 def _poll_source(self, obj):
@@ -94,6 +113,31 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         name="Density Grid",
         description="Name of the volume grid that holds density",
         default="density",
+        update=_changed,
+    )
+    # --- H5 (issue 9): grid choice, multiplier, the source's material ---
+    grid: EnumProperty(
+        name="Grid",
+        description="Float grid of the volume or fluid cache that holds the density",
+        items=_grid_items,
+        get=_get_grid,
+        set=_set_grid,
+        update=_changed,
+    )
+    grid_multiplier: FloatProperty(
+        name="Multiplier",
+        description="Multiplier on the grid's values",
+        default=1.0,
+        min=0.0,
+        soft_max=10.0,
+        update=_changed,
+    )
+    use_source_material: BoolProperty(
+        name="Use Source Material",
+        description="Take extinction, albedo and phase g from the source's volume material "
+        "(Principled Volume, Volume Scatter or Absorption), as Cycles renders it; off: this "
+        "cloud's own settings",
+        default=True,
         update=_changed,
     )
     density_reference: FloatProperty(

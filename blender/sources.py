@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import bpy
 import numpy as np
 
+from . import material_optics  # H5 (issue 9)
+
 ALIVE = 3  # ParticleData.alive_state as read with foreach_get (DEAD=1, UNBORN=2, ALIVE=3, DYING=4)
 
 
@@ -42,11 +44,18 @@ class Sample:
     radii: np.ndarray  # (N,) float64 > 0, world units
     weights: np.ndarray  # (N,) float64 >= 0: optical-depth multiplier (1 = the cloud's extinction)
     kind: str
+    # H5 (issue 9): optics from the source's material; None = the cloud's own settings
+    density: np.ndarray | None = None  # (N,) peak extinction coefficient, 1 / world unit
+    albedo: float | None = None
+    g: float | None = None
 
     def key(self) -> bytes:
         h = hashlib.blake2b(digest_size=16)
         for a in (self.centers, self.radii, self.weights):
             h.update(np.ascontiguousarray(a).tobytes())
+        if self.density is not None:  # H5
+            h.update(np.ascontiguousarray(self.density).tobytes())
+            h.update(repr((self.albedo, self.g)).encode())
         return h.digest()
 
     def __len__(self) -> int:
@@ -56,6 +65,10 @@ class Sample:
 def detect_kind(obj: bpy.types.Object, requested: str = "AUTO") -> str:
     if requested != "AUTO":
         return requested
+    from . import fluid  # H5 (issue 9): gas domains
+
+    if fluid.domain_settings(obj) is not None:
+        return "FLUID"
     if obj.type == "MESH" and len(obj.particle_systems):
         return "PARTICLES"
     kind = {"VOLUME": "VOLUME", "META": "METABALL", "MESH": "MESH"}.get(obj.type)
@@ -65,6 +78,16 @@ def detect_kind(obj: bpy.types.Object, requested: str = "AUTO") -> str:
             "use particles, a volume, a metaball or a mesh"
         )
     return kind
+
+
+def _is_fluid_domain(ob) -> bool:
+    from . import fluid  # H5 (issue 9)
+
+    return fluid.domain_settings(ob) is not None
+
+
+#: how errors name a grid source of each kind (H5, issue 9)
+_LABEL = {"VOLUME": "Volume", "FLUID": "Fluid domain"}
 
 
 def _mat(m) -> np.ndarray:
@@ -95,6 +118,8 @@ def is_animated(ob) -> bool:
         if len(ob.constraints) or len(getattr(ob, "particle_systems", ())):
             return True
         if ob.type == "VOLUME" and ob.data.is_sequence:
+            return True
+        if ob.type == "MESH" and _is_fluid_domain(ob):  # H5 (issue 9)
             return True
         ob = ob.parent
     return False
@@ -266,12 +291,17 @@ def _extent(src, kind, depsgraph, props):
         r = size[sel, None] * props.radius_scale
         lo, hi = (loc[sel] - r).min(0), (loc[sel] + r).max(0)
         return lo, hi, float(np.prod(np.maximum(hi - lo, 1e-9))), count
-    if kind == "VOLUME":
-        arr, origin, i2w, _ = _read_density(src, depsgraph, props.density_grid)
+    if kind in ("VOLUME", "FLUID"):
+        if kind == "FLUID":  # H5 (issue 9)
+            from . import fluid
+
+            arr, origin, i2w, _ = fluid.read_grid(src, depsgraph, props.density_grid)
+        else:
+            arr, origin, i2w, _ = _read_density(src, depsgraph, props.density_grid)
         active = arr > props.density_threshold
         if not active.any():
             raise SourceError(
-                f"Volume '{src.name}': grid '{props.density_grid}' has no density "
+                f"{_LABEL[kind]} '{src.name}': grid '{props.density_grid}' has no value "
                 f"above {props.density_threshold:g}"
             )
         vox = _mean_scale(i2w)
@@ -384,39 +414,46 @@ def _read_density(src, depsgraph, grid_name: str):
     if not os.path.isfile(path):
         raise SourceError(f"Volume '{src.name}': file not found: {path}")
     mw = _mat(evaluated(src, depsgraph).matrix_world)
+    arr, origin, local, key = read_grid_file(path, grid_name, f"Volume '{src.name}'", src.name)
+    return arr, origin, mw @ local, key
+
+
+def read_grid_file(path: str, grid_name: str, who: str, cache_key: str):
+    """(values [i, j, k] float32, index of arr[0, 0, 0], index->file space 4x4, key) of one float
+    grid of a VDB file, cached under ``cache_key`` by path, modification time and grid; ``who``
+    names the source in errors."""
     key = (path, os.path.getmtime(path), grid_name)
-    hit = _density_cache.get(src.name)
+    hit = _density_cache.get(cache_key)
     if hit is None or hit[0] != key:
         vdb = import_openvdb()
         try:
             metas = vdb.readAllGridMetadata(path)
         except Exception as e:  # openvdb raises its own types
-            raise SourceError(f"Volume '{src.name}': cannot read {path}: {e}") from e
+            raise SourceError(f"{who}: cannot read {path}: {e}") from e
         names = [g.name for g in metas]
         if grid_name not in names:
             raise SourceError(
-                f"Volume '{src.name}' has no '{grid_name}' grid "
-                f"(grids: {', '.join(names) or 'none'})"
+                f"{who} has no '{grid_name}' grid (grids: {', '.join(names) or 'none'})"
             )
         grid = vdb.read(path, grid_name)
         lo, hi = grid.evalActiveVoxelBoundingBox()
         lo, hi = np.array(lo), np.array(hi)
         if np.any(hi < lo):
-            raise SourceError(f"Volume '{src.name}': grid '{grid_name}' is empty")
+            raise SourceError(f"{who}: grid '{grid_name}' is empty")
         arr = np.zeros(tuple(hi - lo + 1), np.float32)
         try:
             grid.copyToArray(arr, ijk=tuple(int(v) for v in lo))
         except TypeError as e:
-            raise SourceError(f"Volume '{src.name}': grid '{grid_name}' is not a float grid") from e
+            raise SourceError(f"{who}: grid '{grid_name}' is not a float grid") from e
         t = grid.transform
         o = np.array(t.indexToWorld((0.0, 0.0, 0.0)))
         axes = [np.array(t.indexToWorld(tuple(float(v) for v in e))) - o for e in np.eye(3)]
         local = np.eye(4)
         local[:3, :3] = np.stack(axes, axis=1)
         local[:3, 3] = o  # absolute index -> volume object space
-        _density_cache[src.name] = hit = (key, arr, lo.astype(np.int64), local)
+        _density_cache[cache_key] = hit = (key, arr, lo.astype(np.int64), local)
     _, arr, origin, local = hit
-    return arr, origin, mw @ local, key
+    return arr, origin, local, key
 
 
 #: FIXED budget on an evolving volume: a frame whose volume would exceed the budget by more than
@@ -493,11 +530,20 @@ def _volume_lattice(arr, origin, alo, ahi, k: float, thr: float):
 
 def from_volume(src, depsgraph, props, frame: int) -> Sample:
     arr, origin, i2w, _ = _read_density(src, depsgraph, props.density_grid)
+    return fill_volume(src, arr, origin, i2w, props, frame, "VOLUME")
+
+
+def fill_volume(src, arr, origin, i2w, props, frame: int, kind: str) -> Sample:
+    """Metaballs on a lattice over one grid (``arr`` from index ``origin``, ``i2w`` index -> world),
+    weighted by the grid's mean value in each block (times the grid multiplier)."""
     thr = props.density_threshold
     vox = _mean_scale(i2w)
     active = arr > thr
     if not active.any():
-        raise SourceError(f"Volume '{src.name}': no density above {thr:g} at frame {frame}")
+        raise SourceError(
+            f"{_LABEL.get(kind, 'Volume')} '{src.name}': grid '{props.density_grid}' has no "
+            f"value above {thr:g} at frame {frame}"
+        )
     k = volume_block(props, int(active.sum()), vox)
     cap = CAP_TOLERANCE * budget_cap(props)
     nz = np.argwhere(active)
@@ -517,8 +563,9 @@ def from_volume(src, depsgraph, props, frame: int) -> Sample:
     keep = w > 0
     centers = _xform(i2w, ijk[keep])
     radii = np.full(len(centers), vox * k * props.radius_scale)
-    weights = w[keep] / props.density_reference
-    return Sample(centers, radii, weights, "VOLUME")
+    values = w[keep] * props.grid_multiplier  # H5 (issue 9): grid multiplier
+    smp = Sample(centers, radii, values / props.density_reference, kind)
+    return material_optics.apply(smp, props, values, vox * k)  # H5: the source's material
 
 
 # --------------------------------------------------------------------------- metaball objects
@@ -786,9 +833,17 @@ def clear_caches() -> None:
     _fill_cache.clear()
 
 
+def from_fluid(src, depsgraph, props, frame: int) -> Sample:
+    from . import fluid  # H5 (issue 9)
+
+    arr, origin, i2w, _ = fluid.read_grid(src, depsgraph, props.density_grid)
+    return fill_volume(src, arr, origin, i2w, props, frame, "FLUID")
+
+
 READERS = {
     "PARTICLES": from_particles,
     "VOLUME": from_volume,
+    "FLUID": from_fluid,  # H5 (issue 9)
     "METABALL": from_metaball,
     "MESH": from_mesh,
 }
@@ -811,5 +866,7 @@ def sample(props, depsgraph, frame: int) -> Sample:
         )
     if bad.any():  # drop zero-size particles, keep the rest
         keep = ~bad
-        smp = Sample(smp.centers[keep], smp.radii[keep], smp.weights[keep], smp.kind)
+        dens = None if smp.density is None else smp.density[keep]
+        smp = Sample(smp.centers[keep], smp.radii[keep], smp.weights[keep], smp.kind, dens,
+                     smp.albedo, smp.g)
     return smp

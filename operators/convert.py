@@ -1,9 +1,15 @@
 """``cloudmatrix.convert``: turn a scene object into a lit billboard cloud."""
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 
 from ..blender.properties import SOURCE_KINDS
+
+
+def _grid_items(self, context):  # H5 (issue 9)
+    from ..blender import grid_choice
+
+    return grid_choice.operator_grid_items(self, context)
 
 
 class CLOUDMATRIX_OT_convert(bpy.types.Operator):
@@ -25,6 +31,19 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
             ("ELEMENTS", "Elements", "One metaball per element"),
         ),
         default="AUTO",
+    )
+    # H5 (issue 9): volumes and fluid domains: which grid, a multiplier, the source's material
+    grid: EnumProperty(
+        name="Grid",
+        description="Float grid of the volume or fluid cache that holds the density",
+        items=_grid_items,
+    )
+    multiplier: FloatProperty(name="Multiplier", description="Multiplier on the grid's values",
+                              default=1.0, min=0.0, soft_max=10.0)
+    use_source_material: BoolProperty(
+        name="Use Source Material",
+        description="Extinction, albedo and phase from the source's volume material",
+        default=True,
     )
     hide_source: BoolProperty(
         name="Hide Source",
@@ -56,6 +75,7 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
                 self.particle_system,
                 metaball_mode=self.metaball_mode,
                 hide_source=self.hide_source,
+                settings=self._grid_settings(src),  # H5 (issue 9)
             )
         except (lighting.CloudError, sources.SourceError) as e:
             detail = str(e.__cause__ or e)
@@ -76,3 +96,15 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
             f"first pass {st.get('ms', 0.0):.1f} ms",
         )
         return {"FINISHED"}
+
+    def _grid_settings(self, src) -> dict:
+        """H5 (issue 9): the grid (Auto: the material's Density Attribute, else density) and
+        the optics settings a volume or fluid cloud starts with."""
+        from ..blender import grid_choice
+
+        grid = grid_choice.default_grid(src) if self.grid == grid_choice.AUTO else self.grid
+        return {
+            "density_grid": grid,
+            "grid_multiplier": self.multiplier,
+            "use_source_material": self.use_source_material,
+        }

@@ -20,10 +20,14 @@ def draw_cloud_settings(layout, cloud) -> None:
             kind = "AUTO"
     if kind == "PARTICLES" and p.source is not None:
         col.prop_search(p, "particle_system", p.source, "particle_systems")
-    elif kind == "VOLUME":
-        col.prop(p, "density_grid")
-        col.prop(p, "density_reference")
+    elif kind in ("VOLUME", "FLUID"):  # H5 (issue 9): grid choice and the source's material
+        col.prop(p, "grid")
+        col.prop(p, "grid_multiplier")
         col.prop(p, "density_threshold")
+        col.prop(p, "use_source_material")
+        draw_optics_status(col, p)
+        if not optics_from_material(p):
+            col.prop(p, "density_reference")
     elif kind == "METABALL":
         col.prop(p, "metaball_mode")
     col.prop(p, "radius_scale")
@@ -59,6 +63,22 @@ def draw_cloud_settings(layout, cloud) -> None:
     row = layout.row(align=True)
     row.operator("cloudmatrix.relight", icon="LIGHT_SUN")
     row.operator("cloudmatrix.relight", text="Refit to Camera", icon="CAMERA_DATA").refit = True
+
+
+def optics_from_material(props) -> bool:
+    """H5 (issue 9): whether the cloud's optics come from its source's material now."""
+    from ..blender import material_optics
+
+    return material_optics.cloud_optics(props)[0] is not None
+
+
+def draw_optics_status(layout, props) -> None:
+    """H5 (issue 9): one status line: where the cloud's optics come from and, if not from the
+    material, why."""
+    from ..blender import material_optics
+
+    opt, desc = material_optics.cloud_optics(props)
+    layout.label(text=f"Optics: {desc}", icon="MATERIAL" if opt is not None else "INFO")
 
 
 def draw_stats(layout, cloud) -> None:
