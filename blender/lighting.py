@@ -297,6 +297,15 @@ class CloudError(ValueError):
     """A cloud that cannot be updated; the message names the cloud and the problem."""
 
 
+def _source_optics_signature(props) -> tuple:
+    """H5 (issue 9): what a volume or fluid cloud takes from its source: the grid multiplier and
+    the material's optics (None when the cloud's own settings are used)."""
+    from . import material_optics
+
+    opt = material_optics.cloud_optics(props)[0] if props.source is not None else None
+    return (round(props.grid_multiplier, 6), opt)
+
+
 def frame_signature(cloud, scene, depsgraph):
     """(lights, ambient, signature string) that decides whether a cached frame is valid."""
     props = cloud.cloudmatrix
@@ -311,6 +320,7 @@ def frame_signature(cloud, scene, depsgraph):
             round(props.radius_scale, 6),
             round(props.density_reference, 6),
             round(props.density_threshold, 6),
+            _source_optics_signature(props),  # H5 (issue 9): a bake follows the material
             lsig,
             asig,
             _r(_cloud_matrix(cloud, depsgraph).ravel()),
