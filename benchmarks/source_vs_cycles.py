@@ -213,6 +213,12 @@ def set_rays(source, visible: bool) -> None:
         setattr(source, name, visible)
 
 
+def set_budget(cloud, min_pixels) -> None:
+    if min_pixels is not None:
+        cloud.cloudmatrix.min_pixels = min_pixels
+        cloud.cloudmatrix.max_metaballs = 200_000
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=256, help="Cycles samples per pixel")
@@ -223,6 +229,8 @@ def main(argv=None) -> int:
     ap.add_argument("--images", type=Path, default=ROOT / "docs" / "images")
     ap.add_argument("--json", type=Path, default=ROOT / "docs" / "source_vs_cycles.json")
     ap.add_argument("--quick", action="store_true", help="16 Cycles samples, 80x60 (a dry run)")
+    ap.add_argument("--min-pixels", type=float, default=None,
+                    help="the clouds' Min Radius (px) budget setting (default: the add-on's)")
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.lower().split("x"))
     if args.quick:
@@ -239,6 +247,7 @@ def main(argv=None) -> int:
     domain = smoke_source(scene, work, args.frame, args.res)
     assert bpy.ops.cloudmatrix.convert(source=domain.name) == {"FINISHED"}
     cloud = bpy.data.objects[f"{domain.name} Cloud"]
+    set_budget(cloud, args.min_pixels)
     results["smoke"] = compare(scene, domain, cloud, size, args.samples, args.eevee_samples, work,
                                "smoke")
     pv = domain.active_material.node_tree.nodes["Principled Volume"]
@@ -253,6 +262,7 @@ def main(argv=None) -> int:
     fog = fog_source(scene, work)
     assert bpy.ops.cloudmatrix.convert(source=fog.name) == {"FINISHED"}
     cloud = bpy.data.objects[f"{fog.name} Cloud"]
+    set_budget(cloud, args.min_pixels)
     results["fog"] = compare(scene, fog, cloud, size, args.samples, args.eevee_samples, work, "fog")
 
     for case, res in results.items():
@@ -264,7 +274,8 @@ def main(argv=None) -> int:
     }
     results["settings"] = {"cycles_samples": args.samples, "eevee_samples": args.eevee_samples,
                            "size": list(size), "smoke_resolution": args.res,
-                           "smoke_frame": args.frame, "volume_bounces": 64}
+                           "smoke_frame": args.frame, "volume_bounces": 64,
+                           "min_pixels": args.min_pixels}
     args.json.write_text(json.dumps(results, indent=2) + "\n")
     for case in ("smoke", "smoke_d1", "fog"):
         r = results[case]

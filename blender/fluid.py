@@ -106,16 +106,27 @@ def any_baked(src) -> bool:
     return bool(baked_files(src))
 
 
+_GRID_NAMES: dict[str, tuple] = {}  # path -> (mtime, names): the panel asks on every redraw
+
+
 def float_grids(path: str) -> list[str]:
     """Names of the float grids in a VDB file (its metadata only), in the file's order."""
     from .sources import import_openvdb
 
-    vdb = import_openvdb()
     try:
-        metas = vdb.readAllGridMetadata(path)
+        mtime = os.path.getmtime(path)
+    except OSError:
+        return []
+    hit = _GRID_NAMES.get(path)
+    if hit is not None and hit[0] == mtime:
+        return list(hit[1])
+    try:
+        metas = import_openvdb().readAllGridMetadata(path)
     except Exception:  # an unreadable file offers no grid; reading it reports the error
         return []
-    return [g.name for g in metas if type(g).__name__ in ("FloatGrid", "DoubleGrid")]
+    names = [g.name for g in metas if type(g).__name__ in ("FloatGrid", "DoubleGrid")]
+    _GRID_NAMES[path] = (mtime, tuple(names))
+    return names
 
 
 def _base_resolution(path: str, grid_name: str, ds) -> np.ndarray:

@@ -157,6 +157,7 @@ def test_use_source_material_off_gives_the_cloud_settings(ext, lit, tmp_path):
     """Catches: no way to override the material: the toggle off uses the cloud's albedo."""
     src, _ = _volume_with_material(tmp_path, Color=(0.3, 0.3, 0.3, 1.0))
     cloud = _convert(src)
+    np.testing.assert_allclose(h.attr(cloud, "cm_albedo"), 0.3, atol=1e-6)
     cloud.cloudmatrix.use_source_material = False
     bpy.ops.cloudmatrix.relight()
     np.testing.assert_allclose(h.attr(cloud, "cm_albedo"), cloud.cloudmatrix.albedo, atol=1e-6)
