@@ -14,6 +14,7 @@ import json
 import os
 import sys
 import tempfile
+import time
 import traceback
 from pathlib import Path
 
@@ -177,18 +178,40 @@ def case_fire_grids(ext, out: Path) -> dict:
     return result
 
 
+def _convert_report(name: str) -> str:
+    import bpy
+
+    try:
+        return str(bpy.ops.cloudmatrix.convert(source=name))
+    except RuntimeError as e:
+        return str(e)
+
+
 def case_unbaked(ext, out: Path) -> dict:
+    """Domains that cannot be read: not baked, baked then freed, a Uni cache, a liquid."""
     import bpy
 
     _empty_scene()
     _emitter, domain = quick_smoke(out, bake=False)
-    result = {}
-    try:
-        bpy.ops.cloudmatrix.convert(source=domain.name)
-        result["unbaked"] = "FINISHED"
-    except RuntimeError as e:
-        result["unbaked"] = str(e)
+    result = {"unbaked": _convert_report(domain.name)}
     result["cloud_made"] = f"{domain.name} Cloud" in bpy.data.objects
+    with bpy.context.temp_override(object=domain, active_object=domain):
+        bpy.ops.fluid.bake_data()
+        bpy.ops.fluid.free_data()
+    for _ in range(100):  # Free Data runs as a job in its own thread: wait for it
+        if not ext.blender.fluid.baked_files(domain):
+            break
+        time.sleep(0.05)
+    result["freed_files"] = len(ext.blender.fluid.baked_files(domain))
+    result["freed"] = _convert_report(domain.name)
+    domain.modifiers["Fluid"].domain_settings.cache_data_format = "UNI"
+    result["uni"] = _convert_report(domain.name)
+    _empty_scene()
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=0.4)
+    bpy.ops.object.quick_liquid()
+    liquid = next(o for o in bpy.data.objects if o.modifiers.get("Fluid")
+                  and o.modifiers["Fluid"].fluid_type == "DOMAIN")
+    result["liquid"] = _convert_report(liquid.name)
     return result
 
 
