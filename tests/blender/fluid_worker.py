@@ -126,6 +126,30 @@ def _domain_density(domain) -> dict:
     return {"centroid": ((w * v[:, None]).sum(0) / v.sum()).tolist(), "integral": float(v.sum() * vol)}
 
 
+def _animation_render(ext, scene, cloud, out: Path, start: int, end: int) -> dict:
+    """``render(animation=True)`` of frames start..end (the bpy equivalent of ``blender -b -a``),
+    1 EEVEE sample; the cloud's state after each frame, from a ``render_post`` handler."""
+    import bpy
+
+    seen = {}
+
+    def record(scene_, *_args):
+        seen[str(scene_.frame_current)] = _cloud_state(ext, cloud)
+
+    scene.frame_start, scene.frame_end = start, end
+    scene.render.engine = "BLENDER_EEVEE"
+    scene.eevee.taa_render_samples = 1
+    scene.eevee.use_shadows = False
+    scene.render.filepath = str(out / "anim_")
+    scene.frame_set(start)
+    bpy.app.handlers.render_post.append(record)
+    try:
+        bpy.ops.render.render(animation=True)
+    finally:
+        bpy.app.handlers.render_post.remove(record)
+    return seen
+
+
 def case_quick_smoke(ext, out: Path) -> dict:
     import bpy
     from mathutils import Vector
@@ -149,9 +173,12 @@ def case_quick_smoke(ext, out: Path) -> dict:
     result["domain_lo"] = [min(c[i] for c in corners) for i in range(3)]
     result["domain_hi"] = [max(c[i] for c in corners) for i in range(3)]
     # material density 5 -> 1: the same smoke, a fifth of the optical mass
-    domain.active_material.node_tree.nodes["Principled Volume"].inputs["Density"].default_value = 1.0
+    pv = domain.active_material.node_tree.nodes["Principled Volume"]
+    pv.inputs["Density"].default_value = 1.0
     bpy.ops.cloudmatrix.relight()
     result["density1"] = _cloud_state(ext, cloud)
+    pv.inputs["Density"].default_value = 5.0
+    result["render"] = _animation_render(ext, scene, cloud, out, 3, 6)
     return result
 
 

@@ -60,6 +60,17 @@ def test_quick_smoke_follows_the_simulation_frame_by_frame(smoke):
         f6["domain"]["centroid"][2] - f3["domain"]["centroid"][2])
 
 
+def test_quick_smoke_animation_render_follows_the_cache(smoke):
+    """Catches: an animation render (``blender -b -a``) drawing the convert frame's smoke on
+    every frame. Each rendered frame's cloud is the one frame_set gives for that frame."""
+    frames = smoke["render"]
+    assert set(frames) == {"3", "4", "5", "6"}
+    for f in ("3", "6"):
+        np.testing.assert_allclose(frames[f]["centroid"], smoke[f"frame{f}"]["centroid"],
+                                   atol=1e-4)
+        assert frames[f]["mass"] == pytest.approx(smoke[f"frame{f}"]["mass"], rel=1e-4)
+
+
 def test_quick_smoke_material_sets_the_optics(smoke):
     """Catches: the domain material ignored (issue 9: ~3x brighter and opaque white). Quick
     Smoke's Principled Volume (density 5, colour 0.5 grey, anisotropy 0) gives albedo 0.5, g 0,
