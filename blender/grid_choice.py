@@ -81,12 +81,9 @@ def operator_grid_items(self, context):
 
 
 def default_grid(src) -> str:
-    """The grid a new cloud reads: the material's Density Attribute if present, else density,
-    else the first float grid."""
-    names = grids_of(src)
+    """The grid a new cloud reads: the material's Density Attribute if the file has it, else
+    density (a file without it is reported with its grids: the Grid option picks one)."""
     opt, _ = material_optics.optics_of(material_optics.source_material(src))
-    if opt is not None and opt.grid in names:
+    if opt is not None and opt.grid and opt.grid in grids_of(src):
         return opt.grid
-    if "density" in names or not names:
-        return "density"
-    return names[0]
+    return "density"

@@ -65,9 +65,7 @@ class Sample:
 def detect_kind(obj: bpy.types.Object, requested: str = "AUTO") -> str:
     if requested != "AUTO":
         return requested
-    from . import fluid  # H5 (issue 9): gas domains
-
-    if fluid.domain_settings(obj) is not None:
+    if _is_fluid_domain(obj):  # H5 (issue 9): gas domains
         return "FLUID"
     if obj.type == "MESH" and len(obj.particle_systems):
         return "PARTICLES"
@@ -433,7 +431,8 @@ def read_grid_file(path: str, grid_name: str, who: str, cache_key: str):
         names = [g.name for g in metas]
         if grid_name not in names:
             raise SourceError(
-                f"{who} has no '{grid_name}' grid (grids: {', '.join(names) or 'none'})"
+                f"{who} has no '{grid_name}' grid (grids: {', '.join(names) or 'none'}; "
+                "pick one with Grid)"
             )
         grid = vdb.read(path, grid_name)
         lo, hi = grid.evalActiveVoxelBoundingBox()
