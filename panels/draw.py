@@ -26,6 +26,8 @@ def draw_cloud_settings(layout, cloud) -> None:
         col.prop(p, "density_threshold")
         col.prop(p, "use_source_material")
         draw_optics_status(col, p)
+        if kind == "FLUID":
+            draw_cache_status(col, p.source)
         if not optics_from_material(p):
             col.prop(p, "density_reference")
     elif kind == "METABALL":
@@ -79,6 +81,17 @@ def draw_optics_status(layout, props) -> None:
 
     opt, desc = material_optics.cloud_optics(props)
     layout.label(text=f"Optics: {desc}", icon="MATERIAL" if opt is not None else "INFO")
+
+
+def draw_cache_status(layout, domain) -> None:
+    """H5 (issue 9): how much of a fluid domain's cache is baked, or how to bake it."""
+    from ..blender import fluid
+
+    files = fluid.baked_files(domain)
+    if files:
+        layout.label(text=f"Cache: {len(files)} frames baked", icon="CHECKMARK")
+    else:
+        layout.label(text=f"Cache not baked: {fluid.HOW_TO_BAKE}", icon="ERROR")
 
 
 def draw_stats(layout, cloud) -> None:

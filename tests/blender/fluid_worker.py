@@ -37,8 +37,8 @@ def _start(zip_path: str):
     assert res == {"FINISHED"}, res
     import importlib
 
-    for sub in ("fluid", "grid_choice", "material_optics"):  # imported lazily by the add-on
-        importlib.import_module(f"{EXT_MODULE}.blender.{sub}")
+    for sub in ("blender.fluid", "blender.grid_choice", "blender.material_optics", "panels.draw"):
+        importlib.import_module(f"{EXT_MODULE}.{sub}")  # some are imported lazily by the add-on
     return sys.modules[EXT_MODULE]
 
 
@@ -205,6 +205,22 @@ def case_fire_grids(ext, out: Path) -> dict:
     return result
 
 
+class _Layout:
+    """Stands in for a UI layout: records the labels drawn."""
+
+    def __init__(self):
+        self.labels = []
+
+    def label(self, text="", icon="NONE"):
+        self.labels.append(text)
+
+
+def _panel_cache_line(ext, domain) -> list:
+    layout = _Layout()
+    ext.panels.draw.draw_cache_status(layout, domain)
+    return layout.labels
+
+
 def _convert_report(name: str) -> str:
     import bpy
 
@@ -222,8 +238,11 @@ def case_unbaked(ext, out: Path) -> dict:
     _emitter, domain = quick_smoke(out, bake=False)
     result = {"unbaked": _convert_report(domain.name)}
     result["cloud_made"] = f"{domain.name} Cloud" in bpy.data.objects
+    result["panel_unbaked"] = _panel_cache_line(ext, domain)
     with bpy.context.temp_override(object=domain, active_object=domain):
         bpy.ops.fluid.bake_data()
+    result["panel_baked"] = _panel_cache_line(ext, domain)
+    with bpy.context.temp_override(object=domain, active_object=domain):
         bpy.ops.fluid.free_data()
     for _ in range(100):  # Free Data runs as a job in its own thread: wait for it
         if not ext.blender.fluid.baked_files(domain):

@@ -118,6 +118,9 @@ def test_unbaked_domain_says_how_to_bake(ext_zip, tmp_path):
     assert "Smoke Domain" in r["unbaked"] and "not baked" in r["unbaked"]
     assert "Physics > Fluid > Cache > Bake Data" in r["unbaked"]
     assert not r["cloud_made"]
+    assert r["panel_unbaked"] == ["Cache not baked: Physics > Fluid > Cache > Bake Data (cache "
+                                  "type Modular or All)"]
+    assert r["panel_baked"] == ["Cache: 6 frames baked"]
     assert r["freed_files"] == 0  # Free Data deleted the cache files
     assert "not baked" in r["freed"] and "Bake Data" in r["freed"]
     assert "Format Volumes to OpenVDB" in r["uni"]
