@@ -22,7 +22,7 @@ HERE = Path(__file__).resolve().parent
 EXT_MODULE = "bl_ext.user_default.cloudmatrix"
 
 
-def _start(zip_path: str):
+def _start(zip_path: str, workaround: bool = True):
     os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="cloudmatrix-fluid-user-")
     import bpy
 
@@ -30,7 +30,8 @@ def _start(zip_path: str):
     import mantaflow_workaround
 
     bpy.ops.wm.read_homefile(app_template="")
-    mantaflow_workaround.apply()
+    if workaround:
+        mantaflow_workaround.apply()
     res = bpy.ops.extensions.package_install_files(
         filepath=zip_path, repo="user_default", enable_on_install=True
     )
@@ -261,14 +262,47 @@ def case_unbaked(ext, out: Path) -> dict:
     return result
 
 
-CASES = {"quick_smoke": case_quick_smoke, "fire_grids": case_fire_grids, "unbaked": case_unbaked}
+def case_bake_and_save(ext, out: Path) -> dict:
+    """Quick Smoke baked and saved with a converted cloud (cache next to the .blend, relative)."""
+    import bpy
+
+    scene = _empty_scene()
+    _emitter, domain = quick_smoke(out)  # baked into out/cache
+    bpy.ops.wm.save_as_mainfile(filepath=str(out / "smoke.blend"))
+    domain.modifiers["Fluid"].domain_settings.cache_directory = "//cache"  # the same folder
+    scene.frame_set(4)
+    assert bpy.ops.cloudmatrix.convert(source=domain.name) == {"FINISHED"}
+    cloud = bpy.data.objects[f"{domain.name} Cloud"]
+    state = _cloud_state(ext, cloud)
+    bpy.ops.wm.save_as_mainfile(filepath=str(out / "smoke.blend"))
+    return {"frame4": state}
+
+
+def case_reopen_unpatched(ext, out: Path) -> dict:
+    """The saved file in a plain bpy process (no Mantaflow workaround, as a farm node running the
+    PyPI module would be): a fresh cloud converted from the domain at frame 4."""
+    import bpy
+
+    bpy.ops.wm.open_mainfile(filepath=str(out / "smoke.blend"))
+    scene = bpy.context.scene
+    old = bpy.data.objects["Smoke Domain Cloud"]
+    bpy.data.objects.remove(old)
+    scene.frame_set(4)
+    assert bpy.ops.cloudmatrix.convert(source="Smoke Domain") == {"FINISHED"}
+    return {"frame4": _cloud_state(ext, bpy.data.objects["Smoke Domain Cloud"])}
+
+
+CASES = {"quick_smoke": case_quick_smoke, "fire_grids": case_fire_grids, "unbaked": case_unbaked,
+         "bake_and_save": case_bake_and_save, "reopen_unpatched": case_reopen_unpatched}
+#: cases that run without the Mantaflow workaround
+UNPATCHED = {"reopen_unpatched"}
 
 
 def main() -> None:
     case, zip_path, out = sys.argv[1], sys.argv[2], Path(sys.argv[3])
     code = 1
     try:
-        ext = _start(zip_path)
+        ext = _start(zip_path, workaround=case not in UNPATCHED)
         result = CASES[case](ext, out)
         print("FLUID_RESULT " + json.dumps(result), flush=True)
         code = 0

@@ -125,3 +125,14 @@ def test_unbaked_domain_says_how_to_bake(ext_zip, tmp_path):
     assert "not baked" in r["freed"] and "Bake Data" in r["freed"]
     assert "Format Volumes to OpenVDB" in r["uni"]
     assert "liquid domain" in r["liquid"]
+
+
+def test_cache_reads_in_a_process_without_mantaflow(ext_zip, tmp_path):
+    """Catches: a fluid cloud that needs a working Mantaflow (the evaluated domain's grids): a
+    saved file reopened in a plain PyPI bpy process, where Mantaflow cannot load a frame, gives
+    the same cloud from the cache files (relative cache path next to the .blend)."""
+    baked = run_case("bake_and_save", ext_zip, tmp_path)["frame4"]
+    plain = run_case("reopen_unpatched", ext_zip, tmp_path)["frame4"]
+    assert plain["count"] == baked["count"] > 0
+    np.testing.assert_allclose(plain["centroid"], baked["centroid"], atol=1e-5)
+    assert plain["mass"] == pytest.approx(baked["mass"], rel=1e-5)
