@@ -15,7 +15,8 @@ import bpy
 import numpy as np
 
 from .. import cloudmatrix as cm
-from . import bake, nodes, properties, sources
+from ..cloudmatrix import volume_optics
+from . import bake, material_optics, nodes, properties, sources
 from .sources import SourceError
 
 #: Cycles stops at this many transparent surfaces; a cloud stacks many billboards per pixel
@@ -107,14 +108,36 @@ def gather_ambient(scene):
     )
 
 
+def source_optics(props):
+    """The optics a volume or fluid cloud takes from its source's material (a
+    ``volume_optics.VolumeOptics``), or None where it uses its own settings."""
+    if props.source is None or props.source_kind not in ("AUTO", "VOLUME", "FLUID"):
+        return None
+    if sources.detect_kind(props.source, props.source_kind) not in ("VOLUME", "FLUID"):
+        return None
+    return material_optics.cloud_optics(props)[0]
+
+
+def cloud_albedo(props) -> float:
+    """The cloud's albedo: its source material's where it takes the material's optics."""
+    opt = source_optics(props)
+    return float(props.albedo) if opt is None else float(opt.albedo)
+
+
 def phase_settings(props) -> dict:
     """Pass-two settings of a cloud: the phase model and what it uses (unused ones neutral, so
-    a change there neither relights nor invalidates a bake)."""
+    a change there neither relights nor invalidates a bake). A source material's anisotropy
+    sets the split model's lobes (``volume_optics.split_lobes``)."""
     if props.phase_model == "SPLIT":
+        direct_g, diffuse_g = float(props.direct_g), float(props.diffuse_g)
+        opt = source_optics(props)
+        if opt is not None:
+            direct_g, diffuse_g = volume_optics.split_lobes(
+                opt.g, properties.SPLIT_DIRECT_G, properties.SPLIT_DIFFUSE_G)
         return {
             "split": 1.0,
-            "direct_g": float(props.direct_g),
-            "diffuse_g": float(props.diffuse_g),
+            "direct_g": direct_g,
+            "diffuse_g": diffuse_g,
             "diffuse_gain": float(props.diffuse_gain),
             "sample_depth": float(props.sample_depth),
             "phase_weight": 0.0,
@@ -187,7 +210,7 @@ def cloud_constants(props) -> dict:
     """The per-cloud constants of the shader (``nodes.CLOUD_CONSTANTS``) from a cloud's settings."""
     ph = phase_settings(props)
     return {
-        "cm_albedo": float(props.albedo),
+        "cm_albedo": cloud_albedo(props),
         "cm_phase": ph["phase_weight"],
         "cm_split": ph["split"],
         "cm_g_direct": ph["direct_g"],
@@ -270,9 +293,12 @@ def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
     """(metaballs, keyword arguments of ``cm.first_pass``) for a cloud's sample, as the add-on
     lights it (benchmarks run the core's reference loop on the same inputs)."""
     w = np.clip(smp.weights, 0.0, None)
-    mb = cm.Metaballs(smp.centers, smp.radii, extinction=props.extinction, albedo=props.albedo)
-    if np.any(w != 1.0):  # weighted (volumes): optical depth scales with the density
-        mb = cm.Metaballs(smp.centers, smp.radii, density=mb.density * w, albedo=props.albedo)
+    albedo = props.albedo if smp.albedo is None else smp.albedo  # the source's material
+    mb = cm.Metaballs(smp.centers, smp.radii, extinction=props.extinction, albedo=albedo)
+    if smp.density is not None:  # extinction per unit from the source's material
+        mb = cm.Metaballs(smp.centers, smp.radii, density=smp.density, albedo=albedo)
+    elif np.any(w != 1.0):  # weighted (volumes): optical depth scales with the density
+        mb = cm.Metaballs(smp.centers, smp.radii, density=mb.density * w, albedo=albedo)
     ph = phase_settings(props)
     split = ph["split"] > 0
     kwargs = {
@@ -355,6 +381,7 @@ def frame_signature(cloud, scene, depsgraph):
             round(props.radius_scale, 6),
             round(props.density_reference, 6),
             round(props.density_threshold, 6),
+            (round(props.grid_multiplier, 6), source_optics(props)),  # a bake follows the material
             lsig,
             asig,
             _r(_cloud_matrix(cloud, depsgraph).ravel()),
@@ -457,6 +484,7 @@ def make_cloud(
     particle_system: str = "",
     metaball_mode: str = "AUTO",
     hide_source: bool = False,
+    settings: dict | None = None,
 ) -> bpy.types.Object:
     """Create a cloud object for ``source``, set up and lit; raises CloudError.
 
@@ -480,6 +508,8 @@ def make_cloud(
         many = sources.metaball_elements_count(source) > sources.FILL_MAX_ELEMENTS
         metaball_mode = "ELEMENTS" if many else "FILL"
     props.metaball_mode = metaball_mode
+    for name, value in (settings or {}).items():  # e.g. the grid, multiplier, material toggle
+        setattr(props, name, value)
     props.bake_start, props.bake_end = scene.frame_start, scene.frame_end
     cloud.visible_shadow = False
     mesh.materials.append(nodes.ensure_material())

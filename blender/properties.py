@@ -49,12 +49,16 @@ PHASE_MODELS = (
     ),
 )
 
+#: (identifier, name, description, number): a .blend stores the number, so every kind keeps its
+#: own for good and a new kind takes the next free one, wherever it is listed
 SOURCE_KINDS = (
-    ("AUTO", "Auto", "Particles if the object has a particle system, else its object type"),
-    ("PARTICLES", "Particles", "The living particles of a particle system, sized by particle size"),
-    ("VOLUME", "Volume", "The density grid of an OpenVDB volume, also an animated sequence"),
-    ("METABALL", "Metaball", "The inside of a metaball object"),
-    ("MESH", "Mesh", "The inside of a closed mesh"),
+    ("AUTO", "Auto", "Particles if the object has a particle system, else its object type", 0),
+    ("PARTICLES", "Particles", "The living particles of a particle system, sized by particle size",
+     1),
+    ("VOLUME", "Volume", "The density grid of an OpenVDB volume, also an animated sequence", 2),
+    ("FLUID", "Fluid Domain", "The baked OpenVDB cache of a gas (smoke, fire) fluid domain", 5),
+    ("METABALL", "Metaball", "The inside of a metaball object", 3),
+    ("MESH", "Mesh", "The inside of a closed mesh", 4),
 )
 
 
@@ -70,6 +74,24 @@ def _hide_source_changed(self, context):
     cloud = self.id_data
     scene = context.scene if context is not None and context.scene else bpy.context.scene
     source_visibility.apply(cloud, scene)
+
+
+def _grid_items(self, context):
+    from . import grid_choice
+
+    return grid_choice.cloud_grid_items(self, context)
+
+
+def _get_grid(self):
+    from . import grid_choice
+
+    return grid_choice.get_cloud_grid(self)
+
+
+def _set_grid(self, value):
+    from . import grid_choice
+
+    grid_choice.set_cloud_grid(self, value)
 
 
 def _poll_source(self, obj):
@@ -116,6 +138,31 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         name="Density Grid",
         description="Grid of the volume that holds the density",
         default="density",
+        update=_changed,
+    )
+    # --- H5 (issue 9): grid choice, multiplier, the source's material ---
+    grid: EnumProperty(
+        name="Grid",
+        description="Float grid of the volume or fluid cache that holds the density",
+        items=_grid_items,
+        get=_get_grid,
+        set=_set_grid,
+        update=_changed,
+    )
+    grid_multiplier: FloatProperty(
+        name="Multiplier",
+        description="Multiplier on the grid's values",
+        default=1.0,
+        min=0.0,
+        soft_max=10.0,
+        update=_changed,
+    )
+    use_source_material: BoolProperty(
+        name="Use Source Material",
+        description="Take extinction, albedo and phase g from the source's volume material "
+        "(Principled Volume, Volume Scatter or Absorption), as Cycles renders it; off: this "
+        "cloud's own settings",
+        default=True,
         update=_changed,
     )
     density_reference: FloatProperty(

@@ -18,12 +18,14 @@ was current at convert.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 
 import numpy as np
 
 from ..cloudmatrix import budget
+from . import fluid as fluid_reader
 from . import readers
 from .readers import HIDDEN_IN_RENDER, Sample, SourceError, evaluated, is_animated
 from .readers import mesh as mesh_reader
@@ -54,6 +56,7 @@ __all__ = [
 READERS = {
     "PARTICLES": particle_reader,
     "VOLUME": volume_reader,
+    "FLUID": fluid_reader,
     "METABALL": metaball_reader,
     "MESH": mesh_reader,
 }
@@ -62,6 +65,8 @@ READERS = {
 def detect_kind(obj, requested: str = "AUTO") -> str:
     if requested != "AUTO":
         return requested
+    if fluid_reader.domain_settings(obj) is not None:  # a smoke / fire domain: its cache
+        return "FLUID"
     if obj.type == "MESH" and len(obj.particle_systems):
         return "PARTICLES"
     kind = {"VOLUME": "VOLUME", "META": "METABALL", "MESH": "MESH"}.get(obj.type)
@@ -192,7 +197,7 @@ def resolve(props, scene, depsgraph, *, remeasure: bool = False) -> None:
         props.resolved_cap = budget.particle_cap(b, props.measured_count, props.measured_radius)
         props.resolved_spacing = 0.0
         props.resolved_ref_radius = props.measured_radius  # one metaball per particle: as set
-    elif kind == "VOLUME":  # each frame picks its step on the ladder (budget.volume_block)
+    elif kind in ("VOLUME", "FLUID"):  # each frame picks its step (budget.volume_block)
         props.resolved_spacing = b.min_radius or 0.0
     else:
         props.resolved_spacing = budget.fill_spacing(props.measured_volume, b)
@@ -220,12 +225,11 @@ def sample(props, depsgraph, frame: int) -> Sample:
             "particle size or Radius Scale)"
         )
     if bad.any():  # drop zero-size particles, keep the rest
-        keep = ~bad
-        smp = Sample(smp.centers[keep], smp.radii[keep], smp.weights[keep], smp.kind)
+        smp = smp.subset(~bad)
     elements = kind == "METABALL" and props.metaball_mode == "ELEMENTS"  # no detail setting
     if props.same_look_at_any_detail and not elements:  # a new Sample: readers cache theirs
         w = smp.weights * budget.detail_weights(smp.radii, props.resolved_ref_radius)
-        smp = Sample(smp.centers, smp.radii, w, smp.kind)
+        smp = dataclasses.replace(smp, weights=w)
     return smp
 
 

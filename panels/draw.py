@@ -12,6 +12,7 @@ LIGHT_TYPES = {"SUN", "POINT"}
 _KIND_ICONS = {
     "PARTICLES": "PARTICLES",
     "VOLUME": "OUTLINER_OB_VOLUME",
+    "FLUID": "MOD_FLUIDSIM",
     "METABALL": "OUTLINER_OB_META",
     "MESH": "OUTLINER_OB_MESH",
 }
@@ -94,6 +95,8 @@ def detected_text(cloud) -> str:
         return f"{metaball_count(cloud)}{total} particles from '{psys}'"
     if kind == "VOLUME":
         return f"Volume, grid '{p.density_grid}'"
+    if kind == "FLUID":
+        return f"Fluid domain cache, grid '{p.density_grid}'"
     if kind == "METABALL":
         return "Metaball, one per element" if p.metaball_mode == "ELEMENTS" else "Metaball, filled"
     if kind == "MESH":
@@ -178,16 +181,44 @@ def draw_source(layout, cloud) -> None:
     src = p.source
     if kind == "PARTICLES" and src is not None:
         col.prop_search(p, "particle_system", src, "particle_systems")
-    elif kind == "VOLUME":
-        if src is not None and src.type == "VOLUME" and len(src.data.grids):
-            col.prop_search(p, "density_grid", src.data, "grids", text="Grid")
-        else:
-            col.prop(p, "density_grid", text="Grid")
+    elif kind in ("VOLUME", "FLUID"):  # the grid, and optics from the source's material
+        col.prop(p, "grid")
+        col.prop(p, "grid_multiplier")
         col.prop(p, "density_threshold")
+        col.prop(p, "use_source_material")
+        draw_optics_status(col, p)
+        if kind == "FLUID":
+            draw_cache_status(col, src)
     elif kind == "METABALL":
         col.prop(p, "metaball_mode")
     col.prop(p, "radius_scale")
     col.prop(p, "hide_source")
+
+
+def optics_from_material(props) -> bool:
+    """Whether the cloud's optics come from its source's material now."""
+    from ..blender import material_optics
+
+    return material_optics.cloud_optics(props)[0] is not None
+
+
+def draw_optics_status(layout, props) -> None:
+    """One status line: where the cloud's optics come from and, if not from the material, why."""
+    from ..blender import material_optics
+
+    opt, desc = material_optics.cloud_optics(props)
+    layout.label(text=f"Optics: {desc}", icon="MATERIAL" if opt is not None else "INFO")
+
+
+def draw_cache_status(layout, domain) -> None:
+    """How much of a fluid domain's cache is baked, or how to bake it."""
+    from ..blender import fluid
+
+    files = fluid.baked_files(domain)
+    if files:
+        layout.label(text=f"Cache: {len(files)} frames baked", icon="CHECKMARK")
+    else:
+        layout.label(text=f"Cache not baked: {fluid.HOW_TO_BAKE}", icon="ERROR")
 
 
 def draw_shading(layout, cloud) -> None:
@@ -196,7 +227,7 @@ def draw_shading(layout, cloud) -> None:
     # density and colour: their meaning is settled with the source's material (see the issue)
     col.prop(p, "extinction", slider=True)
     col.prop(p, "albedo", slider=True)
-    if kind_of(cloud) == "VOLUME":
+    if kind_of(cloud) in ("VOLUME", "FLUID") and not optics_from_material(p):
         col.prop(p, "density_reference")
     col.separator()
     col.prop(p, "phase_model")

@@ -27,6 +27,10 @@ class Sample:
     radii: np.ndarray  # (N,) float64 > 0, world units
     weights: np.ndarray  # (N,) float64 >= 0: optical-depth multiplier (1 = the cloud's extinction)
     kind: str
+    # optics from the source's volume material (blender.material_optics); None: the cloud's own
+    density: np.ndarray | None = None  # (N,) peak extinction coefficient, 1 / world unit
+    albedo: float | None = None
+    g: float | None = None
 
     @classmethod
     def empty(cls, kind: str) -> Sample:
@@ -36,7 +40,16 @@ class Sample:
         h = hashlib.blake2b(digest_size=16)
         for a in (self.centers, self.radii, self.weights):
             h.update(np.ascontiguousarray(a).tobytes())
+        if self.density is not None:
+            h.update(np.ascontiguousarray(self.density).tobytes())
+            h.update(repr((self.albedo, self.g)).encode())
         return h.digest()
+
+    def subset(self, keep: np.ndarray) -> Sample:
+        """The metaballs selected by ``keep`` (boolean mask), optics kept."""
+        dens = None if self.density is None else self.density[keep]
+        return Sample(self.centers[keep], self.radii[keep], self.weights[keep], self.kind, dens,
+                      self.albedo, self.g)
 
     def __len__(self) -> int:
         return len(self.radii)
@@ -80,6 +93,9 @@ def is_animated(ob) -> bool:
             return True
         if ob.type == "VOLUME" and ob.data.is_sequence:
             return True
+        if ob.type == "MESH" and any(m.type == "FLUID" and m.fluid_type == "DOMAIN"
+                                     for m in ob.modifiers):
+            return True  # a fluid domain's cache changes every frame
         ob = ob.parent
     return False
 

@@ -1,7 +1,8 @@
 """Volume objects (OpenVDB) -> metaballs on a lattice in the grid's own index space.
 
-H5 (fluid domains, grid choice, material optics) hooks in here: ``read_density`` takes the grid
-name; ``read`` turns densities into weights in one line (``weights = ...``).
+Fluid domains (``blender/fluid.py``) read their cache files with :func:`read_grid_file` and fill
+them with :func:`fill_grid`, as Volume objects do; the source's volume material sets the optics
+(``blender/material_optics.py``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import bpy
 import numpy as np
 
 from ...cloudmatrix import budget, fill
+from .. import material_optics
 from . import Extent, Sample, SourceError, evaluated, matrix, mean_scale, xform
 
 
@@ -60,49 +62,61 @@ def read_density(src, depsgraph, grid_name: str):
     if not os.path.isfile(path):
         raise SourceError(f"Volume '{src.name}': file not found: {path}")
     mw = matrix(evaluated(src, depsgraph).matrix_world)
+    arr, origin, local, key = read_grid_file(path, grid_name, f"Volume '{src.name}'", src.name)
+    return arr, origin, mw @ local, key
+
+
+def read_grid_file(path: str, grid_name: str, who: str, cache_key: str):
+    """(values [i, j, k] float32, index of arr[0, 0, 0], index -> file space 4x4, key) of one
+    float grid of a VDB file, cached under ``cache_key`` by path, modification time and grid;
+    ``who`` names the source in errors."""
     key = (path, os.path.getmtime(path), grid_name)
-    hit = _density_cache.get(src.name)
+    hit = _density_cache.get(cache_key)
     if hit is None or hit[0] != key:
         vdb = import_openvdb()
         try:
             metas = vdb.readAllGridMetadata(path)
         except Exception as e:  # openvdb raises its own types
-            raise SourceError(f"Volume '{src.name}': cannot read {path}: {e}") from e
+            raise SourceError(f"{who}: cannot read {path}: {e}") from e
         names = [g.name for g in metas]
         if grid_name not in names:
             raise SourceError(
-                f"Volume '{src.name}' has no '{grid_name}' grid "
-                f"(grids: {', '.join(names) or 'none'})"
+                f"{who} has no '{grid_name}' grid (grids: {', '.join(names) or 'none'}; "
+                "pick one with Grid)"
             )
         grid = vdb.read(path, grid_name)
         lo, hi = grid.evalActiveVoxelBoundingBox()
         lo, hi = np.array(lo), np.array(hi)
         if np.any(hi < lo):
-            raise SourceError(f"Volume '{src.name}': grid '{grid_name}' is empty")
+            raise SourceError(f"{who}: grid '{grid_name}' is empty")
         arr = np.zeros(tuple(hi - lo + 1), np.float32)
         try:
             grid.copyToArray(arr, ijk=tuple(int(v) for v in lo))
         except TypeError as e:
-            raise SourceError(f"Volume '{src.name}': grid '{grid_name}' is not a float grid") from e
+            raise SourceError(f"{who}: grid '{grid_name}' is not a float grid") from e
         t = grid.transform
         o = np.array(t.indexToWorld((0.0, 0.0, 0.0)))
         axes = [np.array(t.indexToWorld(tuple(float(v) for v in e))) - o for e in np.eye(3)]
         local = np.eye(4)
         local[:3, :3] = np.stack(axes, axis=1)
         local[:3, 3] = o  # absolute index -> volume object space
-        _density_cache[src.name] = hit = (key, arr, lo.astype(np.int64), local)
+        _density_cache[cache_key] = hit = (key, arr, lo.astype(np.int64), local)
     _, arr, origin, local = hit
-    return arr, origin, mw @ local, key
+    return arr, origin, local, key
 
 
 
 def measure(src, depsgraph, props) -> Extent:
     arr, origin, i2w, _ = read_density(src, depsgraph, props.density_grid)
+    return grid_extent(arr, origin, i2w, props, f"Volume '{src.name}'")
+
+
+def grid_extent(arr, origin, i2w, props, who: str) -> Extent:
+    """What the budget needs of a grid (``arr`` from index ``origin``, ``i2w`` index -> world)."""
     active = arr > props.density_threshold
     if not active.any():
         raise SourceError(
-            f"Volume '{src.name}': grid '{props.density_grid}' has no density "
-            f"above {props.density_threshold:g}"
+            f"{who}: grid '{props.density_grid}' has no value above {props.density_threshold:g}"
         )
     vox = mean_scale(i2w)
     w = xform(i2w, (np.argwhere(active) + origin).astype(float))
@@ -114,19 +128,28 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     (``budget.volume_block``: the resolved spacing, coarsened on a fixed ladder above the cap),
     so a volume that grows fills in and never exceeds the cap."""
     arr, origin, i2w, _ = read_density(src, depsgraph, props.density_grid)
+    return fill_grid(arr, origin, i2w, props, frame, f"Volume '{src.name}'", "VOLUME")
+
+
+def fill_grid(arr, origin, i2w, props, frame: int, who: str, kind: str) -> Sample:
+    """Metaballs on a lattice over one grid, weighted by the grid's mean value in each block
+    (times the grid multiplier); the source material's optics where the cloud takes them."""
     thr = props.density_threshold
     vox = mean_scale(i2w)
     active = arr > thr
     if not active.any():
-        raise SourceError(f"Volume '{src.name}': no density above {thr:g} at frame {frame}")
+        raise SourceError(
+            f"{who}: grid '{props.density_grid}' has no value above {thr:g} at frame {frame}"
+        )
     cap = props.resolved_cap
     k = budget.volume_block(props.resolved_spacing / vox, int(active.sum()), cap)
     ijk, dens, k = fill.fill_volume(arr, origin, k, budget.CAP_TOLERANCE * cap, thr,
                                     budget.CAP_STEP)
     centers = xform(i2w, ijk)
     radii = np.full(len(centers), vox * k * props.radius_scale)
-    weights = dens / props.density_reference
-    return Sample(centers, radii, weights, "VOLUME")
+    values = dens * props.grid_multiplier
+    smp = Sample(centers, radii, values / props.density_reference, kind)
+    return material_optics.apply(smp, props, values, vox * k)
 
 
 def clear_cache() -> None:

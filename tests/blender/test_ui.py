@@ -122,7 +122,8 @@ COMMON = {
 }
 BY_KIND = {
     "Emitter": {"particle_system"},
-    "V": {"density_grid", "density_threshold", "density_reference"},
+    "V": {"grid", "grid_multiplier", "density_threshold", "use_source_material",
+          "density_reference"},
     "Meta": {"metaball_mode"},
     "Ball": set(),
 }
