@@ -13,6 +13,7 @@ import bl_helpers as h
 import bpy
 import numpy as np
 import pytest
+from conftest import EXT_MODULE
 
 import cloudmatrix as cm
 
@@ -45,7 +46,10 @@ def _expected_image(cloud, scene):
     # the per-cloud constants as the node group stores them on the instances (modifier inputs)
     optics = h.instance_attr(cloud, "cm_pack_optics", 3).astype(np.float64)  # tau, albedo, phase
     g_direct, g_diffuse, gain = h.instance_attr(cloud, "cm_pack_hg", 3).astype(np.float64).T
-    np.testing.assert_allclose(optics[:, 0], tau, rtol=1e-6)
+    # the node group fades billboards near the camera (its own rule: the extension's core)
+    fade = sys.modules[EXT_MODULE + ".cloudmatrix.composite"].near_fade(
+        np.linalg.norm(p - _core_camera(scene).position, axis=1), radius)
+    np.testing.assert_allclose(optics[:, 0], tau * fade, rtol=1e-6, atol=1e-9)
     albedo, w = optics[:, 1], optics[:, 2]
     density = tau / (0.5 * radius * math.sqrt(2 * math.pi))
     mb = cm.Metaballs(p, radius, density=density, albedo=albedo)
