@@ -404,11 +404,12 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
                 return "cache"
 
         t_src = time.perf_counter()
-        smp = sources.sample(props, depsgraph, frame)
+        timings = {}  # source_cached: the sample of the last relight, reused (sources.sample)
+        smp = sources.sample(props, depsgraph, frame, timings)
         key = (smp.key(), sig)
         if not force and state.get("key") == key:
             return "skipped"
-        timings = {"source_ms": (time.perf_counter() - t_src) * 1e3}
+        timings["source_ms"] = (time.perf_counter() - t_src) * 1e3
         if not len(smp):  # particles not born yet: an empty cloud until they are
             write_cloud(cloud, empty_arrays(), depsgraph)
             state["key"] = key
@@ -448,6 +449,7 @@ def forget(cloud=None) -> None:
         _STATE.clear()
     else:
         _STATE.pop(cloud.session_uid, None)
+    sources.forget(cloud)  # the cached source samples too
 
 
 def make_cloud(

@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections import Counter
 
 import numpy as np
 
 from ..cloudmatrix import budget
 from . import readers
-from .readers import HIDDEN_IN_RENDER, Sample, SourceError, evaluated, is_animated
+from .readers import HIDDEN_IN_RENDER, Sample, SourceError, evaluated, input_key, is_animated
 from .readers import mesh as mesh_reader
 from .readers import metaball as metaball_reader
 from .readers import particles as particle_reader
@@ -202,13 +203,76 @@ def resolve(props, scene, depsgraph, *, remeasure: bool = False) -> None:
     props.resolved_for = resolve_signature(props, scene)
 
 
-def sample(props, depsgraph, frame: int) -> Sample:
-    """Read the cloud's source at the current (evaluated) frame; particles may give none."""
+# --------------------------------------------------------------------------- sampling
+
+#: per cloud (its ``session_uid``): (the key of what its sample depends on, the Sample); one entry
+#: per cloud, dropped by :func:`forget` (lighting.forget: undo, bake) and on file load
+_SAMPLES: dict[int, tuple[bytes, Sample]] = {}
+#: source reads (reader ``read`` calls) per kind since the add-on loaded; tests check that a relight
+#: where only a light moved reads nothing
+READS: Counter = Counter()
+
+
+#: cloud settings no reader uses (lighting, shader, bake, visibility): changing them reads nothing
+NOT_READ_SETTINGS = frozenset((
+    "hide_source", "live", "albedo", "extinction", "phase_model", "direct_g", "diffuse_g",
+    "diffuse_gain", "sample_depth", "phase_weight", "scale", "matrix_resolution",
+    "cache_dir", "bake_start", "bake_end", "use_scene_range", "baked_start", "baked_end",
+    "baked_settings", "baked_source", "bake_stale",
+))
+
+
+def _props_key(props) -> tuple:
+    """The cloud's stored settings but :data:`NOT_READ_SETTINGS` (a new setting counts until it
+    is listed there: a reader may use it): a change of one reads the source again."""
+    out = []
+    for p in props.bl_rna.properties:
+        if p.identifier in NOT_READ_SETTINGS or p.type in ("POINTER", "COLLECTION"):
+            continue
+        v = getattr(props, p.identifier)
+        out.append((p.identifier, tuple(v) if getattr(p, "is_array", False) else v))
+    return tuple(out)
+
+
+def _sample_key(reader, src, depsgraph, props, frame: int) -> bytes | None:
+    """Hash of everything the cloud's sample depends on, or None (a reader without ``fill_key``:
+    its read is the data, nothing to save)."""
+    fill_key = getattr(reader, "fill_key", None)
+    if fill_key is None:
+        return None
+    return input_key(fill_key(src, depsgraph, props, frame), src.name, _props_key(props))
+
+
+def sample(props, depsgraph, frame: int, info: dict | None = None) -> Sample:
+    """Read the cloud's source at the current (evaluated) frame; particles may give none.
+
+    A reader with ``fill_key`` (metaball objects, volumes) is read only when that key or a cloud
+    setting changed since the cloud's last sample: a relight where only a light moved reuses it.
+    ``info`` (a dict, optional) gets ``source_cached`` (bool).
+    """
     src = props.source
     if src is None:
         raise SourceError("has no source object (was it deleted?)")
     kind = detect_kind(src, props.source_kind)
-    smp = READERS[kind].read(src, depsgraph, props, frame)
+    reader = READERS[kind]
+    uid = props.id_data.session_uid
+    key = _sample_key(reader, src, depsgraph, props, frame)
+    hit = _SAMPLES.get(uid)
+    cached = key is not None and hit is not None and hit[0] == key
+    if info is not None:
+        info["source_cached"] = cached
+    if cached:
+        return hit[1]
+    _SAMPLES.pop(uid, None)
+    smp = _read(reader, kind, src, depsgraph, props, frame)
+    if key is not None:
+        _SAMPLES[uid] = (key, smp)
+    return smp
+
+
+def _read(reader, kind, src, depsgraph, props, frame: int) -> Sample:
+    READS[kind] += 1
+    smp = reader.read(src, depsgraph, props, frame)
     if not len(smp):
         if kind == "PARTICLES":  # none alive yet: an empty cloud, filled as they are born
             return smp
@@ -229,6 +293,14 @@ def sample(props, depsgraph, frame: int) -> Sample:
     return smp
 
 
+def forget(cloud=None) -> None:
+    """Drop the cached samples (every cloud's, or one cloud's)."""
+    if cloud is None:
+        _SAMPLES.clear()
+    else:
+        _SAMPLES.pop(cloud.session_uid, None)
+
+
 def trigger_names(scene, srcs) -> set[str]:
     """Names of the objects whose change should relight clouds of ``srcs``: the sources, and
     the other members of a metaball source's family (Blender joins them into its surface)."""
@@ -242,6 +314,7 @@ def trigger_names(scene, srcs) -> set[str]:
 
 
 def clear_caches() -> None:
-    """Forget cached VDB reads and mesh fills (on file load)."""
+    """Forget cached samples, VDB reads and mesh fills (on file load)."""
+    forget()
     volume_reader.clear_cache()
     mesh_reader.clear_cache()

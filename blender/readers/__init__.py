@@ -12,7 +12,7 @@ The fills and budget rules they call live in the bpy-free core (``cloudmatrix.fi
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -27,16 +27,21 @@ class Sample:
     radii: np.ndarray  # (N,) float64 > 0, world units
     weights: np.ndarray  # (N,) float64 >= 0: optical-depth multiplier (1 = the cloud's extinction)
     kind: str
+    _key: bytes | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def empty(cls, kind: str) -> Sample:
         return cls(np.zeros((0, 3)), np.zeros(0), np.zeros(0), kind)
 
     def key(self) -> bytes:
-        h = hashlib.blake2b(digest_size=16)
-        for a in (self.centers, self.radii, self.weights):
-            h.update(np.ascontiguousarray(a).tobytes())
-        return h.digest()
+        """Hash of the arrays, computed once (a Sample is not changed after it is made: a cached
+        one is reused from relight to relight)."""
+        if self._key is None:
+            h = hashlib.blake2b(digest_size=16)
+            for a in (self.centers, self.radii, self.weights):
+                h.update(np.ascontiguousarray(a).tobytes())
+            self._key = h.digest()
+        return self._key
 
     def __len__(self) -> int:
         return len(self.radii)

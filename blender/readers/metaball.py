@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...cloudmatrix import fill
-from . import Extent, Sample, SourceError, evaluated, matrix, mean_scale, xform
+from . import Extent, Sample, SourceError, evaluated, input_key, matrix, mean_scale, xform
 
 #: converting a metaball object with more elements than this defaults to ELEMENTS mode
 FILL_MAX_ELEMENTS = 500
@@ -114,6 +114,16 @@ def measure(src, depsgraph, props) -> Extent:
     corners = xform(m, np.concatenate([lo, hi]))
     vol = fill.metaball_volume(el) * scale**3
     return Extent(corners.min(0), corners.max(0), max(vol, 1e-12))
+
+
+def fill_key(src, depsgraph, props, frame: int) -> bytes:
+    """Hash of what :func:`read` depends on in the scene: the evaluated elements Blender joins
+    (co, radius, type, size, rotation, stiffness, sign; hidden ones left out), the world matrix
+    and the threshold (not the frame: an unanimated metaball is the same on every frame). The
+    cloud's settings are added by ``sources.sample``."""
+    el, m = elements(src, depsgraph)
+    return input_key(el.co, el.radius, el.stiffness, el.negative, el.types, el.size, el.rotation,
+                     el.threshold, m)
 
 
 def read(src, depsgraph, props, frame: int) -> Sample:

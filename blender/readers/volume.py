@@ -13,7 +13,7 @@ import bpy
 import numpy as np
 
 from ...cloudmatrix import budget, fill
-from . import Extent, Sample, SourceError, evaluated, matrix, mean_scale, xform
+from . import Extent, Sample, SourceError, evaluated, input_key, matrix, mean_scale, xform
 
 
 def import_openvdb():
@@ -107,6 +107,14 @@ def measure(src, depsgraph, props) -> Extent:
     vox = mean_scale(i2w)
     w = xform(i2w, (np.argwhere(active) + origin).astype(float))
     return Extent(w.min(0) - vox, w.max(0) + vox, float(active.sum()) * vox**3)
+
+
+def fill_key(src, depsgraph, props, frame: int) -> bytes:
+    """Hash of what :func:`read` depends on in the scene: the frame's file (path, modification
+    time), the grid and its placement in the world. The cloud's settings (threshold, spacing,
+    cap, density reference) are added by ``sources.sample``."""
+    _arr, _origin, i2w, key = read_density(src, depsgraph, props.density_grid)
+    return input_key(key, i2w)
 
 
 def read(src, depsgraph, props, frame: int) -> Sample:
