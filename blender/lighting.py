@@ -255,10 +255,13 @@ def empty_arrays() -> dict:
 # --------------------------------------------------------------------------- first pass
 
 
-def pixel_size_for(props, centers, radii) -> float:
-    lo = (centers - radii[:, None]).min(0)
-    hi = (centers + radii[:, None]).max(0)
-    extent = max(float(np.max(hi - lo)), 1e-9)
+def pixel_size_for(props, centers, radii, extent: float | None = None) -> float:
+    """The matrix pixel size; ``extent`` (the metaballs' largest box side) when known."""
+    if extent is None:
+        lo = (centers - radii[:, None]).min(0)
+        hi = (centers + radii[:, None]).max(0)
+        extent = float(np.max(hi - lo))
+    extent = max(extent, 1e-9)
     if props.matrix_mode == "CUSTOM" or props.resolved_pixel_size <= 0:
         px = extent / props.matrix_resolution
     else:
@@ -276,7 +279,7 @@ def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
     ph = phase_settings(props)
     split = ph["split"] > 0
     kwargs = {
-        "pixel_size": pixel_size_for(props, smp.centers, smp.radii),
+        "pixel_size": pixel_size_for(props, smp.centers, smp.radii, smp.extent()),
         "scale": props.scale,
         "direct": split,
         "sample_depth": ph["sample_depth"],

@@ -28,6 +28,7 @@ class Sample:
     weights: np.ndarray  # (N,) float64 >= 0: optical-depth multiplier (1 = the cloud's extinction)
     kind: str
     _key: bytes | None = field(default=None, init=False, repr=False, compare=False)
+    _extent: float | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def empty(cls, kind: str) -> Sample:
@@ -42,6 +43,14 @@ class Sample:
                 h.update(np.ascontiguousarray(a).tobytes())
             self._key = h.digest()
         return self._key
+
+    def extent(self) -> float:
+        """The largest side of the metaballs' box (centres +- radii), computed once."""
+        if self._extent is None:
+            lo = (self.centers - self.radii[:, None]).min(0)
+            hi = (self.centers + self.radii[:, None]).max(0)
+            self._extent = float(np.max(hi - lo))
+        return self._extent
 
     def __len__(self) -> int:
         return len(self.radii)
