@@ -10,8 +10,9 @@ own 8 000. Per case: the relight's wall time (the operator call) and its breakdo
 add-on's stats (source read, first pass, attribute packing, attribute write), fastest and median of
 ``--repeat`` relights, each after turning the sun by one degree; the core's reference loop
 (``cm.first_pass(method="reference")``, the paper's plain loop) on the same metaballs and settings;
-and the ratio reference / relight (target >= 40x at 24k). For the 24k cloud also a frame change
-that reads a baked frame (target: under a tenth of the relight). Prints a table and writes
+and the ratio reference / relight (target >= 40x at 24k); a relight where only the sun moved
+reuses the sampled source (``source_cached``). For the 24k cloud also a frame change without a
+bake (the keyed metaballs are read again) and one that reads a baked frame. Prints a table and writes
 ``docs/bench_relight.json``. Machine speed wanders: compare ratios from one run.
 """
 
@@ -63,7 +64,7 @@ PARTS = ("source_ms", "first_pass_ms", "pack_ms", "write_ms")
 def time_relights(ext, cloud, sun, repeat: int) -> dict:
     """``repeat`` relights, each after a one-degree turn of the sun: wall ms and breakdown."""
     stats = ext.blender.lighting.STATS
-    walls, parts = [], {k: [] for k in (*PARTS, "update_ms")}
+    walls, parts, cached = [], {k: [] for k in (*PARTS, "update_ms")}, []
     for _ in range(repeat):
         turn_sun(sun, 1.0)
         t0 = time.perf_counter()
@@ -74,7 +75,8 @@ def time_relights(ext, cloud, sun, repeat: int) -> dict:
         for k in PARTS:
             parts[k].append(st[k])
         parts["update_ms"].append(st["total_ms"])
-    out = {"relight_ms": fastest_median(walls)}
+        cached.append(bool(st.get("source_cached")))
+    out = {"relight_ms": fastest_median(walls), "source_cached": f"{sum(cached)}/{len(cached)}"}
     out.update({k: fastest_median(v) for k, v in parts.items()})
     out["kernel"] = stats[cloud.name].get("kernel", "numpy")
     out["count"] = stats[cloud.name]["count"]
@@ -97,6 +99,23 @@ def time_reference(ext, cloud, repeat: int) -> dict:
         lighting.cm.first_pass(mb, lights, ambient=ambient, method="reference", **kwargs)
         times.append((time.perf_counter() - t0) * 1e3)
     return {"reference_ms": fastest_median(times), "count": len(mb)}
+
+
+def time_unbaked_frames(ext, cloud, repeat: int) -> dict:
+    """Frame changes between frames 1 and 2 without a bake: the demo's metaballs are keyed, so
+    each reads the source again (the fill) and relights (what a bake saves)."""
+    scene = bpy.context.scene
+    stats = ext.blender.lighting.STATS[cloud.name]
+    times, source = [], []
+    for i in range(repeat):
+        frame = 1 + (i + 1) % 2
+        t0 = time.perf_counter()
+        scene.frame_set(frame)
+        times.append((time.perf_counter() - t0) * 1e3)
+        if stats.get("source_cached", True) or stats["frame"] != frame:
+            raise RuntimeError(f"frame {frame} did not read the source: {stats}")
+        source.append(stats["source_ms"])
+    return {"unbaked_frame_ms": fastest_median(times), "unbaked_source_ms": fastest_median(source)}
 
 
 def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
@@ -133,8 +152,12 @@ def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
     for k in ("fastest", "median"):
         row[f"ratio_{k}"] = row["reference_ms"][k] / row["relight_ms"][k]
     if baked:
+        row.update(time_unbaked_frames(ext, cloud, args.repeat))
         row.update(time_baked_frames(ext, cloud, args.repeat, tmp))
         row["baked_over_relight"] = row["baked_frame_ms"]["median"] / row["relight_ms"]["median"]
+        row["baked_over_unbaked"] = (
+            row["baked_frame_ms"]["median"] / row["unbaked_frame_ms"]["median"]
+        )
     return row
 
 
@@ -154,9 +177,14 @@ def print_table(rows) -> None:
         if "baked_frame_ms" in r:
             b = r["baked_frame_ms"]
             u = r["baked_update_ms"]
+            ub, us = r["unbaked_frame_ms"], r["unbaked_source_ms"]
+            print(f"{'':<14}unbaked frame change (keyed metaballs: source read + relight): "
+                  f"fastest {ub['fastest']:.1f} ms, median {ub['median']:.1f} ms (source read "
+                  f"{us['fastest']:.1f} / {us['median']:.1f} ms)")
             print(f"{'':<14}baked frame change (frame_set): fastest {b['fastest']:.1f} ms, median "
                   f"{b['median']:.1f} ms = {r['baked_over_relight']:.3f} of the relight (median); "
-                  f"its cache read + write {u['fastest']:.1f} / {u['median']:.1f} ms")
+                  f"its cache read + write {u['fastest']:.1f} / {u['median']:.1f} ms; "
+                  f"{r['baked_over_unbaked']:.3f} of an unbaked frame change")
     print("ms, wall clock; kernel:", rows[0]["kernel"])
 
 
@@ -185,6 +213,7 @@ def main(argv=None) -> int:
     if not args.quick:
         doc = {
             "command": "python benchmarks/bench_relight.py " + " ".join(argv or sys.argv[1:]),
+            "CLOUDMATRIX_KERNEL": os.environ.get("CLOUDMATRIX_KERNEL", ""),
             "machine": f"{platform.machine()}, {os.cpu_count()} cores",
             "bpy": bpy.app.version_string,
             "rows": rows,
