@@ -156,14 +156,16 @@ def _shaped_field(pc, cc, inv_r2, sign, inv_map, expand, stretch) -> np.ndarray:
     return acc
 
 
-def metaball_field(points, el: MetaElements) -> np.ndarray:
+def metaball_field(points, el: MetaElements, cells: list[np.ndarray] | None = None) -> np.ndarray:
     """Blender's metaball field at object-space ``points`` (M, 3): the sum over elements of
     +-stiffness * (1 - d^2 / R^2)^3 where d is measured in the element's own shape (ball,
     ellipsoid, capsule, plane, cube), 0 beyond R. The surface is where it equals the threshold.
 
     Points are grouped into cells of a spatial hash; each cell only sees the elements whose box
     reaches it, in chunks of at most FIELD_CHUNK pairs: the time is about (points x elements near
-    them) and the memory is bounded whatever the element count.
+    them) and the memory is bounded whatever the element count. ``cells`` (lists of point
+    indices, each a compact group) replaces the hash where the caller knows the points' layout
+    (:func:`fill_metaball`'s lattice blocks).
     """
     points = np.asarray(points, np.float64)
     f = np.zeros(len(points))
@@ -177,7 +179,8 @@ def metaball_field(points, el: MetaElements) -> np.ndarray:
     plain = (el.types == 0) & rigid  # a ball under a rotation: nothing to apply
     inv_map = np.linalg.inv(el.rotation)
     elo, ehi = el.bounds()
-    cells = _hash_cells(points, float(np.median(el.half_extents().max(1))))
+    if cells is None:
+        cells = _hash_cells(points, typical_extent(el))
     for grp in cells:
         p = points[grp]
         glo, ghi = p.min(0), p.max(0)
@@ -196,6 +199,24 @@ def metaball_field(points, el: MetaElements) -> np.ndarray:
             )
         f[grp] = acc
     return f
+
+
+def typical_extent(el: MetaElements) -> float:
+    """The elements' median half extent: a field cell is not made much smaller."""
+    return float(np.median(el.half_extents().max(1)))
+
+
+def _lattice_blocks(shape: tuple[int, int, int], side: int) -> list[np.ndarray]:
+    """Flat (C-order) indices of a lattice of ``shape``, in blocks of ``side`` points a side."""
+    nx, ny, nz = shape
+    out = []
+    for x0 in range(0, nx, side):
+        ix = np.arange(x0, min(x0 + side, nx))[:, None, None] * (ny * nz)
+        for y0 in range(0, ny, side):
+            ixy = ix + np.arange(y0, min(y0 + side, ny))[None, :, None] * nz
+            for z0 in range(0, nz, side):
+                out.append((ixy + np.arange(z0, min(z0 + side, nz))[None, None, :]).ravel())
+    return out
 
 
 def _hash_cells(points: np.ndarray, typical: float) -> list[np.ndarray]:
@@ -267,7 +288,11 @@ def fill_metaball(el: MetaElements, spacing: float) -> np.ndarray:
     axes = [(np.arange(a, b) + 0.5) * spacing for a, b in zip(i0, i1, strict=True)]
     shape = tuple(len(a) for a in axes)
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    inside = (metaball_field(pts, el) >= el.threshold).reshape(shape)
+    # the lattice's own blocks as field cells (16 points a side, no smaller than the elements):
+    # the same cells a spatial hash would find, without hashing 10^5 points
+    side = max(16, math.ceil(typical_extent(el) / spacing))
+    cells = _lattice_blocks(shape, side)
+    inside = (metaball_field(pts, el, cells) >= el.threshold).reshape(shape)
     if not inside.any():
         return pts[:0]
     return pts[drop_isolated(inside).ravel()]  # a lone lattice point shows as a speck

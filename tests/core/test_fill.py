@@ -114,3 +114,26 @@ def test_scaled_element_field_follows_its_map():
     pts = np.random.default_rng(2).uniform(-4, 4, (500, 3))
     np.testing.assert_allclose(fill.metaball_field(pts, el), fill.metaball_field(pts, big),
                                atol=1e-12)
+
+
+def test_lattice_blocks_cover_every_point_once():
+    """The fill's field cells are blocks of its lattice: a block layout that skipped or doubled
+    a point (odd shapes, a side larger than the lattice) would leave holes or double fields."""
+    for shape, side in (((81, 58, 42), 16), ((5, 1, 7), 16), ((17, 16, 33), 4)):
+        idx = np.concatenate(fill._lattice_blocks(shape, side))
+        np.testing.assert_array_equal(np.sort(idx), np.arange(np.prod(shape)))
+
+
+def test_fill_on_lattice_blocks_equals_the_hashed_field():
+    """fill_metaball evaluates its lattice block by block: the points are those where the hashed
+    field (metaball_field without cells) reaches the threshold on the same lattice."""
+    el = _mixed_elements()
+    sp = 0.21
+    pts = fill.fill_metaball(el, sp)
+    lo, hi = fill.positive_bounds(el)
+    i0, i1 = np.floor(lo / sp).astype(np.int64), np.ceil(hi / sp).astype(np.int64)
+    axes = [(np.arange(a, b) + 0.5) * sp for a, b in zip(i0, i1, strict=True)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    inside = (fill.metaball_field(grid, el) >= el.threshold).reshape([len(a) for a in axes])
+    np.testing.assert_array_equal(pts, grid[fill.drop_isolated(inside).ravel()])
+    assert len(pts) > 500
