@@ -180,7 +180,7 @@ def metaball_field(points, el: MetaElements, cells: list[np.ndarray] | None = No
     inv_map = np.linalg.inv(el.rotation)
     elo, ehi = el.bounds()
     if cells is None:
-        cells = _hash_cells(points, typical_extent(el))
+        cells = _hash_cells(points, _typical_extent(el))
     for grp in cells:
         p = points[grp]
         glo, ghi = p.min(0), p.max(0)
@@ -201,7 +201,7 @@ def metaball_field(points, el: MetaElements, cells: list[np.ndarray] | None = No
     return f
 
 
-def typical_extent(el: MetaElements) -> float:
+def _typical_extent(el: MetaElements) -> float:
     """The elements' median half extent: a field cell is not made much smaller."""
     return float(np.median(el.half_extents().max(1)))
 
@@ -290,7 +290,7 @@ def fill_metaball(el: MetaElements, spacing: float) -> np.ndarray:
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     # the lattice's own blocks as field cells (16 points a side, no smaller than the elements):
     # the same cells a spatial hash would find, without hashing 10^5 points
-    side = max(16, math.ceil(typical_extent(el) / spacing))
+    side = max(16, math.ceil(_typical_extent(el) / spacing))
     cells = _lattice_blocks(shape, side)
     inside = (metaball_field(pts, el, cells) >= el.threshold).reshape(shape)
     if not inside.any():
