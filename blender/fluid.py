@@ -20,8 +20,8 @@ import os
 import bpy
 import numpy as np
 
-from .readers import Extent, Sample, SourceError, evaluated
-from .readers.volume import fill_grid, grid_extent, import_openvdb, read_grid_file
+from .readers import Extent, Sample, SourceError, evaluated, input_key
+from .readers.volume import fill_grid, grid_extent, import_openvdb, optics_key, read_grid_file
 
 HOW_TO_BAKE = "Physics > Fluid > Cache > Bake Data (cache type Modular or All)"
 
@@ -156,6 +156,13 @@ def measure(src, depsgraph, props) -> Extent:
     """What the budget needs of the domain's cache at the current frame."""
     arr, origin, i2w, _ = read_grid(src, depsgraph, props.density_grid)
     return grid_extent(arr, origin, i2w, props, f"Fluid domain '{src.name}'")
+
+
+def fill_key(src, depsgraph, props, frame: int) -> bytes:
+    """Hash of what :func:`read` depends on: the frame's cache file, the grid, the domain's
+    placement and the source material's optics (``sources.sample`` adds the cloud's settings)."""
+    _arr, _origin, i2w, key = read_grid(src, depsgraph, props.density_grid)
+    return input_key(key, i2w, optics_key(props))
 
 
 def read(src, depsgraph, props, frame: int) -> Sample:

@@ -278,10 +278,13 @@ def empty_arrays() -> dict:
 # --------------------------------------------------------------------------- first pass
 
 
-def pixel_size_for(props, centers, radii) -> float:
-    lo = (centers - radii[:, None]).min(0)
-    hi = (centers + radii[:, None]).max(0)
-    extent = max(float(np.max(hi - lo)), 1e-9)
+def pixel_size_for(props, centers, radii, extent: float | None = None) -> float:
+    """The matrix pixel size; ``extent`` (the metaballs' largest box side) when known."""
+    if extent is None:
+        lo = (centers - radii[:, None]).min(0)
+        hi = (centers + radii[:, None]).max(0)
+        extent = float(np.max(hi - lo))
+    extent = max(extent, 1e-9)
     if props.matrix_mode == "CUSTOM" or props.resolved_pixel_size <= 0:
         px = extent / props.matrix_resolution
     else:
@@ -302,7 +305,7 @@ def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
     ph = phase_settings(props)
     split = ph["split"] > 0
     kwargs = {
-        "pixel_size": pixel_size_for(props, smp.centers, smp.radii),
+        "pixel_size": pixel_size_for(props, smp.centers, smp.radii, smp.extent()),
         "scale": props.scale,
         "direct": split,
         "sample_depth": ph["sample_depth"],
@@ -431,11 +434,12 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
                 return "cache"
 
         t_src = time.perf_counter()
-        smp = sources.sample(props, depsgraph, frame)
+        timings = {}  # source_cached: the sample of the last relight, reused (sources.sample)
+        smp = sources.sample(props, depsgraph, frame, timings)
         key = (smp.key(), sig)
         if not force and state.get("key") == key:
             return "skipped"
-        timings = {"source_ms": (time.perf_counter() - t_src) * 1e3}
+        timings["source_ms"] = (time.perf_counter() - t_src) * 1e3
         if not len(smp):  # particles not born yet: an empty cloud until they are
             write_cloud(cloud, empty_arrays(), depsgraph)
             state["key"] = key
@@ -475,6 +479,7 @@ def forget(cloud=None) -> None:
         _STATE.clear()
     else:
         _STATE.pop(cloud.session_uid, None)
+    sources.forget(cloud)  # the cached source samples too
 
 
 def make_cloud(

@@ -12,7 +12,7 @@ The fills and budget rules they call live in the bpy-free core (``cloudmatrix.fi
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,19 +31,33 @@ class Sample:
     density: np.ndarray | None = None  # (N,) peak extinction coefficient, 1 / world unit
     albedo: float | None = None
     g: float | None = None
+    _key: bytes | None = field(default=None, init=False, repr=False, compare=False)
+    _extent: float | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def empty(cls, kind: str) -> Sample:
         return cls(np.zeros((0, 3)), np.zeros(0), np.zeros(0), kind)
 
     def key(self) -> bytes:
-        h = hashlib.blake2b(digest_size=16)
-        for a in (self.centers, self.radii, self.weights):
-            h.update(np.ascontiguousarray(a).tobytes())
-        if self.density is not None:
-            h.update(np.ascontiguousarray(self.density).tobytes())
-            h.update(repr((self.albedo, self.g)).encode())
-        return h.digest()
+        """Hash of the arrays, computed once (a Sample is not changed after it is made: a cached
+        one is reused from relight to relight)."""
+        if self._key is None:
+            h = hashlib.blake2b(digest_size=16)
+            for a in (self.centers, self.radii, self.weights):
+                h.update(np.ascontiguousarray(a).tobytes())
+            if self.density is not None:
+                h.update(np.ascontiguousarray(self.density).tobytes())
+                h.update(repr((self.albedo, self.g)).encode())
+            self._key = h.digest()
+        return self._key
+
+    def extent(self) -> float:
+        """The largest side of the metaballs' box (centres +- radii), computed once."""
+        if self._extent is None:
+            lo = (self.centers - self.radii[:, None]).min(0)
+            hi = (self.centers + self.radii[:, None]).max(0)
+            self._extent = float(np.max(hi - lo))
+        return self._extent
 
     def subset(self, keep: np.ndarray) -> Sample:
         """The metaballs selected by ``keep`` (boolean mask), optics kept."""

@@ -15,7 +15,7 @@ import numpy as np
 
 from ...cloudmatrix import budget, fill
 from .. import material_optics
-from . import Extent, Sample, SourceError, evaluated, matrix, mean_scale, xform
+from . import Extent, Sample, SourceError, evaluated, input_key, matrix, mean_scale, xform
 
 
 def import_openvdb():
@@ -121,6 +121,19 @@ def grid_extent(arr, origin, i2w, props, who: str) -> Extent:
     vox = mean_scale(i2w)
     w = xform(i2w, (np.argwhere(active) + origin).astype(float))
     return Extent(w.min(0) - vox, w.max(0) + vox, float(active.sum()) * vox**3)
+
+
+def fill_key(src, depsgraph, props, frame: int) -> bytes:
+    """Hash of what :func:`read` depends on in the scene: the frame's file (path, modification
+    time), the grid, its placement in the world and the source material's optics. The cloud's
+    settings (threshold, spacing, cap, density reference) are added by ``sources.sample``."""
+    _arr, _origin, i2w, key = read_density(src, depsgraph, props.density_grid)
+    return input_key(key, i2w, optics_key(props))
+
+
+def optics_key(props) -> str:
+    """What a fill takes from the source's material (its optics, or none)."""
+    return repr(material_optics.cloud_optics(props)[0])
 
 
 def read(src, depsgraph, props, frame: int) -> Sample:
