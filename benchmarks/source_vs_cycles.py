@@ -46,11 +46,9 @@ import numpy as np  # noqa: E402
 SKY = (0.16, 0.2, 0.28)
 SUN = dict(azimuth_deg=50.0, elevation_deg=35.0, energy=3.0)
 LUMA = np.array([0.2126, 0.7152, 0.0722])
-#: the cloud's lighting as shipped, and with the sun's strength divided by 4 pi: the add-on's
-#: shader draws albedo x light x phase with the phase normalised to mean 1, while single
-#: scattering is albedo x irradiance x phase / (4 pi) per unit optical depth (benchmarks/evaluate.py
-#: divides CloudMatrix's images by 4 pi for the same reason); the second is that reading
-SUN_SCALES = {"shipped": 1.0, "sun_over_4pi": 1.0 / (4.0 * np.pi)}
+#: the cloud as shipped, and as the add-on lit it before its 4 pi fix (the sun's strength x 4 pi;
+#: blender/lighting.PHASE_SPHERE, docs/sources.md)
+SUN_SCALES = {"shipped": 1.0, "before_fix": 4.0 * np.pi}
 
 
 def base_scene(name: str, target, distance: float, lens=50.0):
@@ -160,7 +158,7 @@ def show(img: np.ndarray) -> np.ndarray:
 def side_by_side(images, path: Path, title: str) -> None:
     from PIL import Image, ImageDraw
 
-    labels = ("Cycles: source", "CloudMatrix", "CloudMatrix, sun / 4 pi")
+    labels = ("Cycles: source", "CloudMatrix", "CloudMatrix before the 4 pi fix")
     h, w = images[0].shape[:2]
     scale, gap = 2, 6
     sheet = Image.new("RGB", (len(images) * (w * scale + gap) - gap, h * scale + 18), (255,) * 3)
@@ -175,7 +173,7 @@ def side_by_side(images, path: Path, title: str) -> None:
 
 def compare(scene, source, cloud, size, samples, eevee_samples, work: Path, case: str) -> dict:
     """Cycles of the source (cloud hidden) and EEVEE of the cloud (source hidden), same camera;
-    the cloud once as shipped and once with the sun divided by 4 pi (see SUN_SCALES)."""
+    the cloud once as shipped and once as before the 4 pi fix (see SUN_SCALES)."""
     cloud.hide_render = True
     set_rays(source, True)
     settings(scene, size, "CYCLES", samples)

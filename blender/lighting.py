@@ -42,12 +42,22 @@ def _evaluated(ob, depsgraph):
     return ob.evaluated_get(depsgraph) if depsgraph is not None else ob
 
 
+#: The core's phase functions average 1 over the sphere (cm.shade: a light of irradiance E gives a
+#: metaball albedo * E * phase), while a medium scatters E * p with p integrating to 1, i.e.
+#: phase / (4 pi) (benchmarks/evaluate.py compares the core's images / 4 pi with path tracing).
+#: A light enters the core as E / (4 pi); sky light needs no factor (a uniform sky of radiance L
+#: scatters albedo * L). Measured against Cycles on a converted Quick Smoke: docs/sources.md.
+PHASE_SPHERE = 4.0 * math.pi
+
+
 def gather_lights(scene, depsgraph=None):
     """([cm light], signature) for the Sun and Point lights that count (``use_light``, renderable).
 
-    Sun: direction = light travel (local -Z), intensity = strength (W/m^2 irradiance).
-    Point: intensity = power / (4 pi), so irradiance at distance d is P / (4 pi d^2) as in Blender.
-    Spot and Area lights are skipped (listed in the panel as not supported).
+    Sun: direction = light travel (local -Z), strength E = irradiance (W/m^2).
+    Point: power P, irradiance P / (4 pi d^2) at distance d, as in Blender.
+    Each enters the core divided by PHASE_SPHERE (see there), so the cloud is as bright as
+    Cycles renders the same medium. Spot and Area lights are skipped (listed in the panel as not
+    supported).
     """
     lights, sig = [], []
     for ob in sorted(scene.objects, key=lambda o: o.name):
@@ -60,13 +70,12 @@ def gather_lights(scene, depsgraph=None):
         if data.type == "SUN":
             d = -m[:3, 2]
             d = d / max(np.linalg.norm(d), 1e-12)
-            lights.append(
-                cm.DirectionalLight(direction=tuple(d), intensity=float(data.energy), color=color)
-            )
-            sig.append(("SUN", ob.name, _r(d), round(data.energy, 6), _r(color)))
+            inten = float(data.energy) / PHASE_SPHERE
+            lights.append(cm.DirectionalLight(direction=tuple(d), intensity=inten, color=color))
+            sig.append(("SUN", ob.name, _r(d), round(inten, 6), _r(color)))
         elif data.type == "POINT":
             p = m[:3, 3]
-            inten = float(data.energy) / (4.0 * math.pi)
+            inten = float(data.energy) / (4.0 * math.pi) / PHASE_SPHERE
             lights.append(cm.PointLight(position=tuple(p), intensity=inten, color=color))
             sig.append(("POINT", ob.name, _r(p), round(inten, 6), _r(color)))
     return lights, tuple(sig)

@@ -42,8 +42,9 @@ def test_lit_side_faces_the_sun(ext, ball):
     bpy.context.view_layer.update()
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     assert _lit_side_corr(cloud, (0, 0, 1)) > 0.5
-    # front face of a sun-lit cloud gets about the full sun, the far side much less
-    lum = _lum(cloud)
+    # front face of a sun-lit cloud gets about the full sun (strength 1, entering the core as
+    # 1 / 4 pi: lighting.PHASE_SPHERE), the far side much less
+    lum = _lum(cloud) * ext.blender.lighting.PHASE_SPHERE
     assert 0.7 < lum.max() <= 1.0
     assert lum.min() < 0.5 * lum.max()
 
