@@ -6,4 +6,4 @@
 Each module has ``NAME``, ``TITLE`` and ``build(out_dir, quick=False) -> Path`` (the saved .blend).
 """
 
-SCENES = ("cumulus", "sunset", "weak_light", "animation", "smoke")
+SCENES = ("cumulus", "sunset", "weak_light", "stratocumulus", "cumulonimbus", "animation", "smoke")

@@ -297,6 +297,103 @@ def convert(source, **settings):
     return cloud
 
 
+# --------------------------------------------------------------------------- clouds from fields
+
+
+def openvdb():
+    """Blender's bundled ``openvdb`` module (OpenVDB 12; see /work BLENDER_FACTS "Volumes")."""
+    try:
+        import openvdb as vdb
+    except ImportError:
+        scripts = bpy.utils.system_resource("SCRIPTS")
+        py = f"python{sys.version_info.major}.{sys.version_info.minor}"
+        sys.path.append(os.path.join(os.path.dirname(scripts), "python", "lib", py, "site-packages"))
+        import openvdb as vdb
+    return vdb
+
+
+def write_vdb(path, values, origin, voxel: float, name: str = "density") -> Path:
+    """A float grid ``values`` [x, y, z] as a VDB file; voxel ijk is centred at
+    ``origin + ijk * voxel`` (world units)."""
+    vdb = openvdb()
+    grid = vdb.FloatGrid()
+    grid.copyFromArray(np.ascontiguousarray(values, dtype=np.float32), ijk=(0, 0, 0),
+                       tolerance=0.0)
+    grid.name = name
+    grid.gridClass = vdb.GridClass.FOG_VOLUME
+    m = np.eye(4) * voxel
+    m[3, :] = (*np.asarray(origin, dtype=float), 1.0)  # openvdb: translation in the last row
+    grid.transform = vdb.createLinearTransform(m.tolist())
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    vdb.write(str(path), grids=[grid])
+    return path
+
+
+def field_volume(scene, name, shape, out_dir, *, voxel: float, frames=None):
+    """A Volume object ``name`` reading ``shape``'s density (a ``cloudmatrix.shapes`` field, in
+    extinction per world unit) from VDB files next to the .blend: one file, or with ``frames``
+    (first, last) one file a frame, the field at t = frame - first. Hidden from rays."""
+    out_dir = Path(out_dir).resolve()
+    folder = out_dir / f"{name.lower().replace(' ', '_')}_vdb"
+    ts = [0.0] if frames is None else [float(f - frames[0]) for f in range(frames[0], frames[1] + 1)]
+    lo = hi = None
+    if frames is not None:  # one box for every frame, so the voxels stay put
+        boxes = [shape.bounds(t) for t in ts]
+        lo, hi = np.min([b[0] for b in boxes], 0), np.max([b[1] for b in boxes], 0)
+    paths = []
+    for i, t in enumerate(ts):
+        values, origin = shape.grid(voxel, t, lo, hi)
+        f = (frames[0] + i) if frames is not None else 1
+        paths.append(write_vdb(folder / f"{folder.name}_{f:04d}.vdb", values, origin, voxel))
+    vol = bpy.data.volumes.new(name)
+    vol.filepath = str(paths[0])
+    if frames is not None:
+        vol.is_sequence = True
+        vol.frame_start = frames[0]
+        vol.frame_duration = frames[1] - frames[0] + 1
+    ob = bpy.data.objects.new(name, vol)
+    scene.collection.objects.link(ob)
+    invisible_in_render(ob)
+    return ob
+
+
+def physical_density_reference(extinction: float, spacing: float) -> float:
+    """The Volume density that a cloud of lattice ``spacing`` (metaball radius = spacing) draws
+    as that extinction coefficient: the lattice of Gaussians (sigma = spacing / 2) sums to
+    ``LATTICE_SUM`` x its peak density, and a weight-1 metaball's peak is
+    ``density_from_extinction(extinction, spacing)`` (cloudmatrix.optics). So with this
+    reference the VDB's values are sigma_t per world unit, as Cycles reads them."""
+    import cloudmatrix as cm
+
+    peak = float(cm.optics.density_from_extinction(extinction, spacing))
+    return cm.shapes.LATTICE_SUM * peak
+
+
+def field_cloud(scene, name, shape, out_dir, *, voxel, budget, albedo=0.99, frames=None,
+                convert_frame=None, **settings):
+    """``shape`` as a VDB-backed Volume converted to a cloud of about ``budget`` metaballs whose
+    extinction is the field's (sigma_t per world unit, see ``physical_density_reference``).
+    ``convert_frame``: the frame whose volume sets the lattice spacing (the largest, so the fixed
+    budget holds on every frame)."""
+    ob = field_volume(scene, name, shape, out_dir, voxel=voxel, frames=frames)
+    scene.frame_set(convert_frame or scene.frame_current)
+    extinction = settings.pop("extinction", 0.3)
+    cloud = convert(ob, budget_mode="FIXED", budget=budget, extinction=extinction,
+                    density_threshold=0.02, albedo=albedo, **settings)
+    spacing = float(np.median(cloud_radii(cloud)))
+    relight(cloud, density_reference=physical_density_reference(extinction, spacing))
+    scene.frame_set(scene.frame_start)
+    return cloud
+
+
+def cloud_radii(cloud) -> np.ndarray:
+    att = cloud.data.attributes["cm_radius"]
+    out = np.zeros(len(att.data), np.float32)
+    att.data.foreach_get("value", out)
+    return out
+
+
 def save(out_dir, name: str) -> Path:
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)

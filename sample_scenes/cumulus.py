@@ -1,9 +1,10 @@
 """Close-up of a cumulus of ~24 000 metaballs (the paper's Fig. 3).
 
-The cloud is ``cloudmatrix.shapes.cumulus(24000)``: metaballs inside a union of nine spheres with
-a flat base, as a Blender metaball object with one element per metaball, converted in the add-on's
-ELEMENTS mode (one billboard per element). The sun is high on the left, a little behind the
-camera, so the lit tops and the shaded base both show.
+The cloud is ``cloudmatrix.shapes.cumulus_field``: an implicit density field (a row of body blobs
+with two generations of turrets, billow noise for the cauliflower, a flat base, wisps at the edge),
+written as a VDB next to the .blend and converted from a Volume object (a fixed budget of
+24 000 metaballs; the field's values are its extinction per metre). The sun is high on the left,
+a little behind the camera, so the lit tops and the shaded base both show.
 """
 
 from __future__ import annotations
@@ -15,36 +16,41 @@ from . import _common as c
 
 NAME = "cumulus"
 TITLE = "Close-up cumulus, ~24 000 metaballs (Fig. 3)"
+METABALLS = 24_000
+
+
+def field():
+    import cloudmatrix as cm
+
+    return cm.shapes.cumulus_field(seed=3, width=24.0, height=9.0, density=4.0)
 
 
 def build(out_dir, quick: bool = False) -> Path:
-    return still_cumulus(
-        out_dir, NAME, quick, seed=3, height=8.4,
-        sun=dict(azimuth_deg=-60, elevation_deg=40, energy=2.5, color=(1.0, 0.97, 0.92)),
+    return still_cloud(
+        out_dir, NAME, quick, field(), metaballs=METABALLS,
+        sun=dict(azimuth_deg=-100, elevation_deg=35, energy=2.5, color=(1.0, 0.97, 0.92)),
         sky=dict(zenith=(0.08, 0.20, 0.60), horizon=(0.50, 0.62, 0.80),
                  ambient=(0.45, 0.55, 0.75), ambient_strength=0.35),
-        camera=dict(location=(-2.0, -30.0, 4.0), target=(0.0, 0.0, 3.5), lens=32),
-        cloud=dict(name="Cumulus", extinction=0.35, albedo=0.99),
+        camera=dict(location=(-2.0, -34.0, 4.0), target=(0.0, 0.0, 4.0), lens=32),
+        cloud=dict(name="Cumulus", albedo=0.99),
     )
 
 
-def still_cumulus(out_dir, name, quick, *, seed, height, sun, sky, camera, cloud) -> Path:
-    """A still of one ~24 000-metaball cumulus 24 units wide (this scene and weak_light): ``sun``,
-    ``sky``, ``camera`` are the keywords of the ``_common`` builders, ``cloud`` the cloud's name
-    and its properties."""
-    import cloudmatrix as cm
-
-    n, radius = c.sample_size(24_000, 0.35, quick)
+def still_cloud(out_dir, name, quick, shape, *, metaballs, sun, sky, camera, cloud,
+                voxel=0.15) -> Path:
+    """A still of one field-built cloud (this scene, weak_light, stratocumulus, cumulonimbus):
+    ``sun``, ``sky``, ``camera`` are the keywords of the ``_common`` builders, ``cloud`` the
+    cloud's name and its properties; ``--quick`` a tenth of the metaballs on a 4x coarser VDB."""
+    n = metaballs // c.QUICK_FEWER if quick else metaballs
     scene = c.empty_scene(name)
-    shape = cm.shapes.cumulus(n, seed=seed, radius=radius, width=24.0, height=height)
     c.add_sun(scene, **sun)
     c.set_sky(scene, **sky)
     c.add_camera(scene, **camera)
     c.sample_render(scene, quick, animated=False)
     scene.frame_start = scene.frame_end = scene.frame_current = 1
     settings = dict(cloud)
-    c.elements_cloud(scene, settings.pop("name"), shape.centers, shape.radii, **settings,
-                     scale=0.5)
+    c.field_cloud(scene, settings.pop("name"), shape, out_dir, voxel=voxel * (4 if quick else 1),
+                  budget=n, scale=0.5, **settings)
     return c.save(out_dir, name)
 
 

@@ -1,8 +1,9 @@
 """Smoke: a particle system and an OpenVDB volume sequence, each converted to a cloud.
 
-Left, a particle plume: a small disc emits particles that rise with some Brownian jitter (the
-particles themselves are not rendered; the add-on reads the alive ones each frame, size as
-radius). Right, a Volume object reading a VDB sequence ``//smoke_vdb/smoke_####.vdb`` next to the
+Left, a particle plume: a small disc emits particles of varied sizes that rise, are torn sideways
+by a turbulence force field and carried off by a light wind, so the plume breaks into wisps
+instead of standing as a column (the particles themselves are not rendered; the add-on reads the
+alive ones each frame, size as radius). Right, a Volume object reading a VDB sequence ``//smoke_vdb/smoke_####.vdb`` next to the
 .blend: a puff that rises, grows and thins, written here with Blender's bundled ``openvdb`` module
 (Mantaflow cannot bake in the PyPI bpy; a real Blender's smoke cache is read the same way). The
 add-on places metaballs where the density is, weighted by it.
@@ -13,6 +14,7 @@ the cloud baked first (``cloudmatrix.bake``, or ``tools.render --bake``); see do
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -90,10 +92,10 @@ def add_emitter(scene, quick: bool):
     st.emit_from = "FACE"
     st.normal_factor = 3.5
     st.factor_random = 0.6
-    st.brownian_factor = 1.5
+    st.brownian_factor = 0.6
     st.drag_factor = 0.3
-    st.particle_size = 0.55 if not quick else 0.9
-    st.size_random = 0.4
+    st.particle_size = 0.5 if not quick else 0.9
+    st.size_random = 0.8  # from a tenth to the full size: thin wisps beside thick puffs
     st.effector_weights.gravity = 0.0
     st.render_type = "NONE"
     st.display_method = "DOT"
@@ -101,6 +103,28 @@ def add_emitter(scene, quick: bool):
     psys.point_cache.frame_start = FRAMES[0] - PREROLL
     psys.point_cache.frame_end = FRAMES[1]
     return ob
+
+
+def add_force_fields(scene, emitter):
+    """A turbulence field over the plume (it tears the rising particles into eddies, strongest
+    above the emitter) and a light wind along +X that bends the plume over."""
+    import bpy
+
+    turb = bpy.data.objects.new("Smoke Turbulence", None)
+    turb.location = (emitter.location.x, 0.0, 4.0)
+    scene.collection.objects.link(turb)
+    turb.field.type = "TURBULENCE"
+    turb.field.strength = 6.0
+    turb.field.size = 1.6
+    turb.field.flow = 0.0
+    turb.field.seed = 3
+    wind = bpy.data.objects.new("Smoke Wind", None)
+    wind.location = (emitter.location.x - 4.0, 0.0, 3.0)
+    wind.rotation_euler = (0.0, math.radians(90.0), 0.0)  # blows along +X
+    scene.collection.objects.link(wind)
+    wind.field.type = "WIND"
+    wind.field.strength = 1.2
+    return turb, wind
 
 
 def build(out_dir, quick: bool = False) -> Path:
@@ -119,6 +143,7 @@ def build(out_dir, quick: bool = False) -> Path:
 
     # particles
     emitter = add_emitter(scene, quick)
+    add_force_fields(scene, emitter)
     scene.frame_set(f0)
     c.convert(emitter, budget_mode="FIXED", budget=300 if quick else 2500, extinction=0.25,
               albedo=0.95)

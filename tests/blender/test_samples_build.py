@@ -18,6 +18,8 @@ EXPECTED = {
     "cumulus": ["Cumulus Cloud"],
     "sunset": ["Cloudscape Cloud"],
     "weak_light": ["Storm Cloud Cloud"],
+    "stratocumulus": ["Deck Cloud"],
+    "cumulonimbus": ["Cumulonimbus Cloud"],
     "animation": ["Drifting Cumulus Cloud"],
     "smoke": ["Smoke Emitter Cloud", "Smoke Puff Cloud"],
 }
@@ -70,3 +72,6 @@ def test_sample_builds_saves_and_reopens(ext, name, tmp_path):
     if name == "smoke":  # the VDB sequence is stored next to the .blend, by a relative path
         vol = bpy.data.objects["Smoke Puff"].data
         assert vol.filepath.startswith("//smoke_vdb/"), vol.filepath
+    for ob in scene.objects:  # the field-built clouds' VDBs too (a farm node finds them)
+        if ob.type == "VOLUME":
+            assert ob.data.filepath.startswith("//"), (ob.name, ob.data.filepath)

@@ -1,5 +1,5 @@
 """Imports outside the add-on's glue run one way: tools -> sample_scenes -> extension_files, and
-benchmarks -> cloudmatrix; the core imports nothing of the project but itself.
+tools -> benchmarks -> cloudmatrix (tools.lookdev reuses the study's image metrics); the core imports nothing of the project but itself.
 
 Catches an upward import creeping back: ``sample_scenes`` reaching into ``tools`` (as it once
 did for the build's file list), the core importing the benchmarks' brute-force reference or the
@@ -23,7 +23,7 @@ ALLOWED = {
     "extension_files.py": set(),
     "benchmarks": {"cloudmatrix", "benchmarks"},
     "sample_scenes": {"cloudmatrix", "extension_files", "sample_scenes"},
-    "tools": {"cloudmatrix", "extension_files", "sample_scenes", "tools"},
+    "tools": {"benchmarks", "cloudmatrix", "extension_files", "sample_scenes", "tools"},
 }
 
 

@@ -1,0 +1,347 @@
+"""Look-dev check of a sample (or any .blend) against path tracing.
+
+    .venv/bin/python -m tools.lookdev SAMPLE_OR_BLEND [--out out/lookdev] [--size 200x150]
+        [--spp 256] [--fast-spp 16] [--frame N] [--medium cloud|source] [--quick]
+
+For the scene at one frame:
+
+1. CloudMatrix renders in EEVEE (the file's own settings, film transparent) at ``--size``.
+2. The medium is written as a VDB: ``cloud`` (default) is the clouds' own Gaussian metaballs
+   (``cloudmatrix.shapes.splat`` of the positions, radii and optical depths the add-on drew), so
+   both renders see the same medium; ``source`` uses each Volume source's own VDB, scaled by the
+   cloud's density reference (what an artist's volume looks like; includes the fill's blur).
+3. Cycles renders that volume with the same optics: Principled Volume with density = extinction
+   per unit, colour = albedo, anisotropy = the cloud's direct g, 64 volume bounces; same camera,
+   sun and lights; the world a constant colour = the clouds' ambient sky radiance in both
+   renders. "Converged" is two renders of ``--spp``/2 samples with different seeds, averaged;
+   their FLIP against each other says how converged. Then Cycles at ``--fast-spp`` samples.
+4. Writes ``OUT/NAME/``: the PNGs (through the file's view transform, over the sky colour), a
+   side by side (converged | CloudMatrix | Cycles fast | FLIP map of CloudMatrix), ``lookdev.json``
+   and a Markdown row: mean FLIP (NVIDIA FLIP, LDR) against converged Cycles, the 8x8 block error
+   of docs/evaluation.md (``benchmarks.refs.scene.block_error``, linear light), coverage (share of
+   pixels with alpha >= 0.5, and the intersection over union of those masks) and times.
+
+FLIP is PyPI ``flip-evaluator`` (pinned in requirements-bench.txt):
+``.venv/bin/pip install flip-evaluator==1.7``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from benchmarks.refs import scene as refscene  # noqa: E402
+from sample_scenes import SCENES  # noqa: E402
+from sample_scenes import _common as common  # noqa: E402
+from tools import render as trender  # noqa: E402
+
+bpy = common.bpy
+FLIP_HINT = "NVIDIA FLIP is missing: .venv/bin/pip install flip-evaluator==1.7 (requirements-bench.txt)"
+
+
+def flip_module():
+    try:
+        import flip_evaluator
+    except ImportError:
+        raise SystemExit(FLIP_HINT) from None
+    return flip_evaluator
+
+
+# --------------------------------------------------------------------------- the scene
+
+
+def sky_radiance(scene) -> np.ndarray:
+    """The uniform sky radiance the clouds are lit with (their ambient term), linear RGB."""
+    sp = scene.cloudmatrix
+    if sp.ambient_mode == "NONE":
+        return np.zeros(3)
+    if sp.ambient_mode == "CUSTOM":
+        return np.asarray(sp.ambient_color, dtype=float) * sp.ambient_strength
+    return np.asarray(scene.world.color if scene.world else (0, 0, 0), dtype=float) * sp.ambient_strength
+
+
+def constant_world(scene, rgb) -> None:
+    world = bpy.data.worlds.new("Lookdev Sky")
+    nt = world.node_tree
+    bg = nt.nodes.get("Background") or nt.nodes.new("ShaderNodeBackground")
+    bg.inputs["Color"].default_value = (*[float(v) for v in rgb], 1.0)
+    bg.inputs["Strength"].default_value = 1.0
+    scene.world = world
+
+
+def clouds(scene) -> list:
+    return [ob for ob in scene.objects if ob.type == "MESH" and ob.cloudmatrix.is_cloud]
+
+
+def _attr(mesh, name, width=1) -> np.ndarray:
+    att = mesh.attributes[name]
+    out = np.zeros(len(att.data) * width, np.float32)
+    att.data.foreach_get("vector" if width == 3 else "value", out)
+    return out.reshape(-1, width) if width > 1 else out
+
+
+def cloud_metaballs(cloud):
+    """The metaballs the add-on drew for ``cloud`` (world space) as ``cm.Metaballs``."""
+    import cloudmatrix as cm
+
+    me = cloud.data  # the point attributes the add-on wrote (the modifier turns them into quads)
+    n = len(me.vertices)
+    co = np.zeros(n * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    m = np.array(cloud.matrix_world)
+    p = co.reshape(n, 3).astype(float) @ m[:3, :3].T + m[:3, 3]
+    r = _attr(me, "cm_radius").astype(float) * float(np.cbrt(abs(np.linalg.det(m[:3, :3]))))
+    tau = _attr(me, "cm_tau").astype(float)
+    dens = tau / (0.5 * r * math.sqrt(2 * math.pi))
+    return cm.Metaballs(p, r, density=dens, albedo=cloud.cloudmatrix.albedo)
+
+
+def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
+    """One VDB with every cloud's Gaussian field; returns (path, albedo, g)."""
+    import cloudmatrix as cm
+
+    mbs = [cloud_metaballs(c) for c in clouds(scene)]
+    mb = cm.Metaballs(np.concatenate([m.centers for m in mbs]), np.concatenate([m.radii for m in mbs]),
+                      density=np.concatenate([m.density for m in mbs]))
+    lo = (mb.centers - 1.5 * mb.radii[:, None]).min(0)
+    hi = (mb.centers + 1.5 * mb.radii[:, None]).max(0)
+    voxel = max(float(np.median(mb.radii)) / 3.0, float(np.prod(hi - lo) / max_voxels) ** (1 / 3))
+    values, origin = cm.shapes.splat(mb, voxel)
+    return common.write_vdb(folder / "medium.vdb", values, origin, voxel), voxel
+
+
+def add_medium(scene, vdb_path, albedo, g, density=1.0, matrix=None):
+    vol = bpy.data.volumes.new("Lookdev Medium")
+    vol.filepath = str(vdb_path)
+    vol.render.precision = "FULL"
+    vol.render.clipping = 0.0
+    ob = bpy.data.objects.new("Lookdev Medium", vol)
+    if matrix is not None:
+        ob.matrix_world = matrix
+    scene.collection.objects.link(ob)
+    mat = bpy.data.materials.new("Lookdev Medium")
+    nt = mat.node_tree
+    nt.nodes.clear()
+    pv = nt.nodes.new("ShaderNodeVolumePrincipled")
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    pv.inputs["Color"].default_value = (albedo, albedo, albedo, 1.0)
+    pv.inputs["Absorption Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    pv.inputs["Density"].default_value = float(density)
+    pv.inputs["Density Attribute"].default_value = "density"
+    pv.inputs["Anisotropy"].default_value = float(g)
+    vol.materials.append(mat)
+    return ob
+
+
+def source_media(scene):
+    """``--medium source``: each Volume-sourced cloud's own VDB, its density scaled to the
+    extinction the cloud gives it (``_common.physical_density_reference`` / its reference)."""
+    out = []
+    for c in clouds(scene):
+        src = c.cloudmatrix.source
+        if src is None or src.type != "VOLUME":
+            raise SystemExit(f"--medium source: cloud '{c.name}' is not made from a Volume")
+        spacing = float(np.median(common.cloud_radii(c))) / max(c.cloudmatrix.radius_scale, 1e-9)
+        scale = common.physical_density_reference(c.cloudmatrix.extinction, spacing)
+        out.append((src, scale / c.cloudmatrix.density_reference))
+    return out
+
+
+def configure_cycles(scene, spp: int, seed: int) -> None:
+    """Cycles as the truth: unbiased, 64 volume bounces, no clamping, denoising or adaptivity
+    (benchmarks/refs/cycles_ref.py)."""
+    scene.render.engine = "CYCLES"
+    c = scene.cycles
+    c.device = "CPU"
+    c.samples = int(spp)
+    c.use_adaptive_sampling = False
+    c.use_denoising = False
+    c.seed = int(seed)
+    c.max_bounces = c.volume_bounces = 64
+    c.transparent_max_bounces = 64
+    c.sample_clamp_direct = c.sample_clamp_indirect = 0.0
+    c.light_sampling_threshold = 0.0
+    c.volume_biased = False
+
+
+def render_rgba(scene, path: Path) -> tuple[np.ndarray, float]:
+    scene.render.filepath = str(path)
+    t = time.perf_counter()
+    bpy.ops.render.render(write_still=True)
+    return refscene.load_exr(str(path)), time.perf_counter() - t
+
+
+def to_png(scene, rgba, sky, path: Path) -> np.ndarray:
+    """Over the sky colour, through the file's view transform, as PNG; returns it (H, W, 3) in
+    [0, 1] for FLIP."""
+    from PIL import Image
+
+    over = rgba.copy()
+    over[..., :3] = rgba[..., :3] + (1.0 - rgba[..., 3:4]) * np.asarray(sky, np.float32)
+    over[..., 3] = 1.0
+    exr = path.with_suffix(".over.exr")
+    refscene.save_exr(str(exr), over)
+    trender.exr_to_png(scene, exr, path)
+    exr.unlink()
+    return np.asarray(Image.open(path).convert("RGB"), np.float32) / 255.0
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def coverage(rgba, ref) -> dict:
+    a, b = rgba[..., 3] >= 0.5, ref[..., 3] >= 0.5
+    union = (a | b).sum()
+    return {"coverage": float(a.mean()), "coverage_ref": float(b.mean()),
+            "coverage_iou": float((a & b).sum() / union) if union else 1.0}
+
+
+def side_by_side(images, labels, path: Path) -> None:
+    from PIL import Image, ImageDraw
+
+    h, w = images[0].shape[:2]
+    sheet = Image.new("RGB", (w * len(images), h + 14), (20, 20, 20))
+    draw = ImageDraw.Draw(sheet)
+    for i, (im, label) in enumerate(zip(images, labels, strict=True)):
+        arr = (np.clip(im[..., :3], 0, 1) * 255 + 0.5).astype(np.uint8)
+        sheet.paste(Image.fromarray(arr), (i * w, 14))
+        draw.text((i * w + 3, 1), label, fill=(235, 235, 235))
+    sheet.save(path, optimize=True)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="cloud") -> dict:
+    flip = flip_module()
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    scene = bpy.context.scene
+    scene.frame_set(frame if frame is not None else scene.frame_start)
+    out.mkdir(parents=True, exist_ok=True)
+    sky = sky_radiance(scene)
+    constant_world(scene, sky)
+    r = scene.render
+    r.resolution_x, r.resolution_y = size
+    r.resolution_percentage = 100
+    r.film_transparent = True
+    trender.exr_settings(scene)
+    ext = sys.modules[common.EXT_MODULE]
+    names = [c.name for c in clouds(scene)]
+    if not names:
+        raise SystemExit(f"{blend}: no CloudMatrix cloud in scene '{scene.name}'")
+    g = float(clouds(scene)[0].cloudmatrix.direct_g)
+    albedo = float(clouds(scene)[0].cloudmatrix.albedo)
+
+    # CloudMatrix (EEVEE): first pass from the handler's stats, then the render
+    stats = ext.blender.lighting.STATS
+    first_ms = sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names)
+    cm_rgba, cm_s = render_rgba(scene, out / "cloudmatrix.exr")
+    first_ms = max(first_ms, sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names))
+    n_metaballs = sum(len(bpy.data.objects[n].data.vertices) for n in names)
+
+    # the medium for Cycles
+    if medium == "cloud":
+        vdb, voxel = medium_from_clouds(scene, out)
+        add_medium(scene, vdb, albedo, g)
+    else:
+        voxel = None
+        for src, scale in source_media(scene):
+            add_medium(scene, bpy.path.abspath(src.data.filepath), albedo, g, density=scale,
+                       matrix=src.matrix_world.copy())
+    for n in names:
+        common.invisible_in_render(bpy.data.objects[n])
+    configure_cycles(scene, spp // 2, 1)
+    half_a, ta = render_rgba(scene, out / "cycles_half_a.exr")
+    configure_cycles(scene, spp // 2, 2)
+    half_b, tb = render_rgba(scene, out / "cycles_half_b.exr")
+    ref = 0.5 * (half_a + half_b)
+    configure_cycles(scene, fast_spp, 3)
+    fast, tf = render_rgba(scene, out / f"cycles_{fast_spp}.exr")
+
+    pngs = {k: to_png(scene, img, sky, out / f"{k}.png") for k, img in
+            (("cycles_converged", ref), ("cloudmatrix", cm_rgba), (f"cycles_{fast_spp}", fast),
+             ("cycles_half_a", half_a), ("cycles_half_b", half_b))}
+    fl_cm_map, fl_cm, _ = flip.evaluate(pngs["cycles_converged"], pngs["cloudmatrix"], "LDR")
+    _, fl_fast, _ = flip.evaluate(pngs["cycles_converged"], pngs[f"cycles_{fast_spp}"], "LDR")
+    _, fl_halves, _ = flip.evaluate(pngs["cycles_half_a"], pngs["cycles_half_b"], "LDR")
+    side_by_side([pngs["cycles_converged"], pngs["cloudmatrix"], pngs[f"cycles_{fast_spp}"],
+                  np.asarray(fl_cm_map, np.float32)],
+                 [f"Cycles {spp} spp", f"CloudMatrix {cm_s + first_ms / 1e3:.1f} s",
+                  f"Cycles {fast_spp} spp {tf:.1f} s", f"FLIP {fl_cm:.3f}"],
+                 out / "side_by_side.png")
+    res = {
+        "blend": str(blend), "frame": scene.frame_current, "size": list(size),
+        "medium": medium, "voxel": voxel, "metaballs": n_metaballs, "albedo": albedo, "g": g,
+        "sky": sky.tolist(),
+        "flip_cloudmatrix": float(fl_cm), f"flip_cycles_{fast_spp}": float(fl_fast),
+        "flip_halves": float(fl_halves),
+        "block_cloudmatrix": refscene.block_error(cm_rgba, ref),
+        f"block_cycles_{fast_spp}": refscene.block_error(fast, ref),
+        "block_noise_converged": refscene.two_seed_noise(half_a, half_b),
+        **coverage(cm_rgba, ref),
+        "time_cloudmatrix_s": cm_s + first_ms / 1e3, "time_first_pass_ms": first_ms,
+        "time_eevee_s": cm_s, f"time_cycles_{fast_spp}_s": tf, "time_cycles_converged_s": ta + tb,
+        "spp": spp, "fast_spp": fast_spp,
+    }
+    (out / "lookdev.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+def markdown_row(name: str, res: dict) -> str:
+    f = res["fast_spp"]
+    speed = res[f"time_cycles_{f}_s"] / max(res["time_cloudmatrix_s"], 1e-9)
+    return (f"| {name} | {res['metaballs']} | {res['flip_cloudmatrix']:.3f} | "
+            f"{res[f'flip_cycles_{f}']:.3f} | {res['flip_halves']:.3f} | "
+            f"{res['block_cloudmatrix']['mae_rel']:.3f} ({res['block_cloudmatrix']['bias_rel']:+.2f}) | "
+            f"{res[f'block_cycles_{f}']['mae_rel']:.3f} | "
+            f"{res['coverage']:.3f} / {res['coverage_ref']:.3f} ({res['coverage_iou']:.2f}) | "
+            f"{res['time_cloudmatrix_s']:.1f} | {res[f'time_cycles_{f}_s']:.1f} ({speed:.1f}x) | "
+            f"{res['time_cycles_converged_s']:.0f} |")
+
+
+HEADER = ("| sample | metaballs | FLIP CloudMatrix | FLIP Cycles-16 | FLIP halves | block MAE CM "
+          "(bias) | block MAE Cycles-16 | coverage CM / ref (IoU) | CM s | Cycles-16 s (x CM) | "
+          "converged s |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scene", help=f"a sample ({', '.join(SCENES)}) or a .blend")
+    ap.add_argument("--out", type=Path, default=Path("out/lookdev"))
+    ap.add_argument("--size", type=trender.parse_size, default=(200, 150))
+    ap.add_argument("--spp", type=int, default=256, help="converged Cycles: two halves of spp/2")
+    ap.add_argument("--fast-spp", type=int, default=16)
+    ap.add_argument("--frame", type=int)
+    ap.add_argument("--medium", choices=("cloud", "source"), default="cloud")
+    ap.add_argument("--quick", action="store_true", help="the sample's --quick build")
+    args = ap.parse_args(argv)
+    flip_module()  # fail early, before the renders
+    common.ensure_addon()
+    name = Path(args.scene).stem
+    out = args.out / name
+    if args.scene in SCENES:
+        blend = trender.build_sample(args.scene, out / "scene", args.quick)
+    else:
+        blend = Path(args.scene).resolve()
+    res = lookdev(blend, out, size=args.size, spp=args.spp, fast_spp=args.fast_spp,
+                  frame=args.frame, medium=args.medium)
+    row = markdown_row(name, res)
+    (out / "row.md").write_text(HEADER + "\n" + row + "\n")
+    print(HEADER)
+    print(row)
+    print(f"side by side: {out / 'side_by_side.png'}")
+
+
+if __name__ == "__main__":
+    main()
