@@ -50,14 +50,17 @@ def perlin(points, seed: int = 0) -> np.ndarray:
     f = p - i0
     i0 &= 255
     u = _fade(f)
+    w = ((1.0 - u[:, 0], u[:, 0]), (1.0 - u[:, 1], u[:, 1]), (1.0 - u[:, 2], u[:, 2]))
     out = np.zeros(len(p))
-    for corner in range(8):
-        o = np.array([(corner >> a) & 1 for a in range(3)])
-        h = perm[perm[perm[i0[:, 0] + o[0]] + i0[:, 1] + o[1]] + i0[:, 2] + o[2]]
-        g = _GRADIENTS[h % 12]
-        d = f - o
-        w = np.prod(np.where(o == 1, u, 1.0 - u), axis=1)
-        out += w * (g * d).sum(1)
+    for ox in (0, 1):
+        hx = perm[i0[:, 0] + ox]
+        for oy in (0, 1):
+            hxy = perm[hx + i0[:, 1] + oy]
+            wxy = w[0][ox] * w[1][oy]
+            for oz in (0, 1):
+                g = _GRADIENTS[perm[hxy + i0[:, 2] + oz] % 12]
+                dot = g[:, 0] * (f[:, 0] - ox) + g[:, 1] * (f[:, 1] - oy) + g[:, 2] * (f[:, 2] - oz)
+                out += wxy * w[2][oz] * dot
     return out
 
 
@@ -94,6 +97,9 @@ def _smoothstep(e0, e1, x):
 
 
 # --------------------------------------------------------------------------- the field
+
+#: CloudField.grid tests blocks of _BLOCK^3 voxels for emptiness before evaluating them
+_BLOCK = 4
 
 
 @dataclass
@@ -179,16 +185,27 @@ class CloudField:
         d = np.full(len(p), 1e9)
         k = self.blend
         reach = self.blend + self.turret * 1.5 + 2.0 * self.edge
+        order = np.argsort(p[:, 0], kind="stable")  # each blob then looks at a slab of x only
+        xs = p[order, 0]
         for ci, ai in zip(c[live], a[live], strict=True):
-            m = np.flatnonzero(np.all(np.abs(p - ci) <= ai + reach, axis=1))
+            i0, i1 = np.searchsorted(xs, (ci[0] - ai[0] - reach, ci[0] + ai[0] + reach))
+            m = order[i0:i1]
+            m = m[(np.abs(p[m, 1] - ci[1]) <= ai[1] + reach) & (np.abs(p[m, 2] - ci[2]) <= ai[2] + reach)]
             if not len(m):
                 continue
             q = (p[m] - ci) / ai
-            di = (np.sqrt((q * q).sum(1)) - 1.0) * ai.min()  # approximate distance to the ellipsoid
+            di = (np.sqrt(q[:, 0] ** 2 + q[:, 1] ** 2 + q[:, 2] ** 2) - 1.0) * ai.min()
             dm = d[m]
             h = np.clip(0.5 + 0.5 * (dm - di) / k, 0.0, 1.0)  # polynomial smooth minimum
             d[m] = di * h + dm * (1.0 - h) - k * h * (1.0 - h)
         return -d
+
+    def support(self, points, t: float = 0.0, margin: float = 0.0) -> np.ndarray:
+        """(M,) bool: points within ``margin`` of where the density can be non-zero (the
+        skeleton's depth is a distance bound: it changes by at most the distance moved)."""
+        p = np.asarray(points, dtype=np.float64) - np.asarray(self.wind) * t
+        reach = self.turret * 1.5 + 2.0 * self.edge
+        return self._skeleton_depth(p, t) > -(reach + margin)
 
     def density(self, points, t: float = 0.0) -> np.ndarray:
         """(M,) extinction coefficient at world points (M, 3) at time t."""
@@ -236,9 +253,19 @@ class CloudField:
         hi = bhi if hi is None else np.asarray(hi, dtype=np.float64)
         n = np.maximum(np.ceil((hi - lo) / voxel).astype(np.int64), 1)
         origin = lo + 0.5 * voxel
+        # blocks of B^3 voxels tested at their centres first: most of the box is empty sky
+        nb = -(-n // _BLOCK)
+        centres = [origin[a] + (np.arange(nb[a]) * _BLOCK + (_BLOCK - 1) / 2) * voxel
+                   for a in range(3)]
+        cpts = np.stack(np.meshgrid(*centres, indexing="ij"), -1).reshape(-1, 3)
+        near = self.support(cpts, t, margin=_BLOCK * voxel * np.sqrt(3) / 2).reshape(tuple(nb))
         axes = [origin[a] + np.arange(n[a]) * voxel for a in range(3)]
-        pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        return self.density(pts, t).reshape(tuple(n)).astype(np.float32), origin
+        idx = np.stack(np.meshgrid(*(np.arange(k) for k in n), indexing="ij"), -1).reshape(-1, 3)
+        keep = near[tuple((idx // _BLOCK).T)]
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)[keep]
+        values = np.zeros(int(np.prod(n)))
+        values[keep] = self.density(pts, t)
+        return values.reshape(tuple(n)).astype(np.float32), origin
 
     def metaballs(self, n: int, t: float = 0.0, *, voxel: float | None = None,
                   albedo: float = 0.99) -> Metaballs:
@@ -504,6 +531,16 @@ class Cloudscape:
             inside = np.all((p >= lo + o) & (p <= hi + o), axis=1)
             if inside.any():
                 out[inside] += f.density(p[inside] - o, t)
+        return out
+
+    def support(self, points, t: float = 0.0, margin: float = 0.0) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64)
+        out = np.zeros(len(p), bool)
+        for f, o in zip(self.fields, self.offsets, strict=True):
+            lo, hi = f.bounds(t)
+            inside = np.all((p >= lo + o - margin) & (p <= hi + o + margin), axis=1)
+            if inside.any():
+                out[inside] |= f.support(p[inside] - o, t, margin)
         return out
 
     grid = CloudField.grid

@@ -110,19 +110,17 @@ def add_force_fields(scene, emitter):
     above the emitter) and a light wind along +X that bends the plume over."""
     import bpy
 
-    turb = bpy.data.objects.new("Smoke Turbulence", None)
-    turb.location = (emitter.location.x, 0.0, 4.0)
-    scene.collection.objects.link(turb)
-    turb.field.type = "TURBULENCE"
+    bpy.ops.object.effector_add(type="TURBULENCE", location=(emitter.location.x, 0.0, 4.0))
+    turb = bpy.context.active_object
+    turb.name = "Smoke Turbulence"
     turb.field.strength = 6.0
     turb.field.size = 1.6
     turb.field.flow = 0.0
     turb.field.seed = 3
-    wind = bpy.data.objects.new("Smoke Wind", None)
-    wind.location = (emitter.location.x - 4.0, 0.0, 3.0)
-    wind.rotation_euler = (0.0, math.radians(90.0), 0.0)  # blows along +X
-    scene.collection.objects.link(wind)
-    wind.field.type = "WIND"
+    bpy.ops.object.effector_add(type="WIND", location=(emitter.location.x - 4.0, 0.0, 3.0),
+                                rotation=(0.0, math.radians(90.0), 0.0))  # blows along +X
+    wind = bpy.context.active_object
+    wind.name = "Smoke Wind"
     wind.field.strength = 1.2
     return turb, wind
 

@@ -2,10 +2,12 @@
 
     .venv/bin/python -m tools.lookdev SAMPLE_OR_BLEND [--out out/lookdev] [--size 200x150]
         [--spp 256] [--fast-spp 16] [--frame N] [--medium cloud|source] [--quick]
+    .venv/bin/python -m tools.lookdev --table [--out out/lookdev]   # the table of every run
 
 For the scene at one frame:
 
-1. CloudMatrix renders in EEVEE (the file's own settings, film transparent) at ``--size``.
+1. CloudMatrix renders in EEVEE (the file's own settings, film transparent) at ``--size``; timed
+   on a second render (the first compiles EEVEE's shaders, once per process).
 2. The medium is written as a VDB: ``cloud`` (default) is the clouds' own Gaussian metaballs
    (``cloudmatrix.shapes.splat`` of the positions, radii and optical depths the add-on drew), so
    both renders see the same medium; ``source`` uses each Volume source's own VDB, scaled by the
@@ -246,6 +248,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     # CloudMatrix (EEVEE): first pass from the handler's stats, then the render
     stats = ext.blender.lighting.STATS
     first_ms = sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names)
+    render_rgba(scene, out / "cloudmatrix.exr")  # warm-up: EEVEE compiles its shaders once
     cm_rgba, cm_s = render_rgba(scene, out / "cloudmatrix.exr")
     first_ms = max(first_ms, sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names))
     n_metaballs = sum(len(bpy.data.objects[n].data.vertices) for n in names)
@@ -315,9 +318,16 @@ HEADER = ("| sample | metaballs | FLIP CloudMatrix | FLIP Cycles-16 | FLIP halve
           "converged s |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 
+def table(out: Path) -> str:
+    """The Markdown table of every ``out/NAME/lookdev.json``, samples in SCENES order first."""
+    runs = {p.parent.name: json.loads(p.read_text()) for p in sorted(out.glob("*/lookdev.json"))}
+    order = [n for n in SCENES if n in runs] + sorted(set(runs) - set(SCENES))
+    return "\n".join([HEADER, *(markdown_row(n, runs[n]) for n in order)])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("scene", help=f"a sample ({', '.join(SCENES)}) or a .blend")
+    ap.add_argument("scene", nargs="?", help=f"a sample ({', '.join(SCENES)}) or a .blend")
     ap.add_argument("--out", type=Path, default=Path("out/lookdev"))
     ap.add_argument("--size", type=trender.parse_size, default=(200, 150))
     ap.add_argument("--spp", type=int, default=256, help="converged Cycles: two halves of spp/2")
@@ -325,7 +335,14 @@ def main(argv=None):
     ap.add_argument("--frame", type=int)
     ap.add_argument("--medium", choices=("cloud", "source"), default="cloud")
     ap.add_argument("--quick", action="store_true", help="the sample's --quick build")
+    ap.add_argument("--table", action="store_true",
+                    help="only print the Markdown table of every OUT/*/lookdev.json")
     args = ap.parse_args(argv)
+    if args.table:
+        print(table(args.out))
+        return
+    if args.scene is None:
+        ap.error("give a sample or a .blend (or --table)")
     flip_module()  # fail early, before the renders
     common.ensure_addon()
     name = Path(args.scene).stem

@@ -1,0 +1,27 @@
+"""tools/lookdev.py end to end on the quick cumulus, tiny and with few samples: CloudMatrix and
+Cycles see the same cloud in the same place, and the figures are written."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from sample_scenes import cumulus
+from tools import lookdev
+
+pytest.importorskip("flip_evaluator")
+
+
+def test_lookdev_medium_lines_up_with_the_billboards(ext, tmp_path):
+    """The Cycles medium (the clouds' splatted metaballs, as a VDB) covers the same pixels as the
+    CloudMatrix render: alpha masks agree (IoU > 0.8). Catches the grid handed to OpenVDB in
+    [z, y, x] order (as benchmarks.refs' Grid stores it) instead of [x, y, z]: the Cycles cloud
+    then stands on its end beside the billboards."""
+    blend = cumulus.build(tmp_path / "scene", quick=True)
+    res = lookdev.lookdev(blend, tmp_path / "ld", size=(64, 48), spp=4, fast_spp=2)
+    assert res["coverage_ref"] > 0.05 and res["coverage_iou"] > 0.8, res
+    assert 0.0 < res["flip_cloudmatrix"] < 1.0 and 0.0 < res["flip_cycles_2"] < 1.0
+    saved = json.loads((tmp_path / "ld" / "lookdev.json").read_text())
+    assert saved["metaballs"] == res["metaballs"] > 50
+    assert (tmp_path / "ld" / "side_by_side.png").stat().st_size > 1000
