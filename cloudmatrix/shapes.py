@@ -433,10 +433,10 @@ def cumulus_field(*, seed: int = 0, width: float = 24.0, height: float = 9.0,
     """A cumulus ``width`` across (x), about ``height`` tall, flat base at z = 0: a row of body
     blobs with two generations of turrets on top.
 
-    growth > 0: the turrets are born one after another over about [-0.4, 0.8] x growth (time
+    growth > 0: the turrets are born one after another over about [-0.8, 0.6] x growth (time
     units; the big ones first, then the small ones on them), each growing for growth / 2 and
-    rising as it grows (an evolving cumulus; t = 0 shows the young cloud). growth = 0: fully grown
-    at every t."""
+    rising as it grows (an evolving cumulus: at t = 0 most big turrets are up, the small ones come
+    later). growth = 0: fully grown at every t."""
     rng = np.random.default_rng(seed)
     n_body = max(3, int(round(width / height * 1.6)))
     bx = np.linspace(-0.5, 0.5, n_body) * (width - 0.9 * height)
@@ -451,10 +451,10 @@ def cumulus_field(*, seed: int = 0, width: float = 24.0, height: float = 9.0,
     blobs = Blobs.still(c, axes)
     if growth > 0:  # big turrets first, then the small ones on them
         gen2 = np.arange(len(r)) >= len(r) - n_body * 9
-        start = np.where(gen2, 0.1, -0.4) * growth
-        blobs.birth[turrets] = (start + rng.uniform(0.0, 0.7 * growth, len(r)))[turrets]
+        start = np.where(gen2, -0.3, -0.8) * growth
+        blobs.birth[turrets] = (start + rng.uniform(0.0, 0.9 * growth, len(r)))[turrets]
         blobs.grow[turrets] = growth / 2
-        blobs.rise[turrets] = r[turrets] / (growth / 2) * 0.8
+        blobs.rise[turrets] = r[turrets] / (growth / 2) * 0.6
     return CloudField(blobs, seed=seed, density_scale=density, blend=0.12 * height,
                       turret=0.14 * height, turret_scale=0.25 * height, edge=0.035 * height,
                       wisp=wisp, wisp_scale=0.08 * height, wind=np.asarray(wind, float),
