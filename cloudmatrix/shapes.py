@@ -442,8 +442,9 @@ def cumulus_field(*, seed: int = 0, width: float = 24.0, height: float = 9.0,
     bx = np.linspace(-0.5, 0.5, n_body) * (width - 0.9 * height)
     bx += rng.uniform(-0.08, 0.08, n_body) * height
     by = rng.uniform(-0.1, 0.1, n_body) * width
-    br = height * rng.uniform(0.36, 0.44, n_body)
-    bz = 0.3 * height + rng.uniform(-0.04, 0.04, n_body) * height
+    dome = 1.0 - (bx / (0.5 * width)) ** 2  # taller in the middle: a dome, not a loaf
+    br = height * (0.26 + 0.22 * dome) * rng.uniform(0.92, 1.08, n_body)
+    bz = br * 0.75 + rng.uniform(-0.03, 0.03, n_body) * height
     c, r = _cauliflower(rng, np.stack([bx, by, bz], 1), br, 2, 3, 0.58, up=1.0)
     turrets = np.arange(len(r)) >= n_body
     axes = np.stack([r, r, r], 1)

@@ -32,7 +32,7 @@ def field():
     import cloudmatrix as cm
 
     span = FRAMES[1] - FRAMES[0]
-    return cm.shapes.cumulus_field(seed=21, width=20.0, height=8.0, density=4.0,
+    return cm.shapes.cumulus_field(seed=21, width=20.0, height=9.0, density=4.0,
                                    growth=span * 1.2, wind=(0.6, 0.0, 0.0))
 
 
@@ -50,7 +50,7 @@ def build(out_dir, quick: bool = False) -> Path:
               ambient=(0.45, 0.55, 0.75), ambient_strength=0.35)
     # not aligned with an axis: the lattice then has no rows at exactly equal depth, whose
     # blending order EEVEE leaves undefined (see docs/rendering.md, "Identical frames")
-    c.add_camera(scene, location=(-0.3, -34.7, 4.6), target=(3.0, 0.0, 3.6), lens=34)
+    c.add_camera(scene, location=(1.2, -29.5, 4.4), target=(3.5, 0.0, 4.0), lens=34)
     c.sample_render(scene, quick, animated=True)
     c.field_cloud(scene, "Drifting Cumulus", field(), out_dir, voxel=0.6 if quick else 0.18,
                   budget=800 if quick else 8000, frames=FRAMES, convert_frame=f1,
