@@ -90,7 +90,7 @@ def add_emitter(scene, quick: bool):
     st.lifetime = PREROLL + 10
     st.lifetime_random = 0.3
     st.emit_from = "FACE"
-    st.normal_factor = 3.5
+    st.normal_factor = 6.0
     st.factor_random = 0.6
     st.brownian_factor = 0.6
     st.drag_factor = 0.3
@@ -113,15 +113,15 @@ def add_force_fields(scene, emitter):
     bpy.ops.object.effector_add(type="TURBULENCE", location=(emitter.location.x, 0.0, 4.0))
     turb = bpy.context.active_object
     turb.name = "Smoke Turbulence"
-    turb.field.strength = 6.0
-    turb.field.size = 1.6
+    turb.field.strength = 2.5
+    turb.field.size = 3.0
     turb.field.flow = 0.0
     turb.field.seed = 3
     bpy.ops.object.effector_add(type="WIND", location=(emitter.location.x - 4.0, 0.0, 3.0),
                                 rotation=(0.0, math.radians(90.0), 0.0))  # blows along +X
     wind = bpy.context.active_object
     wind.name = "Smoke Wind"
-    wind.field.strength = 1.2
+    wind.field.strength = 3.0
     return turb, wind
 
 
