@@ -8,7 +8,8 @@ Two kinds:
   and rise, the cloud drifts with the wind, the noise evolves). Sampled on a voxel grid
   (:meth:`CloudField.grid`, e.g. for a VDB) or filled with metaballs (:meth:`CloudField.metaballs`:
   large ones inside, small ones at the edge, mass from the field). Makers: :func:`cumulus_field`,
-  :func:`stratocumulus_field`, :func:`cumulonimbus_field`, :func:`cloudscape_field`.
+  :func:`stratocumulus_field`, :func:`cumulonimbus_field`, :func:`cloudscape_field`,
+  :func:`plume_field` (smoke).
 * Quick metaball sets for tests and benchmarks: :func:`cumulus` (metaballs inside a union of
   spheres), :func:`box`, :func:`column`.
 
@@ -510,6 +511,25 @@ def cumulonimbus_field(*, seed: int = 0, height: float = 40.0, base_width: float
                       blend=0.06 * height, turret=0.05 * height, turret_scale=0.1 * height,
                       edge=0.025 * height, wisp=0.6, wisp_scale=0.03 * height,
                       base_softness=0.01 * height)
+
+
+def plume_field(*, seed: int = 0, height: float = 10.0, radius: float = 0.5,
+                spread: float = 0.3, bend: float = 3.0, density: float = 1.5,
+                rise: float = 0.5) -> CloudField:
+    """A smoke plume rising from a source of ``radius`` at the origin: it widens by ``spread``
+    per unit of height, bends ``bend`` units downwind (+x) at the top, and its billows rise
+    through it at ``rise`` units per time unit; strong erosion tears its edge into wisps."""
+    rng = np.random.default_rng(seed)
+    k = 16
+    z = np.linspace(0.0, 1.0, k) ** 1.3 * height
+    r = radius + spread * z
+    x = bend * (z / height) ** 2 + rng.normal(0.0, 0.15, k) * r
+    y = rng.normal(0.0, 0.15, k) * r
+    blobs = Blobs.still(np.stack([x, y, z], 1), np.stack([r, r, 0.9 * r], 1))
+    return CloudField(blobs, seed=seed, density_scale=density, base=0.0, blend=0.6 * radius,
+                      turret=0.5 * radius + 0.12 * spread * height, turret_scale=2.0 * radius,
+                      turret_octaves=3, edge=1.2 * radius, wisp=0.95, wisp_scale=0.8 * radius,
+                      base_softness=0.1, core_power=0.4, churn=rise)
 
 
 @dataclass

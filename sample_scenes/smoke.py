@@ -4,7 +4,8 @@ Left, a particle plume: a small disc emits particles of varied sizes that rise, 
 by a turbulence force field and carried off by a light wind, so the plume breaks into wisps
 instead of standing as a column (the particles themselves are not rendered; the add-on reads the
 alive ones each frame, size as radius). Right, a Volume object reading a VDB sequence ``//smoke_vdb/smoke_####.vdb`` next to the
-.blend: a puff that rises, grows and thins, written here with Blender's bundled ``openvdb`` module
+.blend: a plume from ``cloudmatrix.shapes.plume_field`` (widening, bent downwind, torn into wisps at
+its edge, billows rising through it), written here with Blender's bundled ``openvdb`` module
 (Mantaflow cannot bake in the PyPI bpy; a real Blender's smoke cache is read the same way). The
 add-on places metaballs where the density is, weighted by it.
 
@@ -18,8 +19,6 @@ import math
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from . import _common as c
 
 NAME = "smoke"
@@ -28,43 +27,17 @@ FRAMES = (1, 12)
 PREROLL = 30  # particles start this many frames before the first rendered frame
 
 
-def write_vdb_sequence(folder: Path, frames, n=40, voxel=0.25, seed=4) -> list[Path]:
-    """A rising, growing, thinning puff of smoke as one VDB file a frame (density grid)."""
-    import sys as _sys
+def write_vdb_sequence(folder: Path, frames, voxel=0.2, seed=4) -> list[Path]:
+    """A smoke plume (``cloudmatrix.shapes.plume_field``: widening, bent by the wind, its edge
+    torn into wisps, billows rising through it) as one VDB file a frame, on one voxel box."""
+    import cloudmatrix as cm
 
-    ext = _sys.modules[c.EXT_MODULE]
-    vdb = ext.blender.sources.import_openvdb()
-    rng = np.random.default_rng(seed)
-    blobs = rng.normal(0.0, 1.0, (14, 3)) * (1.2, 1.2, 1.4) + (0, 0, 3.0)
-    sizes = rng.uniform(0.8, 1.6, 14)
-    lift = rng.uniform(0.08, 0.18, 14)
-    g = (np.indices((n, n, n)).reshape(3, -1).T + 0.5) * voxel
-    g = g - (n * voxel / 2, n * voxel / 2, 0.0)
-    folder.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for f in frames:
-        t = f - frames[0]
-        dens = np.zeros(len(g))
-        grow = 1.0 + 0.04 * t
-        for b, s, up in zip(blobs, sizes, lift, strict=True):
-            ctr = b * (1.0 + 0.03 * t) + (0.06 * t, 0.0, up * t)
-            d2 = ((g - ctr) ** 2).sum(1) / (s * grow) ** 2
-            dens += np.exp(-d2) / grow**2
-        # a little turbulence: a few fixed sine waves that drift upward
-        w = np.sin(1.7 * g[:, 0] + 0.5 * t) * np.sin(1.3 * g[:, 1] - 0.3 * t) * np.sin(
-            1.1 * g[:, 2] - 0.4 * t)
-        dens = np.clip(dens * (1.0 + 0.8 * w) - 0.1, 0.0, None)
-        grid = vdb.FloatGrid()
-        grid.copyFromArray(dens.reshape(n, n, n).astype(np.float32), ijk=(0, 0, 0))
-        grid.name = "density"
-        m = np.eye(4)
-        m[:3, :3] *= voxel
-        m[3, :3] = (-n * voxel / 2, -n * voxel / 2, 0.0)  # openvdb: translation in the last row
-        grid.transform = vdb.createLinearTransform(m.tolist())
-        path = folder / f"smoke_{f:04d}.vdb"
-        vdb.write(str(path), grids=[grid])
-        paths.append(path)
-    return paths
+    plume = cm.shapes.plume_field(seed=seed, height=9.0, radius=0.5, spread=0.16, bend=2.5,
+                                  density=1.5, rise=0.6)
+    ts = [float(f - frames[0]) for f in frames]
+    lo, hi = plume.bounds(0.0)  # the skeleton is still: one box for every frame
+    return [c.write_vdb(folder / f"smoke_{f:04d}.vdb", *plume.grid(voxel, t, lo, hi), voxel)
+            for f, t in zip(frames, ts, strict=True)]
 
 
 def add_emitter(scene, quick: bool):
@@ -148,20 +121,19 @@ def build(out_dir, quick: bool = False) -> Path:
 
     # volume sequence: files next to the .blend, referenced relative to it
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_vdb_sequence(out_dir / "smoke_vdb", range(f0, f1 + 1), n=24 if quick else 48,
-                       voxel=0.6 if quick else 0.3)
+    write_vdb_sequence(out_dir / "smoke_vdb", range(f0, f1 + 1), voxel=0.5 if quick else 0.15)
     vol = bpy.data.volumes.new("Smoke Puff")
     vol.filepath = str(out_dir / "smoke_vdb" / f"smoke_{f0:04d}.vdb")
     vol.is_sequence = True
     vol.frame_start = f0
     vol.frame_duration = f1 - f0 + 1
     ob = bpy.data.objects.new("Smoke Puff", vol)
-    ob.location = (4.0, 0.0, -0.5)
+    ob.location = (3.0, 0.0, -0.5)
     scene.collection.objects.link(ob)
     c.invisible_in_render(ob)
     scene.frame_set(f0)
     c.convert(ob, budget_mode="FIXED", budget=600 if quick else 5000, extinction=0.4,
-              density_reference=2.0, density_threshold=0.03, albedo=0.95)
+              density_reference=1.0, density_threshold=0.03, albedo=0.95)
     return c.save(out_dir, NAME)  # relative_remap makes the VDB path //smoke_vdb/...
 
 

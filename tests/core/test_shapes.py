@@ -176,3 +176,23 @@ def test_field_metaballs_are_a_cloud_the_first_pass_lights():
     x = mb.centers[:, 0]
     lit = res.parts[0].scalar
     assert lit[x < np.percentile(x, 20)].mean() > 2 * lit[x > np.percentile(x, 80)].mean()
+
+
+def test_plume_widens_bends_and_boils():
+    """The smoke plume widens with height, leans downwind (+x) at the top, and changes with t
+    while it stays in place (its billows rise through it). Catches a column (no spread, no bend)
+    and a time parameter that does nothing."""
+    f = shapes.plume_field(seed=4, height=9.0, radius=0.5, spread=0.16, bend=2.5)
+    lo, hi = f.bounds(0.0)
+    v0, o = f.grid(0.3, 0.0, lo, hi)
+    v1, _ = f.grid(0.3, 6.0, lo, hi)
+    z = o[2] + np.arange(v0.shape[2]) * 0.3
+    x = o[0] + np.arange(v0.shape[0]) * 0.3
+    inside = v0 > 0.1 * v0.max()
+    width = inside.any(1).sum(0)
+    low, high = (z > 0.5) & (z < 2.5), (z > 6.0) & (z < 8.0)
+    assert width[high].mean() > 1.5 * width[low].mean()
+    cx = [(v0[..., m].sum((1, 2)) * x).sum() / v0[..., m].sum() for m in (low, high)]
+    assert cx[1] - cx[0] > 1.0
+    assert np.abs(v1 - v0).sum() > 0.2 * v0.sum()
+    assert abs(v1.sum() / v0.sum() - 1) < 0.3
