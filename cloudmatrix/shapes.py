@@ -493,7 +493,7 @@ def cumulonimbus_field(*, seed: int = 0, height: float = 40.0, base_width: float
     rng = np.random.default_rng(seed)
     levels = 7
     z = np.linspace(0.1, 0.72, levels) * height
-    r = np.linspace(0.55, 0.4, levels) * base_width * rng.uniform(0.9, 1.1, levels)
+    r = np.linspace(0.62, 0.36, levels) * base_width * rng.uniform(0.9, 1.1, levels)
     x = np.cumsum(rng.uniform(0.0, 0.03, levels)) * height
     tower_c = np.stack([x, rng.uniform(-0.04, 0.04, levels) * base_width, z], 1)
     c, rr = _cauliflower(rng, tower_c, r, 1, 5, 0.5, up=0.0, spread=0.85)
@@ -502,9 +502,9 @@ def cumulonimbus_field(*, seed: int = 0, height: float = 40.0, base_width: float
     u = np.linspace(0.0, 1.0, anvil_n)
     ax = x[-1] + u * anvil_width * 0.75
     anvil_c = np.stack([ax, rng.uniform(-0.05, 0.05, anvil_n) * anvil_width,
-                        (0.86 + 0.04 * u) * height], 1)
-    anvil_a = np.stack([np.full(anvil_n, 0.22 * anvil_width), (0.18 + 0.2 * u) * anvil_width,
-                        (0.12 - 0.05 * u) * height], 1)
+                        (0.84 + 0.08 * u) * height], 1)
+    anvil_a = np.stack([np.full(anvil_n, 0.2 * anvil_width), (0.16 + 0.24 * u) * anvil_width,
+                        (0.16 - 0.11 * u) * height], 1)  # flaring out, thinning downwind
     over_c, over_a = np.array([[x[-1], 0.0, 0.93 * height]]), np.full((1, 3), 0.16 * base_width)
     blobs = Blobs.still(c, axes) + Blobs.still(anvil_c, anvil_a) + Blobs.still(over_c, over_a)
     return CloudField(blobs, seed=seed, density_scale=density, top=height * 1.02,

@@ -1,4 +1,4 @@
-"""A stratocumulus deck seen from below and to the side: rounded cells in a layer with gaps of
+"""A stratocumulus deck seen from below, looking up at it: rounded cells in a layer with gaps of
 blue sky between some of them (``cloudmatrix.shapes.stratocumulus_field``, ~24 000 metaballs).
 A sun at mid elevation behind the deck lights the cell edges; the bases are grey.
 """
@@ -28,7 +28,7 @@ def build(out_dir, quick: bool = False) -> Path:
         sun=dict(azimuth_deg=160, elevation_deg=35, energy=2.5, color=(1.0, 0.95, 0.88)),
         sky=dict(zenith=(0.06, 0.16, 0.52), horizon=(0.45, 0.58, 0.78),
                  ambient=(0.40, 0.50, 0.72), ambient_strength=0.35),
-        camera=dict(location=(0.0, -38.0, 1.5), target=(0.0, 0.0, 7.5), lens=24),
+        camera=dict(location=(0.0, -24.0, 0.5), target=(0.0, 0.0, 11.0), lens=20),
         cloud=dict(name="Deck", albedo=0.99),
     )
 
