@@ -15,7 +15,7 @@ import bpy
 import numpy as np
 
 from .. import cloudmatrix as cm
-from . import bake, nodes, properties, sources
+from . import bake, nodes, sources
 from .sources import SourceError
 
 #: Cycles stops at this many transparent surfaces; a cloud stacks many billboards per pixel
@@ -274,14 +274,14 @@ def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
     if np.any(w != 1.0):  # weighted (volumes): optical depth scales with the density
         mb = cm.Metaballs(smp.centers, smp.radii, density=mb.density * w, albedo=props.albedo)
     ph = phase_settings(props)
-    split = ph["split"] > 0
+    # the physical model's first pass (cm.presets) with the cloud's sample depth; Rayleigh: the
+    # paper's plain first pass
+    model = cm.presets.PHYSICAL_FIRST_PASS if ph["split"] > 0 else {"direct": False}
     kwargs = {
+        **model,
         "pixel_size": pixel_size_for(props, smp.centers, smp.radii),
         "scale": props.scale,
-        "direct": split,
         "sample_depth": ph["sample_depth"],
-        "forward_fraction": properties.SPLIT_FORWARD_FRACTION if split else None,
-        "ring_factor": properties.SPLIT_RING_FACTOR if split else None,
     }
     return mb, kwargs
 
@@ -293,40 +293,17 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
     """
     t0 = time.perf_counter()
     mb, kwargs = first_pass_inputs(props, smp)
-    n = len(mb)
-    split = kwargs["direct"]
     res = cm.first_pass(mb, lights, ambient=ambient, **kwargs)
     t1 = time.perf_counter()
-    light = np.zeros((n, 3), np.float32)
-    direct = np.zeros((n, 3), np.float32)
-    ldir = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (n, 1))
-    best = np.full(n, -1.0)
-    for part in res.parts:
-        rgb = np.asarray(part.rgb, np.float32).reshape(n, 3)
-        light += rgb
-        if split and part.direct is not None:
-            direct += np.asarray(part.direct, np.float32).reshape(n, 3)
-        lum = rgb.sum(1)
-        win = lum > best
-        L = part.light
-        if isinstance(L, cm.PointLight):
-            d = smp.centers[win] - np.asarray(L.position, np.float64)
-            ldir[win] = d / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
-        else:  # one direction for every metaball: no (N, 3) array to build
-            d = np.asarray(L.direction, np.float64)
-            ldir[win] = d / max(np.linalg.norm(d), 1e-12)
-        best = np.where(win, lum, best)
-    amb = (
-        np.zeros((n, 3), np.float32) if res.ambient is None else np.asarray(res.ambient, np.float32)
-    )
+    pa = cm.point_attributes(res, mb)
     arrays = {
         "P": smp.centers,
-        "cm_radius": smp.radii,
-        "cm_tau": mb.density * mb.sigma * math.sqrt(2.0 * math.pi),  # peak optical depth
-        "cm_light": light,
-        "cm_direct": direct,
-        "cm_light_dir": ldir,
-        "cm_ambient": amb.reshape(n, 3),
+        "cm_radius": pa.radius,
+        "cm_tau": pa.tau,
+        "cm_light": pa.light,
+        "cm_direct": pa.direct,
+        "cm_light_dir": pa.light_dir,
+        "cm_ambient": pa.ambient,
     }
     if timings is not None:
         timings["first_pass_ms"] = (t1 - t0) * 1e3

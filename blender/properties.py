@@ -3,7 +3,7 @@
 ``Object.cloudmatrix`` serves both clouds (``is_cloud``) and lights (``use_light``: whether a Sun or
 Point light counts for clouds). Values that a render needs (source, settings, the resolved budget and
 matrix element size, the bake folder) live here so they are saved in the .blend; runtime statistics
-(milliseconds, matrix size) live in ``handlers.STATS`` and are not saved.
+(milliseconds, matrix size) live in ``lighting.STATS`` and are not saved.
 """
 
 from __future__ import annotations
@@ -31,9 +31,6 @@ SPLIT_DIFFUSE_G = _FIT.diffuse_g
 SPLIT_DIFFUSE_GAIN = _FIT.diffuse_gain
 #: where inside a metaball its light is taken for pass two (1 = after it, 0 = as it arrives)
 SPLIT_SAMPLE_DEPTH = cm.presets.PHYSICAL_FIRST_PASS["sample_depth"]
-#: first-pass constants of the fitted model (not exposed: they go with the fitted lobe)
-SPLIT_FORWARD_FRACTION = cm.presets.PHYSICAL_FIRST_PASS["forward_fraction"]
-SPLIT_RING_FACTOR = cm.presets.PHYSICAL_FIRST_PASS["ring_factor"]
 
 PHASE_MODELS = (
     (

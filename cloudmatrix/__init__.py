@@ -6,7 +6,14 @@ it runs in tests, scripts and inside Blender alike.
 
 from . import budget, fill, kernels, presets, shapes
 from .composite import Camera, SplitPhase, composite, shade
-from .first_pass import FirstPassResult, LightPart, default_pixel_size, first_pass
+from .first_pass import (
+    FirstPassResult,
+    LightPart,
+    PointAttributes,
+    default_pixel_size,
+    first_pass,
+    point_attributes,
+)
 from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 
@@ -20,11 +27,13 @@ __all__ = [
     "SplitPhase",
     "budget",
     "composite",
+    "PointAttributes",
     "PointLight",
     "default_pixel_size",
     "fill",
     "first_pass",
     "kernels",
+    "point_attributes",
     "presets",
     "shade",
     "shapes",

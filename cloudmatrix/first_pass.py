@@ -11,7 +11,7 @@ from . import kernels
 from .layout import Layout, make_layout
 from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
-from .optics import hg_forward_fraction
+from .optics import hg_forward_fraction, luminance, peak_optical_depth
 from .sweep import DTYPE, FastPlan, LoopPlan, reference_sweep
 
 METHODS = ("fast", "reference")
@@ -257,3 +257,53 @@ def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size
         value = sweeper.run(diff, reverse=True)
     room = np.maximum(1.0 - total_lum / s_amb, 0.0)
     return np.minimum(value, room)[:, None] * ambient.rgb
+
+
+@dataclass
+class PointAttributes:
+    """What pass two reads of each metaball (input order): the billboard shader's per-point
+    inputs. radius and tau (peak optical depth) are (N,) float64; the rest (N, 3) float32."""
+
+    radius: np.ndarray
+    tau: np.ndarray
+    light: np.ndarray      # light from the direct lights, summed over the parts
+    direct: np.ndarray     # its unscattered share (zeros without first_pass(direct=True))
+    light_dir: np.ndarray  # unit travel direction of the light that gives the metaball most
+    ambient: np.ndarray    # zeros without an ambient
+
+
+def _travel(light, centers) -> np.ndarray:
+    if isinstance(light, PointLight):
+        d = centers - np.asarray(light.position, np.float64)
+        return d / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
+    d = np.asarray(light.direction, np.float64)  # one direction for all: no (N, 3) array
+    return d / max(np.linalg.norm(d), 1e-12)
+
+
+def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttributes:
+    """The per-metaball arrays of a first pass for a one-direction shader: the summed light
+    and, per metaball, the travel direction of the part that adds the most luminance there
+    (luminance, the core's rule for ranking lights; the earlier part keeps a tie; straight
+    down when there is no light)."""
+    n = len(metaballs)
+    light = np.zeros((n, 3), np.float32)
+    direct = np.zeros((n, 3), np.float32)
+    light_dir = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (n, 1))
+    best = np.full(n, -1.0)
+    for part in result.parts:
+        rgb = np.asarray(part.rgb, np.float32).reshape(n, 3)
+        light += rgb
+        if part.direct is not None:
+            direct += np.asarray(part.direct, np.float32).reshape(n, 3)
+        lum = luminance(rgb)
+        win = lum > best
+        travel = _travel(part.light, metaballs.centers)
+        light_dir[win] = travel[win] if travel.ndim == 2 else travel
+        best = np.where(win, lum, best)
+    ambient = np.zeros((n, 3), np.float32) if result.ambient is None else result.ambient
+    return PointAttributes(
+        radius=metaballs.radii,
+        tau=peak_optical_depth(metaballs.density, metaballs.radii),
+        light=light, direct=direct, light_dir=light_dir,
+        ambient=np.asarray(ambient, np.float32).reshape(n, 3),
+    )

@@ -118,9 +118,10 @@ def test_eevee_matches_core_compositor(cloud_scene, tmp_path, model):
 
 
 def _core_split_image(ext, cloud, scene):
-    """The core's own pass two for the cloud's metaballs: first_pass(direct=True) and
-    composite(phase=SplitPhase) with the cloud's settings (independent of the shader's
-    attributes other than the metaballs themselves)."""
+    """The core's own pass two for the cloud's metaballs: the physical model's first pass
+    (``cm.presets.PHYSICAL_FIRST_PASS``, direct=True) and composite(phase=SplitPhase) with the
+    cloud's settings (independent of the shader's attributes other than the metaballs
+    themselves)."""
     props, lighting = cloud.cloudmatrix, ext.blender.lighting
     core = ext.cloudmatrix  # the add-on's copy of the core: its light classes are gathered here
     p = h.positions(cloud).astype(np.float64)
@@ -136,10 +137,7 @@ def _core_split_image(ext, cloud, scene):
         ambient=ambient,
         pixel_size=lighting.pixel_size_for(props, p, radius),
         scale=props.scale,
-        direct=True,
-        sample_depth=props.sample_depth,
-        forward_fraction=ext.blender.properties.SPLIT_FORWARD_FRACTION,
-        ring_factor=ext.blender.properties.SPLIT_RING_FACTOR,
+        **{**core.presets.PHYSICAL_FIRST_PASS, "sample_depth": props.sample_depth},
     )
     phase = core.SplitPhase(props.direct_g, props.diffuse_g, props.diffuse_gain)
     return core.composite(mb, res, _core_camera(scene), phase=phase)
