@@ -13,6 +13,9 @@ machine that has the .blend and its cache folder. Source edits after a bake do n
 signature: they mark the bake stale (:func:`stale_reason`, shown in the panels); bake again or
 delete the bake. A file of another format version is never read: the frame is
 lit live and the problem is reported (printed once, and in the cloud's status) until it is baked again.
+
+This module is the format and its bookkeeping only; ``lighting.update_cloud`` reads it, and
+``baking`` (above lighting and the handlers) drives a bake frame by frame.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import bpy
 import numpy as np
 
 from . import nodes
+from .readers import is_animated
 
 #: 2: the split phase model's channels (cm_split, cm_g_*, cm_diffuse_gain, cm_direct.*)
 #: 3: no per-cloud constants (cm_albedo, cm_phase, cm_split, cm_g_*, cm_diffuse_gain): 17 channels
@@ -157,39 +161,7 @@ def clear(cloud) -> int:
     return removed
 
 
-def bake_steps(context, cloud, start: int, end: int):
-    """Generator: bake frames ``start..end`` one per step, yielding (done, total).
-
-    Each step sets the frame (the frame handler is held off), updates the cloud live and writes its
-    file; closing the generator early (cancel) keeps the frames already written and marks the
-    baked range up to the last complete frame. The original frame is restored at the end.
-    """
-    from . import handlers, lighting
-
-    scene = context.scene
-    props = cloud.cloudmatrix
-    old_frame = scene.frame_current
-    total = end - start + 1
-    clear(cloud)
-    done_end = start - 1
-    try:
-        with handlers.suspended():
-            for i, frame in enumerate(range(start, end + 1)):
-                scene.frame_set(frame)
-                dg = context.evaluated_depsgraph_get()
-                lighting.update_cloud(cloud, scene, dg, force=True, use_cache=False)
-                _l, _a, sig = lighting.frame_signature(cloud, scene, dg)
-                write_frame(cloud, frame, lighting.read_cloud(cloud), sig)
-                done_end = frame
-                yield i + 1, total
-    finally:
-        props.baked_start, props.baked_end = start, done_end
-        scene.frame_set(old_frame)
-        props.baked_settings = settings_digest(cloud, scene)
-        props.baked_source = source_fingerprint(props.source)
-
-
-# --------------------------------------------------------------------------- bake all, stale bakes
+# --------------------------------------------------------------------------- what a bake was made from
 
 #: cloud settings that do not change what a bake holds (the rest, present and future, do)
 NOT_BAKED = frozenset(
@@ -300,11 +272,9 @@ def source_fingerprint(src) -> str:
     itself). '' without a source."""
     if src is None:
         return ""
-    from . import sources
-
     data = src.data
     vals = [src.type, tuple(_rna_values(m) for m in src.modifiers)]
-    if not sources.is_animated(src):
+    if not is_animated(src):
         vals.append(_value(src.matrix_world))
     if src.type == "MESH":
         vals += [len(data.polygons), _array_hash(data.vertices, "co", 3)]
@@ -343,19 +313,3 @@ def refresh_source_fingerprints() -> None:
         props = ob.cloudmatrix
         if props.is_cloud and props.baked_source and not props.bake_stale and is_baked(ob):
             props.baked_source = source_fingerprint(props.source)
-
-
-def bake_all_steps(context, clouds):
-    """Generator: bake each cloud over its :func:`bake_range` one after another, yielding
-    (frames done, frames in all); closing it keeps what was written (see :func:`bake_steps`)."""
-    ranges = [bake_range(c, context.scene) for c in clouds]
-    total = sum(max(0, e - s + 1) for s, e in ranges)
-    done = 0
-    for cloud, (start, end) in zip(clouds, ranges, strict=True):
-        steps = bake_steps(context, cloud, start, end)
-        try:
-            for _i, _n in steps:
-                done += 1
-                yield done, total
-        finally:
-            steps.close()

@@ -29,7 +29,7 @@ import time
 import bpy
 from bpy.app.handlers import persistent
 
-from . import bake, lighting, nodes, sources
+from . import bake, lighting, nodes, properties, render_checks, source_visibility, sources
 
 _suspend = 0
 _pending = False
@@ -59,8 +59,9 @@ def _report_once(msg: str) -> None:
         print(f"CloudMatrix: {msg}")
 
 
-def update_scene(scene, depsgraph, *, live_only: bool) -> dict:
-    """Update every cloud of ``scene``; returns {cloud name: what was done or the error}."""
+def update_clouds(scene, depsgraph, *, live_only: bool) -> dict:
+    """Update every cloud of ``scene``: {cloud name: its ``lighting.CloudUpdate``, or the error
+    message, or 'not live'}."""
     out = {}
     for cloud in lighting.clouds(scene):
         if live_only and not cloud.cloudmatrix.live:
@@ -74,13 +75,30 @@ def update_scene(scene, depsgraph, *, live_only: bool) -> dict:
     return out
 
 
+def outcome(update) -> str:
+    """'cache', 'relit', 'skipped', 'not live' or the error of one :func:`update_clouds` value."""
+    return update.outcome if isinstance(update, lighting.CloudUpdate) else update
+
+
+def update_scene(scene, depsgraph, *, live_only: bool) -> dict[str, str]:
+    """Update every cloud of ``scene``; returns {cloud name: :func:`outcome`}."""
+    return {n: outcome(u) for n, u in update_clouds(scene, depsgraph, live_only=live_only).items()}
+
+
+#: callables ``(scene, updates)`` told after each frame-change update (``updates`` as
+#: :func:`update_clouds` returns them); ``tools/render.py`` logs what each frame did with one
+FRAME_LISTENERS: list = []
+
+
 @persistent
 def on_frame_change(scene, depsgraph=None):
     if _suspend:
         return
     # In a render or in background mode every frame must be right; in the viewport `live` decides.
     interactive = not (bpy.app.background or _rendering())
-    update_scene(scene, depsgraph, live_only=interactive)
+    updates = update_clouds(scene, depsgraph, live_only=interactive)
+    for listener in FRAME_LISTENERS:
+        listener(scene, updates)
 
 
 def request_update() -> None:
@@ -142,8 +160,6 @@ def _is_trigger(id_, sources: set[str]) -> bool:
 
 
 def _restore_hidden_sources():
-    from . import source_visibility
-
     scene = bpy.context.scene
     if scene is not None:
         source_visibility.restore_unclaimed(scene)
@@ -154,8 +170,6 @@ def _restore_hidden_sources():
 def on_depsgraph_update(scene, depsgraph):
     if _rendering() or _suspend:
         return
-    from . import source_visibility
-
     if source_visibility.unclaimed() and not bpy.app.timers.is_registered(_restore_hidden_sources):
         bpy.app.timers.register(_restore_hidden_sources, first_interval=0.0)  # a deleted cloud
     cl = lighting.clouds(scene)
@@ -173,8 +187,6 @@ def on_depsgraph_update(scene, depsgraph):
 def on_render_init(scene, *_args):
     """Console warnings a render should not start silently with (no light; in ``-b`` an
     unbaked particle simulation)."""
-    from . import render_checks
-
     for msg in render_checks.render_warnings(scene, bpy.app.background):
         print(f"CloudMatrix WARNING: {msg}")
 
@@ -187,8 +199,6 @@ def on_undo(*_args):
 
 @persistent
 def on_load_post(*_args):
-    from . import source_visibility
-
     if bpy.context.scene is not None:
         source_visibility.restore_unclaimed(bpy.context.scene)
     lighting.forget()
@@ -214,6 +224,8 @@ def register() -> None:
     for lst, fn in HANDLERS:
         if fn not in lst:
             lst.append(fn)
+    if request_update not in properties.ON_CHANGE:
+        properties.ON_CHANGE.append(request_update)
 
 
 def unregister() -> None:
@@ -221,6 +233,8 @@ def unregister() -> None:
     for lst, fn in reversed(HANDLERS):
         while fn in lst:
             lst.remove(fn)
+    while request_update in properties.ON_CHANGE:
+        properties.ON_CHANGE.remove(request_update)
     for fn in (_timer, _restore_hidden_sources):
         if bpy.app.timers.is_registered(fn):
             bpy.app.timers.unregister(fn)

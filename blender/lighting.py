@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
@@ -318,6 +319,19 @@ class CloudError(ValueError):
     """A cloud that cannot be updated; the message names the cloud and the problem."""
 
 
+@dataclass
+class CloudUpdate:
+    """What :func:`update_cloud` did: ``outcome`` 'cache' (read the bake), 'relit' (first pass) or
+    'skipped' (nothing changed); ``signature`` the frame signature (:func:`frame_signature`);
+    ``arrays`` the cloud state the mesh holds now (:func:`write_cloud`'s input; None when
+    skipped); ``first_pass_ms`` what the first pass took (0 unless relit)."""
+
+    outcome: str
+    signature: str
+    arrays: dict | None = None
+    first_pass_ms: float = 0.0
+
+
 def frame_signature(cloud, scene, depsgraph):
     """(lights, ambient, signature string) that decides whether a cached frame is valid."""
     props = cloud.cloudmatrix
@@ -347,11 +361,12 @@ def _live_status(cloud, lights) -> str:
     return "ok" if lights else "no Sun/Point light counts: ambient only"
 
 
-def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, refit=False) -> str:
+def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True,
+                 refit=False) -> CloudUpdate:
     """Bring one cloud up to date for the scene's current frame.
 
-    Returns what was done: ``'cache'`` (read the bake), ``'relit'`` (first pass),
-    ``'skipped'`` (nothing changed). Raises :class:`CloudError` naming the cloud.
+    Returns what was done and written (:class:`CloudUpdate`). Raises :class:`CloudError` naming
+    the cloud.
     """
     props = cloud.cloudmatrix
     frame = scene.frame_current
@@ -378,20 +393,21 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
                     frame=frame,
                     cache_ms=(time.perf_counter() - t0) * 1e3,
                 )
-                return "cache"
+                return CloudUpdate("cache", sig, arrays)
 
         t_src = time.perf_counter()
         smp = sources.sample(props, depsgraph, frame)
         key = (smp.key(), sig)
         if not force and state.get("key") == key:
-            return "skipped"
+            return CloudUpdate("skipped", sig)
         timings = {"source_ms": (time.perf_counter() - t_src) * 1e3}
         if not len(smp):  # particles not born yet: an empty cloud until they are
-            write_cloud(cloud, empty_arrays(), depsgraph)
+            arrays = empty_arrays()
+            write_cloud(cloud, arrays, depsgraph)
             state["key"] = key
             stats.update(count=0, matrix="-", ms=0.0, status=f"no particles alive at frame "
                          f"{frame}", frame=frame)
-            return "relit"
+            return CloudUpdate("relit", sig, arrays)
         arrays, res = light_cloud(props, smp, lights, ambient, timings)
         t_write = time.perf_counter()
         write_cloud(cloud, arrays, depsgraph)
@@ -408,7 +424,7 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
             total_ms=(time.perf_counter() - t0) * 1e3,
             **timings,
         )
-        return "relit"
+        return CloudUpdate("relit", sig, arrays, ms)
     except (SourceError, ValueError) as e:
         msg = f"Cloud '{cloud.name}': {e}"
         stats.update(status=msg, frame=frame)

@@ -20,6 +20,7 @@ from bpy.props import (
 )
 
 from .. import cloudmatrix as cm
+from . import source_visibility
 
 #: Defaults of the split (physical) model: the constants fitted against a path tracer
 #: (cloudmatrix.presets, docs/evaluation.md).
@@ -55,15 +56,17 @@ SOURCE_KINDS = (
 )
 
 
-def _changed(self, context):
-    from . import handlers
+#: called (no arguments) when a setting the lighting reads changes; the handlers add their
+#: throttled relight here at register, so the settings need not import what they trigger
+ON_CHANGE: list = []
 
-    handlers.request_update()
+
+def _changed(self, context):
+    for fn in ON_CHANGE:
+        fn()
 
 
 def _hide_source_changed(self, context):
-    from . import source_visibility
-
     cloud = self.id_data
     scene = context.scene if context is not None and context.scene else bpy.context.scene
     source_visibility.apply(cloud, scene)

@@ -3,6 +3,9 @@ Info report on convert, and on the console when a render starts (``render_init``
 
 from __future__ import annotations
 
+from . import lighting, sources
+from .readers import particles
+
 NO_LIGHT = (
     "no Sun or Point light lights the clouds (none in the scene, or all off in CloudMatrix "
     "Lights or disabled in renders): they get ambient light only"
@@ -10,17 +13,12 @@ NO_LIGHT = (
 
 
 def no_light_warning(scene) -> str | None:
-    from . import lighting
-
     lights, _sig = lighting.gather_lights(scene)
     return None if lights else NO_LIGHT
 
 
 def unbaked_warnings(scene) -> list[str]:
     """One line per cloud whose particle source is an unbaked simulation."""
-    from . import lighting, sources
-    from .readers import particles
-
     out = []
     for cloud in lighting.clouds(scene):
         props = cloud.cloudmatrix
@@ -40,8 +38,6 @@ def unbaked_warnings(scene) -> list[str]:
 
 def render_warnings(scene, background: bool) -> list[str]:
     """What to print when a render of ``scene`` starts (``background``: ``blender -b``)."""
-    from . import lighting
-
     if not lighting.clouds(scene):
         return []
     out = []

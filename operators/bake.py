@@ -71,7 +71,7 @@ class CLOUDMATRIX_OT_bake(bpy.types.Operator):
         return not problem
 
     def _prepare(self, context):
-        from ..blender import bake
+        from ..blender import bake, baking
 
         problem = bake_problem(context, self.all_clouds)
         if problem:
@@ -93,9 +93,9 @@ class CLOUDMATRIX_OT_bake(bpy.types.Operator):
                 return None
         if self.all_clouds:
             self._what = f"{len(clouds)} cloud(s)"
-            return bake.bake_all_steps(context, clouds), len(clouds)
+            return baking.bake_all_steps(context, clouds), len(clouds)
         self._what = f"'{clouds[0].name}' frames {start}-{end}"
-        return bake.bake_steps(context, clouds[0], start, end), end - start + 1
+        return baking.bake_steps(context, clouds[0], start, end), end - start + 1
 
     def execute(self, context):
         from ..blender import lighting

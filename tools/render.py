@@ -9,7 +9,8 @@ The add-on is enabled from this working tree (copied into a private user folder)
 from ``--zip``. Writes ``DIR/frame_####.exr`` (linear float RGBA, what the renderer computed) and
 ``DIR/frame_####.png`` (through the file's view transform), then ``DIR/contact_sheet.png``.
 Prints one line per frame: frame, first-pass milliseconds (summed over clouds; ``cache`` when read
-from the bake, ``skip`` when nothing changed), render seconds.
+from the bake, ``skip`` when nothing changed: the outcomes the add-on's frame handler reports),
+render seconds.
 
 Frames are rendered one at a time (``frame_set`` + still render), the same path whether a process
 renders one frame or many, so a frame rendered alone equals that frame of a range (the render-farm
@@ -119,37 +120,47 @@ def clouds(scene) -> list:
 
 
 class FirstPassLog:
-    """What the add-on's frame handler did for each cloud since the last ``take()``: reads its
-    runtime statistics (``lighting.STATS``), which change only when a cloud was relit or read from
-    the bake."""
+    """What the add-on's frame handler did for each cloud since the last ``take()``: the
+    updates it reports to ``handlers.FRAME_LISTENERS`` (a frame may update a cloud more than
+    once: a relight counts over a cache read, a cache read over a skip). A context manager: it
+    listens while open."""
 
     def __init__(self, ext, scene):
-        self.stats = ext.blender.lighting.STATS
+        self.handlers = ext.blender.handlers
         self.names = [c.name for c in clouds(scene)]
-        self.before = self._snapshot()
+        self.seen: dict[str, list] = {n: [] for n in self.names}
 
-    def _snapshot(self):
-        return {n: dict(self.stats.get(n, {})) for n in self.names}
+    def __enter__(self):
+        self.handlers.FRAME_LISTENERS.append(self._heard)
+        return self
+
+    def __exit__(self, *_exc):
+        self.handlers.FRAME_LISTENERS.remove(self._heard)
+
+    def _heard(self, _scene, updates: dict) -> None:
+        for n, u in updates.items():
+            self.seen.setdefault(n, []).append(u)
+
+    def _part(self, n: str, updates: list) -> tuple[str, float | None]:
+        """(text, first-pass ms when relit) for one cloud's updates since the last take."""
+        outcomes = [self.handlers.outcome(u) for u in updates]
+        relit = [u for u in updates if self.handlers.outcome(u) == "relit"]
+        if relit:
+            ms = sum(u.first_pass_ms for u in relit)
+            return f"{n}: {len(relit[-1].arrays['P'])} metaballs {ms:.0f} ms", ms
+        if "cache" in outcomes:
+            return f"{n}: cache", None
+        errors = [o for o in outcomes if o not in ("skipped", "not live")]
+        return (f"{n}: ERROR {errors[-1]}" if errors else f"{n}: skip"), None
 
     def take(self) -> tuple[str, list[str]]:
-        now = self._snapshot()
         total, parts, any_relit = 0.0, [], False
         for n in self.names:
-            st, old = now[n], self.before[n]
-            status = str(st.get("status", ""))
-            if st == old:
-                parts.append(f"{n}: skip")
-            elif status.startswith("baked"):
-                parts.append(f"{n}: cache")
-            elif "ms" in st and st.get("total_ms") != old.get("total_ms"):
-                any_relit = True
-                total += float(st["ms"])
-                parts.append(f"{n}: {st.get('count', '?')} metaballs {float(st['ms']):.0f} ms")
-            else:
-                parts.append(f"{n}: {status}")
-            if status.startswith("Cloud '"):
-                parts[-1] = f"{n}: ERROR {status}"
-        self.before = now
+            text, ms = self._part(n, self.seen.get(n, []))
+            parts.append(text)
+            if ms is not None:
+                any_relit, total = True, total + ms
+        self.seen = {n: [] for n in self.names}
         if any_relit:
             head = f"{total:7.0f} ms"
         elif all(p.endswith(": cache") for p in parts) and parts:
@@ -162,21 +173,22 @@ class FirstPassLog:
 def render_frames(scene, ext, out: Path, frames: range) -> list[dict]:
     """One still render per frame (frame_set, then render): the same code path for one frame or
     many, which is what makes a farm's one-frame-per-process renders equal a local range."""
-    log = FirstPassLog(ext, scene)
     rows = []
-    for f in frames:
-        t0 = time.perf_counter()
-        scene.frame_set(f)
-        t1 = time.perf_counter()
-        exr = out / f"frame_{f:04d}.exr"
-        scene.render.filepath = str(exr.with_suffix(""))
-        bpy.ops.render.render(write_still=True)
-        t2 = time.perf_counter()
-        head, parts = log.take()
-        exr_to_png(scene, exr, exr.with_suffix(".png"))
-        rows.append(dict(frame=f, first_pass=head.strip(), update_s=t1 - t0, render_s=t2 - t1))
-        print(f"frame {f:4d} | first pass {head} | render {t2 - t1:6.2f} s | "
-              f"update {t1 - t0:5.2f} s | {'; '.join(parts)}", flush=True)
+    with FirstPassLog(ext, scene) as log:
+        for f in frames:
+            t0 = time.perf_counter()
+            scene.frame_set(f)
+            t1 = time.perf_counter()
+            exr = out / f"frame_{f:04d}.exr"
+            scene.render.filepath = str(exr.with_suffix(""))
+            bpy.ops.render.render(write_still=True)
+            t2 = time.perf_counter()
+            head, parts = log.take()
+            exr_to_png(scene, exr, exr.with_suffix(".png"))
+            rows.append(dict(frame=f, first_pass=head.strip(), update_s=t1 - t0,
+                             render_s=t2 - t1))
+            print(f"frame {f:4d} | first pass {head} | render {t2 - t1:6.2f} s | "
+                  f"update {t1 - t0:5.2f} s | {'; '.join(parts)}", flush=True)
     return rows
 
 
@@ -202,7 +214,8 @@ def render_animation(scene, ext, out: Path, frames: range) -> list[dict]:
     hs.render_pre.append(pre)
     hs.render_post.append(post)
     try:
-        bpy.ops.render.render(animation=True)
+        with log:
+            bpy.ops.render.render(animation=True)
     finally:
         hs.render_pre.remove(pre)
         hs.render_post.remove(post)

@@ -157,7 +157,7 @@ def test_bake_writes_relative_cache_and_renders_read_it(ext, saved_particles):
 
 def test_bake_cancel_keeps_complete_frames(ext, saved_particles):
     scene, cloud, tmp = saved_particles
-    steps = ext.blender.bake.bake_steps(bpy.context, cloud, 1, 5)
+    steps = ext.blender.baking.bake_steps(bpy.context, cloud, 1, 5)
     assert next(steps) == (1, 5)
     assert next(steps) == (2, 5)
     steps.close()  # what Esc does in the modal operator

@@ -239,7 +239,7 @@ def test_auto_budget_follows_projected_size(ext, lit):
     near = len(cloud.data.vertices)
     h.look_at(lit.camera, location=(0, -60, 0))
     # a camera move alone changes nothing (no resample, no first pass) ...
-    assert ext.blender.lighting.update_cloud(cloud, lit) == "skipped"
+    assert ext.blender.lighting.update_cloud(cloud, lit).outcome == "skipped"
     assert len(cloud.data.vertices) == near
     # ... until the user refits
     assert bpy.ops.cloudmatrix.relight(refit=True) == {"FINISHED"}
