@@ -47,6 +47,11 @@ PHASE_MODELS = (
     ),
 )
 
+METABALL_MODES = (
+    ("FILL", "Fill", "Fill the metaball's shape with small metaballs, as many as the budget"),
+    ("ELEMENTS", "Elements", "One metaball for each element"),
+)
+
 SOURCE_KINDS = (
     ("AUTO", "Auto", "Particles if the object has a particle system, else its object type"),
     ("PARTICLES", "Particles", "The living particles of a particle system, sized by particle size"),
@@ -135,10 +140,7 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     metaball_mode: EnumProperty(
         name="Metaball Mode",
-        items=(
-            ("FILL", "Fill", "Fill the metaball's shape with small metaballs, as many as the budget"),
-            ("ELEMENTS", "Elements", "One metaball for each element"),
-        ),
+        items=METABALL_MODES,
         description="How a metaball source becomes cloud metaballs",
         default="FILL",
         update=_changed,

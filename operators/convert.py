@@ -3,7 +3,7 @@
 import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
-from ..blender.properties import SOURCE_KINDS
+from ..blender.properties import METABALL_MODES, SOURCE_KINDS
 from ._common import convert_problem, in_ui
 
 
@@ -30,12 +30,7 @@ class CLOUDMATRIX_OT_convert(bpy.types.Operator):
         name="Metaball Mode",
         items=(
             ("AUTO", "Auto", "Fill up to 500 elements, one metaball for each element above"),
-            (
-                "FILL",
-                "Fill",
-                "Fill the metaball's shape with small metaballs, as many as the budget",
-            ),
-            ("ELEMENTS", "Elements", "One metaball for each element"),
+            *METABALL_MODES,
         ),
         description="How a metaball source becomes cloud metaballs",
         default="AUTO",

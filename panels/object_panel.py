@@ -33,48 +33,42 @@ class CloudSubPanel(CloudPanel):
     bl_parent_id = "CLOUDMATRIX_PT_object"
 
 
-def _baked_setting(layout, cloud):
-    """Settings a bake holds are greyed out until the bake is deleted."""
-    layout.enabled = draw.settings_enabled(cloud)
-    return layout
+class CloudSettingsPanel(CloudSubPanel):
+    """A sub-panel of settings a bake holds, greyed out until the bake is deleted;
+    ``draw_settings`` (a staticmethod of the subclass) is the ``draw`` function that draws them."""
+
+    draw_settings = None
+
+    def draw(self, context):
+        cloud = draw.active_cloud(context)
+        self.layout.enabled = draw.settings_enabled(cloud)
+        self.draw_settings(self.layout, cloud)
 
 
-class CLOUDMATRIX_PT_source(CloudSubPanel, bpy.types.Panel):
+class CLOUDMATRIX_PT_source(CloudSettingsPanel, bpy.types.Panel):
     bl_label = "Source"
     bl_idname = "CLOUDMATRIX_PT_source"
-
-    def draw(self, context):
-        cloud = draw.active_cloud(context)
-        draw.draw_source(_baked_setting(self.layout, cloud), cloud)
+    draw_settings = staticmethod(draw.draw_source)
 
 
-class CLOUDMATRIX_PT_shading(CloudSubPanel, bpy.types.Panel):
+class CLOUDMATRIX_PT_shading(CloudSettingsPanel, bpy.types.Panel):
     bl_label = "Shading"
     bl_idname = "CLOUDMATRIX_PT_shading"
-
-    def draw(self, context):
-        cloud = draw.active_cloud(context)
-        draw.draw_shading(_baked_setting(self.layout, cloud), cloud)
+    draw_settings = staticmethod(draw.draw_shading)
 
 
-class CLOUDMATRIX_PT_advanced(CloudSubPanel, bpy.types.Panel):
+class CLOUDMATRIX_PT_advanced(CloudSettingsPanel, bpy.types.Panel):
     bl_label = "Advanced"
     bl_idname = "CLOUDMATRIX_PT_advanced"
     bl_parent_id = "CLOUDMATRIX_PT_shading"
     bl_options = {"DEFAULT_CLOSED"}
-
-    def draw(self, context):
-        cloud = draw.active_cloud(context)
-        draw.draw_advanced(_baked_setting(self.layout, cloud), cloud)
+    draw_settings = staticmethod(draw.draw_advanced)
 
 
-class CLOUDMATRIX_PT_detail(CloudSubPanel, bpy.types.Panel):
+class CLOUDMATRIX_PT_detail(CloudSettingsPanel, bpy.types.Panel):
     bl_label = "Detail"
     bl_idname = "CLOUDMATRIX_PT_detail"
-
-    def draw(self, context):
-        cloud = draw.active_cloud(context)
-        draw.draw_detail(_baked_setting(self.layout, cloud), cloud)
+    draw_settings = staticmethod(draw.draw_detail)
 
 
 class CLOUDMATRIX_PT_lighting(CloudSubPanel, bpy.types.Panel):

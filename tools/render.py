@@ -228,11 +228,13 @@ def render_animation(scene, ext, out: Path, frames: range) -> list[dict]:
 def pin_budget(scene, ext, frame: int) -> list[str]:
     """Re-resolve, at one fixed frame, the metaball budget of clouds whose budget inputs changed.
 
-    The add-on resolves a cloud's budget (metaball spacing or particle stride) lazily, on the first
-    update after its inputs change -- the render resolution among them -- and from the source as it
-    is at *that* frame. A ``--size`` override would so give each farm process, starting on its own
-    frame, a different spacing. Resolving at the file's first frame, before any frame renders,
-    makes every process agree.
+    The add-on resolves a cloud's budget lazily, on the first update after its inputs change (a
+    ``--size`` override changes the render resolution, one of them). Resolving is a function of
+    the measurement stored on the cloud, whatever the frame (``sources.resolve``), except where
+    that measurement is missing or stale (a file from before it was stored, a source setting
+    changed since): then the source is measured again at the frame that resolves. Resolving at the
+    file's first frame, before any frame renders, makes every farm process, each starting on its
+    own frame, measure at the same frame and agree.
     """
     sources = ext.blender.sources
     stale = [c.name for c in clouds(scene)
