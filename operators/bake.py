@@ -8,6 +8,7 @@ synchronously and prints one progress line per frame.
 import bpy
 from bpy.props import BoolProperty, IntProperty
 
+from ..blender import baking
 from ._common import active_cloud
 
 SAVE_FIRST = "save the .blend first, the cache is stored next to it"
@@ -71,7 +72,7 @@ class CLOUDMATRIX_OT_bake(bpy.types.Operator):
         return not problem
 
     def _prepare(self, context):
-        from ..blender import bake, baking
+        from ..blender import bake
 
         problem = bake_problem(context, self.all_clouds)
         if problem:

@@ -33,42 +33,42 @@ class CloudSubPanel(CloudPanel):
     bl_parent_id = "CLOUDMATRIX_PT_object"
 
 
-class CloudSettingsPanel(CloudSubPanel):
-    """A sub-panel of settings a bake holds, greyed out until the bake is deleted;
-    ``draw_settings`` (a staticmethod of the subclass) is the ``draw`` function that draws them."""
+def settings_panel_draw(draw_settings):
+    """The ``draw`` method of a sub-panel of settings a bake holds: ``draw_settings(layout,
+    cloud)`` (a ``draw`` function), greyed out until the bake is deleted."""
 
-    draw_settings = None
-
-    def draw(self, context):
+    def draw_panel(self, context):
         cloud = draw.active_cloud(context)
         self.layout.enabled = draw.settings_enabled(cloud)
-        self.draw_settings(self.layout, cloud)
+        draw_settings(self.layout, cloud)
+
+    return draw_panel
 
 
-class CLOUDMATRIX_PT_source(CloudSettingsPanel, bpy.types.Panel):
+class CLOUDMATRIX_PT_source(CloudSubPanel, bpy.types.Panel):
     bl_label = "Source"
     bl_idname = "CLOUDMATRIX_PT_source"
-    draw_settings = staticmethod(draw.draw_source)
+    draw = settings_panel_draw(draw.draw_source)
 
 
-class CLOUDMATRIX_PT_shading(CloudSettingsPanel, bpy.types.Panel):
+class CLOUDMATRIX_PT_shading(CloudSubPanel, bpy.types.Panel):
     bl_label = "Shading"
     bl_idname = "CLOUDMATRIX_PT_shading"
-    draw_settings = staticmethod(draw.draw_shading)
+    draw = settings_panel_draw(draw.draw_shading)
 
 
-class CLOUDMATRIX_PT_advanced(CloudSettingsPanel, bpy.types.Panel):
+class CLOUDMATRIX_PT_advanced(CloudSubPanel, bpy.types.Panel):
     bl_label = "Advanced"
     bl_idname = "CLOUDMATRIX_PT_advanced"
     bl_parent_id = "CLOUDMATRIX_PT_shading"
     bl_options = {"DEFAULT_CLOSED"}
-    draw_settings = staticmethod(draw.draw_advanced)
+    draw = settings_panel_draw(draw.draw_advanced)
 
 
-class CLOUDMATRIX_PT_detail(CloudSettingsPanel, bpy.types.Panel):
+class CLOUDMATRIX_PT_detail(CloudSubPanel, bpy.types.Panel):
     bl_label = "Detail"
     bl_idname = "CLOUDMATRIX_PT_detail"
-    draw_settings = staticmethod(draw.draw_detail)
+    draw = settings_panel_draw(draw.draw_detail)
 
 
 class CLOUDMATRIX_PT_lighting(CloudSubPanel, bpy.types.Panel):

@@ -166,6 +166,33 @@ def test_bake_cancel_keeps_complete_frames(ext, saved_particles):
     assert scene.frame_current == 1
 
 
+def test_frame_handler_reports_what_each_update_wrote(ext, saved_particles):
+    """The frame handler hands ``handlers.FRAME_LISTENERS`` what ``update_cloud`` did and wrote
+    (``tools/render.py`` logs its frames from it). Catches the handler dropping the result again,
+    and an update whose arrays or signature are not those of the mesh and frame (the bake writes
+    them as they are)."""
+    scene, cloud, _tmp = saved_particles
+    handlers, lighting = ext.blender.handlers, ext.blender.lighting
+    heard = []
+    handlers.FRAME_LISTENERS.append(lambda _scene, updates: heard.append(updates[cloud.name]))
+    try:
+        scene.frame_set(2)
+        assert [u.outcome for u in heard] == ["relit"]
+        update = heard[0]
+        np.testing.assert_allclose(update.arrays["P"], h.positions(cloud), atol=1e-5)
+        np.testing.assert_array_equal(update.arrays["cm_light"], h.attr(cloud, "cm_light", 3))
+        dg = bpy.context.evaluated_depsgraph_get()
+        assert update.signature == lighting.frame_signature(cloud, scene, dg)[2]
+        assert update.first_pass_ms > 0
+        assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=3) == {"FINISHED"}
+        heard.clear()
+        scene.frame_set(3)
+        assert [u.outcome for u in heard] == ["cache"]
+        np.testing.assert_array_equal(heard[0].arrays["cm_light"], h.attr(cloud, "cm_light", 3))
+    finally:
+        handlers.FRAME_LISTENERS.pop()
+
+
 def test_bake_needs_a_saved_file(ext, fresh_scene):
     h.add_sun()
     src = h.add_mesh_sphere()
