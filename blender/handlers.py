@@ -3,7 +3,8 @@
 - ``frame_change_post`` (it gets the depsgraph evaluated at the new frame, so particles and VDB
   sequences are current): every cloud is brought up to date with ``lighting.update_cloud``, which
   skips clouds whose source, lights and settings did not change (a camera-only move costs hashes,
-  no first pass) and reads the bake cache where valid. Writing the point attributes there is picked
+  no first pass) and reads the bake cache where valid; each cloud's ``CloudUpdate`` goes to the
+  callables in :data:`FRAME_LISTENERS`. Writing the point attributes there is picked
   up by the render of that frame (Blender re-evaluates after post handlers); nothing here calls
   ``depsgraph.update()`` or ``view_layer.update()``.
 - ``depsgraph_update_post`` (viewport only; never while rendering): when a light, the world or a
