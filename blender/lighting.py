@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
+from dataclasses import dataclass
 
 import bpy
 import numpy as np
@@ -312,14 +313,14 @@ def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
     elif np.any(w != 1.0):  # weighted (volumes): optical depth scales with the density
         mb = cm.Metaballs(smp.centers, smp.radii, density=mb.density * w, albedo=albedo)
     ph = phase_settings(props)
-    split = ph["split"] > 0
+    # the physical model's first pass (cm.presets) with the cloud's sample depth; Rayleigh: the
+    # paper's plain first pass
+    model = cm.presets.PHYSICAL_FIRST_PASS if ph["split"] > 0 else {"direct": False}
     kwargs = {
+        **model,
         "pixel_size": pixel_size_for(props, smp.centers, smp.radii, smp.extent()),
         "scale": props.scale,
-        "direct": split,
         "sample_depth": ph["sample_depth"],
-        "forward_fraction": properties.SPLIT_FORWARD_FRACTION if split else None,
-        "ring_factor": properties.SPLIT_RING_FACTOR if split else None,
     }
     return mb, kwargs
 
@@ -331,40 +332,17 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
     """
     t0 = time.perf_counter()
     mb, kwargs = first_pass_inputs(props, smp)
-    n = len(mb)
-    split = kwargs["direct"]
     res = cm.first_pass(mb, lights, ambient=ambient, **kwargs)
     t1 = time.perf_counter()
-    light = np.zeros((n, 3), np.float32)
-    direct = np.zeros((n, 3), np.float32)
-    ldir = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (n, 1))
-    best = np.full(n, -1.0)
-    for part in res.parts:
-        rgb = np.asarray(part.rgb, np.float32).reshape(n, 3)
-        light += rgb
-        if split and part.direct is not None:
-            direct += np.asarray(part.direct, np.float32).reshape(n, 3)
-        lum = rgb.sum(1)
-        win = lum > best
-        L = part.light
-        if isinstance(L, cm.PointLight):
-            d = smp.centers[win] - np.asarray(L.position, np.float64)
-            ldir[win] = d / np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
-        else:  # one direction for every metaball: no (N, 3) array to build
-            d = np.asarray(L.direction, np.float64)
-            ldir[win] = d / max(np.linalg.norm(d), 1e-12)
-        best = np.where(win, lum, best)
-    amb = (
-        np.zeros((n, 3), np.float32) if res.ambient is None else np.asarray(res.ambient, np.float32)
-    )
+    pa = cm.point_attributes(res, mb)
     arrays = {
         "P": smp.centers,
-        "cm_radius": smp.radii,
-        "cm_tau": mb.density * mb.sigma * math.sqrt(2.0 * math.pi),  # peak optical depth
-        "cm_light": light,
-        "cm_direct": direct,
-        "cm_light_dir": ldir,
-        "cm_ambient": amb.reshape(n, 3),
+        "cm_radius": pa.radius,
+        "cm_tau": pa.tau,
+        "cm_light": pa.light,
+        "cm_direct": pa.direct,
+        "cm_light_dir": pa.light_dir,
+        "cm_ambient": pa.ambient,
     }
     if timings is not None:
         timings["first_pass_ms"] = (t1 - t0) * 1e3
@@ -377,6 +355,19 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
 
 class CloudError(ValueError):
     """A cloud that cannot be updated; the message names the cloud and the problem."""
+
+
+@dataclass
+class CloudUpdate:
+    """What :func:`update_cloud` did: ``outcome`` 'cache' (read the bake), 'relit' (first pass) or
+    'skipped' (nothing changed); ``signature`` the frame signature (:func:`frame_signature`);
+    ``arrays`` the cloud state the mesh holds now (:func:`write_cloud`'s input; None when
+    skipped); ``first_pass_ms`` what the first pass took (0 unless relit)."""
+
+    outcome: str
+    signature: str
+    arrays: dict | None = None
+    first_pass_ms: float = 0.0
 
 
 def frame_signature(cloud, scene, depsgraph):
@@ -409,11 +400,12 @@ def _live_status(cloud, lights) -> str:
     return "ok" if lights else "no Sun/Point light counts: ambient only"
 
 
-def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, refit=False) -> str:
+def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True,
+                 refit=False) -> CloudUpdate:
     """Bring one cloud up to date for the scene's current frame.
 
-    Returns what was done: ``'cache'`` (read the bake), ``'relit'`` (first pass),
-    ``'skipped'`` (nothing changed). Raises :class:`CloudError` naming the cloud.
+    Returns what was done and written (:class:`CloudUpdate`). Raises :class:`CloudError` naming
+    the cloud.
     """
     props = cloud.cloudmatrix
     frame = scene.frame_current
@@ -440,21 +432,22 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
                     frame=frame,
                     cache_ms=(time.perf_counter() - t0) * 1e3,
                 )
-                return "cache"
+                return CloudUpdate("cache", sig, arrays)
 
         t_src = time.perf_counter()
         timings = {}  # source_cached: the sample of the last relight, reused (sources.sample)
         smp = sources.sample(props, depsgraph, frame, timings)
         key = (smp.key(), sig)
         if not force and state.get("key") == key:
-            return "skipped"
+            return CloudUpdate("skipped", sig)
         timings["source_ms"] = (time.perf_counter() - t_src) * 1e3
         if not len(smp):  # particles not born yet: an empty cloud until they are
-            write_cloud(cloud, empty_arrays(), depsgraph)
+            arrays = empty_arrays()
+            write_cloud(cloud, arrays, depsgraph)
             state["key"] = key
             stats.update(count=0, matrix="-", ms=0.0, status=f"no particles alive at frame "
                          f"{frame}", frame=frame)
-            return "relit"
+            return CloudUpdate("relit", sig, arrays)
         arrays, res = light_cloud(props, smp, lights, ambient, timings)
         t_write = time.perf_counter()
         write_cloud(cloud, arrays, depsgraph)
@@ -471,7 +464,7 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True, r
             total_ms=(time.perf_counter() - t0) * 1e3,
             **timings,
         )
-        return "relit"
+        return CloudUpdate("relit", sig, arrays, ms)
     except (SourceError, ValueError) as e:
         msg = f"Cloud '{cloud.name}': {e}"
         stats.update(status=msg, frame=frame)

@@ -3,7 +3,7 @@
 ``Object.cloudmatrix`` serves both clouds (``is_cloud``) and lights (``use_light``: whether a Sun or
 Point light counts for clouds). Values that a render needs (source, settings, the resolved budget and
 matrix element size, the bake folder) live here so they are saved in the .blend; runtime statistics
-(milliseconds, matrix size) live in ``handlers.STATS`` and are not saved.
+(milliseconds, matrix size) live in ``lighting.STATS`` and are not saved.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from bpy.props import (
 )
 
 from .. import cloudmatrix as cm
+from . import source_visibility
 
 #: Defaults of the split (physical) model: the constants fitted against a path tracer
 #: (cloudmatrix.presets, docs/evaluation.md).
@@ -31,9 +32,6 @@ SPLIT_DIFFUSE_G = _FIT.diffuse_g
 SPLIT_DIFFUSE_GAIN = _FIT.diffuse_gain
 #: where inside a metaball its light is taken for pass two (1 = after it, 0 = as it arrives)
 SPLIT_SAMPLE_DEPTH = cm.presets.PHYSICAL_FIRST_PASS["sample_depth"]
-#: first-pass constants of the fitted model (not exposed: they go with the fitted lobe)
-SPLIT_FORWARD_FRACTION = cm.presets.PHYSICAL_FIRST_PASS["forward_fraction"]
-SPLIT_RING_FACTOR = cm.presets.PHYSICAL_FIRST_PASS["ring_factor"]
 
 PHASE_MODELS = (
     (
@@ -49,6 +47,11 @@ PHASE_MODELS = (
     ),
 )
 
+METABALL_MODES = (
+    ("FILL", "Fill", "Fill the metaball's shape with small metaballs, as many as the budget"),
+    ("ELEMENTS", "Elements", "One metaball for each element"),
+)
+
 #: (identifier, name, description, number): a .blend stores the number, so every kind keeps its
 #: own for good and a new kind takes the next free one, wherever it is listed
 SOURCE_KINDS = (
@@ -62,15 +65,17 @@ SOURCE_KINDS = (
 )
 
 
-def _changed(self, context):
-    from . import handlers
+#: called (no arguments) when a setting the lighting reads changes; the handlers add their
+#: throttled relight here at register, so the settings need not import what they trigger
+ON_CHANGE: list = []
 
-    handlers.request_update()
+
+def _changed(self, context):
+    for fn in ON_CHANGE:
+        fn()
 
 
 def _hide_source_changed(self, context):
-    from . import source_visibility
-
     cloud = self.id_data
     scene = context.scene if context is not None and context.scene else bpy.context.scene
     source_visibility.apply(cloud, scene)
@@ -182,10 +187,7 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     metaball_mode: EnumProperty(
         name="Metaball Mode",
-        items=(
-            ("FILL", "Fill", "Fill the metaball's shape with small metaballs, as many as the budget"),
-            ("ELEMENTS", "Elements", "One metaball for each element"),
-        ),
+        items=METABALL_MODES,
         description="How a metaball source becomes cloud metaballs",
         default="FILL",
         update=_changed,

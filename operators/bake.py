@@ -8,6 +8,7 @@ synchronously and prints one progress line per frame.
 import bpy
 from bpy.props import BoolProperty, IntProperty
 
+from ..blender import baking
 from ._common import active_cloud
 
 SAVE_FIRST = "save the .blend first, the cache is stored next to it"
@@ -93,9 +94,9 @@ class CLOUDMATRIX_OT_bake(bpy.types.Operator):
                 return None
         if self.all_clouds:
             self._what = f"{len(clouds)} cloud(s)"
-            return bake.bake_all_steps(context, clouds), len(clouds)
+            return baking.bake_all_steps(context, clouds), len(clouds)
         self._what = f"'{clouds[0].name}' frames {start}-{end}"
-        return bake.bake_steps(context, clouds[0], start, end), end - start + 1
+        return baking.bake_steps(context, clouds[0], start, end), end - start + 1
 
     def execute(self, context):
         from ..blender import lighting

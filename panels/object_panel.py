@@ -33,28 +33,28 @@ class CloudSubPanel(CloudPanel):
     bl_parent_id = "CLOUDMATRIX_PT_object"
 
 
-def _baked_setting(layout, cloud):
-    """Settings a bake holds are greyed out until the bake is deleted."""
-    layout.enabled = draw.settings_enabled(cloud)
-    return layout
+def settings_panel_draw(draw_settings):
+    """The ``draw`` method of a sub-panel of settings a bake holds: ``draw_settings(layout,
+    cloud)`` (a ``draw`` function), greyed out until the bake is deleted."""
+
+    def draw_panel(self, context):
+        cloud = draw.active_cloud(context)
+        self.layout.enabled = draw.settings_enabled(cloud)
+        draw_settings(self.layout, cloud)
+
+    return draw_panel
 
 
 class CLOUDMATRIX_PT_source(CloudSubPanel, bpy.types.Panel):
     bl_label = "Source"
     bl_idname = "CLOUDMATRIX_PT_source"
-
-    def draw(self, context):
-        cloud = draw.active_cloud(context)
-        draw.draw_source(_baked_setting(self.layout, cloud), cloud)
+    draw = settings_panel_draw(draw.draw_source)
 
 
 class CLOUDMATRIX_PT_shading(CloudSubPanel, bpy.types.Panel):
     bl_label = "Shading"
     bl_idname = "CLOUDMATRIX_PT_shading"
-
-    def draw(self, context):
-        cloud = draw.active_cloud(context)
-        draw.draw_shading(_baked_setting(self.layout, cloud), cloud)
+    draw = settings_panel_draw(draw.draw_shading)
 
 
 class CLOUDMATRIX_PT_advanced(CloudSubPanel, bpy.types.Panel):
@@ -62,19 +62,13 @@ class CLOUDMATRIX_PT_advanced(CloudSubPanel, bpy.types.Panel):
     bl_idname = "CLOUDMATRIX_PT_advanced"
     bl_parent_id = "CLOUDMATRIX_PT_shading"
     bl_options = {"DEFAULT_CLOSED"}
-
-    def draw(self, context):
-        cloud = draw.active_cloud(context)
-        draw.draw_advanced(_baked_setting(self.layout, cloud), cloud)
+    draw = settings_panel_draw(draw.draw_advanced)
 
 
 class CLOUDMATRIX_PT_detail(CloudSubPanel, bpy.types.Panel):
     bl_label = "Detail"
     bl_idname = "CLOUDMATRIX_PT_detail"
-
-    def draw(self, context):
-        cloud = draw.active_cloud(context)
-        draw.draw_detail(_baked_setting(self.layout, cloud), cloud)
+    draw = settings_panel_draw(draw.draw_detail)
 
 
 class CLOUDMATRIX_PT_lighting(CloudSubPanel, bpy.types.Panel):
