@@ -101,20 +101,61 @@ def _log1p_small(x):
 RENORMALISE = 20.0
 
 
+# The soft order's state, ``state`` (cells, 3 m) for m matrices (the light, then with m = 2 the
+# unscattered beam): per element and matrix its light v (columns 0..m-1), its recent writers' log
+# change referred to the depth ``zref`` (m..2m-1) and log(v + eps) (2m..3m-1), one cache line for
+# all. Keeping log(v + eps) makes a full-coverage write free of transcendentals: there the new
+# light is far = min(G g - eps, 1) (G = I_p + eps, g the gain undone, from the read), so
+# log(new + eps) = min(log G + log g, log(1 + eps)), and the reference loop's change
+# log((new + eps) / (v + eps)) is that minus the stored log(v + eps).
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _renormalise(state, m, q):
+    """Refer every stored log change to a new depth (``q`` = exp((zref - z) / h))."""
+    for e in range(state.shape[0]):
+        for j in range(m, 2 * m):
+            state[e, j] *= q
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _seen(state, e, j, m, q, cap, eps):
+    """soft_seen for matrix ``j`` at element ``e``: (seen, log gain undone, gain undone)."""
+    undone = min(state[e, m + j] * q, cap)
+    gain = _exp_small(undone)
+    return (state[e, j] + eps) / gain - eps, undone, gain
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _write(state, e, j, m, w, got_eps, log_got_eps, undone, gain, inv_q, eps, log_top):
+    """soft_write for matrix ``j`` at element ``e`` (``got_eps`` = I_p + eps and its log)."""
+    far = min(got_eps * gain - eps, 1.0)
+    if w == 1.0:
+        new = far
+        log_new = min(log_got_eps + undone, log_top)
+    else:
+        old = state[e, j]
+        new = old + w * (far - old)
+        log_new = np.log(new + eps)
+    state[e, m + j] += (log_new - state[e, 2 * m + j]) * inv_q
+    state[e, 2 * m + j] = log_new
+    state[e, j] = new
+
+
 @njit(cache=True, nogil=True)
-def sweep_soft(mats, logs, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp,
-               n_disc, trans, scatter, value, reverse, eps, max_log_gain, gains):
-    """:func:`sweep` with the soft order of ``cloudmatrix.sweep.soft_seen`` / ``soft_write``:
-    ``mats`` (cells, m) holds the light (column 0) and, with m = 2, the unscattered beam;
-    ``logs`` (cells, m) their recent writers' log change. Depth is non-decreasing in processing
-    order, so instead of each element's write depth the loop keeps every change referred to one
-    depth ``zref``: a metaball at z sees it times exp((zref - z) / h), one factor per metaball
-    (the reference loop's exp((at - z) / h) per element, which it clips at exp(-40)).
-    ``gains`` is scratch (widest footprint, m); ``value`` (ranks, 3) gets I_p, D_p and the light
-    arriving at p."""
+def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc,
+               trans, scatter, value, reverse, eps, max_log_gain, scratch):
+    """:func:`sweep` with the soft order of ``cloudmatrix.sweep.soft_seen`` / ``soft_write``, one
+    matrix (``state`` (cells, 3), see above). Depth is non-decreasing in processing order, so
+    instead of each element's write depth the loop keeps every change referred to one depth
+    ``zref``: a metaball at z sees it times exp((zref - z) / h), one factor per metaball (the
+    reference loop's exp((at - z) / h) per element, which it clips at exp(-40)). ``scratch``
+    (widest footprint, 4 or more) keeps the read's gains for the write; ``value`` (ranks, 3)
+    gets I_p, 0 and the light arriving at p."""
     n = centre.shape[0]
-    m = mats.shape[1]
     sign = -1.0 if reverse else 1.0
+    inv_h = 1.0 / soft_depth
+    log_top = np.log(1.0 + eps)
     zref = sign * depth[n - 1 if reverse else 0]
     for i in range(n):
         r = n - 1 - i if reverse else i
@@ -123,41 +164,82 @@ def sweep_soft(mats, logs, depth, soft_depth, centre, cls, off, w_fp, w_disc, ra
         nf = n_fp[c]
         z = sign * depth[r]
         if z - zref > RENORMALISE * soft_depth:
-            q = np.exp((zref - z) / soft_depth)
-            for e in range(logs.shape[0]):
-                for j in range(m):
-                    logs[e, j] *= q
+            _renormalise(state, 1, np.exp((zref - z) * inv_h))
             zref = z
-        q = np.exp((zref - z) / soft_depth)
+        q = np.exp((zref - z) * inv_h)
+        fp = 0.0
+        disc = 0.0
+        for k in range(nf):
+            e = base + off[c, k]
+            seen, undone, gain = _seen(state, e, 0, 1, q, max_log_gain, eps)
+            fp += seen * w_fp[c, k]
+            disc += seen * w_disc[c, k]
+            scratch[k, 0] = undone
+            scratch[k, 1] = gain
+        for k in range(nf, n_disc[c]):
+            seen, undone, gain = _seen(state, base + off[c, k], 0, 1, q, max_log_gain, eps)
+            disc += seen * w_disc[c, k]
+        got = fp * trans[r] + disc * scatter[r]
+        got_eps = got + eps
+        log_got_eps = np.log(got_eps)
+        inv_q = 1.0 / q
+        for k in range(nf):
+            _write(state, base + off[c, k], 0, 1, raw_fp[c, k], got_eps, log_got_eps,
+                   scratch[k, 0], scratch[k, 1], inv_q, eps, log_top)
+        value[r, 0] = got
+        value[r, 2] = fp
+
+
+@njit(cache=True, nogil=True)
+def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp,
+                         n_disc, trans, scatter, value, reverse, eps, max_log_gain, scratch):
+    """:func:`sweep_soft` over the light and the unscattered beam (``state`` (cells, 6)): the
+    beam's Eq. 3 is T_p times its footprint mean. ``value`` gets I_p, D_p and the light
+    arriving at p."""
+    n = centre.shape[0]
+    sign = -1.0 if reverse else 1.0
+    inv_h = 1.0 / soft_depth
+    log_top = np.log(1.0 + eps)
+    zref = sign * depth[n - 1 if reverse else 0]
+    for i in range(n):
+        r = n - 1 - i if reverse else i
+        c = cls[r]
+        base = centre[r]
+        nf = n_fp[c]
+        z = sign * depth[r]
+        if z - zref > RENORMALISE * soft_depth:
+            _renormalise(state, 2, np.exp((zref - z) * inv_h))
+            zref = z
+        q = np.exp((zref - z) * inv_h)
         fp0 = 0.0
         fp1 = 0.0
         disc = 0.0
-        for k in range(n_disc[c]):
+        for k in range(nf):
             e = base + off[c, k]
-            for j in range(m if k < nf else 1):
-                decayed = logs[e, j] * q
-                gain = _exp_small(min(decayed, max_log_gain))
-                seen = (mats[e, j] + eps) / gain - eps
-                if j == 0:
-                    disc += seen * w_disc[c, k]
-                if k < nf:
-                    gains[k, j] = gain
-                    if j == 0:
-                        fp0 += seen * w_fp[c, k]
-                    else:
-                        fp1 += seen * w_fp[c, k]
+            seen0, undone0, gain0 = _seen(state, e, 0, 2, q, max_log_gain, eps)
+            seen1, undone1, gain1 = _seen(state, e, 1, 2, q, max_log_gain, eps)
+            fp0 += seen0 * w_fp[c, k]
+            fp1 += seen1 * w_fp[c, k]
+            disc += seen0 * w_disc[c, k]
+            scratch[k, 0] = undone0
+            scratch[k, 1] = gain0
+            scratch[k, 2] = undone1
+            scratch[k, 3] = gain1
+        for k in range(nf, n_disc[c]):
+            seen0, undone0, gain0 = _seen(state, base + off[c, k], 0, 2, q, max_log_gain, eps)
+            disc += seen0 * w_disc[c, k]
         got0 = fp0 * trans[r] + disc * scatter[r]
         got1 = fp1 * trans[r]
+        got0_eps, got1_eps = got0 + eps, got1 + eps
+        log0, log1 = np.log(got0_eps), np.log(got1_eps)
+        inv_q = 1.0 / q
         for k in range(nf):
             e = base + off[c, k]
             w = raw_fp[c, k]
-            for j in range(m):
-                far = min(((got0 if j == 0 else got1) + eps) * gains[k, j] - eps, 1.0)
-                old = mats[e, j]
-                new = old + w * (far - old)
-                mats[e, j] = new
-                # the change so far, referred to z, plus this write's; stored referred to zref
-                logs[e, j] = logs[e, j] + _log1p_small((new - old) / (old + eps)) / q
+            _write(state, e, 0, 2, w, got0_eps, log0, scratch[k, 0], scratch[k, 1], inv_q, eps,
+                   log_top)
+            _write(state, e, 1, 2, w, got1_eps, log1, scratch[k, 2], scratch[k, 3], inv_q, eps,
+                   log_top)
         value[r, 0] = got0
         value[r, 1] = got1
         value[r, 2] = fp0

@@ -361,22 +361,21 @@ class LoopPlan:
         return out if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
     def _sweep_soft(self, matrix, direct, reverse, stencils):
-        """The soft order (module docstring): light and beam side by side, with their log
-        changes and one depth per element."""
-        mats = matrix[:, None] if direct is None else np.stack([matrix, direct], axis=1)
-        mats = np.ascontiguousarray(mats, dtype=DTYPE)
-        logs = np.zeros_like(mats)
+        """The soft order (module docstring): per element the light (and beam), their recent
+        log changes and log(light + eps), side by side (:mod:`cloudmatrix._numba_sweep`)."""
+        mats = [matrix] if direct is None else [matrix, direct]
+        light = np.stack(mats, axis=1).astype(DTYPE)
+        state = np.concatenate([light, np.zeros_like(light), np.log(light + SOFT_EPS)], axis=1)
         ranked = np.zeros((len(self.order), 3), DTYPE)
-        gains = np.zeros((max(int(self.tables[3].max(initial=0)), 1), mats.shape[1]), DTYPE)
-        self.loop.sweep_soft(mats, logs, self.depth, self.soft_depth, *stencils, ranked, reverse,
-                             SOFT_EPS, SOFT_MAX_BRIGHTENING, gains)
-        matrix[:] = mats[:, 0]
+        scratch = np.zeros((max(int(self.tables[3].max(initial=0)), 1), 4), DTYPE)
+        kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
+        kernel(state, self.depth, self.soft_depth, *stencils, ranked, reverse, SOFT_EPS,
+               SOFT_MAX_BRIGHTENING, scratch)
         out = np.empty_like(ranked)
         out[self.order] = ranked
-        if direct is None:
-            return out[:, 0]
-        direct[:] = mats[:, 1]
-        return out[:, 0], out[:, 1], out[:, 2]
+        for k, m in enumerate(mats):
+            m[:] = state[:, k]
+        return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
 
 def _class_tables(layout: Layout):
