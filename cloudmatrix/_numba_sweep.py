@@ -76,23 +76,45 @@ def sweep_with_beam(both, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, 
 
 
 
-#: below this size exp(x) and log(1 + x) are their Taylor series (error < x^4 / 4 ~ 1e-17):
-#: most of the soft sweep's changes seen are long decayed, and its writes far from the rim small
-SMALL = 1e-4
+#: exp without a library call, so that the loop over a stencil's gains vectorises: exp(x) =
+#: exp(x / 256)^256, the Taylor series of exp(x / 256) to degree 11 (truncation < 1e-18 where
+#: |x| <= EXP_RANGE), squared 8 times (rounding grows to ~3e-14 relative). Gains are undone log
+#: changes, at most log 2 and rarely below -20 (the light's change from 1 to SOFT_EPS); those
+#: below -EXP_RANGE take numpy's exp instead.
+EXP_RANGE = 45.0
+_TAYLOR = tuple(1.0 / float(np.prod(np.arange(1, n + 1))) for n in range(12))
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _exp_small(x):
-    if abs(x) < SMALL:
-        return 1.0 + x * (1.0 + x * (0.5 + x / 6.0))
-    return np.exp(x)
+def _exp_in_range(x):
+    t = _TAYLOR
+    y = x * (1.0 / 256.0)
+    p = t[11]
+    p = p * y + t[10]
+    p = p * y + t[9]
+    p = p * y + t[8]
+    p = p * y + t[7]
+    p = p * y + t[6]
+    p = p * y + t[5]
+    p = p * y + t[4]
+    p = p * y + t[3]
+    p = p * y + t[2]
+    p = p * y + t[1]
+    p = p * y + t[0]
+    for _ in range(8):
+        p *= p
+    return p
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _log1p_small(x):
-    if abs(x) < SMALL:
-        return x * (1.0 - x * (0.5 - x / 3.0))
-    return np.log1p(x)
+def _gains(undone, gain, count, lowest):
+    """gain[:count] = exp(undone[:count]); ``lowest`` is min(undone[:count], 0)."""
+    for k in range(count):
+        gain[k] = _exp_in_range(undone[k])
+    if lowest < -EXP_RANGE:
+        for k in range(count):
+            if undone[k] < -EXP_RANGE:
+                gain[k] = np.exp(undone[k])
 
 
 #: the soft sweep re-refers the stored log changes to the current depth when it has moved this
@@ -107,7 +129,9 @@ RENORMALISE = 20.0
 # all. Keeping log(v + eps) makes a full-coverage write free of transcendentals: there the new
 # light is far = min(G g - eps, 1) (G = I_p + eps, g the gain undone, from the read), so
 # log(new + eps) = min(log G + log g, log(1 + eps)), and the reference loop's change
-# log((new + eps) / (v + eps)) is that minus the stored log(v + eps).
+# log((new + eps) / (v + eps)) is that minus the stored log(v + eps). Per metaball the kernels
+# gather the log changes undone (``scratch`` rows 0 and 2: light, beam), take their exp in one
+# loop over contiguous scratch (rows 1 and 3), then sum and write.
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -119,11 +143,15 @@ def _renormalise(state, m, q):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _seen(state, e, j, m, q, cap, eps):
-    """soft_seen for matrix ``j`` at element ``e``: (seen, log gain undone, gain undone)."""
-    undone = min(state[e, m + j] * q, cap)
-    gain = _exp_small(undone)
-    return (state[e, j] + eps) / gain - eps, undone, gain
+def _undone(state, base, off, c, count, j, m, q, cap, out):
+    """The log change that matrix ``j``'s first ``count`` stencil elements undo, into ``out``;
+    returns the lowest (or 0)."""
+    lowest = 0.0
+    for k in range(count):
+        x = min(state[base + off[c, k], m + j] * q, cap)
+        out[k] = x
+        lowest = min(lowest, x)
+    return lowest
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -142,7 +170,7 @@ def _write(state, e, j, m, w, got_eps, log_got_eps, undone, gain, inv_q, eps, lo
     state[e, j] = new
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
 def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc,
                trans, scatter, value, reverse, eps, max_log_gain, scratch):
     """:func:`sweep` with the soft order of ``cloudmatrix.sweep.soft_seen`` / ``soft_write``, one
@@ -150,47 +178,43 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
     instead of each element's write depth the loop keeps every change referred to one depth
     ``zref``: a metaball at z sees it times exp((zref - z) / h), one factor per metaball (the
     reference loop's exp((at - z) / h) per element, which it clips at exp(-40)). ``scratch``
-    (widest footprint, 4 or more) keeps the read's gains for the write; ``value`` (ranks, 3)
-    gets I_p, 0 and the light arriving at p."""
+    (4, widest stencil); ``value`` (ranks, 3) gets I_p, 0 and the light arriving at p."""
     n = centre.shape[0]
     sign = -1.0 if reverse else 1.0
     inv_h = 1.0 / soft_depth
     log_top = np.log(1.0 + eps)
     zref = sign * depth[n - 1 if reverse else 0]
+    undone, gain = scratch[0], scratch[1]
     for i in range(n):
         r = n - 1 - i if reverse else i
         c = cls[r]
         base = centre[r]
-        nf = n_fp[c]
+        nf, nd = n_fp[c], n_disc[c]
         z = sign * depth[r]
         if z - zref > RENORMALISE * soft_depth:
             _renormalise(state, 1, np.exp((zref - z) * inv_h))
             zref = z
         q = np.exp((zref - z) * inv_h)
+        lowest = _undone(state, base, off, c, nd, 0, 1, q, max_log_gain, undone)
+        _gains(undone, gain, nd, lowest)
         fp = 0.0
         disc = 0.0
-        for k in range(nf):
-            e = base + off[c, k]
-            seen, undone, gain = _seen(state, e, 0, 1, q, max_log_gain, eps)
-            fp += seen * w_fp[c, k]
-            disc += seen * w_disc[c, k]
-            scratch[k, 0] = undone
-            scratch[k, 1] = gain
-        for k in range(nf, n_disc[c]):
-            seen, undone, gain = _seen(state, base + off[c, k], 0, 1, q, max_log_gain, eps)
+        for k in range(nd):
+            seen = (state[base + off[c, k], 0] + eps) / gain[k] - eps
+            fp += seen * w_fp[c, k]  # 0 past the footprint
             disc += seen * w_disc[c, k]
         got = fp * trans[r] + disc * scatter[r]
         got_eps = got + eps
         log_got_eps = np.log(got_eps)
         inv_q = 1.0 / q
         for k in range(nf):
-            _write(state, base + off[c, k], 0, 1, raw_fp[c, k], got_eps, log_got_eps,
-                   scratch[k, 0], scratch[k, 1], inv_q, eps, log_top)
+            _write(state, base + off[c, k], 0, 1, raw_fp[c, k], got_eps, log_got_eps, undone[k],
+                   gain[k], inv_q, eps, log_top)
         value[r, 0] = got
         value[r, 2] = fp
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
 def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp,
                          n_disc, trans, scatter, value, reverse, eps, max_log_gain, scratch):
     """:func:`sweep_soft` over the light and the unscattered beam (``state`` (cells, 6)): the
@@ -201,33 +225,32 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
     inv_h = 1.0 / soft_depth
     log_top = np.log(1.0 + eps)
     zref = sign * depth[n - 1 if reverse else 0]
+    undone0, gain0, undone1, gain1 = scratch[0], scratch[1], scratch[2], scratch[3]
     for i in range(n):
         r = n - 1 - i if reverse else i
         c = cls[r]
         base = centre[r]
-        nf = n_fp[c]
+        nf, nd = n_fp[c], n_disc[c]
         z = sign * depth[r]
         if z - zref > RENORMALISE * soft_depth:
             _renormalise(state, 2, np.exp((zref - z) * inv_h))
             zref = z
         q = np.exp((zref - z) * inv_h)
+        lowest0 = _undone(state, base, off, c, nd, 0, 2, q, max_log_gain, undone0)
+        lowest1 = _undone(state, base, off, c, nf, 1, 2, q, max_log_gain, undone1)
+        _gains(undone0, gain0, nd, lowest0)
+        _gains(undone1, gain1, nf, lowest1)
         fp0 = 0.0
         fp1 = 0.0
         disc = 0.0
         for k in range(nf):
             e = base + off[c, k]
-            seen0, undone0, gain0 = _seen(state, e, 0, 2, q, max_log_gain, eps)
-            seen1, undone1, gain1 = _seen(state, e, 1, 2, q, max_log_gain, eps)
+            seen0 = (state[e, 0] + eps) / gain0[k] - eps
             fp0 += seen0 * w_fp[c, k]
-            fp1 += seen1 * w_fp[c, k]
+            fp1 += ((state[e, 1] + eps) / gain1[k] - eps) * w_fp[c, k]
             disc += seen0 * w_disc[c, k]
-            scratch[k, 0] = undone0
-            scratch[k, 1] = gain0
-            scratch[k, 2] = undone1
-            scratch[k, 3] = gain1
-        for k in range(nf, n_disc[c]):
-            seen0, undone0, gain0 = _seen(state, base + off[c, k], 0, 2, q, max_log_gain, eps)
-            disc += seen0 * w_disc[c, k]
+        for k in range(nf, nd):
+            disc += ((state[base + off[c, k], 0] + eps) / gain0[k] - eps) * w_disc[c, k]
         got0 = fp0 * trans[r] + disc * scatter[r]
         got1 = fp1 * trans[r]
         got0_eps, got1_eps = got0 + eps, got1 + eps
@@ -236,10 +259,8 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
         for k in range(nf):
             e = base + off[c, k]
             w = raw_fp[c, k]
-            _write(state, e, 0, 2, w, got0_eps, log0, scratch[k, 0], scratch[k, 1], inv_q, eps,
-                   log_top)
-            _write(state, e, 1, 2, w, got1_eps, log1, scratch[k, 2], scratch[k, 3], inv_q, eps,
-                   log_top)
+            _write(state, e, 0, 2, w, got0_eps, log0, undone0[k], gain0[k], inv_q, eps, log_top)
+            _write(state, e, 1, 2, w, got1_eps, log1, undone1[k], gain1[k], inv_q, eps, log_top)
         value[r, 0] = got0
         value[r, 1] = got1
         value[r, 2] = fp0

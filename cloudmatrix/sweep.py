@@ -367,7 +367,7 @@ class LoopPlan:
         light = np.stack(mats, axis=1).astype(DTYPE)
         state = np.concatenate([light, np.zeros_like(light), np.log(light + SOFT_EPS)], axis=1)
         ranked = np.zeros((len(self.order), 3), DTYPE)
-        scratch = np.zeros((max(int(self.tables[3].max(initial=0)), 1), 4), DTYPE)
+        scratch = np.zeros((4, max(int(self.tables[4].max(initial=0)), 1)), DTYPE)
         kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
         kernel(state, self.depth, self.soft_depth, *stencils, ranked, reverse, SOFT_EPS,
                SOFT_MAX_BRIGHTENING, scratch)
