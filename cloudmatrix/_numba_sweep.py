@@ -107,14 +107,18 @@ def _exp_in_range(x):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _gains(undone, gain, count, lowest):
-    """gain[:count] = exp(undone[:count]); ``lowest`` is min(undone[:count], 0)."""
+def _gains(undone, gain, inverse, count, lowest):
+    """gain[:count] = exp(undone[:count]) and ``inverse`` its reciprocal; ``lowest`` is
+    min(undone[:count], 0)."""
     for k in range(count):
-        gain[k] = _exp_in_range(undone[k])
+        g = _exp_in_range(undone[k])
+        gain[k] = g
+        inverse[k] = 1.0 / g
     if lowest < -EXP_RANGE:
         for k in range(count):
             if undone[k] < -EXP_RANGE:
                 gain[k] = np.exp(undone[k])
+                inverse[k] = 1.0 / gain[k]
 
 
 #: the soft sweep re-refers the stored log changes to the current depth when it has moved this
@@ -130,8 +134,9 @@ RENORMALISE = 20.0
 # light is far = min(G g - eps, 1) (G = I_p + eps, g the gain undone, from the read), so
 # log(new + eps) = min(log G + log g, log(1 + eps)), and the reference loop's change
 # log((new + eps) / (v + eps)) is that minus the stored log(v + eps). Per metaball the kernels
-# gather the log changes undone (``scratch`` rows 0 and 2: light, beam), take their exp in one
-# loop over contiguous scratch (rows 1 and 3), then sum and write.
+# gather the log changes undone (``scratch`` rows 0 and 3: light, beam), take their exp and its
+# reciprocal in one loop over contiguous scratch (rows 1, 2 and 4, 5), then sum and write: the
+# full-coverage entries (the first ``n_full`` of a class's footprint) without a branch.
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -156,15 +161,22 @@ def _undone(state, base, off, c, count, j, m, q, cap, out):
 
 @njit(cache=True, nogil=True, inline="always")
 def _write(state, e, j, m, w, got_eps, log_got_eps, undone, gain, inv_q, eps, log_top):
-    """soft_write for matrix ``j`` at element ``e`` (``got_eps`` = I_p + eps and its log)."""
+    """soft_write for matrix ``j`` at element ``e`` (``got_eps`` = I_p + eps and its log),
+    coverage ``w`` < 1."""
     far = min(got_eps * gain - eps, 1.0)
-    if w == 1.0:
-        new = far
-        log_new = min(log_got_eps + undone, log_top)
-    else:
-        old = state[e, j]
-        new = old + w * (far - old)
-        log_new = np.log(new + eps)
+    old = state[e, j]
+    new = old + w * (far - old)
+    log_new = np.log(new + eps)
+    state[e, m + j] += (log_new - state[e, 2 * m + j]) * inv_q
+    state[e, 2 * m + j] = log_new
+    state[e, j] = new
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _write_full(state, e, j, m, got_eps, log_got_eps, undone, gain, inv_q, eps, log_top):
+    """:func:`_write` where the coverage is 1: no log (see above)."""
+    new = min(got_eps * gain - eps, 1.0)
+    log_new = min(log_got_eps + undone, log_top)
     state[e, m + j] += (log_new - state[e, 2 * m + j]) * inv_q
     state[e, 2 * m + j] = log_new
     state[e, j] = new
@@ -172,7 +184,7 @@ def _write(state, e, j, m, w, got_eps, log_got_eps, undone, gain, inv_q, eps, lo
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
 def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc,
-               trans, scatter, value, reverse, eps, max_log_gain, scratch):
+               n_full, trans, scatter, value, reverse, eps, max_log_gain, scratch):
     """:func:`sweep` with the soft order of ``cloudmatrix.sweep.soft_seen`` / ``soft_write``, one
     matrix (``state`` (cells, 3), see above). Depth is non-decreasing in processing order, so
     instead of each element's write depth the loop keeps every change referred to one depth
@@ -184,7 +196,7 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
     inv_h = 1.0 / soft_depth
     log_top = np.log(1.0 + eps)
     zref = sign * depth[n - 1 if reverse else 0]
-    undone, gain = scratch[0], scratch[1]
+    undone, gain, inverse = scratch[0], scratch[1], scratch[2]
     for i in range(n):
         r = n - 1 - i if reverse else i
         c = cls[r]
@@ -196,18 +208,21 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
             zref = z
         q = np.exp((zref - z) * inv_h)
         lowest = _undone(state, base, off, c, nd, 0, 1, q, max_log_gain, undone)
-        _gains(undone, gain, nd, lowest)
+        _gains(undone, gain, inverse, nd, lowest)
         fp = 0.0
         disc = 0.0
         for k in range(nd):
-            seen = (state[base + off[c, k], 0] + eps) / gain[k] - eps
+            seen = (state[base + off[c, k], 0] + eps) * inverse[k] - eps
             fp += seen * w_fp[c, k]  # 0 past the footprint
             disc += seen * w_disc[c, k]
         got = fp * trans[r] + disc * scatter[r]
         got_eps = got + eps
         log_got_eps = np.log(got_eps)
         inv_q = 1.0 / q
-        for k in range(nf):
+        for k in range(n_full[c]):
+            _write_full(state, base + off[c, k], 0, 1, got_eps, log_got_eps, undone[k], gain[k],
+                        inv_q, eps, log_top)
+        for k in range(n_full[c], nf):
             _write(state, base + off[c, k], 0, 1, raw_fp[c, k], got_eps, log_got_eps, undone[k],
                    gain[k], inv_q, eps, log_top)
         value[r, 0] = got
@@ -216,7 +231,8 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
 def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp,
-                         n_disc, trans, scatter, value, reverse, eps, max_log_gain, scratch):
+                         n_disc, n_full, trans, scatter, value, reverse, eps, max_log_gain,
+                         scratch):
     """:func:`sweep_soft` over the light and the unscattered beam (``state`` (cells, 6)): the
     beam's Eq. 3 is T_p times its footprint mean. ``value`` gets I_p, D_p and the light
     arriving at p."""
@@ -225,7 +241,8 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
     inv_h = 1.0 / soft_depth
     log_top = np.log(1.0 + eps)
     zref = sign * depth[n - 1 if reverse else 0]
-    undone0, gain0, undone1, gain1 = scratch[0], scratch[1], scratch[2], scratch[3]
+    undone0, gain0, inverse0 = scratch[0], scratch[1], scratch[2]
+    undone1, gain1, inverse1 = scratch[3], scratch[4], scratch[5]
     for i in range(n):
         r = n - 1 - i if reverse else i
         c = cls[r]
@@ -238,25 +255,29 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
         q = np.exp((zref - z) * inv_h)
         lowest0 = _undone(state, base, off, c, nd, 0, 2, q, max_log_gain, undone0)
         lowest1 = _undone(state, base, off, c, nf, 1, 2, q, max_log_gain, undone1)
-        _gains(undone0, gain0, nd, lowest0)
-        _gains(undone1, gain1, nf, lowest1)
+        _gains(undone0, gain0, inverse0, nd, lowest0)
+        _gains(undone1, gain1, inverse1, nf, lowest1)
         fp0 = 0.0
         fp1 = 0.0
         disc = 0.0
         for k in range(nf):
             e = base + off[c, k]
-            seen0 = (state[e, 0] + eps) / gain0[k] - eps
+            seen0 = (state[e, 0] + eps) * inverse0[k] - eps
             fp0 += seen0 * w_fp[c, k]
-            fp1 += ((state[e, 1] + eps) / gain1[k] - eps) * w_fp[c, k]
+            fp1 += ((state[e, 1] + eps) * inverse1[k] - eps) * w_fp[c, k]
             disc += seen0 * w_disc[c, k]
         for k in range(nf, nd):
-            disc += ((state[base + off[c, k], 0] + eps) / gain0[k] - eps) * w_disc[c, k]
+            disc += ((state[base + off[c, k], 0] + eps) * inverse0[k] - eps) * w_disc[c, k]
         got0 = fp0 * trans[r] + disc * scatter[r]
         got1 = fp1 * trans[r]
         got0_eps, got1_eps = got0 + eps, got1 + eps
         log0, log1 = np.log(got0_eps), np.log(got1_eps)
         inv_q = 1.0 / q
-        for k in range(nf):
+        for k in range(n_full[c]):
+            e = base + off[c, k]
+            _write_full(state, e, 0, 2, got0_eps, log0, undone0[k], gain0[k], inv_q, eps, log_top)
+            _write_full(state, e, 1, 2, got1_eps, log1, undone1[k], gain1[k], inv_q, eps, log_top)
+        for k in range(n_full[c], nf):
             e = base + off[c, k]
             w = raw_fp[c, k]
             _write(state, e, 0, 2, w, got0_eps, log0, undone0[k], gain0[k], inv_q, eps, log_top)

@@ -341,6 +341,7 @@ class LoopPlan:
         self.scatter = np.ascontiguousarray(scatter[self.order], dtype=DTYPE)
         self.depth = np.ascontiguousarray(layout.distance[self.order], dtype=DTYPE)
         self.soft_depth = float(layout.soft_depth)
+        self.n_full = _full_coverage_counts(self.tables[5], self.tables[3])
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None):
         off, w_fp, w_disc, n_fp, n_disc, raw_fp = self.tables
@@ -367,15 +368,23 @@ class LoopPlan:
         light = np.stack(mats, axis=1).astype(DTYPE)
         state = np.concatenate([light, np.zeros_like(light), np.log(light + SOFT_EPS)], axis=1)
         ranked = np.zeros((len(self.order), 3), DTYPE)
-        scratch = np.zeros((4, max(int(self.tables[4].max(initial=0)), 1)), DTYPE)
+        scratch = np.zeros((6, max(int(self.tables[4].max(initial=0)), 1)), DTYPE)
         kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
-        kernel(state, self.depth, self.soft_depth, *stencils, ranked, reverse, SOFT_EPS,
-               SOFT_MAX_BRIGHTENING, scratch)
+        kernel(state, self.depth, self.soft_depth, *stencils[:8], self.n_full, *stencils[8:],
+               ranked, reverse, SOFT_EPS, SOFT_MAX_BRIGHTENING, scratch)
         out = np.empty_like(ranked)
         out[self.order] = ranked
         for k, m in enumerate(mats):
             m[:] = state[:, k]
         return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
+
+
+def _full_coverage_counts(raw_fp, n_fp):
+    """Per class, how many leading footprint entries have coverage 1 (the soft kernels write
+    those without a log)."""
+    past = np.arange(raw_fp.shape[1] + 1)[None, :] >= n_fp[:, None]  # a column past every row
+    partial = np.pad(raw_fp != 1.0, ((0, 0), (0, 1))) | past
+    return np.argmax(partial, axis=1).astype(np.int64)
 
 
 def _class_tables(layout: Layout):
