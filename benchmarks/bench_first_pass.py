@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_first_pass.py [--quick] [--json docs/bench_first_pass.json]
 
 What the add-on runs: ``first_pass(**presets.PHYSICAL_FIRST_PASS)`` (the unscattered beam tracked
-too) with one sun and the sky (Ambient), default pixel size (median metaball 10 px in radius) at
+too, the soft order at its default ``order_softness=0.25``) with one sun and the sky (Ambient), default pixel size (median metaball 10 px in radius) at
 scale 0.5, so footprints are ~5 elements in radius, as in the paper's figures. Two 24 000-metaball
 clouds: ``shapes.cumulus(24000)`` and the same cumulus squeezed to half its size (a compact,
 denser cloud: neighbours half as far apart, twice the metaballs along each light path). Each is
@@ -198,7 +198,8 @@ def main(argv=None):
     names = ["numba", "numpy"] if kernels.available() else ["numpy"]
     report = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                          f"numpy {np.__version__}", "quick": args.quick,
-              "config": "first_pass(**PHYSICAL_FIRST_PASS), sun + Ambient, scale 0.5"}
+              "config": "first_pass(**PHYSICAL_FIRST_PASS), sun + Ambient, scale 0.5, "
+                        "soft order 0.25 (the default)"}
     print(f"# first pass, shipped model, sun + sky, scale 0.5 (~5-element footprints); "
           f"{report['machine']}; kernels: {', '.join(names)}")
     if kernels.available():
