@@ -253,8 +253,20 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
             _renormalise(state, 2, np.exp((zref - z) * inv_h))
             zref = z
         q = np.exp((zref - z) * inv_h)
-        lowest0 = _undone(state, base, off, c, nd, 0, 2, q, max_log_gain, undone0)
-        lowest1 = _undone(state, base, off, c, nf, 1, 2, q, max_log_gain, undone1)
+        lowest0 = 0.0
+        lowest1 = 0.0
+        for k in range(nf):  # both matrices' log changes undone, one pass
+            e = base + off[c, k]
+            x0 = min(state[e, 2] * q, max_log_gain)
+            x1 = min(state[e, 3] * q, max_log_gain)
+            undone0[k] = x0
+            undone1[k] = x1
+            lowest0 = min(lowest0, x0)
+            lowest1 = min(lowest1, x1)
+        for k in range(nf, nd):
+            x0 = min(state[base + off[c, k], 2] * q, max_log_gain)
+            undone0[k] = x0
+            lowest0 = min(lowest0, x0)
         _gains(undone0, gain0, inverse0, nd, lowest0)
         _gains(undone1, gain1, inverse1, nf, lowest1)
         fp0 = 0.0
