@@ -78,7 +78,7 @@ def sweep_with_beam(both, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, 
 
 #: exp without a library call, so that the loop over a stencil's gains vectorises: exp(x) =
 #: exp(x / 256)^256, the Taylor series of exp(x / 256) to degree 11 (truncation < 1e-18 where
-#: |x| <= EXP_RANGE), squared 8 times (rounding grows to ~3e-14 relative). Gains are undone log
+#: |x| <= EXP_RANGE), squared 8 times (rounding grows to ~5e-14 relative). Gains are undone log
 #: changes, at most log 2 and rarely below -20 (the light's change from 1 to SOFT_EPS); those
 #: below -EXP_RANGE take numpy's exp instead.
 EXP_RANGE = 45.0
@@ -160,9 +160,9 @@ def _undone(state, base, off, c, count, j, m, q, cap, out):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _write(state, e, j, m, w, got_eps, log_got_eps, undone, gain, inv_q, eps, log_top):
-    """soft_write for matrix ``j`` at element ``e`` (``got_eps`` = I_p + eps and its log),
-    coverage ``w`` < 1."""
+def _write(state, e, j, m, w, got_eps, gain, inv_q, eps):
+    """soft_write for matrix ``j`` at element ``e`` with coverage ``w`` (``got_eps`` = I_p +
+    eps)."""
     far = min(got_eps * gain - eps, 1.0)
     old = state[e, j]
     new = old + w * (far - old)
@@ -190,7 +190,7 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
     instead of each element's write depth the loop keeps every change referred to one depth
     ``zref``: a metaball at z sees it times exp((zref - z) / h), one factor per metaball (the
     reference loop's exp((at - z) / h) per element, which it clips at exp(-40)). ``scratch``
-    (4, widest stencil); ``value`` (ranks, 3) gets I_p, 0 and the light arriving at p."""
+    (6, widest stencil); ``value`` (ranks, 3) gets I_p, 0 and the light arriving at p."""
     n = centre.shape[0]
     sign = -1.0 if reverse else 1.0
     inv_h = 1.0 / soft_depth
@@ -223,8 +223,7 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
             _write_full(state, base + off[c, k], 0, 1, got_eps, log_got_eps, undone[k], gain[k],
                         inv_q, eps, log_top)
         for k in range(n_full[c], nf):
-            _write(state, base + off[c, k], 0, 1, raw_fp[c, k], got_eps, log_got_eps, undone[k],
-                   gain[k], inv_q, eps, log_top)
+            _write(state, base + off[c, k], 0, 1, raw_fp[c, k], got_eps, gain[k], inv_q, eps)
         value[r, 0] = got
         value[r, 2] = fp
 
@@ -292,8 +291,8 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
         for k in range(n_full[c], nf):
             e = base + off[c, k]
             w = raw_fp[c, k]
-            _write(state, e, 0, 2, w, got0_eps, log0, undone0[k], gain0[k], inv_q, eps, log_top)
-            _write(state, e, 1, 2, w, got1_eps, log1, undone1[k], gain1[k], inv_q, eps, log_top)
+            _write(state, e, 0, 2, w, got0_eps, gain0[k], inv_q, eps)
+            _write(state, e, 1, 2, w, got1_eps, gain1[k], inv_q, eps)
         value[r, 0] = got0
         value[r, 1] = got1
         value[r, 2] = fp0
