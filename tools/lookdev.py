@@ -23,7 +23,7 @@ For the scene at one frame:
    of docs/evaluation.md (``benchmarks.refs.scene.block_error``, linear light), coverage (share of
    pixels with alpha >= 0.5, and the intersection over union of those masks) and times.
 
-FLIP is PyPI ``flip-evaluator`` (pinned in requirements-bench.txt):
+FLIP is PyPI ``flip-evaluator`` (pinned in requirements.txt):
 ``.venv/bin/pip install flip-evaluator==1.7``.
 """
 
@@ -48,7 +48,7 @@ from sample_scenes import _common as common  # noqa: E402
 from tools import render as trender  # noqa: E402
 
 bpy = common.bpy
-FLIP_HINT = "NVIDIA FLIP is missing: .venv/bin/pip install flip-evaluator==1.7 (requirements-bench.txt)"
+FLIP_HINT = "NVIDIA FLIP is missing: .venv/bin/pip install flip-evaluator==1.7 (requirements.txt)"
 
 
 def flip_module():
