@@ -12,20 +12,8 @@ import numpy as np
 import pytest
 
 import cloudmatrix as cm
+from benchmarks.stability import fog_ball
 from cloudmatrix.layout import light_basis
-
-
-def fog_ball(n_target=1743, spacing=0.2):
-    """Lattice points inside a ball, density 1 - r / R: a fog volume filled one metaball per
-    voxel block."""
-    big = spacing * (n_target * 3 / (4 * np.pi)) ** (1 / 3)
-    k = int(np.ceil(big / spacing)) + 1
-    ax = np.arange(-k, k + 1) * spacing
-    pts = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
-    r = np.linalg.norm(pts, axis=1)
-    inside = r < big
-    plain = cm.Metaballs(pts[inside], np.full(inside.sum(), spacing), extinction=0.3)
-    return cm.Metaballs(plain.centers, plain.radii, density=plain.density * (1 - r[inside] / big))
 
 
 def sun(azimuth_deg, elevation_deg=40.0):
