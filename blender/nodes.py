@@ -31,13 +31,15 @@ from __future__ import annotations
 
 import bpy
 
+from ..cloudmatrix import shading
 from ..cloudmatrix.composite import NEAR_FADE
 from . import properties
 
 #: 2: split phase model (cm_split, cm_direct, cm_g_*, cm_diffuse_gain; packs, see SHADER_PACKS)
 #: 3: the per-cloud constants are modifier inputs (CLOUD_CONSTANTS), no longer mesh attributes
 #: 4: near fade (billboards the camera is inside fade out, as cm.composite.near_fade)
-VERSION = 4
+#: 5: the shading formula's nodes generated from cloudmatrix.shading (the compositor's steps)
+VERSION = 5
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -280,89 +282,13 @@ def _build_material(mat) -> None:
     _link(nt, nrm, "Vector", dot, 0)
     _link(nt, geo, "Incoming", dot, 1)
 
-    # Rayleigh phase (Eq. 4): r = 0.75 (1 + cos^2), blended with isotropic by cm_phase:
-    # p = 1 + w (r - 1).
-    cos2 = math("MULTIPLY", 300, -600)
-    _link(nt, dot, "Value", cos2, 0)
-    _link(nt, dot, "Value", cos2, 1)
-    r = math("MULTIPLY_ADD", 300, -400)  # 0.75 cos^2 + 0.75
-    r.inputs[1].default_value = 0.75
-    r.inputs[2].default_value = 0.75
-    _link(nt, cos2, "Value", r, 0)
-    rm1 = math("SUBTRACT", 300, -200, 1.0)
-    _link(nt, r, "Value", rm1, 0)
-    phase = math("MULTIPLY_ADD", 200, 0)  # (r - 1) * w + 1
-    phase.inputs[2].default_value = 1.0
-    _link(nt, rm1, "Value", phase, 0)
-    _link(nt, *phase_w, phase, 1)
-    lit = vmath("SCALE", 400, 200)  # Rayleigh: light * p
-    _link(nt, light, "Vector", lit, 0)
-    _link(nt, phase, "Value", lit, "Scale")
-
-    # Split model (cm.SplitPhase): direct * HG(cos, g_direct)
-    #   + (light - direct) * diffuse_gain * HG(cos, g_diffuse),
-    # HG(c, g) = (1 - g^2) / (1 + g^2 - 2 g c)^1.5 (mean 1 over the sphere, cm.henyey_greenstein).
-    def hg(g_attr, y):
-        g2 = math("MULTIPLY", y, -600)
-        _link(nt, *g_attr, g2, 0)
-        _link(nt, *g_attr, g2, 1)
-        num = math("SUBTRACT", y + 60, -400)  # 1 - g^2
-        num.inputs[0].default_value = 1.0
-        _link(nt, g2, "Value", num, 1)
-        one_g2 = math("ADD", y - 60, -400, 1.0)  # 1 + g^2
-        _link(nt, g2, "Value", one_g2, 0)
-        gc = math("MULTIPLY", y - 120, -600)
-        _link(nt, *g_attr, gc, 0)
-        _link(nt, dot, "Value", gc, 1)
-        base = math("MULTIPLY_ADD", y - 60, -200)  # -2 g c + (1 + g^2)
-        base.inputs[1].default_value = -2.0
-        _link(nt, gc, "Value", base, 0)
-        _link(nt, one_g2, "Value", base, 2)
-        den = math("POWER", y - 60, 0, 1.5)
-        _link(nt, base, "Value", den, 0)
-        val = math("DIVIDE", y, 200)
-        _link(nt, num, "Value", val, 0)
-        _link(nt, den, "Value", val, 1)
-        return val
-
-    hg_direct = hg(g_direct, 1000)
-    hg_diffuse = hg(g_diffuse, 800)
-    direct_lit = vmath("SCALE", 1300, 400)
-    _link(nt, direct, "Vector", direct_lit, 0)
-    _link(nt, hg_direct, "Value", direct_lit, "Scale")
-    scattered = vmath("SUBTRACT", 1200, 200)  # light - direct
-    _link(nt, light, "Vector", scattered, 0)
-    _link(nt, direct, "Vector", scattered, 1)
-    diffuse_w = math("MULTIPLY", 800, 400)
-    _link(nt, hg_diffuse, "Value", diffuse_w, 0)
-    _link(nt, *gain, diffuse_w, 1)
-    diffuse_lit = vmath("SCALE", 1100, 600)
-    _link(nt, scattered, "Vector", diffuse_lit, 0)
-    _link(nt, diffuse_w, "Value", diffuse_lit, "Scale")
-    split_lit = vmath("ADD", 1200, 800)
-    _link(nt, direct_lit, "Vector", split_lit, 0)
-    _link(nt, diffuse_lit, "Vector", split_lit, 1)
-
-    # cm_split * split + (1 - cm_split) * Rayleigh (a mesh without cm_split reads 0: Rayleigh)
-    split_part = vmath("SCALE", 1100, 1000)
-    _link(nt, split_lit, "Vector", split_part, 0)
-    _link(nt, split, "Fac", split_part, "Scale")
-    not_split = math("SUBTRACT", 500, 200)
-    not_split.inputs[0].default_value = 1.0
-    _link(nt, split, "Fac", not_split, 1)
-    ray_part = vmath("SCALE", 400, 400)
-    _link(nt, lit, "Vector", ray_part, 0)
-    _link(nt, not_split, "Value", ray_part, "Scale")
-    lit_all = vmath("ADD", 700, 1200)
-    _link(nt, split_part, "Vector", lit_all, 0)
-    _link(nt, ray_part, "Vector", lit_all, 1)
-
-    summed = vmath("ADD", 300, 1400)
-    _link(nt, lit_all, "Vector", summed, 0)
-    _link(nt, amb, "Vector", summed, 1)
-    color = vmath("SCALE", 300, 1600)  # albedo * (light * phase + ambient), as cm.shade
-    _link(nt, summed, "Vector", color, 0)
-    _link(nt, *albedo, color, "Scale")
+    # The shading formula, one node per step of cloudmatrix.shading (the CPU compositor runs the
+    # same steps): one light (the dominant direction, all light summed), then ambient and albedo.
+    sources = {"cos": (dot, "Value"), "light": (light, "Vector"), "direct": (direct, "Vector"),
+               "ambient": (amb, "Vector"), "split": (split, "Fac"), "rayleigh_weight": phase_w,
+               "g_direct": g_direct, "g_diffuse": g_diffuse, "diffuse_gain": gain,
+               "albedo": albedo}
+    color = _formula_nodes(nt, shading.PHASE_STEPS + shading.FINISH_STEPS, sources, "colour")
 
     # Gaussian opacity: 1 - exp(-tau exp(-b^2 / (2 sigma^2))); the quad spans 4 sigma each way,
     # so b / sigma = 8 |uv - 0.5| and b^2 / (2 sigma^2) = 32 |uv - 0.5|^2.
@@ -390,7 +316,7 @@ def _build_material(mat) -> None:
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)
     emit.inputs["Strength"].default_value = 1.0
-    _link(nt, color, "Vector", emit, "Color")
+    _link(nt, *color, emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
     mix = n.new("ShaderNodeMixShader")
@@ -401,6 +327,24 @@ def _build_material(mat) -> None:
     out = n.new("ShaderNodeOutputMaterial")
     out.location = (2200, 100)
     _link(nt, mix, "Shader", out, "Surface")
+
+
+def _formula_nodes(nt, steps, sources: dict, result: str):
+    """Math / Vector Math nodes for ``steps`` (cloudmatrix.shading.Step) reading ``sources``
+    (name -> (node, output)); returns ``result``'s (node, output). Laid out left to right."""
+    sockets = dict(sources)
+    for i, step in enumerate(steps):
+        node = nt.nodes.new("ShaderNodeVectorMath" if step.vector else "ShaderNodeMath")
+        node.operation = step.op
+        node.location = (-600 + 150 * i, 1600 + 120 * (i % 4))
+        slots = (0, "Scale") if step.op == "SCALE" else (0, 1)
+        for slot, arg in zip(slots, step.args, strict=True):
+            if isinstance(arg, str):
+                _link(nt, *sockets[arg], node, slot)
+            else:
+                node.inputs[slot].default_value = arg
+        sockets[step.out] = (node, "Vector" if step.vector else "Value")
+    return sockets[result]
 
 
 def _up_to_date(idb) -> bool:

@@ -13,10 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import shading
 from .first_pass import FirstPassResult
 from .lights import PointLight
 from .metaballs import Metaballs
-from .optics import henyey_greenstein, peak_optical_depth, rayleigh
+from .optics import peak_optical_depth
 
 #: Billboards stop where their optical depth drops below this.
 TAU_CUTOFF = 1e-3
@@ -93,47 +94,48 @@ class SplitPhase:
     diffuse_gain: float = 1.0
 
 
-def _split_colour(result, centers, to_eye, model: SplitPhase):
-    colour = np.zeros((len(centers), 3))
-    for part in result.parts:
+def _part_values(phase, g):
+    """The shading formula's phase inputs for a ``shade`` phase model (cloudmatrix.shading)."""
+    if isinstance(phase, SplitPhase):
+        return {"split": 1.0, "rayleigh_weight": 0.0, "g_direct": phase.direct_g,
+                "g_diffuse": phase.diffuse_g, "diffuse_gain": phase.diffuse_gain}
+    if phase == "rayleigh":
+        return {"split": 0.0, "rayleigh_weight": 1.0, "g_direct": 0.0, "g_diffuse": 0.0,
+                "diffuse_gain": 0.0}
+    if phase == "hg":  # the split model with all light in its direct lobe
+        return {"split": 1.0, "rayleigh_weight": 0.0, "g_direct": g, "g_diffuse": 0.0,
+                "diffuse_gain": 0.0}
+    raise ValueError(f"phase = {phase!r}: expected 'rayleigh', 'hg' or a callable")
+
+
+def _part_lit(phase, values, part, cos):
+    """One light part's light toward the eye: a callable phase times the light, else the
+    shading formula."""
+    if callable(phase):
+        return part.rgb * phase(cos)[:, None]
+    if isinstance(phase, SplitPhase):
         if part.direct is None:
             raise ValueError("SplitPhase needs first_pass(..., direct=True)")
-        cos = np.einsum("ij,ij->i", _light_travel(part.light, centers), to_eye)
         direct = part.direct.astype(np.float64)
-        colour += direct * henyey_greenstein(cos, model.direct_g)[:, None]
-        colour += (part.rgb - direct) * (model.diffuse_gain
-                                          * henyey_greenstein(cos, model.diffuse_g))[:, None]
-    return colour
+    else:
+        direct = part.rgb
+    return shading.phase_lit({**values, "cos": cos, "light": part.rgb, "direct": direct})
 
 
 def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh", g=0.0):
     """Colour each metaball scatters toward ``eye`` (3,): albedo * (sum of parts * phase +
     ambient). phase: "rayleigh" (Eq. 4), "hg" (Henyey-Greenstein with ``g``), a callable of
-    cos(theta), or a :class:`SplitPhase`. Returns (N, 3) float32."""
+    cos(theta), or a :class:`SplitPhase`. Returns (N, 3) float32. The formula is
+    cloudmatrix.shading's (the node group's too)."""
     centers = metaballs.centers
     to_eye = np.asarray(eye, dtype=np.float64) - centers
     to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-12)
-    if isinstance(phase, SplitPhase):
-        colour = _split_colour(result, centers, to_eye, phase)
-        if result.ambient is not None:
-            colour += result.ambient
-        return (colour * metaballs.albedo[:, None]).astype(np.float32)
-    if phase == "rayleigh":
-        fn = rayleigh
-    elif phase == "hg":
-        def fn(c):
-            return henyey_greenstein(c, g)
-    elif callable(phase):
-        fn = phase
-    else:
-        raise ValueError(f"phase = {phase!r}: expected 'rayleigh', 'hg' or a callable")
-    colour = np.zeros((len(metaballs), 3))
+    values = None if callable(phase) else _part_values(phase, g)
+    lit = np.zeros((len(metaballs), 3))
     for part in result.parts:
         cos = np.einsum("ij,ij->i", _light_travel(part.light, centers), to_eye)
-        colour += part.rgb * fn(cos)[:, None]
-    if result.ambient is not None:
-        colour += result.ambient
-    return (colour * metaballs.albedo[:, None]).astype(np.float32)
+        lit += _part_lit(phase, values, part, cos)
+    return shading.finish(lit, result.ambient, metaballs.albedo).astype(np.float32)
 
 
 def near_fade(distance, radius):

@@ -16,6 +16,7 @@ import pytest
 from conftest import EXT_MODULE
 
 import cloudmatrix as cm
+from cloudmatrix import shading
 
 
 def _core_camera(scene):
@@ -33,13 +34,11 @@ def _core_camera(scene):
     )
 
 
-def _hg(c, g):
-    return (1 - g**2) / (1 + g**2 - 2 * g * c) ** 1.5
-
-
 def _expected_image(cloud, scene):
-    """What the billboards should look like, from the cloud's attributes and the core compositor
-    (the shader's formula for either phase model, written out here)."""
+    """What the billboards should look like, from the cloud's attributes and the core compositor,
+    shaded by the core's steps of the shading formula (cloudmatrix.shading) that the material's
+    nodes were generated from: catches a step translated wrongly into nodes (a swapped operand,
+    a wrong socket, a constant lost) and an attribute that does not reach the shader."""
     p = h.positions(cloud).astype(np.float64)
     radius = h.attr(cloud, "cm_radius").astype(np.float64)
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
@@ -58,12 +57,10 @@ def _expected_image(cloud, scene):
     to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
     cos = np.einsum("ij,ij->i", h.attr(cloud, "cm_light_dir", 3), to_eye)
     light, direct = h.attr(cloud, "cm_light", 3), h.attr(cloud, "cm_direct", 3)
-    rayleigh = light * (1 + w * (0.75 * (1 + cos**2) - 1))[:, None]
-    split = direct * _hg(cos, g_direct)[:, None] + (light - direct) * (
-        gain * _hg(cos, g_diffuse)
-    )[:, None]
-    s = h.instance_attr(cloud, "cm_split")[:, None]
-    colour = albedo[:, None] * (s * split + (1 - s) * rayleigh + h.attr(cloud, "cm_ambient", 3))
+    values = {"cos": cos, "light": light, "direct": direct, "rayleigh_weight": w,
+              "split": h.instance_attr(cloud, "cm_split"), "g_direct": g_direct,
+              "g_diffuse": g_diffuse, "diffuse_gain": gain}
+    colour = shading.finish(shading.phase_lit(values), h.attr(cloud, "cm_ambient", 3), albedo)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     return cm.composite(mb, res, cam, colours=colour.astype(np.float32))
 

@@ -1,0 +1,156 @@
+"""The colour a billboard scatters toward the eye, written once for both pass twos.
+
+The formula is a few lines of arithmetic (:data:`PHASE`, :data:`FINISH`), compiled here into
+:class:`Step` s: one Math or Vector Math operation each, named by the operation identifiers of
+Blender's Math / Vector Math nodes. :func:`evaluate` runs the steps with NumPy (the CPU
+compositor, :func:`cloudmatrix.shade`); the add-on's material builds one node per step
+(``blender/nodes.py``). A change to the formula here changes both.
+
+Inputs (per metaball; a scalar may also be one float for all):
+
+- ``cos``: cosine between the light's travel direction and the direction toward the eye
+- ``light`` (N, 3): light on the metaball before phase; ``direct`` (N, 3): its unscattered share
+- ``split``: 1 = split model (:class:`cloudmatrix.SplitPhase`), 0 = Rayleigh (Eq. 4)
+- ``rayleigh_weight``: Rayleigh phase blended with isotropic (1 = Eq. 4, 0 = isotropic)
+- ``g_direct``, ``g_diffuse``, ``diffuse_gain``: the split model's lobes and gain
+- ``ambient`` (N, 3): ambient light, added without phase; ``albedo``
+
+:data:`PHASE` gives ``lit`` for one light (summed over the lights); :data:`FINISH` turns the
+sum into ``colour`` = albedo * (lit + ambient).
+"""
+
+from __future__ import annotations
+
+import ast
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Henyey-Greenstein phase normalised to mean 1 over the sphere (cloudmatrix.optics)
+_HG = "(1 - {g} * {g}) / (1 + {g} * {g} - 2 * {g} * cos) ** 1.5"
+
+#: one light's scattered light toward the eye: the split model (unscattered beam with the
+#: medium's lobe, already-scattered light with a broader lobe and a gain) or Rayleigh, by split
+PHASE = f"""
+rayleigh = 1 + rayleigh_weight * (0.75 * (1 + cos * cos) - 1)
+hg_direct = {_HG.format(g="g_direct")}
+hg_diffuse = {_HG.format(g="g_diffuse")}
+split_lit = direct * hg_direct + (light - direct) * (diffuse_gain * hg_diffuse)
+lit = split_lit * split + light * (rayleigh * (1 - split))
+"""
+
+#: the lights' summed ``lit`` plus ambient, times albedo
+FINISH = """
+colour = (lit + ambient) * albedo
+"""
+
+SCALAR_INPUTS = ("cos", "split", "rayleigh_weight", "g_direct", "g_diffuse", "diffuse_gain",
+                 "albedo")
+VECTOR_INPUTS = ("light", "direct", "ambient")
+
+
+@dataclass(frozen=True)
+class Step:
+    """``out = op(*args)``. ``op``: a Math node operation (scalars) or, with ``vector``, a Vector
+    Math one (ADD, SUBTRACT of two vectors; SCALE of a vector by a scalar). ``args``: names of
+    inputs or earlier steps, or float constants."""
+
+    out: str
+    op: str
+    args: tuple
+    vector: bool = False
+
+
+_BINARY = {ast.Add: "ADD", ast.Sub: "SUBTRACT", ast.Mult: "MULTIPLY", ast.Div: "DIVIDE",
+           ast.Pow: "POWER"}
+
+
+class _Compiler:
+    """Python expressions -> Steps, each operand typed scalar or vector."""
+
+    def __init__(self, vectors):
+        self.vectors = set(vectors)
+        self.steps: list[Step] = []
+
+    def line(self, target: str, expr: ast.expr) -> None:
+        arg = self.expr(expr, target)
+        if not isinstance(arg, str) or arg != target:
+            raise ValueError(f"shading: '{target}' must be computed, not a copy")
+
+    def expr(self, node, name=None):
+        if isinstance(node, ast.Constant):
+            return float(node.value)
+        if isinstance(node, ast.Name):
+            return node.id
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+            node = ast.BinOp(ast.Constant(-1.0), ast.Mult(), node.operand)
+        if not isinstance(node, ast.BinOp) or type(node.op) not in _BINARY:
+            raise ValueError(f"shading: unsupported expression {ast.unparse(node)!r}")
+        a, b = self.expr(node.left), self.expr(node.right)
+        out = name or f"_t{len(self.steps)}"
+        self.steps.append(self._step(out, _BINARY[type(node.op)], a, b, ast.unparse(node)))
+        return out
+
+    def _step(self, out, op, a, b, text) -> Step:
+        va, vb = self._is_vector(a), self._is_vector(b)
+        if not (va or vb):
+            return Step(out, op, (a, b))
+        self.vectors.add(out)
+        if va and vb and op in ("ADD", "SUBTRACT"):
+            return Step(out, op, (a, b), vector=True)
+        if op == "MULTIPLY" and va != vb:
+            return Step(out, "SCALE", (a, b) if va else (b, a), vector=True)
+        raise ValueError(f"shading: {text!r} is no vector operation of Vector Math")
+
+    def _is_vector(self, arg) -> bool:
+        return isinstance(arg, str) and arg in self.vectors
+
+
+def compile_formula(text: str, vectors=VECTOR_INPUTS) -> tuple[Step, ...]:
+    """Steps of ``text``: lines ``name = expression`` of + - * / ** on names and numbers;
+    ``vectors`` names the vector operands (the results of vector steps are vectors too)."""
+    compiler = _Compiler(vectors)
+    for stmt in ast.parse(text.strip()).body:
+        if not (isinstance(stmt, ast.Assign) and len(stmt.targets) == 1
+                and isinstance(stmt.targets[0], ast.Name)):
+            raise ValueError(f"shading: expected 'name = expression', got {ast.unparse(stmt)!r}")
+        compiler.line(stmt.targets[0].id, stmt.value)
+    return tuple(compiler.steps)
+
+
+#: the compiled formula: PHASE's steps (inputs -> ``lit``), FINISH's (``lit`` -> ``colour``)
+PHASE_STEPS = compile_formula(PHASE)
+FINISH_STEPS = compile_formula(FINISH, vectors=VECTOR_INPUTS + ("lit",))
+
+_NUMPY = {"ADD": np.add, "SUBTRACT": np.subtract, "MULTIPLY": np.multiply, "DIVIDE": np.divide,
+          "POWER": np.power}
+
+
+def _scale(vector, scalar):
+    s = np.asarray(scalar, dtype=np.float64)
+    return vector * (s[..., None] if s.ndim else s)
+
+
+def evaluate(steps, values: dict) -> dict:
+    """Run ``steps`` with NumPy on ``values`` (name -> float, (N,) or (N, 3) array); returns the
+    values with every step's result added."""
+    env = dict(values)
+
+    def arg(a):
+        return env[a] if isinstance(a, str) else a
+
+    for step in steps:
+        a, b = (arg(x) for x in step.args)
+        env[step.out] = _scale(a, b) if step.op == "SCALE" else _NUMPY[step.op](a, b)
+    return env
+
+
+def phase_lit(values: dict) -> np.ndarray:
+    """One light's ``lit`` (N, 3) from the PHASE inputs."""
+    return evaluate(PHASE_STEPS, values)["lit"]
+
+
+def finish(lit, ambient, albedo) -> np.ndarray:
+    """``colour`` (N, 3) = albedo * (lit + ambient); ``ambient`` None adds nothing."""
+    ambient = np.zeros(3) if ambient is None else ambient
+    return evaluate(FINISH_STEPS, {"lit": lit, "ambient": ambient, "albedo": albedo})["colour"]
