@@ -42,6 +42,7 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from benchmarks.refs import cycles_ref  # noqa: E402
 from benchmarks.refs import scene as refscene  # noqa: E402
 from sample_scenes import SCENES  # noqa: E402
 from sample_scenes import _common as common  # noqa: E402
@@ -123,27 +124,9 @@ def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
 
 
 def add_medium(scene, vdb_path, albedo, g, density=1.0, matrix=None):
-    vol = bpy.data.volumes.new("Lookdev Medium")
-    vol.filepath = str(vdb_path)
-    vol.render.precision = "FULL"
-    vol.render.clipping = 0.0
-    ob = bpy.data.objects.new("Lookdev Medium", vol)
-    if matrix is not None:
-        ob.matrix_world = matrix
-    scene.collection.objects.link(ob)
-    mat = bpy.data.materials.new("Lookdev Medium")
-    nt = mat.node_tree
-    nt.nodes.clear()
-    pv = nt.nodes.new("ShaderNodeVolumePrincipled")
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-    pv.inputs["Color"].default_value = (albedo, albedo, albedo, 1.0)
-    pv.inputs["Absorption Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-    pv.inputs["Density"].default_value = float(density)
-    pv.inputs["Density Attribute"].default_value = "density"
-    pv.inputs["Anisotropy"].default_value = float(g)
-    vol.materials.append(mat)
-    return ob
+    """The Cycles medium: the benchmarks' Principled Volume (the same unit mapping)."""
+    return cycles_ref.add_volume_medium(scene, vdb_path, "Lookdev Medium", albedo=albedo, g=g,
+                                        density=density, matrix=matrix)
 
 
 def source_media(scene):
@@ -162,19 +145,8 @@ def source_media(scene):
 
 def configure_cycles(scene, spp: int, seed: int) -> None:
     """Cycles as the truth: unbiased, 64 volume bounces, no clamping, denoising or adaptivity
-    (benchmarks/refs/cycles_ref.py)."""
-    scene.render.engine = "CYCLES"
-    c = scene.cycles
-    c.device = "CPU"
-    c.samples = int(spp)
-    c.use_adaptive_sampling = False
-    c.use_denoising = False
-    c.seed = int(seed)
-    c.max_bounces = c.volume_bounces = 64
-    c.transparent_max_bounces = 64
-    c.sample_clamp_direct = c.sample_clamp_indirect = 0.0
-    c.light_sampling_threshold = 0.0
-    c.volume_biased = False
+    (the benchmarks' settings, benchmarks/refs/cycles_ref.py)."""
+    cycles_ref.configure_unbiased_cycles(scene, spp, seed)
 
 
 def render_rgba(scene, path: Path) -> tuple[np.ndarray, float]:

@@ -92,6 +92,39 @@ def _look_rotation(cam: scene.Camera):
     return m.to_euler()
 
 
+def add_volume_medium(scene, vdb_path, name: str, *, albedo=0.99, g=0.85, density=1.0,
+                      matrix=None):
+    """A Volume object ``name`` reading ``vdb_path`` with a Principled Volume (the unit mapping
+    above): extinction = ``density`` x the grid ``density``, single-scattering albedo, HG ``g``.
+    Linked to ``scene`` (at ``matrix``, a world matrix, if given); returns the object. Shared
+    with ``tools/lookdev.py``."""
+    import bpy  # the caller has imported it (here: _bpy)
+
+    vol = bpy.data.volumes.new(name)
+    vol.filepath = str(vdb_path)
+    vol.render.precision = "FULL"
+    vol.render.clipping = 0.0
+    ob = bpy.data.objects.new(name, vol)
+    if matrix is not None:
+        ob.matrix_world = matrix
+    scene.collection.objects.link(ob)
+    mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:  # 5.0 materials always have a tree; use_nodes is deprecated
+        mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    pv = nt.nodes.new("ShaderNodeVolumePrincipled")
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    pv.inputs["Color"].default_value = (albedo, albedo, albedo, 1.0)
+    pv.inputs["Absorption Color"].default_value = (0.0, 0.0, 0.0, 1.0)
+    pv.inputs["Density"].default_value = float(density)
+    pv.inputs["Density Attribute"].default_value = "density"
+    pv.inputs["Anisotropy"].default_value = float(g)
+    vol.materials.append(mat)
+    return ob
+
+
 def build_scene(vdb_path: str, sun_dir, cam: scene.Camera, *, albedo=0.99, g=0.85, sky=None,
                 sun_strength=1.0, clip=(0.01, 1e4)):
     bpy = _bpy()
@@ -106,26 +139,7 @@ def build_scene(vdb_path: str, sun_dir, cam: scene.Camera, *, albedo=0.99, g=0.8
     bg = world.node_tree.nodes["Background"]
     bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
     bg.inputs["Strength"].default_value = float(sky or 0.0)
-    # volume object
-    vol = bpy.data.volumes.new("cloud")
-    vol.filepath = vdb_path
-    vol.render.precision = "FULL"
-    vol.render.clipping = 0.0
-    ob = bpy.data.objects.new("cloud", vol)
-    sc.collection.objects.link(ob)
-    mat = bpy.data.materials.new("cloud")
-    mat.use_nodes = True
-    nt = mat.node_tree
-    nt.nodes.clear()
-    pv = nt.nodes.new("ShaderNodeVolumePrincipled")
-    out = nt.nodes.new("ShaderNodeOutputMaterial")
-    nt.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-    pv.inputs["Color"].default_value = (albedo, albedo, albedo, 1.0)
-    pv.inputs["Absorption Color"].default_value = (0.0, 0.0, 0.0, 1.0)
-    pv.inputs["Density"].default_value = 1.0
-    pv.inputs["Density Attribute"].default_value = "density"
-    pv.inputs["Anisotropy"].default_value = float(g)
-    vol.materials.append(mat)
+    add_volume_medium(sc, vdb_path, "cloud", albedo=albedo, g=g)
     # sun
     ld = bpy.data.lights.new("sun", "SUN")
     ld.energy = float(sun_strength)
@@ -164,7 +178,9 @@ def build_scene(vdb_path: str, sun_dir, cam: scene.Camera, *, albedo=0.99, g=0.8
     return sc
 
 
-def _configure_cycles(sc, spp, seed, max_bounces):
+def configure_unbiased_cycles(sc, spp, seed, max_bounces=64):
+    """Cycles as the truth: CPU, unbiased volumes, ``max_bounces`` (volume) bounces, no clamping,
+    denoising, adaptive sampling or light threshold. Shared with ``tools/lookdev.py``."""
     sc.render.engine = "CYCLES"
     c = sc.cycles
     c.device = "CPU"
@@ -172,17 +188,24 @@ def _configure_cycles(sc, spp, seed, max_bounces):
     c.use_adaptive_sampling = False
     c.use_denoising = False
     c.seed = int(seed)
-    c.pixel_filter_type = "BOX"
-    c.filter_width = 1.0
     c.max_bounces = int(max_bounces)
     c.volume_bounces = int(max_bounces)
-    c.diffuse_bounces = c.glossy_bounces = c.transmission_bounces = 0
     c.transparent_max_bounces = 64
     c.sample_clamp_direct = 0.0
     c.sample_clamp_indirect = 0.0
     c.light_sampling_threshold = 0.0
-    c.blur_glossy = 0.0
     c.volume_biased = False
+
+
+def _configure_cycles(sc, spp, seed, max_bounces):
+    """The study's Cycles: the unbiased settings, a box pixel filter of width 1, volume
+    bounces only, no glossy blur or volume guiding."""
+    configure_unbiased_cycles(sc, spp, seed, max_bounces)
+    c = sc.cycles
+    c.pixel_filter_type = "BOX"
+    c.filter_width = 1.0
+    c.diffuse_bounces = c.glossy_bounces = c.transmission_bounces = 0
+    c.blur_glossy = 0.0
     c.use_volume_guiding = False
     sc.render.threads_mode = "AUTO"
 
