@@ -6,8 +6,8 @@ born one after another and grow and rise as they do, the noise boils upward thro
 and the wind carries it along +X. Each frame of the field is a VDB file next to the .blend (a
 Volume sequence, as a smoke simulation's cache would be), converted once with a fixed budget;
 each frame the add-on's frame handler refills and relights the cloud, and the sun goes from the
-left to the right over the top. Sized to render in about a minute on 2 cores (EEVEE, 2 samples,
-no shadows, 480x270).
+left to the right over the top. Sized to render in under two minutes on 2 idle cores (EEVEE,
+1 sample, no shadows, 480x270).
 
 The source stays in the render (ray visibility off instead of "Disable in Renders"): an object
 disabled in renders is not evaluated by the render's dependency graph, so its animation would
@@ -52,6 +52,9 @@ def build(out_dir, quick: bool = False) -> Path:
     # blending order EEVEE leaves undefined (see docs/rendering.md, "Identical frames")
     c.add_camera(scene, location=(1.2, -29.5, 4.4), target=(3.5, 0.0, 4.0), lens=34)
     c.sample_render(scene, quick, animated=True)
+    # one sample: the billboards are soft Gaussians with no edge for a second (jittered) sample to
+    # smooth, so 2 samples gave the same frame within 1/255 at 1.5x the time (docs/rendering.md)
+    scene.eevee.taa_render_samples = 1
     c.field_cloud(scene, "Drifting Cumulus", field(), out_dir, voxel=0.6 if quick else 0.18,
                   budget=800 if quick else 8000, frames=FRAMES, convert_frame=f1,
                   extinction=0.35, scale=0.5)
