@@ -5,7 +5,9 @@ or the auto budget's maximum) and, in Auto mode, the smallest metaball worth dra
 (``min_radius``: ``min_pixels`` render pixels at the cloud's distance from the camera). From them:
 
 - fill sources (volume, mesh, metaball object) get a lattice *spacing*: the source's volume shared
-  among ``min(cap, volume / min_radius^3)`` metaballs, never finer than ``min_radius``;
+  among ``min(cap, volume / min_radius^3)`` metaballs, never finer than ``min_radius``; volumes
+  and fluid domains are filled on two levels (:func:`adaptive_block`), their finest side on a
+  fixed ladder as fine as keeps the frame's count within the cap;
 - particles get one metaball per alive particle, up to :func:`particle_cap`; above it a fixed,
   hash-ranked subset of the alive particles, each grown to keep their total volume
   (:func:`particle_subset`), decided again on every frame from the particles alive then.
@@ -72,6 +74,41 @@ def volume_block(base_vox: float, active_voxels: int, cap: int) -> float:
     ratio = max(active_voxels, 1) / k**3 / (CAP_TOLERANCE * cap)
     j = math.ceil(math.log(ratio) / (3.0 * math.log(CAP_STEP)) - 1e-9)
     return k * CAP_STEP ** (max(j, 0) if base_vox > 0 else j)
+
+
+def adaptive_block(base_vox: float, active_voxels: int, cap: int) -> float:
+    """Where the multi-level fill (``fill.fill_volume_adaptive``) starts its search for the
+    finest block side: the uniform lattice's rung (:func:`volume_block`), from which it steps on
+    the same ladder (finer while the count stays within ``cap`` x CAP_TOLERANCE, never finer than
+    ``base_vox``; coarser while above). The rung found depends only on the frame's own field."""
+    return max(volume_block(base_vox, active_voxels, cap), base_vox)
+
+
+def finest_rung(count_of, start: float, cap: float, step: float, floor: float = 0.0,
+                max_steps: int = 64):
+    """The finest lattice side on the ladder ``start`` x ``step``^j (j integer) whose fill stays
+    within ``cap`` metaballs: coarser from ``start`` while over the cap, finer while the next
+    rung is still within it and not below ``floor``. ``count_of(side)`` makes the fill and
+    returns (count, fill). Returns (side, fill). The multi-level fills use it, so the count is
+    decided here whatever the fill."""
+    side = start
+    n, res = count_of(side)
+    if n > cap:
+        for _ in range(max_steps):
+            side *= step
+            n, res = count_of(side)
+            if n <= cap:
+                break
+        return side, res
+    for _ in range(max_steps):
+        finer = side / step
+        if finer < floor * (1.0 - 1e-9):
+            break
+        n, res_f = count_of(finer)
+        if n > cap:
+            break
+        side, res = finer, res_f
+    return side, res
 
 
 def particle_cap(budget: Budget, total: int, radius: float) -> int:

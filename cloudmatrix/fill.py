@@ -7,6 +7,10 @@ arrays these functions take. How many metaballs a fill gets (its spacing) is dec
 Lattices are anchored at whole multiples of the spacing in the source's own space (the object's
 origin, or the volume grid's index origin), never at the source's bounds: a source that grows at
 one end keeps its lattice points elsewhere, so a fill does not swim from frame to frame.
+
+Volumes, fluid domains, meshes and metaball objects are filled on two levels of such a lattice
+(:func:`adaptive_blocks`): small metaballs at the boundary and where the density changes fast,
+twice as large inside where they are hidden, each carrying its block's mass.
 """
 
 from __future__ import annotations
@@ -15,6 +19,19 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from . import budget
+
+#: levels of the multi-level fills (factor 2 each): metaballs of 1x and 2x the finest side
+ADAPTIVE_LEVELS = 2
+#: refinement band on a block's score (see :func:`refine_score`): below the band the block stays
+#: whole, above it splits, inside it does both with the mass shared linearly
+REFINE_BAND = (0.25, 0.5)
+#: a child with less than this share of its heaviest sibling's mean is folded into it
+LIGHT_CHILD = 0.25
+#: the eight children of a block (offsets in quarter sides) and its six face neighbours
+_OCTANTS = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+_FACES = np.concatenate([np.eye(3), -np.eye(3)])
 
 # --------------------------------------------------------------------------- metaball elements
 
@@ -280,9 +297,10 @@ def drop_isolated(inside: np.ndarray) -> np.ndarray:
     return kept if kept.any() else inside
 
 
-def fill_metaball(el: MetaElements, spacing: float) -> np.ndarray:
-    """(M, 3) object-space lattice points (``spacing`` apart, anchored at the origin) where the
-    field reaches the threshold, without lone points; empty if it never does."""
+def metaball_occupancy(el: MetaElements, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """(inside (nx, ny, nz) bool, index of inside[0, 0, 0]) on the lattice of points
+    (index + 1/2) x ``spacing`` (anchored at the origin) over the positive elements' box: where
+    the field reaches the threshold, without lone points (all False if it never does)."""
     lo, hi = positive_bounds(el)
     i0, i1 = np.floor(lo / spacing).astype(np.int64), np.ceil(hi / spacing).astype(np.int64)
     axes = [(np.arange(a, b) + 0.5) * spacing for a, b in zip(i0, i1, strict=True)]
@@ -293,9 +311,50 @@ def fill_metaball(el: MetaElements, spacing: float) -> np.ndarray:
     side = max(16, math.ceil(_typical_extent(el) / spacing))
     cells = _lattice_blocks(shape, side)
     inside = (metaball_field(pts, el, cells) >= el.threshold).reshape(shape)
+    if inside.any():
+        inside = drop_isolated(inside)  # a lone lattice point shows as a speck
+    return inside, i0
+
+
+def fill_metaball(el: MetaElements, spacing: float) -> np.ndarray:
+    """(M, 3) object-space lattice points (``spacing`` apart, anchored at the origin) where the
+    field reaches the threshold, without lone points; empty if it never does."""
+    inside, i0 = metaball_occupancy(el, spacing)
+    return (np.argwhere(inside) + i0 + 0.5) * spacing
+
+
+def fill_metaball_adaptive(el: MetaElements, spacing: float, cap: float, floor: float = 0.0):
+    """Two-level fill of a metaball object's field (:func:`occupancy_blocks`) whose finest
+    spacing is the finest rung at or below ``spacing`` (steps of 2^(1/3), at most 2x finer,
+    not below ``floor``) that keeps the count within ``cap``. Returns (object-space centres
+    (M, 3), value (M,) the filled share of each block, radius (M,) block side), empty if the
+    field never reaches the threshold."""
+
+    def blocks(sp):
+        inside, i0 = metaball_occupancy(el, sp)
+        c, v, s = occupancy_blocks(inside, i0)
+        return len(v), ((c + 0.5) * sp, v, s * sp)
+
+    return finer_fill(blocks, spacing, cap, floor)
+
+
+def finer_fill(blocks, spacing: float, cap: float, floor: float):
+    """``blocks`` at the finest of ``spacing`` x 2^(-j/3), j = 0..3, within ``cap`` (via
+    :func:`cloudmatrix.budget.finest_rung`; coarser than ``spacing`` only if it is over)."""
+    step = 2.0 ** (1.0 / 3.0)
+    _sp, res = budget.finest_rung(blocks, spacing, cap, step, max(floor, spacing / 2.0))
+    return res
+
+
+def occupancy_blocks(inside: np.ndarray, index0, levels: int = ADAPTIVE_LEVELS):
+    """:func:`adaptive_blocks` of a lattice's inside/outside mask (``index0``: the lattice
+    index of inside[0, 0, 0]) with the lattice cell as the finest block: a coarse block where
+    its cells and its neighbours are all inside, the cells themselves at the surface. Returns (centres
+    in lattice index units (M, 3), filled share (M,), side (M,) cells)."""
     if not inside.any():
-        return pts[:0]
-    return pts[drop_isolated(inside).ravel()]  # a lone lattice point shows as a speck
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+    return adaptive_blocks(inside.astype(np.float64), np.asarray(index0, float), 1.0, levels,
+                           light=0.0)
 
 
 # --------------------------------------------------------------------------- volumes
@@ -396,6 +455,12 @@ def anchored_axis(lo: float, hi: float, s: float) -> np.ndarray:
     return (k + 0.5) * s if len(k) else np.array([(lo + hi) / 2])
 
 
+def mesh_index0(local: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """Lattice index of the first point of :func:`mesh_lattice`'s axes ((k + 1/2) step)."""
+    lo = local.min(0)
+    return np.ceil(lo / step - 0.5)
+
+
 def mesh_lattice(local: np.ndarray, step: np.ndarray):
     """Ray columns and heights of the fill lattice of a mesh with object-space vertices
     ``local``: (cols (C, 2) x, y; zs (Z,)), ``step`` (3,) apart. A tiny irrational offset keeps
@@ -405,3 +470,167 @@ def mesh_lattice(local: np.ndarray, step: np.ndarray):
     xs, ys, zs = (anchored_axis(lo[i], hi[i], step[i]) + jitter[i] for i in range(3))
     cols = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
     return cols, zs
+
+
+# --------------------------------------------------------------------------- multi-level fills
+
+class BoxSums:
+    """Exact means of a piecewise-constant voxel array (voxel i spans [i - 1/2, i + 1/2]) over
+    axis-aligned cubes, from one integral image (0 outside the array)."""
+
+    def __init__(self, arr: np.ndarray):
+        self.arr = arr
+        self.shape = np.array(arr.shape)
+        self.integ = np.zeros(tuple(self.shape + 1))
+        self.integ[1:, 1:, 1:] = arr.astype(np.float64).cumsum(0).cumsum(1).cumsum(2)
+        self.padded = np.pad(self.integ, 1)
+        self._moments = None
+
+    def moments(self) -> list[BoxSums]:
+        """Box sums of arr x i, arr x j, arr x k (index coordinates), made once when asked."""
+        if self._moments is None:
+            self._moments = [
+                BoxSums(self.arr * np.arange(n, dtype=np.float64).reshape(
+                    [-1 if a == axis else 1 for a in range(3)]))
+                for axis, n in enumerate(self.arr.shape)
+            ]
+        return self._moments
+
+    def mean(self, centres: np.ndarray, side) -> np.ndarray:
+        """Mean over cubes of ``side`` (scalar or (M,)) voxels centred at ``centres`` (M, 3)."""
+        half = np.asarray(side, np.float64).reshape(-1, 1) / 2.0
+        lo = np.clip(centres + 0.5 - half, 0, self.shape)
+        hi = np.clip(centres + 0.5 + half, 0, self.shape)
+        total = np.zeros(len(centres))
+        for bits in range(8):  # the integral image is trilinear inside a voxel: exact
+            corner = np.where([(bits >> a) & 1 for a in range(3)], hi, lo)
+            total += (-1) ** (3 - bin(bits).count("1")) * trilinear(self.integ, corner,
+                                                                   self.padded)
+        return total / np.asarray(side, np.float64) ** 3
+
+
+def block_centroids(centres: np.ndarray, side: np.ndarray, sums: BoxSums) -> np.ndarray:
+    """Centre of mass of ``a`` inside each cube (``centres`` (M, 3) in a's index space, ``side``
+    (M,) voxels): a block at the edge of the field is drawn where its mass is, not half a block
+    out in empty space."""
+    total = np.maximum(sums.mean(centres, side), 1e-300)
+    out = centres.copy()
+    for axis, m in enumerate(sums.moments()):
+        out[:, axis] = m.mean(centres, side) / total
+    return out
+
+
+def fold_light_children(kid_mean: np.ndarray, light: float) -> np.ndarray:
+    """(B, 8) children means with those below ``light`` x the heaviest sibling's folded into it
+    (their mass moves to it, the sum is kept): a block at the fringe of the field does not spend
+    metaballs on specks of a few percent of its mass."""
+    out = kid_mean.copy()
+    top = out.argmax(1)
+    small = out < light * out.max(1, keepdims=True)
+    small[np.arange(len(out)), top] = False
+    out[np.arange(len(out)), top] += np.where(small, out, 0.0).sum(1)
+    out[small] = 0.0
+    return out
+
+
+def refine_score(mean: np.ndarray, kids: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """How much a block needs its children: the contrast (max - min) / max of its eight
+    children's means ``kids`` (B, 8) (where the density changes fast across it), or, at the
+    boundary, 1 - 2 min / mean of its six face neighbours' means ``faces`` (B, 6) (1 next to
+    empty space: its whole Gaussian would blur the silhouette; 0 for neighbours of at least half
+    its density). ``mean`` (B,) > 0: the block's own."""
+    top = kids.max(1)
+    contrast = (top - kids.min(1)) / np.maximum(top, 1e-300)
+    edge = 1.0 - 2.0 * faces.min(1) / np.maximum(mean, 1e-300)
+    return np.clip(np.maximum(contrast, edge), 0.0, 1.0)
+
+
+def adaptive_blocks(a: np.ndarray, origin, k: float, levels: int = ADAPTIVE_LEVELS,
+                    band: tuple[float, float] = REFINE_BAND, sums: BoxSums | None = None,
+                    centroid: bool = True, light: float = LIGHT_CHILD):
+    """Blocks of a multi-level lattice over the field ``a`` (voxel values >= 0, ``origin``: the
+    absolute index of a[0, 0, 0]): the finest blocks ``k`` voxels a side, the coarsest
+    K = k 2^(levels - 1). The coarse lattice is fixed in the grid's own index space (block edges
+    at whole multiples of K, less half a voxel), so it does not move when the field does.
+
+    A block splits into its eight children where :func:`refine_score` (the field changes fast
+    across it, or it borders empty space) is above ``band[1]``; it stays whole below
+    ``band[0]``; inside the band both are kept, the children carrying the share t = (contrast - lo) / (hi - lo) of its
+    mass. So a field that changes a little changes the weights a little: no block pops between
+    whole and split from one frame to the next, and every frame is decided alone.
+
+    Returns (centres (M, 3) absolute index, value (M,), side (M,) voxels): a block's mass is
+    value x side^3, and the masses sum to a.sum() exactly (each level's means partition the
+    parent's). Blocks of value 0 are left out.
+    """
+    a = np.asarray(a, np.float64)
+    origin = np.asarray(origin, np.float64)
+    sums = BoxSums(a) if sums is None else sums
+    big = k * 2.0 ** (levels - 1)
+    nz = np.argwhere(a > 0)
+    if not len(nz):
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
+    lo, hi = nz.min(0) + origin, nz.max(0) + origin
+    # block M spans [M K - 1/2, (M + 1) K - 1/2]: the first holds voxel lo's edge, the last hi's
+    axes = [np.arange(math.floor(lo[i] / big), math.floor((hi[i] + 1) / big) + 1)
+            for i in range(3)]
+    cells = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    centre = cells * big - 0.5 + big / 2.0 - origin  # into arr's index space
+    floor = 1e-9 * float(a.max())  # box sums of empty space are 0 to rounding, not exactly
+    mean = sums.mean(centre, big)
+    keep = mean > floor
+    centre, mean = centre[keep], mean[keep]
+    share = np.ones(len(mean))
+    side = big
+    out_c, out_v, out_s = [], [], []
+    for level in range(levels):
+        if level == levels - 1:
+            t = np.zeros(len(mean))
+        else:
+            kids = (centre[:, None, :] + _OCTANTS * (side / 4.0)).reshape(-1, 3)
+            kid_mean = sums.mean(kids, side / 2.0).reshape(-1, 8)
+            nb = sums.mean((centre[:, None, :] + _FACES * side).reshape(-1, 3), side)
+            score = refine_score(mean, kid_mean, nb.reshape(-1, 6))
+            t = np.clip((score - band[0]) / (band[1] - band[0]), 0.0, 1.0)
+        whole = t < 1.0
+        out_c.append(centre[whole])
+        out_v.append((mean * share * (1.0 - t))[whole])
+        out_s.append(np.full(int(whole.sum()), side))
+        split = t > 0.0
+        if level == levels - 1 or not split.any():
+            break
+        kid_share = np.repeat(share[split] * t[split], 8)
+        kid_mean = fold_light_children(kid_mean[split], light)
+        centre, mean = kids.reshape(-1, 8, 3)[split].reshape(-1, 3), kid_mean.ravel()
+        keep = mean > floor
+        centre, mean, share = centre[keep], mean[keep], kid_share[keep]
+        side /= 2.0
+    c, v, s = np.concatenate(out_c), np.concatenate(out_v), np.concatenate(out_s)
+    keep = v > 0
+    c, v, s = c[keep], v[keep], s[keep]
+    if centroid:
+        c = block_centroids(c, s, sums)
+    return c + origin, v, s
+
+
+def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: float,
+                         k_floor: float = 1.0, levels: int = ADAPTIVE_LEVELS):
+    """Multi-level fill of a density grid (see :func:`adaptive_blocks`; voxels at or below
+    ``thr`` count as empty) with the finest side on the ladder ``k`` x ``step``^j: the finest rung
+    not below ``k_floor`` whose block count stays within ``cap``, searched from ``k``.
+
+    Returns (absolute index (M, 3), value (M,), side (M,) voxels, finest side). The masses
+    (value x side^3) sum to the grid's mass above ``thr``; at least the densest voxel where the
+    lattice finds nothing."""
+    a = np.where(arr > thr, np.asarray(arr, np.float64), 0.0)
+    sums = BoxSums(a)
+
+    def blocks(kk):
+        res = adaptive_blocks(a, origin, kk, levels, sums=sums, centroid=False)
+        return len(res[0]), res
+
+    k, res = budget.finest_rung(blocks, k, cap, step, k_floor)
+    if not len(res[0]):  # nothing above the threshold: the densest voxel
+        ijk = np.array([np.unravel_index(np.argmax(arr), arr.shape)], float) + origin
+        return ijk, np.array([float(np.max(arr))]), np.ones(1), k
+    return (*adaptive_blocks(a, origin, k, levels, sums=sums), k)

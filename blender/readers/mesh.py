@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...cloudmatrix import fill
+from ...cloudmatrix import budget, fill
 from . import Extent, Sample, SourceError, evaluated, input_key, matrix, xform
 
 _fill_cache: dict = {}
@@ -82,19 +82,48 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     return smp
 
 
+def detail_floor(props) -> float:
+    """Smallest metaball spacing the cloud's budget allows (world units): Auto's Min Radius
+    (``min_pixels`` pixels at the source), 0 in Fixed mode or without a camera."""
+    if props.budget_mode != "AUTO" or props.measured_view <= 0:
+        return 0.0
+    return props.min_pixels * props.resolved_pixel_size
+
+
+def fill_cap(props) -> float:
+    """Most metaballs of a two-level mesh or metaball fill: what the uniform lattice at the
+    resolved spacing would have (``budget.fill_count``'s share), with the volumes' tolerance."""
+    sp = max(props.resolved_spacing, 1e-30)
+    n = min(props.resolved_cap, max(1.0, props.measured_volume / sp**3))
+    return budget.CAP_TOLERANCE * n
+
+
 def _fill(src, local, world, tris, mat, props) -> Sample:
-    """Lattice points inside the mesh, ``resolved_spacing`` apart in world units. The lattice
-    lives in the object's space (it moves, turns and scales with the object) and is anchored at
-    its origin, not at its bounds."""
+    """A two-level lattice inside the mesh (``fill.occupancy_blocks``: lattice cells at the
+    surface, blocks of 2 x 2 x 2 inside), the finest spacing as fine as the budget allows from
+    ``resolved_spacing`` (world units). The lattice lives in the object's space (it moves, turns
+    and scales with the object) and is anchored at its origin, not at its bounds."""
     span = float(np.max(world.max(0) - world.min(0)))
     sp = props.resolved_spacing if props.resolved_spacing > 0 else span / 16
     axis_scale = np.maximum(np.linalg.norm(mat[:3, :3], axis=0), 1e-30)
-    cols, zs = fill.mesh_lattice(local, sp / axis_scale)  # object-space spacing per axis
-    ci, zi = np.nonzero(inside_mesh(local, tris, cols, zs))
-    if not len(ci):
+
+    def blocks(spacing):
+        step = spacing / axis_scale  # object-space spacing per axis
+        cols, zs = fill.mesh_lattice(local, step)
+        inside = inside_mesh(local, tris, cols, zs).reshape(-1, len(zs))
+        nx = len(np.unique(cols[:, 0]))
+        inside = inside.reshape(nx, -1, len(zs))
+        i0 = fill.mesh_index0(local, step)
+        c, v, s = fill.occupancy_blocks(inside, i0)
+        first = np.array([cols[0, 0], cols[0, 1], zs[0]])  # the lattice's jittered first point
+        obj = (c - i0) * step + first
+        return len(v), (obj, v, s * spacing)
+
+    obj, share, side = fill.finer_fill(blocks, sp, fill_cap(props), detail_floor(props))
+    if not len(share):
         raise SourceError(f"Mesh '{src.name}' encloses no volume at this spacing ({sp:g})")
-    pts = xform(mat, np.column_stack([cols[ci], zs[zi]]))
-    return Sample(pts, np.full(len(pts), sp * props.radius_scale), np.ones(len(pts)), "MESH")
+    pts = xform(mat, obj)
+    return Sample(pts, side * props.radius_scale, share, "MESH")
 
 
 def clear_cache() -> None:

@@ -11,6 +11,7 @@ import numpy as np
 
 from ...cloudmatrix import fill
 from . import Extent, Sample, SourceError, evaluated, input_key, matrix, mean_scale, xform
+from .mesh import detail_floor, fill_cap
 
 #: converting a metaball object with more elements than this defaults to ELEMENTS mode
 FILL_MAX_ELEMENTS = 500
@@ -133,12 +134,14 @@ def read(src, depsgraph, props, frame: int) -> Sample:
         pos = el.subset(~el.negative)
         rad = fill.element_radius(pos) * scale * props.radius_scale
         return Sample(xform(m, pos.co), rad, np.ones(len(pos)), "METABALL")
-    sp = props.resolved_spacing
-    # the lattice lives in the object's space, anchored at its origin
-    pts = fill.fill_metaball(el, sp / max(scale, 1e-30))
+    # a two-level lattice in the object's space, anchored at its origin, its finest spacing as
+    # fine as the budget allows (never coarser than the uniform lattice's resolved spacing)
+    obj = max(scale, 1e-30)
+    pts, share, side = fill.fill_metaball_adaptive(
+        el, props.resolved_spacing / obj, fill_cap(props), detail_floor(props) / obj)
     if not len(pts):
         raise SourceError(
             f"Metaball '{src.name}': its field never reaches the threshold {el.threshold:g}"
         )
-    pts = xform(m, pts)
-    return Sample(pts, np.full(len(pts), sp * props.radius_scale), np.ones(len(pts)), "METABALL")
+    radii = side * scale * props.radius_scale
+    return Sample(xform(m, pts), radii, share, "METABALL")

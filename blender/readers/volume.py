@@ -145,8 +145,10 @@ def read(src, depsgraph, props, frame: int) -> Sample:
 
 
 def fill_grid(arr, origin, i2w, props, frame: int, who: str, kind: str) -> Sample:
-    """Metaballs on a lattice over one grid, weighted by the grid's mean value in each block
-    (times the grid multiplier); the source material's optics where the cloud takes them."""
+    """Metaballs on a two-level lattice over one grid (``fill.fill_volume_adaptive``: small ones
+    at the boundary and where the density changes fast, twice as large inside), each weighted by
+    the grid's mean value in its block (times the grid multiplier), so each carries its block's
+    mass; the source material's optics where the cloud takes them."""
     thr = props.density_threshold
     vox = mean_scale(i2w)
     active = arr > thr
@@ -155,14 +157,15 @@ def fill_grid(arr, origin, i2w, props, frame: int, who: str, kind: str) -> Sampl
             f"{who}: grid '{props.density_grid}' has no value above {thr:g} at frame {frame}"
         )
     cap = props.resolved_cap
-    k = budget.volume_block(props.resolved_spacing / vox, int(active.sum()), cap)
-    ijk, dens, k = fill.fill_volume(arr, origin, k, budget.CAP_TOLERANCE * cap, thr,
-                                    budget.CAP_STEP)
+    base = props.resolved_spacing / vox
+    k = budget.adaptive_block(base, int(active.sum()), cap)
+    ijk, dens, side, _k = fill.fill_volume_adaptive(arr, origin, k, budget.CAP_TOLERANCE * cap,
+                                                    thr, budget.CAP_STEP, k_floor=max(base, 0.5))
     centers = xform(i2w, ijk)
-    radii = np.full(len(centers), vox * k * props.radius_scale)
+    radii = vox * side * props.radius_scale
     values = dens * props.grid_multiplier
     smp = Sample(centers, radii, values / props.density_reference, kind)
-    return material_optics.apply(smp, props, values, vox * k)
+    return material_optics.apply(smp, props, values, vox * side)
 
 
 def clear_cache() -> None:

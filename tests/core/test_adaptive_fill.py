@@ -1,0 +1,145 @@
+"""The multi-level (adaptive) volume fill: mass, refinement where the field changes, the band
+that keeps a slightly changed field's refinement, and the budget (issue 13 item 1)."""
+
+import numpy as np
+
+from cloudmatrix import budget, fill
+
+
+def ball(n=48, radius=16.0, soft=3.0, shift=(0.0, 0.0, 0.0)):
+    """A dense ball with a soft edge ``soft`` voxels wide, centred in an n^3 grid."""
+    x = np.indices((n, n, n)).transpose(1, 2, 3, 0) - (n - 1) / 2 - np.asarray(shift)
+    r = np.linalg.norm(x, axis=-1)
+    return np.clip((radius - r) / soft, 0.0, 1.0) * 2.0
+
+
+def test_mass_is_conserved_exactly():
+    """Catches a fill that loses the fringe's mass (today's uniform fill drops blocks whose
+    centre is below the threshold) or counts a split block's mass twice (both levels kept in the
+    band): the blocks' masses, value x side^3, sum to the field's."""
+    a = ball(shift=(0.3, -0.2, 0.1))
+    c, v, s = fill.adaptive_blocks(a, (5, -3, 2), 2.0)
+    assert len(np.unique(s)) == 2
+    assert abs((v * s**3).sum() / a.sum() - 1.0) < 1e-9
+
+
+def test_boundary_blocks_are_finer_than_interior():
+    """Catches a criterion that refines everywhere or nowhere: small blocks sit at the edge,
+    large ones deep inside."""
+    a = ball(n=64, radius=24.0)
+    c, v, s = fill.adaptive_blocks(a, (0, 0, 0), 2.0)
+    r = np.linalg.norm(c - 31.5, axis=1)
+    fine, coarse = s == s.min(), s == s.max()
+    assert coarse.sum() > 20 and fine.sum() > 20
+    assert np.median(r[fine]) > 20.0 > np.median(r[coarse])
+    assert r[coarse].max() < 22.0  # no large block reaches the soft edge (r > 21)
+
+
+def test_fewer_metaballs_than_uniform_at_the_same_finest_side():
+    """Catches a multi-level fill that saves nothing: at the finest side of a uniform lattice it
+    needs far fewer blocks (the interior is coarse)."""
+    a = ball(n=64, radius=24.0)
+    _, v, _ = fill.adaptive_blocks(a, (0, 0, 0), 2.0)
+    uniform = fill.fill_volume(a, np.zeros(3), 2.0, np.inf, 0.0, 2.0)[1]
+    assert len(v) < 0.7 * len(uniform)
+
+
+def splat_blocks(res, shape):
+    """The blocks' mass, summed per voxel of a 4x coarser grid (what a viewer sees, blurred)."""
+    c, v, s = res
+    idx = np.clip((c // 4).astype(int), 0, np.array(shape) // 4 - 1)
+    out = np.zeros(tuple(np.array(shape) // 4))
+    np.add.at(out, tuple(idx.T), v * s**3)
+    return out
+
+
+def test_slightly_changed_field_keeps_its_refinement():
+    """Catches popping: a field changed by 0.5 % must keep which blocks are split (the band
+    shares mass between levels instead of switching), so the metaballs change by about as much
+    as the field, not by whole blocks."""
+    a = ball(n=48, radius=15.0, soft=6.0)
+    rng = np.random.default_rng(1)
+    b = a * (1.0 + 0.005 * rng.standard_normal(a.shape))
+    ra, rb = fill.adaptive_blocks(a, (0, 0, 0), 2.0), fill.adaptive_blocks(b, (0, 0, 0), 2.0)
+    keys = [set(map(tuple, np.round(np.column_stack([r[0], r[2]]) * 2).astype(int)))
+            for r in (ra, rb)]
+    changed = len(keys[0] ^ keys[1]) / len(keys[0])
+    assert changed < 0.02
+    da = np.abs(splat_blocks(ra, a.shape) - splat_blocks(rb, a.shape)).sum()
+    assert da / splat_blocks(ra, a.shape).sum() < 0.02
+
+
+def fine_share(g, band=fill.REFINE_BAND):
+    """Share of the mass on the fine level for a field that steps from 1 to 1 + g at x = 16 (a
+    coarse block boundary): the blocks on the dense side of the step are in the band for
+    g in [5/3, 3]."""
+    a = np.ones((32, 32, 32))
+    a[16:] += g
+    _, v, s = fill.adaptive_blocks(a, (0, 0, 0), 2.0, band=band, centroid=False)
+    return float((v * s**3)[s == 2.0].sum() / (v * s**3).sum())
+
+
+def test_band_shares_mass_continuously():
+    """Catches a hard switch at the refinement threshold (popping as a source evolves): as the
+    step grows, the share of the mass on the fine level changes in small steps inside the band,
+    where a single threshold moves it all at once."""
+    gs = np.linspace(1.2, 3.6, 25)
+    band = np.diff([fine_share(g) for g in gs])
+    hard = np.diff([fine_share(g, band=(0.375, 0.375 + 1e-9)) for g in gs])
+    assert np.abs(hard).max() > 0.05
+    assert np.abs(band).max() < 0.3 * np.abs(hard).max()
+
+
+def test_budget_is_kept_and_used():
+    """Catches a fill that exceeds the cap, or stops far below it: the finest rung is the
+    finest whose count is within the cap."""
+    a = ball(n=64, radius=24.0)
+    for cap in (300, 3000):
+        k0 = budget.adaptive_block(0.0, int((a > 0).sum()), cap)
+        ijk, v, s, k = fill.fill_volume_adaptive(a, (0, 0, 0), k0, cap, 0.0, budget.CAP_STEP,
+                                                 k_floor=0.5)
+        assert len(v) <= cap
+        finer = fill.adaptive_blocks(a, (0, 0, 0), k / budget.CAP_STEP)
+        assert len(finer[1]) > cap
+        assert abs((v * s**3).sum() / a.sum() - 1.0) < 1e-9
+
+
+def test_edge_blocks_sit_at_their_mass():
+    """Catches fringe blocks drawn at their block centre, half a block out in empty space (the
+    Gaussian blur that made converted smoke cover 13 % too much): each block is placed at its
+    centre of mass, inside the field's support."""
+    a = ball(n=48, radius=15.0, soft=1.0)
+    c, v, s = fill.adaptive_blocks(a, (0, 0, 0), 3.0)
+    r = np.linalg.norm(c - 23.5, axis=1)
+    assert r.max() < 15.0  # the support is the ball r < 15: a centre of mass lies inside
+    c0, _, _ = fill.adaptive_blocks(a, (0, 0, 0), 3.0, centroid=False)
+    assert np.linalg.norm(c0 - 23.5, axis=1).max() > 15.0
+
+
+def test_occupancy_blocks_keep_the_filled_volume_and_refine_the_surface():
+    """Meshes and metaball objects: catches a two-level fill that changes the filled volume (the
+    inside cells' count) or draws large blocks at the surface: the masses sum to the count of
+    inside cells, and every 2-cell block is surrounded by inside cells."""
+    x = np.indices((30, 30, 30)).transpose(1, 2, 3, 0) - 14.5
+    inside = np.linalg.norm(x, axis=-1) < 12.0
+    c, v, s = fill.occupancy_blocks(inside, (-3, 4, 0))
+    assert abs((v * s**3).sum() - inside.sum()) < 1e-6
+    assert (s == 2.0).sum() > 50 and len(v) < 0.5 * inside.sum()
+    big = c[s == 2.0] - (-3, 4, 0)  # back to mask indices
+    r = np.linalg.norm(big - 14.5, axis=1)
+    assert r.max() < 12.0 - 1.0
+
+
+def test_metaball_fill_two_levels_within_cap():
+    """Catches a metaball fill that ignores its cap or loses volume: the two-level fill of a
+    ball element stays within the cap, is finer than the uniform spacing where the cap allows,
+    and its blocks' volumes add up to the uniform lattice's filled volume (within a lattice
+    cell's layer)."""
+    el = fill.MetaElements.balls([(0.0, 0.0, 0.0)], 1.0, stiffness=2.0, threshold=0.6)
+    sp = 0.03  # the ball's surface is 19 cells out
+    uniform = len(fill.fill_metaball(el, sp))
+    pts, share, side = fill.fill_metaball_adaptive(el, sp, cap=uniform)
+    assert len(pts) <= uniform
+    assert side.min() < sp
+    vol = float((share * side**3).sum())
+    assert abs(vol / (uniform * sp**3) - 1.0) < 0.05
