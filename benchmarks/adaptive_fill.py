@@ -13,7 +13,8 @@ per voxel, against the exact field's alpha 1 - exp(-sum of extinction x voxel) a
 - flicker (temporal): the cumulus grows and drifts over ``--frames`` frames, each frame filled on
   its own (the add-on's per-frame rule), lit by a sun (first pass) and composited; the excess of
   the frame-to-frame change over the exact field's, mean |d alpha - d alpha_exact| / mean alpha,
-  and the lit image's frame-to-frame change relative to that of a 4x finer uniform fill.
+  the lit image's excess over a 4x finer uniform fill's change, mean |dI - dI_fine| / mean I_fine
+  (stability.py's flicker), and its frame-to-frame change relative to the fine fill's.
 """
 
 from __future__ import annotations
@@ -153,29 +154,35 @@ def temporal(count, frames, report):
         runs[name] = frames_of(kind, n, frames, box, (v0, o0))
     fine_img = np.array([r[1] for r in runs["fine uniform"]])
     print(f"# flicker over {frames} frames (growing, drifting cumulus), about {count} metaballs")
-    print(f"{'fill':>12} {'count':>11} {'alpha excess':>13} {'x fine lit change':>18}")
+    print(f"{'fill':>12} {'count':>11} {'alpha excess':>13} {'lit excess':>11} "
+          f"{'x fine lit change':>18}")
     for name, rs in runs.items():
         a = np.array([r[0] for r in rs])
         img = np.array([r[1] for r in rs])
         ex = np.array([r[2] for r in rs])
         excess = float(np.abs(np.diff(a, axis=0) - np.diff(ex, axis=0)).mean() / ex.mean())
-        ratio = float(np.abs(np.diff(img, axis=0)).mean() / np.abs(np.diff(fine_img, axis=0)).mean())
+        d, dfine = np.diff(img, axis=0), np.diff(fine_img, axis=0)
+        lit = float(np.abs(d - dfine).mean() / np.abs(fine_img).mean())
+        ratio = float(np.abs(d).mean() / np.abs(dfine).mean())
         counts = [r[3] for r in rs]
-        print(f"{name:>12} {min(counts):>5}-{max(counts):<5} {excess:>13.4f} {ratio:>18.3f}")
+        print(f"{name:>12} {min(counts):>5}-{max(counts):<5} {excess:>13.4f} {lit:>11.4f} "
+              f"{ratio:>18.3f}")
         report["temporal"].append(dict(fill=name, count_min=min(counts), count_max=max(counts),
-                                       alpha_excess=excess, lit_change_vs_fine=ratio))
+                                       alpha_excess=excess, lit_excess=lit,
+                                       lit_change_vs_fine=ratio))
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--counts", type=int, nargs="+", default=[2000, 6000])
+    ap.add_argument("--counts", type=int, nargs="*", default=[2000, 6000])
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--flicker-count", type=int, default=3000)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     report = {"still": [], "temporal": [], "levels": fill.ADAPTIVE_LEVELS,
               "band": list(fill.REFINE_BAND)}
-    still(args.counts, report)
+    if args.counts:
+        still(args.counts, report)
     if args.frames > 1:
         temporal(args.flicker_count, args.frames, report)
     if args.json:

@@ -15,6 +15,8 @@ half" is the largest share of a 1-degree change that one of its two half steps c
 smooth, 1 when the change comes in one jump). Core: first_pass + composite; ``--blender``: the
 add-on converts a fog VDB, ``cloudmatrix.relight`` per frame and EEVEE renders (needs bpy).
 Hostile input: what each bad cloud gets (error or result), with time and peak memory.
+Fill (``--parts fill``): an evolving cumulus grid converted frame by frame with today's uniform
+fill and the two-level fill at the same count, before and after in one run (adaptive_fill.py).
 """
 
 from __future__ import annotations
@@ -159,6 +161,17 @@ def sun_sweep(report, softness=None):
     report["sun_sweep_core"] = out
 
 
+def fill_flicker(report, frames=10, count=3000):
+    """Flicker of a converted volume: today's uniform fill vs the two-level fill at the same
+    count, an evolving cumulus grid filled frame by frame (benchmarks/adaptive_fill.py)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import adaptive_fill
+
+    out = {"temporal": []}
+    adaptive_fill.temporal(count, frames, out)
+    report["fill"] = out["temporal"]
+
+
 def attempt(name, make, report):
     tracemalloc.start()
     t = time.perf_counter()
@@ -197,7 +210,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path)
     ap.add_argument("--parts", nargs="+", default=["temporal", "sweep", "hostile"],
-                    choices=["temporal", "sweep", "hostile"])
+                    choices=["temporal", "sweep", "hostile", "fill"],
+                    help="fill (not in the default): uniform vs two-level volume fill flicker")
     ap.add_argument("--order-softness", type=float, default=None,
                     help="first_pass order_softness for the core sun sweep (default: the core's)")
     ap.add_argument("--blender", action="store_true",
@@ -218,6 +232,8 @@ def main(argv=None):
     if "hostile" in args.parts:
         report["hostile"] = []
         hostile(report)
+    if "fill" in args.parts:
+        fill_flicker(report)
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
 

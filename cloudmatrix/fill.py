@@ -521,16 +521,17 @@ def block_centroids(centres: np.ndarray, side: np.ndarray, sums: BoxSums) -> np.
 
 
 def fold_light_children(kid_mean: np.ndarray, light: float) -> np.ndarray:
-    """(B, 8) children means with those below ``light`` x the heaviest sibling's folded into it
-    (their mass moves to it, the sum is kept): a block at the fringe of the field does not spend
-    metaballs on specks of a few percent of its mass."""
-    out = kid_mean.copy()
-    top = out.argmax(1)
-    small = out < light * out.max(1, keepdims=True)
-    small[np.arange(len(out)), top] = False
-    out[np.arange(len(out)), top] += np.where(small, out, 0.0).sum(1)
-    out[small] = 0.0
-    return out
+    """(B, 8) children means with the light ones folded into their siblings, the sum kept: a
+    block at the fringe of the field does not spend metaballs on specks of a few percent of its
+    mass. A child of r = mean / the heaviest sibling's gives up the share clip((2 light - r) /
+    light, 0, 1) of its mass (all of it below ``light``, none above twice that), shared among
+    the siblings as they keep theirs: continuous in the field, so it cannot pop."""
+    top = kid_mean.max(1, keepdims=True)
+    ratio = kid_mean / np.maximum(top, 1e-300)
+    give = np.clip((2.0 * light - ratio) / max(light, 1e-12), 0.0, 1.0) if light > 0 else 0.0
+    kept = kid_mean * (1.0 - give)
+    folded = (kid_mean - kept).sum(1, keepdims=True)
+    return kept * (1.0 + folded / np.maximum(kept.sum(1, keepdims=True), 1e-300))
 
 
 def refine_score(mean: np.ndarray, kids: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -143,3 +143,19 @@ def test_metaball_fill_two_levels_within_cap():
     assert side.min() < sp
     vol = float((share * side**3).sum())
     assert abs(vol / (uniform * sp**3) - 1.0) < 0.05
+
+
+def test_folding_light_children_is_continuous():
+    """Catches a hard fold (a child below a threshold moved whole to its heaviest sibling): that
+    popped as a smoke evolved (lit flicker 0.0024 against the uniform fill's 0.0023, now 0.0021).
+    A child's mass crossing the fold threshold changes the result by about as much; the sum is
+    kept."""
+    base = np.array([[1.0, 0.8, 0.6, 0.3, 0.2, 0.1, 0.05, 0.0]])
+    for i in (3, 4):  # children near light (0.25) and twice that
+        lo, hi = base.copy(), base.copy()
+        lo[0, i] -= 1e-4
+        hi[0, i] += 1e-4
+        a, b = fill.fold_light_children(lo, 0.25), fill.fold_light_children(hi, 0.25)
+        assert np.abs(a - b).max() < 1e-2
+        assert abs(a.sum() - lo.sum()) < 1e-12
+    assert fill.fold_light_children(base, 0.25)[0, 5] == 0.0  # a speck is folded whole
