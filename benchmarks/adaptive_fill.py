@@ -11,9 +11,9 @@ per voxel, against the exact field's alpha 1 - exp(-sum of extinction x voxel) a
   minus 1 (the Gaussian edge blur makes it positive);
 - edge error: mean |alpha - exact alpha| over the pixels where either is above 0.01;
 - flicker (temporal): the cumulus grows and drifts over ``--frames`` frames, each frame filled on
-  its own (the add-on's per-frame rule), lit by a sun (first pass) and composited; the excess of
-  the frame-to-frame change over the exact field's, mean |d alpha - d alpha_exact| / mean alpha,
-  the lit image's excess over a 4x finer uniform fill's change, mean |dI - dI_fine| / mean I_fine
+  its own on the finest side found at frame 0, lit by a sun (first pass) and composited; the
+  excess of the frame-to-frame change over the exact field's, mean |d alpha - d alpha_exact| /
+  mean alpha, the lit image's excess over a 4x finer uniform fill's change, mean |dI - dI_fine| / mean I_fine
   (stability.py's flicker), and its frame-to-frame change relative to the fine fill's.
 """
 
@@ -34,7 +34,7 @@ VOXEL = 0.25
 STEP = 2.0 ** (1.0 / 9.0)
 
 
-def source(t=0.0):
+def source():
     field = shapes.cumulus_field(seed=3, width=24.0, height=9.0, density=2.0, growth=4.0,
                                  wind=(0.4, 0.0, 0.0))
     return field, field.bounds(4.0)
@@ -134,7 +134,7 @@ def frames_of(kind, count, frames, box, cam_values):
         values, origin = grid(1.5 + 0.05 * f, box)
         if k is None:
             res = matched(kind, values, count)
-            k = float(np.min(res[2]) if kind is uniform else np.min(res[2]))
+            k = float(np.min(res[2]))  # the finest side
         res = kind(values, k)
         mb = metaballs(res, origin)
         cam = camera(*cam_values)

@@ -147,9 +147,9 @@ def test_metaball_fill_two_levels_within_cap():
 
 def test_folding_light_children_is_continuous():
     """Catches a hard fold (a child below a threshold moved whole to its heaviest sibling): that
-    popped as a smoke evolved (lit flicker 0.0024 against the uniform fill's 0.0023, now 0.0021).
-    A child's mass crossing the fold threshold changes the result by about as much; the sum is
-    kept."""
+    popped as a smoke evolved (lit flicker 0.0024 against the uniform fill's 0.0023; continuous:
+    0.0020). A child's mass crossing the fold threshold changes the result by about as much; the
+    sum is kept."""
     base = np.array([[1.0, 0.8, 0.6, 0.3, 0.2, 0.1, 0.05, 0.0]])
     for i in (3, 4):  # children near light (0.25) and twice that
         lo, hi = base.copy(), base.copy()
