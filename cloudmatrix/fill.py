@@ -24,7 +24,7 @@ from . import budget
 
 #: levels of the multi-level fills (factor 2 each): metaballs of 1x and 2x the finest side
 ADAPTIVE_LEVELS = 2
-#: refinement band on a block's score (see :func:`refine_score`): below the band the block stays
+#: refinement band on a block's score (see :func:`_refine_score`): below the band the block stays
 #: whole, above it splits, inside it does both with the mass shared linearly
 REFINE_BAND = (0.25, 0.5)
 #: a child with less than this share of its heaviest sibling's mean is folded into it
@@ -362,7 +362,7 @@ def occupancy_blocks(inside: np.ndarray, index0, levels: int = ADAPTIVE_LEVELS):
 
 def trilinear(a: np.ndarray, u: np.ndarray, ap: np.ndarray | None = None) -> np.ndarray:
     """Trilinear interpolation of ``a`` (values at integer nodes) at points ``u`` (M, 3), 0 outside.
-    ``ap``: ``a`` already padded by one (to reuse)."""
+    ``ap``: ``a`` already padded by one (to reuse; ``a`` is then not read)."""
     ap = np.pad(a, 1) if ap is None else ap
     u = u + 1.0
     i0 = np.floor(u).astype(np.int64)
@@ -474,27 +474,16 @@ def mesh_lattice(local: np.ndarray, step: np.ndarray):
 
 # --------------------------------------------------------------------------- multi-level fills
 
-class BoxSums:
+class _BoxSums:
     """Exact means of a piecewise-constant voxel array (voxel i spans [i - 1/2, i + 1/2]) over
-    axis-aligned cubes, from one integral image (0 outside the array)."""
+    axis-aligned cubes, from one integral image (0 outside the array; one float64 array of the
+    grid's size plus a border is kept)."""
 
     def __init__(self, arr: np.ndarray):
-        self.arr = arr
         self.shape = np.array(arr.shape)
-        self.integ = np.zeros(tuple(self.shape + 1))
-        self.integ[1:, 1:, 1:] = arr.astype(np.float64).cumsum(0).cumsum(1).cumsum(2)
-        self.padded = np.pad(self.integ, 1)
-        self._moments = None
-
-    def moments(self) -> list[BoxSums]:
-        """Box sums of arr x i, arr x j, arr x k (index coordinates), made once when asked."""
-        if self._moments is None:
-            self._moments = [
-                BoxSums(self.arr * np.arange(n, dtype=np.float64).reshape(
-                    [-1 if a == axis else 1 for a in range(3)]))
-                for axis, n in enumerate(self.arr.shape)
-            ]
-        return self._moments
+        # the integral image with a zero border of one (what trilinear pads it with)
+        self.padded = np.zeros(tuple(self.shape + 3))
+        self.padded[2:-1, 2:-1, 2:-1] = arr.astype(np.float64).cumsum(0).cumsum(1).cumsum(2)
 
     def mean(self, centres: np.ndarray, side) -> np.ndarray:
         """Mean over cubes of ``side`` (scalar or (M,)) voxels centred at ``centres`` (M, 3)."""
@@ -504,19 +493,20 @@ class BoxSums:
         total = np.zeros(len(centres))
         for bits in range(8):  # the integral image is trilinear inside a voxel: exact
             corner = np.where([(bits >> a) & 1 for a in range(3)], hi, lo)
-            total += (-1) ** (3 - bin(bits).count("1")) * trilinear(self.integ, corner,
-                                                                   self.padded)
+            total += (-1) ** (3 - bin(bits).count("1")) * trilinear(None, corner, self.padded)
         return total / np.asarray(side, np.float64) ** 3
 
 
-def block_centroids(centres: np.ndarray, side: np.ndarray, sums: BoxSums) -> np.ndarray:
+def _block_centroids(a: np.ndarray, centres: np.ndarray, side: np.ndarray,
+                    sums: _BoxSums) -> np.ndarray:
     """Centre of mass of ``a`` inside each cube (``centres`` (M, 3) in a's index space, ``side``
     (M,) voxels): a block at the edge of the field is drawn where its mass is, not half a block
-    out in empty space."""
+    out in empty space. The moments' integral images are made one at a time (memory)."""
     total = np.maximum(sums.mean(centres, side), 1e-300)
     out = centres.copy()
-    for axis, m in enumerate(sums.moments()):
-        out[:, axis] = m.mean(centres, side) / total
+    for axis, n in enumerate(a.shape):
+        index = np.arange(n, dtype=np.float64).reshape([-1 if b == axis else 1 for b in range(3)])
+        out[:, axis] = _BoxSums(a * index).mean(centres, side) / total
     return out
 
 
@@ -534,7 +524,7 @@ def fold_light_children(kid_mean: np.ndarray, light: float) -> np.ndarray:
     return kept * (1.0 + folded / np.maximum(kept.sum(1, keepdims=True), 1e-300))
 
 
-def refine_score(mean: np.ndarray, kids: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def _refine_score(mean: np.ndarray, kids: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """How much a block needs its children: the contrast (max - min) / max of its eight
     children's means ``kids`` (B, 8) (where the density changes fast across it), or, at the
     boundary, 1 - 2 min / mean of its six face neighbours' means ``faces`` (B, 6) (1 next to
@@ -547,14 +537,14 @@ def refine_score(mean: np.ndarray, kids: np.ndarray, faces: np.ndarray) -> np.nd
 
 
 def adaptive_blocks(a: np.ndarray, origin, k: float, levels: int = ADAPTIVE_LEVELS,
-                    band: tuple[float, float] = REFINE_BAND, sums: BoxSums | None = None,
+                    band: tuple[float, float] = REFINE_BAND, sums: _BoxSums | None = None,
                     centroid: bool = True, light: float = LIGHT_CHILD):
     """Blocks of a multi-level lattice over the field ``a`` (voxel values >= 0, ``origin``: the
     absolute index of a[0, 0, 0]): the finest blocks ``k`` voxels a side, the coarsest
     K = k 2^(levels - 1). The coarse lattice is fixed in the grid's own index space (block edges
     at whole multiples of K, less half a voxel), so it does not move when the field does.
 
-    A block splits into its eight children where :func:`refine_score` (the field changes fast
+    A block splits into its eight children where :func:`_refine_score` (the field changes fast
     across it, or it borders empty space) is above ``band[1]``; it stays whole below
     ``band[0]``; inside the band both are kept, the children carrying the share t = (contrast - lo) / (hi - lo) of its
     mass. So a field that changes a little changes the weights a little: no block pops between
@@ -566,7 +556,7 @@ def adaptive_blocks(a: np.ndarray, origin, k: float, levels: int = ADAPTIVE_LEVE
     """
     a = np.asarray(a, np.float64)
     origin = np.asarray(origin, np.float64)
-    sums = BoxSums(a) if sums is None else sums
+    sums = _BoxSums(a) if sums is None else sums
     big = k * 2.0 ** (levels - 1)
     nz = np.argwhere(a > 0)
     if not len(nz):
@@ -591,7 +581,7 @@ def adaptive_blocks(a: np.ndarray, origin, k: float, levels: int = ADAPTIVE_LEVE
             kids = (centre[:, None, :] + _OCTANTS * (side / 4.0)).reshape(-1, 3)
             kid_mean = sums.mean(kids, side / 2.0).reshape(-1, 8)
             nb = sums.mean((centre[:, None, :] + _FACES * side).reshape(-1, 3), side)
-            score = refine_score(mean, kid_mean, nb.reshape(-1, 6))
+            score = _refine_score(mean, kid_mean, nb.reshape(-1, 6))
             t = np.clip((score - band[0]) / (band[1] - band[0]), 0.0, 1.0)
         whole = t < 1.0
         out_c.append(centre[whole])
@@ -610,7 +600,7 @@ def adaptive_blocks(a: np.ndarray, origin, k: float, levels: int = ADAPTIVE_LEVE
     keep = v > 0
     c, v, s = c[keep], v[keep], s[keep]
     if centroid:
-        c = block_centroids(c, s, sums)
+        c = _block_centroids(a, c, s, sums)
     return c + origin, v, s
 
 
@@ -624,7 +614,7 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     (value x side^3) sum to the grid's mass above ``thr``; at least the densest voxel where the
     lattice finds nothing."""
     a = np.where(arr > thr, np.asarray(arr, np.float64), 0.0)
-    sums = BoxSums(a)
+    sums = _BoxSums(a)
 
     def blocks(kk):
         res = adaptive_blocks(a, origin, kk, levels, sums=sums, centroid=False)

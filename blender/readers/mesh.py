@@ -73,7 +73,8 @@ def measure(src, depsgraph, props) -> Extent:
 def read(src, depsgraph, props, frame: int) -> Sample:
     local, tris, mat = mesh_local(src, depsgraph)
     world = xform(mat, local)
-    key = input_key(world, tris, props.resolved_spacing, props.radius_scale)
+    key = input_key(world, tris, props.resolved_spacing, props.radius_scale, fill_cap(props),
+                    detail_floor(props))
     hit = _fill_cache.get(src.name)
     if hit is not None and hit[0] == key:  # unchanged mesh: no BVH, no ray casts
         return hit[1]

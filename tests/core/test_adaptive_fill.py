@@ -53,10 +53,10 @@ def splat_blocks(res, shape):
     return out
 
 
-def test_slightly_changed_field_keeps_its_refinement():
-    """Catches popping: a field changed by 0.5 % must keep which blocks are split (the band
-    shares mass between levels instead of switching), so the metaballs change by about as much
-    as the field, not by whole blocks."""
+def test_noisy_field_keeps_its_refinement():
+    """Catches a refinement score that follows voxel noise (e.g. taken from single voxels' min and
+    max rather than block means): a field changed by 0.5 % noise keeps which blocks are split, and
+    the metaballs' mass moves by about as much as the field's."""
     a = ball(n=48, radius=15.0, soft=6.0)
     rng = np.random.default_rng(1)
     b = a * (1.0 + 0.005 * rng.standard_normal(a.shape))
@@ -67,6 +67,16 @@ def test_slightly_changed_field_keeps_its_refinement():
     assert changed < 0.02
     da = np.abs(splat_blocks(ra, a.shape) - splat_blocks(rb, a.shape)).sum()
     assert da / splat_blocks(ra, a.shape).sum() < 0.02
+
+
+def test_field_at_the_threshold_does_not_pop():
+    """Catches popping (the hysteresis the issue asks for): a step field whose blocks sit right at
+    the refinement threshold (score 0.375, the band's middle) changed by 0.5 % moves only a sliver
+    of its mass between the levels; a hard threshold moves every block of the step at once."""
+    share = [fine_share(g) for g in (2.195, 2.195 * 1.005)]
+    hard = [fine_share(g, band=(0.375, 0.375 + 1e-9)) for g in (2.195, 2.195 * 1.005)]
+    assert abs(hard[1] - hard[0]) > 0.05  # the control: a hard switch pops here
+    assert abs(share[1] - share[0]) < 0.01
 
 
 def fine_share(g, band=fill.REFINE_BAND):
