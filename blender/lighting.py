@@ -16,7 +16,7 @@ import bpy
 import numpy as np
 
 from .. import cloudmatrix as cm
-from ..cloudmatrix import volume_optics
+from ..cloudmatrix import budget, optics, volume_optics
 from . import bake, material_optics, nodes, properties, sources
 from .sources import SourceError
 
@@ -129,9 +129,27 @@ def source_optics(props):
 
 
 def cloud_albedo(props) -> float:
-    """The cloud's albedo: its source material's where it takes the material's optics."""
+    """The cloud's grey albedo (what the first pass scatters on): its source material's where it
+    takes the material's optics, else the luminance of its Color (Albedo for a cloud saved
+    before Color)."""
     opt = source_optics(props)
-    return float(props.albedo) if opt is None else float(opt.albedo)
+    if opt is not None:
+        return float(opt.albedo)
+    if properties.uses_density(props):
+        return optics.albedo_and_tint(props.color)[0]
+    return float(props.albedo)
+
+
+def cloud_tint(props) -> np.ndarray:
+    """(3,) the colour of the cloud's albedo at luminance 1 (``cm.optics.albedo_and_tint``): the
+    light a metaball scatters is tinted by it, the first pass itself carries the grey albedo
+    (docs/sources.md, *Density and Color*). White for a cloud saved before Color."""
+    if not properties.uses_density(props):
+        return np.ones(3)
+    opt = source_optics(props)
+    if opt is not None:
+        return np.asarray(opt.tint, np.float64)
+    return optics.albedo_and_tint(props.color)[1]
 
 
 def phase_settings(props) -> dict:
@@ -164,7 +182,11 @@ def phase_settings(props) -> dict:
 
 def settings_signature(props) -> tuple:
     ph = phase_settings(props)
-    return (
+    # Density and Color enter only for clouds that use them: an older file keeps its signature
+    # (and with it its baked frames)
+    new = ((props.optics_version, round(props.density, 6), _r(cloud_tint(props)),
+            round(cloud_albedo(props), 6)),) if properties.uses_density(props) else ()
+    return new + (
         round(props.albedo, 6),
         round(props.extinction, 6),
         props.phase_model,
@@ -306,7 +328,7 @@ def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
     """(metaballs, keyword arguments of ``cm.first_pass``) for a cloud's sample, as the add-on
     lights it (benchmarks run the core's reference loop on the same inputs)."""
     w = np.clip(smp.weights, 0.0, None)
-    albedo = props.albedo if smp.albedo is None else smp.albedo  # the source's material
+    albedo = cloud_albedo(props) if smp.albedo is None else smp.albedo  # the source's material
     mb = cm.Metaballs(smp.centers, smp.radii, extinction=props.extinction, albedo=albedo)
     if smp.density is not None:  # extinction per unit from the source's material
         mb = cm.Metaballs(smp.centers, smp.radii, density=smp.density, albedo=albedo)
@@ -335,14 +357,15 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
     res = cm.first_pass(mb, lights, ambient=ambient, **kwargs)
     t1 = time.perf_counter()
     pa = cm.point_attributes(res, mb)
+    tint = cloud_tint(props).astype(np.float32)  # albedo x tint = the cloud's Color
     arrays = {
         "P": smp.centers,
         "cm_radius": pa.radius,
         "cm_tau": pa.tau,
-        "cm_light": pa.light,
-        "cm_direct": pa.direct,
+        "cm_light": pa.light * tint,
+        "cm_direct": pa.direct * tint,
         "cm_light_dir": pa.light_dir,
-        "cm_ambient": pa.ambient,
+        "cm_ambient": pa.ambient * tint,
     }
     if timings is not None:
         timings["first_pass_ms"] = (t1 - t0) * 1e3
@@ -484,6 +507,28 @@ def forget(cloud=None) -> None:
     sources.forget(cloud)  # the cached source samples too
 
 
+def set_default_optics(props, depsgraph=None, frame: int = 1) -> None:
+    """A new cloud's Density and Color: its source's volume material's where it has a readable
+    one (particles: none), else the Density that gives a metaball at the reference detail
+    (``budget.reference_radius``; a particle or metaball element at its own size) the extinction
+    ratio of the former defaults (``budget.default_density``): it looks as Convert made it before,
+    now at any detail."""
+    kind = sources.detect_kind(props.source, props.source_kind)
+    opt = None
+    if kind != "PARTICLES":
+        opt = material_optics.optics_of(material_optics.source_material(props.source))[0]
+    if opt is not None:
+        props.density = opt.density
+        props.color = tuple(np.clip(opt.albedo * np.asarray(opt.tint), 0.0, 1.0))
+        return
+    elements = kind == "METABALL" and props.metaball_mode == "ELEMENTS"
+    ref = props.resolved_ref_radius
+    if elements:  # one metaball per element: the elements' own size
+        ref = float(np.median(sources.sample(props, depsgraph, frame).radii))
+    cell = budget.CELL_BALL if kind == "PARTICLES" or elements else budget.CELL_CUBE
+    props.density = budget.default_density(ref, props.radius_scale, cell)
+
+
 def make_cloud(
     context,
     source,
@@ -526,7 +571,14 @@ def make_cloud(
         cycles.transparent_max_bounces = MIN_TRANSPARENT_BOUNCES  # deep billboard stacks
     depsgraph = context.evaluated_depsgraph_get()
     try:
-        update_cloud(cloud, scene, depsgraph, force=True, refit=True)
+        props.optics_version = properties.OPTICS_VERSION  # Density and Color
+        sources.resolve(props, scene, depsgraph, remeasure=True)
+        set_default_optics(props, depsgraph, scene.frame_current)
+        update_cloud(cloud, scene, depsgraph, force=True)
+    except SourceError as e:
+        bpy.data.objects.remove(cloud)
+        bpy.data.meshes.remove(mesh)
+        raise CloudError(f"Cloud '{cloud.name}': {e}") from e
     except CloudError:
         bpy.data.objects.remove(cloud)
         bpy.data.meshes.remove(mesh)

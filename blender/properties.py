@@ -65,6 +65,17 @@ SOURCE_KINDS = (
 )
 
 
+#: ``optics_version`` of clouds made now (Convert sets it; a file saved before it existed reads 0
+#: and keeps Extinction per metaball and the grey Albedo, so it looks as it was saved)
+OPTICS_VERSION = 1
+
+
+def uses_density(props) -> bool:
+    """Whether the cloud's optics are Density (per unit) and Color, not the older Extinction
+    ratio and Albedo."""
+    return props.optics_version >= 1
+
+
 #: called (no arguments) when a setting the lighting reads changes; the handlers add their
 #: throttled relight here at register, so the settings need not import what they trigger
 ON_CHANGE: list = []
@@ -172,7 +183,8 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     density_reference: FloatProperty(
         name="Density Reference",
-        description="Volume density that gives a metaball the full extinction ratio",
+        description="Grid value that gives a metaball the full Extinction (clouds saved before "
+        "Density)",
         default=1.0,
         min=1e-6,
         soft_max=100.0,
@@ -201,9 +213,9 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     same_look_at_any_detail: BoolProperty(
         name="Same Look at Any Detail",
-        description="A metaball's optical depth grows with its size, so the cloud's total "
-        "density does not change with the metaball budget (Extinction then holds for a fill of "
-        "5000 metaballs, or one metaball per particle)",
+        description="For a cloud saved before Density: a metaball's optical depth grows with its "
+        "size, so the cloud's total density does not change with the metaball budget "
+        "(Extinction then holds for a fill of 5000 metaballs, or one metaball per particle)",
         default=False,
         update=_changed,
     )
@@ -216,9 +228,40 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
         update=_changed,
     )
 
+    # --- optics: Density and Color (OPTICS_VERSION); Albedo and Extinction for older clouds ---
+    optics_version: IntProperty(
+        name="Optics Version",
+        description="0: a cloud saved before Density and Color (Extinction per metaball, grey "
+        "Albedo); 1: Density per unit length and Color, the same look at any detail",
+        default=0,
+        options={"HIDDEN"},
+        update=_changed,
+    )
+    density: FloatProperty(
+        name="Density",
+        description="Extinction per unit length, as the Density of Cycles' volume shaders "
+        "(times the grid's values for a volume); the same look at any detail",
+        default=1.0,
+        min=0.0,
+        soft_max=100.0,
+        precision=3,
+        update=_changed,
+    )
+    color: FloatVectorProperty(
+        name="Color",
+        description="Share of the light of each colour that the cloud scatters rather than "
+        "absorbs; white clouds scatter nearly all",
+        subtype="COLOR",
+        size=3,
+        min=0.0,
+        max=1.0,
+        default=(0.99, 0.99, 0.99),
+        update=_changed,
+    )
     albedo: FloatProperty(
         name="Albedo",
-        description="Single-scattering albedo (alpha in the paper)",
+        description="Share of the light a metaball scatters rather than absorbs (clouds saved "
+        "before Color)",
         default=0.99,
         min=0.0,
         max=1.0,
@@ -226,7 +269,8 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
     )
     extinction: FloatProperty(
         name="Extinction",
-        description="Extinction ratio e of one metaball: the fraction of light removed through its centre",
+        description="Share of the light one metaball removes through its centre, whatever its "
+        "size (clouds saved before Density)",
         default=0.3,
         min=0.0,
         max=0.999,

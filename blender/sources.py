@@ -27,7 +27,7 @@ import numpy as np
 
 from ..cloudmatrix import budget
 from . import fluid as fluid_reader
-from . import readers
+from . import properties, readers
 from .readers import HIDDEN_IN_RENDER, Sample, SourceError, evaluated, input_key, is_animated
 from .readers import mesh as mesh_reader
 from .readers import metaball as metaball_reader
@@ -220,7 +220,7 @@ READS: Counter = Counter()
 
 #: cloud settings no reader uses (lighting, shader, bake, visibility): changing them reads nothing
 NOT_READ_SETTINGS = frozenset((
-    "hide_source", "live", "albedo", "extinction", "phase_model", "direct_g", "diffuse_g",
+    "hide_source", "live", "albedo", "extinction", "color", "phase_model", "direct_g", "diffuse_g",
     "diffuse_gain", "sample_depth", "phase_weight", "scale", "matrix_resolution",
     "cache_dir", "bake_start", "bake_end", "use_scene_range", "baked_start", "baked_end",
     "baked_settings", "baked_source", "bake_stale",
@@ -291,10 +291,27 @@ def _read(reader, kind, src, depsgraph, props, frame: int) -> Sample:
     if bad.any():  # drop zero-size particles, keep the rest
         smp = smp.subset(~bad)
     elements = kind == "METABALL" and props.metaball_mode == "ELEMENTS"  # no detail setting
+    if properties.uses_density(props):
+        return _per_unit_density(smp, kind, props, elements)
     if props.same_look_at_any_detail and not elements:  # a new Sample: readers cache theirs
         w = smp.weights * budget.detail_weights(smp.radii, props.resolved_ref_radius)
         smp = dataclasses.replace(smp, weights=w)
     return smp
+
+
+def _per_unit_density(smp: Sample, kind: str, props, elements: bool) -> Sample:
+    """The sample with each metaball's peak extinction from Density (extinction per unit) and the
+    medium the metaball stands for: its lattice block, or for a particle or metaball element the
+    ball of its size (``budget.cell_peak_density``), so the cloud's optical mass is Density x
+    its volume at any budget. A sample with its material's optics has them already."""
+    if smp.density is not None:
+        return smp
+    values = smp.weights  # the grid's values x Multiplier, 1 for the other kinds
+    if kind in ("VOLUME", "FLUID"):  # the readers divide by Density Reference (older clouds')
+        values = values * props.density_reference
+    cell = budget.CELL_BALL if kind == "PARTICLES" or elements else budget.CELL_CUBE
+    dens = budget.cell_peak_density(props.density * values, smp.radii, props.radius_scale, cell)
+    return dataclasses.replace(smp, density=dens)  # a new Sample: readers cache theirs
 
 
 def forget(cloud=None) -> None:

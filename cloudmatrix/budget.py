@@ -21,6 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .optics import density_from_extinction
+from .volume_optics import GAUSS_VOLUME as _GAUSS_VOLUME
+
 #: a frame of an evolving volume may exceed the cap by this much before its lattice coarsens
 CAP_TOLERANCE = 1.1
 #: coarsening ladder of an evolving volume: spacing steps of 2^(1/9) (the lattice changes only
@@ -117,6 +120,11 @@ def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int) -> tuple[np.nd
 #: the detail at which a fill's metaballs have exactly the cloud's extinction ratio: a fill of
 #: this many metaballs (the default fixed budget); coarser fills get proportionally more
 REFERENCE_COUNT = 5000
+#: the extinction ratio of one metaball that the cloud defaults gave before Density existed
+DEFAULT_EXTINCTION = 0.3
+#: what a metaball stands for: the lattice block of a fill (a cube of side radius / radius scale)
+#: or a particle / metaball element (a ball of radius radius / radius scale)
+CELL_CUBE, CELL_BALL = "CUBE", "BALL"
 
 
 def reference_radius(volume: float, radius_scale: float = 1.0) -> float:
@@ -124,8 +132,38 @@ def reference_radius(volume: float, radius_scale: float = 1.0) -> float:
     return (max(volume, 1e-30) / REFERENCE_COUNT) ** (1.0 / 3.0) * radius_scale
 
 
+def cell_volume(radii, radius_scale: float, cell: str = CELL_CUBE) -> np.ndarray:
+    """Volume of the medium each metaball of ``radii`` stands for (world units^3): Radius Scale
+    widens a metaball without adding medium, so the cell's size is radius / radius_scale."""
+    side = np.asarray(radii, np.float64) / max(float(radius_scale), 1e-12)
+    return side**3 if cell == CELL_CUBE else (4.0 * math.pi / 3.0) * side**3
+
+
+def cell_peak_density(extinction, radii, radius_scale: float, cell: str = CELL_CUBE):
+    """Peak extinction coefficient (1 / unit) of Gaussian metaballs (sigma = radius / 2) each
+    carrying the optical mass of its cell filled with ``extinction`` per unit (Cycles' Density
+    times the grid's value): peak x (2 pi)^(3/2) sigma^3 = extinction x cell volume. The total
+    optical mass is then extinction x the filled volume at any budget."""
+    sigma = 0.5 * np.asarray(radii, np.float64)
+    mass = np.asarray(extinction, np.float64) * cell_volume(radii, radius_scale, cell)
+    return mass / (_GAUSS_VOLUME * sigma**3)
+
+
+def default_density(ref_radius: float, radius_scale: float, cell: str = CELL_CUBE) -> float:
+    """Extinction per unit that gives a metaball of ``ref_radius`` (a REFERENCE_COUNT fill's, or
+    a particle's at its set size) the extinction ratio DEFAULT_EXTINCTION: a new cloud without a
+    material looks as the defaults made it before Density, now at any detail."""
+    if ref_radius <= 0:
+        return 1.0
+    peak = float(density_from_extinction(DEFAULT_EXTINCTION, ref_radius))
+    unit = float(cell_peak_density(1.0, ref_radius, radius_scale, cell))
+    return peak / unit
+
+
 def detail_weights(radii: np.ndarray, ref_radius: float) -> np.ndarray:
-    """Optical-depth multipliers that make the look independent of the detail setting.
+    """Optical-depth multipliers that make the look independent of the detail setting (clouds
+    saved before Density, with Same Look at Any Detail on; new clouds use
+    :func:`cell_peak_density`).
 
     A metaball stands for the medium around it, so its peak optical depth should grow with its
     size (tau ~ extinction coefficient x path length ~ r) rather than stay at the extinction

@@ -17,6 +17,18 @@ def luminance(rgb) -> np.ndarray:
     return np.asarray(rgb, dtype=np.float64) @ LUMA
 
 
+def albedo_and_tint(rgb) -> tuple[float, np.ndarray]:
+    """A scattering albedo colour -> (grey albedo, tint): the grey albedo is its luminance (the
+    share of white light scattered, what the first pass carries from metaball to metaball); the
+    tint (RGB, luminance 1) colours the light a metaball scatters, so albedo x tint = ``rgb``.
+    Black: (0, white)."""
+    c = np.clip(np.asarray(rgb, dtype=np.float64)[:3], 0.0, None)
+    lum = float(c @ LUMA)
+    if lum <= 0.0:
+        return 0.0, np.ones(3)
+    return min(lum, 1.0), c / lum
+
+
 def peak_optical_depth(density, radius) -> np.ndarray:
     """Optical depth straight through the centre of a metaball: density * sigma * sqrt(2 pi)."""
     sigma = 0.5 * np.asarray(radius, dtype=np.float64)

@@ -20,11 +20,11 @@ optical mass (extinction x volume, the integral that decides how much light the 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from .optics import LUMA
+from .optics import LUMA, albedo_and_tint
 
 #: integral of exp(-|x|^2 / (2 sigma^2)) over space, divided by sigma^3
 GAUSS_VOLUME = (2.0 * math.pi) ** 1.5
@@ -37,12 +37,22 @@ class VolumeOptics:
     density: extinction coefficient per scene unit at grid value 1 (Cycles' Density input times the
     luminance share of the extinction colour). albedo: scattered share of the extinction, [0, 1].
     g: Henyey-Greenstein anisotropy, (-1, 1). grid: the grid the shader reads ('' = not said).
+    tint: the colour of the scattering albedo (RGB, luminance 1; ``optics.albedo_and_tint``), kept
+    out of the repr and comparisons (the signatures of clouds saved before it existed).
     """
 
     density: float
     albedo: float
     g: float
     grid: str = ""
+    tint: tuple = field(default=(1.0, 1.0, 1.0), repr=False, compare=False)
+
+
+def _tint(scatter, extinction) -> tuple:
+    """The tint of the per-channel albedo scatter / extinction (white where nothing is)."""
+    ext = np.asarray(extinction, np.float64)
+    rgb = np.divide(scatter, ext, out=np.zeros(3), where=ext > 0)
+    return tuple(float(v) for v in albedo_and_tint(rgb)[1])
 
 
 def _lum(rgb) -> float:
@@ -62,7 +72,7 @@ def from_principled(density, color, absorption_color, anisotropy, grid="") -> Vo
     ext = _lum(scatter + absorb)
     albedo = _lum(scatter) / ext if ext > 0 else 0.0
     return VolumeOptics(max(float(density), 0.0) * ext, float(np.clip(albedo, 0, 1)), _g(anisotropy),
-                        grid)
+                        grid, _tint(scatter, scatter + absorb))
 
 
 def from_scatter(density, color, anisotropy) -> VolumeOptics:

@@ -224,11 +224,16 @@ def draw_cache_status(layout, domain) -> None:
 def draw_shading(layout, cloud) -> None:
     p = cloud.cloudmatrix
     col = split_layout(layout)
-    # density and colour: their meaning is settled with the source's material (see the issue)
-    col.prop(p, "extinction", slider=True)
-    col.prop(p, "albedo", slider=True)
-    if kind_of(cloud) in ("VOLUME", "FLUID") and not optics_from_material(p):
-        col.prop(p, "density_reference")
+    if p.optics_version >= 1:  # Density per unit and Color (properties.uses_density)
+        sub = col.column()
+        sub.active = not optics_from_material(p)  # the material's, while it is read
+        sub.prop(p, "density")
+        sub.prop(p, "color")
+    else:  # a cloud saved before Density: its own settings, as it was saved
+        col.prop(p, "extinction", slider=True)
+        col.prop(p, "albedo", slider=True)
+        if kind_of(cloud) in ("VOLUME", "FLUID") and not optics_from_material(p):
+            col.prop(p, "density_reference")
     col.separator()
     col.prop(p, "phase_model")
     if p.phase_model == "SPLIT":
@@ -258,7 +263,8 @@ def draw_detail(layout, cloud) -> None:
     else:
         col.prop(p, "min_pixels")
         col.prop(p, "max_metaballs")
-    col.prop(p, "same_look_at_any_detail")
+    if p.optics_version < 1:  # Density is the same at any detail; older clouds opt in
+        col.prop(p, "same_look_at_any_detail")
     col.separator()
     col.prop(p, "scale")
     col.prop(p, "matrix_mode")

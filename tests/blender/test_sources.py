@@ -737,12 +737,94 @@ def _optical_mass(cloud) -> float:
     return float(np.sum(tau * h.attr(cloud, "cm_radius").astype(np.float64) ** 2))
 
 
+def _source_for_detail_test(kind, tmp_path):
+    """The three sources of the detail test: a fog VDB ball (a Volume object), a UV sphere and a
+    cube emitting 8 000 particles, the last two made with Blender's operators."""
+    if kind == "volume":
+        return h.add_volume("Fog", h.write_vdb(tmp_path / "fog.vdb", radius_vox=15))
+    if kind == "mesh":
+        bpy.ops.mesh.primitive_uv_sphere_add(radius=2.0, segments=24, ring_count=12)
+        return bpy.context.active_object
+    bpy.ops.mesh.primitive_cube_add(size=3.0)
+    src = bpy.context.active_object
+    bpy.ops.object.particle_system_add()
+    st = src.particle_systems[0].settings
+    st.count, st.frame_start, st.frame_end, st.lifetime = 8000, 1, 1, 500
+    st.emit_from, st.particle_size, st.normal_factor = "VOLUME", 0.08, 0.0
+    st.effector_weights.gravity = 0.0
+    return src
+
+
+def _look(scene, tmp_path, name) -> tuple[float, float]:
+    """(coverage, mean brightness) of a tiny EEVEE render of the cloud: the share of pixels with
+    alpha > 0.05 and the mean luminance of the premultiplied RGB (film transparent)."""
+    img = h.render_still(scene, tmp_path / f"{name}.exr")
+    lum = img[..., :3] @ np.array([0.2126, 0.7152, 0.0722])
+    return float(np.mean(img[..., 3] > 0.05)), float(lum.mean())
+
+
+def _at_budgets(lit, tmp_path, kind, render: bool):
+    """[(optical mass, coverage, brightness)] of a new cloud of ``kind`` at fixed budgets 1 000
+    and 8 000 (coverage and brightness None without ``render``)."""
+    src = _source_for_detail_test(kind, tmp_path)
+    lit.frame_set(1)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    props = cloud.cloudmatrix
+    assert props.optics_version == 1  # a new cloud: Density per unit
+    props.budget_mode = "FIXED"
+    h.setup_render(lit, engine="BLENDER_EEVEE", samples=2, res=(80, 60))
+    out = []
+    for n in (1000, 8000):
+        props.budget = n
+        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+        assert 0.7 * n < len(cloud.data.vertices) < 1.3 * n
+        look = _look(lit, tmp_path, f"{kind}{n}") if render else (None, None)
+        out.append((_optical_mass(cloud), *look))
+    print(kind, out)
+    return out
+
+
 @pytest.mark.parametrize("kind", ["volume", "mesh", "particles"])
 def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same fog VDB at budgets 1 000 and 8 000 doubled its total optical mass
-    (each metaball kept the extinction ratio whatever its size). With Same Look at Any Detail a
-    metaball's optical depth grows with its size: the mass is the same at any budget, within 2 %
-    (measured: volume +0.7 %, mesh +0.1 %, particles exact; off: x1.86, x2.0, x2.0)."""
+    (each metaball kept the extinction ratio whatever its size). A new cloud's Density is
+    extinction per unit: the mass is the same at 1 000 and 8 000 metaballs within 2 % for a
+    volume, a mesh and particles (measured +0.7 %, +1.2 %, exact; the code before: x1.86, x2.0,
+    x2.0; docs/sources.md, *Density and Color*)."""
+    (m1, _, _), (m8, _, _) = _at_budgets(lit, tmp_path, kind, render=False)
+    assert m8 == pytest.approx(m1, rel=0.02)
+
+
+_EDGE_BLUR = pytest.mark.xfail(
+    strict=True,
+    reason="the uniform fill's metaballs are as large at the silhouette as inside, so 1 000 "
+    "metaballs blur the edge twice as far as 8 000 (coverage -4.8 % volume, -14.5 % mesh); "
+    "needs the adaptive fill (issue 13 item 1)",
+)
+
+
+@pytest.mark.parametrize(
+    "kind", [pytest.param("volume", marks=_EDGE_BLUR), pytest.param("mesh", marks=_EDGE_BLUR),
+             "particles"])
+def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
+    """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
+    (alpha > 0.05) and mean brightness within 3 %, 80 x 60 pixels, 2 samples, shadows off
+    (fog VDB before this change: 0.099 vs 0.107). Holds for particles; the fills' edge blur
+    (see _EDGE_BLUR) keeps volumes and meshes out for now: strict, so the adaptive fill's merge
+    shows when they pass."""
+    (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
+    assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
+    assert c8 == pytest.approx(c1, rel=0.03)
+    assert b8 == pytest.approx(b1, rel=0.03)
+
+
+@pytest.mark.parametrize("kind", ["volume", "mesh", "particles"])
+def test_older_clouds_opt_in_to_the_same_mass_at_any_detail(ext, lit, tmp_path, kind):
+    """A cloud saved before Density (optics_version 0: Extinction per metaball) keeps its mass
+    rule; with Same Look at Any Detail on, its optical mass is the same at budgets 1 000 and
+    8 000 within 2 % (measured: volume +0.7 %, mesh +0.1 %, particles exact; off: x1.86, x2.0,
+    x2.0)."""
     if kind == "volume":
         src = h.add_volume("Fog", h.write_vdb(tmp_path / "fog.vdb", radius_vox=15))
     elif kind == "mesh":
@@ -752,15 +834,18 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
         lit.frame_set(1)
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
-    cloud.cloudmatrix.same_look_at_any_detail = True
+    cloud.cloudmatrix.optics_version = 0  # as a file saved before Density reads
     cloud.cloudmatrix.budget_mode = "FIXED"
-    masses = []
-    for n in (1000, 8000):
-        cloud.cloudmatrix.budget = n
-        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-        assert 0.7 * n < len(cloud.data.vertices) < 1.3 * n
-        masses.append(_optical_mass(cloud))
-    assert masses[1] == pytest.approx(masses[0], rel=0.02), masses
+    masses = {}
+    for same in (False, True):
+        cloud.cloudmatrix.same_look_at_any_detail = same
+        for n in (1000, 8000):
+            cloud.cloudmatrix.budget = n
+            assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+            assert 0.7 * n < len(cloud.data.vertices) < 1.3 * n
+            masses[same, n] = _optical_mass(cloud)
+    assert masses[True, 8000] == pytest.approx(masses[True, 1000], rel=0.02), masses
+    assert masses[False, 8000] > 1.7 * masses[False, 1000]  # the old rule, kept
 
 
 def test_deleting_a_hiding_cloud_shows_the_source_again(ext, lit, tmp_path):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import bl_helpers as h
 import bpy
+import numpy as np
 import pytest
 
 PKG = "bl_ext.user_default.cloudmatrix"
@@ -114,7 +115,7 @@ def _draw_all(classes):
 
 COMMON = {
     "CLOUDMATRIX_PT_source": {"source", "source_kind", "radius_scale"},
-    "CLOUDMATRIX_PT_shading": {"extinction", "albedo", "phase_model", "direct_g"},
+    "CLOUDMATRIX_PT_shading": {"density", "color", "phase_model", "direct_g"},
     "CLOUDMATRIX_PT_advanced": {"diffuse_g", "diffuse_gain", "sample_depth"},
     "CLOUDMATRIX_PT_detail": {"budget_mode", "min_pixels", "max_metaballs", "scale", "matrix_mode"},
     "CLOUDMATRIX_PT_lighting": {"use_light", "ambient_mode", "ambient_strength", "live"},
@@ -122,8 +123,7 @@ COMMON = {
 }
 BY_KIND = {
     "Emitter": {"particle_system"},
-    "V": {"grid", "grid_multiplier", "density_threshold", "use_source_material",
-          "density_reference"},
+    "V": {"grid", "grid_multiplier", "density_threshold", "use_source_material"},
     "Meta": {"metaball_mode"},
     "Ball": set(),
 }
@@ -149,7 +149,10 @@ def test_sub_panels_draw_each_source_kind(ext, fresh_scene, tmp_path):
         assert BY_KIND[src.name] <= kind_props, src.name
         for other, props in BY_KIND.items():  # no other kind's settings
             if other != src.name:
-                assert not (props - {"density_reference"}) & kind_props, (src.name, other)
+                assert not props & kind_props, (src.name, other)
+        # a new cloud: Density and Color, not the older clouds' settings
+        assert not {"extinction", "albedo", "density_reference", "same_look_at_any_detail"} & (
+            kind_props | set(drawn["CLOUDMATRIX_PT_detail"].props)), src.name
         summary = drawn["CLOUDMATRIX_PT_object"].labels
         n = len(cloud.data.vertices)
         assert f"Metaballs: {n}" in summary
@@ -322,12 +325,10 @@ def test_names_and_tooltips_follow_the_hig(ext):
     period on every visible setting, enum item and operator (catches "Direct g", "Min Radius (px)",
     "Rayleigh (paper)" and docstrings leaking line breaks into tooltips)."""
     bad = []
-    # albedo / extinction / density_reference: their meaning (and text) belongs to the density rework
-    later = {"albedo", "extinction", "density_reference"}
     for group in (bpy.types.Object.cloudmatrix, bpy.types.Scene.cloudmatrix):
         rna = group.keywords["type"].bl_rna
         for p in rna.properties:
-            if p.identifier == "rna_type" or p.is_hidden or p.identifier in later:
+            if p.identifier == "rna_type" or p.is_hidden:
                 continue
             bad += _check_texts(p.identifier, p.name, p.description)
             for item in getattr(p, "enum_items", ()):
@@ -349,6 +350,8 @@ def test_names_and_tooltips_follow_the_hig(ext):
     assert bpy.types.Object.cloudmatrix.keywords["type"].bl_rna.properties[
         "min_pixels"
     ].subtype == ("PIXEL")
+    assert bpy.types.Object.cloudmatrix.keywords["type"].bl_rna.properties["color"].subtype == (
+        "COLOR")
     assert bpy.ops.cloudmatrix.clear_bake.get_rna_type().name == "Delete Bake"
 
 
@@ -527,8 +530,63 @@ def test_old_file_opens_with_its_settings(ext, tmp_path):
     assert ext.blender.bake.bake_range(cloud, scene) == (5, 20)
     _activate(cloud)
     drawn = _draw_all(_object_panels())  # and the panels draw it
+    assert props.optics_version == 0  # saved before Density: its Extinction and Albedo
+    assert {"extinction", "albedo"} <= set(drawn["CLOUDMATRIX_PT_shading"].props)
+    assert "density" not in drawn["CLOUDMATRIX_PT_shading"].props
     assert "phase_weight" in drawn["CLOUDMATRIX_PT_shading"].props
     assert "matrix_resolution" in drawn["CLOUDMATRIX_PT_detail"].props
     assert drawn["CLOUDMATRIX_PT_source"].enabled is True
     assert bpy.ops.cloudmatrix.relight(all_clouds=True) == {"FINISHED"}  # and it still lights
     assert len(cloud.data.vertices) > 0
+
+
+def test_old_file_keeps_its_look(ext, tmp_path):
+    """A cloud saved before Density keeps its optics: every metaball the optical depth of its
+    saved Extinction ratio (0.4, as the old add-on wrote it into the file) and its grey Albedo
+    0.9, after a relight too (catches the new Density or Color reaching an older cloud, which
+    would thin it to the default look and change its budget rule)."""
+    path = tmp_path / "old.blend"
+    shutil.copy(DATA / "old_ui_settings.blend", path)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    cloud = bpy.data.objects["Ball Cloud"]
+    tau_saved = h.attr(cloud, "cm_tau").astype(np.float64)
+    tau_of_ratio = -2.0 * np.log1p(-0.4)  # cm.optics.extinction_ratio's inverse
+    np.testing.assert_allclose(tau_saved, tau_of_ratio, rtol=1e-5)
+    assert bpy.ops.cloudmatrix.relight(all_clouds=True) == {"FINISHED"}
+    np.testing.assert_allclose(h.attr(cloud, "cm_tau"), tau_of_ratio, rtol=1e-5)
+    mod = cloud.modifiers[ext.blender.nodes.MODIFIER_NAME]
+    items = {i.name: i.identifier for i in mod.node_group.interface.items_tree
+             if getattr(i, "in_out", "") == "INPUT"}
+    assert mod[items["Albedo"]] == pytest.approx(0.9)
+    light = h.attr(cloud, "cm_light", 3)
+    assert np.allclose(light[:, 0], light[:, 1]) and np.allclose(light[:, 1], light[:, 2])
+
+
+def test_color_tints_the_scattered_light(ext, fresh_scene, tmp_path):
+    """Color is the scattering albedo as a colour: the first pass scatters on its luminance and
+    the light a metaball scatters is tinted by it, so a white sun on a (1, 0.5, 0.25) cloud
+    renders in those proportions (catches a Color that is not used, or used twice)."""
+    h.add_sun(rotation=h.sun_from((0, -1, 0.3)), energy=3.0)
+    fresh_scene.cloudmatrix.ambient_mode = "NONE"
+    h.look_at(fresh_scene.camera)
+    src = h.add_mesh_sphere(radius=1.5)
+    assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    grey = h.attr(cloud, "cm_light", 3).astype(np.float64)
+    cloud.cloudmatrix.color = (1.0, 0.5, 0.25)
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    albedo = 0.2126 + 0.7152 * 0.5 + 0.0722 * 0.25
+    mod = cloud.modifiers[ext.blender.nodes.MODIFIER_NAME]
+    items = {i.name: i.identifier for i in mod.node_group.interface.items_tree
+             if getattr(i, "in_out", "") == "INPUT"}
+    assert mod[items["Albedo"]] == pytest.approx(albedo, rel=1e-4)
+    light = h.attr(cloud, "cm_light", 3).astype(np.float64)
+    lit = light[:, 0] > 1e-4
+    np.testing.assert_allclose(light[lit, 1] / light[lit, 0], 0.5, rtol=1e-4)
+    np.testing.assert_allclose(light[lit, 2] / light[lit, 0], 0.25, rtol=1e-4)
+    assert not np.allclose(light, grey)
+    h.setup_render(fresh_scene, "BLENDER_EEVEE", samples=1, res=(32, 24))
+    img = h.render_still(fresh_scene, tmp_path / "tint.exr")
+    rgb = img[..., :3].reshape(-1, 3).sum(0)
+    assert rgb[1] / rgb[0] == pytest.approx(0.5, rel=0.02)
+    assert rgb[2] / rgb[0] == pytest.approx(0.25, rel=0.02)

@@ -75,3 +75,45 @@ def test_scale_never_finer_than_the_screen():
     mb = cm.shapes.box(200, seed=1, radius=0.3)
     assert budget.choose_scale(mb.radii, pixel_size=0.3 / 10) == pytest.approx(0.5, rel=0.1)
     assert budget.choose_scale(mb.radii, pixel_size=0.3 / 2) == 1.0  # 2-px metaballs: full res
+
+
+def test_density_per_unit_keeps_the_optical_mass_at_any_budget():
+    """Issue 11: a fill's metaballs each carry Density x their cell's volume, so the total optical
+    mass (sum of peak optical depth x radius^2) of a 1 000 and an 8 000 metaball fill of the same
+    volume agree (with the extinction ratio kept per metaball it doubled)."""
+    from cloudmatrix.optics import peak_optical_depth
+
+    volume = 8.0
+    masses = []
+    for n, cell, scale in ((1000, budget.CELL_CUBE, 1.0), (8000, budget.CELL_CUBE, 1.0),
+                           (1000, budget.CELL_CUBE, 1.5), (8000, budget.CELL_BALL, 1.0)):
+        side = (volume / n) ** (1.0 / 3.0)
+        if cell == budget.CELL_BALL:  # n balls holding the same volume
+            side = (volume / n / (4.0 * np.pi / 3.0)) ** (1.0 / 3.0)
+        r = np.full(n, side * scale)
+        tau = peak_optical_depth(budget.cell_peak_density(2.0, r, scale, cell), r)
+        masses.append(float(np.sum(tau * r**2)))  # a Radius Scale widens, adds no medium
+    np.testing.assert_allclose(masses, masses[0], rtol=1e-9)
+
+
+def test_default_density_gives_the_former_default_extinction():
+    """A new cloud without a material gets the Density whose metaball at the reference detail
+    has the former default extinction ratio 0.3 (it looks as Convert made it before)."""
+    from cloudmatrix.optics import extinction_ratio
+
+    for cell in (budget.CELL_CUBE, budget.CELL_BALL):
+        for r, scale in ((0.1, 1.0), (0.5, 2.0)):
+            d = budget.default_density(r, scale, cell)
+            e = extinction_ratio(budget.cell_peak_density(d, r, scale, cell), r)
+            assert e == pytest.approx(budget.DEFAULT_EXTINCTION)
+
+
+def test_colour_albedo_splits_into_grey_albedo_and_tint():
+    """albedo x tint gives back the colour; the grey albedo is its luminance, the tint has
+    luminance 1; black scatters nothing (no division by zero)."""
+    from cloudmatrix.optics import LUMA, albedo_and_tint
+
+    a, tint = albedo_and_tint((1.0, 0.5, 0.25))
+    np.testing.assert_allclose(a * tint, (1.0, 0.5, 0.25))
+    assert float(tint @ LUMA) == pytest.approx(1.0) and a == pytest.approx(0.58825)
+    assert albedo_and_tint((0.0, 0.0, 0.0))[0] == 0.0
