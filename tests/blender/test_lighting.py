@@ -43,9 +43,11 @@ def test_lit_side_faces_the_sun(ext, ball):
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     assert _lit_side_corr(cloud, (0, 0, 1)) > 0.5
     # front face of a sun-lit cloud gets about the full sun (strength 1, entering the core as
-    # 1 / 4 pi: lighting.PHASE_SPHERE), the far side much less
+    # 1 / 4 pi: lighting.PHASE_SPHERE), less what its own metaball removes (read after it: the
+    # Density of the 5 000-metaball default look over this 160-metaball fill: about 1/3), the
+    # far side much less
     lum = _lum(cloud) * ext.blender.lighting.PHASE_SPHERE
-    assert 0.7 < lum.max() <= 1.0
+    assert 0.6 < lum.max() <= 1.0
     assert lum.min() < 0.5 * lum.max()
 
 
@@ -107,7 +109,7 @@ def test_settings_and_light_choice(ext, ball):
     sun.data.energy = 2.0
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     assert _lum(cloud).mean() == pytest.approx(2 * before, rel=1e-3)
-    cloud.cloudmatrix.extinction = 0.8  # denser: the far side gets darker
+    cloud.cloudmatrix.density *= 3.0  # denser: the far side gets darker
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     assert _lum(cloud).mean() < 2 * before
     sun.cloudmatrix.use_light = False  # the user excludes the sun

@@ -159,10 +159,18 @@ def test_non_plain_material_falls_back_and_the_panel_says_so(ext, lit, tmp_path)
 
 
 def test_use_source_material_off_gives_the_cloud_settings(ext, lit, tmp_path):
-    """Catches: no way to override the material: the toggle off uses the cloud's albedo."""
+    """Catches: no way to override the material: the toggle off uses the cloud's Color and
+    Density, which Convert set from the material (so the toggle alone changes nothing)."""
     src, _ = _volume_with_material(tmp_path, Color=(0.3, 0.3, 0.3, 1.0))
     cloud = _convert(src)
     np.testing.assert_allclose(_constant(ext, cloud, "cm_albedo"), 0.3, atol=1e-6)
+    np.testing.assert_allclose(cloud.cloudmatrix.color, 0.3, atol=1e-6)  # Convert's default
+    cloud.cloudmatrix.color = (0.8, 0.8, 0.8)  # the cloud's own, unused while the material is read
+    bpy.ops.cloudmatrix.relight()
+    np.testing.assert_allclose(_constant(ext, cloud, "cm_albedo"), 0.3, atol=1e-6)
+    tau = h.attr(cloud, "cm_tau")
     cloud.cloudmatrix.use_source_material = False
     bpy.ops.cloudmatrix.relight()
-    np.testing.assert_allclose(_constant(ext, cloud, "cm_albedo"), cloud.cloudmatrix.albedo, atol=1e-6)
+    np.testing.assert_allclose(_constant(ext, cloud, "cm_albedo"), 0.8, atol=1e-6)
+    # Density defaults to the material's extinction per unit: the same optical depths
+    np.testing.assert_allclose(h.attr(cloud, "cm_tau"), tau, rtol=1e-5)
