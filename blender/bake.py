@@ -164,6 +164,9 @@ def clear(cloud) -> int:
 # --------------------------------------------------------------------------- what a bake was made from
 
 #: cloud settings that do not change what a bake holds (the rest, present and future, do)
+#: settings a cloud saved before Density does not use: left out of its digest, so a bake made
+#: before they existed is not marked stale by them
+OPTICS_V1 = frozenset({"optics_version", "density", "color"})
 NOT_BAKED = frozenset(
     {
         "rna_type",
@@ -215,7 +218,8 @@ def settings_digest(cloud, scene) -> str:
     light moves, and the frame signature already keeps a moved light's frames from the cache)."""
     props = cloud.cloudmatrix
     vals = [(k, _value(getattr(props, k))) for k in sorted(props.bl_rna.properties.keys())]
-    vals = [kv for kv in vals if kv[0] not in NOT_BAKED]
+    skip = NOT_BAKED if props.optics_version else NOT_BAKED | OPTICS_V1
+    vals = [kv for kv in vals if kv[0] not in skip]
     sp = scene.cloudmatrix
     vals.append(("sky", sp.ambient_mode, _value(sp.ambient_color), _value(sp.ambient_strength)))
     lights = sorted(

@@ -590,3 +590,23 @@ def test_color_tints_the_scattered_light(ext, fresh_scene, tmp_path):
     rgb = img[..., :3].reshape(-1, 3).sum(0)
     assert rgb[1] / rgb[0] == pytest.approx(0.5, rel=0.02)
     assert rgb[2] / rgb[0] == pytest.approx(0.25, rel=0.02)
+
+
+def test_density_and_color_do_not_stale_an_older_clouds_bake(ext, fresh_scene):
+    """A cloud saved before Density does not use Density or Color, so they stay out of its bake's
+    settings digest (catches every bake of an older file reading as stale after the update); a
+    new cloud's digest follows them."""
+    src = h.add_mesh_sphere(radius=1.0)
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    digest = ext.blender.bake.settings_digest
+    new = digest(cloud, fresh_scene)
+    cloud.cloudmatrix.density *= 2.0
+    assert digest(cloud, fresh_scene) != new
+    cloud.cloudmatrix.optics_version = 0  # as a file saved before Density reads
+    old = digest(cloud, fresh_scene)
+    cloud.cloudmatrix.density *= 2.0
+    cloud.cloudmatrix.color = (0.5, 0.5, 0.5)
+    assert digest(cloud, fresh_scene) == old
+    cloud.cloudmatrix.extinction = 0.5  # what it does use
+    assert digest(cloud, fresh_scene) != old
