@@ -174,3 +174,34 @@ def test_use_source_material_off_gives_the_cloud_settings(ext, lit, tmp_path):
     np.testing.assert_allclose(_constant(ext, cloud, "cm_albedo"), 0.8, atol=1e-6)
     # Density defaults to the material's extinction per unit: the same optical depths
     np.testing.assert_allclose(h.attr(cloud, "cm_tau"), tau, rtol=1e-5)
+
+
+def test_a_mesh_takes_density_and_color_from_its_volume_material(ext, lit):
+    """Issue 11: Density and Color default to the source's material where it has one, also for
+    a mesh with a Principled Volume (what Cycles renders it as): the material's extinction per
+    unit, and its albedo's colour (catches a mesh cloud ignoring its material, and a colour
+    reduced to grey)."""
+    src = h.add_mesh_sphere(radius=1.5)
+    mat = bpy.data.materials.new("Tinted")
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    tree = mat.node_tree
+    tree.nodes.clear()
+    out = tree.nodes.new("ShaderNodeOutputMaterial")
+    pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+    tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    pv.inputs["Density"].default_value = 4.0
+    pv.inputs["Color"].default_value = (0.9, 0.6, 0.3, 1.0)
+    src.data.materials.append(mat)
+    cloud = _convert(src)
+    opt = ext.cloudmatrix.volume_optics.from_principled(
+        4.0, (0.9, 0.6, 0.3), (0.0, 0.0, 0.0), 0.0)
+    p = cloud.cloudmatrix
+    assert p.density == pytest.approx(opt.density, rel=1e-5)
+    rgb = np.asarray(p.color)
+    assert rgb[0] > rgb[1] > rgb[2]  # the colour is kept
+    np.testing.assert_allclose(rgb, opt.albedo * np.asarray(opt.tint), rtol=1e-5)
+    light = h.attr(cloud, "cm_light", 3).astype(float)
+    lit_ = light[:, 0] > 1e-5
+    np.testing.assert_allclose(light[lit_, 2] / light[lit_, 0], opt.tint[2] / opt.tint[0],
+                               rtol=1e-4)
