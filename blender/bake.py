@@ -163,10 +163,10 @@ def clear(cloud) -> int:
 
 # --------------------------------------------------------------------------- what a bake was made from
 
-#: cloud settings that do not change what a bake holds (the rest, present and future, do)
 #: settings a cloud saved before Density does not use: left out of its digest, so a bake made
 #: before they existed is not marked stale by them
 OPTICS_V1 = frozenset({"optics_version", "density", "color"})
+#: cloud settings that do not change what a bake holds (the rest, present and future, do)
 NOT_BAKED = frozenset(
     {
         "rna_type",
