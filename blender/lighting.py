@@ -529,6 +529,30 @@ def set_default_optics(props, depsgraph=None, frame: int = 1) -> None:
     props.density = budget.default_density(ref, props.radius_scale, cell)
 
 
+def switch_to_density(cloud) -> None:
+    """Give a cloud saved before Density (``optics_version`` 0) Density and Color with the look it
+    has at its current detail: Color its grey Albedo; Density the extinction per unit whose
+    metaballs of today's size (the median ``cm_radius``; with Same Look at Any Detail its
+    reference radius) have its Extinction ratio, divided by a volume's Density Reference. No
+    change for a cloud that has them already."""
+    props = cloud.cloudmatrix
+    if properties.uses_density(props):
+        return
+    kind = sources.detect_kind(props.source, props.source_kind)
+    elements = kind == "METABALL" and props.metaball_mode == "ELEMENTS"
+    radii = get_attr(cloud.data, "cm_radius", 1)
+    ref = props.resolved_ref_radius
+    if not (props.same_look_at_any_detail and not elements and ref > 0) and len(radii):
+        ref = float(np.median(radii))
+    cell = budget.CELL_BALL if kind == "PARTICLES" or elements else budget.CELL_CUBE
+    density = budget.default_density(ref, props.radius_scale, cell, props.extinction)
+    if kind in ("VOLUME", "FLUID"):
+        density /= props.density_reference
+    props.density = density
+    props.color = (props.albedo,) * 3
+    props.optics_version = properties.OPTICS_VERSION
+
+
 def make_cloud(
     context,
     source,
@@ -576,9 +600,10 @@ def make_cloud(
         set_default_optics(props, depsgraph, scene.frame_current)
         update_cloud(cloud, scene, depsgraph, force=True)
     except SourceError as e:
+        name = cloud.name
         bpy.data.objects.remove(cloud)
         bpy.data.meshes.remove(mesh)
-        raise CloudError(f"Cloud '{cloud.name}': {e}") from e
+        raise CloudError(f"Cloud '{name}': {e}") from e
     except CloudError:
         bpy.data.objects.remove(cloud)
         bpy.data.meshes.remove(mesh)

@@ -149,13 +149,15 @@ def cell_peak_density(extinction, radii, radius_scale: float, cell: str = CELL_C
     return mass / (_GAUSS_VOLUME * sigma**3)
 
 
-def default_density(ref_radius: float, radius_scale: float, cell: str = CELL_CUBE) -> float:
+def default_density(ref_radius: float, radius_scale: float, cell: str = CELL_CUBE,
+                    extinction: float = DEFAULT_EXTINCTION) -> float:
     """Extinction per unit that gives a metaball of ``ref_radius`` (a REFERENCE_COUNT fill's, or
-    a particle's at its set size) the extinction ratio DEFAULT_EXTINCTION: a new cloud without a
-    material looks as the defaults made it before Density, now at any detail."""
+    a particle's at its set size) the extinction ratio ``extinction``: with DEFAULT_EXTINCTION a
+    new cloud without a material looks as the defaults made it before Density, now at any
+    detail; with a cloud's saved Extinction and its metaballs' size, it keeps its look."""
     if ref_radius <= 0:
         return 1.0
-    peak = float(density_from_extinction(DEFAULT_EXTINCTION, ref_radius))
+    peak = float(density_from_extinction(min(extinction, 0.999), ref_radius))
     unit = float(cell_peak_density(1.0, ref_radius, radius_scale, cell))
     return peak / unit
 

@@ -234,6 +234,7 @@ def draw_shading(layout, cloud) -> None:
         col.prop(p, "albedo", slider=True)
         if kind_of(cloud) in ("VOLUME", "FLUID") and not optics_from_material(p):
             col.prop(p, "density_reference")
+        col.operator("cloudmatrix.use_density", icon="SHADING_RENDERED")
     col.separator()
     col.prop(p, "phase_model")
     if p.phase_model == "SPLIT":

@@ -289,14 +289,26 @@ def relight(cloud, **settings):
         raise RuntimeError(f"relight {cloud.name} failed")
 
 
+#: the optics settings of clouds saved before Density, which some samples still give: an
+#: extinction ratio per metaball at the sample's own budget
+LEGACY_OPTICS = ("extinction", "albedo", "density_reference")
+
+
 def convert(source, **settings):
-    """``cloudmatrix.convert`` on ``source``; then set cloud properties and relight once."""
+    """``cloudmatrix.convert`` on ``source``; then set cloud properties and relight once.
+    :data:`LEGACY_OPTICS` are set on the cloud as a file saved before Density reads them and
+    turned into Density and Color by *Use Density and Color* (the same look at this budget)."""
     res = bpy.ops.cloudmatrix.convert(source=source.name)
     if res != {"FINISHED"}:
         raise RuntimeError(f"convert {source.name}: {res}")
     cloud = bpy.data.objects[f"{source.name} Cloud"]
+    legacy = any(k in settings for k in LEGACY_OPTICS)
+    if legacy:
+        settings = {"optics_version": 0, **settings}
     if settings:
         relight(cloud, **settings)
+    if legacy and bpy.ops.cloudmatrix.use_density() != {"FINISHED"}:
+        raise RuntimeError(f"Use Density and Color on {cloud.name} failed")
     return cloud
 
 
@@ -361,31 +373,17 @@ def field_volume(scene, name, shape, out_dir, *, voxel: float, frames=None):
     return ob
 
 
-def physical_density_reference(extinction: float, spacing: float) -> float:
-    """The Volume density that a cloud of lattice ``spacing`` (metaball radius = spacing) draws
-    as that extinction coefficient: the lattice of Gaussians (sigma = spacing / 2) sums to
-    ``LATTICE_SUM`` x its peak density, and a weight-1 metaball's peak is
-    ``density_from_extinction(extinction, spacing)`` (cloudmatrix.optics). So with this
-    reference the VDB's values are sigma_t per world unit, as Cycles reads them."""
-    import cloudmatrix as cm
-
-    peak = float(cm.optics.density_from_extinction(extinction, spacing))
-    return cm.shapes.LATTICE_SUM * peak
-
-
 def field_cloud(scene, name, shape, out_dir, *, voxel, budget, albedo=0.99, frames=None,
                 convert_frame=None, **settings):
     """``shape`` as a VDB-backed Volume converted to a cloud of about ``budget`` metaballs whose
-    extinction is the field's (sigma_t per world unit, see ``physical_density_reference``).
-    ``convert_frame``: the frame whose volume sets the lattice spacing (the largest, so the fixed
-    budget holds on every frame)."""
+    extinction is the field's: the VDB holds sigma_t per world unit, so Density 1 (Cycles'
+    meaning, at any budget). ``convert_frame``: the frame whose volume sets the lattice spacing
+    (the largest, so the fixed budget holds on every frame)."""
     ob = field_volume(scene, name, shape, out_dir, voxel=voxel, frames=frames)
     scene.frame_set(convert_frame or scene.frame_current)
-    extinction = settings.pop("extinction", 0.3)
-    cloud = convert(ob, budget_mode="FIXED", budget=budget, extinction=extinction,
-                    density_threshold=0.02, albedo=albedo, **settings)
-    spacing = float(np.median(cloud_radii(cloud)))
-    relight(cloud, density_reference=physical_density_reference(extinction, spacing))
+    settings.pop("extinction", None)  # (an extinction ratio: Density 1 replaces it)
+    cloud = convert(ob, budget_mode="FIXED", budget=budget, density=1.0,
+                    color=(albedo, albedo, albedo), density_threshold=0.02, **settings)
     scene.frame_set(scene.frame_start)
     return cloud
 

@@ -105,7 +105,9 @@ def cloud_metaballs(cloud):
     r = _attr(me, "cm_radius").astype(float) * float(np.cbrt(abs(np.linalg.det(m[:3, :3]))))
     tau = _attr(me, "cm_tau").astype(float)
     dens = tau / (0.5 * r * math.sqrt(2 * math.pi))
-    return cm.Metaballs(p, r, density=dens, albedo=cloud.cloudmatrix.albedo)
+    props = cloud.cloudmatrix  # the grey albedo the first pass used: Color's luminance
+    albedo = cm.optics.albedo_and_tint(props.color)[0] if props.optics_version else props.albedo
+    return cm.Metaballs(p, r, density=dens, albedo=albedo)
 
 
 def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
@@ -148,14 +150,21 @@ def add_medium(scene, vdb_path, albedo, g, density=1.0, matrix=None):
 
 def source_media(scene):
     """``--medium source``: each Volume-sourced cloud's own VDB, its density scaled to the
-    extinction the cloud gives it (``_common.physical_density_reference`` / its reference)."""
+    extinction the cloud gives it: its Density (extinction per unit, Cycles' meaning); for a
+    cloud saved before Density, what its extinction ratio gives at its lattice spacing."""
     out = []
     for c in clouds(scene):
         src = c.cloudmatrix.source
         if src is None or src.type != "VOLUME":
             raise SystemExit(f"--medium source: cloud '{c.name}' is not made from a Volume")
+        if c.cloudmatrix.optics_version >= 1:
+            out.append((src, c.cloudmatrix.density))
+            continue
+        import cloudmatrix as cm
+
         spacing = float(np.median(common.cloud_radii(c))) / max(c.cloudmatrix.radius_scale, 1e-9)
-        scale = common.physical_density_reference(c.cloudmatrix.extinction, spacing)
+        peak = float(cm.optics.density_from_extinction(c.cloudmatrix.extinction, spacing))
+        scale = cm.shapes.LATTICE_SUM * peak
         out.append((src, scale / c.cloudmatrix.density_reference))
     return out
 

@@ -22,7 +22,10 @@ def inside_scene(ext, fresh_scene):
     cloud = h.cloud_of(src.name)
     cloud.cloudmatrix.budget_mode = "FIXED"
     cloud.cloudmatrix.budget = 300
-    cloud.cloudmatrix.extinction = 0.03  # thin: from inside, the view is not opaque anyway
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    # thin (an extinction ratio of 0.03 per metaball): from inside, the view is not opaque anyway
+    r = float(np.median(h.attr(cloud, "cm_radius")))
+    cloud.cloudmatrix.density = ext.cloudmatrix.budget.default_density(r, 1.0, "CUBE", 0.03)
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     h.look_at(scene.camera, target=(0.0, 5.0, 0.2), location=(0.0, -0.6, 0.2))  # inside
     h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(32, 24))

@@ -221,6 +221,7 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
             mat.node_tree.nodes.remove(node)
     cloud = bpy.data.objects["Ball Cloud"]
     cloud.cloudmatrix.phase_model = "RAYLEIGH"
+    cloud.cloudmatrix.optics_version = 0  # a cloud from before Density and Color, too
     cloud.cloudmatrix.albedo = 0.5
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     mat[nodes.VERSION_KEY] = 1

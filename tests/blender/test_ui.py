@@ -562,6 +562,35 @@ def test_old_file_keeps_its_look(ext, tmp_path):
     assert np.allclose(light[:, 0], light[:, 1]) and np.allclose(light[:, 1], light[:, 2])
 
 
+def test_old_cloud_switches_to_density_keeping_its_look(ext, tmp_path):
+    """Use Density and Color (the Shading panel's button for a cloud saved before Density) gives
+    it a Density and Color with the look it has now: the same optical depths and albedo at its
+    detail (catches a switch that jumps to the default look), then the new rule (the mass stays
+    when the budget changes)."""
+    path = tmp_path / "old.blend"
+    shutil.copy(DATA / "old_ui_settings.blend", path)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    cloud = bpy.data.objects["Ball Cloud"]
+    _activate(cloud)
+    shading = draw_panel(_mod("panels.object_panel").CLOUDMATRIX_PT_shading)
+    assert ("cloudmatrix.use_density", None) in shading.ops
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    tau = h.attr(cloud, "cm_tau").astype(np.float64)
+    assert bpy.ops.cloudmatrix.use_density() == {"FINISHED"}
+    props = cloud.cloudmatrix
+    assert props.optics_version == 1
+    np.testing.assert_allclose(props.color, 0.9)
+    np.testing.assert_allclose(h.attr(cloud, "cm_tau"), tau, rtol=1e-4)
+    shading = draw_panel(_mod("panels.object_panel").CLOUDMATRIX_PT_shading)
+    assert {"density", "color"} <= set(shading.props) and "extinction" not in shading.props
+    mass = float(np.sum(h.attr(cloud, "cm_tau") * h.attr(cloud, "cm_radius") ** 2))
+    props.budget = 320  # 8 x the saved 40
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    mass8 = float(np.sum(h.attr(cloud, "cm_tau") * h.attr(cloud, "cm_radius") ** 2))
+    assert mass8 == pytest.approx(mass, rel=0.1)  # (a 40-metaball lattice: a coarse volume)
+    assert bpy.ops.cloudmatrix.use_density() == {"CANCELLED"}  # nothing left to switch
+
+
 def test_color_tints_the_scattered_light(ext, fresh_scene, tmp_path):
     """Color is the scattering albedo as a colour: the first pass scatters on its luminance and
     the light a metaball scatters is tinted by it, so a white sun on a (1, 0.5, 0.25) cloud
