@@ -783,7 +783,8 @@ def _at_budgets(lit, tmp_path, kind, render: bool):
     for n in (1000, 8000):
         props.budget = n
         assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-        assert 0.7 * n < len(cloud.data.vertices) < 1.3 * n
+        # the budget is a cap: a mesh's two-level fill stays within the uniform lattice's count
+        assert 0.5 * n < len(cloud.data.vertices) < 1.3 * n
         look = _look(lit, tmp_path, f"{kind}{n}") if render else (None, None)
         out.append((_optical_mass(cloud), *look))
     print(kind, out)
@@ -803,9 +804,10 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
 
 _EDGE_BLUR = pytest.mark.xfail(
     strict=True,
-    reason="the uniform fill's metaballs are as large at the silhouette as inside, so 1 000 "
-    "metaballs blur the edge twice as far as 8 000 (coverage -4.8 % volume, -14.5 % mesh); "
-    "needs the adaptive fill (issue 13 item 1)",
+    reason="not reached yet (measured with the two-level fill): volume coverage -2.7 % but "
+    "brightness -7.4 % (the first pass self-shades a finer fill more); mesh brightness -0.7 % but "
+    "coverage -13.2 % (the coarse fill's edge blur; uniform fill: -4.8 % / -6.4 % volume, "
+    "-14.5 % / -3.0 % mesh)",
 )
 
 
@@ -850,7 +852,9 @@ def test_older_clouds_opt_in_to_the_same_mass_at_any_detail(ext, lit, tmp_path, 
             assert 0.7 * n < len(cloud.data.vertices) < 1.3 * n
             masses[same, n] = _optical_mass(cloud)
     assert masses[True, 8000] == pytest.approx(masses[True, 1000], rel=0.02), masses
-    assert masses[False, 8000] > 1.7 * masses[False, 1000]  # the old rule, kept
+    # the old rule, kept: the mass grows with the count (x1.86 with the uniform fill, x1.56 with
+    # the two-level fill, whose interior metaballs are larger)
+    assert masses[False, 8000] > 1.4 * masses[False, 1000]
 
 
 def test_deleting_a_hiding_cloud_shows_the_source_again(ext, lit, tmp_path):
