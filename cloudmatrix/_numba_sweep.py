@@ -76,11 +76,11 @@ def sweep_with_beam(both, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, 
 
 
 
-#: exp without a library call, so that the loop over a stencil's gains vectorises: exp(x) =
+#: exp without a library call, so that the loop over a stencil's reads vectorises: exp(x) =
 #: exp(x / 256)^256, the Taylor series of exp(x / 256) to degree 11 (truncation < 1e-18 where
-#: |x| <= EXP_RANGE), squared 8 times (rounding grows to ~5e-14 relative). Gains are undone log
-#: changes, at most log 2 and rarely below -20 (the light's change from 1 to SOFT_EPS); those
-#: below -EXP_RANGE take numpy's exp instead.
+#: |x| <= EXP_RANGE), squared 8 times (rounding grows to ~5e-14 relative). Its arguments are
+#: log(seen / SOFT_EPS + 1), between -log 2 and a little above -log(SOFT_EPS) ~ 20.7; a stencil
+#: with one outside +-EXP_RANGE takes numpy's exp instead.
 EXP_RANGE = 45.0
 _TAYLOR = tuple(1.0 / float(np.prod(np.arange(1, n + 1))) for n in range(12))
 
@@ -106,37 +106,67 @@ def _exp_in_range(x):
     return p
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _gains(undone, gain, inverse, count, lowest):
-    """gain[:count] = exp(undone[:count]) and ``inverse`` its reciprocal; ``lowest`` is
-    min(undone[:count], 0)."""
-    for k in range(count):
-        g = _exp_in_range(undone[k])
-        gain[k] = g
-        inverse[k] = 1.0 / g
-    if lowest < -EXP_RANGE:
-        for k in range(count):
-            if undone[k] < -EXP_RANGE:
-                gain[k] = np.exp(undone[k])
-                inverse[k] = 1.0 / gain[k]
-
-
 #: the soft sweep re-refers the stored log changes to the current depth when it has moved this
 #: many soft depths past the reference (keeps exp((at - z) / h) a per-metaball factor without
 #: overflow)
 RENORMALISE = 20.0
 
+# log without a library call, so that the rim writes' logs vectorise: y = 2^k m with m in
+# [sqrt(1/2), sqrt(2)) (exponent and mantissa bits through an unsigned view: AVX2 has logical
+# but no arithmetic 64-bit shifts), log m = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, its
+# odd series to s^19 (truncation < 1e-17). For positive normal y; within ~4e-15 of log over
+# [1e-30, 1e10], the range its arguments (light / SOFT_EPS + 1, times at most 2) take.
+_LOG_TERMS = tuple(2.0 / (2 * j + 1) for j in range(10))
+_LN2 = float(np.log(2.0))
+_SQRT2 = float(np.sqrt(2.0))
+_MANTISSA = np.uint64(0x000FFFFFFFFFFFFF)
+_ONE_BITS = np.uint64(0x3FF0000000000000)
+#: rim write arguments are kept above this (normal numbers; they are at least 1 / 2 but for
+#: rounding)
+_TINY = 1e-300
 
-# The soft order's state, ``state`` (cells, 3 m) for m matrices (the light, then with m = 2 the
-# unscattered beam): per element and matrix its light v (columns 0..m-1), its recent writers' log
-# change referred to the depth ``zref`` (m..2m-1) and log(v + eps) (2m..3m-1), one cache line for
-# all. Keeping log(v + eps) makes a full-coverage write free of transcendentals: there the new
-# light is far = min(G g - eps, 1) (G = I_p + eps, g the gain undone, from the read), so
-# log(new + eps) = min(log G + log g, log(1 + eps)), and the reference loop's change
-# log((new + eps) / (v + eps)) is that minus the stored log(v + eps). Per metaball the kernels
-# gather the log changes undone (``scratch`` rows 0 and 3: light, beam), take their exp and its
-# reciprocal in one loop over contiguous scratch (rows 1, 2 and 4, 5), then sum and write: the
-# full-coverage entries (the first ``n_full`` of a class's footprint) without a branch.
+
+@njit(cache=True, nogil=True, inline="always")
+def _log_positive(y):
+    bits = np.float64(y).view(np.uint64)
+    k = np.int32(bits >> np.uint64(52)) - np.int32(1023)
+    m = np.uint64((bits & _MANTISSA) | _ONE_BITS).view(np.float64)
+    big = m > _SQRT2
+    m = m * 0.5 if big else m
+    kf = np.float64(k) + (1.0 if big else 0.0)
+    s = (m - 1.0) / (m + 1.0)
+    s2 = s * s
+    t = _LOG_TERMS
+    p = t[9]
+    p = p * s2 + t[8]
+    p = p * s2 + t[7]
+    p = p * s2 + t[6]
+    p = p * s2 + t[5]
+    p = p * s2 + t[4]
+    p = p * s2 + t[3]
+    p = p * s2 + t[2]
+    p = p * s2 + t[1]
+    p = p * s2 + t[0]
+    return kf * _LN2 + s * p
+
+
+# The soft order's state, ``state`` (cells, 2 m) for m matrices (the light, then with m = 2 the
+# unscattered beam), in the log domain and in units of SOFT_EPS (light v / eps, so the
+# reference's eps is 1 here and its incident light 1 is ``top`` = 1 / eps): per element and
+# matrix l = log(v + 1) (columns 0..m-1) and the recent writers' log change referred to the
+# depth ``zref`` (m..2m-1), one cache line for all; v = expm1(l), taken once after the sweep
+# (an element left at 0 stays exactly 0). With x = the change undone (min(change * exp((zref -
+# z) / h), log 2), the reference's soft_seen), a read is one exp: seen + 1 = exp(l - x); a
+# full-coverage write none: the new light is far = min(G e^x - 1, top) (G = I_p + 1), so
+# log(far + 1) = min(log G + x, log(top + 1)); a rim write (coverage w) one log: log(v + 1 +
+# w (far - v)) = x + log(s + w (G - s)), s = seen + 1, where G e^x <= top + 1 (else
+# log(u + w (top + 1 - u)), u = s e^x). The reference loop's change log((new + eps) / (v +
+# eps)) is then the new log minus the old. Per metaball the kernels gather x and l - x into
+# contiguous scratch, take the exps and the weighted sums in one loop that vectorises, write
+# the full-coverage entries (the first ``n_full`` of a class's footprint), then the rim's
+# logs, again in one vectorised loop. Scratch rows per matrix j: 3 j (x), 3 j + 1 (l - x),
+# 3 j + 2 (seen + 1); row 6 the rim's log arguments, 7 + j the rim's new logs.
+SCRATCH_ROWS = 9
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -148,151 +178,158 @@ def _renormalise(state, m, q):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _undone(state, base, off, c, count, j, m, q, cap, out):
-    """The log change that matrix ``j``'s first ``count`` stencil elements undo, into ``out``;
-    returns the lowest (or 0)."""
-    lowest = 0.0
+def _gather(state, base, off, c, start, count, j, m, q, cap, xs, ts, lo, hi):
+    """Matrix ``j``'s undone change x and l - x for stencil entries start..count-1
+    into ``xs``, ``ts``; returns the lowest and highest of the latter (with ``lo``, ``hi``)."""
+    for k in range(start, count):
+        e = base + off[c, k]
+        x = min(state[e, m + j] * q, cap)
+        t = state[e, j] - x
+        xs[k] = x
+        ts[k] = t
+        lo = min(lo, t)
+        hi = max(hi, t)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _seen_sums(ts, ss, w_a, w_b, c, count, in_range):
+    """ss[:count] = exp(ts[:count]) (seen + 1); returns the sums of seen weighted by rows
+    ``c`` of ``w_a`` and ``w_b``."""
+    sum_a = 0.0
+    sum_b = 0.0
+    if in_range:
+        for k in range(count):
+            s = _exp_in_range(ts[k])
+            ss[k] = s
+            sum_a += (s - 1.0) * w_a[c, k]
+            sum_b += (s - 1.0) * w_b[c, k]
+    else:
+        for k in range(count):
+            ss[k] = np.exp(ts[k])
+        for k in range(count):
+            sum_a += (ss[k] - 1.0) * w_a[c, k]
+            sum_b += (ss[k] - 1.0) * w_b[c, k]
+    return sum_a, sum_b
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _write_full(state, base, off, c, count, j, m, xs, log_got, log_top, inv_q):
+    """Matrix ``j``'s coverage-1 writes (stencil entries 0..count-1): no transcendental."""
     for k in range(count):
-        x = min(state[base + off[c, k], m + j] * q, cap)
-        out[k] = x
-        lowest = min(lowest, x)
-    return lowest
+        e = base + off[c, k]
+        a = min(log_got + xs[k], log_top)
+        state[e, m + j] += (a - state[e, j]) * inv_q
+        state[e, j] = a
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _write(state, e, j, m, w, got_eps, gain, inv_q, eps):
-    """soft_write for matrix ``j`` at element ``e`` with coverage ``w`` (``got_eps`` = I_p +
-    eps)."""
-    far = min(got_eps * gain - eps, 1.0)
-    old = state[e, j]
-    new = old + w * (far - old)
-    log_new = np.log(new + eps)
-    state[e, m + j] += (log_new - state[e, 2 * m + j]) * inv_q
-    state[e, 2 * m + j] = log_new
-    state[e, j] = new
+def _rim_logs(ss, xs, raw_fp, c, start, count, got_eps, log_got, log_top, top, arg, lg):
+    """lg[k] = log(new v + 1) after the matrix's rim write, k in start..count-1 (see above)."""
+    for k in range(start, count):
+        s, x, w = ss[k], xs[k], raw_fp[c, k]
+        if log_got + x <= log_top:
+            arg[k] = s + w * (got_eps - s)
+            lg[k] = x
+        else:  # the value seen from far behind is capped at the incident light
+            u = s * np.exp(x)
+            arg[k] = u + w * (top + 1.0 - u)
+            lg[k] = 0.0
+    for k in range(start, count):
+        lg[k] += _log_positive(max(arg[k], _TINY))
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _write_full(state, e, j, m, got_eps, log_got_eps, undone, gain, inv_q, eps, log_top):
-    """:func:`_write` where the coverage is 1: no log (see above)."""
-    new = min(got_eps * gain - eps, 1.0)
-    log_new = min(log_got_eps + undone, log_top)
-    state[e, m + j] += (log_new - state[e, 2 * m + j]) * inv_q
-    state[e, 2 * m + j] = log_new
-    state[e, j] = new
+def _write_rim(state, base, off, c, start, count, j, m, lg, inv_q):
+    for k in range(start, count):
+        e = base + off[c, k]
+        state[e, m + j] += (lg[k] - state[e, j]) * inv_q
+        state[e, j] = lg[k]
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
 def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc,
-               n_full, trans, scatter, value, reverse, eps, max_log_gain, scratch):
+               n_full, trans, scatter, value, reverse, top, max_log_gain, scratch):
     """:func:`sweep` with the soft order of ``cloudmatrix.sweep.soft_seen`` / ``soft_write``, one
-    matrix (``state`` (cells, 3), see above). Depth is non-decreasing in processing order, so
+    matrix (``state`` (cells, 2), see above). Depth is non-decreasing in processing order, so
     instead of each element's write depth the loop keeps every change referred to one depth
     ``zref``: a metaball at z sees it times exp((zref - z) / h), one factor per metaball (the
     reference loop's exp((at - z) / h) per element, which it clips at exp(-40)). ``scratch``
-    (6, widest stencil); ``value`` (ranks, 3) gets I_p, 0 and the light arriving at p."""
+    (SCRATCH_ROWS, widest stencil); ``value`` (ranks, 3) gets I_p, 0 and the light arriving at
+    p."""
     n = centre.shape[0]
     sign = -1.0 if reverse else 1.0
     inv_h = 1.0 / soft_depth
-    log_top = np.log(1.0 + eps)
+    log_top = np.log(top + 1.0)
     zref = sign * depth[n - 1 if reverse else 0]
-    undone, gain, inverse = scratch[0], scratch[1], scratch[2]
     for i in range(n):
         r = n - 1 - i if reverse else i
         c = cls[r]
         base = centre[r]
-        nf, nd = n_fp[c], n_disc[c]
+        nf, nd, nfu = n_fp[c], n_disc[c], n_full[c]
         z = sign * depth[r]
         if z - zref > RENORMALISE * soft_depth:
             _renormalise(state, 1, np.exp((zref - z) * inv_h))
             zref = z
         q = np.exp((zref - z) * inv_h)
-        lowest = _undone(state, base, off, c, nd, 0, 1, q, max_log_gain, undone)
-        _gains(undone, gain, inverse, nd, lowest)
-        fp = 0.0
-        disc = 0.0
-        for k in range(nd):
-            seen = (state[base + off[c, k], 0] + eps) * inverse[k] - eps
-            fp += seen * w_fp[c, k]  # 0 past the footprint
-            disc += seen * w_disc[c, k]
+        lo, hi = _gather(state, base, off, c, 0, nd, 0, 1, q, max_log_gain, scratch[0],
+                         scratch[1], 0.0, 0.0)
+        fp, disc = _seen_sums(scratch[1], scratch[2], w_fp, w_disc, c, nd,
+                              lo >= -EXP_RANGE and hi <= EXP_RANGE)
         got = fp * trans[r] + disc * scatter[r]
-        got_eps = got + eps
-        log_got_eps = np.log(got_eps)
+        got_eps = got + 1.0
+        log_got = np.log(got_eps)
         inv_q = 1.0 / q
-        for k in range(n_full[c]):
-            _write_full(state, base + off[c, k], 0, 1, got_eps, log_got_eps, undone[k], gain[k],
-                        inv_q, eps, log_top)
-        for k in range(n_full[c], nf):
-            _write(state, base + off[c, k], 0, 1, raw_fp[c, k], got_eps, gain[k], inv_q, eps)
+        _write_full(state, base, off, c, nfu, 0, 1, scratch[0], log_got, log_top, inv_q)
+        _rim_logs(scratch[2], scratch[0], raw_fp, c, nfu, nf, got_eps, log_got, log_top, top,
+                  scratch[6], scratch[7])
+        _write_rim(state, base, off, c, nfu, nf, 0, 1, scratch[7], inv_q)
         value[r, 0] = got
         value[r, 2] = fp
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
 def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp,
-                         n_disc, n_full, trans, scatter, value, reverse, eps, max_log_gain,
+                         n_disc, n_full, trans, scatter, value, reverse, top, max_log_gain,
                          scratch):
-    """:func:`sweep_soft` over the light and the unscattered beam (``state`` (cells, 6)): the
+    """:func:`sweep_soft` over the light and the unscattered beam (``state`` (cells, 4)): the
     beam's Eq. 3 is T_p times its footprint mean. ``value`` gets I_p, D_p and the light
     arriving at p."""
     n = centre.shape[0]
     sign = -1.0 if reverse else 1.0
     inv_h = 1.0 / soft_depth
-    log_top = np.log(1.0 + eps)
+    log_top = np.log(top + 1.0)
     zref = sign * depth[n - 1 if reverse else 0]
-    undone0, gain0, inverse0 = scratch[0], scratch[1], scratch[2]
-    undone1, gain1, inverse1 = scratch[3], scratch[4], scratch[5]
     for i in range(n):
         r = n - 1 - i if reverse else i
         c = cls[r]
         base = centre[r]
-        nf, nd = n_fp[c], n_disc[c]
+        nf, nd, nfu = n_fp[c], n_disc[c], n_full[c]
         z = sign * depth[r]
         if z - zref > RENORMALISE * soft_depth:
             _renormalise(state, 2, np.exp((zref - z) * inv_h))
             zref = z
         q = np.exp((zref - z) * inv_h)
-        lowest0 = 0.0
-        lowest1 = 0.0
-        for k in range(nf):  # both matrices' log changes undone, one pass
-            e = base + off[c, k]
-            x0 = min(state[e, 2] * q, max_log_gain)
-            x1 = min(state[e, 3] * q, max_log_gain)
-            undone0[k] = x0
-            undone1[k] = x1
-            lowest0 = min(lowest0, x0)
-            lowest1 = min(lowest1, x1)
-        for k in range(nf, nd):
-            x0 = min(state[base + off[c, k], 2] * q, max_log_gain)
-            undone0[k] = x0
-            lowest0 = min(lowest0, x0)
-        _gains(undone0, gain0, inverse0, nd, lowest0)
-        _gains(undone1, gain1, inverse1, nf, lowest1)
-        fp0 = 0.0
-        fp1 = 0.0
-        disc = 0.0
-        for k in range(nf):
-            e = base + off[c, k]
-            seen0 = (state[e, 0] + eps) * inverse0[k] - eps
-            fp0 += seen0 * w_fp[c, k]
-            fp1 += ((state[e, 1] + eps) * inverse1[k] - eps) * w_fp[c, k]
-            disc += seen0 * w_disc[c, k]
-        for k in range(nf, nd):
-            disc += ((state[base + off[c, k], 0] + eps) * inverse0[k] - eps) * w_disc[c, k]
+        lo, hi = _gather(state, base, off, c, 0, nd, 0, 2, q, max_log_gain, scratch[0],
+                         scratch[1], 0.0, 0.0)
+        lo, hi = _gather(state, base, off, c, 0, nf, 1, 2, q, max_log_gain, scratch[3],
+                         scratch[4], lo, hi)
+        in_range = lo >= -EXP_RANGE and hi <= EXP_RANGE
+        fp0, disc = _seen_sums(scratch[1], scratch[2], w_fp, w_disc, c, nd, in_range)
+        fp1, _ = _seen_sums(scratch[4], scratch[5], w_fp, w_fp, c, nf, in_range)
         got0 = fp0 * trans[r] + disc * scatter[r]
         got1 = fp1 * trans[r]
-        got0_eps, got1_eps = got0 + eps, got1 + eps
-        log0, log1 = np.log(got0_eps), np.log(got1_eps)
+        g0, g1 = got0 + 1.0, got1 + 1.0
+        l0, l1 = np.log(g0), np.log(g1)
         inv_q = 1.0 / q
-        for k in range(n_full[c]):
-            e = base + off[c, k]
-            _write_full(state, e, 0, 2, got0_eps, log0, undone0[k], gain0[k], inv_q, eps, log_top)
-            _write_full(state, e, 1, 2, got1_eps, log1, undone1[k], gain1[k], inv_q, eps, log_top)
-        for k in range(n_full[c], nf):
-            e = base + off[c, k]
-            w = raw_fp[c, k]
-            _write(state, e, 0, 2, w, got0_eps, gain0[k], inv_q, eps)
-            _write(state, e, 1, 2, w, got1_eps, gain1[k], inv_q, eps)
+        _write_full(state, base, off, c, nfu, 0, 2, scratch[0], l0, log_top, inv_q)
+        _write_full(state, base, off, c, nfu, 1, 2, scratch[3], l1, log_top, inv_q)
+        _rim_logs(scratch[2], scratch[0], raw_fp, c, nfu, nf, g0, l0, log_top, top, scratch[6],
+                  scratch[7])
+        _rim_logs(scratch[5], scratch[3], raw_fp, c, nfu, nf, g1, l1, log_top, top, scratch[6],
+                  scratch[8])
+        _write_rim(state, base, off, c, nfu, nf, 0, 2, scratch[7], inv_q)
+        _write_rim(state, base, off, c, nfu, nf, 1, 2, scratch[8], inv_q)
         value[r, 0] = got0
         value[r, 1] = got1
         value[r, 2] = fp0

@@ -362,20 +362,22 @@ class LoopPlan:
         return out if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
     def _sweep_soft(self, matrix, direct, reverse, stencils):
-        """The soft order (module docstring): per element the light (and beam), their recent
-        log changes and log(light + eps), side by side (:mod:`cloudmatrix._numba_sweep`)."""
+        """The soft order (module docstring) in the log domain, light in units of SOFT_EPS:
+        per element log(light / eps + 1) (and the beam's) and their recent log changes, side
+        by side (:mod:`cloudmatrix._numba_sweep`)."""
         mats = [matrix] if direct is None else [matrix, direct]
-        light = np.stack(mats, axis=1).astype(DTYPE)
-        state = np.concatenate([light, np.zeros_like(light), np.log(light + SOFT_EPS)], axis=1)
+        logs = np.log1p(np.stack(mats, axis=1).astype(DTYPE) / SOFT_EPS)
+        state = np.concatenate([logs, np.zeros_like(logs)], axis=1)
         ranked = np.zeros((len(self.order), 3), DTYPE)
-        scratch = np.zeros((6, max(int(self.tables[4].max(initial=0)), 1)), DTYPE)
+        width = max(int(self.tables[4].max(initial=0)), 1)
+        scratch = np.zeros((self.loop.SCRATCH_ROWS, width), DTYPE)
         kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
         kernel(state, self.depth, self.soft_depth, *stencils[:8], self.n_full, *stencils[8:],
-               ranked, reverse, SOFT_EPS, SOFT_MAX_BRIGHTENING, scratch)
+               ranked, reverse, 1.0 / SOFT_EPS, SOFT_MAX_BRIGHTENING, scratch)
         out = np.empty_like(ranked)
-        out[self.order] = ranked
+        out[self.order] = ranked * SOFT_EPS
         for k, m in enumerate(mats):
-            m[:] = state[:, k]
+            m[:] = np.expm1(state[:, k]) * SOFT_EPS
         return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
 
