@@ -112,28 +112,20 @@ def _exp_in_range(x):
 RENORMALISE = 20.0
 
 # log without a library call, so that the rim writes' logs vectorise: y = 2^k m with m in
-# [sqrt(1/2), sqrt(2)) (exponent and mantissa bits through an unsigned view: AVX2 has logical
-# but no arithmetic 64-bit shifts), log m = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, its
-# odd series to s^19 (truncation < 1e-17). For positive normal y; within ~4e-15 of log over
-# [1e-30, 1e10], the range its arguments (light / SOFT_EPS + 1, times at most 2) take.
+# [sqrt(1/2), sqrt(2)) (k from y's bits minus those of sqrt(1/2), through an int64 view),
+# log m = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, its odd series to s^19 (truncation
+# < 1e-17). For positive normal y; within ~4e-15 of log up to 1e10 (its arguments here are
+# light / SOFT_EPS + 1, times at most 2, and at least 1/2, see below).
+_LOG_OFF = 0x3FE6A09E667F3BCD  # the bits of sqrt(1/2)
 _LOG_TERMS = tuple(2.0 / (2 * j + 1) for j in range(10))
 _LN2 = float(np.log(2.0))
-_SQRT2 = float(np.sqrt(2.0))
-_MANTISSA = np.uint64(0x000FFFFFFFFFFFFF)
-_ONE_BITS = np.uint64(0x3FF0000000000000)
-#: rim write arguments are kept above this (normal numbers; they are at least 1 / 2 but for
-#: rounding)
-_TINY = 1e-300
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _log_positive(y):
-    bits = np.float64(y).view(np.uint64)
-    k = np.int32(bits >> np.uint64(52)) - np.int32(1023)
-    m = np.uint64((bits & _MANTISSA) | _ONE_BITS).view(np.float64)
-    big = m > _SQRT2
-    m = m * 0.5 if big else m
-    kf = np.float64(k) + (1.0 if big else 0.0)
+    bits = np.float64(y).view(np.int64)
+    k = (bits - _LOG_OFF) >> 52
+    m = np.int64(bits - (k << 52)).view(np.float64)
     s = (m - 1.0) / (m + 1.0)
     s2 = s * s
     t = _LOG_TERMS
@@ -147,7 +139,7 @@ def _log_positive(y):
     p = p * s2 + t[2]
     p = p * s2 + t[1]
     p = p * s2 + t[0]
-    return kf * _LN2 + s * p
+    return np.float64(np.int32(k)) * _LN2 + s * p
 
 
 # The soft order's state, ``state`` (cells, 2 m) for m matrices (the light, then with m = 2 the
@@ -165,7 +157,8 @@ def _log_positive(y):
 # contiguous scratch, take the exps and the weighted sums in one loop that vectorises, write
 # the full-coverage entries (the first ``n_full`` of a class's footprint), then the rim's
 # logs, again in one vectorised loop. Scratch rows per matrix j: 3 j (x), 3 j + 1 (l - x),
-# 3 j + 2 (seen + 1); row 6 the rim's log arguments, 7 + j the rim's new logs.
+# 3 j + 2 (seen + 1); row 6 the rim's log arguments, 7 + j the rim's new logs. Since l >= 0
+# and x <= log 2, seen + 1 >= 1/2, so I_p + 1 and the rim's log arguments are >= 1/2 too.
 SCRATCH_ROWS = 9
 
 
@@ -214,6 +207,23 @@ def _seen_sums(ts, ss, w_a, w_b, c, count, in_range):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _seen_sum(ts, ss, w, c, count, in_range):
+    """:func:`_seen_sums` with one weight table."""
+    total = 0.0
+    if in_range:
+        for k in range(count):
+            s = _exp_in_range(ts[k])
+            ss[k] = s
+            total += (s - 1.0) * w[c, k]
+    else:
+        for k in range(count):
+            ss[k] = np.exp(ts[k])
+        for k in range(count):
+            total += (ss[k] - 1.0) * w[c, k]
+    return total
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _write_full(state, base, off, c, count, j, m, xs, log_got, log_top, inv_q):
     """Matrix ``j``'s coverage-1 writes (stencil entries 0..count-1): no transcendental."""
     for k in range(count):
@@ -236,7 +246,7 @@ def _rim_logs(ss, xs, raw_fp, c, start, count, got_eps, log_got, log_top, top, a
             arg[k] = u + w * (top + 1.0 - u)
             lg[k] = 0.0
     for k in range(start, count):
-        lg[k] += _log_positive(max(arg[k], _TINY))
+        lg[k] += _log_positive(arg[k])
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -262,6 +272,7 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
     inv_h = 1.0 / soft_depth
     log_top = np.log(top + 1.0)
     zref = sign * depth[n - 1 if reverse else 0]
+    xs, ts, ss, arg, lg = scratch[0], scratch[1], scratch[2], scratch[6], scratch[7]
     for i in range(n):
         r = n - 1 - i if reverse else i
         c = cls[r]
@@ -272,18 +283,15 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
             _renormalise(state, 1, np.exp((zref - z) * inv_h))
             zref = z
         q = np.exp((zref - z) * inv_h)
-        lo, hi = _gather(state, base, off, c, 0, nd, 0, 1, q, max_log_gain, scratch[0],
-                         scratch[1], 0.0, 0.0)
-        fp, disc = _seen_sums(scratch[1], scratch[2], w_fp, w_disc, c, nd,
-                              lo >= -EXP_RANGE and hi <= EXP_RANGE)
+        lo, hi = _gather(state, base, off, c, 0, nd, 0, 1, q, max_log_gain, xs, ts, 0.0, 0.0)
+        fp, disc = _seen_sums(ts, ss, w_fp, w_disc, c, nd, lo >= -EXP_RANGE and hi <= EXP_RANGE)
         got = fp * trans[r] + disc * scatter[r]
         got_eps = got + 1.0
         log_got = np.log(got_eps)
         inv_q = 1.0 / q
-        _write_full(state, base, off, c, nfu, 0, 1, scratch[0], log_got, log_top, inv_q)
-        _rim_logs(scratch[2], scratch[0], raw_fp, c, nfu, nf, got_eps, log_got, log_top, top,
-                  scratch[6], scratch[7])
-        _write_rim(state, base, off, c, nfu, nf, 0, 1, scratch[7], inv_q)
+        _write_full(state, base, off, c, nfu, 0, 1, xs, log_got, log_top, inv_q)
+        _rim_logs(ss, xs, raw_fp, c, nfu, nf, got_eps, log_got, log_top, top, arg, lg)
+        _write_rim(state, base, off, c, nfu, nf, 0, 1, lg, inv_q)
         value[r, 0] = got
         value[r, 2] = fp
 
@@ -300,6 +308,8 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
     inv_h = 1.0 / soft_depth
     log_top = np.log(top + 1.0)
     zref = sign * depth[n - 1 if reverse else 0]
+    xs0, ts0, ss0, xs1, ts1, ss1 = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
+    arg, lg0, lg1 = scratch[6], scratch[7], scratch[8]
     for i in range(n):
         r = n - 1 - i if reverse else i
         c = cls[r]
@@ -310,26 +320,45 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
             _renormalise(state, 2, np.exp((zref - z) * inv_h))
             zref = z
         q = np.exp((zref - z) * inv_h)
-        lo, hi = _gather(state, base, off, c, 0, nd, 0, 2, q, max_log_gain, scratch[0],
-                         scratch[1], 0.0, 0.0)
-        lo, hi = _gather(state, base, off, c, 0, nf, 1, 2, q, max_log_gain, scratch[3],
-                         scratch[4], lo, hi)
+        lo = 0.0
+        hi = 0.0
+        for k in range(nf):  # both matrices' footprint in one pass
+            e = base + off[c, k]
+            x0 = min(state[e, 2] * q, max_log_gain)
+            x1 = min(state[e, 3] * q, max_log_gain)
+            t0 = state[e, 0] - x0
+            t1 = state[e, 1] - x1
+            xs0[k] = x0
+            xs1[k] = x1
+            ts0[k] = t0
+            ts1[k] = t1
+            lo = min(lo, min(t0, t1))
+            hi = max(hi, max(t0, t1))
+        lo, hi = _gather(state, base, off, c, nf, nd, 0, 2, q, max_log_gain, xs0, ts0, lo, hi)
         in_range = lo >= -EXP_RANGE and hi <= EXP_RANGE
-        fp0, disc = _seen_sums(scratch[1], scratch[2], w_fp, w_disc, c, nd, in_range)
-        fp1, _ = _seen_sums(scratch[4], scratch[5], w_fp, w_fp, c, nf, in_range)
+        fp0, disc = _seen_sums(ts0, ss0, w_fp, w_disc, c, nd, in_range)
+        fp1 = _seen_sum(ts1, ss1, w_fp, c, nf, in_range)
         got0 = fp0 * trans[r] + disc * scatter[r]
         got1 = fp1 * trans[r]
         g0, g1 = got0 + 1.0, got1 + 1.0
         l0, l1 = np.log(g0), np.log(g1)
         inv_q = 1.0 / q
-        _write_full(state, base, off, c, nfu, 0, 2, scratch[0], l0, log_top, inv_q)
-        _write_full(state, base, off, c, nfu, 1, 2, scratch[3], l1, log_top, inv_q)
-        _rim_logs(scratch[2], scratch[0], raw_fp, c, nfu, nf, g0, l0, log_top, top, scratch[6],
-                  scratch[7])
-        _rim_logs(scratch[5], scratch[3], raw_fp, c, nfu, nf, g1, l1, log_top, top, scratch[6],
-                  scratch[8])
-        _write_rim(state, base, off, c, nfu, nf, 0, 2, scratch[7], inv_q)
-        _write_rim(state, base, off, c, nfu, nf, 1, 2, scratch[8], inv_q)
+        for k in range(nfu):  # both matrices' full-coverage writes in one pass
+            e = base + off[c, k]
+            a0 = min(l0 + xs0[k], log_top)
+            a1 = min(l1 + xs1[k], log_top)
+            state[e, 2] += (a0 - state[e, 0]) * inv_q
+            state[e, 3] += (a1 - state[e, 1]) * inv_q
+            state[e, 0] = a0
+            state[e, 1] = a1
+        _rim_logs(ss0, xs0, raw_fp, c, nfu, nf, g0, l0, log_top, top, arg, lg0)
+        _rim_logs(ss1, xs1, raw_fp, c, nfu, nf, g1, l1, log_top, top, arg, lg1)
+        for k in range(nfu, nf):
+            e = base + off[c, k]
+            state[e, 2] += (lg0[k] - state[e, 0]) * inv_q
+            state[e, 3] += (lg1[k] - state[e, 1]) * inv_q
+            state[e, 0] = lg0[k]
+            state[e, 1] = lg1[k]
         value[r, 0] = got0
         value[r, 1] = got1
         value[r, 2] = fp0
