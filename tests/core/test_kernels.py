@@ -104,3 +104,31 @@ def test_select_switches_the_kernel_in_process():
         assert cm.first_pass(cloud, [sun], method="reference").kernel == "reference"
     finally:
         kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
+
+
+@needs_numba
+def test_soft_kernels_short_log_and_exp_match_numpy():
+    """The soft kernels' own log and exp (they vectorise where the library calls do not) over
+    the range their arguments take: light / SOFT_EPS + 1 up to 2e9 for the log, -1 to 45 for
+    the exp. Catches a wrong bit constant or series term, and fastmath rewriting the exponent
+    arithmetic (distributing k * log 2 over a magic-number conversion cost 0.2 here once)."""
+    import numpy as np
+    from numba import njit
+
+    from cloudmatrix import _numba_sweep as ns
+
+    @njit(fastmath=True, error_model="numpy")
+    def both(y, t, log_out, exp_out):
+        for k in range(y.shape[0]):
+            log_out[k] = ns._log_positive(y[k])
+            exp_out[k] = ns._exp_in_range(t[k])
+
+    rng = np.random.default_rng(0)
+    y = np.concatenate([np.exp(rng.uniform(np.log(0.5), np.log(2e9), 4000)),
+                        [0.5, 1.0, 1.0 + 1e-12, np.sqrt(0.5), np.sqrt(2.0), 2.0, 1e9 + 1.0]])
+    t = np.concatenate([rng.uniform(-1.0, ns.EXP_RANGE, len(y) - 3), [0.0, -1.0, ns.EXP_RANGE]])
+    log_out, exp_out = np.zeros_like(y), np.zeros_like(y)
+    both(y, t, log_out, exp_out)
+    assert np.abs(log_out - np.log(y)).max() < 1e-14  # absolute: the kernels keep logs
+    assert (np.abs(exp_out / np.exp(t) - 1.0)).max() < 1e-13
+    assert exp_out[-3] == 1.0  # exp(0) exactly, so a light left at 0 reads exactly 0
