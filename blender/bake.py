@@ -32,7 +32,8 @@ from .readers import is_animated
 
 #: 2: the split phase model's channels (cm_split, cm_g_*, cm_diffuse_gain, cm_direct.*)
 #: 3: no per-cloud constants (cm_albedo, cm_phase, cm_split, cm_g_*, cm_diffuse_gain): 17 channels
-FORMAT_VERSION = 3
+#: 4: cm_light_grad (the log-light gradient a billboard shades with): 20 channels
+FORMAT_VERSION = 4
 WIDTH = 4096
 CHANNELS = (
     [("P", i) for i in range(3)]

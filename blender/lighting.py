@@ -343,6 +343,7 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
         "cm_direct": pa.direct,
         "cm_light_dir": pa.light_dir,
         "cm_ambient": pa.ambient,
+        "cm_light_grad": pa.light_grad,
     }
     if timings is not None:
         timings["first_pass_ms"] = (t1 - t0) * 1e3

@@ -13,6 +13,9 @@ Per-point attributes written by ``lighting.py`` (point domain on the cloud mesh,
 - ``cm_direct``   vector, linear RGB: the unscattered share of ``cm_light`` (zeros for Rayleigh)
 - ``cm_light_dir`` vector, unit: travel direction of the dominant light at the metaball
 - ``cm_ambient``  vector, linear RGB: ambient term, added without phase (times albedo, as cm.shade)
+- ``cm_light_grad`` vector, 1 / world units: gradient of log(light + ambient) at the metaball
+  (``cm.light_gradient``); the shader scales a fragment's colour by exp(clamp(G . (p - c))), p the
+  fragment's world position, c the instance's, so light varies across billboards (no discs)
 
 Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 :func:`set_constants`, saved with the modifier), stored on the points by the group:
@@ -29,15 +32,19 @@ The billboard quad carries ``cm_uv`` (corner domain, [0, 1]^2) read as a ``GEOME
 
 from __future__ import annotations
 
+import math
+
 import bpy
 
 from ..cloudmatrix.composite import NEAR_FADE
+from ..cloudmatrix.light_gradient import LOG_CLAMP
 from . import properties
 
 #: 2: split phase model (cm_split, cm_direct, cm_g_*, cm_diffuse_gain; packs, see SHADER_PACKS)
 #: 3: the per-cloud constants are modifier inputs (CLOUD_CONSTANTS), no longer mesh attributes
 #: 4: near fade (billboards the camera is inside fade out, as cm.composite.near_fade)
-VERSION = 4
+#: 5: light varies across a billboard (cm_light_grad, as cm.composite)
+VERSION = 5
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -48,7 +55,7 @@ MODIFIER_NAME = "CloudMatrix Billboards"
 QUAD_SIZE = 4.0
 
 POINT_FLOATS = ("cm_radius", "cm_tau")
-POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct")
+POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct", "cm_light_grad")
 #: per-cloud constants: (attribute the group stores on the points, modifier input, default)
 CLOUD_CONSTANTS = (
     ("cm_albedo", "Albedo", 0.99),
@@ -63,7 +70,7 @@ OBSOLETE_POINT_FLOATS = tuple(name for name, _label, _default in CLOUD_CONSTANTS
 
 #: vectors the node group packs for the shader (x, y, z) from per-point floats and modifier inputs,
 #: because EEVEE allows a material at most 8 instancer (uniform) attributes; the shader reads these
-#: packs plus cm_light, cm_light_dir, cm_ambient, cm_direct and cm_split (7 in all)
+#: packs plus cm_light, cm_light_dir, cm_ambient, cm_direct, cm_split and cm_light_grad (8 in all)
 SHADER_PACKS = {
     "cm_pack_optics": ("cm_tau", "cm_albedo", "cm_phase"),
     "cm_pack_hg": ("cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain"),
@@ -390,7 +397,7 @@ def _build_material(mat) -> None:
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)
     emit.inputs["Strength"].default_value = 1.0
-    _link(nt, color, "Vector", emit, "Color")
+    _link(nt, _light_across(nt, color, tau), "Vector", emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
     mix = n.new("ShaderNodeMixShader")
@@ -401,6 +408,88 @@ def _build_material(mat) -> None:
     out = n.new("ShaderNodeOutputMaterial")
     out.location = (2200, 100)
     _link(nt, mix, "Shader", out, "Surface")
+
+
+def _light_across(nt, color, tau):
+    """``color`` x exp(clamp(G . (P - c) + (G . to eye) h, +-LOG_CLAMP)), G = cm_light_grad: the
+    light where the eye sees the metaball, as cm.composite. P is the fragment (Geometry >
+    Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau) sigma^2 - |P - c|^2,
+    0)) how far in front of the billboard the view ray reaches optical depth ~1
+    (cm.composite.visible_height); sigma = |object-to-world (1, 0, 0)| / (2 QUAD_SIZE), the
+    instance's scale being QUAD_SIZE radii = 2 QUAD_SIZE sigma."""
+    n = nt.nodes
+
+    def node(kind, x, y, op=None):
+        m = n.new(kind)
+        m.location = (x, y)
+        if op is not None:
+            m.operation = op
+        return m
+
+    grad = node("ShaderNodeAttribute", 1200, -200)
+    grad.attribute_type = "INSTANCER"
+    grad.attribute_name = "cm_light_grad"
+    geo = node("ShaderNodeNewGeometry", 1200, -400)
+    info = node("ShaderNodeObjectInfo", 1200, -600)
+    offset = node("ShaderNodeVectorMath", 1400, -450, "SUBTRACT")
+    _link(nt, geo, "Position", offset, 0)
+    _link(nt, info, "Location", offset, 1)
+    across = node("ShaderNodeVectorMath", 1550, -300, "DOT_PRODUCT")
+    _link(nt, grad, "Vector", across, 0)
+    _link(nt, offset, "Vector", across, 1)
+    toward = node("ShaderNodeVectorMath", 1550, -150, "DOT_PRODUCT")
+    _link(nt, grad, "Vector", toward, 0)
+    _link(nt, geo, "Incoming", toward, 1)
+    # h^2 = 2 ln(max(tau, 1)) sigma^2 - b^2
+    unit = node("ShaderNodeVectorTransform", 1200, -800)
+    unit.vector_type, unit.convert_from, unit.convert_to = "VECTOR", "OBJECT", "WORLD"
+    unit.inputs["Vector"].default_value = (1.0, 0.0, 0.0)
+    size = node("ShaderNodeVectorMath", 1400, -800, "LENGTH")
+    _link(nt, unit, "Vector", size, 0)
+    sigma = node("ShaderNodeMath", 1550, -800, "DIVIDE")
+    sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
+    _link(nt, size, "Value", sigma, 0)
+    sigma2 = node("ShaderNodeMath", 1700, -800, "MULTIPLY")
+    _link(nt, sigma, "Value", sigma2, 0)
+    _link(nt, sigma, "Value", sigma2, 1)
+    tau1 = node("ShaderNodeMath", 1400, -1000, "MAXIMUM")
+    tau1.inputs[1].default_value = 1.0
+    _link(nt, *tau, tau1, 0)
+    ln_tau = node("ShaderNodeMath", 1550, -1000, "LOGARITHM")
+    ln_tau.inputs[1].default_value = math.e
+    _link(nt, tau1, "Value", ln_tau, 0)
+    front2 = node("ShaderNodeMath", 1850, -900, "MULTIPLY")
+    _link(nt, ln_tau, "Value", front2, 0)
+    _link(nt, sigma2, "Value", front2, 1)
+    b2 = node("ShaderNodeVectorMath", 1550, -600, "DOT_PRODUCT")
+    _link(nt, offset, "Vector", b2, 0)
+    _link(nt, offset, "Vector", b2, 1)
+    h2 = node("ShaderNodeMath", 2000, -800, "MULTIPLY_ADD")  # 2 front2 - b^2 ...
+    h2.inputs[1].default_value = 2.0
+    _link(nt, front2, "Value", h2, 0)
+    neg_b2 = node("ShaderNodeMath", 1850, -650, "MULTIPLY")
+    neg_b2.inputs[1].default_value = -1.0
+    _link(nt, b2, "Value", neg_b2, 0)
+    _link(nt, neg_b2, "Value", h2, 2)
+    h2_pos = node("ShaderNodeMath", 2150, -800, "MAXIMUM")
+    h2_pos.inputs[1].default_value = 0.0
+    _link(nt, h2, "Value", h2_pos, 0)
+    ahead = node("ShaderNodeMath", 2300, -800, "SQRT")
+    _link(nt, h2_pos, "Value", ahead, 0)
+    change = node("ShaderNodeMath", 2450, -300, "MULTIPLY_ADD")  # toward * h + across
+    _link(nt, toward, "Value", change, 0)
+    _link(nt, ahead, "Value", change, 1)
+    _link(nt, across, "Value", change, 2)
+    clamp = node("ShaderNodeClamp", 2600, -300)
+    clamp.inputs["Min"].default_value = -LOG_CLAMP
+    clamp.inputs["Max"].default_value = LOG_CLAMP
+    _link(nt, change, "Value", clamp, "Value")
+    factor = node("ShaderNodeMath", 2750, -300, "EXPONENT")
+    _link(nt, clamp, "Result", factor, 0)
+    scaled = node("ShaderNodeVectorMath", 2900, 300, "SCALE")
+    _link(nt, color, "Vector", scaled, 0)
+    _link(nt, factor, "Value", scaled, "Scale")
+    return scaled
 
 
 def _up_to_date(idb) -> bool:

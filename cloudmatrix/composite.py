@@ -3,7 +3,9 @@
 For previews, tests and accuracy studies without Blender. Each billboard's opacity at distance
 b from its centre is 1 - exp(-tau0 * exp(-b^2 / (2 sigma^2))) (the metaball's own optical depth
 profile); it scatters its light times albedo times the phase toward the eye, weighted by that
-opacity: E = E_behind * (1 - alpha) + colour * alpha.
+opacity: E = E_behind * (1 - alpha) + colour * alpha. The light varies across the billboard:
+at offset p - c from its centre the colour is scaled by exp(clamp(G . (p - c))), G the metaball's
+log-light gradient (:mod:`cloudmatrix.light_gradient`), as the billboard shader does.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import light_gradient
 from .first_pass import FirstPassResult
 from .lights import PointLight
 from .metaballs import Metaballs
@@ -158,6 +161,27 @@ def _billboards(metaballs: Metaballs, camera: Camera):
     return order, px[order], py[order], sigma_px[order], tau0[order], reach[order]
 
 
+def _screen_gradients(metaballs: Metaballs, camera: Camera, order, gradients):
+    """Per visible billboard (``order``), the log-light change per pixel along image x and y
+    (row y runs down) and toward the camera (per pixel of world length at the billboard)."""
+    centers = metaballs.centers[order]
+    g = np.asarray(gradients, np.float64).reshape(len(metaballs), 3)[order]
+    scale = camera.project(centers)[3]
+    to_cam = camera.position - centers
+    to_cam /= np.maximum(np.linalg.norm(to_cam, axis=1, keepdims=True), 1e-12)
+    along = np.einsum("ij,ij->i", g, to_cam)
+    return g @ camera.right / scale, -(g @ camera.true_up) / scale, along / scale
+
+
+def visible_height(b2, sigma, tau0):
+    """How far in front of a billboard's plane the eye sees the metaball at impact parameter b
+    (b2 = b^2, same units as sigma): where the optical depth from the front reaches about 1,
+    tau_b Phi(-h / sigma) = 1 for a Gaussian of line depth tau_b = tau0 exp(-b^2 / 2 sigma^2),
+    which for tau_b >> 1 is h ~ sigma sqrt(2 ln tau_b) = sqrt(2 ln(tau0) sigma^2 - b^2): the
+    metaball is seen on a sphere of radius sigma sqrt(2 ln tau0) (none where tau0 <= 1)."""
+    return np.sqrt(np.maximum(2.0 * np.log(np.maximum(tau0, 1.0)) * sigma**2 - b2, 0.0))
+
+
 def _bounds(p, reach, size):
     """Pixel range [lo, hi) a billboard touches along one image axis."""
     lo = np.maximum(np.floor(p - reach), 0).astype(np.int64)
@@ -186,7 +210,7 @@ def billboard_tiles(metaballs: Metaballs, camera: Camera, front_to_back: bool = 
 CHUNK_ENTRIES = 1 << 21
 
 
-def _splat_numpy(img, bb, colours):
+def _splat_numpy(img, bb, colours, grads):
     """Back-to-front "over" of every billboard without a Python loop per billboard: runs of
     billboards (about CHUNK_ENTRIES pixels each), back to front, each composited as one layer."""
     order, px, py, sigma, tau0, reach = bb
@@ -202,16 +226,17 @@ def _splat_numpy(img, bb, colours):
     for ks in np.split(np.arange(len(order)), cuts):
         if not count[ks].sum():
             continue
-        rgb, depth = _layer(ks, count, x0, y0, bw, px, py, sigma, tau0, colours[order], h * w, w)
+        rgb, depth = _layer(ks, count, x0, y0, bw, bb, colours[order], grads, h * w, w)
         behind = np.exp(-depth)
         flat[:, :3] = flat[:, :3] * behind[:, None] + rgb
         flat[:, 3] = 1.0 - (1.0 - flat[:, 3]) * behind
 
 
-def _layer(ks, count, x0, y0, bw, px, py, sigma, tau0, colours, n_pixels, w):
+def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w):
     """Billboards ``ks`` (back to front) as one layer: (premultiplied RGB, optical depth) per
-    pixel. Per pixel, each billboard adds colour x opacity x the transmittance of the billboards
-    in front of it (their optical depths summed front to back after one sort)."""
+    pixel. Per pixel, each billboard adds colour x light factor x opacity x the transmittance of
+    the billboards in front of it (their optical depths summed front to back after one sort)."""
+    _order, px, py, sigma, tau0, _reach = bb
     ks = ks[::-1]  # front first: a stable sort by pixel keeps that order inside each pixel
     cnt = count[ks]
     k = np.repeat(ks, cnt)  # the billboard of each (billboard, pixel) entry
@@ -222,20 +247,26 @@ def _layer(ks, count, x0, y0, bw, px, py, sigma, tau0, colours, n_pixels, w):
     key = pixel.astype(np.int16 if n_pixels < 32768 else np.int32)  # int16: a radix sort
     by_pixel = np.argsort(key, kind="stable")
     k, pixel, x, y = k[by_pixel], pixel[by_pixel], x[by_pixel], y[by_pixel]
-    b2 = (y + 0.5 - py[k]) ** 2 + (x + 0.5 - px[k]) ** 2
-    depth = tau0[k] * np.exp(-b2 / (2.0 * sigma[k] ** 2))  # -log(1 - opacity)
+    dx, dy = x + 0.5 - px[k], y + 0.5 - py[k]
+    depth = tau0[k] * np.exp(-(dx**2 + dy**2) / (2.0 * sigma[k] ** 2))  # -log(1 - opacity)
     run = np.cumsum(depth)
     first = np.flatnonzero(np.r_[True, pixel[1:] != pixel[:-1]])
     before = run - depth - np.repeat(run[first] - depth[first], np.diff(np.r_[first, len(k)]))
-    weight = -np.expm1(-depth) * np.exp(-before)
+    clamp = light_gradient.LOG_CLAMP
+    h = visible_height(dx**2 + dy**2, sigma[k], tau0[k])
+    t = grads[0][k] * dx + grads[1][k] * dy + grads[2][k] * h
+    factor = np.exp(np.clip(t, -clamp, clamp))
+    weight = -np.expm1(-depth) * np.exp(-before) * factor
     rgb = np.stack([np.bincount(pixel, weight * colours[k, c], n_pixels) for c in range(3)], 1)
     return rgb, np.bincount(pixel, depth, n_pixels)
 
 
-def _splat_loop(img, bb, colours):
+def _splat_loop(img, bb, colours, grads, clamp):
     """The same as a plain loop (compiled with numba when it is installed). The Gaussian is
-    separable: exp(-(dx^2 + dy^2) / 2 sigma^2) is a column factor times a row factor."""
+    separable: exp(-(dx^2 + dy^2) / 2 sigma^2) is a column factor times a row factor; the light
+    factor exp(clamp(gx dx + gy dy)) is not (the clamp), so it is taken per pixel."""
     order, px, py, sigma, tau0, reach = bb
+    gx, gy, gz = grads
     h, w = img.shape[:2]
     column = np.empty(w)
     for k in range(len(order)):
@@ -245,12 +276,20 @@ def _splat_loop(img, bb, colours):
         c = colours[order[k]]
         for x in range(x0, x1):
             column[x] = np.exp(-((x + 0.5 - px[k]) ** 2) * inv)
+        flat = gx[k] == 0.0 and gy[k] == 0.0 and gz[k] == 0.0
+        front2 = 2.0 * np.log(max(tau0[k], 1.0)) * sigma[k] ** 2  # visible_height's sphere
         for y in range(y0, y1):
             row = tau0[k] * np.exp(-((y + 0.5 - py[k]) ** 2) * inv)
             for x in range(x0, x1):
                 a = 1.0 - np.exp(-row * column[x])
+                f = 1.0
+                if not flat:
+                    dx, dy = x + 0.5 - px[k], y + 0.5 - py[k]
+                    ahead = np.sqrt(max(front2 - dx * dx - dy * dy, 0.0))
+                    t = gx[k] * dx + gy[k] * dy + gz[k] * ahead
+                    f = np.exp(min(max(t, -clamp), clamp))
                 for ch in range(3):
-                    img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * c[ch]
+                    img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * f * c[ch]
                 img[y, x, 3] = img[y, x, 3] * (1.0 - a) + a
 
 
@@ -270,14 +309,20 @@ def _compiled_loop():
 
 
 def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
-              phase="rayleigh", g=0.0, colours=None, kernel: str = "auto") -> np.ndarray:
+              phase="rayleigh", g=0.0, colours=None, kernel: str = "auto",
+              gradients=None, smooth_light: bool = True) -> np.ndarray:
     """Render the lit metaballs as Gaussian billboards. Returns (H, W, 4) float32 premultiplied
     linear RGBA, row 0 at the top; composite over a background B as RGB + (1 - A) * B.
 
     Billboards closer to the camera than about their radius fade out (:func:`near_fade`).
     kernel: "numba" (compiled loop; an error without numba), "numpy" (sorted, all billboards
     at once) or "auto" (numba where it imports, else numpy; ``CLOUDMATRIX_KERNEL`` =
-    numba/numpy in the environment overrides it). All agree to ~1e-9."""
+    numba/numpy in the environment overrides it). All agree to ~1e-9.
+
+    The light varies across each billboard (module docstring): ``gradients`` (N, 3) is each
+    metaball's log-light gradient (the cloud's ``cm_light_grad``); by default
+    :func:`cloudmatrix.light_gradient.light_gradients` of ``result.intensity``;
+    ``smooth_light=False`` paints each billboard with its centre's colour (a flat disc)."""
     if len(result.intensity) != len(metaballs):
         raise ValueError(
             f"composite: result has {len(result.intensity)} metaballs, the cloud {len(metaballs)}"
@@ -289,13 +334,19 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     colours = np.ascontiguousarray(colours, dtype=np.float64)
     img = np.zeros((camera.height, camera.width, 4))
     bb = _billboards(metaballs, camera)
+    if not smooth_light:
+        gradients = np.zeros((len(metaballs), 3))
+    elif gradients is None:
+        gradients = light_gradient.light_gradients(metaballs.centers, metaballs.radii,
+                                                   result.intensity)
+    grads = _screen_gradients(metaballs, camera, bb[0], gradients)
     if kernel == "auto":
         kernel = os.environ.get("CLOUDMATRIX_KERNEL", "auto")
     loop = _compiled_loop() if kernel in ("auto", "numba") else None
     if kernel == "numba" and loop is None:
         raise ValueError("kernel = 'numba': numba is not installed (use 'numpy' or 'auto')")
     if loop is not None:
-        loop(img, bb, colours)
+        loop(img, bb, colours, grads, light_gradient.LOG_CLAMP)
     else:
-        _splat_numpy(img, bb, colours)
+        _splat_numpy(img, bb, colours, grads)
     return img.astype(np.float32)

@@ -9,6 +9,7 @@ import numpy as np
 
 from . import kernels
 from .layout import Layout, make_layout
+from .light_gradient import light_gradients
 from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction, luminance, peak_optical_depth
@@ -282,6 +283,7 @@ class PointAttributes:
     direct: np.ndarray     # its unscattered share (zeros without first_pass(direct=True))
     light_dir: np.ndarray  # unit travel direction of the light that gives the metaball most
     ambient: np.ndarray    # zeros without an ambient
+    light_grad: np.ndarray  # gradient of log(light + ambient), 1 / world units (light_gradient)
 
 
 def _travel(light, centers) -> np.ndarray:
@@ -296,7 +298,8 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     """The per-metaball arrays of a first pass for a one-direction shader: the summed light
     and, per metaball, the travel direction of the part that adds the most luminance there
     (luminance, the core's rule for ranking lights; the earlier part keeps a tie; straight
-    down when there is no light)."""
+    down when there is no light), and the log-light gradient the billboard shades with
+    (:func:`cloudmatrix.light_gradient.light_gradients` of light plus ambient)."""
     n = len(metaballs)
     light = np.zeros((n, 3), np.float32)
     direct = np.zeros((n, 3), np.float32)
@@ -318,4 +321,5 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         tau=peak_optical_depth(metaballs.density, metaballs.radii),
         light=light, direct=direct, light_dir=light_dir,
         ambient=np.asarray(ambient, np.float32).reshape(n, 3),
+        light_grad=light_gradients(metaballs.centers, metaballs.radii, result.intensity),
     )

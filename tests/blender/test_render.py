@@ -39,7 +39,8 @@ def _hg(c, g):
 
 def _expected_image(cloud, scene):
     """What the billboards should look like, from the cloud's attributes and the core compositor
-    (the shader's formula for either phase model, written out here)."""
+    (the shader's formula for either phase model, written out here; the light across each
+    billboard from the written cm_light_grad)."""
     p = h.positions(cloud).astype(np.float64)
     radius = h.attr(cloud, "cm_radius").astype(np.float64)
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
@@ -65,7 +66,9 @@ def _expected_image(cloud, scene):
     s = h.instance_attr(cloud, "cm_split")[:, None]
     colour = albedo[:, None] * (s * split + (1 - s) * rayleigh + h.attr(cloud, "cm_ambient", 3))
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
-    return cm.composite(mb, res, cam, colours=colour.astype(np.float32))
+    # the light across each billboard from the gradient the add-on wrote (cm_light_grad)
+    grads = h.attr(cloud, "cm_light_grad", 3)
+    return cm.composite(mb, res, cam, colours=colour.astype(np.float32), gradients=grads)
 
 
 @pytest.fixture

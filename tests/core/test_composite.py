@@ -5,7 +5,8 @@ import pytest
 
 import cloudmatrix as cm
 from cloudmatrix import shapes
-from cloudmatrix.composite import TAU_CUTOFF, near_fade
+from cloudmatrix.composite import TAU_CUTOFF, near_fade, visible_height
+from cloudmatrix.light_gradient import light_factor, light_gradients
 from cloudmatrix.optics import peak_optical_depth
 
 try:
@@ -15,9 +16,12 @@ except ImportError:
     KERNELS = ["numpy"]
 
 
-def slow_composite(mb, colours, cam):
+def slow_composite(mb, colours, cam, gradients=None):
     """The compositor before the kernels (one NumPy tile per billboard, back to front), kept
-    here as the reference; no near fade, so only for cameras well away from the cloud."""
+    here as the reference; no near fade, so only for cameras well away from the cloud. With
+    ``gradients``: each pixel's colour times exp(clamp(G . offset)), the offset the pixel's
+    world position on the billboard's plane (facing the camera) minus the centre, moved toward
+    the camera by the visible height (where the eye sees the metaball)."""
     px, py, depth, scale = cam.project(mb.centers)
     sigma = mb.sigma * scale
     tau0 = peak_optical_depth(mb.density, mb.radii)
@@ -37,7 +41,17 @@ def slow_composite(mb, colours, cam):
         alpha = 1.0 - np.exp(-tau0[i] * np.exp(-b2 / (2.0 * sigma[i] ** 2)))
         tile = img[y0:y1, x0:x1]
         tile *= (1.0 - alpha)[..., None]
-        tile[..., :3] += alpha[..., None] * colours[i]
+        colour = np.broadcast_to(colours[i], tile[..., :3].shape)
+        if gradients is not None:
+            right = (np.arange(x0, x1) + 0.5 - px[i]) / scale[i]
+            down = (np.arange(y0, y1) + 0.5 - py[i]) / scale[i]
+            offset = (right[None, :, None] * cam.right
+                      - down[:, None, None] * cam.true_up)
+            to_cam = (cam.position - mb.centers[i]) / np.linalg.norm(cam.position - mb.centers[i])
+            ahead = visible_height((offset**2).sum(-1), mb.sigma[i], tau0[i])
+            offset = offset + ahead[..., None] * to_cam
+            colour = colour * light_factor(gradients[i], offset)[..., None]
+        tile[..., :3] += alpha[..., None] * colour
         tile[..., 3] += alpha
     return img
 
@@ -50,18 +64,24 @@ def lit():
 
 @pytest.mark.parametrize("kernel", KERNELS)
 @pytest.mark.parametrize("size", [(64, 48), (40, 90)])
-def test_kernels_give_the_old_image(lit, kernel, size):
+@pytest.mark.parametrize("smooth", [True, False])
+def test_kernels_give_the_old_image(lit, kernel, size, smooth):
     """Catches a kernel that drops, reorders or misplaces billboards (partly off-screen ones
-    included: the camera frames the cloud tightly)."""
+    included: the camera frames the cloud tightly), or that applies the light gradient with a
+    wrong sign, axis or scale (smooth: the reference's own per-tile world offsets)."""
     mb, res = lit
     ext = float(np.ptp(mb.centers[:, 0]))
     cam = cm.Camera((0.2 * ext, -1.1 * ext, 0.3 * ext), (0, 0, 0.1 * ext), width=size[0],
                     height=size[1])
     colours = cm.shade(mb, res, cam.position)
-    img = cm.composite(mb, res, cam, kernel=kernel)
-    ref = slow_composite(mb, colours.astype(np.float64), cam)
+    img = cm.composite(mb, res, cam, kernel=kernel, smooth_light=smooth)
+    grads = light_gradients(mb.centers, mb.radii, res.intensity) if smooth else None
+    ref = slow_composite(mb, colours.astype(np.float64), cam, grads)
     assert ref[..., 3].max() > 0.9 and (ref[..., 3] == 0).any()  # dense and empty pixels
     np.testing.assert_allclose(img, ref, atol=1e-6, rtol=0)
+    if smooth:  # and the gradient changes the picture (else this test could not fail)
+        flat = slow_composite(mb, colours.astype(np.float64), cam)
+        assert np.abs(flat - ref).max() > 1e-3
 
 
 def test_auto_kernel_and_environment_override(lit, monkeypatch):
