@@ -38,7 +38,8 @@ def _expected_image(cloud, scene):
     """What the billboards should look like, from the cloud's attributes and the core compositor,
     shaded by the core's steps of the shading formula (cloudmatrix.shading) that the material's
     nodes were generated from: catches a step translated wrongly into nodes (a swapped operand,
-    a wrong socket, a constant lost) and an attribute that does not reach the shader."""
+    a wrong socket, a constant lost) and an attribute that does not reach the shader; the light
+    across each billboard from the written cm_light_grad."""
     p = h.positions(cloud).astype(np.float64)
     radius = h.attr(cloud, "cm_radius").astype(np.float64)
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
@@ -48,7 +49,8 @@ def _expected_image(cloud, scene):
     # the node group fades billboards near the camera (its own rule: the extension's core)
     fade = sys.modules[EXT_MODULE + ".cloudmatrix.composite"].near_fade(
         np.linalg.norm(p - _core_camera(scene).position, axis=1), radius)
-    np.testing.assert_allclose(optics[:, 0], tau * fade, rtol=1e-6, atol=1e-9)
+    # the node group computes the fade in float32 (measured up to 4e-6 relative)
+    np.testing.assert_allclose(optics[:, 0], tau * fade, rtol=2e-5, atol=1e-9)
     albedo, w = optics[:, 1], optics[:, 2]
     density = tau / (0.5 * radius * math.sqrt(2 * math.pi))
     mb = cm.Metaballs(p, radius, density=density, albedo=albedo)
@@ -62,7 +64,9 @@ def _expected_image(cloud, scene):
               "g_diffuse": g_diffuse, "diffuse_gain": gain}
     colour = shading.finish(shading.phase_lit(values), h.attr(cloud, "cm_ambient", 3), albedo)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
-    return cm.composite(mb, res, cam, colours=colour.astype(np.float32))
+    # the light across each billboard from the gradient the add-on wrote (cm_light_grad)
+    grads = h.attr(cloud, "cm_light_grad", 3)
+    return cm.composite(mb, res, cam, colours=colour.astype(np.float32), gradients=grads)
 
 
 @pytest.fixture
