@@ -361,7 +361,7 @@ def metaball_reference(cloud_name: str, sun="above", *, samples: int = 4096, use
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--clouds", default="cumulus", help="comma list, 'cumulus' or 'all'")
-    ap.add_argument("--suns", default="all", help="comma list of " + ",".join(scene.SUNS) + " or 'all'")
+    ap.add_argument("--suns", default="all", help="comma list of " + ",".join(scene.ALL_SUNS) + ", 'all' (the five) or 'low'")
     ap.add_argument("--camera", default="ortho", choices=["ortho", "persp"])
     ap.add_argument("--spp", type=int, default=512, help="minimum spp (exact spp with --target-noise 0)")
     ap.add_argument("--target-noise", type=float, default=0.03,
@@ -376,7 +376,8 @@ def main(argv=None):
     ap.add_argument("--out", default="out/refs")
     args = ap.parse_args(argv)
     clouds = {"cumulus": CUMULUS, "all": CLOUD_NAMES}.get(args.clouds, tuple(args.clouds.split(",")))
-    suns = tuple(scene.SUNS) if args.suns == "all" else tuple(args.suns.split(","))
+    named = {"all": tuple(scene.SUNS), "low": tuple(scene.LOW_SUNS)}
+    suns = named.get(args.suns) or tuple(args.suns.split(","))
     summary = []
     t = time.perf_counter()
     for c in clouds:

@@ -31,8 +31,29 @@ SUNS: dict[str, tuple[float, float, float]] = {
 }
 
 
+
+
+def _low_sun(elevation_deg: float, toward_camera: bool) -> tuple[float, float, float]:
+    """Light travel of a sun ``elevation_deg`` above the horizon, in the view plane: behind the
+    camera (front-lit, light travels +Y) or behind the cloud (back-lit, toward the camera)."""
+    e = math.radians(elevation_deg)
+    y = -math.cos(e) if toward_camera else math.cos(e)
+    return (0.0, y, -math.sin(e))
+
+
+# Low suns (issue 14): 5 and 15 degrees up, front- and back-lit. Kept out of SUNS so the original
+# five-direction study (and its cached references) stays as it was.
+LOW_SUNS: dict[str, tuple[float, float, float]] = {
+    "low5_front": _low_sun(5, False),
+    "low5_back": _low_sun(5, True),
+    "low15_front": _low_sun(15, False),
+    "low15_back": _low_sun(15, True),
+}
+ALL_SUNS = {**SUNS, **LOW_SUNS}
+
+
 def sun_direction(sun) -> np.ndarray:
-    v = np.asarray(SUNS[sun] if isinstance(sun, str) else sun, dtype=np.float64)
+    v = np.asarray(ALL_SUNS[sun] if isinstance(sun, str) else sun, dtype=np.float64)
     return v / np.linalg.norm(v)
 
 
