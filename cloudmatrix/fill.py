@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import budget
+from . import budget, kernels
 
 #: levels of the multi-level fills (factor 2 each): metaballs of 1x and 2x the finest side
 ADAPTIVE_LEVELS = 2
@@ -490,11 +490,65 @@ class _BoxSums:
         half = np.asarray(side, np.float64).reshape(-1, 1) / 2.0
         lo = np.clip(centres + 0.5 - half, 0, self.shape)
         hi = np.clip(centres + 0.5 + half, 0, self.shape)
+        loop = _compiled_box_totals() if kernels.active() == "numba" else None
+        if loop is not None:  # the same sums in the same order, without the temporaries
+            total = np.zeros(len(centres))
+            loop(self.padded, np.ascontiguousarray(lo, np.float64),
+                 np.ascontiguousarray(hi, np.float64), total)
+            return total / np.asarray(side, np.float64) ** 3
         total = np.zeros(len(centres))
         for bits in range(8):  # the integral image is trilinear inside a voxel: exact
             corner = np.where([(bits >> a) & 1 for a in range(3)], hi, lo)
             total += (-1) ** (3 - bin(bits).count("1")) * trilinear(None, corner, self.padded)
         return total / np.asarray(side, np.float64) ** 3
+
+
+def _box_totals_loop(padded, lo, hi, out):
+    """:meth:`_BoxSums.mean`'s inclusion-exclusion over the cube corners (``lo`` / ``hi`` (M, 3))
+    of the padded integral image, point by point: the same operations in the same order as the
+    NumPy path (:func:`trilinear`), so the results are identical."""
+    lim0, lim1, lim2 = padded.shape[0] - 1, padded.shape[1] - 1, padded.shape[2] - 1
+    for m in range(lo.shape[0]):
+        total = 0.0
+        for bits in range(8):
+            ux = (hi[m, 0] if bits & 1 else lo[m, 0]) + 1.0
+            uy = (hi[m, 1] if bits & 2 else lo[m, 1]) + 1.0
+            uz = (hi[m, 2] if bits & 4 else lo[m, 2]) + 1.0
+            ix, iy, iz = np.floor(ux), np.floor(uy), np.floor(uz)
+            tx, ty, tz = ux - ix, uy - iy, uz - iz
+            value = 0.0
+            for dx in range(2):
+                x = min(max(int(ix) + dx, 0), lim0)
+                wx = tx if dx else 1 - tx
+                for dy in range(2):
+                    y = min(max(int(iy) + dy, 0), lim1)
+                    wy = ty if dy else 1 - ty
+                    for dz in range(2):
+                        z = min(max(int(iz) + dz, 0), lim2)
+                        wz = tz if dz else 1 - tz
+                        value += wx * wy * wz * padded[x, y, z]
+            ones = (bits & 1) + ((bits >> 1) & 1) + ((bits >> 2) & 1)
+            total += (1.0 if (3 - ones) % 2 == 0 else -1.0) * value
+        out[m] = total
+
+
+_COMPILED: dict = {}
+
+
+def box_means_warm_up() -> None:
+    """Compile (or load from numba's cache) the box-mean loop on a tiny array."""
+    _BoxSums(np.ones((2, 2, 2))).mean(np.zeros((1, 3)), 1.0)
+
+
+def _compiled_box_totals():
+    """:func:`_box_totals_loop` compiled by numba (cached), or None where numba does not import."""
+    if "box" not in _COMPILED:
+        _COMPILED["box"] = None
+        if kernels.available():
+            import numba
+
+            _COMPILED["box"] = numba.njit(cache=True, nogil=True)(_box_totals_loop)
+    return _COMPILED["box"]
 
 
 def _block_centroids(a: np.ndarray, centres: np.ndarray, side: np.ndarray,

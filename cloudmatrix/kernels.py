@@ -100,4 +100,7 @@ def warm_up() -> float:
     cloud = Metaballs([[0.0, 0.0, 0.0], [0.1, 0.0, 0.5]], [0.5, 0.4])
     sun = DirectionalLight((0.2, 0.1, -1.0))
     first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)  # the sky sweeps without beam
+    from .fill import box_means_warm_up
+
+    box_means_warm_up()  # the volume fills' compiled box means
     return time.perf_counter() - t0

@@ -169,3 +169,26 @@ def test_folding_light_children_is_continuous():
         assert np.abs(a - b).max() < 1e-2
         assert abs(a.sum() - lo.sum()) < 1e-12
     assert fill.fold_light_children(base, 0.25)[0, 5] == 0.0  # a speck is folded whole
+
+
+def test_compiled_box_means_equal_numpy():
+    """Catches a compiled box-mean loop that drifts from the NumPy path (a corner's sign, the
+    clamp at the array's edge, a summation order changed): both kernels give the same fill, to
+    the bit, on a field that touches the array's border."""
+    import pytest
+
+    from cloudmatrix import kernels
+
+    if not kernels.available():
+        pytest.skip("numba cannot be imported here")
+    a = ball(n=40, radius=19.0, shift=(0.7, -0.4, 0.2))  # reaches the border
+    before = kernels.active()
+    out = {}
+    try:
+        for name in ("numpy", "numba"):
+            kernels.select(name)
+            out[name] = fill.fill_volume_adaptive(a, (2, -1, 0), 2.5, 1e9, 0.0, budget.CAP_STEP)
+    finally:
+        kernels.select("auto" if before == "numba" else "numpy")
+    for x, y in zip(out["numpy"], out["numba"], strict=True):
+        assert np.array_equal(np.asarray(x), np.asarray(y))
