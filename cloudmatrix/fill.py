@@ -472,6 +472,50 @@ def mesh_lattice(local: np.ndarray, step: np.ndarray):
     return cols, zs
 
 
+#: optical depth of a pixel seen as covered (alpha 0.05: source_vs_cycles' coverage)
+VISIBLE_TAU = -math.log(0.95)
+#: a hard surface's metaballs overlap along a ray grazing the surface: their summed tail is
+#: about this many times one metaball's (measured: 2 puts a sphere's silhouette within 2 % of
+#: the surface at 900 and 5 000 metaballs)
+SURFACE_OVERLAP = 2.0
+#: a metaball near a hard surface is made at most this much smaller (radius factor)
+SURFACE_SHRINK = 0.5
+
+
+def visible_reach(sigma, peak_tau, overlap: float = SURFACE_OVERLAP) -> np.ndarray:
+    """Distance from a Gaussian metaball's centre (``sigma``, column optical depth ``peak_tau``
+    through its centre) where ``overlap`` times its column depth falls to VISIBLE_TAU."""
+    ratio = np.maximum(overlap * np.asarray(peak_tau, np.float64) / VISIBLE_TAU, 1.0)
+    return np.asarray(sigma, np.float64) * np.sqrt(2.0 * np.log(ratio))
+
+
+def fit_to_surface(depth, sigma, peak_tau, shrink: float = SURFACE_SHRINK,
+                   overlap: float = SURFACE_OVERLAP) -> tuple[np.ndarray, np.ndarray]:
+    """Keep Gaussian metaballs of a hard surface (a mesh: the density is a step) from showing
+    beyond it, so its silhouette sits on the surface whatever the spacing.
+
+    ``depth`` (M,): distance of each centre inside the surface; ``sigma``, ``peak_tau``: its
+    Gaussian and column optical depth (its mass is kept: peak_tau x sigma^2 is constant). A
+    metaball whose visible reach (:func:`visible_reach`) passes the surface is made smaller, by
+    the largest factor f in [``shrink``, 1] that keeps it inside, and where even f = shrink does
+    not, moved inward until it does. Returns (new depth, f); metaballs deeper than their reach
+    keep both. Continuous in ``depth``: a deforming mesh changes its fill smoothly, no state."""
+    depth = np.asarray(depth, np.float64)
+    sigma = np.asarray(sigma, np.float64)
+    peak_tau = np.asarray(peak_tau, np.float64)
+
+    def reach(f):
+        return visible_reach(f * sigma, peak_tau / f**2, overlap)
+
+    lo, hi = np.full(len(depth), shrink), np.ones(len(depth))
+    for _ in range(24):  # reach(f) grows with f: bisect for the largest f inside
+        mid = (lo + hi) / 2.0
+        inside = reach(mid) <= depth
+        lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+    f = np.where(reach(1.0) <= depth, 1.0, lo)
+    return np.maximum(depth, reach(f)), f
+
+
 # --------------------------------------------------------------------------- multi-level fills
 
 class _BoxSums:

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ...cloudmatrix import budget, fill
+from .. import properties
 from . import Extent, Sample, SourceError, evaluated, input_key, matrix, xform
 
 _fill_cache: dict = {}
@@ -77,10 +80,50 @@ def read(src, depsgraph, props, frame: int) -> Sample:
                     detail_floor(props))
     hit = _fill_cache.get(src.name)
     if hit is not None and hit[0] == key:  # unchanged mesh: no BVH, no ray casts
-        return hit[1]
-    smp = _fill(src, local, world, tris, mat, props)
-    _fill_cache[src.name] = (key, smp)
-    return smp
+        smp = hit[1]
+    else:
+        smp = _fill(src, local, world, tris, mat, props)
+        _fill_cache[src.name] = (key, smp)
+    if not properties.uses_density(props):  # a cloud saved before Density keeps its look
+        return smp
+    return fit_sample_to_surface(smp, world, tris, props.density, props.radius_scale)
+
+
+def fit_sample_to_surface(smp: Sample, world, tris, density: float, radius_scale: float):
+    """The sample with its metaballs kept inside the mesh's surface (``fill.fit_to_surface``):
+    a hard surface's silhouette then sits on the surface at any budget, not a blur of the
+    lattice's spacing beyond it. Each moved metaball keeps its mass: the share grows by 1 / f^3
+    where its radius shrinks by f. Distances and directions from Blender's BVH tree (world
+    space)."""
+    from mathutils import Vector
+    from mathutils.bvhtree import BVHTree
+
+    sigma = smp.radii / 2.0
+    peak = budget.cell_peak_density(density * smp.weights, smp.radii, radius_scale)
+    tau = peak * sigma * np.sqrt(2.0 * np.pi)
+    limit = fill.visible_reach(sigma, tau)  # deeper than this: nothing to do
+    bvh = BVHTree.FromPolygons([tuple(v) for v in world], [tuple(t) for t in tris.tolist()])
+    near = np.full((len(sigma), 3), np.nan)
+    normal = np.zeros((len(sigma), 3))
+    for i, (p, lim) in enumerate(zip(smp.centers, limit, strict=True)):
+        loc, nrm, _idx, _d = bvh.find_nearest(Vector(p), float(lim))
+        if loc is not None:
+            near[i], normal[i] = loc, nrm
+    hit = ~np.isnan(near[:, 0])
+    if not hit.any():
+        return smp
+    to_surface = near[hit] - smp.centers[hit]
+    dist = np.linalg.norm(to_surface, axis=1)
+    inside = np.einsum("ij,ij->i", to_surface, normal[hit]) >= 0.0
+    outward = np.where((dist > 1e-9 * sigma[hit])[:, None],
+                       to_surface / np.maximum(dist, 1e-300)[:, None], normal[hit])
+    outward = np.where(inside[:, None], outward, -outward)
+    depth, f = fill.fit_to_surface(np.where(inside, dist, -dist), sigma[hit], tau[hit])
+    centers, radii, share = smp.centers.copy(), smp.radii.copy(), smp.weights.copy()
+    centers[hit] = near[hit] - outward * depth[:, None]
+    radii[hit] *= f
+    share[hit] /= f**3
+    return dataclasses.replace(smp, centers=centers, radii=radii, weights=share)
 
 
 def detail_floor(props) -> float:

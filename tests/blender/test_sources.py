@@ -802,24 +802,23 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     assert m8 == pytest.approx(m1, rel=0.02)
 
 
-_EDGE_BLUR = pytest.mark.xfail(
+_VOLUME_DARKER = pytest.mark.xfail(
     strict=True,
     reason="not reached yet (measured with the two-level fill): volume coverage -2.7 % but "
-    "brightness -7.4 % (the first pass self-shades a finer fill more); mesh brightness -0.7 % but "
-    "coverage -13.2 % (the coarse fill's edge blur; uniform fill: -4.8 % / -6.4 % volume, "
-    "-14.5 % / -3.0 % mesh)",
+    "brightness -7.4 % (the first pass self-shades a finer fill more; uniform fill: -4.8 % / "
+    "-6.4 %)",
 )
 
 
-@pytest.mark.parametrize(
-    "kind", [pytest.param("volume", marks=_EDGE_BLUR), pytest.param("mesh", marks=_EDGE_BLUR),
-             "particles"])
+@pytest.mark.parametrize("kind", [pytest.param("volume", marks=_VOLUME_DARKER), "mesh",
+                                  "particles"])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
     (alpha > 0.05) and mean brightness within 3 %, 80 x 60 pixels, 2 samples, shadows off
-    (fog VDB before this change: 0.099 vs 0.107). Holds for particles; the fills' edge blur
-    (see _EDGE_BLUR) keeps volumes and meshes out for now: strict, so the adaptive fill's merge
-    shows when they pass."""
+    (fog VDB before this change: 0.099 vs 0.107). Holds for particles, and for the mesh since
+    its metaballs are kept inside its surface (``fill.fit_to_surface``; before: coverage
+    0.311 -> 0.270, -13.2 %, the coarse fill's edge blur; now 0.245 -> 0.245, brightness -0.2 %).
+    The volume is still out (see _VOLUME_DARKER): strict, so a fix shows when it passes."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)

@@ -2,6 +2,7 @@
 that keeps a slightly changed field's refinement, and the budget (issue 13 item 1)."""
 
 import numpy as np
+import pytest
 
 from cloudmatrix import budget, fill
 
@@ -169,3 +170,70 @@ def test_folding_light_children_is_continuous():
         assert np.abs(a - b).max() < 1e-2
         assert abs(a.sum() - lo.sum()) < 1e-12
     assert fill.fold_light_children(base, 0.25)[0, 5] == 0.0  # a speck is folded whole
+
+
+def _sphere_fill(radius: float, count: int):
+    """A two-level occupancy fill of a sphere at the finest spacing that keeps about ``count``
+    metaballs (as the mesh reader makes it): (centres (M, 3), share (M,), radius (M,))."""
+
+    def blocks(spacing):
+        i0 = np.floor(-radius / spacing - 0.5)
+        ax = (np.arange(i0, -i0 + 1) + 0.5) * spacing
+        x, y, z = np.meshgrid(ax, ax, ax, indexing="ij")
+        c, v, s = fill.occupancy_blocks(x**2 + y**2 + z**2 < radius**2, np.full(3, i0))
+        return len(v), ((c - i0) * spacing + ax[0], v, s * spacing)
+
+    volume = 4.0 / 3.0 * np.pi * radius**3
+    return fill.finer_fill(blocks, (volume / count) ** (1 / 3), 1.1 * count, 0.0)
+
+
+def _coverage(centres, sigma, tau, px=0.04, half=3.0) -> float:
+    """Area seen with alpha > 0.05 along z (the billboards' Gaussian opacity, summed)."""
+    g = np.arange(-half, half, px) + px / 2
+    img = np.zeros((len(g), len(g)))
+    for (x, y, _z), t, s in zip(centres, tau, sigma, strict=True):
+        ix, iy = np.abs(g - x) < 4 * s, np.abs(g - y) < 4 * s
+        img[np.ix_(ix, iy)] += t * np.outer(np.exp(-((g[ix] - x) ** 2) / (2 * s * s)),
+                                            np.exp(-((g[iy] - y) ** 2) / (2 * s * s)))
+    return float((img > fill.VISIBLE_TAU).sum() * px * px)
+
+
+def _sphere_coverage(count: int, fit: bool, radius=2.0, density=6.0) -> float:
+    c, v, r = _sphere_fill(radius, count)
+    sigma = r / 2
+    tau = budget.cell_peak_density(density * v, r, 1.0) * sigma * np.sqrt(2 * np.pi)
+    if fit:
+        dist = np.linalg.norm(c, axis=1)
+        depth, f = fill.fit_to_surface(radius - dist, sigma, tau)
+        c = c / dist[:, None] * (radius - depth)[:, None]
+        sigma, tau = sigma * f, tau / f**2  # the mass (tau sigma^2) kept
+    return _coverage(c, sigma, tau)
+
+
+def test_a_hard_surface_looks_the_same_at_any_spacing():
+    """Issue 11: a mesh's fill blurred its surface outward by a few of its metaballs' sigma, so
+    1 000 metaballs covered 14 % more than 8 000 (EEVEE: 0.311 vs 0.270). Kept inside the
+    surface (``fit_to_surface``), a sphere of radius 2 (Density 6, the default's order) covers its
+    disk within 3 % at both counts; without it the coarse fill is > 10 % over the fine one."""
+    disk = np.pi * 2.0**2
+    before = [_sphere_coverage(n, fit=False) for n in (1000, 8000)]
+    after = [_sphere_coverage(n, fit=True) for n in (1000, 8000)]
+    assert before[0] > 1.1 * before[1]
+    assert after[0] == pytest.approx(after[1], rel=0.03)
+    assert after[0] == pytest.approx(disk, rel=0.03) and after[1] == pytest.approx(disk, rel=0.03)
+
+
+def test_fit_to_surface_keeps_deep_metaballs_and_is_continuous():
+    """Catches a fit that moves metaballs deep inside (their reach does not pass the surface) or
+    that jumps as a deforming mesh moves its surface past a metaball: depth and size change
+    continuously, and no metaball is left reaching beyond the surface."""
+    sigma, tau = np.full(2001, 0.1), np.full(2001, 1.0)
+    depth = np.linspace(-0.2, 0.6, 2001)
+    new, f = fill.fit_to_surface(depth, sigma, tau)
+    reach = fill.visible_reach(sigma, tau)
+    deep = depth >= reach
+    assert deep.any() and np.all(new[deep] == depth[deep]) and np.all(f[deep] == 1.0)
+    assert np.all(fill.visible_reach(sigma * f, tau / f**2) <= new + 1e-6)
+    assert np.all(f >= fill.SURFACE_SHRINK) and np.all(new >= depth - 1e-12)
+    assert np.abs(np.diff(new)).max() < 5 * (depth[1] - depth[0])
+    assert np.abs(np.diff(f)).max() < 0.01
