@@ -475,11 +475,12 @@ def mesh_lattice(local: np.ndarray, step: np.ndarray):
 #: optical depth of a pixel seen as covered (alpha 0.05: source_vs_cycles' coverage)
 VISIBLE_TAU = -math.log(0.95)
 #: a hard surface's metaballs overlap along a ray grazing the surface: their summed tail is
-#: about this many times one metaball's (measured: 2 puts a sphere's silhouette within 2 % of
-#: the surface at 900 and 5 000 metaballs)
+#: about this many times one metaball's (measured: 2 puts a sphere's silhouette within 3 % of
+#: the surface at 900 and 5 000 metaballs; docs/algorithm.md, *Hard surfaces*)
 SURFACE_OVERLAP = 2.0
-#: a metaball near a hard surface is made at most this much smaller (radius factor)
-SURFACE_SHRINK = 0.5
+#: a metaball near a hard surface is made at most this much smaller (radius factor): smaller
+#: ones, sigma < 0.35 x the spacing, would show the lattice as lumps
+SURFACE_SHRINK = 0.7
 
 
 def visible_reach(sigma, peak_tau, overlap: float = SURFACE_OVERLAP) -> np.ndarray:

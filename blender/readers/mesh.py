@@ -78,15 +78,16 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     world = xform(mat, local)
     key = input_key(world, tris, props.resolved_spacing, props.radius_scale, fill_cap(props),
                     detail_floor(props))
+    fit = properties.uses_density(props)  # a cloud saved before Density keeps its look
+    key = input_key(key, fit, round(props.density, 9) if fit else 0.0)
     hit = _fill_cache.get(src.name)
     if hit is not None and hit[0] == key:  # unchanged mesh: no BVH, no ray casts
-        smp = hit[1]
-    else:
-        smp = _fill(src, local, world, tris, mat, props)
-        _fill_cache[src.name] = (key, smp)
-    if not properties.uses_density(props):  # a cloud saved before Density keeps its look
-        return smp
-    return fit_sample_to_surface(smp, world, tris, props.density, props.radius_scale)
+        return hit[1]
+    smp = _fill(src, local, world, tris, mat, props)
+    if fit:
+        smp = fit_sample_to_surface(smp, world, tris, props.density, props.radius_scale)
+    _fill_cache[src.name] = (key, smp)
+    return smp
 
 
 def fit_sample_to_surface(smp: Sample, world, tris, density: float, radius_scale: float):

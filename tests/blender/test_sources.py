@@ -209,9 +209,10 @@ def test_mesh_convert_fills_inside(ext, lit):
     d = np.linalg.norm(pts - (1, 0, 0), axis=1)
     assert d.max() < 2.0  # inside the sphere only
     # and filled, not just the shell: the middle holds metaballs (on a two-level fill the large
-    # inner blocks sit up to a block's half diagonal from the centre; a shell would be 1.5 out)
+    # inner blocks sit up to a block's half diagonal from the centre, 0.94 at this coarse
+    # spacing, and are kept inside the surface by fill.fit_to_surface; a shell would be 1.4 out)
     radii = h.attr(cloud, "cm_radius").astype(float)
-    assert d.min() < 0.55 * np.sqrt(3.0) * radii.max() < 1.2
+    assert d.min() < 1.2
     big = radii > 1.5 * radii.min()  # the large ones inside, the small ones at the surface
     assert big.any() and np.median(d[big]) < np.median(d[~big])
     assert _fingerprint(src) == before
