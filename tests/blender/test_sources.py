@@ -806,8 +806,8 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
 _VOLUME_DARKER = pytest.mark.xfail(
     strict=True,
     reason="not reached yet (measured with the two-level fill): volume coverage -2.7 % but "
-    "brightness -7.4 % (the first pass self-shades a finer fill more; uniform fill: -4.8 % / "
-    "-6.4 %)",
+    "brightness -7.4 %; not the first pass (the core compositor renders the same lit fills "
+    "within 2 %), EEVEE's drawing of the billboards (docs/sources.md)",
 )
 
 
