@@ -113,13 +113,13 @@ def fit_sample_to_surface(smp: Sample, world, tris, density: float, radius_scale
     hit = ~np.isnan(near[:, 0])
     if not hit.any():
         return smp
+    # the fill's points are inside by ray parity, whichever way the faces point: the direction
+    # to the nearest surface point is outward (the face normal only where they touch)
     to_surface = near[hit] - smp.centers[hit]
     dist = np.linalg.norm(to_surface, axis=1)
-    inside = np.einsum("ij,ij->i", to_surface, normal[hit]) >= 0.0
     outward = np.where((dist > 1e-9 * sigma[hit])[:, None],
                        to_surface / np.maximum(dist, 1e-300)[:, None], normal[hit])
-    outward = np.where(inside[:, None], outward, -outward)
-    depth, f = fill.fit_to_surface(np.where(inside, dist, -dist), sigma[hit], tau[hit])
+    depth, f = fill.fit_to_surface(dist, sigma[hit], tau[hit])
     centers, radii, share = smp.centers.copy(), smp.radii.copy(), smp.weights.copy()
     centers[hit] = near[hit] - outward * depth[:, None]
     radii[hit] *= f

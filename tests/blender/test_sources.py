@@ -218,6 +218,32 @@ def test_mesh_convert_fills_inside(ext, lit):
     assert _fingerprint(src) == before
 
 
+def test_mesh_fill_stays_inside_whichever_way_the_faces_point(ext, lit):
+    """The mesh fill keeps its metaballs inside the surface (fill.fit_to_surface) by moving them
+    away from their nearest surface point; a first version took the side from the face normal,
+    so a sphere with flipped normals (Mesh.flip_normals) had its outer metaballs pushed out of it.
+    Both ways, every metaball is inside the sphere and the fill is the same."""
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=2.0, segments=24, ring_count=12)
+    src = bpy.context.active_object
+    out = []
+    for flip in (False, True):
+        if flip:
+            src.data.flip_normals()
+            src.data.update()
+            bpy.context.view_layer.update()
+            assert src.data.polygons[0].normal.dot(src.data.polygons[0].center) < 0  # inward
+        if not flip:
+            assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+        cloud = h.cloud_of(src.name)
+        cloud.cloudmatrix.budget_mode = "FIXED"
+        cloud.cloudmatrix.budget = 1000
+        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+        out.append(h.positions(cloud).astype(float))
+    for pts in out:
+        assert np.linalg.norm(pts, axis=1).max() < 2.0
+    assert np.allclose(out[0], out[1], atol=1e-5)
+
+
 def test_mesh_budget_fixed_override(ext, lit):
     src = h.add_mesh_sphere(radius=2.0)
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
