@@ -831,8 +831,8 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
 
 _VOLUME_DARKER = pytest.mark.xfail(
     strict=True,
-    reason="not reached yet (measured with the two-level fill): volume coverage -2.7 % but "
-    "brightness -7.4 %; not the first pass (the core compositor renders the same lit fills "
+    reason="not reached yet: volume coverage -2.7 % but brightness -8.8 % (-7.4 % with the "
+    "light across billboards off); not the first pass (the core compositor renders the lit fills "
     "within 2 %), EEVEE's drawing of the billboards (docs/sources.md)",
 )
 
