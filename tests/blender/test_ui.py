@@ -564,7 +564,7 @@ def test_old_file_keeps_its_look(ext, tmp_path):
 
 def test_old_cloud_switches_to_density_keeping_its_look(ext, tmp_path):
     """Use Density and Color (the Shading panel's button for a cloud saved before Density) gives
-    it a Density and Color with the look it has now: the same optical depths and albedo at its
+    it a Density and Color with the look it has now: the same optical mass and albedo at its
     detail (catches a switch that jumps to the default look), then the new rule (the mass stays
     when the budget changes)."""
     path = tmp_path / "old.blend"
@@ -576,11 +576,16 @@ def test_old_cloud_switches_to_density_keeping_its_look(ext, tmp_path):
     assert ("cloudmatrix.use_density", None) in shading.ops
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
+    radius0 = h.attr(cloud, "cm_radius").astype(np.float64)
     assert bpy.ops.cloudmatrix.use_density() == {"FINISHED"}
     props = cloud.cloudmatrix
     assert props.optics_version == 1
     np.testing.assert_allclose(props.color, 0.9)
-    np.testing.assert_allclose(h.attr(cloud, "cm_tau"), tau, rtol=1e-4)
+    # the same optical mass (sum of tau r^2) at its detail: with Density the mesh's metaballs
+    # are kept inside its surface (fill.fit_to_surface), smaller and denser, the mass kept
+    mass0 = float(np.sum(tau * radius0**2))
+    mass1 = float(np.sum(h.attr(cloud, "cm_tau") * h.attr(cloud, "cm_radius") ** 2))
+    assert mass1 == pytest.approx(mass0, rel=1e-4)
     shading = draw_panel(_mod("panels.object_panel").CLOUDMATRIX_PT_shading)
     assert {"density", "color"} <= set(shading.props) and "extinction" not in shading.props
     mass = float(np.sum(h.attr(cloud, "cm_tau") * h.attr(cloud, "cm_radius") ** 2))
