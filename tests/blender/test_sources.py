@@ -209,12 +209,39 @@ def test_mesh_convert_fills_inside(ext, lit):
     d = np.linalg.norm(pts - (1, 0, 0), axis=1)
     assert d.max() < 2.0  # inside the sphere only
     # and filled, not just the shell: the middle holds metaballs (on a two-level fill the large
-    # inner blocks sit up to a block's half diagonal from the centre; a shell would be 1.5 out)
+    # inner blocks sit up to a block's half diagonal from the centre, 0.94 at this coarse
+    # spacing, and are kept inside the surface by fill.fit_to_surface; a shell would be 1.4 out)
     radii = h.attr(cloud, "cm_radius").astype(float)
-    assert d.min() < 0.55 * np.sqrt(3.0) * radii.max() < 1.2
+    assert d.min() < 1.2
     big = radii > 1.5 * radii.min()  # the large ones inside, the small ones at the surface
     assert big.any() and np.median(d[big]) < np.median(d[~big])
     assert _fingerprint(src) == before
+
+
+def test_mesh_fill_stays_inside_whichever_way_the_faces_point(ext, lit):
+    """The mesh fill keeps its metaballs inside the surface (fill.fit_to_surface) by moving them
+    away from their nearest surface point; a first version took the side from the face normal,
+    so a sphere with flipped normals (Mesh.flip_normals) had its outer metaballs pushed out of it.
+    Both ways, every metaball is inside the sphere and the fill is the same."""
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=2.0, segments=24, ring_count=12)
+    src = bpy.context.active_object
+    out = []
+    for flip in (False, True):
+        if flip:
+            src.data.flip_normals()
+            src.data.update()
+            bpy.context.view_layer.update()
+            assert src.data.polygons[0].normal.dot(src.data.polygons[0].center) < 0  # inward
+        if not flip:
+            assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+        cloud = h.cloud_of(src.name)
+        cloud.cloudmatrix.budget_mode = "FIXED"
+        cloud.cloudmatrix.budget = 1000
+        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+        out.append(h.positions(cloud).astype(float))
+    for pts in out:
+        assert np.linalg.norm(pts, axis=1).max() < 2.0
+    assert np.allclose(out[0], out[1], atol=1e-5)
 
 
 def test_mesh_budget_fixed_override(ext, lit):
@@ -802,24 +829,23 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     assert m8 == pytest.approx(m1, rel=0.02)
 
 
-_EDGE_BLUR = pytest.mark.xfail(
+_VOLUME_DARKER = pytest.mark.xfail(
     strict=True,
-    reason="not reached yet (measured with the two-level fill): volume coverage -2.7 % but "
-    "brightness -7.4 % (the first pass self-shades a finer fill more); mesh brightness -0.7 % but "
-    "coverage -13.2 % (the coarse fill's edge blur; uniform fill: -4.8 % / -6.4 % volume, "
-    "-14.5 % / -3.0 % mesh)",
+    reason="not reached yet: volume coverage -2.7 % but brightness -8.8 % (-7.4 % with the "
+    "light across billboards off); not the first pass (the core compositor renders the lit fills "
+    "within 2 %), EEVEE's drawing of the billboards (docs/sources.md)",
 )
 
 
-@pytest.mark.parametrize(
-    "kind", [pytest.param("volume", marks=_EDGE_BLUR), pytest.param("mesh", marks=_EDGE_BLUR),
-             "particles"])
+@pytest.mark.parametrize("kind", [pytest.param("volume", marks=_VOLUME_DARKER), "mesh",
+                                  "particles"])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
     (alpha > 0.05) and mean brightness within 3 %, 80 x 60 pixels, 2 samples, shadows off
-    (fog VDB before this change: 0.099 vs 0.107). Holds for particles; the fills' edge blur
-    (see _EDGE_BLUR) keeps volumes and meshes out for now: strict, so the adaptive fill's merge
-    shows when they pass."""
+    (fog VDB before this change: 0.099 vs 0.107). Holds for particles, and for the mesh since
+    its metaballs are kept inside its surface (``fill.fit_to_surface``; before: coverage
+    0.311 -> 0.270, -13.2 %, the coarse fill's edge blur; now 0.245 -> 0.245, brightness -0.2 %).
+    The volume is still out (see _VOLUME_DARKER): strict, so a fix shows when it passes."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)
