@@ -178,3 +178,14 @@ def instance_attr(ob, name, width=1) -> np.ndarray:
     out = np.zeros(n * width, np.float32)
     pc.attributes[name].data.foreach_get("value" if width == 1 else "vector", out)
     return out.reshape(n, width) if width > 1 else out
+
+
+def write_old_bake(bake, cloud, frame, arrays, signature, channels, version):
+    """Write ``cloud``'s ``frame`` as a bake of an older format would (``channels``, format
+    ``version``): the bake module's format is swapped for the write and restored."""
+    keep = bake.CHANNELS, bake.FORMAT_VERSION
+    bake.CHANNELS, bake.FORMAT_VERSION = channels, version
+    try:
+        bake.write_frame(cloud, frame, arrays, signature)
+    finally:
+        bake.CHANNELS, bake.FORMAT_VERSION = keep

@@ -86,12 +86,7 @@ def test_cache_without_the_gradient_is_reported_and_lit_live(ext, dense_cloud, t
     arrays = lighting.read_cloud(cloud)
     live_grad = arrays["cm_light_grad"].copy()
     old_channels = [c for c in bake.CHANNELS if c[0] != "cm_light_grad"]
-    keep = bake.CHANNELS, bake.FORMAT_VERSION
-    bake.CHANNELS, bake.FORMAT_VERSION = old_channels, 3
-    try:
-        bake.write_frame(cloud, 1, arrays, sig)
-    finally:
-        bake.CHANNELS, bake.FORMAT_VERSION = keep
+    h.write_old_bake(bake, cloud, 1, arrays, sig, old_channels, 3)
     assert bake.read_frame(cloud, 1, sig) is None
     lighting.forget()
     scene.frame_set(1)

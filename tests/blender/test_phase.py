@@ -156,12 +156,7 @@ def test_old_cache_format_is_reported_and_lit_live(ext, ball, tmp_path):
     old_channels = bake.CHANNELS + [(name, None) for name in OLD_CONSTANT_CHANNELS]
     arrays.update({name: np.full(n, 7.0, np.float32) for name in OLD_CONSTANT_CHANNELS})
     arrays["cm_light"] = np.full((n, 3), 9.0, np.float32)
-    keep = bake.CHANNELS, bake.FORMAT_VERSION
-    bake.CHANNELS, bake.FORMAT_VERSION = old_channels, 2
-    try:
-        bake.write_frame(cloud, 1, arrays, sig)
-    finally:
-        bake.CHANNELS, bake.FORMAT_VERSION = keep
+    h.write_old_bake(bake, cloud, 1, arrays, sig, old_channels, 2)
     assert bake.read_frame(cloud, 1, sig) is None
     lighting.forget()
     scene.frame_set(1)
