@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import light_gradient, shading
+from . import kernels, light_gradient, shading
 from .first_pass import FirstPassResult
 from .lights import PointLight
 from .metaballs import Metaballs
@@ -294,19 +294,9 @@ def _splat_loop(img, bb, colours, grads, clamp):
                 img[y, x, 3] = img[y, x, 3] * (1.0 - a) + a
 
 
-_COMPILED = {}
-
-
 def _compiled_loop():
     """:func:`_splat_loop` compiled by numba (cached in the user's numba cache), or None."""
-    if "loop" not in _COMPILED:
-        try:
-            import numba
-        except ImportError:
-            _COMPILED["loop"] = None
-        else:
-            _COMPILED["loop"] = numba.njit(cache=True, nogil=True)(_splat_loop)
-    return _COMPILED["loop"]
+    return kernels.compiled(_splat_loop)
 
 
 def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,

@@ -535,7 +535,7 @@ class _BoxSums:
         half = np.asarray(side, np.float64).reshape(-1, 1) / 2.0
         lo = np.clip(centres + 0.5 - half, 0, self.shape)
         hi = np.clip(centres + 0.5 + half, 0, self.shape)
-        loop = _compiled_box_totals() if kernels.active() == "numba" else None
+        loop = kernels.compiled(_box_totals_loop) if kernels.active() == "numba" else None
         if loop is not None:  # the same sums in the same order, without the temporaries
             total = np.zeros(len(centres))
             loop(self.padded, np.ascontiguousarray(lo, np.float64),
@@ -577,23 +577,9 @@ def _box_totals_loop(padded, lo, hi, out):
         out[m] = total
 
 
-_COMPILED: dict = {}
-
-
 def box_means_warm_up() -> None:
     """Compile (or load from numba's cache) the box-mean loop on a tiny array."""
     _BoxSums(np.ones((2, 2, 2))).mean(np.zeros((1, 3)), 1.0)
-
-
-def _compiled_box_totals():
-    """:func:`_box_totals_loop` compiled by numba (cached), or None where numba does not import."""
-    if "box" not in _COMPILED:
-        _COMPILED["box"] = None
-        if kernels.available():
-            import numba
-
-            _COMPILED["box"] = numba.njit(cache=True, nogil=True)(_box_totals_loop)
-    return _COMPILED["box"]
 
 
 def _block_centroids(a: np.ndarray, centres: np.ndarray, side: np.ndarray,

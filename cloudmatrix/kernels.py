@@ -80,6 +80,22 @@ def active() -> str:
     return "numpy"
 
 
+_COMPILED: dict = {}
+
+
+def compiled(loop):
+    """``loop`` compiled by numba (``njit(cache=True, nogil=True)``, once per process), or None
+    where numba cannot be imported: the core's plain-Python loops outside the sweep (compositor,
+    light gradients, box means) each keep a NumPy path for None."""
+    if loop not in _COMPILED:
+        _COMPILED[loop] = None
+        if available():
+            import numba
+
+            _COMPILED[loop] = numba.njit(cache=True, nogil=True)(loop)
+    return _COMPILED[loop]
+
+
 def _loop():
     """The compiled loops (module :mod:`cloudmatrix._numba_sweep`)."""
     from . import _numba_sweep

@@ -171,20 +171,6 @@ def _sums_loop(centers, radii, y, ijk, dims, reach, first, m, b, weight):
         m[i, 1, 2] = m[i, 2, 1] = m12
 
 
-_COMPILED = {}
-
-
-def _compiled_sums():
-    """:func:`_sums_loop` compiled by numba (cached), or None where numba does not import."""
-    if "sums" not in _COMPILED:
-        _COMPILED["sums"] = None
-        if kernels.available():
-            import numba
-
-            _COMPILED["sums"] = numba.njit(cache=True, nogil=True)(_sums_loop)
-    return _COMPILED["sums"]
-
-
 def light_gradients(centers, radii, light, kernel: str = "auto") -> np.ndarray:
     """Gradient of log luminance at every metaball, (N, 3) float32 in 1 / world units.
 
@@ -205,7 +191,7 @@ def light_gradients(centers, radii, light, kernel: str = "auto") -> np.ndarray:
     cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
     if choice == "numba":
         kernels._require_numba("light_gradients(kernel='numba')")
-    loop = _compiled_sums() if choice in ("auto", "numba") else None
+    loop = kernels.compiled(_sums_loop) if choice in ("auto", "numba") else None
     if loop is not None:
         m, b, weight = np.zeros((n, 3, 3)), np.zeros((n, 3)), np.zeros(n)
         loop(centers[order], radii[order], y[order], ijk[order], dims,
