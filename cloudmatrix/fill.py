@@ -385,18 +385,7 @@ def trilinear(a: np.ndarray, u: np.ndarray, ap: np.ndarray | None = None) -> np.
 def box_mean(arr: np.ndarray, centres: np.ndarray, k: float) -> np.ndarray:
     """Exact mean of voxel density (piecewise constant, voxel i spans [i - 1/2, i + 1/2]) over
     cubes of side ``k`` voxels centred at ``centres`` (array index units); 0 outside the array."""
-    integ = np.zeros(tuple(np.array(arr.shape) + 1))
-    integ[1:, 1:, 1:] = arr.astype(np.float64).cumsum(0).cumsum(1).cumsum(2)
-    lo = np.clip(centres + 0.5 - k / 2.0, 0, np.array(arr.shape))
-    hi = np.clip(centres + 0.5 + k / 2.0, 0, np.array(arr.shape))
-    total = np.zeros(len(centres))
-    ip = np.pad(integ, 1)
-    # the integral image is trilinear inside each voxel: interpolating it is exact
-    for bits in range(8):
-        corner = np.where([(bits >> a) & 1 for a in range(3)], hi, lo)
-        sign = (-1) ** (3 - bin(bits).count("1"))
-        total += sign * trilinear(integ, corner, ip)
-    return total / k**3
+    return _BoxSums(arr).mean(centres, k)
 
 
 def volume_lattice(arr, origin, alo, ahi, k: float, thr: float):
@@ -535,16 +524,15 @@ class _BoxSums:
         half = np.asarray(side, np.float64).reshape(-1, 1) / 2.0
         lo = np.clip(centres + 0.5 - half, 0, self.shape)
         hi = np.clip(centres + 0.5 + half, 0, self.shape)
+        total = np.zeros(len(centres))
         loop = kernels.compiled(_box_totals_loop) if kernels.active() == "numba" else None
         if loop is not None:  # the same sums in the same order, without the temporaries
-            total = np.zeros(len(centres))
             loop(self.padded, np.ascontiguousarray(lo, np.float64),
                  np.ascontiguousarray(hi, np.float64), total)
-            return total / np.asarray(side, np.float64) ** 3
-        total = np.zeros(len(centres))
-        for bits in range(8):  # the integral image is trilinear inside a voxel: exact
-            corner = np.where([(bits >> a) & 1 for a in range(3)], hi, lo)
-            total += (-1) ** (3 - bin(bits).count("1")) * trilinear(None, corner, self.padded)
+        else:
+            for bits in range(8):  # the integral image is trilinear inside a voxel: exact
+                corner = np.where([(bits >> a) & 1 for a in range(3)], hi, lo)
+                total += (-1) ** (3 - bin(bits).count("1")) * trilinear(None, corner, self.padded)
         return total / np.asarray(side, np.float64) ** 3
 
 
