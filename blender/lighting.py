@@ -522,12 +522,10 @@ def set_default_optics(props, depsgraph=None, frame: int = 1) -> None:
         props.density = opt.density
         props.color = tuple(np.clip(opt.albedo * np.asarray(opt.tint), 0.0, 1.0))
         return
-    elements = kind == "METABALL" and props.metaball_mode == "ELEMENTS"
     ref = props.resolved_ref_radius
-    if elements:  # one metaball per element: the elements' own size
+    if sources.one_per_element(props, kind):  # the elements' own size
         ref = float(np.median(sources.sample(props, depsgraph, frame).radii))
-    cell = budget.CELL_BALL if kind == "PARTICLES" or elements else budget.CELL_CUBE
-    props.density = budget.default_density(ref, props.radius_scale, cell)
+    props.density = budget.default_density(ref, props.radius_scale, sources.medium_cell(props, kind))
 
 
 def switch_to_density(cloud) -> None:
@@ -540,13 +538,13 @@ def switch_to_density(cloud) -> None:
     if properties.uses_density(props):
         return
     kind = sources.detect_kind(props.source, props.source_kind)
-    elements = kind == "METABALL" and props.metaball_mode == "ELEMENTS"
     radii = get_attr(cloud.data, "cm_radius", 1)
     ref = props.resolved_ref_radius
-    if not (props.same_look_at_any_detail and not elements and ref > 0) and len(radii):
+    same_look = props.same_look_at_any_detail and not sources.one_per_element(props, kind)
+    if not (same_look and ref > 0) and len(radii):
         ref = float(np.median(radii))
-    cell = budget.CELL_BALL if kind == "PARTICLES" or elements else budget.CELL_CUBE
-    density = budget.default_density(ref, props.radius_scale, cell, props.extinction)
+    density = budget.default_density(ref, props.radius_scale, sources.medium_cell(props, kind),
+                                     props.extinction)
     if kind in ("VOLUME", "FLUID"):
         density /= props.density_reference
     props.density = density

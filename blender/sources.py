@@ -290,16 +290,29 @@ def _read(reader, kind, src, depsgraph, props, frame: int) -> Sample:
         )
     if bad.any():  # drop zero-size particles, keep the rest
         smp = smp.subset(~bad)
-    elements = kind == "METABALL" and props.metaball_mode == "ELEMENTS"  # no detail setting
     if properties.uses_density(props):
-        return _per_unit_density(smp, kind, props, elements)
-    if props.same_look_at_any_detail and not elements:  # a new Sample: readers cache theirs
+        return _per_unit_density(smp, kind, props)
+    # a new Sample below: readers cache theirs
+    if props.same_look_at_any_detail and not one_per_element(props, kind):
         w = smp.weights * budget.detail_weights(smp.radii, props.resolved_ref_radius)
         smp = dataclasses.replace(smp, weights=w)
     return smp
 
 
-def _per_unit_density(smp: Sample, kind: str, props, elements: bool) -> Sample:
+def one_per_element(props, kind: str) -> bool:
+    """A metaball source drawn one metaball per element (no detail setting)."""
+    return kind == "METABALL" and props.metaball_mode == "ELEMENTS"
+
+
+def medium_cell(props, kind: str) -> str:
+    """What each metaball of a cloud stands for (``budget.CELL_*``): a ball of its own size for
+    a particle or metaball element, its lattice block for a fill."""
+    if kind == "PARTICLES" or one_per_element(props, kind):
+        return budget.CELL_BALL
+    return budget.CELL_CUBE
+
+
+def _per_unit_density(smp: Sample, kind: str, props) -> Sample:
     """The sample with each metaball's peak extinction from Density (extinction per unit) and the
     medium the metaball stands for: its lattice block, or for a particle or metaball element the
     ball of its size (``budget.cell_peak_density``), so the cloud's optical mass is Density x
@@ -309,8 +322,8 @@ def _per_unit_density(smp: Sample, kind: str, props, elements: bool) -> Sample:
     values = smp.weights  # the grid's values x Multiplier, 1 for the other kinds
     if kind in ("VOLUME", "FLUID"):  # the readers divide by Density Reference (older clouds')
         values = values * props.density_reference
-    cell = budget.CELL_BALL if kind == "PARTICLES" or elements else budget.CELL_CUBE
-    dens = budget.cell_peak_density(props.density * values, smp.radii, props.radius_scale, cell)
+    dens = budget.cell_peak_density(props.density * values, smp.radii, props.radius_scale,
+                                    medium_cell(props, kind))
     return dataclasses.replace(smp, density=dens)  # a new Sample: readers cache theirs
 
 
