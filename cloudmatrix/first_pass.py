@@ -16,6 +16,10 @@ from .optics import hg_forward_fraction, luminance, peak_optical_depth
 from .sweep import DTYPE, FastPlan, LoopPlan, reference_sweep
 
 METHODS = ("fast", "reference")
+#: How the ambient sky reaches the metaballs (first_pass's ``sky``): "supplement" = the paper's
+#: reverse sweep of what the sun left below the sky, capped; "transmitted" = the sky's own light,
+#: through the cloud both ways along the sweep axis, added to the sun's (docs/algorithm.md).
+SKY_RULES = ("supplement", "transmitted")
 
 #: Direction the sky light is swept from when no dominant light is given (straight down).
 SKY_DIRECTION = (0.0, 0.0, -1.0)
@@ -120,6 +124,7 @@ def first_pass(
     direct: bool = False,
     sample_depth: float = 1.0,
     order_softness: float = ORDER_SOFTNESS,
+    sky: str = "supplement",
 ) -> FirstPassResult:
     """Light every metaball by the recording-matrix method.
 
@@ -142,6 +147,11 @@ def first_pass(
     order_softness: depth, in median metaball radii, over which a metaball nearer the light
     shades the next one in full (0 = the paper's sharp order; then a turning light flickers
     where neighbours trade places in the order).
+    sky: how ``ambient`` reaches each metaball (:data:`SKY_RULES`): "supplement", the paper's
+    rule (the sky only fills in where the sun left a metaball darker than the sky); or
+    "transmitted", the physical one: an isotropic sky of strength L adds L x the mean of the
+    transmittances toward the sun's side and the far side, whatever the sun gives (exact for a
+    thin medium, one half at the lit face of a dense one).
     """
     t_start = time.perf_counter()
     if not isinstance(metaballs, Metaballs):
@@ -155,6 +165,8 @@ def first_pass(
         raise ValueError(f"scale = {scale}: must be > 0")
     if ring_factor is None:
         ring_factor = float(np.tan(np.radians(min(cone_deg, 89.0))))
+    if sky not in SKY_RULES:
+        raise ValueError(f"sky = {sky!r}: expected one of {SKY_RULES}")
     if not 0.0 <= sample_depth <= 1.0:
         raise ValueError(f"sample_depth = {sample_depth}: must be in [0, 1]")
     if not (np.isfinite(order_softness) and order_softness >= 0):
@@ -228,13 +240,17 @@ def first_pass(
             frac = np.divide(d, value, out=np.zeros(n), where=value > 0)
             parts[i].direct = (part_rgb * np.clip(frac, 0, 1)[:, None]).astype(np.float32)
         if dominant is None and isinstance(light, DirectionalLight):
-            dominant = (sweeper, matrix, light.strength)
+            dominant = (sweeper, matrix, light.strength, value / _falloff(light, metaballs))
 
     ambient_rgb = None
     if ambient is not None:
         t0 = time.perf_counter()
-        ambient_rgb = _ambient(metaballs, ambient, dominant, total_lum, trans, scatter,
-                               pixel_size, scale, ring_factor, kernel, soft_depth)
+        sky_sweeper, toward_sun = _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size,
+                                               scale, ring_factor, kernel, soft_depth)
+        if sky == "transmitted":
+            ambient_rgb = _transmitted_sky(ambient, sky_sweeper, toward_sun, n)
+        else:
+            ambient_rgb = _ambient(ambient, dominant, sky_sweeper, toward_sun, total_lum)
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
 
@@ -249,23 +265,44 @@ def first_pass(
     )
 
 
-def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size, scale,
-             ring_factor, kernel, soft_depth) -> np.ndarray:
+def _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size, scale, ring_factor, kernel,
+                 soft_depth):
+    """(sweeper of the sky's axis, each metaball's light from that axis' near side): the dominant
+    sun's sweep and what it gave (per unit strength), or without a sun a sweep from straight
+    above of its own."""
+    if dominant is not None:
+        sweeper, _matrix, _strength, value = dominant
+        return sweeper, value
+    sky = DirectionalLight(SKY_DIRECTION)
+    layout = make_layout(metaballs.centers, metaballs.radii, sky, pixel_size / scale,
+                         ring_factor, soft_depth)
+    sweeper = _Sweeper(layout, trans, scatter, kernel)
+    return sweeper, sweeper.run(np.ones(layout.shape[0] * layout.shape[1], DTYPE))
+
+
+def _transmitted_sky(ambient, sweeper, toward_sun, n) -> np.ndarray:
+    """The "transmitted" sky: an isotropic sky reaches a metaball through the cloud from every
+    side, estimated by the two ends of the sweep axis: L x (T_near + T_far) / 2, T_far swept
+    in reverse from the far side. Added to the sun's light, not capped by it."""
+    if ambient.strength <= 0:
+        return np.zeros((n, 3))
+    far = sweeper.run(np.ones(sweeper.layout.shape[0] * sweeper.layout.shape[1], DTYPE),
+                      reverse=True)
+    return (0.5 * (np.asarray(toward_sun) + far))[:, None] * ambient.rgb
+
+
+def _ambient(ambient, dominant, sweeper, toward_sun, total_lum) -> np.ndarray:
     """The paper's supplementary sweep: the differences between the sky and what the dominant
     sun left on the far side, swept back toward the sun; capped so the sky never lifts a
-    metaball above the sky's own strength."""
-    n = len(metaballs)
+    metaball above the sky's own strength. Without a sun: the sky from straight above."""
+    n = len(total_lum)
     s_amb = ambient.strength
     if s_amb <= 0:
         return np.zeros((n, 3))
-    if dominant is None:  # no sun: the sky is swept from above like a sun of its own
-        sky = DirectionalLight(SKY_DIRECTION)
-        layout = make_layout(metaballs.centers, metaballs.radii, sky,
-                             pixel_size / scale, ring_factor, soft_depth)
-        sweeper = _Sweeper(layout, trans, scatter, kernel)
-        value = sweeper.run(np.ones(layout.shape[0] * layout.shape[1], DTYPE))
+    if dominant is None:
+        value = toward_sun
     else:
-        sweeper, matrix, strength = dominant
+        _sweeper, matrix, strength, _value = dominant
         diff = (np.maximum(s_amb - strength * matrix, 0.0) / s_amb).astype(DTYPE)
         value = sweeper.run(diff, reverse=True)
     room = np.maximum(1.0 - total_lum / s_amb, 0.0)
