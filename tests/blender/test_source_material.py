@@ -205,3 +205,29 @@ def test_a_mesh_takes_density_and_color_from_its_volume_material(ext, lit):
     lit_ = light[:, 0] > 1e-5
     np.testing.assert_allclose(light[lit_, 2] / light[lit_, 0], opt.tint[2] / opt.tint[0],
                                rtol=1e-4)
+
+
+def _sky_world(scene, colour):
+    world = bpy.data.worlds.new("Sky")
+    bg = next(n for n in world.node_tree.nodes if n.type == "BACKGROUND")
+    bg.inputs["Color"].default_value = (*colour, 1.0)
+    bg.inputs["Strength"].default_value = 1.0
+    scene.world = world
+    scene.cloudmatrix.ambient_mode = "WORLD"
+
+
+def test_thin_fog_gets_the_whole_sky_beside_the_sun(ext, lit, tmp_path):
+    """Catches: the paper's capped sky (the reverse sweep of what the sun left below the sky)
+    gave a thin medium no sky light wherever the sun outshone the sky, so thin smoke and fog
+    rendered 20-30 % darker than Cycles (issue 9). With the shipped model a uniform world of
+    radiance L reaches a thin medium whole: cm_ambient = L x tint on every metaball, sun or not."""
+    sky = (0.16, 0.2, 0.28)
+    _sky_world(lit, sky)
+    lit.objects["Sun"].data.energy = 3.0  # E / 4 pi = 0.24 > the sky's luminance 0.2
+    src, _pv = _volume_with_material(tmp_path, Density=0.05, Color=(0.5, 0.5, 0.5, 1.0))
+    cloud = _convert(src)
+    amb = h.attr(cloud, "cm_ambient", 3).astype(float)
+    light = h.attr(cloud, "cm_light", 3).astype(float)
+    assert (light @ (0.2126, 0.7152, 0.0722)).min() > 0.2  # the sun outshines the sky everywhere
+    np.testing.assert_allclose(amb.mean(0), sky, rtol=0.03)
+    assert amb[:, 1].min() > 0.97 * sky[1]
