@@ -144,6 +144,7 @@ def figures(img: np.ndarray) -> dict:
     return {
         "coverage": float((img[..., 3] > 0.05).mean()),
         "brightness": float((img[..., :3] @ LUMA).mean()),
+        "alpha_sum": float(img[..., 3].sum()),
     }
 
 
@@ -196,8 +197,40 @@ def compare(scene, source, cloud, size, samples, eevee_samples, work: Path, case
         out[label] = f
         images.append(img)
     sun.energy = energy
+    out["core_alpha"] = core_alpha(scene, cloud, size)
+    out["core_alpha"]["coverage_rel_diff"] = (out["core_alpha"]["coverage"]
+                                              / max(out["cycles"]["coverage"], 1e-12) - 1.0)
     out["images"] = images
     return out
+
+
+def core_alpha(scene, cloud, size) -> dict:
+    """Coverage and summed alpha of the cloud's own attributes (positions, cm_radius, cm_tau)
+    composited by the core (``cm.composite``) at the scene camera: what EEVEE should draw."""
+    from types import SimpleNamespace
+
+    import cloudmatrix as cm
+
+    me = cloud.data
+    n = len(me.vertices)
+    co = np.zeros(n * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    m = np.array(cloud.matrix_world)
+    centres = co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+    radius, tau = (np.zeros(n, np.float32) for _ in range(2))
+    me.attributes["cm_radius"].data.foreach_get("value", radius)
+    me.attributes["cm_tau"].data.foreach_get("value", tau)
+    r = radius.astype(np.float64)
+    mb = cm.Metaballs(centres, r, density=tau / (0.5 * r * np.sqrt(2.0 * np.pi)))
+    cam_ob = scene.camera
+    cam_m = np.array(cam_ob.matrix_world)
+    pos = cam_m[:3, 3]
+    fov = np.degrees(2.0 * np.arctan(0.5 * cam_ob.data.sensor_width / cam_ob.data.lens))
+    cam = cm.Camera(pos, pos - cam_m[:3, 2], up=cam_m[:3, 1], fov_deg=fov, width=size[0],
+                    height=size[1])
+    zeros = np.zeros((n, 3))
+    img = cm.composite(mb, SimpleNamespace(intensity=zeros), cam, colours=zeros, gradients=zeros)
+    return {"coverage": float((img[..., 3] > 0.05).mean()), "alpha_sum": float(img[..., 3].sum())}
 
 
 RAYS = ("visible_camera", "visible_shadow", "visible_diffuse", "visible_glossy",
@@ -278,7 +311,8 @@ def main(argv=None) -> int:
     for case in ("smoke", "smoke_d1", "fog"):
         r = results[case]
         print(f"{case:9s} Cycles coverage {r['cycles']['coverage']:.3f} brightness "
-              f"{r['cycles']['brightness']:.4f}")
+              f"{r['cycles']['brightness']:.4f}; the cloud's attributes in cm.composite: coverage "
+              f"{r['core_alpha']['coverage']:.3f} ({100 * r['core_alpha']['coverage_rel_diff']:+.1f} %)")
         for label in SUN_SCALES:
             f = r[label]
             print(f"  {label:13s} coverage {f['coverage']:.3f} ({100 * f['coverage_rel_diff']:+.1f} %)"
