@@ -800,7 +800,10 @@ def _at_budgets(lit, tmp_path, kind, render: bool):
     and 8 000 (coverage and brightness None without ``render``)."""
     src = _source_for_detail_test(kind, tmp_path)
     lit.frame_set(1)
-    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    # Hide Source: the render shows the cloud alone (the source object drew over it: an opaque
+    # sphere or emitter cube, the fog VDB through EEVEE's own volume shading)
+    assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
+    assert not src.visible_camera
     cloud = h.cloud_of(src.name)
     props = cloud.cloudmatrix
     assert props.optics_version == 1  # a new cloud: Density per unit
@@ -829,30 +832,33 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     assert m8 == pytest.approx(m1, rel=0.02)
 
 
-_VOLUME_DARKER = pytest.mark.xfail(
-    strict=True,
-    reason="not reached yet: volume coverage -2.7 % but brightness -8.8 % (-7.4 % with the "
-    "light across billboards off); not the first pass (the core compositor renders the lit fills "
-    "within 2 %), EEVEE's drawing of the billboards (docs/sources.md)",
-)
+def _not_reached(figures):
+    return pytest.mark.xfail(
+        strict=True,
+        reason=f"not reached: {figures}, the source hidden; the core compositor renders the "
+        "cloud's own attributes as far apart, so it is the first pass's light, not EEVEE's "
+        "drawing (docs/sources.md)",
+    )
 
 
-@pytest.mark.parametrize("kind", [pytest.param("volume", marks=_VOLUME_DARKER), "mesh",
-                                  "particles"])
+@pytest.mark.parametrize("kind", [
+    pytest.param("volume", marks=_not_reached("coverage -5.6 %, brightness -9.8 %")),
+    pytest.param("mesh", marks=_not_reached("coverage +0.7 %, brightness -17.0 %")),
+    pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -26.0 %")),
+])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
     (alpha > 0.05) and mean brightness within 3 %, 80 x 60 pixels, 2 samples, shadows off
-    (fog VDB before this change: 0.099 vs 0.107). Holds for particles, and for the mesh since
-    its metaballs are kept inside its surface (``fill.fit_to_surface``; before: coverage
-    0.311 -> 0.270, -13.2 %, the coarse fill's edge blur; now 0.245 -> 0.245, brightness -0.2 %).
-    The volume is still out (see _VOLUME_DARKER): strict, so a fix shows when it passes."""
+    (fog VDB before Density: 0.099 vs 0.107). The source is hidden (``_at_budgets``): with it
+    in the picture the mesh and the particles passed on the opaque sphere and emitter cube
+    (brightness 0.0288 and 0.0258, the cloud alone 0.0085 and 0.0082). None passes yet (the
+    marks): strict, so a fix shows when it passes."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)
     assert b8 == pytest.approx(b1, rel=0.03)
 
 
-@pytest.mark.parametrize("kind", ["volume", "mesh", "particles"])
 def test_older_clouds_opt_in_to_the_same_mass_at_any_detail(ext, lit, tmp_path, kind):
     """A cloud saved before Density (optics_version 0: Extinction per metaball) keeps its mass
     rule; with Same Look at Any Detail on, its optical mass is the same at budgets 1 000 and

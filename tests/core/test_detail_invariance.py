@@ -1,0 +1,75 @@
+"""The same medium at two levels of detail must be lit alike (issue 11 item 3).
+
+The add-on's budget test (tests/blender/test_sources.py, test_render_does_not_depend_on_the_budget)
+found the finer fill of a cloud rendered darker; the core compositor, fed the cloud's own
+attributes, renders the same difference as EEVEE, so it is in the light the first pass gives
+each metaball (docs/sources.md, *The same cloud at budgets 1 000 and 8 000*). These tests pin
+that without Blender: a uniform medium filled on lattices of two spacings (radius = spacing,
+the fill's rule; the mass is the same), lit by the physical first pass at the add-on's matrix
+resolution for the budget test's camera (pixel size 0.108, Scale Factor 0.5).
+"""
+
+import numpy as np
+import pytest
+
+import cloudmatrix as cm
+
+DENSITY = 1.5  # extinction per unit
+PIXEL_SIZE, SCALE = 0.108, 0.5  # the add-on's matrix for the budget test's 80 x 60 camera
+
+
+def _lattice(spacing, inside):
+    """Metaballs of radius ``spacing`` on a lattice of that spacing over [-2, 2]^3 where
+    ``inside`` (points -> bool), each carrying DENSITY x spacing^3 of medium."""
+    ax = np.arange(-2 + spacing / 2, 2, spacing)
+    c = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    c = c[inside(c)]
+    r = np.full(len(c), spacing)
+    peak = DENSITY * spacing**3 / ((2 * np.pi) ** 1.5 * (r / 2) ** 3)
+    return cm.Metaballs(c, r, density=peak, albedo=0.99)
+
+
+def _lit(mb, sun):
+    return cm.first_pass(mb, [sun], pixel_size=PIXEL_SIZE, scale=SCALE,
+                         **cm.presets.PHYSICAL_FIRST_PASS)
+
+
+def _beam_at_depth(spacing, depth):
+    """Mean unscattered beam (1 = the sun) at the slab's metaballs whose cell ends ``depth``
+    below the top (sun straight down), away from the sides."""
+    mb = _lattice(spacing, lambda c: np.ones(len(c), bool))
+    res = _lit(mb, cm.DirectionalLight((0, 0, -1)))
+    z = mb.centers[:, 2]
+    below = 2.0 - (z - spacing / 2)  # depth of the cell's bottom
+    core = (np.abs(mb.centers[:, :2]) < 1).all(1) & (np.abs(below - depth) < 0.51 * spacing)
+    return float(res.parts[0].direct[core, 0].mean())
+
+
+@pytest.mark.xfail(strict=True, reason="the sweep's attenuation depends on the metaball size "
+                   "(measured: 0.391 at spacing 0.5, 0.229 at 0.25; exp(-1.5) = 0.223)")
+def test_light_through_a_slab_does_not_depend_on_the_spacing():
+    """The unscattered beam one unit into a uniform slab (optical depth 1.5): the same with
+    metaballs of radius 0.5 and 0.25 (10 %); catches a sweep whose per-metaball attenuation
+    does not add up to the medium's optical depth at every metaball size."""
+    coarse, fine = _beam_at_depth(0.5, 1.0), _beam_at_depth(0.25, 1.0)
+    assert coarse == pytest.approx(fine, rel=0.1), (coarse, fine, np.exp(-DENSITY))
+
+
+def _face_brightness(spacing):
+    """Mean colour of the middle of the slab's sunlit top face seen from 45 degrees above (alpha
+    1 there: no edge in the window), the sun behind the camera's shoulder."""
+    mb = _lattice(spacing, lambda c: np.ones(len(c), bool))
+    res = _lit(mb, cm.DirectionalLight((0.5, 0.5, -1.0)))
+    cam = cm.Camera((0, -8, 8), (0, 0, 0), fov_deg=20, width=48, height=48)
+    img = cm.composite(mb, res, cam, phase=cm.presets.PHYSICAL_PHASE)
+    window = img[16:32, 16:32]
+    return float(window[..., :3].mean()), float(window[..., 3].min())
+
+
+@pytest.mark.xfail(strict=True, reason="the finer lattice renders darker: 0.2588 -> 0.2488 (-3.8 %)")
+def test_a_slab_renders_alike_at_two_spacings():
+    """The slab's top face rendered by the core compositor with the shipped model at lattice
+    spacing 0.5 and 0.25: the same mean brightness within 3 % (the budget test's criterion)."""
+    (b1, a1), (b2, a2) = _face_brightness(0.5), _face_brightness(0.25)
+    assert min(a1, a2) > 0.99  # the window sees the face only
+    assert b2 == pytest.approx(b1, rel=0.03), (b1, b2)
