@@ -37,7 +37,7 @@ import math
 import bpy
 
 from ..cloudmatrix import shading
-from ..cloudmatrix.composite import NEAR_FADE
+from ..cloudmatrix.composite import NEAR_FADE, TAU_CUTOFF
 from ..cloudmatrix.light_gradient import LOG_CLAMP
 from . import properties
 
@@ -46,7 +46,8 @@ from . import properties
 #: 4: near fade (billboards the camera is inside fade out, as cm.composite.near_fade)
 #: 5: the shading formula's nodes generated from cloudmatrix.shading (the compositor's steps)
 #: 6: light varies across a billboard (cm_light_grad, as cm.composite)
-VERSION = 6
+#: 7: no opacity below TAU_CUTOFF (as cm.composite; EEVEE dimmed light behind faint fragments)
+VERSION = 7
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -316,9 +317,18 @@ def _build_material(mat) -> None:
     _link(nt, depth, "Value", neg, 0)
     trans = math("EXPONENT", -400, 200)
     _link(nt, neg, "Value", trans, 0)
-    alpha = math("SUBTRACT", -400, 400)
-    alpha.inputs[0].default_value = 1.0
-    _link(nt, trans, "Value", alpha, 1)
+    opacity = math("SUBTRACT", -400, 400)
+    opacity.inputs[0].default_value = 1.0
+    _link(nt, trans, "Value", opacity, 1)
+    # Nothing where the optical depth is below TAU_CUTOFF, as cm.composite's billboards stop
+    # there: in EEVEE a fragment of opacity ~0 still took about 3e-4 of the light behind it
+    # (measured; about half-float's 2^-11 step below 1), a fine fill's interior a few percent
+    # (docs/sources.md, "EEVEE's faint fragments")
+    inside = math("GREATER_THAN", -250, 500, TAU_CUTOFF)
+    _link(nt, depth, "Value", inside, 0)
+    alpha = math("MULTIPLY", -400, 600)
+    _link(nt, opacity, "Value", alpha, 0)
+    _link(nt, inside, "Value", alpha, 1)
 
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)

@@ -122,6 +122,38 @@ def test_eevee_matches_core_compositor(cloud_scene, tmp_path, model):
     _compare(img, _expected_image(cloud, scene), tol_mean=0.005, tol_alpha=0.02)
 
 
+def _grid_arrays(x, y, z, radius, tau, light):
+    """Write-ready cloud arrays: billboards on the grid x * y * z, all of one radius, peak
+    optical depth and light (no gradient, straight-down light)."""
+    p = np.stack(np.meshgrid(x, y, z, indexing="ij"), -1).reshape(-1, 3)
+    n = len(p)
+    rgb = np.full((n, 3), light, np.float32)
+    return {"P": p, "cm_radius": np.full(n, radius), "cm_tau": np.full(n, tau), "cm_light": rgb,
+            "cm_direct": 0.5 * rgb, "cm_light_dir": np.tile([0.0, 0.0, -1.0], (n, 1)),
+            "cm_ambient": 0.1 * rgb, "cm_light_grad": np.zeros((n, 3))}
+
+
+def test_eevee_draws_faint_billboards_as_the_core(ext, cloud_scene, tmp_path):
+    """Faint billboards (peak optical depth 0.02, a fine fill's fringe) have the opacity the core
+    compositor gives them. In EEVEE each fragment of opacity ~0 took about 3e-4 of the light
+    behind it (about half-float's 2^-11 step below 1), and the quad's far corners counted (the core stops at
+    optical depth TAU_CUTOFF): before, these billboards summed to 21 % more opacity than the
+    core's, and a fine fill's many faint quad corners darkened its interior (the fog VDB at
+    8 000 metaballs 3.2 % darker than the core, 1.0 % after; docs/sources.md)."""
+    scene, cloud = cloud_scene
+    cloud.cloudmatrix.live = False
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(64, 48))
+    faint = _grid_arrays(np.arange(-2.4, 2.41, 1.2), [0.0], np.arange(-1.8, 1.81, 1.2), 0.25,
+                         0.02, 0.05)
+    ext.blender.lighting.write_cloud(cloud, faint)
+    bpy.context.view_layer.update()
+    img = h.render_still(scene, tmp_path / "faint.exr")
+    ref = _expected_image(cloud, scene)
+    assert ref[..., 3].sum() > 1.0  # the billboards are in the picture
+    assert img[..., 3].sum() == pytest.approx(ref[..., 3].sum(), rel=0.05)
+    assert img[..., :3].sum() == pytest.approx(ref[..., :3].sum(), rel=0.05)
+
+
 def _core_split_image(ext, cloud, scene):
     """The core's own pass two for the cloud's metaballs: the physical model's first pass
     (``cm.presets.PHYSICAL_FIRST_PASS``, direct=True) and composite(phase=SplitPhase) with the

@@ -836,14 +836,14 @@ def _not_reached(figures):
     return pytest.mark.xfail(
         strict=True,
         reason=f"not reached: {figures}, the source hidden; the core compositor renders the "
-        "cloud's own attributes as far apart, so it is the first pass's light, not EEVEE's "
-        "drawing (docs/sources.md)",
+        "cloud's own attributes as far apart: the first pass's light (and for the volume's "
+        "coverage the fill's edge), not EEVEE's drawing (docs/sources.md)",
     )
 
 
 @pytest.mark.parametrize("kind", [
-    pytest.param("volume", marks=_not_reached("coverage -5.6 %, brightness -9.8 %")),
-    pytest.param("mesh", marks=_not_reached("coverage +0.7 %, brightness -17.0 %")),
+    pytest.param("volume", marks=_not_reached("coverage -7.9 %, brightness -8.0 %")),
+    pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -17.0 %")),
     pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -26.0 %")),
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
