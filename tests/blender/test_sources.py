@@ -859,6 +859,7 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     assert b8 == pytest.approx(b1, rel=0.03)
 
 
+@pytest.mark.parametrize("kind", ["volume", "mesh", "particles"])
 def test_older_clouds_opt_in_to_the_same_mass_at_any_detail(ext, lit, tmp_path, kind):
     """A cloud saved before Density (optics_version 0: Extinction per metaball) keeps its mass
     rule; with Same Look at Any Detail on, its optical mass is the same at budgets 1 000 and
