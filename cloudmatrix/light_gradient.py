@@ -16,7 +16,10 @@ least squares to the neighbours within ``NEIGHBOUR_RADII`` radii:
 Log space keeps the light positive and is exact for the exponential fall-off of Eq. 3 in a
 uniform medium; neighbours come from a grid hash (cells ``NEIGHBOUR_RADII`` times the largest
 radius). :func:`light_gradients` runs a numba loop where numba imports, else NumPy over all pairs
-(the same sums, to rounding). docs/algorithm.md, "Light across a billboard", has the reasons.
+(the same sums, to rounding). The loop keeps each cloud's geometry: G_i = sum_j c_ij (y_j - y_i)
+with c_ij = A_i w_ij d_ij, A_i the inverse of the regularised normal matrix, so a relight (only
+the light changed) is one pass over the pairs. docs/algorithm.md, "Light across a billboard",
+has the reasons.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ REGULARISE = 1e-4
 EPS_RELATIVE = 1e-6
 #: Most neighbour pairs the NumPy path holds at once.
 CHUNK_PAIRS = 1 << 21
+#: Most neighbour pairs a cloud's cached fit geometry may hold (28 bytes each, ~20 per metaball).
+MAX_CACHED_PAIRS = 1 << 22
 
 
 def log_light(light) -> np.ndarray:
@@ -64,8 +69,11 @@ def _grid(centers, radii):
 
 
 def _first(sorted_keys, dims):
-    """Per cell key, where its metaballs start in the sorted order (one past the last key: N)."""
-    return np.searchsorted(sorted_keys, np.arange(int(np.prod(dims)) + 1), side="left")
+    """Per cell key, where its metaballs start in the sorted order (one past the last key: N);
+    a count per cell and its running sum (a search per cell took 20 ms at 24 000)."""
+    first = np.zeros(int(np.prod(dims)) + 1, np.int64)
+    np.cumsum(np.bincount(sorted_keys, minlength=len(first) - 1), out=first[1:])
+    return first
 
 
 def _reach(radii, cell):
@@ -131,16 +139,22 @@ def _sums_numpy(centers, radii, y, cell, ijk, dims, order, sorted_keys):
     return m, b, weight
 
 
-def _sums_loop(centers, radii, y, ijk, dims, reach, first, m, b, weight):
-    """The same sums as a plain loop (compiled by numba), over arrays sorted by cell (metaball
-    s of the sorted order is s here, so neighbours are read close together): per metaball, the
-    cells within its reach; a run of cells along z is one range of the sorted keys."""
+def _pairs_loop(centers, radii, ijk, dims, reach, first, start, nbr, coef):
+    """The fit's geometry as a plain loop (compiled by numba), over arrays sorted by cell (metaball
+    s of the sorted order is s here, so neighbours are read close together; a run of cells
+    along z is one range of the sorted keys): per metaball i
+    (``start[i]:start[i + 1]``) its neighbours ``nbr`` and ``coef`` = A_i w_ij d_ij, A_i the
+    inverse of the regularised normal matrix (Cramer's rule, as :func:`_solve`; 0 where it
+    has no neighbour), so that G_i = sum_j coef_ij (y_j - y_i). Returns the pair count, or -1
+    when ``nbr`` is too short."""
     n = centers.shape[0]
+    p = 0
     for i in range(n):
+        start[i] = p
         r2 = (NEIGHBOUR_RADII * radii[i]) ** 2
         k = reach[i]
-        cx, cy, cz, yi = centers[i, 0], centers[i, 1], centers[i, 2], y[i]
-        sw = b0 = b1 = b2 = m00 = m01 = m02 = m11 = m12 = m22 = 0.0
+        cx, cy, cz = centers[i, 0], centers[i, 1], centers[i, 2]
+        sw = m00 = m01 = m02 = m11 = m12 = m22 = 0.0
         for gx in range(ijk[i, 0] - k, ijk[i, 0] + k + 1):
             for gy in range(ijk[i, 1] - k, ijk[i, 1] + k + 1):
                 row = (gx * dims[1] + gy) * dims[2]
@@ -151,24 +165,84 @@ def _sums_loop(centers, radii, y, ijk, dims, reach, first, m, b, weight):
                     q = (d0 * d0 + d1 * d1 + d2 * d2) / r2
                     if q >= 1.0 or j == i:
                         continue
+                    if p == nbr.shape[0]:
+                        return -1
                     w = (1.0 - q) ** 2
-                    wy = w * (y[j] - yi)
                     sw += w
-                    b0 += wy * d0
-                    b1 += wy * d1
-                    b2 += wy * d2
                     m00 += w * d0 * d0
                     m01 += w * d0 * d1
                     m02 += w * d0 * d2
                     m11 += w * d1 * d1
                     m12 += w * d1 * d2
                     m22 += w * d2 * d2
-        weight[i] = sw
-        b[i, 0], b[i, 1], b[i, 2] = b0, b1, b2
-        m[i, 0, 0], m[i, 1, 1], m[i, 2, 2] = m00, m11, m22
-        m[i, 0, 1] = m[i, 1, 0] = m01
-        m[i, 0, 2] = m[i, 2, 0] = m02
-        m[i, 1, 2] = m[i, 2, 1] = m12
+                    nbr[p] = j
+                    coef[p, 0], coef[p, 1], coef[p, 2] = w * d0, w * d1, w * d2
+                    p += 1
+        lam = REGULARISE * sw * radii[i] ** 2
+        a00, a11, a22 = m00 + lam, m11 + lam, m22 + lam
+        c00 = a11 * a22 - m12 * m12
+        c01 = m02 * m12 - m01 * a22
+        c02 = m01 * m12 - m02 * a11
+        c11 = a00 * a22 - m02 * m02
+        c12 = m01 * m02 - a00 * m12
+        c22 = a00 * a11 - m01 * m01
+        det = a00 * c00 + m01 * c01 + m02 * c02
+        inv = 1.0 / det if sw > 0 and det > 0 else 0.0
+        for t in range(start[i], p):
+            b0, b1, b2 = coef[t, 0], coef[t, 1], coef[t, 2]
+            coef[t, 0] = (c00 * b0 + c01 * b1 + c02 * b2) * inv
+            coef[t, 1] = (c01 * b0 + c11 * b1 + c12 * b2) * inv
+            coef[t, 2] = (c02 * b0 + c12 * b1 + c22 * b2) * inv
+    start[n] = p
+    return p
+
+
+def _apply_loop(y, start, nbr, coef, out):
+    """G_i = sum_j coef_ij (y_j - y_i) (:func:`_pairs_loop`), in the sorted order."""
+    for i in range(y.shape[0]):
+        g0 = g1 = g2 = 0.0
+        for t in range(start[i], start[i + 1]):
+            dy = y[nbr[t]] - y[i]
+            g0 += coef[t, 0] * dy
+            g1 += coef[t, 1] * dy
+            g2 += coef[t, 2] * dy
+        out[i, 0], out[i, 1], out[i, 2] = g0, g1, g2
+
+
+#: The fit geometry of the last clouds (:func:`_geometry`): a relight of the same metaballs
+#: only changes the light, so only the last, cheap loop runs again.
+_GEOMETRY: list = []
+_GEOMETRY_KEPT = 2
+
+
+def _geometry(centers, radii):
+    """(order, start, nbr, coef) of :func:`_pairs_loop` for this cloud, from the cache when the
+    same centres and radii (compared by value, so an array changed in place is a new cloud)
+    were fitted before."""
+    for c, r, geometry in _GEOMETRY:
+        if c.shape == centers.shape and np.array_equal(c, centers) and np.array_equal(r, radii):
+            return geometry
+    cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
+    first = _first(sorted_keys, dims)
+    reach = _reach(radii[order], cell)
+    n = len(centers)
+    start = np.zeros(n + 1, np.int64)
+    loop = kernels.compiled(_pairs_loop)
+    sorted_centers, sorted_radii, sorted_ijk = centers[order], radii[order], ijk[order]
+    capacity = 32 * n
+    while True:
+        nbr, coef = np.empty(capacity, np.int64), np.empty((capacity, 3))
+        pairs = loop(sorted_centers, sorted_radii, sorted_ijk, dims, reach, first, start, nbr,
+                     coef)
+        if pairs >= 0:
+            break
+        capacity *= 2
+    geometry = (order, start, nbr[:pairs].copy(), coef[:pairs].copy())
+    if pairs <= MAX_CACHED_PAIRS:
+        while len(_GEOMETRY) >= _GEOMETRY_KEPT:
+            _GEOMETRY.pop(0)
+        _GEOMETRY.append((centers.copy(), radii.copy(), geometry))
+    return geometry
 
 
 def light_gradients(centers, radii, light, kernel: str = "auto") -> np.ndarray:
@@ -188,19 +262,17 @@ def light_gradients(centers, radii, light, kernel: str = "auto") -> np.ndarray:
     if not np.all(radii > 0):
         raise ValueError("light_gradients: every radius must be positive")
     y = log_light(light)
-    cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
     if choice == "numba":
         kernels._require_numba("light_gradients(kernel='numba')")
-    loop = kernels.compiled(_sums_loop) if choice in ("auto", "numba") else None
-    if loop is not None:
-        m, b, weight = np.zeros((n, 3, 3)), np.zeros((n, 3)), np.zeros(n)
-        loop(centers[order], radii[order], y[order], ijk[order], dims,
-             _reach(radii[order], cell), _first(sorted_keys, dims), m, b, weight)
-        back = np.empty_like(order)
-        back[order] = np.arange(n)
-        m, b, weight = m[back], b[back], weight[back]
-    else:
-        m, b, weight = _sums_numpy(centers, radii, y, cell, ijk, dims, order, sorted_keys)
+    if choice in ("auto", "numba") and kernels.compiled(_apply_loop) is not None:
+        order, start, nbr, coef = _geometry(centers, radii)
+        grad = np.empty((n, 3))
+        kernels.compiled(_apply_loop)(y[order], start, nbr, coef, grad)
+        out = np.empty((n, 3), np.float32)
+        out[order] = grad
+        return out
+    cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
+    m, b, weight = _sums_numpy(centers, radii, y, cell, ijk, dims, order, sorted_keys)
     return _solve(m, b, weight, radii).astype(np.float32)
 
 

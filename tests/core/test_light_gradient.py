@@ -59,6 +59,28 @@ def test_kernels_agree_on_a_lit_cloud():
     assert np.abs(a).max() > 0.1
 
 
+def test_relit_cloud_reuses_its_geometry_and_a_changed_cloud_does_not():
+    """The numba path keeps each cloud's fit geometry for the next relight (light_gradient
+    _GEOMETRY). Catches a cache that answers for the wrong cloud: the same arrays changed in
+    place must give the new cloud's gradients, and a relight of the cached cloud the same
+    gradients as a fresh fit."""
+    if "numba" not in KERNELS:
+        pytest.skip("numba is not installed")
+    from cloudmatrix import light_gradient
+
+    c, r = _jittered_lattice(6)
+    light = np.exp(c @ np.array([0.5, -0.3, 0.6]))
+    first = light_gradients(c, r, light, kernel="numba")
+    relit = light_gradients(c, r, light[::-1], kernel="numba")  # from the cache
+    light_gradient._GEOMETRY.clear()
+    np.testing.assert_array_equal(relit, light_gradients(c, r, light[::-1], kernel="numba"))
+    c[:, 0] *= 2.0  # the same array, a stretched cloud: half the gradient along x
+    stretched = light_gradients(c, r, light, kernel="numba")
+    np.testing.assert_allclose(stretched, light_gradients(c, r, light, kernel="numpy"),
+                               rtol=1e-5, atol=1e-6)
+    assert np.abs(stretched - first).max() > 0.1
+
+
 def test_bad_input_is_a_clear_error():
     with pytest.raises(ValueError, match="radius"):
         light_gradients(np.zeros((2, 3)), [0.5, 0.0], np.ones(2))
