@@ -90,12 +90,13 @@ class _Sweeper:
         else:
             self.plan = FastPlan(layout, trans, scatter)
 
-    def run(self, matrix, reverse=False, direct=None):
+    def run(self, matrix, reverse=False, direct=None, soft_depth=None):
+        """One sweep; ``soft_depth`` overrides the layout's soft order (0 = sharp)."""
         if self.plan is not None:
-            return self.plan.sweep(matrix, reverse, direct)
+            return self.plan.sweep(matrix, reverse, direct, soft_depth)
         order = self.layout.order[::-1] if reverse else self.layout.order
         return reference_sweep(self.layout, matrix, self.trans, self.scatter, order, direct,
-                               reverse)
+                               reverse, soft_depth)
 
 
 def _falloff(light, metaballs) -> np.ndarray:
@@ -120,6 +121,7 @@ def first_pass(
     direct: bool = False,
     sample_depth: float = 1.0,
     order_softness: float = ORDER_SOFTNESS,
+    sky_order_softness: float | None = None,
 ) -> FirstPassResult:
     """Light every metaball by the recording-matrix method.
 
@@ -142,6 +144,9 @@ def first_pass(
     order_softness: depth, in median metaball radii, over which a metaball nearer the light
     shades the next one in full (0 = the paper's sharp order; then a turning light flickers
     where neighbours trade places in the order).
+    sky_order_softness: the same for the ambient sweep (default: ``order_softness``). 0 makes
+    the sky's sweep ~3x cheaper (a relight ~25 %) but lets its light jump where neighbours
+    trade places (docs/algorithm.md, "Smooth under a turning light").
     """
     t_start = time.perf_counter()
     if not isinstance(metaballs, Metaballs):
@@ -157,8 +162,12 @@ def first_pass(
         ring_factor = float(np.tan(np.radians(min(cone_deg, 89.0))))
     if not 0.0 <= sample_depth <= 1.0:
         raise ValueError(f"sample_depth = {sample_depth}: must be in [0, 1]")
-    if not (np.isfinite(order_softness) and order_softness >= 0):
-        raise ValueError(f"order_softness = {order_softness}: must be >= 0")
+    if sky_order_softness is None:
+        sky_order_softness = order_softness
+    for name, value in (("order_softness", order_softness),
+                        ("sky_order_softness", sky_order_softness)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} = {value}: must be >= 0")
     if not (np.isfinite(ring_factor) and ring_factor >= 0):
         raise ValueError(f"ring_factor = {ring_factor}: must be >= 0")
     if forward_fraction is None:
@@ -182,7 +191,8 @@ def first_pass(
                                {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0}, kernel)
     trans = 1.0 - metaballs.extinction
     scatter = metaballs.extinction * metaballs.albedo * forward_fraction
-    soft_depth = order_softness * float(np.median(metaballs.radii))
+    median_radius = float(np.median(metaballs.radii))
+    soft_depth = order_softness * median_radius
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
     ranked = sorted(range(len(lights)), key=lambda i: -lights[i].strength)
     timings = {"setup": 0.0, "sweep": 0.0, "ambient": 0.0}
@@ -234,7 +244,8 @@ def first_pass(
     if ambient is not None:
         t0 = time.perf_counter()
         ambient_rgb = _ambient(metaballs, ambient, dominant, total_lum, trans, scatter,
-                               pixel_size, scale, ring_factor, kernel, soft_depth)
+                               pixel_size, scale, ring_factor, kernel,
+                               sky_order_softness * median_radius)
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
 
@@ -252,8 +263,8 @@ def first_pass(
 def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size, scale,
              ring_factor, kernel, soft_depth) -> np.ndarray:
     """The paper's supplementary sweep: the differences between the sky and what the dominant
-    sun left on the far side, swept back toward the sun; capped so the sky never lifts a
-    metaball above the sky's own strength."""
+    sun left on the far side, swept back toward the sun with soft depth ``soft_depth``; capped
+    so the sky never lifts a metaball above the sky's own strength."""
     n = len(metaballs)
     s_amb = ambient.strength
     if s_amb <= 0:
@@ -267,7 +278,7 @@ def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size
     else:
         sweeper, matrix, strength = dominant
         diff = (np.maximum(s_amb - strength * matrix, 0.0) / s_amb).astype(DTYPE)
-        value = sweeper.run(diff, reverse=True)
+        value = sweeper.run(diff, reverse=True, soft_depth=soft_depth)
     room = np.maximum(1.0 - total_lum / s_amb, 0.0)
     return np.minimum(value, room)[:, None] * ambient.rgb
 

@@ -89,9 +89,11 @@ def _stencil_window(layout: Layout, p: int):
 
 
 def reference_sweep(layout: Layout, matrix: np.ndarray, trans, scatter, order,
-                    direct: np.ndarray | None = None, reverse: bool = False):
-    """Sequential loop straight from the paper (with the soft order where
-    ``layout.soft_depth`` > 0). Returns I_p per metaball (input order).
+                    direct: np.ndarray | None = None, reverse: bool = False,
+                    soft_depth: float | None = None):
+    """Sequential loop straight from the paper (with the soft order where the soft depth,
+    ``soft_depth`` or else ``layout.soft_depth``, is > 0). Returns I_p per metaball (input
+    order).
 
     direct: optional second matrix carrying only the unscattered beam (Eq. 3 without its
     scattering term); then returns (I_p, D_p, I_{p-1}), I_{p-1} the light arriving at p.
@@ -99,7 +101,8 @@ def reference_sweep(layout: Layout, matrix: np.ndarray, trans, scatter, order,
     rows, cols = layout.shape
     grid = matrix.reshape(rows, cols)
     beam = None if direct is None else direct.reshape(rows, cols)
-    h, sign = layout.soft_depth, (-1.0 if reverse else 1.0)
+    h = layout.soft_depth if soft_depth is None else soft_depth
+    sign = -1.0 if reverse else 1.0
     logs, logs_beam = np.zeros((rows, cols)), np.zeros((rows, cols))
     at = np.full((rows, cols), -np.inf)
     out = np.zeros(len(layout.row))
@@ -245,12 +248,15 @@ class FastPlan:
         return (np.einsum("ij,ij->i", v[:, :ww], self.w_fp[cc, :ww]) * self.trans[rows]
                 + np.einsum("ij,ij->i", v, self.w_disc[cc, :rw]) * self.scatter[rows])
 
-    def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None):
+    def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None,
+              soft_depth: float | None = None):
         """Run Eq. 3 over all batches, updating ``matrix`` (flat, rows x cols) in place; returns
         I_p in input order. With ``direct`` (a second matrix), also sweeps the
-        unscattered beam and returns (I_p, D_p, I_{p-1})."""
-        if self.soft_depth > 0:
-            return self._sweep_soft(matrix, direct, reverse)
+        unscattered beam and returns (I_p, D_p, I_{p-1}). ``soft_depth``: the soft order's
+        depth for this sweep (default the layout's; 0 = the sharp order)."""
+        h = self.soft_depth if soft_depth is None else soft_depth
+        if h > 0:
+            return self._sweep_soft(matrix, direct, reverse, h)
         if direct is not None:
             return self._sweep_with_beam(matrix, direct, reverse)
         value = np.zeros(len(self.perm), DTYPE)
@@ -292,10 +298,11 @@ class FastPlan:
         out[self.perm, 2] = arriving
         return out[:, 0], out[:, 1], out[:, 2]
 
-    def _sweep_soft(self, matrix, direct, reverse):
-        """The soft order (see the module docstring), with or without the beam: per matrix the
-        light and its recent log change, and one depth matrix shared by both."""
-        h, sign = self.soft_depth, (-1.0 if reverse else 1.0)
+    def _sweep_soft(self, matrix, direct, reverse, h):
+        """The soft order (see the module docstring) over soft depth ``h``, with or without the
+        beam: per matrix the light and its recent log change, and one depth matrix shared by
+        both."""
+        sign = -1.0 if reverse else 1.0
         mats = [matrix] if direct is None else [matrix, direct]
         light = [self._work(m) for m in mats]
         logs = [np.zeros(2 * self.cells) for _ in mats]
@@ -343,12 +350,14 @@ class LoopPlan:
         self.soft_depth = float(layout.soft_depth)
         self.n_full = _full_coverage_counts(self.tables[5], self.tables[3])
 
-    def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None):
+    def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None,
+              soft_depth: float | None = None):
         off, w_fp, w_disc, n_fp, n_disc, raw_fp = self.tables
         stencils = (*self.ranked, off, w_fp, w_disc, raw_fp, n_fp, n_disc, self.trans,
                     self.scatter)
-        if self.soft_depth > 0:
-            return self._sweep_soft(matrix, direct, reverse, stencils)
+        h = self.soft_depth if soft_depth is None else float(soft_depth)
+        if h > 0:
+            return self._sweep_soft(matrix, direct, reverse, stencils, h)
         if direct is None:
             ranked = np.zeros(len(self.order), DTYPE)
             self.loop.sweep(matrix, *stencils, ranked, reverse)
@@ -361,24 +370,33 @@ class LoopPlan:
         out[self.order] = ranked
         return out if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
-    def _sweep_soft(self, matrix, direct, reverse, stencils):
+    def _sweep_soft(self, matrix, direct, reverse, stencils, h):
         """The soft order (module docstring) in the log domain, light in units of SOFT_EPS:
         per element log(light / eps + 1) (and the beam's) and their recent log changes, side
         by side (:mod:`cloudmatrix._numba_sweep`)."""
         mats = [matrix] if direct is None else [matrix, direct]
-        logs = np.log1p(np.stack(mats, axis=1).astype(DTYPE) / SOFT_EPS)
-        state = np.concatenate([logs, np.zeros_like(logs)], axis=1)
+        state = np.zeros((len(matrix), 2 * len(mats)), DTYPE)
+        for k, m in enumerate(mats):
+            state[:, k] = _log_light(m)
         ranked = np.zeros((len(self.order), 3), DTYPE)
         width = max(int(self.tables[4].max(initial=0)), 1)
         scratch = np.zeros((self.loop.SCRATCH_ROWS, width), DTYPE)
         kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
-        kernel(state, self.depth, self.soft_depth, *stencils[:8], self.n_full, *stencils[8:],
+        kernel(state, self.depth, h, *stencils[:8], self.n_full, *stencils[8:],
                ranked, reverse, 1.0 / SOFT_EPS, SOFT_MAX_BRIGHTENING, scratch)
         out = np.empty_like(ranked)
         out[self.order] = ranked * SOFT_EPS
         for k, m in enumerate(mats):
             m[:] = np.expm1(state[:, k]) * SOFT_EPS
         return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
+
+
+def _log_light(m):
+    """log(m / SOFT_EPS + 1), the soft kernels' light; one log for a uniform matrix (a sun's
+    sweep starts from 1 everywhere: the log of 100 000 elements cost ~2 ms)."""
+    if len(m) and m.min() == m.max():
+        return np.full(len(m), np.log1p(DTYPE(m[0]) / SOFT_EPS))
+    return np.log1p(np.asarray(m, DTYPE) / SOFT_EPS)
 
 
 def _full_coverage_counts(raw_fp, n_fp):

@@ -81,6 +81,18 @@ def test_fast_matches_reference(name, kernel):
         assert fast.parts[0].n_batches == len(mb)  # the loop itself, one metaball a step
 
 
+@pytest.mark.parametrize("name", ["cumulus", "dense", "mixed_radii"])
+def test_sharp_sky_matches_reference(name, kernel):
+    """``sky_order_softness=0`` sweeps the sky in the sharp order under a soft sun (the sharp
+    kernel in reverse): it must equal the loop as well (catches the sky's soft depth not
+    reaching a kernel, or reaching only one)."""
+    mb = CLOUDS[name](2)
+    fast, ref = both(mb, [SUN], kernel, ambient=SKY, scale=0.5, sky_order_softness=0.0)
+    assert_same(fast.ambient, ref.ambient)
+    soft = cm.first_pass(mb, [SUN], ambient=SKY, scale=0.5).ambient
+    assert np.abs(soft - fast.ambient).max() > 1e-3 * np.abs(soft).max()  # really sharp
+
+
 @pytest.mark.parametrize("direction", [(0, 0, -1), (1, 0, 0), (0, -1, 0), (-1, -1, -1)])
 def test_lights_along_axes(direction, kernel):
     mb = shapes.box(800, seed=4)

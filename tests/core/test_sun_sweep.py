@@ -48,6 +48,31 @@ def test_half_a_step_changes_the_light_half_as_much():
     assert (np.maximum(first, second) / whole).max() < 0.7
 
 
+def test_the_sky_keeps_the_soft_order():
+    """The sky's reverse sweep follows the sun's processing order, so where lattice neighbours
+    trade places the sharp order makes the sky's light jump too. Catches a default that sweeps
+    the sky sharp (it is 3x cheaper; issue 10): on a denser lattice with a strong sky (a fifth of
+    the light) one half step then carried 95 % of a degree's sky change, against under 60 %
+    with the soft order."""
+    fog = fog_ball()
+    mb = cm.Metaballs(fog.centers, fog.radii, extinction=0.6, albedo=0.99)
+    pix = 2 * float(np.median(mb.radii)) / 9.0
+
+    def sky(step, **kw):
+        return np.array([
+            cm.first_pass(mb, [sun(-48.0 + step * f)], ambient=cm.Ambient(0.5), pixel_size=pix,
+                          scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS, **kw).ambient.sum(1)
+            for f in range(int(round(6 / step)) + 1)])
+
+    def worst_half(half):
+        first = np.abs(half[1::2] - half[0:-1:2]).mean(1)
+        second = np.abs(half[2::2] - half[1::2]).mean(1)
+        return (np.maximum(first, second) / np.abs(half[2::2] - half[0:-1:2]).mean(1)).max()
+
+    assert worst_half(sky(0.5)) < 0.7
+    assert worst_half(sky(0.5, sky_order_softness=0.0)) > 0.8  # what the sharp order does
+
+
 def test_neighbours_at_equal_depth_trade_places_without_a_jump():
     """Two overlapping metaballs side by side under the sun: as the sun turns through the
     direction where they are at equal depth, the sort swaps them; the light of each changes
