@@ -245,8 +245,9 @@ def _rim_logs(ss, xs, raw_fp, c, start, count, got_eps, log_got, log_top, top, a
             u = s * np.exp(x)
             arg[k] = u + w * (top + 1.0 - u)
             lg[k] = 0.0
-    for k in range(start, count):
-        lg[k] += _log_positive(arg[k])
+    rim, out = arg[start:count], lg[start:count]  # a range(start, count) loop does not vectorise
+    for i in range(rim.shape[0]):
+        out[i] += _log_positive(rim[i])
 
 
 @njit(cache=True, nogil=True, inline="always")
