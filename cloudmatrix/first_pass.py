@@ -90,10 +90,11 @@ class _Sweeper:
         else:
             self.plan = FastPlan(layout, trans, scatter)
 
-    def run(self, matrix, reverse=False, direct=None, soft_depth=None):
-        """One sweep; ``soft_depth`` overrides the layout's soft order (0 = sharp)."""
+    def run(self, matrix, reverse=False, direct=None, soft_depth=None, final=(True, True)):
+        """One sweep; ``soft_depth`` overrides the layout's soft order (0 = sharp); ``final``:
+        whether the final matrix and beam are needed (:meth:`LoopPlan.sweep`)."""
         if self.plan is not None:
-            return self.plan.sweep(matrix, reverse, direct, soft_depth)
+            return self.plan.sweep(matrix, reverse, direct, soft_depth, final)
         order = self.layout.order[::-1] if reverse else self.layout.order
         return reference_sweep(self.layout, matrix, self.trans, self.scatter, order, direct,
                                reverse, soft_depth)
@@ -210,7 +211,7 @@ def first_pass(
         t1 = time.perf_counter()
         matrix = np.ones(layout.shape[0] * layout.shape[1], DTYPE)
         beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
-        value = sweeper.run(matrix, direct=beam)
+        value = sweeper.run(matrix, direct=beam, final=(True, False))  # the beam's is not kept
         if beam is None:
             beam_value = None
         else:  # take the light sample_depth of the way through each metaball
@@ -274,11 +275,12 @@ def _ambient(metaballs, ambient, dominant, total_lum, trans, scatter, pixel_size
         layout = make_layout(metaballs.centers, metaballs.radii, sky,
                              pixel_size / scale, ring_factor, soft_depth)
         sweeper = _Sweeper(layout, trans, scatter, kernel)
-        value = sweeper.run(np.ones(layout.shape[0] * layout.shape[1], DTYPE))
+        value = sweeper.run(np.ones(layout.shape[0] * layout.shape[1], DTYPE),
+                            final=(False, False))
     else:
         sweeper, matrix, strength = dominant
         diff = (np.maximum(s_amb - strength * matrix, 0.0) / s_amb).astype(DTYPE)
-        value = sweeper.run(diff, reverse=True, soft_depth=soft_depth)
+        value = sweeper.run(diff, reverse=True, soft_depth=soft_depth, final=(False, False))
     room = np.maximum(1.0 - total_lum / s_amb, 0.0)
     return np.minimum(value, room)[:, None] * ambient.rgb
 

@@ -249,11 +249,13 @@ class FastPlan:
                 + np.einsum("ij,ij->i", v, self.w_disc[cc, :rw]) * self.scatter[rows])
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None,
-              soft_depth: float | None = None):
+              soft_depth: float | None = None, final=(True, True)):
         """Run Eq. 3 over all batches, updating ``matrix`` (flat, rows x cols) in place; returns
         I_p in input order. With ``direct`` (a second matrix), also sweeps the
         unscattered beam and returns (I_p, D_p, I_{p-1}). ``soft_depth``: the soft order's
-        depth for this sweep (default the layout's; 0 = the sharp order)."""
+        depth for this sweep (default the layout's; 0 = the sharp order). ``final``: whether
+        the caller needs the final ``matrix`` and ``direct`` (:meth:`LoopPlan.sweep`; here
+        they are updated either way)."""
         h = self.soft_depth if soft_depth is None else soft_depth
         if h > 0:
             return self._sweep_soft(matrix, direct, reverse, h)
@@ -351,13 +353,16 @@ class LoopPlan:
         self.n_full = _full_coverage_counts(self.tables[5], self.tables[3])
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None,
-              soft_depth: float | None = None):
+              soft_depth: float | None = None, final=(True, True)):
+        """:meth:`FastPlan.sweep`; a matrix whose ``final`` is False is left as it came where
+        the soft kernels would have to convert it back from their logs (~2 ms per 100 000
+        elements)."""
         off, w_fp, w_disc, n_fp, n_disc, raw_fp = self.tables
         stencils = (*self.ranked, off, w_fp, w_disc, raw_fp, n_fp, n_disc, self.trans,
                     self.scatter)
         h = self.soft_depth if soft_depth is None else float(soft_depth)
         if h > 0:
-            return self._sweep_soft(matrix, direct, reverse, stencils, h)
+            return self._sweep_soft(matrix, direct, reverse, stencils, h, final)
         if direct is None:
             ranked = np.zeros(len(self.order), DTYPE)
             self.loop.sweep(matrix, *stencils, ranked, reverse)
@@ -370,7 +375,7 @@ class LoopPlan:
         out[self.order] = ranked
         return out if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
-    def _sweep_soft(self, matrix, direct, reverse, stencils, h):
+    def _sweep_soft(self, matrix, direct, reverse, stencils, h, final):
         """The soft order (module docstring) in the log domain, light in units of SOFT_EPS:
         per element log(light / eps + 1) (and the beam's) and their recent log changes, side
         by side (:mod:`cloudmatrix._numba_sweep`)."""
@@ -387,7 +392,8 @@ class LoopPlan:
         out = np.empty_like(ranked)
         out[self.order] = ranked * SOFT_EPS
         for k, m in enumerate(mats):
-            m[:] = np.expm1(state[:, k]) * SOFT_EPS
+            if final[k]:
+                m[:] = np.expm1(state[:, k]) * SOFT_EPS
         return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
 
