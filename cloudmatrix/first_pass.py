@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -94,12 +95,14 @@ class _Sweeper:
         else:
             self.plan = FastPlan(layout, trans, scatter)
 
-    def run(self, matrix, reverse=False, direct=None):
+    def run(self, matrix, reverse=False, direct=None, soft_depth=None, final=(True, True)):
+        """One sweep; ``soft_depth`` overrides the layout's soft order (0 = sharp); ``final``:
+        whether the final matrix and beam are needed (:meth:`LoopPlan.sweep`)."""
         if self.plan is not None:
-            return self.plan.sweep(matrix, reverse, direct)
+            return self.plan.sweep(matrix, reverse, direct, soft_depth, final)
         order = self.layout.order[::-1] if reverse else self.layout.order
         return reference_sweep(self.layout, matrix, self.trans, self.scatter, order, direct,
-                               reverse)
+                               reverse, soft_depth)
 
 
 def _falloff(light, metaballs) -> np.ndarray:
@@ -125,6 +128,7 @@ def first_pass(
     sample_depth: float = 1.0,
     order_softness: float = ORDER_SOFTNESS,
     sky: str = "supplement",
+    sky_order_softness: float | None = None,
 ) -> FirstPassResult:
     """Light every metaball by the recording-matrix method.
 
@@ -152,6 +156,9 @@ def first_pass(
     "transmitted", the physical one: an isotropic sky of strength L adds L x the mean of the
     transmittances toward the sun's side and the far side, whatever the sun gives (exact for a
     thin medium, one half at the lit face of a dense one).
+    sky_order_softness: ``order_softness`` for the ambient sweep (default: ``order_softness``).
+    0 makes the sky's sweep ~3x cheaper (a relight ~25 %) but lets its light jump where
+    neighbours trade places (docs/algorithm.md, "Smooth under a turning light").
     """
     t_start = time.perf_counter()
     if not isinstance(metaballs, Metaballs):
@@ -169,8 +176,12 @@ def first_pass(
         raise ValueError(f"sky = {sky!r}: expected one of {SKY_RULES}")
     if not 0.0 <= sample_depth <= 1.0:
         raise ValueError(f"sample_depth = {sample_depth}: must be in [0, 1]")
-    if not (np.isfinite(order_softness) and order_softness >= 0):
-        raise ValueError(f"order_softness = {order_softness}: must be >= 0")
+    if sky_order_softness is None:
+        sky_order_softness = order_softness
+    for name, value in (("order_softness", order_softness),
+                        ("sky_order_softness", sky_order_softness)):
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"{name} = {value}: must be >= 0")
     if not (np.isfinite(ring_factor) and ring_factor >= 0):
         raise ValueError(f"ring_factor = {ring_factor}: must be >= 0")
     if forward_fraction is None:
@@ -194,7 +205,8 @@ def first_pass(
                                {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0}, kernel)
     trans = 1.0 - metaballs.extinction
     scatter = metaballs.extinction * metaballs.albedo * forward_fraction
-    soft_depth = order_softness * float(np.median(metaballs.radii))
+    median_radius = float(np.median(metaballs.radii))
+    soft_depth = order_softness * median_radius
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
     ranked = sorted(range(len(lights)), key=lambda i: -lights[i].strength)
     timings = {"setup": 0.0, "sweep": 0.0, "ambient": 0.0}
@@ -212,7 +224,7 @@ def first_pass(
         t1 = time.perf_counter()
         matrix = np.ones(layout.shape[0] * layout.shape[1], DTYPE)
         beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
-        value = sweeper.run(matrix, direct=beam)
+        value = sweeper.run(matrix, direct=beam, final=(True, False))  # the beam's is not kept
         if beam is None:
             beam_value = None
         else:  # take the light sample_depth of the way through each metaball
@@ -245,12 +257,12 @@ def first_pass(
     ambient_rgb = None
     if ambient is not None:
         t0 = time.perf_counter()
-        sky_sweeper, toward_sun = _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size,
-                                               scale, ring_factor, kernel, soft_depth)
+        sky_sweep = _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size, scale,
+                                 ring_factor, kernel, sky_order_softness * median_radius)
         if sky == "transmitted":
-            ambient_rgb = _transmitted_sky(ambient, sky_sweeper, toward_sun, n)
+            ambient_rgb = _transmitted_sky(ambient, sky_sweep, n)
         else:
-            ambient_rgb = _ambient(ambient, dominant, sky_sweeper, toward_sun, total_lum)
+            ambient_rgb = _ambient(ambient, dominant, sky_sweep, total_lum)
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
 
@@ -265,46 +277,62 @@ def first_pass(
     )
 
 
+class _SkySweep(NamedTuple):
+    """The sweep the sky uses: its sweeper, its soft depth, and each metaball's light from the
+    near side of its axis (per unit strength)."""
+
+    sweeper: _Sweeper
+    soft_depth: float
+    toward_sun: np.ndarray
+
+
 def _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size, scale, ring_factor, kernel,
-                 soft_depth):
-    """(sweeper of the sky's axis, each metaball's light from that axis' near side): the dominant
-    sun's sweep and what it gave (per unit strength), or without a sun a sweep from straight
-    above of its own."""
+                 soft_depth) -> _SkySweep:
+    """The sky's axis: the dominant sun's sweep and what it gave, or without a sun a sweep from
+    straight above of its own."""
     if dominant is not None:
         sweeper, _matrix, _strength, value = dominant
-        return sweeper, value
+        return _SkySweep(sweeper, soft_depth, value)
     sky = DirectionalLight(SKY_DIRECTION)
     layout = make_layout(metaballs.centers, metaballs.radii, sky, pixel_size / scale,
                          ring_factor, soft_depth)
     sweeper = _Sweeper(layout, trans, scatter, kernel)
-    return sweeper, sweeper.run(np.ones(layout.shape[0] * layout.shape[1], DTYPE))
+    value = sweeper.run(_uniform(layout), final=(False, False))
+    return _SkySweep(sweeper, soft_depth, value)
 
 
-def _transmitted_sky(ambient, sweeper, toward_sun, n) -> np.ndarray:
+def _uniform(layout) -> np.ndarray:
+    return np.ones(layout.shape[0] * layout.shape[1], DTYPE)
+
+
+def _transmitted_sky(ambient, sky_sweep: _SkySweep, n) -> np.ndarray:
     """The "transmitted" sky: an isotropic sky reaches a metaball through the cloud from every
     side, estimated by the two ends of the sweep axis: L x (T_near + T_far) / 2, T_far swept
     in reverse from the far side. Added to the sun's light, not capped by it."""
     if ambient.strength <= 0:
         return np.zeros((n, 3))
-    far = sweeper.run(np.ones(sweeper.layout.shape[0] * sweeper.layout.shape[1], DTYPE),
-                      reverse=True)
-    return (0.5 * (np.asarray(toward_sun) + far))[:, None] * ambient.rgb
+    sweeper = sky_sweep.sweeper
+    far = sweeper.run(_uniform(sweeper.layout), reverse=True, soft_depth=sky_sweep.soft_depth,
+                      final=(False, False))
+    return (0.5 * (np.asarray(sky_sweep.toward_sun) + far))[:, None] * ambient.rgb
 
 
-def _ambient(ambient, dominant, sweeper, toward_sun, total_lum) -> np.ndarray:
+def _ambient(ambient, dominant, sky_sweep: _SkySweep, total_lum) -> np.ndarray:
     """The paper's supplementary sweep: the differences between the sky and what the dominant
-    sun left on the far side, swept back toward the sun; capped so the sky never lifts a
-    metaball above the sky's own strength. Without a sun: the sky from straight above."""
+    sun left on the far side, swept back toward the sun with the sky's soft depth; capped so
+    the sky never lifts a metaball above the sky's own strength. Without a sun: the sky from
+    straight above."""
     n = len(total_lum)
     s_amb = ambient.strength
     if s_amb <= 0:
         return np.zeros((n, 3))
     if dominant is None:
-        value = toward_sun
+        value = sky_sweep.toward_sun
     else:
         _sweeper, matrix, strength, _value = dominant
         diff = (np.maximum(s_amb - strength * matrix, 0.0) / s_amb).astype(DTYPE)
-        value = sweeper.run(diff, reverse=True)
+        value = sky_sweep.sweeper.run(diff, reverse=True, soft_depth=sky_sweep.soft_depth,
+                                      final=(False, False))
     room = np.maximum(1.0 - total_lum / s_amb, 0.0)
     return np.minimum(value, room)[:, None] * ambient.rgb
 
