@@ -26,7 +26,7 @@ from . import budget, kernels
 ADAPTIVE_LEVELS = 2
 #: refinement band on a block's score (see :func:`_refine_score`): below the band the block stays
 #: whole, above it splits, inside it does both with the mass shared linearly
-REFINE_BAND = (0.25, 0.5)
+REFINE_BAND = (0.15, 0.35)
 #: a child with less than this share of its heaviest sibling's mean is folded into it
 LIGHT_CHILD = 0.25
 #: the eight children of a block (offsets in quarter sides) and its six face neighbours

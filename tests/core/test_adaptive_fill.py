@@ -70,20 +70,26 @@ def test_noisy_field_keeps_its_refinement():
     assert da / splat_blocks(ra, a.shape).sum() < 0.02
 
 
+#: the band's middle, and the step g whose blocks score it (score = 1 - 2 / (1 + g), see fine_share)
+MIDDLE = sum(fill.REFINE_BAND) / 2
+G_MIDDLE = 2.0 / (1.0 - MIDDLE) - 1.0
+
+
 def test_field_at_the_threshold_does_not_pop():
     """Catches popping (the hysteresis the issue asks for): a step field whose blocks sit right at
-    the refinement threshold (score 0.375, the band's middle) changed by 0.5 % moves only a sliver
-    of its mass between the levels; a hard threshold moves every block of the step at once."""
-    share = [fine_share(g) for g in (2.195, 2.195 * 1.005)]
-    hard = [fine_share(g, band=(0.375, 0.375 + 1e-9)) for g in (2.195, 2.195 * 1.005)]
+    the refinement threshold (the band's middle) changed by 0.5 % moves only a sliver of its mass
+    between the levels; a hard threshold moves every block of the step at once."""
+    gs = (G_MIDDLE * 0.9995, G_MIDDLE * 1.0045)
+    share = [fine_share(g) for g in gs]
+    hard = [fine_share(g, band=(MIDDLE, MIDDLE + 1e-9)) for g in gs]
     assert abs(hard[1] - hard[0]) > 0.05  # the control: a hard switch pops here
     assert abs(share[1] - share[0]) < 0.01
 
 
 def fine_share(g, band=fill.REFINE_BAND):
     """Share of the mass on the fine level for a field that steps from 1 to 1 + g at x = 16 (a
-    coarse block boundary): the blocks on the dense side of the step are in the band for
-    g in [5/3, 3]."""
+    coarse block boundary): the blocks on the dense side of the step score 1 - 2 / (1 + g) (their
+    face neighbour across the step has 1 / (1 + g) of their mean)."""
     a = np.ones((32, 32, 32))
     a[16:] += g
     _, v, s = fill.adaptive_blocks(a, (0, 0, 0), 2.0, band=band, centroid=False)
@@ -96,7 +102,7 @@ def test_band_shares_mass_continuously():
     where a single threshold moves it all at once."""
     gs = np.linspace(1.2, 3.6, 25)
     band = np.diff([fine_share(g) for g in gs])
-    hard = np.diff([fine_share(g, band=(0.375, 0.375 + 1e-9)) for g in gs])
+    hard = np.diff([fine_share(g, band=(MIDDLE, MIDDLE + 1e-9)) for g in gs])
     assert np.abs(hard).max() > 0.05
     assert np.abs(band).max() < 0.3 * np.abs(hard).max()
 
@@ -260,3 +266,30 @@ def test_fit_to_surface_keeps_deep_metaballs_and_is_continuous():
     assert np.all(f >= fill.SURFACE_SHRINK) and np.all(new >= depth - 1e-12)
     assert np.abs(np.diff(new)).max() < 5 * (depth[1] - depth[0])
     assert np.abs(np.diff(f)).max() < 0.01
+
+
+def _coarse_share_seen(band, soft=6.0):
+    """Share of what an orthographic camera sees of a soft-edged ball that comes from coarse
+    metaballs (each metaball coloured 1 if coarse, 0 if fine; the opaque pixels' mean)."""
+    import cloudmatrix as cm
+    from cloudmatrix import volume_optics
+
+    a = ball(n=64, radius=26.0, soft=soft)
+    c, v, s = fill.adaptive_blocks(a, (0, 0, 0), 2.0, band=band)
+    mb = cm.Metaballs(c, s, density=volume_optics.block_peak_density(0.5 * v, s, s))
+    cam = cm.Camera((31.5, -200.0, 31.5), (31.5, 0.0, 31.5), width=64, height=64,
+                    ortho_width=64.0)
+    res = cm.FirstPassResult(np.zeros((len(mb), 3), np.float32), [], None, (1, 1), 1.0, "", 0.0)
+    coarse = np.repeat((s == s.max()).astype(float)[:, None], 3, 1)
+    img = cm.composite(mb, res, cam, colours=coarse, smooth_light=False)
+    return float(img[..., 0][img[..., 3] > 0.99].mean())
+
+
+def test_coarse_blocks_hide_under_the_fine_layer():
+    """The dotted lattice in the demo (docs/lookdev.md): coarse metaballs just under the fine
+    boundary layer showed through it, and their light (one value per large billboard, ramped
+    across it by the light gradient) read as dots on the coarse lattice. With the band at
+    [0.25, 0.5] coarse metaballs gave 10.5 % of what the camera sees of a soft ball (edge 6
+    voxels wide); the band at [0.15, 0.35] splits the blocks near the edge, and they give < 7 %."""
+    assert _coarse_share_seen((0.25, 0.5)) > 0.09  # the control: the old band shows them
+    assert _coarse_share_seen(fill.REFINE_BAND) < 0.07
