@@ -25,8 +25,14 @@ from . import budget, kernels
 #: levels of the multi-level fills (factor 2 each): metaballs of 1x and 2x the finest side
 ADAPTIVE_LEVELS = 2
 #: refinement band on a block's score (see :func:`_refine_score`): below the band the block stays
-#: whole, above it splits, inside it does both with the mass shared linearly
+#: whole, above it splits, inside it does both with the mass shared linearly. Low enough that the
+#: blocks next to the boundary split: a coarse block just under the fine layer showed through it
+#: as a dot on the coarse lattice at [0.25, 0.5] (docs/algorithm.md, "The coarse lattice")
 REFINE_BAND = (0.15, 0.35)
+#: the band of the inside/outside fills (meshes, metaball objects: uniform inside, no dots seen):
+#: the first band, since the lower one splits more and a metaball object's fill, whose ladder
+#: goes at most 2x finer, then kept only 0.63 of a fixed budget
+OCCUPANCY_BAND = (0.25, 0.5)
 #: a child with less than this share of its heaviest sibling's mean is folded into it
 LIGHT_CHILD = 0.25
 #: the eight children of a block (offsets in quarter sides) and its six face neighbours
@@ -354,7 +360,7 @@ def occupancy_blocks(inside: np.ndarray, index0, levels: int = ADAPTIVE_LEVELS):
     if not inside.any():
         return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
     return adaptive_blocks(inside.astype(np.float64), np.asarray(index0, float), 1.0, levels,
-                           light=0.0)
+                           OCCUPANCY_BAND, light=0.0)
 
 
 # --------------------------------------------------------------------------- volumes
