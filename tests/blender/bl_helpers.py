@@ -118,6 +118,34 @@ def add_volume(name, filepath: Path, sequence=False, frames=1):
     return ob
 
 
+def principled_volume(name, **inputs):
+    """A material whose output's Volume is one Principled Volume with these inputs set; returns
+    (material, node)."""
+    mat = bpy.data.materials.new(name)
+    if mat.node_tree is None:
+        mat.use_nodes = True
+    tree = mat.node_tree
+    tree.nodes.clear()
+    out = tree.nodes.new("ShaderNodeOutputMaterial")
+    pv = tree.nodes.new("ShaderNodeVolumePrincipled")
+    tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
+    for key, value in inputs.items():
+        pv.inputs[key].default_value = value
+    return mat, pv
+
+
+def metaball_cloud(budget=300):
+    """The default metaball (hidden in renders) converted and relit at a fixed budget."""
+    src = add_metaball()
+    src.hide_render = True
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = cloud_of(src.name)
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = budget
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    return cloud
+
+
 def cloud_of(source_name: str):
     return bpy.data.objects[f"{source_name} Cloud"]
 

@@ -20,12 +20,7 @@ def dense_cloud(ext, fresh_scene):
     scene = fresh_scene
     h.add_sun(rotation=h.sun_from((1, -1, 1)))
     h.look_at(scene.camera, location=(0, -9, 0))
-    src = h.add_metaball()
-    src.hide_render = True
-    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
-    cloud = h.cloud_of(src.name)
-    cloud.cloudmatrix.budget_mode = "FIXED"
-    cloud.cloudmatrix.budget = 300
+    cloud = h.metaball_cloud(budget=300)
     cloud.cloudmatrix.extinction = 6.0
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     return scene, cloud

@@ -16,13 +16,7 @@ from test_render import _expected_image
 def inside_scene(ext, fresh_scene):
     scene = fresh_scene
     h.add_sun(rotation=h.sun_from((1, -1, 1)))
-    src = h.add_metaball()
-    src.hide_render = True
-    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
-    cloud = h.cloud_of(src.name)
-    cloud.cloudmatrix.budget_mode = "FIXED"
-    cloud.cloudmatrix.budget = 300
-    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    cloud = h.metaball_cloud(budget=300)
     # thin (an extinction ratio of 0.03 per metaball): from inside, the view is not opaque anyway
     r = float(np.median(h.attr(cloud, "cm_radius")))
     cloud.cloudmatrix.density = ext.cloudmatrix.budget.default_density(r, 1.0, "CUBE", 0.03)

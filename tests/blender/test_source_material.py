@@ -41,17 +41,7 @@ def _two_grid_vdb(path, voxel=0.2):
 
 def _volume_with_material(tmp_path, name="Fog", **inputs):
     ob = h.add_volume(name, _two_grid_vdb(tmp_path / f"{name}.vdb"))
-    mat = bpy.data.materials.new(f"{name} Material")
-    tree = mat.node_tree if mat.node_tree is not None else None
-    if tree is None:
-        mat.use_nodes = True
-        tree = mat.node_tree
-    tree.nodes.clear()
-    out = tree.nodes.new("ShaderNodeOutputMaterial")
-    pv = tree.nodes.new("ShaderNodeVolumePrincipled")
-    tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-    for key, value in inputs.items():
-        pv.inputs[key].default_value = value
+    mat, pv = h.principled_volume(f"{name} Material", **inputs)
     ob.data.materials.append(mat)
     return ob, pv
 
@@ -182,16 +172,7 @@ def test_a_mesh_takes_density_and_color_from_its_volume_material(ext, lit):
     unit, and its albedo's colour (catches a mesh cloud ignoring its material, and a colour
     reduced to grey)."""
     src = h.add_mesh_sphere(radius=1.5)
-    mat = bpy.data.materials.new("Tinted")
-    if mat.node_tree is None:
-        mat.use_nodes = True
-    tree = mat.node_tree
-    tree.nodes.clear()
-    out = tree.nodes.new("ShaderNodeOutputMaterial")
-    pv = tree.nodes.new("ShaderNodeVolumePrincipled")
-    tree.links.new(pv.outputs["Volume"], out.inputs["Volume"])
-    pv.inputs["Density"].default_value = 4.0
-    pv.inputs["Color"].default_value = (0.9, 0.6, 0.3, 1.0)
+    mat, _pv = h.principled_volume("Tinted", Density=4.0, Color=(0.9, 0.6, 0.3, 1.0))
     src.data.materials.append(mat)
     cloud = _convert(src)
     opt = ext.cloudmatrix.volume_optics.from_principled(
