@@ -149,10 +149,11 @@ def _log_positive(y):
 # depth ``zref`` (m..2m-1), one cache line for all; v = expm1(l), taken once after the sweep
 # (an element left at 0 stays exactly 0). With x = the change undone (min(change * exp((zref -
 # z) / h), log 2), the reference's soft_seen), a read is one exp: seen + 1 = exp(l - x); a
-# full-coverage write none: the new light is far = min(G e^x - 1, top) (G = I_p + 1), so
-# log(far + 1) = min(log G + x, log(top + 1)); a rim write (coverage w) one log: log(v + 1 +
-# w (far - v)) = x + log(s + w (G - s)), s = seen + 1, where G e^x <= top + 1 (else
-# log(u + w (top + 1 - u)), u = s e^x). The reference loop's change log((new + eps) / (v +
+# full-coverage write none: the new light is far = min(G e^x, R (v + 1), top + 1) - 1 (G = I_p
+# + 1, R = SOFT_MAX_WRITE, ``log_ratio`` its log), so log(far + 1) = min(log G + x, l + log R,
+# log(top + 1)); a rim write (coverage w) one log: log(v + 1 + w (far - v)) = x + log(s + w (G
+# - s)), s = seen + 1, where G e^x is the smallest of the three (else log(u + w (far + 1 - u)),
+# u = s e^x = v + 1). The reference loop's change log((new + eps) / (v +
 # eps)) is then the new log minus the old. Per metaball the kernels gather x and l - x into
 # contiguous scratch, take the exps and the weighted sums in one loop that vectorises, write
 # the full-coverage entries (the first ``n_full`` of a class's footprint), then the rim's
@@ -224,26 +225,29 @@ def _seen_sum(ts, ss, w, c, count, in_range):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _write_full(state, base, off, c, count, j, m, xs, log_got, log_top, inv_q):
+def _write_full(state, base, off, c, count, j, m, xs, log_got, log_top, log_ratio, inv_q):
     """Matrix ``j``'s coverage-1 writes (stencil entries 0..count-1): no transcendental."""
     for k in range(count):
         e = base + off[c, k]
-        a = min(log_got + xs[k], log_top)
+        a = min(log_got + xs[k], state[e, j] + log_ratio, log_top)
         state[e, m + j] += (a - state[e, j]) * inv_q
         state[e, j] = a
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _rim_logs(ss, xs, raw_fp, c, start, count, got_eps, log_got, log_top, top, arg, lg):
+def _rim_logs(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, top, log_ratio,
+              arg, lg):
     """lg[k] = log(new v + 1) after the matrix's rim write, k in start..count-1 (see above)."""
     for k in range(start, count):
         s, x, w = ss[k], xs[k], raw_fp[c, k]
-        if log_got + x <= log_top:
+        if log_got + x <= log_top and log_got <= ts[k] + log_ratio:
             arg[k] = s + w * (got_eps - s)
             lg[k] = x
-        else:  # the value seen from far behind is capped at the incident light
-            u = s * np.exp(x)
-            arg[k] = u + w * (top + 1.0 - u)
+        else:  # the value seen from far behind is capped (incident light, most brightening)
+            ex = np.exp(x)
+            u = s * ex
+            far = min(top + 1.0, got_eps * ex, u * np.exp(log_ratio))
+            arg[k] = u + w * (far - u)
             lg[k] = 0.0
     rim, out = arg[start:count], lg[start:count]  # a range(start, count) loop does not vectorise
     for i in range(rim.shape[0]):
@@ -260,7 +264,7 @@ def _write_rim(state, base, off, c, start, count, j, m, lg, inv_q):
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
 def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc,
-               n_full, trans, scatter, value, reverse, top, max_log_gain, scratch):
+               n_full, trans, scatter, value, reverse, top, max_log_gain, log_ratio, scratch):
     """:func:`sweep` with the soft order of ``cloudmatrix.sweep.soft_seen`` / ``soft_write``, one
     matrix (``state`` (cells, 2), see above). Depth is non-decreasing in processing order, so
     instead of each element's write depth the loop keeps every change referred to one depth
@@ -290,8 +294,9 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
         got_eps = got + 1.0
         log_got = np.log(got_eps)
         inv_q = 1.0 / q
-        _write_full(state, base, off, c, nfu, 0, 1, xs, log_got, log_top, inv_q)
-        _rim_logs(ss, xs, raw_fp, c, nfu, nf, got_eps, log_got, log_top, top, arg, lg)
+        _write_full(state, base, off, c, nfu, 0, 1, xs, log_got, log_top, log_ratio, inv_q)
+        _rim_logs(ss, xs, ts, raw_fp, c, nfu, nf, got_eps, log_got, log_top, top, log_ratio,
+                  arg, lg)
         _write_rim(state, base, off, c, nfu, nf, 0, 1, lg, inv_q)
         value[r, 0] = got
         value[r, 2] = fp
@@ -300,7 +305,7 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
 @njit(cache=True, nogil=True, error_model="numpy", fastmath=True)
 def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp, n_fp,
                          n_disc, n_full, trans, scatter, value, reverse, top, max_log_gain,
-                         scratch):
+                         log_ratio, scratch):
     """:func:`sweep_soft` over the light and the unscattered beam (``state`` (cells, 4)): the
     beam's Eq. 3 is T_p times its footprint mean. ``value`` gets I_p, D_p and the light
     arriving at p."""
@@ -346,14 +351,14 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
         inv_q = 1.0 / q
         for k in range(nfu):  # both matrices' full-coverage writes in one pass
             e = base + off[c, k]
-            a0 = min(l0 + xs0[k], log_top)
-            a1 = min(l1 + xs1[k], log_top)
+            a0 = min(l0 + xs0[k], state[e, 0] + log_ratio, log_top)
+            a1 = min(l1 + xs1[k], state[e, 1] + log_ratio, log_top)
             state[e, 2] += (a0 - state[e, 0]) * inv_q
             state[e, 3] += (a1 - state[e, 1]) * inv_q
             state[e, 0] = a0
             state[e, 1] = a1
-        _rim_logs(ss0, xs0, raw_fp, c, nfu, nf, g0, l0, log_top, top, arg, lg0)
-        _rim_logs(ss1, xs1, raw_fp, c, nfu, nf, g1, l1, log_top, top, arg, lg1)
+        _rim_logs(ss0, xs0, ts0, raw_fp, c, nfu, nf, g0, l0, log_top, top, log_ratio, arg, lg0)
+        _rim_logs(ss1, xs1, ts1, raw_fp, c, nfu, nf, g1, l1, log_top, top, log_ratio, arg, lg1)
         for k in range(nfu, nf):
             e = base + off[c, k]
             state[e, 2] += (lg0[k] - state[e, 0]) * inv_q

@@ -37,6 +37,12 @@ SOFT_REACH = 40.0
 #: scattered light filling a darker element, and undone without a limit it grows without one
 #: where the light is near zero (the sky's sweep of differences).
 SOFT_MAX_BRIGHTENING = float(np.log(2.0))
+#: Most one soft write brightens an element (a factor 1.25): a write reapplies the unseen
+#: changes of nearer writers as ratios, and where the element is much darker than the writer's
+#: footprint mean (the replacement's own brightening, reapplied) these compounded down a column
+#: of metaballs until the light grew with depth (docs/algorithm.md, "Soft order down a column").
+SOFT_MAX_WRITE = 1.25
+SOFT_MAX_WRITE_LOG = float(np.log(SOFT_MAX_WRITE))
 
 
 def soft_seen(v, logs, at, z, h):
@@ -53,7 +59,9 @@ def soft_write(v, w, value, decayed, gain):
     """Soft order: blend ``v`` toward ``value`` as seen from far behind (the undone change
     applied again: ``gain``, from :func:`soft_seen`) with weight ``w``; returns (new light, new
     log change)."""
-    far = np.minimum((value + SOFT_EPS) * gain - SOFT_EPS, 1.0)  # never above the incident light
+    # Never above the incident light, nor above SOFT_MAX_WRITE times what the element holds.
+    far = np.minimum((value + SOFT_EPS) * gain, SOFT_MAX_WRITE * (v + SOFT_EPS)) - SOFT_EPS
+    far = np.minimum(far, 1.0)
     new = v + w * (far - v)
     return new, decayed + np.log((new + SOFT_EPS) / (v + SOFT_EPS))
 
@@ -388,7 +396,7 @@ class LoopPlan:
         scratch = np.zeros((self.loop.SCRATCH_ROWS, width), DTYPE)
         kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
         kernel(state, self.depth, h, *stencils[:8], self.n_full, *stencils[8:],
-               ranked, reverse, 1.0 / SOFT_EPS, SOFT_MAX_BRIGHTENING, scratch)
+               ranked, reverse, 1.0 / SOFT_EPS, SOFT_MAX_BRIGHTENING, SOFT_MAX_WRITE_LOG, scratch)
         out = np.empty_like(ranked)
         out[self.order] = ranked * SOFT_EPS
         for k, m in enumerate(mats):

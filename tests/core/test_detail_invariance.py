@@ -55,6 +55,44 @@ def test_light_through_a_slab_does_not_depend_on_the_spacing():
     assert coarse == pytest.approx(fine, rel=0.1), (coarse, fine, np.exp(-DENSITY))
 
 
+def _layer_beams(spacing, **kw):
+    """Mean unscattered beam per lattice layer (top first) of the slab's middle, sun straight
+    down its columns, and each layer's centre depth below the top."""
+    mb = _lattice(spacing, lambda c: np.ones(len(c), bool))
+    res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
+                        scale=SCALE, **{**cm.presets.PHYSICAL_FIRST_PASS, **kw})
+    z = mb.centers[:, 2]
+    core = (np.abs(mb.centers[:, :2]) < 1).all(1)
+    layers = np.unique(z)[::-1]
+    beam = np.array([res.parts[0].direct[core & (z == zz), 0].mean() for zz in layers])
+    return beam, 2.0 - layers, res, mb
+
+
+@pytest.mark.parametrize("spacing, factor", [(0.25, 2.5), (0.5, 6.0)])
+def test_light_never_grows_down_a_column(spacing, factor):
+    """A sun straight down a dense lattice's columns (optical depth 6 top to bottom): the beam
+    falls layer by layer and ends within ``factor`` of Beer-Lambert at the deepest centre.
+    Catches the soft order reapplying a nearer writer's brightening as a ratio without a bound:
+    down the columns it compounded until the light grew with depth (spacing 0.25: 0.10 at depth
+    2, 0.58 at the bottom, exact 0.002; spacing 0.5: 0.089 at the bottom, exact 0.004). The
+    coarse lattice's remaining excess (4.6x) is the spacing dependence pinned below."""
+    beam, depth, _, _ = _layer_beams(spacing)
+    exact = np.exp(-DENSITY * depth[-1])
+    assert (np.diff(beam) <= 1e-6).all(), beam.round(3)
+    assert beam[-1] < factor * exact, (beam[-1], exact)
+
+
+def test_column_write_bound_matches_the_reference_loop():
+    """The soft write's bound (sweep.SOFT_MAX_WRITE) binds on this slab; the numba kernel and the
+    NumPy path must bound it as the reference loop does (float64, 1e-9)."""
+    _, _, fast, mb = _layer_beams(0.25)
+    ref = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
+                        scale=SCALE, method="reference", **cm.presets.PHYSICAL_FIRST_PASS)
+    for got, want in ((fast.parts[0].scalar, ref.parts[0].scalar),
+                      (fast.parts[0].direct, ref.parts[0].direct)):
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+
+
 def _face_brightness(spacing):
     """Mean colour of the middle of the slab's sunlit top face seen from 45 degrees above (alpha
     1 there: no edge in the window), the sun behind the camera's shoulder."""
