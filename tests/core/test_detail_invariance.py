@@ -50,7 +50,8 @@ def _beam_at_depth(spacing, depth):
 def test_light_through_a_slab_does_not_depend_on_the_spacing():
     """The unscattered beam one unit into a uniform slab (optical depth 1.5): the same with
     metaballs of radius 0.5 and 0.25 (10 %); catches a sweep whose per-metaball attenuation
-    does not add up to the medium's optical depth at every metaball size."""
+    does not add up to the medium's optical depth at every metaball size (the two causes
+    measured: docs/algorithm.md, "Still open: the light depends on the metaball size")."""
     coarse, fine = _beam_at_depth(0.5, 1.0), _beam_at_depth(0.25, 1.0)
     assert coarse == pytest.approx(fine, rel=0.1), (coarse, fine, np.exp(-DENSITY))
 
@@ -91,6 +92,19 @@ def test_column_write_bound_matches_the_reference_loop():
     for got, want in ((fast.parts[0].scalar, ref.parts[0].scalar),
                       (fast.parts[0].direct, ref.parts[0].direct)):
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.xfail(strict=True, reason="the soft order hides a metaball's own layer: first "
+                   "layer 0.788 / 0.887 at spacing 0.5 / 0.25, exact at the centre 0.687 / 0.829 "
+                   "(docs/algorithm.md, 'Still open: the light depends on the metaball size')")
+@pytest.mark.parametrize("spacing", [0.25, 0.5])
+def test_the_top_layer_is_lit_as_deep_as_its_centre(spacing):
+    """The slab's top layer of metaballs: the beam equals exp(-density x centre depth) within
+    5 %. Pins the first of the two causes of the spacing dependence: each metaball sees none of
+    its equal-depth neighbours (the soft order), whose Gaussians put half their column above
+    its centre, so the top layer gets exp(-density spacing / pi) whatever its overlap."""
+    beam, depth, _, _ = _layer_beams(spacing)
+    assert beam[0] == pytest.approx(np.exp(-DENSITY * depth[0]), rel=0.05)
 
 
 def _face_brightness(spacing):
