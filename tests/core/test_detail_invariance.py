@@ -9,6 +9,8 @@ the fill's rule; the mass is the same), lit by the physical first pass at the ad
 resolution for the budget test's camera (pixel size 0.108, Scale Factor 0.5).
 """
 
+import os
+
 import numpy as np
 import pytest
 
@@ -83,15 +85,21 @@ def test_light_never_grows_down_a_column(spacing, factor):
     assert beam[-1] < factor * exact, (beam[-1], exact)
 
 
-def test_column_write_bound_matches_the_reference_loop():
+@pytest.mark.parametrize("kernel", ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    not cm.kernels.available(), reason="numba cannot be imported here"))])
+def test_column_write_bound_matches_the_reference_loop(kernel):
     """The soft write's bound (sweep.SOFT_MAX_WRITE) binds on this slab; the numba kernel and the
-    NumPy path must bound it as the reference loop does (float64, 1e-9)."""
-    _, _, fast, mb = _layer_beams(0.25)
+    NumPy path must bound it as the reference loop does (the float64 light per metaball and the final matrix, 1e-9 of the incident light)."""
+    cm.kernels.select(kernel)
+    try:
+        _, _, fast, mb = _layer_beams(0.25)
+    finally:
+        cm.kernels.select(os.environ.get(cm.kernels.ENV_VAR) or "auto")
+    assert fast.kernel == kernel
     ref = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
                         scale=SCALE, method="reference", **cm.presets.PHYSICAL_FIRST_PASS)
-    for got, want in ((fast.parts[0].scalar, ref.parts[0].scalar),
-                      (fast.parts[0].direct, ref.parts[0].direct)):
-        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(fast.parts[0].scalar, ref.parts[0].scalar, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast.parts[0].matrix, ref.parts[0].matrix, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.xfail(strict=True, reason="the soft order hides a metaball's own layer: first "
