@@ -9,6 +9,8 @@ the fill's rule; the mass is the same), lit by the physical first pass at the ad
 resolution for the budget test's camera (pixel size 0.108, Scale Factor 0.5).
 """
 
+import os
+
 import numpy as np
 import pytest
 
@@ -50,9 +52,67 @@ def _beam_at_depth(spacing, depth):
 def test_light_through_a_slab_does_not_depend_on_the_spacing():
     """The unscattered beam one unit into a uniform slab (optical depth 1.5): the same with
     metaballs of radius 0.5 and 0.25 (10 %); catches a sweep whose per-metaball attenuation
-    does not add up to the medium's optical depth at every metaball size."""
+    does not add up to the medium's optical depth at every metaball size (the two causes
+    measured: docs/algorithm.md, "Still open: the light depends on the metaball size")."""
     coarse, fine = _beam_at_depth(0.5, 1.0), _beam_at_depth(0.25, 1.0)
     assert coarse == pytest.approx(fine, rel=0.1), (coarse, fine, np.exp(-DENSITY))
+
+
+def _layer_beams(spacing, **kw):
+    """Mean unscattered beam per lattice layer (top first) of the slab's middle, sun straight
+    down its columns, and each layer's centre depth below the top."""
+    mb = _lattice(spacing, lambda c: np.ones(len(c), bool))
+    res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
+                        scale=SCALE, **{**cm.presets.PHYSICAL_FIRST_PASS, **kw})
+    z = mb.centers[:, 2]
+    core = (np.abs(mb.centers[:, :2]) < 1).all(1)
+    layers = np.unique(z)[::-1]
+    beam = np.array([res.parts[0].direct[core & (z == zz), 0].mean() for zz in layers])
+    return beam, 2.0 - layers, res, mb
+
+
+@pytest.mark.parametrize("spacing, factor", [(0.25, 2.5), (0.5, 6.0)])
+def test_light_never_grows_down_a_column(spacing, factor):
+    """A sun straight down a dense lattice's columns (optical depth 6 top to bottom): the beam
+    falls layer by layer and ends within ``factor`` of Beer-Lambert at the deepest centre.
+    Catches the soft order reapplying a nearer writer's brightening as a ratio without a bound:
+    down the columns it compounded until the light grew with depth (spacing 0.25: 0.10 at depth
+    2, 0.58 at the bottom, exact 0.002; spacing 0.5: 0.089 at the bottom, exact 0.004). The
+    coarse lattice's remaining excess (4.6x) is the spacing dependence pinned below."""
+    beam, depth, _, _ = _layer_beams(spacing)
+    exact = np.exp(-DENSITY * depth[-1])
+    assert (np.diff(beam) <= 1e-6).all(), beam.round(3)
+    assert beam[-1] < factor * exact, (beam[-1], exact)
+
+
+@pytest.mark.parametrize("kernel", ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    not cm.kernels.available(), reason="numba cannot be imported here"))])
+def test_column_write_bound_matches_the_reference_loop(kernel):
+    """The soft write's bound (sweep.SOFT_MAX_WRITE) binds on this slab; the numba kernel and the
+    NumPy path must bound it as the reference loop does (the float64 light per metaball and the final matrix, 1e-9 of the incident light)."""
+    cm.kernels.select(kernel)
+    try:
+        _, _, fast, mb = _layer_beams(0.25)
+    finally:
+        cm.kernels.select(os.environ.get(cm.kernels.ENV_VAR) or "auto")
+    assert fast.kernel == kernel
+    ref = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
+                        scale=SCALE, method="reference", **cm.presets.PHYSICAL_FIRST_PASS)
+    np.testing.assert_allclose(fast.parts[0].scalar, ref.parts[0].scalar, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast.parts[0].matrix, ref.parts[0].matrix, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.xfail(strict=True, reason="the soft order hides a metaball's own layer: first "
+                   "layer 0.788 / 0.887 at spacing 0.5 / 0.25, exact at the centre 0.687 / 0.829 "
+                   "(docs/algorithm.md, 'Still open: the light depends on the metaball size')")
+@pytest.mark.parametrize("spacing", [0.25, 0.5])
+def test_the_top_layer_is_lit_as_deep_as_its_centre(spacing):
+    """The slab's top layer of metaballs: the beam equals exp(-density x centre depth) within
+    5 %. Pins the first of the two causes of the spacing dependence: each metaball sees none of
+    its equal-depth neighbours (the soft order), whose Gaussians put half their column above
+    its centre, so the top layer gets exp(-density spacing / pi) whatever its overlap."""
+    beam, depth, _, _ = _layer_beams(spacing)
+    assert beam[0] == pytest.approx(np.exp(-DENSITY * depth[0]), rel=0.05)
 
 
 def _face_brightness(spacing):
