@@ -636,6 +636,15 @@ def adaptive_blocks(a: np.ndarray, origin, k: float, levels: int = ADAPTIVE_LEVE
     a = np.asarray(a, np.float64)
     origin = np.asarray(origin, np.float64)
     sums = _BoxSums(a) if sums is None else sums
+    c, v, s = _refined_blocks(a, origin, k, levels, band, sums, light)
+    if centroid and len(v):
+        c = _block_centroids(a, c, s, sums)
+    return c + origin, v, s
+
+
+def _refined_blocks(a, origin, k, levels, band, sums: _BoxSums, light):
+    """:func:`adaptive_blocks` before the centres move to the blocks' centres of mass: centres
+    in ``a``'s index space (the caller adds ``origin``)."""
     big = k * 2.0 ** (levels - 1)
     nz = np.argwhere(a > 0)
     if not len(nz):
@@ -677,10 +686,7 @@ def adaptive_blocks(a: np.ndarray, origin, k: float, levels: int = ADAPTIVE_LEVE
         side /= 2.0
     c, v, s = np.concatenate(out_c), np.concatenate(out_v), np.concatenate(out_s)
     keep = v > 0
-    c, v, s = c[keep], v[keep], s[keep]
-    if centroid:
-        c = _block_centroids(a, c, s, sums)
-    return c + origin, v, s
+    return c[keep], v[keep], s[keep]
 
 
 def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: float,
@@ -695,12 +701,14 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     a = np.where(arr > thr, np.asarray(arr, np.float64), 0.0)
     sums = _BoxSums(a)
 
-    def blocks(kk):
-        res = adaptive_blocks(a, origin, kk, levels, sums=sums, centroid=False)
-        return len(res[0]), res
+    origin = np.asarray(origin, np.float64)
 
-    k, res = budget.finest_rung(blocks, k, cap, step, k_floor)
-    if not len(res[0]):  # nothing above the threshold: the densest voxel
+    def blocks(kk):
+        res = _refined_blocks(a, origin, kk, levels, REFINE_BAND, sums, LIGHT_CHILD)
+        return len(res[1]), res
+
+    k, (c, v, s) = budget.finest_rung(blocks, k, cap, step, k_floor)
+    if not len(v):  # nothing above the threshold: the densest voxel
         ijk = np.array([np.unravel_index(np.argmax(arr), arr.shape)], float) + origin
         return ijk, np.array([float(np.max(arr))]), np.ones(1), k
-    return (*adaptive_blocks(a, origin, k, levels, sums=sums), k)
+    return _block_centroids(a, c, s, sums) + origin, v, s, k  # the chosen rung's, made once
