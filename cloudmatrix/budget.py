@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .optics import density_from_extinction
-from .volume_optics import GAUSS_VOLUME as _GAUSS_VOLUME
+from .volume_optics import gaussian_peak
 
 #: a frame of an evolving volume may exceed the cap by this much before its lattice coarsens
 CAP_TOLERANCE = 1.1
@@ -181,9 +181,8 @@ def cell_peak_density(extinction, radii, radius_scale: float, cell: str = CELL_C
     carrying the optical mass of its cell filled with ``extinction`` per unit (Cycles' Density
     times the grid's value): peak x (2 pi)^(3/2) sigma^3 = extinction x cell volume. The total
     optical mass is then extinction x the filled volume at any budget."""
-    sigma = 0.5 * np.asarray(radii, np.float64)
     mass = np.asarray(extinction, np.float64) * cell_volume(radii, radius_scale, cell)
-    return mass / (_GAUSS_VOLUME * sigma**3)
+    return gaussian_peak(mass, radii)
 
 
 def default_density(ref_radius: float, radius_scale: float, cell: str = CELL_CUBE,

@@ -92,9 +92,15 @@ def block_peak_density(extinction, spacing, radius) -> np.ndarray:
     """Peak extinction coefficient of Gaussian metaballs (sigma = radius / 2) that carry the optical
     mass of cubic blocks of side ``spacing`` with mean extinction ``extinction`` (per unit):
     peak x (2 pi)^(3/2) sigma^3 = extinction x spacing^3. Shapes broadcast; units: 1 / length."""
+    return gaussian_peak(np.asarray(extinction, np.float64) * np.asarray(spacing, np.float64) ** 3,
+                         radius)
+
+
+def gaussian_peak(mass, radius) -> np.ndarray:
+    """Peak extinction coefficient of Gaussian metaballs (sigma = radius / 2) of optical mass
+    ``mass`` (extinction x volume): peak x (2 pi)^(3/2) sigma^3 = mass."""
     sigma = 0.5 * np.asarray(radius, np.float64)
-    return np.asarray(extinction, np.float64) * np.asarray(spacing, np.float64) ** 3 / (
-        GAUSS_VOLUME * sigma**3)
+    return mass / (GAUSS_VOLUME * sigma**3)
 
 
 def split_lobes(g: float, fitted_direct_g: float, fitted_diffuse_g: float) -> tuple[float, float]:
