@@ -222,7 +222,7 @@ def first_pass(
                              soft_depth)
         sweeper = _Sweeper(layout, trans, scatter, kernel)
         t1 = time.perf_counter()
-        matrix = np.ones(layout.shape[0] * layout.shape[1], DTYPE)
+        matrix = _uniform(layout)
         beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
         value = sweeper.run(matrix, direct=beam, final=(True, False))  # the beam's is not kept
         if beam is None:

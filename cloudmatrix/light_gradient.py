@@ -110,7 +110,8 @@ def _sums_numpy(centers, radii, y, cell, ijk, dims, order, sorted_keys):
     m = np.zeros((n, 3, 3))
     b = np.zeros((n, 3))
     weight = np.zeros(n)
-    span = np.arange(-int(_reach(radii, cell).max()), int(_reach(radii, cell).max()) + 1)
+    reach = int(_reach(radii, cell).max())
+    span = np.arange(-reach, reach + 1)
     ox, oy, oz = np.meshgrid(span, span, span, indexing="ij")
     for off in ((ox * dims[1] + oy) * dims[2] + oz).ravel():
         start = np.searchsorted(sorted_keys, keys + off, side="left")
