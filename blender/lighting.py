@@ -319,8 +319,8 @@ def pixel_size_for(props, centers, radii, extent: float | None = None) -> float:
     extent = max(extent, 1e-9)
     if props.matrix_mode == "CUSTOM" or props.resolved_pixel_size <= 0:
         px = extent / props.matrix_resolution
-    else:
-        px = props.resolved_pixel_size
+    else:  # the camera's pixel, finer where the metaballs are smaller than the matrix's element
+        px = budget.matrix_pixel_size(props.resolved_pixel_size, props.scale, radii)
     return max(px, extent * props.scale / 4096.0)  # keep the matrix at most 4096 elements wide
 
 

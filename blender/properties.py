@@ -343,7 +343,8 @@ class CloudMatrixObjectProperties(bpy.types.PropertyGroup):
             (
                 "AUTO",
                 "Auto",
-                "One element per render pixel at the cloud's distance, set at convert and refit",
+                "One element per render pixel at the cloud's distance (finer for metaballs smaller "
+                "than that), set at convert and refit",
             ),
             ("CUSTOM", "Custom", "A set number of elements across the cloud"),
         ),

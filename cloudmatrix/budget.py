@@ -13,7 +13,8 @@ or the auto budget's maximum) and, in Auto mode, the smallest metaball worth dra
   (:func:`particle_subset`), decided again on every frame from the particles alive then.
 
 For a camera given as a ``cm.Camera`` (scripts, benchmarks), :func:`pixel_size_at` and
-:func:`choose_scale` give the matrix element size and scaling factor the camera can resolve.
+:func:`choose_scale` give the matrix element size and scaling factor the camera can resolve;
+:func:`matrix_pixel_size` makes the matrix finer where the metaballs are smaller than it.
 """
 
 from __future__ import annotations
@@ -225,6 +226,26 @@ def pixel_size_at(centers, camera) -> float:
     if not visible.any():
         raise ValueError("no metaball is in front of the camera")
     return float(1.0 / np.median(scale[visible]))
+
+
+#: a metaball's footprint on the light's matrix is at least this many elements in radius (the
+#: median metaball's): a matrix coarser than the metaballs cannot carry the light through the
+#: gaps between them, so a fine fill of small metaballs was lit darker than a coarse one of the
+#: same medium (8 000 particles of 0.37 elements: the beam half the exact; docs/sources.md,
+#: "The same cloud at budgets 1 000 and 8 000")
+MIN_FOOTPRINT = 1.5
+
+
+def matrix_pixel_size(pixel_size: float, scale: float, radii) -> float:
+    """The pixel size for the first pass (its element is ``pixel_size / scale``): the camera's
+    ``pixel_size``, made finer where the median metaball of ``radii`` would cover fewer than
+    MIN_FOOTPRINT elements in radius. The matrix then follows the metaballs' size, not only the
+    screen's, below a pixel; above, nothing changes (the paper's screen-sized matrix)."""
+    radii = np.asarray(radii, np.float64)
+    median = float(np.median(radii)) if len(radii) else 0.0
+    if median <= 0.0:
+        return pixel_size
+    return min(pixel_size, median * scale / MIN_FOOTPRINT)
 
 
 def choose_scale(radii, pixel_size: float, target_elements: float = 5.0) -> float:

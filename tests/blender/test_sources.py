@@ -842,9 +842,9 @@ def _not_reached(figures):
 
 
 @pytest.mark.parametrize("kind", [
-    pytest.param("volume", marks=_not_reached("coverage -7.9 %, brightness -8.0 %")),
-    pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -17.0 %")),
-    pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -26.0 %")),
+    pytest.param("volume", marks=_not_reached("coverage -7.6 %, brightness -9.2 %")),
+    pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -10.1 %")),
+    pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -7.6 %")),
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage

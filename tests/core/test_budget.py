@@ -117,3 +117,53 @@ def test_colour_albedo_splits_into_grey_albedo_and_tint():
     np.testing.assert_allclose(a * tint, (1.0, 0.5, 0.25))
     assert float(tint @ LUMA) == pytest.approx(1.0) and a == pytest.approx(0.58825)
     assert albedo_and_tint((0.0, 0.0, 0.0))[0] == 0.0
+
+
+def test_matrix_follows_metaballs_smaller_than_its_element():
+    """The first pass's pixel size: the camera's where the median metaball covers at least
+    MIN_FOOTPRINT elements in radius, finer where it would cover fewer (never coarser)."""
+    radii = np.full(10, 0.5)
+    assert budget.matrix_pixel_size(0.1, 0.5, radii) == 0.1  # 2.5 elements: the screen's
+    fine = budget.matrix_pixel_size(0.108, 0.5, np.full(10, 0.08))  # 0.37 elements
+    assert fine / 0.5 == pytest.approx(0.08 / budget.MIN_FOOTPRINT)
+    assert budget.matrix_pixel_size(0.1, 0.5, np.zeros(0)) == 0.1  # no metaballs: no change
+
+
+#: the Blender budget test's scene (tests/blender/test_sources.py): default camera 12 units away,
+#: 80 x 60 pixels (pixel 0.108 at the cloud), Scale Factor 0.5, its sun and default world
+_CAMERA = dict(position=(0, -12, 0), look_at=(0, 0, 0), up=(0, 0, 1), fov_deg=39.6, width=80,
+               height=60)
+_SUN = cm.DirectionalLight((-2 / 3, 1 / 3, -2 / 3), intensity=0.0796)
+_SKY = cm.Ambient(1.0, (0.0509,) * 3)
+
+
+def _particle_render(count, cap, pixel_size):
+    """Mean brightness of ``count`` particles of size 0.08 jittered through a cube of side 3
+    (one at random in each cell of a lattice, as Blender's Jittered volume emission spreads
+    them; Density 3.34 over each particle's ball), converted at ``cap`` metaballs as the
+    particle reader does (``budget.particle_subset``), lit with the first pass at
+    ``pixel_size(camera pixel, scale, radii)`` and rendered by the core compositor."""
+    rng = np.random.default_rng(7)
+    n = round(count ** (1 / 3))
+    cells = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    centers = (cells + rng.uniform(0, 1, cells.shape)) * (3.0 / n) - 1.5
+    count = len(centers)
+    keep, factor = budget.particle_subset(np.arange(count), np.full(count, 0.08), cap)
+    radii = np.full(len(keep), 0.08 * factor)
+    peak = budget.cell_peak_density(3.34, radii, 1.0, budget.CELL_BALL)
+    mb = cm.Metaballs(centers[keep], radii, density=peak, albedo=0.99)
+    res = cm.first_pass(mb, [_SUN], ambient=_SKY, pixel_size=pixel_size(0.108, 0.5, radii),
+                        scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS)
+    img = cm.composite(mb, res, cm.Camera(**_CAMERA), phase=cm.presets.PHYSICAL_PHASE)
+    return float((img[..., :3] @ np.array([0.2126, 0.7152, 0.0722])).mean())
+
+
+def test_particles_at_two_budgets_render_alike():
+    """8 000 particles at budgets 1 000 (a subset of twice the radius) and 8 000 (all of them):
+    the same brightness within 10 %. Catches the matrix coarser than the metaballs: at the
+    camera's pixel the 8 000 particles were 0.37 elements in radius and rendered 29 % darker
+    (the Blender budget test: -29.2 %); the first pass's own dependence on the metaball size
+    (tests/core/test_detail_invariance.py) leaves about 7 %."""
+    coarse = _particle_render(8000, 1000, budget.matrix_pixel_size)
+    fine = _particle_render(8000, 8000, budget.matrix_pixel_size)
+    assert fine == pytest.approx(coarse, rel=0.10), (coarse, fine)
