@@ -216,7 +216,9 @@ def test_back_lit_split_is_much_brighter(cloud_scene, tmp_path):
             brightness[model, side] = img[..., :3].sum()
     split = brightness["SPLIT", "back"] / brightness["SPLIT", "front"]
     rayleigh = brightness["RAYLEIGH", "back"] / brightness["RAYLEIGH", "front"]
-    assert split > 10.0, brightness  # about 60 here
+    # about 9 here; the core's first pass on a converged matrix gives 8.3 (at 0.8 elements per
+    # metaball radius, coarser than budget.MIN_FOOTPRINT, it let 1.4x the beam through: 12)
+    assert split > 5.0, brightness
     assert split > 20.0 * rayleigh, brightness  # Rayleigh: about 0.5 (the shadowed side)
 
 
