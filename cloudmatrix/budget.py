@@ -239,8 +239,8 @@ MIN_FOOTPRINT = 1.5
 def matrix_pixel_size(pixel_size: float, scale: float, radii) -> float:
     """The pixel size for the first pass (its element is ``pixel_size / scale``): the camera's
     ``pixel_size``, made finer where the median metaball of ``radii`` would cover fewer than
-    MIN_FOOTPRINT elements in radius. The matrix then follows the metaballs' size, not only the
-    screen's, below a pixel; above, nothing changes (the paper's screen-sized matrix)."""
+    MIN_FOOTPRINT elements in radius (at Scale Factor 0.5: metaballs under 3 pixels). Screen-sized
+    metaballs (the paper's ~10 pixels) keep the screen's matrix."""
     radii = np.asarray(radii, np.float64)
     median = float(np.median(radii)) if len(radii) else 0.0
     if median <= 0.0:
