@@ -19,10 +19,12 @@ bake (the keyed metaballs are read again) and one that reads a baked frame. Prin
 from __future__ import annotations
 
 import argparse
+import atexit
 import json
 import math
 import os
 import platform
+import shutil
 import statistics
 import subprocess
 import sys
@@ -31,7 +33,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="cloudmatrix-bench-"))
+if "BLENDER_USER_RESOURCES" not in os.environ:  # a throwaway user folder, removed at exit
+    os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="cloudmatrix-bench-")
+    atexit.register(shutil.rmtree, os.environ["BLENDER_USER_RESOURCES"], ignore_errors=True)
 sys.path.insert(0, str(ROOT))
 
 import bpy  # noqa: E402
@@ -199,6 +203,7 @@ def main(argv=None) -> int:
     if args.quick:
         args.repeat, args.budget = 3, 2000
     tmp = Path(tempfile.mkdtemp(prefix="cloudmatrix-bench-relight-"))
+    atexit.register(shutil.rmtree, tmp, ignore_errors=True)
     ext = install(tmp)
     animation.build(tmp, quick=False)
     cloud = bpy.data.objects["Drifting Cumulus Cloud"]

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -260,6 +261,8 @@ def main(argv=None) -> int:
     ap.add_argument("--images", type=Path, default=ROOT / "docs" / "images")
     ap.add_argument("--json", type=Path, default=ROOT / "docs" / "source_vs_cycles.json")
     ap.add_argument("--quick", action="store_true", help="16 Cycles samples, 80x60 (a dry run)")
+    ap.add_argument("--keep-renders", action="store_true",
+                    help="keep the work folder (the EXRs and the baked caches) instead of deleting it")
     ap.add_argument("--min-pixels", type=float, default=None,
                     help="the clouds' Min Radius (px) budget setting (default: the add-on's)")
     args = ap.parse_args(argv)
@@ -319,6 +322,11 @@ def main(argv=None) -> int:
                   f"  brightness {f['brightness']:.4f} ({100 * f['brightness_rel_diff']:+.1f} %)")
     print("density 5 / 1:", json.dumps(results["density_5_vs_1"]))
     sys.stdout.flush()
+    if args.keep_renders:
+        print("renders kept in", work)
+    else:
+        shutil.rmtree(work, ignore_errors=True)  # os._exit skips atexit: the caches go now
+    common.remove_own_user_folder()
     os._exit(0)  # a process that ran a fluid domain aborts at exit (Mantaflow's grid cache)
 
 

@@ -7,6 +7,7 @@ Import this module *before* ``bpy`` when you want the private user folder: Blend
 
 from __future__ import annotations
 
+import atexit
 import math
 import os
 import shutil
@@ -20,9 +21,20 @@ EXT_MODULE = f"bl_ext.user_default.{EXT_ID}"
 #: marks an extension folder that ``ensure_addon`` copied from the source tree (refreshed each run)
 SOURCE_MARK = ".cloudmatrix_source_copy"
 
+#: the throwaway user folder made here (None: the caller chose its own, which is kept)
+OWN_USER_DIR = None
+
+
+def remove_own_user_folder() -> None:
+    """Delete the user folder this module made (also call it before an ``os._exit``)."""
+    if OWN_USER_DIR:
+        shutil.rmtree(OWN_USER_DIR, ignore_errors=True)
+
+
 if "BLENDER_USER_RESOURCES" not in os.environ and "bpy" not in sys.modules:
     # keep installs out of ~/.config/blender; a caller may set its own folder first
-    os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="cloudmatrix-user-")
+    OWN_USER_DIR = os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="cloudmatrix-user-")
+    atexit.register(remove_own_user_folder)
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -23,6 +24,7 @@ EXT_MODULE = "bl_ext.user_default.cloudmatrix"
 
 
 def _start(zip_path: str, workaround: bool = True):
+    # removed by main() before os._exit, which skips atexit (each run left 256 MB in /tmp)
     os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="cloudmatrix-fluid-user-")
     import bpy
 
@@ -310,6 +312,7 @@ def main() -> None:
         traceback.print_exc()
     sys.stdout.flush()
     sys.stderr.flush()
+    shutil.rmtree(os.environ["BLENDER_USER_RESOURCES"], ignore_errors=True)
     os._exit(code)
 
 
