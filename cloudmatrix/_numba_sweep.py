@@ -5,13 +5,31 @@ per metaball in processing order, the footprint and disc means, Eq. 3, then the 
 over the footprint. Live stencil entries come first in each table row (footprint, then ring), so
 the loops stop at the class's counts and never touch the padding. Per-metaball arrays come in
 processing order (rank r is the r-th metaball swept forward), so the loop streams through them
-and only the matrix is read at scattered places.
+and only the matrix is read at scattered places. Matrix indices are cast to unsigned
+(``np.uint64``): numba then skips the negative-index wraparound, four instructions per read.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+
+@intrinsic
+def _borrowed(typingctx, arr):
+    """``arr`` with a null reference count (meminfo): the soft kernels' inlined helpers incref
+    and decref every array they are passed, per metaball, with atomic instructions (full
+    barriers on x86); on a null meminfo those are a null check. Safe because the kernel's
+    caller holds the arrays for the whole call and nothing keeps the borrowed view."""
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        ary.meminfo = cgutils.get_null_value(ary.meminfo.type)
+        return ary._getvalue()
+
+    return arr(arr), codegen
 
 
 @njit(cache=True, nogil=True)
@@ -28,14 +46,14 @@ def sweep(matrix, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, trans, s
         fp = 0.0
         disc = 0.0
         for k in range(nf):
-            v = matrix[base + off[c, k]]
+            v = matrix[np.uint64(base + off[c, k])]
             fp += v * w_fp[c, k]
             disc += v * w_disc[c, k]
         for k in range(nf, n_disc[c]):
-            disc += matrix[base + off[c, k]] * w_disc[c, k]
+            disc += matrix[np.uint64(base + off[c, k])] * w_disc[c, k]
         got = fp * trans[r] + disc * scatter[r]
         for k in range(nf):
-            e = base + off[c, k]
+            e = np.uint64(base + off[c, k])
             matrix[e] += raw_fp[c, k] * (got - matrix[e])
         value[r] = got
 
@@ -56,17 +74,17 @@ def sweep_with_beam(both, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, 
         fp_beam = 0.0
         disc = 0.0
         for k in range(nf):
-            e = base + off[c, k]
+            e = np.uint64(base + off[c, k])
             v = both[e, 0]
             fp += v * w_fp[c, k]
             fp_beam += both[e, 1] * w_fp[c, k]
             disc += v * w_disc[c, k]
         for k in range(nf, n_disc[c]):
-            disc += both[base + off[c, k], 0] * w_disc[c, k]
+            disc += both[np.uint64(base + off[c, k]), 0] * w_disc[c, k]
         got = fp * trans[r] + disc * scatter[r]
         got_beam = fp_beam * trans[r]
         for k in range(nf):
-            e = base + off[c, k]
+            e = np.uint64(base + off[c, k])
             w = raw_fp[c, k]
             both[e, 0] += w * (got - both[e, 0])
             both[e, 1] += w * (got_beam - both[e, 1])
@@ -76,34 +94,41 @@ def sweep_with_beam(both, centre, cls, off, w_fp, w_disc, raw_fp, n_fp, n_disc, 
 
 
 
-#: exp without a library call, so that the loop over a stencil's reads vectorises: exp(x) =
-#: exp(x / 256)^256, the Taylor series of exp(x / 256) to degree 11 (truncation < 1e-18 where
-#: |x| <= EXP_RANGE), squared 8 times (rounding grows to ~5e-14 relative). Its arguments are
-#: log(seen / SOFT_EPS + 1), between -log 2 and a little above -log(SOFT_EPS) ~ 20.7; a stencil
-#: with one outside +-EXP_RANGE takes numpy's exp instead.
-EXP_RANGE = 45.0
-_TAYLOR = tuple(1.0 / float(np.prod(np.arange(1, n + 1))) for n in range(12))
+#: exp without a library call, so that the loop over a stencil's reads vectorises: x = k log 2
+#: + r (k = round(x / log 2), log 2 in two parts so that r keeps its bits), |r| <= log(2) / 2,
+#: exp(r) = 1 + r q(r) with q of degree 9 (a least-squares fit to (exp(r) - 1) / r in relative
+#: error, within ~1.2e-15 of exp on that interval; exp(0) = 1 exactly, so an element left at 0
+#: reads exactly 0), and 2^k added to the exponent bits (int32, which AVX2 converts in vectors).
+#: Valid for |x| <= EXP_RANGE; its arguments are log(seen / SOFT_EPS + 1), between -log 2 and a
+#: little above -log(SOFT_EPS) ~ 20.7, and a stencil with one outside takes numpy's exp. (Before:
+#: exp(x / 256)^256 by a Taylor series and 8 squarings, 21 operations against 15, ~5e-14.)
+EXP_RANGE = 700.0
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01  # fdlibm's split of log 2
+_LN2_LO = 1.90821492927058770002e-10
+_EXP_Q = (1.000000000000005, 0.49999999999998396, 0.16666666666558433, 0.04166666666800964,
+          0.008333333384427637, 0.0013888888571469654, 0.00019841171675250057,
+          2.4801862495392674e-05, 2.763965108557281e-06, 2.750379661212136e-07)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _exp_in_range(x):
-    t = _TAYLOR
-    y = x * (1.0 / 256.0)
-    p = t[11]
-    p = p * y + t[10]
-    p = p * y + t[9]
-    p = p * y + t[8]
-    p = p * y + t[7]
-    p = p * y + t[6]
-    p = p * y + t[5]
-    p = p * y + t[4]
-    p = p * y + t[3]
-    p = p * y + t[2]
-    p = p * y + t[1]
-    p = p * y + t[0]
-    for _ in range(8):
-        p *= p
-    return p
+    k = np.floor(x * _LOG2E + 0.5)
+    r = (x - k * _LN2_HI) - k * _LN2_LO
+    c = _EXP_Q
+    q = c[9]
+    q = q * r + c[8]
+    q = q * r + c[7]
+    q = q * r + c[6]
+    q = q * r + c[5]
+    q = q * r + c[4]
+    q = q * r + c[3]
+    q = q * r + c[2]
+    q = q * r + c[1]
+    q = q * r + c[0]
+    p = 1.0 + r * q
+    bits = np.float64(p).view(np.int64) + (np.int64(np.int32(k)) << 52)
+    return np.int64(bits).view(np.float64)
 
 
 #: the soft sweep re-refers the stored log changes to the current depth when it has moved this
@@ -176,7 +201,7 @@ def _gather(state, base, off, c, start, count, j, m, q, cap, xs, ts, lo, hi):
     """Matrix ``j``'s undone change x and l - x for stencil entries start..count-1
     into ``xs``, ``ts``; returns the lowest and highest of the latter (with ``lo``, ``hi``)."""
     for k in range(start, count):
-        e = base + off[c, k]
+        e = np.uint64(base + off[c, k])
         x = min(state[e, m + j] * q, cap)
         t = state[e, j] - x
         xs[k] = x
@@ -228,7 +253,7 @@ def _seen_sum(ts, ss, w, c, count, in_range):
 def _write_full(state, base, off, c, count, j, m, xs, log_got, log_top, log_ratio, inv_q):
     """Matrix ``j``'s coverage-1 writes (stencil entries 0..count-1): no transcendental."""
     for k in range(count):
-        e = base + off[c, k]
+        e = np.uint64(base + off[c, k])
         a = min(log_got + xs[k], state[e, j] + log_ratio, log_top)
         state[e, m + j] += (a - state[e, j]) * inv_q
         state[e, j] = a
@@ -257,7 +282,7 @@ def _rim_logs(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, to
 @njit(cache=True, nogil=True, inline="always")
 def _write_rim(state, base, off, c, start, count, j, m, lg, inv_q):
     for k in range(start, count):
-        e = base + off[c, k]
+        e = np.uint64(base + off[c, k])
         state[e, m + j] += (lg[k] - state[e, j]) * inv_q
         state[e, j] = lg[k]
 
@@ -272,6 +297,13 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
     reference loop's exp((at - z) / h) per element, which it clips at exp(-40)). ``scratch``
     (SCRATCH_ROWS, widest stencil); ``value`` (ranks, 3) gets I_p, 0 and the light arriving at
     p."""
+    state, depth, centre, cls, off = (_borrowed(state), _borrowed(depth), _borrowed(centre),
+                                      _borrowed(cls), _borrowed(off))
+    w_fp, w_disc, raw_fp, n_fp, n_disc = (_borrowed(w_fp), _borrowed(w_disc), _borrowed(raw_fp),
+                                          _borrowed(n_fp), _borrowed(n_disc))
+    n_full, trans, scatter, value, scratch = (_borrowed(n_full), _borrowed(trans),
+                                              _borrowed(scatter), _borrowed(value),
+                                              _borrowed(scratch))
     n = centre.shape[0]
     sign = -1.0 if reverse else 1.0
     inv_h = 1.0 / soft_depth
@@ -309,6 +341,13 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
     """:func:`sweep_soft` over the light and the unscattered beam (``state`` (cells, 4)): the
     beam's Eq. 3 is T_p times its footprint mean. ``value`` gets I_p, D_p and the light
     arriving at p."""
+    state, depth, centre, cls, off = (_borrowed(state), _borrowed(depth), _borrowed(centre),
+                                      _borrowed(cls), _borrowed(off))
+    w_fp, w_disc, raw_fp, n_fp, n_disc = (_borrowed(w_fp), _borrowed(w_disc), _borrowed(raw_fp),
+                                          _borrowed(n_fp), _borrowed(n_disc))
+    n_full, trans, scatter, value, scratch = (_borrowed(n_full), _borrowed(trans),
+                                              _borrowed(scatter), _borrowed(value),
+                                              _borrowed(scratch))
     n = centre.shape[0]
     sign = -1.0 if reverse else 1.0
     inv_h = 1.0 / soft_depth
@@ -329,7 +368,7 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
         lo = 0.0
         hi = 0.0
         for k in range(nf):  # both matrices' footprint in one pass
-            e = base + off[c, k]
+            e = np.uint64(base + off[c, k])
             x0 = min(state[e, 2] * q, max_log_gain)
             x1 = min(state[e, 3] * q, max_log_gain)
             t0 = state[e, 0] - x0
@@ -350,7 +389,7 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
         l0, l1 = np.log(g0), np.log(g1)
         inv_q = 1.0 / q
         for k in range(nfu):  # both matrices' full-coverage writes in one pass
-            e = base + off[c, k]
+            e = np.uint64(base + off[c, k])
             a0 = min(l0 + xs0[k], state[e, 0] + log_ratio, log_top)
             a1 = min(l1 + xs1[k], state[e, 1] + log_ratio, log_top)
             state[e, 2] += (a0 - state[e, 0]) * inv_q
@@ -360,7 +399,7 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
         _rim_logs(ss0, xs0, ts0, raw_fp, c, nfu, nf, g0, l0, log_top, top, log_ratio, arg, lg0)
         _rim_logs(ss1, xs1, ts1, raw_fp, c, nfu, nf, g1, l1, log_top, top, log_ratio, arg, lg1)
         for k in range(nfu, nf):
-            e = base + off[c, k]
+            e = np.uint64(base + off[c, k])
             state[e, 2] += (lg0[k] - state[e, 0]) * inv_q
             state[e, 3] += (lg1[k] - state[e, 1]) * inv_q
             state[e, 0] = lg0[k]
