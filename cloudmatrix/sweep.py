@@ -443,7 +443,13 @@ def _class_tables(layout: Layout):
 #: Stencils of the last few class sets. A relight of the same cloud meets the same classes
 #: (radius keys and phases) frame after frame; only the flat offsets follow the matrix width.
 _STENCILS: dict = {}
-_STENCILS_KEPT = 8
+_STENCILS_KEPT = 4
+#: Each class's own stencil row (its live entries), for a set that misses: a turning light
+#: changes which phases are present, so a new set is mostly classes seen before. A row does not
+#: depend on the other classes of its set (:func:`_local_stencils`), so a set built from cached
+#: rows equals one built afresh, to the bit.
+_CLASS_ROWS: dict = {}
+_CLASS_ROWS_KEPT = 4096
 
 
 def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
@@ -453,10 +459,11 @@ def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     ox, oy = layout.offset(phases)
     reach = layout.reach(keys)
     # Keyed on everything the stencils are made of, so a changed layout rule cannot hit.
-    key = tuple(np.asarray(a).tobytes() for a in (r_fp, r_read, ox, oy, reach))
+    per_class = np.stack([r_fp, r_read, ox, oy, reach.astype(np.float64)], axis=1)
+    key = per_class.tobytes()
     local = _STENCILS.get(key)
     if local is None:
-        local = _local_stencils(layout, keys, phases)
+        local = _assembled(layout, keys, phases, [row.tobytes() for row in per_class])
         while len(_STENCILS) >= _STENCILS_KEPT:
             _STENCILS.pop(next(iter(_STENCILS), None), None)  # oldest; safe beside a thread
         _STENCILS[key] = local
@@ -466,9 +473,40 @@ def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     return off, wf, wd, n_fp, n_disc, raw_fp  # pads of ``off``: one matrix further
 
 
+def _assembled(layout, keys, phases, class_keys):
+    """:func:`_local_stencils` of a class set from the cached rows of its classes, computing
+    only the classes not seen before; arrays read-only (they are shared)."""
+    missing = [i for i, k in enumerate(class_keys) if k not in _CLASS_ROWS]
+    if missing:
+        dy, dx, wf, wd, n_fp, n_disc, raw_fp = _local_stencils(layout, keys[missing],
+                                                                 phases[missing])
+        for j, i in enumerate(missing):
+            n = n_disc[j]
+            _CLASS_ROWS[class_keys[i]] = (*(a[j, :n].copy() for a in (dy, dx, wf, wd, raw_fp)),
+                                          int(n_fp[j]))
+        while len(_CLASS_ROWS) > _CLASS_ROWS_KEPT:
+            _CLASS_ROWS.pop(next(iter(_CLASS_ROWS), None), None)
+    rows = [_CLASS_ROWS[k] for k in class_keys]
+    n_disc = np.array([len(r[0]) for r in rows], np.int64)
+    n_fp = np.array([r[5] for r in rows], np.int64)
+    width = int(n_disc.max())
+    columns = np.arange(width)[None, :] < n_disc[:, None]
+    local = [np.zeros((len(rows), width), np.int64) for _ in range(2)]
+    local += [np.zeros((len(rows), width)) for _ in range(3)]
+    for part, table in enumerate(local):
+        table[columns] = np.concatenate([r[part] for r in rows])
+    dy, dx, wf, wd, raw_fp = local
+    local = (dy, dx, wf, wd, n_fp, n_disc, raw_fp)
+    for a in local:
+        a.setflags(write=False)
+    return local
+
+
 def _local_stencils(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     """:func:`_stencil_tables` before the matrix width is known: each entry's (dy, dx) from the
-    centre element instead of its flat offset; arrays read-only (they are shared)."""
+    centre element instead of its flat offset. Each class's row (its first n_disc entries)
+    depends on that class alone: entries in the order of an exact distance sort (ties in raster
+    order, the same for any grid size), weights normalised by a sum in that order."""
     reach = int(layout.reach(keys).max())
     dy, dx = np.mgrid[-reach : reach + 1, -reach : reach + 1]
     dy, dx = dy.ravel(), dx.ravel()
@@ -481,30 +519,24 @@ def _local_stencils(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     in_fp, in_disc = w_fp > 0, w_disc > 0
     n_fp, n_disc = in_fp.sum(axis=1), in_disc.sum(axis=1)
     width = int(n_disc.max())
-    order = _footprint_then_ring(dist, by_phase, in_fp, in_disc & ~in_fp, width,
-                                 4 * reach * reach + 8)
+    order = _footprint_then_ring(dist, by_phase, in_fp, in_disc & ~in_fp, width)
     live = np.arange(width)[None, :] < n_disc[:, None]
     wf = np.take_along_axis(w_fp, order, axis=1) * live
     wd = np.take_along_axis(w_disc, order, axis=1) * live
-    wf /= wf.sum(axis=1, keepdims=True)
-    wd /= wd.sum(axis=1, keepdims=True)
+    wf /= np.cumsum(wf, axis=1)[:, -1:]  # in entry order: trailing pads change nothing
+    wd /= np.cumsum(wd, axis=1)[:, -1:]
     raw_fp = np.take_along_axis(w_fp, order, axis=1) * (np.arange(width)[None, :] < n_fp[:, None])
-    local = (dy[order], dx[order], wf, wd, n_fp, n_disc, raw_fp)
-    for a in local:
-        a.setflags(write=False)
-    return local
+    return dy[order], dx[order], wf, wd, n_fp, n_disc, raw_fp
 
 
-def _footprint_then_ring(dist, by_phase, in_fp, in_ring, width, big):
+def _footprint_then_ring(dist, by_phase, in_fp, in_ring, width):
     """Each class's stencil elements (rows of ``in_fp``, ``in_ring``): the footprint, then the
-    ring, each nearest first, ties by element index, padded with element 0 to ``width``. The
-    order of a stable argsort of ``category * big + distance`` per class (the ring's key rounded
-    the same way), sorted once per sub-element phase (``dist`` rows) instead of once per class."""
+    ring, each nearest first, ties by element index, padded with element 0 to ``width``. One
+    stable argsort of the distances per sub-element phase (``dist`` rows), not one per class."""
     near = np.argsort(dist, axis=1, kind="stable")[by_phase]
-    near_ring = np.argsort(big + dist, axis=1, kind="stable")[by_phase]
     rows = np.arange(len(by_phase))[:, None]
-    keep = np.concatenate([in_fp[rows, near], in_ring[rows, near_ring]], axis=1)
-    picked = np.concatenate([near, near_ring], axis=1)
+    keep = np.concatenate([in_fp[rows, near], in_ring[rows, near]], axis=1)
+    picked = np.concatenate([near, near], axis=1)
     r, c = np.nonzero(keep)
     order = np.zeros((len(by_phase), width), np.int64)
     order[r, (np.cumsum(keep, axis=1) - 1)[r, c]] = picked[r, c]

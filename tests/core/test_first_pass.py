@@ -133,6 +133,33 @@ def test_stencils_follow_ring_factor_and_scale_on_a_relit_cloud(kernel):
         assert_same(fast.intensity, ref.intensity)
 
 
+def test_a_turned_sun_reuses_the_class_rows_and_gets_the_same_tables():
+    """A sun turned by a degree meets a new set of stencil classes, mostly seen before: the set
+    is assembled from each class's cached row. It must equal the set built with no cache, to the
+    bit (catches a row that depends on the other classes of its set, e.g. weights normalised by
+    numpy's pairwise sum over rows padded to the set's width, and a row filed under the wrong
+    class); and a set missed with rows of other sizes in the cache must take the right ones."""
+    from cloudmatrix import layout, sweep
+
+    mb = shapes.cumulus(3000, seed=3)
+    cached = {}
+    for deg in (0.0, 1.0, 2.0, 40.0):
+        a = np.radians(deg)
+        sun = cm.DirectionalLight((0.35 * np.cos(a) - 0.25 * np.sin(a),
+                                   0.35 * np.sin(a) + 0.25 * np.cos(a), -1.0))
+        lay = layout.make_layout(mb.centers, mb.radii, sun, 0.05, 0.3, 0.1)
+        cached[deg] = sweep._class_tables(lay)
+        sweep._STENCILS.clear()
+        sweep._CLASS_ROWS.clear()
+        fresh = sweep._class_tables(lay)
+        if deg == 2.0:
+            sweep._class_tables(layout.make_layout(mb.centers, 1.7 * mb.radii, sun, 0.05,
+                                                   0.3, 0.1))  # other radii: other rows
+        assert np.array_equal(cached[deg][0], fresh[0])
+        for got, want in zip(cached[deg][1], fresh[1], strict=True):
+            assert np.array_equal(got, want)
+
+
 def test_tiny_footprints_and_huge_scale_factor(kernel):
     mb = shapes.box(600, seed=5)
     fast, ref = both(mb, [SUN], kernel, ambient=SKY, scale=0.01)  # footprints below one element
