@@ -136,8 +136,10 @@ def _quantise(radius_elements: np.ndarray, cap: float = MAX_FOOTPRINT) -> np.nda
 
 def _processing_order(distance, x, y, radii) -> np.ndarray:
     """Nearest first; ties broken by position and size so input order never matters."""
-    order = np.argsort(distance, kind="stable")  # 4x cheaper than lexsort; the same order
-    if len(order) and (np.diff(distance[order]) > 0).all():  # when no two distances tie
+    # 4x cheaper than lexsort and the same order when no two distances tie (then any sort
+    # gives it, so not the stable one: ~0.9 of its time); ties take the lexsort.
+    order = np.argsort(distance)
+    if len(order) and (np.diff(distance[order]) > 0).all():
         return order
     return np.lexsort((radii, y, x, distance))
 

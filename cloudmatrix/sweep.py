@@ -413,9 +413,25 @@ def _log_light(m):
     return np.log1p(np.asarray(m, DTYPE) / SOFT_EPS)
 
 
+#: _full_coverage_counts of the cached class sets' tables: id(raw_fp) -> (raw_fp, counts)
+_FULL_COUNTS: dict = {}
+
+
 def _full_coverage_counts(raw_fp, n_fp):
     """Per class, how many leading footprint entries have coverage 1 (the soft kernels write
-    those without a log)."""
+    those without a log); kept for the last few tables (a set cache hit returns the same
+    read-only ``raw_fp``)."""
+    hit = _FULL_COUNTS.get(id(raw_fp))
+    if hit is not None and hit[0] is raw_fp:
+        return hit[1]
+    counts = _leading_full(raw_fp, n_fp)
+    while len(_FULL_COUNTS) >= _STENCILS_KEPT:
+        _FULL_COUNTS.pop(next(iter(_FULL_COUNTS), None), None)
+    _FULL_COUNTS[id(raw_fp)] = (raw_fp, counts)
+    return counts
+
+
+def _leading_full(raw_fp, n_fp):
     past = np.arange(raw_fp.shape[1] + 1)[None, :] >= n_fp[:, None]  # a column past every row
     partial = np.pad(raw_fp != 1.0, ((0, 0), (0, 1))) | past
     return np.argmax(partial, axis=1).astype(np.int64)
