@@ -44,14 +44,18 @@ TO_EYE = np.array([0.0, -1.0, 0.0])  # the study camera looks along +Y
 # ----------------------------------------------------------------------------- ground truth
 
 
-def load_truth() -> dict:
-    """{(cloud, sun): (rgba, meta)}: the highest-spp cached Mitsuba image per cloud and sun."""
+def load_truth(width: int | None = None) -> dict:
+    """{(cloud, sun): (rgba, meta)}: the highest-spp cached Mitsuba image per cloud and sun
+    (of that image width when ``width`` is given: the study's 256 px or issue 14's 128 px)."""
     out = {}
     for js in sorted(glob.glob(os.path.join(cache.CACHE_DIR, "mitsuba", "*.json"))):
         with open(js) as f:
             meta = json.load(f)
         sp = meta["spec"]
-        if sp["camera"]["ortho_width"] is None or sp.get("sky") or sp["g"] != 0.85:
+        cam = sp["camera"]
+        if cam["ortho_width"] is None or sp.get("sky") or sp["g"] != 0.85:
+            continue
+        if width is not None and cam["width"] != width:
             continue
         key = (sp["cloud"], sp["sun_name"])
         if key not in out or meta["spp"] > out[key][1]["spp"]:
@@ -85,14 +89,14 @@ def metaballs(name: str) -> cm.Metaballs:
     return cm.Metaballs(c.centers, c.radii, density=c.density, albedo=0.99)
 
 
-def camera(name: str) -> cm.Camera:
-    cam = scene.study_camera(make_cloud(name))
+def camera(name: str, width: int = 256) -> cm.Camera:
+    cam = scene.study_camera(make_cloud(name), width=width)
     return cm.Camera(cam.position, cam.look_at, cam.up, width=cam.width, height=cam.height,
                      ortho_width=cam.ortho_width)
 
 
 def unit_phase_images(name, sun, *, scale, forward_fraction, ring_factor, sample_depth=1.0,
-                      method="fast", intensity=None, pixel_size=None):
+                      method="fast", intensity=None, pixel_size=None, width=256, **first_pass_kw):
     """CloudMatrix images with phase 1 and no gain: (all light, the unscattered beam only), in
     physical units (per steradian), plus the first-pass and composite times (s).
     ``intensity`` (N,) replaces the first pass (baselines; then both images are the same)."""
@@ -102,12 +106,12 @@ def unit_phase_images(name, sun, *, scale, forward_fraction, ring_factor, sample
     t0 = time.perf_counter()
     res = cm.first_pass(mb, [light], pixel_size=pixel, scale=scale, method=method, direct=True,
                         forward_fraction=forward_fraction, ring_factor=ring_factor,
-                        sample_depth=sample_depth)
+                        sample_depth=sample_depth, **first_pass_kw)
     t1 = time.perf_counter()
     part = res.parts[0]
     if intensity is not None:
         part.rgb = part.direct = np.repeat(intensity[:, None], 3, axis=1).astype(np.float32)
-    cam = camera(name)
+    cam = camera(name, width)
     total = cm.composite(mb, res, cam, colours=part.rgb * mb.albedo[:, None])
     t2 = time.perf_counter()
     beam = cm.composite(mb, res, cam, colours=part.direct * mb.albedo[:, None])
@@ -463,12 +467,105 @@ def chart(rows, path):
     fig.savefig(path)
 
 
+# ----------------------------------------------------------------------------- issue 14's set
+
+#: The 128-px set's training clouds (docs/references.md, "Issue 14 set"); TEST stays the test.
+REFIT_TRAIN = ("cumulus_a", "thin")
+#: The first passes the refit compares: the shipped one before the detail fix, and after it.
+FIRST_PASSES = {"before the detail fix": dict(exact_mass=False, own_layer=False),
+                "after the detail fix": dict(exact_mass=True, own_layer=True)}
+
+
+def split_bases(truth, clouds, width, first_pass_kw) -> dict:
+    """{(cloud, sun): (total, beam, truth) block vectors} of the shipped first pass
+    (``PHYSICAL_FIRST_PASS`` without a sky, scale 0.5, the study's pixel size) for every cached
+    image of those clouds."""
+    out = {}
+    for name, sun in sorted(k for k in truth if k[0] in clouds):
+        total, beam, _, _ = unit_phase_images(name, sun, scale=0.5, forward_fraction=None,
+                                              ring_factor=None, width=width, **first_pass_kw)
+        out[(name, sun)] = block_vectors(total, beam, truth[(name, sun)][0])
+    return out
+
+
+def split_errors(bases, g, gain) -> dict:
+    """Block error per image of the split model (direct lobe 0.85, diffuse lobe g and gain)."""
+    return {k: float(np.abs(hg(0.85, k[1]) * b + gain * hg(g, k[1]) * (t - b) - r).mean()
+                     / r.mean()) for k, (t, b, r) in bases.items()}
+
+
+def fit_split(bases, objective) -> tuple[float, float]:
+    """(diffuse g, diffuse gain) minimising ``objective`` (errors -> float): g on a 0.05 grid,
+    the gain on a log grid, refined once (fit_phase_gain's grids)."""
+    best = (np.inf, 0.0, 1.0)
+    for g in np.arange(0.0, 0.91, 0.05):
+        for gain in np.geomspace(0.02, 50, 141):
+            best = min(best, (objective(split_errors(bases, g, gain)), float(g), float(gain)))
+    _, g, gain = best
+    for fine in np.geomspace(gain / 1.05, gain * 1.05, 25):
+        best = min(best, (objective(split_errors(bases, g, fine)), g, float(fine)))
+    return best[1], best[2]
+
+
+#: How the refit weighs the training images: the shipped preset's rule (the worst of
+#: cumulus_a's suns) and issue 14's (the worst training image + 0.1 x the mean, both clouds).
+OBJECTIVES = {
+    "worst cumulus_a sun": lambda e: max(v for k, v in e.items() if k[0] == "cumulus_a"),
+    "worst training image + 0.1 mean": lambda e: max(e.values()) + 0.1 * float(np.mean(
+        list(e.values()))),
+}
+
+
+def summary(errors) -> dict:
+    """Mean and worst over the images, and the mean per sun over the clouds."""
+    per = {}
+    for (_, sun), e in errors.items():
+        per.setdefault(sun, []).append(e)
+    return dict(mean=float(np.mean(list(errors.values()))), worst=float(max(errors.values())),
+                images=len(errors), per_sun={s: float(np.mean(v)) for s, v in per.items()})
+
+
+def refit(width: int = 128, out: str | None = None, log=print) -> dict:
+    """Issue 14's set: the split model's diffuse g and gain refitted on the training clouds for
+    the first pass before and after the detail fix, each scored on the test clouds (cumulus_b,
+    cumulus_c: every cached sun), with the shipped constants beside them."""
+    truth = load_truth(width)
+    log(f"{len(truth)} cached {width}-px images: "
+        + ", ".join(f"{c} {sum(k[0] == c for k in truth)}" for c in (*REFIT_TRAIN, *TEST)))
+    shipped = cm.presets.PHYSICAL_PHASE
+    report = {}
+    for label, kw in FIRST_PASSES.items():
+        train = split_bases(truth, REFIT_TRAIN, width, kw)
+        test = split_bases(truth, TEST, width, kw)
+        rows = {"shipped": (shipped.diffuse_g, shipped.diffuse_gain)}
+        for name, objective in OBJECTIVES.items():
+            rows[f"refit: {name}"] = fit_split(train, objective)
+        for name, (g, gain) in rows.items():
+            res = dict(diffuse_g=g, diffuse_gain=gain, train=summary(split_errors(train, g, gain)),
+                       test=summary(split_errors(test, g, gain)))
+            report[f"{label}, {name}"] = res
+            log(f"{label:<22} {name:<36} g={g:.2f} gain={gain:5.2f}  train mean "
+                f"{res['train']['mean']:.3f} worst {res['train']['worst']:.3f}  test mean "
+                f"{res['test']['mean']:.3f} worst {res['test']['worst']:.3f} "
+                f"({res['test']['images']} images)")
+    if out:
+        with open(out, "w") as f:
+            json.dump(report, f, indent=1)
+    return report
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="docs")
     ap.add_argument("--fit-only", action="store_true")
     ap.add_argument("--suns", nargs="*", help="a subset of the sun directions")
+    ap.add_argument("--refit", type=int, metavar="WIDTH",
+                    help="only the split model's refit on issue 14's set of this width (128), "
+                         "before and after the detail fix; writes OUT/refit.json")
     args = ap.parse_args(argv)
+    if args.refit:
+        refit(args.refit, os.path.join(args.out, "refit.json"))
+        return
     run(args.out, args.fit_only, args.suns)
 
 

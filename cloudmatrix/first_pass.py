@@ -14,7 +14,8 @@ from .light_gradient import light_gradients
 from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction, luminance, peak_optical_depth
-from .sweep import DTYPE, FastPlan, LoopPlan, reference_sweep
+from .own_layer import hidden_depth
+from .sweep import DTYPE, FastPlan, LoopPlan, footprint_area, reference_sweep
 
 METHODS = ("fast", "reference")
 #: How the ambient sky reaches the metaballs (first_pass's ``sky``): "supplement" = the paper's
@@ -129,6 +130,8 @@ def first_pass(
     order_softness: float = ORDER_SOFTNESS,
     sky: str = "supplement",
     sky_order_softness: float | None = None,
+    exact_mass: bool = False,
+    own_layer: bool = False,
 ) -> FirstPassResult:
     """Light every metaball by the recording-matrix method.
 
@@ -159,6 +162,15 @@ def first_pass(
     sky_order_softness: ``order_softness`` for the ambient sweep (default: ``order_softness``).
     0 makes the sky's sweep ~3x cheaper (a relight ~25 %) but lets its light jump where
     neighbours trade places (docs/algorithm.md, "Smooth under a turning light").
+    exact_mass: each metaball's extinction ratio spreads its column mass over its footprint as
+    drawn on the matrix (its discrete, anti-aliased area), not over the disc: the optical depth
+    the matrix carries is then the same at every metaball size (False: e from the disc, the
+    quantised footprint's area error comes through).
+    own_layer: each metaball's light is taken in its middle (half its own write), with the part
+    of its neighbours' columns nearer the light that the soft order hides from it added to its
+    sample (:mod:`cloudmatrix.own_layer`; not to the matrix; nothing with ``order_softness=0``).
+    Both off by default (the paper's Eq. 3); on in ``presets.PHYSICAL_FIRST_PASS``:
+    docs/algorithm.md, "The light does not depend on the metaball size".
     """
     t_start = time.perf_counter()
     if not isinstance(metaballs, Metaballs):
@@ -203,8 +215,7 @@ def first_pass(
         return FirstPassResult(empty, [], None if ambient is None else empty, (0, 0),
                                pixel_size / scale, method, float(forward_fraction),
                                {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0}, kernel)
-    trans = 1.0 - metaballs.extinction
-    scatter = metaballs.extinction * metaballs.albedo * forward_fraction
+    optics = _Optics(metaballs, float(forward_fraction), exact_mass, own_layer)
     median_radius = float(np.median(metaballs.radii))
     soft_depth = order_softness * median_radius
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
@@ -220,17 +231,21 @@ def first_pass(
         elem = _element_size(light, metaballs, pixel_size, scale)
         layout = make_layout(metaballs.centers, metaballs.radii, light, elem, ring_factor,
                              soft_depth)
+        trans, scatter = optics.sweep_terms(layout)
         sweeper = _Sweeper(layout, trans, scatter, kernel)
+        own, own_beam = optics.sample_factor(layout, _travel(light, metaballs.centers))
         t1 = time.perf_counter()
         matrix = _uniform(layout)
         beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
         value = sweeper.run(matrix, direct=beam, final=(True, False))  # the beam's is not kept
         if beam is None:
             beam_value = None
+            value = value * own
         else:  # take the light sample_depth of the way through each metaball
             value, beam_value, arriving = value
-            value = arriving + sample_depth * (value - arriving)
-            beam_value = beam_value * (sample_depth + (1 - sample_depth) / np.maximum(trans, 1e-12))
+            value = arriving + sample_depth * (value * own - arriving)
+            beam_value = beam_value * (sample_depth * own_beam
+                                       + (1 - sample_depth) / np.maximum(trans, 1e-12))
         value = value * _falloff(light, metaballs)
         t2 = time.perf_counter()
         timings["setup"] += (t1 - t0) * 1e3
@@ -252,13 +267,14 @@ def first_pass(
             frac = np.divide(d, value, out=np.zeros(n), where=value > 0)
             parts[i].direct = (part_rgb * np.clip(frac, 0, 1)[:, None]).astype(np.float32)
         if dominant is None and isinstance(light, DirectionalLight):
+            sweeper.layout_axis = light.direction
             dominant = (sweeper, matrix, light.strength, value / _falloff(light, metaballs))
 
     ambient_rgb = None
     if ambient is not None:
         t0 = time.perf_counter()
-        sky_sweep = _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size, scale,
-                                 ring_factor, kernel, sky_order_softness * median_radius)
+        sky_sweep = _sky_sweeper(metaballs, dominant, optics, pixel_size, scale, ring_factor,
+                                 kernel, sky_order_softness * median_radius)
         if sky == "transmitted":
             ambient_rgb = _transmitted_sky(ambient, sky_sweep, n)
         else:
@@ -277,28 +293,83 @@ def first_pass(
     )
 
 
+class _Optics:
+    """What each light's sweep needs of the metaballs' optics: the footprint transmittance and
+    forward-scattered share per metaball (``exact_mass``: from the footprint's discrete area),
+    and the factor the own layer puts on each metaball's sample (``own_layer``)."""
+
+    def __init__(self, metaballs, forward_fraction, exact_mass, own_layer):
+        self.mb, self.forward, self.exact, self.own = (metaballs, forward_fraction, exact_mass,
+                                                       own_layer)
+        self.half = -np.log1p(-metaballs.extinction)  # tau0 / 2, the old e's optical depth
+        self.tau0 = 2.0 * self.half
+        self._mean = {}
+
+    def mean_depth(self, layout) -> np.ndarray:
+        """The optical depth a metaball's write puts on its footprint: its column mass over the
+        area the footprint covers on the matrix (mass exact), or tau0 / 2 (the disc's mean)."""
+        if not self.exact:
+            return self.half
+        key = id(layout)
+        if key not in self._mean:
+            disc = np.pi * layout.radius_elements**2
+            self._mean[key] = (layout, self.half * disc / footprint_area(layout))
+        return self._mean[key][1]
+
+    def sweep_terms(self, layout):
+        """(T_p, S_p) of Eq. 3 for this layout. With ``exact_mass``, S_p is Eq. 3 integrated over
+        the footprint's optical depth tau: T_p + S_p = exp(-(1 - albedo r) tau), the light a
+        forward-scattering medium keeps whether tau comes in one metaball or in many."""
+        tau = self.mean_depth(layout)
+        trans = np.exp(-tau)
+        if self.exact:
+            return trans, np.exp(-(1.0 - self.mb.albedo * self.forward) * tau) - trans
+        return trans, (1.0 - trans) * self.mb.albedo * self.forward
+
+    def sample_factor(self, layout, axis, reverse=False, soft_depth=None):
+        """(light, beam) factors on each metaball's sample for what it misses: the own half
+        column beyond the write's mean depth and the neighbours' hidden columns
+        (:func:`cloudmatrix.own_layer.hidden_depth`), for the sweep along ``axis`` (reversed:
+        away from the light) with the soft depth given (default the layout's). The beam loses
+        exp(-missed); the light, whose forward-scattered share stays on the path, exp(-(1 -
+        albedo r) missed) with ``exact_mass`` (as its Eq. 3). (1, 1) without ``own_layer``."""
+        if not self.own:
+            return 1.0, 1.0
+        h = layout.soft_depth if soft_depth is None else soft_depth
+        axis = -np.asarray(axis) if reverse else axis
+        hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h)
+        missed = hidden - 0.5 * self.mean_depth(layout)  # the sample: the middle of its write
+        kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
+        return np.exp(-kept * missed), np.exp(-missed)
+
+
 class _SkySweep(NamedTuple):
-    """The sweep the sky uses: its sweeper, its soft depth, and each metaball's light from the
-    near side of its axis (per unit strength)."""
+    """The sweep the sky uses: its sweeper, its soft depth, each metaball's light from the
+    near side of its axis (per unit strength) and the own-layer factor of its reverse sweep."""
 
     sweeper: _Sweeper
     soft_depth: float
     toward_sun: np.ndarray
+    far_factor: np.ndarray | float
 
 
-def _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size, scale, ring_factor, kernel,
+def _sky_sweeper(metaballs, dominant, optics, pixel_size, scale, ring_factor, kernel,
                  soft_depth) -> _SkySweep:
     """The sky's axis: the dominant sun's sweep and what it gave, or without a sun a sweep from
     straight above of its own."""
     if dominant is not None:
         sweeper, _matrix, _strength, value = dominant
-        return _SkySweep(sweeper, soft_depth, value)
-    sky = DirectionalLight(SKY_DIRECTION)
-    layout = make_layout(metaballs.centers, metaballs.radii, sky, pixel_size / scale,
-                         ring_factor, soft_depth)
-    sweeper = _Sweeper(layout, trans, scatter, kernel)
-    value = sweeper.run(_uniform(layout), final=(False, False))
-    return _SkySweep(sweeper, soft_depth, value)
+        axis = sweeper.layout_axis
+    else:
+        sky = DirectionalLight(SKY_DIRECTION)
+        layout = make_layout(metaballs.centers, metaballs.radii, sky, pixel_size / scale,
+                             ring_factor, soft_depth)
+        sweeper = _Sweeper(layout, *optics.sweep_terms(layout), kernel)
+        axis = sky.direction
+        value = sweeper.run(_uniform(layout), final=(False, False))
+        value = value * optics.sample_factor(layout, axis)[0]
+    far = optics.sample_factor(sweeper.layout, axis, reverse=True, soft_depth=soft_depth)[0]
+    return _SkySweep(sweeper, soft_depth, value, far)
 
 
 def _uniform(layout) -> np.ndarray:
@@ -313,7 +384,7 @@ def _transmitted_sky(ambient, sky_sweep: _SkySweep, n) -> np.ndarray:
         return np.zeros((n, 3))
     sweeper = sky_sweep.sweeper
     far = sweeper.run(_uniform(sweeper.layout), reverse=True, soft_depth=sky_sweep.soft_depth,
-                      final=(False, False))
+                      final=(False, False)) * sky_sweep.far_factor
     return (0.5 * (np.asarray(sky_sweep.toward_sun) + far))[:, None] * ambient.rgb
 
 
@@ -332,7 +403,7 @@ def _ambient(ambient, dominant, sky_sweep: _SkySweep, total_lum) -> np.ndarray:
         _sweeper, matrix, strength, _value = dominant
         diff = (np.maximum(s_amb - strength * matrix, 0.0) / s_amb).astype(DTYPE)
         value = sky_sweep.sweeper.run(diff, reverse=True, soft_depth=sky_sweep.soft_depth,
-                                      final=(False, False))
+                                      final=(False, False)) * sky_sweep.far_factor
     room = np.maximum(1.0 - total_lum / s_amb, 0.0)
     return np.minimum(value, room)[:, None] * ambient.rgb
 

@@ -58,6 +58,7 @@ class Layout:
     distance: np.ndarray     # (N,) distance to the light plane (sun) or the light (point)
     element_size: float      # world units (sun) or tangent units at unit distance (point)
     soft_depth: float = 0.0  # world units over which a nearer metaball's shadow fades in (0: sharp)
+    radius_elements: np.ndarray | None = None  # (N,) footprint radius in elements, not quantised
 
     @property
     def center_flat(self) -> np.ndarray:
@@ -160,7 +161,7 @@ def directional_layout(centers, radii, light: DirectionalLight, element_size, ri
     key = _quantise(radii / element_size)
     none = np.empty(0, np.int64)
     lay = Layout((0, 0), none, none, none, key, ring_factor, none, depth, element_size,
-                 float(soft_depth))
+                 float(soft_depth), radii / element_size)
     reach = lay.reach() + 1.0
     # Anchored to the cloud itself, so moving the cloud moves the grid with it.
     x0 = np.min(x - reach) if len(x) else 0.0
@@ -206,7 +207,8 @@ def point_layout(centers, radii, light: PointLight, element_size, ring_factor, s
     h = 2.0 / res
     key = _quantise(radii / depth / h, MAX_FOOTPRINT_POINT)
     none = np.empty(0, np.int64)
-    lay = Layout((0, 0), none, none, none, key, ring_factor, none, dist, h, float(soft_depth))
+    lay = Layout((0, 0), none, none, none, key, ring_factor, none, dist, h, float(soft_depth),
+                 radii / depth / h)
     margin = int(np.max(lay.reach())) + 1 if n else 1
     pad = res + 2 * margin
     _check_size(6 * pad, pad, f"cube face {res} elements")

@@ -13,9 +13,12 @@ from .composite import SplitPhase
 #: first_pass keywords of the model: the paper's first pass with its grounded defaults (forward
 #: fraction from HG g = 0.85 in a 15-degree cone, ring tan 15 deg), the unscattered beam tracked
 #: for pass two; an ambient sky added as the light it sends through the cloud ("transmitted":
-#: exact for thin media, which the paper's capped supplement leaves unlit by the sky).
+#: exact for thin media, which the paper's capped supplement leaves unlit by the sky); each
+#: metaball's column mass exact on the matrix and its light taken in its middle with its own
+#: layer's overlap, so the light does not depend on the metaball size (docs/algorithm.md).
 PHYSICAL_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth": 1.0,
-                       "direct": True, "sky": "transmitted"}
+                       "direct": True, "sky": "transmitted", "exact_mass": True,
+                       "own_layer": True}
 
 #: its pass two: the unscattered beam with the medium's HG lobe (g = 0.85), the scattered light
 #: with a broader lobe and the gain that makes up for the light Eq. 3 drops out of the beam

@@ -421,6 +421,13 @@ def _full_coverage_counts(raw_fp, n_fp):
     return np.argmax(partial, axis=1).astype(np.int64)
 
 
+def footprint_area(layout: Layout) -> np.ndarray:
+    """Each metaball's footprint area on the matrix, in elements: the sum of its elements'
+    coverage (the centre element counts in full), what its write spreads its column mass over."""
+    cls, tables = _class_tables(layout)
+    return tables[5].sum(axis=1)[cls]
+
+
 def _class_tables(layout: Layout):
     """Each metaball's stencil class (footprint radius key and sub-element phase) in input order,
     and the classes' tables (:func:`_stencil_tables`). Refuses a first pass that would touch

@@ -36,26 +36,23 @@ def _lit(mb, sun):
                          **cm.presets.PHYSICAL_FIRST_PASS)
 
 
-def _beam_at_depth(spacing, depth):
-    """Mean unscattered beam (1 = the sun) at the slab's metaballs whose cell ends ``depth``
-    below the top (sun straight down), away from the sides."""
-    mb = _lattice(spacing, lambda c: np.ones(len(c), bool))
-    res = _lit(mb, cm.DirectionalLight((0, 0, -1)))
-    z = mb.centers[:, 2]
-    below = 2.0 - (z - spacing / 2)  # depth of the cell's bottom
-    core = (np.abs(mb.centers[:, :2]) < 1).all(1) & (np.abs(below - depth) < 0.51 * spacing)
-    return float(res.parts[0].direct[core, 0].mean())
+def _beam_at_depth(spacing, depth, **kw):
+    """Unscattered beam (1 = the sun) ``depth`` below the slab's top (sun straight down), away
+    from the sides: the layers' mean beams at their centres, interpolated in log."""
+    beam, centre_depth, _, _ = _layer_beams(spacing, **kw)
+    return float(np.exp(np.interp(depth, centre_depth, np.log(beam))))
 
 
-@pytest.mark.xfail(strict=True, reason="the sweep's attenuation depends on the metaball size "
-                   "(measured: 0.391 at spacing 0.5, 0.229 at 0.25; exp(-1.5) = 0.223)")
 def test_light_through_a_slab_does_not_depend_on_the_spacing():
     """The unscattered beam one unit into a uniform slab (optical depth 1.5): the same with
-    metaballs of radius 0.5 and 0.25 (10 %); catches a sweep whose per-metaball attenuation
-    does not add up to the medium's optical depth at every metaball size (the two causes
-    measured: docs/algorithm.md, "Still open: the light depends on the metaball size")."""
+    metaballs of radius 0.5 and 0.25 (10 %), and Beer-Lambert's (10 %). Catches a sweep whose
+    per-metaball attenuation does not add up to the medium's optical depth at every metaball
+    size: before the fix 0.282 and 0.185 (exp(-1.5) = 0.223): a metaball saw none of its own
+    layer and the quantised footprint's area changed the optical depth the matrix carried
+    (docs/algorithm.md, "The light does not depend on the metaball size")."""
     coarse, fine = _beam_at_depth(0.5, 1.0), _beam_at_depth(0.25, 1.0)
     assert coarse == pytest.approx(fine, rel=0.1), (coarse, fine, np.exp(-DENSITY))
+    assert fine == pytest.approx(np.exp(-DENSITY), rel=0.1), (fine, np.exp(-DENSITY))
 
 
 def _layer_beams(spacing, **kw):
@@ -98,21 +95,34 @@ def test_column_write_bound_matches_the_reference_loop(kernel):
     assert fast.kernel == kernel
     ref = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
                         scale=SCALE, method="reference", **cm.presets.PHYSICAL_FIRST_PASS)
-    np.testing.assert_allclose(fast.parts[0].scalar, ref.parts[0].scalar, rtol=1e-9, atol=1e-12)
+    # atol 1e-10 of the incident light: the soft kernel's log domain rounds to ~1e-9 relative
+    # (4e-11 absolute here) where the light has fallen to a few percent
+    np.testing.assert_allclose(fast.parts[0].scalar, ref.parts[0].scalar, rtol=1e-9, atol=1e-10)
     np.testing.assert_allclose(fast.parts[0].matrix, ref.parts[0].matrix, rtol=1e-9, atol=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason="the soft order hides a metaball's own layer: first "
-                   "layer 0.788 / 0.887 at spacing 0.5 / 0.25, exact at the centre 0.687 / 0.829 "
-                   "(docs/algorithm.md, 'Still open: the light depends on the metaball size')")
 @pytest.mark.parametrize("spacing", [0.25, 0.5])
 def test_the_top_layer_is_lit_as_deep_as_its_centre(spacing):
     """The slab's top layer of metaballs: the beam equals exp(-density x centre depth) within
-    5 %. Pins the first of the two causes of the spacing dependence: each metaball sees none of
-    its equal-depth neighbours (the soft order), whose Gaussians put half their column above
-    its centre, so the top layer gets exp(-density spacing / pi) whatever its overlap."""
+    5 % (now 0.818 / 0.669 at spacing 0.25 / 0.5, exact 0.829 / 0.687). Catches the first of
+    the two causes of the spacing dependence: each metaball saw none of its equal-depth
+    neighbours (the soft order), whose Gaussians put half their column above its centre, so
+    the top layer got exp(-density spacing / pi) whatever its overlap (0.887 / 0.788)."""
     beam, depth, _, _ = _layer_beams(spacing)
     assert beam[0] == pytest.approx(np.exp(-DENSITY * depth[0]), rel=0.05)
+
+
+@pytest.mark.parametrize("spacing", [0.25, 0.5])
+def test_the_first_layers_follow_beer_lambert(spacing):
+    """The beam at the centres of the slab's layers down to optical depth 2 is Beer-Lambert's
+    within 12 %. Catches the second cause: the quantised footprint's area set the optical
+    depth a layer put on the matrix (radius 1.16 elements drawn as 1.25: +17 % area, so a
+    layer's optical depth 0.45 instead of 0.375 at spacing 0.25). Errors before: -19 % / +33 %
+    at spacing 0.25 / 0.5; with the own layer alone (``exact_mass=False``) -26 % / +13 %, with
+    the exact mass alone (``own_layer=False``) +15 % / +24 %; with both within 7 %."""
+    beam, depth, _, _ = _layer_beams(spacing)
+    near = DENSITY * depth <= 2.0
+    np.testing.assert_allclose(beam[near], np.exp(-DENSITY * depth[near]), rtol=0.12)
 
 
 def _face_brightness(spacing):
@@ -126,10 +136,11 @@ def _face_brightness(spacing):
     return float(window[..., :3].mean()), float(window[..., 3].min())
 
 
-@pytest.mark.xfail(strict=True, reason="the finer lattice renders darker: 0.2588 -> 0.2488 (-3.8 %)")
 def test_a_slab_renders_alike_at_two_spacings():
     """The slab's top face rendered by the core compositor with the shipped model at lattice
-    spacing 0.5 and 0.25: the same mean brightness within 3 % (the budget test's criterion)."""
+    spacing 0.5 and 0.25: the same mean brightness within 3 % (the budget test's criterion).
+    Before the detail fix the finer lattice rendered 3.8 % darker (0.2588 -> 0.2488); now
+    0.2381 -> 0.2336 (-1.9 %)."""
     (b1, a1), (b2, a2) = _face_brightness(0.5), _face_brightness(0.25)
     assert min(a1, a2) > 0.99  # the window sees the face only
     assert b2 == pytest.approx(b1, rel=0.03), (b1, b2)

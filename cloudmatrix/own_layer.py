@@ -1,0 +1,242 @@
+"""The light a metaball's own sample misses: its own layer (docs/algorithm.md, "The light does
+not depend on the metaball size").
+
+The sweep gives each metaball the light its footprint reads times its own transmittance. Two
+things make that depend on the metaball size, and both are corrected here, outside the sweep
+(the sweep's matrix, what the metaballs further on read, is not changed):
+
+- **Its own layer.** The soft order hides a writer at equal depth completely, so a metaball sees
+  none of the neighbours beside it, whose Gaussians put half their column above its centre. Its
+  sample gets, per neighbour j, j's column optical depth at its centre (``tau0_j exp(-d^2 /
+  (2 sigma_j^2))``, d the lateral distance) times the share of it that lies nearer the light and
+  the soft order hides: ``Phi(dz / sigma_j) - (1 - exp(-dz / h))`` (the second term only for dz >
+  0, j nearer the light by dz; h the soft depth). The sum over neighbours is clamped at >= 0
+  (the term only adds what the order hides). Continuous in the light direction and the same in
+  any processing order.
+- **Its own half column.** The write spreads the metaball's column mass over its discrete
+  footprint (mean optical depth ``tau_mean``, mass exact on the matrix); at its centre it lies
+  ``tau0 / 2`` deep in itself, so its sample gets ``tau0 / 2 - tau_mean`` more.
+
+The neighbour pairs (all j within PAIR_RADII of j's radius) are found once per cloud and kept
+(:data:`_PAIRS`, like light_gradient's geometry), so a relight pays one pass over the pairs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import kernels
+from .light_gradient import _first, _grid, _reach
+
+#: A pair counts within PAIR_RADII sqrt(r_i^2 + r_j^2) (1.7 radii for equal ones: the writer's
+#: column averaged over the reader's footprint is exp(-2.9) of its peak there), faded out over
+#: the last TAPER of that distance so that a pair coming into reach as a cloud moves does not
+#: jump.
+PAIR_RADII = 1.2
+TAPER = 0.2
+#: Exponents below -this count as exp(-EXP_FLOOR) ~ 3e-20 (the compiled loop's exp is valid to
+#: +-45, :func:`cloudmatrix._numba_sweep._exp_in_range`).
+EXP_FLOOR = 44.0
+#: Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7): erf(x) = 1 - poly(t) exp(-x^2), t = 1 / (1 +
+#: P x), x >= 0; the same in the NumPy path and the compiled loop.
+_ERF_P = 0.3275911
+_ERF_A = (0.254829592, -0.284496736, 1.421413741, -1.453152027, 1.061405429)
+
+
+def _pairs_loop(centers, radii, ijk, dims, reach, first, order, src, dst, limit):
+    """Pairs (writer, reader) with |c_i - c_j|^2 < limit^2 (r_i^2 + r_j^2), each metaball s
+    searching the cells within 2 r_s: it emits (s, c) for every candidate c and (c, s) where c's
+    own search misses s (|x| >= 2 r_c); arrays sorted by cell as light_gradient's. Returns the
+    count, -1 when ``src`` is too short."""
+    p = 0
+    for s in range(centers.shape[0]):
+        k = reach[s]
+        for gx in range(ijk[s, 0] - k, ijk[s, 0] + k + 1):
+            for gy in range(ijk[s, 1] - k, ijk[s, 1] + k + 1):
+                row = (gx * dims[1] + gy) * dims[2]
+                for c in range(first[row + ijk[s, 2] - k], first[row + ijk[s, 2] + k + 1]):
+                    d0 = centers[c, 0] - centers[s, 0]
+                    d1 = centers[c, 1] - centers[s, 1]
+                    d2 = centers[c, 2] - centers[s, 2]
+                    d = d0 * d0 + d1 * d1 + d2 * d2
+                    if (c == s or d >= limit * limit * (radii[s] ** 2 + radii[c] ** 2)
+                            or d >= 4.0 * radii[s] ** 2):  # past s's own search
+                        continue
+                    if p + 2 > src.shape[0]:
+                        return -1
+                    src[p] = order[s]
+                    dst[p] = order[c]
+                    p += 1
+                    if d >= 4.0 * radii[c] ** 2:
+                        src[p] = order[c]
+                        dst[p] = order[s]
+                        p += 1
+    return p
+
+
+def _pairs_numpy(centers, radii):
+    """The same pairs in NumPy: for each cell offset within the largest reach, the candidates."""
+    cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
+    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    reach = int(_reach(radii, cell).max())
+    span = np.arange(-reach, reach + 1)
+    ox, oy, oz = np.meshgrid(span, span, span, indexing="ij")
+    src, dst = [], []
+    for off in ((ox * dims[1] + oy) * dims[2] + oz).ravel():
+        start = np.searchsorted(sorted_keys, keys + off, side="left")
+        count = np.searchsorted(sorted_keys, keys + off, side="right") - start
+        s = np.repeat(np.arange(len(centers)), count)
+        local = np.arange(len(s)) - np.repeat(np.cumsum(count) - count, count)
+        c = order[np.repeat(start, count) + local]
+        x = centers[c] - centers[s]
+        d = np.einsum("ij,ij->i", x, x)
+        keep = ((d < PAIR_RADII**2 * (radii[s] ** 2 + radii[c] ** 2)) & (c != s)
+                & (d < 4.0 * radii[s] ** 2))  # what s's own search (2 r_s) reaches
+        back = keep & (d >= 4.0 * radii[c] ** 2)
+        src += [s[keep], c[back]]
+        dst += [c[keep], s[back]]
+    return np.concatenate(src), np.concatenate(dst)
+
+
+#: The pairs of the last clouds: a relight of the same metaballs only changes the light.
+_PAIRS: list = []
+_PAIRS_KEPT = 2
+
+
+def pairs(centers, radii):
+    """Every pair that counts, sorted by reader, from the cache when the same centres and radii
+    were seen before: (writer j, reader i, c_i - c_j, sigma_j^2 / w^2, 1 / (2 w^2), 1 / (sigma_j
+    sqrt 2), where each reader's pairs start (N + 1)), w^2 = sigma_j^2 + sigma_i^2 (the first
+    times the fade near the pair's reach)."""
+    for c, r, found in _PAIRS:
+        if c.shape == centers.shape and np.array_equal(c, centers) and np.array_equal(r, radii):
+            return found
+    loop = kernels.compiled(_pairs_loop)
+    if loop is None:
+        src, dst = _pairs_numpy(centers, radii)
+    else:
+        cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
+        first = _first(sorted_keys, dims)
+        reach = _reach(radii[order], cell)
+        capacity = 16 * len(centers) + 16
+        while True:
+            src, dst = np.empty(capacity, np.int64), np.empty(capacity, np.int64)
+            n = loop(centers[order], radii[order], ijk[order], dims, reach, first, order, src,
+                     dst, PAIR_RADII)
+            if n >= 0:
+                break
+            capacity *= 2
+        src, dst = src[:n], dst[:n]
+    by_reader = np.lexsort((src, dst))  # the same pairs in the same order from either finder
+    src, dst = src[by_reader], dst[by_reader]
+    offset = centers[dst] - centers[src]
+    sigma2, wide2 = (0.5 * radii[src]) ** 2, (0.5 * radii[src]) ** 2 + (0.5 * radii[dst]) ** 2
+    reach = PAIR_RADII * 2.0 * np.sqrt(wide2)
+    u = np.clip((np.sqrt(np.einsum("ij,ij->i", offset, offset)) / reach - 1 + TAPER) / TAPER, 0, 1)
+    fade = 1.0 - u * u * (3.0 - 2.0 * u)
+    start = np.zeros(len(centers) + 1, np.int64)
+    np.cumsum(np.bincount(dst, minlength=len(centers)), out=start[1:])
+    # Single precision per pair halves the memory a relight streams through (1e-7 relative).
+    found = (src.astype(np.int32), dst, offset.astype(np.float32),
+             (fade * sigma2 / wide2).astype(np.float32), (0.5 / wide2).astype(np.float32),
+             (1.0 / np.sqrt(2.0 * sigma2)).astype(np.float32), start)
+    while len(_PAIRS) >= _PAIRS_KEPT:
+        _PAIRS.pop(0)
+    _PAIRS.append((centers.copy(), radii.copy(), found))
+    return found
+
+
+# Per pair, j the writer and i the reader, a = (c_i - c_j) . the light's axis (how much nearer
+# the light j lies), l^2 = |c_i - c_j|^2 - a^2 (lateral): j's column averaged over i's footprint
+# (a disc of radius 2 sigma_i, whose second moment is a Gaussian's of sigma_i) is tau0_j
+# (sigma_j^2 / w^2) exp(-l^2 / (2 w^2)), w^2 = sigma_j^2 + sigma_i^2 (the matrix's own mean, so a
+# coaxial column adds up as the sweep's footprint means do); its share beyond |a| along the axis
+# is 1 - Phi(t sqrt 2) = erfc(t) / 2 = poly(k) exp(-t^2) / 2, t = |a| / (sigma_j sqrt 2) (A&S
+# 7.1.26). The hidden share: Phi less what the soft order shows, 1 - exp(-a / h), where j is
+# nearer (a > 0), so exp(-a / h) - erfc(t) / 2; erfc(t) / 2 where it is deeper. Two exps a pair.
+
+
+def _hidden_loop(start, src, offset, amp, inv_wide, inv_width, axis, per_ball, tau0, inv_h, out):
+    """``out[i]`` = the sum of its writers' hidden columns (pairs ``start[i]:start[i + 1]``;
+    compiled with fastmath, so the pair loop vectorises: :func:`_compiled`; plain Python
+    otherwise, as :func:`_hidden_numpy`)."""
+    a1, a2, a3, a4, a5 = _ERF_A
+    for i in range(out.shape[0]):
+        b = i if per_ball else 0
+        u0, u1, u2 = axis[b, 0], axis[b, 1], axis[b, 2]
+        total = 0.0
+        for p in range(start[i], start[i + 1]):
+            x0, x1, x2 = np.float64(offset[p, 0]), np.float64(offset[p, 1]), np.float64(offset[p, 2])
+            a = x0 * u0 + x1 * u1 + x2 * u2  # double precision, as the NumPy path
+            lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[p])
+            t = abs(a) * np.float64(inv_width[p])
+            k = 1.0 / (1.0 + _ERF_P * t)
+            tail = 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * _exp(
+                max(-lateral - t * t, -EXP_FLOOR))
+            nearer = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR)) - tail
+            total += tau0[src[p]] * np.float64(amp[p]) * (nearer if a > 0 else tail)
+        out[i] = total
+
+
+def _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h, n):
+    """:func:`_hidden_loop` in NumPy."""
+    offset, amp, inv_wide, inv_width = (np.asarray(v, np.float64)
+                                        for v in (offset, amp, inv_wide, inv_width))
+    a = offset @ axis[0] if len(axis) == 1 else np.einsum("ij,ij->i", offset, axis[dst])
+    lateral = np.maximum(np.einsum("ij,ij->i", offset, offset) - a * a, 0.0) * inv_wide
+    t = np.abs(a) * inv_width
+    k = 1.0 / (1.0 + _ERF_P * t)
+    a1, a2, a3, a4, a5 = _ERF_A
+    tail = 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * np.exp(
+        np.maximum(-lateral - t * t, -EXP_FLOOR))
+    nearer = np.exp(np.maximum(-lateral - np.abs(a) * inv_h, -EXP_FLOOR)) - tail
+    return np.bincount(dst, tau0[src] * amp * np.where(a > 0, nearer, tail), n)
+
+
+_LOOP: list = []
+
+
+def _exp(x):
+    return math.exp(x)
+
+
+def _compiled():
+    """:func:`_hidden_loop` compiled by numba with fastmath and its vectorisable exp (once per
+    process), or None where numba cannot be imported."""
+    if not _LOOP:
+        _LOOP.append(None)
+        if kernels.available():
+            import numba
+
+            from . import _numba_sweep
+
+            global _exp
+            _exp = _numba_sweep._exp_in_range
+            _LOOP[0] = numba.njit(cache=True, nogil=True, fastmath=True,
+                                  error_model="numpy")(_hidden_loop)
+    return _LOOP[0]
+
+
+def hidden_depth(centers, radii, tau0, axis, soft_depth) -> np.ndarray:
+    """Per metaball, the optical depth of its neighbours' columns above its centre that the
+    soft order of depth ``soft_depth`` hides from it (>= 0; 0 everywhere for the sharp order).
+    ``axis``: the direction the sweep runs, (3,) or per metaball (N, 3) (a point light's;
+    the sweep's depth difference is then taken along it); the negated light direction for a
+    reverse sweep."""
+    n = len(centers)
+    if soft_depth <= 0 or n < 2:
+        return np.zeros(n)
+    src, dst, offset, amp, inv_wide, inv_width, start = pairs(centers, radii)
+    axis = np.ascontiguousarray(axis, np.float64).reshape(-1, 3)
+    tau0 = np.ascontiguousarray(tau0, np.float64)
+    loop = _compiled()
+    if loop is not None and kernels.active() == "numba":
+        out = np.zeros(n)
+        loop(start, src, offset, amp, inv_wide, inv_width, axis, len(axis) > 1, tau0,
+             1.0 / soft_depth, out)
+    else:
+        out = _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0,
+                            1.0 / soft_depth, n)
+    return np.maximum(out, 0.0)

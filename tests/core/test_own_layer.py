@@ -1,0 +1,108 @@
+"""The own-layer term and the exact footprint mass (docs/algorithm.md, "The light does not
+depend on the metaball size"): the same in every kernel, free of the processing order, smooth in
+the light direction, and the matrix carrying each metaball's column mass at any footprint size."""
+
+import os
+
+import numpy as np
+import pytest
+
+import cloudmatrix as cm
+from cloudmatrix import own_layer
+
+needs_numba = pytest.mark.skipif(not cm.kernels.available(), reason="numba cannot be imported")
+
+
+def _cloud(n=400, seed=3):
+    rng = np.random.default_rng(seed)
+    return cm.Metaballs(rng.normal(0, 1.0, (n, 3)), rng.uniform(0.3, 0.6, n), density=2.0)
+
+
+def _hidden(mb, axis, h=0.1):
+    tau0 = -2 * np.log1p(-mb.extinction)
+    return own_layer.hidden_depth(mb.centers, mb.radii, tau0, axis, h)
+
+
+def _with_kernel(name, fn):
+    cm.kernels.select(name)
+    try:
+        return fn()
+    finally:
+        cm.kernels.select(os.environ.get(cm.kernels.ENV_VAR) or "auto")
+
+
+@needs_numba
+def test_numpy_and_numba_give_the_same_pairs_and_hidden_depth(monkeypatch):
+    """The NumPy pair finder and the compiled one find the same pairs, and both paths of the
+    hidden depth agree to 1e-9 (catches a path that drifts from the other)."""
+    mb = _cloud()
+    fast = own_layer.pairs(mb.centers, mb.radii)
+    own_layer._PAIRS.clear()
+    monkeypatch.setattr(cm.kernels, "compiled", lambda loop: None)
+    slow = own_layer.pairs(mb.centers, mb.radii)
+    monkeypatch.undo()
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_array_equal(a, b)
+    axis = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])
+    h_numba = _with_kernel("numba", lambda: _hidden(mb, axis))
+    h_numpy = _with_kernel("numpy", lambda: _hidden(mb, axis))
+    assert h_numba.max() > 0.1
+    np.testing.assert_allclose(h_numba, h_numpy, rtol=1e-9, atol=1e-12)
+
+
+def test_shuffling_only_permutes_the_hidden_depth():
+    """Order-free: the term depends on the pairs, not on the input or processing order."""
+    mb = _cloud()
+    perm = np.random.default_rng(0).permutation(len(mb))
+    axis = np.array([0.0, 0.0, -1.0])
+    np.testing.assert_allclose(_hidden(mb.subset(perm), axis), _hidden(mb, axis)[perm],
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_two_neighbours_at_equal_depth_each_get_half_the_others_column():
+    """Two metaballs side by side under the sun: each gets half of the other's column averaged
+    over its footprint (Phi(0) = 1/2; the soft order hides all of it; the average of a Gaussian
+    of sigma over a disc of radius 2 sigma: a Gaussian of width sqrt 2 sigma, half the peak); a
+    neighbour far below adds nothing."""
+    r = 0.5
+    mb = cm.Metaballs([[0, 0, 0], [0.4, 0, 0], [0, 0, -5]], [r, r, r], density=1.0)
+    tau0 = -2 * np.log1p(-mb.extinction)
+    got = own_layer.hidden_depth(mb.centers, mb.radii, tau0, np.array([0, 0, -1.0]), 0.1)
+    sigma = r / 2
+    expect = 0.5 * tau0[1] * 0.5 * np.exp(-0.4**2 / (4 * sigma**2))
+    np.testing.assert_allclose(got[:2], expect, rtol=1e-6)
+    assert got[2] == 0.0
+
+
+def test_the_hidden_depth_turns_smoothly_with_the_light():
+    """A 0.1-degree turn of the sun changes the term by less than a fifth of a 1-degree turn's
+    largest change (catches a term that jumps where neighbours pass each other in depth)."""
+    mb = _cloud(300)
+
+    def axis(deg):
+        a = np.radians(deg)
+        return np.array([np.sin(a), 0.0, -np.cos(a)])
+
+    base, small, big = _hidden(mb, axis(30)), _hidden(mb, axis(30.1)), _hidden(mb, axis(31))
+    assert np.abs(small - base).max() < 0.2 * np.abs(big - base).max()
+
+
+@pytest.mark.parametrize("radius_elements", [0.6, 1.16, 2.31, 3.1])
+def test_the_matrix_carries_the_metaballs_column_mass(radius_elements):
+    """One thin metaball: the optical depth its write leaves on the matrix, summed over the
+    elements, is its column mass 2 pi sigma^2 tau0 (2 %) whatever its radius in elements.
+    Catches e spread over the disc while the drawn footprint's area differs (radius 1.16
+    elements is drawn as 1.25, 0.6 as at least one whole element): before, the carried mass
+    was +61 %, +26 %, -4 %, -7 % of it at these radii."""
+    r = 1.0
+    mb = cm.Metaballs([[0.0, 0.0, 0.0]], [r], density=0.02)
+    res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=r / radius_elements,
+                        scale=1.0, **cm.presets.PHYSICAL_FIRST_PASS)
+    part = res.parts[0]
+    element = part.layout.element_size
+    tau0 = 2 * -np.log1p(-mb.extinction[0])
+    mass = 2 * np.pi * (r / 2) ** 2 * tau0
+    carried = -np.log(part.matrix).sum() * element**2
+    # the matrix holds the light with the forward-scattered share kept: exp(-(1 - albedo r) tau)
+    kept = 1 - mb.albedo[0] * res.forward_fraction
+    assert carried == pytest.approx(kept * mass, rel=0.02)
