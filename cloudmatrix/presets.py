@@ -22,5 +22,6 @@ PHYSICAL_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_de
 
 #: its pass two: the unscattered beam with the medium's HG lobe (g = 0.85), the scattered light
 #: with a broader lobe and the gain that makes up for the light Eq. 3 drops out of the beam
-#: (fitted: diffuse g and gain only).
+#: (fitted: diffuse g and gain only; kept through the detail fix of PHYSICAL_FIRST_PASS, whose
+#: refit was worse on the test clouds: docs/evaluation.md, "The detail fix and the split model").
 PHYSICAL_PHASE = SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)

@@ -104,7 +104,7 @@ def test_column_write_bound_matches_the_reference_loop(kernel):
 @pytest.mark.parametrize("spacing", [0.25, 0.5])
 def test_the_top_layer_is_lit_as_deep_as_its_centre(spacing):
     """The slab's top layer of metaballs: the beam equals exp(-density x centre depth) within
-    5 % (now 0.818 / 0.669 at spacing 0.25 / 0.5, exact 0.829 / 0.687). Catches the first of
+    5 % (now 0.841 / 0.689 at spacing 0.25 / 0.5, exact 0.829 / 0.687). Catches the first of
     the two causes of the spacing dependence: each metaball saw none of its equal-depth
     neighbours (the soft order), whose Gaussians put half their column above its centre, so
     the top layer got exp(-density spacing / pi) whatever its overlap (0.887 / 0.788)."""
@@ -118,8 +118,8 @@ def test_the_first_layers_follow_beer_lambert(spacing):
     within 12 %. Catches the second cause: the quantised footprint's area set the optical
     depth a layer put on the matrix (radius 1.16 elements drawn as 1.25: +17 % area, so a
     layer's optical depth 0.45 instead of 0.375 at spacing 0.25). Errors before: -19 % / +33 %
-    at spacing 0.25 / 0.5; with the own layer alone (``exact_mass=False``) -26 % / +13 %, with
-    the exact mass alone (``own_layer=False``) +15 % / +24 %; with both within 7 %."""
+    at spacing 0.25 / 0.5; with the own layer alone (``exact_mass=False``) -24 % / +17 %, with
+    the exact mass alone (``own_layer=False``) +15 % / +24 %; with both within 10 %."""
     beam, depth, _, _ = _layer_beams(spacing)
     near = DENSITY * depth <= 2.0
     np.testing.assert_allclose(beam[near], np.exp(-DENSITY * depth[near]), rtol=0.12)
@@ -140,7 +140,7 @@ def test_a_slab_renders_alike_at_two_spacings():
     """The slab's top face rendered by the core compositor with the shipped model at lattice
     spacing 0.5 and 0.25: the same mean brightness within 3 % (the budget test's criterion).
     Before the detail fix the finer lattice rendered 3.8 % darker (0.2588 -> 0.2488); now
-    0.2381 -> 0.2336 (-1.9 %)."""
+    0.2370 -> 0.2327 (-1.8 %)."""
     (b1, a1), (b2, a2) = _face_brightness(0.5), _face_brightness(0.25)
     assert min(a1, a2) > 0.99  # the window sees the face only
     assert b2 == pytest.approx(b1, rel=0.03), (b1, b2)
