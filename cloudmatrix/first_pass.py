@@ -215,8 +215,9 @@ def first_pass(
         return FirstPassResult(empty, [], None if ambient is None else empty, (0, 0),
                                pixel_size / scale, method, float(forward_fraction),
                                {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0}, kernel)
-    optics = _Optics(metaballs, float(forward_fraction), exact_mass, own_layer)
     median_radius = float(np.median(metaballs.radii))
+    sky_depth = None if ambient is None else sky_order_softness * median_radius
+    optics = _Optics(metaballs, float(forward_fraction), exact_mass, own_layer, sky_depth)
     soft_depth = order_softness * median_radius
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
     ranked = sorted(range(len(lights)), key=lambda i: -lights[i].strength)
@@ -298,12 +299,13 @@ class _Optics:
     forward-scattered share per metaball (``exact_mass``: from the footprint's discrete area),
     and the factor the own layer puts on each metaball's sample (``own_layer``)."""
 
-    def __init__(self, metaballs, forward_fraction, exact_mass, own_layer):
+    def __init__(self, metaballs, forward_fraction, exact_mass, own_layer, sky_soft_depth=None):
         self.mb, self.forward, self.exact, self.own = (metaballs, forward_fraction, exact_mass,
                                                        own_layer)
         self.half = -np.log1p(-metaballs.extinction)  # tau0 / 2, the old e's optical depth
         self.tau0 = 2.0 * self.half
-        self._mean = {}
+        self.sky_soft_depth = sky_soft_depth  # a sun's reverse sweep is then needed too
+        self._mean, self._back = {}, {}
 
     def mean_depth(self, layout) -> np.ndarray:
         """The optical depth a metaball's write puts on its footprint: its column mass over the
@@ -336,8 +338,17 @@ class _Optics:
         if not self.own:
             return 1.0, 1.0
         h = layout.soft_depth if soft_depth is None else soft_depth
-        axis = -np.asarray(axis) if reverse else axis
-        hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h)
+        key = (id(layout), h)
+        if reverse and key in self._back:
+            hidden = self._back.pop(key)[1]
+        elif reverse:
+            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, -np.asarray(axis), h)
+        elif self.sky_soft_depth is not None and np.ndim(axis) == 1:  # both ways in one pass
+            hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h,
+                                        self.sky_soft_depth)
+            self._back[(id(layout), self.sky_soft_depth)] = (layout, back)
+        else:
+            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h)
         missed = hidden - 0.5 * self.mean_depth(layout)  # the sample: the middle of its write
         kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
         return np.exp(-kept * missed), np.exp(-missed)

@@ -129,7 +129,8 @@ def pairs(centers, radii):
                 break
             capacity *= 2
         src, dst = src[:n], dst[:n]
-    by_reader = np.lexsort((src, dst))  # the same pairs in the same order from either finder
+    # the same pairs in the same order from either finder (keys unique: each pair once)
+    by_reader = np.argsort(dst * np.int64(len(centers)) + src)
     src, dst = src[by_reader], dst[by_reader]
     offset = centers[dst] - centers[src]
     sigma2, wide2 = (0.5 * radii[src]) ** 2, (0.5 * radii[src]) ** 2 + (0.5 * radii[dst]) ** 2
@@ -158,15 +159,21 @@ def pairs(centers, radii):
 # nearer (a > 0), so exp(-a / h) - erfc(t) / 2; erfc(t) / 2 where it is deeper. Two exps a pair.
 
 
-def _hidden_loop(start, src, offset, amp, inv_wide, inv_width, axis, per_ball, tau0, inv_h, out):
-    """``out[i]`` = the sum of its writers' hidden columns (pairs ``start[i]:start[i + 1]``;
+def _hidden_loop(start, src, offset, amp, inv_wide, inv_width, axis, per_ball, tau0, inv_h,
+                 inv_h_back, out, back):
+    """``out[i]`` = the sum of its writers' hidden columns (pairs ``start[i]:start[i + 1]``),
+    ``back[i]`` the same for the sweep the other way (soft depth 1 / ``inv_h_back``; ``back``
+    of length 0: not wanted); one pass (the two share the tail, and with one soft depth the
+    exps: the reverse's nearer writers are the forward's deeper ones;
     compiled with fastmath, so the pair loop vectorises: :func:`_compiled`; plain Python
     otherwise, as :func:`_hidden_numpy`)."""
     a1, a2, a3, a4, a5 = _ERF_A
+    reverse = back.shape[0] > 0
     for i in range(out.shape[0]):
         b = i if per_ball else 0
         u0, u1, u2 = axis[b, 0], axis[b, 1], axis[b, 2]
         total = 0.0
+        total_back = 0.0
         for p in range(start[i], start[i + 1]):
             x0, x1, x2 = np.float64(offset[p, 0]), np.float64(offset[p, 1]), np.float64(offset[p, 2])
             a = x0 * u0 + x1 * u1 + x2 * u2  # double precision, as the NumPy path
@@ -176,12 +183,20 @@ def _hidden_loop(start, src, offset, amp, inv_wide, inv_width, axis, per_ball, t
             tail = 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * _exp(
                 max(-lateral - t * t, -EXP_FLOOR))
             nearer = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR)) - tail
-            total += tau0[src[p]] * np.float64(amp[p]) * (nearer if a > 0 else tail)
+            weight = tau0[src[p]] * np.float64(amp[p])
+            total += weight * (nearer if a > 0 else tail)
+            if reverse:
+                if inv_h_back != inv_h:
+                    nearer = _exp(max(-lateral - abs(a) * inv_h_back, -EXP_FLOOR)) - tail
+                total_back += weight * (nearer if a < 0 else tail)
         out[i] = total
+        if reverse:
+            back[i] = total_back
 
 
-def _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h, n):
-    """:func:`_hidden_loop` in NumPy."""
+def _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h, inv_h_back,
+                  n):
+    """:func:`_hidden_loop` in NumPy: (forward, reverse or None)."""
     offset, amp, inv_wide, inv_width = (np.asarray(v, np.float64)
                                         for v in (offset, amp, inv_wide, inv_width))
     a = offset @ axis[0] if len(axis) == 1 else np.einsum("ij,ij->i", offset, axis[dst])
@@ -191,8 +206,14 @@ def _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h,
     a1, a2, a3, a4, a5 = _ERF_A
     tail = 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * np.exp(
         np.maximum(-lateral - t * t, -EXP_FLOOR))
-    nearer = np.exp(np.maximum(-lateral - np.abs(a) * inv_h, -EXP_FLOOR)) - tail
-    return np.bincount(dst, tau0[src] * amp * np.where(a > 0, nearer, tail), n)
+    weight = tau0[src] * amp
+
+    def total(inv, nearer_side):
+        nearer = np.exp(np.maximum(-lateral - np.abs(a) * inv, -EXP_FLOOR)) - tail
+        return np.bincount(dst, weight * np.where(nearer_side, nearer, tail), n)
+
+    back = None if inv_h_back is None else total(inv_h_back, a < 0)
+    return total(inv_h, a > 0), back
 
 
 _LOOP: list = []
@@ -219,24 +240,39 @@ def _compiled():
     return _LOOP[0]
 
 
-def hidden_depth(centers, radii, tau0, axis, soft_depth) -> np.ndarray:
+def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None):
     """Per metaball, the optical depth of its neighbours' columns above its centre that the
     soft order of depth ``soft_depth`` hides from it (>= 0; 0 everywhere for the sharp order).
     ``axis``: the direction the sweep runs, (3,) or per metaball (N, 3) (a point light's;
-    the sweep's depth difference is then taken along it); the negated light direction for a
-    reverse sweep."""
+    the sweep's depth difference is then taken along it). With ``back_soft_depth``, returns
+    (forward, the same for the sweep running the other way with that soft depth: the sky's)."""
     n = len(centers)
-    if soft_depth <= 0 or n < 2:
-        return np.zeros(n)
-    src, dst, offset, amp, inv_wide, inv_width, start = pairs(centers, radii)
+    src, dst, offset, amp, inv_wide, inv_width, start = pairs(centers, radii) if n > 1 else (
+        (None,) * 7)
     axis = np.ascontiguousarray(axis, np.float64).reshape(-1, 3)
     tau0 = np.ascontiguousarray(tau0, np.float64)
+
+    def inverse(h):
+        return 0.0 if h is None or h <= 0 else 1.0 / h
+
+    inv_h, inv_back = inverse(soft_depth), inverse(back_soft_depth)
+    out, back = np.zeros(n), np.zeros(n if back_soft_depth is not None else 0)
     loop = _compiled()
-    if loop is not None and kernels.active() == "numba":
-        out = np.zeros(n)
-        loop(start, src, offset, amp, inv_wide, inv_width, axis, len(axis) > 1, tau0,
-             1.0 / soft_depth, out)
+    if n < 2:
+        pass
+    elif loop is not None and kernels.active() == "numba":
+        loop(start, src, offset, amp, inv_wide, inv_width, axis, len(axis) > 1, tau0, inv_h,
+             inv_back, out, back)
     else:
-        out = _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0,
-                            1.0 / soft_depth, n)
-    return np.maximum(out, 0.0)
+        out, got = _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h,
+                                 None if back_soft_depth is None else inv_back, n)
+        back = back if got is None else got
+    out = _sharp_is_zero(out, soft_depth)
+    if back_soft_depth is None:
+        return out
+    return out, _sharp_is_zero(back, back_soft_depth)
+
+
+def _sharp_is_zero(hidden, soft_depth):
+    """Clamped at >= 0; nothing hidden by the sharp order."""
+    return np.zeros(len(hidden)) if soft_depth <= 0 else np.maximum(hidden, 0.0)

@@ -106,3 +106,27 @@ def test_the_matrix_carries_the_metaballs_column_mass(radius_elements):
     # the matrix holds the light with the forward-scattered share kept: exp(-(1 - albedo r) tau)
     kept = 1 - mb.albedo[0] * res.forward_fraction
     assert carried == pytest.approx(kept * mass, rel=0.02)
+
+
+@pytest.mark.parametrize("kernel", ["numpy", pytest.param("numba", marks=needs_numba)])
+def test_both_ways_in_one_pass_equal_each_way_alone(kernel):
+    """The sun's sweep and the sky's reverse sweep get their terms from one pass over the pairs;
+    each must equal the term computed alone (the reverse: the axis turned round), with the sky's
+    soft depth the same as the sun's and different (catches a reverse that reuses the forward's
+    exps where the soft depths differ, or takes the wrong side as nearer)."""
+    mb = _cloud()
+    tau0 = -2 * np.log1p(-mb.extinction)
+    axis = np.array([0.2, 0.4, -1.0]) / np.linalg.norm([0.2, 0.4, -1.0])
+
+    def run():
+        out = []
+        for back_h in (0.1, 0.05):
+            fwd, back = own_layer.hidden_depth(mb.centers, mb.radii, tau0, axis, 0.1, back_h)
+            alone = own_layer.hidden_depth(mb.centers, mb.radii, tau0, -axis, back_h)
+            out.append((fwd, back, alone, _hidden(mb, axis)))
+        return out
+
+    for fwd, back, alone, fwd_alone in _with_kernel(kernel, run):
+        assert back.max() > 0.1 and not np.allclose(back, fwd)
+        np.testing.assert_allclose(back, alone, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(fwd, fwd_alone, rtol=1e-12, atol=1e-14)
