@@ -24,6 +24,27 @@ SKY_RULES = ("supplement", "transmitted")
 
 #: Direction the sky light is swept from when no dominant light is given (straight down).
 SKY_DIRECTION = (0.0, 0.0, -1.0)
+#: Where the "transmitted" sky's transmittance is taken (first_pass's ``sky_axes``): "fixed" = the
+#: :data:`SKY_AXES` both ways, the same whatever the sun does; "sun" = the sun's axis both ways
+#: (the first rule: a point deep along a low sun's axis got no sky, docs/algorithm.md).
+SKY_AXIS_RULES = ("fixed", "sun")
+
+
+def _cube_corners(turn_deg: float) -> np.ndarray:
+    """The four upper corners of a cube standing on a face, as unit vectors, turned ``turn_deg``
+    about the vertical; with their opposites, eight directions 35.3 degrees off the horizon."""
+    turn = np.radians(turn_deg + 45.0 + 90.0 * np.arange(4))
+    horizontal = np.sqrt(2.0 / 3.0)
+    return np.stack([horizontal * np.cos(turn), horizontal * np.sin(turn),
+                     np.full(4, np.sqrt(1.0 / 3.0))], axis=1)
+
+
+#: The fixed sky's axes, each swept both ways: a cube's corners turned 20 degrees off the world's
+#: lattice diagonals (a sweep along a voxel lattice's diagonal darkens it: docs/algorithm.md).
+SKY_AXES = _cube_corners(20.0)
+#: The fixed sky's matrix element, in the sun's elements (a coarser matrix: the sky's error
+#: against a brute-force average hardly moves, benchmarks/sky_directions.py).
+SKY_COARSENING = 3.0
 #: Default soft order: a nearer metaball's shadow fades in over this share of the median radius
 #: of depth (docs/algorithm.md, "Smooth under a turning light").
 ORDER_SOFTNESS = 0.25
@@ -129,6 +150,7 @@ def first_pass(
     order_softness: float = ORDER_SOFTNESS,
     sky: str = "supplement",
     sky_order_softness: float | None = None,
+    sky_axes: str = "fixed",
 ) -> FirstPassResult:
     """Light every metaball by the recording-matrix method.
 
@@ -154,8 +176,11 @@ def first_pass(
     sky: how ``ambient`` reaches each metaball (:data:`SKY_RULES`): "supplement", the paper's
     rule (the sky only fills in where the sun left a metaball darker than the sky); or
     "transmitted", the physical one: an isotropic sky of strength L adds L x the mean of the
-    transmittances toward the sun's side and the far side, whatever the sun gives (exact for a
-    thin medium, one half at the lit face of a dense one).
+    transmittances along eight fixed directions (:data:`SKY_AXES` both ways, swept on a matrix
+    :data:`SKY_COARSENING` times coarser), whatever the sun gives (exact for a thin medium, one
+    half at the face of a dense slab).
+    sky_axes: for sky="transmitted" (:data:`SKY_AXIS_RULES`): "fixed" (the default, above) or
+    "sun", the sun's axis both ways (one sweep, but no sky deep along a low sun's axis).
     sky_order_softness: ``order_softness`` for the ambient sweep (default: ``order_softness``).
     0 makes the sky's sweep ~3x cheaper (a relight ~25 %) but lets its light jump where
     neighbours trade places (docs/algorithm.md, "Smooth under a turning light").
@@ -174,6 +199,8 @@ def first_pass(
         ring_factor = float(np.tan(np.radians(min(cone_deg, 89.0))))
     if sky not in SKY_RULES:
         raise ValueError(f"sky = {sky!r}: expected one of {SKY_RULES}")
+    if sky_axes not in SKY_AXIS_RULES:
+        raise ValueError(f"sky_axes = {sky_axes!r}: expected one of {SKY_AXIS_RULES}")
     if not 0.0 <= sample_depth <= 1.0:
         raise ValueError(f"sample_depth = {sample_depth}: must be in [0, 1]")
     if sky_order_softness is None:
@@ -257,12 +284,18 @@ def first_pass(
     ambient_rgb = None
     if ambient is not None:
         t0 = time.perf_counter()
-        sky_sweep = _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size, scale,
-                                 ring_factor, kernel, sky_order_softness * median_radius)
-        if sky == "transmitted":
-            ambient_rgb = _transmitted_sky(ambient, sky_sweep, n)
+        sky_soft = sky_order_softness * median_radius
+        if sky == "transmitted" and sky_axes == "fixed":
+            ambient_rgb = _fixed_sky(ambient, metaballs, trans, scatter,
+                                     SKY_COARSENING * pixel_size / scale, ring_factor, kernel,
+                                     sky_soft)
         else:
-            ambient_rgb = _ambient(ambient, dominant, sky_sweep, total_lum)
+            sky_sweep = _sky_sweeper(metaballs, dominant, trans, scatter, pixel_size, scale,
+                                     ring_factor, kernel, sky_soft)
+            if sky == "transmitted":
+                ambient_rgb = _transmitted_sky(ambient, sky_sweep, n)
+            else:
+                ambient_rgb = _ambient(ambient, dominant, sky_sweep, total_lum)
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
 
@@ -315,6 +348,25 @@ def _transmitted_sky(ambient, sky_sweep: _SkySweep, n) -> np.ndarray:
     far = sweeper.run(_uniform(sweeper.layout), reverse=True, soft_depth=sky_sweep.soft_depth,
                       final=(False, False))
     return (0.5 * (np.asarray(sky_sweep.toward_sun) + far))[:, None] * ambient.rgb
+
+
+def _fixed_sky(ambient, metaballs, trans, scatter, element_size, ring_factor, kernel,
+               soft_depth) -> np.ndarray:
+    """The "transmitted" sky along fixed directions: L x the mean of the transmittances along
+    :data:`SKY_AXES` both ways, each axis one layout swept down it and back up (the directions
+    do not follow the sun, so a turning sun leaves the sky as it is)."""
+    n = len(metaballs)
+    if ambient.strength <= 0:
+        return np.zeros((n, 3))
+    total = np.zeros(n)
+    for axis in SKY_AXES:
+        layout = make_layout(metaballs.centers, metaballs.radii, DirectionalLight(-axis),
+                             element_size, ring_factor, soft_depth)
+        sweeper = _Sweeper(layout, trans, scatter, kernel)
+        for reverse in (False, True):
+            total += sweeper.run(_uniform(layout), reverse=reverse, soft_depth=soft_depth,
+                                 final=(False, False))
+    return (total / (2 * len(SKY_AXES)))[:, None] * ambient.rgb
 
 
 def _ambient(ambient, dominant, sky_sweep: _SkySweep, total_lum) -> np.ndarray:

@@ -71,10 +71,15 @@ def test_the_sky_keeps_the_soft_order():
 
     assert worst_half(sky(0.5, sky="supplement")) < 0.7
     assert worst_half(sky(0.5, sky="supplement", sky_order_softness=0.0)) > 0.8  # sharp order
-    # the shipped "transmitted" sky adds the sun sweep's own light, which on this dense lattice
-    # still steps (0.77 measured; 0.95 with a sharp sky): the soft order must keep it below the
-    # sharp one
-    assert worst_half(sky(0.5)) < 0.85 < worst_half(sky(0.5, sky_order_softness=0.0))
+    # the "transmitted" sky along the sun's axis adds the sun sweep's own light, which on this
+    # dense lattice still steps (0.76 measured; 0.95 with a sharp sky): the soft order must keep
+    # it below the sharp one
+    one_axis = {"sky_axes": "sun"}
+    assert (worst_half(sky(0.5, **one_axis)) < 0.85
+            < worst_half(sky(0.5, sky_order_softness=0.0, **one_axis)))
+    # the shipped sky's directions are fixed: a turning sun does not move it at all
+    fixed = sky(0.5)
+    assert np.array_equal(fixed, np.broadcast_to(fixed[0], fixed.shape))
 
 
 def test_neighbours_at_equal_depth_trade_places_without_a_jump():

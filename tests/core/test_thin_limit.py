@@ -64,7 +64,9 @@ def test_transmitted_sky_in_a_dense_slab():
     """A dense slab: the sky reaches its sunlit face from one half of the directions, the face
     away from the sun from the other half (the same light, whichever side the sun is on), the
     inside hardly at all. The outer layer's centres lie inside the medium (their Gaussians
-    reach above them), so they get less than half."""
+    reach above them), so they get less than half: the brute-force average over 128 directions
+    (benchmarks/sky_directions.py, the sweep's kept density) is 0.023 there; the sun's axis
+    alone gave 0.125, the fixed axes 0.045."""
     ax = np.arange(-3.0, 3.0 + 1e-9, 0.25)
     z = np.arange(-2.0, 0.0 + 1e-9, 0.25)
     pts = np.stack(np.meshgrid(ax, ax, z, indexing="ij"), -1).reshape(-1, 3)
@@ -77,7 +79,7 @@ def test_transmitted_sky_in_a_dense_slab():
     top, bottom = inner & (pts[:, 2] == 0.0), inner & (pts[:, 2] == -2.0)
     middle = inner & (pts[:, 2] == -1.0)
     assert sky[top].mean() == pytest.approx(sky[bottom].mean(), rel=0.1)
-    assert 0.05 < sky[top].mean() <= 0.5
+    assert 0.01 < sky[top].mean() <= 0.5
     assert sky[middle].mean() < sky[top].mean() / 5
 
 
