@@ -35,6 +35,14 @@ REFINE_BAND = (0.15, 0.35)
 OCCUPANCY_BAND = (0.25, 0.5)
 #: a child with less than this share of its heaviest sibling's mean is folded into it
 LIGHT_CHILD = 0.25
+#: the width of a density fill's finest-level metaballs (their Gaussian's sigma over the
+#: mass-keeping sigma = side / 2): a full-width Gaussian blurs the field's edge outward by
+#: about (side^2 / 6) voxels^2 more than the field's own interpolation, so the silhouette grew
+#: with the block size. 0.7 is the narrowest the lattice allows without showing as lumps (the
+#: mesh fill's SURFACE_SHRINK): measured on the Quick Smoke and plume grids against the exact
+#: projected field it keeps coverage within 1.2 % at the shipped size and at half of it
+#: (docs/sources.md, *Coverage of a density fill*)
+EDGE_WIDTH = 0.7
 #: the eight children of a block (offsets in quarter sides) and its six face neighbours
 _OCTANTS = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 _FACES = np.concatenate([np.eye(3), -np.eye(3)])
@@ -519,6 +527,9 @@ class _BoxSums:
     axis-aligned cubes, from one integral image (0 outside the array; one float64 array of the
     grid's size plus a border is kept)."""
 
+    #: how far beyond a voxel's centre its value reaches (voxel units)
+    REACH = 0.5
+
     def __init__(self, arr: np.ndarray):
         self.shape = np.array(arr.shape)
         # the integral image with a zero border of one (what trilinear pads it with)
@@ -574,6 +585,82 @@ def _box_totals_loop(padded, lo, hi, out):
 def box_means_warm_up() -> None:
     """Compile (or load from numba's cache) the box-mean loop on a tiny array."""
     _BoxSums(np.ones((2, 2, 2))).mean(np.zeros((1, 3)), 1.0)
+    _TentSums(np.ones((2, 2, 2))).mean(np.zeros((1, 3)), 1.0)
+
+
+class _TentSums(_BoxSums):
+    """Exact means of the trilinear interpolation of a voxel array (value i at index i, as Cycles
+    and Blender's viewport sample a VDB grid: the field reaches the next voxel's centre, one
+    voxel beyond the last voxel) over axis-aligned cubes. The integral of a piecewise-linear
+    function is the quadratic B-spline of its running sums (weights (1 - t)^2 / 2,
+    1/2 + t - t^2, t^2 / 2 at the sums up to voxels n - 1, n, n + 1, x = n + t), so each cube
+    corner is 27 taps of one integral image. _BoxSums's means treat voxels as boxes, which
+    ends the field half a voxel short: a fill of fine blocks then converged to a silhouette
+    3.4 % smaller than Cycles' on the plume fog."""
+
+    REACH = 1.0
+
+    def __init__(self, arr: np.ndarray):
+        self.shape = np.array(arr.shape)
+        running = np.asarray(arr, np.float64).cumsum(0).cumsum(1).cumsum(2)
+        # two zero sums before index 0 (taps n - 1 at x >= -1), the totals repeated after
+        self.padded = np.pad(np.pad(running, [(2, 0)] * 3), [(0, 2)] * 3, mode="edge")
+
+    def mean(self, centres: np.ndarray, side) -> np.ndarray:
+        half = np.asarray(side, np.float64).reshape(-1, 1) / 2.0
+        lo = np.clip(centres - half, -1.0, self.shape.astype(np.float64))  # the field's reach
+        hi = np.clip(centres + half, -1.0, self.shape.astype(np.float64))
+        total = np.zeros(len(centres))
+        loop = kernels.compiled(_tent_totals_loop) if kernels.active() == "numba" else None
+        if loop is not None:
+            loop(self.padded, np.ascontiguousarray(lo, np.float64),
+                 np.ascontiguousarray(hi, np.float64), total)
+        else:
+            for bits in range(8):
+                corner = np.where([(bits >> a) & 1 for a in range(3)], hi, lo)
+                total += (-1) ** (3 - bin(bits).count("1")) * self._running(corner)
+        return total / np.asarray(side, np.float64) ** 3
+
+    def _running(self, x: np.ndarray) -> np.ndarray:
+        """The integral of the trilinear field over (-inf, x] per axis, at points ``x`` (M, 3)."""
+        n = np.floor(x)
+        t = x - n
+        base = n.astype(np.int64) + 1  # tap n - 1 in the padded array
+        w = np.stack([(1.0 - t) ** 2 / 2.0, 0.5 + t - t * t, t * t / 2.0])  # (3, M, 3)
+        out = np.zeros(len(x))
+        for dx in range(3):
+            for dy in range(3):
+                for dz in range(3):
+                    out += (w[dx, :, 0] * w[dy, :, 1] * w[dz, :, 2]
+                            * self.padded[base[:, 0] + dx, base[:, 1] + dy, base[:, 2] + dz])
+        return out
+
+
+def _tent_totals_loop(padded, lo, hi, out):
+    """:meth:`_TentSums.mean`'s totals point by point (the NumPy path's sums, compiled)."""
+    for m in range(lo.shape[0]):
+        total = 0.0
+        for bits in range(8):
+            wx = np.empty(3)
+            wy = np.empty(3)
+            wz = np.empty(3)
+            base = np.empty(3, np.int64)
+            for axis in range(3):
+                x = hi[m, axis] if (bits >> axis) & 1 else lo[m, axis]
+                n = np.floor(x)
+                t = x - n
+                base[axis] = int(n) + 1
+                w = wx if axis == 0 else (wy if axis == 1 else wz)
+                w[0], w[1], w[2] = (1.0 - t) ** 2 / 2.0, 0.5 + t - t * t, t * t / 2.0
+            value = 0.0
+            for dx in range(3):
+                for dy in range(3):
+                    for dz in range(3):
+                        value += (wx[dx] * wy[dy] * wz[dz]
+                                  * padded[base[0] + dx, base[1] + dy, base[2] + dz])
+            ones = (bits & 1) + ((bits >> 1) & 1) + ((bits >> 2) & 1)
+            total += (1.0 if (3 - ones) % 2 == 0 else -1.0) * value
+        out[m] = total
 
 
 def _block_centroids(a: np.ndarray, centres: np.ndarray, side: np.ndarray,
@@ -649,9 +736,10 @@ def _refined_blocks(a, origin, k, levels, band, sums: _BoxSums, light):
     nz = np.argwhere(a > 0)
     if not len(nz):
         return np.zeros((0, 3)), np.zeros(0), np.zeros(0)
-    lo, hi = nz.min(0) + origin, nz.max(0) + origin
-    # block M spans [M K - 1/2, (M + 1) K - 1/2]: the first holds voxel lo's edge, the last hi's
-    axes = [np.arange(math.floor(lo[i] / big), math.floor((hi[i] + 1) / big) + 1)
+    lo, hi = nz.min(0) + origin - sums.REACH, nz.max(0) + origin + sums.REACH
+    # block M spans [M K - 1/2, (M + 1) K - 1/2]: the first holds the field's first reach (voxel
+    # lo's edge for boxes, the voxel before lo's centre for the trilinear field), the last hi's
+    axes = [np.arange(math.floor((lo[i] + 0.5) / big), math.floor((hi[i] + 0.5) / big) + 1)
             for i in range(3)]
     cells = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     centre = cells * big - 0.5 + big / 2.0 - origin  # into arr's index space
@@ -695,11 +783,19 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     ``thr`` count as empty) with the finest side on the ladder ``k`` x ``step``^j: the finest rung
     not below ``k_floor`` whose block count stays within ``cap``, searched from ``k``.
 
-    Returns (absolute index (M, 3), value (M,), side (M,) voxels, finest side). The masses
+    The field is the grid's trilinear interpolation (:class:`_TentSums`, as Cycles renders a
+    VDB). The finest level's metaballs (the boundary, and where the density changes fast) are
+    EDGE_WIDTH as wide as their blocks, with the same mass, and stay at their blocks' centres:
+    their narrower Gaussians keep the silhouette where the field puts it at any block size,
+    where moving full-width ones to their blocks' centres of mass pulled it in at fine sizes
+    and still let it out at coarse ones (docs/sources.md, *Coverage of a density fill*).
+
+    Returns (absolute index (M, 3), value (M,), side (M,) voxels, finest side): ``side`` is the
+    metaball's size (its radius / voxel; the cube of the same mass), so the masses
     (value x side^3) sum to the grid's mass above ``thr``; at least the densest voxel where the
     lattice finds nothing."""
     a = np.where(arr > thr, np.asarray(arr, np.float64), 0.0)
-    sums = _BoxSums(a)
+    sums = _TentSums(a)
 
     origin = np.asarray(origin, np.float64)
 
@@ -711,4 +807,5 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     if not len(v):  # nothing above the threshold: the densest voxel
         ijk = np.array([np.unravel_index(np.argmax(arr), arr.shape)], float) + origin
         return ijk, np.array([float(np.max(arr))]), np.ones(1), k
-    return _block_centroids(a, c, s, sums) + origin, v, s, k  # the chosen rung's, made once
+    width = np.where(s < k * 1.5, EDGE_WIDTH, 1.0)  # the finest level's (the chosen rung's)
+    return c + origin, v / width**3, s * width, k

@@ -116,8 +116,10 @@ def test_budget_is_kept_and_used():
         ijk, v, s, k = fill.fill_volume_adaptive(a, (0, 0, 0), k0, cap, 0.0, budget.CAP_STEP,
                                                  k_floor=0.5)
         assert len(v) <= cap
-        finer = fill.adaptive_blocks(a, (0, 0, 0), k / budget.CAP_STEP)
-        assert len(finer[1]) > cap
+        kf = k / budget.CAP_STEP  # the next rung, filled alone (the same field: trilinear)
+        finer = fill.fill_volume_adaptive(a, (0, 0, 0), kf, np.inf, 0.0, budget.CAP_STEP,
+                                          k_floor=kf)
+        assert finer[3] == pytest.approx(kf) and len(finer[1]) > cap
         assert abs((v * s**3).sum() / a.sum() - 1.0) < 1e-9
 
 

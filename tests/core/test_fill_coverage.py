@@ -1,0 +1,107 @@
+"""A density fill's silhouette against its field's (issue 9: the plume fog VDB covered 4.2 %
+less of the frame than Cycles renders it, and 6-7 % less with finer fills).
+
+The reference is exact: the column optical depth of the grid's trilinear interpolation (how
+Cycles samples a VDB), seen along y by an orthographic camera. The fill's metaballs are drawn
+as the compositor draws them, Gaussians of column depth peak x sqrt(2 pi) sigma."""
+
+import numpy as np
+import pytest
+
+from cloudmatrix import budget, fill, kernels, shapes, volume_optics
+
+#: the fog of benchmarks/source_vs_cycles.py: the smoke sample's plume on voxels of 0.2, its
+#: camera's pixel (0.36 voxel), its Min Radius 4 px (block side 1.42 voxels) and 2 px
+VOXEL, PIXEL, SIDES = 0.2, 0.36, (1.42, 0.71)
+VISIBLE_TAU = -np.log(0.95)  # alpha 0.05: the benchmark's coverage
+
+
+@pytest.fixture(scope="module")
+def plume():
+    field = shapes.plume_field(seed=4, height=9.0, radius=0.5, spread=0.16, bend=2.5,
+                               density=1.5, rise=0.6)
+    values, _origin = field.grid(VOXEL, 0.0, *field.bounds(0.0))
+    return np.where(values > 0.01, values.astype(np.float64), 0.0)
+
+
+def _pixels(shape):
+    return [np.arange(-3.0, n + 2.0, PIXEL) for n in (shape[0], shape[2])]
+
+
+def _exact_depth(a):
+    """Column optical depth of the trilinear field along y: the voxel sums (a piecewise-linear
+    function integrates to its samples' sum), interpolated bilinearly across the columns."""
+    columns = np.pad(a.sum(1) * VOXEL, 1)
+    (gx, gz), out = _pixels(a.shape), 0.0
+    ix, iz = np.floor(gx + 1).astype(int), np.floor(gz + 1).astype(int)
+    tx, tz = gx + 1 - ix, gz + 1 - iz
+    for dx in (0, 1):
+        for dz in (0, 1):
+            w = np.outer(tx if dx else 1 - tx, tz if dz else 1 - tz)
+            out = out + w * columns[np.ix_(np.clip(ix + dx, 0, columns.shape[0] - 1),
+                                           np.clip(iz + dz, 0, columns.shape[1] - 1))]
+    return out
+
+
+def _fill_depth(a, side):
+    """Column optical depth of the fill's Gaussians (sigma = radius / 2, radius = side)."""
+    c, v, s, _k = fill.fill_volume_adaptive(a, np.zeros(3), side, np.inf, 0.0, budget.CAP_STEP,
+                                            k_floor=side)
+    sigma = s / 2.0
+    peak = volume_optics.block_peak_density(v, s * VOXEL, s * VOXEL)
+    depth0 = peak * np.sqrt(2.0 * np.pi) * sigma * VOXEL
+    (gx, gz), out = _pixels(a.shape), None
+    out = np.zeros((len(gx), len(gz)))
+    for (x, _y, z), sg, d in zip(c, sigma, depth0, strict=True):
+        ix, iz = np.abs(gx - x) < 4 * sg, np.abs(gz - z) < 4 * sg
+        out[np.ix_(ix, iz)] += d * np.outer(np.exp(-((gx[ix] - x) ** 2) / (2 * sg * sg)),
+                                            np.exp(-((gz[iz] - z) ** 2) / (2 * sg * sg)))
+    return out
+
+
+def test_a_thin_plume_covers_its_field_at_two_detail_levels(plume):
+    """Catches the two causes measured: a fill that treated voxels as boxes (its silhouette
+    ends half a voxel short of the trilinear field's) and moved its edge blocks to their centres
+    of mass (pulling thin wisps in, where alpha is 0.05-0.1). Before: coverage -2.8 % at the
+    shipped side and -4.6 % at half of it, the thin edge's depth 0.79 / 0.68 of the field's.
+    Now: within 3 % at both (-2.2 / -1.4 %), the thin edge's depth 0.90 / 0.93."""
+    exact = _exact_depth(plume)
+    seen = exact > VISIBLE_TAU
+    thin = (1 - np.exp(-exact) > 0.05) & (1 - np.exp(-exact) <= 0.1)
+    for side in SIDES:
+        depth = _fill_depth(plume, side)
+        assert (depth > VISIBLE_TAU).mean() == pytest.approx(seen.mean(), rel=0.03), side
+        ratio = depth[thin].sum() / exact[thin].sum()
+        print(f"side {side}: coverage {(depth > VISIBLE_TAU).mean() / seen.mean() - 1:+.3f}, "
+              f"thin edge depth x{ratio:.3f}")
+        assert ratio == pytest.approx(1.0, abs=0.15), side
+
+
+def test_tent_means_are_the_trilinear_fields_means(monkeypatch):
+    """The fill's box means of the trilinear field, checked against the field itself averaged
+    on a fine grid inside each cube (both kernels): cubes inside, across the edge and reaching
+    the field's end one voxel beyond the last voxel's centre."""
+    rng = np.random.default_rng(3)
+    a = rng.random((5, 6, 4))
+    centres = np.array([[1.3, 2.2, 0.4], [0.0, 0.0, 0.0], [4.5, 5.5, 3.5], [-0.6, 2.0, 1.0]])
+    sides = np.array([1.7, 2.0, 1.0, 0.8])
+    brute = []
+    for c, s in zip(centres, sides, strict=True):
+        g = [c[i] - s / 2 + (np.arange(48) + 0.5) * s / 48 for i in range(3)]
+        pts = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
+        brute.append(fill.trilinear(a, pts).mean())
+    for kernel in ("numpy", "numba") if kernels.available() else ("numpy",):
+        monkeypatch.setattr(kernels, "active", lambda k=kernel: k)
+        got = fill._TentSums(a).mean(centres, sides)
+        np.testing.assert_allclose(got, brute, rtol=2e-3, err_msg=kernel)
+        whole = fill._TentSums(a).mean(np.array([[2.0, 2.5, 1.5]]), 12.0)[0] * 12.0**3
+        assert whole == pytest.approx(a.sum(), rel=1e-12), kernel
+
+
+def test_fill_keeps_the_mass_with_narrow_edge_metaballs(plume):
+    """The finest level's metaballs are narrower than their blocks (EDGE_WIDTH): catches a
+    fill that shrinks them without raising their value (mass value x side^3 lost)."""
+    _c, v, s, k = fill.fill_volume_adaptive(plume, np.zeros(3), 1.42, np.inf, 0.0,
+                                            budget.CAP_STEP, k_floor=1.42)
+    assert np.isclose(s.min(), fill.EDGE_WIDTH * k)
+    assert (v * s**3).sum() == pytest.approx(plume.sum(), rel=1e-9)
