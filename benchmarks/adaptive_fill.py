@@ -52,8 +52,21 @@ def uniform(values, k):
 
 
 def adaptive(values, k):
+    """The two-level blocks at their centres of mass (fill.adaptive_blocks: the mesh and
+    metaball fills' rule, and the density fill's before issue 9's edge fix)."""
     c, v, s = fill.adaptive_blocks(np.where(values > 0, values, 0.0), np.zeros(3), k)
     return c, v, s
+
+
+def volume(values, k):
+    """The density fill as the add-on runs it (fill.fill_volume_adaptive: the trilinear field,
+    the finest level's metaballs EDGE_WIDTH wide at their blocks' centres)."""
+    c, v, s, _k = fill.fill_volume_adaptive(values, np.zeros(3), k, np.inf, 0.0, STEP,
+                                            k_floor=k)
+    return c, v, s
+
+
+volume.width = fill.EDGE_WIDTH  # its finest metaballs' size over their blocks'
 
 
 def matched(kind, values, count):
@@ -112,7 +125,7 @@ def still(counts, report):
     print(f"# silhouette at t = 2, grid {values.shape}, {int((values > 0).sum())} voxels > 0")
     print(f"{'fill':>9} {'count':>7} {'sides':>14} {'coverage excess':>16} {'edge error':>11}")
     for count in counts:
-        for name, kind in (("uniform", uniform), ("adaptive", adaptive)):
+        for name, kind in (("uniform", uniform), ("adaptive", adaptive), ("volume", volume)):
             res = matched(kind, values, count)
             mb = metaballs(res, origin)
             fig = sharpness(alpha(mb, cam), ex)
@@ -134,7 +147,7 @@ def frames_of(kind, count, frames, box, cam_values):
         values, origin = grid(1.5 + 0.05 * f, box)
         if k is None:
             res = matched(kind, values, count)
-            k = float(np.min(res[2]))  # the finest side
+            k = float(np.min(res[2])) / getattr(kind, "width", 1.0)  # the finest side
         res = kind(values, k)
         mb = metaballs(res, origin)
         cam = camera(*cam_values)
@@ -150,7 +163,7 @@ def temporal(count, frames, report):
     v0, o0 = grid(1.5, box)  # the lattice box is the same at every frame (lo, hi fixed)
     runs = {}
     for name, kind, n in (("fine uniform", uniform, 4 * count), ("uniform", uniform, count),
-                          ("adaptive", adaptive, count)):
+                          ("adaptive", adaptive, count), ("volume", volume, count)):
         runs[name] = frames_of(kind, n, frames, box, (v0, o0))
     fine_img = np.array([r[1] for r in runs["fine uniform"]])
     print(f"# flicker over {frames} frames (growing, drifting cumulus), about {count} metaballs")

@@ -37,11 +37,10 @@ OCCUPANCY_BAND = (0.25, 0.5)
 LIGHT_CHILD = 0.25
 #: the width of a density fill's finest-level metaballs (their Gaussian's sigma over the
 #: mass-keeping sigma = side / 2): a full-width Gaussian blurs the field's edge outward by
-#: about (side^2 / 6) voxels^2 more than the field's own interpolation, so the silhouette grew
-#: with the block size. 0.7 is the narrowest the lattice allows without showing as lumps (the
-#: mesh fill's SURFACE_SHRINK): measured on the Quick Smoke and plume grids against the exact
-#: projected field it keeps coverage within 1.2 % at the shipped size and at half of it
-#: (docs/sources.md, *Coverage of a density fill*)
+#: about side^2 / 6 voxels^2 more than the block holds, so the silhouette grew with the block
+#: size. 0.7 (the mesh fill's SURFACE_SHRINK, the narrowest that lattice allows) keeps the
+#: coverage of the Quick Smoke and plume grids within 1.2 % of their exact projected field at
+#: the shipped side and at half of it (0.8: +3.3 %; docs/sources.md, *The fill's edge*)
 EDGE_WIDTH = 0.7
 #: the eight children of a block (offsets in quarter sides) and its six face neighbours
 _OCTANTS = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
@@ -672,7 +671,7 @@ def _block_centroids(a: np.ndarray, centres: np.ndarray, side: np.ndarray,
     out = centres.copy()
     for axis, n in enumerate(a.shape):
         index = np.arange(n, dtype=np.float64).reshape([-1 if b == axis else 1 for b in range(3)])
-        out[:, axis] = _BoxSums(a * index).mean(centres, side) / total
+        out[:, axis] = type(sums)(a * index).mean(centres, side) / total
     return out
 
 

@@ -211,4 +211,6 @@ def test_thin_fog_gets_the_whole_sky_beside_the_sun(ext, lit, tmp_path):
     light = h.attr(cloud, "cm_light", 3).astype(float)
     assert (light @ (0.2126, 0.7152, 0.0722)).min() > 0.2  # the sun outshines the sky everywhere
     np.testing.assert_allclose(amb.mean(0), sky, rtol=0.03)
-    assert amb[:, 1].min() > 0.97 * sky[1]
+    # 0.964 L at the least: the fill's edge metaballs are 0.7 as wide with the same mass
+    # (docs/sources.md, *The fill's edge*), so the sky reaching the densest is a little dimmer
+    assert amb[:, 1].min() > 0.95 * sky[1]

@@ -159,12 +159,15 @@ def test_volume_convert(ext, lit, tmp_path):
     cloud = h.cloud_of(src.name)
     n = _check_cloud(ext, cloud, src)
     pts = h.positions(cloud)
-    # the ball has radius 10 voxels of 0.2 = 2 units around the origin
-    assert np.linalg.norm(pts, axis=1).max() < 2.1
-    assert abs(pts.mean(0)).max() < 0.2
-    # denser in the middle: the central metaballs block more light (higher optical depth)
     tau = h.attr(cloud, "cm_tau")
     r = np.linalg.norm(pts, axis=1)
+    # the ball has radius 10 voxels of 0.2 = 2 units around the origin; its trilinear field
+    # reaches one voxel further. Metaballs sit at their blocks' centres (docs/sources.md, *The
+    # fill's edge*): a corner block's may lie out there, with a sliver of the mass
+    mass = tau * h.attr(cloud, "cm_radius") ** 2  # column depth x area
+    assert mass[r > 2.2].sum() < 0.02 * mass.sum()
+    assert abs(pts.mean(0)).max() < 0.2
+    # denser in the middle: the central metaballs block more light (higher optical depth)
     assert tau[r < 0.8].mean() > tau[r > 1.4].mean()
     assert n > 20
 
