@@ -640,23 +640,24 @@ def _tent_totals_loop(padded, lo, hi, out):
     for m in range(lo.shape[0]):
         total = 0.0
         for bits in range(8):
-            wx = np.empty(3)
-            wy = np.empty(3)
-            wz = np.empty(3)
-            base = np.empty(3, np.int64)
-            for axis in range(3):
-                x = hi[m, axis] if (bits >> axis) & 1 else lo[m, axis]
-                n = np.floor(x)
-                t = x - n
-                base[axis] = int(n) + 1
-                w = wx if axis == 0 else (wy if axis == 1 else wz)
-                w[0], w[1], w[2] = (1.0 - t) ** 2 / 2.0, 0.5 + t - t * t, t * t / 2.0
+            x = hi[m, 0] if bits & 1 else lo[m, 0]
+            y = hi[m, 1] if bits & 2 else lo[m, 1]
+            z = hi[m, 2] if bits & 4 else lo[m, 2]
+            nx, ny, nz = np.floor(x), np.floor(y), np.floor(z)
+            tx, ty, tz = x - nx, y - ny, z - nz
+            bx, by, bz = int(nx) + 1, int(ny) + 1, int(nz) + 1
             value = 0.0
             for dx in range(3):
+                wx = (1.0 - tx) ** 2 / 2.0 if dx == 0 else (
+                    0.5 + tx - tx * tx if dx == 1 else tx * tx / 2.0)
                 for dy in range(3):
+                    wy = (1.0 - ty) ** 2 / 2.0 if dy == 0 else (
+                        0.5 + ty - ty * ty if dy == 1 else ty * ty / 2.0)
+                    wxy = wx * wy
                     for dz in range(3):
-                        value += (wx[dx] * wy[dy] * wz[dz]
-                                  * padded[base[0] + dx, base[1] + dy, base[2] + dz])
+                        wz = (1.0 - tz) ** 2 / 2.0 if dz == 0 else (
+                            0.5 + tz - tz * tz if dz == 1 else tz * tz / 2.0)
+                        value += wxy * wz * padded[bx + dx, by + dy, bz + dz]
             ones = (bits & 1) + ((bits >> 1) & 1) + ((bits >> 2) & 1)
             total += (1.0 if (3 - ones) % 2 == 0 else -1.0) * value
         out[m] = total
