@@ -845,7 +845,7 @@ def _not_reached(figures):
 
 
 @pytest.mark.parametrize("kind", [
-    pytest.param("volume", marks=_not_reached("coverage -7.9 %, brightness -8.0 %")),
+    pytest.param("volume", marks=_not_reached("coverage -2.4 %, brightness -3.0 %")),
     pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -17.0 %")),
     pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -26.0 %")),
 ])
