@@ -588,8 +588,8 @@ def box_means_warm_up() -> None:
 
 
 class _TentSums(_BoxSums):
-    """Exact means of the trilinear interpolation of a voxel array (value i at index i, as Cycles
-    and Blender's viewport sample a VDB grid: the field reaches the next voxel's centre, one
+    """Exact means of the trilinear interpolation of a voxel array (value i at index i; Cycles
+    renders a VDB as this field, measured: the field reaches the next voxel's centre, one
     voxel beyond the last voxel) over axis-aligned cubes. The integral of a piecewise-linear
     function is the quadratic B-spline of its running sums (weights (1 - t)^2 / 2,
     1/2 + t - t^2, t^2 / 2 at the sums up to voxels n - 1, n, n + 1, x = n + t), so each cube
@@ -788,7 +788,7 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     EDGE_WIDTH as wide as their blocks, with the same mass, and stay at their blocks' centres:
     their narrower Gaussians keep the silhouette where the field puts it at any block size,
     where moving full-width ones to their blocks' centres of mass pulled it in at fine sizes
-    and still let it out at coarse ones (docs/sources.md, *Coverage of a density fill*).
+    and still let it out at coarse ones (docs/sources.md, *The fill's edge*).
 
     Returns (absolute index (M, 3), value (M,), side (M,) voxels, finest side): ``side`` is the
     metaball's size (its radius / voxel; the cube of the same mass), so the masses
