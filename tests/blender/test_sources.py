@@ -159,12 +159,15 @@ def test_volume_convert(ext, lit, tmp_path):
     cloud = h.cloud_of(src.name)
     n = _check_cloud(ext, cloud, src)
     pts = h.positions(cloud)
-    # the ball has radius 10 voxels of 0.2 = 2 units around the origin
-    assert np.linalg.norm(pts, axis=1).max() < 2.1
-    assert abs(pts.mean(0)).max() < 0.2
-    # denser in the middle: the central metaballs block more light (higher optical depth)
     tau = h.attr(cloud, "cm_tau")
     r = np.linalg.norm(pts, axis=1)
+    # the ball has radius 10 voxels of 0.2 = 2 units around the origin; its trilinear field
+    # reaches one voxel further. Metaballs sit at their blocks' centres (docs/sources.md, *The
+    # fill's edge*): a corner block's may lie out there, with a sliver of the mass
+    mass = tau * h.attr(cloud, "cm_radius") ** 2  # column depth x area
+    assert mass[r > 2.2].sum() < 0.02 * mass.sum()
+    assert abs(pts.mean(0)).max() < 0.2
+    # denser in the middle: the central metaballs block more light (higher optical depth)
     assert tau[r < 0.8].mean() > tau[r > 1.4].mean()
     assert n > 20
 
@@ -842,9 +845,9 @@ def _not_reached(figures):
 
 
 @pytest.mark.parametrize("kind", [
-    pytest.param("volume", marks=_not_reached("coverage -7.6 %, brightness -4.7 %")),
-    "mesh",  # coverage +1.0 %, brightness +2.7 % (-15.9 % before the first pass's detail fix)
-    pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness +1.8 %")),
+    "volume",
+    "mesh",
+    "particles",
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
