@@ -194,8 +194,9 @@ def first_pass(
     own_layer: each metaball's light is taken in its middle (half its own write), with the part
     of its neighbours' columns nearer the light that the soft order hides from it added to its
     sample (:mod:`cloudmatrix.own_layer`; not to the matrix; nothing with ``order_softness=0``).
-    Both off by default (the paper's Eq. 3); on in ``presets.PHYSICAL_FIRST_PASS``:
-    docs/algorithm.md, "The light does not depend on the metaball size".
+    Both off by default (the paper's Eq. 3) and in ``presets.PHYSICAL_FIRST_PASS`` (they invert
+    the light on a few dense, overlapping metaballs):
+    docs/algorithm.md, "The light and the metaball size".
     """
     t_start = time.perf_counter()
     if not isinstance(metaballs, Metaballs):

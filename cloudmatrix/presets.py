@@ -13,15 +13,15 @@ from .composite import SplitPhase
 #: first_pass keywords of the model: the paper's first pass with its grounded defaults (forward
 #: fraction from HG g = 0.85 in a 15-degree cone, ring tan 15 deg), the unscattered beam tracked
 #: for pass two; an ambient sky added as the light it sends through the cloud ("transmitted":
-#: exact for thin media, which the paper's capped supplement leaves unlit by the sky); each
-#: metaball's column mass exact on the matrix and its light taken in its middle with its own
-#: layer's overlap, so the light does not depend on the metaball size (docs/algorithm.md).
+#: exact for thin media, which the paper's capped supplement leaves unlit by the sky). The detail
+#: fix (first_pass's exact_mass and own_layer) is not in it: on a few dense, overlapping
+#: metaballs it inverts the light (docs/algorithm.md, "The light and the metaball size").
 PHYSICAL_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth": 1.0,
-                       "direct": True, "sky": "transmitted", "exact_mass": True,
-                       "own_layer": True}
+                       "direct": True, "sky": "transmitted", "exact_mass": False,
+                       "own_layer": False}
 
 #: its pass two: the unscattered beam with the medium's HG lobe (g = 0.85), the scattered light
 #: with a broader lobe and the gain that makes up for the light Eq. 3 drops out of the beam
-#: (fitted: diffuse g and gain only; kept through the detail fix of PHYSICAL_FIRST_PASS, whose
-#: refit was worse on the test clouds: docs/evaluation.md, "The detail fix and the split model").
+#: (fitted: diffuse g and gain only; a refit with the detail fix was worse on the test clouds:
+#: docs/evaluation.md, "The detail fix and the split model").
 PHYSICAL_PHASE = SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)

@@ -845,19 +845,19 @@ def _not_reached(figures):
 
 
 @pytest.mark.parametrize("kind", [
-    "volume",  # coverage -2.4 %, brightness -2.5 % (-7.6 % / -10.5 % before the fill's edge and the own layer)
-    pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -4.7 %")),
-    pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -1.0 %")),
+    pytest.param("volume", marks=_not_reached("coverage -2.4 %, brightness -9.7 %")),
+    pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -13.1 %")),
+    pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -9.8 %")),
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
     (alpha > 0.05) and mean brightness within 3 %, 80 x 60 pixels, 2 samples, shadows off
     (fog VDB before Density: 0.099 vs 0.107). The source is hidden (``_at_budgets``): with it
     in the picture the mesh and the particles passed on the opaque sphere and emitter cube
-    (brightness 0.0288 and 0.0258, the cloud alone 0.0085 and 0.0082). The volume passes since
-    the fill's edge follows the trilinear field and the first pass's light no longer depends on
-    the metaball size (docs/algorithm.md); the mesh still renders 4.7 % darker at 8 000, the
-    particles cover 3.7 % less (the marks, strict, so a fix shows when it passes)."""
+    (brightness 0.0288 and 0.0258, the cloud alone 0.0085 and 0.0082). With first_pass's
+    detail fix (exact_mass, own_layer; not in the shipped preset, docs/algorithm.md) the volume
+    passes (-2.4 % / -2.5 %), the mesh is at -4.7 % brightness, the particles at -3.7 % coverage;
+    as shipped all three fail (the marks, strict, so a fix shows when it passes)."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)

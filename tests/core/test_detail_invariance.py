@@ -18,6 +18,10 @@ import cloudmatrix as cm
 
 DENSITY = 1.5  # extinction per unit
 PIXEL_SIZE, SCALE = 0.108, 0.5  # the add-on's matrix for the budget test's 80 x 60 camera
+#: the shipped model with first_pass's detail fix (exact mass, own layer), which the shipped
+#: preset leaves off: on a few dense, overlapping metaballs it inverts the light
+#: (docs/algorithm.md, "The light and the metaball size"; test_the_shipped_preset_... below)
+DETAIL_FIX = {**cm.presets.PHYSICAL_FIRST_PASS, "exact_mass": True, "own_layer": True}
 
 
 def _lattice(spacing, inside):
@@ -33,7 +37,7 @@ def _lattice(spacing, inside):
 
 def _lit(mb, sun):
     return cm.first_pass(mb, [sun], pixel_size=PIXEL_SIZE, scale=SCALE,
-                         **cm.presets.PHYSICAL_FIRST_PASS)
+                         **DETAIL_FIX)
 
 
 def _beam_at_depth(spacing, depth, **kw):
@@ -49,7 +53,7 @@ def test_light_through_a_slab_does_not_depend_on_the_spacing():
     per-metaball attenuation does not add up to the medium's optical depth at every metaball
     size: before the fix 0.282 and 0.185 (exp(-1.5) = 0.223): a metaball saw none of its own
     layer and the quantised footprint's area changed the optical depth the matrix carried
-    (docs/algorithm.md, "The light does not depend on the metaball size")."""
+    (docs/algorithm.md, "The light and the metaball size")."""
     coarse, fine = _beam_at_depth(0.5, 1.0), _beam_at_depth(0.25, 1.0)
     assert coarse == pytest.approx(fine, rel=0.1), (coarse, fine, np.exp(-DENSITY))
     assert fine == pytest.approx(np.exp(-DENSITY), rel=0.1), (fine, np.exp(-DENSITY))
@@ -60,7 +64,7 @@ def _layer_beams(spacing, **kw):
     down its columns, and each layer's centre depth below the top."""
     mb = _lattice(spacing, lambda c: np.ones(len(c), bool))
     res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
-                        scale=SCALE, **{**cm.presets.PHYSICAL_FIRST_PASS, **kw})
+                        scale=SCALE, **{**DETAIL_FIX, **kw})
     z = mb.centers[:, 2]
     core = (np.abs(mb.centers[:, :2]) < 1).all(1)
     layers = np.unique(z)[::-1]
@@ -94,7 +98,7 @@ def test_column_write_bound_matches_the_reference_loop(kernel):
         cm.kernels.select(os.environ.get(cm.kernels.ENV_VAR) or "auto")
     assert fast.kernel == kernel
     ref = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
-                        scale=SCALE, method="reference", **cm.presets.PHYSICAL_FIRST_PASS)
+                        scale=SCALE, method="reference", **DETAIL_FIX)
     # atol 1e-10 of the incident light: the soft kernel's log domain rounds to ~1e-9 relative
     # (4e-11 absolute here) where the light has fallen to a few percent
     np.testing.assert_allclose(fast.parts[0].scalar, ref.parts[0].scalar, rtol=1e-9, atol=1e-10)
@@ -125,11 +129,13 @@ def test_the_first_layers_follow_beer_lambert(spacing):
     np.testing.assert_allclose(beam[near], np.exp(-DENSITY * depth[near]), rtol=0.12)
 
 
-def _face_brightness(spacing):
+def _face_brightness(spacing, model=None):
     """Mean colour of the middle of the slab's sunlit top face seen from 45 degrees above (alpha
     1 there: no edge in the window), the sun behind the camera's shoulder."""
     mb = _lattice(spacing, lambda c: np.ones(len(c), bool))
-    res = _lit(mb, cm.DirectionalLight((0.5, 0.5, -1.0)))
+    sun = cm.DirectionalLight((0.5, 0.5, -1.0))
+    res = _lit(mb, sun) if model is None else cm.first_pass(
+        mb, [sun], pixel_size=PIXEL_SIZE, scale=SCALE, **model)
     cam = cm.Camera((0, -8, 8), (0, 0, 0), fov_deg=20, width=48, height=48)
     img = cm.composite(mb, res, cam, phase=cm.presets.PHYSICAL_PHASE)
     window = img[16:32, 16:32]
@@ -144,3 +150,38 @@ def test_a_slab_renders_alike_at_two_spacings():
     (b1, a1), (b2, a2) = _face_brightness(0.5), _face_brightness(0.25)
     assert min(a1, a2) > 0.99  # the window sees the face only
     assert b2 == pytest.approx(b1, rel=0.03), (b1, b2)
+
+
+@pytest.mark.xfail(strict=True, reason="the shipped preset has no detail fix: the finer lattice "
+                   "renders 3.8 % darker (0.2588 -> 0.2488)")
+def test_the_shipped_preset_renders_a_slab_alike_at_two_spacings():
+    """The slab's face with ``presets.PHYSICAL_FIRST_PASS`` itself (what the add-on runs): pins
+    that the shipped model still depends on the metaball size until the detail fix ships."""
+    model = cm.presets.PHYSICAL_FIRST_PASS
+    (b1, _), (b2, _) = _face_brightness(0.5, model), _face_brightness(0.25, model)
+    assert b2 == pytest.approx(b1, rel=0.03), (b1, b2)
+
+
+def _dense_cluster():
+    """Eight heavily overlapping dense metaballs (what Convert makes of a 1-unit sphere mesh at
+    the default look: radius 0.448, peak optical depth ~10 each, centres within 0.17), two
+    layers 0.14 apart along z."""
+    c = np.array([(x, y, z) for x in (-0.15, 0.15) for y in (-0.09, 0.09) for z in (-0.07, 0.07)])
+    return cm.Metaballs(c, np.full(8, 0.448), density=np.full(8, 18.41), albedo=0.99)
+
+
+@pytest.mark.parametrize("fix", [False, pytest.param(True, marks=pytest.mark.xfail(
+    strict=True, reason="the detail fix inverts the light on a dense cluster: top 0.0007, bottom "
+    "0.019 (the own layer's exp(-hidden depth) against the matrix's footprint mean, which Jensen "
+    "makes brighter); why the preset leaves it off"))])
+def test_a_dense_cluster_is_brightest_toward_the_sun(fix):
+    """The sun straight down on the dense cluster: its upper layer must get more light than its
+    lower one. Catches the detail fix's inversion (docs/algorithm.md, "The light and the
+    metaball size"), which tests/blender/test_lighting.py's point-light sphere found."""
+    mb = _dense_cluster()
+    model = DETAIL_FIX if fix else cm.presets.PHYSICAL_FIRST_PASS
+    res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=0.1266, scale=0.5,
+                        **model)
+    light = res.parts[0].scalar
+    top, bottom = mb.centers[:, 2] > 0, mb.centers[:, 2] < 0
+    assert light[top].mean() > light[bottom].mean(), (light[top], light[bottom])
