@@ -45,35 +45,110 @@ _ERF_P = 0.3275911
 _ERF_A = (0.254829592, -0.284496736, 1.421413741, -1.453152027, 1.061405429)
 
 
-def _pairs_loop(centers, radii, ijk, dims, reach, first, order, src, dst, limit):
-    """Pairs (writer, reader) with |c_i - c_j|^2 < limit^2 (r_i^2 + r_j^2), each metaball s
-    searching the cells within 2 r_s: it emits (s, c) for every candidate c and (c, s) where c's
-    own search misses s (|x| >= 2 r_c); arrays sorted by cell as light_gradient's. Returns the
-    count, -1 when ``src`` is too short."""
-    p = 0
-    for s in range(centers.shape[0]):
-        k = reach[s]
+def _pairs_loop(centers, radii, ijk, dims, cell, first, limit, s0, p0, src, dst):
+    """Pairs (writer, reader) with |c_i - c_j|^2 < limit^2 (r_i^2 + r_j^2), in positions of the
+    cell-sorted arrays, from metaball ``s0`` on, written from ``p0``: each unordered pair is
+    found once, by the larger metaball (ties: the lower position), within limit sqrt 2 r of
+    it, and written both ways; only the cells that ball reaches are looked at. Returns (the
+    metaball it stopped at, pairs written): stopped before N where ``src`` is full."""
+    p = p0
+    lim2 = limit * limit
+    for s in range(s0, centers.shape[0]):
+        rs = radii[s]
+        ball2 = 2.0 * lim2 * rs * rs
+        k = int(math.ceil(math.sqrt(ball2) / cell))
+        cx, cy, cz = centers[s, 0], centers[s, 1], centers[s, 2]
+        mark = p
         for gx in range(ijk[s, 0] - k, ijk[s, 0] + k + 1):
+            ex = max(abs(gx - ijk[s, 0]) - 1, 0) * cell  # the nearest a centre in it can be
             for gy in range(ijk[s, 1] - k, ijk[s, 1] + k + 1):
+                ey = max(abs(gy - ijk[s, 1]) - 1, 0) * cell
+                left = ball2 - ex * ex - ey * ey
+                if left <= 0.0:
+                    continue
+                kz = min(int(math.ceil(math.sqrt(left) / cell)), k)
                 row = (gx * dims[1] + gy) * dims[2]
-                for c in range(first[row + ijk[s, 2] - k], first[row + ijk[s, 2] + k + 1]):
-                    d0 = centers[c, 0] - centers[s, 0]
-                    d1 = centers[c, 1] - centers[s, 1]
-                    d2 = centers[c, 2] - centers[s, 2]
-                    d = d0 * d0 + d1 * d1 + d2 * d2
-                    if (c == s or d >= limit * limit * (radii[s] ** 2 + radii[c] ** 2)
-                            or d >= 4.0 * radii[s] ** 2):  # past s's own search
-                        continue
+                for c in range(first[row + ijk[s, 2] - kz], first[row + ijk[s, 2] + kz + 1]):
                     if p + 2 > src.shape[0]:
-                        return -1
-                    src[p] = order[s]
-                    dst[p] = order[c]
-                    p += 1
-                    if d >= 4.0 * radii[c] ** 2:
-                        src[p] = order[c]
-                        dst[p] = order[s]
-                        p += 1
-    return p
+                        return s, mark  # s again from its first pair, in a longer array
+                    rc = radii[c]
+                    d0 = centers[c, 0] - cx
+                    d1 = centers[c, 1] - cy
+                    d2 = centers[c, 2] - cz
+                    # c's own search finds it where c is larger (or c is s); written always,
+                    # kept where it counts: no branch to mispredict
+                    keep = (((rc < rs) | ((rc == rs) & (c > s)))
+                            & (d0 * d0 + d1 * d1 + d2 * d2 < lim2 * (rs * rs + rc * rc)))
+                    src[p] = s
+                    dst[p] = c
+                    src[p + 1] = c
+                    dst[p + 1] = s
+                    p += 2 * keep
+    return centers.shape[0], p
+
+
+def _by_reader_loop(src, dst, n, out_src, start):
+    """The pairs sorted by reader, each reader's writers ascending (as the NumPy path's
+    argsort): two stable counting sorts, by writer and then by reader; fills ``out_src`` and
+    ``start`` (N + 1, zeros on entry)."""
+    count = np.zeros(n + 1, np.int64)
+    for p in range(src.shape[0]):
+        count[src[p] + 1] += 1
+    for i in range(n):
+        count[i + 1] += count[i]
+    by_src, dst_by_src = np.empty_like(src), np.empty_like(dst)
+    for p in range(src.shape[0]):
+        q = count[src[p]]
+        by_src[q] = src[p]
+        dst_by_src[q] = dst[p]
+        count[src[p]] = q + 1
+    for p in range(dst.shape[0]):
+        start[dst[p] + 1] += 1
+    for i in range(n):
+        start[i + 1] += start[i]
+    fill = start[:n].copy()
+    for p in range(dst_by_src.shape[0]):
+        out_src[fill[dst_by_src[p]]] = by_src[p]
+        fill[dst_by_src[p]] += 1
+
+
+def _terms_loop(centers, radii, src, dst, limit, taper, offset, amp, inv_wide, inv_width):
+    """:func:`_pair_terms` pair by pair (the compiled path; same arithmetic, double
+    precision, stored single)."""
+    for p in range(src.shape[0]):
+        j, i = src[p], dst[p]
+        x0 = centers[i, 0] - centers[j, 0]
+        x1 = centers[i, 1] - centers[j, 1]
+        x2 = centers[i, 2] - centers[j, 2]
+        sigma2 = (0.5 * radii[j]) ** 2
+        wide2 = sigma2 + (0.5 * radii[i]) ** 2
+        reach = limit * 2.0 * np.sqrt(wide2)
+        u = min(max((np.sqrt(x0 * x0 + x1 * x1 + x2 * x2) / reach - 1 + taper) / taper, 0.0), 1.0)
+        fade = 1.0 - u * u * (3.0 - 2.0 * u)
+        offset[p, 0], offset[p, 1], offset[p, 2] = x0, x1, x2
+        amp[p] = fade * sigma2 / wide2
+        inv_wide[p] = 0.5 / wide2
+        inv_width[p] = 1.0 / np.sqrt(2.0 * sigma2)
+
+
+def _pair_terms(centers, radii, src, dst):
+    """Per pair (writer j, reader i): c_i - c_j, sigma_j^2 / w^2 times the fade near the
+    pair's reach, 1 / (2 w^2), 1 / (sigma_j sqrt 2), w^2 = sigma_j^2 + sigma_i^2; single
+    precision (halves the memory a relight streams through; 1e-7 relative)."""
+    m = len(src)
+    loop = kernels.compiled(_terms_loop)
+    if loop is not None:
+        terms = (np.empty((m, 3), np.float32), np.empty(m, np.float32),
+                 np.empty(m, np.float32), np.empty(m, np.float32))
+        loop(centers, radii, src, dst, PAIR_RADII, TAPER, *terms)
+        return terms
+    offset = centers[dst] - centers[src]
+    sigma2, wide2 = (0.5 * radii[src]) ** 2, (0.5 * radii[src]) ** 2 + (0.5 * radii[dst]) ** 2
+    reach = PAIR_RADII * 2.0 * np.sqrt(wide2)
+    u = np.clip((np.sqrt(np.einsum("ij,ij->i", offset, offset)) / reach - 1 + TAPER) / TAPER, 0, 1)
+    fade = 1.0 - u * u * (3.0 - 2.0 * u)
+    return (offset.astype(np.float32), (fade * sigma2 / wide2).astype(np.float32),
+            (0.5 / wide2).astype(np.float32), (1.0 / np.sqrt(2.0 * sigma2)).astype(np.float32))
 
 
 def _pairs_numpy(centers, radii):
@@ -100,6 +175,21 @@ def _pairs_numpy(centers, radii):
     return np.concatenate(src), np.concatenate(dst)
 
 
+def _pairs_compiled(loop, centers, radii):
+    """(writer, reader) index arrays from the compiled finder, unordered; the arrays grow
+    where a cloud has more pairs than guessed and the search goes on where it stopped."""
+    cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
+    first = _first(sorted_keys, dims)  # the grid's margin (2 r) covers limit sqrt 2 r
+    args = (centers[order], radii[order], ijk[order], dims, cell, first, PAIR_RADII)
+    src = dst = np.empty(0, np.int64)
+    s, p = 0, 0
+    while s < len(centers):
+        grown = max(2 * len(src), 32 * len(centers) + 64)
+        src, dst = np.resize(src, grown), np.resize(dst, grown)
+        s, p = loop(*args, s, p, src, dst)
+    return order[src[:p]], order[dst[:p]]
+
+
 #: The pairs of the last clouds: a relight of the same metaballs only changes the light.
 _PAIRS: list = []
 _PAIRS_KEPT = 2
@@ -113,36 +203,21 @@ def pairs(centers, radii):
     for c, r, found in _PAIRS:
         if c.shape == centers.shape and np.array_equal(c, centers) and np.array_equal(r, radii):
             return found
+    n = len(centers)
     loop = kernels.compiled(_pairs_loop)
     if loop is None:
         src, dst = _pairs_numpy(centers, radii)
+        # the same pairs in the same order from either finder (keys unique: each pair once)
+        by_reader = np.argsort(dst * np.int64(n) + src)
+        src, dst = src[by_reader], dst[by_reader]
+        start = np.zeros(n + 1, np.int64)
+        np.cumsum(np.bincount(dst, minlength=n), out=start[1:])
     else:
-        cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
-        first = _first(sorted_keys, dims)
-        reach = _reach(radii[order], cell)
-        capacity = 16 * len(centers) + 16
-        while True:
-            src, dst = np.empty(capacity, np.int64), np.empty(capacity, np.int64)
-            n = loop(centers[order], radii[order], ijk[order], dims, reach, first, order, src,
-                     dst, PAIR_RADII)
-            if n >= 0:
-                break
-            capacity *= 2
-        src, dst = src[:n], dst[:n]
-    # the same pairs in the same order from either finder (keys unique: each pair once)
-    by_reader = np.argsort(dst * np.int64(len(centers)) + src)
-    src, dst = src[by_reader], dst[by_reader]
-    offset = centers[dst] - centers[src]
-    sigma2, wide2 = (0.5 * radii[src]) ** 2, (0.5 * radii[src]) ** 2 + (0.5 * radii[dst]) ** 2
-    reach = PAIR_RADII * 2.0 * np.sqrt(wide2)
-    u = np.clip((np.sqrt(np.einsum("ij,ij->i", offset, offset)) / reach - 1 + TAPER) / TAPER, 0, 1)
-    fade = 1.0 - u * u * (3.0 - 2.0 * u)
-    start = np.zeros(len(centers) + 1, np.int64)
-    np.cumsum(np.bincount(dst, minlength=len(centers)), out=start[1:])
-    # Single precision per pair halves the memory a relight streams through (1e-7 relative).
-    found = (src.astype(np.int32), dst, offset.astype(np.float32),
-             (fade * sigma2 / wide2).astype(np.float32), (0.5 / wide2).astype(np.float32),
-             (1.0 / np.sqrt(2.0 * sigma2)).astype(np.float32), start)
+        src, dst = _pairs_compiled(loop, centers, radii)
+        src_by_reader, start = np.empty_like(src), np.zeros(n + 1, np.int64)
+        kernels.compiled(_by_reader_loop)(src, dst, n, src_by_reader, start)
+        src, dst = src_by_reader, np.repeat(np.arange(n), np.diff(start))
+    found = (src.astype(np.int32), dst, *_pair_terms(centers, radii, src, dst), start)
     while len(_PAIRS) >= _PAIRS_KEPT:
         _PAIRS.pop(0)
     _PAIRS.append((centers.copy(), radii.copy(), found))
@@ -160,15 +235,13 @@ def pairs(centers, radii):
 
 
 def _hidden_loop(start, src, offset, amp, inv_wide, inv_width, axis, per_ball, tau0, inv_h,
-                 inv_h_back, out, back):
+                 out, back):
     """``out[i]`` = the sum of its writers' hidden columns (pairs ``start[i]:start[i + 1]``),
-    ``back[i]`` the same for the sweep the other way (soft depth 1 / ``inv_h_back``; ``back``
-    of length 0: not wanted); one pass (the two share the tail, and with one soft depth the
-    exps: the reverse's nearer writers are the forward's deeper ones;
-    compiled with fastmath, so the pair loop vectorises: :func:`_compiled`; plain Python
-    otherwise, as :func:`_hidden_numpy`)."""
+    ``back[i]`` the same for the sweep the other way with the same soft depth (the reverse's
+    nearer writers are the forward's deeper ones: the same exps). Double precision, as
+    :func:`_hidden_numpy`; no branch in the pair loop, so that it vectorises (a flag for
+    another reverse soft depth there, even loop-invariant, cost 40 %: :func:`_compiled`)."""
     a1, a2, a3, a4, a5 = _ERF_A
-    reverse = back.shape[0] > 0
     for i in range(out.shape[0]):
         b = i if per_ball else 0
         u0, u1, u2 = axis[b, 0], axis[b, 1], axis[b, 2]
@@ -176,7 +249,7 @@ def _hidden_loop(start, src, offset, amp, inv_wide, inv_width, axis, per_ball, t
         total_back = 0.0
         for p in range(start[i], start[i + 1]):
             x0, x1, x2 = np.float64(offset[p, 0]), np.float64(offset[p, 1]), np.float64(offset[p, 2])
-            a = x0 * u0 + x1 * u1 + x2 * u2  # double precision, as the NumPy path
+            a = x0 * u0 + x1 * u1 + x2 * u2
             lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[p])
             t = abs(a) * np.float64(inv_width[p])
             k = 1.0 / (1.0 + _ERF_P * t)
@@ -185,13 +258,9 @@ def _hidden_loop(start, src, offset, amp, inv_wide, inv_width, axis, per_ball, t
             nearer = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR)) - tail
             weight = tau0[src[p]] * np.float64(amp[p])
             total += weight * (nearer if a > 0 else tail)
-            if reverse:
-                if inv_h_back != inv_h:
-                    nearer = _exp(max(-lateral - abs(a) * inv_h_back, -EXP_FLOOR)) - tail
-                total_back += weight * (nearer if a < 0 else tail)
+            total_back += weight * (nearer if a < 0 else tail)
         out[i] = total
-        if reverse:
-            back[i] = total_back
+        back[i] = total_back
 
 
 def _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h, inv_h_back,
@@ -224,8 +293,8 @@ def _exp(x):
 
 
 def _compiled():
-    """:func:`_hidden_loop` compiled by numba with fastmath and its vectorisable exp (once per
-    process), or None where numba cannot be imported."""
+    """:func:`_hidden_loop` compiled by numba with fastmath and the sweep's vectorisable exp
+    (once per process), or None where numba cannot be imported."""
     if not _LOOP:
         _LOOP.append(None)
         if kernels.available():
@@ -261,8 +330,12 @@ def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None):
     if n < 2:
         pass
     elif loop is not None and kernels.active() == "numba":
-        loop(start, src, offset, amp, inv_wide, inv_width, axis, len(axis) > 1, tau0, inv_h,
-             inv_back, out, back)
+        given = (start, src, offset, amp, inv_wide, inv_width)
+        if back_soft_depth is None:
+            back = np.zeros(n)  # computed with the forward, not returned
+        loop(*given, axis, len(axis) > 1, tau0, inv_h, out, back)
+        if back_soft_depth is not None and inv_back != inv_h:  # its own pass, the axis turned
+            loop(*given, -axis, len(axis) > 1, tau0, inv_back, back, np.zeros(n))
     else:
         out, got = _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h,
                                  None if back_soft_depth is None else inv_back, n)

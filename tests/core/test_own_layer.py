@@ -130,3 +130,21 @@ def test_both_ways_in_one_pass_equal_each_way_alone(kernel):
         assert back.max() > 0.1 and not np.allclose(back, fwd)
         np.testing.assert_allclose(back, alone, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(fwd, fwd_alone, rtol=1e-12, atol=1e-14)
+
+
+@needs_numba
+def test_a_dense_cloud_finds_the_same_pairs_past_the_first_guess(monkeypatch):
+    """~200 neighbours a metaball, past the compiled finder's first guess of 32: its arrays
+    grow and the search goes on from the metaball where it stopped; the pairs must still be
+    the NumPy finder's (catches a metaball whose pairs are lost or written twice there)."""
+    rng = np.random.default_rng(5)
+    mb = cm.Metaballs(rng.normal(0, 0.4, (300, 3)), rng.uniform(0.3, 0.6, 300), density=2.0)
+    own_layer._PAIRS.clear()
+    fast = own_layer.pairs(mb.centers, mb.radii)
+    assert len(fast[0]) > 100 * len(mb)
+    own_layer._PAIRS.clear()
+    monkeypatch.setattr(cm.kernels, "compiled", lambda loop: None)
+    slow = own_layer.pairs(mb.centers, mb.radii)
+    own_layer._PAIRS.clear()
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_array_equal(a, b)
