@@ -175,12 +175,33 @@ def _pairs_numpy(centers, radii):
     return np.concatenate(src), np.concatenate(dst)
 
 
+#: The compiled finder's cells: the largest metaball's search radius (limit sqrt 2 r) over
+#: this. Light_gradient's cells (2/3 of the smallest radius) made the 24k cumulus' search
+#: look up ~80 rows of cells a metaball in a 10 MB table, most of them empty; 2 took it from
+#: 62 to 45 ms (the compact cloud's: 169 to 168; 3 would give 57 and 146).
+CELLS_PER_REACH = 2.0
+
+
+def _pair_grid(centers, radii):
+    """(cell size, integer cells (N, 3), dims, order sorted by cell key, sorted keys), as
+    light_gradient's grid with CELLS_PER_REACH cells across the largest search radius and a
+    margin of that many cells (a search never wraps to another row)."""
+    reach = PAIR_RADII * math.sqrt(2.0) * float(radii.max())
+    cell = reach / CELLS_PER_REACH
+    margin = int(math.ceil(reach / cell)) + 1
+    ijk = np.floor((centers - centers.min(0)) / cell).astype(np.int64) + margin
+    dims = ijk.max(0) + margin + 1
+    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    order = np.argsort(keys, kind="stable")
+    return cell, ijk, dims, order, keys[order]
+
+
 def _pairs_compiled(loop, centers, radii):
     """(writer, reader) index arrays from the compiled finder, unordered; the arrays grow
     where a cloud has more pairs than guessed and the search goes on where it stopped."""
-    cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
-    first = _first(sorted_keys, dims)  # the grid's margin (2 r) covers limit sqrt 2 r
-    args = (centers[order], radii[order], ijk[order], dims, cell, first, PAIR_RADII)
+    cell, ijk, dims, order, sorted_keys = _pair_grid(centers, radii)
+    args = (centers[order], radii[order], ijk[order], dims, cell, _first(sorted_keys, dims),
+            PAIR_RADII)
     src = dst = np.empty(0, np.int64)
     s, p = 0, 0
     while s < len(centers):
