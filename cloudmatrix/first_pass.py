@@ -449,12 +449,59 @@ def _transmitted_sky(ambient, sky_sweep: _SkySweep, n) -> np.ndarray:
 def _fixed_sky(ambient, metaballs, optics, element_size, ring_factor, kernel,
                soft_depth) -> np.ndarray:
     """The "transmitted" sky along fixed directions: L x the mean of the transmittances along
-    :data:`SKY_AXES` both ways, each axis one layout swept down it and back up (the directions
-    do not follow the sun, so a turning sun leaves the sky as it is)."""
-    n = len(metaballs)
+    :data:`SKY_AXES` both ways (:func:`_fixed_transmittance`, linear in L)."""
     if ambient.strength <= 0:
-        return np.zeros((n, 3))
-    total = np.zeros(n)
+        return np.zeros((len(metaballs), 3))
+    total = _fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
+                                 soft_depth)
+    return total[:, None] * ambient.rgb
+
+
+#: The fixed sky's transmittance of the last clouds (:func:`_fixed_transmittance`): it does not
+#: depend on the lights, so a relight where only a light changed reuses it. Several entries: a
+#: scene of a few clouds, all relit while one sun is dragged.
+_SKY_CACHE: list = []
+_SKY_KEPT = 4
+#: What that cache did since the last :func:`clear_sky_cache` (tests, benchmarks, the glue).
+SKY_CACHE_STATS = {"hits": 0, "misses": 0}
+
+
+def clear_sky_cache() -> None:
+    """Forget the cached fixed skies and zero :data:`SKY_CACHE_STATS` (a cold first pass)."""
+    _SKY_CACHE.clear()
+    SKY_CACHE_STATS.update(hits=0, misses=0)
+
+
+def _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth):
+    """Everything the fixed sky depends on, as values: (arrays, scalars)."""
+    arrays = (metaballs.centers, metaballs.radii, metaballs.extinction, metaballs.albedo,
+              SKY_AXES)
+    scalars = (float(element_size), float(ring_factor), float(soft_depth), kernel,
+               optics.forward, bool(optics.exact), bool(optics.own))
+    return arrays, scalars
+
+
+def _same_key(a, b) -> bool:
+    (arrays_a, scalars_a), (arrays_b, scalars_b) = a, b
+    return scalars_a == scalars_b and all(
+        x.shape == y.shape and np.array_equal(x, y) for x, y in zip(arrays_a, arrays_b,
+                                                                    strict=True))
+
+
+def _fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
+                         soft_depth) -> np.ndarray:
+    """The mean of each metaball's transmittances along :data:`SKY_AXES` both ways, each axis
+    one layout swept down it and back up. The directions do not follow the sun, so a turning sun
+    leaves it as it is: cached by the value of every input (centres, radii, extinction, albedo,
+    element size, ring factor, soft depth, kernel, optics), never by object identity, so a cloud
+    changed in place is a new cloud."""
+    key = _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth)
+    for kept, total in _SKY_CACHE:
+        if _same_key(kept, key):
+            SKY_CACHE_STATS["hits"] += 1
+            return total
+    SKY_CACHE_STATS["misses"] += 1
+    total = np.zeros(len(metaballs))
     for axis in SKY_AXES:
         layout = make_layout(metaballs.centers, metaballs.radii, DirectionalLight(-axis),
                              element_size, ring_factor, soft_depth)
@@ -463,7 +510,13 @@ def _fixed_sky(ambient, metaballs, optics, element_size, ring_factor, kernel,
         for reverse, factor in zip((False, True), factors, strict=True):
             total += factor * sweeper.run(_uniform(layout), reverse=reverse,
                                           soft_depth=soft_depth, final=(False, False))
-    return (total / (2 * len(SKY_AXES)))[:, None] * ambient.rgb
+    total /= 2 * len(SKY_AXES)
+    total.flags.writeable = False
+    while len(_SKY_CACHE) >= _SKY_KEPT:
+        _SKY_CACHE.pop(0)
+    arrays, scalars = key
+    _SKY_CACHE.append(((tuple(a.copy() for a in arrays), scalars), total))
+    return total
 
 
 def _ambient(ambient, dominant, sky_sweep: _SkySweep, total_lum) -> np.ndarray:
