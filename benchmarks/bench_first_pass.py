@@ -3,18 +3,26 @@
     .venv/bin/python benchmarks/bench_first_pass.py [--quick] [--json docs/bench_first_pass.json]
 
 What the add-on runs: ``first_pass(**presets.PHYSICAL_FIRST_PASS)`` (the unscattered beam tracked
-too, the soft order at its default ``order_softness=0.25``) with one sun and the sky (Ambient), default pixel size (median metaball 10 px in radius) at
+too, the soft order at its default ``order_softness=0.25``, the sky along eight fixed directions)
+with one sun and the sky (Ambient), default pixel size (median metaball 10 px in radius) at
 scale 0.5, so footprints are ~5 elements in radius, as in the paper's figures. Two 24 000-metaball
 clouds: ``shapes.cumulus(24000)`` and the same cumulus squeezed to half its size (a compact,
-denser cloud: neighbours half as far apart, twice the metaballs along each light path). Each is
-lit by the numba kernel, the NumPy fast path and the reference loop in the same run; ratio =
-reference / fast, for the fastest and for the median run. Then sizes 2k-200k on numba (linear
-growth), the scaling factor, numba's first compile and its load from the cache.
+denser cloud: neighbours half as far apart, twice the metaballs along each light path).
+
+The reference is the paper's loop at the paper's cost: ``method="reference"`` with the sky along
+the sun's axis (``sky_axes="sun"``: the sun's sweep and one reverse sweep), not the eight fixed sky
+sweeps the shipped model adds. Each kernel has two rows: "sun turned" (the sun turns a little each
+run, the cloud unchanged, so the fixed sky comes from its cache: what a drag of the sun costs)
+and "cloud changed" (each run a new cloud, moved by a hair: nothing cached, what a frame of an
+animated cloud costs). Ratio = reference / row, for the fastest and for the median run, all
+measured in the same run. Then sizes 2k-200k on numba (cold, linear growth), the scaling factor,
+numba's first compile and its load from the cache.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import platform
@@ -36,6 +44,7 @@ from cloudmatrix import kernels, presets, shapes  # noqa: E402
 SUN = cm.DirectionalLight((0.35, 0.25, -1.0), 1.0, (1.0, 0.96, 0.9))
 SKY = cm.Ambient(0.3, (0.6, 0.75, 1.0))
 SCALE = 0.5
+FIRST_PASS = importlib.import_module("cloudmatrix.first_pass")  # the name is also the function's
 
 
 def clouds(n):
@@ -45,9 +54,34 @@ def clouds(n):
             "compact": shapes.cumulus(n, seed=1, width=0.5 * width)}
 
 
-def light(mb, method="fast", scale=SCALE):
-    return cm.first_pass(mb, [SUN], ambient=SKY, scale=scale, method=method,
-                         **presets.PHYSICAL_FIRST_PASS)
+def light(mb, method="fast", scale=SCALE, sun=SUN, **kw):
+    return cm.first_pass(mb, [sun], ambient=SKY, scale=scale, method=method,
+                         **{**presets.PHYSICAL_FIRST_PASS, **kw})
+
+
+def paper_loop(mb):
+    """The reference: the paper's loop with the paper's sky cost (the sun's axis both ways)."""
+    return light(mb, "reference", sky_axes="sun")
+
+
+def cold(mb, **kw):
+    """The whole model, nothing of the fixed sky cached (what a changed cloud costs)."""
+    FIRST_PASS.clear_sky_cache()
+    return light(mb, **kw)
+
+
+def turned_sun(k):
+    """The benchmark's sun turned k tenths of a degree about the vertical (a drag)."""
+    a = np.radians(0.1 * k)
+    x, y, z = SUN.direction
+    return cm.DirectionalLight((x * np.cos(a) - y * np.sin(a), x * np.sin(a) + y * np.cos(a), z),
+                               SUN.strength, SUN.color)
+
+
+def moved(mb, k):
+    """The cloud moved by a hair: a new cloud for every cache, the same work."""
+    return cm.Metaballs(mb.centers + 1e-6 * (k + 1), mb.radii, extinction=mb.extinction,
+                        albedo=mb.albedo)
 
 
 class Runs:
@@ -74,12 +108,6 @@ class Runs:
         return float(np.median(self.ms))
 
 
-def max_rel_diff(res, ref):
-    """Largest difference of intensities and beams, relative to the largest value."""
-    return max(float(np.abs(a - b).max() / np.abs(b).max()) for a, b in
-               ((res.intensity, ref.intensity), (res.parts[0].direct, ref.parts[0].direct)))
-
-
 def peak_mb(fn):
     tracemalloc.start()
     fn()
@@ -88,35 +116,47 @@ def peak_mb(fn):
     return peak / 2**20
 
 
+CASES = ("sun turned", "cloud changed")
+
+
 def against_reference(reps, ref_reps, names):
-    """Both kernels and the loop on the two 24k clouds; each round one reference run, then a
-    share of each kernel's runs."""
+    """Both kernels, sun turned and cloud changed, and the paper's loop on the two 24k clouds;
+    each round one reference run, then a share of each row's runs."""
     rows = []
-    print("\n# 24 000 metaballs: kernel vs the paper's loop (ratio = reference / fast)")
-    print(f"{'cloud':>8} {'kernel':>9} {'fastest':>9} {'median':>9} {'x fastest':>10} "
-          f"{'x median':>9} {'max diff':>9}  parts ms (fastest run)")
+    print("\n# 24 000 metaballs: shipped model vs the paper's loop (sky_axes='sun'; "
+          "ratio = reference / row)")
+    print(f"{'cloud':>8} {'kernel':>9} {'case':>13} {'fastest':>9} {'median':>9} "
+          f"{'x fastest':>10} {'x median':>9}  parts ms (fastest run)")
+    per_round = -(-reps // ref_reps)
     for cloud, mb in clouds(24_000).items():
-        ref, fast = Runs(), {name: Runs() for name in names}
+        ref = Runs()
+        fast = {(name, case): Runs() for name in names for case in CASES}
+        turn = 0  # each run a new sun angle and a new cloud, built outside the timing
         for _ in range(ref_reps):
-            ref.run(lambda mb=mb: light(mb, "reference"))
+            ref.run(lambda mb=mb: paper_loop(mb))
             for name in names:
                 kernels.select(name)
-                for _ in range(-(-reps // ref_reps)):
-                    fast[name].run(lambda mb=mb: light(mb))
-        print(f"{cloud:>8} {'reference':>9} {ref.fastest:>9.0f} {ref.median:>9.0f}")
-        for name, runs in fast.items():
+                cold(mb)  # this kernel's sky in the cache: the drag starts from a lit cloud
+                for _ in range(per_round):
+                    turn += 1
+                    sun, new_cloud = turned_sun(turn), moved(mb, turn)
+                    fast[name, CASES[0]].run(lambda mb=mb, sun=sun: light(mb, sun=sun))
+                    fast[name, CASES[1]].run(lambda m=new_cloud: light(m))
+        print(f"{cloud:>8} {'reference':>9} {'paper loop':>13} {ref.fastest:>9.0f} "
+              f"{ref.median:>9.0f}")
+        for (name, case), runs in fast.items():
             res = runs.best
-            diff = max_rel_diff(res, ref.best)
             parts = {k: round(v, 1) for k, v in res.timings.items()}
             x_min, x_med = ref.fastest / runs.fastest, ref.median / runs.median
-            print(f"{cloud:>8} {name:>9} {runs.fastest:>9.1f} {runs.median:>9.1f} "
-                  f"{x_min:>10.0f} {x_med:>9.0f} {diff:>9.1e}  {parts}")
-            rows.append(dict(cloud=cloud, kernel=res.kernel, fastest_ms=runs.fastest,
+            print(f"{cloud:>8} {name:>9} {case:>13} {runs.fastest:>9.1f} {runs.median:>9.1f} "
+                  f"{x_min:>10.1f} {x_med:>9.1f}  {parts}")
+            rows.append(dict(cloud=cloud, kernel=res.kernel, case=case, fastest_ms=runs.fastest,
                              median_ms=runs.median, reference_fastest_ms=ref.fastest,
                              reference_median_ms=ref.median, ratio_fastest=x_min,
-                             ratio_median=x_med, max_rel_diff=diff, matrix=res.matrix_shape,
+                             ratio_median=x_med, matrix=res.matrix_shape,
                              batches=res.parts[0].n_batches, parts_ms=parts))
     kernels.select("auto")
+    print("(both kernels equal the loop to 1e-9: tests/core/test_kernels.py)")
     return rows
 
 
@@ -126,14 +166,15 @@ def scaling(sizes, reps):
     runs = {case: Runs() for case in cases}
     for _ in range(reps):
         for case, mb in cases.items():
-            runs[case].run(lambda mb=mb: light(mb))
+            runs[case].run(lambda mb=mb: cold(mb))
     rows = []
-    print("\n# numba kernel, growth with N (ms per 1 000 metaballs should stay flat)")
+    print("\n# numba kernel, cold (sky not cached), growth with N (ms per 1 000 metaballs "
+          "should stay flat)")
     print(f"{'N':>8} {'cloud':>8} {'fastest':>9} {'median':>9} {'ms/1k':>7} {'matrix':>11} "
           f"{'peak MB':>8}")
     for (n, cloud), mb in cases.items():
         r = runs[n, cloud]
-        mem = peak_mb(lambda mb=mb: light(mb))
+        mem = peak_mb(lambda mb=mb: cold(mb))
         shape = "x".join(map(str, r.best.matrix_shape))
         print(f"{n:>8} {cloud:>8} {r.fastest:>9.1f} {r.median:>9.1f} "
               f"{r.fastest / n * 1e3:>7.2f} {shape:>11} {mem:>8.1f}")
@@ -151,10 +192,10 @@ def scale_factor(reps):
     runs = {s: Runs() for s in scales}
     for _ in range(reps):
         for s in scales:
-            runs[s].run(lambda s=s: light(mb, scale=s))
+            runs[s].run(lambda s=s: cold(mb, scale=s))
     full = runs[1.0].best
     rows = []
-    print("\n# the paper's scaling factor (24k cumulus, numba; error vs scale 1.0)")
+    print("\n# the paper's scaling factor (24k cumulus, numba, cold; error vs scale 1.0)")
     print(f"{'scale':>6} {'footprint':>9} {'fastest':>9} {'median':>9} {'mean rel err':>13}")
     for s, r in runs.items():
         err = float(np.abs(r.best.intensity - full.intensity).mean()
@@ -199,9 +240,11 @@ def main(argv=None):
     report = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                          f"numpy {np.__version__}", "quick": args.quick,
               "config": "first_pass(**PHYSICAL_FIRST_PASS), sun + Ambient, scale 0.5, "
-                        "soft order 0.25 (the default)"}
+                        "soft order 0.25 (the default); reference: the loop, sky_axes='sun'",
+              "load": os.getloadavg()}
     print(f"# first pass, shipped model, sun + sky, scale 0.5 (~5-element footprints); "
-          f"{report['machine']}; kernels: {', '.join(names)}")
+          f"{report['machine']}; kernels: {', '.join(names)}; load "
+          f"{' '.join(f'{x:.1f}' for x in report['load'])}")
     if kernels.available():
         report["compile"] = compile_times()
         report["warm_up_s"] = kernels.warm_up()

@@ -9,9 +9,11 @@ cumulus filled at a fixed budget of ``--budget`` metaballs (FILL mode, ~24 000),
 own 8 000. Per case: the relight's wall time (the operator call) and its breakdown from the
 add-on's stats (source read, first pass, attribute packing, attribute write), fastest and median of
 ``--repeat`` relights, each after turning the sun by one degree; the core's reference loop
-(``cm.first_pass(method="reference")``, the paper's plain loop) on the same metaballs and settings;
-and the ratio reference / relight (target >= 40x at 24k); a relight where only the sun moved
-reuses the sampled source (``source_cached``). For the 24k cloud also a frame change without a
+(``cm.first_pass(method="reference", sky_axes="sun")``, the paper's plain loop at the paper's sky
+cost: the sun's axis both ways, not the shipped model's eight fixed sky sweeps) on the same
+metaballs and settings; and the ratio reference / relight (target >= 40x at 24k); a relight where
+only the sun moved reuses the sampled source (``source_cached``) and the fixed sky
+(``sky_cached``: hits of the core's sky cache). For the 24k cloud also a frame change without a
 bake (the keyed metaballs are read again) and one that reads a baked frame. Prints a table and writes
 ``docs/bench_relight.json``. Machine speed wanders: compare ratios from one run.
 """
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import importlib
 import json
 import math
 import os
@@ -68,6 +71,8 @@ PARTS = ("source_ms", "first_pass_ms", "pack_ms", "write_ms")
 def time_relights(ext, cloud, sun, repeat: int) -> dict:
     """``repeat`` relights, each after a one-degree turn of the sun: wall ms and breakdown."""
     stats = ext.blender.lighting.STATS
+    sky = sky_cache(ext)
+    hits = sky["hits"]
     walls, parts, cached = [], {k: [] for k in (*PARTS, "update_ms")}, []
     for _ in range(repeat):
         turn_sun(sun, 1.0)
@@ -80,7 +85,8 @@ def time_relights(ext, cloud, sun, repeat: int) -> dict:
             parts[k].append(st[k])
         parts["update_ms"].append(st["total_ms"])
         cached.append(bool(st.get("source_cached")))
-    out = {"relight_ms": fastest_median(walls), "source_cached": f"{sum(cached)}/{len(cached)}"}
+    out = {"relight_ms": fastest_median(walls), "source_cached": f"{sum(cached)}/{len(cached)}",
+           "sky_cached": f"{sky['hits'] - hits}/{len(cached)}"}
     out.update({k: fastest_median(v) for k, v in parts.items()})
     out["kernel"] = stats[cloud.name].get("kernel", "numpy")
     out["count"] = stats[cloud.name]["count"]
@@ -88,8 +94,15 @@ def time_relights(ext, cloud, sun, repeat: int) -> dict:
     return out
 
 
+def sky_cache(ext) -> dict:
+    """The core's fixed-sky cache counters (``first_pass.SKY_CACHE_STATS``)."""
+    core = ext.blender.lighting.cm.__name__
+    return importlib.import_module(core + ".first_pass").SKY_CACHE_STATS
+
+
 def time_reference(ext, cloud, repeat: int) -> dict:
-    """The core's reference loop on the metaballs and settings the relight used."""
+    """The core's reference loop on the metaballs and settings the relight used, with the
+    paper's sky cost (the sun's axis both ways, ``sky_axes="sun"``)."""
     lighting, sources = ext.blender.lighting, ext.blender.sources
     scene = bpy.context.scene
     dg = bpy.context.evaluated_depsgraph_get()
@@ -100,7 +113,8 @@ def time_reference(ext, cloud, repeat: int) -> dict:
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        lighting.cm.first_pass(mb, lights, ambient=ambient, method="reference", **kwargs)
+        lighting.cm.first_pass(mb, lights, ambient=ambient, method="reference",
+                               **{**kwargs, "sky_axes": "sun"})
         times.append((time.perf_counter() - t0) * 1e3)
     return {"reference_ms": fastest_median(times), "count": len(mb)}
 
@@ -177,7 +191,8 @@ def print_table(rows) -> None:
         line = f"{r['case']:<14}{r['count']:>7}  " + " ".join(fm(x) for x in cols)
         line += " " + fm(r["reference_ms"])
         line += f"  {r['ratio_fastest']:5.1f}x/{r['ratio_median']:5.1f}x"
-        print(line)
+        print(line + f"  (sun turned: source cached {r['source_cached']}, sky cached "
+                     f"{r['sky_cached']})")
         if "baked_frame_ms" in r:
             b = r["baked_frame_ms"]
             u = r["baked_update_ms"]
@@ -189,7 +204,8 @@ def print_table(rows) -> None:
                   f"{b['median']:.1f} ms = {r['baked_over_relight']:.3f} of the relight (median); "
                   f"its cache read + write {u['fastest']:.1f} / {u['median']:.1f} ms; "
                   f"{r['baked_over_unbaked']:.3f} of an unbaked frame change")
-    print("ms, wall clock; kernel:", rows[0]["kernel"])
+    print("ms, wall clock; kernel:", rows[0]["kernel"], "; reference: the loop, sky_axes='sun';",
+          "load " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
 
 
 def main(argv=None) -> int:
@@ -221,6 +237,7 @@ def main(argv=None) -> int:
             "CLOUDMATRIX_KERNEL": os.environ.get("CLOUDMATRIX_KERNEL", ""),
             "machine": f"{platform.machine()}, {os.cpu_count()} cores",
             "bpy": bpy.app.version_string,
+            "load": os.getloadavg(),
             "rows": rows,
         }
         args.json.write_text(json.dumps(doc, indent=1) + "\n")

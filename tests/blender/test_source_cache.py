@@ -1,7 +1,10 @@
 """A relight where only a light moved reuses the cloud's sampled source (``sources.sample``'s
-per-cloud cache); any change of what the fill depends on reads the source again."""
+per-cloud cache) and the core's fixed sky (``first_pass.SKY_CACHE_STATS``); any change of what
+the fill depends on reads the source again."""
 
 from __future__ import annotations
+
+import importlib
 
 import bl_helpers as h
 import bpy
@@ -100,6 +103,40 @@ def test_keyed_element_follows_frames_and_returns_to_the_same_cloud(ext, meta_cl
     assert len(h.positions(cloud)) > len(first)
     scene.frame_set(1)
     np.testing.assert_array_equal(h.positions(cloud), first)
+
+
+def _sky_cache(ext) -> dict:
+    """The core's fixed-sky cache counters, in the installed extension's copy of the core."""
+    return importlib.import_module(ext.blender.lighting.cm.__name__ + ".first_pass").SKY_CACHE_STATS
+
+
+def test_turned_sun_reuses_the_sky_and_a_new_frame_does_not(ext, meta_cloud):
+    """The fixed sky does not depend on the sun: turning it and relighting (the operator, then
+    the live handler) reuses the cached sky; a keyed element's next frame is another cloud and
+    computes it again (catches a cache keyed so that a drag always misses, or that keeps frame
+    1's sky for frame 2)."""
+    cloud, src, sun = meta_cloud
+    scene = bpy.context.scene
+    scene.world.node_tree.nodes["Background"].inputs["Strength"].default_value = 1.0
+    el = src.data.elements[2]
+    el.radius = 0.6
+    el.keyframe_insert("radius", frame=1)
+    el.radius = 1.6
+    el.keyframe_insert("radius", frame=10)
+    scene.frame_set(1)
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    sky = _sky_cache(ext)
+    hits, misses = sky["hits"], sky["misses"]
+    assert h.attr(cloud, "cm_ambient", 3).max() > 0
+    _turn_sun(sun, (-1, 0.5, 1))
+    assert _relight(ext, cloud)
+    assert (sky["hits"], sky["misses"]) == (hits + 1, misses)
+    _turn_sun(sun, (0.2, 1, 1))
+    assert ext.blender.handlers.flush_pending() == {cloud.name: "relit"}
+    assert (sky["hits"], sky["misses"]) == (hits + 2, misses)
+    scene.frame_set(10)
+    assert not ext.blender.lighting.STATS[cloud.name]["source_cached"]
+    assert (sky["hits"], sky["misses"]) == (hits + 2, misses + 1)
 
 
 def test_undo_of_an_element_edit_gives_the_cloud_back(ext, meta_cloud):
