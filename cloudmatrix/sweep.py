@@ -507,9 +507,9 @@ def _assembled(layout, keys, phases, class_keys):
             n = n_disc[j]
             _CLASS_ROWS[class_keys[i]] = (*(a[j, :n].copy() for a in (dy, dx, wf, wd, raw_fp)),
                                           int(n_fp[j]))
-        while len(_CLASS_ROWS) > _CLASS_ROWS_KEPT:
-            _CLASS_ROWS.pop(next(iter(_CLASS_ROWS), None), None)
-    rows = [_CLASS_ROWS[k] for k in class_keys]
+    rows = [_CLASS_ROWS[k] for k in class_keys]  # before the bound drops any of them
+    while len(_CLASS_ROWS) > _CLASS_ROWS_KEPT:
+        _CLASS_ROWS.pop(next(iter(_CLASS_ROWS), None), None)
     n_disc = np.array([len(r[0]) for r in rows], np.int64)
     n_fp = np.array([r[5] for r in rows], np.int64)
     width = int(n_disc.max())

@@ -115,3 +115,16 @@ def test_the_old_sun_axis_sky_is_not_cached(cloud):
     _light(cloud, sky_axes="sun")
     _light(cloud, _sun(-0.6), sky_axes="sun")
     assert fp.SKY_CACHE_STATS == {"hits": 0, "misses": 0}
+
+
+def test_a_class_set_larger_than_the_row_bound_still_sweeps(cloud, monkeypatch):
+    """sweep._CLASS_ROWS's bound dropped rows of the very set being assembled (a KeyError in
+    the benchmark's scale table, whose fixed sky met more classes than the bound): the rows are
+    now read before the bound applies, and the result is the same as with room for all."""
+    sweep = importlib.import_module("cloudmatrix.sweep")
+    full = _cold(cloud)
+    monkeypatch.setattr(sweep, "_CLASS_ROWS_KEPT", 8)
+    sweep._CLASS_ROWS.clear()
+    sweep._STENCILS.clear()
+    sweep._FULL_COUNTS.clear()
+    np.testing.assert_array_equal(_cold(cloud).intensity, full.intensity)
