@@ -110,6 +110,12 @@ def _sky_cache(ext) -> dict:
     return importlib.import_module(ext.blender.lighting.cm.__name__ + ".first_pass").SKY_CACHE_STATS
 
 
+def _forget_skies(ext) -> None:
+    """Empty the core's sky cache: an earlier test may have lit the very same cloud (the cache
+    keys by value, so that cloud's sky would rightly be a hit)."""
+    importlib.import_module(ext.blender.lighting.cm.__name__ + ".first_pass").clear_sky_cache()
+
+
 def test_turned_sun_reuses_the_sky_and_a_new_frame_does_not(ext, meta_cloud):
     """The fixed sky does not depend on the sun: turning it and relighting (the operator, then
     the live handler) reuses the cached sky; a keyed element's next frame is another cloud and
@@ -124,6 +130,7 @@ def test_turned_sun_reuses_the_sky_and_a_new_frame_does_not(ext, meta_cloud):
     el.radius = 1.6
     el.keyframe_insert("radius", frame=10)
     scene.frame_set(1)
+    _forget_skies(ext)
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     sky = _sky_cache(ext)
     hits, misses = sky["hits"], sky["misses"]
