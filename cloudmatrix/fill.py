@@ -38,10 +38,11 @@ LIGHT_CHILD = 0.25
 #: the width of a density fill's finest-level metaballs (their Gaussian's sigma over the
 #: mass-keeping sigma = side / 2): a full-width Gaussian blurs the field's edge outward by
 #: about side^2 / 6 voxels^2 more than the block holds, so the silhouette grew with the block
-#: size. 0.7 (the mesh fill's SURFACE_SHRINK, the narrowest that lattice allows) keeps the
-#: coverage of the Quick Smoke and plume grids within 1.2 % of their exact projected field at
-#: the shipped side and at half of it (0.8: +3.3 %; docs/sources.md, *The fill's edge*)
-EDGE_WIDTH = 0.7
+#: size. 0.7 kept the Quick Smoke and plume grids' coverage within 1.2 % of their exact projected
+#: field, but a lattice of sigma 0.35 x spacing ripples ~9 % in optical depth: the demo and
+#: the smoke rendered as rows of dots. 0.85 (ripple ~3 %) renders smooth; the smoke's coverage
+#: is then +4.7 % against Cycles (docs/sources.md, *The fill's edge*)
+EDGE_WIDTH = 0.85
 #: the eight children of a block (offsets in quarter sides) and its six face neighbours
 _OCTANTS = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 _FACES = np.concatenate([np.eye(3), -np.eye(3)])

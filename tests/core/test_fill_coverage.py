@@ -64,7 +64,8 @@ def test_a_thin_plume_covers_its_field_at_two_detail_levels(plume):
     ends half a voxel short of the trilinear field's) and moved its edge blocks to their centres
     of mass (pulling thin wisps in, where alpha is 0.05-0.1). Before: coverage -2.8 % at the
     shipped side and -4.6 % at half of it, the thin edge's depth 0.79 / 0.68 of the field's.
-    Now: within 3 % at both (-2.2 / -1.4 %), the thin edge's depth 0.90 / 0.93."""
+    Now (EDGE_WIDTH 0.85): within 3 % at both (+0.3 / -0.6 %), the thin edge's depth 1.05 /
+    0.98 (with 0.7: -2.2 / -1.4 %, 0.90 / 0.93)."""
     exact = _exact_depth(plume)
     seen = exact > VISIBLE_TAU
     thin = (1 - np.exp(-exact) > 0.05) & (1 - np.exp(-exact) <= 0.1)
