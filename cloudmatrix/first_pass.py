@@ -9,6 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import kernels
+from ._value_cache import ValueCache
 from .layout import Layout, make_layout
 from .light_gradient import light_gradients
 from .lights import Ambient, DirectionalLight, PointLight
@@ -461,8 +462,8 @@ def _fixed_sky(ambient, metaballs, optics, element_size, ring_factor, kernel,
 #: The fixed sky's transmittance of the last clouds (:func:`_fixed_transmittance`): it does not
 #: depend on the lights, so a relight where only a light changed reuses it. Several entries: a
 #: scene of a few clouds, all relit while one sun is dragged.
-_SKY_CACHE: list = []
 _SKY_KEPT = 4
+_SKY_CACHE = ValueCache(_SKY_KEPT)
 #: What that cache did since the last :func:`clear_sky_cache` (tests, benchmarks, the glue).
 SKY_CACHE_STATS = {"hits": 0, "misses": 0}
 
@@ -482,13 +483,6 @@ def _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth):
     return arrays, scalars
 
 
-def _same_key(a, b) -> bool:
-    (arrays_a, scalars_a), (arrays_b, scalars_b) = a, b
-    return scalars_a == scalars_b and all(
-        x.shape == y.shape and np.array_equal(x, y) for x, y in zip(arrays_a, arrays_b,
-                                                                    strict=True))
-
-
 def _fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
                          soft_depth) -> np.ndarray:
     """The mean of each metaball's transmittances along :data:`SKY_AXES` both ways, each axis
@@ -497,10 +491,10 @@ def _fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
     element size, ring factor, soft depth, kernel, optics), never by object identity, so a cloud
     changed in place is a new cloud."""
     key = _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth)
-    for kept, total in _SKY_CACHE:
-        if _same_key(kept, key):
-            SKY_CACHE_STATS["hits"] += 1
-            return total
+    total = _SKY_CACHE.get(*key)
+    if total is not None:
+        SKY_CACHE_STATS["hits"] += 1
+        return total
     SKY_CACHE_STATS["misses"] += 1
     total = np.zeros(len(metaballs))
     for axis in SKY_AXES:
@@ -513,10 +507,7 @@ def _fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
                                           soft_depth=soft_depth, final=(False, False))
     total /= 2 * len(SKY_AXES)
     total.flags.writeable = False
-    while len(_SKY_CACHE) >= _SKY_KEPT:
-        _SKY_CACHE.pop(0)
-    arrays, scalars = key
-    _SKY_CACHE.append(((tuple(a.copy() for a in arrays), scalars), total))
+    _SKY_CACHE.put(*key, total)
     return total
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import kernels
+from ._value_cache import ValueCache
 from .optics import luminance
 
 #: Neighbours count within this many of the metaball's own radii.
@@ -212,17 +213,16 @@ def _apply_loop(y, start, nbr, coef, out):
 
 #: The fit geometry of the last clouds (:func:`_geometry`): a relight of the same metaballs
 #: only changes the light, so only the last, cheap loop runs again.
-_GEOMETRY: list = []
-_GEOMETRY_KEPT = 2
+_GEOMETRY = ValueCache(kept=2)
 
 
 def _geometry(centers, radii):
     """(order, start, nbr, coef) of :func:`_pairs_loop` for this cloud, from the cache when the
     same centres and radii (compared by value, so an array changed in place is a new cloud)
     were fitted before."""
-    for c, r, geometry in _GEOMETRY:
-        if c.shape == centers.shape and np.array_equal(c, centers) and np.array_equal(r, radii):
-            return geometry
+    geometry = _GEOMETRY.get((centers, radii))
+    if geometry is not None:
+        return geometry
     cell, ijk, dims, order, sorted_keys = _grid(centers, radii)
     first = _first(sorted_keys, dims)
     reach = _reach(radii[order], cell)
@@ -240,9 +240,7 @@ def _geometry(centers, radii):
         capacity *= 2
     geometry = (order, start, nbr[:pairs].copy(), coef[:pairs].copy())
     if pairs <= MAX_CACHED_PAIRS:
-        while len(_GEOMETRY) >= _GEOMETRY_KEPT:
-            _GEOMETRY.pop(0)
-        _GEOMETRY.append((centers.copy(), radii.copy(), geometry))
+        _GEOMETRY.put((centers, radii), (), geometry)
     return geometry
 
 

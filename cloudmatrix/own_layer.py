@@ -28,6 +28,7 @@ import math
 import numpy as np
 
 from . import kernels
+from ._value_cache import ValueCache
 from .light_gradient import _first, _grid, _reach
 
 #: A pair counts within PAIR_RADII sqrt(r_i^2 + r_j^2) (1.7 radii for equal ones: the writer's
@@ -212,8 +213,7 @@ def _pairs_compiled(loop, centers, radii):
 
 
 #: The pairs of the last clouds: a relight of the same metaballs only changes the light.
-_PAIRS: list = []
-_PAIRS_KEPT = 2
+_PAIRS = ValueCache(kept=2)
 
 
 def pairs(centers, radii):
@@ -221,9 +221,9 @@ def pairs(centers, radii):
     were seen before: (writer j, reader i, c_i - c_j, sigma_j^2 / w^2, 1 / (2 w^2), 1 / (sigma_j
     sqrt 2), where each reader's pairs start (N + 1)), w^2 = sigma_j^2 + sigma_i^2 (the first
     times the fade near the pair's reach)."""
-    for c, r, found in _PAIRS:
-        if c.shape == centers.shape and np.array_equal(c, centers) and np.array_equal(r, radii):
-            return found
+    found = _PAIRS.get((centers, radii))
+    if found is not None:
+        return found
     n = len(centers)
     loop = kernels.compiled(_pairs_loop)
     if loop is None:
@@ -239,9 +239,7 @@ def pairs(centers, radii):
         kernels.compiled(_by_reader_loop)(src, dst, n, src_by_reader, start)
         src, dst = src_by_reader, np.repeat(np.arange(n), np.diff(start))
     found = (src.astype(np.int32), dst, *_pair_terms(centers, radii, src, dst), start)
-    while len(_PAIRS) >= _PAIRS_KEPT:
-        _PAIRS.pop(0)
-    _PAIRS.append((centers.copy(), radii.copy(), found))
+    _PAIRS.put((centers, radii), (), found)
     return found
 
 

@@ -1,0 +1,36 @@
+"""A few per-cloud results kept between relights, keyed by the values of the arrays (and
+scalars) they were made from, never by object identity: an array changed in place is a new
+cloud. The oldest entry goes first. Used by the light gradients' geometry, the own layer's
+pairs and the fixed sky."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class ValueCache:
+    def __init__(self, kept: int):
+        self.kept = kept
+        self._entries: list = []
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def clear(self) -> None:
+        self._entries.clear()
+
+    def get(self, arrays, scalars=()):
+        """The value stored for arrays equal (shape and values) to ``arrays`` and equal
+        ``scalars``, or None."""
+        for kept_arrays, kept_scalars, value in self._entries:
+            if kept_scalars == tuple(scalars) and all(
+                    np.array_equal(a, b) for a, b in zip(kept_arrays, arrays, strict=True)):
+                return value
+        return None
+
+    def put(self, arrays, scalars, value) -> None:
+        """Keep ``value`` under copies of ``arrays`` and ``scalars``, dropping the oldest."""
+        while len(self._entries) >= self.kept:
+            self._entries.pop(0)
+        self._entries.append((tuple(np.array(a, copy=True) for a in arrays), tuple(scalars),
+                              value))
