@@ -9,6 +9,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import kernels
+from . import multiple_scattering as _multiple_scattering
 from ._value_cache import ValueCache
 from .layout import Layout, make_layout
 from .light_gradient import light_gradients
@@ -77,6 +78,7 @@ class FirstPassResult:
     forward_fraction: float
     timings: dict[str, float] = field(default_factory=dict)
     kernel: str = "numpy"                  # what swept: "numba", "numpy" or "reference" (the loop)
+    scattering: list | None = None         # per part: multiple_scattering.ScatteredLight or None
 
 
 def _check_lights(lights) -> list:
@@ -155,6 +157,7 @@ def first_pass(
     sky_axes: str = "fixed",
     exact_mass: bool = False,
     own_layer: bool = False,
+    multiple_scattering=None,
 ) -> FirstPassResult:
     """Light every metaball by the recording-matrix method.
 
@@ -198,6 +201,10 @@ def first_pass(
     Both off by default (the paper's Eq. 3) and in ``presets.PHYSICAL_FIRST_PASS`` (they invert
     the light on a few dense, overlapping metaballs):
     docs/algorithm.md, "The light and the metaball size".
+    multiple_scattering: a :class:`cloudmatrix.multiple_scattering.MultipleScattering` also
+    solves each sun's scattered light on a coarse grid (``FirstPassResult.scattering``; pass two
+    by ``multiple_scattering.colours``; needs ``direct=True`` or ``forward_fraction=0.0``). Off
+    by default: docs/evaluation.md, "Multiple scattering by discrete ordinates".
     """
     t_start = time.perf_counter()
     if not isinstance(metaballs, Metaballs):
@@ -320,15 +327,20 @@ def first_pass(
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
 
-    timings["total"] = (time.perf_counter() - t_start) * 1e3
     first = parts[ranked[0]] if lights else None
     shape = first.layout.shape if first else (0, 0)
-    return FirstPassResult(
+    result = FirstPassResult(
         rgb_total.astype(np.float32), parts, None if ambient_rgb is None else
         ambient_rgb.astype(np.float32), shape,
         first.layout.element_size if first else pixel_size / scale,
         method, float(forward_fraction), timings, kernel,
     )
+    if multiple_scattering is not None:
+        t0 = time.perf_counter()
+        result.scattering = _multiple_scattering.solve(metaballs, result, multiple_scattering)
+        timings["multiple_scattering"] = (time.perf_counter() - t0) * 1e3
+    timings["total"] = (time.perf_counter() - t_start) * 1e3
+    return result
 
 
 class _Optics:

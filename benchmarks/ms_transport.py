@@ -1,0 +1,480 @@
+"""Issue 14 candidate (b'): a delta-M discrete-ordinates solve on a coarse grid, fed by the beam.
+
+    nice -n 10 .venv/bin/python -m benchmarks.ms_transport [--resolution 32] [--iterations 30]
+
+Unlike the diffusion study's grid (a fitted gain was needed: unfitted diffusion is 3x too bright
+from the side), this solves the transport equation itself, with the medium's HG phase split by
+delta-M (f = the forward share, the rest a lobe of g' = (g - f) / (1 - f), e.g. Wiscombe 1977):
+
+    dL/ds = -sigma_t' L + sigma_s' [D' p'(s . w) + (phi + 3 g' F . w) / 4 pi],
+    sigma_t' = sigma_t - f sigma_s,  sigma_s' = (1 - f) sigma_s,
+
+along the 26 lattice directions of the grid (upwind, exact exponential per cell step), the
+scattered light's phase cut to its P1 part (phi the fluence, F the flux), source iteration from
+zero. D' is the beam with the reduced extinction (what delta-M leaves in the forward peak):
+``exp(-(1 - f albedo) tau)``, tau the exact optical depth toward the sun (study) or the first
+pass's own beam with the density scaled by (1 - f albedo) (``--beam first_pass``, shippable).
+Pass two per metaball, toward the eye e (mean-1 phase, before albedo / 4 pi as in the shipped
+model): ``D' HG(cos, 0.85) + 4 pi f L(e) + (1 - f) (phi + 3 g' F . e)``; the columns are also
+fitted (benchmarks.ms_candidates' fit, training clouds only) as a check of what a gain buys.
+The grid is the diffusion study's (cubic cells, ``resolution`` along the longest axis, the
+metaballs splatted mass-conserving).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+
+import cloudmatrix as cm
+from cloudmatrix import kernels, multiple_scattering, shapes
+
+from . import evaluate as ev
+from . import ms_candidates as mc
+from . import ms_features as mf
+from .refs import scene
+
+OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                    if (i, j, k) != (0, 0, 0)], np.int64)
+DIRS = OFFSETS / np.linalg.norm(OFFSETS, axis=1)[:, None]
+
+
+def solid_angles(n=400_000, seed=1) -> np.ndarray:
+    """Each lattice direction's share of the sphere (its Voronoi cell), in sr."""
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1)[:, None]
+    near = np.argmax(v @ DIRS.T, axis=1)
+    return np.bincount(near, minlength=len(DIRS)) / n * 4 * math.pi
+
+
+OMEGA = solid_angles()
+
+
+def _sweep_loop(sig, src, offsets, lengths, out):
+    """One transport sweep per direction d: out[d] = upwind march of the source function
+    src[d] (per unit extinction) through sig, zero light entering the grid."""
+    nx, ny, nz = sig.shape
+    for d in range(offsets.shape[0]):
+        ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+        ds = lengths[d]
+        for a in range(nx):
+            x = a if ox >= 0 else nx - 1 - a
+            for b in range(ny):
+                y = b if oy >= 0 else ny - 1 - b
+                for c in range(nz):
+                    z = c if oz >= 0 else nz - 1 - c
+                    ux, uy, uz = x - ox, y - oy, z - oz
+                    s1, j1 = sig[x, y, z], src[d, x, y, z]
+                    if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
+                        l0, s0, j0 = out[d, ux, uy, uz], sig[ux, uy, uz], src[d, ux, uy, uz]
+                    else:
+                        l0, s0, j0 = 0.0, s1, j1
+                    st = 0.5 * (s0 + s1) * ds
+                    t = math.exp(-st)
+                    out[d, x, y, z] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
+    return out
+
+
+def _beam_loop(sig, s, h, tau):
+    """Optical depth from each cell centre toward the light (travel direction s) through sig,
+    slab by slab along s's dominant axis: tau(x) = tau(x - s dt) + sig dt, the upwind point
+    bilinear in the previous slab (zero outside the grid)."""
+    n = sig.shape
+    ax = 0
+    for a in range(3):
+        if abs(s[a]) > abs(s[ax]):
+            ax = a
+    b1, b2 = (ax + 1) % 3, (ax + 2) % 3
+    dt = h / abs(s[ax])  # path length per slab
+    step = 1 if s[ax] > 0 else -1
+    q1, q2 = -s[b1] * dt / h, -s[b2] * dt / h  # upwind offset in cells within the slab
+    idx = np.zeros(3, np.int64)
+    for m in range(n[ax]):
+        i = m if step > 0 else n[ax] - 1 - m
+        for j in range(n[b1]):
+            for k in range(n[b2]):
+                idx[ax], idx[b1], idx[b2] = i, j, k
+                here = sig[idx[0], idx[1], idx[2]]
+                up = 0.0
+                upsig = 0.0
+                iu = i - step
+                if 0 <= iu < n[ax]:
+                    u1, u2 = j + q1, k + q2
+                    j0, k0 = int(math.floor(u1)), int(math.floor(u2))
+                    f1, f2 = u1 - j0, u2 - k0
+                    for dj in range(2):
+                        for dk in range(2):
+                            jj, kk = j0 + dj, k0 + dk
+                            if 0 <= jj < n[b1] and 0 <= kk < n[b2]:
+                                w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
+                                idx[ax], idx[b1], idx[b2] = iu, jj, kk
+                                up += w * tau[idx[0], idx[1], idx[2]]
+                                upsig += w * sig[idx[0], idx[1], idx[2]]
+                idx[ax], idx[b1], idx[b2] = i, j, k
+                tau[idx[0], idx[1], idx[2]] = up + 0.5 * (here + upsig) * dt
+    return tau
+
+
+def grid_beam(sig, sun_dir, h):
+    """(nx, ny, nz) optical depth toward the sun from each cell centre."""
+    tau = np.zeros_like(sig)
+    return _loop(_beam_loop)(np.ascontiguousarray(sig), np.asarray(sun_dir, np.float64), h, tau)
+
+
+def _loop(fn):
+    return (kernels.compiled(fn) if kernels.active() == "numba" else None) or fn
+
+
+def solve(sig_t, sig_s, sun_source, h, g_prime, iterations, radiance=None):
+    """Radiance (26, nx, ny, nz) of the scattered light; ``sun_source`` (26, ...) is the first
+    scattering's emission sigma_s' D' p'(s . w) per unit volume and sr."""
+    sweep = _loop(_sweep_loop)
+    lengths = h * np.linalg.norm(OFFSETS, axis=1).astype(np.float64)
+    safe = np.maximum(sig_t, 1e-9)
+    albedo = sig_s / safe
+    rad = np.zeros((len(DIRS),) + sig_t.shape) if radiance is None else radiance
+    for _ in range(iterations):
+        phi = np.tensordot(OMEGA, rad, 1)
+        flux = np.tensordot(DIRS.T * OMEGA, rad, 1)  # (3, ...)
+        scat = (phi[None] + 3.0 * g_prime * np.tensordot(DIRS, flux, 1)) / (4 * math.pi)
+        src = albedo[None] * scat + sun_source / safe[None]
+        rad = sweep(sig_t, np.ascontiguousarray(src), OFFSETS, lengths, np.zeros_like(rad))
+    return rad
+
+
+def _fast_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, eye, mom, l_eye,
+               buf_l, buf_s):
+    """The same source iteration as :func:`solve` in one compiled loop: trans[d] the cells'
+    upwind-step transmittance, alb = sigma_s' / sigma_t', qs = the first scattering's emission
+    per unit extinction and sr before its phase p_sun[d]; mom (4, ...) gets the fluence and
+    flux of the last iteration, l_eye the radiance along lattice direction ``eye``."""
+    nd = offsets.shape[0]
+    nx, ny, nz = alb.shape
+    inv4pi = 1.0 / (4.0 * math.pi)
+    old = np.zeros_like(mom)
+    for it in range(iterations):
+        old[:] = mom
+        mom[:] = 0.0
+        for d in range(nd):
+            ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+            wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
+            ps, om = p_sun[d], omega[d]
+            for a in range(nx):
+                x = a if ox >= 0 else nx - 1 - a
+                ux = x - ox
+                for b in range(ny):
+                    y = b if oy >= 0 else ny - 1 - b
+                    uy = y - oy
+                    for c in range(nz):
+                        z = c if oz >= 0 else nz - 1 - c
+                        uz = z - oz
+                        sc = (old[0, x, y, z] + g3 * (wx * old[1, x, y, z] + wy * old[2, x, y, z]
+                                                     + wz * old[3, x, y, z])) * inv4pi
+                        s1 = alb[x, y, z] * sc + qs[x, y, z] * ps
+                        if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
+                            l0, s0 = buf_l[ux, uy, uz], buf_s[ux, uy, uz]
+                        else:
+                            l0, s0 = 0.0, s1
+                        t = trans[d, x, y, z]
+                        lv = l0 * t + 0.5 * (s0 + s1) * (1.0 - t)
+                        buf_l[x, y, z] = lv
+                        buf_s[x, y, z] = s1
+                        mom[0, x, y, z] += om * lv
+                        mom[1, x, y, z] += om * wx * lv
+                        mom[2, x, y, z] += om * wy * lv
+                        mom[3, x, y, z] += om * wz * lv
+            if d == eye and it == iterations - 1:
+                l_eye[:] = buf_l
+    return mom
+
+
+def solve_fast(sig_t, sig_s, sun_emission, p_sun, h, g_prime, iterations, eye):
+    """(fluence, flux (3, ...), radiance along lattice direction ``eye``) of :func:`solve`'s
+    problem; sun_emission x p_sun[d] is its sun_source."""
+    safe = np.maximum(sig_t, 1e-9)
+    trans = np.empty((len(DIRS),) + sig_t.shape)
+    lengths = h * np.linalg.norm(OFFSETS, axis=1)
+    n = np.array(sig_t.shape)
+    for d, o in enumerate(OFFSETS):
+        idx = np.indices(sig_t.shape) - o[:, None, None, None]
+        inside = np.all((idx >= 0) & (idx < n[:, None, None, None]), 0)
+        up = np.where(inside, sig_t[tuple(np.clip(idx[a], 0, n[a] - 1) for a in range(3))], sig_t)
+        trans[d] = np.exp(-0.5 * (up + sig_t) * lengths[d])
+    mom = np.zeros((4,) + sig_t.shape)
+    l_eye = np.zeros(sig_t.shape)
+    _loop(_fast_loop)(trans, sig_s / safe, sun_emission / safe, p_sun, DIRS, OMEGA, OFFSETS,
+                      3.0 * g_prime, iterations, eye, mom, l_eye, np.zeros(sig_t.shape),
+                      np.zeros(sig_t.shape))
+    return mom[0], mom[1:], l_eye
+
+
+def hg_per_sr(cos, g):
+    return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos) ** 1.5)
+
+
+class Transport:
+    def __init__(self, dif, resolution=32, f=0.7225, g=0.85, iterations=30, fast=True):
+        self.dif, self.f, self.g, self.fast = dif, f, g, fast
+        self.g_prime = (g - f) / (1 - f)
+        self.model = dif.DiffusionModel(resolution=resolution)
+        self.iterations = iterations
+
+    def columns(self, mb, sun_dir, d_reduced, eye):
+        """(N, 3): the beam, 4 pi f L(e) and (1 - f)(phi + 3 g' F.e) at each metaball, per unit
+        irradiance; d_reduced: D' per metaball."""
+        dif = self.dif
+        grid = dif.make_grid(mb, self.model)
+        mass = dif.gaussian_mass(mb)
+        alb = mb.albedo
+        if d_reduced is None:  # the beam marched on the grid itself
+            fields = dif.splat(mb, grid, np.stack([mass, mass * alb], 1))
+            sig_t = fields[..., 0] - self.f * fields[..., 1]
+            beam_grid = np.exp(-grid_beam(sig_t, sun_dir, grid.h))
+            fields = np.concatenate([fields, (fields[..., 1] * beam_grid)[..., None]], -1)
+            self.beam_at = dif._gather([beam_grid], grid, mb.centers)[:, 0]
+        else:
+            fields = dif.splat(mb, grid, np.stack([mass, mass * alb, mass * alb * d_reduced], 1))
+        sig_t = fields[..., 0] - self.f * fields[..., 1]
+        sig_s = (1 - self.f) * fields[..., 1]
+        p = hg_per_sr(DIRS @ sun_dir, self.g_prime)
+        p = p / (p * OMEGA).sum()  # the discrete phase keeps the scattered energy
+        near = int(np.argmax(DIRS @ eye))
+        if self.fast:
+            phi, flux, l_eye = solve_fast(sig_t, sig_s, (1 - self.f) * fields[..., 2], p,
+                                          grid.h, self.g_prime, self.iterations, near)
+            rad = None
+        else:
+            sun_source = (1 - self.f) * fields[None, ..., 2] * p[:, None, None, None]
+            rad = solve(sig_t, sig_s, sun_source, grid.h, self.g_prime, self.iterations)
+            phi = np.tensordot(OMEGA, rad, 1)
+            flux = np.tensordot(DIRS.T * OMEGA, rad, 1)
+            l_eye = rad[near]
+        got = dif._gather([phi, flux[0], flux[1], flux[2], l_eye], grid, mb.centers)
+        fe = got[:, 1:4] @ eye
+        self.phi_at, self.fe_at = got[:, 0], fe
+        return np.stack([4 * math.pi * self.f * got[:, 4],
+                         (1 - self.f) * (got[:, 0] + 3 * self.g_prime * fe)], 1), rad
+
+
+def reduced_beam(mb, sun_dir, f, tau=None, pixel=None):
+    if tau is not None:
+        return np.exp(-(1 - f * 0.99) * tau)
+    thin = cm.Metaballs(mb.centers, mb.radii, density=mb.density * (1 - f * mb.albedo),
+                        albedo=mb.albedo)
+    res = cm.first_pass(thin, [cm.DirectionalLight(sun_dir)], pixel_size=pixel, scale=0.5,
+                        forward_fraction=0.0)
+    return res.parts[0].scalar.astype(np.float64)
+
+
+def add_columns(data, tr: Transport, beam: str, log=print):
+    """data[name/sun/ms_beam|ms_fe|ms_p1] for every image."""
+    for name in mf.CLOUDS:
+        mb = ev.metaballs(name)
+        pixel = float(np.median(mb.radii)) / 10.0
+        for _, sun in mf.images(data, (name,)):
+            k = f"{name}/{sun}/"
+            d = scene.sun_direction(sun)
+            if beam == "grid":
+                cols, _ = tr.columns(mb, d, None, ev.TO_EYE)
+                dr = tr.beam_at
+            else:
+                dr = reduced_beam(mb, d, tr.f, data[k + "tau"] if beam == "exact" else None,
+                                  pixel)
+                cols, _ = tr.columns(mb, d, dr, ev.TO_EYE)
+            data[k + "ms_beam"], data[k + "ms_fe"], data[k + "ms_p1"] = dr, cols[:, 0], cols[:, 1]
+            data[k + "ms_phi"], data[k + "ms_flux_e"] = tr.phi_at, tr.fe_at
+        log(f"  {name} done")
+
+
+def hg_prime(f, cos):
+    return mc.hg(cos, (0.85 - F_SHARE[0]) / (1 - F_SHARE[0]))
+
+
+F_SHARE = [0.7225]  # set by main from --f
+
+
+def diffuse(f):
+    return f["ms_fe"] + f["ms_p1"]
+
+
+#: pass-two variants of the beam's own single scattering toward the eye (the diffuse part is
+#: the solve's): "delta-M" the reduced beam with the full lobe (double counts the forward
+#: peak), "truncated" the reduced beam with delta-M's truncated lobe, "TMS" (Nakajima &
+#: Tanaka 1988) the exact single scattering of the unreduced beam exp(-tau) in its place,
+#: "TMS first pass" the same with the shipped first pass's beam D.
+BEAMS = {
+    "delta-M": lambda f: f["ms_beam"] * mc.hg(f["cos"], 0.85),
+    "truncated": lambda f: f["ms_beam"] * (1 - F_SHARE[0]) * hg_prime(f, f["cos"]),
+    "TMS": lambda f: np.exp(-f["tau"]) * mc.hg(f["cos"], 0.85),
+    "TMS first pass": lambda f: f["D"] * mc.hg(f["cos"], 0.85),
+}
+#: ... and the light delta-M keeps in the beam (D' - exp(-tau): scattered into the forward
+#: peak) scattered toward the eye with a broader lobe g_peak, one constant fitted on training
+PEAK_GS = (0.5, 0.6, 0.65, 0.7, 0.75, 0.8)
+for _g in PEAK_GS:
+    BEAMS[f"TMS + peak {_g}"] = (lambda g: lambda f: np.exp(-f["tau"]) * mc.hg(f["cos"], 0.85)
+                                 + (f["ms_beam"] - np.exp(-f["tau"])) * mc.hg(f["cos"], g))(_g)
+    BEAMS[f"TMS first pass + peak {_g}"] = (
+        lambda g: lambda f: f["D"] * mc.hg(f["cos"], 0.85)
+        + np.maximum(f["ms_beam"] - f["D"], 0.0) * mc.hg(f["cos"], g))(_g)
+
+
+def peak_lobe(cos, g_peak=0.85):
+    """The part of HG(g_peak) that delta-M's truncated lobe (1 - f) HG(g') leaves out, >= 0:
+    the forward peak alone (zero toward the side)."""
+    f = F_SHARE[0]
+    return max(mc.hg(cos, g_peak) - (1 - f) * mc.hg(cos, (0.85 - f) / (1 - f)), 0.0)
+
+
+for _g in (0.85, 0.8, 0.75, 0.7, 0.65, 0.6, 0.5):
+    BEAMS[f"TMS first pass + clipped peak {_g}"] = (
+        lambda g: lambda f: f["D"] * mc.hg(f["cos"], 0.85)
+        + np.maximum(f["ms_beam"] - f["D"], 0.0) * peak_lobe(f["cos"], g))(_g)
+
+
+def p1_diffuse(f):
+    """The scattered light's in-scatter toward the eye from its P1 moments alone: delta-M's
+    f L(e) + (1 - f) (phi + 3 g' F.e) with L(e) ~ (phi + 3 F.e) / 4 pi is phi + 3 g F.e."""
+    return f["ms_phi"] + 3 * 0.85 * f["ms_flux_e"]
+
+
+def unfitted(beam):
+    return lambda f: (BEAMS[beam](f) + diffuse(f))[:, None]
+
+
+def fitted(beam):
+    return lambda f: np.stack([BEAMS[beam](f), f["ms_fe"], f["ms_p1"]], 1)
+
+
+def _best(fn, repeats):
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return round(min(ts), 2), round(float(np.median(ts)), 2)
+
+
+def timing(dif, repeats=7, settings=((16, 5), (16, 10), (24, 10), (32, 10))) -> dict:
+    """ms (fastest, median) on the 24 000-metaball cumulus of benchmarks/bench_first_pass.py
+    (its sun, scale 0.5, default pixel size, no sky, numba): the plain first pass, the shipped
+    one (direct=True), the beam alone (forward_fraction 0: all the candidate needs of it), and
+    the grid solve (splat, grid beam, source iterations from zero, gather) per (resolution,
+    iterations)."""
+    mb = shapes.cumulus(24_000, seed=1)
+    sun = cm.DirectionalLight((0.35, 0.25, -1.0))
+    d = np.asarray(sun.direction, np.float64)
+    kw = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items() if k != "sky"}
+    out = {"plain first pass": _best(lambda: cm.first_pass(mb, [sun], scale=0.5), repeats),
+           "shipped first pass": _best(lambda: cm.first_pass(mb, [sun], scale=0.5, **kw), repeats),
+           "beam only": _best(lambda: cm.first_pass(mb, [sun], scale=0.5, forward_fraction=0.0),
+                              repeats)}
+    eye = np.array([0.0, -1.0, 0.0])
+    for res, its in settings:
+        tr = Transport(dif, res, iterations=its)
+        out[f"grid solve {res} cells, {its} iterations"] = _best(
+            lambda tr=tr: tr.columns(mb, d, None, eye), repeats)
+    model = multiple_scattering.MultipleScattering()
+    out["candidate (core): beam-only first pass + grid solve + colours"] = _best(
+        lambda: multiple_scattering.colours(
+            mb, cm.first_pass(mb, [sun], scale=0.5, forward_fraction=0.0,
+                              multiple_scattering=model), eye, model), repeats)
+    plain = out["plain first pass"]
+    return {k: dict(ms=v, x_plain=(round(v[0] / plain[0], 2), round(v[1] / plain[1], 2)))
+            for k, v in out.items()}
+
+
+def core_candidate(data, model=None, log=print) -> dict:
+    """The shipped form, cloudmatrix.multiple_scattering through first_pass's option (beam only:
+    forward_fraction 0), scored on every image of the 128-px set."""
+    model = model or multiple_scattering.MultipleScattering()
+    errors = {}
+    for name in mf.CLOUDS:
+        mb = ev.metaballs(name)
+        pixel = float(np.median(mb.radii)) / 10.0
+        for img in mf.images(data, (name,)):
+            res = cm.first_pass(mb, [cm.DirectionalLight(scene.sun_direction(img[1]))],
+                                pixel_size=pixel, scale=0.5, forward_fraction=0.0,
+                                multiple_scattering=model)
+            col = multiple_scattering.colours(mb, res, ev.TO_EYE, model)[:, 0]
+            per = col / (mb.albedo / (4 * math.pi))
+            errors[img] = mc.err(*mc.design(data, img, lambda f, per=per: per[:, None]),
+                                 np.ones(1))
+    row = dict(train=mc.summary({k: v for k, v in errors.items() if k[0] in mf.TRAIN}),
+               test=mc.summary({k: v for k, v in errors.items() if k[0] in mf.TEST}),
+               images={f"{k[0]}/{k[1]}": v for k, v in errors.items()})
+    log(f"core multiple_scattering {model}: train {row['train']['mean']:.3f}/"
+        f"{row['train']['worst']:.3f} test {row['test']['mean']:.3f}/{row['test']['worst']:.3f} "
+        + " ".join(f"{s}:{v:.2f}" for s, v in row["test"]["per_sun"].items()))
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache", default=mf.DEFAULT_CACHE)
+    ap.add_argument("--resolution", type=int, default=32)
+    ap.add_argument("--iterations", type=int, default=30)
+    ap.add_argument("--f", type=float, default=0.7225)
+    ap.add_argument("--beam", choices=("exact", "first_pass", "grid"), default="exact")
+    ap.add_argument("--time", action="store_true")
+    ap.add_argument("--fit", action="store_true", help="also fit the three columns' weights")
+    ap.add_argument("--save", help="keep the solve's columns in this .npz")
+    ap.add_argument("--reuse", help="read the solve's columns from --save's .npz")
+    ap.add_argument("--core", action="store_true",
+                    help="score cloudmatrix.multiple_scattering (the core form) only")
+    ap.add_argument("--out")
+    args = ap.parse_args(argv)
+    if args.core:
+        row = core_candidate(mf.load(args.cache))
+        if args.out:
+            with open(args.out, "w") as fh:
+                json.dump(row, fh, indent=1)
+        return
+    dif = mf.diffusion_module()
+    tr = Transport(dif, args.resolution, args.f, iterations=args.iterations)
+    if args.time:
+        print(json.dumps(timing(dif), indent=1))
+        return
+    data = mf.load(args.cache)
+    if args.reuse:
+        data.update(mf.load(args.reuse))
+    else:
+        add_columns(data, tr, args.beam)
+        if args.save:
+            np.savez(args.save, **{k: v for k, v in data.items() if "/ms_" in k})
+    F_SHARE[0] = args.f
+    report = {}
+    for beam in BEAMS:
+        tr_e = mc.score(data, unfitted(beam), np.ones(1), mf.TRAIN)
+        te_e = mc.score(data, unfitted(beam), np.ones(1), mf.TEST)
+        report[f"unfitted, {beam}"] = row = dict(train=mc.summary(tr_e), test=mc.summary(te_e))
+        print(f"unfitted, {beam:<16} train {row['train']['mean']:.3f}/{row['train']['worst']:.3f}"
+              f" test {row['test']['mean']:.3f}/{row['test']['worst']:.3f}",
+              " ".join(f"{s}:{v:.2f}" for s, v in row["test"]["per_sun"].items()), flush=True)
+    for g in (0.75, 0.7, 0.65):
+        basis = (lambda gp: lambda f: (BEAMS[f"TMS first pass + clipped peak {gp}"](f)
+                                       + p1_diffuse(f))[:, None])(g)
+        tr_e = mc.score(data, basis, np.ones(1), mf.TRAIN)
+        te_e = mc.score(data, basis, np.ones(1), mf.TEST)
+        report[f"unfitted, P1 diffuse, clipped peak {g}"] = row = dict(
+            train=mc.summary(tr_e), test=mc.summary(te_e))
+        print(f"unfitted, P1 diffuse, clipped peak {g}: train {row['train']['mean']:.3f}/"
+              f"{row['train']['worst']:.3f} test {row['test']['mean']:.3f}/"
+              f"{row['test']['worst']:.3f}",
+              " ".join(f"{s}:{v:.2f}" for s, v in row["test"]["per_sun"].items()), flush=True)
+    if args.fit:
+        for beam in BEAMS:
+            report[f"fitted, {beam}"] = mc.run_candidate(data, f"S_N fitted, {beam}",
+                                                         {"3 weights": fitted(beam)})
+    if args.out:
+        with open(args.out, "w") as fh:
+            json.dump(dict(settings=vars(args), **report), fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

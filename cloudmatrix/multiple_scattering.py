@@ -1,0 +1,411 @@
+"""Multiple scattering on a coarse grid, fed by the first pass's beam (issue 14).
+
+The recording matrix gives each metaball its unscattered sunlight D (the shadows). The light
+scattered out of the beam is solved on a coarse world grid by discrete ordinates with the
+medium's Henyey-Greenstein phase split by delta-M (Wiscombe 1977): a share f = g^2 of every
+scattering stays in the forward peak, the rest leaves with the lobe g' = (g - f) / (1 - f):
+
+    dL/ds = -sigma_t' L + sigma_s' [D' p'(s . w) + (phi + 3 g' F . w) / 4 pi]
+    sigma_t' = sigma_t - f sigma_s,   sigma_s' = (1 - f) sigma_s,   D' = exp(-tau'),
+
+along the grid's 26 lattice directions (upwind, an exact exponential per cell step, the
+scattered light's phase cut to its P1 part: phi the fluence, F the flux), by source iteration
+from zero; D' is marched through the grid toward the sun. Pass two (:func:`colours`), per
+metaball toward the eye e, before albedo / 4 pi and with mean-1 phases as in the split model:
+
+    D HG(cos, g) + (D' - D) peak(cos) + 4 pi f L(e) + (1 - f) (phi + 3 g' F . e)
+
+(the first term is the exact single scattering of the matrix's beam, as in Nakajima & Tanaka's
+TMS correction; ``peak`` = HG(cos, peak_g) minus the truncated lobe (1 - f) HG(cos, g'), >= 0:
+the light delta-M keeps in the beam, scattered toward the eye only near the forward direction;
+L(e) is one more march through the grid, along e). No constant is fitted to a reference except
+``peak_g`` (docs/evaluation.md, "Multiple scattering by discrete ordinates"). Directional lights
+only; other light parts keep their beam's single scattering.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernels
+from .lights import DirectionalLight
+from .metaballs import Metaballs
+from .optics import henyey_greenstein
+
+#: The 26 lattice directions: the steps to a cell's neighbours across faces, edges and corners.
+OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                    if (i, j, k) != (0, 0, 0)], np.int64)
+DIRECTIONS = OFFSETS / np.linalg.norm(OFFSETS, axis=1)[:, None]
+
+
+def _solid_angles(n: int = 200_000) -> np.ndarray:
+    """Each lattice direction's share of the sphere (its nearest-direction cell), in sr, from
+    n points of a Fibonacci sphere (deterministic; sums to 4 pi)."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z * z)
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
+    v = np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+    near = np.argmax(v @ DIRECTIONS.T, axis=1)
+    return np.bincount(near, minlength=len(DIRECTIONS)) / n * 4.0 * math.pi
+
+
+SOLID_ANGLES = _solid_angles()
+
+
+@dataclass(frozen=True)
+class MultipleScattering:
+    """The grid solve's settings. resolution: cells along the cloud box's longest axis;
+    iterations: source iterations; g: the medium's HG asymmetry; peak_g: the lobe of the light
+    delta-M keeps in the beam; pad_cells: empty cells around the cloud."""
+
+    resolution: int = 16
+    iterations: int = 10
+    g: float = 0.85
+    peak_g: float = 0.7
+    pad_cells: int = 2
+
+    @property
+    def forward_share(self) -> float:
+        return self.g * self.g
+
+    @property
+    def g_prime(self) -> float:
+        return (self.g - self.forward_share) / (1.0 - self.forward_share)
+
+    def check(self):
+        if not (isinstance(self.resolution, int) and self.resolution >= 2):
+            raise ValueError(f"MultipleScattering.resolution = {self.resolution!r}: need an int >= 2")
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ValueError(f"MultipleScattering.iterations = {self.iterations!r}: need an int >= 1")
+        if not 0.0 <= self.g < 1.0:
+            raise ValueError(f"MultipleScattering.g = {self.g}: must be in [0, 1)")
+        if not 0.0 <= self.peak_g < 1.0:
+            raise ValueError(f"MultipleScattering.peak_g = {self.peak_g}: must be in [0, 1)")
+
+
+@dataclass
+class Grid:
+    origin: np.ndarray  # (3,) world position of cell (0, 0, 0)'s corner
+    h: float            # cell size
+    shape: tuple        # (nx, ny, nz)
+
+
+@dataclass
+class ScatteredLight:
+    """One directional light's solve, per unit irradiance: the grid and its fields (what a march
+    toward the eye needs) and the reduced beam D' at each metaball."""
+
+    light: DirectionalLight
+    grid: Grid
+    sig_t: np.ndarray    # sigma_t' per cell
+    albedo: np.ndarray   # sigma_s' / sigma_t' per cell
+    sun: np.ndarray      # first scattering's emission per unit extinction and sr, before p'
+    moments: np.ndarray  # (4, ...) fluence and flux of the scattered light
+    beam: np.ndarray     # (N,) D' at each metaball
+
+
+def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
+    """Cubic cells around every metaball's 3 sigma, ``resolution`` along the longest axis."""
+    s = metaballs.sigma[:, None]
+    lo = (metaballs.centers - 3 * s).min(0)
+    hi = (metaballs.centers + 3 * s).max(0)
+    h = max(float((hi - lo).max()), 1e-12) / model.resolution
+    n = np.ceil((hi - lo) / h - 1e-9).astype(int) + 2 * model.pad_cells
+    n = np.maximum(n, 1)
+    origin = 0.5 * (lo + hi) - 0.5 * n * h
+    return Grid(origin.astype(np.float64), h, tuple(int(v) for v in n))
+
+
+def _loop(fn):
+    """``fn`` compiled by numba when that kernel is active, else the plain-Python loop (the same
+    result; seconds on a 16^3 grid)."""
+    return (kernels.compiled(fn) if kernels.active() == "numba" else None) or fn
+
+
+def _splat_loop(centers, sigma, values, origin, h, out):
+    """Adds values[i, k] x metaball i's Gaussian (sigma widened by half a cell) to out[..., k],
+    the weights of each metaball summing to 1 (mass kept), per unit cell volume."""
+    nk = out.shape[3]
+    inv_vol = 1.0 / (h * h * h)
+    w = np.zeros((3, 64))
+    lo = np.zeros(3, np.int64)
+    cnt = np.zeros(3, np.int64)
+    for i in range(centers.shape[0]):
+        se = math.sqrt(sigma[i] * sigma[i] + 0.25 * h * h)
+        norm = 1.0
+        for a in range(3):
+            lo[a] = max(int(math.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
+            hi = min(int(math.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
+                     out.shape[a])
+            cnt[a] = min(max(hi - lo[a], 0), 64)
+            total = 0.0
+            for j in range(cnt[a]):
+                d = origin[a] + (lo[a] + j + 0.5) * h - centers[i, a]
+                w[a, j] = math.exp(-d * d / (2.0 * se * se))
+                total += w[a, j]
+            norm *= total
+        if norm <= 0.0:
+            continue
+        f0 = inv_vol / norm
+        for x in range(cnt[0]):
+            for y in range(cnt[1]):
+                fxy = f0 * w[0, x] * w[1, y]
+                for z in range(cnt[2]):
+                    f = fxy * w[2, z]
+                    for k in range(nk):
+                        out[lo[0] + x, lo[1] + y, lo[2] + z, k] += values[i, k] * f
+    return out
+
+
+def splat(metaballs: Metaballs, grid: Grid, values: np.ndarray) -> np.ndarray:
+    """(nx, ny, nz, K): per-metaball amounts ``values`` (N, K) as densities on the grid."""
+    out = np.zeros(grid.shape + (values.shape[1],))
+    return _loop(_splat_loop)(np.ascontiguousarray(metaballs.centers, np.float64),
+                              np.ascontiguousarray(metaballs.sigma, np.float64),
+                              np.ascontiguousarray(values, np.float64), grid.origin, grid.h, out)
+
+
+def _march_loop(sig, src, s, h, entering, out):
+    """Radiance along the travel direction s through every cell: slab by slab along s's
+    dominant axis, L = L_up T + (S_up + S) / 2 (1 - T) with T = exp(-(sig_up + sig) / 2 dt),
+    the upwind point's L, S and sig bilinear in the previous slab; ``entering`` outside."""
+    n = sig.shape
+    ax = 0
+    for a in range(3):
+        if abs(s[a]) > abs(s[ax]):
+            ax = a
+    b1, b2 = (ax + 1) % 3, (ax + 2) % 3
+    dt = h / abs(s[ax])
+    step = 1 if s[ax] > 0 else -1
+    q1, q2 = -s[b1] * dt / h, -s[b2] * dt / h
+    idx = np.zeros(3, np.int64)
+    for m in range(n[ax]):
+        i = m if step > 0 else n[ax] - 1 - m
+        iu = i - step
+        for j in range(n[b1]):
+            for k in range(n[b2]):
+                idx[ax], idx[b1], idx[b2] = i, j, k
+                s1 = sig[idx[0], idx[1], idx[2]]
+                j1 = src[idx[0], idx[1], idx[2]]
+                l0, s0, j0 = entering, s1, j1
+                if 0 <= iu < n[ax]:
+                    u1, u2 = j + q1, k + q2
+                    j0i, k0i = int(math.floor(u1)), int(math.floor(u2))
+                    f1, f2 = u1 - j0i, u2 - k0i
+                    l0, s0, j0 = 0.0, 0.0, 0.0
+                    for dj in range(2):
+                        for dk in range(2):
+                            jj, kk = j0i + dj, k0i + dk
+                            w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
+                            if 0 <= jj < n[b1] and 0 <= kk < n[b2]:
+                                idx[ax], idx[b1], idx[b2] = iu, jj, kk
+                                l0 += w * out[idx[0], idx[1], idx[2]]
+                                s0 += w * sig[idx[0], idx[1], idx[2]]
+                                j0 += w * src[idx[0], idx[1], idx[2]]
+                            else:
+                                l0 += w * entering
+                                s0 += w * s1
+                                j0 += w * j1
+                t = math.exp(-0.5 * (s0 + s1) * dt)
+                idx[ax], idx[b1], idx[b2] = i, j, k
+                out[idx[0], idx[1], idx[2]] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
+    return out
+
+
+def march(sig, src, direction, h, entering=0.0) -> np.ndarray:
+    out = np.zeros_like(sig)
+    return _loop(_march_loop)(np.ascontiguousarray(sig), np.ascontiguousarray(src),
+                              np.asarray(direction, np.float64), float(h), float(entering), out)
+
+
+def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, mom, buf_l,
+                  buf_s):
+    """Source iteration: each iteration sweeps the 26 directions upwind with the previous
+    iteration's moments in the source and gathers the new moments (fluence, flux) in mom."""
+    nd = offsets.shape[0]
+    nx, ny, nz = alb.shape
+    inv4pi = 1.0 / (4.0 * math.pi)
+    old = np.zeros_like(mom)
+    for _ in range(iterations):
+        old[:] = mom
+        mom[:] = 0.0
+        for d in range(nd):
+            ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+            wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
+            ps, om = p_sun[d], omega[d]
+            for a in range(nx):
+                x = a if ox >= 0 else nx - 1 - a
+                ux = x - ox
+                for b in range(ny):
+                    y = b if oy >= 0 else ny - 1 - b
+                    uy = y - oy
+                    for c in range(nz):
+                        z = c if oz >= 0 else nz - 1 - c
+                        uz = z - oz
+                        sc = (old[0, x, y, z] + g3 * (wx * old[1, x, y, z] + wy * old[2, x, y, z]
+                                                     + wz * old[3, x, y, z])) * inv4pi
+                        s1 = alb[x, y, z] * sc + qs[x, y, z] * ps
+                        l0, s0 = 0.0, s1
+                        if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
+                            l0, s0 = buf_l[ux, uy, uz], buf_s[ux, uy, uz]
+                        t = trans[d, x, y, z]
+                        lv = l0 * t + 0.5 * (s0 + s1) * (1.0 - t)
+                        buf_l[x, y, z] = lv
+                        buf_s[x, y, z] = s1
+                        mom[0, x, y, z] += om * lv
+                        mom[1, x, y, z] += om * wx * lv
+                        mom[2, x, y, z] += om * wy * lv
+                        mom[3, x, y, z] += om * wz * lv
+    return mom
+
+
+def _step_transmittance(sig, h) -> np.ndarray:
+    """(26, ...) transmittance of each cell's upwind step per lattice direction (the cell's own
+    extinction where the step starts outside the grid)."""
+    n = np.array(sig.shape)
+    idx = np.indices(sig.shape)
+    out = np.empty((len(OFFSETS),) + sig.shape)
+    for d, o in enumerate(OFFSETS):
+        up = idx - o[:, None, None, None]
+        inside = np.all((up >= 0) & (up < n[:, None, None, None]), 0)
+        sig_up = sig[tuple(np.clip(up[a], 0, n[a] - 1) for a in range(3))]
+        out[d] = np.exp(-0.5 * (np.where(inside, sig_up, sig) + sig) * h * np.linalg.norm(o))
+    return out
+
+
+def sun_phase(direction, g_prime) -> np.ndarray:
+    """p'(s . w) per lattice direction, normalised so that sum p' omega = 1 (the discrete
+    phase scatters exactly the light it takes out of the beam)."""
+    cos = DIRECTIONS @ np.asarray(direction, np.float64)
+    p = henyey_greenstein(cos, g_prime)
+    return p / float((p * SOLID_ANGLES).sum())
+
+
+def _gather_loop(fields, origin, h, points, out):
+    """Trilinear value of each cell-centred field at each point (0 outside the grid)."""
+    nf, nx, ny, nz = fields.shape
+    for i in range(points.shape[0]):
+        u0 = (points[i, 0] - origin[0]) / h - 0.5
+        u1 = (points[i, 1] - origin[1]) / h - 0.5
+        u2 = (points[i, 2] - origin[2]) / h - 0.5
+        i0, j0, k0 = int(math.floor(u0)), int(math.floor(u1)), int(math.floor(u2))
+        f0, f1, f2 = u0 - i0, u1 - j0, u2 - k0
+        for dx in range(2):
+            x = i0 + dx
+            wx = f0 if dx else 1.0 - f0
+            for dy in range(2):
+                y = j0 + dy
+                wy = f1 if dy else 1.0 - f1
+                for dz in range(2):
+                    z = k0 + dz
+                    if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
+                        continue
+                    w = wx * wy * (f2 if dz else 1.0 - f2)
+                    for f in range(nf):
+                        out[i, f] += w * fields[f, x, y, z]
+    return out
+
+
+def gather(fields, grid: Grid, points) -> np.ndarray:
+    """(N, F): the F cell-centred fields at the points."""
+    stack = np.ascontiguousarray(np.stack(fields), np.float64)
+    out = np.zeros((len(points), len(fields)))
+    return _loop(_gather_loop)(stack, grid.origin, grid.h,
+                               np.ascontiguousarray(points, np.float64), out)
+
+
+def gaussian_mass(metaballs: Metaballs) -> np.ndarray:
+    """Each metaball's extinction integrated over space: d (2 pi)^1.5 sigma^3."""
+    return metaballs.density * (2 * math.pi) ** 1.5 * metaballs.sigma ** 3
+
+
+def solve_light(metaballs: Metaballs, light: DirectionalLight,
+                model: MultipleScattering = MultipleScattering()) -> ScatteredLight:
+    """The scattered light of one sun of unit irradiance."""
+    model.check()
+    grid = make_grid(metaballs, model)
+    f = model.forward_share
+    mass = gaussian_mass(metaballs)
+    fields = splat(metaballs, grid, np.stack([mass, mass * metaballs.albedo], 1))
+    sig_t = fields[..., 0] - f * fields[..., 1]
+    sig_s = (1.0 - f) * fields[..., 1]
+    s = np.asarray(light.direction, np.float64)
+    beam = march(sig_t, np.zeros_like(sig_t), s, grid.h, entering=1.0)
+    safe = np.maximum(sig_t, 1e-12)
+    albedo = sig_s / safe
+    sun = albedo * beam  # sigma_s' D' / sigma_t'
+    mom = np.zeros((4,) + grid.shape)
+    _loop(_iterate_loop)(_step_transmittance(sig_t, grid.h), albedo, sun,
+                         sun_phase(s, model.g_prime), DIRECTIONS, SOLID_ANGLES, OFFSETS,
+                         3.0 * model.g_prime, model.iterations, mom, np.zeros(grid.shape),
+                         np.zeros(grid.shape))
+    at = gather([beam], grid, metaballs.centers)[:, 0]
+    return ScatteredLight(light, grid, sig_t, albedo, sun, mom, at)
+
+
+def solve(metaballs: Metaballs, result, model: MultipleScattering) -> list:
+    """Per light part of a first pass: its :class:`ScatteredLight` (suns) or None."""
+    if result.parts and any(p.direct is None for p in result.parts) \
+            and result.forward_fraction != 0.0:
+        raise ValueError("multiple_scattering needs the first pass's unscattered beam: "
+                         "pass direct=True (or forward_fraction=0.0, whose light is the beam)")
+    return [solve_light(metaballs, p.light, model) if isinstance(p.light, DirectionalLight)
+            else None for p in result.parts]
+
+
+def toward_eye(scattered: ScatteredLight, metaballs: Metaballs, eye_dir, g_prime) -> tuple:
+    """(L(e), phi + 3 g' F . e) at each metaball: L(e) marched through the grid along e."""
+    e = np.asarray(eye_dir, np.float64)
+    mom = scattered.moments
+    fe = np.tensordot(e, mom[1:], 1)
+    cos = float(np.asarray(scattered.light.direction, np.float64) @ e)
+    norm = float((henyey_greenstein(DIRECTIONS @ scattered.light.direction, g_prime)
+                  * SOLID_ANGLES).sum())
+    src = (scattered.albedo * (mom[0] + 3.0 * g_prime * fe) / (4 * math.pi)
+           + scattered.sun * float(henyey_greenstein(cos, g_prime)) / norm)
+    radiance = march(scattered.sig_t, src, e, scattered.grid.h)
+    got = gather([radiance, mom[0] + 3.0 * g_prime * fe], scattered.grid, metaballs.centers)
+    return got[:, 0], got[:, 1]
+
+
+def peak_lobe(cos, model: MultipleScattering):
+    """HG(cos, peak_g) less delta-M's truncated lobe (1 - f) HG(cos, g'), >= 0."""
+    f = model.forward_share
+    return np.maximum(henyey_greenstein(cos, model.peak_g)
+                      - (1 - f) * henyey_greenstein(cos, model.g_prime), 0.0)
+
+
+def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | None = None):
+    """(N, 3) per-metaball radiance toward the unit direction ``eye_dir`` (toward the camera)
+    for ``composite(..., colours=...)``: every sun part's beam and scattered light (the first
+    pass must have run with ``multiple_scattering``), other parts' beam with HG(g)."""
+    scattering = getattr(result, "scattering", None)
+    if scattering is None:
+        raise ValueError("multiple_scattering.colours: run first_pass(..., "
+                         "multiple_scattering=MultipleScattering()) first")
+    model = model or MultipleScattering()
+    e = np.asarray(eye_dir, np.float64)
+    e = e / np.linalg.norm(e)
+    f = model.forward_share
+    out = np.zeros((len(metaballs), 3))
+    for part, sc in zip(result.parts, scattering, strict=True):
+        beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
+        travel = (np.asarray(part.light.direction, np.float64)
+                  if isinstance(part.light, DirectionalLight)
+                  else metaballs.centers - np.asarray(part.light.position, np.float64))
+        travel = travel / np.linalg.norm(travel, axis=-1, keepdims=True)
+        cos = travel @ e
+        out += beam * np.asarray(henyey_greenstein(cos, model.g))[..., None]
+        if sc is None:
+            continue
+        rgb = np.asarray(part.light.rgb, np.float64)
+        unit_beam = beam.mean(1) / max(float(rgb.mean()), 1e-12)
+        l_e, p1 = toward_eye(sc, metaballs, e, model.g_prime)
+        scattered = (np.maximum(sc.beam - unit_beam, 0.0) * peak_lobe(float(cos), model)
+                     + 4 * math.pi * f * l_e + (1 - f) * p1)
+        out += scattered[:, None] * rgb[None, :]
+    return out * metaballs.albedo[:, None] / (4 * math.pi)

@@ -1,0 +1,132 @@
+"""The grid solve of cloudmatrix.multiple_scattering (issue 14): what it keeps, how it turns.
+
+The model and its figures against Mitsuba: docs/evaluation.md, "Multiple scattering by discrete
+ordinates"; each test names the bug it catches.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+import cloudmatrix as cm
+from cloudmatrix import kernels, shapes
+from cloudmatrix import multiple_scattering as ms
+
+EYE = np.array([0.0, -1.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    return shapes.cumulus(800, seed=3)
+
+
+def sun(azimuth_deg, elevation_deg=35.0):
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    return cm.DirectionalLight(-np.array([np.sin(az) * np.cos(el), -np.cos(az) * np.cos(el),
+                                          np.sin(el)]))
+
+
+def lit(mb, light, model=None, **kw):
+    model = model or ms.MultipleScattering()
+    res = cm.first_pass(mb, [light], scale=0.5, forward_fraction=0.0, multiple_scattering=model,
+                        **kw)
+    return res, ms.colours(mb, res, EYE, model)
+
+
+def test_splat_keeps_each_metaballs_mass(cloud):
+    """The grid carries the cloud's whole extinction (a stencil cut at the grid's edge or a
+    normalisation off by the cell volume would make the grid cloud thinner or denser than the
+    metaballs)."""
+    grid = ms.make_grid(cloud, ms.MultipleScattering())
+    mass = ms.gaussian_mass(cloud)
+    field = ms.splat(cloud, grid, mass[:, None])
+    assert field.sum() * grid.h**3 == pytest.approx(mass.sum(), rel=1e-9)
+
+
+@pytest.mark.parametrize("direction", [(0, 0, -1), (0.5, 0.5, -0.707), (0.3, -0.9, 0.1)])
+def test_discrete_phase_scatters_exactly_what_it_takes(direction):
+    """The 26 directions cover the sphere and the first scattering's lattice phase sums to 1
+    for any sun (an unnormalised HG on 26 directions creates or loses 5-20 % of the light,
+    depending on how the sun sits between them)."""
+    assert ms.SOLID_ANGLES.sum() == pytest.approx(4 * math.pi, rel=1e-12)
+    p = ms.sun_phase(np.asarray(direction) / np.linalg.norm(direction), 0.46)
+    assert float(p @ ms.SOLID_ANGLES) == pytest.approx(1.0, rel=1e-12)
+
+
+def excess_over_single(mb, light):
+    """(scattered light / the beam's single scattering, summed over the metaballs, the lowest
+    reduced beam)."""
+    res, col = lit(mb, light)
+    part = res.parts[0]
+    single = part.rgb[:, 0] * cm.optics.henyey_greenstein(float(part.light.direction @ EYE),
+                                                          0.85) * mb.albedo / (4 * math.pi)
+    assert np.all(col[:, 0] >= single - 1e-12)
+    return (col[:, 0] - single).sum() / single.sum(), res.scattering[0].beam.min()
+
+
+def test_thin_cloud_tends_to_its_single_scattering(cloud):
+    """In a thin cloud the light scattered more than once falls with the density relative to
+    the single scattering (orders n + 1 / n ~ tau): a term that does not vanish (an offset, a
+    source that ignored the beam's attenuation, the peak term on an unattenuated beam) would
+    leave a floor."""
+    def scaled(k):
+        return cm.Metaballs(cloud.centers, cloud.radii, density=cloud.density * k,
+                            albedo=cloud.albedo)
+    ratio_1, beam_1 = excess_over_single(scaled(0.01), sun(20.0))
+    ratio_01, beam_01 = excess_over_single(scaled(0.001), sun(20.0))
+    assert beam_1 > 0.97 and beam_01 > 0.997
+    assert ratio_01 < 0.02
+    assert ratio_01 < 0.15 * ratio_1
+
+
+def test_dense_cloud_is_finite_and_nonnegative(cloud):
+    """Ten times the density: the upwind steps and the march stay bounded (an explicit step
+    instead of the exact exponential goes negative and blows up past one optical depth a
+    cell)."""
+    dense = cm.Metaballs(cloud.centers, cloud.radii, density=cloud.density * 10,
+                         albedo=cloud.albedo)
+    _, col = lit(dense, sun(10.0))
+    assert np.all(np.isfinite(col)) and col.min() >= 0.0
+
+
+def test_small_sun_turn_changes_the_light_smoothly(cloud):
+    """Half a degree moves the colours about half as much as a whole degree, and little (a sun
+    source snapped to its nearest lattice direction jumps where the sun crosses from one to the
+    next: here the sun sinks through 67.5 degrees, halfway between the vertical and an edge
+    diagonal of the grid)."""
+    cols = [lit(cloud, sun(90.0, el))[1][:, 0] for el in (67.0, 67.5, 68.0)]
+    half = np.abs(cols[1] - cols[0]).mean()
+    whole = np.abs(cols[2] - cols[0]).mean()
+    assert 0.35 < half / whole < 0.65
+    assert whole < 0.03 * cols[0].mean()
+
+
+def test_compiled_and_python_loops_agree(monkeypatch):
+    """numba's kernels and the plain-Python loops give the same light (a loop edited in one
+    only, or a numba-only integer division, would split them)."""
+    if kernels.active() != "numba":
+        pytest.skip("numba not active")
+    mb = shapes.cumulus(120, seed=5)
+    model = ms.MultipleScattering(resolution=6, iterations=3)
+    _, fast = lit(mb, sun(30.0), model)
+    monkeypatch.setattr(ms, "_loop", lambda fn: fn)
+    _, slow = lit(mb, sun(30.0), model)
+    np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-15)
+
+
+def test_option_is_off_by_default_and_adds_without_changing_the_sweep(cloud):
+    """first_pass is unchanged unless asked (the shipped model keeps its figures), the option
+    does not alter the sweep's light, and it refuses a first pass without the beam."""
+    light = sun(0.0)
+    plain = cm.first_pass(cloud, [light], scale=0.5, forward_fraction=0.0)
+    assert plain.scattering is None
+    res, _ = lit(cloud, light)
+    np.testing.assert_array_equal(res.intensity, plain.intensity)
+    with pytest.raises(ValueError, match="direct=True"):
+        cm.first_pass(cloud, [light], scale=0.5, multiple_scattering=ms.MultipleScattering())
+    with pytest.raises(ValueError, match="multiple_scattering"):
+        ms.colours(cloud, plain, EYE)
+    with pytest.raises(ValueError, match="resolution"):
+        cm.first_pass(cloud, [light], forward_fraction=0.0,
+                      multiple_scattering=ms.MultipleScattering(resolution=1))
