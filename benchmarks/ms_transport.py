@@ -414,6 +414,45 @@ def core_candidate(data, model=None, log=print) -> dict:
     return row
 
 
+RENDER_SUNS = ("above", "side", "back", "low5_back")
+
+
+def renders(path, cloud="cumulus_b", suns=RENDER_SUNS, log=print) -> dict:
+    """Test-cloud contact sheet, rows = suns: Mitsuba | shipped split | this model, composited
+    by cloudmatrix.composite at the truth's 128 px, each row at the truth's exposure; returns
+    each model's bias (mean / the truth's mean - 1) over the cloud blocks."""
+    from PIL import Image
+
+    truth = ev.load_truth(mf.WIDTH)
+    mb = ev.metaballs(cloud)
+    cam = ev.camera(cloud, mf.WIDTH)
+    pixel = float(np.median(mb.radii)) / 10.0
+    model = multiple_scattering.MultipleScattering()
+    kw = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items() if k != "sky"}
+    rows, bias = [], {}
+    for sun in suns:
+        ref = truth[(cloud, sun)][0]
+        light = cm.DirectionalLight(scene.sun_direction(sun))
+        old = cm.composite(mb, cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **kw),
+                           cam, phase=cm.presets.PHYSICAL_PHASE)
+        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, forward_fraction=0.0,
+                            multiple_scattering=model)
+        new = cm.composite(mb, res, cam, colours=multiple_scattering.colours(mb, res, ev.TO_EYE,
+                                                                            model))
+        old[..., :3] /= 4 * math.pi  # the split model's image / 4 pi is radiance
+        _, exposure = scene.tonemap(ref)
+        rows.append(np.concatenate([scene.tonemap(img, exposure)[0] for img in (ref, old, new)],
+                                   1))
+        m = scene.cloud_blocks(ref)
+        r = scene.luminance_blocks(ref)[m].mean()
+        bias[sun] = {k: float(scene.luminance_blocks(img)[m].mean() / r - 1)
+                     for k, img in (("shipped", old), ("multiple scattering", new))}
+        log(f"{cloud} {sun}: bias shipped {bias[sun]['shipped']:+.2f}, "
+            f"multiple scattering {bias[sun]['multiple scattering']:+.2f}")
+    Image.fromarray(np.concatenate(rows, 0)).save(path)
+    return bias
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default=mf.DEFAULT_CACHE)
@@ -425,10 +464,14 @@ def main(argv=None):
     ap.add_argument("--fit", action="store_true", help="also fit the three columns' weights")
     ap.add_argument("--save", help="keep the solve's columns in this .npz")
     ap.add_argument("--reuse", help="read the solve's columns from --save's .npz")
+    ap.add_argument("--renders", metavar="PNG", help="only the contact sheet (cumulus_b)")
     ap.add_argument("--core", action="store_true",
                     help="score cloudmatrix.multiple_scattering (the core form) only")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
+    if args.renders:
+        renders(args.renders)
+        return
     if args.core:
         row = core_candidate(mf.load(args.cache))
         if args.out:
