@@ -25,6 +25,7 @@ only; other light parts keep their beam's single scattering.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -41,19 +42,20 @@ OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (
 DIRECTIONS = OFFSETS / np.linalg.norm(OFFSETS, axis=1)[:, None]
 
 
-def _solid_angles(n: int = 200_000) -> np.ndarray:
+@functools.cache
+def solid_angles(n: int = 200_000) -> np.ndarray:
     """Each lattice direction's share of the sphere (its nearest-direction cell), in sr, from
-    n points of a Fibonacci sphere (deterministic; sums to 4 pi)."""
+    n points of a Fibonacci sphere (deterministic; sums to 4 pi; computed once, on first use:
+    ~0.1 s)."""
     k = np.arange(n) + 0.5
     z = 1.0 - 2.0 * k / n
     r = np.sqrt(1.0 - z * z)
     phi = math.pi * (3.0 - math.sqrt(5.0)) * k
     v = np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
     near = np.argmax(v @ DIRECTIONS.T, axis=1)
-    return np.bincount(near, minlength=len(DIRECTIONS)) / n * 4.0 * math.pi
-
-
-SOLID_ANGLES = _solid_angles()
+    out = np.bincount(near, minlength=len(DIRECTIONS)) / n * 4.0 * math.pi
+    out.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True)
@@ -282,7 +284,7 @@ def sun_phase(direction, g_prime) -> np.ndarray:
     phase scatters exactly the light it takes out of the beam)."""
     cos = DIRECTIONS @ np.asarray(direction, np.float64)
     p = henyey_greenstein(cos, g_prime)
-    return p / float((p * SOLID_ANGLES).sum())
+    return p / float((p * solid_angles()).sum())
 
 
 def _gather_loop(fields, origin, h, points, out):
@@ -340,7 +342,7 @@ def solve_light(metaballs: Metaballs, light: DirectionalLight,
     sun = albedo * beam  # sigma_s' D' / sigma_t'
     mom = np.zeros((4,) + grid.shape)
     _loop(_iterate_loop)(_step_transmittance(sig_t, grid.h), albedo, sun,
-                         sun_phase(s, model.g_prime), DIRECTIONS, SOLID_ANGLES, OFFSETS,
+                         sun_phase(s, model.g_prime), DIRECTIONS, solid_angles(), OFFSETS,
                          3.0 * model.g_prime, model.iterations, mom, np.zeros(grid.shape),
                          np.zeros(grid.shape))
     at = gather([beam], grid, metaballs.centers)[:, 0]
@@ -364,7 +366,7 @@ def toward_eye(scattered: ScatteredLight, metaballs: Metaballs, eye_dir, g_prime
     fe = np.tensordot(e, mom[1:], 1)
     cos = float(np.asarray(scattered.light.direction, np.float64) @ e)
     norm = float((henyey_greenstein(DIRECTIONS @ scattered.light.direction, g_prime)
-                  * SOLID_ANGLES).sum())
+                  * solid_angles()).sum())
     src = (scattered.albedo * (mom[0] + 3.0 * g_prime * fe) / (4 * math.pi)
            + scattered.sun * float(henyey_greenstein(cos, g_prime)) / norm)
     radiance = march(scattered.sig_t, src, e, scattered.grid.h)

@@ -49,9 +49,9 @@ def test_discrete_phase_scatters_exactly_what_it_takes(direction):
     """The 26 directions cover the sphere and the first scattering's lattice phase sums to 1
     for any sun (an unnormalised HG on 26 directions creates or loses 5-20 % of the light,
     depending on how the sun sits between them)."""
-    assert ms.SOLID_ANGLES.sum() == pytest.approx(4 * math.pi, rel=1e-12)
+    assert ms.solid_angles().sum() == pytest.approx(4 * math.pi, rel=1e-12)
     p = ms.sun_phase(np.asarray(direction) / np.linalg.norm(direction), 0.46)
-    assert float(p @ ms.SOLID_ANGLES) == pytest.approx(1.0, rel=1e-12)
+    assert float(p @ ms.solid_angles()) == pytest.approx(1.0, rel=1e-12)
 
 
 def excess_over_single(mb, light):
