@@ -269,7 +269,7 @@ def _rim_logs(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, to
             arg[k] = s + w * (got_eps - s)
             lg[k] = x
         else:  # the value seen from far behind is capped (incident light, most brightening)
-            ex = np.exp(x)
+            ex = _exp_in_range(x) if x >= -EXP_RANGE else np.exp(x)  # x <= log 2 here
             u = s * ex
             far = min(top + 1.0, got_eps * ex, u * np.exp(log_ratio))
             arg[k] = u + w * (far - u)

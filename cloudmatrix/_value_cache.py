@@ -5,6 +5,8 @@ pairs and the fixed sky."""
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 
@@ -12,17 +14,21 @@ class ValueCache:
     def __init__(self, kept: int):
         self.kept = kept
         self._entries: list = []
+        self._lock = threading.Lock()  # the fixed sky's worker thread and the caller's
 
     def __len__(self) -> int:
         return len(self._entries)
 
     def clear(self) -> None:
-        self._entries.clear()
+        with self._lock:
+            self._entries.clear()
 
     def get(self, arrays, scalars=()):
         """The value stored for arrays equal (shape and values) to ``arrays`` and equal
         ``scalars``, or None."""
-        for kept_arrays, kept_scalars, value in self._entries:
+        with self._lock:
+            entries = list(self._entries)
+        for kept_arrays, kept_scalars, value in entries:
             if kept_scalars == tuple(scalars) and all(
                     np.array_equal(a, b) for a, b in zip(kept_arrays, arrays, strict=True)):
                 return value
@@ -30,7 +36,8 @@ class ValueCache:
 
     def put(self, arrays, scalars, value) -> None:
         """Keep ``value`` under copies of ``arrays`` and ``scalars``, dropping the oldest."""
-        while len(self._entries) >= self.kept:
-            self._entries.pop(0)
-        self._entries.append((tuple(np.array(a, copy=True) for a in arrays), tuple(scalars),
-                              value))
+        entry = (tuple(np.array(a, copy=True) for a in arrays), tuple(scalars), value)
+        with self._lock:
+            while len(self._entries) >= self.kept:
+                self._entries.pop(0)
+            self._entries.append(entry)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -16,7 +18,15 @@ from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction, luminance, peak_optical_depth
 from .own_layer import hidden_depth
-from .sweep import DTYPE, FastPlan, LoopPlan, footprint_area, reference_sweep
+from .sweep import (
+    DTYPE,
+    FastPlan,
+    LoopPlan,
+    class_codes,
+    footprint_area,
+    reference_sweep,
+    sweep_soft_together,
+)
 
 METHODS = ("fast", "reference")
 #: How the ambient sky reaches the metaballs (first_pass's ``sky``): "supplement" = the paper's
@@ -109,14 +119,16 @@ class _Sweeper:
     """Runs the forward and reverse sweeps of one light with the chosen kernel ("numba",
     "numpy" or "reference")."""
 
-    def __init__(self, layout: Layout, trans, scatter, kernel):
+    def __init__(self, layout: Layout, trans, scatter, kernel, codes=None):
+        """``codes``: the stencil classes to build tables for (:func:`sweep.class_codes`; a
+        superset shared by several layouts shares their tables)."""
         self.layout, self.trans, self.scatter = layout, trans, scatter
         if kernel == "reference":
             self.plan = None
         elif kernel == "numba":
-            self.plan = LoopPlan(layout, trans, scatter, kernels._loop())
+            self.plan = LoopPlan(layout, trans, scatter, kernels._loop(), codes)
         else:
-            self.plan = FastPlan(layout, trans, scatter)
+            self.plan = FastPlan(layout, trans, scatter, codes)
 
     def run(self, matrix, reverse=False, direct=None, soft_depth=None, final=(True, True)):
         """One sweep; ``soft_depth`` overrides the layout's soft order (0 = sharp); ``final``:
@@ -253,6 +265,10 @@ def first_pass(
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
     ranked = sorted(range(len(lights)), key=lambda i: -lights[i].strength)
     timings = {"setup": 0.0, "sweep": 0.0, "ambient": 0.0}
+    sky_job = None  # the fixed sky, swept beside the lights where it can be
+    if fixed_sky and ambient.strength > 0:
+        sky_job = _FixedSkyJob(metaballs, optics, SKY_COARSENING * pixel_size / scale,
+                               ring_factor, kernel, sky_order_softness * median_radius)
     total_lum = np.zeros(n)
     rgb_total = np.zeros((n, 3))
     parts: list[LightPart | None] = [None] * len(lights)
@@ -307,9 +323,7 @@ def first_pass(
         t0 = time.perf_counter()
         sky_soft = sky_order_softness * median_radius
         if fixed_sky:
-            ambient_rgb = _fixed_sky(ambient, metaballs, optics,
-                                     SKY_COARSENING * pixel_size / scale, ring_factor, kernel,
-                                     sky_soft)
+            ambient_rgb = _fixed_sky(ambient, n, sky_job)
         else:
             sky_sweep = _sky_sweeper(metaballs, dominant, optics, pixel_size, scale,
                                      ring_factor, kernel, sky_soft)
@@ -319,6 +333,8 @@ def first_pass(
                 ambient_rgb = _ambient(ambient, dominant, sky_sweep, total_lum)
         rgb_total += ambient_rgb
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
+        if sky_job is not None and sky_job.future is not None:  # swept beside the lights
+            timings["sky_wait"], timings["ambient"] = timings["ambient"], sky_job.ms
 
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     first = parts[ranked[0]] if lights else None
@@ -448,15 +464,12 @@ def _transmitted_sky(ambient, sky_sweep: _SkySweep, n) -> np.ndarray:
     return (0.5 * (np.asarray(sky_sweep.toward_sun) + far))[:, None] * ambient.rgb
 
 
-def _fixed_sky(ambient, metaballs, optics, element_size, ring_factor, kernel,
-               soft_depth) -> np.ndarray:
+def _fixed_sky(ambient, n, job: _FixedSkyJob | None) -> np.ndarray:
     """The "transmitted" sky along fixed directions: L x the mean of the transmittances along
-    :data:`SKY_AXES` both ways (:func:`_fixed_transmittance`, linear in L)."""
-    if ambient.strength <= 0:
-        return np.zeros((len(metaballs), 3))
-    total = _fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
-                                 soft_depth)
-    return total[:, None] * ambient.rgb
+    :data:`SKY_AXES` both ways (``job``'s, linear in L; None where the sky is off)."""
+    if ambient.strength <= 0 or job is None:
+        return np.zeros((n, 3))
+    return job.result()[:, None] * ambient.rgb
 
 
 #: The fixed sky's transmittance of the last clouds (:func:`_fixed_transmittance`): it does not
@@ -485,29 +498,85 @@ def _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth):
 
 def _fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
                          soft_depth) -> np.ndarray:
+    """The mean of each metaball's transmittances along :data:`SKY_AXES` both ways
+    (:class:`_FixedSkyJob`, swept in this thread)."""
+    return _FixedSkyJob(metaballs, optics, element_size, ring_factor, kernel, soft_depth,
+                        beside=False).result()
+
+
+_SKY_POOL: list = []  # the one worker thread that sweeps the fixed sky beside the lights
+
+
+def _sky_pool() -> ThreadPoolExecutor:
+    with _SKY_POOL_LOCK:
+        if not _SKY_POOL:
+            _SKY_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="cloudmatrix-sky"))
+        return _SKY_POOL[0]
+
+
+_SKY_POOL_LOCK = threading.Lock()
+
+
+class _FixedSkyJob:
     """The mean of each metaball's transmittances along :data:`SKY_AXES` both ways, each axis
     one layout swept down it and back up. The directions do not follow the sun, so a turning sun
     leaves it as it is: cached by the value of every input (centres, radii, extinction, albedo,
     element size, ring factor, soft depth, kernel, optics), never by object identity, so a cloud
-    changed in place is a new cloud."""
-    key = _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth)
-    total = _SKY_CACHE.get(*key)
-    if total is not None:
-        SKY_CACHE_STATS["hits"] += 1
+    changed in place is a new cloud. Nor does it depend on the lights' sweeps: on a miss, with
+    numba and :func:`kernels.threads` > 1 (``beside``), it is swept on a worker thread while
+    the caller sweeps the lights (the kernels release the GIL); :meth:`result` waits for it.
+    The same arithmetic in the same order either way, so the same result to the bit."""
+
+    def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
+                 beside=True):
+        self.key = _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth)
+        self.total, self.future = _SKY_CACHE.get(*self.key), None
+        self.ms = 0.0
+        if self.total is not None:
+            SKY_CACHE_STATS["hits"] += 1
+            return
+        SKY_CACHE_STATS["misses"] += 1
+        self.args = (metaballs, optics, element_size, ring_factor, kernel, soft_depth)
+        if beside and kernel == "numba" and kernels.threads() > 1:
+            self.future = _sky_pool().submit(self._sweep)
+
+    def _sweep(self) -> np.ndarray:
+        t0 = time.perf_counter()
+        total = _swept_fixed_transmittance(*self.args)
+        self.ms = (time.perf_counter() - t0) * 1e3
         return total
-    SKY_CACHE_STATS["misses"] += 1
+
+    def result(self) -> np.ndarray:
+        if self.total is None:
+            self.total = self.future.result() if self.future is not None else self._sweep()
+            _SKY_CACHE.put(*self.key, self.total)
+        return self.total
+
+
+def _swept_fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
+                               soft_depth) -> np.ndarray:
+    """:class:`_FixedSkyJob`'s sweeps (read-only result)."""
     total = np.zeros(len(metaballs))
-    for axis in SKY_AXES:
-        layout = make_layout(metaballs.centers, metaballs.radii, DirectionalLight(-axis),
-                             element_size, ring_factor, soft_depth)
-        sweeper = _Sweeper(layout, *optics.sweep_terms(layout), kernel)
-        factors = optics.both_ways(layout, -axis, soft_depth)
-        for reverse, factor in zip((False, True), factors, strict=True):
-            total += factor * sweeper.run(_uniform(layout), reverse=reverse,
-                                          soft_depth=soft_depth, final=(False, False))
+    layouts = [make_layout(metaballs.centers, metaballs.radii, DirectionalLight(-axis),
+                           element_size, ring_factor, soft_depth) for axis in SKY_AXES]
+    # One stencil set for the four: each layout alone misses a few of the classes the others
+    # have, and five sets a frame (the sun's too) overran the stencil cache every frame.
+    codes = np.unique(np.concatenate([class_codes(layout) for layout in layouts]))
+    sweepers = [_Sweeper(layout, *optics.sweep_terms(layout), kernel, codes)
+                for layout in layouts]
+    factors = [f for axis, layout in zip(SKY_AXES, layouts, strict=True)
+               for f in optics.both_ways(layout, -axis, soft_depth)]
+    if kernel == "numpy" and soft_depth > 0:  # the eight as one: their batches side by side
+        swept = sweep_soft_together([sw.plan for sw in sweepers for _ in (0, 1)],
+                                    [_uniform(sw.layout) for sw in sweepers for _ in (0, 1)],
+                                    [False, True] * len(sweepers), soft_depth)
+    else:
+        swept = [sw.run(_uniform(sw.layout), reverse=reverse, soft_depth=soft_depth,
+                        final=(False, False)) for sw in sweepers for reverse in (False, True)]
+    for factor, value in zip(factors, swept, strict=True):
+        total += factor * value
     total /= 2 * len(SKY_AXES)
     total.flags.writeable = False
-    _SKY_CACHE.put(*key, total)
     return total
 
 

@@ -10,6 +10,7 @@ when it can be imported and falls back to NumPy otherwise. The environment varia
 from __future__ import annotations
 
 import os
+import threading
 import time
 import warnings
 
@@ -37,6 +38,44 @@ def _choice_from_environment() -> str:
 
 
 _choice = _choice_from_environment()
+
+#: Environment variable: how many threads a first pass may sweep on (1 = all in the caller's
+#: thread; 2, the default where there are two cores: the fixed sky beside the lights).
+THREADS_ENV = "CLOUDMATRIX_THREADS"
+
+
+def _threads_from_environment() -> int:
+    default = 2 if (os.cpu_count() or 1) > 1 else 1
+    raw = os.environ.get(THREADS_ENV, "").strip()
+    if not raw:
+        return default
+    try:
+        return _check_threads(raw, THREADS_ENV)
+    except ValueError as exc:
+        warnings.warn(f"{exc}; using {default}", RuntimeWarning, stacklevel=2)
+        return default
+
+
+def _check_threads(value, where: str) -> int:
+    text = str(value).strip()
+    if not text.isdigit() or int(text) < 1:
+        raise ValueError(f"{where} = {value!r}: expected a whole number of threads, 1 or more")
+    return int(text)
+
+
+_threads = _threads_from_environment()
+
+
+def threads() -> int:
+    """How many threads a first pass may sweep on (only the numba kernels use more than one)."""
+    return _threads
+
+
+def select_threads(count: int) -> int:
+    """Set :func:`threads` (1: every sweep in the caller's thread); returns it."""
+    global _threads
+    _threads = _check_threads(count, "threads")
+    return _threads
 
 
 def available() -> bool:
@@ -81,19 +120,21 @@ def active() -> str:
 
 
 _COMPILED: dict = {}
+_COMPILED_LOCK = threading.Lock()  # the fixed sky's worker thread compiles too
 
 
 def compiled(loop):
     """``loop`` compiled by numba (``njit(cache=True, nogil=True)``, once per process), or None
     where numba cannot be imported: the core's plain-Python loops outside the sweep (compositor,
-    light gradients, box means) each keep a NumPy path for None."""
-    if loop not in _COMPILED:
-        _COMPILED[loop] = None
-        if available():
-            import numba
+    light gradients, box means, the layouts' sort) each keep a NumPy path for None."""
+    with _COMPILED_LOCK:
+        if loop not in _COMPILED:
+            _COMPILED[loop] = None
+            if available():
+                import numba
 
-            _COMPILED[loop] = numba.njit(cache=True, nogil=True)(loop)
-    return _COMPILED[loop]
+                _COMPILED[loop] = numba.njit(cache=True, nogil=True)(loop)
+        return _COMPILED[loop]
 
 
 def _loop():

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .lights import DirectionalLight, PointLight
 
 #: Footprint radii are quantised to 1/QUANT of an element.
@@ -97,6 +98,14 @@ def phase_steps(key) -> np.ndarray:
     return (2 ** exp).astype(np.int64)
 
 
+def _phase_steps_per_metaball(key: np.ndarray) -> np.ndarray:
+    """:func:`phase_steps` of every metaball's key, looked up in a table of the keys 0..max (a
+    few hundred logs instead of one per metaball: ~1 ms at 24 000)."""
+    if not len(key):
+        return np.empty(0, np.int64)
+    return phase_steps(np.arange(int(key.max()) + 1))[key]
+
+
 def _snap(u: np.ndarray, steps: np.ndarray, lo: int = 0, hi: int | None = None):
     """Element index and sub-element phase of element-unit coordinates. Phases are positions on
     the PHASES grid; with fewer ``steps`` per element a centre takes the fine position next to
@@ -139,10 +148,54 @@ def _processing_order(distance, x, y, radii) -> np.ndarray:
     """Nearest first; ties broken by position and size so input order never matters."""
     # 4x cheaper than lexsort and the same order when no two distances tie (then any sort
     # gives it, so not the stable one: ~0.9 of its time); ties take the lexsort.
-    order = np.argsort(distance)
+    order = _argsort(distance)
     if len(order) and (np.diff(distance[order]) > 0).all():
         return order
     return np.lexsort((radii, y, x, distance))
+
+
+def _argsort(values: np.ndarray) -> np.ndarray:
+    """np.argsort(values, kind="stable") of float64 ``values`` without NaN, as a compiled
+    radix sort where numba is installed (~8x faster at 24 000: the four sky layouts and the sun's sort each frame)."""
+    loop = kernels.compiled(_radix_argsort_loop) if kernels.active() == "numba" else None
+    if loop is None or len(values) < 2:
+        return np.argsort(values)
+    out = np.empty(len(values), np.int64)
+    keys = np.asarray(values, np.float64) + 0.0  # -0.0 becomes 0.0: a tie, as for numpy
+    loop(keys.view(np.uint64), out, np.empty_like(out))
+    return out
+
+
+def _radix_argsort_loop(bits, out, spare):
+    """A stable LSD radix argsort of float64 values given as their bits (uint64) into ``out``:
+    each value's bits made to sort as unsigned integers (negatives: all bits flipped, others:
+    the sign bit set), then 11-bit digits, lowest first, a pass skipped where every value has
+    the same digit (the high digits of values in a narrow range)."""
+    n = bits.shape[0]
+    sign = np.uint64(1) << np.uint64(63)
+    keys = np.empty(n, np.uint64)
+    for i in range(n):
+        b = bits[i]
+        keys[i] = ~b if b & sign else b | sign
+        out[i] = i
+    counts = np.zeros(2048, np.int64)
+    for shift in range(0, 64, 11):
+        counts[:] = 0
+        for i in range(n):
+            counts[(keys[i] >> np.uint64(shift)) & np.uint64(2047)] += 1
+        if counts.max() == n:
+            continue
+        total = 0
+        for d in range(2048):
+            c = counts[d]
+            counts[d] = total
+            total += c
+        for i in range(n):
+            j = out[i]
+            d = (keys[j] >> np.uint64(shift)) & np.uint64(2047)
+            spare[counts[d]] = j
+            counts[d] += 1
+        out[:] = spare
 
 
 def _check_size(rows: int, cols: int, what: str) -> None:
@@ -168,7 +221,7 @@ def directional_layout(centers, radii, light: DirectionalLight, element_size, ri
     # Anchored to the cloud itself, so moving the cloud moves the grid with it.
     x0 = np.min(x - reach) if len(x) else 0.0
     y0 = np.min(y - reach) if len(y) else 0.0
-    steps = phase_steps(key)
+    steps = _phase_steps_per_metaball(key)
     col, px = _snap(x - x0, steps)
     row, py = _snap(y - y0, steps)
     cols = int(np.max(col + reach)) + 2 if len(x) else 1
@@ -214,7 +267,7 @@ def point_layout(centers, radii, light: PointLight, element_size, ring_factor, s
     margin = int(np.max(lay.reach())) + 1 if n else 1
     pad = res + 2 * margin
     _check_size(6 * pad, pad, f"cube face {res} elements")
-    steps = phase_steps(key)
+    steps = _phase_steps_per_metaball(key)
     col, px = _snap((a + 1.0) / h, steps, 0, res - 1)
     row, py = _snap((b + 1.0) / h, steps, 0, res - 1)
     lay.shape, lay.phase = (6 * pad, pad), px + PHASES * py

@@ -20,6 +20,8 @@ order nothing jumps. h -> 0 is the paper's sharp order.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from .layout import MAX_STENCIL_ENTRIES, PHASES, Layout, coverage
@@ -215,10 +217,10 @@ class FastPlan:
     the write-back one blend of the leading (footprint) columns.
     """
 
-    def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray):
+    def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray, codes=None):
         levels = conflict_levels(layout, layout.order)
         self.n_batches = len(levels)
-        cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = _class_tables(layout)
+        cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = _class_tables(layout, codes)
         perm = np.concatenate(levels) if levels else np.zeros(0, np.int64)
         self.perm = perm
         self.cells = layout.shape[0] * layout.shape[1]
@@ -342,14 +344,98 @@ class FastPlan:
         return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
 
+def sweep_soft_together(plans: list[FastPlan], matrices, reverse, h: float) -> np.ndarray:
+    """Independent soft-order sweeps of one matrix each (``plans[s]`` over ``matrices[s]``,
+    backwards where ``reverse[s]``, soft depth ``h`` > 0), run as one: the s-th sweep's k-th
+    batch joins every other sweep's k-th batch, each sweep on its own stretch of one work array,
+    so the NumPy calls per batch are paid once for all (the fixed sky's eight sweeps: the
+    batches of the longest, not of all eight). Each sweep gets what its own
+    :meth:`FastPlan.sweep` gives (the same arithmetic per metaball, to rounding); the matrices
+    are left as they came. Returns I_p per sweep, (sweeps, N), input order."""
+    joined = _Joined(plans, reverse)
+    light = np.concatenate([p._work(m) for p, m in zip(plans, matrices, strict=True)])
+    logs = np.zeros(len(light))
+    at = np.full(len(light), -np.inf)
+    value = np.zeros(len(joined.cls))
+    for a, b, rw, ww in joined.batches:
+        cc = joined.cls[a:b]
+        idx = joined.centre[a:b] + joined.off[cc, :rw]
+        z = joined.depth[a:b, None]
+        seen, decayed, gain = soft_seen(light[idx], logs[idx], at[idx], z, h)
+        got = (np.einsum("ij,ij->i", seen[:, :ww], joined.w_fp[cc, :ww]) * joined.trans[a:b]
+               + np.einsum("ij,ij->i", seen, joined.w_disc[cc, :rw]) * joined.scatter[a:b])
+        fp = idx[:, :ww]
+        light[fp], logs[fp] = soft_write(light[fp], joined.raw_fp[cc, :ww], got[:, None],
+                                         decayed[:, :ww], gain[:, :ww])
+        at[fp] = z
+        value[a:b] = got
+    out = np.zeros((len(plans), len(plans[0].perm)))
+    out[joined.sweep, joined.metaball] = value
+    return out
+
+
+class _Joined:
+    """:func:`sweep_soft_together`'s joined schedule: per row (the sweeps' metaballs, batch by
+    batch), its class in the stacked tables, its centre in the joined work array, T_p, S_p,
+    signed depth, sweep and metaball; the joined batches (start, end, disc width, footprint
+    width)."""
+
+    def __init__(self, plans, reverse):
+        width = max(p.off.shape[1] for p in plans)
+        tables = {name: [] for name in ("off", "w_fp", "w_disc", "raw_fp")}
+        rows = {name: [] for name in ("cls", "centre", "trans", "scatter", "depth", "sweep",
+                                      "metaball", "batch", "rw", "ww")}
+        n_class = base = 0
+        for s, (plan, back) in enumerate(zip(plans, reverse, strict=True)):
+            pad = width - plan.off.shape[1]
+            tables["off"].append(np.pad(plan.off, ((0, 0), (0, pad)), constant_values=plan.cells))
+            for name in ("w_fp", "w_disc", "raw_fp"):
+                tables[name].append(np.pad(getattr(plan, name), ((0, 0), (0, pad))))
+            spans = np.array(plan.batches, np.int64).reshape(-1, 4)  # (start, end, rw, ww)
+            batch = np.repeat(np.arange(len(spans)), spans[:, 1] - spans[:, 0])
+            rows["rw"].append(spans[batch, 2])
+            rows["ww"].append(spans[batch, 3])
+            count = spans[:, 1] - spans[:, 0]
+            order = np.arange(len(plan.perm))
+            if back:  # the last batch first; inside a batch any order
+                batch = len(count) - 1 - batch
+                order = np.argsort(batch, kind="stable")
+                batch = batch[order]
+                rows["rw"][-1], rows["ww"][-1] = rows["rw"][-1][order], rows["ww"][-1][order]
+            rows["cls"].append(plan.cls[order] + n_class)
+            rows["centre"].append(plan.centre[order, 0] + base)
+            rows["trans"].append(plan.trans[order])
+            rows["scatter"].append(plan.scatter[order])
+            rows["depth"].append((-1.0 if back else 1.0) * plan.depth[order])
+            rows["sweep"].append(np.full(len(order), s))
+            rows["metaball"].append(plan.perm[order])
+            rows["batch"].append(batch)
+            n_class += len(plan.off)
+            base += 2 * plan.cells
+        for name, parts in tables.items():
+            setattr(self, name, np.concatenate(parts))
+        joined = {name: np.concatenate(parts) for name, parts in rows.items()}
+        order = np.argsort(joined["batch"], kind="stable")  # batch k of every sweep, in turn
+        for name, values in joined.items():
+            setattr(self, name, values[order])
+        self.centre = self.centre[:, None]
+        starts = np.flatnonzero(np.diff(self.batch, prepend=-1))
+        rw = np.maximum.reduceat(self.rw, starts)
+        ww = np.maximum.reduceat(self.ww, starts)
+        ends = np.append(starts[1:], len(self.batch))
+        self.batches = [(int(a), int(b), int(r), int(w))
+                        for a, b, r, w in zip(starts, ends, rw, ww, strict=True)]
+
+
 class LoopPlan:
     """The paper's sequential loop in processing order, compiled (``loop``: the numba kernels of
     :mod:`cloudmatrix._numba_sweep`), over the same class tables as :class:`FastPlan`; no
     conflict schedule. Same ``sweep`` contract as :meth:`FastPlan.sweep`."""
 
-    def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray, loop):
+    def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray, loop,
+                 codes=None):
         self.loop, self.n_batches = loop, len(layout.order)  # one metaball a step
-        cls, self.tables = _class_tables(layout)
+        cls, self.tables = _class_tables(layout, codes)
         self.order = layout.order
         # Per-metaball data by rank (processing order), so the loop streams through it.
         self.ranked = (np.ascontiguousarray(layout.center_flat[self.order], dtype=np.int64),
@@ -397,12 +483,16 @@ class LoopPlan:
         kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
         kernel(state, self.depth, h, *stencils[:8], self.n_full, *stencils[8:],
                ranked, reverse, 1.0 / SOFT_EPS, SOFT_MAX_BRIGHTENING, SOFT_MAX_WRITE_LOG, scratch)
-        out = np.empty_like(ranked)
-        out[self.order] = ranked * SOFT_EPS
         for k, m in enumerate(mats):
             if final[k]:
                 m[:] = np.expm1(state[:, k]) * SOFT_EPS
-        return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
+        if direct is None:  # only the light's column back in input order
+            out = np.empty(len(self.order))
+            out[self.order] = ranked[:, 0] * SOFT_EPS
+            return out
+        out = np.empty_like(ranked)
+        out[self.order] = ranked * SOFT_EPS
+        return out[:, 0], out[:, 1], out[:, 2]
 
 
 def _log_light(m):
@@ -421,14 +511,15 @@ def _full_coverage_counts(raw_fp, n_fp):
     """Per class, how many leading footprint entries have coverage 1 (the soft kernels write
     those without a log); kept for the last few tables (a set cache hit returns the same
     read-only ``raw_fp``)."""
-    hit = _FULL_COUNTS.get(id(raw_fp))
-    if hit is not None and hit[0] is raw_fp:
-        return hit[1]
-    counts = _leading_full(raw_fp, n_fp)
-    while len(_FULL_COUNTS) >= _STENCILS_KEPT:
-        _FULL_COUNTS.pop(next(iter(_FULL_COUNTS), None), None)
-    _FULL_COUNTS[id(raw_fp)] = (raw_fp, counts)
-    return counts
+    with _STENCILS_LOCK:
+        hit = _FULL_COUNTS.get(id(raw_fp))
+        if hit is not None and hit[0] is raw_fp:
+            return hit[1]
+        counts = _leading_full(raw_fp, n_fp)
+        while len(_FULL_COUNTS) >= _STENCILS_KEPT:
+            _FULL_COUNTS.pop(next(iter(_FULL_COUNTS), None), None)
+        _FULL_COUNTS[id(raw_fp)] = (raw_fp, counts)
+        return counts
 
 
 def _leading_full(raw_fp, n_fp):
@@ -444,14 +535,31 @@ def footprint_area(layout: Layout) -> np.ndarray:
     return tables[5].sum(axis=1)[cls]
 
 
-def _class_tables(layout: Layout):
+def class_codes(layout: Layout) -> np.ndarray:
+    """The stencil classes present in ``layout``, as sorted codes (radius key x PHASES^2 +
+    sub-element phase): what :func:`_class_tables` builds tables for."""
+    return np.flatnonzero(np.bincount(_codes(layout)))
+
+
+def _codes(layout: Layout) -> np.ndarray:
+    return layout.fp_key * (PHASES * PHASES) + layout.phase
+
+
+def _class_tables(layout: Layout, codes: np.ndarray | None = None):
     """Each metaball's stencil class (footprint radius key and sub-element phase) in input order,
-    and the classes' tables (:func:`_stencil_tables`). Refuses a first pass that would touch
-    more than MAX_STENCIL_ENTRIES matrix entries."""
+    and the classes' tables (:func:`_stencil_tables`) for ``codes`` (sorted, every class of
+    the layout among them; default :func:`class_codes`: layouts that pass the same set share one
+    cached set of tables). Refuses a first pass that would touch more than MAX_STENCIL_ENTRIES
+    matrix entries."""
     n_phase = PHASES * PHASES
-    code = layout.fp_key * n_phase + layout.phase
-    present = np.bincount(code) > 0  # np.unique(code, return_inverse=True), without its sort
-    codes, cls = np.flatnonzero(present), (np.cumsum(present) - 1)[code]
+    code = _codes(layout)
+    if codes is None:
+        present = np.bincount(code) > 0  # np.unique(code, return_inverse=True), without its sort
+        codes, cls = np.flatnonzero(present), (np.cumsum(present) - 1)[code]
+    else:  # a lookup table: 20x cheaper than searchsorted here
+        index = np.zeros(int(codes[-1]) + 1 if len(codes) else 1, np.int64)
+        index[codes] = np.arange(len(codes))
+        cls = index[code]
     tables = _stencil_tables(layout, codes // n_phase, codes % n_phase)
     n_fp, n_disc = tables[3], tables[4]
     entries = int(n_disc[cls].sum())
@@ -473,6 +581,9 @@ _STENCILS_KEPT = 4
 #: rows equals one built afresh, to the bit.
 _CLASS_ROWS: dict = {}
 _CLASS_ROWS_KEPT = 4096
+#: Held while these caches change: the fixed sky's worker thread builds tables beside the
+#: caller's (first_pass._FixedSkyJob).
+_STENCILS_LOCK = threading.Lock()
 
 
 def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
@@ -484,12 +595,13 @@ def _stencil_tables(layout: Layout, keys: np.ndarray, phases: np.ndarray):
     # Keyed on everything the stencils are made of, so a changed layout rule cannot hit.
     per_class = np.stack([r_fp, r_read, ox, oy, reach.astype(np.float64)], axis=1)
     key = per_class.tobytes()
-    local = _STENCILS.get(key)
-    if local is None:
-        local = _assembled(layout, keys, phases, [row.tobytes() for row in per_class])
-        while len(_STENCILS) >= _STENCILS_KEPT:
-            _STENCILS.pop(next(iter(_STENCILS), None), None)  # oldest; safe beside a thread
-        _STENCILS[key] = local
+    with _STENCILS_LOCK:
+        local = _STENCILS.get(key)
+        if local is None:
+            local = _assembled(layout, keys, phases, [row.tobytes() for row in per_class])
+            while len(_STENCILS) >= _STENCILS_KEPT:
+                _STENCILS.pop(next(iter(_STENCILS), None), None)  # the oldest
+            _STENCILS[key] = local
     dy, dx, wf, wd, n_fp, n_disc, raw_fp = local
     live = np.arange(dy.shape[1])[None, :] < n_disc[:, None]
     off = np.where(live, dy * layout.shape[1] + dx, layout.shape[0] * layout.shape[1])

@@ -132,3 +132,31 @@ def test_soft_kernels_short_log_and_exp_match_numpy():
     assert np.abs(log_out - np.log(y)).max() < 1e-14  # absolute: the kernels keep logs
     assert (np.abs(exp_out / np.exp(t) - 1.0)).max() < 1e-13
     assert exp_out[-3] == 1.0  # exp(0) exactly, so a light left at 0 reads exactly 0
+
+
+@pytest.mark.parametrize("env, expected", [("1", "1"), (" 3 ", "3"), ("", "2"), ("0", "2"),
+                                           ("two", "2")])
+def test_threads_environment_variable(env, expected):
+    """CLOUDMATRIX_THREADS sets how many threads a first pass sweeps on (1: the fixed sky in the
+    caller's thread, for the one-thread figures); a bad value warns and keeps the default
+    (catches the variable being ignored, or a typo stopping the add-on from loading)."""
+    code = ("import os, cloudmatrix; os.cpu_count = lambda: 2\n"
+            "from cloudmatrix import kernels; print(kernels._threads_from_environment())")
+    env_all = {k: v for k, v in os.environ.items() if k != kernels.THREADS_ENV}
+    env_all[kernels.THREADS_ENV] = env
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env_all,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [expected]
+    assert ("CLOUDMATRIX_THREADS" in out.stderr) == (env in ("0", "two"))
+
+
+def test_select_threads_refuses_nonsense():
+    """Catches select_threads accepting 0 or a fraction (a pool of no threads would hang)."""
+    for bad in (0, -1, 1.5, "x"):
+        with pytest.raises(ValueError, match="whole number of threads"):
+            kernels.select_threads(bad)
+    try:
+        assert kernels.select_threads(1) == 1 and kernels.threads() == 1
+    finally:
+        kernels.select_threads(kernels._threads_from_environment())

@@ -1,0 +1,115 @@
+"""The fixed sky's fast paths (docs/performance.md, "The cold frame"): its eight sweeps on both
+kernels against the paper's loop, swept beside the lights on a worker thread, the NumPy path's
+eight sweeps joined into one, one stencil set for the four layouts, the layouts' compiled sort."""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+import numpy as np
+import pytest
+
+import cloudmatrix as cm
+from cloudmatrix import kernels, layout, shapes, sweep
+from cloudmatrix.optics import hg_forward_fraction
+
+fp = importlib.import_module("cloudmatrix.first_pass")  # the name is also the function's
+needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
+KERNELS = ["numpy", pytest.param("numba", marks=needs_numba)]
+SUN = cm.DirectionalLight((0.35, 0.25, -1.0), 1.0, (1.0, 0.96, 0.9))
+SKY = cm.Ambient(0.4, (0.6, 0.75, 1.0))
+CLOUDS = {"cumulus": lambda: shapes.cumulus(700, seed=2),
+          "compact": lambda: shapes.cumulus(700, seed=2, width=3.0),
+          "mixed": lambda: cm.Metaballs(np.random.default_rng(3).normal(size=(500, 3)) * 1.5,
+                                        np.random.default_rng(4).uniform(0.1, 0.6, 500),
+                                        extinction=np.random.default_rng(5).uniform(0.1, 0.9, 500),
+                                        albedo=np.random.default_rng(6).uniform(0.5, 1.0, 500))}
+
+
+@pytest.fixture(autouse=True)
+def restore():
+    fp.clear_sky_cache()
+    yield
+    kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
+    kernels.select_threads(kernels._threads_from_environment())
+    fp.clear_sky_cache()
+
+
+def _transmittance(mb, kernel, softness=fp.ORDER_SOFTNESS):
+    """The fixed sky's float64 mean transmittance, as first_pass computes it (scale 0.5)."""
+    optics = fp._Optics(mb, hg_forward_fraction(0.85, 15.0), False, False)
+    element = fp.SKY_COARSENING * cm.default_pixel_size(mb) / 0.5
+    ring = float(np.tan(np.radians(15.0)))
+    fp.clear_sky_cache()
+    return fp._fixed_transmittance(mb, optics, element, ring, kernel,
+                                   softness * float(np.median(mb.radii)))
+
+
+@pytest.mark.parametrize("softness", [fp.ORDER_SOFTNESS, 0.0])
+@pytest.mark.parametrize("name", sorted(CLOUDS))
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_fixed_sky_equals_the_loop_on_both_kernels(kernel, name, softness):
+    """The eight sky sweeps on the fast kernels equal the paper's loop to 1e-9 of the incident
+    light (catches the NumPy path's joined sweeps mixing two sweeps' matrices, a reverse sweep
+    joined in forward order, or a shared stencil set that gives a layout the wrong class)."""
+    kernels.select(kernel)
+    mb = CLOUDS[name]()
+    fast, ref = _transmittance(mb, kernel, softness), _transmittance(mb, "reference", softness)
+    np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-10)
+    assert 0.01 < ref.min() < 0.9 and ref.max() <= 1.0  # shaded, not trivially equal
+
+
+@needs_numba
+@pytest.mark.parametrize("name", ["cumulus", "mixed"])
+def test_the_sky_beside_the_lights_equals_the_sky_after_them(name):
+    """With two threads the fixed sky is swept on a worker thread while the sun sweeps; the
+    result must be the one-thread result to the bit (catches a race on the shared stencil
+    caches or a sky taken before its thread finished), and it must really run beside
+    (``timings["sky_wait"]``, absent on one thread)."""
+    kernels.select("numba")
+    mb = CLOUDS[name]()
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": SKY}
+    kernels.select_threads(1)
+    one = cm.first_pass(mb, [SUN], **kw)
+    assert "sky_wait" not in one.timings
+    kernels.select_threads(2)
+    for _ in range(3):
+        fp.clear_sky_cache()
+        two = cm.first_pass(mb, [SUN], **kw)
+        assert "sky_wait" in two.timings
+        np.testing.assert_array_equal(two.intensity, one.intensity)
+        np.testing.assert_array_equal(two.ambient, one.ambient)
+    warm = cm.first_pass(mb, [SUN], **kw)  # the cached sky: nothing to wait for
+    assert "sky_wait" not in warm.timings and fp.SKY_CACHE_STATS["hits"] == 1
+    np.testing.assert_array_equal(warm.intensity, one.intensity)
+
+
+@needs_numba
+def test_the_four_sky_layouts_share_one_stencil_set():
+    """A cold frame builds two stencil sets, the sun's and the sky's (each sky layout alone
+    lacks a few classes of the others: five sets a frame overran the four-set cache, and every
+    frame rebuilt them)."""
+    kernels.select("numba")
+    sweep._STENCILS.clear()
+    cm.first_pass(shapes.cumulus(2000, seed=1), [SUN], ambient=SKY,
+                  **cm.presets.PHYSICAL_FIRST_PASS)
+    assert len(sweep._STENCILS) == 2
+
+
+@needs_numba
+def test_the_compiled_sort_orders_as_numpy():
+    """The layouts' radix sort (layout._argsort) against numpy's stable argsort: negative
+    values (their bits flipped), -0.0 beside 0.0, ties in index order, values far apart (every
+    digit pass) and values close together (passes skipped). Catches a wrong bit flip or a pass
+    skipped that was needed."""
+    kernels.select("numba")
+    rng = np.random.default_rng(0)
+    cases = [rng.normal(size=5000), 3.0 + 1e-7 * rng.random(5000),
+             np.round(rng.normal(size=3000), 1),  # many ties
+             np.array([2.0, -0.0, 0.0, -1e-300, 1e300, -np.inf, np.inf, -2.0, 5e-324]),
+             np.exp(rng.uniform(-700, 700, 4000)) * rng.choice([-1, 1], 4000)]
+    for values in cases:
+        np.testing.assert_array_equal(layout._argsort(values),
+                                      np.argsort(values, kind="stable"))
+    assert kernels.compiled(layout._radix_argsort_loop) is not None  # the compiled sort ran
