@@ -14,7 +14,8 @@ the sun's axis (``sky_axes="sun"``: the sun's sweep and one reverse sweep), not 
 sweeps the shipped model adds. Each kernel has two rows: "sun turned" (the sun turns a little each
 run, the cloud unchanged, so the fixed sky comes from its cache: what a drag of the sun costs)
 and "cloud changed" (each run a new cloud, moved by a hair: nothing cached, what a frame of an
-animated cloud costs). Ratio = reference / row, for the fastest and for the median run, all
+animated cloud costs; with numba the fixed sky is swept on a second thread beside the sun,
+``kernels.threads()``), and numba a third, "1 thread": cloud changed on one thread. Ratio = reference / row, for the fastest and for the median run, all
 measured in the same run. Then sizes 2k-200k on numba (cold, linear growth), the scaling factor,
 numba's first compile and its load from the cache.
 """
@@ -116,7 +117,22 @@ def peak_mb(fn):
     return peak / 2**20
 
 
-CASES = ("sun turned", "cloud changed")
+CASES = ("sun turned", "cloud changed", "1 thread")
+#: "1 thread": cloud changed with kernels.select_threads(1), the fixed sky swept after the sun
+#: instead of beside it on a second core (numba only: the NumPy path never uses a thread)
+
+
+def one_thread(fn):
+    before = kernels.threads()
+    kernels.select_threads(1)
+    try:
+        return fn()
+    finally:
+        kernels.select_threads(before)
+
+
+def cases_of(name):
+    return CASES if name == "numba" else CASES[:2]
 
 
 def against_reference(reps, ref_reps, names):
@@ -130,7 +146,7 @@ def against_reference(reps, ref_reps, names):
     per_round = -(-reps // ref_reps)
     for cloud, mb in clouds(24_000).items():
         ref = Runs()
-        fast = {(name, case): Runs() for name in names for case in CASES}
+        fast = {(name, case): Runs() for name in names for case in cases_of(name)}
         turn = 0  # each run a new sun angle and a new cloud, built outside the timing
         for _ in range(ref_reps):
             ref.run(lambda mb=mb: paper_loop(mb))
@@ -142,6 +158,9 @@ def against_reference(reps, ref_reps, names):
                     sun, new_cloud = turned_sun(turn), moved(mb, turn)
                     fast[name, CASES[0]].run(lambda mb=mb, sun=sun: light(mb, sun=sun))
                     fast[name, CASES[1]].run(lambda m=new_cloud: light(m))
+                    if name == "numba":
+                        other = moved(mb, 100_000 + turn)  # new to every cache too
+                        fast[name, CASES[2]].run(lambda m=other: one_thread(lambda: light(m)))
         print(f"{cloud:>8} {'reference':>9} {'paper loop':>13} {ref.fastest:>9.0f} "
               f"{ref.median:>9.0f}")
         for (name, case), runs in fast.items():

@@ -137,7 +137,9 @@ def time_unbaked_frames(ext, cloud, repeat: int) -> dict:
 
 
 def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
-    """Bake frames 1-2 and time frame changes that read them (the frame handler loads the cache)."""
+    """Bake frames 1-2 and time ``repeat`` frame changes that read them (the frame handler loads
+    the cache; cheap, so at least 21: their median wandered with a few)."""
+    repeat = max(repeat, 21)
     scene = bpy.context.scene
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "bench_relight.blend"))
     cloud = bpy.data.objects[cloud.name]

@@ -125,8 +125,10 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
             col = np.asarray(ch[_channel_name(name, i)].pixels, np.float32).ravel()[:n]
             if i is None:
                 out[name] = col
-            else:
-                out.setdefault(name, np.zeros((n, 3), np.float32))[:, i] = col
+            else:  # one (n, 3) array per vector (a setdefault built a fresh one per channel)
+                if i == 0:
+                    out[name] = np.empty((n, 3), np.float32)
+                out[name][:, i] = col
     except (OSError, KeyError, RuntimeError, ValueError) as e:
         print(f"CloudMatrix: cannot read cache {path}: {e}")
         return None
