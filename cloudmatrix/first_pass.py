@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -515,6 +516,8 @@ def _sky_pool() -> ThreadPoolExecutor:
 
 
 _SKY_POOL_LOCK = threading.Lock()
+if hasattr(os, "register_at_fork"):  # a forked child has no worker thread: it starts its own
+    os.register_at_fork(after_in_child=_SKY_POOL.clear)
 
 
 class _FixedSkyJob:
