@@ -361,22 +361,23 @@ class _Optics:
         self.sky_soft_depth = sky_soft_depth  # a sun's reverse sweep is then needed too
         self._mean, self._back = {}, {}
 
-    def mean_depth(self, layout) -> np.ndarray:
+    def mean_depth(self, layout, codes=None) -> np.ndarray:
         """The optical depth a metaball's write puts on its footprint: its column mass over the
-        area the footprint covers on the matrix (mass exact), or tau0 / 2 (the disc's mean)."""
+        area the footprint covers on the matrix (mass exact), or tau0 / 2 (the disc's mean).
+        ``codes``: the stencil classes the layout's tables are built for (:class:`_Sweeper`)."""
         if not self.exact:
             return self.half
         key = id(layout)
         if key not in self._mean:
             disc = np.pi * layout.radius_elements**2
-            self._mean[key] = (layout, self.half * disc / footprint_area(layout))
+            self._mean[key] = (layout, self.half * disc / footprint_area(layout, codes))
         return self._mean[key][1]
 
-    def sweep_terms(self, layout):
+    def sweep_terms(self, layout, codes=None):
         """(T_p, S_p) of Eq. 3 for this layout. With ``exact_mass``, S_p is Eq. 3 integrated over
         the footprint's optical depth tau: T_p + S_p = exp(-(1 - albedo r) tau), the light a
         forward-scattering medium keeps whether tau comes in one metaball or in many."""
-        tau = self.mean_depth(layout)
+        tau = self.mean_depth(layout, codes)
         trans = np.exp(-tau)
         if self.exact:
             return trans, np.exp(-(1.0 - self.mb.albedo * self.forward) * tau) - trans
@@ -565,7 +566,7 @@ def _swept_fixed_transmittance(metaballs, optics, element_size, ring_factor, ker
     # One stencil set for the four: each layout alone misses a few of the classes the others
     # have, and five sets a frame (the sun's too) overran the stencil cache every frame.
     codes = np.unique(np.concatenate([class_codes(layout) for layout in layouts]))
-    sweepers = [_Sweeper(layout, *optics.sweep_terms(layout), kernel, codes)
+    sweepers = [_Sweeper(layout, *optics.sweep_terms(layout, codes), kernel, codes)
                 for layout in layouts]
     factors = [f for axis, layout in zip(SKY_AXES, layouts, strict=True)
                for f in optics.both_ways(layout, -axis, soft_depth)]

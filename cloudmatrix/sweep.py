@@ -528,10 +528,11 @@ def _leading_full(raw_fp, n_fp):
     return np.argmax(partial, axis=1).astype(np.int64)
 
 
-def footprint_area(layout: Layout) -> np.ndarray:
+def footprint_area(layout: Layout, codes: np.ndarray | None = None) -> np.ndarray:
     """Each metaball's footprint area on the matrix, in elements: the sum of its elements'
-    coverage (the centre element counts in full), what its write spreads its column mass over."""
-    cls, tables = _class_tables(layout)
+    coverage (the centre element counts in full), what its write spreads its column mass over
+    (``codes``: the classes to build the tables for, :func:`_class_tables`)."""
+    cls, tables = _class_tables(layout, codes)
     return tables[5].sum(axis=1)[cls]
 
 

@@ -36,9 +36,10 @@ def restore():
     fp.clear_sky_cache()
 
 
-def _transmittance(mb, kernel, softness=fp.ORDER_SOFTNESS):
-    """The fixed sky's float64 mean transmittance, as first_pass computes it (scale 0.5)."""
-    optics = fp._Optics(mb, hg_forward_fraction(0.85, 15.0), False, False)
+def _transmittance(mb, kernel, softness=fp.ORDER_SOFTNESS, detail=False):
+    """The fixed sky's float64 mean transmittance, as first_pass computes it (scale 0.5;
+    ``detail``: exact_mass and own_layer on)."""
+    optics = fp._Optics(mb, hg_forward_fraction(0.85, 15.0), detail, detail)
     element = fp.SKY_COARSENING * cm.default_pixel_size(mb) / 0.5
     ring = float(np.tan(np.radians(15.0)))
     fp.clear_sky_cache()
@@ -58,6 +59,18 @@ def test_the_fixed_sky_equals_the_loop_on_both_kernels(kernel, name, softness):
     fast, ref = _transmittance(mb, kernel, softness), _transmittance(mb, "reference", softness)
     np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-10)
     assert 0.01 < ref.min() < 0.9 and ref.max() <= 1.0  # shaded, not trivially equal
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_fixed_sky_with_the_detail_fix_equals_the_loop(kernel):
+    """exact_mass and own_layer on (their footprint areas from the four layouts' shared stencil
+    set): still the loop's sky to 1e-9."""
+    kernels.select(kernel)
+    mb = CLOUDS["cumulus"]()
+    fast = _transmittance(mb, kernel, detail=True)
+    ref = _transmittance(mb, "reference", detail=True)
+    np.testing.assert_allclose(fast, ref, rtol=1e-9, atol=1e-10)
+    assert np.abs(ref - _transmittance(mb, "reference")).max() > 1e-3  # the fix really on
 
 
 @needs_numba
@@ -86,14 +99,15 @@ def test_the_sky_beside_the_lights_equals_the_sky_after_them(name):
 
 
 @needs_numba
-def test_the_four_sky_layouts_share_one_stencil_set():
+@pytest.mark.parametrize("exact_mass", [False, True])
+def test_the_four_sky_layouts_share_one_stencil_set(exact_mass):
     """A cold frame builds two stencil sets, the sun's and the sky's (each sky layout alone
     lacks a few classes of the others: five sets a frame overran the four-set cache, and every
-    frame rebuilt them)."""
+    frame rebuilt them; with ``exact_mass`` the footprint areas took the layouts' own sets)."""
     kernels.select("numba")
     sweep._STENCILS.clear()
     cm.first_pass(shapes.cumulus(2000, seed=1), [SUN], ambient=SKY,
-                  **cm.presets.PHYSICAL_FIRST_PASS)
+                  **{**cm.presets.PHYSICAL_FIRST_PASS, "exact_mass": exact_mass})
     assert len(sweep._STENCILS) == 2
 
 
