@@ -16,7 +16,7 @@ from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction, luminance, peak_optical_depth
 from .own_layer import hidden_depth
-from .sweep import DTYPE, FastPlan, LoopPlan, footprint_area, reference_sweep
+from .sweep import DTYPE, FastPlan, LoopPlan, footprint_area, footprint_overlap, reference_sweep
 
 METHODS = ("fast", "reference")
 #: How the ambient sky reaches the metaballs (first_pass's ``sky``): "supplement" = the paper's
@@ -194,11 +194,9 @@ def first_pass(
     quantised footprint's area error comes through).
     own_layer: each metaball's light is taken in its middle (half its own write), with the part
     of its neighbours' columns nearer the light that the soft order hides from it added to its
-    sample (:mod:`cloudmatrix.own_layer`; not to the matrix; nothing with ``order_softness=0``).
-    Both off by default (the paper's Eq. 3) and in ``presets.PHYSICAL_FIRST_PASS`` (they invert
-    the light on a few dense, overlapping metaballs):
-    docs/algorithm.md, "The light and the metaball size".
-    """
+    sample, as the matrix would show it (:mod:`cloudmatrix.own_layer`; not to the matrix;
+    nothing with ``order_softness=0``). Both off by default (the paper's Eq. 3), both on in
+    ``presets.PHYSICAL_FIRST_PASS``: docs/algorithm.md, "The light and the metaball size"."""
     t_start = time.perf_counter()
     if not isinstance(metaballs, Metaballs):
         raise ValueError(f"metaballs: expected cloudmatrix.Metaballs, got {type(metaballs).__name__}")
@@ -376,16 +374,19 @@ class _Optics:
             return 1.0, 1.0
         h = layout.soft_depth if soft_depth is None else soft_depth
         key = (id(layout), h)
+        shown = footprint_overlap(layout)
         if reverse and key in self._back:
             hidden = self._back.pop(key)[1]
         elif reverse:
-            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, -np.asarray(axis), h)
+            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, -np.asarray(axis), h,
+                                  overlap=shown)
         elif self.sky_soft_depth is not None and np.ndim(axis) == 1:  # both ways in one pass
             hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h,
-                                        self.sky_soft_depth)
+                                        self.sky_soft_depth, overlap=shown)
             self._back[(id(layout), self.sky_soft_depth)] = (layout, back)
         else:
-            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h)
+            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h,
+                                  overlap=shown)
         return self._factors(layout, hidden)
 
     def _factors(self, layout, hidden):
@@ -399,7 +400,7 @@ class _Optics:
         if not self.own:
             return 1.0, 1.0
         hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, soft_depth,
-                                    soft_depth)
+                                    soft_depth, overlap=footprint_overlap(layout))
         return self._factors(layout, hidden)[0], self._factors(layout, back)[0]
 
 

@@ -13,6 +13,12 @@ things make that depend on the metaball size, and both are corrected here, outsi
   0, j nearer the light by dz; h the soft depth). The sum over neighbours is clamped at >= 0
   (the term only adds what the order hides). Continuous in the light direction and the same in
   any processing order.
+- **As the matrix would show it.** The matrix shows a reader a write over its footprint as the
+  footprint's *mean* of transmittances, so a dense write darkens what follows by at most the
+  footprint weights' self-overlap q = sum(w^2) / sum(w) (the anti-aliased edge keeps the rest):
+  the hidden depth X is taken as one more such write, ``-log(1 - q (1 - exp(-X / q)))`` (X
+  where it is thin, at most ``-log(1 - q)`` where it is dense). Summed as depths, eight dense
+  overlapping metaballs came out darkest toward the light.
 - **Its own half column.** The write spreads the metaball's column mass over its discrete
   footprint (mean optical depth ``tau_mean``, mass exact on the matrix); at its centre it lies
   ``tau0 / 2`` deep in itself, so its sample gets ``tau0 / 2 - tau_mean`` more.
@@ -328,12 +334,15 @@ def _compiled():
     return _LOOP[0]
 
 
-def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None):
+def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None, overlap=None):
     """Per metaball, the optical depth of its neighbours' columns above its centre that the
     soft order of depth ``soft_depth`` hides from it (>= 0; 0 everywhere for the sharp order).
     ``axis``: the direction the sweep runs, (3,) or per metaball (N, 3) (a point light's;
     the sweep's depth difference is then taken along it). With ``back_soft_depth``, returns
-    (forward, the same for the sweep running the other way with that soft depth: the sky's)."""
+    (forward, the same for the sweep running the other way with that soft depth: the sky's).
+    ``overlap``: each reader's footprint self-overlap on the sweep's matrix
+    (:func:`cloudmatrix.sweep.footprint_overlap`); the depth is then as that matrix would show
+    it (:func:`as_shown`)."""
     n = len(centers)
     src, dst, offset, amp, inv_wide, inv_width, start = pairs(centers, radii) if n > 1 else (
         (None,) * 7)
@@ -359,10 +368,20 @@ def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None):
         out, got = _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h,
                                  None if back_soft_depth is None else inv_back, n)
         back = back if got is None else got
-    out = _sharp_is_zero(out, soft_depth)
+    out = as_shown(_sharp_is_zero(out, soft_depth), overlap)
     if back_soft_depth is None:
         return out
-    return out, _sharp_is_zero(back, back_soft_depth)
+    return out, as_shown(_sharp_is_zero(back, back_soft_depth), overlap)
+
+
+def as_shown(hidden, overlap):
+    """Optical depth ``hidden`` as a write over a footprint of self-overlap ``overlap`` (0 <
+    q <= 1) shows it to the footprint's mean read: -log(1 - q (1 - exp(-hidden / q))); the same
+    to first order, at most -log(1 - q) (Jensen: the matrix reads a mean of transmittances).
+    Unchanged without ``overlap``."""
+    if overlap is None:
+        return hidden
+    return -np.log1p(-overlap * -np.expm1(-hidden / overlap))
 
 
 def _sharp_is_zero(hidden, soft_depth):

@@ -13,12 +13,13 @@ from .composite import SplitPhase
 #: first_pass keywords of the model: the paper's first pass with its grounded defaults (forward
 #: fraction from HG g = 0.85 in a 15-degree cone, ring tan 15 deg), the unscattered beam tracked
 #: for pass two; an ambient sky added as the light it sends through the cloud ("transmitted":
-#: exact for thin media, which the paper's capped supplement leaves unlit by the sky). The detail
-#: fix (first_pass's exact_mass and own_layer) is not in it: on a few dense, overlapping
-#: metaballs it inverts the light (docs/algorithm.md, "The light and the metaball size").
+#: exact for thin media, which the paper's capped supplement leaves unlit by the sky); the light
+#: independent of the metaball size: each write's mass exact on the matrix and each metaball's
+#: own layer, as the matrix would show it (first_pass's exact_mass and own_layer;
+#: docs/algorithm.md, "The light and the metaball size").
 PHYSICAL_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth": 1.0,
-                       "direct": True, "sky": "transmitted", "exact_mass": False,
-                       "own_layer": False}
+                       "direct": True, "sky": "transmitted", "exact_mass": True,
+                       "own_layer": True}
 
 #: its pass two: the unscattered beam with the medium's HG lobe (g = 0.85), the scattered light
 #: with a broader lobe and the gain that makes up for the light Eq. 3 drops out of the beam

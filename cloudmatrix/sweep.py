@@ -444,6 +444,15 @@ def footprint_area(layout: Layout) -> np.ndarray:
     return tables[5].sum(axis=1)[cls]
 
 
+def footprint_overlap(layout: Layout) -> np.ndarray:
+    """Each metaball's footprint weights' self-overlap, sum(w^2) / sum(w) (1 for a footprint of
+    whole elements; less where the anti-aliased edge is a large part of it): the share of the
+    light a same-footprint write of zero transmittance takes from the footprint's mean read."""
+    cls, tables = _class_tables(layout)
+    raw = tables[5]
+    return ((raw * raw).sum(axis=1) / raw.sum(axis=1))[cls]
+
+
 def _class_tables(layout: Layout):
     """Each metaball's stencil class (footprint radius key and sub-element phase) in input order,
     and the classes' tables (:func:`_stencil_tables`). Refuses a first pass that would touch

@@ -18,10 +18,11 @@ import cloudmatrix as cm
 
 DENSITY = 1.5  # extinction per unit
 PIXEL_SIZE, SCALE = 0.108, 0.5  # the add-on's matrix for the budget test's 80 x 60 camera
-#: the shipped model with first_pass's detail fix (exact mass, own layer), which the shipped
-#: preset leaves off: on a few dense, overlapping metaballs it inverts the light
-#: (docs/algorithm.md, "The light and the metaball size"; test_the_shipped_preset_... below)
-DETAIL_FIX = {**cm.presets.PHYSICAL_FIRST_PASS, "exact_mass": True, "own_layer": True}
+#: the shipped model, which has first_pass's detail fix (exact mass, own layer; docs/algorithm.md,
+#: "The light and the metaball size")
+DETAIL_FIX = cm.presets.PHYSICAL_FIRST_PASS
+#: the shipped model without it (the paper's Eq. 3 and its sample)
+WITHOUT_FIX = {**DETAIL_FIX, "exact_mass": False, "own_layer": False}
 
 
 def _lattice(spacing, inside):
@@ -152,14 +153,12 @@ def test_a_slab_renders_alike_at_two_spacings():
     assert b2 == pytest.approx(b1, rel=0.03), (b1, b2)
 
 
-@pytest.mark.xfail(strict=True, reason="the shipped preset has no detail fix: the finer lattice "
-                   "renders 3.8 % darker (0.2588 -> 0.2488)")
-def test_the_shipped_preset_renders_a_slab_alike_at_two_spacings():
-    """The slab's face with ``presets.PHYSICAL_FIRST_PASS`` itself (what the add-on runs): pins
-    that the shipped model still depends on the metaball size until the detail fix ships."""
-    model = cm.presets.PHYSICAL_FIRST_PASS
-    (b1, _), (b2, _) = _face_brightness(0.5, model), _face_brightness(0.25, model)
-    assert b2 == pytest.approx(b1, rel=0.03), (b1, b2)
+def test_without_the_fix_a_slab_renders_darker_at_the_finer_spacing():
+    """The same face without the detail fix: the finer lattice renders more than 3 % darker
+    (0.2588 -> 0.2488, -3.8 %). Keeps the test above honest: it would pass on any model that
+    does not depend on the spacing here, and this one does."""
+    (b1, _), (b2, _) = _face_brightness(0.5, WITHOUT_FIX), _face_brightness(0.25, WITHOUT_FIX)
+    assert b2 < 0.97 * b1, (b1, b2)
 
 
 def _dense_cluster():
@@ -170,16 +169,15 @@ def _dense_cluster():
     return cm.Metaballs(c, np.full(8, 0.448), density=np.full(8, 18.41), albedo=0.99)
 
 
-@pytest.mark.parametrize("fix", [False, pytest.param(True, marks=pytest.mark.xfail(
-    strict=True, reason="the detail fix inverts the light on a dense cluster: top 0.0007, bottom "
-    "0.019 (the own layer's exp(-hidden depth) against the matrix's footprint mean, which Jensen "
-    "makes brighter); why the preset leaves it off"))])
+@pytest.mark.parametrize("fix", [False, True])
 def test_a_dense_cluster_is_brightest_toward_the_sun(fix):
     """The sun straight down on the dense cluster: its upper layer must get more light than its
-    lower one. Catches the detail fix's inversion (docs/algorithm.md, "The light and the
-    metaball size"), which tests/blender/test_lighting.py's point-light sphere found."""
+    lower one (now 0.128 against 0.048; without the fix 0.51 / 0.30). Catches the own layer's
+    hidden depth summed as optical depth, which the matrix's footprint mean of transmittances
+    never shows a dense write as (top 0.0027, bottom 0.0068; tests/blender/test_lighting.py's
+    point-light sphere found it: docs/algorithm.md, "The light and the metaball size")."""
     mb = _dense_cluster()
-    model = DETAIL_FIX if fix else cm.presets.PHYSICAL_FIRST_PASS
+    model = DETAIL_FIX if fix else WITHOUT_FIX
     res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=0.1266, scale=0.5,
                         **model)
     light = res.parts[0].scalar

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cloudmatrix as cm
-from cloudmatrix import own_layer
+from cloudmatrix import own_layer, sweep
 
 needs_numba = pytest.mark.skipif(not cm.kernels.available(), reason="numba cannot be imported")
 
@@ -148,3 +148,39 @@ def test_a_dense_cloud_finds_the_same_pairs_past_the_first_guess(monkeypatch):
     own_layer._PAIRS.clear()
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("radius_elements", [0.6, 1.77, 3.1])
+def test_a_dense_write_is_shown_as_the_matrix_shows_it(radius_elements):
+    """Two coaxial metaballs of the same size, sharp order, the first dense (optical depth 6 on
+    its footprint): the light the second reads is what own_layer.as_shown makes of the first's
+    write, exp(-as_shown(q tau, q)) = 1 - q (1 - exp(-tau)), q = sweep.footprint_overlap (1 %).
+    Catches a bound on the hidden depth that is not the matrix's: summed as optical depth the
+    read would be exp(-q tau) = 0.009 at 1.77 elements, where the matrix shows 0.22."""
+    r = 1.0
+    mb = cm.Metaballs([[0.0, 0.0, 0.5], [0.0, 0.0, -0.5]], [r, r], density=[18.0, 1e-6])
+    res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=r / radius_elements,
+                        scale=1.0, direct=True, sample_depth=0.0, order_softness=0.0,
+                        exact_mass=True, own_layer=False)
+    part = res.parts[0]
+    q = sweep.footprint_overlap(part.layout)
+    tau = 0.5 * -2 * np.log1p(-mb.extinction[0]) * np.pi * part.layout.radius_elements[0] ** 2 / (
+        sweep.footprint_area(part.layout)[0])
+    assert tau > 5.0
+    arriving = part.direct[1, 0]  # sample_depth 0: the beam as it arrives at the second
+    shown = own_layer.as_shown(q[1] * tau, q[1])
+    assert arriving == pytest.approx(np.exp(-shown), rel=0.01), (arriving, q[1], tau)
+    assert shown < -np.log(1 - q[1]) + 1e-9
+
+
+def test_the_hidden_depth_is_bounded_as_shown():
+    """as_shown: the depth itself where it is thin (to 1 %), at most -log(1 - q) where it is
+    dense, increasing, and nothing changed without an overlap (catches a bound that alters the
+    thin slabs the own layer was made for, or lets a dense sum through)."""
+    q = np.array([0.78])
+    x = np.array([0.0, 0.01, 0.5, 3.0, 50.0])
+    shown = own_layer.as_shown(x[:, None], q)[:, 0]
+    assert shown[1] == pytest.approx(0.01, rel=0.01)
+    assert (np.diff(shown) > 0).all() and shown[0] == 0.0
+    assert shown[-1] <= -np.log(1 - q[0]) + 1e-12
+    np.testing.assert_array_equal(own_layer.as_shown(x, None), x)

@@ -81,8 +81,8 @@ CHANGES = {
     "softness": lambda mb: (mb, {"sky_order_softness": 0.1}),
     "ring factor": lambda mb: (mb, {"ring_factor": 0.5}),
     "forward fraction": lambda mb: (mb, {"forward_fraction": 0.5}),
-    "own layer on": lambda mb: (mb, {"own_layer": True}),
-    "exact mass on": lambda mb: (mb, {"exact_mass": True}),
+    "own layer off": lambda mb: (mb, {"own_layer": False}),
+    "exact mass off": lambda mb: (mb, {"exact_mass": False}),
 }
 
 
