@@ -43,12 +43,13 @@ def test_lit_side_faces_the_sun(ext, ball):
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     assert _lit_side_corr(cloud, (0, 0, 1)) > 0.5
     # front face of a sun-lit cloud gets about the full sun (strength 1, entering the core as
-    # 1 / 4 pi: lighting.PHASE_SPHERE), less what its own metaball removes (read after it: the
-    # Density of the 5 000-metaball default look over this 160-metaball fill, its surface
-    # metaballs kept inside the sphere, smaller and denser (fill.fit_to_surface): about 0.44;
-    # 1/3 before that fit), the far side much less
+    # 1 / 4 pi: lighting.PHASE_SPHERE), less what lies over its metaballs' middles: half its own
+    # and its equal-depth neighbours' columns (the shipped own layer; the Density of the 5 000-
+    # metaball default look over this 160-metaball fill, its surface metaballs kept inside the
+    # sphere, smaller and denser: fill.fit_to_surface): 0.43 (0.5-0.6 before the own layer,
+    # read after the whole metaball), the far side much less
     lum = _lum(cloud) * ext.blender.lighting.PHASE_SPHERE
-    assert 0.5 < lum.max() <= 1.0
+    assert 0.35 < lum.max() <= 1.0
     assert lum.min() < 0.5 * lum.max()
 
 

@@ -73,8 +73,9 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
     np.testing.assert_array_equal(h.attr(cloud, "cm_direct", 3), 0.0)
     _check_constants(ext, cloud, split=0.0, phase=cloud.cloudmatrix.phase_weight, g_direct=0.0,
                      g_diffuse=0.0, gain=0.0)
-    # both models share the paper's first pass (cloudmatrix.presets): the same light
-    np.testing.assert_allclose(h.attr(cloud, "cm_light", 3), split_light, rtol=1e-5, atol=1e-7)
+    # the split model's first pass has the detail fix (cloudmatrix.presets: exact mass, own
+    # layer), Rayleigh the paper's plain one: the light differs (by that fix only: the next test)
+    assert not np.allclose(h.attr(cloud, "cm_light", 3), split_light, rtol=1e-3)
 
     # split-only settings do not matter for Rayleigh: no relight, same signature
     cloud.cloudmatrix.direct_g = 0.6
@@ -96,6 +97,23 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
     # default, 1: the paper's I_p)
     assert cloudmatrix_default_depth(ext) == 1.0
     assert h.attr(cloud, "cm_light", 3).sum() > split_light.sum()
+
+
+def test_the_phase_models_light_differs_by_the_detail_fix_only(ext, ball, monkeypatch):
+    """Rayleigh lights with the paper's plain first pass, the split model with the shipped
+    preset, whose detail fix (exact mass, own layer) changes the light: with the fix switched
+    off in the preset the two give the same light (catches a Rayleigh path that drifts from the
+    split one in anything else: pixel size, scale, sample depth, the light's direction)."""
+    cloud = ball
+    cloud.cloudmatrix.phase_model = "RAYLEIGH"
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    rayleigh = h.attr(cloud, "cm_light", 3).copy()
+    preset = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS
+    monkeypatch.setitem(preset, "exact_mass", False)
+    monkeypatch.setitem(preset, "own_layer", False)
+    cloud.cloudmatrix.phase_model = "SPLIT"
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    np.testing.assert_allclose(h.attr(cloud, "cm_light", 3), rayleigh, rtol=1e-5, atol=1e-7)
 
 
 def test_a_removed_constant_input_is_rebuilt_not_a_crash(ext, ball):

@@ -32,7 +32,8 @@ def _sun_direction(scene) -> np.ndarray:
 
 def _core_sun_light(ext, cloud, travel) -> np.ndarray:
     """(N,) the core's first pass on the cloud's own metaballs (its attributes) for one sun
-    travelling along ``travel`` (world space), at the cloud's matrix resolution."""
+    travelling along ``travel`` (world space), at the cloud's matrix resolution, with the
+    add-on's model (the shipped preset: its detail fix changes the light)."""
     core, props = ext.cloudmatrix, cloud.cloudmatrix
     radius = h.attr(cloud, "cm_radius").astype(np.float64)
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
@@ -40,7 +41,8 @@ def _core_sun_light(ext, cloud, travel) -> np.ndarray:
                         density=tau / (0.5 * radius * math.sqrt(2 * math.pi)))
     local = np.linalg.solve(np.array(cloud.matrix_world)[:3, :3], travel)  # into object space
     pixel = ext.blender.lighting.pixel_size_for(props, mb.centers, mb.radii)
-    res = core.first_pass(mb, [core.DirectionalLight(local)], scale=props.scale, pixel_size=pixel)
+    res = core.first_pass(mb, [core.DirectionalLight(local)], scale=props.scale, pixel_size=pixel,
+                          **core.presets.PHYSICAL_FIRST_PASS)
     return res.parts[0].scalar
 
 
