@@ -160,11 +160,12 @@ def _particle_render(count, cap, pixel_size):
 
 def test_particles_at_two_budgets_render_alike():
     """8 000 particles at budgets 1 000 (a subset of twice the radius) and 8 000 (all of them):
-    the same brightness within 15 %. Catches the matrix coarser than the metaballs: at the
-    camera's pixel the 8 000 particles were 0.37 elements in radius and rendered 30 % darker
-    (the Blender budget test: -29.2 %); the first pass's own dependence on the metaball size
-    (tests/core/test_detail_invariance.py) leaves -11.5 % with the eight-direction sky (-8.7 %
-    with the sun's axis only)."""
+    the same brightness within 3 % (the budget test's criterion; now -2.3 %). Catches the
+    matrix coarser than the metaballs: at the camera's pixel the 8 000 particles were 0.37
+    elements in radius and rendered 30 % darker (the Blender budget test: -29.2 %); and the
+    first pass's own dependence on the metaball size, which the shipped detail fix removes
+    (tests/core/test_detail_invariance.py): without it -11.5 %. (The coverage, alpha > 0.05,
+    is -5.8 % here: the subset's larger radii, not the light.)"""
     coarse = _particle_render(8000, 1000, budget.matrix_pixel_size)
     fine = _particle_render(8000, 8000, budget.matrix_pixel_size)
-    assert fine == pytest.approx(coarse, rel=0.15), (coarse, fine)
+    assert fine == pytest.approx(coarse, rel=0.03), (coarse, fine)
