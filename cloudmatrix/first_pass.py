@@ -26,6 +26,7 @@ from .sweep import (
     LoopPlan,
     class_codes,
     footprint_area,
+    footprint_overlap,
     reference_sweep,
     sweep_soft_together,
 )
@@ -210,10 +211,9 @@ def first_pass(
     quantised footprint's area error comes through).
     own_layer: each metaball's light is taken in its middle (half its own write), with the part
     of its neighbours' columns nearer the light that the soft order hides from it added to its
-    sample (:mod:`cloudmatrix.own_layer`; not to the matrix; nothing with ``order_softness=0``).
-    Both off by default (the paper's Eq. 3) and in ``presets.PHYSICAL_FIRST_PASS`` (they invert
-    the light on a few dense, overlapping metaballs):
-    docs/algorithm.md, "The light and the metaball size".
+    sample, as the matrix would show it (:mod:`cloudmatrix.own_layer`; not to the matrix;
+    nothing with ``order_softness=0``). Both off by default (the paper's Eq. 3), both on in
+    ``presets.PHYSICAL_FIRST_PASS``: docs/algorithm.md, "The light and the metaball size".
     multiple_scattering: a :class:`cloudmatrix.multiple_scattering.MultipleScattering` also
     solves each sun's scattered light on a coarse grid (``FirstPassResult.scattering``; pass two
     by ``multiple_scattering.colours``; needs ``direct=True`` or ``forward_fraction=0.0``). Off
@@ -406,16 +406,19 @@ class _Optics:
             return 1.0, 1.0
         h = layout.soft_depth if soft_depth is None else soft_depth
         key = (id(layout), h)
+        shown = footprint_overlap(layout)
         if reverse and key in self._back:
             hidden = self._back.pop(key)[1]
         elif reverse:
-            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, -np.asarray(axis), h)
+            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, -np.asarray(axis), h,
+                                  overlap=shown)
         elif self.sky_soft_depth is not None and np.ndim(axis) == 1:  # both ways in one pass
             hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h,
-                                        self.sky_soft_depth)
+                                        self.sky_soft_depth, overlap=shown)
             self._back[(id(layout), self.sky_soft_depth)] = (layout, back)
         else:
-            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h)
+            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h,
+                                  overlap=shown)
         return self._factors(layout, hidden)
 
     def _factors(self, layout, hidden):
@@ -423,13 +426,14 @@ class _Optics:
         kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
         return np.exp(-kept * missed), np.exp(-missed)
 
-    def both_ways(self, layout, axis, soft_depth):
+    def both_ways(self, layout, axis, soft_depth, codes=None):
         """The light factors of a sweep along ``axis`` and of its reverse sweep, both with
-        ``soft_depth`` (one pass over the neighbour pairs); (1, 1) without ``own_layer``."""
+        ``soft_depth`` (one pass over the neighbour pairs); (1, 1) without ``own_layer``.
+        ``codes``: the stencil classes the layout's tables are built for (:class:`_Sweeper`)."""
         if not self.own:
             return 1.0, 1.0
         hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, soft_depth,
-                                    soft_depth)
+                                    soft_depth, overlap=footprint_overlap(layout, codes))
         return self._factors(layout, hidden)[0], self._factors(layout, back)[0]
 
 
@@ -581,7 +585,7 @@ def _swept_fixed_transmittance(metaballs, optics, element_size, ring_factor, ker
     sweepers = [_Sweeper(layout, *optics.sweep_terms(layout, codes), kernel, codes)
                 for layout in layouts]
     factors = [f for axis, layout in zip(SKY_AXES, layouts, strict=True)
-               for f in optics.both_ways(layout, -axis, soft_depth)]
+               for f in optics.both_ways(layout, -axis, soft_depth, codes)]
     if kernel == "numpy" and soft_depth > 0:  # the eight as one: their batches side by side
         swept = sweep_soft_together([sw.plan for sw in sweepers for _ in (0, 1)],
                                     [_uniform(sw.layout) for sw in sweepers for _ in (0, 1)],

@@ -536,6 +536,16 @@ def footprint_area(layout: Layout, codes: np.ndarray | None = None) -> np.ndarra
     return tables[5].sum(axis=1)[cls]
 
 
+def footprint_overlap(layout: Layout, codes: np.ndarray | None = None) -> np.ndarray:
+    """Each metaball's footprint weights' self-overlap, sum(w^2) / sum(w) (1 for a footprint of
+    whole elements; less where the anti-aliased edge is a large part of it): the share of the
+    light a same-footprint write of zero transmittance takes from the footprint's mean read
+    (``codes`` as :func:`footprint_area`)."""
+    cls, tables = _class_tables(layout, codes)
+    raw = tables[5]
+    return ((raw * raw).sum(axis=1) / raw.sum(axis=1))[cls]
+
+
 def class_codes(layout: Layout) -> np.ndarray:
     """The stencil classes present in ``layout``, as sorted codes (radius key x PHASES^2 +
     sub-element phase): what :func:`_class_tables` builds tables for."""
