@@ -13,6 +13,8 @@ and ambient) and composited by the core at the demo's camera (480 x 270), no Ble
   texture that is not on it averages out;
 - the same folded on an unrelated period (1.37 x the coarse spacing): the floor, what texture
   and the finite bins leave;
+- the same two on the finest lattice (period: the finest side): the rows of dots that narrow
+  boundary metaballs draw (``fill.EDGE_WIDTH``, docs/sources.md *The fill's edge*);
 - variants: each billboard painted flat (``smooth_light=False``), and its colour smoothed over
   its neighbours (what is left is geometry: the Gaussians' sum and the compositing order).
 
@@ -141,7 +143,8 @@ def main(argv=None):
                        for c in range(3)], 1)
     print(f"frame {args.frame}, band {fill.REFINE_BAND}: {len(mb)} metaballs, sides "
           f"{np.unique(np.round(sides, 2)).tolist()}")
-    print(f"{'image':>22} {'coarse-locked':>14} {'floor':>9} {'ratio':>6}")
+    print(f"{'image':>22} {'coarse-locked':>14} {'floor':>9} {'ratio':>6} {'fine-locked':>12} "
+          f"{'floor':>9} {'ratio':>6}")
     for name, im in (("shaded", img),
                      ("flat billboards", cm.composite(mb, res, cam, colours=colours,
                                                       smooth_light=False)),
@@ -149,7 +152,10 @@ def main(argv=None):
                                                        smooth_light=False))):
         locked = locked_energy(im, points, origin, 2 * k)
         floor = locked_energy(im, points, origin, 2 * k * 1.37)
-        print(f"{name:>22} {locked:>14.2e} {floor:>9.2e} {locked / floor:>6.1f}")
+        fine = locked_energy(im, points, origin, k)
+        fine_floor = locked_energy(im, points, origin, k * 1.37)
+        print(f"{name:>22} {locked:>14.2e} {floor:>9.2e} {locked / floor:>6.1f} {fine:>12.2e} "
+              f"{fine_floor:>9.2e} {fine / fine_floor:>6.1f}")
     if args.png:
         from PIL import Image
 

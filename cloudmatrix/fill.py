@@ -35,14 +35,24 @@ REFINE_BAND = (0.15, 0.35)
 OCCUPANCY_BAND = (0.25, 0.5)
 #: a child with less than this share of its heaviest sibling's mean is folded into it
 LIGHT_CHILD = 0.25
-#: the width of a density fill's finest-level metaballs (their Gaussian's sigma over the
-#: mass-keeping sigma = side / 2): a full-width Gaussian blurs the field's edge outward by
-#: about side^2 / 6 voxels^2 more than the block holds, so the silhouette grew with the block
-#: size. 0.7 kept the Quick Smoke and plume grids' coverage within 1.2 % of their exact projected
-#: field, but a lattice of sigma 0.35 x spacing ripples ~9 % in optical depth: the demo and
-#: the smoke rendered as rows of dots. 0.85 (ripple ~3 %) renders smooth; the smoke's coverage
-#: is then +4.7 % against Cycles (docs/sources.md, *The fill's edge*)
-EDGE_WIDTH = 0.85
+#: the width of a density fill's boundary metaballs (their Gaussian's sigma over the
+#: mass-keeping sigma = side / 2): a full-width Gaussian blurs the field's edge outward by about
+#: side^2 / 6 voxels^2 more than the block holds, so the silhouette grew with the block size.
+#: Narrowing every finest-level metaball (0.7) kept the silhouette but a lattice of sigma
+#: 0.35 x spacing ripples ~9 % in optical depth: the demo and the smoke rendered as rows of dots.
+#: So only the blocks at the boundary (:func:`edge_shape`) are narrowed, and to 0.8; the rest of
+#: the finest level is full width (docs/sources.md, *The fill's edge*)
+EDGE_WIDTH = 0.9
+#: how far a boundary block moves inward, in finest sides, along the field's gradient (the rest
+#: of the edge's correction, without narrowing further)
+EDGE_SHIFT = 0.18
+#: a finest block is at the boundary by 1 - (its thinnest face neighbour's mean) / (its own):
+#: below the band it is an inside block (full width, at its centre), above it fully a boundary
+#: one, linear in between (continuous in the field: no popping from frame to frame)
+EDGE_BAND = (0.6, 1.0)
+#: the shift is scaled down where the gradient is under this share of the block's mean (a wisp
+#: thinner than a block, empty on both sides, has no inward direction to move along)
+EDGE_GRADIENT = 0.5
 #: the eight children of a block (offsets in quarter sides) and its six face neighbours
 _OCTANTS = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 _FACES = np.concatenate([np.eye(3), -np.eye(3)])
@@ -808,5 +818,29 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     if not len(v):  # nothing above the threshold: the densest voxel
         ijk = np.array([np.unravel_index(np.argmax(arr), arr.shape)], float) + origin
         return ijk, np.array([float(np.max(arr))]), np.ones(1), k
-    width = np.where(s < k * 1.5, EDGE_WIDTH, 1.0)  # the finest level's (the chosen rung's)
-    return c + origin, v / width**3, s * width, k
+    width, shift = edge_shape(c, s, k, sums)
+    return c + shift + origin, v / width**3, s * width, k
+
+
+def edge_shape(centres: np.ndarray, side: np.ndarray, k: float, sums: _BoxSums):
+    """(width (M,), shift (M, 3)) of a density fill's metaballs (``centres`` in the field's index
+    space, ``side`` their blocks', ``k`` the finest side): the finest blocks at the boundary of
+    the filled region, by how empty their thinnest face neighbour is (EDGE_BAND), are drawn
+    EDGE_WIDTH as wide and moved up to EDGE_SHIFT x k inward along the field's gradient (central
+    differences of the face neighbours' means); every other block keeps its full width and its
+    centre. Only the boundary's Gaussians are narrow, so the lattice's ripple stays out of the
+    inside, where a narrow lattice drew rows of dots; the silhouette is only at the boundary."""
+    width, shift = np.ones(len(side)), np.zeros_like(centres)
+    fine = np.flatnonzero(side < k * 1.5)
+    if not len(fine):
+        return width, shift
+    c = centres[fine]
+    own = np.maximum(sums.mean(c, k), 1e-300)
+    nb = sums.mean((c[:, None, :] + _FACES * k).reshape(-1, 3), k).reshape(-1, 6)
+    score = 1.0 - nb.min(1) / own
+    t = np.clip((score - EDGE_BAND[0]) / (EDGE_BAND[1] - EDGE_BAND[0]), 0.0, 1.0)
+    grad = (nb[:, :3] - nb[:, 3:]) / 2.0  # per block side, towards the denser side
+    norm = np.maximum(np.linalg.norm(grad, axis=1), EDGE_GRADIENT * own)
+    width[fine] = 1.0 - (1.0 - EDGE_WIDTH) * t
+    shift[fine] = (EDGE_SHIFT * k * t / norm)[:, None] * grad
+    return width, shift

@@ -24,15 +24,15 @@ def plume():
     return np.where(values > 0.01, values.astype(np.float64), 0.0)
 
 
-def _pixels(shape):
-    return [np.arange(-3.0, n + 2.0, PIXEL) for n in (shape[0], shape[2])]
+def _pixels(shape, pixel=PIXEL):
+    return [np.arange(-3.0, n + 2.0, pixel) for n in (shape[0], shape[2])]
 
 
-def _exact_depth(a):
+def _exact_depth(a, pixel=PIXEL):
     """Column optical depth of the trilinear field along y: the voxel sums (a piecewise-linear
     function integrates to its samples' sum), interpolated bilinearly across the columns."""
     columns = np.pad(a.sum(1) * VOXEL, 1)
-    (gx, gz), out = _pixels(a.shape), 0.0
+    (gx, gz), out = _pixels(a.shape, pixel), 0.0
     ix, iz = np.floor(gx + 1).astype(int), np.floor(gz + 1).astype(int)
     tx, tz = gx + 1 - ix, gz + 1 - iz
     for dx in (0, 1):
@@ -43,14 +43,14 @@ def _exact_depth(a):
     return out
 
 
-def _fill_depth(a, side):
+def _fill_depth(a, side, pixel=PIXEL):
     """Column optical depth of the fill's Gaussians (sigma = radius / 2, radius = side)."""
     c, v, s, _k = fill.fill_volume_adaptive(a, np.zeros(3), side, np.inf, 0.0, budget.CAP_STEP,
                                             k_floor=side)
     sigma = s / 2.0
     peak = volume_optics.block_peak_density(v, s * VOXEL, s * VOXEL)
     depth0 = peak * np.sqrt(2.0 * np.pi) * sigma * VOXEL
-    (gx, gz), out = _pixels(a.shape), None
+    (gx, gz) = _pixels(a.shape, pixel)
     out = np.zeros((len(gx), len(gz)))
     for (x, _y, z), sg, d in zip(c, sigma, depth0, strict=True):
         ix, iz = np.abs(gx - x) < 4 * sg, np.abs(gz - z) < 4 * sg
@@ -64,8 +64,9 @@ def test_a_thin_plume_covers_its_field_at_two_detail_levels(plume):
     ends half a voxel short of the trilinear field's) and moved its edge blocks to their centres
     of mass (pulling thin wisps in, where alpha is 0.05-0.1). Before: coverage -2.8 % at the
     shipped side and -4.6 % at half of it, the thin edge's depth 0.79 / 0.68 of the field's.
-    Now (EDGE_WIDTH 0.85): within 3 % at both (+0.3 / -0.6 %), the thin edge's depth 1.05 /
-    0.98 (with 0.7: -2.2 / -1.4 %, 0.90 / 0.93)."""
+    Now (the boundary 0.9 wide and moved inward, ``fill.edge_shape``): within 3 % at both
+    (-0.7 / -0.5 %), the thin edge's depth 0.94 / 0.99 (every finest metaball 0.85 wide:
+    +0.3 / -0.6 %, 1.05 / 0.98; 0.7 wide: -2.2 / -1.4 %, 0.90 / 0.93)."""
     exact = _exact_depth(plume)
     seen = exact > VISIBLE_TAU
     thin = (1 - np.exp(-exact) > 0.05) & (1 - np.exp(-exact) <= 0.1)
@@ -106,3 +107,37 @@ def test_fill_keeps_the_mass_with_narrow_edge_metaballs(plume):
                                             budget.CAP_STEP, k_floor=1.42)
     assert np.isclose(s.min(), fill.EDGE_WIDTH * k)
     assert (v * s**3).sum() == pytest.approx(plume.sum(), rel=1e-9)
+
+
+def _lattice_ripple(a, depth, exact, k, pixel, bins=6):
+    """RMS over the finest lattice's phase (``bins`` x ``bins`` bins across the view; the finest
+    blocks' centres sit at (m + 1/2) k - 1/2) of the fill's column depth over the exact one, at
+    the pixels where the exact depth is 0.3-10 (inside the cloud, where a ripple shows), over
+    its mean: the lattice-locked part of the fill's error, what draws rows of dots."""
+    (gx, gz) = _pixels(a.shape, pixel)
+    sel = (exact > 0.3) & (exact < 10.0)
+    px, pz = (np.floor(np.mod((g + 0.5) / k - 0.5, 1.0) * bins).astype(int) for g in (gx, gz))
+    key = (px[:, None] * bins + pz[None, :])[sel]
+    ratio = (depth / np.maximum(exact, 1e-12))[sel]
+    count = np.bincount(key, minlength=bins * bins)
+    mean = np.bincount(key, ratio, minlength=bins * bins) / np.maximum(count, 1)
+    mu = (count * mean).sum() / count.sum()
+    return float(np.sqrt((count * (mean - mu) ** 2).sum() / count.sum()) / mu)
+
+
+def test_a_sharp_edge_without_the_lattice_ripple(plume):
+    """Issue 9: the edge's correction must not draw the lattice. Catches narrowing every
+    finest-level metaball: at 0.7 wide (the silhouette right, coverage -0.5 %) the lattice
+    ripple was 16 % and the demo showed rows of dots; at 0.85 (shipped before) 5.4 %, and a
+    faint grid remained. Full width everywhere has no ripple (1.6 %) but covers +3.1 %. Now
+    (only the boundary narrowed, 0.9, and moved inward, ``fill.edge_shape``): ripple 1.8 %,
+    coverage -0.6 %. Pixels a sixth of the finest side, orthographic along y, the shipped side
+    1.42 voxels."""
+    side, pixel = SIDES[0], SIDES[0] / 6.0
+    exact = _exact_depth(plume, pixel)
+    depth = _fill_depth(plume, side, pixel)
+    ripple = _lattice_ripple(plume, depth, exact, side, pixel)
+    cover = (depth > VISIBLE_TAU).mean() / (exact > VISIBLE_TAU).mean() - 1.0
+    print(f"ripple {ripple:.3f}, coverage {cover:+.3f}")
+    assert ripple < 0.03
+    assert abs(cover) < 0.025
