@@ -60,7 +60,7 @@ def adaptive(values, k):
 
 def volume(values, k):
     """The density fill as the add-on runs it (fill.fill_volume_adaptive: the trilinear field,
-    the finest level's metaballs EDGE_WIDTH wide at their blocks' centres)."""
+    blocks at their centres but the boundary's finest ones moved inward, fill.edge_shape)."""
     c, v, s, _k = fill.fill_volume_adaptive(values, np.zeros(3), k, np.inf, 0.0, STEP,
                                             k_floor=k)
     return c, v, s

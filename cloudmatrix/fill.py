@@ -35,21 +35,22 @@ REFINE_BAND = (0.15, 0.35)
 OCCUPANCY_BAND = (0.25, 0.5)
 #: a child with less than this share of its heaviest sibling's mean is folded into it
 LIGHT_CHILD = 0.25
-#: the width of a density fill's boundary metaballs (their Gaussian's sigma over the
-#: mass-keeping sigma = side / 2): a full-width Gaussian blurs the field's edge outward by about
-#: side^2 / 6 voxels^2 more than the block holds, so the silhouette grew with the block size.
-#: Narrowing every finest-level metaball (0.7) kept the silhouette but a lattice of sigma
-#: 0.35 x spacing ripples ~9 % in optical depth: the demo and the smoke rendered as rows of dots.
-#: So only the blocks at the boundary (:func:`edge_shape`) are narrowed, and to 0.8; the rest of
-#: the finest level is full width (docs/sources.md, *The fill's edge*)
-EDGE_WIDTH = 0.9
-#: how far a boundary block moves inward, in finest sides, along the field's gradient (the rest
-#: of the edge's correction, without narrowing further)
-EDGE_SHIFT = 0.18
+#: a density fill's boundary: a full-width Gaussian (sigma = side / 2, the mass-keeping one) blurs
+#: the field's edge outward by about side^2 / 6 voxels^2 more than its block holds, so the
+#: silhouette grew with the block size. Narrowing every finest-level metaball (0.7) kept the
+#: silhouette, but a lattice of sigma 0.35 x spacing ripples ~9 % in optical depth: the demo and
+#: the smoke rendered as rows of dots (0.85: a faint grid, the smoke 4.7 % too wide). So only the
+#: finest blocks at the boundary (:func:`edge_shape`) are corrected, by moving them inward, and
+#: every metaball keeps its full width (docs/sources.md, *The fill's edge*).
+#: EDGE_WIDTH: the boundary metaballs' width over the full width (1: not narrowed; 0.9 with a
+#: shift of 0.18 measured about as sharp, with 1.4x the ripple and more frame-to-frame change)
+EDGE_WIDTH = 1.0
+#: how far a boundary block moves inward, in finest sides, along the field's gradient
+EDGE_SHIFT = 0.3
 #: a finest block is at the boundary by 1 - (its thinnest face neighbour's mean) / (its own):
-#: below the band it is an inside block (full width, at its centre), above it fully a boundary
-#: one, linear in between (continuous in the field: no popping from frame to frame)
-EDGE_BAND = (0.6, 1.0)
+#: below the band it is an inside block (at its centre), above it fully a boundary one, linear
+#: in between (continuous in the field: no popping from frame to frame)
+EDGE_BAND = (0.7, 1.0)
 #: the shift is scaled down where the gradient is under this share of the block's mean (a wisp
 #: thinner than a block, empty on both sides, has no inward direction to move along)
 EDGE_GRADIENT = 0.5
@@ -795,11 +796,11 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     not below ``k_floor`` whose block count stays within ``cap``, searched from ``k``.
 
     The field is the grid's trilinear interpolation (:class:`_TentSums`, as Cycles renders a
-    VDB). The finest level's metaballs (the boundary, and where the density changes fast) are
-    EDGE_WIDTH as wide as their blocks, with the same mass, and stay at their blocks' centres:
-    their narrower Gaussians keep the silhouette where the field puts it at any block size,
-    where moving full-width ones to their blocks' centres of mass pulled it in at fine sizes
-    and still let it out at coarse ones (docs/sources.md, *The fill's edge*).
+    VDB). Blocks stay at their centres (centres of mass pulled the silhouette in at fine sizes
+    and still let it out at coarse ones), except the finest blocks at the boundary, which
+    :func:`edge_shape` moves a little inward: they keep the silhouette where the field puts it
+    at any block size, and every metaball keeps its full width, so the lattice does not show
+    (docs/sources.md, *The fill's edge*).
 
     Returns (absolute index (M, 3), value (M,), side (M,) voxels, finest side): ``side`` is the
     metaball's size (its radius / voxel; the cube of the same mass), so the masses
@@ -825,11 +826,11 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
 def edge_shape(centres: np.ndarray, side: np.ndarray, k: float, sums: _BoxSums):
     """(width (M,), shift (M, 3)) of a density fill's metaballs (``centres`` in the field's index
     space, ``side`` their blocks', ``k`` the finest side): the finest blocks at the boundary of
-    the filled region, by how empty their thinnest face neighbour is (EDGE_BAND), are drawn
-    EDGE_WIDTH as wide and moved up to EDGE_SHIFT x k inward along the field's gradient (central
-    differences of the face neighbours' means); every other block keeps its full width and its
-    centre. Only the boundary's Gaussians are narrow, so the lattice's ripple stays out of the
-    inside, where a narrow lattice drew rows of dots; the silhouette is only at the boundary."""
+    the filled region, by how empty their thinnest face neighbour is (EDGE_BAND), move up to
+    EDGE_SHIFT x k inward along the field's gradient (central differences of the face
+    neighbours' means) and are drawn EDGE_WIDTH as wide; every other block keeps its full width
+    and its centre. The silhouette is made at the boundary only, and a lattice of full-width
+    Gaussians sums smoothly: narrowing them all drew the lattice as rows of dots."""
     width, shift = np.ones(len(side)), np.zeros_like(centres)
     fine = np.flatnonzero(side < k * 1.5)
     if not len(fine):

@@ -64,8 +64,8 @@ def test_a_thin_plume_covers_its_field_at_two_detail_levels(plume):
     ends half a voxel short of the trilinear field's) and moved its edge blocks to their centres
     of mass (pulling thin wisps in, where alpha is 0.05-0.1). Before: coverage -2.8 % at the
     shipped side and -4.6 % at half of it, the thin edge's depth 0.79 / 0.68 of the field's.
-    Now (the boundary 0.9 wide and moved inward, ``fill.edge_shape``): within 3 % at both
-    (-0.7 / -0.5 %), the thin edge's depth 0.94 / 0.99 (every finest metaball 0.85 wide:
+    Now (the boundary's blocks moved inward, ``fill.edge_shape``): within 3 % at both
+    (-0.9 / -0.4 %), the thin edge's depth 0.93 / 1.00 (every finest metaball 0.85 wide:
     +0.3 / -0.6 %, 1.05 / 0.98; 0.7 wide: -2.2 / -1.4 %, 0.90 / 0.93)."""
     exact = _exact_depth(plume)
     seen = exact > VISIBLE_TAU
@@ -100,12 +100,27 @@ def test_tent_means_are_the_trilinear_fields_means(monkeypatch):
         assert whole == pytest.approx(a.sum(), rel=1e-12), kernel
 
 
-def test_fill_keeps_the_mass_with_narrow_edge_metaballs(plume):
-    """The finest level's metaballs are narrower than their blocks (EDGE_WIDTH): catches a
-    fill that shrinks them without raising their value (mass value x side^3 lost)."""
-    _c, v, s, k = fill.fill_volume_adaptive(plume, np.zeros(3), 1.42, np.inf, 0.0,
-                                            budget.CAP_STEP, k_floor=1.42)
-    assert np.isclose(s.min(), fill.EDGE_WIDTH * k)
+def test_fill_keeps_the_mass_with_its_edge_moved_in(plume, monkeypatch):
+    """The boundary's finest metaballs move inward (fill.edge_shape) and may be narrower
+    (EDGE_WIDTH): catches a shift outward (the silhouette would grow instead of shrinking), one
+    beyond EDGE_SHIFT sides, and a narrowing that does not raise the value (mass value x side^3
+    lost)."""
+    k, shift = 1.42, fill.EDGE_SHIFT
+    c0, v0, s0, _ = fill.fill_volume_adaptive(plume, np.zeros(3), k, np.inf, 0.0,
+                                              budget.CAP_STEP, k_floor=k)
+    assert (v0 * s0**3).sum() == pytest.approx(plume.sum(), rel=1e-9)
+    monkeypatch.setattr(fill, "EDGE_SHIFT", 0.0)
+    c1, _v, _s, _ = fill.fill_volume_adaptive(plume, np.zeros(3), k, np.inf, 0.0,
+                                              budget.CAP_STEP, k_floor=k)
+    moved = np.linalg.norm(c0 - c1, axis=1)
+    assert moved.max() <= shift * k * (1 + 1e-9)
+    assert (moved > 0.5 * shift * k).mean() > 0.2  # a plume is mostly boundary
+    sel = moved > 1e-6
+    assert (fill.trilinear(plume, c0[sel]) >= fill.trilinear(plume, c1[sel])).mean() > 0.9
+    monkeypatch.setattr(fill, "EDGE_WIDTH", 0.8)
+    _c, v, s, _ = fill.fill_volume_adaptive(plume, np.zeros(3), k, np.inf, 0.0,
+                                            budget.CAP_STEP, k_floor=k)
+    assert np.isclose(s.min(), 0.8 * k)
     assert (v * s**3).sum() == pytest.approx(plume.sum(), rel=1e-9)
 
 
@@ -129,10 +144,10 @@ def test_a_sharp_edge_without_the_lattice_ripple(plume):
     """Issue 9: the edge's correction must not draw the lattice. Catches narrowing every
     finest-level metaball: at 0.7 wide (the silhouette right, coverage -0.5 %) the lattice
     ripple was 16 % and the demo showed rows of dots; at 0.85 (shipped before) 5.4 %, and a
-    faint grid remained. Full width everywhere has no ripple (1.6 %) but covers +3.1 %. Now
-    (only the boundary narrowed, 0.9, and moved inward, ``fill.edge_shape``): ripple 1.8 %,
-    coverage -0.6 %. Pixels a sixth of the finest side, orthographic along y, the shipped side
-    1.42 voxels."""
+    faint grid remained. Full width at the block centres has no ripple (1.6 %) but covers
+    +3.1 %. Now (full width, the boundary's blocks moved inward, ``fill.edge_shape``): ripple
+    1.4 %, coverage -0.6 %. Pixels a sixth of the finest side, orthographic along y, the
+    shipped side 1.42 voxels."""
     side, pixel = SIDES[0], SIDES[0] / 6.0
     exact = _exact_depth(plume, pixel)
     depth = _fill_depth(plume, side, pixel)
