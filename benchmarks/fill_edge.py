@@ -106,11 +106,12 @@ def converted(scene, source, seen):
 
 
 def fill_of(case):
-    """The fill with the current edge settings: (centres in the grid's index space, value, side, k)."""
+    """The fill with the current edge settings: (centres in the grid's index space, value, side,
+    k); the lattice anchored at the grid's own index origin, as the add-on fills it."""
     a = case["args"]
-    ijk, value, side, k = fill.fill_volume_adaptive(a["arr"], np.zeros(3), a["k"], a["cap"],
+    ijk, value, side, k = fill.fill_volume_adaptive(a["arr"], a["origin"], a["k"], a["cap"],
                                                     a["thr"], a["step"], k_floor=a["k_floor"])
-    return ijk, value, side, k
+    return ijk - a["origin"], value, side, k
 
 
 def core_coverage(case, scale: float) -> tuple[float, int]:
