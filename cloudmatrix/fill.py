@@ -35,14 +35,25 @@ REFINE_BAND = (0.15, 0.35)
 OCCUPANCY_BAND = (0.25, 0.5)
 #: a child with less than this share of its heaviest sibling's mean is folded into it
 LIGHT_CHILD = 0.25
-#: the width of a density fill's finest-level metaballs (their Gaussian's sigma over the
-#: mass-keeping sigma = side / 2): a full-width Gaussian blurs the field's edge outward by
-#: about side^2 / 6 voxels^2 more than the block holds, so the silhouette grew with the block
-#: size. 0.7 kept the Quick Smoke and plume grids' coverage within 1.2 % of their exact projected
-#: field, but a lattice of sigma 0.35 x spacing ripples ~9 % in optical depth: the demo and
-#: the smoke rendered as rows of dots. 0.85 (ripple ~3 %) renders smooth; the smoke's coverage
-#: is then +4.7 % against Cycles (docs/sources.md, *The fill's edge*)
-EDGE_WIDTH = 0.85
+#: a density fill's boundary: a full-width Gaussian (sigma = side / 2, the mass-keeping one) blurs
+#: the field's edge outward by about side^2 / 6 voxels^2 more than its block holds, so the
+#: silhouette grew with the block size. Narrowing every finest-level metaball (0.7) kept the
+#: silhouette, but a lattice of sigma 0.35 x spacing ripples ~9 % in optical depth: the demo and
+#: the smoke rendered as rows of dots (0.85: a faint grid, the smoke 4.7 % too wide). So only the
+#: finest blocks at the boundary (:func:`edge_shape`) are corrected, by moving them inward, and
+#: every metaball keeps its full width (docs/sources.md, *The fill's edge*).
+#: EDGE_WIDTH: the boundary metaballs' width over the full width (1: not narrowed; 0.9 with a
+#: shift of 0.18 measured about as sharp, with 1.4x the ripple and more frame-to-frame change)
+EDGE_WIDTH = 1.0
+#: how far a boundary block moves inward, in finest sides, along the field's gradient
+EDGE_SHIFT = 0.3
+#: a finest block is at the boundary by 1 - (its thinnest face neighbour's mean) / (its own):
+#: below the band it is an inside block (at its centre), above it fully a boundary one, linear
+#: in between (continuous in the field: no popping from frame to frame)
+EDGE_BAND = (0.7, 1.0)
+#: the shift is scaled down where the gradient is under this share of the block's mean (a wisp
+#: thinner than a block, empty on both sides, has no inward direction to move along)
+EDGE_GRADIENT = 0.5
 #: the eight children of a block (offsets in quarter sides) and its six face neighbours
 _OCTANTS = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
 _FACES = np.concatenate([np.eye(3), -np.eye(3)])
@@ -785,11 +796,11 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     not below ``k_floor`` whose block count stays within ``cap``, searched from ``k``.
 
     The field is the grid's trilinear interpolation (:class:`_TentSums`, as Cycles renders a
-    VDB). The finest level's metaballs (the boundary, and where the density changes fast) are
-    EDGE_WIDTH as wide as their blocks, with the same mass, and stay at their blocks' centres:
-    their narrower Gaussians keep the silhouette where the field puts it at any block size,
-    where moving full-width ones to their blocks' centres of mass pulled it in at fine sizes
-    and still let it out at coarse ones (docs/sources.md, *The fill's edge*).
+    VDB). Blocks stay at their centres (centres of mass pulled the silhouette in at fine sizes
+    and still let it out at coarse ones), except the finest blocks at the boundary, which
+    :func:`edge_shape` moves a little inward: they keep the silhouette where the field puts it
+    at any block size, and every metaball keeps its full width, so the lattice does not show
+    (docs/sources.md, *The fill's edge*).
 
     Returns (absolute index (M, 3), value (M,), side (M,) voxels, finest side): ``side`` is the
     metaball's size (its radius / voxel; the cube of the same mass), so the masses
@@ -808,5 +819,29 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     if not len(v):  # nothing above the threshold: the densest voxel
         ijk = np.array([np.unravel_index(np.argmax(arr), arr.shape)], float) + origin
         return ijk, np.array([float(np.max(arr))]), np.ones(1), k
-    width = np.where(s < k * 1.5, EDGE_WIDTH, 1.0)  # the finest level's (the chosen rung's)
-    return c + origin, v / width**3, s * width, k
+    width, shift = edge_shape(c, s, k, sums)
+    return c + shift + origin, v / width**3, s * width, k
+
+
+def edge_shape(centres: np.ndarray, side: np.ndarray, k: float, sums: _BoxSums):
+    """(width (M,), shift (M, 3)) of a density fill's metaballs (``centres`` in the field's index
+    space, ``side`` their blocks', ``k`` the finest side): the finest blocks at the boundary of
+    the filled region, by how empty their thinnest face neighbour is (EDGE_BAND), move up to
+    EDGE_SHIFT x k inward along the field's gradient (central differences of the face
+    neighbours' means) and are drawn EDGE_WIDTH as wide; every other block keeps its full width
+    and its centre. The silhouette is made at the boundary only, and a lattice of full-width
+    Gaussians sums smoothly: narrowing them all drew the lattice as rows of dots."""
+    width, shift = np.ones(len(side)), np.zeros_like(centres)
+    fine = np.flatnonzero(side < k * 1.5)
+    if not len(fine):
+        return width, shift
+    c = centres[fine]
+    own = np.maximum(sums.mean(c, k), 1e-300)
+    nb = sums.mean((c[:, None, :] + _FACES * k).reshape(-1, 3), k).reshape(-1, 6)
+    score = 1.0 - nb.min(1) / own
+    t = np.clip((score - EDGE_BAND[0]) / (EDGE_BAND[1] - EDGE_BAND[0]), 0.0, 1.0)
+    grad = (nb[:, :3] - nb[:, 3:]) / 2.0  # per block side, towards the denser side
+    norm = np.maximum(np.linalg.norm(grad, axis=1), EDGE_GRADIENT * own)
+    width[fine] = 1.0 - (1.0 - EDGE_WIDTH) * t
+    shift[fine] = (EDGE_SHIFT * k * t / norm)[:, None] * grad
+    return width, shift
