@@ -82,6 +82,41 @@ def constant_world(scene, rgb) -> None:
     scene.world = world
 
 
+def shadowing_lights(scene) -> list:
+    """Turn shadows on for every light, for Cycles; returns the lights. The samples' lights have
+    ``use_shadow`` off (EEVEE: billboards need no shadow maps), and a Cycles light without shadows
+    is not attenuated by the medium either: every point deep in the cloud then gets the full sun
+    (the demo rendered 2.3x a white Lambertian surface's radiance, peaks 16x)."""
+    lights = [ob for ob in scene.objects if ob.type == "LIGHT"]
+    for ob in lights:
+        ob.data.use_shadow = True
+    return lights
+
+
+def white_radiance(scene) -> float:
+    """Luminance of a white Lambertian surface facing each sun, summed over the suns that light
+    the render: E / pi each (Cycles' sun strength is irradiance, W/m^2). A dense cloud of albedo
+    < 1 seen from the side or with the sun at the back is no brighter than this on average; its
+    silver lining (looking towards the sun) can be. 0 when there is no sun."""
+    total = 0.0
+    for ob in scene.objects:
+        if ob.type == "LIGHT" and ob.data.type == "SUN" and not ob.hide_render:
+            total += float(ob.data.energy) * luminance(np.asarray(ob.data.color, float)) / math.pi
+    return total
+
+
+def luminance(rgb) -> np.ndarray:
+    """Rec. 709 luminance of linear RGB (the last axis)."""
+    rgb = np.asarray(rgb)
+    return 0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]
+
+
+def mean_radiance(rgba) -> float:
+    """Mean luminance of the cloud's pixels (alpha >= 0.5), linear; 0 without any."""
+    mask = rgba[..., 3] >= 0.5
+    return float(luminance(rgba[..., :3])[mask].mean()) if mask.any() else 0.0
+
+
 def clouds(scene) -> list:
     return [ob for ob in scene.objects if ob.type == "MESH" and ob.cloudmatrix.is_cloud]
 
@@ -245,6 +280,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
                        matrix=src.matrix_world.copy())
     for n in names:
         common.invisible_in_render(bpy.data.objects[n])
+    shadowing_lights(scene)
     configure_cycles(scene, spp // 2, 1)
     half_a, ta = render_rgba(scene, out / "cycles_half_a.exr")
     configure_cycles(scene, spp // 2, 2)
@@ -253,6 +289,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     configure_cycles(scene, fast_spp, 3)
     fast, tf = render_rgba(scene, out / f"cycles_{fast_spp}.exr")
 
+    white = white_radiance(scene)
     pngs = {k: to_png(scene, img, sky, out / f"{k}.png") for k, img in
             (("cycles_converged", ref), ("cloudmatrix", cm_rgba), (f"cycles_{fast_spp}", fast),
              ("cycles_half_a", half_a), ("cycles_half_b", half_b))}
@@ -267,7 +304,9 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     res = {
         "blend": str(blend), "frame": scene.frame_current, "size": list(size),
         "medium": medium, "voxel": voxel, "metaballs": n_metaballs, "albedo": albedo, "g": g,
-        "sky": sky.tolist(),
+        "sky": sky.tolist(), "shadowed_lights": True,
+        "white_radiance": white, "radiance_cloudmatrix": mean_radiance(cm_rgba),
+        "radiance_cycles": mean_radiance(ref),
         "flip_cloudmatrix": float(fl_cm), f"flip_cycles_{fast_spp}": float(fl_fast),
         "flip_halves": float(fl_halves),
         "block_cloudmatrix": refscene.block_error(cm_rgba, ref),

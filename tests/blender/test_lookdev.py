@@ -25,3 +25,15 @@ def test_lookdev_medium_lines_up_with_the_billboards(ext, tmp_path):
     saved = json.loads((tmp_path / "ld" / "lookdev.json").read_text())
     assert saved["metaballs"] == res["metaballs"] > 50
     assert (tmp_path / "ld" / "side_by_side.png").stat().st_size > 1000
+
+
+def test_lookdev_cycles_cloud_is_no_brighter_than_a_white_surface(ext, tmp_path):
+    """Energy: a cloud of albedo < 1, lit by the sun from the side and above, is on average no
+    brighter than a white Lambertian surface facing that sun (E / pi). Catches the samples' lights
+    (``use_shadow`` off, for EEVEE) handed to Cycles as they are: a light without shadows is not
+    attenuated by the medium, so the whole cloud gets the full sun and renders several times too
+    bright (the demo: 2.3x E / pi on average, 16x at its peak)."""
+    blend = cumulus.build(tmp_path / "scene", quick=True)
+    res = lookdev.lookdev(blend, tmp_path / "ld", size=(48, 36), spp=4, fast_spp=2)
+    assert res["white_radiance"] > 0.0 and res["shadowed_lights"]
+    assert 0.05 < res["radiance_cycles"] / res["white_radiance"] < 1.0, res
