@@ -14,7 +14,7 @@ For the scene at one frame:
    cloud's density reference (what an artist's volume looks like; includes the fill's blur).
 3. Cycles renders that volume with the same optics: Principled Volume with density = extinction
    per unit, colour = albedo, anisotropy = the cloud's direct g, 64 volume bounces; same camera,
-   sun and lights; the world a constant colour = the clouds' ambient sky radiance in both
+   sun and lights, their shadows on (the samples' are off, for EEVEE); the world a constant colour = the clouds' ambient sky radiance in both
    renders. "Converged" is two renders of ``--spp``/2 samples with different seeds, averaged;
    their FLIP against each other says how converged. Then Cycles at ``--fast-spp`` samples.
 4. Writes ``OUT/NAME/``: the PNGs (through the file's view transform, over the sky colour), a
@@ -146,13 +146,20 @@ def cloud_metaballs(cloud):
     return cm.Metaballs(p, r, density=dens, albedo=albedo)
 
 
-def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
-    """One VDB with every cloud's Gaussian field; returns (path, albedo, g)."""
+def merged_metaballs(mbs):
+    """One ``cm.Metaballs`` of several clouds' (their densities; the albedo is the medium's)."""
     import cloudmatrix as cm
 
-    mbs = [cloud_metaballs(c) for c in clouds(scene)]
-    mb = cm.Metaballs(np.concatenate([m.centers for m in mbs]), np.concatenate([m.radii for m in mbs]),
-                      density=np.concatenate([m.density for m in mbs]))
+    return cm.Metaballs(np.concatenate([m.centers for m in mbs]),
+                        np.concatenate([m.radii for m in mbs]),
+                        density=np.concatenate([m.density for m in mbs]))
+
+
+def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
+    """One VDB with every cloud's Gaussian field; returns (path, voxel)."""
+    import cloudmatrix as cm
+
+    mb = merged_metaballs([cloud_metaballs(c) for c in clouds(scene)])
     lo = (mb.centers - 1.5 * mb.radii[:, None]).min(0)
     hi = (mb.centers + 1.5 * mb.radii[:, None]).max(0)
     voxel = max(float(np.median(mb.radii)) / 3.0, float(np.prod(hi - lo) / max_voxels) ** (1 / 3))
@@ -330,12 +337,23 @@ def markdown_row(name: str, res: dict) -> str:
             f"{res[f'block_cycles_{f}']['mae_rel']:.3f} | "
             f"{res['coverage']:.3f} / {res['coverage_ref']:.3f} ({res['coverage_iou']:.2f}) | "
             f"{res['time_cloudmatrix_s']:.1f} | {res[f'time_cycles_{f}_s']:.1f} ({speed:.1f}x) | "
-            f"{res['time_cycles_converged_s']:.0f} |")
+            f"{res['time_cycles_converged_s']:.0f} | {res['spp']} | {radiance_cell(res)} |")
+
+
+def radiance_cell(res: dict) -> str:
+    """Mean radiance of CloudMatrix / of Cycles, and Cycles' over a white Lambertian surface's
+    facing the sun ("-" for a run from before these were recorded)."""
+    if "radiance_cycles" not in res:
+        return "-"
+    white = res["white_radiance"]
+    ratio = f" ({res['radiance_cycles'] / white:.2f})" if white > 0 else ""
+    return f"{res['radiance_cloudmatrix']:.2f} / {res['radiance_cycles']:.2f}{ratio}"
 
 
 HEADER = ("| sample | metaballs | FLIP CloudMatrix | FLIP Cycles-16 | FLIP halves | block MAE CM "
           "(bias) | block MAE Cycles-16 | coverage CM / ref (IoU) | CM s | Cycles-16 s (x CM) | "
-          "converged s |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "converged s | spp | radiance CM / Cycles (/ white) |\n"
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 
 def table(out: Path) -> str:
