@@ -13,7 +13,7 @@ For the scene at one frame:
    both renders see the same medium; ``source`` uses each Volume source's own VDB, scaled by the
    cloud's density reference (what an artist's volume looks like; includes the fill's blur).
 3. Cycles renders that volume with the same optics: Principled Volume with density = extinction
-   per unit, colour = albedo, anisotropy = the cloud's direct g, 64 volume bounces; same camera,
+   per unit, colour = the cloud's albedo colour, anisotropy = its direct g, 64 volume bounces; same camera,
    sun and lights, their shadows on (the samples' are off, for EEVEE); the world a constant colour = the clouds' ambient sky radiance in both
    renders. "Converged" is two renders of ``--spp``/2 samples with different seeds, averaged;
    their FLIP against each other says how converged. Then Cycles at ``--fast-spp`` samples.
@@ -167,10 +167,27 @@ def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
     return common.write_vdb(folder / "medium.vdb", values, origin, voxel), voxel
 
 
-def add_medium(scene, vdb_path, albedo, g, density=1.0, matrix=None):
-    """The Cycles medium: the benchmarks' Principled Volume (the same unit mapping)."""
-    return cycles_ref.add_volume_medium(scene, vdb_path, "Lookdev Medium", albedo=albedo, g=g,
-                                        density=density, matrix=matrix)
+def add_medium(scene, vdb_path, color, g, density=1.0, matrix=None):
+    """The Cycles medium: the benchmarks' Principled Volume (the same unit mapping), its Color the
+    cloud's scattering albedo ``color`` (RGB, or one grey value)."""
+    ob = cycles_ref.add_volume_medium(scene, vdb_path, "Lookdev Medium", albedo=1.0, g=g,
+                                      density=density, matrix=matrix)
+    rgb = np.broadcast_to(np.asarray(color, dtype=float), (3,))
+    principled = ob.data.materials[0].node_tree.nodes["Principled Volume"]
+    principled.inputs["Color"].default_value = (*rgb.tolist(), 1.0)
+    return ob
+
+
+def cycles_optics(cloud) -> tuple[np.ndarray, float]:
+    """(albedo colour RGB, HG g) of ``cloud`` as its first pass and shader use them: the add-on's
+    grey albedo x tint (its Color, or its source material's optics; Albedo for a cloud saved
+    before Color) and the direct lobe's g. The cloud's Albedo property alone is wrong for a cloud
+    with Color: a sample's Color 0.9 rendered in Cycles at the default Albedo 0.99."""
+    lighting = sys.modules[common.EXT_MODULE].blender.lighting
+    props = cloud.cloudmatrix
+    rgb = lighting.cloud_albedo(props) * np.asarray(lighting.cloud_tint(props), dtype=float)
+    g = lighting.phase_settings(props)["direct_g"] if props.phase_model == "SPLIT" else 0.0
+    return rgb, float(g)
 
 
 def source_media(scene):
@@ -265,8 +282,8 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     names = [c.name for c in clouds(scene)]
     if not names:
         raise SystemExit(f"{blend}: no CloudMatrix cloud in scene '{scene.name}'")
-    g = float(clouds(scene)[0].cloudmatrix.direct_g)
-    albedo = float(clouds(scene)[0].cloudmatrix.albedo)
+    color, g = cycles_optics(clouds(scene)[0])  # one medium: the first cloud's optics
+    albedo = float(luminance(color))
 
     # CloudMatrix (EEVEE): first pass from the handler's stats, then the render
     stats = ext.blender.lighting.STATS
@@ -279,11 +296,11 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     # the medium for Cycles
     if medium == "cloud":
         vdb, voxel = medium_from_clouds(scene, out)
-        add_medium(scene, vdb, albedo, g)
+        add_medium(scene, vdb, color, g)
     else:
         voxel = None
         for src, scale in source_media(scene):
-            add_medium(scene, bpy.path.abspath(src.data.filepath), albedo, g, density=scale,
+            add_medium(scene, bpy.path.abspath(src.data.filepath), color, g, density=scale,
                        matrix=src.matrix_world.copy())
     for n in names:
         common.invisible_in_render(bpy.data.objects[n])
@@ -310,7 +327,8 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
                  out / "side_by_side.png")
     res = {
         "blend": str(blend), "frame": scene.frame_current, "size": list(size),
-        "medium": medium, "voxel": voxel, "metaballs": n_metaballs, "albedo": albedo, "g": g,
+        "medium": medium, "voxel": voxel, "metaballs": n_metaballs, "albedo": albedo,
+        "color": color.tolist(), "g": g,
         "sky": sky.tolist(), "shadowed_lights": True,
         "white_radiance": white, "radiance_cloudmatrix": mean_radiance(cm_rgba),
         "radiance_cycles": mean_radiance(ref),

@@ -91,10 +91,10 @@ def measure(blend: Path, out: Path, spp: int) -> dict:
     eevee, _ = ld.render_rgba(scene, out / "cloudmatrix.exr")
     res["radiance_cloudmatrix"] = ld.mean_radiance(eevee)
     clouds = ld.clouds(scene)
-    cloud = clouds[0].cloudmatrix
+    color, g = ld.cycles_optics(clouds[0])
     mbs = [ld.cloud_metaballs(c) for c in clouds]
     vdb, voxel = ld.medium_from_clouds(scene, out)
-    medium = ld.add_medium(scene, vdb, float(cloud.albedo), float(cloud.direct_g))
+    medium = ld.add_medium(scene, vdb, color, g)
     for c in clouds:
         common.invisible_in_render(c)
     lights = [ob for ob in scene.objects if ob.type == "LIGHT"]
@@ -128,7 +128,7 @@ def measure(blend: Path, out: Path, spp: int) -> dict:
         v = voxel / div
         values, grid_origin = cm.shapes.splat(mb, v)
         ob = ld.add_medium(scene, common.write_vdb(out / f"medium_{div}.vdb", values, grid_origin, v),
-                           float(cloud.albedo), float(cloud.direct_g))
+                           color, g)
         ld.configure_cycles(scene, 64, 1)
         scene.cycles.max_bounces = scene.cycles.volume_bounces = 0
         img, _ = ld.render_rgba(scene, out / f"alpha_{div}.exr")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from sample_scenes import cumulus
@@ -37,3 +38,18 @@ def test_lookdev_cycles_cloud_is_no_brighter_than_a_white_surface(ext, tmp_path)
     res = lookdev.lookdev(blend, tmp_path / "ld", size=(48, 36), spp=4, fast_spp=2)
     assert res["white_radiance"] > 0.0 and res["shadowed_lights"]
     assert 0.05 < res["radiance_cycles"] / res["white_radiance"] < 1.0, res
+
+
+def test_lookdev_cycles_medium_has_the_clouds_albedo(ext, tmp_path):
+    """The Cycles medium scatters with the cloud's albedo as its first pass uses it (its Color),
+    not the Albedo property a cloud with Color no longer reads. Catches the weak-light sample
+    (Color 0.9, Albedo left at 0.99) rendered in Cycles at albedo 0.99: a dense cloud's multiple
+    scattering is then several times brighter than the cloud CloudMatrix lights."""
+    from sample_scenes import weak_light
+
+    lookdev.bpy.ops.wm.open_mainfile(filepath=str(weak_light.build(tmp_path / "scene", quick=True)))
+    cloud = lookdev.clouds(lookdev.bpy.context.scene)[0]
+    assert abs(cloud.cloudmatrix.albedo - 0.9) > 0.05  # what the old code handed Cycles
+    color, g = lookdev.cycles_optics(cloud)
+    np.testing.assert_allclose(color, 0.9, atol=1e-6)
+    assert g == pytest.approx(cloud.cloudmatrix.direct_g)
