@@ -117,6 +117,25 @@ def mean_radiance(rgba) -> float:
     return float(luminance(rgba[..., :3])[mask].mean()) if mask.any() else 0.0
 
 
+ALPHA_BANDS = ((0.2, 0.6), (0.6, 0.9), (0.97, 1.01))  # thin rim, edge, inside
+
+
+def radiance_by_alpha(rgba, ref) -> list[dict]:
+    """Mean radiance per unit opacity (luminance / alpha, linear) of ``rgba`` and of ``ref`` in
+    the pixels of each of ``ALPHA_BANDS`` of the reference's alpha: a rim too bright or too dark
+    against the inside shows here."""
+    out = []
+    for lo, hi in ALPHA_BANDS:
+        mask = (ref[..., 3] >= lo) & (ref[..., 3] < hi) & (rgba[..., 3] > 0.05)
+        if not mask.any():
+            continue
+        own = (luminance(rgba[..., :3]) / np.maximum(rgba[..., 3], 1e-3))[mask].mean()
+        truth = (luminance(ref[..., :3]) / np.maximum(ref[..., 3], 1e-3))[mask].mean()
+        out.append({"alpha": [lo, hi], "pixels": int(mask.sum()), "radiance": float(own),
+                    "radiance_ref": float(truth)})
+    return out
+
+
 def clouds(scene) -> list:
     return [ob for ob in scene.objects if ob.type == "MESH" and ob.cloudmatrix.is_cloud]
 
@@ -331,7 +350,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
         "color": color.tolist(), "g": g,
         "sky": sky.tolist(), "shadowed_lights": True,
         "white_radiance": white, "radiance_cloudmatrix": mean_radiance(cm_rgba),
-        "radiance_cycles": mean_radiance(ref),
+        "radiance_cycles": mean_radiance(ref), "radiance_by_alpha": radiance_by_alpha(cm_rgba, ref),
         "flip_cloudmatrix": float(fl_cm), f"flip_cycles_{fast_spp}": float(fl_fast),
         "flip_halves": float(fl_halves),
         "block_cloudmatrix": refscene.block_error(cm_rgba, ref),
