@@ -13,8 +13,8 @@ For the scene at one frame:
    both renders see the same medium; ``source`` uses each Volume source's own VDB, scaled by the
    cloud's density reference (what an artist's volume looks like; includes the fill's blur).
 3. Cycles renders that volume with the same optics: Principled Volume with density = extinction
-   per unit, colour = albedo, anisotropy = the cloud's direct g, 64 volume bounces; same camera,
-   sun and lights; the world a constant colour = the clouds' ambient sky radiance in both
+   per unit, colour = the cloud's albedo colour, anisotropy = its direct g, 64 volume bounces; same camera,
+   sun and lights, their shadows on (the samples' are off, for EEVEE); the world a constant colour = the clouds' ambient sky radiance in both
    renders. "Converged" is two renders of ``--spp``/2 samples with different seeds, averaged;
    their FLIP against each other says how converged. Then Cycles at ``--fast-spp`` samples.
 4. Writes ``OUT/NAME/``: the PNGs (through the file's view transform, over the sky colour), a
@@ -82,6 +82,60 @@ def constant_world(scene, rgb) -> None:
     scene.world = world
 
 
+def shadowing_lights(scene) -> list:
+    """Turn shadows on for every light, for Cycles; returns the lights. The samples' lights have
+    ``use_shadow`` off (EEVEE: billboards need no shadow maps), and a Cycles light without shadows
+    is not attenuated by the medium either: every point deep in the cloud then gets the full sun
+    (the demo rendered 2.3x a white Lambertian surface's radiance, peaks 16x)."""
+    lights = [ob for ob in scene.objects if ob.type == "LIGHT"]
+    for ob in lights:
+        ob.data.use_shadow = True
+    return lights
+
+
+def white_radiance(scene) -> float:
+    """Luminance of a white Lambertian surface facing each sun, summed over the suns that light
+    the render: E / pi each (Cycles' sun strength is irradiance, W/m^2). A dense cloud of albedo
+    < 1 seen from the side or with the sun at the back is no brighter than this on average; its
+    silver lining (looking towards the sun) can be. 0 when there is no sun."""
+    total = 0.0
+    for ob in scene.objects:
+        if ob.type == "LIGHT" and ob.data.type == "SUN" and not ob.hide_render:
+            total += float(ob.data.energy) * luminance(np.asarray(ob.data.color, float)) / math.pi
+    return total
+
+
+def luminance(rgb) -> np.ndarray:
+    """Rec. 709 luminance of linear RGB (the last axis)."""
+    rgb = np.asarray(rgb)
+    return 0.2126 * rgb[..., 0] + 0.7152 * rgb[..., 1] + 0.0722 * rgb[..., 2]
+
+
+def mean_radiance(rgba) -> float:
+    """Mean luminance of the cloud's pixels (alpha >= 0.5), linear; 0 without any."""
+    mask = rgba[..., 3] >= 0.5
+    return float(luminance(rgba[..., :3])[mask].mean()) if mask.any() else 0.0
+
+
+ALPHA_BANDS = ((0.2, 0.6), (0.6, 0.9), (0.97, 1.01))  # thin rim, edge, inside
+
+
+def radiance_by_alpha(rgba, ref) -> list[dict]:
+    """Mean radiance per unit opacity (luminance / alpha, linear) of ``rgba`` and of ``ref`` in
+    the pixels of each of ``ALPHA_BANDS`` of the reference's alpha: a rim too bright or too dark
+    against the inside shows here."""
+    out = []
+    for lo, hi in ALPHA_BANDS:
+        mask = (ref[..., 3] >= lo) & (ref[..., 3] < hi) & (rgba[..., 3] > 0.05)
+        if not mask.any():
+            continue
+        own = (luminance(rgba[..., :3]) / np.maximum(rgba[..., 3], 1e-3))[mask].mean()
+        truth = (luminance(ref[..., :3]) / np.maximum(ref[..., 3], 1e-3))[mask].mean()
+        out.append({"alpha": [lo, hi], "pixels": int(mask.sum()), "radiance": float(own),
+                    "radiance_ref": float(truth)})
+    return out
+
+
 def clouds(scene) -> list:
     return [ob for ob in scene.objects if ob.type == "MESH" and ob.cloudmatrix.is_cloud]
 
@@ -111,13 +165,20 @@ def cloud_metaballs(cloud):
     return cm.Metaballs(p, r, density=dens, albedo=albedo)
 
 
-def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
-    """One VDB with every cloud's Gaussian field; returns (path, albedo, g)."""
+def merged_metaballs(mbs):
+    """One ``cm.Metaballs`` of several clouds' (their densities; the albedo is the medium's)."""
     import cloudmatrix as cm
 
-    mbs = [cloud_metaballs(c) for c in clouds(scene)]
-    mb = cm.Metaballs(np.concatenate([m.centers for m in mbs]), np.concatenate([m.radii for m in mbs]),
-                      density=np.concatenate([m.density for m in mbs]))
+    return cm.Metaballs(np.concatenate([m.centers for m in mbs]),
+                        np.concatenate([m.radii for m in mbs]),
+                        density=np.concatenate([m.density for m in mbs]))
+
+
+def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
+    """One VDB with every cloud's Gaussian field; returns (path, voxel)."""
+    import cloudmatrix as cm
+
+    mb = merged_metaballs([cloud_metaballs(c) for c in clouds(scene)])
     lo = (mb.centers - 1.5 * mb.radii[:, None]).min(0)
     hi = (mb.centers + 1.5 * mb.radii[:, None]).max(0)
     voxel = max(float(np.median(mb.radii)) / 3.0, float(np.prod(hi - lo) / max_voxels) ** (1 / 3))
@@ -125,10 +186,27 @@ def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
     return common.write_vdb(folder / "medium.vdb", values, origin, voxel), voxel
 
 
-def add_medium(scene, vdb_path, albedo, g, density=1.0, matrix=None):
-    """The Cycles medium: the benchmarks' Principled Volume (the same unit mapping)."""
-    return cycles_ref.add_volume_medium(scene, vdb_path, "Lookdev Medium", albedo=albedo, g=g,
-                                        density=density, matrix=matrix)
+def add_medium(scene, vdb_path, color, g, density=1.0, matrix=None):
+    """The Cycles medium: the benchmarks' Principled Volume (the same unit mapping), its Color the
+    cloud's scattering albedo ``color`` (RGB, or one grey value)."""
+    ob = cycles_ref.add_volume_medium(scene, vdb_path, "Lookdev Medium", albedo=1.0, g=g,
+                                      density=density, matrix=matrix)
+    rgb = np.broadcast_to(np.asarray(color, dtype=float), (3,))
+    principled = ob.data.materials[0].node_tree.nodes["Principled Volume"]
+    principled.inputs["Color"].default_value = (*rgb.tolist(), 1.0)
+    return ob
+
+
+def cycles_optics(cloud) -> tuple[np.ndarray, float]:
+    """(albedo colour RGB, HG g) of ``cloud`` as its first pass and shader use them: the add-on's
+    grey albedo x tint (its Color, or its source material's optics; Albedo for a cloud saved
+    before Color) and the direct lobe's g. The cloud's Albedo property alone is wrong for a cloud
+    with Color: a sample's Color 0.9 rendered in Cycles at the default Albedo 0.99."""
+    lighting = sys.modules[common.EXT_MODULE].blender.lighting
+    props = cloud.cloudmatrix
+    rgb = lighting.cloud_albedo(props) * np.asarray(lighting.cloud_tint(props), dtype=float)
+    g = lighting.phase_settings(props)["direct_g"] if props.phase_model == "SPLIT" else 0.0
+    return rgb, float(g)
 
 
 def source_media(scene):
@@ -223,8 +301,8 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     names = [c.name for c in clouds(scene)]
     if not names:
         raise SystemExit(f"{blend}: no CloudMatrix cloud in scene '{scene.name}'")
-    g = float(clouds(scene)[0].cloudmatrix.direct_g)
-    albedo = float(clouds(scene)[0].cloudmatrix.albedo)
+    color, g = cycles_optics(clouds(scene)[0])  # one medium: the first cloud's optics
+    albedo = float(luminance(color))
 
     # CloudMatrix (EEVEE): first pass from the handler's stats, then the render
     stats = ext.blender.lighting.STATS
@@ -237,14 +315,15 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     # the medium for Cycles
     if medium == "cloud":
         vdb, voxel = medium_from_clouds(scene, out)
-        add_medium(scene, vdb, albedo, g)
+        add_medium(scene, vdb, color, g)
     else:
         voxel = None
         for src, scale in source_media(scene):
-            add_medium(scene, bpy.path.abspath(src.data.filepath), albedo, g, density=scale,
+            add_medium(scene, bpy.path.abspath(src.data.filepath), color, g, density=scale,
                        matrix=src.matrix_world.copy())
     for n in names:
         common.invisible_in_render(bpy.data.objects[n])
+    shadowing_lights(scene)
     configure_cycles(scene, spp // 2, 1)
     half_a, ta = render_rgba(scene, out / "cycles_half_a.exr")
     configure_cycles(scene, spp // 2, 2)
@@ -253,6 +332,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     configure_cycles(scene, fast_spp, 3)
     fast, tf = render_rgba(scene, out / f"cycles_{fast_spp}.exr")
 
+    white = white_radiance(scene)
     pngs = {k: to_png(scene, img, sky, out / f"{k}.png") for k, img in
             (("cycles_converged", ref), ("cloudmatrix", cm_rgba), (f"cycles_{fast_spp}", fast),
              ("cycles_half_a", half_a), ("cycles_half_b", half_b))}
@@ -266,8 +346,11 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
                  out / "side_by_side.png")
     res = {
         "blend": str(blend), "frame": scene.frame_current, "size": list(size),
-        "medium": medium, "voxel": voxel, "metaballs": n_metaballs, "albedo": albedo, "g": g,
-        "sky": sky.tolist(),
+        "medium": medium, "voxel": voxel, "metaballs": n_metaballs, "albedo": albedo,
+        "color": color.tolist(), "g": g,
+        "sky": sky.tolist(), "shadowed_lights": True,
+        "white_radiance": white, "radiance_cloudmatrix": mean_radiance(cm_rgba),
+        "radiance_cycles": mean_radiance(ref), "radiance_by_alpha": radiance_by_alpha(cm_rgba, ref),
         "flip_cloudmatrix": float(fl_cm), f"flip_cycles_{fast_spp}": float(fl_fast),
         "flip_halves": float(fl_halves),
         "block_cloudmatrix": refscene.block_error(cm_rgba, ref),
@@ -291,12 +374,23 @@ def markdown_row(name: str, res: dict) -> str:
             f"{res[f'block_cycles_{f}']['mae_rel']:.3f} | "
             f"{res['coverage']:.3f} / {res['coverage_ref']:.3f} ({res['coverage_iou']:.2f}) | "
             f"{res['time_cloudmatrix_s']:.1f} | {res[f'time_cycles_{f}_s']:.1f} ({speed:.1f}x) | "
-            f"{res['time_cycles_converged_s']:.0f} |")
+            f"{res['time_cycles_converged_s']:.0f} | {res['spp']} | {radiance_cell(res)} |")
+
+
+def radiance_cell(res: dict) -> str:
+    """Mean radiance of CloudMatrix / of Cycles, and Cycles' over a white Lambertian surface's
+    facing the sun ("-" for a run from before these were recorded)."""
+    if "radiance_cycles" not in res:
+        return "-"
+    white = res["white_radiance"]
+    ratio = f" ({res['radiance_cycles'] / white:.2f})" if white > 0 else ""
+    return f"{res['radiance_cloudmatrix']:.2f} / {res['radiance_cycles']:.2f}{ratio}"
 
 
 HEADER = ("| sample | metaballs | FLIP CloudMatrix | FLIP Cycles-16 | FLIP halves | block MAE CM "
           "(bias) | block MAE Cycles-16 | coverage CM / ref (IoU) | CM s | Cycles-16 s (x CM) | "
-          "converged s |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "converged s | spp | radiance CM / Cycles (/ white) |\n"
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 
 def table(out: Path) -> str:
