@@ -845,7 +845,7 @@ def _not_reached(figures):
 
 
 @pytest.mark.parametrize("kind", [
-    pytest.param("volume", marks=_not_reached("coverage -5.1 %, brightness -4.8 %")),
+    pytest.param("volume", marks=_not_reached("coverage -4.9 %, brightness -3.9 %")),
     pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -4.9 %")),
     pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -1.0 %")),
 ])
@@ -856,9 +856,10 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     in the picture the mesh and the particles passed on the opaque sphere and emitter cube
     (brightness 0.0288 and 0.0258, the cloud alone 0.0085 and 0.0082). With first_pass's
     detail fix shipped (exact_mass, own_layer, the own layer as the matrix shows it;
-    docs/algorithm.md) brightness volume -4.8 %, mesh -4.9 %, particles -1.0 % (before it
-    -10.1 %, -13.1 %, -9.8 %); coverage unchanged, -5.1 %, +1.0 %, -3.7 % (the fills' side: the
-    fill's edge at the shipped 0.85 width, the particles' radius rule); total optical mass
+    docs/algorithm.md) and the fill's boundary blocks moved in (docs/sources.md): brightness
+    volume -3.9 %, mesh -4.9 %, particles -1.0 % (before both -10.1 %, -13.1 %, -9.8 %);
+    coverage -4.9 %, +1.0 %, -3.7 % (the fills' side: the volume's edge, the particles' radius
+    rule); total optical mass
     +0.0 %, +1.3 %, +0.0 %. All three still fail (the marks, strict, so a fix shows)."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
