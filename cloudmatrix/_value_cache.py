@@ -1,6 +1,7 @@
 """A few per-cloud results kept between relights, keyed by the values of the arrays (and
 scalars) they were made from, never by object identity: an array changed in place is a new
-cloud. The oldest entry goes first. Used by the light gradients' geometry, the own layer's
+cloud. The entry used longest ago goes first (a scene's clouds relit in turn each keep theirs).
+Used by the light gradients' geometry, the own layer's
 pairs and the fixed sky."""
 
 from __future__ import annotations
@@ -28,14 +29,23 @@ class ValueCache:
         ``scalars``, or None."""
         with self._lock:
             entries = list(self._entries)
-        for kept_arrays, kept_scalars, value in entries:
+        for entry in entries:
+            kept_arrays, kept_scalars, value = entry
             if kept_scalars == tuple(scalars) and all(
                     np.array_equal(a, b) for a, b in zip(kept_arrays, arrays, strict=True)):
+                self._touch(entry)
                 return value
         return None
 
+    def _touch(self, entry) -> None:
+        with self._lock:  # by identity: entries hold arrays, whose == is elementwise
+            at = [i for i, kept in enumerate(self._entries) if kept is entry]
+            if at:  # (another thread may have dropped it)
+                self._entries.append(self._entries.pop(at[0]))
+
     def put(self, arrays, scalars, value) -> None:
-        """Keep ``value`` under copies of ``arrays`` and ``scalars``, dropping the oldest."""
+        """Keep ``value`` under copies of ``arrays`` and ``scalars``, dropping the entry used
+        longest ago."""
         entry = (tuple(np.array(a, copy=True) for a in arrays), tuple(scalars), value)
         with self._lock:
             while len(self._entries) >= self.kept:

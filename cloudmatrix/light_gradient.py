@@ -213,7 +213,7 @@ def _apply_loop(y, start, nbr, coef, out):
 
 #: The fit geometry of the last clouds (:func:`_geometry`): a relight of the same metaballs
 #: only changes the light, so only the last, cheap loop runs again.
-_GEOMETRY = ValueCache(kept=2)
+_GEOMETRY = ValueCache(kept=4)  # as the fixed sky and the own layer's pairs keep
 
 
 def _geometry(centers, radii):

@@ -219,18 +219,30 @@ def _pairs_compiled(loop, centers, radii):
     return order[src[:p]], order[dst[:p]]
 
 
-#: The pairs of the last clouds: a relight of the same metaballs only changes the light.
-_PAIRS = ValueCache(kept=2)
+#: The pairs of the last clouds: a relight of the same metaballs only changes the light. Four,
+#: as the fixed sky keeps: a scene's clouds relit in turn (the live handler) each keep theirs.
+_PAIRS = ValueCache(kept=4)
+_PAIRS_LOCK = threading.Lock()
 
 
 def pairs(centers, radii):
     """Every pair that counts, sorted by reader, from the cache when the same centres and radii
     were seen before: (writer j, reader i, c_i - c_j, sigma_j^2 / w^2, 1 / (2 w^2), 1 / (sigma_j
     sqrt 2), where each reader's pairs start (N + 1)), w^2 = sigma_j^2 + sigma_i^2 (the first
-    times the fade near the pair's reach)."""
+    times the fade near the pair's reach). One search at a time: the fixed sky's worker thread
+    and the caller's ask for the same cloud's pairs at once on a cold frame (searching twice, they
+    cost twice, and their two entries evicted the cache's other clouds)."""
     found = _PAIRS.get((centers, radii))
-    if found is not None:
-        return found
+    if found is None:
+        with _PAIRS_LOCK:
+            found = _PAIRS.get((centers, radii))  # the other thread may have found them
+            if found is None:
+                found = _searched_pairs(centers, radii)
+                _PAIRS.put((centers, radii), (), found)
+    return found
+
+
+def _searched_pairs(centers, radii):
     n = len(centers)
     loop = kernels.compiled(_pairs_loop)
     if loop is None:
@@ -245,9 +257,7 @@ def pairs(centers, radii):
         src_by_reader, start = np.empty_like(src), np.zeros(n + 1, np.int64)
         kernels.compiled(_by_reader_loop)(src, dst, n, src_by_reader, start)
         src, dst = src_by_reader, np.repeat(np.arange(n), np.diff(start))
-    found = (src.astype(np.int32), dst, *_pair_terms(centers, radii, src, dst), start)
-    _PAIRS.put((centers, radii), (), found)
-    return found
+    return (src.astype(np.int32), dst, *_pair_terms(centers, radii, src, dst), start)
 
 
 # Per pair, j the writer and i the reader, a = (c_i - c_j) . the light's axis (how much nearer
