@@ -83,18 +83,10 @@ def capture():
 def converted(scene, source, seen):
     assert bpy.ops.cloudmatrix.convert(source=source.name) == {"FINISHED"}
     cloud = bpy.data.objects[f"{source.name} Cloud"]
-    me = cloud.data
-    n = len(me.vertices)
-    co = np.zeros(n * 3, np.float32)
-    me.vertices.foreach_get("co", co)
-    m = np.array(cloud.matrix_world)
-    centres = co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-    radius, tau = (np.zeros(n, np.float32) for _ in range(2))
-    me.attributes["cm_radius"].data.foreach_get("value", radius)
-    me.attributes["cm_tau"].data.foreach_get("value", tau)
+    centres, radius, tau = svc.cloud_points(cloud)
     args = seen[-1]
     ijk, value, side, _k = args.pop("out")
-    affine = np.linalg.lstsq(np.c_[ijk, np.ones(n)], centres, rcond=None)[0]
+    affine = np.linalg.lstsq(np.c_[ijk, np.ones(len(centres))], centres, rcond=None)[0]
     vox = float(np.linalg.norm(affine[:3], axis=1).mean())
     r0 = float(np.median(radius / side))  # radius per side (world)
     c = float(np.median(tau / (value * side)))  # column depth through the centre per value x side

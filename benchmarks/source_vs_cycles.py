@@ -205,13 +205,8 @@ def compare(scene, source, cloud, size, samples, eevee_samples, work: Path, case
     return out
 
 
-def core_alpha(scene, cloud, size) -> dict:
-    """Coverage and summed alpha of the cloud's own attributes (positions, cm_radius, cm_tau)
-    composited by the core (``cm.composite``) at the scene camera: what EEVEE should draw."""
-    from types import SimpleNamespace
-
-    import cloudmatrix as cm
-
+def cloud_points(cloud):
+    """The cloud's metaballs as it stores them: world centres, ``cm_radius``, ``cm_tau``."""
     me = cloud.data
     n = len(me.vertices)
     co = np.zeros(n * 3, np.float32)
@@ -221,6 +216,17 @@ def core_alpha(scene, cloud, size) -> dict:
     radius, tau = (np.zeros(n, np.float32) for _ in range(2))
     me.attributes["cm_radius"].data.foreach_get("value", radius)
     me.attributes["cm_tau"].data.foreach_get("value", tau)
+    return centres, radius, tau
+
+
+def core_alpha(scene, cloud, size) -> dict:
+    """Coverage and summed alpha of the cloud's own attributes (positions, cm_radius, cm_tau)
+    composited by the core (``cm.composite``) at the scene camera: what EEVEE should draw."""
+    from types import SimpleNamespace
+
+    import cloudmatrix as cm
+
+    centres, radius, tau = cloud_points(cloud)
     r = radius.astype(np.float64)
     mb = cm.Metaballs(centres, r, density=tau / (0.5 * r * np.sqrt(2.0 * np.pi)))
     cam_ob = scene.camera
@@ -229,7 +235,7 @@ def core_alpha(scene, cloud, size) -> dict:
     fov = np.degrees(2.0 * np.arctan(0.5 * cam_ob.data.sensor_width / cam_ob.data.lens))
     cam = cm.Camera(pos, pos - cam_m[:3, 2], up=cam_m[:3, 1], fov_deg=fov, width=size[0],
                     height=size[1])
-    zeros = np.zeros((n, 3))
+    zeros = np.zeros((len(centres), 3))
     img = cm.composite(mb, SimpleNamespace(intensity=zeros), cam, colours=zeros, gradients=zeros)
     return {"coverage": float((img[..., 3] > 0.05).mean()), "alpha_sum": float(img[..., 3].sum())}
 
