@@ -38,9 +38,8 @@ from . import ms_candidates as mc
 from . import ms_features as mf
 from .refs import scene
 
-OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
-                    if (i, j, k) != (0, 0, 0)], np.int64)
-DIRS = OFFSETS / np.linalg.norm(OFFSETS, axis=1)[:, None]
+OFFSETS = multiple_scattering.OFFSETS  # the core's 26 lattice directions
+DIRS = multiple_scattering.DIRECTIONS
 
 
 def solid_angles(n=400_000, seed=1) -> np.ndarray:
@@ -146,69 +145,27 @@ def solve(sig_t, sig_s, sun_source, h, g_prime, iterations, radiance=None):
     return rad
 
 
-def _fast_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, eye, mom, l_eye,
-               buf_l, buf_s):
-    """The same source iteration as :func:`solve` in one compiled loop: trans[d] the cells'
-    upwind-step transmittance, alb = sigma_s' / sigma_t', qs = the first scattering's emission
-    per unit extinction and sr before its phase p_sun[d]; mom (4, ...) gets the fluence and
-    flux of the last iteration, l_eye the radiance along lattice direction ``eye``."""
-    nd = offsets.shape[0]
-    nx, ny, nz = alb.shape
-    inv4pi = 1.0 / (4.0 * math.pi)
-    old = np.zeros_like(mom)
-    for it in range(iterations):
-        old[:] = mom
-        mom[:] = 0.0
-        for d in range(nd):
-            ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
-            wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
-            ps, om = p_sun[d], omega[d]
-            for a in range(nx):
-                x = a if ox >= 0 else nx - 1 - a
-                ux = x - ox
-                for b in range(ny):
-                    y = b if oy >= 0 else ny - 1 - b
-                    uy = y - oy
-                    for c in range(nz):
-                        z = c if oz >= 0 else nz - 1 - c
-                        uz = z - oz
-                        sc = (old[0, x, y, z] + g3 * (wx * old[1, x, y, z] + wy * old[2, x, y, z]
-                                                     + wz * old[3, x, y, z])) * inv4pi
-                        s1 = alb[x, y, z] * sc + qs[x, y, z] * ps
-                        if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
-                            l0, s0 = buf_l[ux, uy, uz], buf_s[ux, uy, uz]
-                        else:
-                            l0, s0 = 0.0, s1
-                        t = trans[d, x, y, z]
-                        lv = l0 * t + 0.5 * (s0 + s1) * (1.0 - t)
-                        buf_l[x, y, z] = lv
-                        buf_s[x, y, z] = s1
-                        mom[0, x, y, z] += om * lv
-                        mom[1, x, y, z] += om * wx * lv
-                        mom[2, x, y, z] += om * wy * lv
-                        mom[3, x, y, z] += om * wz * lv
-            if d == eye and it == iterations - 1:
-                l_eye[:] = buf_l
-    return mom
-
-
 def solve_fast(sig_t, sig_s, sun_emission, p_sun, h, g_prime, iterations, eye):
     """(fluence, flux (3, ...), radiance along lattice direction ``eye``) of :func:`solve`'s
-    problem; sun_emission x p_sun[d] is its sun_source."""
+    problem by the core's compiled source iteration (``multiple_scattering._iterate_loop``);
+    sun_emission x p_sun[d] is its sun_source. The radiance along ``eye`` is that direction's
+    sweep of the last iteration, run once more on its own."""
     safe = np.maximum(sig_t, 1e-9)
-    trans = np.empty((len(DIRS),) + sig_t.shape)
-    lengths = h * np.linalg.norm(OFFSETS, axis=1)
-    n = np.array(sig_t.shape)
-    for d, o in enumerate(OFFSETS):
-        idx = np.indices(sig_t.shape) - o[:, None, None, None]
-        inside = np.all((idx >= 0) & (idx < n[:, None, None, None]), 0)
-        up = np.where(inside, sig_t[tuple(np.clip(idx[a], 0, n[a] - 1) for a in range(3))], sig_t)
-        trans[d] = np.exp(-0.5 * (up + sig_t) * lengths[d])
+    trans = multiple_scattering._step_transmittance(sig_t, h)
+    loop = _loop(multiple_scattering._iterate_loop)
     mom = np.zeros((4,) + sig_t.shape)
+
+    def iterate(moments, directions, count, radiance):
+        loop(trans[directions], sig_s / safe, sun_emission / safe, p_sun[directions],
+             DIRS[directions], OMEGA[directions], OFFSETS[directions], 3.0 * g_prime, count,
+             moments, radiance, np.zeros(sig_t.shape))
+
+    every = np.arange(len(DIRS))
+    if iterations > 1:
+        iterate(mom, every, iterations - 1, np.zeros(sig_t.shape))
     l_eye = np.zeros(sig_t.shape)
-    _loop(_fast_loop)(trans, sig_s / safe, sun_emission / safe, p_sun, DIRS, OMEGA, OFFSETS,
-                      3.0 * g_prime, iterations, eye, mom, l_eye, np.zeros(sig_t.shape),
-                      np.zeros(sig_t.shape))
+    iterate(mom.copy(), np.array([eye]), 1, l_eye)
+    iterate(mom, every, 1, np.zeros(sig_t.shape))
     return mom[0], mom[1:], l_eye
 
 
