@@ -406,10 +406,10 @@ class _Optics:
             return 1.0, 1.0
         h = layout.soft_depth if soft_depth is None else soft_depth
         key = (id(layout), h)
+        if reverse and key in self._back:  # found with the forward sweep's, already as shown
+            return self._factors(layout, self._back.pop(key)[1])
         shown = footprint_overlap(layout)
-        if reverse and key in self._back:
-            hidden = self._back.pop(key)[1]
-        elif reverse:
+        if reverse:
             hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, -np.asarray(axis), h,
                                   overlap=shown)
         elif self.sky_soft_depth is not None and np.ndim(axis) == 1:  # both ways in one pass
