@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 import threading
+from typing import NamedTuple
 
 import numpy as np
 
@@ -53,103 +54,126 @@ _ERF_P = 0.3275911
 _ERF_A = (0.254829592, -0.284496736, 1.421413741, -1.453152027, 1.061405429)
 
 
-def _pairs_loop(centers, radii, ijk, dims, cell, first, limit, s0, p0, src, dst):
-    """Pairs (writer, reader) with |c_i - c_j|^2 < limit^2 (r_i^2 + r_j^2), in positions of the
-    cell-sorted arrays, from metaball ``s0`` on, written from ``p0``: each unordered pair is
-    found once, by the larger metaball (ties: the lower position), within limit sqrt 2 r of
-    it, and written both ways; only the cells that ball reaches are looked at. Returns (the
-    metaball it stopped at, pairs written): stopped before N where ``src`` is full."""
+def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0, p0, start,
+                       src, offset, amp, inv_wide, inv_width):
+    """Each reader's writers (every j != i with |c_i - c_j|^2 < limit^2 (r_i^2 + r_j^2)) and
+    their terms (:func:`_pair_terms`), all in positions of the cell-sorted arrays, from reader
+    ``s0`` on, written from ``p0``: reader i's pairs are ``start[i]:start[i + 1]``, so they
+    need no sort. The metaballs of one cell share their candidates: those in the cells within
+    limit sqrt(r^2 + r_max^2) of the cell (r its largest radius), gathered once into
+    contiguous scratch, which each of them then scans. Returns the reader it stopped at (N
+    when done; before N where ``src`` is full: that reader again, in longer arrays)."""
+    n = centers.shape[0]
     p = p0
     lim2 = limit * limit
-    for s in range(s0, centers.shape[0]):
-        rs = radii[s]
-        ball2 = 2.0 * lim2 * rs * rs
-        k = int(math.ceil(math.sqrt(ball2) / cell))
-        cx, cy, cz = centers[s, 0], centers[s, 1], centers[s, 2]
-        mark = p
-        for gx in range(ijk[s, 0] - k, ijk[s, 0] + k + 1):
-            ex = max(abs(gx - ijk[s, 0]) - 1, 0) * cell  # the nearest a centre in it can be
-            for gy in range(ijk[s, 1] - k, ijk[s, 1] + k + 1):
-                ey = max(abs(gy - ijk[s, 1]) - 1, 0) * cell
-                left = ball2 - ex * ex - ey * ey
-                if left <= 0.0:
-                    continue
-                kz = min(int(math.ceil(math.sqrt(left) / cell)), k)
-                row = (gx * dims[1] + gy) * dims[2]
-                for c in range(first[row + ijk[s, 2] - kz], first[row + ijk[s, 2] + kz + 1]):
-                    if p + 2 > src.shape[0]:
-                        return s, mark  # s again from its first pair, in a longer array
-                    rc = radii[c]
-                    d0 = centers[c, 0] - cx
-                    d1 = centers[c, 1] - cy
-                    d2 = centers[c, 2] - cz
-                    # c's own search finds it where c is larger (or c is s); written always,
-                    # kept where it counts: no branch to mispredict
-                    keep = (((rc < rs) | ((rc == rs) & (c > s)))
-                            & (d0 * d0 + d1 * d1 + d2 * d2 < lim2 * (rs * rs + rc * rc)))
-                    src[p] = s
-                    dst[p] = c
-                    src[p + 1] = c
-                    dst[p + 1] = s
-                    p += 2 * keep
-    return centers.shape[0], p
+    r_max = radii.max() if n else 0.0
+    sigma2 = (0.5 * radii) ** 2  # per metaball: the writer's terms (the same arithmetic)
+    width = 1.0 / np.sqrt(2.0 * sigma2)
+    cand = np.empty((5, 1024))  # candidates: x, y, z, r^2, sigma^2; then their positions
+    cand_id = np.empty(1024, np.int64)
+    dist2, keep = np.empty(1024), np.empty(1024, np.bool_)  # per candidate, for one reader
+    kept = np.empty(1024, np.int64)
+    s = s0
+    while s < n:
+        end = s + 1  # the readers in s's cell (from s)
+        while end < n and (ijk[end, 0] == ijk[s, 0]) & (ijk[end, 1] == ijk[s, 1]) & (
+                ijk[end, 2] == ijk[s, 2]):
+            end += 1
+        m = _cell_candidates(centers, radii, sigma2, ijk[s], dims, cell, first,
+                             lim2 * (radii[s:end].max() ** 2 + r_max * r_max), cand, cand_id)
+        if m < 0:  # scratch too short
+            cand, cand_id = np.empty((5, -2 * m)), np.empty(-2 * m, np.int64)
+            continue
+        if m > kept.shape[0]:
+            dist2, keep = np.empty(2 * m), np.empty(2 * m, np.bool_)
+            kept = np.empty(2 * m, np.int64)
+        for i in range(s, end):
+            start[i] = p
+            if p + m > src.shape[0]:
+                return i  # i again from its first pair, in longer arrays
+            count = _reader_writers(centers[i], radii[i] * radii[i], lim2, i, cand, cand_id, m,
+                                    dist2, keep, kept)
+            own = (0.5 * radii[i]) ** 2
+            for t in range(count):  # the kept writers' offsets and terms
+                q = kept[t]
+                j = cand_id[q]
+                src[p + t] = j
+                offset[p + t, 0] = centers[i, 0] - cand[0, q]
+                offset[p + t, 1] = centers[i, 1] - cand[1, q]
+                offset[p + t, 2] = centers[i, 2] - cand[2, q]
+                wide2 = cand[4, q] + own
+                reach = limit * 2.0 * np.sqrt(wide2)
+                u = min(max((np.sqrt(dist2[q]) / reach - 1 + taper) / taper, 0.0), 1.0)
+                fade = 1.0 - u * u * (3.0 - 2.0 * u)
+                amp[p + t] = fade * cand[4, q] / wide2
+                inv_wide[p + t] = 0.5 / wide2
+                inv_width[p + t] = width[j]
+            p += count
+        s = end
+    start[n] = p
+    return n
 
 
-def _by_reader_loop(src, dst, n, out_src, start):
-    """The pairs sorted by reader, each reader's writers ascending (as the NumPy path's
-    argsort): two stable counting sorts, by writer and then by reader; fills ``out_src`` and
-    ``start`` (N + 1, zeros on entry)."""
-    count = np.zeros(n + 1, np.int64)
-    for p in range(src.shape[0]):
-        count[src[p] + 1] += 1
-    for i in range(n):
-        count[i + 1] += count[i]
-    by_src, dst_by_src = np.empty_like(src), np.empty_like(dst)
-    for p in range(src.shape[0]):
-        q = count[src[p]]
-        by_src[q] = src[p]
-        dst_by_src[q] = dst[p]
-        count[src[p]] = q + 1
-    for p in range(dst.shape[0]):
-        start[dst[p] + 1] += 1
-    for i in range(n):
-        start[i + 1] += start[i]
-    fill = start[:n].copy()
-    for p in range(dst_by_src.shape[0]):
-        out_src[fill[dst_by_src[p]]] = by_src[p]
-        fill[dst_by_src[p]] += 1
+def _reader_writers(at, r2, lim2, i, cand, cand_id, m, dist2, keep, kept):
+    """Which of the m candidates count for the reader at ``at`` (radius^2 ``r2``, position
+    i): their squared distances into ``dist2``, their indices into ``kept``; returns how
+    many. The distances in a loop of their own (it vectorises), then the indices."""
+    for q in range(m):
+        x0 = at[0] - cand[0, q]
+        x1 = at[1] - cand[1, q]
+        x2 = at[2] - cand[2, q]
+        dist2[q] = x0 * x0 + x1 * x1 + x2 * x2
+        keep[q] = (dist2[q] < lim2 * (r2 + cand[3, q])) & (cand_id[q] != i)
+    count = 0
+    for q in range(m):  # written always, kept where it counts: no branch
+        kept[count] = q
+        count += keep[q]
+    return count
 
 
-def _terms_loop(centers, radii, src, dst, limit, taper, offset, amp, inv_wide, inv_width):
-    """:func:`_pair_terms` pair by pair (the compiled path; same arithmetic, double
-    precision, stored single)."""
-    for p in range(src.shape[0]):
-        j, i = src[p], dst[p]
-        x0 = centers[i, 0] - centers[j, 0]
-        x1 = centers[i, 1] - centers[j, 1]
-        x2 = centers[i, 2] - centers[j, 2]
-        sigma2 = (0.5 * radii[j]) ** 2
-        wide2 = sigma2 + (0.5 * radii[i]) ** 2
-        reach = limit * 2.0 * np.sqrt(wide2)
-        u = min(max((np.sqrt(x0 * x0 + x1 * x1 + x2 * x2) / reach - 1 + taper) / taper, 0.0), 1.0)
-        fade = 1.0 - u * u * (3.0 - 2.0 * u)
-        offset[p, 0], offset[p, 1], offset[p, 2] = x0, x1, x2
-        amp[p] = fade * sigma2 / wide2
-        inv_wide[p] = 0.5 / wide2
-        inv_width[p] = 1.0 / np.sqrt(2.0 * sigma2)
+def _cell_candidates(centers, radii, sigma2, at, dims, cell, first, reach2, cand, cand_id):
+    """Into ``cand`` (x, y, z, r^2, sigma^2 by row) and ``cand_id``: every metaball in the
+    cells whose box lies within sqrt(reach2) of the box of cell ``at`` (a disc of columns, each
+    column's rows contiguous in the sorted order). Returns how many, or minus the count needed
+    where the scratch is too short."""
+    k = int(math.ceil(math.sqrt(reach2) / cell))
+    m = 0
+    for gx in range(at[0] - k, at[0] + k + 1):
+        ex = max(abs(gx - at[0]) - 1, 0) * cell  # the nearest two points of the boxes can be
+        for gy in range(at[1] - k, at[1] + k + 1):
+            ey = max(abs(gy - at[1]) - 1, 0) * cell
+            left = reach2 - ex * ex - ey * ey
+            if left <= 0.0:
+                continue
+            kz = min(int(math.ceil(math.sqrt(left) / cell)), k)
+            row = (gx * dims[1] + gy) * dims[2] + at[2]
+            lo, hi = first[row - kz], first[row + kz + 1]
+            if m + hi - lo > cand.shape[1]:
+                return -(m + hi - lo) - _rest(first, dims, at, k)
+            for c in range(lo, hi):
+                cand[0, m], cand[1, m], cand[2, m] = centers[c, 0], centers[c, 1], centers[c, 2]
+                cand[3, m] = radii[c] * radii[c]
+                cand[4, m] = sigma2[c]
+                cand_id[m] = c
+                m += 1
+    return m
+
+
+def _rest(first, dims, at, k):
+    """An upper bound on the metaballs in the (2k + 1)^3 cells around cell ``at``."""
+    total = 0
+    for gx in range(at[0] - k, at[0] + k + 1):
+        for gy in range(at[1] - k, at[1] + k + 1):
+            row = (gx * dims[1] + gy) * dims[2] + at[2]
+            total += first[row + k + 1] - first[row - k]
+    return total
 
 
 def _pair_terms(centers, radii, src, dst):
     """Per pair (writer j, reader i): c_i - c_j, sigma_j^2 / w^2 times the fade near the
     pair's reach, 1 / (2 w^2), 1 / (sigma_j sqrt 2), w^2 = sigma_j^2 + sigma_i^2; single
-    precision (halves the memory a relight streams through; 1e-7 relative)."""
-    m = len(src)
-    loop = kernels.compiled(_terms_loop)
-    if loop is not None:
-        terms = (np.empty((m, 3), np.float32), np.empty(m, np.float32),
-                 np.empty(m, np.float32), np.empty(m, np.float32))
-        loop(centers, radii, src, dst, PAIR_RADII, TAPER, *terms)
-        return terms
+    precision (halves the memory a relight streams through; 1e-7 relative). The NumPy path's;
+    the compiled finder computes the same in its loop."""
     offset = centers[dst] - centers[src]
     sigma2, wide2 = (0.5 * radii[src]) ** 2, (0.5 * radii[src]) ** 2 + (0.5 * radii[dst]) ** 2
     reach = PAIR_RADII * 2.0 * np.sqrt(wide2)
@@ -183,21 +207,33 @@ def _pairs_numpy(centers, radii):
     return np.concatenate(src), np.concatenate(dst)
 
 
-#: The compiled finder's cells: the largest metaball's search radius (limit sqrt 2 r) over
-#: this. Light_gradient's cells (2/3 of the smallest radius) made the 24k cumulus' search
-#: look up ~80 rows of cells a metaball in a 10 MB table, most of them empty; 2 took it from
-#: 62 to 45 ms (the compact cloud's: 169 to 168; 3 would give 57 and 146).
-CELLS_PER_REACH = 2.0
+#: The compiled finder's cells hold about this many metaballs on average (the cells a cloud
+#: occupies): the metaballs of a cell share one gather of candidates, so fuller cells gather
+#: less often but give each reader more candidates to test. Measured (24k, thread time): the
+#: cumulus 23 ms at 5.5 a cell against 43 at 1.4; the compact cloud 99 ms at 5.5 against 103
+#: at 36 and 121 at 2.1.
+CELL_FILL = 6.0
 
 
 def _pair_grid(centers, radii):
-    """(cell size, integer cells (N, 3), dims, order sorted by cell key, sorted keys), as
-    light_gradient's grid with CELLS_PER_REACH cells across the largest search radius and a
-    margin of that many cells (a search never wraps to another row)."""
+    """(cell size, integer cells (N, 3), dims, order sorted by cell key, sorted keys): cells
+    the largest metaball's search radius (limit sqrt 2 r) wide, or that over 2 or 3, whichever
+    holds nearest CELL_FILL metaballs an occupied cell, and a margin of one search radius (a
+    search never wraps to another row)."""
     reach = PAIR_RADII * math.sqrt(2.0) * float(radii.max())
-    cell = reach / CELLS_PER_REACH
-    margin = int(math.ceil(reach / cell)) + 1
-    ijk = np.floor((centers - centers.min(0)) / cell).astype(np.int64) + margin
+    lo = centers.min(0)
+
+    def cells(split):
+        ijk = np.floor((centers - lo) / (reach / split)).astype(np.int64)
+        dims = ijk.max(0) + 1
+        fill = len(centers) / np.count_nonzero(
+            np.bincount((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]))
+        return abs(math.log(fill / CELL_FILL)), split, ijk
+
+    _, split, ijk = min(cells(split) for split in (1, 2, 3))
+    cell = reach / split
+    margin = split + 1
+    ijk += margin
     dims = ijk.max(0) + margin + 1
     keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     order = np.argsort(keys, kind="stable")
@@ -205,24 +241,75 @@ def _pair_grid(centers, radii):
 
 
 def _pairs_compiled(loop, centers, radii):
-    """(writer, reader) index arrays from the compiled finder, unordered; the arrays grow
-    where a cloud has more pairs than guessed and the search goes on where it stopped."""
+    """The compiled finder's pairs (:class:`Pairs`, in cell order); the arrays grow where a
+    cloud has more pairs than guessed and the search goes on from the reader where it stopped."""
+    n = len(centers)
     cell, ijk, dims, order, sorted_keys = _pair_grid(centers, radii)
     args = (centers[order], radii[order], ijk[order], dims, cell, _first(sorted_keys, dims),
-            PAIR_RADII)
-    src = dst = np.empty(0, np.int64)
-    s, p = 0, 0
-    while s < len(centers):
-        grown = max(2 * len(src), 32 * len(centers) + 64)
-        src, dst = np.resize(src, grown), np.resize(dst, grown)
-        s, p = loop(*args, s, p, src, dst)
-    return order[src[:p]], order[dst[:p]]
+            PAIR_RADII, TAPER)
+    start = np.zeros(n + 1, np.int64)
+    arrays = _pair_arrays(int(1.1 * _LAST_DENSITY[0] * n) + 64)
+    s = 0
+    while True:
+        s = loop(*args, s, start[s], start, *arrays)
+        if s == n:
+            break
+        done = int(start[s])  # readers before s are complete: guess the rest from them
+        guess = int(1.25 * done * n / max(s, 1)) + 64 * (n - s) + 64
+        arrays = _pair_arrays(max(guess, 2 * len(arrays[0])), arrays, done)
+    m = int(start[n])
+    _LAST_DENSITY[0] = m / n
+    return Pairs(order, start, *(a[:m] for a in arrays))
+
+
+#: Pairs a metaball in the last cloud searched (at first 32): the first guess of the next
+#: search's arrays. An animated cloud's frames have about the same density, so its searches
+#: do not grow them (growing cost the compact 24k cloud 30-60 ms: a copy and fresh pages).
+_LAST_DENSITY = [32.0]
+
+
+def _pair_arrays(m, old=None, kept=0):
+    """(src int32, offset (m, 3), amp, inv_wide, inv_width float32) for m pairs, the first
+    ``kept`` copied from ``old``."""
+    new = (np.empty(m, np.int32), np.empty((m, 3), np.float32), np.empty(m, np.float32),
+           np.empty(m, np.float32), np.empty(m, np.float32))
+    for a, b in zip(new, old or (), strict=False):
+        a[:kept] = b[:kept]
+    return new
+
+
+class Pairs(NamedTuple):
+    """A cloud's pairs, in positions of the metaballs taken in ``order`` (N,): reader i's are
+    ``start[i]:start[i + 1]`` (N + 1), ``src`` their writers j; per pair c_i - c_j, sigma_j^2
+    / w^2 (times the fade near the pair's reach), 1 / (2 w^2), 1 / (sigma_j sqrt 2), w^2 =
+    sigma_j^2 + sigma_i^2."""
+    order: np.ndarray
+    start: np.ndarray
+    src: np.ndarray
+    offset: np.ndarray
+    amp: np.ndarray
+    inv_wide: np.ndarray
+    inv_width: np.ndarray
+
+    @property
+    def dst(self):
+        """Each pair's reader (positions in ``order``)."""
+        return np.repeat(np.arange(len(self.order)), np.diff(self.start))
+
+    def by_index(self):
+        """(writer, reader, offset, amp, inv_wide, inv_width) in the metaballs' own indices,
+        sorted by reader and then writer: the same from either finder."""
+        src, dst = self.order[self.src], self.order[self.dst]
+        by = np.lexsort((src, dst))
+        return (src[by], dst[by], self.offset[by], self.amp[by], self.inv_wide[by],
+                self.inv_width[by])
 
 
 #: The pairs of the last clouds: a relight of the same metaballs only changes the light. Four,
 #: as the fixed sky keeps: a scene's clouds relit in turn (the live handler) each keep theirs.
 _PAIRS = ValueCache(kept=4)
 _PAIRS_LOCK = threading.Lock()
+_LOOP_LOCK = threading.Lock()  # compiling: the fixed sky's worker thread may ask meanwhile
 
 
 def pairs(centers, radii):
@@ -242,22 +329,40 @@ def pairs(centers, radii):
     return found
 
 
+_FINDER: list = []
+
+
+def _finder():
+    """:func:`_reader_pairs_loop` compiled with its helpers (once per process), or None where
+    numba cannot be imported."""
+    with _LOOP_LOCK:
+        if not _FINDER:
+            _FINDER.append(_compile_finder() if kernels.available() else None)
+        return _FINDER[0]
+
+
+def _compile_finder():
+    import numba
+
+    global _cell_candidates, _reader_writers, _rest
+    _rest = numba.njit(cache=True, nogil=True)(_rest)
+    _cell_candidates = numba.njit(cache=True, nogil=True)(_cell_candidates)
+    _reader_writers = numba.njit(cache=True, nogil=True)(_reader_writers)
+    return numba.njit(cache=True, nogil=True)(_reader_pairs_loop)
+
+
 def _searched_pairs(centers, radii):
+    loop = _finder()
+    if loop is not None:
+        return _pairs_compiled(loop, centers, radii)
     n = len(centers)
-    loop = kernels.compiled(_pairs_loop)
-    if loop is None:
-        src, dst = _pairs_numpy(centers, radii)
-        # the same pairs in the same order from either finder (keys unique: each pair once)
-        by_reader = np.argsort(dst * np.int64(n) + src)
-        src, dst = src[by_reader], dst[by_reader]
-        start = np.zeros(n + 1, np.int64)
-        np.cumsum(np.bincount(dst, minlength=n), out=start[1:])
-    else:
-        src, dst = _pairs_compiled(loop, centers, radii)
-        src_by_reader, start = np.empty_like(src), np.zeros(n + 1, np.int64)
-        kernels.compiled(_by_reader_loop)(src, dst, n, src_by_reader, start)
-        src, dst = src_by_reader, np.repeat(np.arange(n), np.diff(start))
-    return (src.astype(np.int32), dst, *_pair_terms(centers, radii, src, dst), start)
+    src, dst = _pairs_numpy(centers, radii)
+    by_reader = np.argsort(dst * np.int64(n) + src)  # keys unique: each pair once
+    src, dst = src[by_reader], dst[by_reader]
+    start = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(dst, minlength=n), out=start[1:])
+    return Pairs(np.arange(n), start, src.astype(np.int32),
+                 *_pair_terms(centers, radii, src, dst))
 
 
 # Per pair, j the writer and i the reader, a = (c_i - c_j) . the light's axis (how much nearer
@@ -322,7 +427,6 @@ def _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h,
 
 
 _LOOP: list = []
-_LOOP_LOCK = threading.Lock()
 
 
 def _exp(x):
@@ -361,8 +465,6 @@ def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None, o
     (:func:`cloudmatrix.sweep.footprint_overlap`); the depth is then as that matrix would show
     it (:func:`as_shown`)."""
     n = len(centers)
-    src, dst, offset, amp, inv_wide, inv_width, start = pairs(centers, radii) if n > 1 else (
-        (None,) * 7)
     axis = np.ascontiguousarray(axis, np.float64).reshape(-1, 3)
     tau0 = np.ascontiguousarray(tau0, np.float64)
 
@@ -370,25 +472,36 @@ def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None, o
         return 0.0 if h is None or h <= 0 else 1.0 / h
 
     inv_h, inv_back = inverse(soft_depth), inverse(back_soft_depth)
-    out, back = np.zeros(n), np.zeros(n if back_soft_depth is not None else 0)
-    loop = _compiled()
     if n < 2:
-        pass
-    elif loop is not None and kernels.active() == "numba":
-        given = (start, src, offset, amp, inv_wide, inv_width)
-        if back_soft_depth is None:
-            back = np.zeros(n)  # computed with the forward, not returned
-        loop(*given, axis, len(axis) > 1, tau0, inv_h, out, back)
-        if back_soft_depth is not None and inv_back != inv_h:  # its own pass, the axis turned
-            loop(*given, -axis, len(axis) > 1, tau0, inv_back, back, np.zeros(n))
+        out, back = np.zeros(n), np.zeros(n)
     else:
-        out, got = _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h,
-                                 None if back_soft_depth is None else inv_back, n)
-        back = back if got is None else got
+        found = pairs(centers, radii)
+        order = found.order
+        out, back = (np.empty(n), np.empty(n))
+        out[order], back[order] = _hidden_in_order(
+            found, axis[order] if len(axis) > 1 else axis, tau0[order], inv_h,
+            None if back_soft_depth is None else inv_back)
     out = as_shown(_sharp_is_zero(out, soft_depth), overlap)
     if back_soft_depth is None:
         return out
     return out, as_shown(_sharp_is_zero(back, back_soft_depth), overlap)
+
+
+def _hidden_in_order(found, axis, tau0, inv_h, inv_back):
+    """(forward, reverse: zeros where ``inv_back`` is None) hidden sums in the pairs' order."""
+    n = len(tau0)
+    out, back = np.zeros(n), np.zeros(n)
+    loop = _compiled()
+    if loop is not None and kernels.active() == "numba":
+        given = (found.start, found.src, found.offset, found.amp, found.inv_wide,
+                 found.inv_width)
+        loop(*given, axis, len(axis) > 1, tau0, inv_h, out, back)
+        if inv_back is not None and inv_back != inv_h:  # its own pass, the axis turned
+            loop(*given, -axis, len(axis) > 1, tau0, inv_back, back, np.zeros(n))
+        return out, back
+    out, got = _hidden_numpy(found.src, found.dst, found.offset, found.amp, found.inv_wide,
+                             found.inv_width, axis, tau0, inv_h, inv_back, n)
+    return out, back if got is None else got
 
 
 def as_shown(hidden, overlap):

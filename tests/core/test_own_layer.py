@@ -36,11 +36,13 @@ def test_numpy_and_numba_give_the_same_pairs_and_hidden_depth(monkeypatch):
     """The NumPy pair finder and the compiled one find the same pairs, and both paths of the
     hidden depth agree to 1e-9 (catches a path that drifts from the other)."""
     mb = _cloud()
-    fast = own_layer.pairs(mb.centers, mb.radii)
     own_layer._PAIRS.clear()
-    monkeypatch.setattr(cm.kernels, "compiled", lambda loop: None)
-    slow = own_layer.pairs(mb.centers, mb.radii)
+    fast = own_layer.pairs(mb.centers, mb.radii).by_index()
+    own_layer._PAIRS.clear()
+    monkeypatch.setattr(own_layer, "_finder", lambda: None)
+    slow = own_layer.pairs(mb.centers, mb.radii).by_index()
     monkeypatch.undo()
+    own_layer._PAIRS.clear()
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_array_equal(a, b)
     axis = np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0])
@@ -133,18 +135,23 @@ def test_both_ways_in_one_pass_equal_each_way_alone(kernel):
 
 
 @needs_numba
-def test_a_dense_cloud_finds_the_same_pairs_past_the_first_guess(monkeypatch):
-    """~200 neighbours a metaball, past the compiled finder's first guess of 32: its arrays
-    grow and the search goes on from the metaball where it stopped; the pairs must still be
-    the NumPy finder's (catches a metaball whose pairs are lost or written twice there)."""
+@pytest.mark.parametrize("n, spread", [(300, 0.4), (1500, 0.5)])
+def test_a_dense_cloud_finds_the_same_pairs_past_the_first_guess(monkeypatch, n, spread):
+    """~200 (300 metaballs) and ~370 (1 500) neighbours a metaball, past the compiled
+    finder's first guess (set to 32 pairs a metaball here; it is the last cloud's density),
+    and for 1 500 past its first 1 024 candidates a cell: its arrays grow and the search goes
+    on from the reader where it stopped; the pairs must still be the NumPy finder's (catches a
+    reader whose pairs are lost or written twice there, or candidates lost when the scratch
+    grows)."""
     rng = np.random.default_rng(5)
-    mb = cm.Metaballs(rng.normal(0, 0.4, (300, 3)), rng.uniform(0.3, 0.6, 300), density=2.0)
+    mb = cm.Metaballs(rng.normal(0, spread, (n, 3)), rng.uniform(0.3, 0.6, n), density=2.0)
+    monkeypatch.setattr(own_layer, "_LAST_DENSITY", [32.0])
     own_layer._PAIRS.clear()
-    fast = own_layer.pairs(mb.centers, mb.radii)
+    fast = own_layer.pairs(mb.centers, mb.radii).by_index()
     assert len(fast[0]) > 100 * len(mb)
     own_layer._PAIRS.clear()
-    monkeypatch.setattr(cm.kernels, "compiled", lambda loop: None)
-    slow = own_layer.pairs(mb.centers, mb.radii)
+    monkeypatch.setattr(own_layer, "_finder", lambda: None)
+    slow = own_layer.pairs(mb.centers, mb.radii).by_index()
     own_layer._PAIRS.clear()
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_array_equal(a, b)
