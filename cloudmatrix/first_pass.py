@@ -544,8 +544,9 @@ class _FixedSkyJob:
     element size, ring factor, soft depth, kernel, optics), never by object identity, so a cloud
     changed in place is a new cloud. Nor does it depend on the lights' sweeps: on a miss, with
     numba and :func:`kernels.threads` > 1 (``beside``), it is swept on a worker thread while
-    the caller sweeps the lights (the kernels release the GIL); :meth:`result` waits for it.
-    The same arithmetic in the same order either way, so the same result to the bit."""
+    the caller sweeps the lights (the kernels release the GIL); :meth:`result` waits for it,
+    computing the own layer's factors meanwhile if the worker has not begun them. The same
+    arithmetic in the same order either way, so the same result to the bit."""
 
     def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
                  beside=True):
@@ -557,42 +558,80 @@ class _FixedSkyJob:
             return
         SKY_CACHE_STATS["misses"] += 1
         self.args = (metaballs, optics, element_size, ring_factor, kernel, soft_depth)
+        self._prepared, self._factor_lock = threading.Event(), threading.Lock()
+        self._sweepers = self._factors = None
         if beside and kernel == "numba" and kernels.threads() > 1:
             self.future = _sky_pool().submit(self._sweep)
 
     def _sweep(self) -> np.ndarray:
         t0 = time.perf_counter()
-        total = _swept_fixed_transmittance(*self.args)
+        metaballs, optics, element_size, ring_factor, kernel, soft_depth = self.args
+        try:
+            self._sweepers = _sky_sweepers(metaballs, optics, element_size, ring_factor,
+                                           kernel, soft_depth)
+        finally:
+            self._prepared.set()
+        swept = _sky_swept(self._sweepers, kernel, soft_depth)
+        total = _sky_total(self._own_factors(), swept)
         self.ms = (time.perf_counter() - t0) * 1e3
         return total
 
+    def _own_factors(self) -> list:
+        """The own layer's factors of the eight sweeps (:meth:`_Optics.both_ways`), found once,
+        by whichever thread asks first: on a cold frame the caller's, done with its lights,
+        while the worker still sweeps (the factors' passes over the neighbour pairs cost the
+        compact 24k cloud about as much as its sky's sweeps)."""
+        with self._factor_lock:
+            if self._factors is None:
+                _metaballs, optics, *_rest, soft_depth = self.args
+                self._factors = _sky_factors(optics, self._sweepers, soft_depth)
+            return self._factors
+
     def result(self) -> np.ndarray:
         if self.total is None:
-            self.total = self.future.result() if self.future is not None else self._sweep()
+            if self.future is not None:
+                self._prepared.wait()
+                if self._sweepers is not None:  # (else the worker failed: its error below)
+                    self._own_factors()
+                self.total = self.future.result()
+            else:
+                self.total = self._sweep()
             _SKY_CACHE.put(*self.key, self.total)
         return self.total
 
 
-def _swept_fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
-                               soft_depth) -> np.ndarray:
-    """:class:`_FixedSkyJob`'s sweeps (read-only result)."""
-    total = np.zeros(len(metaballs))
+def _sky_sweepers(metaballs, optics, element_size, ring_factor, kernel, soft_depth) -> tuple:
+    """(the fixed sky's four layouts' sweepers, their stencil classes): one stencil set for
+    the four: each layout alone misses a few of the classes the others have, and five sets a
+    frame (the sun's too) overran the stencil cache every frame."""
     layouts = [make_layout(metaballs.centers, metaballs.radii, DirectionalLight(-axis),
                            element_size, ring_factor, soft_depth) for axis in SKY_AXES]
-    # One stencil set for the four: each layout alone misses a few of the classes the others
-    # have, and five sets a frame (the sun's too) overran the stencil cache every frame.
     codes = np.unique(np.concatenate([class_codes(layout) for layout in layouts]))
-    sweepers = [_Sweeper(layout, *optics.sweep_terms(layout, codes), kernel, codes)
-                for layout in layouts]
-    factors = [f for axis, layout in zip(SKY_AXES, layouts, strict=True)
-               for f in optics.both_ways(layout, -axis, soft_depth, codes)]
+    return [_Sweeper(layout, *optics.sweep_terms(layout, codes), kernel, codes)
+            for layout in layouts], codes
+
+
+def _sky_factors(optics, prepared, soft_depth) -> list:
+    """The own layer's light factors of the eight sweeps (each axis down and back up)."""
+    sweepers, codes = prepared
+    return [f for axis, sw in zip(SKY_AXES, sweepers, strict=True)
+            for f in optics.both_ways(sw.layout, -axis, soft_depth, codes)]
+
+
+def _sky_swept(prepared, kernel, soft_depth) -> list:
+    """The eight sweeps' values (each axis down and back up)."""
+    sweepers, _codes = prepared
     if kernel == "numpy" and soft_depth > 0:  # the eight as one: their batches side by side
-        swept = sweep_soft_together([sw.plan for sw in sweepers for _ in (0, 1)],
-                                    [_uniform(sw.layout) for sw in sweepers for _ in (0, 1)],
-                                    [False, True] * len(sweepers), soft_depth)
-    else:
-        swept = [sw.run(_uniform(sw.layout), reverse=reverse, soft_depth=soft_depth,
-                        final=(False, False)) for sw in sweepers for reverse in (False, True)]
+        return sweep_soft_together([sw.plan for sw in sweepers for _ in (0, 1)],
+                                   [_uniform(sw.layout) for sw in sweepers for _ in (0, 1)],
+                                   [False, True] * len(sweepers), soft_depth)
+    return [sw.run(_uniform(sw.layout), reverse=reverse, soft_depth=soft_depth,
+                   final=(False, False)) for sw in sweepers for reverse in (False, True)]
+
+
+def _sky_total(factors, swept) -> np.ndarray:
+    """The mean of the eight transmittances, each times its own-layer factor (read-only)."""
+    total = np.zeros(len(swept[0]))
     for factor, value in zip(factors, swept, strict=True):
         total += factor * value
     total /= 2 * len(SKY_AXES)

@@ -259,6 +259,8 @@ def _pairs_compiled(loop, centers, radii):
         arrays = _pair_arrays(max(guess, 2 * len(arrays[0])), arrays, done)
     m = int(start[n])
     _LAST_DENSITY[0] = m / n
+    if len(arrays[0]) > 1.25 * m + 64:  # a sparser cloud than the last: do not keep the rest
+        arrays = _pair_arrays(m, arrays, m)
     return Pairs(order, start, *(a[:m] for a in arrays))
 
 
