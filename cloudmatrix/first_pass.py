@@ -559,7 +559,9 @@ class _FixedSkyJob:
         SKY_CACHE_STATS["misses"] += 1
         self.args = (metaballs, optics, element_size, ring_factor, kernel, soft_depth)
         self._prepared, self._factor_lock = threading.Event(), threading.Lock()
-        self._sweepers = self._factors = None
+        self._sweepers, self._error = None, None
+        self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
+        self._factors_found = threading.Event()
         if beside and kernel == "numba" and kernels.threads() > 1:
             self.future = _sky_pool().submit(self._sweep)
 
@@ -577,15 +579,32 @@ class _FixedSkyJob:
         return total
 
     def _own_factors(self) -> list:
-        """The own layer's factors of the eight sweeps (:meth:`_Optics.both_ways`), found once,
-        by whichever thread asks first: on a cold frame the caller's, done with its lights,
-        while the worker still sweeps (the factors' passes over the neighbour pairs cost the
-        compact 24k cloud about as much as its sky's sweeps)."""
-        with self._factor_lock:
-            if self._factors is None:
-                _metaballs, optics, *_rest, soft_depth = self.args
-                self._factors = _sky_factors(optics, self._sweepers, soft_depth)
-            return self._factors
+        """The own layer's factors of the eight sweeps (:meth:`_Optics.both_ways`, one pass
+        over the neighbour pairs per axis), each axis found once, by whichever thread takes it
+        first: on a cold frame the caller, done with its lights, takes axes while the worker
+        still sweeps (the passes cost the compact 24k cloud about as much as its sky's
+        sweeps); returns when all are found."""
+        _metaballs, optics, *_unused, soft_depth = self.args
+        sweepers, codes = self._sweepers
+        try:
+            while True:
+                with self._factor_lock:
+                    at, self._next_axis = self._next_axis, self._next_axis + 1
+                if at >= len(SKY_AXES):
+                    break
+                self._axis_factors[at] = optics.both_ways(sweepers[at].layout, -SKY_AXES[at],
+                                                          soft_depth, codes)
+                with self._factor_lock:
+                    if all(f is not None for f in self._axis_factors):
+                        self._factors_found.set()
+        except BaseException as exc:
+            self._error = exc
+            self._factors_found.set()
+            raise
+        self._factors_found.wait()
+        if self._error is not None:
+            raise RuntimeError("the fixed sky's own-layer factors failed") from self._error
+        return [f for pair in self._axis_factors for f in pair]
 
     def result(self) -> np.ndarray:
         if self.total is None:
@@ -609,13 +628,6 @@ def _sky_sweepers(metaballs, optics, element_size, ring_factor, kernel, soft_dep
     codes = np.unique(np.concatenate([class_codes(layout) for layout in layouts]))
     return [_Sweeper(layout, *optics.sweep_terms(layout, codes), kernel, codes)
             for layout in layouts], codes
-
-
-def _sky_factors(optics, prepared, soft_depth) -> list:
-    """The own layer's light factors of the eight sweeps (each axis down and back up)."""
-    sweepers, codes = prepared
-    return [f for axis, sw in zip(SKY_AXES, sweepers, strict=True)
-            for f in optics.both_ways(sw.layout, -axis, soft_depth, codes)]
 
 
 def _sky_swept(prepared, kernel, soft_depth) -> list:

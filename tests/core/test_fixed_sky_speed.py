@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import time
 
 import numpy as np
 import pytest
@@ -96,6 +97,44 @@ def test_the_sky_beside_the_lights_equals_the_sky_after_them(name):
     warm = cm.first_pass(mb, [SUN], **kw)  # the cached sky: nothing to wait for
     assert "sky_wait" not in warm.timings and fp.SKY_CACHE_STATS["hits"] == 1
     np.testing.assert_array_equal(warm.intensity, one.intensity)
+
+
+@needs_numba
+@pytest.mark.parametrize("worker_sweeps_for", [0.0, 0.5])
+def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker_sweeps_for):
+    """The sky's own-layer factors (one pass over the pairs per axis) are taken by whichever
+    thread is free first: with the worker's sweeps slowed (0.5 s) the caller, done with its
+    sun, takes all four; either way each axis once, and the result is the one-thread result to
+    the bit (catches an axis computed twice or never, a thread left waiting, or factors put
+    with the wrong sweeps)."""
+    import threading
+
+    kernels.select("numba")
+    mb = CLOUDS["mixed"]()
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": SKY}
+    kernels.select_threads(1)
+    one = cm.first_pass(mb, [SUN], **kw)
+    calls, both_ways, swept = [], fp._Optics.both_ways, fp._sky_swept
+
+    def counted(self, layout, axis, *args):
+        calls.append((tuple(np.round(axis, 9)), threading.current_thread().name))
+        return both_ways(self, layout, axis, *args)
+
+    def slow_sweeps(*args):
+        time.sleep(worker_sweeps_for)
+        return swept(*args)
+
+    monkeypatch.setattr(fp._Optics, "both_ways", counted)
+    monkeypatch.setattr(fp, "_sky_swept", slow_sweeps)
+    kernels.select_threads(2)
+    fp.clear_sky_cache()
+    two = cm.first_pass(mb, [SUN], **kw)
+    assert sorted(axis for axis, _ in calls) == sorted(
+        tuple(np.round(-axis, 9)) for axis in fp.SKY_AXES)
+    if worker_sweeps_for:
+        assert all(thread == threading.main_thread().name for _, thread in calls), calls
+    np.testing.assert_array_equal(two.intensity, one.intensity)
+    np.testing.assert_array_equal(two.ambient, one.ambient)
 
 
 @needs_numba
