@@ -255,8 +255,8 @@ def _pairs_compiled(loop, centers, radii):
         if s == n:
             break
         done = int(start[s])  # readers before s are complete: guess the rest from them
-        guess = int(1.25 * done * n / max(s, 1)) + 64 * (n - s) + 64
-        arrays = _pair_arrays(max(guess, 2 * len(arrays[0])), arrays, done)
+        guess = int(1.15 * done * n / max(s, 1)) + 1024
+        arrays = _pair_arrays(max(guess, int(1.5 * len(arrays[0]))), arrays, done)
     m = int(start[n])
     _LAST_DENSITY[0] = m / n
     if len(arrays[0]) > 1.25 * m + 64:  # a sparser cloud than the last: do not keep the rest
