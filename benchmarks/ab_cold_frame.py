@@ -1,0 +1,126 @@
+"""A cold frame of the shipped model, the working tree against an older revision of the own layer
+and the first pass, in one process (no pass/fail).
+
+    .venv/bin/python benchmarks/ab_cold_frame.py [--base REV] [--rounds 3] [--threads 1]
+
+Loads ``cloudmatrix/first_pass.py`` and ``cloudmatrix/own_layer.py`` as they were at ``REV``
+(``git show``) beside the working tree's and lights the 24k clouds of ``bench_first_pass`` with
+each, a new cloud every run (moved by a hair: nothing cached), in interleaved rounds, so the
+machine's load falls on both alike. Prints fastest / median wall and process CPU time, their
+ratios (now / base), whether the float32 intensity and sky are identical, and on two threads
+each thread's own CPU time (the caller's and the fixed sky's worker's: where two cores really
+run at once, the larger of the two is the frame). Speed only as ratios in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import bench_first_pass as bench  # noqa: E402
+
+from cloudmatrix import kernels, presets  # noqa: E402
+
+
+def load_base(rev: str, folder: Path):
+    """The first pass of ``rev`` with the own layer of ``rev`` (its own caches and workers)."""
+    modules = {}
+    for name in ("own_layer", "first_pass"):
+        path = folder / f"{name}.py"
+        path.write_text(subprocess.run(["git", "show", f"{rev}:cloudmatrix/{name}.py"], cwd=ROOT,
+                                       check=True, capture_output=True, text=True).stdout)
+        full = f"cloudmatrix._base_{name}"
+        spec = importlib.util.spec_from_file_location(full, path)
+        modules[name] = importlib.util.module_from_spec(spec)
+        sys.modules[full] = modules[name]
+        spec.loader.exec_module(modules[name])
+    modules["first_pass"].hidden_depth = modules["own_layer"].hidden_depth
+    return modules["first_pass"]
+
+
+def timed_worker(module, seconds):
+    """Record the fixed sky worker's thread time of each sweep into ``seconds``."""
+    real = module._FixedSkyJob._sweep
+
+    def sweep(self):
+        t0 = time.thread_time()
+        out = real(self)
+        seconds.append(time.thread_time() - t0)
+        return out
+
+    module._FixedSkyJob._sweep = sweep
+
+
+def light(module, mb):
+    return module.first_pass(mb, [bench.SUN], ambient=bench.SKY, scale=bench.SCALE,
+                             **presets.PHYSICAL_FIRST_PASS)
+
+
+def ms(values):
+    return f"{1e3 * min(values):.0f} / {1e3 * np.median(values):.0f}"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--base", default="a29afe2", help="the revision to compare with")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    kernels.select_threads(args.threads)
+    now = importlib.import_module("cloudmatrix.first_pass")
+    with tempfile.TemporaryDirectory() as folder:
+        base = load_base(args.base, Path(folder))
+        worker: list = []
+        for module in (base, now):
+            timed_worker(module, worker)
+        print(f"# cold frame, 24k, {args.threads} thread(s), base {args.base}; load "
+              f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+        turn = 0
+        for cloud, mb in bench.clouds(24_000).items():
+            for module in (base, now):  # compiled, and the caches at their steady size
+                light(module, bench.moved(mb, 999))
+                light(module, bench.moved(mb, 998))
+            got = {label: {"wall": [], "cpu": [], "caller": [], "worker": []}
+                   for label in ("base", "now")}
+            for _ in range(args.rounds):
+                for label, module in (("base", base), ("now", now)):
+                    for _ in range(2):
+                        turn += 1
+                        moved = bench.moved(mb, turn)
+                        worker.clear()
+                        t0, c0, h0 = time.perf_counter(), time.process_time(), time.thread_time()
+                        light(module, moved)
+                        row = got[label]
+                        row["wall"].append(time.perf_counter() - t0)
+                        row["cpu"].append(time.process_time() - c0)
+                        row["caller"].append(time.thread_time() - h0)
+                        row["worker"].append(worker[0] if worker else 0.0)
+            moved = bench.moved(mb, 10**6)
+            a, b = light(base, moved), light(now, moved)
+            same = np.array_equal(a.intensity, b.intensity) and np.array_equal(a.ambient, b.ambient)
+            for label, row in got.items():
+                larger = [max(c, w) for c, w in zip(row["caller"], row["worker"], strict=True)]
+                print(f"{cloud:>8} {label:>4}: wall {ms(row['wall'])} ms, cpu {ms(row['cpu'])}"
+                      + (f", caller {ms(row['caller'])}, worker {ms(row['worker'])}, larger "
+                         f"{ms(larger)}" if args.threads > 1 else ""))
+            ratio = {k: (min(got["now"][k]) / min(got["base"][k]),
+                         np.median(got["now"][k]) / np.median(got["base"][k]))
+                     for k in ("wall", "cpu")}
+            print(f"{cloud:>8} now / base: wall {ratio['wall'][0]:.3f} / {ratio['wall'][1]:.3f}, "
+                  f"cpu {ratio['cpu'][0]:.3f} / {ratio['cpu'][1]:.3f}; results identical {same}")
+
+
+if __name__ == "__main__":
+    main()
