@@ -152,11 +152,14 @@ def warm_up() -> float:
     from .first_pass import first_pass
     from .lights import Ambient, DirectionalLight
     from .metaballs import Metaballs
+    from .presets import PHYSICAL_FIRST_PASS
 
     t0 = time.perf_counter()
     cloud = Metaballs([[0.0, 0.0, 0.0], [0.1, 0.0, 0.5]], [0.5, 0.4])
     sun = DirectionalLight((0.2, 0.1, -1.0))
     first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)  # the sky sweeps without beam
+    # the shipped model's own loops too (the own layer's pair finder and pass: ~6 s to compile)
+    first_pass(cloud, [sun], ambient=Ambient(0.3), **PHYSICAL_FIRST_PASS)
     from .fill import box_means_warm_up
 
     box_means_warm_up()  # the volume fills' compiled box means

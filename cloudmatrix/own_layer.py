@@ -69,7 +69,7 @@ def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0,
     r_max = radii.max() if n else 0.0
     sigma2 = (0.5 * radii) ** 2  # per metaball: the writer's terms (the same arithmetic)
     width = 1.0 / np.sqrt(2.0 * sigma2)
-    cand = np.empty((5, 1024))  # candidates: x, y, z, r^2, sigma^2; then their positions
+    cand = np.empty((5, 1024))  # candidates: x, y, z, r^2, sigma^2 (rows); cand_id: positions
     cand_id = np.empty(1024, np.int64)
     dist2, keep = np.empty(1024), np.empty(1024, np.bool_)  # per candidate, for one reader
     kept = np.empty(1024, np.int64)
@@ -314,11 +314,9 @@ _PAIRS_LOCK = threading.Lock()
 _LOOP_LOCK = threading.Lock()  # compiling: the fixed sky's worker thread may ask meanwhile
 
 
-def pairs(centers, radii):
-    """Every pair that counts, sorted by reader, from the cache when the same centres and radii
-    were seen before: (writer j, reader i, c_i - c_j, sigma_j^2 / w^2, 1 / (2 w^2), 1 / (sigma_j
-    sqrt 2), where each reader's pairs start (N + 1)), w^2 = sigma_j^2 + sigma_i^2 (the first
-    times the fade near the pair's reach). One search at a time: the fixed sky's worker thread
+def pairs(centers, radii) -> Pairs:
+    """Every pair that counts, grouped by reader (:class:`Pairs`), from the cache when the same
+    centres and radii were seen before. One search at a time: the fixed sky's worker thread
     and the caller's ask for the same cloud's pairs at once on a cold frame (searching twice, they
     cost twice, and their two entries evicted the cache's other clouds)."""
     found = _PAIRS.get((centers, radii))
@@ -346,11 +344,13 @@ def _finder():
 def _compile_finder():
     import numba
 
-    global _cell_candidates, _reader_writers, _rest
-    _rest = numba.njit(cache=True, nogil=True)(_rest)
-    _cell_candidates = numba.njit(cache=True, nogil=True)(_cell_candidates)
-    _reader_writers = numba.njit(cache=True, nogil=True)(_reader_writers)
-    return numba.njit(cache=True, nogil=True)(_reader_pairs_loop)
+    def jit(fn):
+        return numba.njit(cache=True, nogil=True)(getattr(fn, "py_func", fn))
+
+    global _cell_candidates, _reader_writers, _rest  # the finder calls them compiled
+    _rest, _cell_candidates, _reader_writers = (jit(_rest), jit(_cell_candidates),
+                                                jit(_reader_writers))
+    return jit(_reader_pairs_loop)
 
 
 def _searched_pairs(centers, radii):

@@ -160,3 +160,22 @@ def test_select_threads_refuses_nonsense():
         assert kernels.select_threads(1) == 1 and kernels.threads() == 1
     finally:
         kernels.select_threads(kernels._threads_from_environment())
+
+
+@needs_numba
+def test_warm_up_compiles_the_own_layers_loops(monkeypatch):
+    """Catches a warm-up that leaves the shipped model's own-layer loops (the pair finder and
+    the pass over the pairs) to the first real cold frame, which then compiled them (~6 s on
+    this box; the warm-up lit only the plain first pass)."""
+    from cloudmatrix import own_layer
+
+    monkeypatch.setattr(own_layer, "_FINDER", [])
+    monkeypatch.setattr(own_layer, "_LOOP", [])
+    monkeypatch.setattr(own_layer, "_PAIRS", own_layer.ValueCache(kept=4))
+    try:
+        kernels.select("numba")
+        assert kernels.warm_up() > 0.0
+    finally:
+        kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
+    assert own_layer._FINDER and own_layer._FINDER[0].signatures
+    assert own_layer._LOOP and own_layer._LOOP[0].signatures
