@@ -346,11 +346,28 @@ def timing(dif, repeats=7, settings=((16, 5), (16, 10), (24, 10), (32, 10))) -> 
             for k, v in out.items()}
 
 
-def core_candidate(data, model=None, log=print) -> dict:
-    """The shipped form, cloudmatrix.multiple_scattering through first_pass's option (beam only:
-    forward_fraction 0), scored on every image of the 128-px set."""
+#: the core rows: multiple_scattering.colours with each toward-eye form, and the shipped path
+#: (composite's shade with MultipleScatteringPhase, from the per-point terms, at the camera)
+CORE_FORMS = multiple_scattering.EYE_TERMS + ("shipped",)
+
+
+def core_colours(mb, res, form, model):
+    """(N,) per-metaball radiance per unit albedo / 4 pi of one core form."""
+    if form == "shipped":
+        col = cm.shade(mb, res, ev.TO_EYE, orthographic=True,  # the study camera's
+                       phase=cm.MultipleScatteringPhase(model.g, model.peak_g))[:, 0] / (4 * math.pi)
+    else:
+        col = multiple_scattering.colours(mb, res, ev.TO_EYE, model, eye_term=form)[:, 0]
+    return col / (mb.albedo / (4 * math.pi))
+
+
+def core_candidate(data, model=None, forms=CORE_FORMS, log=print) -> dict:
+    """The core model, cloudmatrix.multiple_scattering through first_pass's option (beam only:
+    forward_fraction 0), scored on every image of the 128-px set per form of its toward-eye
+    term (multiple_scattering.EYE_TERMS; "shipped": the composite's path from the per-point
+    terms, the shader's)."""
     model = model or multiple_scattering.MultipleScattering()
-    errors = {}
+    errors = {form: {} for form in forms}
     for name in mf.CLOUDS:
         mb = ev.metaballs(name)
         pixel = float(np.median(mb.radii)) / 10.0
@@ -358,17 +375,21 @@ def core_candidate(data, model=None, log=print) -> dict:
             res = cm.first_pass(mb, [cm.DirectionalLight(scene.sun_direction(img[1]))],
                                 pixel_size=pixel, scale=0.5, forward_fraction=0.0,
                                 multiple_scattering=model)
-            col = multiple_scattering.colours(mb, res, ev.TO_EYE, model)[:, 0]
-            per = col / (mb.albedo / (4 * math.pi))
-            errors[img] = mc.err(*mc.design(data, img, lambda f, per=per: per[:, None]),
-                                 np.ones(1))
-    row = dict(train=mc.summary({k: v for k, v in errors.items() if k[0] in mf.TRAIN}),
-               test=mc.summary({k: v for k, v in errors.items() if k[0] in mf.TEST}),
-               images={f"{k[0]}/{k[1]}": v for k, v in errors.items()})
-    log(f"core multiple_scattering {model}: train {row['train']['mean']:.3f}/"
-        f"{row['train']['worst']:.3f} test {row['test']['mean']:.3f}/{row['test']['worst']:.3f} "
-        + " ".join(f"{s}:{v:.2f}" for s, v in row["test"]["per_sun"].items()))
-    return row
+            for form in forms:
+                per = core_colours(mb, res, form, model)
+                errors[form][img] = mc.err(*mc.design(data, img,
+                                                      lambda f, per=per: per[:, None]),
+                                           np.ones(1))
+    out = {}
+    for form, errs in errors.items():
+        out[form] = row = dict(
+            train=mc.summary({k: v for k, v in errs.items() if k[0] in mf.TRAIN}),
+            test=mc.summary({k: v for k, v in errs.items() if k[0] in mf.TEST}),
+            images={f"{k[0]}/{k[1]}": v for k, v in errs.items()})
+        log(f"core {form:8s}: train {row['train']['mean']:.3f}/{row['train']['worst']:.3f} "
+            f"test {row['test']['mean']:.3f}/{row['test']['worst']:.3f} "
+            + " ".join(f"{s}:{v:.2f}" for s, v in row["test"]["per_sun"].items()))
+    return dict(model=str(model), forms=out)
 
 
 RENDER_SUNS = ("above", "side", "back", "low5_back")

@@ -5,7 +5,7 @@ it runs in tests, scripts and inside Blender alike.
 """
 
 from . import budget, fill, kernels, presets, shapes
-from .composite import Camera, SplitPhase, composite, shade
+from .composite import Camera, MultipleScatteringPhase, SplitPhase, composite, shade
 from .first_pass import (
     FirstPassResult,
     LightPart,
@@ -24,6 +24,7 @@ __all__ = [
     "FirstPassResult",
     "LightPart",
     "Metaballs",
+    "MultipleScatteringPhase",
     "SplitPhase",
     "budget",
     "composite",

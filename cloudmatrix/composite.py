@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels, light_gradient, shading
-from .first_pass import FirstPassResult
+from .first_pass import FirstPassResult, point_attributes
 from .lights import PointLight
 from .metaballs import Metaballs
 from .optics import peak_optical_depth
@@ -96,18 +96,57 @@ class SplitPhase:
     diffuse_gain: float = 1.0
 
 
+@dataclass(frozen=True)
+class MultipleScatteringPhase:
+    """Pass two of the multiple-scattering model (:mod:`cloudmatrix.multiple_scattering`; the
+    first pass ran with ``multiple_scattering=MultipleScattering()``), from the per-point terms
+    of :func:`cloudmatrix.point_attributes` as the billboard shader has them: the matrix's beam
+    with the medium's lobe ``g``, delta-M's forward peak with ``peak_g``, the solved scattered
+    light as a lobe of its fluence and mean direction (cloudmatrix.shading's MULTIPLE). ``g`` and
+    ``peak_g`` are the solve's (:class:`~cloudmatrix.multiple_scattering.MultipleScattering`)."""
+
+    g: float = 0.85
+    peak_g: float = 0.7
+
+
+#: the formula's inputs of the per-point terms, for the models that do not read them
+_NO_SCATTERING = {"multiple": 0.0, "peak_g": 0.0, "flux_e": 0.0, "flux_mu": 0.0,
+                  "beam_extra": np.zeros(3), "scattered": np.zeros(3)}
+
+
 def _part_values(phase, g):
     """The shading formula's phase inputs for a ``shade`` phase model (cloudmatrix.shading)."""
     if isinstance(phase, SplitPhase):
         return {"split": 1.0, "rayleigh_weight": 0.0, "g_direct": phase.direct_g,
-                "g_diffuse": phase.diffuse_g, "diffuse_gain": phase.diffuse_gain}
+                "g_diffuse": phase.diffuse_g, "diffuse_gain": phase.diffuse_gain,
+                **_NO_SCATTERING}
+    if isinstance(phase, MultipleScatteringPhase):
+        return {"split": 0.0, "rayleigh_weight": 0.0, "g_direct": phase.g, "g_diffuse": 0.0,
+                "diffuse_gain": 0.0, "multiple": 1.0, "peak_g": phase.peak_g}
     if phase == "rayleigh":
         return {"split": 0.0, "rayleigh_weight": 1.0, "g_direct": 0.0, "g_diffuse": 0.0,
-                "diffuse_gain": 0.0}
+                "diffuse_gain": 0.0, **_NO_SCATTERING}
     if phase == "hg":  # the split model with all light in its direct lobe
         return {"split": 1.0, "rayleigh_weight": 0.0, "g_direct": g, "g_diffuse": 0.0,
-                "diffuse_gain": 0.0}
-    raise ValueError(f"phase = {phase!r}: expected 'rayleigh', 'hg' or a callable")
+                "diffuse_gain": 0.0, **_NO_SCATTERING}
+    raise ValueError(f"phase = {phase!r}: expected 'rayleigh', 'hg', a callable, a SplitPhase "
+                     "or a MultipleScatteringPhase")
+
+
+def _scattering_lit(phase, metaballs, result, to_eye):
+    """``lit`` of the multiple-scattering model from the per-point terms, one light direction
+    per metaball (the dominant part's), as the billboard shader computes it."""
+    if not getattr(result, "scattering", None):
+        raise ValueError("MultipleScatteringPhase needs first_pass(..., multiple_scattering="
+                         "MultipleScattering()): this result has no solved scattered light")
+    pa = point_attributes(result, metaballs)
+    flux = pa.scattered_flux.astype(np.float64)
+    values = {**_part_values(phase, 0.0),
+              "cos": np.einsum("ij,ij->i", pa.light_dir.astype(np.float64), to_eye),
+              "light": pa.light, "direct": pa.direct, "beam_extra": pa.beam_extra,
+              "scattered": pa.scattered, "flux_e": np.einsum("ij,ij->i", flux, to_eye),
+              "flux_mu": np.linalg.norm(flux, axis=1)}
+    return shading.phase_lit(values)
 
 
 def _part_lit(phase, values, part, cos):
@@ -124,14 +163,24 @@ def _part_lit(phase, values, part, cos):
     return shading.phase_lit({**values, "cos": cos, "light": part.rgb, "direct": direct})
 
 
-def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh", g=0.0):
+def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh", g=0.0,
+          orthographic: bool = False):
     """Colour each metaball scatters toward ``eye`` (3,): albedo * (sum of parts * phase +
     ambient). phase: "rayleigh" (Eq. 4), "hg" (Henyey-Greenstein with ``g``), a callable of
-    cos(theta), or a :class:`SplitPhase`. Returns (N, 3) float32. The formula is
+    cos(theta), a :class:`SplitPhase` or a :class:`MultipleScatteringPhase` (from the per-point
+    terms, the lights' sum with the dominant one's direction, as the billboard shader).
+    ``orthographic``: ``eye`` is the direction toward the eye (an orthographic camera's), not a
+    point. Returns (N, 3) float32. The formula is
     cloudmatrix.shading's (the node group's too)."""
     centers = metaballs.centers
-    to_eye = np.asarray(eye, dtype=np.float64) - centers
+    if orthographic:  # one direction toward the eye for all, as a shader sees it
+        to_eye = np.broadcast_to(np.asarray(eye, dtype=np.float64), centers.shape).copy()
+    else:
+        to_eye = np.asarray(eye, dtype=np.float64) - centers
     to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-12)
+    if isinstance(phase, MultipleScatteringPhase):
+        lit = _scattering_lit(phase, metaballs, result, to_eye)
+        return shading.finish(lit, result.ambient, metaballs.albedo).astype(np.float32)
     values = None if callable(phase) else _part_values(phase, g)
     lit = np.zeros((len(metaballs), 3))
     for part in result.parts:
@@ -321,7 +370,9 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     if kernel not in KERNELS:
         raise ValueError(f"kernel = {kernel!r}: expected one of {KERNELS}")
     if colours is None:
-        colours = shade(metaballs, result, camera.position, phase=phase, g=g)
+        ortho = camera.ortho_width is not None  # then the eye is a direction, -forward
+        colours = shade(metaballs, result, -camera.forward if ortho else camera.position,
+                        phase=phase, g=g, orthographic=ortho)
     colours = np.ascontiguousarray(colours, dtype=np.float64)
     img = np.zeros((camera.height, camera.width, 4))
     bb = _billboards(metaballs, camera)

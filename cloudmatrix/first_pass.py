@@ -628,10 +628,16 @@ class PointAttributes:
     radius: np.ndarray
     tau: np.ndarray
     light: np.ndarray      # light from the direct lights, summed over the parts
-    direct: np.ndarray     # its unscattered share (zeros without first_pass(direct=True))
+    direct: np.ndarray     # its unscattered share (zeros without first_pass(direct=True), all
+    #                        of it with forward_fraction=0.0)
     light_dir: np.ndarray  # unit travel direction of the light that gives the metaball most
     ambient: np.ndarray    # zeros without an ambient
     light_grad: np.ndarray  # gradient of log(light + ambient), 1 / world units (light_gradient)
+    # the multiple-scattering solve's terms (first_pass(multiple_scattering=...); zeros without),
+    # summed over the suns (cloudmatrix.multiple_scattering.point_terms):
+    beam_extra: np.ndarray      # max(D' - D, 0) x rgb: delta-M's beam beyond the matrix's
+    scattered: np.ndarray       # phi x rgb: the scattered light's fluence
+    scattered_flux: np.ndarray  # its mean direction, flux / fluence (world; |.| <= 0.95)
 
 
 def _travel(light, centers) -> np.ndarray:
@@ -658,16 +664,23 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         light += rgb
         if part.direct is not None:
             direct += np.asarray(part.direct, np.float32).reshape(n, 3)
+        elif result.forward_fraction == 0.0:  # nothing scattered forward: the light is the beam
+            direct += rgb
         lum = luminance(rgb)
         win = lum > best
         travel = _travel(part.light, metaballs.centers)
         light_dir[win] = travel[win] if travel.ndim == 2 else travel
         best = np.where(win, lum, best)
     ambient = np.zeros((n, 3), np.float32) if result.ambient is None else result.ambient
+    if getattr(result, "scattering", None):
+        ms_terms = _multiple_scattering.point_terms(metaballs, result)
+    else:
+        ms_terms = tuple(np.zeros((n, 3), np.float32) for _ in range(3))
     return PointAttributes(
         radius=metaballs.radii,
         tau=peak_optical_depth(metaballs.density, metaballs.radii),
         light=light, direct=direct, light_dir=light_dir,
         ambient=np.asarray(ambient, np.float32).reshape(n, 3),
         light_grad=light_gradients(metaballs.centers, metaballs.radii, result.intensity),
+        beam_extra=ms_terms[0], scattered=ms_terms[1], scattered_flux=ms_terms[2],
     )

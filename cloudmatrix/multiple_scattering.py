@@ -34,7 +34,7 @@ import numpy as np
 from . import kernels
 from .lights import DirectionalLight
 from .metaballs import Metaballs
-from .optics import henyey_greenstein
+from .optics import henyey_greenstein, luminance
 
 #: The 26 lattice directions: the steps to a cell's neighbours across faces, edges and corners.
 OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
@@ -381,18 +381,98 @@ def peak_lobe(cos, model: MultipleScattering):
                       - (1 - f) * henyey_greenstein(cos, model.g_prime), 0.0)
 
 
-def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | None = None):
+#: Longest mean direction (flux / fluence) a point keeps: the lobe's kappa stays finite (~20).
+MU_MAX = 0.95
+#: Forms of the scattered light's in-scatter toward the eye: "lobe" (per-point terms, shipped),
+#: "march" (L(e) marched through the grid along e: the study's), "p1" (L(e) by its P1 part).
+EYE_TERMS = ("lobe", "march", "p1")
+
+
+def _limited(mean_dir):
+    """Mean directions (N, 3) shortened to at most MU_MAX."""
+    mu = np.linalg.norm(mean_dir, axis=-1, keepdims=True)
+    return mean_dir * np.minimum(1.0, MU_MAX / np.maximum(mu, 1e-30))
+
+
+def lobe_radiance(mean_dir, e):
+    """4 pi L(e) / phi of a von Mises-Fisher lobe of mean direction mean_dir (N, 3) (flux /
+    fluence, length mu = the mean cosine): kappa / sinh(kappa) exp(kappa m . e), kappa from mu by
+    Banerjee et al.'s (2005) inverse of the Langevin function, mu (3 - mu^2) / (1 - mu^2)."""
+    mean_dir = _limited(np.asarray(mean_dir, np.float64))
+    mu = np.linalg.norm(mean_dir, axis=-1)
+    kappa = mu * (3 - mu * mu) / (1 - mu * mu)
+    k_cos = (mean_dir @ np.asarray(e, np.float64)) * (3 - mu * mu) / (1 - mu * mu)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        shape = 2 * kappa * np.exp(k_cos - kappa) / -np.expm1(-2 * kappa)
+    return np.where(kappa > 1e-12, shape, 1.0)
+
+
+def moments_at(scattered: ScatteredLight, points) -> tuple:
+    """(phi (N,), F (N, 3)): the scattered light's fluence and flux at the points."""
+    got = gather(list(scattered.moments), scattered.grid, points)
+    return got[:, 0], got[:, 1:4]
+
+
+def _unit_beam(part) -> np.ndarray:
+    """The matrix's beam D at each metaball per unit irradiance (its mean over the channels)."""
+    beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
+    rgb = np.asarray(part.light.rgb, np.float64)
+    return beam.mean(1) / max(float(rgb.mean()), 1e-12)
+
+
+def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None = None) -> tuple:
+    """(beam_extra, scattered, scattered_flux), each (N, 3) float32, summed over the sun parts
+    (``cloudmatrix.PointAttributes``'s fields): max(D' - D, 0) x rgb, phi x rgb, and the mean
+    direction sum F lum(rgb) / sum phi lum(rgb) (shortened to MU_MAX; 0 where phi = 0)."""
+    n = len(metaballs)
+    beam_extra, scattered = np.zeros((n, 3)), np.zeros((n, 3))
+    flux, fluence = np.zeros((n, 3)), np.zeros(n)
+    for part, sc in zip(result.parts, getattr(result, "scattering", None) or [], strict=True):
+        if sc is None:
+            continue
+        rgb = np.asarray(part.light.rgb, np.float64)
+        lum = float(luminance(rgb))
+        phi, F = moments_at(sc, metaballs.centers)
+        beam_extra += np.maximum(sc.beam - _unit_beam(part), 0.0)[:, None] * rgb
+        scattered += phi[:, None] * rgb
+        flux += F * lum
+        fluence += phi * lum
+    mean_dir = np.where(fluence[:, None] > 0, flux / np.maximum(fluence, 1e-300)[:, None], 0.0)
+    return (beam_extra.astype(np.float32), scattered.astype(np.float32),
+            _limited(mean_dir).astype(np.float32))
+
+
+def _eye_term(form, sc, metaballs, e, model) -> np.ndarray:
+    """The scattered light's in-scatter toward e per metaball (mean-1 phase):
+    4 pi f L(e) + (1 - f) (phi + 3 g' F . e), L(e) by ``form``."""
+    f, gp = model.forward_share, model.g_prime
+    if form == "march":
+        l_e, p1 = toward_eye(sc, metaballs, e, gp)
+        return 4 * math.pi * f * l_e + (1 - f) * p1
+    phi, F = moments_at(sc, metaballs.centers)
+    if form == "p1":
+        return phi + 3 * model.g * (F @ e)
+    mean_dir = _limited(np.where(phi[:, None] > 0, F / np.maximum(phi, 1e-300)[:, None], 0.0))
+    return phi * (f * lobe_radiance(mean_dir, e) + (1 - f) * (1 + 3 * gp * (mean_dir @ e)))
+
+
+def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | None = None,
+            eye_term: str = "lobe"):
     """(N, 3) per-metaball radiance toward the unit direction ``eye_dir`` (toward the camera)
     for ``composite(..., colours=...)``: every sun part's beam and scattered light (the first
-    pass must have run with ``multiple_scattering``), other parts' beam with HG(g)."""
+    pass must have run with ``multiple_scattering``), other parts' beam with HG(g). eye_term:
+    one of EYE_TERMS (the shipped "lobe" is what ``composite(phase=MultipleScatteringPhase())``
+    renders from the per-point terms, evaluated here per light part)."""
     scattering = getattr(result, "scattering", None)
     if scattering is None:
         raise ValueError("multiple_scattering.colours: run first_pass(..., "
                          "multiple_scattering=MultipleScattering()) first")
+    if eye_term not in EYE_TERMS:
+        raise ValueError(f"multiple_scattering.colours: eye_term = {eye_term!r}, expected one "
+                         f"of {EYE_TERMS}")
     model = model or MultipleScattering()
     e = np.asarray(eye_dir, np.float64)
     e = e / np.linalg.norm(e)
-    f = model.forward_share
     out = np.zeros((len(metaballs), 3))
     for part, sc in zip(result.parts, scattering, strict=True):
         beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
@@ -405,9 +485,7 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
         if sc is None:
             continue
         rgb = np.asarray(part.light.rgb, np.float64)
-        unit_beam = beam.mean(1) / max(float(rgb.mean()), 1e-12)
-        l_e, p1 = toward_eye(sc, metaballs, e, model.g_prime)
-        scattered = (np.maximum(sc.beam - unit_beam, 0.0) * peak_lobe(float(cos), model)
-                     + 4 * math.pi * f * l_e + (1 - f) * p1)
+        scattered = (np.maximum(sc.beam - _unit_beam(part), 0.0) * peak_lobe(float(cos), model)
+                     + _eye_term(eye_term, sc, metaballs, e, model))
         out += scattered[:, None] * rgb[None, :]
     return out * metaballs.albedo[:, None] / (4 * math.pi)

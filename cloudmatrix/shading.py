@@ -14,6 +14,12 @@ Inputs (per metaball; a scalar may also be one float for all):
 - ``rayleigh_weight``: Rayleigh phase blended with isotropic (1 = Eq. 4, 0 = isotropic)
 - ``g_direct``, ``g_diffuse``, ``diffuse_gain``: the split model's lobes and gain
 - ``ambient`` (N, 3): ambient light, added without phase; ``albedo``
+- ``multiple``: 1 = multiple scattering (:class:`cloudmatrix.MultipleScatteringPhase`), 0 = the
+  split / Rayleigh line above; ``peak_g``: the lobe of the light delta-M keeps in the beam
+- ``beam_extra`` (N, 3), ``scattered`` (N, 3), ``flux_e``, ``flux_mu``: the solve's per-point
+  terms (:class:`cloudmatrix.PointAttributes`): the beam's delta-M excess, the scattered light's
+  fluence, and its mean direction M (flux / fluence) dotted with the direction toward the eye
+  (``flux_e`` = M . to_eye) and its length (``flux_mu`` = |M| <= 0.95)
 
 :data:`PHASE` gives ``lit`` for one light (summed over the lights); :data:`FINISH` turns the
 sum into ``colour`` = albedo * (lit + ambient).
@@ -22,12 +28,32 @@ sum into ``colour`` = albedo * (lit + ambient).
 from __future__ import annotations
 
 import ast
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 #: Henyey-Greenstein phase normalised to mean 1 over the sphere (cloudmatrix.optics)
 _HG = "(1 - {g} * {g}) / (1 + {g} * {g} - 2 * {g} * cos) ** 1.5"
+
+#: the multiple-scattering model (cloudmatrix.multiple_scattering, g = g_direct): the beam with
+#: the medium's lobe, delta-M's forward peak (its excess beam, peak_lobe), and the scattered light
+#: toward the eye: f 4 pi L(e) with L a von Mises-Fisher lobe of the fluence and mean direction
+#: (kappa from |M| by Banerjee et al.'s inverse of the Langevin function), plus (1 - f) (phi +
+#: 3 g' F . e) of the truncated lobe. The small constants keep kappa -> 0 and g -> 1 finite.
+MULTIPLE = f"""
+forward_share = g_direct * g_direct
+g_prime = (g_direct - forward_share) / (1 - forward_share + 1e-9)
+hg_peak = {_HG.format(g="peak_g")}
+hg_prime = {_HG.format(g="g_prime")}
+peak = max(hg_peak - (1 - forward_share) * hg_prime, 0)
+mu2 = flux_mu * flux_mu
+widen = (3 - mu2) / (1 - mu2)
+kappa = flux_mu * widen
+lobe = (2 * kappa + 1e-6) * exp(flux_e * widen - kappa) / (1 - exp(-2 * kappa) + 1e-6)
+ms_shape = forward_share * lobe + (1 - forward_share) * (1 + 3 * g_prime * flux_e)
+ms_lit = direct * hg_direct + beam_extra * peak + scattered * ms_shape
+"""
 
 #: one light's scattered light toward the eye: the split model (unscattered beam with the
 #: medium's lobe, already-scattered light with a broader lobe and a gain) or Rayleigh, by split
@@ -36,7 +62,9 @@ rayleigh = 1 + rayleigh_weight * (0.75 * (1 + cos * cos) - 1)
 hg_direct = {_HG.format(g="g_direct")}
 hg_diffuse = {_HG.format(g="g_diffuse")}
 split_lit = direct * hg_direct + (light - direct) * (diffuse_gain * hg_diffuse)
-lit = split_lit * split + light * (rayleigh * (1 - split))
+single_lit = split_lit * split + light * (rayleigh * (1 - split))
+{MULTIPLE}
+lit = single_lit * (1 - multiple) + ms_lit * multiple
 """
 
 #: the lights' summed ``lit`` plus ambient, times albedo
@@ -45,13 +73,14 @@ colour = (lit + ambient) * albedo
 """
 
 SCALAR_INPUTS = ("cos", "split", "rayleigh_weight", "g_direct", "g_diffuse", "diffuse_gain",
-                 "albedo")
-VECTOR_INPUTS = ("light", "direct", "ambient")
+                 "albedo", "multiple", "peak_g", "flux_e", "flux_mu")
+VECTOR_INPUTS = ("light", "direct", "ambient", "beam_extra", "scattered")
 
 
 @dataclass(frozen=True)
 class Step:
-    """``out = op(*args)``. ``op``: a Math node operation (scalars) or, with ``vector``, a Vector
+    """``out = op(*args)``. ``op``: a Math node operation (scalars: ADD, SUBTRACT, MULTIPLY,
+    DIVIDE, POWER, MAXIMUM) or, with ``vector``, a Vector
     Math one (ADD, SUBTRACT of two vectors; SCALE of a vector by a scalar). ``args``: names of
     inputs or earlier steps, or float constants."""
 
@@ -61,6 +90,7 @@ class Step:
     vector: bool = False
 
 
+_CALLS = {"max": "MAXIMUM", "exp": "POWER"}
 _BINARY = {ast.Add: "ADD", ast.Sub: "SUBTRACT", ast.Mult: "MULTIPLY", ast.Div: "DIVIDE",
            ast.Pow: "POWER"}
 
@@ -83,12 +113,31 @@ class _Compiler:
         if isinstance(node, ast.Name):
             return node.id
         if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+            if isinstance(node.operand, ast.Constant):
+                return -float(node.operand.value)
             node = ast.BinOp(ast.Constant(-1.0), ast.Mult(), node.operand)
+        if isinstance(node, ast.Call):
+            return self.call(node, name)
         if not isinstance(node, ast.BinOp) or type(node.op) not in _BINARY:
             raise ValueError(f"shading: unsupported expression {ast.unparse(node)!r}")
         a, b = self.expr(node.left), self.expr(node.right)
         out = name or f"_t{len(self.steps)}"
         self.steps.append(self._step(out, _BINARY[type(node.op)], a, b, ast.unparse(node)))
+        return out
+
+    def call(self, node, name):
+        """``max(a, b)``: Math MAXIMUM; ``exp(x)``: Math POWER of e (both two-input nodes)."""
+        fn = node.func.id if isinstance(node.func, ast.Name) else None
+        if fn not in _CALLS or len(node.args) != 2 - (fn == "exp") or node.keywords:
+            raise ValueError(f"shading: unsupported call {ast.unparse(node)!r}")
+        args = [self.expr(a) for a in node.args]
+        if fn == "exp":
+            args = [math.e] + args
+        out = name or f"_t{len(self.steps)}"
+        step = self._step(out, _CALLS[fn], *args, ast.unparse(node))
+        if step.vector:
+            raise ValueError(f"shading: {ast.unparse(node)!r} needs scalar arguments")
+        self.steps.append(step)
         return out
 
     def _step(self, out, op, a, b, text) -> Step:
@@ -107,7 +156,8 @@ class _Compiler:
 
 
 def compile_formula(text: str, vectors=VECTOR_INPUTS) -> tuple[Step, ...]:
-    """Steps of ``text``: lines ``name = expression`` of + - * / ** on names and numbers;
+    """Steps of ``text``: lines ``name = expression`` of + - * / **, max(a, b) and exp(x) on
+    names and numbers;
     ``vectors`` names the vector operands (the results of vector steps are vectors too)."""
     compiler = _Compiler(vectors)
     for stmt in ast.parse(text.strip()).body:
@@ -123,7 +173,7 @@ PHASE_STEPS = compile_formula(PHASE)
 FINISH_STEPS = compile_formula(FINISH, vectors=VECTOR_INPUTS + ("lit",))
 
 _NUMPY = {"ADD": np.add, "SUBTRACT": np.subtract, "MULTIPLY": np.multiply, "DIVIDE": np.divide,
-          "POWER": np.power}
+          "POWER": np.power, "MAXIMUM": np.maximum}
 
 
 def _scale(vector, scalar):

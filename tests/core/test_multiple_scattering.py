@@ -130,3 +130,64 @@ def test_option_is_off_by_default_and_adds_without_changing_the_sweep(cloud):
     with pytest.raises(ValueError, match="resolution"):
         cm.first_pass(cloud, [light], forward_fraction=0.0,
                       multiple_scattering=ms.MultipleScattering(resolution=1))
+
+
+def _sphere(n=40_000):
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z * z)
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.2, 0.6, 0.9])
+def test_lobe_keeps_the_fluence_and_its_mean_direction(mu):
+    """The shipped toward-eye lobe (4 pi L(e) / phi) averages 1 over the sphere (it scatters the
+    fluence it is given: a wrong normalisation brightens or darkens all of it) and its mean
+    cosine along the flux is mu (Banerjee's inverse of the Langevin function: within 2 %)."""
+    dirs = _sphere()
+    m = np.array([0.36, -0.48, 0.8]) * mu
+    shape = np.array([ms.lobe_radiance(m[None], e)[0] for e in dirs[::20]])
+    assert abs(shape.mean() - 1.0) < 2e-3
+    along = dirs[::20] @ np.array([0.36, -0.48, 0.8])
+    assert abs((shape * along).mean() - mu) <= 0.02 * mu + 1e-3
+
+
+def test_shipped_path_is_the_direct_evaluation(cloud):
+    """composite's pass two with MultipleScatteringPhase (the per-point terms through
+    cloudmatrix.shading's formula, as the node group runs it) equals multiple_scattering.colours'
+    own evaluation of the same form to float32 (the terms are stored as float32): catches a term
+    dropped or mis-summed in point_terms, the mean direction's clip, or the formula and colours
+    drifting apart."""
+    light = cm.DirectionalLight((0.4, 0.3, -0.8), 1.5, (1.0, 0.8, 0.6))
+    res, _ = lit(cloud, light)
+    want = ms.colours(cloud, res, EYE)
+    got = cm.shade(cloud, res, EYE, phase=cm.MultipleScatteringPhase(), orthographic=True)
+    np.testing.assert_allclose(got / (4 * math.pi), want, rtol=2e-5, atol=2e-6 * want.max())
+    back = cm.DirectionalLight((0.1, -0.9, -0.3))  # toward the eye: the lobe's forward side
+    res, _ = lit(cloud, back)
+    got = cm.shade(cloud, res, EYE, phase=cm.MultipleScatteringPhase(), orthographic=True)
+    np.testing.assert_allclose(got / (4 * math.pi), ms.colours(cloud, res, EYE), rtol=2e-5,
+                               atol=2e-6 * got.max())
+
+
+def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
+    """point_attributes' fields: zeros without the solve; with it, scattered = phi x rgb, the mean
+    direction F / phi no longer than MU_MAX, beam_extra >= 0 (catches the light's colour or the
+    flux's normalisation lost)."""
+    light = cm.DirectionalLight((0.4, 0.3, -0.8), 2.0, (1.0, 0.5, 0.25))
+    plain = cm.point_attributes(cm.first_pass(cloud, [light], scale=0.5, forward_fraction=0.0),
+                                cloud)
+    for a in (plain.beam_extra, plain.scattered, plain.scattered_flux):
+        assert a.shape == (len(cloud), 3) and a.dtype == np.float32 and not a.any()
+    np.testing.assert_allclose(plain.direct, plain.light)  # forward_fraction 0: all is beam
+    res, _ = lit(cloud, light)
+    pa = cm.point_attributes(res, cloud)
+    phi, flux = ms.moments_at(res.scattering[0], cloud.centers)
+    np.testing.assert_allclose(pa.scattered, phi[:, None] * light.rgb, rtol=1e-6)
+    mu = np.linalg.norm(pa.scattered_flux, axis=1)
+    assert mu.max() <= ms.MU_MAX + 1e-6 and mu.max() > 0.3
+    free = np.linalg.norm(flux, axis=1) < ms.MU_MAX * phi * 0.999
+    np.testing.assert_allclose(pa.scattered_flux[free], (flux / phi[:, None])[free],
+                               rtol=1e-5, atol=1e-7)
+    assert (pa.beam_extra >= 0).all() and pa.beam_extra.any()

@@ -15,8 +15,20 @@ LIGHT = RNG.uniform(0.5, 2.0, (N, 3))
 DIRECT = LIGHT * RNG.uniform(0, 1, (N, 1))
 
 
+#: the multiple-scattering model's inputs, off
+NO_SCATTERING = {"multiple": 0.0, "peak_g": 0.0, "flux_e": 0.0, "flux_mu": 0.0,
+                 "beam_extra": np.zeros(3), "scattered": np.zeros(3)}
+BEAM_EXTRA = RNG.uniform(0, 0.5, (N, 3))
+SCATTERED = RNG.uniform(0, 3, (N, 3))
+MU = np.concatenate([[0.0, 0.95, 0.5], RNG.uniform(0, 0.95, N - 3)])
+FLUX_E = MU * np.concatenate([[0.3, -1.0, 1.0], RNG.uniform(-1, 1, N - 3)])
+SCATTERING = {"multiple": 1.0, "peak_g": 0.7, "flux_e": FLUX_E, "flux_mu": MU,
+              "beam_extra": BEAM_EXTRA, "scattered": SCATTERED}
+
+
 def _lit(**values):
-    return shading.phase_lit({"cos": COS, "light": LIGHT, "direct": DIRECT, **values})
+    return shading.phase_lit({"cos": COS, "light": LIGHT, "direct": DIRECT, **NO_SCATTERING,
+                              **values})
 
 
 def test_split_model_is_direct_lobe_plus_gained_diffuse_lobe():
@@ -58,9 +70,8 @@ def test_steps_are_node_operations_in_order():
     """What blender/nodes.py translates: every op exists on its node type, every name is an input
     or an earlier step, and vector steps take their operands in the node's socket order (vector
     first for SCALE)."""
-    scalar_ops, vector_ops = {"ADD", "SUBTRACT", "MULTIPLY", "DIVIDE", "POWER"}, {"ADD",
-                                                                                 "SUBTRACT",
-                                                                                 "SCALE"}
+    scalar_ops = {"ADD", "SUBTRACT", "MULTIPLY", "DIVIDE", "POWER", "MAXIMUM"}
+    vector_ops = {"ADD", "SUBTRACT", "SCALE"}
     known = set(shading.SCALAR_INPUTS) | set(shading.VECTOR_INPUTS)
     vectors = set(shading.VECTOR_INPUTS)
     for step in shading.PHASE_STEPS + shading.FINISH_STEPS:
@@ -75,8 +86,52 @@ def test_steps_are_node_operations_in_order():
     assert "lit" in vectors and "colour" in vectors
 
 
+@pytest.mark.parametrize("peak_g", [0.7, 0.9])
+def test_multiple_scattering_model_is_beam_peak_and_lobe(peak_g):
+    """multiple = 1, written out with cloudmatrix.optics' HG and the exact von Mises-Fisher lobe
+    kappa / sinh(kappa) exp(kappa cos) (kappa from mu by Banerjee's inverse): catches a wrong
+    delta-M share or g', the peak not clipped at 0, the lobe's normalisation or the flux term's
+    sign. rtol 1e-5: the formula's 1e-6 guards (kappa -> 0). peak_g 0.9 clips the peak."""
+    g = 0.85
+    f = g * g
+    gp = (g - f) / (1 - f)
+    hg = optics.henyey_greenstein
+    peak = np.maximum(hg(COS, peak_g) - (1 - f) * hg(COS, gp), 0.0)
+    kappa = MU * (3 - MU**2) / (1 - MU**2)
+    c = np.divide(FLUX_E, MU, out=np.zeros(N), where=MU > 0)
+    lobe = np.where(kappa > 0, kappa / np.sinh(np.maximum(kappa, 1e-30)) * np.exp(kappa * c), 1.0)
+    shape = f * lobe + (1 - f) * (1 + 3 * gp * FLUX_E)
+    want = (DIRECT * hg(COS, g)[:, None] + BEAM_EXTRA * peak[:, None]
+            + SCATTERED * shape[:, None])
+    lit = _lit(split=0.0, rayleigh_weight=0.0, g_direct=g, g_diffuse=0.0, diffuse_gain=0.0,
+               **{**SCATTERING, "peak_g": peak_g})
+    np.testing.assert_allclose(lit, want, rtol=1e-5)
+    assert (peak > 0).any() and (peak == 0).any() == (peak_g == 0.9)
+
+
+def test_multiple_off_ignores_the_solves_terms():
+    """multiple = 0 is the split model whatever the per-point terms hold (a cloud lit without
+    the solve has zeros there, one with it switched off in the material must not change)."""
+    params = {"split": 1.0, "rayleigh_weight": 0.0, "g_direct": 0.85, "g_diffuse": 0.5,
+              "diffuse_gain": 4.9}
+    np.testing.assert_allclose(_lit(**params, **{**SCATTERING, "multiple": 0.0}),
+                               _lit(**params), rtol=1e-12)
+
+
+def test_max_and_exp_compile_to_two_input_nodes():
+    """max(a, b) is Math MAXIMUM, exp(x) Math POWER with base e (two-input nodes, as the node
+    builder links them); catches exp built as one-input EXPONENT or max losing an argument."""
+    steps = shading.compile_formula("y = max(cos, 0.5) * exp(-2 * cos)")
+    assert [(s.op, s.args[0]) for s in steps[:3]] == [("MAXIMUM", "cos"),
+                                                       ("MULTIPLY", -2.0),
+                                                       ("POWER", np.e)]
+    got = shading.evaluate(steps, {"cos": COS})["y"]
+    np.testing.assert_allclose(got, np.maximum(COS, 0.5) * np.exp(-2 * COS), rtol=1e-12)
+
+
 @pytest.mark.parametrize("text", ["x = light * direct", "x = light / 2", "x = light + 1",
-                                  "x = abs(cos)", "x = cos"])
+                                  "x = abs(cos)", "x = cos", "x = max(cos)", "x = exp(light)",
+                                  "x = max(light, direct)"])
 def test_compiler_refuses_what_no_node_does(text):
     """A formula edit the node group cannot build fails here, not as a broken material."""
     with pytest.raises(ValueError, match="shading"):
