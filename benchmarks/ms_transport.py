@@ -317,33 +317,81 @@ def _best(fn, repeats):
     return round(min(ts), 2), round(float(np.median(ts)), 2)
 
 
-def timing(dif, repeats=7, settings=((16, 5), (16, 10), (24, 10), (32, 10))) -> dict:
-    """ms (fastest, median) on the 24 000-metaball cumulus of benchmarks/bench_first_pass.py
-    (its sun, scale 0.5, default pixel size, no sky, numba): the plain first pass, the shipped
-    one (direct=True), the beam alone (forward_fraction 0: all the candidate needs of it), and
-    the grid solve (splat, grid beam, source iterations from zero, gather) per (resolution,
-    iterations)."""
+#: the split model's first pass (presets.PHYSICAL_FIRST_PASS before issue 14), without its sky
+SPLIT_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth": 1.0,
+                    "direct": True, "exact_mass": True, "own_layer": True}
+#: the multiple-scattering model's first pass without its solve (the beam: forward fraction 0)
+BEAM_FIRST_PASS = {"forward_fraction": 0.0, "ring_factor": None, "sample_depth": 1.0,
+                   "exact_mass": True, "own_layer": True}
+
+
+def timing(repeats=9) -> dict:
+    """ms (fastest, median of ``repeats``, interleaved rounds) on the 24 000-metaball cumulus of
+    benchmarks/bench_first_pass.py (its sun, scale 0.5, default pixel size, no sky, numba): the
+    plain first pass (defaults), the split model's, the multiple-scattering model's without and
+    with its solve (the sun turned on an unchanged cloud: the grid kept; cold: every cache of
+    the solve cleared), its per-point terms, and the solve's steps; ratios to the plain first
+    pass of the same run."""
     mb = shapes.cumulus(24_000, seed=1)
-    sun = cm.DirectionalLight((0.35, 0.25, -1.0))
-    d = np.asarray(sun.direction, np.float64)
-    kw = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items() if k != "sky"}
-    out = {"plain first pass": _best(lambda: cm.first_pass(mb, [sun], scale=0.5), repeats),
-           "shipped first pass": _best(lambda: cm.first_pass(mb, [sun], scale=0.5, **kw), repeats),
-           "beam only": _best(lambda: cm.first_pass(mb, [sun], scale=0.5, forward_fraction=0.0),
-                              repeats)}
-    eye = np.array([0.0, -1.0, 0.0])
-    for res, its in settings:
-        tr = Transport(dif, res, iterations=its)
-        out[f"grid solve {res} cells, {its} iterations"] = _best(
-            lambda tr=tr: tr.columns(mb, d, None, eye), repeats)
+    suns = [cm.DirectionalLight((0.35 + 0.01 * k, 0.25, -1.0)) for k in range(2)]
+    turn = iter(range(10**9))
     model = multiple_scattering.MultipleScattering()
-    out["candidate (core): beam-only first pass + grid solve + colours"] = _best(
-        lambda: multiple_scattering.colours(
-            mb, cm.first_pass(mb, [sun], scale=0.5, forward_fraction=0.0,
-                              multiple_scattering=model), eye, model), repeats)
-    plain = out["plain first pass"]
-    return {k: dict(ms=v, x_plain=(round(v[0] / plain[0], 2), round(v[1] / plain[1], 2)))
-            for k, v in out.items()}
+
+    def pass_of(kw, cold=False):
+        def run():
+            if cold:
+                multiple_scattering._MEDIA.clear()
+            return cm.first_pass(mb, [suns[next(turn) % 2]], scale=0.5, **kw)
+        return run
+
+    res = cm.first_pass(mb, [suns[0]], scale=0.5, **BEAM_FIRST_PASS, multiple_scattering=model)
+    medium = multiple_scattering._medium(mb, model)
+    grid, sig_t = medium.grid, medium.sig_t
+    s = np.asarray(suns[0].direction, np.float64)
+    beam = multiple_scattering.march(sig_t, np.zeros_like(sig_t), s, grid.h, entering=1.0)
+    mass = multiple_scattering.gaussian_mass(mb)
+    loop = multiple_scattering._loop(multiple_scattering._iterate_loop)
+
+    def iterate():
+        loop(medium.trans, medium.albedo, medium.albedo * beam,
+             multiple_scattering.sun_phase(s, model.g_prime), DIRS,
+             multiple_scattering.solid_angles(), OFFSETS, 3.0 * model.g_prime, model.iterations,
+             np.zeros((4,) + grid.shape), np.zeros(grid.shape), np.zeros(grid.shape))
+
+    cases = {
+        "plain first pass": pass_of({}),
+        "split model's first pass (direct=True)": pass_of(SPLIT_FIRST_PASS),
+        "beam only (forward_fraction 0)": pass_of(BEAM_FIRST_PASS),
+        "multiple scattering, sun turned (grid kept)":
+            pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}),
+        "multiple scattering, cold (grid splatted)":
+            pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}, cold=True),
+        "per-point terms (point_terms)": lambda: multiple_scattering.point_terms(mb, res),
+        "solve: splat": lambda: multiple_scattering.splat(mb, grid, np.stack(
+            [mass, mass * mb.albedo], 1)),
+        "solve: step transmittances": lambda: multiple_scattering._step_transmittance(
+            sig_t, grid.h),
+        "solve: beam march": lambda: multiple_scattering.march(sig_t, np.zeros_like(sig_t), s,
+                                                               grid.h, entering=1.0),
+        f"solve: {model.iterations} source iterations": iterate,
+        "solve: gather at the metaballs": lambda: multiple_scattering.gather(
+            [beam, *res.scattering[0].moments], grid, mb.centers),
+    }
+    times = {k: [] for k in cases}
+    for fn in cases.values():
+        fn()  # compile / warm
+    for _ in range(repeats):  # interleaved: the machine's load drifts alike for every row
+        for k, fn in cases.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(1e3 * (time.perf_counter() - t0))
+    multiple_scattering._MEDIA.clear()
+    plain = min(times["plain first pass"]), float(np.median(times["plain first pass"]))
+    out = {"grid": list(grid.shape), "metaballs": len(mb)}
+    for k, ts in times.items():
+        ms_ = (round(min(ts), 2), round(float(np.median(ts)), 2))
+        out[k] = dict(ms=ms_, x_plain=(round(ms_[0] / plain[0], 3), round(ms_[1] / plain[1], 3)))
+    return out
 
 
 #: the core rows: multiple_scattering.colours with each toward-eye form, and the shipped path
@@ -361,7 +409,7 @@ def core_colours(mb, res, form, model):
     return col / (mb.albedo / (4 * math.pi))
 
 
-def core_candidate(data, model=None, forms=CORE_FORMS, log=print) -> dict:
+def core_candidate(data, model=None, forms=CORE_FORMS, log=print, **first_pass_kw) -> dict:
     """The core model, cloudmatrix.multiple_scattering through first_pass's option (beam only:
     forward_fraction 0), scored on every image of the 128-px set per form of its toward-eye
     term (multiple_scattering.EYE_TERMS; "shipped": the composite's path from the per-point
@@ -373,8 +421,9 @@ def core_candidate(data, model=None, forms=CORE_FORMS, log=print) -> dict:
         pixel = float(np.median(mb.radii)) / 10.0
         for img in mf.images(data, (name,)):
             res = cm.first_pass(mb, [cm.DirectionalLight(scene.sun_direction(img[1]))],
-                                pixel_size=pixel, scale=0.5, forward_fraction=0.0,
-                                multiple_scattering=model)
+                                pixel_size=pixel, scale=0.5,
+                                **{"forward_fraction": 0.0, **first_pass_kw,
+                                   "multiple_scattering": model})
             for form in forms:
                 per = core_colours(mb, res, form, model)
                 errors[form][img] = mc.err(*mc.design(data, img,
@@ -456,11 +505,11 @@ def main(argv=None):
             with open(args.out, "w") as fh:
                 json.dump(row, fh, indent=1)
         return
+    if args.time:
+        print(json.dumps(timing(), indent=1))
+        return
     dif = mf.diffusion_module()
     tr = Transport(dif, args.resolution, args.f, iterations=args.iterations)
-    if args.time:
-        print(json.dumps(timing(dif), indent=1))
-        return
     data = mf.load(args.cache)
     if args.reuse:
         data.update(mf.load(args.reuse))

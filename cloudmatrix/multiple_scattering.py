@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels
+from ._value_cache import ValueCache
 from .lights import DirectionalLight
 from .metaballs import Metaballs
 from .optics import henyey_greenstein, luminance
@@ -108,6 +109,8 @@ class ScatteredLight:
     sun: np.ndarray      # first scattering's emission per unit extinction and sr, before p'
     moments: np.ndarray  # (4, ...) fluence and flux of the scattered light
     beam: np.ndarray     # (N,) D' at each metaball
+    fluence: np.ndarray  # (N,) phi at each metaball
+    flux: np.ndarray     # (N, 3) F at each metaball
 
 
 def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
@@ -227,41 +230,51 @@ def march(sig, src, direction, h, entering=0.0) -> np.ndarray:
 def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, mom, buf_l,
                   buf_s):
     """Source iteration: each iteration sweeps the 26 directions upwind with the previous
-    iteration's moments in the source and gathers the new moments (fluence, flux) in mom."""
+    iteration's moments in the source and gathers the new moments (fluence, flux) in mom (its
+    moments on entry are the start). The source's per-cell coefficients are taken once per
+    iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1, c2, c3)."""
     nd = offsets.shape[0]
     nx, ny, nz = alb.shape
     inv4pi = 1.0 / (4.0 * math.pi)
-    old = np.zeros_like(mom)
+    coef = np.zeros_like(mom)
     for _ in range(iterations):
-        old[:] = mom
+        for x in range(nx):
+            for y in range(ny):
+                for z in range(nz):
+                    a = alb[x, y, z] * inv4pi
+                    coef[0, x, y, z] = a * mom[0, x, y, z]
+                    for k in range(1, 4):
+                        coef[k, x, y, z] = a * g3 * mom[k, x, y, z]
         mom[:] = 0.0
         for d in range(nd):
             ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
             wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
             ps, om = p_sun[d], omega[d]
+            omx, omy, omz = om * wx, om * wy, om * wz
             for a in range(nx):
                 x = a if ox >= 0 else nx - 1 - a
                 ux = x - ox
+                in_x = 0 <= ux < nx
                 for b in range(ny):
                     y = b if oy >= 0 else ny - 1 - b
                     uy = y - oy
+                    in_xy = in_x and 0 <= uy < ny
                     for c in range(nz):
                         z = c if oz >= 0 else nz - 1 - c
                         uz = z - oz
-                        sc = (old[0, x, y, z] + g3 * (wx * old[1, x, y, z] + wy * old[2, x, y, z]
-                                                     + wz * old[3, x, y, z])) * inv4pi
-                        s1 = alb[x, y, z] * sc + qs[x, y, z] * ps
+                        s1 = (coef[0, x, y, z] + wx * coef[1, x, y, z] + wy * coef[2, x, y, z]
+                              + wz * coef[3, x, y, z] + qs[x, y, z] * ps)
                         l0, s0 = 0.0, s1
-                        if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
+                        if in_xy and 0 <= uz < nz:
                             l0, s0 = buf_l[ux, uy, uz], buf_s[ux, uy, uz]
                         t = trans[d, x, y, z]
                         lv = l0 * t + 0.5 * (s0 + s1) * (1.0 - t)
                         buf_l[x, y, z] = lv
                         buf_s[x, y, z] = s1
                         mom[0, x, y, z] += om * lv
-                        mom[1, x, y, z] += om * wx * lv
-                        mom[2, x, y, z] += om * wy * lv
-                        mom[3, x, y, z] += om * wz * lv
+                        mom[1, x, y, z] += omx * lv
+                        mom[2, x, y, z] += omy * lv
+                        mom[3, x, y, z] += omz * lv
     return mom
 
 
@@ -325,28 +338,61 @@ def gaussian_mass(metaballs: Metaballs) -> np.ndarray:
     return metaballs.density * (2 * math.pi) ** 1.5 * metaballs.sigma ** 3
 
 
-def solve_light(metaballs: Metaballs, light: DirectionalLight,
-                model: MultipleScattering = MultipleScattering()) -> ScatteredLight:
-    """The scattered light of one sun of unit irradiance."""
-    model.check()
+@dataclass(frozen=True)
+class _Medium:
+    """What the solve needs of the cloud alone (not of the sun): the grid, the reduced
+    extinction and albedo per cell, each cell's upwind step transmittance per direction."""
+
+    grid: Grid
+    sig_t: np.ndarray
+    albedo: np.ndarray
+    trans: np.ndarray
+
+
+#: the media of the last few clouds: a turned sun on an unchanged cloud splats nothing
+_MEDIA = ValueCache(kept=4)
+
+
+def _medium(metaballs: Metaballs, model: MultipleScattering) -> _Medium:
+    key = (metaballs.centers, metaballs.sigma, metaballs.density, metaballs.albedo)
+    scalars = (model.resolution, model.pad_cells, model.g)
+    medium = _MEDIA.get(key, scalars)
+    if medium is None:
+        medium = _make_medium(metaballs, model)
+        _MEDIA.put(key, scalars, medium)
+    return medium
+
+
+def _make_medium(metaballs: Metaballs, model: MultipleScattering) -> _Medium:
     grid = make_grid(metaballs, model)
     f = model.forward_share
     mass = gaussian_mass(metaballs)
     fields = splat(metaballs, grid, np.stack([mass, mass * metaballs.albedo], 1))
     sig_t = fields[..., 0] - f * fields[..., 1]
-    sig_s = (1.0 - f) * fields[..., 1]
+    albedo = (1.0 - f) * fields[..., 1] / np.maximum(sig_t, 1e-12)  # sigma_s' / sigma_t'
+    for a in (sig_t, albedo):
+        a.flags.writeable = False
+    trans = _step_transmittance(sig_t, grid.h)
+    trans.flags.writeable = False
+    return _Medium(grid, sig_t, albedo, trans)
+
+
+def solve_light(metaballs: Metaballs, light: DirectionalLight,
+                model: MultipleScattering = MultipleScattering()) -> ScatteredLight:
+    """The scattered light of one sun of unit irradiance."""
+    model.check()
+    medium = _medium(metaballs, model)
+    grid, sig_t, albedo = medium.grid, medium.sig_t, medium.albedo
     s = np.asarray(light.direction, np.float64)
     beam = march(sig_t, np.zeros_like(sig_t), s, grid.h, entering=1.0)
-    safe = np.maximum(sig_t, 1e-12)
-    albedo = sig_s / safe
     sun = albedo * beam  # sigma_s' D' / sigma_t'
     mom = np.zeros((4,) + grid.shape)
-    _loop(_iterate_loop)(_step_transmittance(sig_t, grid.h), albedo, sun,
-                         sun_phase(s, model.g_prime), DIRECTIONS, solid_angles(), OFFSETS,
-                         3.0 * model.g_prime, model.iterations, mom, np.zeros(grid.shape),
-                         np.zeros(grid.shape))
-    at = gather([beam], grid, metaballs.centers)[:, 0]
-    return ScatteredLight(light, grid, sig_t, albedo, sun, mom, at)
+    _loop(_iterate_loop)(medium.trans, albedo, sun, sun_phase(s, model.g_prime), DIRECTIONS,
+                         solid_angles(), OFFSETS, 3.0 * model.g_prime, model.iterations, mom,
+                         np.zeros(grid.shape), np.zeros(grid.shape))
+    at = gather([beam, *mom], grid, metaballs.centers)
+    return ScatteredLight(light, grid, sig_t, albedo, sun, mom, at[:, 0], at[:, 1],
+                          np.ascontiguousarray(at[:, 2:5]))
 
 
 def solve(metaballs: Metaballs, result, model: MultipleScattering) -> list:
@@ -407,12 +453,6 @@ def lobe_radiance(mean_dir, e):
     return np.where(kappa > 1e-12, shape, 1.0)
 
 
-def moments_at(scattered: ScatteredLight, points) -> tuple:
-    """(phi (N,), F (N, 3)): the scattered light's fluence and flux at the points."""
-    got = gather(list(scattered.moments), scattered.grid, points)
-    return got[:, 0], got[:, 1:4]
-
-
 def _unit_beam(part) -> np.ndarray:
     """The matrix's beam D at each metaball per unit irradiance (its mean over the channels)."""
     beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
@@ -432,7 +472,7 @@ def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None =
             continue
         rgb = np.asarray(part.light.rgb, np.float64)
         lum = float(luminance(rgb))
-        phi, F = moments_at(sc, metaballs.centers)
+        phi, F = sc.fluence, sc.flux
         beam_extra += np.maximum(sc.beam - _unit_beam(part), 0.0)[:, None] * rgb
         scattered += phi[:, None] * rgb
         flux += F * lum
@@ -449,7 +489,7 @@ def _eye_term(form, sc, metaballs, e, model) -> np.ndarray:
     if form == "march":
         l_e, p1 = toward_eye(sc, metaballs, e, gp)
         return 4 * math.pi * f * l_e + (1 - f) * p1
-    phi, F = moments_at(sc, metaballs.centers)
+    phi, F = sc.fluence, sc.flux
     if form == "p1":
         return phi + 3 * model.g * (F @ e)
     mean_dir = _limited(np.where(phi[:, None] > 0, F / np.maximum(phi, 1e-300)[:, None], 0.0))

@@ -183,7 +183,9 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(plain.direct, plain.light)  # forward_fraction 0: all is beam
     res, _ = lit(cloud, light)
     pa = cm.point_attributes(res, cloud)
-    phi, flux = ms.moments_at(res.scattering[0], cloud.centers)
+    got = ms.gather(list(res.scattering[0].moments), res.scattering[0].grid, cloud.centers)
+    phi, flux = got[:, 0], got[:, 1:4]
+    np.testing.assert_allclose(res.scattering[0].fluence, phi, rtol=1e-12)
     np.testing.assert_allclose(pa.scattered, phi[:, None] * light.rgb, rtol=1e-6)
     mu = np.linalg.norm(pa.scattered_flux, axis=1)
     assert mu.max() <= ms.MU_MAX + 1e-6 and mu.max() > 0.3
@@ -191,3 +193,24 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(pa.scattered_flux[free], (flux / phi[:, None])[free],
                                rtol=1e-5, atol=1e-7)
     assert (pa.beam_extra >= 0).all() and pa.beam_extra.any()
+
+
+def test_turned_sun_reuses_the_clouds_grid_and_a_changed_cloud_does_not(monkeypatch):
+    """The medium (splat, step transmittances) is kept per cloud: a second sun on the same cloud
+    splats nothing and gives what a fresh solve gives; a cloud changed in place (one density)
+    is splatted again (catches a cache keyed by identity, or one that ignores the density)."""
+    mb = shapes.cumulus(150, seed=8)
+    model = ms.MultipleScattering(resolution=6, iterations=3)
+    calls = []
+    real = ms.splat
+    monkeypatch.setattr(ms, "splat", lambda *a: calls.append(1) or real(*a))
+    ms._MEDIA.clear()
+    ms.solve_light(mb, sun(0.0), model)
+    turned = ms.solve_light(mb, sun(40.0), model)
+    assert len(calls) == 1
+    ms._MEDIA.clear()
+    fresh = ms.solve_light(mb, sun(40.0), model)
+    np.testing.assert_array_equal(turned.moments, fresh.moments)
+    mb.density[3] *= 2.0
+    changed = ms.solve_light(mb, sun(40.0), model)
+    assert len(calls) == 3 and not np.array_equal(changed.moments, fresh.moments)
