@@ -430,6 +430,8 @@ def sun_chart(rows, path):
 
 
 _FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix hg": "tab:cyan",
+           "cloudmatrix split, 128-px set": "tab:blue",
+           "cloudmatrix multiple scattering": "tab:pink",
            "cloudmatrix split, first pass refit": "tab:olive",
            "cloudmatrix paper": "tab:red", "no self-shadowing": "tab:gray",
            "harris & lastra 2001": "tab:orange", "beer-lambert single": "tab:brown",
@@ -554,6 +556,76 @@ def refit(width: int = 128, out: str | None = None, log=print) -> dict:
     return report
 
 
+#: issue 14's rows: (method, setting, first_pass keywords without sky, pass two's phase)
+def _transport_models():
+    from cloudmatrix.multiple_scattering import MultipleScattering
+
+    split = dict(forward_fraction=None, ring_factor=None, sample_depth=1.0, direct=True,
+                 exact_mass=True, own_layer=True)
+    beam = dict(forward_fraction=0.0, ring_factor=None, sample_depth=1.0, exact_mass=True,
+                own_layer=True)
+    ms = dict(beam, multiple_scattering=MultipleScattering())
+    return [("cloudmatrix split, 128-px set", "fast, scale 0.5 (shipped before issue 14)", 0.5,
+             split, cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9))] + [
+        ("cloudmatrix multiple scattering", f"fast, scale {s}, 128-px set", s, ms,
+         cm.MultipleScatteringPhase()) for s in (1.0, 0.5, 0.25)]
+
+
+def transport_rows(width=128, repeats=3, log=print) -> list:
+    """Issue 14's models on the 128-px set's test clouds (every cached sun), through the shipped
+    path (first_pass, then composite with the model's phase; image / 4 pi is radiance, no gain):
+    rows for the speed-accuracy chart. Frame time: the median first pass plus the composite at
+    the 256-px study camera (the other rows' size), timed here, not scored."""
+    truth = load_truth(width)
+    rows = []
+    for method, setting, scale, kw, phase in _transport_models():
+        errs, per, fp, comp = [], {}, [], []
+        for name in TEST:
+            mb = metaballs(name)
+            pixel = float(np.median(mb.radii)) / 10.0
+            for sun in [s for c, s in sorted(truth) if c == name]:
+                light = cm.DirectionalLight(scene.sun_direction(sun))
+                for _ in range(repeats):
+                    t0 = time.perf_counter()
+                    res = cm.first_pass(mb, [light], pixel_size=pixel, scale=scale, **kw)
+                    fp.append(time.perf_counter() - t0)
+                img = cm.composite(mb, res, camera(name, width), phase=phase)
+                img[..., :3] /= 4 * math.pi
+                t0 = time.perf_counter()
+                cm.composite(mb, res, camera(name, 256), phase=phase)
+                comp.append(time.perf_counter() - t0)
+                e = scene.block_error(img, truth[(name, sun)][0])["mae_rel"]
+                errs.append(e)
+                per[f"{name}/{sun}"] = e
+        row = dict(method=method, setting=setting, mean_err=float(np.mean(errs)),
+                   max_err=float(np.max(errs)), per_image=per,
+                   first_pass_s=float(np.median(fp)),
+                   frame_s=float(np.median(fp) + np.median(comp)))
+        log(f"{method:<34} {setting:<44} mean {row['mean_err']:.3f} max {row['max_err']:.3f} "
+            f"first pass {row['first_pass_s'] * 1e3:.1f} ms, frame {row['frame_s'] * 1e3:.1f} ms")
+        rows.append(row)
+    return rows
+
+
+def add_transport_rows(out_dir, log=print):
+    """Issue 14's rows added to OUT/evaluation.json (replacing earlier ones of the same method),
+    its chart, sun chart and table rewritten; the other rows are kept as they were measured (their
+    256-px truth and the Cycles / EEVEE renders are not in this cache)."""
+    path = os.path.join(out_dir, "evaluation.json")
+    with open(path) as f:
+        report = json.load(f)
+    new = transport_rows(log=log)
+    methods = {r["method"] for r in new}
+    report["rows"] = [r for r in report["rows"] if r["method"] not in methods] + new
+    with open(path, "w") as f:
+        json.dump(report, f, indent=1)
+    chart(report["rows"], os.path.join(out_dir, "speed_accuracy.png"))
+    sun_chart(report["rows"], os.path.join(out_dir, "error_by_sun.png"))
+    with open(os.path.join(out_dir, "evaluation_table.md"), "w") as f:
+        f.write(markdown(report))
+    return report
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="docs")
@@ -562,7 +634,14 @@ def main(argv=None):
     ap.add_argument("--refit", type=int, metavar="WIDTH",
                     help="only the split model's refit on issue 14's set of this width (128), "
                          "before and after the detail fix; writes OUT/refit.json")
+    ap.add_argument("--transport", action="store_true",
+                    help="only issue 14's rows (the split and multiple-scattering models on the "
+                         "128-px set's test clouds, the shipped path), added to OUT's table and "
+                         "charts")
     args = ap.parse_args(argv)
+    if args.transport:
+        add_transport_rows(args.out)
+        return
     if args.refit:
         refit(args.refit, os.path.join(args.out, "refit.json"))
         return

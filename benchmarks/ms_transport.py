@@ -320,6 +320,8 @@ def _best(fn, repeats):
 #: the split model's first pass (presets.PHYSICAL_FIRST_PASS before issue 14), without its sky
 SPLIT_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth": 1.0,
                     "direct": True, "exact_mass": True, "own_layer": True}
+#: the split model's pass two (presets.PHYSICAL_PHASE before issue 14)
+SPLIT_PHASE = cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)
 #: the multiple-scattering model's first pass without its solve (the beam: forward fraction 0)
 BEAM_FIRST_PASS = {"forward_fraction": 0.0, "ring_factor": None, "sample_depth": 1.0,
                    "exact_mass": True, "own_layer": True}
@@ -445,8 +447,8 @@ RENDER_SUNS = ("above", "side", "back", "low5_back")
 
 
 def renders(path, cloud="cumulus_b", suns=RENDER_SUNS, log=print) -> dict:
-    """Test-cloud contact sheet, rows = suns: Mitsuba | shipped split | this model, composited
-    by cloudmatrix.composite at the truth's 128 px, each row at the truth's exposure; returns
+    """Test-cloud contact sheet, rows = suns: Mitsuba | the split model | this model (both by
+    cloudmatrix.composite from their first pass and phase, the shipped path) at the truth's 128 px, each row at the truth's exposure; returns
     each model's bias (mean / the truth's mean - 1) over the cloud blocks."""
     from PIL import Image
 
@@ -455,26 +457,25 @@ def renders(path, cloud="cumulus_b", suns=RENDER_SUNS, log=print) -> dict:
     cam = ev.camera(cloud, mf.WIDTH)
     pixel = float(np.median(mb.radii)) / 10.0
     model = multiple_scattering.MultipleScattering()
-    kw = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items() if k != "sky"}
     rows, bias = [], {}
     for sun in suns:
         ref = truth[(cloud, sun)][0]
         light = cm.DirectionalLight(scene.sun_direction(sun))
-        old = cm.composite(mb, cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **kw),
-                           cam, phase=cm.presets.PHYSICAL_PHASE)
-        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, forward_fraction=0.0,
+        old = cm.composite(mb, cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5,
+                                             **SPLIT_FIRST_PASS), cam, phase=SPLIT_PHASE)
+        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **BEAM_FIRST_PASS,
                             multiple_scattering=model)
-        new = cm.composite(mb, res, cam, colours=multiple_scattering.colours(mb, res, ev.TO_EYE,
-                                                                            model))
-        old[..., :3] /= 4 * math.pi  # the split model's image / 4 pi is radiance
+        new = cm.composite(mb, res, cam, phase=cm.MultipleScatteringPhase(model.g, model.peak_g))
+        for img in (old, new):
+            img[..., :3] /= 4 * math.pi  # both models' images / 4 pi are radiance
         _, exposure = scene.tonemap(ref)
         rows.append(np.concatenate([scene.tonemap(img, exposure)[0] for img in (ref, old, new)],
                                    1))
         m = scene.cloud_blocks(ref)
         r = scene.luminance_blocks(ref)[m].mean()
         bias[sun] = {k: float(scene.luminance_blocks(img)[m].mean() / r - 1)
-                     for k, img in (("shipped", old), ("multiple scattering", new))}
-        log(f"{cloud} {sun}: bias shipped {bias[sun]['shipped']:+.2f}, "
+                     for k, img in (("split", old), ("multiple scattering", new))}
+        log(f"{cloud} {sun}: bias split {bias[sun]['split']:+.2f}, "
             f"multiple scattering {bias[sun]['multiple scattering']:+.2f}")
     Image.fromarray(np.concatenate(rows, 0)).save(path)
     return bias

@@ -18,9 +18,14 @@ metaball toward the eye e, before albedo / 4 pi and with mean-1 phases as in the
 (the first term is the exact single scattering of the matrix's beam, as in Nakajima & Tanaka's
 TMS correction; ``peak`` = HG(cos, peak_g) minus the truncated lobe (1 - f) HG(cos, g'), >= 0:
 the light delta-M keeps in the beam, scattered toward the eye only near the forward direction;
-L(e) is one more march through the grid, along e). No constant is fitted to a reference except
+L(e) is, as shipped, a von Mises-Fisher lobe of the fluence phi and mean direction F / phi at the
+metaball (:func:`lobe_radiance`; per-point terms a billboard shader evaluates:
+:func:`point_terms`, ``cloudmatrix.shading``'s MULTIPLE); the study's march through the grid along
+e and the P1 part remain as ``colours(eye_term=...)``). No constant is fitted to a reference except
 ``peak_g`` (docs/evaluation.md, "Multiple scattering by discrete ordinates"). Directional lights
-only; other light parts keep their beam's single scattering.
+only; other light parts keep their beam's single scattering. The settings' defaults: 16 cells, 8
+source iterations from zero, one empty cell around the cloud (10 iterations and two cells gave the
+same figures at 0.6x the cells and 0.8x the sweeps).
 """
 
 from __future__ import annotations
@@ -63,13 +68,14 @@ def solid_angles(n: int = 200_000) -> np.ndarray:
 class MultipleScattering:
     """The grid solve's settings. resolution: cells along the cloud box's longest axis;
     iterations: source iterations; g: the medium's HG asymmetry; peak_g: the lobe of the light
-    delta-M keeps in the beam; pad_cells: empty cells around the cloud."""
+    delta-M keeps in the beam; pad_cells: empty cells around the cloud (the gathers near the
+    cloud's edge read real cells)."""
 
     resolution: int = 16
-    iterations: int = 10
+    iterations: int = 8
     g: float = 0.85
     peak_g: float = 0.7
-    pad_cells: int = 2
+    pad_cells: int = 1
 
     @property
     def forward_share(self) -> float:
