@@ -463,8 +463,8 @@ def chart(rows, path):
     ax.text(ax.get_xlim()[0] * 1.1, 0.16, "goal: 15 %", fontsize=7, color="grey")
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("Speed against accuracy (3000-metaball cumulus clouds, 5 sun directions)",
-                 fontsize=9)
+    ax.set_title("Speed against accuracy (3000-metaball cumulus clouds, 5 sun directions; "
+                 "the 128-px set's rows: 9 suns)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
 

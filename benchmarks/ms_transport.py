@@ -327,14 +327,23 @@ BEAM_FIRST_PASS = {"forward_fraction": 0.0, "ring_factor": None, "sample_depth":
                    "exact_mass": True, "own_layer": True}
 
 
-def timing(repeats=9) -> dict:
+def timing_clouds(repeats=9) -> dict:
+    """:func:`timing` on the bench's 24 000-metaball cumulus and on the study's cumulus_b (3000
+    metaballs, its pixel size: median radius / 10)."""
+    study = ev.metaballs("cumulus_b")
+    return {"cumulus 24000 (bench_first_pass)": timing(repeats),
+            "cumulus_b 3000 (study)": timing(repeats, study,
+                                             float(np.median(study.radii)) / 10.0)}
+
+
+def timing(repeats=9, mb=None, pixel_size=None) -> dict:
     """ms (fastest, median of ``repeats``, interleaved rounds) on the 24 000-metaball cumulus of
     benchmarks/bench_first_pass.py (its sun, scale 0.5, default pixel size, no sky, numba): the
     plain first pass (defaults), the split model's, the multiple-scattering model's without and
     with its solve (the sun turned on an unchanged cloud: the grid kept; cold: every cache of
     the solve cleared), its per-point terms, and the solve's steps; ratios to the plain first
     pass of the same run."""
-    mb = shapes.cumulus(24_000, seed=1)
+    mb = shapes.cumulus(24_000, seed=1) if mb is None else mb
     suns = [cm.DirectionalLight((0.35 + 0.01 * k, 0.25, -1.0)) for k in range(2)]
     turn = iter(range(10**9))
     model = multiple_scattering.MultipleScattering()
@@ -343,10 +352,12 @@ def timing(repeats=9) -> dict:
         def run():
             if cold:
                 multiple_scattering._MEDIA.clear()
-            return cm.first_pass(mb, [suns[next(turn) % 2]], scale=0.5, **kw)
+            return cm.first_pass(mb, [suns[next(turn) % 2]], scale=0.5, pixel_size=pixel_size,
+                                 **kw)
         return run
 
-    res = cm.first_pass(mb, [suns[0]], scale=0.5, **BEAM_FIRST_PASS, multiple_scattering=model)
+    res = cm.first_pass(mb, [suns[0]], scale=0.5, pixel_size=pixel_size, **BEAM_FIRST_PASS,
+                        multiple_scattering=model)
     medium = multiple_scattering._medium(mb, model)
     grid, sig_t = medium.grid, medium.sig_t
     s = np.asarray(suns[0].direction, np.float64)
@@ -507,7 +518,7 @@ def main(argv=None):
                 json.dump(row, fh, indent=1)
         return
     if args.time:
-        print(json.dumps(timing(), indent=1))
+        print(json.dumps(timing_clouds(), indent=1))
         return
     dif = mf.diffusion_module()
     tr = Transport(dif, args.resolution, args.f, iterations=args.iterations)
