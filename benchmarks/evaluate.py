@@ -432,6 +432,7 @@ def sun_chart(rows, path):
 _FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix hg": "tab:cyan",
            "cloudmatrix split, 128-px set": "tab:blue",
            "cloudmatrix multiple scattering": "tab:pink",
+           "cloudmatrix multiple scattering, beam only": "tab:purple",
            "cloudmatrix split, first pass refit": "tab:olive",
            "cloudmatrix paper": "tab:red", "no self-shadowing": "tab:gray",
            "harris & lastra 2001": "tab:orange", "beer-lambert single": "tab:brown",
@@ -564,11 +565,13 @@ def _transport_models():
                  exact_mass=True, own_layer=True)
     beam = dict(forward_fraction=0.0, ring_factor=None, sample_depth=1.0, exact_mass=True,
                 own_layer=True)
-    ms = dict(beam, multiple_scattering=MultipleScattering())
+    ms = dict(split, multiple_scattering=MultipleScattering())  # presets.PHYSICAL_FIRST_PASS
     return [("cloudmatrix split, 128-px set", "fast, scale 0.5 (shipped before issue 14)", 0.5,
              split, cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9))] + [
         ("cloudmatrix multiple scattering", f"fast, scale {s}, 128-px set", s, ms,
-         cm.MultipleScatteringPhase()) for s in (1.0, 0.5, 0.25)]
+         cm.MultipleScatteringPhase()) for s in (1.0, 0.5, 0.25)] + [
+        ("cloudmatrix multiple scattering, beam only", "forward fraction 0, scale 0.5, 128-px set",
+         0.5, dict(beam, multiple_scattering=MultipleScattering()), cm.MultipleScatteringPhase())]
 
 
 def transport_rows(width=128, repeats=3, log=print) -> list:

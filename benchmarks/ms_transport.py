@@ -322,6 +322,8 @@ SPLIT_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth
                     "direct": True, "exact_mass": True, "own_layer": True}
 #: the split model's pass two (presets.PHYSICAL_PHASE before issue 14)
 SPLIT_PHASE = cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)
+#: the shipped model's first pass without its solve is the split model's; its solve on the beam
+#: alone (forward fraction 0) is the cheaper variant measured beside it
 #: the multiple-scattering model's first pass without its solve (the beam: forward fraction 0)
 BEAM_FIRST_PASS = {"forward_fraction": 0.0, "ring_factor": None, "sample_depth": 1.0,
                    "exact_mass": True, "own_layer": True}
@@ -375,9 +377,13 @@ def timing(repeats=9, mb=None, pixel_size=None) -> dict:
         "plain first pass": pass_of({}),
         "split model's first pass (direct=True)": pass_of(SPLIT_FIRST_PASS),
         "beam only (forward_fraction 0)": pass_of(BEAM_FIRST_PASS),
-        "multiple scattering, sun turned (grid kept)":
+        "shipped: split's first pass + solve, sun turned (grid kept)":
+            pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": model}),
+        "shipped: split's first pass + solve, cold (grid splatted)":
+            pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": model}, cold=True),
+        "beam only + solve, sun turned (grid kept)":
             pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}),
-        "multiple scattering, cold (grid splatted)":
+        "beam only + solve, cold (grid splatted)":
             pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}, cold=True),
         "per-point terms (point_terms)": lambda: multiple_scattering.point_terms(mb, res),
         "solve: splat": lambda: multiple_scattering.splat(mb, grid, np.stack(
@@ -423,8 +429,8 @@ def core_colours(mb, res, form, model):
 
 
 def core_candidate(data, model=None, forms=CORE_FORMS, log=print, **first_pass_kw) -> dict:
-    """The core model, cloudmatrix.multiple_scattering through first_pass's option (beam only:
-    forward_fraction 0), scored on every image of the 128-px set per form of its toward-eye
+    """The core model, cloudmatrix.multiple_scattering through first_pass's option (on the
+    shipped first pass, the split model's without its sky, unless ``first_pass_kw``), scored on every image of the 128-px set per form of its toward-eye
     term (multiple_scattering.EYE_TERMS; "shipped": the composite's path from the per-point
     terms, the shader's)."""
     model = model or multiple_scattering.MultipleScattering()
@@ -435,7 +441,7 @@ def core_candidate(data, model=None, forms=CORE_FORMS, log=print, **first_pass_k
         for img in mf.images(data, (name,)):
             res = cm.first_pass(mb, [cm.DirectionalLight(scene.sun_direction(img[1]))],
                                 pixel_size=pixel, scale=0.5,
-                                **{"forward_fraction": 0.0, **first_pass_kw,
+                                **{**(first_pass_kw or SPLIT_FIRST_PASS),
                                    "multiple_scattering": model})
             for form in forms:
                 per = core_colours(mb, res, form, model)
@@ -474,7 +480,7 @@ def renders(path, cloud="cumulus_b", suns=RENDER_SUNS, log=print) -> dict:
         light = cm.DirectionalLight(scene.sun_direction(sun))
         old = cm.composite(mb, cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5,
                                              **SPLIT_FIRST_PASS), cam, phase=SPLIT_PHASE)
-        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **BEAM_FIRST_PASS,
+        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **SPLIT_FIRST_PASS,
                             multiple_scattering=model)
         new = cm.composite(mb, res, cam, phase=cm.MultipleScatteringPhase(model.g, model.peak_g))
         for img in (old, new):

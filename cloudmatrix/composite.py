@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels, light_gradient, shading
-from .first_pass import FirstPassResult, point_attributes
+from .first_pass import FirstPassResult, gradient_light, point_attributes
 from .lights import PointLight
 from .metaballs import Metaballs
 from .optics import peak_optical_depth
@@ -136,7 +136,7 @@ def _part_values(phase, g):
 def _scattering_lit(phase, metaballs, result, to_eye):
     """``lit`` of the multiple-scattering model from the per-point terms, one light direction
     per metaball (the dominant part's), as the billboard shader computes it."""
-    if not getattr(result, "scattering", None):
+    if getattr(result, "scattering", None) is None:  # ([] without lights: the sky alone)
         raise ValueError("MultipleScatteringPhase needs first_pass(..., multiple_scattering="
                          "MultipleScattering()): this result has no solved scattered light")
     pa = point_attributes(result, metaballs)
@@ -361,7 +361,8 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
 
     The light varies across each billboard (module docstring): ``gradients`` (N, 3) is each
     metaball's log-light gradient (the cloud's ``cm_light_grad``); by default
-    :func:`cloudmatrix.light_gradient.light_gradients` of ``result.intensity``;
+    :func:`cloudmatrix.light_gradient.light_gradients` of ``first_pass.gradient_light(result)``
+    (``result.intensity``, or the beam and sky with the multiple-scattering solve);
     ``smooth_light=False`` paints each billboard with its centre's colour (a flat disc)."""
     if len(result.intensity) != len(metaballs):
         raise ValueError(
@@ -380,7 +381,7 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
         gradients = np.zeros((len(metaballs), 3))
     elif gradients is None:
         gradients = light_gradient.light_gradients(metaballs.centers, metaballs.radii,
-                                                   result.intensity)
+                                                   gradient_light(result))
     grads = _screen_gradients(metaballs, camera, bb[0], gradients)
     if kernel == "auto":
         kernel = os.environ.get("CLOUDMATRIX_KERNEL", "auto")

@@ -648,12 +648,24 @@ def _travel(light, centers) -> np.ndarray:
     return d / max(np.linalg.norm(d), 1e-12)
 
 
+def gradient_light(result: FirstPassResult) -> np.ndarray:
+    """(N, 3) the light whose log gradient shades across each billboard: the first pass's light,
+    or with the multiple-scattering solve its unscattered beam plus the sky (chosen on the
+    training clouds: the beam's gradient 0.141 / 0.316 mean / worst image, the whole light's
+    0.142 / 0.361, flat billboards 0.145 / 0.390; docs/evaluation.md item 9)."""
+    if getattr(result, "scattering", None) is None:
+        return result.intensity
+    beam = sum((p.direct if p.direct is not None else p.rgb).astype(np.float64)
+               for p in result.parts) if result.parts else np.zeros(result.intensity.shape)
+    return beam + (0.0 if result.ambient is None else result.ambient)
+
+
 def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttributes:
     """The per-metaball arrays of a first pass for a one-direction shader: the summed light
     and, per metaball, the travel direction of the part that adds the most luminance there
     (luminance, the core's rule for ranking lights; the earlier part keeps a tie; straight
     down when there is no light), and the log-light gradient the billboard shades with
-    (:func:`cloudmatrix.light_gradient.light_gradients` of light plus ambient)."""
+    (:func:`cloudmatrix.light_gradient.light_gradients` of :func:`gradient_light`)."""
     n = len(metaballs)
     light = np.zeros((n, 3), np.float32)
     direct = np.zeros((n, 3), np.float32)
@@ -681,6 +693,6 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         tau=peak_optical_depth(metaballs.density, metaballs.radii),
         light=light, direct=direct, light_dir=light_dir,
         ambient=np.asarray(ambient, np.float32).reshape(n, 3),
-        light_grad=light_gradients(metaballs.centers, metaballs.radii, result.intensity),
+        light_grad=light_gradients(metaballs.centers, metaballs.radii, gradient_light(result)),
         beam_extra=ms_terms[0], scattered=ms_terms[1], scattered_flux=ms_terms[2],
     )

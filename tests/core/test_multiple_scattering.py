@@ -14,6 +14,9 @@ from cloudmatrix import kernels, shapes
 from cloudmatrix import multiple_scattering as ms
 
 EYE = np.array([0.0, -1.0, 0.0])
+#: the model's first pass and pass two (the split model's first pass with the solve)
+MODEL_FIRST_PASS = {**cm.presets.SPLIT_FIRST_PASS, "multiple_scattering": ms.MultipleScattering()}
+MODEL_PHASE = cm.MultipleScatteringPhase()
 
 
 @pytest.fixture(scope="module")
@@ -193,6 +196,16 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(pa.scattered_flux[free], (flux / phi[:, None])[free],
                                rtol=1e-5, atol=1e-7)
     assert (pa.beam_extra >= 0).all() and pa.beam_extra.any()
+    # the billboards' light gradient is the beam's here (chosen on the training clouds), not
+    # the whole light's: catches point_attributes and composite taking result.intensity
+    from cloudmatrix.light_gradient import light_gradients
+    res = cm.first_pass(cloud, [light], scale=0.5, ambient=cm.Ambient(0.3),
+                        **MODEL_FIRST_PASS)
+    beam = res.parts[0].direct.astype(np.float64) + res.ambient
+    want = light_gradients(cloud.centers, cloud.radii, beam)
+    np.testing.assert_allclose(cm.point_attributes(res, cloud).light_grad, want, rtol=1e-6)
+    assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, res.intensity),
+                           rtol=0.05)
 
 
 def test_turned_sun_reuses_the_clouds_grid_and_a_changed_cloud_does_not(monkeypatch):
@@ -214,3 +227,42 @@ def test_turned_sun_reuses_the_clouds_grid_and_a_changed_cloud_does_not(monkeypa
     mb.density[3] *= 2.0
     changed = ms.solve_light(mb, sun(40.0), model)
     assert len(calls) == 3 and not np.array_equal(changed.moments, fresh.moments)
+
+
+def test_model_renders_a_sky_alone_and_a_point_light(cloud):
+    """The model on scenes without a sun: the sky alone (no light parts, nothing
+    solved) and a point light (not solved: its beam with the medium's lobe) render finite and
+    lit, not an error asking for the solve (catches result.scattering == [] taken for "not
+    run")."""
+    cam = cm.Camera((0.0, -40.0, 2.0), (0.0, 0.0, 0.0), width=24, height=16)
+    sky = cm.first_pass(cloud, [], ambient=cm.Ambient(0.5), **MODEL_FIRST_PASS)
+    img = cm.composite(cloud, sky, cam, phase=MODEL_PHASE)
+    assert np.isfinite(img).all() and img[..., :3].max() > 0
+    lamp = cm.PointLight((0.0, -3.0, 1.0), 50.0)
+    res = cm.first_pass(cloud, [lamp], **MODEL_FIRST_PASS)
+    assert res.scattering == [None]
+    img = cm.composite(cloud, res, cam, phase=MODEL_PHASE)
+    assert np.isfinite(img).all() and img[..., :3].max() > 0
+
+
+def test_model_renders_a_slab_alike_at_two_spacings():
+    """The budget test's slab (tests/core/test_detail_invariance.py's lattice, 1.5 extinction per
+    unit): its sunlit face rendered with the model at lattice spacing 0.5 and 0.25.
+    Measured +4.6 % (0.345 -> 0.360; the split model -1.8 %): over the budget test's 3 %, so the
+    bound here is 6 %, a guard against it growing (a solve that depended on the metaball count,
+    e.g. a splat losing mass, moves it by far more). What is left is pass two's: the beam's
+    gradient across each billboard is applied to the scattered light too (the whole light's
+    gradient: +3.7 %, flat billboards: +2.9 %)."""
+    import test_detail_invariance as slab
+
+    def face(spacing):
+        mb = slab._lattice(spacing, lambda c: np.ones(len(c), bool))
+        res = cm.first_pass(mb, [cm.DirectionalLight((0.5, 0.5, -1.0))],
+                            pixel_size=slab.PIXEL_SIZE, scale=slab.SCALE,
+                            **MODEL_FIRST_PASS)
+        cam = cm.Camera((0, -8, 8), (0, 0, 0), fov_deg=20, width=48, height=48)
+        img = cm.composite(mb, res, cam, phase=MODEL_PHASE)
+        return float(img[16:32, 16:32, :3].mean())
+
+    coarse, fine = face(0.5), face(0.25)
+    assert fine == pytest.approx(coarse, rel=0.06), (coarse, fine)
