@@ -1,15 +1,19 @@
 """Model constants fitted against path-traced ground truth.
 
-The shipped model: the split model (fitted by ``benchmarks/evaluate.py`` on cumulus_a, five
-suns, the worst sun's error minimised; docs/evaluation.md). Use it as::
+The shipped model (issue 14): the recording matrix's beam for the shadows and the scattered light
+solved on a coarse grid (cloudmatrix.multiple_scattering), rendered from per-point terms
+(cloudmatrix.MultipleScatteringPhase); one constant (peak_g) chosen on the training clouds, the
+figures against Mitsuba 3 in docs/evaluation.md item 9. Use it as::
 
     res = cm.first_pass(cloud, [sun], **cm.presets.PHYSICAL_FIRST_PASS)
     img = cm.composite(cloud, res, camera, phase=cm.presets.PHYSICAL_PHASE)
 
-It is also reachable as SPLIT_FIRST_PASS / SPLIT_PHASE.
+The split model it replaced stays reachable as SPLIT_FIRST_PASS / SPLIT_PHASE (fitted by
+``benchmarks/evaluate.py`` on cumulus_a, five suns, the worst sun's error minimised).
 """
 
-from .composite import SplitPhase
+from .composite import MultipleScatteringPhase, SplitPhase
+from .multiple_scattering import MultipleScattering
 
 #: the split model's first pass keywords: the paper's first pass with its grounded defaults
 #: (forward fraction from HG g = 0.85 in a 15-degree cone, ring tan 15 deg), the unscattered beam
@@ -27,6 +31,15 @@ SPLIT_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth
 #: test clouds: docs/evaluation.md, "The detail fix and the split model").
 SPLIT_PHASE = SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)
 
-#: the shipped first pass and pass two: the split model's
-PHYSICAL_FIRST_PASS = dict(SPLIT_FIRST_PASS)
-PHYSICAL_PHASE = SPLIT_PHASE
+#: the shipped first pass: the split model's (Eq. 3's sweep and its sky; its unscattered beam D
+#: is this model's single scattering) and each sun's scattered light solved on a 16-cell grid
+#: (8 source iterations; docs/algorithm.md, "Multiple scattering in pass two"). Not the beam alone
+#: (forward_fraction 0, 0.7x the cost): the sky's sweeps share the forward fraction, and without
+#: its scattered share the sky inside a dense cloud fell to 0.45x the brute-force sky
+#: (tests/core/test_sky_directions.py), while the suns' figures were the same.
+PHYSICAL_FIRST_PASS = {**SPLIT_FIRST_PASS, "multiple_scattering": MultipleScattering()}
+
+#: its pass two: the beam with the medium's lobe (g 0.85), delta-M's forward peak (peak_g 0.7,
+#: the one constant chosen on the training clouds) and the solved scattered light as a lobe of
+#: its fluence and mean direction.
+PHYSICAL_PHASE = MultipleScatteringPhase(g=0.85, peak_g=0.7)

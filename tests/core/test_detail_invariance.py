@@ -18,9 +18,10 @@ import cloudmatrix as cm
 
 DENSITY = 1.5  # extinction per unit
 PIXEL_SIZE, SCALE = 0.108, 0.5  # the add-on's matrix for the budget test's 80 x 60 camera
-#: the shipped model, which has first_pass's detail fix (exact mass, own layer; docs/algorithm.md,
-#: "The light and the metaball size")
-DETAIL_FIX = cm.presets.PHYSICAL_FIRST_PASS
+#: the split model's first pass (the shipped one's sweep, without the multiple-scattering solve
+#: these tests do not look at), which has first_pass's detail fix (exact mass, own layer;
+#: docs/algorithm.md, "The light and the metaball size")
+DETAIL_FIX = cm.presets.SPLIT_FIRST_PASS
 #: the shipped model without it (the paper's Eq. 3 and its sample)
 WITHOUT_FIX = {**DETAIL_FIX, "exact_mass": False, "own_layer": False}
 
@@ -138,14 +139,15 @@ def _face_brightness(spacing, model=None):
     res = _lit(mb, sun) if model is None else cm.first_pass(
         mb, [sun], pixel_size=PIXEL_SIZE, scale=SCALE, **model)
     cam = cm.Camera((0, -8, 8), (0, 0, 0), fov_deg=20, width=48, height=48)
-    img = cm.composite(mb, res, cam, phase=cm.presets.PHYSICAL_PHASE)
+    img = cm.composite(mb, res, cam, phase=cm.presets.SPLIT_PHASE)
     window = img[16:32, 16:32]
     return float(window[..., :3].mean()), float(window[..., 3].min())
 
 
 def test_a_slab_renders_alike_at_two_spacings():
-    """The slab's top face rendered by the core compositor with the shipped model at lattice
-    spacing 0.5 and 0.25: the same mean brightness within 3 % (the budget test's criterion).
+    """The slab's top face rendered by the core compositor with the split model at lattice
+    spacing 0.5 and 0.25 (the shipped multiple-scattering model: tests/core/
+    test_multiple_scattering.py): the same mean brightness within 3 % (the budget test's criterion).
     Before the detail fix the finer lattice rendered 3.8 % darker (0.2588 -> 0.2488); now
     0.2370 -> 0.2327 (-1.8 %)."""
     (b1, a1), (b2, a2) = _face_brightness(0.5), _face_brightness(0.25)

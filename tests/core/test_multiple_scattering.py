@@ -14,9 +14,10 @@ from cloudmatrix import kernels, shapes
 from cloudmatrix import multiple_scattering as ms
 
 EYE = np.array([0.0, -1.0, 0.0])
-#: the model's first pass and pass two (the split model's first pass with the solve)
-MODEL_FIRST_PASS = {**cm.presets.SPLIT_FIRST_PASS, "multiple_scattering": ms.MultipleScattering()}
-MODEL_PHASE = cm.MultipleScatteringPhase()
+#: the model's first pass and pass two: the shipped presets (the split model's first pass with
+#: the solve)
+MODEL_FIRST_PASS = cm.presets.PHYSICAL_FIRST_PASS
+MODEL_PHASE = cm.presets.PHYSICAL_PHASE
 
 
 @pytest.fixture(scope="module")

@@ -28,15 +28,21 @@ def _thin_ball(extinction, albedo=0.5, radius=2.0, spacing=0.25):
     return cm.Metaballs(pts, r, density=block_peak_density(extinction, spacing, r), albedo=albedo)
 
 
-def _image_ratio(g, sky):
-    """sum(luminance) / (a sum(alpha) (E/4pi HG + L)) of the shipped model on a thin ball."""
+def _image_ratio(g, sky, model="shipped"):
+    """sum(luminance) / (a sum(alpha) (E/4pi HG + L)) on a thin ball: the shipped model (the
+    multiple-scattering one, its medium's g) or the split model (presets.SPLIT_*, its lobes
+    moved to g as the add-on's volume optics does)."""
     mb = _thin_ball(0.01)
     cam = cm.Camera((0, -20, 3), (0, 0, 0), fov_deg=30, width=96, height=72)
     sun = cm.DirectionalLight(SUN_TRAVEL, SUN_E)
     ambient = cm.Ambient(1.0, SKY) if sky else None
-    res = cm.first_pass(mb, [sun], ambient=ambient, **cm.presets.PHYSICAL_FIRST_PASS)
-    fit = cm.presets.PHYSICAL_PHASE
-    phase = cm.SplitPhase(*split_lobes(g, fit.direct_g, fit.diffuse_g), fit.diffuse_gain)
+    if model == "split":
+        res = cm.first_pass(mb, [sun], ambient=ambient, **cm.presets.SPLIT_FIRST_PASS)
+        fit = cm.presets.SPLIT_PHASE
+        phase = cm.SplitPhase(*split_lobes(g, fit.direct_g, fit.diffuse_g), fit.diffuse_gain)
+    else:
+        res = cm.first_pass(mb, [sun], ambient=ambient, **cm.presets.PHYSICAL_FIRST_PASS)
+        phase = cm.MultipleScatteringPhase(g=g, peak_g=cm.presets.PHYSICAL_PHASE.peak_g)
     img = cm.composite(mb, res, cam, phase=phase).astype(np.float64)
     to_eye = cam.position / np.linalg.norm(cam.position)
     cos = float(SUN_TRAVEL @ to_eye / np.linalg.norm(SUN_TRAVEL))
@@ -44,20 +50,22 @@ def _image_ratio(g, sky):
     return luminance(img[..., :3]).sum() / (0.5 * img[..., 3].sum() * per_alpha)
 
 
+@pytest.mark.parametrize("model", ["shipped", "split"])
 @pytest.mark.parametrize("g", [0.0, 0.3])
-def test_thin_medium_under_the_sun_is_single_scattering(g):
+def test_thin_medium_under_the_sun_is_single_scattering(g, model):
     """The sun's share alone: the direct beam with the medium's lobe (the split model's diffuse
-    share and gain vanish as tau -> 0)."""
-    assert _image_ratio(g, sky=False) == pytest.approx(1.0, abs=0.05)
+    share and gain, the solve's scattered light and forward peak vanish as tau -> 0)."""
+    assert _image_ratio(g, sky=False, model=model) == pytest.approx(1.0, abs=0.05)
 
 
+@pytest.mark.parametrize("model", ["shipped", "split"])
 @pytest.mark.parametrize("g", [0.0, 0.3])
-def test_thin_medium_sees_the_whole_sky(g):
+def test_thin_medium_sees_the_whole_sky(g, model):
     """Bug caught: the paper's capped supplementary sky (first_pass sky="supplement") adds
     nothing where the sun already gives more than the sky, so a thin medium under a sun and a
     sky of similar strength (Blender's sun 3 and a grey-blue world) got only the sun's share:
     0.55 of the analytic value at g = 0 (Quick Smoke at density 1: -31 % against Cycles)."""
-    assert _image_ratio(g, sky=True) == pytest.approx(1.0, abs=0.05)
+    assert _image_ratio(g, sky=True, model=model) == pytest.approx(1.0, abs=0.05)
 
 
 def test_transmitted_sky_in_a_dense_slab():
