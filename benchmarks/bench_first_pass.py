@@ -61,8 +61,9 @@ def light(mb, method="fast", scale=SCALE, sun=SUN, **kw):
 
 
 def paper_loop(mb):
-    """The reference: the paper's loop with the paper's sky cost (the sun's axis both ways)."""
-    return light(mb, "reference", sky_axes="sun")
+    """The reference: the paper's loop with the paper's sky cost (the sun's axis both ways),
+    without the shipped model's multiple-scattering solve (not the paper's)."""
+    return light(mb, "reference", sky_axes="sun", multiple_scattering=None)
 
 
 def cold(mb, **kw):

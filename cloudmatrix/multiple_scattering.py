@@ -132,9 +132,13 @@ def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
 
 
 def _loop(fn):
-    """``fn`` compiled by numba when that kernel is active, else the plain-Python loop (the same
-    result; seconds on a 16^3 grid)."""
-    return (kernels.compiled(fn) if kernels.active() == "numba" else None) or fn
+    """``fn`` compiled by numba when that kernel is active, else its NumPy form (the same result
+    to rounding; the plain-Python loop would take seconds on a 16^3 grid)."""
+    if kernels.active() == "numba":
+        compiled = kernels.compiled(fn)
+        if compiled is not None:
+            return compiled
+    return _NUMPY_FORMS.get(fn.__name__, fn)
 
 
 def _splat_loop(centers, sigma, values, origin, h, out):
@@ -535,3 +539,146 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
                      + _eye_term(eye_term, sc, metaballs, e, model))
         out += scattered[:, None] * rgb[None, :]
     return out * metaballs.albedo[:, None] / (4 * math.pi)
+
+
+# --------------------------------------------------------------------------- the NumPy kernel
+# The same steps as the loops above, array at a time, for the NumPy kernel (no numba: the plain
+# loops take seconds per sun there). tests/core/test_multiple_scattering.py holds them equal.
+
+def _splat_numpy(centers, sigma, values, origin, h, out, chunk=4096):
+    nx, ny, nz, nk = out.shape
+    n_cells = np.array([nx, ny, nz])
+    se = np.sqrt(sigma * sigma + 0.25 * h * h)
+    lo = np.maximum(np.floor((centers - 2.0 * se[:, None] - origin) / h).astype(np.int64), 0)
+    hi = np.minimum(np.floor((centers + 2.0 * se[:, None] - origin) / h).astype(np.int64) + 1,
+                    n_cells)
+    cnt = np.clip(hi - lo, 0, 64)
+    flat_out = out.reshape(-1, nk)
+    for start in range(0, len(centers), chunk):
+        sl = slice(start, start + chunk)
+        ws, cells = [], []
+        for a in range(3):
+            j = np.arange(max(int(cnt[sl, a].max(initial=0)), 1))
+            cell = lo[sl, a, None] + j
+            d = origin[a] + (cell + 0.5) * h - centers[sl, a, None]
+            w = np.exp(-d * d / (2.0 * se[sl, None] ** 2)) * (j < cnt[sl, a, None])
+            ws.append(w)
+            cells.append(np.minimum(cell, n_cells[a] - 1))
+        norm = ws[0].sum(1) * ws[1].sum(1) * ws[2].sum(1)
+        f0 = np.divide(1.0 / (h * h * h), norm, out=np.zeros_like(norm), where=norm > 0)
+        weight = (ws[0][:, :, None, None] * ws[1][:, None, :, None] * ws[2][:, None, None, :]
+                  * f0[:, None, None, None])
+        flat = ((cells[0][:, :, None, None] * ny + cells[1][:, None, :, None]) * nz
+                + cells[2][:, None, None, :])
+        for k in range(nk):
+            flat_out[:, k] += np.bincount(flat.ravel(), (weight * values[sl, k, None, None,
+                                                                        None]).ravel(),
+                                          minlength=len(flat_out))
+    return out
+
+
+def _march_numpy(sig, src, s, h, entering, out):
+    ax = int(np.argmax(np.abs(s)))
+    b1, b2 = (ax + 1) % 3, (ax + 2) % 3
+    dt = h / abs(s[ax])
+    step = 1 if s[ax] > 0 else -1
+    q1, q2 = -s[b1] * dt / h, -s[b2] * dt / h
+    c1, c2 = int(math.floor(q1)), int(math.floor(q2))  # j + q: the same whole shift for every j
+    f1, f2 = q1 - c1, q2 - c2
+    order = (ax, b1, b2)
+    sig_m, src_m = np.transpose(sig, order), np.transpose(src, order)
+    out_m = np.transpose(out, order)  # a view: writes land in out
+    n = sig_m.shape
+    for m in range(n[0]):
+        i = m if step > 0 else n[0] - 1 - m
+        iu = i - step
+        s1, j1 = sig_m[i], src_m[i]
+        if 0 <= iu < n[0]:
+            l0, s0, j0 = np.zeros(n[1:]), np.zeros(n[1:]), np.zeros(n[1:])
+            for dj in range(2):
+                for dk in range(2):
+                    w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
+                    up_l, up_s, up_j = (_shifted(a, c1 + dj, c2 + dk, fill)
+                                        for a, fill in ((out_m[iu], entering),
+                                                        (sig_m[iu], s1), (src_m[iu], j1)))
+                    l0 += w * up_l
+                    s0 += w * up_s
+                    j0 += w * up_j
+        else:
+            l0, s0, j0 = np.full(n[1:], entering), s1, j1
+        t = np.exp(-0.5 * (s0 + s1) * dt)
+        out_m[i] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
+    return out
+
+
+def _shifted(a, dj, dk, fill):
+    """b[j, k] = a[j + dj, k + dk] where that is inside a, else ``fill`` (a scalar or an array of
+    a's shape, taken at [j, k])."""
+    out = np.array(np.broadcast_to(fill, a.shape), dtype=np.float64)
+    n1, n2 = a.shape
+    j0, j1 = max(0, -dj), min(n1, n1 - dj)
+    k0, k1 = max(0, -dk), min(n2, n2 - dk)
+    if j0 < j1 and k0 < k1:
+        out[j0:j1, k0:k1] = a[j0 + dj:j1 + dj, k0 + dk:k1 + dk]
+    return out
+
+
+def _iterate_numpy(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, mom, buf_l,
+                   buf_s):
+    a = alb / (4.0 * math.pi)
+    for _ in range(iterations):
+        coef = np.stack([a * mom[0], a * g3 * mom[1], a * g3 * mom[2], a * g3 * mom[3]])
+        new = np.zeros_like(mom)
+        for d in range(offsets.shape[0]):
+            w = dirs[d]
+            s1 = coef[0] + w[0] * coef[1] + w[1] * coef[2] + w[2] * coef[3] + qs * p_sun[d]
+            lv = _upwind_sweep(offsets[d], s1, trans[d])
+            new[0] += omega[d] * lv
+            for k in range(3):
+                new[k + 1] += omega[d] * w[k] * lv
+        mom[:] = new
+    return mom
+
+
+def _upwind_sweep(o, s1, t):
+    """L = L_up t + (S_up + S) / 2 (1 - t) along the lattice step o, slab by slab along an axis
+    the step crosses (the upwind cell is in the previous slab); outside: L 0 and S the cell's."""
+    ax = int(np.flatnonzero(o)[0])
+    rest = [b for b in range(3) if b != ax]
+    order = (ax, *rest)
+    s1_m, t_m = np.transpose(s1, order), np.transpose(t, order)
+    out = np.zeros_like(s1_m)
+    n = s1_m.shape[0]
+    for m in range(n):
+        i = m if o[ax] > 0 else n - 1 - m
+        iu = i - o[ax]
+        if 0 <= iu < n:
+            l0 = _shifted(out[iu], -o[rest[0]], -o[rest[1]], 0.0)
+            s0 = _shifted(s1_m[iu], -o[rest[0]], -o[rest[1]], s1_m[i])
+        else:
+            l0, s0 = 0.0, s1_m[i]
+        out[i] = l0 * t_m[i] + 0.5 * (s0 + s1_m[i]) * (1.0 - t_m[i])
+    return np.transpose(out, np.argsort(order))
+
+
+def _gather_numpy(fields, origin, h, points, out):
+    nf, nx, ny, nz = fields.shape
+    u = (points - origin) / h - 0.5
+    i0 = np.floor(u).astype(np.int64)
+    f = u - i0
+    n_cells = np.array([nx, ny, nz])
+    for dx in range(2):
+        for dy in range(2):
+            for dz in range(2):
+                corner = i0 + (dx, dy, dz)
+                inside = np.all((corner >= 0) & (corner < n_cells), axis=1)
+                w = ((f[:, 0] if dx else 1.0 - f[:, 0]) * (f[:, 1] if dy else 1.0 - f[:, 1])
+                     * (f[:, 2] if dz else 1.0 - f[:, 2])) * inside
+                c = np.minimum(np.maximum(corner, 0), n_cells - 1)
+                out += w[:, None] * fields[:, c[:, 0], c[:, 1], c[:, 2]].T
+    return out
+
+
+#: the loops' NumPy forms (:func:`_loop`)
+_NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
+                "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy}

@@ -267,3 +267,43 @@ def test_model_renders_a_slab_alike_at_two_spacings():
 
     coarse, fine = face(0.5), face(0.25)
     assert fine == pytest.approx(coarse, rel=0.06), (coarse, fine)
+
+
+def test_numpy_forms_equal_the_loops():
+    """Without numba the solve runs its NumPy forms (the plain loops took 11 s a sun on the 24k
+    cumulus): each equals its loop to rounding on random fields, every march direction class
+    (a dominant axis either way, a diagonal, an axis itself), every lattice step of the source
+    iteration from a non-zero start, points outside the grid for the gather (catches a shifted
+    slab, a lost boundary rule or a window cut short)."""
+    rng = np.random.default_rng(1)
+    mb = shapes.cumulus(300, seed=2)
+    grid = ms.make_grid(mb, ms.MultipleScattering(resolution=7))
+    vals = rng.uniform(0, 1, (len(mb), 2))
+
+    def splat(fn):
+        return fn(np.ascontiguousarray(mb.centers), np.ascontiguousarray(mb.sigma), vals,
+                  grid.origin, grid.h, np.zeros(grid.shape + (2,)))
+
+    np.testing.assert_allclose(splat(ms._splat_numpy), splat(ms._splat_loop), rtol=1e-12)
+    sig, src = rng.uniform(0, 3, grid.shape), rng.uniform(0, 1, grid.shape)
+    for s in [(0.3, 0.2, -0.9), (-0.7, 0.6, 0.1), (0.1, -0.95, 0.3), (0, 0, 1.0), (1, 1, -1)]:
+        s = np.array(s, float) / np.linalg.norm(s)
+        want = ms._march_loop(sig, src, s, grid.h, 0.7, np.zeros_like(sig))
+        got = ms._march_numpy(sig, src, s, grid.h, 0.7, np.zeros_like(sig))
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+    alb, q = rng.uniform(0.5, 1, grid.shape), rng.uniform(0, 1, grid.shape)
+    trans = ms._step_transmittance(sig, grid.h)
+
+    def iterate(fn):
+        return fn(trans, alb, q, ms.sun_phase((0.3, 0.2, -0.9), 0.46), ms.DIRECTIONS,
+                  ms.solid_angles(), ms.OFFSETS, 1.4, 3, np.full((4,) + grid.shape, 0.1),
+                  np.zeros(grid.shape), np.zeros(grid.shape))
+
+    np.testing.assert_allclose(iterate(ms._iterate_numpy), iterate(ms._iterate_loop),
+                               rtol=1e-12)
+    fields = rng.uniform(0, 1, (3,) + grid.shape)
+    pts = mb.centers + rng.normal(0, 2, mb.centers.shape)
+    want = ms._gather_loop(fields, grid.origin, grid.h, pts, np.zeros((len(pts), 3)))
+    got = ms._gather_numpy(fields, grid.origin, grid.h, pts, np.zeros((len(pts), 3)))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert (want == 0).any(axis=1).any()  # some points fell outside the grid
