@@ -18,9 +18,14 @@ metaball toward the eye e, before albedo / 4 pi and with mean-1 phases as in the
 (the first term is the exact single scattering of the matrix's beam, as in Nakajima & Tanaka's
 TMS correction; ``peak`` = HG(cos, peak_g) minus the truncated lobe (1 - f) HG(cos, g'), >= 0:
 the light delta-M keeps in the beam, scattered toward the eye only near the forward direction;
-L(e) is one more march through the grid, along e). No constant is fitted to a reference except
+L(e) is, as shipped, a von Mises-Fisher lobe of the fluence phi and mean direction F / phi at the
+metaball (:func:`lobe_radiance`; per-point terms a billboard shader evaluates:
+:func:`point_terms`, ``cloudmatrix.shading``'s MULTIPLE); the study's march through the grid along
+e and the P1 part remain as ``colours(eye_term=...)``). No constant is fitted to a reference except
 ``peak_g`` (docs/evaluation.md, "Multiple scattering by discrete ordinates"). Directional lights
-only; other light parts keep their beam's single scattering.
+only; other light parts keep their beam's single scattering. The settings' defaults: 16 cells, 8
+source iterations from zero, one empty cell around the cloud (10 iterations and two cells gave the
+same figures at 0.6x the cells and 0.8x the sweeps).
 """
 
 from __future__ import annotations
@@ -32,9 +37,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels
+from ._value_cache import ValueCache
 from .lights import DirectionalLight
 from .metaballs import Metaballs
-from .optics import henyey_greenstein
+from .optics import henyey_greenstein, luminance
 
 #: The 26 lattice directions: the steps to a cell's neighbours across faces, edges and corners.
 OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
@@ -62,13 +68,14 @@ def solid_angles(n: int = 200_000) -> np.ndarray:
 class MultipleScattering:
     """The grid solve's settings. resolution: cells along the cloud box's longest axis;
     iterations: source iterations; g: the medium's HG asymmetry; peak_g: the lobe of the light
-    delta-M keeps in the beam; pad_cells: empty cells around the cloud."""
+    delta-M keeps in the beam; pad_cells: empty cells around the cloud (the gathers near the
+    cloud's edge read real cells)."""
 
     resolution: int = 16
-    iterations: int = 10
+    iterations: int = 8
     g: float = 0.85
     peak_g: float = 0.7
-    pad_cells: int = 2
+    pad_cells: int = 1
 
     @property
     def forward_share(self) -> float:
@@ -108,6 +115,8 @@ class ScatteredLight:
     sun: np.ndarray      # first scattering's emission per unit extinction and sr, before p'
     moments: np.ndarray  # (4, ...) fluence and flux of the scattered light
     beam: np.ndarray     # (N,) D' at each metaball
+    fluence: np.ndarray  # (N,) phi at each metaball
+    flux: np.ndarray     # (N, 3) F at each metaball
 
 
 def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
@@ -123,9 +132,13 @@ def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
 
 
 def _loop(fn):
-    """``fn`` compiled by numba when that kernel is active, else the plain-Python loop (the same
-    result; seconds on a 16^3 grid)."""
-    return (kernels.compiled(fn) if kernels.active() == "numba" else None) or fn
+    """``fn`` compiled by numba when that kernel is active, else its NumPy form (the same result
+    to rounding; the plain-Python loop would take seconds on a 16^3 grid)."""
+    if kernels.active() == "numba":
+        compiled = kernels.compiled(fn)
+        if compiled is not None:
+            return compiled
+    return _NUMPY_FORMS.get(fn.__name__, fn)
 
 
 def _splat_loop(centers, sigma, values, origin, h, out):
@@ -227,41 +240,51 @@ def march(sig, src, direction, h, entering=0.0) -> np.ndarray:
 def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, mom, buf_l,
                   buf_s):
     """Source iteration: each iteration sweeps the 26 directions upwind with the previous
-    iteration's moments in the source and gathers the new moments (fluence, flux) in mom."""
+    iteration's moments in the source and gathers the new moments (fluence, flux) in mom (its
+    moments on entry are the start). The source's per-cell coefficients are taken once per
+    iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1, c2, c3)."""
     nd = offsets.shape[0]
     nx, ny, nz = alb.shape
     inv4pi = 1.0 / (4.0 * math.pi)
-    old = np.zeros_like(mom)
+    coef = np.zeros_like(mom)
     for _ in range(iterations):
-        old[:] = mom
+        for x in range(nx):
+            for y in range(ny):
+                for z in range(nz):
+                    a = alb[x, y, z] * inv4pi
+                    coef[0, x, y, z] = a * mom[0, x, y, z]
+                    for k in range(1, 4):
+                        coef[k, x, y, z] = a * g3 * mom[k, x, y, z]
         mom[:] = 0.0
         for d in range(nd):
             ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
             wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
             ps, om = p_sun[d], omega[d]
+            omx, omy, omz = om * wx, om * wy, om * wz
             for a in range(nx):
                 x = a if ox >= 0 else nx - 1 - a
                 ux = x - ox
+                in_x = 0 <= ux < nx
                 for b in range(ny):
                     y = b if oy >= 0 else ny - 1 - b
                     uy = y - oy
+                    in_xy = in_x and 0 <= uy < ny
                     for c in range(nz):
                         z = c if oz >= 0 else nz - 1 - c
                         uz = z - oz
-                        sc = (old[0, x, y, z] + g3 * (wx * old[1, x, y, z] + wy * old[2, x, y, z]
-                                                     + wz * old[3, x, y, z])) * inv4pi
-                        s1 = alb[x, y, z] * sc + qs[x, y, z] * ps
+                        s1 = (coef[0, x, y, z] + wx * coef[1, x, y, z] + wy * coef[2, x, y, z]
+                              + wz * coef[3, x, y, z] + qs[x, y, z] * ps)
                         l0, s0 = 0.0, s1
-                        if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
+                        if in_xy and 0 <= uz < nz:
                             l0, s0 = buf_l[ux, uy, uz], buf_s[ux, uy, uz]
                         t = trans[d, x, y, z]
                         lv = l0 * t + 0.5 * (s0 + s1) * (1.0 - t)
                         buf_l[x, y, z] = lv
                         buf_s[x, y, z] = s1
                         mom[0, x, y, z] += om * lv
-                        mom[1, x, y, z] += om * wx * lv
-                        mom[2, x, y, z] += om * wy * lv
-                        mom[3, x, y, z] += om * wz * lv
+                        mom[1, x, y, z] += omx * lv
+                        mom[2, x, y, z] += omy * lv
+                        mom[3, x, y, z] += omz * lv
     return mom
 
 
@@ -325,28 +348,61 @@ def gaussian_mass(metaballs: Metaballs) -> np.ndarray:
     return metaballs.density * (2 * math.pi) ** 1.5 * metaballs.sigma ** 3
 
 
-def solve_light(metaballs: Metaballs, light: DirectionalLight,
-                model: MultipleScattering = MultipleScattering()) -> ScatteredLight:
-    """The scattered light of one sun of unit irradiance."""
-    model.check()
+@dataclass(frozen=True)
+class _Medium:
+    """What the solve needs of the cloud alone (not of the sun): the grid, the reduced
+    extinction and albedo per cell, each cell's upwind step transmittance per direction."""
+
+    grid: Grid
+    sig_t: np.ndarray
+    albedo: np.ndarray
+    trans: np.ndarray
+
+
+#: the media of the last few clouds: a turned sun on an unchanged cloud splats nothing
+_MEDIA = ValueCache(kept=4)
+
+
+def _medium(metaballs: Metaballs, model: MultipleScattering) -> _Medium:
+    key = (metaballs.centers, metaballs.sigma, metaballs.density, metaballs.albedo)
+    scalars = (model.resolution, model.pad_cells, model.g)
+    medium = _MEDIA.get(key, scalars)
+    if medium is None:
+        medium = _make_medium(metaballs, model)
+        _MEDIA.put(key, scalars, medium)
+    return medium
+
+
+def _make_medium(metaballs: Metaballs, model: MultipleScattering) -> _Medium:
     grid = make_grid(metaballs, model)
     f = model.forward_share
     mass = gaussian_mass(metaballs)
     fields = splat(metaballs, grid, np.stack([mass, mass * metaballs.albedo], 1))
     sig_t = fields[..., 0] - f * fields[..., 1]
-    sig_s = (1.0 - f) * fields[..., 1]
+    albedo = (1.0 - f) * fields[..., 1] / np.maximum(sig_t, 1e-12)  # sigma_s' / sigma_t'
+    for a in (sig_t, albedo):
+        a.flags.writeable = False
+    trans = _step_transmittance(sig_t, grid.h)
+    trans.flags.writeable = False
+    return _Medium(grid, sig_t, albedo, trans)
+
+
+def solve_light(metaballs: Metaballs, light: DirectionalLight,
+                model: MultipleScattering = MultipleScattering()) -> ScatteredLight:
+    """The scattered light of one sun of unit irradiance."""
+    model.check()
+    medium = _medium(metaballs, model)
+    grid, sig_t, albedo = medium.grid, medium.sig_t, medium.albedo
     s = np.asarray(light.direction, np.float64)
     beam = march(sig_t, np.zeros_like(sig_t), s, grid.h, entering=1.0)
-    safe = np.maximum(sig_t, 1e-12)
-    albedo = sig_s / safe
     sun = albedo * beam  # sigma_s' D' / sigma_t'
     mom = np.zeros((4,) + grid.shape)
-    _loop(_iterate_loop)(_step_transmittance(sig_t, grid.h), albedo, sun,
-                         sun_phase(s, model.g_prime), DIRECTIONS, solid_angles(), OFFSETS,
-                         3.0 * model.g_prime, model.iterations, mom, np.zeros(grid.shape),
-                         np.zeros(grid.shape))
-    at = gather([beam], grid, metaballs.centers)[:, 0]
-    return ScatteredLight(light, grid, sig_t, albedo, sun, mom, at)
+    _loop(_iterate_loop)(medium.trans, albedo, sun, sun_phase(s, model.g_prime), DIRECTIONS,
+                         solid_angles(), OFFSETS, 3.0 * model.g_prime, model.iterations, mom,
+                         np.zeros(grid.shape), np.zeros(grid.shape))
+    at = gather([beam, *mom], grid, metaballs.centers)
+    return ScatteredLight(light, grid, sig_t, albedo, sun, mom, at[:, 0], at[:, 1],
+                          np.ascontiguousarray(at[:, 2:5]))
 
 
 def solve(metaballs: Metaballs, result, model: MultipleScattering) -> list:
@@ -381,18 +437,92 @@ def peak_lobe(cos, model: MultipleScattering):
                       - (1 - f) * henyey_greenstein(cos, model.g_prime), 0.0)
 
 
-def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | None = None):
+#: Longest mean direction (flux / fluence) a point keeps: the lobe's kappa stays finite (~20).
+MU_MAX = 0.95
+#: Forms of the scattered light's in-scatter toward the eye: "lobe" (per-point terms, shipped),
+#: "march" (L(e) marched through the grid along e: the study's), "p1" (L(e) by its P1 part).
+EYE_TERMS = ("lobe", "march", "p1")
+
+
+def _limited(mean_dir):
+    """Mean directions (N, 3) shortened to at most MU_MAX."""
+    mu = np.linalg.norm(mean_dir, axis=-1, keepdims=True)
+    return mean_dir * np.minimum(1.0, MU_MAX / np.maximum(mu, 1e-30))
+
+
+def lobe_radiance(mean_dir, e):
+    """4 pi L(e) / phi of a von Mises-Fisher lobe of mean direction mean_dir (N, 3) (flux /
+    fluence, length mu = the mean cosine): kappa / sinh(kappa) exp(kappa m . e), kappa from mu by
+    Banerjee et al.'s (2005) inverse of the Langevin function, mu (3 - mu^2) / (1 - mu^2)."""
+    mean_dir = _limited(np.asarray(mean_dir, np.float64))
+    mu = np.linalg.norm(mean_dir, axis=-1)
+    kappa = mu * (3 - mu * mu) / (1 - mu * mu)
+    k_cos = (mean_dir @ np.asarray(e, np.float64)) * (3 - mu * mu) / (1 - mu * mu)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        shape = 2 * kappa * np.exp(k_cos - kappa) / -np.expm1(-2 * kappa)
+    return np.where(kappa > 1e-12, shape, 1.0)
+
+
+def _unit_beam(part) -> np.ndarray:
+    """The matrix's beam D at each metaball per unit irradiance (its mean over the channels)."""
+    beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
+    rgb = np.asarray(part.light.rgb, np.float64)
+    return beam.mean(1) / max(float(rgb.mean()), 1e-12)
+
+
+def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None = None) -> tuple:
+    """(beam_extra, scattered, scattered_flux), each (N, 3) float32, summed over the sun parts
+    (``cloudmatrix.PointAttributes``'s fields): max(D' - D, 0) x rgb, phi x rgb, and the mean
+    direction sum F lum(rgb) / sum phi lum(rgb) (shortened to MU_MAX; 0 where phi = 0)."""
+    n = len(metaballs)
+    beam_extra, scattered = np.zeros((n, 3)), np.zeros((n, 3))
+    flux, fluence = np.zeros((n, 3)), np.zeros(n)
+    for part, sc in zip(result.parts, getattr(result, "scattering", None) or [], strict=True):
+        if sc is None:
+            continue
+        rgb = np.asarray(part.light.rgb, np.float64)
+        lum = float(luminance(rgb))
+        phi, F = sc.fluence, sc.flux
+        beam_extra += np.maximum(sc.beam - _unit_beam(part), 0.0)[:, None] * rgb
+        scattered += phi[:, None] * rgb
+        flux += F * lum
+        fluence += phi * lum
+    mean_dir = np.where(fluence[:, None] > 0, flux / np.maximum(fluence, 1e-300)[:, None], 0.0)
+    return (beam_extra.astype(np.float32), scattered.astype(np.float32),
+            _limited(mean_dir).astype(np.float32))
+
+
+def _eye_term(form, sc, metaballs, e, model) -> np.ndarray:
+    """The scattered light's in-scatter toward e per metaball (mean-1 phase):
+    4 pi f L(e) + (1 - f) (phi + 3 g' F . e), L(e) by ``form``."""
+    f, gp = model.forward_share, model.g_prime
+    if form == "march":
+        l_e, p1 = toward_eye(sc, metaballs, e, gp)
+        return 4 * math.pi * f * l_e + (1 - f) * p1
+    phi, F = sc.fluence, sc.flux
+    if form == "p1":
+        return phi + 3 * model.g * (F @ e)
+    mean_dir = _limited(np.where(phi[:, None] > 0, F / np.maximum(phi, 1e-300)[:, None], 0.0))
+    return phi * (f * lobe_radiance(mean_dir, e) + (1 - f) * (1 + 3 * gp * (mean_dir @ e)))
+
+
+def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | None = None,
+            eye_term: str = "lobe"):
     """(N, 3) per-metaball radiance toward the unit direction ``eye_dir`` (toward the camera)
     for ``composite(..., colours=...)``: every sun part's beam and scattered light (the first
-    pass must have run with ``multiple_scattering``), other parts' beam with HG(g)."""
+    pass must have run with ``multiple_scattering``), other parts' beam with HG(g). eye_term:
+    one of EYE_TERMS (the shipped "lobe" is what ``composite(phase=MultipleScatteringPhase())``
+    renders from the per-point terms, evaluated here per light part)."""
     scattering = getattr(result, "scattering", None)
     if scattering is None:
         raise ValueError("multiple_scattering.colours: run first_pass(..., "
                          "multiple_scattering=MultipleScattering()) first")
+    if eye_term not in EYE_TERMS:
+        raise ValueError(f"multiple_scattering.colours: eye_term = {eye_term!r}, expected one "
+                         f"of {EYE_TERMS}")
     model = model or MultipleScattering()
     e = np.asarray(eye_dir, np.float64)
     e = e / np.linalg.norm(e)
-    f = model.forward_share
     out = np.zeros((len(metaballs), 3))
     for part, sc in zip(result.parts, scattering, strict=True):
         beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
@@ -405,9 +535,150 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
         if sc is None:
             continue
         rgb = np.asarray(part.light.rgb, np.float64)
-        unit_beam = beam.mean(1) / max(float(rgb.mean()), 1e-12)
-        l_e, p1 = toward_eye(sc, metaballs, e, model.g_prime)
-        scattered = (np.maximum(sc.beam - unit_beam, 0.0) * peak_lobe(float(cos), model)
-                     + 4 * math.pi * f * l_e + (1 - f) * p1)
+        scattered = (np.maximum(sc.beam - _unit_beam(part), 0.0) * peak_lobe(float(cos), model)
+                     + _eye_term(eye_term, sc, metaballs, e, model))
         out += scattered[:, None] * rgb[None, :]
     return out * metaballs.albedo[:, None] / (4 * math.pi)
+
+
+# --------------------------------------------------------------------------- the NumPy kernel
+# The same steps as the loops above, array at a time, for the NumPy kernel (no numba: the plain
+# loops take seconds per sun there). tests/core/test_multiple_scattering.py holds them equal.
+
+def _splat_numpy(centers, sigma, values, origin, h, out, chunk=4096):
+    nx, ny, nz, nk = out.shape
+    n_cells = np.array([nx, ny, nz])
+    se = np.sqrt(sigma * sigma + 0.25 * h * h)
+    lo = np.maximum(np.floor((centers - 2.0 * se[:, None] - origin) / h).astype(np.int64), 0)
+    hi = np.minimum(np.floor((centers + 2.0 * se[:, None] - origin) / h).astype(np.int64) + 1,
+                    n_cells)
+    cnt = np.clip(hi - lo, 0, 64)
+    flat_out = out.reshape(-1, nk)
+    for start in range(0, len(centers), chunk):
+        sl = slice(start, start + chunk)
+        ws, cells = [], []
+        for a in range(3):
+            j = np.arange(max(int(cnt[sl, a].max(initial=0)), 1))
+            cell = lo[sl, a, None] + j
+            d = origin[a] + (cell + 0.5) * h - centers[sl, a, None]
+            w = np.exp(-d * d / (2.0 * se[sl, None] ** 2)) * (j < cnt[sl, a, None])
+            ws.append(w)
+            cells.append(np.minimum(cell, n_cells[a] - 1))
+        norm = ws[0].sum(1) * ws[1].sum(1) * ws[2].sum(1)
+        f0 = np.divide(1.0 / (h * h * h), norm, out=np.zeros_like(norm), where=norm > 0)
+        weight = (ws[0][:, :, None, None] * ws[1][:, None, :, None] * ws[2][:, None, None, :]
+                  * f0[:, None, None, None])
+        flat = ((cells[0][:, :, None, None] * ny + cells[1][:, None, :, None]) * nz
+                + cells[2][:, None, None, :])
+        for k in range(nk):
+            flat_out[:, k] += np.bincount(flat.ravel(), (weight * values[sl, k, None, None,
+                                                                        None]).ravel(),
+                                          minlength=len(flat_out))
+    return out
+
+
+def _march_numpy(sig, src, s, h, entering, out):
+    ax = int(np.argmax(np.abs(s)))
+    b1, b2 = (ax + 1) % 3, (ax + 2) % 3
+    dt = h / abs(s[ax])
+    step = 1 if s[ax] > 0 else -1
+    q1, q2 = -s[b1] * dt / h, -s[b2] * dt / h
+    c1, c2 = int(math.floor(q1)), int(math.floor(q2))  # j + q: the same whole shift for every j
+    f1, f2 = q1 - c1, q2 - c2
+    order = (ax, b1, b2)
+    sig_m, src_m = np.transpose(sig, order), np.transpose(src, order)
+    out_m = np.transpose(out, order)  # a view: writes land in out
+    n = sig_m.shape
+    for m in range(n[0]):
+        i = m if step > 0 else n[0] - 1 - m
+        iu = i - step
+        s1, j1 = sig_m[i], src_m[i]
+        if 0 <= iu < n[0]:
+            l0, s0, j0 = np.zeros(n[1:]), np.zeros(n[1:]), np.zeros(n[1:])
+            for dj in range(2):
+                for dk in range(2):
+                    w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
+                    up_l, up_s, up_j = (_shifted(a, c1 + dj, c2 + dk, fill)
+                                        for a, fill in ((out_m[iu], entering),
+                                                        (sig_m[iu], s1), (src_m[iu], j1)))
+                    l0 += w * up_l
+                    s0 += w * up_s
+                    j0 += w * up_j
+        else:
+            l0, s0, j0 = np.full(n[1:], entering), s1, j1
+        t = np.exp(-0.5 * (s0 + s1) * dt)
+        out_m[i] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
+    return out
+
+
+def _shifted(a, dj, dk, fill):
+    """b[j, k] = a[j + dj, k + dk] where that is inside a, else ``fill`` (a scalar or an array of
+    a's shape, taken at [j, k])."""
+    out = np.array(np.broadcast_to(fill, a.shape), dtype=np.float64)
+    n1, n2 = a.shape
+    j0, j1 = max(0, -dj), min(n1, n1 - dj)
+    k0, k1 = max(0, -dk), min(n2, n2 - dk)
+    if j0 < j1 and k0 < k1:
+        out[j0:j1, k0:k1] = a[j0 + dj:j1 + dj, k0 + dk:k1 + dk]
+    return out
+
+
+def _iterate_numpy(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, mom, buf_l,
+                   buf_s):
+    a = alb / (4.0 * math.pi)
+    for _ in range(iterations):
+        coef = np.stack([a * mom[0], a * g3 * mom[1], a * g3 * mom[2], a * g3 * mom[3]])
+        new = np.zeros_like(mom)
+        for d in range(offsets.shape[0]):
+            w = dirs[d]
+            s1 = coef[0] + w[0] * coef[1] + w[1] * coef[2] + w[2] * coef[3] + qs * p_sun[d]
+            lv = _upwind_sweep(offsets[d], s1, trans[d])
+            new[0] += omega[d] * lv
+            for k in range(3):
+                new[k + 1] += omega[d] * w[k] * lv
+        mom[:] = new
+    return mom
+
+
+def _upwind_sweep(o, s1, t):
+    """L = L_up t + (S_up + S) / 2 (1 - t) along the lattice step o, slab by slab along an axis
+    the step crosses (the upwind cell is in the previous slab); outside: L 0 and S the cell's."""
+    ax = int(np.flatnonzero(o)[0])
+    rest = [b for b in range(3) if b != ax]
+    order = (ax, *rest)
+    s1_m, t_m = np.transpose(s1, order), np.transpose(t, order)
+    out = np.zeros_like(s1_m)
+    n = s1_m.shape[0]
+    for m in range(n):
+        i = m if o[ax] > 0 else n - 1 - m
+        iu = i - o[ax]
+        if 0 <= iu < n:
+            l0 = _shifted(out[iu], -o[rest[0]], -o[rest[1]], 0.0)
+            s0 = _shifted(s1_m[iu], -o[rest[0]], -o[rest[1]], s1_m[i])
+        else:
+            l0, s0 = 0.0, s1_m[i]
+        out[i] = l0 * t_m[i] + 0.5 * (s0 + s1_m[i]) * (1.0 - t_m[i])
+    return np.transpose(out, np.argsort(order))
+
+
+def _gather_numpy(fields, origin, h, points, out):
+    nf, nx, ny, nz = fields.shape
+    u = (points - origin) / h - 0.5
+    i0 = np.floor(u).astype(np.int64)
+    f = u - i0
+    n_cells = np.array([nx, ny, nz])
+    for dx in range(2):
+        for dy in range(2):
+            for dz in range(2):
+                corner = i0 + (dx, dy, dz)
+                inside = np.all((corner >= 0) & (corner < n_cells), axis=1)
+                w = ((f[:, 0] if dx else 1.0 - f[:, 0]) * (f[:, 1] if dy else 1.0 - f[:, 1])
+                     * (f[:, 2] if dz else 1.0 - f[:, 2])) * inside
+                c = np.minimum(np.maximum(corner, 0), n_cells - 1)
+                out += w[:, None] * fields[:, c[:, 0], c[:, 1], c[:, 2]].T
+    return out
+
+
+#: the loops' NumPy forms (:func:`_loop`)
+_NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
+                "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy}

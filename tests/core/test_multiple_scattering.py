@@ -14,6 +14,10 @@ from cloudmatrix import kernels, shapes
 from cloudmatrix import multiple_scattering as ms
 
 EYE = np.array([0.0, -1.0, 0.0])
+#: the model's first pass and pass two: the shipped presets (the split model's first pass with
+#: the solve)
+MODEL_FIRST_PASS = cm.presets.PHYSICAL_FIRST_PASS
+MODEL_PHASE = cm.presets.PHYSICAL_PHASE
 
 
 @pytest.fixture(scope="module")
@@ -130,3 +134,176 @@ def test_option_is_off_by_default_and_adds_without_changing_the_sweep(cloud):
     with pytest.raises(ValueError, match="resolution"):
         cm.first_pass(cloud, [light], forward_fraction=0.0,
                       multiple_scattering=ms.MultipleScattering(resolution=1))
+
+
+def _sphere(n=40_000):
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    r = np.sqrt(1.0 - z * z)
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.2, 0.6, 0.9])
+def test_lobe_keeps_the_fluence_and_its_mean_direction(mu):
+    """The shipped toward-eye lobe (4 pi L(e) / phi) averages 1 over the sphere (it scatters the
+    fluence it is given: a wrong normalisation brightens or darkens all of it) and its mean
+    cosine along the flux is mu (Banerjee's inverse of the Langevin function: within 2 %)."""
+    dirs = _sphere()
+    m = np.array([0.36, -0.48, 0.8]) * mu
+    shape = np.array([ms.lobe_radiance(m[None], e)[0] for e in dirs[::20]])
+    assert abs(shape.mean() - 1.0) < 2e-3
+    along = dirs[::20] @ np.array([0.36, -0.48, 0.8])
+    assert abs((shape * along).mean() - mu) <= 0.02 * mu + 1e-3
+
+
+def test_shipped_path_is_the_direct_evaluation(cloud):
+    """composite's pass two with MultipleScatteringPhase (the per-point terms through
+    cloudmatrix.shading's formula, as the node group runs it) equals multiple_scattering.colours'
+    own evaluation of the same form to float32 (the terms are stored as float32): catches a term
+    dropped or mis-summed in point_terms, the mean direction's clip, or the formula and colours
+    drifting apart."""
+    light = cm.DirectionalLight((0.4, 0.3, -0.8), 1.5, (1.0, 0.8, 0.6))
+    res, _ = lit(cloud, light)
+    want = ms.colours(cloud, res, EYE)
+    got = cm.shade(cloud, res, EYE, phase=cm.MultipleScatteringPhase(), orthographic=True)
+    np.testing.assert_allclose(got / (4 * math.pi), want, rtol=2e-5, atol=2e-6 * want.max())
+    back = cm.DirectionalLight((0.1, -0.9, -0.3))  # toward the eye: the lobe's forward side
+    res, _ = lit(cloud, back)
+    got = cm.shade(cloud, res, EYE, phase=cm.MultipleScatteringPhase(), orthographic=True)
+    np.testing.assert_allclose(got / (4 * math.pi), ms.colours(cloud, res, EYE), rtol=2e-5,
+                               atol=2e-6 * got.max())
+
+
+def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
+    """point_attributes' fields: zeros without the solve; with it, scattered = phi x rgb, the mean
+    direction F / phi no longer than MU_MAX, beam_extra >= 0 (catches the light's colour or the
+    flux's normalisation lost)."""
+    light = cm.DirectionalLight((0.4, 0.3, -0.8), 2.0, (1.0, 0.5, 0.25))
+    plain = cm.point_attributes(cm.first_pass(cloud, [light], scale=0.5, forward_fraction=0.0),
+                                cloud)
+    for a in (plain.beam_extra, plain.scattered, plain.scattered_flux):
+        assert a.shape == (len(cloud), 3) and a.dtype == np.float32 and not a.any()
+    np.testing.assert_allclose(plain.direct, plain.light)  # forward_fraction 0: all is beam
+    res, _ = lit(cloud, light)
+    pa = cm.point_attributes(res, cloud)
+    got = ms.gather(list(res.scattering[0].moments), res.scattering[0].grid, cloud.centers)
+    phi, flux = got[:, 0], got[:, 1:4]
+    np.testing.assert_allclose(res.scattering[0].fluence, phi, rtol=1e-12)
+    np.testing.assert_allclose(pa.scattered, phi[:, None] * light.rgb, rtol=1e-6)
+    mu = np.linalg.norm(pa.scattered_flux, axis=1)
+    assert mu.max() <= ms.MU_MAX + 1e-6 and mu.max() > 0.3
+    free = np.linalg.norm(flux, axis=1) < ms.MU_MAX * phi * 0.999
+    np.testing.assert_allclose(pa.scattered_flux[free], (flux / phi[:, None])[free],
+                               rtol=1e-5, atol=1e-7)
+    assert (pa.beam_extra >= 0).all() and pa.beam_extra.any()
+    # the billboards' light gradient is the beam's here (chosen on the training clouds), not
+    # the whole light's: catches point_attributes and composite taking result.intensity
+    from cloudmatrix.light_gradient import light_gradients
+    res = cm.first_pass(cloud, [light], scale=0.5, ambient=cm.Ambient(0.3),
+                        **MODEL_FIRST_PASS)
+    beam = res.parts[0].direct.astype(np.float64) + res.ambient
+    want = light_gradients(cloud.centers, cloud.radii, beam)
+    np.testing.assert_allclose(cm.point_attributes(res, cloud).light_grad, want, rtol=1e-6)
+    assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, res.intensity),
+                           rtol=0.05)
+
+
+def test_turned_sun_reuses_the_clouds_grid_and_a_changed_cloud_does_not(monkeypatch):
+    """The medium (splat, step transmittances) is kept per cloud: a second sun on the same cloud
+    splats nothing and gives what a fresh solve gives; a cloud changed in place (one density)
+    is splatted again (catches a cache keyed by identity, or one that ignores the density)."""
+    mb = shapes.cumulus(150, seed=8)
+    model = ms.MultipleScattering(resolution=6, iterations=3)
+    calls = []
+    real = ms.splat
+    monkeypatch.setattr(ms, "splat", lambda *a: calls.append(1) or real(*a))
+    ms._MEDIA.clear()
+    ms.solve_light(mb, sun(0.0), model)
+    turned = ms.solve_light(mb, sun(40.0), model)
+    assert len(calls) == 1
+    ms._MEDIA.clear()
+    fresh = ms.solve_light(mb, sun(40.0), model)
+    np.testing.assert_array_equal(turned.moments, fresh.moments)
+    mb.density[3] *= 2.0
+    changed = ms.solve_light(mb, sun(40.0), model)
+    assert len(calls) == 3 and not np.array_equal(changed.moments, fresh.moments)
+
+
+def test_model_renders_a_sky_alone_and_a_point_light(cloud):
+    """The model on scenes without a sun: the sky alone (no light parts, nothing
+    solved) and a point light (not solved: its beam with the medium's lobe) render finite and
+    lit, not an error asking for the solve (catches result.scattering == [] taken for "not
+    run")."""
+    cam = cm.Camera((0.0, -40.0, 2.0), (0.0, 0.0, 0.0), width=24, height=16)
+    sky = cm.first_pass(cloud, [], ambient=cm.Ambient(0.5), **MODEL_FIRST_PASS)
+    img = cm.composite(cloud, sky, cam, phase=MODEL_PHASE)
+    assert np.isfinite(img).all() and img[..., :3].max() > 0
+    lamp = cm.PointLight((0.0, -3.0, 1.0), 50.0)
+    res = cm.first_pass(cloud, [lamp], **MODEL_FIRST_PASS)
+    assert res.scattering == [None]
+    img = cm.composite(cloud, res, cam, phase=MODEL_PHASE)
+    assert np.isfinite(img).all() and img[..., :3].max() > 0
+
+
+def test_model_renders_a_slab_alike_at_two_spacings():
+    """The budget test's slab (tests/core/test_detail_invariance.py's lattice, 1.5 extinction per
+    unit): its sunlit face rendered with the model at lattice spacing 0.5 and 0.25.
+    Measured +4.6 % (0.345 -> 0.360; the split model -1.8 %): over the budget test's 3 %, so the
+    bound here is 6 %, a guard against it growing (a solve that depended on the metaball count,
+    e.g. a splat losing mass, moves it by far more). What is left is pass two's: the beam's
+    gradient across each billboard is applied to the scattered light too (the whole light's
+    gradient: +3.7 %, flat billboards: +2.9 %)."""
+    import test_detail_invariance as slab
+
+    def face(spacing):
+        mb = slab._lattice(spacing, lambda c: np.ones(len(c), bool))
+        res = cm.first_pass(mb, [cm.DirectionalLight((0.5, 0.5, -1.0))],
+                            pixel_size=slab.PIXEL_SIZE, scale=slab.SCALE,
+                            **MODEL_FIRST_PASS)
+        cam = cm.Camera((0, -8, 8), (0, 0, 0), fov_deg=20, width=48, height=48)
+        img = cm.composite(mb, res, cam, phase=MODEL_PHASE)
+        return float(img[16:32, 16:32, :3].mean())
+
+    coarse, fine = face(0.5), face(0.25)
+    assert fine == pytest.approx(coarse, rel=0.06), (coarse, fine)
+
+
+def test_numpy_forms_equal_the_loops():
+    """Without numba the solve runs its NumPy forms (the plain loops took 11 s a sun on the 24k
+    cumulus): each equals its loop to rounding on random fields, every march direction class
+    (a dominant axis either way, a diagonal, an axis itself), every lattice step of the source
+    iteration from a non-zero start, points outside the grid for the gather (catches a shifted
+    slab, a lost boundary rule or a window cut short)."""
+    rng = np.random.default_rng(1)
+    mb = shapes.cumulus(300, seed=2)
+    grid = ms.make_grid(mb, ms.MultipleScattering(resolution=7))
+    vals = rng.uniform(0, 1, (len(mb), 2))
+
+    def splat(fn):
+        return fn(np.ascontiguousarray(mb.centers), np.ascontiguousarray(mb.sigma), vals,
+                  grid.origin, grid.h, np.zeros(grid.shape + (2,)))
+
+    np.testing.assert_allclose(splat(ms._splat_numpy), splat(ms._splat_loop), rtol=1e-12)
+    sig, src = rng.uniform(0, 3, grid.shape), rng.uniform(0, 1, grid.shape)
+    for s in [(0.3, 0.2, -0.9), (-0.7, 0.6, 0.1), (0.1, -0.95, 0.3), (0, 0, 1.0), (1, 1, -1)]:
+        s = np.array(s, float) / np.linalg.norm(s)
+        want = ms._march_loop(sig, src, s, grid.h, 0.7, np.zeros_like(sig))
+        got = ms._march_numpy(sig, src, s, grid.h, 0.7, np.zeros_like(sig))
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+    alb, q = rng.uniform(0.5, 1, grid.shape), rng.uniform(0, 1, grid.shape)
+    trans = ms._step_transmittance(sig, grid.h)
+
+    def iterate(fn):
+        return fn(trans, alb, q, ms.sun_phase((0.3, 0.2, -0.9), 0.46), ms.DIRECTIONS,
+                  ms.solid_angles(), ms.OFFSETS, 1.4, 3, np.full((4,) + grid.shape, 0.1),
+                  np.zeros(grid.shape), np.zeros(grid.shape))
+
+    np.testing.assert_allclose(iterate(ms._iterate_numpy), iterate(ms._iterate_loop),
+                               rtol=1e-12)
+    fields = rng.uniform(0, 1, (3,) + grid.shape)
+    pts = mb.centers + rng.normal(0, 2, mb.centers.shape)
+    want = ms._gather_loop(fields, grid.origin, grid.h, pts, np.zeros((len(pts), 3)))
+    got = ms._gather_numpy(fields, grid.origin, grid.h, pts, np.zeros((len(pts), 3)))
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert (want == 0).any(axis=1).any()  # some points fell outside the grid
