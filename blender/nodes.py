@@ -32,6 +32,7 @@ The billboard quad carries ``cm_uv`` (corner domain, [0, 1]^2) read as a ``GEOME
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import bpy
@@ -106,23 +107,7 @@ def _build_group(ng, material) -> None:
     gout = n.new("NodeGroupOutput")
     gout.location = (600, 0)
 
-    grid = n.new("GeometryNodeMeshGrid")
-    grid.location = (-700, 300)
-    grid.inputs["Size X"].default_value = 1.0
-    grid.inputs["Size Y"].default_value = 1.0
-    grid.inputs["Vertices X"].default_value = 2
-    grid.inputs["Vertices Y"].default_value = 2
-    store = n.new("GeometryNodeStoreNamedAttribute")
-    store.location = (-500, 300)
-    store.data_type = "FLOAT2"
-    store.domain = "CORNER"
-    store.inputs["Name"].default_value = "cm_uv"
-    _link(ng, grid, "Mesh", store, "Geometry")
-    _link(ng, grid, "UV Map", store, "Value")
-    setmat = n.new("GeometryNodeSetMaterial")
-    setmat.location = (-300, 300)
-    setmat.inputs["Material"].default_value = material
-    _link(ng, store, "Geometry", setmat, "Geometry")
+    shapes = _billboard_shapes(ng, material)
 
     radius = n.new("GeometryNodeInputNamedAttribute")
     radius.location = (-700, -300)
@@ -186,10 +171,130 @@ def _build_group(ng, material) -> None:
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
     _link(ng, points, "Geometry", inst, "Points")
-    _link(ng, setmat, "Geometry", inst, "Instance")
+    _link(ng, shapes, "Instances", inst, "Instance")
+    inst.inputs["Pick Instance"].default_value = True
+    _link(ng, *_shape_index(ng), inst, "Instance Index")
     _link(ng, align, "Rotation", inst, "Rotation")
     _link(ng, size, "Value", inst, "Scale")
     _link(ng, inst, "Instances", gout, "Geometry")
+
+
+#: the billboard's shape: an octagon around the disc where its optical depth is above TAU_CUTOFF
+#: (nothing is drawn outside it, see _build_material), in SHAPE_LEVELS sizes up to the quad's
+#: inscribed octagon, or the whole quad where the disc reaches past that (docs/rendering.md,
+#: "Render cost"); SHAPE_MARGIN widens each disc's radius so no fragment on its rim is lost
+SHAPE_LEVELS = 16
+SHAPE_MARGIN = 1.01
+#: an octagon's inradius over its circumradius: cos(pi / 8)
+_OCTAGON_INRADIUS = math.cos(math.pi / 8)
+
+
+def _billboard_shapes(ng, material):
+    """Instances 0 .. SHAPE_LEVELS + 1 for the points to pick: 0 an octagon of size 0 (nothing
+    drawn), k an octagon whose inscribed circle has radius k / SHAPE_LEVELS of the quad's half
+    side, SHAPE_LEVELS + 1 the whole quad. All in the unit quad's plane and coordinates (side 1,
+    centred), carrying ``cm_uv`` = position + 0.5 (what the unit quad's UV map is), so the
+    material sees each fragment as it did on the quad and the instance's scale is unchanged."""
+    n = ng.nodes
+
+    def node(kind, x, y, op=None):
+        m = n.new(kind)
+        m.location = (x, y)
+        if op is not None:
+            m.operation = op
+        return m
+
+    levels = node("GeometryNodePoints", -1500, 600)
+    levels.inputs["Count"].default_value = SHAPE_LEVELS + 2
+    octagon = node("GeometryNodeMeshCircle", -1500, 400)
+    octagon.fill_type = "NGON"
+    octagon.inputs["Vertices"].default_value = 8
+    octagon.inputs["Radius"].default_value = 1.0 / _OCTAGON_INRADIUS  # inradius 1
+    turn = node("GeometryNodeTransform", -1300, 400)  # edges facing +-x, +-y, and diagonals
+    turn.inputs["Rotation"].default_value = (0.0, 0.0, math.pi / 8)
+    _link(ng, octagon, "Mesh", turn, "Geometry")
+    setmat = node("GeometryNodeSetMaterial", -1100, 400)
+    setmat.inputs["Material"].default_value = material
+    _link(ng, turn, "Geometry", setmat, "Geometry")
+    # inradius of level k: k / (2 SHAPE_LEVELS); the last level a big octagon clamped to the quad
+    index = node("GeometryNodeInputIndex", -1500, 200)
+    inradius = node("ShaderNodeMath", -1300, 200, "MULTIPLY")
+    inradius.inputs[1].default_value = 0.5 / SHAPE_LEVELS
+    _link(ng, index, "Index", inradius, 0)
+    is_quad = node("ShaderNodeMath", -1300, 50, "GREATER_THAN")
+    is_quad.inputs[1].default_value = SHAPE_LEVELS + 0.5
+    _link(ng, index, "Index", is_quad, 0)
+    scale = node("ShaderNodeMath", -1100, 100, "MULTIPLY_ADD")  # is_quad * 2 + inradius
+    scale.inputs[1].default_value = 2.0
+    _link(ng, is_quad, "Value", scale, 0)
+    _link(ng, inradius, "Value", scale, 2)
+    sized = node("GeometryNodeInstanceOnPoints", -900, 500)
+    _link(ng, levels, "Points", sized, "Points")
+    _link(ng, setmat, "Geometry", sized, "Instance")
+    _link(ng, scale, "Value", sized, "Scale")
+    mesh = node("GeometryNodeRealizeInstances", -700, 500)
+    _link(ng, sized, "Instances", mesh, "Geometry")
+    pos = node("GeometryNodeInputPosition", -700, 300)
+    clamp = node("ShaderNodeVectorMath", -500, 300, "MINIMUM")
+    clamp.inputs[1].default_value = (0.5, 0.5, 0.0)
+    _link(ng, pos, "Position", clamp, 0)
+    clamp2 = node("ShaderNodeVectorMath", -350, 300, "MAXIMUM")
+    clamp2.inputs[1].default_value = (-0.5, -0.5, 0.0)
+    _link(ng, clamp, "Vector", clamp2, 0)
+    inside = node("GeometryNodeSetPosition", -500, 500)
+    _link(ng, mesh, "Geometry", inside, "Geometry")
+    _link(ng, clamp2, "Vector", inside, "Position")
+    uv = node("ShaderNodeVectorMath", -350, 150, "ADD")
+    uv.inputs[1].default_value = (0.5, 0.5, 0.0)
+    _link(ng, pos, "Position", uv, 0)
+    store = node("GeometryNodeStoreNamedAttribute", -300, 500)
+    store.data_type = "FLOAT2"
+    store.domain = "CORNER"
+    store.inputs["Name"].default_value = "cm_uv"
+    _link(ng, inside, "Geometry", store, "Geometry")
+    _link(ng, uv, "Vector", store, "Value")
+    face = node("GeometryNodeInputIndex", -100, 350)
+    split = node("GeometryNodeSplitToInstances", 100, 500)  # one instance a face, by index
+    split.domain = "FACE"
+    _link(ng, store, "Geometry", split, "Geometry")
+    _link(ng, face, "Index", split, "Group ID")
+    return split
+
+
+def _shape_index(ng):
+    """(node, output): the shape each point picks from :func:`_billboard_shapes`: the smallest
+    octagon around the disc where the optical depth tau exp(-b^2 / 2 sigma^2) exceeds
+    TAU_CUTOFF, b < sigma sqrt(2 ln(tau / TAU_CUTOFF)) (cm.composite's reach), tau the stored
+    (near-faded) cm_tau; 0 where tau <= TAU_CUTOFF; the whole quad where the disc is wider than
+    the quad's inscribed circle (its half side is QUAD_SIZE sigma)."""
+    n = ng.nodes
+
+    def math_node(op, x, b=None):
+        m = n.new("ShaderNodeMath")
+        m.operation = op
+        m.location = (x, -1000)
+        if b is not None:
+            m.inputs[1].default_value = b
+        return m
+
+    tau = n.new("GeometryNodeInputNamedAttribute")
+    tau.location = (-900, -1000)
+    tau.data_type = "FLOAT"
+    tau.inputs["Name"].default_value = "cm_tau"
+    steps = [math_node("DIVIDE", -700, TAU_CUTOFF), math_node("MAXIMUM", -550, 1.0),
+             math_node("LOGARITHM", -400, math.e), math_node("MULTIPLY", -250, 2.0),
+             math_node("SQRT", -100),
+             # the disc's radius over the quad's half side, in levels, rounded up
+             math_node("MULTIPLY", 50, SHAPE_LEVELS * SHAPE_MARGIN / QUAD_SIZE),
+             math_node("CEIL", 200), math_node("MINIMUM", 350, SHAPE_LEVELS + 1.0)]
+    _link(ng, tau, "Attribute", steps[0], 0)
+    for a, b in itertools.pairwise(steps):
+        _link(ng, a, "Value", b, 0)
+    to_int = n.new("FunctionNodeFloatToInt")
+    to_int.location = (500, -1000)
+    to_int.rounding_mode = "ROUND"
+    _link(ng, steps[-1], "Value", to_int, "Float")
+    return to_int, "Integer"
 
 
 def _near_fade(ng, geometry, to_cam, radius):

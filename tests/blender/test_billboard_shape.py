@@ -1,0 +1,131 @@
+"""The billboard's shape: the node group draws each metaball as the octagon around the disc where
+its optical depth is above ``TAU_CUTOFF`` (the material draws nothing outside it), not the whole
+4-sigma quad, so EEVEE shades far fewer fragments; the image stays that of the whole quads."""
+
+from __future__ import annotations
+
+import math
+
+import bl_helpers as h
+import bpy
+import numpy as np
+import pytest
+from test_render import _grid_arrays
+
+#: peak optical depths from below the cutoff (nothing drawn) to past the quad's inscribed circle
+#: (tau > TAU_CUTOFF e^8: the whole quad), through every octagon size
+TAUS = np.geomspace(2e-4, 3e3, 20)
+
+
+@pytest.fixture
+def graded_cloud(ext, fresh_scene):
+    """20 billboards of one radius in a row of optical depths TAUS, far from the camera (no near
+    fade), written directly (not lit live)."""
+    scene = fresh_scene
+    h.add_sun(rotation=h.sun_from((1, -1, 1)))
+    h.look_at(scene.camera, location=(0, -9, 0))
+    src = h.add_metaball()
+    src.hide_render = True
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    cloud.cloudmatrix.live = False
+    arrays = _grid_arrays(np.linspace(-2.4, 2.4, 5), [0.0], np.linspace(-1.8, 1.8, 4), 0.25, 1.0,
+                          0.3)
+    arrays["cm_tau"] = TAUS.copy()
+    ext.blender.lighting.write_cloud(cloud, arrays)
+    bpy.context.view_layer.update()
+    return scene, cloud
+
+
+def _instance_shapes(cloud):
+    """Per instance: its polygon's vertices (k, 2), in the unit quad's coordinates (side 1,
+    centred), and its corners' cm_uv (k, 2); and the instances' cm_tau."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    geometry = cloud.evaluated_get(dg).evaluated_geometry()
+    refs = geometry.instance_references()
+    pc = geometry.instances_pointcloud()
+    n = len(pc.points)
+    index = np.zeros(n, np.int32)
+    pc.attributes[".reference_index"].data.foreach_get("value", index)
+    tau = np.zeros(n, np.float32)
+    pc.attributes["cm_tau"].data.foreach_get("value", tau)
+    shapes = []
+    for i in index:
+        mesh = refs[i].mesh
+        assert len(mesh.polygons) == 1, len(mesh.polygons)
+        corners = list(mesh.polygons[0].vertices)
+        xy = np.array([mesh.vertices[v].co[:2] for v in corners])
+        uv = np.zeros(2 * len(mesh.loops), np.float32)
+        mesh.attributes["cm_uv"].data.foreach_get("vector", uv)
+        shapes.append((xy, uv.reshape(-1, 2)[list(mesh.polygons[0].loop_indices)]))
+    return shapes, tau
+
+
+def _area(xy) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _inradius(xy) -> float:
+    """Distance from the centre to the nearest edge of a convex polygon around it."""
+    a, b = xy, np.roll(xy, -1, axis=0)
+    edge = b - a
+    keep = np.linalg.norm(edge, axis=1) > 1e-9  # (a clamped octagon repeats the quad's corners)
+    cross = np.abs(a[keep, 0] * edge[keep, 1] - a[keep, 1] * edge[keep, 0])
+    return float(np.min(cross / np.linalg.norm(edge[keep], axis=1)))
+
+
+def test_billboard_covers_only_the_visible_disc(ext, graded_cloud):
+    """Each instance is a polygon around the disc where tau exp(-b^2 / 2 sigma^2) > TAU_CUTOFF
+    (b < sigma sqrt(2 ln(tau / TAU_CUTOFF)); the quad's half side is QUAD_SIZE sigma), nothing
+    below the cutoff, the whole quad where the disc reaches past it, and little area outside
+    the disc. Catches the old whole quad for every metaball (area 1: up to 100 times the disc of
+    a faint one, and drawn where tau < TAU_CUTOFF), a shape cutting into the disc (a wrong level
+    or margin), and a cm_uv that is not the quad's (the material's Gaussian would move)."""
+    _scene, cloud = graded_cloud
+    nodes = ext.blender.nodes
+    cutoff = nodes.TAU_CUTOFF
+    shapes, tau = _instance_shapes(cloud)
+    assert len(shapes) == len(TAUS)
+    np.testing.assert_allclose(tau, TAUS, rtol=1e-5)
+    for (xy, uv), t in zip(shapes, TAUS, strict=True):
+        np.testing.assert_allclose(uv, xy + 0.5, atol=1e-6, err_msg=f"tau {t}")
+        area = _area(xy)
+        if t <= cutoff:
+            assert area == 0.0, (t, area)
+            continue
+        disc = 0.5 * math.sqrt(2.0 * math.log(t / cutoff)) / nodes.QUAD_SIZE  # radius
+        assert np.abs(xy).max() <= 0.5 + 1e-6, (t, xy)  # never past the quad
+        if nodes.SHAPE_MARGIN * disc > 0.5:  # past the inscribed circle: the whole quad
+            assert area == pytest.approx(1.0, abs=1e-6), (t, area)
+            continue
+        assert _inradius(xy) >= disc, (t, _inradius(xy), disc)
+        # the octagon around the disc (8 tan(pi / 8) r^2 = 1.05 pi r^2), r rounded up to a level
+        reach = nodes.SHAPE_MARGIN * disc + 0.5 / nodes.SHAPE_LEVELS
+        assert area <= 8.0 * math.tan(math.pi / 8) * reach**2 + 1e-6, (t, area, disc)
+
+
+def test_trimmed_billboards_render_as_whole_quads(ext, graded_cloud, tmp_path):
+    """The trimmed billboards render the image of the whole quads (every point picking the last
+    shape): what is cut away is only where the material draws nothing. Catches a shape that cuts
+    visible fragments (a level rounded down, a lost margin) or misplaces cm_uv."""
+    scene, cloud = graded_cloud
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(64, 48))
+    trimmed = h.render_still(scene, tmp_path / "trimmed.exr")
+    mod = next(m for m in cloud.modifiers if m.type == "NODES")
+    whole = mod.node_group.copy()
+    inst = next(nd for nd in whole.nodes if nd.bl_idname == "GeometryNodeInstanceOnPoints"
+                and nd.inputs["Pick Instance"].default_value)
+    quad = whole.nodes.new("FunctionNodeInputInt")  # (unlinked, the socket is the point index)
+    quad.integer = ext.blender.nodes.SHAPE_LEVELS + 1
+    whole.links.new(quad.outputs[0], inst.inputs["Instance Index"])
+    group = mod.node_group
+    mod.node_group = whole
+    try:
+        full = h.render_still(scene, tmp_path / "whole.exr")
+    finally:
+        mod.node_group = group
+    assert full[..., 3].sum() > 5.0  # the billboards are in the picture
+    diff = np.abs(trimmed - full)
+    assert diff.max() < 2e-3, diff.max()  # half-float steps
+    assert diff.mean() < 1e-5, diff.mean()
