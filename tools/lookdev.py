@@ -7,7 +7,7 @@
 For the scene at one frame:
 
 1. CloudMatrix renders in EEVEE (the file's own settings, film transparent) at ``--size``; timed
-   on a second render (the first compiles EEVEE's shaders, once per process).
+   as the fastest of two renders after a first (which compiles EEVEE's shaders, once per process).
 2. The medium is written as a VDB: ``cloud`` (default) is the clouds' own Gaussian metaballs
    (``cloudmatrix.shapes.splat`` of the positions, radii and optical depths the add-on drew), so
    both renders see the same medium; ``source`` uses each Volume source's own VDB, scaled by the
@@ -16,7 +16,8 @@ For the scene at one frame:
    per unit, colour = the cloud's albedo colour, anisotropy = its direct g, 64 volume bounces; same camera,
    sun and lights, their shadows on (the samples' are off, for EEVEE); the world a constant colour = the clouds' ambient sky radiance in both
    renders. "Converged" is two renders of ``--spp``/2 samples with different seeds, averaged;
-   their FLIP against each other says how converged. Then Cycles at ``--fast-spp`` samples.
+   their FLIP against each other says how converged. Then Cycles at ``--fast-spp`` samples,
+   timed as the fastest of two renders (as CloudMatrix: the machine's speed wanders).
 4. Writes ``OUT/NAME/``: the PNGs (through the file's view transform, over the sky colour), a
    side by side (converged | CloudMatrix | Cycles fast | FLIP map of CloudMatrix), ``lookdev.json``
    and a Markdown row: mean FLIP (NVIDIA FLIP, LDR) against converged Cycles, the 8x8 block error
@@ -32,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -243,6 +245,21 @@ def render_rgba(scene, path: Path) -> tuple[np.ndarray, float]:
     return refscene.load_exr(str(path)), time.perf_counter() - t
 
 
+#: timed renders of CloudMatrix and of the fast Cycles render: the fastest counts (the machine's
+#: speed wanders several times over minutes; both sides get the same chance)
+TIMED_RENDERS = 2
+
+
+def fastest_render(scene, path: Path) -> tuple[np.ndarray, float, list[float]]:
+    """The image, the fastest of TIMED_RENDERS renders' seconds, and every run's seconds with
+    the load average (1 minute) when it ended."""
+    runs = []
+    for _ in range(TIMED_RENDERS):
+        img, dt = render_rgba(scene, path)
+        runs.append([round(dt, 3), round(os.getloadavg()[0], 2)])
+    return img, min(dt for dt, _load in runs), runs
+
+
 def to_png(scene, rgba, sky, path: Path) -> np.ndarray:
     """Over the sky colour, through the file's view transform, as PNG; returns it (H, W, 3) in
     [0, 1] for FLIP."""
@@ -308,7 +325,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     stats = ext.blender.lighting.STATS
     first_ms = sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names)
     render_rgba(scene, out / "cloudmatrix.exr")  # warm-up: EEVEE compiles its shaders once
-    cm_rgba, cm_s = render_rgba(scene, out / "cloudmatrix.exr")
+    cm_rgba, cm_s, cm_runs = fastest_render(scene, out / "cloudmatrix.exr")
     first_ms = max(first_ms, sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names))
     n_metaballs = sum(len(bpy.data.objects[n].data.vertices) for n in names)
 
@@ -330,7 +347,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     half_b, tb = render_rgba(scene, out / "cycles_half_b.exr")
     ref = 0.5 * (half_a + half_b)
     configure_cycles(scene, fast_spp, 3)
-    fast, tf = render_rgba(scene, out / f"cycles_{fast_spp}.exr")
+    fast, tf, fast_runs = fastest_render(scene, out / f"cycles_{fast_spp}.exr")
 
     white = white_radiance(scene)
     pngs = {k: to_png(scene, img, sky, out / f"{k}.png") for k, img in
@@ -360,6 +377,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
         "time_cloudmatrix_s": cm_s + first_ms / 1e3, "time_first_pass_ms": first_ms,
         "time_eevee_s": cm_s, f"time_cycles_{fast_spp}_s": tf, "time_cycles_converged_s": ta + tb,
         "spp": spp, "fast_spp": fast_spp,
+        "runs_eevee_s_load": cm_runs, f"runs_cycles_{fast_spp}_s_load": fast_runs,
     }
     (out / "lookdev.json").write_text(json.dumps(res, indent=1))
     return res
