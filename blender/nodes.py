@@ -27,7 +27,9 @@ Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 - ``cm_g_diffuse`` float: Henyey-Greenstein g of the already-scattered light (split model)
 - ``cm_diffuse_gain`` float: gain on the already-scattered light (split model)
 
-The billboard quad carries ``cm_uv`` (corner domain, [0, 1]^2) read as a ``GEOMETRY`` attribute.
+The billboard shape (the 4-sigma quad, or an octagon inside it where the Gaussian is invisible
+beyond: ``_billboard_shapes``) carries ``cm_uv`` (corner domain, the quad's [0, 1]^2 coordinates)
+read as a ``GEOMETRY`` attribute.
 """
 
 from __future__ import annotations
