@@ -251,13 +251,15 @@ TIMED_RENDERS = 2
 
 
 def fastest_render(scene, path: Path) -> tuple[np.ndarray, float, list[float]]:
-    """The image, the fastest of TIMED_RENDERS renders' seconds, and every run's seconds with
-    the load average (1 minute) when it ended."""
+    """The image, the fastest of TIMED_RENDERS renders' seconds, and every run's [seconds, CPU
+    seconds of this process (all its threads), load average (1 minute) when it ended]."""
     runs = []
     for _ in range(TIMED_RENDERS):
+        cpu = time.process_time()
         img, dt = render_rgba(scene, path)
-        runs.append([round(dt, 3), round(os.getloadavg()[0], 2)])
-    return img, min(dt for dt, _load in runs), runs
+        runs.append([round(dt, 3), round(time.process_time() - cpu, 3),
+                     round(os.getloadavg()[0], 2)])
+    return img, min(run[0] for run in runs), runs
 
 
 def to_png(scene, rgba, sky, path: Path) -> np.ndarray:
@@ -377,7 +379,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
         "time_cloudmatrix_s": cm_s + first_ms / 1e3, "time_first_pass_ms": first_ms,
         "time_eevee_s": cm_s, f"time_cycles_{fast_spp}_s": tf, "time_cycles_converged_s": ta + tb,
         "spp": spp, "fast_spp": fast_spp,
-        "runs_eevee_s_load": cm_runs, f"runs_cycles_{fast_spp}_s_load": fast_runs,
+        "runs_eevee_s_cpu_load": cm_runs, f"runs_cycles_{fast_spp}_s_cpu_load": fast_runs,
     }
     (out / "lookdev.json").write_text(json.dumps(res, indent=1))
     return res
