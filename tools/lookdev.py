@@ -250,6 +250,19 @@ def render_rgba(scene, path: Path) -> tuple[np.ndarray, float]:
 TIMED_RENDERS = 2
 
 
+def warm_first_pass(ext, scene, names) -> float:
+    """Milliseconds of the clouds' first pass at this frame, relit once more (the same result):
+    a process's first relight compiles the kernels (minutes on a busy machine where the .blend
+    was built elsewhere), which is not what a frame costs."""
+    lighting = ext.blender.lighting
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    total = 0.0
+    for n in names:
+        lighting.update_cloud(bpy.data.objects[n], scene, depsgraph, force=True, use_cache=False)
+        total += float(lighting.STATS[n]["ms"])
+    return total
+
+
 def fastest_render(scene, path: Path) -> tuple[np.ndarray, float, list[float]]:
     """The image, the fastest of TIMED_RENDERS renders' seconds, and every run's [seconds, CPU
     seconds of this process (all its threads), load average (1 minute) when it ended]."""
@@ -323,12 +336,10 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     color, g = cycles_optics(clouds(scene)[0])  # one medium: the first cloud's optics
     albedo = float(luminance(color))
 
-    # CloudMatrix (EEVEE): first pass from the handler's stats, then the render
-    stats = ext.blender.lighting.STATS
-    first_ms = sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names)
+    # CloudMatrix (EEVEE): the first pass of the frame, relit warm, then the render
     render_rgba(scene, out / "cloudmatrix.exr")  # warm-up: EEVEE compiles its shaders once
+    first_ms = warm_first_pass(ext, scene, names)
     cm_rgba, cm_s, cm_runs = fastest_render(scene, out / "cloudmatrix.exr")
-    first_ms = max(first_ms, sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names))
     n_metaballs = sum(len(bpy.data.objects[n].data.vertices) for n in names)
 
     # the medium for Cycles
