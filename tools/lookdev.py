@@ -7,7 +7,7 @@
 For the scene at one frame:
 
 1. CloudMatrix renders in EEVEE (the file's own settings, film transparent) at ``--size``; timed
-   on a second render (the first compiles EEVEE's shaders, once per process).
+   as the fastest of two renders after a first (which compiles EEVEE's shaders, once per process).
 2. The medium is written as a VDB: ``cloud`` (default) is the clouds' own Gaussian metaballs
    (``cloudmatrix.shapes.splat`` of the positions, radii and optical depths the add-on drew), so
    both renders see the same medium; ``source`` uses each Volume source's own VDB, scaled by the
@@ -16,7 +16,8 @@ For the scene at one frame:
    per unit, colour = the cloud's albedo colour, anisotropy = its direct g, 64 volume bounces; same camera,
    sun and lights, their shadows on (the samples' are off, for EEVEE); the world a constant colour = the clouds' ambient sky radiance in both
    renders. "Converged" is two renders of ``--spp``/2 samples with different seeds, averaged;
-   their FLIP against each other says how converged. Then Cycles at ``--fast-spp`` samples.
+   their FLIP against each other says how converged. Then Cycles at ``--fast-spp`` samples,
+   timed as the fastest of two renders (as CloudMatrix: the machine's speed wanders).
 4. Writes ``OUT/NAME/``: the PNGs (through the file's view transform, over the sky colour), a
    side by side (converged | CloudMatrix | Cycles fast | FLIP map of CloudMatrix), ``lookdev.json``
    and a Markdown row: mean FLIP (NVIDIA FLIP, LDR) against converged Cycles, the 8x8 block error
@@ -32,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -243,6 +245,36 @@ def render_rgba(scene, path: Path) -> tuple[np.ndarray, float]:
     return refscene.load_exr(str(path)), time.perf_counter() - t
 
 
+#: timed renders of CloudMatrix and of the fast Cycles render: the fastest counts (the machine's
+#: speed wanders several times over minutes; both sides get the same chance)
+TIMED_RENDERS = 2
+
+
+def warm_first_pass(ext, scene, names) -> float:
+    """Milliseconds of the clouds' first pass at this frame, relit once more (the same result):
+    a process's first relight compiles the kernels (minutes on a busy machine where the .blend
+    was built elsewhere), which is not what a frame costs."""
+    lighting = ext.blender.lighting
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    total = 0.0
+    for n in names:
+        lighting.update_cloud(bpy.data.objects[n], scene, depsgraph, force=True, use_cache=False)
+        total += float(lighting.STATS[n]["ms"])
+    return total
+
+
+def fastest_render(scene, path: Path) -> tuple[np.ndarray, float, list[float]]:
+    """The image, the fastest of TIMED_RENDERS renders' seconds, and every run's [seconds, CPU
+    seconds of this process (all its threads), load average (1 minute) when it ended]."""
+    runs = []
+    for _ in range(TIMED_RENDERS):
+        cpu = time.process_time()
+        img, dt = render_rgba(scene, path)
+        runs.append([round(dt, 3), round(time.process_time() - cpu, 3),
+                     round(os.getloadavg()[0], 2)])
+    return img, min(run[0] for run in runs), runs
+
+
 def to_png(scene, rgba, sky, path: Path) -> np.ndarray:
     """Over the sky colour, through the file's view transform, as PNG; returns it (H, W, 3) in
     [0, 1] for FLIP."""
@@ -304,12 +336,10 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     color, g = cycles_optics(clouds(scene)[0])  # one medium: the first cloud's optics
     albedo = float(luminance(color))
 
-    # CloudMatrix (EEVEE): first pass from the handler's stats, then the render
-    stats = ext.blender.lighting.STATS
-    first_ms = sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names)
+    # CloudMatrix (EEVEE): the first pass of the frame, relit warm, then the render
     render_rgba(scene, out / "cloudmatrix.exr")  # warm-up: EEVEE compiles its shaders once
-    cm_rgba, cm_s = render_rgba(scene, out / "cloudmatrix.exr")
-    first_ms = max(first_ms, sum(float(stats.get(n, {}).get("ms", 0.0)) for n in names))
+    first_ms = warm_first_pass(ext, scene, names)
+    cm_rgba, cm_s, cm_runs = fastest_render(scene, out / "cloudmatrix.exr")
     n_metaballs = sum(len(bpy.data.objects[n].data.vertices) for n in names)
 
     # the medium for Cycles
@@ -330,7 +360,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     half_b, tb = render_rgba(scene, out / "cycles_half_b.exr")
     ref = 0.5 * (half_a + half_b)
     configure_cycles(scene, fast_spp, 3)
-    fast, tf = render_rgba(scene, out / f"cycles_{fast_spp}.exr")
+    fast, tf, fast_runs = fastest_render(scene, out / f"cycles_{fast_spp}.exr")
 
     white = white_radiance(scene)
     pngs = {k: to_png(scene, img, sky, out / f"{k}.png") for k, img in
@@ -360,6 +390,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
         "time_cloudmatrix_s": cm_s + first_ms / 1e3, "time_first_pass_ms": first_ms,
         "time_eevee_s": cm_s, f"time_cycles_{fast_spp}_s": tf, "time_cycles_converged_s": ta + tb,
         "spp": spp, "fast_spp": fast_spp,
+        "runs_eevee_s_cpu_load": cm_runs, f"runs_cycles_{fast_spp}_s_cpu_load": fast_runs,
     }
     (out / "lookdev.json").write_text(json.dumps(res, indent=1))
     return res
