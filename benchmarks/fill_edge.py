@@ -57,8 +57,8 @@ def capture():
     seen = []
     original = fill_mod.fill_volume_adaptive
 
-    def spy(arr, origin, k, cap, thr, step, k_floor=1.0, levels=fill.ADAPTIVE_LEVELS):
-        out = original(arr, origin, k, cap, thr, step, k_floor=k_floor, levels=levels)
+    def spy(arr, origin, k, cap, thr, step, k_floor=1.0, levels=fill.ADAPTIVE_LEVELS, **kw):
+        out = original(arr, origin, k, cap, thr, step, k_floor=k_floor, levels=levels, **kw)
         seen.append(dict(arr=np.array(arr, np.float64), origin=np.array(origin, np.float64), k=k,
                          cap=cap, thr=thr, step=step, k_floor=k_floor, out=out))
         return out
@@ -80,6 +80,18 @@ def capture():
     return cases
 
 
+def cached_capture(path: Path | None):
+    """:func:`capture`, read from ``path`` where it was saved before (written there if not)."""
+    import pickle
+
+    if path is not None and path.exists():
+        return pickle.loads(path.read_bytes())
+    cases = capture()  # with the shipped settings: the add-on's own copy of the fill
+    if path is not None:
+        path.write_bytes(pickle.dumps(cases))
+    return cases
+
+
 def converted(scene, source, seen):
     assert bpy.ops.cloudmatrix.convert(source=source.name) == {"FINISHED"}
     cloud = bpy.data.objects[f"{source.name} Cloud"]
@@ -97,17 +109,19 @@ def converted(scene, source, seen):
                 fov=fov)
 
 
-def fill_of(case):
+def fill_of(case, scale: float = 1.0):
     """The fill with the current edge settings: (centres in the grid's index space, value, side,
-    k); the lattice anchored at the grid's own index origin, as the add-on fills it."""
+    k); the lattice anchored at the grid's own index origin, as the add-on fills it, with the
+    optical depth the cloud's metaballs get (``scale`` x the captured material's)."""
     a = case["args"]
     ijk, value, side, k = fill.fill_volume_adaptive(a["arr"], a["origin"], a["k"], a["cap"],
-                                                    a["thr"], a["step"], k_floor=a["k_floor"])
+                                                    a["thr"], a["step"], k_floor=a["k_floor"],
+                                                    depth_per_value=case["c"] * scale)
     return ijk - a["origin"], value, side, k
 
 
 def core_coverage(case, scale: float) -> tuple[float, int]:
-    ijk, value, side, _k = fill_of(case)
+    ijk, value, side, _k = fill_of(case, scale)
     centres = np.c_[ijk + case["args"]["origin"], np.ones(len(value))] @ case["affine"]
     r = case["r0"] * side
     tau = case["c"] * value * side * scale
@@ -175,8 +189,11 @@ def main(argv=None) -> int:
     ap.add_argument("--band", type=float, nargs=2, default=fill.EDGE_BAND)
     ap.add_argument("--uniform", type=float, default=None,
                     help="every finest metaball this wide, none moved (the rule before)")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="keep the captured fill inputs in this file (pickle) and reuse them: "
+                    "no bake on the next run")
     args = ap.parse_args(argv)
-    cases = capture()  # with the shipped settings: the add-on's own copy of the fill
+    cases = cached_capture(args.cache)
     if args.uniform is not None:
         fill.EDGE_WIDTH, fill.EDGE_SHIFT, fill.EDGE_BAND = args.uniform, 0.0, (-1e9, 1.0 - 1e9)
     else:

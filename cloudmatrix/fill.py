@@ -45,8 +45,18 @@ LIGHT_CHILD = 0.25
 #: EDGE_WIDTH: the boundary metaballs' width over the full width (1: not narrowed; 0.9 with a
 #: shift of 0.18 measured about as sharp, with 1.4x the ripple and more frame-to-frame change)
 EDGE_WIDTH = 1.0
-#: how far a boundary block moves inward, in finest sides, along the field's gradient
+#: how far a boundary block moves inward, in finest sides, along the field's gradient, where the
+#: fill does not know the optical depth (a fill of plain values)
 EDGE_SHIFT = 0.3
+#: the same where it does (:func:`edge_shift`): EDGE_DEPTH_SHIFT[0] + EDGE_DEPTH_SHIFT[1] x
+#: ln(tau / EDGE_DEPTH_REF) finest sides, clipped to [0, EDGE_SHIFT_MAX], tau the block's column
+#: optical depth through its centre. A Gaussian's tail is seen out to sigma sqrt(2 ln(tau /
+#: 0.05)), so a dense boundary blurs the silhouette out further than a thin one at the same block
+#: size: one shift for all over-filled the coarse fill of a dense fog (docs/algorithm.md, "The
+#: fill's edge and the optical depth")
+EDGE_DEPTH_SHIFT = (0.7, 0.2)
+EDGE_DEPTH_REF = 0.3
+EDGE_SHIFT_MAX = 1.0
 #: a finest block is at the boundary by 1 - (its thinnest face neighbour's mean) / (its own):
 #: below the band it is an inside block (at its centre), above it fully a boundary one, linear
 #: in between (continuous in the field: no popping from frame to frame)
@@ -790,7 +800,8 @@ def _refined_blocks(a, origin, k, levels, band, sums: _BoxSums, light):
 
 
 def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: float,
-                         k_floor: float = 1.0, levels: int = ADAPTIVE_LEVELS):
+                         k_floor: float = 1.0, levels: int = ADAPTIVE_LEVELS,
+                         depth_per_value: float | None = None):
     """Multi-level fill of a density grid (see :func:`adaptive_blocks`; voxels at or below
     ``thr`` count as empty) with the finest side on the ladder ``k`` x ``step``^j: the finest rung
     not below ``k_floor`` whose block count stays within ``cap``, searched from ``k``.
@@ -801,6 +812,10 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     :func:`edge_shape` moves a little inward: they keep the silhouette where the field puts it
     at any block size, and every metaball keeps its full width, so the lattice does not show
     (docs/sources.md, *The fill's edge*).
+
+    ``depth_per_value``: the column optical depth through the centre of a metaball of value 1
+    and side 1 voxel (:func:`column_depth_per_value`); with it the boundary blocks move in by
+    their own optical depth (:func:`edge_shift`), without it by EDGE_SHIFT.
 
     Returns (absolute index (M, 3), value (M,), side (M,) voxels, finest side): ``side`` is the
     metaball's size (its radius / voxel; the cube of the same mass), so the masses
@@ -819,17 +834,38 @@ def fill_volume_adaptive(arr, origin, k: float, cap: float, thr: float, step: fl
     if not len(v):  # nothing above the threshold: the densest voxel
         ijk = np.array([np.unravel_index(np.argmax(arr), arr.shape)], float) + origin
         return ijk, np.array([float(np.max(arr))]), np.ones(1), k
-    width, shift = edge_shape(c, s, k, sums)
+    width, shift = edge_shape(c, s, k, sums, depth_per_value)
     return c + shift + origin, v / width**3, s * width, k
 
 
-def edge_shape(centres: np.ndarray, side: np.ndarray, k: float, sums: _BoxSums):
+def column_depth_per_value(extinction: float, voxel: float, radius_scale: float = 1.0) -> float:
+    """The column optical depth through the centre of a density fill's metaball of value 1 and
+    side 1 voxel: its block's optical mass (``extinction`` per unit and value x the cube of
+    ``voxel``) spread as a Gaussian of sigma = radius / 2, radius = side x ``radius_scale``
+    (``budget.cell_peak_density``): mass / (2 pi sigma^2)."""
+    sigma = 0.5 * voxel * radius_scale
+    return float(extinction) * voxel**3 / (2.0 * math.pi * sigma**2)
+
+
+def edge_shift(tau: np.ndarray) -> np.ndarray:
+    """How far (in finest sides) a boundary block of column optical depth ``tau`` moves inward:
+    EDGE_DEPTH_SHIFT's log law, clipped to [0, EDGE_SHIFT_MAX]. The blur of a Gaussian of sigma
+    = side / 2 is seen (alpha 0.05) out to sigma sqrt(2 ln(tau / 0.05)): dense blocks' tails
+    reach further, so they move further; a thin wisp hardly moves."""
+    a, b = EDGE_DEPTH_SHIFT
+    ratio = np.maximum(np.asarray(tau, np.float64), 1e-30) / EDGE_DEPTH_REF
+    return np.clip(a + b * np.log(ratio), 0.0, EDGE_SHIFT_MAX)
+
+
+def edge_shape(centres: np.ndarray, side: np.ndarray, k: float, sums: _BoxSums,
+               depth_per_value: float | None = None):
     """(width (M,), shift (M, 3)) of a density fill's metaballs (``centres`` in the field's index
     space, ``side`` their blocks', ``k`` the finest side): the finest blocks at the boundary of
     the filled region, by how empty their thinnest face neighbour is (EDGE_BAND), move up to
     EDGE_SHIFT x k inward along the field's gradient (central differences of the face
     neighbours' means) and are drawn EDGE_WIDTH as wide; every other block keeps its full width
-    and its centre. The silhouette is made at the boundary only, and a lattice of full-width
+    and its centre. With ``depth_per_value`` (see :func:`fill_volume_adaptive`) the move is
+    :func:`edge_shift` of the block's own column optical depth instead of EDGE_SHIFT. The silhouette is made at the boundary only, and a lattice of full-width
     Gaussians sums smoothly: narrowing them all drew the lattice as rows of dots."""
     width, shift = np.ones(len(side)), np.zeros_like(centres)
     fine = np.flatnonzero(side < k * 1.5)
@@ -842,6 +878,7 @@ def edge_shape(centres: np.ndarray, side: np.ndarray, k: float, sums: _BoxSums):
     t = np.clip((score - EDGE_BAND[0]) / (EDGE_BAND[1] - EDGE_BAND[0]), 0.0, 1.0)
     grad = (nb[:, :3] - nb[:, 3:]) / 2.0  # per block side, towards the denser side
     norm = np.maximum(np.linalg.norm(grad, axis=1), EDGE_GRADIENT * own)
+    move = EDGE_SHIFT if depth_per_value is None else edge_shift(depth_per_value * own * k)
     width[fine] = 1.0 - (1.0 - EDGE_WIDTH) * t
-    shift[fine] = (EDGE_SHIFT * k * t / norm)[:, None] * grad
+    shift[fine] = (move * k * t / norm)[:, None] * grad
     return width, shift

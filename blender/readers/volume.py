@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 
 from ...cloudmatrix import budget, fill
-from .. import material_optics
+from .. import material_optics, properties
 from . import Extent, Sample, SourceError, evaluated, input_key, matrix, mean_scale, xform
 
 
@@ -160,12 +160,27 @@ def fill_grid(arr, origin, i2w, props, frame: int, who: str, kind: str) -> Sampl
     base = props.resolved_spacing / vox
     k = budget.adaptive_block(base, int(active.sum()), cap)
     ijk, dens, side, _k = fill.fill_volume_adaptive(arr, origin, k, budget.CAP_TOLERANCE * cap,
-                                                    thr, budget.CAP_STEP, k_floor=max(base, 0.5))
+                                                    thr, budget.CAP_STEP, k_floor=max(base, 0.5),
+                                                    depth_per_value=_depth_per_value(props, vox))
     centers = xform(i2w, ijk)
     radii = vox * side * props.radius_scale
     values = dens * props.grid_multiplier
     smp = Sample(centers, radii, values / props.density_reference, kind)
     return material_optics.apply(smp, props, values, vox * side)
+
+
+def _depth_per_value(props, vox: float) -> float | None:
+    """The fill's optical depth scale (``fill.column_depth_per_value``): from the source
+    material's density or the cloud's Density, per grid value x Multiplier; None for a cloud
+    saved before Density (its boundary moves as it did)."""
+    opt, _ = material_optics.cloud_optics(props)
+    if opt is not None:
+        ext = opt.density
+    elif properties.uses_density(props):
+        ext = props.density
+    else:
+        return None
+    return fill.column_depth_per_value(ext * props.grid_multiplier, vox, props.radius_scale)
 
 
 def clear_cache() -> None:

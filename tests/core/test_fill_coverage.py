@@ -156,3 +156,54 @@ def test_a_sharp_edge_without_the_lattice_ripple(plume):
     print(f"ripple {ripple:.3f}, coverage {cover:+.3f}")
     assert ripple < 0.03
     assert abs(cover) < 0.025
+
+
+def _fog_ball(radius_vox=15):
+    """The Blender budget test's fog VDB (tests/blender/bl_helpers.write_vdb): a ball of value
+    1 - r / radius_vox, cropped at its threshold 0.01."""
+    half = radius_vox + 1
+    ijk = np.indices((2 * half + 1,) * 3).transpose(1, 2, 3, 0) - half
+    a = np.clip(1.0 - np.linalg.norm(ijk, axis=-1) / radius_vox, 0.0, None)
+    return np.where(a > 0.01, a, 0.0)
+
+
+def _fill_depth_of(a, side, extinction, known: bool):
+    """:func:`_fill_depth` for a medium of ``extinction`` per unit value, the fill told its
+    optical depth (``known``) or not (the boundary moves EDGE_SHIFT)."""
+    dpv = fill.column_depth_per_value(extinction, VOXEL) if known else None
+    origin = -(np.array(a.shape) // 2)  # the ball's centre at index 0, as in the VDB
+    c, v, s, _k = fill.fill_volume_adaptive(a, origin, side, np.inf, 0.0, budget.CAP_STEP,
+                                            k_floor=side, depth_per_value=dpv)
+    c = c - origin
+    sigma = s / 2.0
+    depth0 = extinction * v * s * VOXEL * 2.0 / np.pi  # mass / (2 pi sigma^2), in world units
+    (gx, gz) = _pixels(a.shape)
+    out = np.zeros((len(gx), len(gz)))
+    for (x, _y, z), sg, d in zip(c, sigma, depth0, strict=True):
+        ix, iz = np.abs(gx - x) < 4 * sg, np.abs(gz - z) < 4 * sg
+        out[np.ix_(ix, iz)] += d * np.outer(np.exp(-((gx[ix] - x) ** 2) / (2 * sg * sg)),
+                                            np.exp(-((gz[iz] - z) ** 2) / (2 * sg * sg)))
+    return out
+
+
+@pytest.mark.parametrize("extinction", [1.0, 4.0, 16.0])
+def test_a_dense_fog_keeps_its_silhouette_at_two_budgets(extinction):
+    """Issue 11: the budget test's fog VDB (extinction 4 per unit) covered 4.5 % more at 1 000
+    metaballs (blocks of 2.52 voxels) than at 8 000 (1.26): one inward move (EDGE_SHIFT sides)
+    for every boundary block, whatever its optical depth, while a Gaussian's tail is seen out
+    to sigma sqrt(2 ln(tau / 0.05)), further for a denser block. With the optical depth known
+    (``fill.edge_shift``) both sides cover the exact field's silhouette within 3 % at
+    extinctions 1, 4 and 16 (now +0.1 / +0.9, +0.2 / +1.1, +2.3 / +2.5 %); the single move is
+    > 3 % over at the coarse side from 4 up (+3.8 %, +10.8 %: the fill before). The lattice's
+    phase against the ball (here the VDB's, its centre at index 0) moves the coarse side's
+    figure by up to 2.5 points (docs/algorithm.md, "The fill's edge and the optical depth")."""
+    a = _fog_ball()
+    exact = _exact_depth(a) * extinction
+    seen = (exact > VISIBLE_TAU).mean()
+    for side in (2.52, 1.26):
+        cover = (_fill_depth_of(a, side, extinction, True) > VISIBLE_TAU).mean() / seen - 1
+        print(f"extinction {extinction}, side {side}: coverage {cover:+.3f}")
+        assert abs(cover) < 0.03, (extinction, side, cover)
+    if extinction >= 4.0:
+        old = (_fill_depth_of(a, 2.52, extinction, False) > VISIBLE_TAU).mean() / seen - 1
+        assert old > 0.03, old
