@@ -155,6 +155,67 @@ def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int) -> tuple[np.nd
     return keep, factor
 
 
+#: the kernel of :func:`subset_centres`, in units of the extra reach sqrt(grown^2 - r^2) the
+#: grown radius adds: a kept particle is drawn at the mean of the particles within about that
+#: distance (measured on the budget test's 8 000 particles kept at 1 000: 1.0 x grown radius, the
+#: coverage -4.4 % -> -1.9 %; 1.5 x: +0.9 %, but the light 6 % darker, the cloud too dense at
+#: its edge; docs/algorithm.md, "Which particles above the cap")
+SUBSET_GATHER = 1.15
+
+
+def subset_centres(points: np.ndarray, radii: np.ndarray, keep: np.ndarray,
+                   factor: float) -> np.ndarray:
+    """Where the kept particles of :func:`particle_subset` are drawn: each at the mean position
+    of the alive particles around it (all ``points`` (N, 3), weighted by their volume ``radii``^3),
+    over a kernel as wide as the reach the grown radius adds (SUBSET_GATHER x r sqrt(factor^2
+    - 1), r the median radius). A kept particle stands for its dropped neighbours: inside the
+    cloud their mean is where it is, at the edge it lies inward, which takes back the blur of the
+    grown Gaussians there (the silhouette of 1 000 kept particles was 4 % wider than that of all
+    8 000). The kernel is a tent splat onto a lattice of that width (anchored at world multiples
+    of it) read back by the same tent, so the centres move continuously with the particles, and
+    not at all at ``factor`` 1 (every particle kept)."""
+    points = np.asarray(points, np.float64)
+    kept = points[keep]
+    if factor <= 1.0 or not len(kept):
+        return kept.copy()
+    h = SUBSET_GATHER * float(np.median(radii)) * math.sqrt(factor * factor - 1.0)
+    if not h > 0.0:
+        return kept.copy()
+    weight = np.asarray(radii, np.float64) ** 3
+    lo = np.floor(points.min(0) / h)
+    if np.any(np.floor(points.max(0) / h) - lo >= (1 << 21) - 2):
+        return kept.copy()  # a lattice over two million kernels wide: nothing to gather
+    keys, corner_w = _tent_corners(points / h - lo)
+    table, slot = np.unique(keys.ravel(), return_inverse=True)
+    slot = slot.reshape(keys.shape)
+    sums = [np.bincount(slot.ravel(), (corner_w * (weight * v)[:, None]).ravel(), len(table))
+            for v in (np.ones(len(points)), *points.T)]
+    k_keys, k_w = _tent_corners(kept / h - lo)
+    at = np.clip(np.searchsorted(table, k_keys), 0, len(table) - 1)
+    k_w = np.where(table[at] == k_keys, k_w, 0.0)  # every kept corner is in the table
+    mass = (k_w * sums[0][at]).sum(1)
+    mean = np.stack([(k_w * s[at]).sum(1) for s in sums[1:]], 1)
+    return np.where((mass > 0)[:, None], mean / np.maximum(mass, 1e-300)[:, None], kept)
+
+
+def _tent_corners(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(keys (N, 8) int64, weights (N, 8)) of the eight lattice corners around points ``u``
+    (lattice units, >= 0, under 2^21 - 1) with their trilinear weights; a key packs a corner's
+    three indices."""
+    base = np.floor(u)
+    t = u - base
+    base = base.astype(np.int64)
+    keys, weights = [], []
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                c = base + (dx, dy, dz)
+                keys.append((c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2])
+                weights.append(np.where(dx, t[:, 0], 1 - t[:, 0]) * np.where(dy, t[:, 1], 1 - t[:, 1])
+                               * np.where(dz, t[:, 2], 1 - t[:, 2]))
+    return np.stack(keys, 1), np.stack(weights, 1)
+
+
 #: the detail at which a fill's metaballs have exactly the cloud's extinction ratio: a fill of
 #: this many metaballs (the default fixed budget); coarser fills get proportionally more
 REFERENCE_COUNT = 5000

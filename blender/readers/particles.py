@@ -60,7 +60,8 @@ def measure(src, depsgraph, props) -> Extent:
 
 def read(src, depsgraph, props, frame: int) -> Sample:
     """The alive particles of this frame (none alive: an empty cloud that fills in as they are
-    born); above the cap a fixed-rank subset, grown to keep the particles' volume."""
+    born); above the cap a fixed-rank subset, grown to keep the particles' volume and drawn at
+    the mean of their neighbours (``budget.subset_centres``)."""
     psys = particle_system(src, depsgraph, props.particle_system)
     loc, size, alive = read_particles(psys)
     if not len(loc):
@@ -69,9 +70,11 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     if not len(idx):
         return Sample.empty("PARTICLES")
     keep, factor = budget.particle_subset(idx, size[idx], max(1, props.resolved_cap))
+    # each kept particle at the mean of its dropped neighbours: inward at the cloud's edge
+    centres = budget.subset_centres(loc[idx], size[idx] * props.radius_scale, keep, factor)
     idx = idx[keep]
     radii = size[idx] * props.radius_scale * factor
-    return Sample(loc[idx], radii, np.ones(len(idx)), "PARTICLES")
+    return Sample(centres, radii, np.ones(len(idx)), "PARTICLES")
 
 
 def unbaked_warning(src, depsgraph, props) -> str | None:

@@ -137,12 +137,14 @@ _SUN = cm.DirectionalLight((-2 / 3, 1 / 3, -2 / 3), intensity=0.0796)
 _SKY = cm.Ambient(1.0, (0.0509,) * 3)
 
 
-def _particle_render(count, cap, pixel_size):
+def _particle_render(count, cap, pixel_size, gather=True):
     """Mean brightness of ``count`` particles of size 0.08 jittered through a cube of side 3
     (one at random in each cell of a lattice, as Blender's Jittered volume emission spreads
     them; Density 3.34 over each particle's ball), converted at ``cap`` metaballs as the
-    particle reader does (``budget.particle_subset``), lit with the first pass at
-    ``pixel_size(camera pixel, scale, radii)`` and rendered by the core compositor."""
+    particle reader does (``budget.particle_subset``; with ``gather`` drawn where
+    ``budget.subset_centres`` puts them), lit with the first pass at
+    ``pixel_size(camera pixel, scale, radii)`` and rendered by the core compositor: (coverage,
+    alpha > 0.05; mean brightness)."""
     rng = np.random.default_rng(7)
     n = round(count ** (1 / 3))
     cells = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -151,11 +153,14 @@ def _particle_render(count, cap, pixel_size):
     keep, factor = budget.particle_subset(np.arange(count), np.full(count, 0.08), cap)
     radii = np.full(len(keep), 0.08 * factor)
     peak = budget.cell_peak_density(3.34, radii, 1.0, budget.CELL_BALL)
-    mb = cm.Metaballs(centers[keep], radii, density=peak, albedo=0.99)
+    drawn = (budget.subset_centres(centers, np.full(count, 0.08), keep, factor) if gather
+             else centers[keep])
+    mb = cm.Metaballs(drawn, radii, density=peak, albedo=0.99)
     res = cm.first_pass(mb, [_SUN], ambient=_SKY, pixel_size=pixel_size(0.108, 0.5, radii),
                         scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS)
     img = cm.composite(mb, res, cm.Camera(**_CAMERA), phase=cm.presets.PHYSICAL_PHASE)
-    return float((img[..., :3] @ np.array([0.2126, 0.7152, 0.0722])).mean())
+    lum = img[..., :3] @ np.array([0.2126, 0.7152, 0.0722])
+    return float((img[..., 3] > 0.05).mean()), float(lum.mean())
 
 
 def test_particles_at_two_budgets_render_alike():
@@ -166,6 +171,42 @@ def test_particles_at_two_budgets_render_alike():
     first pass's own dependence on the metaball size, which the shipped detail fix removes
     (tests/core/test_detail_invariance.py): without it -11.5 %. (The coverage, alpha > 0.05,
     is -5.8 % here: the subset's larger radii, not the light.)"""
-    coarse = _particle_render(8000, 1000, budget.matrix_pixel_size)
-    fine = _particle_render(8000, 8000, budget.matrix_pixel_size)
+    _, coarse = _particle_render(8000, 1000, budget.matrix_pixel_size)
+    _, fine = _particle_render(8000, 8000, budget.matrix_pixel_size)
     assert fine == pytest.approx(coarse, rel=0.03), (coarse, fine)
+
+
+def test_particles_at_two_budgets_cover_alike():
+    """The same two renders' coverage (alpha > 0.05) within 3 % (the budget test's criterion).
+    Catches the kept particles drawn where they are: each grown to keep the volume, their
+    Gaussians blurred the cloud's edge out further, 1 000 of 8 000 covered 5.8 % more; drawn at
+    the mean of their neighbours (``budget.subset_centres``: inward at the edge) -2.7 % (and the
+    brightness -2.3 % -> +0.4 %)."""
+    c_coarse, _ = _particle_render(8000, 1000, budget.matrix_pixel_size)
+    c_fine, _ = _particle_render(8000, 8000, budget.matrix_pixel_size)
+    c_before, _ = _particle_render(8000, 1000, budget.matrix_pixel_size, gather=False)
+    print(c_before, c_coarse, c_fine)
+    assert c_fine == pytest.approx(c_coarse, rel=0.03), (c_coarse, c_fine)
+    assert c_fine < 0.97 * c_before  # the test can fail: the subset drawn in place does
+
+
+def test_subset_centres_move_inward_at_the_edge_and_continuously():
+    """Catches a gather that jumps (a particle changing which kept one it belongs to, as a
+    nearest-neighbour assignment would: the cloud would flicker as particles move), one that
+    moves the kept particles outward or when every particle is kept (a pop where the count
+    crosses the cap), and one that moves the inside on the whole (there a kept particle moves
+    only toward its own neighbours' random clumps)."""
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-1.5, 1.5, (8000, 3))
+    radii = np.full(len(pts), 0.08)
+    keep, factor = budget.particle_subset(np.arange(len(pts)), radii, 1000)
+    moved = budget.subset_centres(pts, radii, keep, factor) - pts[keep]
+    edge = np.abs(pts[keep]).max(1) > 1.35
+    inward = -(moved * np.sign(pts[keep]) * (np.abs(pts[keep]) > 1.35)).sum(1)
+    assert np.median(inward[edge]) > 0.02  # the edge's move, ~the added reach 0.14 / 5
+    assert np.abs(moved[~edge].mean(0)).max() < 0.2 * np.median(inward[edge])  # noise inside
+    all_kept = budget.subset_centres(pts, radii, np.arange(len(pts)), 1.0)
+    np.testing.assert_array_equal(all_kept, pts)
+    nudged = pts + rng.normal(0.0, 1e-4, pts.shape)  # a tiny motion of every particle
+    step = budget.subset_centres(nudged, radii, keep, factor) - (moved + pts[keep])
+    assert np.abs(step).max() < 2e-3, np.abs(step).max()
