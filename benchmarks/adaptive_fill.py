@@ -61,12 +61,16 @@ def adaptive(values, k):
 def volume(values, k):
     """The density fill as the add-on runs it (fill.fill_volume_adaptive: the trilinear field,
     blocks at their centres but the boundary's finest ones moved inward, fill.edge_shape)."""
+    dpv = None if volume.constant_edge else fill.column_depth_per_value(1.0, VOXEL)
     c, v, s, _k = fill.fill_volume_adaptive(values, np.zeros(3), k, np.inf, 0.0, STEP,
-                                            k_floor=k)
+                                            k_floor=k, depth_per_value=dpv)
     return c, v, s
 
 
 volume.width = fill.EDGE_WIDTH  # its finest metaballs' size over their blocks'
+#: the boundary moved in by EDGE_SHIFT, not by its optical depth (the grid's value is the
+#: extinction per unit here: ``metaballs``), the rule before ``fill.edge_shift``
+volume.constant_edge = False
 
 
 def matched(kind, values, count):
@@ -191,7 +195,11 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=12)
     ap.add_argument("--flicker-count", type=int, default=3000)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--constant-edge", action="store_true",
+                    help="the density fill's boundary moved in by fill.EDGE_SHIFT whatever its "
+                    "optical depth (the rule before fill.edge_shift)")
     args = ap.parse_args(argv)
+    volume.constant_edge = args.constant_edge
     report = {"still": [], "temporal": [], "levels": fill.ADAPTIVE_LEVELS,
               "band": list(fill.REFINE_BAND)}
     if args.counts:

@@ -14,7 +14,7 @@ import bpy
 import numpy as np
 
 from ...cloudmatrix import budget, fill
-from .. import material_optics, properties
+from .. import material_optics
 from . import Extent, Sample, SourceError, evaluated, input_key, matrix, mean_scale, xform
 
 
@@ -176,7 +176,7 @@ def _depth_per_value(props, vox: float) -> float | None:
     opt, _ = material_optics.cloud_optics(props)
     if opt is not None:
         ext = opt.density
-    elif properties.uses_density(props):
+    elif props.optics_version >= 1:  # properties.uses_density (properties imports this module)
         ext = props.density
     else:
         return None

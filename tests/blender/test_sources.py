@@ -839,15 +839,16 @@ def _not_reached(figures):
     return pytest.mark.xfail(
         strict=True,
         reason=f"not reached: {figures}, the source hidden; the core compositor renders the "
-        "cloud's own attributes as far apart: the first pass's light (and for the volume's "
-        "coverage the fill's edge), not EEVEE's drawing (docs/sources.md)",
+        "cloud's own attributes as far apart (-4.1 %): the first pass's light on the fitted, "
+        "denser surface metaballs at this coarse camera's matrix, not EEVEE's drawing nor "
+        "the fill's extent (docs/algorithm.md, \"The same look at any detail: what is left\")",
     )
 
 
 @pytest.mark.parametrize("kind", [
-    pytest.param("volume", marks=_not_reached("coverage -4.9 %, brightness -3.9 %")),
+    "volume",
     pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -4.9 %")),
-    pytest.param("particles", marks=_not_reached("coverage -3.7 %, brightness -1.0 %")),
+    "particles",
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
@@ -859,8 +860,10 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     docs/algorithm.md) and the fill's boundary blocks moved in (docs/sources.md): brightness
     volume -3.9 %, mesh -4.9 %, particles -1.0 % (before both -10.1 %, -13.1 %, -9.8 %);
     coverage -4.9 %, +1.0 %, -3.7 % (the fills' side: the volume's edge, the particles' radius
-    rule); total optical mass
-    +0.0 %, +1.3 %, +0.0 %. All three still fail (the marks, strict, so a fix shows)."""
+    rule). Now the volume's boundary moves in by its optical depth (``fill.edge_shift``) and
+    the particles kept above the cap sit at their neighbours' mean (``budget.subset_centres``):
+    coverage / brightness volume +0.1 / -0.5 %, particles -1.1 / +1.3 %; the mesh +1.0 / -4.9 %
+    (marked, strict, so a fix shows); total optical mass +0.0 %, +1.3 %, +0.0 %."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)
