@@ -183,37 +183,40 @@ def subset_centres(points: np.ndarray, radii: np.ndarray, keep: np.ndarray,
         return kept.copy()
     weight = np.asarray(radii, np.float64) ** 3
     lo = np.floor(points.min(0) / h)
-    if np.any(np.floor(points.max(0) / h) - lo >= (1 << 21) - 2):
-        return kept.copy()  # a lattice over two million kernels wide: nothing to gather
-    keys, corner_w = _tent_corners(points / h - lo)
-    table, slot = np.unique(keys.ravel(), return_inverse=True)
-    slot = slot.reshape(keys.shape)
-    sums = [np.bincount(slot.ravel(), (corner_w * (weight * v)[:, None]).ravel(), len(table))
+    dims = (np.floor(points.max(0) / h) - lo).astype(np.int64) + 2
+    cells = float(np.prod(dims.astype(np.float64)))
+    if cells > 2.0**62:
+        return kept.copy()  # particles spread over more kernels than an index can count
+    flat, corner_w = _tent_corners(points / h - lo, dims)
+    k_flat, k_w = _tent_corners(kept / h - lo, dims)
+    if cells > max(8.0 * len(points), float(1 << 22)):  # sparse: only the occupied corners
+        table, slot = np.unique(flat.ravel(), return_inverse=True)
+        flat, size = slot.reshape(flat.shape), len(table)
+        at = np.clip(np.searchsorted(table, k_flat), 0, size - 1)
+        k_w = np.where(table[at] == k_flat, k_w, 0.0)  # every kept corner is in the table
+        k_flat = at
+    else:
+        size = int(cells)
+    sums = [np.bincount(flat.ravel(), (corner_w * (weight * v)[:, None]).ravel(), size)
             for v in (np.ones(len(points)), *points.T)]
-    k_keys, k_w = _tent_corners(kept / h - lo)
-    at = np.clip(np.searchsorted(table, k_keys), 0, len(table) - 1)
-    k_w = np.where(table[at] == k_keys, k_w, 0.0)  # every kept corner is in the table
-    mass = (k_w * sums[0][at]).sum(1)
-    mean = np.stack([(k_w * s[at]).sum(1) for s in sums[1:]], 1)
+    mass = (k_w * sums[0][k_flat]).sum(1)
+    mean = np.stack([(k_w * s[k_flat]).sum(1) for s in sums[1:]], 1)
     return np.where((mass > 0)[:, None], mean / np.maximum(mass, 1e-300)[:, None], kept)
 
 
-def _tent_corners(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(keys (N, 8) int64, weights (N, 8)) of the eight lattice corners around points ``u``
-    (lattice units, >= 0, under 2^21 - 1) with their trilinear weights; a key packs a corner's
-    three indices."""
+def _tent_corners(u: np.ndarray, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(flat indices (N, 8) into a lattice of ``dims``, weights (N, 8)) of the eight lattice
+    corners around points ``u`` (lattice units, >= 0) with their trilinear weights."""
     base = np.floor(u)
     t = u - base
     base = base.astype(np.int64)
-    keys, weights = [], []
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                c = base + (dx, dy, dz)
-                keys.append((c[:, 0] << 42) | (c[:, 1] << 21) | c[:, 2])
-                weights.append(np.where(dx, t[:, 0], 1 - t[:, 0]) * np.where(dy, t[:, 1], 1 - t[:, 1])
-                               * np.where(dz, t[:, 2], 1 - t[:, 2]))
-    return np.stack(keys, 1), np.stack(weights, 1)
+    pair = np.stack([1.0 - t, t], 2)  # (N, 3, 2): each axis' weights of its two corners
+    weights = (pair[:, 0, :, None, None] * pair[:, 1, None, :, None]
+               * pair[:, 2, None, None, :]).reshape(-1, 8)
+    bits = np.array([(x, y, z) for x in (0, 1) for y in (0, 1) for z in (0, 1)], np.int64)
+    offsets = (bits[:, 0] * dims[1] + bits[:, 1]) * dims[2] + bits[:, 2]
+    flat = (base[:, 0] * dims[1] + base[:, 1]) * dims[2] + base[:, 2]
+    return flat[:, None] + offsets[None, :], weights
 
 
 #: the detail at which a fill's metaballs have exactly the cloud's extinction ratio: a fill of

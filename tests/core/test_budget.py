@@ -210,3 +210,18 @@ def test_subset_centres_move_inward_at_the_edge_and_continuously():
     nudged = pts + rng.normal(0.0, 1e-4, pts.shape)  # a tiny motion of every particle
     step = budget.subset_centres(nudged, radii, keep, factor) - (moved + pts[keep])
     assert np.abs(step).max() < 2e-3, np.abs(step).max()
+
+
+def test_subset_centres_of_a_far_spread_system_equal_the_dense_gather():
+    """A particle far away makes the gather's lattice too large to hold (the sparse path, only
+    the occupied corners): catches that path giving other centres than the dense lattice's
+    (a corner key packed wrongly, a kept particle's corner missed)."""
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-1.0, 1.0, (4000, 3))
+    radii = np.full(len(pts), 0.06)
+    keep, factor = budget.particle_subset(np.arange(len(pts)), radii, 500)
+    dense = budget.subset_centres(pts, radii, keep, factor)
+    far = np.vstack([pts, [[2e3, -2e3, 2e3]]])
+    sparse = budget.subset_centres(far, np.append(radii, 0.06), keep, factor)
+    assert np.abs(dense - pts[keep]).max() > 1e-3  # the gather moved them
+    np.testing.assert_allclose(sparse, dense, rtol=0, atol=1e-12)
