@@ -865,8 +865,9 @@ def edge_shape(centres: np.ndarray, side: np.ndarray, k: float, sums: _BoxSums,
     EDGE_SHIFT x k inward along the field's gradient (central differences of the face
     neighbours' means) and are drawn EDGE_WIDTH as wide; every other block keeps its full width
     and its centre. With ``depth_per_value`` (see :func:`fill_volume_adaptive`) the move is
-    :func:`edge_shift` of the block's own column optical depth instead of EDGE_SHIFT. The silhouette is made at the boundary only, and a lattice of full-width
-    Gaussians sums smoothly: narrowing them all drew the lattice as rows of dots."""
+    :func:`edge_shift` of the block's own column optical depth instead of EDGE_SHIFT. The
+    silhouette is made at the boundary only, and a lattice of full-width Gaussians sums
+    smoothly: narrowing them all drew the lattice as rows of dots."""
     width, shift = np.ones(len(side)), np.zeros_like(centres)
     fine = np.flatnonzero(side < k * 1.5)
     if not len(fine):
