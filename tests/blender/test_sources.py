@@ -722,6 +722,9 @@ def test_growing_volume_fills_in_whatever_frame_it_was_converted_on(ext, lit, tm
         assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
         cloud = h.cloud_of(src.name)
         cloud.cloudmatrix.max_metaballs = 300  # Auto: 4 px metaballs, at most 300
+        # the same medium whichever frame: Convert's default Density follows the convert
+        # frame's volume (budget.default_density), and the fill's edge its optical depth
+        cloud.cloudmatrix.density = 2.0
         counts = []
         for f in (1, 2, 3):
             lit.frame_set(f)
