@@ -49,11 +49,11 @@ EDGE_WIDTH = 1.0
 #: fill does not know the optical depth (a fill of plain values)
 EDGE_SHIFT = 0.3
 #: the same where it does (:func:`edge_shift`): EDGE_DEPTH_SHIFT[0] + EDGE_DEPTH_SHIFT[1] x
-#: ln(tau / EDGE_DEPTH_REF) finest sides, clipped to [0, EDGE_SHIFT_MAX], tau the block's column
-#: optical depth through its centre. A Gaussian's tail is seen out to sigma sqrt(2 ln(tau /
-#: 0.05)), so a dense boundary blurs the silhouette out further than a thin one at the same block
-#: size: one shift for all over-filled the coarse fill of a dense fog (docs/algorithm.md, "The
-#: fill's edge and the optical depth")
+#: ln(tau / EDGE_DEPTH_REF) finest sides, clipped to [EDGE_SHIFT, EDGE_SHIFT_MAX], tau the
+#: block's column optical depth through its centre. A Gaussian's tail is seen out to sigma
+#: sqrt(2 ln(tau / 0.05)), so a dense boundary blurs the silhouette out further than a thin one
+#: at the same block size: one shift for all over-filled the coarse fill of a dense fog
+#: (docs/algorithm.md, "The fill's edge and the optical depth")
 EDGE_DEPTH_SHIFT = (0.7, 0.2)
 EDGE_DEPTH_REF = 0.3
 EDGE_SHIFT_MAX = 1.0
@@ -849,12 +849,13 @@ def column_depth_per_value(extinction: float, voxel: float, radius_scale: float 
 
 def edge_shift(tau: np.ndarray) -> np.ndarray:
     """How far (in finest sides) a boundary block of column optical depth ``tau`` moves inward:
-    EDGE_DEPTH_SHIFT's log law, clipped to [0, EDGE_SHIFT_MAX]. The blur of a Gaussian of sigma
-    = side / 2 is seen (alpha 0.05) out to sigma sqrt(2 ln(tau / 0.05)): dense blocks' tails
-    reach further, so they move further; a thin wisp hardly moves."""
+    EDGE_DEPTH_SHIFT's log law, clipped to [EDGE_SHIFT, EDGE_SHIFT_MAX]. The blur of a Gaussian
+    of sigma = side / 2 is seen (alpha 0.05) out to sigma sqrt(2 ln(tau / 0.05)): dense blocks'
+    tails reach further, so they move further; a thin one moves as without the optical depth
+    (the move that fits Cycles' thin smoke)."""
     a, b = EDGE_DEPTH_SHIFT
     ratio = np.maximum(np.asarray(tau, np.float64), 1e-30) / EDGE_DEPTH_REF
-    return np.clip(a + b * np.log(ratio), 0.0, EDGE_SHIFT_MAX)
+    return np.clip(a + b * np.log(ratio), EDGE_SHIFT, EDGE_SHIFT_MAX)
 
 
 def edge_shape(centres: np.ndarray, side: np.ndarray, k: float, sums: _BoxSums,

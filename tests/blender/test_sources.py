@@ -865,7 +865,7 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     coverage -4.9 %, +1.0 %, -3.7 % (the fills' side: the volume's edge, the particles' radius
     rule). Now the volume's boundary moves in by its optical depth (``fill.edge_shift``) and
     the particles kept above the cap sit at their neighbours' mean (``budget.subset_centres``):
-    coverage / brightness volume +0.1 / -0.5 %, particles -1.1 / +1.3 %; the mesh +1.0 / -4.9 %
+    coverage / brightness volume -1.0 / -1.3 %, particles -1.1 / +1.3 %; the mesh +1.0 / -4.9 %
     (marked, strict, so a fix shows); total optical mass +0.0 %, +1.3 %, +0.0 %."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit

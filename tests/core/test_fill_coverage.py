@@ -193,10 +193,10 @@ def test_a_dense_fog_keeps_its_silhouette_at_two_budgets(extinction):
     for every boundary block, whatever its optical depth, while a Gaussian's tail is seen out
     to sigma sqrt(2 ln(tau / 0.05)), further for a denser block. With the optical depth known
     (``fill.edge_shift``) both sides cover the exact field's silhouette within 3 % at
-    extinctions 1, 4 and 16 (now +0.1 / +0.9, +0.2 / +1.1, +2.3 / +2.5 %); the single move is
+    extinctions 1, 4 and 16 (now -0.9 / -0.3, +0.2 / +0.5, +2.4 / +2.0 %); the single move is
     > 3 % over at the coarse side from 4 up (+3.8 %, +10.8 %: the fill before). The lattice's
     phase against the ball (here the VDB's, its centre at index 0) moves the coarse side's
-    figure by up to 2.5 points (docs/algorithm.md, "The fill's edge and the optical depth")."""
+    figure by up to 5 points (docs/algorithm.md, "The fill's edge and the optical depth")."""
     a = _fog_ball()
     exact = _exact_depth(a) * extinction
     seen = (exact > VISIBLE_TAU).mean()
