@@ -33,7 +33,8 @@ from .readers import is_animated
 #: 2: the split phase model's channels (cm_split, cm_g_*, cm_diffuse_gain, cm_direct.*)
 #: 3: no per-cloud constants (cm_albedo, cm_phase, cm_split, cm_g_*, cm_diffuse_gain): 17 channels
 #: 4: cm_light_grad (the log-light gradient a billboard shades with): 20 channels
-FORMAT_VERSION = 4
+#: 5: multiple scattering's cm_beam_extra, cm_scattered, cm_scattered_flux: 29 channels
+FORMAT_VERSION = 5
 WIDTH = 4096
 CHANNELS = (
     [("P", i) for i in range(3)]
@@ -41,7 +42,8 @@ CHANNELS = (
     + [(n, i) for n in nodes.POINT_VECTORS for i in range(3)]
 )
 _AXES = "xyz"
-#: Uncompressed: a 24 000-metaball frame is 1.6 MiB (68 bytes a metaball) and reads in about 1 ms;
+#: Uncompressed: a 24 000-metaball frame was 1.6 MiB at format 4 (68 bytes a metaball; 104 at
+#: format 5) and read in about 1 ms;
 #: ZIP halved the file but its decoding took 19-24 ms, a tenth of a relight on its own (measured
 #: with benchmarks/bench_relight.py's cloud). Any compression reads back: it is in the header.
 COMPRESSION = "NO_COMPRESSION"

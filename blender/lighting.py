@@ -7,6 +7,7 @@ when its inputs changed, so a camera-only move costs a few hashes and no first p
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import time
@@ -152,29 +153,42 @@ def cloud_tint(props) -> np.ndarray:
     return optics.albedo_and_tint(props.color)[1]
 
 
+def multiple_scattering_model():
+    """The first-pass preset's multiple-scattering model (``cm.presets.PHYSICAL_FIRST_PASS``'s
+    ``multiple_scattering``), or None while the preset is the split model."""
+    return cm.presets.PHYSICAL_FIRST_PASS.get("multiple_scattering")
+
+
 def phase_settings(props) -> dict:
     """Pass-two settings of a cloud: the phase model and what it uses (unused ones neutral, so
     a change there neither relights nor invalidates a bake). A source material's anisotropy
-    sets the split model's lobes (``volume_optics.split_lobes``)."""
+    sets the split model's lobes (``volume_optics.split_lobes``). The Physical model is the
+    preset's: multiple scattering (``multiple`` 1, the medium's g = ``direct_g``, the
+    solve's too) once the preset has it, else the split model."""
     if props.phase_model == "SPLIT":
         direct_g, diffuse_g = float(props.direct_g), float(props.diffuse_g)
         opt = source_optics(props)
         if opt is not None:
             direct_g, diffuse_g = volume_optics.split_lobes(
                 opt.g, properties.SPLIT_DIRECT_G, properties.SPLIT_DIFFUSE_G)
+        ms = multiple_scattering_model()
         return {
             "split": 1.0,
+            "multiple": 0.0 if ms is None else 1.0,
             "direct_g": direct_g,
-            "diffuse_g": diffuse_g,
-            "diffuse_gain": float(props.diffuse_gain),
+            "diffuse_g": diffuse_g if ms is None else 0.0,
+            "diffuse_gain": float(props.diffuse_gain) if ms is None else 0.0,
+            "peak_g": 0.0 if ms is None else float(ms.peak_g),
             "sample_depth": float(props.sample_depth),
             "phase_weight": 0.0,
         }
     return {
         "split": 0.0,
+        "multiple": 0.0,
         "direct_g": 0.0,
         "diffuse_g": 0.0,
         "diffuse_gain": 0.0,
+        "peak_g": 0.0,
         "sample_depth": 1.0,
         "phase_weight": float(props.phase_weight),
     }
@@ -245,9 +259,11 @@ def cloud_constants(props) -> dict:
         "cm_albedo": cloud_albedo(props),
         "cm_phase": ph["phase_weight"],
         "cm_split": ph["split"],
+        "cm_multiple": ph["multiple"],
         "cm_g_direct": ph["direct_g"],
         "cm_g_diffuse": ph["diffuse_g"],
         "cm_diffuse_gain": ph["diffuse_gain"],
+        "cm_peak_g": ph["peak_g"],
     }
 
 
@@ -344,7 +360,16 @@ def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
         "scale": props.scale,
         "sample_depth": ph["sample_depth"],
     }
+    if ph["multiple"] > 0:  # the solve scatters with the cloud's anisotropy, as its shader
+        kwargs["multiple_scattering"] = dataclasses.replace(kwargs["multiple_scattering"],
+                                                            g=ph["direct_g"])
     return mb, kwargs
+
+
+def _ms_term(pa, name: str) -> np.ndarray:
+    """A multiple-scattering term of the point attributes (zeros from a core without them)."""
+    value = getattr(pa, name, None)
+    return np.zeros_like(pa.light) if value is None else value
 
 
 def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tuple[dict, object]:
@@ -367,6 +392,9 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
         "cm_light_dir": pa.light_dir,
         "cm_ambient": pa.ambient * tint,
         "cm_light_grad": pa.light_grad,
+        "cm_beam_extra": _ms_term(pa, "beam_extra") * tint,
+        "cm_scattered": _ms_term(pa, "scattered") * tint,
+        "cm_scattered_flux": _ms_term(pa, "scattered_flux"),
     }
     if timings is not None:
         timings["first_pass_ms"] = (t1 - t0) * 1e3

@@ -4,8 +4,8 @@ Both are get-or-create: found by a tag stored on the datablock (so a rename does
 and rebuilt in place when the stored version is older than ``VERSION`` (users keep their pointers, so
 an old .blend is upgraded, not duplicated).
 
-Per-point attributes written by ``lighting.py`` (point domain on the cloud mesh, reaching the shader as
-``INSTANCER`` attributes because the instances are not realized): only what changes per metaball.
+Per-point attributes written by ``lighting.py`` (point domain on the cloud mesh): only what changes
+per metaball.
 
 - ``cm_radius``   float, world units: metaball radius (billboard half-size is ``2 * radius`` = 4 sigma)
 - ``cm_tau``      float: optical depth through the metaball centre, ``density * sigma * sqrt(2 pi)``
@@ -16,16 +16,24 @@ Per-point attributes written by ``lighting.py`` (point domain on the cloud mesh,
 - ``cm_light_grad`` vector, 1 / world units: gradient of log(light + ambient) at the metaball
   (``cm.light_gradient``); the shader scales a fragment's colour by exp(clamp(G . (p - c))), p the
   fragment's world position, c the instance's, so light varies across billboards (no discs)
+- ``cm_beam_extra``, ``cm_scattered`` vectors, linear RGB; ``cm_scattered_flux`` vector, world
+  space: the multiple-scattering terms (``cm.PointAttributes``; zeros without multiple scattering)
 
 Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
-:func:`set_constants`, saved with the modifier), stored on the points by the group:
+:func:`set_constants`, saved with the modifier):
 
 - ``cm_albedo``   float in [0, 1]
 - ``cm_phase``    float in [0, 1]: Rayleigh weight (1 = Eq. 4 of the paper, 0 = isotropic)
 - ``cm_split``    float, 1 = split phase model (``cm.SplitPhase``), 0 = Rayleigh (Eq. 4)
-- ``cm_g_direct`` float: Henyey-Greenstein g of the unscattered beam (split model)
+- ``cm_multiple`` float, 1 = multiple scattering (the shading formula's ``multiple``), else split/Rayleigh
+- ``cm_g_direct`` float: Henyey-Greenstein g of the unscattered beam (split model; the medium's
+  ``g_medium`` in the multiple-scattering model: the same lobe)
 - ``cm_g_diffuse`` float: Henyey-Greenstein g of the already-scattered light (split model)
 - ``cm_diffuse_gain`` float: gain on the already-scattered light (split model)
+- ``cm_peak_g``   float: the lobe of the light delta-M keeps in the beam (multiple scattering)
+
+The shader reads none of these directly: the group packs them into the eight RGBA instancer
+attributes of ``SHADER_PACKS`` (EEVEE's limit; see there).
 
 The billboard quad carries ``cm_uv`` (corner domain, [0, 1]^2) read as a ``GEOMETRY`` attribute.
 """
@@ -47,7 +55,9 @@ from . import properties
 #: 5: the shading formula's nodes generated from cloudmatrix.shading (the compositor's steps)
 #: 6: light varies across a billboard (cm_light_grad, as cm.composite)
 #: 7: no opacity below TAU_CUTOFF (as cm.composite; EEVEE dimmed light behind faint fragments)
-VERSION = 7
+#: 8: multiple scattering (cm_beam_extra, cm_scattered, cm_scattered_flux; cm_multiple, cm_peak_g),
+#:    the shader reading eight RGBA packs (SHADER_PACKS)
+VERSION = 8
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -58,25 +68,42 @@ MODIFIER_NAME = "CloudMatrix Billboards"
 QUAD_SIZE = 4.0
 
 POINT_FLOATS = ("cm_radius", "cm_tau")
-POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct", "cm_light_grad")
+POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct", "cm_light_grad",
+                 "cm_beam_extra", "cm_scattered", "cm_scattered_flux")
 #: per-cloud constants: (attribute the group stores on the points, modifier input, default)
 CLOUD_CONSTANTS = (
     ("cm_albedo", "Albedo", 0.99),
     ("cm_phase", "Rayleigh Phase", 0.0),
     ("cm_split", "Split Phase", 1.0),
+    ("cm_multiple", "Multiple Scattering", 0.0),
     ("cm_g_direct", "Direct g", properties.SPLIT_DIRECT_G),
     ("cm_g_diffuse", "Diffuse g", properties.SPLIT_DIFFUSE_G),
     ("cm_diffuse_gain", "Diffuse Gain", properties.SPLIT_DIFFUSE_GAIN),
+    ("cm_peak_g", "Peak g", properties.PEAK_G),
 )
 #: point attributes of version 2 files that are modifier inputs now (removed on the next write)
-OBSOLETE_POINT_FLOATS = tuple(name for name, _label, _default in CLOUD_CONSTANTS)
+OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm_g_diffuse",
+                         "cm_diffuse_gain")
+#: the phase model for the shader, derived by the group from two modifier inputs: split + 2 x
+#: multiple (0 Rayleigh, 1 split, 2 or 3 multiple scattering); the shader decodes both
+MODEL_CODE = "cm_model"
 
-#: vectors the node group packs for the shader (x, y, z) from per-point floats and modifier inputs,
-#: because EEVEE allows a material at most 8 instancer (uniform) attributes; the shader reads these
-#: packs plus cm_light, cm_light_dir, cm_ambient, cm_direct, cm_split and cm_light_grad (8 in all)
+#: The RGBA instancer attributes the shader reads: EEVEE allows a material at most 8 of them
+#: (GPU_MAX_UNIFORM_ATTR in Blender's gpu module; more are silently dropped, reading 0), and
+#: reads each as 4 floats (the instance attribute as a colour, alpha included). The group packs
+#: each from (a per-point vector into RGB, a float into alpha); a float is a per-point attribute,
+#: a per-cloud constant (modifier input) or MODEL_CODE. cm_tau is the near-faded one.
+#: The multiple-scattering model's g_medium is cm_g_direct (the unscattered beam's lobe in both
+#: models): eight vectors and nine floats would not fit.
 SHADER_PACKS = {
-    "cm_pack_optics": ("cm_tau", "cm_albedo", "cm_phase"),
-    "cm_pack_hg": ("cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain"),
+    "cm_pack_light": ("cm_light", "cm_tau"),
+    "cm_pack_direct": ("cm_direct", "cm_albedo"),
+    "cm_pack_ambient": ("cm_ambient", "cm_phase"),
+    "cm_pack_light_dir": ("cm_light_dir", MODEL_CODE),
+    "cm_pack_light_grad": ("cm_light_grad", "cm_g_direct"),
+    "cm_pack_beam_extra": ("cm_beam_extra", "cm_g_diffuse"),
+    "cm_pack_scattered": ("cm_scattered", "cm_diffuse_gain"),
+    "cm_pack_flux": ("cm_scattered_flux", "cm_peak_g"),
 }
 
 
@@ -152,36 +179,7 @@ def _build_group(ng, material) -> None:
     align.axis = "Z"
     _link(ng, to_cam, "Vector", align, "Vector")
 
-    # Pack the scalars the shader reads into vectors (see SHADER_PACKS): EEVEE gives a material at
-    # most GPU_MAX_UNIFORM_ATTR = 8 instancer attributes. Per-point floats come from the mesh,
-    # per-cloud constants from the modifier's inputs.
-    inputs = {name: label for name, label, _default in CLOUD_CONSTANTS}
-
-    def store(points, name, data_type, value_node, value_out, x, y):
-        st = n.new("GeometryNodeStoreNamedAttribute")
-        st.location = (x, y)
-        st.data_type = data_type
-        st.domain = "POINT"
-        st.inputs["Name"].default_value = name
-        _link(ng, points, "Geometry", st, "Geometry")
-        _link(ng, value_node, value_out, st, "Value")
-        return st
-
-    points = _near_fade(ng, gin, to_cam, radius)
-    for i, (packed, names) in enumerate(SHADER_PACKS.items()):
-        comb = n.new("ShaderNodeCombineXYZ")
-        comb.location = (-300 + 200 * i, 600)
-        for j, (axis, name) in enumerate(zip("XYZ", names, strict=True)):
-            if name in inputs:
-                _link(ng, gin, inputs[name], comb, axis)
-                continue
-            a = n.new("GeometryNodeInputNamedAttribute")
-            a.location = (-500 + 200 * i, 700 - 120 * j)
-            a.data_type = "FLOAT"
-            a.inputs["Name"].default_value = name
-            _link(ng, a, "Attribute", comb, axis)
-        points = store(points, packed, "FLOAT_VECTOR", comb, "Vector", -100 + 200 * i, 500)
-    points = store(points, "cm_split", "FLOAT", gin, inputs["cm_split"], 300, 500)
+    points = _store_packs(ng, gin, _near_fade(ng, gin, to_cam, radius))
 
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
@@ -190,6 +188,54 @@ def _build_group(ng, material) -> None:
     _link(ng, align, "Rotation", inst, "Rotation")
     _link(ng, size, "Value", inst, "Scale")
     _link(ng, inst, "Instances", gout, "Geometry")
+
+
+def _store_packs(ng, gin, points):
+    """Store the SHADER_PACKS on the points (after ``points``, a node with a Geometry output):
+    per pack, its vector's x, y, z as red, green, blue and its float as alpha; returns the last
+    store node."""
+    n = ng.nodes
+    inputs = {name: label for name, label, _default in CLOUD_CONSTANTS}
+
+    def named(name, data_type, x, y):
+        a = n.new("GeometryNodeInputNamedAttribute")
+        a.location = (x, y)
+        a.data_type = data_type
+        a.inputs["Name"].default_value = name
+        return a, "Attribute"
+
+    def scalar(name, x, y):
+        if name == MODEL_CODE:  # split + 2 multiple
+            code = n.new("ShaderNodeMath")
+            code.location = (x, y)
+            code.operation = "MULTIPLY_ADD"
+            code.inputs[1].default_value = 2.0
+            _link(ng, gin, inputs["cm_multiple"], code, 0)
+            _link(ng, gin, inputs["cm_split"], code, 2)
+            return code, "Value"
+        if name in inputs:
+            return gin, inputs[name]
+        return named(name, "FLOAT", x, y)
+
+    for i, (packed, (vector, alpha)) in enumerate(SHADER_PACKS.items()):
+        x, y = -500 + 250 * i, 800
+        sep = n.new("ShaderNodeSeparateXYZ")
+        sep.location = (x, y + 150)
+        _link(ng, *named(vector, "FLOAT_VECTOR", x - 150, y + 150), sep, 0)
+        comb = n.new("FunctionNodeCombineColor")
+        comb.location = (x + 100, y)
+        for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
+            _link(ng, sep, axis, comb, channel)
+        _link(ng, *scalar(alpha, x - 150, y - 150), comb, "Alpha")
+        st = n.new("GeometryNodeStoreNamedAttribute")
+        st.location = (x + 200, y - 300)
+        st.data_type = "FLOAT_COLOR"
+        st.domain = "POINT"
+        st.inputs["Name"].default_value = packed
+        _link(ng, points, "Geometry", st, "Geometry")
+        _link(ng, comb, "Color", st, "Value")
+        points = st
+    return points
 
 
 def _near_fade(ng, geometry, to_cam, radius):
@@ -262,40 +308,43 @@ def _build_material(mat) -> None:
         m.location = (x, y)
         return m
 
-    light = attr("cm_light", "INSTANCER", 400)
-    ldir = attr("cm_light_dir", "INSTANCER", 250)
-    amb = attr("cm_ambient", "INSTANCER", 100)
     uv = attr("cm_uv", "GEOMETRY", -500)
-    direct = attr("cm_direct", "INSTANCER", 1300)
-    split = attr("cm_split", "INSTANCER", 1150)
-
-    def unpack(name, y):  # a SHADER_PACKS vector -> its three floats
-        sep = n.new("ShaderNodeSeparateXYZ")
-        sep.location = (-1000, y)
-        _link(nt, attr(name, "INSTANCER", y), "Vector", sep, 0)
-        return sep
-
-    optics = unpack("cm_pack_optics", -200)  # tau, albedo, phase weight
-    tau, albedo, phase_w = ((optics, axis) for axis in "XYZ")  # (node, output) pairs
-    hgs = unpack("cm_pack_hg", 850)  # g_direct, g_diffuse, diffuse_gain
-    g_direct, g_diffuse, gain = ((hgs, axis) for axis in "XYZ")
+    packed = {}  # attribute name -> (node, output) of the SHADER_PACKS pack that carries it
+    for i, (name, (vector, alpha)) in enumerate(SHADER_PACKS.items()):
+        node = attr(name, "INSTANCER", 1300 - 150 * i)
+        packed[vector], packed[alpha] = (node, "Vector"), (node, "Alpha")
     geo = n.new("ShaderNodeNewGeometry")
     geo.location = (-1200, 550)
 
-    # cos between the light's travel direction and the direction toward the eye (Incoming points
-    # from the shading point to the viewer): cos = light_travel . to_eye, as cm.shade.
+    def toward_eye(vector, y):  # vector . the direction toward the eye (Incoming: to the viewer)
+        dot = vmath("DOT_PRODUCT", y, -800)
+        _link(nt, *vector, dot, 0)
+        _link(nt, geo, "Incoming", dot, 1)
+        return dot, "Value"
+
+    # cos between the light's travel direction and the direction toward the eye: cos =
+    # light_travel . to_eye, as cm.shade; flux_e: the scattered light's flux over its fluence
+    # toward the eye, likewise (not normalised: its length is the flux's share)
     nrm = vmath("NORMALIZE", 250, -1000)
-    _link(nt, ldir, "Vector", nrm, 0)
-    dot = vmath("DOT_PRODUCT", 300, -800)
-    _link(nt, nrm, "Vector", dot, 0)
-    _link(nt, geo, "Incoming", dot, 1)
+    _link(nt, *packed["cm_light_dir"], nrm, 0)
+    cos = toward_eye((nrm, "Vector"), 300)
+    flux_e = toward_eye(packed["cm_scattered_flux"], 150)
+    # MODEL_CODE = split + 2 multiple -> multiple = code > 1.5, split = code - 2 multiple
+    multiple = math("GREATER_THAN", 1000, -1000, 1.5)
+    _link(nt, *packed[MODEL_CODE], multiple, 0)
+    split = math("MULTIPLY_ADD", 1000, -800, -2.0)
+    _link(nt, multiple, "Value", split, 0)
+    _link(nt, *packed[MODEL_CODE], split, 2)
 
     # The shading formula, one node per step of cloudmatrix.shading (the CPU compositor runs the
     # same steps): one light (the dominant direction, all light summed), then ambient and albedo.
-    sources = {"cos": (dot, "Value"), "light": (light, "Vector"), "direct": (direct, "Vector"),
-               "ambient": (amb, "Vector"), "split": (split, "Fac"), "rayleigh_weight": phase_w,
-               "g_direct": g_direct, "g_diffuse": g_diffuse, "diffuse_gain": gain,
-               "albedo": albedo}
+    sources = {"cos": cos, "flux_e": flux_e, "split": (split, "Value"),
+               "multiple": (multiple, "Value"), "rayleigh_weight": packed["cm_phase"],
+               "g_medium": packed["cm_g_direct"]}
+    sources.update({name[3:]: packed[name] for name in (
+        "cm_light", "cm_direct", "cm_ambient", "cm_beam_extra", "cm_scattered", "cm_g_direct",
+        "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g", "cm_albedo")})
+    tau, grad = packed["cm_tau"], packed["cm_light_grad"]
     color = _formula_nodes(nt, shading.PHASE_STEPS + shading.FINISH_STEPS, sources, "colour")
 
     # Gaussian opacity: 1 - exp(-tau exp(-b^2 / (2 sigma^2))); the quad spans 4 sigma each way,
@@ -333,7 +382,7 @@ def _build_material(mat) -> None:
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)
     emit.inputs["Strength"].default_value = 1.0
-    _link(nt, *_light_across(nt, color, tau), emit, "Color")
+    _link(nt, *_light_across(nt, color, tau, grad), emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
     mix = n.new("ShaderNodeMixShader")
@@ -364,9 +413,9 @@ def _formula_nodes(nt, steps, sources: dict, result: str):
     return sockets[result]
 
 
-def _light_across(nt, color, tau):
-    """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-LOG_CLAMP)), G = cm_light_grad: the
-    light where the eye sees the metaball, as cm.composite. P is the fragment (Geometry >
+def _light_across(nt, color, tau, grad):
+    """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-LOG_CLAMP)), G =
+    cm_light_grad (``grad``, (node, output); ``tau`` likewise): the light where the eye sees the metaball, as cm.composite. P is the fragment (Geometry >
     Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau) sigma^2 - |P - c|^2,
     0)) how far in front of the billboard the view ray reaches optical depth ~1
     (cm.composite.visible_height); sigma = |object-to-world (1, 0, 0)| / (2 QUAD_SIZE), the
@@ -380,19 +429,16 @@ def _light_across(nt, color, tau):
             m.operation = op
         return m
 
-    grad = node("ShaderNodeAttribute", 1200, -200)
-    grad.attribute_type = "INSTANCER"
-    grad.attribute_name = "cm_light_grad"
     geo = node("ShaderNodeNewGeometry", 1200, -400)
     info = node("ShaderNodeObjectInfo", 1200, -600)
     offset = node("ShaderNodeVectorMath", 1400, -450, "SUBTRACT")
     _link(nt, geo, "Position", offset, 0)
     _link(nt, info, "Location", offset, 1)
     across = node("ShaderNodeVectorMath", 1550, -300, "DOT_PRODUCT")
-    _link(nt, grad, "Vector", across, 0)
+    _link(nt, *grad, across, 0)
     _link(nt, offset, "Vector", across, 1)
     toward = node("ShaderNodeVectorMath", 1550, -150, "DOT_PRODUCT")
-    _link(nt, grad, "Vector", toward, 0)
+    _link(nt, *grad, toward, 0)
     _link(nt, geo, "Incoming", toward, 1)
     # h^2 = 2 ln(max(tau, 1)) sigma^2 - b^2
     unit = node("ShaderNodeVectorTransform", 1200, -800)

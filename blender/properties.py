@@ -20,6 +20,7 @@ from bpy.props import (
 )
 
 from .. import cloudmatrix as cm
+from ..cloudmatrix.multiple_scattering import MultipleScattering
 from . import source_visibility
 
 #: Defaults of the split (physical) model: the constants fitted against a path tracer
@@ -32,6 +33,8 @@ SPLIT_DIFFUSE_G = _FIT.diffuse_g
 SPLIT_DIFFUSE_GAIN = _FIT.diffuse_gain
 #: where inside a metaball its light is taken for pass two (1 = after it, 0 = as it arrives)
 SPLIT_SAMPLE_DEPTH = cm.presets.PHYSICAL_FIRST_PASS["sample_depth"]
+#: the lobe of the light delta-M keeps in the beam (multiple scattering, cm.MultipleScattering)
+PEAK_G = MultipleScattering().peak_g
 
 PHASE_MODELS = (
     (

@@ -204,8 +204,23 @@ def instance_attr(ob, name, width=1) -> np.ndarray:
     pc = geometry.instances_pointcloud()
     n = len(pc.points)
     out = np.zeros(n * width, np.float32)
-    pc.attributes[name].data.foreach_get("value" if width == 1 else "vector", out)
+    pc.attributes[name].data.foreach_get({1: "value", 3: "vector", 4: "color"}[width], out)
     return out.reshape(n, width) if width > 1 else out
+
+
+def shader_inputs(ob) -> dict:
+    """What the billboard material reads, by attribute name, as the evaluated instances carry it:
+    each ``nodes.SHADER_PACKS`` pack's vector (N, 3) and float (N,), and ``cm_split`` /
+    ``cm_multiple`` decoded from the model code as the shader decodes them."""
+    nodes = sys.modules[EXT_MODULE].blender.nodes
+    out = {}
+    for pack, (vector, alpha) in nodes.SHADER_PACKS.items():
+        rgba = instance_attr(ob, pack, 4).astype(np.float64)
+        out[vector], out[alpha] = rgba[:, :3], rgba[:, 3]
+    code = out[nodes.MODEL_CODE]
+    out["cm_multiple"] = (code > 1.5).astype(np.float64)
+    out["cm_split"] = code - 2.0 * out["cm_multiple"]
+    return out
 
 
 def write_old_bake(bake, cloud, frame, arrays, signature, channels, version):

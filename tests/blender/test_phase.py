@@ -41,17 +41,19 @@ def test_split_is_the_default_and_writes_its_attributes(ext, ball):
                      gain=p.diffuse_gain)
 
 
-def _check_constants(ext, cloud, *, split, phase, g_direct, g_diffuse, gain, mesh_clean=True):
+def _check_constants(ext, cloud, *, split, phase, g_direct, g_diffuse, gain, multiple=0.0,
+                     peak_g=0.0, mesh_clean=True):
     """The per-cloud constants reach the shader from the modifier's inputs (the instances carry
-    them) and are not per-point mesh attributes (catches a relight that still broadcasts them)."""
+    them in the packs' alphas) and are not per-point mesh attributes (catches a relight that
+    still broadcasts them)."""
     n = len(cloud.data.vertices)
-    np.testing.assert_array_equal(h.instance_attr(cloud, "cm_split"), np.full(n, split))
-    optics = h.instance_attr(cloud, "cm_pack_optics", 3)
-    np.testing.assert_allclose(optics[:, 0], h.attr(cloud, "cm_tau"), rtol=1e-6)
-    np.testing.assert_allclose(optics[:, 1], cloud.cloudmatrix.albedo, rtol=1e-6)
-    np.testing.assert_allclose(optics[:, 2], phase, rtol=1e-6)
-    expect = np.broadcast_to(np.float32((g_direct, g_diffuse, gain)), (n, 3))
-    np.testing.assert_allclose(h.instance_attr(cloud, "cm_pack_hg", 3), expect, rtol=1e-6)
+    shader = h.shader_inputs(cloud)
+    np.testing.assert_allclose(shader["cm_tau"], h.attr(cloud, "cm_tau"), rtol=1e-6)
+    expect = {"cm_split": split, "cm_multiple": multiple, "cm_albedo": cloud.cloudmatrix.albedo,
+              "cm_phase": phase, "cm_g_direct": g_direct, "cm_g_diffuse": g_diffuse,
+              "cm_diffuse_gain": gain, "cm_peak_g": peak_g}
+    for name, value in expect.items():
+        np.testing.assert_allclose(shader[name], np.full(n, value), rtol=1e-6, err_msg=name)
     if mesh_clean:
         mesh_attrs = set(cloud.data.attributes.keys())
         assert not mesh_attrs & set(ext.blender.nodes.OBSOLETE_POINT_FLOATS), mesh_attrs
@@ -199,8 +201,8 @@ def _attribute_names(mat):
     }
 
 
-#: what the version-2 shader reads that version 1 did not
-SPLIT_ATTRS = {"cm_direct", "cm_split", "cm_pack_hg", "cm_pack_optics"}
+#: what the version-8 shader reads that version 7 did not (the RGBA packs)
+NEW_ATTRS = {"cm_pack_light", "cm_pack_direct", "cm_pack_flux", "cm_pack_beam_extra"}
 
 
 def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
@@ -214,12 +216,15 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
         if n.bl_idname == "ShaderNodeAttribute" and n.attribute_type == "INSTANCER"
     }
     assert len(inst) <= 8, inst
-    written = set(nodes.POINT_FLOATS) | set(nodes.POINT_VECTORS) | set(nodes.SHADER_PACKS)
-    written.add("cm_split")  # stored by the group from the modifier input
-    assert inst <= written, inst - written
+    assert inst == set(nodes.SHADER_PACKS), inst  # the material reads the packs only
     constants = {name for name, _label, _default in nodes.CLOUD_CONSTANTS}
-    for names in nodes.SHADER_PACKS.values():
-        assert set(names) <= set(nodes.POINT_FLOATS) | constants
+    floats = set(nodes.POINT_FLOATS) | constants | {nodes.MODEL_CODE}
+    for vector, alpha in nodes.SHADER_PACKS.values():
+        assert vector in nodes.POINT_VECTORS and alpha in floats, (vector, alpha)
+    packed = {name for pair in nodes.SHADER_PACKS.values() for name in pair}
+    # every vector and constant reaches the shader (cm_split and cm_multiple in the model code)
+    assert set(nodes.POINT_VECTORS) | {"cm_tau"} <= packed
+    assert constants - {"cm_split", "cm_multiple"} <= packed
 
 
 def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
@@ -228,9 +233,9 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
     nodes = ext.blender.nodes
     ng = nodes.ensure_group()
     mat = nodes.ensure_material()
-    assert nodes.VERSION >= 2 and SPLIT_ATTRS <= _attribute_names(mat)
+    assert nodes.VERSION >= 2 and NEW_ATTRS <= _attribute_names(mat)
     for node in list(mat.node_tree.nodes):  # make it look like version 1
-        if node.bl_idname == "ShaderNodeAttribute" and node.attribute_name in SPLIT_ATTRS:
+        if node.bl_idname == "ShaderNodeAttribute" and node.attribute_name in NEW_ATTRS:
             mat.node_tree.nodes.remove(node)
     cloud = bpy.data.objects["Ball Cloud"]
     cloud.cloudmatrix.phase_model = "RAYLEIGH"
@@ -239,7 +244,7 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     mat[nodes.VERSION_KEY] = 1
     ng[nodes.VERSION_KEY] = 1
-    assert not SPLIT_ATTRS & _attribute_names(mat)
+    assert not NEW_ATTRS & _attribute_names(mat)
     # a group from before the constants were modifier inputs: no such sockets, constants per point
     for item in [i for i in ng.interface.items_tree if i.name != "Geometry"]:
         ng.interface.remove(item)
@@ -252,7 +257,7 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
     assert len(mats) == 1
     mat = mats[0]
     assert mat[nodes.VERSION_KEY] == nodes.VERSION
-    assert SPLIT_ATTRS <= _attribute_names(mat)
+    assert NEW_ATTRS <= _attribute_names(mat)
     ng = [g for g in bpy.data.node_groups if g.get(nodes.TAG) == "billboard_group"]
     assert len(ng) == 1 and ng[0][nodes.VERSION_KEY] == nodes.VERSION
     cloud = bpy.data.objects["Ball Cloud"]

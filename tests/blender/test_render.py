@@ -43,26 +43,31 @@ def _expected_image(cloud, scene):
     p = h.positions(cloud).astype(np.float64)
     radius = h.attr(cloud, "cm_radius").astype(np.float64)
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
-    # the per-cloud constants as the node group stores them on the instances (modifier inputs)
-    optics = h.instance_attr(cloud, "cm_pack_optics", 3).astype(np.float64)  # tau, albedo, phase
-    g_direct, g_diffuse, gain = h.instance_attr(cloud, "cm_pack_hg", 3).astype(np.float64).T
+    # what the shader reads: the node group's packs of the per-point attributes and the per-cloud
+    # constants (modifier inputs)
+    shader = h.shader_inputs(cloud)
+    for name in sys.modules[EXT_MODULE + ".blender.nodes"].POINT_VECTORS:  # packed unchanged
+        np.testing.assert_allclose(shader[name], h.attr(cloud, name, 3), rtol=1e-6, atol=1e-12,
+                                   err_msg=name)
     # the node group fades billboards near the camera (its own rule: the extension's core)
     fade = sys.modules[EXT_MODULE + ".cloudmatrix.composite"].near_fade(
         np.linalg.norm(p - _core_camera(scene).position, axis=1), radius)
     # the node group computes the fade in float32 (measured up to 4e-6 relative)
-    np.testing.assert_allclose(optics[:, 0], tau * fade, rtol=2e-5, atol=1e-9)
-    albedo, w = optics[:, 1], optics[:, 2]
+    np.testing.assert_allclose(shader["cm_tau"], tau * fade, rtol=2e-5, atol=1e-9)
+    albedo = shader["cm_albedo"]
     density = tau / (0.5 * radius * math.sqrt(2 * math.pi))
     mb = cm.Metaballs(p, radius, density=density, albedo=albedo)
     cam = _core_camera(scene)
     to_eye = cam.position - p
     to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
-    cos = np.einsum("ij,ij->i", h.attr(cloud, "cm_light_dir", 3), to_eye)
-    light, direct = h.attr(cloud, "cm_light", 3), h.attr(cloud, "cm_direct", 3)
-    values = {"cos": cos, "light": light, "direct": direct, "rayleigh_weight": w,
-              "split": h.instance_attr(cloud, "cm_split"), "g_direct": g_direct,
-              "g_diffuse": g_diffuse, "diffuse_gain": gain}
-    colour = shading.finish(shading.phase_lit(values), h.attr(cloud, "cm_ambient", 3), albedo)
+    cos = np.einsum("ij,ij->i", shader["cm_light_dir"], to_eye)
+    flux_e = np.einsum("ij,ij->i", shader["cm_scattered_flux"], to_eye)
+    values = {"cos": cos, "flux_e": flux_e, "rayleigh_weight": shader["cm_phase"],
+              "g_medium": shader["cm_g_direct"]}
+    values.update({name[3:]: shader[name] for name in (
+        "cm_light", "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
+        "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
+    colour = shading.finish(shading.phase_lit(values), shader["cm_ambient"], albedo)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     # the light across each billboard from the gradient the add-on wrote (cm_light_grad)
     grads = h.attr(cloud, "cm_light_grad", 3)
