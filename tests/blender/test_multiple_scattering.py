@@ -1,0 +1,150 @@
+"""The Physical model with multiple scattering in the add-on (issue 14): a relight writes the
+per-point terms, the billboard material renders the core's model (EEVEE against cm.composite of
+the same metaballs), a bake holds the terms and one of the older format is never misread, and a
+saved file reopens to the same image.
+
+The model is the first-pass preset's (``cm.presets.PHYSICAL_FIRST_PASS['multiple_scattering']``);
+the ``ms_cloud`` fixture puts it in the preset when the preset is still the split model, so these
+tests run on either preset."""
+
+from __future__ import annotations
+
+import math
+
+import bl_helpers as h
+import bpy
+import numpy as np
+import pytest
+from test_render import _compare, _core_camera, _expected_image, cloud_scene  # noqa: F401
+
+
+@pytest.fixture
+def ms_cloud(ext, cloud_scene, monkeypatch):  # noqa: F811
+    preset = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS
+    if preset.get("multiple_scattering") is None:
+        model = ext.cloudmatrix.multiple_scattering.MultipleScattering()
+        monkeypatch.setitem(preset, "multiple_scattering", model)
+    scene, cloud = cloud_scene
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    return scene, cloud
+
+
+def _core_result(ext, cloud, scene):
+    """(metaballs, first pass) of the core for the cloud's current sample, as the add-on lights
+    it (lighting.first_pass_inputs), independent of the attributes it wrote."""
+    lighting, sources = ext.blender.lighting, ext.blender.sources
+    dg = bpy.context.evaluated_depsgraph_get()
+    smp = sources.sample(cloud.cloudmatrix, dg, scene.frame_current)
+    mb, kwargs = lighting.first_pass_inputs(cloud.cloudmatrix, smp)
+    lights, _ = lighting.gather_lights(scene, dg)
+    ambient, _ = lighting.gather_ambient(scene)
+    return mb, ext.cloudmatrix.first_pass(mb, lights, ambient=ambient, **kwargs)
+
+
+def test_relight_writes_the_multiple_scattering_terms(ext, ms_cloud):
+    """The mesh gets the core's cm_beam_extra, cm_scattered, cm_scattered_flux (tinted like the
+    light), and the shader's constants say multiple scattering (catches a relight that leaves
+    the terms at zeros or the model constant at the split model)."""
+    scene, cloud = ms_cloud
+    mb, res = _core_result(ext, cloud, scene)
+    pa = ext.cloudmatrix.point_attributes(res, mb)
+    tint = ext.blender.lighting.cloud_tint(cloud.cloudmatrix)
+    for name, want in (("cm_beam_extra", pa.beam_extra * tint),
+                       ("cm_scattered", pa.scattered * tint),
+                       ("cm_scattered_flux", pa.scattered_flux)):
+        got = h.attr(cloud, name, 3)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7, err_msg=name)
+    assert h.attr(cloud, "cm_scattered", 3).min() >= 0
+    assert h.attr(cloud, "cm_scattered", 3).max() > 0
+    flux = np.linalg.norm(h.attr(cloud, "cm_scattered_flux", 3), axis=1)
+    assert flux.max() > 0.01 and flux.max() <= 1.0 + 1e-5, flux.max()  # flux / fluence <= 1
+    shader = h.shader_inputs(cloud)
+    model = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS["multiple_scattering"]
+    np.testing.assert_array_equal(shader["cm_multiple"], 1.0)
+    np.testing.assert_allclose(shader["cm_peak_g"], model.peak_g, rtol=1e-6)
+    np.testing.assert_allclose(shader["cm_g_direct"], cloud.cloudmatrix.direct_g, rtol=1e-6)
+    for name in ("cm_beam_extra", "cm_scattered", "cm_scattered_flux"):  # packed unchanged
+        np.testing.assert_allclose(shader[name], h.attr(cloud, name, 3), rtol=1e-6, atol=1e-12)
+
+
+def _core_image(ext, cloud, scene, phase):
+    mb, res = _core_result(ext, cloud, scene)
+    return ext.cloudmatrix.composite(mb, res, _core_camera(scene), phase=phase)
+
+
+def test_eevee_renders_the_cores_multiple_scattering(ext, ms_cloud, tmp_path):
+    """EEVEE's billboards match cm.composite's image of the same metaballs with the model's
+    pass two (the shader's formula, packs and flux_e end to end), and not the split model's
+    image (so the match is no accident of the two models agreeing here)."""
+    scene, cloud = ms_cloud
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(64, 48))
+    img = h.render_still(scene, tmp_path / "ms.exr")
+    _compare(img, _expected_image(cloud, scene), tol_mean=0.005, tol_alpha=0.02)
+    ref = _core_image(ext, cloud, scene, ext.cloudmatrix.presets.PHYSICAL_PHASE)
+    _compare(img, ref, tol_mean=0.005, tol_alpha=0.02)
+    p = cloud.cloudmatrix
+    split = _core_image(ext, cloud, scene,
+                        ext.cloudmatrix.SplitPhase(p.direct_g, p.diffuse_g, p.diffuse_gain))
+    dense = ref[..., 3] > 0.5
+    to_ms, to_split = (np.abs(img - r)[dense, :3].mean() for r in (ref, split))
+    assert to_ms < 0.3 * to_split, (to_ms, to_split)
+
+
+def test_bake_holds_the_terms(ext, ms_cloud, tmp_path):
+    """A baked frame gives back the multiple-scattering terms (catches channels left out of
+    the bake: zeros after a read)."""
+    scene, cloud = ms_cloud
+    lighting = ext.blender.lighting
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "ms_bake.blend"))
+    cloud = bpy.data.objects[cloud.name]
+    assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}
+    live = {name: h.attr(cloud, name, 3).copy() for name in MS_TERMS}
+    cloud.data.attributes.remove(cloud.data.attributes["cm_scattered"])
+    lighting.forget()
+    scene.frame_set(1)
+    assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
+    for name in MS_TERMS:
+        np.testing.assert_array_equal(h.attr(cloud, name, 3), live[name], err_msg=name)
+
+
+MS_TERMS = ("cm_beam_extra", "cm_scattered", "cm_scattered_flux")
+
+
+def test_cache_of_format_4_is_reported_and_lit_live(ext, cloud_scene, tmp_path):  # noqa: F811
+    """A version-4 bake (no multiple-scattering channels) with a matching signature is never
+    read as version 5 (which would leave the terms at zeros, or junk): the frame is lit live and
+    the status says to bake again. Junk in the old file's light catches a misread."""
+    scene, cloud = cloud_scene
+    bake, lighting = ext.blender.bake, ext.blender.lighting
+    assert bake.FORMAT_VERSION >= 5
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "old_cache.blend"))
+    cloud = bpy.data.objects[cloud.name]
+    sig = lighting.frame_signature(cloud, scene, None)[2]
+    arrays = lighting.read_cloud(cloud)
+    live = {name: arrays[name].copy() for name in ("cm_light", "cm_light_grad")}
+    arrays["cm_light"] = np.full_like(arrays["cm_light"], 9.0)
+    old_channels = [c for c in bake.CHANNELS if c[0] not in MS_TERMS]
+    h.write_old_bake(bake, cloud, 1, arrays, sig, old_channels, 4)
+    cloud.cloudmatrix.baked_start, cloud.cloudmatrix.baked_end = 1, 1
+    assert bake.read_frame(cloud, 1, sig) is None
+    lighting.forget()
+    scene.frame_set(1)
+    status = lighting.STATS[cloud.name]["status"]
+    assert "cache format 4" in status and "bake again" in status, status
+    for name, value in live.items():
+        np.testing.assert_allclose(h.attr(cloud, name, 3), value, rtol=1e-5, atol=1e-7)
+
+
+def test_saved_file_reopens_to_the_same_image(ext, ms_cloud, tmp_path):
+    """Save, reopen, render: the same pixels (the packs, constants and terms are all in the
+    file or rebuilt from it; catches a modifier input or attribute that does not survive)."""
+    scene, _cloud = ms_cloud
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(48, 36))
+    before = h.render_still(scene, tmp_path / "before.exr")
+    blend = tmp_path / "ms.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    after = h.render_still(bpy.context.scene, tmp_path / "after.exr")
+    assert before[..., 3].sum() > 20
+    np.testing.assert_allclose(after, before, atol=1e-6)
+    assert math.isfinite(float(after.sum()))
