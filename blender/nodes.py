@@ -26,8 +26,8 @@ Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 - ``cm_phase``    float in [0, 1]: Rayleigh weight (1 = Eq. 4 of the paper, 0 = isotropic)
 - ``cm_split``    float, 1 = split phase model (``cm.SplitPhase``), 0 = Rayleigh (Eq. 4)
 - ``cm_multiple`` float, 1 = multiple scattering (the shading formula's ``multiple``), else split/Rayleigh
-- ``cm_g_direct`` float: Henyey-Greenstein g of the unscattered beam (split model; the medium's
-  ``g_medium`` in the multiple-scattering model: the same lobe)
+- ``cm_g_direct`` float: Henyey-Greenstein g of the unscattered beam (both models: in the
+  multiple-scattering one the medium's g, which its solve scattered with)
 - ``cm_g_diffuse`` float: Henyey-Greenstein g of the already-scattered light (split model)
 - ``cm_diffuse_gain`` float: gain on the already-scattered light (split model)
 - ``cm_peak_g``   float: the lobe of the light delta-M keeps in the beam (multiple scattering)
@@ -93,8 +93,9 @@ MODEL_CODE = "cm_model"
 #: reads each as 4 floats (the instance attribute as a colour, alpha included). The group packs
 #: each from (a per-point vector into RGB, a float into alpha); a float is a per-point attribute,
 #: a per-cloud constant (modifier input) or MODEL_CODE. cm_tau is the near-faded one.
-#: The multiple-scattering model's g_medium is cm_g_direct (the unscattered beam's lobe in both
-#: models): eight vectors and nine floats would not fit.
+#: Eight vectors and eight floats fill them: the model code stands for split and multiple (else
+#: nine floats), and the multiple-scattering model reads the medium's g as cm_g_direct (as
+#: cloudmatrix.shading does: the unscattered beam's lobe in both models).
 SHADER_PACKS = {
     "cm_pack_light": ("cm_light", "cm_tau"),
     "cm_pack_direct": ("cm_direct", "cm_albedo"),
@@ -323,12 +324,14 @@ def _build_material(mat) -> None:
         return dot, "Value"
 
     # cos between the light's travel direction and the direction toward the eye: cos =
-    # light_travel . to_eye, as cm.shade; flux_e: the scattered light's flux over its fluence
-    # toward the eye, likewise (not normalised: its length is the flux's share)
+    # light_travel . to_eye, as cm.shade; flux_e: the scattered light's mean direction (flux
+    # over fluence) toward the eye, likewise (not normalised: its length flux_mu counts)
     nrm = vmath("NORMALIZE", 250, -1000)
     _link(nt, *packed["cm_light_dir"], nrm, 0)
     cos = toward_eye((nrm, "Vector"), 300)
     flux_e = toward_eye(packed["cm_scattered_flux"], 150)
+    flux_mu = vmath("LENGTH", 0, -800)  # the mean direction's length (the lobe's sharpness)
+    _link(nt, *packed["cm_scattered_flux"], flux_mu, 0)
     # MODEL_CODE = split + 2 multiple -> multiple = code > 1.5, split = code - 2 multiple
     multiple = math("GREATER_THAN", 1000, -1000, 1.5)
     _link(nt, *packed[MODEL_CODE], multiple, 0)
@@ -338,9 +341,8 @@ def _build_material(mat) -> None:
 
     # The shading formula, one node per step of cloudmatrix.shading (the CPU compositor runs the
     # same steps): one light (the dominant direction, all light summed), then ambient and albedo.
-    sources = {"cos": cos, "flux_e": flux_e, "split": (split, "Value"),
-               "multiple": (multiple, "Value"), "rayleigh_weight": packed["cm_phase"],
-               "g_medium": packed["cm_g_direct"]}
+    sources = {"cos": cos, "flux_e": flux_e, "flux_mu": (flux_mu, "Value"), "split": (split, "Value"),
+               "multiple": (multiple, "Value"), "rayleigh_weight": packed["cm_phase"]}
     sources.update({name[3:]: packed[name] for name in (
         "cm_light", "cm_direct", "cm_ambient", "cm_beam_extra", "cm_scattered", "cm_g_direct",
         "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g", "cm_albedo")})

@@ -61,9 +61,9 @@ def _expected_image(cloud, scene):
     to_eye = cam.position - p
     to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
     cos = np.einsum("ij,ij->i", shader["cm_light_dir"], to_eye)
-    flux_e = np.einsum("ij,ij->i", shader["cm_scattered_flux"], to_eye)
-    values = {"cos": cos, "flux_e": flux_e, "rayleigh_weight": shader["cm_phase"],
-              "g_medium": shader["cm_g_direct"]}
+    flux = shader["cm_scattered_flux"]
+    values = {"cos": cos, "flux_e": np.einsum("ij,ij->i", flux, to_eye),
+              "flux_mu": np.linalg.norm(flux, axis=1), "rayleigh_weight": shader["cm_phase"]}
     values.update({name[3:]: shader[name] for name in (
         "cm_light", "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
         "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
