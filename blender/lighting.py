@@ -366,12 +366,6 @@ def first_pass_inputs(props, smp: sources.Sample) -> tuple[cm.Metaballs, dict]:
     return mb, kwargs
 
 
-def _ms_term(pa, name: str) -> np.ndarray:
-    """A multiple-scattering term of the point attributes (zeros from a core without them)."""
-    value = getattr(pa, name, None)
-    return np.zeros_like(pa.light) if value is None else value
-
-
 def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tuple[dict, object]:
     """Run the first pass on a sample: (arrays for :func:`write_cloud`, cm result).
 
@@ -392,9 +386,9 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
         "cm_light_dir": pa.light_dir,
         "cm_ambient": pa.ambient * tint,
         "cm_light_grad": pa.light_grad,
-        "cm_beam_extra": _ms_term(pa, "beam_extra") * tint,
-        "cm_scattered": _ms_term(pa, "scattered") * tint,
-        "cm_scattered_flux": _ms_term(pa, "scattered_flux"),
+        "cm_beam_extra": pa.beam_extra * tint,
+        "cm_scattered": pa.scattered * tint,
+        "cm_scattered_flux": pa.scattered_flux,  # a mean direction: its length counts, no tint
     }
     if timings is not None:
         timings["first_pass_ms"] = (t1 - t0) * 1e3

@@ -23,9 +23,13 @@ from .. import cloudmatrix as cm
 from ..cloudmatrix.multiple_scattering import MultipleScattering
 from . import source_visibility
 
-#: Defaults of the split (physical) model: the constants fitted against a path tracer
-#: (cloudmatrix.presets, docs/evaluation.md).
-_FIT = cm.presets.PHYSICAL_PHASE
+#: Defaults of the split model: the constants fitted against a path tracer (cloudmatrix.presets,
+#: docs/evaluation.md): the preset's pass two while it is the split model, else
+#: ``presets.SPLIT_PHASE`` where the core keeps it (the split model's defaults otherwise; the
+#: Physical model then reads only direct_g, the medium's g).
+_PHASE = cm.presets.PHYSICAL_PHASE
+_FIT = _PHASE if isinstance(_PHASE, cm.SplitPhase) else getattr(
+    cm.presets, "SPLIT_PHASE", cm.SplitPhase(direct_g=getattr(_PHASE, "g", 0.85)))
 #: direct_g: the medium's Henyey-Greenstein g for the unscattered beam
 SPLIT_DIRECT_G = _FIT.direct_g
 #: diffuse_g / diffuse_gain: the broader lobe and its gain for light that has already scattered

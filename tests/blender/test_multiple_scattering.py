@@ -4,8 +4,8 @@ the same metaballs), a bake holds the terms and one of the older format is never
 saved file reopens to the same image.
 
 The model is the first-pass preset's (``cm.presets.PHYSICAL_FIRST_PASS['multiple_scattering']``);
-the ``ms_cloud`` fixture puts it in the preset when the preset is still the split model, so these
-tests run on either preset."""
+the ``ms_cloud`` fixture makes the preset the one of docs/evaluation.md (forward_fraction 0, the
+solve's defaults) when it is still the split model, so these tests run on either preset."""
 
 from __future__ import annotations
 
@@ -24,18 +24,24 @@ def ms_cloud(ext, cloud_scene, monkeypatch):  # noqa: F811
     if preset.get("multiple_scattering") is None:
         model = ext.cloudmatrix.multiple_scattering.MultipleScattering()
         monkeypatch.setitem(preset, "multiple_scattering", model)
+        monkeypatch.setitem(preset, "forward_fraction", 0.0)
+        monkeypatch.delitem(preset, "direct", raising=False)
     scene, cloud = cloud_scene
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     return scene, cloud
 
 
-def _core_result(ext, cloud, scene):
+def _core_result(ext, cloud, scene, split=False):
     """(metaballs, first pass) of the core for the cloud's current sample, as the add-on lights
-    it (lighting.first_pass_inputs), independent of the attributes it wrote."""
+    it (lighting.first_pass_inputs), independent of the attributes it wrote; ``split``: the
+    split model's first pass instead (the unscattered beam, no solve)."""
     lighting, sources = ext.blender.lighting, ext.blender.sources
     dg = bpy.context.evaluated_depsgraph_get()
     smp = sources.sample(cloud.cloudmatrix, dg, scene.frame_current)
     mb, kwargs = lighting.first_pass_inputs(cloud.cloudmatrix, smp)
+    if split:
+        kwargs = {**kwargs, "direct": True, "forward_fraction": None}
+        kwargs.pop("multiple_scattering")
     lights, _ = lighting.gather_lights(scene, dg)
     ambient, _ = lighting.gather_ambient(scene)
     return mb, ext.cloudmatrix.first_pass(mb, lights, ambient=ambient, **kwargs)
@@ -67,8 +73,8 @@ def test_relight_writes_the_multiple_scattering_terms(ext, ms_cloud):
         np.testing.assert_allclose(shader[name], h.attr(cloud, name, 3), rtol=1e-6, atol=1e-12)
 
 
-def _core_image(ext, cloud, scene, phase):
-    mb, res = _core_result(ext, cloud, scene)
+def _core_image(ext, cloud, scene, phase, split=False):
+    mb, res = _core_result(ext, cloud, scene, split)
     return ext.cloudmatrix.composite(mb, res, _core_camera(scene), phase=phase)
 
 
@@ -80,11 +86,14 @@ def test_eevee_renders_the_cores_multiple_scattering(ext, ms_cloud, tmp_path):
     h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(64, 48))
     img = h.render_still(scene, tmp_path / "ms.exr")
     _compare(img, _expected_image(cloud, scene), tol_mean=0.005, tol_alpha=0.02)
-    ref = _core_image(ext, cloud, scene, ext.cloudmatrix.presets.PHYSICAL_PHASE)
-    _compare(img, ref, tol_mean=0.005, tol_alpha=0.02)
     p = cloud.cloudmatrix
+    model = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS["multiple_scattering"]
+    phase = ext.cloudmatrix.MultipleScatteringPhase(g=p.direct_g, peak_g=model.peak_g)
+    ref = _core_image(ext, cloud, scene, phase)
+    _compare(img, ref, tol_mean=0.005, tol_alpha=0.02)
     split = _core_image(ext, cloud, scene,
-                        ext.cloudmatrix.SplitPhase(p.direct_g, p.diffuse_g, p.diffuse_gain))
+                        ext.cloudmatrix.SplitPhase(p.direct_g, p.diffuse_g, p.diffuse_gain),
+                        split=True)
     dense = ref[..., 3] > 0.5
     to_ms, to_split = (np.abs(img - r)[dense, :3].mean() for r in (ref, split))
     assert to_ms < 0.3 * to_split, (to_ms, to_split)
