@@ -36,9 +36,23 @@ def test_split_is_the_default_and_writes_its_attributes(ext, ball):
     light, direct = h.attr(cloud, "cm_light", 3), h.attr(cloud, "cm_direct", 3)
     assert direct.shape == (n, 3)
     assert direct.max() > 0 and (direct <= light + 1e-6).all() and (direct >= 0).all()
-    assert direct.sum() < light.sum()  # some light has scattered
-    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
-                     gain=p.diffuse_gain)
+    if ext.blender.lighting.multiple_scattering_model() is None:
+        assert direct.sum() < light.sum()  # some light has scattered
+    else:  # the light is the beam; the scattered light is the solve's
+        np.testing.assert_allclose(direct, light, rtol=1e-6)
+        assert h.attr(cloud, "cm_scattered", 3).sum() > 0
+    _check_constants(ext, cloud, **_physical(ext, p))
+
+
+def _physical(ext, props, **override) -> dict:
+    """_check_constants' keywords for a cloud of the Physical model: the split model's
+    constants, or with the preset's multiple scattering its own (the split lobes unused, 0)."""
+    ms = ext.blender.lighting.multiple_scattering_model()
+    kw = {"split": 1.0, "phase": 0.0, "g_direct": props.direct_g, "g_diffuse": props.diffuse_g,
+          "gain": props.diffuse_gain}
+    if ms is not None:
+        kw.update(g_diffuse=0.0, gain=0.0, multiple=1.0, peak_g=ms.peak_g)
+    return {**kw, **override}
 
 
 def _check_constants(ext, cloud, *, split, phase, g_direct, g_diffuse, gain, multiple=0.0,
@@ -87,10 +101,19 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
     assert handlers.flush_pending() == {cloud.name: "relit"}
     assert _sig(ext, cloud) not in (ray_sig, split_sig)  # direct_g is 0.6 now
     p = cloud.cloudmatrix
-    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=0.6, g_diffuse=p.diffuse_g,
-                     gain=p.diffuse_gain)
-    # and in the split model each of its settings counts
-    for name, value in (("diffuse_g", 0.3), ("diffuse_gain", 1.2), ("sample_depth", 0.5)):
+    _check_constants(ext, cloud, **_physical(ext, p, g_direct=0.6))
+    # and in the Physical model each of its settings counts (the split lobes only in the split
+    # model: multiple scattering does not read them)
+    counted = [("sample_depth", 0.5)]
+    split_only = [("diffuse_g", 0.3), ("diffuse_gain", 1.2)]
+    if ext.blender.lighting.multiple_scattering_model() is None:
+        counted, split_only = split_only + counted, []
+    for name, value in split_only:
+        before = _sig(ext, cloud)
+        setattr(cloud.cloudmatrix, name, value)
+        assert handlers.flush_pending() == {cloud.name: "skipped"}, name
+        assert _sig(ext, cloud) == before, name
+    for name, value in counted:
         before = _sig(ext, cloud)
         setattr(cloud.cloudmatrix, name, value)
         assert handlers.flush_pending() == {cloud.name: "relit"}, name
@@ -113,6 +136,8 @@ def test_the_phase_models_light_differs_by_the_detail_fix_only(ext, ball, monkey
     preset = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS
     monkeypatch.setitem(preset, "exact_mass", False)
     monkeypatch.setitem(preset, "own_layer", False)
+    for name in ("multiple_scattering", "forward_fraction"):  # the multiple-scattering preset's
+        monkeypatch.delitem(preset, name, raising=False)  # beam-only light and solve, off too
     cloud.cloudmatrix.phase_model = "SPLIT"
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     np.testing.assert_allclose(h.attr(cloud, "cm_light", 3), rayleigh, rtol=1e-5, atol=1e-7)
@@ -125,9 +150,7 @@ def test_a_removed_constant_input_is_rebuilt_not_a_crash(ext, ball):
     ng = nodes.ensure_group()
     ng.interface.items_tree["Diffuse Gain"].name = "renamed by the user"
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-    p = ball.cloudmatrix
-    _check_constants(ext, ball, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
-                     gain=p.diffuse_gain)
+    _check_constants(ext, ball, **_physical(ext, ball.cloudmatrix))
 
 
 def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path):
@@ -154,9 +177,7 @@ def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path
     scene.frame_set(1)
     assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
     # the constants of a baked frame come from the settings (modifier inputs), not the file
-    p = cloud.cloudmatrix
-    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
-                     gain=p.diffuse_gain)
+    _check_constants(ext, cloud, **_physical(ext, cloud.cloudmatrix))
 
 
 def test_old_cache_format_is_reported_and_lit_live(ext, ball, tmp_path):

@@ -3,6 +3,7 @@ lighting in an animation render, and save / reopen / render giving the same pixe
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -161,11 +162,12 @@ def test_eevee_draws_faint_billboards_as_the_core(ext, cloud_scene, tmp_path):
     assert img[..., :3].sum() == pytest.approx(ref[..., :3].sum(), rel=0.05)
 
 
-def _core_split_image(ext, cloud, scene):
+def _core_physical_image(ext, cloud, scene):
     """The core's own pass two for the cloud's metaballs: the physical model's first pass
-    (``cm.presets.PHYSICAL_FIRST_PASS``, direct=True) and composite(phase=SplitPhase) with the
-    cloud's settings (independent of the shader's attributes other than the metaballs
-    themselves)."""
+    (``cm.presets.PHYSICAL_FIRST_PASS``) and composite with its pass two and the cloud's
+    settings: SplitPhase, or MultipleScatteringPhase once the preset has multiple scattering (its
+    solve with the cloud's anisotropy, as the add-on runs it); independent of the shader's
+    attributes other than the metaballs themselves."""
     props, lighting = cloud.cloudmatrix, ext.blender.lighting
     core = ext.cloudmatrix  # the add-on's copy of the core: its light classes are gathered here
     p = h.positions(cloud).astype(np.float64)
@@ -175,15 +177,15 @@ def _core_split_image(ext, cloud, scene):
     mb = core.Metaballs(p, radius, density=density, albedo=props.albedo)
     lights, _ = lighting.gather_lights(scene)
     ambient, _ = lighting.gather_ambient(scene)
-    res = core.first_pass(
-        mb,
-        lights,
-        ambient=ambient,
-        pixel_size=lighting.pixel_size_for(props, p, radius),
-        scale=props.scale,
-        **{**core.presets.PHYSICAL_FIRST_PASS, "sample_depth": props.sample_depth},
-    )
-    phase = core.SplitPhase(props.direct_g, props.diffuse_g, props.diffuse_gain)
+    kwargs = {**core.presets.PHYSICAL_FIRST_PASS, "sample_depth": props.sample_depth}
+    ms = kwargs.get("multiple_scattering")
+    if ms is None:
+        phase = core.SplitPhase(props.direct_g, props.diffuse_g, props.diffuse_gain)
+    else:
+        kwargs["multiple_scattering"] = dataclasses.replace(ms, g=props.direct_g)
+        phase = core.MultipleScatteringPhase(g=props.direct_g, peak_g=ms.peak_g)
+    res = core.first_pass(mb, lights, ambient=ambient, scale=props.scale,
+                          pixel_size=lighting.pixel_size_for(props, p, radius), **kwargs)
     return core.composite(mb, res, _core_camera(scene), phase=phase)
 
 
@@ -199,7 +201,7 @@ def test_split_cloud_matches_core_split_phase(ext, cloud_scene, tmp_path, engine
     h.setup_render(scene, engine, samples=16 if engine == "CYCLES" else 1, res=(64, 48))
     scene.cycles.filter_width = 0.01
     img = h.render_still(scene, tmp_path / "split.exr")
-    _compare(img, _core_split_image(ext, cloud, scene), tol_mean=0.005, tol_alpha=0.02)
+    _compare(img, _core_physical_image(ext, cloud, scene), tol_mean=0.005, tol_alpha=0.02)
 
 
 def test_back_lit_split_is_much_brighter(cloud_scene, tmp_path):
