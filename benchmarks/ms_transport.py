@@ -317,33 +317,100 @@ def _best(fn, repeats):
     return round(min(ts), 2), round(float(np.median(ts)), 2)
 
 
-def timing(dif, repeats=7, settings=((16, 5), (16, 10), (24, 10), (32, 10))) -> dict:
-    """ms (fastest, median) on the 24 000-metaball cumulus of benchmarks/bench_first_pass.py
-    (its sun, scale 0.5, default pixel size, no sky, numba): the plain first pass, the shipped
-    one (direct=True), the beam alone (forward_fraction 0: all the candidate needs of it), and
-    the grid solve (splat, grid beam, source iterations from zero, gather) per (resolution,
-    iterations)."""
-    mb = shapes.cumulus(24_000, seed=1)
-    sun = cm.DirectionalLight((0.35, 0.25, -1.0))
-    d = np.asarray(sun.direction, np.float64)
-    kw = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items() if k != "sky"}
-    out = {"plain first pass": _best(lambda: cm.first_pass(mb, [sun], scale=0.5), repeats),
-           "shipped first pass": _best(lambda: cm.first_pass(mb, [sun], scale=0.5, **kw), repeats),
-           "beam only": _best(lambda: cm.first_pass(mb, [sun], scale=0.5, forward_fraction=0.0),
-                              repeats)}
-    eye = np.array([0.0, -1.0, 0.0])
-    for res, its in settings:
-        tr = Transport(dif, res, iterations=its)
-        out[f"grid solve {res} cells, {its} iterations"] = _best(
-            lambda tr=tr: tr.columns(mb, d, None, eye), repeats)
+#: the split model's first pass (presets.PHYSICAL_FIRST_PASS before issue 14), without its sky
+SPLIT_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth": 1.0,
+                    "direct": True, "exact_mass": True, "own_layer": True}
+#: the split model's pass two (presets.PHYSICAL_PHASE before issue 14)
+SPLIT_PHASE = cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)
+#: the shipped model's first pass without its solve is the split model's; its solve on the beam
+#: alone (forward fraction 0) is the cheaper variant measured beside it
+#: the multiple-scattering model's first pass without its solve (the beam: forward fraction 0)
+BEAM_FIRST_PASS = {"forward_fraction": 0.0, "ring_factor": None, "sample_depth": 1.0,
+                   "exact_mass": True, "own_layer": True}
+
+
+def timing_clouds(repeats=9) -> dict:
+    """:func:`timing` on the bench's 24 000-metaball cumulus and on the study's cumulus_b (3000
+    metaballs, its pixel size: median radius / 10)."""
+    study = ev.metaballs("cumulus_b")
+    return {"cumulus 24000 (bench_first_pass)": timing(repeats),
+            "cumulus_b 3000 (study)": timing(repeats, study,
+                                             float(np.median(study.radii)) / 10.0)}
+
+
+def timing(repeats=9, mb=None, pixel_size=None) -> dict:
+    """ms (fastest, median of ``repeats``, interleaved rounds) on the 24 000-metaball cumulus of
+    benchmarks/bench_first_pass.py (its sun, scale 0.5, default pixel size, no sky, numba): the
+    plain first pass (defaults), the split model's, the multiple-scattering model's without and
+    with its solve (the sun turned on an unchanged cloud: the grid kept; cold: every cache of
+    the solve cleared), its per-point terms, and the solve's steps; ratios to the plain first
+    pass of the same run."""
+    mb = shapes.cumulus(24_000, seed=1) if mb is None else mb
+    suns = [cm.DirectionalLight((0.35 + 0.01 * k, 0.25, -1.0)) for k in range(2)]
+    turn = iter(range(10**9))
     model = multiple_scattering.MultipleScattering()
-    out["candidate (core): beam-only first pass + grid solve + colours"] = _best(
-        lambda: multiple_scattering.colours(
-            mb, cm.first_pass(mb, [sun], scale=0.5, forward_fraction=0.0,
-                              multiple_scattering=model), eye, model), repeats)
-    plain = out["plain first pass"]
-    return {k: dict(ms=v, x_plain=(round(v[0] / plain[0], 2), round(v[1] / plain[1], 2)))
-            for k, v in out.items()}
+
+    def pass_of(kw, cold=False):
+        def run():
+            if cold:
+                multiple_scattering._MEDIA.clear()
+            return cm.first_pass(mb, [suns[next(turn) % 2]], scale=0.5, pixel_size=pixel_size,
+                                 **kw)
+        return run
+
+    res = cm.first_pass(mb, [suns[0]], scale=0.5, pixel_size=pixel_size, **BEAM_FIRST_PASS,
+                        multiple_scattering=model)
+    medium = multiple_scattering._medium(mb, model)
+    grid, sig_t = medium.grid, medium.sig_t
+    s = np.asarray(suns[0].direction, np.float64)
+    beam = multiple_scattering.march(sig_t, np.zeros_like(sig_t), s, grid.h, entering=1.0)
+    mass = multiple_scattering.gaussian_mass(mb)
+    loop = multiple_scattering._loop(multiple_scattering._iterate_loop)
+
+    def iterate():
+        loop(medium.trans, medium.albedo, medium.albedo * beam,
+             multiple_scattering.sun_phase(s, model.g_prime), DIRS,
+             multiple_scattering.solid_angles(), OFFSETS, 3.0 * model.g_prime, model.iterations,
+             np.zeros((4,) + grid.shape), np.zeros(grid.shape), np.zeros(grid.shape))
+
+    cases = {
+        "plain first pass": pass_of({}),
+        "split model's first pass (direct=True)": pass_of(SPLIT_FIRST_PASS),
+        "beam only (forward_fraction 0)": pass_of(BEAM_FIRST_PASS),
+        "shipped: split's first pass + solve, sun turned (grid kept)":
+            pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": model}),
+        "shipped: split's first pass + solve, cold (grid splatted)":
+            pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": model}, cold=True),
+        "beam only + solve, sun turned (grid kept)":
+            pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}),
+        "beam only + solve, cold (grid splatted)":
+            pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}, cold=True),
+        "per-point terms (point_terms)": lambda: multiple_scattering.point_terms(mb, res),
+        "solve: splat": lambda: multiple_scattering.splat(mb, grid, np.stack(
+            [mass, mass * mb.albedo], 1)),
+        "solve: step transmittances": lambda: multiple_scattering._step_transmittance(
+            sig_t, grid.h),
+        "solve: beam march": lambda: multiple_scattering.march(sig_t, np.zeros_like(sig_t), s,
+                                                               grid.h, entering=1.0),
+        f"solve: {model.iterations} source iterations": iterate,
+        "solve: gather at the metaballs": lambda: multiple_scattering.gather(
+            [beam, *res.scattering[0].moments], grid, mb.centers),
+    }
+    times = {k: [] for k in cases}
+    for fn in cases.values():
+        fn()  # compile / warm
+    for _ in range(repeats):  # interleaved: the machine's load drifts alike for every row
+        for k, fn in cases.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(1e3 * (time.perf_counter() - t0))
+    multiple_scattering._MEDIA.clear()
+    plain = min(times["plain first pass"]), float(np.median(times["plain first pass"]))
+    out = {"grid": list(grid.shape), "metaballs": len(mb)}
+    for k, ts in times.items():
+        ms_ = (round(min(ts), 2), round(float(np.median(ts)), 2))
+        out[k] = dict(ms=ms_, x_plain=(round(ms_[0] / plain[0], 3), round(ms_[1] / plain[1], 3)))
+    return out
 
 
 #: the core rows: multiple_scattering.colours with each toward-eye form, and the shipped path
@@ -361,9 +428,9 @@ def core_colours(mb, res, form, model):
     return col / (mb.albedo / (4 * math.pi))
 
 
-def core_candidate(data, model=None, forms=CORE_FORMS, log=print) -> dict:
-    """The core model, cloudmatrix.multiple_scattering through first_pass's option (beam only:
-    forward_fraction 0), scored on every image of the 128-px set per form of its toward-eye
+def core_candidate(data, model=None, forms=CORE_FORMS, log=print, **first_pass_kw) -> dict:
+    """The core model, cloudmatrix.multiple_scattering through first_pass's option (on the
+    shipped first pass, the split model's without its sky, unless ``first_pass_kw``), scored on every image of the 128-px set per form of its toward-eye
     term (multiple_scattering.EYE_TERMS; "shipped": the composite's path from the per-point
     terms, the shader's)."""
     model = model or multiple_scattering.MultipleScattering()
@@ -373,8 +440,9 @@ def core_candidate(data, model=None, forms=CORE_FORMS, log=print) -> dict:
         pixel = float(np.median(mb.radii)) / 10.0
         for img in mf.images(data, (name,)):
             res = cm.first_pass(mb, [cm.DirectionalLight(scene.sun_direction(img[1]))],
-                                pixel_size=pixel, scale=0.5, forward_fraction=0.0,
-                                multiple_scattering=model)
+                                pixel_size=pixel, scale=0.5,
+                                **{**(first_pass_kw or SPLIT_FIRST_PASS),
+                                   "multiple_scattering": model})
             for form in forms:
                 per = core_colours(mb, res, form, model)
                 errors[form][img] = mc.err(*mc.design(data, img,
@@ -396,8 +464,8 @@ RENDER_SUNS = ("above", "side", "back", "low5_back")
 
 
 def renders(path, cloud="cumulus_b", suns=RENDER_SUNS, log=print) -> dict:
-    """Test-cloud contact sheet, rows = suns: Mitsuba | shipped split | this model, composited
-    by cloudmatrix.composite at the truth's 128 px, each row at the truth's exposure; returns
+    """Test-cloud contact sheet, rows = suns: Mitsuba | the split model | this model (both by
+    cloudmatrix.composite from their first pass and phase, the shipped path) at the truth's 128 px, each row at the truth's exposure; returns
     each model's bias (mean / the truth's mean - 1) over the cloud blocks."""
     from PIL import Image
 
@@ -406,26 +474,25 @@ def renders(path, cloud="cumulus_b", suns=RENDER_SUNS, log=print) -> dict:
     cam = ev.camera(cloud, mf.WIDTH)
     pixel = float(np.median(mb.radii)) / 10.0
     model = multiple_scattering.MultipleScattering()
-    kw = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items() if k != "sky"}
     rows, bias = [], {}
     for sun in suns:
         ref = truth[(cloud, sun)][0]
         light = cm.DirectionalLight(scene.sun_direction(sun))
-        old = cm.composite(mb, cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **kw),
-                           cam, phase=cm.presets.PHYSICAL_PHASE)
-        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, forward_fraction=0.0,
+        old = cm.composite(mb, cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5,
+                                             **SPLIT_FIRST_PASS), cam, phase=SPLIT_PHASE)
+        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **SPLIT_FIRST_PASS,
                             multiple_scattering=model)
-        new = cm.composite(mb, res, cam, colours=multiple_scattering.colours(mb, res, ev.TO_EYE,
-                                                                            model))
-        old[..., :3] /= 4 * math.pi  # the split model's image / 4 pi is radiance
+        new = cm.composite(mb, res, cam, phase=cm.MultipleScatteringPhase(model.g, model.peak_g))
+        for img in (old, new):
+            img[..., :3] /= 4 * math.pi  # both models' images / 4 pi are radiance
         _, exposure = scene.tonemap(ref)
         rows.append(np.concatenate([scene.tonemap(img, exposure)[0] for img in (ref, old, new)],
                                    1))
         m = scene.cloud_blocks(ref)
         r = scene.luminance_blocks(ref)[m].mean()
         bias[sun] = {k: float(scene.luminance_blocks(img)[m].mean() / r - 1)
-                     for k, img in (("shipped", old), ("multiple scattering", new))}
-        log(f"{cloud} {sun}: bias shipped {bias[sun]['shipped']:+.2f}, "
+                     for k, img in (("split", old), ("multiple scattering", new))}
+        log(f"{cloud} {sun}: bias split {bias[sun]['split']:+.2f}, "
             f"multiple scattering {bias[sun]['multiple scattering']:+.2f}")
     Image.fromarray(np.concatenate(rows, 0)).save(path)
     return bias
@@ -456,11 +523,11 @@ def main(argv=None):
             with open(args.out, "w") as fh:
                 json.dump(row, fh, indent=1)
         return
+    if args.time:
+        print(json.dumps(timing_clouds(), indent=1))
+        return
     dif = mf.diffusion_module()
     tr = Transport(dif, args.resolution, args.f, iterations=args.iterations)
-    if args.time:
-        print(json.dumps(timing(dif), indent=1))
-        return
     data = mf.load(args.cache)
     if args.reuse:
         data.update(mf.load(args.reuse))

@@ -14,6 +14,9 @@ from cloudmatrix import kernels, shapes
 from cloudmatrix import multiple_scattering as ms
 
 EYE = np.array([0.0, -1.0, 0.0])
+#: the model's first pass and pass two (the split model's first pass with the solve)
+MODEL_FIRST_PASS = {**cm.presets.SPLIT_FIRST_PASS, "multiple_scattering": ms.MultipleScattering()}
+MODEL_PHASE = cm.MultipleScatteringPhase()
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +186,9 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(plain.direct, plain.light)  # forward_fraction 0: all is beam
     res, _ = lit(cloud, light)
     pa = cm.point_attributes(res, cloud)
-    phi, flux = ms.moments_at(res.scattering[0], cloud.centers)
+    got = ms.gather(list(res.scattering[0].moments), res.scattering[0].grid, cloud.centers)
+    phi, flux = got[:, 0], got[:, 1:4]
+    np.testing.assert_allclose(res.scattering[0].fluence, phi, rtol=1e-12)
     np.testing.assert_allclose(pa.scattered, phi[:, None] * light.rgb, rtol=1e-6)
     mu = np.linalg.norm(pa.scattered_flux, axis=1)
     assert mu.max() <= ms.MU_MAX + 1e-6 and mu.max() > 0.3
@@ -191,3 +196,73 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(pa.scattered_flux[free], (flux / phi[:, None])[free],
                                rtol=1e-5, atol=1e-7)
     assert (pa.beam_extra >= 0).all() and pa.beam_extra.any()
+    # the billboards' light gradient is the beam's here (chosen on the training clouds), not
+    # the whole light's: catches point_attributes and composite taking result.intensity
+    from cloudmatrix.light_gradient import light_gradients
+    res = cm.first_pass(cloud, [light], scale=0.5, ambient=cm.Ambient(0.3),
+                        **MODEL_FIRST_PASS)
+    beam = res.parts[0].direct.astype(np.float64) + res.ambient
+    want = light_gradients(cloud.centers, cloud.radii, beam)
+    np.testing.assert_allclose(cm.point_attributes(res, cloud).light_grad, want, rtol=1e-6)
+    assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, res.intensity),
+                           rtol=0.05)
+
+
+def test_turned_sun_reuses_the_clouds_grid_and_a_changed_cloud_does_not(monkeypatch):
+    """The medium (splat, step transmittances) is kept per cloud: a second sun on the same cloud
+    splats nothing and gives what a fresh solve gives; a cloud changed in place (one density)
+    is splatted again (catches a cache keyed by identity, or one that ignores the density)."""
+    mb = shapes.cumulus(150, seed=8)
+    model = ms.MultipleScattering(resolution=6, iterations=3)
+    calls = []
+    real = ms.splat
+    monkeypatch.setattr(ms, "splat", lambda *a: calls.append(1) or real(*a))
+    ms._MEDIA.clear()
+    ms.solve_light(mb, sun(0.0), model)
+    turned = ms.solve_light(mb, sun(40.0), model)
+    assert len(calls) == 1
+    ms._MEDIA.clear()
+    fresh = ms.solve_light(mb, sun(40.0), model)
+    np.testing.assert_array_equal(turned.moments, fresh.moments)
+    mb.density[3] *= 2.0
+    changed = ms.solve_light(mb, sun(40.0), model)
+    assert len(calls) == 3 and not np.array_equal(changed.moments, fresh.moments)
+
+
+def test_model_renders_a_sky_alone_and_a_point_light(cloud):
+    """The model on scenes without a sun: the sky alone (no light parts, nothing
+    solved) and a point light (not solved: its beam with the medium's lobe) render finite and
+    lit, not an error asking for the solve (catches result.scattering == [] taken for "not
+    run")."""
+    cam = cm.Camera((0.0, -40.0, 2.0), (0.0, 0.0, 0.0), width=24, height=16)
+    sky = cm.first_pass(cloud, [], ambient=cm.Ambient(0.5), **MODEL_FIRST_PASS)
+    img = cm.composite(cloud, sky, cam, phase=MODEL_PHASE)
+    assert np.isfinite(img).all() and img[..., :3].max() > 0
+    lamp = cm.PointLight((0.0, -3.0, 1.0), 50.0)
+    res = cm.first_pass(cloud, [lamp], **MODEL_FIRST_PASS)
+    assert res.scattering == [None]
+    img = cm.composite(cloud, res, cam, phase=MODEL_PHASE)
+    assert np.isfinite(img).all() and img[..., :3].max() > 0
+
+
+def test_model_renders_a_slab_alike_at_two_spacings():
+    """The budget test's slab (tests/core/test_detail_invariance.py's lattice, 1.5 extinction per
+    unit): its sunlit face rendered with the model at lattice spacing 0.5 and 0.25.
+    Measured +4.6 % (0.345 -> 0.360; the split model -1.8 %): over the budget test's 3 %, so the
+    bound here is 6 %, a guard against it growing (a solve that depended on the metaball count,
+    e.g. a splat losing mass, moves it by far more). What is left is pass two's: the beam's
+    gradient across each billboard is applied to the scattered light too (the whole light's
+    gradient: +3.7 %, flat billboards: +2.9 %)."""
+    import test_detail_invariance as slab
+
+    def face(spacing):
+        mb = slab._lattice(spacing, lambda c: np.ones(len(c), bool))
+        res = cm.first_pass(mb, [cm.DirectionalLight((0.5, 0.5, -1.0))],
+                            pixel_size=slab.PIXEL_SIZE, scale=slab.SCALE,
+                            **MODEL_FIRST_PASS)
+        cam = cm.Camera((0, -8, 8), (0, 0, 0), fov_deg=20, width=48, height=48)
+        img = cm.composite(mb, res, cam, phase=MODEL_PHASE)
+        return float(img[16:32, 16:32, :3].mean())
+
+    coarse, fine = face(0.5), face(0.25)
+    assert fine == pytest.approx(coarse, rel=0.06), (coarse, fine)
