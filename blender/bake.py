@@ -42,8 +42,8 @@ CHANNELS = (
     + [(n, i) for n in nodes.POINT_VECTORS for i in range(3)]
 )
 _AXES = "xyz"
-#: Uncompressed: a 24 000-metaball frame was 1.6 MiB at format 4 (68 bytes a metaball; 104 at
-#: format 5) and read in about 1 ms;
+#: Uncompressed: a 24 000-metaball frame was 1.6 MiB at format 3 (68 bytes a metaball; 116 at
+#: format 5: 2.7 MiB) and read in about 1 ms;
 #: ZIP halved the file but its decoding took 19-24 ms, a tenth of a relight on its own (measured
 #: with benchmarks/bench_relight.py's cloud). Any compression reads back: it is in the header.
 COMPRESSION = "NO_COMPRESSION"

@@ -24,19 +24,16 @@ from ..cloudmatrix.multiple_scattering import MultipleScattering
 from . import source_visibility
 
 #: Defaults of the split model: the constants fitted against a path tracer (cloudmatrix.presets,
-#: docs/evaluation.md): the preset's pass two while it is the split model, else
-#: ``presets.SPLIT_PHASE`` where the core keeps it (the split model's defaults otherwise; the
-#: Physical model then reads only direct_g, the medium's g).
-_PHASE = cm.presets.PHYSICAL_PHASE
-_FIT = _PHASE if isinstance(_PHASE, cm.SplitPhase) else getattr(
-    cm.presets, "SPLIT_PHASE", cm.SplitPhase(direct_g=getattr(_PHASE, "g", 0.85)))
+#: docs/evaluation.md); the Physical model with multiple scattering reads only direct_g (the
+#: medium's g) and sample_depth of them.
+_FIT = cm.presets.SPLIT_PHASE
 #: direct_g: the medium's Henyey-Greenstein g for the unscattered beam
 SPLIT_DIRECT_G = _FIT.direct_g
 #: diffuse_g / diffuse_gain: the broader lobe and its gain for light that has already scattered
 SPLIT_DIFFUSE_G = _FIT.diffuse_g
 SPLIT_DIFFUSE_GAIN = _FIT.diffuse_gain
 #: where inside a metaball its light is taken for pass two (1 = after it, 0 = as it arrives)
-SPLIT_SAMPLE_DEPTH = cm.presets.PHYSICAL_FIRST_PASS["sample_depth"]
+SPLIT_SAMPLE_DEPTH = cm.presets.SPLIT_FIRST_PASS["sample_depth"]
 #: the lobe of the light delta-M keeps in the beam (multiple scattering, cm.MultipleScattering)
 PEAK_G = MultipleScattering().peak_g
 

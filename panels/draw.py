@@ -250,8 +250,11 @@ def draw_advanced(layout, cloud) -> None:
     if p.phase_model != "SPLIT":
         col.label(text="Only for the Physical phase model", icon="INFO")
         return
-    col.prop(p, "diffuse_g", slider=True)
-    col.prop(p, "diffuse_gain")
+    from ..blender import lighting
+
+    if lighting.multiple_scattering_model() is None:  # the solve replaces the diffuse lobe
+        col.prop(p, "diffuse_g", slider=True)
+        col.prop(p, "diffuse_gain")
     col.prop(p, "sample_depth", slider=True)
 
 

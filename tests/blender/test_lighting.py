@@ -49,10 +49,6 @@ def test_lit_side_faces_the_sun(ext, ball):
     # sphere, smaller and denser: fill.fit_to_surface): 0.43 (0.5-0.6 before the own layer,
     # read after the whole metaball), the far side much less
     lum = _lum(cloud) * ext.blender.lighting.PHASE_SPHERE
-    if ext.blender.lighting.multiple_scattering_model() is not None:
-        # the light is the beam alone there (0.2 at most); the solve's delta-M beam D' = beam +
-        # beam_extra (0.56 here) keeps the light scattered straight on, as the forward fraction did
-        lum += h.attr(cloud, "cm_beam_extra", 3).mean(1) * ext.blender.lighting.PHASE_SPHERE
     assert 0.35 < lum.max() <= 1.0
     assert lum.min() < 0.5 * lum.max()
 

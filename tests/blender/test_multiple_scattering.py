@@ -4,8 +4,8 @@ the same metaballs), a bake holds the terms and one of the older format is never
 saved file reopens to the same image.
 
 The model is the first-pass preset's (``cm.presets.PHYSICAL_FIRST_PASS['multiple_scattering']``);
-the ``ms_cloud`` fixture makes the preset the one of docs/evaluation.md (forward_fraction 0, the
-solve's defaults) when it is still the split model, so these tests run on either preset."""
+the ``ms_cloud`` fixture adds the solve (its defaults) to the split model's first pass when the
+preset is still the split model, as s1's flip does, so these tests run on either preset."""
 
 from __future__ import annotations
 
@@ -24,8 +24,6 @@ def ms_cloud(ext, cloud_scene, monkeypatch):  # noqa: F811
     if preset.get("multiple_scattering") is None:
         model = ext.cloudmatrix.multiple_scattering.MultipleScattering()
         monkeypatch.setitem(preset, "multiple_scattering", model)
-        monkeypatch.setitem(preset, "forward_fraction", 0.0)
-        monkeypatch.delitem(preset, "direct", raising=False)
     scene, cloud = cloud_scene
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     return scene, cloud
@@ -40,7 +38,7 @@ def _core_result(ext, cloud, scene, split=False):
     smp = sources.sample(cloud.cloudmatrix, dg, scene.frame_current)
     mb, kwargs = lighting.first_pass_inputs(cloud.cloudmatrix, smp)
     if split:
-        kwargs = {**kwargs, "direct": True, "forward_fraction": None}
+        kwargs = dict(kwargs)
         kwargs.pop("multiple_scattering")
     lights, _ = lighting.gather_lights(scene, dg)
     ambient, _ = lighting.gather_ambient(scene)

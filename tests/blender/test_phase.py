@@ -36,11 +36,9 @@ def test_split_is_the_default_and_writes_its_attributes(ext, ball):
     light, direct = h.attr(cloud, "cm_light", 3), h.attr(cloud, "cm_direct", 3)
     assert direct.shape == (n, 3)
     assert direct.max() > 0 and (direct <= light + 1e-6).all() and (direct >= 0).all()
-    if ext.blender.lighting.multiple_scattering_model() is None:
-        assert direct.sum() < light.sum()  # some light has scattered
-    else:  # the light is the beam; the scattered light is the solve's
-        np.testing.assert_allclose(direct, light, rtol=1e-6)
-        assert h.attr(cloud, "cm_scattered", 3).sum() > 0
+    assert direct.sum() < light.sum()  # some light has scattered
+    if ext.blender.lighting.multiple_scattering_model() is not None:
+        assert h.attr(cloud, "cm_scattered", 3).sum() > 0  # and the solve's scattered light
     _check_constants(ext, cloud, **_physical(ext, p))
 
 
@@ -136,8 +134,8 @@ def test_the_phase_models_light_differs_by_the_detail_fix_only(ext, ball, monkey
     preset = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS
     monkeypatch.setitem(preset, "exact_mass", False)
     monkeypatch.setitem(preset, "own_layer", False)
-    for name in ("multiple_scattering", "forward_fraction"):  # the multiple-scattering preset's
-        monkeypatch.delitem(preset, name, raising=False)  # beam-only light and solve, off too
+    monkeypatch.delitem(preset, "multiple_scattering", raising=False)  # the solve changes no
+    # cm_light, but its light gradient (beam and sky)
     cloud.cloudmatrix.phase_model = "SPLIT"
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     np.testing.assert_allclose(h.attr(cloud, "cm_light", 3), rayleigh, rtol=1e-5, atol=1e-7)

@@ -247,9 +247,10 @@ def test_animation_render_gets_per_frame_lighting(cloud_scene, tmp_path):
     bpy.ops.render.render(animation=True)
     anim = [h.read_exr(tmp_path / f"anim_{f:04d}.exr") for f in (1, 2, 3)]
     # the sun goes from behind the camera to the side to behind the cloud: three different frames
-    means = [a[..., :3].sum() for a in anim]
+    # (pixel by pixel: with multiple scattering the first two are about as bright in all)
     for i, j in ((0, 1), (1, 2), (0, 2)):
-        assert abs(means[i] - means[j]) > 0.05 * max(means[i], means[j]), means
+        change = np.abs(anim[i] - anim[j])[..., :3].sum()
+        assert change > 0.1 * max(anim[i][..., :3].sum(), anim[j][..., :3].sum()), (i, j, change)
     # and each animation frame is exactly the still render of that frame
     for f in (1, 2, 3):
         scene.frame_set(f)
