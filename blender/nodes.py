@@ -32,8 +32,9 @@ Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 - ``cm_diffuse_gain`` float: gain on the already-scattered light (split model)
 - ``cm_peak_g``   float: the lobe of the light delta-M keeps in the beam (multiple scattering)
 
-The shader reads none of these directly: the group packs them into the eight RGBA instancer
-attributes of ``SHADER_PACKS`` (EEVEE's limit; see there).
+The shader reads none of these directly: the group packs them into the eight RGBA point attributes
+of ``SHADER_PACKS`` (EEVEE's limit; see there), which reach the shader as ``INSTANCER`` attributes
+because the instances are not realized.
 
 The billboard quad carries ``cm_uv`` (corner domain, [0, 1]^2) read as a ``GEOMETRY`` attribute.
 """
