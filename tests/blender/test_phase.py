@@ -37,21 +37,35 @@ def test_split_is_the_default_and_writes_its_attributes(ext, ball):
     assert direct.shape == (n, 3)
     assert direct.max() > 0 and (direct <= light + 1e-6).all() and (direct >= 0).all()
     assert direct.sum() < light.sum()  # some light has scattered
-    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
-                     gain=p.diffuse_gain)
+    if ext.blender.lighting.multiple_scattering_model() is not None:
+        assert h.attr(cloud, "cm_scattered", 3).sum() > 0  # and the solve's scattered light
+    _check_constants(ext, cloud, **_physical(ext, p))
 
 
-def _check_constants(ext, cloud, *, split, phase, g_direct, g_diffuse, gain, mesh_clean=True):
+def _physical(ext, props, **override) -> dict:
+    """_check_constants' keywords for a cloud of the Physical model: the split model's
+    constants, or with the preset's multiple scattering its own (the split lobes unused, 0)."""
+    ms = ext.blender.lighting.multiple_scattering_model()
+    kw = {"split": 1.0, "phase": 0.0, "g_direct": props.direct_g, "g_diffuse": props.diffuse_g,
+          "gain": props.diffuse_gain}
+    if ms is not None:
+        kw.update(g_diffuse=0.0, gain=0.0, multiple=1.0, peak_g=ms.peak_g)
+    return {**kw, **override}
+
+
+def _check_constants(ext, cloud, *, split, phase, g_direct, g_diffuse, gain, multiple=0.0,
+                     peak_g=0.0, mesh_clean=True):
     """The per-cloud constants reach the shader from the modifier's inputs (the instances carry
-    them) and are not per-point mesh attributes (catches a relight that still broadcasts them)."""
+    them in the packs' alphas) and are not per-point mesh attributes (catches a relight that
+    still broadcasts them)."""
     n = len(cloud.data.vertices)
-    np.testing.assert_array_equal(h.instance_attr(cloud, "cm_split"), np.full(n, split))
-    optics = h.instance_attr(cloud, "cm_pack_optics", 3)
-    np.testing.assert_allclose(optics[:, 0], h.attr(cloud, "cm_tau"), rtol=1e-6)
-    np.testing.assert_allclose(optics[:, 1], cloud.cloudmatrix.albedo, rtol=1e-6)
-    np.testing.assert_allclose(optics[:, 2], phase, rtol=1e-6)
-    expect = np.broadcast_to(np.float32((g_direct, g_diffuse, gain)), (n, 3))
-    np.testing.assert_allclose(h.instance_attr(cloud, "cm_pack_hg", 3), expect, rtol=1e-6)
+    shader = h.shader_inputs(cloud)
+    np.testing.assert_allclose(shader["cm_tau"], h.attr(cloud, "cm_tau"), rtol=1e-6)
+    expect = {"cm_split": split, "cm_multiple": multiple, "cm_albedo": cloud.cloudmatrix.albedo,
+              "cm_phase": phase, "cm_g_direct": g_direct, "cm_g_diffuse": g_diffuse,
+              "cm_diffuse_gain": gain, "cm_peak_g": peak_g}
+    for name, value in expect.items():
+        np.testing.assert_allclose(shader[name], np.full(n, value), rtol=1e-6, err_msg=name)
     if mesh_clean:
         mesh_attrs = set(cloud.data.attributes.keys())
         assert not mesh_attrs & set(ext.blender.nodes.OBSOLETE_POINT_FLOATS), mesh_attrs
@@ -85,10 +99,19 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
     assert handlers.flush_pending() == {cloud.name: "relit"}
     assert _sig(ext, cloud) not in (ray_sig, split_sig)  # direct_g is 0.6 now
     p = cloud.cloudmatrix
-    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=0.6, g_diffuse=p.diffuse_g,
-                     gain=p.diffuse_gain)
-    # and in the split model each of its settings counts
-    for name, value in (("diffuse_g", 0.3), ("diffuse_gain", 1.2), ("sample_depth", 0.5)):
+    _check_constants(ext, cloud, **_physical(ext, p, g_direct=0.6))
+    # and in the Physical model each of its settings counts (the split lobes only in the split
+    # model: multiple scattering does not read them)
+    counted = [("sample_depth", 0.5)]
+    split_only = [("diffuse_g", 0.3), ("diffuse_gain", 1.2)]
+    if ext.blender.lighting.multiple_scattering_model() is None:
+        counted, split_only = split_only + counted, []
+    for name, value in split_only:
+        before = _sig(ext, cloud)
+        setattr(cloud.cloudmatrix, name, value)
+        assert handlers.flush_pending() == {cloud.name: "skipped"}, name
+        assert _sig(ext, cloud) == before, name
+    for name, value in counted:
         before = _sig(ext, cloud)
         setattr(cloud.cloudmatrix, name, value)
         assert handlers.flush_pending() == {cloud.name: "relit"}, name
@@ -111,6 +134,8 @@ def test_the_phase_models_light_differs_by_the_detail_fix_only(ext, ball, monkey
     preset = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS
     monkeypatch.setitem(preset, "exact_mass", False)
     monkeypatch.setitem(preset, "own_layer", False)
+    monkeypatch.delitem(preset, "multiple_scattering", raising=False)  # the solve changes no
+    # cm_light, but its light gradient (beam and sky)
     cloud.cloudmatrix.phase_model = "SPLIT"
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     np.testing.assert_allclose(h.attr(cloud, "cm_light", 3), rayleigh, rtol=1e-5, atol=1e-7)
@@ -123,9 +148,7 @@ def test_a_removed_constant_input_is_rebuilt_not_a_crash(ext, ball):
     ng = nodes.ensure_group()
     ng.interface.items_tree["Diffuse Gain"].name = "renamed by the user"
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-    p = ball.cloudmatrix
-    _check_constants(ext, ball, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
-                     gain=p.diffuse_gain)
+    _check_constants(ext, ball, **_physical(ext, ball.cloudmatrix))
 
 
 def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path):
@@ -152,9 +175,7 @@ def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path
     scene.frame_set(1)
     assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
     # the constants of a baked frame come from the settings (modifier inputs), not the file
-    p = cloud.cloudmatrix
-    _check_constants(ext, cloud, split=1.0, phase=0.0, g_direct=p.direct_g, g_diffuse=p.diffuse_g,
-                     gain=p.diffuse_gain)
+    _check_constants(ext, cloud, **_physical(ext, cloud.cloudmatrix))
 
 
 def test_old_cache_format_is_reported_and_lit_live(ext, ball, tmp_path):
@@ -199,8 +220,8 @@ def _attribute_names(mat):
     }
 
 
-#: what the version-2 shader reads that version 1 did not
-SPLIT_ATTRS = {"cm_direct", "cm_split", "cm_pack_hg", "cm_pack_optics"}
+#: what the version-8 shader reads that version 7 did not (the RGBA packs)
+NEW_ATTRS = {"cm_pack_light", "cm_pack_direct", "cm_pack_flux", "cm_pack_beam_extra"}
 
 
 def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
@@ -214,12 +235,15 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
         if n.bl_idname == "ShaderNodeAttribute" and n.attribute_type == "INSTANCER"
     }
     assert len(inst) <= 8, inst
-    written = set(nodes.POINT_FLOATS) | set(nodes.POINT_VECTORS) | set(nodes.SHADER_PACKS)
-    written.add("cm_split")  # stored by the group from the modifier input
-    assert inst <= written, inst - written
+    assert inst == set(nodes.SHADER_PACKS), inst  # the material reads the packs only
     constants = {name for name, _label, _default in nodes.CLOUD_CONSTANTS}
-    for names in nodes.SHADER_PACKS.values():
-        assert set(names) <= set(nodes.POINT_FLOATS) | constants
+    floats = set(nodes.POINT_FLOATS) | constants | {nodes.MODEL_CODE}
+    for vector, alpha in nodes.SHADER_PACKS.values():
+        assert vector in nodes.POINT_VECTORS and alpha in floats, (vector, alpha)
+    packed = {name for pair in nodes.SHADER_PACKS.values() for name in pair}
+    # every vector and constant reaches the shader (cm_split and cm_multiple in the model code)
+    assert set(nodes.POINT_VECTORS) | {"cm_tau"} <= packed
+    assert constants - {"cm_split", "cm_multiple"} <= packed
 
 
 def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
@@ -228,9 +252,9 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
     nodes = ext.blender.nodes
     ng = nodes.ensure_group()
     mat = nodes.ensure_material()
-    assert nodes.VERSION >= 2 and SPLIT_ATTRS <= _attribute_names(mat)
+    assert nodes.VERSION >= 2 and NEW_ATTRS <= _attribute_names(mat)
     for node in list(mat.node_tree.nodes):  # make it look like version 1
-        if node.bl_idname == "ShaderNodeAttribute" and node.attribute_name in SPLIT_ATTRS:
+        if node.bl_idname == "ShaderNodeAttribute" and node.attribute_name in NEW_ATTRS:
             mat.node_tree.nodes.remove(node)
     cloud = bpy.data.objects["Ball Cloud"]
     cloud.cloudmatrix.phase_model = "RAYLEIGH"
@@ -239,7 +263,7 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     mat[nodes.VERSION_KEY] = 1
     ng[nodes.VERSION_KEY] = 1
-    assert not SPLIT_ATTRS & _attribute_names(mat)
+    assert not NEW_ATTRS & _attribute_names(mat)
     # a group from before the constants were modifier inputs: no such sockets, constants per point
     for item in [i for i in ng.interface.items_tree if i.name != "Geometry"]:
         ng.interface.remove(item)
@@ -252,7 +276,7 @@ def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
     assert len(mats) == 1
     mat = mats[0]
     assert mat[nodes.VERSION_KEY] == nodes.VERSION
-    assert SPLIT_ATTRS <= _attribute_names(mat)
+    assert NEW_ATTRS <= _attribute_names(mat)
     ng = [g for g in bpy.data.node_groups if g.get(nodes.TAG) == "billboard_group"]
     assert len(ng) == 1 and ng[0][nodes.VERSION_KEY] == nodes.VERSION
     cloud = bpy.data.objects["Ball Cloud"]

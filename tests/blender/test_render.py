@@ -3,6 +3,7 @@ lighting in an animation render, and save / reopen / render giving the same pixe
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -43,26 +44,31 @@ def _expected_image(cloud, scene):
     p = h.positions(cloud).astype(np.float64)
     radius = h.attr(cloud, "cm_radius").astype(np.float64)
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
-    # the per-cloud constants as the node group stores them on the instances (modifier inputs)
-    optics = h.instance_attr(cloud, "cm_pack_optics", 3).astype(np.float64)  # tau, albedo, phase
-    g_direct, g_diffuse, gain = h.instance_attr(cloud, "cm_pack_hg", 3).astype(np.float64).T
+    # what the shader reads: the node group's packs of the per-point attributes and the per-cloud
+    # constants (modifier inputs)
+    shader = h.shader_inputs(cloud)
+    for name in sys.modules[EXT_MODULE + ".blender.nodes"].POINT_VECTORS:  # packed unchanged
+        np.testing.assert_allclose(shader[name], h.attr(cloud, name, 3), rtol=1e-6, atol=1e-12,
+                                   err_msg=name)
     # the node group fades billboards near the camera (its own rule: the extension's core)
     fade = sys.modules[EXT_MODULE + ".cloudmatrix.composite"].near_fade(
         np.linalg.norm(p - _core_camera(scene).position, axis=1), radius)
     # the node group computes the fade in float32 (measured up to 4e-6 relative)
-    np.testing.assert_allclose(optics[:, 0], tau * fade, rtol=2e-5, atol=1e-9)
-    albedo, w = optics[:, 1], optics[:, 2]
+    np.testing.assert_allclose(shader["cm_tau"], tau * fade, rtol=2e-5, atol=1e-9)
+    albedo = shader["cm_albedo"]
     density = tau / (0.5 * radius * math.sqrt(2 * math.pi))
     mb = cm.Metaballs(p, radius, density=density, albedo=albedo)
     cam = _core_camera(scene)
     to_eye = cam.position - p
     to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
-    cos = np.einsum("ij,ij->i", h.attr(cloud, "cm_light_dir", 3), to_eye)
-    light, direct = h.attr(cloud, "cm_light", 3), h.attr(cloud, "cm_direct", 3)
-    values = {"cos": cos, "light": light, "direct": direct, "rayleigh_weight": w,
-              "split": h.instance_attr(cloud, "cm_split"), "g_direct": g_direct,
-              "g_diffuse": g_diffuse, "diffuse_gain": gain}
-    colour = shading.finish(shading.phase_lit(values), h.attr(cloud, "cm_ambient", 3), albedo)
+    cos = np.einsum("ij,ij->i", shader["cm_light_dir"], to_eye)
+    flux = shader["cm_scattered_flux"]
+    values = {"cos": cos, "flux_e": np.einsum("ij,ij->i", flux, to_eye),
+              "flux_mu": np.linalg.norm(flux, axis=1), "rayleigh_weight": shader["cm_phase"]}
+    values.update({name[3:]: shader[name] for name in (
+        "cm_light", "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
+        "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
+    colour = shading.finish(shading.phase_lit(values), shader["cm_ambient"], albedo)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     # the light across each billboard from the gradient the add-on wrote (cm_light_grad)
     grads = h.attr(cloud, "cm_light_grad", 3)
@@ -130,7 +136,9 @@ def _grid_arrays(x, y, z, radius, tau, light):
     rgb = np.full((n, 3), light, np.float32)
     return {"P": p, "cm_radius": np.full(n, radius), "cm_tau": np.full(n, tau), "cm_light": rgb,
             "cm_direct": 0.5 * rgb, "cm_light_dir": np.tile([0.0, 0.0, -1.0], (n, 1)),
-            "cm_ambient": 0.1 * rgb, "cm_light_grad": np.zeros((n, 3))}
+            "cm_ambient": 0.1 * rgb, "cm_light_grad": np.zeros((n, 3)),
+            "cm_beam_extra": np.zeros((n, 3)), "cm_scattered": np.zeros((n, 3)),
+            "cm_scattered_flux": np.zeros((n, 3))}
 
 
 def test_eevee_draws_faint_billboards_as_the_core(ext, cloud_scene, tmp_path):
@@ -154,11 +162,12 @@ def test_eevee_draws_faint_billboards_as_the_core(ext, cloud_scene, tmp_path):
     assert img[..., :3].sum() == pytest.approx(ref[..., :3].sum(), rel=0.05)
 
 
-def _core_split_image(ext, cloud, scene):
+def _core_physical_image(ext, cloud, scene):
     """The core's own pass two for the cloud's metaballs: the physical model's first pass
-    (``cm.presets.PHYSICAL_FIRST_PASS``, direct=True) and composite(phase=SplitPhase) with the
-    cloud's settings (independent of the shader's attributes other than the metaballs
-    themselves)."""
+    (``cm.presets.PHYSICAL_FIRST_PASS``) and composite with its pass two and the cloud's
+    settings: SplitPhase, or MultipleScatteringPhase once the preset has multiple scattering (its
+    solve with the cloud's anisotropy, as the add-on runs it); independent of the shader's
+    attributes other than the metaballs themselves."""
     props, lighting = cloud.cloudmatrix, ext.blender.lighting
     core = ext.cloudmatrix  # the add-on's copy of the core: its light classes are gathered here
     p = h.positions(cloud).astype(np.float64)
@@ -168,15 +177,15 @@ def _core_split_image(ext, cloud, scene):
     mb = core.Metaballs(p, radius, density=density, albedo=props.albedo)
     lights, _ = lighting.gather_lights(scene)
     ambient, _ = lighting.gather_ambient(scene)
-    res = core.first_pass(
-        mb,
-        lights,
-        ambient=ambient,
-        pixel_size=lighting.pixel_size_for(props, p, radius),
-        scale=props.scale,
-        **{**core.presets.PHYSICAL_FIRST_PASS, "sample_depth": props.sample_depth},
-    )
-    phase = core.SplitPhase(props.direct_g, props.diffuse_g, props.diffuse_gain)
+    kwargs = {**core.presets.PHYSICAL_FIRST_PASS, "sample_depth": props.sample_depth}
+    ms = kwargs.get("multiple_scattering")
+    if ms is None:
+        phase = core.SplitPhase(props.direct_g, props.diffuse_g, props.diffuse_gain)
+    else:
+        kwargs["multiple_scattering"] = dataclasses.replace(ms, g=props.direct_g)
+        phase = core.MultipleScatteringPhase(g=props.direct_g, peak_g=ms.peak_g)
+    res = core.first_pass(mb, lights, ambient=ambient, scale=props.scale,
+                          pixel_size=lighting.pixel_size_for(props, p, radius), **kwargs)
     return core.composite(mb, res, _core_camera(scene), phase=phase)
 
 
@@ -192,7 +201,7 @@ def test_split_cloud_matches_core_split_phase(ext, cloud_scene, tmp_path, engine
     h.setup_render(scene, engine, samples=16 if engine == "CYCLES" else 1, res=(64, 48))
     scene.cycles.filter_width = 0.01
     img = h.render_still(scene, tmp_path / "split.exr")
-    _compare(img, _core_split_image(ext, cloud, scene), tol_mean=0.005, tol_alpha=0.02)
+    _compare(img, _core_physical_image(ext, cloud, scene), tol_mean=0.005, tol_alpha=0.02)
 
 
 def test_back_lit_split_is_much_brighter(cloud_scene, tmp_path):
@@ -238,9 +247,10 @@ def test_animation_render_gets_per_frame_lighting(cloud_scene, tmp_path):
     bpy.ops.render.render(animation=True)
     anim = [h.read_exr(tmp_path / f"anim_{f:04d}.exr") for f in (1, 2, 3)]
     # the sun goes from behind the camera to the side to behind the cloud: three different frames
-    means = [a[..., :3].sum() for a in anim]
+    # (pixel by pixel: with multiple scattering the first two are about as bright in all)
     for i, j in ((0, 1), (1, 2), (0, 2)):
-        assert abs(means[i] - means[j]) > 0.05 * max(means[i], means[j]), means
+        change = np.abs(anim[i] - anim[j])[..., :3].sum()
+        assert change > 0.1 * max(anim[i][..., :3].sum(), anim[j][..., :3].sum()), (i, j, change)
     # and each animation frame is exactly the still render of that frame
     for f in (1, 2, 3):
         scene.frame_set(f)
