@@ -116,7 +116,7 @@ def _draw_all(classes):
 COMMON = {
     "CLOUDMATRIX_PT_source": {"source", "source_kind", "radius_scale"},
     "CLOUDMATRIX_PT_shading": {"density", "color", "phase_model", "direct_g"},
-    "CLOUDMATRIX_PT_advanced": {"diffuse_g", "diffuse_gain", "sample_depth"},
+    "CLOUDMATRIX_PT_advanced": {"sample_depth"},
     "CLOUDMATRIX_PT_detail": {"budget_mode", "min_pixels", "max_metaballs", "scale", "matrix_mode"},
     "CLOUDMATRIX_PT_lighting": {"use_light", "ambient_mode", "ambient_strength", "live"},
     "CLOUDMATRIX_PT_object_bake": {"cache_dir", "use_scene_range", "bake_start", "bake_end"},
@@ -144,6 +144,11 @@ def test_sub_panels_draw_each_source_kind(ext, fresh_scene, tmp_path):
         for idname, need in COMMON.items():
             assert need <= set(drawn[idname].props), (src.name, idname, drawn[idname].props)
             assert drawn[idname].use_property_split, idname
+        # the split model's diffuse lobe only while the preset has no multiple-scattering solve
+        # (the solve replaces it: a setting that changes nothing must not be drawn)
+        diffuse = {"diffuse_g", "diffuse_gain"} & set(drawn["CLOUDMATRIX_PT_advanced"].props)
+        solve = ext.blender.lighting.multiple_scattering_model() is not None
+        assert diffuse == (set() if solve else {"diffuse_g", "diffuse_gain"}), src.name
         kind_props = set(drawn["CLOUDMATRIX_PT_source"].props)
         kind_props |= set(drawn["CLOUDMATRIX_PT_shading"].props)
         assert BY_KIND[src.name] <= kind_props, src.name
