@@ -362,7 +362,7 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     The light varies across each billboard (module docstring): ``gradients`` (N, 3) is each
     metaball's log-light gradient (the cloud's ``cm_light_grad``); by default
     :func:`cloudmatrix.light_gradient.light_gradients` of ``first_pass.gradient_light(result)``
-    (``result.intensity``, or the beam and sky with the multiple-scattering solve);
+    (``result.intensity``, with or without the multiple-scattering solve);
     ``smooth_light=False`` paints each billboard with its centre's colour (a flat disc)."""
     if len(result.intensity) != len(metaballs):
         raise ValueError(

@@ -700,15 +700,13 @@ def _travel(light, centers) -> np.ndarray:
 
 
 def gradient_light(result: FirstPassResult) -> np.ndarray:
-    """(N, 3) the light whose log gradient shades across each billboard: the first pass's light,
-    or with the multiple-scattering solve its unscattered beam plus the sky (chosen on the
-    training clouds: the beam's gradient 0.141 / 0.316 mean / worst image, the whole light's
-    0.142 / 0.361, flat billboards 0.145 / 0.390; docs/evaluation.md item 9)."""
-    if getattr(result, "scattering", None) is None:
-        return result.intensity
-    beam = sum((p.direct if p.direct is not None else p.rgb).astype(np.float64)
-               for p in result.parts) if result.parts else np.zeros(result.intensity.shape)
-    return beam + (0.0 if result.ambient is None else result.ambient)
+    """(N, 3) the light whose log gradient shades across each billboard: the first pass's
+    light (plus the sky), with or without the multiple-scattering solve. The beam's gradient
+    scored a little better on the training clouds (worst image 0.316 against 0.361) but drew a
+    lattice of bright dots over the demo cloud's lit face (each coarse metaball's billboard lit
+    by the steep beam while its colour is mostly the smooth scattered light; docs/evaluation.md
+    item 9)."""
+    return result.intensity
 
 
 def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttributes:

@@ -28,14 +28,13 @@ def dense_cloud(ext, fresh_scene):
 
 def test_gradient_attribute_is_the_cores_fit(ext, dense_cloud):
     """cm_light_grad is written, is the core's fit of the written light plus ambient (with the
-    multiple-scattering solve: of the unscattered beam plus ambient, first_pass.gradient_light)
+    multiple-scattering solve too: first_pass.gradient_light)
     (catches a gradient of the wrong array, or one left at zeros), and points into the light:
     toward the sun the light grows."""
     _scene, cloud = dense_cloud
     grad = h.attr(cloud, "cm_light_grad", 3)
     p = h.positions(cloud).astype(np.float64)
-    ms = ext.blender.lighting.multiple_scattering_model() is not None
-    light = h.attr(cloud, "cm_direct" if ms else "cm_light", 3) + h.attr(cloud, "cm_ambient", 3)
+    light = h.attr(cloud, "cm_light", 3) + h.attr(cloud, "cm_ambient", 3)
     expect = ext.cloudmatrix.light_gradient.light_gradients(p, h.attr(cloud, "cm_radius"), light)
     np.testing.assert_allclose(grad, expect, rtol=1e-4, atol=1e-4)
     to_sun = np.array([1.0, -1.0, 1.0]) / math.sqrt(3.0)

@@ -109,14 +109,13 @@ def _set_model(cloud, model):
         assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
 
 
-#: Cycles draws the billboards 7.4 % brighter than the core with the shipped multiple-scattering
-#: model (both tests: 1.0735, 1.0741; the colour alone agrees to 0.02 %): the light across each
-#: billboard (cm_light_grad, steeper with the solve: the beam plus sky) is taken about the
-#: instance's Object Info Location, which in Cycles lies ~0.05 world units from the point EEVEE
-#: and the core use (0.007 for the fragment position). EEVEE, the add-on's renderer, matches.
+#: Cycles draws the billboards of the shipped multiple-scattering model 6.1 % brighter than the
+#: core (1.0613, 1.0617; the split model passed within 5 %); not traced: Cycles' Object Info
+#: Location of the instances lies ~0.05 world units from the point EEVEE and the core use. EEVEE,
+#: the add-on's renderer, matches.
 _CYCLES_CENTRE = pytest.mark.xfail(
-    strict=True, reason="Cycles' instance location differs from EEVEE's: 7.4 % too bright with "
-    "the multiple-scattering light gradient (docs/rendering.md)")
+    strict=True, reason="Cycles 6.1 % brighter than the core with the multiple-scattering "
+    "model (docs/rendering.md, Known limits)")
 
 @pytest.mark.parametrize("model", [pytest.param("SPLIT", marks=_CYCLES_CENTRE), "RAYLEIGH"])
 def test_cycles_matches_core_compositor(cloud_scene, tmp_path, model):

@@ -849,12 +849,7 @@ def _not_reached(figures):
 
 
 @pytest.mark.parametrize("kind", [
-    # with the shipped multiple-scattering model: coverage -1.0 %, brightness -3.1 % (the split
-    # model -1.3 %); suspected: the solve's light is sampled at each metaball's centre
-    pytest.param("volume", marks=pytest.mark.xfail(
-        strict=True, reason="not reached with multiple scattering: brightness -3.1 % (the split "
-        "model -1.3 %); suspected: the grid's light gathered at each metaball's centre, not over its "
-        "Gaussian (docs/algorithm.md, \"The same look at any detail: what is left\")")),
+    "volume",
     pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -4.9 %")),
     "particles",
 ])
