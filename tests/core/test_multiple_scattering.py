@@ -197,16 +197,15 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(pa.scattered_flux[free], (flux / phi[:, None])[free],
                                rtol=1e-5, atol=1e-7)
     assert (pa.beam_extra >= 0).all() and pa.beam_extra.any()
-    # the billboards' light gradient is the beam's here (chosen on the training clouds), not
-    # the whole light's: catches point_attributes and composite taking result.intensity
+    # the billboards' light gradient is the whole light's with the solve too (the beam's drew
+    # dots: docs/evaluation.md item 9): catches point_attributes taking the beam's again
     from cloudmatrix.light_gradient import light_gradients
     res = cm.first_pass(cloud, [light], scale=0.5, ambient=cm.Ambient(0.3),
                         **MODEL_FIRST_PASS)
-    beam = res.parts[0].direct.astype(np.float64) + res.ambient
-    want = light_gradients(cloud.centers, cloud.radii, beam)
+    want = light_gradients(cloud.centers, cloud.radii, res.intensity)
     np.testing.assert_allclose(cm.point_attributes(res, cloud).light_grad, want, rtol=1e-6)
-    assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, res.intensity),
-                           rtol=0.05)
+    beam = res.parts[0].direct.astype(np.float64) + res.ambient
+    assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, beam), rtol=0.05)
 
 
 def test_turned_sun_reuses_the_clouds_grid_and_a_changed_cloud_does_not(monkeypatch):
