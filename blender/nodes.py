@@ -43,6 +43,7 @@ read as a ``GEOMETRY`` attribute.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -118,6 +119,15 @@ def _find(collection, kind: str):
         if idb.get(TAG) == kind:
             return idb
     return None
+
+
+def _new_node(nodes, kind, x, y, op=None):
+    """A node of ``kind`` at (x, y), its ``operation`` set where given."""
+    m = nodes.new(kind)
+    m.location = (x, y)
+    if op is not None:
+        m.operation = op
+    return m
 
 
 def _link(tree, a, out, b, inp):
@@ -199,13 +209,7 @@ def _billboard_shapes(ng, material):
     centred), carrying ``cm_uv`` = position + 0.5 (what the unit quad's UV map is), so the
     material sees each fragment as it did on the quad and the instance's scale is unchanged."""
     n = ng.nodes
-
-    def node(kind, x, y, op=None):
-        m = n.new(kind)
-        m.location = (x, y)
-        if op is not None:
-            m.operation = op
-        return m
+    node = functools.partial(_new_node, n)
 
     levels = node("GeometryNodePoints", -1500, 600)
     levels.inputs["Count"].default_value = SHAPE_LEVELS + 2
@@ -532,13 +536,7 @@ def _light_across(nt, color, tau, grad):
     (cm.composite.visible_height); sigma = |object-to-world (1, 0, 0)| / (2 QUAD_SIZE), the
     instance's scale being QUAD_SIZE radii = 2 QUAD_SIZE sigma."""
     n = nt.nodes
-
-    def node(kind, x, y, op=None):
-        m = n.new(kind)
-        m.location = (x, y)
-        if op is not None:
-            m.operation = op
-        return m
+    node = functools.partial(_new_node, n)
 
     geo = node("ShaderNodeNewGeometry", 1200, -400)
     info = node("ShaderNodeObjectInfo", 1200, -600)

@@ -43,6 +43,16 @@ def _exact_depth(a, pixel=PIXEL):
     return out
 
 
+def _splat_columns(centres, sigma, depth0, gx, gz):
+    """Column optical depth on the pixel grid (gx, gz) of Gaussians of peak depth ``depth0``."""
+    out = np.zeros((len(gx), len(gz)))
+    for (x, _y, z), sg, d in zip(centres, sigma, depth0, strict=True):
+        ix, iz = np.abs(gx - x) < 4 * sg, np.abs(gz - z) < 4 * sg
+        out[np.ix_(ix, iz)] += d * np.outer(np.exp(-((gx[ix] - x) ** 2) / (2 * sg * sg)),
+                                            np.exp(-((gz[iz] - z) ** 2) / (2 * sg * sg)))
+    return out
+
+
 def _fill_depth(a, side, pixel=PIXEL):
     """Column optical depth of the fill's Gaussians (sigma = radius / 2, radius = side)."""
     c, v, s, _k = fill.fill_volume_adaptive(a, np.zeros(3), side, np.inf, 0.0, budget.CAP_STEP,
@@ -51,12 +61,7 @@ def _fill_depth(a, side, pixel=PIXEL):
     peak = volume_optics.block_peak_density(v, s * VOXEL, s * VOXEL)
     depth0 = peak * np.sqrt(2.0 * np.pi) * sigma * VOXEL
     (gx, gz) = _pixels(a.shape, pixel)
-    out = np.zeros((len(gx), len(gz)))
-    for (x, _y, z), sg, d in zip(c, sigma, depth0, strict=True):
-        ix, iz = np.abs(gx - x) < 4 * sg, np.abs(gz - z) < 4 * sg
-        out[np.ix_(ix, iz)] += d * np.outer(np.exp(-((gx[ix] - x) ** 2) / (2 * sg * sg)),
-                                            np.exp(-((gz[iz] - z) ** 2) / (2 * sg * sg)))
-    return out
+    return _splat_columns(c, sigma, depth0, gx, gz)
 
 
 def test_a_thin_plume_covers_its_field_at_two_detail_levels(plume):
@@ -178,12 +183,7 @@ def _fill_depth_of(a, side, extinction, known: bool):
     sigma = s / 2.0
     depth0 = extinction * v * s * VOXEL * 2.0 / np.pi  # mass / (2 pi sigma^2), in world units
     (gx, gz) = _pixels(a.shape)
-    out = np.zeros((len(gx), len(gz)))
-    for (x, _y, z), sg, d in zip(c, sigma, depth0, strict=True):
-        ix, iz = np.abs(gx - x) < 4 * sg, np.abs(gz - z) < 4 * sg
-        out[np.ix_(ix, iz)] += d * np.outer(np.exp(-((gx[ix] - x) ** 2) / (2 * sg * sg)),
-                                            np.exp(-((gz[iz] - z) ** 2) / (2 * sg * sg)))
-    return out
+    return _splat_columns(c, sigma, depth0, gx, gz)
 
 
 @pytest.mark.parametrize("extinction", [1.0, 4.0, 16.0])
