@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels, light_gradient, shading
-from .first_pass import FirstPassResult, gradient_light, point_attributes
+from .first_pass import FirstPassResult, point_attributes
 from .lights import PointLight
 from .metaballs import Metaballs
 from .optics import peak_optical_depth
@@ -361,8 +361,8 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
 
     The light varies across each billboard (module docstring): ``gradients`` (N, 3) is each
     metaball's log-light gradient (the cloud's ``cm_light_grad``); by default
-    :func:`cloudmatrix.light_gradient.light_gradients` of ``first_pass.gradient_light(result)``
-    (``result.intensity``, with or without the multiple-scattering solve);
+    :func:`cloudmatrix.light_gradient.light_gradients` of ``result.intensity`` (with or without
+    the multiple-scattering solve);
     ``smooth_light=False`` paints each billboard with its centre's colour (a flat disc)."""
     if len(result.intensity) != len(metaballs):
         raise ValueError(
@@ -381,7 +381,7 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
         gradients = np.zeros((len(metaballs), 3))
     elif gradients is None:
         gradients = light_gradient.light_gradients(metaballs.centers, metaballs.radii,
-                                                   gradient_light(result))
+                                                   result.intensity)
     grads = _screen_gradients(metaballs, camera, bb[0], gradients)
     if kernel == "auto":
         kernel = os.environ.get("CLOUDMATRIX_KERNEL", "auto")

@@ -699,22 +699,14 @@ def _travel(light, centers) -> np.ndarray:
     return d / max(np.linalg.norm(d), 1e-12)
 
 
-def gradient_light(result: FirstPassResult) -> np.ndarray:
-    """(N, 3) the light whose log gradient shades across each billboard: the first pass's
-    light (plus the sky), with or without the multiple-scattering solve. The beam's gradient
-    scored a little better on the training clouds (worst image 0.316 against 0.361) but drew a
-    lattice of bright dots over the demo cloud's lit face (each coarse metaball's billboard lit
-    by the steep beam while its colour is mostly the smooth scattered light; docs/evaluation.md
-    item 9)."""
-    return result.intensity
-
-
 def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttributes:
     """The per-metaball arrays of a first pass for a one-direction shader: the summed light
     and, per metaball, the travel direction of the part that adds the most luminance there
     (luminance, the core's rule for ranking lights; the earlier part keeps a tie; straight
     down when there is no light), and the log-light gradient the billboard shades with
-    (:func:`cloudmatrix.light_gradient.light_gradients` of :func:`gradient_light`)."""
+    (:func:`cloudmatrix.light_gradient.light_gradients` of the light plus ambient, with or
+    without the multiple-scattering solve: the beam's gradient drew a lattice of bright dots
+    over the demo cloud's lit face; docs/evaluation.md item 9)."""
     n = len(metaballs)
     light = np.zeros((n, 3), np.float32)
     direct = np.zeros((n, 3), np.float32)
@@ -742,6 +734,6 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         tau=peak_optical_depth(metaballs.density, metaballs.radii),
         light=light, direct=direct, light_dir=light_dir,
         ambient=np.asarray(ambient, np.float32).reshape(n, 3),
-        light_grad=light_gradients(metaballs.centers, metaballs.radii, gradient_light(result)),
+        light_grad=light_gradients(metaballs.centers, metaballs.radii, result.intensity),
         beam_extra=ms_terms[0], scattered=ms_terms[1], scattered_flux=ms_terms[2],
     )

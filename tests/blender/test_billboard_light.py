@@ -28,7 +28,7 @@ def dense_cloud(ext, fresh_scene):
 
 def test_gradient_attribute_is_the_cores_fit(ext, dense_cloud):
     """cm_light_grad is written, is the core's fit of the written light plus ambient (with the
-    multiple-scattering solve too: first_pass.gradient_light)
+    multiple-scattering solve too)
     (catches a gradient of the wrong array, or one left at zeros), and points into the light:
     toward the sun the light grows."""
     _scene, cloud = dense_cloud
