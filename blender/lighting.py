@@ -159,39 +159,29 @@ def multiple_scattering_model():
     return cm.presets.PHYSICAL_FIRST_PASS.get("multiple_scattering")
 
 
+_NEUTRAL_PHASE = {"split": 0.0, "multiple": 0.0, "direct_g": 0.0, "diffuse_g": 0.0,
+                  "diffuse_gain": 0.0, "peak_g": 0.0, "sample_depth": 1.0, "phase_weight": 0.0}
+
+
 def phase_settings(props) -> dict:
     """Pass-two settings of a cloud: the phase model and what it uses (unused ones neutral, so
     a change there neither relights nor invalidates a bake). A source material's anisotropy
     sets the split model's lobes (``volume_optics.split_lobes``). The Physical model is the
     preset's: multiple scattering (``multiple`` 1, the medium's g = ``direct_g``, the
     solve's too) once the preset has it, else the split model."""
-    if props.phase_model == "SPLIT":
-        direct_g, diffuse_g = float(props.direct_g), float(props.diffuse_g)
-        opt = source_optics(props)
-        if opt is not None:
-            direct_g, diffuse_g = volume_optics.split_lobes(
-                opt.g, properties.SPLIT_DIRECT_G, properties.SPLIT_DIFFUSE_G)
-        ms = multiple_scattering_model()
-        return {
-            "split": 1.0,
-            "multiple": 0.0 if ms is None else 1.0,
-            "direct_g": direct_g,
-            "diffuse_g": diffuse_g if ms is None else 0.0,
-            "diffuse_gain": float(props.diffuse_gain) if ms is None else 0.0,
-            "peak_g": 0.0 if ms is None else float(ms.peak_g),
-            "sample_depth": float(props.sample_depth),
-            "phase_weight": 0.0,
-        }
-    return {
-        "split": 0.0,
-        "multiple": 0.0,
-        "direct_g": 0.0,
-        "diffuse_g": 0.0,
-        "diffuse_gain": 0.0,
-        "peak_g": 0.0,
-        "sample_depth": 1.0,
-        "phase_weight": float(props.phase_weight),
-    }
+    if props.phase_model != "SPLIT":
+        return {**_NEUTRAL_PHASE, "phase_weight": float(props.phase_weight)}
+    direct_g, diffuse_g = float(props.direct_g), float(props.diffuse_g)
+    opt = source_optics(props)
+    if opt is not None:
+        direct_g, diffuse_g = volume_optics.split_lobes(
+            opt.g, properties.SPLIT_DIRECT_G, properties.SPLIT_DIFFUSE_G)
+    physical = {**_NEUTRAL_PHASE, "split": 1.0, "direct_g": direct_g,
+                "sample_depth": float(props.sample_depth)}
+    ms = multiple_scattering_model()
+    if ms is None:
+        return {**physical, "diffuse_g": diffuse_g, "diffuse_gain": float(props.diffuse_gain)}
+    return {**physical, "multiple": 1.0, "peak_g": float(ms.peak_g)}
 
 
 def settings_signature(props) -> tuple:
