@@ -463,6 +463,49 @@ def lobe_radiance(mean_dir, e):
     return np.where(kappa > 1e-12, shape, 1.0)
 
 
+#: Forms of the beam's own in-scatter toward the eye: "peak" (shipped: D HG(g) + (D' - D)
+#: peak(cos)), "series" (:func:`forward_series` on the grid's optical depth; study only).
+BEAM_TERMS = ("peak", "series")
+#: Legendre orders the series sums (g^l < 1e-28 beyond: 0.85^400)
+SERIES_ORDERS = 400
+
+
+def _legendre(cos: float, orders: int) -> np.ndarray:
+    """P_l(cos), l = 0 .. orders - 1 (Bonnet's recursion)."""
+    p = np.zeros(orders)
+    p[0] = 1.0
+    if orders > 1:
+        p[1] = cos
+    for n in range(1, orders - 1):
+        p[n + 1] = ((2 * n + 1) * cos * p[n] - n * p[n - 1]) / (n + 1)
+    return p
+
+
+def forward_series(tau, cos: float, model: MultipleScattering, albedo=1.0) -> np.ndarray:
+    """The sun's beam and its forward peak scattered toward the eye (mean-1 phase, per unit
+    irradiance) at optical depth ``tau`` (N,) toward the sun: every number n of delta-M's peak
+    scatterings (Poisson, mean f albedo tau) and none of the wide ones, their directions the
+    peak's phase convolved n times, then one scattering by HG(g) toward the eye. Convolution
+    multiplies Legendre coefficients, so (HG's are g^l, the peak's (g^l - (1 - f) g'^l) / f):
+
+        sum_l (2l + 1) P_l(cos) g^l exp(-tau (1 - albedo (g^l - (1 - f) g'^l)))
+
+    (the straight-line picture of small-angle multiple scattering: no sideways spread). l = 0
+    gives D' = exp(-(1 - f albedo) tau), large l the unscattered beam's exp(-tau) HG(cos, g)."""
+    n = np.arange(SERIES_ORDERS)
+    g_l, gp_l = model.g ** n, model.g_prime ** n
+    rate = 1.0 - np.asarray(albedo, np.float64)[..., None] * (g_l - (1 - model.forward_share)
+                                                              * gp_l)
+    weight = (2 * n + 1) * _legendre(float(cos), SERIES_ORDERS) * g_l
+    return np.exp(-np.asarray(tau, np.float64)[..., None] * rate) @ weight
+
+
+def _grid_depth(scattered: ScatteredLight, metaballs: Metaballs, model) -> np.ndarray:
+    """Optical depth toward the sun at each metaball from the grid's D' = exp(-(1 - f a) tau)."""
+    reduced = 1.0 - model.forward_share * np.asarray(metaballs.albedo, np.float64)
+    return -np.log(np.maximum(scattered.beam, 1e-300)) / reduced
+
+
 def _unit_beam(part) -> np.ndarray:
     """The matrix's beam D at each metaball per unit irradiance (its mean over the channels)."""
     beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
@@ -507,12 +550,15 @@ def _eye_term(form, sc, metaballs, e, model) -> np.ndarray:
 
 
 def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | None = None,
-            eye_term: str = "lobe"):
+            eye_term: str = "lobe", beam_term: str = "peak"):
     """(N, 3) per-metaball radiance toward the unit direction ``eye_dir`` (toward the camera)
     for ``composite(..., colours=...)``: every sun part's beam and scattered light (the first
     pass must have run with ``multiple_scattering``), other parts' beam with HG(g). eye_term:
     one of EYE_TERMS (the shipped "lobe" is what ``composite(phase=MultipleScatteringPhase())``
-    renders from the per-point terms, evaluated here per light part)."""
+    renders from the per-point terms, evaluated here per light part); beam_term: one of
+    BEAM_TERMS ("series": each sun's beam by :func:`forward_series` on the grid's optical depth,
+    in place of the matrix's beam and the peak lobe; it needs that depth per point, which the
+    shader's per-point terms do not carry: docs/evaluation.md item 9)."""
     scattering = getattr(result, "scattering", None)
     if scattering is None:
         raise ValueError("multiple_scattering.colours: run first_pass(..., "
@@ -520,6 +566,9 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
     if eye_term not in EYE_TERMS:
         raise ValueError(f"multiple_scattering.colours: eye_term = {eye_term!r}, expected one "
                          f"of {EYE_TERMS}")
+    if beam_term not in BEAM_TERMS:
+        raise ValueError(f"multiple_scattering.colours: beam_term = {beam_term!r}, expected "
+                         f"one of {BEAM_TERMS}")
     model = model or MultipleScattering()
     e = np.asarray(eye_dir, np.float64)
     e = e / np.linalg.norm(e)
@@ -531,12 +580,18 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
                   else metaballs.centers - np.asarray(part.light.position, np.float64))
         travel = travel / np.linalg.norm(travel, axis=-1, keepdims=True)
         cos = travel @ e
-        out += beam * np.asarray(henyey_greenstein(cos, model.g))[..., None]
+        series = sc is not None and beam_term == "series"
+        if not series:  # the matrix's beam, its single scattering
+            out += beam * np.asarray(henyey_greenstein(cos, model.g))[..., None]
         if sc is None:
             continue
         rgb = np.asarray(part.light.rgb, np.float64)
-        scattered = (np.maximum(sc.beam - _unit_beam(part), 0.0) * peak_lobe(float(cos), model)
-                     + _eye_term(eye_term, sc, metaballs, e, model))
+        if series:  # the grid's beam with its forward peak, in place of the two beam terms
+            own = forward_series(_grid_depth(sc, metaballs, model), float(cos), model,
+                                 metaballs.albedo)
+        else:
+            own = np.maximum(sc.beam - _unit_beam(part), 0.0) * peak_lobe(float(cos), model)
+        scattered = own + _eye_term(eye_term, sc, metaballs, e, model)
         out += scattered[:, None] * rgb[None, :]
     return out * metaballs.albedo[:, None] / (4 * math.pi)
 

@@ -306,3 +306,35 @@ def test_numpy_forms_equal_the_loops():
     got = ms._gather_numpy(fields, grid.origin, grid.h, pts, np.zeros((len(pts), 3)))
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
     assert (want == 0).any(axis=1).any()  # some points fell outside the grid
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.3, 3.0, 20.0])
+def test_forward_series_keeps_the_reduced_beam_and_tends_to_single_scattering(tau):
+    """forward_series (the study's beam term): averaged over the sphere it is the light delta-M
+    keeps in the beam, D' = exp(-(1 - f a) tau) (a wrong Legendre weight, a sign in the peak's
+    coefficients or a missing albedo would change it), and at tau = 0 it is the unscattered
+    beam's HG(cos, g) (a series starting at the wrong order would double it)."""
+    model = ms.MultipleScattering()
+    albedo = 0.95
+    cos = np.linspace(-1.0, 1.0, 4001)
+    vals = np.array([ms.forward_series(np.array([tau]), c, model, albedo)[0] for c in cos])
+    mean = float(np.sum(0.5 * (vals[1:] + vals[:-1]) * np.diff(cos)) / 2.0)
+    assert mean == pytest.approx(math.exp(-(1 - model.forward_share * albedo) * tau), rel=2e-3)
+    if tau == 0.0:
+        np.testing.assert_allclose(vals, cm.optics.henyey_greenstein(cos, model.g), rtol=1e-6)
+    else:  # the peak's light spreads with depth: flatter than the beam's own lobe
+        assert vals[-1] / mean < cm.optics.henyey_greenstein(1.0, model.g)
+
+
+def test_series_beam_term_renders_and_rejects_unknown_forms(cloud):
+    """colours(beam_term="series") gives finite, nonnegative colours within 30 % of the shipped
+    beam terms' in total (a series summed without the Legendre weights 2l + 1, or on an optical
+    depth of the wrong sign, is off by orders), and an unknown form is a clear error."""
+    model = ms.MultipleScattering()
+    res = cm.first_pass(cloud, [sun(30.0)], scale=0.5, **MODEL_FIRST_PASS)
+    peak = ms.colours(cloud, res, EYE, model)
+    series = ms.colours(cloud, res, EYE, model, beam_term="series")
+    assert np.all(np.isfinite(series)) and series.min() >= 0.0
+    assert 0.7 < series.sum() / peak.sum() < 1.3
+    with pytest.raises(ValueError, match="beam_term"):
+        ms.colours(cloud, res, EYE, model, beam_term="octaves")
