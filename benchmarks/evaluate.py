@@ -571,7 +571,11 @@ def _transport_models():
         ("cloudmatrix multiple scattering", f"fast, scale {s}, 128-px set", s, ms,
          cm.MultipleScatteringPhase()) for s in (1.0, 0.5, 0.25)] + [
         ("cloudmatrix multiple scattering, beam only", "forward fraction 0, scale 0.5, 128-px set",
-         0.5, dict(beam, multiple_scattering=MultipleScattering()), cm.MultipleScatteringPhase())]
+         0.5, dict(beam, multiple_scattering=MultipleScattering()), cm.MultipleScatteringPhase()),
+        ("cloudmatrix multiple scattering as first shipped",
+         "peak weight D' - D, scale 0.5, 128-px set", 0.5,
+         dict(split, multiple_scattering=MultipleScattering(forward_weight=False)),
+         cm.MultipleScatteringPhase())]
 
 
 def transport_rows(width=128, repeats=3, log=print) -> list:

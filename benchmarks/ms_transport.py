@@ -415,9 +415,10 @@ def timing(repeats=9, mb=None, pixel_size=None) -> dict:
 
 #: the core rows: multiple_scattering.colours with each toward-eye form, and the shipped path
 #: (composite's shade with MultipleScatteringPhase, from the per-point terms, at the camera)
-#: "series+lobe", "series+march": the beam by multiple_scattering.forward_series on the grid's
-#: optical depth (beam_term="series") with that toward-eye form of the scattered light
-CORE_FORMS = multiple_scattering.EYE_TERMS + ("shipped", "series+lobe", "series+march")
+#: "B+E": beam_term B (multiple_scattering.BEAM_TERMS; "excess": the model as first shipped,
+#: "series": multiple_scattering.forward_series at every angle) with eye_term E
+CORE_FORMS = multiple_scattering.EYE_TERMS + ("shipped", "excess+lobe", "series+lobe",
+                                              "series+march")
 
 
 def core_colours(mb, res, form, model):
@@ -425,9 +426,10 @@ def core_colours(mb, res, form, model):
     if form == "shipped":
         col = cm.shade(mb, res, ev.TO_EYE, orthographic=True,  # the study camera's
                        phase=cm.MultipleScatteringPhase(model.g, model.peak_g))[:, 0] / (4 * math.pi)
-    elif form.startswith("series+"):
-        col = multiple_scattering.colours(mb, res, ev.TO_EYE, model, eye_term=form[7:],
-                                          beam_term="series")[:, 0]
+    elif "+" in form:
+        beam, eye = form.split("+")
+        col = multiple_scattering.colours(mb, res, ev.TO_EYE, model, eye_term=eye,
+                                          beam_term=beam)[:, 0]
     else:
         col = multiple_scattering.colours(mb, res, ev.TO_EYE, model, eye_term=form)[:, 0]
     return col / (mb.albedo / (4 * math.pi))

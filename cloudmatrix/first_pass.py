@@ -686,7 +686,7 @@ class PointAttributes:
     light_grad: np.ndarray  # gradient of log(light + ambient), 1 / world units (light_gradient)
     # the multiple-scattering solve's terms (first_pass(multiple_scattering=...); zeros without),
     # summed over the suns (cloudmatrix.multiple_scattering.point_terms):
-    beam_extra: np.ndarray      # max(D' - D, 0) x rgb: delta-M's beam beyond the matrix's
+    beam_extra: np.ndarray      # w x rgb: the weight of delta-M's forward peak (peak_weight)
     scattered: np.ndarray       # phi x rgb: the scattered light's fluence
     scattered_flux: np.ndarray  # its mean direction, flux / fluence (world; |.| <= 0.95)
 

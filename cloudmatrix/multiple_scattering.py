@@ -13,11 +13,15 @@ scattered light's phase cut to its P1 part: phi the fluence, F the flux), by sou
 from zero; D' is marched through the grid toward the sun. Pass two (:func:`colours`), per
 metaball toward the eye e, before albedo / 4 pi and with mean-1 phases as in the split model:
 
-    D HG(cos, g) + (D' - D) peak(cos) + 4 pi f L(e) + (1 - f) (phi + 3 g' F . e)
+    D HG(cos, g) + w peak(cos) + 4 pi f L(e) + (1 - f) (phi + 3 g' F . e)
 
 (the first term is the exact single scattering of the matrix's beam, as in Nakajima & Tanaka's
 TMS correction; ``peak`` = HG(cos, peak_g) minus the truncated lobe (1 - f) HG(cos, g'), >= 0:
 the light delta-M keeps in the beam, scattered toward the eye only near the forward direction;
+its weight w (:func:`peak_weight`) makes the two beam terms equal, in the forward direction,
+the forward series of the peak's light on the grid's optical depth (:func:`forward_series`:
+its spread grows with the number of peak scatterings), in place of the first shipped model's
+delta-M excess D' - D;
 L(e) is, as shipped, a von Mises-Fisher lobe of the fluence phi and mean direction F / phi at the
 metaball (:func:`lobe_radiance`; per-point terms a billboard shader evaluates:
 :func:`point_terms`, ``cloudmatrix.shading``'s MULTIPLE); the study's march through the grid along
@@ -30,6 +34,7 @@ same figures at 0.6x the cells and 0.8x the sweeps).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -69,13 +74,16 @@ class MultipleScattering:
     """The grid solve's settings. resolution: cells along the cloud box's longest axis;
     iterations: source iterations; g: the medium's HG asymmetry; peak_g: the lobe of the light
     delta-M keeps in the beam; pad_cells: empty cells around the cloud (the gathers near the
-    cloud's edge read real cells)."""
+    cloud's edge read real cells); forward_weight: the peak lobe's weight matched to the forward
+    series (:func:`peak_weight`; False: delta-M's excess beam D' - D, the model as first
+    shipped)."""
 
     resolution: int = 16
     iterations: int = 8
     g: float = 0.85
     peak_g: float = 0.7
     pad_cells: int = 1
+    forward_weight: bool = True
 
     @property
     def forward_share(self) -> float:
@@ -117,6 +125,7 @@ class ScatteredLight:
     beam: np.ndarray     # (N,) D' at each metaball
     fluence: np.ndarray  # (N,) phi at each metaball
     flux: np.ndarray     # (N, 3) F at each metaball
+    model: MultipleScattering = MultipleScattering()  # the settings it was solved with
 
 
 def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
@@ -402,7 +411,7 @@ def solve_light(metaballs: Metaballs, light: DirectionalLight,
                          np.zeros(grid.shape), np.zeros(grid.shape))
     at = gather([beam, *mom], grid, metaballs.centers)
     return ScatteredLight(light, grid, sig_t, albedo, sun, mom, at[:, 0], at[:, 1],
-                          np.ascontiguousarray(at[:, 2:5]))
+                          np.ascontiguousarray(at[:, 2:5]), model)
 
 
 def solve(metaballs: Metaballs, result, model: MultipleScattering) -> list:
@@ -463,9 +472,12 @@ def lobe_radiance(mean_dir, e):
     return np.where(kappa > 1e-12, shape, 1.0)
 
 
-#: Forms of the beam's own in-scatter toward the eye: "peak" (shipped: D HG(g) + (D' - D)
-#: peak(cos)), "series" (:func:`forward_series` on the grid's optical depth; study only).
-BEAM_TERMS = ("peak", "series")
+#: Forms of the beam's own in-scatter toward the eye: "peak" (shipped: D HG(g) + w peak(cos),
+#: w = :func:`peak_weight`, the forward series matched in the forward direction), "excess" (the
+#: model as first shipped: w = max(D' - D, 0), delta-M's excess beam), "series"
+#: (:func:`forward_series` on the grid's optical depth at every angle; study only: a shader has
+#: no per-point depth).
+BEAM_TERMS = ("peak", "excess", "series")
 #: Legendre orders the series sums (g^l < 1e-28 beyond: 0.85^400)
 SERIES_ORDERS = 400
 
@@ -506,6 +518,65 @@ def _grid_depth(scattered: ScatteredLight, metaballs: Metaballs, model) -> np.nd
     return -np.log(np.maximum(scattered.beam, 1e-300)) / reduced
 
 
+#: the forward series' table (:func:`forward_peak`): optical depths 0 .. TABLE_TAU in
+#: TABLE_STEPS steps, albedos 0 .. 1 in TABLE_ALBEDOS steps (linear in both; beyond TABLE_TAU the
+#: series is below 1e-6 of its value at 0)
+TABLE_TAU, TABLE_STEPS, TABLE_ALBEDOS = 64.0, 1024, 256
+
+
+@functools.lru_cache(maxsize=256)
+def _forward_row(g: float, peak_g: float, albedo_step: int) -> np.ndarray:
+    """forward_series(tau, cos = 1) on the table's depths at albedo albedo_step / TABLE_ALBEDOS."""
+    tau = np.linspace(0.0, TABLE_TAU, TABLE_STEPS + 1)
+    model = MultipleScattering(g=g, peak_g=peak_g)
+    row = forward_series(tau, 1.0, model, albedo_step / TABLE_ALBEDOS)
+    row.flags.writeable = False
+    return row
+
+
+def forward_peak(tau, albedo, model: MultipleScattering) -> np.ndarray:
+    """forward_series(tau, 1, model, albedo) per point, bilinear in a table (computed once per g
+    and albedo step; each point's exact series would cost ~400 exponentials)."""
+    tau = np.clip(np.asarray(tau, np.float64), 0.0, TABLE_TAU)
+    albedo = np.broadcast_to(np.clip(np.asarray(albedo, np.float64), 0.0, 1.0), tau.shape)
+    u = albedo * TABLE_ALBEDOS
+    lo = np.minimum(np.floor(u).astype(int), TABLE_ALBEDOS - 1)
+    frac = u - lo
+    t = tau * (TABLE_STEPS / TABLE_TAU)  # the depths are evenly spaced: no search
+    i = np.minimum(np.floor(t).astype(int), TABLE_STEPS - 1)
+    ft = t - i
+    out = np.zeros(tau.shape)
+    for step in np.unique(lo):
+        at = lo == step
+        ia, fa = i[at], ft[at]
+        rows = [_forward_row(model.g, model.peak_g, int(step) + k) for k in (0, 1)]
+        below, above = ((row[ia] + fa * (row[ia + 1] - row[ia])) for row in rows)
+        out[at] = below + frac[at] * (above - below)
+    return out
+
+
+def peak_weight(scattered: ScatteredLight, part, metaballs: Metaballs,
+                model: MultipleScattering) -> np.ndarray:
+    """(N,) the forward peak's weight w per unit irradiance (``beam_extra`` / rgb): pass two's
+    beam terms D HG(cos, g) + w peak(cos) equal the forward series on the grid's optical depth in
+    the forward direction (cos = 1), w = max(series(tau, 1) - D HG(1, g), 0) / peak(1), with D
+    the matrix's beam. One lobe at every depth (the shipped peak's, peak_g) but weighted by
+    depth: near the lit side of a rim the peak's light is as sharp as the beam's, deep inside it
+    has spread (docs/evaluation.md item 9, "Where the back-lit error comes from")."""
+    if not model.forward_weight:
+        return np.maximum(scattered.beam - _unit_beam(part), 0.0)
+    series = forward_peak(_grid_depth(scattered, metaballs, model), metaballs.albedo, model)
+    single = _unit_beam(part) * float(henyey_greenstein(1.0, model.g))
+    return np.maximum(series - single, 0.0) / float(peak_lobe(1.0, model))
+
+
+def _beam_weight(form, sc, part, metaballs, model) -> np.ndarray:
+    """The peak lobe's weight per unit irradiance of beam form ``form`` ("peak" or "excess")."""
+    if form == "excess":
+        model = dataclasses.replace(model, forward_weight=False)
+    return peak_weight(sc, part, metaballs, model)
+
+
 def _unit_beam(part) -> np.ndarray:
     """The matrix's beam D at each metaball per unit irradiance (its mean over the channels)."""
     beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
@@ -515,8 +586,9 @@ def _unit_beam(part) -> np.ndarray:
 
 def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None = None) -> tuple:
     """(beam_extra, scattered, scattered_flux), each (N, 3) float32, summed over the sun parts
-    (``cloudmatrix.PointAttributes``'s fields): max(D' - D, 0) x rgb, phi x rgb, and the mean
-    direction sum F lum(rgb) / sum phi lum(rgb) (shortened to MU_MAX; 0 where phi = 0)."""
+    (``cloudmatrix.PointAttributes``'s fields): the peak's weight (:func:`peak_weight`) x rgb,
+    phi x rgb, and the mean direction sum F lum(rgb) / sum phi lum(rgb) (shortened to MU_MAX;
+    0 where phi = 0). ``model``: the settings of the peak's weight (default: each solve's)."""
     n = len(metaballs)
     beam_extra, scattered = np.zeros((n, 3)), np.zeros((n, 3))
     flux, fluence = np.zeros((n, 3)), np.zeros(n)
@@ -526,7 +598,7 @@ def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None =
         rgb = np.asarray(part.light.rgb, np.float64)
         lum = float(luminance(rgb))
         phi, F = sc.fluence, sc.flux
-        beam_extra += np.maximum(sc.beam - _unit_beam(part), 0.0)[:, None] * rgb
+        beam_extra += peak_weight(sc, part, metaballs, model or sc.model)[:, None] * rgb
         scattered += phi[:, None] * rgb
         flux += F * lum
         fluence += phi * lum
@@ -556,9 +628,10 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
     pass must have run with ``multiple_scattering``), other parts' beam with HG(g). eye_term:
     one of EYE_TERMS (the shipped "lobe" is what ``composite(phase=MultipleScatteringPhase())``
     renders from the per-point terms, evaluated here per light part); beam_term: one of
-    BEAM_TERMS ("series": each sun's beam by :func:`forward_series` on the grid's optical depth,
-    in place of the matrix's beam and the peak lobe; it needs that depth per point, which the
-    shader's per-point terms do not carry: docs/evaluation.md item 9)."""
+    BEAM_TERMS (the shipped "peak" is what the shader renders; "series": each sun's beam by
+    :func:`forward_series` on the grid's optical depth at the eye's angle, in place of the
+    matrix's beam and the peak lobe; it needs that depth per point, which the shader's
+    per-point terms do not carry: docs/evaluation.md item 9)."""
     scattering = getattr(result, "scattering", None)
     if scattering is None:
         raise ValueError("multiple_scattering.colours: run first_pass(..., "
@@ -590,7 +663,7 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
             own = forward_series(_grid_depth(sc, metaballs, model), float(cos), model,
                                  metaballs.albedo)
         else:
-            own = np.maximum(sc.beam - _unit_beam(part), 0.0) * peak_lobe(float(cos), model)
+            own = _beam_weight(beam_term, sc, part, metaballs, model) * peak_lobe(float(cos), model)
         scattered = own + _eye_term(eye_term, sc, metaballs, e, model)
         out += scattered[:, None] * rgb[None, :]
     return out * metaballs.albedo[:, None] / (4 * math.pi)

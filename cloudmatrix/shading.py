@@ -17,7 +17,7 @@ Inputs (per metaball; a scalar may also be one float for all):
 - ``multiple``: 1 = multiple scattering (:class:`cloudmatrix.MultipleScatteringPhase`), 0 = the
   split / Rayleigh line above; ``peak_g``: the lobe of the light delta-M keeps in the beam
 - ``beam_extra`` (N, 3), ``scattered`` (N, 3), ``flux_e``, ``flux_mu``: the solve's per-point
-  terms (:class:`cloudmatrix.PointAttributes`): the beam's delta-M excess, the scattered light's
+  terms (:class:`cloudmatrix.PointAttributes`): the forward peak's weight, the scattered light's
   fluence, and its mean direction M (flux / fluence) dotted with the direction toward the eye
   (``flux_e`` = M . to_eye) and its length (``flux_mu`` = |M| <= 0.95)
 
@@ -37,7 +37,7 @@ import numpy as np
 _HG = "(1 - {g} * {g}) / (1 + {g} * {g} - 2 * {g} * cos) ** 1.5"
 
 #: the multiple-scattering model (cloudmatrix.multiple_scattering, g = g_direct): the beam with
-#: the medium's lobe, delta-M's forward peak (its excess beam, peak_lobe), and the scattered light
+#: the medium's lobe, delta-M's forward peak (peak_lobe, weighted by peak_weight), the scattered light
 #: toward the eye: f 4 pi L(e) with L a von Mises-Fisher lobe of the fluence and mean direction
 #: (kappa from |M| by Banerjee et al.'s inverse of the Langevin function), plus (1 - f) (phi +
 #: 3 g' F . e) of the truncated lobe. The small constants keep kappa -> 0 and g -> 1 finite.

@@ -4,6 +4,7 @@ The model and its figures against Mitsuba: docs/evaluation.md, "Multiple scatter
 ordinates"; each test names the bug it catches.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -338,3 +339,60 @@ def test_series_beam_term_renders_and_rejects_unknown_forms(cloud):
     assert 0.7 < series.sum() / peak.sum() < 1.3
     with pytest.raises(ValueError, match="beam_term"):
         ms.colours(cloud, res, EYE, model, beam_term="octaves")
+
+
+def test_forward_peak_table_is_the_series():
+    """forward_peak (the table the per-point weight reads) equals forward_series at cos = 1 to
+    0.1 % over depths and albedos (a coarse albedo step gave 1 % at albedo 0.99, where the
+    series is steep in the albedo)."""
+    model = ms.MultipleScattering()
+    tau = np.concatenate([np.linspace(0.0, 70.0, 701), [1e-4, 0.37, 5.5, 13.1]])
+    for albedo in (0.99, 0.9, 0.5, 1.0):
+        exact = ms.forward_series(tau, 1.0, model, albedo)
+        got = ms.forward_peak(tau, albedo, model)
+        np.testing.assert_allclose(got, exact, rtol=1e-3, atol=1e-6 * exact.max())
+
+
+def test_beam_terms_equal_the_forward_series_straight_ahead(cloud):
+    """The shipped weight of the peak lobe (beam_extra / rgb): looking straight into the sun
+    (cos = 1) the beam's two terms, D HG(1, g) + w peak(1), are the forward series on the grid's
+    optical depth wherever that exceeds the matrix's single scattering. The model as first
+    shipped (w = D' - D, delta-M's excess) was off by up to 178 % there."""
+    model = ms.MultipleScattering()
+    light = cm.DirectionalLight((0.3, -1.0, -0.2), color=(1.0, 0.8, 0.6))
+    res = cm.first_pass(cloud, [light], scale=0.5, **MODEL_FIRST_PASS)
+    pa = cm.point_attributes(res, cloud)
+    rgb = np.asarray(light.rgb)
+    w = pa.beam_extra / rgb
+    d = pa.direct / rgb
+    np.testing.assert_allclose(w, w[:, :1].repeat(3, 1), rtol=1e-5, atol=1e-7)
+    sc = res.scattering[0]
+    series = ms.forward_series(ms._grid_depth(sc, cloud, model), 1.0, model, cloud.albedo)
+    hg1 = cm.optics.henyey_greenstein(1.0, model.g)
+    beam_terms = d[:, 0] * hg1 + w[:, 0] * float(ms.peak_lobe(1.0, model))
+    np.testing.assert_allclose(beam_terms, np.maximum(series, d[:, 0] * hg1), rtol=2e-3,
+                               atol=1e-5 * series.max())
+    first = dataclasses.replace(model, forward_weight=False)  # the model as first shipped
+    res = cm.first_pass(cloud, [light], scale=0.5, **{**MODEL_FIRST_PASS,
+                                                      "multiple_scattering": first})
+    pa = cm.point_attributes(res, cloud)
+    np.testing.assert_allclose(pa.beam_extra[:, 0] / rgb[0], np.maximum(
+        res.scattering[0].beam - ms._unit_beam(res.parts[0]), 0.0), rtol=1e-5, atol=1e-7)
+
+
+def test_peak_weight_spreads_with_depth(cloud):
+    """The peak's light spreads with the number of peak scatterings, so its weight per unit of
+    delta-M's excess beam, w / (D' - D), falls from the lit side into the cloud (the first
+    shipped model held it at 1 at every depth: too dim a rim, too bright an interior when
+    back-lit)."""
+    model = ms.MultipleScattering()
+    res = cm.first_pass(cloud, [sun(0.0, 60.0)], scale=0.5, **MODEL_FIRST_PASS)
+    sc = res.scattering[0]
+    excess = np.maximum(sc.beam - ms._unit_beam(res.parts[0]), 0.0)
+    w = ms.peak_weight(sc, res.parts[0], cloud, model)
+    tau = ms._grid_depth(sc, cloud, model)
+    ok = excess > 1e-3
+    shallow, deep = ok & (tau < np.quantile(tau[ok], 0.2)), ok & (tau > np.quantile(tau[ok], 0.8))
+    ratio = w / np.maximum(excess, 1e-30)
+    assert np.median(ratio[shallow]) > 1.5 * np.median(ratio[deep])
+    assert np.median(ratio[deep]) < 1.0
