@@ -234,9 +234,11 @@ def test_back_lit_split_is_much_brighter(cloud_scene, tmp_path):
             brightness[model, side] = img[..., :3].sum()
     split = brightness["SPLIT", "back"] / brightness["SPLIT", "front"]
     rayleigh = brightness["RAYLEIGH", "back"] / brightness["RAYLEIGH", "front"]
-    # about 9 here; the core's first pass on a converged matrix gives 8.3 (at 0.8 elements per
-    # metaball radius, coarser than budget.MIN_FOOTPRINT, it let 1.4x the beam through: 12)
-    assert split > 5.0, brightness
+    # about 9 here with the split model; the core's first pass on a converged matrix gives 8.3
+    # (at 0.8 elements per metaball radius, coarser than budget.MIN_FOOTPRINT, it let 1.4x the
+    # beam through: 12). The Physical preset's multiple scattering: above 5 as first shipped,
+    # 4.7 with the forward peak weighted by depth (docs/evaluation.md item 9)
+    assert split > 4.0, brightness
     assert split > 20.0 * rayleigh, brightness  # Rayleigh: about 0.5 (the shadowed side)
 
 
