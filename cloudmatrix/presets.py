@@ -40,6 +40,7 @@ SPLIT_PHASE = SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)
 PHYSICAL_FIRST_PASS = {**SPLIT_FIRST_PASS, "multiple_scattering": MultipleScattering()}
 
 #: its pass two: the beam with the medium's lobe (g 0.85), delta-M's forward peak (peak_g 0.7,
-#: the one constant chosen on the training clouds) and the solved scattered light as a lobe of
-#: its fluence and mean direction.
+#: the one constant chosen on the training clouds; its weight per point matched to the forward
+#: series in the forward direction, multiple_scattering.peak_weight, docs/evaluation.md item 9)
+#: and the solved scattered light as a lobe of its fluence and mean direction.
 PHYSICAL_PHASE = MultipleScatteringPhase(g=0.85, peak_g=0.7)
