@@ -43,11 +43,13 @@ class ValueCache:
             if at:  # (another thread may have dropped it)
                 self._entries.append(self._entries.pop(at[0]))
 
-    def put(self, arrays, scalars, value) -> None:
+    def put(self, arrays, scalars, value) -> list:
         """Keep ``value`` under copies of ``arrays`` and ``scalars``, dropping the entry used
-        longest ago."""
+        longest ago; returns the values dropped (their memory may be reused)."""
         entry = (tuple(np.array(a, copy=True) for a in arrays), tuple(scalars), value)
+        dropped = []
         with self._lock:
             while len(self._entries) >= self.kept:
-                self._entries.pop(0)
+                dropped.append(self._entries.pop(0)[2])
             self._entries.append(entry)
+        return dropped

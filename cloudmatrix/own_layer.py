@@ -30,6 +30,7 @@ The neighbour pairs (all j within PAIR_RADII of j's radius) are found once per c
 from __future__ import annotations
 
 import math
+import sys
 import threading
 from typing import NamedTuple
 
@@ -248,7 +249,7 @@ def _pairs_compiled(loop, centers, radii):
     args = (centers[order], radii[order], ijk[order], dims, cell, _first(sorted_keys, dims),
             PAIR_RADII, TAPER)
     start = np.zeros(n + 1, np.int64)
-    arrays = _pair_arrays(int(1.1 * _LAST_DENSITY[0] * n) + 64)
+    arrays = _reused_or_new(int(1.1 * _LAST_DENSITY[0] * n) + 64)
     s = 0
     while True:
         s = loop(*args, s, start[s], start, *arrays)
@@ -259,8 +260,12 @@ def _pairs_compiled(loop, centers, radii):
         arrays = _pair_arrays(max(guess, int(1.5 * len(arrays[0]))), arrays, done)
     m = int(start[n])
     _LAST_DENSITY[0] = m / n
-    if len(arrays[0]) > 1.25 * m + 64:  # a sparser cloud than the last: do not keep the rest
-        arrays = _pair_arrays(m, arrays, m)
+    if len(arrays[0]) > 2 * m + 64:  # a sparser cloud than the last: do not keep the rest
+        # (at most twice the pairs kept: a spare from a denser frame is reused as it is, a copy
+        # into fresh arrays cost the page faults the spare saves)
+        arrays, spare = _pair_arrays(m, arrays, m), arrays
+        with _SPARE_LOCK:
+            _SPARE[:] = [spare]
     return Pairs(order, start, *(a[:m] for a in arrays))
 
 
@@ -268,6 +273,35 @@ def _pairs_compiled(loop, centers, radii):
 #: search's arrays. An animated cloud's frames have about the same density, so its searches
 #: do not grow them (growing cost the compact 24k cloud 30-60 ms: a copy and fresh pages).
 _LAST_DENSITY = [32.0]
+
+
+#: One set of pair arrays a dropped cloud left (:func:`_recycle`), for the next search: fresh
+#: memory is dear (the compact 24k cloud's 57 MB of pairs cost a cold frame 20-70 ms of page
+#: faults, the more with numpy's transparent huge pages).
+_SPARE: list = []
+_SPARE_LOCK = threading.Lock()
+
+
+def _reused_or_new(m):
+    """Arrays for at least m pairs (:func:`_pair_arrays`): the spare set where it is long
+    enough, else new ones."""
+    with _SPARE_LOCK:
+        spare = _SPARE.pop() if _SPARE else None
+    if spare is not None and len(spare[0]) >= m:
+        return spare
+    return _pair_arrays(m)
+
+
+def _recycle(dropped: list) -> None:
+    """Keep the arrays of the pairs the cache dropped as the spare set, where nothing else
+    holds them (a pass of another thread may still be reading them: then they are left to
+    the garbage collector)."""
+    while dropped:  # popped, so that its views die here unless someone else holds them
+        bases = [a if a.base is None else a.base for a in dropped.pop()[2:]]
+        # each base held by this list, the generator's name and getrefcount's argument only
+        if all(sys.getrefcount(b) == 3 for b in bases):
+            with _SPARE_LOCK:
+                _SPARE[:] = [tuple(bases)]
 
 
 def _pair_arrays(m, old=None, kept=0):
@@ -321,11 +355,13 @@ def pairs(centers, radii) -> Pairs:
     cost twice, and their two entries evicted the cache's other clouds)."""
     found = _PAIRS.get((centers, radii))
     if found is None:
+        dropped = []
         with _PAIRS_LOCK:
             found = _PAIRS.get((centers, radii))  # the other thread may have found them
             if found is None:
                 found = _searched_pairs(centers, radii)
-                _PAIRS.put((centers, radii), (), found)
+                dropped = _PAIRS.put((centers, radii), (), found)
+        _recycle(dropped)
     return found
 
 

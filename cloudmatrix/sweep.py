@@ -220,7 +220,7 @@ class FastPlan:
     def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray, codes=None):
         levels = conflict_levels(layout, layout.order)
         self.n_batches = len(levels)
-        cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = _class_tables(layout, codes)
+        cls, (off, w_fp, w_disc, n_fp, n_disc, raw_fp) = layout_tables(layout, codes)
         perm = np.concatenate(levels) if levels else np.zeros(0, np.int64)
         self.perm = perm
         self.cells = layout.shape[0] * layout.shape[1]
@@ -435,7 +435,7 @@ class LoopPlan:
     def __init__(self, layout: Layout, trans: np.ndarray, scatter: np.ndarray, loop,
                  codes=None):
         self.loop, self.n_batches = loop, len(layout.order)  # one metaball a step
-        cls, self.tables = _class_tables(layout, codes)
+        cls, self.tables = layout_tables(layout, codes)
         self.order = layout.order
         # Per-metaball data by rank (processing order), so the loop streams through it.
         self.ranked = (np.ascontiguousarray(layout.center_flat[self.order], dtype=np.int64),
@@ -532,7 +532,7 @@ def footprint_area(layout: Layout, codes: np.ndarray | None = None) -> np.ndarra
     """Each metaball's footprint area on the matrix, in elements: the sum of its elements'
     coverage (the centre element counts in full), what its write spreads its column mass over
     (``codes``: the classes to build the tables for, :func:`_class_tables`)."""
-    cls, tables = _class_tables(layout, codes)
+    cls, tables = layout_tables(layout, codes)
     return tables[5].sum(axis=1)[cls]
 
 
@@ -541,7 +541,7 @@ def footprint_overlap(layout: Layout, codes: np.ndarray | None = None) -> np.nda
     whole elements; less where the anti-aliased edge is a large part of it): the share of the
     light a same-footprint write of zero transmittance takes from the footprint's mean read
     (``codes`` as :func:`footprint_area`)."""
-    cls, tables = _class_tables(layout, codes)
+    cls, tables = layout_tables(layout, codes)
     raw = tables[5]
     return ((raw * raw).sum(axis=1) / raw.sum(axis=1))[cls]
 
@@ -550,6 +550,17 @@ def class_codes(layout: Layout) -> np.ndarray:
     """The stencil classes present in ``layout``, as sorted codes (radius key x PHASES^2 +
     sub-element phase): what :func:`_class_tables` builds tables for."""
     return np.flatnonzero(np.bincount(_codes(layout)))
+
+
+def layout_tables(layout: Layout, codes: np.ndarray | None = None):
+    """:func:`_class_tables` of ``layout``, kept on the layout (a layout is not changed once
+    made): a first pass asks for each layout's tables three times (its sweep plan, its
+    footprint area, its footprint overlap), and each time rebuilt the flat offsets."""
+    kept = layout.__dict__.setdefault("_class_tables", {})
+    key = None if codes is None else np.asarray(codes).tobytes()
+    if key not in kept:
+        kept[key] = _class_tables(layout, codes)
+    return kept[key]
 
 
 def _codes(layout: Layout) -> np.ndarray:

@@ -160,6 +160,29 @@ def test_a_turned_sun_reuses_the_class_rows_and_gets_the_same_tables():
             assert np.array_equal(got, want)
 
 
+def test_a_layouts_tables_are_kept_per_class_set():
+    """A first pass asks for a layout's stencil tables three times (its plan, its footprint
+    area, its overlap), so ``sweep.layout_tables`` keeps them on the layout, per class set: the
+    fixed sky's layouts ask with the union of their four sets, a sun's with its own. Catches a
+    memo keyed on the layout alone, which hands one set's class indices to the other (every
+    stencil wrong), and kept tables that differ from fresh ones."""
+    from cloudmatrix import layout, sweep
+
+    mb = shapes.cumulus(2000, seed=4)
+    lay, other = (layout.make_layout(mb.centers, mb.radii, cm.DirectionalLight(d), 0.05, 0.3,
+                                     0.1) for d in ((0.35, 0.25, -1.0), (-0.6, 0.3, -0.5)))
+    union = np.unique(np.concatenate([sweep.class_codes(lay), sweep.class_codes(other)]))
+    assert len(union) > len(sweep.class_codes(lay))
+    own, shared = sweep.layout_tables(lay), sweep.layout_tables(lay, union)
+    assert sweep.layout_tables(lay) is own and sweep.layout_tables(lay, union) is shared
+    assert not np.array_equal(own[0], shared[0])  # the class indices differ between the sets
+    for kept, codes in ((own, None), (shared, union)):
+        fresh = sweep._class_tables(lay, codes)
+        np.testing.assert_array_equal(kept[0], fresh[0])
+        for got, want in zip(kept[1], fresh[1], strict=True):
+            np.testing.assert_array_equal(got, want)
+
+
 def test_tiny_footprints_and_huge_scale_factor(kernel):
     mb = shapes.box(600, seed=5)
     fast, ref = both(mb, [SUN], kernel, ambient=SKY, scale=0.01)  # footprints below one element

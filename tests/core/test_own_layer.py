@@ -157,6 +157,58 @@ def test_a_dense_cloud_finds_the_same_pairs_past_the_first_guess(monkeypatch, n,
         np.testing.assert_array_equal(a, b)
 
 
+def _new_clouds(count, n=500, seed=11):
+    rng = np.random.default_rng(seed)
+    base = rng.normal(0, 0.8, (n, 3))
+    radii = rng.uniform(0.3, 0.6, n)
+    return [(base + 0.02 * rng.normal(size=base.shape), radii) for _ in range(count)]
+
+
+@needs_numba
+def test_the_next_cloud_reuses_a_dropped_clouds_pair_arrays(monkeypatch):
+    """A cold frame's search writes into the arrays of the cloud the pair cache dropped (fresh
+    memory cost the compact 24k cloud 20-70 ms of page faults a frame), and what it finds there
+    is what a search into new arrays finds (catches stale pairs left from the dropped cloud, or
+    a spare too short for the new one)."""
+    clouds = _new_clouds(own_layer._PAIRS.kept + 2)
+    monkeypatch.setattr(own_layer, "_LAST_DENSITY", [32.0])
+    own_layer._PAIRS.clear()
+    own_layer.pairs(*clouds[-1])  # the first guess from a cloud like these (an animation's)
+    own_layer._PAIRS.clear()
+    monkeypatch.setattr(own_layer, "_SPARE", [])
+    first_src = own_layer.pairs(*clouds[0]).src.ctypes.data  # where its memory is, not a ref
+    for centers, radii in clouds[1:-1]:  # the last of these drops the first cloud
+        own_layer.pairs(centers, radii)
+    assert own_layer._SPARE and own_layer._SPARE[0][0].ctypes.data == first_src
+    reused = own_layer.pairs(*clouds[-1])
+    assert reused.src.ctypes.data == first_src
+    own_layer._PAIRS.clear()
+    monkeypatch.setattr(own_layer, "_SPARE", [])
+    fresh = own_layer.pairs(*clouds[-1])
+    own_layer._PAIRS.clear()
+    for a, b in zip(reused.by_index(), fresh.by_index(), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@needs_numba
+def test_pairs_still_in_use_are_not_reused(monkeypatch):
+    """Pairs the cache drops while someone still reads them (the fixed sky's worker in a pass,
+    or a caller holding them) keep their memory: the next search must not write into them."""
+    clouds = _new_clouds(own_layer._PAIRS.kept + 2, seed=12)
+    monkeypatch.setattr(own_layer, "_LAST_DENSITY", [32.0])
+    own_layer._PAIRS.clear()
+    own_layer.pairs(*clouds[-1])  # the first guess from a cloud like these: the held arrays fit
+    own_layer._PAIRS.clear()
+    monkeypatch.setattr(own_layer, "_SPARE", [])
+    held = own_layer.pairs(*clouds[0])
+    kept = [np.array(a, copy=True) for a in held]
+    for centers, radii in clouds[1:]:
+        own_layer.pairs(centers, radii)
+    own_layer._PAIRS.clear()
+    for a, b in zip(held, kept, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("radius_elements", [0.6, 1.77, 3.1])
 def test_a_dense_write_is_shown_as_the_matrix_shows_it(radius_elements):
     """Two coaxial metaballs of the same size, sharp order, the first dense (optical depth 6 on

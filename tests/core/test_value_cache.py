@@ -54,3 +54,15 @@ def test_two_threads_asking_for_the_same_pairs_search_once(monkeypatch):
     assert len(own_layer._PAIRS) == 1
     assert found[0] is found[1]
     own_layer._PAIRS.clear()
+
+
+def test_put_returns_what_it_drops():
+    """The own layer reuses the memory of the pairs the cache drops: ``put`` must hand back
+    exactly the values it dropped, oldest first (a lost one is memory not reused; a value
+    still cached handed back would be overwritten while in use)."""
+    cache = ValueCache(kept=2)
+    assert cache.put(_key(0), (), "zero") == []
+    assert cache.put(_key(1), (), "one") == []
+    assert cache.put(_key(2), (), "two") == ["zero"]
+    assert cache.get(_key(1)) == "one"
+    assert cache.put(_key(3), (), "three") == ["two"]
