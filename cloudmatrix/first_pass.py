@@ -421,10 +421,11 @@ class _Optics:
                                   overlap=shown)
         return self._factors(layout, hidden)
 
-    def _factors(self, layout, hidden):
+    def _factors(self, layout, hidden, beam=True):
+        """(light, beam) factors for the ``hidden`` depth; the beam's None unless ``beam``."""
         missed = hidden - 0.5 * self.mean_depth(layout)  # the sample: the middle of its write
         kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
-        return np.exp(-kept * missed), np.exp(-missed)
+        return np.exp(-kept * missed), np.exp(-missed) if beam else None
 
     def both_ways(self, layout, axis, soft_depth, codes=None):
         """The light factors of a sweep along ``axis`` and of its reverse sweep, both with
@@ -434,7 +435,8 @@ class _Optics:
             return 1.0, 1.0
         hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, soft_depth,
                                     soft_depth, overlap=footprint_overlap(layout, codes))
-        return self._factors(layout, hidden)[0], self._factors(layout, back)[0]
+        return (self._factors(layout, hidden, beam=False)[0],
+                self._factors(layout, back, beam=False)[0])  # the sky has no beam
 
 
 class _SkySweep(NamedTuple):
