@@ -114,7 +114,7 @@ def _draw_all(classes):
 
 
 COMMON = {
-    "CLOUDMATRIX_PT_source": {"source", "source_kind", "radius_scale"},
+    "CLOUDMATRIX_PT_source": {"source", "source_kind", "radius_scale", "hide_source"},
     "CLOUDMATRIX_PT_shading": {"density", "color", "phase_model", "direct_g"},
     "CLOUDMATRIX_PT_advanced": {"sample_depth"},
     "CLOUDMATRIX_PT_detail": {"budget_mode", "min_pixels", "max_metaballs", "scale", "matrix_mode"},
@@ -132,7 +132,8 @@ BY_KIND = {
 def test_sub_panels_draw_each_source_kind(ext, fresh_scene, tmp_path):
     """Every sub-panel draws for each source kind with Blender's label | value split and shows the
     kind's own settings (catches a typo'd property, a panel that raises, a kind that loses its
-    settings, and the summary not saying what was detected)."""
+    settings, Hide Source back in Convert's redo panel only, an Advanced panel drawn open, the
+    grid as a text field, and the summary not saying what was detected)."""
     h.add_sun()
     vdb = h.write_vdb(tmp_path / "v.vdb")
     for src in (h.add_particles(), h.add_volume("V", vdb), h.add_metaball(), h.add_mesh_sphere()):
@@ -169,6 +170,10 @@ def test_sub_panels_draw_each_source_kind(ext, fresh_scene, tmp_path):
         side = draw_panel(_mod("panels.sidebar").CLOUDMATRIX_PT_sidebar)
         assert cloud.name in side.labels and f"Metaballs: {n}" in side.labels
         assert ("cloudmatrix.relight", None) in side.ops
+    # the split model's constants sit in Advanced, closed until opened (issue 11 item 1)
+    assert "DEFAULT_CLOSED" in _mod("panels.object_panel").CLOUDMATRIX_PT_advanced.bl_options
+    # the volume's grid is a list of the file's grids, not a text field to type a name into
+    assert bpy.types.Object.cloudmatrix.keywords["type"].bl_rna.properties["grid"].type == "ENUM"
     _activate(cloud)
     cloud.cloudmatrix.source.hide_render = True  # a still mesh: fine, but worth knowing
     summary = draw_panel(_mod("panels.object_panel").CLOUDMATRIX_PT_object).labels
