@@ -842,15 +842,18 @@ def _not_reached(figures):
     return pytest.mark.xfail(
         strict=True,
         reason=f"not reached: {figures}, the source hidden; the core compositor renders the "
-        "cloud's own attributes as far apart (-4.1 %): the first pass's light on the fitted, "
-        "denser surface metaballs at this coarse camera's matrix, not EEVEE's drawing nor "
-        "the fill's extent (docs/algorithm.md, \"The same look at any detail: what is left\")",
+        "cloud's own attributes as far apart (-6.3 %), on one matrix for both budgets too "
+        "(-6.8 to -9.0 % at pixels 0.06 to 0.015): the large, dense fitted surface metaballs' "
+        "light in pass two, "
+        "not the matrix, EEVEE's drawing nor the fill's extent (docs/algorithm.md, \"The same "
+        "look at any detail: what is left\"; tests/core/test_detail_invariance.py, "
+        "test_a_hard_surface_is_lit_alike_at_two_budgets)",
     )
 
 
 @pytest.mark.parametrize("kind", [
     "volume",
-    pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -4.9 %")),
+    pytest.param("mesh", marks=_not_reached("coverage +1.0 %, brightness -7.0 %")),
     "particles",
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
@@ -866,7 +869,9 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     rule). Now the volume's boundary moves in by its optical depth (``fill.edge_shift``) and
     the particles kept above the cap sit at their neighbours' mean (``budget.subset_centres``):
     coverage / brightness volume -1.0 / -1.3 %, particles -1.1 / +1.3 %; the mesh +1.0 / -4.9 %
-    (marked, strict, so a fix shows); total optical mass +0.0 %, +1.3 %, +0.0 %."""
+    (marked, strict, so a fix shows); total optical mass +0.0 %, +1.3 %, +0.0 %. With the
+    multiple-scattering model shipped: volume -1.0 / -1.8 %, particles -1.1 / +2.3 %, mesh
+    +1.0 / -7.0 %."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)

@@ -185,3 +185,67 @@ def test_a_dense_cluster_is_brightest_toward_the_sun(fix):
     light = res.parts[0].scalar
     top, bottom = mb.centers[:, 2] > 0, mb.centers[:, 2] < 0
     assert light[top].mean() > light[bottom].mean(), (light[top], light[bottom])
+
+
+#: the Blender budget test's scene (tests/blender/test_sources.py, its mesh case): the default
+#: camera 12 units away at 80 x 60 pixels (pixel 0.108 at the cloud), its sun and default world
+_BUDGET_CAMERA = cm.Camera((0, -12, 0), (0, 0, 0), fov_deg=39.6, width=80, height=60)
+_BUDGET_SUN = cm.DirectionalLight((-2 / 3, 1 / 3, -2 / 3), intensity=0.0796)
+_BUDGET_SKY = cm.Ambient(1.0, (0.0509,) * 3)
+#: Convert's Density for the budget test's UV sphere (no material: budget.default_density)
+SPHERE_DENSITY = 5.76
+
+
+def _fitted_sphere(count, density, radius=2.0):
+    """A sphere mesh's cloud as the mesh reader makes it with Density: the two-level occupancy
+    fill at about ``count`` metaballs, kept inside the surface (``fill.fit_to_surface``; the
+    sphere's nearest surface point is radial), each carrying ``density`` x its cell."""
+    from test_adaptive_fill import _sphere_fill
+
+    c, v, r = _sphere_fill(radius, count)
+    sigma = r / 2
+    tau = cm.budget.cell_peak_density(density * v, r, 1.0) * sigma * np.sqrt(2 * np.pi)
+    dist = np.linalg.norm(c, axis=1)
+    depth, f = cm.fill.fit_to_surface(radius - dist, sigma, tau)
+    c = c / dist[:, None] * (radius - depth)[:, None]
+    r, v = r * f, v / f**3
+    return cm.Metaballs(c, r, density=cm.budget.cell_peak_density(density * v, r, 1.0),
+                        albedo=0.99)
+
+
+def _mesh_look(mb, smooth_light=True):
+    """(coverage alpha > 0.05, mean luminance) of the shipped model's core render of ``mb`` in
+    the budget test's scene, the matrix as the add-on chooses it (budget.matrix_pixel_size)."""
+    res = cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                        pixel_size=cm.budget.matrix_pixel_size(0.108, 0.5, mb.radii),
+                        **cm.presets.PHYSICAL_FIRST_PASS)
+    img = cm.composite(mb, res, _BUDGET_CAMERA, phase=cm.presets.PHYSICAL_PHASE,
+                       smooth_light=smooth_light)
+    return float((img[..., 3] > 0.05).mean()), float(img[..., :3].mean(-1).mean())
+
+
+def _big_dense_billboards(figures):
+    return pytest.mark.xfail(strict=True, reason=(
+        f"not reached: brightness {figures} (1 000 -> 8 000): the light of large, dense "
+        "surface metaballs in pass two (their centre's light and the billboard's light ramp), "
+        "not the matrix; docs/algorithm.md, \"The same look at any detail: what is left\""))
+
+
+@pytest.mark.parametrize("density", [
+    SPHERE_DENSITY / 3,
+    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("-6.5 %")),
+    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+10.8 %")),
+])
+def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
+    """The budget test's mesh case without Blender: a sphere of radius 2 filled at 1 000 and
+    8 000 metaballs as the mesh reader fills it, lit and composited by the core with the
+    shipped model: coverage and brightness within 3 % (the Blender test's criterion; EEVEE at
+    Density 5.76: +1.0 / -7.0 %, here -0.7 / -6.5 %). Passes at a third of Convert's Density
+    (+0.0 / +0.2 %); marked at Convert's (-6.5 %) and three times it (+10.8 %), so a fix
+    tuned on the Blender test's one Density shows here. Lit on one matrix for both budgets
+    (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
+    is not the cause (docs/algorithm.md, "The same look at any detail: what is left")."""
+    (c1, b1), (c8, b8) = (_mesh_look(_fitted_sphere(n, density)) for n in (1000, 8000))
+    assert c1 > 0.2 and b1 > 1e-3  # the sphere fills a fifth of the frame and is lit
+    assert c8 == pytest.approx(c1, rel=0.03)
+    assert b8 == pytest.approx(b1, rel=0.03), (b1, b8)
