@@ -133,7 +133,8 @@ def test_sub_panels_draw_each_source_kind(ext, fresh_scene, tmp_path):
     """Every sub-panel draws for each source kind with Blender's label | value split and shows the
     kind's own settings (catches a typo'd property, a panel that raises, a kind that loses its
     settings, Hide Source back in Convert's redo panel only, an Advanced panel drawn open, the
-    grid as a text field, and the summary not saying what was detected)."""
+    grid as a text field, Detail without its counts, and the summary not saying what was
+    detected)."""
     h.add_sun()
     vdb = h.write_vdb(tmp_path / "v.vdb")
     for src in (h.add_particles(), h.add_volume("V", vdb), h.add_metaball(), h.add_mesh_sphere()):
@@ -162,6 +163,10 @@ def test_sub_panels_draw_each_source_kind(ext, fresh_scene, tmp_path):
         summary = drawn["CLOUDMATRIX_PT_object"].labels
         n = len(cloud.data.vertices)
         assert f"Metaballs: {n}" in summary
+        # Detail shows the current counts beside the budget: the metaballs and the lit matrix
+        detail = drawn["CLOUDMATRIX_PT_detail"].labels
+        assert f"Metaballs: {n}" in detail, detail
+        assert any(s.startswith("Matrix: ") and s != "Matrix: -" for s in detail), detail
         if src.name == "Emitter":  # "N of M particles": what of the source the cloud uses
             assert f"{n} of 300 particles from 'Particles'" in summary, summary
         if src.name == "V":
