@@ -446,7 +446,7 @@ def chart(rows, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 5.5), dpi=110)
+    fig, ax = plt.subplots(figsize=(11, 5.5), dpi=110)
     seen = {}
     for r in rows:
         x = r["frame_s"]
@@ -464,10 +464,9 @@ def chart(rows, path):
     ax.text(ax.get_xlim()[0] * 1.1, 0.16, "goal: 15 %", fontsize=7, color="grey")
     ax.set_ylim(bottom=0)
     ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("Speed against accuracy (3000-metaball cumulus clouds, 5 sun directions; "
+    ax.set_title("Speed against accuracy\n(3000-metaball cumulus clouds, 5 sun directions; "
                  "the 128-px set's rows: 9 suns)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight")
 
 
 # ----------------------------------------------------------------------------- issue 14's set
