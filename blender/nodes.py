@@ -63,7 +63,8 @@ from . import properties
 #: 8: multiple scattering (cm_beam_extra, cm_scattered, cm_scattered_flux; cm_multiple, cm_peak_g),
 #:    the shader reading eight RGBA packs (SHADER_PACKS); billboards trimmed to the octagon where
 #:    the optical depth is above TAU_CUTOFF (_billboard_shapes)
-VERSION = 8
+#: 9: billboards parallel to the image plane (were each facing the camera's position)
+VERSION = 9
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -174,12 +175,20 @@ def _build_group(ng, material) -> None:
     to_cam.operation = "SUBTRACT"
     _link(ng, info, "Location", to_cam, 0)
     _link(ng, pos, "Position", to_cam, 1)
+    # every billboard parallel to the image plane (its normal the camera's +Z axis), as the
+    # core's screen-space splats: no two billboards intersect, so a ray tracer's per-fragment
+    # depth order (Cycles) is the centres' order that EEVEE and cm.composite draw in (billboards
+    # each facing the camera's position crossed one another: Cycles 6 % brighter, docs/rendering.md)
+    view_axis = _new_node(n, "FunctionNodeRotateVector", -500, 0)
+    view_axis.inputs["Vector"].default_value = (0.0, 0.0, 1.0)
+    _link(ng, info, "Rotation", view_axis, "Rotation")
     align = n.new("FunctionNodeAlignRotationToVector")
     align.location = (-300, -100)
     align.axis = "Z"
-    _link(ng, to_cam, "Vector", align, "Vector")
+    _link(ng, view_axis, "Vector", align, "Vector")
 
     points = _store_packs(ng, gin, _near_fade(ng, gin, to_cam, radius))
+    points = _off_plane(ng, points, view_axis, radius)
 
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
@@ -190,6 +199,42 @@ def _build_group(ng, material) -> None:
     _link(ng, align, "Rotation", inst, "Rotation")
     _link(ng, size, "Value", inst, "Scale")
     _link(ng, inst, "Instances", gout, "Geometry")
+
+
+#: how far (in radii, at most) a billboard is moved toward the camera so that no two share a
+#: plane; far below what a render shows (a 1e-4 change of its size on screen at 100 radii away)
+OFF_PLANE = 0.01
+#: the golden ratio's fraction: index x this, mod 1, spreads neighbouring indices far apart
+_GOLDEN = 0.6180339887498949
+
+
+def _off_plane(ng, points, view_axis, radius):
+    """Move each point OFF_PLANE x cm_radius x frac(index x golden ratio) along ``view_axis``
+    (the camera's +Z): with billboards parallel to the image plane, a fill's lattice puts many
+    in one plane, and a ray tracer's next hit after one of them misses the others there (Cycles
+    drew holes: a third of the opacity lost). The instance's centre moves with it, so the
+    material's light across the billboard (about Object Info > Location) is unchanged."""
+    n = ng.nodes
+    node = functools.partial(_new_node, n)
+    index = node("GeometryNodeInputIndex", -100, -1200)
+    spread = node("ShaderNodeMath", 50, -1200, "MULTIPLY")
+    spread.inputs[1].default_value = _GOLDEN
+    _link(ng, index, "Index", spread, 0)
+    frac = node("ShaderNodeMath", 200, -1200, "FRACT")
+    _link(ng, spread, "Value", frac, 0)
+    step = node("ShaderNodeMath", 350, -1200, "MULTIPLY")
+    _link(ng, frac, "Value", step, 0)
+    _link(ng, radius, "Attribute", step, 1)
+    offset = node("ShaderNodeVectorMath", 500, -1200, "SCALE")
+    _link(ng, view_axis, "Vector", offset, 0)
+    scaled = node("ShaderNodeMath", 350, -1350, "MULTIPLY")
+    scaled.inputs[1].default_value = OFF_PLANE
+    _link(ng, step, "Value", scaled, 0)
+    _link(ng, scaled, "Value", offset, "Scale")
+    moved = node("GeometryNodeSetPosition", 650, -1200)
+    _link(ng, points, "Geometry", moved, "Geometry")
+    _link(ng, offset, "Vector", moved, "Offset")
+    return moved
 
 
 #: the billboard's shape: an octagon around the disc where its optical depth is above TAU_CUTOFF

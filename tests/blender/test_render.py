@@ -109,15 +109,39 @@ def _set_model(cloud, model):
         assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
 
 
-#: Cycles draws the billboards of the shipped multiple-scattering model 6.1 % brighter than the
-#: core (1.0613, 1.0617; the split model passed within 5 %); not traced: Cycles' Object Info
-#: Location of the instances lies ~0.05 world units from the point EEVEE and the core use. EEVEE,
-#: the add-on's renderer, matches.
-_CYCLES_CENTRE = pytest.mark.xfail(
-    strict=True, reason="Cycles 6.1 % brighter than the core with the multiple-scattering "
-    "model (docs/rendering.md, Known limits)")
+def test_billboards_are_parallel_to_the_image_plane_each_in_its_own(cloud_scene):
+    """Every billboard's normal is the camera's view axis (in world space, the cloud object
+    turned), and no two lie in one plane. Billboards that each faced the camera's position
+    crossed one another, and Cycles, which composites fragments in true depth order, drew the
+    multiple-scattering model 6.1 % brighter than the core's centre-sorted splats; parallel
+    billboards of a fill's lattice in one plane lost a third of Cycles' opacity (holes)."""
+    scene, cloud = cloud_scene
+    view_axis = np.array(scene.camera.matrix_world)[:3, 2]
+    normals, centres = _instance_axes(cloud)
+    assert len(centres) == len(cloud.data.vertices)
+    # the fill's lattice has rows of points at one depth here (the camera looks along -y)
+    assert np.diff(np.sort(h.positions(cloud)[:, 1])).min() == 0.0
+    depth = np.sort(centres @ view_axis)
+    assert np.diff(depth).min() > 1e-5 * h.attr(cloud, "cm_radius").min(), np.diff(depth).min()
+    cloud.rotation_euler = (0.3, -0.2, 0.9)  # the normals in world space, the object turned
+    bpy.context.view_layer.update()
+    normals, _ = _instance_axes(cloud)
+    np.testing.assert_allclose(normals, np.tile(view_axis, (len(normals), 1)), atol=1e-5)
 
-@pytest.mark.parametrize("model", [pytest.param("SPLIT", marks=_CYCLES_CENTRE), "RAYLEIGH"])
+
+def _instance_axes(cloud):
+    """The evaluated billboards' world normals (their +Z) and centres, (N, 3) each."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    normals, centres = [], []
+    for inst in dg.object_instances:
+        if inst.is_instance and inst.parent and inst.parent.original == cloud:
+            m = np.array(inst.matrix_world)
+            normals.append(m[:3, 2] / np.linalg.norm(m[:3, 2]))
+            centres.append(m[:3, 3])
+    return np.asarray(normals), np.asarray(centres)
+
+
+@pytest.mark.parametrize("model", ["SPLIT", "RAYLEIGH"])
 def test_cycles_matches_core_compositor(cloud_scene, tmp_path, model):
     scene, cloud = cloud_scene
     _set_model(cloud, model)
@@ -197,8 +221,7 @@ def _core_physical_image(ext, cloud, scene):
     return core.composite(mb, res, _core_camera(scene), phase=phase)
 
 
-@pytest.mark.parametrize("engine", [pytest.param("CYCLES", marks=_CYCLES_CENTRE),
-                                    "BLENDER_EEVEE"])
+@pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
 def test_split_cloud_matches_core_split_phase(ext, cloud_scene, tmp_path, engine):
     scene, cloud = cloud_scene
     props = cloud.cloudmatrix
