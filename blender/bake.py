@@ -3,7 +3,8 @@
 A file holds every per-point array that a render needs (positions and the ``nodes.POINT_*``
 attributes; the per-cloud constants are modifier inputs, set from the cloud's settings) as
 uncompressed (``COMPRESSION``) float32 channels of a ``H x W`` scanline image
-(``W = min(N, 4096)``), plus header attributes ``cloudmatrix_count`` (N),
+(``W = min(N, 4096)``; a float one channel ``name``, a vector three ``name.R/G/B``), plus header
+attributes ``cloudmatrix_count`` (N),
 ``cloudmatrix_signature`` and ``cloudmatrix_version``.
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
@@ -34,7 +35,9 @@ from .readers import is_animated
 #: 3: no per-cloud constants (cm_albedo, cm_phase, cm_split, cm_g_*, cm_diffuse_gain): 17 channels
 #: 4: cm_light_grad (the log-light gradient a billboard shades with): 20 channels
 #: 5: multiple scattering's cm_beam_extra, cm_scattered, cm_scattered_flux: 29 channels
-FORMAT_VERSION = 5
+#: 6: each vector one three-channel group (``name.R/G/B``, read back as one (N, 3) array: a
+#:    baked frame's read 2.5 ms against 6 ms at 22 000 metaballs); the same 29 channels
+FORMAT_VERSION = 6
 WIDTH = 4096
 CHANNELS = (
     [("P", i) for i in range(3)]
@@ -73,6 +76,25 @@ def frame_path(cloud, frame: int) -> str:
     return os.path.join(d, f"{_safe(cloud.name)}_{frame:05d}.exr") if d else ""
 
 
+def _layout(channels):
+    """The file's channels for ``channels`` ((name, component or None) pairs, :data:`CHANNELS`):
+    (file key, name, components) with components None for a float; a vector whose three
+    components are all listed is one three-channel group (``name.R/G/B`` in the file, read back
+    as one (H, W, 3) array), one listed alone a channel ``name.x`` (how format 5 stored all)."""
+    parts: dict[str, list] = {}
+    for name, i in channels:
+        parts.setdefault(name, []).append(i)
+    out = []
+    for name, comps in parts.items():
+        if comps == [None]:
+            out.append((name, name, None))
+        elif sorted(comps) == [0, 1, 2]:
+            out.append((name, name, (0, 1, 2)))
+        else:
+            out += [(_channel_name(name, i), name, (i,)) for i in comps]
+    return out
+
+
 def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
     import OpenEXR
 
@@ -80,12 +102,12 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
     w = max(1, min(n, WIDTH))
     h = max(1, -(-n // w))
     chans = {}
-    for name, i in CHANNELS:
+    for key, name, comps in _layout(CHANNELS):
         a = np.asarray(arrays[name], np.float32)
-        col = a if i is None else a.reshape(n, 3)[:, i]
-        img = np.zeros(w * h, np.float32)
-        img[:n] = col.ravel()
-        chans[_channel_name(name, i)] = img.reshape(h, w)
+        cols = a.reshape(n, 1) if comps is None else a.reshape(n, 3)[:, comps]
+        img = np.zeros((w * h, cols.shape[1]), np.float32)
+        img[:n] = cols
+        chans[key] = img.reshape(h, w, 3) if cols.shape[1] == 3 else img.reshape(h, w)
     header = {
         "compression": getattr(OpenEXR, COMPRESSION),
         "type": OpenEXR.scanlineimage,
@@ -123,14 +145,9 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         n = int(hdr["cloudmatrix_count"])
         ch = f.channels()
         out = {}
-        for name, i in CHANNELS:
-            col = np.asarray(ch[_channel_name(name, i)].pixels, np.float32).ravel()[:n]
-            if i is None:
-                out[name] = col
-            else:  # one (n, 3) array per vector (a setdefault built a fresh one per channel)
-                if i == 0:
-                    out[name] = np.empty((n, 3), np.float32)
-                out[name][:, i] = col
+        for key, name, comps in _layout(CHANNELS):  # views of what the file read, no copies
+            pixels = np.asarray(ch[key].pixels, np.float32)
+            out[name] = pixels.reshape(-1, 3)[:n] if comps == (0, 1, 2) else pixels.ravel()[:n]
     except (OSError, KeyError, RuntimeError, ValueError) as e:
         print(f"CloudMatrix: cannot read cache {path}: {e}")
         return None
