@@ -147,12 +147,20 @@ def add_sun(scene, azimuth_deg, elevation_deg, energy=1.0, color=(1.0, 1.0, 1.0)
     return ob
 
 
+#: the world's light probe resolution (EEVEE's smallest): nothing in the samples is lit by it
+WORLD_PROBE = "128"
+
+
 def set_sky(scene, zenith, horizon, ambient=None, ambient_strength=1.0):
     """World: a vertical gradient from ``horizon`` to ``zenith`` (linear RGB). The clouds' ambient
     term is set explicitly (CUSTOM) to ``ambient`` (default: the mean of the two colours), because
     a node-driven world colour cannot be read back as one colour."""
     world = bpy.data.worlds.new(f"{scene.name} Sky")
     scene.world = world
+    # EEVEE extracts the world's light probe again at every render (at the default 1024, 3 of
+    # the demo frame's 20 CPU seconds); the billboards are emission only and the sky behind them
+    # is drawn from this shader, so the smallest probe renders the same image (docs/lookdev.md)
+    world.probe_resolution = WORLD_PROBE
     nt = world.node_tree
     nt.nodes.clear()
     coord = nt.nodes.new("ShaderNodeTexCoord")

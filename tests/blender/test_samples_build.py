@@ -77,3 +77,28 @@ def test_sample_builds_saves_and_reopens(ext, name, tmp_path):
     for ob in scene.objects:  # the field-built clouds' VDBs too (a farm node finds them)
         if ob.type == "VOLUME":
             assert ob.data.filepath.startswith("//"), (ob.name, ob.data.filepath)
+
+
+def test_sample_world_probe_lights_nothing(ext, tmp_path):
+    """The samples give the world EEVEE's smallest light probe (``_common.WORLD_PROBE``), which EEVEE
+    extracts again at every render (3 of the demo frame's 20 CPU seconds at the default 1024):
+    the demo frame renders the same at 1024. Catches the saving changing the image: anything in
+    a sample lit by the world (a material with a BSDF, the billboard shader reading world light)
+    renders differently at the two probe sizes."""
+    from sample_scenes import _common as common
+    from sample_scenes import animation
+
+    bpy.ops.wm.open_mainfile(filepath=str(animation.build(tmp_path, quick=True)))
+    scene = bpy.context.scene
+    assert scene.world.probe_resolution == common.WORLD_PROBE
+    scene.frame_set(scene.frame_start)
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(96, 54))
+    scene.render.film_transparent = False  # the sky in the frame too
+    small = h.render_still(scene, tmp_path / "small.exr")
+    scene.world.probe_resolution = "1024"
+    large = h.render_still(scene, tmp_path / "large.exr")
+    cloud = bpy.data.objects["Drifting Cumulus Cloud"]
+    cloud.hide_render = True
+    sky = h.render_still(scene, tmp_path / "sky.exr")
+    assert np.abs(small - sky).max() > 0.1  # the cloud is in the frame
+    assert np.abs(small - large).max() < 1e-6
