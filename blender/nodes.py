@@ -131,6 +131,14 @@ def _new_node(nodes, kind, x, y, op=None):
     return m
 
 
+def _named_attribute(nodes, name, data_type, x, y):
+    """(node, output) of a geometry Named Attribute input reading ``name`` as ``data_type``."""
+    a = _new_node(nodes, "GeometryNodeInputNamedAttribute", x, y)
+    a.data_type = data_type
+    a.inputs["Name"].default_value = name
+    return a, "Attribute"
+
+
 def _link(tree, a, out, b, inp):
     tree.links.new(a.outputs[out], b.inputs[inp])
 
@@ -152,10 +160,7 @@ def _build_group(ng, material) -> None:
 
     shapes = _billboard_shapes(ng, material)
 
-    radius = n.new("GeometryNodeInputNamedAttribute")
-    radius.location = (-700, -300)
-    radius.data_type = "FLOAT"
-    radius.inputs["Name"].default_value = "cm_radius"
+    radius, _out = _named_attribute(n, "cm_radius", "FLOAT", -700, -300)
     size = n.new("ShaderNodeMath")
     size.location = (-500, -300)
     size.operation = "MULTIPLY"
@@ -322,24 +327,19 @@ def _shape_index(ng):
     n = ng.nodes
 
     def math_node(op, x, b=None):
-        m = n.new("ShaderNodeMath")
-        m.operation = op
-        m.location = (x, -1000)
+        m = _new_node(n, "ShaderNodeMath", x, -1000, op)
         if b is not None:
             m.inputs[1].default_value = b
         return m
 
-    tau = n.new("GeometryNodeInputNamedAttribute")
-    tau.location = (-900, -1000)
-    tau.data_type = "FLOAT"
-    tau.inputs["Name"].default_value = "cm_tau"
+    tau = _named_attribute(n, "cm_tau", "FLOAT", -900, -1000)
     steps = [math_node("DIVIDE", -700, TAU_CUTOFF), math_node("MAXIMUM", -550, 1.0),
              math_node("LOGARITHM", -400, math.e), math_node("MULTIPLY", -250, 2.0),
              math_node("SQRT", -100),
              # the disc's radius over the quad's half side, in levels, rounded up
              math_node("MULTIPLY", 50, SHAPE_LEVELS * SHAPE_MARGIN / QUAD_SIZE),
              math_node("CEIL", 200), math_node("MINIMUM", 350, SHAPE_LEVELS + 1.0)]
-    _link(ng, tau, "Attribute", steps[0], 0)
+    _link(ng, *tau, steps[0], 0)
     for a, b in itertools.pairwise(steps):
         _link(ng, a, "Value", b, 0)
     to_int = n.new("FunctionNodeFloatToInt")
@@ -356,13 +356,6 @@ def _store_packs(ng, gin, points):
     n = ng.nodes
     inputs = {name: label for name, label, _default in CLOUD_CONSTANTS}
 
-    def named(name, data_type, x, y):
-        a = n.new("GeometryNodeInputNamedAttribute")
-        a.location = (x, y)
-        a.data_type = data_type
-        a.inputs["Name"].default_value = name
-        return a, "Attribute"
-
     def scalar(name, x, y):
         if name == MODEL_CODE:  # split + 2 multiple
             code = n.new("ShaderNodeMath")
@@ -374,13 +367,13 @@ def _store_packs(ng, gin, points):
             return code, "Value"
         if name in inputs:
             return gin, inputs[name]
-        return named(name, "FLOAT", x, y)
+        return _named_attribute(n, name, "FLOAT", x, y)
 
     for i, (packed, (vector, alpha)) in enumerate(SHADER_PACKS.items()):
         x, y = -500 + 250 * i, 800
         sep = n.new("ShaderNodeSeparateXYZ")
         sep.location = (x, y + 150)
-        _link(ng, *named(vector, "FLOAT_VECTOR", x - 150, y + 150), sep, 0)
+        _link(ng, *_named_attribute(n, vector, "FLOAT_VECTOR", x - 150, y + 150), sep, 0)
         comb = n.new("FunctionNodeCombineColor")
         comb.location = (x + 100, y)
         for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
@@ -418,14 +411,9 @@ def _near_fade(ng, geometry, to_cam, radius):
     ramp.clamp = True
     ramp.inputs["From Min"].default_value, ramp.inputs["From Max"].default_value = NEAR_FADE
     _link(ng, ratio, "Value", ramp, "Value")
-    tau = n.new("GeometryNodeInputNamedAttribute")
-    tau.location = (-100, -550)
-    tau.data_type = "FLOAT"
-    tau.inputs["Name"].default_value = "cm_tau"
-    faded = n.new("ShaderNodeMath")
-    faded.location = (100, -600)
-    faded.operation = "MULTIPLY"
-    _link(ng, tau, "Attribute", faded, 0)
+    tau = _named_attribute(n, "cm_tau", "FLOAT", -100, -550)
+    faded = _new_node(n, "ShaderNodeMath", 100, -600, "MULTIPLY")
+    _link(ng, *tau, faded, 0)
     _link(ng, ramp, "Result", faded, 1)
     store = n.new("GeometryNodeStoreNamedAttribute")
     store.location = (300, -600)
