@@ -9,17 +9,18 @@
   ``depsgraph.update()`` or ``view_layer.update()``.
 - ``depsgraph_update_post`` (viewport only; never while rendering): when a light, the world or a
   cloud's source changed, a relight is *scheduled* on a timer (:func:`live_delay`): a relight that
-  takes no longer than ``throttle_ms`` runs on every such update (dragging the sun relights at
-  every step); a slower one waits until ``throttle_ms`` after the previous one ended, so the
+  takes no longer than Live Throttle (``live_throttle``, seconds) runs on every such update (dragging the sun relights at
+  every step); a slower one waits until the throttle after the previous one ended, so the
   viewport keeps drawing between slow relights. The timer runs outside depsgraph evaluation, so
   writing attributes there is safe.
 - ``render_init``: prints warnings a render should not start silently with (no light counts;
   in ``-b`` an unbaked particle simulation, naming the system).
 - a source hidden by a cloud that was since deleted gets its visibility back (on the next
   viewport update, through a timer; and on load: ``source_visibility.restore_unclaimed``).
-- ``load_post``: upgrades old node groups/materials, sets every cloud's modifier constants from
-  its settings (a file from before they were modifier inputs), forgets cached state; ``undo_post`` /
-  ``redo_post`` forget cached state.
+- ``load_post``: moves an old file's Live Throttle from milliseconds into seconds
+  (``properties.upgrade_throttle``), upgrades old node groups/materials, sets every cloud's
+  modifier constants from its settings (a file from before they were modifier inputs), forgets
+  cached state; ``undo_post`` / ``redo_post`` forget cached state.
 """
 
 from __future__ import annotations
@@ -140,7 +141,7 @@ def _timer():
     if _rendering():
         return 0.25  # try again after the render
     scene = bpy.context.scene
-    throttle = (scene.cloudmatrix.throttle_ms / 1000.0) if scene else 0.1
+    throttle = scene.cloudmatrix.live_throttle if scene else 0.1
     left = live_delay(time.perf_counter(), throttle, _last_end, _last_cost)
     if left > 0:
         return left
@@ -206,6 +207,8 @@ def on_load_post(*_args):
     lighting.STATS.clear()
     sources.clear_caches()
     _reported.clear()
+    for scene in bpy.data.scenes:
+        properties.upgrade_throttle(scene)
     nodes.upgrade_all()
     lighting.sync_constants()
     bake.refresh_source_fingerprints()

@@ -474,15 +474,33 @@ class CloudMatrixSceneProperties(bpy.types.PropertyGroup):
         soft_max=10.0,
         update=_changed,
     )
-    throttle_ms: IntProperty(
+    live_throttle: FloatProperty(
         name="Live Throttle",
-        description="Live relights slower than this many milliseconds wait this long after the "
-        "previous one while a light moves; faster ones run at every move",
-        default=100,
-        min=0,
-        max=5000,
+        description="Live relights slower than this wait this long after the previous one "
+        "while a light moves; faster ones run at every move",
+        subtype="TIME_ABSOLUTE",
+        unit="TIME_ABSOLUTE",
+        default=0.1,
+        min=0.0,
+        max=5.0,
+        step=1,
+        precision=3,
     )
+    # the throttle in milliseconds as files saved before Live Throttle had a unit stored it;
+    # read once on load (upgrade_throttle), never drawn
+    throttle_ms: IntProperty(default=100, min=0, max=5000, options={"HIDDEN"})
 
+
+def upgrade_throttle(scene) -> bool:
+    """Move a file's old ``throttle_ms`` (saved before Live Throttle had a time unit) into
+    ``live_throttle`` (seconds) and unset it; True when there was one. Run on load."""
+    sp = scene.cloudmatrix
+    if scene.library is not None or not sp.is_property_set("throttle_ms"):
+        return False
+    if not sp.is_property_set("live_throttle"):
+        sp.live_throttle = sp.throttle_ms / 1000.0
+    sp.property_unset("throttle_ms")
+    return True
 
 CLASSES = (CloudMatrixObjectProperties, CloudMatrixSceneProperties)
 

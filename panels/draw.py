@@ -319,7 +319,7 @@ def draw_lighting(layout, cloud, scene) -> None:
     col.prop(cloud.cloudmatrix, "live")
     sub = col.column()
     sub.active = cloud.cloudmatrix.live
-    sub.prop(scene.cloudmatrix, "throttle_ms")
+    sub.prop(scene.cloudmatrix, "live_throttle")
 
 
 def draw_bake(layout, cloud, scene) -> None:

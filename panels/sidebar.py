@@ -80,7 +80,7 @@ class CLOUDMATRIX_PT_sidebar_lights(bpy.types.Panel):
         draw.draw_light_list(self.layout, context.scene)
         draw.draw_sky(self.layout, context.scene)
         col = draw.split_layout(self.layout)
-        col.prop(context.scene.cloudmatrix, "throttle_ms")
+        col.prop(context.scene.cloudmatrix, "live_throttle")
 
 
 CLASSES = (CLOUDMATRIX_PT_sidebar, CLOUDMATRIX_PT_sidebar_lights)

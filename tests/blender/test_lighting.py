@@ -79,13 +79,13 @@ def test_live_relight_when_sun_moves_and_skip_otherwise(ext, ball):
 
 def test_dragging_the_sun_relights_on_every_update(ext, ball, monkeypatch):
     """While the sun is dragged, a cloud whose relight fits inside the throttle relights at every
-    depsgraph update (the old throttle skipped every update within throttle_ms of the last
+    depsgraph update (the old throttle skipped every update within the throttle of the last
     relight, however fast it was). The timer Blender runs is called directly: timers do not run
     in the bpy module."""
     cloud, sun = ball
     handlers = ext.blender.handlers
     scene = bpy.context.scene
-    scene.cloudmatrix.throttle_ms = 5000  # far longer than this small cloud's relight
+    scene.cloudmatrix.live_throttle = 5.0  # seconds, far longer than this small cloud's relight
     seen = []
     for step in range(4):  # one drag step each: sun turned, depsgraph updated, timer fired
         sun.rotation_euler = h.sun_from((math.cos(step), math.sin(step), 0.3))

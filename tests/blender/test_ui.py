@@ -118,7 +118,8 @@ COMMON = {
     "CLOUDMATRIX_PT_shading": {"density", "color", "phase_model", "direct_g"},
     "CLOUDMATRIX_PT_advanced": {"sample_depth"},
     "CLOUDMATRIX_PT_detail": {"budget_mode", "min_pixels", "max_metaballs", "scale", "matrix_mode"},
-    "CLOUDMATRIX_PT_lighting": {"use_light", "ambient_mode", "ambient_strength", "live"},
+    "CLOUDMATRIX_PT_lighting": {"use_light", "ambient_mode", "ambient_strength", "live",
+                                "live_throttle"},
     "CLOUDMATRIX_PT_object_bake": {"cache_dir", "use_scene_range", "bake_start", "bake_end"},
 }
 BY_KIND = {
@@ -370,6 +371,25 @@ def test_names_and_tooltips_follow_the_hig(ext):
     assert bpy.ops.cloudmatrix.clear_bake.get_rna_type().name == "Delete Bake"
 
 
+def test_live_throttle_shows_a_time_unit(ext, fresh_scene):
+    """Live Throttle is a time in seconds shown with Blender's time unit (its field reads
+    "100 ms", not a bare 100), drawn in the sidebar's lights panel and the cloud's Lighting
+    panel; the old millisecond setting is hidden."""
+    rna = bpy.types.Scene.cloudmatrix.keywords["type"].bl_rna.properties
+    throttle = rna["live_throttle"]
+    assert (throttle.subtype, throttle.unit) == ("TIME_ABSOLUTE", "TIME_ABSOLUTE")
+    assert rna["throttle_ms"].is_hidden
+    sp = fresh_scene.cloudmatrix
+    assert sp.live_throttle == pytest.approx(0.1)
+    units = fresh_scene.unit_settings
+    shown = bpy.utils.units.to_string(units.system, throttle.unit, sp.live_throttle)
+    assert shown == "100 ms", shown
+    sp.live_throttle = 0.25
+    assert bpy.utils.units.to_string(units.system, throttle.unit, sp.live_throttle) == "250 ms"
+    sidebar = _mod("panels.sidebar").CLOUDMATRIX_PT_sidebar_lights
+    assert "live_throttle" in draw_panel(sidebar).props
+
+
 # ----------------------------------------------------------------------------- bake
 
 
@@ -537,7 +557,11 @@ def test_old_file_opens_with_its_settings(ext, tmp_path):
     for key, value in recipe["OLD_CLOUD_SETTINGS"].items():
         got = getattr(props, key)
         assert got == pytest.approx(value) if isinstance(value, float) else got == value, key
-    for key, value in recipe["OLD_SCENE_SETTINGS"].items():
+    old_scene = dict(recipe["OLD_SCENE_SETTINGS"])
+    # the throttle was milliseconds (throttle_ms) and is seconds now (live_throttle): moved on load
+    assert scene.cloudmatrix.live_throttle == pytest.approx(old_scene.pop("throttle_ms") / 1000)
+    assert not scene.cloudmatrix.is_property_set("throttle_ms")
+    for key, value in old_scene.items():
         got = getattr(scene.cloudmatrix, key)
         assert got == pytest.approx(value) if isinstance(value, float) else got == value, key
     assert bpy.data.objects["Sun"].cloudmatrix.use_light == recipe["OLD_SUN_USE_LIGHT"]
