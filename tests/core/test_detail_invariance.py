@@ -226,22 +226,23 @@ def _mesh_look(mb, smooth_light=True):
 
 def _big_dense_billboards(figures):
     return pytest.mark.xfail(strict=True, reason=(
-        f"not reached: brightness {figures} (1 000 -> 8 000): the light of large, dense "
-        "surface metaballs in pass two (their centre's light and the billboard's light ramp), "
-        "not the matrix; docs/algorithm.md, \"The same look at any detail: what is left\""))
+        f"not reached: brightness {figures} (1 000 -> 8 000): the billboard's light ramp "
+        "(fitted to the first pass's light, not to the solved scattered light pass two shows) "
+        "and the fit's inward move of the coarse surface mass; docs/algorithm.md, \"The same "
+        "look at any detail: what is left\", benchmarks/mesh_budget.py"))
 
 
 @pytest.mark.parametrize("density", [
     SPHERE_DENSITY / 3,
-    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("-6.5 %")),
-    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+10.8 %")),
+    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("-6.0 %")),
+    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+10.6 %")),
 ])
 def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     """The budget test's mesh case without Blender: a sphere of radius 2 filled at 1 000 and
     8 000 metaballs as the mesh reader fills it, lit and composited by the core with the
     shipped model: coverage and brightness within 3 % (the Blender test's criterion; EEVEE at
-    Density 5.76: +1.0 / -7.0 %, here -0.7 / -6.5 %). Passes at a third of Convert's Density
-    (+0.0 / +0.2 %); marked at Convert's (-6.5 %) and three times it (+10.8 %), so a fix
+    Density 5.76: +1.0 / -7.0 %, here -0.7 / -6.0 %). Passes at a third of Convert's Density
+    (+0.0 / +1.1 %); marked at Convert's (-6.0 %) and three times it (+10.6 %), so a fix
     tuned on the Blender test's one Density shows here. Lit on one matrix for both budgets
     (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
     is not the cause (docs/algorithm.md, "The same look at any detail: what is left")."""
@@ -249,3 +250,26 @@ def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     assert c1 > 0.2 and b1 > 1e-3  # the sphere fills a fifth of the frame and is lit
     assert c8 == pytest.approx(c1, rel=0.03)
     assert b8 == pytest.approx(b1, rel=0.03), (b1, b8)
+
+
+@pytest.mark.parametrize("count", [
+    8000,
+    pytest.param(1000, marks=pytest.mark.xfail(strict=True, reason=(
+        "not reached: the fit moves the coarse surface metaballs inward (mass moment -8.6 % at "
+        "Density 5.76, -12.0 % at 17.28); docs/algorithm.md, \"The same look at any detail: "
+        "what is left\""))),
+])
+@pytest.mark.parametrize("density", [SPHERE_DENSITY, 3 * SPHERE_DENSITY])
+def test_a_fitted_sphere_keeps_its_mass_where_the_ball_has_it(count, density):
+    """The budget test's sphere as the mesh reader fills and fits it: the mass-weighted mean of
+    |x|^2 over its Gaussians (|c|^2 + 3 sigma^2) is the uniform ball's 3/5 R^2 = 2.4 within 3 %.
+    The solved scattered light (81-86 % of the test's brightness) is the light of the medium
+    the metaballs make, so a fill that moves mass inward darkens its surface at any pass two:
+    the fluence marched through each fill's own field (no billboards) is 8.5 / 13.5 % below
+    the 32 000 fill's at 1 000 metaballs (benchmarks/mesh_budget.py). Now 2.371 / 2.348 at
+    8 000 (passes), 2.191 / 2.105 at 1 000 (marked): fit_to_surface moves a coarse surface
+    metaball inward until its visible reach ends at the surface, by up to its reach."""
+    mb = _fitted_sphere(count, density)
+    mass = cm.multiple_scattering.gaussian_mass(mb)
+    moment = np.einsum("ij,ij->i", mb.centers, mb.centers) + 3 * mb.sigma**2
+    assert np.sum(mass * moment) / mass.sum() == pytest.approx(0.6 * 2.0**2, rel=0.03)

@@ -1,0 +1,207 @@
+"""Why the budget test's sphere mesh renders apart at 1 000 and 8 000 metaballs: prints figures.
+
+    .venv/bin/python benchmarks/mesh_budget.py [--counts 1000 8000 32000] [--densities 5.76 17.28]
+
+The scene is the core reproduction of tests/blender/test_sources.py's mesh case
+(tests/core/test_detail_invariance.py: ``_fitted_sphere``, ``_mesh_look``; the sphere filled and
+fitted as the mesh reader does, the shipped model, the test's camera, sun and sky). Four tables:
+
+- brightness (the test's mean luminance) at each count: the shipped billboard ramp (its log-light
+  gradient fitted to the first pass's ``intensity``), flat billboards (each its centre's colour),
+  and the ramp fitted to the light pass two shows (beam + its forward peak + the solved scattered
+  light + sky, ``point_attributes``' terms);
+- the shipped model's brightness split by term (the others zeroed), first count to second;
+- the solved scattered light alone (its fluence, no phase) rendered two ways: an exact march of
+  each fill's own Gaussian field with the fluence trilinear from its own solve (no billboards),
+  and billboards painted with the fluence at their centres (flat, and with the shipped ramp);
+- where the mass is: the mass-weighted mean of |x|^2 over the Gaussians (|c|^2 + 3 sigma^2),
+  against the uniform ball's 3/5 R^2 = 2.4.
+
+Needs numba (the march). Figures in docs/algorithm.md, "The same look at any detail: what is left".
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests" / "core")]
+import numba  # noqa: E402
+from test_detail_invariance import (  # noqa: E402
+    _BUDGET_CAMERA,
+    _BUDGET_SKY,
+    _BUDGET_SUN,
+    _fitted_sphere,
+)
+
+import cloudmatrix as cm  # noqa: E402
+from cloudmatrix import light_gradient  # noqa: E402
+from cloudmatrix import multiple_scattering as ms  # noqa: E402
+
+#: the exact march's voxels (world units) over [-EXTENT, EXTENT]^3, and its step
+VOXEL, EXTENT = 0.025, 2.5
+STEP = 0.2 * VOXEL
+
+
+def lit(mb):
+    return cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                         pixel_size=cm.budget.matrix_pixel_size(0.108, 0.5, mb.radii),
+                         **cm.presets.PHYSICAL_FIRST_PASS)
+
+
+def brightness(mb, res, gradients=None, colours=None, flat=False):
+    img = cm.composite(mb, res, _BUDGET_CAMERA, phase=cm.presets.PHYSICAL_PHASE,
+                       gradients=gradients, colours=colours, smooth_light=not flat)
+    return float(img[..., :3].mean(-1).mean())
+
+
+def shown_light_gradients(mb, res):
+    """The log-light gradient of the light pass two shows (its per-point terms)."""
+    pa = cm.point_attributes(res, mb)
+    shown = pa.direct + pa.beam_extra + pa.scattered + pa.ambient
+    return light_gradient.light_gradients(mb.centers, mb.radii, shown)
+
+
+def by_term(mb, res):
+    """The shipped model's brightness with one term kept, the others zeroed."""
+    pa = cm.point_attributes(res, mb)
+    zero = np.zeros_like(pa.light)
+    out = {}
+    for term in ("direct", "beam_extra", "scattered", "ambient"):
+        kept = dataclasses.replace(pa, **{t: zero for t in ("direct", "beam_extra", "scattered",
+                                                             "ambient") if t != term})
+        out[term] = _composite_terms(mb, res, kept)
+    return out
+
+
+def _composite_terms(mb, res, pa):
+    comp = sys.modules["cloudmatrix.composite"]  # the package's composite is the function
+    to_eye = _BUDGET_CAMERA.position - mb.centers
+    to_eye /= np.linalg.norm(to_eye, axis=1, keepdims=True)
+    flux = pa.scattered_flux.astype(np.float64)
+    values = {**comp._part_values(cm.presets.PHYSICAL_PHASE, 0.0),
+              "cos": np.einsum("ij,ij->i", pa.light_dir.astype(np.float64), to_eye),
+              "light": pa.light, "direct": pa.direct, "beam_extra": pa.beam_extra,
+              "scattered": pa.scattered, "flux_e": np.einsum("ij,ij->i", flux, to_eye),
+              "flux_mu": np.linalg.norm(flux, axis=1)}
+    colours = cm.shading.finish(cm.shading.phase_lit(values), pa.ambient, mb.albedo)
+    return brightness(mb, res, colours=colours)
+
+
+@numba.njit
+def _splat(c, sig, peak, out, lo, h):
+    n = out.shape[0]
+    for i in range(c.shape[0]):
+        reach = 3.5 * sig[i]
+        x0, x1 = max(int((c[i, 0] - reach - lo) / h), 0), min(int((c[i, 0] + reach - lo) / h) + 1, n)
+        y0, y1 = max(int((c[i, 1] - reach - lo) / h), 0), min(int((c[i, 1] + reach - lo) / h) + 1, n)
+        z0, z1 = max(int((c[i, 2] - reach - lo) / h), 0), min(int((c[i, 2] + reach - lo) / h) + 1, n)
+        inv = 1.0 / (2.0 * sig[i] * sig[i])
+        for x in range(x0, x1):
+            dx = lo + (x + 0.5) * h - c[i, 0]
+            for y in range(y0, y1):
+                dy = lo + (y + 0.5) * h - c[i, 1]
+                for z in range(z0, z1):
+                    dz = lo + (z + 0.5) * h - c[i, 2]
+                    out[x, y, z] += peak[i] * math.exp(-(dx * dx + dy * dy + dz * dz) * inv)
+
+
+@numba.njit
+def _march(sig, emit, lo, h, origin, dirs, t0, t1, dt, out):
+    n = sig.shape[0]
+    for p in range(dirs.shape[0]):
+        trans, total, t = 1.0, 0.0, t0
+        while t < t1:
+            x = int((origin[0] + t * dirs[p, 0] - lo) / h)
+            y = int((origin[1] + t * dirs[p, 1] - lo) / h)
+            z = int((origin[2] + t * dirs[p, 2] - lo) / h)
+            if 0 <= x < n and 0 <= y < n and 0 <= z < n and sig[x, y, z] > 0:
+                step = math.exp(-sig[x, y, z] * dt)
+                total += emit[x, y, z] * trans * (1.0 - step)
+                trans *= step
+            t += dt
+        out[p] = total
+
+
+def _rays(cam):
+    ys, xs = np.mgrid[0:cam.height, 0:cam.width] + 0.5
+    focal = 0.5 * max(cam.width, cam.height) / np.tan(np.radians(cam.fov_deg) / 2)
+    d = (cam.forward * focal + (xs - 0.5 * cam.width)[..., None] * cam.right
+         - (ys - 0.5 * cam.height)[..., None] * cam.true_up).reshape(-1, 3)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def exact_fluence_image(mb, solved) -> float:
+    """Mean over the frame of the fluence marched through the fill's own Gaussian field."""
+    n = int(round(2 * EXTENT / VOXEL))
+    sig = np.zeros((n, n, n))
+    _splat(mb.centers, mb.sigma, np.asarray(mb.density, np.float64), sig, -EXTENT, VOXEL)
+    ax = -EXTENT + (np.arange(n) + 0.5) * VOXEL
+    vox = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    emit = ms.gather([solved.moments[0]], solved.grid, vox)[:, 0].reshape(n, n, n)
+    out = np.zeros(_BUDGET_CAMERA.width * _BUDGET_CAMERA.height)
+    dist = float(np.linalg.norm(_BUDGET_CAMERA.position))
+    _march(sig, emit, -EXTENT, VOXEL, _BUDGET_CAMERA.position, _rays(_BUDGET_CAMERA),
+           dist - EXTENT * 1.2, dist + EXTENT * 1.2, STEP, out)
+    return float(out.mean())
+
+
+def fluence_billboards(mb, res, solved, ramp: bool) -> float:
+    phi = ms.gather([solved.moments[0]], solved.grid, mb.centers)[:, 0]
+    img = cm.composite(mb, res, _BUDGET_CAMERA, colours=np.repeat(phi[:, None], 3, 1),
+                       smooth_light=ramp)
+    return float(img[..., :3].mean())
+
+
+def mass_moment(mb) -> float:
+    m = ms.gaussian_mass(mb)
+    return float(np.sum(m * (np.einsum("ij,ij->i", mb.centers, mb.centers) + 3 * mb.sigma**2))
+                 / m.sum())
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--counts", type=int, nargs="+", default=[1000, 8000, 32000])
+    ap.add_argument("--densities", type=float, nargs="+", default=[5.76, 17.28])
+    args = ap.parse_args(argv)
+    for density in args.densities:
+        print(f"\nDensity {density:g} (counts {args.counts})")
+        rows = {k: [] for k in ("shipped ramp", "flat", "ramp of the shown light",
+                                "fluence, exact march", "fluence, flat billboards",
+                                "fluence, shipped ramp", "mass <|x|^2> (ball 2.4)")}
+        terms = []
+        for count in args.counts:
+            mb = _fitted_sphere(count, density)
+            res = lit(mb)
+            solved = res.scattering[0]
+            rows["shipped ramp"].append(brightness(mb, res))
+            rows["flat"].append(brightness(mb, res, flat=True))
+            rows["ramp of the shown light"].append(
+                brightness(mb, res, gradients=shown_light_gradients(mb, res)))
+            rows["fluence, exact march"].append(exact_fluence_image(mb, solved))
+            rows["fluence, flat billboards"].append(fluence_billboards(mb, res, solved, False))
+            rows["fluence, shipped ramp"].append(fluence_billboards(mb, res, solved, True))
+            rows["mass <|x|^2> (ball 2.4)"].append(mass_moment(mb))
+            if len(terms) < 2:
+                terms.append(by_term(mb, res))
+        for name, vals in rows.items():
+            change = " ".join(f"{100 * (v / vals[-1] - 1):+.1f}" for v in vals[:-1])
+            print(f"  {name:28s} " + " / ".join(f"{v:.5f}" for v in vals)
+                  + f"   (against the last: {change} %)")
+        if len(terms) == 2:
+            print("  by term, first count -> second (share of the first's brightness):")
+            total = sum(terms[0].values())
+            for term in terms[0]:
+                a, b = terms[0][term], terms[1][term]
+                print(f"    {term:10s} {a:.5f} -> {b:.5f} ({100 * (b / a - 1):+.1f} %, "
+                      f"{100 * a / total:.0f} %)")
+
+
+if __name__ == "__main__":
+    main()
