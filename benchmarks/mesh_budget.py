@@ -17,6 +17,9 @@ fitted as the mesh reader does, the shipped model, the test's camera, sun and sk
 - where the mass is: the mass-weighted mean of |x|^2 over the Gaussians (|c|^2 + 3 sigma^2),
   against the uniform ball's 3/5 R^2 = 2.4.
 
+``--exact-medium``: the solve sees the sphere itself (its grid cells' occupancy x Density), the
+same medium at every count, so what is left is pass two's.
+
 Needs numba (the march). Figures in docs/algorithm.md, "The same look at any detail: what is left".
 """
 
@@ -165,12 +168,38 @@ def mass_moment(mb) -> float:
                  / m.sum())
 
 
+def solve_the_exact_ball(density, radius=2.0, albedo=0.99, sub=6):
+    """Make the multiple-scattering solve see the sphere itself (each grid cell's occupancy,
+    ``sub``^3 samples, times ``density``) instead of the splatted metaballs: the same medium at
+    every count."""
+
+    def medium(metaballs, model):
+        grid = ms.make_grid(metaballs, model)
+        axes = [grid.origin[a] + (np.arange(grid.shape[a] * sub) + 0.5) * grid.h / sub
+                for a in range(3)]
+        x, y, z = np.meshgrid(*axes, indexing="ij")
+        inside = (x * x + y * y + z * z < radius * radius).astype(np.float64)
+        nx, ny, nz = grid.shape
+        occ = inside.reshape(nx, sub, ny, sub, nz, sub).mean((1, 3, 5))
+        f = model.forward_share
+        sig_t = density * occ * (1.0 - f * albedo)
+        alb = (1.0 - f) * density * albedo * occ / np.maximum(sig_t, 1e-12)
+        return ms._Medium(grid, sig_t, alb, ms._step_transmittance(sig_t, grid.h))
+
+    ms._make_medium = medium
+    ms._MEDIA = type(ms._MEDIA)(kept=4)  # forget the media splatted before
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", type=int, nargs="+", default=[1000, 8000, 32000])
     ap.add_argument("--densities", type=float, nargs="+", default=[5.76, 17.28])
+    ap.add_argument("--exact-medium", action="store_true",
+                    help="the solve sees the sphere itself, not the splatted metaballs")
     args = ap.parse_args(argv)
     for density in args.densities:
+        if args.exact_medium:
+            solve_the_exact_ball(density)
         print(f"\nDensity {density:g} (counts {args.counts})")
         rows = {k: [] for k in ("shipped ramp", "flat", "ramp of the shown light",
                                 "fluence, exact march", "fluence, flat billboards",

@@ -843,11 +843,12 @@ def _not_reached(figures):
         strict=True,
         reason=f"not reached: {figures}, the source hidden; the core compositor renders the "
         "cloud's own attributes as far apart (-6.3 %), on one matrix for both budgets too "
-        "(-6.8 to -9.0 % at pixels 0.06 to 0.015): the large, dense fitted surface metaballs' "
-        "light in pass two, "
-        "not the matrix, EEVEE's drawing nor the fill's extent (docs/algorithm.md, \"The same "
-        "look at any detail: what is left\"; tests/core/test_detail_invariance.py, "
-        "test_a_hard_surface_is_lit_alike_at_two_budgets)",
+        "(-6.8 to -9.0 % at pixels 0.06 to 0.015): the billboard's light ramp (fitted to the "
+        "first pass's light, not to the solved scattered light pass two shows) brightening "
+        "what the fit's inward move of the coarse surface metaballs darkens; not the matrix, "
+        "EEVEE's drawing nor the fill's extent (docs/algorithm.md, \"The same look at any "
+        "detail: what is left\"; benchmarks/mesh_budget.py; tests/core/"
+        "test_detail_invariance.py, test_a_hard_surface_is_lit_alike_at_two_budgets)",
     )
 
 

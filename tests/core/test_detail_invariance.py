@@ -263,10 +263,12 @@ def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
 def test_a_fitted_sphere_keeps_its_mass_where_the_ball_has_it(count, density):
     """The budget test's sphere as the mesh reader fills and fits it: the mass-weighted mean of
     |x|^2 over its Gaussians (|c|^2 + 3 sigma^2) is the uniform ball's 3/5 R^2 = 2.4 within 3 %.
-    The solved scattered light (81-86 % of the test's brightness) is the light of the medium
-    the metaballs make, so a fill that moves mass inward darkens its surface at any pass two:
-    the fluence marched through each fill's own field (no billboards) is 8.5 / 13.5 % below
-    the 32 000 fill's at 1 000 metaballs (benchmarks/mesh_budget.py). Now 2.371 / 2.348 at
+    A fill that moves its surface mass inward darkens the surface at any pass two: its
+    billboards take their light deeper than the mass they stand for (flat billboards -9.2 %
+    against a 32 000 fill at Density 5.76, -8.9 % with the solve fed the exact ball), and the
+    solve sees a medium denser under the surface (the fluence marched through each fill's own
+    field, no billboards, 8.5 / 13.5 % below the 32 000 fill's at 1 000 metaballs;
+    benchmarks/mesh_budget.py). Now 2.371 / 2.348 at
     8 000 (passes), 2.191 / 2.105 at 1 000 (marked): fit_to_surface moves a coarse surface
     metaball inward until its visible reach ends at the surface, by up to its reach."""
     mb = _fitted_sphere(count, density)
