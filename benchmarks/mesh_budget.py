@@ -7,9 +7,10 @@ The scene is the core reproduction of tests/blender/test_sources.py's mesh case
 fitted as the mesh reader does, the shipped model, the test's camera, sun and sky). Four tables:
 
 - brightness (the test's mean luminance) at each count: the shipped billboard ramp (its log-light
-  gradient fitted to the first pass's ``intensity``), flat billboards (each its centre's colour),
-  and the ramp fitted to the light pass two shows (beam + its forward peak + the solved scattered
-  light + sky, ``point_attributes``' terms);
+  gradient fitted to the first pass's ``intensity``), flat billboards (each its centre's colour;
+  with their mean alpha over the frame and their light where alpha > 0.99), and the ramp fitted
+  to the light pass two shows (beam + its forward peak + the solved scattered light + sky,
+  ``point_attributes``' terms);
 - the shipped model's brightness split by term (the others zeroed), first count to second;
 - the solved scattered light alone (its fluence, no phase) rendered two ways: an exact march of
   each fill's own Gaussian field with the fluence trilinear from its own solve (no billboards),
@@ -62,6 +63,14 @@ def brightness(mb, res, gradients=None, colours=None, flat=False):
     img = cm.composite(mb, res, _BUDGET_CAMERA, phase=cm.presets.PHYSICAL_PHASE,
                        gradients=gradients, colours=colours, smooth_light=not flat)
     return float(img[..., :3].mean(-1).mean())
+
+
+def opacity_and_inner_light(mb, res):
+    """(mean alpha over the frame, mean luminance where alpha > 0.99) of the flat billboards."""
+    img = cm.composite(mb, res, _BUDGET_CAMERA, phase=cm.presets.PHYSICAL_PHASE,
+                       smooth_light=False)
+    alpha, lum = img[..., 3], img[..., :3].mean(-1)
+    return float(alpha.mean()), float(lum[alpha > 0.99].mean())
 
 
 def shown_light_gradients(mb, res):
@@ -201,7 +210,8 @@ def main(argv=None):
         if args.exact_medium:
             solve_the_exact_ball(density)
         print(f"\nDensity {density:g} (counts {args.counts})")
-        rows = {k: [] for k in ("shipped ramp", "flat", "ramp of the shown light",
+        rows = {k: [] for k in ("shipped ramp", "flat", "flat: mean alpha",
+                                "flat: light where opaque", "ramp of the shown light",
                                 "fluence, exact march", "fluence, flat billboards",
                                 "fluence, shipped ramp", "mass <|x|^2> (ball 2.4)")}
         terms = []
@@ -211,6 +221,9 @@ def main(argv=None):
             solved = res.scattering[0]
             rows["shipped ramp"].append(brightness(mb, res))
             rows["flat"].append(brightness(mb, res, flat=True))
+            alpha, inner = opacity_and_inner_light(mb, res)
+            rows["flat: mean alpha"].append(alpha)
+            rows["flat: light where opaque"].append(inner)
             rows["ramp of the shown light"].append(
                 brightness(mb, res, gradients=shown_light_gradients(mb, res)))
             rows["fluence, exact march"].append(exact_fluence_image(mb, solved))
