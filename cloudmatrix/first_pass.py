@@ -368,7 +368,8 @@ class _Optics:
     def __init__(self, metaballs, forward_fraction, exact_mass, own_layer, sky_soft_depth=None):
         self.mb, self.forward, self.exact, self.own = (metaballs, forward_fraction, exact_mass,
                                                        own_layer)
-        self.half = -np.log1p(-metaballs.extinction)  # tau0 / 2, the old e's optical depth
+        # tau0 / 2, the old e's optical depth, from the density: e rounds to 1 above tau0 ~ 74
+        self.half = 0.5 * peak_optical_depth(metaballs.density, metaballs.radii)
         self.tau0 = 2.0 * self.half
         self.sky_soft_depth = sky_soft_depth  # a sun's reverse sweep is then needed too
         self._mean, self._back = {}, {}
@@ -509,7 +510,7 @@ def clear_sky_cache() -> None:
 
 def _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth):
     """Everything the fixed sky depends on, as values: (arrays, scalars)."""
-    arrays = (metaballs.centers, metaballs.radii, metaballs.extinction, metaballs.albedo,
+    arrays = (metaballs.centers, metaballs.radii, metaballs.density, metaballs.albedo,
               SKY_AXES)
     scalars = (float(element_size), float(ring_factor), float(soft_depth), kernel,
                optics.forward, bool(optics.exact), bool(optics.own))

@@ -275,3 +275,16 @@ def test_a_fitted_sphere_keeps_its_mass_where_the_ball_has_it(count, density):
     mass = cm.multiple_scattering.gaussian_mass(mb)
     moment = np.einsum("ij,ij->i", mb.centers, mb.centers) + 3 * mb.sigma**2
     assert np.sum(mass * moment) / mass.sum() == pytest.approx(0.6 * 2.0**2, rel=0.03)
+
+
+def test_a_very_dense_hard_surface_renders_finite():
+    """The budget test's sphere at 1 000 metaballs with Density 120 (peak optical depth ~80 on
+    its shrunk surface metaballs; a larger mesh reaches it at a lower Density): the paper's
+    extinction ratio e = 1 - exp(-tau0 / 2) rounds to 1 above tau0 ~ 74, and the first pass took
+    tau0 back from it as -2 log(1 - e), so the whole frame's light was NaN. Now the image is
+    finite and a hard surface at twice the Density looks about the same (0.0101 at 60, 0.0094
+    at 120)."""
+    (c60, b60), (c120, b120) = (_mesh_look(_fitted_sphere(1000, d)) for d in (60.0, 120.0))
+    assert np.isfinite(b120) and np.isfinite(b60)
+    assert c120 == pytest.approx(c60, rel=0.03)
+    assert b120 == pytest.approx(b60, rel=0.15), (b60, b120)
