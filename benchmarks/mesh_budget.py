@@ -21,6 +21,11 @@ fitted as the mesh reader does, the shipped model, the test's camera, sun and sk
 ``--exact-medium``: the solve sees the sphere itself (its grid cells' occupancy x Density), the
 same medium at every count, so what is left is pass two's.
 
+``--pixel-skin SIGMA``: each coarse surface metaball (where the shipped fit's 0.7 x sigma is over
+SIGMA) gives part of its mass (the shell twice its depth holds, at most SKIN_SHARE) to a skin
+metaball of that sigma at the depth where its own visible reach ends at the surface; the rest is
+fitted as shipped. A surface as sharp at 1 000 metaballs as at 8 000 (the count grows).
+
 Needs numba (the march). Figures in docs/algorithm.md, "The same look at any detail: what is left".
 """
 
@@ -28,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import math
 import sys
 from pathlib import Path
@@ -37,6 +43,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests" / "core")]
 import numba  # noqa: E402
+from test_adaptive_fill import _sphere_fill  # noqa: E402
 from test_detail_invariance import (  # noqa: E402
     _BUDGET_CAMERA,
     _BUDGET_SKY,
@@ -199,24 +206,61 @@ def solve_the_exact_ball(density, radius=2.0, albedo=0.99, sub=6):
     ms._MEDIA = type(ms._MEDIA)(kept=4)  # forget the media splatted before
 
 
+#: most of a surface metaball's mass its pixel skin takes (``--pixel-skin``)
+SKIN_SHARE = 0.3
+
+
+def pixel_skin_sphere(count, density, skin_sigma, radius=2.0):
+    """``_fitted_sphere`` with a pixel skin (``--pixel-skin``): a surface metaball whose fitted
+    sigma (0.7 x its own) is over ``skin_sigma`` splits into a skin metaball of ``skin_sigma``
+    carrying the share q of its mass the shell of twice the skin's depth holds (q = 2 depth /
+    the metaball's unshrunk visible reach, at most SKIN_SHARE) and the rest, fitted as shipped."""
+    from cloudmatrix import fill
+
+    c, v, r = _sphere_fill(radius, count)
+    sigma = r / 2
+    tau = cm.budget.cell_peak_density(density * v, r, 1.0) * sigma * np.sqrt(2 * np.pi)
+    dist = np.linalg.norm(c, axis=1)
+    depth0, out = radius - dist, c / dist[:, None]
+    band = fill.visible_reach(sigma, tau)
+    q = np.full(len(c), SKIN_SHARE)
+    for _ in range(6):  # the skin's depth depends on its share: a few fixed-point steps
+        skin_depth = fill.visible_reach(skin_sigma, q * tau * sigma**2 / skin_sigma**2)
+        q = np.clip(2 * skin_depth / np.maximum(band, 1e-12), 0.0, SKIN_SHARE)
+    split = (depth0 < band) & (fill.SURFACE_SHRINK * sigma > skin_sigma)
+    q = np.where(split, q, 0.0)
+    depth, f = fill.fit_to_surface(depth0, sigma, tau * (1 - q))
+    centers = np.vstack([out * (radius - depth)[:, None],
+                         out[split] * (radius - skin_depth[split])[:, None]])
+    radii = np.r_[r * f, np.full(split.sum(), 2 * skin_sigma)]
+    share = np.r_[v * (1 - q) / f**3, v[split] * q[split] * (r[split] / (2 * skin_sigma)) ** 3]
+    return cm.Metaballs(centers, radii, albedo=0.99,
+                        density=cm.budget.cell_peak_density(density * share, radii, 1.0))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", type=int, nargs="+", default=[1000, 8000, 32000])
     ap.add_argument("--densities", type=float, nargs="+", default=[5.76, 17.28])
     ap.add_argument("--exact-medium", action="store_true",
                     help="the solve sees the sphere itself, not the splatted metaballs")
+    ap.add_argument("--pixel-skin", type=float, default=0.0, metavar="SIGMA",
+                    help="split the coarse surface metaballs into a skin of this sigma and the rest")
     args = ap.parse_args(argv)
+    sphere = (functools.partial(pixel_skin_sphere, skin_sigma=args.pixel_skin)
+              if args.pixel_skin > 0 else _fitted_sphere)
     for density in args.densities:
         if args.exact_medium:
             solve_the_exact_ball(density)
-        print(f"\nDensity {density:g} (counts {args.counts})")
+        print(f"\nDensity {density:g} (counts {args.counts}; metaballs "
+              f"{[len(sphere(n, density).radii) for n in args.counts]})")
         rows = {k: [] for k in ("shipped ramp", "flat", "flat: mean alpha",
                                 "flat: light where opaque", "ramp of the shown light",
                                 "fluence, exact march", "fluence, flat billboards",
                                 "fluence, shipped ramp", "mass <|x|^2> (ball 2.4)")}
         terms = []
         for count in args.counts:
-            mb = _fitted_sphere(count, density)
+            mb = sphere(count, density)
             res = lit(mb)
             solved = res.scattering[0]
             rows["shipped ramp"].append(brightness(mb, res))
