@@ -71,12 +71,13 @@ def solid_angles(n: int = 200_000) -> np.ndarray:
 
 @dataclass(frozen=True)
 class MultipleScattering:
-    """The grid solve's settings. resolution: cells along the cloud box's longest axis;
-    iterations: source iterations; g: the medium's HG asymmetry; peak_g: the lobe of the light
-    delta-M keeps in the beam; pad_cells: empty cells around the cloud (the gathers near the
-    cloud's edge read real cells); forward_weight: the peak lobe's weight matched to the forward
-    series (:func:`peak_weight`; False: delta-M's excess beam D' - D, the model as first
-    shipped)."""
+    """The grid solve's settings. resolution: cells along the longest axis of each piece's box
+    (:func:`pieces`: one grid per separate cloud); iterations: source iterations; g: the
+    medium's HG asymmetry; peak_g: the lobe of the light delta-M keeps in the beam; pad_cells:
+    empty cells around the cloud (the gathers near the cloud's edge read real cells);
+    forward_weight: the peak lobe's weight matched to the forward series (:func:`peak_weight`;
+    False: delta-M's excess beam D' - D, the model as first shipped); max_pieces: the most
+    grids (a cloudscape of more separate clouds gets one grid over all; 1: always one)."""
 
     resolution: int = 16
     iterations: int = 8
@@ -84,6 +85,7 @@ class MultipleScattering:
     peak_g: float = 0.7
     pad_cells: int = 1
     forward_weight: bool = True
+    max_pieces: int = 8
 
     @property
     def forward_share(self) -> float:
@@ -102,6 +104,9 @@ class MultipleScattering:
             raise ValueError(f"MultipleScattering.g = {self.g}: must be in [0, 1)")
         if not 0.0 <= self.peak_g < 1.0:
             raise ValueError(f"MultipleScattering.peak_g = {self.peak_g}: must be in [0, 1)")
+        if not (isinstance(self.max_pieces, int) and self.max_pieces >= 1):
+            raise ValueError(f"MultipleScattering.max_pieces = {self.max_pieces!r}: need an int "
+                             ">= 1")
 
 
 @dataclass
@@ -112,20 +117,40 @@ class Grid:
 
 
 @dataclass
-class ScatteredLight:
-    """One directional light's solve, per unit irradiance: the grid and its fields (what a march
-    toward the eye needs) and the reduced beam D' at each metaball."""
+class PieceLight:
+    """One piece's grid and fields (what a march toward the eye needs)."""
 
-    light: DirectionalLight
+    index: np.ndarray    # the piece's metaballs (indices into the cloud)
     grid: Grid
     sig_t: np.ndarray    # sigma_t' per cell
     albedo: np.ndarray   # sigma_s' / sigma_t' per cell
     sun: np.ndarray      # first scattering's emission per unit extinction and sr, before p'
     moments: np.ndarray  # (4, ...) fluence and flux of the scattered light
+
+
+@dataclass
+class ScatteredLight:
+    """One directional light's solve, per unit irradiance: each piece's grid and fields and, at
+    each metaball, the reduced beam D', the fluence and the flux (from its own piece's grid)."""
+
+    light: DirectionalLight
+    pieces: tuple        # of PieceLight
     beam: np.ndarray     # (N,) D' at each metaball
     fluence: np.ndarray  # (N,) phi at each metaball
     flux: np.ndarray     # (N, 3) F at each metaball
     model: MultipleScattering = MultipleScattering()  # the settings it was solved with
+
+    def _only(self) -> PieceLight:
+        if len(self.pieces) != 1:
+            raise ValueError(f"ScatteredLight: {len(self.pieces)} grids (one per separate "
+                             "cloud): read .pieces")
+        return self.pieces[0]
+
+    grid = property(lambda self: self._only().grid)
+    sig_t = property(lambda self: self._only().sig_t)
+    albedo = property(lambda self: self._only().albedo)
+    sun = property(lambda self: self._only().sun)
+    moments = property(lambda self: self._only().moments)
 
 
 def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
@@ -138,6 +163,65 @@ def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
     n = np.maximum(n, 1)
     origin = 0.5 * (lo + hi) - 0.5 * n * h
     return Grid(origin.astype(np.float64), h, tuple(int(v) for v in n))
+
+
+def _boxes(metaballs: Metaballs, labels: np.ndarray, k: int) -> tuple:
+    """(lo, hi) (k, 3): each label's box around its metaballs' 3 sigma."""
+    s = 3 * metaballs.sigma[:, None]
+    lo, hi = np.full((k, 3), np.inf), np.full((k, 3), -np.inf)
+    np.minimum.at(lo, labels, metaballs.centers - s)
+    np.maximum.at(hi, labels, metaballs.centers + s)
+    return lo, hi
+
+
+def _touching(metaballs: Metaballs) -> np.ndarray:
+    """(N,) labels 0 .. k - 1 of the metaballs' connected pieces: centres binned into cells of
+    3 sigma_max, neighbouring occupied cells (26 around) joined (two metaballs whose 3 sigma
+    spheres touch are always joined; a gap wider than 6 sigma_max always separates)."""
+    c = 3.0 * float(metaballs.sigma.max())
+    cell = np.floor((metaballs.centers - metaballs.centers.min(0)) / c).astype(np.int64) + 1
+    shape = tuple(int(v) for v in cell.max(0) + 2)
+    if np.prod(shape, dtype=np.float64) > 2e7:  # a cloud this spread is one grid anyway
+        return np.zeros(len(metaballs), np.int64)
+    flat = np.ravel_multi_index(cell.T, shape)
+    occupied = np.unique(flat)
+    big = np.iinfo(np.int64).max
+    label = np.full(shape, big, np.int64)
+    label.flat[occupied] = np.arange(len(occupied))
+    mask = label < big
+    while True:  # each occupied cell takes its neighbourhood's lowest label, until none moves
+        low = label.copy()
+        for o in OFFSETS:
+            np.minimum(low, np.roll(label, tuple(o), (0, 1, 2)), out=low)
+        low = np.where(mask, low, big)
+        low.flat[occupied] = low.flat[occupied][low.flat[occupied]]  # pointer jump
+        if np.array_equal(low, label):
+            break
+        label = low
+    return np.unique(label.flat[flat], return_inverse=True)[1].ravel()
+
+
+def pieces(metaballs: Metaballs, model: MultipleScattering) -> list:
+    """The metaballs' separate clouds (index arrays), each solved on its own grid: the connected
+    pieces (:func:`_touching`), those whose 3 sigma boxes overlap merged (so no piece's grid
+    holds another's cloud); one piece of all when more than ``max_pieces`` remain."""
+    labels = _touching(metaballs) if model.max_pieces > 1 and len(metaballs) else None
+    if labels is None or labels.max() == 0:
+        return [np.arange(len(metaballs))]
+    k = int(labels.max()) + 1
+    while k > 1:
+        lo, hi = _boxes(metaballs, labels, k)
+        overlap = np.all((lo[:, None] < hi[None]) & (lo[None] < hi[:, None]), axis=2)
+        merged = np.argmax(overlap, axis=1)  # each box's first overlapping box (itself at worst)
+        if np.array_equal(merged, np.arange(k)):
+            break
+        while not np.array_equal(merged[merged], merged):
+            merged = merged[merged]
+        labels = np.unique(merged, return_inverse=True)[1].ravel()[labels]
+        k = int(labels.max()) + 1
+    if k > model.max_pieces:
+        return [np.arange(len(metaballs))]
+    return [np.flatnonzero(labels == i) for i in range(k)]
 
 
 def _loop(fn):
@@ -196,7 +280,8 @@ def splat(metaballs: Metaballs, grid: Grid, values: np.ndarray) -> np.ndarray:
 def _march_loop(sig, src, s, h, entering, out):
     """Radiance along the travel direction s through every cell: slab by slab along s's
     dominant axis, L = L_up T + (S_up + S) / 2 (1 - T) with T = exp(-(sig_up + sig) / 2 dt),
-    the upwind point's L, S and sig bilinear in the previous slab; ``entering`` outside."""
+    the upwind point's L, S and sig bilinear in the previous slab; outside the grid, the
+    current cell's ``entering`` (a field of the grid's shape: read on the upwind faces only)."""
     n = sig.shape
     ax = 0
     for a in range(3):
@@ -215,7 +300,8 @@ def _march_loop(sig, src, s, h, entering, out):
                 idx[ax], idx[b1], idx[b2] = i, j, k
                 s1 = sig[idx[0], idx[1], idx[2]]
                 j1 = src[idx[0], idx[1], idx[2]]
-                l0, s0, j0 = entering, s1, j1
+                e1 = entering[idx[0], idx[1], idx[2]]
+                l0, s0, j0 = e1, s1, j1
                 if 0 <= iu < n[ax]:
                     u1, u2 = j + q1, k + q2
                     j0i, k0i = int(math.floor(u1)), int(math.floor(u2))
@@ -231,7 +317,7 @@ def _march_loop(sig, src, s, h, entering, out):
                                 s0 += w * sig[idx[0], idx[1], idx[2]]
                                 j0 += w * src[idx[0], idx[1], idx[2]]
                             else:
-                                l0 += w * entering
+                                l0 += w * e1
                                 s0 += w * s1
                                 j0 += w * j1
                 t = math.exp(-0.5 * (s0 + s1) * dt)
@@ -241,9 +327,12 @@ def _march_loop(sig, src, s, h, entering, out):
 
 
 def march(sig, src, direction, h, entering=0.0) -> np.ndarray:
+    """Radiance along ``direction`` through every cell; ``entering``: what comes in from
+    outside the grid (a number, or a field of the grid's shape, per cell it enters)."""
     out = np.zeros_like(sig)
+    entering = np.ascontiguousarray(np.broadcast_to(np.asarray(entering, np.float64), sig.shape))
     return _loop(_march_loop)(np.ascontiguousarray(sig), np.ascontiguousarray(src),
-                              np.asarray(direction, np.float64), float(h), float(entering), out)
+                              np.asarray(direction, np.float64), float(h), entering, out)
 
 
 def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, mom, buf_l,
@@ -359,9 +448,11 @@ def gaussian_mass(metaballs: Metaballs) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _Medium:
-    """What the solve needs of the cloud alone (not of the sun): the grid, the reduced
-    extinction and albedo per cell, each cell's upwind step transmittance per direction."""
+    """What the solve needs of one piece of the cloud alone (not of the sun): its metaballs,
+    grid, reduced extinction and albedo per cell, each cell's upwind step transmittance per
+    direction."""
 
+    index: np.ndarray
     grid: Grid
     sig_t: np.ndarray
     albedo: np.ndarray
@@ -372,45 +463,104 @@ class _Medium:
 _MEDIA = ValueCache(kept=4)
 
 
-def _medium(metaballs: Metaballs, model: MultipleScattering) -> _Medium:
+def _medium(metaballs: Metaballs, model: MultipleScattering) -> tuple:
+    """The cloud's pieces' media (:func:`pieces`), kept by value."""
     key = (metaballs.centers, metaballs.sigma, metaballs.density, metaballs.albedo)
-    scalars = (model.resolution, model.pad_cells, model.g)
-    medium = _MEDIA.get(key, scalars)
-    if medium is None:
-        medium = _make_medium(metaballs, model)
-        _MEDIA.put(key, scalars, medium)
-    return medium
+    scalars = (model.resolution, model.pad_cells, model.g, model.max_pieces)
+    media = _MEDIA.get(key, scalars)
+    if media is None:
+        media = tuple(_make_medium(metaballs, index, model)
+                      for index in pieces(metaballs, model))
+        _MEDIA.put(key, scalars, media)
+    return media
 
 
-def _make_medium(metaballs: Metaballs, model: MultipleScattering) -> _Medium:
-    grid = make_grid(metaballs, model)
+def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScattering) -> _Medium:
+    part = metaballs if len(index) == len(metaballs) else metaballs.subset(index)
+    grid = make_grid(part, model)
     f = model.forward_share
-    mass = gaussian_mass(metaballs)
-    fields = splat(metaballs, grid, np.stack([mass, mass * metaballs.albedo], 1))
+    mass = gaussian_mass(part)
+    fields = splat(part, grid, np.stack([mass, mass * part.albedo], 1))
     sig_t = fields[..., 0] - f * fields[..., 1]
     albedo = (1.0 - f) * fields[..., 1] / np.maximum(sig_t, 1e-12)  # sigma_s' / sigma_t'
-    for a in (sig_t, albedo):
+    for a in (index, sig_t, albedo):
         a.flags.writeable = False
     trans = _step_transmittance(sig_t, grid.h)
     trans.flags.writeable = False
-    return _Medium(grid, sig_t, albedo, trans)
+    return _Medium(index, grid, sig_t, albedo, trans)
+
+
+def _cell_centres(grid: Grid, where: np.ndarray) -> np.ndarray:
+    return grid.origin + (np.argwhere(where) + 0.5) * grid.h
+
+
+def _shell(shape) -> np.ndarray:
+    """The cells on a grid's faces (the only ones a march reads ``entering`` at)."""
+    inner = np.zeros(shape, bool)
+    inner[1:-1, 1:-1, 1:-1] = True
+    return ~inner
+
+
+def _depth_through(medium: _Medium, points: np.ndarray, toward: np.ndarray) -> np.ndarray:
+    """Optical depth of ``medium``'s sigma_t' along each ray from ``points`` toward ``toward``
+    (unit), by its cells' trilinear values every half cell where the ray crosses its box."""
+    lo = medium.grid.origin
+    hi = lo + np.asarray(medium.grid.shape) * medium.grid.h
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_a, t_b = (lo - points) / toward, (hi - points) / toward
+    t_a = np.where(np.isnan(t_a), -np.inf, t_a)
+    t_b = np.where(np.isnan(t_b), np.inf, t_b)
+    t0 = np.maximum(np.minimum(t_a, t_b).max(1), 0.0)
+    t1 = np.maximum(t_a, t_b).min(1)
+    hit = np.flatnonzero(t1 > t0)
+    depth = np.zeros(len(points))
+    if hit.size == 0:
+        return depth
+    dt = 0.5 * medium.grid.h
+    steps = int(np.ceil((t1[hit] - t0[hit]).max() / dt))
+    t = t0[hit, None] + (np.arange(steps) + 0.5) * dt  # (hits, steps)
+    inside = t < t1[hit, None]
+    at = points[hit, None] + t[..., None] * toward
+    sig = gather([medium.sig_t], medium.grid, at.reshape(-1, 3))[:, 0].reshape(t.shape)
+    depth[hit] = (sig * inside).sum(1) * dt
+    return depth
+
+
+def _entering_beam(media: tuple, i: int, s: np.ndarray):
+    """D' entering piece i's grid from outside: 1, less the other pieces' shadows (their reduced
+    extinction toward the sun from piece i's face cells)."""
+    if len(media) == 1:
+        return 1.0
+    grid = media[i].grid
+    shell = _shell(grid.shape)
+    points = _cell_centres(grid, shell)
+    depth = sum(_depth_through(m, points, -s) for j, m in enumerate(media) if j != i)
+    out = np.ones(grid.shape)
+    out[shell] = np.exp(-depth)
+    return out
 
 
 def solve_light(metaballs: Metaballs, light: DirectionalLight,
                 model: MultipleScattering = MultipleScattering()) -> ScatteredLight:
-    """The scattered light of one sun of unit irradiance."""
+    """The scattered light of one sun of unit irradiance, each piece of the cloud on its own grid
+    (lit through the others' shadows; the light scattered from one piece into another is left
+    out)."""
     model.check()
-    medium = _medium(metaballs, model)
-    grid, sig_t, albedo = medium.grid, medium.sig_t, medium.albedo
+    media = _medium(metaballs, model)
     s = np.asarray(light.direction, np.float64)
-    beam = march(sig_t, np.zeros_like(sig_t), s, grid.h, entering=1.0)
-    sun = albedo * beam  # sigma_s' D' / sigma_t'
-    mom = np.zeros((4,) + grid.shape)
-    _loop(_iterate_loop)(medium.trans, albedo, sun, sun_phase(s, model.g_prime), DIRECTIONS,
-                         solid_angles(), OFFSETS, 3.0 * model.g_prime, model.iterations, mom,
-                         np.zeros(grid.shape), np.zeros(grid.shape))
-    at = gather([beam, *mom], grid, metaballs.centers)
-    return ScatteredLight(light, grid, sig_t, albedo, sun, mom, at[:, 0], at[:, 1],
+    at = np.zeros((len(metaballs), 5))
+    solved = []
+    for i, medium in enumerate(media):
+        grid, sig_t, albedo = medium.grid, medium.sig_t, medium.albedo
+        beam = march(sig_t, np.zeros_like(sig_t), s, grid.h, _entering_beam(media, i, s))
+        sun = albedo * beam  # sigma_s' D' / sigma_t'
+        mom = np.zeros((4,) + grid.shape)
+        _loop(_iterate_loop)(medium.trans, albedo, sun, sun_phase(s, model.g_prime), DIRECTIONS,
+                             solid_angles(), OFFSETS, 3.0 * model.g_prime, model.iterations, mom,
+                             np.zeros(grid.shape), np.zeros(grid.shape))
+        at[medium.index] = gather([beam, *mom], grid, metaballs.centers[medium.index])
+        solved.append(PieceLight(medium.index, grid, sig_t, albedo, sun, mom))
+    return ScatteredLight(light, tuple(solved), at[:, 0], at[:, 1],
                           np.ascontiguousarray(at[:, 2:5]), model)
 
 
@@ -425,18 +575,22 @@ def solve(metaballs: Metaballs, result, model: MultipleScattering) -> list:
 
 
 def toward_eye(scattered: ScatteredLight, metaballs: Metaballs, eye_dir, g_prime) -> tuple:
-    """(L(e), phi + 3 g' F . e) at each metaball: L(e) marched through the grid along e."""
+    """(L(e), phi + 3 g' F . e) at each metaball: L(e) marched through its piece's grid along e
+    (the other pieces in front are left out)."""
     e = np.asarray(eye_dir, np.float64)
-    mom = scattered.moments
-    fe = np.tensordot(e, mom[1:], 1)
     cos = float(np.asarray(scattered.light.direction, np.float64) @ e)
     norm = float((henyey_greenstein(DIRECTIONS @ scattered.light.direction, g_prime)
                   * solid_angles()).sum())
-    src = (scattered.albedo * (mom[0] + 3.0 * g_prime * fe) / (4 * math.pi)
-           + scattered.sun * float(henyey_greenstein(cos, g_prime)) / norm)
-    radiance = march(scattered.sig_t, src, e, scattered.grid.h)
-    got = gather([radiance, mom[0] + 3.0 * g_prime * fe], scattered.grid, metaballs.centers)
-    return got[:, 0], got[:, 1]
+    out = np.zeros((len(metaballs), 2))
+    for piece in scattered.pieces:
+        mom = piece.moments
+        fe = np.tensordot(e, mom[1:], 1)
+        src = (piece.albedo * (mom[0] + 3.0 * g_prime * fe) / (4 * math.pi)
+               + piece.sun * float(henyey_greenstein(cos, g_prime)) / norm)
+        radiance = march(piece.sig_t, src, e, piece.grid.h)
+        out[piece.index] = gather([radiance, mom[0] + 3.0 * g_prime * fe], piece.grid,
+                                  metaballs.centers[piece.index])
+    return out[:, 0], out[:, 1]
 
 
 def peak_lobe(cos, model: MultipleScattering):
@@ -716,6 +870,7 @@ def _march_numpy(sig, src, s, h, entering, out):
     order = (ax, b1, b2)
     sig_m, src_m = np.transpose(sig, order), np.transpose(src, order)
     out_m = np.transpose(out, order)  # a view: writes land in out
+    ent_m = np.transpose(entering, order)
     n = sig_m.shape
     for m in range(n[0]):
         i = m if step > 0 else n[0] - 1 - m
@@ -727,13 +882,13 @@ def _march_numpy(sig, src, s, h, entering, out):
                 for dk in range(2):
                     w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
                     up_l, up_s, up_j = (_shifted(a, c1 + dj, c2 + dk, fill)
-                                        for a, fill in ((out_m[iu], entering),
+                                        for a, fill in ((out_m[iu], ent_m[i]),
                                                         (sig_m[iu], s1), (src_m[iu], j1)))
                     l0 += w * up_l
                     s0 += w * up_s
                     j0 += w * up_j
         else:
-            l0, s0, j0 = np.full(n[1:], entering), s1, j1
+            l0, s0, j0 = np.array(ent_m[i]), s1, j1
         t = np.exp(-0.5 * (s0 + s1) * dt)
         out_m[i] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
     return out

@@ -274,7 +274,7 @@ def test_numpy_forms_equal_the_loops():
     cumulus): each equals its loop to rounding on random fields, every march direction class
     (a dominant axis either way, a diagonal, an axis itself), every lattice step of the source
     iteration from a non-zero start, points outside the grid for the gather (catches a shifted
-    slab, a lost boundary rule or a window cut short)."""
+    slab, a lost boundary rule, an entering field read at the wrong cell or a window cut short)."""
     rng = np.random.default_rng(1)
     mb = shapes.cumulus(300, seed=2)
     grid = ms.make_grid(mb, ms.MultipleScattering(resolution=7))
@@ -286,10 +286,11 @@ def test_numpy_forms_equal_the_loops():
 
     np.testing.assert_allclose(splat(ms._splat_numpy), splat(ms._splat_loop), rtol=1e-12)
     sig, src = rng.uniform(0, 3, grid.shape), rng.uniform(0, 1, grid.shape)
+    entering = rng.uniform(0.2, 1, grid.shape)  # the other pieces' shadows, per cell
     for s in [(0.3, 0.2, -0.9), (-0.7, 0.6, 0.1), (0.1, -0.95, 0.3), (0, 0, 1.0), (1, 1, -1)]:
         s = np.array(s, float) / np.linalg.norm(s)
-        want = ms._march_loop(sig, src, s, grid.h, 0.7, np.zeros_like(sig))
-        got = ms._march_numpy(sig, src, s, grid.h, 0.7, np.zeros_like(sig))
+        want = ms._march_loop(sig, src, s, grid.h, entering, np.zeros_like(sig))
+        got = ms._march_numpy(sig, src, s, grid.h, entering, np.zeros_like(sig))
         np.testing.assert_allclose(got, want, rtol=1e-12)
     alb, q = rng.uniform(0.5, 1, grid.shape), rng.uniform(0, 1, grid.shape)
     trans = ms._step_transmittance(sig, grid.h)
@@ -396,3 +397,132 @@ def test_peak_weight_spreads_with_depth(cloud):
     ratio = w / np.maximum(excess, 1e-30)
     assert np.median(ratio[shallow]) > 1.5 * np.median(ratio[deep])
     assert np.median(ratio[deep]) < 1.0
+
+
+# ------------------------------------------------------------------ the grid sized by the clouds
+# (issue 13: one grid over a scattered cloudscape made its cells as big as a cloud: the sunset's
+# glow; docs/algorithm.md "Multiple scattering in pass two", "One grid per cloud")
+
+def joined(clouds) -> cm.Metaballs:
+    return cm.Metaballs(np.concatenate([c.centers for c in clouds]),
+                        np.concatenate([c.radii for c in clouds]),
+                        density=np.concatenate([c.density for c in clouds]),
+                        albedo=np.concatenate([c.albedo for c in clouds]))
+
+
+LONE = [shapes.cumulus(150, seed=s) for s in (4, 5, 6)]
+
+
+def scape(spread, axis=0):
+    """The three LONE clouds in a row, ``spread`` apart along ``axis``."""
+    offset = np.zeros(3)
+    return joined([c.translated(np.where(np.arange(3) == axis, spread * (i - 1), 0.0) + offset)
+                   for i, c in enumerate(LONE)])
+
+
+def test_scattered_cloudscape_gets_cells_sized_by_its_clouds():
+    """Three clouds spread over ~15 of their widths: each is a piece with its own grid, the
+    grid it would get alone (cells ~1/16 of its size, a few per cloud's thickness), where one
+    grid over all had cells about as big as a whole cloud's thickness (catches the pieces not
+    found, or a grid sized by the whole box)."""
+    mb = scape(60.0)
+    model = ms.MultipleScattering()
+    parts = ms.pieces(mb, model)
+    assert [p.tolist() for p in parts] == [list(range(150 * i, 150 * (i + 1))) for i in range(3)]
+    thickness = min(float(np.ptp(c.centers, 0).min() + 6 * c.sigma.max()) for c in LONE)
+    for lone, media in zip(LONE, ms._medium(mb, model), strict=True):
+        own = ms.make_grid(lone, model)
+        assert media.grid.shape == own.shape and media.grid.h == pytest.approx(own.h, rel=1e-12)
+        assert media.grid.h < thickness / 4
+    assert ms.make_grid(mb, model).h > thickness / 2  # the one grid: a cell per half a cloud
+
+
+def test_same_cloud_at_two_spreads_gets_the_same_scattered_light():
+    """The sun overhead, nothing between the clouds: each cloud's scattered light is its own
+    whatever the spread (and what the cloud gets alone), where one grid over all, its cells
+    grown with the spread, gave the wider row 0.21x the fluence (the clouds thinned out over
+    cells larger than they are)."""
+    light = cm.DirectionalLight((0.0, 0.3, -1.0))
+    model = ms.MultipleScattering(iterations=4)
+    near, far = (ms.solve_light(scape(d), light, model) for d in (30.0, 90.0))
+    np.testing.assert_allclose(far.fluence, near.fluence, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(far.beam, near.beam, rtol=1e-9)
+    alone = ms.solve_light(LONE[0], light, model)
+    np.testing.assert_allclose(near.fluence[:150], alone.fluence, rtol=1e-9, atol=1e-12)
+    one = dataclasses.replace(model, max_pieces=1)
+    old_near, old_far = (ms.solve_light(scape(d), light, one) for d in (30.0, 90.0))
+    assert not 0.5 < old_far.fluence.mean() / old_near.fluence.mean() < 2.0
+
+
+def halfline_depth(cloud, points, toward, model) -> np.ndarray:
+    """The metaballs' reduced optical depth sigma_t' = d (1 - f albedo) along the half-lines
+    from the points toward ``toward`` (unit), exactly (a Gaussian's line integral)."""
+    rel = cloud.centers[None] - points[:, None]            # (P, N, 3)
+    t = rel @ toward                                        # along the ray
+    b2 = (rel * rel).sum(-1) - t * t                        # squared distance off the ray
+    s = cloud.sigma[None]
+    peak = cloud.density * (1 - model.forward_share * cloud.albedo)
+    erf = np.vectorize(math.erf)
+    return (peak * s * math.sqrt(2 * math.pi) * np.exp(-b2 / (2 * s * s))
+            * 0.5 * (1 + erf(t / (s * math.sqrt(2))))).sum(1)
+
+
+def test_upsun_cloud_shades_the_next_ones_beam():
+    """A horizontal sun along the row: the downsun clouds' reduced beam D' is their lone D'
+    dimmed by the clouds upsun, as one grid of the same cells over the row dims it (measured:
+    optical depth 3.53 against 3.62; both 0.78x the metaballs' exact 4.55, the grid's blur: its
+    Gaussians widened by half a cell, read trilinear); the first cloud's is its own (catches the
+    shadows left out, or taken on the wrong side)."""
+    s = np.array([1.0, 0.0, 0.0])
+    model = ms.MultipleScattering(iterations=2)
+    mb = scape(12.0)
+    row = ms.solve_light(mb, cm.DirectionalLight(s), model)
+    assert len(row.pieces) == 3
+    last = ms.solve_light(LONE[2].translated((12.0, 0.0, 0.0)), cm.DirectionalLight(s), model)
+    first = ms.solve_light(LONE[0].translated((-12.0, 0.0, 0.0)), cm.DirectionalLight(s), model)
+    np.testing.assert_allclose(row.beam[:150], first.beam, rtol=1e-12)
+    upsun = joined([c.translated((12.0 * (i - 1), 0.0, 0.0)) for i, c in enumerate(LONE[:2])])
+    exact = halfline_depth(upsun, mb.centers[300:], -s, model)
+    shaded = exact > 0.3
+    assert shaded.mean() > 0.5
+    got = np.log(last.beam / row.beam[300:])[shaded]
+    h = row.pieces[2].grid.h
+    fine = dataclasses.replace(model, max_pieces=1,
+                               resolution=round(16 * ms.make_grid(mb, model).h / h))
+    one = np.log(last.beam / ms.solve_light(mb, cm.DirectionalLight(s), fine).beam[300:])[shaded]
+    assert got.mean() == pytest.approx(one.mean(), rel=0.05)
+    assert np.corrcoef(got, one)[0, 1] > 0.95
+    assert got.mean() == pytest.approx(exact[shaded].mean(), rel=0.3)
+
+
+def test_pieces_in_one_anothers_box_and_too_many_pieces_share_one_grid():
+    """A blob inside an L-shaped cloud's box, apart from it, is solved with it (a grid holding
+    another piece's cloud would leave that cloud out of its shadows); more pieces than
+    max_pieces get the one grid over all (the cost stays bounded)."""
+    arm = np.linspace(0.0, 10.0, 21)
+    zeros = np.zeros_like(arm)
+    ell = np.concatenate([np.stack([arm, zeros, zeros], 1), np.stack([zeros, arm, zeros], 1),
+                          [[8.0, 8.0, 0.0]]])
+    mb = cm.Metaballs(ell, 1.0, density=1.0)
+    assert len(ms.pieces(mb, ms.MultipleScattering())) == 1
+    row = scape(60.0)
+    assert len(ms.pieces(row, ms.MultipleScattering(max_pieces=3))) == 3
+    for model in (ms.MultipleScattering(max_pieces=2), ms.MultipleScattering(max_pieces=1)):
+        (whole,) = ms.pieces(row, model)
+        np.testing.assert_array_equal(whole, np.arange(len(row)))
+    with pytest.raises(ValueError, match="max_pieces"):
+        ms.MultipleScattering(max_pieces=0).check()
+
+
+def test_one_cloud_is_solved_as_before(cloud):
+    """A single cloud is one piece: its solve is exactly the one-grid solve (the test clouds'
+    figures, docs/evaluation.md item 9, stand)."""
+    light = sun(30.0)
+    model = ms.MultipleScattering(iterations=3)
+    a = ms.solve_light(cloud, light, model)
+    b = ms.solve_light(cloud, light, dataclasses.replace(model, max_pieces=1))
+    np.testing.assert_array_equal(a.fluence, b.fluence)
+    np.testing.assert_array_equal(a.moments, b.moments)
+    one = ms.make_grid(cloud, model)
+    assert len(a.pieces) == 1 and (a.grid.shape, a.grid.h) == (one.shape, one.h)
+    np.testing.assert_array_equal(a.grid.origin, one.origin)
