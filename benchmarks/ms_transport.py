@@ -360,7 +360,7 @@ def timing(repeats=9, mb=None, pixel_size=None) -> dict:
 
     res = cm.first_pass(mb, [suns[0]], scale=0.5, pixel_size=pixel_size, **BEAM_FIRST_PASS,
                         multiple_scattering=model)
-    medium = multiple_scattering._medium(mb, model)
+    (medium,) = multiple_scattering._medium(mb, model)  # one cloud: one piece
     grid, sig_t = medium.grid, medium.sig_t
     s = np.asarray(suns[0].direction, np.float64)
     beam = multiple_scattering.march(sig_t, np.zeros_like(sig_t), s, grid.h, entering=1.0)

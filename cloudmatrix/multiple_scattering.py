@@ -167,11 +167,19 @@ def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
 
 def _boxes(metaballs: Metaballs, labels: np.ndarray, k: int) -> tuple:
     """(lo, hi) (k, 3): each label's box around its metaballs' 3 sigma."""
-    s = 3 * metaballs.sigma[:, None]
-    lo, hi = np.full((k, 3), np.inf), np.full((k, 3), -np.inf)
-    np.minimum.at(lo, labels, metaballs.centers - s)
-    np.maximum.at(hi, labels, metaballs.centers + s)
-    return lo, hi
+    order = np.argsort(labels, kind="stable")
+    starts = np.searchsorted(labels[order], np.arange(k))
+    s = 3 * metaballs.sigma[order, None]
+    centers = metaballs.centers[order]
+    return (np.minimum.reduceat(centers - s, starts), np.maximum.reduceat(centers + s, starts))
+
+
+def _merged_boxes(lo, hi, group, k) -> tuple:
+    """The boxes around each group's boxes."""
+    new_lo, new_hi = np.full((k, 3), np.inf), np.full((k, 3), -np.inf)
+    np.minimum.at(new_lo, group, lo)
+    np.maximum.at(new_hi, group, hi)
+    return new_lo, new_hi
 
 
 def _touching(metaballs: Metaballs) -> np.ndarray:
@@ -180,25 +188,47 @@ def _touching(metaballs: Metaballs) -> np.ndarray:
     spheres touch are always joined; a gap wider than 6 sigma_max always separates)."""
     c = 3.0 * float(metaballs.sigma.max())
     cell = np.floor((metaballs.centers - metaballs.centers.min(0)) / c).astype(np.int64) + 1
-    shape = tuple(int(v) for v in cell.max(0) + 2)
+    shape = tuple(int(v) for v in cell.max(0) + 2)  # an empty cell on every side
     if np.prod(shape, dtype=np.float64) > 2e7:  # a cloud this spread is one grid anyway
         return np.zeros(len(metaballs), np.int64)
     flat = np.ravel_multi_index(cell.T, shape)
-    occupied = np.unique(flat)
-    big = np.iinfo(np.int64).max
-    label = np.full(shape, big, np.int64)
-    label.flat[occupied] = np.arange(len(occupied))
-    mask = label < big
-    while True:  # each occupied cell takes its neighbourhood's lowest label, until none moves
-        low = label.copy()
-        for o in OFFSETS:
-            np.minimum(low, np.roll(label, tuple(o), (0, 1, 2)), out=low)
-        low = np.where(mask, low, big)
-        low.flat[occupied] = low.flat[occupied][low.flat[occupied]]  # pointer jump
-        if np.array_equal(low, label):
-            break
-        label = low
-    return np.unique(label.flat[flat], return_inverse=True)[1].ravel()
+    grid = np.zeros(shape, np.int64)
+    grid.flat[flat] = 1
+    count = np.cumsum(grid.ravel())
+    grid = np.where(grid > 0, count.reshape(shape) - 1, -1)  # occupied cells numbered
+    root = _loop(_label_loop)(grid, OFFSETS, np.zeros(int(count[-1]), np.int64))
+    return np.unique(root, return_inverse=True)[1].ravel()[grid.flat[flat]]
+
+
+def _label_loop(grid, offsets, root):
+    """root[i]: the lowest index of the occupied cells connected to cell i (grid: each cell's
+    index, -1 where empty, the border empty): union-find, each set's root its lowest index."""
+    for i in range(root.shape[0]):
+        root[i] = i
+    nx, ny, nz = grid.shape
+    for x in range(1, nx - 1):
+        for y in range(1, ny - 1):
+            for z in range(1, nz - 1):
+                a = grid[x, y, z]
+                if a < 0:
+                    continue
+                for d in range(offsets.shape[0]):
+                    b = grid[x + offsets[d, 0], y + offsets[d, 1], z + offsets[d, 2]]
+                    if b < 0:
+                        continue
+                    while root[a] != a:
+                        a = root[a]
+                    while root[b] != b:
+                        b = root[b]
+                    if a < b:
+                        root[b] = a
+                    elif b < a:
+                        root[a] = b
+                        a = b
+                a = grid[x, y, z]
+    for i in range(root.shape[0]):  # roots are lower: one pass resolves every chain
+        root[i] = root[root[i]]
+    return root
 
 
 def pieces(metaballs: Metaballs, model: MultipleScattering) -> list:
@@ -209,16 +239,18 @@ def pieces(metaballs: Metaballs, model: MultipleScattering) -> list:
     if labels is None or labels.max() == 0:
         return [np.arange(len(metaballs))]
     k = int(labels.max()) + 1
+    lo, hi = _boxes(metaballs, labels, k)
     while k > 1:
-        lo, hi = _boxes(metaballs, labels, k)
         overlap = np.all((lo[:, None] < hi[None]) & (lo[None] < hi[:, None]), axis=2)
         merged = np.argmax(overlap, axis=1)  # each box's first overlapping box (itself at worst)
         if np.array_equal(merged, np.arange(k)):
             break
         while not np.array_equal(merged[merged], merged):
             merged = merged[merged]
-        labels = np.unique(merged, return_inverse=True)[1].ravel()[labels]
-        k = int(labels.max()) + 1
+        group = np.unique(merged, return_inverse=True)[1].ravel()
+        k = int(group.max()) + 1
+        lo, hi = _merged_boxes(lo, hi, group, k)
+        labels = group[labels]
     if k > model.max_pieces:
         return [np.arange(len(metaballs))]
     return [np.flatnonzero(labels == i) for i in range(k)]
@@ -962,6 +994,24 @@ def _gather_numpy(fields, origin, h, points, out):
     return out
 
 
+def _label_numpy(grid, offsets, root):
+    """Each occupied cell takes its neighbourhood's lowest index until none moves."""
+    big = np.iinfo(np.int64).max
+    occupied = grid >= 0
+    label = np.where(occupied, grid, big)
+    while True:
+        low = label.copy()
+        for o in offsets:
+            np.minimum(low, np.roll(label, tuple(o), (0, 1, 2)), out=low)
+        low[~occupied] = big
+        if np.array_equal(low, label):
+            break
+        label = low
+    root[grid[occupied]] = label[occupied]
+    return root
+
+
 #: the loops' NumPy forms (:func:`_loop`)
 _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
-                "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy}
+                "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy,
+                "_label_loop": _label_numpy}

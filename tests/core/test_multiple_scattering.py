@@ -294,6 +294,16 @@ def test_numpy_forms_equal_the_loops():
         np.testing.assert_allclose(got, want, rtol=1e-12)
     alb, q = rng.uniform(0.5, 1, grid.shape), rng.uniform(0, 1, grid.shape)
     trans = ms._step_transmittance(sig, grid.h)
+    cells = np.full((14, 12, 10), -1, np.int64)  # the pieces' labelling: a random occupancy
+    inner = rng.uniform(size=(12, 10, 8)) < 0.08
+    cells[1:-1, 1:-1, 1:-1][inner] = np.arange(inner.sum())
+
+    def label(fn):
+        return fn(cells, ms.OFFSETS, np.zeros(inner.sum(), np.int64))
+
+    want = label(ms._label_loop)
+    assert 1 < len(np.unique(want)) < inner.sum() / 2
+    np.testing.assert_array_equal(label(ms._label_numpy), want)
 
     def iterate(fn):
         return fn(trans, alb, q, ms.sun_phase((0.3, 0.2, -0.9), 0.46), ms.DIRECTIONS,

@@ -1,0 +1,93 @@
+"""The multiple-scattering grid per separate cloud (issue 13): its cost on the sunset's cloudscape.
+
+    nice -n 10 .venv/bin/python -m benchmarks.bench_ms_pieces [--repeats 7]
+
+The sunset sample's five cumulus (``sample_scenes.sunset.field()``, ~36 000 metaballs by the
+core's fill, its low sun), the shipped first pass (``presets.PHYSICAL_FIRST_PASS``, scale 0.5,
+numba) timed in interleaved rounds (the machine's load drifts alike for every row): the plain
+first pass (defaults), the split model's (the shipped one without its solve), with the solve on one grid per cloud (shipped) and on one
+grid over all (``max_pieces=1``: the model as before, 16 and 96 cells), each with the sun turned
+on an unchanged cloud (the media kept) and cold (every cache of the solve cleared); the solve
+alone (``solve_light``, turned). Prints JSON: ms (fastest, median) and the ratio to the plain
+first pass of the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+
+import numpy as np
+
+import cloudmatrix as cm
+from cloudmatrix import multiple_scattering as ms
+from sample_scenes import sunset
+
+
+def sunset_sun(turn: float = 0.0) -> cm.DirectionalLight:
+    """The sample's sun (from azimuth 150, 6 degrees up; ``turn`` degrees more azimuth)."""
+    az, el = math.radians(150.0 + turn), math.radians(6.0)
+    to_sun = np.array([math.sin(az) * math.cos(el), -math.cos(az) * math.cos(el), math.sin(el)])
+    return cm.DirectionalLight(-to_sun)
+
+
+def cases(mb) -> dict:
+    split = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items()
+             if k != "multiple_scattering"}
+    shipped = ms.MultipleScattering()
+    models = {"one grid per cloud (shipped)": shipped,
+              "one grid, 16 cells (before)": dataclasses.replace(shipped, max_pieces=1),
+              "one grid, 96 cells": dataclasses.replace(shipped, max_pieces=1, resolution=96)}
+    suns = [sunset_sun(0.0), sunset_sun(1.0)]
+    turn = iter(range(10**9))
+
+    def run(kw, model=None, cold=False, solve_only=False):
+        def go():
+            if cold:
+                ms._MEDIA.clear()
+            sun = suns[next(turn) % 2]
+            if solve_only:
+                return ms.solve_light(mb, sun, model)
+            extra = {} if model is None else {"multiple_scattering": model}
+            return cm.first_pass(mb, [sun], scale=0.5, **kw, **extra)
+        return go
+
+    out = {"plain first pass": run({}), "split model's first pass (no solve)": run(split)}
+    for name, model in models.items():
+        out[f"{name}: first pass + solve, sun turned"] = run(split, model)
+        out[f"{name}: first pass + solve, cold"] = run(split, model, cold=True)
+        out[f"{name}: solve alone, sun turned"] = run(split, model, solve_only=True)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args(argv)
+    mb = sunset.field().metaballs(36_000, voxel=0.25)
+    fns = cases(mb)
+    for fn in fns.values():
+        fn()  # compile / warm
+    times = {k: [] for k in fns}
+    for _ in range(args.repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(1e3 * (time.perf_counter() - t0))
+    base = min(times["plain first pass"]), float(np.median(times["plain first pass"]))
+    grids = {name: [list(m.grid.shape) for m in ms._medium(mb, model)]
+             for name, model in (("shipped", ms.MultipleScattering()),)}
+    out = {"metaballs": len(mb), "grids": grids, "repeats": args.repeats}
+    for k, ts in times.items():
+        t = (round(min(ts), 1), round(float(np.median(ts)), 1))
+        out[k] = dict(ms=t, x_plain=(round(t[0] / base[0], 3), round(t[1] / base[1], 3)))
+    with open("/proc/loadavg") as f:
+        out["loadavg"] = f.read().split()[:3]
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
