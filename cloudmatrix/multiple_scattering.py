@@ -27,7 +27,8 @@ metaball (:func:`lobe_radiance`; per-point terms a billboard shader evaluates:
 :func:`point_terms`, ``cloudmatrix.shading``'s MULTIPLE); the study's march through the grid along
 e and the P1 part remain as ``colours(eye_term=...)``). No constant is fitted to a reference except
 ``peak_g`` (docs/evaluation.md, "Multiple scattering by discrete ordinates"). Directional lights
-only; other light parts keep their beam's single scattering. The settings' defaults: 16 cells, 8
+only; other light parts keep their beam's single scattering. Each separate cloud gets its own
+grid (:func:`pieces`; lit through the others' shadows). The settings' defaults: 16 cells, 8
 source iterations from zero, one empty cell around the cloud (10 iterations and two cells gave the
 same figures at 0.6x the cells and 0.8x the sweeps).
 """
