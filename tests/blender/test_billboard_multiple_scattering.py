@@ -155,3 +155,59 @@ def test_saved_file_reopens_to_the_same_image(ext, ms_cloud, tmp_path):
     assert before[..., 3].sum() > 20
     np.testing.assert_allclose(after, before, atol=1e-6)
     assert math.isfinite(float(after.sum()))
+
+
+def _blobs_cloud(name, offsets, budget):
+    """h.add_metaball's three elements at each offset, in one metaball source, converted and
+    relit at a fixed budget."""
+    data = bpy.data.metaballs.new(name)
+    for off in offsets:
+        for co, r in (((0, 0, 0), 2.0), ((1.5, 0, 0), 1.5), ((-1.2, 0.5, 0.3), 1.2)):
+            el = data.elements.new()
+            el.co = np.add(co, off)
+            el.radius = r
+    src = bpy.data.objects.new(name, data)
+    bpy.context.scene.collection.objects.link(src)
+    src.hide_render = True
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = h.cloud_of(name)
+    cloud.cloudmatrix.budget_mode = "FIXED"
+    cloud.cloudmatrix.budget = budget
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    return cloud
+
+
+def test_cloud_in_a_cloudscape_scatters_as_it_does_alone(ext, fresh_scene, monkeypatch):
+    """A metaball cloud and its copy 40 units away in one source, made and lit with the add-on's
+    operators (the sun high: neither shades the other): the scattered light the relight writes on
+    each copy is the core's for that copy's metaballs alone (the solve gives each separate cloud
+    its own grid, issue 13); with one grid over the pair (max_pieces=1, the model before) its
+    cells grow ~7x and the scattered light moves by far more (catches the pieces lost between
+    the add-on and the core)."""
+    scene = fresh_scene
+    h.add_sun(rotation=h.sun_from((0.3, -0.2, 1)))
+    pair = _blobs_cloud("Pair", [(0, 0, 0), (40, 0, 0)], 600)
+    mb, res = _core_result(ext, pair, scene)
+    assert len(res.scattering[0].pieces) == 2
+    left = mb.centers[:, 0] < 20
+    assert 0.4 < left.mean() < 0.6
+    tint = ext.blender.lighting.cloud_tint(pair.cloudmatrix)
+    lighting = ext.blender.lighting
+    dg = bpy.context.evaluated_depsgraph_get()
+    smp = ext.blender.sources.sample(pair.cloudmatrix, dg, scene.frame_current)
+    kwargs = lighting.first_pass_inputs(pair.cloudmatrix, smp)[1]
+    lights, _ = lighting.gather_lights(scene, dg)
+    ambient, _ = lighting.gather_ambient(scene)
+    scattered = h.attr(pair, "cm_scattered", 3)
+    for side in (left, ~left):
+        alone = mb.subset(side)
+        res = ext.cloudmatrix.first_pass(alone, lights, ambient=ambient, **kwargs)
+        want = ext.cloudmatrix.point_attributes(res, alone).scattered * tint
+        assert want.mean() > 0
+        np.testing.assert_allclose(scattered[side], want, rtol=1e-5, atol=1e-8)
+    preset = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS
+    one = ext.cloudmatrix.multiple_scattering.MultipleScattering(max_pieces=1)
+    monkeypatch.setitem(preset, "multiple_scattering", one)
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}  # the active object: the pair's cloud
+    before = h.attr(pair, "cm_scattered", 3)[left].mean() / scattered[left].mean()
+    assert not 0.8 < before < 1.25, before
