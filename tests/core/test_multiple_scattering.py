@@ -108,16 +108,23 @@ def test_small_sun_turn_changes_the_light_smoothly(cloud):
 
 
 def test_compiled_and_python_loops_agree(monkeypatch):
-    """numba's kernels and the plain-Python loops give the same light (a loop edited in one
-    only, or a numba-only integer division, would split them)."""
+    """numba's kernels and the plain-Python loops give the same light, on one cloud and on two
+    pieces, one in the other's shadow (a loop edited in one only, or a numba-only integer
+    division, would split them)."""
     if kernels.active() != "numba":
         pytest.skip("numba not active")
-    mb = shapes.cumulus(120, seed=5)
+    one = shapes.cumulus(120, seed=5)
+    two = cm.Metaballs(np.concatenate([one.centers, one.centers + (12.0, 0.0, 0.0)]),
+                       np.tile(one.radii, 2), density=np.tile(one.density, 2))  # two pieces
     model = ms.MultipleScattering(resolution=6, iterations=3)
-    _, fast = lit(mb, sun(30.0), model)
+    low = cm.DirectionalLight((-1.0, 0.0, -0.1))  # the right cloud shades the left
+    assert len(ms.pieces(two, model)) == 2
+    fast = [lit(mb, light, model)[1] for mb, light in ((one, sun(30.0)), (two, low))]
+    ms._MEDIA.clear()
     monkeypatch.setattr(ms, "_loop", lambda fn: fn)
-    _, slow = lit(mb, sun(30.0), model)
-    np.testing.assert_allclose(fast, slow, rtol=1e-9, atol=1e-15)
+    slow = [lit(mb, light, model)[1] for mb, light in ((one, sun(30.0)), (two, low))]
+    for f, s in zip(fast, slow, strict=True):
+        np.testing.assert_allclose(f, s, rtol=1e-9, atol=1e-15)
 
 
 def test_option_is_off_by_default_and_adds_without_changing_the_sweep(cloud):
