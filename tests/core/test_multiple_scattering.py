@@ -455,8 +455,9 @@ def test_scattered_cloudscape_gets_cells_sized_by_its_clouds():
 
 
 def test_same_cloud_at_two_spreads_gets_the_same_scattered_light():
-    """The sun overhead, nothing between the clouds: each cloud's scattered light is its own
-    whatever the spread (and what the cloud gets alone), where one grid over all, its cells
+    """The sun overhead, nothing between the clouds: each cloud's scattered light (and the
+    study's march of it toward the eye) is its own whatever the spread (and what the cloud gets
+    alone), where one grid over all, its cells
     grown with the spread, gave the wider row 0.21x the fluence (the clouds thinned out over
     cells larger than they are)."""
     light = cm.DirectionalLight((0.0, 0.3, -1.0))
@@ -466,6 +467,9 @@ def test_same_cloud_at_two_spreads_gets_the_same_scattered_light():
     np.testing.assert_allclose(far.beam, near.beam, rtol=1e-9)
     alone = ms.solve_light(LONE[0], light, model)
     np.testing.assert_allclose(near.fluence[:150], alone.fluence, rtol=1e-9, atol=1e-12)
+    marched = ms.toward_eye(near, scape(30.0), EYE, model.g_prime)[0]  # the study's march
+    want = ms.toward_eye(alone, LONE[0], EYE, model.g_prime)[0]
+    np.testing.assert_allclose(marched[:150], want, rtol=1e-9, atol=1e-12)
     one = dataclasses.replace(model, max_pieces=1)
     old_near, old_far = (ms.solve_light(scape(d), light, one) for d in (30.0, 90.0))
     assert not 0.5 < old_far.fluence.mean() / old_near.fluence.mean() < 2.0
