@@ -8,8 +8,9 @@ numba) timed in interleaved rounds (the machine's load drifts alike for every ro
 first pass (defaults), the split model's (the shipped one without its solve), with the solve on one grid per cloud (shipped) and on one
 grid over all (``max_pieces=1``: the model as before, 16 and 96 cells), each with the sun turned
 on an unchanged cloud (the media kept) and cold (every cache of the solve cleared); the solve
-alone (``solve_light``, turned). Prints JSON: ms (fastest, median) and the ratio to the plain
-first pass of the same run.
+alone (``solve_light``, turned). Prints JSON: ms (fastest, median), the ratio to the plain
+first pass of the same run and, for the first passes with the solve, the solve's share of each
+call's own total (``FirstPassResult.timings``: lowest, median).
 """
 
 from __future__ import annotations
@@ -72,11 +73,15 @@ def main(argv=None):
     for fn in fns.values():
         fn()  # compile / warm
     times = {k: [] for k in fns}
+    shares = {k: [] for k in fns}  # the solve's ms inside each first pass (its own timings)
     for _ in range(args.repeats):
         for k, fn in fns.items():
             t0 = time.perf_counter()
-            fn()
+            res = fn()
             times[k].append(1e3 * (time.perf_counter() - t0))
+            solve_ms = getattr(res, "timings", {}).get("multiple_scattering")
+            if solve_ms is not None:
+                shares[k].append(solve_ms / res.timings["total"])
     base = min(times["plain first pass"]), float(np.median(times["plain first pass"]))
     grids = {name: [list(m.grid.shape) for m in ms._medium(mb, model)]
              for name, model in (("shipped", ms.MultipleScattering()),)}
@@ -84,6 +89,8 @@ def main(argv=None):
     for k, ts in times.items():
         t = (round(min(ts), 1), round(float(np.median(ts)), 1))
         out[k] = dict(ms=t, x_plain=(round(t[0] / base[0], 3), round(t[1] / base[1], 3)))
+        if shares[k]:  # the solve's share of the first pass's total: lowest, median
+            out[k]["solve_share"] = (round(min(shares[k]), 3), round(float(np.median(shares[k])), 3))
     with open("/proc/loadavg") as f:
         out["loadavg"] = f.read().split()[:3]
     print(json.dumps(out, indent=1))
