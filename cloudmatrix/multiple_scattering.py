@@ -187,18 +187,42 @@ def _touching(metaballs: Metaballs) -> np.ndarray:
     """(N,) labels 0 .. k - 1 of the metaballs' connected pieces: centres binned into cells of
     3 sigma_max, neighbouring occupied cells (26 around) joined (two metaballs whose 3 sigma
     spheres touch are always joined; a gap wider than 6 sigma_max always separates)."""
-    c = 3.0 * float(metaballs.sigma.max())
-    cell = np.floor((metaballs.centers - metaballs.centers.min(0)) / c).astype(np.int64) + 1
-    shape = tuple(int(v) for v in cell.max(0) + 2)  # an empty cell on every side
-    if np.prod(shape, dtype=np.float64) > 2e7:  # a cloud this spread is one grid anyway
+    flat = np.zeros(len(metaballs), np.int64)
+    shape = _loop(_cells_loop)(np.ascontiguousarray(metaballs.centers, np.float64),
+                               1.5 * float(metaballs.radii.max()), flat)
+    shape = tuple(int(v) for v in shape)
+    if np.prod(shape, dtype=np.float64) > MAX_LABEL_CELLS:  # this spread is one grid anyway
         return np.zeros(len(metaballs), np.int64)
-    flat = np.ravel_multi_index(cell.T, shape)
     grid = np.zeros(shape, np.int64)
     grid.flat[flat] = 1
     count = np.cumsum(grid.ravel())
     grid = np.where(grid > 0, count.reshape(shape) - 1, -1)  # occupied cells numbered
     root = _loop(_label_loop)(grid, OFFSETS, np.zeros(int(count[-1]), np.int64))
     return np.unique(root, return_inverse=True)[1].ravel()[grid.flat[flat]]
+
+
+#: the most cells the pieces' labelling allocates (:func:`_touching`)
+MAX_LABEL_CELLS = 2e7
+
+
+def _cells_loop(centers, c, flat):
+    """Bins the centres in cells of size c from the lowest (an empty cell on every side): each
+    one's flat cell index into ``flat`` (left alone past MAX_LABEL_CELLS); returns the shape."""
+    n = centers.shape[0]
+    lo = np.full(3, np.inf)
+    for i in range(n):
+        for a in range(3):
+            lo[a] = min(lo[a], centers[i, a])
+    cell = np.zeros((n, 3), np.int64)
+    shape = np.zeros(3, np.int64)
+    for i in range(n):
+        for a in range(3):
+            cell[i, a] = int(math.floor((centers[i, a] - lo[a]) / c)) + 1
+            shape[a] = max(shape[a], cell[i, a] + 2)
+    if float(shape[0]) * shape[1] * shape[2] <= MAX_LABEL_CELLS:
+        for i in range(n):
+            flat[i] = (cell[i, 0] * shape[1] + cell[i, 1]) * shape[2] + cell[i, 2]
+    return shape
 
 
 def _label_loop(grid, offsets, root):
@@ -995,6 +1019,14 @@ def _gather_numpy(fields, origin, h, points, out):
     return out
 
 
+def _cells_numpy(centers, c, flat):
+    cell = np.floor((centers - centers.min(0)) / c).astype(np.int64) + 1
+    shape = cell.max(0) + 2
+    if np.prod(shape, dtype=np.float64) <= MAX_LABEL_CELLS:
+        flat[:] = np.ravel_multi_index(cell.T, tuple(int(v) for v in shape))
+    return shape
+
+
 def _label_numpy(grid, offsets, root):
     """Each occupied cell takes its neighbourhood's lowest index until none moves."""
     big = np.iinfo(np.int64).max
@@ -1015,4 +1047,4 @@ def _label_numpy(grid, offsets, root):
 #: the loops' NumPy forms (:func:`_loop`)
 _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy,
-                "_label_loop": _label_numpy}
+                "_cells_loop": _cells_numpy, "_label_loop": _label_numpy}

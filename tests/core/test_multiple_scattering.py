@@ -311,6 +311,12 @@ def test_numpy_forms_equal_the_loops():
     want = label(ms._label_loop)
     assert 1 < len(np.unique(want)) < inner.sum() / 2
     np.testing.assert_array_equal(label(ms._label_numpy), want)
+    centres = rng.uniform(-5, 7, (200, 3))
+    flats = [np.zeros(200, np.int64) for _ in range(2)]
+    forms = (ms._cells_loop, ms._cells_numpy)
+    shapes_ = [fn(centres, 0.7, f) for fn, f in zip(forms, flats, strict=True)]
+    np.testing.assert_array_equal(shapes_[0], shapes_[1])
+    np.testing.assert_array_equal(flats[0], flats[1])
 
     def iterate(fn):
         return fn(trans, alb, q, ms.sun_phase((0.3, 0.2, -0.9), 0.46), ms.DIRECTIONS,
