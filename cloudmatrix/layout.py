@@ -206,13 +206,21 @@ def _check_size(rows: int, cols: int, what: str) -> None:
         )
 
 
+def _project(centers, axis) -> np.ndarray:
+    """``centers @ axis`` without BLAS: OpenBLAS threads a (N, 3) product and its worker then
+    spins for a while on the other core, where the fixed sky's worker thread sweeps (a cold
+    frame of the compact 24k cloud on one thread: 606 -> 389 ms wall at idle)."""
+    a = np.asarray(axis, np.float64)
+    return centers[:, 0] * a[0] + centers[:, 1] * a[1] + centers[:, 2] * a[2]
+
+
 def directional_layout(centers, radii, light: DirectionalLight, element_size, ring_factor,
                        soft_depth=0.0):
     """Orthographic matrix perpendicular to a sun, just large enough for every read disc."""
     u, v = light_basis(light.direction)
-    x = centers @ u / element_size
-    y = centers @ v / element_size
-    depth = centers @ light.direction
+    x = _project(centers, u) / element_size
+    y = _project(centers, v) / element_size
+    depth = _project(centers, light.direction)
     key = _quantise(radii / element_size)
     none = np.empty(0, np.int64)
     lay = Layout((0, 0), none, none, none, key, ring_factor, none, depth, element_size,
