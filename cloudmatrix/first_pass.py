@@ -326,6 +326,13 @@ def first_pass(
             sweeper.layout_axis = light.direction
             dominant = (sweeper, matrix, light.strength, value / _falloff(light, metaballs))
 
+    scattering = None
+    if multiple_scattering is not None:  # before the sky: the solve reads only the lights'
+        # parts, so it runs while the fixed sky's worker thread still sweeps (a cold frame)
+        t0 = time.perf_counter()
+        scattering = _multiple_scattering.solve(
+            metaballs, _LitParts(parts, float(forward_fraction)), multiple_scattering)
+        timings["multiple_scattering"] = (time.perf_counter() - t0) * 1e3
     ambient_rgb = None
     if ambient is not None:
         t0 = time.perf_counter()
@@ -350,14 +357,18 @@ def first_pass(
         rgb_total.astype(np.float32), parts, None if ambient_rgb is None else
         ambient_rgb.astype(np.float32), shape,
         first.layout.element_size if first else pixel_size / scale,
-        method, float(forward_fraction), timings, kernel,
+        method, float(forward_fraction), timings, kernel, scattering,
     )
-    if multiple_scattering is not None:
-        t0 = time.perf_counter()
-        result.scattering = _multiple_scattering.solve(metaballs, result, multiple_scattering)
-        timings["multiple_scattering"] = (time.perf_counter() - t0) * 1e3
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     return result
+
+
+class _LitParts(NamedTuple):
+    """What :func:`cloudmatrix.multiple_scattering.solve` reads of a first pass: the lights'
+    parts, before the sky is added."""
+
+    parts: list
+    forward_fraction: float
 
 
 class _Optics:
