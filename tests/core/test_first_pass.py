@@ -363,3 +363,57 @@ def test_sample_depth_takes_the_light_arriving_at_each_metaball(kernel):
     assert beam[0] == pytest.approx(1.0, rel=1e-6)  # the first metaball sees the full sun
     with pytest.raises(ValueError, match="sample_depth"):
         cm.first_pass(col, [SUN], sample_depth=1.5)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
+def test_multiple_scattering_is_solved_while_the_fixed_sky_is_swept_beside(monkeypatch):
+    """On two threads the caller solves the multiple scattering before it waits for the fixed
+    sky's worker (the solve reads only the lights' parts), and gets the one-thread result to
+    the bit (catches the solve put back after the wait, or reading a part the sky changes)."""
+    import importlib
+
+    fp = importlib.import_module("cloudmatrix.first_pass")
+    from cloudmatrix import multiple_scattering
+    from cloudmatrix.first_pass import point_attributes
+
+    kernels.select("numba")
+    mb = shapes.cumulus(600, seed=4)
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    try:
+        kernels.select_threads(1)
+        fp.clear_sky_cache()
+        one = cm.first_pass(mb, [sun], **kw)
+        events = []
+        solve, result = multiple_scattering.solve, fp._FixedSkyJob.result
+        monkeypatch.setattr(multiple_scattering, "solve",
+                            lambda *a: events.append("solve") or solve(*a))
+        monkeypatch.setattr(fp._FixedSkyJob, "result",
+                            lambda self: events.append("sky") or result(self))
+        kernels.select_threads(2)
+        fp.clear_sky_cache()
+        two = cm.first_pass(mb, [sun], **kw)
+    finally:
+        kernels.select_threads(kernels._threads_from_environment())
+        kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
+        fp.clear_sky_cache()
+    assert events == ["solve", "sky"] and "sky_wait" in two.timings
+    assert two.scattering is not None and "multiple_scattering" in two.timings
+    np.testing.assert_array_equal(two.intensity, one.intensity)
+    a, b = point_attributes(one, mb), point_attributes(two, mb)
+    for name in ("beam_extra", "scattered", "scattered_flux"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
+    assert np.abs(a.scattered).max() > 0  # the solve really ran
+
+
+def test_layout_projection_without_blas_equals_the_matrix_product():
+    """The layouts project the centres term by term (OpenBLAS threads an (N, 3) @ (3,) product
+    and its worker then spins beside the fixed sky's thread): the same numbers as ``@`` to
+    rounding, for every axis (catches a component taken from the wrong column)."""
+    from cloudmatrix import layout
+
+    rng = np.random.default_rng(7)
+    centers = rng.normal(size=(5000, 3)) * 10.0
+    for axis in (rng.normal(size=3), np.array([0.0, 0.0, -1.0]), np.array([1.0, -2.0, 0.5])):
+        np.testing.assert_allclose(layout._project(centers, axis), centers @ axis,
+                                   rtol=1e-12, atol=1e-12 * np.abs(centers).max())
