@@ -70,6 +70,8 @@ def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0,
     r_max = radii.max() if n else 0.0
     sigma2 = (0.5 * radii) ** 2  # per metaball: the writer's terms (the same arithmetic)
     width = 1.0 / np.sqrt(2.0 * sigma2)
+    # d^2 < inner2 w^2: the pair lies inside its taper, u = 0 (less a margin for rounding)
+    inner2 = (1.0 - 1e-9) * (2.0 * limit * (1.0 - taper)) ** 2
     cand = np.empty((5, 1024))  # candidates: x, y, z, r^2, sigma^2 (rows); cand_id: positions
     cand_id = np.empty(1024, np.int64)
     dist2, keep = np.empty(1024), np.empty(1024, np.bool_)  # per candidate, for one reader
@@ -103,9 +105,11 @@ def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0,
                 offset[p + t, 1] = centers[i, 1] - cand[1, q]
                 offset[p + t, 2] = centers[i, 2] - cand[2, q]
                 wide2 = cand[4, q] + own
-                reach = limit * 2.0 * np.sqrt(wide2)
-                u = min(max((np.sqrt(dist2[q]) / reach - 1 + taper) / taper, 0.0), 1.0)
-                fade = 1.0 - u * u * (3.0 - 2.0 * u)
+                fade = 1.0  # inside the taper (no square root): the same bits, u <= ~1e-16
+                if dist2[q] >= inner2 * wide2:  # at the border
+                    reach = limit * 2.0 * np.sqrt(wide2)
+                    u = min(max((np.sqrt(dist2[q]) / reach - 1 + taper) / taper, 0.0), 1.0)
+                    fade = 1.0 - u * u * (3.0 - 2.0 * u)
                 amp[p + t] = fade * cand[4, q] / wide2
                 inv_wide[p + t] = 0.5 / wide2
                 inv_width[p + t] = width[j]
