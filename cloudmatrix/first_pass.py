@@ -20,6 +20,7 @@ from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction, luminance, peak_optical_depth
 from .own_layer import hidden_depth
+from .own_layer import pairs as own_layer_pairs
 from .sweep import (
     DTYPE,
     FastPlan,
@@ -289,11 +290,14 @@ def first_pass(
                              soft_depth)
         trans, scatter = optics.sweep_terms(layout)
         sweeper = _Sweeper(layout, trans, scatter, kernel)
-        own, own_beam = optics.sample_factor(layout, _travel(light, metaballs.centers))
         t1 = time.perf_counter()
         matrix = _uniform(layout)
         beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
         value = sweeper.run(matrix, direct=beam, final=(True, False))  # the beam's is not kept
+        t2 = time.perf_counter()
+        # after the sweep: on a cold frame the fixed sky's worker searches the neighbour pairs
+        # meanwhile (_FixedSkyJob._sweep), so the sweep does not wait for them
+        own, own_beam = optics.sample_factor(layout, _travel(light, metaballs.centers))
         if beam is None:
             beam_value = None
             value = value * own
@@ -303,8 +307,7 @@ def first_pass(
             beam_value = beam_value * (sample_depth * own_beam
                                        + (1 - sample_depth) / np.maximum(trans, 1e-12))
         value = value * _falloff(light, metaballs)
-        t2 = time.perf_counter()
-        timings["setup"] += (t1 - t0) * 1e3
+        timings["setup"] += (t1 - t0 + time.perf_counter() - t2) * 1e3
         timings["sweep"] += (t2 - t1) * 1e3
         lum = value * light.strength
         # A weaker light only adds where it is brighter than what the metaball already has.
@@ -557,8 +560,10 @@ class _FixedSkyJob:
     element size, ring factor, soft depth, kernel, optics), never by object identity, so a cloud
     changed in place is a new cloud. Nor does it depend on the lights' sweeps: on a miss, with
     numba and :func:`kernels.threads` > 1 (``beside``), it is swept on a worker thread while
-    the caller sweeps the lights (the kernels release the GIL); :meth:`result` waits for it,
-    computing the own layer's factors meanwhile if the worker has not begun them. The same
+    the caller sweeps the lights (the kernels release the GIL), the worker first searching the
+    own layer's neighbour pairs that both threads' factors need (the caller's sweep does not);
+    :meth:`result` waits for it, computing the own layer's factors meanwhile if the worker has
+    not begun them. The same
     arithmetic in the same order either way, so the same result to the bit."""
 
     def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
@@ -575,13 +580,18 @@ class _FixedSkyJob:
         self._sweepers, self._error = None, None
         self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
         self._factors_found = threading.Event()
-        if beside and kernel == "numba" and kernels.threads() > 1:
+        self._beside = beside and kernel == "numba" and kernels.threads() > 1
+        if self._beside:
             self.future = _sky_pool().submit(self._sweep)
 
     def _sweep(self) -> np.ndarray:
         t0 = time.perf_counter()
         metaballs, optics, element_size, ring_factor, kernel, soft_depth = self.args
         try:
+            if self._beside and optics.own and len(metaballs) > 1:
+                # first the own layer's neighbour pairs (cached for the caller, whose sun
+                # sweeps meanwhile: its own-layer factor and every axis's wait for them)
+                own_layer_pairs(metaballs.centers, metaballs.radii)
             self._sweepers = _sky_sweepers(metaballs, optics, element_size, ring_factor,
                                            kernel, soft_depth)
         finally:

@@ -417,3 +417,41 @@ def test_layout_projection_without_blas_equals_the_matrix_product():
     for axis in (rng.normal(size=3), np.array([0.0, 0.0, -1.0]), np.array([1.0, -2.0, 0.5])):
         np.testing.assert_allclose(layout._project(centers, axis), centers @ axis,
                                    rtol=1e-12, atol=1e-12 * np.abs(centers).max())
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
+def test_the_sky_worker_searches_the_pairs_while_the_sun_sweeps(monkeypatch):
+    """On a cold frame with two threads the fixed sky's worker searches the own layer's
+    neighbour pairs first (the caller's sun sweeps meanwhile and takes its own-layer factor
+    after the sweep), once, and the result is the one-thread result to the bit (catches the
+    search back on the caller, a second search, or a factor taken before its pairs)."""
+    import importlib
+    import threading
+
+    fp = importlib.import_module("cloudmatrix.first_pass")
+    from cloudmatrix import own_layer
+
+    kernels.select("numba")
+    mb = shapes.cumulus(600, seed=5)
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    searched, search = [], own_layer._searched_pairs
+    try:
+        kernels.select_threads(1)
+        fp.clear_sky_cache()
+        own_layer._PAIRS.clear()
+        one = cm.first_pass(mb, [sun], **kw)
+        monkeypatch.setattr(own_layer, "_searched_pairs", lambda *a: searched.append(
+            threading.current_thread().name) or search(*a))
+        kernels.select_threads(2)
+        for _ in range(2):
+            fp.clear_sky_cache()
+            own_layer._PAIRS.clear()
+            two = cm.first_pass(mb, [sun], **kw)
+            np.testing.assert_array_equal(two.intensity, one.intensity)
+            np.testing.assert_array_equal(two.ambient, one.ambient)
+    finally:
+        kernels.select_threads(kernels._threads_from_environment())
+        kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
+        fp.clear_sky_cache()
+    assert len(searched) == 2 and all(name.startswith("cloudmatrix-sky") for name in searched)
