@@ -561,9 +561,9 @@ class _FixedSkyJob:
     changed in place is a new cloud. Nor does it depend on the lights' sweeps: on a miss, with
     numba and :func:`kernels.threads` > 1 (``beside``), it is swept on a worker thread while
     the caller sweeps the lights (the kernels release the GIL), the worker first searching the
-    own layer's neighbour pairs that both threads' factors need (the caller's sweep does not);
-    :meth:`result` waits for it, computing the own layer's factors meanwhile if the worker has
-    not begun them. The same
+    own layer's neighbour pairs that both threads' factors need (the caller's sweep does not)
+    while the caller builds the sky's layouts; :meth:`result` waits for it, computing the own
+    layer's factors meanwhile if the worker has not begun them. The same
     arithmetic in the same order either way, so the same result to the bit."""
 
     def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
@@ -580,22 +580,33 @@ class _FixedSkyJob:
         self._sweepers, self._error = None, None
         self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
         self._factors_found = threading.Event()
-        self._beside = beside and kernel == "numba" and kernels.threads() > 1
-        if self._beside:
+        beside = beside and kernel == "numba" and kernels.threads() > 1
+        # the worker then first searches the own layer's neighbour pairs (cached for the
+        # caller, whose sun sweeps meanwhile: its own-layer factor and every axis's wait for
+        # them), and the caller builds the sky's layouts and sweepers here in the meantime
+        self._search_first = beside and optics.own and len(metaballs) > 1
+        if beside:
             self.future = _sky_pool().submit(self._sweep)
+        if self._search_first:
+            self._prepare()
+
+    def _prepare(self) -> None:
+        """The sky's four layouts and their sweepers (:func:`_sky_sweepers`)."""
+        try:
+            self._sweepers = _sky_sweepers(*self.args)
+        finally:
+            self._prepared.set()
 
     def _sweep(self) -> np.ndarray:
         t0 = time.perf_counter()
-        metaballs, optics, element_size, ring_factor, kernel, soft_depth = self.args
-        try:
-            if self._beside and optics.own and len(metaballs) > 1:
-                # first the own layer's neighbour pairs (cached for the caller, whose sun
-                # sweeps meanwhile: its own-layer factor and every axis's wait for them)
-                own_layer_pairs(metaballs.centers, metaballs.radii)
-            self._sweepers = _sky_sweepers(metaballs, optics, element_size, ring_factor,
-                                           kernel, soft_depth)
-        finally:
-            self._prepared.set()
+        metaballs, _optics, *_unused, kernel, soft_depth = self.args
+        if self._search_first:
+            own_layer_pairs(metaballs.centers, metaballs.radii)
+            self._prepared.wait()
+            if self._sweepers is None:  # the caller's error is the one it raises
+                raise RuntimeError("the fixed sky's layouts failed on the caller's thread")
+        else:
+            self._prepare()
         swept = _sky_swept(self._sweepers, kernel, soft_depth)
         total = _sky_total(self._own_factors(), swept)
         self.ms = (time.perf_counter() - t0) * 1e3
