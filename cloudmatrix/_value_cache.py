@@ -32,7 +32,7 @@ class ValueCache:
         for entry in entries:
             kept_arrays, kept_scalars, value = entry
             if kept_scalars == tuple(scalars) and all(
-                    np.array_equal(a, b) for a, b in zip(kept_arrays, arrays, strict=True)):
+                    _equal(a, b) for a, b in zip(kept_arrays, arrays, strict=True)):
                 self._touch(entry)
                 return value
         return None
@@ -53,3 +53,14 @@ class ValueCache:
                 dropped.append(self._entries.pop(0)[2])
             self._entries.append(entry)
         return dropped
+
+
+def _equal(a, b) -> bool:
+    """np.array_equal, after a look at three elements: a new cloud (even one moved by a hair)
+    differs there, and a frame's ~36 lookups each compared whole (N, 3) arrays (~7 ms at 24k)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape:
+        return False
+    if a.size and any(a.flat[i] != b.flat[i] for i in (0, a.size // 2, a.size - 1)):
+        return False
+    return np.array_equal(a, b)

@@ -66,3 +66,19 @@ def test_put_returns_what_it_drops():
     assert cache.put(_key(2), (), "two") == ["zero"]
     assert cache.get(_key(1)) == "one"
     assert cache.put(_key(3), (), "three") == ["two"]
+
+
+def test_lookups_tell_arrays_apart_anywhere():
+    """The lookup's look at three elements before the whole comparison: arrays differing only
+    elsewhere (or only in shape) still miss, and equal ones hit (catches the first look taken
+    as the answer)."""
+    base = np.arange(30.0).reshape(10, 3)
+    cache = ValueCache(kept=4)
+    cache.put((base,), (), "base")
+    for at in (0, 7, 15, 29):  # the probes (first, middle, last) and a place between them
+        other = base.copy()
+        other.flat[at] += 1e-9
+        assert cache.get((other,)) is None, at
+    assert cache.get((base.reshape(3, 10),)) is None
+    assert cache.get((base[::-1][::-1].copy(),)) == "base"
+    assert cache.get((np.asfortranarray(base),)) == "base"
