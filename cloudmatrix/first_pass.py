@@ -353,6 +353,8 @@ def first_pass(
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
         if sky_job is not None and sky_job.future is not None:  # swept beside the lights
             timings["sky_wait"], timings["ambient"] = timings["ambient"], sky_job.ms
+            if sky_job._search_first:  # its layouts built here, before the lights
+                timings["sky_setup"] = sky_job.prepare_ms
 
     first = parts[ranked[0]] if lights else None
     shape = first.layout.shape if first else (0, 0)
@@ -570,7 +572,7 @@ class _FixedSkyJob:
                  beside=True):
         self.key = _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth)
         self.total, self.future = _SKY_CACHE.get(*self.key), None
-        self.ms = 0.0
+        self.ms = self.prepare_ms = 0.0
         if self.total is not None:
             SKY_CACHE_STATS["hits"] += 1
             return
@@ -592,10 +594,12 @@ class _FixedSkyJob:
 
     def _prepare(self) -> None:
         """The sky's four layouts and their sweepers (:func:`_sky_sweepers`)."""
+        t0 = time.perf_counter()
         try:
             self._sweepers = _sky_sweepers(*self.args)
         finally:
             self._prepared.set()
+            self.prepare_ms = (time.perf_counter() - t0) * 1e3
 
     def _sweep(self) -> np.ndarray:
         t0 = time.perf_counter()

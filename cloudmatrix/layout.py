@@ -209,7 +209,8 @@ def _check_size(rows: int, cols: int, what: str) -> None:
 def _project(centers, axis) -> np.ndarray:
     """``centers @ axis`` without BLAS: OpenBLAS threads a (N, 3) product and its worker then
     spins for a while on the other core, where the fixed sky's worker thread sweeps (a cold
-    frame of the compact 24k cloud on one thread: 606 -> 389 ms wall at idle)."""
+    frame of the compact 24k cloud, one thread, near idle: 606 ms wall with OpenBLAS's
+    threads, 389 with ``OPENBLAS_NUM_THREADS=1``)."""
     a = np.asarray(axis, np.float64)
     return centers[:, 0] * a[0] + centers[:, 1] * a[1] + centers[:, 2] * a[2]
 
