@@ -20,6 +20,7 @@ from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction, luminance, peak_optical_depth
 from .own_layer import hidden_depth
+from .own_layer import pairs as own_layer_pairs
 from .sweep import (
     DTYPE,
     FastPlan,
@@ -289,11 +290,14 @@ def first_pass(
                              soft_depth)
         trans, scatter = optics.sweep_terms(layout)
         sweeper = _Sweeper(layout, trans, scatter, kernel)
-        own, own_beam = optics.sample_factor(layout, _travel(light, metaballs.centers))
         t1 = time.perf_counter()
         matrix = _uniform(layout)
         beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
         value = sweeper.run(matrix, direct=beam, final=(True, False))  # the beam's is not kept
+        t2 = time.perf_counter()
+        # after the sweep: on a cold frame the fixed sky's worker searches the neighbour pairs
+        # meanwhile (_FixedSkyJob._sweep), so the sweep does not wait for them
+        own, own_beam = optics.sample_factor(layout, _travel(light, metaballs.centers))
         if beam is None:
             beam_value = None
             value = value * own
@@ -303,8 +307,7 @@ def first_pass(
             beam_value = beam_value * (sample_depth * own_beam
                                        + (1 - sample_depth) / np.maximum(trans, 1e-12))
         value = value * _falloff(light, metaballs)
-        t2 = time.perf_counter()
-        timings["setup"] += (t1 - t0) * 1e3
+        timings["setup"] += (t1 - t0 + time.perf_counter() - t2) * 1e3
         timings["sweep"] += (t2 - t1) * 1e3
         lum = value * light.strength
         # A weaker light only adds where it is brighter than what the metaball already has.
@@ -326,6 +329,13 @@ def first_pass(
             sweeper.layout_axis = light.direction
             dominant = (sweeper, matrix, light.strength, value / _falloff(light, metaballs))
 
+    scattering = None
+    if multiple_scattering is not None:  # before the sky: the solve reads only the lights'
+        # parts, so it runs while the fixed sky's worker thread still sweeps (a cold frame)
+        t0 = time.perf_counter()
+        scattering = _multiple_scattering.solve(
+            metaballs, _LitParts(parts, float(forward_fraction)), multiple_scattering)
+        timings["multiple_scattering"] = (time.perf_counter() - t0) * 1e3
     ambient_rgb = None
     if ambient is not None:
         t0 = time.perf_counter()
@@ -343,6 +353,8 @@ def first_pass(
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
         if sky_job is not None and sky_job.future is not None:  # swept beside the lights
             timings["sky_wait"], timings["ambient"] = timings["ambient"], sky_job.ms
+            if sky_job._search_first:  # its layouts built here, before the lights
+                timings["sky_setup"] = sky_job.prepare_ms
 
     first = parts[ranked[0]] if lights else None
     shape = first.layout.shape if first else (0, 0)
@@ -350,14 +362,18 @@ def first_pass(
         rgb_total.astype(np.float32), parts, None if ambient_rgb is None else
         ambient_rgb.astype(np.float32), shape,
         first.layout.element_size if first else pixel_size / scale,
-        method, float(forward_fraction), timings, kernel,
+        method, float(forward_fraction), timings, kernel, scattering,
     )
-    if multiple_scattering is not None:
-        t0 = time.perf_counter()
-        result.scattering = _multiple_scattering.solve(metaballs, result, multiple_scattering)
-        timings["multiple_scattering"] = (time.perf_counter() - t0) * 1e3
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     return result
+
+
+class _LitParts(NamedTuple):
+    """What :func:`cloudmatrix.multiple_scattering.solve` reads of a first pass: the lights'
+    parts, before the sky is added."""
+
+    parts: list
+    forward_fraction: float
 
 
 class _Optics:
@@ -547,15 +563,17 @@ class _FixedSkyJob:
     element size, ring factor, soft depth, kernel, optics), never by object identity, so a cloud
     changed in place is a new cloud. Nor does it depend on the lights' sweeps: on a miss, with
     numba and :func:`kernels.threads` > 1 (``beside``), it is swept on a worker thread while
-    the caller sweeps the lights (the kernels release the GIL); :meth:`result` waits for it,
-    computing the own layer's factors meanwhile if the worker has not begun them. The same
+    the caller sweeps the lights (the kernels release the GIL), the worker first searching the
+    own layer's neighbour pairs that both threads' factors need (the caller's sweep does not)
+    while the caller builds the sky's layouts; :meth:`result` waits for it, computing the own
+    layer's factors meanwhile if the worker has not begun them. The same
     arithmetic in the same order either way, so the same result to the bit."""
 
     def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
                  beside=True):
         self.key = _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth)
         self.total, self.future = _SKY_CACHE.get(*self.key), None
-        self.ms = 0.0
+        self.ms = self.prepare_ms = 0.0
         if self.total is not None:
             SKY_CACHE_STATS["hits"] += 1
             return
@@ -565,17 +583,35 @@ class _FixedSkyJob:
         self._sweepers, self._error = None, None
         self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
         self._factors_found = threading.Event()
-        if beside and kernel == "numba" and kernels.threads() > 1:
+        beside = beside and kernel == "numba" and kernels.threads() > 1
+        # the worker then first searches the own layer's neighbour pairs (cached for the
+        # caller, whose sun sweeps meanwhile: its own-layer factor and every axis's wait for
+        # them), and the caller builds the sky's layouts and sweepers here in the meantime
+        self._search_first = beside and optics.own and len(metaballs) > 1
+        if beside:
             self.future = _sky_pool().submit(self._sweep)
+        if self._search_first:
+            self._prepare()
+
+    def _prepare(self) -> None:
+        """The sky's four layouts and their sweepers (:func:`_sky_sweepers`)."""
+        t0 = time.perf_counter()
+        try:
+            self._sweepers = _sky_sweepers(*self.args)
+        finally:
+            self._prepared.set()
+            self.prepare_ms = (time.perf_counter() - t0) * 1e3
 
     def _sweep(self) -> np.ndarray:
         t0 = time.perf_counter()
-        metaballs, optics, element_size, ring_factor, kernel, soft_depth = self.args
-        try:
-            self._sweepers = _sky_sweepers(metaballs, optics, element_size, ring_factor,
-                                           kernel, soft_depth)
-        finally:
-            self._prepared.set()
+        metaballs, _optics, *_unused, kernel, soft_depth = self.args
+        if self._search_first:
+            own_layer_pairs(metaballs.centers, metaballs.radii)
+            self._prepared.wait()
+            if self._sweepers is None:  # the caller's error is the one it raises
+                raise RuntimeError("the fixed sky's layouts failed on the caller's thread")
+        else:
+            self._prepare()
         swept = _sky_swept(self._sweepers, kernel, soft_depth)
         total = _sky_total(self._own_factors(), swept)
         self.ms = (time.perf_counter() - t0) * 1e3
