@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import importlib
 import os
-import time
 
 import numpy as np
 import pytest
@@ -100,13 +99,15 @@ def test_the_sky_beside_the_lights_equals_the_sky_after_them(name):
 
 
 @needs_numba
-@pytest.mark.parametrize("worker_sweeps_for", [0.0, 0.5])
-def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker_sweeps_for):
+@pytest.mark.parametrize("worker_held", [False, True])
+def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker_held):
     """The sky's own-layer factors (one pass over the pairs per axis) are taken by whichever
-    thread is free first: with the worker's sweeps slowed (0.5 s) the caller, done with its
-    sun, takes all four; either way each axis once, and the result is the one-thread result to
-    the bit (catches an axis computed twice or never, a thread left waiting, or factors put
-    with the wrong sweeps)."""
+    thread is free first: with the worker's sweeps held until every axis is found (no sleep:
+    the order does not depend on the machine's load) the caller, done with its sun, takes all
+    four; either way each axis once, and the result is the one-thread result to the bit
+    (catches an axis computed twice or never, a thread left waiting, or factors put with the
+    wrong sweeps; a caller that waited for the worker instead would hold both until the
+    timeout, and the worker would then take the axes)."""
     import threading
 
     kernels.select("numba")
@@ -115,13 +116,18 @@ def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker
     kernels.select_threads(1)
     one = cm.first_pass(mb, [SUN], **kw)
     calls, both_ways, swept = [], fp._Optics.both_ways, fp._sky_swept
+    all_found = threading.Event()
 
     def counted(self, layout, axis, *args):
         calls.append((tuple(np.round(axis, 9)), threading.current_thread().name))
-        return both_ways(self, layout, axis, *args)
+        out = both_ways(self, layout, axis, *args)
+        if len(calls) == len(fp.SKY_AXES):
+            all_found.set()
+        return out
 
     def slow_sweeps(*args):
-        time.sleep(worker_sweeps_for)
+        if worker_held:
+            all_found.wait(timeout=60.0)
         return swept(*args)
 
     monkeypatch.setattr(fp._Optics, "both_ways", counted)
@@ -131,7 +137,7 @@ def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker
     two = cm.first_pass(mb, [SUN], **kw)
     assert sorted(axis for axis, _ in calls) == sorted(
         tuple(np.round(-axis, 9)) for axis in fp.SKY_AXES)
-    if worker_sweeps_for:
+    if worker_held:
         assert all(thread == threading.main_thread().name for _, thread in calls), calls
     np.testing.assert_array_equal(two.intensity, one.intensity)
     np.testing.assert_array_equal(two.ambient, one.ambient)
