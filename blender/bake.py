@@ -37,7 +37,10 @@ from .readers import is_animated
 #: 5: multiple scattering's cm_beam_extra, cm_scattered, cm_scattered_flux: 29 channels
 #: 6: each vector one three-channel group (``name.R/G/B``, read back as one (N, 3) array: a
 #:    baked frame's read 2.5 ms against 6 ms at 22 000 metaballs); the same 29 channels
-FORMAT_VERSION = 6
+#: 7: the same channels; the multiple-scattering solve gives each separate cloud its own grid
+#:    (``multiple_scattering.pieces``), so a version-6 file of a cloudscape holds the old,
+#:    too bright scattered light: lit live and reported, like any other version
+FORMAT_VERSION = 7
 WIDTH = 4096
 CHANNELS = (
     [("P", i) for i in range(3)]
