@@ -36,9 +36,11 @@ The shader reads none of these directly: the group packs them into the eight RGB
 of ``SHADER_PACKS`` (EEVEE's limit; see there), which reach the shader as ``INSTANCER`` attributes
 because the instances are not realized.
 
-The billboard shape (the 4-sigma quad, or an octagon inside it where the Gaussian is invisible
-beyond: ``_billboard_shapes``) carries ``cm_uv`` (corner domain, the quad's [0, 1]^2 coordinates)
-read as a ``GEOMETRY`` attribute.
+The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
+carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
+attribute; each instance scales it to the octagon around the disc where the Gaussian is visible
+(``_shape_scale``: its scale in the billboard's plane over its scale along the normal, the quad's
+side), and the material recovers the quad's coordinates from the two.
 """
 
 from __future__ import annotations
@@ -62,9 +64,12 @@ from . import properties
 #: 7: no opacity below TAU_CUTOFF (as cm.composite; EEVEE dimmed light behind faint fragments)
 #: 8: multiple scattering (cm_beam_extra, cm_scattered, cm_scattered_flux; cm_multiple, cm_peak_g),
 #:    the shader reading eight RGBA packs (SHADER_PACKS); billboards trimmed to the octagon where
-#:    the optical depth is above TAU_CUTOFF (_billboard_shapes)
+#:    the optical depth is above TAU_CUTOFF (_shape_scale)
 #: 9: billboards parallel to the image plane (were each facing the camera's position)
-VERSION = 9
+#: 10: one octagon mesh scaled per point (no Pick Instance of 18 shapes: a baked frame's
+#:     evaluation 2 ms less at 22 000 metaballs); the material reads the shape's size from the
+#:     instance's scale and clips the largest octagon to the quad
+VERSION = 10
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -73,6 +78,8 @@ MODIFIER_NAME = "CloudMatrix Billboards"
 
 #: billboard side length in units of the metaball radius (half-size 2 r = 4 sigma)
 QUAD_SIZE = 4.0
+#: how far past the quad's edge (in its side) a fragment still counts as inside it (rounding)
+QUAD_EDGE = 1e-5
 
 POINT_FLOATS = ("cm_radius", "cm_tau")
 POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct", "cm_light_grad",
@@ -158,7 +165,7 @@ def _build_group(ng, material) -> None:
     gout = n.new("NodeGroupOutput")
     gout.location = (600, 0)
 
-    shapes = _billboard_shapes(ng, material)
+    shape = _billboard_shape(ng, material)
 
     radius, _out = _named_attribute(n, "cm_radius", "FLOAT", -700, -300)
     size = n.new("ShaderNodeMath")
@@ -198,11 +205,9 @@ def _build_group(ng, material) -> None:
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
     _link(ng, points, "Geometry", inst, "Points")
-    _link(ng, shapes, "Instances", inst, "Instance")
-    inst.inputs["Pick Instance"].default_value = True
-    _link(ng, *_shape_index(ng), inst, "Instance Index")
+    _link(ng, shape, "Geometry", inst, "Instance")
     _link(ng, align, "Rotation", inst, "Rotation")
-    _link(ng, size, "Value", inst, "Scale")
+    _link(ng, *_shape_scale(ng, size), inst, "Scale")
     _link(ng, inst, "Instances", gout, "Geometry")
 
 
@@ -243,91 +248,66 @@ def _off_plane(ng, points, view_axis, radius):
 
 
 #: the billboard's shape: an octagon around the disc where its optical depth is above TAU_CUTOFF
-#: (nothing is drawn outside it, see _build_material), in SHAPE_LEVELS sizes up to the quad's
-#: inscribed octagon, or the whole quad where the disc reaches past that (docs/rendering.md,
-#: "Render cost"); SHAPE_MARGIN widens each disc's radius so no fragment on its rim is lost
+#: (nothing is drawn outside it, see _build_material), its inradius rounded up to one of
+#: SHAPE_LEVELS steps of the quad's half side, or, where the disc reaches past the quad's
+#: inscribed circle, the octagon through the quad's corners (the material clips it to the quad;
+#: docs/rendering.md, "Render cost"); SHAPE_MARGIN widens each disc's radius so no fragment on its
+#: rim is lost
 SHAPE_LEVELS = 16
 SHAPE_MARGIN = 1.01
 #: an octagon's inradius over its circumradius: cos(pi / 8)
 _OCTAGON_INRADIUS = math.cos(math.pi / 8)
+#: the shape's size (over the quad's inscribed octagon) where tau <= TAU_CUTOFF: nothing is drawn
+#: there (the material's opacity is 0), and a size of 0 would make the instance's matrix singular
+SHAPE_EMPTY = 1e-4
+#: the shape's size where the disc reaches past the quad's inscribed circle: the octagon whose
+#: diagonal edges pass through the quad's corners (inradius sqrt(2) / 2), so it holds the quad
+SHAPE_QUAD = math.sqrt(2.0)
 
 
-def _billboard_shapes(ng, material):
-    """Instances 0 .. SHAPE_LEVELS + 1 for the points to pick: 0 an octagon of size 0 (nothing
-    drawn), k an octagon whose inscribed circle has radius k / SHAPE_LEVELS of the quad's half
-    side, SHAPE_LEVELS + 1 the whole quad. All in the unit quad's plane and coordinates (side 1,
-    centred), carrying ``cm_uv`` = position + 0.5 (what the unit quad's UV map is), so the
-    material sees each fragment as it did on the quad and the instance's scale is unchanged."""
+def _billboard_shape(ng, material):
+    """The one mesh every point instances: the quad's inscribed octagon (inradius 1/2 in the unit
+    quad's plane and coordinates, side 1, centred; edges facing +-x, +-y and the diagonals),
+    carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map). Each instance scales it in
+    its plane by the size :func:`_shape_scale` picks and along its normal by the quad's side,
+    from which the material recovers the quad's coordinates (``_build_material``)."""
     n = ng.nodes
     node = functools.partial(_new_node, n)
-
-    levels = node("GeometryNodePoints", -1500, 600)
-    levels.inputs["Count"].default_value = SHAPE_LEVELS + 2
     octagon = node("GeometryNodeMeshCircle", -1500, 400)
     octagon.fill_type = "NGON"
     octagon.inputs["Vertices"].default_value = 8
-    octagon.inputs["Radius"].default_value = 1.0 / _OCTAGON_INRADIUS  # inradius 1
+    octagon.inputs["Radius"].default_value = 0.5 / _OCTAGON_INRADIUS  # inradius 1/2
     turn = node("GeometryNodeTransform", -1300, 400)  # edges facing +-x, +-y, and diagonals
     turn.inputs["Rotation"].default_value = (0.0, 0.0, math.pi / 8)
     _link(ng, octagon, "Mesh", turn, "Geometry")
-    setmat = node("GeometryNodeSetMaterial", -1100, 400)
-    setmat.inputs["Material"].default_value = material
-    _link(ng, turn, "Geometry", setmat, "Geometry")
-    # inradius of level k: k / (2 SHAPE_LEVELS); the last level a big octagon clamped to the quad
-    index = node("GeometryNodeInputIndex", -1500, 200)
-    inradius = node("ShaderNodeMath", -1300, 200, "MULTIPLY")
-    inradius.inputs[1].default_value = 0.5 / SHAPE_LEVELS
-    _link(ng, index, "Index", inradius, 0)
-    is_quad = node("ShaderNodeMath", -1300, 50, "GREATER_THAN")
-    is_quad.inputs[1].default_value = SHAPE_LEVELS + 0.5
-    _link(ng, index, "Index", is_quad, 0)
-    scale = node("ShaderNodeMath", -1100, 100, "MULTIPLY_ADD")  # is_quad * 2 + inradius
-    scale.inputs[1].default_value = 2.0
-    _link(ng, is_quad, "Value", scale, 0)
-    _link(ng, inradius, "Value", scale, 2)
-    sized = node("GeometryNodeInstanceOnPoints", -900, 500)
-    _link(ng, levels, "Points", sized, "Points")
-    _link(ng, setmat, "Geometry", sized, "Instance")
-    _link(ng, scale, "Value", sized, "Scale")
-    mesh = node("GeometryNodeRealizeInstances", -700, 500)
-    _link(ng, sized, "Instances", mesh, "Geometry")
-    pos = node("GeometryNodeInputPosition", -700, 300)
-    clamp = node("ShaderNodeVectorMath", -500, 300, "MINIMUM")
-    clamp.inputs[1].default_value = (0.5, 0.5, 0.0)
-    _link(ng, pos, "Position", clamp, 0)
-    clamp2 = node("ShaderNodeVectorMath", -350, 300, "MAXIMUM")
-    clamp2.inputs[1].default_value = (-0.5, -0.5, 0.0)
-    _link(ng, clamp, "Vector", clamp2, 0)
-    inside = node("GeometryNodeSetPosition", -500, 500)
-    _link(ng, mesh, "Geometry", inside, "Geometry")
-    _link(ng, clamp2, "Vector", inside, "Position")
-    uv = node("ShaderNodeVectorMath", -350, 150, "ADD")
+    pos = node("GeometryNodeInputPosition", -1300, 250)
+    uv = node("ShaderNodeVectorMath", -1100, 250, "ADD")
     uv.inputs[1].default_value = (0.5, 0.5, 0.0)
     _link(ng, pos, "Position", uv, 0)
-    store = node("GeometryNodeStoreNamedAttribute", -300, 500)
+    store = node("GeometryNodeStoreNamedAttribute", -1100, 400)
     store.data_type = "FLOAT2"
     store.domain = "CORNER"
     store.inputs["Name"].default_value = "cm_uv"
-    _link(ng, inside, "Geometry", store, "Geometry")
+    _link(ng, turn, "Geometry", store, "Geometry")
     _link(ng, uv, "Vector", store, "Value")
-    face = node("GeometryNodeInputIndex", -100, 350)
-    split = node("GeometryNodeSplitToInstances", 100, 500)  # one instance a face, by index
-    split.domain = "FACE"
-    _link(ng, store, "Geometry", split, "Geometry")
-    _link(ng, face, "Index", split, "Group ID")
-    return split
+    setmat = node("GeometryNodeSetMaterial", -900, 400)
+    setmat.inputs["Material"].default_value = material
+    _link(ng, store, "Geometry", setmat, "Geometry")
+    return setmat
 
 
-def _shape_index(ng):
-    """(node, output): the shape each point picks from :func:`_billboard_shapes`: the smallest
+def _shape_scale(ng, size):
+    """(node, output): each instance's scale (side s, side s, side), side = ``size``'s value (the
+    quad's side) and s the size of the octagon over the quad's inscribed one: the smallest
     octagon around the disc where the optical depth tau exp(-b^2 / 2 sigma^2) exceeds
-    TAU_CUTOFF, b < sigma sqrt(2 ln(tau / TAU_CUTOFF)) (cm.composite's reach), tau the stored
-    (near-faded) cm_tau; 0 where tau <= TAU_CUTOFF; the whole quad where the disc is wider than
-    the quad's inscribed circle (its half side is QUAD_SIZE sigma)."""
+    TAU_CUTOFF, b < sigma sqrt(2 ln(tau / TAU_CUTOFF)) (cm.composite's reach), its inradius
+    rounded up to a multiple of 1 / SHAPE_LEVELS of the quad's half side (QUAD_SIZE sigma), tau
+    the stored (near-faded) cm_tau; SHAPE_EMPTY where tau <= TAU_CUTOFF; SHAPE_QUAD where the
+    disc is wider than the quad's inscribed circle."""
     n = ng.nodes
 
-    def math_node(op, x, b=None):
-        m = _new_node(n, "ShaderNodeMath", x, -1000, op)
+    def math_node(op, x, b=None, y=-1000):
+        m = _new_node(n, "ShaderNodeMath", x, y, op)
         if b is not None:
             m.inputs[1].default_value = b
         return m
@@ -338,15 +318,28 @@ def _shape_index(ng):
              math_node("SQRT", -100),
              # the disc's radius over the quad's half side, in levels, rounded up
              math_node("MULTIPLY", 50, SHAPE_LEVELS * SHAPE_MARGIN / QUAD_SIZE),
-             math_node("CEIL", 200), math_node("MINIMUM", 350, SHAPE_LEVELS + 1.0)]
+             math_node("CEIL", 200), math_node("MINIMUM", 350, float(SHAPE_LEVELS)),
+             math_node("MULTIPLY", 500, 1.0 / SHAPE_LEVELS)]
     _link(ng, *tau, steps[0], 0)
     for a, b in itertools.pairwise(steps):
         _link(ng, a, "Value", b, 0)
-    to_int = n.new("FunctionNodeFloatToInt")
-    to_int.location = (500, -1000)
-    to_int.rounding_mode = "ROUND"
-    _link(ng, steps[-1], "Value", to_int, "Float")
-    return to_int, "Integer"
+    is_quad = math_node("GREATER_THAN", 350, SHAPE_LEVELS + 0.5, y=-1150)
+    _link(ng, steps[6], "Value", is_quad, 0)
+    shape = math_node("MULTIPLY_ADD", 650, y=-1100)  # is_quad (SHAPE_QUAD - 1) + level / L
+    shape.name = shape.label = "Shape Size"
+    _link(ng, is_quad, "Value", shape, 0)
+    shape.inputs[1].default_value = SHAPE_QUAD - 1.0
+    _link(ng, steps[-1], "Value", shape, 2)
+    nonzero = math_node("MAXIMUM", 800, SHAPE_EMPTY, y=-1100)
+    _link(ng, shape, "Value", nonzero, 0)
+    side = math_node("MULTIPLY", 950, y=-1100)
+    _link(ng, nonzero, "Value", side, 0)
+    _link(ng, size, "Value", side, 1)
+    scale = _new_node(n, "ShaderNodeCombineXYZ", 1100, -1100)
+    _link(ng, side, "Value", scale, "X")
+    _link(ng, side, "Value", scale, "Y")
+    _link(ng, size, "Value", scale, "Z")
+    return scale, "Vector"
 
 
 def _store_packs(ng, gin, points):
@@ -495,11 +488,21 @@ def _build_material(mat) -> None:
     tau, grad = packed["cm_tau"], packed["cm_light_grad"]
     color = _formula_nodes(nt, shading.PHASE_STEPS + shading.FINISH_STEPS, sources, "colour")
 
+    # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
+    # shape's size, the instance's scale in its plane over its scale along its normal (the quad's
+    # side; _shape_scale)
+    side, size = _instance_sides(nt)
+    shape = math("DIVIDE", -700, -1200)
+    _link(nt, side, "Value", shape, 0)
+    _link(nt, size, "Value", shape, 1)
+    offset = vmath("SUBTRACT", -500, -1200)
+    offset.inputs[1].default_value = (0.5, 0.5, 0.0)
+    _link(nt, uv, "Vector", offset, 0)
+    centred = vmath("SCALE", -500, -1000)
+    _link(nt, offset, "Vector", centred, 0)
+    _link(nt, shape, "Value", centred, "Scale")
     # Gaussian opacity: 1 - exp(-tau exp(-b^2 / (2 sigma^2))); the quad spans 4 sigma each way,
     # so b / sigma = 8 |uv - 0.5| and b^2 / (2 sigma^2) = 32 |uv - 0.5|^2.
-    centred = vmath("SUBTRACT", -500, -1000)
-    centred.inputs[1].default_value = (0.5, 0.5, 0.0)
-    _link(nt, uv, "Vector", centred, 0)
     b2 = vmath("DOT_PRODUCT", -500, -800)
     _link(nt, centred, "Vector", b2, 0)
     _link(nt, centred, "Vector", b2, 1)
@@ -523,14 +526,28 @@ def _build_material(mat) -> None:
     # (docs/sources.md, "EEVEE's faint fragments")
     inside = math("GREATER_THAN", -250, 500, TAU_CUTOFF)
     _link(nt, depth, "Value", inside, 0)
+    # and nothing outside the quad (the largest shape holds it: _shape_scale)
+    edge = vmath("ABSOLUTE", -650, -1000)
+    _link(nt, centred, "Vector", edge, 0)
+    edge_xy = n.new("ShaderNodeSeparateXYZ")
+    edge_xy.location = (-800, -650)
+    _link(nt, edge, "Vector", edge_xy, 0)
+    reach = math("MAXIMUM", -650, -500)
+    _link(nt, edge_xy, "X", reach, 0)
+    _link(nt, edge_xy, "Y", reach, 1)
+    in_quad = math("LESS_THAN", -650, -300, 0.5 + QUAD_EDGE)
+    _link(nt, reach, "Value", in_quad, 0)
+    drawn = math("MULTIPLY", -250, 650)
+    _link(nt, inside, "Value", drawn, 0)
+    _link(nt, in_quad, "Value", drawn, 1)
     alpha = math("MULTIPLY", -400, 600)
     _link(nt, opacity, "Value", alpha, 0)
-    _link(nt, inside, "Value", alpha, 1)
+    _link(nt, drawn, "Value", alpha, 1)
 
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)
     emit.inputs["Strength"].default_value = 1.0
-    _link(nt, *_light_across(nt, color, tau, grad), emit, "Color")
+    _link(nt, *_light_across(nt, color, tau, grad, (size, "Value")), emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
     mix = n.new("ShaderNodeMixShader")
@@ -561,13 +578,28 @@ def _formula_nodes(nt, steps, sources: dict, result: str):
     return sockets[result]
 
 
-def _light_across(nt, color, tau, grad):
+def _instance_sides(nt):
+    """(side, size): Vector Math LENGTH nodes of the instance's object-to-world x and z axes: its
+    scale in the billboard's plane (the shape's side) and along its normal (the quad's side,
+    QUAD_SIZE radii; ``_shape_scale``)."""
+    out = []
+    for axis, y in (((1.0, 0.0, 0.0), -1400), ((0.0, 0.0, 1.0), -1550)):
+        unit = _new_node(nt.nodes, "ShaderNodeVectorTransform", -1200, y)
+        unit.vector_type, unit.convert_from, unit.convert_to = "VECTOR", "OBJECT", "WORLD"
+        unit.inputs["Vector"].default_value = axis
+        length = _new_node(nt.nodes, "ShaderNodeVectorMath", -1000, y, "LENGTH")
+        _link(nt, unit, "Vector", length, 0)
+        out.append(length)
+    return tuple(out)
+
+
+def _light_across(nt, color, tau, grad, size):
     """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-LOG_CLAMP)), G =
     cm_light_grad (``grad``, (node, output); ``tau`` likewise): the light where the eye sees the metaball, as cm.composite. P is the fragment (Geometry >
     Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau) sigma^2 - |P - c|^2,
     0)) how far in front of the billboard the view ray reaches optical depth ~1
-    (cm.composite.visible_height); sigma = |object-to-world (1, 0, 0)| / (2 QUAD_SIZE), the
-    instance's scale being QUAD_SIZE radii = 2 QUAD_SIZE sigma."""
+    (cm.composite.visible_height); sigma = ``size`` / (2 QUAD_SIZE), ``size`` ((node, output))
+    the instance's scale along its normal, QUAD_SIZE radii = 2 QUAD_SIZE sigma."""
     n = nt.nodes
     node = functools.partial(_new_node, n)
 
@@ -583,14 +615,9 @@ def _light_across(nt, color, tau, grad):
     _link(nt, *grad, toward, 0)
     _link(nt, geo, "Incoming", toward, 1)
     # h^2 = 2 ln(max(tau, 1)) sigma^2 - b^2
-    unit = node("ShaderNodeVectorTransform", 1200, -800)
-    unit.vector_type, unit.convert_from, unit.convert_to = "VECTOR", "OBJECT", "WORLD"
-    unit.inputs["Vector"].default_value = (1.0, 0.0, 0.0)
-    size = node("ShaderNodeVectorMath", 1400, -800, "LENGTH")
-    _link(nt, unit, "Vector", size, 0)
     sigma = node("ShaderNodeMath", 1550, -800, "DIVIDE")
     sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
-    _link(nt, size, "Value", sigma, 0)
+    _link(nt, *size, sigma, 0)
     sigma2 = node("ShaderNodeMath", 1700, -800, "MULTIPLY")
     _link(nt, sigma, "Value", sigma2, 0)
     _link(nt, sigma, "Value", sigma2, 1)

@@ -38,8 +38,10 @@ def graded_cloud(ext, fresh_scene):
 
 
 def _instance_shapes(cloud):
-    """Per instance: its polygon's vertices (k, 2), in the unit quad's coordinates (side 1,
-    centred), and its corners' cm_uv (k, 2); and the instances' cm_tau."""
+    """Per instance: its polygon's vertices (k, 2) in the unit quad's coordinates (side 1,
+    centred: the shape mesh's in-plane coordinates times the instance's scale in its plane over
+    its scale along its normal, the quad's side) and its corners' cm_uv mapped the same way (k,
+    2), as the material maps them; and the instances' cm_tau."""
     dg = bpy.context.evaluated_depsgraph_get()
     geometry = cloud.evaluated_get(dg).evaluated_geometry()
     refs = geometry.instance_references()
@@ -49,15 +51,24 @@ def _instance_shapes(cloud):
     pc.attributes[".reference_index"].data.foreach_get("value", index)
     tau = np.zeros(n, np.float32)
     pc.attributes["cm_tau"].data.foreach_get("value", tau)
+    flat = np.zeros(16 * n, np.float32)
+    pc.attributes["instance_transform"].data.foreach_get("value", flat)
+    cols = flat.reshape(n, 4, 4)  # column-major: [instance, column, row]
+    np.testing.assert_allclose(cols[:, 3, :3], h.positions(cloud), atol=1e-2)
+    sizes = np.linalg.norm(cols[:, :3, :3], axis=2)  # the x, y, z axes' lengths
+    np.testing.assert_allclose(sizes[:, 0], sizes[:, 1], rtol=1e-5)
+    np.testing.assert_allclose(sizes[:, 2], 4.0 * h.attr(cloud, "cm_radius"), rtol=1e-5)
     shapes = []
-    for i in index:
-        mesh = refs[i].mesh
+    for i, k in enumerate(index):
+        mesh = refs[k].mesh
         assert len(mesh.polygons) == 1, len(mesh.polygons)
+        s = sizes[i, 0] / sizes[i, 2]
         corners = list(mesh.polygons[0].vertices)
-        xy = np.array([mesh.vertices[v].co[:2] for v in corners])
+        xy = np.array([mesh.vertices[v].co[:2] for v in corners]) * s
         uv = np.zeros(2 * len(mesh.loops), np.float32)
         mesh.attributes["cm_uv"].data.foreach_get("vector", uv)
-        shapes.append((xy, uv.reshape(-1, 2)[list(mesh.polygons[0].loop_indices)]))
+        uv = (uv.reshape(-1, 2)[list(mesh.polygons[0].loop_indices)] - 0.5) * s + 0.5
+        shapes.append((xy, uv))
     return shapes, tau
 
 
@@ -92,13 +103,14 @@ def test_billboard_covers_only_the_visible_disc(ext, graded_cloud):
         np.testing.assert_allclose(uv, xy + 0.5, atol=1e-6, err_msg=f"tau {t}")
         area = _area(xy)
         if t <= cutoff:
-            assert area == 0.0, (t, area)
+            assert area < 1e-7, (t, area)  # (the material draws nothing there either)
             continue
         disc = 0.5 * math.sqrt(2.0 * math.log(t / cutoff)) / nodes.QUAD_SIZE  # radius
-        assert np.abs(xy).max() <= 0.5 + 1e-6, (t, xy)  # never past the quad
-        if nodes.SHAPE_MARGIN * disc > 0.5:  # past the inscribed circle: the whole quad
-            assert area == pytest.approx(1.0, abs=1e-6), (t, area)
+        if nodes.SHAPE_MARGIN * disc > 0.5:  # past the inscribed circle: holds the whole quad
+            assert _inradius(xy) >= math.sqrt(0.5) * (1 - 1e-6), (t, _inradius(xy))
+            assert area <= 8.0 * math.tan(math.pi / 8) * 0.5 * (1 + 1e-5), (t, area)
             continue
+        assert np.abs(xy).max() <= 0.5 + 1e-6, (t, xy)  # never past the quad
         assert _inradius(xy) >= disc, (t, _inradius(xy), disc)
         # the octagon around the disc (8 tan(pi / 8) r^2 = 1.05 pi r^2), r rounded up to a level
         reach = nodes.SHAPE_MARGIN * disc + 0.5 / nodes.SHAPE_LEVELS
@@ -106,19 +118,26 @@ def test_billboard_covers_only_the_visible_disc(ext, graded_cloud):
 
 
 def test_trimmed_billboards_render_as_whole_quads(ext, graded_cloud, tmp_path):
-    """The trimmed billboards render the image of the whole quads (every point picking the last
-    shape): what is cut away is only where the material draws nothing. Catches a shape that cuts
-    visible fragments (a level rounded down, a lost margin) or misplaces cm_uv."""
+    """The trimmed billboards render the image of the whole quads (a 1 x 1 grid instanced at
+    size 1 for every point): what is cut away is only where the material draws nothing, and the
+    largest octagon drawn as the quad (clipped to it). Catches a shape that cuts visible
+    fragments (a level rounded down, a lost margin), misplaces cm_uv, or draws past the quad."""
     scene, cloud = graded_cloud
     h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(64, 48))
     trimmed = h.render_still(scene, tmp_path / "trimmed.exr")
     mod = next(m for m in cloud.modifiers if m.type == "NODES")
     whole = mod.node_group.copy()
-    inst = next(nd for nd in whole.nodes if nd.bl_idname == "GeometryNodeInstanceOnPoints"
-                and nd.inputs["Pick Instance"].default_value)
-    quad = whole.nodes.new("FunctionNodeInputInt")  # (unlinked, the socket is the point index)
-    quad.integer = ext.blender.nodes.SHAPE_LEVELS + 1
-    whole.links.new(quad.outputs[0], inst.inputs["Instance Index"])
+    # every point's shape the whole quad: a 1 x 1 grid for the octagon, at size 1
+    size = whole.nodes["Shape Size"]
+    for slot, value in ((0, 0.0), (2, 1.0)):
+        for link in list(size.inputs[slot].links):
+            whole.links.remove(link)
+        size.inputs[slot].default_value = value
+    uv = next(nd for nd in whole.nodes if nd.bl_idname == "GeometryNodeStoreNamedAttribute"
+              and nd.inputs["Name"].default_value == "cm_uv")
+    grid = whole.nodes.new("GeometryNodeMeshGrid")
+    grid.inputs["Size X"].default_value = grid.inputs["Size Y"].default_value = 1.0
+    whole.links.new(grid.outputs["Mesh"], uv.inputs["Geometry"])
     group = mod.node_group
     mod.node_group = whole
     try:
