@@ -119,14 +119,23 @@ def time_reference(ext, cloud, repeat: int) -> dict:
     return {"reference_ms": fastest_median(times), "count": len(mb)}
 
 
+def other_frame(scene) -> int:
+    """Frame 2 from frame 1 and 1 from 2: every timed frame change changes the frame (the bake
+    leaves the scene on the frame it started from; a frame_set to the same frame rewrites
+    nothing, and was once the baked frame change's fastest, 2.4 ms)."""
+    if scene.frame_current not in (1, 2):
+        raise RuntimeError(f"frame {scene.frame_current}: expected 1 or 2")
+    return 3 - scene.frame_current
+
+
 def time_unbaked_frames(ext, cloud, repeat: int) -> dict:
     """Frame changes between frames 1 and 2 without a bake: the demo's metaballs are keyed, so
     each reads the source again (the fill) and relights (what a bake saves)."""
     scene = bpy.context.scene
     stats = ext.blender.lighting.STATS[cloud.name]
     times, source = [], []
-    for i in range(repeat):
-        frame = 1 + (i + 1) % 2
+    for _ in range(repeat):
+        frame = other_frame(scene)
         t0 = time.perf_counter()
         scene.frame_set(frame)
         times.append((time.perf_counter() - t0) * 1e3)
@@ -149,8 +158,8 @@ def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
     if bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=2) != {"FINISHED"}:
         raise RuntimeError("bake failed")
     times, handler = [], []
-    for i in range(repeat):
-        frame = 1 + (i + 1) % 2
+    for _ in range(repeat):
+        frame = other_frame(scene)
         t0 = time.perf_counter()
         scene.frame_set(frame)
         times.append((time.perf_counter() - t0) * 1e3)
