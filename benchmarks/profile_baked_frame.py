@@ -1,14 +1,15 @@
 """Where a baked frame change goes: the frame handler against Blender evaluating the cloud's node
 group, and that evaluation with parts of the group left out.
 
-    .venv/bin/python benchmarks/profile_baked_frame.py [--budget 24000] [--repeat 21]
+    .venv/bin/python benchmarks/profile_baked_frame.py [--budget 24000] [--repeat 21] [--blend F]
 
 The demo cloud (``sample_scenes/animation.py``) at a fixed budget, relit, frames 1-2 baked; then,
 in one process: ``frame_set`` between the baked frames (handler on), ``frame_set`` with the
 handler off, the handler's own time (``cache_ms``), and the evaluation alone (the baked arrays
 written with ``lighting.write_cloud``, then ``view_layer.update()``) for the shipped group and for
-variants of it built with one part left out (``VARIANTS``). Fastest / median ms each; the variants
-interleaved, so a change of the machine's load hits them all alike.
+variants of it built with one part left out (:func:`variants`), and a group that passes the mesh
+through. Fastest / median ms each; the variants interleaved, so a change of the machine's load
+hits them all alike. ``--blend`` reuses a file an earlier run baked (printed; in /tmp).
 """
 
 from __future__ import annotations
