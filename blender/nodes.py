@@ -67,8 +67,9 @@ from . import properties
 #:    the optical depth is above TAU_CUTOFF (_shape_scale)
 #: 9: billboards parallel to the image plane (were each facing the camera's position)
 #: 10: one octagon mesh scaled per point (no Pick Instance of 18 shapes: a baked frame's
-#:     evaluation 2 ms less at 22 000 metaballs); the material reads the shape's size from the
-#:     instance's scale and clips the largest octagon to the quad
+#:     evaluation 2 ms less at 22 000 metaballs), never larger than the quad's inscribed one (a
+#:     billboard of tau > 3 cut there, as cm.composite); the material reads the shape's size
+#:     from the instance's scale
 VERSION = 10
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
@@ -78,8 +79,6 @@ MODIFIER_NAME = "CloudMatrix Billboards"
 
 #: billboard side length in units of the metaball radius (half-size 2 r = 4 sigma)
 QUAD_SIZE = 4.0
-#: how far past the quad's edge (in its side) a fragment still counts as inside it (rounding)
-QUAD_EDGE = 1e-5
 
 POINT_FLOATS = ("cm_radius", "cm_tau")
 POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct", "cm_light_grad",
@@ -249,10 +248,10 @@ def _off_plane(ng, points, view_axis, radius):
 
 #: the billboard's shape: an octagon around the disc where its optical depth is above TAU_CUTOFF
 #: (nothing is drawn outside it, see _build_material), its inradius rounded up to one of
-#: SHAPE_LEVELS steps of the quad's half side, or, where the disc reaches past the quad's
-#: inscribed circle, the octagon through the quad's corners (the material clips it to the quad;
-#: docs/rendering.md, "Render cost"); SHAPE_MARGIN widens each disc's radius so no fragment on its
-#: rim is lost
+#: SHAPE_LEVELS steps of the quad's half side, never larger than the quad's inscribed octagon
+#: (where the disc reaches past the quad's inscribed circle, tau > TAU_CUTOFF e^8, the Gaussian
+#: is cut there, as cm.composite cuts it; docs/rendering.md, "One mesh, scaled"); SHAPE_MARGIN
+#: widens each disc's radius so no fragment on its rim is lost
 SHAPE_LEVELS = 16
 SHAPE_MARGIN = 1.01
 #: an octagon's inradius over its circumradius: cos(pi / 8)
@@ -260,9 +259,6 @@ _OCTAGON_INRADIUS = math.cos(math.pi / 8)
 #: the shape's size (over the quad's inscribed octagon) where tau <= TAU_CUTOFF: nothing is drawn
 #: there (the material's opacity is 0), and a size of 0 would make the instance's matrix singular
 SHAPE_EMPTY = 1e-4
-#: the shape's size where the disc reaches past the quad's inscribed circle: the octagon whose
-#: diagonal edges pass through the quad's corners (inradius sqrt(2) / 2), so it holds the quad
-SHAPE_QUAD = math.sqrt(2.0)
 
 
 def _billboard_shape(ng, material):
@@ -301,9 +297,9 @@ def _shape_scale(ng, size):
     quad's side) and s the size of the octagon over the quad's inscribed one: the smallest
     octagon around the disc where the optical depth tau exp(-b^2 / 2 sigma^2) exceeds
     TAU_CUTOFF, b < sigma sqrt(2 ln(tau / TAU_CUTOFF)) (cm.composite's reach), its inradius
-    rounded up to a multiple of 1 / SHAPE_LEVELS of the quad's half side (QUAD_SIZE sigma), tau
-    the stored (near-faded) cm_tau; SHAPE_EMPTY where tau <= TAU_CUTOFF; SHAPE_QUAD where the
-    disc is wider than the quad's inscribed circle."""
+    rounded up to a multiple of 1 / SHAPE_LEVELS of the quad's half side (QUAD_SIZE sigma), at
+    most 1 (the quad's inscribed octagon), tau the stored (near-faded) cm_tau; SHAPE_EMPTY where
+    tau <= TAU_CUTOFF."""
     n = ng.nodes
 
     def math_node(op, x, b=None, y=-1000):
@@ -323,13 +319,8 @@ def _shape_scale(ng, size):
     _link(ng, *tau, steps[0], 0)
     for a, b in itertools.pairwise(steps):
         _link(ng, a, "Value", b, 0)
-    is_quad = math_node("GREATER_THAN", 350, SHAPE_LEVELS + 0.5, y=-1150)
-    _link(ng, steps[6], "Value", is_quad, 0)
-    shape = math_node("MULTIPLY_ADD", 650, y=-1100)  # is_quad (SHAPE_QUAD - 1) + level / L
+    shape = steps[-1]
     shape.name = shape.label = "Shape Size"
-    _link(ng, is_quad, "Value", shape, 0)
-    shape.inputs[1].default_value = SHAPE_QUAD - 1.0
-    _link(ng, steps[-1], "Value", shape, 2)
     nonzero = math_node("MAXIMUM", 800, SHAPE_EMPTY, y=-1100)
     _link(ng, shape, "Value", nonzero, 0)
     side = math_node("MULTIPLY", 950, y=-1100)
@@ -526,23 +517,9 @@ def _build_material(mat) -> None:
     # (docs/sources.md, "EEVEE's faint fragments")
     inside = math("GREATER_THAN", -250, 500, TAU_CUTOFF)
     _link(nt, depth, "Value", inside, 0)
-    # and nothing outside the quad (the largest shape holds it: _shape_scale)
-    edge = vmath("ABSOLUTE", -650, -1000)
-    _link(nt, centred, "Vector", edge, 0)
-    edge_xy = n.new("ShaderNodeSeparateXYZ")
-    edge_xy.location = (-800, -650)
-    _link(nt, edge, "Vector", edge_xy, 0)
-    reach = math("MAXIMUM", -650, -500)
-    _link(nt, edge_xy, "X", reach, 0)
-    _link(nt, edge_xy, "Y", reach, 1)
-    in_quad = math("LESS_THAN", -650, -300, 0.5 + QUAD_EDGE)
-    _link(nt, reach, "Value", in_quad, 0)
-    drawn = math("MULTIPLY", -250, 650)
-    _link(nt, inside, "Value", drawn, 0)
-    _link(nt, in_quad, "Value", drawn, 1)
     alpha = math("MULTIPLY", -400, 600)
     _link(nt, opacity, "Value", alpha, 0)
-    _link(nt, drawn, "Value", alpha, 1)
+    _link(nt, inside, "Value", alpha, 1)
 
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)

@@ -23,6 +23,13 @@ from .optics import peak_optical_depth
 
 #: Billboards stop where their optical depth drops below this.
 TAU_CUTOFF = 1e-3
+#: A billboard's quad spans EDGE sigma each way from its centre; one whose disc of depth above
+#: TAU_CUTOFF reaches past that (tau0 > TAU_CUTOFF e^(EDGE^2 / 2), about 3) is cut at the quad's
+#: inscribed octagon (|x|, |y| <= EDGE sigma, |x| + |y| <= EDGE sqrt(2) sigma), as the node group's
+#: largest shape: there its optical depth is tau0 e^-8 or less (3e-3 at tau0 10).
+EDGE = 4.0
+_DIAGONAL = EDGE * np.sqrt(2.0)
+_CIRCUMRADIUS = EDGE / np.cos(np.pi / 8.0)
 #: Near fade: a billboard closer to the camera than NEAR_FADE[0] radii is gone, beyond
 #: NEAR_FADE[1] radii whole (a smoothstep between), so a camera inside the cloud sees no wall.
 NEAR_FADE = (1.0, 2.0)
@@ -200,12 +207,14 @@ def near_fade(distance, radius):
 
 def _billboards(metaballs: Metaballs, camera: Camera):
     """Visible billboards back to front: (indices, pixel x, pixel y, sigma px, peak optical depth
-    after the near fade, reach px)."""
+    after the near fade, reach px). A reach over EDGE sigma marks a billboard cut at the octagon
+    (:func:`_cut`); it is then at most the octagon's circumradius."""
     px, py, depth, scale = camera.project(metaballs.centers)
     sigma_px = metaballs.sigma * scale
     dist = np.linalg.norm(metaballs.centers - camera.position, axis=1)
     tau0 = peak_optical_depth(metaballs.density, metaballs.radii) * near_fade(dist, metaballs.radii)
-    reach = sigma_px * np.sqrt(2.0 * np.log(np.maximum(tau0, TAU_CUTOFF * 1.0001) / TAU_CUTOFF))
+    reach = sigma_px * np.minimum(
+        np.sqrt(2.0 * np.log(np.maximum(tau0, TAU_CUTOFF * 1.0001) / TAU_CUTOFF)), _CIRCUMRADIUS)
     visible = (depth > 0) & (tau0 > 0) & np.isfinite(px) & np.isfinite(py)
     order = np.flatnonzero(visible)[np.argsort(-depth[visible], kind="stable")]
     return order, px[order], py[order], sigma_px[order], tau0[order], reach[order]
@@ -232,6 +241,14 @@ def visible_height(b2, sigma, tau0):
     return np.sqrt(np.maximum(2.0 * np.log(np.maximum(tau0, 1.0)) * sigma**2 - b2, 0.0))
 
 
+def _cut(dx, dy, sigma, reach):
+    """Where a pixel at offset (dx, dy) from a billboard's centre is outside the quad's inscribed
+    octagon of a billboard cut there (reach over EDGE sigma; EDGE); False for every other one."""
+    ax, ay = np.abs(dx), np.abs(dy)
+    outside = (np.maximum(ax, ay) > EDGE * sigma) | (ax + ay > _DIAGONAL * sigma)
+    return outside & (reach > EDGE * sigma)
+
+
 def _bounds(p, reach, size):
     """Pixel range [lo, hi) a billboard touches along one image axis."""
     lo = np.maximum(np.floor(p - reach), 0).astype(np.int64)
@@ -253,6 +270,7 @@ def billboard_tiles(metaballs: Metaballs, camera: Camera, front_to_back: bool = 
         ys = np.arange(y0[k], y1[k]) + 0.5 - py[k]
         b2 = ys[:, None] ** 2 + xs[None, :] ** 2
         alpha = 1.0 - np.exp(-tau0[k] * np.exp(-b2 / (2.0 * sigma[k] ** 2)))
+        alpha[_cut(xs[None, :], ys[:, None], sigma[k], reach[k])] = 0.0
         yield order[k], (slice(y0[k], y1[k]), slice(x0[k], x1[k])), alpha
 
 
@@ -286,7 +304,7 @@ def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w):
     """Billboards ``ks`` (back to front) as one layer: (premultiplied RGB, optical depth) per
     pixel. Per pixel, each billboard adds colour x light factor x opacity x the transmittance of
     the billboards in front of it (their optical depths summed front to back after one sort)."""
-    _order, px, py, sigma, tau0, _reach = bb
+    _order, px, py, sigma, tau0, reach = bb
     ks = ks[::-1]  # front first: a stable sort by pixel keeps that order inside each pixel
     cnt = count[ks]
     k = np.repeat(ks, cnt)  # the billboard of each (billboard, pixel) entry
@@ -299,6 +317,7 @@ def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w):
     k, pixel, x, y = k[by_pixel], pixel[by_pixel], x[by_pixel], y[by_pixel]
     dx, dy = x + 0.5 - px[k], y + 0.5 - py[k]
     depth = tau0[k] * np.exp(-(dx**2 + dy**2) / (2.0 * sigma[k] ** 2))  # -log(1 - opacity)
+    depth[_cut(dx, dy, sigma[k], reach[k])] = 0.0
     run = np.cumsum(depth)
     first = np.flatnonzero(np.r_[True, pixel[1:] != pixel[:-1]])
     before = run - depth - np.repeat(run[first] - depth[first], np.diff(np.r_[first, len(k)]))
@@ -327,14 +346,18 @@ def _splat_loop(img, bb, colours, grads, clamp):
         for x in range(x0, x1):
             column[x] = np.exp(-((x + 0.5 - px[k]) ** 2) * inv)
         flat = gx[k] == 0.0 and gy[k] == 0.0 and gz[k] == 0.0
+        cut = reach[k] > EDGE * sigma[k]  # then only the octagon is drawn (_cut)
         front2 = 2.0 * np.log(max(tau0[k], 1.0)) * sigma[k] ** 2  # visible_height's sphere
         for y in range(y0, y1):
             row = tau0[k] * np.exp(-((y + 0.5 - py[k]) ** 2) * inv)
             for x in range(x0, x1):
+                dx, dy = x + 0.5 - px[k], y + 0.5 - py[k]
+                if cut and (max(abs(dx), abs(dy)) > EDGE * sigma[k]
+                            or abs(dx) + abs(dy) > _DIAGONAL * sigma[k]):
+                    continue
                 a = 1.0 - np.exp(-row * column[x])
                 f = 1.0
                 if not flat:
-                    dx, dy = x + 0.5 - px[k], y + 0.5 - py[k]
                     ahead = np.sqrt(max(front2 - dx * dx - dy * dy, 0.0))
                     t = gx[k] * dx + gy[k] * dy + gz[k] * ahead
                     f = np.exp(min(max(t, -clamp), clamp))

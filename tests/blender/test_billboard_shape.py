@@ -1,6 +1,7 @@
 """The billboard's shape: the node group draws each metaball as the octagon around the disc where
 its optical depth is above ``TAU_CUTOFF`` (the material draws nothing outside it), not the whole
-4-sigma quad, so EEVEE shades far fewer fragments; the image stays that of the whole quads."""
+4-sigma quad, so EEVEE shades far fewer fragments, and never larger than the quad's inscribed
+octagon (where cm.composite cuts a dense billboard); the image stays that of untrimmed ones."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import pytest
 from test_render import _grid_arrays
 
 #: peak optical depths from below the cutoff (nothing drawn) to past the quad's inscribed circle
-#: (tau > TAU_CUTOFF e^8: the whole quad), through every octagon size
+#: (tau > TAU_CUTOFF e^8: the quad's inscribed octagon), through every octagon size
 TAUS = np.geomspace(2e-4, 3e3, 20)
 
 
@@ -81,7 +82,7 @@ def _inradius(xy) -> float:
     """Distance from the centre to the nearest edge of a convex polygon around it."""
     a, b = xy, np.roll(xy, -1, axis=0)
     edge = b - a
-    keep = np.linalg.norm(edge, axis=1) > 1e-9  # (a clamped octagon repeats the quad's corners)
+    keep = np.linalg.norm(edge, axis=1) > 1e-9
     cross = np.abs(a[keep, 0] * edge[keep, 1] - a[keep, 1] * edge[keep, 0])
     return float(np.min(cross / np.linalg.norm(edge[keep], axis=1)))
 
@@ -89,7 +90,7 @@ def _inradius(xy) -> float:
 def test_billboard_covers_only_the_visible_disc(ext, graded_cloud):
     """Each instance is a polygon around the disc where tau exp(-b^2 / 2 sigma^2) > TAU_CUTOFF
     (b < sigma sqrt(2 ln(tau / TAU_CUTOFF)); the quad's half side is QUAD_SIZE sigma), nothing
-    below the cutoff, the whole quad where the disc reaches past it, and little area outside
+    below the cutoff, the quad's inscribed octagon where the disc reaches past it, little area outside
     the disc. Catches the old whole quad for every metaball (area 1: up to 100 times the disc of
     a faint one, and drawn where tau < TAU_CUTOFF), a shape cutting into the disc (a wrong level
     or margin), and a cm_uv that is not the quad's (the material's Gaussian would move)."""
@@ -106,41 +107,54 @@ def test_billboard_covers_only_the_visible_disc(ext, graded_cloud):
             assert area < 1e-7, (t, area)  # (the material draws nothing there either)
             continue
         disc = 0.5 * math.sqrt(2.0 * math.log(t / cutoff)) / nodes.QUAD_SIZE  # radius
-        if nodes.SHAPE_MARGIN * disc > 0.5:  # past the inscribed circle: holds the whole quad
-            assert _inradius(xy) >= math.sqrt(0.5) * (1 - 1e-6), (t, _inradius(xy))
-            assert area <= 8.0 * math.tan(math.pi / 8) * 0.5 * (1 + 1e-5), (t, area)
-            continue
         assert np.abs(xy).max() <= 0.5 + 1e-6, (t, xy)  # never past the quad
+        if nodes.SHAPE_MARGIN * disc > 0.5:  # past the inscribed circle: the inscribed octagon
+            assert _inradius(xy) >= 0.5 * (1 - 1e-6), (t, _inradius(xy))
+            continue
         assert _inradius(xy) >= disc, (t, _inradius(xy), disc)
         # the octagon around the disc (8 tan(pi / 8) r^2 = 1.05 pi r^2), r rounded up to a level
         reach = nodes.SHAPE_MARGIN * disc + 0.5 / nodes.SHAPE_LEVELS
         assert area <= 8.0 * math.tan(math.pi / 8) * reach**2 + 1e-6, (t, area, disc)
 
 
-def test_trimmed_billboards_render_as_whole_quads(ext, graded_cloud, tmp_path):
-    """The trimmed billboards render the image of the whole quads (a 1 x 1 grid instanced at
-    size 1 for every point): what is cut away is only where the material draws nothing, and the
-    largest octagon drawn as the quad (clipped to it). Catches a shape that cuts visible
-    fragments (a level rounded down, a lost margin), misplaces cm_uv, or draws past the quad."""
+def test_dense_billboards_are_never_larger_than_the_quads_inscribed_octagon(ext, graded_cloud):
+    """No instance reaches past the quad's inscribed octagon (|x|, |y| <= 1/2, |x| + |y| <=
+    sqrt(2) / 2 in the unit quad), the densest ones (tau > TAU_CUTOFF e^8) are that octagon, and
+    their image is cut there as cm.composite cuts it. Catches the octagon through the quad's
+    corners (1.66 quads of fragments, a dense cloud rendered 1.8 times slower) or any shape
+    past the inscribed one."""
+    _scene, cloud = graded_cloud
+    shapes, tau = _instance_shapes(cloud)
+    dense = tau > ext.blender.nodes.TAU_CUTOFF * math.exp(8.0)
+    assert dense.sum() >= 4, tau  # (the fixture reaches them)
+    octagon = 8.0 * math.tan(math.pi / 8) * 0.25  # the inscribed octagon's area
+    for (xy, _uv), t, d in zip(shapes, tau, dense, strict=True):
+        assert np.abs(xy).max() <= 0.5 + 1e-6, (t, xy)
+        assert np.abs(xy).sum(axis=1).max() <= math.sqrt(0.5) + 1e-6, (t, xy)
+        if d:
+            assert _area(xy) == pytest.approx(octagon, rel=1e-5), (t, _area(xy))
+
+
+def test_trimmed_billboards_render_as_untrimmed_octagons(ext, graded_cloud, tmp_path):
+    """The trimmed billboards render the image of untrimmed ones (every point's shape the
+    quad's inscribed octagon, size 1): what is cut away is only where the material draws
+    nothing. Catches a shape that cuts visible fragments (a level rounded down, a lost margin)
+    or a material that reads the shape's size wrong (the Gaussian would shrink or grow)."""
     scene, cloud = graded_cloud
     h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(64, 48))
     trimmed = h.render_still(scene, tmp_path / "trimmed.exr")
     mod = next(m for m in cloud.modifiers if m.type == "NODES")
     whole = mod.node_group.copy()
-    # every point's shape the whole quad: a 1 x 1 grid for the octagon, at size 1
-    size = whole.nodes["Shape Size"]
-    for slot, value in ((0, 0.0), (2, 1.0)):
+    size = whole.nodes["Shape Size"]  # level / SHAPE_LEVELS -> 1 for every point
+    for slot in (0, 1):
         for link in list(size.inputs[slot].links):
             whole.links.remove(link)
-        size.inputs[slot].default_value = value
-    uv = next(nd for nd in whole.nodes if nd.bl_idname == "GeometryNodeStoreNamedAttribute"
-              and nd.inputs["Name"].default_value == "cm_uv")
-    grid = whole.nodes.new("GeometryNodeMeshGrid")
-    grid.inputs["Size X"].default_value = grid.inputs["Size Y"].default_value = 1.0
-    whole.links.new(grid.outputs["Mesh"], uv.inputs["Geometry"])
+        size.inputs[slot].default_value = 1.0
     group = mod.node_group
     mod.node_group = whole
     try:
+        assert np.allclose([_area(xy) for xy, _uv in _instance_shapes(cloud)[0]],
+                           8.0 * math.tan(math.pi / 8) * 0.25, rtol=1e-5)
         full = h.render_still(scene, tmp_path / "whole.exr")
     finally:
         mod.node_group = group

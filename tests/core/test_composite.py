@@ -5,7 +5,7 @@ import pytest
 
 import cloudmatrix as cm
 from cloudmatrix import shapes
-from cloudmatrix.composite import TAU_CUTOFF, near_fade, visible_height
+from cloudmatrix.composite import TAU_CUTOFF, billboard_tiles, near_fade, visible_height
 from cloudmatrix.light_gradient import light_factor, light_gradients
 from cloudmatrix.optics import peak_optical_depth
 
@@ -127,3 +127,39 @@ def test_camera_flying_through_the_cloud_does_not_pop():
         frames.append(img[..., :3].sum(-1) + (1 - img[..., 3]) * 0.5)  # over a grey sky
     steps = np.abs(np.diff(np.array(frames), axis=0)).mean((1, 2)).reshape(10, 4)
     assert (steps.max(1) / steps.sum(1)).max() < 0.5
+
+
+@pytest.mark.parametrize("kernel", KERNELS + ["tiles"])
+@pytest.mark.parametrize("tau", [1.0, 2.9, 10.0, 300.0])
+def test_a_dense_billboard_is_cut_at_the_quads_inscribed_octagon(kernel, tau):
+    """A billboard whose disc of depth above TAU_CUTOFF reaches past its quad (tau0 > TAU_CUTOFF
+    e^8, about 3) is drawn only inside the quad's inscribed octagon (|x|, |y| <= 4 sigma, |x| +
+    |y| <= 4 sqrt(2) sigma), the node group's largest shape; a thinner one keeps its square of
+    reach. Catches a compositor drawing past the octagon (the old square to 5.3 sigma at tau0
+    300: the node group's images no longer matched it), a cut at the wrong place or on every
+    billboard (the test clouds' composites would change), and a kernel that misses the cut."""
+    radius = 1.0
+    unit = float(peak_optical_depth(np.ones(1), np.full(1, radius))[0])
+    mb = cm.Metaballs(np.zeros((1, 3)), np.full(1, radius), density=np.full(1, tau / unit))
+    res = cm.first_pass(mb, [cm.DirectionalLight((0.3, -0.2, -1.0))])
+    cam = cm.Camera((0, -30, 0), (0, 0, 0), width=96, height=96, fov_deg=10)
+    px, py, _depth, scale = cam.project(mb.centers)
+    sigma = float(mb.sigma[0] * scale[0])
+    if kernel == "tiles":
+        alpha = np.zeros((cam.height, cam.width))
+        for _i, tile, a in billboard_tiles(mb, cam):
+            alpha[tile] = a
+    else:
+        alpha = cm.composite(mb, res, cam, kernel=kernel, smooth_light=False)[..., 3]
+    dx = (np.arange(cam.width) + 0.5 - px[0])[None, :] / sigma
+    dy = (np.arange(cam.height) + 0.5 - py[0])[:, None] / sigma
+    gauss = 1.0 - np.exp(-tau * np.exp(-(dx**2 + dy**2) / 2.0))
+    reach = np.sqrt(2.0 * np.log(tau / TAU_CUTOFF))
+    assert 4.0 * sigma > 10  # (pixels well inside the octagon's corners)
+    octagon = (np.maximum(abs(dx), abs(dy)) <= 4.0) & (abs(dx) + abs(dy) <= 4.0 * np.sqrt(2.0))
+    square = np.maximum(abs(dx), abs(dy)) <= reach - 1.0 / sigma  # surely inside the bounds
+    drawn = octagon & square if reach > 4.0 else square
+    np.testing.assert_allclose(alpha[drawn], gauss[drawn], rtol=1e-5, atol=1e-7)
+    if reach > 4.0:
+        assert np.all(alpha[~octagon] == 0.0)
+        assert gauss[~octagon & square].max() > tau * np.exp(-8.5)  # cut where it is not 0
