@@ -44,6 +44,7 @@ def variants(nodes):
         "no packs": ({"_store_packs": lambda ng, gin, points: points}, None),
         "no near fade": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
         "no off-plane": ({"_off_plane": lambda ng, points, axis, radius: points}, None),
+        "no shape sizes (all 1)": ({}, "unsized"),
         "no instancing": ({}, "points out"),
     }
 
@@ -59,7 +60,10 @@ def build_variant(nodes, name, patches, post, material):
         for k, f in saved.items():
             setattr(nodes, k, f)
     inst = next(m for m in ng.nodes if m.bl_idname == "GeometryNodeInstanceOnPoints")
-    if post == "points out":  # the stored points are the output
+    if post == "unsized":  # the instance's scale one number, the quad's side
+        size = inst.inputs["Scale"].links[0].from_node.inputs["Z"].links[0].from_socket
+        ng.links.new(size, inst.inputs["Scale"])
+    elif post == "points out":  # the stored points are the output
         out = next(m for m in ng.nodes if m.bl_idname == "NodeGroupOutput")
         ng.links.new(inst.inputs["Points"].links[0].from_socket, out.inputs[0])
     return ng
