@@ -9,9 +9,9 @@
   ``depsgraph.update()`` or ``view_layer.update()``.
 - ``depsgraph_update_post`` (viewport only; never while rendering): when a light, the world or a
   cloud's source changed, a relight is *scheduled* on a timer (:func:`live_delay`): a relight that
-  takes no longer than Live Throttle (``live_throttle``, seconds) runs on every such update (dragging the sun relights at
-  every step); a slower one waits until the throttle after the previous one ended, so the
-  viewport keeps drawing between slow relights. The timer runs outside depsgraph evaluation, so
+  takes no longer than Live Throttle (``live_throttle``, seconds) runs on every such update
+  (dragging the sun relights at every step); a slower one waits until the throttle after the
+  previous one ended, so the viewport keeps drawing between slow relights. The timer runs outside depsgraph evaluation, so
   writing attributes there is safe.
 - ``render_init``: prints warnings a render should not start silently with (no light counts;
   in ``-b`` an unbaked particle simulation, naming the system).

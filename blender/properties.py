@@ -502,6 +502,7 @@ def upgrade_throttle(scene) -> bool:
     sp.property_unset("throttle_ms")
     return True
 
+
 CLASSES = (CloudMatrixObjectProperties, CloudMatrixSceneProperties)
 
 

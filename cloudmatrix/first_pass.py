@@ -353,7 +353,7 @@ def first_pass(
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
         if sky_job is not None and sky_job.future is not None:  # swept beside the lights
             timings["sky_wait"], timings["ambient"] = timings["ambient"], sky_job.ms
-            if sky_job._search_first:  # its layouts built here, before the lights
+            if sky_job.search_first:  # its layouts built here, before the lights
                 timings["sky_setup"] = sky_job.prepare_ms
 
     first = parts[ranked[0]] if lights else None
@@ -587,10 +587,10 @@ class _FixedSkyJob:
         # the worker then first searches the own layer's neighbour pairs (cached for the
         # caller, whose sun sweeps meanwhile: its own-layer factor and every axis's wait for
         # them), and the caller builds the sky's layouts and sweepers here in the meantime
-        self._search_first = beside and optics.own and len(metaballs) > 1
+        self.search_first = beside and optics.own and len(metaballs) > 1
         if beside:
             self.future = _sky_pool().submit(self._sweep)
-        if self._search_first:
+        if self.search_first:
             self._prepare()
 
     def _prepare(self) -> None:
@@ -605,7 +605,7 @@ class _FixedSkyJob:
     def _sweep(self) -> np.ndarray:
         t0 = time.perf_counter()
         metaballs, _optics, *_unused, kernel, soft_depth = self.args
-        if self._search_first:
+        if self.search_first:
             own_layer_pairs(metaballs.centers, metaballs.radii)
             self._prepared.wait()
             if self._sweepers is None:  # the caller's error is the one it raises

@@ -250,7 +250,6 @@ def _label_loop(grid, offsets, root):
                     elif b < a:
                         root[a] = b
                         a = b
-                a = grid[x, y, z]
     for i in range(root.shape[0]):  # roots are lower: one pass resolves every chain
         root[i] = root[root[i]]
     return root
