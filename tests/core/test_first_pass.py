@@ -365,47 +365,6 @@ def test_sample_depth_takes_the_light_arriving_at_each_metaball(kernel):
         cm.first_pass(col, [SUN], sample_depth=1.5)
 
 
-@pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
-def test_multiple_scattering_is_solved_while_the_fixed_sky_is_swept_beside(monkeypatch):
-    """On two threads the caller solves the multiple scattering before it waits for the fixed
-    sky's worker (the solve reads only the lights' parts), and gets the one-thread result to
-    the bit (catches the solve put back after the wait, or reading a part the sky changes)."""
-    import importlib
-
-    fp = importlib.import_module("cloudmatrix.first_pass")
-    from cloudmatrix import multiple_scattering
-    from cloudmatrix.first_pass import point_attributes
-
-    kernels.select("numba")
-    mb = shapes.cumulus(600, seed=4)
-    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
-    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
-    try:
-        kernels.select_threads(1)
-        fp.clear_sky_cache()
-        one = cm.first_pass(mb, [sun], **kw)
-        events = []
-        solve, result = multiple_scattering.solve, fp._FixedSkyJob.result
-        monkeypatch.setattr(multiple_scattering, "solve",
-                            lambda *a: events.append("solve") or solve(*a))
-        monkeypatch.setattr(fp._FixedSkyJob, "result",
-                            lambda self: events.append("sky") or result(self))
-        kernels.select_threads(2)
-        fp.clear_sky_cache()
-        two = cm.first_pass(mb, [sun], **kw)
-    finally:
-        kernels.select_threads(kernels._threads_from_environment())
-        kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
-        fp.clear_sky_cache()
-    assert events == ["solve", "sky"] and "sky_wait" in two.timings
-    assert two.scattering is not None and "multiple_scattering" in two.timings
-    np.testing.assert_array_equal(two.intensity, one.intensity)
-    a, b = point_attributes(one, mb), point_attributes(two, mb)
-    for name in ("beam_extra", "scattered", "scattered_flux"):
-        np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
-    assert np.abs(a.scattered).max() > 0  # the solve really ran
-
-
 def test_layout_projection_without_blas_equals_the_matrix_product():
     """The layouts project the centres term by term (OpenBLAS threads an (N, 3) @ (3,) product
     and its worker then spins beside the fixed sky's thread): the same numbers as ``@`` to
@@ -417,41 +376,3 @@ def test_layout_projection_without_blas_equals_the_matrix_product():
     for axis in (rng.normal(size=3), np.array([0.0, 0.0, -1.0]), np.array([1.0, -2.0, 0.5])):
         np.testing.assert_allclose(layout._project(centers, axis), centers @ axis,
                                    rtol=1e-12, atol=1e-12 * np.abs(centers).max())
-
-
-@pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
-def test_the_sky_worker_searches_the_pairs_while_the_sun_sweeps(monkeypatch):
-    """On a cold frame with two threads the fixed sky's worker searches the own layer's
-    neighbour pairs first (the caller's sun sweeps meanwhile and takes its own-layer factor
-    after the sweep), once, and the result is the one-thread result to the bit (catches the
-    search back on the caller, a second search, or a factor taken before its pairs)."""
-    import importlib
-    import threading
-
-    fp = importlib.import_module("cloudmatrix.first_pass")
-    from cloudmatrix import own_layer
-
-    kernels.select("numba")
-    mb = shapes.cumulus(600, seed=5)
-    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
-    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
-    searched, search = [], own_layer._searched_pairs
-    try:
-        kernels.select_threads(1)
-        fp.clear_sky_cache()
-        own_layer._PAIRS.clear()
-        one = cm.first_pass(mb, [sun], **kw)
-        monkeypatch.setattr(own_layer, "_searched_pairs", lambda *a: searched.append(
-            threading.current_thread().name) or search(*a))
-        kernels.select_threads(2)
-        for _ in range(2):
-            fp.clear_sky_cache()
-            own_layer._PAIRS.clear()
-            two = cm.first_pass(mb, [sun], **kw)
-            np.testing.assert_array_equal(two.intensity, one.intensity)
-            np.testing.assert_array_equal(two.ambient, one.ambient)
-    finally:
-        kernels.select_threads(kernels._threads_from_environment())
-        kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
-        fp.clear_sky_cache()
-    assert len(searched) == 2 and all(name.startswith("cloudmatrix-sky") for name in searched)

@@ -1,6 +1,7 @@
 """The fixed sky's fast paths (docs/performance.md, "The cold frame"): its eight sweeps on both
 kernels against the paper's loop, swept beside the lights on a worker thread, the NumPy path's
-eight sweeps joined into one, one stencil set for the four layouts, the layouts' compiled sort."""
+eight sweeps joined into one, one stencil set for the four layouts, the layouts' compiled sort,
+the multiple-scattering solve and the pair search while the sky's worker sweeps."""
 
 from __future__ import annotations
 
@@ -172,3 +173,65 @@ def test_the_compiled_sort_orders_as_numpy():
         np.testing.assert_array_equal(layout._argsort(values),
                                       np.argsort(values, kind="stable"))
     assert kernels.compiled(layout._radix_argsort_loop) is not None  # the compiled sort ran
+
+
+@needs_numba
+def test_multiple_scattering_is_solved_while_the_fixed_sky_is_swept_beside(monkeypatch):
+    """On two threads the caller solves the multiple scattering before it waits for the fixed
+    sky's worker (the solve reads only the lights' parts), and gets the one-thread result to
+    the bit (catches the solve put back after the wait, or reading a part the sky changes)."""
+    from cloudmatrix import multiple_scattering
+    from cloudmatrix.first_pass import point_attributes
+
+    kernels.select("numba")
+    mb = shapes.cumulus(600, seed=4)
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    kernels.select_threads(1)
+    one = cm.first_pass(mb, [sun], **kw)
+    events = []
+    solve, result = multiple_scattering.solve, fp._FixedSkyJob.result
+    monkeypatch.setattr(multiple_scattering, "solve",
+                        lambda *a: events.append("solve") or solve(*a))
+    monkeypatch.setattr(fp._FixedSkyJob, "result",
+                        lambda self: events.append("sky") or result(self))
+    kernels.select_threads(2)
+    fp.clear_sky_cache()
+    two = cm.first_pass(mb, [sun], **kw)
+    assert events == ["solve", "sky"] and "sky_wait" in two.timings
+    assert two.scattering is not None and "multiple_scattering" in two.timings
+    np.testing.assert_array_equal(two.intensity, one.intensity)
+    a, b = point_attributes(one, mb), point_attributes(two, mb)
+    for name in ("beam_extra", "scattered", "scattered_flux"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
+    assert np.abs(a.scattered).max() > 0  # the solve really ran
+
+
+@needs_numba
+def test_the_sky_worker_searches_the_pairs_while_the_sun_sweeps(monkeypatch):
+    """On a cold frame with two threads the fixed sky's worker searches the own layer's
+    neighbour pairs first (the caller's sun sweeps meanwhile and takes its own-layer factor
+    after the sweep), once, and the result is the one-thread result to the bit (catches the
+    search back on the caller, a second search, or a factor taken before its pairs)."""
+    import threading
+
+    from cloudmatrix import own_layer
+
+    kernels.select("numba")
+    mb = shapes.cumulus(600, seed=5)
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    searched, search = [], own_layer._searched_pairs
+    kernels.select_threads(1)
+    own_layer._PAIRS.clear()
+    one = cm.first_pass(mb, [sun], **kw)
+    monkeypatch.setattr(own_layer, "_searched_pairs", lambda *a: searched.append(
+        threading.current_thread().name) or search(*a))
+    kernels.select_threads(2)
+    for _ in range(2):
+        fp.clear_sky_cache()
+        own_layer._PAIRS.clear()
+        two = cm.first_pass(mb, [sun], **kw)
+        np.testing.assert_array_equal(two.intensity, one.intensity)
+        np.testing.assert_array_equal(two.ambient, one.ambient)
+    assert len(searched) == 2 and all(name.startswith("cloudmatrix-sky") for name in searched)
