@@ -234,15 +234,16 @@ def _big_dense_billboards(figures):
 
 @pytest.mark.parametrize("density", [
     SPHERE_DENSITY / 3,
-    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("-6.0 %")),
-    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+10.6 %")),
+    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("-5.9 %")),
+    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+10.7 %")),
 ])
 def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     """The budget test's mesh case without Blender: a sphere of radius 2 filled at 1 000 and
     8 000 metaballs as the mesh reader fills it, lit and composited by the core with the
     shipped model: coverage and brightness within 3 % (the Blender test's criterion; EEVEE at
-    Density 5.76: +1.0 / -7.0 %, here -0.7 / -6.0 %). Passes at a third of Convert's Density
-    (+0.0 / +1.1 %); marked at Convert's (-6.0 %) and three times it (+10.6 %), so a fix
+    Density 5.76: +1.0 / -7.0 %, here -0.7 / -5.9 %). Passes at a third of Convert's Density
+    (+0.0 / +1.1 %); marked at Convert's (-5.9 %) and three times it (+10.7 %; -6.0 / +10.6 % before
+    dense billboards were cut at the quad's inscribed octagon), so a fix
     tuned on the Blender test's one Density shows here. Lit on one matrix for both budgets
     (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
     is not the cause (docs/algorithm.md, "The same look at any detail: what is left")."""
