@@ -38,7 +38,7 @@ import numpy as np
 
 from . import kernels
 from ._value_cache import ValueCache
-from .light_gradient import _first, _grid, _reach
+from .light_gradient import _grid, _reach
 
 #: A pair counts within PAIR_RADII sqrt(r_i^2 + r_j^2) (1.7 radii for equal ones: the writer's
 #: column averaged over the reader's footprint is exp(-2.9) of its peak there), faded out over
@@ -221,37 +221,68 @@ CELL_FILL = 6.0
 
 
 def _pair_grid(centers, radii):
-    """(cell size, integer cells (N, 3), dims, order sorted by cell key, sorted keys): cells
-    the largest metaball's search radius (limit sqrt 2 r) wide, or that over 2 or 3, whichever
-    holds nearest CELL_FILL metaballs an occupied cell, and a margin of one search radius (a
-    search never wraps to another row)."""
+    """(cell size, integer cells (N, 3) sorted by cell key, dims, that order, each key's start
+    in it (:func:`cloudmatrix.light_gradient._first`)): cells the largest metaball's search
+    radius (limit sqrt 2 r) wide, or that over 2 or 3, whichever holds nearest CELL_FILL
+    metaballs an occupied cell, and a margin of one search radius (a search never wraps to
+    another row). Compiled (:func:`_cells` and :func:`_counting_sort`, the same cells and the
+    same order as NumPy's floor and stable argsort): 1-2 ms against ~9 ms in NumPy at 24k."""
     reach = PAIR_RADII * math.sqrt(2.0) * float(radii.max())
     lo = centers.min(0)
 
     def cells(split):
-        ijk = np.floor((centers - lo) / (reach / split)).astype(np.int64)
-        dims = ijk.max(0) + 1
-        fill = len(centers) / np.count_nonzero(
-            np.bincount((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]))
-        return abs(math.log(fill / CELL_FILL)), split, ijk
+        occupied, ijk, dims = _cells(centers, lo, reach / split)
+        return abs(math.log(len(centers) / occupied / CELL_FILL)), split, ijk, dims
 
-    _, split, ijk = min(cells(split) for split in (1, 2, 3))
-    cell = reach / split
+    _, split, ijk, dims = min((cells(split) for split in (1, 2, 3)), key=lambda c: c[:2])
     margin = split + 1
     ijk += margin
-    dims = ijk.max(0) + margin + 1
-    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    order = np.argsort(keys, kind="stable")
-    return cell, ijk, dims, order, keys[order]
+    dims = dims + 2 * margin
+    order, first = _counting_sort((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2],
+                                  int(np.prod(dims)))
+    return reach / split, ijk[order], dims, order, first
+
+
+def _cells(centers, lo, size):
+    """(occupied cells, integer cells floor((c - lo) / size) (N, 3), their dims) of cells of
+    ``size`` from the corner ``lo``."""
+    n = centers.shape[0]
+    ijk = np.empty((n, 3), np.int64)
+    dims = np.ones(3, np.int64)
+    for i in range(n):
+        for a in range(3):
+            ijk[i, a] = np.int64(np.floor((centers[i, a] - lo[a]) / size))
+            dims[a] = max(dims[a], ijk[i, a] + 1)
+    seen = np.zeros(dims[0] * dims[1] * dims[2], np.bool_)
+    occupied = 0
+    for i in range(n):
+        key = (ijk[i, 0] * dims[1] + ijk[i, 1]) * dims[2] + ijk[i, 2]
+        occupied += not seen[key]
+        seen[key] = True
+    return occupied, ijk, dims
+
+
+def _counting_sort(keys, cells):
+    """(the stable order of ``keys`` in [0, cells), each key's start in it (cells + 1))."""
+    first = np.zeros(cells + 1, np.int64)
+    for key in keys:
+        first[key + 1] += 1
+    for c in range(cells):
+        first[c + 1] += first[c]
+    at = first[:-1].copy()
+    order = np.empty(keys.shape[0], np.int64)
+    for i in range(keys.shape[0]):
+        order[at[keys[i]]] = i
+        at[keys[i]] += 1
+    return order, first
 
 
 def _pairs_compiled(loop, centers, radii):
     """The compiled finder's pairs (:class:`Pairs`, in cell order); the arrays grow where a
     cloud has more pairs than guessed and the search goes on from the reader where it stopped."""
     n = len(centers)
-    cell, ijk, dims, order, sorted_keys = _pair_grid(centers, radii)
-    args = (centers[order], radii[order], ijk[order], dims, cell, _first(sorted_keys, dims),
-            PAIR_RADII, TAPER)
+    cell, ijk, dims, order, first = _pair_grid(centers, radii)
+    args = (centers[order], radii[order], ijk, dims, cell, first, PAIR_RADII, TAPER)
     start = np.zeros(n + 1, np.int64)
     arrays = _reused_or_new(int(1.1 * _LAST_DENSITY[0] * n) + 64)
     s = 0
@@ -387,9 +418,10 @@ def _compile_finder():
     def jit(fn):
         return numba.njit(cache=True, nogil=True)(getattr(fn, "py_func", fn))
 
-    global _cell_candidates, _reader_writers, _rest  # the finder calls them compiled
-    _rest, _cell_candidates, _reader_writers = (jit(_rest), jit(_cell_candidates),
-                                                jit(_reader_writers))
+    global _cell_candidates, _reader_writers, _rest, _cells, _counting_sort  # compiled
+    _rest, _cell_candidates, _reader_writers, _cells, _counting_sort = (
+        jit(_rest), jit(_cell_candidates), jit(_reader_writers), jit(_cells),
+        jit(_counting_sort))
     return jit(_reader_pairs_loop)
 
 
