@@ -157,6 +157,51 @@ def test_a_dense_cloud_finds_the_same_pairs_past_the_first_guess(monkeypatch, n,
         np.testing.assert_array_equal(a, b)
 
 
+def _numpy_grid(centers, radii):
+    """The compiled finder's grid as NumPy computes it (floor, bincount, stable argsort)."""
+    reach = own_layer.PAIR_RADII * np.sqrt(2.0) * float(radii.max())
+    lo = centers.min(0)
+    best = None
+    for split in (1, 2, 3):
+        ijk = np.floor((centers - lo) / (reach / split)).astype(np.int64)
+        dims = ijk.max(0) + 1
+        keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+        fill = len(centers) / len(np.unique(keys))
+        score = abs(np.log(fill / own_layer.CELL_FILL))
+        if best is None or score < best[0]:
+            best = (score, split, ijk, dims)
+    _, split, ijk, dims = best
+    ijk, dims = ijk + split + 1, dims + 2 * (split + 1)
+    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    order = np.argsort(keys, kind="stable")
+    first = np.zeros(int(np.prod(dims)) + 1, np.int64)
+    np.cumsum(np.bincount(keys, minlength=len(first) - 1), out=first[1:])
+    return reach / split, ijk[order], dims, order, first
+
+
+@needs_numba
+@pytest.mark.parametrize("spread", [0.3, 1.0, 4.0])
+def test_the_compiled_grid_is_numpys(spread):
+    """The compiled finder's cells, their sort and each cell's start (a counting sort) are
+    NumPy's floor, stable argsort and bincount, on clouds whose best cells are 1, 2 or 3 to
+    the search radius, and on a lattice, where many metaballs share a cell and the sort's
+    stability decides the order (catches a cell off by one or an unstable order: the pairs
+    would come in another order and the sums change)."""
+    own_layer._finder()  # compiles the grid's loops
+    rng = np.random.default_rng(7)
+    lattice = np.stack(np.meshgrid(*[np.arange(12.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    clouds = [(rng.normal(0, spread, (3000, 3)), rng.uniform(0.3, 0.6, 3000)),
+              (spread * lattice, np.full(len(lattice), 0.5))]
+    splits = set()
+    for centers, radii in clouds:
+        got, want = own_layer._pair_grid(centers, radii), _numpy_grid(centers, radii)
+        assert got[0] == want[0]
+        splits.add(round(own_layer.PAIR_RADII * np.sqrt(2.0) * radii.max() / got[0]))
+        for a, b in zip(got[1:], want[1:], strict=True):
+            np.testing.assert_array_equal(a, b)
+    assert splits
+
+
 def _new_clouds(count, n=500, seed=11):
     rng = np.random.default_rng(seed)
     base = rng.normal(0, 0.8, (n, 3))
