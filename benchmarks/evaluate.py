@@ -45,8 +45,9 @@ TO_EYE = np.array([0.0, -1.0, 0.0])  # the study camera looks along +Y
 
 
 def load_truth(width: int | None = None) -> dict:
-    """{(cloud, sun): (rgba, meta)}: the highest-spp cached Mitsuba image per cloud and sun
-    (of that image width when ``width`` is given: the study's 256 px or issue 14's 128 px)."""
+    """{(cloud, sun): (rgba, meta)}: per cloud and sun the cached Mitsuba image of the deepest
+    bounce cap, then the most spp (of that image width when ``width`` is given: the study's
+    256 px or issue 14's 128 px)."""
     out = {}
     for js in sorted(glob.glob(os.path.join(cache.CACHE_DIR, "mitsuba", "*.json"))):
         with open(js) as f:
@@ -58,7 +59,9 @@ def load_truth(width: int | None = None) -> dict:
         if width is not None and cam["width"] != width:
             continue
         key = (sp["cloud"], sp["sun_name"])
-        if key not in out or meta["spp"] > out[key][1]["spp"]:
+        rank = (sp.get("max_depth", 64), meta["spp"])  # the deeper bounce cap first (dense)
+        if key not in out or rank > (out[key][1]["spec"].get("max_depth", 64),
+                                     out[key][1]["spp"]):
             with np.load(js[:-5] + ".npz") as z:
                 meta["_halves"] = (z["half_a"], z["half_b"])
                 out[key] = (z["rgba"], meta)
@@ -433,6 +436,8 @@ _FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix hg": "tab:cyan",
            "cloudmatrix split, 128-px set": "tab:blue",
            "cloudmatrix multiple scattering": "tab:pink",
            "cloudmatrix multiple scattering, beam only": "tab:purple",
+           "cloudmatrix multiple scattering as first shipped": "magenta",
+           "mitsuba, 128-px set": "dimgray",
            "cloudmatrix split, first pass refit": "tab:olive",
            "cloudmatrix paper": "tab:red", "no self-shadowing": "tab:gray",
            "harris & lastra 2001": "tab:orange", "beer-lambert single": "tab:brown",
@@ -577,16 +582,17 @@ def _transport_models():
          cm.MultipleScatteringPhase())]
 
 
-def transport_rows(width=128, repeats=3, log=print) -> list:
-    """Issue 14's models on the 128-px set's test clouds (every cached sun), through the shipped
-    path (first_pass, then composite with the model's phase; image / 4 pi is radiance, no gain):
-    rows for the speed-accuracy chart. Frame time: the median first pass plus the composite at
-    the 256-px study camera (the other rows' size), timed here, not scored."""
+def transport_rows(width=128, repeats=3, log=print, clouds=TEST) -> list:
+    """Issue 14's models on the 128-px set's ``clouds`` (the test clouds; every cached sun),
+    through the shipped path (first_pass, then composite with the model's phase; image / 4 pi
+    is radiance, no gain): rows for the speed-accuracy chart, each image's error and bias.
+    Frame time: the median first pass plus the composite at the 256-px study camera (the other
+    rows' size), timed here, not scored."""
     truth = load_truth(width)
     rows = []
     for method, setting, scale, kw, phase in _transport_models():
-        errs, per, fp, comp = [], {}, [], []
-        for name in TEST:
+        errs, per, bias, fp, comp = [], {}, {}, [], []
+        for name in clouds:
             mb = metaballs(name)
             pixel = float(np.median(mb.radii)) / 10.0
             for sun in [s for c, s in sorted(truth) if c == name]:
@@ -600,35 +606,76 @@ def transport_rows(width=128, repeats=3, log=print) -> list:
                 t0 = time.perf_counter()
                 cm.composite(mb, res, camera(name, 256), phase=phase)
                 comp.append(time.perf_counter() - t0)
-                e = scene.block_error(img, truth[(name, sun)][0])["mae_rel"]
-                errs.append(e)
-                per[f"{name}/{sun}"] = e
+                e = scene.block_error(img, truth[(name, sun)][0])
+                errs.append(e["mae_rel"])
+                per[f"{name}/{sun}"] = e["mae_rel"]
+                bias[f"{name}/{sun}"] = e["bias_rel"]
         row = dict(method=method, setting=setting, mean_err=float(np.mean(errs)),
-                   max_err=float(np.max(errs)), per_image=per,
+                   max_err=float(np.max(errs)), per_image=per, bias=bias,
                    first_pass_s=float(np.median(fp)),
                    frame_s=float(np.median(fp) + np.median(comp)))
         log(f"{method:<34} {setting:<44} mean {row['mean_err']:.3f} max {row['max_err']:.3f} "
             f"first pass {row['first_pass_s'] * 1e3:.1f} ms, frame {row['frame_s'] * 1e3:.1f} ms")
         rows.append(row)
+    rows.append(truth_halves_row(truth, clouds))
     return rows
 
 
-def add_transport_rows(out_dir, log=print):
+def truth_halves_row(truth, clouds=TEST) -> dict:
+    """The truth's own noise as an error: one half of each image's samples against the other."""
+    per = {}
+    for (name, sun), (_, meta) in sorted(truth.items()):
+        if name in clouds:
+            per[f"{name}/{sun}"] = scene.block_error(*meta["_halves"])["mae_rel"]
+    t = [truth[tuple(k.split("/"))][1]["time_render_s"] / 2 for k in per]
+    return dict(method="mitsuba, 128-px set", setting="one half vs the other", per_image=per,
+                mean_err=float(np.mean(list(per.values()))), max_err=float(max(per.values())),
+                first_pass_s=float("nan"), frame_s=float(np.median(t)))
+
+
+def transport_markdown(rows, title) -> str:
+    """A table of issue 14's rows over every sun of the 128-px set (means over the clouds)."""
+    suns = [s for s in (*scene.SUNS, *scene.LOW_SUNS)
+            if any(k.endswith("/" + s) for r in rows for k in r["per_image"])]
+    lines = [f"{title}", "", "| method | setting | mean err | worst | " + " | ".join(suns) + " |",
+             "|---|---|---:|---:|" + "---:|" * len(suns)]
+    for r in rows:
+        ps = per_sun(r)
+        cells = " | ".join(f"{ps[s]:.2f}" if s in ps else "" for s in suns)
+        lines.append(f"| {r['method']} | {r['setting']} | {r['mean_err']:.3f} | "
+                     f"{r['max_err']:.3f} | {cells} |")
+    return "\n".join(lines) + "\n"
+
+
+def add_transport_rows(out_dir, log=print, dense=True):
     """Issue 14's rows added to OUT/evaluation.json (replacing earlier ones of the same method),
     its chart, sun chart and table rewritten; the other rows are kept as they were measured (their
-    256-px truth and the Cycles / EEVEE renders are not in this cache)."""
+    256-px truth and the Cycles / EEVEE renders are not in this cache). ``dense``: the same
+    models on the dense cloud's cached images too (``dense_rows``; nothing is fitted on it, not
+    charted)."""
     path = os.path.join(out_dir, "evaluation.json")
     with open(path) as f:
         report = json.load(f)
     new = transport_rows(log=log)
     methods = {r["method"] for r in new}
     report["rows"] = [r for r in report["rows"] if r["method"] not in methods] + new
+    truth = load_truth(128)
+    report["truth_noise_128"] = {f"{c}/{s}": m["noise"]["combined_rms_rel"]
+                                 for (c, s), (_, m) in sorted(truth.items())}
+    if dense and any(c == "dense" for c, _ in truth):
+        report["dense_rows"] = transport_rows(log=log, clouds=("dense",))
     with open(path, "w") as f:
         json.dump(report, f, indent=1)
     chart(report["rows"], os.path.join(out_dir, "speed_accuracy.png"))
     sun_chart(report["rows"], os.path.join(out_dir, "error_by_sun.png"))
     with open(os.path.join(out_dir, "evaluation_table.md"), "w") as f:
         f.write(markdown(report))
+        f.write("\n" + transport_markdown(
+            [r for r in report["rows"] if "128-px" in r["method"] + r["setting"]],
+            "The 128-px set's rows, test clouds, every sun (means over cumulus_b and c):"))
+        if report.get("dense_rows"):
+            f.write("\n" + transport_markdown(report["dense_rows"],
+                                              "The same models on the dense cloud:"))
     return report
 
 
