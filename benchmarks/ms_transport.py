@@ -349,6 +349,7 @@ def timing(repeats=9, mb=None, pixel_size=None) -> dict:
     suns = [cm.DirectionalLight((0.35 + 0.01 * k, 0.25, -1.0)) for k in range(2)]
     turn = iter(range(10**9))
     model = multiple_scattering.MultipleScattering()
+    moments = multiple_scattering.MultipleScattering(lobe_fit=None)
 
     def pass_of(kw, cold=False):
         def run():
@@ -381,6 +382,10 @@ def timing(repeats=9, mb=None, pixel_size=None) -> dict:
             pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": model}),
         "shipped: split's first pass + solve, cold (grid splatted)":
             pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": model}, cold=True),
+        "before the lobe fit (lobe_fit None), sun turned":
+            pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": moments}),
+        "before the lobe fit (lobe_fit None), cold":
+            pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": moments}, cold=True),
         "beam only + solve, sun turned (grid kept)":
             pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}),
         "beam only + solve, cold (grid splatted)":
@@ -393,6 +398,10 @@ def timing(repeats=9, mb=None, pixel_size=None) -> dict:
         "solve: beam march": lambda: multiple_scattering.march(sig_t, np.zeros_like(sig_t), s,
                                                                grid.h, entering=1.0),
         f"solve: {model.iterations} source iterations": iterate,
+        "solve: the lobe fit (radiance along 26 directions + fit)":
+            lambda: multiple_scattering.fit_lobe(
+                res.scattering[0].pieces[0], medium.trans, s, model,
+                multiple_scattering._read_cells(grid, mb.centers)),
         "solve: gather at the metaballs": lambda: multiple_scattering.gather(
             [beam, *res.scattering[0].moments], grid, mb.centers),
     }
@@ -471,36 +480,41 @@ RENDER_SUNS = ("above", "side", "back", "low5_back")
 
 
 def renders(path, cloud="cumulus_b", suns=RENDER_SUNS, log=print) -> dict:
-    """Test-cloud contact sheet, rows = suns: Mitsuba | the split model | this model (both by
-    cloudmatrix.composite from their first pass and phase, the shipped path) at the truth's 128 px, each row at the truth's exposure; returns
-    each model's bias (mean / the truth's mean - 1) over the cloud blocks."""
+    """Contact sheet, rows = suns: Mitsuba | the split model | the multiple-scattering model
+    before the lobe fit (``lobe_fit=None``) | as shipped (all by cloudmatrix.composite from
+    their first pass and phase, the shipped path) at the truth's 128 px, each row at the truth's
+    exposure; returns each model's bias (mean / the truth's mean - 1) over the cloud blocks.
+    Suns without a cached truth for the cloud are skipped."""
     from PIL import Image
 
     truth = ev.load_truth(mf.WIDTH)
     mb = ev.metaballs(cloud)
     cam = ev.camera(cloud, mf.WIDTH)
     pixel = float(np.median(mb.radii)) / 10.0
-    model = multiple_scattering.MultipleScattering()
+    models = {"before the lobe fit": multiple_scattering.MultipleScattering(lobe_fit=None),
+              "multiple scattering": multiple_scattering.MultipleScattering()}
     rows, bias = [], {}
-    for sun in suns:
+    for sun in [s for s in suns if (cloud, s) in truth]:
         ref = truth[(cloud, sun)][0]
         light = cm.DirectionalLight(scene.sun_direction(sun))
-        old = cm.composite(mb, cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5,
-                                             **SPLIT_FIRST_PASS), cam, phase=SPLIT_PHASE)
-        res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **SPLIT_FIRST_PASS,
-                            multiple_scattering=model)
-        new = cm.composite(mb, res, cam, phase=cm.MultipleScatteringPhase(model.g, model.peak_g))
-        for img in (old, new):
-            img[..., :3] /= 4 * math.pi  # both models' images / 4 pi are radiance
+        images = {"split": cm.composite(mb, cm.first_pass(mb, [light], pixel_size=pixel,
+                                                          scale=0.5, **SPLIT_FIRST_PASS),
+                                        cam, phase=SPLIT_PHASE)}
+        for label, model in models.items():
+            res = cm.first_pass(mb, [light], pixel_size=pixel, scale=0.5, **SPLIT_FIRST_PASS,
+                                multiple_scattering=model)
+            images[label] = cm.composite(mb, res, cam,
+                                         phase=cm.MultipleScatteringPhase(model.g, model.peak_g))
+        for img in images.values():
+            img[..., :3] /= 4 * math.pi  # the models' images / 4 pi are radiance
         _, exposure = scene.tonemap(ref)
-        rows.append(np.concatenate([scene.tonemap(img, exposure)[0] for img in (ref, old, new)],
-                                   1))
+        rows.append(np.concatenate([scene.tonemap(img, exposure)[0]
+                                    for img in (ref, *images.values())], 1))
         m = scene.cloud_blocks(ref)
         r = scene.luminance_blocks(ref)[m].mean()
         bias[sun] = {k: float(scene.luminance_blocks(img)[m].mean() / r - 1)
-                     for k, img in (("split", old), ("multiple scattering", new))}
-        log(f"{cloud} {sun}: bias split {bias[sun]['split']:+.2f}, "
-            f"multiple scattering {bias[sun]['multiple scattering']:+.2f}")
+                     for k, img in images.items()}
+        log(f"{cloud} {sun}: bias " + ", ".join(f"{k} {v:+.2f}" for k, v in bias[sun].items()))
     Image.fromarray(np.concatenate(rows, 0)).save(path)
     return bias
 
@@ -513,16 +527,19 @@ def main(argv=None):
     ap.add_argument("--f", type=float, default=0.7225)
     ap.add_argument("--beam", choices=("exact", "first_pass", "grid"), default="exact")
     ap.add_argument("--time", action="store_true")
+    ap.add_argument("--repeats", type=int, default=9, help="--time's interleaved rounds")
     ap.add_argument("--fit", action="store_true", help="also fit the three columns' weights")
     ap.add_argument("--save", help="keep the solve's columns in this .npz")
     ap.add_argument("--reuse", help="read the solve's columns from --save's .npz")
-    ap.add_argument("--renders", metavar="PNG", help="only the contact sheet (cumulus_b)")
+    ap.add_argument("--renders", metavar="PNG", help="only the contact sheet (--cloud)")
+    ap.add_argument("--cloud", default="cumulus_b", help="--renders' cloud")
+    ap.add_argument("--suns", default=",".join(RENDER_SUNS), help="--renders' suns")
     ap.add_argument("--core", action="store_true",
                     help="score cloudmatrix.multiple_scattering (the core form) only")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     if args.renders:
-        renders(args.renders)
+        renders(args.renders, args.cloud, tuple(args.suns.split(",")))
         return
     if args.core:
         row = core_candidate(mf.load(args.cache))
@@ -531,7 +548,7 @@ def main(argv=None):
                 json.dump(row, fh, indent=1)
         return
     if args.time:
-        print(json.dumps(timing_clouds(), indent=1))
+        print(json.dumps(timing_clouds(args.repeats), indent=1))
         return
     dif = mf.diffusion_module()
     tr = Transport(dif, args.resolution, args.f, iterations=args.iterations)

@@ -78,7 +78,11 @@ class MultipleScattering:
     empty cells around the cloud (the gathers near the cloud's edge read real cells);
     forward_weight: the peak lobe's weight matched to the forward series (:func:`peak_weight`;
     False: delta-M's excess beam D' - D, the model as first shipped); max_pieces: the most
-    grids (a cloudscape of more separate clouds gets one grid over all; 1: always one)."""
+    grids (a cloudscape of more separate clouds gets one grid over all; 1: always one);
+    lobe_fit: the per-point fluence and mean direction fitted per cell to the solve's radiance
+    in its 26 directions, each weighted by its solid angle / radiance^lobe_fit
+    (:func:`fit_lobe`; 0: plain least squares, 2: relative errors; None: the solve's moments,
+    the model before; 1 chosen on the training clouds: docs/evaluation.md item 10)."""
 
     resolution: int = 16
     iterations: int = 8
@@ -87,6 +91,7 @@ class MultipleScattering:
     pad_cells: int = 1
     forward_weight: bool = True
     max_pieces: int = 8
+    lobe_fit: float | None = 1.0
 
     @property
     def forward_share(self) -> float:
@@ -105,6 +110,9 @@ class MultipleScattering:
             raise ValueError(f"MultipleScattering.g = {self.g}: must be in [0, 1)")
         if not 0.0 <= self.peak_g < 1.0:
             raise ValueError(f"MultipleScattering.peak_g = {self.peak_g}: must be in [0, 1)")
+        if self.lobe_fit is not None and not 0.0 <= self.lobe_fit <= 4.0:
+            raise ValueError(f"MultipleScattering.lobe_fit = {self.lobe_fit}: must be None or "
+                             "in [0, 4]")
         if not (isinstance(self.max_pieces, int) and self.max_pieces >= 1):
             raise ValueError(f"MultipleScattering.max_pieces = {self.max_pieces!r}: need an int "
                              ">= 1")
@@ -127,6 +135,7 @@ class PieceLight:
     albedo: np.ndarray   # sigma_s' / sigma_t' per cell
     sun: np.ndarray      # first scattering's emission per unit extinction and sr, before p'
     moments: np.ndarray  # (4, ...) fluence and flux of the scattered light
+    lobe: np.ndarray | None = None  # (4, ...) the fitted lobe's fluence and flux (lobe_fit)
 
 
 @dataclass
@@ -513,6 +522,7 @@ class _Medium:
     sig_t: np.ndarray
     albedo: np.ndarray
     trans: np.ndarray
+    read: np.ndarray | None = None  # (M, 3) the cells the gathers at its metaballs read
 
 
 #: the media of the last few clouds: a turned sun on an unchanged cloud splats nothing
@@ -542,8 +552,10 @@ def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScatter
     for a in (index, sig_t, albedo):
         a.flags.writeable = False
     trans = _step_transmittance(sig_t, grid.h)
-    trans.flags.writeable = False
-    return _Medium(index, grid, sig_t, albedo, trans)
+    read = _read_cells(grid, part.centers)
+    for a in (trans, read):
+        a.flags.writeable = False
+    return _Medium(index, grid, sig_t, albedo, trans, read)
 
 
 def _cell_centres(grid: Grid, where: np.ndarray) -> np.ndarray:
@@ -614,10 +626,154 @@ def solve_light(metaballs: Metaballs, light: DirectionalLight,
         _loop(_iterate_loop)(medium.trans, albedo, sun, sun_phase(s, model.g_prime), DIRECTIONS,
                              solid_angles(), OFFSETS, 3.0 * model.g_prime, model.iterations, mom,
                              np.zeros(grid.shape), np.zeros(grid.shape))
-        at[medium.index] = gather([beam, *mom], grid, metaballs.centers[medium.index])
-        solved.append(PieceLight(medium.index, grid, sig_t, albedo, sun, mom))
+        piece = PieceLight(medium.index, grid, sig_t, albedo, sun, mom)
+        points = metaballs.centers[medium.index]
+        if model.lobe_fit is not None:
+            read = medium.read if medium.read is not None else _read_cells(grid, points)
+            piece.lobe = fit_lobe(piece, medium.trans, s, model, read)
+        at[medium.index] = gather([beam, *(mom if piece.lobe is None else piece.lobe)], grid,
+                                  points)
+        solved.append(piece)
     return ScatteredLight(light, tuple(solved), at[:, 0], at[:, 1],
                           np.ascontiguousarray(at[:, 2:5]), model)
+
+
+def _radiance_loop(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
+    """rad[d]: the radiance along lattice direction d in every cell, one upwind sweep per
+    direction of the source from the moments mom (the source iteration's sweep, kept)."""
+    nd = offsets.shape[0]
+    nx, ny, nz = alb.shape
+    inv4pi = 1.0 / (4.0 * math.pi)
+    for d in range(nd):
+        ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+        wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
+        ps = p_sun[d]
+        for a in range(nx):
+            x = a if ox >= 0 else nx - 1 - a
+            ux = x - ox
+            for b in range(ny):
+                y = b if oy >= 0 else ny - 1 - b
+                uy = y - oy
+                for c in range(nz):
+                    z = c if oz >= 0 else nz - 1 - c
+                    uz = z - oz
+                    s1 = alb[x, y, z] * inv4pi * (mom[0, x, y, z] + g3 * (
+                        wx * mom[1, x, y, z] + wy * mom[2, x, y, z] + wz * mom[3, x, y, z])) \
+                        + qs[x, y, z] * ps
+                    l0, s0 = 0.0, s1
+                    if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
+                        uzs = alb[ux, uy, uz] * inv4pi * (mom[0, ux, uy, uz] + g3 * (
+                            wx * mom[1, ux, uy, uz] + wy * mom[2, ux, uy, uz]
+                            + wz * mom[3, ux, uy, uz])) + qs[ux, uy, uz] * ps
+                        l0, s0 = rad[d, ux, uy, uz], uzs
+                    t = trans[d, x, y, z]
+                    rad[d, x, y, z] = l0 * t + 0.5 * (s0 + s1) * (1.0 - t)
+    return rad
+
+
+def directional_radiance(piece: PieceLight, trans, sun_dir, g_prime) -> np.ndarray:
+    """(26, ...) the scattered light's radiance along each lattice direction in every cell: one
+    more sweep per direction on the solve's moments (the source iteration's own sweep);
+    ``trans``: the piece's step transmittances (:func:`_step_transmittance`)."""
+    out = np.zeros((len(OFFSETS),) + piece.sig_t.shape)
+    return _loop(_radiance_loop)(trans, piece.albedo, piece.sun, sun_phase(sun_dir, g_prime),
+                                 DIRECTIONS, OFFSETS, 3.0 * g_prime,
+                                 np.ascontiguousarray(piece.moments), out)
+
+
+#: the fitted lobe's candidate mean cosines |M| (0 .. MU_MAX) and the table's cosines; the
+#: weights' floor: a direction's radiance counts as at least LOBE_FLOOR x the cell's mean (a dark
+#: direction must not outweigh the rest under relative weights)
+LOBE_MUS, LOBE_COSINES, LOBE_FLOOR = 20, 129, 0.02
+
+
+@functools.lru_cache(maxsize=8)
+def _lobe_table(f: float, g_prime: float) -> np.ndarray:
+    """(LOBE_MUS, LOBE_COSINES) the shader's shape per unit fluence, f vMF(|M|, cos) + (1 - f)
+    (1 + 3 g' |M| cos), on |M| = 0 .. MU_MAX and cos = -1 .. 1 (cloudmatrix.shading's MULTIPLE
+    and :func:`lobe_radiance`)."""
+    mus = np.linspace(0.0, MU_MAX, LOBE_MUS)
+    cos = np.linspace(-1.0, 1.0, LOBE_COSINES)
+    dirs = np.stack([np.sqrt(np.maximum(1 - cos * cos, 0.0)), 0.0 * cos, cos], 1)
+    lobe = np.stack([lobe_radiance(m * dirs, np.array([0.0, 0.0, 1.0])) for m in mus])
+    table = f * lobe + (1 - f) * (1 + 3 * g_prime * mus[:, None] * cos[None, :])
+    table.flags.writeable = False
+    return table
+
+
+def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
+    """Per listed cell: the (fluence, |M|) of the tabled shape nearest the target radiances
+    (26, ...) in the weighted least squares (weights omega / max(target, LOBE_FLOOR x the
+    cell's mean)^power), M along unit."""
+    nd = dirs.shape[0]
+    nm, nc = table.shape
+    w, t, fr = np.empty(nd), np.empty(nd), np.empty(nd)
+    j = np.empty(nd, np.int64)
+    for q in range(cells.shape[0]):
+        x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
+        mean = 0.0
+        for d in range(nd):
+            c = dirs[d, 0] * unit[0, x, y, z] + dirs[d, 1] * unit[1, x, y, z] \
+                + dirs[d, 2] * unit[2, x, y, z]
+            u = (min(max(c, -1.0), 1.0) + 1.0) * 0.5 * (nc - 1)
+            j[d] = min(int(u), nc - 2)
+            fr[d] = u - j[d]
+            t[d] = target[d, x, y, z]
+            mean += omega[d] * abs(t[d])
+        floor = max(LOBE_FLOOR * mean / (4.0 * math.pi), 1e-300)
+        for d in range(nd):
+            w[d] = omega[d] / max(t[d], floor) ** power
+        best, best_p, best_m = -1.0, 0.0, 0.0
+        for i in range(nm):
+            st, ss = 0.0, 0.0
+            for d in range(nd):
+                v = table[i, j[d]] + fr[d] * (table[i, j[d] + 1] - table[i, j[d]])
+                st += w[d] * v * t[d]
+                ss += w[d] * v * v
+            gain = st * st / max(ss, 1e-300)  # the residual's fall: sum w t^2 - gain
+            if gain > best:
+                best, best_p, best_m = gain, st / max(ss, 1e-300), mus[i]
+        out[0, x, y, z] = best_p
+        for k in range(3):
+            out[k + 1, x, y, z] = best_p * best_m * unit[k, x, y, z]
+    return out
+
+
+_CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
+
+
+def _read_cells(grid: Grid, points: np.ndarray) -> np.ndarray:
+    """(M, 3) the cells a trilinear gather at the points reads (inside the grid)."""
+    shape = np.asarray(grid.shape) + 2  # one cell each side: no bounds test
+    i0 = np.clip(np.floor((points - grid.origin) / grid.h + 0.5).astype(np.int64), 0,
+                 shape - 2)  # the lower corner, +1 for the border
+    flat = np.unique(i0 @ np.array([shape[1] * shape[2], shape[2], 1]))
+    read = np.zeros(shape, bool).ravel()
+    for corner in _CORNERS:
+        read[flat + corner @ np.array([shape[1] * shape[2], shape[2], 1])] = True
+    read = read.reshape(shape)[1:-1, 1:-1, 1:-1]
+    return np.ascontiguousarray(np.argwhere(read), np.int64)
+
+
+def fit_lobe(piece: PieceLight, trans, sun_dir, model: MultipleScattering, cells) -> np.ndarray:
+    """(4, ...) per cell a fluence phi and flux phi M (M along the solve's flux, |M| <= MU_MAX)
+    whose shader shape phi (f vMF(M, w) + (1 - f)(1 + 3 g' M . w)) is nearest, over the 26
+    lattice directions w, the solve's own in-scatter toward w, 4 pi f L(w) + (1 - f)(phi + 3 g'
+    F . w) (what the march along w gives: :func:`toward_eye`), in least squares weighted by
+    omega / target^lobe_fit. Moment matching gives the same fluence and flux but a lobe too
+    bright at right angles to the flux (docs/evaluation.md item 9, "The lobe fitted to the
+    solve's radiance"). Only ``cells`` (M, 3) are fitted (the gathers read no others)."""
+    f, gp = model.forward_share, model.g_prime
+    mom = piece.moments
+    radiance = directional_radiance(piece, trans, sun_dir, gp)
+    p1 = mom[0][None] + 3.0 * gp * np.tensordot(DIRECTIONS, mom[1:], 1)
+    target = np.maximum(4 * math.pi * f * radiance + (1 - f) * p1, 0.0)
+    norm = np.linalg.norm(mom[1:], axis=0)
+    unit = np.where(norm > 0, mom[1:] / np.maximum(norm, 1e-300), 0.0)
+    out = np.zeros_like(mom)
+    return _loop(_fit_lobe_loop)(np.ascontiguousarray(target), np.ascontiguousarray(unit),
+                                 cells, DIRECTIONS, solid_angles(), float(model.lobe_fit),
+                                 _lobe_table(f, gp), np.linspace(0.0, MU_MAX, LOBE_MUS), out)
 
 
 def solve(metaballs: Metaballs, result, model: MultipleScattering) -> list:
@@ -1018,6 +1174,35 @@ def _gather_numpy(fields, origin, h, points, out):
     return out
 
 
+def _radiance_numpy(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
+    a = alb / (4.0 * math.pi)
+    for d in range(offsets.shape[0]):
+        w = dirs[d]
+        s1 = a * (mom[0] + g3 * (w[0] * mom[1] + w[1] * mom[2] + w[2] * mom[3])) + qs * p_sun[d]
+        rad[d] = _upwind_sweep(offsets[d], s1, trans[d])
+    return rad
+
+
+def _fit_lobe_numpy(target, unit, cells, dirs, omega, power, table, mus, out):
+    x, y, z = cells.T
+    t = target[:, x, y, z]                                  # (26, M)
+    c = np.clip(dirs @ unit[:, x, y, z], -1.0, 1.0)         # (26, M)
+    nc = table.shape[1]
+    u = (c + 1.0) * 0.5 * (nc - 1)
+    j = np.minimum(u.astype(np.int64), nc - 2)
+    v = table[:, j] + (u - j) * (table[:, j + 1] - table[:, j])  # (m, 26, M)
+    floor = np.maximum(LOBE_FLOOR * (omega[:, None] * np.abs(t)).sum(0) / (4.0 * math.pi),
+                       1e-300)
+    w = omega[:, None] / np.maximum(t, floor) ** power
+    st, ss = (w * v * t).sum(1), (w * v * v).sum(1)          # (m, M)
+    gain = st * st / np.maximum(ss, 1e-300)
+    i = np.argmax(gain, 0)  # the first of equals, as the loop's strict >
+    best_p = (st / np.maximum(ss, 1e-300))[i, np.arange(len(i))]
+    out[0, x, y, z] = best_p
+    out[1:, x, y, z] = best_p * mus[i] * unit[:, x, y, z]
+    return out
+
+
 def _cells_numpy(centers, c, flat):
     cell = np.floor((centers - centers.min(0)) / c).astype(np.int64) + 1
     shape = cell.max(0) + 2
@@ -1046,4 +1231,5 @@ def _label_numpy(grid, offsets, root):
 #: the loops' NumPy forms (:func:`_loop`)
 _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy,
-                "_cells_loop": _cells_numpy, "_label_loop": _label_numpy}
+                "_cells_loop": _cells_numpy, "_label_loop": _label_numpy,
+                "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy}

@@ -195,9 +195,11 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(plain.direct, plain.light)  # forward_fraction 0: all is beam
     res, _ = lit(cloud, light)
     pa = cm.point_attributes(res, cloud)
-    got = ms.gather(list(res.scattering[0].moments), res.scattering[0].grid, cloud.centers)
+    sc = res.scattering[0]
+    got = ms.gather(list(sc.pieces[0].lobe), sc.grid, cloud.centers)  # the fitted lobe's
     phi, flux = got[:, 0], got[:, 1:4]
-    np.testing.assert_allclose(res.scattering[0].fluence, phi, rtol=1e-12)
+    np.testing.assert_allclose(sc.fluence, phi, rtol=1e-12)
+    np.testing.assert_allclose(sc.flux, flux, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(pa.scattered, phi[:, None] * light.rgb, rtol=1e-6)
     mu = np.linalg.norm(pa.scattered_flux, axis=1)
     assert mu.max() <= ms.MU_MAX + 1e-6 and mu.max() > 0.3
@@ -325,6 +327,25 @@ def test_numpy_forms_equal_the_loops():
 
     np.testing.assert_allclose(iterate(ms._iterate_numpy), iterate(ms._iterate_loop),
                                rtol=1e-12)
+
+    def radiance(fn):
+        return fn(trans, alb, q, ms.sun_phase((0.3, 0.2, -0.9), 0.46), ms.DIRECTIONS,
+                  ms.OFFSETS, 1.4, rng_mom, np.zeros((26,) + grid.shape))
+
+    rng_mom = rng.uniform(0, 1, (4,) + grid.shape)
+    np.testing.assert_allclose(radiance(ms._radiance_numpy), radiance(ms._radiance_loop),
+                               rtol=1e-12)
+    cells = np.argwhere(rng.uniform(size=grid.shape) < 0.5)
+    unit = rng.normal(size=(3,) + grid.shape)
+    unit /= np.linalg.norm(unit, axis=0)
+    target = rng.uniform(0.05, 3, (26,) + grid.shape)
+    for power in (0.0, 2.0):
+        args = (target, unit, cells, ms.DIRECTIONS, ms.solid_angles(), power,
+                ms._lobe_table(0.7225, 0.46), np.linspace(0, ms.MU_MAX, ms.LOBE_MUS))
+        want = ms._fit_lobe_loop(*args, np.zeros((4,) + grid.shape))
+        np.testing.assert_allclose(ms._fit_lobe_numpy(*args, np.zeros((4,) + grid.shape)),
+                                   want, rtol=1e-12, atol=1e-15)
+        assert (want[0][tuple(cells.T)] > 0).all()
     fields = rng.uniform(0, 1, (3,) + grid.shape)
     pts = mb.centers + rng.normal(0, 2, mb.centers.shape)
     want = ms._gather_loop(fields, grid.origin, grid.h, pts, np.zeros((len(pts), 3)))
@@ -553,3 +574,69 @@ def test_one_cloud_is_solved_as_before(cloud):
     one = ms.make_grid(cloud, model)
     assert len(a.pieces) == 1 and (a.grid.shape, a.grid.h) == (one.shape, one.h)
     np.testing.assert_array_equal(a.grid.origin, one.origin)
+
+
+@pytest.mark.parametrize("power", [0.0, 2.0])
+def test_fitted_lobe_recovers_a_lobe_of_the_shaders_form(power):
+    """Radiances that are the shader's own shape (a fluence and a mean cosine on the fit's
+    grid, along a random direction per cell) are fitted back to that fluence and flux, in either
+    weighting (catches the table's cosine axis reversed, the lerp off by a cell, or the fluence
+    solved with the wrong weights)."""
+    rng = np.random.default_rng(4)
+    shape = (3, 4, 2)
+    f, gp = 0.7225, 0.46
+    table, mus = ms._lobe_table(f, gp), np.linspace(0, ms.MU_MAX, ms.LOBE_MUS)
+    unit = rng.normal(size=(3,) + shape)
+    unit /= np.linalg.norm(unit, axis=0)
+    phi = rng.uniform(0.2, 2.0, shape)
+    m = mus[rng.integers(0, 15, shape)]  # |M| <= 0.7: the P1 part >= 0 straight back
+    cos = np.tensordot(ms.DIRECTIONS, unit, 1)
+    mean_dir = np.moveaxis(m * unit, 0, -1).reshape(-1, 3)
+    target = np.stack([phi * (f * ms.lobe_radiance(mean_dir, e).reshape(shape)
+                              + (1 - f) * (1 + 3 * gp * m * c)) for e, c in
+                       zip(ms.DIRECTIONS, cos, strict=True)])
+    cells = np.argwhere(np.ones(shape, bool))
+    out = ms._loop(ms._fit_lobe_loop)(target, unit, cells, ms.DIRECTIONS, ms.solid_angles(),
+                                      power, table, mus, np.zeros((4,) + shape))
+    np.testing.assert_allclose(out[0], phi, rtol=2e-3)
+    np.testing.assert_allclose(out[1:], phi * m * unit, rtol=2e-3, atol=2e-3)
+
+
+def test_fitted_lobe_is_nearer_the_solves_radiance_than_the_moments(cloud):
+    """The shipped lobe (lobe_fit 1) is fitted to the solve's in-scatter toward the 26 lattice
+    directions: in its weighted norm (the fit's own) it is nearer them than the moment-matched
+    lobe of the model before (lobe_fit None), whose fluence it stays close to (within 25 % at the
+    metaballs: catches a target missing its 4 pi, its f, or the P1 part); None keeps the
+    moments at the metaballs as before."""
+    model = ms.MultipleScattering()
+    assert model.lobe_fit == 1.0
+    light = cm.DirectionalLight((0.4, 0.3, -0.8))
+    sc = ms.solve_light(cloud, light, model)
+    old = ms.solve_light(cloud, light, dataclasses.replace(model, lobe_fit=None))
+    piece = sc.pieces[0]
+    assert old.pieces[0].lobe is None
+    want = ms.gather(list(old.pieces[0].moments), old.grid, cloud.centers)
+    np.testing.assert_allclose(old.fluence, want[:, 0], rtol=1e-12)
+    np.testing.assert_array_equal(piece.moments, old.pieces[0].moments)
+    rel = np.abs(sc.fluence / old.fluence - 1)
+    assert np.median(rel) < 0.1 and rel.max() < 0.25
+    medium = ms._medium(cloud, model)[0]
+    cells = ms._read_cells(piece.grid, cloud.centers)
+    rad = ms.directional_radiance(piece, medium.trans, light.direction, model.g_prime)
+    f, gp = model.forward_share, model.g_prime
+    mom = piece.moments
+    target = np.maximum(4 * math.pi * f * rad + (1 - f) * (mom[0] + 3 * gp * np.tensordot(
+        ms.DIRECTIONS, mom[1:], 1)), 0.0)
+    t = target[(slice(None), *cells.T)]
+    omega = ms.solid_angles()[:, None]
+    weight = omega / np.maximum(t, ms.LOBE_FLOOR * (omega * t).sum(0) / (4 * math.pi)) \
+        ** model.lobe_fit
+
+    def residual(fields):
+        phi, flux = fields[0][tuple(cells.T)], fields[1:][(slice(None), *cells.T)].T
+        mean_dir = ms._limited(flux / phi[:, None])
+        fit = np.stack([phi * (f * ms.lobe_radiance(mean_dir, e) + (1 - f)
+                               * (1 + 3 * gp * (mean_dir @ e))) for e in ms.DIRECTIONS])
+        return float((weight * (fit - t) ** 2).sum())
+
+    assert residual(piece.lobe) < 0.97 * residual(mom)  # 0.93 here (a grid of 20 |M|)
