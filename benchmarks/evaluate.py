@@ -437,7 +437,9 @@ _FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix hg": "tab:cyan",
            "cloudmatrix multiple scattering": "tab:pink",
            "cloudmatrix multiple scattering, beam only": "tab:purple",
            "cloudmatrix multiple scattering as first shipped": "magenta",
-           "mitsuba, 128-px set": "dimgray",
+           "cloudmatrix multiple scattering, before the lobe fit": "tab:olive",
+           "mitsuba, 128-px set": "dimgray", "cycles, 128-px set": "tab:green",
+           "eevee, 128-px set": "tab:purple",
            "cloudmatrix split, first pass refit": "tab:olive",
            "cloudmatrix paper": "tab:red", "no self-shadowing": "tab:gray",
            "harris & lastra 2001": "tab:orange", "beer-lambert single": "tab:brown",
@@ -576,9 +578,14 @@ def _transport_models():
          cm.MultipleScatteringPhase()) for s in (1.0, 0.5, 0.25)] + [
         ("cloudmatrix multiple scattering, beam only", "forward fraction 0, scale 0.5, 128-px set",
          0.5, dict(beam, multiple_scattering=MultipleScattering()), cm.MultipleScatteringPhase()),
+        ("cloudmatrix multiple scattering, before the lobe fit",
+         "moments' lobe (lobe_fit None), scale 0.5, 128-px set", 0.5,
+         dict(split, multiple_scattering=MultipleScattering(lobe_fit=None)),
+         cm.MultipleScatteringPhase()),
         ("cloudmatrix multiple scattering as first shipped",
-         "peak weight D' - D, scale 0.5, 128-px set", 0.5,
-         dict(split, multiple_scattering=MultipleScattering(forward_weight=False)),
+         "peak weight D' - D, moments' lobe, scale 0.5, 128-px set", 0.5,
+         dict(split, multiple_scattering=MultipleScattering(forward_weight=False,
+                                                            lobe_fit=None)),
          cm.MultipleScatteringPhase())]
 
 
@@ -618,6 +625,28 @@ def transport_rows(width=128, repeats=3, log=print, clouds=TEST) -> list:
             f"first pass {row['first_pass_s'] * 1e3:.1f} ms, frame {row['frame_s'] * 1e3:.1f} ms")
         rows.append(row)
     rows.append(truth_halves_row(truth, clouds))
+    return rows + renderer_rows(truth, clouds, width)
+
+
+def renderer_rows(truth, clouds=TEST, width=128) -> list:
+    """Cycles and EEVEE renders of the 128-px set's camera (benchmarks.refs.cycles_ref
+    --width 128) against its Mitsuba truth, one row per renderer and setting (no constants:
+    whichever test images are cached)."""
+    rows = []
+    for kind in ("cycles", "eevee"):
+        by_setting = {}
+        for r in cached_renders(kind):
+            key = (r["cloud"], r["sun"])
+            if r["cloud"] in clouds and key in truth and r["rgba"].shape[1] == width:
+                by_setting.setdefault(r["setting"], {})[f"{key[0]}/{key[1]}"] = (
+                    scene.block_error(r["rgba"], truth[key][0])["mae_rel"], r["time_s"])
+        for setting, per in sorted(by_setting.items()):
+            e = {k: v[0] for k, v in per.items()}
+            rows.append(dict(method=f"{kind}, 128-px set", setting=f"{setting} ({len(e)} images)",
+                             mean_err=float(np.mean(list(e.values()))),
+                             max_err=float(max(e.values())), per_image=e,
+                             first_pass_s=float("nan"),
+                             frame_s=float(np.median([v[1] for v in per.values()]))))
     return rows
 
 
