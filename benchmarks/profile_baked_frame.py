@@ -41,8 +41,9 @@ def variants(nodes):
     """name -> (patched builders, post-edit) for a group with one part left out or changed."""
     return {
         "shipped": ({}, None),
-        "no packs": ({"_store_packs": lambda ng, gin, points: points}, None),
-        "no near fade": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
+        # the one store over the points (cm_pack_light: cm_light and the near-faded tau; the
+        # shape sizes then read no tau: every shape the empty one)
+        "no light pack": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
         "no off-plane": ({"_off_plane": lambda ng, points, axis, radius: points}, None),
         "no shape sizes (all 1)": ({}, "unsized"),
         "no instancing": ({}, "points out"),

@@ -1,10 +1,11 @@
 """OpenEXR bake cache: one file per cloud and frame, next to the .blend (relative ``//`` folder).
 
-A file holds every per-point array that a render needs (positions and the ``nodes.POINT_*``
-attributes; the per-cloud constants are modifier inputs, set from the cloud's settings) as
-uncompressed (``COMPRESSION``) float32 channels of a ``H x W`` scanline image
-(``W = min(N, 4096)``; a float one channel ``name``, a vector three ``name.R/G/B``), plus header
-attributes ``cloudmatrix_count`` (N),
+A file holds every per-point array that a render needs (``co``, the positions in the cloud's own
+space as its mesh holds them, and the ``nodes.POINT_*`` attributes; the per-cloud constants are
+modifier inputs, set from the cloud's settings) as uncompressed (``COMPRESSION``) float32
+channels of a ``H x 3K`` scanline image, ``K = min(N, 4096)`` metaballs a row: each channel is one
+array flat, as ``foreach_set`` takes it (a vector's x, y, z interleaved, K metaballs a row; a
+float 3K a row, the rows past its end zeros), plus header attributes ``cloudmatrix_count`` (N),
 ``cloudmatrix_signature`` and ``cloudmatrix_version``.
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
@@ -40,10 +41,14 @@ from .readers import is_animated
 #: 7: the same channels; the multiple-scattering solve gives each separate cloud its own grid
 #:    (``multiple_scattering.pieces``), so a version-6 file of a cloudscape holds the old,
 #:    too bright scattered light: lit live and reported, like any other version
-FORMAT_VERSION = 7
+#: 8: positions in the cloud's space (``co``, as the mesh holds them: were world ``P``, moved
+#:    into it on every read), each array one channel, flat (were (H, W) images, the vectors
+#:    three-channel groups): a baked frame's read + write 1.6 ms less at 23 000 metaballs
+FORMAT_VERSION = 8
+#: metaballs a row
 WIDTH = 4096
 CHANNELS = (
-    [("P", i) for i in range(3)]
+    [("co", i) for i in range(3)]
     + [(n, None) for n in nodes.POINT_FLOATS]
     + [(n, i) for n in nodes.POINT_VECTORS for i in range(3)]
 )
@@ -82,8 +87,8 @@ def frame_path(cloud, frame: int) -> str:
 def _layout(channels):
     """The file's channels for ``channels`` ((name, component or None) pairs, :data:`CHANNELS`):
     (file key, name, components) with components None for a float; a vector whose three
-    components are all listed is one three-channel group (``name.R/G/B`` in the file, read back
-    as one (H, W, 3) array), one listed alone a channel ``name.x`` (how format 5 stored all)."""
+    components are all listed is one channel ``name`` (x, y, z interleaved), one listed alone a
+    channel ``name.x``."""
     parts: dict[str, list] = {}
     for name, i in channels:
         parts.setdefault(name, []).append(i)
@@ -99,18 +104,20 @@ def _layout(channels):
 
 
 def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
+    """Write ``arrays`` (``co`` and the point attributes, as :func:`lighting.write_cloud` leaves
+    them) as ``cloud``'s ``frame``; returns the file's path."""
     import OpenEXR
 
-    n = len(arrays["P"])
-    w = max(1, min(n, WIDTH))
-    h = max(1, -(-n // w))
+    n = len(arrays["co"])
+    k = max(1, min(n, WIDTH))
+    h = max(1, -(-n // k))
     chans = {}
     for key, name, comps in _layout(CHANNELS):
         a = np.asarray(arrays[name], np.float32)
-        cols = a.reshape(n, 1) if comps is None else a.reshape(n, 3)[:, comps]
-        img = np.zeros((w * h, cols.shape[1]), np.float32)
-        img[:n] = cols
-        chans[key] = img.reshape(h, w, 3) if cols.shape[1] == 3 else img.reshape(h, w)
+        flat = a.reshape(n) if comps is None else a.reshape(n, 3)[:, comps].ravel()
+        img = np.zeros(h * 3 * k, np.float32)
+        img[: flat.size] = flat
+        chans[key] = img.reshape(h, 3 * k)
     header = {
         "compression": getattr(OpenEXR, COMPRESSION),
         "type": OpenEXR.scanlineimage,
@@ -127,7 +134,8 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
 
 
 def read_frame(cloud, frame: int, signature: str) -> dict | None:
-    """Arrays of a valid cached frame, or None (no file, other signature, unreadable)."""
+    """Arrays of a valid cached frame (``co`` and the point attributes: what
+    :func:`lighting.write_cloud` takes), or None (no file, other signature, unreadable)."""
     props = cloud.cloudmatrix
     if props.baked_end < props.baked_start or not (props.baked_start <= frame <= props.baked_end):
         return None
@@ -136,8 +144,8 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         return None
     import OpenEXR
 
-    try:
-        f = OpenEXR.File(path)
+    try:  # separate channels: no grouping of channels into RGB images (0.8 ms at 23 000)
+        f = OpenEXR.File(path, separate_channels=True)
         hdr = f.header()
         version = hdr.get("cloudmatrix_version")
         if version != FORMAT_VERSION:
@@ -149,8 +157,11 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         ch = f.channels()
         out = {}
         for key, name, comps in _layout(CHANNELS):  # views of what the file read, no copies
-            pixels = np.asarray(ch[key].pixels, np.float32)
-            out[name] = pixels.reshape(-1, 3)[:n] if comps == (0, 1, 2) else pixels.ravel()[:n]
+            width = 1 if comps is None else len(comps)
+            pixels = np.asarray(ch[key].pixels, np.float32).ravel()
+            if pixels.size < n * width:
+                raise ValueError(f"channel {key}: {pixels.size} values for {n} metaballs")
+            out[name] = pixels[: n * width] if comps is None else pixels[: n * width].reshape(n, width)
     except (OSError, KeyError, RuntimeError, ValueError) as e:
         print(f"CloudMatrix: cannot read cache {path}: {e}")
         return None

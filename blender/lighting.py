@@ -266,22 +266,27 @@ def sync_constants() -> None:
 
 
 def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
-    """Write a full cloud state: ``P`` (N,3) world positions and every ``nodes.POINT_*`` attribute;
-    the per-cloud constants go to the modifier (``nodes.set_constants``)."""
+    """Write a full cloud state: the positions and every ``nodes.POINT_*`` attribute; the
+    per-cloud constants go to the modifier (``nodes.set_constants``). Positions are ``P`` (N, 3)
+    in world space, or where there is no ``P`` (a baked frame) ``co``, float32 in the cloud's
+    space as the mesh holds them; from ``P`` the written ``co`` is added to ``arrays`` (what a
+    bake stores)."""
     nodes.set_constants(cloud, cloud_constants(cloud.cloudmatrix))
     mesh = cloud.data
     for name in nodes.OBSOLETE_POINT_FLOATS:  # a version-2 file kept them per point
         if name in mesh.attributes:
             mesh.attributes.remove(mesh.attributes[name])
-    pw = np.asarray(arrays["P"], np.float64).reshape(-1, 3)
-    n = len(pw)
+    if "P" in arrays:
+        pw = np.asarray(arrays["P"], np.float64).reshape(-1, 3)
+        inv = _cloud_matrix(cloud, depsgraph, inverted=True)
+        arrays["co"] = (pw @ inv[:3, :3].T + inv[:3, 3]).astype(np.float32)
+    local = np.ascontiguousarray(arrays["co"], np.float32).reshape(-1, 3)
+    n = len(local)
     if len(mesh.vertices) != n:
         mesh.clear_geometry()
         mesh.vertices.add(n)
-    inv = _cloud_matrix(cloud, depsgraph, inverted=True)
-    local = pw @ inv[:3, :3].T + inv[:3, 3]
     if n:  # an empty mesh has no position attribute
-        _positions(mesh).foreach_set("vector", local.astype(np.float32).ravel())
+        _positions(mesh).foreach_set("vector", local.ravel())
     for name in nodes.POINT_FLOATS:
         _set_attr(mesh, name, arrays[name], "FLOAT")
     for name in nodes.POINT_VECTORS:
@@ -290,14 +295,16 @@ def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
 
 
 def read_cloud(cloud, depsgraph=None) -> dict:
-    """The cloud's current state as arrays (inverse of :func:`write_cloud`)."""
+    """The cloud's current state as arrays (inverse of :func:`write_cloud`): ``P`` in world
+    space and ``co`` as the mesh holds it."""
     mesh = cloud.data
     n = len(mesh.vertices)
     co = np.zeros(n * 3, np.float32)
     if n:
         _positions(mesh).foreach_get("vector", co)
     m = _cloud_matrix(cloud, depsgraph)
-    out = {"P": (co.reshape(n, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)}
+    co = co.reshape(n, 3)
+    out = {"P": (co.astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32), "co": co}
     for name in nodes.POINT_FLOATS:
         out[name] = get_attr(mesh, name, 1)
     for name in nodes.POINT_VECTORS:
@@ -397,8 +404,8 @@ class CloudError(ValueError):
 class CloudUpdate:
     """What :func:`update_cloud` did: ``outcome`` 'cache' (read the bake), 'relit' (first pass) or
     'skipped' (nothing changed); ``signature`` the frame signature (:func:`frame_signature`);
-    ``arrays`` the cloud state the mesh holds now (:func:`write_cloud`'s input; None when
-    skipped); ``first_pass_ms`` what the first pass took (0 unless relit)."""
+    ``arrays`` the cloud state the mesh holds now (:func:`write_cloud`'s input, with ``co``;
+    world ``P`` only where relit; None when skipped); ``first_pass_ms`` what the first pass took (0 unless relit)."""
 
     outcome: str
     signature: str
@@ -463,7 +470,7 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True,
                     write_cloud(cloud, arrays, depsgraph)
                     state["key"] = ("cache", frame, sig)
                 stats.update(
-                    count=len(arrays["P"]),
+                    count=len(arrays["co"]),
                     status=f"baked frame {frame}",
                     frame=frame,
                     cache_ms=(time.perf_counter() - t0) * 1e3,

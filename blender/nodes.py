@@ -32,9 +32,12 @@ Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 - ``cm_diffuse_gain`` float: gain on the already-scattered light (split model)
 - ``cm_peak_g``   float: the lobe of the light delta-M keeps in the beam (multiple scattering)
 
-The shader reads none of these directly: the group packs them into the eight RGBA point attributes
-of ``SHADER_PACKS`` (EEVEE's limit; see there), which reach the shader as ``INSTANCER`` attributes
-because the instances are not realized.
+The shader reads them as ``GEOMETRY`` attributes of the one shape mesh every point instances: the
+group stores them there from its inputs (``SHAPE_CONSTANTS``, two RGBA attributes on the octagon's
+8 vertices), so nothing per cloud is stored on the points. Per point the shader reads eight
+``INSTANCER`` attributes (EEVEE's limit; see ``INSTANCE_VECTORS``): seven of the point vectors as
+they are, and ``cm_pack_light`` (``LIGHT_PACK``: ``cm_light`` and the near-faded ``cm_tau``), the
+one attribute the group stores on the points.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -56,21 +59,25 @@ from ..cloudmatrix.composite import NEAR_FADE, TAU_CUTOFF
 from ..cloudmatrix.light_gradient import LOG_CLAMP
 from . import properties
 
-#: 2: split phase model (cm_split, cm_direct, cm_g_*, cm_diffuse_gain; packs, see SHADER_PACKS)
+#: 2: split phase model (cm_split, cm_direct, cm_g_*, cm_diffuse_gain; RGBA packs)
 #: 3: the per-cloud constants are modifier inputs (CLOUD_CONSTANTS), no longer mesh attributes
 #: 4: near fade (billboards the camera is inside fade out, as cm.composite.near_fade)
 #: 5: the shading formula's nodes generated from cloudmatrix.shading (the compositor's steps)
 #: 6: light varies across a billboard (cm_light_grad, as cm.composite)
 #: 7: no opacity below TAU_CUTOFF (as cm.composite; EEVEE dimmed light behind faint fragments)
 #: 8: multiple scattering (cm_beam_extra, cm_scattered, cm_scattered_flux; cm_multiple, cm_peak_g),
-#:    the shader reading eight RGBA packs (SHADER_PACKS); billboards trimmed to the octagon where
+#:    the shader reading eight RGBA packs; billboards trimmed to the octagon where
 #:    the optical depth is above TAU_CUTOFF (_shape_scale)
 #: 9: billboards parallel to the image plane (were each facing the camera's position)
 #: 10: one octagon mesh scaled per point (no Pick Instance of 18 shapes: a baked frame's
 #:     evaluation 2 ms less at 22 000 metaballs), never larger than the quad's inscribed one (a
 #:     billboard of tau > 3 cut there, as cm.composite); the material reads the shape's size
 #:     from the instance's scale
-VERSION = 10
+#: 11: the per-cloud constants are GEOMETRY attributes of the shape mesh (SHAPE_CONSTANTS) and
+#:     seven point vectors are read as they are (INSTANCER); the points carry one stored
+#:     attribute, cm_pack_light (were eight RGBA packs and cm_tau: a baked frame's evaluation
+#:     ~1.4 ms less at 23 000 metaballs)
+VERSION = 11
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -97,27 +104,19 @@ CLOUD_CONSTANTS = (
 #: point attributes of version 2 files that are modifier inputs now (removed on the next write)
 OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm_g_diffuse",
                          "cm_diffuse_gain")
-#: the phase model for the shader, derived by the group from two modifier inputs: split + 2 x
-#: multiple (0 Rayleigh, 1 split, 2 or 3 multiple scattering); the shader decodes both
-MODEL_CODE = "cm_model"
 
-#: The RGBA instancer attributes the shader reads: EEVEE allows a material at most 8 of them
-#: (GPU_MAX_UNIFORM_ATTR in Blender's gpu module; more are silently dropped, reading 0), and
-#: reads each as 4 floats (the instance attribute as a colour, alpha included). The group packs
-#: each from (a per-point vector into RGB, a float into alpha); a float is a per-point attribute,
-#: a per-cloud constant (modifier input) or MODEL_CODE. cm_tau is the near-faded one.
-#: Eight vectors and eight floats fill them: the model code stands for split and multiple (else
-#: nine floats), and the multiple-scattering model reads the medium's g as cm_g_direct (as
-#: cloudmatrix.shading does: the unscattered beam's lobe in both models).
-SHADER_PACKS = {
-    "cm_pack_light": ("cm_light", "cm_tau"),
-    "cm_pack_direct": ("cm_direct", "cm_albedo"),
-    "cm_pack_ambient": ("cm_ambient", "cm_phase"),
-    "cm_pack_light_dir": ("cm_light_dir", MODEL_CODE),
-    "cm_pack_light_grad": ("cm_light_grad", "cm_g_direct"),
-    "cm_pack_beam_extra": ("cm_beam_extra", "cm_g_diffuse"),
-    "cm_pack_scattered": ("cm_scattered", "cm_diffuse_gain"),
-    "cm_pack_flux": ("cm_scattered_flux", "cm_peak_g"),
+#: EEVEE allows a material at most 8 instancer attributes (GPU_MAX_UNIFORM_ATTR in Blender's gpu
+#: module; more are silently dropped, reading 0). The shader reads seven of the point vectors as
+#: they are (a FLOAT_VECTOR instance attribute arrives as RGB, alpha 1, in EEVEE and Cycles) and
+#: LIGHT_PACK, which the group stores on the points: cm_light in RGB and cm_tau after the near
+#: fade in alpha (an instance attribute is read as a colour, alpha included).
+LIGHT_PACK = "cm_pack_light"
+INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v != "cm_light")
+#: The per-cloud constants reach the shader as GEOMETRY attributes of the shape mesh (RGBA, point
+#: domain, stored by the group from its inputs on the octagon's 8 vertices): (r, g, b, a) each
+SHAPE_CONSTANTS = {
+    "cm_cloud_phase": ("cm_albedo", "cm_phase", "cm_split", "cm_multiple"),
+    "cm_cloud_lobes": ("cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g"),
 }
 
 
@@ -164,7 +163,7 @@ def _build_group(ng, material) -> None:
     gout = n.new("NodeGroupOutput")
     gout.location = (600, 0)
 
-    shape = _billboard_shape(ng, material)
+    shape = _billboard_shape(ng, material, gin)
 
     radius, _out = _named_attribute(n, "cm_radius", "FLOAT", -700, -300)
     size = n.new("ShaderNodeMath")
@@ -198,8 +197,7 @@ def _build_group(ng, material) -> None:
     align.axis = "Z"
     _link(ng, view_axis, "Vector", align, "Vector")
 
-    points = _store_packs(ng, gin, _near_fade(ng, gin, to_cam, radius))
-    points = _off_plane(ng, points, view_axis, radius)
+    points = _off_plane(ng, _near_fade(ng, gin, to_cam, radius), view_axis, radius)
 
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
@@ -261,10 +259,11 @@ _OCTAGON_INRADIUS = math.cos(math.pi / 8)
 SHAPE_EMPTY = 1e-4
 
 
-def _billboard_shape(ng, material):
+def _billboard_shape(ng, material, gin):
     """The one mesh every point instances: the quad's inscribed octagon (inradius 1/2 in the unit
     quad's plane and coordinates, side 1, centred; edges facing +-x, +-y and the diagonals),
-    carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map). Each instance scales it in
+    carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map) and the per-cloud constants
+    from the group's inputs (``SHAPE_CONSTANTS``, ``gin`` the Group Input). Each instance scales it in
     its plane by the size :func:`_shape_scale` picks and along its normal by the quad's side,
     from which the material recovers the quad's coordinates (``_build_material``)."""
     n = ng.nodes
@@ -286,7 +285,18 @@ def _billboard_shape(ng, material):
     store.inputs["Name"].default_value = "cm_uv"
     _link(ng, turn, "Geometry", store, "Geometry")
     _link(ng, uv, "Vector", store, "Value")
-    setmat = node("GeometryNodeSetMaterial", -900, 400)
+    labels = {name: label for name, label, _default in CLOUD_CONSTANTS}
+    for i, (name, floats) in enumerate(SHAPE_CONSTANTS.items()):
+        rgba = node("FunctionNodeCombineColor", -1000 + 250 * i, 600)
+        for channel, value in zip(("Red", "Green", "Blue", "Alpha"), floats, strict=True):
+            _link(ng, gin, labels[value], rgba, channel)
+        const = node("GeometryNodeStoreNamedAttribute", -900 + 250 * i, 400)
+        const.data_type, const.domain = "FLOAT_COLOR", "POINT"
+        const.inputs["Name"].default_value = name
+        _link(ng, store, "Geometry", const, "Geometry")
+        _link(ng, rgba, "Color", const, "Value")
+        store = const
+    setmat = node("GeometryNodeSetMaterial", -400, 400)
     setmat.inputs["Material"].default_value = material
     _link(ng, store, "Geometry", setmat, "Geometry")
     return setmat
@@ -298,8 +308,8 @@ def _shape_scale(ng, size):
     octagon around the disc where the optical depth tau exp(-b^2 / 2 sigma^2) exceeds
     TAU_CUTOFF, b < sigma sqrt(2 ln(tau / TAU_CUTOFF)) (cm.composite's reach), its inradius
     rounded up to a multiple of 1 / SHAPE_LEVELS of the quad's half side (QUAD_SIZE sigma), at
-    most 1 (the quad's inscribed octagon), tau the stored (near-faded) cm_tau; SHAPE_EMPTY where
-    tau <= TAU_CUTOFF."""
+    most 1 (the quad's inscribed octagon), tau the stored (near-faded) cm_tau, LIGHT_PACK's alpha;
+    SHAPE_EMPTY where tau <= TAU_CUTOFF."""
     n = ng.nodes
 
     def math_node(op, x, b=None, y=-1000):
@@ -308,7 +318,9 @@ def _shape_scale(ng, size):
             m.inputs[1].default_value = b
         return m
 
-    tau = _named_attribute(n, "cm_tau", "FLOAT", -900, -1000)
+    pack = _named_attribute(n, LIGHT_PACK, "FLOAT_COLOR", -1050, -1000)
+    tau = _new_node(n, "FunctionNodeSeparateColor", -900, -1000), "Alpha"
+    _link(ng, *pack, tau[0], "Color")
     steps = [math_node("DIVIDE", -700, TAU_CUTOFF), math_node("MAXIMUM", -550, 1.0),
              math_node("LOGARITHM", -400, math.e), math_node("MULTIPLY", -250, 2.0),
              math_node("SQRT", -100),
@@ -333,51 +345,11 @@ def _shape_scale(ng, size):
     return scale, "Vector"
 
 
-def _store_packs(ng, gin, points):
-    """Store the SHADER_PACKS on the points (after ``points``, a node with a Geometry output):
-    per pack, its vector's x, y, z as red, green, blue and its float as alpha; returns the last
-    store node."""
-    n = ng.nodes
-    inputs = {name: label for name, label, _default in CLOUD_CONSTANTS}
-
-    def scalar(name, x, y):
-        if name == MODEL_CODE:  # split + 2 multiple
-            code = n.new("ShaderNodeMath")
-            code.location = (x, y)
-            code.operation = "MULTIPLY_ADD"
-            code.inputs[1].default_value = 2.0
-            _link(ng, gin, inputs["cm_multiple"], code, 0)
-            _link(ng, gin, inputs["cm_split"], code, 2)
-            return code, "Value"
-        if name in inputs:
-            return gin, inputs[name]
-        return _named_attribute(n, name, "FLOAT", x, y)
-
-    for i, (packed, (vector, alpha)) in enumerate(SHADER_PACKS.items()):
-        x, y = -500 + 250 * i, 800
-        sep = n.new("ShaderNodeSeparateXYZ")
-        sep.location = (x, y + 150)
-        _link(ng, *_named_attribute(n, vector, "FLOAT_VECTOR", x - 150, y + 150), sep, 0)
-        comb = n.new("FunctionNodeCombineColor")
-        comb.location = (x + 100, y)
-        for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
-            _link(ng, sep, axis, comb, channel)
-        _link(ng, *scalar(alpha, x - 150, y - 150), comb, "Alpha")
-        st = n.new("GeometryNodeStoreNamedAttribute")
-        st.location = (x + 200, y - 300)
-        st.data_type = "FLOAT_COLOR"
-        st.domain = "POINT"
-        st.inputs["Name"].default_value = packed
-        _link(ng, points, "Geometry", st, "Geometry")
-        _link(ng, comb, "Color", st, "Value")
-        points = st
-    return points
-
-
 def _near_fade(ng, geometry, to_cam, radius):
-    """Store ``cm_tau`` x smoothstep(|to camera| / cm_radius, NEAR_FADE) on the points: a
-    billboard closer than about its radius fades out (cm.composite.near_fade, the same rule), so
-    a camera inside the cloud sees no wall of billboards and nothing pops as it flies through."""
+    """Store LIGHT_PACK on the points: ``cm_light`` in RGB and ``cm_tau`` x smoothstep(|to
+    camera| / cm_radius, NEAR_FADE) in alpha: a billboard closer than about its radius fades out
+    (cm.composite.near_fade, the same rule), so a camera inside the cloud sees no wall of
+    billboards and nothing pops as it flies through."""
     n = ng.nodes
     dist = n.new("ShaderNodeVectorMath")
     dist.location = (-500, -700)
@@ -399,13 +371,17 @@ def _near_fade(ng, geometry, to_cam, radius):
     faded = _new_node(n, "ShaderNodeMath", 100, -600, "MULTIPLY")
     _link(ng, *tau, faded, 0)
     _link(ng, ramp, "Result", faded, 1)
-    store = n.new("GeometryNodeStoreNamedAttribute")
-    store.location = (300, -600)
-    store.data_type = "FLOAT"
-    store.domain = "POINT"
-    store.inputs["Name"].default_value = "cm_tau"
+    light = _new_node(n, "ShaderNodeSeparateXYZ", 100, -450)
+    _link(ng, *_named_attribute(n, "cm_light", "FLOAT_VECTOR", -100, -400), light, 0)
+    rgba = _new_node(n, "FunctionNodeCombineColor", 200, -500)
+    for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
+        _link(ng, light, axis, rgba, channel)
+    _link(ng, faded, "Value", rgba, "Alpha")
+    store = _new_node(n, "GeometryNodeStoreNamedAttribute", 300, -600)
+    store.data_type, store.domain = "FLOAT_COLOR", "POINT"
+    store.inputs["Name"].default_value = LIGHT_PACK
     _link(ng, geometry, "Geometry", store, "Geometry")
-    _link(ng, faded, "Value", store, "Value")
+    _link(ng, rgba, "Color", store, "Value")
     return store
 
 
@@ -440,10 +416,18 @@ def _build_material(mat) -> None:
         return m
 
     uv = attr("cm_uv", "GEOMETRY", -500)
-    packed = {}  # attribute name -> (node, output) of the SHADER_PACKS pack that carries it
-    for i, (name, (vector, alpha)) in enumerate(SHADER_PACKS.items()):
-        node = attr(name, "INSTANCER", 1300 - 150 * i)
-        packed[vector], packed[alpha] = (node, "Vector"), (node, "Alpha")
+    packed = {}  # attribute name -> (node, output) that carries it
+    light = attr(LIGHT_PACK, "INSTANCER", 1300)
+    packed["cm_light"], packed["cm_tau"] = (light, "Vector"), (light, "Alpha")
+    for i, name in enumerate(INSTANCE_VECTORS):
+        packed[name] = attr(name, "INSTANCER", 1150 - 150 * i), "Vector"
+    for i, (name, floats) in enumerate(SHAPE_CONSTANTS.items()):
+        const = attr(name, "GEOMETRY", -800 - 150 * i)
+        rgb = n.new("ShaderNodeSeparateXYZ")
+        rgb.location = (-1000, -800 - 150 * i)
+        _link(nt, const, "Vector", rgb, 0)
+        packed.update(zip(floats, ((rgb, "X"), (rgb, "Y"), (rgb, "Z"), (const, "Alpha")),
+                          strict=True))
     geo = n.new("ShaderNodeNewGeometry")
     geo.location = (-1200, 550)
 
@@ -462,20 +446,14 @@ def _build_material(mat) -> None:
     flux_e = toward_eye(packed["cm_scattered_flux"], 150)
     flux_mu = vmath("LENGTH", 0, -800)  # the mean direction's length (the lobe's sharpness)
     _link(nt, *packed["cm_scattered_flux"], flux_mu, 0)
-    # MODEL_CODE = split + 2 multiple -> multiple = code > 1.5, split = code - 2 multiple
-    multiple = math("GREATER_THAN", 1000, -1000, 1.5)
-    _link(nt, *packed[MODEL_CODE], multiple, 0)
-    split = math("MULTIPLY_ADD", 1000, -800, -2.0)
-    _link(nt, multiple, "Value", split, 0)
-    _link(nt, *packed[MODEL_CODE], split, 2)
 
     # The shading formula, one node per step of cloudmatrix.shading (the CPU compositor runs the
     # same steps): one light (the dominant direction, all light summed), then ambient and albedo.
-    sources = {"cos": cos, "flux_e": flux_e, "flux_mu": (flux_mu, "Value"), "split": (split, "Value"),
-               "multiple": (multiple, "Value"), "rayleigh_weight": packed["cm_phase"]}
+    sources = {"cos": cos, "flux_e": flux_e, "flux_mu": (flux_mu, "Value"),
+               "rayleigh_weight": packed["cm_phase"]}
     sources.update({name[3:]: packed[name] for name in (
         "cm_light", "cm_direct", "cm_ambient", "cm_beam_extra", "cm_scattered", "cm_g_direct",
-        "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g", "cm_albedo")})
+        "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g", "cm_albedo", "cm_split", "cm_multiple")})
     tau, grad = packed["cm_tau"], packed["cm_light_grad"]
     color = _formula_nodes(nt, shading.PHASE_STEPS + shading.FINISH_STEPS, sources, "colour")
 

@@ -198,7 +198,7 @@ def read_exr(path) -> np.ndarray:
 
 def instance_attr(ob, name, width=1) -> np.ndarray:
     """An attribute of the evaluated billboard instances: what the shader reads as ``INSTANCER``
-    (per-point values and the modifier's per-cloud constants, as the node group stores them)."""
+    (the per-point vectors and the node group's ``nodes.LIGHT_PACK``)."""
     dg = bpy.context.evaluated_depsgraph_get()
     geometry = ob.evaluated_get(dg).evaluated_geometry()  # keep it: the point cloud lives in it
     pc = geometry.instances_pointcloud()
@@ -208,18 +208,34 @@ def instance_attr(ob, name, width=1) -> np.ndarray:
     return out.reshape(n, width) if width > 1 else out
 
 
+def shape_attr(ob, name) -> np.ndarray:
+    """An RGBA attribute of the one mesh the billboard instances share (what the shader reads as
+    ``GEOMETRY``), per vertex (k, 4); every instance must reference that one mesh."""
+    dg = bpy.context.evaluated_depsgraph_get()
+    geometry = ob.evaluated_get(dg).evaluated_geometry()
+    refs = geometry.instance_references()
+    assert len(refs) == 1, len(refs)
+    mesh = refs[0].mesh
+    out = np.zeros(4 * len(mesh.vertices), np.float32)
+    mesh.attributes[name].data.foreach_get("color", out)
+    return out.reshape(-1, 4)
+
+
 def shader_inputs(ob) -> dict:
-    """What the billboard material reads, by attribute name, as the evaluated instances carry it:
-    each ``nodes.SHADER_PACKS`` pack's vector (N, 3) and float (N,), and ``cm_split`` /
-    ``cm_multiple`` decoded from the model code as the shader decodes them."""
+    """What the billboard material reads, by attribute name, as the evaluated geometry carries it:
+    per instance ``nodes.LIGHT_PACK`` (``cm_light`` (N, 3) and the near-faded ``cm_tau`` (N,))
+    and each of ``nodes.INSTANCE_VECTORS`` (N, 3); the per-cloud constants from the shape mesh's
+    ``nodes.SHAPE_CONSTANTS`` (each the same on every vertex), broadcast to (N,)."""
     nodes = sys.modules[EXT_MODULE].blender.nodes
-    out = {}
-    for pack, (vector, alpha) in nodes.SHADER_PACKS.items():
-        rgba = instance_attr(ob, pack, 4).astype(np.float64)
-        out[vector], out[alpha] = rgba[:, :3], rgba[:, 3]
-    code = out[nodes.MODEL_CODE]
-    out["cm_multiple"] = (code > 1.5).astype(np.float64)
-    out["cm_split"] = code - 2.0 * out["cm_multiple"]
+    rgba = instance_attr(ob, nodes.LIGHT_PACK, 4).astype(np.float64)
+    out = {"cm_light": rgba[:, :3], "cm_tau": rgba[:, 3]}
+    for name in nodes.INSTANCE_VECTORS:
+        out[name] = instance_attr(ob, name, 3).astype(np.float64)
+    n = len(rgba)
+    for pack, floats in nodes.SHAPE_CONSTANTS.items():
+        values = shape_attr(ob, pack).astype(np.float64)
+        assert np.all(values == values[0]), (pack, values)  # one value per cloud
+        out.update((f, np.full(n, values[0, i])) for i, f in enumerate(floats))
     return out
 
 

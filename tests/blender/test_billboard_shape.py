@@ -6,6 +6,7 @@ octagon (where cm.composite cuts a dense billboard); the image stays that of unt
 from __future__ import annotations
 
 import math
+import sys
 
 import bl_helpers as h
 import bpy
@@ -42,7 +43,8 @@ def _instance_shapes(cloud):
     """Per instance: its polygon's vertices (k, 2) in the unit quad's coordinates (side 1,
     centred: the shape mesh's in-plane coordinates times the instance's scale in its plane over
     its scale along its normal, the quad's side) and its corners' cm_uv mapped the same way (k,
-    2), as the material maps them; and the instances' cm_tau."""
+    2), as the material maps them; and the instances' near-faded cm_tau (the light pack's alpha,
+    what the shape's size follows)."""
     dg = bpy.context.evaluated_depsgraph_get()
     geometry = cloud.evaluated_get(dg).evaluated_geometry()
     refs = geometry.instance_references()
@@ -50,8 +52,7 @@ def _instance_shapes(cloud):
     n = len(pc.points)
     index = np.zeros(n, np.int32)
     pc.attributes[".reference_index"].data.foreach_get("value", index)
-    tau = np.zeros(n, np.float32)
-    pc.attributes["cm_tau"].data.foreach_get("value", tau)
+    tau = h.instance_attr(cloud, sys.modules[h.EXT_MODULE].blender.nodes.LIGHT_PACK, 4)[:, 3]
     flat = np.zeros(16 * n, np.float32)
     pc.attributes["instance_transform"].data.foreach_get("value", flat)
     cols = flat.reshape(n, 4, 4)  # column-major: [instance, column, row]

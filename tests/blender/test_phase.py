@@ -220,30 +220,26 @@ def _attribute_names(mat):
     }
 
 
-#: what the version-8 shader reads that version 7 did not (the RGBA packs)
-NEW_ATTRS = {"cm_pack_light", "cm_pack_direct", "cm_pack_flux", "cm_pack_beam_extra"}
+#: what the version-11 shader reads that version 10 did not (seven vectors and the constants)
+NEW_ATTRS = {"cm_direct", "cm_scattered_flux", "cm_cloud_phase", "cm_cloud_lobes"}
 
 
 def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     """EEVEE gives a material at most 8 instancer (uniform) attributes (GPU_MAX_UNIFORM_ATTR);
-    beyond that it renders wrong. The group packs scalars so the shader stays within it."""
+    beyond that it renders wrong. The shader reads seven point vectors and the light pack per
+    instance, the per-cloud constants from the shape mesh (GEOMETRY)."""
     nodes = ext.blender.nodes
     mat = nodes.ensure_material()
-    inst = {
-        n.attribute_name
-        for n in mat.node_tree.nodes
-        if n.bl_idname == "ShaderNodeAttribute" and n.attribute_type == "INSTANCER"
-    }
+    reads = {(n.attribute_name, n.attribute_type) for n in mat.node_tree.nodes
+             if n.bl_idname == "ShaderNodeAttribute"}
+    inst = {name for name, kind in reads if kind == "INSTANCER"}
     assert len(inst) <= 8, inst
-    assert inst == set(nodes.SHADER_PACKS), inst  # the material reads the packs only
-    constants = {name for name, _label, _default in nodes.CLOUD_CONSTANTS}
-    floats = set(nodes.POINT_FLOATS) | constants | {nodes.MODEL_CODE}
-    for vector, alpha in nodes.SHADER_PACKS.values():
-        assert vector in nodes.POINT_VECTORS and alpha in floats, (vector, alpha)
-    packed = {name for pair in nodes.SHADER_PACKS.values() for name in pair}
-    # every vector and constant reaches the shader (cm_split and cm_multiple in the model code)
-    assert set(nodes.POINT_VECTORS) | {"cm_tau"} <= packed
-    assert constants - {"cm_split", "cm_multiple"} <= packed
+    assert inst == {nodes.LIGHT_PACK, *nodes.INSTANCE_VECTORS}, inst
+    assert {name for name, kind in reads if kind == "GEOMETRY"} == {"cm_uv", *nodes.SHAPE_CONSTANTS}
+    assert set(nodes.INSTANCE_VECTORS) | {"cm_light"} == set(nodes.POINT_VECTORS)
+    # every constant reaches the shader, once
+    constants = [f for floats in nodes.SHAPE_CONSTANTS.values() for f in floats]
+    assert sorted(constants) == sorted(name for name, _label, _default in nodes.CLOUD_CONSTANTS)
 
 
 def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
