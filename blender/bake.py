@@ -43,7 +43,8 @@ from .readers import is_animated
 #:    too bright scattered light: lit live and reported, like any other version
 #: 8: positions in the cloud's space (``co``, as the mesh holds them: were world ``P``, moved
 #:    into it on every read), each array one channel, flat (were (H, W) images, the vectors
-#:    three-channel groups): a baked frame's read + write 1.6 ms less at 23 000 metaballs
+#:    three-channel groups): a baked frame's read + write 3.1 ms against 4.6-5.4 (23 000
+#:    metaballs, load ~8)
 FORMAT_VERSION = 8
 #: metaballs a row
 WIDTH = 4096

@@ -75,8 +75,8 @@ from . import properties
 #:     from the instance's scale
 #: 11: the per-cloud constants are GEOMETRY attributes of the shape mesh (SHAPE_CONSTANTS) and
 #:     seven point vectors are read as they are (INSTANCER); the points carry one stored
-#:     attribute, cm_pack_light (were eight RGBA packs and cm_tau: a baked frame's evaluation
-#:     ~1.4 ms less at 23 000 metaballs)
+#:     attribute, cm_pack_light (were eight RGBA packs and cm_tau: ~1.4 ms of a baked frame's
+#:     3.5 ms evaluation at 23 000 metaballs)
 VERSION = 11
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"

@@ -159,14 +159,18 @@ def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path
     assert "cm_direct" in names
     assert not names & set(nodes.OBSOLETE_POINT_FLOATS)  # per-cloud constants: not in the files
     scene = bpy.context.scene
+    cloud.location, cloud.rotation_euler = (0.3, -0.2, 0.1), (0.2, 0.0, 0.7)  # a moved cloud
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "phase.blend"))
     cloud = bpy.data.objects[cloud.name]
     assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}
     live_direct = h.attr(cloud, "cm_direct", 3).copy()
+    live_co = h.positions(cloud).copy()
     lighting.forget()
     scene.frame_set(1)
     assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
     np.testing.assert_array_equal(h.attr(cloud, "cm_direct", 3), live_direct)
+    # the baked positions are the mesh's own (format 8: in the cloud's space), bit for bit
+    np.testing.assert_array_equal(h.positions(cloud), live_co)
     cloud.cloudmatrix.phase_model = "RAYLEIGH"  # another signature: lit live, not from the bake
     scene.frame_set(1)
     assert "baked" not in lighting.STATS[cloud.name]["status"]
