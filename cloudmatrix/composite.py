@@ -384,8 +384,7 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
 
     The light varies across each billboard (module docstring): ``gradients`` (N, 3) is each
     metaball's log-light gradient (the cloud's ``cm_light_grad``); by default
-    :func:`cloudmatrix.light_gradient.light_gradients` of ``result.intensity`` (with or without
-    the multiple-scattering solve);
+    :func:`point_attributes`' (the gradient of the light pass two shows);
     ``smooth_light=False`` paints each billboard with its centre's colour (a flat disc)."""
     if len(result.intensity) != len(metaballs):
         raise ValueError(
@@ -402,6 +401,8 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     bb = _billboards(metaballs, camera)
     if not smooth_light:
         gradients = np.zeros((len(metaballs), 3))
+    elif gradients is None and isinstance(result, FirstPassResult):
+        gradients = point_attributes(result, metaballs).light_grad  # the shader's cm_light_grad
     elif gradients is None:
         gradients = light_gradient.light_gradients(metaballs.centers, metaballs.radii,
                                                    result.intensity)

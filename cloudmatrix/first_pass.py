@@ -743,9 +743,12 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     and, per metaball, the travel direction of the part that adds the most luminance there
     (luminance, the core's rule for ranking lights; the earlier part keeps a tie; straight
     down when there is no light), and the log-light gradient the billboard shades with
-    (:func:`cloudmatrix.light_gradient.light_gradients` of the light plus ambient, with or
-    without the multiple-scattering solve: the beam's gradient drew a lattice of bright dots
-    over the demo cloud's lit face; docs/evaluation.md item 9)."""
+    (:func:`cloudmatrix.light_gradient.light_gradients` of the light pass two shows: with the
+    multiple-scattering solve its beam, forward peak, scattered fluence and sky, not the first
+    pass's light, whose forward-scattered part that model never shows (docs/algorithm.md, "The
+    same look at any detail"); without it the first pass's light. Not the beam's alone: its
+    gradient drew a lattice of bright dots over the demo cloud's lit face; docs/evaluation.md
+    item 9)."""
     n = len(metaballs)
     light = np.zeros((n, 3), np.float32)
     direct = np.zeros((n, 3), np.float32)
@@ -766,13 +769,15 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     ambient = np.zeros((n, 3), np.float32) if result.ambient is None else result.ambient
     if getattr(result, "scattering", None):
         ms_terms = _multiple_scattering.point_terms(metaballs, result)
+        shown = direct + ms_terms[0] + ms_terms[1] + ambient  # what pass two shows
     else:
         ms_terms = tuple(np.zeros((n, 3), np.float32) for _ in range(3))
+        shown = result.intensity
     return PointAttributes(
         radius=metaballs.radii,
         tau=peak_optical_depth(metaballs.density, metaballs.radii),
         light=light, direct=direct, light_dir=light_dir,
         ambient=np.asarray(ambient, np.float32).reshape(n, 3),
-        light_grad=light_gradients(metaballs.centers, metaballs.radii, result.intensity),
+        light_grad=light_gradients(metaballs.centers, metaballs.radii, shown),
         beam_extra=ms_terms[0], scattered=ms_terms[1], scattered_flux=ms_terms[2],
     )

@@ -27,14 +27,17 @@ def dense_cloud(ext, fresh_scene):
 
 
 def test_gradient_attribute_is_the_cores_fit(ext, dense_cloud):
-    """cm_light_grad is written, is the core's fit of the written light plus ambient (with the
-    multiple-scattering solve too)
-    (catches a gradient of the wrong array, or one left at zeros), and points into the light:
-    toward the sun the light grows."""
+    """cm_light_grad is written, is the core's fit of the light pass two shows (with the
+    multiple-scattering solve: the written beam, forward peak, scattered light and sky;
+    without it the light plus sky) (catches a gradient of the wrong array, or one left at
+    zeros), and points into the light: toward the sun the light grows."""
     _scene, cloud = dense_cloud
     grad = h.attr(cloud, "cm_light_grad", 3)
     p = h.positions(cloud).astype(np.float64)
-    light = h.attr(cloud, "cm_light", 3) + h.attr(cloud, "cm_ambient", 3)
+    scattered = h.attr(cloud, "cm_scattered", 3)
+    assert scattered.any()  # the shipped model solves the scattered light
+    light = (h.attr(cloud, "cm_direct", 3) + h.attr(cloud, "cm_beam_extra", 3) + scattered
+             + h.attr(cloud, "cm_ambient", 3))
     expect = ext.cloudmatrix.light_gradient.light_gradients(p, h.attr(cloud, "cm_radius"), light)
     np.testing.assert_allclose(grad, expect, rtol=1e-4, atol=1e-4)
     to_sun = np.array([1.0, -1.0, 1.0]) / math.sqrt(3.0)

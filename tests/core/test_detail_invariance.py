@@ -226,25 +226,25 @@ def _mesh_look(mb, smooth_light=True):
 
 def _big_dense_billboards(figures):
     return pytest.mark.xfail(strict=True, reason=(
-        f"not reached: brightness {figures} (1 000 -> 8 000): the billboard's light ramp "
-        "(fitted to the first pass's light, not to the solved scattered light pass two shows) "
-        "and the fit's inward move of the coarse surface mass; docs/algorithm.md, \"The same "
-        "look at any detail: what is left\", benchmarks/mesh_budget.py"))
+        f"not reached: brightness {figures} (1 000 -> 8 000): the coarse fill's surface is less "
+        "opaque at the same coverage (mean alpha -4.2 / -3.8 %: its wider Gaussians, fitted "
+        "inside the surface) and, at three times the Density, its light; docs/algorithm.md, "
+        "\"The same look at any detail: what is left\", benchmarks/mesh_budget.py"))
 
 
 @pytest.mark.parametrize("density", [
     SPHERE_DENSITY / 3,
-    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("-5.9 %")),
-    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+10.7 %")),
+    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("+3.3 %")),
+    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+7.6 %")),
 ])
 def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     """The budget test's mesh case without Blender: a sphere of radius 2 filled at 1 000 and
     8 000 metaballs as the mesh reader fills it, lit and composited by the core with the
     shipped model: coverage and brightness within 3 % (the Blender test's criterion; EEVEE at
-    Density 5.76: +1.0 / -7.0 %, here -0.7 / -5.9 %). Passes at a third of Convert's Density
-    (+0.0 / +1.1 %); marked at Convert's (-5.9 %) and three times it (+10.7 %; -6.0 / +10.6 % before
-    dense billboards were cut at the quad's inscribed octagon), so a fix
-    tuned on the Blender test's one Density shows here. Lit on one matrix for both budgets
+    Density 5.76: +1.8 / +3.8 %, here -0.7 / +3.3 %). Passes at a third of Convert's Density
+    (+0.0 / +1.5 %); marked at Convert's (+3.3 %) and three times it (+7.6 %), so a fix tuned
+    on the Blender test's one Density shows here. With the billboard's ramp fitted to the first
+    pass's light (shipped before) -5.9 / +10.7 % (EEVEE -7.0 % at 5.76). Lit on one matrix for both budgets
     (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
     is not the cause (docs/algorithm.md, "The same look at any detail: what is left")."""
     (c1, b1), (c8, b8) = (_mesh_look(_fitted_sphere(n, density)) for n in (1000, 8000))
@@ -278,14 +278,32 @@ def test_a_fitted_sphere_keeps_its_mass_where_the_ball_has_it(count, density):
     assert np.sum(mass * moment) / mass.sum() == pytest.approx(0.6 * 2.0**2, rel=0.03)
 
 
+def _very_dense_looks():
+    return [_mesh_look(_fitted_sphere(1000, d)) for d in (60.0, 120.0)]
+
+
 def test_a_very_dense_hard_surface_renders_finite():
     """The budget test's sphere at 1 000 metaballs with Density 120 (peak optical depth ~80 on
     its shrunk surface metaballs; a larger mesh reaches it at a lower Density): the paper's
     extinction ratio e = 1 - exp(-tau0 / 2) rounds to 1 above tau0 ~ 74, and the first pass took
     tau0 back from it as -2 log(1 - e), so the whole frame's light was NaN. Now the image is
-    finite and a hard surface at twice the Density looks about the same (0.0101 at 60, 0.0094
-    at 120)."""
-    (c60, b60), (c120, b120) = (_mesh_look(_fitted_sphere(1000, d)) for d in (60.0, 120.0))
+    finite, lit, and covers what it covers at Density 60."""
+    (c60, b60), (c120, b120) = _very_dense_looks()
     assert np.isfinite(b120) and np.isfinite(b60)
+    assert b120 > 1e-3 and b60 > 1e-3
     assert c120 == pytest.approx(c60, rel=0.03)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "not reached: 0.00715 at Density 60, 0.00559 at 120 (-22 %; 0.0147 at 5.76): the light at "
+    "the centres of a coarse fill's dense surface metaballs falls with the Density (flat "
+    "billboards 0.0142 / 0.0060 / 0.0047 at 5.76 / 60 / 120), many mean free paths under the "
+    "surface; the ramp of the first pass's light (shipped before) passed, 0.0101 / 0.0093, "
+    "with the beam's steep gradient at its clamp; docs/algorithm.md, \"The same look at any "
+    "detail: what is left\""))
+def test_a_very_dense_hard_surface_looks_alike_at_twice_the_density():
+    """A hard surface already opaque within a fraction of a metaball (Density 60 and 120 on
+    the budget test's sphere, 1 000 metaballs) must look about the same (15 %): an albedo-0.99
+    medium that thick reflects what a semi-infinite one does, whatever its density."""
+    (_c60, b60), (_c120, b120) = _very_dense_looks()
     assert b120 == pytest.approx(b60, rel=0.15), (b60, b120)

@@ -205,15 +205,18 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(pa.scattered_flux[free], (flux / phi[:, None])[free],
                                rtol=1e-5, atol=1e-7)
     assert (pa.beam_extra >= 0).all() and pa.beam_extra.any()
-    # the billboards' light gradient is the whole light's with the solve too (the beam's drew
-    # dots: docs/evaluation.md item 9): catches point_attributes taking the beam's again
+    # the billboards' light gradient is that of the light pass two shows (beam, forward peak,
+    # scattered fluence, sky), not the first pass's (docs/algorithm.md, "The same look at any
+    # detail") nor the beam's alone (it drew dots: docs/evaluation.md item 9)
     from cloudmatrix.light_gradient import light_gradients
     res = cm.first_pass(cloud, [light], scale=0.5, ambient=cm.Ambient(0.3),
                         **MODEL_FIRST_PASS)
-    want = light_gradients(cloud.centers, cloud.radii, res.intensity)
-    np.testing.assert_allclose(cm.point_attributes(res, cloud).light_grad, want, rtol=1e-6)
-    beam = res.parts[0].direct.astype(np.float64) + res.ambient
-    assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, beam), rtol=0.05)
+    pa = cm.point_attributes(res, cloud)
+    shown = pa.direct + pa.beam_extra + pa.scattered + pa.ambient
+    want = light_gradients(cloud.centers, cloud.radii, shown)
+    np.testing.assert_allclose(pa.light_grad, want, rtol=1e-6)
+    for other in (res.intensity, res.parts[0].direct.astype(np.float64) + res.ambient):
+        assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, other), rtol=0.05)
 
 
 def test_turned_sun_reuses_the_clouds_grid_and_a_changed_cloud_does_not(monkeypatch):
