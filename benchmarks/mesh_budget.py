@@ -7,10 +7,10 @@ The scene is the core reproduction of tests/blender/test_sources.py's mesh case
 fitted as the mesh reader does, the shipped model, the test's camera, sun and sky). Four tables:
 
 - brightness (the test's mean luminance) at each count: the shipped billboard ramp (its log-light
-  gradient fitted to the first pass's ``intensity``), flat billboards (each its centre's colour;
-  with their mean alpha over the frame and their light where alpha > 0.99), and the ramp fitted
-  to the light pass two shows (beam + its forward peak + the solved scattered light + sky,
-  ``point_attributes``' terms);
+  gradient fitted to the light pass two shows: beam + its forward peak + the solved scattered
+  light + sky, ``point_attributes``' terms), flat billboards (each its centre's colour; with their
+  mean alpha over the frame and their light where alpha > 0.99), and the ramp shipped before
+  (fitted to the first pass's ``intensity``);
 - the shipped model's brightness split by term (the others zeroed), first count to second;
 - the solved scattered light alone (its fluence, no phase) rendered two ways: an exact march of
   each fill's own Gaussian field with the fluence trilinear from its own solve (no billboards),
@@ -80,11 +80,9 @@ def opacity_and_inner_light(mb, res):
     return float(alpha.mean()), float(lum[alpha > 0.99].mean())
 
 
-def shown_light_gradients(mb, res):
-    """The log-light gradient of the light pass two shows (its per-point terms)."""
-    pa = cm.point_attributes(res, mb)
-    shown = pa.direct + pa.beam_extra + pa.scattered + pa.ambient
-    return light_gradient.light_gradients(mb.centers, mb.radii, shown)
+def first_pass_light_gradients(mb, res):
+    """The log-light gradient of the first pass's light (the ramp shipped before)."""
+    return light_gradient.light_gradients(mb.centers, mb.radii, res.intensity)
 
 
 def by_term(mb, res):
@@ -255,7 +253,7 @@ def main(argv=None):
         print(f"\nDensity {density:g} (counts {args.counts}; metaballs "
               f"{[len(sphere(n, density).radii) for n in args.counts]})")
         rows = {k: [] for k in ("shipped ramp", "flat", "flat: mean alpha",
-                                "flat: light where opaque", "ramp of the shown light",
+                                "flat: light where opaque", "ramp of the first pass (before)",
                                 "fluence, exact march", "fluence, flat billboards",
                                 "fluence, shipped ramp", "mass <|x|^2> (ball 2.4)")}
         terms = []
@@ -268,8 +266,8 @@ def main(argv=None):
             alpha, inner = opacity_and_inner_light(mb, res)
             rows["flat: mean alpha"].append(alpha)
             rows["flat: light where opaque"].append(inner)
-            rows["ramp of the shown light"].append(
-                brightness(mb, res, gradients=shown_light_gradients(mb, res)))
+            rows["ramp of the first pass (before)"].append(
+                brightness(mb, res, gradients=first_pass_light_gradients(mb, res)))
             rows["fluence, exact march"].append(exact_fluence_image(mb, solved))
             rows["fluence, flat billboards"].append(fluence_billboards(mb, res, solved, False))
             rows["fluence, shipped ramp"].append(fluence_billboards(mb, res, solved, True))
