@@ -234,15 +234,16 @@ def _big_dense_billboards(figures):
 
 @pytest.mark.parametrize("density", [
     SPHERE_DENSITY / 3,
-    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("+3.3 %")),
-    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+7.6 %")),
+    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("+3.1 %")),
+    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+6.6 %")),
 ])
 def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     """The budget test's mesh case without Blender: a sphere of radius 2 filled at 1 000 and
     8 000 metaballs as the mesh reader fills it, lit and composited by the core with the
     shipped model: coverage and brightness within 3 % (the Blender test's criterion; EEVEE at
-    Density 5.76: +1.8 / +3.8 %, here -0.7 / +3.3 %). Passes at a third of Convert's Density
-    (+0.0 / +1.5 %); marked at Convert's (+3.3 %) and three times it (+7.6 %), so a fix tuned
+    Density 5.76: +1.8 / +3.7 %, here -0.7 / +3.1 %). Passes at a third of Convert's Density
+    (+0.0 / +1.4 %); marked at Convert's (+3.1 %) and three times it (+6.6 %; +3.3 / +7.6 %
+    before the sky counted a metaball's own write by its two faces), so a fix tuned
     on the Blender test's one Density shows here. With the billboard's ramp fitted to the first
     pass's light (shipped before) -5.9 / +10.7 % (EEVEE -7.0 % at 5.76). Lit on one matrix for both budgets
     (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
@@ -295,9 +296,10 @@ def test_a_very_dense_hard_surface_renders_finite():
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "not reached: 0.00715 at Density 60, 0.00559 at 120 (-22 %; 0.0147 at 5.76): the light at "
+    "not reached: 0.00768 at Density 60, 0.00625 at 120 (-19 %; 0.0148 at 5.76; -22 % before "
+    "the sky counted a metaball's own write by its two faces): the solved scattered light at "
     "the centres of a coarse fill's dense surface metaballs falls with the Density (flat "
-    "billboards 0.0142 / 0.0060 / 0.0047 at 5.76 / 60 / 120), many mean free paths under the "
+    "billboards 0.0142 / 0.0064 / 0.0052 at 5.76 / 60 / 120), many mean free paths under the "
     "surface; the ramp of the first pass's light (shipped before) passed, 0.0101 / 0.0093, "
     "with the beam's steep gradient at its clamp; docs/algorithm.md, \"The same look at any "
     "detail: what is left\""))
