@@ -283,6 +283,43 @@ def _very_dense_looks():
     return [_mesh_look(_fitted_sphere(1000, d)) for d in (60.0, 120.0)]
 
 
+def _sky_of(mb):
+    """Each metaball's share of an isotropic sky of 1 (the shipped first pass, the budget test's
+    sun and matrix)."""
+    res = cm.first_pass(mb, [_BUDGET_SUN], ambient=cm.Ambient(1.0), scale=0.5,
+                        pixel_size=cm.budget.matrix_pixel_size(0.108, 0.5, mb.radii),
+                        **cm.presets.PHYSICAL_FIRST_PASS)
+    return res.ambient[:, 0].astype(np.float64)
+
+
+@pytest.mark.parametrize("density", [0.01, 1.0, 100.0])
+def test_a_lone_metaball_shows_half_the_sky_when_opaque(density):
+    """A metaball's own write lets the sky reach the face it shows: all of it when thin, one
+    half of the directions when opaque (its two faces, docs/algorithm.md, "Ambient light").
+    The middle of the write gave an opaque metaball none (1e-7 at density 100). Not asked of a
+    write whose kept depth passes ~87 (density 1e4 here): the sweep's float32 value after it
+    underflows to 0, and 0 it stays, as before."""
+    mb = cm.Metaballs(np.zeros((1, 3)), np.array([1.0]), density=np.array([density]),
+                      albedo=0.99)
+    sky = _sky_of(mb)[0]
+    tau = 2.0 * float(cm.optics.peak_optical_depth(mb.density, mb.radii)[0])
+    if tau < 0.1:
+        assert sky == pytest.approx(1.0, abs=0.01)
+    elif tau > 50:
+        assert sky == pytest.approx(0.5, rel=0.01)
+    else:
+        assert 0.5 < sky < 1.0
+
+
+@pytest.mark.parametrize("density", [SPHERE_DENSITY, 3 * SPHERE_DENSITY])
+def test_the_sky_per_metaball_does_not_depend_on_the_budget(density):
+    """The budget test's sphere at 1 000 and 8 000 metaballs: the mean sky over the metaballs
+    within 2 % (measured -0.0 / +0.3 %; with the write's middle as the sample +1.0 / +7.6 %:
+    the coarse fill's larger, denser metaballs lost their own sky)."""
+    coarse, fine = (_sky_of(_fitted_sphere(n, density)).mean() for n in (1000, 8000))
+    assert fine == pytest.approx(coarse, rel=0.02), (coarse, fine)
+
+
 def test_a_very_dense_hard_surface_renders_finite():
     """The budget test's sphere at 1 000 metaballs with Density 120 (peak optical depth ~80 on
     its shrunk surface metaballs; a larger mesh reaches it at a lower Density): the paper's
