@@ -454,19 +454,19 @@ class _Optics:
             return 1.0, 1.0
         hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, soft_depth,
                                     soft_depth, overlap=footprint_overlap(layout, codes))
-        return self._sky_factor(layout, hidden), self._sky_factor(layout, back)
+        return self._sky_factors(layout, hidden, back)
 
-    def _sky_factor(self, layout, hidden):
-        """The sky's light factor for the ``hidden`` depth. Its own write counts as the mean of
-        its two faces, (1 + exp(-k tau)) / 2 for a write of depth tau (k: the kept share), not
-        as its middle, exp(-k tau / 2): the same to first order, but an opaque metaball shows
-        its surface, which one half of the sky reaches, not its dark middle (the sweep's value
-        has passed the whole write: exp(k tau) takes it back; docs/algorithm.md, "Ambient
+    def _sky_factors(self, layout, *hidden) -> tuple:
+        """The sky's light factors for each ``hidden`` depth. Its own write counts as the mean
+        of its two faces, (1 + exp(-k tau)) / 2 for a write of depth tau (k: the kept share),
+        not as its middle, exp(-k tau / 2): the same to first order, but an opaque metaball
+        shows its surface, which one half of the sky reaches, not its dark middle (the sweep's
+        value has passed the whole write: exp(k tau) takes it back; docs/algorithm.md, "Ambient
         light")."""
         tau = self.mean_depth(layout)
         kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
         faces = 0.5 * (1.0 + np.exp(-kept * tau))
-        return faces * np.exp(np.minimum(kept * (tau - hidden), _EXP_MAX))
+        return tuple(faces * np.exp(np.minimum(kept * (tau - h), _EXP_MAX)) for h in hidden)
 
 
 class _SkySweep(NamedTuple):
