@@ -64,7 +64,7 @@ SKY_COARSENING = 3.0
 #: Default soft order: a nearer metaball's shadow fades in over this share of the median radius
 #: of depth (docs/algorithm.md, "Smooth under a turning light").
 ORDER_SOFTNESS = 0.25
-#: the largest exponent :meth:`_Optics._sky_factor` takes back (exp(600) is finite in float64)
+#: the largest exponent :meth:`_Optics._sky_factors` takes back (exp(600) is finite in float64)
 _EXP_MAX = 600.0
 
 
