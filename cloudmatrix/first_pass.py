@@ -64,6 +64,8 @@ SKY_COARSENING = 3.0
 #: Default soft order: a nearer metaball's shadow fades in over this share of the median radius
 #: of depth (docs/algorithm.md, "Smooth under a turning light").
 ORDER_SOFTNESS = 0.25
+#: the largest exponent :meth:`_Optics._sky_factors` takes back (exp(600) is finite in float64)
+_EXP_MAX = 600.0
 
 
 @dataclass
@@ -452,8 +454,19 @@ class _Optics:
             return 1.0, 1.0
         hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, soft_depth,
                                     soft_depth, overlap=footprint_overlap(layout, codes))
-        return (self._factors(layout, hidden, beam=False)[0],
-                self._factors(layout, back, beam=False)[0])  # the sky has no beam
+        return self._sky_factors(layout, hidden, back)
+
+    def _sky_factors(self, layout, *hidden) -> tuple:
+        """The sky's light factors for each ``hidden`` depth. Its own write counts as the mean
+        of its two faces, (1 + exp(-k tau)) / 2 for a write of depth tau (k: the kept share),
+        not as its middle, exp(-k tau / 2): the same to first order, but an opaque metaball
+        shows its surface, which one half of the sky reaches, not its dark middle (the sweep's
+        value has passed the whole write: exp(k tau) takes it back; docs/algorithm.md, "Ambient
+        light")."""
+        tau = self.mean_depth(layout)
+        kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
+        faces = 0.5 * (1.0 + np.exp(-kept * tau))
+        return tuple(faces * np.exp(np.minimum(kept * (tau - h), _EXP_MAX)) for h in hidden)
 
 
 class _SkySweep(NamedTuple):
@@ -743,9 +756,12 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     and, per metaball, the travel direction of the part that adds the most luminance there
     (luminance, the core's rule for ranking lights; the earlier part keeps a tie; straight
     down when there is no light), and the log-light gradient the billboard shades with
-    (:func:`cloudmatrix.light_gradient.light_gradients` of the light plus ambient, with or
-    without the multiple-scattering solve: the beam's gradient drew a lattice of bright dots
-    over the demo cloud's lit face; docs/evaluation.md item 9)."""
+    (:func:`cloudmatrix.light_gradient.light_gradients` of the light pass two shows: with the
+    multiple-scattering solve its beam, forward peak, scattered fluence and sky, not the first
+    pass's light, whose forward-scattered part that model never shows (docs/algorithm.md, "The
+    same look at any detail"); without it the first pass's light. Not the beam's alone: its
+    gradient drew a lattice of bright dots over the demo cloud's lit face; docs/evaluation.md
+    item 9)."""
     n = len(metaballs)
     light = np.zeros((n, 3), np.float32)
     direct = np.zeros((n, 3), np.float32)
@@ -766,13 +782,15 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     ambient = np.zeros((n, 3), np.float32) if result.ambient is None else result.ambient
     if getattr(result, "scattering", None):
         ms_terms = _multiple_scattering.point_terms(metaballs, result)
+        shown = direct + ms_terms[0] + ms_terms[1] + ambient  # what pass two shows
     else:
         ms_terms = tuple(np.zeros((n, 3), np.float32) for _ in range(3))
+        shown = result.intensity
     return PointAttributes(
         radius=metaballs.radii,
         tau=peak_optical_depth(metaballs.density, metaballs.radii),
         light=light, direct=direct, light_dir=light_dir,
         ambient=np.asarray(ambient, np.float32).reshape(n, 3),
-        light_grad=light_gradients(metaballs.centers, metaballs.radii, result.intensity),
+        light_grad=light_gradients(metaballs.centers, metaballs.radii, shown),
         beam_extra=ms_terms[0], scattered=ms_terms[1], scattered_flux=ms_terms[2],
     )
