@@ -849,12 +849,12 @@ def _not_reached(figures, why):
 @pytest.mark.parametrize("kind", [
     "volume",
     pytest.param("mesh", marks=_not_reached(
-        "coverage +1.8 %, brightness +3.7 % (the ramp of the first pass's light: -5.6 %)",
+        "coverage +1.8 %, brightness +3.6 % (the ramp of the first pass's light: -5.6 %)",
         "the coarse fill's surface is less opaque at the same coverage (core mean alpha "
         "-4.2 %; benchmarks/mesh_budget.py; tests/core/test_detail_invariance.py, "
         "test_a_hard_surface_is_lit_alike_at_two_budgets)")),
     pytest.param("particles", marks=_not_reached(
-        "coverage -1.2 %, brightness +4.2 % (the ramp of the first pass's light: +3.0 %)",
+        "coverage -1.2 %, brightness +4.5 % (the ramp of the first pass's light: +3.0 %)",
         "the larger kept particles' centres get less light (core, flat billboards +3.9 to "
         "+4.4 % over three jitters); the ramp of the light pass two shows brightens them less "
         "than the first pass's did (core +2.6 to +4.1 %, before +2.2 to +2.5 %)")),
@@ -878,7 +878,9 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     With the billboard's ramp fitted to the light pass two shows: volume -0.6 / +0.1 %,
     particles -1.2 / +4.4 %, mesh +1.8 / +3.8 % (both marked, strict). With the sky counting a
     metaball's own write by its two faces (docs/algorithm.md, "Ambient light"): brightness
-    particles +4.2 %, mesh +3.7 % (the tree before, the same session: +4.4 / +3.8 %)."""
+    particles +4.2 %, mesh +3.7 % (the tree before, the same session: +4.4 / +3.8 %). With the
+    scattered light's lobe fitted to the solve (docs/evaluation.md, item 10) as well: particles
+    +4.5 %, mesh +3.6 % (the lobe fit alone, on the first pass's ramp: particles over 3 % too)."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)

@@ -234,17 +234,18 @@ def _big_dense_billboards(figures):
 
 @pytest.mark.parametrize("density", [
     SPHERE_DENSITY / 3,
-    pytest.param(SPHERE_DENSITY, marks=_big_dense_billboards("+3.1 %")),
-    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+6.6 %")),
+    SPHERE_DENSITY,
+    pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+5.9 %")),
 ])
 def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     """The budget test's mesh case without Blender: a sphere of radius 2 filled at 1 000 and
     8 000 metaballs as the mesh reader fills it, lit and composited by the core with the
     shipped model: coverage and brightness within 3 % (the Blender test's criterion; EEVEE at
-    Density 5.76: +1.8 / +3.7 %, here -0.7 / +3.1 %). Passes at a third of Convert's Density
-    (+0.0 / +1.4 %); marked at Convert's (+3.1 %) and three times it (+6.6 %; +3.3 / +7.6 %
-    before the sky counted a metaball's own write by its two faces), so a fix tuned
-    on the Blender test's one Density shows here. With the billboard's ramp fitted to the first
+    Density 5.76: +1.8 / +3.6 %, here -0.7 / +2.8 %). Passes at a third of Convert's Density
+    (+0.0 / +1.4 %) and, since the scattered light's lobe is fitted to the solve, at Convert's
+    (+2.8 %; +3.1 % before); marked at three times it (+5.9 %; +6.6 % before the lobe fit, +3.3
+    / +7.6 % before the sky counted a metaball's own write by its two faces), so a fix tuned on
+    the Blender test's one Density shows here. With the billboard's ramp fitted to the first
     pass's light (shipped before) -5.9 / +10.7 % (EEVEE -7.0 % at 5.76). Lit on one matrix for both budgets
     (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
     is not the cause (docs/algorithm.md, "The same look at any detail: what is left")."""
