@@ -187,8 +187,9 @@ def solve_the_exact_ball(density, radius=2.0, albedo=0.99, sub=6):
     ``sub``^3 samples, times ``density``) instead of the splatted metaballs: the same medium at
     every count."""
 
-    def medium(metaballs, model):
-        grid = ms.make_grid(metaballs, model)
+    def medium(metaballs, index, model):
+        part = metaballs if len(index) == len(metaballs) else metaballs.subset(index)
+        grid = ms.make_grid(part, model)
         axes = [grid.origin[a] + (np.arange(grid.shape[a] * sub) + 0.5) * grid.h / sub
                 for a in range(3)]
         x, y, z = np.meshgrid(*axes, indexing="ij")
@@ -198,7 +199,8 @@ def solve_the_exact_ball(density, radius=2.0, albedo=0.99, sub=6):
         f = model.forward_share
         sig_t = density * occ * (1.0 - f * albedo)
         alb = (1.0 - f) * density * albedo * occ / np.maximum(sig_t, 1e-12)
-        return ms._Medium(grid, sig_t, alb, ms._step_transmittance(sig_t, grid.h))
+        return ms._Medium(index, grid, sig_t, alb, ms._step_transmittance(sig_t, grid.h),
+                          ms._read_cells(grid, part.centers))
 
     ms._make_medium = medium
     ms._MEDIA = type(ms._MEDIA)(kept=4)  # forget the media splatted before
