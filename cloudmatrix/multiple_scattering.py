@@ -522,7 +522,7 @@ class _Medium:
     sig_t: np.ndarray
     albedo: np.ndarray
     trans: np.ndarray
-    read: np.ndarray | None = None  # (M, 3) the cells the gathers at its metaballs read
+    read: np.ndarray  # (M, 3) the cells the gathers at its metaballs read
 
 
 #: the media of the last few clouds: a turned sun on an unchanged cloud splats nothing
@@ -627,12 +627,10 @@ def solve_light(metaballs: Metaballs, light: DirectionalLight,
                              solid_angles(), OFFSETS, 3.0 * model.g_prime, model.iterations, mom,
                              np.zeros(grid.shape), np.zeros(grid.shape))
         piece = PieceLight(medium.index, grid, sig_t, albedo, sun, mom)
-        points = metaballs.centers[medium.index]
         if model.lobe_fit is not None:
-            read = medium.read if medium.read is not None else _read_cells(grid, points)
-            piece.lobe = fit_lobe(piece, medium.trans, s, model, read)
+            piece.lobe = fit_lobe(piece, medium.trans, s, model, medium.read)
         at[medium.index] = gather([beam, *(mom if piece.lobe is None else piece.lobe)], grid,
-                                  points)
+                                  metaballs.centers[medium.index])
         solved.append(piece)
     return ScatteredLight(light, tuple(solved), at[:, 0], at[:, 1],
                           np.ascontiguousarray(at[:, 2:5]), model)
