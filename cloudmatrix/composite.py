@@ -140,13 +140,14 @@ def _part_values(phase, g):
                      "or a MultipleScatteringPhase")
 
 
-def _scattering_lit(phase, metaballs, result, to_eye):
-    """``lit`` of the multiple-scattering model from the per-point terms, one light direction
-    per metaball (the dominant part's), as the billboard shader computes it."""
+def _scattering_lit(phase, metaballs, result, to_eye, attributes=None):
+    """``lit`` of the multiple-scattering model from the per-point terms (``attributes``, else
+    :func:`point_attributes`), one light direction per metaball (the dominant part's), as the
+    billboard shader computes it."""
     if getattr(result, "scattering", None) is None:  # ([] without lights: the sky alone)
         raise ValueError("MultipleScatteringPhase needs first_pass(..., multiple_scattering="
                          "MultipleScattering()): this result has no solved scattered light")
-    pa = point_attributes(result, metaballs)
+    pa = point_attributes(result, metaballs) if attributes is None else attributes
     flux = pa.scattered_flux.astype(np.float64)
     values = {**_part_values(phase, 0.0),
               "cos": np.einsum("ij,ij->i", pa.light_dir.astype(np.float64), to_eye),
@@ -171,14 +172,15 @@ def _part_lit(phase, values, part, cos):
 
 
 def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh", g=0.0,
-          orthographic: bool = False):
+          orthographic: bool = False, attributes=None):
     """Colour each metaball scatters toward ``eye`` (3,): albedo * (sum of parts * phase +
     ambient). phase: "rayleigh" (Eq. 4), "hg" (Henyey-Greenstein with ``g``), a callable of
     cos(theta), a :class:`SplitPhase` or a :class:`MultipleScatteringPhase` (from the per-point
     terms, the lights' sum with the dominant one's direction, as the billboard shader).
     ``orthographic``: ``eye`` is the direction toward the eye (an orthographic camera's), not a
-    point. Returns (N, 3) float32. The formula is
-    cloudmatrix.shading's (the node group's too)."""
+    point. ``attributes``: :func:`point_attributes` of ``result``, where the caller has them
+    (the multiple-scattering phase reads them; computed here otherwise). Returns (N, 3) float32.
+    The formula is cloudmatrix.shading's (the node group's too)."""
     centers = metaballs.centers
     if orthographic:  # one direction toward the eye for all, as a shader sees it
         to_eye = np.broadcast_to(np.asarray(eye, dtype=np.float64), centers.shape).copy()
@@ -186,7 +188,7 @@ def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh
         to_eye = np.asarray(eye, dtype=np.float64) - centers
     to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-12)
     if isinstance(phase, MultipleScatteringPhase):
-        lit = _scattering_lit(phase, metaballs, result, to_eye)
+        lit = _scattering_lit(phase, metaballs, result, to_eye, attributes)
         return shading.finish(lit, result.ambient, metaballs.albedo).astype(np.float32)
     values = None if callable(phase) else _part_values(phase, g)
     lit = np.zeros((len(metaballs), 3))
@@ -392,17 +394,21 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
         )
     if kernel not in KERNELS:
         raise ValueError(f"kernel = {kernel!r}: expected one of {KERNELS}")
+    # the per-point attributes, once: the multiple-scattering colours and the gradients read them
+    attributes = point_attributes(result, metaballs) if isinstance(result, FirstPassResult) and (
+        (colours is None and isinstance(phase, MultipleScatteringPhase))
+        or (smooth_light and gradients is None)) else None
     if colours is None:
         ortho = camera.ortho_width is not None  # then the eye is a direction, -forward
         colours = shade(metaballs, result, -camera.forward if ortho else camera.position,
-                        phase=phase, g=g, orthographic=ortho)
+                        phase=phase, g=g, orthographic=ortho, attributes=attributes)
     colours = np.ascontiguousarray(colours, dtype=np.float64)
     img = np.zeros((camera.height, camera.width, 4))
     bb = _billboards(metaballs, camera)
     if not smooth_light:
         gradients = np.zeros((len(metaballs), 3))
-    elif gradients is None and isinstance(result, FirstPassResult):
-        gradients = point_attributes(result, metaballs).light_grad  # the shader's cm_light_grad
+    elif gradients is None and attributes is not None:
+        gradients = attributes.light_grad  # the shader's cm_light_grad
     elif gradients is None:
         gradients = light_gradient.light_gradients(metaballs.centers, metaballs.radii,
                                                    result.intensity)
