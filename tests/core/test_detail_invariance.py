@@ -255,6 +255,28 @@ def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     assert b8 == pytest.approx(b1, rel=0.03), (b1, b8)
 
 
+def _mean_alpha(mb) -> float:
+    res = cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                        pixel_size=cm.budget.matrix_pixel_size(0.108, 0.5, mb.radii),
+                        **cm.presets.PHYSICAL_FIRST_PASS)
+    img = cm.composite(mb, res, _BUDGET_CAMERA, phase=cm.presets.PHYSICAL_PHASE)
+    return float(img[..., 3].mean())
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "not reached: mean alpha +4.2 % (1 000 -> 8 000) at coverage -0.7 %: the edge's ramp (alpha "
+    "0.05 -> 0.5) is about 0.4 x the surface spacing wide (0.93 / 0.50 px), so at the same "
+    "silhouette the coarse rim is less opaque; no change of the fit's placement or size tried "
+    "moves the gap (mean alpha - coverage) below 3.3 %; benchmarks/edge_frontier.py, "
+    "docs/algorithm.md, \"The same look at any detail: the coarse edge's frontier\""))
+def test_a_coarse_hard_surface_is_as_opaque_as_a_fine_one():
+    """The budget test's sphere (Convert's Density) at 1 000 and 8 000 metaballs: the mean alpha
+    over the frame within 3 % (it covers the same pixels, within 1 %: the coverage test above).
+    What the brightness shares whatever the light: the fill's own part of the budget test."""
+    coarse, fine = (_mean_alpha(_fitted_sphere(n, SPHERE_DENSITY)) for n in (1000, 8000))
+    assert fine == pytest.approx(coarse, rel=0.03), (coarse, fine)
+
+
 @pytest.mark.parametrize("count", [
     8000,
     pytest.param(1000, marks=pytest.mark.xfail(strict=True, reason=(
