@@ -10,7 +10,8 @@ minus coverage): the fine fill is always rendered as shipped, the coarse one (an
 mesh, the fine one as well: the fit is one rule at every spacing) with the change.
 
 - mesh: the fit's overlap (where the surface sits in the edge's ramp), its shrink floor, a shrink
-  forced on every surface metaball, an explicit outward shift of the surface metaballs;
+  forced on every surface metaball, an explicit outward shift of the surface metaballs, the
+  surface metaballs' sigma capped at half a pixel in place (the count kept);
 - particles: the kept particles' radius (factor^p, their mass kept), the gather's width
   (``budget.SUBSET_GATHER``), each kept particle's mass from a partition of unity over the
   alive particles around it (instead of a common factor);
@@ -95,6 +96,20 @@ def shifted(kappa):
     return fit
 
 
+def pixel_sigma(sigma_px, overlap=0.5):
+    """The surface metaballs (reach past the surface) at most ``sigma_px`` (the shipped shrink
+    where that is smaller), in place of their own: no metaball added, the count kept; each moved
+    in until its reach (``overlap``) ends on the surface."""
+    def fit(depth, sigma, tau):
+        touch = fill.visible_reach(sigma, tau) > depth
+        f0 = np.minimum(fill.SURFACE_SHRINK, sigma_px / sigma)
+        small = touch & (f0 < fill.SURFACE_SHRINK)
+        new, f = fill.fit_to_surface(depth, sigma, tau)
+        reach = fill.visible_reach(f0 * sigma, tau / f0**2, overlap)
+        return np.where(small, np.maximum(depth, reach), new), np.where(small, f0, f)
+    return fit
+
+
 MESH_FITS = {
     "shipped (overlap 2, shrink 0.7)": fill.fit_to_surface,
     "overlap 1": functools.partial(fill.fit_to_surface, overlap=1.0),
@@ -102,6 +117,8 @@ MESH_FITS = {
     "shrink floor 0.4": functools.partial(fill.fit_to_surface, shrink=0.4),
     "shrink forced to 0.5": forced_shrink(0.5),
     "outward shift 0.05 h": shifted(0.05),
+    "surface sigma half a pixel (0.054)": pixel_sigma(0.054),
+    "the same, overlap 0.1": pixel_sigma(0.054, 0.1),
 }
 
 

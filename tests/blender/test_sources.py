@@ -851,13 +851,16 @@ def _not_reached(figures, why):
     pytest.param("mesh", marks=_not_reached(
         "coverage +1.8 %, brightness +3.6 % (the ramp of the first pass's light: -5.6 %)",
         "the coarse fill's surface is less opaque at the same coverage (core mean alpha "
-        "-4.2 %; benchmarks/mesh_budget.py; tests/core/test_detail_invariance.py, "
-        "test_a_hard_surface_is_lit_alike_at_two_budgets)")),
+        "-4.2 %: its edge's ramp is 0.4 x the spacing wide, and no placement or size of the "
+        "fit within the cap moved the gap below 3.3 %; benchmarks/edge_frontier.py, "
+        "benchmarks/mesh_budget.py; tests/core/test_detail_invariance.py, "
+        "test_a_coarse_hard_surface_is_as_opaque_as_a_fine_one)")),
     pytest.param("particles", marks=_not_reached(
         "coverage -1.2 %, brightness +4.5 % (the ramp of the first pass's light: +3.0 %)",
-        "the larger kept particles' centres get less light (core, flat billboards +3.9 to "
-        "+4.4 % over three jitters); the ramp of the light pass two shows brightens them less "
-        "than the first pass's did (core +2.6 to +4.1 %, before +2.2 to +2.5 %)")),
+        "the kept particles' cloud is less opaque at the same coverage (core mean alpha "
+        "+2.8 % at coverage -1.8 %, three jitters: their radius, gather or mass moves along "
+        "that frontier, benchmarks/edge_frontier.py) and their light adds +0.8 % (core) to "
+        "+1.7 % (EEVEE)")),
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage

@@ -281,8 +281,9 @@ def test_a_coarse_hard_surface_is_as_opaque_as_a_fine_one():
     8000,
     pytest.param(1000, marks=pytest.mark.xfail(strict=True, reason=(
         "not reached: the fit moves the coarse surface metaballs inward (mass moment -8.6 % at "
-        "Density 5.76, -12.0 % at 17.28); docs/algorithm.md, \"The same look at any detail: "
-        "what is left\""))),
+        "Density 5.76, -12.0 % at 17.28); a surface sigma of half a pixel keeps it (2.39 / 2.37) "
+        "but darkens the coarse fill's light; docs/algorithm.md, \"The same look at any detail: the coarse "
+        "edge's frontier\""))),
 ])
 @pytest.mark.parametrize("density", [SPHERE_DENSITY, 3 * SPHERE_DENSITY])
 def test_a_fitted_sphere_keeps_its_mass_where_the_ball_has_it(count, density):
