@@ -45,7 +45,8 @@ from .readers import is_animated
 #:    into it on every read), each array one channel, flat (were (H, W) images, the vectors
 #:    three-channel groups): a baked frame's read + write 3.1 ms against 4.6-5.4 (23 000
 #:    metaballs, load ~8)
-FORMAT_VERSION = 8
+#: 9: cm_beam_grad (the gradient the multiple-scattering model's beam ramps with): 35 channels
+FORMAT_VERSION = 9
 #: metaballs a row
 WIDTH = 4096
 CHANNELS = (

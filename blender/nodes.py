@@ -18,6 +18,8 @@ per metaball.
   fragment's world position, c the instance's, so light varies across billboards (no discs)
 - ``cm_beam_extra``, ``cm_scattered`` vectors, linear RGB; ``cm_scattered_flux`` vector, world
   space: the multiple-scattering terms (``cm.PointAttributes``; zeros without multiple scattering)
+- ``cm_beam_grad`` vector, 1 / world units: gradient of log(beam); with multiple scattering the
+  beam and its forward peak ramp with it and the rest with ``cm_light_grad`` (zeros without)
 
 Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 :func:`set_constants`, saved with the modifier):
@@ -36,8 +38,9 @@ The shader reads them as ``GEOMETRY`` attributes of the one shape mesh every poi
 group stores them there from its inputs (``SHAPE_CONSTANTS``, two RGBA attributes on the octagon's
 8 vertices), so nothing per cloud is stored on the points. Per point the shader reads eight
 ``INSTANCER`` attributes (EEVEE's limit; see ``INSTANCE_VECTORS``): seven of the point vectors as
-they are, and ``cm_pack_light`` (``LIGHT_PACK``: ``cm_light`` and the near-faded ``cm_tau``), the
-one attribute the group stores on the points.
+they are, and ``cm_pack_light`` (``LIGHT_PACK``: ``cm_light``, or with multiple scattering, whose
+formula does not read it, ``cm_beam_grad``, and the near-faded ``cm_tau``), the one attribute the
+group stores on the points.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -77,7 +80,10 @@ from . import properties
 #:     seven point vectors are read as they are (INSTANCER); the points carry one stored
 #:     attribute, cm_pack_light (were eight RGBA packs and cm_tau: ~1.4 ms of a baked frame's
 #:     3.5 ms evaluation at 23 000 metaballs)
-VERSION = 11
+#: 12: two light ramps with multiple scattering: the beam and its forward peak with cm_beam_grad
+#:     (LIGHT_PACK's RGB in place of cm_light, which that model's formula does not read), the
+#:     rest with cm_light_grad (docs/evaluation.md item 11)
+VERSION = 12
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -89,7 +95,7 @@ QUAD_SIZE = 4.0
 
 POINT_FLOATS = ("cm_radius", "cm_tau")
 POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct", "cm_light_grad",
-                 "cm_beam_extra", "cm_scattered", "cm_scattered_flux")
+                 "cm_beam_extra", "cm_scattered", "cm_scattered_flux", "cm_beam_grad")
 #: per-cloud constants: (attribute the group stores on the points, modifier input, default)
 CLOUD_CONSTANTS = (
     ("cm_albedo", "Albedo", 0.99),
@@ -108,10 +114,13 @@ OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm
 #: EEVEE allows a material at most 8 instancer attributes (GPU_MAX_UNIFORM_ATTR in Blender's gpu
 #: module; more are silently dropped, reading 0). The shader reads seven of the point vectors as
 #: they are (a FLOAT_VECTOR instance attribute arrives as RGB, alpha 1, in EEVEE and Cycles) and
-#: LIGHT_PACK, which the group stores on the points: cm_light in RGB and cm_tau after the near
-#: fade in alpha (an instance attribute is read as a colour, alpha included).
+#: LIGHT_PACK, which the group stores on the points: in RGB cm_light, or cm_beam_grad where the
+#: cloud's model is multiple scattering (cm_multiple 1: its formula reads no cm_light, the other
+#: models no beam ramp), and cm_tau after the near fade in alpha (an instance attribute is read
+#: as a colour, alpha included).
 LIGHT_PACK = "cm_pack_light"
-INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v != "cm_light")
+PACKED_VECTORS = ("cm_light", "cm_beam_grad")
+INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v not in PACKED_VECTORS)
 #: The per-cloud constants reach the shader as GEOMETRY attributes of the shape mesh (RGBA, point
 #: domain, stored by the group from its inputs on the octagon's 8 vertices): (r, g, b, a) each
 SHAPE_CONSTANTS = {
@@ -346,10 +355,12 @@ def _shape_scale(ng, size):
 
 
 def _near_fade(ng, geometry, to_cam, radius):
-    """Store LIGHT_PACK on the points: ``cm_light`` in RGB and ``cm_tau`` x smoothstep(|to
-    camera| / cm_radius, NEAR_FADE) in alpha: a billboard closer than about its radius fades out
-    (cm.composite.near_fade, the same rule), so a camera inside the cloud sees no wall of
-    billboards and nothing pops as it flies through."""
+    """Store LIGHT_PACK on the points: ``cm_light`` (``cm_beam_grad`` where the group's
+    Multiple Scattering input is 1: cm_light + multiple (cm_beam_grad - cm_light)) in RGB and
+    ``cm_tau`` x smoothstep(|to camera| / cm_radius, NEAR_FADE) in alpha: a billboard closer
+    than about its radius fades out (cm.composite.near_fade, the same rule), so a camera inside
+    the cloud sees no wall of billboards and nothing pops as it flies through. ``geometry``:
+    the group's input node (its Geometry and Multiple Scattering)."""
     n = ng.nodes
     dist = n.new("ShaderNodeVectorMath")
     dist.location = (-500, -700)
@@ -372,7 +383,19 @@ def _near_fade(ng, geometry, to_cam, radius):
     _link(ng, *tau, faded, 0)
     _link(ng, ramp, "Result", faded, 1)
     light = _new_node(n, "ShaderNodeSeparateXYZ", 100, -450)
-    _link(ng, *_named_attribute(n, "cm_light", "FLOAT_VECTOR", -100, -400), light, 0)
+    plain = _named_attribute(n, "cm_light", "FLOAT_VECTOR", -300, -350)
+    beam_grad = _named_attribute(n, "cm_beam_grad", "FLOAT_VECTOR", -300, -250)
+    step = _new_node(n, "ShaderNodeVectorMath", -150, -300, "SUBTRACT")
+    _link(ng, *beam_grad, step, 0)
+    _link(ng, *plain, step, 1)
+    scaled = _new_node(n, "ShaderNodeVectorMath", -50, -350, "SCALE")
+    _link(ng, step, "Vector", scaled, 0)
+    labels = {name: label for name, label, _default in CLOUD_CONSTANTS}
+    _link(ng, geometry, labels["cm_multiple"], scaled, "Scale")
+    packed = _new_node(n, "ShaderNodeVectorMath", 50, -400, "ADD")
+    _link(ng, *plain, packed, 0)
+    _link(ng, scaled, "Vector", packed, 1)
+    _link(ng, packed, "Vector", light, 0)
     rgba = _new_node(n, "FunctionNodeCombineColor", 200, -500)
     for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
         _link(ng, light, axis, rgba, channel)
@@ -455,7 +478,8 @@ def _build_material(mat) -> None:
         "cm_light", "cm_direct", "cm_ambient", "cm_beam_extra", "cm_scattered", "cm_g_direct",
         "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g", "cm_albedo", "cm_split", "cm_multiple")})
     tau, grad = packed["cm_tau"], packed["cm_light_grad"]
-    color = _formula_nodes(nt, shading.PHASE_STEPS + shading.FINISH_STEPS, sources, "colour")
+    color, beam_color = _formula_nodes(nt, shading.PHASE_STEPS + shading.FINISH_STEPS, sources,
+                                       ("colour", "beam_colour"))
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
     # shape's size, the instance's scale in its plane over its scale along its normal (the quad's
@@ -502,7 +526,13 @@ def _build_material(mat) -> None:
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)
     emit.inputs["Strength"].default_value = 1.0
-    _link(nt, *_light_across(nt, color, tau, grad, (size, "Value")), emit, "Color")
+    # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
+    # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
+    both = vmath("ADD", 300, 3100)
+    _link(nt, *_light_across(nt, color, tau, grad, (size, "Value")), both, 0)
+    _link(nt, *_light_across(nt, beam_color, tau, packed["cm_light"], (size, "Value"), -1400),
+          both, 1)
+    _link(nt, both, "Vector", emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
     mix = n.new("ShaderNodeMixShader")
@@ -517,7 +547,8 @@ def _build_material(mat) -> None:
 
 def _formula_nodes(nt, steps, sources: dict, result: str):
     """Math / Vector Math nodes for ``steps`` (cloudmatrix.shading.Step) reading ``sources``
-    (name -> (node, output)); returns ``result``'s (node, output). Laid out left to right."""
+    (name -> (node, output)); returns ``result``'s (node, output) (a tuple of them for a tuple of
+    names). Laid out left to right."""
     sockets = dict(sources)
     for i, step in enumerate(steps):
         node = nt.nodes.new("ShaderNodeVectorMath" if step.vector else "ShaderNodeMath")
@@ -530,7 +561,7 @@ def _formula_nodes(nt, steps, sources: dict, result: str):
             else:
                 node.inputs[slot].default_value = arg
         sockets[step.out] = (node, "Vector" if step.vector else "Value")
-    return sockets[result]
+    return tuple(sockets[r] for r in result) if isinstance(result, tuple) else sockets[result]
 
 
 def _instance_sides(nt):
@@ -548,15 +579,18 @@ def _instance_sides(nt):
     return tuple(out)
 
 
-def _light_across(nt, color, tau, grad, size):
+def _light_across(nt, color, tau, grad, size, dy=0):
     """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-LOG_CLAMP)), G =
     cm_light_grad (``grad``, (node, output); ``tau`` likewise): the light where the eye sees the metaball, as cm.composite. P is the fragment (Geometry >
     Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau) sigma^2 - |P - c|^2,
     0)) how far in front of the billboard the view ray reaches optical depth ~1
     (cm.composite.visible_height); sigma = ``size`` / (2 QUAD_SIZE), ``size`` ((node, output))
-    the instance's scale along its normal, QUAD_SIZE radii = 2 QUAD_SIZE sigma."""
+    the instance's scale along its normal, QUAD_SIZE radii = 2 QUAD_SIZE sigma. ``dy``: the
+    nodes' offset in the editor (a second ramp below the first)."""
     n = nt.nodes
-    node = functools.partial(_new_node, n)
+
+    def node(kind, x, y, op=None):
+        return _new_node(n, kind, x, y + dy, op)
 
     geo = node("ShaderNodeNewGeometry", 1200, -400)
     info = node("ShaderNodeObjectInfo", 1200, -600)

@@ -5,7 +5,7 @@ it runs in tests, scripts and inside Blender alike.
 """
 
 from . import budget, fill, kernels, presets, shapes
-from .composite import Camera, MultipleScatteringPhase, SplitPhase, composite, shade
+from .composite import Camera, MultipleScatteringPhase, SplitPhase, composite, shade, shade_terms
 from .first_pass import (
     FirstPassResult,
     LightPart,
@@ -37,5 +37,6 @@ __all__ = [
     "point_attributes",
     "presets",
     "shade",
+    "shade_terms",
     "shapes",
 ]

@@ -141,7 +141,7 @@ def _part_values(phase, g):
 
 
 def _scattering_lit(phase, metaballs, result, to_eye, attributes=None):
-    """``lit`` of the multiple-scattering model from the per-point terms (``attributes``, else
+    """(``lit``, ``beam_lit``) of the multiple-scattering model from the per-point terms (``attributes``, else
     :func:`point_attributes`), one light direction per metaball (the dominant part's), as the
     billboard shader computes it."""
     if getattr(result, "scattering", None) is None:  # ([] without lights: the sky alone)
@@ -154,7 +154,7 @@ def _scattering_lit(phase, metaballs, result, to_eye, attributes=None):
               "light": pa.light, "direct": pa.direct, "beam_extra": pa.beam_extra,
               "scattered": pa.scattered, "flux_e": np.einsum("ij,ij->i", flux, to_eye),
               "flux_mu": np.linalg.norm(flux, axis=1)}
-    return shading.phase_lit(values)
+    return shading.phase_terms(values)
 
 
 def _part_lit(phase, values, part, cos):
@@ -179,8 +179,20 @@ def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh
     terms, the lights' sum with the dominant one's direction, as the billboard shader).
     ``orthographic``: ``eye`` is the direction toward the eye (an orthographic camera's), not a
     point. ``attributes``: :func:`point_attributes` of ``result``, where the caller has them
-    (the multiple-scattering phase reads them; computed here otherwise). Returns (N, 3) float32.
+    (the multiple-scattering phase reads them; computed here otherwise). Returns (N, 3) float32,
+    the whole colour (a flat billboard's: :func:`shade_terms`' two parts summed).
     The formula is cloudmatrix.shading's (the node group's too)."""
+    colour, beam = shade_terms(metaballs, result, eye, phase=phase, g=g,
+                               orthographic=orthographic, attributes=attributes)
+    return colour + beam
+
+
+def shade_terms(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh", g=0.0,
+                orthographic: bool = False, attributes=None) -> tuple:
+    """:func:`shade`'s colour in its two parts (each (N, 3) float32): the beam's (the
+    multiple-scattering model's beam and forward peak, which a billboard ramps with
+    ``PointAttributes.beam_grad``; zeros in the other models) and the rest (ramped with
+    ``light_grad``), returned as (rest, beam)."""
     centers = metaballs.centers
     if orthographic:  # one direction toward the eye for all, as a shader sees it
         to_eye = np.broadcast_to(np.asarray(eye, dtype=np.float64), centers.shape).copy()
@@ -188,14 +200,17 @@ def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh
         to_eye = np.asarray(eye, dtype=np.float64) - centers
     to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-12)
     if isinstance(phase, MultipleScatteringPhase):
-        lit = _scattering_lit(phase, metaballs, result, to_eye, attributes)
-        return shading.finish(lit, result.ambient, metaballs.albedo).astype(np.float32)
-    values = None if callable(phase) else _part_values(phase, g)
-    lit = np.zeros((len(metaballs), 3))
-    for part in result.parts:
-        cos = np.einsum("ij,ij->i", _light_travel(part.light, centers), to_eye)
-        lit += _part_lit(phase, values, part, cos)
-    return shading.finish(lit, result.ambient, metaballs.albedo).astype(np.float32)
+        lit, beam_lit = _scattering_lit(phase, metaballs, result, to_eye, attributes)
+    else:
+        values = None if callable(phase) else _part_values(phase, g)
+        lit, beam_lit = np.zeros((len(metaballs), 3)), np.zeros(3)
+        for part in result.parts:
+            cos = np.einsum("ij,ij->i", _light_travel(part.light, centers), to_eye)
+            lit += _part_lit(phase, values, part, cos)
+    colour, beam = shading.finish_terms(lit, beam_lit, result.ambient, metaballs.albedo)
+    n = len(metaballs)
+    return (np.broadcast_to(colour, (n, 3)).astype(np.float32),
+            np.broadcast_to(beam, (n, 3)).astype(np.float32))
 
 
 def near_fade(distance, radius):
@@ -280,7 +295,7 @@ def billboard_tiles(metaballs: Metaballs, camera: Camera, front_to_back: bool = 
 CHUNK_ENTRIES = 1 << 21
 
 
-def _splat_numpy(img, bb, colours, grads):
+def _splat_numpy(img, bb, colours, grads, beam_colours, beam_grads):
     """Back-to-front "over" of every billboard without a Python loop per billboard: runs of
     billboards (about CHUNK_ENTRIES pixels each), back to front, each composited as one layer."""
     order, px, py, sigma, tau0, reach = bb
@@ -296,16 +311,18 @@ def _splat_numpy(img, bb, colours, grads):
     for ks in np.split(np.arange(len(order)), cuts):
         if not count[ks].sum():
             continue
-        rgb, depth = _layer(ks, count, x0, y0, bw, bb, colours[order], grads, h * w, w)
+        rgb, depth = _layer(ks, count, x0, y0, bw, bb, colours[order], grads, h * w, w,
+                            beam_colours[order], beam_grads)
         behind = np.exp(-depth)
         flat[:, :3] = flat[:, :3] * behind[:, None] + rgb
         flat[:, 3] = 1.0 - (1.0 - flat[:, 3]) * behind
 
 
-def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w):
+def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w, beam_colours, beam_grads):
     """Billboards ``ks`` (back to front) as one layer: (premultiplied RGB, optical depth) per
-    pixel. Per pixel, each billboard adds colour x light factor x opacity x the transmittance of
-    the billboards in front of it (their optical depths summed front to back after one sort)."""
+    pixel. Per pixel, each billboard adds (colour x its light factor + beam colour x the beam's
+    light factor) x opacity x the transmittance of the billboards in front of it (their optical
+    depths summed front to back after one sort)."""
     _order, px, py, sigma, tau0, reach = bb
     ks = ks[::-1]  # front first: a stable sort by pixel keeps that order inside each pixel
     cnt = count[ks]
@@ -325,19 +342,22 @@ def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w):
     before = run - depth - np.repeat(run[first] - depth[first], np.diff(np.r_[first, len(k)]))
     clamp = light_gradient.LOG_CLAMP
     h = visible_height(dx**2 + dy**2, sigma[k], tau0[k])
-    t = grads[0][k] * dx + grads[1][k] * dy + grads[2][k] * h
-    factor = np.exp(np.clip(t, -clamp, clamp))
-    weight = -np.expm1(-depth) * np.exp(-before) * factor
-    rgb = np.stack([np.bincount(pixel, weight * colours[k, c], n_pixels) for c in range(3)], 1)
+    opacity = -np.expm1(-depth) * np.exp(-before)
+    rgb = np.zeros((n_pixels, 3))
+    for cols, g in ((colours, grads), (beam_colours, beam_grads)):
+        t = g[0][k] * dx + g[1][k] * dy + g[2][k] * h
+        weight = opacity * np.exp(np.clip(t, -clamp, clamp))
+        rgb += np.stack([np.bincount(pixel, weight * cols[k, c], n_pixels) for c in range(3)], 1)
     return rgb, np.bincount(pixel, depth, n_pixels)
 
 
-def _splat_loop(img, bb, colours, grads, clamp):
+def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, clamp):
     """The same as a plain loop (compiled with numba when it is installed). The Gaussian is
     separable: exp(-(dx^2 + dy^2) / 2 sigma^2) is a column factor times a row factor; the light
-    factor exp(clamp(gx dx + gy dy)) is not (the clamp), so it is taken per pixel."""
+    factors exp(clamp(gx dx + gy dy + gz h)) are not (the clamp), so they are taken per pixel."""
     order, px, py, sigma, tau0, reach = bb
     gx, gy, gz = grads
+    bx, by, bz = beam_grads
     h, w = img.shape[:2]
     column = np.empty(w)
     for k in range(len(order)):
@@ -345,6 +365,8 @@ def _splat_loop(img, bb, colours, grads, clamp):
         y0, y1 = max(int(np.floor(py[k] - reach[k])), 0), min(int(np.ceil(py[k] + reach[k])), h)
         inv = 1.0 / (2.0 * sigma[k] ** 2)
         c = colours[order[k]]
+        cb = beam_colours[order[k]]
+        beam = cb[0] != 0.0 or cb[1] != 0.0 or cb[2] != 0.0
         for x in range(x0, x1):
             column[x] = np.exp(-((x + 0.5 - px[k]) ** 2) * inv)
         flat = gx[k] == 0.0 and gy[k] == 0.0 and gz[k] == 0.0
@@ -358,13 +380,18 @@ def _splat_loop(img, bb, colours, grads, clamp):
                             or abs(dx) + abs(dy) > _DIAGONAL * sigma[k]):
                     continue
                 a = 1.0 - np.exp(-row * column[x])
-                f = 1.0
-                if not flat:
+                f, fb = 1.0, 0.0
+                ahead = 0.0
+                if not flat or beam:
                     ahead = np.sqrt(max(front2 - dx * dx - dy * dy, 0.0))
+                if not flat:
                     t = gx[k] * dx + gy[k] * dy + gz[k] * ahead
                     f = np.exp(min(max(t, -clamp), clamp))
+                if beam:
+                    t = bx[k] * dx + by[k] * dy + bz[k] * ahead
+                    fb = np.exp(min(max(t, -clamp), clamp))
                 for ch in range(3):
-                    img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * f * c[ch]
+                    img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * (f * c[ch] + fb * cb[ch])
                 img[y, x, 3] = img[y, x, 3] * (1.0 - a) + a
 
 
@@ -375,7 +402,8 @@ def _compiled_loop():
 
 def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
               phase="rayleigh", g=0.0, colours=None, kernel: str = "auto",
-              gradients=None, smooth_light: bool = True) -> np.ndarray:
+              gradients=None, smooth_light: bool = True, beam_colours=None,
+              beam_gradients=None) -> np.ndarray:
     """Render the lit metaballs as Gaussian billboards. Returns (H, W, 4) float32 premultiplied
     linear RGBA, row 0 at the top; composite over a background B as RGB + (1 - A) * B.
 
@@ -386,8 +414,13 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
 
     The light varies across each billboard (module docstring): ``gradients`` (N, 3) is each
     metaball's log-light gradient (the cloud's ``cm_light_grad``); by default
-    :func:`point_attributes`' (the gradient of the light pass two shows);
-    ``smooth_light=False`` paints each billboard with its centre's colour (a flat disc)."""
+    :func:`point_attributes`' (the gradient of the light pass two shows, with the
+    multiple-scattering phase that of its scattered light and sky); the multiple-scattering
+    phase's beam and forward peak ramp with ``beam_gradients`` (``cm_beam_grad``; by default
+    ``PointAttributes.beam_grad``), as the shader does (:func:`shade_terms`; given
+    ``colours``, ``beam_colours`` (N, 3) are the part ramped with ``beam_gradients``, none by
+    default); ``smooth_light=False`` paints each billboard with its centre's colour (a flat
+    disc)."""
     if len(result.intensity) != len(metaballs):
         raise ValueError(
             f"composite: result has {len(result.intensity)} metaballs, the cloud {len(metaballs)}"
@@ -398,11 +431,15 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     attributes = point_attributes(result, metaballs) if isinstance(result, FirstPassResult) and (
         (colours is None and isinstance(phase, MultipleScatteringPhase))
         or (smooth_light and gradients is None)) else None
+    beam = beam_colours
     if colours is None:
         ortho = camera.ortho_width is not None  # then the eye is a direction, -forward
-        colours = shade(metaballs, result, -camera.forward if ortho else camera.position,
-                        phase=phase, g=g, orthographic=ortho, attributes=attributes)
+        colours, beam = shade_terms(metaballs, result,
+                                    -camera.forward if ortho else camera.position, phase=phase,
+                                    g=g, orthographic=ortho, attributes=attributes)
     colours = np.ascontiguousarray(colours, dtype=np.float64)
+    n = len(metaballs)
+    beam = np.zeros((n, 3)) if beam is None else np.ascontiguousarray(beam, dtype=np.float64)
     img = np.zeros((camera.height, camera.width, 4))
     bb = _billboards(metaballs, camera)
     if not smooth_light:
@@ -412,14 +449,19 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     elif gradients is None:
         gradients = light_gradient.light_gradients(metaballs.centers, metaballs.radii,
                                                    result.intensity)
+    if not smooth_light:
+        beam_gradients = gradients
+    elif beam_gradients is None:
+        beam_gradients = attributes.beam_grad if attributes is not None else gradients
     grads = _screen_gradients(metaballs, camera, bb[0], gradients)
+    beam_grads = _screen_gradients(metaballs, camera, bb[0], beam_gradients)
     if kernel == "auto":
         kernel = os.environ.get("CLOUDMATRIX_KERNEL", "auto")
     loop = _compiled_loop() if kernel in ("auto", "numba") else None
     if kernel == "numba" and loop is None:
         raise ValueError("kernel = 'numba': numba is not installed (use 'numpy' or 'auto')")
     if loop is not None:
-        loop(img, bb, colours, grads, light_gradient.LOG_CLAMP)
+        loop(img, bb, colours, grads, beam, beam_grads, light_gradient.LOG_CLAMP)
     else:
-        _splat_numpy(img, bb, colours, grads)
+        _splat_numpy(img, bb, colours, grads, beam, beam_grads)
     return img.astype(np.float32)

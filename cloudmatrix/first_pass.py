@@ -741,6 +741,9 @@ class PointAttributes:
     beam_extra: np.ndarray      # w x rgb: the weight of delta-M's forward peak (peak_weight)
     scattered: np.ndarray       # phi x rgb: the scattered light's fluence
     scattered_flux: np.ndarray  # its mean direction, flux / fluence (world; |.| <= 0.95)
+    # the gradient of log(direct), 1 / world units, with which the billboard ramps the beam and
+    # its forward peak (with the solve; zeros without, where light_grad ramps all the light)
+    beam_grad: np.ndarray
 
 
 def _travel(light, centers) -> np.ndarray:
@@ -759,9 +762,12 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     (:func:`cloudmatrix.light_gradient.light_gradients` of the light pass two shows: with the
     multiple-scattering solve its beam, forward peak, scattered fluence and sky, not the first
     pass's light, whose forward-scattered part that model never shows (docs/algorithm.md, "The
-    same look at any detail"); without it the first pass's light. Not the beam's alone: its
-    gradient drew a lattice of bright dots over the demo cloud's lit face; docs/evaluation.md
-    item 9)."""
+    same look at any detail"); without it the first pass's light). With the solve the beam and
+    its forward peak, whose light goes on along the beam's line, have a ramp of their own,
+    ``beam_grad``, the gradient of the beam: the whole light's, mostly the smooth fluence's,
+    took the light off a dense back-lit rim, which is the beam's (docs/evaluation.md item 11).
+    Not the beam's gradient for all the light: it drew a lattice of bright dots over the demo
+    cloud's lit face (docs/evaluation.md item 9)."""
     n = len(metaballs)
     light = np.zeros((n, 3), np.float32)
     direct = np.zeros((n, 3), np.float32)
@@ -783,9 +789,11 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     if getattr(result, "scattering", None):
         ms_terms = _multiple_scattering.point_terms(metaballs, result)
         shown = direct + ms_terms[0] + ms_terms[1] + ambient  # what pass two shows
+        beam_grad = light_gradients(metaballs.centers, metaballs.radii, direct)
     else:
         ms_terms = tuple(np.zeros((n, 3), np.float32) for _ in range(3))
         shown = result.intensity
+        beam_grad = np.zeros((n, 3), np.float32)
     return PointAttributes(
         radius=metaballs.radii,
         tau=peak_optical_depth(metaballs.density, metaballs.radii),
@@ -793,4 +801,5 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         ambient=np.asarray(ambient, np.float32).reshape(n, 3),
         light_grad=light_gradients(metaballs.centers, metaballs.radii, shown),
         beam_extra=ms_terms[0], scattered=ms_terms[1], scattered_flux=ms_terms[2],
+        beam_grad=np.asarray(beam_grad, np.float32),
     )

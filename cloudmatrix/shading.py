@@ -21,8 +21,11 @@ Inputs (per metaball; a scalar may also be one float for all):
   fluence, and its mean direction M (flux / fluence) dotted with the direction toward the eye
   (``flux_e`` = M . to_eye) and its length (``flux_mu`` = |M| <= 0.95)
 
-:data:`PHASE` gives ``lit`` for one light (summed over the lights); :data:`FINISH` turns the
-sum into ``colour`` = albedo * (lit + ambient).
+:data:`PHASE` gives ``lit`` and ``beam_lit`` for one light (summed over the lights); :data:`FINISH`
+turns the sums into ``colour`` = albedo * (lit + ambient) and ``beam_colour`` = albedo * beam_lit.
+``beam_lit`` is the multiple-scattering model's beam and its forward peak (zero in the other
+models), which a billboard ramps with the beam's own light gradient (``PointAttributes.beam_grad``;
+docs/algorithm.md, "Light across a billboard"); a flat billboard shows colour + beam_colour.
 """
 
 from __future__ import annotations
@@ -52,7 +55,8 @@ widen = (3 - mu2) / (1 - mu2)
 kappa = flux_mu * widen
 lobe = (2 * kappa + 1e-6) * exp(flux_e * widen - kappa) / (1 - exp(-2 * kappa) + 1e-6)
 ms_shape = forward_share * lobe + (1 - forward_share) * (1 + 3 * g_prime * flux_e)
-ms_lit = direct * hg_direct + beam_extra * peak + scattered * ms_shape
+ms_beam = direct * hg_direct + beam_extra * peak
+ms_lit = scattered * ms_shape
 """
 
 #: one light's scattered light toward the eye: the split model (unscattered beam with the
@@ -65,11 +69,14 @@ split_lit = direct * hg_direct + (light - direct) * (diffuse_gain * hg_diffuse)
 single_lit = split_lit * split + light * (rayleigh * (1 - split))
 {MULTIPLE}
 lit = single_lit * (1 - multiple) + ms_lit * multiple
+beam_lit = ms_beam * multiple
 """
 
-#: the lights' summed ``lit`` plus ambient, times albedo
+#: the lights' summed ``lit`` plus ambient, times albedo; the beam's part apart (``beam_colour``:
+#: the billboard ramps it with the beam's own gradient, ``colour`` with the scattered light's)
 FINISH = """
 colour = (lit + ambient) * albedo
+beam_colour = beam_lit * albedo
 """
 
 SCALAR_INPUTS = ("cos", "split", "rayleigh_weight", "g_direct", "g_diffuse", "diffuse_gain",
@@ -170,7 +177,7 @@ def compile_formula(text: str, vectors=VECTOR_INPUTS) -> tuple[Step, ...]:
 
 #: the compiled formula: PHASE's steps (inputs -> ``lit``), FINISH's (``lit`` -> ``colour``)
 PHASE_STEPS = compile_formula(PHASE)
-FINISH_STEPS = compile_formula(FINISH, vectors=VECTOR_INPUTS + ("lit",))
+FINISH_STEPS = compile_formula(FINISH, vectors=VECTOR_INPUTS + ("lit", "beam_lit"))
 
 _NUMPY = {"ADD": np.add, "SUBTRACT": np.subtract, "MULTIPLY": np.multiply, "DIVIDE": np.divide,
           "POWER": np.power, "MAXIMUM": np.maximum}
@@ -195,12 +202,28 @@ def evaluate(steps, values: dict) -> dict:
     return env
 
 
+def phase_terms(values: dict) -> tuple:
+    """One light's (``lit``, ``beam_lit``), each (N, 3), from the PHASE inputs."""
+    env = evaluate(PHASE_STEPS, values)
+    return env["lit"], env["beam_lit"]
+
+
 def phase_lit(values: dict) -> np.ndarray:
-    """One light's ``lit`` (N, 3) from the PHASE inputs."""
-    return evaluate(PHASE_STEPS, values)["lit"]
+    """One light's whole light toward the eye (N, 3), ``lit`` + ``beam_lit`` (a flat
+    billboard's), from the PHASE inputs."""
+    lit, beam_lit = phase_terms(values)
+    return lit + beam_lit
+
+
+def finish_terms(lit, beam_lit, ambient, albedo) -> tuple:
+    """(``colour``, ``beam_colour``), each (N, 3): albedo * (lit + ambient), albedo * beam_lit;
+    ``ambient`` None adds nothing."""
+    ambient = np.zeros(3) if ambient is None else ambient
+    env = evaluate(FINISH_STEPS, {"lit": lit, "beam_lit": beam_lit, "ambient": ambient,
+                                  "albedo": albedo})
+    return env["colour"], env["beam_colour"]
 
 
 def finish(lit, ambient, albedo) -> np.ndarray:
     """``colour`` (N, 3) = albedo * (lit + ambient); ``ambient`` None adds nothing."""
-    ambient = np.zeros(3) if ambient is None else ambient
-    return evaluate(FINISH_STEPS, {"lit": lit, "ambient": ambient, "albedo": albedo})["colour"]
+    return finish_terms(lit, np.zeros(3), ambient, albedo)[0]

@@ -223,12 +223,13 @@ def shape_attr(ob, name) -> np.ndarray:
 
 def shader_inputs(ob) -> dict:
     """What the billboard material reads, by attribute name, as the evaluated geometry carries it:
-    per instance ``nodes.LIGHT_PACK`` (``cm_light`` (N, 3) and the near-faded ``cm_tau`` (N,))
-    and each of ``nodes.INSTANCE_VECTORS`` (N, 3); the per-cloud constants from the shape mesh's
+    per instance ``nodes.LIGHT_PACK`` (its RGB ``cm_light`` (N, 3), or ``cm_beam_grad`` where
+    ``cm_multiple`` is 1, and the near-faded ``cm_tau`` (N,)) and each of
+    ``nodes.INSTANCE_VECTORS`` (N, 3); the per-cloud constants from the shape mesh's
     ``nodes.SHAPE_CONSTANTS`` (each the same on every vertex), broadcast to (N,)."""
     nodes = sys.modules[EXT_MODULE].blender.nodes
     rgba = instance_attr(ob, nodes.LIGHT_PACK, 4).astype(np.float64)
-    out = {"cm_light": rgba[:, :3], "cm_tau": rgba[:, 3]}
+    out = {"cm_tau": rgba[:, 3]}
     for name in nodes.INSTANCE_VECTORS:
         out[name] = instance_attr(ob, name, 3).astype(np.float64)
     n = len(rgba)
@@ -236,6 +237,8 @@ def shader_inputs(ob) -> dict:
         values = shape_attr(ob, pack).astype(np.float64)
         assert np.all(values == values[0]), (pack, values)  # one value per cloud
         out.update((f, np.full(n, values[0, i])) for i, f in enumerate(floats))
+    multiple = n and out["cm_multiple"][0] == 1.0
+    out["cm_beam_grad" if multiple else "cm_light"] = rgba[:, :3]
     return out
 
 

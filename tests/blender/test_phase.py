@@ -240,7 +240,7 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     assert len(inst) <= 8, inst
     assert inst == {nodes.LIGHT_PACK, *nodes.INSTANCE_VECTORS}, inst
     assert {name for name, kind in reads if kind == "GEOMETRY"} == {"cm_uv", *nodes.SHAPE_CONSTANTS}
-    assert set(nodes.INSTANCE_VECTORS) | {"cm_light"} == set(nodes.POINT_VECTORS)
+    assert set(nodes.INSTANCE_VECTORS) | set(nodes.PACKED_VECTORS) == set(nodes.POINT_VECTORS)
     # every constant reaches the shader, once
     constants = [f for floats in nodes.SHAPE_CONSTANTS.values() for f in floats]
     assert sorted(constants) == sorted(name for name, _label, _default in nodes.CLOUD_CONSTANTS)

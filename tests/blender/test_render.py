@@ -48,8 +48,9 @@ def _expected_image(cloud, scene):
     # constants (modifier inputs)
     shader = h.shader_inputs(cloud)
     for name in sys.modules[EXT_MODULE + ".blender.nodes"].POINT_VECTORS:  # packed unchanged
-        np.testing.assert_allclose(shader[name], h.attr(cloud, name, 3), rtol=1e-6, atol=1e-12,
-                                   err_msg=name)
+        if name in shader:  # LIGHT_PACK holds cm_light or (multiple scattering) cm_beam_grad
+            np.testing.assert_allclose(shader[name], h.attr(cloud, name, 3), rtol=1e-6,
+                                       atol=1e-12, err_msg=name)
     # the node group fades billboards near the camera (its own rule: the extension's core)
     fade = sys.modules[EXT_MODULE + ".cloudmatrix.composite"].near_fade(
         np.linalg.norm(p - _core_camera(scene).position, axis=1), radius)
@@ -66,13 +67,21 @@ def _expected_image(cloud, scene):
     values = {"cos": cos, "flux_e": np.einsum("ij,ij->i", flux, to_eye),
               "flux_mu": np.linalg.norm(flux, axis=1), "rayleigh_weight": shader["cm_phase"]}
     values.update({name[3:]: shader[name] for name in (
-        "cm_light", "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
+        "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
         "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
-    colour = shading.finish(shading.phase_lit(values), shader["cm_ambient"], albedo)
+    values["light"] = shader.get("cm_light", np.zeros_like(shader["cm_direct"]))  # read unless
+    lit, beam_lit = shading.phase_terms(values)                                # multiple
+    colour, beam = shading.finish_terms(lit, beam_lit, shader["cm_ambient"], albedo)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
-    # the light across each billboard from the gradient the add-on wrote (cm_light_grad)
+    # the light across each billboard from the gradients the add-on wrote (cm_light_grad; the
+    # multiple-scattering model's beam part with cm_beam_grad, the shader's LIGHT_PACK RGB)
     grads = h.attr(cloud, "cm_light_grad", 3)
-    return cm.composite(mb, res, cam, colours=colour.astype(np.float32), gradients=grads)
+    beam_grads = shader.get("cm_beam_grad", np.zeros_like(grads))
+    if "cm_beam_grad" in shader:
+        np.testing.assert_allclose(beam_grads, h.attr(cloud, "cm_beam_grad", 3), rtol=1e-6,
+                                   atol=1e-9)
+    return cm.composite(mb, res, cam, colours=colour.astype(np.float32), gradients=grads,
+                        beam_colours=beam.astype(np.float32), beam_gradients=beam_grads)
 
 
 @pytest.fixture

@@ -207,18 +207,23 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     np.testing.assert_allclose(pa.scattered_flux[free], (flux / phi[:, None])[free],
                                rtol=1e-5, atol=1e-7)
     assert (pa.beam_extra >= 0).all() and pa.beam_extra.any()
-    # the billboards' light gradient is that of the light pass two shows (beam, forward peak,
-    # scattered fluence, sky), not the first pass's (docs/algorithm.md, "The same look at any
-    # detail") nor the beam's alone (it drew dots: docs/evaluation.md item 9)
+    # two light ramps (docs/evaluation.md item 11): light_grad is the gradient of the light pass
+    # two shows (beam, forward peak, scattered fluence, sky), not the first pass's
+    # (docs/algorithm.md, "The same look at any detail"); beam_grad that of the beam alone, which
+    # ramps the beam and its forward peak (the whole light's took a dense back-lit rim's light)
     from cloudmatrix.light_gradient import light_gradients
+    assert not plain.beam_grad.any()  # without the solve one ramp, light_grad's
     res = cm.first_pass(cloud, [light], scale=0.5, ambient=cm.Ambient(0.3),
                         **MODEL_FIRST_PASS)
     pa = cm.point_attributes(res, cloud)
     shown = pa.direct + pa.beam_extra + pa.scattered + pa.ambient
     want = light_gradients(cloud.centers, cloud.radii, shown)
     np.testing.assert_allclose(pa.light_grad, want, rtol=1e-6)
-    for other in (res.intensity, res.parts[0].direct.astype(np.float64) + res.ambient):
+    beam = light_gradients(cloud.centers, cloud.radii, pa.direct)
+    np.testing.assert_allclose(pa.beam_grad, beam, rtol=1e-6)
+    for other in (res.intensity, pa.direct.astype(np.float64) + res.ambient):
         assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, other), rtol=0.05)
+    assert not np.allclose(beam, want, rtol=0.05)
 
 
 def test_turned_sun_reuses_the_clouds_grid_and_a_changed_cloud_does_not(monkeypatch):
