@@ -435,6 +435,7 @@ def sun_chart(rows, path):
 _FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix hg": "tab:cyan",
            "cloudmatrix split, 128-px set": "tab:blue",
            "cloudmatrix multiple scattering": "tab:pink",
+           "cloudmatrix multiple scattering, one light ramp (before item 11)": "tab:red",
            "cloudmatrix multiple scattering, beam only": "tab:purple",
            "cloudmatrix multiple scattering as first shipped": "magenta",
            "cloudmatrix multiple scattering, before the lobe fit": "tab:olive",
@@ -563,7 +564,9 @@ def refit(width: int = 128, out: str | None = None, log=print) -> dict:
     return report
 
 
-#: issue 14's rows: (method, setting, first_pass keywords without sky, pass two's phase)
+#: issue 14's rows: (method, setting, first_pass keywords without sky, pass two's phase), and a
+#: model composited with one light ramp (the beam's part ramped with light_grad, as before
+#: docs/evaluation.md item 11) as a 6th element True
 def _transport_models():
     from cloudmatrix.multiple_scattering import MultipleScattering
 
@@ -576,6 +579,8 @@ def _transport_models():
              split, cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9))] + [
         ("cloudmatrix multiple scattering", f"fast, scale {s}, 128-px set", s, ms,
          cm.MultipleScatteringPhase()) for s in (1.0, 0.5, 0.25)] + [
+        ("cloudmatrix multiple scattering, one light ramp (before item 11)",
+         "fast, scale 0.5, 128-px set", 0.5, ms, cm.MultipleScatteringPhase(), True),
         ("cloudmatrix multiple scattering, beam only", "forward fraction 0, scale 0.5, 128-px set",
          0.5, dict(beam, multiple_scattering=MultipleScattering()), cm.MultipleScatteringPhase()),
         ("cloudmatrix multiple scattering, before the lobe fit",
@@ -597,7 +602,7 @@ def transport_rows(width=128, repeats=3, log=print, clouds=TEST) -> list:
     rows' size), timed here, not scored."""
     truth = load_truth(width)
     rows = []
-    for method, setting, scale, kw, phase in _transport_models():
+    for method, setting, scale, kw, phase, *one_ramp in _transport_models():
         errs, per, bias, fp, comp = [], {}, {}, [], []
         for name in clouds:
             mb = metaballs(name)
@@ -608,7 +613,10 @@ def transport_rows(width=128, repeats=3, log=print, clouds=TEST) -> list:
                     t0 = time.perf_counter()
                     res = cm.first_pass(mb, [light], pixel_size=pixel, scale=scale, **kw)
                     fp.append(time.perf_counter() - t0)
-                img = cm.composite(mb, res, camera(name, width), phase=phase)
+                ramp = {}
+                if one_ramp:  # the beam's part ramped with the whole light's gradient
+                    ramp["beam_gradients"] = cm.point_attributes(res, mb).light_grad
+                img = cm.composite(mb, res, camera(name, width), phase=phase, **ramp)
                 img[..., :3] /= 4 * math.pi
                 t0 = time.perf_counter()
                 cm.composite(mb, res, camera(name, 256), phase=phase)

@@ -55,7 +55,8 @@ def test_relight_writes_the_multiple_scattering_terms(ext, ms_cloud):
     tint = ext.blender.lighting.cloud_tint(cloud.cloudmatrix)
     for name, want in (("cm_beam_extra", pa.beam_extra * tint),
                        ("cm_scattered", pa.scattered * tint),
-                       ("cm_scattered_flux", pa.scattered_flux)):
+                       ("cm_scattered_flux", pa.scattered_flux),
+                       ("cm_beam_grad", pa.beam_grad)):
         got = h.attr(cloud, name, 3)
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7, err_msg=name)
     assert h.attr(cloud, "cm_scattered", 3).min() >= 0
@@ -67,8 +68,10 @@ def test_relight_writes_the_multiple_scattering_terms(ext, ms_cloud):
     np.testing.assert_array_equal(shader["cm_multiple"], 1.0)
     np.testing.assert_allclose(shader["cm_peak_g"], model.peak_g, rtol=1e-6)
     np.testing.assert_allclose(shader["cm_g_direct"], cloud.cloudmatrix.direct_g, rtol=1e-6)
-    for name in ("cm_beam_extra", "cm_scattered", "cm_scattered_flux"):  # packed unchanged
-        np.testing.assert_allclose(shader[name], h.attr(cloud, name, 3), rtol=1e-6, atol=1e-12)
+    assert np.abs(pa.beam_grad).max() > 0  # the beam's own ramp (docs/evaluation.md item 11)
+    # packed unchanged (cm_beam_grad in LIGHT_PACK's RGB: this model's formula reads no cm_light)
+    for name in ("cm_beam_extra", "cm_scattered", "cm_scattered_flux", "cm_beam_grad"):
+        np.testing.assert_allclose(shader[name], h.attr(cloud, name, 3), rtol=1e-6, atol=1e-9)
 
 
 def _core_image(ext, cloud, scene, phase, split=False):
@@ -114,7 +117,7 @@ def test_bake_holds_the_terms(ext, ms_cloud, tmp_path):
         np.testing.assert_array_equal(h.attr(cloud, name, 3), live[name], err_msg=name)
 
 
-MS_TERMS = ("cm_beam_extra", "cm_scattered", "cm_scattered_flux")
+MS_TERMS = ("cm_beam_extra", "cm_scattered", "cm_scattered_flux", "cm_beam_grad")
 
 
 def test_cache_of_format_4_is_reported_and_lit_live(ext, cloud_scene, tmp_path):  # noqa: F811

@@ -179,7 +179,7 @@ def _grid_arrays(x, y, z, radius, tau, light):
             "cm_direct": 0.5 * rgb, "cm_light_dir": np.tile([0.0, 0.0, -1.0], (n, 1)),
             "cm_ambient": 0.1 * rgb, "cm_light_grad": np.zeros((n, 3)),
             "cm_beam_extra": np.zeros((n, 3)), "cm_scattered": np.zeros((n, 3)),
-            "cm_scattered_flux": np.zeros((n, 3))}
+            "cm_scattered_flux": np.zeros((n, 3)), "cm_beam_grad": np.zeros((n, 3))}
 
 
 def test_eevee_draws_faint_billboards_as_the_core(ext, cloud_scene, tmp_path):

@@ -648,3 +648,35 @@ def test_fitted_lobe_is_nearer_the_solves_radiance_than_the_moments(cloud):
         return float((weight * (fit - t) ** 2).sum())
 
     assert residual(piece.lobe) < 0.97 * residual(mom)  # 0.93 here (a grid of 20 |M|)
+
+
+def test_beam_and_its_peak_ramp_with_the_beams_gradient():
+    """The shipped path's billboards: the beam and its forward peak (shade_terms' beam part)
+    ramp with PointAttributes.beam_grad, the rest with light_grad, in one composite; a dense
+    cloud seen toward the sun gets a brighter rim than with the one ramp shipped before
+    (docs/evaluation.md item 11: the dense back-lit silver lining was drawn flat). Catches the
+    second ramp lost (the two images equal) or applied to the wrong part."""
+    mb = shapes.cumulus(600, seed=5)
+    mb = cm.Metaballs(mb.centers, mb.radii, density=mb.density * 4.0, albedo=0.99)
+    c = mb.centers.mean(0)
+    cam = cm.Camera(c + np.array([0.0, -40.0, 0.0]), c, width=96, height=64, ortho_width=1.3
+                    * float(np.ptp(mb.centers[:, 0]) + 4 * mb.radii.max()))
+    back = cm.DirectionalLight((0.0, -0.97, -0.24))  # travelling toward the camera
+    res = cm.first_pass(mb, [back], scale=0.5, **{k: v for k, v in MODEL_FIRST_PASS.items()
+                                                  if k != "sky"})
+    pa = cm.point_attributes(res, mb)
+    shipped = cm.composite(mb, res, cam, phase=MODEL_PHASE)
+    rest, beam = cm.shade_terms(mb, res, -cam.forward, phase=MODEL_PHASE, orthographic=True,
+                                attributes=pa)
+    np.testing.assert_allclose(rest + beam, cm.shade(mb, res, -cam.forward, phase=MODEL_PHASE,
+                                                     orthographic=True, attributes=pa))
+    explicit = cm.composite(mb, res, cam, colours=rest, beam_colours=beam,
+                            gradients=pa.light_grad, beam_gradients=pa.beam_grad)
+    np.testing.assert_allclose(shipped, explicit, rtol=1e-5, atol=1e-7)
+    one = cm.composite(mb, res, cam, phase=MODEL_PHASE, beam_gradients=pa.light_grad)
+    np.testing.assert_allclose(one, cm.composite(mb, res, cam, colours=rest + beam,
+                                                 gradients=pa.light_grad), rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(shipped[..., 3], one[..., 3])  # the ramps move no opacity
+    rim = (shipped[..., 3] > 0.05) & (shipped[..., 3] < 0.6)
+    two_rim, one_rim = (float(i[..., :3][rim].mean()) for i in (shipped, one))
+    assert two_rim > 1.1 * one_rim, (two_rim, one_rim)
