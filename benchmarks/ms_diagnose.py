@@ -4,10 +4,12 @@
 
 Per image: the shipped path's first pass (``presets.PHYSICAL_FIRST_PASS``, the evaluation's scale
 0.5 and pixel size) and pass two split into its three terms (the beam D HG(g), the forward peak
-w peak(cos), the scattered lobe), each composited alone with the same light ramp (the composite
-is linear in the colours once the ramps are fixed), under three ramps: the shipped one (the
-gradient of the shown light), the first pass's light's (before), none (flat). Prints each
-image's block error and bias and each term's share of the image; ``--out`` writes them as JSON.
+w peak(cos), the scattered lobe), each composited alone with its light ramp (the composite is
+linear in the colours once the ramps are fixed), under four ramps: the shipped ones (the beam and
+the peak with the beam's gradient, the lobe with the whole shown light's; docs/evaluation.md item
+11), the shown light's for all (before item 11), the first pass's light's (before that), none
+(flat). Prints each image's block error and bias and each term's share of the image (shipped
+ramps); ``--out`` writes them as JSON.
 First passes are cached in ``--cache`` (pickles; the same tree gives the same light).
 """
 
@@ -29,7 +31,7 @@ from cloudmatrix.first_pass import point_attributes
 from .evaluate import camera, load_truth, metaballs
 from .refs import scene
 
-RAMPS = ("shown", "intensity", "flat")
+RAMPS = ("shipped", "shown", "intensity", "flat")
 TERMS = ("beam", "peak", "lobe")
 
 
@@ -72,9 +74,12 @@ def term_colours(mb, res, to_eye, pa=None, phase=cm.presets.PHYSICAL_PHASE):
 
 
 def ramps(mb, res, pa):
-    return {"shown": pa.light_grad,
-            "intensity": light_gradient.light_gradients(mb.centers, mb.radii, res.intensity),
-            "flat": np.zeros((len(mb), 3))}
+    """{ramp: {term: gradients (N, 3)}}"""
+    one = {"intensity": light_gradient.light_gradients(mb.centers, mb.radii, res.intensity),
+           "shown": pa.light_grad, "flat": np.zeros((len(mb), 3))}
+    out = {"shipped": {"beam": pa.beam_grad, "peak": pa.beam_grad, "lobe": pa.light_grad}}
+    out.update((k, dict.fromkeys(TERMS, g)) for k, g in one.items())
+    return {k: out[k] for k in RAMPS}
 
 
 def diagnose(name, sun, truth, cache_dir, log=print):
@@ -86,7 +91,7 @@ def diagnose(name, sun, truth, cache_dir, log=print):
     out = {}
     ref_mean = scene.luminance_blocks(truth)[scene.cloud_blocks(truth)].mean()
     for ramp, grads in ramps(mb, res, pa).items():
-        imgs = {t: cm.composite(mb, res, cam, colours=c, gradients=grads) / (4 * math.pi)
+        imgs = {t: cm.composite(mb, res, cam, colours=c, gradients=grads[t]) / (4 * math.pi)
                 for t, c in cols.items()}
         total = sum(imgs.values())
         total[..., 3] = imgs["beam"][..., 3] * 4 * math.pi
@@ -96,7 +101,8 @@ def diagnose(name, sun, truth, cache_dir, log=print):
         out[ramp] = dict(err=e["mae_rel"], bias=e["bias_rel"], share=share)
     log(f"{name:>9} {sun:<12} " + "  ".join(
         f"{r}: {v['err']:.3f} ({v['bias']:+.2f})" for r, v in out.items())
-        + "   shares (of truth) " + " ".join(f"{t} {out['shown']['share'][t]:.2f}" for t in TERMS))
+        + "   shares (of truth) " + " ".join(f"{t} {out['shipped']['share'][t]:.2f}"
+                                             for t in TERMS))
     return out
 
 
