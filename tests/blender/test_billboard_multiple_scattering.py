@@ -98,6 +98,15 @@ def test_eevee_renders_the_cores_multiple_scattering(ext, ms_cloud, tmp_path):
     dense = ref[..., 3] > 0.5
     to_ms, to_split = (np.abs(img - r)[dense, :3].mean() for r in (ref, split))
     assert to_ms < 0.3 * to_split, (to_ms, to_split)
+    # the beam's own ramp reaches the material (docs/evaluation.md item 11): EEVEE is nearer the
+    # core's two ramps than the one ramp shipped before (the beam's part ramped with light_grad);
+    # this scene is not back-lit, so the two differ little (measured 0.00091 against 0.00136:
+    # a material without the second ramp would score about the reverse)
+    mb, res = _core_result(ext, cloud, scene)
+    one = ext.cloudmatrix.composite(mb, res, _core_camera(scene), phase=phase,
+                                    beam_gradients=ext.cloudmatrix.point_attributes(res, mb).light_grad)
+    to_one = np.abs(img - one)[dense, :3].mean()
+    assert to_ms < 0.8 * to_one, (to_ms, to_one)
 
 
 def test_bake_holds_the_terms(ext, ms_cloud, tmp_path):
