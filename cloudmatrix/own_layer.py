@@ -56,20 +56,20 @@ _ERF_A = (0.254829592, -0.284496736, 1.421413741, -1.453152027, 1.061405429)
 
 
 def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0, p0, start,
-                       src, offset, amp, inv_wide, inv_width):
-    """Each reader's writers (every j != i with |c_i - c_j|^2 < limit^2 (r_i^2 + r_j^2)) and
-    their terms (:func:`_pair_terms`), all in positions of the cell-sorted arrays, from reader
-    ``s0`` on, written from ``p0``: reader i's pairs are ``start[i]:start[i + 1]``, so they
-    need no sort. The metaballs of one cell share their candidates: those in the cells within
-    limit sqrt(r^2 + r_max^2) of the cell (r its largest radius), gathered once into
-    contiguous scratch, which each of them then scans. Returns the reader it stopped at (N
-    when done; before N where ``src`` is full: that reader again, in longer arrays)."""
+                       src, terms):
+    """Each unordered pair once: reader i's partners j > i with |c_i - c_j|^2 < limit^2 (r_i^2
+    + r_j^2) and the terms of both directions (:func:`_pair_terms`), all in positions of the
+    cell-sorted arrays, from reader ``s0`` on, written from ``p0``: reader i's pairs are
+    ``start[i]:start[i + 1]``, so they need no sort. The metaballs of one cell share their
+    candidates: those after the cell's first in the cells within limit sqrt(r^2 + r_max^2) of
+    the cell (r its largest radius), gathered once into contiguous scratch, which each of them
+    then scans. Returns the reader it stopped at (N when done; before N where ``src`` is full:
+    that reader again, in longer arrays)."""
     n = centers.shape[0]
     p = p0
     lim2 = limit * limit
     r_max = radii.max() if n else 0.0
-    sigma2 = (0.5 * radii) ** 2  # per metaball: the writer's terms (the same arithmetic)
-    width = 1.0 / np.sqrt(2.0 * sigma2)
+    sigma2 = (0.5 * radii) ** 2  # per metaball: the pair's terms (the same arithmetic)
     # d^2 < inner2 w^2: the pair lies inside its taper, u = 0 (less a margin for rounding)
     inner2 = (1.0 - 1e-9) * (2.0 * limit * (1.0 - taper)) ** 2
     cand = np.empty((5, 1024))  # candidates: x, y, z, r^2, sigma^2 (rows); cand_id: positions
@@ -83,7 +83,8 @@ def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0,
                 ijk[end, 2] == ijk[s, 2]):
             end += 1
         m = _cell_candidates(centers, radii, sigma2, ijk[s], dims, cell, first,
-                             lim2 * (radii[s:end].max() ** 2 + r_max * r_max), cand, cand_id)
+                             lim2 * (radii[s:end].max() ** 2 + r_max * r_max), s + 1, cand,
+                             cand_id)
         if m < 0:  # scratch too short
             cand, cand_id = np.empty((5, -2 * m)), np.empty(-2 * m, np.int64)
             continue
@@ -96,23 +97,23 @@ def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0,
                 return i  # i again from its first pair, in longer arrays
             count = _reader_writers(centers[i], radii[i] * radii[i], lim2, i, cand, cand_id, m,
                                     dist2, keep, kept)
-            own = (0.5 * radii[i]) ** 2
-            for t in range(count):  # the kept writers' offsets and terms
+            own = sigma2[i]
+            for t in range(count):  # the kept partners' offsets and terms
                 q = kept[t]
                 j = cand_id[q]
                 src[p + t] = j
-                offset[p + t, 0] = centers[i, 0] - cand[0, q]
-                offset[p + t, 1] = centers[i, 1] - cand[1, q]
-                offset[p + t, 2] = centers[i, 2] - cand[2, q]
+                terms[0, p + t] = centers[i, 0] - cand[0, q]
+                terms[1, p + t] = centers[i, 1] - cand[1, q]
+                terms[2, p + t] = centers[i, 2] - cand[2, q]
                 wide2 = cand[4, q] + own
                 fade = 1.0  # inside the taper (no square root): the same bits, u <= ~1e-16
                 if dist2[q] >= inner2 * wide2:  # at the border
                     reach = limit * 2.0 * np.sqrt(wide2)
                     u = min(max((np.sqrt(dist2[q]) / reach - 1 + taper) / taper, 0.0), 1.0)
                     fade = 1.0 - u * u * (3.0 - 2.0 * u)
-                amp[p + t] = fade * cand[4, q] / wide2
-                inv_wide[p + t] = 0.5 / wide2
-                inv_width[p + t] = width[j]
+                terms[3, p + t] = 0.5 / wide2
+                terms[4, p + t] = fade * cand[4, q] / wide2
+                terms[5, p + t] = fade * own / wide2
             p += count
         s = end
     start[n] = p
@@ -121,14 +122,15 @@ def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0,
 
 def _reader_writers(at, r2, lim2, i, cand, cand_id, m, dist2, keep, kept):
     """Which of the m candidates count for the reader at ``at`` (radius^2 ``r2``, position
-    i): their squared distances into ``dist2``, their indices into ``kept``; returns how
-    many. The distances in a loop of their own (it vectorises), then the indices."""
+    i; only those after it): their squared distances into ``dist2``, their indices into
+    ``kept``; returns how many. The distances in a loop of their own (it vectorises), then the
+    indices."""
     for q in range(m):
         x0 = at[0] - cand[0, q]
         x1 = at[1] - cand[1, q]
         x2 = at[2] - cand[2, q]
         dist2[q] = x0 * x0 + x1 * x1 + x2 * x2
-        keep[q] = (dist2[q] < lim2 * (r2 + cand[3, q])) & (cand_id[q] != i)
+        keep[q] = (dist2[q] < lim2 * (r2 + cand[3, q])) & (cand_id[q] > i)
     count = 0
     for q in range(m):  # written always, kept where it counts: no branch
         kept[count] = q
@@ -136,11 +138,12 @@ def _reader_writers(at, r2, lim2, i, cand, cand_id, m, dist2, keep, kept):
     return count
 
 
-def _cell_candidates(centers, radii, sigma2, at, dims, cell, first, reach2, cand, cand_id):
-    """Into ``cand`` (x, y, z, r^2, sigma^2 by row) and ``cand_id``: every metaball in the
-    cells whose box lies within sqrt(reach2) of the box of cell ``at`` (a disc of columns, each
-    column's rows contiguous in the sorted order). Returns how many, or minus the count needed
-    where the scratch is too short."""
+def _cell_candidates(centers, radii, sigma2, at, dims, cell, first, reach2, after, cand,
+                     cand_id):
+    """Into ``cand`` (x, y, z, r^2, sigma^2 by row) and ``cand_id``: every metaball from
+    position ``after`` on in the cells whose box lies within sqrt(reach2) of the box of cell
+    ``at`` (a disc of columns, each column's rows contiguous in the sorted order). Returns how
+    many, or minus the count needed where the scratch is too short."""
     k = int(math.ceil(math.sqrt(reach2) / cell))
     m = 0
     for gx in range(at[0] - k, at[0] + k + 1):
@@ -152,7 +155,9 @@ def _cell_candidates(centers, radii, sigma2, at, dims, cell, first, reach2, cand
                 continue
             kz = min(int(math.ceil(math.sqrt(left) / cell)), k)
             row = (gx * dims[1] + gy) * dims[2] + at[2]
-            lo, hi = first[row - kz], first[row + kz + 1]
+            lo, hi = max(first[row - kz], after), first[row + kz + 1]
+            if hi <= lo:
+                continue
             if m + hi - lo > cand.shape[1]:
                 return -(m + hi - lo) - _rest(first, dims, at, k)
             for c in range(lo, hi):
@@ -175,17 +180,25 @@ def _rest(first, dims, at, k):
 
 
 def _pair_terms(centers, radii, src, dst):
-    """Per pair (writer j, reader i): c_i - c_j, sigma_j^2 / w^2 times the fade near the
-    pair's reach, 1 / (2 w^2), 1 / (sigma_j sqrt 2), w^2 = sigma_j^2 + sigma_i^2; single
-    precision (halves the memory a relight streams through; 1e-7 relative). The NumPy path's;
-    the compiled finder computes the same in its loop."""
+    """Per pair (reader i = ``dst``, partner j = ``src``), the rows of :attr:`Pairs.terms`
+    (6, m): c_i - c_j, 1 / (2 w^2), sigma_j^2 / w^2 and sigma_i^2 / w^2 (j's write on i, i's
+    on j) times the fade near the pair's reach, w^2 = sigma_j^2 + sigma_i^2; single precision
+    (halves the memory a relight streams through; 1e-7 relative). The NumPy path's; the
+    compiled finder computes the same in its loop."""
     offset = centers[dst] - centers[src]
-    sigma2, wide2 = (0.5 * radii[src]) ** 2, (0.5 * radii[src]) ** 2 + (0.5 * radii[dst]) ** 2
+    sigma2_j, sigma2_i = (0.5 * radii[src]) ** 2, (0.5 * radii[dst]) ** 2
+    wide2 = sigma2_j + sigma2_i
     reach = PAIR_RADII * 2.0 * np.sqrt(wide2)
     u = np.clip((np.sqrt(np.einsum("ij,ij->i", offset, offset)) / reach - 1 + TAPER) / TAPER, 0, 1)
     fade = 1.0 - u * u * (3.0 - 2.0 * u)
-    return (offset.astype(np.float32), (fade * sigma2 / wide2).astype(np.float32),
-            (0.5 / wide2).astype(np.float32), (1.0 / np.sqrt(2.0 * sigma2)).astype(np.float32))
+    return np.vstack([offset.T, 0.5 / wide2, fade * sigma2_j / wide2,
+                      fade * sigma2_i / wide2]).astype(np.float32)
+
+
+def _widths(radii):
+    """1 / (sigma sqrt 2) per metaball, single precision (a pair's erf argument: |a| times the
+    writer's)."""
+    return (1.0 / np.sqrt(2.0 * (0.5 * radii) ** 2)).astype(np.float32)
 
 
 def _pairs_numpy(centers, radii):
@@ -278,11 +291,13 @@ def _counting_sort(keys, cells):
 
 
 def _pairs_compiled(loop, centers, radii):
-    """The compiled finder's pairs (:class:`Pairs`, in cell order); the arrays grow where a
-    cloud has more pairs than guessed and the search goes on from the reader where it stopped."""
+    """The compiled finder's pairs (:class:`Pairs`, in cell order, each unordered pair once);
+    the arrays grow where a cloud has more pairs than guessed and the search goes on from the
+    reader where it stopped."""
     n = len(centers)
     cell, ijk, dims, order, first = _pair_grid(centers, radii)
-    args = (centers[order], radii[order], ijk, dims, cell, first, PAIR_RADII, TAPER)
+    radii = radii[order]
+    args = (centers[order], radii, ijk, dims, cell, first, PAIR_RADII, TAPER)
     start = np.zeros(n + 1, np.int64)
     arrays = _reused_or_new(int(1.1 * _LAST_DENSITY[0] * n) + 64)
     s = 0
@@ -301,18 +316,18 @@ def _pairs_compiled(loop, centers, radii):
         arrays, spare = _pair_arrays(m, arrays, m), arrays
         with _SPARE_LOCK:
             _SPARE[:] = [spare]
-    return Pairs(order, start, *(a[:m] for a in arrays))
+    return Pairs(order, start, _widths(radii), arrays[0][:m], arrays[1][:, :m])
 
 
-#: Pairs a metaball in the last cloud searched (at first 32): the first guess of the next
+#: Pairs a metaball in the last cloud searched (at first 16, each unordered pair once): the first guess of the next
 #: search's arrays. An animated cloud's frames have about the same density, so its searches
 #: do not grow them (growing cost the compact 24k cloud 30-60 ms: a copy and fresh pages).
-_LAST_DENSITY = [32.0]
+_LAST_DENSITY = [16.0]
 
 
 #: One set of pair arrays a dropped cloud left (:func:`_recycle`), for the next search: fresh
 #: memory is dear (the compact 24k cloud's 57 MB of pairs cost a cold frame 20-70 ms of page
-#: faults, the more with numpy's transparent huge pages).
+#: faults, the more with numpy's transparent huge pages; 29 MB since each pair is kept once).
 _SPARE: list = []
 _SPARE_LOCK = threading.Lock()
 
@@ -332,7 +347,7 @@ def _recycle(dropped: list) -> None:
     holds them (a pass of another thread may still be reading them: then they are left to
     the garbage collector)."""
     while dropped:  # popped, so that its views die here unless someone else holds them
-        bases = [a if a.base is None else a.base for a in dropped.pop()[2:]]
+        bases = [a if a.base is None else a.base for a in dropped.pop()[3:]]
         # each base held by this list, the generator's name and getrefcount's argument only
         if all(sys.getrefcount(b) == 3 for b in bases):
             with _SPARE_LOCK:
@@ -340,40 +355,55 @@ def _recycle(dropped: list) -> None:
 
 
 def _pair_arrays(m, old=None, kept=0):
-    """(src int32, offset (m, 3), amp, inv_wide, inv_width float32) for m pairs, the first
+    """(src int32 (m,), terms float32 (6, m)) for m pairs (:class:`Pairs`), the first
     ``kept`` copied from ``old``."""
-    new = (np.empty(m, np.int32), np.empty((m, 3), np.float32), np.empty(m, np.float32),
-           np.empty(m, np.float32), np.empty(m, np.float32))
-    for a, b in zip(new, old or (), strict=False):
-        a[:kept] = b[:kept]
+    new = np.empty(m, np.int32), np.empty((6, m), np.float32)
+    if old is not None:
+        new[0][:kept], new[1][:, :kept] = old[0][:kept], old[1][:, :kept]
     return new
 
 
 class Pairs(NamedTuple):
-    """A cloud's pairs, in positions of the metaballs taken in ``order`` (N,): reader i's are
-    ``start[i]:start[i + 1]`` (N + 1), ``src`` their writers j; per pair c_i - c_j, sigma_j^2
-    / w^2 (times the fade near the pair's reach), 1 / (2 w^2), 1 / (sigma_j sqrt 2), w^2 =
-    sigma_j^2 + sigma_i^2."""
+    """A cloud's pairs, each unordered pair once, in positions of the metaballs taken in
+    ``order`` (N,): reader i's are ``start[i]:start[i + 1]`` (N + 1), ``src`` their partners j
+    (j > i); per metaball 1 / (sigma sqrt 2) (``width``); per pair the rows of ``terms`` (6,
+    m): c_i - c_j, 1 / (2 w^2), sigma_j^2 / w^2 (j's write on i) and sigma_i^2 / w^2 (i's on
+    j), both times the fade near the pair's reach, w^2 = sigma_j^2 + sigma_i^2. By row, so
+    that the pass reads each term contiguously (:func:`_hidden_loop`: pairs as rows of 4 or
+    2 columns cost it 1.8x in shuffles)."""
     order: np.ndarray
     start: np.ndarray
+    width: np.ndarray
     src: np.ndarray
-    offset: np.ndarray
-    amp: np.ndarray
-    inv_wide: np.ndarray
-    inv_width: np.ndarray
+    terms: np.ndarray
+
+    offset = property(lambda self: self.terms[:3].T, doc="c_i - c_j per pair (m, 3)")
+    inv_wide = property(lambda self: self.terms[3], doc="1 / (2 w^2) per pair")
+    amp = property(lambda self: self.terms[4], doc="j's write on i: sigma_j^2 / w^2, faded")
+    amp_back = property(lambda self: self.terms[5], doc="i's on j: sigma_i^2 / w^2, faded")
 
     @property
     def dst(self):
         """Each pair's reader (positions in ``order``)."""
         return np.repeat(np.arange(len(self.order)), np.diff(self.start))
 
+    def directed(self):
+        """(writer, reader, c_reader - c_writer, sigma_writer^2 / w^2 (faded), 1 / (2 w^2),
+        the writer's 1 / (sigma sqrt 2)) per ordered pair, both ways of each pair, in
+        positions."""
+        src, dst = self.src.astype(np.int64), self.dst
+        cat = np.concatenate
+        return (cat([src, dst]), cat([dst, src]), cat([self.offset, -self.offset]),
+                cat([self.amp, self.amp_back]), cat([self.inv_wide, self.inv_wide]),
+                self.width[cat([src, dst])])
+
     def by_index(self):
-        """(writer, reader, offset, amp, inv_wide, inv_width) in the metaballs' own indices,
-        sorted by reader and then writer: the same from either finder."""
-        src, dst = self.order[self.src], self.order[self.dst]
+        """:meth:`directed` in the metaballs' own indices, sorted by reader and then writer:
+        the same from either finder."""
+        src, dst, *terms = self.directed()
+        src, dst = self.order[src], self.order[dst]
         by = np.lexsort((src, dst))
-        return (src[by], dst[by], self.offset[by], self.amp[by], self.inv_wide[by],
-                self.inv_width[by])
+        return (src[by], dst[by], *(t[by] for t in terms))
 
 
 #: The pairs of the last clouds: a relight of the same metaballs only changes the light. Four,
@@ -431,12 +461,14 @@ def _searched_pairs(centers, radii):
         return _pairs_compiled(loop, centers, radii)
     n = len(centers)
     src, dst = _pairs_numpy(centers, radii)
+    once = dst < src  # each unordered pair read by its lower index
+    src, dst = src[once], dst[once]
     by_reader = np.argsort(dst * np.int64(n) + src)  # keys unique: each pair once
     src, dst = src[by_reader], dst[by_reader]
     start = np.zeros(n + 1, np.int64)
     np.cumsum(np.bincount(dst, minlength=n), out=start[1:])
-    return Pairs(np.arange(n), start, src.astype(np.int32),
-                 *_pair_terms(centers, radii, src, dst))
+    return Pairs(np.arange(n), start, _widths(radii), src.astype(np.int32),
+                 _pair_terms(centers, radii, src, dst))
 
 
 # Per pair, j the writer and i the reader, a = (c_i - c_j) . the light's axis (how much nearer
@@ -449,55 +481,121 @@ def _searched_pairs(centers, radii):
 # nearer (a > 0), so exp(-a / h) - erfc(t) / 2; erfc(t) / 2 where it is deeper. Two exps a pair.
 
 
-def _hidden_loop(start, src, offset, amp, inv_wide, inv_width, axis, per_ball, tau0, inv_h,
-                 out, back):
-    """``out[i]`` = the sum of its writers' hidden columns (pairs ``start[i]:start[i + 1]``),
-    ``back[i]`` the same for the sweep the other way with the same soft depth (the reverse's
-    nearer writers are the forward's deeper ones: the same exps). Double precision, as
-    :func:`_hidden_numpy`; no branch in the pair loop, so that it vectorises (a flag for
-    another reverse soft depth there, even loop-invariant, cost 40 %: :func:`_compiled`)."""
+def _tail(t, lateral):
+    """erfc(t) / 2 times the lateral factor: 0.5 poly(k) k exp(-lateral - t^2)."""
     a1, a2, a3, a4, a5 = _ERF_A
+    k = 1.0 / (1.0 + _ERF_P * t)
+    return 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * _exp(
+        max(-lateral - t * t, -EXP_FLOOR))
+
+
+def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0, inv_h, out,
+                 back, scratch):
+    """Adds to ``out[i]`` the sum of i's writers' hidden columns and to ``back[i]`` the same for
+    the sweep the other way with the same soft depth (the reverse's nearer writers are the
+    forward's deeper ones: the same exps), visiting each unordered pair once (pairs
+    ``start[i]:start[i + 1]``, partners j > i): the two directions share a, the lateral
+    distance and the soft order's exp (three exps a pair for both ways of both, four before).
+    Per reader three loops: j's tau0 and width gathered into ``scratch`` (2, widest reader),
+    the terms (it vectorises: no gather, and its only stores, j's two sums, overwrite the
+    scratch it reads), then j's sums added to j. Double precision, as :func:`_hidden_numpy`."""
+    u0, u1, u2 = axis[0, 0], axis[0, 1], axis[0, 2]
+    tau_j, width_j = scratch[0], scratch[1]  # then j's forward and reverse sums
     for i in range(out.shape[0]):
-        b = i if per_ball else 0
-        u0, u1, u2 = axis[b, 0], axis[b, 1], axis[b, 2]
+        lo, hi = start[i], start[i + 1]
+        for p in range(lo, hi):
+            tau_j[p - lo] = tau0[src[p]]
+            width_j[p - lo] = width[src[p]]
+        tau_i, width_i = tau0[i], np.float64(width[i])
+        total = 0.0
+        total_back = 0.0
+        for p in range(lo, hi):  # unsigned indices: bounds LLVM can check, so it vectorises
+            e, q = np.uint64(p), np.uint64(p - lo)
+            x0, x1, x2 = np.float64(x[e]), np.float64(y[e]), np.float64(z[e])
+            a = x0 * u0 + x1 * u1 + x2 * u2  # > 0: j nearer the light than i
+            lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[e])
+            shown = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR))
+            tail = _tail(abs(a) * width_j[q], lateral)  # j's column on i
+            tail_j = _tail(abs(a) * width_i, lateral)  # i's on j
+            weight = tau_j[q] * np.float64(amp[e])
+            weight_j = tau_i * np.float64(amp_back[e])
+            total += weight * (shown - tail if a > 0 else tail)
+            total_back += weight * (shown - tail if a < 0 else tail)
+            tau_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
+            width_j[q] = weight_j * (shown - tail_j if a > 0 else tail_j)
+        out[i] += total
+        back[i] += total_back
+        for p in range(lo, hi):
+            out[src[p]] += tau_j[p - lo]
+            back[src[p]] += width_j[p - lo]
+
+
+def _hidden_loop_per_ball(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0,
+                          inv_h, out, back, scratch):
+    """:func:`_hidden_loop` with an axis per reader (a point light's): the two directions of a
+    pair see it along different axes, so they share nothing but the pair's terms."""
+    for i in range(out.shape[0]):
+        tau_i, width_i = tau0[i], np.float64(width[i])
         total = 0.0
         total_back = 0.0
         for p in range(start[i], start[i + 1]):
-            x0, x1, x2 = np.float64(offset[p, 0]), np.float64(offset[p, 1]), np.float64(offset[p, 2])
-            a = x0 * u0 + x1 * u1 + x2 * u2
-            lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[p])
-            t = abs(a) * np.float64(inv_width[p])
-            k = 1.0 / (1.0 + _ERF_P * t)
-            tail = 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * _exp(
-                max(-lateral - t * t, -EXP_FLOOR))
-            nearer = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR)) - tail
-            weight = tau0[src[p]] * np.float64(amp[p])
-            total += weight * (nearer if a > 0 else tail)
-            total_back += weight * (nearer if a < 0 else tail)
-        out[i] = total
-        back[i] = total_back
+            j = src[p]
+            x0, x1, x2 = np.float64(x[p]), np.float64(y[p]), np.float64(z[p])
+            wide = np.float64(inv_wide[p])
+            sq = x0 * x0 + x1 * x1 + x2 * x2
+            a = x0 * axis[i, 0] + x1 * axis[i, 1] + x2 * axis[i, 2]  # along i's axis
+            lateral = max(sq - a * a, 0.0) * wide
+            shown = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR))
+            tail = _tail(abs(a) * np.float64(width[j]), lateral)
+            a_j = -(x0 * axis[j, 0] + x1 * axis[j, 1] + x2 * axis[j, 2])  # c_j - c_i, j's axis
+            lateral_j = max(sq - a_j * a_j, 0.0) * wide
+            shown_j = _exp(max(-lateral_j - abs(a_j) * inv_h, -EXP_FLOOR))
+            tail_j = _tail(abs(a_j) * width_i, lateral_j)
+            weight = tau0[j] * np.float64(amp[p])
+            weight_j = tau_i * np.float64(amp_back[p])
+            total += weight * (shown - tail if a > 0 else tail)
+            total_back += weight * (shown - tail if a < 0 else tail)
+            out[j] += weight_j * (shown_j - tail_j if a_j > 0 else tail_j)
+            back[j] += weight_j * (shown_j - tail_j if a_j < 0 else tail_j)
+        out[i] += total
+        back[i] += total_back
 
 
-def _hidden_numpy(src, dst, offset, amp, inv_wide, inv_width, axis, tau0, inv_h, inv_h_back,
-                  n):
-    """:func:`_hidden_loop` in NumPy: (forward, reverse or None)."""
-    offset, amp, inv_wide, inv_width = (np.asarray(v, np.float64)
-                                        for v in (offset, amp, inv_wide, inv_width))
-    a = offset @ axis[0] if len(axis) == 1 else np.einsum("ij,ij->i", offset, axis[dst])
-    lateral = np.maximum(np.einsum("ij,ij->i", offset, offset) - a * a, 0.0) * inv_wide
-    t = np.abs(a) * inv_width
-    k = 1.0 / (1.0 + _ERF_P * t)
+def _hidden_numpy(found, axis, tau0, inv_h, inv_h_back, n):
+    """:func:`_hidden_loop` in NumPy: (forward, reverse or None), each pair's two directions
+    from one set of its geometry where the axis is shared."""
+    x = np.asarray(found.offset, np.float64)
+    src, dst = found.src.astype(np.int64), found.dst
+    width = np.asarray(found.width, np.float64)
+    out = np.zeros(n)
+    back = None if inv_h_back is None else np.zeros(n)
+    shared = len(axis) == 1
+    seen = None
+    for sign, reader, writer, amp in ((1.0, dst, src, found.amp), (-1.0, src, dst, found.amp_back)):
+        if shared and seen is not None:  # the other direction: a turned round, the rest the same
+            a, lateral, shown, shown_back = -seen[0], *seen[1:]
+        else:
+            a = sign * (x @ axis[0] if shared else np.einsum("ij,ij->i", x, axis[reader]))
+            lateral = np.maximum(np.einsum("ij,ij->i", x, x) - a * a, 0.0) * found.inv_wide
+            shown, shown_back = (None if inv is None else
+                                 np.exp(np.maximum(-lateral - np.abs(a) * inv, -EXP_FLOOR))
+                                 for inv in (inv_h, inv_h_back))
+            seen = (a, lateral, shown, shown_back)
+        tail = _tail_numpy(np.abs(a) * width[writer], lateral)
+        weight = tau0[writer] * np.asarray(amp, np.float64)
+        out += np.bincount(reader, weight * np.where(a > 0, shown - tail, tail), minlength=n)
+        if back is not None:
+            back += np.bincount(reader, weight * np.where(a < 0, shown_back - tail, tail),
+                                minlength=n)
+    return out, back
+
+
+def _tail_numpy(t, lateral):
+    """:func:`_tail` on arrays."""
     a1, a2, a3, a4, a5 = _ERF_A
-    tail = 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * np.exp(
+    k = 1.0 / (1.0 + _ERF_P * t)
+    return 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * np.exp(
         np.maximum(-lateral - t * t, -EXP_FLOOR))
-    weight = tau0[src] * amp
-
-    def total(inv, nearer_side):
-        nearer = np.exp(np.maximum(-lateral - np.abs(a) * inv, -EXP_FLOOR)) - tail
-        return np.bincount(dst, weight * np.where(nearer_side, nearer, tail), n)
-
-    back = None if inv_h_back is None else total(inv_h_back, a < 0)
-    return total(inv_h, a > 0), back
 
 
 _LOOP: list = []
@@ -508,9 +606,10 @@ def _exp(x):
 
 
 def _compiled():
-    """:func:`_hidden_loop` compiled by numba with fastmath and the sweep's vectorisable exp
-    (once per process), or None where numba cannot be imported. Locked: the fixed sky's
-    worker thread may ask while the caller's thread is compiling it."""
+    """(:func:`_hidden_loop`, :func:`_hidden_loop_per_ball`) compiled by numba with fastmath
+    and the sweep's vectorisable exp (once per process), or None where numba cannot be
+    imported. Locked: the fixed sky's worker thread may ask while the caller's thread is
+    compiling them."""
     with _LOOP_LOCK:
         if not _LOOP:
             _LOOP.append(_compile_hidden_loop())
@@ -524,9 +623,12 @@ def _compile_hidden_loop():
 
     from . import _numba_sweep
 
-    global _exp
+    global _exp, _tail
     _exp = _numba_sweep._exp_in_range
-    return numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")(_hidden_loop)
+    _tail = numba.njit(inline="always", fastmath=True, error_model="numpy")(
+        getattr(_tail, "py_func", _tail))
+    jit = numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+    return jit(_hidden_loop), jit(_hidden_loop_per_ball)
 
 
 def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None, overlap=None):
@@ -565,16 +667,17 @@ def _hidden_in_order(found, axis, tau0, inv_h, inv_back):
     """(forward, reverse: zeros where ``inv_back`` is None) hidden sums in the pairs' order."""
     n = len(tau0)
     out, back = np.zeros(n), np.zeros(n)
-    loop = _compiled()
-    if loop is not None and kernels.active() == "numba":
-        given = (found.start, found.src, found.offset, found.amp, found.inv_wide,
-                 found.inv_width)
-        loop(*given, axis, len(axis) > 1, tau0, inv_h, out, back)
+    loops = _compiled()
+    if loops is not None and kernels.active() == "numba":
+        loop = loops[len(axis) > 1]
+        given = (found.start, found.src, *found.terms, found.width)
+        scratch = np.empty((2, int(np.diff(found.start).max(initial=0))))
+        loop(*given, axis, tau0, inv_h, out, back, scratch)
         if inv_back is not None and inv_back != inv_h:  # its own pass, the axis turned
-            loop(*given, -axis, len(axis) > 1, tau0, inv_back, back, np.zeros(n))
+            back = np.zeros(n)
+            loop(*given, -axis, tau0, inv_back, back, np.zeros(n), scratch)
         return out, back
-    out, got = _hidden_numpy(found.src, found.dst, found.offset, found.amp, found.inv_wide,
-                             found.inv_width, axis, tau0, inv_h, inv_back, n)
+    out, got = _hidden_numpy(found, axis, tau0, inv_h, inv_back, n)
     return out, back if got is None else got
 
 

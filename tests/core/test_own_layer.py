@@ -288,3 +288,62 @@ def test_the_hidden_depth_is_bounded_as_shown():
     assert (np.diff(shown) > 0).all() and shown[0] == 0.0
     assert shown[-1] <= -np.log(1 - q[0]) + 1e-12
     np.testing.assert_array_equal(own_layer.as_shown(x, None), x)
+
+
+def _ordered_hidden(found, axis, tau0, inv_h, inv_back):
+    """The pass as it was before each pair was visited once: every ordered pair (writer j,
+    reader i) on its own, two exps each, summed by reader (positions of ``found``)."""
+    src, dst, offset, amp, inv_wide, inv_width = (np.asarray(v, np.float64) if k > 1 else v
+                                                  for k, v in enumerate(found.directed()))
+    a = np.einsum("ij,ij->i", offset, axis[dst] if len(axis) > 1 else np.broadcast_to(
+        axis[0], offset.shape))
+    lateral = np.maximum(np.einsum("ij,ij->i", offset, offset) - a * a, 0.0) * inv_wide
+    t = np.abs(a) * inv_width
+    k = 1.0 / (1.0 + own_layer._ERF_P * t)
+    a1, a2, a3, a4, a5 = own_layer._ERF_A
+    tail = 0.5 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * np.exp(
+        np.maximum(-lateral - t * t, -own_layer.EXP_FLOOR))
+    weight = tau0[src] * amp
+
+    def total(inv, nearer_side):
+        nearer = np.exp(np.maximum(-lateral - np.abs(a) * inv, -own_layer.EXP_FLOOR)) - tail
+        return np.bincount(dst, weight * np.where(nearer_side, nearer, tail), len(tau0))
+
+    return total(inv_h, a > 0), total(inv_back, a < 0)
+
+
+@pytest.mark.parametrize("kernel", ["numpy", pytest.param("numba", marks=needs_numba)])
+@pytest.mark.parametrize("per_ball", [False, True])
+def test_each_pair_once_equals_the_ordered_pass(kernel, per_ball):
+    """The pass that visits each unordered pair once (its two directions sharing the pair's
+    geometry and the soft order's exp) equals the pass over every ordered pair to 1e-12, both
+    ways, with the back soft depth the same and different, one axis and an axis per metaball
+    (a point light's). Catches a direction taken from the wrong side of the pair (a sign of a,
+    the writer's width or amplitude swapped), a pair dropped or counted twice by the half
+    search, and j's share lost in the scatter."""
+    mb = _cloud(600, seed=8)
+    tau0 = -2 * np.log1p(-mb.extinction)
+    axis = np.array([[0.3, -0.2, -1.0]]) / np.linalg.norm([0.3, -0.2, -1.0])
+    if per_ball:  # toward a point light above the cloud
+        axis = mb.centers - np.array([1.0, 2.0, 6.0])
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+
+    def run():
+        own_layer._PAIRS.clear()
+        found = own_layer.pairs(mb.centers, mb.radii)
+        order = found.order
+        at = axis[order] if per_ball else axis
+        out = []
+        for inv_back in (10.0, 25.0):
+            got = own_layer._hidden_in_order(found, at, tau0[order], 10.0, inv_back)
+            out.append((got, _ordered_hidden(found, at, tau0[order], 10.0, inv_back)))
+        own_layer._PAIRS.clear()
+        return found, out
+
+    found, out = _with_kernel(kernel, run)
+    assert len(found.src) * 2 == len(found.by_index()[0]) > 20 * len(mb)
+    assert (found.src > found.dst).all()
+    for got, want in out:
+        for g, w in zip(got, want, strict=True):
+            assert w.max() > 0.5 and (w < 0).any()  # sums of both signs: a real cancellation
+            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12 * np.abs(w).max())
