@@ -150,7 +150,7 @@ def warm_up() -> float:
     if active() != "numba":
         return 0.0
     from .first_pass import first_pass
-    from .lights import Ambient, DirectionalLight
+    from .lights import Ambient, DirectionalLight, PointLight
     from .metaballs import Metaballs
     from .presets import PHYSICAL_FIRST_PASS
 
@@ -158,8 +158,10 @@ def warm_up() -> float:
     cloud = Metaballs([[0.0, 0.0, 0.0], [0.1, 0.0, 0.5]], [0.5, 0.4])
     sun = DirectionalLight((0.2, 0.1, -1.0))
     first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)  # the sky sweeps without beam
-    # the shipped model's own loops too (the own layer's pair finder and pass: ~6 s to compile)
-    first_pass(cloud, [sun], ambient=Ambient(0.3), **PHYSICAL_FIRST_PASS)
+    # the shipped model's own loops too (the own layer's pair finder and passes: ~6 s to
+    # compile), a point light's pass (an axis per metaball) as well
+    first_pass(cloud, [sun, PointLight((0.0, 0.0, 3.0), 0.5)], ambient=Ambient(0.3),
+               **PHYSICAL_FIRST_PASS)
     from .fill import box_means_warm_up
 
     box_means_warm_up()  # the volume fills' compiled box means

@@ -165,8 +165,8 @@ def test_select_threads_refuses_nonsense():
 @needs_numba
 def test_warm_up_compiles_the_own_layers_loops(monkeypatch):
     """Catches a warm-up that leaves the shipped model's own-layer loops (the pair finder and
-    the pass over the pairs) to the first real cold frame, which then compiled them (~6 s on
-    this box; the warm-up lit only the plain first pass)."""
+    the passes over the pairs, a sun's and a point light's) to the first real cold frame, which
+    then compiled them (~6 s on this box; the warm-up lit only the plain first pass)."""
     from cloudmatrix import own_layer
 
     monkeypatch.setattr(own_layer, "_FINDER", [])
@@ -178,4 +178,4 @@ def test_warm_up_compiles_the_own_layers_loops(monkeypatch):
     finally:
         kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
     assert own_layer._FINDER and own_layer._FINDER[0].signatures
-    assert own_layer._LOOP and own_layer._LOOP[0].signatures
+    assert own_layer._LOOP and all(loop.signatures for loop in own_layer._LOOP[0])
