@@ -24,7 +24,9 @@ things make that depend on the metaball size, and both are corrected here, outsi
   ``tau0 / 2`` deep in itself, so its sample gets ``tau0 / 2 - tau_mean`` more.
 
 The neighbour pairs (all j within PAIR_RADII of j's radius) are found once per cloud and kept
-(:data:`_PAIRS`, like light_gradient's geometry), so a relight pays one pass over the pairs.
+(:data:`_PAIRS`, like light_gradient's geometry), so a relight pays one pass over the pairs;
+each unordered pair is kept once and passed once for both its directions (docs/performance.md:
+the sums in another order than over ordered pairs, within ~1e-15; the terms the same).
 """
 
 from __future__ import annotations
