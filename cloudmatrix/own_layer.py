@@ -526,10 +526,12 @@ def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0
             tau_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
             width_j[q] = weight_j * (shown - tail_j if a > 0 else tail_j)
         out[i] += total
-        back[i] += total_back
         for p in range(lo, hi):
             out[src[p]] += tau_j[p - lo]
-            back[src[p]] += width_j[p - lo]
+        if back is not None:  # None: compiled without the reverse sums (a sun's pass)
+            back[i] += total_back
+            for p in range(lo, hi):
+                back[src[p]] += width_j[p - lo]
 
 
 def _hidden_loop_per_ball(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0,
@@ -558,9 +560,11 @@ def _hidden_loop_per_ball(start, src, x, y, z, inv_wide, amp, amp_back, width, a
             total += weight * (shown - tail if a > 0 else tail)
             total_back += weight * (shown - tail if a < 0 else tail)
             out[j] += weight_j * (shown_j - tail_j if a_j > 0 else tail_j)
-            back[j] += weight_j * (shown_j - tail_j if a_j < 0 else tail_j)
+            if back is not None:
+                back[j] += weight_j * (shown_j - tail_j if a_j < 0 else tail_j)
         out[i] += total
-        back[i] += total_back
+        if back is not None:
+            back[i] += total_back
 
 
 def _hidden_numpy(found, axis, tau0, inv_h, inv_h_back, n):
@@ -674,10 +678,9 @@ def _hidden_in_order(found, axis, tau0, inv_h, inv_back):
         loop = loops[len(axis) > 1]
         given = (found.start, found.src, *found.terms, found.width)
         scratch = np.empty((2, int(np.diff(found.start).max(initial=0))))
-        loop(*given, axis, tau0, inv_h, out, back, scratch)
+        loop(*given, axis, tau0, inv_h, out, back if inv_back == inv_h else None, scratch)
         if inv_back is not None and inv_back != inv_h:  # its own pass, the axis turned
-            back = np.zeros(n)
-            loop(*given, -axis, tau0, inv_back, back, np.zeros(n), scratch)
+            loop(*given, -axis, tau0, inv_back, back, None, scratch)
         return out, back
     out, got = _hidden_numpy(found, axis, tau0, inv_h, inv_back, n)
     return out, back if got is None else got
