@@ -2,6 +2,7 @@
 and the first pass, in one process (no pass/fail).
 
     .venv/bin/python benchmarks/ab_cold_frame.py [--base REV] [--rounds 3] [--threads 1]
+        [--reference]
 
 Loads ``cloudmatrix/first_pass.py`` and ``cloudmatrix/own_layer.py`` as they were at ``REV``
 (``git show``) beside the working tree's and lights the 24k clouds of ``bench_first_pass`` with
@@ -9,7 +10,10 @@ each, a new cloud every run (moved by a hair: nothing cached), in interleaved ro
 machine's load falls on both alike. Prints fastest / median wall and process CPU time, their
 ratios (now / base), whether the float32 intensity and sky are identical, and on two threads
 each thread's own CPU time (the caller's and the fixed sky's worker's: where two cores really
-run at once, the larger of the two is the frame). Speed only as ratios in the same run.
+run at once, the larger of the two is the frame). With ``--reference`` also the paper's loop
+(``bench_first_pass.paper_loop``) once per cloud in the same run, and each tree's ratio to it
+(reference / wall, fastest and median): the issue's target as both trees meet it at one load.
+Speed only as ratios in the same run.
 """
 
 from __future__ import annotations
@@ -77,6 +81,8 @@ def main(argv=None):
     ap.add_argument("--base", default="a29afe2", help="the revision to compare with")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--reference", action="store_true",
+                    help="also time the paper's loop once per cloud (~15-40 s each)")
     args = ap.parse_args(argv)
     kernels.select_threads(args.threads)
     now = importlib.import_module("cloudmatrix.first_pass")
@@ -107,6 +113,15 @@ def main(argv=None):
                         row["cpu"].append(time.process_time() - c0)
                         row["caller"].append(time.thread_time() - h0)
                         row["worker"].append(worker[0] if worker else 0.0)
+            if args.reference:  # between the rounds' halves: the same load as the frames
+                t0 = time.perf_counter()
+                bench.paper_loop(mb)
+                loop_s = time.perf_counter() - t0
+                for label, row in got.items():
+                    wall = row["wall"]
+                    print(f"{cloud:>8} {label:>4}: the paper's loop {loop_s:.1f} s = "
+                          f"{loop_s / min(wall):.1f}x / {loop_s / np.median(wall):.1f}x "
+                          "(fastest / median wall)")
             moved = bench.moved(mb, 10**6)
             a, b = light(base, moved), light(now, moved)
             same = np.array_equal(a.intensity, b.intensity) and np.array_equal(a.ambient, b.ambient)
