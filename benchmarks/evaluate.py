@@ -571,7 +571,7 @@ def _transport_models():
                  exact_mass=True, own_layer=True)
     beam = dict(forward_fraction=0.0, ring_factor=None, sample_depth=1.0, exact_mass=True,
                 own_layer=True)
-    ms = dict(split, multiple_scattering=MultipleScattering())  # presets.PHYSICAL_FIRST_PASS
+    ms = dict(cm.presets.PHYSICAL_FIRST_PASS)  # the shipped first pass (no sky here)
     return [("cloudmatrix split, 128-px set", "fast, scale 0.5 (shipped before issue 14)", 0.5,
              split, cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9))] + [
         ("cloudmatrix multiple scattering", f"fast, scale {s}, 128-px set", s, ms,

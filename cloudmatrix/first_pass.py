@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import os
 import threading
 import time
@@ -94,6 +95,7 @@ class FirstPassResult:
     timings: dict[str, float] = field(default_factory=dict)
     kernel: str = "numpy"                  # what swept: "numba", "numpy" or "reference" (the loop)
     scattering: list | None = None         # per part: multiple_scattering.ScatteredLight or None
+    sky_forward_fraction: float | None = None  # the sky's sweeps' r (None: forward_fraction)
 
 
 def _check_lights(lights) -> list:
@@ -164,6 +166,7 @@ def first_pass(
     method: str = "fast",
     ring_factor: float | None = None,
     forward_fraction: float | None = None,
+    sky_forward_fraction: float | None = None,
     phase_g: float = 0.85,
     cone_deg: float = 15.0,
     direct: bool = False,
@@ -185,7 +188,11 @@ def first_pass(
     pixel_size: world size of a screen pixel at the cloud (default: the median metaball is 10 px
     in radius); scale: the paper's scaling factor, element size = pixel_size / scale.
     forward_fraction: r, the share of scattered light kept in the forward beam (default: the
-    share of a Henyey-Greenstein lobe with ``phase_g`` inside ``cone_deg``).
+    share of a Henyey-Greenstein lobe with ``phase_g`` inside ``cone_deg``). 0 sweeps the beam
+    alone: no ring is read and no second matrix swept for ``direct`` (the light is the beam).
+    sky_forward_fraction: r of the ambient sky's sweeps (default: ``forward_fraction``); its own
+    lets the suns sweep the beam alone while the sky keeps its scattered share
+    (``presets.PHYSICAL_FIRST_PASS``; docs/algorithm.md, "Ambient light").
     ring_factor: ring width as a share of the footprint radius, at least one element (default
     tan(cone_deg): the forward cone's spread over one metaball radius upstream).
     method: "fast" (same result as the loop, swept by the kernel of :mod:`cloudmatrix.kernels`:
@@ -250,11 +257,15 @@ def first_pass(
         raise ValueError(f"ring_factor = {ring_factor}: must be >= 0")
     if forward_fraction is None:
         forward_fraction = hg_forward_fraction(phase_g, cone_deg)
-    if not 0.0 <= forward_fraction <= 1.0:
-        raise ValueError(
-            f"forward_fraction = {forward_fraction}: must be in [0, 1] (a larger share would "
-            "create light: (1 - e) + e * albedo * r must not exceed 1)"
-        )
+    if sky_forward_fraction is None:
+        sky_forward_fraction = forward_fraction
+    for name, value in (("forward_fraction", forward_fraction),
+                        ("sky_forward_fraction", sky_forward_fraction)):
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(
+                f"{name} = {value}: must be in [0, 1] (a larger share would create light: "
+                "(1 - e) + e * albedo * r must not exceed 1)"
+            )
     if pixel_size is None:
         pixel_size = default_pixel_size(metaballs) if len(metaballs) else 1.0
     if not (np.isfinite(pixel_size) and pixel_size > 0):
@@ -266,19 +277,21 @@ def first_pass(
         empty = np.zeros((0, 3), np.float32)
         return FirstPassResult(empty, [], None if ambient is None else empty, (0, 0),
                                pixel_size / scale, method, float(forward_fraction),
-                               {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0}, kernel)
+                               {"setup": 0.0, "sweep": 0.0, "ambient": 0.0, "total": 0.0}, kernel,
+                               sky_forward_fraction=float(sky_forward_fraction))
     median_radius = float(np.median(metaballs.radii))
     fixed_sky = ambient is not None and sky == "transmitted" and sky_axes == "fixed"
     # the sun's axis sky sweeps back along the sun: its own-layer term comes in the sun's pass
     sky_depth = None if ambient is None or fixed_sky else sky_order_softness * median_radius
     optics = _Optics(metaballs, float(forward_fraction), exact_mass, own_layer, sky_depth)
+    sky_optics = optics.with_forward(float(sky_forward_fraction))
     soft_depth = order_softness * median_radius
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
     ranked = sorted(range(len(lights)), key=lambda i: -lights[i].strength)
     timings = {"setup": 0.0, "sweep": 0.0, "ambient": 0.0}
     sky_job = None  # the fixed sky, swept beside the lights where it can be
     if fixed_sky and ambient.strength > 0:
-        sky_job = _FixedSkyJob(metaballs, optics, SKY_COARSENING * pixel_size / scale,
+        sky_job = _FixedSkyJob(metaballs, sky_optics, SKY_COARSENING * pixel_size / scale,
                                ring_factor, kernel, sky_order_softness * median_radius)
     total_lum = np.zeros(n)
     rgb_total = np.zeros((n, 3))
@@ -294,15 +307,16 @@ def first_pass(
         sweeper = _Sweeper(layout, trans, scatter, kernel)
         t1 = time.perf_counter()
         matrix = _uniform(layout)
-        beam = np.ones_like(matrix) if direct or sample_depth != 1.0 else None
+        beam_only = not np.any(scatter)  # nothing scattered forward: the light is the beam
+        beam = np.ones_like(matrix) if (direct and not beam_only) or sample_depth != 1.0 else None
         value = sweeper.run(matrix, direct=beam, final=(True, False))  # the beam's is not kept
         t2 = time.perf_counter()
         # after the sweep: on a cold frame the fixed sky's worker searches the neighbour pairs
         # meanwhile (_FixedSkyJob._sweep), so the sweep does not wait for them
         own, own_beam = optics.sample_factor(layout, _travel(light, metaballs.centers))
         if beam is None:
-            beam_value = None
             value = value * own
+            beam_value = value if beam_only else None
         else:  # take the light sample_depth of the way through each metaball
             value, beam_value, arriving = value
             value = arriving + sample_depth * (value * own - arriving)
@@ -345,8 +359,8 @@ def first_pass(
         if fixed_sky:
             ambient_rgb = _fixed_sky(ambient, n, sky_job)
         else:
-            sky_sweep = _sky_sweeper(metaballs, dominant, optics, pixel_size, scale,
-                                     ring_factor, kernel, sky_soft)
+            sky_sweep = _sky_sweeper(metaballs, dominant, (optics, sky_optics), pixel_size,
+                                     scale, ring_factor, kernel, sky_soft, sky == "transmitted")
             if sky == "transmitted":
                 ambient_rgb = _transmitted_sky(ambient, sky_sweep, n)
             else:
@@ -365,6 +379,7 @@ def first_pass(
         ambient_rgb.astype(np.float32), shape,
         first.layout.element_size if first else pixel_size / scale,
         method, float(forward_fraction), timings, kernel, scattering,
+        float(sky_forward_fraction),
     )
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     return result
@@ -391,6 +406,16 @@ class _Optics:
         self.tau0 = 2.0 * self.half
         self.sky_soft_depth = sky_soft_depth  # a sun's reverse sweep is then needed too
         self._mean, self._back = {}, {}
+
+    def with_forward(self, forward):
+        """These optics with the forward fraction ``forward`` (the sky's own), sharing the caches
+        that do not depend on it (the writes' mean depths, the reverse sweeps' hidden depths);
+        themselves where it is theirs."""
+        if forward == self.forward:
+            return self
+        other = copy.copy(self)
+        other.forward = forward
+        return other
 
     def mean_depth(self, layout, codes=None) -> np.ndarray:
         """The optical depth a metaball's write puts on its footprint: its column mass over the
@@ -480,21 +505,31 @@ class _SkySweep(NamedTuple):
 
 
 def _sky_sweeper(metaballs, dominant, optics, pixel_size, scale, ring_factor, kernel,
-                 soft_depth) -> _SkySweep:
+                 soft_depth, near=True) -> _SkySweep:
     """The sky's axis: the dominant sun's sweep and what it gave, or without a sun a sweep from
-    straight above of its own."""
+    straight above of its own. ``optics``: (the suns', the sky's); where they differ (the sky's
+    own forward fraction) the sky sweeps the sun's layout with its own terms, from the near side
+    too where ``near`` (the "transmitted" rule; the supplement reads only the far side)."""
+    optics, sky_optics = optics
     if dominant is not None:
         sweeper, _matrix, _strength, value = dominant
         axis = sweeper.layout_axis
+        if sky_optics is not optics:
+            layout = sweeper.layout
+            sweeper = _Sweeper(layout, *sky_optics.sweep_terms(layout), kernel)
+            value = None
+            if near:
+                value = sweeper.run(_uniform(layout), final=(False, False))
+                value = value * sky_optics.sample_factor(layout, axis)[0]
     else:
         sky = DirectionalLight(SKY_DIRECTION)
         layout = make_layout(metaballs.centers, metaballs.radii, sky, pixel_size / scale,
                              ring_factor, soft_depth)
-        sweeper = _Sweeper(layout, *optics.sweep_terms(layout), kernel)
+        sweeper = _Sweeper(layout, *sky_optics.sweep_terms(layout), kernel)
         axis = sky.direction
         value = sweeper.run(_uniform(layout), final=(False, False))
-        value = value * optics.sample_factor(layout, axis)[0]
-    far = optics.sample_factor(sweeper.layout, axis, reverse=True, soft_depth=soft_depth)[0]
+        value = value * sky_optics.sample_factor(layout, axis)[0]
+    far = sky_optics.sample_factor(sweeper.layout, axis, reverse=True, soft_depth=soft_depth)[0]
     return _SkySweep(sweeper, soft_depth, value, far)
 
 

@@ -14,6 +14,7 @@ The split model it replaced stays reachable as SPLIT_FIRST_PASS / SPLIT_PHASE (f
 
 from .composite import MultipleScatteringPhase, SplitPhase
 from .multiple_scattering import MultipleScattering
+from .optics import hg_forward_fraction
 
 #: the split model's first pass keywords: the paper's first pass with its grounded defaults
 #: (forward fraction from HG g = 0.85 in a 15-degree cone, ring tan 15 deg), the unscattered beam
@@ -31,13 +32,18 @@ SPLIT_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth
 #: test clouds: docs/evaluation.md, "The detail fix and the split model").
 SPLIT_PHASE = SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)
 
-#: the shipped first pass: the split model's (Eq. 3's sweep and its sky; its unscattered beam D
-#: is this model's single scattering) and each sun's scattered light solved on a 16-cell grid
-#: (8 source iterations; docs/algorithm.md, "Multiple scattering in pass two"). Not the beam alone
-#: (forward_fraction 0, 0.7x the cost): the sky's sweeps share the forward fraction, and without
-#: its scattered share the sky inside a dense cloud fell to 0.45x the brute-force sky
-#: (tests/core/test_sky_directions.py), while the suns' figures were the same.
-PHYSICAL_FIRST_PASS = {**SPLIT_FIRST_PASS, "multiple_scattering": MultipleScattering()}
+#: the shipped first pass: the suns' beam alone (forward_fraction 0: their unscattered beam D is
+#: this model's single scattering, and pass two shows nothing of Eq. 3's scattered term, which
+#: the solve replaces), each sun's scattered light solved on a 16-cell grid (8 source
+#: iterations; docs/algorithm.md, "Multiple scattering in pass two"), and the split model's sky,
+#: whose sweeps keep their forward share (sky_forward_fraction: HG g = 0.85 in a 15-degree cone;
+#: with the beam alone the sky inside a dense cloud fell to 0.45x the brute-force sky,
+#: tests/core/test_sky_directions.py). The images are those of the split model's sweep under the
+#: solve (docs/evaluation.md item 9); the suns' sweep reads no ring and sweeps one matrix, not
+#: two (the cost: docs/evaluation.md item 11).
+PHYSICAL_FIRST_PASS = {**SPLIT_FIRST_PASS, "forward_fraction": 0.0,
+                       "sky_forward_fraction": hg_forward_fraction(0.85, 15.0),
+                       "multiple_scattering": MultipleScattering()}
 
 #: its pass two: the beam with the medium's lobe (g 0.85), delta-M's forward peak (peak_g 0.7,
 #: the one constant chosen on the training clouds; its weight per point matched to the forward

@@ -233,7 +233,8 @@ class FastPlan:
         uniform = bool(len(trans)) and np.ptp(trans) == 0 and np.ptp(scatter) == 0
         self.table_w = w_fp * trans[0] + w_disc * scatter[0] if uniform else None
         bounds = np.cumsum([0] + [len(lv) for lv in levels])
-        rw = np.maximum.reduceat(n_disc[c], bounds[:-1]) if levels else []
+        read = n_fp if not np.any(scatter) else n_disc  # the beam alone reads no ring
+        rw = np.maximum.reduceat(read[c], bounds[:-1]) if levels else []
         ww = np.maximum.reduceat(n_fp[c], bounds[:-1]) if levels else []
         self.batches = [(int(bounds[k]), int(bounds[k + 1]), int(rw[k]), int(ww[k]))
                         for k in range(len(levels))]
@@ -445,14 +446,16 @@ class LoopPlan:
         self.depth = np.ascontiguousarray(layout.distance[self.order], dtype=DTYPE)
         self.soft_depth = float(layout.soft_depth)
         self.n_full = _full_coverage_counts(self.tables[5], self.tables[3])
+        # the beam alone (no S_p) reads no ring: the kernels stop at the footprint
+        self.n_read = self.tables[3] if not np.any(scatter) else self.tables[4]
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None,
               soft_depth: float | None = None, final=(True, True)):
         """:meth:`FastPlan.sweep`; a matrix whose ``final`` is False is left as it came where
         the soft kernels would have to convert it back from their logs (~2 ms per 100 000
         elements)."""
-        off, w_fp, w_disc, n_fp, n_disc, raw_fp = self.tables
-        stencils = (*self.ranked, off, w_fp, w_disc, raw_fp, n_fp, n_disc, self.trans,
+        off, w_fp, w_disc, n_fp, _n_disc, raw_fp = self.tables
+        stencils = (*self.ranked, off, w_fp, w_disc, raw_fp, n_fp, self.n_read, self.trans,
                     self.scatter)
         h = self.soft_depth if soft_depth is None else float(soft_depth)
         if h > 0:
@@ -478,7 +481,7 @@ class LoopPlan:
         for k, m in enumerate(mats):
             state[:, k] = _log_light(m)
         ranked = np.zeros((len(self.order), 3), DTYPE)
-        width = max(int(self.tables[4].max(initial=0)), 1)
+        width = max(int(self.n_read.max(initial=0)), 1)
         scratch = np.zeros((self.loop.SCRATCH_ROWS, width), DTYPE)
         kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
         kernel(state, self.depth, h, *stencils[:8], self.n_full, *stencils[8:],

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import cloudmatrix as cm
-from cloudmatrix import kernels, shapes
+from cloudmatrix import kernels, shapes, sweep
 
 KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
     not kernels.available(), reason="numba cannot be imported here"))]
@@ -376,3 +376,57 @@ def test_layout_projection_without_blas_equals_the_matrix_product():
     for axis in (rng.normal(size=3), np.array([0.0, 0.0, -1.0]), np.array([1.0, -2.0, 0.5])):
         np.testing.assert_allclose(layout._project(centers, axis), centers @ axis,
                                    rtol=1e-12, atol=1e-12 * np.abs(centers).max())
+
+
+@pytest.mark.parametrize("order_softness", [0.25, 0.0])
+def test_beam_only_sweep_reads_no_ring_and_matches_reference(order_softness, kernel):
+    """forward_fraction=0 (the shipped suns' sweep): no S_p, so the kernels read the footprint
+    only (catches a beam-only sweep still gathering its ring, or a second matrix swept for
+    ``direct``), and the result is the loop's; the light is the beam."""
+    mb = CLOUDS["mixed_radii"](4)
+    kw = dict(scale=0.5, forward_fraction=0.0, direct=True, exact_mass=True, own_layer=True,
+              order_softness=order_softness)
+    fast, ref = both(mb, [SUN], kernel, **kw)
+    assert_same(fast.parts[0].direct, ref.parts[0].direct)
+    np.testing.assert_array_equal(fast.parts[0].direct, fast.parts[0].rgb)
+    layout = fast.parts[0].layout
+    _cls, tables = sweep.layout_tables(layout)
+    n_fp, n_disc = tables[3], tables[4]
+    assert (n_disc > n_fp).any()  # the ring exists: the layout still has one
+    trans, scatter = np.full(len(mb), 0.5), np.zeros(len(mb))
+    if kernel == "numba":
+        plan = sweep.LoopPlan(layout, trans, scatter, kernels._loop())
+        np.testing.assert_array_equal(plan.n_read, n_fp)
+    else:
+        plan = sweep.FastPlan(layout, trans, scatter)
+        assert all(rw == ww for _a, _b, rw, ww in plan.batches)
+    lit = sweep.FastPlan(layout, trans, np.full(len(mb), 0.1))  # S_p > 0: the ring is read
+    assert any(rw > ww for _a, _b, rw, ww in lit.batches)
+
+
+@pytest.mark.parametrize("sky_axes", ["fixed", "sun"])
+def test_sky_forward_fraction_is_honoured_apart_from_the_suns(sky_axes, kernel):
+    """The sky's sweeps take ``sky_forward_fraction``, the suns' ``forward_fraction``: the suns'
+    beam alone with the sky's forward share gives the beam-only suns' light and the sky of a
+    first pass whose suns scatter forward (the shipped preset; catches the sky taking the
+    suns' fraction, as it did before the keyword)."""
+    mb = CLOUDS["cumulus"](5)
+    kw = dict(scale=0.5, exact_mass=True, own_layer=True, sky="transmitted", sky_axes=sky_axes,
+              direct=True)
+    sky_r = 0.5
+    both_own = cm.first_pass(mb, [SUN], ambient=SKY, forward_fraction=0.0,
+                             sky_forward_fraction=sky_r, **kw)
+    beam_suns = cm.first_pass(mb, [SUN], ambient=SKY, forward_fraction=0.0, **kw)
+    scattering = cm.first_pass(mb, [SUN], ambient=SKY, forward_fraction=sky_r, **kw)
+    assert both_own.forward_fraction == 0.0 and both_own.sky_forward_fraction == sky_r
+    assert_same(both_own.ambient, scattering.ambient)
+    assert_same(both_own.parts[0].rgb, beam_suns.parts[0].rgb)
+    assert_same(both_own.parts[0].direct, scattering.parts[0].direct)
+    # the sky's share matters: without it the sky is darker inside the cloud
+    assert beam_suns.ambient.sum() < 0.95 * both_own.ambient.sum()
+    assert both_own.parts[0].rgb.sum() < 0.95 * scattering.parts[0].rgb.sum()
+    ref = cm.first_pass(mb, [SUN], ambient=SKY, forward_fraction=0.0, sky_forward_fraction=sky_r,
+                        method="reference", **kw)
+    assert_same(both_own.ambient, ref.ambient)
+    with pytest.raises(ValueError, match="sky_forward_fraction = 1.5"):
+        cm.first_pass(mb, [SUN], ambient=SKY, sky_forward_fraction=1.5)

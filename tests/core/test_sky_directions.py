@@ -86,3 +86,23 @@ def test_the_sun_axis_rule_stays_available(wide_slab):
 def test_unknown_sky_axes_are_refused(wide_slab):
     with pytest.raises(ValueError, match="sky_axes = 'up'"):
         cm.first_pass(wide_slab, [_low_sun()], ambient=cm.Ambient(1.0), sky_axes="up")
+
+
+def test_the_shipped_suns_sweep_the_beam_alone_and_the_sky_keeps_its_share(wide_slab):
+    """The preset's suns sweep Eq. 3 without its scattered term (the solve replaces it in pass
+    two), while the sky keeps the split model's forward share: its sky is the split first pass's
+    to rounding (catches the sky following the suns' fraction: inside the slab it then falls
+    to about half)."""
+    sun = _low_sun()
+    preset = cm.presets.PHYSICAL_FIRST_PASS
+    assert preset["forward_fraction"] == 0.0
+    res = cm.first_pass(wide_slab, [sun], ambient=cm.Ambient(1.0), scale=0.5, **preset)
+    split = cm.first_pass(wide_slab, [sun], ambient=cm.Ambient(1.0), scale=0.5,
+                          **cm.presets.SPLIT_FIRST_PASS)
+    np.testing.assert_allclose(res.ambient, split.ambient, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(res.parts[0].rgb, res.parts[0].direct)  # the light: the beam
+    np.testing.assert_allclose(res.parts[0].direct, split.parts[0].direct, rtol=1e-6, atol=1e-9)
+    c = wide_slab.centers
+    inside = (np.abs(c[:, 0]) < 2) & (np.abs(c[:, 1]) < 2) & (c[:, 2] == 1.0)
+    beam_sky = _sky(wide_slab, sun, sky_forward_fraction=0.0)
+    assert beam_sky[inside].mean() < 0.8 * res.ambient[inside, 0].mean()

@@ -1,0 +1,122 @@
+"""Issue 14's cost target: the shipped first pass against the plain one of the same cloud.
+
+    nice -n 10 .venv/bin/python -m benchmarks.bench_ms_cost [--repeats 15] [--base TREE]
+
+The target: the shipped path (``first_pass(**presets.PHYSICAL_FIRST_PASS)``, its
+multiple-scattering solve included) costs at most 2x the plain first pass (``first_pass``'s
+defaults: Eq. 3's first pass without the solve), both compiled (numba). As docs/evaluation.md
+items 9-10 measured it (``benchmarks.ms_transport --time``): no sky, scale 0.5, the sun
+alternating between two directions a degree apart; "sun turned" keeps the cloud's solve grid,
+"cold" clears it before each call (``multiple_scattering._MEDIA``); the 24 000-metaball cumulus
+of bench_first_pass (default pixel size) and the study's cumulus_b (3000 metaballs, pixel size
+its median radius / 10). Also the preset without its solve and the split model's first pass.
+
+``--base TREE``: the same cases on another checkout's ``cloudmatrix`` (imported under another
+name) in the same process, its rounds interleaved with this tree's, so the load drifts alike for
+both; ratios are to each tree's own plain first pass. Prints JSON: per tree and cloud, ms
+(fastest, median) and x plain (fastest / fastest, median / median), and the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import cloudmatrix as cm
+from cloudmatrix import shapes
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_tree(path: str, name: str = "cloudmatrix_base"):
+    """Another checkout's ``cloudmatrix`` package, imported as ``name``."""
+    init = Path(path) / "cloudmatrix" / "__init__.py"
+    spec = importlib.util.spec_from_file_location(
+        name, init, submodule_search_locations=[str(init.parent)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def study_cloud():
+    from benchmarks import evaluate
+    return evaluate.metaballs("cumulus_b")
+
+
+def cases(pkg, centers, radii, density, pixel_size) -> dict:
+    """The timed calls of one tree on one cloud (rebuilt in that tree's own types)."""
+    ms = importlib.import_module(pkg.__name__ + ".multiple_scattering")
+    mb = pkg.Metaballs(centers, radii, density=density, albedo=0.99)
+    suns = [pkg.DirectionalLight((0.35 + 0.01 * k, 0.25, -1.0)) for k in range(2)]
+    preset = dict(pkg.presets.PHYSICAL_FIRST_PASS)
+    split = {k: v for k, v in pkg.presets.SPLIT_FIRST_PASS.items()}
+    turn = iter(range(10**9))
+
+    def run(kw, cold=False):
+        def go():
+            if cold:
+                ms._MEDIA.clear()
+            return pkg.first_pass(mb, [suns[next(turn) % 2]], scale=0.5, pixel_size=pixel_size,
+                                  **kw)
+        return go
+
+    return {
+        "plain first pass": run({}),
+        "split model's first pass (no solve)": run(split),
+        "shipped without its solve": run({**preset, "multiple_scattering": None}),
+        "shipped, sun turned (grid kept)": run(preset),
+        "shipped, cold (grid splatted)": run(preset, cold=True),
+    }
+
+
+def measure(trees: dict, repeats: int) -> dict:
+    clouds = {"cumulus 24000 (bench_first_pass)": (shapes.cumulus(24_000, seed=1), None)}
+    study = study_cloud()
+    clouds["cumulus_b 3000 (study)"] = (study, float(np.median(study.radii)) / 10.0)
+    calls = {}
+    for tree, pkg in trees.items():
+        pkg.kernels.select("numba")
+        for cloud, (mb, px) in clouds.items():
+            for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px).items():
+                calls[(tree, cloud, case)] = fn
+    for fn in calls.values():
+        fn()  # compile, warm
+    times = {key: [] for key in calls}
+    load = [os.getloadavg()[0]]
+    for _ in range(repeats):  # interleaved: every row meets the same drift of the load
+        for key, fn in calls.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append(1e3 * (time.perf_counter() - t0))
+        load.append(os.getloadavg()[0])
+    out = {"repeats": repeats, "load_1min": [round(min(load), 2), round(max(load), 2)]}
+    for (tree, cloud, case), ts in times.items():
+        plain = times[(tree, cloud, "plain first pass")]
+        out.setdefault(tree, {}).setdefault(cloud, {})[case] = {
+            "ms": [round(min(ts), 2), round(float(np.median(ts)), 2)],
+            "x_plain": [round(min(ts) / min(plain), 2),
+                        round(float(np.median(ts) / np.median(plain)), 2)]}
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--base", help="another checkout to measure beside this one")
+    args = ap.parse_args(argv)
+    trees = {"this tree": cm}
+    if args.base:
+        trees = {"base": load_tree(args.base), **trees}
+    print(json.dumps(measure(trees, args.repeats), indent=1))
+
+
+if __name__ == "__main__":
+    main()
