@@ -62,8 +62,11 @@ def light(mb, method="fast", scale=SCALE, sun=SUN, **kw):
 
 def paper_loop(mb):
     """The reference: the paper's loop with the paper's sky cost (the sun's axis both ways),
-    without the shipped model's multiple-scattering solve (not the paper's)."""
-    return light(mb, "reference", sky_axes="sun", multiple_scattering=None)
+    without the shipped model's multiple-scattering solve (not the paper's), and with Eq. 3's
+    forward share for the sun and the sky (the preset's suns sweep the beam alone: the same
+    reference as before that)."""
+    return light(mb, "reference", sky_axes="sun", multiple_scattering=None,
+                 forward_fraction=None, sky_forward_fraction=None)
 
 
 def cold(mb, **kw):

@@ -80,7 +80,7 @@ CHANGES = {
     "scale": lambda mb: (mb, {"scale": 0.8}),
     "softness": lambda mb: (mb, {"sky_order_softness": 0.1}),
     "ring factor": lambda mb: (mb, {"ring_factor": 0.5}),
-    "forward fraction": lambda mb: (mb, {"forward_fraction": 0.5}),
+    "sky forward fraction": lambda mb: (mb, {"sky_forward_fraction": 0.5}),
     "own layer off": lambda mb: (mb, {"own_layer": False}),
     "exact mass off": lambda mb: (mb, {"exact_mass": False}),
 }
@@ -96,6 +96,15 @@ def test_any_changed_input_recomputes_the_sky(cloud, change):
     assert fp.SKY_CACHE_STATS == {"hits": 0, "misses": 2}
     cold = _cold(mb, **kw)
     np.testing.assert_array_equal(warm.ambient, cold.ambient)
+
+
+def test_the_suns_forward_fraction_is_not_the_skys(cloud):
+    """The sky sweeps with its own forward fraction (the preset's suns sweep the beam alone):
+    the suns' fraction changed, the sky is the cached one, and that of a cold pass."""
+    _light(cloud)
+    warm = _light(cloud, forward_fraction=0.5)
+    assert fp.SKY_CACHE_STATS == {"hits": 1, "misses": 1}
+    np.testing.assert_array_equal(warm.ambient, _cold(cloud, forward_fraction=0.5).ambient)
 
 
 def test_the_cache_keeps_a_few_clouds_only(cloud):
