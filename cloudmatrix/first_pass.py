@@ -139,14 +139,21 @@ class _Sweeper:
         else:
             self.plan = FastPlan(layout, trans, scatter, codes)
 
-    def run(self, matrix, reverse=False, direct=None, soft_depth=None, final=(True, True)):
+    def run(self, matrix, reverse=False, direct=None, soft_depth=None, final=(True, True),
+            arriving=False):
         """One sweep; ``soft_depth`` overrides the layout's soft order (0 = sharp); ``final``:
-        whether the final matrix and beam are needed (:meth:`LoopPlan.sweep`)."""
+        whether the final matrix and beam are needed (:meth:`LoopPlan.sweep`); ``arriving``
+        (where :meth:`arrives`): (I_p, I_p, I_{p-1}) without a second matrix."""
         if self.plan is not None:
-            return self.plan.sweep(matrix, reverse, direct, soft_depth, final)
+            return self.plan.sweep(matrix, reverse, direct, soft_depth, final, arriving)
         order = self.layout.order[::-1] if reverse else self.layout.order
         return reference_sweep(self.layout, matrix, self.trans, self.scatter, order, direct,
                                reverse, soft_depth)
+
+    def arrives(self) -> bool:
+        """Whether a sweep of one matrix also gives the light arriving at each metaball (the
+        fast kernels' soft order)."""
+        return self.plan is not None and self.layout.soft_depth > 0
 
 
 def _falloff(light, metaballs) -> np.ndarray:
@@ -307,16 +314,20 @@ def first_pass(
         sweeper = _Sweeper(layout, trans, scatter, kernel)
         t1 = time.perf_counter()
         matrix = _uniform(layout)
-        beam_only = not np.any(scatter)  # nothing scattered forward: the light is the beam
-        beam = np.ones_like(matrix) if (direct and not beam_only) or sample_depth != 1.0 else None
-        value = sweeper.run(matrix, direct=beam, final=(True, False))  # the beam's is not kept
+        # nothing scattered forward: the light is the beam, one matrix is swept (the light
+        # arriving at each metaball from the same sweep where it gives it)
+        one = not np.any(scatter) and (sample_depth == 1.0 or sweeper.arrives())
+        split = not one and (direct or sample_depth != 1.0)
+        beam = np.ones_like(matrix) if split else None
+        value = sweeper.run(matrix, direct=beam, final=(True, False),  # the beam's is not kept
+                            arriving=one and sample_depth != 1.0)
         t2 = time.perf_counter()
         # after the sweep: on a cold frame the fixed sky's worker searches the neighbour pairs
         # meanwhile (_FixedSkyJob._sweep), so the sweep does not wait for them
         own, own_beam = optics.sample_factor(layout, _travel(light, metaballs.centers))
-        if beam is None:
+        if not isinstance(value, tuple):
             value = value * own
-            beam_value = value if beam_only else None
+            beam_value = value if one else None
         else:  # take the light sample_depth of the way through each metaball
             value, beam_value, arriving = value
             value = arriving + sample_depth * (value * own - arriving)

@@ -260,16 +260,17 @@ class FastPlan:
                 + np.einsum("ij,ij->i", v, self.w_disc[cc, :rw]) * self.scatter[rows])
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None,
-              soft_depth: float | None = None, final=(True, True)):
+              soft_depth: float | None = None, final=(True, True), arriving=False):
         """Run Eq. 3 over all batches, updating ``matrix`` (flat, rows x cols) in place; returns
         I_p in input order. With ``direct`` (a second matrix), also sweeps the
         unscattered beam and returns (I_p, D_p, I_{p-1}). ``soft_depth``: the soft order's
         depth for this sweep (default the layout's; 0 = the sharp order). ``final``: whether
         the caller needs the final ``matrix`` and ``direct`` (:meth:`LoopPlan.sweep`; here
-        they are updated either way)."""
+        they are updated either way). ``arriving`` (soft order, no ``direct``): returns (I_p,
+        I_p, I_{p-1}), the beam alone's light as its own beam."""
         h = self.soft_depth if soft_depth is None else soft_depth
         if h > 0:
-            return self._sweep_soft(matrix, direct, reverse, h)
+            return self._sweep_soft(matrix, direct, reverse, h, arriving)
         if direct is not None:
             return self._sweep_with_beam(matrix, direct, reverse)
         value = np.zeros(len(self.perm), DTYPE)
@@ -311,7 +312,7 @@ class FastPlan:
         out[self.perm, 2] = arriving
         return out[:, 0], out[:, 1], out[:, 2]
 
-    def _sweep_soft(self, matrix, direct, reverse, h):
+    def _sweep_soft(self, matrix, direct, reverse, h, arriving=False):
         """The soft order (see the module docstring) over soft depth ``h``, with or without the
         beam: per matrix the light and its recent log change, and one depth matrix shared by
         both."""
@@ -342,7 +343,9 @@ class FastPlan:
         out[self.perm] = value
         for m, work in zip(mats, light, strict=True):
             m[:] = work[: self.cells]
-        return out[:, 0] if direct is None else (out[:, 0], out[:, 1], out[:, 2])
+        if direct is None:
+            return (out[:, 0], out[:, 0], out[:, 2]) if arriving else out[:, 0]
+        return out[:, 0], out[:, 1], out[:, 2]
 
 
 def sweep_soft_together(plans: list[FastPlan], matrices, reverse, h: float) -> np.ndarray:
@@ -450,7 +453,7 @@ class LoopPlan:
         self.n_read = self.tables[3] if not np.any(scatter) else self.tables[4]
 
     def sweep(self, matrix: np.ndarray, reverse: bool = False, direct: np.ndarray | None = None,
-              soft_depth: float | None = None, final=(True, True)):
+              soft_depth: float | None = None, final=(True, True), arriving=False):
         """:meth:`FastPlan.sweep`; a matrix whose ``final`` is False is left as it came where
         the soft kernels would have to convert it back from their logs (~2 ms per 100 000
         elements)."""
@@ -459,7 +462,7 @@ class LoopPlan:
                     self.scatter)
         h = self.soft_depth if soft_depth is None else float(soft_depth)
         if h > 0:
-            return self._sweep_soft(matrix, direct, reverse, stencils, h, final)
+            return self._sweep_soft(matrix, direct, reverse, stencils, h, final, arriving)
         if direct is None:
             ranked = np.zeros(len(self.order), DTYPE)
             self.loop.sweep(matrix, *stencils, ranked, reverse)
@@ -472,7 +475,7 @@ class LoopPlan:
         out[self.order] = ranked
         return out if direct is None else (out[:, 0], out[:, 1], out[:, 2])
 
-    def _sweep_soft(self, matrix, direct, reverse, stencils, h, final):
+    def _sweep_soft(self, matrix, direct, reverse, stencils, h, final, arriving=False):
         """The soft order (module docstring) in the log domain, light in units of SOFT_EPS:
         per element log(light / eps + 1) (and the beam's) and their recent log changes, side
         by side (:mod:`cloudmatrix._numba_sweep`)."""
@@ -489,13 +492,13 @@ class LoopPlan:
         for k, m in enumerate(mats):
             if final[k]:
                 m[:] = np.expm1(state[:, k]) * SOFT_EPS
-        if direct is None:  # only the light's column back in input order
+        if direct is None and not arriving:  # only the light's column back in input order
             out = np.empty(len(self.order))
             out[self.order] = ranked[:, 0] * SOFT_EPS
             return out
         out = np.empty_like(ranked)
         out[self.order] = ranked * SOFT_EPS
-        return out[:, 0], out[:, 1], out[:, 2]
+        return out[:, 0], out[:, 0 if direct is None else 1], out[:, 2]
 
 
 def _log_light(m):

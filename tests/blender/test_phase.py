@@ -36,7 +36,10 @@ def test_split_is_the_default_and_writes_its_attributes(ext, ball):
     light, direct = h.attr(cloud, "cm_light", 3), h.attr(cloud, "cm_direct", 3)
     assert direct.shape == (n, 3)
     assert direct.max() > 0 and (direct <= light + 1e-6).all() and (direct >= 0).all()
-    assert direct.sum() < light.sum()  # some light has scattered
+    if ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS.get("forward_fraction") == 0.0:
+        np.testing.assert_array_equal(direct, light)  # the suns' sweep: the beam alone
+    else:
+        assert direct.sum() < light.sum()  # some light has scattered
     if ext.blender.lighting.multiple_scattering_model() is not None:
         assert h.attr(cloud, "cm_scattered", 3).sum() > 0  # and the solve's scattered light
     _check_constants(ext, cloud, **_physical(ext, p))
@@ -134,6 +137,8 @@ def test_the_phase_models_light_differs_by_the_detail_fix_only(ext, ball, monkey
     preset = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS
     monkeypatch.setitem(preset, "exact_mass", False)
     monkeypatch.setitem(preset, "own_layer", False)
+    monkeypatch.setitem(preset, "forward_fraction", None)  # Eq. 3's forward share (the preset's
+    # suns sweep the beam alone)
     monkeypatch.delitem(preset, "multiple_scattering", raising=False)  # the solve changes no
     # cm_light, but its light gradient (beam and sky)
     cloud.cloudmatrix.phase_model = "SPLIT"

@@ -1,5 +1,6 @@
 """The first pass: both fast kernels against the paper's loop, and physical properties."""
 
+import importlib
 import os
 
 import numpy as np
@@ -7,6 +8,8 @@ import pytest
 
 import cloudmatrix as cm
 from cloudmatrix import kernels, shapes, sweep
+
+first_pass_module = importlib.import_module("cloudmatrix.first_pass")  # the name is the function's
 
 KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
     not kernels.available(), reason="numba cannot be imported here"))]
@@ -379,7 +382,8 @@ def test_layout_projection_without_blas_equals_the_matrix_product():
 
 
 @pytest.mark.parametrize("order_softness", [0.25, 0.0])
-def test_beam_only_sweep_reads_no_ring_and_matches_reference(order_softness, kernel):
+def test_beam_only_sweep_reads_no_ring_and_matches_reference(order_softness, kernel,
+                                                            monkeypatch):
     """forward_fraction=0 (the shipped suns' sweep): no S_p, so the kernels read the footprint
     only (catches a beam-only sweep still gathering its ring, or a second matrix swept for
     ``direct``), and the result is the loop's; the light is the beam."""
@@ -402,6 +406,19 @@ def test_beam_only_sweep_reads_no_ring_and_matches_reference(order_softness, ker
         assert all(rw == ww for _a, _b, rw, ww in plan.batches)
     lit = sweep.FastPlan(layout, trans, np.full(len(mb), 0.1))  # S_p > 0: the ring is read
     assert any(rw > ww for _a, _b, rw, ww in lit.batches)
+    # the light arriving at each metaball (sample_depth < 1): from the one matrix's sweep where
+    # the kernel gives it (the soft order), else from the beam swept beside it: the loop's
+    halfway, ref = both(mb, [SUN], kernel, **kw, sample_depth=0.5)
+    assert_same(halfway.parts[0].direct, ref.parts[0].direct)
+    np.testing.assert_allclose(halfway.parts[0].direct, halfway.parts[0].rgb, rtol=1e-6)
+    assert (halfway.parts[0].rgb >= fast.parts[0].rgb - 1e-7).all()
+    swept = []  # the sun's sweeps: with a second matrix (the beam) or without
+    run = first_pass_module._Sweeper.run
+    monkeypatch.setattr(first_pass_module._Sweeper, "run", lambda self, matrix, *a, **k: (
+        swept.append(k.get("direct") is not None), run(self, matrix, *a, **k))[1])
+    for depth in (1.0, 0.5):
+        cm.first_pass(mb, [SUN], method="fast", **kw, sample_depth=depth)
+    assert swept == [False, order_softness == 0.0]  # the sharp order's arriving: the beam's
 
 
 @pytest.mark.parametrize("sky_axes", ["fixed", "sun"])
