@@ -11,6 +11,13 @@ alternating between two directions a degree apart; "sun turned" keeps the cloud'
 of bench_first_pass (default pixel size) and the study's cumulus_b (3000 metaballs, pixel size
 its median radius / 10). Also the preset without its solve and the split model's first pass.
 
+``--frames``: instead, bench_first_pass's rows on both of its 24 000-metaball clouds (cumulus and
+compact): the shipped preset with its sun and sky, numba, "sun turned" (the sun 0.1 degree
+further each run, the cloud's caches kept) and "cloud changed" (moved by a hair each run:
+nothing cached, the fixed sky swept beside the sun on a second thread). Its reference, the
+paper's loop, is the same in both trees, so the ratio of two trees' times here is the ratio of
+their bench_first_pass ratios.
+
 ``--base TREE``: the same cases on another checkout's ``cloudmatrix`` (imported under another
 name) in the same process, its rounds interleaved with this tree's, so the load drifts alike for
 both; ratios are to each tree's own plain first pass. Prints JSON: per tree and cloud, ms
@@ -107,15 +114,67 @@ def measure(trees: dict, repeats: int) -> dict:
     return out
 
 
+def frame_cases(pkg, centers, radii, extinction) -> dict:
+    """bench_first_pass's rows of one tree on one cloud."""
+    mb = pkg.Metaballs(centers, radii, extinction=extinction, albedo=0.99)
+    sky = pkg.Ambient(0.3, (0.6, 0.75, 1.0))
+    x, y, z = 0.35, 0.25, -1.0
+    count = iter(range(1, 10**9))
+
+    def turned():
+        a = np.radians(0.1 * next(count))
+        sun = pkg.DirectionalLight((x * np.cos(a) - y * np.sin(a), x * np.sin(a) + y * np.cos(a),
+                                    z), 1.0, (1.0, 0.96, 0.9))
+        return pkg.first_pass(mb, [sun], ambient=sky, scale=0.5,
+                              **pkg.presets.PHYSICAL_FIRST_PASS)
+
+    def changed():
+        moved = pkg.Metaballs(centers + 1e-6 * next(count), radii, extinction=extinction,
+                              albedo=0.99)
+        return pkg.first_pass(moved, [pkg.DirectionalLight((x, y, z), 1.0, (1.0, 0.96, 0.9))],
+                              ambient=sky, scale=0.5, **pkg.presets.PHYSICAL_FIRST_PASS)
+
+    return {"sun turned": turned, "cloud changed": changed}
+
+
+def frames(trees: dict, repeats: int) -> dict:
+    width = 24.0
+    clouds = {"cumulus": shapes.cumulus(24_000, seed=1),
+              "compact": shapes.cumulus(24_000, seed=1, width=0.5 * width)}
+    calls = {}
+    for tree, pkg in trees.items():
+        pkg.kernels.select("numba")
+        for cloud, mb in clouds.items():
+            for case, fn in frame_cases(pkg, mb.centers, mb.radii, mb.extinction).items():
+                calls[(tree, cloud, case)] = fn
+    for fn in calls.values():
+        fn()
+    times = {key: [] for key in calls}
+    load = [os.getloadavg()[0]]
+    for _ in range(repeats):
+        for key, fn in calls.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append(1e3 * (time.perf_counter() - t0))
+        load.append(os.getloadavg()[0])
+    out = {"repeats": repeats, "load_1min": [round(min(load), 2), round(max(load), 2)]}
+    for (tree, cloud, case), ts in times.items():
+        out.setdefault(tree, {}).setdefault(cloud, {})[case] = [
+            round(min(ts), 1), round(float(np.median(ts)), 1)]
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--base", help="another checkout to measure beside this one")
+    ap.add_argument("--frames", action="store_true",
+                    help="bench_first_pass's sun-turned and cloud-changed rows instead")
     args = ap.parse_args(argv)
     trees = {"this tree": cm}
     if args.base:
         trees = {"base": load_tree(args.base), **trees}
-    print(json.dumps(measure(trees, args.repeats), indent=1))
+    print(json.dumps((frames if args.frames else measure)(trees, args.repeats), indent=1))
 
 
 if __name__ == "__main__":
