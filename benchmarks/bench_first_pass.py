@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/bench_first_pass.py [--quick] [--json docs/bench_first_pass.json]
 
-What the add-on runs: ``first_pass(**presets.PHYSICAL_FIRST_PASS)`` (the unscattered beam tracked
-too, the soft order at its default ``order_softness=0.25``, the sky along eight fixed directions)
+What the add-on runs: ``first_pass(**presets.PHYSICAL_FIRST_PASS)`` (the suns' beam alone, the
+soft order at its default ``order_softness=0.25``, the sky along eight fixed directions)
 with one sun and the sky (Ambient), default pixel size (median metaball 10 px in radius) at
 scale 0.5, so footprints are ~5 elements in radius, as in the paper's figures. Two 24 000-metaball
 clouds: ``shapes.cumulus(24000)`` and the same cumulus squeezed to half its size (a compact,

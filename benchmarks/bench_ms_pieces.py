@@ -5,7 +5,8 @@
 The sunset sample's five cumulus (``sample_scenes.sunset.field()``, ~36 000 metaballs by the
 core's fill, its low sun), the shipped first pass (``presets.PHYSICAL_FIRST_PASS``, scale 0.5,
 numba) timed in interleaved rounds (the machine's load drifts alike for every row): the plain
-first pass (defaults), the split model's (the shipped one without its solve), with the solve on one grid per cloud (shipped) and on one
+first pass (defaults), the split model's (the shipped one without its solve until issue 14's item 11),
+the shipped one without its solve (the suns' beam alone), with the solve on one grid per cloud (shipped) and on one
 grid over all (``max_pieces=1``: the model as before, 16 and 96 cells), each with the sun turned
 on an unchanged cloud (the media kept) and cold (every cache of the solve cleared); the solve
 alone (``solve_light``, turned). Prints JSON: ms (fastest, median), the ratio to the plain
@@ -36,8 +37,9 @@ def sunset_sun(turn: float = 0.0) -> cm.DirectionalLight:
 
 
 def cases(mb) -> dict:
-    split = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items()
-             if k != "multiple_scattering"}
+    first = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items()
+             if k != "multiple_scattering"}  # the shipped first pass without its solve
+    split = cm.presets.SPLIT_FIRST_PASS
     shipped = ms.MultipleScattering()
     models = {"one grid per cloud (shipped)": shipped,
               "one grid, 16 cells (before)": dataclasses.replace(shipped, max_pieces=1),
@@ -56,11 +58,12 @@ def cases(mb) -> dict:
             return cm.first_pass(mb, [sun], scale=0.5, **kw, **extra)
         return go
 
-    out = {"plain first pass": run({}), "split model's first pass (no solve)": run(split)}
+    out = {"plain first pass": run({}), "split model's first pass (no solve)": run(split),
+           "the shipped first pass without its solve (the suns' beam alone)": run(first)}
     for name, model in models.items():
-        out[f"{name}: first pass + solve, sun turned"] = run(split, model)
-        out[f"{name}: first pass + solve, cold"] = run(split, model, cold=True)
-        out[f"{name}: solve alone, sun turned"] = run(split, model, solve_only=True)
+        out[f"{name}: first pass + solve, sun turned"] = run(first, model)
+        out[f"{name}: first pass + solve, cold"] = run(first, model, cold=True)
+        out[f"{name}: solve alone, sun turned"] = run(first, model, solve_only=True)
     return out
 
 
