@@ -46,10 +46,13 @@ def test_lit_side_faces_the_sun(ext, ball):
     # 1 / 4 pi: lighting.PHASE_SPHERE), less what lies over its metaballs' middles: half its own
     # and its equal-depth neighbours' columns (the shipped own layer; the Density of the 5 000-
     # metaball default look over this 160-metaball fill, its surface metaballs kept inside the
-    # sphere, smaller and denser: fill.fit_to_surface): 0.43 (0.5-0.6 before the own layer,
-    # read after the whole metaball), the far side much less
+    # sphere, smaller and denser: fill.fit_to_surface): the shipped suns' beam alone (presets:
+    # forward_fraction 0, the solve's scattered light shown beside it) 0.196; with Eq. 3's
+    # forward share kept on the path (the split model) 0.43 (0.5-0.6 before the own layer, read
+    # after the whole metaball); the far side much less
     lum = _lum(cloud) * ext.blender.lighting.PHASE_SPHERE
-    assert 0.35 < lum.max() <= 1.0
+    beam_only = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS.get("forward_fraction") == 0.0
+    assert (0.15 if beam_only else 0.35) < lum.max() <= 1.0
     assert lum.min() < 0.5 * lum.max()
 
 
