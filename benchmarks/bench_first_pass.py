@@ -2,8 +2,8 @@
 
     .venv/bin/python benchmarks/bench_first_pass.py [--quick] [--json docs/bench_first_pass.json]
 
-What the add-on runs: ``first_pass(**presets.PHYSICAL_FIRST_PASS)`` (the unscattered beam tracked
-too, the soft order at its default ``order_softness=0.25``, the sky along eight fixed directions)
+What the add-on runs: ``first_pass(**presets.PHYSICAL_FIRST_PASS)`` (the suns' beam alone, the
+soft order at its default ``order_softness=0.25``, the sky along eight fixed directions)
 with one sun and the sky (Ambient), default pixel size (median metaball 10 px in radius) at
 scale 0.5, so footprints are ~5 elements in radius, as in the paper's figures. Two 24 000-metaball
 clouds: ``shapes.cumulus(24000)`` and the same cumulus squeezed to half its size (a compact,
@@ -62,8 +62,11 @@ def light(mb, method="fast", scale=SCALE, sun=SUN, **kw):
 
 def paper_loop(mb):
     """The reference: the paper's loop with the paper's sky cost (the sun's axis both ways),
-    without the shipped model's multiple-scattering solve (not the paper's)."""
-    return light(mb, "reference", sky_axes="sun", multiple_scattering=None)
+    without the shipped model's multiple-scattering solve (not the paper's), and with Eq. 3's
+    forward share for the sun and the sky (the preset's suns sweep the beam alone: the same
+    reference as before that)."""
+    return light(mb, "reference", sky_axes="sun", multiple_scattering=None,
+                 forward_fraction=None, sky_forward_fraction=None)
 
 
 def cold(mb, **kw):
