@@ -4,8 +4,9 @@ and the first pass, in one process (no pass/fail).
     .venv/bin/python benchmarks/ab_cold_frame.py [--base REV] [--rounds 3] [--threads 1]
         [--reference]
 
-Loads ``cloudmatrix/first_pass.py`` and ``cloudmatrix/own_layer.py`` as they were at ``REV``
-(``git show``) beside the working tree's and lights the 24k clouds of ``bench_first_pass`` with
+Loads ``cloudmatrix/first_pass.py``, ``cloudmatrix/own_layer.py`` and the shipped keywords of
+``cloudmatrix/presets.py`` as they were at ``REV`` (``git show``; the rest of the package is the
+working tree's) beside the working tree's and lights the 24k clouds of ``bench_first_pass`` with
 each, a new cloud every run (moved by a hair: nothing cached), in interleaved rounds, so the
 machine's load falls on both alike. Prints fastest / median wall and process CPU time, their
 ratios (now / base), whether the float32 intensity and sky are identical, and on two threads
@@ -39,9 +40,11 @@ from cloudmatrix import kernels, presets  # noqa: E402
 
 
 def load_base(rev: str, folder: Path):
-    """The first pass of ``rev`` with the own layer of ``rev`` (its own caches and workers)."""
+    """The first pass of ``rev`` with the own layer of ``rev`` (its own caches and workers) and
+    the shipped keywords of ``rev`` (``preset``: a revision before sky_forward_fraction rejects
+    today's)."""
     modules = {}
-    for name in ("own_layer", "first_pass"):
+    for name in ("own_layer", "first_pass", "presets"):
         path = folder / f"{name}.py"
         path.write_text(subprocess.run(["git", "show", f"{rev}:cloudmatrix/{name}.py"], cwd=ROOT,
                                        check=True, capture_output=True, text=True).stdout)
@@ -51,6 +54,7 @@ def load_base(rev: str, folder: Path):
         sys.modules[full] = modules[name]
         spec.loader.exec_module(modules[name])
     modules["first_pass"].hidden_depth = modules["own_layer"].hidden_depth
+    modules["first_pass"].preset = modules["presets"].PHYSICAL_FIRST_PASS
     return modules["first_pass"]
 
 
@@ -69,7 +73,7 @@ def timed_worker(module, seconds):
 
 def light(module, mb):
     return module.first_pass(mb, [bench.SUN], ambient=bench.SKY, scale=bench.SCALE,
-                             **presets.PHYSICAL_FIRST_PASS)
+                             **getattr(module, "preset", presets.PHYSICAL_FIRST_PASS))
 
 
 def ms(values):
