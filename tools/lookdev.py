@@ -76,7 +76,12 @@ def sky_radiance(scene) -> np.ndarray:
 
 
 def constant_world(scene, rgb) -> None:
+    """The scene's world replaced by a constant ``rgb`` sky, at the light-probe resolution of the
+    world it replaces (a new world's default, 1024, cost the demo's frame about a second more in
+    EEVEE than the sample's own 128, and lights nothing: the billboards are emission)."""
     world = bpy.data.worlds.new("Lookdev Sky")
+    if scene.world is not None:
+        world.probe_resolution = scene.world.probe_resolution
     nt = world.node_tree
     bg = nt.nodes.get("Background") or nt.nodes.new("ShaderNodeBackground")
     bg.inputs["Color"].default_value = (*[float(v) for v in rgb], 1.0)
@@ -378,7 +383,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
         "blend": str(blend), "frame": scene.frame_current, "size": list(size),
         "medium": medium, "voxel": voxel, "metaballs": n_metaballs, "albedo": albedo,
         "color": color.tolist(), "g": g,
-        "sky": sky.tolist(), "shadowed_lights": True,
+        "sky": sky.tolist(), "shadowed_lights": True, "world_probe": scene.world.probe_resolution,
         "white_radiance": white, "radiance_cloudmatrix": mean_radiance(cm_rgba),
         "radiance_cycles": mean_radiance(ref), "radiance_by_alpha": radiance_by_alpha(cm_rgba, ref),
         "flip_cloudmatrix": float(fl_cm), f"flip_cycles_{fast_spp}": float(fl_fast),

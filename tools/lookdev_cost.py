@@ -1,0 +1,125 @@
+"""Where CloudMatrix's seconds go in a look-dev frame (after ``tools.lookdev NAME``): EEVEE
+renders of the run's scene as the look-dev renders it and with one thing changed, alternating in
+one process, the fastest of ``--repeat`` each after a warm-up.
+
+    .venv/bin/python -m tools.lookdev_cost NAME [--out out/lookdev] [--repeat 2]
+
+Variants: ``as run`` (the look-dev's constant world at the probe it gave it), ``probe 1024`` /
+``probe 128`` (the world's light probe, which lights nothing here: the billboards are emission),
+``1 sample`` (EEVEE's render samples), ``cloud hidden`` (the frame's fixed cost), ``flat
+emission`` (the billboard material's output replaced by a constant emission with the same
+opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels). Each
+image's NVIDIA FLIP against ``as run`` says what the change does to the picture.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sample_scenes import _common as common
+from tools import lookdev as ld
+from tools import lookdev_terms as terms
+
+bpy = common.bpy
+
+
+def _probe(res):
+    def apply(scene):
+        keep = scene.world.probe_resolution
+        scene.world.probe_resolution = res
+        return lambda: setattr(scene.world, "probe_resolution", keep)
+    return apply
+
+
+def _samples(scene):
+    keep = scene.eevee.taa_render_samples
+    scene.eevee.taa_render_samples = 1
+    return lambda: setattr(scene.eevee, "taa_render_samples", keep)
+
+
+def _hidden(scene):
+    obs = ld.clouds(scene)
+    for ob in obs:
+        ob.hide_render = True
+    return lambda: [setattr(ob, "hide_render", False) for ob in obs]
+
+
+def _flat(scene):
+    """The material's Emission colour unlinked (a constant): the formula is not evaluated."""
+    mat = bpy.data.materials[sys.modules[common.EXT_MODULE].blender.nodes.MATERIAL_NAME]
+    emit = next(nd for nd in mat.node_tree.nodes if nd.type == "EMISSION")
+    link = emit.inputs["Color"].links[0]
+    src = link.from_socket
+    mat.node_tree.links.remove(link)
+    emit.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1.0)
+    return lambda: mat.node_tree.links.new(src, emit.inputs["Color"])
+
+
+def _half(scene):
+    r = scene.render
+    r.resolution_percentage = 50
+    return lambda: setattr(r, "resolution_percentage", 100)
+
+
+VARIANTS = {"as run": lambda scene: (lambda: None), "probe 1024": _probe("1024"),
+            "probe 128": _probe("128"), "1 sample": _samples, "cloud hidden": _hidden,
+            "flat emission": _flat, "half size": _half}
+
+
+def timed(scene, path: Path) -> tuple[float, float, np.ndarray]:
+    c0 = time.process_time()
+    img, wall = ld.render_rgba(scene, path)
+    return wall, time.process_time() - c0, img
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("name")
+    ap.add_argument("--out", type=Path, default=Path("out/lookdev"))
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--only", nargs="+", choices=list(VARIANTS), help="these variants only")
+    args = ap.parse_args(argv)
+    flip = ld.flip_module()
+    common.ensure_addon()
+    folder = (args.out / args.name).resolve()
+    run = json.loads((folder / "lookdev.json").read_text())
+    scene, sky = terms.open_run(folder, args.name, run["frame"])
+    if "world_probe" in run:  # the probe the run gave its world
+        scene.world.probe_resolution = run["world_probe"]
+    tmp = folder / "cost"
+    tmp.mkdir(exist_ok=True)
+    names = args.only or list(VARIANTS)
+    names = ["as run"] + [n for n in names if n != "as run"]
+    ld.render_rgba(scene, tmp / "warm.exr")
+    runs = {n: [] for n in names}
+    images = {}
+    for _ in range(args.repeat):
+        for n in names:
+            undo = VARIANTS[n](scene)
+            wall, cpu, img = timed(scene, tmp / "v.exr")
+            undo()
+            runs[n].append([round(wall, 3), round(cpu, 3), round(os.getloadavg()[0], 2)])
+            images[n] = img
+    base = ld.to_png(scene, images["as run"], sky, tmp / "as_run.png")
+    rows = {}
+    for n in names:
+        row = {"wall_s": min(r[0] for r in runs[n]), "cpu_s": min(r[1] for r in runs[n]),
+               "runs": runs[n]}
+        if images[n].shape == images["as run"].shape and n != "as run":
+            png = ld.to_png(scene, images[n], sky, tmp / f"{n.replace(' ', '_')}.png")
+            row["flip_vs_as_run"] = float(flip.evaluate(base, png, "LDR")[1])
+        rows[n] = row
+        print(f"{n:14s} wall {row['wall_s']:6.2f} s  CPU {row['cpu_s']:6.2f} s  FLIP vs as run "
+              f"{row.get('flip_vs_as_run', 0.0):.4f}  runs {runs[n]}", flush=True)
+    (folder / "cost.json").write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
