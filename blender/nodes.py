@@ -77,7 +77,11 @@ from . import properties
 #:     seven point vectors are read as they are (INSTANCER); the points carry one stored
 #:     attribute, cm_pack_light (were eight RGBA packs and cm_tau: ~1.4 ms of a baked frame's
 #:     3.5 ms evaluation at 23 000 metaballs)
-VERSION = 11
+#: 12: the shading formula evaluated once per billboard in the group (its view direction the
+#:     centre's, as cm.composite), stored as COLOUR_PACK; the material only ramps that colour
+#:     across the billboard and applies the Gaussian's opacity (the formula per fragment was
+#:     about three quarters of the demo's look-dev frame in EEVEE, docs/lookdev.md)
+VERSION = 12
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -112,6 +116,12 @@ OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm
 #: fade in alpha (an instance attribute is read as a colour, alpha included).
 LIGHT_PACK = "cm_pack_light"
 INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v != "cm_light")
+#: the billboard's colour (cloudmatrix.shading's ``colour``, toward the camera from the point),
+#: stored on the points by the group; the material reads it with LIGHT_PACK's tau and
+#: cm_light_grad
+COLOUR_PACK = "cm_pack_colour"
+#: the point vectors the shading formula reads (the rest of INSTANCE_VECTORS are the material's)
+FORMULA_VECTORS = ("cm_light", "cm_direct", "cm_ambient", "cm_beam_extra", "cm_scattered")
 #: The per-cloud constants reach the shader as GEOMETRY attributes of the shape mesh (RGBA, point
 #: domain, stored by the group from its inputs on the octagon's 8 vertices): (r, g, b, a) each
 SHAPE_CONSTANTS = {
@@ -197,7 +207,8 @@ def _build_group(ng, material) -> None:
     align.axis = "Z"
     _link(ng, view_axis, "Vector", align, "Vector")
 
-    points = _off_plane(ng, _near_fade(ng, gin, to_cam, radius), view_axis, radius)
+    coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
+    points = _off_plane(ng, coloured, view_axis, radius)
 
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
@@ -206,6 +217,49 @@ def _build_group(ng, material) -> None:
     _link(ng, align, "Rotation", inst, "Rotation")
     _link(ng, *_shape_scale(ng, size), inst, "Scale")
     _link(ng, inst, "Instances", gout, "Geometry")
+
+
+def _point_colour(ng, geometry, gin, to_cam):
+    """Store COLOUR_PACK on the points: the shading formula (``cloudmatrix.shading``'s steps, the
+    nodes the CPU compositor's NumPy runs) with the direction toward the eye from the point's
+    centre (``to_cam``, the cloud's space, turned to world space as the first pass's vectors
+    are), the point vectors and the group's per-cloud constants."""
+    n = ng.nodes
+    node = functools.partial(_new_node, n)
+    me = node("GeometryNodeSelfObject", -900, -1600)
+    info = node("GeometryNodeObjectInfo", -700, -1600)
+    info.transform_space = "ORIGINAL"
+    _link(ng, me, "Self Object", info, "Object")
+    turned = node("FunctionNodeRotateVector", -500, -1600)
+    _link(ng, to_cam, "Vector", turned, "Vector")
+    _link(ng, info, "Rotation", turned, "Rotation")
+    to_eye = node("ShaderNodeVectorMath", -300, -1600, "NORMALIZE")
+    _link(ng, turned, "Vector", to_eye, 0)
+    attr = {name: _named_attribute(n, name, "FLOAT_VECTOR", -700, -1800 - 150 * i)
+            for i, name in enumerate((*FORMULA_VECTORS, "cm_light_dir", "cm_scattered_flux"))}
+    light_dir = node("ShaderNodeVectorMath", -500, -2900, "NORMALIZE")
+    _link(ng, *attr["cm_light_dir"], light_dir, 0)
+
+    def toward_eye(vector, y):
+        dot = node("ShaderNodeVectorMath", -300, y, "DOT_PRODUCT")
+        _link(ng, *vector, dot, 0)
+        _link(ng, to_eye, "Vector", dot, 1)
+        return dot, "Value"
+
+    flux_mu = node("ShaderNodeVectorMath", -300, -3200, "LENGTH")
+    _link(ng, *attr["cm_scattered_flux"], flux_mu, 0)
+    sources = {name[3:]: attr[name] for name in FORMULA_VECTORS}
+    sources.update({name[3:]: (gin, label) for name, label, _default in CLOUD_CONSTANTS})
+    sources.update(cos=toward_eye((light_dir, "Vector"), -2900),
+                   flux_e=toward_eye(attr["cm_scattered_flux"], -3050),
+                   flux_mu=(flux_mu, "Value"), rayleigh_weight=sources.pop("phase"))
+    colour = _formula_nodes(ng, shading.PHASE_STEPS + shading.FINISH_STEPS, sources, "colour")
+    store = node("GeometryNodeStoreNamedAttribute", 500, -1600)
+    store.data_type, store.domain = "FLOAT_COLOR", "POINT"
+    store.inputs["Name"].default_value = COLOUR_PACK
+    _link(ng, geometry, "Geometry", store, "Geometry")
+    _link(ng, *colour, store, "Value")
+    return store
 
 
 #: how far (in radii, at most) a billboard is moved toward the camera so that no two share a
@@ -416,46 +470,11 @@ def _build_material(mat) -> None:
         return m
 
     uv = attr("cm_uv", "GEOMETRY", -500)
-    packed = {}  # attribute name -> (node, output) that carries it
-    light = attr(LIGHT_PACK, "INSTANCER", 1300)
-    packed["cm_light"], packed["cm_tau"] = (light, "Vector"), (light, "Alpha")
-    for i, name in enumerate(INSTANCE_VECTORS):
-        packed[name] = attr(name, "INSTANCER", 1150 - 150 * i), "Vector"
-    for i, (name, floats) in enumerate(SHAPE_CONSTANTS.items()):
-        const = attr(name, "GEOMETRY", -800 - 150 * i)
-        rgb = n.new("ShaderNodeSeparateXYZ")
-        rgb.location = (-1000, -800 - 150 * i)
-        _link(nt, const, "Vector", rgb, 0)
-        packed.update(zip(floats, ((rgb, "X"), (rgb, "Y"), (rgb, "Z"), (const, "Alpha")),
-                          strict=True))
-    geo = n.new("ShaderNodeNewGeometry")
-    geo.location = (-1200, 550)
-
-    def toward_eye(vector, y):  # vector . the direction toward the eye (Incoming: to the viewer)
-        dot = vmath("DOT_PRODUCT", y, -800)
-        _link(nt, *vector, dot, 0)
-        _link(nt, geo, "Incoming", dot, 1)
-        return dot, "Value"
-
-    # cos between the light's travel direction and the direction toward the eye: cos =
-    # light_travel . to_eye, as cm.shade; flux_e: the scattered light's mean direction (flux
-    # over fluence) toward the eye, likewise (not normalised: its length flux_mu counts)
-    nrm = vmath("NORMALIZE", 250, -1000)
-    _link(nt, *packed["cm_light_dir"], nrm, 0)
-    cos = toward_eye((nrm, "Vector"), 300)
-    flux_e = toward_eye(packed["cm_scattered_flux"], 150)
-    flux_mu = vmath("LENGTH", 0, -800)  # the mean direction's length (the lobe's sharpness)
-    _link(nt, *packed["cm_scattered_flux"], flux_mu, 0)
-
-    # The shading formula, one node per step of cloudmatrix.shading (the CPU compositor runs the
-    # same steps): one light (the dominant direction, all light summed), then ambient and albedo.
-    sources = {"cos": cos, "flux_e": flux_e, "flux_mu": (flux_mu, "Value"),
-               "rayleigh_weight": packed["cm_phase"]}
-    sources.update({name[3:]: packed[name] for name in (
-        "cm_light", "cm_direct", "cm_ambient", "cm_beam_extra", "cm_scattered", "cm_g_direct",
-        "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g", "cm_albedo", "cm_split", "cm_multiple")})
-    tau, grad = packed["cm_tau"], packed["cm_light_grad"]
-    color = _formula_nodes(nt, shading.PHASE_STEPS + shading.FINISH_STEPS, sources, "colour")
+    # the colour the group computed per billboard (the shading formula, _point_colour), the
+    # near-faded optical depth (LIGHT_PACK's alpha) and the light's gradient across it
+    color = attr(COLOUR_PACK, "INSTANCER", 1300), "Vector"
+    tau = attr(LIGHT_PACK, "INSTANCER", 1150), "Alpha"
+    grad = attr("cm_light_grad", "INSTANCER", 1000), "Vector"
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
     # shape's size, the instance's scale in its plane over its scale along its normal (the quad's

@@ -94,7 +94,7 @@ def test_nodes_are_get_or_create_and_upgraded_in_place(ext, fresh_scene):
         if n.bl_idname == "ShaderNodeAttribute"
     }
     assert ("cm_pack_light", "INSTANCER") in attrs and ("cm_uv", "GEOMETRY") in attrs
-    assert ("cm_cloud_phase", "GEOMETRY") in attrs and ("cm_direct", "INSTANCER") in attrs
+    assert ("cm_pack_colour", "INSTANCER") in attrs and ("cm_light_grad", "INSTANCER") in attrs
 
 
 def test_two_clouds_share_one_group(ext, fresh_scene):

@@ -224,24 +224,25 @@ def _attribute_names(mat):
     }
 
 
-#: what the version-11 shader reads that version 10 did not (seven vectors and the constants)
-NEW_ATTRS = {"cm_direct", "cm_scattered_flux", "cm_cloud_phase", "cm_cloud_lobes"}
+#: what the version-12 shader reads that version 11 did not (the colour the group computes)
+NEW_ATTRS = {"cm_pack_colour"}
 
 
 def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     """EEVEE gives a material at most 8 instancer (uniform) attributes (GPU_MAX_UNIFORM_ATTR);
-    beyond that it renders wrong. The shader reads seven point vectors and the light pack per
-    instance, the per-cloud constants from the shape mesh (GEOMETRY)."""
+    beyond that it renders wrong. The shader reads per instance the colour the group computed
+    (the shading formula runs once per billboard, in the group), the light pack's tau and the
+    light's gradient; of the shape mesh (GEOMETRY) only its quad coordinates."""
     nodes = ext.blender.nodes
     mat = nodes.ensure_material()
     reads = {(n.attribute_name, n.attribute_type) for n in mat.node_tree.nodes
              if n.bl_idname == "ShaderNodeAttribute"}
     inst = {name for name, kind in reads if kind == "INSTANCER"}
     assert len(inst) <= 8, inst
-    assert inst == {nodes.LIGHT_PACK, *nodes.INSTANCE_VECTORS}, inst
-    assert {name for name, kind in reads if kind == "GEOMETRY"} == {"cm_uv", *nodes.SHAPE_CONSTANTS}
+    assert inst == {nodes.COLOUR_PACK, nodes.LIGHT_PACK, "cm_light_grad"}, inst
+    assert {name for name, kind in reads if kind == "GEOMETRY"} == {"cm_uv"}
     assert set(nodes.INSTANCE_VECTORS) | {"cm_light"} == set(nodes.POINT_VECTORS)
-    # every constant reaches the shader, once
+    # every constant reaches the group's formula (its inputs), once
     constants = [f for floats in nodes.SHAPE_CONSTANTS.values() for f in floats]
     assert sorted(constants) == sorted(name for name, _label, _default in nodes.CLOUD_CONSTANTS)
 

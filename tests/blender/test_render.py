@@ -69,6 +69,10 @@ def _expected_image(cloud, scene):
         "cm_light", "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
         "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
     colour = shading.finish(shading.phase_lit(values), shader["cm_ambient"], albedo)
+    # the group's per-billboard colour (nodes version 12: the formula toward the eye from the
+    # point's centre, evaluated in the group) is these steps on these inputs
+    stored = h.instance_attr(cloud, sys.modules[EXT_MODULE + ".blender.nodes"].COLOUR_PACK, 4)
+    np.testing.assert_allclose(stored[:, :3], colour, rtol=2e-4, atol=1e-6)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     # the light across each billboard from the gradient the add-on wrote (cm_light_grad)
     grads = h.attr(cloud, "cm_light_grad", 3)
