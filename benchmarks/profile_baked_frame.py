@@ -45,6 +45,9 @@ def variants(nodes):
         # shape sizes then read no tau: every shape the empty one)
         "no light pack": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
         "no off-plane": ({"_off_plane": lambda ng, points, axis, radius: points}, None),
+        # nodes 12's shading formula per point (cm_pack_colour; the material then reads zeros)
+        "no per-point colour": ({"_point_colour": lambda ng, geometry, gin, to_cam: geometry},
+                                None),
         "no shape sizes (all 1)": ({}, "unsized"),
         "no instancing": ({}, "points out"),
     }

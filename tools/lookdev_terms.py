@@ -179,6 +179,7 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("out/lookdev"))
     ap.add_argument("--spp", type=int, default=32, help="each Cycles term render")
     ap.add_argument("--no-variants", action="store_true", help="skip the relit variants")
+    ap.add_argument("--no-cycles", action="store_true", help="skip Cycles' term renders")
     args = ap.parse_args(argv)
     common.ensure_addon()
     folder = (args.out / args.name).resolve()
@@ -201,9 +202,10 @@ def main(argv=None):
     if not args.no_variants:
         rows.update(relit_variants(scene, cam, mask))
         report(rows, folder)
-    rows.update({f"Cycles: {k}": mean_over(v, mask)
-                 for k, v in cycles_images(scene, folder, args.spp).items()})
-    report(rows, folder)
+    if not args.no_cycles:
+        rows.update({f"Cycles: {k}": mean_over(v, mask)
+                     for k, v in cycles_images(scene, folder, args.spp).items()})
+        report(rows, folder)
 
 
 def report(rows: dict, folder: Path) -> None:
