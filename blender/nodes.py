@@ -32,12 +32,13 @@ Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 - ``cm_diffuse_gain`` float: gain on the already-scattered light (split model)
 - ``cm_peak_g``   float: the lobe of the light delta-M keeps in the beam (multiple scattering)
 
-The shader reads them as ``GEOMETRY`` attributes of the one shape mesh every point instances: the
-group stores them there from its inputs (``SHAPE_CONSTANTS``, two RGBA attributes on the octagon's
-8 vertices), so nothing per cloud is stored on the points. Per point the shader reads eight
-``INSTANCER`` attributes (EEVEE's limit; see ``INSTANCE_VECTORS``): seven of the point vectors as
-they are, and ``cm_pack_light`` (``LIGHT_PACK``: ``cm_light`` and the near-faded ``cm_tau``), the
-one attribute the group stores on the points.
+Since version 12 the group evaluates the shading formula once per point from these and the point
+vectors (``_point_colour``, toward the eye from the point's centre) and stores the colour as
+``cm_pack_colour`` (``COLOUR_PACK``); the shader reads three ``INSTANCER`` attributes (EEVEE allows
+eight): that colour, ``cm_pack_light`` (``LIGHT_PACK``: ``cm_light`` and the near-faded ``cm_tau``)
+and ``cm_light_grad``. The group still stores the constants on the one shape mesh every point
+instances (``SHAPE_CONSTANTS``, two RGBA attributes on the octagon's 8 vertices; the tests read
+them as the shader's inputs), and the instances carry every point vector.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -120,8 +121,8 @@ INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v != "cm_light")
 #: stored on the points by the group; the material reads it with LIGHT_PACK's tau and
 #: cm_light_grad
 COLOUR_PACK = "cm_pack_colour"
-#: the point vectors the shading formula reads (the rest of INSTANCE_VECTORS are the material's)
-FORMULA_VECTORS = ("cm_light", "cm_direct", "cm_ambient", "cm_beam_extra", "cm_scattered")
+#: the point vectors the shading formula reads (cloudmatrix.shading's vector inputs)
+FORMULA_VECTORS = tuple(f"cm_{name}" for name in shading.VECTOR_INPUTS)
 #: The per-cloud constants reach the shader as GEOMETRY attributes of the shape mesh (RGBA, point
 #: domain, stored by the group from its inputs on the octagon's 8 vertices): (r, g, b, a) each
 SHAPE_CONSTANTS = {
