@@ -45,6 +45,13 @@ def variants(nodes):
         # shape sizes then read no tau: every shape the empty one)
         "no light pack": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
         "no off-plane": ({"_off_plane": lambda ng, points, axis, radius: points}, None),
+        # nodes 12's shading formula per point (cm_pack_colour; the material then reads zeros)
+        "no per-point colour": ({"_point_colour": lambda ng, geometry, gin, to_cam: geometry},
+                                None),
+        # nodes 13 stores colour and beam colour from one Capture Attribute: the two stores fed
+        # from the formula's nodes instead, and only the colour's store (nodes 12 of branch s4)
+        "colour stores, no capture": ({}, "uncaptured"),
+        "no beam colour store": ({}, "no beam"),
         "no shape sizes (all 1)": ({}, "unsized"),
         "no instancing": ({}, "points out"),
     }
@@ -64,10 +71,29 @@ def build_variant(nodes, name, patches, post, material):
     if post == "unsized":  # the instance's scale one number, the quad's side
         size = inst.inputs["Scale"].links[0].from_node.inputs["Z"].links[0].from_socket
         ng.links.new(size, inst.inputs["Scale"])
+    elif post in ("uncaptured", "no beam"):
+        _uncapture(ng, nodes, post == "no beam")
     elif post == "points out":  # the stored points are the output
         out = next(m for m in ng.nodes if m.bl_idname == "NodeGroupOutput")
         ng.links.new(inst.inputs["Points"].links[0].from_socket, out.inputs[0])
     return ng
+
+
+def _uncapture(ng, nodes, drop_beam: bool) -> None:
+    """Feed _point_colour's stores from the formula's nodes (no Capture Attribute); with
+    ``drop_beam`` leave BEAM_PACK's store out."""
+    cap = next(m for m in ng.nodes if m.bl_idname == "GeometryNodeCaptureAttribute")
+    stores = {m.inputs["Name"].default_value: m for m in ng.nodes
+              if m.bl_idname == "GeometryNodeStoreNamedAttribute"}
+    colour, beam = stores[nodes.COLOUR_PACK], stores[nodes.BEAM_PACK]
+    ng.links.new(cap.inputs["Geometry"].links[0].from_socket, colour.inputs["Geometry"])
+    for name in (nodes.COLOUR_PACK, nodes.BEAM_PACK):
+        ng.links.new(cap.inputs[name].links[0].from_socket, stores[name].inputs["Value"])
+    if drop_beam:
+        for link in list(beam.outputs["Geometry"].links):
+            ng.links.new(colour.outputs["Geometry"], link.to_socket)
+        ng.nodes.remove(beam)
+    ng.nodes.remove(cap)
 
 
 def bake_demo(budget: int, tmp: Path) -> None:

@@ -34,13 +34,18 @@ Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 - ``cm_diffuse_gain`` float: gain on the already-scattered light (split model)
 - ``cm_peak_g``   float: the lobe of the light delta-M keeps in the beam (multiple scattering)
 
-The shader reads them as ``GEOMETRY`` attributes of the one shape mesh every point instances: the
-group stores them there from its inputs (``SHAPE_CONSTANTS``, two RGBA attributes on the octagon's
-8 vertices), so nothing per cloud is stored on the points. Per point the shader reads eight
-``INSTANCER`` attributes (EEVEE's limit; see ``INSTANCE_VECTORS``): seven of the point vectors as
-they are, and ``cm_pack_light`` (``LIGHT_PACK``: ``cm_light``, or with multiple scattering, whose
-formula does not read it, ``cm_beam_grad``, and the near-faded ``cm_tau``), the one attribute the
-group stores on the points.
+The group evaluates the shading formula once per point from these and the point vectors
+(``_point_colour``, toward the eye from the point's centre, as cm.composite) and stores its two
+outputs (``cloudmatrix.shading``): ``colour`` as ``cm_pack_colour`` (``COLOUR_PACK``) and
+``beam_colour``, the multiple-scattering model's beam and forward peak (zero in the other models),
+as ``cm_pack_beam_colour`` (``BEAM_PACK``). The shader reads four ``INSTANCER`` attributes (EEVEE
+allows eight): the two colours, ``cm_pack_light`` (``LIGHT_PACK``: in RGB ``cm_light``, or with
+multiple scattering ``cm_beam_grad``, and the near-faded ``cm_tau`` in alpha) and
+``cm_light_grad``; it ramps the colour with ``cm_light_grad`` and the beam colour with
+``cm_beam_grad`` across the billboard (each clamped, then summed, as cm.composite) and applies the
+Gaussian's opacity. The group still stores the constants on the one shape mesh every point
+instances (``SHAPE_CONSTANTS``, two RGBA attributes on the octagon's 8 vertices; the tests read
+them as the shader's inputs), and the instances carry every point vector.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -82,8 +87,15 @@ from . import properties
 #:     3.5 ms evaluation at 23 000 metaballs)
 #: 12: two light ramps with multiple scattering: the beam and its forward peak with cm_beam_grad
 #:     (LIGHT_PACK's RGB in place of cm_light, which that model's formula does not read), the
-#:     rest with cm_light_grad (docs/evaluation.md item 11)
-VERSION = 12
+#:     rest with cm_light_grad (docs/evaluation.md item 11) [branch s5]
+#: 12: the shading formula evaluated once per billboard in the group (its view direction the
+#:     centre's, as cm.composite), stored as COLOUR_PACK; the material only ramps that colour
+#:     across the billboard and applies the Gaussian's opacity (the formula per fragment was
+#:     about three quarters of the demo's look-dev frame in EEVEE, docs/lookdev.md) [branch s4]
+#: 13: the two 12s merged: the group's formula yields colour and beam_colour (one Capture
+#:     Attribute evaluates both), stored as COLOUR_PACK and BEAM_PACK; the material ramps the
+#:     colour with cm_light_grad and the beam colour with cm_beam_grad (LIGHT_PACK's RGB)
+VERSION = 13
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -112,15 +124,26 @@ OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm
                          "cm_diffuse_gain")
 
 #: EEVEE allows a material at most 8 instancer attributes (GPU_MAX_UNIFORM_ATTR in Blender's gpu
-#: module; more are silently dropped, reading 0). The shader reads seven of the point vectors as
-#: they are (a FLOAT_VECTOR instance attribute arrives as RGB, alpha 1, in EEVEE and Cycles) and
-#: LIGHT_PACK, which the group stores on the points: in RGB cm_light, or cm_beam_grad where the
-#: cloud's model is multiple scattering (cm_multiple 1: its formula reads no cm_light, the other
-#: models no beam ramp), and cm_tau after the near fade in alpha (an instance attribute is read
-#: as a colour, alpha included).
+#: module; more are silently dropped, reading 0). The shader reads four: COLOUR_PACK, BEAM_PACK,
+#: cm_light_grad as it is (a FLOAT_VECTOR instance attribute arrives as RGB, alpha 1, in EEVEE
+#: and Cycles) and LIGHT_PACK, which the group stores on the points: in RGB cm_light, or
+#: cm_beam_grad where the cloud's model is multiple scattering (cm_multiple > 0.5: the others
+#: have no beam colour to ramp), and cm_tau after the near fade in alpha (an instance attribute
+#: is read as a colour, alpha included).
 LIGHT_PACK = "cm_pack_light"
+#: the point vectors LIGHT_PACK's RGB carries; INSTANCE_VECTORS: the others, which the instances
+#: carry as they are (the tests read them there as the group's inputs)
 PACKED_VECTORS = ("cm_light", "cm_beam_grad")
 INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v not in PACKED_VECTORS)
+#: the billboard's colour (cloudmatrix.shading's ``colour``, toward the camera from the point),
+#: stored on the points by the group; the material ramps it with cm_light_grad
+COLOUR_PACK = "cm_pack_colour"
+#: the billboard's beam colour (cloudmatrix.shading's ``beam_colour``: multiple scattering's beam
+#: and forward peak, zero in the other models), stored likewise; the material ramps it with
+#: cm_beam_grad (LIGHT_PACK's RGB)
+BEAM_PACK = "cm_pack_beam_colour"
+#: the point vectors the shading formula reads (cloudmatrix.shading's vector inputs)
+FORMULA_VECTORS = tuple(f"cm_{name}" for name in shading.VECTOR_INPUTS)
 #: The per-cloud constants reach the shader as GEOMETRY attributes of the shape mesh (RGBA, point
 #: domain, stored by the group from its inputs on the octagon's 8 vertices): (r, g, b, a) each
 SHAPE_CONSTANTS = {
@@ -206,7 +229,8 @@ def _build_group(ng, material) -> None:
     align.axis = "Z"
     _link(ng, view_axis, "Vector", align, "Vector")
 
-    points = _off_plane(ng, _near_fade(ng, gin, to_cam, radius), view_axis, radius)
+    coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
+    points = _off_plane(ng, coloured, view_axis, radius)
 
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
@@ -215,6 +239,63 @@ def _build_group(ng, material) -> None:
     _link(ng, align, "Rotation", inst, "Rotation")
     _link(ng, *_shape_scale(ng, size), inst, "Scale")
     _link(ng, inst, "Instances", gout, "Geometry")
+
+
+def _point_colour(ng, geometry, gin, to_cam):
+    """Store COLOUR_PACK and BEAM_PACK on the points: the shading formula's ``colour`` and
+    ``beam_colour`` (``cloudmatrix.shading``'s steps, the nodes the CPU compositor's NumPy runs)
+    with the direction toward the eye from the point's centre (``to_cam``, the cloud's space,
+    turned to world space as the first pass's vectors are), the point vectors and the group's
+    per-cloud constants."""
+    n = ng.nodes
+    node = functools.partial(_new_node, n)
+    me = node("GeometryNodeSelfObject", -900, -1600)
+    info = node("GeometryNodeObjectInfo", -700, -1600)
+    info.transform_space = "ORIGINAL"
+    _link(ng, me, "Self Object", info, "Object")
+    turned = node("FunctionNodeRotateVector", -500, -1600)
+    _link(ng, to_cam, "Vector", turned, "Vector")
+    _link(ng, info, "Rotation", turned, "Rotation")
+    to_eye = node("ShaderNodeVectorMath", -300, -1600, "NORMALIZE")
+    _link(ng, turned, "Vector", to_eye, 0)
+    attr = {name: _named_attribute(n, name, "FLOAT_VECTOR", -700, -1800 - 150 * i)
+            for i, name in enumerate((*FORMULA_VECTORS, "cm_light_dir", "cm_scattered_flux"))}
+    light_dir = node("ShaderNodeVectorMath", -500, -2900, "NORMALIZE")
+    _link(ng, *attr["cm_light_dir"], light_dir, 0)
+
+    def toward_eye(vector, y):
+        dot = node("ShaderNodeVectorMath", -300, y, "DOT_PRODUCT")
+        _link(ng, *vector, dot, 0)
+        _link(ng, to_eye, "Vector", dot, 1)
+        return dot, "Value"
+
+    flux_mu = node("ShaderNodeVectorMath", -300, -3200, "LENGTH")
+    _link(ng, *attr["cm_scattered_flux"], flux_mu, 0)
+    sources = {name[3:]: attr[name] for name in FORMULA_VECTORS}
+    sources.update({name[3:]: (gin, label) for name, label, _default in CLOUD_CONSTANTS})
+    sources.update(cos=toward_eye((light_dir, "Vector"), -2900),
+                   flux_e=toward_eye(attr["cm_scattered_flux"], -3050),
+                   flux_mu=(flux_mu, "Value"), rayleigh_weight=sources.pop("phase"))
+    outputs = _formula_nodes(ng, shading.PHASE_STEPS + shading.FINISH_STEPS, sources,
+                             ("colour", "beam_colour"))
+    # one Capture Attribute evaluates both outputs' fields at once (two stores fed from the
+    # formula each evaluate the nodes their output reads: 5 % slower, docs/rendering.md); the
+    # stores then copy the captured values
+    capture = node("GeometryNodeCaptureAttribute", 500, -1600)
+    capture.domain = "POINT"
+    _link(ng, geometry, "Geometry", capture, "Geometry")
+    for name, output in zip((COLOUR_PACK, BEAM_PACK), outputs, strict=True):
+        capture.capture_items.new("VECTOR", name)
+        _link(ng, *output, capture, name)
+    geometry = capture
+    for i, name in enumerate((COLOUR_PACK, BEAM_PACK)):
+        store = node("GeometryNodeStoreNamedAttribute", 700 + 200 * i, -1600)
+        store.data_type, store.domain = "FLOAT_COLOR", "POINT"
+        store.inputs["Name"].default_value = name
+        _link(ng, geometry, "Geometry", store, "Geometry")
+        _link(ng, capture, name, store, "Value")
+        geometry = store
+    return store
 
 
 #: how far (in radii, at most) a billboard is moved toward the camera so that no two share a
@@ -355,12 +436,12 @@ def _shape_scale(ng, size):
 
 
 def _near_fade(ng, geometry, to_cam, radius):
-    """Store LIGHT_PACK on the points: ``cm_light`` (``cm_beam_grad`` where the group's
-    Multiple Scattering input is 1: cm_light + multiple (cm_beam_grad - cm_light)) in RGB and
-    ``cm_tau`` x smoothstep(|to camera| / cm_radius, NEAR_FADE) in alpha: a billboard closer
-    than about its radius fades out (cm.composite.near_fade, the same rule), so a camera inside
-    the cloud sees no wall of billboards and nothing pops as it flies through. ``geometry``:
-    the group's input node (its Geometry and Multiple Scattering)."""
+    """Store LIGHT_PACK on the points: ``cm_light`` (``cm_beam_grad`` where the group's Multiple
+    Scattering input is above 0.5) in RGB and ``cm_tau`` x smoothstep(|to camera| / cm_radius,
+    NEAR_FADE) in alpha: a billboard closer than about its radius fades out
+    (cm.composite.near_fade, the same rule), so a camera inside the cloud sees no wall of
+    billboards and nothing pops as it flies through. ``geometry``: the group's input node (its
+    Geometry and Multiple Scattering)."""
     n = ng.nodes
     dist = n.new("ShaderNodeVectorMath")
     dist.location = (-500, -700)
@@ -383,19 +464,19 @@ def _near_fade(ng, geometry, to_cam, radius):
     _link(ng, *tau, faded, 0)
     _link(ng, ramp, "Result", faded, 1)
     light = _new_node(n, "ShaderNodeSeparateXYZ", 100, -450)
-    plain = _named_attribute(n, "cm_light", "FLOAT_VECTOR", -300, -350)
-    beam_grad = _named_attribute(n, "cm_beam_grad", "FLOAT_VECTOR", -300, -250)
-    step = _new_node(n, "ShaderNodeVectorMath", -150, -300, "SUBTRACT")
-    _link(ng, *beam_grad, step, 0)
-    _link(ng, *plain, step, 1)
-    scaled = _new_node(n, "ShaderNodeVectorMath", -50, -350, "SCALE")
-    _link(ng, step, "Vector", scaled, 0)
+    # a switch, not cm_light + multiple (cm_beam_grad - cm_light): that rounds cm_beam_grad
+    # (float32, ~2e-6 relative measured)
     labels = {name: label for name, label, _default in CLOUD_CONSTANTS}
-    _link(ng, geometry, labels["cm_multiple"], scaled, "Scale")
-    packed = _new_node(n, "ShaderNodeVectorMath", 50, -400, "ADD")
-    _link(ng, *plain, packed, 0)
-    _link(ng, scaled, "Vector", packed, 1)
-    _link(ng, packed, "Vector", light, 0)
+    multiple = _new_node(n, "FunctionNodeCompare", -150, -250, "GREATER_THAN")
+    multiple.data_type = "FLOAT"
+    multiple.inputs["B"].default_value = 0.5
+    _link(ng, geometry, labels["cm_multiple"], multiple, "A")
+    packed = _new_node(n, "GeometryNodeSwitch", 0, -350)
+    packed.input_type = "VECTOR"
+    _link(ng, multiple, "Result", packed, "Switch")
+    _link(ng, *_named_attribute(n, "cm_light", "FLOAT_VECTOR", -300, -350), packed, "False")
+    _link(ng, *_named_attribute(n, "cm_beam_grad", "FLOAT_VECTOR", -300, -450), packed, "True")
+    _link(ng, packed, "Output", light, 0)
     rgba = _new_node(n, "FunctionNodeCombineColor", 200, -500)
     for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
         _link(ng, light, axis, rgba, channel)
@@ -439,47 +520,13 @@ def _build_material(mat) -> None:
         return m
 
     uv = attr("cm_uv", "GEOMETRY", -500)
-    packed = {}  # attribute name -> (node, output) that carries it
-    light = attr(LIGHT_PACK, "INSTANCER", 1300)
-    packed["cm_light"], packed["cm_tau"] = (light, "Vector"), (light, "Alpha")
-    for i, name in enumerate(INSTANCE_VECTORS):
-        packed[name] = attr(name, "INSTANCER", 1150 - 150 * i), "Vector"
-    for i, (name, floats) in enumerate(SHAPE_CONSTANTS.items()):
-        const = attr(name, "GEOMETRY", -800 - 150 * i)
-        rgb = n.new("ShaderNodeSeparateXYZ")
-        rgb.location = (-1000, -800 - 150 * i)
-        _link(nt, const, "Vector", rgb, 0)
-        packed.update(zip(floats, ((rgb, "X"), (rgb, "Y"), (rgb, "Z"), (const, "Alpha")),
-                          strict=True))
-    geo = n.new("ShaderNodeNewGeometry")
-    geo.location = (-1200, 550)
-
-    def toward_eye(vector, y):  # vector . the direction toward the eye (Incoming: to the viewer)
-        dot = vmath("DOT_PRODUCT", y, -800)
-        _link(nt, *vector, dot, 0)
-        _link(nt, geo, "Incoming", dot, 1)
-        return dot, "Value"
-
-    # cos between the light's travel direction and the direction toward the eye: cos =
-    # light_travel . to_eye, as cm.shade; flux_e: the scattered light's mean direction (flux
-    # over fluence) toward the eye, likewise (not normalised: its length flux_mu counts)
-    nrm = vmath("NORMALIZE", 250, -1000)
-    _link(nt, *packed["cm_light_dir"], nrm, 0)
-    cos = toward_eye((nrm, "Vector"), 300)
-    flux_e = toward_eye(packed["cm_scattered_flux"], 150)
-    flux_mu = vmath("LENGTH", 0, -800)  # the mean direction's length (the lobe's sharpness)
-    _link(nt, *packed["cm_scattered_flux"], flux_mu, 0)
-
-    # The shading formula, one node per step of cloudmatrix.shading (the CPU compositor runs the
-    # same steps): one light (the dominant direction, all light summed), then ambient and albedo.
-    sources = {"cos": cos, "flux_e": flux_e, "flux_mu": (flux_mu, "Value"),
-               "rayleigh_weight": packed["cm_phase"]}
-    sources.update({name[3:]: packed[name] for name in (
-        "cm_light", "cm_direct", "cm_ambient", "cm_beam_extra", "cm_scattered", "cm_g_direct",
-        "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g", "cm_albedo", "cm_split", "cm_multiple")})
-    tau, grad = packed["cm_tau"], packed["cm_light_grad"]
-    color, beam_color = _formula_nodes(nt, shading.PHASE_STEPS + shading.FINISH_STEPS, sources,
-                                       ("colour", "beam_colour"))
+    # the colours the group computed per billboard (the shading formula, _point_colour), the
+    # near-faded optical depth (LIGHT_PACK's alpha) and the two gradients across it
+    color = attr(COLOUR_PACK, "INSTANCER", 1300), "Vector"
+    beam_color = attr(BEAM_PACK, "INSTANCER", 1450), "Vector"
+    light = attr(LIGHT_PACK, "INSTANCER", 1150)
+    tau, beam_grad = (light, "Alpha"), (light, "Vector")
+    grad = attr("cm_light_grad", "INSTANCER", 1000), "Vector"
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
     # shape's size, the instance's scale in its plane over its scale along its normal (the quad's
@@ -529,9 +576,9 @@ def _build_material(mat) -> None:
     # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
     # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
     both = vmath("ADD", 300, 3100)
-    _link(nt, *_light_across(nt, color, tau, grad, (size, "Value")), both, 0)
-    _link(nt, *_light_across(nt, beam_color, tau, packed["cm_light"], (size, "Value"), -1400),
-          both, 1)
+    view = _view_depth(nt, tau, (size, "Value"))
+    _link(nt, *_light_across(nt, color, grad, view), both, 0)
+    _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400), both, 1)
     _link(nt, both, "Vector", emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
@@ -579,30 +626,20 @@ def _instance_sides(nt):
     return tuple(out)
 
 
-def _light_across(nt, color, tau, grad, size, dy=0):
-    """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-LOG_CLAMP)), G =
-    cm_light_grad (``grad``, (node, output); ``tau`` likewise): the light where the eye sees the metaball, as cm.composite. P is the fragment (Geometry >
-    Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau) sigma^2 - |P - c|^2,
-    0)) how far in front of the billboard the view ray reaches optical depth ~1
-    (cm.composite.visible_height); sigma = ``size`` / (2 QUAD_SIZE), ``size`` ((node, output))
-    the instance's scale along its normal, QUAD_SIZE radii = 2 QUAD_SIZE sigma. ``dy``: the
-    nodes' offset in the editor (a second ramp below the first)."""
+def _view_depth(nt, tau, size):
+    """(Geometry node, P - c, h) that every light ramp of a fragment shares: P the fragment
+    (Geometry > Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau)
+    sigma^2 - |P - c|^2, 0)) how far in front of the billboard the view ray reaches optical
+    depth ~1 (cm.composite.visible_height); sigma = ``size`` / (2 QUAD_SIZE), ``size`` ((node,
+    output)) the instance's scale along its normal, QUAD_SIZE radii = 2 QUAD_SIZE sigma; ``tau``
+    likewise the near-faded optical depth."""
     n = nt.nodes
-
-    def node(kind, x, y, op=None):
-        return _new_node(n, kind, x, y + dy, op)
-
+    node = functools.partial(_new_node, n)
     geo = node("ShaderNodeNewGeometry", 1200, -400)
     info = node("ShaderNodeObjectInfo", 1200, -600)
     offset = node("ShaderNodeVectorMath", 1400, -450, "SUBTRACT")
     _link(nt, geo, "Position", offset, 0)
     _link(nt, info, "Location", offset, 1)
-    across = node("ShaderNodeVectorMath", 1550, -300, "DOT_PRODUCT")
-    _link(nt, *grad, across, 0)
-    _link(nt, offset, "Vector", across, 1)
-    toward = node("ShaderNodeVectorMath", 1550, -150, "DOT_PRODUCT")
-    _link(nt, *grad, toward, 0)
-    _link(nt, geo, "Incoming", toward, 1)
     # h^2 = 2 ln(max(tau, 1)) sigma^2 - b^2
     sigma = node("ShaderNodeMath", 1550, -800, "DIVIDE")
     sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
@@ -634,9 +671,30 @@ def _light_across(nt, color, tau, grad, size, dy=0):
     _link(nt, h2, "Value", h2_pos, 0)
     ahead = node("ShaderNodeMath", 2300, -800, "SQRT")
     _link(nt, h2_pos, "Value", ahead, 0)
+    return geo, (offset, "Vector"), (ahead, "Value")
+
+
+def _light_across(nt, color, grad, view, dy=0):
+    """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-LOG_CLAMP)), G a
+    light gradient (``grad``, (node, output): cm_light_grad, or cm_beam_grad for the beam's
+    part): the light where the eye sees the metaball, as cm.composite. ``view``: the fragment's
+    (Geometry node, P - c, h) from :func:`_view_depth`, shared by the ramps. ``dy``: the nodes'
+    offset in the editor (a second ramp below the first)."""
+    n = nt.nodes
+
+    def node(kind, x, y, op=None):
+        return _new_node(n, kind, x, y + dy, op)
+
+    geo, offset, ahead = view
+    across = node("ShaderNodeVectorMath", 1550, -300, "DOT_PRODUCT")
+    _link(nt, *grad, across, 0)
+    _link(nt, *offset, across, 1)
+    toward = node("ShaderNodeVectorMath", 1550, -150, "DOT_PRODUCT")
+    _link(nt, *grad, toward, 0)
+    _link(nt, geo, "Incoming", toward, 1)
     change = node("ShaderNodeMath", 2450, -300, "MULTIPLY_ADD")  # toward * h + across
     _link(nt, toward, "Value", change, 0)
-    _link(nt, ahead, "Value", change, 1)
+    _link(nt, *ahead, change, 1)
     _link(nt, across, "Value", change, 2)
     clamp = node("ShaderNodeClamp", 2600, -300)
     clamp.inputs["Min"].default_value = -LOG_CLAMP

@@ -72,6 +72,12 @@ def _expected_image(cloud, scene):
     values["light"] = shader.get("cm_light", np.zeros_like(shader["cm_direct"]))  # read unless
     lit, beam_lit = shading.phase_terms(values)                                # multiple
     colour, beam = shading.finish_terms(lit, beam_lit, shader["cm_ambient"], albedo)
+    # the group's per-billboard colours (nodes version 13: the formula toward the eye from the
+    # point's centre, evaluated in the group) are these steps on these inputs
+    nodes = sys.modules[EXT_MODULE + ".blender.nodes"]
+    for pack, expected in ((nodes.COLOUR_PACK, colour), (nodes.BEAM_PACK, beam)):
+        stored = h.instance_attr(cloud, pack, 4)
+        np.testing.assert_allclose(stored[:, :3], expected, rtol=2e-4, atol=1e-6, err_msg=pack)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     # the light across each billboard from the gradients the add-on wrote (cm_light_grad; the
     # multiple-scattering model's beam part with cm_beam_grad, the shader's LIGHT_PACK RGB)
