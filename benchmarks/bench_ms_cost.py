@@ -94,17 +94,7 @@ def measure(trees: dict, repeats: int) -> dict:
         for cloud, (mb, px) in clouds.items():
             for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px).items():
                 calls[(tree, cloud, case)] = fn
-    for fn in calls.values():
-        fn()  # compile, warm
-    times = {key: [] for key in calls}
-    load = [os.getloadavg()[0]]
-    for _ in range(repeats):  # interleaved: every row meets the same drift of the load
-        for key, fn in calls.items():
-            t0 = time.perf_counter()
-            fn()
-            times[key].append(1e3 * (time.perf_counter() - t0))
-        load.append(os.getloadavg()[0])
-    out = {"repeats": repeats, "load_1min": [round(min(load), 2), round(max(load), 2)]}
+    times, out = _interleaved(calls, repeats)
     for (tree, cloud, case), ts in times.items():
         plain = times[(tree, cloud, "plain first pass")]
         out.setdefault(tree, {}).setdefault(cloud, {})[case] = {
@@ -112,6 +102,22 @@ def measure(trees: dict, repeats: int) -> dict:
             "x_plain": [round(min(ts) / min(plain), 2),
                         round(float(np.median(ts) / np.median(plain)), 2)]}
     return out
+
+
+def _interleaved(calls: dict, repeats: int):
+    """Each call's times (ms) over ``repeats`` interleaved rounds (every row meets the same drift
+    of the load) after one warm-up call each, and the report's head (repeats, 1-min load range)."""
+    for fn in calls.values():
+        fn()  # compile, warm
+    times = {key: [] for key in calls}
+    load = [os.getloadavg()[0]]
+    for _ in range(repeats):
+        for key, fn in calls.items():
+            t0 = time.perf_counter()
+            fn()
+            times[key].append(1e3 * (time.perf_counter() - t0))
+        load.append(os.getloadavg()[0])
+    return times, {"repeats": repeats, "load_1min": [round(min(load), 2), round(max(load), 2)]}
 
 
 def frame_cases(pkg, centers, radii, extinction) -> dict:
@@ -147,17 +153,7 @@ def frames(trees: dict, repeats: int) -> dict:
         for cloud, mb in clouds.items():
             for case, fn in frame_cases(pkg, mb.centers, mb.radii, mb.extinction).items():
                 calls[(tree, cloud, case)] = fn
-    for fn in calls.values():
-        fn()
-    times = {key: [] for key in calls}
-    load = [os.getloadavg()[0]]
-    for _ in range(repeats):
-        for key, fn in calls.items():
-            t0 = time.perf_counter()
-            fn()
-            times[key].append(1e3 * (time.perf_counter() - t0))
-        load.append(os.getloadavg()[0])
-    out = {"repeats": repeats, "load_1min": [round(min(load), 2), round(max(load), 2)]}
+    times, out = _interleaved(calls, repeats)
     for (tree, cloud, case), ts in times.items():
         out.setdefault(tree, {}).setdefault(cloud, {})[case] = [
             round(min(ts), 1), round(float(np.median(ts)), 1)]
