@@ -9,8 +9,9 @@ of ``scene.block_error`` (mean |test - truth| over the truth's cloud blocks / th
 This module gathers, per cloud and cached sun, what the candidates of ``benchmarks.ms_candidates``
 are built from, and caches it in an .npz (``--cache``):
 
-- ``I``, ``D``: the shipped first pass's light (``presets.PHYSICAL_FIRST_PASS`` without a sky,
-  scale 0.5) and its unscattered beam;
+- ``I``, ``D``: Eq. 3's light of the split model's first pass (``presets.SPLIT_FIRST_PASS``
+  without a sky, scale 0.5: the shipped first pass until issue 14's item 12, whose suns sweep the
+  beam alone) and its unscattered beam;
 - ``tau``: the exact optical depth toward the sun of the Gaussian field (closed form,
   ``clouds.halfline_optical_depth``; O(N^2), a study feature, not a shippable one);
 - ``E``: enclosure, 1 - the mean unscattered transmittance from the six axis directions;
@@ -86,8 +87,8 @@ def diffusion_module():
     return mod
 
 
-def shipped_pass(mb, direction, pixel):
-    kw = dict(cm.presets.PHYSICAL_FIRST_PASS)
+def split_pass(mb, direction, pixel):
+    kw = dict(cm.presets.SPLIT_FIRST_PASS)
     kw.pop("sky")
     return cm.first_pass(mb, [cm.DirectionalLight(direction)], pixel_size=pixel, scale=0.5, **kw)
 
@@ -117,7 +118,7 @@ def gather(truth, log=print) -> dict:
         suns = sorted(s for c, s in truth if c == name)
         for sun in suns:
             d = scene.sun_direction(sun)
-            res = shipped_pass(mb, d, pixel)
+            res = split_pass(mb, d, pixel)
             p = res.parts[0]
             sc = dif.solve(mb, res, model)
             rgba = truth[(name, sun)][0]
@@ -146,13 +147,13 @@ def images(data: dict, clouds) -> list[tuple[str, str]]:
 
 
 def time_first_pass(name="cumulus_b", sun="deg45", repeats=7) -> dict:
-    """ms (fastest, median) of the plain first pass and of the shipped one (numba kernel)."""
+    """ms (fastest, median) of the plain first pass and of the split model's (numba kernel)."""
     mb = ev.metaballs(name)
     pixel = float(np.median(mb.radii)) / 10.0
     d = scene.sun_direction(sun)
     fns = {"plain": lambda: cm.first_pass(mb, [cm.DirectionalLight(d)], pixel_size=pixel,
                                           scale=0.5),
-           "shipped": lambda: shipped_pass(mb, d, pixel)}
+           "split first pass": lambda: split_pass(mb, d, pixel)}
     for f in fns.values():
         f()
     out = {}

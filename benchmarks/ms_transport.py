@@ -322,8 +322,10 @@ SPLIT_FIRST_PASS = {"forward_fraction": None, "ring_factor": None, "sample_depth
                     "direct": True, "exact_mass": True, "own_layer": True}
 #: the split model's pass two (presets.PHYSICAL_PHASE before issue 14)
 SPLIT_PHASE = cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)
-#: the shipped model's first pass without its solve is the split model's; its solve on the beam
-#: alone (forward fraction 0) is the cheaper variant measured beside it
+#: the shipped model's first pass without its solve was the split model's until issue 14's item 12
+#: (docs/evaluation.md); since then it is the beam alone (forward fraction 0, the sky's own
+#: fraction apart): "beam only + solve" below is the shipped path, "split's first pass + solve"
+#: the one before (the labels of docs/ms_transport_timing.json, measured before item 12)
 #: the multiple-scattering model's first pass without its solve (the beam: forward fraction 0)
 BEAM_FIRST_PASS = {"forward_fraction": 0.0, "ring_factor": None, "sample_depth": 1.0,
                    "exact_mass": True, "own_layer": True}
@@ -378,17 +380,17 @@ def timing(repeats=9, mb=None, pixel_size=None) -> dict:
         "plain first pass": pass_of({}),
         "split model's first pass (direct=True)": pass_of(SPLIT_FIRST_PASS),
         "beam only (forward_fraction 0)": pass_of(BEAM_FIRST_PASS),
-        "shipped: split's first pass + solve, sun turned (grid kept)":
+        "before item 12: split's first pass + solve, sun turned (grid kept)":
             pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": model}),
-        "shipped: split's first pass + solve, cold (grid splatted)":
+        "before item 12: split's first pass + solve, cold (grid splatted)":
             pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": model}, cold=True),
         "before the lobe fit (lobe_fit None), sun turned":
             pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": moments}),
         "before the lobe fit (lobe_fit None), cold":
             pass_of({**SPLIT_FIRST_PASS, "multiple_scattering": moments}, cold=True),
-        "beam only + solve, sun turned (grid kept)":
+        "shipped: beam only + solve, sun turned (grid kept)":
             pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}),
-        "beam only + solve, cold (grid splatted)":
+        "shipped: beam only + solve, cold (grid splatted)":
             pass_of({**BEAM_FIRST_PASS, "multiple_scattering": model}, cold=True),
         "per-point terms (point_terms)": lambda: multiple_scattering.point_terms(mb, res),
         "solve: splat": lambda: multiple_scattering.splat(mb, grid, np.stack(
