@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import threading
 import time
@@ -96,6 +97,7 @@ class FirstPassResult:
     kernel: str = "numpy"                  # what swept: "numba", "numpy" or "reference" (the loop)
     scattering: list | None = None         # per part: multiple_scattering.ScatteredLight or None
     sky_forward_fraction: float | None = None  # the sky's sweeps' r (None: forward_fraction)
+    sky_scattering: object | None = None   # multiple_scattering.solve_sky's, light = the sky
 
 
 def _check_lights(lights) -> list:
@@ -233,7 +235,9 @@ def first_pass(
     ``presets.PHYSICAL_FIRST_PASS``: docs/algorithm.md, "The light and the metaball size".
     multiple_scattering: a :class:`cloudmatrix.multiple_scattering.MultipleScattering` also
     solves each sun's scattered light on a coarse grid (``FirstPassResult.scattering``; pass two
-    by ``multiple_scattering.colours``; needs ``direct=True`` or ``forward_fraction=0.0``). Off
+    by ``multiple_scattering.colours``; needs ``direct=True`` or ``forward_fraction=0.0``) and,
+    with ``ambient`` and sky="transmitted", the sky's light scattered on inside the cloud
+    (``FirstPassResult.sky_scattering``, shown in the per-point ``scattered`` terms). Off
     by default: docs/evaluation.md, "Multiple scattering by discrete ordinates".
     """
     t_start = time.perf_counter()
@@ -363,6 +367,13 @@ def first_pass(
         scattering = _multiple_scattering.solve(
             metaballs, _LitParts(parts, float(forward_fraction)), multiple_scattering)
         timings["multiple_scattering"] = (time.perf_counter() - t0) * 1e3
+    sky_scattering = None
+    if multiple_scattering is not None and sky == "transmitted" and ambient is not None \
+            and ambient.strength > 0:  # the sky's light scattered on inside the cloud
+        t0 = time.perf_counter()
+        sky_scattering = dataclasses.replace(
+            _multiple_scattering.solve_sky(metaballs, multiple_scattering), light=ambient)
+        timings["sky_scattering"] = (time.perf_counter() - t0) * 1e3
     ambient_rgb = None
     if ambient is not None:
         t0 = time.perf_counter()
@@ -390,7 +401,7 @@ def first_pass(
         ambient_rgb.astype(np.float32), shape,
         first.layout.element_size if first else pixel_size / scale,
         method, float(forward_fraction), timings, kernel, scattering,
-        float(sky_forward_fraction),
+        float(sky_forward_fraction), sky_scattering,
     )
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     return result
@@ -832,7 +843,7 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         light_dir[win] = travel[win] if travel.ndim == 2 else travel
         best = np.where(win, lum, best)
     ambient = np.zeros((n, 3), np.float32) if result.ambient is None else result.ambient
-    if getattr(result, "scattering", None):
+    if getattr(result, "scattering", None) or getattr(result, "sky_scattering", None):
         ms_terms = _multiple_scattering.point_terms(metaballs, result)
         shown = direct + ms_terms[0] + ms_terms[1] + ambient  # what pass two shows
         beam_grad = light_gradients(metaballs.centers, metaballs.radii, direct)

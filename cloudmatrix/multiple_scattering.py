@@ -636,6 +636,63 @@ def solve_light(metaballs: Metaballs, light: DirectionalLight,
                           np.ascontiguousarray(at[:, 2:5]), model)
 
 
+#: the sky's scattered light of the last few clouds (:func:`solve_sky`): it does not depend on
+#: the suns, so a turned sun solves only its own light
+_SKIES = ValueCache(kept=4)
+
+
+def sky_moments(medium: _Medium) -> np.ndarray:
+    """(4, ...) the fluence and flux of an isotropic sky of unit strength (``Ambient`` intensity
+    1: radiance 1 / 4 pi from every direction) on the piece's grid, unscattered: its reduced
+    beam D' marched in from every lattice direction, weighted by the direction's solid angle
+    (the other pieces' shadows are left out)."""
+    sig = medium.sig_t
+    mom = np.zeros((4,) + sig.shape)
+    zero = np.zeros_like(sig)
+    for w, omega in zip(DIRECTIONS, solid_angles(), strict=True):
+        beam = march(sig, zero, w, medium.grid.h, 1.0) * (omega / (4 * math.pi))
+        mom[0] += beam
+        mom[1:] += w[:, None, None, None] * beam
+    return mom
+
+
+def solve_sky(metaballs: Metaballs, model: MultipleScattering = MultipleScattering()
+              ) -> ScatteredLight:
+    """The light an isotropic sky of unit strength scatters inside the cloud, at each metaball
+    (per unit ``Ambient.rgb``): the first pass's sky term is its light transmitted to each
+    metaball and scattered once; this is the rest. Its source is the sky's unscattered light
+    on the grid (:func:`sky_moments`) scattered by the truncated phase's P1 part, the same
+    source iteration as the suns' (``model.iterations`` orders of scattering, summed one
+    iteration at a time); the per-point fluence and flux are the solve's moments (no lobe fit).
+    ``beam``: the sky's unscattered fluence at each metaball (the mean of D' over the sphere).
+    Kept by value: a turned sun reuses it."""
+    model.check()
+    key = (metaballs.centers, metaballs.sigma, metaballs.density, metaballs.albedo)
+    scalars = (model.resolution, model.pad_cells, model.g, model.max_pieces, model.iterations)
+    kept = _SKIES.get(key, scalars)
+    if kept is not None:
+        return kept
+    at = np.zeros((len(metaballs), 5))
+    solved = []
+    for medium in _medium(metaballs, model):
+        order = sky_moments(medium)
+        first = order[0].copy()
+        total = np.zeros_like(order)
+        zero = np.zeros(medium.grid.shape)
+        for _ in range(model.iterations):  # the next order from the last, each added
+            _loop(_iterate_loop)(medium.trans, medium.albedo, zero, np.zeros(len(OFFSETS)),
+                                 DIRECTIONS, solid_angles(), OFFSETS, 3.0 * model.g_prime, 1,
+                                 order, np.zeros(medium.grid.shape), np.zeros(medium.grid.shape))
+            total += order
+        solved.append(PieceLight(medium.index, medium.grid, medium.sig_t, medium.albedo, zero,
+                                 total))
+        at[medium.index] = gather([first, *total], medium.grid, metaballs.centers[medium.index])
+    out = ScatteredLight(None, tuple(solved), at[:, 0], at[:, 1],
+                         np.ascontiguousarray(at[:, 2:5]), model)
+    _SKIES.put(key, scalars, out)
+    return out
+
+
 def _radiance_loop(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
     """rad[d]: the radiance along lattice direction d in every cell, one upwind sweep per
     direction of the source from the moments mom (the source iteration's sweep, kept)."""
@@ -951,7 +1008,8 @@ def _unit_beam(part) -> np.ndarray:
 def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None = None) -> tuple:
     """(beam_extra, scattered, scattered_flux), each (N, 3) float32, summed over the sun parts
     (``cloudmatrix.PointAttributes``'s fields): the peak's weight (:func:`peak_weight`) x rgb,
-    phi x rgb, and the mean direction sum F lum(rgb) / sum phi lum(rgb) (shortened to MU_MAX;
+    phi x rgb (with the sky's scattered light, ``result.sky_scattering``, where it was solved),
+    and the mean direction sum F lum(rgb) / sum phi lum(rgb) (shortened to MU_MAX;
     0 where phi = 0). ``model``: the settings of the peak's weight (default: each solve's)."""
     n = len(metaballs)
     beam_extra, scattered = np.zeros((n, 3)), np.zeros((n, 3))
@@ -966,6 +1024,13 @@ def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None =
         scattered += phi[:, None] * rgb
         flux += F * lum
         fluence += phi * lum
+    sky = getattr(result, "sky_scattering", None)
+    if sky is not None:  # the sky's scattered light (solve_sky), per unit Ambient.rgb
+        rgb = np.asarray(sky.light.rgb, np.float64)
+        lum = float(luminance(rgb))
+        scattered += sky.fluence[:, None] * rgb
+        flux += sky.flux * lum
+        fluence += sky.fluence * lum
     mean_dir = np.where(fluence[:, None] > 0, flux / np.maximum(fluence, 1e-300)[:, None], 0.0)
     return (beam_extra.astype(np.float32), scattered.astype(np.float32),
             _limited(mean_dir).astype(np.float32))

@@ -680,3 +680,46 @@ def test_beam_and_its_peak_ramp_with_the_beams_gradient():
     rim = (shipped[..., 3] > 0.05) & (shipped[..., 3] < 0.6)
     two_rim, one_rim = (float(i[..., :3][rim].mean()) for i in (shipped, one))
     assert two_rim > 1.1 * one_rim, (two_rim, one_rim)
+
+
+def _sky_alone(mb, strength=1.0):
+    cam = cm.Camera((0.0, -40.0, 2.0), (0.0, 0.0, 0.0), width=48, height=32)
+    res = cm.first_pass(mb, [], ambient=cm.Ambient(strength), **MODEL_FIRST_PASS)
+    img = cm.composite(mb, res, cam, phase=MODEL_PHASE)
+    opaque = img[..., 3] >= 0.9
+    return res, float((img[..., :3][opaque] / img[..., 3:][opaque]).mean())
+
+
+@pytest.mark.parametrize("thicker", [1.0, 4.0])
+def test_a_cloud_under_the_sky_alone_scatters_its_light_on(cloud, thicker):
+    """Under a uniform sky alone an albedo-0.99 cloud sends back most of the sky's light (Cycles:
+    0.78 of the sky on the look-dev's demo, docs/lookdev.md), no more than the sky (to 5 %: the
+    radiance toward the eye is the shader's lobe of the fluence and flux, not the solve's own;
+    1.002x on the thinner cloud); the sky's light transmitted to each metaball and scattered once
+    gave 0.37x / 0.36x here (catches the sky left out of the solve, or added twice)."""
+    mb = cm.Metaballs(cloud.centers, cloud.radii, density=cloud.density * thicker, albedo=0.99)
+    res, radiance = _sky_alone(mb, 2.0)
+    print(radiance / 2.0)
+    assert 0.6 * 2.0 < radiance <= 1.05 * 2.0
+    sky = res.sky_scattering
+    # per metaball the sky's unscattered and scattered fluence stay within the sky's own
+    assert (sky.fluence > 0).all() and (sky.beam + sky.fluence).max() <= 1.0 + 1e-9
+    np.testing.assert_allclose(cm.point_attributes(res, mb).scattered,
+                               sky.fluence[:, None] * res.sky_scattering.light.rgb, rtol=1e-6)
+
+
+def test_the_skys_scattered_light_needs_scattering_and_is_kept_for_a_turned_sun(cloud):
+    """A cloud that scatters nothing (albedo 0) gets no sky light scattered on; the sky's solve
+    depends on the cloud alone, so a second sun on the same cloud reuses it (the same object's
+    arrays) and a changed cloud solves again."""
+    black = cm.Metaballs(cloud.centers, cloud.radii, density=cloud.density, albedo=0.0)
+    res = cm.first_pass(black, [], ambient=cm.Ambient(1.0), **MODEL_FIRST_PASS)
+    assert not res.sky_scattering.fluence.any() and res.sky_scattering.beam.min() > 0
+    ms._SKIES.clear()
+    a = cm.first_pass(cloud, [sun(0.0)], ambient=cm.Ambient(1.0), **MODEL_FIRST_PASS)
+    b = cm.first_pass(cloud, [sun(60.0)], ambient=cm.Ambient(1.0), **MODEL_FIRST_PASS)
+    assert b.sky_scattering.fluence is a.sky_scattering.fluence
+    assert "sky_scattering" in a.timings
+    thick = cm.Metaballs(cloud.centers, cloud.radii, density=cloud.density * 2, albedo=0.99)
+    c = cm.first_pass(thick, [sun(60.0)], ambient=cm.Ambient(1.0), **MODEL_FIRST_PASS)
+    assert not np.allclose(c.sky_scattering.fluence, a.sky_scattering.fluence)
