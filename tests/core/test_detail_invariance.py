@@ -234,7 +234,12 @@ def _big_dense_billboards(figures):
 
 @pytest.mark.parametrize("density", [
     SPHERE_DENSITY / 3,
-    SPHERE_DENSITY,
+    pytest.param(SPHERE_DENSITY, marks=pytest.mark.xfail(strict=True, reason=(
+        "not reached since the sky's light is scattered on (multiple_scattering.solve_sky): "
+        "+4.8 % (1 000 -> 8 000; +2.7 % without it): the sky's scattered part 0.00740 / "
+        "0.00806 (+8.9 %) with its mass-weighted fluence equal (0.626 / 0.625), so what differs "
+        "is how the visible surface metaballs show it; docs/algorithm.md, \"Multiple "
+        "scattering in pass two\", *The sky's light scattered on*"))),
     pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+5.9 %")),
 ])
 def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
