@@ -849,7 +849,8 @@ def _not_reached(figures, why):
 @pytest.mark.parametrize("kind", [
     "volume",
     pytest.param("mesh", marks=_not_reached(
-        "brightness +3.4 % (one light ramp: coverage +1.8 %, brightness +3.6 %; the ramp of the "
+        "brightness +4.8 % (+3.4 % before the sky's light was scattered on; one light ramp: "
+        "coverage +1.8 %, brightness +3.6 %; the ramp of the "
         "first pass's light: -5.6 %)",
         "the coarse fill's surface is less opaque at the same coverage (core mean alpha "
         "-4.2 %: its edge's ramp is 0.4 x the spacing wide, and no placement or size of the "
@@ -857,7 +858,8 @@ def _not_reached(figures, why):
         "benchmarks/mesh_budget.py; tests/core/test_detail_invariance.py, "
         "test_a_coarse_hard_surface_is_as_opaque_as_a_fine_one)")),
     pytest.param("particles", marks=_not_reached(
-        "brightness +3.8 % (one light ramp: coverage -1.2 %, brightness +4.5 %; the ramp of the "
+        "brightness +3.5 % (+3.8 % before the sky's light was scattered on; one light ramp: "
+        "coverage -1.2 %, brightness +4.5 %; the ramp of the "
         "first pass's light: +3.0 %)",
         "the kept particles' cloud is less opaque at the same coverage (core mean alpha "
         "+2.8 % at coverage -1.8 %, three jitters: their radius, gather or mass moves along "
