@@ -43,6 +43,12 @@ def variants(nodes):
         "shipped": ({}, None),
         # the one store over the points (cm_pack_light: cm_light and the near-faded tau; the
         # shape sizes then read no tau: every shape the empty one)
+        # nodes 14's two changes undone: the whole formula (every model's steps, blended by the
+        # constants), and the instances carrying every point attribute
+        "whole formula": ({"_model_formulas": lambda ng, gin, sources: nodes._formula_nodes(
+            ng, nodes.shading.PHASE_STEPS + nodes.shading.FINISH_STEPS, sources,
+            ("colour", "beam_colour"))}, None),
+        "instances carry all": ({"_unread_removed": lambda ng, points: points}, None),
         "no light pack": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
         "no off-plane": ({"_off_plane": lambda ng, points, axis, radius: points}, None),
         # nodes 12's shading formula per point (cm_pack_colour; the material then reads zeros)

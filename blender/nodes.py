@@ -43,9 +43,10 @@ allows eight): the two colours, ``cm_pack_light`` (``LIGHT_PACK``: in RGB ``cm_l
 multiple scattering ``cm_beam_grad``, and the near-faded ``cm_tau`` in alpha) and
 ``cm_light_grad``; it ramps the colour with ``cm_light_grad`` and the beam colour with
 ``cm_beam_grad`` across the billboard (each clamped, then summed, as cm.composite) and applies the
-Gaussian's opacity. The group still stores the constants on the one shape mesh every point
-instances (``SHAPE_CONSTANTS``, two RGBA attributes on the octagon's 8 vertices; the tests read
-them as the shader's inputs), and the instances carry every point vector.
+Gaussian's opacity. The group evaluates only the steps of the cloud's model (``MODELS``,
+``shading.specialise``), and removes the point attributes the material does not read before
+instancing (``UNREAD_ON_INSTANCES``): the instances carry the three packs, ``cm_light_grad`` and
+``cm_radius``.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -95,7 +96,11 @@ from . import properties
 #: 13: the two 12s merged: the group's formula yields colour and beam_colour (one Capture
 #:     Attribute evaluates both), stored as COLOUR_PACK and BEAM_PACK; the material ramps the
 #:     colour with cm_light_grad and the beam colour with cm_beam_grad (LIGHT_PACK's RGB)
-VERSION = 13
+#: 14: the group runs the formula of the cloud's model alone (MODELS: shading.specialise's steps,
+#:     picked by Index Switches; the whole formula where Split Phase or Multiple Scattering is
+#:     neither 0 nor 1), the instances carry only what the material reads (UNREAD_ON_INSTANCES
+#:     removed before instancing) and the shape mesh no per-cloud constants (SHAPE_CONSTANTS gone)
+VERSION = 14
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -131,8 +136,8 @@ OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm
 #: have no beam colour to ramp), and cm_tau after the near fade in alpha (an instance attribute
 #: is read as a colour, alpha included).
 LIGHT_PACK = "cm_pack_light"
-#: the point vectors LIGHT_PACK's RGB carries; INSTANCE_VECTORS: the others, which the instances
-#: carry as they are (the tests read them there as the group's inputs)
+#: the point vectors LIGHT_PACK's RGB carries; INSTANCE_VECTORS: the others, which the group's
+#: formula reads as they are (of them the instances carry cm_light_grad alone)
 PACKED_VECTORS = ("cm_light", "cm_beam_grad")
 INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v not in PACKED_VECTORS)
 #: the billboard's colour (cloudmatrix.shading's ``colour``, toward the camera from the point),
@@ -144,12 +149,6 @@ COLOUR_PACK = "cm_pack_colour"
 BEAM_PACK = "cm_pack_beam_colour"
 #: the point vectors the shading formula reads (cloudmatrix.shading's vector inputs)
 FORMULA_VECTORS = tuple(f"cm_{name}" for name in shading.VECTOR_INPUTS)
-#: The per-cloud constants reach the shader as GEOMETRY attributes of the shape mesh (RGBA, point
-#: domain, stored by the group from its inputs on the octagon's 8 vertices): (r, g, b, a) each
-SHAPE_CONSTANTS = {
-    "cm_cloud_phase": ("cm_albedo", "cm_phase", "cm_split", "cm_multiple"),
-    "cm_cloud_lobes": ("cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g"),
-}
 
 
 def _find(collection, kind: str):
@@ -195,7 +194,7 @@ def _build_group(ng, material) -> None:
     gout = n.new("NodeGroupOutput")
     gout.location = (600, 0)
 
-    shape = _billboard_shape(ng, material, gin)
+    shape = _billboard_shape(ng, material)
 
     radius, _out = _named_attribute(n, "cm_radius", "FLOAT", -700, -300)
     size = n.new("ShaderNodeMath")
@@ -230,7 +229,7 @@ def _build_group(ng, material) -> None:
     _link(ng, view_axis, "Vector", align, "Vector")
 
     coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
-    points = _off_plane(ng, coloured, view_axis, radius)
+    points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
 
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
@@ -276,8 +275,7 @@ def _point_colour(ng, geometry, gin, to_cam):
     sources.update(cos=toward_eye((light_dir, "Vector"), -2900),
                    flux_e=toward_eye(attr["cm_scattered_flux"], -3050),
                    flux_mu=(flux_mu, "Value"), rayleigh_weight=sources.pop("phase"))
-    outputs = _formula_nodes(ng, shading.PHASE_STEPS + shading.FINISH_STEPS, sources,
-                             ("colour", "beam_colour"))
+    outputs = _model_formulas(ng, gin, sources)
     # one Capture Attribute evaluates both outputs' fields at once (two stores fed from the
     # formula each evaluate the nodes their output reads: 5 % slower, docs/rendering.md); the
     # stores then copy the captured values
@@ -296,6 +294,93 @@ def _point_colour(ng, geometry, gin, to_cam):
         _link(ng, capture, name, store, "Value")
         geometry = store
     return store
+
+
+#: the models whose formula the group evaluates alone, (split, multiple) each 0 or 1 (the Physical
+#: model is (1, 1) or (1, 0), Rayleigh (0, 0)): ``shading.specialise``'s steps for the one model
+#: (multiple scattering 44 per-point steps of the whole formula's 66, split 16, Rayleigh 9)
+MODELS = tuple(itertools.product((0.0, 1.0), repeat=2))
+
+
+def _model_formulas(ng, gin, sources):
+    """(colour, beam colour) sockets: two Index Switches picking the formula of the cloud's
+    model (MODELS, by the Split Phase and Multiple Scattering inputs), or the whole formula
+    where either input is neither 0 nor 1. A switch with a single-value index evaluates only the
+    input it picks, so a cloud runs its model's steps alone, with the same result (the other
+    models' terms enter the whole formula multiplied by 0)."""
+    steps, results = shading.PHASE_STEPS + shading.FINISH_STEPS, ("colour", "beam_colour")
+    formulas = [(steps, {r: r for r in results})]
+    formulas += [shading.specialise(steps, {"split": split, "multiple": multiple}, results)
+                 for split, multiple in MODELS]
+    index = _model_index(ng, gin)
+    switches = []
+    for i, _result in enumerate(results):
+        switch = _new_node(ng.nodes, "GeometryNodeIndexSwitch", 300, -1600 - 250 * i)
+        switch.data_type = "VECTOR"
+        while len(switch.index_switch_items) < len(formulas):
+            switch.index_switch_items.new()
+        _link(ng, *index, switch, "Index")
+        switches.append(switch)
+    for k, (model_steps, out) in enumerate(formulas):
+        names = tuple(v for v in out.values() if isinstance(v, str))
+        built = dict(zip(names, _formula_nodes(ng, model_steps, sources, names, dy=-1200 * k),
+                         strict=True))
+        for switch, result in zip(switches, results, strict=True):
+            value = out[result]
+            if isinstance(value, str):
+                ng.links.new(built[value][0].outputs[built[value][1]], switch.inputs[k + 1])
+            else:  # the model's result is a constant (zero: no beam colour but multiple's)
+                switch.inputs[k + 1].default_value = value
+    return tuple((switch, "Output") for switch in switches)
+
+
+def _model_index(ng, gin):
+    """(node, output): 1 + MODELS' index of (Split Phase, Multiple Scattering) where each is 0
+    or 1 exactly, else 0 (the whole formula)."""
+    n = ng.nodes
+    labels = {name: label for name, label, _default in CLOUD_CONSTANTS}
+    ok = None
+    for k, name in enumerate(("cm_split", "cm_multiple")):
+        either = _new_node(n, "ShaderNodeMath", -300, -4000 - 150 * k, "ADD")
+        for slot, value in enumerate((0.0, 1.0)):
+            same = _new_node(n, "ShaderNodeMath", -500, -4000 - 150 * k - 60 * slot, "COMPARE")
+            _link(ng, gin, labels[name], same, 0)
+            same.inputs[1].default_value, same.inputs[2].default_value = value, 0.0
+            _link(ng, same, "Value", either, slot)
+        if ok is not None:
+            both = _new_node(n, "ShaderNodeMath", -150, -4000, "MULTIPLY")
+            _link(ng, ok, "Value", both, 0)
+            _link(ng, either, "Value", both, 1)
+            either = both
+        ok = either
+    # MODELS' order: (split, multiple) -> 2 split + multiple
+    which = _new_node(n, "ShaderNodeMath", -300, -4300, "MULTIPLY_ADD")
+    _link(ng, gin, labels["cm_split"], which, 0)
+    which.inputs[1].default_value = 2.0
+    _link(ng, gin, labels["cm_multiple"], which, 2)
+    first = _new_node(n, "ShaderNodeMath", -150, -4300, "ADD")
+    first.inputs[1].default_value = 1.0
+    _link(ng, which, "Value", first, 0)
+    index = _new_node(n, "ShaderNodeMath", 0, -4200, "MULTIPLY")
+    _link(ng, ok, "Value", index, 0)
+    _link(ng, first, "Value", index, 1)
+    return index, "Value"
+
+
+#: the point attributes the instances need not carry: the material reads none of them and the
+#: group has read them (cm_radius stays: the instances' scale reads it on the points)
+UNREAD_ON_INSTANCES = tuple(v for v in (*POINT_VECTORS, "cm_tau") if v != "cm_light_grad")
+
+
+def _unread_removed(ng, points):
+    """Remove UNREAD_ON_INSTANCES from ``points`` so that Instance on Points does not copy them
+    to every instance (the material reads only the packs and cm_light_grad)."""
+    for i, name in enumerate(UNREAD_ON_INSTANCES):
+        drop = _new_node(ng.nodes, "GeometryNodeRemoveAttribute", 800 + 150 * i, -1400)
+        drop.inputs["Name"].default_value = name
+        _link(ng, points, "Geometry", drop, "Geometry")
+        points = drop
+    return points
 
 
 #: how far (in radii, at most) a billboard is moved toward the camera so that no two share a
@@ -349,11 +434,10 @@ _OCTAGON_INRADIUS = math.cos(math.pi / 8)
 SHAPE_EMPTY = 1e-4
 
 
-def _billboard_shape(ng, material, gin):
+def _billboard_shape(ng, material):
     """The one mesh every point instances: the quad's inscribed octagon (inradius 1/2 in the unit
     quad's plane and coordinates, side 1, centred; edges facing +-x, +-y and the diagonals),
-    carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map) and the per-cloud constants
-    from the group's inputs (``SHAPE_CONSTANTS``, ``gin`` the Group Input). Each instance scales it in
+    carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map). Each instance scales it in
     its plane by the size :func:`_shape_scale` picks and along its normal by the quad's side,
     from which the material recovers the quad's coordinates (``_build_material``)."""
     n = ng.nodes
@@ -375,17 +459,6 @@ def _billboard_shape(ng, material, gin):
     store.inputs["Name"].default_value = "cm_uv"
     _link(ng, turn, "Geometry", store, "Geometry")
     _link(ng, uv, "Vector", store, "Value")
-    labels = {name: label for name, label, _default in CLOUD_CONSTANTS}
-    for i, (name, floats) in enumerate(SHAPE_CONSTANTS.items()):
-        rgba = node("FunctionNodeCombineColor", -1000 + 250 * i, 600)
-        for channel, value in zip(("Red", "Green", "Blue", "Alpha"), floats, strict=True):
-            _link(ng, gin, labels[value], rgba, channel)
-        const = node("GeometryNodeStoreNamedAttribute", -900 + 250 * i, 400)
-        const.data_type, const.domain = "FLOAT_COLOR", "POINT"
-        const.inputs["Name"].default_value = name
-        _link(ng, store, "Geometry", const, "Geometry")
-        _link(ng, rgba, "Color", const, "Value")
-        store = const
     setmat = node("GeometryNodeSetMaterial", -400, 400)
     setmat.inputs["Material"].default_value = material
     _link(ng, store, "Geometry", setmat, "Geometry")
@@ -592,15 +665,15 @@ def _build_material(mat) -> None:
     _link(nt, mix, "Shader", out, "Surface")
 
 
-def _formula_nodes(nt, steps, sources: dict, result: str):
+def _formula_nodes(nt, steps, sources: dict, result: str, dy=0):
     """Math / Vector Math nodes for ``steps`` (cloudmatrix.shading.Step) reading ``sources``
     (name -> (node, output)); returns ``result``'s (node, output) (a tuple of them for a tuple of
-    names). Laid out left to right."""
+    names). Laid out left to right, ``dy`` below the first row."""
     sockets = dict(sources)
     for i, step in enumerate(steps):
         node = nt.nodes.new("ShaderNodeVectorMath" if step.vector else "ShaderNodeMath")
         node.operation = step.op
-        node.location = (-600 + 150 * i, 1600 + 120 * (i % 4))
+        node.location = (-600 + 150 * i, 1600 + 120 * (i % 4) + dy)
         slots = (0, "Scale") if step.op == "SCALE" else (0, 1)
         for slot, arg in zip(slots, step.args, strict=True):
             if isinstance(arg, str):

@@ -179,6 +179,59 @@ def compile_formula(text: str, vectors=VECTOR_INPUTS) -> tuple[Step, ...]:
 PHASE_STEPS = compile_formula(PHASE)
 FINISH_STEPS = compile_formula(FINISH, vectors=VECTOR_INPUTS + ("lit", "beam_lit"))
 
+#: a vector step's result that :func:`specialise` found to be zero
+ZERO = (0.0, 0.0, 0.0)
+
+
+def _zero(a) -> bool:
+    return a == 0.0 or a == ZERO
+
+
+def _fold(op: str, a, b):
+    """What ``op(a, b)`` reduces to where an operand is a constant 0 or 1 (an argument, a
+    constant, or None where nothing folds); exact for finite operands."""
+    if op in ("MULTIPLY", "SCALE"):
+        if _zero(a) or _zero(b):
+            return ZERO if op == "SCALE" else 0.0
+        if b == 1.0:
+            return a
+        if a == 1.0 and op == "MULTIPLY":
+            return b
+    elif op == "ADD" and (_zero(a) or _zero(b)):
+        return b if _zero(a) else a
+    elif (op == "SUBTRACT" and _zero(b)) or (op == "DIVIDE" and b == 1.0):
+        return a
+    if op in ("ADD", "SUBTRACT", "MULTIPLY") and all(isinstance(x, float) for x in (a, b)):
+        return float(_NUMPY[op](a, b))
+    return None
+
+
+def specialise(steps, known: dict, results: tuple) -> tuple[tuple[Step, ...], dict]:
+    """``steps`` for one model: the inputs ``known`` (name -> float, e.g. ``split`` 1 and
+    ``multiple`` 0) folded in (x * 0 -> 0, x * 1 -> x, x + 0 -> x, constants computed) and the
+    steps no result reads left out. Returns (steps, results): each result's name in the steps,
+    or the constant it became (a float, or :data:`ZERO` for a vector). Evaluates as ``steps``
+    does with ``known`` (exactly, for finite inputs): the add-on's group runs the few steps a
+    cloud's model needs instead of every model's, blended by zeros."""
+    alias: dict = dict(known)
+    kept = []
+    for step in steps:
+        args = tuple(alias.get(a, a) if isinstance(a, str) else a for a in step.args)
+        folded = _fold(step.op, *args)
+        if folded is None:
+            kept.append(Step(step.out, step.op, args, step.vector))
+        else:
+            alias[step.out] = folded
+    out = {r: alias.get(r, r) for r in results}
+    need = {v for v in out.values() if isinstance(v, str)}
+    live = []
+    for step in reversed(kept):
+        if step.out in need:
+            live.append(step)
+            need.update(a for a in step.args if isinstance(a, str))
+    return tuple(reversed(live)), out
+
+
 _NUMPY = {"ADD": np.add, "SUBTRACT": np.subtract, "MULTIPLY": np.multiply, "DIVIDE": np.divide,
           "POWER": np.power, "MAXIMUM": np.maximum}
 
@@ -194,7 +247,7 @@ def evaluate(steps, values: dict) -> dict:
     env = dict(values)
 
     def arg(a):
-        return env[a] if isinstance(a, str) else a
+        return env[a] if isinstance(a, str) else np.asarray(a) if isinstance(a, tuple) else a
 
     for step in steps:
         a, b = (arg(x) for x in step.args)

@@ -208,35 +208,20 @@ def instance_attr(ob, name, width=1) -> np.ndarray:
     return out.reshape(n, width) if width > 1 else out
 
 
-def shape_attr(ob, name) -> np.ndarray:
-    """An RGBA attribute of the one mesh the billboard instances share (what the shader reads as
-    ``GEOMETRY``), per vertex (k, 4); every instance must reference that one mesh."""
-    dg = bpy.context.evaluated_depsgraph_get()
-    geometry = ob.evaluated_get(dg).evaluated_geometry()
-    refs = geometry.instance_references()
-    assert len(refs) == 1, len(refs)
-    mesh = refs[0].mesh
-    out = np.zeros(4 * len(mesh.vertices), np.float32)
-    mesh.attributes[name].data.foreach_get("color", out)
-    return out.reshape(-1, 4)
-
-
 def shader_inputs(ob) -> dict:
-    """What the billboard material reads, by attribute name, as the evaluated geometry carries it:
-    per instance ``nodes.LIGHT_PACK`` (its RGB ``cm_light`` (N, 3), or ``cm_beam_grad`` where
-    ``cm_multiple`` is 1, and the near-faded ``cm_tau`` (N,)) and each of
-    ``nodes.INSTANCE_VECTORS`` (N, 3); the per-cloud constants from the shape mesh's
-    ``nodes.SHAPE_CONSTANTS`` (each the same on every vertex), broadcast to (N,)."""
+    """What the billboard shading reads, by attribute name: per instance ``nodes.LIGHT_PACK`` (its
+    RGB ``cm_light`` (N, 3), or ``cm_beam_grad`` where ``cm_multiple`` is 1, and the near-faded
+    ``cm_tau`` (N,)) and ``cm_light_grad`` as the evaluated instances carry them (the material
+    reads them there); the other point vectors (N, 3) as the group's formula reads them, the
+    mesh's; the per-cloud constants from the modifier's inputs, broadcast to (N,)."""
     nodes = sys.modules[EXT_MODULE].blender.nodes
     rgba = instance_attr(ob, nodes.LIGHT_PACK, 4).astype(np.float64)
-    out = {"cm_tau": rgba[:, 3]}
-    for name in nodes.INSTANCE_VECTORS:
-        out[name] = instance_attr(ob, name, 3).astype(np.float64)
     n = len(rgba)
-    for pack, floats in nodes.SHAPE_CONSTANTS.items():
-        values = shape_attr(ob, pack).astype(np.float64)
-        assert np.all(values == values[0]), (pack, values)  # one value per cloud
-        out.update((f, np.full(n, values[0, i])) for i, f in enumerate(floats))
+    out = {"cm_tau": rgba[:, 3], "cm_light_grad": instance_attr(ob, "cm_light_grad", 3).astype(np.float64)}
+    for name in nodes.INSTANCE_VECTORS:
+        if name != "cm_light_grad":
+            out[name] = attr(ob, name, 3).astype(np.float64)
+    out.update((k, np.full(n, v)) for k, v in nodes.get_constants(ob).items())
     multiple = n and out["cm_multiple"][0] == 1.0
     out["cm_beam_grad" if multiple else "cm_light"] = rgba[:, :3]
     return out

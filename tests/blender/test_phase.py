@@ -248,9 +248,10 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     assert inst == {nodes.COLOUR_PACK, nodes.BEAM_PACK, nodes.LIGHT_PACK, "cm_light_grad"}, inst
     assert {name for name, kind in reads if kind == "GEOMETRY"} == {"cm_uv"}
     assert set(nodes.INSTANCE_VECTORS) | set(nodes.PACKED_VECTORS) == set(nodes.POINT_VECTORS)
-    # every constant reaches the group's formula (its inputs), once
-    constants = [f for floats in nodes.SHAPE_CONSTANTS.values() for f in floats]
-    assert sorted(constants) == sorted(name for name, _label, _default in nodes.CLOUD_CONSTANTS)
+    # every constant is an input of the group (its formula reads them there)
+    ng = nodes.ensure_group()
+    inputs = [i.name for i in ng.interface.items_tree if i.in_out == "INPUT"]
+    assert inputs == ["Geometry"] + [label for _name, label, _default in nodes.CLOUD_CONSTANTS]
 
 
 def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):

@@ -60,24 +60,7 @@ def _expected_image(cloud, scene):
     density = tau / (0.5 * radius * math.sqrt(2 * math.pi))
     mb = cm.Metaballs(p, radius, density=density, albedo=albedo)
     cam = _core_camera(scene)
-    to_eye = cam.position - p
-    to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
-    cos = np.einsum("ij,ij->i", shader["cm_light_dir"], to_eye)
-    flux = shader["cm_scattered_flux"]
-    values = {"cos": cos, "flux_e": np.einsum("ij,ij->i", flux, to_eye),
-              "flux_mu": np.linalg.norm(flux, axis=1), "rayleigh_weight": shader["cm_phase"]}
-    values.update({name[3:]: shader[name] for name in (
-        "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
-        "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
-    values["light"] = shader.get("cm_light", np.zeros_like(shader["cm_direct"]))  # read unless
-    lit, beam_lit = shading.phase_terms(values)                                # multiple
-    colour, beam = shading.finish_terms(lit, beam_lit, shader["cm_ambient"], albedo)
-    # the group's per-billboard colours (nodes version 13: the formula toward the eye from the
-    # point's centre, evaluated in the group) are these steps on these inputs
-    nodes = sys.modules[EXT_MODULE + ".blender.nodes"]
-    for pack, expected in ((nodes.COLOUR_PACK, colour), (nodes.BEAM_PACK, beam)):
-        stored = h.instance_attr(cloud, pack, 4)
-        np.testing.assert_allclose(stored[:, :3], expected, rtol=2e-4, atol=1e-6, err_msg=pack)
+    colour, beam = _check_colours(cloud, scene, shader)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     # the light across each billboard from the gradients the add-on wrote (cm_light_grad; the
     # multiple-scattering model's beam part with cm_beam_grad, the shader's LIGHT_PACK RGB)
@@ -88,6 +71,60 @@ def _expected_image(cloud, scene):
                                    atol=1e-9)
     return cm.composite(mb, res, cam, colours=colour.astype(np.float32), gradients=grads,
                         beam_colours=beam.astype(np.float32), beam_gradients=beam_grads)
+
+
+def _check_colours(cloud, scene, shader):
+    """The core's (colour, beam colour) of each billboard from ``shader`` (the shading's inputs,
+    h.shader_inputs), checked against the two the group stored on the instances (nodes 13: the
+    formula toward the eye from the point's centre, evaluated in the group; nodes 14: the
+    cloud's model's steps alone); and the instances carry nothing the material does not read."""
+    p = h.positions(cloud).astype(np.float64)
+    to_eye = _core_camera(scene).position - p
+    to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
+    cos = np.einsum("ij,ij->i", shader["cm_light_dir"], to_eye)
+    flux = shader["cm_scattered_flux"]
+    values = {"cos": cos, "flux_e": np.einsum("ij,ij->i", flux, to_eye),
+              "flux_mu": np.linalg.norm(flux, axis=1), "rayleigh_weight": shader["cm_phase"]}
+    values.update({name[3:]: shader[name] for name in (
+        "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
+        "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
+    values["light"] = shader.get("cm_light", h.attr(cloud, "cm_light", 3))
+    lit, beam_lit = shading.phase_terms(values)
+    colour, beam = shading.finish_terms(lit, beam_lit, shader["cm_ambient"], shader["cm_albedo"])
+    nodes = sys.modules[EXT_MODULE + ".blender.nodes"]
+    for pack, expected in ((nodes.COLOUR_PACK, colour), (nodes.BEAM_PACK, beam)):
+        stored = h.instance_attr(cloud, pack, 4)
+        np.testing.assert_allclose(stored[:, :3], expected, rtol=2e-4, atol=1e-6, err_msg=pack)
+    dg = bpy.context.evaluated_depsgraph_get()
+    geometry = cloud.evaluated_get(dg).evaluated_geometry()
+    carried = set(geometry.instances_pointcloud().attributes.keys())
+    assert not carried & set(nodes.UNREAD_ON_INSTANCES), carried
+    return colour, beam
+
+
+def test_blended_model_inputs_run_the_whole_formula(ext, cloud_scene):
+    """Split Phase and Multiple Scattering inputs other than 0 and 1 (a user's edit of the
+    modifier) blend the models as the core's formula does: the group's switch takes the whole
+    formula there, and each model's own steps for 0 and 1 (the relit cloud, checked too)."""
+    scene, cloud = cloud_scene
+    _check_colours(cloud, scene, h.shader_inputs(cloud))
+    nodes = ext.blender.nodes
+    mod = cloud.modifiers[nodes.MODIFIER_NAME]
+    items = mod.node_group.interface.items_tree
+    for label, value in (("Split Phase", 0.5), ("Multiple Scattering", 0.25),
+                         ("Rayleigh Phase", 0.7), ("Diffuse Gain", 0.8)):
+        mod[items[label].identifier] = value
+    cloud.update_tag()
+    bpy.context.view_layer.update()
+    shader = h.shader_inputs(cloud)
+    assert shader["cm_split"][0] == 0.5 and shader["cm_multiple"][0] == 0.25
+    colour, beam = _check_colours(cloud, scene, shader)
+    assert np.abs(beam).max() > 0  # the multiple-scattering model's share
+    for label, value in (("Split Phase", 0.0), ("Multiple Scattering", 0.0)):  # Rayleigh's
+        mod[items[label].identifier] = value
+    cloud.update_tag()
+    bpy.context.view_layer.update()
+    _check_colours(cloud, scene, h.shader_inputs(cloud))
 
 
 @pytest.fixture

@@ -136,3 +136,45 @@ def test_compiler_refuses_what_no_node_does(text):
     """A formula edit the node group cannot build fails here, not as a broken material."""
     with pytest.raises(ValueError, match="shading"):
         shading.compile_formula(text)
+
+
+@pytest.mark.parametrize("split, multiple", [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)])
+def test_a_models_own_steps_give_the_whole_formulas_colours_exactly(split, multiple):
+    """specialise folds a model's switches into the steps (the add-on's group runs these):
+    fewer steps, the same colours bit for bit, and a colour that is zero for the model (the beam
+    colour without multiple scattering) comes back as a constant, not as steps."""
+    steps = shading.PHASE_STEPS + shading.FINISH_STEPS
+    values = {"cos": COS, "light": LIGHT, "direct": DIRECT, "rayleigh_weight": 0.4,
+              "g_direct": 0.8, "g_diffuse": 0.3, "diffuse_gain": 0.9, "albedo": 0.93,
+              "ambient": RNG.uniform(0, 0.2, (N, 3)), **SCATTERING}
+    values.update(split=split, multiple=multiple)
+    whole = shading.evaluate(steps, values)
+    own, results = shading.specialise(steps, {"split": split, "multiple": multiple},
+                                      ("colour", "beam_colour"))
+    assert len(own) < len(steps)
+    assert not {"split", "multiple"} & {a for s in own for a in s.args if isinstance(a, str)}
+    got = shading.evaluate(own, {k: v for k, v in values.items() if k not in ("split", "multiple")})
+    for name in ("colour", "beam_colour"):
+        value = results[name]
+        if isinstance(value, str):
+            np.testing.assert_array_equal(got[value], whole[name], err_msg=name)
+        else:
+            assert value == shading.ZERO and not np.any(whole[name]), name
+    assert isinstance(results["beam_colour"], str) == (multiple == 1.0)
+
+
+def test_specialise_keeps_a_blend_of_models():
+    """Switches between 0 and 1 fold only their own arithmetic (1 - split): the blend of the
+    models is the whole formula's."""
+    steps = shading.PHASE_STEPS + shading.FINISH_STEPS
+    known = {"split": 0.5, "multiple": 0.25}
+    own, results = shading.specialise(steps, known, ("colour", "beam_colour"))
+    assert len(own) >= len(steps) - 2 and results == {"colour": "colour",
+                                                      "beam_colour": "beam_colour"}
+    values = {"cos": COS, "light": LIGHT, "direct": DIRECT, "rayleigh_weight": 0.4,
+              "g_direct": 0.8, "g_diffuse": 0.3, "diffuse_gain": 0.9, "albedo": 0.93,
+              "ambient": np.zeros(3), **SCATTERING}
+    whole = shading.evaluate(steps, {**values, **known})
+    got = shading.evaluate(own, values)
+    for name in results:
+        np.testing.assert_allclose(got[name], whole[name], rtol=1e-15, err_msg=name)
