@@ -49,6 +49,9 @@ def variants(nodes):
             ng, nodes.shading.PHASE_STEPS + nodes.shading.FINISH_STEPS, sources,
             ("colour", "beam_colour"))}, None),
         "instances carry all": ({"_unread_removed": lambda ng, points: points}, None),
+        "both (nodes 13's work)": ({"_model_formulas": lambda ng, gin, sources: nodes._formula_nodes(
+            ng, nodes.shading.PHASE_STEPS + nodes.shading.FINISH_STEPS, sources,
+            ("colour", "beam_colour")), "_unread_removed": lambda ng, points: points}, None),
         "no light pack": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
         "no off-plane": ({"_off_plane": lambda ng, points, axis, radius: points}, None),
         # nodes 12's shading formula per point (cm_pack_colour; the material then reads zeros)
