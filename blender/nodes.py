@@ -124,6 +124,8 @@ CLOUD_CONSTANTS = (
     ("cm_diffuse_gain", "Diffuse Gain", properties.SPLIT_DIFFUSE_GAIN),
     ("cm_peak_g", "Peak g", properties.PEAK_G),
 )
+#: each constant's modifier input label
+CONSTANT_LABELS = {name: label for name, label, _default in CLOUD_CONSTANTS}
 #: point attributes of version 2 files that are modifier inputs now (removed on the next write)
 OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm_g_diffuse",
                          "cm_diffuse_gain")
@@ -271,7 +273,7 @@ def _point_colour(ng, geometry, gin, to_cam):
     flux_mu = node("ShaderNodeVectorMath", -300, -3200, "LENGTH")
     _link(ng, *attr["cm_scattered_flux"], flux_mu, 0)
     sources = {name[3:]: attr[name] for name in FORMULA_VECTORS}
-    sources.update({name[3:]: (gin, label) for name, label, _default in CLOUD_CONSTANTS})
+    sources.update({name[3:]: (gin, label) for name, label in CONSTANT_LABELS.items()})
     sources.update(cos=toward_eye((light_dir, "Vector"), -2900),
                    flux_e=toward_eye(attr["cm_scattered_flux"], -3050),
                    flux_mu=(flux_mu, "Value"), rayleigh_weight=sources.pop("phase"))
@@ -338,13 +340,12 @@ def _model_index(ng, gin):
     """(node, output): 1 + MODELS' index of (Split Phase, Multiple Scattering) where each is 0
     or 1 exactly, else 0 (the whole formula)."""
     n = ng.nodes
-    labels = {name: label for name, label, _default in CLOUD_CONSTANTS}
     ok = None
     for k, name in enumerate(("cm_split", "cm_multiple")):
         either = _new_node(n, "ShaderNodeMath", -300, -4000 - 150 * k, "ADD")
         for slot, value in enumerate((0.0, 1.0)):
             same = _new_node(n, "ShaderNodeMath", -500, -4000 - 150 * k - 60 * slot, "COMPARE")
-            _link(ng, gin, labels[name], same, 0)
+            _link(ng, gin, CONSTANT_LABELS[name], same, 0)
             same.inputs[1].default_value, same.inputs[2].default_value = value, 0.0
             _link(ng, same, "Value", either, slot)
         if ok is not None:
@@ -355,9 +356,9 @@ def _model_index(ng, gin):
         ok = either
     # MODELS' order: (split, multiple) -> 2 split + multiple
     which = _new_node(n, "ShaderNodeMath", -300, -4300, "MULTIPLY_ADD")
-    _link(ng, gin, labels["cm_split"], which, 0)
+    _link(ng, gin, CONSTANT_LABELS["cm_split"], which, 0)
     which.inputs[1].default_value = 2.0
-    _link(ng, gin, labels["cm_multiple"], which, 2)
+    _link(ng, gin, CONSTANT_LABELS["cm_multiple"], which, 2)
     first = _new_node(n, "ShaderNodeMath", -150, -4300, "ADD")
     first.inputs[1].default_value = 1.0
     _link(ng, which, "Value", first, 0)
@@ -539,11 +540,10 @@ def _near_fade(ng, geometry, to_cam, radius):
     light = _new_node(n, "ShaderNodeSeparateXYZ", 100, -450)
     # a switch, not cm_light + multiple (cm_beam_grad - cm_light): that rounds cm_beam_grad
     # (float32, ~2e-6 relative measured)
-    labels = {name: label for name, label, _default in CLOUD_CONSTANTS}
     multiple = _new_node(n, "FunctionNodeCompare", -150, -250, "GREATER_THAN")
     multiple.data_type = "FLOAT"
     multiple.inputs["B"].default_value = 0.5
-    _link(ng, geometry, labels["cm_multiple"], multiple, "A")
+    _link(ng, geometry, CONSTANT_LABELS["cm_multiple"], multiple, "A")
     packed = _new_node(n, "GeometryNodeSwitch", 0, -350)
     packed.input_type = "VECTOR"
     _link(ng, multiple, "Result", packed, "Switch")
