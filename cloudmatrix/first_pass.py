@@ -539,20 +539,23 @@ def _sky_sweeper(metaballs, dominant, optics, pixel_size, scale, ring_factor, ke
         if sky_optics is not optics:
             layout = sweeper.layout
             sweeper = _Sweeper(layout, *sky_optics.sweep_terms(layout), kernel)
-            value = None
-            if near:
-                value = sweeper.run(_uniform(layout), final=(False, False))
-                value = value * sky_optics.sample_factor(layout, axis)[0]
+            value = _near_side(sweeper, sky_optics, axis) if near else None
     else:
         sky = DirectionalLight(SKY_DIRECTION)
         layout = make_layout(metaballs.centers, metaballs.radii, sky, pixel_size / scale,
                              ring_factor, soft_depth)
         sweeper = _Sweeper(layout, *sky_optics.sweep_terms(layout), kernel)
         axis = sky.direction
-        value = sweeper.run(_uniform(layout), final=(False, False))
-        value = value * sky_optics.sample_factor(layout, axis)[0]
+        value = _near_side(sweeper, sky_optics, axis)
     far = sky_optics.sample_factor(sweeper.layout, axis, reverse=True, soft_depth=soft_depth)[0]
     return _SkySweep(sweeper, soft_depth, value, far)
+
+
+def _near_side(sweeper, optics, axis) -> np.ndarray:
+    """A uniform light swept along ``axis`` from the near side, each metaball's sample factor
+    applied: the sky's transmittance toward that side."""
+    value = sweeper.run(_uniform(sweeper.layout), final=(False, False))
+    return value * optics.sample_factor(sweeper.layout, axis)[0]
 
 
 def _uniform(layout) -> np.ndarray:
