@@ -3,14 +3,14 @@
     .venv/bin/python benchmarks/bench_first_pass.py [--quick] [--json docs/bench_first_pass.json]
 
 What the add-on runs: ``first_pass(**presets.PHYSICAL_FIRST_PASS)`` (the suns' beam alone, the
-soft order at its default ``order_softness=0.25``, the sky along eight fixed directions)
+soft order at its default ``order_softness=0.25``, the sky along six fixed directions)
 with one sun and the sky (Ambient), default pixel size (median metaball 10 px in radius) at
 scale 0.5, so footprints are ~5 elements in radius, as in the paper's figures. Two 24 000-metaball
 clouds: ``shapes.cumulus(24000)`` and the same cumulus squeezed to half its size (a compact,
 denser cloud: neighbours half as far apart, twice the metaballs along each light path).
 
 The reference is the paper's loop at the paper's cost: ``method="reference"`` with the sky along
-the sun's axis (``sky_axes="sun"``: the sun's sweep and one reverse sweep), not the eight fixed sky
+the sun's axis (``sky_axes="sun"``: the sun's sweep and one reverse sweep), not the six fixed sky
 sweeps the shipped model adds. Each kernel has two rows: "sun turned" (the sun turns a little each
 run, the cloud unchanged, so the fixed sky comes from its cache: what a drag of the sun costs)
 and "cloud changed" (each run a new cloud, moved by a hair: nothing cached, what a frame of an

@@ -57,9 +57,33 @@ def _cube_corners(turn_deg: float) -> np.ndarray:
                      np.full(4, np.sqrt(1.0 / 3.0))], axis=1)
 
 
-#: The fixed sky's axes, each swept both ways: a cube's corners turned 20 degrees off the world's
-#: lattice diagonals (a sweep along a voxel lattice's diagonal darkens it: docs/algorithm.md).
-SKY_AXES = _cube_corners(20.0)
+def _octahedron(turn_deg: float) -> np.ndarray:
+    """Three orthogonal unit vectors 35.3 degrees above the horizon, 120 degrees apart about
+    the vertical, the first ``turn_deg`` from the x axis: an octahedron standing on a face (a
+    cube standing on a corner); with their opposites, six directions."""
+    turn = np.radians(turn_deg + 120.0 * np.arange(3))
+    horizontal = np.sqrt(2.0 / 3.0)
+    return np.stack([horizontal * np.cos(turn), horizontal * np.sin(turn),
+                     np.full(3, np.sqrt(1.0 / 3.0))], axis=1)
+
+
+def sky_axes_for(name: str) -> np.ndarray:
+    """The fixed sky's axis sets (benchmarks/sky_axis_count.py): "cube", a cube's four upper
+    corners turned 20 degrees off the world's lattice diagonals (the shipped set before);
+    "octahedron", three orthogonal axes, each of their six directions 15 degrees in azimuth
+    off those diagonals (a sweep along a voxel lattice's diagonal darkens it:
+    docs/algorithm.md); "square", two of the cube's axes."""
+    sets = {"cube": lambda: _cube_corners(20.0), "octahedron": lambda: _octahedron(0.0),
+            "square": lambda: _cube_corners(20.0)[:2]}  # two of the cube's: measured, worse
+    if name not in sets:
+        raise ValueError(f"sky axis set {name!r}: expected one of {tuple(sets)}")
+    return sets[name]()
+
+
+#: The fixed sky's axes, each swept both ways (:func:`sky_axes_for`): the octahedron's three,
+#: as near the brute-force sky as the cube's four at 0.72-0.76 of their cost
+#: (docs/performance.md, "Six sky directions").
+SKY_AXES = sky_axes_for("octahedron")
 #: The fixed sky's matrix element, in the sun's elements (a coarser matrix: the sky's error
 #: against a brute-force average hardly moves, benchmarks/sky_directions.py).
 SKY_COARSENING = 3.0
@@ -216,7 +240,7 @@ def first_pass(
     sky: how ``ambient`` reaches each metaball (:data:`SKY_RULES`): "supplement", the paper's
     rule (the sky only fills in where the sun left a metaball darker than the sky); or
     "transmitted", the physical one: an isotropic sky of strength L adds L x the mean of the
-    transmittances along eight fixed directions (:data:`SKY_AXES` both ways, swept on a matrix
+    transmittances along six fixed directions (:data:`SKY_AXES` both ways, swept on a matrix
     :data:`SKY_COARSENING` times coarser), whatever the sun gives (exact for a thin medium, one
     half at the face of a dense slab).
     sky_axes: for sky="transmitted" (:data:`SKY_AXIS_RULES`): "fixed" (the default, above) or
@@ -667,7 +691,7 @@ class _FixedSkyJob:
             self._prepare()
 
     def _prepare(self) -> None:
-        """The sky's four layouts and their sweepers (:func:`_sky_sweepers`)."""
+        """The sky's layouts (one per axis) and their sweepers (:func:`_sky_sweepers`)."""
         t0 = time.perf_counter()
         try:
             self._sweepers = _sky_sweepers(*self.args)
@@ -691,7 +715,7 @@ class _FixedSkyJob:
         return total
 
     def _own_factors(self) -> list:
-        """The own layer's factors of the eight sweeps (:meth:`_Optics.both_ways`, one pass
+        """The own layer's factors of the sky's sweeps (:meth:`_Optics.both_ways`, one pass
         over the neighbour pairs per axis), each axis found once, by whichever thread takes it
         first: on a cold frame the caller, done with its lights, takes axes while the worker
         still sweeps (the passes cost the compact 24k cloud about as much as its sky's
@@ -732,8 +756,8 @@ class _FixedSkyJob:
 
 
 def _sky_sweepers(metaballs, optics, element_size, ring_factor, kernel, soft_depth) -> tuple:
-    """(the fixed sky's four layouts' sweepers, their stencil classes): one stencil set for
-    the four: each layout alone misses a few of the classes the others have, and five sets a
+    """(the fixed sky's layouts' sweepers, their stencil classes): one stencil set for
+    all of them: each layout alone misses a few of the classes the others have, and five sets a
     frame (the sun's too) overran the stencil cache every frame."""
     layouts = [make_layout(metaballs.centers, metaballs.radii, DirectionalLight(-axis),
                            element_size, ring_factor, soft_depth) for axis in SKY_AXES]
@@ -743,9 +767,9 @@ def _sky_sweepers(metaballs, optics, element_size, ring_factor, kernel, soft_dep
 
 
 def _sky_swept(prepared, kernel, soft_depth) -> list:
-    """The eight sweeps' values (each axis down and back up)."""
+    """The sky's sweeps' values (each axis down and back up)."""
     sweepers, _codes = prepared
-    if kernel == "numpy" and soft_depth > 0:  # the eight as one: their batches side by side
+    if kernel == "numpy" and soft_depth > 0:  # all as one: their batches side by side
         return sweep_soft_together([sw.plan for sw in sweepers for _ in (0, 1)],
                                    [_uniform(sw.layout) for sw in sweepers for _ in (0, 1)],
                                    [False, True] * len(sweepers), soft_depth)
@@ -754,7 +778,7 @@ def _sky_swept(prepared, kernel, soft_depth) -> list:
 
 
 def _sky_total(factors, swept) -> np.ndarray:
-    """The mean of the eight transmittances, each times its own-layer factor (read-only)."""
+    """The mean of the transmittances, each times its own-layer factor (read-only)."""
     total = np.zeros(len(swept[0]))
     for factor, value in zip(factors, swept, strict=True):
         total += factor * value
