@@ -52,7 +52,7 @@ def _transmittance(mb, kernel, softness=fp.ORDER_SOFTNESS, detail=False):
 @pytest.mark.parametrize("name", sorted(CLOUDS))
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_the_fixed_sky_equals_the_loop_on_both_kernels(kernel, name, softness):
-    """The eight sky sweeps on the fast kernels equal the paper's loop to 1e-9 of the incident
+    """The fixed sky's sweeps on the fast kernels equal the paper's loop to 1e-9 of the incident
     light (catches the NumPy path's joined sweeps mixing two sweeps' matrices, a reverse sweep
     joined in forward order, or a shared stencil set that gives a layout the wrong class)."""
     kernels.select(kernel)
@@ -64,7 +64,7 @@ def test_the_fixed_sky_equals_the_loop_on_both_kernels(kernel, name, softness):
 
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_the_fixed_sky_with_the_detail_fix_equals_the_loop(kernel):
-    """exact_mass and own_layer on (their footprint areas from the four layouts' shared stencil
+    """exact_mass and own_layer on (their footprint areas from the sky layouts' shared stencil
     set): still the loop's sky to 1e-9."""
     kernels.select(kernel)
     mb = CLOUDS["cumulus"]()
@@ -105,7 +105,7 @@ def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker
     """The sky's own-layer factors (one pass over the pairs per axis) are taken by whichever
     thread is free first: with the worker's sweeps held until every axis is found (no sleep:
     the order does not depend on the machine's load) the caller, done with its sun, takes all
-    four; either way each axis once, and the result is the one-thread result to the bit
+    of them; either way each axis once, and the result is the one-thread result to the bit
     (catches an axis computed twice or never, a thread left waiting, or factors put with the
     wrong sweeps; a caller that waited for the worker instead would hold both until the
     timeout, and the worker would then take the axes)."""
@@ -146,7 +146,7 @@ def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker
 
 @needs_numba
 @pytest.mark.parametrize("exact_mass", [False, True])
-def test_the_four_sky_layouts_share_one_stencil_set(exact_mass):
+def test_the_sky_layouts_share_one_stencil_set(exact_mass):
     """A cold frame builds two stencil sets, the sun's and the sky's (each sky layout alone
     lacks a few classes of the others: five sets a frame overran the four-set cache, and every
     frame rebuilt them; with ``exact_mass`` the footprint areas took the layouts' own sets)."""
