@@ -12,7 +12,10 @@ box of ``sky_directions.py`` (truth: the brute-force sky there) and on the 24k c
 compact cloud of ``bench_first_pass.py`` (truth on the samples): rule / truth (median, p10,
 p90, MAE), the per-metaball difference from the cube's sky (mean and p99 of |set - cube| / the
 cube's mean), and the cold sky's thread time (``_fixed_transmittance``, one thread, fastest /
-median of 3). ``--budget``: also ``sky_budget.py``'s 1 000 -> 8 000 figures for each set.
+median of 3). ``--budget``: also the shipped render per pixel against the first set's and
+``sky_budget.py``'s 1 000 -> 8 000 figures for each set. ``--flicker``: the sky's frame-to-frame
+flicker on ``stability.py``'s drifting cumulus (the sky per metaball at scale 0.5 against 2.0,
+``stability.flicker``: its excess over the fine matrix's change, relative to the mean sky).
 """
 
 from __future__ import annotations
@@ -70,6 +73,7 @@ def main(argv=None):
     ap.add_argument("--directions", type=int, default=96)
     ap.add_argument("--sets", nargs="+", default=["cube", "octahedron"])
     ap.add_argument("--budget", action="store_true")
+    ap.add_argument("--flicker", action="store_true")
     args = ap.parse_args(argv)
     kernels.select_threads(1)
     print(f"# load {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
@@ -89,6 +93,8 @@ def main(argv=None):
             diff = np.abs(skies[label] - skies[args.sets[0]]) / skies[args.sets[0]].mean()
             print(f"  {label:11s} {sd.figures(skies[label][pick], truth)}  vs {args.sets[0]}: "
                   f"mean {diff.mean():.3f} p99 {np.percentile(diff, 99):.3f}  {cost}")
+    if args.flicker:
+        flicker(args.sets)
     if args.budget:
         images(args.sets)
         import sky_budget
@@ -96,6 +102,25 @@ def main(argv=None):
             print(f"\n# sky_budget.py, axis set {label}")
             with axes(label):
                 sky_budget.main([])
+
+
+def flicker(sets):
+    import stability
+
+    import cloudmatrix as cm
+
+    _, first, _ = next(stability.animation())
+    pixel = cm.default_pixel_size(first)
+    print("\n# the sky's flicker, stability.py's drifting cumulus, scale 0.5 against 2.0")
+    for label in sets:
+        with axes(label):
+            sky = {scale: np.array([cm.first_pass(
+                mb, [sun], ambient=cm.Ambient(1.0), scale=scale, pixel_size=pixel,
+                **cm.presets.PHYSICAL_FIRST_PASS).ambient[:, 0]
+                for _, mb, sun in stability.animation()], float) for scale in (2.0, 0.5)}
+        excess, ratio = stability.flicker(sky[0.5], sky[2.0])
+        print(f"  {label:11s} excess {excess:.4f}, x fine change {ratio:.2f}, "
+              f"mean sky {sky[0.5].mean():.4f}")
 
 
 def images(sets):
