@@ -238,8 +238,10 @@ def _big_dense_billboards(figures):
         "not reached since the sky's light is scattered on (multiple_scattering.solve_sky): "
         "+4.8 % (1 000 -> 8 000; +2.7 % without it): the sky's scattered part 0.00740 / "
         "0.00806 (+8.9 %) with its mass-weighted fluence equal (0.626 / 0.625), so what differs "
-        "is how the visible surface metaballs show it; docs/algorithm.md, \"Multiple "
-        "scattering in pass two\", *The sky's light scattered on*"))),
+        "is how the visible surface metaballs show it (not the solves' readout: their mean "
+        "over each metaball's Gaussian gives +5.6 %, the readout weighted by where it is seen "
+        "+5.7 %); docs/algorithm.md, \"Multiple scattering in pass two\", *The sky's light "
+        "scattered on*, and \"The same look at any detail: the solves' readout\""))),
     pytest.param(3 * SPHERE_DENSITY, marks=_big_dense_billboards("+5.9 %")),
 ])
 def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
