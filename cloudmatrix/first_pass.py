@@ -304,6 +304,12 @@ def first_pass(
     if fixed_sky and ambient.strength > 0:
         sky_job = _FixedSkyJob(metaballs, sky_optics, SKY_COARSENING * pixel_size / scale,
                                ring_factor, kernel, sky_order_softness * median_radius)
+    solves = None  # the multiple-scattering solves, run beside the sweeps where they can be
+    if multiple_scattering is not None:
+        if lights and not direct and forward_fraction != 0.0:
+            raise ValueError(_multiple_scattering.BEAM_NEEDED)
+        solves = _Solves(metaballs, lights, multiple_scattering, sky == "transmitted"
+                         and ambient is not None and ambient.strength > 0, kernel)
     total_lum = np.zeros(n)
     rgb_total = np.zeros((n, 3))
     parts: list[LightPart | None] = [None] * len(lights)
@@ -360,20 +366,12 @@ def first_pass(
             sweeper.layout_axis = light.direction
             dominant = (sweeper, matrix, light.strength, value / _falloff(light, metaballs))
 
-    scattering = None
-    if multiple_scattering is not None:  # before the sky: the solve reads only the lights'
-        # parts, so it runs while the fixed sky's worker thread still sweeps (a cold frame)
-        t0 = time.perf_counter()
-        scattering = _multiple_scattering.solve(
-            metaballs, _LitParts(parts, float(forward_fraction)), multiple_scattering)
-        timings["multiple_scattering"] = (time.perf_counter() - t0) * 1e3
-    sky_scattering = None
-    if multiple_scattering is not None and sky == "transmitted" and ambient is not None \
-            and ambient.strength > 0:  # the sky's light scattered on inside the cloud
-        t0 = time.perf_counter()
-        sky_scattering = dataclasses.replace(
-            _multiple_scattering.solve_sky(metaballs, multiple_scattering), light=ambient)
-        timings["sky_scattering"] = (time.perf_counter() - t0) * 1e3
+    scattering = sky_scattering = None
+    if solves is not None:  # before the sky: on the caller's thread (no worker), the solves
+        # run while the fixed sky's worker thread still sweeps (a cold frame)
+        scattering, sky_scattering = solves.result(timings)
+        if sky_scattering is not None:  # the sky's light scattered on inside the cloud
+            sky_scattering = dataclasses.replace(sky_scattering, light=ambient)
     ambient_rgb = None
     if ambient is not None:
         t0 = time.perf_counter()
@@ -407,12 +405,41 @@ def first_pass(
     return result
 
 
-class _LitParts(NamedTuple):
-    """What :func:`cloudmatrix.multiple_scattering.solve` reads of a first pass: the lights'
-    parts, before the sky is added."""
+class _Solves:
+    """A first pass's multiple-scattering solves: each sun's (:func:`multiple_scattering.
+    solve_lights`) and, with ``sky``, the sky's (``solve_sky``, kept per cloud). They read the
+    cloud and the lights' directions, nothing of the sweeps, so with numba and
+    :func:`kernels.threads` > 1 they run on a worker thread of their own while the caller sweeps
+    (the kernels release the GIL; the same arithmetic, the same result to the bit); else on the
+    caller's thread when :meth:`result` asks."""
 
-    parts: list
-    forward_fraction: float
+    def __init__(self, metaballs, lights, model, sky: bool, kernel: str):
+        self.args = (metaballs, lights, model, sky)
+        self.ms = self.sky_ms = 0.0
+        self.future = None
+        if kernel == "numba" and kernels.threads() > 1:
+            self.future = _solve_pool().submit(self._run)
+
+    def _run(self) -> tuple:
+        metaballs, lights, model, sky = self.args
+        t0 = time.perf_counter()
+        suns = _multiple_scattering.solve_lights(metaballs, lights, model)
+        t1 = time.perf_counter()
+        sky_light = _multiple_scattering.solve_sky(metaballs, model) if sky else None
+        self.ms, self.sky_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+        return suns, sky_light
+
+    def result(self, timings: dict) -> tuple:
+        """(the suns' ScatteredLight or None per light, the sky's or None); adds the solves' ms
+        to ``timings`` (and ``ms_wait``, the caller's wait for the worker)."""
+        t0 = time.perf_counter()
+        out = self._run() if self.future is None else self.future.result()
+        if self.future is not None:
+            timings["ms_wait"] = (time.perf_counter() - t0) * 1e3
+        timings["multiple_scattering"] = self.ms
+        if self.args[3]:
+            timings["sky_scattering"] = self.sky_ms
+        return out
 
 
 class _Optics:
@@ -625,8 +652,19 @@ def _sky_pool() -> ThreadPoolExecutor:
 
 
 _SKY_POOL_LOCK = threading.Lock()
+_SOLVE_POOL: list = []  # the one worker thread of the multiple-scattering solves (_Solves)
+
+
+def _solve_pool() -> ThreadPoolExecutor:
+    with _SKY_POOL_LOCK:
+        if not _SOLVE_POOL:
+            _SOLVE_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="cloudmatrix-solve"))
+        return _SOLVE_POOL[0]
+
+
 if hasattr(os, "register_at_fork"):  # a forked child has no worker thread: it starts its own
     os.register_at_fork(after_in_child=_SKY_POOL.clear)
+    os.register_at_fork(after_in_child=_SOLVE_POOL.clear)
 
 
 class _FixedSkyJob:

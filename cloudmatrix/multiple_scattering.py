@@ -831,14 +831,24 @@ def fit_lobe(piece: PieceLight, trans, sun_dir, model: MultipleScattering, cells
                                  _lobe_table(f, gp), np.linspace(0.0, MU_MAX, LOBE_MUS), out)
 
 
+#: the error of a solve asked of a first pass without the unscattered beam
+BEAM_NEEDED = ("multiple_scattering needs the first pass's unscattered beam: pass direct=True "
+               "(or forward_fraction=0.0, whose light is the beam)")
+
+
 def solve(metaballs: Metaballs, result, model: MultipleScattering) -> list:
     """Per light part of a first pass: its :class:`ScatteredLight` (suns) or None."""
     if result.parts and any(p.direct is None for p in result.parts) \
             and result.forward_fraction != 0.0:
-        raise ValueError("multiple_scattering needs the first pass's unscattered beam: "
-                         "pass direct=True (or forward_fraction=0.0, whose light is the beam)")
-    return [solve_light(metaballs, p.light, model) if isinstance(p.light, DirectionalLight)
-            else None for p in result.parts]
+        raise ValueError(BEAM_NEEDED)
+    return solve_lights(metaballs, [p.light for p in result.parts], model)
+
+
+def solve_lights(metaballs: Metaballs, lights, model: MultipleScattering) -> list:
+    """Per light: its :class:`ScatteredLight` (suns) or None. The solves read the cloud and the
+    lights' directions only, not the first pass's sweeps (first_pass runs them beside)."""
+    return [solve_light(metaballs, light, model) if isinstance(light, DirectionalLight)
+            else None for light in lights]
 
 
 def toward_eye(scattered: ScatteredLight, metaballs: Metaballs, eye_dir, g_prime) -> tuple:
