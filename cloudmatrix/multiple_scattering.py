@@ -293,16 +293,29 @@ def _loop(fn):
     """``fn`` compiled by numba when that kernel is active, else its NumPy form (the same result
     to rounding; the plain-Python loop would take seconds on a 16^3 grid)."""
     if kernels.active() == "numba":
+        _jit_helpers()
         compiled = kernels.compiled(fn)
         if compiled is not None:
             return compiled
     return _NUMPY_FORMS.get(fn.__name__, fn)
 
 
+@functools.cache
+def _jit_helpers() -> None:
+    """The loops' helpers made callable from compiled loops (once; they stay plain functions)."""
+    from numba.extending import register_jitable
+
+    register_jitable(_outside)
+    register_jitable(_upwind_run)
+    register_jitable(_upwind_rows)
+
+
 def _splat_loop(centers, sigma, values, origin, h, out):
     """Adds values[i, k] x metaball i's Gaussian (sigma widened by half a cell) to out[..., k],
     the weights of each metaball summing to 1 (mass kept), per unit cell volume."""
     nk = out.shape[3]
+    ny, nz = out.shape[1], out.shape[2]
+    flat, unk = out.reshape(out.size), np.uint64(nk)  # out C-contiguous
     inv_vol = 1.0 / (h * h * h)
     w = np.zeros((3, 64))
     lo = np.zeros(3, np.int64)
@@ -327,10 +340,11 @@ def _splat_loop(centers, sigma, values, origin, h, out):
         for x in range(cnt[0]):
             for y in range(cnt[1]):
                 fxy = f0 * w[0, x] * w[1, y]
-                for z in range(cnt[2]):
+                row = np.uint64((((lo[0] + x) * ny + lo[1] + y) * nz + lo[2]) * nk)
+                for z in range(np.uint64(cnt[2])):  # unsigned: no wraparound test
                     f = fxy * w[2, z]
-                    for k in range(nk):
-                        out[lo[0] + x, lo[1] + y, lo[2] + z, k] += values[i, k] * f
+                    for k in range(np.uint64(nk)):
+                        flat[row + z * unk + k] += values[i, k] * f
     return out
 
 
@@ -400,68 +414,129 @@ def march(sig, src, direction, h, entering=0.0) -> np.ndarray:
                               np.asarray(direction, np.float64), float(h), entering, out)
 
 
+def _upwind_rows(r, src, t, shape, ox, oy, oz):
+    """r (flat, the grid's cells): one lattice step's upwind sweep of the source src, L = L_up t
+    + (S_up + S) / 2 (1 - t) (outside: L 0 and S the cell's), in the order of the step's signs.
+    A step across x: slab by slab, each x slab (contiguous) read only from the upwind one, in
+    one branch-free loop, its cells with an upwind cell outside set after; else row by row along
+    z the same way (a step along z alone: its row swept against itself, downward for -z). The
+    same arithmetic per cell as the cell-by-cell sweep; unsigned indices (no wraparound test:
+    numba vectorises the loops, 4x faster)."""
+    nx, ny, nz = shape
+    plane = ny * nz
+    off = ox * plane + oy * nz + oz
+    if ox != 0:
+        shift = oy * nz + oz
+        for a in range(nx):
+            x = a if ox > 0 else nx - 1 - a
+            base = x * plane
+            if not 0 <= x - ox < nx:
+                _outside(r, src, t, base, base + plane, 1)
+                continue
+            _upwind_run(r, src, t, base + max(shift, 0), base + plane + min(shift, 0), off)
+            if oy != 0:  # the row whose upwind row is outside
+                row = base + (0 if oy > 0 else ny - 1) * nz
+                _outside(r, src, t, row, row + nz, 1)
+            if oz != 0:  # the column whose upwind column is outside
+                col = base + (0 if oz > 0 else nz - 1)
+                _outside(r, src, t, col, col + plane, nz)
+        return
+    z_lo, z_hi = max(oz, 0), nz + min(oz, 0)  # the cells whose upwind z is inside
+    for x in range(nx):
+        for b in range(ny):
+            y = b if oy >= 0 else ny - 1 - b
+            row = (x * ny + y) * nz
+            if not 0 <= y - oy < ny:
+                _outside(r, src, t, row, row + nz, 1)
+                continue
+            _outside(r, src, t, row, row + z_lo, 1)
+            _outside(r, src, t, row + z_hi, row + nz, 1)
+            if oy == 0 and oz < 0:  # the row is its own upwind: downward
+                for i in range(row + z_hi - 1, row + z_lo - 1, -1):
+                    r[i] = r[i + 1] * t[i] + 0.5 * (src[i + 1] + src[i]) * (1.0 - t[i])
+            else:
+                _upwind_run(r, src, t, row + z_lo, row + z_hi, off)
+
+
+def _upwind_run(r, src, t, start, stop, off):
+    """The cells start .. stop - 1, each from the cell off before it (upwind, inside)."""
+    uo = np.uint64(off)
+    for i in range(np.uint64(start), np.uint64(stop)):
+        j = i - uo
+        r[i] = r[j] * t[i] + 0.5 * (src[j] + src[i]) * (1.0 - t[i])
+
+
+def _outside(r, src, t, start, stop, step):
+    """The cells start, start + step, .. < stop whose upwind cell is outside: L 0, S the cell's."""
+    for i in range(np.uint64(start), np.uint64(stop), np.uint64(step)):
+        r[i] = 0.0 * t[i] + 0.5 * (src[i] + src[i]) * (1.0 - t[i])
+
+
 def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, mom, buf_l,
                   buf_s):
     """Source iteration: each iteration sweeps the 26 directions upwind with the previous
     iteration's moments in the source and gathers the new moments (fluence, flux) in mom (its
-    moments on entry are the start). The source's per-cell coefficients are taken once per
-    iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1, c2, c3)."""
+    moments on entry are the start; every array C-contiguous). The source's per-cell
+    coefficients are taken once per iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1,
+    c2, c3); per direction its source (buf_s) and radiance (buf_l) one flat loop each, the
+    moments added after the sweep (:func:`_upwind_rows`)."""
     nd = offsets.shape[0]
-    nx, ny, nz = alb.shape
+    n = alb.size
     inv4pi = 1.0 / (4.0 * math.pi)
-    coef = np.zeros_like(mom)
+    tr = trans.reshape(nd, n)
+    al, q = alb.reshape(n), qs.reshape(n)
+    m0, m1, m2, m3 = mom[0].reshape(n), mom[1].reshape(n), mom[2].reshape(n), mom[3].reshape(n)
+    r, src = buf_l.reshape(n), buf_s.reshape(n)
+    c0, c1, c2, c3 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     for _ in range(iterations):
-        for x in range(nx):
-            for y in range(ny):
-                for z in range(nz):
-                    a = alb[x, y, z] * inv4pi
-                    coef[0, x, y, z] = a * mom[0, x, y, z]
-                    for k in range(1, 4):
-                        coef[k, x, y, z] = a * g3 * mom[k, x, y, z]
-        mom[:] = 0.0
+        for i in range(n):
+            a = al[i] * inv4pi
+            c0[i] = a * m0[i]
+            c1[i] = a * g3 * m1[i]
+            c2[i] = a * g3 * m2[i]
+            c3[i] = a * g3 * m3[i]
+            m0[i] = m1[i] = m2[i] = m3[i] = 0.0
         for d in range(nd):
-            ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
             wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
             ps, om = p_sun[d], omega[d]
+            for i in range(n):
+                src[i] = c0[i] + wx * c1[i] + wy * c2[i] + wz * c3[i] + q[i] * ps
+            _upwind_rows(r, src, tr[d], alb.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
             omx, omy, omz = om * wx, om * wy, om * wz
-            for a in range(nx):
-                x = a if ox >= 0 else nx - 1 - a
-                ux = x - ox
-                in_x = 0 <= ux < nx
-                for b in range(ny):
-                    y = b if oy >= 0 else ny - 1 - b
-                    uy = y - oy
-                    in_xy = in_x and 0 <= uy < ny
-                    for c in range(nz):
-                        z = c if oz >= 0 else nz - 1 - c
-                        uz = z - oz
-                        s1 = (coef[0, x, y, z] + wx * coef[1, x, y, z] + wy * coef[2, x, y, z]
-                              + wz * coef[3, x, y, z] + qs[x, y, z] * ps)
-                        l0, s0 = 0.0, s1
-                        if in_xy and 0 <= uz < nz:
-                            l0, s0 = buf_l[ux, uy, uz], buf_s[ux, uy, uz]
-                        t = trans[d, x, y, z]
-                        lv = l0 * t + 0.5 * (s0 + s1) * (1.0 - t)
-                        buf_l[x, y, z] = lv
-                        buf_s[x, y, z] = s1
-                        mom[0, x, y, z] += om * lv
-                        mom[1, x, y, z] += omx * lv
-                        mom[2, x, y, z] += omy * lv
-                        mom[3, x, y, z] += omz * lv
+            for i in range(n):  # one stream each: vectorised
+                m0[i] += om * r[i]
+            for i in range(n):
+                m1[i] += omx * r[i]
+            for i in range(n):
+                m2[i] += omy * r[i]
+            for i in range(n):
+                m3[i] += omz * r[i]
     return mom
 
 
 def _step_transmittance(sig, h) -> np.ndarray:
     """(26, ...) transmittance of each cell's upwind step per lattice direction (the cell's own
     extinction where the step starts outside the grid)."""
-    n = np.array(sig.shape)
-    idx = np.indices(sig.shape)
     out = np.empty((len(OFFSETS),) + sig.shape)
-    for d, o in enumerate(OFFSETS):
-        up = idx - o[:, None, None, None]
-        inside = np.all((up >= 0) & (up < n[:, None, None, None]), 0)
-        sig_up = sig[tuple(np.clip(up[a], 0, n[a] - 1) for a in range(3))]
-        out[d] = np.exp(-0.5 * (np.where(inside, sig_up, sig) + sig) * h * np.linalg.norm(o))
+    return _loop(_transmittance_loop)(np.ascontiguousarray(sig, np.float64), float(h), OFFSETS,
+                                      out)
+
+
+def _transmittance_loop(sig, h, offsets, out):
+    """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside)."""
+    nx, ny, nz = sig.shape
+    for d in range(offsets.shape[0]):
+        ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+        length = math.sqrt(ox * ox + oy * oy + oz * oz)
+        for x in range(nx):
+            for y in range(ny):
+                for z in range(nz):
+                    ux, uy, uz = x - ox, y - oy, z - oz
+                    s = sig[x, y, z]
+                    up = s
+                    if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
+                        up = sig[ux, uy, uz]
+                    out[d, x, y, z] = math.exp(-0.5 * (up + s) * h * length)
     return out
 
 
@@ -697,32 +772,19 @@ def _radiance_loop(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
     """rad[d]: the radiance along lattice direction d in every cell, one upwind sweep per
     direction of the source from the moments mom (the source iteration's sweep, kept)."""
     nd = offsets.shape[0]
-    nx, ny, nz = alb.shape
+    n = alb.size
     inv4pi = 1.0 / (4.0 * math.pi)
+    tr, out = trans.reshape(nd, n), rad.reshape(nd, n)
+    al, q = alb.reshape(n), qs.reshape(n)
+    m0, m1, m2, m3 = mom[0].reshape(n), mom[1].reshape(n), mom[2].reshape(n), mom[3].reshape(n)
+    src = np.empty(n)
     for d in range(nd):
-        ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
         wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
         ps = p_sun[d]
-        for a in range(nx):
-            x = a if ox >= 0 else nx - 1 - a
-            ux = x - ox
-            for b in range(ny):
-                y = b if oy >= 0 else ny - 1 - b
-                uy = y - oy
-                for c in range(nz):
-                    z = c if oz >= 0 else nz - 1 - c
-                    uz = z - oz
-                    s1 = alb[x, y, z] * inv4pi * (mom[0, x, y, z] + g3 * (
-                        wx * mom[1, x, y, z] + wy * mom[2, x, y, z] + wz * mom[3, x, y, z])) \
-                        + qs[x, y, z] * ps
-                    l0, s0 = 0.0, s1
-                    if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
-                        uzs = alb[ux, uy, uz] * inv4pi * (mom[0, ux, uy, uz] + g3 * (
-                            wx * mom[1, ux, uy, uz] + wy * mom[2, ux, uy, uz]
-                            + wz * mom[3, ux, uy, uz])) + qs[ux, uy, uz] * ps
-                        l0, s0 = rad[d, ux, uy, uz], uzs
-                    t = trans[d, x, y, z]
-                    rad[d, x, y, z] = l0 * t + 0.5 * (s0 + s1) * (1.0 - t)
+        for i in range(n):
+            src[i] = al[i] * inv4pi * (m0[i] + g3 * (wx * m1[i] + wy * m2[i] + wz * m3[i])) \
+                + q[i] * ps
+        _upwind_rows(out[d], src, tr[d], alb.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
     return rad
 
 
@@ -764,6 +826,9 @@ def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
     nm, nc = table.shape
     w, t, fr = np.empty(nd), np.empty(nd), np.empty(nd)
     j = np.empty(nd, np.int64)
+    tab = np.ascontiguousarray(table.T).ravel()  # (cosines, |M|): the candidates side by side
+    st, ss = np.empty(nm), np.empty(nm)
+    unm = np.uint64(nm)
     for q in range(cells.shape[0]):
         x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
         mean = 0.0
@@ -776,18 +841,23 @@ def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
             t[d] = target[d, x, y, z]
             mean += omega[d] * abs(t[d])
         floor = max(LOBE_FLOOR * mean / (4.0 * math.pi), 1e-300)
-        for d in range(nd):
-            w[d] = omega[d] / max(t[d], floor) ** power
+        for d in range(nd):  # (x ** 1 is x: the shipped power without pow's cost)
+            w[d] = omega[d] / (max(t[d], floor) if power == 1.0 else max(t[d], floor) ** power)
+        st[:] = 0.0
+        ss[:] = 0.0
+        for d in range(nd):  # every candidate at once (its sums in the same order; unsigned
+            # indices: no wraparound test, the loop vectorised)
+            lo, f, wd, td = np.uint64(j[d] * nm), fr[d], w[d], t[d]
+            hi = lo + unm
+            for i in range(unm):
+                v = tab[lo + i] + f * (tab[hi + i] - tab[lo + i])
+                st[i] += wd * v * td
+                ss[i] += wd * v * v
         best, best_p, best_m = -1.0, 0.0, 0.0
         for i in range(nm):
-            st, ss = 0.0, 0.0
-            for d in range(nd):
-                v = table[i, j[d]] + fr[d] * (table[i, j[d] + 1] - table[i, j[d]])
-                st += w[d] * v * t[d]
-                ss += w[d] * v * v
-            gain = st * st / max(ss, 1e-300)  # the residual's fall: sum w t^2 - gain
+            gain = st[i] * st[i] / max(ss[i], 1e-300)  # the residual's fall: sum w t^2 - gain
             if gain > best:
-                best, best_p, best_m = gain, st / max(ss, 1e-300), mus[i]
+                best, best_p, best_m = gain, st[i] / max(ss[i], 1e-300), mus[i]
         out[0, x, y, z] = best_p
         for k in range(3):
             out[k + 1, x, y, z] = best_p * best_m * unit[k, x, y, z]
@@ -1276,6 +1346,17 @@ def _fit_lobe_numpy(target, unit, cells, dirs, omega, power, table, mus, out):
     return out
 
 
+def _transmittance_numpy(sig, h, offsets, out):
+    n = np.array(sig.shape)
+    idx = np.indices(sig.shape)
+    for d, o in enumerate(offsets):
+        up = idx - o[:, None, None, None]
+        inside = np.all((up >= 0) & (up < n[:, None, None, None]), 0)
+        sig_up = sig[tuple(np.clip(up[a], 0, n[a] - 1) for a in range(3))]
+        out[d] = np.exp(-0.5 * (np.where(inside, sig_up, sig) + sig) * h * np.linalg.norm(o))
+    return out
+
+
 def _cells_numpy(centers, c, flat):
     cell = np.floor((centers - centers.min(0)) / c).astype(np.int64) + 1
     shape = cell.max(0) + 2
@@ -1305,4 +1386,5 @@ def _label_numpy(grid, offsets, root):
 _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy,
                 "_cells_loop": _cells_numpy, "_label_loop": _label_numpy,
-                "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy}
+                "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy,
+                "_transmittance_loop": _transmittance_numpy}
