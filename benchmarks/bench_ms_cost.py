@@ -7,7 +7,7 @@ multiple-scattering solve included) costs at most 2x the plain first pass (``fir
 defaults: Eq. 3's first pass without the solve), both compiled (numba). As docs/evaluation.md
 items 9-10 measured it (``benchmarks.ms_transport --time``): no sky, scale 0.5, the sun
 alternating between two directions a degree apart; "sun turned" keeps the cloud's solve grid,
-"cold" clears it before each call (``multiple_scattering._MEDIA``); the 24 000-metaball cumulus
+"cold" drops it before each call (this cloud's entry of ``multiple_scattering._MEDIA``); the 24 000-metaball cumulus
 of bench_first_pass (default pixel size) and the study's cumulus_b (3000 metaballs, pixel size
 its median radius / 10). Also the preset without its solve and the split model's first pass.
 
@@ -53,6 +53,18 @@ def load_tree(path: str, name: str = "cloudmatrix_base"):
     return module
 
 
+def drop_grid(ms, centers, model=None) -> None:
+    """Forget the solve grid of one cloud (of one model's settings, if given) only: a plain
+    ``_MEDIA.clear()`` dropped every cloud's, so each "sun turned" row after another cloud's
+    "cold" row rebuilt its grid too (the two rows read alike until issue 14's eighth session)."""
+    cache = ms._MEDIA
+    scalars = None if model is None else (model.resolution, model.pad_cells, model.g,
+                                           model.max_pieces)
+    with cache._lock:
+        cache._entries[:] = [e for e in cache._entries if not (
+            np.array_equal(e[0][0], centers) and scalars in (None, e[1]))]
+
+
 def study_cloud():
     from benchmarks import evaluate
     return evaluate.metaballs("cumulus_b")
@@ -70,7 +82,7 @@ def cases(pkg, centers, radii, density, pixel_size) -> dict:
     def run(kw, cold=False):
         def go():
             if cold:
-                ms._MEDIA.clear()
+                drop_grid(ms, mb.centers)
             return pkg.first_pass(mb, [suns[next(turn) % 2]], scale=0.5, pixel_size=pixel_size,
                                   **kw)
         return go

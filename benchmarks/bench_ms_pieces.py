@@ -8,7 +8,7 @@ numba) timed in interleaved rounds (the machine's load drifts alike for every ro
 first pass (defaults), the split model's (the shipped one without its solve until issue 14's item 12),
 the shipped one without its solve (the suns' beam alone), with the solve on one grid per cloud (shipped) and on one
 grid over all (``max_pieces=1``: the model as before, 16 and 96 cells), each with the sun turned
-on an unchanged cloud (the media kept) and cold (every cache of the solve cleared); the solve
+on an unchanged cloud (the media kept) and cold (its grid dropped: ``bench_ms_cost.drop_grid``); the solve
 alone (``solve_light``, turned). Prints JSON: ms (fastest, median), the ratio to the plain
 first pass of the same run and, for the first passes with the solve, the solve's share of each
 call's own total (``FirstPassResult.timings``: lowest, median).
@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 import cloudmatrix as cm
+from benchmarks.bench_ms_cost import drop_grid
 from cloudmatrix import multiple_scattering as ms
 from sample_scenes import sunset
 
@@ -50,7 +51,7 @@ def cases(mb) -> dict:
     def run(kw, model=None, cold=False, solve_only=False):
         def go():
             if cold:
-                ms._MEDIA.clear()
+                drop_grid(ms, mb.centers, model)
             sun = suns[next(turn) % 2]
             if solve_only:
                 return ms.solve_light(mb, sun, model)

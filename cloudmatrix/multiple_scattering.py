@@ -341,10 +341,11 @@ def _splat_loop(centers, sigma, values, origin, h, out):
             for y in range(cnt[1]):
                 fxy = f0 * w[0, x] * w[1, y]
                 row = np.uint64((((lo[0] + x) * ny + lo[1] + y) * nz + lo[2]) * nk)
-                for z in range(np.uint64(cnt[2])):  # unsigned: no wraparound test
+                for z in range(np.uint64(cnt[2])):  # unsigned: no wraparound test (np.uint64
+                    # of each index: plain Python's int - uint64 is a float)
                     f = fxy * w[2, z]
-                    for k in range(np.uint64(nk)):
-                        flat[row + z * unk + k] += values[i, k] * f
+                    for k in range(unk):
+                        flat[row + np.uint64(z) * unk + np.uint64(k)] += values[i, k] * f
     return out
 
 
@@ -460,9 +461,10 @@ def _upwind_rows(r, src, t, shape, ox, oy, oz):
 
 def _upwind_run(r, src, t, start, stop, off):
     """The cells start .. stop - 1, each from the cell off before it (upwind, inside)."""
-    uo = np.uint64(off)
+    uo = np.uint64(abs(off))
     for i in range(np.uint64(start), np.uint64(stop)):
-        j = i - uo
+        u = np.uint64(i)  # (plain Python's int - uint64 would be a float)
+        j = u - uo if off > 0 else u + uo
         r[i] = r[j] * t[i] + 0.5 * (src[j] + src[i]) * (1.0 - t[i])
 
 
@@ -850,7 +852,8 @@ def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
             lo, f, wd, td = np.uint64(j[d] * nm), fr[d], w[d], t[d]
             hi = lo + unm
             for i in range(unm):
-                v = tab[lo + i] + f * (tab[hi + i] - tab[lo + i])
+                u = np.uint64(i)
+                v = tab[lo + u] + f * (tab[hi + u] - tab[lo + u])
                 st[i] += wd * v * td
                 ss[i] += wd * v * v
         best, best_p, best_m = -1.0, 0.0, 0.0
@@ -891,14 +894,30 @@ def fit_lobe(piece: PieceLight, trans, sun_dir, model: MultipleScattering, cells
     f, gp = model.forward_share, model.g_prime
     mom = piece.moments
     radiance = directional_radiance(piece, trans, sun_dir, gp)
-    p1 = mom[0][None] + 3.0 * gp * np.tensordot(DIRECTIONS, mom[1:], 1)
-    target = np.maximum(4 * math.pi * f * radiance + (1 - f) * p1, 0.0)
-    norm = np.linalg.norm(mom[1:], axis=0)
-    unit = np.where(norm > 0, mom[1:] / np.maximum(norm, 1e-300), 0.0)
+    target = np.empty(radiance.shape)  # set at the fitted cells only
+    unit = np.empty((3,) + mom.shape[1:])
+    _loop(_fit_target_loop)(radiance, np.ascontiguousarray(mom), cells, DIRECTIONS, f, gp,
+                            target, unit)
     out = np.zeros_like(mom)
-    return _loop(_fit_lobe_loop)(np.ascontiguousarray(target), np.ascontiguousarray(unit),
-                                 cells, DIRECTIONS, solid_angles(), float(model.lobe_fit),
-                                 _lobe_table(f, gp), np.linspace(0.0, MU_MAX, LOBE_MUS), out)
+    return _loop(_fit_lobe_loop)(target, unit, cells, DIRECTIONS, solid_angles(),
+                                 float(model.lobe_fit), _lobe_table(f, gp),
+                                 np.linspace(0.0, MU_MAX, LOBE_MUS), out)
+
+
+def _fit_target_loop(radiance, mom, cells, dirs, f, gp, target, unit):
+    """At the listed cells: the fit's target radiances 4 pi f L(w) + (1 - f)(phi + 3 g' F . w)
+    (>= 0) and the flux's unit direction (0 where it is 0)."""
+    a, b, c = 4 * math.pi * f, 1 - f, 3.0 * gp
+    for q in range(cells.shape[0]):
+        x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
+        m0, m1, m2, m3 = mom[0, x, y, z], mom[1, x, y, z], mom[2, x, y, z], mom[3, x, y, z]
+        for d in range(dirs.shape[0]):
+            p1 = m0 + c * (dirs[d, 0] * m1 + dirs[d, 1] * m2 + dirs[d, 2] * m3)
+            target[d, x, y, z] = max(a * radiance[d, x, y, z] + b * p1, 0.0)
+        norm = math.sqrt(m1 * m1 + m2 * m2 + m3 * m3)
+        for k in range(3):
+            unit[k, x, y, z] = mom[k + 1, x, y, z] / max(norm, 1e-300) if norm > 0 else 0.0
+    return target
 
 
 #: the error of a solve asked of a first pass without the unscattered beam
@@ -1326,6 +1345,14 @@ def _radiance_numpy(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
     return rad
 
 
+def _fit_target_numpy(radiance, mom, cells, dirs, f, gp, target, unit):
+    p1 = mom[0][None] + 3.0 * gp * np.tensordot(dirs, mom[1:], 1)
+    target[:] = np.maximum(4 * math.pi * f * radiance + (1 - f) * p1, 0.0)
+    norm = np.linalg.norm(mom[1:], axis=0)
+    unit[:] = np.where(norm > 0, mom[1:] / np.maximum(norm, 1e-300), 0.0)
+    return target
+
+
 def _fit_lobe_numpy(target, unit, cells, dirs, omega, power, table, mus, out):
     x, y, z = cells.T
     t = target[:, x, y, z]                                  # (26, M)
@@ -1387,4 +1414,4 @@ _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy,
                 "_cells_loop": _cells_numpy, "_label_loop": _label_numpy,
                 "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy,
-                "_transmittance_loop": _transmittance_numpy}
+                "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy}
