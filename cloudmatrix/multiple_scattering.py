@@ -872,15 +872,23 @@ _CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)],
 
 def _read_cells(grid: Grid, points: np.ndarray) -> np.ndarray:
     """(M, 3) the cells a trilinear gather at the points reads (inside the grid)."""
-    shape = np.asarray(grid.shape) + 2  # one cell each side: no bounds test
-    i0 = np.clip(np.floor((points - grid.origin) / grid.h + 0.5).astype(np.int64), 0,
-                 shape - 2)  # the lower corner, +1 for the border
-    flat = np.unique(i0 @ np.array([shape[1] * shape[2], shape[2], 1]))
-    read = np.zeros(shape, bool).ravel()
-    for corner in _CORNERS:
-        read[flat + corner @ np.array([shape[1] * shape[2], shape[2], 1])] = True
-    read = read.reshape(shape)[1:-1, 1:-1, 1:-1]
-    return np.ascontiguousarray(np.argwhere(read), np.int64)
+    read = np.zeros(tuple(int(v) + 2 for v in grid.shape), np.bool_)  # one cell each side
+    _loop(_mark_loop)(np.ascontiguousarray(points, np.float64), grid.origin, float(grid.h),
+                      _CORNERS, read)
+    return np.ascontiguousarray(np.argwhere(read[1:-1, 1:-1, 1:-1]), np.int64)
+
+
+def _mark_loop(points, origin, h, corners, read):
+    """Marks in read (the grid with a border cell each side) the 8 cells around each point
+    (its lower corner clipped to the grid, +1 for the border)."""
+    n0, n1, n2 = read.shape[0] - 2, read.shape[1] - 2, read.shape[2] - 2
+    for i in range(points.shape[0]):
+        c0 = min(max(int(math.floor((points[i, 0] - origin[0]) / h + 0.5)), 0), n0)
+        c1 = min(max(int(math.floor((points[i, 1] - origin[1]) / h + 0.5)), 0), n1)
+        c2 = min(max(int(math.floor((points[i, 2] - origin[2]) / h + 0.5)), 0), n2)
+        for k in range(corners.shape[0]):
+            read[c0 + corners[k, 0], c1 + corners[k, 1], c2 + corners[k, 2]] = True
+    return read
 
 
 def fit_lobe(piece: PieceLight, trans, sun_dir, model: MultipleScattering, cells) -> np.ndarray:
@@ -1384,6 +1392,17 @@ def _transmittance_numpy(sig, h, offsets, out):
     return out
 
 
+def _mark_numpy(points, origin, h, corners, read):
+    shape = np.asarray(read.shape)
+    i0 = np.clip(np.floor((points - origin) / h + 0.5).astype(np.int64), 0, shape - 2)
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    flat = np.unique(i0 @ strides)
+    marks = read.reshape(-1)  # a view: read is C-contiguous
+    for corner in corners:
+        marks[flat + corner @ strides] = True
+    return read
+
+
 def _cells_numpy(centers, c, flat):
     cell = np.floor((centers - centers.min(0)) / c).astype(np.int64) + 1
     shape = cell.max(0) + 2
@@ -1414,4 +1433,5 @@ _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy,
                 "_cells_loop": _cells_numpy, "_label_loop": _label_numpy,
                 "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy,
-                "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy}
+                "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy,
+                "_mark_loop": _mark_numpy}

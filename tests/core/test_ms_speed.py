@@ -1,0 +1,114 @@
+"""The multiple-scattering solve's compiled loops (issue 14's cost): the vectorised sweeps give
+the light of the solve's NumPy forms, an independent array-at-a-time implementation of the same
+steps (tests/core/test_multiple_scattering.py holds the NumPy forms equal to the plain loops run
+as Python; here the loops run compiled, where numba's unsigned indices and the slab order act).
+Speed itself is measured in benchmarks/bench_ms_cost.py, not here.
+"""
+
+import numpy as np
+import pytest
+
+import cloudmatrix as cm
+from cloudmatrix import kernels, shapes
+from cloudmatrix import multiple_scattering as ms
+
+pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba is not installed")
+
+#: suns along a lattice axis (the sweeps down z, which read their own row, and across x and y),
+#: along a diagonal and in between
+SUNS = [(0.0, 0.0, -1.0), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (1.0, 1.0, -1.0),
+        (0.35, 0.25, -1.0), (-0.7, 0.6, 0.1)]
+
+
+def _clouds():
+    one = shapes.cumulus(1500, seed=4)
+    two = cm.Metaballs(np.concatenate([one.centers, one.centers * 0.6 + (14.0, 3.0, 1.0)]),
+                       np.concatenate([one.radii, one.radii * 0.8]),
+                       density=np.concatenate([one.density, one.density * 2.0]))
+    return {"one cloud": one, "two pieces": two}
+
+
+def _solved(kernel, fn, *args):
+    """fn(*args) with ``kernel`` active, every cache of the solve cleared first (the media are kept
+    by the cloud's values, not by the kernel that built them)."""
+    before = kernels.active()
+    kernels.select(kernel)
+    try:
+        ms._MEDIA.clear()
+        ms._SKIES.clear()
+        return fn(*args)
+    finally:
+        kernels.select(before)
+        ms._MEDIA.clear()
+        ms._SKIES.clear()
+
+
+def _fields(sc) -> dict:
+    out = {"beam": sc.beam, "fluence": sc.fluence, "flux": sc.flux}
+    for i, piece in enumerate(sc.pieces):
+        out[f"piece {i} moments"] = piece.moments
+        if piece.lobe is not None:
+            out[f"piece {i} lobe"] = piece.lobe
+    return out
+
+
+def _assert_close(got: dict, want: dict, what: str):
+    assert got.keys() == want.keys(), what
+    for key, w in want.items():
+        scale = max(float(np.abs(w).max()), 1e-300)
+        err = float(np.abs(got[key] - w).max()) / scale
+        assert err <= 1e-9, f"{what}, {key}: {err:.2e} of its largest value"
+
+
+@pytest.mark.parametrize("name", ["one cloud", "two pieces"])
+def test_compiled_solve_equals_the_numpy_forms(name):
+    """Every sun's solve (the beam, the moments, the fitted lobe and the per-metaball readout)
+    and the sky's, on the default grid and on a coarse odd one with the lobe's relative weights,
+    within 1e-9 of the NumPy forms' (a sweep that reads the wrong upwind slab, drops a face's
+    outside rule or runs a row the wrong way; a candidate's sums cut short in the lobe fit; a
+    cell left unmarked for the fit)."""
+    mb = _clouds()[name]
+    for model in (ms.MultipleScattering(), ms.MultipleScattering(resolution=7, iterations=3,
+                                                                 lobe_fit=2.0)):
+        assert len(ms.pieces(mb, model)) == (2 if name == "two pieces" else 1)
+        for s in SUNS:
+            light = cm.DirectionalLight(s)
+            got = _fields(_solved("numba", ms.solve_light, mb, light, model))
+            want = _fields(_solved("numpy", ms.solve_light, mb, light, model))
+            _assert_close(got, want, f"{name}, sun {s}, {model.resolution} cells")
+        got = _fields(_solved("numba", ms.solve_sky, mb, model))
+        want = _fields(_solved("numpy", ms.solve_sky, mb, model))
+        _assert_close(got, want, f"{name}, sky, {model.resolution} cells")
+
+
+@pytest.mark.parametrize("shape", [(4, 3, 2), (2, 5, 6), (6, 6, 6)])
+def test_compiled_sweeps_on_small_grids(shape):
+    """The source iteration and the radiance sweep, compiled, on grids a step across crosses in
+    one or two cells (every cell of a slab at a face) from a non-zero start: the NumPy forms'
+    fields to 1e-12."""
+    rng = np.random.default_rng(sum(shape))
+    sig, alb, q = (rng.uniform(lo, hi, shape) for lo, hi in ((0.0, 3.0), (0.5, 1.0), (0, 1)))
+    trans = ms._step_transmittance(sig, 0.7)
+    np.testing.assert_allclose(trans, ms._transmittance_numpy(sig, 0.7, ms.OFFSETS,
+                                                              np.empty_like(trans)), rtol=1e-12)
+    p_sun = ms.sun_phase((0.3, 0.2, -0.9), 0.46)
+    start = rng.uniform(0, 1, (4,) + shape)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        iterate = ms._loop(ms._iterate_loop)
+        radiance = ms._loop(ms._radiance_loop)
+    finally:
+        kernels.select(before)
+
+    def run(fn):
+        return fn(trans, alb, q, p_sun, ms.DIRECTIONS, ms.solid_angles(), ms.OFFSETS, 1.4, 3,
+                  start.copy(), np.zeros(shape), np.zeros(shape))
+
+    np.testing.assert_allclose(run(iterate), run(ms._iterate_numpy), rtol=1e-12)
+
+    def rad(fn):
+        return fn(trans, alb, q, p_sun, ms.DIRECTIONS, ms.OFFSETS, 1.4, start,
+                  np.zeros((26,) + shape))
+
+    np.testing.assert_allclose(rad(radiance), rad(ms._radiance_numpy), rtol=1e-12, atol=1e-15)
