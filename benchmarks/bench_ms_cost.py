@@ -9,7 +9,8 @@ items 9-10 measured it (``benchmarks.ms_transport --time``): no sky, scale 0.5, 
 alternating between two directions a degree apart; "sun turned" keeps the cloud's solve grid,
 "cold" drops it before each call (this cloud's entry of ``multiple_scattering._MEDIA``); the 24 000-metaball cumulus
 of bench_first_pass (default pixel size) and the study's cumulus_b (3000 metaballs, pixel size
-its median radius / 10). Also the preset without its solve and the split model's first pass.
+its median radius / 10); ``--sunset``: also bench_ms_pieces's cloudscape under its own low sun.
+Also the preset without its solve and the split model's first pass.
 
 ``--frames``: instead, bench_first_pass's rows on both of its 24 000-metaball clouds (cumulus and
 compact): the shipped preset with its sun and sky, numba, "sun turned" (the sun 0.1 degree
@@ -70,11 +71,12 @@ def study_cloud():
     return evaluate.metaballs("cumulus_b")
 
 
-def cases(pkg, centers, radii, density, pixel_size) -> dict:
+def cases(pkg, centers, radii, density, pixel_size, sun_dirs=None) -> dict:
     """The timed calls of one tree on one cloud (rebuilt in that tree's own types)."""
     ms = importlib.import_module(pkg.__name__ + ".multiple_scattering")
     mb = pkg.Metaballs(centers, radii, density=density, albedo=0.99)
-    suns = [pkg.DirectionalLight((0.35 + 0.01 * k, 0.25, -1.0)) for k in range(2)]
+    sun_dirs = sun_dirs or [(0.35 + 0.01 * k, 0.25, -1.0) for k in range(2)]
+    suns = [pkg.DirectionalLight(d) for d in sun_dirs]
     preset = dict(pkg.presets.PHYSICAL_FIRST_PASS)
     split = {k: v for k, v in pkg.presets.SPLIT_FIRST_PASS.items()}
     turn = iter(range(10**9))
@@ -96,15 +98,20 @@ def cases(pkg, centers, radii, density, pixel_size) -> dict:
     }
 
 
-def measure(trees: dict, repeats: int) -> dict:
-    clouds = {"cumulus 24000 (bench_first_pass)": (shapes.cumulus(24_000, seed=1), None)}
+def measure(trees: dict, repeats: int, sunset: bool = False) -> dict:
+    clouds = {"cumulus 24000 (bench_first_pass)": (shapes.cumulus(24_000, seed=1), None, None)}
     study = study_cloud()
-    clouds["cumulus_b 3000 (study)"] = (study, float(np.median(study.radii)) / 10.0)
+    clouds["cumulus_b 3000 (study)"] = (study, float(np.median(study.radii)) / 10.0, None)
+    if sunset:  # bench_ms_pieces's cloudscape (five grids) under its low sun, turned a degree
+        from benchmarks.bench_ms_pieces import sunset_cloud, sunset_sun
+        mb = sunset_cloud()
+        clouds[f"sunset {len(mb)} (bench_ms_pieces)"] = (
+            mb, None, [tuple(sunset_sun(t).direction) for t in (0.0, 1.0)])
     calls = {}
     for tree, pkg in trees.items():
         pkg.kernels.select("numba")
-        for cloud, (mb, px) in clouds.items():
-            for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px).items():
+        for cloud, (mb, px, suns) in clouds.items():
+            for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px, suns).items():
                 calls[(tree, cloud, case)] = fn
     times, out = _interleaved(calls, repeats)
     for (tree, cloud, case), ts in times.items():
@@ -178,11 +185,15 @@ def main(argv=None):
     ap.add_argument("--base", help="another checkout to measure beside this one")
     ap.add_argument("--frames", action="store_true",
                     help="bench_first_pass's sun-turned and cloud-changed rows instead")
+    ap.add_argument("--sunset", action="store_true",
+                    help="also the sunset sample's cloudscape (~36 000 metaballs, five grids)")
     args = ap.parse_args(argv)
     trees = {"this tree": cm}
     if args.base:
         trees = {"base": load_tree(args.base), **trees}
-    print(json.dumps((frames if args.frames else measure)(trees, args.repeats), indent=1))
+    out = frames(trees, args.repeats) if args.frames else measure(trees, args.repeats,
+                                                                   args.sunset)
+    print(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":

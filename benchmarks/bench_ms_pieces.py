@@ -37,6 +37,11 @@ def sunset_sun(turn: float = 0.0) -> cm.DirectionalLight:
     return cm.DirectionalLight(-to_sun)
 
 
+def sunset_cloud():
+    """The sample's five cumulus as the core's fill gives them (~36 000 metaballs)."""
+    return sunset.field().metaballs(36_000, voxel=0.25)
+
+
 def cases(mb) -> dict:
     first = {k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items()
              if k != "multiple_scattering"}  # the shipped first pass without its solve
@@ -72,7 +77,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args(argv)
-    mb = sunset.field().metaballs(36_000, voxel=0.25)
+    mb = sunset_cloud()
     fns = cases(mb)
     for fn in fns.values():
         fn()  # compile / warm
