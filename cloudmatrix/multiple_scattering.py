@@ -649,8 +649,59 @@ def _shell(shape) -> np.ndarray:
 def _depth_through(medium: _Medium, points: np.ndarray, toward: np.ndarray) -> np.ndarray:
     """Optical depth of ``medium``'s sigma_t' along each ray from ``points`` toward ``toward``
     (unit), by its cells' trilinear values every half cell where the ray crosses its box."""
-    lo = medium.grid.origin
-    hi = lo + np.asarray(medium.grid.shape) * medium.grid.h
+    grid = medium.grid
+    return _loop(_depth_loop)(np.ascontiguousarray(medium.sig_t), grid.origin, float(grid.h),
+                              np.ascontiguousarray(points, np.float64),
+                              np.asarray(toward, np.float64), np.zeros(len(points)))
+
+
+def _depth_loop(sig, origin, h, points, toward, out):
+    """out[i]: along points[i] + t toward, where it crosses the grid's box (t0 < t < t1, t >= 0),
+    the sum of sig's trilinear values (0 outside) every half cell from t0 + dt / 2, x dt."""
+    nx, ny, nz = sig.shape
+    dt = 0.5 * h
+    for i in range(points.shape[0]):
+        t0, t1 = 0.0, math.inf
+        for a in range(3):
+            lo = (origin[a] - points[i, a])
+            hi = (origin[a] + sig.shape[a] * h - points[i, a])
+            if toward[a] != 0.0:
+                ta, tb = lo / toward[a], hi / toward[a]
+                t0, t1 = max(t0, min(ta, tb)), min(t1, max(ta, tb))
+            elif lo > 0.0 or hi < 0.0:  # parallel to the slab, outside it
+                t1 = -math.inf
+        total = 0.0
+        k = 0
+        while t1 > t0:
+            t = t0 + (k + 0.5) * dt
+            if not t < t1:
+                break
+            k += 1
+            u0 = (points[i, 0] + t * toward[0] - origin[0]) / h - 0.5
+            u1 = (points[i, 1] + t * toward[1] - origin[1]) / h - 0.5
+            u2 = (points[i, 2] + t * toward[2] - origin[2]) / h - 0.5
+            i0, j0, k0 = int(math.floor(u0)), int(math.floor(u1)), int(math.floor(u2))
+            f0, f1, f2 = u0 - i0, u1 - j0, u2 - k0
+            value = 0.0
+            for dx in range(2):
+                x = i0 + dx
+                wx = f0 if dx else 1.0 - f0
+                for dy in range(2):
+                    y = j0 + dy
+                    wy = f1 if dy else 1.0 - f1
+                    for dz in range(2):
+                        z = k0 + dz
+                        if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
+                            continue
+                        value += wx * wy * (f2 if dz else 1.0 - f2) * sig[x, y, z]
+            total += value
+        out[i] = total * dt
+    return out
+
+
+def _depth_numpy(sig, origin, h, points, toward, out):
+    lo = origin
+    hi = lo + np.asarray(sig.shape) * h
     with np.errstate(divide="ignore", invalid="ignore"):
         t_a, t_b = (lo - points) / toward, (hi - points) / toward
     t_a = np.where(np.isnan(t_a), -np.inf, t_a)
@@ -658,17 +709,16 @@ def _depth_through(medium: _Medium, points: np.ndarray, toward: np.ndarray) -> n
     t0 = np.maximum(np.minimum(t_a, t_b).max(1), 0.0)
     t1 = np.maximum(t_a, t_b).min(1)
     hit = np.flatnonzero(t1 > t0)
-    depth = np.zeros(len(points))
     if hit.size == 0:
-        return depth
-    dt = 0.5 * medium.grid.h
-    steps = int(np.ceil((t1[hit] - t0[hit]).max() / dt))
-    t = t0[hit, None] + (np.arange(steps) + 0.5) * dt  # (hits, steps)
-    inside = t < t1[hit, None]
+        return out
+    t0, t1, dt = t0[hit], t1[hit], 0.5 * h
+    steps = int(np.ceil((t1 - t0).max() / dt))
+    t = t0[:, None] + (np.arange(steps) + 0.5) * dt  # (hits, steps)
+    inside = t < t1[:, None]
     at = points[hit, None] + t[..., None] * toward
-    sig = gather([medium.sig_t], medium.grid, at.reshape(-1, 3))[:, 0].reshape(t.shape)
-    depth[hit] = (sig * inside).sum(1) * dt
-    return depth
+    value = gather([sig], Grid(origin, h, sig.shape), at.reshape(-1, 3))[:, 0].reshape(t.shape)
+    out[hit] = (value * inside).sum(1) * dt
+    return out
 
 
 def _entering_beam(media: tuple, i: int, s: np.ndarray):
@@ -1434,4 +1484,4 @@ _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_cells_loop": _cells_numpy, "_label_loop": _label_numpy,
                 "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy,
                 "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy,
-                "_mark_loop": _mark_numpy}
+                "_mark_loop": _mark_numpy, "_depth_loop": _depth_numpy}
