@@ -410,8 +410,9 @@ class _Solves:
     solve_lights`) and, with ``sky``, the sky's (``solve_sky``, kept per cloud). They read the
     cloud and the lights' directions, nothing of the sweeps, so with numba and
     :func:`kernels.threads` > 1 they run on a worker thread of their own while the caller sweeps
-    (the kernels release the GIL; the same arithmetic, the same result to the bit); else on the
-    caller's thread when :meth:`result` asks."""
+    (the kernels release the GIL; the same arithmetic, the same result to the bit); else, or
+    when the worker has not begun them by then, on the caller's thread when :meth:`result`
+    asks."""
 
     def __init__(self, metaballs, lights, model, sky: bool, kernel: str):
         self.args = (metaballs, lights, model, sky)
@@ -433,8 +434,10 @@ class _Solves:
         """(the suns' ScatteredLight or None per light, the sky's or None); adds the solves' ms
         to ``timings`` (and ``ms_wait``, the caller's wait for the worker)."""
         t0 = time.perf_counter()
-        out = self._run() if self.future is None else self.future.result()
-        if self.future is not None:
+        if self.future is None or self.future.cancel():  # not begun (a busy machine): here
+            out = self._run()
+        else:
+            out = self.future.result()
             timings["ms_wait"] = (time.perf_counter() - t0) * 1e3
         timings["multiple_scattering"] = self.ms
         if self.args[3]:
