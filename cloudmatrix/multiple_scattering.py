@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -300,9 +301,19 @@ def _loop(fn):
     return _NUMPY_FORMS.get(fn.__name__, fn)
 
 
-@functools.cache
 def _jit_helpers() -> None:
-    """The loops' helpers made callable from compiled loops (once; they stay plain functions)."""
+    """The loops' helpers made callable from compiled loops (once, whichever thread comes first;
+    they stay plain functions)."""
+    with _HELPERS_LOCK:
+        if not _HELPERS_DONE:
+            _register_helpers()
+            _HELPERS_DONE.append(True)
+
+
+_HELPERS_LOCK, _HELPERS_DONE = threading.Lock(), []
+
+
+def _register_helpers() -> None:
     from numba.extending import register_jitable
 
     register_jitable(_outside)
