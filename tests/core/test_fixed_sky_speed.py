@@ -177,9 +177,11 @@ def test_the_compiled_sort_orders_as_numpy():
 
 @needs_numba
 def test_multiple_scattering_is_solved_while_the_fixed_sky_is_swept_beside(monkeypatch):
-    """On two threads the caller solves the multiple scattering before it waits for the fixed
-    sky's worker (the solve reads only the lights' parts), and gets the one-thread result to
-    the bit (catches the solve put back after the wait, or reading a part the sky changes)."""
+    """On two threads the multiple-scattering solves (suns' and sky's) are handed to their own
+    worker before the sweeps, run once, and give the one-thread result to the bit (catches the
+    solves back on the caller after the sweeps, a second solve, or reading a part the sky
+    changes). Which thread finally runs them depends on the machine's load (the caller takes
+    them back when the worker has not begun), so that is not asserted."""
     from cloudmatrix import multiple_scattering
     from cloudmatrix.first_pass import point_attributes
 
@@ -190,16 +192,25 @@ def test_multiple_scattering_is_solved_while_the_fixed_sky_is_swept_beside(monke
     kernels.select_threads(1)
     one = cm.first_pass(mb, [sun], **kw)
     events = []
-    solve, result = multiple_scattering.solve, fp._FixedSkyJob.result
-    monkeypatch.setattr(multiple_scattering, "solve",
-                        lambda *a: events.append("solve") or solve(*a))
-    monkeypatch.setattr(fp._FixedSkyJob, "result",
-                        lambda self: events.append("sky") or result(self))
+    solve_lights, solve_sky = multiple_scattering.solve_lights, multiple_scattering.solve_sky
+    monkeypatch.setattr(multiple_scattering, "solve_lights",
+                        lambda *a: events.append("suns") or solve_lights(*a))
+    monkeypatch.setattr(multiple_scattering, "solve_sky",
+                        lambda *a: events.append("sky") or solve_sky(*a))
+    pool, submitted = fp._solve_pool(), []
+
+    class _Counting:
+        def submit(self, fn):
+            submitted.append(fn)
+            return pool.submit(fn)
+
+    monkeypatch.setattr(fp, "_solve_pool", _Counting)
     kernels.select_threads(2)
     fp.clear_sky_cache()
     two = cm.first_pass(mb, [sun], **kw)
-    assert events == ["solve", "sky"] and "sky_wait" in two.timings
+    assert len(submitted) == 1 and events == ["suns", "sky"], (submitted, events)
     assert two.scattering is not None and "multiple_scattering" in two.timings
+    assert "sky_scattering" in two.timings
     np.testing.assert_array_equal(two.intensity, one.intensity)
     a, b = point_attributes(one, mb), point_attributes(two, mb)
     for name in ("beam_extra", "scattered", "scattered_flux"):
