@@ -100,7 +100,9 @@ from . import properties
 #:     picked by Index Switches; the whole formula where Split Phase or Multiple Scattering is
 #:     neither 0 nor 1), the instances carry only what the material reads (UNREAD_ON_INSTANCES
 #:     removed before instancing) and the shape mesh no per-cloud constants (SHAPE_CONSTANTS gone)
-VERSION = 14
+#: 15: the beam's ramp clamped at +-shading.BEAM_LOG_CLAMP (2.0), the other at +-LOG_CLAMP
+#:     (docs/evaluation.md item 13) [branch s3]
+VERSION = 15
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -651,7 +653,8 @@ def _build_material(mat) -> None:
     both = vmath("ADD", 300, 3100)
     view = _view_depth(nt, tau, (size, "Value"))
     _link(nt, *_light_across(nt, color, grad, view), both, 0)
-    _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400), both, 1)
+    _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400, shading.BEAM_LOG_CLAMP),
+          both, 1)
     _link(nt, both, "Vector", emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
@@ -747,12 +750,13 @@ def _view_depth(nt, tau, size):
     return geo, (offset, "Vector"), (ahead, "Value")
 
 
-def _light_across(nt, color, grad, view, dy=0):
-    """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-LOG_CLAMP)), G a
+def _light_across(nt, color, grad, view, dy=0, limit=LOG_CLAMP):
+    """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-limit)), G a
     light gradient (``grad``, (node, output): cm_light_grad, or cm_beam_grad for the beam's
     part): the light where the eye sees the metaball, as cm.composite. ``view``: the fragment's
     (Geometry node, P - c, h) from :func:`_view_depth`, shared by the ramps. ``dy``: the nodes'
-    offset in the editor (a second ramp below the first)."""
+    offset in the editor (a second ramp below the first). ``limit``: the clamp (LOG_CLAMP;
+    the beam's ramp shading.BEAM_LOG_CLAMP, as cm.composite)."""
     n = nt.nodes
 
     def node(kind, x, y, op=None):
@@ -770,8 +774,8 @@ def _light_across(nt, color, grad, view, dy=0):
     _link(nt, *ahead, change, 1)
     _link(nt, across, "Value", change, 2)
     clamp = node("ShaderNodeClamp", 2600, -300)
-    clamp.inputs["Min"].default_value = -LOG_CLAMP
-    clamp.inputs["Max"].default_value = LOG_CLAMP
+    clamp.inputs["Min"].default_value = -limit
+    clamp.inputs["Max"].default_value = limit
     _link(nt, change, "Value", clamp, "Value")
     factor = node("ShaderNodeMath", 2750, -300, "EXPONENT")
     _link(nt, clamp, "Result", factor, 0)

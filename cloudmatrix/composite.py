@@ -340,21 +340,22 @@ def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w, beam_colours,
     run = np.cumsum(depth)
     first = np.flatnonzero(np.r_[True, pixel[1:] != pixel[:-1]])
     before = run - depth - np.repeat(run[first] - depth[first], np.diff(np.r_[first, len(k)]))
-    clamp = light_gradient.LOG_CLAMP
     h = visible_height(dx**2 + dy**2, sigma[k], tau0[k])
     opacity = -np.expm1(-depth) * np.exp(-before)
     rgb = np.zeros((n_pixels, 3))
-    for cols, g in ((colours, grads), (beam_colours, beam_grads)):
+    for cols, g, clamp in ((colours, grads, light_gradient.LOG_CLAMP),
+                           (beam_colours, beam_grads, shading.BEAM_LOG_CLAMP)):
         t = g[0][k] * dx + g[1][k] * dy + g[2][k] * h
         weight = opacity * np.exp(np.clip(t, -clamp, clamp))
         rgb += np.stack([np.bincount(pixel, weight * cols[k, c], n_pixels) for c in range(3)], 1)
     return rgb, np.bincount(pixel, depth, n_pixels)
 
 
-def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, clamp):
+def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, clamp, beam_clamp):
     """The same as a plain loop (compiled with numba when it is installed). The Gaussian is
     separable: exp(-(dx^2 + dy^2) / 2 sigma^2) is a column factor times a row factor; the light
-    factors exp(clamp(gx dx + gy dy + gz h)) are not (the clamp), so they are taken per pixel."""
+    factors exp(clamp(gx dx + gy dy + gz h)) are not (the clamp; ``beam_clamp`` the beam's), so
+    they are taken per pixel."""
     order, px, py, sigma, tau0, reach = bb
     gx, gy, gz = grads
     bx, by, bz = beam_grads
@@ -389,7 +390,7 @@ def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, clamp):
                     f = np.exp(min(max(t, -clamp), clamp))
                 if beam:
                     t = bx[k] * dx + by[k] * dy + bz[k] * ahead
-                    fb = np.exp(min(max(t, -clamp), clamp))
+                    fb = np.exp(min(max(t, -beam_clamp), beam_clamp))
                 for ch in range(3):
                     img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * (f * c[ch] + fb * cb[ch])
                 img[y, x, 3] = img[y, x, 3] * (1.0 - a) + a
@@ -461,7 +462,8 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     if kernel == "numba" and loop is None:
         raise ValueError("kernel = 'numba': numba is not installed (use 'numpy' or 'auto')")
     if loop is not None:
-        loop(img, bb, colours, grads, beam, beam_grads, light_gradient.LOG_CLAMP)
+        loop(img, bb, colours, grads, beam, beam_grads, light_gradient.LOG_CLAMP,
+             shading.BEAM_LOG_CLAMP)
     else:
         _splat_numpy(img, bb, colours, grads, beam, beam_grads)
     return img.astype(np.float32)

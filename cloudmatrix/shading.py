@@ -36,6 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+#: the clamp of the beam's light ramp across a billboard (``beam_colour`` x exp(clamp(G . (p - c),
+#: +-this)), G = ``cm_beam_grad``; the other light's ramp keeps ``light_gradient.LOG_CLAMP``):
+#: cm.composite and the material's second ramp (blender/nodes.py) both read it
+#: (docs/evaluation.md item 13: chosen on the training clouds)
+BEAM_LOG_CLAMP = 2.0
+
 #: Henyey-Greenstein phase normalised to mean 1 over the sphere (cloudmatrix.optics)
 _HG = "(1 - {g} * {g}) / (1 + {g} * {g} - 2 * {g} * cos) ** 1.5"
 

@@ -163,3 +163,27 @@ def test_a_dense_billboard_is_cut_at_the_quads_inscribed_octagon(kernel, tau):
     if reach > 4.0:
         assert np.all(alpha[~octagon] == 0.0)
         assert gauss[~octagon & square].max() > tau * np.exp(-8.5)  # cut where it is not 0
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_beams_ramp_has_a_clamp_of_its_own(kernel):
+    """The beam's part of a billboard ramps within +-shading.BEAM_LOG_CLAMP, the rest within
+    +-LOG_CLAMP (docs/evaluation.md item 13; the material's second ramp reads the same
+    constant). One billboard under a steep gradient: each pixel's light factor (its colour over
+    alpha x the centre colour) spans exactly exp(+-clamp). Catches the beam's clamp lost in
+    either kernel, or applied to the other part."""
+    from cloudmatrix import light_gradient, shading
+
+    mb = cm.Metaballs(np.zeros((1, 3)), np.ones(1), density=np.full(1, 3.0), albedo=1.0)
+    res = cm.first_pass(mb, [cm.DirectionalLight((0.0, 0.0, -1.0))])
+    cam = cm.Camera((0.0, -10.0, 0.0), (0.0, 0.0, 0.0), width=40, height=40, ortho_width=4.0)
+    steep = np.array([[20.0, 0.0, 0.0]])  # log-light change 20 per unit across the image
+    one, zero = np.ones((1, 3)), np.zeros((1, 3))
+    for colours, beam, clamp in ((one, zero, light_gradient.LOG_CLAMP),
+                                 (zero, one, shading.BEAM_LOG_CLAMP)):
+        img = cm.composite(mb, res, cam, colours=colours, beam_colours=beam, gradients=steep,
+                           beam_gradients=steep, kernel=kernel).astype(np.float64)
+        seen = img[..., 3] > 1e-3
+        factor = img[..., 0][seen] / img[..., 3][seen]
+        np.testing.assert_allclose([factor.min(), factor.max()], np.exp([-clamp, clamp]),
+                                   rtol=1e-5)
