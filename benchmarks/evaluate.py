@@ -44,12 +44,19 @@ TO_EYE = np.array([0.0, -1.0, 0.0])  # the study camera looks along +Y
 # ----------------------------------------------------------------------------- ground truth
 
 
-def load_truth(width: int | None = None) -> dict:
+#: further Mitsuba caches read beside CLOUDMATRIX_REFS_CACHE (os.pathsep-separated), e.g. the
+#: test clouds' 512-spp truth (docs/references.md, "The cleaner truth"); empty: none
+TRUTH_DIRS = tuple(d for d in os.environ.get("CLOUDMATRIX_REFS_TRUTH", "").split(os.pathsep) if d)
+
+
+def load_truth(width: int | None = None, dirs: tuple | None = None) -> dict:
     """{(cloud, sun): (rgba, meta)}: per cloud and sun the cached Mitsuba image of the deepest
     bounce cap, then the most spp (of that image width when ``width`` is given: the study's
-    256 px or issue 14's 128 px)."""
+    256 px or issue 14's 128 px), over the refs cache and ``dirs`` (default ``TRUTH_DIRS``)."""
     out = {}
-    for js in sorted(glob.glob(os.path.join(cache.CACHE_DIR, "mitsuba", "*.json"))):
+    dirs = (cache.CACHE_DIR, *(TRUTH_DIRS if dirs is None else dirs))
+    files = [js for d in dirs for js in sorted(glob.glob(os.path.join(d, "mitsuba", "*.json")))]
+    for js in files:
         with open(js) as f:
             meta = json.load(f)
         sp = meta["spec"]
@@ -440,6 +447,8 @@ _FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix hg": "tab:cyan",
            "cloudmatrix multiple scattering as first shipped": "magenta",
            "cloudmatrix multiple scattering, before the lobe fit": "tab:olive",
            "mitsuba, 128-px set": "dimgray", "cycles, 128-px set": "tab:green",
+           "cloudmatrix multiple scattering, against the 128-256-spp truth": "lightpink",
+           "mitsuba, 128-px set, against the 128-256-spp truth": "silver",
            "eevee, 128-px set": "tab:purple",
            "cloudmatrix split, first pass refit": "tab:olive",
            "cloudmatrix paper": "tab:red", "no self-shadowing": "tab:gray",
@@ -594,15 +603,17 @@ def _transport_models():
          cm.MultipleScatteringPhase())]
 
 
-def transport_rows(width=128, repeats=3, log=print, clouds=TEST) -> list:
+def transport_rows(width=128, repeats=3, log=print, clouds=TEST, truth=None, models=None,
+                   renderers=True) -> list:
     """Issue 14's models on the 128-px set's ``clouds`` (the test clouds; every cached sun),
     through the shipped path (first_pass, then composite with the model's phase; image / 4 pi
     is radiance, no gain): rows for the speed-accuracy chart, each image's error and bias.
     Frame time: the median first pass plus the composite at the 256-px study camera (the other
-    rows' size), timed here, not scored."""
-    truth = load_truth(width)
+    rows' size), timed here, not scored. ``truth``: default :func:`load_truth`'s; ``models``:
+    default :func:`_transport_models`; ``renderers``: the Cycles / EEVEE rows too."""
+    truth = load_truth(width) if truth is None else truth
     rows = []
-    for method, setting, scale, kw, phase, *one_ramp in _transport_models():
+    for method, setting, scale, kw, phase, *one_ramp in models or _transport_models():
         errs, per, bias, fp, comp = [], {}, {}, [], []
         for name in clouds:
             mb = metaballs(name)
@@ -633,7 +644,7 @@ def transport_rows(width=128, repeats=3, log=print, clouds=TEST) -> list:
             f"first pass {row['first_pass_s'] * 1e3:.1f} ms, frame {row['frame_s'] * 1e3:.1f} ms")
         rows.append(row)
     rows.append(truth_halves_row(truth, clouds))
-    return rows + renderer_rows(truth, clouds, width)
+    return rows + (renderer_rows(truth, clouds, width) if renderers else [])
 
 
 def renderer_rows(truth, clouds=TEST, width=128) -> list:
@@ -694,6 +705,12 @@ def add_transport_rows(out_dir, log=print, dense=True):
     with open(path) as f:
         report = json.load(f)
     new = transport_rows(log=log)
+    if TRUTH_DIRS:  # the cleaner truth read too: the shipped model and the halves against the set's own
+        base = load_truth(128, dirs=())
+        for r in transport_rows(log=log, truth=base, models=_transport_models()[2:3],
+                                renderers=False):
+            r["method"] += ", against the 128-256-spp truth"
+            new.append(r)
     methods = {r["method"] for r in new}
     report["rows"] = [r for r in report["rows"] if r["method"] not in methods] + new
     truth = load_truth(128)
