@@ -163,12 +163,26 @@ class ScatteredLight:
     moments = property(lambda self: self._only().moments)
 
 
+#: the fewest cells across a piece's thinnest extent (its box around the metaballs' 3 sigma): a
+#: deck 3.5 units thick and 70 long had two on 16 cells along its length, its depth toward the
+#: sun smeared and its forward peak 1.6x too bright (docs/lookdev.md, "The stratocumulus");
+#: the test clouds have 7.8 or more, shapes.cumulus 5.5-5.9, so their grids stay as they were
+MIN_THIN_CELLS = 4
+#: the most cells along the longest axis MIN_THIN_CELLS may ask for, in units of ``resolution``
+MAX_THIN_FACTOR = 3
+
+
 def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
-    """Cubic cells around every metaball's 3 sigma, ``resolution`` along the longest axis."""
+    """Cubic cells around every metaball's 3 sigma, ``resolution`` along the longest axis, finer
+    where the box is thin: at least MIN_THIN_CELLS across its thinnest axis (at most
+    MAX_THIN_FACTOR x ``resolution`` along the longest)."""
     s = metaballs.sigma[:, None]
     lo = (metaballs.centers - 3 * s).min(0)
     hi = (metaballs.centers + 3 * s).max(0)
-    h = max(float((hi - lo).max()), 1e-12) / model.resolution
+    longest = max(float((hi - lo).max()), 1e-12)
+    h = longest / model.resolution
+    h = max(min(h, float((hi - lo).min()) / MIN_THIN_CELLS),
+            longest / (MAX_THIN_FACTOR * model.resolution))
     n = np.ceil((hi - lo) / h - 1e-9).astype(int) + 2 * model.pad_cells
     n = np.maximum(n, 1)
     origin = 0.5 * (lo + hi) - 0.5 * n * h
