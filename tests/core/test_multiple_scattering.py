@@ -543,8 +543,8 @@ def test_upsun_cloud_shades_the_next_ones_beam():
     assert shaded.mean() > 0.5
     got = np.log(last.beam / row.beam[300:])[shaded]
     h = row.pieces[2].grid.h
-    fine = dataclasses.replace(model, max_pieces=1,
-                               resolution=round(16 * ms.make_grid(mb, model).h / h))
+    box = (mb.centers + 3 * mb.sigma[:, None]).max(0) - (mb.centers - 3 * mb.sigma[:, None]).min(0)
+    fine = dataclasses.replace(model, max_pieces=1, resolution=round(float(box.max()) / h))
     one = np.log(last.beam / ms.solve_light(mb, cm.DirectionalLight(s), fine).beam[300:])[shaded]
     assert got.mean() == pytest.approx(one.mean(), rel=0.05)
     assert np.corrcoef(got, one)[0, 1] > 0.95
