@@ -8,7 +8,8 @@ Variants: ``as run`` (the look-dev's constant world at the probe it gave it), ``
 ``probe 128`` (the world's light probe, which lights nothing here: the billboards are emission),
 ``1 sample`` (EEVEE's render samples), ``cloud hidden`` (the frame's fixed cost), ``flat
 emission`` (the billboard material's output replaced by a constant emission with the same
-opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels). Each
+opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels), ``no
+world`` (the scene without a world: no light probe to extract). Each
 image's NVIDIA FLIP against ``as run`` says what the change does to the picture.
 """
 
@@ -62,6 +63,14 @@ def _flat(scene):
     return lambda: mat.node_tree.links.new(src, emit.inputs["Color"])
 
 
+def _no_world(scene):
+    """No world at all: nothing for EEVEE to extract a light probe from (the look-dev's film is
+    transparent, so the world shows nowhere in its CloudMatrix image)."""
+    keep = scene.world
+    scene.world = None
+    return lambda: setattr(scene, "world", keep)
+
+
 def _half(scene):
     r = scene.render
     r.resolution_percentage = 50
@@ -70,7 +79,7 @@ def _half(scene):
 
 VARIANTS = {"as run": lambda scene: (lambda: None), "probe 1024": _probe("1024"),
             "probe 128": _probe("128"), "1 sample": _samples, "cloud hidden": _hidden,
-            "flat emission": _flat, "half size": _half}
+            "flat emission": _flat, "half size": _half, "no world": _no_world}
 
 
 def timed(scene, path: Path) -> tuple[float, float, np.ndarray]:
