@@ -8,7 +8,7 @@ in one process: ``frame_set`` between the baked frames (handler on), ``frame_set
 handler off, the handler's own time (``cache_ms``), and the evaluation alone (the baked arrays
 written with ``lighting.write_cloud``, then ``view_layer.update()``) for the shipped group and for
 variants of it built with one part left out (:func:`variants`), and a group that passes the mesh
-through. Fastest / median ms each; the variants interleaved, so a change of the machine's load
+through. Fastest / median ms each (the evaluation also as CPU time, ``time.process_time``); the variants interleaved, so a change of the machine's load
 hits them all alike. ``--blend`` reuses a file an earlier run baked (printed; in /tmp).
 """
 
@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     empty.links.new(gi.outputs[0], go.inputs[0])
     groups["pass-through group"] = empty
 
-    times = {name: ([], []) for name in groups}
+    times = {name: ([], [], []) for name in groups}
     handlers_saved = list(bpy.app.handlers.frame_change_post), list(bpy.app.handlers.frame_change_pre)
     off = []
     set_constants = nodes.set_constants  # it would put the shipped group back on the modifier
@@ -182,11 +182,12 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             lighting.write_cloud(cloud, arrays[frame])
             assert mod.node_group == ng
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             bpy.context.view_layer.update()
-            t2 = time.perf_counter()
+            t2, c2 = time.perf_counter(), time.process_time()
             times[name][0].append((t1 - t0) * 1e3)
             times[name][1].append((t2 - t1) * 1e3)
+            times[name][2].append((c2 - c1) * 1e3)
     nodes.set_constants = set_constants
     mod.node_group = shipped
     bpy.app.handlers.frame_change_post.clear()
@@ -198,9 +199,10 @@ def main(argv=None) -> int:
     bpy.app.handlers.frame_change_post.extend(handlers_saved[0])
     bpy.app.handlers.frame_change_pre.extend(handlers_saved[1])
     print(f"frame_set, handler off    {fm(off)}")
-    print("write_cloud + view_layer.update(), fastest / median ms (write | evaluation):")
-    for name, (w, e) in times.items():
-        print(f"  {name:<24} {fm(w)} | {fm(e)}")
+    print("write_cloud + view_layer.update(), fastest / median ms (write | evaluation | its CPU "
+          "time, all threads: steadier than the wall under load)")
+    for name, (w, e, cpu) in times.items():
+        print(f"  {name:<26} {fm(w)} | {fm(e)} | {fm(cpu)}")
     print("load", os.getloadavg())
     return 0
 
