@@ -14,7 +14,9 @@ cost: the sun's axis both ways, not the shipped model's eight fixed sky sweeps) 
 metaballs and settings; and the ratio reference / relight (target >= 40x at 24k); a relight where
 only the sun moved reuses the sampled source (``source_cached``) and the fixed sky
 (``sky_cached``: hits of the core's sky cache). For the 24k cloud also a frame change without a
-bake (the keyed metaballs are read again) and one that reads a baked frame. Prints a table and writes
+bake (the keyed metaballs are read again) and one that reads a baked frame, at the baked view
+(the group keeps the packs the bake stored) and with the camera moved after the bake (the group
+evaluates them). Prints a table and writes
 ``docs/bench_relight.json``. Machine speed wanders: compare ratios from one run.
 """
 
@@ -157,6 +159,18 @@ def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
     bpy.context.view_layer.objects.active = cloud
     if bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=2) != {"FINISHED"}:
         raise RuntimeError("bake failed")
+    out = _baked_frames(ext, cloud, repeat)
+    # the camera moved after the bake: the group evaluates the packs the bake brought for the
+    # baked view (nodes 15) again, as it did every frame before
+    scene.camera.delta_location.x += 0.01
+    moved = _baked_frames(ext, cloud, repeat)
+    scene.camera.delta_location.x -= 0.01
+    out["baked_moved_frame_ms"] = moved["baked_frame_ms"]
+    return out
+
+
+def _baked_frames(ext, cloud, repeat: int) -> dict:
+    scene = bpy.context.scene
     times, handler = [], []
     for _ in range(repeat):
         frame = other_frame(scene)
@@ -184,6 +198,8 @@ def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
         row.update(time_unbaked_frames(ext, cloud, args.repeat))
         row.update(time_baked_frames(ext, cloud, args.repeat, tmp))
         row["baked_over_relight"] = row["baked_frame_ms"]["median"] / row["relight_ms"]["median"]
+        row["baked_moved_over_relight"] = (
+            row["baked_moved_frame_ms"]["median"] / row["relight_ms"]["median"])
         row["baked_over_unbaked"] = (
             row["baked_frame_ms"]["median"] / row["unbaked_frame_ms"]["median"]
         )
@@ -215,6 +231,10 @@ def print_table(rows) -> None:
                   f"{b['median']:.1f} ms = {r['baked_over_relight']:.3f} of the relight (median); "
                   f"its cache read + write {u['fastest']:.1f} / {u['median']:.1f} ms; "
                   f"{r['baked_over_unbaked']:.3f} of an unbaked frame change")
+            m = r["baked_moved_frame_ms"]
+            print(f"{'':<14}baked frame change, camera moved after the bake (packs evaluated): "
+                  f"fastest {m['fastest']:.1f} ms, median {m['median']:.1f} ms = "
+                  f"{r['baked_moved_over_relight']:.3f} of the relight (median)")
     print("ms, wall clock; kernel:", rows[0]["kernel"], "; reference: the loop, sky_axes='sun';",
           "load " + " ".join(f"{x:.1f}" for x in os.getloadavg()))
 

@@ -156,6 +156,9 @@ def main(argv=None) -> int:
     sig = {f: lighting.frame_signature(cloud, scene, bpy.context.evaluated_depsgraph_get())[2]
            for f in (1, 2)}
     arrays = {f: ext.blender.bake.read_frame(cloud, f, sig[f]) for f in (1, 2)}
+    # the variants evaluate the packs (their frames without the baked ones); "shipped, packs kept"
+    # is the baked frame as read, its packs for this view (nodes 15)
+    evaluated = {f: {k: v for k, v in a.items() if k != "view"} for f, a in arrays.items()}
     mod = cloud.modifiers[nodes.MODIFIER_NAME]
     shipped = mod.node_group
     material = nodes.ensure_material()
@@ -165,9 +168,13 @@ def main(argv=None) -> int:
     empty.is_modifier = True
     empty.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
     empty.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    for label, socket_type in nodes.VIEW_INPUTS:  # what write_cloud sets (else the group goes)
+        empty.interface.new_socket(label, in_out="INPUT", socket_type=socket_type)
     gi, go = empty.nodes.new("NodeGroupInput"), empty.nodes.new("NodeGroupOutput")
     empty.links.new(gi.outputs[0], go.inputs[0])
     groups["pass-through group"] = empty
+    groups = {name: (ng, evaluated) for name, ng in groups.items()}
+    groups = {"shipped, packs kept": (shipped, arrays), **groups}
 
     times = {name: ([], [], []) for name in groups}
     handlers_saved = list(bpy.app.handlers.frame_change_post), list(bpy.app.handlers.frame_change_pre)
@@ -175,12 +182,12 @@ def main(argv=None) -> int:
     set_constants = nodes.set_constants  # it would put the shipped group back on the modifier
     nodes.set_constants = lambda obj, values: False
     for i in range(args.repeat):
-        for name, ng in groups.items():
+        for name, (ng, frames) in groups.items():
             mod.node_group = ng
             bpy.context.view_layer.update()
             frame = 1 + (i + 1) % 2
             t0 = time.perf_counter()
-            lighting.write_cloud(cloud, arrays[frame])
+            lighting.write_cloud(cloud, frames[frame])
             assert mod.node_group == ng
             t1, c1 = time.perf_counter(), time.process_time()
             bpy.context.view_layer.update()

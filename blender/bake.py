@@ -6,7 +6,11 @@ modifier inputs, set from the cloud's settings) as uncompressed (``COMPRESSION``
 channels of a ``H x 3K`` scanline image, ``K = min(N, 4096)`` metaballs a row: each channel is one
 array flat, as ``foreach_set`` takes it (a vector's x, y, z interleaved, K metaballs a row; a
 float 3K a row, the rows past its end zeros), plus header attributes ``cloudmatrix_count`` (N),
-``cloudmatrix_signature`` and ``cloudmatrix_version``.
+``cloudmatrix_signature`` and ``cloudmatrix_version``; and where the bake had a camera, the packs
+the node group stored for the material (``nodes.PACKS``, RGBA as :func:`view_packs` reads them:
+each 4N values flat over two channels, ``name`` and ``name_rest``) with the view they were made
+for (``cloudmatrix_view``): read back, the group keeps them while the view is that one instead of
+evaluating its near fade and shading formula again.
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
 lights and ambient at that frame (``lighting.frame_signature``); then a render loads it instead of
@@ -46,7 +50,15 @@ from .readers import is_animated
 #:    three-channel groups): a baked frame's read + write 3.1 ms against 4.6-5.4 (23 000
 #:    metaballs, load ~8)
 #: 9: cm_beam_grad (the gradient the multiple-scattering model's beam ramps with): 35 channels
-FORMAT_VERSION = 9
+#: 10: the packs the group stored at the bake (``nodes.PACKS``, RGBA, two channels each) and the
+#:     view they were made for (header ``cloudmatrix_view``): the group keeps them where the
+#:     view is the same (nodes version 15); 18 channels
+FORMAT_VERSION = 10
+#: the header attribute of the view the packs were made for: the camera's location in the
+#: cloud's space and the cloud's XYZ Euler angles, six numbers comma-separated
+VIEW_KEY = "cloudmatrix_view"
+#: the second channel of a pack (its 4N values flat do not fit one H x 3K channel)
+REST = "_rest"
 #: metaballs a row
 WIDTH = 4096
 CHANNELS = (
@@ -114,6 +126,7 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
     k = max(1, min(n, WIDTH))
     h = max(1, -(-n // k))
     chans = {}
+    view = arrays.get("view")
     for key, name, comps in _layout(CHANNELS):
         a = np.asarray(arrays[name], np.float32)
         flat = a.reshape(n) if comps is None else a.reshape(n, 3)[:, comps].ravel()
@@ -127,6 +140,12 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
         "cloudmatrix_signature": signature,
         "cloudmatrix_version": FORMAT_VERSION,
     }
+    if view is not None:
+        header[VIEW_KEY] = ",".join(repr(float(v)) for v in view)
+        for name in nodes.PACKS:  # 4N values: the first 3HK in one channel, the rest in another
+            img = np.zeros(2 * h * 3 * k, np.float32)
+            img[: 4 * n] = np.asarray(arrays[name], np.float32).ravel()
+            chans[name], chans[name + REST] = (part.reshape(h, 3 * k) for part in np.split(img, 2))
     path = frame_path(cloud, frame)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp.exr"
@@ -158,6 +177,9 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         n = int(hdr["cloudmatrix_count"])
         ch = f.channels()
         out = {}
+        view = hdr.get(VIEW_KEY)
+        if view is not None:
+            out.update(_packs(ch, n, view))
         for key, name, comps in _layout(CHANNELS):  # views of what the file read, no copies
             width = 1 if comps is None else len(comps)
             pixels = np.asarray(ch[key].pixels, np.float32).ravel()
@@ -167,6 +189,46 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
     except (OSError, KeyError, RuntimeError, ValueError) as e:
         print(f"CloudMatrix: cannot read cache {path}: {e}")
         return None
+    return out
+
+
+def _packs(ch, n: int, view) -> dict:
+    """A baked frame's ``view`` (6 numbers) and ``nodes.PACKS`` (N, 4) from its channels."""
+    out = {"view": np.array([float(v) for v in str(view).split(",")], np.float64)}
+    if out["view"].shape != (6,):
+        raise ValueError(f"{VIEW_KEY}: {view!r}")
+    for name in nodes.PACKS:
+        first = np.asarray(ch[name].pixels, np.float32).ravel()
+        rest = np.asarray(ch[name + REST].pixels, np.float32).ravel()
+        if first.size + rest.size < 4 * n:
+            raise ValueError(f"pack {name}: {first.size + rest.size} values for {n} metaballs")
+        out[name] = np.concatenate((first[: 4 * n], rest[: max(0, 4 * n - first.size)]))
+        out[name] = out[name].reshape(n, 4)
+    return out
+
+
+def view_packs(cloud, depsgraph, scene) -> dict:
+    """What the group stored on the cloud's points for the material, read from its evaluated
+    instances (one a point, in order): ``nodes.PACKS`` (N, 4) RGBA, with ``view``, the view
+    they were made for (the camera's location in the cloud's
+    space, as the group's Object Info gives it, and the cloud's XYZ Euler angles: 6 numbers).
+    {} without a scene camera, points or packs."""
+    cam, n = scene.camera, len(cloud.data.vertices)
+    if cam is None or not n:
+        return {}
+    ev = cloud.evaluated_get(depsgraph)
+    geometry = ev.evaluated_geometry()  # kept while read: the point cloud lives in it
+    pc = geometry.instances_pointcloud()
+    if pc is None or len(pc.points) != n or not all(k in pc.attributes for k in nodes.PACKS):
+        return {}
+    out = {}
+    for name in nodes.PACKS:
+        rgba = np.zeros(4 * n, np.float32)
+        pc.attributes[name].data.foreach_get("color", rgba)
+        out[name] = rgba.reshape(n, 4)
+    m = ev.matrix_world
+    camera = (m.inverted_safe() @ cam.evaluated_get(depsgraph).matrix_world).translation
+    out["view"] = np.array([*camera, *m.to_3x3().normalized().to_euler("XYZ")], np.float64)
     return out
 
 

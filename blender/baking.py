@@ -29,7 +29,9 @@ def bake_steps(context, cloud, start: int, end: int):
                 scene.frame_set(frame)
                 dg = context.evaluated_depsgraph_get()
                 update = lighting.update_cloud(cloud, scene, dg, force=True, use_cache=False)
-                bake.write_frame(cloud, frame, update.arrays, update.signature)
+                # the packs the group stores for this frame's view, evaluated from what was written
+                packs = bake.view_packs(cloud, context.evaluated_depsgraph_get(), scene)
+                bake.write_frame(cloud, frame, {**update.arrays, **packs}, update.signature)
                 done_end = frame
                 yield i + 1, total
     finally:

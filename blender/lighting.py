@@ -205,10 +205,14 @@ def settings_signature(props) -> tuple:
 # --------------------------------------------------------------------------- attributes
 
 
+#: (width, foreach key) of the point attribute types written
+_TYPES = {"FLOAT": (1, "value"), "FLOAT_VECTOR": (3, "vector"), "FLOAT_COLOR": (4, "color")}
+
+
 def _set_attr(mesh, name: str, arr: np.ndarray, dtype: str) -> None:
     n = len(mesh.vertices)
     arr = np.ascontiguousarray(arr, dtype=np.float32)
-    width = 1 if dtype == "FLOAT" else 3
+    width, key = _TYPES[dtype]
     if arr.size != n * width:
         raise ValueError(f"attribute {name}: expected {n} x {width} values, got shape {arr.shape}")
     a = mesh.attributes.get(name)
@@ -217,7 +221,7 @@ def _set_attr(mesh, name: str, arr: np.ndarray, dtype: str) -> None:
         a = None
     if a is None:
         a = mesh.attributes.new(name, dtype, "POINT")
-    a.data.foreach_set("value" if dtype == "FLOAT" else "vector", arr.ravel())
+    a.data.foreach_set(key, arr.ravel())
 
 
 def get_attr(mesh, name: str, width: int) -> np.ndarray:
@@ -270,7 +274,9 @@ def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
     per-cloud constants go to the modifier (``nodes.set_constants``). Positions are ``P`` (N, 3)
     in world space, or where there is no ``P`` (a baked frame) ``co``, float32 in the cloud's
     space as the mesh holds them; from ``P`` the written ``co`` is added to ``arrays`` (what a
-    bake stores)."""
+    bake stores). A baked frame's ``view`` and packs (``bake.view_packs``: what the group stored
+    at the bake, for that view) are written too and the modifier told the view
+    (``nodes.set_baked_view``); without them any packs left on the mesh are removed."""
     nodes.set_constants(cloud, cloud_constants(cloud.cloudmatrix))
     mesh = cloud.data
     for name in nodes.OBSOLETE_POINT_FLOATS:  # a version-2 file kept them per point
@@ -291,7 +297,21 @@ def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
         _set_attr(mesh, name, arrays[name], "FLOAT")
     for name in nodes.POINT_VECTORS:
         _set_attr(mesh, name, arrays[name], "FLOAT_VECTOR")
+    _write_packs(cloud, arrays)
     mesh.update()
+
+
+def _write_packs(cloud, arrays: dict) -> None:
+    """The ``nodes.PACKS`` of a baked frame (``bake.view_packs``: RGBA) as FLOAT_COLOR point
+    attributes and their view on the modifier; without a ``view`` the packs are removed from
+    the mesh (the group evaluates them)."""
+    mesh, view = cloud.data, arrays.get("view")
+    for name in nodes.PACKS:
+        if view is not None:
+            _set_attr(mesh, name, arrays[name], "FLOAT_COLOR")
+        elif name in mesh.attributes:
+            mesh.attributes.remove(mesh.attributes[name])
+    nodes.set_baked_view(cloud, None if view is None else (view[:3], view[3:]))
 
 
 def read_cloud(cloud, depsgraph=None) -> dict:

@@ -100,7 +100,11 @@ from . import properties
 #:     picked by Index Switches; the whole formula where Split Phase or Multiple Scattering is
 #:     neither 0 nor 1), the instances carry only what the material reads (UNREAD_ON_INSTANCES
 #:     removed before instancing) and the shape mesh no per-cloud constants (SHAPE_CONSTANTS gone)
-VERSION = 14
+#: 15: a baked frame brings back the PACKS the group stored at the bake; where the view is the
+#:     baked one (VIEW_INPUTS: the camera's location in the cloud's space and the cloud's
+#:     rotation), a Switch keeps them and skips the near fade and the shading formula (about
+#:     half of a baked frame's evaluation); any other view evaluates them as before
+VERSION = 15
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -149,6 +153,17 @@ COLOUR_PACK = "cm_pack_colour"
 #: and forward peak, zero in the other models), stored likewise; the material ramps it with
 #: cm_beam_grad (LIGHT_PACK's RGB)
 BEAM_PACK = "cm_pack_beam_colour"
+#: what the group stores on the points for the material: a baked frame brings them back as
+#: they were stored at the bake, for the view they were made for (VIEW_INPUTS, _kept_packs)
+PACKS = (COLOUR_PACK, BEAM_PACK, LIGHT_PACK)
+#: modifier inputs (label, socket type) of the view a baked frame's PACKS were made for
+#: (set_baked_view): Baked Packs 1 where the points carry them; the camera's location in the
+#: cloud's space and the cloud's rotation (XYZ Euler angles, radians) at the bake
+VIEW_INPUTS = (("Baked Packs", "NodeSocketFloat"), ("Baked Camera", "NodeSocketVector"),
+               ("Baked Turn", "NodeSocketVector"))
+#: how close the view must be to the baked one (the camera relative to its distance from the
+#: cloud's origin plus 1, the turn in radians): float32 rounding between Python and the group
+VIEW_TOLERANCE = 1e-5
 #: the point vectors the shading formula reads (cloudmatrix.shading's vector inputs)
 FORMULA_VECTORS = tuple(f"cm_{name}" for name in shading.VECTOR_INPUTS)
 
@@ -190,6 +205,8 @@ def _build_group(ng, material) -> None:
     for _name, label, default in CLOUD_CONSTANTS:
         sock = ng.interface.new_socket(label, in_out="INPUT", socket_type="NodeSocketFloat")
         sock.default_value = default
+    for label, socket_type in VIEW_INPUTS:
+        ng.interface.new_socket(label, in_out="INPUT", socket_type=socket_type)
     n = ng.nodes
     gin = n.new("NodeGroupInput")
     gin.location = (-900, 0)
@@ -231,15 +248,63 @@ def _build_group(ng, material) -> None:
     _link(ng, view_axis, "Vector", align, "Vector")
 
     coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
+    coloured = _kept_packs(ng, gin, info, coloured)
     points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
 
     inst = n.new("GeometryNodeInstanceOnPoints")
     inst.location = (200, 0)
-    _link(ng, points, "Geometry", inst, "Points")
+    ng.links.new(points.outputs[0], inst.inputs["Points"])
     _link(ng, shape, "Geometry", inst, "Instance")
     _link(ng, align, "Rotation", inst, "Rotation")
     _link(ng, *_shape_scale(ng, size), inst, "Scale")
     _link(ng, inst, "Instances", gout, "Geometry")
+
+
+def _kept_packs(ng, gin, camera, evaluated):
+    """A Switch (its output 0 the geometry): the input points as they are where they carry
+    PACKS made for this view (VIEW_INPUTS: Baked Packs 1, the camera's location in the cloud's
+    space ``camera``'s Location and the cloud's rotation as they were), else ``evaluated``
+    (the near fade and the shading formula evaluated, which only the Switch's pick runs)."""
+    n = ng.nodes
+    node = functools.partial(_new_node, n)
+    me = node("GeometryNodeSelfObject", -900, 700)
+    info = node("GeometryNodeObjectInfo", -700, 700)
+    info.transform_space = "ORIGINAL"
+    _link(ng, me, "Self Object", info, "Object")
+    turn = node("FunctionNodeRotationToEuler", -500, 700)
+    _link(ng, info, "Rotation", turn, "Rotation")
+    same = node("ShaderNodeMath", -300, 900, "GREATER_THAN")
+    same.inputs[1].default_value = 0.5
+    _link(ng, gin, "Baked Packs", same, 0)
+    reach = node("ShaderNodeVectorMath", -500, 800, "LENGTH")
+    _link(ng, gin, "Baked Camera", reach, 0)
+    for i, (now, label) in enumerate(((camera, "Location"), (turn, "Euler"))):
+        apart = node("ShaderNodeVectorMath", -300, 800 - 100 * i, "DISTANCE")
+        _link(ng, now, label, apart, 0)
+        _link(ng, gin, ("Baked Camera", "Baked Turn")[i], apart, 1)
+        tolerance = node("ShaderNodeMath", -150, 800 - 100 * i, "MULTIPLY_ADD")
+        tolerance.inputs[1].default_value = tolerance.inputs[2].default_value = VIEW_TOLERANCE
+        if i == 0:  # relative to the camera's distance from the cloud's origin
+            _link(ng, reach, "Value", tolerance, 0)
+        else:
+            tolerance.inputs[0].default_value = 0.0
+        near = node("ShaderNodeMath", 0, 800 - 100 * i, "LESS_THAN")
+        _link(ng, apart, "Value", near, 0)
+        _link(ng, tolerance, "Value", near, 1)
+        both = node("ShaderNodeMath", 150, 900 - 100 * i, "MULTIPLY")
+        _link(ng, same, "Value", both, 0)
+        _link(ng, near, "Value", both, 1)
+        same = both
+    kept = node("FunctionNodeCompare", 300, 900, "GREATER_THAN")
+    kept.data_type = "FLOAT"
+    kept.inputs["B"].default_value = 0.5
+    _link(ng, same, "Value", kept, "A")
+    switch = node("GeometryNodeSwitch", 1100, -1400)
+    switch.input_type = "GEOMETRY"
+    _link(ng, kept, "Result", switch, "Switch")
+    ng.links.new(evaluated.outputs[0], switch.inputs["False"])
+    _link(ng, gin, "Geometry", switch, "True")
+    return switch
 
 
 def _point_colour(ng, geometry, gin, to_cam):
@@ -379,7 +444,7 @@ def _unread_removed(ng, points):
     for i, name in enumerate(UNREAD_ON_INSTANCES):
         drop = _new_node(ng.nodes, "GeometryNodeRemoveAttribute", 800 + 150 * i, -1400)
         drop.inputs["Name"].default_value = name
-        _link(ng, points, "Geometry", drop, "Geometry")
+        ng.links.new(points.outputs[0], drop.inputs["Geometry"])
         points = drop
     return points
 
@@ -415,7 +480,7 @@ def _off_plane(ng, points, view_axis, radius):
     _link(ng, step, "Value", scaled, 0)
     _link(ng, scaled, "Value", offset, "Scale")
     moved = node("GeometryNodeSetPosition", 650, -1200)
-    _link(ng, points, "Geometry", moved, "Geometry")
+    ng.links.new(points.outputs[0], moved.inputs["Geometry"])
     _link(ng, offset, "Vector", moved, "Offset")
     return moved
 
@@ -814,9 +879,10 @@ def ensure_group() -> bpy.types.GeometryNodeTree:
 
 
 def _has_constant_inputs(ng) -> bool:
-    """Every ``CLOUD_CONSTANTS`` input is there (a user may have removed or renamed one)."""
+    """Every ``CLOUD_CONSTANTS`` and ``VIEW_INPUTS`` input is there (a user may have removed or
+    renamed one)."""
     items = ng.interface.items_tree
-    return all(label in items for _name, label, _default in CLOUD_CONSTANTS)
+    return all(label in items for label in (*CONSTANT_LABELS.values(), *dict(VIEW_INPUTS)))
 
 
 def ensure_modifier(obj: bpy.types.Object) -> bpy.types.Modifier:
@@ -840,6 +906,32 @@ def set_constants(obj: bpy.types.Object, values: dict) -> bool:
         ident = items[label].identifier
         value = float(values[name])
         if mod.get(ident) != value:
+            mod[ident] = value
+            changed = True
+    if changed:
+        obj.update_tag()
+    return changed
+
+
+def set_baked_view(obj: bpy.types.Object, view) -> bool:
+    """Set the modifier's VIEW_INPUTS: ``view`` = (camera location in the cloud's space, the
+    cloud's XYZ Euler angles) that the PACKS the points carry were made for, or None (the group
+    evaluates them). True if any changed (the object is then tagged). The modifier's group as it
+    is where it has these inputs (``set_constants`` has made it the current one)."""
+    mod = obj.modifiers.get(MODIFIER_NAME)
+    if mod is None or mod.node_group is None or not all(
+            label in mod.node_group.interface.items_tree for label, _type in VIEW_INPUTS):
+        mod = ensure_modifier(obj)
+    items = mod.node_group.interface.items_tree
+    values = {"Baked Packs": 0.0 if view is None else 1.0}
+    if view is not None:
+        values.update({"Baked Camera": [float(v) for v in view[0]],
+                       "Baked Turn": [float(v) for v in view[1]]})
+    changed = False
+    for label, value in values.items():
+        ident = items[label].identifier
+        old = mod.get(ident)
+        if old is None or (list(old) if isinstance(value, list) else old) != value:
             mod[ident] = value
             changed = True
     if changed:

@@ -251,7 +251,8 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     # every constant is an input of the group (its formula reads them there)
     ng = nodes.ensure_group()
     inputs = [i.name for i in ng.interface.items_tree if i.in_out == "INPUT"]
-    assert inputs == ["Geometry"] + [label for _name, label, _default in nodes.CLOUD_CONSTANTS]
+    assert inputs == ["Geometry"] + [label for _name, label, _default in nodes.CLOUD_CONSTANTS] + [
+        label for label, _type in nodes.VIEW_INPUTS]  # and the view of a baked frame's packs
 
 
 def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):

@@ -1,0 +1,78 @@
+"""A baked frame brings back the packs the node group stored at the bake (bake format 10, nodes
+15): the group keeps them while the view is the baked one and evaluates them again once the
+camera or the cloud moves."""
+
+from __future__ import annotations
+
+import bl_helpers as h
+import bpy
+import numpy as np
+from test_render import cloud_scene  # noqa: F401
+
+MARK = 7.0
+
+
+def _packs(ext, cloud) -> dict:
+    return {name: h.instance_attr(cloud, name, 4).copy() for name in ext.blender.nodes.PACKS}
+
+
+def _kept(ext, cloud) -> float:
+    mod = cloud.modifiers[ext.blender.nodes.MODIFIER_NAME]
+    return mod[mod.node_group.interface.items_tree["Baked Packs"].identifier]
+
+
+def _mark(ext, cloud) -> None:
+    """The mesh's COLOUR_PACK set to MARK: shown on the instances only where the group keeps the
+    packs the points carry."""
+    a = cloud.data.attributes[ext.blender.nodes.COLOUR_PACK]
+    a.data.foreach_set("color", np.full(4 * len(cloud.data.vertices), MARK, np.float32))
+    cloud.data.update()
+
+
+def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_path):  # noqa: F811
+    """The file holds the packs and their view; read back, the instances show them as the
+    relight's group stored them (the same to the bit) and the group keeps them (a mark on the
+    mesh shows: the formula did not run); a moved camera or a turned cloud gets them evaluated
+    again (the mark gone, the values those of the group evaluating them)."""
+    import OpenEXR
+
+    scene, cloud = cloud_scene
+    bake, lighting = ext.blender.bake, ext.blender.lighting
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "view.blend"))
+    cloud = bpy.data.objects[cloud.name]
+    relit = _packs(ext, cloud)
+    assert np.abs(relit[ext.blender.nodes.BEAM_PACK][:, :3]).max() > 0  # the beam's part too
+    assert _kept(ext, cloud) == 0.0
+    assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}
+    f = OpenEXR.File(bake.frame_path(cloud, 1), separate_channels=True)
+    assert len(f.header()[bake.VIEW_KEY].split(",")) == 6
+    assert set(ext.blender.nodes.PACKS) | {bake.PACK_TAU} <= set(f.channels())
+
+    lighting.forget()
+    scene.frame_set(1)
+    assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
+    assert _kept(ext, cloud) == 1.0
+    for name, value in _packs(ext, cloud).items():
+        np.testing.assert_array_equal(value, relit[name], err_msg=name)
+    _mark(ext, cloud)
+    assert np.all(_packs(ext, cloud)[ext.blender.nodes.COLOUR_PACK] == MARK)
+
+    def evaluated_again():
+        got = _packs(ext, cloud)
+        assert not np.any(got[ext.blender.nodes.COLOUR_PACK] == MARK)
+        return got
+
+    scene.camera.location.x += 0.5
+    moved = evaluated_again()
+    colour = ext.blender.nodes.COLOUR_PACK
+    assert np.abs(moved[colour] - relit[colour]).max() > 1e-6  # the view changed the colours
+    scene.camera.location.x -= 0.5
+    assert np.all(_packs(ext, cloud)[colour] == MARK)  # back at the baked view: kept again
+    cloud.rotation_euler.z += 0.2
+    evaluated_again()
+    cloud.rotation_euler.z -= 0.2
+    # the relight evaluates them (nothing kept), and gives the bake's values at its view
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    assert _kept(ext, cloud) == 0.0
+    for name, value in _packs(ext, cloud).items():
+        np.testing.assert_array_equal(value, relit[name], err_msg=name)
