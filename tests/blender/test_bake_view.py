@@ -46,7 +46,8 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}
     f = OpenEXR.File(bake.frame_path(cloud, 1), separate_channels=True)
     assert len(f.header()[bake.VIEW_KEY].split(",")) == 6
-    assert set(ext.blender.nodes.PACKS) | {bake.PACK_TAU} <= set(f.channels())
+    packs = ext.blender.nodes.PACKS
+    assert {n + r for n in packs for r in ("", bake.REST)} <= set(f.channels())
 
     lighting.forget()
     scene.frame_set(1)
