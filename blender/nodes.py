@@ -48,6 +48,11 @@ Gaussian's opacity. The group evaluates only the steps of the cloud's model (``M
 instancing (``UNREAD_ON_INSTANCES``): the instances carry the three packs, ``cm_light_grad`` and
 ``cm_radius``.
 
+A baked frame brings the three packs back as the group stored them at the bake (``PACKS``, with
+the view they were made for: ``VIEW_INPUTS`` on the modifier, :func:`set_baked_view`); while the
+camera in the cloud's space and the cloud's rotation are that view, a Switch (``_kept_packs``)
+passes the points through with them and the near fade and the formula are not evaluated.
+
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
 attribute; each instance scales it to the octagon around the disc where the Gaussian is visible
