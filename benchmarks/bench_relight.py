@@ -159,26 +159,32 @@ def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
     bpy.context.view_layer.objects.active = cloud
     if bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=2) != {"FINISHED"}:
         raise RuntimeError("bake failed")
-    # interleaved, so a change of the machine's load hits both alike: a frame change at the baked
-    # view (the group keeps the packs the bake stored, nodes 15) and one with the camera moved
-    # 1 cm after the bake (the group evaluates them, as every frame did before)
-    times, handler = {False: [], True: []}, []
-    for i in range(2 * repeat):
-        moved = bool(i % 2)
-        scene.camera.delta_location.x = 0.01 if moved else 0.0
+    out = _baked_frames(ext, cloud, repeat)
+    # the camera moved after the bake (and then still): the group evaluates the packs the bake
+    # brought for the baked view again (nodes 15), as every frame did before. Not interleaved
+    # with the above: a frame change that also moves the camera evaluates the group twice (the
+    # camera's update, then the handler's write), which no baked playback does
+    scene.camera.delta_location.x += 0.01
+    moved = _baked_frames(ext, cloud, repeat)
+    scene.camera.delta_location.x -= 0.01
+    out["baked_moved_frame_ms"] = moved["baked_frame_ms"]
+    return out
+
+
+def _baked_frames(ext, cloud, repeat: int) -> dict:
+    scene = bpy.context.scene
+    scene.frame_set(other_frame(scene))  # a camera moved before: its double evaluation untimed
+    times, handler = [], []
+    for _ in range(repeat):
         frame = other_frame(scene)
         t0 = time.perf_counter()
         scene.frame_set(frame)
-        times[moved].append((time.perf_counter() - t0) * 1e3)
+        times.append((time.perf_counter() - t0) * 1e3)
         st = ext.blender.lighting.STATS[cloud.name]
         if st["status"] != f"baked frame {frame}":
             raise RuntimeError(f"frame {frame} did not read the bake: {st['status']}")
-        if not moved:
-            handler.append(st["cache_ms"])
-    scene.camera.delta_location.x = 0.0
-    return {"baked_frame_ms": fastest_median(times[False]),
-            "baked_moved_frame_ms": fastest_median(times[True]),
-            "baked_update_ms": fastest_median(handler)}
+        handler.append(st["cache_ms"])
+    return {"baked_frame_ms": fastest_median(times), "baked_update_ms": fastest_median(handler)}
 
 
 def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
@@ -232,8 +238,8 @@ def print_table(rows) -> None:
                   f"{r['baked_over_unbaked']:.3f} of an unbaked frame change")
             m = r["baked_moved_frame_ms"]
             k = r["baked_over_moved"]
-            print(f"{'':<14}baked frame change, camera moved after the bake (packs evaluated; "
-                  f"interleaved with the above): fastest {m['fastest']:.1f} ms, median "
+            print(f"{'':<14}baked frame change, camera moved after the bake (packs evaluated): "
+                  f"fastest {m['fastest']:.1f} ms, median "
                   f"{m['median']:.1f} ms = {r['baked_moved_over_relight']:.3f} of the relight "
                   f"(median); at the baked view {k['fastest']:.2f}x / {k['median']:.2f}x of it")
     print("ms, wall clock; kernel:", rows[0]["kernel"], "; reference: the loop, sky_axes='sun';",
