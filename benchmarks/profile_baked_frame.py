@@ -8,7 +8,7 @@ in one process: ``frame_set`` between the baked frames (handler on), ``frame_set
 handler off, the handler's own time (``cache_ms``), and the evaluation alone (the baked arrays
 written with ``lighting.write_cloud``, then ``view_layer.update()``) for the shipped group and for
 variants of it built with one part left out (:func:`variants`), and a group that passes the mesh
-through. Fastest / median ms each; the variants interleaved, so a change of the machine's load
+through. Fastest / median ms each (the evaluation also as CPU time, ``time.process_time``); the variants interleaved, so a change of the machine's load
 hits them all alike. ``--blend`` reuses a file an earlier run baked (printed; in /tmp).
 """
 
@@ -156,6 +156,9 @@ def main(argv=None) -> int:
     sig = {f: lighting.frame_signature(cloud, scene, bpy.context.evaluated_depsgraph_get())[2]
            for f in (1, 2)}
     arrays = {f: ext.blender.bake.read_frame(cloud, f, sig[f]) for f in (1, 2)}
+    # the variants evaluate the packs (their frames without the baked ones); "shipped, packs kept"
+    # is the baked frame as read, its packs for this view (nodes 16)
+    evaluated = {f: {k: v for k, v in a.items() if k != "view"} for f, a in arrays.items()}
     mod = cloud.modifiers[nodes.MODIFIER_NAME]
     shipped = mod.node_group
     material = nodes.ensure_material()
@@ -165,28 +168,33 @@ def main(argv=None) -> int:
     empty.is_modifier = True
     empty.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
     empty.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    for label, socket_type in nodes.VIEW_INPUTS:  # what write_cloud sets (else the group goes)
+        empty.interface.new_socket(label, in_out="INPUT", socket_type=socket_type)
     gi, go = empty.nodes.new("NodeGroupInput"), empty.nodes.new("NodeGroupOutput")
     empty.links.new(gi.outputs[0], go.inputs[0])
     groups["pass-through group"] = empty
+    groups = {name: (ng, evaluated) for name, ng in groups.items()}
+    groups = {"shipped, packs kept": (shipped, arrays), **groups}
 
-    times = {name: ([], []) for name in groups}
+    times = {name: ([], [], []) for name in groups}
     handlers_saved = list(bpy.app.handlers.frame_change_post), list(bpy.app.handlers.frame_change_pre)
     off = []
     set_constants = nodes.set_constants  # it would put the shipped group back on the modifier
     nodes.set_constants = lambda obj, values: False
     for i in range(args.repeat):
-        for name, ng in groups.items():
+        for name, (ng, frames) in groups.items():
             mod.node_group = ng
             bpy.context.view_layer.update()
             frame = 1 + (i + 1) % 2
             t0 = time.perf_counter()
-            lighting.write_cloud(cloud, arrays[frame])
+            lighting.write_cloud(cloud, frames[frame])
             assert mod.node_group == ng
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             bpy.context.view_layer.update()
-            t2 = time.perf_counter()
+            t2, c2 = time.perf_counter(), time.process_time()
             times[name][0].append((t1 - t0) * 1e3)
             times[name][1].append((t2 - t1) * 1e3)
+            times[name][2].append((c2 - c1) * 1e3)
     nodes.set_constants = set_constants
     mod.node_group = shipped
     bpy.app.handlers.frame_change_post.clear()
@@ -198,9 +206,10 @@ def main(argv=None) -> int:
     bpy.app.handlers.frame_change_post.extend(handlers_saved[0])
     bpy.app.handlers.frame_change_pre.extend(handlers_saved[1])
     print(f"frame_set, handler off    {fm(off)}")
-    print("write_cloud + view_layer.update(), fastest / median ms (write | evaluation):")
-    for name, (w, e) in times.items():
-        print(f"  {name:<24} {fm(w)} | {fm(e)}")
+    print("write_cloud + view_layer.update(), fastest / median ms (write | evaluation | its CPU "
+          "time, all threads: steadier than the wall under load)")
+    for name, (w, e, cpu) in times.items():
+        print(f"  {name:<26} {fm(w)} | {fm(e)} | {fm(cpu)}")
     print("load", os.getloadavg())
     return 0
 
