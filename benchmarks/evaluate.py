@@ -425,16 +425,16 @@ def sun_chart(rows, path):
                                                    or r["method"] in ("no self-shadowing",
                                                                       "beer-lambert single"))]
     suns = list(SUNS)
-    fig, ax = plt.subplots(figsize=(8, 4), dpi=110)
+    fig, ax = plt.subplots(figsize=(12, 4.5), dpi=110)
     width = 0.8 / max(len(pick), 1)
     for i, r in enumerate(pick):
         ps = per_sun(r)
         ax.bar(np.arange(len(suns)) + i * width, [ps.get(s, np.nan) for s in suns], width,
-               label=f"{r['method']}: {r['setting']}")
+               color=plt.cm.tab20(i % 20), label=f"{r['method']}: {r['setting']}")
     ax.set_xticks(np.arange(len(suns)) + 0.4 - width / 2, suns)
     ax.axhline(0.15, color="grey", lw=0.8, ls="--")
     ax.set_ylabel("block error vs Mitsuba (test clouds)")
-    ax.legend(fontsize=6)
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the bars
     fig.tight_layout()
     fig.savefig(path)
 
