@@ -194,8 +194,9 @@ def test_cloud_in_a_cloudscape_scatters_as_it_does_alone(ext, fresh_scene, monke
     operators (the sun high: neither shades the other): the scattered light the relight writes on
     each copy is the core's for that copy's metaballs alone (the solve gives each separate cloud
     its own grid, issue 13); with one grid over the pair (max_pieces=1, the model before) its
-    cells grow ~7x and the scattered light moves by far more (catches the pieces lost between
-    the add-on and the core)."""
+    cells are several times larger and the scattered light moves by far more than that
+    tolerance (7.5 % with make_grid's thin-axis rule; catches the pieces lost between the add-on
+    and the core)."""
     scene = fresh_scene
     h.add_sun(rotation=h.sun_from((0.3, -0.2, 1)))
     pair = _blobs_cloud("Pair", [(0, 0, 0), (40, 0, 0)], 600)
@@ -222,4 +223,4 @@ def test_cloud_in_a_cloudscape_scatters_as_it_does_alone(ext, fresh_scene, monke
     monkeypatch.setitem(preset, "multiple_scattering", one)
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}  # the active object: the pair's cloud
     before = h.attr(pair, "cm_scattered", 3)[left].mean() / scattered[left].mean()
-    assert not 0.8 < before < 1.25, before
+    assert abs(before - 1) > 0.03, before
