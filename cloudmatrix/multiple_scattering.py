@@ -177,9 +177,7 @@ def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
     """Cubic cells around every metaball's 3 sigma, ``resolution`` along the longest axis, finer
     where the box is thin: at least MIN_THIN_CELLS across its thinnest axis (at most
     MAX_THIN_FACTOR x ``resolution`` along the longest)."""
-    s = metaballs.sigma[:, None]
-    lo = (metaballs.centers - 3 * s).min(0)
-    hi = (metaballs.centers + 3 * s).max(0)
+    lo, hi = _bounds(metaballs)
     longest = max(float((hi - lo).max()), 1e-12)
     h = longest / model.resolution
     h = max(min(h, float((hi - lo).min()) / MIN_THIN_CELLS),
@@ -188,6 +186,31 @@ def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
     n = np.maximum(n, 1)
     origin = 0.5 * (lo + hi) - 0.5 * n * h
     return Grid(origin.astype(np.float64), h, tuple(int(v) for v in n))
+
+
+def _bounds(metaballs: Metaballs) -> tuple:
+    """(lo, hi) (3,): the box around every metaball's 3 sigma."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    _loop(_bounds_loop)(np.ascontiguousarray(metaballs.centers, np.float64),
+                        np.ascontiguousarray(metaballs.sigma, np.float64), lo, hi)
+    return lo, hi
+
+
+def _bounds_loop(centers, sigma, lo, hi):
+    """lo, hi: the least centre - 3 sigma and the greatest centre + 3 sigma per axis (one pass,
+    the same bits as NumPy's reductions: min and max round nothing)."""
+    for i in range(centers.shape[0]):
+        r = 3 * sigma[i]
+        for a in range(3):
+            lo[a] = min(lo[a], centers[i, a] - r)
+            hi[a] = max(hi[a], centers[i, a] + r)
+    return lo
+
+
+def _bounds_numpy(centers, sigma, lo, hi):
+    lo[:] = (centers - 3 * sigma[:, None]).min(0)
+    hi[:] = (centers + 3 * sigma[:, None]).max(0)
+    return lo
 
 
 def _boxes(metaballs: Metaballs, labels: np.ndarray, k: int) -> tuple:
@@ -366,6 +389,14 @@ def _splat_loop(centers, sigma, values, origin, h, out):
             for y in range(cnt[1]):
                 fxy = f0 * w[0, x] * w[1, y]
                 row = np.uint64((((lo[0] + x) * ny + lo[1] + y) * nz + lo[2]) * nk)
+                if nk == 2:  # the solve's two fields (extinction, scattering) side by side
+                    v0, v1 = values[i, 0], values[i, 1]
+                    for z in range(np.uint64(cnt[2])):
+                        f = fxy * w[2, z]
+                        p = row + np.uint64(z) * np.uint64(2)
+                        flat[p] += v0 * f
+                        flat[p + np.uint64(1)] += v1 * f
+                    continue
                 for z in range(np.uint64(cnt[2])):  # unsigned: no wraparound test (np.uint64
                     # of each index: plain Python's int - uint64 is a float)
                     f = fxy * w[2, z]
@@ -550,20 +581,40 @@ def _step_transmittance(sig, h) -> np.ndarray:
 
 
 def _transmittance_loop(sig, h, offsets, out):
-    """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside)."""
+    """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside).
+    A step and its opposite cross the same pairs of cells: each pair's exponential is taken once
+    and written to both (up + s = s + up: the same bits as one direction at a time)."""
     nx, ny, nz = sig.shape
-    for d in range(offsets.shape[0]):
+    nd = offsets.shape[0]
+    for d in range(nd):
         ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+        e = -1  # the opposite step's index
+        for k in range(nd):
+            if offsets[k, 0] == -ox and offsets[k, 1] == -oy and offsets[k, 2] == -oz:
+                e = k
+        if 0 <= e < d:
+            continue  # written with its opposite
         length = math.sqrt(ox * ox + oy * oy + oz * oz)
         for x in range(nx):
             for y in range(ny):
                 for z in range(nz):
                     ux, uy, uz = x - ox, y - oy, z - oz
                     s = sig[x, y, z]
-                    up = s
                     if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
-                        up = sig[ux, uy, uz]
-                    out[d, x, y, z] = math.exp(-0.5 * (up + s) * h * length)
+                        t = math.exp(-0.5 * (sig[ux, uy, uz] + s) * h * length)
+                        out[d, x, y, z] = t
+                        if e >= 0:
+                            out[e, ux, uy, uz] = t
+                    else:
+                        out[d, x, y, z] = math.exp(-0.5 * (s + s) * h * length)
+        if e < 0:
+            continue
+        for x in range(nx):  # the opposite step's cells whose upwind cell is outside
+            for y in range(ny):
+                for z in range(nz):
+                    if not (0 <= x + ox < nx and 0 <= y + oy < ny and 0 <= z + oz < nz):
+                        s = sig[x, y, z]
+                        out[e, x, y, z] = math.exp(-0.5 * (s + s) * h * length)
     return out
 
 
@@ -1509,4 +1560,5 @@ _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_cells_loop": _cells_numpy, "_label_loop": _label_numpy,
                 "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy,
                 "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy,
-                "_mark_loop": _mark_numpy, "_depth_loop": _depth_numpy}
+                "_mark_loop": _mark_numpy, "_depth_loop": _depth_numpy,
+                "_bounds_loop": _bounds_numpy}
