@@ -240,12 +240,55 @@ def _touching(metaballs: Metaballs) -> np.ndarray:
     shape = tuple(int(v) for v in shape)
     if np.prod(shape, dtype=np.float64) > MAX_LABEL_CELLS:  # this spread is one grid anyway
         return np.zeros(len(metaballs), np.int64)
-    grid = np.zeros(shape, np.int64)
-    grid.flat[flat] = 1
-    count = np.cumsum(grid.ravel())
-    grid = np.where(grid > 0, count.reshape(shape) - 1, -1)  # occupied cells numbered
-    root = _loop(_label_loop)(grid, OFFSETS, np.zeros(int(count[-1]), np.int64))
-    return np.unique(root, return_inverse=True)[1].ravel()[grid.flat[flat]]
+    grid = np.empty(shape, np.int64)
+    count = _loop(_number_loop)(flat, grid)  # occupied cells numbered, -1 elsewhere
+    root = _loop(_label_loop)(grid, OFFSETS, np.zeros(int(count), np.int64))
+    return _loop(_rank_loop)(root, grid.reshape(-1), flat, np.empty(len(flat), np.int64))
+
+
+def _number_loop(flat, grid):
+    """grid: the cells listed in flat numbered 0, 1, .. in raster order, the others -1;
+    returns how many."""
+    g = grid.reshape(grid.size)
+    for c in range(g.shape[0]):
+        g[c] = -1
+    for i in range(flat.shape[0]):
+        g[flat[i]] = 0
+    count = 0
+    for c in range(g.shape[0]):
+        if g[c] == 0:
+            g[c] = count
+            count += 1
+    return count
+
+
+def _rank_loop(root, cells, flat, out):
+    """out[i]: the rank among the roots (ascending) of the root of metaball i's cell (each root
+    its set's lowest index: np.unique's inverse, in one pass)."""
+    rank = np.empty(root.shape[0], np.int64)
+    k = 0
+    for c in range(root.shape[0]):
+        if root[c] == c:
+            rank[c] = k
+            k += 1
+        else:
+            rank[c] = rank[root[c]]
+    for i in range(flat.shape[0]):
+        out[i] = rank[cells[flat[i]]]
+    return out
+
+
+def _number_numpy(flat, grid):
+    mark = np.zeros(grid.shape, np.int64)
+    mark.flat[flat] = 1
+    count = np.cumsum(mark.ravel())
+    grid[...] = np.where(mark > 0, count.reshape(grid.shape) - 1, -1)
+    return int(count[-1])
+
+
+def _rank_numpy(root, cells, flat, out):
+    out[:] = np.unique(root, return_inverse=True)[1].ravel()[cells[flat]]
+    return out
 
 
 #: the most cells the pieces' labelling allocates (:func:`_touching`)
@@ -1561,4 +1604,5 @@ _NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy,
                 "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy,
                 "_mark_loop": _mark_numpy, "_depth_loop": _depth_numpy,
-                "_bounds_loop": _bounds_numpy}
+                "_bounds_loop": _bounds_numpy, "_number_loop": _number_numpy,
+                "_rank_loop": _rank_numpy}
