@@ -112,3 +112,52 @@ def test_compiled_sweeps_on_small_grids(shape):
                   np.zeros((26,) + shape))
 
     np.testing.assert_allclose(rad(radiance), rad(ms._radiance_numpy), rtol=1e-12, atol=1e-15)
+
+
+def _compiled_and_numpy(fn, *args):
+    """fn(*args) with the numba kernel active and with the NumPy forms."""
+    before = kernels.active()
+    try:
+        out = []
+        for kernel in ("numba", "numpy"):
+            kernels.select(kernel)
+            out.append(fn(*args))
+        return out
+    finally:
+        kernels.select(before)
+
+
+@pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (2, 1, 1), (7, 6, 5)])
+def test_compiled_transmittances_bitwise(shape):
+    """The step transmittances, each opposite pair of steps from one exponential: the same bits
+    as the NumPy form's one direction at a time, on grids one or two cells thin (a pair written
+    to the wrong cell, a face cell of the opposite step left unset)."""
+    sig = np.random.default_rng(len(shape) + sum(shape)).uniform(0.0, 3.0, shape)
+    got, want = _compiled_and_numpy(ms._step_transmittance, sig, 0.7)
+    np.testing.assert_array_equal(got, want)
+
+
+def _scattered_clusters() -> cm.Metaballs:
+    """Seven small clouds apart along z, so that their cells interleave in raster order (some
+    near enough to merge by their boxes)."""
+    rng = np.random.default_rng(7)
+    parts = [rng.normal(0.0, 1.0, (60, 3)) + (0.0, 4.0 * (k % 2), 9.0 * k) for k in range(7)]
+    centers = np.concatenate(parts)
+    return cm.Metaballs(centers, rng.uniform(0.3, 0.6, len(centers)))
+
+
+@pytest.mark.parametrize("name", ["one cloud", "two pieces", "seven clusters"])
+def test_compiled_grid_build_bitwise(name):
+    """The grid's box and the pieces' labels, compiled (one pass for the box; the occupied cells
+    numbered and the labels ranked in loops): the NumPy forms' exactly."""
+    mb = _scattered_clusters() if name == "seven clusters" else _clouds()[name]
+    (lo, hi), (lo_np, hi_np) = _compiled_and_numpy(ms._bounds, mb)
+    np.testing.assert_array_equal(lo, lo_np)
+    np.testing.assert_array_equal(hi, hi_np)
+    got, want = _compiled_and_numpy(ms._touching, mb)
+    np.testing.assert_array_equal(got, want)
+    assert int(want.max()) + 1 >= {"one cloud": 1, "two pieces": 2, "seven clusters": 4}[name]
+    got, want = _compiled_and_numpy(ms.pieces, mb, ms.MultipleScattering())
+    assert len(got) == len(want)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(a, b)
