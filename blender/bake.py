@@ -7,10 +7,10 @@ channels of a ``H x 3K`` scanline image, ``K = min(N, 4096)`` metaballs a row: e
 array flat, as ``foreach_set`` takes it (a vector's x, y, z interleaved, K metaballs a row; a
 float 3K a row, the rows past its end zeros), plus header attributes ``cloudmatrix_count`` (N),
 ``cloudmatrix_signature`` and ``cloudmatrix_version``; and where the bake had a camera, the packs
-the node group stored for the material (``nodes.PACKS``, RGBA as :func:`view_packs` reads them:
-each 4N values flat over two channels, ``name`` and ``name_rest``) with the view they were made
-for (``cloudmatrix_view``): read back, the group keeps them while the view is that one instead of
-evaluating its near fade and shading formula again.
+the node group stored for the material (``nodes.PACKS``, RGBA as :func:`view_packs` reads them)
+with the view they were made for (``cloudmatrix_view``), in a second part (``PACKS_PART``) of
+``H x 4K`` pixels: each pack one channel, its 4N values flat. Read back, the group keeps them
+while the view is that one instead of evaluating its near fade and shading formula again.
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
 lights and ambient at that frame (``lighting.frame_signature``); then a render loads it instead of
@@ -53,12 +53,15 @@ from .readers import is_animated
 #: 10: the packs the group stored at the bake (``nodes.PACKS``, RGBA, two channels each) and the
 #:     view they were made for (header ``cloudmatrix_view``): the group keeps them where the
 #:     view is the same (nodes version 16); 18 channels
-FORMAT_VERSION = 10
+#: 11: the packs in a second part of H x 4K pixels, one channel each (were two channels of the
+#:     H x 3K part, ``name`` and ``name_rest``: 6 channels read and 3 arrays joined on a read)
+FORMAT_VERSION = 11
 #: the header attribute of the view the packs were made for: the camera's location in the
 #: cloud's space and the cloud's XYZ Euler angles, six numbers comma-separated
 VIEW_KEY = "cloudmatrix_view"
-#: the second channel of a pack (its 4N values flat do not fit one H x 3K channel)
-REST = "_rest"
+#: the name of the file's second part: the packs, H x 4K pixels (an EXR part has one pixel size
+#: for all its channels, so RGBA fits exactly only a part of its own)
+PACKS_PART = "packs"
 #: metaballs a row
 WIDTH = 4096
 CHANNELS = (
@@ -133,23 +136,31 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
         img = np.zeros(h * 3 * k, np.float32)
         img[: flat.size] = flat
         chans[key] = img.reshape(h, 3 * k)
-    header = {
+    # the parts of a file share its display window (the data windows are the pixels)
+    common = {
         "compression": getattr(OpenEXR, COMPRESSION),
         "type": OpenEXR.scanlineimage,
+        "displayWindow": (np.array([0, 0], np.int32), np.array([3 * k - 1, h - 1], np.int32)),
+    }
+    header = {
+        **common,
         "cloudmatrix_count": int(n),
         "cloudmatrix_signature": signature,
         "cloudmatrix_version": FORMAT_VERSION,
     }
+    parts = [OpenEXR.Part(header, chans, name="points")]
     if view is not None:
         header[VIEW_KEY] = ",".join(repr(float(v)) for v in view)
-        for name in nodes.PACKS:  # 4N values: the first 3HK in one channel, the rest in another
-            img = np.zeros(2 * h * 3 * k, np.float32)
+        packs = {}
+        for name in nodes.PACKS:  # 4N values flat, as foreach_set takes them
+            img = np.zeros(h * 4 * k, np.float32)
             img[: 4 * n] = np.asarray(arrays[name], np.float32).ravel()
-            chans[name], chans[name + REST] = (part.reshape(h, 3 * k) for part in np.split(img, 2))
+            packs[name] = img.reshape(h, 4 * k)
+        parts.append(OpenEXR.Part(common, packs, name=PACKS_PART))
     path = frame_path(cloud, frame)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp.exr"
-    OpenEXR.File(header, chans).write(tmp)
+    OpenEXR.File(parts).write(tmp)
     os.replace(tmp, path)
     return path
 
@@ -179,7 +190,7 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         out = {}
         view = hdr.get(VIEW_KEY)
         if view is not None:
-            out.update(_packs(ch, n, view))
+            out.update(_packs(f.parts[-1].channels, n, view))
         for key, name, comps in _layout(CHANNELS):  # views of what the file read, no copies
             width = 1 if comps is None else len(comps)
             pixels = np.asarray(ch[key].pixels, np.float32).ravel()
@@ -197,13 +208,11 @@ def _packs(ch, n: int, view) -> dict:
     out = {"view": np.array([float(v) for v in str(view).split(",")], np.float64)}
     if out["view"].shape != (6,):
         raise ValueError(f"{VIEW_KEY}: {view!r}")
-    for name in nodes.PACKS:
-        first = np.asarray(ch[name].pixels, np.float32).ravel()
-        rest = np.asarray(ch[name + REST].pixels, np.float32).ravel()
-        if first.size + rest.size < 4 * n:
-            raise ValueError(f"pack {name}: {first.size + rest.size} values for {n} metaballs")
-        out[name] = np.concatenate((first[: 4 * n], rest[: max(0, 4 * n - first.size)]))
-        out[name] = out[name].reshape(n, 4)
+    for name in nodes.PACKS:  # views of what the file read, no copies
+        pixels = np.asarray(ch[name].pixels, np.float32).ravel()
+        if pixels.size < 4 * n:
+            raise ValueError(f"pack {name}: {pixels.size} values for {n} metaballs")
+        out[name] = pixels[: 4 * n].reshape(n, 4)
     return out
 
 

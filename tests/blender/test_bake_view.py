@@ -1,5 +1,5 @@
-"""A baked frame brings back the packs the node group stored at the bake (bake format 10, nodes
-15): the group keeps them while the view is the baked one and evaluates them again once the
+"""A baked frame brings back the packs the node group stored at the bake (bake format 11, nodes
+16): the group keeps them while the view is the baked one and evaluates them again once the
 camera or the cloud moves."""
 
 from __future__ import annotations
@@ -47,7 +47,10 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     f = OpenEXR.File(bake.frame_path(cloud, 1), separate_channels=True)
     assert len(f.header()[bake.VIEW_KEY].split(",")) == 6
     packs = ext.blender.nodes.PACKS
-    assert {n + r for n in packs for r in ("", bake.REST)} <= set(f.channels())
+    assert len(f.parts) == 2 and f.parts[1].name() == bake.PACKS_PART
+    assert set(f.parts[1].channels) == set(packs) and not set(packs) & set(f.channels())
+    n = len(cloud.data.vertices)
+    assert all(c.pixels.size == 4 * n for c in f.parts[1].channels.values())  # RGBA, no padding
 
     lighting.forget()
     scene.frame_set(1)
@@ -77,3 +80,46 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     assert _kept(ext, cloud) == 0.0
     for name, value in _packs(ext, cloud).items():
         np.testing.assert_array_equal(value, relit[name], err_msg=name)
+
+
+def _write_format_10(bake, cloud, path, junk: float) -> None:
+    """Rewrite ``cloud``'s baked file at ``path`` as format 10 wrote it: one part, each pack's 4N
+    values flat over two H x 3K channels ``name`` and ``name_rest`` (here ``junk``)."""
+    import OpenEXR
+
+    f = OpenEXR.File(path, separate_channels=True)
+    header = {k: v for k, v in f.header().items() if k.startswith("cloudmatrix_")}
+    header.update(compression=OpenEXR.NO_COMPRESSION, type=OpenEXR.scanlineimage)
+    header["cloudmatrix_version"] = 10
+    chans = {k: c.pixels for k, c in f.channels().items()}
+    shape = next(iter(chans.values())).shape
+    for name in f.parts[1].channels:
+        chans[name] = chans[name + "_rest"] = np.full(shape, junk, np.float32)
+    OpenEXR.File(header, chans).write(path)
+
+
+def test_format_10_bake_is_reported_and_lit_live(ext, cloud_scene, tmp_path):  # noqa: F811
+    """A format-10 file (the packs over two channels each) with a matching signature is never
+    read as format 11: the frame is lit live (its packs evaluated, none of the file's junk) and
+    the status says to bake again; baking again reads back."""
+    scene, cloud = cloud_scene
+    bake, lighting = ext.blender.bake, ext.blender.lighting
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "format10.blend"))
+    cloud = bpy.data.objects[cloud.name]
+    relit = _packs(ext, cloud)
+    assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}
+    _write_format_10(bake, cloud, bake.frame_path(cloud, 1), MARK)
+    sig = lighting.frame_signature(cloud, scene, None)[2]
+    assert bake.read_frame(cloud, 1, sig) is None
+    lighting.forget()
+    scene.frame_set(1)
+    status = lighting.STATS[cloud.name]["status"]
+    assert "cache format 10" in status and "bake again" in status, status
+    assert _kept(ext, cloud) == 0.0
+    for name, value in _packs(ext, cloud).items():
+        np.testing.assert_array_equal(value, relit[name], err_msg=name)
+    assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}  # re-baked
+    lighting.forget()
+    scene.frame_set(1)
+    assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
+    assert _kept(ext, cloud) == 1.0
