@@ -111,7 +111,9 @@ from . import properties
 #:     baked one (VIEW_INPUTS: the camera's location in the cloud's space and the cloud's
 #:     rotation), a Switch keeps them and skips the near fade and the shading formula (about
 #:     half of a baked frame's evaluation); any other view evaluates them as before
-VERSION = 16
+#: 17: COLOUR_PACK's alpha carries the shape's size (_shape_size; was 1, unread), which the
+#:     instances' scale reads: a baked frame at its view keeps it with the packs (bake format 11)
+VERSION = 17
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -360,12 +362,21 @@ def _point_colour(ng, geometry, gin, to_cam):
         capture.capture_items.new("VECTOR", name)
         _link(ng, *output, capture, name)
     geometry = capture
+    # COLOUR_PACK's alpha (the material reads its RGB alone) carries the shape's size, so that a
+    # baked frame keeps it with the packs (_shape_scale)
+    rgb = node("ShaderNodeSeparateXYZ", 600, -1700)
+    _link(ng, capture, COLOUR_PACK, rgb, "Vector")
+    colour = node("FunctionNodeCombineColor", 650, -1700)
+    for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
+        _link(ng, rgb, axis, colour, channel)
+    _link(ng, *_shape_size(ng), colour, "Alpha")
+    values = {COLOUR_PACK: (colour, "Color"), BEAM_PACK: (capture, BEAM_PACK)}
     for i, name in enumerate((COLOUR_PACK, BEAM_PACK)):
         store = node("GeometryNodeStoreNamedAttribute", 700 + 200 * i, -1600)
         store.data_type, store.domain = "FLOAT_COLOR", "POINT"
         store.inputs["Name"].default_value = name
         _link(ng, geometry, "Geometry", store, "Geometry")
-        _link(ng, capture, name, store, "Value")
+        _link(ng, *values[name], store, "Value")
         geometry = store
     return store
 
@@ -538,14 +549,13 @@ def _billboard_shape(ng, material):
     return setmat
 
 
-def _shape_scale(ng, size):
-    """(node, output): each instance's scale (side s, side s, side), side = ``size``'s value (the
-    quad's side) and s the size of the octagon over the quad's inscribed one: the smallest
-    octagon around the disc where the optical depth tau exp(-b^2 / 2 sigma^2) exceeds
+def _shape_size(ng):
+    """(node, output): the size of each point's octagon over the quad's inscribed one: the
+    smallest octagon around the disc where the optical depth tau exp(-b^2 / 2 sigma^2) exceeds
     TAU_CUTOFF, b < sigma sqrt(2 ln(tau / TAU_CUTOFF)) (cm.composite's reach), its inradius
     rounded up to a multiple of 1 / SHAPE_LEVELS of the quad's half side (QUAD_SIZE sigma), at
     most 1 (the quad's inscribed octagon), tau the stored (near-faded) cm_tau, LIGHT_PACK's alpha;
-    SHAPE_EMPTY where tau <= TAU_CUTOFF."""
+    SHAPE_EMPTY where tau <= TAU_CUTOFF. _point_colour stores it as COLOUR_PACK's alpha."""
     n = ng.nodes
 
     def math_node(op, x, b=None, y=-1000):
@@ -571,8 +581,19 @@ def _shape_scale(ng, size):
     shape.name = shape.label = "Shape Size"
     nonzero = math_node("MAXIMUM", 800, SHAPE_EMPTY, y=-1100)
     _link(ng, shape, "Value", nonzero, 0)
-    side = math_node("MULTIPLY", 950, y=-1100)
-    _link(ng, nonzero, "Value", side, 0)
+    return nonzero, "Value"
+
+
+def _shape_scale(ng, size):
+    """(node, output): each instance's scale (side s, side s, side), side = ``size``'s value (the
+    quad's side) and s the shape's size (:func:`_shape_size`) as COLOUR_PACK's alpha holds it:
+    the group's where it evaluated the packs, the bake's where it kept them (nodes version 17)."""
+    n = ng.nodes
+    pack = _named_attribute(n, COLOUR_PACK, "FLOAT_COLOR", 650, -1200)
+    alpha = _new_node(n, "FunctionNodeSeparateColor", 800, -1200)
+    _link(ng, *pack, alpha, "Color")
+    side = _new_node(n, "ShaderNodeMath", 950, -1100, "MULTIPLY")
+    _link(ng, alpha, "Alpha", side, 0)
     _link(ng, size, "Value", side, 1)
     scale = _new_node(n, "ShaderNodeCombineXYZ", 1100, -1100)
     _link(ng, side, "Value", scale, "X")

@@ -13,7 +13,24 @@ MARK = 7.0
 
 
 def _packs(ext, cloud) -> dict:
-    return {name: h.instance_attr(cloud, name, 4).copy() for name in ext.blender.nodes.PACKS}
+    """The instances' packs and their transforms (the shape's size is COLOUR_PACK's alpha)."""
+    out = {name: h.instance_attr(cloud, name, 4).copy() for name in ext.blender.nodes.PACKS}
+    dg = bpy.context.evaluated_depsgraph_get()
+    geometry = cloud.evaluated_get(dg).evaluated_geometry()  # kept while read
+    pc = geometry.instances_pointcloud()
+    out["instance_transform"] = np.zeros(16 * len(pc.points), np.float32)
+    pc.attributes["instance_transform"].data.foreach_get("value", out["instance_transform"])
+    return out
+
+
+def _check_shape_size(ext, packs) -> None:
+    """COLOUR_PACK's alpha is the shape's size: each instance's scale in its plane over its
+    scale along its normal (nodes version 17)."""
+    cols = packs["instance_transform"].reshape(-1, 4, 4)  # [instance, column, row]
+    sizes = np.linalg.norm(cols[:, :3, :3].astype(np.float64), axis=2)
+    shape = packs[ext.blender.nodes.COLOUR_PACK][:, 3]
+    np.testing.assert_allclose(sizes[:, 0] / sizes[:, 2], shape, rtol=1e-6)
+    assert 0.0 < shape.min() and shape.max() <= 1.0, (shape.min(), shape.max())
 
 
 def _kept(ext, cloud) -> float:
@@ -42,6 +59,7 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     cloud = bpy.data.objects[cloud.name]
     relit = _packs(ext, cloud)
     assert np.abs(relit[ext.blender.nodes.BEAM_PACK][:, :3]).max() > 0  # the beam's part too
+    _check_shape_size(ext, relit)
     assert _kept(ext, cloud) == 0.0
     assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}
     f = OpenEXR.File(bake.frame_path(cloud, 1), separate_channels=True)
@@ -56,7 +74,9 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     scene.frame_set(1)
     assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
     assert _kept(ext, cloud) == 1.0
-    for name, value in _packs(ext, cloud).items():
+    baked = _packs(ext, cloud)
+    _check_shape_size(ext, baked)
+    for name, value in baked.items():
         np.testing.assert_array_equal(value, relit[name], err_msg=name)
     _mark(ext, cloud)
     assert np.all(_packs(ext, cloud)[ext.blender.nodes.COLOUR_PACK] == MARK)
@@ -78,7 +98,10 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     # the relight evaluates them (nothing kept), and gives the bake's values at its view
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     assert _kept(ext, cloud) == 0.0
-    for name, value in _packs(ext, cloud).items():
+    again = _packs(ext, cloud)  # (the cloud turned back to its rotation to float rounding)
+    np.testing.assert_allclose(again.pop("instance_transform"), relit["instance_transform"],
+                               rtol=0, atol=1e-6)
+    for name, value in again.items():
         np.testing.assert_array_equal(value, relit[name], err_msg=name)
 
 
