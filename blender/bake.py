@@ -54,7 +54,8 @@ from .readers import is_animated
 #:     view they were made for (header ``cloudmatrix_view``): the group keeps them where the
 #:     view is the same (nodes version 16); 18 channels
 #: 11: the packs in a second part of H x 4K pixels, one channel each (were two channels of the
-#:     H x 3K part, ``name`` and ``name_rest``: 6 channels read and 3 arrays joined on a read)
+#:     H x 3K part, ``name`` and ``name_rest``: 6 channels read and 3 arrays joined on a read);
+#:     COLOUR_PACK's alpha is the shape's size the instances' scale reads (nodes version 17)
 FORMAT_VERSION = 11
 #: the header attribute of the view the packs were made for: the camera's location in the
 #: cloud's space and the cloud's XYZ Euler angles, six numbers comma-separated

@@ -51,13 +51,16 @@ instancing (``UNREAD_ON_INSTANCES``): the instances carry the three packs, ``cm_
 A baked frame brings the three packs back as the group stored them at the bake (``PACKS``, with
 the view they were made for: ``VIEW_INPUTS`` on the modifier, :func:`set_baked_view`); while the
 camera in the cloud's space and the cloud's rotation are that view, a Switch (``_kept_packs``)
-passes the points through with them and the near fade and the formula are not evaluated.
+passes the points through with them and the near fade and the formula are not evaluated. The
+shape's size rides along as ``COLOUR_PACK``'s alpha (``_shape_size``; the material reads that
+pack's RGB alone), so the instances' scale is kept too.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
 attribute; each instance scales it to the octagon around the disc where the Gaussian is visible
 (``_shape_scale``: its scale in the billboard's plane over its scale along the normal, the quad's
-side), and the material recovers the quad's coordinates from the two.
+side, the size ``_shape_size`` picked), and the material recovers the quad's coordinates from
+the two.
 """
 
 from __future__ import annotations
