@@ -54,7 +54,9 @@ def variants(nodes):
             ("colour", "beam_colour")), "_unread_removed": lambda ng, points: points}, None),
         "no light pack": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
         "no off-plane": ({"_off_plane": lambda ng, points, axis, radius: points}, None),
-        # nodes 12's shading formula per point (cm_pack_colour; the material then reads zeros)
+        # nodes 12's shading formula per point (cm_pack_colour; the material then reads zeros;
+        # since nodes 17 the shape's size rides in its alpha, so the instances get scale 0 and
+        # this variant also drops the shapes' work: an upper bound on the formula's share)
         "no per-point colour": ({"_point_colour": lambda ng, geometry, gin, to_cam: geometry},
                                 None),
         # nodes 13 stores colour and beam colour from one Capture Attribute: the two stores fed
