@@ -54,19 +54,24 @@ def first_pass(name, sun, cache_dir, scale=0.5, **kw):
     return mb, res
 
 
-def term_colours(mb, res, to_eye, pa=None, phase=cm.presets.PHYSICAL_PHASE):
-    """{term: (N, 3)} the colours of the shipped pass two's three terms (albedo applied, no
-    ambient), as composite(phase=PHYSICAL_PHASE) sums them."""
-    pa = point_attributes(res, mb) if pa is None else pa
-    n = len(mb)
-    e = np.broadcast_to(to_eye, (n, 3))
+def phase_env(pa, to_eye, phase=cm.presets.PHYSICAL_PHASE) -> dict:
+    """The shading formula's phase steps (``shading.PHASE_STEPS``) per point toward ``to_eye``,
+    from a first pass's point attributes ``pa``, as composite(phase=...) evaluates them."""
+    e = np.broadcast_to(to_eye, (len(pa.light), 3))
     flux = pa.scattered_flux.astype(np.float64)
     values = {**_part_values(phase, 0.0),
               "cos": np.einsum("ij,ij->i", pa.light_dir.astype(np.float64), e),
               "light": pa.light, "direct": pa.direct, "beam_extra": pa.beam_extra,
               "scattered": pa.scattered, "flux_e": flux @ to_eye,
               "flux_mu": np.linalg.norm(flux, axis=1)}
-    env = shading.evaluate(shading.PHASE_STEPS, values)
+    return shading.evaluate(shading.PHASE_STEPS, values)
+
+
+def term_colours(mb, res, to_eye, pa=None, phase=cm.presets.PHYSICAL_PHASE):
+    """{term: (N, 3)} the colours of the shipped pass two's three terms (albedo applied, no
+    ambient), as composite(phase=PHYSICAL_PHASE) sums them."""
+    pa = point_attributes(res, mb) if pa is None else pa
+    env = phase_env(pa, to_eye, phase)
     alb = mb.albedo[:, None]
     return {"beam": pa.direct * env["hg_direct"][:, None] * alb,
             "peak": pa.beam_extra * env["peak"][:, None] * alb,

@@ -27,11 +27,10 @@ import numpy as np
 
 import cloudmatrix as cm
 from cloudmatrix import shading
-from cloudmatrix.composite import _part_values
 from cloudmatrix.first_pass import point_attributes
 
 from .evaluate import camera, load_truth
-from .ms_diagnose import first_pass
+from .ms_diagnose import first_pass, phase_env
 from .refs import scene
 
 TERMS = ("beam", "peak", "vmf", "iso", "p1")
@@ -41,15 +40,7 @@ TEST = ("cumulus_b", "cumulus_c")
 
 def term_colours(mb, res, to_eye, pa, phase=cm.presets.PHYSICAL_PHASE):
     """{term: (N, 3)} the shipped pass two's five terms (albedo applied, no ambient)."""
-    n = len(mb)
-    e = np.broadcast_to(to_eye, (n, 3))
-    flux = pa.scattered_flux.astype(np.float64)
-    values = {**_part_values(phase, 0.0),
-              "cos": np.einsum("ij,ij->i", pa.light_dir.astype(np.float64), e),
-              "light": pa.light, "direct": pa.direct, "beam_extra": pa.beam_extra,
-              "scattered": pa.scattered, "flux_e": flux @ to_eye,
-              "flux_mu": np.linalg.norm(flux, axis=1)}
-    env = shading.evaluate(shading.PHASE_STEPS, values)
+    env = phase_env(pa, to_eye, phase)
     alb = mb.albedo[:, None]
     f, gp = env["forward_share"], env["g_prime"]
     s = pa.scattered * alb
@@ -57,7 +48,7 @@ def term_colours(mb, res, to_eye, pa, phase=cm.presets.PHYSICAL_PHASE):
             "peak": pa.beam_extra * env["peak"][:, None] * alb,
             "vmf": s * (f * env["lobe"])[:, None],
             "iso": s * (1 - f),
-            "p1": s * ((1 - f) * 3 * gp * values["flux_e"])[:, None]}
+            "p1": s * ((1 - f) * 3 * gp * (pa.scattered_flux.astype(np.float64) @ to_eye))[:, None]}
 
 
 def term_images(name, sun, width, cache_dir, clamps=(1.5,)):
