@@ -397,6 +397,7 @@ def _register_helpers() -> None:
     from numba.extending import register_jitable
 
     register_jitable(_outside)
+    register_jitable(_trilinear)
     register_jitable(_upwind_run)
     register_jitable(_upwind_rows)
 
@@ -671,27 +672,34 @@ def sun_phase(direction, g_prime) -> np.ndarray:
 
 def _gather_loop(fields, origin, h, points, out):
     """Trilinear value of each cell-centred field at each point (0 outside the grid)."""
-    nf, nx, ny, nz = fields.shape
     for i in range(points.shape[0]):
         u0 = (points[i, 0] - origin[0]) / h - 0.5
         u1 = (points[i, 1] - origin[1]) / h - 0.5
         u2 = (points[i, 2] - origin[2]) / h - 0.5
-        i0, j0, k0 = int(math.floor(u0)), int(math.floor(u1)), int(math.floor(u2))
-        f0, f1, f2 = u0 - i0, u1 - j0, u2 - k0
-        for dx in range(2):
-            x = i0 + dx
-            wx = f0 if dx else 1.0 - f0
-            for dy in range(2):
-                y = j0 + dy
-                wy = f1 if dy else 1.0 - f1
-                for dz in range(2):
-                    z = k0 + dz
-                    if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
-                        continue
-                    w = wx * wy * (f2 if dz else 1.0 - f2)
-                    for f in range(nf):
-                        out[i, f] += w * fields[f, x, y, z]
+        for f in range(fields.shape[0]):
+            out[i, f] += _trilinear(fields[f], u0, u1, u2)
     return out
+
+
+def _trilinear(field, u0, u1, u2):
+    """The trilinear value of a cell-centred field at (u0, u1, u2) in cell units from the first
+    cell's centre (0 outside the grid)."""
+    nx, ny, nz = field.shape
+    i0, j0, k0 = int(math.floor(u0)), int(math.floor(u1)), int(math.floor(u2))
+    f0, f1, f2 = u0 - i0, u1 - j0, u2 - k0
+    value = 0.0
+    for dx in range(2):
+        x = i0 + dx
+        wx = f0 if dx else 1.0 - f0
+        for dy in range(2):
+            y = j0 + dy
+            wy = f1 if dy else 1.0 - f1
+            for dz in range(2):
+                z = k0 + dz
+                if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
+                    continue
+                value += wx * wy * (f2 if dz else 1.0 - f2) * field[x, y, z]
+    return value
 
 
 def gather(fields, grid: Grid, points) -> np.ndarray:
@@ -777,7 +785,6 @@ def _depth_through(medium: _Medium, points: np.ndarray, toward: np.ndarray) -> n
 def _depth_loop(sig, origin, h, points, toward, out):
     """out[i]: along points[i] + t toward, where it crosses the grid's box (t0 < t < t1, t >= 0),
     the sum of sig's trilinear values (0 outside) every half cell from t0 + dt / 2, x dt."""
-    nx, ny, nz = sig.shape
     dt = 0.5 * h
     for i in range(points.shape[0]):
         t0, t1 = 0.0, math.inf
@@ -799,21 +806,7 @@ def _depth_loop(sig, origin, h, points, toward, out):
             u0 = (points[i, 0] + t * toward[0] - origin[0]) / h - 0.5
             u1 = (points[i, 1] + t * toward[1] - origin[1]) / h - 0.5
             u2 = (points[i, 2] + t * toward[2] - origin[2]) / h - 0.5
-            i0, j0, k0 = int(math.floor(u0)), int(math.floor(u1)), int(math.floor(u2))
-            f0, f1, f2 = u0 - i0, u1 - j0, u2 - k0
-            value = 0.0
-            for dx in range(2):
-                x = i0 + dx
-                wx = f0 if dx else 1.0 - f0
-                for dy in range(2):
-                    y = j0 + dy
-                    wy = f1 if dy else 1.0 - f1
-                    for dz in range(2):
-                        z = k0 + dz
-                        if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
-                            continue
-                        value += wx * wy * (f2 if dz else 1.0 - f2) * sig[x, y, z]
-            total += value
+            total += _trilinear(sig, u0, u1, u2)
         out[i] = total * dt
     return out
 
