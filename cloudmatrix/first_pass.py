@@ -443,7 +443,7 @@ class _Solves:
         self.ms = self.sky_ms = 0.0
         self.future = None
         if kernel == "numba" and kernels.threads() > 1:
-            self.future = _solve_pool().submit(self._run)
+            self.future = _worker("solve").submit(self._run)
 
     def _run(self) -> tuple:
         metaballs, lights, model, sky = self.args
@@ -668,30 +668,22 @@ def _fixed_transmittance(metaballs, optics, element_size, ring_factor, kernel,
                         beside=False).result()
 
 
-_SKY_POOL: list = []  # the one worker thread that sweeps the fixed sky beside the lights
+_WORKERS: dict = {}  # kind -> its one worker thread (:func:`_worker`)
+_WORKERS_LOCK = threading.Lock()
 
 
-def _sky_pool() -> ThreadPoolExecutor:
-    with _SKY_POOL_LOCK:
-        if not _SKY_POOL:
-            _SKY_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="cloudmatrix-sky"))
-        return _SKY_POOL[0]
-
-
-_SKY_POOL_LOCK = threading.Lock()
-_SOLVE_POOL: list = []  # the one worker thread of the multiple-scattering solves (_Solves)
-
-
-def _solve_pool() -> ThreadPoolExecutor:
-    with _SKY_POOL_LOCK:
-        if not _SOLVE_POOL:
-            _SOLVE_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="cloudmatrix-solve"))
-        return _SOLVE_POOL[0]
+def _worker(kind: str) -> ThreadPoolExecutor:
+    """The one worker thread of ``kind``, started on first use: "sky" sweeps the fixed sky
+    beside the lights (:class:`_FixedSkyJob`), "solve" the multiple-scattering solves
+    (:class:`_Solves`)."""
+    with _WORKERS_LOCK:
+        if kind not in _WORKERS:
+            _WORKERS[kind] = ThreadPoolExecutor(1, thread_name_prefix=f"cloudmatrix-{kind}")
+        return _WORKERS[kind]
 
 
 if hasattr(os, "register_at_fork"):  # a forked child has no worker thread: it starts its own
-    os.register_at_fork(after_in_child=_SKY_POOL.clear)
-    os.register_at_fork(after_in_child=_SOLVE_POOL.clear)
+    os.register_at_fork(after_in_child=_WORKERS.clear)
 
 
 class _FixedSkyJob:
@@ -727,7 +719,7 @@ class _FixedSkyJob:
         # them), and the caller builds the sky's layouts and sweepers here in the meantime
         self.search_first = beside and optics.own and len(metaballs) > 1
         if beside:
-            self.future = _sky_pool().submit(self._sweep)
+            self.future = _worker("sky").submit(self._sweep)
         if self.search_first:
             self._prepare()
 

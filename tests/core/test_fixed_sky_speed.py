@@ -197,14 +197,19 @@ def test_multiple_scattering_is_solved_while_the_fixed_sky_is_swept_beside(monke
                         lambda *a: events.append("suns") or solve_lights(*a))
     monkeypatch.setattr(multiple_scattering, "solve_sky",
                         lambda *a: events.append("sky") or solve_sky(*a))
-    pool, submitted = fp._solve_pool(), []
+    worker, submitted = fp._worker, []
 
-    class _Counting:
+    class _Counting:  # counts what is handed to the solves' worker
+        def __init__(self, kind):
+            self.pool = worker(kind)
+            self.kind = kind
+
         def submit(self, fn):
-            submitted.append(fn)
-            return pool.submit(fn)
+            if self.kind == "solve":
+                submitted.append(fn)
+            return self.pool.submit(fn)
 
-    monkeypatch.setattr(fp, "_solve_pool", _Counting)
+    monkeypatch.setattr(fp, "_worker", _Counting)
     kernels.select_threads(2)
     fp.clear_sky_cache()
     two = cm.first_pass(mb, [sun], **kw)
