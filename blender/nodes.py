@@ -932,18 +932,8 @@ def ensure_modifier(obj: bpy.types.Object) -> bpy.types.Modifier:
 def set_constants(obj: bpy.types.Object, values: dict) -> bool:
     """Set the cloud's modifier inputs (``CLOUD_CONSTANTS`` by attribute name); True if any
     changed (then the object is tagged for re-evaluation; unchanged values tag nothing)."""
-    mod = ensure_modifier(obj)
-    items = mod.node_group.interface.items_tree
-    changed = False
-    for name, label, _default in CLOUD_CONSTANTS:
-        ident = items[label].identifier
-        value = float(values[name])
-        if mod.get(ident) != value:
-            mod[ident] = value
-            changed = True
-    if changed:
-        obj.update_tag()
-    return changed
+    return _set_inputs(obj, ensure_modifier(obj),
+                       {label: float(values[name]) for name, label, _default in CLOUD_CONSTANTS})
 
 
 def set_baked_view(obj: bpy.types.Object, view) -> bool:
@@ -955,11 +945,17 @@ def set_baked_view(obj: bpy.types.Object, view) -> bool:
     if mod is None or mod.node_group is None or not all(
             label in mod.node_group.interface.items_tree for label, _type in VIEW_INPUTS):
         mod = ensure_modifier(obj)
-    items = mod.node_group.interface.items_tree
     values = {"Baked Packs": 0.0 if view is None else 1.0}
     if view is not None:
         values.update({"Baked Camera": [float(v) for v in view[0]],
                        "Baked Turn": [float(v) for v in view[1]]})
+    return _set_inputs(obj, mod, values)
+
+
+def _set_inputs(obj, mod, values: dict) -> bool:
+    """Set the modifier's inputs by label (a float or a list of floats each); True if any
+    changed (then the object is tagged for re-evaluation; unchanged values tag nothing)."""
+    items = mod.node_group.interface.items_tree
     changed = False
     for label, value in values.items():
         ident = items[label].identifier
