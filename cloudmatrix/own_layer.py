@@ -55,6 +55,9 @@ EXP_FLOOR = 44.0
 #: P x), x >= 0; the same in the NumPy path and the compiled loop.
 _ERF_P = 0.3275911
 _ERF_A = (0.254829592, -0.284496736, 1.421413741, -1.453152027, 1.061405429)
+#: The pass's vector width in pairs (AVX2: four doubles): each reader's pairs are passed in
+#: whole vectors (:func:`_hidden_loop`).
+LANES = 4
 
 
 def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0, p0, start,
@@ -503,24 +506,30 @@ def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0
     scratch it reads), then j's sums added to j. Double precision, as :func:`_hidden_numpy`."""
     u0, u1, u2 = axis[0, 0], axis[0, 1], axis[0, 2]
     tau_j, width_j = scratch[0], scratch[1]  # then j's forward and reverse sums
+    m = src.shape[0]
     for i in range(out.shape[0]):
         lo, hi = start[i], start[i + 1]
-        for p in range(lo, hi):
+        # whole vectors of LANES pairs: the lanes past hi read the next reader's pairs (all
+        # finite) and weigh 0, so no pair takes the loop's scalar remainder
+        wide = min(lo + (hi - lo + LANES - 1) // LANES * LANES, m)
+        for p in range(lo, wide):
             tau_j[p - lo] = tau0[src[p]]
             width_j[p - lo] = width[src[p]]
         tau_i, width_i = tau0[i], np.float64(width[i])
+        count = np.uint64(hi - lo)
         total = 0.0
         total_back = 0.0
-        for p in range(lo, hi):  # unsigned indices: bounds LLVM can check, so it vectorises
+        for p in range(lo, wide):  # unsigned indices: bounds LLVM can check, so it vectorises
             e, q = np.uint64(p), np.uint64(p - lo)
+            live = np.float64(q < count)
             x0, x1, x2 = np.float64(x[e]), np.float64(y[e]), np.float64(z[e])
             a = x0 * u0 + x1 * u1 + x2 * u2  # > 0: j nearer the light than i
             lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[e])
             shown = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR))
             tail = _tail(abs(a) * width_j[q], lateral)  # j's column on i
             tail_j = _tail(abs(a) * width_i, lateral)  # i's on j
-            weight = tau_j[q] * np.float64(amp[e])
-            weight_j = tau_i * np.float64(amp_back[e])
+            weight = tau_j[q] * (np.float64(amp[e]) * live)
+            weight_j = tau_i * (np.float64(amp_back[e]) * live)
             total += weight * (shown - tail if a > 0 else tail)
             total_back += weight * (shown - tail if a < 0 else tail)
             tau_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
@@ -677,7 +686,7 @@ def _hidden_in_order(found, axis, tau0, inv_h, inv_back):
     if loops is not None and kernels.active() == "numba":
         loop = loops[len(axis) > 1]
         given = (found.start, found.src, *found.terms, found.width)
-        scratch = np.empty((2, int(np.diff(found.start).max(initial=0))))
+        scratch = np.empty((2, int(np.diff(found.start).max(initial=0)) + LANES))
         loop(*given, axis, tau0, inv_h, out, back if inv_back == inv_h else None, scratch)
         if inv_back is not None and inv_back != inv_h:  # its own pass, the axis turned
             loop(*given, -axis, tau0, inv_back, back, None, scratch)

@@ -320,7 +320,9 @@ def test_each_pair_once_equals_the_ordered_pass(kernel, per_ball):
     ways, with the back soft depth the same and different, one axis and an axis per metaball
     (a point light's). Catches a direction taken from the wrong side of the pair (a sign of a,
     the writer's width or amplitude swapped), a pair dropped or counted twice by the half
-    search, and j's share lost in the scatter."""
+    search, j's share lost in the scatter, and the compiled pass's lanes past a reader's last
+    pair (whole vectors: :data:`own_layer.LANES`) not weighed 0; the arrays copied to end where
+    the pairs do, as a trimmed search leaves them."""
     mb = _cloud(600, seed=8)
     tau0 = -2 * np.log1p(-mb.extinction)
     axis = np.array([[0.3, -0.2, -1.0]]) / np.linalg.norm([0.3, -0.2, -1.0])
@@ -331,6 +333,7 @@ def test_each_pair_once_equals_the_ordered_pass(kernel, per_ball):
     def run():
         own_layer._PAIRS.clear()
         found = own_layer.pairs(mb.centers, mb.radii)
+        found = found._replace(src=found.src.copy(), terms=found.terms.copy())
         order = found.order
         at = axis[order] if per_ball else axis
         out = []
