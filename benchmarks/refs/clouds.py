@@ -21,6 +21,8 @@ cumulus_b       3000  wider, two towers; max axis optical depth 15
 cumulus_c       3000  tall, lumpy tower; max axis optical depth 15
 thin            3000  cumulus_a's shape, max axis optical depth 1.5
 dense           3000  cumulus_b's shape, max axis optical depth 60
+ridge           3000  long low ridge along X, random heights; max axis optical depth 15
+tower           3000  narrow leaning column of random spheres; max axis optical depth 15
 ==============  ====  =========================================================================
 
 "Max axis optical depth" is the largest line integral of ``sigma_t`` along any ray parallel to the
@@ -255,6 +257,21 @@ def _cumulus_shape(rng: np.random.Generator, kind: str):
         for _ in range(6):
             spheres.append((np.array([rng.uniform(-2.2, 2.2), rng.uniform(-1.2, 1.2),
                                       rng.uniform(0.8, 4.2)]), rng.uniform(0.9, 1.5)))
+    elif kind == "d":  # a long low ridge along X, its spheres at random heights (training)
+        for x in np.linspace(-3.6, 3.6, 4) + rng.uniform(-0.4, 0.4, 4):
+            spheres.append((np.array([x, rng.uniform(-0.4, 0.4), rng.uniform(0.2, 0.9)]),
+                            rng.uniform(1.6, 2.2)))
+        for _ in range(5):
+            spheres.append((np.array([rng.uniform(-4.0, 4.0), rng.uniform(-0.8, 0.8),
+                                      rng.uniform(1.4, 2.4)]), rng.uniform(0.9, 1.4)))
+    elif kind == "e":  # a narrow leaning column of random spheres (training)
+        lean = rng.uniform(-0.5, 0.5, 2)
+        for k, z in enumerate(np.linspace(0.9, 5.2, 4)):
+            xy = lean * z / 5.2 + rng.uniform(-0.3, 0.3, 2)
+            spheres.append((np.array([xy[0], xy[1], z]), 2.0 - 0.25 * k + rng.uniform(-0.2, 0.2)))
+        for _ in range(5):
+            spheres.append((np.array([rng.uniform(-1.8, 1.8), rng.uniform(-1.0, 1.0),
+                                      rng.uniform(1.0, 4.8)]), rng.uniform(0.8, 1.3)))
     else:
         raise ValueError(kind)
     return spheres
@@ -298,6 +315,8 @@ _SPECS = {
     "cumulus_c": dict(seed=303, kind="c", tau_max=15.0, desc="tall lumpy tower, flat base"),
     "thin": dict(seed=101, kind="a", tau_max=1.5, desc="cumulus_a's shape, 10x thinner"),
     "dense": dict(seed=202, kind="b", tau_max=60.0, desc="cumulus_b's shape, 4x denser"),
+    "ridge": dict(seed=404, kind="d", tau_max=15.0, desc="long low ridge along X (training)"),
+    "tower": dict(seed=505, kind="e", tau_max=15.0, desc="narrow leaning column (training)"),
 }
 CLOUD_NAMES = tuple(_SPECS)
 CUMULUS = ("cumulus_a", "cumulus_b", "cumulus_c")
