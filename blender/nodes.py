@@ -116,7 +116,9 @@ from . import properties
 #:     half of a baked frame's evaluation); any other view evaluates them as before
 #: 17: COLOUR_PACK's alpha carries the shape's size (_shape_size; was 1, unread), which the
 #:     instances' scale reads: a baked frame at its view keeps it with the packs (bake format 11)
-VERSION = 17
+#: 18: the scattered lobe times the right-angle term 1 - shading.RIGHT_ANGLE (1 - cos^2) (three
+#:     Math steps of the formula; docs/evaluation.md item 14) [branch s3]
+VERSION = 18
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import kernels
+from . import kernels, shading
 from ._value_cache import ValueCache
 from .lights import DirectionalLight
 from .metaballs import Metaballs
@@ -1305,9 +1305,10 @@ def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None =
             _limited(mean_dir).astype(np.float32))
 
 
-def _eye_term(form, sc, metaballs, e, model) -> np.ndarray:
+def _eye_term(form, sc, metaballs, e, model, cos=0.0) -> np.ndarray:
     """The scattered light's in-scatter toward e per metaball (mean-1 phase):
-    4 pi f L(e) + (1 - f) (phi + 3 g' F . e), L(e) by ``form``."""
+    4 pi f L(e) + (1 - f) (phi + 3 g' F . e), L(e) by ``form``; the shipped "lobe" times the
+    shader's right-angle term 1 - shading.RIGHT_ANGLE (1 - cos^2) (cos: the light's travel . e)."""
     f, gp = model.forward_share, model.g_prime
     if form == "march":
         l_e, p1 = toward_eye(sc, metaballs, e, gp)
@@ -1316,7 +1317,8 @@ def _eye_term(form, sc, metaballs, e, model) -> np.ndarray:
     if form == "p1":
         return phi + 3 * model.g * (F @ e)
     mean_dir = _limited(np.where(phi[:, None] > 0, F / np.maximum(phi, 1e-300)[:, None], 0.0))
-    return phi * (f * lobe_radiance(mean_dir, e) + (1 - f) * (1 + 3 * gp * (mean_dir @ e)))
+    right = 1.0 - shading.RIGHT_ANGLE * (1.0 - np.asarray(cos) ** 2)
+    return phi * (f * lobe_radiance(mean_dir, e) + (1 - f) * (1 + 3 * gp * (mean_dir @ e))) * right
 
 
 def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | None = None,
@@ -1362,7 +1364,7 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
                                  metaballs.albedo)
         else:
             own = _beam_weight(beam_term, sc, part, metaballs, model) * peak_lobe(float(cos), model)
-        scattered = own + _eye_term(eye_term, sc, metaballs, e, model)
+        scattered = own + _eye_term(eye_term, sc, metaballs, e, model, cos)
         out += scattered[:, None] * rgb[None, :]
     return out * metaballs.albedo[:, None] / (4 * math.pi)
 

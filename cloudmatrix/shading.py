@@ -42,6 +42,11 @@ import numpy as np
 #: (docs/evaluation.md item 13: chosen on the training clouds)
 BEAM_LOG_CLAMP = 2.0
 
+#: the scattered light's right-angle term: its lobe times 1 - RIGHT_ANGLE (1 - cos^2), cos the
+#: cosine between the (dominant) light's travel and the eye: the views at right angles to the sun
+#: were too bright (docs/evaluation.md item 14: chosen on the training clouds; 0 = the model before)
+RIGHT_ANGLE = 0.08
+
 #: Henyey-Greenstein phase normalised to mean 1 over the sphere (cloudmatrix.optics)
 _HG = "(1 - {g} * {g}) / (1 + {g} * {g} - 2 * {g} * cos) ** 1.5"
 
@@ -49,7 +54,8 @@ _HG = "(1 - {g} * {g}) / (1 + {g} * {g} - 2 * {g} * cos) ** 1.5"
 #: the medium's lobe, delta-M's forward peak (peak_lobe, weighted by peak_weight), the scattered light
 #: toward the eye: f 4 pi L(e) with L a von Mises-Fisher lobe of the fluence and mean direction
 #: (kappa from |M| by Banerjee et al.'s inverse of the Langevin function), plus (1 - f) (phi +
-#: 3 g' F . e) of the truncated lobe. The small constants keep kappa -> 0 and g -> 1 finite.
+#: 3 g' F . e) of the truncated lobe, the two times the right-angle term. The small constants keep
+#: kappa -> 0 and g -> 1 finite.
 MULTIPLE = f"""
 forward_share = g_direct * g_direct
 g_prime = (g_direct - forward_share) / (1 - forward_share + 1e-9)
@@ -60,7 +66,8 @@ mu2 = flux_mu * flux_mu
 widen = (3 - mu2) / (1 - mu2)
 kappa = flux_mu * widen
 lobe = (2 * kappa + 1e-6) * exp(flux_e * widen - kappa) / (1 - exp(-2 * kappa) + 1e-6)
-ms_shape = forward_share * lobe + (1 - forward_share) * (1 + 3 * g_prime * flux_e)
+right_angle = 1 - {RIGHT_ANGLE!r} * (1 - cos * cos)
+ms_shape = (forward_share * lobe + (1 - forward_share) * (1 + 3 * g_prime * flux_e)) * right_angle
 ms_beam = direct * hg_direct + beam_extra * peak
 ms_lit = scattered * ms_shape
 """

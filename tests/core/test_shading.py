@@ -91,7 +91,9 @@ def test_multiple_scattering_model_is_beam_peak_and_lobe(peak_g):
     """multiple = 1, written out with cloudmatrix.optics' HG and the exact von Mises-Fisher lobe
     kappa / sinh(kappa) exp(kappa cos) (kappa from mu by Banerjee's inverse): catches a wrong
     delta-M share or g', the peak not clipped at 0, the lobe's normalisation or the flux term's
-    sign. rtol 1e-5: the formula's 1e-6 guards (kappa -> 0). peak_g 0.9 clips the peak."""
+    sign, or the right-angle term (1 - a sin^2 on the scattered lobe only, a =
+    shading.RIGHT_ANGLE) on the wrong term or angle. rtol 1e-5: the formula's 1e-6 guards
+    (kappa -> 0). peak_g 0.9 clips the peak."""
     g = 0.85
     f = g * g
     gp = (g - f) / (1 - f)
@@ -100,13 +102,15 @@ def test_multiple_scattering_model_is_beam_peak_and_lobe(peak_g):
     kappa = MU * (3 - MU**2) / (1 - MU**2)
     c = np.divide(FLUX_E, MU, out=np.zeros(N), where=MU > 0)
     lobe = np.where(kappa > 0, kappa / np.sinh(np.maximum(kappa, 1e-30)) * np.exp(kappa * c), 1.0)
-    shape = f * lobe + (1 - f) * (1 + 3 * gp * FLUX_E)
+    right = 1 - shading.RIGHT_ANGLE * (1 - COS**2)
+    shape = (f * lobe + (1 - f) * (1 + 3 * gp * FLUX_E)) * right
     want = (DIRECT * hg(COS, g)[:, None] + BEAM_EXTRA * peak[:, None]
             + SCATTERED * shape[:, None])
     lit = _lit(split=0.0, rayleigh_weight=0.0, g_direct=g, g_diffuse=0.0, diffuse_gain=0.0,
                **{**SCATTERING, "peak_g": peak_g})
     np.testing.assert_allclose(lit, want, rtol=1e-5)
     assert (peak > 0).any() and (peak == 0).any() == (peak_g == 0.9)
+    assert shading.RIGHT_ANGLE > 0 and np.ptp(right) > 0  # the term is on and varies here
 
 
 def test_multiple_off_ignores_the_solves_terms():
