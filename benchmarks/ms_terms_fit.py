@@ -39,11 +39,12 @@ TEST = ("cumulus_b", "cumulus_c")
 
 
 def term_colours(mb, res, to_eye, pa, phase=cm.presets.PHYSICAL_PHASE):
-    """{term: (N, 3)} the shipped pass two's five terms (albedo applied, no ambient)."""
+    """{term: (N, 3)} the shipped pass two's five terms (albedo applied, no ambient; the lobe's
+    parts with the right-angle term, shading.RIGHT_ANGLE, as the shader has them)."""
     env = phase_env(pa, to_eye, phase)
     alb = mb.albedo[:, None]
     f, gp = env["forward_share"], env["g_prime"]
-    s = pa.scattered * alb
+    s = pa.scattered * alb * np.asarray(env["right_angle"], np.float64)[..., None]
     return {"beam": pa.direct * env["hg_direct"][:, None] * alb,
             "peak": pa.beam_extra * env["peak"][:, None] * alb,
             "vmf": s * (f * env["lobe"])[:, None],
@@ -54,7 +55,8 @@ def term_colours(mb, res, to_eye, pa, phase=cm.presets.PHYSICAL_PHASE):
 def term_images(name, sun, width, cache_dir, clamps=(1.5,)):
     """{term: (H, W, 4) image / 4 pi}, the beam and the peak once per beam ramp clamp
     (``shading.BEAM_LOG_CLAMP``; keys ``beam@2.0``), cached as npz in cache_dir."""
-    path = os.path.join(cache_dir, f"terms_{name}_{sun}_{width}.npz")
+    ra = f"_ra{shading.RIGHT_ANGLE}" if shading.RIGHT_ANGLE else ""  # the shader's term
+    path = os.path.join(cache_dir, f"terms_{name}_{sun}_{width}{ra}.npz")
     out = {}
     if os.path.exists(path):
         with np.load(path) as z:

@@ -21,6 +21,8 @@ import json
 
 import numpy as np
 
+from cloudmatrix import shading
+
 from . import ms_terms_fit as mt
 from .evaluate import load_truth
 from .refs import scene
@@ -35,21 +37,28 @@ def view_cos(key) -> float:
     return float(scene.sun_direction(key.split("/")[1]) @ TO_EYE)
 
 
+def _gains(key, form, a) -> np.ndarray:
+    """The terms' gains of one image: the form's terms times 1 - a (1 - cos^2) (the term images
+    carry the shipped lobe, shading.RIGHT_ANGLE's term included: divided out first)."""
+    gains = np.ones(len(mt.TERMS))
+    s2 = 1.0 - view_cos(key) ** 2
+    for t in FORMS["lobe"]:
+        gains[mt.TERMS.index(t)] = 1.0 / (1.0 - shading.RIGHT_ANGLE * s2)
+    for t in FORMS[form]:
+        gains[mt.TERMS.index(t)] *= 1.0 - a * s2
+    return gains
+
+
 def image_errors(data, form, a, keys) -> dict:
     """{key: block error} with the form's terms times 1 - a (1 - cos^2)."""
-    out = {}
-    for k in keys:
-        terms, ref = data[k]
-        gains = np.ones(len(mt.TERMS))
-        c = view_cos(k)
-        for t in FORMS[form]:
-            gains[mt.TERMS.index(t)] = 1.0 - a * (1.0 - c * c)
-        out[k] = float(np.abs(gains @ terms - ref).mean() / ref.mean())
-    return out
+    return {k: float(np.abs(_gains(k, form, a) @ data[k][0] - data[k][1]).mean()
+                     / data[k][1].mean()) for k in keys}
 
 
-def biases(data, keys) -> dict:
-    return {k: float(data[k][0].sum(0).mean() / data[k][1].mean() - 1) for k in keys}
+def biases(data, keys, a=0.0) -> dict:
+    """{key: bias} of the whole lobe times 1 - a (1 - cos^2) (0: the model before the term)."""
+    return {k: float((_gains(k, "lobe", a) @ data[k][0]).mean() / data[k][1].mean() - 1)
+            for k in keys}
 
 
 def main(argv=None):
@@ -66,7 +75,8 @@ def main(argv=None):
     train = sorted(k for k in data if k.split("/")[0] in train_clouds)
     test = sorted(k for k in data if k.split("/")[0] in TEST)
     print("training images:", len(train), " test images:", len(test))
-    report = {"train_clouds": list(train_clouds), "bias": biases(data, train + test), "forms": {}}
+    report = {"train_clouds": list(train_clouds), "bias": biases(data, train + test),
+              "bias_shipped": biases(data, train + test, shading.RIGHT_ANGLE), "forms": {}}
     grid = np.round(np.arange(-0.10, 0.301, 0.01), 3)
     for form in FORMS:
         rows = []
@@ -85,8 +95,8 @@ def main(argv=None):
         report["forms"][form] = dict(best=best["a"], objective=best["objective"], rows=rows)
     form = min(report["forms"], key=lambda k: report["forms"][k]["objective"])
     report["chosen"] = dict(form=form, a=report["forms"][form]["best"])
-    print(f"chosen: {form}, a = {report['chosen']['a']:+.2f}; training biases at right angles "
-          "(shipped): " + " ".join(f"{k} {v:+.3f}" for k, v in report["bias"].items()
+    print(f"chosen: {form}, a = {report['chosen']['a']:+.2f}; biases at right angles "
+          "(without the term): " + " ".join(f"{k} {v:+.3f}" for k, v in report["bias"].items()
                                    if k.split("/")[1] in ("above", "side", "deg45")))
     if args.out:
         with open(args.out, "w") as f:
