@@ -61,6 +61,16 @@ def biases(data, keys, a=0.0) -> dict:
             for k in keys}
 
 
+def _rounded(value, digits=5):
+    if isinstance(value, float):
+        return round(value, digits)
+    if isinstance(value, dict):
+        return {k: _rounded(v, digits) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_rounded(v, digits) for v in value]
+    return value
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default="/tmp/ms_view_fit")
@@ -92,6 +102,9 @@ def main(argv=None):
                   f"{r['train']['worst']:.3f} (obj {r['objective']:.3f})  test "
                   f"{r['test']['mean']:.3f} / {r['test']['worst']:.3f}  "
                   + " ".join(f"{s} {v:.2f}" for s, v in r["test"]["by_sun"].items()))
+        for r in rows:  # per image only where it is read: no term and the pick
+            if r is not best and r is not zero:
+                del r["test_per_image"], r["train_per_image"]
         report["forms"][form] = dict(best=best["a"], objective=best["objective"], rows=rows)
     form = min(report["forms"], key=lambda k: report["forms"][k]["objective"])
     report["chosen"] = dict(form=form, a=report["forms"][form]["best"])
@@ -100,7 +113,7 @@ def main(argv=None):
                                    if k.split("/")[1] in ("above", "side", "deg45")))
     if args.out:
         with open(args.out, "w") as f:
-            json.dump(report, f, indent=1)
+            json.dump(_rounded(report), f, indent=1)
 
 
 if __name__ == "__main__":
