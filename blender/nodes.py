@@ -116,7 +116,12 @@ from . import properties
 #:     half of a baked frame's evaluation); any other view evaluates them as before
 #: 17: COLOUR_PACK's alpha carries the shape's size (_shape_size; was 1, unread), which the
 #:     instances' scale reads: a baked frame at its view keeps it with the packs (bake format 11)
-VERSION = 17
+#: 18: the light ramps' per-billboard factors computed once per point in the group (ACROSS_PACK:
+#:     each gradient along the billboard's two axes; DEPTH_PACK: sigma and 2 ln(max(tau, 1))),
+#:     the shape's size read from COLOUR_PACK's alpha: the material no longer transforms the
+#:     instance's axes, takes a logarithm or the fragment's offset from the centre per fragment
+#:     (docs/lookdev.md, "The billboard's per-fragment cost") [branch s5]
+VERSION = 18
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -168,6 +173,13 @@ BEAM_PACK = "cm_pack_beam_colour"
 #: what the group stores on the points for the material: a baked frame brings them back as
 #: they were stored at the bake, for the view they were made for (VIEW_INPUTS, _kept_packs)
 PACKS = (COLOUR_PACK, BEAM_PACK, LIGHT_PACK)
+#: per point, made by the group at every evaluation (after the baked packs' Switch; not baked):
+#: the two light gradients (cm_light_grad, then LIGHT_PACK's RGB) along the billboard's x and y
+#: axes, one quad side long in world space, as (light x, light y, beam x) and beam y in alpha
+ACROSS_PACK = "cm_pack_across"
+#: per point, likewise: (sigma in world units, 2 ln(max(tau, 1)), 0), tau the near-faded cm_tau
+#: (LIGHT_PACK's alpha): the sphere the eye sees the metaball on (cm.composite.visible_height)
+DEPTH_PACK = "cm_pack_depth"
 #: modifier inputs (label, socket type) of the view a baked frame's PACKS were made for
 #: (set_baked_view): Baked Packs 1 where the points carry them; the camera's location in the
 #: cloud's space and the cloud's rotation (XYZ Euler angles, radians) at the bake
@@ -260,7 +272,7 @@ def _build_group(ng, material) -> None:
     _link(ng, view_axis, "Vector", align, "Vector")
 
     coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
-    coloured = _kept_packs(ng, gin, info, coloured)
+    coloured = _ramp_packs(ng, _kept_packs(ng, gin, info, coloured), align, size)
     points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
 
     inst = n.new("GeometryNodeInstanceOnPoints")
@@ -317,6 +329,73 @@ def _kept_packs(ng, gin, camera, evaluated):
     ng.links.new(evaluated.outputs[0], switch.inputs["False"])
     _link(ng, gin, "Geometry", switch, "True")
     return switch
+
+
+def _ramp_packs(ng, points, align, size):
+    """Store ACROSS_PACK and DEPTH_PACK on ``points`` (the packs' Switch): what the material's
+    light ramps read once per billboard (``_light_across``). The billboard's x and y axes
+    (``align``, the instances' rotation) and normal, turned to world space by the cloud's
+    matrix and one quad side (``size``) long: each light gradient's change along x and y over
+    one side (cm_light_grad; LIGHT_PACK's RGB for the beam), and sigma = |normal| / (2
+    QUAD_SIZE). Neither pack is baked: both follow the camera."""
+    n = ng.nodes
+    node = functools.partial(_new_node, n)
+    me = node("GeometryNodeSelfObject", 700, -2000)
+    info = node("GeometryNodeObjectInfo", 850, -2000)
+    info.transform_space = "ORIGINAL"
+    _link(ng, me, "Self Object", info, "Object")
+    light = _named_attribute(n, LIGHT_PACK, "FLOAT_COLOR", 850, -2400)
+    light_rgba = node("FunctionNodeSeparateColor", 1000, -2400)
+    _link(ng, *light, light_rgba, "Color")
+    beam_grad = node("ShaderNodeCombineXYZ", 1150, -2400)
+    for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
+        _link(ng, light_rgba, channel, beam_grad, axis)
+    grads = (_named_attribute(n, "cm_light_grad", "FLOAT_VECTOR", 850, -2250),
+             (beam_grad, "Vector"))
+    axes = []
+    for i, unit in enumerate(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))):
+        turned = node("FunctionNodeRotateVector", 1000, -2000 - 100 * i)
+        turned.inputs["Vector"].default_value = unit
+        _link(ng, align, "Rotation", turned, "Rotation")
+        world = node("FunctionNodeTransformDirection", 1150, -2000 - 100 * i)
+        _link(ng, turned, "Vector", world, "Direction")
+        _link(ng, info, "Transform", world, "Transform")
+        side = node("ShaderNodeVectorMath", 1300, -2000 - 100 * i, "SCALE")
+        _link(ng, world, "Direction", side, 0)
+        _link(ng, size, "Value", side, "Scale")
+        axes.append(side)
+    across = node("FunctionNodeCombineColor", 1600, -2100)
+    for k, channel in enumerate(("Red", "Green", "Blue", "Alpha")):  # (light, beam) x (x, y)
+        dot = node("ShaderNodeVectorMath", 1450, -2100 - 80 * k, "DOT_PRODUCT")
+        _link(ng, *grads[k // 2], dot, 0)
+        _link(ng, axes[k % 2], "Vector", dot, 1)
+        _link(ng, dot, "Value", across, channel)
+    normal = node("ShaderNodeVectorMath", 1450, -2500, "LENGTH")
+    _link(ng, axes[2], "Vector", normal, 0)
+    sigma = node("ShaderNodeMath", 1600, -2500, "DIVIDE")
+    sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
+    _link(ng, normal, "Value", sigma, 0)
+    tau1 = node("ShaderNodeMath", 1150, -2600, "MAXIMUM")
+    tau1.inputs[1].default_value = 1.0
+    _link(ng, light_rgba, "Alpha", tau1, 0)
+    ln_tau = node("ShaderNodeMath", 1300, -2600, "LOGARITHM")
+    ln_tau.inputs[1].default_value = math.e
+    _link(ng, tau1, "Value", ln_tau, 0)
+    front = node("ShaderNodeMath", 1450, -2600, "MULTIPLY")
+    front.inputs[1].default_value = 2.0
+    _link(ng, ln_tau, "Value", front, 0)
+    depth = node("ShaderNodeCombineXYZ", 1750, -2500)
+    _link(ng, sigma, "Value", depth, "X")
+    _link(ng, front, "Value", depth, "Y")
+    for i, (name, kind, value) in enumerate(((ACROSS_PACK, "FLOAT_COLOR", (across, "Color")),
+                                             (DEPTH_PACK, "FLOAT_VECTOR", (depth, "Vector")))):
+        store = node("GeometryNodeStoreNamedAttribute", 1900 + 200 * i, -2000)
+        store.data_type, store.domain = kind, "POINT"
+        store.inputs["Name"].default_value = name
+        ng.links.new(points.outputs[0], store.inputs["Geometry"])
+        _link(ng, *value, store, "Value")
+        points = store
+    return points
 
 
 def _point_colour(ng, geometry, gin, to_cam):
@@ -689,27 +768,29 @@ def _build_material(mat) -> None:
         return m
 
     uv = attr("cm_uv", "GEOMETRY", -500)
-    # the colours the group computed per billboard (the shading formula, _point_colour), the
-    # near-faded optical depth (LIGHT_PACK's alpha) and the two gradients across it
-    color = attr(COLOUR_PACK, "INSTANCER", 1300), "Vector"
+    # the colours the group computed per billboard (the shading formula, _point_colour; the
+    # shape's size in COLOUR_PACK's alpha), the near-faded optical depth (LIGHT_PACK's alpha),
+    # the two gradients and the ramps' factors per billboard (_ramp_packs)
+    colour_pack = attr(COLOUR_PACK, "INSTANCER", 1300)
+    color, size = (colour_pack, "Vector"), (colour_pack, "Alpha")
     beam_color = attr(BEAM_PACK, "INSTANCER", 1450), "Vector"
     light = attr(LIGHT_PACK, "INSTANCER", 1150)
     tau, beam_grad = (light, "Alpha"), (light, "Vector")
     grad = attr("cm_light_grad", "INSTANCER", 1000), "Vector"
+    across = attr(ACROSS_PACK, "INSTANCER", 850)
+    light_xy = n.new("ShaderNodeSeparateXYZ")  # (light x, light y, beam x); beam y in alpha
+    light_xy.location = (-1000, 850)
+    _link(nt, across, "Vector", light_xy, 0)
+    depth_pack = attr(DEPTH_PACK, "INSTANCER", 700)
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
-    # shape's size, the instance's scale in its plane over its scale along its normal (the quad's
-    # side; _shape_scale)
-    side, size = _instance_sides(nt)
-    shape = math("DIVIDE", -700, -1200)
-    _link(nt, side, "Value", shape, 0)
-    _link(nt, size, "Value", shape, 1)
+    # shape's size (its scale in the billboard's plane over the quad's side; _shape_scale)
     offset = vmath("SUBTRACT", -500, -1200)
     offset.inputs[1].default_value = (0.5, 0.5, 0.0)
     _link(nt, uv, "Vector", offset, 0)
     centred = vmath("SCALE", -500, -1000)
     _link(nt, offset, "Vector", centred, 0)
-    _link(nt, shape, "Value", centred, "Scale")
+    _link(nt, *size, centred, "Scale")
     # Gaussian opacity: 1 - exp(-tau exp(-b^2 / (2 sigma^2))); the quad spans 4 sigma each way,
     # so b / sigma = 8 |uv - 0.5| and b^2 / (2 sigma^2) = 32 |uv - 0.5|^2.
     b2 = vmath("DOT_PRODUCT", -500, -800)
@@ -745,10 +826,12 @@ def _build_material(mat) -> None:
     # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
     # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
     both = vmath("ADD", 300, 3100)
-    view = _view_depth(nt, tau, (size, "Value"))
-    _link(nt, *_light_across(nt, color, grad, view), both, 0)
-    _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400, shading.BEAM_LOG_CLAMP),
-          both, 1)
+    view = _view_depth(nt, (centred, "Vector"), (arg, "Value"), depth_pack)
+    ramps = ((color, grad, (light_xy, "X"), (light_xy, "Y"), 0, LOG_CLAMP),
+             (beam_color, beam_grad, (light_xy, "Z"), (across, "Alpha"), -1400,
+              shading.BEAM_LOG_CLAMP))
+    for slot, (colour, gradient, gx, gy, dy, limit) in enumerate(ramps):
+        _link(nt, *_light_across(nt, colour, gradient, (gx, gy), view, dy, limit), both, slot)
     _link(nt, both, "Vector", emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
@@ -781,92 +864,63 @@ def _formula_nodes(nt, steps, sources: dict, result: str, dy=0):
     return tuple(sockets[r] for r in result) if isinstance(result, tuple) else sockets[result]
 
 
-def _instance_sides(nt):
-    """(side, size): Vector Math LENGTH nodes of the instance's object-to-world x and z axes: its
-    scale in the billboard's plane (the shape's side) and along its normal (the quad's side,
-    QUAD_SIZE radii; ``_shape_scale``)."""
-    out = []
-    for axis, y in (((1.0, 0.0, 0.0), -1400), ((0.0, 0.0, 1.0), -1550)):
-        unit = _new_node(nt.nodes, "ShaderNodeVectorTransform", -1200, y)
-        unit.vector_type, unit.convert_from, unit.convert_to = "VECTOR", "OBJECT", "WORLD"
-        unit.inputs["Vector"].default_value = axis
-        length = _new_node(nt.nodes, "ShaderNodeVectorMath", -1000, y, "LENGTH")
-        _link(nt, unit, "Vector", length, 0)
-        out.append(length)
-    return tuple(out)
-
-
-def _view_depth(nt, tau, size):
-    """(Geometry node, P - c, h) that every light ramp of a fragment shares: P the fragment
-    (Geometry > Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau)
-    sigma^2 - |P - c|^2, 0)) how far in front of the billboard the view ray reaches optical
-    depth ~1 (cm.composite.visible_height); sigma = ``size`` / (2 QUAD_SIZE), ``size`` ((node,
-    output)) the instance's scale along its normal, QUAD_SIZE radii = 2 QUAD_SIZE sigma; ``tau``
-    likewise the near-faded optical depth."""
+def _view_depth(nt, centred, arg, depth_pack):
+    """(Geometry node, (x, y), h) that every light ramp of a fragment shares: x and y the
+    fragment's offset from the billboard's centre along its axes in quad sides (``centred``'s,
+    (node, output)), h = sigma sqrt(max(2 ln(max(tau, 1)) - b^2 / sigma^2, 0)) how far in front
+    of the billboard the view ray reaches optical depth ~1 (cm.composite.visible_height), from
+    DEPTH_PACK's (sigma, 2 ln(max(tau, 1))) (``depth_pack``: its Attribute node) and the
+    Gaussian's exponent -b^2 / (2 sigma^2) (``arg``, (node, output))."""
     n = nt.nodes
     node = functools.partial(_new_node, n)
     geo = node("ShaderNodeNewGeometry", 1200, -400)
-    info = node("ShaderNodeObjectInfo", 1200, -600)
-    offset = node("ShaderNodeVectorMath", 1400, -450, "SUBTRACT")
-    _link(nt, geo, "Position", offset, 0)
-    _link(nt, info, "Location", offset, 1)
-    # h^2 = 2 ln(max(tau, 1)) sigma^2 - b^2
-    sigma = node("ShaderNodeMath", 1550, -800, "DIVIDE")
-    sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
-    _link(nt, *size, sigma, 0)
-    sigma2 = node("ShaderNodeMath", 1700, -800, "MULTIPLY")
-    _link(nt, sigma, "Value", sigma2, 0)
-    _link(nt, sigma, "Value", sigma2, 1)
-    tau1 = node("ShaderNodeMath", 1400, -1000, "MAXIMUM")
-    tau1.inputs[1].default_value = 1.0
-    _link(nt, *tau, tau1, 0)
-    ln_tau = node("ShaderNodeMath", 1550, -1000, "LOGARITHM")
-    ln_tau.inputs[1].default_value = math.e
-    _link(nt, tau1, "Value", ln_tau, 0)
-    front2 = node("ShaderNodeMath", 1850, -900, "MULTIPLY")
-    _link(nt, ln_tau, "Value", front2, 0)
-    _link(nt, sigma2, "Value", front2, 1)
-    b2 = node("ShaderNodeVectorMath", 1550, -600, "DOT_PRODUCT")
-    _link(nt, offset, "Vector", b2, 0)
-    _link(nt, offset, "Vector", b2, 1)
-    h2 = node("ShaderNodeMath", 2000, -800, "MULTIPLY_ADD")  # 2 front2 - b^2 ...
+    xy = node("ShaderNodeSeparateXYZ", 1400, -450)
+    _link(nt, *centred, xy, 0)
+    per = node("ShaderNodeSeparateXYZ", 1400, -800)
+    _link(nt, depth_pack, "Vector", per, 0)
+    h2 = node("ShaderNodeMath", 1550, -800, "MULTIPLY_ADD")  # 2 arg + 2 ln(tau) ...
     h2.inputs[1].default_value = 2.0
-    _link(nt, front2, "Value", h2, 0)
-    neg_b2 = node("ShaderNodeMath", 1850, -650, "MULTIPLY")
-    neg_b2.inputs[1].default_value = -1.0
-    _link(nt, b2, "Value", neg_b2, 0)
-    _link(nt, neg_b2, "Value", h2, 2)
-    h2_pos = node("ShaderNodeMath", 2150, -800, "MAXIMUM")
+    _link(nt, *arg, h2, 0)
+    _link(nt, per, "Y", h2, 2)
+    h2_pos = node("ShaderNodeMath", 1700, -800, "MAXIMUM")
     h2_pos.inputs[1].default_value = 0.0
     _link(nt, h2, "Value", h2_pos, 0)
-    ahead = node("ShaderNodeMath", 2300, -800, "SQRT")
-    _link(nt, h2_pos, "Value", ahead, 0)
-    return geo, (offset, "Vector"), (ahead, "Value")
+    root = node("ShaderNodeMath", 1850, -800, "SQRT")
+    _link(nt, h2_pos, "Value", root, 0)
+    ahead = node("ShaderNodeMath", 2000, -800, "MULTIPLY")  # ... times sigma
+    _link(nt, root, "Value", ahead, 0)
+    _link(nt, per, "X", ahead, 1)
+    return geo, ((xy, "X"), (xy, "Y")), (ahead, "Value")
 
 
-def _light_across(nt, color, grad, view, dy=0, limit=LOG_CLAMP):
-    """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-limit)), G a
+def _light_across(nt, color, grad, along, view, dy=0, limit=LOG_CLAMP):
+    """``color`` ((node, output)) x exp(clamp(x G_x + y G_y + (G . to eye) h, +-limit)), G a
     light gradient (``grad``, (node, output): cm_light_grad, or cm_beam_grad for the beam's
-    part): the light where the eye sees the metaball, as cm.composite. ``view``: the fragment's
-    (Geometry node, P - c, h) from :func:`_view_depth`, shared by the ramps. ``dy``: the nodes'
-    offset in the editor (a second ramp below the first). ``limit``: the clamp (LOG_CLAMP;
-    the beam's ramp shading.BEAM_LOG_CLAMP, as cm.composite)."""
+    part) and (G_x, G_y) its change along the billboard's axes over one quad side (``along``,
+    ACROSS_PACK's two channels for G): the light where the eye sees the metaball, as
+    cm.composite. ``view``: the fragment's (Geometry node, (x, y), h) from :func:`_view_depth`,
+    shared by the ramps. ``dy``: the nodes' offset in the editor (a second ramp below the first).
+    ``limit``: the clamp (LOG_CLAMP; the beam's ramp shading.BEAM_LOG_CLAMP, as cm.composite)."""
     n = nt.nodes
 
     def node(kind, x, y, op=None):
         return _new_node(n, kind, x, y + dy, op)
 
-    geo, offset, ahead = view
-    across = node("ShaderNodeVectorMath", 1550, -300, "DOT_PRODUCT")
-    _link(nt, *grad, across, 0)
-    _link(nt, *offset, across, 1)
+    geo, (x, y), ahead = view
     toward = node("ShaderNodeVectorMath", 1550, -150, "DOT_PRODUCT")
     _link(nt, *grad, toward, 0)
     _link(nt, geo, "Incoming", toward, 1)
+    change_y = node("ShaderNodeMath", 2150, -300, "MULTIPLY")
+    _link(nt, *y, change_y, 0)
+    _link(nt, *along[1], change_y, 1)
+    change_xy = node("ShaderNodeMath", 2300, -300, "MULTIPLY_ADD")  # x G_x + y G_y
+    _link(nt, *x, change_xy, 0)
+    _link(nt, *along[0], change_xy, 1)
+    _link(nt, change_y, "Value", change_xy, 2)
     change = node("ShaderNodeMath", 2450, -300, "MULTIPLY_ADD")  # toward * h + across
     _link(nt, toward, "Value", change, 0)
     _link(nt, *ahead, change, 1)
-    _link(nt, across, "Value", change, 2)
+    _link(nt, change_xy, "Value", change, 2)
     clamp = node("ShaderNodeClamp", 2600, -300)
     clamp.inputs["Min"].default_value = -limit
     clamp.inputs["Max"].default_value = limit

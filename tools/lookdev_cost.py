@@ -6,11 +6,12 @@ one process, the fastest of ``--repeat`` each after a warm-up.
 
 Variants: ``as run`` (the look-dev's constant world at the probe it gave it), ``probe 1024`` /
 ``probe 128`` (the world's light probe, which lights nothing here: the billboards are emission),
-``1 sample`` (EEVEE's render samples), ``cloud hidden`` (the frame's fixed cost), ``flat
+``1 sample`` / ``2 samples`` (EEVEE's render samples), ``cloud hidden`` (the frame's fixed cost), ``flat
 emission`` (the billboard material's output replaced by a constant emission with the same
 opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels), ``no
 world`` (the scene without a world: no light probe to extract). Each
-image's NVIDIA FLIP against ``as run`` says what the change does to the picture.
+image's NVIDIA FLIP against ``as run`` says what the change does to the picture, and against the
+run's converged Cycles (``cycles_converged.png``) whether it costs accuracy.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from sample_scenes import _common as common
 from tools import lookdev as ld
@@ -39,10 +41,12 @@ def _probe(res):
     return apply
 
 
-def _samples(scene):
-    keep = scene.eevee.taa_render_samples
-    scene.eevee.taa_render_samples = 1
-    return lambda: setattr(scene.eevee, "taa_render_samples", keep)
+def _samples(count):
+    def apply(scene):
+        keep = scene.eevee.taa_render_samples
+        scene.eevee.taa_render_samples = count
+        return lambda: setattr(scene.eevee, "taa_render_samples", keep)
+    return apply
 
 
 def _hidden(scene):
@@ -78,7 +82,7 @@ def _half(scene):
 
 
 VARIANTS = {"as run": lambda scene: (lambda: None), "probe 1024": _probe("1024"),
-            "probe 128": _probe("128"), "1 sample": _samples, "cloud hidden": _hidden,
+            "probe 128": _probe("128"), "1 sample": _samples(1), "2 samples": _samples(2), "cloud hidden": _hidden,
             "flat emission": _flat, "half size": _half, "no world": _no_world}
 
 
@@ -117,16 +121,24 @@ def main(argv=None):
             runs[n].append([round(wall, 3), round(cpu, 3), round(os.getloadavg()[0], 2)])
             images[n] = img
     base = ld.to_png(scene, images["as run"], sky, tmp / "as_run.png")
+    converged = folder / "cycles_converged.png"  # the run's reference, where it wrote one
+    truth = np.asarray(Image.open(converged).convert("RGB"), np.float32) / 255.0 \
+        if converged.is_file() else None
     rows = {}
     for n in names:
         row = {"wall_s": min(r[0] for r in runs[n]), "cpu_s": min(r[1] for r in runs[n]),
                "runs": runs[n]}
-        if images[n].shape == images["as run"].shape and n != "as run":
-            png = ld.to_png(scene, images[n], sky, tmp / f"{n.replace(' ', '_')}.png")
+        same = images[n].shape == images["as run"].shape
+        png = base if n == "as run" else (
+            ld.to_png(scene, images[n], sky, tmp / f"{n.replace(' ', '_')}.png") if same else None)
+        if same and n != "as run":
             row["flip_vs_as_run"] = float(flip.evaluate(base, png, "LDR")[1])
+        if same and truth is not None and truth.shape == png.shape:
+            row["flip_vs_converged"] = float(flip.evaluate(truth, png, "LDR")[1])
         rows[n] = row
         print(f"{n:14s} wall {row['wall_s']:6.2f} s  CPU {row['cpu_s']:6.2f} s  FLIP vs as run "
-              f"{row.get('flip_vs_as_run', 0.0):.4f}  runs {runs[n]}", flush=True)
+              f"{row.get('flip_vs_as_run', 0.0):.4f}  vs converged "
+              f"{row.get('flip_vs_converged', float('nan')):.4f}  runs {runs[n]}", flush=True)
     (folder / "cost.json").write_text(json.dumps(rows, indent=1))
 
 
