@@ -38,22 +38,24 @@ The group evaluates the shading formula once per point from these and the point 
 (``_point_colour``, toward the eye from the point's centre, as cm.composite) and stores its two
 outputs (``cloudmatrix.shading``): ``colour`` as ``cm_pack_colour`` (``COLOUR_PACK``) and
 ``beam_colour``, the multiple-scattering model's beam and forward peak (zero in the other models),
-as ``cm_pack_beam_colour`` (``BEAM_PACK``). The shader reads four ``INSTANCER`` attributes (EEVEE
-allows eight): the two colours, ``cm_pack_light`` (``LIGHT_PACK``: in RGB ``cm_light``, or with
-multiple scattering ``cm_beam_grad``, and the near-faded ``cm_tau`` in alpha) and
-``cm_light_grad``; it ramps the colour with ``cm_light_grad`` and the beam colour with
-``cm_beam_grad`` across the billboard (each clamped, then summed, as cm.composite) and applies the
-Gaussian's opacity. The group evaluates only the steps of the cloud's model (``MODELS``,
-``shading.specialise``), and removes the point attributes the material does not read before
-instancing (``UNREAD_ON_INSTANCES``): the instances carry the three packs, ``cm_light_grad`` and
-``cm_radius``.
+as ``cm_pack_beam_colour`` (``BEAM_PACK``). After the baked packs' Switch (below) it stores
+``cm_pack_light_ramp`` and ``cm_pack_beam_ramp`` (``LIGHT_RAMP``, ``BEAM_RAMP``, ``_ramp_packs``):
+``cm_light_grad`` and ``cm_beam_grad`` (``LIGHT_PACK``'s RGB: ``cm_light``, or with multiple
+scattering ``cm_beam_grad``, and the near-faded ``cm_tau`` in alpha) as each one's change along
+the billboard's axes and toward the eye, and the near-faded tau and 2 ln(max(tau, 1)) in their
+alphas. The shader reads four ``INSTANCER`` attributes (EEVEE allows eight): the two colours and
+the two ramps; it ramps the colour and the beam colour across the billboard (each clamped,
+then summed, as cm.composite) and applies the Gaussian's opacity. The group evaluates only the
+steps of the cloud's model (``MODELS``, ``shading.specialise``), and removes the point
+attributes the material does not read before instancing (``UNREAD_ON_INSTANCES``): the
+instances carry the three packs, the two ramps, ``cm_light_grad`` and ``cm_radius``.
 
 A baked frame brings the three packs back as the group stored them at the bake (``PACKS``, with
 the view they were made for: ``VIEW_INPUTS`` on the modifier, :func:`set_baked_view`); while the
 camera in the cloud's space and the cloud's rotation are that view, a Switch (``_kept_packs``)
 passes the points through with them and the near fade and the formula are not evaluated. The
-shape's size rides along as ``COLOUR_PACK``'s alpha (``_shape_size``; the material reads that
-pack's RGB alone), so the instances' scale is kept too.
+shape's size rides along as ``COLOUR_PACK``'s alpha (``_shape_size``; the material reads it
+there too), so the instances' scale is kept too.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -116,11 +118,12 @@ from . import properties
 #:     half of a baked frame's evaluation); any other view evaluates them as before
 #: 17: COLOUR_PACK's alpha carries the shape's size (_shape_size; was 1, unread), which the
 #:     instances' scale reads: a baked frame at its view keeps it with the packs (bake format 11)
-#: 18: the light ramps' per-billboard factors computed once per point in the group (ACROSS_PACK:
-#:     each gradient along the billboard's two axes; DEPTH_PACK: sigma and 2 ln(max(tau, 1))),
-#:     the shape's size read from COLOUR_PACK's alpha: the material no longer transforms the
-#:     instance's axes, takes a logarithm or the fragment's offset from the centre per fragment
-#:     (docs/lookdev.md, "The billboard's per-fragment cost") [branch s5]
+#: 18: the light ramps' factors computed once per point in the group (LIGHT_RAMP, BEAM_RAMP:
+#:     each gradient's change along the billboard's axes and toward the eye from its centre,
+#:     with the near-faded tau and 2 ln(max(tau, 1))), the shape's size read from COLOUR_PACK's
+#:     alpha: the material reads four instancer attributes as before but no longer transforms
+#:     the instance's axes, takes a logarithm or P - c and G . Incoming per fragment
+#:     (docs/lookdev.md, "The billboard material's per-fragment cost") [branch s5]
 VERSION = 18
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
@@ -174,12 +177,12 @@ BEAM_PACK = "cm_pack_beam_colour"
 #: they were stored at the bake, for the view they were made for (VIEW_INPUTS, _kept_packs)
 PACKS = (COLOUR_PACK, BEAM_PACK, LIGHT_PACK)
 #: per point, made by the group at every evaluation (after the baked packs' Switch; not baked):
-#: the two light gradients (cm_light_grad, then LIGHT_PACK's RGB) along the billboard's x and y
-#: axes, one quad side long in world space, as (light x, light y, beam x) and beam y in alpha
-ACROSS_PACK = "cm_pack_across"
-#: per point, likewise: (sigma in world units, 2 ln(max(tau, 1)), 0), tau the near-faded cm_tau
-#: (LIGHT_PACK's alpha): the sphere the eye sees the metaball on (cm.composite.visible_height)
-DEPTH_PACK = "cm_pack_depth"
+#: a light gradient's change over the billboard, per quad side along its x and y axes and per
+#: sigma toward the eye (from the centre, as cm.composite), with cm_light_grad in RGB and the
+#: near-faded tau in alpha (LIGHT_RAMP), LIGHT_PACK's RGB (cm_beam_grad with multiple
+#: scattering) in RGB and 2 ln(max(tau, 1)) in alpha (BEAM_RAMP)
+LIGHT_RAMP = "cm_pack_light_ramp"
+BEAM_RAMP = "cm_pack_beam_ramp"
 #: modifier inputs (label, socket type) of the view a baked frame's PACKS were made for
 #: (set_baked_view): Baked Packs 1 where the points carry them; the camera's location in the
 #: cloud's space and the cloud's rotation (XYZ Euler angles, radians) at the bake
@@ -272,7 +275,7 @@ def _build_group(ng, material) -> None:
     _link(ng, view_axis, "Vector", align, "Vector")
 
     coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
-    coloured = _ramp_packs(ng, _kept_packs(ng, gin, info, coloured), align, size)
+    coloured = _ramp_packs(ng, _kept_packs(ng, gin, info, coloured), align, size, to_cam)
     points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
 
     inst = n.new("GeometryNodeInstanceOnPoints")
@@ -331,13 +334,14 @@ def _kept_packs(ng, gin, camera, evaluated):
     return switch
 
 
-def _ramp_packs(ng, points, align, size):
-    """Store ACROSS_PACK and DEPTH_PACK on ``points`` (the packs' Switch): what the material's
-    light ramps read once per billboard (``_light_across``). The billboard's x and y axes
+def _ramp_packs(ng, points, align, size, to_cam):
+    """Store LIGHT_RAMP and BEAM_RAMP on ``points`` (the packs' Switch): what the material's
+    two light ramps read once per billboard (``_light_across``). The billboard's x and y axes
     (``align``, the instances' rotation) and normal, turned to world space by the cloud's
-    matrix and one quad side (``size``) long: each light gradient's change along x and y over
-    one side (cm_light_grad; LIGHT_PACK's RGB for the beam), and sigma = |normal| / (2
-    QUAD_SIZE). Neither pack is baked: both follow the camera."""
+    matrix and one quad side (``size``) long, give each gradient's change along x and y over one
+    side, and sigma = |normal| / (2 QUAD_SIZE) times its component toward the eye (``to_cam``,
+    from the centre, the cloud's space) its change over sigma in front of the billboard. Neither
+    pack is baked: both follow the camera."""
     n = ng.nodes
     node = functools.partial(_new_node, n)
     me = node("GeometryNodeSelfObject", 700, -2000)
@@ -363,37 +367,44 @@ def _ramp_packs(ng, points, align, size):
         side = node("ShaderNodeVectorMath", 1300, -2000 - 100 * i, "SCALE")
         _link(ng, world, "Direction", side, 0)
         _link(ng, size, "Value", side, "Scale")
-        axes.append(side)
-    across = node("FunctionNodeCombineColor", 1600, -2100)
-    for k, channel in enumerate(("Red", "Green", "Blue", "Alpha")):  # (light, beam) x (x, y)
-        dot = node("ShaderNodeVectorMath", 1450, -2100 - 80 * k, "DOT_PRODUCT")
-        _link(ng, *grads[k // 2], dot, 0)
-        _link(ng, axes[k % 2], "Vector", dot, 1)
-        _link(ng, dot, "Value", across, channel)
+        axes.append((side, "Vector"))
     normal = node("ShaderNodeVectorMath", 1450, -2500, "LENGTH")
-    _link(ng, axes[2], "Vector", normal, 0)
+    _link(ng, *axes[2], normal, 0)
     sigma = node("ShaderNodeMath", 1600, -2500, "DIVIDE")
     sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
     _link(ng, normal, "Value", sigma, 0)
-    tau1 = node("ShaderNodeMath", 1150, -2600, "MAXIMUM")
+    eye = node("FunctionNodeTransformDirection", 1150, -2700)
+    _link(ng, to_cam, "Vector", eye, "Direction")
+    _link(ng, info, "Transform", eye, "Transform")
+    to_eye = node("ShaderNodeVectorMath", 1300, -2700, "NORMALIZE")
+    _link(ng, eye, "Direction", to_eye, 0)
+    toward = node("ShaderNodeVectorMath", 1450, -2700, "SCALE")  # sigma long, toward the eye
+    _link(ng, to_eye, "Vector", toward, 0)
+    _link(ng, sigma, "Value", toward, "Scale")
+    axes.append((toward, "Vector"))
+    tau1 = node("ShaderNodeMath", 1150, -2850, "MAXIMUM")
     tau1.inputs[1].default_value = 1.0
     _link(ng, light_rgba, "Alpha", tau1, 0)
-    ln_tau = node("ShaderNodeMath", 1300, -2600, "LOGARITHM")
+    ln_tau = node("ShaderNodeMath", 1300, -2850, "LOGARITHM")
     ln_tau.inputs[1].default_value = math.e
     _link(ng, tau1, "Value", ln_tau, 0)
-    front = node("ShaderNodeMath", 1450, -2600, "MULTIPLY")
+    front = node("ShaderNodeMath", 1450, -2850, "MULTIPLY")
     front.inputs[1].default_value = 2.0
     _link(ng, ln_tau, "Value", front, 0)
-    depth = node("ShaderNodeCombineXYZ", 1750, -2500)
-    _link(ng, sigma, "Value", depth, "X")
-    _link(ng, front, "Value", depth, "Y")
-    for i, (name, kind, value) in enumerate(((ACROSS_PACK, "FLOAT_COLOR", (across, "Color")),
-                                             (DEPTH_PACK, "FLOAT_VECTOR", (depth, "Vector")))):
+    alphas = ((light_rgba, "Alpha"), (front, "Value"))
+    for i, name in enumerate((LIGHT_RAMP, BEAM_RAMP)):
+        ramp = node("FunctionNodeCombineColor", 1750, -2100 - 300 * i)
+        for k, channel in enumerate(("Red", "Green", "Blue")):  # along x, y, toward the eye
+            dot = node("ShaderNodeVectorMath", 1600, -2100 - 300 * i - 80 * k, "DOT_PRODUCT")
+            _link(ng, *grads[i], dot, 0)
+            _link(ng, *axes[(0, 1, 3)[k]], dot, 1)
+            _link(ng, dot, "Value", ramp, channel)
+        _link(ng, *alphas[i], ramp, "Alpha")
         store = node("GeometryNodeStoreNamedAttribute", 1900 + 200 * i, -2000)
-        store.data_type, store.domain = kind, "POINT"
+        store.data_type, store.domain = "FLOAT_COLOR", "POINT"
         store.inputs["Name"].default_value = name
         ng.links.new(points.outputs[0], store.inputs["Geometry"])
-        _link(ng, *value, store, "Value")
+        _link(ng, ramp, "Color", store, "Value")
         points = store
     return points
 
@@ -769,19 +780,14 @@ def _build_material(mat) -> None:
 
     uv = attr("cm_uv", "GEOMETRY", -500)
     # the colours the group computed per billboard (the shading formula, _point_colour; the
-    # shape's size in COLOUR_PACK's alpha), the near-faded optical depth (LIGHT_PACK's alpha),
-    # the two gradients and the ramps' factors per billboard (_ramp_packs)
+    # shape's size in COLOUR_PACK's alpha) and the two ramps' factors per billboard with the
+    # near-faded optical depth and 2 ln(max(tau, 1)) (_ramp_packs)
     colour_pack = attr(COLOUR_PACK, "INSTANCER", 1300)
     color, size = (colour_pack, "Vector"), (colour_pack, "Alpha")
     beam_color = attr(BEAM_PACK, "INSTANCER", 1450), "Vector"
-    light = attr(LIGHT_PACK, "INSTANCER", 1150)
-    tau, beam_grad = (light, "Alpha"), (light, "Vector")
-    grad = attr("cm_light_grad", "INSTANCER", 1000), "Vector"
-    across = attr(ACROSS_PACK, "INSTANCER", 850)
-    light_xy = n.new("ShaderNodeSeparateXYZ")  # (light x, light y, beam x); beam y in alpha
-    light_xy.location = (-1000, 850)
-    _link(nt, across, "Vector", light_xy, 0)
-    depth_pack = attr(DEPTH_PACK, "INSTANCER", 700)
+    light_ramp = attr(LIGHT_RAMP, "INSTANCER", 1150)
+    beam_ramp = attr(BEAM_RAMP, "INSTANCER", 1000)
+    tau, front = (light_ramp, "Alpha"), (beam_ramp, "Alpha")
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
     # shape's size (its scale in the billboard's plane over the quad's side; _shape_scale)
@@ -826,12 +832,11 @@ def _build_material(mat) -> None:
     # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
     # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
     both = vmath("ADD", 300, 3100)
-    view = _view_depth(nt, (centred, "Vector"), (arg, "Value"), depth_pack)
-    ramps = ((color, grad, (light_xy, "X"), (light_xy, "Y"), 0, LOG_CLAMP),
-             (beam_color, beam_grad, (light_xy, "Z"), (across, "Alpha"), -1400,
-              shading.BEAM_LOG_CLAMP))
-    for slot, (colour, gradient, gx, gy, dy, limit) in enumerate(ramps):
-        _link(nt, *_light_across(nt, colour, gradient, (gx, gy), view, dy, limit), both, slot)
+    view = _view_depth(nt, (centred, "Vector"), (arg, "Value"), front)
+    ramps = ((color, light_ramp, 0, LOG_CLAMP),
+             (beam_color, beam_ramp, -1400, shading.BEAM_LOG_CLAMP))
+    for slot, (colour, ramp, dy, limit) in enumerate(ramps):
+        _link(nt, *_light_across(nt, colour, ramp, view, dy, limit), both, slot)
     _link(nt, both, "Vector", emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
@@ -864,62 +869,52 @@ def _formula_nodes(nt, steps, sources: dict, result: str, dy=0):
     return tuple(sockets[r] for r in result) if isinstance(result, tuple) else sockets[result]
 
 
-def _view_depth(nt, centred, arg, depth_pack):
-    """(Geometry node, (x, y), h) that every light ramp of a fragment shares: x and y the
-    fragment's offset from the billboard's centre along its axes in quad sides (``centred``'s,
-    (node, output)), h = sigma sqrt(max(2 ln(max(tau, 1)) - b^2 / sigma^2, 0)) how far in front
-    of the billboard the view ray reaches optical depth ~1 (cm.composite.visible_height), from
-    DEPTH_PACK's (sigma, 2 ln(max(tau, 1))) (``depth_pack``: its Attribute node) and the
-    Gaussian's exponent -b^2 / (2 sigma^2) (``arg``, (node, output))."""
-    n = nt.nodes
-    node = functools.partial(_new_node, n)
-    geo = node("ShaderNodeNewGeometry", 1200, -400)
+def _view_depth(nt, centred, arg, front):
+    """((x, y), h) that both light ramps of a fragment share: x and y its offset from the
+    billboard's centre along the billboard's axes in quad sides (``centred``'s, (node,
+    output)), h = sqrt(max(2 ln(max(tau, 1)) - b^2 / sigma^2, 0)) how many sigma in front of
+    the billboard the view ray reaches optical depth ~1 (cm.composite.visible_height), from
+    ``front`` (BEAM_RAMP's alpha, 2 ln(max(tau, 1))) and the Gaussian's exponent -b^2 / (2
+    sigma^2) (``arg``)."""
+    node = functools.partial(_new_node, nt.nodes)
     xy = node("ShaderNodeSeparateXYZ", 1400, -450)
     _link(nt, *centred, xy, 0)
-    per = node("ShaderNodeSeparateXYZ", 1400, -800)
-    _link(nt, depth_pack, "Vector", per, 0)
-    h2 = node("ShaderNodeMath", 1550, -800, "MULTIPLY_ADD")  # 2 arg + 2 ln(tau) ...
+    h2 = node("ShaderNodeMath", 1550, -800, "MULTIPLY_ADD")  # 2 arg + 2 ln(tau)
     h2.inputs[1].default_value = 2.0
     _link(nt, *arg, h2, 0)
-    _link(nt, per, "Y", h2, 2)
+    _link(nt, *front, h2, 2)
     h2_pos = node("ShaderNodeMath", 1700, -800, "MAXIMUM")
     h2_pos.inputs[1].default_value = 0.0
     _link(nt, h2, "Value", h2_pos, 0)
-    root = node("ShaderNodeMath", 1850, -800, "SQRT")
-    _link(nt, h2_pos, "Value", root, 0)
-    ahead = node("ShaderNodeMath", 2000, -800, "MULTIPLY")  # ... times sigma
-    _link(nt, root, "Value", ahead, 0)
-    _link(nt, per, "X", ahead, 1)
-    return geo, ((xy, "X"), (xy, "Y")), (ahead, "Value")
+    ahead = node("ShaderNodeMath", 1850, -800, "SQRT")
+    _link(nt, h2_pos, "Value", ahead, 0)
+    return ((xy, "X"), (xy, "Y")), (ahead, "Value")
 
 
-def _light_across(nt, color, grad, along, view, dy=0, limit=LOG_CLAMP):
-    """``color`` ((node, output)) x exp(clamp(x G_x + y G_y + (G . to eye) h, +-limit)), G a
-    light gradient (``grad``, (node, output): cm_light_grad, or cm_beam_grad for the beam's
-    part) and (G_x, G_y) its change along the billboard's axes over one quad side (``along``,
-    ACROSS_PACK's two channels for G): the light where the eye sees the metaball, as
-    cm.composite. ``view``: the fragment's (Geometry node, (x, y), h) from :func:`_view_depth`,
-    shared by the ramps. ``dy``: the nodes' offset in the editor (a second ramp below the first).
-    ``limit``: the clamp (LOG_CLAMP; the beam's ramp shading.BEAM_LOG_CLAMP, as cm.composite)."""
-    n = nt.nodes
-
+def _light_across(nt, color, ramp, view, dy=0, limit=LOG_CLAMP):
+    """``color`` ((node, output)) x exp(clamp(x G_x + y G_y + h G_e, +-limit)): the light where
+    the eye sees the metaball, as cm.composite, for a light gradient's change (G_x, G_y, G_e)
+    along the billboard's axes per quad side and toward the eye per sigma (``ramp``'s RGB: the
+    Attribute node of LIGHT_RAMP, or of BEAM_RAMP for the beam's part). ``view``: the fragment's
+    ((x, y), h) from :func:`_view_depth`, shared by the ramps. ``dy``: the nodes' offset in the
+    editor (a second ramp below the first). ``limit``: the clamp (LOG_CLAMP; the beam's ramp
+    shading.BEAM_LOG_CLAMP, as cm.composite)."""
     def node(kind, x, y, op=None):
-        return _new_node(n, kind, x, y + dy, op)
+        return _new_node(nt.nodes, kind, x, y + dy, op)
 
-    geo, (x, y), ahead = view
-    toward = node("ShaderNodeVectorMath", 1550, -150, "DOT_PRODUCT")
-    _link(nt, *grad, toward, 0)
-    _link(nt, geo, "Incoming", toward, 1)
+    (x, y), ahead = view
+    g = node("ShaderNodeSeparateXYZ", 2000, -150)
+    _link(nt, ramp, "Vector", g, 0)
     change_y = node("ShaderNodeMath", 2150, -300, "MULTIPLY")
     _link(nt, *y, change_y, 0)
-    _link(nt, *along[1], change_y, 1)
+    _link(nt, g, "Y", change_y, 1)
     change_xy = node("ShaderNodeMath", 2300, -300, "MULTIPLY_ADD")  # x G_x + y G_y
     _link(nt, *x, change_xy, 0)
-    _link(nt, *along[0], change_xy, 1)
+    _link(nt, g, "X", change_xy, 1)
     _link(nt, change_y, "Value", change_xy, 2)
-    change = node("ShaderNodeMath", 2450, -300, "MULTIPLY_ADD")  # toward * h + across
-    _link(nt, toward, "Value", change, 0)
-    _link(nt, *ahead, change, 1)
+    change = node("ShaderNodeMath", 2450, -300, "MULTIPLY_ADD")  # + h G_e
+    _link(nt, *ahead, change, 0)
+    _link(nt, g, "Z", change, 1)
     _link(nt, change_xy, "Value", change, 2)
     clamp = node("ShaderNodeClamp", 2600, -300)
     clamp.inputs["Min"].default_value = -limit
