@@ -9,7 +9,8 @@ Variants: ``as run`` (the look-dev's constant world at the probe it gave it), ``
 ``1 sample`` / ``2 samples`` (EEVEE's render samples), ``cloud hidden`` (the frame's fixed cost), ``flat
 emission`` (the billboard material's output replaced by a constant emission with the same
 opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels), ``no
-world`` (the scene without a world: no light probe to extract). Each
+world`` (the scene without a world: no light probe to extract), ``realized`` (the billboards
+realized into one mesh, sorted far to near: an experiment, not the add-on's). Each
 image's NVIDIA FLIP against ``as run`` says what the change does to the picture, and against the
 run's converged Cycles (``cycles_converged.png``) whether it costs accuracy.
 """
@@ -67,6 +68,55 @@ def _flat(scene):
     return lambda: mat.node_tree.links.new(src, emit.inputs["Color"])
 
 
+def _realized(scene):
+    """The billboards as one mesh (not shipped; docs/lookdev.md, "The billboard material's cost
+    is its instancer attributes"): the group's points sorted far to near by their distance to
+    the camera, the instances realized, the material's instancer attributes read as GEOMETRY
+    (the realized mesh's point attributes). EEVEE then draws one object, in index order."""
+    nodes = sys.modules[common.EXT_MODULE].blender.nodes
+    ng = bpy.data.node_groups[nodes.GROUP_NAME]
+    inst = next(nd for nd in ng.nodes if nd.bl_idname == "GeometryNodeInstanceOnPoints")
+    gout = next(nd for nd in ng.nodes if nd.bl_idname == "NodeGroupOutput")
+    attrs = [nd for nd in bpy.data.materials[nodes.MATERIAL_NAME].node_tree.nodes
+             if nd.bl_idname == "ShaderNodeAttribute" and nd.attribute_type == "INSTANCER"]
+    points = inst.inputs["Points"].links[0].from_socket
+    made = []
+
+    def new(kind, op=None):
+        made.append(ng.nodes.new(kind))
+        if op is not None:
+            made[-1].operation = op
+        return made[-1]
+
+    cam, info = new("GeometryNodeInputActiveCamera"), new("GeometryNodeObjectInfo")
+    info.transform_space = "RELATIVE"
+    ng.links.new(cam.outputs[0], info.inputs["Object"])
+    dist, far_first = new("ShaderNodeVectorMath", "DISTANCE"), new("ShaderNodeMath", "MULTIPLY")
+    ng.links.new(new("GeometryNodeInputPosition").outputs[0], dist.inputs[0])
+    ng.links.new(info.outputs["Location"], dist.inputs[1])
+    far_first.inputs[1].default_value = -1.0
+    ng.links.new(dist.outputs["Value"], far_first.inputs[0])
+    sort = new("GeometryNodeSortElements")
+    sort.domain = "POINT"
+    ng.links.new(points, sort.inputs["Geometry"])
+    ng.links.new(far_first.outputs[0], sort.inputs["Sort Weight"])
+    ng.links.new(sort.outputs[0], inst.inputs["Points"])
+    real = new("GeometryNodeRealizeInstances")
+    ng.links.new(inst.outputs[0], real.inputs[0])
+    ng.links.new(real.outputs[0], gout.inputs[0])
+    for a in attrs:
+        a.attribute_type = "GEOMETRY"
+
+    def undo():
+        for a in attrs:
+            a.attribute_type = "INSTANCER"
+        ng.links.new(points, inst.inputs["Points"])
+        ng.links.new(inst.outputs[0], gout.inputs[0])
+        for nd in made:
+            ng.nodes.remove(nd)
+    return undo
+
+
 def _no_world(scene):
     """No world at all: nothing for EEVEE to extract a light probe from (the look-dev's film is
     transparent, so the world shows nowhere in its CloudMatrix image)."""
@@ -83,7 +133,8 @@ def _half(scene):
 
 VARIANTS = {"as run": lambda scene: (lambda: None), "probe 1024": _probe("1024"),
             "probe 128": _probe("128"), "1 sample": _samples(1), "2 samples": _samples(2), "cloud hidden": _hidden,
-            "flat emission": _flat, "half size": _half, "no world": _no_world}
+            "flat emission": _flat, "half size": _half, "no world": _no_world,
+            "realized": _realized}
 
 
 def timed(scene, path: Path) -> tuple[float, float, np.ndarray]:
