@@ -216,9 +216,10 @@ def sample_size(n: int, radius: float, quick: bool) -> tuple[int, float]:
 
 
 def sample_render(scene, quick: bool, *, animated: bool) -> None:
-    """The samples' render settings: stills 640 x 360 at 4 samples, animations 480 x 270 at 2;
-    ``--quick`` 96 x 54 at 1."""
-    size, samples = ((480, 270), 2) if animated else ((640, 360), 4)
+    """The samples' render settings: stills 640 x 360 and animations 480 x 270, both at 2 EEVEE
+    samples (the sunset's FLIP against converged Cycles 0.0309 at 2 against 0.0310 at 4, 0.0338
+    at 1: its small clouds' edges alias; docs/lookdev.md); ``--quick`` 96 x 54 at 1."""
+    size, samples = ((480, 270), 2) if animated else ((640, 360), 2)
     render_settings(scene, size=(96, 54) if quick else size, samples=1 if quick else samples)
 
 
