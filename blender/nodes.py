@@ -155,23 +155,24 @@ OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm
                          "cm_diffuse_gain")
 
 #: EEVEE allows a material at most 8 instancer attributes (GPU_MAX_UNIFORM_ATTR in Blender's gpu
-#: module; more are silently dropped, reading 0). The shader reads four: COLOUR_PACK, BEAM_PACK,
-#: cm_light_grad as it is (a FLOAT_VECTOR instance attribute arrives as RGB, alpha 1, in EEVEE
-#: and Cycles) and LIGHT_PACK, which the group stores on the points: in RGB cm_light, or
-#: cm_beam_grad where the cloud's model is multiple scattering (cm_multiple > 0.5: the others
-#: have no beam colour to ramp), and cm_tau after the near fade in alpha (an instance attribute
-#: is read as a colour, alpha included).
+#: module; more are silently dropped, reading 0), and each costs: a lookup searches the
+#: instance's attribute list per fragment (docs/lookdev.md). The shader reads four: COLOUR_PACK,
+#: BEAM_PACK, LIGHT_RAMP and BEAM_RAMP (nodes 18; up to 17 cm_light_grad and LIGHT_PACK). The
+#: group stores LIGHT_PACK on the points: in RGB cm_light, or cm_beam_grad where the cloud's
+#: model is multiple scattering (cm_multiple > 0.5: the others have no beam colour to ramp),
+#: and cm_tau after the near fade in alpha (an instance attribute is read as a colour, alpha
+#: included); the ramps are made from it and cm_light_grad.
 LIGHT_PACK = "cm_pack_light"
 #: the point vectors LIGHT_PACK's RGB carries; INSTANCE_VECTORS: the others, which the group's
 #: formula reads as they are (of them the instances carry cm_light_grad alone)
 PACKED_VECTORS = ("cm_light", "cm_beam_grad")
 INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v not in PACKED_VECTORS)
 #: the billboard's colour (cloudmatrix.shading's ``colour``, toward the camera from the point),
-#: stored on the points by the group; the material ramps it with cm_light_grad
+#: stored on the points by the group; the material ramps it with cm_light_grad (LIGHT_RAMP)
 COLOUR_PACK = "cm_pack_colour"
 #: the billboard's beam colour (cloudmatrix.shading's ``beam_colour``: multiple scattering's beam
 #: and forward peak, zero in the other models), stored likewise; the material ramps it with
-#: cm_beam_grad (LIGHT_PACK's RGB)
+#: cm_beam_grad (LIGHT_PACK's RGB, BEAM_RAMP)
 BEAM_PACK = "cm_pack_beam_colour"
 #: what the group stores on the points for the material: a baked frame brings them back as
 #: they were stored at the bake, for the view they were made for (VIEW_INPUTS, _kept_packs)
@@ -551,7 +552,8 @@ UNREAD_ON_INSTANCES = tuple(v for v in (*POINT_VECTORS, "cm_tau") if v != "cm_li
 
 def _unread_removed(ng, points):
     """Remove UNREAD_ON_INSTANCES from ``points`` so that Instance on Points does not copy them
-    to every instance (the material reads only the packs and cm_light_grad)."""
+    to every instance (the material reads only packs; the bake and the tests read the packs and
+    cm_light_grad on the instances)."""
     for i, name in enumerate(UNREAD_ON_INSTANCES):
         drop = _new_node(ng.nodes, "GeometryNodeRemoveAttribute", 800 + 150 * i, -1400)
         drop.inputs["Name"].default_value = name
@@ -829,8 +831,8 @@ def _build_material(mat) -> None:
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)
     emit.inputs["Strength"].default_value = 1.0
-    # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
-    # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
+    # the colour ramped with cm_light_grad (LIGHT_RAMP), the beam's part (multiple scattering's
+    # beam and forward peak; zeros in the other models) with cm_beam_grad (BEAM_RAMP)
     both = vmath("ADD", 300, 3100)
     view = _view_depth(nt, (centred, "Vector"), (arg, "Value"), front)
     ramps = ((color, light_ramp, 0, LOG_CLAMP),
