@@ -16,7 +16,8 @@ only the sun moved reuses the sampled source (``source_cached``) and the fixed s
 (``sky_cached``: hits of the core's sky cache). For the 24k cloud also a frame change without a
 bake (the keyed metaballs are read again) and one that reads a baked frame, at the baked view
 (the group keeps the packs the bake stored) and with the camera moved after the bake (the group
-evaluates them). Prints a table and writes
+evaluates them), each also as the process's CPU time (all threads), which a shared machine's
+load moves much less than the wall time. Prints a table and writes
 ``docs/bench_relight.json``. Machine speed wanders: compare ratios from one run.
 """
 
@@ -75,19 +76,21 @@ def time_relights(ext, cloud, sun, repeat: int) -> dict:
     stats = ext.blender.lighting.STATS
     sky = sky_cache(ext)
     hits = sky["hits"]
-    walls, parts, cached = [], {k: [] for k in (*PARTS, "update_ms")}, []
+    walls, cpus, parts, cached = [], [], {k: [] for k in (*PARTS, "update_ms")}, []
     for _ in range(repeat):
         turn_sun(sun, 1.0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if bpy.ops.cloudmatrix.relight(all_clouds=True) != {"FINISHED"}:
             raise RuntimeError(f"relight failed: {stats[cloud.name].get('status')}")
         walls.append((time.perf_counter() - t0) * 1e3)
+        cpus.append((time.process_time() - c0) * 1e3)
         st = stats[cloud.name]
         for k in PARTS:
             parts[k].append(st[k])
         parts["update_ms"].append(st["total_ms"])
         cached.append(bool(st.get("source_cached")))
-    out = {"relight_ms": fastest_median(walls), "source_cached": f"{sum(cached)}/{len(cached)}",
+    out = {"relight_ms": fastest_median(walls), "relight_cpu_ms": fastest_median(cpus),
+           "source_cached": f"{sum(cached)}/{len(cached)}",
            "sky_cached": f"{sky['hits'] - hits}/{len(cached)}"}
     out.update({k: fastest_median(v) for k, v in parts.items()})
     out["kernel"] = stats[cloud.name].get("kernel", "numpy")
@@ -174,17 +177,19 @@ def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
 def _baked_frames(ext, cloud, repeat: int) -> dict:
     scene = bpy.context.scene
     scene.frame_set(other_frame(scene))  # a camera moved before: its double evaluation untimed
-    times, handler = [], []
+    times, cpus, handler = [], [], []
     for _ in range(repeat):
         frame = other_frame(scene)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         scene.frame_set(frame)
         times.append((time.perf_counter() - t0) * 1e3)
+        cpus.append((time.process_time() - c0) * 1e3)
         st = ext.blender.lighting.STATS[cloud.name]
         if st["status"] != f"baked frame {frame}":
             raise RuntimeError(f"frame {frame} did not read the bake: {st['status']}")
         handler.append(st["cache_ms"])
-    return {"baked_frame_ms": fastest_median(times), "baked_update_ms": fastest_median(handler)}
+    return {"baked_frame_ms": fastest_median(times), "baked_frame_cpu_ms": fastest_median(cpus),
+            "baked_update_ms": fastest_median(handler)}
 
 
 def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
@@ -201,6 +206,10 @@ def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
         row.update(time_unbaked_frames(ext, cloud, args.repeat))
         row.update(time_baked_frames(ext, cloud, args.repeat, tmp))
         row["baked_over_relight"] = row["baked_frame_ms"]["median"] / row["relight_ms"]["median"]
+        # the same in CPU time (every thread of the process): the wall time of a 5 ms frame
+        # change on a shared machine is mostly waiting for a core
+        row["baked_over_relight_cpu"] = {k: row["baked_frame_cpu_ms"][k] / row["relight_cpu_ms"][k]
+                                         for k in ("fastest", "median")}
         row["baked_moved_over_relight"] = (
             row["baked_moved_frame_ms"]["median"] / row["relight_ms"]["median"])
         row["baked_over_moved"] = {k: row["baked_frame_ms"][k] / row["baked_moved_frame_ms"][k]
@@ -236,6 +245,10 @@ def print_table(rows) -> None:
                   f"{b['median']:.1f} ms = {r['baked_over_relight']:.3f} of the relight (median); "
                   f"its cache read + write {u['fastest']:.1f} / {u['median']:.1f} ms; "
                   f"{r['baked_over_unbaked']:.3f} of an unbaked frame change")
+            bc, rc, q = r["baked_frame_cpu_ms"], r["relight_cpu_ms"], r["baked_over_relight_cpu"]
+            print(f"{'':<14}CPU time (all threads): baked frame change {bc['fastest']:.1f} / "
+                  f"{bc['median']:.1f} ms, relight {rc['fastest']:.1f} / {rc['median']:.1f} ms: "
+                  f"{q['fastest']:.3f} / {q['median']:.3f} of the relight (fastest / median)")
             m = r["baked_moved_frame_ms"]
             k = r["baked_over_moved"]
             print(f"{'':<14}baked frame change, camera moved after the bake (packs evaluated): "

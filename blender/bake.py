@@ -3,14 +3,16 @@
 A file holds every per-point array that a render needs (``co``, the positions in the cloud's own
 space as its mesh holds them, and the ``nodes.POINT_*`` attributes; the per-cloud constants are
 modifier inputs, set from the cloud's settings) as uncompressed (``COMPRESSION``) float32
-channels of a ``H x 3K`` scanline image, ``K = min(N, 4096)`` metaballs a row: each channel is one
-array flat, as ``foreach_set`` takes it (a vector's x, y, z interleaved, K metaballs a row; a
-float 3K a row, the rows past its end zeros), plus header attributes ``cloudmatrix_count`` (N),
-``cloudmatrix_signature`` and ``cloudmatrix_version``; and where the bake had a camera, the packs
-the node group stored for the material (``nodes.PACKS``, RGBA as :func:`view_packs` reads them)
-with the view they were made for (``cloudmatrix_view``), in a second part (``PACKS_PART``) of
-``H x 4K`` pixels: each pack one channel, its 4N values flat. Read back, the group keeps them
-while the view is that one instead of evaluating its near fade and shading formula again.
+channels of one scanline of ``3N`` pixels: each channel is one array flat, as ``foreach_set``
+takes it (a vector's x, y, z interleaved; a float's N values, then zeros), plus header attributes
+``cloudmatrix_count`` (N), ``cloudmatrix_signature`` and ``cloudmatrix_version``; and where the
+bake had a camera, the packs the node group stored for the material (``nodes.PACKS``, RGBA as
+:func:`view_packs` reads them) with the view they were made for (``cloudmatrix_view``), in a
+second part (``PACKS_PART``) of one scanline of ``4N`` pixels: each pack one channel, its 4N
+values flat. Read back, the group keeps them while the view is that one instead of evaluating its
+near fade and shading formula again. One scanline a part, uncompressed, is one block of the
+file a part, each channel's values contiguous in it: a read is one ``numpy.fromfile`` and each
+array a view of it (:func:`_file_channels`; a file laid out otherwise is read by OpenEXR).
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
 lights and ambient at that frame (``lighting.frame_signature``); then a render loads it instead of
@@ -56,15 +58,20 @@ from .readers import is_animated
 #: 11: the packs in a second part of H x 4K pixels, one channel each (were two channels of the
 #:     H x 3K part, ``name`` and ``name_rest``: 6 channels read and 3 arrays joined on a read);
 #:     COLOUR_PACK's alpha is the shape's size the instances' scale reads (nodes version 17)
-FORMAT_VERSION = 11
+#: 12: one scanline a part (were rows of 4096 metaballs), so each channel's values lie contiguous
+#:     in the file and a read is one ``numpy.fromfile`` (:func:`_file_channels`), the header
+#:     padded (``PAD_KEY``) so the values are 4-byte aligned
+FORMAT_VERSION = 12
 #: the header attribute of the view the packs were made for: the camera's location in the
 #: cloud's space and the cloud's XYZ Euler angles, six numbers comma-separated
 VIEW_KEY = "cloudmatrix_view"
 #: the name of the file's second part: the packs, H x 4K pixels (an EXR part has one pixel size
 #: for all its channels, so RGBA fits exactly only a part of its own)
 PACKS_PART = "packs"
-#: metaballs a row
-WIDTH = 4096
+#: a header attribute whose length puts the file's pixel data on a 4-byte boundary (numpy and
+#: ``foreach_set`` take float32 arrays at aligned addresses only: an unaligned view went item by
+#: item in ``foreach_set``, 300x slower, and read wrong values)
+PAD_KEY = "cloudmatrix_pad"
 CHANNELS = (
     [("co", i) for i in range(3)]
     + [(n, None) for n in nodes.POINT_FLOATS]
@@ -124,46 +131,66 @@ def _layout(channels):
 def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
     """Write ``arrays`` (``co`` and the point attributes, as :func:`lighting.write_cloud` leaves
     them) as ``cloud``'s ``frame``; returns the file's path."""
-    import OpenEXR
-
     n = len(arrays["co"])
-    k = max(1, min(n, WIDTH))
-    h = max(1, -(-n // k))
+    k = max(1, n)
     chans = {}
     view = arrays.get("view")
     for key, name, comps in _layout(CHANNELS):
         a = np.asarray(arrays[name], np.float32)
         flat = a.reshape(n) if comps is None else a.reshape(n, 3)[:, comps].ravel()
-        img = np.zeros(h * 3 * k, np.float32)
+        img = np.zeros(3 * k, np.float32)
         img[: flat.size] = flat
-        chans[key] = img.reshape(h, 3 * k)
-    # the parts of a file share its display window (the data windows are the pixels)
-    common = {
-        "compression": getattr(OpenEXR, COMPRESSION),
-        "type": OpenEXR.scanlineimage,
-        "displayWindow": (np.array([0, 0], np.int32), np.array([3 * k - 1, h - 1], np.int32)),
-    }
+        chans[key] = img.reshape(1, 3 * k)
     header = {
-        **common,
         "cloudmatrix_count": int(n),
         "cloudmatrix_signature": signature,
         "cloudmatrix_version": FORMAT_VERSION,
     }
-    parts = [OpenEXR.Part(header, chans, name="points")]
+    packs = None
     if view is not None:
         header[VIEW_KEY] = ",".join(repr(float(v)) for v in view)
-        packs = {}
-        for name in nodes.PACKS:  # 4N values flat, as foreach_set takes them
-            img = np.zeros(h * 4 * k, np.float32)
-            img[: 4 * n] = np.asarray(arrays[name], np.float32).ravel()
-            packs[name] = img.reshape(h, 4 * k)
-        parts.append(OpenEXR.Part(common, packs, name=PACKS_PART))
+        packs = {name: np.asarray(arrays[name], np.float32).reshape(1, 4 * n)
+                 for name in nodes.PACKS}  # 4N values flat, as foreach_set takes them
     path = frame_path(cloud, frame)
     os.makedirs(os.path.dirname(path), exist_ok=True)
     tmp = path + ".tmp.exr"
-    OpenEXR.File(parts).write(tmp)
+    pad, blocks = 4, sum(_block_sizes(chans, packs))
+    for _try in range(2):  # the pad's length moves the pixel data by as many bytes
+        header[PAD_KEY] = "-" * pad
+        _exr(header, dict(chans), packs and dict(packs), k).write(tmp)
+        offset = os.path.getsize(tmp) - blocks
+        if offset % 4 == 0:
+            break
+        pad += -offset % 4
+    if offset % 4:
+        raise RuntimeError(f"cache {path}: pixel data at offset {offset}, not 4-byte aligned")
     os.replace(tmp, path)
     return path
+
+
+def _exr(header, chans, packs, k: int):
+    """The OpenEXR file of :func:`write_frame`: the points' part and, with ``packs``, theirs
+    (OpenEXR.Part turns the dicts' arrays into its channels)."""
+    import OpenEXR
+
+    # the parts of a file share its display window (the data windows are the pixels)
+    common = {
+        "compression": getattr(OpenEXR, COMPRESSION),
+        "type": OpenEXR.scanlineimage,
+        "displayWindow": (np.array([0, 0], np.int32), np.array([3 * k - 1, 0], np.int32)),
+    }
+    parts = [OpenEXR.Part({**common, **header}, chans, name="points")]
+    if packs is not None:
+        parts.append(OpenEXR.Part(common, packs, name=PACKS_PART))
+    return OpenEXR.File(parts)
+
+
+def _block_sizes(*parts_channels):
+    """Bytes of each part's one block (its part number where there are two parts, y, size,
+    then each channel's float32 values)."""
+    parts = [c for c in parts_channels if c is not None]
+    prefix = 12 if len(parts) > 1 else 8
+    return [prefix + sum(a.nbytes for a in c.values()) for c in parts]
 
 
 def read_frame(cloud, frame: int, signature: str) -> dict | None:
@@ -177,8 +204,8 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         return None
     import OpenEXR
 
-    try:  # separate channels: no grouping of channels into RGB images (0.8 ms at 23 000)
-        f = OpenEXR.File(path, separate_channels=True)
+    try:
+        f = OpenEXR.File(path, header_only=True)
         hdr = f.header()
         version = hdr.get("cloudmatrix_version")
         if version != FORMAT_VERSION:
@@ -187,14 +214,14 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         if hdr.get("cloudmatrix_signature") != signature:
             return None
         n = int(hdr["cloudmatrix_count"])
-        ch = f.channels()
+        ch = _file_channels(path, [p.header for p in f.parts]) or _exr_channels(path)
         out = {}
         view = hdr.get(VIEW_KEY)
         if view is not None:
-            out.update(_packs(f.parts[-1].channels, n, view))
+            out.update(_packs(ch, n, view))
         for key, name, comps in _layout(CHANNELS):  # views of what the file read, no copies
             width = 1 if comps is None else len(comps)
-            pixels = np.asarray(ch[key].pixels, np.float32).ravel()
+            pixels = ch[key]
             if pixels.size < n * width:
                 raise ValueError(f"channel {key}: {pixels.size} values for {n} metaballs")
             out[name] = pixels[: n * width] if comps is None else pixels[: n * width].reshape(n, width)
@@ -204,13 +231,58 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
     return out
 
 
+def _exr_channels(path: str) -> dict:
+    """Every part's channels as flat float32 arrays, read by OpenEXR (any layout, any
+    compression; separate channels: no grouping into RGB images, 0.8 ms at 23 000)."""
+    import OpenEXR
+
+    f = OpenEXR.File(path, separate_channels=True)
+    return {k: np.asarray(c.pixels, np.float32).ravel() for p in f.parts
+            for k, c in p.channels.items()}
+
+
+def _file_channels(path: str, headers) -> dict | None:
+    """Every part's channels as float32 views of one read of the file, where it is laid out as
+    :func:`write_frame` writes it (uncompressed scanlines, one a part, at aligned offsets): the
+    blocks at the end of the file as the offset tables before them and each block's own part,
+    y and size say. None where anything differs (then :func:`_exr_channels` reads it)."""
+    import OpenEXR
+
+    widths, names = [], []
+    for h in headers:
+        (x0, y0), (x1, y1) = h["dataWindow"]
+        chans = h["channels"]
+        if (h["compression"] != OpenEXR.NO_COMPRESSION or h["type"] != OpenEXR.scanlineimage
+                or y0 != y1 or any(c.xSampling != 1 or c.ySampling != 1 for c in chans)):
+            return None
+        widths.append(int(x1 - x0 + 1))
+        names.append(sorted(c.name for c in chans))  # a block's order (OpenEXR sorts by name)
+    prefix = 12 if len(headers) > 1 else 8
+    sizes = [prefix + 4 * w * len(c) for w, c in zip(widths, names, strict=True)]
+    data = np.fromfile(path, np.uint8)
+    start = data.size - sum(sizes)
+    if start % 4 or start < 8 * len(headers) + 8:
+        return None
+    table = data[start - 8 * len(headers): start].view("<u8")
+    out, at = {}, start
+    for i, (w, chans, size) in enumerate(zip(widths, names, sizes, strict=True)):
+        head = data[at: at + prefix].view("<i4")
+        y = int(headers[i]["dataWindow"][0][1])
+        if int(table[i]) != at or list(head) != [i] * (prefix == 12) + [y, size - prefix]:
+            return None
+        values = data[at + prefix: at + size].view("<f4")
+        out.update({name: values[j * w: (j + 1) * w] for j, name in enumerate(chans)})
+        at += size
+    return out
+
+
 def _packs(ch, n: int, view) -> dict:
     """A baked frame's ``view`` (6 numbers) and ``nodes.PACKS`` (N, 4) from its channels."""
     out = {"view": np.array([float(v) for v in str(view).split(",")], np.float64)}
     if out["view"].shape != (6,):
         raise ValueError(f"{VIEW_KEY}: {view!r}")
     for name in nodes.PACKS:  # views of what the file read, no copies
-        pixels = np.asarray(ch[name].pixels, np.float32).ravel()
+        pixels = ch[name]
         if pixels.size < 4 * n:
             raise ValueError(f"pack {name}: {pixels.size} values for {n} metaballs")
         out[name] = pixels[: 4 * n].reshape(n, 4)
