@@ -5,8 +5,9 @@ space as its mesh holds them, and the ``nodes.POINT_*`` attributes; the per-clou
 modifier inputs, set from the cloud's settings) as uncompressed (``COMPRESSION``) float32
 channels of one scanline of ``3N`` pixels: each channel is one array flat, as ``foreach_set``
 takes it (a vector's x, y, z interleaved; a float's N values, then zeros), plus header attributes
-``cloudmatrix_count`` (N), ``cloudmatrix_signature`` and ``cloudmatrix_version``; and where the
-bake had a camera, the packs the node group stored for the material (``nodes.PACKS``, RGBA as
+``cloudmatrix_count`` (N), ``cloudmatrix_signature``, ``cloudmatrix_version`` and
+``cloudmatrix_nodes`` (the node tree version it was baked for: another is reported like another
+format); and where the bake had a camera, the packs the node group stored for the material (``nodes.PACKS``, RGBA as
 :func:`view_packs` reads them) with the view they were made for (``cloudmatrix_view``), in a
 second part (``PACKS_PART``) of one scanline of ``4N`` pixels: each pack one channel, its 4N
 values flat. Read back, the group keeps them while the view is that one instead of evaluating its
@@ -62,6 +63,9 @@ from .readers import is_animated
 #:     in the file and a read is one ``numpy.fromfile`` (:func:`_file_channels`), the header
 #:     padded (``PAD_KEY``) so the values are 4-byte aligned
 FORMAT_VERSION = 12
+#: header key of the node tree version (``nodes.VERSION``) a frame was baked for: its packs are
+#: what that tree computed, so a file of another tree version is reported, never read
+NODES_KEY = "cloudmatrix_nodes"
 #: the header attribute of the view the packs were made for: the camera's location in the
 #: cloud's space and the cloud's XYZ Euler angles, six numbers comma-separated
 VIEW_KEY = "cloudmatrix_view"
@@ -145,6 +149,7 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
         "cloudmatrix_count": int(n),
         "cloudmatrix_signature": signature,
         "cloudmatrix_version": FORMAT_VERSION,
+        NODES_KEY: nodes.VERSION,
     }
     packs = None
     if view is not None:
@@ -207,9 +212,9 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
     try:
         f = OpenEXR.File(path, header_only=True)
         hdr = f.header()
-        version = hdr.get("cloudmatrix_version")
-        if version != FORMAT_VERSION:
-            _stale(cloud, frame, path, version)
+        version, drawn_by = hdr.get("cloudmatrix_version"), hdr.get(NODES_KEY)
+        if version != FORMAT_VERSION or drawn_by != nodes.VERSION:
+            _stale(cloud, frame, path, version, drawn_by)
             return None
         if hdr.get("cloudmatrix_signature") != signature:
             return None
@@ -314,11 +319,12 @@ def view_packs(cloud, depsgraph, scene) -> dict:
     return out
 
 
-def _stale(cloud, frame: int, path: str, version) -> None:
-    msg = (
-        f"baked frame {frame} is cache format {version}, this version reads {FORMAT_VERSION}: "
-        "lit live; bake again (or clear the bake)"
-    )
+def _stale(cloud, frame: int, path: str, version, drawn_by=None) -> None:
+    if version != FORMAT_VERSION:
+        what = f"is cache format {version}, this version reads {FORMAT_VERSION}"
+    else:  # the packs (and the formula's inputs) are the node tree's of the bake
+        what = f"was baked for node tree version {drawn_by}, this version draws {nodes.VERSION}"
+    msg = f"baked frame {frame} {what}: lit live; bake again (or clear the bake)"
     PROBLEMS[cloud.name] = msg
     if path not in _printed:
         _printed.add(path)

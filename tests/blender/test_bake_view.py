@@ -69,6 +69,14 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     assert set(f.parts[1].channels) == set(packs) and not set(packs) & set(f.channels())
     n = len(cloud.data.vertices)
     assert all(c.pixels.size == 4 * n for c in f.parts[1].channels.values())  # RGBA, no padding
+    # format 12: one read of the file, each channel a view of it, as OpenEXR reads them
+    headers = [p.header for p in OpenEXR.File(bake.frame_path(cloud, 1), header_only=True).parts]
+    fast = bake._file_channels(bake.frame_path(cloud, 1), headers)
+    slow = bake._exr_channels(bake.frame_path(cloud, 1))
+    assert fast is not None and set(fast) == set(slow)
+    for name, value in slow.items():
+        assert fast[name].flags.aligned, name
+        np.testing.assert_array_equal(fast[name], value, err_msg=name)
 
     lighting.forget()
     scene.frame_set(1)
@@ -146,3 +154,29 @@ def test_format_10_bake_is_reported_and_lit_live(ext, cloud_scene, tmp_path):  #
     scene.frame_set(1)
     assert lighting.STATS[cloud.name]["status"] == "baked frame 1"
     assert _kept(ext, cloud) == 1.0
+
+
+def test_a_bake_of_another_node_tree_version_is_reported_and_lit_live(ext, cloud_scene, tmp_path):  # noqa: F811
+    """The kept packs are what the bake's node tree computed: a file baked for another tree
+    version (its formula may differ) is never read; the frame is lit live and the status says
+    which version and to bake again."""
+    import OpenEXR
+
+    scene, cloud = cloud_scene
+    bake, lighting, nodes = ext.blender.bake, ext.blender.lighting, ext.blender.nodes
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "nodes_version.blend"))
+    cloud = bpy.data.objects[cloud.name]
+    assert bpy.ops.cloudmatrix.bake(frame_start=1, frame_end=1) == {"FINISHED"}
+    sig = lighting.frame_signature(cloud, scene, None)[2]
+    assert bake.read_frame(cloud, 1, sig) is not None
+    path = bake.frame_path(cloud, 1)
+    f = OpenEXR.File(path, separate_channels=True)
+    assert f.header()[bake.NODES_KEY] == nodes.VERSION
+    f.parts[0].header[bake.NODES_KEY] = nodes.VERSION - 1
+    f.write(path)
+    assert bake.read_frame(cloud, 1, sig) is None
+    lighting.forget()
+    scene.frame_set(1)
+    status = lighting.STATS[cloud.name]["status"]
+    assert f"node tree version {nodes.VERSION - 1}" in status and "bake again" in status, status
+    assert _kept(ext, cloud) == 0.0
