@@ -3,6 +3,7 @@
     .venv/bin/python -m tools.lookdev SAMPLE_OR_BLEND [--out out/lookdev] [--size 200x150]
         [--spp 256] [--fast-spp 16] [--frame N] [--medium cloud|source] [--quick]
     .venv/bin/python -m tools.lookdev --table [--out out/lookdev]   # the table of every run
+    .venv/bin/python -m tools.lookdev --convergence RUN_FOLDER...    # FLIP against each half
 
 For the scene at one frame:
 
@@ -436,6 +437,38 @@ def table(out: Path) -> str:
     return "\n".join([HEADER, *(markdown_row(n, runs[n]) for n in order)])
 
 
+def convergence(folder: Path) -> list[tuple[str, float, float]]:
+    """(reference, FLIP of CloudMatrix, FLIP of Cycles fast) of one run against each of its two
+    halves (``spp``/2 samples each) and against their mean (``spp``): how the figures move as
+    the reference converges (a smooth image pays for the reference's grain, a noisy one partly
+    matches it)."""
+    from PIL import Image
+
+    flip = flip_module()
+    res = json.loads((folder / "lookdev.json").read_text())
+    spp, fast = res["spp"], res["fast_spp"]
+
+    def png(name):
+        return np.asarray(Image.open(folder / f"{name}.png").convert("RGB"), np.float32) / 255.0
+
+    cm, quick = png("cloudmatrix"), png(f"cycles_{fast}")
+    rows = []
+    for label, ref in ((f"half a ({spp // 2} spp)", "cycles_half_a"),
+                       (f"half b ({spp // 2} spp)", "cycles_half_b"),
+                       (f"both ({spp} spp)", "cycles_converged")):
+        r = png(ref)
+        rows.append((label, float(flip.evaluate(r, cm, "LDR")[1]),
+                     float(flip.evaluate(r, quick, "LDR")[1])))
+    return rows
+
+
+def convergence_table(folders) -> str:
+    lines = ["| run | reference | FLIP CloudMatrix | FLIP Cycles fast |", "|---|---|---:|---:|"]
+    for f in folders:
+        lines += [f"| {f} | {label} | {a:.4f} | {b:.4f} |" for label, a, b in convergence(Path(f))]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scene", nargs="?", help=f"a sample ({', '.join(SCENES)}) or a .blend")
@@ -448,9 +481,14 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="the sample's --quick build")
     ap.add_argument("--table", action="store_true",
                     help="only print the Markdown table of every OUT/*/lookdev.json")
+    ap.add_argument("--convergence", nargs="+", type=Path, metavar="RUN_FOLDER",
+                    help="only print FLIP against each half and the mean of these runs")
     args = ap.parse_args(argv)
     if args.table:
         print(table(args.out))
+        return
+    if args.convergence:
+        print(convergence_table(args.convergence))
         return
     if args.scene is None:
         ap.error("give a sample or a .blend (or --table)")

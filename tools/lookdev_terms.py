@@ -1,10 +1,12 @@
 """Where a look-dev's brightness gap comes from, term by term (after ``tools.lookdev NAME``).
 
     .venv/bin/python -m tools.lookdev_terms NAME [--out out/lookdev] [--spp 32]
+    .venv/bin/python -m tools.lookdev_terms NAME --regions   # each cloud on screen, no renders
 
 CloudMatrix's side: the cloud's attributes as the add-on wrote them for the look-dev's frame,
 shaded by the core's steps of the material's formula (``cloudmatrix.shading``) and composited by
-the core (``cm.composite``, with the written light gradients), once with every term and once
+the core (``cm.composite``, with the written light and beam gradients, as the material ramps
+them), once with every term and once
 with each term alone: the beam (``cm_direct`` with the medium's lobe), the forward peak
 (``cm_beam_extra``), the scattered light (``cm_scattered``) and the sky (``cm_ambient``). The
 whole core image is compared with the run's EEVEE render (``cloudmatrix.exr``): the material
@@ -81,7 +83,7 @@ def cloud_values(cloud, camera):
                       albedo=const["cm_albedo"])
     vec = {k: ld._attr(me, f"cm_{k}", 3).astype(float) for k in
            ("light", "direct", "beam_extra", "scattered", "ambient", "light_dir",
-            "scattered_flux", "light_grad")}
+            "scattered_flux", "light_grad", "beam_grad")}
     to_eye = camera.position - p
     to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
     values = {k: vec[k] for k in ("light", "direct", "beam_extra", "scattered")}
@@ -90,7 +92,7 @@ def cloud_values(cloud, camera):
                   flux_mu=np.linalg.norm(vec["scattered_flux"], axis=1),
                   rayleigh_weight=const["cm_phase"], ambient=vec["ambient"])
     values.update({k[3:]: v for k, v in const.items() if k not in ("cm_albedo", "cm_phase")})
-    return mb, values, vec["light_grad"]
+    return mb, values, vec["light_grad"], vec["beam_grad"]
 
 
 def core_images(cloud, camera) -> dict:
@@ -98,7 +100,7 @@ def core_images(cloud, camera) -> dict:
     import cloudmatrix as cm
     from cloudmatrix import shading
 
-    mb, values, grads = cloud_values(cloud, camera)
+    mb, values, grads, beam_grads = cloud_values(cloud, camera)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     out = {}
     for label in ("all", *TERMS):
@@ -106,9 +108,11 @@ def core_images(cloud, camera) -> dict:
         for t in TERMS:
             if label not in ("all", t):
                 v[t] = np.zeros_like(v[t])
-        colour = shading.finish(shading.phase_lit(v), v["ambient"], mb.albedo)
+        # the beam and its forward peak ramp with cm_beam_grad, the rest with cm_light_grad
+        colour, beam = shading.finish_terms(*shading.phase_terms(v), v["ambient"], mb.albedo)
         out[label] = cm.composite(mb, res, camera, colours=colour.astype(np.float32),
-                                  gradients=grads)
+                                  gradients=grads, beam_colours=beam.astype(np.float32),
+                                  beam_gradients=beam_grads)
     return out
 
 
@@ -173,6 +177,63 @@ def mean_over(rgba, mask) -> float:
     return float(ld.luminance(rgba[..., :3])[mask].mean())
 
 
+def components(mask) -> np.ndarray:
+    """Labels (1..n, 0 outside) of the 4-connected parts of a boolean image."""
+    lab = np.zeros(mask.shape, np.int32)
+    n = 0
+    for y, x in zip(*np.nonzero(mask), strict=True):
+        if lab[y, x]:
+            continue
+        n += 1
+        lab[y, x] = n
+        stack = [(y, x)]
+        while stack:
+            a, b = stack.pop()
+            for c, d in ((a + 1, b), (a - 1, b), (a, b + 1), (a, b - 1)):
+                if 0 <= c < mask.shape[0] and 0 <= d < mask.shape[1] and mask[c, d] and not lab[c, d]:
+                    lab[c, d] = n
+                    stack.append((c, d))
+    return lab
+
+
+def regions(folder: Path, min_pixels: int = 30) -> list[dict]:
+    """Each cloud on screen (a connected part of the converged Cycles alpha > 0.05), largest
+    first: pixels, box, the mean alpha and linear luminance of CloudMatrix and of Cycles, their
+    medians (what the eye reads in a grainy reference), and the two halves' per-pixel rms
+    difference over the mean (the reference's grain: 0 converged)."""
+    halves = [refscene.load_exr(str(folder / f"cycles_half_{h}.exr")) for h in "ab"]
+    ref = 0.5 * (halves[0] + halves[1])
+    cm = refscene.load_exr(str(folder / "cloudmatrix.exr"))
+    lab = components(ref[..., 3] > 0.05)
+    lum = {k: ld.luminance(v[..., :3]) for k, v in (("cm", cm), ("ref", ref), ("a", halves[0]),
+                                                     ("b", halves[1]))}
+    out = []
+    for k in np.argsort(-np.bincount(lab.ravel())[1:]) + 1:
+        r = lab == k
+        if r.sum() < min_pixels:
+            break
+        ys, xs = np.nonzero(r)
+        mean = float(lum["ref"][r].mean())
+        out.append({"x": [int(xs.min()), int(xs.max())], "y": [int(ys.min()), int(ys.max())],
+                    "pixels": int(r.sum()), "alpha": float(cm[..., 3][r].mean()),
+                    "alpha_ref": float(ref[..., 3][r].mean()),
+                    "radiance": float(lum["cm"][r].mean()), "radiance_ref": mean,
+                    "median": float(np.median(lum["cm"][r])),
+                    "median_ref": float(np.median(lum["ref"][r])),
+                    "grain_ref": float(np.sqrt(((lum["a"] - lum["b"])[r] ** 2).mean()) / mean)})
+    return out
+
+
+def print_regions(rows) -> None:
+    print("| x | y | pixels | alpha CM / Cycles | radiance CM / Cycles (x) | median CM / Cycles "
+          "| Cycles halves' rms / mean |\n|---|---|---:|---:|---:|---:|---:|")
+    for g in rows:
+        print(f"| {g['x'][0]}-{g['x'][1]} | {g['y'][0]}-{g['y'][1]} | {g['pixels']} | "
+              f"{g['alpha']:.3f} / {g['alpha_ref']:.3f} | {g['radiance']:.3f} / "
+              f"{g['radiance_ref']:.3f} ({g['radiance'] / g['radiance_ref']:.2f}) | "
+              f"{g['median']:.3f} / {g['median_ref']:.3f} | {g['grain_ref']:.2f} |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("name")
@@ -180,9 +241,13 @@ def main(argv=None):
     ap.add_argument("--spp", type=int, default=32, help="each Cycles term render")
     ap.add_argument("--no-variants", action="store_true", help="skip the relit variants")
     ap.add_argument("--no-cycles", action="store_true", help="skip Cycles' term renders")
+    ap.add_argument("--regions", action="store_true", help="only each cloud on screen")
     args = ap.parse_args(argv)
-    common.ensure_addon()
     folder = (args.out / args.name).resolve()
+    if args.regions:
+        print_regions(regions(folder))
+        return
+    common.ensure_addon()
     run = json.loads((folder / "lookdev.json").read_text())
     ref = 0.5 * sum(refscene.load_exr(str(folder / f"cycles_half_{h}.exr")) for h in "ab")
     eevee = refscene.load_exr(str(folder / "cloudmatrix.exr"))
