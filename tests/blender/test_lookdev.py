@@ -53,3 +53,33 @@ def test_lookdev_cycles_medium_has_the_clouds_albedo(ext, tmp_path):
     color, g = lookdev.cycles_optics(cloud)
     np.testing.assert_allclose(color, 0.9, atol=1e-6)
     assert g == pytest.approx(cloud.cloudmatrix.direct_g)
+
+
+def test_lookdev_terms_components_are_four_connected():
+    from tools import lookdev_terms
+
+    mask = np.zeros((6, 8), bool)
+    mask[1:3, 1:3] = True  # a cloud
+    mask[3, 3] = True  # touches it at a corner only: its own part
+    mask[1:5, 6] = True  # another cloud
+    lab = lookdev_terms.components(mask)
+    assert lab.max() == 3
+    assert len(np.unique(lab[1:3, 1:3])) == 1 and lab[3, 3] != lab[1, 1]
+    assert (lab > 0).sum() == mask.sum()
+
+
+def test_lookdev_convergence_scores_against_each_half(tmp_path):
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    for name in ("cycles_half_a", "cycles_half_b", "cycles_converged"):
+        img = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+        Image.fromarray(img).save(tmp_path / f"{name}.png")
+    # CloudMatrix identical to half a, the fast render identical to half b
+    Image.open(tmp_path / "cycles_half_a.png").save(tmp_path / "cloudmatrix.png")
+    Image.open(tmp_path / "cycles_half_b.png").save(tmp_path / "cycles_4.png")
+    (tmp_path / "lookdev.json").write_text(json.dumps({"spp": 8, "fast_spp": 4}))
+    rows = {label: (cm, fast) for label, cm, fast in lookdev.convergence(tmp_path)}
+    assert list(rows) == ["half a (4 spp)", "half b (4 spp)", "both (8 spp)"]
+    assert rows["half a (4 spp)"][0] == 0.0 and rows["half b (4 spp)"][1] == 0.0
+    assert rows["half b (4 spp)"][0] > 0.1 and rows["half a (4 spp)"][1] > 0.1
