@@ -115,6 +115,22 @@ def finest_rung(count_of, start: float, cap: float, step: float, floor: float = 
     return side, res
 
 
+#: a hard surface's skin side in render pixels: the fill's edge ramps from alpha 0.05 to 0.5 over
+#: about 0.4 x its finest side (docs/algorithm.md, *the coarse edge's frontier*), so at 2.5
+#: pixels that ramp is one pixel wide
+SKIN_PIXELS = 2.5
+#: the skin's ladder (world units): sides 2^(j / 3), so the skin changes only at a rung
+SKIN_STEP = 2.0 ** (1.0 / 3.0)
+
+
+def skin_side(pixel_size: float) -> float:
+    """The side of a hard surface's skin metaballs for a camera whose pixel is ``pixel_size``
+    world units at the source: the coarsest rung of 2^(j / 3) at or below SKIN_PIXELS pixels.
+    Set by the camera, not by the budget, so two budgets that both afford it draw the same
+    surface (docs/algorithm.md, *a skin set by the camera*)."""
+    return SKIN_STEP ** math.floor(math.log(SKIN_PIXELS * pixel_size, SKIN_STEP) + 1e-9)
+
+
 def particle_cap(budget: Budget, total: int, radius: float) -> int:
     """Most metaballs of a particle system of ``total`` particles of ``radius`` (the settings'
     size x radius scale; neither depends on the frame): the budget's cap, and in Auto mode no

@@ -381,6 +381,83 @@ def finer_fill(blocks, spacing: float, cap: float, floor: float):
     return res
 
 
+def skin_fill(blocks, coarse_key, skin: float, spacing: float, cap: float, floor: float = 0.0):
+    """A hard surface's fill whose skin does not depend on the budget: the finest cells of
+    ``blocks(skin)`` (a two-level occupancy fill, as :func:`finer_fill` takes it) at the surface,
+    and inside each of its coarse blocks the elements of ``blocks(side)`` whose centres fall in
+    it, their shares scaled to keep that block's mass (exact: each coarse block's mass is kept,
+    the skin's cells are the skin fill's own). ``side`` is the finest rung of skin x
+    2^(-j/3) (j >= 1, searched from the rung nearest ``spacing``, not below ``floor``) that
+    keeps the count within ``cap``: the budget is spent inside, where it does not change the
+    look. Where no
+    finer inside fits, the skin fill alone (its coarse blocks inside); where even the skin fill
+    is over ``cap``, None (the caller fills as the budget allows). ``coarse_key(points, skin)``:
+    integer (M, 3) index of the skin lattice's coarse block holding each point. Returns
+    (centres, share, side) as ``blocks`` does."""
+    n_skin, outer = blocks(skin)
+    if n_skin > cap:
+        return None
+    step = 2.0 ** (1.0 / 3.0)
+
+    def count_of(side):
+        if side >= skin * (1.0 - 1e-9):
+            return n_skin, outer
+        res = _skin_over(outer, blocks(side)[1], coarse_key, skin)
+        return len(res[1]), res
+
+    j0 = max(1, round(math.log(skin / max(spacing, 1e-30), step)))
+    j_max = j0 + 6  # at most 4 x finer than the first guess, never finer than Auto's Min Radius
+    if floor > 0.0:
+        j_max = min(j_max, math.floor(math.log(skin / floor, step) + 1e-9))
+    if j_max < 1:
+        return outer
+    n_cells = int(np.sum(outer[2] < 1.5 * outer[2].min()))
+    return _finest_inside(count_of, skin, step, min(j0, j_max), j_max, cap, n_cells)
+
+
+def _finest_inside(count_of, skin, step, j, j_max, cap, n_cells):
+    """:func:`skin_fill`'s search: the finest inside side skin / step^j (1 <= j <= ``j_max``)
+    whose count is within ``cap``, the next rung guessed from the count inside (~ side^-3, one
+    rung a factor 2), so that few lattices are built. Returns the fill (the skin fill alone
+    where none fits)."""
+    best, ok, bad = None, 0, j_max + 1  # the finest rung within the cap, the coarsest over it
+    while ok < j < bad:
+        n, res = count_of(skin / step**j)
+        if n > cap:
+            bad, j = j, j - 1
+            continue
+        best, ok = res, j
+        guess = j + math.floor(math.log2(max(cap - n_cells, 1) / max(n - n_cells, 1)) + 1e-9)
+        if guess <= j:  # the next rung's count would be over the cap
+            break
+        j = min(guess, bad - 1)
+    return best if best is not None else count_of(skin)[1]
+
+
+def _skin_over(outer, inner, coarse_key, skin: float):
+    """:func:`skin_fill`'s merge: ``outer``'s finest cells, ``inner``'s elements inside
+    ``outer``'s coarse blocks carrying those blocks' masses, and the coarse blocks holding no
+    inner element as they are."""
+    c, v, s = outer
+    ci, vi, si = inner
+    coarse = s > 1.5 * s.min()
+    n_coarse = int(coarse.sum())
+    keys = np.concatenate([coarse_key(c[coarse], skin), coarse_key(ci, skin)])
+    _u, idx = np.unique(keys, axis=0, return_inverse=True)
+    idx = idx.ravel()
+    kb, ki = idx[:n_coarse], idx[n_coarse:]
+    want = np.bincount(kb, v[coarse] * s[coarse] ** 3, len(_u))
+    inside = (np.bincount(kb, minlength=len(_u)) > 0)[ki]
+    have = np.bincount(ki[inside], vi[inside] * si[inside] ** 3, len(_u))
+    scale = np.where(have > 0, want / np.maximum(have, 1e-300), 0.0)
+    alone = coarse.copy()
+    alone[coarse] = have[kb] <= 0  # a coarse block no inner element falls in stays itself
+    keep = ~coarse | alone
+    return (np.concatenate([c[keep], ci[inside]]),
+            np.concatenate([v[keep], vi[inside] * scale[ki[inside]]]),
+            np.concatenate([s[keep], si[inside]]))
+
+
 def occupancy_blocks(inside: np.ndarray, index0, levels: int = ADAPTIVE_LEVELS):
     """:func:`adaptive_blocks` of a lattice's inside/outside mask (``index0``: the lattice
     index of inside[0, 0, 0]) with the lattice cell as the finest block: a coarse block where
@@ -485,12 +562,17 @@ def mesh_index0(local: np.ndarray, step: np.ndarray) -> np.ndarray:
     return np.ceil(lo / step - 0.5)
 
 
+def mesh_lattice_jitter(step) -> np.ndarray:
+    """The tiny offset of :func:`mesh_lattice`'s points from (k + 1/2) x ``step``."""
+    return np.asarray(step, np.float64) * 1e-3 * np.array([0.7071, 0.5773, 0.0])
+
+
 def mesh_lattice(local: np.ndarray, step: np.ndarray):
     """Ray columns and heights of the fill lattice of a mesh with object-space vertices
     ``local``: (cols (C, 2) x, y; zs (Z,)), ``step`` (3,) apart. A tiny irrational offset keeps
     columns off the edges and vertices of axis-aligned meshes."""
     lo, hi = local.min(0), local.max(0)
-    jitter = step * 1e-3 * np.array([0.7071, 0.5773, 0.0])
+    jitter = mesh_lattice_jitter(step)
     xs, ys, zs = (anchored_axis(lo[i], hi[i], step[i]) + jitter[i] for i in range(3))
     cols = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
     return cols, zs

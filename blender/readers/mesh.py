@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -79,11 +80,11 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     key = input_key(world, tris, props.resolved_spacing, props.radius_scale, fill_cap(props),
                     detail_floor(props))
     fit = properties.uses_density(props)  # a cloud saved before Density keeps its look
-    key = input_key(key, fit, round(props.density, 9) if fit else 0.0)
+    key = input_key(key, fit, round(props.density, 9) if fit else 0.0, skin_side(props))
     hit = _fill_cache.get(src.name)
     if hit is not None and hit[0] == key:  # unchanged mesh: no BVH, no ray casts
         return hit[1]
-    smp = _fill(src, local, world, tris, mat, props)
+    smp = _fill(src, local, world, tris, mat, props, fit)
     if fit:
         smp = fit_sample_to_surface(smp, world, tris, props.density, props.radius_scale)
     _fill_cache[src.name] = (key, smp)
@@ -127,6 +128,24 @@ def fit_sample_to_surface(smp: Sample, world, tris, density: float, radius_scale
     return dataclasses.replace(smp, centers=centers, radii=radii, weights=share)
 
 
+def skin_side(props) -> float:
+    """Side of a hard surface's skin metaballs (world units, ``budget.skin_side``) for the
+    camera's pixel at the source; 0 without a camera or where Auto's Min Radius is as coarse
+    (the budget's fill is then set by the camera already)."""
+    if props.measured_view <= 0 or props.resolved_pixel_size <= 0:
+        return 0.0
+    skin = budget.skin_side(props.resolved_pixel_size)
+    return skin if skin > detail_floor(props) else 0.0
+
+
+def _coarse_key(axis_scale, points, spacing):
+    """The coarse block (2 x 2 x 2 cells) of the mesh lattice at ``spacing`` (world units)
+    holding each object-space point: the lattice's points sit at (k + 1/2) x step + jitter."""
+    step = spacing / axis_scale
+    jitter = fill.mesh_lattice_jitter(step)
+    return np.floor((points - jitter) / (2.0 * step)).astype(np.int64)
+
+
 def detail_floor(props) -> float:
     """Smallest metaball spacing the cloud's budget allows (world units): Auto's Min Radius
     (``min_pixels`` pixels at the source), 0 in Fixed mode or without a camera."""
@@ -143,11 +162,13 @@ def fill_cap(props) -> float:
     return budget.CAP_TOLERANCE * n
 
 
-def _fill(src, local, world, tris, mat, props) -> Sample:
+def _fill(src, local, world, tris, mat, props, fit: bool = False) -> Sample:
     """A two-level lattice inside the mesh (``fill.occupancy_blocks``: lattice cells at the
     surface, blocks of 2 x 2 x 2 inside), the finest spacing as fine as the budget allows from
-    ``resolved_spacing`` (world units). The lattice lives in the object's space (it moves, turns
-    and scales with the object) and is anchored at its origin, not at its bounds."""
+    ``resolved_spacing`` (world units). A cloud with Density seen by a camera (``fit``) gets a
+    skin set by the camera's pixel and the rest of the budget inside (``fill.skin_fill``). The
+    lattice lives in the object's space (it moves, turns and scales with the object) and is
+    anchored at its origin, not at its bounds."""
     span = float(np.max(world.max(0) - world.min(0)))
     sp = props.resolved_spacing if props.resolved_spacing > 0 else span / 16
     axis_scale = np.maximum(np.linalg.norm(mat[:3, :3], axis=0), 1e-30)
@@ -164,7 +185,14 @@ def _fill(src, local, world, tris, mat, props) -> Sample:
         obj = (c - i0) * step + first
         return len(v), (obj, v, s * spacing)
 
-    obj, share, side = fill.finer_fill(blocks, sp, fill_cap(props), detail_floor(props))
+    skin = skin_side(props)
+    res = None
+    if skin and fit:
+        res = fill.skin_fill(blocks, functools.partial(_coarse_key, axis_scale), skin, sp,
+                             fill_cap(props), detail_floor(props))
+    if res is None:  # no camera, Min Radius, a cloud saved before Density, a skin over the cap
+        res = fill.finer_fill(blocks, sp, fill_cap(props), detail_floor(props))
+    obj, share, side = res
     if not len(share):
         raise SourceError(f"Mesh '{src.name}' encloses no volume at this spacing ({sp:g})")
     pts = xform(mat, obj)

@@ -838,6 +838,34 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     assert m8 == pytest.approx(m1, rel=0.02)
 
 
+def test_a_mesh_seen_by_the_camera_keeps_its_skin_at_two_budgets(ext, lit, tmp_path):
+    """The budget test's UV sphere at budgets 1 000 and 8 000 (80 x 60 pixels, a pixel of 0.108
+    at the sphere): both draw the skin ``budget.skin_side`` sets from the camera (2.5 pixels,
+    0.25), so every surface metaball of the 1 000 cloud is in the 8 000 cloud where it was, at
+    its size; the 8 000 cloud spends the rest inside (more than four times the metaballs)."""
+    src = _source_for_detail_test("mesh", tmp_path)
+    assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    props = cloud.cloudmatrix
+    props.budget_mode = "FIXED"
+    h.setup_render(lit, engine="BLENDER_EEVEE", samples=2, res=(80, 60))
+    clouds = []
+    for n in (1000, 8000):
+        props.budget = n
+        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+        clouds.append((h.positions(cloud), h.attr(cloud, "cm_radius")))
+    skin = ext.blender.readers.mesh.skin_side(props)
+    assert 0.2 < skin < 0.3  # 2.5 pixels on the 2^(j/3) ladder
+    (p1, r1), (p8, r8) = clouds
+    surface = r1 < 1.01 * skin * props.radius_scale  # the 1 000 cloud's inside: 2 x the skin
+    assert 0.5 * len(r1) < surface.sum() < len(r1)
+    gap = np.linalg.norm(p1[surface][:, None] - p8[None], axis=2)
+    near = gap.argmin(1)
+    assert gap.min(1).max() < 1e-5
+    np.testing.assert_allclose(r8[near], r1[surface], rtol=1e-5)
+    assert len(r8) > 4 * len(r1)
+
+
 def _not_reached(figures, why):
     return pytest.mark.xfail(
         strict=True,
@@ -848,15 +876,7 @@ def _not_reached(figures, why):
 
 @pytest.mark.parametrize("kind", [
     "volume",
-    pytest.param("mesh", marks=_not_reached(
-        "brightness +4.8 % (+3.4 % before the sky's light was scattered on; one light ramp: "
-        "coverage +1.8 %, brightness +3.6 %; the ramp of the "
-        "first pass's light: -5.6 %)",
-        "the coarse fill's surface is less opaque at the same coverage (core mean alpha "
-        "-4.2 %: its edge's ramp is 0.4 x the spacing wide, and no placement or size of the "
-        "fit within the cap moved the gap below 3.3 %; benchmarks/edge_frontier.py, "
-        "benchmarks/mesh_budget.py; tests/core/test_detail_invariance.py, "
-        "test_a_coarse_hard_surface_is_as_opaque_as_a_fine_one)")),
+    "mesh",
     pytest.param("particles", marks=_not_reached(
         "brightness +3.5 % (+3.8 % before the sky's light was scattered on; one light ramp: "
         "coverage -1.2 %, brightness +4.5 %; the ramp of the "

@@ -9,6 +9,7 @@ the fill's rule; the mass is the same), lit by the physical first pass at the ad
 resolution for the budget test's camera (pixel size 0.108, Scale Factor 0.5).
 """
 
+import functools
 import os
 
 import numpy as np
@@ -196,13 +197,15 @@ _BUDGET_SKY = cm.Ambient(1.0, (0.0509,) * 3)
 SPHERE_DENSITY = 5.76
 
 
-def _fitted_sphere(count, density, radius=2.0):
+def _fitted_sphere(count, density, radius=2.0, skin=False):
     """A sphere mesh's cloud as the mesh reader makes it with Density: the two-level occupancy
-    fill at about ``count`` metaballs, kept inside the surface (``fill.fit_to_surface``; the
-    sphere's nearest surface point is radial), each carrying ``density`` x its cell."""
+    fill at about ``count`` metaballs (``skin``: with the camera's skin, ``_skin_sphere_fill``;
+    without, the budget's fill as without a camera), kept inside the surface
+    (``fill.fit_to_surface``; the sphere's nearest surface point is radial), each carrying
+    ``density`` x its cell."""
     from test_adaptive_fill import _sphere_fill
 
-    c, v, r = _sphere_fill(radius, count)
+    c, v, r = _skin_sphere_fill(count, radius) if skin else _sphere_fill(radius, count)
     sigma = r / 2
     tau = cm.budget.cell_peak_density(density * v, r, 1.0) * sigma * np.sqrt(2 * np.pi)
     dist = np.linalg.norm(c, axis=1)
@@ -211,6 +214,35 @@ def _fitted_sphere(count, density, radius=2.0):
     r, v = r * f, v / f**3
     return cm.Metaballs(c, r, density=cm.budget.cell_peak_density(density * v, r, 1.0),
                         albedo=0.99)
+
+
+def _sphere_blocks(radius, spacing):
+    """The two-level occupancy fill of a sphere at ``spacing`` (test_adaptive_fill's
+    ``_sphere_fill``, one spacing): (count, (centres, share, side))."""
+    i0 = np.floor(-radius / spacing - 0.5)
+    ax = (np.arange(i0, -i0 + 1) + 0.5) * spacing
+    x, y, z = np.meshgrid(ax, ax, ax, indexing="ij")
+    c, v, s = cm.fill.occupancy_blocks(x**2 + y**2 + z**2 < radius**2, np.full(3, i0))
+    return len(v), ((c - i0) * spacing + ax[0], v, s * spacing)
+
+
+def _coarse_key(points, spacing):
+    """The coarse block (side 2 x ``spacing``) of the sphere's lattice holding each point: the
+    lattice's points sit at (k + 1/2) x spacing."""
+    return np.floor(points / (2.0 * spacing)).astype(np.int64)
+
+
+def _skin_sphere_fill(count, radius=2.0, pixel=0.108):
+    """The sphere as the mesh reader fills it for a cloud with Density seen by the budget
+    test's camera: a skin of ``budget.skin_side`` (set by the pixel) and the rest of about
+    ``count`` metaballs inside (``fill.skin_fill``); the budget's own fill where the skin does
+    not fit. (centres, share, side)."""
+    from test_adaptive_fill import _sphere_fill
+
+    spacing = (4.0 / 3.0 * np.pi * radius**3 / count) ** (1 / 3)
+    res = cm.fill.skin_fill(functools.partial(_sphere_blocks, radius), _coarse_key,
+                            cm.budget.skin_side(pixel), spacing, 1.1 * count)
+    return _sphere_fill(radius, count) if res is None else res
 
 
 def _mesh_look(mb, smooth_light=True):
@@ -255,11 +287,67 @@ def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     the Blender test's one Density shows here. With the billboard's ramp fitted to the first
     pass's light (shipped before) -5.9 / +10.7 % (EEVEE -7.0 % at 5.76). Lit on one matrix for both budgets
     (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
-    is not the cause (docs/algorithm.md, "The same look at any detail: what is left")."""
+    is not the cause (docs/algorithm.md, "The same look at any detail: what is left"). This is
+    the budget's fill, which the mesh reader keeps without a camera or where the camera's skin
+    is over the budget; with the skin it passes at all three Densities (the test below)."""
     (c1, b1), (c8, b8) = (_mesh_look(_fitted_sphere(n, density)) for n in (1000, 8000))
     assert c1 > 0.2 and b1 > 1e-3  # the sphere fills a fifth of the frame and is lit
     assert c8 == pytest.approx(c1, rel=0.03)
     assert b8 == pytest.approx(b1, rel=0.03), (b1, b8)
+
+
+@pytest.mark.parametrize("density", [SPHERE_DENSITY / 3, SPHERE_DENSITY, 3 * SPHERE_DENSITY])
+def test_a_hard_surface_with_the_camera_skin_looks_alike_at_two_budgets(density):
+    """The budget test's sphere as the mesh reader fills it when a camera sees it: a skin of
+    ``budget.skin_side`` (2.5 pixels, 0.25 here) at both budgets and the rest of the budget
+    inside (``fill.skin_fill``). Coverage, mean alpha and brightness within 3 % at a third of,
+    at and at three times Convert's Density (measured -0.7 / -1.4 / 0.0 %, -0.4 / -0.3 / -0.1
+    %, -2.0 / -0.6 / +1.7 %; the budget's own fill, the tests above, 0.0 / -0.7 / 0.0 %, +4.6
+    / +4.2 / +3.8 %, +0.6 / +4.7 / +7.4 %)."""
+    looks = []
+    for n in (1000, 8000):
+        mb = _fitted_sphere(n, density, skin=True)
+        res = cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                            pixel_size=cm.budget.matrix_pixel_size(0.108, 0.5, mb.radii),
+                            **cm.presets.PHYSICAL_FIRST_PASS)
+        img = cm.composite(mb, res, _BUDGET_CAMERA, phase=cm.presets.PHYSICAL_PHASE)
+        looks.append([(img[..., 3] > 0.05).mean(), img[..., 3].mean(), img[..., :3].mean()])
+    (c1, a1, b1), (c8, a8, b8) = looks
+    assert c1 > 0.2 and b1 > 1e-3
+    assert c8 == pytest.approx(c1, rel=0.03)
+    assert a8 == pytest.approx(a1, rel=0.03)
+    assert b8 == pytest.approx(b1, rel=0.03), (b1, b8)
+
+
+def test_the_camera_skin_spends_the_budget_inside_and_keeps_the_mass():
+    """``fill.skin_fill`` on the budget test's sphere: the same skin cells at budgets 1 000 and
+    8 000, the larger budget spent on finer metaballs inside, each count within its cap, and
+    the mass (share x side^3) the skin fill's own, to rounding, at both."""
+    skin = cm.budget.skin_side(0.108)
+    n_skin, (cs, vs, ss) = _sphere_blocks(2.0, skin)
+    fills = {n: _skin_sphere_fill(n) for n in (1000, 8000)}
+    for n, (c, v, r) in fills.items():
+        assert len(v) <= 1.1 * n
+        assert np.sum(v * r**3) == pytest.approx(np.sum(vs * ss**3), rel=1e-9)
+        outer = np.isclose(r, skin)
+        np.testing.assert_allclose(c[outer], cs[np.isclose(ss, skin)])
+    assert fills[1000][2].min() == pytest.approx(skin)  # 1 000 affords the skin, no finer
+    assert fills[8000][2].min() < 0.5 * skin and len(fills[8000][1]) > 4 * len(fills[1000][1])
+
+
+def test_a_budget_under_the_skin_gets_no_skin_fill():
+    """Where the skin alone is over the cap the skin fill declines (None: the reader fills as
+    the budget allows, coarser), a camera twice as far gets a skin a rung or more coarser, and
+    nothing inside is finer than a floor (Auto's Min Radius, where it is under the skin)."""
+    blocks = functools.partial(_sphere_blocks, 2.0)
+    skin = cm.budget.skin_side(0.108)
+    assert cm.fill.skin_fill(blocks, _coarse_key, skin, 0.5, 200.0) is None
+    assert cm.budget.skin_side(0.216) >= skin * 2 ** (2 / 3)
+    # Auto's Min Radius holds inside too: at the skin's own side the skin fill alone
+    c, v, r = cm.fill.skin_fill(blocks, _coarse_key, skin, 0.05, 1e5, floor=skin)
+    assert r.min() == pytest.approx(skin) and len(v) == _sphere_blocks(2.0, skin)[0]
+    c, v, r = cm.fill.skin_fill(blocks, _coarse_key, skin, 0.05, 1e5, floor=0.9 * skin / 2)
+    assert r.min() >= 0.9 * skin / 2
 
 
 def _mean_alpha(mb) -> float:
@@ -279,7 +367,8 @@ def _mean_alpha(mb) -> float:
 def test_a_coarse_hard_surface_is_as_opaque_as_a_fine_one():
     """The budget test's sphere (Convert's Density) at 1 000 and 8 000 metaballs: the mean alpha
     over the frame within 3 % (it covers the same pixels, within 1 %: the coverage test above).
-    What the brightness shares whatever the light: the fill's own part of the budget test."""
+    What the brightness shares whatever the light: the fill's own part of the budget test. The
+    budget's fill (no camera); with the camera's skin -0.3 % (the skin test above)."""
     coarse, fine = (_mean_alpha(_fitted_sphere(n, SPHERE_DENSITY)) for n in (1000, 8000))
     assert fine == pytest.approx(coarse, rel=0.03), (coarse, fine)
 
