@@ -26,6 +26,10 @@ SIGMA) gives part of its mass (the shell twice its depth holds, at most SKIN_SHA
 metaball of that sigma at the depth where its own visible reach ends at the surface; the rest is
 fitted as shipped. A surface as sharp at 1 000 metaballs as at 8 000 (the count grows).
 
+``--camera-skin``: the fill the mesh reader makes for a cloud seen by the test's camera (a skin of
+``budget.skin_side``, 0.25 here, at every count that affords it, the rest inside;
+``fill.skin_fill``), in place of the budget's fill.
+
 Needs numba (the march). Figures in docs/algorithm.md, "The same look at any detail: what is left".
 """
 
@@ -246,9 +250,13 @@ def main(argv=None):
                     help="the solve sees the sphere itself, not the splatted metaballs")
     ap.add_argument("--pixel-skin", type=float, default=0.0, metavar="SIGMA",
                     help="split the coarse surface metaballs into a skin of this sigma and the rest")
+    ap.add_argument("--camera-skin", action="store_true",
+                    help="the mesh reader's fill for the test's camera: a skin of budget.skin_side")
     args = ap.parse_args(argv)
     sphere = (functools.partial(pixel_skin_sphere, skin_sigma=args.pixel_skin)
               if args.pixel_skin > 0 else _fitted_sphere)
+    if args.camera_skin:
+        sphere = functools.partial(_fitted_sphere, skin=True)
     for density in args.densities:
         if args.exact_medium:
             solve_the_exact_ball(density)
