@@ -14,7 +14,8 @@ mesh, the fine one as well: the fit is one rule at every spacing) with the chang
   surface metaballs' sigma capped at half a pixel in place (the count kept);
 - particles: the kept particles' radius (factor^p, their mass kept), the gather's width
   (``budget.SUBSET_GATHER``), each kept particle's mass from a partition of unity over the
-  alive particles around it (instead of a common factor);
+  alive particles around it (instead of a common factor); the edge first (the hash rank scaled
+  down where the particles' own density is under the median's: more of the edge kept);
 - the rim (mesh, shipped): the radii in pixels where the azimuthal profile of alpha crosses
   0.05 / 0.5 / 0.95 at four times the test's resolution, 1 000 / 8 000 / 32 000 metaballs.
 
@@ -161,7 +162,24 @@ def kept_shares(points, radii, keep, width):
     return mass * w.sum() / max(mass.sum(), 1e-300) / w[keep]
 
 
-def particle_look(cap, seed, power=1.0, gather=None, shares=False, size=0.08):
+def edge_first(points, radii, ids, cap, beta):
+    """The kept subset with the edge first: each particle's fixed rank scaled by 1 - beta e,
+    e = 1 - (its volume density, a tent splat of width 2 x the grown radius) / the median's,
+    clipped to [0, 1] (0 inside, about 1/2 on a face), the ``cap`` lowest kept."""
+    width = 2.0 * float(np.median(radii)) * (len(ids) / cap) ** (1.0 / 3.0)
+    w = np.asarray(radii, np.float64) ** 3
+    lo = np.floor(points.min(0) / width) - 1
+    dims = (np.floor(points.max(0) / width) - lo).astype(np.int64) + 3
+    flat, tent = budget._tent_corners(points / width - lo, dims)
+    field = np.bincount(flat.ravel(), (tent * w[:, None]).ravel(), int(np.prod(dims)))
+    rho = (tent * field[flat]).sum(1)
+    e = np.clip(1.0 - rho / np.median(rho), 0.0, 1.0)
+    rank = budget._rank(ids) * (1.0 - beta * e)
+    keep = np.sort(np.argpartition(rank, cap - 1)[:cap])
+    return keep, float((w.sum() / w[keep].sum()) ** (1.0 / 3.0))
+
+
+def particle_look(cap, seed, power=1.0, gather=None, shares=False, size=0.08, edge=0.0):
     """tests/core/test_budget.py's ``_particle_render`` (8 000 jittered particles of ``size``,
     Density 3.34 over each ball) at ``cap`` metaballs, the kept particles' radius factor^power
     (their ball's mass kept), the gather's width ``gather`` x the shipped rule's, or (``shares``)
@@ -172,6 +190,8 @@ def particle_look(cap, seed, power=1.0, gather=None, shares=False, size=0.08):
     centers = (cells + rng.uniform(0, 1, cells.shape)) * (3.0 / n) - 1.5
     r0 = np.full(len(centers), size)
     keep, factor = budget.particle_subset(np.arange(len(centers)), r0, cap)
+    if edge > 0 and factor > 1:
+        keep, factor = edge_first(centers, r0, np.arange(len(centers)), cap, edge)
     mass_radius = np.full(len(keep), size * factor)
     if shares and factor > 1:
         mass_radius = size * np.cbrt(kept_shares(centers, r0, keep, 2 * size * factor))
@@ -195,6 +215,9 @@ PARTICLE_CHANGES = {
     "gather x0.87 (1.0)": {"gather": 1.0 / 1.15},
     "gather x1.39 (1.6)": {"gather": 1.6 / 1.15},
     "mass by partition of unity": {"shares": True},
+    "edge first (beta 0.5)": {"edge": 0.5},
+    "edge first (beta 1)": {"edge": 1.0},
+    "edge first (beta 1), partition of unity": {"edge": 1.0, "shares": True},
 }
 
 
