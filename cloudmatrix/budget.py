@@ -153,19 +153,31 @@ def _rank(ids: np.ndarray) -> np.ndarray:
     return (x >> np.uint64(11)).astype(np.float64) / float(2**53)
 
 
-def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int) -> tuple[np.ndarray, float]:
+#: how much the edge is kept first (:func:`particle_subset` with ``points``): a particle's rank is
+#: scaled by 1 - EDGE_FIRST x its edge score (docs/algorithm.md, *a skin set by the camera*)
+EDGE_FIRST = 1.0
+
+
+def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int,
+                    points: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Which alive particles become metaballs this frame, and their radius factor.
 
     ids: (N,) indices of the alive particles; radii: (N,). All of them up to ``cap``; above, the
     ``cap`` with the lowest fixed rank, each radius grown by a common factor that keeps the total
     volume (sum of r^3). A particle kept at some count stays kept while the count falls, and
     births replace members one at a time, so the subset changes smoothly over an animation.
-    Returns (positions into ids, sorted; factor).
+    With ``points`` (N, 3) the rank is scaled by 1 - EDGE_FIRST x :func:`edge_score`: more of
+    the cloud's edge is kept, whose metaballs set its look (the kept set then also changes, one
+    particle at a time, as the particles move). Returns (positions into ids, sorted; factor).
     """
     n = len(ids)
     if n <= cap:
         return np.arange(n), 1.0
-    keep = np.sort(np.argpartition(_rank(ids), cap - 1)[:cap])
+    rank = _rank(ids)
+    if points is not None:
+        grown = float(np.median(radii)) * (n / cap) ** (1.0 / 3.0)
+        rank = rank * (1.0 - EDGE_FIRST * edge_score(points, radii, 2.0 * grown))
+    keep = np.sort(np.argpartition(rank, cap - 1)[:cap])
     kept = float(np.sum(radii[keep] ** 3))
     factor = (float(np.sum(radii**3)) / kept) ** (1.0 / 3.0) if kept > 0 else 1.0
     return keep, factor
@@ -218,6 +230,55 @@ def subset_centres(points: np.ndarray, radii: np.ndarray, keep: np.ndarray,
     mass = (k_w * sums[0][k_flat]).sum(1)
     mean = np.stack([(k_w * s[k_flat]).sum(1) for s in sums[1:]], 1)
     return np.where((mass > 0)[:, None], mean / np.maximum(mass, 1e-300)[:, None], kept)
+
+
+def _tent_lattice(points: np.ndarray, width: float):
+    """(flat corner indices (N, 8), tent weights (N, 8), lattice size) of a tent splat of
+    ``points`` on a lattice ``width`` apart, or None where that lattice is too large to hold
+    (particles spread far apart: the callers then keep the plain subset)."""
+    if not width > 0.0:
+        return None
+    lo = np.floor(points.min(0) / width) - 1
+    dims = (np.floor(points.max(0) / width) - lo).astype(np.int64) + 3
+    size = float(np.prod(dims.astype(np.float64)))
+    if size > max(8.0 * len(points), float(1 << 22)):
+        return None
+    flat, tent = _tent_corners(points / width - lo, dims)
+    return flat, tent, int(size)
+
+
+def edge_score(points: np.ndarray, radii: np.ndarray, width: float) -> np.ndarray:
+    """Per particle, 1 - its volume density (the particles' r^3 splatted by tents ``width``
+    apart, read back at it) over the median's, clipped to [0, 1]: 0 inside, about 1/2 on a face
+    of the cloud; 0 everywhere where the lattice is too large to hold."""
+    points = np.asarray(points, np.float64)
+    lat = _tent_lattice(points, width)
+    if lat is None:
+        return np.zeros(len(points))
+    flat, tent, size = lat
+    w = np.asarray(radii, np.float64) ** 3
+    rho = (tent * np.bincount(flat.ravel(), (tent * w[:, None]).ravel(), size)[flat]).sum(1)
+    return np.clip(1.0 - rho / max(float(np.median(rho)), 1e-300), 0.0, 1.0)
+
+
+def subset_volumes(points: np.ndarray, radii: np.ndarray, keep: np.ndarray,
+                   width: float) -> np.ndarray | None:
+    """Each kept particle's volume over its own: the alive particles' volumes (r^3) shared
+    among the kept ones around them by a partition of unity (tent kernels ``width`` apart),
+    scaled so the total is kept. Where :func:`particle_subset` keeps more of the edge, its kept
+    particles stand for fewer and grow less. None where the lattice is too large to hold."""
+    points = np.asarray(points, np.float64)
+    lat = _tent_lattice(points, width)
+    if lat is None:
+        return None
+    flat, tent, size = lat
+    w = np.asarray(radii, np.float64) ** 3
+    k_flat, k_tent = flat[keep], tent[keep]
+    reach = (tent * np.bincount(k_flat.ravel(), k_tent.ravel(), size)[flat]).sum(1)
+    share = np.where(reach > 1e-12, w / np.maximum(reach, 1e-300), 0.0)
+    field = np.bincount(flat.ravel(), (tent * share[:, None]).ravel(), size)
+    mass = (k_tent * field[k_flat]).sum(1)
+    return mass * w.sum() / max(float(mass.sum()), 1e-300) / w[keep]
 
 
 def _tent_corners(u: np.ndarray, dims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -60,8 +60,9 @@ def measure(src, depsgraph, props) -> Extent:
 
 def read(src, depsgraph, props, frame: int) -> Sample:
     """The alive particles of this frame (none alive: an empty cloud that fills in as they are
-    born); above the cap a fixed-rank subset, grown to keep the particles' volume and drawn at
-    the mean of their neighbours (``budget.subset_centres``)."""
+    born); above the cap a fixed-rank subset, the edge kept first, each grown to its share of
+    the particles' volume (``budget.subset_volumes``) and drawn at the mean of their neighbours
+    (``budget.subset_centres``)."""
     psys = particle_system(src, depsgraph, props.particle_system)
     loc, size, alive = read_particles(psys)
     if not len(loc):
@@ -69,11 +70,17 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     idx = np.nonzero(alive == ALIVE)[0]
     if not len(idx):
         return Sample.empty("PARTICLES")
-    keep, factor = budget.particle_subset(idx, size[idx], max(1, props.resolved_cap))
+    pts = loc[idx]
+    keep, factor = budget.particle_subset(idx, size[idx], max(1, props.resolved_cap), pts)
     # each kept particle at the mean of its dropped neighbours: inward at the cloud's edge
-    centres = budget.subset_centres(loc[idx], size[idx] * props.radius_scale, keep, factor)
+    centres = budget.subset_centres(pts, size[idx] * props.radius_scale, keep, factor)
+    grow = np.full(len(keep), factor)
+    if factor > 1.0:  # the edge kept first stands for fewer: each its own share of the volume
+        width = 2.0 * float(np.median(size[idx])) * factor
+        vol = budget.subset_volumes(pts, size[idx], keep, width)
+        grow = np.cbrt(vol) if vol is not None else grow
     idx = idx[keep]
-    radii = size[idx] * props.radius_scale * factor
+    radii = size[idx] * props.radius_scale * grow
     return Sample(centres, radii, np.ones(len(idx)), "PARTICLES")
 
 

@@ -83,7 +83,8 @@ def test_particles_convert_and_follow_frames(ext, lit):
 
 def test_particle_budget_keeps_stable_subset(ext, lit):
     """Above the cap the same particles stay from frame to frame (a fixed rank, not the
-    emission order), so a moving cloud does not flicker."""
+    emission order; the edge kept first, ``budget.particle_subset``), so a moving cloud does not
+    flicker, and the kept ones keep the volume of all the alive ones (each its own share)."""
     src = h.add_particles(count=400, velocity=0.5)
     lit.frame_set(1)
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
@@ -93,7 +94,9 @@ def test_particle_budget_keeps_stable_subset(ext, lit):
     props.budget = 100
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     assert props.resolved_cap == 100 and len(cloud.data.vertices) == 100
-    np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * 4 ** (1 / 3), rtol=1e-5)
+    radii = h.attr(cloud, "cm_radius").astype(np.float64)
+    assert np.sum(radii**3) == pytest.approx(400 * 0.25**3, rel=1e-5)
+    assert 0.5 * 0.25 < radii.min() and radii.max() < 2 * 0.25 * 4 ** (1 / 3)
     p1 = h.positions(cloud).astype(np.float64)
     lit.frame_set(2)
     p2 = h.positions(cloud).astype(np.float64)
@@ -866,25 +869,10 @@ def test_a_mesh_seen_by_the_camera_keeps_its_skin_at_two_budgets(ext, lit, tmp_p
     assert len(r8) > 4 * len(r1)
 
 
-def _not_reached(figures, why):
-    return pytest.mark.xfail(
-        strict=True,
-        reason=f"not reached: {figures}, the source hidden; {why} (docs/algorithm.md, \"The "
-        "same look at any detail: what is left\")",
-    )
-
-
 @pytest.mark.parametrize("kind", [
     "volume",
     "mesh",
-    pytest.param("particles", marks=_not_reached(
-        "brightness +3.5 % (+3.8 % before the sky's light was scattered on; one light ramp: "
-        "coverage -1.2 %, brightness +4.5 %; the ramp of the "
-        "first pass's light: +3.0 %)",
-        "the kept particles' cloud is less opaque at the same coverage (core mean alpha "
-        "+2.8 % at coverage -1.8 %, three jitters: their radius, gather or mass moves along "
-        "that frontier, benchmarks/edge_frontier.py) and their light adds +0.8 % (core) to "
-        "+1.7 % (EEVEE)")),
+    "particles",
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
@@ -907,7 +895,12 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     metaball's own write by its two faces (docs/algorithm.md, "Ambient light"): brightness
     particles +4.2 %, mesh +3.7 % (the tree before, the same session: +4.4 / +3.8 %). With the
     scattered light's lobe fitted to the solve (docs/evaluation.md, item 10) as well: particles
-    +4.5 %, mesh +3.6 % (the lobe fit alone, on the first pass's ramp: particles over 3 % too)."""
+    +4.5 %, mesh +3.6 % (the lobe fit alone, on the first pass's ramp: particles over 3 % too).
+    With the mesh's skin set by the camera (``fill.skin_fill``: the same surface metaballs at
+    both budgets, the rest of the budget inside): mesh -1.0 / -0.4 % (was +4.8 %), volume -0.6
+    / -1.5 %, particles -1.2 / +3.2 %; with the particles' edge kept first, each kept particle
+    its own share of the volume (``budget.particle_subset(points=...)``,
+    ``budget.subset_volumes``): particles -0.9 / -0.4 %; mass +0.0 % all three."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)

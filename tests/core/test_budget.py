@@ -137,11 +137,12 @@ _SUN = cm.DirectionalLight((-2 / 3, 1 / 3, -2 / 3), intensity=0.0796)
 _SKY = cm.Ambient(1.0, (0.0509,) * 3)
 
 
-def _particle_render(count, cap, pixel_size, gather=True):
+def _particle_render(count, cap, pixel_size, gather=True, edge=True):
     """Mean brightness of ``count`` particles of size 0.08 jittered through a cube of side 3
     (one at random in each cell of a lattice, as Blender's Jittered volume emission spreads
     them; Density 3.34 over each particle's ball), converted at ``cap`` metaballs as the
-    particle reader does (``budget.particle_subset``; with ``gather`` drawn where
+    particle reader does (``budget.particle_subset``, with ``edge`` the edge kept first and
+    each kept particle's volume from ``budget.subset_volumes``; with ``gather`` drawn where
     ``budget.subset_centres`` puts them), lit with the first pass at
     ``pixel_size(camera pixel, scale, radii)`` and rendered by the core compositor: (coverage,
     alpha > 0.05; mean brightness)."""
@@ -150,8 +151,11 @@ def _particle_render(count, cap, pixel_size, gather=True):
     cells = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
     centers = (cells + rng.uniform(0, 1, cells.shape)) * (3.0 / n) - 1.5
     count = len(centers)
-    keep, factor = budget.particle_subset(np.arange(count), np.full(count, 0.08), cap)
+    r0 = np.full(count, 0.08)
+    keep, factor = budget.particle_subset(np.arange(count), r0, cap, centers if edge else None)
     radii = np.full(len(keep), 0.08 * factor)
+    if edge and factor > 1:  # the reader's volumes: the edge kept first grows less
+        radii = 0.08 * np.cbrt(budget.subset_volumes(centers, r0, keep, 0.16 * factor))
     peak = budget.cell_peak_density(3.34, radii, 1.0, budget.CELL_BALL)
     drawn = (budget.subset_centres(centers, np.full(count, 0.08), keep, factor) if gather
              else centers[keep])
