@@ -209,7 +209,7 @@ def particle_look(cap, seed, power=1.0, gather=None, shares=False, size=0.08, ed
 
 
 PARTICLE_CHANGES = {
-    "shipped": {},
+    "plain rank, one factor (before)": {},
     "kept radius factor^0.8": {"power": 0.8},
     "kept radius factor^1.2": {"power": 1.2},
     "gather x0.87 (1.0)": {"gather": 1.0 / 1.15},
@@ -217,7 +217,7 @@ PARTICLE_CHANGES = {
     "mass by partition of unity": {"shares": True},
     "edge first (beta 0.5)": {"edge": 0.5},
     "edge first (beta 1)": {"edge": 1.0},
-    "edge first (beta 1), partition of unity": {"edge": 1.0, "shares": True},
+    "edge first (beta 1), partition (shipped)": {"edge": 1.0, "shares": True},
 }
 
 

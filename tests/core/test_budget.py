@@ -169,8 +169,9 @@ def _particle_render(count, cap, pixel_size, gather=True, edge=True):
 
 def test_particles_at_two_budgets_render_alike():
     """8 000 particles at budgets 1 000 (a subset of twice the radius) and 8 000 (all of them):
-    the same brightness within 3 % (the budget test's criterion; now +2.8 %, +2.3 % before
-    the fitted lobe of docs/evaluation.md item 10). Catches the
+    the same brightness within 3 % (the budget test's criterion; now +2.7 % with the edge kept
+    first, +2.5 % with the plain rank, +2.3 % before the fitted lobe of docs/evaluation.md item
+    10). Catches the
     matrix coarser than the metaballs: at the camera's pixel the 8 000 particles were 0.37
     elements in radius and rendered 30 % darker (the Blender budget test: -29.2 %); and the
     first pass's own dependence on the metaball size, which the shipped detail fix removes
