@@ -70,9 +70,10 @@ def test_particles_convert_and_follow_frames(ext, lit):
     assert 10 <= cap < 300 and n == cap
     assert cloud.cloudmatrix.source_kind == "PARTICLES"
     assert _fingerprint(src) == before
-    # fewer, larger metaballs: together they keep the particles' volume
-    np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * (300 / cap) ** (1 / 3),
-                               rtol=1e-5)
+    # fewer, larger metaballs: together they keep the particles' volume (each its own share)
+    radii = h.attr(cloud, "cm_radius").astype(np.float64)
+    assert np.sum(radii**3) == pytest.approx(300 * 0.25**3, rel=1e-5)
+    assert radii.min() > 0.25
     p1 = h.positions(cloud).copy()
     lit.frame_set(2)
     lit.frame_set(3)  # the frame handler follows the simulation
