@@ -70,9 +70,10 @@ def test_particles_convert_and_follow_frames(ext, lit):
     assert 10 <= cap < 300 and n == cap
     assert cloud.cloudmatrix.source_kind == "PARTICLES"
     assert _fingerprint(src) == before
-    # fewer, larger metaballs: together they keep the particles' volume
-    np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * (300 / cap) ** (1 / 3),
-                               rtol=1e-5)
+    # fewer, larger metaballs: together they keep the particles' volume (each its own share)
+    radii = h.attr(cloud, "cm_radius").astype(np.float64)
+    assert np.sum(radii**3) == pytest.approx(300 * 0.25**3, rel=1e-5)
+    assert radii.min() > 0.25
     p1 = h.positions(cloud).copy()
     lit.frame_set(2)
     lit.frame_set(3)  # the frame handler follows the simulation
@@ -83,7 +84,8 @@ def test_particles_convert_and_follow_frames(ext, lit):
 
 def test_particle_budget_keeps_stable_subset(ext, lit):
     """Above the cap the same particles stay from frame to frame (a fixed rank, not the
-    emission order), so a moving cloud does not flicker."""
+    emission order; the edge kept first, ``budget.particle_subset``), so a moving cloud does not
+    flicker, and the kept ones keep the volume of all the alive ones (each its own share)."""
     src = h.add_particles(count=400, velocity=0.5)
     lit.frame_set(1)
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
@@ -93,7 +95,9 @@ def test_particle_budget_keeps_stable_subset(ext, lit):
     props.budget = 100
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     assert props.resolved_cap == 100 and len(cloud.data.vertices) == 100
-    np.testing.assert_allclose(h.attr(cloud, "cm_radius"), 0.25 * 4 ** (1 / 3), rtol=1e-5)
+    radii = h.attr(cloud, "cm_radius").astype(np.float64)
+    assert np.sum(radii**3) == pytest.approx(400 * 0.25**3, rel=1e-5)
+    assert 0.5 * 0.25 < radii.min() and radii.max() < 2 * 0.25 * 4 ** (1 / 3)
     p1 = h.positions(cloud).astype(np.float64)
     lit.frame_set(2)
     p2 = h.positions(cloud).astype(np.float64)
@@ -838,33 +842,38 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     assert m8 == pytest.approx(m1, rel=0.02)
 
 
-def _not_reached(figures, why):
-    return pytest.mark.xfail(
-        strict=True,
-        reason=f"not reached: {figures}, the source hidden; {why} (docs/algorithm.md, \"The "
-        "same look at any detail: what is left\")",
-    )
+def test_a_mesh_seen_by_the_camera_keeps_its_skin_at_two_budgets(ext, lit, tmp_path):
+    """The budget test's UV sphere at budgets 1 000 and 8 000 (80 x 60 pixels, a pixel of 0.108
+    at the sphere): both draw the skin ``budget.skin_side`` sets from the camera (2.5 pixels,
+    0.25), so every surface metaball of the 1 000 cloud is in the 8 000 cloud where it was, at
+    its size; the 8 000 cloud spends the rest inside (more than four times the metaballs)."""
+    src = _source_for_detail_test("mesh", tmp_path)
+    assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
+    cloud = h.cloud_of(src.name)
+    props = cloud.cloudmatrix
+    props.budget_mode = "FIXED"
+    h.setup_render(lit, engine="BLENDER_EEVEE", samples=2, res=(80, 60))
+    clouds = []
+    for n in (1000, 8000):
+        props.budget = n
+        assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+        clouds.append((h.positions(cloud), h.attr(cloud, "cm_radius")))
+    skin = ext.blender.readers.mesh.skin_side(props)
+    assert 0.2 < skin < 0.3  # 2.5 pixels on the 2^(j/3) ladder
+    (p1, r1), (p8, r8) = clouds
+    surface = r1 < 1.01 * skin * props.radius_scale  # the 1 000 cloud's inside: 2 x the skin
+    assert 0.5 * len(r1) < surface.sum() < len(r1)
+    gap = np.linalg.norm(p1[surface][:, None] - p8[None], axis=2)
+    near = gap.argmin(1)
+    assert gap.min(1).max() < 1e-5
+    np.testing.assert_allclose(r8[near], r1[surface], rtol=1e-5)
+    assert len(r8) > 4 * len(r1)
 
 
 @pytest.mark.parametrize("kind", [
     "volume",
-    pytest.param("mesh", marks=_not_reached(
-        "brightness +4.8 % (+3.4 % before the sky's light was scattered on; one light ramp: "
-        "coverage +1.8 %, brightness +3.6 %; the ramp of the "
-        "first pass's light: -5.6 %)",
-        "the coarse fill's surface is less opaque at the same coverage (core mean alpha "
-        "-4.2 %: its edge's ramp is 0.4 x the spacing wide, and no placement or size of the "
-        "fit within the cap moved the gap below 3.3 %; benchmarks/edge_frontier.py, "
-        "benchmarks/mesh_budget.py; tests/core/test_detail_invariance.py, "
-        "test_a_coarse_hard_surface_is_as_opaque_as_a_fine_one)")),
-    pytest.param("particles", marks=_not_reached(
-        "brightness +3.5 % (+3.8 % before the sky's light was scattered on; one light ramp: "
-        "coverage -1.2 %, brightness +4.5 %; the ramp of the "
-        "first pass's light: +3.0 %)",
-        "the kept particles' cloud is less opaque at the same coverage (core mean alpha "
-        "+2.8 % at coverage -1.8 %, three jitters: their radius, gather or mass moves along "
-        "that frontier, benchmarks/edge_frontier.py) and their light adds +0.8 % (core) to "
-        "+1.7 % (EEVEE)")),
+    "mesh",
+    "particles",
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
@@ -887,7 +896,12 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     metaball's own write by its two faces (docs/algorithm.md, "Ambient light"): brightness
     particles +4.2 %, mesh +3.7 % (the tree before, the same session: +4.4 / +3.8 %). With the
     scattered light's lobe fitted to the solve (docs/evaluation.md, item 10) as well: particles
-    +4.5 %, mesh +3.6 % (the lobe fit alone, on the first pass's ramp: particles over 3 % too)."""
+    +4.5 %, mesh +3.6 % (the lobe fit alone, on the first pass's ramp: particles over 3 % too).
+    With the mesh's skin set by the camera (``fill.skin_fill``: the same surface metaballs at
+    both budgets, the rest of the budget inside): mesh -1.0 / -0.4 % (was +4.8 %), volume -0.6
+    / -1.5 %, particles -1.2 / +3.2 %; with the particles' edge kept first, each kept particle
+    its own share of the volume (``budget.particle_subset(points=...)``,
+    ``budget.subset_volumes``): particles -0.9 / -0.4 %; mass +0.0 % all three."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)
