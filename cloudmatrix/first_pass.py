@@ -439,18 +439,18 @@ class _Solves:
     asks."""
 
     def __init__(self, metaballs, lights, model, sky: bool, kernel: str):
-        self.args = (metaballs, lights, model, sky)
+        self.metaballs, self.lights, self.model, self.sky = metaballs, lights, model, sky
         self.ms = self.sky_ms = 0.0
         self.future = None
         if kernel == "numba" and kernels.threads() > 1:
             self.future = _worker("solve").submit(self._run)
 
     def _run(self) -> tuple:
-        metaballs, lights, model, sky = self.args
         t0 = time.perf_counter()
-        suns = _multiple_scattering.solve_lights(metaballs, lights, model)
+        suns = _multiple_scattering.solve_lights(self.metaballs, self.lights, self.model)
         t1 = time.perf_counter()
-        sky_light = _multiple_scattering.solve_sky(metaballs, model) if sky else None
+        sky_light = (_multiple_scattering.solve_sky(self.metaballs, self.model) if self.sky
+                     else None)
         self.ms, self.sky_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
         return suns, sky_light
 
@@ -464,7 +464,7 @@ class _Solves:
             out = self.future.result()
             timings["ms_wait"] = (time.perf_counter() - t0) * 1e3
         timings["multiple_scattering"] = self.ms
-        if self.args[3]:
+        if self.sky:
             timings["sky_scattering"] = self.sky_ms
         return out
 
