@@ -400,6 +400,9 @@ def _register_helpers() -> None:
     register_jitable(_trilinear)
     register_jitable(_upwind_run)
     register_jitable(_upwind_rows)
+    register_jitable(_transpose)
+    register_jitable(_source)
+    register_jitable(_moments)
 
 
 def _splat_loop(centers, sigma, values, origin, h, out):
@@ -581,39 +584,90 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     moments on entry are the start; every array C-contiguous). The source's per-cell
     coefficients are taken once per iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1,
     c2, c3); per direction its source (buf_s) and radiance (buf_l) one flat loop each, the
-    moments added after the sweep (:func:`_upwind_rows`)."""
+    moments added after the sweep (:func:`_upwind_rows`). The 8 steps that do not cross x (ox
+    = 0) are swept on the grid laid out (y, z, x), where they cross its leading axis (slabs of
+    whole planes) or run along its rows of nx cells (a step along z alone), not along rows of
+    nz cells (one chain a row for z alone): those sweeps 4x faster for the transposes' cost.
+    The same cells and arithmetic, each cell's moments added in the same order of directions
+    (the layout changes only between two): the same bits."""
     nd = offsets.shape[0]
     n = alb.size
     inv4pi = 1.0 / (4.0 * math.pi)
     tr = trans.reshape(nd, n)
-    al, q = alb.reshape(n), qs.reshape(n)
-    m0, m1, m2, m3 = mom[0].reshape(n), mom[1].reshape(n), mom[2].reshape(n), mom[3].reshape(n)
+    al = alb.reshape(n)
+    m = mom.reshape(4, n)
     r, src = buf_l.reshape(n), buf_s.reshape(n)
-    c0, c1, c2, c3 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    c = np.empty((4, n))
+    nx, ny, nz = alb.shape
+    # (y, z, x): the flat cells read as (nx, ny nz) transposed; there the coefficients, the
+    # moments, the sun's source and the transmittances of the steps that do not cross x
+    rows, cols = nx, ny * nz
+    cp, mp, tp = np.empty((4, n)), np.empty((4, n)), np.empty((nd, n))
+    q, qp = qs.reshape(n), np.empty(n)
+    _transpose(q, qp, rows, cols)
+    for d in range(nd):
+        if offsets[d, 0] == 0:
+            _transpose(tr[d], tp[d], rows, cols)
     for _ in range(iterations):
         for i in range(n):
             a = al[i] * inv4pi
-            c0[i] = a * m0[i]
-            c1[i] = a * g3 * m1[i]
-            c2[i] = a * g3 * m2[i]
-            c3[i] = a * g3 * m3[i]
-            m0[i] = m1[i] = m2[i] = m3[i] = 0.0
+            c[0, i] = a * m[0, i]
+            c[1, i] = a * g3 * m[1, i]
+            c[2, i] = a * g3 * m[2, i]
+            c[3, i] = a * g3 * m[3, i]
+            m[0, i] = m[1, i] = m[2, i] = m[3, i] = 0.0
+        for k in range(4):
+            _transpose(c[k], cp[k], rows, cols)
+        laid = False  # the moments being added in mp
         for d in range(nd):
-            wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
-            ps, om = p_sun[d], omega[d]
-            for i in range(n):
-                src[i] = c0[i] + wx * c1[i] + wy * c2[i] + wz * c3[i] + q[i] * ps
-            _upwind_rows(r, src, tr[d], alb.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
-            omx, omy, omz = om * wx, om * wy, om * wz
-            for i in range(n):  # one stream each: vectorised
-                m0[i] += om * r[i]
-            for i in range(n):
-                m1[i] += omx * r[i]
-            for i in range(n):
-                m2[i] += omy * r[i]
-            for i in range(n):
-                m3[i] += omz * r[i]
+            ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+            if (ox == 0) != laid:  # the moments to the other layout
+                for k in range(4):
+                    if laid:
+                        _transpose(mp[k], m[k], cols, rows)
+                    else:
+                        _transpose(m[k], mp[k], rows, cols)
+                laid = not laid
+            if laid:
+                _source(cp, qp, dirs[d], p_sun[d], src)
+                _upwind_rows(r, src, tp[d], (ny, nz, nx), oy, oz, 0)
+                _moments(mp, r, omega[d], dirs[d])
+            else:
+                _source(c, q, dirs[d], p_sun[d], src)
+                _upwind_rows(r, src, tr[d], alb.shape, ox, oy, oz)
+                _moments(m, r, omega[d], dirs[d])
+        if laid:
+            for k in range(4):
+                _transpose(mp[k], m[k], cols, rows)
     return mom
+
+
+def _source(c, q, w, ps, src):
+    """src: one direction's source c0 + w . (c1, c2, c3) + q p'."""
+    wx, wy, wz = w[0], w[1], w[2]
+    for i in range(src.shape[0]):
+        src[i] = c[0, i] + wx * c[1, i] + wy * c[2, i] + wz * c[3, i] + q[i] * ps
+
+
+def _moments(m, r, om, w):
+    """Adds one direction's radiance r to the moments (one stream each: vectorised)."""
+    omx, omy, omz = om * w[0], om * w[1], om * w[2]
+    n = r.shape[0]
+    for i in range(n):
+        m[0, i] += om * r[i]
+    for i in range(n):
+        m[1, i] += omx * r[i]
+    for i in range(n):
+        m[2, i] += omy * r[i]
+    for i in range(n):
+        m[3, i] += omz * r[i]
+
+
+def _transpose(a, out, rows, cols):
+    """out: the flat a, read as (rows, cols), transposed (cols, rows)."""
+    for i in range(rows):
+        for j in range(cols):
+            out[j * rows + i] = a[i * cols + j]
 
 
 def _step_transmittance(sig, h) -> np.ndarray:
@@ -672,17 +726,19 @@ def sun_phase(direction, g_prime) -> np.ndarray:
 
 def _gather_loop(fields, origin, h, points, out):
     """Trilinear value of each cell-centred field at each point (0 outside the grid): each
-    point's eight corner weights taken once for all the fields (the same products and sums per
-    field as :func:`_trilinear`: the same bits)."""
+    point's eight corner weights and cells taken once for all the fields (the same products
+    and sums per field as :func:`_trilinear`: the same bits)."""
     nf, nx, ny, nz = fields.shape
-    value = np.zeros(nf)
+    flat = fields.reshape(nf, nx * ny * nz)
+    w = np.empty(8)
+    cell = np.empty(8, np.int64)
     for i in range(points.shape[0]):
         u0 = (points[i, 0] - origin[0]) / h - 0.5
         u1 = (points[i, 1] - origin[1]) / h - 0.5
         u2 = (points[i, 2] - origin[2]) / h - 0.5
         i0, j0, k0 = int(math.floor(u0)), int(math.floor(u1)), int(math.floor(u2))
         f0, f1, f2 = u0 - i0, u1 - j0, u2 - k0
-        value[:] = 0.0
+        m = 0  # the corners inside the grid, in _trilinear's order
         for dx in range(2):
             x = i0 + dx
             wx = f0 if dx else 1.0 - f0
@@ -693,11 +749,14 @@ def _gather_loop(fields, origin, h, points, out):
                     z = k0 + dz
                     if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
                         continue
-                    w = wx * wy * (f2 if dz else 1.0 - f2)
-                    for f in range(nf):
-                        value[f] += w * fields[f, x, y, z]
+                    w[m] = wx * wy * (f2 if dz else 1.0 - f2)
+                    cell[m] = (x * ny + y) * nz + z
+                    m += 1
         for f in range(nf):
-            out[i, f] += value[f]
+            value = 0.0
+            for c in range(m):
+                value += w[c] * flat[f, cell[c]]
+            out[i, f] += value
     return out
 
 
@@ -976,7 +1035,7 @@ def directional_radiance(piece: PieceLight, trans, sun_dir, g_prime) -> np.ndarr
     """(26, ...) the scattered light's radiance along each lattice direction in every cell: one
     more sweep per direction on the solve's moments (the source iteration's own sweep);
     ``trans``: the piece's step transmittances (:func:`_step_transmittance`)."""
-    out = np.zeros((len(OFFSETS),) + piece.sig_t.shape)
+    out = np.empty((len(OFFSETS),) + piece.sig_t.shape)  # every cell swept
     return _loop(_radiance_loop)(trans, piece.albedo, piece.sun, sun_phase(sun_dir, g_prime),
                                  DIRECTIONS, OFFSETS, 3.0 * g_prime,
                                  np.ascontiguousarray(piece.moments), out)

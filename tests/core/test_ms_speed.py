@@ -161,3 +161,93 @@ def test_compiled_grid_build_bitwise(name):
     assert len(got) == len(want)
     for a, b in zip(got, want, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def _iterate_in_place(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, mom, r, src):
+    """The source iteration as it was before the steps along y and z were swept on the
+    transposed grid: every direction on the grid's own layout, cell by cell in each sweep's
+    order (compiled below; the shipped loop must give its bits)."""
+    nd, n = offsets.shape[0], alb.size
+    tr, al, q = trans.reshape(nd, n), alb.reshape(n), qs.reshape(n)
+    m = mom.reshape(4, n)
+    rf, sf = r.reshape(n), src.reshape(n)
+    c = np.empty((4, n))
+    for _ in range(iterations):
+        for i in range(n):
+            a = al[i] * (1.0 / (4.0 * np.pi))
+            c[0, i] = a * m[0, i]
+            for k in range(1, 4):
+                c[k, i] = a * g3 * m[k, i]
+            for k in range(4):
+                m[k, i] = 0.0
+        for d in range(nd):
+            w = dirs[d]
+            for i in range(n):
+                sf[i] = c[0, i] + w[0] * c[1, i] + w[1] * c[2, i] + w[2] * c[3, i] + q[i] * p_sun[d]
+            ms._upwind_rows(rf, sf, tr[d], alb.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
+            for k, om in enumerate((omega[d], omega[d] * w[0], omega[d] * w[1], omega[d] * w[2])):
+                for i in range(n):
+                    m[k, i] += om * rf[i]
+    return mom
+
+
+@pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (2, 1, 1), (7, 6, 5), (3, 9, 4)])
+def test_source_iteration_on_the_transposed_grid_bitwise(shape):
+    """The steps that do not cross x swept on the grid laid out (y, z, x): the same bits as every
+    step on the grid's own layout (a transpose's rows and columns swapped, the laid-out shape's
+    axes out of order, a step's offsets not rotated, the moments not put back before a step
+    that crosses x)."""
+    import numba
+
+    rng = np.random.default_rng(3 + sum(shape))
+    sig, alb, q = (rng.uniform(lo, hi, shape) for lo, hi in ((0.0, 3.0), (0.5, 1.0), (0, 1)))
+    trans = ms._step_transmittance(sig, 0.7)
+    p_sun = ms.sun_phase((0.3, 0.2, -0.9), 0.46)
+    start = rng.uniform(0, 1, (4,) + shape)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        shipped = ms._loop(ms._iterate_loop)
+        in_place = numba.njit(_iterate_in_place)
+    finally:
+        kernels.select(before)
+
+    def run(fn):
+        return fn(trans, alb, q, p_sun, ms.DIRECTIONS, ms.solid_angles(), ms.OFFSETS, 1.4, 3,
+                  start.copy(), np.zeros(shape), np.zeros(shape))
+
+    np.testing.assert_array_equal(run(shipped), run(in_place))
+
+
+def test_gather_takes_each_trilinear_value_bitwise():
+    """The gather's corner weights taken once per point for all fields: each field's value the
+    bits of the one-field stencil ``_trilinear`` (points inside, on the faces and outside the
+    grid), and the NumPy form's to 1e-12."""
+    rng = np.random.default_rng(11)
+    grid = ms.Grid(np.array([-1.0, 0.5, -2.0]), 0.6, (5, 4, 7))
+    fields = rng.uniform(-1, 1, (5,) + grid.shape)
+    hi = grid.origin + np.asarray(grid.shape) * grid.h
+    pts = rng.uniform(grid.origin - 1.0, hi + 1.0, (400, 3))
+    got, want = _compiled_and_numpy(ms.gather, list(fields), grid, pts)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    u = (pts - grid.origin) / grid.h - 0.5
+    one = np.array([[ms._trilinear(f, *p) for f in fields] for p in u])
+    np.testing.assert_array_equal(got, one)
+    assert (got == 0).all(axis=1).any() and (got != 0).all(axis=1).any()
+
+
+def test_lobe_fit_asks_for_the_tabled_count():
+    """The lobe fit's loop is compiled for LOBE_MUS candidates: a table of another count is an
+    error, not a fit over the wrong rows."""
+    table = ms._lobe_table(0.7225, 0.46)
+    shape = (2, 2, 2)
+    unit = np.zeros((3,) + shape)
+    unit[2] = 1.0
+    args = (np.ones((26,) + shape), unit, np.argwhere(np.ones(shape, bool)), ms.DIRECTIONS,
+            ms.solid_angles(), 1.0)
+    fit = ms._loop(ms._fit_lobe_loop)
+    with pytest.raises(ValueError, match="LOBE_MUS"):
+        fit(*args, table[:-1], np.linspace(0, ms.MU_MAX, ms.LOBE_MUS - 1),
+            np.zeros((4,) + shape))
+    out = fit(*args, table, np.linspace(0, ms.MU_MAX, ms.LOBE_MUS), np.zeros((4,) + shape))
+    assert (out[0] > 0).all()
