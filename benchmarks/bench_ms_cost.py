@@ -19,6 +19,10 @@ nothing cached, the fixed sky swept beside the sun on a second thread). Its refe
 paper's loop, is the same in both trees, so the ratio of two trees' times here is the ratio of
 their bench_first_pass ratios.
 
+``--cpu``: the CPU time of the process (``time.process_time``) instead of the wall clock, with
+``kernels.select_threads(1)`` in every tree, so each solve runs on the timed thread (the
+steadier figure on a loaded machine: a wall-clock fastest rests on one lucky plain pass).
+
 ``--base TREE``: the same cases on another checkout's ``cloudmatrix`` (imported under another
 name) in the same process, its rounds interleaved with this tree's, so the load drifts alike for
 both; ratios are to each tree's own plain first pass. Prints JSON: per tree and cloud, ms
@@ -98,7 +102,7 @@ def cases(pkg, centers, radii, density, pixel_size, sun_dirs=None) -> dict:
     }
 
 
-def measure(trees: dict, repeats: int, sunset: bool = False) -> dict:
+def measure(trees: dict, repeats: int, sunset: bool = False, clock=time.perf_counter) -> dict:
     clouds = {"cumulus 24000 (bench_first_pass)": (shapes.cumulus(24_000, seed=1), None, None)}
     study = study_cloud()
     clouds["cumulus_b 3000 (study)"] = (study, float(np.median(study.radii)) / 10.0, None)
@@ -113,7 +117,7 @@ def measure(trees: dict, repeats: int, sunset: bool = False) -> dict:
         for cloud, (mb, px, suns) in clouds.items():
             for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px, suns).items():
                 calls[(tree, cloud, case)] = fn
-    times, out = _interleaved(calls, repeats)
+    times, out = _interleaved(calls, repeats, clock)
     for (tree, cloud, case), ts in times.items():
         plain = times[(tree, cloud, "plain first pass")]
         out.setdefault(tree, {}).setdefault(cloud, {})[case] = {
@@ -123,7 +127,7 @@ def measure(trees: dict, repeats: int, sunset: bool = False) -> dict:
     return out
 
 
-def _interleaved(calls: dict, repeats: int):
+def _interleaved(calls: dict, repeats: int, clock=time.perf_counter):
     """Each call's times (ms) over ``repeats`` interleaved rounds (every row meets the same drift
     of the load) after one warm-up call each, and the report's head (repeats, 1-min load range)."""
     for fn in calls.values():
@@ -132,11 +136,12 @@ def _interleaved(calls: dict, repeats: int):
     load = [os.getloadavg()[0]]
     for _ in range(repeats):
         for key, fn in calls.items():
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            times[key].append(1e3 * (time.perf_counter() - t0))
+            times[key].append(1e3 * (clock() - t0))
         load.append(os.getloadavg()[0])
-    return times, {"repeats": repeats, "load_1min": [round(min(load), 2), round(max(load), 2)]}
+    return times, {"repeats": repeats, "load_1min": [round(min(load), 2), round(max(load), 2)],
+                   "clock": clock.__name__}
 
 
 def frame_cases(pkg, centers, radii, extinction) -> dict:
@@ -162,7 +167,7 @@ def frame_cases(pkg, centers, radii, extinction) -> dict:
     return {"sun turned": turned, "cloud changed": changed}
 
 
-def frames(trees: dict, repeats: int) -> dict:
+def frames(trees: dict, repeats: int, clock=time.perf_counter) -> dict:
     width = 24.0
     clouds = {"cumulus": shapes.cumulus(24_000, seed=1),
               "compact": shapes.cumulus(24_000, seed=1, width=0.5 * width)}
@@ -172,7 +177,7 @@ def frames(trees: dict, repeats: int) -> dict:
         for cloud, mb in clouds.items():
             for case, fn in frame_cases(pkg, mb.centers, mb.radii, mb.extinction).items():
                 calls[(tree, cloud, case)] = fn
-    times, out = _interleaved(calls, repeats)
+    times, out = _interleaved(calls, repeats, clock)
     for (tree, cloud, case), ts in times.items():
         out.setdefault(tree, {}).setdefault(cloud, {})[case] = [
             round(min(ts), 1), round(float(np.median(ts)), 1)]
@@ -187,12 +192,19 @@ def main(argv=None):
                     help="bench_first_pass's sun-turned and cloud-changed rows instead")
     ap.add_argument("--sunset", action="store_true",
                     help="also the sunset sample's cloudscape (~36 000 metaballs, five grids)")
+    ap.add_argument("--cpu", action="store_true",
+                    help="process CPU time, every solve on the timed thread (select_threads(1))")
     args = ap.parse_args(argv)
     trees = {"this tree": cm}
     if args.base:
         trees = {"base": load_tree(args.base), **trees}
-    out = frames(trees, args.repeats) if args.frames else measure(trees, args.repeats,
-                                                                   args.sunset)
+    clock = time.perf_counter
+    if args.cpu:
+        clock = time.process_time
+        for pkg in trees.values():
+            pkg.kernels.select_threads(1)
+    out = frames(trees, args.repeats, clock) if args.frames else measure(trees, args.repeats,
+                                                                   args.sunset, clock)
     print(json.dumps(out, indent=1))
 
 

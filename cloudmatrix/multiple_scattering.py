@@ -934,7 +934,8 @@ def solve_light(metaballs: Metaballs, light: DirectionalLight,
     model.check()
     media = _medium(metaballs, model)
     s = np.asarray(light.direction, np.float64)
-    at = np.zeros((len(metaballs), 5))
+    whole = len(media) == 1  # one piece: its index is every metaball, in order
+    at = None if whole else np.zeros((len(metaballs), 5))
     solved = []
     for i, medium in enumerate(media):
         grid, sig_t, albedo = medium.grid, medium.sig_t, medium.albedo
@@ -947,8 +948,12 @@ def solve_light(metaballs: Metaballs, light: DirectionalLight,
         piece = PieceLight(medium.index, grid, sig_t, albedo, sun, mom)
         if model.lobe_fit is not None:
             piece.lobe = fit_lobe(piece, medium.trans, s, model, medium.read)
-        at[medium.index] = gather([beam, *(mom if piece.lobe is None else piece.lobe)], grid,
-                                  metaballs.centers[medium.index])
+        values = gather([beam, *(mom if piece.lobe is None else piece.lobe)], grid,
+                        metaballs.centers if whole else metaballs.centers[medium.index])
+        if whole:
+            at = values
+        else:
+            at[medium.index] = values
         solved.append(piece)
     return ScatteredLight(light, tuple(solved), at[:, 0], at[:, 1],
                           np.ascontiguousarray(at[:, 2:5]), model)
@@ -1153,7 +1158,7 @@ def fit_lobe(piece: PieceLight, trans, sun_dir, model: MultipleScattering, cells
     out = np.zeros_like(mom)
     return _loop(_fit_lobe_loop)(target, unit, cells, DIRECTIONS, solid_angles(),
                                  float(model.lobe_fit), _lobe_table(f, gp),
-                                 np.linspace(0.0, MU_MAX, LOBE_MUS), out)
+                                 _LOBE_MUS_GRID, out)
 
 
 def _fit_target_loop(radiance, mom, cells, dirs, f, gp, target, unit):
@@ -1220,6 +1225,9 @@ def peak_lobe(cos, model: MultipleScattering):
 
 #: Longest mean direction (flux / fluence) a point keeps: the lobe's kappa stays finite (~20).
 MU_MAX = 0.95
+#: the lobe fit's candidate |M| (the rows of :func:`_lobe_table`), made once
+_LOBE_MUS_GRID = np.linspace(0.0, MU_MAX, LOBE_MUS)
+_LOBE_MUS_GRID.flags.writeable = False
 #: Forms of the scattered light's in-scatter toward the eye: "lobe" (per-point terms, shipped),
 #: "march" (L(e) marched through the grid along e: the study's), "p1" (L(e) by its P1 part).
 EYE_TERMS = ("lobe", "march", "p1")
