@@ -602,12 +602,19 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     # (y, z, x): the flat cells read as (nx, ny nz) transposed; there the coefficients, the
     # moments, the sun's source and the transmittances of the steps that do not cross x
     rows, cols = nx, ny * nz
-    cp, mp, tp = np.empty((4, n)), np.empty((4, n)), np.empty((nd, n))
+    cp, mp = np.empty((4, n)), np.empty((4, n))
     q, qp = qs.reshape(n), np.empty(n)
     _transpose(q, qp, rows, cols)
+    slot = np.full(nd, -1, np.int64)  # each such step's row of tp
+    count = 0
     for d in range(nd):
         if offsets[d, 0] == 0:
-            _transpose(tr[d], tp[d], rows, cols)
+            slot[d] = count
+            count += 1
+    tp = np.empty((count, n))
+    for d in range(nd):
+        if slot[d] >= 0:
+            _transpose(tr[d], tp[slot[d]], rows, cols)
     for _ in range(iterations):
         for i in range(n):
             a = al[i] * inv4pi
@@ -630,7 +637,7 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
                 laid = not laid
             if laid:
                 _source(cp, qp, dirs[d], p_sun[d], src)
-                _upwind_rows(r, src, tp[d], (ny, nz, nx), oy, oz, 0)
+                _upwind_rows(r, src, tp[slot[d]], (ny, nz, nx), oy, oz, 0)
                 _moments(mp, r, omega[d], dirs[d])
             else:
                 _source(c, q, dirs[d], p_sun[d], src)
