@@ -38,24 +38,22 @@ The group evaluates the shading formula once per point from these and the point 
 (``_point_colour``, toward the eye from the point's centre, as cm.composite) and stores its two
 outputs (``cloudmatrix.shading``): ``colour`` as ``cm_pack_colour`` (``COLOUR_PACK``) and
 ``beam_colour``, the multiple-scattering model's beam and forward peak (zero in the other models),
-as ``cm_pack_beam_colour`` (``BEAM_PACK``). After the baked packs' Switch (below) it stores
-``cm_pack_light_ramp`` and ``cm_pack_beam_ramp`` (``LIGHT_RAMP``, ``BEAM_RAMP``, ``_ramp_packs``):
-``cm_light_grad`` and ``cm_beam_grad`` (``LIGHT_PACK``'s RGB: ``cm_light``, or with multiple
-scattering ``cm_beam_grad``, and the near-faded ``cm_tau`` in alpha) as each one's change along
-the billboard's axes and toward the eye, and the near-faded tau and 2 ln(max(tau, 1)) in their
-alphas. The shader reads four ``INSTANCER`` attributes (EEVEE allows eight): the two colours and
-the two ramps; it ramps the colour and the beam colour across the billboard (each clamped,
-then summed, as cm.composite) and applies the Gaussian's opacity. The group evaluates only the
-steps of the cloud's model (``MODELS``, ``shading.specialise``), and removes the point
-attributes the material does not read before instancing (``UNREAD_ON_INSTANCES``): the
-instances carry the three packs, the two ramps, ``cm_light_grad`` and ``cm_radius``.
+as ``cm_pack_beam_colour`` (``BEAM_PACK``). The shader reads four ``INSTANCER`` attributes (EEVEE
+allows eight): the two colours, ``cm_pack_light`` (``LIGHT_PACK``: in RGB ``cm_light``, or with
+multiple scattering ``cm_beam_grad``, and the near-faded ``cm_tau`` in alpha) and
+``cm_light_grad``; it ramps the colour with ``cm_light_grad`` and the beam colour with
+``cm_beam_grad`` across the billboard (each clamped, then summed, as cm.composite) and applies the
+Gaussian's opacity. The group evaluates only the steps of the cloud's model (``MODELS``,
+``shading.specialise``), and removes the point attributes the material does not read before
+instancing (``UNREAD_ON_INSTANCES``): the instances carry the three packs, ``cm_light_grad`` and
+``cm_radius``.
 
 A baked frame brings the three packs back as the group stored them at the bake (``PACKS``, with
 the view they were made for: ``VIEW_INPUTS`` on the modifier, :func:`set_baked_view`); while the
 camera in the cloud's space and the cloud's rotation are that view, a Switch (``_kept_packs``)
 passes the points through with them and the near fade and the formula are not evaluated. The
-shape's size rides along as ``COLOUR_PACK``'s alpha (``_shape_size``; the material reads it
-there too), so the instances' scale is kept too.
+shape's size rides along as ``COLOUR_PACK``'s alpha (``_shape_size``; the material reads that
+pack's RGB alone), so the instances' scale is kept too.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -120,13 +118,7 @@ from . import properties
 #:     instances' scale reads: a baked frame at its view keeps it with the packs (bake format 11)
 #: 18: the scattered lobe times the right-angle term 1 - shading.RIGHT_ANGLE (1 - cos^2) (three
 #:     Math steps of the formula; docs/evaluation.md item 14) [branch s3]
-#: 19: the light ramps' factors computed once per point in the group (LIGHT_RAMP, BEAM_RAMP:
-#:     each gradient's change along the billboard's axes and toward the eye from its centre,
-#:     with the near-faded tau and 2 ln(max(tau, 1))), the shape's size read from COLOUR_PACK's
-#:     alpha: the material reads four instancer attributes as before but no longer transforms
-#:     the instance's axes, takes a logarithm or P - c and G . Incoming per fragment
-#:     (docs/lookdev.md, "The billboard material's per-fragment cost") [branch s5]
-VERSION = 19
+VERSION = 18
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -157,35 +149,27 @@ OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm
                          "cm_diffuse_gain")
 
 #: EEVEE allows a material at most 8 instancer attributes (GPU_MAX_UNIFORM_ATTR in Blender's gpu
-#: module; more are silently dropped, reading 0), and each costs: a lookup searches the
-#: instance's attribute list per fragment (docs/lookdev.md). The shader reads four: COLOUR_PACK,
-#: BEAM_PACK, LIGHT_RAMP and BEAM_RAMP (nodes 19; up to 17 cm_light_grad and LIGHT_PACK). The
-#: group stores LIGHT_PACK on the points: in RGB cm_light, or cm_beam_grad where the cloud's
-#: model is multiple scattering (cm_multiple > 0.5: the others have no beam colour to ramp),
-#: and cm_tau after the near fade in alpha (an instance attribute is read as a colour, alpha
-#: included); the ramps are made from it and cm_light_grad.
+#: module; more are silently dropped, reading 0). The shader reads four: COLOUR_PACK, BEAM_PACK,
+#: cm_light_grad as it is (a FLOAT_VECTOR instance attribute arrives as RGB, alpha 1, in EEVEE
+#: and Cycles) and LIGHT_PACK, which the group stores on the points: in RGB cm_light, or
+#: cm_beam_grad where the cloud's model is multiple scattering (cm_multiple > 0.5: the others
+#: have no beam colour to ramp), and cm_tau after the near fade in alpha (an instance attribute
+#: is read as a colour, alpha included).
 LIGHT_PACK = "cm_pack_light"
 #: the point vectors LIGHT_PACK's RGB carries; INSTANCE_VECTORS: the others, which the group's
 #: formula reads as they are (of them the instances carry cm_light_grad alone)
 PACKED_VECTORS = ("cm_light", "cm_beam_grad")
 INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v not in PACKED_VECTORS)
 #: the billboard's colour (cloudmatrix.shading's ``colour``, toward the camera from the point),
-#: stored on the points by the group; the material ramps it with cm_light_grad (LIGHT_RAMP)
+#: stored on the points by the group; the material ramps it with cm_light_grad
 COLOUR_PACK = "cm_pack_colour"
 #: the billboard's beam colour (cloudmatrix.shading's ``beam_colour``: multiple scattering's beam
 #: and forward peak, zero in the other models), stored likewise; the material ramps it with
-#: cm_beam_grad (LIGHT_PACK's RGB, BEAM_RAMP)
+#: cm_beam_grad (LIGHT_PACK's RGB)
 BEAM_PACK = "cm_pack_beam_colour"
 #: what the group stores on the points for the material: a baked frame brings them back as
 #: they were stored at the bake, for the view they were made for (VIEW_INPUTS, _kept_packs)
 PACKS = (COLOUR_PACK, BEAM_PACK, LIGHT_PACK)
-#: per point, made by the group at every evaluation (after the baked packs' Switch; not baked):
-#: a light gradient's change over the billboard, per quad side along its x and y axes and per
-#: sigma toward the eye (from the centre, as cm.composite), with cm_light_grad in RGB and the
-#: near-faded tau in alpha (LIGHT_RAMP), LIGHT_PACK's RGB (cm_beam_grad with multiple
-#: scattering) in RGB and 2 ln(max(tau, 1)) in alpha (BEAM_RAMP)
-LIGHT_RAMP = "cm_pack_light_ramp"
-BEAM_RAMP = "cm_pack_beam_ramp"
 #: modifier inputs (label, socket type) of the view a baked frame's PACKS were made for
 #: (set_baked_view): Baked Packs 1 where the points carry them; the camera's location in the
 #: cloud's space and the cloud's rotation (XYZ Euler angles, radians) at the bake
@@ -278,7 +262,7 @@ def _build_group(ng, material) -> None:
     _link(ng, view_axis, "Vector", align, "Vector")
 
     coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
-    coloured = _ramp_packs(ng, _kept_packs(ng, gin, info, coloured), align, size, to_cam)
+    coloured = _kept_packs(ng, gin, info, coloured)
     points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
 
     inst = n.new("GeometryNodeInstanceOnPoints")
@@ -335,81 +319,6 @@ def _kept_packs(ng, gin, camera, evaluated):
     ng.links.new(evaluated.outputs[0], switch.inputs["False"])
     _link(ng, gin, "Geometry", switch, "True")
     return switch
-
-
-def _ramp_packs(ng, points, align, size, to_cam):
-    """Store LIGHT_RAMP and BEAM_RAMP on ``points`` (the packs' Switch): what the material's
-    two light ramps read once per billboard (``_light_across``). The billboard's x and y axes
-    (``align``, the instances' rotation) and normal, turned to world space by the cloud's
-    matrix and one quad side (``size``) long, give each gradient's change along x and y over one
-    side, and sigma = |normal| / (2 QUAD_SIZE) times its component toward the eye (``to_cam``,
-    from the centre, the cloud's space) its change over sigma in front of the billboard. Neither
-    pack is baked: both follow the camera."""
-    n = ng.nodes
-    node = functools.partial(_new_node, n)
-    me = node("GeometryNodeSelfObject", 700, -2000)
-    info = node("GeometryNodeObjectInfo", 850, -2000)
-    info.transform_space = "ORIGINAL"
-    _link(ng, me, "Self Object", info, "Object")
-    light = _named_attribute(n, LIGHT_PACK, "FLOAT_COLOR", 850, -2400)
-    light_rgba = node("FunctionNodeSeparateColor", 1000, -2400)
-    _link(ng, *light, light_rgba, "Color")
-    beam_grad = node("ShaderNodeCombineXYZ", 1150, -2400)
-    for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
-        _link(ng, light_rgba, channel, beam_grad, axis)
-    grads = (_named_attribute(n, "cm_light_grad", "FLOAT_VECTOR", 850, -2250),
-             (beam_grad, "Vector"))
-    axes = []
-    for i, unit in enumerate(((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))):
-        turned = node("FunctionNodeRotateVector", 1000, -2000 - 100 * i)
-        turned.inputs["Vector"].default_value = unit
-        _link(ng, align, "Rotation", turned, "Rotation")
-        world = node("FunctionNodeTransformDirection", 1150, -2000 - 100 * i)
-        _link(ng, turned, "Vector", world, "Direction")
-        _link(ng, info, "Transform", world, "Transform")
-        side = node("ShaderNodeVectorMath", 1300, -2000 - 100 * i, "SCALE")
-        _link(ng, world, "Direction", side, 0)
-        _link(ng, size, "Value", side, "Scale")
-        axes.append((side, "Vector"))
-    normal = node("ShaderNodeVectorMath", 1450, -2500, "LENGTH")
-    _link(ng, *axes[2], normal, 0)
-    sigma = node("ShaderNodeMath", 1600, -2500, "DIVIDE")
-    sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
-    _link(ng, normal, "Value", sigma, 0)
-    eye = node("FunctionNodeTransformDirection", 1150, -2700)
-    _link(ng, to_cam, "Vector", eye, "Direction")
-    _link(ng, info, "Transform", eye, "Transform")
-    to_eye = node("ShaderNodeVectorMath", 1300, -2700, "NORMALIZE")
-    _link(ng, eye, "Direction", to_eye, 0)
-    toward = node("ShaderNodeVectorMath", 1450, -2700, "SCALE")  # sigma long, toward the eye
-    _link(ng, to_eye, "Vector", toward, 0)
-    _link(ng, sigma, "Value", toward, "Scale")
-    axes.append((toward, "Vector"))
-    tau1 = node("ShaderNodeMath", 1150, -2850, "MAXIMUM")
-    tau1.inputs[1].default_value = 1.0
-    _link(ng, light_rgba, "Alpha", tau1, 0)
-    ln_tau = node("ShaderNodeMath", 1300, -2850, "LOGARITHM")
-    ln_tau.inputs[1].default_value = math.e
-    _link(ng, tau1, "Value", ln_tau, 0)
-    front = node("ShaderNodeMath", 1450, -2850, "MULTIPLY")
-    front.inputs[1].default_value = 2.0
-    _link(ng, ln_tau, "Value", front, 0)
-    alphas = ((light_rgba, "Alpha"), (front, "Value"))
-    for i, name in enumerate((LIGHT_RAMP, BEAM_RAMP)):
-        ramp = node("FunctionNodeCombineColor", 1750, -2100 - 300 * i)
-        for k, channel in enumerate(("Red", "Green", "Blue")):  # along x, y, toward the eye
-            dot = node("ShaderNodeVectorMath", 1600, -2100 - 300 * i - 80 * k, "DOT_PRODUCT")
-            _link(ng, *grads[i], dot, 0)
-            _link(ng, *axes[(0, 1, 3)[k]], dot, 1)
-            _link(ng, dot, "Value", ramp, channel)
-        _link(ng, *alphas[i], ramp, "Alpha")
-        store = node("GeometryNodeStoreNamedAttribute", 1900 + 200 * i, -2000)
-        store.data_type, store.domain = "FLOAT_COLOR", "POINT"
-        store.inputs["Name"].default_value = name
-        ng.links.new(points.outputs[0], store.inputs["Geometry"])
-        _link(ng, ramp, "Color", store, "Value")
-        points = store
-    return points
 
 
 def _point_colour(ng, geometry, gin, to_cam):
@@ -554,8 +463,7 @@ UNREAD_ON_INSTANCES = tuple(v for v in (*POINT_VECTORS, "cm_tau") if v != "cm_li
 
 def _unread_removed(ng, points):
     """Remove UNREAD_ON_INSTANCES from ``points`` so that Instance on Points does not copy them
-    to every instance (the material reads only packs; the bake and the tests read the packs and
-    cm_light_grad on the instances)."""
+    to every instance (the material reads only the packs and cm_light_grad)."""
     for i, name in enumerate(UNREAD_ON_INSTANCES):
         drop = _new_node(ng.nodes, "GeometryNodeRemoveAttribute", 800 + 150 * i, -1400)
         drop.inputs["Name"].default_value = name
@@ -783,24 +691,27 @@ def _build_material(mat) -> None:
         return m
 
     uv = attr("cm_uv", "GEOMETRY", -500)
-    # the colours the group computed per billboard (the shading formula, _point_colour; the
-    # shape's size in COLOUR_PACK's alpha) and the two ramps' factors per billboard with the
-    # near-faded optical depth and 2 ln(max(tau, 1)) (_ramp_packs)
-    colour_pack = attr(COLOUR_PACK, "INSTANCER", 1300)
-    color, size = (colour_pack, "Vector"), (colour_pack, "Alpha")
+    # the colours the group computed per billboard (the shading formula, _point_colour), the
+    # near-faded optical depth (LIGHT_PACK's alpha) and the two gradients across it
+    color = attr(COLOUR_PACK, "INSTANCER", 1300), "Vector"
     beam_color = attr(BEAM_PACK, "INSTANCER", 1450), "Vector"
-    light_ramp = attr(LIGHT_RAMP, "INSTANCER", 1150)
-    beam_ramp = attr(BEAM_RAMP, "INSTANCER", 1000)
-    tau, front = (light_ramp, "Alpha"), (beam_ramp, "Alpha")
+    light = attr(LIGHT_PACK, "INSTANCER", 1150)
+    tau, beam_grad = (light, "Alpha"), (light, "Vector")
+    grad = attr("cm_light_grad", "INSTANCER", 1000), "Vector"
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
-    # shape's size (its scale in the billboard's plane over the quad's side; _shape_scale)
+    # shape's size, the instance's scale in its plane over its scale along its normal (the quad's
+    # side; _shape_scale)
+    side, size = _instance_sides(nt)
+    shape = math("DIVIDE", -700, -1200)
+    _link(nt, side, "Value", shape, 0)
+    _link(nt, size, "Value", shape, 1)
     offset = vmath("SUBTRACT", -500, -1200)
     offset.inputs[1].default_value = (0.5, 0.5, 0.0)
     _link(nt, uv, "Vector", offset, 0)
     centred = vmath("SCALE", -500, -1000)
     _link(nt, offset, "Vector", centred, 0)
-    _link(nt, *size, centred, "Scale")
+    _link(nt, shape, "Value", centred, "Scale")
     # Gaussian opacity: 1 - exp(-tau exp(-b^2 / (2 sigma^2))); the quad spans 4 sigma each way,
     # so b / sigma = 8 |uv - 0.5| and b^2 / (2 sigma^2) = 32 |uv - 0.5|^2.
     b2 = vmath("DOT_PRODUCT", -500, -800)
@@ -833,14 +744,13 @@ def _build_material(mat) -> None:
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)
     emit.inputs["Strength"].default_value = 1.0
-    # the colour ramped with cm_light_grad (LIGHT_RAMP), the beam's part (multiple scattering's
-    # beam and forward peak; zeros in the other models) with cm_beam_grad (BEAM_RAMP)
+    # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
+    # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
     both = vmath("ADD", 300, 3100)
-    view = _view_depth(nt, (centred, "Vector"), (arg, "Value"), front)
-    ramps = ((color, light_ramp, 0, LOG_CLAMP),
-             (beam_color, beam_ramp, -1400, shading.BEAM_LOG_CLAMP))
-    for slot, (colour, ramp, dy, limit) in enumerate(ramps):
-        _link(nt, *_light_across(nt, colour, ramp, view, dy, limit), both, slot)
+    view = _view_depth(nt, tau, (size, "Value"))
+    _link(nt, *_light_across(nt, color, grad, view), both, 0)
+    _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400, shading.BEAM_LOG_CLAMP),
+          both, 1)
     _link(nt, both, "Vector", emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
@@ -873,53 +783,92 @@ def _formula_nodes(nt, steps, sources: dict, result: str, dy=0):
     return tuple(sockets[r] for r in result) if isinstance(result, tuple) else sockets[result]
 
 
-def _view_depth(nt, centred, arg, front):
-    """((x, y), h) that both light ramps of a fragment share: x and y its offset from the
-    billboard's centre along the billboard's axes in quad sides (``centred``'s, (node,
-    output)), h = sqrt(max(2 ln(max(tau, 1)) - b^2 / sigma^2, 0)) how many sigma in front of
-    the billboard the view ray reaches optical depth ~1 (cm.composite.visible_height), from
-    ``front`` (BEAM_RAMP's alpha, 2 ln(max(tau, 1))) and the Gaussian's exponent -b^2 / (2
-    sigma^2) (``arg``)."""
-    node = functools.partial(_new_node, nt.nodes)
-    xy = node("ShaderNodeSeparateXYZ", 1400, -450)
-    _link(nt, *centred, xy, 0)
-    h2 = node("ShaderNodeMath", 1550, -800, "MULTIPLY_ADD")  # 2 arg + 2 ln(tau)
+def _instance_sides(nt):
+    """(side, size): Vector Math LENGTH nodes of the instance's object-to-world x and z axes: its
+    scale in the billboard's plane (the shape's side) and along its normal (the quad's side,
+    QUAD_SIZE radii; ``_shape_scale``)."""
+    out = []
+    for axis, y in (((1.0, 0.0, 0.0), -1400), ((0.0, 0.0, 1.0), -1550)):
+        unit = _new_node(nt.nodes, "ShaderNodeVectorTransform", -1200, y)
+        unit.vector_type, unit.convert_from, unit.convert_to = "VECTOR", "OBJECT", "WORLD"
+        unit.inputs["Vector"].default_value = axis
+        length = _new_node(nt.nodes, "ShaderNodeVectorMath", -1000, y, "LENGTH")
+        _link(nt, unit, "Vector", length, 0)
+        out.append(length)
+    return tuple(out)
+
+
+def _view_depth(nt, tau, size):
+    """(Geometry node, P - c, h) that every light ramp of a fragment shares: P the fragment
+    (Geometry > Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau)
+    sigma^2 - |P - c|^2, 0)) how far in front of the billboard the view ray reaches optical
+    depth ~1 (cm.composite.visible_height); sigma = ``size`` / (2 QUAD_SIZE), ``size`` ((node,
+    output)) the instance's scale along its normal, QUAD_SIZE radii = 2 QUAD_SIZE sigma; ``tau``
+    likewise the near-faded optical depth."""
+    n = nt.nodes
+    node = functools.partial(_new_node, n)
+    geo = node("ShaderNodeNewGeometry", 1200, -400)
+    info = node("ShaderNodeObjectInfo", 1200, -600)
+    offset = node("ShaderNodeVectorMath", 1400, -450, "SUBTRACT")
+    _link(nt, geo, "Position", offset, 0)
+    _link(nt, info, "Location", offset, 1)
+    # h^2 = 2 ln(max(tau, 1)) sigma^2 - b^2
+    sigma = node("ShaderNodeMath", 1550, -800, "DIVIDE")
+    sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
+    _link(nt, *size, sigma, 0)
+    sigma2 = node("ShaderNodeMath", 1700, -800, "MULTIPLY")
+    _link(nt, sigma, "Value", sigma2, 0)
+    _link(nt, sigma, "Value", sigma2, 1)
+    tau1 = node("ShaderNodeMath", 1400, -1000, "MAXIMUM")
+    tau1.inputs[1].default_value = 1.0
+    _link(nt, *tau, tau1, 0)
+    ln_tau = node("ShaderNodeMath", 1550, -1000, "LOGARITHM")
+    ln_tau.inputs[1].default_value = math.e
+    _link(nt, tau1, "Value", ln_tau, 0)
+    front2 = node("ShaderNodeMath", 1850, -900, "MULTIPLY")
+    _link(nt, ln_tau, "Value", front2, 0)
+    _link(nt, sigma2, "Value", front2, 1)
+    b2 = node("ShaderNodeVectorMath", 1550, -600, "DOT_PRODUCT")
+    _link(nt, offset, "Vector", b2, 0)
+    _link(nt, offset, "Vector", b2, 1)
+    h2 = node("ShaderNodeMath", 2000, -800, "MULTIPLY_ADD")  # 2 front2 - b^2 ...
     h2.inputs[1].default_value = 2.0
-    _link(nt, *arg, h2, 0)
-    _link(nt, *front, h2, 2)
-    h2_pos = node("ShaderNodeMath", 1700, -800, "MAXIMUM")
+    _link(nt, front2, "Value", h2, 0)
+    neg_b2 = node("ShaderNodeMath", 1850, -650, "MULTIPLY")
+    neg_b2.inputs[1].default_value = -1.0
+    _link(nt, b2, "Value", neg_b2, 0)
+    _link(nt, neg_b2, "Value", h2, 2)
+    h2_pos = node("ShaderNodeMath", 2150, -800, "MAXIMUM")
     h2_pos.inputs[1].default_value = 0.0
     _link(nt, h2, "Value", h2_pos, 0)
-    ahead = node("ShaderNodeMath", 1850, -800, "SQRT")
+    ahead = node("ShaderNodeMath", 2300, -800, "SQRT")
     _link(nt, h2_pos, "Value", ahead, 0)
-    return ((xy, "X"), (xy, "Y")), (ahead, "Value")
+    return geo, (offset, "Vector"), (ahead, "Value")
 
 
-def _light_across(nt, color, ramp, view, dy=0, limit=LOG_CLAMP):
-    """``color`` ((node, output)) x exp(clamp(x G_x + y G_y + h G_e, +-limit)): the light where
-    the eye sees the metaball, as cm.composite, for a light gradient's change (G_x, G_y, G_e)
-    along the billboard's axes per quad side and toward the eye per sigma (``ramp``'s RGB: the
-    Attribute node of LIGHT_RAMP, or of BEAM_RAMP for the beam's part). ``view``: the fragment's
-    ((x, y), h) from :func:`_view_depth`, shared by the ramps. ``dy``: the nodes' offset in the
-    editor (a second ramp below the first). ``limit``: the clamp (LOG_CLAMP; the beam's ramp
-    shading.BEAM_LOG_CLAMP, as cm.composite)."""
+def _light_across(nt, color, grad, view, dy=0, limit=LOG_CLAMP):
+    """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-limit)), G a
+    light gradient (``grad``, (node, output): cm_light_grad, or cm_beam_grad for the beam's
+    part): the light where the eye sees the metaball, as cm.composite. ``view``: the fragment's
+    (Geometry node, P - c, h) from :func:`_view_depth`, shared by the ramps. ``dy``: the nodes'
+    offset in the editor (a second ramp below the first). ``limit``: the clamp (LOG_CLAMP;
+    the beam's ramp shading.BEAM_LOG_CLAMP, as cm.composite)."""
+    n = nt.nodes
+
     def node(kind, x, y, op=None):
-        return _new_node(nt.nodes, kind, x, y + dy, op)
+        return _new_node(n, kind, x, y + dy, op)
 
-    (x, y), ahead = view
-    g = node("ShaderNodeSeparateXYZ", 2000, -150)
-    _link(nt, ramp, "Vector", g, 0)
-    change_y = node("ShaderNodeMath", 2150, -300, "MULTIPLY")
-    _link(nt, *y, change_y, 0)
-    _link(nt, g, "Y", change_y, 1)
-    change_xy = node("ShaderNodeMath", 2300, -300, "MULTIPLY_ADD")  # x G_x + y G_y
-    _link(nt, *x, change_xy, 0)
-    _link(nt, g, "X", change_xy, 1)
-    _link(nt, change_y, "Value", change_xy, 2)
-    change = node("ShaderNodeMath", 2450, -300, "MULTIPLY_ADD")  # + h G_e
-    _link(nt, *ahead, change, 0)
-    _link(nt, g, "Z", change, 1)
-    _link(nt, change_xy, "Value", change, 2)
+    geo, offset, ahead = view
+    across = node("ShaderNodeVectorMath", 1550, -300, "DOT_PRODUCT")
+    _link(nt, *grad, across, 0)
+    _link(nt, *offset, across, 1)
+    toward = node("ShaderNodeVectorMath", 1550, -150, "DOT_PRODUCT")
+    _link(nt, *grad, toward, 0)
+    _link(nt, geo, "Incoming", toward, 1)
+    change = node("ShaderNodeMath", 2450, -300, "MULTIPLY_ADD")  # toward * h + across
+    _link(nt, toward, "Value", change, 0)
+    _link(nt, *ahead, change, 1)
+    _link(nt, across, "Value", change, 2)
     clamp = node("ShaderNodeClamp", 2600, -300)
     clamp.inputs["Min"].default_value = -limit
     clamp.inputs["Max"].default_value = limit

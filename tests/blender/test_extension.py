@@ -93,8 +93,8 @@ def test_nodes_are_get_or_create_and_upgraded_in_place(ext, fresh_scene):
         for n in mat.node_tree.nodes
         if n.bl_idname == "ShaderNodeAttribute"
     }
-    assert (nodes.LIGHT_RAMP, "INSTANCER") in attrs and ("cm_uv", "GEOMETRY") in attrs
-    assert (nodes.COLOUR_PACK, "INSTANCER") in attrs and (nodes.BEAM_RAMP, "INSTANCER") in attrs
+    assert ("cm_pack_light", "INSTANCER") in attrs and ("cm_uv", "GEOMETRY") in attrs
+    assert ("cm_pack_colour", "INSTANCER") in attrs and ("cm_light_grad", "INSTANCER") in attrs
 
 
 def test_two_clouds_share_one_group(ext, fresh_scene):

@@ -236,17 +236,16 @@ NEW_ATTRS = {"cm_pack_colour", "cm_pack_beam_colour"}
 def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     """EEVEE gives a material at most 8 instancer (uniform) attributes (GPU_MAX_UNIFORM_ATTR);
     beyond that it renders wrong. The shader reads per instance the colour and the beam colour
-    the group computed (the shading formula runs once per billboard, in the group) and the two
-    light ramps' factors (each gradient along the billboard's axes and toward the eye, the
-    near-faded tau, 2 ln(max(tau, 1))); of the shape mesh (GEOMETRY) only its quad
-    coordinates."""
+    the group computed (the shading formula runs once per billboard, in the group), the light
+    pack (the beam's gradient with multiple scattering, the near-faded tau) and the light's
+    gradient; of the shape mesh (GEOMETRY) only its quad coordinates."""
     nodes = ext.blender.nodes
     mat = nodes.ensure_material()
     reads = {(n.attribute_name, n.attribute_type) for n in mat.node_tree.nodes
              if n.bl_idname == "ShaderNodeAttribute"}
     inst = {name for name, kind in reads if kind == "INSTANCER"}
     assert len(inst) <= 8, inst
-    assert inst == {nodes.COLOUR_PACK, nodes.BEAM_PACK, nodes.LIGHT_RAMP, nodes.BEAM_RAMP}, inst
+    assert inst == {nodes.COLOUR_PACK, nodes.BEAM_PACK, nodes.LIGHT_PACK, "cm_light_grad"}, inst
     assert {name for name, kind in reads if kind == "GEOMETRY"} == {"cm_uv"}
     assert set(nodes.INSTANCE_VECTORS) | set(nodes.PACKED_VECTORS) == set(nodes.POINT_VECTORS)
     # every constant is an input of the group (its formula reads them there)
