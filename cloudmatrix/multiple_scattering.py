@@ -83,7 +83,9 @@ class MultipleScattering:
     lobe_fit: the per-point fluence and mean direction fitted per cell to the solve's radiance
     in its 26 directions, each weighted by its solid angle / radiance^lobe_fit
     (:func:`fit_lobe`; 0: plain least squares, 2: relative errors; None: the solve's moments,
-    the model before; 1 chosen on the training clouds: docs/evaluation.md item 10)."""
+    the model before; 1 chosen on the training clouds: docs/evaluation.md item 10);
+    cell_depth: the most optical depth (sigma_t' x cell size) a piece's densest cell may hold
+    before its grid is refined (:func:`depth_factor`; None: never; docs/evaluation.md 12c)."""
 
     resolution: int = 16
     iterations: int = 8
@@ -93,6 +95,7 @@ class MultipleScattering:
     forward_weight: bool = True
     max_pieces: int = 8
     lobe_fit: float | None = 1.0
+    cell_depth: float | None = 2.5
 
     @property
     def forward_share(self) -> float:
@@ -114,6 +117,9 @@ class MultipleScattering:
         if self.lobe_fit is not None and not 0.0 <= self.lobe_fit <= 4.0:
             raise ValueError(f"MultipleScattering.lobe_fit = {self.lobe_fit}: must be None or "
                              "in [0, 4]")
+        if self.cell_depth is not None and not self.cell_depth > 0.0:
+            raise ValueError(f"MultipleScattering.cell_depth = {self.cell_depth}: must be None "
+                             "or > 0")
         if not (isinstance(self.max_pieces, int) and self.max_pieces >= 1):
             raise ValueError(f"MultipleScattering.max_pieces = {self.max_pieces!r}: need an int "
                              ">= 1")
@@ -173,19 +179,35 @@ MIN_THIN_CELLS = 4
 MAX_THIN_FACTOR = 3
 
 
-def make_grid(metaballs: Metaballs, model: MultipleScattering) -> Grid:
+def make_grid(metaballs: Metaballs, model: MultipleScattering, finer: float = 1.0) -> Grid:
     """Cubic cells around every metaball's 3 sigma, ``resolution`` along the longest axis, finer
-    where the box is thin: at least MIN_THIN_CELLS across its thinnest axis (at most
-    MAX_THIN_FACTOR x ``resolution`` along the longest)."""
+    where the box is thin: at least MIN_THIN_CELLS across its thinnest axis; the cell then
+    divided by ``finer`` (:func:`depth_factor`); at most MAX_THIN_FACTOR x ``resolution`` along
+    the longest."""
     lo, hi = _bounds(metaballs)
     longest = max(float((hi - lo).max()), 1e-12)
     h = longest / model.resolution
-    h = max(min(h, float((hi - lo).min()) / MIN_THIN_CELLS),
+    h = max(min(h, float((hi - lo).min()) / MIN_THIN_CELLS) / finer,
             longest / (MAX_THIN_FACTOR * model.resolution))
     n = np.ceil((hi - lo) / h - 1e-9).astype(int) + 2 * model.pad_cells
     n = np.maximum(n, 1)
     origin = 0.5 * (lo + hi) - 0.5 * n * h
     return Grid(origin.astype(np.float64), h, tuple(int(v) for v in n))
+
+
+#: the most :func:`depth_factor` refines a grid by (32 cells where 16 were)
+MAX_DEPTH_FACTOR = 2.0
+
+
+def depth_factor(sig_t: np.ndarray, h: float, model: MultipleScattering) -> float:
+    """How much finer a piece's grid must be for its densest cell to hold at most
+    ``model.cell_depth`` of optical depth: 1, 1.5 or 2 (MAX_DEPTH_FACTOR). Half steps, so a cloud
+    that changes a little from frame to frame keeps its grid (it switches only where its densest
+    cell crosses a step)."""
+    depth = float(sig_t.max(initial=0.0)) * h
+    if model.cell_depth is None or depth <= model.cell_depth:
+        return 1.0
+    return min(MAX_DEPTH_FACTOR, math.ceil(2.0 * depth / model.cell_depth) / 2.0)
 
 
 def _bounds(metaballs: Metaballs) -> tuple:
@@ -736,7 +758,7 @@ _MEDIA = ValueCache(kept=4)
 def _medium(metaballs: Metaballs, model: MultipleScattering) -> tuple:
     """The cloud's pieces' media (:func:`pieces`), kept by value."""
     key = (metaballs.centers, metaballs.sigma, metaballs.density, metaballs.albedo)
-    scalars = (model.resolution, model.pad_cells, model.g, model.max_pieces)
+    scalars = (model.resolution, model.pad_cells, model.g, model.max_pieces, model.cell_depth)
     media = _MEDIA.get(key, scalars)
     if media is None:
         media = tuple(_make_medium(metaballs, index, model)
@@ -747,11 +769,16 @@ def _medium(metaballs: Metaballs, model: MultipleScattering) -> tuple:
 
 def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScattering) -> _Medium:
     part = metaballs if len(index) == len(metaballs) else metaballs.subset(index)
-    grid = make_grid(part, model)
-    f = model.forward_share
+    grid, f = make_grid(part, model), model.forward_share
     mass = gaussian_mass(part)
-    fields = splat(part, grid, np.stack([mass, mass * part.albedo], 1))
+    amounts = np.stack([mass, mass * part.albedo], 1)
+    fields = splat(part, grid, amounts)
     sig_t = fields[..., 0] - f * fields[..., 1]
+    finer = depth_factor(sig_t, grid.h, model)
+    if finer > 1.0:  # its densest cells too deep to resolve their shadow: splat once more
+        grid = make_grid(part, model, finer)
+        fields = splat(part, grid, amounts)
+        sig_t = fields[..., 0] - f * fields[..., 1]
     albedo = (1.0 - f) * fields[..., 1] / np.maximum(sig_t, 1e-12)  # sigma_s' / sigma_t'
     for a in (index, sig_t, albedo):
         a.flags.writeable = False
@@ -907,7 +934,8 @@ def solve_sky(metaballs: Metaballs, model: MultipleScattering = MultipleScatteri
     Kept by value: a turned sun reuses it."""
     model.check()
     key = (metaballs.centers, metaballs.sigma, metaballs.density, metaballs.albedo)
-    scalars = (model.resolution, model.pad_cells, model.g, model.max_pieces, model.iterations)
+    scalars = (model.resolution, model.pad_cells, model.g, model.max_pieces, model.iterations,
+               model.cell_depth)
     kept = _SKIES.get(key, scalars)
     if kept is not None:
         return kept
