@@ -95,7 +95,7 @@ class MultipleScattering:
     forward_weight: bool = True
     max_pieces: int = 8
     lobe_fit: float | None = 1.0
-    cell_depth: float | None = 2.5
+    cell_depth: float | None = 4.0
 
     @property
     def forward_share(self) -> float:

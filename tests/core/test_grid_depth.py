@@ -55,10 +55,10 @@ def test_a_thin_tower_keeps_its_grid():
 
 
 def test_a_cloud_a_little_denser_keeps_its_grid():
-    """Half steps: a frame 5 % denser than the last does not switch the grid (at density 1.5
-    the densest cell holds 3.2, refined 1.5x; a factor in proportion would move)."""
-    a, b = grid_of(tower_and_anvil(1.5)), grid_of(tower_and_anvil(1.575))
-    coarse = ms.make_grid(tower_and_anvil(1.5), ms.MultipleScattering())
+    """Half steps: a frame 5 % denser than the last does not switch the grid (at density 2.2
+    the densest cell holds 4.6, refined 1.5x; a factor in proportion would move)."""
+    a, b = grid_of(tower_and_anvil(2.2)), grid_of(tower_and_anvil(2.31))
+    coarse = ms.make_grid(tower_and_anvil(2.2), ms.MultipleScattering())
     assert a.h == pytest.approx(coarse.h / 1.5)
     assert a.shape == b.shape and a.h == b.h
 
