@@ -95,7 +95,7 @@ class MultipleScattering:
     forward_weight: bool = True
     max_pieces: int = 8
     lobe_fit: float | None = 1.0
-    cell_depth: float | None = 4.0
+    cell_depth: float | None = 3.4
 
     @property
     def forward_share(self) -> float:
@@ -201,13 +201,15 @@ MAX_DEPTH_FACTOR = 2.0
 
 def depth_factor(sig_t: np.ndarray, h: float, model: MultipleScattering) -> float:
     """How much finer a piece's grid must be for its densest cell to hold at most
-    ``model.cell_depth`` of optical depth: 1, 1.5 or 2 (MAX_DEPTH_FACTOR). Half steps, so a cloud
-    that changes a little from frame to frame keeps its grid (it switches only where its densest
-    cell crosses a step)."""
+    ``model.cell_depth`` of optical depth: depth / cell_depth, between 1 and MAX_DEPTH_FACTOR.
+    In proportion, not in steps, so a cloud that changes a little from frame to frame changes
+    its cell a little, as a growing box does: no frame where the grid jumps (a step of 1.5x
+    moved the scattered light 6.3 % in one frame of a growing cumulonimbus; docs/evaluation.md
+    12c)."""
     depth = float(sig_t.max(initial=0.0)) * h
     if model.cell_depth is None or depth <= model.cell_depth:
         return 1.0
-    return min(MAX_DEPTH_FACTOR, math.ceil(2.0 * depth / model.cell_depth) / 2.0)
+    return min(MAX_DEPTH_FACTOR, depth / model.cell_depth)
 
 
 def _bounds(metaballs: Metaballs) -> tuple:

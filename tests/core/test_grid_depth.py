@@ -54,20 +54,22 @@ def test_a_thin_tower_keeps_its_grid():
     assert grid_of(mb).shape == ms.make_grid(mb, ms.MultipleScattering()).shape
 
 
-def test_a_cloud_a_little_denser_keeps_its_grid():
-    """Half steps: a frame 5 % denser than the last does not switch the grid (at density 2.2
-    the densest cell holds 4.6, refined 1.5x; a factor in proportion would move)."""
+def test_a_cloud_a_little_denser_changes_its_cell_a_little():
+    """In proportion, no steps: a frame 5 % denser than the last refines its cell by about 5 %
+    more (a stepped rule jumped 1.5x at a threshold: a visible pop in a growing cloud)."""
+    model = ms.MultipleScattering()
+    coarse = ms.make_grid(tower_and_anvil(2.2), model)
     a, b = grid_of(tower_and_anvil(2.2)), grid_of(tower_and_anvil(2.31))
-    coarse = ms.make_grid(tower_and_anvil(2.2), ms.MultipleScattering())
-    assert a.h == pytest.approx(coarse.h / 1.5)
-    assert a.shape == b.shape and a.h == b.h
+    fa, fb = coarse.h / a.h, coarse.h / b.h
+    assert 1.05 < fa < fb < ms.MAX_DEPTH_FACTOR  # refined, not capped
+    assert fb / fa == pytest.approx(1.05, abs=0.01)
 
 
-def test_depth_factor_steps_and_cap():
+def test_depth_factor_is_in_proportion_and_capped():
     model = ms.MultipleScattering(cell_depth=2.0)
     one = np.ones((2, 2, 2))
-    assert [ms.depth_factor(d * one, 1.0, model) for d in (0.0, 2.0, 2.1, 3.0, 3.1, 40.0)] == [
-        1.0, 1.0, 1.5, 1.5, 2.0, ms.MAX_DEPTH_FACTOR]
+    got = [ms.depth_factor(d * one, 1.0, model) for d in (0.0, 2.0, 2.1, 3.0, 3.1, 40.0)]
+    assert got == pytest.approx([1.0, 1.0, 1.05, 1.5, 1.55, ms.MAX_DEPTH_FACTOR])
     assert ms.depth_factor(40.0 * one, 1.0, dataclasses.replace(model, cell_depth=None)) == 1.0
 
 
