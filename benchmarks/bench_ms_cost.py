@@ -102,8 +102,12 @@ def cases(pkg, centers, radii, density, pixel_size, sun_dirs=None) -> dict:
     }
 
 
-def measure(trees: dict, repeats: int, sunset: bool = False, clock=time.perf_counter) -> dict:
+def measure(trees: dict, repeats: int, sunset: bool = False, clock=time.perf_counter,
+            compact: bool = False) -> dict:
     clouds = {"cumulus 24000 (bench_first_pass)": (shapes.cumulus(24_000, seed=1), None, None)}
+    if compact:  # its densest cells are deep: the solve's grid refined (docs/evaluation.md 12c)
+        from benchmarks.bench_first_pass import clouds as bench_clouds
+        clouds["compact 24000 (bench_first_pass)"] = (bench_clouds(24_000)["compact"], None, None)
     study = study_cloud()
     clouds["cumulus_b 3000 (study)"] = (study, float(np.median(study.radii)) / 10.0, None)
     if sunset:  # bench_ms_pieces's cloudscape (five grids) under its low sun, turned a degree
@@ -192,6 +196,8 @@ def main(argv=None):
                     help="bench_first_pass's sun-turned and cloud-changed rows instead")
     ap.add_argument("--sunset", action="store_true",
                     help="also the sunset sample's cloudscape (~36 000 metaballs, five grids)")
+    ap.add_argument("--compact", action="store_true",
+                    help="also bench_first_pass's compact cloud (24 000 metaballs, a refined grid)")
     ap.add_argument("--cpu", action="store_true",
                     help="process CPU time, every solve on the timed thread (select_threads(1))")
     args = ap.parse_args(argv)
@@ -203,8 +209,8 @@ def main(argv=None):
         clock = time.process_time
         for pkg in trees.values():
             pkg.kernels.select_threads(1)
-    out = frames(trees, args.repeats, clock) if args.frames else measure(trees, args.repeats,
-                                                                   args.sunset, clock)
+    out = frames(trees, args.repeats, clock) if args.frames else measure(
+        trees, args.repeats, args.sunset, clock, args.compact)
     print(json.dumps(out, indent=1))
 
 
