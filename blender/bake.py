@@ -7,10 +7,10 @@ channels of one scanline of ``3N`` pixels: each channel is one array flat, as ``
 takes it (a vector's x, y, z interleaved; a float's N values, then zeros), plus header attributes
 ``cloudmatrix_count`` (N), ``cloudmatrix_signature``, ``cloudmatrix_version`` and
 ``cloudmatrix_nodes`` (the node tree version it was baked for: another is reported like another
-format); and where the bake had a camera, the packs the node group stored for the material (``nodes.PACKS``, RGBA as
-:func:`view_packs` reads them) with the view they were made for (``cloudmatrix_view``), in a
-second part (``PACKS_PART``) of one scanline of ``4N`` pixels: each pack one channel, its 4N
-values flat. Read back, the group keeps them while the view is that one instead of evaluating its
+format); and where the bake had a camera, the packs the node group stored for the material
+(``nodes.PACKS``, RGBA as :func:`view_packs` reads them) with the view they were made for
+(``cloudmatrix_view``), in a second part (``PACKS_PART``) of one scanline of ``4N`` pixels:
+each pack one channel, its 4N values flat. Read back, the group keeps them while the view is that one instead of evaluating its
 near fade and shading formula again. One scanline a part, uncompressed, is one block of the
 file a part, each channel's values contiguous in it: a read is one ``numpy.fromfile`` and each
 array a view of it (:func:`_file_channels`; a file laid out otherwise is read by OpenEXR).
@@ -190,12 +190,17 @@ def _exr(header, chans, packs, k: int):
     return OpenEXR.File(parts)
 
 
+def _block_prefix(parts: int) -> int:
+    """Bytes before a block's values in a file of ``parts`` parts: its part number (only where
+    there are several), its y and its size, int32 each."""
+    return 12 if parts > 1 else 8
+
+
 def _block_sizes(*parts_channels):
-    """Bytes of each part's one block (its part number where there are two parts, y, size,
-    then each channel's float32 values)."""
+    """Bytes of each part's one block (:func:`_block_prefix`, then each channel's float32
+    values)."""
     parts = [c for c in parts_channels if c is not None]
-    prefix = 12 if len(parts) > 1 else 8
-    return [prefix + sum(a.nbytes for a in c.values()) for c in parts]
+    return [_block_prefix(len(parts)) + sum(a.nbytes for a in c.values()) for c in parts]
 
 
 def read_frame(cloud, frame: int, signature: str) -> dict | None:
@@ -262,7 +267,7 @@ def _file_channels(path: str, headers) -> dict | None:
             return None
         widths.append(int(x1 - x0 + 1))
         names.append(sorted(c.name for c in chans))  # a block's order (OpenEXR sorts by name)
-    prefix = 12 if len(headers) > 1 else 8
+    prefix = _block_prefix(len(headers))
     sizes = [prefix + 4 * w * len(c) for w, c in zip(widths, names, strict=True)]
     data = np.fromfile(path, np.uint8)
     start = data.size - sum(sizes)
