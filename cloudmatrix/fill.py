@@ -397,7 +397,7 @@ def skin_fill(blocks, coarse_key, skin: float, spacing: float, cap: float, floor
     n_skin, outer = blocks(skin)
     if n_skin > cap:
         return None
-    step = 2.0 ** (1.0 / 3.0)
+    step = budget.SKIN_STEP  # the inside's sides on the skin's own ladder
 
     def count_of(side):
         if side >= skin * (1.0 - 1e-9):
