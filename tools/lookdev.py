@@ -2,6 +2,7 @@
 
     .venv/bin/python -m tools.lookdev SAMPLE_OR_BLEND [--out out/lookdev] [--size 200x150]
         [--spp 256] [--fast-spp 16] [--frame N] [--medium cloud|source] [--quick]
+    .venv/bin/python -m tools.lookdev [SAMPLE_OR_BLEND] --reference-from RUN_FOLDER [--out ...]
     .venv/bin/python -m tools.lookdev --table [--out out/lookdev]   # the table of every run
     .venv/bin/python -m tools.lookdev --convergence RUN_FOLDER...    # FLIP against each half
 
@@ -24,6 +25,14 @@ For the scene at one frame:
    and a Markdown row: mean FLIP (NVIDIA FLIP, LDR) against converged Cycles, the 8x8 block error
    of docs/evaluation.md (``benchmarks.refs.scene.block_error``, linear light), coverage (share of
    pixels with alpha >= 0.5, and the intersection over union of those masks) and times.
+
+``--reference-from RUN_FOLDER`` reuses an earlier run's Cycles renders (a 512-spp reference costs
+~26 min here) when, and only when, they saw this medium: the run's frame, size, camera, lights
+(transform, strength, colour, size), sky and optics must equal this file's (a run from before these
+were recorded in ``lookdev.json`` gets them from its own ``scene/*.blend``), and today's clouds,
+relit and splatted as a full run would, must give its ``medium.vdb`` to float rounding. Anything
+else stops with an error listing what differs. Then CloudMatrix renders and is scored as in a
+full run (the Cycles seconds are the run's, and ``lookdev.json`` names it).
 
 FLIP is PyPI ``flip-evaluator`` (pinned in requirements.txt):
 ``.venv/bin/pip install flip-evaluator==1.7``.
@@ -322,12 +331,12 @@ def side_by_side(images, labels, path: Path) -> None:
 # --------------------------------------------------------------------------- main
 
 
-def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="cloud") -> dict:
-    flip = flip_module()
+def open_scene(blend: Path, size, frame=None):
+    """The .blend opened at ``frame`` (its first by default), its world replaced by the constant
+    sky, film transparent at ``size``, EXR output; returns (scene, sky radiance)."""
     bpy.ops.wm.open_mainfile(filepath=str(blend))
     scene = bpy.context.scene
     scene.frame_set(frame if frame is not None else scene.frame_start)
-    out.mkdir(parents=True, exist_ok=True)
     sky = sky_radiance(scene)
     constant_world(scene, sky)
     r = scene.render
@@ -335,20 +344,26 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     r.resolution_percentage = 100
     r.film_transparent = True
     trender.exr_settings(scene)
+    if not clouds(scene):
+        raise SystemExit(f"{blend}: no CloudMatrix cloud in scene '{scene.name}'")
+    return scene, sky
+
+
+def render_cloudmatrix(scene, out: Path) -> dict:
+    """CloudMatrix in EEVEE: a warm-up render (EEVEE compiles its shaders once), the first pass
+    of the frame relit warm, then the timed renders."""
     ext = sys.modules[common.EXT_MODULE]
     names = [c.name for c in clouds(scene)]
-    if not names:
-        raise SystemExit(f"{blend}: no CloudMatrix cloud in scene '{scene.name}'")
-    color, g = cycles_optics(clouds(scene)[0])  # one medium: the first cloud's optics
-    albedo = float(luminance(color))
-
-    # CloudMatrix (EEVEE): the first pass of the frame, relit warm, then the render
-    render_rgba(scene, out / "cloudmatrix.exr")  # warm-up: EEVEE compiles its shaders once
+    render_rgba(scene, out / "cloudmatrix.exr")
     first_ms = warm_first_pass(ext, scene, names)
-    cm_rgba, cm_s, cm_runs = fastest_render(scene, out / "cloudmatrix.exr")
-    n_metaballs = sum(len(bpy.data.objects[n].data.vertices) for n in names)
+    rgba, secs, runs = fastest_render(scene, out / "cloudmatrix.exr")
+    return {"rgba": rgba, "s": secs, "runs": runs, "first_ms": first_ms,
+            "metaballs": sum(len(bpy.data.objects[n].data.vertices) for n in names)}
 
-    # the medium for Cycles
+
+def render_cycles(scene, out: Path, *, spp, fast_spp, medium, color, g) -> dict:
+    """The medium written and rendered in Cycles: two converged halves and the fast render."""
+    names = [c.name for c in clouds(scene)]
     if medium == "cloud":
         vdb, voxel = medium_from_clouds(scene, out)
         add_medium(scene, vdb, color, g)
@@ -364,28 +379,66 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     half_a, ta = render_rgba(scene, out / "cycles_half_a.exr")
     configure_cycles(scene, spp // 2, 2)
     half_b, tb = render_rgba(scene, out / "cycles_half_b.exr")
-    ref = 0.5 * (half_a + half_b)
     configure_cycles(scene, fast_spp, 3)
     fast, tf, fast_runs = fastest_render(scene, out / f"cycles_{fast_spp}.exr")
+    return {"half_a": half_a, "half_b": half_b, "fast": fast, "fast_s": tf, "fast_runs": fast_runs,
+            "converged_s": ta + tb, "voxel": voxel, "spp": spp, "fast_spp": fast_spp}
 
-    white = white_radiance(scene)
+
+def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="cloud",
+            reference_from: Path | None = None) -> dict:
+    """One look-dev run of ``blend`` into ``out``; with ``reference_from`` (an earlier run's
+    folder) its Cycles renders are reused, after checking they saw this medium and setup
+    (:func:`reuse_cycles`), and only CloudMatrix is rendered."""
+    flip_module()
+    if reference_from is not None:
+        ref_res, ref_setup = reference_of(Path(reference_from), out)
+        size, frame, medium = tuple(ref_res["size"]), ref_res["frame"], ref_res["medium"]
+    out.mkdir(parents=True, exist_ok=True)
+    scene, sky = open_scene(blend, size, frame)
+    color, g = cycles_optics(clouds(scene)[0])  # one medium: the first cloud's optics
+    setup = setup_of(scene, sky, color, g)
+    if reference_from is not None:
+        check_same(ref_setup, setup, "the setup", reference_from)
+        warm_first_pass(sys.modules[common.EXT_MODULE], scene, [c.name for c in clouds(scene)])
+        check_same_medium(scene, out, Path(reference_from), ref_res)
+    cm = render_cloudmatrix(scene, out)
+    if reference_from is None:
+        cy = render_cycles(scene, out, spp=spp, fast_spp=fast_spp, medium=medium, color=color, g=g)
+    else:
+        cy = reuse_cycles(Path(reference_from), out, ref_res)
+    res = score(scene, out, sky, cm, cy)
+    res.update({"blend": str(blend), "frame": scene.frame_current, "size": list(size),
+                "medium": medium, "metaballs": cm["metaballs"], "albedo": float(luminance(color)),
+                "color": color.tolist(), "g": g, "sky": sky.tolist(), "shadowed_lights": True,
+                "world_probe": scene.world.probe_resolution, "setup": setup})
+    if reference_from is not None:
+        res["reference_from"] = str(Path(reference_from).resolve())
+    (out / "lookdev.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+def score(scene, out: Path, sky, cm: dict, cy: dict) -> dict:
+    """The PNGs, the side by side and every figure of one run."""
+    flip = flip_module()
+    spp, fast_spp = cy["spp"], cy["fast_spp"]
+    half_a, half_b, fast, cm_rgba = cy["half_a"], cy["half_b"], cy["fast"], cm["rgba"]
+    ref = 0.5 * (half_a + half_b)
     pngs = {k: to_png(scene, img, sky, out / f"{k}.png") for k, img in
             (("cycles_converged", ref), ("cloudmatrix", cm_rgba), (f"cycles_{fast_spp}", fast),
              ("cycles_half_a", half_a), ("cycles_half_b", half_b))}
     fl_cm_map, fl_cm, _ = flip.evaluate(pngs["cycles_converged"], pngs["cloudmatrix"], "LDR")
     _, fl_fast, _ = flip.evaluate(pngs["cycles_converged"], pngs[f"cycles_{fast_spp}"], "LDR")
     _, fl_halves, _ = flip.evaluate(pngs["cycles_half_a"], pngs["cycles_half_b"], "LDR")
+    cm_total = cm["s"] + cm["first_ms"] / 1e3
     side_by_side([pngs["cycles_converged"], pngs["cloudmatrix"], pngs[f"cycles_{fast_spp}"],
                   np.asarray(fl_cm_map, np.float32)],
-                 [f"Cycles {spp} spp", f"CloudMatrix {cm_s + first_ms / 1e3:.1f} s",
-                  f"Cycles {fast_spp} spp {tf:.1f} s", f"FLIP {fl_cm:.3f}"],
+                 [f"Cycles {spp} spp", f"CloudMatrix {cm_total:.1f} s",
+                  f"Cycles {fast_spp} spp {cy['fast_s']:.1f} s", f"FLIP {fl_cm:.3f}"],
                  out / "side_by_side.png")
-    res = {
-        "blend": str(blend), "frame": scene.frame_current, "size": list(size),
-        "medium": medium, "voxel": voxel, "metaballs": n_metaballs, "albedo": albedo,
-        "color": color.tolist(), "g": g,
-        "sky": sky.tolist(), "shadowed_lights": True, "world_probe": scene.world.probe_resolution,
-        "white_radiance": white, "radiance_cloudmatrix": mean_radiance(cm_rgba),
+    return {
+        "voxel": cy["voxel"], "white_radiance": white_radiance(scene),
+        "radiance_cloudmatrix": mean_radiance(cm_rgba),
         "radiance_cycles": mean_radiance(ref), "radiance_by_alpha": radiance_by_alpha(cm_rgba, ref),
         "flip_cloudmatrix": float(fl_cm), f"flip_cycles_{fast_spp}": float(fl_fast),
         "flip_halves": float(fl_halves),
@@ -393,13 +446,175 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
         f"block_cycles_{fast_spp}": refscene.block_error(fast, ref),
         "block_noise_converged": refscene.two_seed_noise(half_a, half_b),
         **coverage(cm_rgba, ref),
-        "time_cloudmatrix_s": cm_s + first_ms / 1e3, "time_first_pass_ms": first_ms,
-        "time_eevee_s": cm_s, f"time_cycles_{fast_spp}_s": tf, "time_cycles_converged_s": ta + tb,
-        "spp": spp, "fast_spp": fast_spp,
-        "runs_eevee_s_cpu_load": cm_runs, f"runs_cycles_{fast_spp}_s_cpu_load": fast_runs,
+        "time_cloudmatrix_s": cm_total, "time_first_pass_ms": cm["first_ms"],
+        "time_eevee_s": cm["s"], f"time_cycles_{fast_spp}_s": cy["fast_s"],
+        "time_cycles_converged_s": cy["converged_s"], "spp": spp, "fast_spp": fast_spp,
+        "runs_eevee_s_cpu_load": cm["runs"], f"runs_cycles_{fast_spp}_s_cpu_load": cy["fast_runs"],
     }
-    (out / "lookdev.json").write_text(json.dumps(res, indent=1))
-    return res
+
+
+# --------------------------------------------------------------------------- a run's Cycles again
+
+
+def _matrix(ob) -> list:
+    return [round(float(v), 6) for row in ob.matrix_world for v in row]
+
+
+def setup_of(scene, sky, color, g) -> dict:
+    """What the Cycles renders saw besides the medium: frame, size, camera, lights (as the file
+    has them, before the look-dev turns their shadows on), the sky and the medium's optics."""
+    cam = scene.camera
+    r = scene.render
+    camera = {"matrix": _matrix(cam)}
+    for key in ("type", "lens", "sensor_width", "sensor_height", "sensor_fit", "shift_x",
+                "shift_y", "ortho_scale", "clip_start", "clip_end"):
+        v = getattr(cam.data, key)
+        camera[key] = v if isinstance(v, str) else round(float(v), 6)
+    lights = {}
+    for ob in scene.objects:
+        if ob.type != "LIGHT" or ob.hide_render:
+            continue
+        d = ob.data
+        lights[ob.name] = {"type": d.type, "matrix": _matrix(ob), "energy": round(float(d.energy), 6),
+                           "color": [round(float(v), 6) for v in d.color],
+                           "size": round(float(getattr(d, "angle" if d.type == "SUN"
+                                                       else "shadow_soft_size")), 6)}
+    return {"frame": scene.frame_current, "size": [r.resolution_x, r.resolution_y],
+            "pixel_aspect": [r.pixel_aspect_x, r.pixel_aspect_y], "camera": camera,
+            "lights": lights, "sky": [round(float(v), 6) for v in sky],
+            "color": [round(float(v), 6) for v in np.broadcast_to(color, (3,))],
+            "g": round(float(g), 6)}
+
+
+def differences(a, b, where="") -> list[str]:
+    """Where two setups differ ("camera.lens 50 -> 35"); numbers to 1e-5 relative."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = [f"{where}{k}: only in the reference" for k in a if k not in b]
+        out += [f"{where}{k}: not in the reference" for k in b if k not in a]
+        for k in a:
+            if k in b:
+                out += differences(a[k], b[k], f"{where}{k}.")
+        return out
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple) and len(a) == len(b):
+        if all(isinstance(v, int | float) for v in (*a, *b)):
+            same = np.allclose(a, b, rtol=1e-5, atol=1e-5)
+        else:
+            return [d for i, (u, v) in enumerate(zip(a, b, strict=True))
+                    for d in differences(u, v, f"{where}{i}.")]
+    elif isinstance(a, int | float) and isinstance(b, int | float):
+        same = math.isclose(a, b, rel_tol=1e-5, abs_tol=1e-5)
+    else:
+        same = a == b
+    return [] if same else [f"{where.rstrip('.')}: {a} -> {b}"]
+
+
+def check_same(ref: dict, now: dict, what: str, folder) -> None:
+    diff = differences(ref, now)
+    if diff:
+        raise SystemExit(f"--reference-from {folder}: {what} differs from the run's, so its "
+                         f"Cycles renders do not apply (run the full look-dev):\n  "
+                         + "\n  ".join(diff[:12]) + (f"\n  ... {len(diff) - 12} more"
+                                                     if len(diff) > 12 else ""))
+
+
+REUSED = ("cycles_half_a.exr", "cycles_half_b.exr", "medium.vdb")
+
+
+def reference_of(folder: Path, out: Path) -> tuple[dict, dict]:
+    """(lookdev.json, setup) of an earlier run ``folder``. A run from before ``setup`` was
+    recorded gets it from its own scene .blend, opened at its frame and size."""
+    folder = folder.resolve()
+    if folder == out.resolve():
+        raise SystemExit(f"--reference-from {folder}: write the new run elsewhere (--out), the "
+                         "reference's renders are read from there")
+    try:
+        res = json.loads((folder / "lookdev.json").read_text())
+    except FileNotFoundError:
+        raise SystemExit(f"--reference-from {folder}: no lookdev.json (not a look-dev run)") from None
+    need = [*REUSED, f"cycles_{res['fast_spp']}.exr"]
+    missing = [n for n in need if not (folder / n).is_file()]
+    if missing:
+        raise SystemExit(f"--reference-from {folder}: missing {', '.join(missing)}")
+    if res["medium"] != "cloud":
+        raise SystemExit(f"--reference-from {folder}: a --medium {res['medium']} run; only the "
+                         "clouds' own medium (medium.vdb) can be checked and reused")
+    if "setup" in res:
+        return res, res["setup"]
+    blends = sorted((folder / "scene").glob("*.blend"))
+    if len(blends) != 1:
+        raise SystemExit(f"--reference-from {folder}: no setup recorded and not one scene/*.blend "
+                         f"to read it from ({len(blends)} found)")
+    scene, sky = open_scene(blends[0], tuple(res["size"]), res["frame"])
+    color, g = cycles_optics(clouds(scene)[0])
+    return res, setup_of(scene, sky, color, g)
+
+
+def read_vdb(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """(values over the active voxels' box, the box's first voxel centre, voxel size) of a
+    ``write_vdb`` file's density grid."""
+    vdb = common.openvdb()
+    grid = vdb.read(str(path), "density")
+    lo, hi = grid.evalActiveVoxelBoundingBox()
+    values = np.zeros([h - lo_ + 1 for lo_, h in zip(lo, hi, strict=True)], np.float32)
+    grid.copyToArray(values, ijk=lo)
+    voxel = float(grid.transform.voxelSize()[0])
+    return values, np.asarray(grid.transform.indexToWorld(lo), float), voxel
+
+
+#: the largest voxel difference (over the peak density) two media may differ by and be the same:
+#: float32 rounding of the same metaballs splatted again, far under a visible change
+MEDIUM_TOLERANCE = 1e-4
+
+
+def medium_differences(ref: Path, now: Path) -> list[str]:
+    """What differs between two look-dev media (VDBs): voxel, box, density."""
+    a, a_lo, a_vox = read_vdb(ref)
+    b, b_lo, b_vox = read_vdb(now)
+    out = []
+    if not math.isclose(a_vox, b_vox, rel_tol=1e-5):
+        out.append(f"voxel {a_vox:.6g} -> {b_vox:.6g}")
+    if a.shape != b.shape or not np.allclose(a_lo, b_lo, atol=1e-3 * a_vox):
+        out.append(f"box {a.shape} voxels from {np.round(a_lo, 3).tolist()} -> {b.shape} from "
+                   f"{np.round(b_lo, 3).tolist()}")
+    peak = max(float(a.max()), 1e-12)
+    mass = (float(b.sum()) * b_vox**3) / max(float(a.sum()) * a_vox**3, 1e-12) - 1.0
+    if out:
+        out.append(f"density peak {peak:.4g} -> {float(b.max()):.4g}, mass {mass:+.2%}")
+        return out
+    worst = float(np.abs(a - b).max()) / peak
+    if worst > MEDIUM_TOLERANCE:
+        out.append(f"density differs by up to {worst:.2%} of the peak {peak:.4g} "
+                   f"(mean {float(np.abs(a - b).mean()) / peak:.2e}), mass {mass:+.2%}")
+    return out
+
+
+def check_same_medium(scene, out: Path, folder: Path, ref_res: dict) -> None:
+    """Today's clouds splatted as a full run would (``OUT/medium.vdb``) against the run's
+    ``medium.vdb``: the same voxels or a clear error saying what differs."""
+    _, voxel = medium_from_clouds(scene, out)
+    n = sum(len(c.data.vertices) for c in clouds(scene))
+    diff = medium_differences(folder / "medium.vdb", out / "medium.vdb")
+    if diff and n != ref_res["metaballs"]:
+        diff.insert(0, f"metaballs {ref_res['metaballs']} -> {n}")
+    if diff:
+        check_same({"medium": "the run's"}, {"medium": "; ".join(diff)}, "the medium", folder)
+
+
+def reuse_cycles(folder: Path, out: Path, ref_res: dict) -> dict:
+    """The run's Cycles renders, copied into ``out``, with their recorded seconds."""
+    import shutil
+
+    fast_spp = ref_res["fast_spp"]
+    imgs = {}
+    for key, name in (("half_a", "cycles_half_a"), ("half_b", "cycles_half_b"),
+                      ("fast", f"cycles_{fast_spp}")):
+        if (folder / f"{name}.exr").resolve() != (out / f"{name}.exr").resolve():
+            shutil.copyfile(folder / f"{name}.exr", out / f"{name}.exr")
+        imgs[key] = refscene.load_exr(str(out / f"{name}.exr"))
+    return {**imgs, "fast_s": ref_res[f"time_cycles_{fast_spp}_s"],
+            "fast_runs": ref_res.get(f"runs_cycles_{fast_spp}_s_cpu_load", []),
+            "converged_s": ref_res["time_cycles_converged_s"], "voxel": ref_res["voxel"],
+            "spp": ref_res["spp"], "fast_spp": fast_spp}
 
 
 def markdown_row(name: str, res: dict) -> str:
@@ -479,6 +694,9 @@ def main(argv=None):
     ap.add_argument("--frame", type=int)
     ap.add_argument("--medium", choices=("cloud", "source"), default="cloud")
     ap.add_argument("--quick", action="store_true", help="the sample's --quick build")
+    ap.add_argument("--reference-from", type=Path, metavar="RUN_FOLDER",
+                    help="reuse this run's Cycles renders (same medium, camera, lights and optics "
+                         "checked first); SCENE defaults to the run's scene/*.blend")
     ap.add_argument("--table", action="store_true",
                     help="only print the Markdown table of every OUT/*/lookdev.json")
     ap.add_argument("--convergence", nargs="+", type=Path, metavar="RUN_FOLDER",
@@ -490,6 +708,11 @@ def main(argv=None):
     if args.convergence:
         print(convergence_table(args.convergence))
         return
+    if args.scene is None and args.reference_from is not None:
+        blends = sorted((args.reference_from / "scene").glob("*.blend"))
+        if len(blends) != 1:
+            ap.error(f"{args.reference_from}: give the scene (no single scene/*.blend there)")
+        args.scene = str(blends[0])
     if args.scene is None:
         ap.error("give a sample or a .blend (or --table)")
     flip_module()  # fail early, before the renders
@@ -501,7 +724,7 @@ def main(argv=None):
     else:
         blend = Path(args.scene).resolve()
     res = lookdev(blend, out, size=args.size, spp=args.spp, fast_spp=args.fast_spp,
-                  frame=args.frame, medium=args.medium)
+                  frame=args.frame, medium=args.medium, reference_from=args.reference_from)
     row = markdown_row(name, res)
     (out / "row.md").write_text(HEADER + "\n" + row + "\n")
     print(HEADER)

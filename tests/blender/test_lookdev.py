@@ -83,3 +83,54 @@ def test_lookdev_convergence_scores_against_each_half(tmp_path):
     assert list(rows) == ["half a (4 spp)", "half b (4 spp)", "both (8 spp)"]
     assert rows["half a (4 spp)"][0] == 0.0 and rows["half b (4 spp)"][1] == 0.0
     assert rows["half b (4 spp)"][0] > 0.1 and rows["half a (4 spp)"][1] > 0.1
+
+
+def _saved_variant(blend, path, change):
+    """``blend`` opened, changed by ``change(scene)`` and saved as ``path`` (next to its VDBs)."""
+    lookdev.bpy.ops.wm.open_mainfile(filepath=str(blend))
+    change(lookdev.bpy.context.scene)
+    lookdev.bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
+    return path
+
+
+def test_lookdev_reference_from_reuses_only_the_same_medium(ext, tmp_path):
+    """``--reference-from``: a run's Cycles renders are reused for the same file (the same
+    figures as the run's own), and refused with an error naming what differs for a cloud made
+    denser (the medium) or a moved camera, also for a run that recorded no setup (read from its
+    scene .blend then)."""
+    import shutil
+
+    blend = cumulus.build(tmp_path / "scene", quick=True)
+    full = lookdev.lookdev(blend, tmp_path / "full", size=(48, 36), spp=4, fast_spp=2)
+    again = lookdev.lookdev(blend, tmp_path / "again", size=(64, 48), spp=64, fast_spp=8,
+                            reference_from=tmp_path / "full")
+    assert again["size"] == [48, 36] and again["spp"] == 4 and again["fast_spp"] == 2
+    assert again["flip_cycles_2"] == full["flip_cycles_2"]
+    assert again["flip_halves"] == full["flip_halves"]
+    assert again["flip_cloudmatrix"] == pytest.approx(full["flip_cloudmatrix"], abs=0.01)
+    assert again["reference_from"] == str((tmp_path / "full").resolve())
+
+    def denser(scene):
+        for cloud in lookdev.clouds(scene):
+            cloud.cloudmatrix.density *= 1.5
+
+    def camera_moved(scene):
+        scene.camera.location.x += 0.5
+
+    dense = _saved_variant(blend, tmp_path / "scene" / "denser.blend", denser)
+    with pytest.raises(SystemExit, match=r"the medium differs"):
+        lookdev.lookdev(dense, tmp_path / "dense", size=(48, 36), spp=4, fast_spp=2,
+                        reference_from=tmp_path / "full")
+    # a run from before the setup was recorded: its scene .blend tells the camera
+    shutil.copytree(tmp_path / "scene", tmp_path / "full" / "scene",
+                    ignore=shutil.ignore_patterns("denser.blend"))
+    saved = json.loads((tmp_path / "full" / "lookdev.json").read_text())
+    del saved["setup"]
+    (tmp_path / "full" / "lookdev.json").write_text(json.dumps(saved))
+    moved = _saved_variant(blend, tmp_path / "scene" / "moved.blend", camera_moved)
+    with pytest.raises(SystemExit, match=r"(?s)the setup differs.*camera\.matrix"):
+        lookdev.lookdev(moved, tmp_path / "moved", size=(48, 36), spp=4, fast_spp=2,
+                        reference_from=tmp_path / "full")
+    with pytest.raises(SystemExit, match="elsewhere"):
+        lookdev.lookdev(blend, tmp_path / "full", size=(48, 36), spp=4, fast_spp=2,
+                        reference_from=tmp_path / "full")
