@@ -3,7 +3,7 @@ PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: venv demo test lint bench clean
+.PHONY: venv demo test lint bench clean readme-images
 
 $(BIN)/.installed: requirements.txt
 	$(PY) -m venv $(VENV)
@@ -15,6 +15,9 @@ venv: $(BIN)/.installed
 
 demo: venv
 	$(BIN)/python -m tools.render animation --out out/demo
+
+readme-images: venv  # docs/images/sunset.png and demo_sheet.png rendered again (~6-8 min here)
+	$(BIN)/python -m tools.readme_images
 
 test: venv
 	$(BIN)/ruff check .
