@@ -620,12 +620,14 @@ def reuse_cycles(folder: Path, out: Path, ref_res: dict) -> dict:
 def markdown_row(name: str, res: dict) -> str:
     f = res["fast_spp"]
     speed = res[f"time_cycles_{f}_s"] / max(res["time_cloudmatrix_s"], 1e-9)
+    # Cycles' seconds from an earlier sitting (--reference-from) compare with no CloudMatrix time
+    ratio = "its run's" if "reference_from" in res else f"{speed:.1f}x"
     return (f"| {name} | {res['metaballs']} | {res['flip_cloudmatrix']:.3f} | "
             f"{res[f'flip_cycles_{f}']:.3f} | {res['flip_halves']:.3f} | "
             f"{res['block_cloudmatrix']['mae_rel']:.3f} ({res['block_cloudmatrix']['bias_rel']:+.2f}) | "
             f"{res[f'block_cycles_{f}']['mae_rel']:.3f} | "
             f"{res['coverage']:.3f} / {res['coverage_ref']:.3f} ({res['coverage_iou']:.2f}) | "
-            f"{res['time_cloudmatrix_s']:.1f} | {res[f'time_cycles_{f}_s']:.1f} ({speed:.1f}x) | "
+            f"{res['time_cloudmatrix_s']:.1f} | {res[f'time_cycles_{f}_s']:.1f} ({ratio}) | "
             f"{res['time_cycles_converged_s']:.0f} | {res['spp']} | {radiance_cell(res)} |")
 
 
