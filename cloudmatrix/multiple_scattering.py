@@ -266,7 +266,7 @@ def _touching(metaballs: Metaballs) -> np.ndarray:
         return np.zeros(len(metaballs), np.int64)
     grid = np.empty(shape, np.int64)
     count = _loop(_number_loop)(flat, grid)  # occupied cells numbered, -1 elsewhere
-    root = _loop(_label_loop)(grid, OFFSETS, np.zeros(int(count), np.int64))
+    root = _loop(_label_loop)(grid, OFFSETS[13:], np.zeros(int(count), np.int64))
     return _loop(_rank_loop)(root, grid.reshape(-1), flat, np.empty(len(flat), np.int64))
 
 
@@ -341,7 +341,9 @@ def _cells_loop(centers, c, flat):
 
 def _label_loop(grid, offsets, root):
     """root[i]: the lowest index of the occupied cells connected to cell i (grid: each cell's
-    index, -1 where empty, the border empty): union-find, each set's root its lowest index."""
+    index, -1 where empty, the border empty; offsets: the 13 forward steps, OFFSETS[13:], each
+    pair of neighbours met once): union-find, each set's root its lowest index, the finds'
+    paths halved (every pointer still to a lower index: the same roots)."""
     for i in range(root.shape[0]):
         root[i] = i
     nx, ny, nz = grid.shape
@@ -356,8 +358,10 @@ def _label_loop(grid, offsets, root):
                     if b < 0:
                         continue
                     while root[a] != a:
+                        root[a] = root[root[a]]
                         a = root[a]
                     while root[b] != b:
+                        root[b] = root[root[b]]
                         b = root[b]
                     if a < b:
                         root[b] = a
@@ -1195,14 +1199,19 @@ def _read_cells(grid: Grid, points: np.ndarray) -> np.ndarray:
 
 def _mark_loop(points, origin, h, corners, read):
     """Marks in read (the grid with a border cell each side) the 8 cells around each point
-    (its lower corner clipped to the grid, +1 for the border)."""
+    (its lower corner clipped to the grid, +1 for the border; corners: _CORNERS, the eight
+    taken unrolled)."""
     n0, n1, n2 = read.shape[0] - 2, read.shape[1] - 2, read.shape[2] - 2
+    sy, sx = read.shape[2], read.shape[1] * read.shape[2]
+    flat = read.reshape(read.size)
     for i in range(points.shape[0]):
         c0 = min(max(int(math.floor((points[i, 0] - origin[0]) / h + 0.5)), 0), n0)
         c1 = min(max(int(math.floor((points[i, 1] - origin[1]) / h + 0.5)), 0), n1)
         c2 = min(max(int(math.floor((points[i, 2] - origin[2]) / h + 0.5)), 0), n2)
-        for k in range(corners.shape[0]):
-            read[c0 + corners[k, 0], c1 + corners[k, 1], c2 + corners[k, 2]] = True
+        p = c0 * sx + c1 * sy + c2
+        flat[p] = flat[p + 1] = flat[p + sy] = flat[p + sy + 1] = True
+        p += sx
+        flat[p] = flat[p + 1] = flat[p + sy] = flat[p + sy + 1] = True
     return read
 
 
@@ -1732,13 +1741,14 @@ def _cells_numpy(centers, c, flat):
 
 
 def _label_numpy(grid, offsets, root):
-    """Each occupied cell takes its neighbourhood's lowest index until none moves."""
+    """Each occupied cell takes its neighbourhood's lowest index until none moves (the steps
+    both ways: the loop's are the forward half)."""
     big = np.iinfo(np.int64).max
     occupied = grid >= 0
     label = np.where(occupied, grid, big)
     while True:
         low = label.copy()
-        for o in offsets:
+        for o in np.concatenate([offsets, -offsets]):
             np.minimum(low, np.roll(label, tuple(o), (0, 1, 2)), out=low)
         low[~occupied] = big
         if np.array_equal(low, label):
