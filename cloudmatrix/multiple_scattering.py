@@ -425,8 +425,6 @@ def _register_helpers() -> None:
     from numba.extending import register_jitable
 
     register_jitable(_outside)
-    register_jitable(_splat_axis)
-    register_jitable(_splat_pair)
     register_jitable(_trilinear)
     register_jitable(_upwind_run)
     register_jitable(_upwind_rows)
@@ -437,76 +435,63 @@ def _register_helpers() -> None:
 
 def _splat_loop(centers, sigma, values, origin, h, out):
     """Adds values[i, k] x metaball i's Gaussian (sigma widened by half a cell) to out[..., k],
-    the weights of each metaball summing to 1 (mass kept), per unit cell volume."""
+    the weights of each metaball summing to 1 (mass kept), per unit cell volume. The two
+    fields' runs of 3 and 4 cells along z (every metaball smaller than a cell) are unrolled:
+    the loop's exit, mispredicted on such short runs, was a fifth of the splat."""
     nk = out.shape[3]
-    nx, ny, nz = out.shape[0], out.shape[1], out.shape[2]
+    ny, nz = out.shape[1], out.shape[2]
     flat, unk = out.reshape(out.size), np.uint64(nk)  # out C-contiguous
     inv_vol = 1.0 / (h * h * h)
-    wx, wy, wz = np.zeros(64), np.zeros(64), np.zeros(64)
+    w = np.zeros((3, 64))
+    lo = np.zeros(3, np.int64)
+    cnt = np.zeros(3, np.int64)
+    one = np.uint64(1)
     for i in range(centers.shape[0]):
         se = math.sqrt(sigma[i] * sigma[i] + 0.25 * h * h)
-        lx, cx, tx = _splat_axis(centers[i, 0], se, origin[0], h, nx, wx)
-        ly, cy, ty = _splat_axis(centers[i, 1], se, origin[1], h, ny, wy)
-        lz, cz, tz = _splat_axis(centers[i, 2], se, origin[2], h, nz, wz)
-        norm = 1.0 * tx * ty * tz
+        norm = 1.0
+        for a in range(3):
+            lo[a] = max(int(math.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
+            hi = min(int(math.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
+                     out.shape[a])
+            cnt[a] = min(max(hi - lo[a], 0), 64)
+            total = 0.0
+            for j in range(cnt[a]):
+                d = origin[a] + (lo[a] + j + 0.5) * h - centers[i, a]
+                w[a, j] = math.exp(-d * d / (2.0 * se * se))
+                total += w[a, j]
+            norm *= total
         if norm <= 0.0:
             continue
         f0 = inv_vol / norm
+        lx, ly, lz, cx, cy, cz = lo[0], lo[1], lo[2], cnt[0], cnt[1], cnt[2]
+        w0, w1, w2, w3 = w[2, 0], w[2, 1], w[2, 2], w[2, 3]
         for x in range(cx):
-            fx = f0 * wx[x]
+            fx = f0 * w[0, x]
             for y in range(cy):
-                fxy = fx * wy[y]
-                row = np.uint64((((lx + x) * ny + ly + y) * nz + lz) * nk)
-                if nk == 2:  # the solve's two fields (extinction, scattering) side by side
-                    _splat_pair(flat, row, fxy, wz, cz, values[i, 0], values[i, 1])
+                fxy = fx * w[1, y]
+                p = np.uint64((((lx + x) * ny + ly + y) * nz + lz) * nk)
+                if nk == 2 and (cz == 3 or cz == 4):  # extinction, scattering side by side
+                    v0, v1 = values[i, 0], values[i, 1]
+                    f = fxy * w0
+                    flat[p] += v0 * f
+                    flat[p + one] += v1 * f
+                    f = fxy * w1
+                    flat[p + np.uint64(2)] += v0 * f
+                    flat[p + np.uint64(3)] += v1 * f
+                    f = fxy * w2
+                    flat[p + np.uint64(4)] += v0 * f
+                    flat[p + np.uint64(5)] += v1 * f
+                    if cz == 4:
+                        f = fxy * w3
+                        flat[p + np.uint64(6)] += v0 * f
+                        flat[p + np.uint64(7)] += v1 * f
                     continue
                 for z in range(np.uint64(cz)):  # unsigned: no wraparound test (np.uint64
                     # of each index: plain Python's int - uint64 is a float)
-                    f = fxy * wz[z]
+                    f = fxy * w[2, z]
                     for k in range(unk):
-                        flat[row + np.uint64(z) * unk + np.uint64(k)] += values[i, k] * f
+                        flat[p + np.uint64(z) * unk + np.uint64(k)] += values[i, k] * f
     return out
-
-
-def _splat_axis(c, se, o, h, n, w):
-    """One axis of a metaball's splat: its first cell, count (at most 64) and the sum of its
-    Gaussian weights, written to w."""
-    lo = max(int(math.floor((c - 2.0 * se - o) / h)), 0)
-    hi = min(int(math.floor((c + 2.0 * se - o) / h)) + 1, n)
-    cnt = min(max(hi - lo, 0), 64)
-    total = 0.0
-    for j in range(cnt):
-        d = o + (lo + j + 0.5) * h - c
-        w[j] = math.exp(-d * d / (2.0 * se * se))
-        total += w[j]
-    return lo, cnt, total
-
-
-def _splat_pair(flat, p, fxy, wz, cz, v0, v1):
-    """Adds v0 f and v1 f side by side along a row of cz cells from flat[p], f = fxy wz[z]; the
-    runs of 3 and 4 cells (every metaball smaller than a cell) unrolled: the loop's exit,
-    mispredicted on such short runs, was a fifth of the splat."""
-    one = np.uint64(1)
-    if cz == 3 or cz == 4:
-        f = fxy * wz[0]
-        flat[p] += v0 * f
-        flat[p + one] += v1 * f
-        f = fxy * wz[1]
-        flat[p + np.uint64(2)] += v0 * f
-        flat[p + np.uint64(3)] += v1 * f
-        f = fxy * wz[2]
-        flat[p + np.uint64(4)] += v0 * f
-        flat[p + np.uint64(5)] += v1 * f
-        if cz == 4:
-            f = fxy * wz[3]
-            flat[p + np.uint64(6)] += v0 * f
-            flat[p + np.uint64(7)] += v1 * f
-        return
-    for z in range(np.uint64(cz)):
-        f = fxy * wz[z]
-        flat[p] += v0 * f
-        flat[p + one] += v1 * f
-        p += np.uint64(2)
 
 
 def splat(metaballs: Metaballs, grid: Grid, values: np.ndarray) -> np.ndarray:
