@@ -251,3 +251,94 @@ def test_lobe_fit_asks_for_the_tabled_count():
             np.zeros((4,) + shape))
     out = fit(*args, table, np.linspace(0, ms.MU_MAX, ms.LOBE_MUS), np.zeros((4,) + shape))
     assert (out[0] > 0).all()
+
+
+def _splat_cell_by_cell(centers, sigma, values, origin, h, out):
+    """The splat as it was before its runs along z were unrolled: every cell of a metaball's box
+    in one loop, field by field (compiled below; the shipped loop must give its bits)."""
+    nk = out.shape[3]
+    w = np.zeros((3, 64))
+    lo = np.zeros(3, np.int64)
+    cnt = np.zeros(3, np.int64)
+    for i in range(centers.shape[0]):
+        se = np.sqrt(sigma[i] * sigma[i] + 0.25 * h * h)
+        norm = 1.0
+        for a in range(3):
+            lo[a] = max(int(np.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
+            hi = min(int(np.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
+                     out.shape[a])
+            cnt[a] = min(max(hi - lo[a], 0), 64)
+            total = 0.0
+            for j in range(cnt[a]):
+                d = origin[a] + (lo[a] + j + 0.5) * h - centers[i, a]
+                w[a, j] = np.exp(-d * d / (2.0 * se * se))
+                total += w[a, j]
+            norm *= total
+        if norm <= 0.0:
+            continue
+        f0 = 1.0 / (h * h * h) / norm
+        for x in range(cnt[0]):
+            for y in range(cnt[1]):
+                fxy = f0 * w[0, x] * w[1, y]
+                for z in range(cnt[2]):
+                    f = fxy * w[2, z]
+                    for k in range(nk):
+                        out[lo[0] + x, lo[1] + y, lo[2] + z, k] += values[i, k] * f
+    return out
+
+
+@pytest.mark.parametrize("fields", [2, 3])
+def test_splat_runs_unrolled_bitwise(fields):
+    """The splat's runs of 3 and 4 cells along z unrolled for the solve's two fields: the bits of
+    the cell-by-cell loop, for metaballs from a tenth of a cell to three cells wide (runs of 1 to
+    13 cells), some cut by the grid's faces (a run's cell or field swapped, a fourth cell added
+    to a run of 3, a product regrouped)."""
+    import numba
+
+    rng = np.random.default_rng(5 + fields)
+    grid = ms.Grid(np.array([-1.0, 0.5, -2.0]), 0.6, (9, 7, 8))
+    hi = grid.origin + np.asarray(grid.shape) * grid.h
+    centers = rng.uniform(grid.origin - 0.5, hi + 0.5, (600, 3))
+    sigma = grid.h * np.exp(rng.uniform(np.log(0.1), np.log(3.0), 600))
+    values = rng.uniform(0.1, 2.0, (600, fields))
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        shipped = ms._loop(ms._splat_loop)
+        reference = numba.njit(_splat_cell_by_cell)
+    finally:
+        kernels.select(before)
+
+    def run(fn):
+        return fn(centers, sigma, values, grid.origin, grid.h, np.zeros(grid.shape + (fields,)))
+
+    got, want = run(shipped), run(reference)
+    assert got.tobytes() == want.tobytes()
+    se = np.sqrt(sigma ** 2 + 0.25 * grid.h ** 2)
+    runs = (np.minimum(np.floor((centers[:, 2] + 2 * se - grid.origin[2]) / grid.h) + 1, 8)
+            - np.maximum(np.floor((centers[:, 2] - 2 * se - grid.origin[2]) / grid.h), 0))
+    assert {1, 2, 3, 4, 5} <= set(runs.astype(int))
+
+
+def test_labels_on_the_forward_steps():
+    """The pieces' union-find over the 13 forward steps (each pair of neighbours met once, the
+    finds' paths halved): the labels of all 26 steps, on a random occupancy of many pieces (a
+    forward step missing, a path halved to a higher index)."""
+    rng = np.random.default_rng(9)
+    cells = np.full((16, 13, 11), -1, np.int64)
+    inner = rng.uniform(size=(14, 11, 9)) < 0.12
+    cells[1:-1, 1:-1, 1:-1][inner] = np.arange(inner.sum())
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        label = ms._loop(ms._label_loop)
+    finally:
+        kernels.select(before)
+    every = label(cells, ms.OFFSETS, np.zeros(inner.sum(), np.int64))
+    forward = label(cells, ms.OFFSETS[13:], np.zeros(inner.sum(), np.int64))
+    np.testing.assert_array_equal(forward, every)
+    np.testing.assert_array_equal(
+        ms._label_numpy(cells, ms.OFFSETS[13:], np.zeros(inner.sum(), np.int64)), every)
+    assert 5 < len(np.unique(every)) < inner.sum() / 2
+    for missing in (ms.OFFSETS[14:], ms.OFFSETS[13:-1]):
+        assert not np.array_equal(label(cells, missing, np.zeros(inner.sum(), np.int64)), every)
