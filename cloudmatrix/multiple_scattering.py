@@ -730,7 +730,8 @@ def _step_transmittance(sig, h) -> np.ndarray:
 def _transmittance_loop(sig, h, offsets, out):
     """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside).
     A step and its opposite cross the same pairs of cells: each pair's exponential is taken once
-    and written to both (up + s = s + up: the same bits as one direction at a time)."""
+    and written to both (up + s = s + up: the same bits as one direction at a time). Two empty
+    cells (a third to a half of a padded grid) are 1.0 without a call: exp(-0.0) is 1.0."""
     nx, ny, nz = sig.shape
     nd = offsets.shape[0]
     for d in range(nd):
@@ -748,12 +749,14 @@ def _transmittance_loop(sig, h, offsets, out):
                     ux, uy, uz = x - ox, y - oy, z - oz
                     s = sig[x, y, z]
                     if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
-                        t = math.exp(-0.5 * (sig[ux, uy, uz] + s) * h * length)
+                        both = sig[ux, uy, uz] + s
+                        t = math.exp(-0.5 * both * h * length) if both != 0.0 else 1.0
                         out[d, x, y, z] = t
                         if e >= 0:
                             out[e, ux, uy, uz] = t
                     else:
-                        out[d, x, y, z] = math.exp(-0.5 * (s + s) * h * length)
+                        out[d, x, y, z] = math.exp(-0.5 * (s + s) * h * length) if s != 0.0 \
+                            else 1.0
         if e < 0:
             continue
         for x in range(nx):  # the opposite step's cells whose upwind cell is outside
@@ -761,7 +764,8 @@ def _transmittance_loop(sig, h, offsets, out):
                 for z in range(nz):
                     if not (0 <= x + ox < nx and 0 <= y + oy < ny and 0 <= z + oz < nz):
                         s = sig[x, y, z]
-                        out[e, x, y, z] = math.exp(-0.5 * (s + s) * h * length)
+                        out[e, x, y, z] = math.exp(-0.5 * (s + s) * h * length) if s != 0.0 \
+                            else 1.0
     return out
 
 

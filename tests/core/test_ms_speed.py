@@ -131,10 +131,13 @@ def _compiled_and_numpy(fn, *args):
 def test_compiled_transmittances_bitwise(shape):
     """The step transmittances, each opposite pair of steps from one exponential: the same bits
     as the NumPy form's one direction at a time, on grids one or two cells thin (a pair written
-    to the wrong cell, a face cell of the opposite step left unset)."""
-    sig = np.random.default_rng(len(shape) + sum(shape)).uniform(0.0, 3.0, shape)
+    to the wrong cell, a face cell of the opposite step left unset), with empty cells among them
+    (their pairs' 1.0 taken without an exponential: a pair with one empty cell taken for empty)."""
+    rng = np.random.default_rng(len(shape) + sum(shape))
+    sig = rng.uniform(0.0, 3.0, shape) * (rng.uniform(size=shape) < 0.6)
     got, want = _compiled_and_numpy(ms._step_transmittance, sig, 0.7)
     np.testing.assert_array_equal(got, want)
+    assert (sig == 0).any() and (got == 1.0).any() and (got < 1.0).any()
 
 
 def _scattered_clusters() -> cm.Metaballs:
