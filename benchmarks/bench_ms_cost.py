@@ -61,10 +61,11 @@ def load_tree(path: str, name: str = "cloudmatrix_base"):
 def drop_grid(ms, centers, model=None) -> None:
     """Forget the solve grid of one cloud (of one model's settings, if given) only: a plain
     ``_MEDIA.clear()`` dropped every cloud's, so each "sun turned" row after another cloud's
-    "cold" row rebuilt its grid too (the two rows read alike until issue 14's eighth session)."""
+    "cold" row rebuilt its grid too (the two rows read alike until issue 14's eighth session).
+    The model's key is the solve's own (``medium_scalars``): a copy here missed ``cell_depth``
+    once it was added, and bench_ms_pieces' cold rows then dropped nothing."""
     cache = ms._MEDIA
-    scalars = None if model is None else (model.resolution, model.pad_cells, model.g,
-                                           model.max_pieces)
+    scalars = None if model is None else ms.medium_scalars(model)
     with cache._lock:
         cache._entries[:] = [e for e in cache._entries if not (
             np.array_equal(e[0][0], centers) and scalars in (None, e[1]))]

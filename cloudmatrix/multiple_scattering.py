@@ -868,13 +868,18 @@ _MEDIA = ValueCache(kept=4)
 def _medium(metaballs: Metaballs, model: MultipleScattering) -> tuple:
     """The cloud's pieces' media (:func:`pieces`), kept by value."""
     key = (metaballs.centers, metaballs.sigma, metaballs.density, metaballs.albedo)
-    scalars = (model.resolution, model.pad_cells, model.g, model.max_pieces, model.cell_depth)
+    scalars = medium_scalars(model)
     media = _MEDIA.get(key, scalars)
     if media is None:
         media = tuple(_make_medium(metaballs, index, model)
                       for index in pieces(metaballs, model))
         _MEDIA.put(key, scalars, media)
     return media
+
+
+def medium_scalars(model: MultipleScattering) -> tuple:
+    """The settings a cloud's media are kept under in ``_MEDIA`` (with its arrays' values)."""
+    return (model.resolution, model.pad_cells, model.g, model.max_pieces, model.cell_depth)
 
 
 def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScattering) -> _Medium:

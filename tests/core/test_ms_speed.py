@@ -345,3 +345,25 @@ def test_labels_on_the_forward_steps():
     assert 5 < len(np.unique(every)) < inner.sum() / 2
     for missing in (ms.OFFSETS[14:], ms.OFFSETS[13:-1]):
         assert not np.array_equal(label(cells, missing, np.zeros(inner.sum(), np.int64)), every)
+
+
+def test_the_benchmarks_cold_rows_drop_their_grid():
+    """bench_ms_cost.drop_grid drops the cloud's media for the model given (its key the solve's
+    own settings) and no other cloud's: a cold row that dropped nothing timed a turned sun."""
+    from benchmarks.bench_ms_cost import drop_grid
+
+    one, two = _clouds()["one cloud"], _clouds()["two pieces"]
+    model = ms.MultipleScattering()
+    try:
+        ms._MEDIA.clear()
+        for mb in (one, two):
+            ms._medium(mb, model)
+        assert len(ms._MEDIA) == 2
+        drop_grid(ms, one.centers, model)
+        assert len(ms._MEDIA) == 1
+        assert ms._MEDIA.get((two.centers, two.sigma, two.density, two.albedo),
+                             ms.medium_scalars(model)) is not None
+        drop_grid(ms, two.centers)
+        assert len(ms._MEDIA) == 0
+    finally:
+        ms._MEDIA.clear()
