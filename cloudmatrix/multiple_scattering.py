@@ -266,7 +266,7 @@ def _touching(metaballs: Metaballs) -> np.ndarray:
         return np.zeros(len(metaballs), np.int64)
     grid = np.empty(shape, np.int64)
     count = _loop(_number_loop)(flat, grid)  # occupied cells numbered, -1 elsewhere
-    root = _loop(_label_loop)(grid, OFFSETS, np.zeros(int(count), np.int64))
+    root = _loop(_label_loop)(grid, OFFSETS[13:], np.zeros(int(count), np.int64))
     return _loop(_rank_loop)(root, grid.reshape(-1), flat, np.empty(len(flat), np.int64))
 
 
@@ -341,7 +341,9 @@ def _cells_loop(centers, c, flat):
 
 def _label_loop(grid, offsets, root):
     """root[i]: the lowest index of the occupied cells connected to cell i (grid: each cell's
-    index, -1 where empty, the border empty): union-find, each set's root its lowest index."""
+    index, -1 where empty, the border empty; offsets: the 13 forward steps, OFFSETS[13:], each
+    pair of neighbours met once): union-find, each set's root its lowest index, the finds'
+    paths halved (every pointer still to a lower index: the same roots)."""
     for i in range(root.shape[0]):
         root[i] = i
     nx, ny, nz = grid.shape
@@ -356,8 +358,10 @@ def _label_loop(grid, offsets, root):
                     if b < 0:
                         continue
                     while root[a] != a:
+                        root[a] = root[root[a]]
                         a = root[a]
                     while root[b] != b:
+                        root[b] = root[root[b]]
                         b = root[b]
                     if a < b:
                         root[b] = a
@@ -431,7 +435,9 @@ def _register_helpers() -> None:
 
 def _splat_loop(centers, sigma, values, origin, h, out):
     """Adds values[i, k] x metaball i's Gaussian (sigma widened by half a cell) to out[..., k],
-    the weights of each metaball summing to 1 (mass kept), per unit cell volume."""
+    the weights of each metaball summing to 1 (mass kept), per unit cell volume. The two
+    fields' runs of 3 and 4 cells along z (every metaball smaller than a cell) are unrolled:
+    the loop's exit, mispredicted on such short runs, was a fifth of the splat."""
     nk = out.shape[3]
     ny, nz = out.shape[1], out.shape[2]
     flat, unk = out.reshape(out.size), np.uint64(nk)  # out C-contiguous
@@ -439,6 +445,7 @@ def _splat_loop(centers, sigma, values, origin, h, out):
     w = np.zeros((3, 64))
     lo = np.zeros(3, np.int64)
     cnt = np.zeros(3, np.int64)
+    one = np.uint64(1)
     for i in range(centers.shape[0]):
         se = math.sqrt(sigma[i] * sigma[i] + 0.25 * h * h)
         norm = 1.0
@@ -456,23 +463,34 @@ def _splat_loop(centers, sigma, values, origin, h, out):
         if norm <= 0.0:
             continue
         f0 = inv_vol / norm
-        for x in range(cnt[0]):
-            for y in range(cnt[1]):
-                fxy = f0 * w[0, x] * w[1, y]
-                row = np.uint64((((lo[0] + x) * ny + lo[1] + y) * nz + lo[2]) * nk)
-                if nk == 2:  # the solve's two fields (extinction, scattering) side by side
+        lx, ly, lz, cx, cy, cz = lo[0], lo[1], lo[2], cnt[0], cnt[1], cnt[2]
+        w0, w1, w2, w3 = w[2, 0], w[2, 1], w[2, 2], w[2, 3]
+        for x in range(cx):
+            fx = f0 * w[0, x]
+            for y in range(cy):
+                fxy = fx * w[1, y]
+                p = np.uint64((((lx + x) * ny + ly + y) * nz + lz) * nk)
+                if nk == 2 and (cz == 3 or cz == 4):  # extinction, scattering side by side
                     v0, v1 = values[i, 0], values[i, 1]
-                    for z in range(np.uint64(cnt[2])):
-                        f = fxy * w[2, z]
-                        p = row + np.uint64(z) * np.uint64(2)
-                        flat[p] += v0 * f
-                        flat[p + np.uint64(1)] += v1 * f
+                    f = fxy * w0
+                    flat[p] += v0 * f
+                    flat[p + one] += v1 * f
+                    f = fxy * w1
+                    flat[p + np.uint64(2)] += v0 * f
+                    flat[p + np.uint64(3)] += v1 * f
+                    f = fxy * w2
+                    flat[p + np.uint64(4)] += v0 * f
+                    flat[p + np.uint64(5)] += v1 * f
+                    if cz == 4:
+                        f = fxy * w3
+                        flat[p + np.uint64(6)] += v0 * f
+                        flat[p + np.uint64(7)] += v1 * f
                     continue
-                for z in range(np.uint64(cnt[2])):  # unsigned: no wraparound test (np.uint64
+                for z in range(np.uint64(cz)):  # unsigned: no wraparound test (np.uint64
                     # of each index: plain Python's int - uint64 is a float)
                     f = fxy * w[2, z]
                     for k in range(unk):
-                        flat[row + np.uint64(z) * unk + np.uint64(k)] += values[i, k] * f
+                        flat[p + np.uint64(z) * unk + np.uint64(k)] += values[i, k] * f
     return out
 
 
@@ -712,7 +730,8 @@ def _step_transmittance(sig, h) -> np.ndarray:
 def _transmittance_loop(sig, h, offsets, out):
     """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside).
     A step and its opposite cross the same pairs of cells: each pair's exponential is taken once
-    and written to both (up + s = s + up: the same bits as one direction at a time)."""
+    and written to both (up + s = s + up: the same bits as one direction at a time). Two empty
+    cells (a third to a half of a padded grid) are 1.0 without a call: exp(-0.0) is 1.0."""
     nx, ny, nz = sig.shape
     nd = offsets.shape[0]
     for d in range(nd):
@@ -730,12 +749,14 @@ def _transmittance_loop(sig, h, offsets, out):
                     ux, uy, uz = x - ox, y - oy, z - oz
                     s = sig[x, y, z]
                     if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
-                        t = math.exp(-0.5 * (sig[ux, uy, uz] + s) * h * length)
+                        both = sig[ux, uy, uz] + s
+                        t = math.exp(-0.5 * both * h * length) if both != 0.0 else 1.0
                         out[d, x, y, z] = t
                         if e >= 0:
                             out[e, ux, uy, uz] = t
                     else:
-                        out[d, x, y, z] = math.exp(-0.5 * (s + s) * h * length)
+                        out[d, x, y, z] = math.exp(-0.5 * (s + s) * h * length) if s != 0.0 \
+                            else 1.0
         if e < 0:
             continue
         for x in range(nx):  # the opposite step's cells whose upwind cell is outside
@@ -743,7 +764,8 @@ def _transmittance_loop(sig, h, offsets, out):
                 for z in range(nz):
                     if not (0 <= x + ox < nx and 0 <= y + oy < ny and 0 <= z + oz < nz):
                         s = sig[x, y, z]
-                        out[e, x, y, z] = math.exp(-0.5 * (s + s) * h * length)
+                        out[e, x, y, z] = math.exp(-0.5 * (s + s) * h * length) if s != 0.0 \
+                            else 1.0
     return out
 
 
@@ -846,13 +868,18 @@ _MEDIA = ValueCache(kept=4)
 def _medium(metaballs: Metaballs, model: MultipleScattering) -> tuple:
     """The cloud's pieces' media (:func:`pieces`), kept by value."""
     key = (metaballs.centers, metaballs.sigma, metaballs.density, metaballs.albedo)
-    scalars = (model.resolution, model.pad_cells, model.g, model.max_pieces, model.cell_depth)
+    scalars = medium_scalars(model)
     media = _MEDIA.get(key, scalars)
     if media is None:
         media = tuple(_make_medium(metaballs, index, model)
                       for index in pieces(metaballs, model))
         _MEDIA.put(key, scalars, media)
     return media
+
+
+def medium_scalars(model: MultipleScattering) -> tuple:
+    """The settings a cloud's media are kept under in ``_MEDIA`` (with its arrays' values)."""
+    return (model.resolution, model.pad_cells, model.g, model.max_pieces, model.cell_depth)
 
 
 def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScattering) -> _Medium:
@@ -1166,14 +1193,19 @@ def _read_cells(grid: Grid, points: np.ndarray) -> np.ndarray:
 
 def _mark_loop(points, origin, h, corners, read):
     """Marks in read (the grid with a border cell each side) the 8 cells around each point
-    (its lower corner clipped to the grid, +1 for the border)."""
+    (its lower corner clipped to the grid, +1 for the border; corners: _CORNERS, the eight
+    taken unrolled)."""
     n0, n1, n2 = read.shape[0] - 2, read.shape[1] - 2, read.shape[2] - 2
+    sy, sx = read.shape[2], read.shape[1] * read.shape[2]
+    flat = read.reshape(read.size)
     for i in range(points.shape[0]):
         c0 = min(max(int(math.floor((points[i, 0] - origin[0]) / h + 0.5)), 0), n0)
         c1 = min(max(int(math.floor((points[i, 1] - origin[1]) / h + 0.5)), 0), n1)
         c2 = min(max(int(math.floor((points[i, 2] - origin[2]) / h + 0.5)), 0), n2)
-        for k in range(corners.shape[0]):
-            read[c0 + corners[k, 0], c1 + corners[k, 1], c2 + corners[k, 2]] = True
+        p = c0 * sx + c1 * sy + c2
+        flat[p] = flat[p + 1] = flat[p + sy] = flat[p + sy + 1] = True
+        p += sx
+        flat[p] = flat[p + 1] = flat[p + sy] = flat[p + sy + 1] = True
     return read
 
 
@@ -1703,13 +1735,14 @@ def _cells_numpy(centers, c, flat):
 
 
 def _label_numpy(grid, offsets, root):
-    """Each occupied cell takes its neighbourhood's lowest index until none moves."""
+    """Each occupied cell takes its neighbourhood's lowest index until none moves (the steps
+    both ways: the loop's are the forward half)."""
     big = np.iinfo(np.int64).max
     occupied = grid >= 0
     label = np.where(occupied, grid, big)
     while True:
         low = label.copy()
-        for o in offsets:
+        for o in np.concatenate([offsets, -offsets]):
             np.minimum(low, np.roll(label, tuple(o), (0, 1, 2)), out=low)
         low[~occupied] = big
         if np.array_equal(low, label):
