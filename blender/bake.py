@@ -30,6 +30,7 @@ This module is the format and its bookkeeping only; ``lighting.update_cloud`` re
 from __future__ import annotations
 
 import hashlib
+import mmap
 import os
 import re
 
@@ -132,6 +133,10 @@ def _layout(channels):
     return out
 
 
+#: :func:`_layout` of :data:`CHANNELS`: the file's point channels
+POINT_LAYOUT = _layout(CHANNELS)
+
+
 def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
     """Write ``arrays`` (``co`` and the point attributes, as :func:`lighting.write_cloud` leaves
     them) as ``cloud``'s ``frame``; returns the file's path."""
@@ -139,7 +144,7 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
     k = max(1, n)
     chans = {}
     view = arrays.get("view")
-    for key, name, comps in _layout(CHANNELS):
+    for key, name, comps in POINT_LAYOUT:
         a = np.asarray(arrays[name], np.float32)
         flat = a.reshape(n) if comps is None else a.reshape(n, 3)[:, comps].ravel()
         img = np.zeros(3 * k, np.float32)
@@ -212,24 +217,22 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
     path = frame_path(cloud, frame)
     if not path or not os.path.isfile(path):
         return None
-    import OpenEXR
-
     try:
-        f = OpenEXR.File(path, header_only=True)
-        hdr = f.header()
-        version, drawn_by = hdr.get("cloudmatrix_version"), hdr.get(NODES_KEY)
+        data = _map(path)
+        head = _head(path, data)
+        version, drawn_by = head.get("cloudmatrix_version"), head.get(NODES_KEY)
         if version != FORMAT_VERSION or drawn_by != nodes.VERSION:
             _stale(cloud, frame, path, version, drawn_by)
             return None
-        if hdr.get("cloudmatrix_signature") != signature:
+        if head.get("cloudmatrix_signature") != signature:
             return None
-        n = int(hdr["cloudmatrix_count"])
-        ch = _file_channels(path, [p.header for p in f.parts]) or _exr_channels(path)
+        n = int(head["cloudmatrix_count"])
+        ch = _channels(data, head["layout"]) or _exr_channels(path)
         out = {}
-        view = hdr.get(VIEW_KEY)
+        view = head.get(VIEW_KEY)
         if view is not None:
             out.update(_packs(ch, n, view))
-        for key, name, comps in _layout(CHANNELS):  # views of what the file read, no copies
+        for key, name, comps in POINT_LAYOUT:  # views of what the file read, no copies
             width = 1 if comps is None else len(comps)
             pixels = ch[key]
             if pixels.size < n * width:
@@ -239,6 +242,48 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         print(f"CloudMatrix: cannot read cache {path}: {e}")
         return None
     return out
+
+
+def _map(path: str) -> np.ndarray:
+    """The file's bytes, mapped read-only (no copy: the arrays read from it are views of the
+    page cache; a bake replaces a file, never rewrites it in place). ValueError when empty.
+    Windows cannot replace a mapped file (a bake while a read's arrays live): a copy there."""
+    if os.name == "nt":
+        return np.fromfile(path, np.uint8)
+    with open(path, "rb") as f:
+        return np.frombuffer(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ), np.uint8)
+
+
+#: the header :func:`read_frame` uses, kept per path with the bytes it was parsed from (the
+#: parts' headers, up to the offset table), so a file of the same size beginning with the same
+#: bytes is not parsed again (OpenEXR's header read: ~0.25 ms a frame)
+_HEADS: dict[str, tuple[bytes, dict]] = {}
+#: at most this many paths kept (a few KB each), then forgotten all at once
+HEADS_KEPT = 4096
+_HEAD_KEYS = ("cloudmatrix_version", NODES_KEY, "cloudmatrix_signature", "cloudmatrix_count",
+              VIEW_KEY)
+
+
+def _head(path: str, data: np.ndarray) -> dict:
+    """The first part's ``cloudmatrix_*`` header values of the file whose bytes are ``data``,
+    and under ``layout`` its :func:`_fast_layout` (None: read it with OpenEXR)."""
+    kept = _HEADS.get(path)
+    if kept is not None:
+        prefix, head = kept
+        if data.size == head["size"] and data[: len(prefix)].tobytes() == prefix:
+            return head
+    import OpenEXR
+
+    f = OpenEXR.File(path, header_only=True)
+    hdr = f.header()
+    head = {k: hdr[k] for k in _HEAD_KEYS if k in hdr}
+    head.update(size=data.size, layout=_fast_layout([p.header for p in f.parts], data.size))
+    if head["layout"] is not None:  # its header ends where its pixel data begins
+        if len(_HEADS) >= HEADS_KEPT:
+            _HEADS.clear()
+        start, table = head["layout"][:2]
+        _HEADS[path] = (data[: start - len(table)].tobytes(), head)
+    return head
 
 
 def _exr_channels(path: str) -> dict:
@@ -251,39 +296,59 @@ def _exr_channels(path: str) -> dict:
             for k, c in p.channels.items()}
 
 
-def _file_channels(path: str, headers) -> dict | None:
-    """Every part's channels as float32 views of one read of the file, where it is laid out as
-    :func:`write_frame` writes it (uncompressed scanlines, one a part, at aligned offsets): the
-    blocks at the end of the file as the offset tables before them and each block's own part,
-    y and size say. None where anything differs (then :func:`_exr_channels` reads it)."""
+def _fast_layout(headers, size: int):
+    """Where a file of ``size`` bytes with these part headers has its blocks, where it is laid
+    out as :func:`write_frame` writes it (uncompressed scanlines, one a part, at aligned
+    offsets, at the end of the file): (offset of the first block, the offset table's bytes,
+    [(block offset, its first bytes: part number, y and size, width, channel names in the
+    block's order, block bytes)] a part), or None."""
     import OpenEXR
 
-    widths, names = [], []
+    prefix, parts = _block_prefix(len(headers)), []
     for h in headers:
         (x0, y0), (x1, y1) = h["dataWindow"]
         chans = h["channels"]
         if (h["compression"] != OpenEXR.NO_COMPRESSION or h["type"] != OpenEXR.scanlineimage
                 or y0 != y1 or any(c.xSampling != 1 or c.ySampling != 1 for c in chans)):
             return None
-        widths.append(int(x1 - x0 + 1))
-        names.append(sorted(c.name for c in chans))  # a block's order (OpenEXR sorts by name)
-    prefix = _block_prefix(len(headers))
-    sizes = [prefix + 4 * w * len(c) for w, c in zip(widths, names, strict=True)]
-    data = np.fromfile(path, np.uint8)
-    start = data.size - sum(sizes)
+        w, names = int(x1 - x0 + 1), sorted(c.name for c in chans)  # OpenEXR sorts by name
+        parts.append((w, names, prefix + 4 * w * len(names), int(y0)))
+    start = size - sum(p[2] for p in parts)
     if start % 4 or start < 8 * len(headers) + 8:
         return None
-    table = data[start - 8 * len(headers): start].view("<u8")
-    out, at = {}, start
-    for i, (w, chans, size) in enumerate(zip(widths, names, sizes, strict=True)):
-        head = data[at: at + prefix].view("<i4")
-        y = int(headers[i]["dataWindow"][0][1])
-        if int(table[i]) != at or list(head) != [i] * (prefix == 12) + [y, size - prefix]:
+    blocks, at = [], start
+    for i, (w, names, block, y) in enumerate(parts):
+        head = np.array([i] * (prefix == 12) + [y, block - prefix], "<i4").tobytes()
+        blocks.append((at, head, w, names, block))
+        at += block
+    return start, np.array([b[0] for b in blocks], "<u8").tobytes(), blocks
+
+
+def _channels(data: np.ndarray, layout) -> dict | None:
+    """Every part's channels as float32 views of ``data`` at its :func:`_fast_layout`: the
+    blocks where the offset table before them says, each with its own part, y and size. None
+    where anything differs (then :func:`_exr_channels` reads it)."""
+    if layout is None:
+        return None
+    start, table, blocks = layout
+    if data[start - len(table): start].tobytes() != table:
+        return None
+    out = {}
+    for at, head, w, names, size in blocks:
+        if data[at: at + len(head)].tobytes() != head:
             return None
-        values = data[at + prefix: at + size].view("<f4")
-        out.update({name: values[j * w: (j + 1) * w] for j, name in enumerate(chans)})
-        at += size
+        values = data[at + len(head): at + size].view("<f4")
+        out.update({name: values[j * w: (j + 1) * w] for j, name in enumerate(names)})
     return out
+
+
+def _file_channels(path: str) -> dict | None:
+    """:func:`_channels` of the file at ``path`` (its header parsed by OpenEXR)."""
+    import OpenEXR
+
+    data = _map(path)
+    headers = [p.header for p in OpenEXR.File(path, header_only=True).parts]
+    return _channels(data, _fast_layout(headers, data.size))
 
 
 def _packs(ch, n: int, view) -> dict:

@@ -61,7 +61,14 @@ def gather_lights(scene, depsgraph=None):
     Cycles renders the same medium. Spot and Area lights are skipped (listed in the panel as not
     supported).
     """
-    lights, sig = [], []
+    rows = _light_rows(scene, depsgraph)
+    return _cm_lights(rows), _lights_signature(rows)
+
+
+def _light_rows(scene, depsgraph):
+    """(type, name, direction or position, intensity, colour) of each light that counts, as
+    :func:`gather_lights` reads them (a baked frame needs only their signature)."""
+    rows = []
     for ob in sorted(scene.objects, key=lambda o: o.name):
         if ob.type != "LIGHT" or not ob.cloudmatrix.use_light or ob.hide_render:
             continue
@@ -72,15 +79,21 @@ def gather_lights(scene, depsgraph=None):
         if data.type == "SUN":
             d = -m[:3, 2]
             d = d / max(np.linalg.norm(d), 1e-12)
-            inten = float(data.energy) / PHASE_SPHERE
-            lights.append(cm.DirectionalLight(direction=tuple(d), intensity=inten, color=color))
-            sig.append(("SUN", ob.name, _r(d), round(inten, 6), _r(color)))
+            rows.append(("SUN", ob.name, d, float(data.energy) / PHASE_SPHERE, color))
         elif data.type == "POINT":
-            p = m[:3, 3]
             inten = float(data.energy) / (4.0 * math.pi) / PHASE_SPHERE
-            lights.append(cm.PointLight(position=tuple(p), intensity=inten, color=color))
-            sig.append(("POINT", ob.name, _r(p), round(inten, 6), _r(color)))
-    return lights, tuple(sig)
+            rows.append(("POINT", ob.name, m[:3, 3], inten, color))
+    return rows
+
+
+def _cm_lights(rows) -> list:
+    return [cm.DirectionalLight(direction=tuple(v), intensity=i, color=c) if kind == "SUN"
+            else cm.PointLight(position=tuple(v), intensity=i, color=c)
+            for kind, _name, v, i, c in rows]
+
+
+def _lights_signature(rows) -> tuple:
+    return tuple((kind, name, _r(v), round(i, 6), _r(c)) for kind, name, v, i, c in rows)
 
 
 def world_ambient(scene):
@@ -103,20 +116,32 @@ def world_ambient(scene):
 
 def gather_ambient(scene):
     """(cm.Ambient or None, signature)."""
+    row = _ambient_row(scene)
+    return _cm_ambient(row), _ambient_signature(row)
+
+
+def _ambient_row(scene):
+    """(colour, intensity) of the sky light, or None."""
     sp = scene.cloudmatrix
     if sp.ambient_mode == "NONE" or sp.ambient_strength <= 0:
-        return None, ("NONE",)
+        return None
     if sp.ambient_mode == "CUSTOM":
         col, strength = tuple(sp.ambient_color), 1.0
     else:
         col, strength = world_ambient(scene)
     inten = strength * sp.ambient_strength
     if inten <= 0 or max(col) <= 0:
-        return None, ("NONE",)
-    return cm.Ambient(intensity=inten, color=tuple(float(c) for c in col)), (
-        _r(col),
-        round(inten, 6),
-    )
+        return None
+    return col, inten
+
+
+def _cm_ambient(row):
+    return None if row is None else cm.Ambient(intensity=row[1],
+                                               color=tuple(float(c) for c in row[0]))
+
+
+def _ambient_signature(row) -> tuple:
+    return ("NONE",) if row is None else (_r(row[0]), round(row[1], 6))
 
 
 def source_optics(props):
@@ -151,6 +176,15 @@ def cloud_tint(props) -> np.ndarray:
     if opt is not None:
         return np.asarray(opt.tint, np.float64)
     return optics.albedo_and_tint(props.color)[1]
+
+
+def _albedo_tint(props) -> tuple[float, np.ndarray]:
+    """(:func:`cloud_albedo`, :func:`cloud_tint`) of a cloud that uses Density and Color, its
+    source's optics and its Color read once."""
+    opt = source_optics(props)
+    if opt is not None:
+        return float(opt.albedo), np.asarray(opt.tint, np.float64)
+    return optics.albedo_and_tint(props.color)
 
 
 def multiple_scattering_model():
@@ -188,8 +222,10 @@ def settings_signature(props) -> tuple:
     ph = phase_settings(props)
     # Density and Color enter only for clouds that use them: an older file keeps its signature
     # (and with it its baked frames)
-    new = ((props.optics_version, round(props.density, 6), _r(cloud_tint(props)),
-            round(cloud_albedo(props), 6)),) if properties.uses_density(props) else ()
+    new = ()
+    if properties.uses_density(props):
+        albedo, tint = _albedo_tint(props)
+        new = ((props.optics_version, round(props.density, 6), _r(tint), round(albedo, 6)),)
     return new + (
         round(props.albedo, 6),
         round(props.extinction, 6),
@@ -210,18 +246,22 @@ _TYPES = {"FLOAT": (1, "value"), "FLOAT_VECTOR": (3, "vector"), "FLOAT_COLOR": (
 
 
 def _set_attr(mesh, name: str, arr: np.ndarray, dtype: str) -> None:
-    n = len(mesh.vertices)
+    _write_attr(mesh.attributes, len(mesh.vertices), name, arr, dtype)
+
+
+def _write_attr(attrs, n: int, name: str, arr: np.ndarray, dtype: str) -> None:
+    """``arr`` as the point attribute ``name`` of ``dtype`` (one of another type or domain is
+    replaced) of a mesh of ``n`` vertices whose ``attributes`` are ``attrs``."""
     arr = np.ascontiguousarray(arr, dtype=np.float32)
     width, key = _TYPES[dtype]
     if arr.size != n * width:
         raise ValueError(f"attribute {name}: expected {n} x {width} values, got shape {arr.shape}")
-    a = mesh.attributes.get(name)
-    if a is not None and (a.data_type != dtype or a.domain != "POINT"):
-        mesh.attributes.remove(a)
-        a = None
-    if a is None:
-        a = mesh.attributes.new(name, dtype, "POINT")
-    a.data.foreach_set(key, arr.ravel())
+    a = attrs.get(name)
+    if a is None or a.data_type != dtype or a.domain != "POINT":
+        if a is not None:
+            attrs.remove(a)
+        a = attrs.new(name, dtype, "POINT")
+    a.data.foreach_set(key, arr.reshape(-1))
 
 
 def get_attr(mesh, name: str, width: int) -> np.ndarray:
@@ -277,11 +317,11 @@ def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
     bake stores). A baked frame's ``view`` and packs (``bake.view_packs``: what the group stored
     at the bake, for that view) are written too and the modifier told the view
     (``nodes.set_baked_view``); without them any packs left on the mesh are removed."""
-    nodes.set_constants(cloud, cloud_constants(cloud.cloudmatrix))
     mesh = cloud.data
+    attrs = mesh.attributes
     for name in nodes.OBSOLETE_POINT_FLOATS:  # a version-2 file kept them per point
-        if name in mesh.attributes:
-            mesh.attributes.remove(mesh.attributes[name])
+        if name in attrs:
+            attrs.remove(attrs[name])
     if "P" in arrays:
         pw = np.asarray(arrays["P"], np.float64).reshape(-1, 3)
         inv = _cloud_matrix(cloud, depsgraph, inverted=True)
@@ -292,26 +332,42 @@ def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
         mesh.clear_geometry()
         mesh.vertices.add(n)
     if n:  # an empty mesh has no position attribute
-        _positions(mesh).foreach_set("vector", local.ravel())
-    for name in nodes.POINT_FLOATS:
-        _set_attr(mesh, name, arrays[name], "FLOAT")
-    for name in nodes.POINT_VECTORS:
-        _set_attr(mesh, name, arrays[name], "FLOAT_VECTOR")
-    _write_packs(cloud, arrays)
+        attrs["position"].data.foreach_set("vector", local.reshape(-1))
+    for name, dtype in _POINT_TYPES:
+        _write_attr(attrs, n, name, arrays[name], dtype)
+    view = arrays.get("view")
+    for name in nodes.PACKS:  # a baked frame's (bake.view_packs: RGBA), else none
+        if view is not None:
+            _write_attr(attrs, n, name, arrays[name], "FLOAT_COLOR")
+        elif name in attrs:
+            attrs.remove(attrs[name])
+    _set_modifier(cloud, view)
     mesh.update()
 
 
-def _write_packs(cloud, arrays: dict) -> None:
-    """The ``nodes.PACKS`` of a baked frame (``bake.view_packs``: RGBA) as FLOAT_COLOR point
-    attributes and their view on the modifier; without a ``view`` the packs are removed from
-    the mesh (the group evaluates them)."""
-    mesh, view = cloud.data, arrays.get("view")
-    for name in nodes.PACKS:
-        if view is not None:
-            _set_attr(mesh, name, arrays[name], "FLOAT_COLOR")
-        elif name in mesh.attributes:
-            mesh.attributes.remove(mesh.attributes[name])
+_POINT_TYPES = ([(name, "FLOAT") for name in nodes.POINT_FLOATS]
+                + [(name, "FLOAT_VECTOR") for name in nodes.POINT_VECTORS])
+
+
+def _set_modifier(cloud, view) -> None:
+    """The modifier's constants (``nodes.set_constants``) and the view of the packs the points
+    carry (``nodes.set_baked_view``; None: the group evaluates them). Each frame of a playback
+    asks the same: they are set again only where the constants, the view, the modifier or its
+    group differ from what was last set on it here (:func:`forget`, on undo and load, forgets)."""
+    consts = cloud_constants(cloud.cloudmatrix)
+    state = _STATE.setdefault(cloud.session_uid, {})
+    if state.get("modifier") == _modifier_key(cloud, consts, view):
+        return
+    nodes.set_constants(cloud, consts)
     nodes.set_baked_view(cloud, None if view is None else (view[:3], view[3:]))
+    state["modifier"] = _modifier_key(cloud, consts, view)
+
+
+def _modifier_key(cloud, consts: dict, view) -> tuple:
+    mod = cloud.modifiers.get(nodes.MODIFIER_NAME)
+    group = None if mod is None else mod.node_group
+    return (tuple(consts.values()), None if view is None else tuple(float(v) for v in view),
+            None if mod is None else mod.as_pointer(), None if group is None else group.as_pointer())
 
 
 def read_cloud(cloud, depsgraph=None) -> dict:
@@ -436,9 +492,16 @@ class CloudUpdate:
 
 def frame_signature(cloud, scene, depsgraph):
     """(lights, ambient, signature string) that decides whether a cached frame is valid."""
+    rows, sky, sig = frame_key(cloud, scene, depsgraph)
+    return _cm_lights(rows), _cm_ambient(sky), sig
+
+
+def frame_key(cloud, scene, depsgraph):
+    """(light rows, sky row, :func:`frame_signature`'s signature): the lights as read, the core's
+    lights built from them only where the frame is relit (:func:`_cm_lights`, :func:`_cm_ambient`)."""
     props = cloud.cloudmatrix
-    lights, lsig = gather_lights(scene, depsgraph)
-    ambient, asig = gather_ambient(scene)
+    rows, sky = _light_rows(scene, depsgraph), _ambient_row(scene)
+    lsig, asig = _lights_signature(rows), _ambient_signature(sky)
     src = props.source.name if props.source else ""
     sig = _digest(
         (
@@ -454,7 +517,7 @@ def frame_signature(cloud, scene, depsgraph):
             _r(_cloud_matrix(cloud, depsgraph).ravel()),
         )
     )
-    return lights, ambient, sig
+    return rows, sky, sig
 
 
 def _live_status(cloud, lights) -> str:
@@ -480,7 +543,7 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True,
             raise SourceError("its source object was deleted or never set")
         if refit or sources.needs_resolve(props, scene):
             sources.resolve(props, scene, depsgraph, remeasure=refit)
-        lights, ambient, sig = frame_signature(cloud, scene, depsgraph)
+        rows, sky, sig = frame_key(cloud, scene, depsgraph)
         state = _STATE.setdefault(cloud.session_uid, {})
 
         bake.PROBLEMS.pop(cloud.name, None)
@@ -512,7 +575,8 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True,
             stats.update(count=0, matrix="-", ms=0.0, status=f"no particles alive at frame "
                          f"{frame}", frame=frame)
             return CloudUpdate("relit", sig, arrays)
-        arrays, res = light_cloud(props, smp, lights, ambient, timings)
+        lights = _cm_lights(rows)
+        arrays, res = light_cloud(props, smp, lights, _cm_ambient(sky), timings)
         t_write = time.perf_counter()
         write_cloud(cloud, arrays, depsgraph)
         timings["write_ms"] = (time.perf_counter() - t_write) * 1e3
