@@ -133,10 +133,6 @@ def _layout(channels):
     return out
 
 
-#: :func:`_layout` of :data:`CHANNELS`: the file's point channels
-POINT_LAYOUT = _layout(CHANNELS)
-
-
 def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
     """Write ``arrays`` (``co`` and the point attributes, as :func:`lighting.write_cloud` leaves
     them) as ``cloud``'s ``frame``; returns the file's path."""
@@ -144,7 +140,7 @@ def write_frame(cloud, frame: int, arrays: dict, signature: str) -> str:
     k = max(1, n)
     chans = {}
     view = arrays.get("view")
-    for key, name, comps in POINT_LAYOUT:
+    for key, name, comps in _layout(CHANNELS):
         a = np.asarray(arrays[name], np.float32)
         flat = a.reshape(n) if comps is None else a.reshape(n, 3)[:, comps].ravel()
         img = np.zeros(3 * k, np.float32)
@@ -232,7 +228,7 @@ def read_frame(cloud, frame: int, signature: str) -> dict | None:
         view = head.get(VIEW_KEY)
         if view is not None:
             out.update(_packs(ch, n, view))
-        for key, name, comps in POINT_LAYOUT:  # views of what the file read, no copies
+        for key, name, comps in _layout(CHANNELS):  # views of what the file read, no copies
             width = 1 if comps is None else len(comps)
             pixels = ch[key]
             if pixels.size < n * width:

@@ -70,8 +70,7 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     n = len(cloud.data.vertices)
     assert all(c.pixels.size == 4 * n for c in f.parts[1].channels.values())  # RGBA, no padding
     # format 12: one read of the file, each channel a view of it, as OpenEXR reads them
-    headers = [p.header for p in OpenEXR.File(bake.frame_path(cloud, 1), header_only=True).parts]
-    fast = bake._file_channels(bake.frame_path(cloud, 1), headers)
+    fast = bake._file_channels(bake.frame_path(cloud, 1))
     slow = bake._exr_channels(bake.frame_path(cloud, 1))
     assert fast is not None and set(fast) == set(slow)
     for name, value in slow.items():
