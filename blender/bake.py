@@ -12,8 +12,9 @@ format); and where the bake had a camera, the packs the node group stored for th
 (``cloudmatrix_view``), in a second part (``PACKS_PART``) of one scanline of ``4N`` pixels:
 each pack one channel, its 4N values flat. Read back, the group keeps them while the view is that one instead of evaluating its
 near fade and shading formula again. One scanline a part, uncompressed, is one block of the
-file a part, each channel's values contiguous in it: a read is one ``numpy.fromfile`` and each
-array a view of it (:func:`_file_channels`; a file laid out otherwise is read by OpenEXR).
+file a part, each channel's values contiguous in it: a read maps the file (:func:`_map`) and each
+array is a view of it (:func:`_channels`; a file laid out otherwise is read by OpenEXR), the
+header parsed by OpenEXR once per path while the file begins with the same bytes (:func:`_head`).
 
 A frame's file is *valid* when its signature equals the signature of the cloud's current settings,
 lights and ambient at that frame (``lighting.frame_signature``); then a render loads it instead of
