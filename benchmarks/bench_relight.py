@@ -152,7 +152,9 @@ def time_unbaked_frames(ext, cloud, repeat: int) -> dict:
 
 def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
     """Bake frames 1-2 and time ``repeat`` frame changes that read them (the frame handler loads
-    the cache; cheap, so at least 21: their median wandered with a few)."""
+    the cache; cheap, so at least 21: their median wandered with a few); their CPU time also of
+    the main thread alone (the handler and the evaluation run there; another thread of the
+    process, the add-on's kernel warm-up for one, counts in the process's CPU time)."""
     repeat = max(repeat, 21)
     scene = bpy.context.scene
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "bench_relight.blend"))
@@ -177,19 +179,20 @@ def time_baked_frames(ext, cloud, repeat: int, tmp: Path) -> dict:
 def _baked_frames(ext, cloud, repeat: int) -> dict:
     scene = bpy.context.scene
     scene.frame_set(other_frame(scene))  # a camera moved before: its double evaluation untimed
-    times, cpus, handler = [], [], []
+    times, cpus, mains, handler = [], [], [], []
     for _ in range(repeat):
         frame = other_frame(scene)
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         scene.frame_set(frame)
         times.append((time.perf_counter() - t0) * 1e3)
         cpus.append((time.process_time() - c0) * 1e3)
+        mains.append((time.thread_time() - m0) * 1e3)
         st = ext.blender.lighting.STATS[cloud.name]
         if st["status"] != f"baked frame {frame}":
             raise RuntimeError(f"frame {frame} did not read the bake: {st['status']}")
         handler.append(st["cache_ms"])
     return {"baked_frame_ms": fastest_median(times), "baked_frame_cpu_ms": fastest_median(cpus),
-            "baked_update_ms": fastest_median(handler)}
+            "baked_frame_main_cpu_ms": fastest_median(mains), "baked_update_ms": fastest_median(handler)}
 
 
 def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
@@ -246,8 +249,10 @@ def print_table(rows) -> None:
                   f"its cache read + write {u['fastest']:.1f} / {u['median']:.1f} ms; "
                   f"{r['baked_over_unbaked']:.3f} of an unbaked frame change")
             bc, rc, q = r["baked_frame_cpu_ms"], r["relight_cpu_ms"], r["baked_over_relight_cpu"]
+            bm = r["baked_frame_main_cpu_ms"]
             print(f"{'':<14}CPU time (all threads): baked frame change {bc['fastest']:.1f} / "
-                  f"{bc['median']:.1f} ms, relight {rc['fastest']:.1f} / {rc['median']:.1f} ms: "
+                  f"{bc['median']:.1f} ms (the main thread's {bm['fastest']:.1f} / "
+                  f"{bm['median']:.1f}), relight {rc['fastest']:.1f} / {rc['median']:.1f} ms: "
                   f"{q['fastest']:.3f} / {q['median']:.3f} of the relight (fastest / median)")
             m = r["baked_moved_frame_ms"]
             k = r["baked_over_moved"]
