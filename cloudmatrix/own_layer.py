@@ -67,62 +67,80 @@ def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0,
     cell-sorted arrays, from reader ``s0`` on, written from ``p0``: reader i's pairs are
     ``start[i]:start[i + 1]``, so they need no sort. The metaballs of one cell share their
     candidates: those after the cell's first in the cells within limit sqrt(r^2 + r_max^2) of
-    the cell (r its largest radius), gathered once into contiguous scratch, which each of them
-    then scans. Returns the reader it stopped at (N when done; before N where ``src`` is full:
-    that reader again, in longer arrays)."""
+    the cell (r its largest radius) that lie within their own reach of the readers' box,
+    gathered once into contiguous scratch, which each of them then scans; the terms of the
+    cell's pairs then in one loop (:func:`_pair_terms_loop`). Returns the reader it stopped at
+    (N when done; before N where ``src`` is full: that reader again, in longer arrays)."""
     n = centers.shape[0]
     p = p0
     lim2 = limit * limit
     r_max = radii.max() if n else 0.0
     sigma2 = (0.5 * radii) ** 2  # per metaball: the pair's terms (the same arithmetic)
-    # d^2 < inner2 w^2: the pair lies inside its taper, u = 0 (less a margin for rounding)
-    inner2 = (1.0 - 1e-9) * (2.0 * limit * (1.0 - taper)) ** 2
     cand = np.empty((5, 1024))  # candidates: x, y, z, r^2, sigma^2 (rows); cand_id: positions
     cand_id = np.empty(1024, np.int64)
     dist2, keep = np.empty(1024), np.empty(1024, np.bool_)  # per candidate, for one reader
     kept = np.empty(1024, np.int64)
+    near = np.empty((3, 4096))  # the cell's pairs: sigma_j^2, sigma_i^2, distance^2 (rows)
+    box = np.empty((2, 3))
     s = s0
     while s < n:
         end = s + 1  # the readers in s's cell (from s)
         while end < n and (ijk[end, 0] == ijk[s, 0]) & (ijk[end, 1] == ijk[s, 1]) & (
                 ijk[end, 2] == ijk[s, 2]):
             end += 1
+        r_cell = radii[s:end].max()
+        for a in range(3):  # the readers' box: a candidate counts within its reach of it
+            box[0, a], box[1, a] = centers[s:end, a].min(), centers[s:end, a].max()
         m = _cell_candidates(centers, radii, sigma2, ijk[s], dims, cell, first,
-                             lim2 * (radii[s:end].max() ** 2 + r_max * r_max), s + 1, cand,
-                             cand_id)
+                             lim2 * (r_cell * r_cell + r_max * r_max), s + 1, cand, cand_id,
+                             box, lim2, r_cell * r_cell)
         if m < 0:  # scratch too short
             cand, cand_id = np.empty((5, -2 * m)), np.empty(-2 * m, np.int64)
             continue
         if m > kept.shape[0]:
             dist2, keep = np.empty(2 * m), np.empty(2 * m, np.bool_)
             kept = np.empty(2 * m, np.int64)
+        if (end - s) * m > near.shape[1]:
+            near = np.empty((3, 2 * (end - s) * m))
+        p_cell = p
         for i in range(s, end):
             start[i] = p
-            if p + m > src.shape[0]:
-                return i  # i again from its first pair, in longer arrays
+            if p + m > src.shape[0]:  # i again from its first pair, in longer arrays
+                _pair_terms_loop(near, p_cell, p, limit, taper, terms)
+                return i
             count = _reader_writers(centers[i], radii[i] * radii[i], lim2, i, cand, cand_id, m,
                                     dist2, keep, kept)
             own = sigma2[i]
-            for t in range(count):  # the kept partners' offsets and terms
-                q = kept[t]
-                j = cand_id[q]
-                src[p + t] = j
+            for t in range(count):  # the kept partners' offsets; what their terms need
+                q, at = kept[t], p - p_cell + t
+                src[p + t] = cand_id[q]
                 terms[0, p + t] = centers[i, 0] - cand[0, q]
                 terms[1, p + t] = centers[i, 1] - cand[1, q]
                 terms[2, p + t] = centers[i, 2] - cand[2, q]
-                wide2 = cand[4, q] + own
-                fade = 1.0  # inside the taper (no square root): the same bits, u <= ~1e-16
-                if dist2[q] >= inner2 * wide2:  # at the border
-                    reach = limit * 2.0 * np.sqrt(wide2)
-                    u = min(max((np.sqrt(dist2[q]) / reach - 1 + taper) / taper, 0.0), 1.0)
-                    fade = 1.0 - u * u * (3.0 - 2.0 * u)
-                terms[3, p + t] = 0.5 / wide2
-                terms[4, p + t] = fade * cand[4, q] / wide2
-                terms[5, p + t] = fade * own / wide2
+                near[0, at], near[1, at], near[2, at] = cand[4, q], own, dist2[q]
             p += count
+        _pair_terms_loop(near, p_cell, p, limit, taper, terms)
         s = end
     start[n] = p
     return n
+
+
+def _pair_terms_loop(near, lo, hi, limit, taper, terms):
+    """The rows 3-5 of ``terms[:, lo:hi]`` from ``near`` (:func:`_reader_pairs_loop`: per pair
+    from ``lo`` on, sigma_j^2, sigma_i^2 and the squared distance). No branch and each row a
+    view of its own, so that it vectorises (compiled with numpy's error model: the divisions and
+    square roots four at a time); a pair inside its taper has u < 0, so its fade comes out 1.0
+    exactly, as :func:`_pair_terms` has it."""
+    wide_j, own, dist2 = near[0], near[1], near[2]
+    inv_wide, amp, amp_back = terms[3, lo:hi], terms[4, lo:hi], terms[5, lo:hi]
+    for t in range(hi - lo):
+        wide2 = wide_j[t] + own[t]
+        reach = limit * 2.0 * np.sqrt(wide2)
+        u = min(max((np.sqrt(dist2[t]) / reach - 1 + taper) / taper, 0.0), 1.0)
+        fade = 1.0 - u * u * (3.0 - 2.0 * u)
+        inv_wide[t] = 0.5 / wide2
+        amp[t] = fade * wide_j[t] / wide2
+        amp_back[t] = fade * own[t] / wide2
 
 
 def _reader_writers(at, r2, lim2, i, cand, cand_id, m, dist2, keep, kept):
@@ -144,12 +162,18 @@ def _reader_writers(at, r2, lim2, i, cand, cand_id, m, dist2, keep, kept):
 
 
 def _cell_candidates(centers, radii, sigma2, at, dims, cell, first, reach2, after, cand,
-                     cand_id):
-    """Into ``cand`` (x, y, z, r^2, sigma^2 by row) and ``cand_id``: every metaball from
+                     cand_id, box, lim2, r2):
+    """Into ``cand`` (x, y, z, r^2, sigma^2 by row) and ``cand_id``: every metaball j from
     position ``after`` on in the cells whose box lies within sqrt(reach2) of the box of cell
-    ``at`` (a disc of columns, each column's rows contiguous in the sorted order). Returns how
-    many, or minus the count needed where the scratch is too short."""
+    ``at`` (a disc of columns, each column's rows contiguous in the sorted order) that lies
+    within its own reach of the readers' ``box`` (lower and upper corner by row): squared
+    distance < lim2 (r2 + r_j^2), r2 the readers' largest squared radius. No reader of the box
+    can count a j beyond that (each rounding step is monotone: the reader's own test in the
+    same arithmetic gives at least as much), so the readers find the same pairs in the same
+    order from fewer candidates. Returns how many, or minus the count needed where the scratch
+    is too short."""
     k = int(math.ceil(math.sqrt(reach2) / cell))
+    b00, b01, b02, b10, b11, b12 = box[0, 0], box[0, 1], box[0, 2], box[1, 0], box[1, 1], box[1, 2]
     m = 0
     for gx in range(at[0] - k, at[0] + k + 1):
         ex = max(abs(gx - at[0]) - 1, 0) * cell  # the nearest two points of the boxes can be
@@ -165,12 +189,17 @@ def _cell_candidates(centers, radii, sigma2, at, dims, cell, first, reach2, afte
                 continue
             if m + hi - lo > cand.shape[1]:
                 return -(m + hi - lo) - _rest(first, dims, at, k)
-            for c in range(lo, hi):
-                cand[0, m], cand[1, m], cand[2, m] = centers[c, 0], centers[c, 1], centers[c, 2]
-                cand[3, m] = radii[c] * radii[c]
+            for c in range(lo, hi):  # written always, kept where it counts: no branch
+                x0, x1, x2 = centers[c, 0], centers[c, 1], centers[c, 2]
+                rc2 = radii[c] * radii[c]
+                d0 = max(max(b00 - x0, x0 - b10), 0.0)
+                d1 = max(max(b01 - x1, x1 - b11), 0.0)
+                d2 = max(max(b02 - x2, x2 - b12), 0.0)
+                cand[0, m], cand[1, m], cand[2, m] = x0, x1, x2
+                cand[3, m] = rc2
                 cand[4, m] = sigma2[c]
                 cand_id[m] = c
-                m += 1
+                m += np.int64(d0 * d0 + d1 * d1 + d2 * d2 < lim2 * (r2 + rc2))
     return m
 
 
@@ -450,13 +479,13 @@ def _finder():
 def _compile_finder():
     import numba
 
-    def jit(fn):
-        return numba.njit(cache=True, nogil=True)(getattr(fn, "py_func", fn))
+    def jit(fn, **options):
+        return numba.njit(cache=True, nogil=True, **options)(getattr(fn, "py_func", fn))
 
-    global _cell_candidates, _reader_writers, _rest, _cells, _counting_sort  # compiled
-    _rest, _cell_candidates, _reader_writers, _cells, _counting_sort = (
-        jit(_rest), jit(_cell_candidates), jit(_reader_writers), jit(_cells),
-        jit(_counting_sort))
+    global _cell_candidates, _reader_writers, _pair_terms_loop, _rest, _cells, _counting_sort
+    _rest, _cell_candidates, _reader_writers, _pair_terms_loop, _cells, _counting_sort = (
+        jit(_rest), jit(_cell_candidates), jit(_reader_writers),
+        jit(_pair_terms_loop, error_model="numpy"), jit(_cells), jit(_counting_sort))
     return jit(_reader_pairs_loop)
 
 
