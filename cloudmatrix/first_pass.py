@@ -21,7 +21,7 @@ from .light_gradient import light_gradients
 from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction, luminance, peak_optical_depth
-from .own_layer import hidden_depth
+from .own_layer import as_shown, hidden_depth, hidden_depths
 from .own_layer import pairs as own_layer_pairs
 from .sweep import (
     DTYPE,
@@ -358,7 +358,11 @@ def first_pass(
         t2 = time.perf_counter()
         # after the sweep: on a cold frame the fixed sky's worker searches the neighbour pairs
         # meanwhile (_FixedSkyJob._sweep), so the sweep does not wait for them
-        own, own_beam = optics.sample_factor(layout, _travel(light, metaballs.centers))
+        travel = _travel(light, metaballs.centers)
+        if rank == 0 and sky_job is not None and sky_job.takes_sun(optics, layout, travel):
+            own, own_beam = sky_job.sun_and_sky_pass(optics, layout, travel)
+        else:
+            own, own_beam = optics.sample_factor(layout, travel)
         if not isinstance(value, tuple):
             value = value * own
             beam_value = value if one else None
@@ -541,6 +545,11 @@ class _Optics:
                                   overlap=shown)
         return self._factors(layout, hidden)
 
+    def sample_factor_of(self, layout, hidden):
+        """:meth:`sample_factor` (forward) from the ``hidden`` depth its pass found, not yet as
+        shown."""
+        return self._factors(layout, as_shown(hidden, footprint_overlap(layout)))
+
     def _factors(self, layout, hidden, beam=True):
         """(light, beam) factors for the ``hidden`` depth; the beam's None unless ``beam``."""
         missed = hidden - 0.5 * self.mean_depth(layout)  # the sample: the middle of its write
@@ -556,6 +565,12 @@ class _Optics:
         hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, soft_depth,
                                     soft_depth, overlap=footprint_overlap(layout, codes))
         return self._sky_factors(layout, hidden, back)
+
+    def both_ways_of(self, layout, hidden, back, codes=None):
+        """:meth:`both_ways` from the depths its pass found (:func:`own_layer.hidden_depths`),
+        not yet as shown."""
+        shown = footprint_overlap(layout, codes)
+        return self._sky_factors(layout, as_shown(hidden, shown), as_shown(back, shown))
 
     def _sky_factors(self, layout, *hidden) -> tuple:
         """The sky's light factors for each ``hidden`` depth. Its own write counts as the mean
@@ -712,6 +727,7 @@ class _FixedSkyJob:
         self._prepared, self._factor_lock = threading.Event(), threading.Lock()
         self._sweepers, self._error = None, None
         self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
+        self._given = None  # the sky's depths from the sun's pass (:meth:`sun_and_sky_pass`)
         self._factors_found = threading.Event()
         beside = beside and kernel == "numba" and kernels.threads() > 1
         # the worker then first searches the own layer's neighbour pairs (cached for the
@@ -747,6 +763,38 @@ class _FixedSkyJob:
         self.ms = (time.perf_counter() - t0) * 1e3
         return total
 
+    def takes_sun(self, optics, layout, travel) -> bool:
+        """Whether the sun's own-layer pass (``optics`` and ``layout`` the sun's, ``travel`` its
+        direction) is to find this sky's too, in one pass (:meth:`sun_and_sky_pass`): a miss
+        whose axes no thread has begun, the own layer on, a directional sun with the sky's soft
+        depth. Takes the axes where so."""
+        if (self.total is not None or not optics.own or optics.sky_soft_depth is not None
+                or np.ndim(travel) != 1 or layout.soft_depth != self.args[-1]
+                or self.args[-1] <= 0 or len(SKY_AXES) != 3 or len(optics.mb) < 2):
+            return False
+        with self._factor_lock:
+            if self._next_axis:
+                return False
+            self._next_axis = len(SKY_AXES)
+        return True
+
+    def sun_and_sky_pass(self, optics, layout, travel) -> tuple:
+        """The sun's (light, beam) factors (:meth:`_Optics.sample_factor`) and this sky's
+        depths both ways along each axis from one pass over the neighbour pairs
+        (:func:`cloudmatrix.own_layer.hidden_depths`: each the same to the bit as its own pass;
+        0.84x of the four passes on the compact 24k cloud); the sky's become factors when its
+        layouts are there (:meth:`_own_factors`)."""
+        try:
+            forward, back = hidden_depths(optics.mb.centers, optics.mb.radii, optics.tau0,
+                                          np.vstack([travel, -SKY_AXES]), self.args[-1])
+            self._given = (forward[1:], back[1:])
+        except BaseException as exc:
+            self._error = exc
+            raise
+        finally:
+            self._factors_found.set()
+        return optics.sample_factor_of(layout, forward[0])
+
     def _own_factors(self) -> list:
         """The own layer's factors of the sky's sweeps (:meth:`_Optics.both_ways`, one pass
         over the neighbour pairs per axis), each axis found once, by whichever thread takes it
@@ -773,6 +821,12 @@ class _FixedSkyJob:
         self._factors_found.wait()
         if self._error is not None:
             raise RuntimeError("the fixed sky's own-layer factors failed") from self._error
+        with self._factor_lock:  # the depths the sun's pass found, as factors (once)
+            if self._given is not None:
+                for at, (hidden, back) in enumerate(zip(*self._given, strict=True)):
+                    self._axis_factors[at] = optics.both_ways_of(sweepers[at].layout, hidden,
+                                                                 back, codes)
+                self._given = None
         return [f for pair in self._axis_factors for f in pair]
 
     def result(self) -> np.ndarray:

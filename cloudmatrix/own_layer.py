@@ -523,6 +523,39 @@ def _tail(t, lateral):
         max(-lateral - t * t, -EXP_FLOOR))
 
 
+def _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back, axis, tau_i, width_i,
+                 inv_h, tau_j, width_j):
+    """One reader's pairs ``lo:wide`` (``count`` of them live) along ``axis`` (3,): returns
+    (its forward sum, its reverse sum) and overwrites its partners' tau0 and width, gathered in
+    ``tau_j`` and ``width_j``, with their forward and reverse sums from it (:func:`_hidden_loop`).
+    Unsigned indices: bounds LLVM can check, so it vectorises."""
+    u0, u1, u2 = axis[0], axis[1], axis[2]
+    total = 0.0
+    total_back = 0.0
+    for p in range(lo, wide):
+        e, q = np.uint64(p), np.uint64(p - lo)
+        live = np.float64(q < count)
+        x0, x1, x2 = np.float64(x[e]), np.float64(y[e]), np.float64(z[e])
+        a = x0 * u0 + x1 * u1 + x2 * u2  # > 0: j nearer the light than i
+        lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[e])
+        shown = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR))
+        tail = _tail(abs(a) * width_j[q], lateral)  # j's column on i
+        tail_j = _tail(abs(a) * width_i, lateral)  # i's on j
+        weight = tau_j[q] * (np.float64(amp[e]) * live)
+        weight_j = tau_i * (np.float64(amp_back[e]) * live)
+        total += weight * (shown - tail if a > 0 else tail)
+        total_back += weight * (shown - tail if a < 0 else tail)
+        tau_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
+        width_j[q] = weight_j * (shown - tail_j if a > 0 else tail_j)
+    return total, total_back
+
+
+def _vector_end(lo, hi, m):
+    """Whole vectors of LANES pairs from ``lo``: the lanes past ``hi`` read the next reader's
+    pairs (all finite) and weigh 0, so no pair takes the loop's scalar remainder."""
+    return min(lo + (hi - lo + LANES - 1) // LANES * LANES, m)
+
+
 def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0, inv_h, out,
                  back, scratch):
     """Adds to ``out[i]`` the sum of i's writers' hidden columns and to ``back[i]`` the same for
@@ -531,38 +564,20 @@ def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0
     ``start[i]:start[i + 1]``, partners j > i): the two directions share a, the lateral
     distance and the soft order's exp (three exps a pair for both ways of both, four before).
     Per reader three loops: j's tau0 and width gathered into ``scratch`` (2, widest reader),
-    the terms (it vectorises: no gather, and its only stores, j's two sums, overwrite the
-    scratch it reads), then j's sums added to j. Double precision, as :func:`_hidden_numpy`."""
-    u0, u1, u2 = axis[0, 0], axis[0, 1], axis[0, 2]
+    the terms (:func:`_reader_sums`: it vectorises, no gather, and its only stores, j's two
+    sums, overwrite the scratch it reads), then j's sums added to j. Double precision, as
+    :func:`_hidden_numpy`."""
     tau_j, width_j = scratch[0], scratch[1]  # then j's forward and reverse sums
     m = src.shape[0]
     for i in range(out.shape[0]):
         lo, hi = start[i], start[i + 1]
-        # whole vectors of LANES pairs: the lanes past hi read the next reader's pairs (all
-        # finite) and weigh 0, so no pair takes the loop's scalar remainder
-        wide = min(lo + (hi - lo + LANES - 1) // LANES * LANES, m)
+        wide = _vector_end(lo, hi, m)
         for p in range(lo, wide):
             tau_j[p - lo] = tau0[src[p]]
             width_j[p - lo] = width[src[p]]
-        tau_i, width_i = tau0[i], np.float64(width[i])
-        count = np.uint64(hi - lo)
-        total = 0.0
-        total_back = 0.0
-        for p in range(lo, wide):  # unsigned indices: bounds LLVM can check, so it vectorises
-            e, q = np.uint64(p), np.uint64(p - lo)
-            live = np.float64(q < count)
-            x0, x1, x2 = np.float64(x[e]), np.float64(y[e]), np.float64(z[e])
-            a = x0 * u0 + x1 * u1 + x2 * u2  # > 0: j nearer the light than i
-            lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[e])
-            shown = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR))
-            tail = _tail(abs(a) * width_j[q], lateral)  # j's column on i
-            tail_j = _tail(abs(a) * width_i, lateral)  # i's on j
-            weight = tau_j[q] * (np.float64(amp[e]) * live)
-            weight_j = tau_i * (np.float64(amp_back[e]) * live)
-            total += weight * (shown - tail if a > 0 else tail)
-            total_back += weight * (shown - tail if a < 0 else tail)
-            tau_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
-            width_j[q] = weight_j * (shown - tail_j if a > 0 else tail_j)
+        total, total_back = _reader_sums(lo, wide, np.uint64(hi - lo), x, y, z, inv_wide, amp,
+                                         amp_back, axis[0], tau0[i], np.float64(width[i]),
+                                         inv_h, tau_j, width_j)
         out[i] += total
         for p in range(lo, hi):
             out[src[p]] += tau_j[p - lo]
@@ -570,6 +585,53 @@ def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0
             back[i] += total_back
             for p in range(lo, hi):
                 back[src[p]] += width_j[p - lo]
+
+
+def _hidden_loop_four(start, src, x, y, z, inv_wide, amp, amp_back, width, axes, tau0, inv_h,
+                      out, back, scratch):
+    """:func:`_hidden_loop` along four shared axes at once (``axes`` (4, 3); ``out`` and
+    ``back`` (4, N); ``scratch`` (8, widest reader)): a cold frame's sun and the fixed sky's
+    three axes. Each reader's partners gathered once and their sums added in one loop; each
+    axis's terms in a loop of its own, as in the one-axis pass, so each axis's sums are the
+    same to the bit (0.84x of four passes on the compact 24k cloud; a loop over the axes
+    instead of four written out stopped it vectorising)."""
+    t0, w0, t1, w1 = scratch[0], scratch[1], scratch[2], scratch[3]
+    t2, w2, t3, w3 = scratch[4], scratch[5], scratch[6], scratch[7]
+    m = src.shape[0]
+    for i in range(out.shape[1]):
+        lo, hi = start[i], start[i + 1]
+        wide = _vector_end(lo, hi, m)
+        for p in range(lo, wide):
+            q, tau, wid = p - lo, tau0[src[p]], width[src[p]]
+            t0[q], t1[q], t2[q], t3[q] = tau, tau, tau, tau
+            w0[q], w1[q], w2[q], w3[q] = wid, wid, wid, wid
+        count, tau_i, width_i = np.uint64(hi - lo), tau0[i], np.float64(width[i])
+        total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
+                                         axes[0], tau_i, width_i, inv_h, t0, w0)
+        out[0, i] += total
+        back[0, i] += total_back
+        total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
+                                         axes[1], tau_i, width_i, inv_h, t1, w1)
+        out[1, i] += total
+        back[1, i] += total_back
+        total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
+                                         axes[2], tau_i, width_i, inv_h, t2, w2)
+        out[2, i] += total
+        back[2, i] += total_back
+        total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
+                                         axes[3], tau_i, width_i, inv_h, t3, w3)
+        out[3, i] += total
+        back[3, i] += total_back
+        for p in range(lo, hi):
+            j, q = src[p], p - lo
+            out[0, j] += t0[q]
+            back[0, j] += w0[q]
+            out[1, j] += t1[q]
+            back[1, j] += w1[q]
+            out[2, j] += t2[q]
+            back[2, j] += w2[q]
+            out[3, j] += t3[q]
+            back[3, j] += w3[q]
 
 
 def _hidden_loop_per_ball(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0,
@@ -650,7 +712,8 @@ def _exp(x):
 
 
 def _compiled():
-    """(:func:`_hidden_loop`, :func:`_hidden_loop_per_ball`) compiled by numba with fastmath
+    """(:func:`_hidden_loop`, :func:`_hidden_loop_per_ball`, :func:`_hidden_loop_four`)
+    compiled by numba with fastmath
     and the sweep's vectorisable exp (once per process), or None where numba cannot be
     imported. Locked: the fixed sky's worker thread may ask while the caller's thread is
     compiling them."""
@@ -667,12 +730,13 @@ def _compile_hidden_loop():
 
     from . import _numba_sweep
 
-    global _exp, _tail
+    global _exp, _tail, _reader_sums, _vector_end
     _exp = _numba_sweep._exp_in_range
-    _tail = numba.njit(inline="always", fastmath=True, error_model="numpy")(
-        getattr(_tail, "py_func", _tail))
+    inline = numba.njit(inline="always", fastmath=True, error_model="numpy")
+    _tail, _reader_sums, _vector_end = (inline(getattr(f, "py_func", f))
+                                        for f in (_tail, _reader_sums, _vector_end))
     jit = numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-    return jit(_hidden_loop), jit(_hidden_loop_per_ball)
+    return jit(_hidden_loop), jit(_hidden_loop_per_ball), jit(_hidden_loop_four)
 
 
 def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None, overlap=None):
@@ -705,6 +769,35 @@ def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None, o
     if back_soft_depth is None:
         return out
     return out, as_shown(_sharp_is_zero(back, back_soft_depth), overlap)
+
+
+def hidden_depths(centers, radii, tau0, axes, soft_depth):
+    """:func:`hidden_depth` both ways along each of ``axes`` (K, 3), all with ``soft_depth``:
+    (forward, reverse), each (K, N), not yet as shown (:func:`as_shown`: each axis's sweep has
+    its own matrix). The same, axis by axis, as K calls of :func:`hidden_depth` (to the bit:
+    with numba and four axes one pass, :func:`_hidden_loop_four`, as a cold frame's sun and
+    fixed sky take)."""
+    n = len(centers)
+    axes = np.ascontiguousarray(axes, np.float64).reshape(-1, 3)
+    tau0 = np.ascontiguousarray(tau0, np.float64)
+    out, back = np.zeros((len(axes), n)), np.zeros((len(axes), n))
+    if n >= 2:
+        found = pairs(centers, radii)
+        inv_h = 0.0 if soft_depth <= 0 else 1.0 / soft_depth
+        loops = _compiled()
+        if loops is not None and kernels.active() == "numba" and len(axes) == 4:
+            given = (found.start, found.src, *found.terms, found.width)
+            scratch = np.empty((8, int(np.diff(found.start).max(initial=0)) + LANES))
+            got = np.zeros((4, n)), np.zeros((4, n))
+            loops[2](*given, axes, tau0[found.order], inv_h, *got, scratch)
+        else:
+            sums = [_hidden_in_order(found, axis[None], tau0[found.order], inv_h, inv_h)
+                    for axis in axes]
+            got = np.array([f for f, _ in sums]), np.array([b for _, b in sums])
+        for into, sums in zip((out, back), got, strict=True):
+            into[:, found.order] = sums
+    return (np.stack([_sharp_is_zero(row, soft_depth) for row in out]),
+            np.stack([_sharp_is_zero(row, soft_depth) for row in back]))
 
 
 def _hidden_in_order(found, axis, tau0, inv_h, inv_back):

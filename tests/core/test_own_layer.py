@@ -2,6 +2,7 @@
 depend on the metaball size"): the same in every kernel, free of the processing order, smooth in
 the light direction, and the matrix carrying each metaball's column mass at any footprint size."""
 
+import importlib
 import os
 
 import numpy as np
@@ -9,6 +10,8 @@ import pytest
 
 import cloudmatrix as cm
 from cloudmatrix import own_layer, sweep
+
+fp = importlib.import_module("cloudmatrix.first_pass")  # the name is also the function's
 
 needs_numba = pytest.mark.skipif(not cm.kernels.available(), reason="numba cannot be imported")
 
@@ -135,6 +138,30 @@ def test_both_ways_in_one_pass_equal_each_way_alone(kernel):
 
 
 @needs_numba
+@pytest.mark.parametrize("kernel", ["numpy", pytest.param("numba", marks=needs_numba)])
+def test_four_axes_in_one_pass_equal_each_axis_alone(kernel):
+    """A cold frame's sun and the fixed sky's three axes share one pass over the pairs
+    (own_layer.hidden_depths, the compiled four-axis loop); each axis, both ways, must be what
+    its own pass gives, to the bit (catches axes or scratch rows mixed up, a reverse sum taken
+    from the forward's, or partners' sums added to the wrong axis)."""
+    mb = _cloud()
+    tau0 = -2 * np.log1p(-mb.extinction)
+    sun = np.array([0.2, 0.4, -1.0]) / np.linalg.norm([0.2, 0.4, -1.0])
+    axes = np.vstack([sun, -fp.SKY_AXES])
+
+    def run():
+        alone = [own_layer.hidden_depth(mb.centers, mb.radii, tau0, axis, 0.1, 0.1)
+                 for axis in axes]
+        return own_layer.hidden_depths(mb.centers, mb.radii, tau0, axes, 0.1), alone
+
+    (forward, back), alone = _with_kernel(kernel, run)
+    assert forward.shape == back.shape == (4, len(mb))
+    for k, (fwd_k, back_k) in enumerate(alone):
+        assert fwd_k.max() > 0.1 and not np.allclose(fwd_k, back_k)
+        np.testing.assert_array_equal(forward[k], fwd_k)
+        np.testing.assert_array_equal(back[k], back_k)
+
+
 @pytest.mark.parametrize("n, spread", [(300, 0.4), (1500, 0.5)])
 def test_a_dense_cloud_finds_the_same_pairs_past_the_first_guess(monkeypatch, n, spread):
     """~200 (300 metaballs) and ~370 (1 500) neighbours a metaball, past the compiled

@@ -57,6 +57,33 @@ def test_a_turned_sun_reuses_the_sky_and_equals_a_cold_pass(cloud):
     assert np.abs(warm.ambient).max() > 0
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_the_suns_pass_finding_the_skys_depths_changes_nothing(cloud, monkeypatch, threads):
+    """A cold frame's sun pass finds the fixed sky's own-layer depths too, in one pass over the
+    pairs (_FixedSkyJob.sun_and_sky_pass; on one thread always, on two where the sky's worker
+    has not begun its axes); the light, beam and sky must be those of each axis's own pass, to
+    the bit (catches a sky axis given the sun's depths or another axis's, or factors taken
+    before the sky's layouts)."""
+    monkeypatch.setattr(cm.kernels, "_threads", threads)
+    calls = []
+    real = fp._FixedSkyJob.sun_and_sky_pass
+
+    def spy(self, *args):
+        calls.append(1)
+        return real(self, *args)
+
+    monkeypatch.setattr(fp._FixedSkyJob, "sun_and_sky_pass", spy)
+    one = _cold(cloud)
+    assert calls == [1] or threads > 1
+    taken = len(calls)
+    monkeypatch.setattr(fp._FixedSkyJob, "takes_sun", lambda *args: False)
+    apart = _cold(cloud)
+    assert len(calls) == taken
+    for a, b in ((one.intensity, apart.intensity), (one.ambient, apart.ambient),
+                 (one.parts[0].direct, apart.parts[0].direct)):
+        np.testing.assert_array_equal(a, b)
+
+
 def _moved_centre(mb):
     mb.centers[7, 0] += 0.05 * mb.radii[7]  # in place: the same object, a new cloud
     return mb, {}
