@@ -11,7 +11,8 @@ each, a new cloud every run (moved by a hair: nothing cached), in interleaved ro
 machine's load falls on both alike. Prints fastest / median wall and process CPU time, their
 ratios (now / base), whether the float32 intensity and sky are identical, and on two threads
 each thread's own CPU time (the caller's and the fixed sky's worker's: where two cores really
-run at once, the larger of the two is the frame). With ``--reference`` also the paper's loop
+run at once, the larger of the two is the frame, unless the solves' third thread makes half the
+process CPU time the larger). With ``--reference`` also the paper's loop
 (``bench_first_pass.paper_loop``) once per cloud in the same run, and each tree's ratio to it
 (reference / wall, fastest and median): the issue's target as both trees meet it at one load.
 Speed only as ratios in the same run.
@@ -53,7 +54,12 @@ def load_base(rev: str, folder: Path):
         modules[name] = importlib.util.module_from_spec(spec)
         sys.modules[full] = modules[name]
         spec.loader.exec_module(modules[name])
-    modules["first_pass"].hidden_depth = modules["own_layer"].hidden_depth
+    for name in ("hidden_depth", "hidden_depths", "as_shown"):  # those rev's first pass has
+        if hasattr(modules["first_pass"], name):
+            setattr(modules["first_pass"], name, getattr(modules["own_layer"], name))
+    if hasattr(modules["first_pass"], "own_layer_pairs"):  # its worker's search: rev's, not
+        # the tree's (else rev's frame searched twice, the tree's cache and then its own)
+        modules["first_pass"].own_layer_pairs = modules["own_layer"].pairs
     modules["first_pass"].preset = modules["presets"].PHYSICAL_FIRST_PASS
     return modules["first_pass"]
 
@@ -122,10 +128,17 @@ def main(argv=None):
                 bench.paper_loop(mb)
                 loop_s = time.perf_counter() - t0
                 for label, row in got.items():
-                    wall = row["wall"]
+                    wall, cpu = row["wall"], row["cpu"]
+                    larger = [max(c, w) for c, w in zip(row["caller"], row["worker"],
+                                                        strict=True)]
                     print(f"{cloud:>8} {label:>4}: the paper's loop {loop_s:.1f} s = "
                           f"{loop_s / min(wall):.1f}x / {loop_s / np.median(wall):.1f}x "
-                          "(fastest / median wall)")
+                          f"(fastest / median wall), {loop_s / min(cpu):.1f}x / "
+                          f"{loop_s / np.median(cpu):.1f}x (CPU)"
+                          + (f", {loop_s / min(larger):.1f}x / {loop_s / np.median(larger):.1f}x "
+                             f"(busier thread), {2 * loop_s / min(cpu):.1f}x / "
+                             f"{2 * loop_s / np.median(cpu):.1f}x (CPU / 2)"
+                             if args.threads > 1 else ""))
             moved = bench.moved(mb, 10**6)
             a, b = light(base, moved), light(now, moved)
             same = np.array_equal(a.intensity, b.intensity) and np.array_equal(a.ambient, b.ambient)

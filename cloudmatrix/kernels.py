@@ -162,6 +162,14 @@ def warm_up() -> float:
     # compile), a point light's pass (an axis per metaball) as well
     first_pass(cloud, [sun, PointLight((0.0, 0.0, 3.0), 0.5)], ambient=Ambient(0.3),
                **PHYSICAL_FIRST_PASS)
+    from .own_layer import hidden_depth, hidden_depths
+
+    # the passes whichever thread's order a cloud this small left out: a sun's alone (a turned
+    # sun), one both ways (a sky axis) and a cold frame's sun and sky in one
+    tau0, axis = [1.0, 1.0], [0.0, 0.0, 1.0]
+    hidden_depth(cloud.centers, cloud.radii, tau0, axis, 0.1)
+    hidden_depth(cloud.centers, cloud.radii, tau0, axis, 0.1, 0.1)
+    hidden_depths(cloud.centers, cloud.radii, tau0, [axis] * 4, 0.1)
     from .fill import box_means_warm_up
 
     box_means_warm_up()  # the volume fills' compiled box means

@@ -102,8 +102,8 @@ def test_the_sky_beside_the_lights_equals_the_sky_after_them(name):
 @needs_numba
 @pytest.mark.parametrize("worker_held", [False, True])
 def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker_held):
-    """The sky's own-layer factors (one pass over the pairs per axis) are taken by whichever
-    thread is free first: with the worker's sweeps held until every axis is found (no sleep:
+    """The sky's own-layer factors (one pass over the pairs per axis, or all three in the sun's
+    pass where the caller gets there first) are taken by whichever thread is free first: with the worker's sweeps held until every axis is found (no sleep:
     the order does not depend on the machine's load) the caller, done with its sun, takes all
     of them; either way each axis once, and the result is the one-thread result to the bit
     (catches an axis computed twice or never, a thread left waiting, or factors put with the
@@ -117,6 +117,7 @@ def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker
     kernels.select_threads(1)
     one = cm.first_pass(mb, [SUN], **kw)
     calls, both_ways, swept = [], fp._Optics.both_ways, fp._sky_swept
+    with_sun = fp._FixedSkyJob.sun_and_sky_pass
     all_found = threading.Event()
 
     def counted(self, layout, axis, *args):
@@ -126,12 +127,20 @@ def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker
             all_found.set()
         return out
 
+    def counted_with_sun(self, *args):  # the sun's pass finding all three (a cold frame's)
+        out = with_sun(self, *args)
+        calls.extend((tuple(np.round(-axis, 9)), threading.current_thread().name)
+                     for axis in fp.SKY_AXES)
+        all_found.set()
+        return out
+
     def slow_sweeps(*args):
         if worker_held:
             all_found.wait(timeout=60.0)
         return swept(*args)
 
     monkeypatch.setattr(fp._Optics, "both_ways", counted)
+    monkeypatch.setattr(fp._FixedSkyJob, "sun_and_sky_pass", counted_with_sun)
     monkeypatch.setattr(fp, "_sky_swept", slow_sweeps)
     kernels.select_threads(2)
     fp.clear_sky_cache()
