@@ -766,9 +766,10 @@ class _FixedSkyJob:
     def takes_sun(self, optics, layout, travel) -> bool:
         """Whether the sun's own-layer pass (``optics`` and ``layout`` the sun's, ``travel`` its
         direction) is to find this sky's too, in one pass (:meth:`sun_and_sky_pass`): a miss
-        whose axes no thread has begun, the own layer on, a directional sun with the sky's soft
-        depth. Takes the axes where so."""
-        if (self.total is not None or not optics.own or optics.sky_soft_depth is not None
+        whose axes no thread has begun, numba's kernels (NumPy's pass gains nothing), the own
+        layer on, a directional sun with the sky's soft depth. Takes the axes where so."""
+        if (self.total is not None or self.args[4] != "numba" or not optics.own
+                or optics.sky_soft_depth is not None
                 or np.ndim(travel) != 1 or layout.soft_depth != self.args[-1]
                 or self.args[-1] <= 0 or len(SKY_AXES) != 3 or len(optics.mb) < 2):
             return False

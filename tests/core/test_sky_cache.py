@@ -57,6 +57,7 @@ def test_a_turned_sun_reuses_the_sky_and_equals_a_cold_pass(cloud):
     assert np.abs(warm.ambient).max() > 0
 
 
+@pytest.mark.skipif(not cm.kernels.available(), reason="numba cannot be imported here")
 @pytest.mark.parametrize("threads", [1, 2])
 def test_the_suns_pass_finding_the_skys_depths_changes_nothing(cloud, monkeypatch, threads):
     """A cold frame's sun pass finds the fixed sky's own-layer depths too, in one pass over the
@@ -65,6 +66,7 @@ def test_the_suns_pass_finding_the_skys_depths_changes_nothing(cloud, monkeypatc
     the bit (catches a sky axis given the sun's depths or another axis's, or factors taken
     before the sky's layouts)."""
     monkeypatch.setattr(cm.kernels, "_threads", threads)
+    monkeypatch.setattr(cm.kernels, "_choice", "numba")  # the fused pass is numba's
     calls = []
     real = fp._FixedSkyJob.sun_and_sky_pass
 
