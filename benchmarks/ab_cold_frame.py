@@ -142,6 +142,8 @@ def main(argv=None):
             moved = bench.moved(mb, 10**6)
             a, b = light(base, moved), light(now, moved)
             same = np.array_equal(a.intensity, b.intensity) and np.array_equal(a.ambient, b.ambient)
+            apart = max(float(np.abs(x - y).max() / np.abs(y).max())
+                        for x, y in ((a.intensity, b.intensity), (a.ambient, b.ambient)))
             for label, row in got.items():
                 larger = [max(c, w) for c, w in zip(row["caller"], row["worker"], strict=True)]
                 print(f"{cloud:>8} {label:>4}: wall {ms(row['wall'])} ms, cpu {ms(row['cpu'])}"
@@ -151,7 +153,8 @@ def main(argv=None):
                          np.median(got["now"][k]) / np.median(got["base"][k]))
                      for k in ("wall", "cpu")}
             print(f"{cloud:>8} now / base: wall {ratio['wall'][0]:.3f} / {ratio['wall'][1]:.3f}, "
-                  f"cpu {ratio['cpu'][0]:.3f} / {ratio['cpu'][1]:.3f}; results identical {same}")
+                  f"cpu {ratio['cpu'][0]:.3f} / {ratio['cpu'][1]:.3f}; results identical {same}"
+                  + ("" if same else f" (largest difference {apart:.1e} of the largest value)"))
 
 
 if __name__ == "__main__":

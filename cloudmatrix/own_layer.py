@@ -261,10 +261,11 @@ def _pairs_numpy(centers, radii):
 
 #: The compiled finder's cells hold about this many metaballs on average (the cells a cloud
 #: occupies): the metaballs of a cell share one gather of candidates, so fuller cells gather
-#: less often but give each reader more candidates to test. Measured (24k, thread time): the
-#: cumulus 23 ms at 5.5 a cell against 43 at 1.4; the compact cloud 99 ms at 5.5 against 103
-#: at 36 and 121 at 2.1.
-CELL_FILL = 6.0
+#: less often but give each reader more candidates to test (fewer since the gather keeps only
+#: those within reach of the readers' box). Measured (24k, thread time, docs/performance.md):
+#: the compact cloud 22.9-23.4 ms at 36 a cell against 26.4-27.1 at 5.5 and 41.4 at 2.1; the
+#: cumulus takes 5.5 a cell either way (before the box: 99 ms at 5.5 against 103 at 36).
+CELL_FILL = 16.0
 
 
 def _pair_grid(centers, radii):
