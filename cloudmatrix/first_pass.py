@@ -417,8 +417,7 @@ def first_pass(
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
         if sky_job is not None and sky_job.future is not None:  # swept beside the lights
             timings["sky_wait"], timings["ambient"] = timings["ambient"], sky_job.ms
-            if sky_job.search_first:  # its layouts built here, before the lights
-                timings["sky_setup"] = sky_job.prepare_ms
+            timings["sky_setup"] = sky_job.prepare_ms  # its layouts, on its thread
 
     first = parts[ranked[0]] if lights else None
     shape = first.layout.shape if first else (0, 0)
@@ -709,9 +708,10 @@ class _FixedSkyJob:
     changed in place is a new cloud. Nor does it depend on the lights' sweeps: on a miss, with
     numba and :func:`kernels.threads` > 1 (``beside``), it is swept on a worker thread while
     the caller sweeps the lights (the kernels release the GIL), the worker first searching the
-    own layer's neighbour pairs that both threads' factors need (the caller's sweep does not)
-    while the caller builds the sky's layouts; :meth:`result` waits for it, computing the own
-    layer's factors meanwhile if the worker has not begun them. The same
+    own layer's neighbour pairs that both threads' factors need (the caller's sweep does not),
+    then building the sky's layouts (the caller's sun pass finds the sky's depths too:
+    :meth:`sun_and_sky_pass`); :meth:`result` waits for it, computing the own layer's factors
+    meanwhile if the worker has not begun them. The same
     arithmetic in the same order either way, so the same result to the bit."""
 
     def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
@@ -731,13 +731,12 @@ class _FixedSkyJob:
         self._factors_found = threading.Event()
         beside = beside and kernel == "numba" and kernels.threads() > 1
         # the worker then first searches the own layer's neighbour pairs (cached for the
-        # caller, whose sun sweeps meanwhile: its own-layer factor and every axis's wait for
-        # them), and the caller builds the sky's layouts and sweepers here in the meantime
+        # caller, whose sun sweeps meanwhile: its own-layer pass waits for them), then builds
+        # the sky's layouts (on the caller before the four-axis pass: its busier thread by 11
+        # ms on the compact 24k cloud)
         self.search_first = beside and optics.own and len(metaballs) > 1
         if beside:
             self.future = _worker("sky").submit(self._sweep)
-        if self.search_first:
-            self._prepare()
 
     def _prepare(self) -> None:
         """The sky's layouts (one per axis) and their sweepers (:func:`_sky_sweepers`)."""
@@ -753,11 +752,7 @@ class _FixedSkyJob:
         metaballs, _optics, *_unused, kernel, soft_depth = self.args
         if self.search_first:
             own_layer_pairs(metaballs.centers, metaballs.radii)
-            self._prepared.wait()
-            if self._sweepers is None:  # the caller's error is the one it raises
-                raise RuntimeError("the fixed sky's layouts failed on the caller's thread")
-        else:
-            self._prepare()
+        self._prepare()
         swept = _sky_swept(self._sweepers, kernel, soft_depth)
         total = _sky_total(self._own_factors(), swept)
         self.ms = (time.perf_counter() - t0) * 1e3
