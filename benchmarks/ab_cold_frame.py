@@ -4,9 +4,10 @@ and the first pass, in one process (no pass/fail).
     .venv/bin/python benchmarks/ab_cold_frame.py [--base REV] [--rounds 3] [--threads 1]
         [--reference]
 
-Loads ``cloudmatrix/first_pass.py``, ``cloudmatrix/own_layer.py`` and the shipped keywords of
-``cloudmatrix/presets.py`` as they were at ``REV`` (``git show``; the rest of the package is the
-working tree's) beside the working tree's and lights the 24k clouds of ``bench_first_pass`` with
+Loads ``cloudmatrix/first_pass.py``, ``cloudmatrix/own_layer.py``, the compiled sweeps of
+``cloudmatrix/_numba_sweep.py`` and the shipped keywords of ``cloudmatrix/presets.py`` as they
+were at ``REV`` (``git show``; the rest of the package is the working tree's) beside the working
+tree's and lights the 24k clouds of ``bench_first_pass`` with
 each, a new cloud every run (moved by a hair: nothing cached), in interleaved rounds, so the
 machine's load falls on both alike. Prints fastest / median wall and process CPU time, their
 ratios (now / base), whether the float32 intensity and sky are identical, and on two threads
@@ -40,12 +41,26 @@ import bench_first_pass as bench  # noqa: E402
 from cloudmatrix import kernels, presets  # noqa: E402
 
 
+class _BaseKernels:
+    """:mod:`cloudmatrix.kernels` for the base's first pass, its compiled sweeps those of the
+    base (``loop``)."""
+
+    def __init__(self, loop):
+        self._loop_module = loop
+
+    def _loop(self):
+        return self._loop_module
+
+    def __getattr__(self, name):
+        return getattr(kernels, name)
+
+
 def load_base(rev: str, folder: Path):
-    """The first pass of ``rev`` with the own layer of ``rev`` (its own caches and workers) and
-    the shipped keywords of ``rev`` (``preset``: a revision before sky_forward_fraction rejects
-    today's)."""
+    """The first pass of ``rev`` with the own layer and the compiled sweeps of ``rev`` (its own
+    caches and workers) and the shipped keywords of ``rev`` (``preset``: a revision before
+    sky_forward_fraction rejects today's)."""
     modules = {}
-    for name in ("own_layer", "first_pass", "presets"):
+    for name in ("_numba_sweep", "own_layer", "first_pass", "presets"):
         path = folder / f"{name}.py"
         path.write_text(subprocess.run(["git", "show", f"{rev}:cloudmatrix/{name}.py"], cwd=ROOT,
                                        check=True, capture_output=True, text=True).stdout)
@@ -61,6 +76,7 @@ def load_base(rev: str, folder: Path):
         # the tree's (else rev's frame searched twice, the tree's cache and then its own)
         modules["first_pass"].own_layer_pairs = modules["own_layer"].pairs
     modules["first_pass"].preset = modules["presets"].PHYSICAL_FIRST_PASS
+    modules["first_pass"].kernels = _BaseKernels(modules["_numba_sweep"])
     return modules["first_pass"]
 
 

@@ -197,9 +197,10 @@ def _renormalise(state, m, q):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _gather(state, base, off, c, start, count, j, m, q, cap, xs, ts, lo, hi):
+def _gather(state, base, off, c, start, count, j, m, q, cap, xs, ts, lo, hi, low):
     """Matrix ``j``'s undone change x and l - x for stencil entries start..count-1
-    into ``xs``, ``ts``; returns the lowest and highest of the latter (with ``lo``, ``hi``)."""
+    into ``xs``, ``ts``; returns the lowest and highest of the latter (with ``lo``, ``hi``) and
+    the lowest x (with ``low``)."""
     for k in range(start, count):
         e = np.uint64(base + off[c, k])
         x = min(state[e, m + j] * q, cap)
@@ -208,7 +209,8 @@ def _gather(state, base, off, c, start, count, j, m, q, cap, xs, ts, lo, hi):
         ts[k] = t
         lo = min(lo, t)
         hi = max(hi, t)
-    return lo, hi
+        low = min(low, x)
+    return lo, hi, low
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -260,9 +262,10 @@ def _write_full(state, base, off, c, count, j, m, xs, log_got, log_top, log_rati
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _rim_logs(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, top, log_ratio,
-              arg, lg):
-    """lg[k] = log(new v + 1) after the matrix's rim write, k in start..count-1 (see above)."""
+def _rim_logs_branchy(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, top,
+                      log_ratio, arg, lg):
+    """lg[k] = log(new v + 1) after the matrix's rim write, k in start..count-1, entry by
+    entry (:func:`_rim_logs`; numpy's exp where an x is outside the fast one's range)."""
     for k in range(start, count):
         s, x, w = ss[k], xs[k], raw_fp[c, k]
         if log_got + x <= log_top and log_got <= ts[k] + log_ratio:
@@ -277,6 +280,31 @@ def _rim_logs(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, to
     rim, out = arg[start:count], lg[start:count]  # a range(start, count) loop does not vectorise
     for i in range(rim.shape[0]):
         out[i] += _log_positive(rim[i])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _rim_logs(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, top, log_ratio,
+              arg, lg, low):
+    """lg[k] = log(new v + 1) after the matrix's rim write, k in start..count-1 (see above;
+    ``low``: at most the least x among them). Both cases' log arguments are taken for every
+    entry and one is picked, in one loop that vectorises: the capped case is ~40 % of a compact
+    cloud's rim entries, a branch the CPU mispredicts. Where an x is outside the fast exp's
+    range, :func:`_rim_logs_branchy`, the same entry by entry."""
+    grow = np.exp(log_ratio)
+    s_r, x_r, t_r, w_r = ss[start:count], xs[start:count], ts[start:count], raw_fp[c, start:count]
+    out = lg[start:count]  # a range(start, count) loop does not vectorise
+    if low < -EXP_RANGE:
+        _rim_logs_branchy(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, top,
+                          log_ratio, arg, lg)
+        return
+    for i in range(s_r.shape[0]):
+        s, x = s_r[i], x_r[i]
+        plain = (log_got + x <= log_top) & (log_got <= t_r[i] + log_ratio)
+        ex = _exp_in_range(x)
+        u = s * ex
+        far = min(top + 1.0, got_eps * ex, u * grow)
+        a = s + w_r[i] * (got_eps - s) if plain else u + w_r[i] * (far - u)
+        out[i] = (x if plain else 0.0) + _log_positive(a)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -320,7 +348,8 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
             _renormalise(state, 1, np.exp((zref - z) * inv_h))
             zref = z
         q = np.exp((zref - z) * inv_h)
-        lo, hi = _gather(state, base, off, c, 0, nd, 0, 1, q, max_log_gain, xs, ts, 0.0, 0.0)
+        lo, hi, low = _gather(state, base, off, c, 0, nd, 0, 1, q, max_log_gain, xs, ts, 0.0,
+                              0.0, 0.0)
         fp, disc = _seen_sums(ts, ss, w_fp, w_disc, c, nd, lo >= -EXP_RANGE and hi <= EXP_RANGE)
         got = fp * trans[r] + disc * scatter[r]
         got_eps = got + 1.0
@@ -328,7 +357,7 @@ def sweep_soft(state, depth, soft_depth, centre, cls, off, w_fp, w_disc, raw_fp,
         inv_q = 1.0 / q
         _write_full(state, base, off, c, nfu, 0, 1, xs, log_got, log_top, log_ratio, inv_q)
         _rim_logs(ss, xs, ts, raw_fp, c, nfu, nf, got_eps, log_got, log_top, top, log_ratio,
-                  arg, lg)
+                  arg, lg, low)
         _write_rim(state, base, off, c, nfu, nf, 0, 1, lg, inv_q)
         value[r, 0] = got
         value[r, 2] = fp
@@ -367,6 +396,7 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
         q = np.exp((zref - z) * inv_h)
         lo = 0.0
         hi = 0.0
+        low = 0.0
         for k in range(nf):  # both matrices' footprint in one pass
             e = np.uint64(base + off[c, k])
             x0 = min(state[e, 2] * q, max_log_gain)
@@ -379,7 +409,9 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
             ts1[k] = t1
             lo = min(lo, min(t0, t1))
             hi = max(hi, max(t0, t1))
-        lo, hi = _gather(state, base, off, c, nf, nd, 0, 2, q, max_log_gain, xs0, ts0, lo, hi)
+            low = min(low, min(x0, x1))
+        lo, hi, low = _gather(state, base, off, c, nf, nd, 0, 2, q, max_log_gain, xs0, ts0, lo,
+                              hi, low)
         in_range = lo >= -EXP_RANGE and hi <= EXP_RANGE
         fp0, disc = _seen_sums(ts0, ss0, w_fp, w_disc, c, nd, in_range)
         fp1 = _seen_sum(ts1, ss1, w_fp, c, nf, in_range)
@@ -396,8 +428,10 @@ def sweep_soft_with_beam(state, depth, soft_depth, centre, cls, off, w_fp, w_dis
             state[e, 3] += (a1 - state[e, 1]) * inv_q
             state[e, 0] = a0
             state[e, 1] = a1
-        _rim_logs(ss0, xs0, ts0, raw_fp, c, nfu, nf, g0, l0, log_top, top, log_ratio, arg, lg0)
-        _rim_logs(ss1, xs1, ts1, raw_fp, c, nfu, nf, g1, l1, log_top, top, log_ratio, arg, lg1)
+        _rim_logs(ss0, xs0, ts0, raw_fp, c, nfu, nf, g0, l0, log_top, top, log_ratio, arg,
+                  lg0, low)
+        _rim_logs(ss1, xs1, ts1, raw_fp, c, nfu, nf, g1, l1, log_top, top, log_ratio, arg,
+                  lg1, low)
         for k in range(nfu, nf):
             e = np.uint64(base + off[c, k])
             state[e, 2] += (lg0[k] - state[e, 0]) * inv_q

@@ -134,6 +134,49 @@ def test_soft_kernels_short_log_and_exp_match_numpy():
     assert exp_out[-3] == 1.0  # exp(0) exactly, so a light left at 0 reads exactly 0
 
 
+@needs_numba
+def test_rim_logs_in_one_vector_loop_equal_entry_by_entry():
+    """The soft kernels' rim logs, both cases' arguments taken for every entry and one picked,
+    equal the entry-by-entry loop with its branch to the bit, where the new light is capped
+    (incident light, most brightening) and where not, and an x past the fast exp's range takes
+    the entry-by-entry loop (catches a case picked the wrong way, or its exp out of range)."""
+    import numpy as np
+    from numba import njit
+
+    from cloudmatrix import _numba_sweep as ns
+
+    @njit(fastmath=True, error_model="numpy")
+    def both(ss, xs, ts, raw_fp, got_eps, log_got, log_top, top, log_ratio, low, arg, one, other):
+        start, count = 3, ss.shape[0]
+        ns._rim_logs(ss, xs, ts, raw_fp, 0, start, count, got_eps, log_got, log_top, top,
+                     log_ratio, arg, one, low)
+        ns._rim_logs_branchy(ss, xs, ts, raw_fp, 0, start, count, got_eps, log_got, log_top,
+                             top, log_ratio, arg, other)
+
+    rng = np.random.default_rng(3)
+    top = 1.0 / 1e-9
+    log_top, log_ratio = np.log(top + 1.0), np.log(1.25)
+    capped = total = 0
+    for trial in range(200):
+        n = int(rng.integers(4, 60))
+        ts = rng.uniform(0.0, log_top, n)
+        xs = rng.uniform(-3.0, np.log(2.0), n)
+        if trial == 0:
+            xs[-1] = -800.0  # past EXP_RANGE: numpy's exp, entry by entry
+        ss = np.exp(ts)
+        raw_fp = rng.uniform(0.0, 1.0, (1, n))
+        got_eps = float(np.exp(rng.uniform(0.0, log_top)))
+        log_got = np.log(got_eps)
+        capped += int(np.sum((log_got + xs[3:] > log_top) | (log_got > ts[3:] + log_ratio)))
+        total += n - 3
+        one, other = np.zeros(n), np.zeros(n)
+        both(ss, xs, ts, raw_fp, got_eps, log_got, log_top, top, log_ratio, float(xs.min()),
+             np.zeros(n), one, other)
+        assert np.all(np.isfinite(one[3:]))
+        assert np.array_equal(one, other), trial
+    assert 0.1 < capped / total < 0.9  # both cases met often
+
+
 @pytest.mark.parametrize("env, expected", [("1", "1"), (" 3 ", "3"), ("", "2"), ("0", "2"),
                                            ("two", "2")])
 def test_threads_environment_variable(env, expected):
