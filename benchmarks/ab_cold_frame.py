@@ -4,14 +4,16 @@ and the first pass, in one process (no pass/fail).
     .venv/bin/python benchmarks/ab_cold_frame.py [--base REV] [--rounds 3] [--threads 1]
         [--reference]
 
-Loads ``cloudmatrix/first_pass.py``, ``cloudmatrix/own_layer.py`` and the shipped keywords of
-``cloudmatrix/presets.py`` as they were at ``REV`` (``git show``; the rest of the package is the
-working tree's) beside the working tree's and lights the 24k clouds of ``bench_first_pass`` with
+Loads ``cloudmatrix/first_pass.py``, ``cloudmatrix/own_layer.py``, the compiled sweeps of
+``cloudmatrix/_numba_sweep.py`` and the shipped keywords of ``cloudmatrix/presets.py`` as they
+were at ``REV`` (``git show``; the rest of the package is the working tree's) beside the working
+tree's and lights the 24k clouds of ``bench_first_pass`` with
 each, a new cloud every run (moved by a hair: nothing cached), in interleaved rounds, so the
 machine's load falls on both alike. Prints fastest / median wall and process CPU time, their
 ratios (now / base), whether the float32 intensity and sky are identical, and on two threads
 each thread's own CPU time (the caller's and the fixed sky's worker's: where two cores really
-run at once, the larger of the two is the frame). With ``--reference`` also the paper's loop
+run at once, the larger of the two is the frame, unless the solves' third thread makes half the
+process CPU time the larger). With ``--reference`` also the paper's loop
 (``bench_first_pass.paper_loop``) once per cloud in the same run, and each tree's ratio to it
 (reference / wall, fastest and median): the issue's target as both trees meet it at one load.
 Speed only as ratios in the same run.
@@ -39,12 +41,26 @@ import bench_first_pass as bench  # noqa: E402
 from cloudmatrix import kernels, presets  # noqa: E402
 
 
+class _BaseKernels:
+    """:mod:`cloudmatrix.kernels` for the base's first pass, its compiled sweeps those of the
+    base (``loop``)."""
+
+    def __init__(self, loop):
+        self._loop_module = loop
+
+    def _loop(self):
+        return self._loop_module
+
+    def __getattr__(self, name):
+        return getattr(kernels, name)
+
+
 def load_base(rev: str, folder: Path):
-    """The first pass of ``rev`` with the own layer of ``rev`` (its own caches and workers) and
-    the shipped keywords of ``rev`` (``preset``: a revision before sky_forward_fraction rejects
-    today's)."""
+    """The first pass of ``rev`` with the own layer and the compiled sweeps of ``rev`` (its own
+    caches and workers) and the shipped keywords of ``rev`` (``preset``: a revision before
+    sky_forward_fraction rejects today's)."""
     modules = {}
-    for name in ("own_layer", "first_pass", "presets"):
+    for name in ("_numba_sweep", "own_layer", "first_pass", "presets"):
         path = folder / f"{name}.py"
         path.write_text(subprocess.run(["git", "show", f"{rev}:cloudmatrix/{name}.py"], cwd=ROOT,
                                        check=True, capture_output=True, text=True).stdout)
@@ -53,8 +69,14 @@ def load_base(rev: str, folder: Path):
         modules[name] = importlib.util.module_from_spec(spec)
         sys.modules[full] = modules[name]
         spec.loader.exec_module(modules[name])
-    modules["first_pass"].hidden_depth = modules["own_layer"].hidden_depth
+    for name in ("hidden_depth", "hidden_depths", "as_shown"):  # those rev's first pass has
+        if hasattr(modules["first_pass"], name):
+            setattr(modules["first_pass"], name, getattr(modules["own_layer"], name))
+    if hasattr(modules["first_pass"], "own_layer_pairs"):  # its worker's search: rev's, not
+        # the tree's (else rev's frame searched twice, the tree's cache and then its own)
+        modules["first_pass"].own_layer_pairs = modules["own_layer"].pairs
     modules["first_pass"].preset = modules["presets"].PHYSICAL_FIRST_PASS
+    modules["first_pass"].kernels = _BaseKernels(modules["_numba_sweep"])
     return modules["first_pass"]
 
 
@@ -122,13 +144,22 @@ def main(argv=None):
                 bench.paper_loop(mb)
                 loop_s = time.perf_counter() - t0
                 for label, row in got.items():
-                    wall = row["wall"]
+                    wall, cpu = row["wall"], row["cpu"]
+                    larger = [max(c, w) for c, w in zip(row["caller"], row["worker"],
+                                                        strict=True)]
                     print(f"{cloud:>8} {label:>4}: the paper's loop {loop_s:.1f} s = "
                           f"{loop_s / min(wall):.1f}x / {loop_s / np.median(wall):.1f}x "
-                          "(fastest / median wall)")
+                          f"(fastest / median wall), {loop_s / min(cpu):.1f}x / "
+                          f"{loop_s / np.median(cpu):.1f}x (CPU)"
+                          + (f", {loop_s / min(larger):.1f}x / {loop_s / np.median(larger):.1f}x "
+                             f"(busier thread), {2 * loop_s / min(cpu):.1f}x / "
+                             f"{2 * loop_s / np.median(cpu):.1f}x (CPU / 2)"
+                             if args.threads > 1 else ""))
             moved = bench.moved(mb, 10**6)
             a, b = light(base, moved), light(now, moved)
             same = np.array_equal(a.intensity, b.intensity) and np.array_equal(a.ambient, b.ambient)
+            apart = max(float(np.abs(x - y).max() / np.abs(y).max())
+                        for x, y in ((a.intensity, b.intensity), (a.ambient, b.ambient)))
             for label, row in got.items():
                 larger = [max(c, w) for c, w in zip(row["caller"], row["worker"], strict=True)]
                 print(f"{cloud:>8} {label:>4}: wall {ms(row['wall'])} ms, cpu {ms(row['cpu'])}"
@@ -138,7 +169,8 @@ def main(argv=None):
                          np.median(got["now"][k]) / np.median(got["base"][k]))
                      for k in ("wall", "cpu")}
             print(f"{cloud:>8} now / base: wall {ratio['wall'][0]:.3f} / {ratio['wall'][1]:.3f}, "
-                  f"cpu {ratio['cpu'][0]:.3f} / {ratio['cpu'][1]:.3f}; results identical {same}")
+                  f"cpu {ratio['cpu'][0]:.3f} / {ratio['cpu'][1]:.3f}; results identical {same}"
+                  + ("" if same else f" (largest difference {apart:.1e} of the largest value)"))
 
 
 if __name__ == "__main__":

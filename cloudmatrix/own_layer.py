@@ -67,62 +67,80 @@ def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0,
     cell-sorted arrays, from reader ``s0`` on, written from ``p0``: reader i's pairs are
     ``start[i]:start[i + 1]``, so they need no sort. The metaballs of one cell share their
     candidates: those after the cell's first in the cells within limit sqrt(r^2 + r_max^2) of
-    the cell (r its largest radius), gathered once into contiguous scratch, which each of them
-    then scans. Returns the reader it stopped at (N when done; before N where ``src`` is full:
-    that reader again, in longer arrays)."""
+    the cell (r its largest radius) that lie within their own reach of the readers' box,
+    gathered once into contiguous scratch, which each of them then scans; the terms of the
+    cell's pairs then in one loop (:func:`_pair_terms_loop`). Returns the reader it stopped at
+    (N when done; before N where ``src`` is full: that reader again, in longer arrays)."""
     n = centers.shape[0]
     p = p0
     lim2 = limit * limit
     r_max = radii.max() if n else 0.0
     sigma2 = (0.5 * radii) ** 2  # per metaball: the pair's terms (the same arithmetic)
-    # d^2 < inner2 w^2: the pair lies inside its taper, u = 0 (less a margin for rounding)
-    inner2 = (1.0 - 1e-9) * (2.0 * limit * (1.0 - taper)) ** 2
     cand = np.empty((5, 1024))  # candidates: x, y, z, r^2, sigma^2 (rows); cand_id: positions
     cand_id = np.empty(1024, np.int64)
     dist2, keep = np.empty(1024), np.empty(1024, np.bool_)  # per candidate, for one reader
     kept = np.empty(1024, np.int64)
+    near = np.empty((3, 4096))  # the cell's pairs: sigma_j^2, sigma_i^2, distance^2 (rows)
+    box = np.empty((2, 3))
     s = s0
     while s < n:
         end = s + 1  # the readers in s's cell (from s)
         while end < n and (ijk[end, 0] == ijk[s, 0]) & (ijk[end, 1] == ijk[s, 1]) & (
                 ijk[end, 2] == ijk[s, 2]):
             end += 1
+        r_cell = radii[s:end].max()
+        for a in range(3):  # the readers' box: a candidate counts within its reach of it
+            box[0, a], box[1, a] = centers[s:end, a].min(), centers[s:end, a].max()
         m = _cell_candidates(centers, radii, sigma2, ijk[s], dims, cell, first,
-                             lim2 * (radii[s:end].max() ** 2 + r_max * r_max), s + 1, cand,
-                             cand_id)
+                             lim2 * (r_cell * r_cell + r_max * r_max), s + 1, cand, cand_id,
+                             box, lim2, r_cell * r_cell)
         if m < 0:  # scratch too short
             cand, cand_id = np.empty((5, -2 * m)), np.empty(-2 * m, np.int64)
             continue
         if m > kept.shape[0]:
             dist2, keep = np.empty(2 * m), np.empty(2 * m, np.bool_)
             kept = np.empty(2 * m, np.int64)
+        if (end - s) * m > near.shape[1]:
+            near = np.empty((3, 2 * (end - s) * m))
+        p_cell = p
         for i in range(s, end):
             start[i] = p
-            if p + m > src.shape[0]:
-                return i  # i again from its first pair, in longer arrays
+            if p + m > src.shape[0]:  # i again from its first pair, in longer arrays
+                _pair_terms_loop(near, p_cell, p, limit, taper, terms)
+                return i
             count = _reader_writers(centers[i], radii[i] * radii[i], lim2, i, cand, cand_id, m,
                                     dist2, keep, kept)
             own = sigma2[i]
-            for t in range(count):  # the kept partners' offsets and terms
-                q = kept[t]
-                j = cand_id[q]
-                src[p + t] = j
+            for t in range(count):  # the kept partners' offsets; what their terms need
+                q, at = kept[t], p - p_cell + t
+                src[p + t] = cand_id[q]
                 terms[0, p + t] = centers[i, 0] - cand[0, q]
                 terms[1, p + t] = centers[i, 1] - cand[1, q]
                 terms[2, p + t] = centers[i, 2] - cand[2, q]
-                wide2 = cand[4, q] + own
-                fade = 1.0  # inside the taper (no square root): the same bits, u <= ~1e-16
-                if dist2[q] >= inner2 * wide2:  # at the border
-                    reach = limit * 2.0 * np.sqrt(wide2)
-                    u = min(max((np.sqrt(dist2[q]) / reach - 1 + taper) / taper, 0.0), 1.0)
-                    fade = 1.0 - u * u * (3.0 - 2.0 * u)
-                terms[3, p + t] = 0.5 / wide2
-                terms[4, p + t] = fade * cand[4, q] / wide2
-                terms[5, p + t] = fade * own / wide2
+                near[0, at], near[1, at], near[2, at] = cand[4, q], own, dist2[q]
             p += count
+        _pair_terms_loop(near, p_cell, p, limit, taper, terms)
         s = end
     start[n] = p
     return n
+
+
+def _pair_terms_loop(near, lo, hi, limit, taper, terms):
+    """The rows 3-5 of ``terms[:, lo:hi]`` from ``near`` (:func:`_reader_pairs_loop`: per pair
+    from ``lo`` on, sigma_j^2, sigma_i^2 and the squared distance). No branch and each row a
+    view of its own, so that it vectorises (compiled with numpy's error model: the divisions and
+    square roots four at a time); a pair inside its taper has u < 0, so its fade comes out 1.0
+    exactly, as :func:`_pair_terms` has it."""
+    wide_j, own, dist2 = near[0], near[1], near[2]
+    inv_wide, amp, amp_back = terms[3, lo:hi], terms[4, lo:hi], terms[5, lo:hi]
+    for t in range(hi - lo):
+        wide2 = wide_j[t] + own[t]
+        reach = limit * 2.0 * np.sqrt(wide2)
+        u = min(max((np.sqrt(dist2[t]) / reach - 1 + taper) / taper, 0.0), 1.0)
+        fade = 1.0 - u * u * (3.0 - 2.0 * u)
+        inv_wide[t] = 0.5 / wide2
+        amp[t] = fade * wide_j[t] / wide2
+        amp_back[t] = fade * own[t] / wide2
 
 
 def _reader_writers(at, r2, lim2, i, cand, cand_id, m, dist2, keep, kept):
@@ -144,12 +162,18 @@ def _reader_writers(at, r2, lim2, i, cand, cand_id, m, dist2, keep, kept):
 
 
 def _cell_candidates(centers, radii, sigma2, at, dims, cell, first, reach2, after, cand,
-                     cand_id):
-    """Into ``cand`` (x, y, z, r^2, sigma^2 by row) and ``cand_id``: every metaball from
+                     cand_id, box, lim2, r2):
+    """Into ``cand`` (x, y, z, r^2, sigma^2 by row) and ``cand_id``: every metaball j from
     position ``after`` on in the cells whose box lies within sqrt(reach2) of the box of cell
-    ``at`` (a disc of columns, each column's rows contiguous in the sorted order). Returns how
-    many, or minus the count needed where the scratch is too short."""
+    ``at`` (a disc of columns, each column's rows contiguous in the sorted order) that lies
+    within its own reach of the readers' ``box`` (lower and upper corner by row): squared
+    distance < lim2 (r2 + r_j^2), r2 the readers' largest squared radius. No reader of the box
+    can count a j beyond that (each rounding step is monotone: the reader's own test in the
+    same arithmetic gives at least as much), so the readers find the same pairs in the same
+    order from fewer candidates. Returns how many, or minus the count needed where the scratch
+    is too short."""
     k = int(math.ceil(math.sqrt(reach2) / cell))
+    b00, b01, b02, b10, b11, b12 = box[0, 0], box[0, 1], box[0, 2], box[1, 0], box[1, 1], box[1, 2]
     m = 0
     for gx in range(at[0] - k, at[0] + k + 1):
         ex = max(abs(gx - at[0]) - 1, 0) * cell  # the nearest two points of the boxes can be
@@ -165,12 +189,17 @@ def _cell_candidates(centers, radii, sigma2, at, dims, cell, first, reach2, afte
                 continue
             if m + hi - lo > cand.shape[1]:
                 return -(m + hi - lo) - _rest(first, dims, at, k)
-            for c in range(lo, hi):
-                cand[0, m], cand[1, m], cand[2, m] = centers[c, 0], centers[c, 1], centers[c, 2]
-                cand[3, m] = radii[c] * radii[c]
+            for c in range(lo, hi):  # written always, kept where it counts: no branch
+                x0, x1, x2 = centers[c, 0], centers[c, 1], centers[c, 2]
+                rc2 = radii[c] * radii[c]
+                d0 = max(max(b00 - x0, x0 - b10), 0.0)
+                d1 = max(max(b01 - x1, x1 - b11), 0.0)
+                d2 = max(max(b02 - x2, x2 - b12), 0.0)
+                cand[0, m], cand[1, m], cand[2, m] = x0, x1, x2
+                cand[3, m] = rc2
                 cand[4, m] = sigma2[c]
                 cand_id[m] = c
-                m += 1
+                m += np.int64(d0 * d0 + d1 * d1 + d2 * d2 < lim2 * (r2 + rc2))
     return m
 
 
@@ -232,10 +261,11 @@ def _pairs_numpy(centers, radii):
 
 #: The compiled finder's cells hold about this many metaballs on average (the cells a cloud
 #: occupies): the metaballs of a cell share one gather of candidates, so fuller cells gather
-#: less often but give each reader more candidates to test. Measured (24k, thread time): the
-#: cumulus 23 ms at 5.5 a cell against 43 at 1.4; the compact cloud 99 ms at 5.5 against 103
-#: at 36 and 121 at 2.1.
-CELL_FILL = 6.0
+#: less often but give each reader more candidates to test (fewer since the gather keeps only
+#: those within reach of the readers' box). Measured (24k, thread time, docs/performance.md):
+#: the compact cloud 22.9-23.4 ms at 36 a cell against 26.4-27.1 at 5.5 and 41.4 at 2.1; the
+#: cumulus takes 5.5 a cell either way (before the box: 99 ms at 5.5 against 103 at 36).
+CELL_FILL = 16.0
 
 
 def _pair_grid(centers, radii):
@@ -450,13 +480,13 @@ def _finder():
 def _compile_finder():
     import numba
 
-    def jit(fn):
-        return numba.njit(cache=True, nogil=True)(getattr(fn, "py_func", fn))
+    def jit(fn, **options):
+        return numba.njit(cache=True, nogil=True, **options)(getattr(fn, "py_func", fn))
 
-    global _cell_candidates, _reader_writers, _rest, _cells, _counting_sort  # compiled
-    _rest, _cell_candidates, _reader_writers, _cells, _counting_sort = (
-        jit(_rest), jit(_cell_candidates), jit(_reader_writers), jit(_cells),
-        jit(_counting_sort))
+    global _cell_candidates, _reader_writers, _pair_terms_loop, _rest, _cells, _counting_sort
+    _rest, _cell_candidates, _reader_writers, _pair_terms_loop, _cells, _counting_sort = (
+        jit(_rest), jit(_cell_candidates), jit(_reader_writers),
+        jit(_pair_terms_loop, error_model="numpy"), jit(_cells), jit(_counting_sort))
     return jit(_reader_pairs_loop)
 
 
@@ -494,6 +524,39 @@ def _tail(t, lateral):
         max(-lateral - t * t, -EXP_FLOOR))
 
 
+def _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back, axis, tau_i, width_i,
+                 inv_h, tau_j, width_j):
+    """One reader's pairs ``lo:wide`` (``count`` of them live) along ``axis`` (3,): returns
+    (its forward sum, its reverse sum) and overwrites its partners' tau0 and width, gathered in
+    ``tau_j`` and ``width_j``, with their forward and reverse sums from it (:func:`_hidden_loop`).
+    Unsigned indices: bounds LLVM can check, so it vectorises."""
+    u0, u1, u2 = axis[0], axis[1], axis[2]
+    total = 0.0
+    total_back = 0.0
+    for p in range(lo, wide):
+        e, q = np.uint64(p), np.uint64(p - lo)
+        live = np.float64(q < count)
+        x0, x1, x2 = np.float64(x[e]), np.float64(y[e]), np.float64(z[e])
+        a = x0 * u0 + x1 * u1 + x2 * u2  # > 0: j nearer the light than i
+        lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[e])
+        shown = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR))
+        tail = _tail(abs(a) * width_j[q], lateral)  # j's column on i
+        tail_j = _tail(abs(a) * width_i, lateral)  # i's on j
+        weight = tau_j[q] * (np.float64(amp[e]) * live)
+        weight_j = tau_i * (np.float64(amp_back[e]) * live)
+        total += weight * (shown - tail if a > 0 else tail)
+        total_back += weight * (shown - tail if a < 0 else tail)
+        tau_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
+        width_j[q] = weight_j * (shown - tail_j if a > 0 else tail_j)
+    return total, total_back
+
+
+def _vector_end(lo, hi, m):
+    """Whole vectors of LANES pairs from ``lo``: the lanes past ``hi`` read the next reader's
+    pairs (all finite) and weigh 0, so no pair takes the loop's scalar remainder."""
+    return min(lo + (hi - lo + LANES - 1) // LANES * LANES, m)
+
+
 def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0, inv_h, out,
                  back, scratch):
     """Adds to ``out[i]`` the sum of i's writers' hidden columns and to ``back[i]`` the same for
@@ -502,38 +565,20 @@ def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0
     ``start[i]:start[i + 1]``, partners j > i): the two directions share a, the lateral
     distance and the soft order's exp (three exps a pair for both ways of both, four before).
     Per reader three loops: j's tau0 and width gathered into ``scratch`` (2, widest reader),
-    the terms (it vectorises: no gather, and its only stores, j's two sums, overwrite the
-    scratch it reads), then j's sums added to j. Double precision, as :func:`_hidden_numpy`."""
-    u0, u1, u2 = axis[0, 0], axis[0, 1], axis[0, 2]
+    the terms (:func:`_reader_sums`: it vectorises, no gather, and its only stores, j's two
+    sums, overwrite the scratch it reads), then j's sums added to j. Double precision, as
+    :func:`_hidden_numpy`."""
     tau_j, width_j = scratch[0], scratch[1]  # then j's forward and reverse sums
     m = src.shape[0]
     for i in range(out.shape[0]):
         lo, hi = start[i], start[i + 1]
-        # whole vectors of LANES pairs: the lanes past hi read the next reader's pairs (all
-        # finite) and weigh 0, so no pair takes the loop's scalar remainder
-        wide = min(lo + (hi - lo + LANES - 1) // LANES * LANES, m)
+        wide = _vector_end(lo, hi, m)
         for p in range(lo, wide):
             tau_j[p - lo] = tau0[src[p]]
             width_j[p - lo] = width[src[p]]
-        tau_i, width_i = tau0[i], np.float64(width[i])
-        count = np.uint64(hi - lo)
-        total = 0.0
-        total_back = 0.0
-        for p in range(lo, wide):  # unsigned indices: bounds LLVM can check, so it vectorises
-            e, q = np.uint64(p), np.uint64(p - lo)
-            live = np.float64(q < count)
-            x0, x1, x2 = np.float64(x[e]), np.float64(y[e]), np.float64(z[e])
-            a = x0 * u0 + x1 * u1 + x2 * u2  # > 0: j nearer the light than i
-            lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[e])
-            shown = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR))
-            tail = _tail(abs(a) * width_j[q], lateral)  # j's column on i
-            tail_j = _tail(abs(a) * width_i, lateral)  # i's on j
-            weight = tau_j[q] * (np.float64(amp[e]) * live)
-            weight_j = tau_i * (np.float64(amp_back[e]) * live)
-            total += weight * (shown - tail if a > 0 else tail)
-            total_back += weight * (shown - tail if a < 0 else tail)
-            tau_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
-            width_j[q] = weight_j * (shown - tail_j if a > 0 else tail_j)
+        total, total_back = _reader_sums(lo, wide, np.uint64(hi - lo), x, y, z, inv_wide, amp,
+                                         amp_back, axis[0], tau0[i], np.float64(width[i]),
+                                         inv_h, tau_j, width_j)
         out[i] += total
         for p in range(lo, hi):
             out[src[p]] += tau_j[p - lo]
@@ -541,6 +586,53 @@ def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0
             back[i] += total_back
             for p in range(lo, hi):
                 back[src[p]] += width_j[p - lo]
+
+
+def _hidden_loop_four(start, src, x, y, z, inv_wide, amp, amp_back, width, axes, tau0, inv_h,
+                      out, back, scratch):
+    """:func:`_hidden_loop` along four shared axes at once (``axes`` (4, 3); ``out`` and
+    ``back`` (4, N); ``scratch`` (8, widest reader)): a cold frame's sun and the fixed sky's
+    three axes. Each reader's partners gathered once and their sums added in one loop; each
+    axis's terms in a loop of its own, as in the one-axis pass, so each axis's sums are the
+    same to the bit (0.84x of four passes on the compact 24k cloud; a loop over the axes
+    instead of four written out stopped it vectorising)."""
+    t0, w0, t1, w1 = scratch[0], scratch[1], scratch[2], scratch[3]
+    t2, w2, t3, w3 = scratch[4], scratch[5], scratch[6], scratch[7]
+    m = src.shape[0]
+    for i in range(out.shape[1]):
+        lo, hi = start[i], start[i + 1]
+        wide = _vector_end(lo, hi, m)
+        for p in range(lo, wide):
+            q, tau, wid = p - lo, tau0[src[p]], width[src[p]]
+            t0[q], t1[q], t2[q], t3[q] = tau, tau, tau, tau
+            w0[q], w1[q], w2[q], w3[q] = wid, wid, wid, wid
+        count, tau_i, width_i = np.uint64(hi - lo), tau0[i], np.float64(width[i])
+        total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
+                                         axes[0], tau_i, width_i, inv_h, t0, w0)
+        out[0, i] += total
+        back[0, i] += total_back
+        total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
+                                         axes[1], tau_i, width_i, inv_h, t1, w1)
+        out[1, i] += total
+        back[1, i] += total_back
+        total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
+                                         axes[2], tau_i, width_i, inv_h, t2, w2)
+        out[2, i] += total
+        back[2, i] += total_back
+        total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
+                                         axes[3], tau_i, width_i, inv_h, t3, w3)
+        out[3, i] += total
+        back[3, i] += total_back
+        for p in range(lo, hi):
+            j, q = src[p], p - lo
+            out[0, j] += t0[q]
+            back[0, j] += w0[q]
+            out[1, j] += t1[q]
+            back[1, j] += w1[q]
+            out[2, j] += t2[q]
+            back[2, j] += w2[q]
+            out[3, j] += t3[q]
+            back[3, j] += w3[q]
 
 
 def _hidden_loop_per_ball(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0,
@@ -621,7 +713,8 @@ def _exp(x):
 
 
 def _compiled():
-    """(:func:`_hidden_loop`, :func:`_hidden_loop_per_ball`) compiled by numba with fastmath
+    """(:func:`_hidden_loop`, :func:`_hidden_loop_per_ball`, :func:`_hidden_loop_four`)
+    compiled by numba with fastmath
     and the sweep's vectorisable exp (once per process), or None where numba cannot be
     imported. Locked: the fixed sky's worker thread may ask while the caller's thread is
     compiling them."""
@@ -638,12 +731,13 @@ def _compile_hidden_loop():
 
     from . import _numba_sweep
 
-    global _exp, _tail
+    global _exp, _tail, _reader_sums, _vector_end
     _exp = _numba_sweep._exp_in_range
-    _tail = numba.njit(inline="always", fastmath=True, error_model="numpy")(
-        getattr(_tail, "py_func", _tail))
+    inline = numba.njit(inline="always", fastmath=True, error_model="numpy")
+    _tail, _reader_sums, _vector_end = (inline(getattr(f, "py_func", f))
+                                        for f in (_tail, _reader_sums, _vector_end))
     jit = numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
-    return jit(_hidden_loop), jit(_hidden_loop_per_ball)
+    return jit(_hidden_loop), jit(_hidden_loop_per_ball), jit(_hidden_loop_four)
 
 
 def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None, overlap=None):
@@ -676,6 +770,35 @@ def hidden_depth(centers, radii, tau0, axis, soft_depth, back_soft_depth=None, o
     if back_soft_depth is None:
         return out
     return out, as_shown(_sharp_is_zero(back, back_soft_depth), overlap)
+
+
+def hidden_depths(centers, radii, tau0, axes, soft_depth):
+    """:func:`hidden_depth` both ways along each of ``axes`` (K, 3), all with ``soft_depth``:
+    (forward, reverse), each (K, N), not yet as shown (:func:`as_shown`: each axis's sweep has
+    its own matrix). The same, axis by axis, as K calls of :func:`hidden_depth` (to the bit:
+    with numba and four axes one pass, :func:`_hidden_loop_four`, as a cold frame's sun and
+    fixed sky take)."""
+    n = len(centers)
+    axes = np.ascontiguousarray(axes, np.float64).reshape(-1, 3)
+    tau0 = np.ascontiguousarray(tau0, np.float64)
+    out, back = np.zeros((len(axes), n)), np.zeros((len(axes), n))
+    if n >= 2:
+        found = pairs(centers, radii)
+        inv_h = 0.0 if soft_depth <= 0 else 1.0 / soft_depth
+        loops = _compiled()
+        if loops is not None and kernels.active() == "numba" and len(axes) == 4:
+            given = (found.start, found.src, *found.terms, found.width)
+            scratch = np.empty((8, int(np.diff(found.start).max(initial=0)) + LANES))
+            got = np.zeros((4, n)), np.zeros((4, n))
+            loops[2](*given, axes, tau0[found.order], inv_h, *got, scratch)
+        else:
+            sums = [_hidden_in_order(found, axis[None], tau0[found.order], inv_h, inv_h)
+                    for axis in axes]
+            got = np.array([f for f, _ in sums]), np.array([b for _, b in sums])
+        for into, sums in zip((out, back), got, strict=True):
+            into[:, found.order] = sums
+    return (np.stack([_sharp_is_zero(row, soft_depth) for row in out]),
+            np.stack([_sharp_is_zero(row, soft_depth) for row in back]))
 
 
 def _hidden_in_order(found, axis, tau0, inv_h, inv_back):
