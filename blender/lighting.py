@@ -520,6 +520,7 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True,
         ms = float(res.timings.get("total", timings["first_pass_ms"]))
         stats.update(
             count=len(smp),
+            note=smp.note,
             matrix="x".join(str(v) for v in res.matrix_shape),
             ms=ms,
             kernel=res.kernel,

@@ -130,6 +130,8 @@ def warnings(cloud, scene) -> list[tuple[str, str]]:
             out.append(("Source disabled in renders: its animation will not render", "ERROR"))
         else:
             out.append(("Source disabled in renders (fine while it does not move)", "INFO"))
+    if st.get("note"):  # the source's fill (a budget under a mesh's skin)
+        out.append((str(st["note"]), "INFO"))
     status = str(st.get("status", ""))
     if status.startswith("Cloud '"):
         out.append((status, "ERROR"))

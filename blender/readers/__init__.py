@@ -31,6 +31,7 @@ class Sample:
     density: np.ndarray | None = None  # (N,) peak extinction coefficient, 1 / world unit
     albedo: float | None = None
     g: float | None = None
+    note: str = ""  # what the artist should know about this fill (stats), "" if nothing
     _key: bytes | None = field(default=None, init=False, repr=False, compare=False)
     _extent: float | None = field(default=None, init=False, repr=False, compare=False)
 

@@ -131,7 +131,8 @@ def fit_sample_to_surface(smp: Sample, world, tris, density: float, radius_scale
 def skin_side(props) -> float:
     """Side of a hard surface's skin metaballs (world units, ``budget.skin_side``) for the
     camera's pixel at the source; 0 without a camera or where Auto's Min Radius is as coarse
-    (the budget's fill is then set by the camera already)."""
+    (the budget's fill is then set by the camera already). The fill's skin is this or, where
+    no budget of ``budget.SKIN_BUDGET`` holds it, coarser (``budget.surface_skin``)."""
     if props.measured_view <= 0 or props.resolved_pixel_size <= 0:
         return 0.0
     skin = budget.skin_side(props.resolved_pixel_size)
@@ -166,7 +167,9 @@ def _fill(src, local, world, tris, mat, props, fit: bool = False) -> Sample:
     """A two-level lattice inside the mesh (``fill.occupancy_blocks``: lattice cells at the
     surface, blocks of 2 x 2 x 2 inside), the finest spacing as fine as the budget allows from
     ``resolved_spacing`` (world units). A cloud with Density seen by a camera (``fit``) gets a
-    skin set by the camera's pixel and the rest of the budget inside (``fill.skin_fill``). The
+    skin no budget sets (``budget.surface_skin``: the camera's pixel's, or the finest a budget of
+    SKIN_BUDGET holds) and the rest of the budget inside (``fill.skin_fill``); a budget under the
+    skin gets its own fill and a note saying so. The
     lattice lives in the object's space (it moves, turns and scales with the object) and is
     anchored at its origin, not at its bounds."""
     span = float(np.max(world.max(0) - world.min(0)))
@@ -185,18 +188,36 @@ def _fill(src, local, world, tris, mat, props, fit: bool = False) -> Sample:
         obj = (c - i0) * step + first
         return len(v), (obj, v, s * spacing)
 
-    skin = skin_side(props)
-    res = None
-    if skin and fit:
+    blocks = _built_once(blocks)
+    res, note = None, ""
+    if skin_side(props) and fit:
+        skin, n_skin = budget.surface_skin(blocks, fill.signed_volume(world, tris),
+                                           props.resolved_pixel_size)
         res = fill.skin_fill(blocks, functools.partial(_coarse_key, axis_scale), skin, sp,
                              fill_cap(props), detail_floor(props))
+        if res is None:
+            note = (f"Budget under the {n_skin} metaballs of the surface's skin: the look "
+                    "changes with the budget")
     if res is None:  # no camera, Min Radius, a cloud saved before Density, a skin over the cap
         res = fill.finer_fill(blocks, sp, fill_cap(props), detail_floor(props))
     obj, share, side = res
     if not len(share):
         raise SourceError(f"Mesh '{src.name}' encloses no volume at this spacing ({sp:g})")
     pts = xform(mat, obj)
-    return Sample(pts, side * props.radius_scale, share, "MESH")
+    return Sample(pts, side * props.radius_scale, share, "MESH", note=note)
+
+
+def _built_once(blocks):
+    """``blocks`` that builds each spacing's lattice (its ray casts) once: the skin's search
+    and the skin fill ask for the same sides."""
+    built = {}
+
+    def once(spacing):
+        if spacing not in built:
+            built[spacing] = blocks(spacing)
+        return built[spacing]
+
+    return once
 
 
 def clear_cache() -> None:

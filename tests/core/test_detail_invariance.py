@@ -197,15 +197,16 @@ _BUDGET_SKY = cm.Ambient(1.0, (0.0509,) * 3)
 SPHERE_DENSITY = 5.76
 
 
-def _fitted_sphere(count, density, radius=2.0, skin=False):
+def _fitted_sphere(count, density, radius=2.0, skin=False, pixel=0.108):
     """A sphere mesh's cloud as the mesh reader makes it with Density: the two-level occupancy
-    fill at about ``count`` metaballs (``skin``: with the camera's skin, ``_skin_sphere_fill``;
-    without, the budget's fill as without a camera), kept inside the surface
+    fill at about ``count`` metaballs (``skin``: with the skin of a camera whose pixel is
+    ``pixel`` at the sphere, ``_skin_sphere_fill``; without, the budget's fill as without a
+    camera), kept inside the surface
     (``fill.fit_to_surface``; the sphere's nearest surface point is radial), each carrying
     ``density`` x its cell."""
     from test_adaptive_fill import _sphere_fill
 
-    c, v, r = _skin_sphere_fill(count, radius) if skin else _sphere_fill(radius, count)
+    c, v, r = _skin_sphere_fill(count, radius, pixel) if skin else _sphere_fill(radius, count)
     sigma = r / 2
     tau = cm.budget.cell_peak_density(density * v, r, 1.0) * sigma * np.sqrt(2 * np.pi)
     dist = np.linalg.norm(c, axis=1)
@@ -233,15 +234,19 @@ def _coarse_key(points, spacing):
 
 
 def _skin_sphere_fill(count, radius=2.0, pixel=0.108):
-    """The sphere as the mesh reader fills it for a cloud with Density seen by the budget
-    test's camera: a skin of ``budget.skin_side`` (set by the pixel) and the rest of about
-    ``count`` metaballs inside (``fill.skin_fill``); the budget's own fill where the skin does
-    not fit. (centres, share, side)."""
+    """The sphere as the mesh reader fills it for a cloud with Density seen by a camera whose
+    pixel is ``pixel`` at the sphere (the budget test's: 0.108): a skin of
+    ``budget.surface_skin`` (the camera's, or the finest a budget of ``budget.SKIN_BUDGET``
+    holds where the camera's is finer) and the rest of about ``count`` metaballs inside
+    (``fill.skin_fill``); the budget's own fill where the skin does not fit. (centres, share,
+    side)."""
     from test_adaptive_fill import _sphere_fill
 
-    spacing = (4.0 / 3.0 * np.pi * radius**3 / count) ** (1 / 3)
-    res = cm.fill.skin_fill(functools.partial(_sphere_blocks, radius), _coarse_key,
-                            cm.budget.skin_side(pixel), spacing, 1.1 * count)
+    volume = 4.0 / 3.0 * np.pi * radius**3
+    spacing = (volume / count) ** (1 / 3)
+    blocks = functools.partial(_sphere_blocks, radius)
+    skin, _n = cm.budget.surface_skin(blocks, volume, pixel)
+    res = cm.fill.skin_fill(blocks, _coarse_key, skin, spacing, 1.1 * count)
     return _sphere_fill(radius, count) if res is None else res
 
 
@@ -333,6 +338,59 @@ def test_the_camera_skin_spends_the_budget_inside_and_keeps_the_mass():
         np.testing.assert_allclose(c[outer], cs[np.isclose(ss, skin)])
     assert fills[1000][2].min() == pytest.approx(skin)  # 1 000 affords the skin, no finer
     assert fills[8000][2].min() < 0.5 * skin and len(fills[8000][1]) > 4 * len(fills[1000][1])
+
+
+#: a camera four times the budget test's resolution (320 x 240): its skin (2.5 pixels, 0.0625)
+#: needs 31 368 metaballs on the test's sphere, which neither budget holds
+_FINE_PIXEL = 0.027
+_FINE_CAMERA = cm.Camera((0, -12, 0), (0, 0, 0), fov_deg=39.6, width=320, height=240)
+
+
+@pytest.mark.parametrize("density", [SPHERE_DENSITY / 3, SPHERE_DENSITY, 3 * SPHERE_DENSITY])
+def test_a_hard_surface_looks_alike_at_two_budgets_where_neither_holds_the_camera_skin(density):
+    """The budget test's sphere seen at 320 x 240: the camera's skin is over both budgets, so
+    the skin is the finest a budget of ``budget.SKIN_BUDGET`` holds (``budget.surface_skin``,
+    0.25 here) at 1 000 and 8 000 metaballs alike, the rest inside. Coverage, mean alpha and
+    brightness within 3 %, total optical mass within 2 % at a third of, at and at three times
+    Convert's Density (measured -1.2 / -1.0 / -0.8 %, -0.4 / -0.3 / -0.0 %, -1.2 / +0.0 /
+    +2.3 %, mass -0.00 %; the budget's own fill, which the mesh reader made here before: +0.0
+    / +0.1 / +0.2 %, +4.7 / +4.4 / +4.0 %, +2.1 / +5.7 / +9.5 %, mass -0.5 %)."""
+    looks = []
+    for n in (1000, 8000):
+        mb = _fitted_sphere(n, density, skin=True, pixel=_FINE_PIXEL)
+        res = cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                            pixel_size=cm.budget.matrix_pixel_size(_FINE_PIXEL, 0.5, mb.radii),
+                            **cm.presets.PHYSICAL_FIRST_PASS)
+        img = cm.composite(mb, res, _FINE_CAMERA, phase=cm.presets.PHYSICAL_PHASE)
+        looks.append([(img[..., 3] > 0.05).mean(), img[..., 3].mean(), img[..., :3].mean(),
+                      cm.multiple_scattering.gaussian_mass(mb).sum()])
+    (c1, a1, b1, m1), (c8, a8, b8, m8) = looks
+    assert c1 > 0.2 and b1 > 1e-3
+    assert c8 == pytest.approx(c1, rel=0.03)
+    assert a8 == pytest.approx(a1, rel=0.03)
+    assert b8 == pytest.approx(b1, rel=0.03), (b1, b8)
+    assert m8 == pytest.approx(m1, rel=0.02)
+
+
+def test_the_surface_skin_is_the_cameras_or_the_finest_the_smallest_budget_holds():
+    """``budget.surface_skin`` on the budget test's sphere: the camera's skin where a fill of
+    SKIN_BUDGET x 1.1 metaballs holds it (80 x 60: 0.25, 1 056 metaballs), otherwise the finest
+    rung within that count (320 x 240 and 1920 x 1080: 0.25 too, the next finer 2 088), and
+    the camera's again where it is coarser (a camera farther away). Never the budget's."""
+    blocks = functools.partial(_sphere_blocks, 2.0)
+    volume = 4.0 / 3.0 * np.pi * 2.0**3
+    cap = cm.budget.CAP_TOLERANCE * cm.budget.SKIN_BUDGET
+    for pixel in (0.108, _FINE_PIXEL, 0.0045):
+        side, n = cm.budget.surface_skin(blocks, volume, pixel)
+        assert side == pytest.approx(0.25) and n == blocks(side)[0] <= cap
+        assert side >= cm.budget.skin_side(pixel) * (1 - 1e-9)
+        assert blocks(side / cm.budget.SKIN_STEP)[0] > cap or side == pytest.approx(
+            cm.budget.skin_side(pixel))
+    far = cm.budget.skin_side(0.5)
+    assert cm.budget.surface_skin(blocks, volume, 0.5)[0] == pytest.approx(far)
+    # the search's start (a guess from the volume) does not choose the skin
+    assert cm.budget.surface_skin(blocks, 8 * volume, _FINE_PIXEL)[0] == pytest.approx(0.25)
+    assert cm.budget.surface_skin(blocks, volume / 8, _FINE_PIXEL)[0] == pytest.approx(0.25)
 
 
 def test_a_budget_under_the_skin_gets_no_skin_fill():
