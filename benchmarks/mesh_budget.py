@@ -30,6 +30,11 @@ fitted as shipped. A surface as sharp at 1 000 metaballs as at 8 000 (the count 
 ``budget.skin_side``, 0.25 here, at every count that affords it, the rest inside;
 ``fill.skin_fill``), in place of the budget's fill.
 
+``--skins W H``: instead of the tables, the look 1 000 -> 8 000 (coverage, mean alpha, brightness,
+optical mass) of the three fills the mesh reader has made, the test's camera at W x H pixels (its
+pixel 0.108 x 80 / W at the sphere): the budget's own, the camera's skin alone (where a budget
+holds it; before ``budget.surface_skin``) and ``budget.surface_skin``'s (shipped).
+
 Needs numba (the march). Figures in docs/algorithm.md, "The same look at any detail: what is left".
 """
 
@@ -242,6 +247,42 @@ def pixel_skin_sphere(count, density, skin_sigma, radius=2.0):
                         density=cm.budget.cell_peak_density(density * share, radii, 1.0))
 
 
+def skin_rules(width: int, height: int, densities) -> None:
+    """``--skins``: the three fills' look 1 000 -> 8 000 at W x H (docs/algorithm.md, *a skin
+    no budget sets*)."""
+    pixel = 0.108 * 80 / width
+    cam = cm.Camera((0, -12, 0), (0, 0, 0), fov_deg=39.6, width=width, height=height)
+    shipped = cm.budget.surface_skin
+    rules = {"budget's fill": dict(skin=False), "camera's skin alone": dict(skin=True),
+             "surface_skin (shipped)": dict(skin=True)}
+    print(f"{width} x {height}, pixel {pixel:.4f}: camera's skin {cm.budget.skin_side(pixel):.4f}")
+    for density in densities:
+        for name, kw in rules.items():
+            cm.budget.surface_skin = (shipped if name != "camera's skin alone" else
+                                      lambda _c, _v, px: (cm.budget.skin_side(px), 0))
+            looks = []
+            try:
+                for count in (1000, 8000):
+                    mb = _fitted_sphere(count, density, pixel=pixel, **kw)
+                    looks.append((len(mb.radii), _look(mb, cam, pixel)))
+            finally:
+                cm.budget.surface_skin = shipped
+            (n1, a), (n8, b) = looks
+            ch = " / ".join(f"{100 * (y / x - 1):+.1f}" for x, y in zip(a, b, strict=True))
+            print(f"  Density {density:g} {name:24s} {n1} / {n8} metaballs: coverage / mean "
+                  f"alpha / brightness / mass {ch} %")
+
+
+def _look(mb, cam, pixel):
+    """(coverage alpha > 0.05, mean alpha, mean luminance, optical mass) of the core render."""
+    res = cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                        pixel_size=cm.budget.matrix_pixel_size(pixel, 0.5, mb.radii),
+                        **cm.presets.PHYSICAL_FIRST_PASS)
+    img = cm.composite(mb, res, cam, phase=cm.presets.PHYSICAL_PHASE)
+    return ((img[..., 3] > 0.05).mean(), img[..., 3].mean(), img[..., :3].mean(-1).mean(),
+            ms.gaussian_mass(mb).sum())
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--counts", type=int, nargs="+", default=[1000, 8000, 32000])
@@ -252,7 +293,12 @@ def main(argv=None):
                     help="split the coarse surface metaballs into a skin of this sigma and the rest")
     ap.add_argument("--camera-skin", action="store_true",
                     help="the mesh reader's fill for the test's camera: a skin of budget.skin_side")
+    ap.add_argument("--skins", type=int, nargs=2, metavar=("W", "H"),
+                    help="the three skin rules' look 1 000 -> 8 000 at W x H pixels")
     args = ap.parse_args(argv)
+    if args.skins:
+        skin_rules(*args.skins, [5.76 / 3] + args.densities)
+        return
     sphere = (functools.partial(pixel_skin_sphere, skin_sigma=args.pixel_skin)
               if args.pixel_skin > 0 else _fitted_sphere)
     if args.camera_skin:

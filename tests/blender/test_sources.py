@@ -805,9 +805,9 @@ def _look(scene, tmp_path, name) -> tuple[float, float]:
     return float(np.mean(img[..., 3] > 0.05)), float(lum.mean())
 
 
-def _at_budgets(lit, tmp_path, kind, render: bool):
+def _at_budgets(lit, tmp_path, kind, render: bool, res=(80, 60)):
     """[(optical mass, coverage, brightness)] of a new cloud of ``kind`` at fixed budgets 1 000
-    and 8 000 (coverage and brightness None without ``render``)."""
+    and 8 000 (coverage and brightness None without ``render``), rendered at ``res``."""
     src = _source_for_detail_test(kind, tmp_path)
     lit.frame_set(1)
     # Hide Source: the render shows the cloud alone (the source object drew over it: an opaque
@@ -818,7 +818,7 @@ def _at_budgets(lit, tmp_path, kind, render: bool):
     props = cloud.cloudmatrix
     assert props.optics_version == 1  # a new cloud: Density per unit
     props.budget_mode = "FIXED"
-    h.setup_render(lit, engine="BLENDER_EEVEE", samples=2, res=(80, 60))
+    h.setup_render(lit, engine="BLENDER_EEVEE", samples=2, res=res)
     out = []
     for n in (1000, 8000):
         props.budget = n
@@ -906,6 +906,27 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)
     assert b8 == pytest.approx(b1, rel=0.03)
+
+
+def test_a_mesh_renders_alike_at_two_budgets_where_neither_holds_the_camera_skin(ext, lit,
+                                                                               tmp_path):
+    """The budget test's UV sphere rendered at 320 x 240: the camera's skin (2.5 pixels, 0.063)
+    needs about 31 000 metaballs, over both budgets, so both draw the finest skin a budget of
+    ``budget.SKIN_BUDGET`` holds (0.25, ``budget.surface_skin``) and the rest inside: coverage
+    and brightness within 3 %, optical mass within 2 % (before, each budget's own fill).
+    A budget under that skin gets its own fill and a note in the cloud's stats."""
+    (m1, c1, b1), (m8, c8, b8) = _at_budgets(lit, tmp_path, "mesh", render=True, res=(320, 240))
+    assert c1 > 0.05 and b1 > 1e-3
+    assert c8 == pytest.approx(c1, rel=0.03)
+    assert b8 == pytest.approx(b1, rel=0.03)
+    assert m8 == pytest.approx(m1, rel=0.02)
+    cloud = next(ob for ob in lit.objects if ob.cloudmatrix.is_cloud)
+    stats = ext.blender.lighting.STATS[cloud.name]
+    assert not stats.get("note")
+    cloud.cloudmatrix.budget = 500
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
+    assert "skin" in ext.blender.lighting.STATS[cloud.name]["note"]
+    assert any("skin" in text for text, _icon in ext.panels.draw.warnings(cloud, lit))
 
 
 @pytest.mark.parametrize("kind", ["volume", "mesh", "particles"])
