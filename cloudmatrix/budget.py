@@ -185,7 +185,7 @@ EDGE_FIRST = 1.0
 
 
 def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int,
-                    points: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+                    points: np.ndarray | None = None, lattice=None) -> tuple[np.ndarray, float]:
     """Which alive particles become metaballs this frame, and their radius factor.
 
     ids: (N,) indices of the alive particles; radii: (N,). All of them up to ``cap``; above, the
@@ -201,8 +201,8 @@ def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int,
         return np.arange(n), 1.0
     rank = _rank(ids)
     if points is not None:
-        grown = float(np.median(radii)) * (n / cap) ** (1.0 / 3.0)
-        rank = rank * (1.0 - EDGE_FIRST * edge_score(points, radii, 2.0 * grown))
+        width = edge_width(radii, n, cap)
+        rank = rank * (1.0 - EDGE_FIRST * edge_score(points, radii, width, lattice))
     keep = np.sort(np.argpartition(rank, cap - 1)[:cap])
     kept = float(np.sum(radii[keep] ** 3))
     factor = (float(np.sum(radii**3)) / kept) ** (1.0 / 3.0) if kept > 0 else 1.0
@@ -273,12 +273,38 @@ def _tent_lattice(points: np.ndarray, width: float):
     return flat, tent, int(size)
 
 
-def edge_score(points: np.ndarray, radii: np.ndarray, width: float) -> np.ndarray:
+def edge_width(radii: np.ndarray, n: int, cap: int) -> float:
+    """The tent lattice's width of :func:`edge_score` and :func:`subset_volumes` for ``n``
+    alive particles kept at ``cap``: twice the grown radius, the median of ``radii`` x (n /
+    cap)^(1/3)."""
+    return 2.0 * float(np.median(radii)) * (max(n, 1) / max(cap, 1)) ** (1.0 / 3.0)
+
+
+def kept_particles(ids: np.ndarray, radii: np.ndarray, cap: int, points: np.ndarray):
+    """The particle reader's subset: :func:`particle_subset` with the edge kept first and each
+    kept particle grown to its own share of the volume (:func:`subset_volumes`), both on one
+    tent lattice :func:`edge_width` apart (built once a frame). Returns (positions into ids,
+    sorted; the common factor, which :func:`subset_centres` takes; each kept particle's radius
+    factor (K,))."""
+    n = len(ids)
+    if n <= cap:
+        return np.arange(n), 1.0, np.ones(n)
+    points = np.asarray(points, np.float64)
+    width = edge_width(radii, n, cap)
+    lat = _tent_lattice(points, width)
+    keep, factor = particle_subset(ids, radii, cap, points, lat)
+    vol = subset_volumes(points, radii, keep, width, lat) if lat and factor > 1.0 else None
+    return keep, factor, (np.cbrt(vol) if vol is not None else np.full(len(keep), factor))
+
+
+def edge_score(points: np.ndarray, radii: np.ndarray, width: float,
+               lattice=None) -> np.ndarray:
     """Per particle, 1 - its volume density (the particles' r^3 splatted by tents ``width``
     apart, read back at it) over the median's, clipped to [0, 1]: 0 inside, about 1/2 on a face
-    of the cloud; 0 everywhere where the lattice is too large to hold."""
+    of the cloud; 0 everywhere where the lattice is too large to hold. ``lattice``: that
+    lattice's ``_tent_lattice`` if built already."""
     points = np.asarray(points, np.float64)
-    lat = _tent_lattice(points, width)
+    lat = lattice if lattice is not None else _tent_lattice(points, width)
     if lat is None:
         return np.zeros(len(points))
     flat, tent, size = lat
@@ -288,13 +314,14 @@ def edge_score(points: np.ndarray, radii: np.ndarray, width: float) -> np.ndarra
 
 
 def subset_volumes(points: np.ndarray, radii: np.ndarray, keep: np.ndarray,
-                   width: float) -> np.ndarray | None:
+                   width: float, lattice=None) -> np.ndarray | None:
     """Each kept particle's volume over its own: the alive particles' volumes (r^3) shared
     among the kept ones around them by a partition of unity (tent kernels ``width`` apart),
     scaled so the total is kept. Where :func:`particle_subset` keeps more of the edge, its kept
-    particles stand for fewer and grow less. None where the lattice is too large to hold."""
+    particles stand for fewer and grow less. None where the lattice is too large to hold.
+    ``lattice``: as :func:`edge_score` takes it."""
     points = np.asarray(points, np.float64)
-    lat = _tent_lattice(points, width)
+    lat = lattice if lattice is not None else _tent_lattice(points, width)
     if lat is None:
         return None
     flat, tent, size = lat

@@ -71,14 +71,10 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     if not len(idx):
         return Sample.empty("PARTICLES")
     pts = loc[idx]
-    keep, factor = budget.particle_subset(idx, size[idx], max(1, props.resolved_cap), pts)
+    # the edge kept first, each kept particle grown to its own share of the volume
+    keep, factor, grow = budget.kept_particles(idx, size[idx], max(1, props.resolved_cap), pts)
     # each kept particle at the mean of its dropped neighbours: inward at the cloud's edge
     centres = budget.subset_centres(pts, size[idx] * props.radius_scale, keep, factor)
-    grow = np.full(len(keep), factor)
-    if factor > 1.0:  # the edge kept first stands for fewer: each its own share of the volume
-        width = 2.0 * float(np.median(size[idx])) * factor
-        vol = budget.subset_volumes(pts, size[idx], keep, width)
-        grow = np.cbrt(vol) if vol is not None else grow
     idx = idx[keep]
     radii = size[idx] * props.radius_scale * grow
     return Sample(centres, radii, np.ones(len(idx)), "PARTICLES")

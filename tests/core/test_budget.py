@@ -141,8 +141,8 @@ def _particle_render(count, cap, pixel_size, gather=True, edge=True):
     """Mean brightness of ``count`` particles of size 0.08 jittered through a cube of side 3
     (one at random in each cell of a lattice, as Blender's Jittered volume emission spreads
     them; Density 3.34 over each particle's ball), converted at ``cap`` metaballs as the
-    particle reader does (``budget.particle_subset``, with ``edge`` the edge kept first and
-    each kept particle's volume from ``budget.subset_volumes``; with ``gather`` drawn where
+    particle reader does (``budget.particle_subset``; with ``edge`` ``budget.kept_particles``,
+    the edge kept first and each kept particle's own volume; with ``gather`` drawn where
     ``budget.subset_centres`` puts them), lit with the first pass at
     ``pixel_size(camera pixel, scale, radii)`` and rendered by the core compositor: (coverage,
     alpha > 0.05; mean brightness)."""
@@ -152,10 +152,12 @@ def _particle_render(count, cap, pixel_size, gather=True, edge=True):
     centers = (cells + rng.uniform(0, 1, cells.shape)) * (3.0 / n) - 1.5
     count = len(centers)
     r0 = np.full(count, 0.08)
-    keep, factor = budget.particle_subset(np.arange(count), r0, cap, centers if edge else None)
-    radii = np.full(len(keep), 0.08 * factor)
-    if edge and factor > 1:  # the reader's volumes: the edge kept first grows less
-        radii = 0.08 * np.cbrt(budget.subset_volumes(centers, r0, keep, 0.16 * factor))
+    if edge:  # the reader's subset: the edge kept first, each its own share of the volume
+        keep, factor, grow = budget.kept_particles(np.arange(count), r0, cap, centers)
+    else:
+        keep, factor = budget.particle_subset(np.arange(count), r0, cap)
+        grow = np.full(len(keep), factor)
+    radii = 0.08 * grow
     peak = budget.cell_peak_density(3.34, radii, 1.0, budget.CELL_BALL)
     drawn = (budget.subset_centres(centers, np.full(count, 0.08), keep, factor) if gather
              else centers[keep])
@@ -231,3 +233,27 @@ def test_subset_centres_of_a_far_spread_system_equal_the_dense_gather():
     sparse = budget.subset_centres(far, np.append(radii, 0.06), keep, factor)
     assert np.abs(dense - pts[keep]).max() > 1e-3  # the gather moved them
     np.testing.assert_allclose(sparse, dense, rtol=0, atol=1e-12)
+
+
+def test_kept_particles_build_one_lattice_for_the_edge_and_the_volumes(monkeypatch):
+    """``budget.kept_particles`` (the particle reader's subset) builds the tent lattice once a
+    frame, where the reader built it twice (the edge score's and the volumes' widths, equal for
+    particles of one size), and keeps what the two calls keep: the same subset and factor, the
+    same radius factors for particles of one size, within 5 % where the sizes vary (the volumes'
+    width now twice the grown median radius, not the median x the factor). Figures (200 000
+    alive kept at 20 000, fastest / median of 5): 0.511 / 0.567 s -> 0.321 / 0.333 s."""
+    rng = np.random.default_rng(3)
+    pts, ids = rng.uniform(-1.5, 1.5, (8000, 3)), np.arange(8000)
+    built = []
+    real = budget._tent_lattice
+    monkeypatch.setattr(budget, "_tent_lattice", lambda *a: built.append(a[1]) or real(*a))
+    for size in (np.full(8000, 0.08), rng.uniform(0.04, 0.12, 8000)):
+        built.clear()
+        keep, factor, grow = budget.kept_particles(ids, size, 1000, pts)
+        assert len(built) == 1
+        k2, f2 = budget.particle_subset(ids, size, 1000, pts)
+        vol = budget.subset_volumes(pts, size, k2, 2.0 * float(np.median(size)) * f2)
+        np.testing.assert_array_equal(keep, k2)
+        assert factor == f2
+        np.testing.assert_allclose(grow, np.cbrt(vol), rtol=1e-12 if np.ptp(size) == 0 else 0.05)
+    assert budget.kept_particles(ids[:500], size[:500], 1000, pts[:500])[2].tolist() == [1.0] * 500

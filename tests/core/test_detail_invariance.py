@@ -293,8 +293,9 @@ def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     pass's light (shipped before) -5.9 / +10.7 % (EEVEE -7.0 % at 5.76). Lit on one matrix for both budgets
     (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
     is not the cause (docs/algorithm.md, "The same look at any detail: what is left"). This is
-    the budget's fill, which the mesh reader keeps without a camera or where the camera's skin
-    is over the budget; with the skin it passes at all three Densities (the test below)."""
+    the budget's fill, which the mesh reader keeps without a camera or for a budget under the
+    skin (``budget.surface_skin``); with the skin it passes at all three Densities (the tests
+    below)."""
     (c1, b1), (c8, b8) = (_mesh_look(_fitted_sphere(n, density)) for n in (1000, 8000))
     assert c1 > 0.2 and b1 > 1e-3  # the sphere fills a fifth of the frame and is lit
     assert c8 == pytest.approx(c1, rel=0.03)
