@@ -89,12 +89,13 @@ def adaptive_block(base_vox: float, active_voxels: int, cap: int) -> float:
 
 
 def finest_rung(count_of, start: float, cap: float, step: float, floor: float = 0.0,
-                max_steps: int = 64):
+                max_steps: int = 64, jump=None):
     """The finest lattice side on the ladder ``start`` x ``step``^j (j integer) whose fill stays
     within ``cap`` metaballs: coarser from ``start`` while over the cap, finer while the next
     rung is still within it and not below ``floor``. ``count_of(side)`` makes the fill and
-    returns (count, fill). Returns (side, fill). The multi-level fills use it, so the count is
-    decided here whatever the fill."""
+    returns (count, fill). ``jump(count)``: how many rungs finer the fill of that count is
+    guessed to stay within the cap (0: stop there), so that fewer fills are made; without it
+    one rung at a time. Returns (side, fill). Every fill's count is decided here."""
     side = start
     n, res = count_of(side)
     if n > cap:
@@ -104,15 +105,22 @@ def finest_rung(count_of, start: float, cap: float, step: float, floor: float = 
             if n <= cap:
                 break
         return side, res
+    rungs = [start]  # rungs[j]: j rungs finer than start (divided one rung at a time)
+    ok, bad = 0, max_steps + 1  # the finest rung within the cap, the coarsest over it
     for _ in range(max_steps):
-        finer = side / step
-        if finer < floor * (1.0 - 1e-9):
+        j = min(ok + (1 if jump is None else jump(n)), bad - 1)
+        while len(rungs) <= j:
+            rungs.append(rungs[-1] / step)
+        while j > ok and rungs[j] < floor * (1.0 - 1e-9):
+            j -= 1
+        if j <= ok:
             break
-        n, res_f = count_of(finer)
-        if n > cap:
-            break
-        side, res = finer, res_f
-    return side, res
+        n_j, res_j = count_of(rungs[j])
+        if n_j > cap:
+            bad = j
+        else:
+            ok, n, res = j, n_j, res_j
+    return rungs[ok], res
 
 
 #: a hard surface's skin side in render pixels: the fill's edge ramps from alpha 0.05 to 0.5 over

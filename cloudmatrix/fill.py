@@ -412,26 +412,13 @@ def skin_fill(blocks, coarse_key, skin: float, spacing: float, cap: float, floor
     if j_max < 1:
         return outer
     n_cells = int(np.sum(outer[2] < 1.5 * outer[2].min()))
-    return _finest_inside(count_of, skin, step, min(j0, j_max), j_max, cap, n_cells)
 
+    def jump(n):  # the count inside ~ side^-3: one rung a factor 2
+        return math.floor(math.log2(max(cap - n_cells, 1) / max(n - n_cells, 1)) + 1e-9)
 
-def _finest_inside(count_of, skin, step, j, j_max, cap, n_cells):
-    """:func:`skin_fill`'s search: the finest inside side skin / step^j (1 <= j <= ``j_max``)
-    whose count is within ``cap``, the next rung guessed from the count inside (~ side^-3, one
-    rung a factor 2), so that few lattices are built. Returns the fill (the skin fill alone
-    where none fits)."""
-    best, ok, bad = None, 0, j_max + 1  # the finest rung within the cap, the coarsest over it
-    while ok < j < bad:
-        n, res = count_of(skin / step**j)
-        if n > cap:
-            bad, j = j, j - 1
-            continue
-        best, ok = res, j
-        guess = j + math.floor(math.log2(max(cap - n_cells, 1) / max(n - n_cells, 1)) + 1e-9)
-        if guess <= j:  # the next rung's count would be over the cap
-            break
-        j = min(guess, bad - 1)
-    return best if best is not None else count_of(skin)[1]
+    j0 = min(j0, j_max)  # coarser than the skin, count_of gives the skin fill alone
+    return budget.finest_rung(count_of, skin / step**j0, cap, step, skin / step**j_max,
+                              jump=jump)[1]
 
 
 def _skin_over(outer, inner, coarse_key, skin: float):
