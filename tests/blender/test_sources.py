@@ -913,8 +913,9 @@ def test_a_mesh_renders_alike_at_two_budgets_where_neither_holds_the_camera_skin
     """The budget test's UV sphere rendered at 320 x 240: the camera's skin (2.5 pixels, 0.063)
     needs about 31 000 metaballs, over both budgets, so both draw the finest skin a budget of
     ``budget.SKIN_BUDGET`` holds (0.25, ``budget.surface_skin``) and the rest inside: coverage
-    and brightness within 3 %, optical mass within 2 % (before, each budget's own fill).
-    A budget under that skin gets its own fill and a note in the cloud's stats."""
+    and brightness within 3 %, optical mass within 2 % (measured -1.2 / +0.2 %, mass +0.0 %;
+    before, each budget's own fill: +0.1 / +5.9 %, mass +1.3 %). A budget under that skin gets
+    its own fill and a note in the cloud's stats."""
     (m1, c1, b1), (m8, c8, b8) = _at_budgets(lit, tmp_path, "mesh", render=True, res=(320, 240))
     assert c1 > 0.05 and b1 > 1e-3
     assert c8 == pytest.approx(c1, rel=0.03)
