@@ -365,12 +365,104 @@ def fill_metaball_adaptive(el: MetaElements, spacing: float, cap: float, floor: 
     (M, 3), value (M,) the filled share of each block, radius (M,) block side), empty if the
     field never reaches the threshold."""
 
-    def blocks(sp):
-        inside, i0 = metaball_occupancy(el, sp)
-        c, v, s = occupancy_blocks(inside, i0)
-        return len(v), ((c + 0.5) * sp, v, s * sp)
+    return finer_fill(lambda sp: metaball_blocks(el, sp), spacing, cap, floor)
 
-    return finer_fill(blocks, spacing, cap, floor)
+
+def metaball_blocks(el: MetaElements, spacing: float):
+    """The two-level occupancy fill of a metaball object's field at ``spacing`` (object space):
+    (count, (centres (M, 3), share (M,), side (M,))), as :func:`finer_fill` takes it."""
+    inside, i0 = metaball_occupancy(el, spacing)
+    c, v, s = occupancy_blocks(inside, i0)
+    return len(v), ((c + 0.5) * spacing, v, s * spacing)
+
+
+def metaball_coarse_key(points: np.ndarray, spacing: float) -> np.ndarray:
+    """The coarse block (2 x 2 x 2 cells) of :func:`metaball_blocks`' lattice at ``spacing``
+    holding each point (its points sit at (k + 1/2) x spacing), as :func:`skin_fill` takes it."""
+    return np.floor(np.asarray(points) / (2.0 * spacing)).astype(np.int64)
+
+
+def fill_metaball_surface(el: MetaElements, spacing: float, cap: float, floor: float,
+                          pixel: float, extinction: float, radius_scale: float = 1.0,
+                          scale: float = 1.0):
+    """A metaball object's fill as a hard surface (its density is a step at the threshold, as a
+    mesh's): with ``pixel`` > 0 (a camera's pixel at the source, object units) a skin no budget
+    sets (:func:`budget.surface_skin`) and the rest of the budget inside (:func:`skin_fill`),
+    else the budget's fill (:func:`finer_fill`); then kept inside the surface
+    (:func:`fit_metaball_to_surface`, each moved metaball keeping its mass). ``spacing``,
+    ``floor``: object units; ``extinction``: per world unit; ``scale``: the object's mean
+    scale. Returns (centres, share, side, n_skin): n_skin the skin's count where the budget is
+    under it (the fill is then the budget's own), else 0."""
+    blocks = _built_once(lambda sp: metaball_blocks(el, sp))
+    res, n_under = None, 0
+    if pixel > 0.0:
+        skin, n_skin = budget.surface_skin(blocks, metaball_volume(el), pixel)
+        res = skin_fill(blocks, metaball_coarse_key, skin, spacing, cap, floor)
+        n_under = n_skin if res is None else 0
+    if res is None:
+        res = finer_fill(blocks, spacing, cap, floor)
+    c, v, s = res
+    if not len(v):
+        return c, v, s, n_under
+    sigma = s * radius_scale / 2.0
+    world = s * scale * radius_scale
+    tau = budget.cell_peak_density(extinction * v, world, radius_scale) * world / 2.0 \
+        * math.sqrt(2.0 * math.pi)
+    c, f = fit_metaball_to_surface(el, c, sigma, tau)
+    return c, v / f**3, s * f, n_under
+
+
+def _built_once(blocks):
+    """``blocks`` that builds each spacing's lattice once (the skin's search and the skin fill
+    ask for the same sides)."""
+    built = {}
+
+    def once(spacing):
+        if spacing not in built:
+            built[spacing] = blocks(spacing)
+        return built[spacing]
+
+    return once
+
+
+def metaball_surface_depth(el: MetaElements, points, limit) -> tuple[np.ndarray, np.ndarray]:
+    """(depth (M,), outward (M, 3)) of object-space ``points`` inside a metaball object's
+    surface: the distance along the field's steepest descent (central differences) to where it
+    falls to the threshold, bisected within ``limit`` (M,); depth inf where the surface is
+    farther along it, or the field is flat there."""
+    p = np.asarray(points, np.float64)
+    limit = np.broadcast_to(np.asarray(limit, np.float64), (len(p),))
+    eps = 1e-4 * max(float(np.max(limit, initial=0.0)), 1e-12)
+    grad = np.stack([metaball_field(p + e, el) - metaball_field(p - e, el)
+                     for e in np.eye(3) * eps], 1)
+    norm = np.linalg.norm(grad, axis=1)
+    out = -grad / np.maximum(norm, 1e-300)[:, None]
+    depth = np.full(len(p), np.inf)
+    ok = (norm > 0) & (metaball_field(p + out * limit[:, None], el) < el.threshold)
+    lo, hi = np.zeros(ok.sum()), limit[ok].copy()
+    q, n = p[ok], out[ok]
+    for _ in range(30):  # the field falls along n through the surface: bisect the crossing
+        mid = (lo + hi) / 2.0
+        inside = metaball_field(q + n * mid[:, None], el) >= el.threshold
+        lo, hi = np.where(inside, mid, lo), np.where(inside, hi, mid)
+    depth[ok] = (lo + hi) / 2.0
+    return depth, out
+
+
+def fit_metaball_to_surface(el: MetaElements, centres, sigma, peak_tau):
+    """:func:`fit_to_surface` for a metaball object's fill (object space): each metaball whose
+    visible reach passes the field's surface is made smaller and, where that is not enough,
+    moved inward along the field's descent (:func:`metaball_surface_depth`). Returns (centres,
+    radius factor f): its share grows by 1 / f^3 to keep its mass."""
+    centres = np.asarray(centres, np.float64)
+    depth, out = metaball_surface_depth(el, centres, visible_reach(sigma, peak_tau))
+    hit = np.isfinite(depth)
+    f = np.ones(len(centres))
+    if hit.any():
+        new, f[hit] = fit_to_surface(depth[hit], np.asarray(sigma)[hit], np.asarray(peak_tau)[hit])
+        centres = centres.copy()
+        centres[hit] += out[hit] * (depth[hit] - new)[:, None]
+    return centres, f
 
 
 def finer_fill(blocks, spacing: float, cap: float, floor: float):

@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from ...cloudmatrix import fill
+from .. import properties
 from . import Extent, Sample, SourceError, evaluated, input_key, matrix, mean_scale, xform
-from .mesh import detail_floor, fill_cap
+from .mesh import detail_floor, fill_cap, skin_side
 
 #: converting a metaball object with more elements than this defaults to ELEMENTS mode
 FILL_MAX_ELEMENTS = 500
@@ -135,13 +136,22 @@ def read(src, depsgraph, props, frame: int) -> Sample:
         rad = fill.element_radius(pos) * scale * props.radius_scale
         return Sample(xform(m, pos.co), rad, np.ones(len(pos)), "METABALL")
     # a two-level lattice in the object's space, anchored at its origin, its finest spacing as
-    # fine as the budget allows (never coarser than the uniform lattice's resolved spacing)
+    # fine as the budget allows (never coarser than the uniform lattice's resolved spacing); a
+    # cloud with Density fills it as a hard surface, as a mesh (``fill.fill_metaball_surface``)
     obj = max(scale, 1e-30)
-    pts, share, side = fill.fill_metaball_adaptive(
-        el, props.resolved_spacing / obj, fill_cap(props), detail_floor(props) / obj)
+    sp, floor, note = props.resolved_spacing / obj, detail_floor(props) / obj, ""
+    if properties.uses_density(props):
+        pixel = props.resolved_pixel_size / obj if skin_side(props) else 0.0
+        pts, share, side, n_under = fill.fill_metaball_surface(
+            el, sp, fill_cap(props), floor, pixel, props.density, props.radius_scale, scale)
+        if n_under:
+            note = (f"Budget under the {n_under} metaballs of the surface's skin: the look "
+                    "changes with the budget")
+    else:  # a cloud saved before Density keeps its fill
+        pts, share, side = fill.fill_metaball_adaptive(el, sp, fill_cap(props), floor)
     if not len(pts):
         raise SourceError(
             f"Metaball '{src.name}': its field never reaches the threshold {el.threshold:g}"
         )
     radii = side * scale * props.radius_scale
-    return Sample(xform(m, pts), radii, share, "METABALL")
+    return Sample(xform(m, pts), radii, share, "METABALL", note=note)

@@ -525,3 +525,75 @@ def test_a_very_dense_hard_surface_looks_alike_at_twice_the_density():
     medium that thick reflects what a semi-infinite one does, whatever its density."""
     (_c60, b60), (_c120, b120) = _very_dense_looks()
     assert b120 == pytest.approx(b60, rel=0.15), (b60, b120)
+
+
+def _metaball_cloud():
+    """Five overlapping ball elements (stiffness 2, threshold 0.6) of about the budget test's
+    sphere's size: a metaball object's surface (volume 14.2)."""
+    co = [(0, 0, 0), (1.1, 0.3, 0.2), (-1.0, -0.2, 0.3), (0.2, 0.4, 0.9), (0.1, -0.3, -0.8)]
+    return cm.fill.MetaElements.balls(co, [2.0, 1.5, 1.6, 1.4, 1.4], stiffness=2.0,
+                                      threshold=0.6)
+
+
+def _metaball_look(el, cap, density, surface=True):
+    """(coverage, mean alpha, brightness, optical mass) of ``el`` filled as the metaball reader
+    does at a fixed budget of ``cap`` for a cloud with Density seen by ``_FINE_CAMERA``
+    (``fill.fill_metaball_surface``; without ``surface`` its fill before, the budget's own
+    lattice, not fitted)."""
+    vol = cm.fill.metaball_volume(el)
+    sp = cm.budget.fill_spacing(vol, cm.budget.Budget(cap))
+    fill_cap = cm.budget.CAP_TOLERANCE * min(cap, vol / sp**3)
+    if surface:
+        c, v, s, _n = cm.fill.fill_metaball_surface(el, sp, fill_cap, 0.0, _FINE_PIXEL, density)
+    else:
+        c, v, s = cm.fill.fill_metaball_adaptive(el, sp, fill_cap)
+    mb = cm.Metaballs(c, s, density=cm.budget.cell_peak_density(density * v, s, 1.0),
+                      albedo=0.99)
+    res = cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                        pixel_size=cm.budget.matrix_pixel_size(_FINE_PIXEL, 0.5, mb.radii),
+                        **cm.presets.PHYSICAL_FIRST_PASS)
+    img = cm.composite(mb, res, _FINE_CAMERA, phase=cm.presets.PHYSICAL_PHASE)
+    return np.array([(img[..., 3] > 0.05).mean(), img[..., 3].mean(), img[..., :3].mean(),
+                     cm.multiple_scattering.gaussian_mass(mb).sum()])
+
+
+@pytest.mark.parametrize("density", [SPHERE_DENSITY, 3 * SPHERE_DENSITY])
+def test_a_metaball_object_looks_alike_at_two_budgets_where_neither_holds_the_camera_skin(
+        density):
+    """A metaball object is a hard surface too (its density a step at the threshold): filled
+    as the reader now does (the skin of ``budget.surface_skin``, the rest inside, kept inside
+    the field's surface), at 1 000 and 8 000 metaballs seen at 320 x 240 its coverage, mean
+    alpha and brightness are within 3 %, its optical mass within 2 % (measured -1.0 / -0.0 /
+    +0.6 %, -0.9 / +0.1 / +2.0 %, mass -0.0 %). Its fill before, the budget's lattice
+    unfitted, moved by -11.3 / -6.1 / -4.3 % and -13.2 / -8.8 / -6.9 %, mass +0.5 %: checked
+    here, so the test sees what it fixes."""
+    el = _metaball_cloud()
+    a, b = (_metaball_look(el, n, density) for n in (1000, 8000))
+    assert a[0] > 0.15 and a[2] > 1e-3
+    np.testing.assert_allclose(b[:3], a[:3], rtol=0.03)
+    assert b[3] == pytest.approx(a[3], rel=0.02)
+    old = [_metaball_look(el, n, density, surface=False) for n in (1000, 8000)]
+    assert old[1][0] < 0.9 * old[0][0]  # the unfitted fill's silhouette shrank with the budget
+
+
+def test_the_metaball_surface_depth_is_the_distance_to_the_field_surface():
+    """``fill.metaball_surface_depth`` on one ball element (its surface a sphere of radius R
+    sqrt(1 - (threshold / stiffness)^(1/3))): the radial distance and direction, inf beyond
+    the limit; ``fill.fit_metaball_to_surface`` keeps the fitted metaballs' reach inside."""
+    el = cm.fill.MetaElements.balls([(0.3, -0.2, 0.1)], 2.0, stiffness=2.0, threshold=0.6)
+    surface = 2.0 * np.sqrt(1 - 0.3 ** (1 / 3))
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = rng.uniform(0.2, 0.99, 200) * surface
+    pts = el.co[0] + d * r[:, None]
+    depth, out = cm.fill.metaball_surface_depth(el, pts, 0.5)
+    near = surface - r < 0.5
+    np.testing.assert_allclose(depth[near], (surface - r)[near], atol=1e-6)
+    np.testing.assert_allclose(out[near], d[near], atol=1e-6)
+    assert np.isinf(depth[~near]).all() and (~near).any()
+    sigma, tau = np.full(200, 0.05), np.full(200, 3.0)
+    c, f = cm.fill.fit_metaball_to_surface(el, pts, sigma, tau)
+    reach = cm.fill.visible_reach(f * sigma, tau / f**2)
+    assert (np.linalg.norm(c - el.co[0], axis=1) + reach <= surface + 1e-6).all()
+    assert ((f >= cm.fill.SURFACE_SHRINK - 1e-9) & (f <= 1)).all() and (f < 1).any()
