@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/sky_budget.py [--densities 5.76 17.28] [--dense 60 120]
 
 Two of the budget test's clouds in the core, each at 1 000 and 8 000 metaballs: the particles
-(tests/core/test_budget.py's ``_particle_render`` scene, jitter 7) and the sphere mesh at each
-Density (tests/core/test_detail_invariance.py's ``_fitted_sphere``), lit with the shipped model
+(tests/core/test_budget.py's ``_particle_render`` scene, jitter 7, the reader's subset) and the sphere mesh at each
+Density (tests/core/test_detail_invariance.py's ``_fitted_sphere``: the budget's fill, and with
+the skin the mesh reader gives it for the test's camera, ``budget.surface_skin``), lit with the shipped model
 and rendered by the core compositor. Per cloud, 1 000 -> 8 000: the first pass's mean sky over
 all metaballs (its transmittance x the sky), the frame's mean alpha (a white colour, flat
 billboards), the sky term alone painted flat, that over the alpha (what the visible metaballs'
@@ -36,14 +37,16 @@ from cloudmatrix import budget  # noqa: E402
 
 
 def particles(cap, count=8000):
-    """``_particle_render``'s cloud (jitter 7) at ``cap`` metaballs."""
+    """``_particle_render``'s cloud (jitter 7) at ``cap`` metaballs, subset as the particle
+    reader does (``budget.kept_particles``, drawn where ``budget.subset_centres`` puts them)."""
     rng = np.random.default_rng(7)
     n = round(count ** (1 / 3))
     cells = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
     centers = (cells + rng.uniform(0, 1, cells.shape)) * (3.0 / n) - 1.5
     size = np.full(len(centers), 0.08)
-    keep, factor = budget.particle_subset(np.arange(len(centers)), size, cap)
-    radii = np.full(len(keep), 0.08 * factor)
+    # the particle reader's subset: the edge kept first, each kept particle its own volume
+    keep, factor, grow = budget.kept_particles(np.arange(len(centers)), size, cap, centers)
+    radii = 0.08 * grow
     peak = budget.cell_peak_density(3.34, radii, 1.0, budget.CELL_BALL)
     drawn = budget.subset_centres(centers, size, keep, factor)
     return cm.Metaballs(drawn, radii, density=peak, albedo=0.99)
@@ -79,6 +82,8 @@ def main(argv=None):
                                         cm.Camera(**test_budget._CAMERA)))}
     for d in args.densities:
         clouds[f"mesh, Density {d:g}"] = (lambda n, d=d: _fitted_sphere(n, d), mesh_scene)
+        clouds[f"mesh with the reader's skin, Density {d:g}"] = (
+            lambda n, d=d: _fitted_sphere(n, d, skin=True), mesh_scene)
     for name, (make, scene) in clouds.items():
         a, b = (figures(make(n), scene) for n in (1000, 8000))
         print(name)
