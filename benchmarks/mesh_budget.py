@@ -35,6 +35,10 @@ optical mass) of the three fills the mesh reader has made, the test's camera at 
 pixel 0.108 x 80 / W at the sphere): the budget's own, the camera's skin alone (where a budget
 holds it; before ``budget.surface_skin``) and ``budget.surface_skin``'s (shipped).
 
+``--metaball W H``: the same for a metaball object (test_detail_invariance's five balls): its
+fill before (the budget's lattice, unfitted), fitted only, and ``fill.fill_metaball_surface``
+(shipped), with each fill's time (fastest / median of 5).
+
 Needs numba (the march). Figures in docs/algorithm.md, "The same look at any detail: what is left".
 """
 
@@ -58,6 +62,7 @@ from test_detail_invariance import (  # noqa: E402
     _BUDGET_SKY,
     _BUDGET_SUN,
     _fitted_sphere,
+    _metaball_cloud,
 )
 
 import cloudmatrix as cm  # noqa: E402
@@ -259,7 +264,7 @@ def skin_rules(width: int, height: int, densities) -> None:
     for density in densities:
         for name, kw in rules.items():
             cm.budget.surface_skin = (shipped if name != "camera's skin alone" else
-                                      lambda _c, _v, px: (cm.budget.skin_side(px), 0))
+                                      lambda _c, _v, _floor=0.0: (cm.budget.skin_side(pixel), 0))
             looks = []
             try:
                 for count in (1000, 8000):
@@ -271,6 +276,47 @@ def skin_rules(width: int, height: int, densities) -> None:
             ch = " / ".join(f"{100 * (y / x - 1):+.1f}" for x, y in zip(a, b, strict=True))
             print(f"  Density {density:g} {name:24s} {n1} / {n8} metaballs: coverage / mean "
                   f"alpha / brightness / mass {ch} %")
+
+
+def metaball_rules(width: int, height: int, densities, repeat: int = 5) -> None:
+    """``--metaball``: a metaball object's look 1 000 -> 8 000 at W x H (test_detail_invariance's
+    five-ball cloud, a fixed budget as the reader resolves it): its fill before (the budget's
+    lattice, not fitted), fitted only, and the shipped ``fill.fill_metaball_surface`` (the
+    skin of ``budget.surface_skin`` and the fit); and each fill's time, fastest / median."""
+    import time
+
+    from cloudmatrix import fill
+
+    el, pixel = _metaball_cloud(), 0.108 * 80 / width
+    cam = cm.Camera((0, -12, 0), (0, 0, 0), fov_deg=39.6, width=width, height=height)
+    vol = fill.metaball_volume(el)
+    print(f"{width} x {height}, pixel {pixel:.4f}: camera's skin {cm.budget.skin_side(pixel):.4f}")
+
+    def make(cap, density, rule):
+        sp = cm.budget.fill_spacing(vol, cm.budget.Budget(cap))
+        n = cm.budget.CAP_TOLERANCE * min(cap, vol / sp**3)
+        if rule == "budget's fill (before)":
+            return fill.fill_metaball_adaptive(el, sp, n)
+        skin = rule == "fill_metaball_surface"
+        return fill.fill_metaball_surface(el, sp, n, 0.0, skin, density)[:3]
+
+    for density in densities:
+        for rule in ("budget's fill (before)", "fitted, no skin", "fill_metaball_surface"):
+            looks, times = [], []
+            for cap in (1000, 8000):
+                t = []
+                for _ in range(repeat):
+                    t0 = time.perf_counter()
+                    c, v, s = make(cap, density, rule)
+                    t.append(time.perf_counter() - t0)
+                mb = cm.Metaballs(c, s, density=cm.budget.cell_peak_density(density * v, s, 1.0),
+                                  albedo=0.99)
+                looks.append((len(v), _look(mb, cam, pixel)))
+                times.append(f"{min(t):.3f} / {float(np.median(t)):.3f}")
+            (n1, a), (n8, b) = looks
+            ch = " / ".join(f"{100 * (y / x - 1):+.1f}" for x, y in zip(a, b, strict=True))
+            print(f"  Density {density:g} {rule:24s} {n1} / {n8} metaballs: coverage / mean "
+                  f"alpha / brightness / mass {ch} %; fill {times[0]} s, {times[1]} s")
 
 
 def _look(mb, cam, pixel):
@@ -295,7 +341,12 @@ def main(argv=None):
                     help="the mesh reader's fill for the test's camera: a skin of budget.skin_side")
     ap.add_argument("--skins", type=int, nargs=2, metavar=("W", "H"),
                     help="the three skin rules' look 1 000 -> 8 000 at W x H pixels")
+    ap.add_argument("--metaball", type=int, nargs=2, metavar=("W", "H"),
+                    help="a metaball object's fills' look 1 000 -> 8 000 at W x H pixels")
     args = ap.parse_args(argv)
+    if args.metaball:
+        metaball_rules(*args.metaball, [5.76 / 3] + args.densities)
+        return
     if args.skins:
         skin_rules(*args.skins, [5.76 / 3] + args.densities)
         return

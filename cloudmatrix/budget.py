@@ -139,29 +139,31 @@ def skin_side(pixel_size: float) -> float:
     return SKIN_STEP ** math.floor(math.log(SKIN_PIXELS * pixel_size, SKIN_STEP) + 1e-9)
 
 
-#: the smallest budget a hard surface keeps its look above: its skin is never finer than the
-#: finest a fill of SKIN_BUDGET metaballs (x CAP_TOLERANCE) holds, so every budget from it up
-#: draws the same skin, also where the camera's (:func:`skin_side`) is finer than any budget
-#: affords (docs/algorithm.md, *a skin no budget sets*)
+#: the smallest budget a hard surface keeps its look above: its skin is the finest a fill of
+#: SKIN_BUDGET metaballs (x CAP_TOLERANCE) holds, so every budget from it up draws the same skin,
+#: whatever the camera (docs/algorithm.md, *a skin no budget sets*)
 SKIN_BUDGET = 1000
 
 
-def surface_skin(count_of, volume: float, pixel_size: float) -> tuple[float, int]:
-    """The skin side of a hard surface of ``volume`` (world units^3) for a camera whose pixel is
-    ``pixel_size``: the camera's (:func:`skin_side`) or, where its skin fill is over
-    CAP_TOLERANCE x SKIN_BUDGET metaballs, the finest rung of the same ladder that is within.
-    Neither depends on the budget. ``count_of(side)`` makes the skin fill, returns (count,
-    fill). Returns (side, that fill's count): a budget under the count cannot hold the skin."""
-    camera = skin_side(pixel_size)
+def surface_skin(count_of, volume: float, floor: float = 0.0) -> tuple[float, int]:
+    """The skin side of a hard surface of ``volume`` (world units^3): the finest rung of
+    :data:`SKIN_STEP`'s ladder whose skin fill is within CAP_TOLERANCE x SKIN_BUDGET metaballs,
+    not below ``floor`` (Auto's Min Radius; 0: none). Neither the budget nor the camera sets it:
+    the camera's skin (:func:`skin_side`) was used where coarser, and a small or far surface then
+    got a few dozen metaballs at any budget (24 at a budget of 4 000 on a flat ellipsoid seen at
+    64 x 48, its silhouette out of the surface). ``count_of(side)`` makes the skin fill, returns
+    (count, fill). Returns (side, that fill's count): a budget under the count cannot hold it."""
     guess = (max(volume, 1e-30) / SKIN_BUDGET) ** (1.0 / 3.0)  # about the count's spacing
-    start = max(SKIN_STEP ** round(math.log(guess, SKIN_STEP)), camera)
+    start = SKIN_STEP ** round(math.log(guess, SKIN_STEP))
+    if floor > 0.0:  # the floor's rung, at or above it: the ladder stays 2^(j / 3)
+        start = max(start, SKIN_STEP ** math.ceil(math.log(floor, SKIN_STEP) - 1e-9))
     counted = {}
 
     def count(side):
         counted[side] = count_of(side)
         return counted[side]
 
-    side, _res = finest_rung(count, start, CAP_TOLERANCE * SKIN_BUDGET, SKIN_STEP, camera)
+    side, _res = finest_rung(count, start, CAP_TOLERANCE * SKIN_BUDGET, SKIN_STEP, floor)
     return side, counted[side][0]
 
 

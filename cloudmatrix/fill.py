@@ -383,21 +383,21 @@ def metaball_coarse_key(points: np.ndarray, spacing: float) -> np.ndarray:
 
 
 def fill_metaball_surface(el: MetaElements, spacing: float, cap: float, floor: float,
-                          pixel: float, extinction: float, radius_scale: float = 1.0,
+                          skin: bool, extinction: float, radius_scale: float = 1.0,
                           scale: float = 1.0):
     """A metaball object's fill as a hard surface (its density is a step at the threshold, as a
-    mesh's): with ``pixel`` > 0 (a camera's pixel at the source, object units) a skin no budget
-    sets (:func:`budget.surface_skin`) and the rest of the budget inside (:func:`skin_fill`),
-    else the budget's fill (:func:`finer_fill`); then kept inside the surface
+    mesh's): with ``skin`` (a cloud seen by a camera) a skin no budget sets
+    (:func:`budget.surface_skin`) and the rest of the budget inside (:func:`skin_fill`), else
+    the budget's fill (:func:`finer_fill`); then kept inside the surface
     (:func:`fit_metaball_to_surface`, each moved metaball keeping its mass). ``spacing``,
     ``floor``: object units; ``extinction``: per world unit; ``scale``: the object's mean
     scale. Returns (centres, share, side, n_skin): n_skin the skin's count where the budget is
     under it (the fill is then the budget's own), else 0."""
     blocks = _built_once(lambda sp: metaball_blocks(el, sp))
     res, n_under = None, 0
-    if pixel > 0.0:
-        skin, n_skin = budget.surface_skin(blocks, metaball_volume(el), pixel)
-        res = skin_fill(blocks, metaball_coarse_key, skin, spacing, cap, floor)
+    if skin:
+        side, n_skin = budget.surface_skin(blocks, metaball_volume(el), floor)
+        res = skin_fill(blocks, metaball_coarse_key, side, spacing, cap, floor)
         n_under = n_skin if res is None else 0
     if res is None:
         res = finer_fill(blocks, spacing, cap, floor)

@@ -129,10 +129,10 @@ def fit_sample_to_surface(smp: Sample, world, tris, density: float, radius_scale
 
 
 def skin_side(props) -> float:
-    """Side of a hard surface's skin metaballs (world units, ``budget.skin_side``) for the
-    camera's pixel at the source; 0 without a camera or where Auto's Min Radius is as coarse
-    (the budget's fill is then set by the camera already). The fill's skin is this or, where
-    no budget of ``budget.SKIN_BUDGET`` holds it, coarser (``budget.surface_skin``)."""
+    """The camera's skin side (world units, ``budget.skin_side``: 2.5 pixels at the source): a
+    hard surface gets a skin (``budget.surface_skin``, the finest a budget of
+    ``budget.SKIN_BUDGET`` holds) where this is not 0; 0 without a camera or where Auto's Min
+    Radius is as coarse (the budget's fill is then set by the camera already)."""
     if props.measured_view <= 0 or props.resolved_pixel_size <= 0:
         return 0.0
     skin = budget.skin_side(props.resolved_pixel_size)
@@ -167,8 +167,8 @@ def _fill(src, local, world, tris, mat, props, fit: bool = False) -> Sample:
     """A two-level lattice inside the mesh (``fill.occupancy_blocks``: lattice cells at the
     surface, blocks of 2 x 2 x 2 inside), the finest spacing as fine as the budget allows from
     ``resolved_spacing`` (world units). A cloud with Density seen by a camera (``fit``) gets a
-    skin no budget sets (``budget.surface_skin``: the camera's pixel's, or the finest a budget of
-    SKIN_BUDGET holds) and the rest of the budget inside (``fill.skin_fill``); a budget under the
+    skin no budget sets (``budget.surface_skin``: the finest a budget of SKIN_BUDGET holds) and
+    the rest of the budget inside (``fill.skin_fill``); a budget under the
     skin gets its own fill and a note saying so. The
     lattice lives in the object's space (it moves, turns and scales with the object) and is
     anchored at its origin, not at its bounds."""
@@ -192,7 +192,7 @@ def _fill(src, local, world, tris, mat, props, fit: bool = False) -> Sample:
     res, note = None, ""
     if skin_side(props) and fit:
         skin, n_skin = budget.surface_skin(blocks, fill.signed_volume(world, tris),
-                                           props.resolved_pixel_size)
+                                           detail_floor(props))
         res = fill.skin_fill(blocks, functools.partial(_coarse_key, axis_scale), skin, sp,
                              fill_cap(props), detail_floor(props))
         if res is None:

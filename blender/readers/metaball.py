@@ -141,9 +141,9 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     obj = max(scale, 1e-30)
     sp, floor, note = props.resolved_spacing / obj, detail_floor(props) / obj, ""
     if properties.uses_density(props):
-        pixel = props.resolved_pixel_size / obj if skin_side(props) else 0.0
         pts, share, side, n_under = fill.fill_metaball_surface(
-            el, sp, fill_cap(props), floor, pixel, props.density, props.radius_scale, scale)
+            el, sp, fill_cap(props), floor, bool(skin_side(props)), props.density,
+            props.radius_scale, scale)
         if n_under:
             note = (f"Budget under the {n_under} metaballs of the surface's skin: the look "
                     "changes with the budget")

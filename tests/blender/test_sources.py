@@ -198,8 +198,10 @@ def test_metaball_convert(ext, lit):
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
     _check_cloud(ext, cloud, src)
-    pts = h.positions(cloud)
-    assert pts[:, 0].min() < -1.0 and pts[:, 0].max() > 1.8  # spans all three elements
+    x, r = h.positions(cloud)[:, 0], h.attr(cloud, "cm_radius")
+    # spans all three elements: the metaballs, kept inside the surface (a hard surface with
+    # Density, ``fill.fill_metaball_surface``), reach it by their radius
+    assert (x - r).min() < -1.0 and (x + r).max() > 1.8
     assert _fingerprint(src) == before
     cloud.cloudmatrix.metaball_mode = "ELEMENTS"
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
@@ -463,6 +465,10 @@ def test_metaball_fill_lattice_is_anchored_to_the_object(ext, lit):
     src = h.add_metaball()
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
+    # the field's own lattice: a cloud saved before Density (a cloud with Density is a hard
+    # surface, its skin and inside on rungs that a growing element may cross, and its metaballs
+    # kept inside the surface: tests/core/test_detail_invariance.py)
+    cloud.cloudmatrix.optics_version = 0
     cloud.cloudmatrix.budget_mode = "FIXED"
     cloud.cloudmatrix.budget = 400
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
@@ -574,14 +580,24 @@ def test_metaball_fill_matches_the_surface_blender_draws(ext, lit, kind):
     cloud.cloudmatrix.budget_mode = "FIXED"
     cloud.cloudmatrix.budget = 4000
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-    sp = cloud.cloudmatrix.resolved_spacing
+    lo_fill, hi_fill, tol = _silhouette_bounds(ext, cloud)
+    np.testing.assert_array_less(lo - 0.04, lo_fill)
+    np.testing.assert_array_less(hi_fill, hi + 0.04)
+    np.testing.assert_allclose(lo_fill, lo, atol=tol)
+    np.testing.assert_allclose(hi_fill, hi, atol=tol)
+
+
+def _silhouette_bounds(ext, cloud):
+    """(lowest, highest, tolerance) of a metaball cloud's silhouette: a hard surface's metaballs
+    lie inside it (``fill.fill_metaball_surface``) and their visible reach (where twice their
+    column depth falls to alpha 0.05) ends on it, within 1.2 x its finest lattice side (the
+    budget's spacing or the skin's, at 64 x 48 the camera's, the coarser, x the y scale)."""
     pts = h.positions(cloud).astype(np.float64)
-    # lattice points lie inside the surface, at most one spacing (x the y scale) in from it
-    tol = 1.2 * sp + 0.04
-    np.testing.assert_array_less(lo - 0.04, pts.min(0))
-    np.testing.assert_array_less(pts.max(0), hi + 0.04)
-    np.testing.assert_allclose(pts.min(0), lo, atol=tol)
-    np.testing.assert_allclose(pts.max(0), hi, atol=tol)
+    reach = ext.cloudmatrix.fill.visible_reach(h.attr(cloud, "cm_radius") / 2.0,
+                                               h.attr(cloud, "cm_tau"))[:, None]
+    props = cloud.cloudmatrix
+    side = max(props.resolved_spacing, ext.cloudmatrix.budget.skin_side(props.resolved_pixel_size))
+    return (pts - reach).min(0), (pts + reach).max(0), 1.2 * side + 0.04
 
 
 def _instancing_emitter(scene):
@@ -759,10 +775,10 @@ def test_metaball_family_is_filled_as_blender_joins_it(ext, lit):
     cloud.cloudmatrix.budget_mode = "FIXED"
     cloud.cloudmatrix.budget = 4000
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
-    sp = cloud.cloudmatrix.resolved_spacing
     pts = h.positions(cloud).astype(np.float64)
-    np.testing.assert_allclose(pts.min(0), lo, atol=1.2 * sp + 0.04)
-    np.testing.assert_allclose(pts.max(0), hi, atol=1.2 * sp + 0.04)
+    lo_fill, hi_fill, tol = _silhouette_bounds(ext, cloud)
+    np.testing.assert_allclose(lo_fill, lo, atol=tol)
+    np.testing.assert_allclose(hi_fill, hi, atol=tol)
     with pytest.raises(RuntimeError, match=r"'Mball.001' is drawn as part of 'Mball'"):
         bpy.ops.cloudmatrix.convert(source=member.name)
     # moving the member relights the basis's cloud live
@@ -780,13 +796,23 @@ def _optical_mass(cloud) -> float:
 
 
 def _source_for_detail_test(kind, tmp_path):
-    """The three sources of the detail test: a fog VDB ball (a Volume object), a UV sphere and a
-    cube emitting 8 000 particles, the last two made with Blender's operators."""
+    """The sources of the detail test: a fog VDB ball (a Volume object), a UV sphere, a cube
+    emitting 8 000 particles and a metaball object of five balls, the last three made with
+    Blender's operators."""
     if kind == "volume":
         return h.add_volume("Fog", h.write_vdb(tmp_path / "fog.vdb", radius_vox=15))
     if kind == "mesh":
         bpy.ops.mesh.primitive_uv_sphere_add(radius=2.0, segments=24, ring_count=12)
         return bpy.context.active_object
+    if kind == "metaball":  # tests/core/test_detail_invariance.py's ``_metaball_cloud``
+        bpy.ops.object.metaball_add(type="BALL", radius=1.0)
+        src = bpy.context.active_object
+        co = [(0, 0, 0), (1.1, 0.3, 0.2), (-1.0, -0.2, 0.3), (0.2, 0.4, 0.9), (0.1, -0.3, -0.8)]
+        for i, (c, r) in enumerate(zip(co, (2.0, 1.5, 1.6, 1.4, 1.4), strict=True)):
+            el = src.data.elements[0] if i == 0 else src.data.elements.new()
+            el.co, el.radius, el.stiffness = c, r, 2.0
+        src.data.threshold = 0.6
+        return src
     bpy.ops.mesh.primitive_cube_add(size=3.0)
     src = bpy.context.active_object
     bpy.ops.object.particle_system_add()
@@ -831,7 +857,7 @@ def _at_budgets(lit, tmp_path, kind, render: bool, res=(80, 60)):
     return out
 
 
-@pytest.mark.parametrize("kind", ["volume", "mesh", "particles"])
+@pytest.mark.parametrize("kind", ["volume", "mesh", "particles", "metaball"])
 def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same fog VDB at budgets 1 000 and 8 000 doubled its total optical mass
     (each metaball kept the extinction ratio whatever its size). A new cloud's Density is
@@ -874,6 +900,7 @@ def test_a_mesh_seen_by_the_camera_keeps_its_skin_at_two_budgets(ext, lit, tmp_p
     "volume",
     "mesh",
     "particles",
+    "metaball",
 ])
 def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     """Issue 11: the same cloud at budgets 1 000 and 8 000 must render alike: EEVEE coverage
@@ -916,7 +943,22 @@ def test_a_mesh_renders_alike_at_two_budgets_where_neither_holds_the_camera_skin
     and brightness within 3 %, optical mass within 2 % (measured -1.2 / +0.2 %, mass +0.0 %;
     before, each budget's own fill: +0.1 / +5.9 %, mass +1.3 %). A budget under that skin gets
     its own fill and a note in the cloud's stats."""
-    (m1, c1, b1), (m8, c8, b8) = _at_budgets(lit, tmp_path, "mesh", render=True, res=(320, 240))
+    _alike_under_the_skin(ext, lit, tmp_path, "mesh")
+
+
+def test_a_metaball_renders_alike_at_two_budgets_where_neither_holds_the_camera_skin(
+        ext, lit, tmp_path):
+    """A metaball object is a hard surface too (its density a step at the threshold): filled as
+    the mesh (``fill.fill_metaball_surface``: the skin of ``budget.surface_skin``, the rest
+    inside, kept inside the field's surface), its five-ball cloud at 320 x 240 renders alike at
+    1 000 and 8 000 (coverage and brightness within 3 %, mass within 2 %; core -1.0 / +0.6 %,
+    mass -0.0 %, before -11.3 / -4.3 %, mass +0.5 %; ``benchmarks/mesh_budget.py --metaball``);
+    a budget under the skin gets a note."""
+    _alike_under_the_skin(ext, lit, tmp_path, "metaball")
+
+
+def _alike_under_the_skin(ext, lit, tmp_path, kind):
+    (m1, c1, b1), (m8, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True, res=(320, 240))
     assert c1 > 0.05 and b1 > 1e-3
     assert c8 == pytest.approx(c1, rel=0.03)
     assert b8 == pytest.approx(b1, rel=0.03)

@@ -234,10 +234,9 @@ def _coarse_key(points, spacing):
 
 
 def _skin_sphere_fill(count, radius=2.0, pixel=0.108):
-    """The sphere as the mesh reader fills it for a cloud with Density seen by a camera whose
-    pixel is ``pixel`` at the sphere (the budget test's: 0.108): a skin of
-    ``budget.surface_skin`` (the camera's, or the finest a budget of ``budget.SKIN_BUDGET``
-    holds where the camera's is finer) and the rest of about ``count`` metaballs inside
+    """The sphere as the mesh reader fills it for a cloud with Density seen by a camera (whose
+    pixel, ``pixel``, no longer sets the skin): a skin of ``budget.surface_skin`` (the finest a
+    budget of ``budget.SKIN_BUDGET`` holds) and the rest of about ``count`` metaballs inside
     (``fill.skin_fill``); the budget's own fill where the skin does not fit. (centres, share,
     side)."""
     from test_adaptive_fill import _sphere_fill
@@ -245,7 +244,7 @@ def _skin_sphere_fill(count, radius=2.0, pixel=0.108):
     volume = 4.0 / 3.0 * np.pi * radius**3
     spacing = (volume / count) ** (1 / 3)
     blocks = functools.partial(_sphere_blocks, radius)
-    skin, _n = cm.budget.surface_skin(blocks, volume, pixel)
+    skin, _n = cm.budget.surface_skin(blocks, volume)
     res = cm.fill.skin_fill(blocks, _coarse_key, skin, spacing, 1.1 * count)
     return _sphere_fill(radius, count) if res is None else res
 
@@ -373,25 +372,23 @@ def test_a_hard_surface_looks_alike_at_two_budgets_where_neither_holds_the_camer
     assert m8 == pytest.approx(m1, rel=0.02)
 
 
-def test_the_surface_skin_is_the_cameras_or_the_finest_the_smallest_budget_holds():
-    """``budget.surface_skin`` on the budget test's sphere: the camera's skin where a fill of
-    SKIN_BUDGET x 1.1 metaballs holds it (80 x 60: 0.25, 1 056 metaballs), otherwise the finest
-    rung within that count (320 x 240 and 1920 x 1080: 0.25 too, the next finer 2 088), and
-    the camera's again where it is coarser (a camera farther away). Never the budget's."""
+def test_the_surface_skin_is_the_finest_the_smallest_budget_holds():
+    """``budget.surface_skin`` on the budget test's sphere: the finest rung whose skin fill is
+    within SKIN_BUDGET x 1.1 metaballs (0.25, 1 056; the next finer 2 088), whatever the search
+    starts from (a guess from the volume), and not below a floor (Auto's Min Radius). Never the
+    budget's, nor the camera's: a coarse camera skin left a small or far surface a few dozen
+    metaballs at any budget."""
     blocks = functools.partial(_sphere_blocks, 2.0)
     volume = 4.0 / 3.0 * np.pi * 2.0**3
     cap = cm.budget.CAP_TOLERANCE * cm.budget.SKIN_BUDGET
-    for pixel in (0.108, _FINE_PIXEL, 0.0045):
-        side, n = cm.budget.surface_skin(blocks, volume, pixel)
-        assert side == pytest.approx(0.25) and n == blocks(side)[0] <= cap
-        assert side >= cm.budget.skin_side(pixel) * (1 - 1e-9)
-        assert blocks(side / cm.budget.SKIN_STEP)[0] > cap or side == pytest.approx(
-            cm.budget.skin_side(pixel))
-    far = cm.budget.skin_side(0.5)
-    assert cm.budget.surface_skin(blocks, volume, 0.5)[0] == pytest.approx(far)
-    # the search's start (a guess from the volume) does not choose the skin
-    assert cm.budget.surface_skin(blocks, 8 * volume, _FINE_PIXEL)[0] == pytest.approx(0.25)
-    assert cm.budget.surface_skin(blocks, volume / 8, _FINE_PIXEL)[0] == pytest.approx(0.25)
+    side, n = cm.budget.surface_skin(blocks, volume)
+    assert side == pytest.approx(0.25) and n == blocks(side)[0] <= cap
+    assert blocks(side / cm.budget.SKIN_STEP)[0] > cap
+    for guess in (8 * volume, volume / 8, 64 * volume):
+        assert cm.budget.surface_skin(blocks, guess)[0] == pytest.approx(0.25)
+    coarse = cm.budget.SKIN_STEP ** 3 * 0.25
+    side, n = cm.budget.surface_skin(blocks, volume, floor=0.9 * coarse)
+    assert side == pytest.approx(coarse) and n == blocks(coarse)[0]
 
 
 def test_a_budget_under_the_skin_gets_no_skin_fill():
@@ -544,7 +541,7 @@ def _metaball_look(el, cap, density, surface=True):
     sp = cm.budget.fill_spacing(vol, cm.budget.Budget(cap))
     fill_cap = cm.budget.CAP_TOLERANCE * min(cap, vol / sp**3)
     if surface:
-        c, v, s, _n = cm.fill.fill_metaball_surface(el, sp, fill_cap, 0.0, _FINE_PIXEL, density)
+        c, v, s, _n = cm.fill.fill_metaball_surface(el, sp, fill_cap, 0.0, True, density)
     else:
         c, v, s = cm.fill.fill_metaball_adaptive(el, sp, fill_cap)
     mb = cm.Metaballs(c, s, density=cm.budget.cell_peak_density(density * v, s, 1.0),
