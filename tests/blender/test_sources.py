@@ -928,7 +928,10 @@ def test_render_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     both budgets, the rest of the budget inside): mesh -1.0 / -0.4 % (was +4.8 %), volume -0.6
     / -1.5 %, particles -1.2 / +3.2 %; with the particles' edge kept first, each kept particle
     its own share of the volume (``budget.particle_subset(points=...)``,
-    ``budget.subset_volumes``): particles -0.9 / -0.4 %; mass +0.0 % all three."""
+    ``budget.subset_volumes``): particles -0.9 / -0.4 %; mass +0.0 % all three. A metaball
+    object (five balls) filled as a hard surface (``fill.fill_metaball_surface``): -0.5 / -0.1
+    %, mass exact (2026-12-18: volume -0.6 / -1.3 %, mesh -1.0 / -0.4 %, particles -0.9 / -0.4
+    %)."""
     (_, c1, b1), (_, c8, b8) = _at_budgets(lit, tmp_path, kind, render=True)
     assert c1 > 0.05 and b1 > 1e-3  # the cloud is in the picture and lit
     assert c8 == pytest.approx(c1, rel=0.03)
@@ -951,9 +954,9 @@ def test_a_metaball_renders_alike_at_two_budgets_where_neither_holds_the_camera_
     """A metaball object is a hard surface too (its density a step at the threshold): filled as
     the mesh (``fill.fill_metaball_surface``: the skin of ``budget.surface_skin``, the rest
     inside, kept inside the field's surface), its five-ball cloud at 320 x 240 renders alike at
-    1 000 and 8 000 (coverage and brightness within 3 %, mass within 2 %; core -1.0 / +0.6 %,
-    mass -0.0 %, before -11.3 / -4.3 %, mass +0.5 %; ``benchmarks/mesh_budget.py --metaball``);
-    a budget under the skin gets a note."""
+    1 000 and 8 000 (coverage and brightness within 3 %, mass within 2 %; measured -0.9 / +0.5
+    %, mass exact; core -1.0 / +0.6 %, before -11.3 / -4.3 %, mass +0.5 %;
+    ``benchmarks/mesh_budget.py --metaball``); a budget under the skin gets a note."""
     _alike_under_the_skin(ext, lit, tmp_path, "metaball")
 
 
