@@ -563,8 +563,9 @@ def _polygonised_bounds(ob):
 @pytest.mark.parametrize("kind", ["BALL", "ELLIPSOID", "CAPSULE", "PLANE", "CUBE"])
 def test_metaball_fill_matches_the_surface_blender_draws(ext, lit, kind):
     """Issue 9: element type and size_x/y/z were ignored (every element a ball): a flat ellipsoid
-    base came out rounded and too low. The fill's bounds now match the bounds of the mesh Blender
-    polygonises, for every element type, rotated and scaled with its object, within a spacing."""
+    base came out rounded and too low. The fill's silhouette (each metaball's centre +- its
+    visible reach) now matches the bounds of the mesh Blender polygonises, for every element
+    type, rotated and scaled with its object, within a spacing (the skin's, where coarser)."""
     bpy.ops.object.metaball_add(type=kind, radius=1.0, location=(0.5, 0.0, 1.0))
     ob = bpy.context.active_object
     ob.data.resolution = ob.data.render_resolution = 0.04
