@@ -312,9 +312,12 @@ def test_back_lit_split_is_much_brighter(cloud_scene, tmp_path):
     # about 9 here with the split model; the core's first pass on a converged matrix gives 8.3
     # (at 0.8 elements per metaball radius, coarser than budget.MIN_FOOTPRINT, it let 1.4x the
     # beam through: 12). The Physical preset's multiple scattering: above 5 as first shipped,
-    # 4.7 with the forward peak weighted by depth (docs/evaluation.md item 9)
-    assert split > 4.0, brightness
-    assert split > 20.0 * rayleigh, brightness  # Rayleigh: about 0.5 (the shadowed side)
+    # 4.7 with the forward peak weighted by depth (docs/evaluation.md item 9); 3.2 (Rayleigh
+    # 0.17) since a metaball object with Density is filled as a hard surface (its rim's
+    # metaballs kept inside the surface, denser: less light through the edge; docs/algorithm.md,
+    # *metaball objects: a hard surface too*). A sign error swaps front and back: under 1
+    assert split > 2.5, brightness
+    assert split > 10.0 * rayleigh, brightness  # Rayleigh: about 0.2-0.5 (the shadowed side)
 
 
 def _animate_sun(scene, sun):
