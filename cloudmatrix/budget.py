@@ -89,12 +89,13 @@ def adaptive_block(base_vox: float, active_voxels: int, cap: int) -> float:
 
 
 def finest_rung(count_of, start: float, cap: float, step: float, floor: float = 0.0,
-                max_steps: int = 64):
+                max_steps: int = 64, jump=None):
     """The finest lattice side on the ladder ``start`` x ``step``^j (j integer) whose fill stays
     within ``cap`` metaballs: coarser from ``start`` while over the cap, finer while the next
     rung is still within it and not below ``floor``. ``count_of(side)`` makes the fill and
-    returns (count, fill). Returns (side, fill). The multi-level fills use it, so the count is
-    decided here whatever the fill."""
+    returns (count, fill). ``jump(count)``: how many rungs finer the fill of that count is
+    guessed to stay within the cap (0: stop there), so that fewer fills are made; without it
+    one rung at a time. Returns (side, fill). Every fill's count is decided here."""
     side = start
     n, res = count_of(side)
     if n > cap:
@@ -104,15 +105,22 @@ def finest_rung(count_of, start: float, cap: float, step: float, floor: float = 
             if n <= cap:
                 break
         return side, res
+    rungs = [start]  # rungs[j]: j rungs finer than start (divided one rung at a time)
+    ok, bad = 0, max_steps + 1  # the finest rung within the cap, the coarsest over it
     for _ in range(max_steps):
-        finer = side / step
-        if finer < floor * (1.0 - 1e-9):
+        j = min(ok + (1 if jump is None else jump(n)), bad - 1)
+        while len(rungs) <= j:
+            rungs.append(rungs[-1] / step)
+        while j > ok and rungs[j] < floor * (1.0 - 1e-9):
+            j -= 1
+        if j <= ok:
             break
-        n, res_f = count_of(finer)
-        if n > cap:
-            break
-        side, res = finer, res_f
-    return side, res
+        n_j, res_j = count_of(rungs[j])
+        if n_j > cap:
+            bad = j
+        else:
+            ok, n, res = j, n_j, res_j
+    return rungs[ok], res
 
 
 #: a hard surface's skin side in render pixels: the fill's edge ramps from alpha 0.05 to 0.5 over
@@ -129,6 +137,34 @@ def skin_side(pixel_size: float) -> float:
     Set by the camera, not by the budget, so two budgets that both afford it draw the same
     surface (docs/algorithm.md, *a skin set by the camera*)."""
     return SKIN_STEP ** math.floor(math.log(SKIN_PIXELS * pixel_size, SKIN_STEP) + 1e-9)
+
+
+#: the smallest budget a hard surface keeps its look above: its skin is the finest a fill of
+#: SKIN_BUDGET metaballs (x CAP_TOLERANCE) holds, so every budget from it up draws the same skin,
+#: whatever the camera (docs/algorithm.md, *a skin no budget sets*)
+SKIN_BUDGET = 1000
+
+
+def surface_skin(count_of, volume: float, floor: float = 0.0) -> tuple[float, int]:
+    """The skin side of a hard surface of ``volume`` (world units^3): the finest rung of
+    :data:`SKIN_STEP`'s ladder whose skin fill is within CAP_TOLERANCE x SKIN_BUDGET metaballs,
+    not below ``floor`` (Auto's Min Radius; 0: none). Neither the budget nor the camera sets it:
+    the camera's skin (:func:`skin_side`) was used where coarser, and a small or far surface then
+    got a few dozen metaballs at any budget (24 at a budget of 4 000 on a flat ellipsoid seen at
+    64 x 48, its silhouette out of the surface). ``count_of(side)`` makes the skin fill, returns
+    (count, fill). Returns (side, that fill's count): a budget under the count cannot hold it."""
+    guess = (max(volume, 1e-30) / SKIN_BUDGET) ** (1.0 / 3.0)  # about the count's spacing
+    start = SKIN_STEP ** round(math.log(guess, SKIN_STEP))
+    if floor > 0.0:  # the floor's rung, at or above it: the ladder stays 2^(j / 3)
+        start = max(start, SKIN_STEP ** math.ceil(math.log(floor, SKIN_STEP) - 1e-9))
+    counted = {}
+
+    def count(side):
+        counted[side] = count_of(side)
+        return counted[side]
+
+    side, _res = finest_rung(count, start, CAP_TOLERANCE * SKIN_BUDGET, SKIN_STEP, floor)
+    return side, counted[side][0]
 
 
 def particle_cap(budget: Budget, total: int, radius: float) -> int:
@@ -159,7 +195,7 @@ EDGE_FIRST = 1.0
 
 
 def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int,
-                    points: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+                    points: np.ndarray | None = None, lattice=None) -> tuple[np.ndarray, float]:
     """Which alive particles become metaballs this frame, and their radius factor.
 
     ids: (N,) indices of the alive particles; radii: (N,). All of them up to ``cap``; above, the
@@ -175,8 +211,8 @@ def particle_subset(ids: np.ndarray, radii: np.ndarray, cap: int,
         return np.arange(n), 1.0
     rank = _rank(ids)
     if points is not None:
-        grown = float(np.median(radii)) * (n / cap) ** (1.0 / 3.0)
-        rank = rank * (1.0 - EDGE_FIRST * edge_score(points, radii, 2.0 * grown))
+        width = edge_width(radii, n, cap)
+        rank = rank * (1.0 - EDGE_FIRST * edge_score(points, radii, width, lattice))
     keep = np.sort(np.argpartition(rank, cap - 1)[:cap])
     kept = float(np.sum(radii[keep] ** 3))
     factor = (float(np.sum(radii**3)) / kept) ** (1.0 / 3.0) if kept > 0 else 1.0
@@ -247,12 +283,38 @@ def _tent_lattice(points: np.ndarray, width: float):
     return flat, tent, int(size)
 
 
-def edge_score(points: np.ndarray, radii: np.ndarray, width: float) -> np.ndarray:
+def edge_width(radii: np.ndarray, n: int, cap: int) -> float:
+    """The tent lattice's width of :func:`edge_score` and :func:`subset_volumes` for ``n``
+    alive particles kept at ``cap``: twice the grown radius, the median of ``radii`` x (n /
+    cap)^(1/3)."""
+    return 2.0 * float(np.median(radii)) * (max(n, 1) / max(cap, 1)) ** (1.0 / 3.0)
+
+
+def kept_particles(ids: np.ndarray, radii: np.ndarray, cap: int, points: np.ndarray):
+    """The particle reader's subset: :func:`particle_subset` with the edge kept first and each
+    kept particle grown to its own share of the volume (:func:`subset_volumes`), both on one
+    tent lattice :func:`edge_width` apart (built once a frame). Returns (positions into ids,
+    sorted; the common factor, which :func:`subset_centres` takes; each kept particle's radius
+    factor (K,))."""
+    n = len(ids)
+    if n <= cap:
+        return np.arange(n), 1.0, np.ones(n)
+    points = np.asarray(points, np.float64)
+    width = edge_width(radii, n, cap)
+    lat = _tent_lattice(points, width)
+    keep, factor = particle_subset(ids, radii, cap, points, lat)
+    vol = subset_volumes(points, radii, keep, width, lat) if lat and factor > 1.0 else None
+    return keep, factor, (np.cbrt(vol) if vol is not None else np.full(len(keep), factor))
+
+
+def edge_score(points: np.ndarray, radii: np.ndarray, width: float,
+               lattice=None) -> np.ndarray:
     """Per particle, 1 - its volume density (the particles' r^3 splatted by tents ``width``
     apart, read back at it) over the median's, clipped to [0, 1]: 0 inside, about 1/2 on a face
-    of the cloud; 0 everywhere where the lattice is too large to hold."""
+    of the cloud; 0 everywhere where the lattice is too large to hold. ``lattice``: that
+    lattice's ``_tent_lattice`` if built already."""
     points = np.asarray(points, np.float64)
-    lat = _tent_lattice(points, width)
+    lat = lattice if lattice is not None else _tent_lattice(points, width)
     if lat is None:
         return np.zeros(len(points))
     flat, tent, size = lat
@@ -262,13 +324,14 @@ def edge_score(points: np.ndarray, radii: np.ndarray, width: float) -> np.ndarra
 
 
 def subset_volumes(points: np.ndarray, radii: np.ndarray, keep: np.ndarray,
-                   width: float) -> np.ndarray | None:
+                   width: float, lattice=None) -> np.ndarray | None:
     """Each kept particle's volume over its own: the alive particles' volumes (r^3) shared
     among the kept ones around them by a partition of unity (tent kernels ``width`` apart),
     scaled so the total is kept. Where :func:`particle_subset` keeps more of the edge, its kept
-    particles stand for fewer and grow less. None where the lattice is too large to hold."""
+    particles stand for fewer and grow less. None where the lattice is too large to hold.
+    ``lattice``: as :func:`edge_score` takes it."""
     points = np.asarray(points, np.float64)
-    lat = _tent_lattice(points, width)
+    lat = lattice if lattice is not None else _tent_lattice(points, width)
     if lat is None:
         return None
     flat, tent, size = lat

@@ -197,15 +197,16 @@ _BUDGET_SKY = cm.Ambient(1.0, (0.0509,) * 3)
 SPHERE_DENSITY = 5.76
 
 
-def _fitted_sphere(count, density, radius=2.0, skin=False):
+def _fitted_sphere(count, density, radius=2.0, skin=False, pixel=0.108):
     """A sphere mesh's cloud as the mesh reader makes it with Density: the two-level occupancy
-    fill at about ``count`` metaballs (``skin``: with the camera's skin, ``_skin_sphere_fill``;
-    without, the budget's fill as without a camera), kept inside the surface
+    fill at about ``count`` metaballs (``skin``: with the skin of a camera whose pixel is
+    ``pixel`` at the sphere, ``_skin_sphere_fill``; without, the budget's fill as without a
+    camera), kept inside the surface
     (``fill.fit_to_surface``; the sphere's nearest surface point is radial), each carrying
     ``density`` x its cell."""
     from test_adaptive_fill import _sphere_fill
 
-    c, v, r = _skin_sphere_fill(count, radius) if skin else _sphere_fill(radius, count)
+    c, v, r = _skin_sphere_fill(count, radius, pixel) if skin else _sphere_fill(radius, count)
     sigma = r / 2
     tau = cm.budget.cell_peak_density(density * v, r, 1.0) * sigma * np.sqrt(2 * np.pi)
     dist = np.linalg.norm(c, axis=1)
@@ -233,15 +234,18 @@ def _coarse_key(points, spacing):
 
 
 def _skin_sphere_fill(count, radius=2.0, pixel=0.108):
-    """The sphere as the mesh reader fills it for a cloud with Density seen by the budget
-    test's camera: a skin of ``budget.skin_side`` (set by the pixel) and the rest of about
-    ``count`` metaballs inside (``fill.skin_fill``); the budget's own fill where the skin does
-    not fit. (centres, share, side)."""
+    """The sphere as the mesh reader fills it for a cloud with Density seen by a camera (whose
+    pixel, ``pixel``, no longer sets the skin): a skin of ``budget.surface_skin`` (the finest a
+    budget of ``budget.SKIN_BUDGET`` holds) and the rest of about ``count`` metaballs inside
+    (``fill.skin_fill``); the budget's own fill where the skin does not fit. (centres, share,
+    side)."""
     from test_adaptive_fill import _sphere_fill
 
-    spacing = (4.0 / 3.0 * np.pi * radius**3 / count) ** (1 / 3)
-    res = cm.fill.skin_fill(functools.partial(_sphere_blocks, radius), _coarse_key,
-                            cm.budget.skin_side(pixel), spacing, 1.1 * count)
+    volume = 4.0 / 3.0 * np.pi * radius**3
+    spacing = (volume / count) ** (1 / 3)
+    blocks = functools.partial(_sphere_blocks, radius)
+    skin, _n = cm.budget.surface_skin(blocks, volume)
+    res = cm.fill.skin_fill(blocks, _coarse_key, skin, spacing, 1.1 * count)
     return _sphere_fill(radius, count) if res is None else res
 
 
@@ -288,8 +292,9 @@ def test_a_hard_surface_is_lit_alike_at_two_budgets(density):
     pass's light (shipped before) -5.9 / +10.7 % (EEVEE -7.0 % at 5.76). Lit on one matrix for both budgets
     (pixel 0.06 / 0.03 / 0.015) Convert's sphere is -6.8 / -9.6 / -9.2 % apart: the matrix rule
     is not the cause (docs/algorithm.md, "The same look at any detail: what is left"). This is
-    the budget's fill, which the mesh reader keeps without a camera or where the camera's skin
-    is over the budget; with the skin it passes at all three Densities (the test below)."""
+    the budget's fill, which the mesh reader keeps without a camera or for a budget under the
+    skin (``budget.surface_skin``); with the skin it passes at all three Densities (the tests
+    below)."""
     (c1, b1), (c8, b8) = (_mesh_look(_fitted_sphere(n, density)) for n in (1000, 8000))
     assert c1 > 0.2 and b1 > 1e-3  # the sphere fills a fifth of the frame and is lit
     assert c8 == pytest.approx(c1, rel=0.03)
@@ -333,6 +338,57 @@ def test_the_camera_skin_spends_the_budget_inside_and_keeps_the_mass():
         np.testing.assert_allclose(c[outer], cs[np.isclose(ss, skin)])
     assert fills[1000][2].min() == pytest.approx(skin)  # 1 000 affords the skin, no finer
     assert fills[8000][2].min() < 0.5 * skin and len(fills[8000][1]) > 4 * len(fills[1000][1])
+
+
+#: a camera four times the budget test's resolution (320 x 240): its skin (2.5 pixels, 0.0625)
+#: needs 31 368 metaballs on the test's sphere, which neither budget holds
+_FINE_PIXEL = 0.027
+_FINE_CAMERA = cm.Camera((0, -12, 0), (0, 0, 0), fov_deg=39.6, width=320, height=240)
+
+
+@pytest.mark.parametrize("density", [SPHERE_DENSITY / 3, SPHERE_DENSITY, 3 * SPHERE_DENSITY])
+def test_a_hard_surface_looks_alike_at_two_budgets_where_neither_holds_the_camera_skin(density):
+    """The budget test's sphere seen at 320 x 240: the camera's skin is over both budgets, so
+    the skin is the finest a budget of ``budget.SKIN_BUDGET`` holds (``budget.surface_skin``,
+    0.25 here) at 1 000 and 8 000 metaballs alike, the rest inside. Coverage, mean alpha and
+    brightness within 3 %, total optical mass within 2 % at a third of, at and at three times
+    Convert's Density (measured -1.2 / -1.0 / -0.8 %, -0.4 / -0.3 / -0.0 %, -1.2 / +0.0 /
+    +2.3 %, mass -0.00 %; the budget's own fill, which the mesh reader made here before: +0.0
+    / +0.1 / +0.2 %, +4.7 / +4.4 / +4.0 %, +2.1 / +5.7 / +9.5 %, mass -0.5 %)."""
+    looks = []
+    for n in (1000, 8000):
+        mb = _fitted_sphere(n, density, skin=True, pixel=_FINE_PIXEL)
+        res = cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                            pixel_size=cm.budget.matrix_pixel_size(_FINE_PIXEL, 0.5, mb.radii),
+                            **cm.presets.PHYSICAL_FIRST_PASS)
+        img = cm.composite(mb, res, _FINE_CAMERA, phase=cm.presets.PHYSICAL_PHASE)
+        looks.append([(img[..., 3] > 0.05).mean(), img[..., 3].mean(), img[..., :3].mean(),
+                      cm.multiple_scattering.gaussian_mass(mb).sum()])
+    (c1, a1, b1, m1), (c8, a8, b8, m8) = looks
+    assert c1 > 0.2 and b1 > 1e-3
+    assert c8 == pytest.approx(c1, rel=0.03)
+    assert a8 == pytest.approx(a1, rel=0.03)
+    assert b8 == pytest.approx(b1, rel=0.03), (b1, b8)
+    assert m8 == pytest.approx(m1, rel=0.02)
+
+
+def test_the_surface_skin_is_the_finest_the_smallest_budget_holds():
+    """``budget.surface_skin`` on the budget test's sphere: the finest rung whose skin fill is
+    within SKIN_BUDGET x 1.1 metaballs (0.25, 1 056; the next finer 2 088), whatever the search
+    starts from (a guess from the volume), and not below a floor (Auto's Min Radius). Never the
+    budget's, nor the camera's: a coarse camera skin left a small or far surface a few dozen
+    metaballs at any budget."""
+    blocks = functools.partial(_sphere_blocks, 2.0)
+    volume = 4.0 / 3.0 * np.pi * 2.0**3
+    cap = cm.budget.CAP_TOLERANCE * cm.budget.SKIN_BUDGET
+    side, n = cm.budget.surface_skin(blocks, volume)
+    assert side == pytest.approx(0.25) and n == blocks(side)[0] <= cap
+    assert blocks(side / cm.budget.SKIN_STEP)[0] > cap
+    for guess in (8 * volume, volume / 8, 64 * volume):
+        assert cm.budget.surface_skin(blocks, guess)[0] == pytest.approx(0.25)
+    coarse = cm.budget.SKIN_STEP ** 3 * 0.25
+    side, n = cm.budget.surface_skin(blocks, volume, floor=0.9 * coarse)
+    assert side == pytest.approx(coarse) and n == blocks(coarse)[0]
 
 
 def test_a_budget_under_the_skin_gets_no_skin_fill():
@@ -466,3 +522,75 @@ def test_a_very_dense_hard_surface_looks_alike_at_twice_the_density():
     medium that thick reflects what a semi-infinite one does, whatever its density."""
     (_c60, b60), (_c120, b120) = _very_dense_looks()
     assert b120 == pytest.approx(b60, rel=0.15), (b60, b120)
+
+
+def _metaball_cloud():
+    """Five overlapping ball elements (stiffness 2, threshold 0.6) of about the budget test's
+    sphere's size: a metaball object's surface (volume 14.2)."""
+    co = [(0, 0, 0), (1.1, 0.3, 0.2), (-1.0, -0.2, 0.3), (0.2, 0.4, 0.9), (0.1, -0.3, -0.8)]
+    return cm.fill.MetaElements.balls(co, [2.0, 1.5, 1.6, 1.4, 1.4], stiffness=2.0,
+                                      threshold=0.6)
+
+
+def _metaball_look(el, cap, density, surface=True):
+    """(coverage, mean alpha, brightness, optical mass) of ``el`` filled as the metaball reader
+    does at a fixed budget of ``cap`` for a cloud with Density seen by ``_FINE_CAMERA``
+    (``fill.fill_metaball_surface``; without ``surface`` its fill before, the budget's own
+    lattice, not fitted)."""
+    vol = cm.fill.metaball_volume(el)
+    sp = cm.budget.fill_spacing(vol, cm.budget.Budget(cap))
+    fill_cap = cm.budget.CAP_TOLERANCE * min(cap, vol / sp**3)
+    if surface:
+        c, v, s, _n = cm.fill.fill_metaball_surface(el, sp, fill_cap, 0.0, True, density)
+    else:
+        c, v, s = cm.fill.fill_metaball_adaptive(el, sp, fill_cap)
+    mb = cm.Metaballs(c, s, density=cm.budget.cell_peak_density(density * v, s, 1.0),
+                      albedo=0.99)
+    res = cm.first_pass(mb, [_BUDGET_SUN], ambient=_BUDGET_SKY, scale=0.5,
+                        pixel_size=cm.budget.matrix_pixel_size(_FINE_PIXEL, 0.5, mb.radii),
+                        **cm.presets.PHYSICAL_FIRST_PASS)
+    img = cm.composite(mb, res, _FINE_CAMERA, phase=cm.presets.PHYSICAL_PHASE)
+    return np.array([(img[..., 3] > 0.05).mean(), img[..., 3].mean(), img[..., :3].mean(),
+                     cm.multiple_scattering.gaussian_mass(mb).sum()])
+
+
+@pytest.mark.parametrize("density", [SPHERE_DENSITY, 3 * SPHERE_DENSITY])
+def test_a_metaball_object_looks_alike_at_two_budgets_where_neither_holds_the_camera_skin(
+        density):
+    """A metaball object is a hard surface too (its density a step at the threshold): filled
+    as the reader now does (the skin of ``budget.surface_skin``, the rest inside, kept inside
+    the field's surface), at 1 000 and 8 000 metaballs seen at 320 x 240 its coverage, mean
+    alpha and brightness are within 3 %, its optical mass within 2 % (measured -1.0 / -0.0 /
+    +0.6 %, -0.9 / +0.1 / +2.0 %, mass -0.0 %). Its fill before, the budget's lattice
+    unfitted, moved by -11.3 / -6.1 / -4.3 % and -13.2 / -8.8 / -6.9 %, mass +0.5 %: checked
+    here, so the test sees what it fixes."""
+    el = _metaball_cloud()
+    a, b = (_metaball_look(el, n, density) for n in (1000, 8000))
+    assert a[0] > 0.15 and a[2] > 1e-3
+    np.testing.assert_allclose(b[:3], a[:3], rtol=0.03)
+    assert b[3] == pytest.approx(a[3], rel=0.02)
+    old = [_metaball_look(el, n, density, surface=False) for n in (1000, 8000)]
+    assert old[1][0] < 0.9 * old[0][0]  # the unfitted fill's silhouette shrank with the budget
+
+
+def test_the_metaball_surface_depth_is_the_distance_to_the_field_surface():
+    """``fill.metaball_surface_depth`` on one ball element (its surface a sphere of radius R
+    sqrt(1 - (threshold / stiffness)^(1/3))): the radial distance and direction, inf beyond
+    the limit; ``fill.fit_metaball_to_surface`` keeps the fitted metaballs' reach inside."""
+    el = cm.fill.MetaElements.balls([(0.3, -0.2, 0.1)], 2.0, stiffness=2.0, threshold=0.6)
+    surface = 2.0 * np.sqrt(1 - 0.3 ** (1 / 3))
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(200, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = rng.uniform(0.2, 0.99, 200) * surface
+    pts = el.co[0] + d * r[:, None]
+    depth, out = cm.fill.metaball_surface_depth(el, pts, 0.5)
+    near = surface - r < 0.5
+    np.testing.assert_allclose(depth[near], (surface - r)[near], atol=1e-6)
+    np.testing.assert_allclose(out[near], d[near], atol=1e-6)
+    assert np.isinf(depth[~near]).all() and (~near).any()
+    sigma, tau = np.full(200, 0.05), np.full(200, 3.0)
+    c, f = cm.fill.fit_metaball_to_surface(el, pts, sigma, tau)
+    reach = cm.fill.visible_reach(f * sigma, tau / f**2)
+    assert (np.linalg.norm(c - el.co[0], axis=1) + reach <= surface + 1e-6).all()
+    assert ((f >= cm.fill.SURFACE_SHRINK - 1e-9) & (f <= 1)).all() and (f < 1).any()
