@@ -682,6 +682,43 @@ def test_beam_and_its_peak_ramp_with_the_beams_gradient():
     assert two_rim > 1.1 * one_rim, (two_rim, one_rim)
 
 
+@pytest.mark.parametrize("kernel", ["numpy", "numba"])
+def test_composite_is_linear_in_per_point_weights_of_a_term(cloud, kernel):
+    """The premise of the term fits (benchmarks.ms_terms_fit, ms_view_fit, ms_rim_fit): with
+    the ramps fixed, the composite of a term times per-point weights w1 + w2 is the sum of the
+    two weighted composites, and the beam part's and the rest's images add to the shipped one,
+    so a term m(x) written in a hat basis of a per-point x is scored exactly from one composite
+    per hat. Catches a composite whose colour path is not linear (a clamp or a normalisation
+    that reads the colours) in either kernel."""
+    if kernel == "numba":
+        pytest.importorskip("numba")
+    back = cm.DirectionalLight((0.1, -0.95, -0.3))  # toward the camera: the rim's light
+    res = cm.first_pass(cloud, [back], scale=0.5, **{k: v for k, v in MODEL_FIRST_PASS.items()
+                                                     if k != "sky"})
+    c = cloud.centers.mean(0)
+    cam = cm.Camera(c + np.array([0.0, -40.0, 0.0]), c, width=64, height=48, ortho_width=1.3
+                    * float(np.ptp(cloud.centers[:, 0]) + 4 * cloud.radii.max()))
+    pa = cm.point_attributes(res, cloud)
+    rest, beam = cm.shade_terms(cloud, res, -cam.forward, phase=MODEL_PHASE, orthographic=True,
+                                attributes=pa)
+    rng = np.random.default_rng(4)
+    w1, w2 = rng.uniform(0.0, 2.0, (2, len(cloud), 1))
+    zero = np.zeros_like(beam)
+
+    def comp(colours, beam_colours):
+        return cm.composite(cloud, res, cam, colours=colours, beam_colours=beam_colours,
+                            gradients=pa.light_grad, beam_gradients=pa.beam_grad, kernel=kernel)
+
+    for weighted in (lambda w: (zero, beam * w), lambda w: (rest * w, zero)):
+        both = comp(*weighted(w1 + w2))[..., :3]
+        parts = comp(*weighted(w1))[..., :3] + comp(*weighted(w2))[..., :3]
+        np.testing.assert_allclose(both, parts, rtol=1e-5, atol=1e-6 * both.max())
+        assert both.max() > 0
+    shipped = cm.composite(cloud, res, cam, phase=MODEL_PHASE, kernel=kernel)[..., :3]
+    np.testing.assert_allclose(comp(zero, beam)[..., :3] + comp(rest, zero)[..., :3], shipped,
+                               rtol=1e-5, atol=1e-6 * shipped.max())
+
+
 def _sky_alone(mb, strength=1.0):
     cam = cm.Camera((0.0, -40.0, 2.0), (0.0, 0.0, 0.0), width=48, height=32)
     res = cm.first_pass(mb, [], ambient=cm.Ambient(strength), **MODEL_FIRST_PASS)
