@@ -17,12 +17,15 @@ on cumulus_b back alone: what any m of that feature could do there); and a one-l
 formula's own inputs, m = max(1 + b (c - x), 0) on x = flux_e or flux_e / flux_mu, times a gate
 of the view (1, max(cos, 0), max(cos, 0)^2, (1 + cos) / 2), chosen on the training clouds by issue
 14's rule (worst training image + 0.1 x the mean), by the rule without the tower, and by the
-training mean. The test clouds are only scored.
+training mean. The test clouds are only scored. ``--blur``: instead, the back-lit images with the
+forward peak's weight averaged over the neighbours (a Gaussian of width ell median radii across
+the sun, one radius along it: the peak's light spread sideways), ell 0, 0.5, 1, 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -225,12 +228,66 @@ def line_fits(st: Study, log=print) -> dict:
     return picks
 
 
+def sideways(mb, direction, values, ell, chunk=500) -> np.ndarray:
+    """values (N, 3) averaged over the metaballs with a Gaussian of width ell across the unit
+    ``direction`` and the median radius along it."""
+    c, along_w = mb.centers, float(np.median(mb.radii))
+    across = c - np.outer(c @ direction, direction)
+    out = np.zeros_like(values)
+    for s in range(0, len(c), chunk):
+        d2 = ((across[s:s + chunk, None] - across[None]) ** 2).sum(-1)
+        along = (c[None] - c[s:s + chunk, None]) @ direction
+        k = np.exp(-d2 / (2 * ell ** 2) - along ** 2 / (2 * along_w ** 2))
+        out[s:s + chunk] = (k @ values) / k.sum(1)[:, None]
+    return out
+
+
+def blurred_peak(truth, cache_dir, ells=(0.0, 0.5, 1.0, 2.0), log=print) -> dict:
+    """{image: {ell: (error, bias)}} of the back-lit images with the peak's weight spread
+    sideways (:func:`sideways`), through the shipped composite otherwise."""
+    out = {}
+    for name, sun in sorted(truth):
+        if name not in TRAIN + TEST or "back" not in sun:
+            continue
+        mb, res = first_pass(name, sun, cache_dir)
+        pa = point_attributes(res, mb)
+        cam = camera(name, 128)
+        ref = truth[(name, sun)][0]
+        mask = scene.cloud_blocks(ref)
+        r = scene.luminance_blocks(ref)[mask]
+        s = np.asarray(res.parts[0].light.direction, np.float64)
+        s = s / np.linalg.norm(s)
+        row = {}
+        for ell in ells:
+            extra = pa.beam_extra.astype(np.float64)
+            if ell:
+                extra = sideways(mb, s, extra, ell * float(np.median(mb.radii)))
+            cols = mt.term_colours(mb, res, -cam.forward,
+                                   dataclasses.replace(pa, beam_extra=extra.astype(np.float32)))
+            img = cm.composite(mb, res, cam, colours=cols["vmf"] + cols["iso"] + cols["p1"],
+                               gradients=pa.light_grad, beam_colours=cols["beam"] + cols["peak"],
+                               beam_gradients=pa.beam_grad) / (4 * math.pi)
+            t = scene.luminance_blocks(img)[mask]
+            row[ell] = (float(np.abs(t - r).mean() / r.mean()), float(t.mean() / r.mean() - 1))
+        out[f"{name}/{sun}"] = row
+        log(f"{name:<10} {sun:<12} " + "  ".join(f"ell {e}: {v[0]:.3f} ({v[1]:+.3f})"
+                                                 for e, v in row.items()))
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", default="/tmp/ms_rim_fit")
+    ap.add_argument("--blur", action="store_true", help="the peak's weight spread sideways")
     ap.add_argument("--out")
     args = ap.parse_args(argv)
     truth = load_truth(128)
+    if args.blur:
+        report = {"blurred_peak": blurred_peak(truth, args.cache)}
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(_rounded(report), f, indent=1)
+        return
     data = {f"{n}/{s}": basis_blocks(n, s, truth, args.cache)
             for n, s in sorted(truth) if n in TRAIN + TEST}
     st = Study(data)
