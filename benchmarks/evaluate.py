@@ -100,9 +100,12 @@ def metaballs(name: str) -> cm.Metaballs:
 
 
 def camera(name: str, width: int = 256) -> cm.Camera:
+    """The study camera (the truth's) as cm.Camera. The truth's ortho width spans the image's
+    width, cm.Camera's its larger side (Blender's automatic fit): a portrait image (the tower,
+    128 x 152) would otherwise be magnified height / width (docs/evaluation.md item 15, part 4)."""
     cam = scene.study_camera(make_cloud(name), width=width)
     return cm.Camera(cam.position, cam.look_at, cam.up, width=cam.width, height=cam.height,
-                     ortho_width=cam.ortho_width)
+                     ortho_width=cam.ortho_width * max(cam.width, cam.height) / cam.width)
 
 
 def unit_phase_images(name, sun, *, scale, forward_fraction, ring_factor, sample_depth=1.0,

@@ -760,3 +760,22 @@ def test_the_skys_scattered_light_needs_scattering_and_is_kept_for_a_turned_sun(
     thick = cm.Metaballs(cloud.centers, cloud.radii, density=cloud.density * 2, albedo=0.99)
     c = cm.first_pass(thick, [sun(60.0)], ambient=cm.Ambient(1.0), **MODEL_FIRST_PASS)
     assert not np.allclose(c.sky_scattering.fluence, a.sky_scattering.fluence)
+
+
+@pytest.mark.parametrize("name", ["tower", "cumulus_b"])
+def test_the_evaluation_camera_frames_the_image_as_the_truth_does(name):
+    """The Mitsuba truth's ortho width spans the image's width, cm.Camera's its larger side: the
+    evaluation's camera (benchmarks.evaluate.camera) must put each truth pixel's ray on the same
+    pixel centre, also for the portrait tower (128 x 152: it was magnified 152 / 128, every
+    tower figure of items 14-15 wrong; docs/evaluation.md item 15, part 4)."""
+    from benchmarks.evaluate import camera, make_cloud
+    from benchmarks.refs import scene
+
+    truth_cam = scene.study_camera(make_cloud(name), width=128)
+    origins, forward = truth_cam.ortho_rays()
+    cam = camera(name, 128)
+    x, y, _, _ = cam.project(origins + 40.0 * forward)
+    w, h = truth_cam.width, truth_cam.height
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    np.testing.assert_allclose(x, jj.ravel(), atol=1e-6)
+    np.testing.assert_allclose(y, ii.ravel(), atol=1e-6)
