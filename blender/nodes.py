@@ -118,11 +118,16 @@ from . import properties
 #:     instances' scale reads: a baked frame at its view keeps it with the packs (bake format 11)
 #: 18: the scattered lobe times the right-angle term 1 - shading.RIGHT_ANGLE (1 - cos^2) (three
 #:     Math steps of the formula; docs/evaluation.md item 14) [branch s3]
-VERSION = 18
+#: 19: renders (Is Viewport false, the Instanced in Renders input off) draw the billboards realized
+#:     into one mesh sorted far to near along the camera's axis, with a material reading the packs
+#:     as GEOMETRY attributes (the centre stored as CENTRE): the demo's look-dev frame ~1.9x
+#:     cheaper in CPU; the viewport keeps the instances (docs/rendering.md, "Realized in renders")
+VERSION = 19
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
 MATERIAL_NAME = "CloudMatrix Billboard"
+REALIZED_MATERIAL_NAME = "CloudMatrix Billboard Realized"
 MODIFIER_NAME = "CloudMatrix Billboards"
 
 #: billboard side length in units of the metaball radius (half-size 2 r = 4 sigma)
@@ -178,6 +183,12 @@ VIEW_INPUTS = (("Baked Packs", "NodeSocketFloat"), ("Baked Camera", "NodeSocketV
 #: how close the view must be to the baked one (the camera relative to its distance from the
 #: cloud's origin plus 1, the turn in radians): float32 rounding between Python and the group
 VIEW_TOLERANCE = 1e-5
+#: modifier input (a Bool, off by default: a new input of an existing modifier starts False):
+#: off, renders draw the billboards realized into one mesh, sorted far to near
+#: (``_realize_switch``, ``_far_to_near``); on, instanced as the viewport draws them
+INSTANCED_INPUT = "Instanced in Renders"
+#: each billboard's centre (the cloud's space), stored on the points for the realized material
+CENTRE = "cm_centre"
 #: the point vectors the shading formula reads (cloudmatrix.shading's vector inputs)
 FORMULA_VECTORS = tuple(f"cm_{name}" for name in shading.VECTOR_INPUTS)
 
@@ -210,7 +221,7 @@ def _link(tree, a, out, b, inp):
     tree.links.new(a.outputs[out], b.inputs[inp])
 
 
-def _build_group(ng, material) -> None:
+def _build_group(ng, material, realized_material) -> None:
     ng.nodes.clear()
     ng.interface.clear()
     ng.is_modifier = True
@@ -221,13 +232,14 @@ def _build_group(ng, material) -> None:
         sock.default_value = default
     for label, socket_type in VIEW_INPUTS:
         ng.interface.new_socket(label, in_out="INPUT", socket_type=socket_type)
+    ng.interface.new_socket(INSTANCED_INPUT, in_out="INPUT", socket_type="NodeSocketBool")
     n = ng.nodes
     gin = n.new("NodeGroupInput")
     gin.location = (-900, 0)
     gout = n.new("NodeGroupOutput")
-    gout.location = (600, 0)
+    gout.location = (2500, 0)
 
-    shape = _billboard_shape(ng, material)
+    shape = _billboard_shape(ng)
 
     radius, _out = _named_attribute(n, "cm_radius", "FLOAT", -700, -300)
     size = n.new("ShaderNodeMath")
@@ -264,14 +276,65 @@ def _build_group(ng, material) -> None:
     coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
     coloured = _kept_packs(ng, gin, info, coloured)
     points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
+    scale = _shape_scale(ng, size)
 
-    inst = n.new("GeometryNodeInstanceOnPoints")
-    inst.location = (200, 0)
-    ng.links.new(points.outputs[0], inst.inputs["Points"])
-    _link(ng, shape, "Geometry", inst, "Instance")
-    _link(ng, align, "Rotation", inst, "Rotation")
-    _link(ng, *_shape_scale(ng, size), inst, "Scale")
-    _link(ng, inst, "Instances", gout, "Geometry")
+    def instanced(points, material, y):
+        inst = _new_node(n, "GeometryNodeInstanceOnPoints", 1900, y)
+        ng.links.new(points.outputs[0], inst.inputs["Points"])
+        setmat = _new_node(n, "GeometryNodeSetMaterial", 1700, y + 200)
+        setmat.inputs["Material"].default_value = material
+        _link(ng, shape, "Geometry", setmat, "Geometry")
+        _link(ng, setmat, "Geometry", inst, "Instance")
+        _link(ng, align, "Rotation", inst, "Rotation")
+        _link(ng, *scale, inst, "Scale")
+        return inst
+
+    realized = _new_node(n, "GeometryNodeRealizeInstances", 2100, -300)
+    _link(ng, instanced(_far_to_near(ng, points, view_axis), realized_material, -300),
+          "Instances", realized, "Geometry")
+    pick = _realize_switch(ng, gin)
+    ng.links.new(instanced(points, material, 0).outputs[0], pick.inputs["False"])
+    _link(ng, realized, "Geometry", pick, "True")
+    _link(ng, pick, "Output", gout, "Geometry")
+
+
+def _realize_switch(ng, gin):
+    """A Geometry Switch, True (realized) where the group runs for a render (Is Viewport false:
+    F12, ``-b`` batch renders) and the Instanced in Renders input is off; a single value, so
+    only the picked branch is evaluated (the viewport's frame change pays nothing for the
+    other)."""
+    n = ng.nodes
+    viewport = _new_node(n, "GeometryNodeIsViewport", 1900, 300)
+    render = _new_node(n, "FunctionNodeBooleanMath", 2100, 300, "NOR")  # neither
+    _link(ng, gin, INSTANCED_INPUT, render, 0)
+    _link(ng, viewport, "Is Viewport", render, 1)
+    pick = _new_node(n, "GeometryNodeSwitch", 2300, 0)
+    pick.input_type = "GEOMETRY"
+    _link(ng, render, "Boolean", pick, "Switch")
+    return pick
+
+
+def _far_to_near(ng, points, view_axis):
+    """``points`` with ``CENTRE`` stored (each billboard's centre, which the realized material's
+    light ramps need: a realized mesh has no instance location) and sorted far to near along the
+    camera's view axis (``view_axis``, the camera's +Z in the cloud's space: ascending position .
+    +Z), the order cm.composite draws and EEVEE's sort of instances; a realized mesh is drawn in
+    index order. Stable, so billboards at one depth keep their order."""
+    n = ng.nodes
+    pos = _new_node(n, "GeometryNodeInputPosition", 1100, -700)
+    store = _new_node(n, "GeometryNodeStoreNamedAttribute", 1300, -600)
+    store.data_type, store.domain = "FLOAT_VECTOR", "POINT"
+    store.inputs["Name"].default_value = CENTRE
+    ng.links.new(points.outputs[0], store.inputs["Geometry"])
+    _link(ng, pos, "Position", store, "Value")
+    depth = _new_node(n, "ShaderNodeVectorMath", 1300, -800, "DOT_PRODUCT")
+    _link(ng, pos, "Position", depth, 0)
+    _link(ng, view_axis, "Vector", depth, 1)
+    order = _new_node(n, "GeometryNodeSortElements", 1500, -600)
+    order.domain = "POINT"
+    _link(ng, store, "Geometry", order, "Geometry")
+    _link(ng, depth, "Value", order, "Sort Weight")
+    return order
 
 
 def _kept_packs(ng, gin, camera, evaluated):
@@ -523,7 +586,7 @@ _OCTAGON_INRADIUS = math.cos(math.pi / 8)
 SHAPE_EMPTY = 1e-4
 
 
-def _billboard_shape(ng, material):
+def _billboard_shape(ng):
     """The one mesh every point instances: the quad's inscribed octagon (inradius 1/2 in the unit
     quad's plane and coordinates, side 1, centred; edges facing +-x, +-y and the diagonals),
     carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map). Each instance scales it in
@@ -548,10 +611,7 @@ def _billboard_shape(ng, material):
     store.inputs["Name"].default_value = "cm_uv"
     _link(ng, turn, "Geometry", store, "Geometry")
     _link(ng, uv, "Vector", store, "Value")
-    setmat = node("GeometryNodeSetMaterial", -400, 400)
-    setmat.inputs["Material"].default_value = material
-    _link(ng, store, "Geometry", setmat, "Geometry")
-    return setmat
+    return store
 
 
 def _shape_size(ng):
@@ -660,7 +720,10 @@ def _near_fade(ng, geometry, to_cam, radius):
     return store
 
 
-def _build_material(mat) -> None:
+def _build_material(mat, realized=False) -> None:
+    """The billboard material: the instances' (``INSTANCER`` reads, each instance's transform
+    and location) or, ``realized``, the realized mesh's (the same values as ``GEOMETRY`` point
+    attributes, the centre ``CENTRE``, the shape's size COLOUR_PACK's alpha)."""
     if mat.node_tree is None:  # 5.0 materials always have a tree; use_nodes is deprecated
         mat.use_nodes = True
     mat.surface_render_method = "BLENDED"
@@ -693,25 +756,34 @@ def _build_material(mat) -> None:
     uv = attr("cm_uv", "GEOMETRY", -500)
     # the colours the group computed per billboard (the shading formula, _point_colour), the
     # near-faded optical depth (LIGHT_PACK's alpha) and the two gradients across it
-    color = attr(COLOUR_PACK, "INSTANCER", 1300), "Vector"
-    beam_color = attr(BEAM_PACK, "INSTANCER", 1450), "Vector"
-    light = attr(LIGHT_PACK, "INSTANCER", 1150)
+    kind = "GEOMETRY" if realized else "INSTANCER"
+    packed = attr(COLOUR_PACK, kind, 1300)
+    color = packed, "Vector"
+    beam_color = attr(BEAM_PACK, kind, 1450), "Vector"
+    light = attr(LIGHT_PACK, kind, 1150)
     tau, beam_grad = (light, "Alpha"), (light, "Vector")
-    grad = attr("cm_light_grad", "INSTANCER", 1000), "Vector"
+    grad = attr("cm_light_grad", kind, 1000), "Vector"
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
-    # shape's size, the instance's scale in its plane over its scale along its normal (the quad's
-    # side; _shape_scale)
-    side, size = _instance_sides(nt)
-    shape = math("DIVIDE", -700, -1200)
-    _link(nt, side, "Value", shape, 0)
-    _link(nt, size, "Value", shape, 1)
+    # shape's size s (instanced: the instance's scale in its plane over its scale along its
+    # normal, the quad's side; _shape_scale) and the quad's side in world units
+    if realized:
+        shape, size, centre = _realized_sides(nt, (packed, "Alpha"),
+                                              (attr("cm_radius", kind, 850), "Fac"),
+                                              (attr(CENTRE, kind, 700), "Vector"))
+    else:
+        side, size = _instance_sides(nt)
+        shape = math("DIVIDE", -700, -1200)
+        _link(nt, side, "Value", shape, 0)
+        _link(nt, size, "Value", shape, 1)
+        shape, centre = (shape, "Value"), (_new_node(n, "ShaderNodeObjectInfo", 1200, -600),
+                                           "Location")
     offset = vmath("SUBTRACT", -500, -1200)
     offset.inputs[1].default_value = (0.5, 0.5, 0.0)
     _link(nt, uv, "Vector", offset, 0)
     centred = vmath("SCALE", -500, -1000)
     _link(nt, offset, "Vector", centred, 0)
-    _link(nt, shape, "Value", centred, "Scale")
+    _link(nt, *shape, centred, "Scale")
     # Gaussian opacity: 1 - exp(-tau exp(-b^2 / (2 sigma^2))); the quad spans 4 sigma each way,
     # so b / sigma = 8 |uv - 0.5| and b^2 / (2 sigma^2) = 32 |uv - 0.5|^2.
     b2 = vmath("DOT_PRODUCT", -500, -800)
@@ -747,7 +819,7 @@ def _build_material(mat) -> None:
     # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
     # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
     both = vmath("ADD", 300, 3100)
-    view = _view_depth(nt, tau, (size, "Value"))
+    view = _view_depth(nt, tau, (size, "Value"), centre)
     _link(nt, *_light_across(nt, color, grad, view), both, 0)
     _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400, shading.BEAM_LOG_CLAMP),
           both, 1)
@@ -798,7 +870,30 @@ def _instance_sides(nt):
     return tuple(out)
 
 
-def _view_depth(nt, tau, size):
+def _realized_sides(nt, shape, radius, centre):
+    """(shape size, quad side, centre) of a realized billboard's fragment as the material's
+    sockets: ``shape`` (COLOUR_PACK's alpha), ``radius`` (cm_radius) x QUAD_SIZE x the cloud's
+    scale (its object-to-world z axis' length; the instance's scale along its normal is this
+    for a uniformly scaled cloud) and ``centre`` (CENTRE, the cloud's space) in world space."""
+    n = nt.nodes
+    unit = _new_node(n, "ShaderNodeVectorTransform", -1200, -1550)
+    unit.vector_type, unit.convert_from, unit.convert_to = "VECTOR", "OBJECT", "WORLD"
+    unit.inputs["Vector"].default_value = (0.0, 0.0, 1.0)
+    length = _new_node(n, "ShaderNodeVectorMath", -1000, -1550, "LENGTH")
+    _link(nt, unit, "Vector", length, 0)
+    side = _new_node(n, "ShaderNodeMath", -800, -1550, "MULTIPLY")
+    _link(nt, *radius, side, 0)
+    _link(nt, length, "Value", side, 1)
+    size = _new_node(n, "ShaderNodeMath", -600, -1550, "MULTIPLY")
+    size.inputs[1].default_value = QUAD_SIZE
+    _link(nt, side, "Value", size, 0)
+    world = _new_node(n, "ShaderNodeVectorTransform", 1200, -600)
+    world.vector_type, world.convert_from, world.convert_to = "POINT", "OBJECT", "WORLD"
+    _link(nt, *centre, world, "Vector")
+    return shape, size, (world, "Vector")
+
+
+def _view_depth(nt, tau, size, centre):
     """(Geometry node, P - c, h) that every light ramp of a fragment shares: P the fragment
     (Geometry > Position), c the instance's Object Info > Location, h = sqrt(max(2 ln(tau)
     sigma^2 - |P - c|^2, 0)) how far in front of the billboard the view ray reaches optical
@@ -808,10 +903,9 @@ def _view_depth(nt, tau, size):
     n = nt.nodes
     node = functools.partial(_new_node, n)
     geo = node("ShaderNodeNewGeometry", 1200, -400)
-    info = node("ShaderNodeObjectInfo", 1200, -600)
     offset = node("ShaderNodeVectorMath", 1400, -450, "SUBTRACT")
     _link(nt, geo, "Position", offset, 0)
-    _link(nt, info, "Location", offset, 1)
+    _link(nt, *centre, offset, 1)
     # h^2 = 2 ln(max(tau, 1)) sigma^2 - b^2
     sigma = node("ShaderNodeMath", 1550, -800, "DIVIDE")
     sigma.inputs[1].default_value = 2.0 * QUAD_SIZE
@@ -885,21 +979,23 @@ def _up_to_date(idb) -> bool:
     return idb.get(VERSION_KEY, 0) >= VERSION
 
 
-def ensure_material() -> bpy.types.Material:
-    """Get or create (and upgrade) the shared billboard material."""
-    mat = _find(bpy.data.materials, "billboard_material")
+def ensure_material(realized=False) -> bpy.types.Material:
+    """Get or create (and upgrade) the shared billboard material: the instances' or, with
+    ``realized``, the realized billboards' (renders: ``_realize_switch``)."""
+    kind = "billboard_material_realized" if realized else "billboard_material"
+    mat = _find(bpy.data.materials, kind)
     if mat is None:
-        mat = bpy.data.materials.new(MATERIAL_NAME)
-        mat[TAG] = "billboard_material"
+        mat = bpy.data.materials.new(REALIZED_MATERIAL_NAME if realized else MATERIAL_NAME)
+        mat[TAG] = kind
     if not _up_to_date(mat) or mat.node_tree is None or not mat.node_tree.nodes:
-        _build_material(mat)
+        _build_material(mat, realized)
         mat[VERSION_KEY] = VERSION
     return mat
 
 
 def ensure_group() -> bpy.types.GeometryNodeTree:
     """Get or create (and upgrade) the shared billboard Geometry Nodes group."""
-    mat = ensure_material()
+    mat, realized = ensure_material(), ensure_material(realized=True)
     ng = _find(bpy.data.node_groups, "billboard_group")
     if ng is not None and ng.bl_idname != "GeometryNodeTree":
         del ng[TAG]  # a tree of another type took our tag: leave it alone, make ours
@@ -908,7 +1004,7 @@ def ensure_group() -> bpy.types.GeometryNodeTree:
         ng = bpy.data.node_groups.new(GROUP_NAME, "GeometryNodeTree")
         ng[TAG] = "billboard_group"
     if not _up_to_date(ng) or not ng.nodes or not _has_constant_inputs(ng):
-        _build_group(ng, mat)
+        _build_group(ng, mat, realized)
         ng[VERSION_KEY] = VERSION
     return ng
 
@@ -917,7 +1013,8 @@ def _has_constant_inputs(ng) -> bool:
     """Every ``CLOUD_CONSTANTS`` and ``VIEW_INPUTS`` input is there (a user may have removed or
     renamed one)."""
     items = ng.interface.items_tree
-    return all(label in items for label in (*CONSTANT_LABELS.values(), *dict(VIEW_INPUTS)))
+    return all(label in items for label in (*CONSTANT_LABELS.values(), *dict(VIEW_INPUTS),
+                                            INSTANCED_INPUT))
 
 
 def ensure_modifier(obj: bpy.types.Object) -> bpy.types.Modifier:

@@ -9,8 +9,11 @@ Variants: ``as run`` (the look-dev's constant world at the probe it gave it), ``
 ``1 sample`` / ``2 samples`` (EEVEE's render samples), ``cloud hidden`` (the frame's fixed cost), ``flat
 emission`` (the billboard material's output replaced by a constant emission with the same
 opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels), ``no
-world`` (the scene without a world: no light probe to extract), ``realized`` (the billboards
-realized into one mesh, sorted far to near: an experiment, not the add-on's). Each
+world`` (the scene without a world: no light probe to extract), ``instanced`` (the billboards
+drawn as instances, Instanced in Renders on: the viewport's way and nodes 18's renders), ``cycles
+16`` (Cycles at 16 samples as the look-dev renders it, for the ratio in the same run). Each
+variant's CPU seconds plus the first pass's (timed once a repetition after a warm relight) over
+Cycles-16's is the ratio issue 13 asks for (20x). Each
 image's NVIDIA FLIP against ``as run`` says what the change does to the picture, and against the
 run's converged Cycles (``cycles_converged.png``) whether it costs accuracy.
 """
@@ -68,53 +71,51 @@ def _flat(scene):
     return lambda: mat.node_tree.links.new(src, emit.inputs["Color"])
 
 
-def _realized(scene):
-    """The billboards as one mesh (not shipped; docs/lookdev.md, "The billboard material's cost
-    is its instancer attributes"): the group's points sorted far to near by their distance to
-    the camera, the instances realized, the material's instancer attributes read as GEOMETRY
-    (the realized mesh's point attributes). EEVEE then draws one object, in index order."""
+def _instanced(scene):
+    """Every cloud's Instanced in Renders on: the billboards drawn as instances, as the viewport
+    draws them (nodes 18's renders; docs/lookdev.md, "Realized billboards in renders")."""
     nodes = sys.modules[common.EXT_MODULE].blender.nodes
-    ng = bpy.data.node_groups[nodes.GROUP_NAME]
-    inst = next(nd for nd in ng.nodes if nd.bl_idname == "GeometryNodeInstanceOnPoints")
-    gout = next(nd for nd in ng.nodes if nd.bl_idname == "NodeGroupOutput")
-    attrs = [nd for nd in bpy.data.materials[nodes.MATERIAL_NAME].node_tree.nodes
-             if nd.bl_idname == "ShaderNodeAttribute" and nd.attribute_type == "INSTANCER"]
-    points = inst.inputs["Points"].links[0].from_socket
-    made = []
-
-    def new(kind, op=None):
-        made.append(ng.nodes.new(kind))
-        if op is not None:
-            made[-1].operation = op
-        return made[-1]
-
-    cam, info = new("GeometryNodeInputActiveCamera"), new("GeometryNodeObjectInfo")
-    info.transform_space = "RELATIVE"
-    ng.links.new(cam.outputs[0], info.inputs["Object"])
-    dist, far_first = new("ShaderNodeVectorMath", "DISTANCE"), new("ShaderNodeMath", "MULTIPLY")
-    ng.links.new(new("GeometryNodeInputPosition").outputs[0], dist.inputs[0])
-    ng.links.new(info.outputs["Location"], dist.inputs[1])
-    far_first.inputs[1].default_value = -1.0
-    ng.links.new(dist.outputs["Value"], far_first.inputs[0])
-    sort = new("GeometryNodeSortElements")
-    sort.domain = "POINT"
-    ng.links.new(points, sort.inputs["Geometry"])
-    ng.links.new(far_first.outputs[0], sort.inputs["Sort Weight"])
-    ng.links.new(sort.outputs[0], inst.inputs["Points"])
-    real = new("GeometryNodeRealizeInstances")
-    ng.links.new(inst.outputs[0], real.inputs[0])
-    ng.links.new(real.outputs[0], gout.inputs[0])
-    for a in attrs:
-        a.attribute_type = "GEOMETRY"
+    mods = [ob.modifiers[nodes.MODIFIER_NAME] for ob in ld.clouds(scene)]
+    key = mods[0].node_group.interface.items_tree[nodes.INSTANCED_INPUT].identifier
+    for mod in mods:
+        mod[key] = True
+    for ob in ld.clouds(scene):
+        ob.update_tag()
 
     def undo():
-        for a in attrs:
-            a.attribute_type = "INSTANCER"
-        ng.links.new(points, inst.inputs["Points"])
-        ng.links.new(inst.outputs[0], gout.inputs[0])
-        for nd in made:
-            ng.nodes.remove(nd)
+        for mod in mods:
+            mod[key] = False
+        for ob in ld.clouds(scene):
+            ob.update_tag()
     return undo
+
+
+def _cycles_16(folder):
+    """Cycles at 16 samples as ``tools.lookdev`` renders it (the run's medium.vdb, the clouds
+    invisible to rays, the lights' shadows on, seed 3), timed beside the EEVEE variants."""
+    def apply(scene):
+        color, g = ld.cycles_optics(ld.clouds(scene)[0])
+        medium = ld.add_medium(scene, str(folder / "medium.vdb"), color, g)
+        rays = ("visible_camera", "visible_shadow", "visible_diffuse", "visible_glossy",
+                "visible_transmission", "visible_volume_scatter")
+        kept = {ob.name: [getattr(ob, r) for r in rays] for ob in ld.clouds(scene)}
+        for ob in ld.clouds(scene):
+            common.invisible_in_render(ob)
+        shadows = {ob.name: ob.data.use_shadow for ob in scene.objects if ob.type == "LIGHT"}
+        ld.shadowing_lights(scene)
+        engine = scene.render.engine
+        ld.configure_cycles(scene, 16, 3)
+
+        def undo():
+            scene.render.engine = engine
+            for name, values in kept.items():
+                for r, v in zip(rays, values, strict=True):
+                    setattr(bpy.data.objects[name], r, v)
+            for name, v in shadows.items():
+                bpy.data.objects[name].data.use_shadow = v
+            bpy.data.objects.remove(medium)
+        return undo
+    return apply
 
 
 def _no_world(scene):
@@ -134,7 +135,7 @@ def _half(scene):
 VARIANTS = {"as run": lambda scene: (lambda: None), "probe 1024": _probe("1024"),
             "probe 128": _probe("128"), "1 sample": _samples(1), "2 samples": _samples(2), "cloud hidden": _hidden,
             "flat emission": _flat, "half size": _half, "no world": _no_world,
-            "realized": _realized}
+            "instanced": _instanced, "cycles 16": None}
 
 
 def timed(scene, path: Path) -> tuple[float, float, np.ndarray]:
@@ -161,16 +162,26 @@ def main(argv=None):
     tmp.mkdir(exist_ok=True)
     names = args.only or list(VARIANTS)
     names = ["as run"] + [n for n in names if n != "as run"]
+    variants = {**VARIANTS, "cycles 16": _cycles_16(folder)}
+    ext = sys.modules[common.EXT_MODULE]
+    clouds = [ob.name for ob in ld.clouds(scene)]
     ld.render_rgba(scene, tmp / "warm.exr")
+    ld.warm_first_pass(ext, scene, clouds)  # a process's first relight compiles the kernels
     runs = {n: [] for n in names}
+    first_cpu = []
     images = {}
     for _ in range(args.repeat):
+        c0 = time.process_time()
+        ld.warm_first_pass(ext, scene, clouds)
+        first_cpu.append(round(time.process_time() - c0, 3))
         for n in names:
-            undo = VARIANTS[n](scene)
+            undo = variants[n](scene)
             wall, cpu, img = timed(scene, tmp / "v.exr")
             undo()
             runs[n].append([round(wall, 3), round(cpu, 3), round(os.getloadavg()[0], 2)])
             images[n] = img
+    first = min(first_cpu)
+    print(f"first pass CPU {first:.3f} s  runs {first_cpu}", flush=True)
     base = ld.to_png(scene, images["as run"], sky, tmp / "as_run.png")
     converged = folder / "cycles_converged.png"  # the run's reference, where it wrote one
     truth = np.asarray(Image.open(converged).convert("RGB"), np.float32) / 255.0 \
@@ -186,10 +197,18 @@ def main(argv=None):
             row["flip_vs_as_run"] = float(flip.evaluate(base, png, "LDR")[1])
         if same and truth is not None and truth.shape == png.shape:
             row["flip_vs_converged"] = float(flip.evaluate(truth, png, "LDR")[1])
+        if "cycles 16" in runs and n != "cycles 16":  # Cycles-16's CPU over the frame's
+            row["x_cycles_16"] = min(r[1] for r in runs["cycles 16"]) / (row["cpu_s"] + first)
+            row["x_cycles_16_median"] = float(np.median([r[1] for r in runs["cycles 16"]]) / (
+                np.median([r[1] for r in runs[n]]) + np.median(first_cpu)))
         rows[n] = row
+        ratio = (f"  x Cycles-16 {row['x_cycles_16']:.1f} (median {row['x_cycles_16_median']:.1f})"
+                 if "x_cycles_16" in row else "")
         print(f"{n:14s} wall {row['wall_s']:6.2f} s  CPU {row['cpu_s']:6.2f} s  FLIP vs as run "
               f"{row.get('flip_vs_as_run', 0.0):.4f}  vs converged "
-              f"{row.get('flip_vs_converged', float('nan')):.4f}  runs {runs[n]}", flush=True)
+              f"{row.get('flip_vs_converged', float('nan')):.4f}{ratio}  runs {runs[n]}",
+              flush=True)
+    rows["first pass"] = {"cpu_s": first, "runs": first_cpu}
     (folder / "cost.json").write_text(json.dumps(rows, indent=1))
 
 
