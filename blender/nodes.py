@@ -239,7 +239,7 @@ def _build_group(ng, material, realized_material) -> None:
     gout = n.new("NodeGroupOutput")
     gout.location = (2500, 0)
 
-    shape = _billboard_shape(ng)
+    shape = _billboard_shape(ng, material)
 
     radius, _out = _named_attribute(n, "cm_radius", "FLOAT", -700, -300)
     size = n.new("ShaderNodeMath")
@@ -278,23 +278,30 @@ def _build_group(ng, material, realized_material) -> None:
     points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
     scale = _shape_scale(ng, size)
 
-    def instanced(points, material, y):
+    def instanced(points, y):
         inst = _new_node(n, "GeometryNodeInstanceOnPoints", 1900, y)
         ng.links.new(points.outputs[0], inst.inputs["Points"])
-        setmat = _new_node(n, "GeometryNodeSetMaterial", 1700, y + 200)
-        setmat.inputs["Material"].default_value = material
-        _link(ng, shape, "Geometry", setmat, "Geometry")
-        _link(ng, setmat, "Geometry", inst, "Instance")
+        _link(ng, shape, "Geometry", inst, "Instance")
         _link(ng, align, "Rotation", inst, "Rotation")
         _link(ng, *scale, inst, "Scale")
         return inst
 
+    def with_material(geometry, material, y):
+        setmat = _new_node(n, "GeometryNodeSetMaterial", 2100, y)
+        setmat.inputs["Material"].default_value = material
+        ng.links.new(geometry.outputs[0], setmat.inputs["Geometry"])
+        return setmat
+
+    # the realized mesh gets its material after Realize Instances: set on the shape, the
+    # realized mesh listed an empty slot first (measured), so some octagons drew with the
+    # object's own slot, the instances' material
     realized = _new_node(n, "GeometryNodeRealizeInstances", 2100, -300)
-    _link(ng, instanced(_far_to_near(ng, points, view_axis), realized_material, -300),
-          "Instances", realized, "Geometry")
+    _link(ng, instanced(_far_to_near(ng, points, view_axis), -300), "Instances", realized,
+          "Geometry")
     pick = _realize_switch(ng, gin)
-    ng.links.new(instanced(points, material, 0).outputs[0], pick.inputs["False"])
-    _link(ng, realized, "Geometry", pick, "True")
+    ng.links.new(instanced(points, 0).outputs[0], pick.inputs["False"])
+    ng.links.new(with_material(realized, realized_material, -300).outputs[0],
+                 pick.inputs["True"])
     _link(ng, pick, "Output", gout, "Geometry")
 
 
@@ -586,7 +593,7 @@ _OCTAGON_INRADIUS = math.cos(math.pi / 8)
 SHAPE_EMPTY = 1e-4
 
 
-def _billboard_shape(ng):
+def _billboard_shape(ng, material):
     """The one mesh every point instances: the quad's inscribed octagon (inradius 1/2 in the unit
     quad's plane and coordinates, side 1, centred; edges facing +-x, +-y and the diagonals),
     carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map). Each instance scales it in
@@ -611,7 +618,10 @@ def _billboard_shape(ng):
     store.inputs["Name"].default_value = "cm_uv"
     _link(ng, turn, "Geometry", store, "Geometry")
     _link(ng, uv, "Vector", store, "Value")
-    return store
+    setmat = node("GeometryNodeSetMaterial", -400, 400)
+    setmat.inputs["Material"].default_value = material
+    _link(ng, store, "Geometry", setmat, "Geometry")
+    return setmat
 
 
 def _shape_size(ng):
