@@ -292,9 +292,8 @@ def _build_group(ng, material, realized_material) -> None:
         ng.links.new(geometry.outputs[0], setmat.inputs["Geometry"])
         return setmat
 
-    # the realized mesh gets its material after Realize Instances: set on the shape, the
-    # realized mesh listed an empty slot first (measured), so some octagons drew with the
-    # object's own slot, the instances' material
+    # the realized mesh gets its material after Realize Instances (one slot; realized from
+    # shapes that carried it, the mesh listed an empty slot before it)
     realized = _new_node(n, "GeometryNodeRealizeInstances", 2100, -300)
     _link(ng, instanced(_far_to_near(ng, points, view_axis), -300), "Instances", realized,
           "Geometry")

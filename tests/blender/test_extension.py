@@ -77,9 +77,14 @@ def test_nodes_are_get_or_create_and_upgraded_in_place(ext, fresh_scene):
     ng.nodes.clear()
     mat[nodes.VERSION_KEY] = 0
     mat.node_tree.nodes.clear()
+    realized = nodes.ensure_material(realized=True)  # the renders' (realized billboards)
+    assert realized != mat and nodes.ensure_material(realized=True) == realized
+    realized[nodes.VERSION_KEY] = 0
+    realized.node_tree.nodes.clear()
     n_groups, n_mats = len(bpy.data.node_groups), len(bpy.data.materials)
     nodes.upgrade_all()
     assert len(bpy.data.node_groups) == n_groups and len(bpy.data.materials) == n_mats
+    assert realized[nodes.VERSION_KEY] == nodes.VERSION and len(realized.node_tree.nodes) > 5
     assert ng[nodes.VERSION_KEY] == nodes.VERSION and len(ng.nodes) > 5
     assert mat.surface_render_method == "BLENDED"
     kinds = {n.bl_idname for n in ng.nodes}
