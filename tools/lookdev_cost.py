@@ -61,14 +61,17 @@ def _hidden(scene):
 
 
 def _flat(scene):
-    """The material's Emission colour unlinked (a constant): the formula is not evaluated."""
-    mat = bpy.data.materials[sys.modules[common.EXT_MODULE].blender.nodes.MATERIAL_NAME]
-    emit = next(nd for nd in mat.node_tree.nodes if nd.type == "EMISSION")
-    link = emit.inputs["Color"].links[0]
-    src = link.from_socket
-    mat.node_tree.links.remove(link)
-    emit.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1.0)
-    return lambda: mat.node_tree.links.new(src, emit.inputs["Color"])
+    """Both billboard materials' Emission colour unlinked (a constant): the formula is not
+    evaluated (renders draw the realized material, the instanced one with ``instanced``)."""
+    nodes = sys.modules[common.EXT_MODULE].blender.nodes
+    undo = []
+    for mat in (nodes.ensure_material(), nodes.ensure_material(realized=True)):
+        emit = next(nd for nd in mat.node_tree.nodes if nd.type == "EMISSION")
+        link = emit.inputs["Color"].links[0]
+        undo.append((mat, link.from_socket, emit))
+        mat.node_tree.links.remove(link)
+        emit.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1.0)
+    return lambda: [mat.node_tree.links.new(src, emit.inputs["Color"]) for mat, src, emit in undo]
 
 
 def _instanced(scene):
