@@ -55,6 +55,13 @@ passes the points through with them and the near fade and the formula are not ev
 shape's size rides along as ``COLOUR_PACK``'s alpha (``_shape_size``; the material reads that
 pack's RGB alone), so the instances' scale is kept too.
 
+In renders (Is Viewport false; the modifier's ``INSTANCED_INPUT`` off) the points are sorted far
+to near along the camera's axis with their centre stored (``CENTRE``, ``_far_to_near``) and the
+instances realized into one mesh with a second material that reads the same values as
+``GEOMETRY`` attributes (``_realize_switch``; ``ensure_material(realized=True)``): EEVEE draws a
+realized mesh in index order, and its cost no longer grows with instancer attributes. The
+viewport (the bake's and a camera move's evaluation) keeps the instances.
+
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
 attribute; each instance scales it to the octagon around the disc where the Gaussian is visible
