@@ -108,8 +108,8 @@ def test_baked_frame_keeps_its_packs_for_its_view_only(ext, cloud_scene, tmp_pat
     again = _packs(ext, cloud)  # (the cloud turned back to its rotation to float rounding)
     np.testing.assert_allclose(again.pop("instance_transform"), relit["instance_transform"],
                                rtol=0, atol=1e-6)
-    for name, value in again.items():
-        np.testing.assert_array_equal(value, relit[name], err_msg=name)
+    for name, value in again.items():  # that rounding moves a colour by a unit in the last place
+        np.testing.assert_allclose(value, relit[name], rtol=1e-6, atol=1e-9, err_msg=name)
 
 
 def _write_format_10(bake, cloud, path, junk: float) -> None:
