@@ -361,13 +361,28 @@ def _set_modifier(cloud, view) -> None:
     nodes.set_constants(cloud, consts)
     nodes.set_baked_view(cloud, None if view is None else (view[:3], view[3:]))
     state["modifier"] = _modifier_key(cloud, consts, view)
+    _resync_after_rebuild()
+
+
+#: the group build (``nodes.group_builds``) every cloud's constants were last set for
+_SYNCED_BUILD = [0]
+
+
+def _resync_after_rebuild() -> None:
+    """A rebuilt group (an upgrade, an input a user removed) starts every cloud's modifier at its
+    defaults: set every cloud's constants again (their kept views are dropped: the group
+    evaluates their packs until their next write sets the view anew)."""
+    if _SYNCED_BUILD[0] != nodes.group_builds():
+        _SYNCED_BUILD[0] = nodes.group_builds()
+        sync_constants()
 
 
 def _modifier_key(cloud, consts: dict, view) -> tuple:
     mod = cloud.modifiers.get(nodes.MODIFIER_NAME)
     group = None if mod is None else mod.node_group
     return (tuple(consts.values()), None if view is None else tuple(float(v) for v in view),
-            None if mod is None else mod.as_pointer(), None if group is None else group.as_pointer())
+            None if mod is None else mod.as_pointer(), None if group is None else group.as_pointer(),
+            nodes.group_builds())
 
 
 def read_cloud(cloud, depsgraph=None) -> dict:
@@ -545,6 +560,8 @@ def update_cloud(cloud, scene, depsgraph=None, *, force=False, use_cache=True,
             sources.resolve(props, scene, depsgraph, remeasure=refit)
         rows, sky, sig = frame_key(cloud, scene, depsgraph)
         state = _STATE.setdefault(cloud.session_uid, {})
+        if force:  # a relight sets the modifier anew (and rebuilds a group a user broke)
+            state.pop("modifier", None)
 
         bake.PROBLEMS.pop(cloud.name, None)
         if use_cache:

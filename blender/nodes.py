@@ -1022,7 +1022,17 @@ def ensure_group() -> bpy.types.GeometryNodeTree:
     if not _up_to_date(ng) or not ng.nodes or not _has_constant_inputs(ng):
         _build_group(ng, mat, realized)
         ng[VERSION_KEY] = VERSION
+        _GROUP_BUILDS[0] += 1
     return ng
+
+
+#: how many times this session (re)built the group: a rebuilt group's inputs start at their
+#: defaults, so what was set on a modifier before is gone (``lighting._set_modifier`` keys on it)
+_GROUP_BUILDS = [0]
+
+
+def group_builds() -> int:
+    return _GROUP_BUILDS[0]
 
 
 def _has_constant_inputs(ng) -> bool:

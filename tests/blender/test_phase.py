@@ -156,6 +156,25 @@ def test_a_removed_constant_input_is_rebuilt_not_a_crash(ext, ball):
     _check_constants(ext, ball, **_physical(ext, ball.cloudmatrix))
 
 
+def test_a_group_rebuilt_by_one_clouds_relight_keeps_the_others_constants(ext, ball):
+    """The group is shared: rebuilt at one cloud's relight (an input a user renamed), it starts
+    every modifier at its defaults; another cloud, not relit, must still get its own constants
+    (a frame change that writes nothing must not leave it at the group's defaults)."""
+    nodes = ext.blender.nodes
+    src = h.add_mesh_sphere(name="Second Ball", radius=1.0, location=(4.0, 0.0, 0.0))
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    other = h.cloud_of(src.name)
+    assert bpy.ops.cloudmatrix.relight(all_clouds=True) == {"FINISHED"}
+    _check_constants(ext, other, **_physical(ext, other.cloudmatrix))
+    nodes.ensure_group().interface.items_tree["Diffuse Gain"].name = "renamed by the user"
+    bpy.ops.object.select_all(action="DESELECT")
+    ball.select_set(True)
+    bpy.context.view_layer.objects.active = ball
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}  # this cloud only: the group rebuilt
+    _check_constants(ext, ball, **_physical(ext, ball.cloudmatrix))
+    _check_constants(ext, other, **_physical(ext, other.cloudmatrix))
+
+
 def test_bake_holds_the_split_channels_and_follows_the_model(ext, ball, tmp_path):
     cloud = ball
     bake, lighting, nodes = ext.blender.bake, ext.blender.lighting, ext.blender.nodes
