@@ -5,8 +5,6 @@ instanced one's (the viewport's, and a render with Instanced in Renders on)."""
 from __future__ import annotations
 
 import math
-import tempfile
-from pathlib import Path
 
 import bl_helpers as h
 import bpy
@@ -29,6 +27,10 @@ def pair(ext, fresh_scene):
     (dark), written directly (not lit live), the camera on -y looking at them."""
     scene = fresh_scene
     h.add_sun(rotation=h.sun_from((1, -1, 1)))
+    # the render's resolution before the conversion: set after it, the automatic budget's input
+    # changes and the first render relights the cloud from its source over the points written
+    # here (test_point_count_render)
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(32, 24))
     src = h.add_metaball()
     src.hide_render = True
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
@@ -36,13 +38,6 @@ def pair(ext, fresh_scene):
     cloud.cloudmatrix.live = False
     arrays = _grid_arrays([0.0], [-1.0, 1.0], [0.0], 0.5, 50.0, 1.0)
     arrays["cm_light"][1] = arrays["cm_direct"][1] = arrays["cm_ambient"][1] = 0.02
-    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(32, 24))
-    # written and rendered once here: the renders after the write that changed the point count
-    # (94 -> 2) drew the conversion's 94 points, instanced and realized alike (the viewport's
-    # instances were right) until a write after a render; noticed here, not this test's subject
-    ext.blender.lighting.write_cloud(cloud, {k: v.copy() for k, v in arrays.items()})
-    bpy.context.view_layer.update()
-    h.render_still(scene, Path(tempfile.mkdtemp()) / "warm.exr")
     return scene, cloud, arrays
 
 
