@@ -393,7 +393,7 @@ def fill_metaball_surface(el: MetaElements, spacing: float, cap: float, floor: f
     ``floor``: object units; ``extinction``: per world unit; ``scale``: the object's mean
     scale. Returns (centres, share, side, n_skin): n_skin the skin's count where the budget is
     under it (the fill is then the budget's own), else 0."""
-    blocks = _built_once(lambda sp: metaball_blocks(el, sp))
+    blocks = built_once(lambda sp: metaball_blocks(el, sp))
     res, n_under = None, 0
     if skin:
         side, n_skin = budget.surface_skin(blocks, metaball_volume(el), floor)
@@ -412,9 +412,9 @@ def fill_metaball_surface(el: MetaElements, spacing: float, cap: float, floor: f
     return c, v / f**3, s * f, n_under
 
 
-def _built_once(blocks):
-    """``blocks`` that builds each spacing's lattice once (the skin's search and the skin fill
-    ask for the same sides)."""
+def built_once(blocks):
+    """``blocks(spacing)`` that builds each spacing's lattice once (the skin's search and the
+    skin fill ask for the same sides; the mesh reader's ray casts too)."""
     built = {}
 
     def once(spacing):

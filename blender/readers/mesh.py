@@ -188,7 +188,7 @@ def _fill(src, local, world, tris, mat, props, fit: bool = False) -> Sample:
         obj = (c - i0) * step + first
         return len(v), (obj, v, s * spacing)
 
-    blocks = _built_once(blocks)
+    blocks = fill.built_once(blocks)
     res, note = None, ""
     if skin_side(props) and fit:
         skin, n_skin = budget.surface_skin(blocks, fill.signed_volume(world, tris),
@@ -205,19 +205,6 @@ def _fill(src, local, world, tris, mat, props, fit: bool = False) -> Sample:
         raise SourceError(f"Mesh '{src.name}' encloses no volume at this spacing ({sp:g})")
     pts = xform(mat, obj)
     return Sample(pts, side * props.radius_scale, share, "MESH", note=note)
-
-
-def _built_once(blocks):
-    """``blocks`` that builds each spacing's lattice (its ray casts) once: the skin's search
-    and the skin fill ask for the same sides."""
-    built = {}
-
-    def once(spacing):
-        if spacing not in built:
-            built[spacing] = blocks(spacing)
-        return built[spacing]
-
-    return once
 
 
 def clear_cache() -> None:
