@@ -172,10 +172,7 @@ def cloud_tint(props) -> np.ndarray:
     (docs/sources.md, *Density and Color*). White for a cloud saved before Color."""
     if not properties.uses_density(props):
         return np.ones(3)
-    opt = source_optics(props)
-    if opt is not None:
-        return np.asarray(opt.tint, np.float64)
-    return optics.albedo_and_tint(props.color)[1]
+    return _albedo_tint(props)[1]
 
 
 def _albedo_tint(props) -> tuple[float, np.ndarray]:
