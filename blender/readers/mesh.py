@@ -80,7 +80,9 @@ def read(src, depsgraph, props, frame: int) -> Sample:
     key = input_key(world, tris, props.resolved_spacing, props.radius_scale, fill_cap(props),
                     detail_floor(props))
     fit = properties.uses_density(props)  # a cloud saved before Density keeps its look
-    key = input_key(key, fit, round(props.density, 9) if fit else 0.0, skin_side(props))
+    # the fill asks only whether there is a skin (its side is budget.surface_skin's): a camera
+    # move that changes the camera's skin side alone fills nothing again
+    key = input_key(key, fit, round(props.density, 9) if fit else 0.0, bool(skin_side(props)))
     hit = _fill_cache.get(src.name)
     if hit is not None and hit[0] == key:  # unchanged mesh: no BVH, no ray casts
         return hit[1]
