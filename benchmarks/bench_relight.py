@@ -17,8 +17,9 @@ only the sun moved reuses the sampled source (``source_cached``) and the fixed s
 bake (the keyed metaballs are read again) and one that reads a baked frame, at the baked view
 (the group keeps the packs the bake stored) and with the camera moved after the bake (the group
 evaluates them), each also as the process's CPU time (all threads), which a shared machine's
-load moves much less than the wall time. Prints a table and writes
-``docs/bench_relight.json``. Machine speed wanders: compare ratios from one run.
+load moves much less than the wall time; and the reference loop over the baked frame change at
+the baked view, wall and CPU (issue 10's target: a tenth of a relight >= 40x the loop, so the
+loop >= 400x the baked frame). Prints a table and writes ``docs/bench_relight.json``. Machine speed wanders: compare ratios from one run.
 """
 
 from __future__ import annotations
@@ -115,13 +116,15 @@ def time_reference(ext, cloud, repeat: int) -> dict:
     lights, ambient, _sig = lighting.frame_signature(cloud, scene, dg)
     smp = sources.sample(props, dg, scene.frame_current)
     mb, kwargs = lighting.first_pass_inputs(props, smp)
-    times = []
+    times, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         lighting.cm.first_pass(mb, lights, ambient=ambient, method="reference",
                                **{**kwargs, "sky_axes": "sun"})
         times.append((time.perf_counter() - t0) * 1e3)
-    return {"reference_ms": fastest_median(times), "count": len(mb)}
+        cpus.append((time.process_time() - c0) * 1e3)
+    return {"reference_ms": fastest_median(times), "reference_cpu_ms": fastest_median(cpus),
+            "count": len(mb)}
 
 
 def other_frame(scene) -> int:
@@ -220,6 +223,14 @@ def run_case(ext, label, cloud, sun, budget, args, tmp, baked=False) -> dict:
         row["baked_over_unbaked"] = (
             row["baked_frame_ms"]["median"] / row["unbaked_frame_ms"]["median"]
         )
+        # issue 10's reading: a baked frame under a tenth of a relight that is >= 40x the
+        # reference loop, i.e. the loop >= 400x the baked frame (fastest to fastest, median to
+        # median, the loop timed in this run on these metaballs)
+        row["reference_over_baked"] = {k: row["reference_ms"][k] / row["baked_frame_ms"][k]
+                                       for k in ("fastest", "median")}
+        row["reference_over_baked_cpu"] = {  # the same in CPU time, which the load moves less
+            k: row["reference_cpu_ms"][k] / row["baked_frame_cpu_ms"][k]
+            for k in ("fastest", "median")}
     return row
 
 
@@ -248,6 +259,11 @@ def print_table(rows) -> None:
                   f"{b['median']:.1f} ms = {r['baked_over_relight']:.3f} of the relight (median); "
                   f"its cache read + write {u['fastest']:.1f} / {u['median']:.1f} ms; "
                   f"{r['baked_over_unbaked']:.3f} of an unbaked frame change")
+            rb = r["reference_over_baked"]
+            rbc = r["reference_over_baked_cpu"]
+            print(f"{'':<14}reference loop / baked frame change: {rb['fastest']:.0f}x / "
+                  f"{rb['median']:.0f}x wall, {rbc['fastest']:.0f}x / {rbc['median']:.0f}x CPU "
+                  f"(fastest / median; target >= 400x: a tenth of a 40x relight)")
             bc, rc, q = r["baked_frame_cpu_ms"], r["relight_cpu_ms"], r["baked_over_relight_cpu"]
             bm = r["baked_frame_main_cpu_ms"]
             print(f"{'':<14}CPU time (all threads): baked frame change {bc['fastest']:.1f} / "
