@@ -19,7 +19,8 @@ bake (the keyed metaballs are read again) and one that reads a baked frame, at t
 evaluates them), each also as the process's CPU time (all threads), which a shared machine's
 load moves much less than the wall time; and the reference loop over the baked frame change at
 the baked view, wall and CPU (issue 10's target: a tenth of a relight >= 40x the loop, so the
-loop >= 400x the baked frame). Prints a table and writes ``docs/bench_relight.json``. Machine speed wanders: compare ratios from one run.
+loop >= 400x the baked frame). Prints a table and writes ``docs/bench_relight.json``. Machine
+speed wanders: compare ratios from one run.
 """
 
 from __future__ import annotations

@@ -299,8 +299,9 @@ def cloud_constants(props) -> dict:
 
 
 def sync_constants() -> None:
-    """Every cloud's modifier inputs from its settings (on load: an upgraded group starts at its
-    socket defaults). Changes nothing where they already agree."""
+    """Every cloud's modifier inputs from its settings (on load, and after a group rebuild: an
+    input it had no old value for starts at its socket default). Changes nothing where they
+    already agree."""
     for ob in bpy.data.objects:
         if ob.type == "MESH" and ob.cloudmatrix.is_cloud and not ob.library:
             nodes.set_constants(ob, cloud_constants(ob.cloudmatrix))
@@ -366,9 +367,12 @@ _SYNCED_BUILD = [0]
 
 
 def _resync_after_rebuild() -> None:
-    """A rebuilt group (an upgrade, an input a user removed) starts every cloud's modifier at its
-    defaults: set every cloud's constants again (their kept views are dropped: the group
-    evaluates their packs until their next write sets the view anew)."""
+    """After a group rebuild set every cloud's constants from its settings. The rebuild carries
+    each modifier's values itself (``nodes.ensure_group``), so this changes nothing (and tags
+    nothing) but where an input had no old value to carry (new or renamed in this version,
+    deleted by the user: ``nodes.REBUILD_NOTES``), which got the socket's default; only the
+    cloud's settings know its value there. The baked views are not carried: the group evaluates
+    the packs until each cloud's next write sets its view anew."""
     if _SYNCED_BUILD[0] != nodes.group_builds():
         _SYNCED_BUILD[0] = nodes.group_builds()
         sync_constants()

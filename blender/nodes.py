@@ -1019,16 +1019,103 @@ def ensure_group() -> bpy.types.GeometryNodeTree:
     if ng is None:
         ng = bpy.data.node_groups.new(GROUP_NAME, "GeometryNodeTree")
         ng[TAG] = "billboard_group"
+    old_version = ng.get(VERSION_KEY, 0)
     if not _up_to_date(ng) or not ng.nodes or not _has_constant_inputs(ng):
+        kept = _kept_inputs(ng)
         _build_group(ng, mat, realized)
+        ng[INPUTS_KEY] = {item.name: item.identifier for item in _inputs(ng)}
+        _carry_inputs(ng, kept, old_version)
         ng[VERSION_KEY] = VERSION
         _GROUP_BUILDS[0] += 1
     return ng
 
 
-#: how many times this session (re)built the group: a rebuilt group's inputs start at their
-#: defaults, so what was set on a modifier before is gone (``lighting._set_modifier`` keys on it)
+#: how many times this session (re)built the group (``lighting._set_modifier`` keys on it)
 _GROUP_BUILDS = [0]
+#: group key: each input's identifier by name at the build, so that an input a user renamed is
+#: still found (a rebuild gives every socket a new identifier, and a modifier keeps its values by
+#: identifier: without the carry every cloud sharing the group would drop to the defaults)
+INPUTS_KEY = "cloudmatrix_inputs"
+#: what the last rebuild could not carry (an input new or renamed in this version, one whose type
+#: changed, one no longer there): one line each, also printed
+REBUILD_NOTES: list[str] = []
+#: a modifier property beside an input's value: the input read from an attribute instead
+_ATTRIBUTE_KEYS = ("_use_attribute", "_attribute_name")
+
+
+def _inputs(ng):
+    return [item for item in ng.interface.items_tree if item.item_type == "SOCKET"
+            and item.in_out == "INPUT" and item.socket_type != "NodeSocketGeometry"]
+
+
+def _kept_inputs(ng) -> dict:
+    """What a rebuild carries across: the old inputs {identifier: (name, socket type)}, the
+    identifiers the last build gave each name, and each modifier's values by old identifier."""
+    old = {item.identifier: (item.name, item.socket_type) for item in _inputs(ng)}
+    mods = []
+    for ob in bpy.data.objects:
+        if ob.library is not None:
+            continue  # linked: its modifiers are not ours to write
+        for mod in ob.modifiers:
+            if mod.type == "NODES" and mod.node_group == ng:
+                values = {key: _plain(mod[key]) for ident in old
+                          for key in (ident, *(ident + k for k in _ATTRIBUTE_KEYS)) if key in mod}
+                mods.append((ob, mod, values))
+    return {"old": old, "built": dict(ng.get(INPUTS_KEY, {})), "mods": mods}
+
+
+def _plain(value):
+    return value.to_list() if hasattr(value, "to_list") else value
+
+
+def _source_of(name, socket_type, kept) -> str | None:
+    """The old identifier whose values the new input ``name`` takes: the one the last build gave
+    that name (the user may have renamed it since), else an old input of that name; None where
+    neither is there or its type differs."""
+    old = kept["old"]
+    ident = kept["built"].get(name)
+    if ident not in old:
+        ident = next((i for i, (n, _t) in old.items() if n == name), None)
+    return ident if ident is not None and old[ident][1] == socket_type else None
+
+
+def _carry_inputs(ng, kept, old_version) -> None:
+    """Give every modifier of the rebuilt group its old input values by name (identifier for an
+    input the user renamed); an input with no old value gets its default, with a note. The
+    baked view (VIEW_INPUTS) is not carried: the group evaluates the packs until the next write
+    sets the view (packs of an older tree are not this one's)."""
+    REBUILD_NOTES.clear()
+    if not kept["mods"]:
+        return
+    view = dict(VIEW_INPUTS)
+    sources = {item.name: None if item.name in view else _source_of(
+        item.name, item.socket_type, kept) for item in _inputs(ng)}
+    for item in _inputs(ng):
+        for _ob, mod, values in kept["mods"]:
+            _carry(mod, item, sources[item.name], values)
+    users = ", ".join(sorted({ob.name for ob, _mod, _values in kept["mods"]}))
+    REBUILD_NOTES.extend(
+        f"input '{name}' is new in node tree version {VERSION} (or its type changed): {users} "
+        f"start at its default" for name, src in sources.items() if src is None and name not in view)
+    REBUILD_NOTES.extend(
+        f"input '{name}' of version {old_version} is gone: its values on {users} are dropped"
+        for ident, (name, _t) in kept["old"].items()
+        if ident not in sources.values() and name not in view)
+    for note in REBUILD_NOTES:
+        print(f"CloudMatrix: billboard group rebuilt: {note}")
+    for ob, _mod, _values in kept["mods"]:
+        ob.update_tag()
+
+
+def _carry(mod, item, src, values) -> None:
+    """The new input ``item`` of ``mod``: the old values of identifier ``src`` (the value and
+    its attribute settings), else the socket's default."""
+    if src is not None and src in values:
+        for k in ("", *_ATTRIBUTE_KEYS):
+            if src + k in values:
+                mod[item.identifier + k] = values[src + k]
+    elif hasattr(item, "default_value"):
+        mod[item.identifier] = _plain(item.default_value)
 
 
 def group_builds() -> int:
