@@ -1090,9 +1090,11 @@ def _carry_inputs(ng, kept, old_version) -> None:
     view = dict(VIEW_INPUTS)
     sources = {item.name: None if item.name in view else _source_of(
         item.name, item.socket_type, kept) for item in _inputs(ng)}
+    misfits = set()
     for item in _inputs(ng):
         for _ob, mod, values in kept["mods"]:
-            _carry(mod, item, sources[item.name], values)
+            if not _carry(mod, item, sources[item.name], values) and sources[item.name]:
+                misfits.add(item.name)
     users = ", ".join(sorted({ob.name for ob, _mod, _values in kept["mods"]}))
     REBUILD_NOTES.extend(
         f"input '{name}' is new in node tree version {VERSION} (or its type changed): {users} "
@@ -1101,21 +1103,38 @@ def _carry_inputs(ng, kept, old_version) -> None:
         f"input '{name}' of version {old_version} is gone: its values on {users} are dropped"
         for ident, (name, _t) in kept["old"].items()
         if ident not in sources.values() and name not in view)
+    REBUILD_NOTES.extend(f"input '{name}': a value did not fit the new socket, so it starts "
+                         f"at its default" for name in sorted(misfits))
     for note in REBUILD_NOTES:
         print(f"CloudMatrix: billboard group rebuilt: {note}")
     for ob, _mod, _values in kept["mods"]:
         ob.update_tag()
 
 
-def _carry(mod, item, src, values) -> None:
+def _carry(mod, item, src, values) -> bool:
     """The new input ``item`` of ``mod``: the old values of identifier ``src`` (the value and
-    its attribute settings), else the socket's default."""
+    its attribute settings), else the socket's default. True where the old values came across."""
     if src is not None and src in values:
-        for k in ("", *_ATTRIBUTE_KEYS):
-            if src + k in values:
-                mod[item.identifier + k] = values[src + k]
-    elif hasattr(item, "default_value"):
+        try:
+            for k in ("", *_ATTRIBUTE_KEYS):
+                if src + k in values:
+                    _assign(mod, item.identifier + k, values[src + k])
+            return True
+        except (TypeError, ValueError):
+            pass  # a value the new socket does not take: its default (noted)
+    if hasattr(item, "default_value"):
         mod[item.identifier] = _plain(item.default_value)
+    return False
+
+
+def _assign(mod, key, value) -> None:
+    """``mod[key] = value`` in the type of the property there (Blender 5.0 gives a modifier's
+    ``_use_attribute`` flags back as ints from a saved file; a new Boolean property refuses an
+    int)."""
+    old = mod.get(key)
+    if isinstance(old, (bool, int, float)) and isinstance(value, (bool, int, float)):
+        value = type(old)(value)
+    mod[key] = value
 
 
 def group_builds() -> int:

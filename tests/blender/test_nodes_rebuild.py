@@ -128,3 +128,27 @@ def test_an_input_renamed_by_a_new_version_gets_its_default_and_a_note(ext, two_
     for ob in (a, b):
         want = {k: float(v) for k, v in lighting.cloud_constants(ob.cloudmatrix).items()}
         assert nodes.get_constants(ob) == pytest.approx(want), ob.name
+
+
+def test_an_old_file_reopens_with_both_clouds_inputs_and_image(ext, two_clouds, tmp_path):
+    """The same old group saved in a file and opened (``load_post`` upgrades it): both clouds
+    read as they did, the input no cloud setting holds (B's Instanced in Renders) included, and
+    the render is the same."""
+    a, b = two_clouds
+    nodes = ext.blender.nodes
+    scene = bpy.context.scene
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(48, 36))
+    before = h.render_still(scene, tmp_path / "before.exr")
+    values = {ob.name: _values(ext, ob) for ob in (a, b)}
+    ng = nodes.ensure_group()
+    ng[nodes.VERSION_KEY] = nodes.VERSION - 1
+    ng.nodes.remove(next(n for n in ng.nodes if n.bl_idname == "GeometryNodeSetMaterial"))
+    blend = tmp_path / "old.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    ng = nodes.ensure_group()
+    assert ng[nodes.VERSION_KEY] == nodes.VERSION
+    for name, want in values.items():
+        _assert_same(_values(ext, bpy.data.objects[name]), want, name)
+    after = h.render_still(bpy.context.scene, tmp_path / "after.exr")
+    np.testing.assert_allclose(after, before, atol=1e-6)
