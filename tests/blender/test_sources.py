@@ -869,11 +869,13 @@ def test_optical_mass_does_not_depend_on_the_budget(ext, lit, tmp_path, kind):
     assert m8 == pytest.approx(m1, rel=0.02)
 
 
-def test_a_mesh_seen_by_the_camera_keeps_its_skin_at_two_budgets(ext, lit, tmp_path):
+def test_a_mesh_seen_by_the_camera_keeps_its_surface_metaballs_at_two_budgets(ext, lit, tmp_path):
     """The budget test's UV sphere at budgets 1 000 and 8 000 (80 x 60 pixels, a pixel of 0.108
-    at the sphere): both draw the skin ``budget.skin_side`` sets from the camera (2.5 pixels,
-    0.25), so every surface metaball of the 1 000 cloud is in the 8 000 cloud where it was, at
-    its size; the 8 000 cloud spends the rest inside (more than four times the metaballs)."""
+    at the sphere): the camera gives it a skin (``readers.mesh.skin_side``, 2.5 pixels: 0.25, not
+    0), whose side is ``budget.surface_skin``'s, set by neither budget. Every metaball of the
+    1 000 cloud no wider than that camera side (its skin: more than half of it; the inside is
+    coarser) is in the 8 000 cloud where it was, at its size; the 8 000 cloud spends the rest
+    inside (more than four times the metaballs)."""
     src = _source_for_detail_test("mesh", tmp_path)
     assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
@@ -885,10 +887,10 @@ def test_a_mesh_seen_by_the_camera_keeps_its_skin_at_two_budgets(ext, lit, tmp_p
         props.budget = n
         assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
         clouds.append((h.positions(cloud), h.attr(cloud, "cm_radius")))
-    skin = ext.blender.readers.mesh.skin_side(props)
-    assert 0.2 < skin < 0.3  # 2.5 pixels on the 2^(j/3) ladder
+    camera_side = ext.blender.readers.mesh.skin_side(props)
+    assert 0.2 < camera_side < 0.3  # 2.5 pixels on the 2^(j/3) ladder
     (p1, r1), (p8, r8) = clouds
-    surface = r1 < 1.01 * skin * props.radius_scale  # the 1 000 cloud's inside: 2 x the skin
+    surface = r1 < 1.01 * camera_side * props.radius_scale  # the 1 000 cloud's skin
     assert 0.5 * len(r1) < surface.sum() < len(r1)
     gap = np.linalg.norm(p1[surface][:, None] - p8[None], axis=2)
     near = gap.argmin(1)
