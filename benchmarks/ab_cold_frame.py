@@ -76,6 +76,8 @@ def load_base(rev: str, folder: Path):
         # the tree's (else rev's frame searched twice, the tree's cache and then its own)
         modules["first_pass"].own_layer_pairs = modules["own_layer"].pairs
     modules["first_pass"].preset = modules["presets"].PHYSICAL_FIRST_PASS
+    if not hasattr(modules["_numba_sweep"], "LANES"):  # the tree's plan widens rev's scratch
+        modules["_numba_sweep"].LANES = 1  # by LANES - 1: by nothing, as rev's did
     modules["first_pass"].kernels = _BaseKernels(modules["_numba_sweep"])
     return modules["first_pass"]
 

@@ -186,6 +186,9 @@ def _log_positive(y):
 # 3 j + 2 (seen + 1); row 6 the rim's log arguments, 7 + j the rim's new logs. Since l >= 0
 # and x <= log 2, seen + 1 >= 1/2, so I_p + 1 and the rim's log arguments are >= 1/2 too.
 SCRATCH_ROWS = 9
+#: the rim logs' vector width (AVX2: four doubles): :func:`_rim_logs` runs in whole vectors, so
+#: the scratch rows are LANES - 1 longer than the widest stencil
+LANES = 4
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -291,8 +294,11 @@ def _rim_logs(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, to
     cloud's rim entries, a branch the CPU mispredicts. Where an x is outside the fast exp's
     range, :func:`_rim_logs_branchy`, the same entry by entry."""
     grow = np.exp(log_ratio)
-    s_r, x_r, t_r, w_r = ss[start:count], xs[start:count], ts[start:count], raw_fp[c, start:count]
-    out = lg[start:count]  # a range(start, count) loop does not vectorise
+    # whole vectors: the lanes past count take what the scratch and the table hold there
+    # (finite) and write past it, where nothing reads (the scratch is LANES - 1 wider)
+    end = min(start + (count - start + LANES - 1) // LANES * LANES, raw_fp.shape[1])
+    s_r, x_r, t_r, w_r = ss[start:end], xs[start:end], ts[start:end], raw_fp[c, start:end]
+    out = lg[start:end]  # a range(start, count) loop does not vectorise
     if low < -EXP_RANGE:
         _rim_logs_branchy(ss, xs, ts, raw_fp, c, start, count, got_eps, log_got, log_top, top,
                           log_ratio, arg, lg)

@@ -485,7 +485,7 @@ class LoopPlan:
             state[:, k] = _log_light(m)
         ranked = np.zeros((len(self.order), 3), DTYPE)
         width = max(int(self.n_read.max(initial=0)), 1)
-        scratch = np.zeros((self.loop.SCRATCH_ROWS, width), DTYPE)
+        scratch = np.zeros((self.loop.SCRATCH_ROWS, width + self.loop.LANES - 1), DTYPE)
         kernel = self.loop.sweep_soft if direct is None else self.loop.sweep_soft_with_beam
         kernel(state, self.depth, h, *stencils[:8], self.n_full, *stencils[8:],
                ranked, reverse, 1.0 / SOFT_EPS, SOFT_MAX_BRIGHTENING, SOFT_MAX_WRITE_LOG, scratch)

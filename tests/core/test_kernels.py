@@ -177,6 +177,53 @@ def test_rim_logs_in_one_vector_loop_equal_entry_by_entry():
     assert 0.1 < capped / total < 0.9  # both cases met often
 
 
+@needs_numba
+def test_rim_logs_in_whole_vectors_keep_each_entry():
+    """The rim logs run in whole vectors of LANES entries: the lanes past the rim read whatever
+    the scratch and the table hold there (here NaN, infinities, huge values) and write only up to
+    the next whole vector. Each rim entry must be the entry-by-entry loop's to the bit, the
+    scratch past that vector untouched (catches stale lanes leaking into the rim, or a write
+    past the LANES - 1 extra scratch the sweep allots)."""
+    import numpy as np
+    from numba import njit
+
+    from cloudmatrix import _numba_sweep as ns
+
+    @njit(fastmath=True, error_model="numpy")
+    def both(ss, xs, ts, raw_fp, start, count, got_eps, log_got, log_top, top, log_ratio, low,
+             arg, one, other):
+        ns._rim_logs(ss, xs, ts, raw_fp, 0, start, count, got_eps, log_got, log_top, top,
+                     log_ratio, arg, one, low)
+        ns._rim_logs_branchy(ss, xs, ts, raw_fp, 0, start, count, got_eps, log_got, log_top,
+                             top, log_ratio, arg, other)
+
+    rng = np.random.default_rng(5)
+    top = 1.0 / 1e-9
+    log_top, log_ratio = np.log(top + 1.0), np.log(1.25)
+    junk = np.array([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0, -5.0])
+    padded = 0
+    for trial in range(200):
+        start = int(rng.integers(0, 8))
+        count = start + int(rng.integers(1, 40))
+        width = count + ns.LANES - 1 + int(rng.integers(0, 3))  # the sweep's: LANES - 1 more
+        end = start + (count - start + ns.LANES - 1) // ns.LANES * ns.LANES
+        padded += end > count
+        ts = rng.choice(junk, width)
+        xs, ss = rng.choice(junk, width), rng.choice(junk, width)
+        ts[:count] = rng.uniform(0.0, log_top, count)
+        xs[:count] = rng.uniform(-3.0, np.log(2.0), count)
+        ss[:count] = np.exp(ts[:count])
+        raw_fp = rng.choice(junk, (1, width + int(rng.integers(0, 4))))
+        raw_fp[0, :count] = rng.uniform(0.0, 1.0, count)
+        got_eps = float(np.exp(rng.uniform(0.0, log_top)))
+        one, other = np.full(width, -7.0), np.full(width, -7.0)
+        both(ss, xs, ts, raw_fp, start, count, got_eps, np.log(got_eps), log_top, top, log_ratio,
+             float(xs[:count].min()), np.zeros(width), one, other)
+        assert np.array_equal(one[start:count], other[start:count]), trial
+        assert np.all(one[:start] == -7.0) and np.all(one[max(end, count):] == -7.0), trial
+    assert padded > 100  # most rims end inside a vector
+
+
 @pytest.mark.parametrize("env, expected", [("1", "1"), (" 3 ", "3"), ("", "2"), ("0", "2"),
                                            ("two", "2")])
 def test_threads_environment_variable(env, expected):
