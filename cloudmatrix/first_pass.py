@@ -729,6 +729,10 @@ class _FixedSkyJob:
         self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
         self._given = None  # the sky's depths from the sun's pass (:meth:`sun_and_sky_pass`)
         self._factors_found = threading.Event()
+        # the sky's sweeps (each axis down and back up), each taken by whichever thread is free
+        # (:meth:`_take_sweeps`): the caller, done with its lights, sweeps those not yet begun
+        self._swept, self._next_sweep = [None] * (2 * len(SKY_AXES)), 0
+        self._all_swept = threading.Event()
         beside = beside and kernel == "numba" and kernels.threads() > 1
         # the worker then first searches the own layer's neighbour pairs (cached for the
         # caller, whose sun sweeps meanwhile: its own-layer pass waits for them), then builds
@@ -753,8 +757,9 @@ class _FixedSkyJob:
         if self.search_first:
             own_layer_pairs(metaballs.centers, metaballs.radii)
         self._prepare()
-        swept = _sky_swept(self._sweepers, kernel, soft_depth)
-        total = _sky_total(self._own_factors(), swept)
+        swept = _sky_swept(self._sweepers, kernel, soft_depth,
+                           self if self.future is not None else None)
+        total = _sky_total(self._own_factors(), self._swept_by_all() if swept is None else swept)
         self.ms = (time.perf_counter() - t0) * 1e3
         return total
 
@@ -825,12 +830,44 @@ class _FixedSkyJob:
                 self._given = None
         return [f for pair in self._axis_factors for f in pair]
 
+    def _take_sweeps(self) -> None:
+        """Sweeps the sky's sweeps no thread has begun, one at a time (the same code on either
+        thread, so the same values to the bit); the last one done lets :meth:`_swept_by_all`
+        return."""
+        _metaballs, _optics, *_unused, soft_depth = self.args
+        sweepers, _codes = self._sweepers
+        try:
+            while True:
+                with self._factor_lock:
+                    at, self._next_sweep = self._next_sweep, self._next_sweep + 1
+                if at >= len(self._swept):
+                    return
+                sweeper = sweepers[at // 2]
+                value = sweeper.run(_uniform(sweeper.layout), reverse=bool(at % 2),
+                                    soft_depth=soft_depth, final=(False, False))
+                with self._factor_lock:
+                    self._swept[at] = value
+                    if all(v is not None for v in self._swept):
+                        self._all_swept.set()
+        except BaseException as exc:
+            self._error = exc
+            self._all_swept.set()
+            raise
+
+    def _swept_by_all(self) -> list:
+        """The sky's sweeps' values once every one is done, by either thread."""
+        self._all_swept.wait()
+        if self._error is not None:
+            raise RuntimeError("the fixed sky's sweeps failed") from self._error
+        return self._swept
+
     def result(self) -> np.ndarray:
         if self.total is None:
             if self.future is not None:
                 self._prepared.wait()
                 if self._sweepers is not None:  # (else the worker failed: its error below)
                     self._own_factors()
+                    self._take_sweeps()
                 self.total = self.future.result()
             else:
                 self.total = self._sweep()
@@ -849,8 +886,13 @@ def _sky_sweepers(metaballs, optics, element_size, ring_factor, kernel, soft_dep
             for layout in layouts], codes
 
 
-def _sky_swept(prepared, kernel, soft_depth) -> list:
-    """The sky's sweeps' values (each axis down and back up)."""
+def _sky_swept(prepared, kernel, soft_depth, job=None) -> list | None:
+    """The sky's sweeps' values (each axis down and back up); with ``job`` (a
+    :class:`_FixedSkyJob` beside the lights) None: this thread takes those no thread has begun
+    (:meth:`_FixedSkyJob._take_sweeps`), the caller's the rest."""
+    if job is not None:
+        job._take_sweeps()
+        return None
     sweepers, _codes = prepared
     if kernel == "numpy" and soft_depth > 0:  # all as one: their batches side by side
         return sweep_soft_together([sw.plan for sw in sweepers for _ in (0, 1)],
