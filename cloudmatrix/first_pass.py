@@ -710,9 +710,10 @@ class _FixedSkyJob:
     the caller sweeps the lights (the kernels release the GIL), the worker first searching the
     own layer's neighbour pairs that both threads' factors need (the caller's sweep does not),
     then building the sky's layouts (the caller's sun pass finds the sky's depths too:
-    :meth:`sun_and_sky_pass`); :meth:`result` waits for it, computing the own layer's factors
-    meanwhile if the worker has not begun them. The same
-    arithmetic in the same order either way, so the same result to the bit."""
+    :meth:`sun_and_sky_pass`); :meth:`result` waits for it, meanwhile computing the own
+    layer's factors the worker has not begun and sweeping the sky's sweeps it has not begun
+    (:meth:`_take_sweeps`). The same arithmetic in the same order either way, so the same
+    result to the bit."""
 
     def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
                  beside=True):
@@ -728,7 +729,8 @@ class _FixedSkyJob:
         self._sweepers, self._error = None, None
         self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
         self._given = None  # the sky's depths from the sun's pass (:meth:`sun_and_sky_pass`)
-        self._factors_found = threading.Event()
+        self._factors_found = threading.Event()  # the passes' factors or the sun's depths
+        self._factors_done, self._next_given = threading.Event(), 0  # every axis's factors
         # the sky's sweeps (each axis down and back up), each taken by whichever thread is free
         # (:meth:`_take_sweeps`): the caller, done with its lights, sweeps those not yet begun
         self._swept, self._next_sweep = [None] * (2 * len(SKY_AXES)), 0
@@ -796,12 +798,14 @@ class _FixedSkyJob:
             self._factors_found.set()
         return optics.sample_factor_of(layout, forward[0])
 
-    def _own_factors(self) -> list:
+    def _own_factors(self, wait=True) -> list | None:
         """The own layer's factors of the sky's sweeps (:meth:`_Optics.both_ways`, one pass
         over the neighbour pairs per axis), each axis found once, by whichever thread takes it
         first: on a cold frame the caller, done with its lights, takes axes while the worker
         still sweeps (the passes cost the compact 24k cloud about as much as its sky's
-        sweeps); returns when all are found."""
+        sweeps); where the sun's pass found the depths, turns them into factors axis by axis
+        as well (:meth:`_take_given`). Returns them when all are found (None at once, not
+        ``wait``: once this thread has none left to take)."""
         _metaballs, optics, *_unused, soft_depth = self.args
         sweepers, codes = self._sweepers
         try:
@@ -815,20 +819,46 @@ class _FixedSkyJob:
                 with self._factor_lock:
                     if all(f is not None for f in self._axis_factors):
                         self._factors_found.set()
+                        self._factors_done.set()
         except BaseException as exc:
             self._error = exc
             self._factors_found.set()
+            self._factors_done.set()
             raise
         self._factors_found.wait()
+        self._raise_failed()
+        self._take_given(optics, sweepers, codes)
+        if not wait:
+            return None
+        self._factors_done.wait()
+        self._raise_failed()
+        return [f for pair in self._axis_factors for f in pair]
+
+    def _take_given(self, optics, sweepers, codes) -> None:
+        """The depths the sun's pass found (:meth:`sun_and_sky_pass`) as factors, axis by axis,
+        each by whichever thread takes it first (the worker, its sweeps done, takes what the
+        caller has not begun: ~2 ms an axis on the compact 24k cloud)."""
+        try:
+            while True:
+                with self._factor_lock:
+                    if self._given is None or self._next_given >= len(SKY_AXES):
+                        return
+                    at, self._next_given = self._next_given, self._next_given + 1
+                    hidden, back = self._given[0][at], self._given[1][at]
+                factors = optics.both_ways_of(sweepers[at].layout, hidden, back, codes)
+                with self._factor_lock:
+                    self._axis_factors[at] = factors
+                    if all(f is not None for f in self._axis_factors):
+                        self._given = None
+                        self._factors_done.set()
+        except BaseException as exc:
+            self._error = exc
+            self._factors_done.set()
+            raise
+
+    def _raise_failed(self) -> None:
         if self._error is not None:
             raise RuntimeError("the fixed sky's own-layer factors failed") from self._error
-        with self._factor_lock:  # the depths the sun's pass found, as factors (once)
-            if self._given is not None:
-                for at, (hidden, back) in enumerate(zip(*self._given, strict=True)):
-                    self._axis_factors[at] = optics.both_ways_of(sweepers[at].layout, hidden,
-                                                                 back, codes)
-                self._given = None
-        return [f for pair in self._axis_factors for f in pair]
 
     def _take_sweeps(self) -> None:
         """Sweeps the sky's sweeps no thread has begun, one at a time (the same code on either
@@ -866,7 +896,7 @@ class _FixedSkyJob:
             if self.future is not None:
                 self._prepared.wait()
                 if self._sweepers is not None:  # (else the worker failed: its error below)
-                    self._own_factors()
+                    self._own_factors(wait=False)
                     self._take_sweeps()
                 self.total = self.future.result()
             else:
