@@ -1,7 +1,8 @@
 """The fixed sky's fast paths (docs/performance.md, "The cold frame"): its eight sweeps on both
 kernels against the paper's loop, swept beside the lights on a worker thread, the NumPy path's
 eight sweeps joined into one, one stencil set for the four layouts, the layouts' compiled sort,
-the multiple-scattering solve and the pair search while the sky's worker sweeps."""
+the multiple-scattering solve and the pair search while the sky's worker sweeps, and its last
+tasks (sweeps, factors) taken by whichever thread is free."""
 
 from __future__ import annotations
 
@@ -149,6 +150,75 @@ def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker
         tuple(np.round(-axis, 9)) for axis in fp.SKY_AXES)
     if worker_held:
         assert all(thread == threading.main_thread().name for _, thread in calls), calls
+    np.testing.assert_array_equal(two.intensity, one.intensity)
+    np.testing.assert_array_equal(two.ambient, one.ambient)
+
+
+@needs_numba
+@pytest.mark.parametrize("task", ["sweep", "factor"])
+def test_the_skys_last_tasks_go_to_whichever_thread_is_free(monkeypatch, task):
+    """The fixed sky's six sweeps, and its three axes' factors from the sun's pass's depths, are
+    taken one at a time by whichever thread is free (_FixedSkyJob._take_sweeps, _take_given).
+    Each thread's first task of the kind waits until the other has begun one (no sleep: the
+    order does not depend on the machine's load; the worker's sweeps also wait for the sun's
+    pass, so that it finds the sky's depths), so both threads take some: each task once, and
+    the result the one-thread result to the bit (catches a task taken twice or never, a thread
+    left waiting for a task the other will not do, or a value put in another task's place)."""
+    import threading
+
+    kernels.select("numba")
+    mb = CLOUDS["mixed"]()
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": SKY}
+    kernels.select_threads(1)
+    one = cm.first_pass(mb, [SUN], **kw)
+    began = {True: threading.Event(), False: threading.Event()}  # by: on the caller
+    sun_pass, taken = threading.Event(), []
+
+    def take(key):
+        caller = threading.current_thread() is threading.main_thread()
+        first = not any(by == caller for _, by in taken)
+        taken.append((key, caller))
+        began[caller].set()
+        if first:
+            assert began[not caller].wait(timeout=60.0), "the other thread took none"
+
+    real_sweepers, real_run = fp._sky_sweepers, fp._Sweeper.run
+    real_of, real_pass = fp._Optics.both_ways_of, fp._FixedSkyJob.sun_and_sky_pass
+
+    def marked(*args):
+        sweepers, codes = real_sweepers(*args)
+        for sw in sweepers:
+            sw.sky = True
+        return sweepers, codes
+
+    def run(self, *args, **kwargs):
+        if getattr(self, "sky", False):
+            assert sun_pass.wait(timeout=60.0)
+            if task == "sweep":
+                take((id(self), kwargs.get("reverse")))
+        return real_run(self, *args, **kwargs)
+
+    def factors_of(self, layout, *args):
+        if task == "factor":
+            take(id(layout))
+        return real_of(self, layout, *args)
+
+    def with_sun(self, *args):
+        try:
+            return real_pass(self, *args)
+        finally:
+            sun_pass.set()
+
+    monkeypatch.setattr(fp, "_sky_sweepers", marked)
+    monkeypatch.setattr(fp._Sweeper, "run", run)
+    monkeypatch.setattr(fp._Optics, "both_ways_of", factors_of)
+    monkeypatch.setattr(fp._FixedSkyJob, "sun_and_sky_pass", with_sun)
+    kernels.select_threads(2)
+    fp.clear_sky_cache()
+    two = cm.first_pass(mb, [SUN], **kw)
+    keys = [key for key, _ in taken]
+    assert len(keys) == len(set(keys)) == (2 if task == "sweep" else 1) * len(fp.SKY_AXES)
+    assert {by for _, by in taken} == {True, False}, taken
     np.testing.assert_array_equal(two.intensity, one.intensity)
     np.testing.assert_array_equal(two.ambient, one.ambient)
 
