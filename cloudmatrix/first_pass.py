@@ -710,9 +710,10 @@ class _FixedSkyJob:
     the caller sweeps the lights (the kernels release the GIL), the worker first searching the
     own layer's neighbour pairs that both threads' factors need (the caller's sweep does not),
     then building the sky's layouts (the caller's sun pass finds the sky's depths too:
-    :meth:`sun_and_sky_pass`); :meth:`result` waits for it, computing the own layer's factors
-    meanwhile if the worker has not begun them. The same
-    arithmetic in the same order either way, so the same result to the bit."""
+    :meth:`sun_and_sky_pass`); :meth:`result` waits for it, meanwhile computing the own
+    layer's factors the worker has not begun and sweeping the sky's sweeps it has not begun
+    (:meth:`_take_sweeps`). The same arithmetic in the same order either way, so the same
+    result to the bit."""
 
     def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
                  beside=True):
@@ -728,7 +729,12 @@ class _FixedSkyJob:
         self._sweepers, self._error = None, None
         self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
         self._given = None  # the sky's depths from the sun's pass (:meth:`sun_and_sky_pass`)
-        self._factors_found = threading.Event()
+        self._factors_found = threading.Event()  # the passes' factors or the sun's depths
+        self._factors_done, self._next_given = threading.Event(), 0  # every axis's factors
+        # the sky's sweeps (each axis down and back up), each taken by whichever thread is free
+        # (:meth:`_take_sweeps`): the caller, done with its lights, sweeps those not yet begun
+        self._swept, self._next_sweep = [None] * (2 * len(SKY_AXES)), 0
+        self._all_swept = threading.Event()
         beside = beside and kernel == "numba" and kernels.threads() > 1
         # the worker then first searches the own layer's neighbour pairs (cached for the
         # caller, whose sun sweeps meanwhile: its own-layer pass waits for them), then builds
@@ -753,8 +759,9 @@ class _FixedSkyJob:
         if self.search_first:
             own_layer_pairs(metaballs.centers, metaballs.radii)
         self._prepare()
-        swept = _sky_swept(self._sweepers, kernel, soft_depth)
-        total = _sky_total(self._own_factors(), swept)
+        swept = _sky_swept(self._sweepers, kernel, soft_depth,
+                           self if self.future is not None else None)
+        total = _sky_total(self._own_factors(), self._swept_by_all() if swept is None else swept)
         self.ms = (time.perf_counter() - t0) * 1e3
         return total
 
@@ -791,12 +798,14 @@ class _FixedSkyJob:
             self._factors_found.set()
         return optics.sample_factor_of(layout, forward[0])
 
-    def _own_factors(self) -> list:
+    def _own_factors(self, wait=True) -> list | None:
         """The own layer's factors of the sky's sweeps (:meth:`_Optics.both_ways`, one pass
         over the neighbour pairs per axis), each axis found once, by whichever thread takes it
         first: on a cold frame the caller, done with its lights, takes axes while the worker
         still sweeps (the passes cost the compact 24k cloud about as much as its sky's
-        sweeps); returns when all are found."""
+        sweeps); where the sun's pass found the depths, turns them into factors axis by axis
+        as well (:meth:`_take_given`). Returns them when all are found (None at once, not
+        ``wait``: once this thread has none left to take)."""
         _metaballs, optics, *_unused, soft_depth = self.args
         sweepers, codes = self._sweepers
         try:
@@ -810,27 +819,85 @@ class _FixedSkyJob:
                 with self._factor_lock:
                     if all(f is not None for f in self._axis_factors):
                         self._factors_found.set()
+                        self._factors_done.set()
         except BaseException as exc:
             self._error = exc
             self._factors_found.set()
+            self._factors_done.set()
             raise
         self._factors_found.wait()
+        self._raise_failed()
+        self._take_given(optics, sweepers, codes)
+        if not wait:
+            return None
+        self._factors_done.wait()
+        self._raise_failed()
+        return [f for pair in self._axis_factors for f in pair]
+
+    def _take_given(self, optics, sweepers, codes) -> None:
+        """The depths the sun's pass found (:meth:`sun_and_sky_pass`) as factors, axis by axis,
+        each by whichever thread takes it first (the worker, its sweeps done, takes what the
+        caller has not begun: ~2 ms an axis on the compact 24k cloud)."""
+        try:
+            while True:
+                with self._factor_lock:
+                    if self._given is None or self._next_given >= len(SKY_AXES):
+                        return
+                    at, self._next_given = self._next_given, self._next_given + 1
+                    hidden, back = self._given[0][at], self._given[1][at]
+                factors = optics.both_ways_of(sweepers[at].layout, hidden, back, codes)
+                with self._factor_lock:
+                    self._axis_factors[at] = factors
+                    if all(f is not None for f in self._axis_factors):
+                        self._given = None
+                        self._factors_done.set()
+        except BaseException as exc:
+            self._error = exc
+            self._factors_done.set()
+            raise
+
+    def _raise_failed(self) -> None:
         if self._error is not None:
             raise RuntimeError("the fixed sky's own-layer factors failed") from self._error
-        with self._factor_lock:  # the depths the sun's pass found, as factors (once)
-            if self._given is not None:
-                for at, (hidden, back) in enumerate(zip(*self._given, strict=True)):
-                    self._axis_factors[at] = optics.both_ways_of(sweepers[at].layout, hidden,
-                                                                 back, codes)
-                self._given = None
-        return [f for pair in self._axis_factors for f in pair]
+
+    def _take_sweeps(self) -> None:
+        """Sweeps the sky's sweeps no thread has begun, one at a time (the same code on either
+        thread, so the same values to the bit); the last one done lets :meth:`_swept_by_all`
+        return."""
+        _metaballs, _optics, *_unused, soft_depth = self.args
+        sweepers, _codes = self._sweepers
+        try:
+            while True:
+                with self._factor_lock:
+                    at, self._next_sweep = self._next_sweep, self._next_sweep + 1
+                if at >= len(self._swept):
+                    return
+                sweeper = sweepers[at // 2]
+                value = sweeper.run(_uniform(sweeper.layout), reverse=bool(at % 2),
+                                    soft_depth=soft_depth, final=(False, False))
+                with self._factor_lock:
+                    self._swept[at] = value
+                    if all(v is not None for v in self._swept):
+                        self._all_swept.set()
+        except BaseException as exc:
+            self._error = exc
+            self._all_swept.set()
+            raise
+
+    def _swept_by_all(self) -> list:
+        """The sky's sweeps' values once every one is done, by either thread."""
+        self._all_swept.wait()
+        if self._error is not None:
+            raise RuntimeError("the fixed sky's sweeps failed") from self._error
+        return self._swept
 
     def result(self) -> np.ndarray:
         if self.total is None:
             if self.future is not None:
                 self._prepared.wait()
                 if self._sweepers is not None:  # (else the worker failed: its error below)
-                    self._own_factors()
+                    self._own_factors(wait=False)
+                    self._take_sweeps()
                 self.total = self.future.result()
             else:
                 self.total = self._sweep()
@@ -849,8 +916,13 @@ def _sky_sweepers(metaballs, optics, element_size, ring_factor, kernel, soft_dep
             for layout in layouts], codes
 
 
-def _sky_swept(prepared, kernel, soft_depth) -> list:
-    """The sky's sweeps' values (each axis down and back up)."""
+def _sky_swept(prepared, kernel, soft_depth, job=None) -> list | None:
+    """The sky's sweeps' values (each axis down and back up); with ``job`` (a
+    :class:`_FixedSkyJob` beside the lights) None: this thread takes those no thread has begun
+    (:meth:`_FixedSkyJob._take_sweeps`), the caller's the rest."""
+    if job is not None:
+        job._take_sweeps()
+        return None
     sweepers, _codes = prepared
     if kernel == "numpy" and soft_depth > 0:  # all as one: their batches side by side
         return sweep_soft_together([sw.plan for sw in sweepers for _ in (0, 1)],
