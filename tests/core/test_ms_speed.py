@@ -258,24 +258,31 @@ def test_lobe_fit_asks_for_the_tabled_count():
 
 def _splat_cell_by_cell(centers, sigma, values, origin, h, out):
     """The splat as it was before its runs along z were unrolled: every cell of a metaball's box
-    in one loop, field by field (compiled below; the shipped loop must give its bits)."""
+    in one loop, field by field, its weights by the same recurrence (compiled below; the shipped
+    loop must give its bits)."""
     nk = out.shape[3]
     w = np.zeros((3, 64))
     lo = np.zeros(3, np.int64)
     cnt = np.zeros(3, np.int64)
     for i in range(centers.shape[0]):
-        se = np.sqrt(sigma[i] * sigma[i] + 0.25 * h * h)
+        se2 = sigma[i] * sigma[i] + 0.25 * h * h
+        se = np.sqrt(se2)
+        inv = 0.5 / se2
+        c2 = np.exp(-2.0 * h * h * inv)
         norm = 1.0
         for a in range(3):
             lo[a] = max(int(np.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
             hi = min(int(np.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
                      out.shape[a])
             cnt[a] = min(max(hi - lo[a], 0), 64)
-            total = 0.0
+            d0 = origin[a] + (lo[a] + 0.5) * h - centers[i, a]
+            r = np.exp(-(2.0 * d0 + h) * h * inv)
+            v, total = 1.0, 0.0
             for j in range(cnt[a]):
-                d = origin[a] + (lo[a] + j + 0.5) * h - centers[i, a]
-                w[a, j] = np.exp(-d * d / (2.0 * se * se))
-                total += w[a, j]
+                w[a, j] = v
+                total += v
+                v *= r
+                r *= c2
             norm *= total
         if norm <= 0.0:
             continue
@@ -317,6 +324,10 @@ def test_splat_runs_unrolled_bitwise(fields):
 
     got, want = run(shipped), run(reference)
     assert got.tobytes() == want.tobytes()
+    # the recurrence against each cell's own exponential (NumPy's form), runs of up to 13
+    # cells: a ratio advanced twice a cell, or from the wrong first cell, is off by far more
+    taken = run(ms._splat_numpy)
+    assert np.abs(got - taken).max() <= 1e-13 * np.abs(taken).max()
     se = np.sqrt(sigma ** 2 + 0.25 * grid.h ** 2)
     runs = (np.minimum(np.floor((centers[:, 2] + 2 * se - grid.origin[2]) / grid.h) + 1, 8)
             - np.maximum(np.floor((centers[:, 2] - 2 * se - grid.origin[2]) / grid.h), 0))
