@@ -739,44 +739,36 @@ def _step_transmittance(sig, h) -> np.ndarray:
 
 
 def _transmittance_loop(sig, h, offsets, out):
-    """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside).
-    A step and its opposite cross the same pairs of cells: each pair's exponential is taken once
-    and written to both (up + s = s + up: the same bits as one direction at a time). Two empty
-    cells (a third to a half of a padded grid) are 1.0 without a call: exp(-0.0) is 1.0."""
+    """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside),
+    as the product of the two cells' halves exp(-sig / 2 x length): three exponentials a cell
+    (one per step length), not thirteen (one per pair of cells; within 1e-15 of the pair's own
+    exponential, :func:`_transmittance_numpy`). An empty cell's half is 1.0 without a call."""
     nx, ny, nz = sig.shape
-    nd = offsets.shape[0]
-    for d in range(nd):
-        ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
-        e = -1  # the opposite step's index
-        for k in range(nd):
-            if offsets[k, 0] == -ox and offsets[k, 1] == -oy and offsets[k, 2] == -oz:
-                e = k
-        if 0 <= e < d:
-            continue  # written with its opposite
-        length = math.sqrt(ox * ox + oy * oy + oz * oz)
+    half = np.empty((3, nx, ny, nz))  # per squared length 1, 2, 3
+    for k in range(3):
+        c = -0.5 * h * math.sqrt(k + 1.0)
         for x in range(nx):
             for y in range(ny):
                 for z in range(nz):
-                    ux, uy, uz = x - ox, y - oy, z - oz
                     s = sig[x, y, z]
-                    if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
-                        both = sig[ux, uy, uz] + s
-                        t = math.exp(-0.5 * both * h * length) if both != 0.0 else 1.0
-                        out[d, x, y, z] = t
-                        if e >= 0:
-                            out[e, ux, uy, uz] = t
-                    else:
-                        out[d, x, y, z] = math.exp(-0.5 * (s + s) * h * length) if s != 0.0 \
-                            else 1.0
-        if e < 0:
+                    half[k, x, y, z] = math.exp(s * c) if s != 0.0 else 1.0
+    for d in range(offsets.shape[0]):
+        ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+        k = ox * ox + oy * oy + oz * oz - 1
+        if k < 0:
             continue
-        for x in range(nx):  # the opposite step's cells whose upwind cell is outside
+        for x in range(nx):
+            ux = x - ox
             for y in range(ny):
+                uy = y - oy
+                inside = 0 <= ux < nx and 0 <= uy < ny
                 for z in range(nz):
-                    if not (0 <= x + ox < nx and 0 <= y + oy < ny and 0 <= z + oz < nz):
-                        s = sig[x, y, z]
-                        out[e, x, y, z] = math.exp(-0.5 * (s + s) * h * length) if s != 0.0 \
-                            else 1.0
+                    uz = z - oz
+                    e = half[k, x, y, z]
+                    if inside and 0 <= uz < nz:
+                        out[d, x, y, z] = half[k, ux, uy, uz] * e
+                    else:
+                        out[d, x, y, z] = e * e
     return out
 
 

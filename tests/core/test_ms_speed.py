@@ -128,16 +128,18 @@ def _compiled_and_numpy(fn, *args):
 
 
 @pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (2, 1, 1), (7, 6, 5)])
-def test_compiled_transmittances_bitwise(shape):
-    """The step transmittances, each opposite pair of steps from one exponential: the same bits
-    as the NumPy form's one direction at a time, on grids one or two cells thin (a pair written
-    to the wrong cell, a face cell of the opposite step left unset), with empty cells among them
-    (their pairs' 1.0 taken without an exponential: a pair with one empty cell taken for empty)."""
+def test_compiled_transmittances_from_each_cells_half(shape):
+    """The step transmittances as the product of the two cells' halves (three exponentials a
+    cell): the NumPy form's one exponential a pair to 1e-15, on grids one or two cells thin (a
+    half of the wrong length or cell, a face cell's upwind half taken from inside), with empty
+    cells among them (their halves' 1.0 taken without an exponential: a pair with one empty cell
+    is exactly the other's half, two empty cells exactly 1.0)."""
     rng = np.random.default_rng(len(shape) + sum(shape))
     sig = rng.uniform(0.0, 3.0, shape) * (rng.uniform(size=shape) < 0.6)
     got, want = _compiled_and_numpy(ms._step_transmittance, sig, 0.7)
-    np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(got, want, rtol=1e-15, atol=0)
     assert (sig == 0).any() and (got == 1.0).any() and (got < 1.0).any()
+    np.testing.assert_array_equal(got == 1.0, want == 1.0)
 
 
 def _scattered_clusters() -> cm.Metaballs:
