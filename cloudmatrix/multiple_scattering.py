@@ -431,6 +431,7 @@ def _register_helpers() -> None:
     register_jitable(_transpose)
     register_jitable(_source)
     register_jitable(_moments)
+    register_jitable(_moments_of)
 
 
 def _splat_loop(centers, sigma, values, origin, h, out):
@@ -636,11 +637,13 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     iteration's moments in the source and gathers the new moments (fluence, flux) in mom (its
     moments on entry are the start; every array C-contiguous). The source's per-cell
     coefficients are taken once per iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1,
-    c2, c3); per direction its source (buf_s) and radiance (buf_l) one flat loop each, the
-    moments added after the sweep (:func:`_upwind_rows`). The 8 steps that do not cross x (ox
-    = 0) are swept on the grid laid out (y, z, x), where they cross its leading axis (slabs of
-    whole planes) or run along its rows of nx cells (a step along z alone), not along rows of
-    nz cells (one chain a row for z alone): those sweeps 4x faster for the transposes' cost.
+    c2, c3); per direction its source (buf_s) and radiance one flat loop each
+    (:func:`_upwind_rows`), the moments of up to three steps of one layout added after their
+    sweeps in one pass (:func:`_moments_of`: the iteration 0.83-0.90x; buf_l is no longer
+    used). The 8 steps that do not cross x (ox = 0) are swept on the grid laid out (y, z, x),
+    where they cross its leading axis (slabs of whole planes) or run along its rows of nx cells
+    (a step along z alone), not along rows of nz cells (one chain a row for z alone): those
+    sweeps 4x faster for the transposes' cost.
     The same cells and arithmetic, each cell's moments added in the same order of directions
     (the layout changes only between two): the same bits."""
     nd = offsets.shape[0]
@@ -649,7 +652,8 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     tr = trans.reshape(nd, n)
     al = alb.reshape(n)
     m = mom.reshape(4, n)
-    r, src = buf_l.reshape(n), buf_s.reshape(n)
+    src = buf_s.reshape(n)
+    rg = np.empty((3, n))  # the radiance of up to three steps whose moments are added at once
     c = np.empty((4, n))
     nx, ny, nz = alb.shape
     # (y, z, x): the flat cells read as (nx, ny nz) transposed; there the coefficients, the
@@ -679,23 +683,28 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
         for k in range(4):
             _transpose(c[k], cp[k], rows, cols)
         laid = False  # the moments being added in mp
-        for d in range(nd):
-            ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
-            if (ox == 0) != laid:  # the moments to the other layout
+        d = 0
+        while d < nd:
+            if (offsets[d, 0] == 0) != laid:  # the moments to the other layout
                 for k in range(4):
                     if laid:
                         _transpose(mp[k], m[k], cols, rows)
                     else:
                         _transpose(m[k], mp[k], rows, cols)
                 laid = not laid
-            if laid:
-                _source(cp, qp, dirs[d], p_sun[d], src)
-                _upwind_rows(r, src, tp[slot[d]], (ny, nz, nx), oy, oz, 0)
-                _moments(mp, r, omega[d], dirs[d])
-            else:
-                _source(c, q, dirs[d], p_sun[d], src)
-                _upwind_rows(r, src, tr[d], alb.shape, ox, oy, oz)
-                _moments(m, r, omega[d], dirs[d])
+            e = d + 1  # the next steps of this layout, up to three, swept before their moments
+            while e < nd and e - d < 3 and (offsets[e, 0] == 0) == laid:
+                e += 1
+            for g in range(e - d):
+                ox, oy, oz = offsets[d + g, 0], offsets[d + g, 1], offsets[d + g, 2]
+                if laid:
+                    _source(cp, qp, dirs[d + g], p_sun[d + g], src)
+                    _upwind_rows(rg[g], src, tp[slot[d + g]], (ny, nz, nx), oy, oz, 0)
+                else:
+                    _source(c, q, dirs[d + g], p_sun[d + g], src)
+                    _upwind_rows(rg[g], src, tr[d + g], alb.shape, ox, oy, oz)
+            _moments_of(mp if laid else m, rg, omega, dirs, d, e - d)
+            d = e
         if laid:
             for k in range(4):
                 _transpose(mp[k], m[k], cols, rows)
@@ -721,6 +730,28 @@ def _moments(m, r, om, w):
         m[2, i] += omy * r[i]
     for i in range(n):
         m[3, i] += omz * r[i]
+
+
+def _moments_of(m, rg, omega, dirs, d, count):
+    """Adds the radiance rg[g] of steps d + g (g < count <= 3) to the moments, each cell's adds
+    in the order of the steps (the bits of one :func:`_moments` a step): the moments read and
+    written once for up to three steps, not once a step (the sweep's costliest streams)."""
+    if count == 1:
+        _moments(m, rg[0], omega[d], dirs[d])
+        return
+    n = rg.shape[1]
+    for k in range(4):
+        a0 = omega[d] if k == 0 else omega[d] * dirs[d, k - 1]
+        a1 = omega[d + 1] if k == 0 else omega[d + 1] * dirs[d + 1, k - 1]
+        r0, r1, mk = rg[0], rg[1], m[k]
+        if count == 2:
+            for i in range(n):
+                mk[i] = mk[i] + a0 * r0[i] + a1 * r1[i]
+        else:
+            a2 = omega[d + 2] if k == 0 else omega[d + 2] * dirs[d + 2, k - 1]
+            r2 = rg[2]
+            for i in range(n):
+                mk[i] = mk[i] + a0 * r0[i] + a1 * r1[i] + a2 * r2[i]
 
 
 def _transpose(a, out, rows, cols):
