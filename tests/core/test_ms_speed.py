@@ -380,3 +380,28 @@ def test_the_benchmarks_cold_rows_drop_their_grid():
         assert len(ms._MEDIA) == 0
     finally:
         ms._MEDIA.clear()
+
+
+@pytest.mark.parametrize("mixed", [False, True])
+def test_a_cloud_of_one_albedo_splats_its_extinction_alone(mixed):
+    """One albedo: the medium's scattering is the extinction's splat x the albedo (one field);
+    mixed albedos: both fields splatted. Either way the medium's sigma_t' and albedo are the two
+    fields' to 1e-13 (an albedo taken from the wrong metaball, or one albedo assumed for a
+    mixed cloud, is off by far more)."""
+    cloud = shapes.cumulus(600, seed=3)
+    albedo = np.full(len(cloud), 0.9)
+    if mixed:
+        albedo[::2] = 0.6
+    cloud = cm.Metaballs(cloud.centers, cloud.radii, density=cloud.density, albedo=albedo)
+    model = ms.MultipleScattering()
+    medium = ms._make_medium(cloud, np.arange(len(cloud)), model)
+    mass = ms.gaussian_mass(cloud)
+    fields = ms.splat(cloud, medium.grid, np.stack([mass, mass * albedo], 1))
+    f = model.forward_share
+    sig_t = fields[..., 0] - f * fields[..., 1]
+    np.testing.assert_allclose(medium.sig_t, sig_t, rtol=1e-13, atol=1e-13 * sig_t.max())
+    inside = sig_t > 1e-6 * sig_t.max()
+    np.testing.assert_allclose(medium.albedo[inside],
+                               ((1 - f) * fields[..., 1] / np.maximum(sig_t, 1e-12))[inside],
+                               rtol=1e-12)
+    assert np.ptp(medium.albedo[inside]) > (0.1 if mixed else -1.0)
