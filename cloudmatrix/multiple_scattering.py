@@ -928,7 +928,7 @@ def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScatter
     part = metaballs if len(index) == len(metaballs) else metaballs.subset(index)
     grid, f = make_grid(part, model), model.forward_share
     mass = gaussian_mass(part)
-    one = part.albedo.min() == part.albedo.max()  # one albedo: splat the extinction alone
+    one = len(part) > 0 and part.albedo.min() == part.albedo.max()  # splat the extinction alone
     amounts = mass[:, None] if one else np.stack([mass, mass * part.albedo], 1)
     ext, sca = _densities(part, grid, amounts)
     sig_t = ext - f * sca

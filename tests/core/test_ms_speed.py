@@ -405,3 +405,12 @@ def test_a_cloud_of_one_albedo_splats_its_extinction_alone(mixed):
                                ((1 - f) * fields[..., 1] / np.maximum(sig_t, 1e-12))[inside],
                                rtol=1e-12)
     assert np.ptp(medium.albedo[inside]) > (0.1 if mixed else -1.0)
+
+
+def test_an_empty_cloud_still_solves():
+    """No metaballs: no albedo to compare (the one-albedo test must not reduce an empty array);
+    the solve gives empty fields, as before."""
+    empty = cm.Metaballs(np.zeros((0, 3)), np.zeros(0))
+    with np.errstate(invalid="ignore"):
+        light = ms.solve_light(empty, cm.DirectionalLight((0.0, 0.0, -1.0)))
+    assert light.fluence.shape == (0,) and light.flux.shape == (0, 3)
