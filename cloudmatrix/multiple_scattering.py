@@ -431,13 +431,17 @@ def _register_helpers() -> None:
     register_jitable(_transpose)
     register_jitable(_source)
     register_jitable(_moments)
+    register_jitable(_moments_of)
 
 
 def _splat_loop(centers, sigma, values, origin, h, out):
     """Adds values[i, k] x metaball i's Gaussian (sigma widened by half a cell) to out[..., k],
-    the weights of each metaball summing to 1 (mass kept), per unit cell volume. The two
-    fields' runs of 3 and 4 cells along z (every metaball smaller than a cell) are unrolled:
-    the loop's exit, mispredicted on such short runs, was a fifth of the splat."""
+    the weights of each metaball summing to 1 (mass kept), per unit cell volume. Each axis's
+    weights by recurrence from its first cell's (one exponential an axis and one a metaball,
+    not one a cell: 10 -> 4 a metaball, the splat 30 % faster; within 1e-14 of the weights
+    taken one by one, :func:`_splat_numpy`). The two fields' runs of 3 and 4 cells along z
+    (every metaball smaller than a cell) are unrolled: the loop's exit, mispredicted on such
+    short runs, was a fifth of the splat."""
     nk = out.shape[3]
     ny, nz = out.shape[1], out.shape[2]
     flat, unk = out.reshape(out.size), np.uint64(nk)  # out C-contiguous
@@ -447,18 +451,26 @@ def _splat_loop(centers, sigma, values, origin, h, out):
     cnt = np.zeros(3, np.int64)
     one = np.uint64(1)
     for i in range(centers.shape[0]):
-        se = math.sqrt(sigma[i] * sigma[i] + 0.25 * h * h)
+        se2 = sigma[i] * sigma[i] + 0.25 * h * h
+        se = math.sqrt(se2)
+        inv = 0.5 / se2
+        c2 = math.exp(-2.0 * h * h * inv)  # the ratio of two successive cells' ratios
         norm = 1.0
         for a in range(3):
             lo[a] = max(int(math.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
             hi = min(int(math.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
                      out.shape[a])
             cnt[a] = min(max(hi - lo[a], 0), 64)
-            total = 0.0
+            # exp(-d_j^2 inv) over the first cell's (normalised below, so its factor drops):
+            # cell j + 1 over cell j is r c2^j, r = exp(-(2 d_0 + h) h inv)
+            d0 = origin[a] + (lo[a] + 0.5) * h - centers[i, a]
+            r = math.exp(-(2.0 * d0 + h) * h * inv)
+            v, total = 1.0, 0.0
             for j in range(cnt[a]):
-                d = origin[a] + (lo[a] + j + 0.5) * h - centers[i, a]
-                w[a, j] = math.exp(-d * d / (2.0 * se * se))
-                total += w[a, j]
+                w[a, j] = v
+                total += v
+                v *= r
+                r *= c2
             norm *= total
         if norm <= 0.0:
             continue
@@ -485,6 +497,14 @@ def _splat_loop(centers, sigma, values, origin, h, out):
                         f = fxy * w3
                         flat[p + np.uint64(6)] += v0 * f
                         flat[p + np.uint64(7)] += v1 * f
+                    continue
+                if nk == 1 and (cz == 3 or cz == 4):  # one field (one albedo: _make_medium)
+                    v0 = values[i, 0]
+                    flat[p] += v0 * (fxy * w0)
+                    flat[p + one] += v0 * (fxy * w1)
+                    flat[p + np.uint64(2)] += v0 * (fxy * w2)
+                    if cz == 4:
+                        flat[p + np.uint64(3)] += v0 * (fxy * w3)
                     continue
                 for z in range(np.uint64(cz)):  # unsigned: no wraparound test (np.uint64
                     # of each index: plain Python's int - uint64 is a float)
@@ -625,11 +645,13 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     iteration's moments in the source and gathers the new moments (fluence, flux) in mom (its
     moments on entry are the start; every array C-contiguous). The source's per-cell
     coefficients are taken once per iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1,
-    c2, c3); per direction its source (buf_s) and radiance (buf_l) one flat loop each, the
-    moments added after the sweep (:func:`_upwind_rows`). The 8 steps that do not cross x (ox
-    = 0) are swept on the grid laid out (y, z, x), where they cross its leading axis (slabs of
-    whole planes) or run along its rows of nx cells (a step along z alone), not along rows of
-    nz cells (one chain a row for z alone): those sweeps 4x faster for the transposes' cost.
+    c2, c3); per direction its source (buf_s) and radiance one flat loop each
+    (:func:`_upwind_rows`), the moments of up to three steps of one layout added after their
+    sweeps in one pass (:func:`_moments_of`: the iteration 0.83-0.90x; buf_l is no longer
+    used). The 8 steps that do not cross x (ox = 0) are swept on the grid laid out (y, z, x),
+    where they cross its leading axis (slabs of whole planes) or run along its rows of nx cells
+    (a step along z alone), not along rows of nz cells (one chain a row for z alone): those
+    sweeps 4x faster for the transposes' cost.
     The same cells and arithmetic, each cell's moments added in the same order of directions
     (the layout changes only between two): the same bits."""
     nd = offsets.shape[0]
@@ -638,7 +660,8 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     tr = trans.reshape(nd, n)
     al = alb.reshape(n)
     m = mom.reshape(4, n)
-    r, src = buf_l.reshape(n), buf_s.reshape(n)
+    src = buf_s.reshape(n)
+    rg = np.empty((3, n))  # the radiance of up to three steps whose moments are added at once
     c = np.empty((4, n))
     nx, ny, nz = alb.shape
     # (y, z, x): the flat cells read as (nx, ny nz) transposed; there the coefficients, the
@@ -668,23 +691,28 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
         for k in range(4):
             _transpose(c[k], cp[k], rows, cols)
         laid = False  # the moments being added in mp
-        for d in range(nd):
-            ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
-            if (ox == 0) != laid:  # the moments to the other layout
+        d = 0
+        while d < nd:
+            if (offsets[d, 0] == 0) != laid:  # the moments to the other layout
                 for k in range(4):
                     if laid:
                         _transpose(mp[k], m[k], cols, rows)
                     else:
                         _transpose(m[k], mp[k], rows, cols)
                 laid = not laid
-            if laid:
-                _source(cp, qp, dirs[d], p_sun[d], src)
-                _upwind_rows(r, src, tp[slot[d]], (ny, nz, nx), oy, oz, 0)
-                _moments(mp, r, omega[d], dirs[d])
-            else:
-                _source(c, q, dirs[d], p_sun[d], src)
-                _upwind_rows(r, src, tr[d], alb.shape, ox, oy, oz)
-                _moments(m, r, omega[d], dirs[d])
+            e = d + 1  # the next steps of this layout, up to three, swept before their moments
+            while e < nd and e - d < 3 and (offsets[e, 0] == 0) == laid:
+                e += 1
+            for g in range(e - d):
+                ox, oy, oz = offsets[d + g, 0], offsets[d + g, 1], offsets[d + g, 2]
+                if laid:
+                    _source(cp, qp, dirs[d + g], p_sun[d + g], src)
+                    _upwind_rows(rg[g], src, tp[slot[d + g]], (ny, nz, nx), oy, oz, 0)
+                else:
+                    _source(c, q, dirs[d + g], p_sun[d + g], src)
+                    _upwind_rows(rg[g], src, tr[d + g], alb.shape, ox, oy, oz)
+            _moments_of(mp if laid else m, rg, omega, dirs, d, e - d)
+            d = e
         if laid:
             for k in range(4):
                 _transpose(mp[k], m[k], cols, rows)
@@ -712,6 +740,28 @@ def _moments(m, r, om, w):
         m[3, i] += omz * r[i]
 
 
+def _moments_of(m, rg, omega, dirs, d, count):
+    """Adds the radiance rg[g] of steps d + g (g < count <= 3) to the moments, each cell's adds
+    in the order of the steps (the bits of one :func:`_moments` a step): the moments read and
+    written once for up to three steps, not once a step (the sweep's costliest streams)."""
+    if count == 1:
+        _moments(m, rg[0], omega[d], dirs[d])
+        return
+    n = rg.shape[1]
+    for k in range(4):
+        a0 = omega[d] if k == 0 else omega[d] * dirs[d, k - 1]
+        a1 = omega[d + 1] if k == 0 else omega[d + 1] * dirs[d + 1, k - 1]
+        r0, r1, mk = rg[0], rg[1], m[k]
+        if count == 2:
+            for i in range(n):
+                mk[i] = mk[i] + a0 * r0[i] + a1 * r1[i]
+        else:
+            a2 = omega[d + 2] if k == 0 else omega[d + 2] * dirs[d + 2, k - 1]
+            r2 = rg[2]
+            for i in range(n):
+                mk[i] = mk[i] + a0 * r0[i] + a1 * r1[i] + a2 * r2[i]
+
+
 def _transpose(a, out, rows, cols):
     """out: the flat a, read as (rows, cols), transposed (cols, rows)."""
     for i in range(rows):
@@ -728,44 +778,36 @@ def _step_transmittance(sig, h) -> np.ndarray:
 
 
 def _transmittance_loop(sig, h, offsets, out):
-    """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside).
-    A step and its opposite cross the same pairs of cells: each pair's exponential is taken once
-    and written to both (up + s = s + up: the same bits as one direction at a time). Two empty
-    cells (a third to a half of a padded grid) are 1.0 without a call: exp(-0.0) is 1.0."""
+    """out[d]: exp(-(sig_up + sig) / 2 x the step's length) per cell (sig_up = sig outside),
+    as the product of the two cells' halves exp(-sig / 2 x length): three exponentials a cell
+    (one per step length), not thirteen (one per pair of cells; within 1e-15 of the pair's own
+    exponential, :func:`_transmittance_numpy`). An empty cell's half is 1.0 without a call."""
     nx, ny, nz = sig.shape
-    nd = offsets.shape[0]
-    for d in range(nd):
-        ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
-        e = -1  # the opposite step's index
-        for k in range(nd):
-            if offsets[k, 0] == -ox and offsets[k, 1] == -oy and offsets[k, 2] == -oz:
-                e = k
-        if 0 <= e < d:
-            continue  # written with its opposite
-        length = math.sqrt(ox * ox + oy * oy + oz * oz)
+    half = np.empty((3, nx, ny, nz))  # per squared length 1, 2, 3
+    for k in range(3):
+        c = -0.5 * h * math.sqrt(k + 1.0)
         for x in range(nx):
             for y in range(ny):
                 for z in range(nz):
-                    ux, uy, uz = x - ox, y - oy, z - oz
                     s = sig[x, y, z]
-                    if 0 <= ux < nx and 0 <= uy < ny and 0 <= uz < nz:
-                        both = sig[ux, uy, uz] + s
-                        t = math.exp(-0.5 * both * h * length) if both != 0.0 else 1.0
-                        out[d, x, y, z] = t
-                        if e >= 0:
-                            out[e, ux, uy, uz] = t
-                    else:
-                        out[d, x, y, z] = math.exp(-0.5 * (s + s) * h * length) if s != 0.0 \
-                            else 1.0
-        if e < 0:
+                    half[k, x, y, z] = math.exp(s * c) if s != 0.0 else 1.0
+    for d in range(offsets.shape[0]):
+        ox, oy, oz = offsets[d, 0], offsets[d, 1], offsets[d, 2]
+        k = ox * ox + oy * oy + oz * oz - 1
+        if k < 0:
             continue
-        for x in range(nx):  # the opposite step's cells whose upwind cell is outside
+        for x in range(nx):
+            ux = x - ox
             for y in range(ny):
+                uy = y - oy
+                inside = 0 <= ux < nx and 0 <= uy < ny
                 for z in range(nz):
-                    if not (0 <= x + ox < nx and 0 <= y + oy < ny and 0 <= z + oz < nz):
-                        s = sig[x, y, z]
-                        out[e, x, y, z] = math.exp(-0.5 * (s + s) * h * length) if s != 0.0 \
-                            else 1.0
+                    uz = z - oz
+                    e = half[k, x, y, z]
+                    if inside and 0 <= uz < nz:
+                        out[d, x, y, z] = half[k, ux, uy, uz] * e
+                    else:
+                        out[d, x, y, z] = e * e
     return out
 
 
@@ -886,15 +928,16 @@ def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScatter
     part = metaballs if len(index) == len(metaballs) else metaballs.subset(index)
     grid, f = make_grid(part, model), model.forward_share
     mass = gaussian_mass(part)
-    amounts = np.stack([mass, mass * part.albedo], 1)
-    fields = splat(part, grid, amounts)
-    sig_t = fields[..., 0] - f * fields[..., 1]
+    one = len(part) > 0 and part.albedo.min() == part.albedo.max()  # splat the extinction alone
+    amounts = mass[:, None] if one else np.stack([mass, mass * part.albedo], 1)
+    ext, sca = _densities(part, grid, amounts)
+    sig_t = ext - f * sca
     finer = depth_factor(sig_t, grid.h, model)
     if finer > 1.0:  # its densest cells too deep to resolve their shadow: splat once more
         grid = make_grid(part, model, finer)
-        fields = splat(part, grid, amounts)
-        sig_t = fields[..., 0] - f * fields[..., 1]
-    albedo = (1.0 - f) * fields[..., 1] / np.maximum(sig_t, 1e-12)  # sigma_s' / sigma_t'
+        ext, sca = _densities(part, grid, amounts)
+        sig_t = ext - f * sca
+    albedo = (1.0 - f) * sca / np.maximum(sig_t, 1e-12)  # sigma_s' / sigma_t'
     for a in (index, sig_t, albedo):
         a.flags.writeable = False
     trans = _step_transmittance(sig_t, grid.h)
@@ -902,6 +945,18 @@ def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScatter
     for a in (trans, read):
         a.flags.writeable = False
     return _Medium(index, grid, sig_t, albedo, trans, read)
+
+
+def _densities(part: Metaballs, grid: Grid, amounts: np.ndarray) -> tuple:
+    """The extinction and scattering densities on the grid; ``amounts`` (N, 1): the extinction
+    alone, the cloud of one albedo, whose scattering is then the extinction x that albedo
+    (within 5e-15 of its own splat; one field's adds, not two: 0.2-0.35 ms less a splat at
+    24 000 metaballs)."""
+    fields = splat(part, grid, amounts)
+    ext = fields[..., 0]
+    if fields.shape[-1] == 1:
+        return ext, part.albedo[0] * ext
+    return ext, fields[..., 1]
 
 
 def _cell_centres(grid: Grid, where: np.ndarray) -> np.ndarray:

@@ -128,16 +128,18 @@ def _compiled_and_numpy(fn, *args):
 
 
 @pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (2, 1, 1), (7, 6, 5)])
-def test_compiled_transmittances_bitwise(shape):
-    """The step transmittances, each opposite pair of steps from one exponential: the same bits
-    as the NumPy form's one direction at a time, on grids one or two cells thin (a pair written
-    to the wrong cell, a face cell of the opposite step left unset), with empty cells among them
-    (their pairs' 1.0 taken without an exponential: a pair with one empty cell taken for empty)."""
+def test_compiled_transmittances_from_each_cells_half(shape):
+    """The step transmittances as the product of the two cells' halves (three exponentials a
+    cell): the NumPy form's one exponential a pair to 1e-15, on grids one or two cells thin (a
+    half of the wrong length or cell, a face cell's upwind half taken from inside), with empty
+    cells among them (their halves' 1.0 taken without an exponential: a pair with one empty cell
+    is exactly the other's half, two empty cells exactly 1.0)."""
     rng = np.random.default_rng(len(shape) + sum(shape))
     sig = rng.uniform(0.0, 3.0, shape) * (rng.uniform(size=shape) < 0.6)
     got, want = _compiled_and_numpy(ms._step_transmittance, sig, 0.7)
-    np.testing.assert_array_equal(got, want)
+    np.testing.assert_allclose(got, want, rtol=1e-15, atol=0)
     assert (sig == 0).any() and (got == 1.0).any() and (got < 1.0).any()
+    np.testing.assert_array_equal(got == 1.0, want == 1.0)
 
 
 def _scattered_clusters() -> cm.Metaballs:
@@ -258,24 +260,31 @@ def test_lobe_fit_asks_for_the_tabled_count():
 
 def _splat_cell_by_cell(centers, sigma, values, origin, h, out):
     """The splat as it was before its runs along z were unrolled: every cell of a metaball's box
-    in one loop, field by field (compiled below; the shipped loop must give its bits)."""
+    in one loop, field by field, its weights by the same recurrence (compiled below; the shipped
+    loop must give its bits)."""
     nk = out.shape[3]
     w = np.zeros((3, 64))
     lo = np.zeros(3, np.int64)
     cnt = np.zeros(3, np.int64)
     for i in range(centers.shape[0]):
-        se = np.sqrt(sigma[i] * sigma[i] + 0.25 * h * h)
+        se2 = sigma[i] * sigma[i] + 0.25 * h * h
+        se = np.sqrt(se2)
+        inv = 0.5 / se2
+        c2 = np.exp(-2.0 * h * h * inv)
         norm = 1.0
         for a in range(3):
             lo[a] = max(int(np.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
             hi = min(int(np.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
                      out.shape[a])
             cnt[a] = min(max(hi - lo[a], 0), 64)
-            total = 0.0
+            d0 = origin[a] + (lo[a] + 0.5) * h - centers[i, a]
+            r = np.exp(-(2.0 * d0 + h) * h * inv)
+            v, total = 1.0, 0.0
             for j in range(cnt[a]):
-                d = origin[a] + (lo[a] + j + 0.5) * h - centers[i, a]
-                w[a, j] = np.exp(-d * d / (2.0 * se * se))
-                total += w[a, j]
+                w[a, j] = v
+                total += v
+                v *= r
+                r *= c2
             norm *= total
         if norm <= 0.0:
             continue
@@ -317,6 +326,10 @@ def test_splat_runs_unrolled_bitwise(fields):
 
     got, want = run(shipped), run(reference)
     assert got.tobytes() == want.tobytes()
+    # the recurrence against each cell's own exponential (NumPy's form), runs of up to 13
+    # cells: a ratio advanced twice a cell, or from the wrong first cell, is off by far more
+    taken = run(ms._splat_numpy)
+    assert np.abs(got - taken).max() <= 1e-13 * np.abs(taken).max()
     se = np.sqrt(sigma ** 2 + 0.25 * grid.h ** 2)
     runs = (np.minimum(np.floor((centers[:, 2] + 2 * se - grid.origin[2]) / grid.h) + 1, 8)
             - np.maximum(np.floor((centers[:, 2] - 2 * se - grid.origin[2]) / grid.h), 0))
@@ -367,3 +380,37 @@ def test_the_benchmarks_cold_rows_drop_their_grid():
         assert len(ms._MEDIA) == 0
     finally:
         ms._MEDIA.clear()
+
+
+@pytest.mark.parametrize("mixed", [False, True])
+def test_a_cloud_of_one_albedo_splats_its_extinction_alone(mixed):
+    """One albedo: the medium's scattering is the extinction's splat x the albedo (one field);
+    mixed albedos: both fields splatted. Either way the medium's sigma_t' and albedo are the two
+    fields' to 1e-13 (an albedo taken from the wrong metaball, or one albedo assumed for a
+    mixed cloud, is off by far more)."""
+    cloud = shapes.cumulus(600, seed=3)
+    albedo = np.full(len(cloud), 0.9)
+    if mixed:
+        albedo[::2] = 0.6
+    cloud = cm.Metaballs(cloud.centers, cloud.radii, density=cloud.density, albedo=albedo)
+    model = ms.MultipleScattering()
+    medium = ms._make_medium(cloud, np.arange(len(cloud)), model)
+    mass = ms.gaussian_mass(cloud)
+    fields = ms.splat(cloud, medium.grid, np.stack([mass, mass * albedo], 1))
+    f = model.forward_share
+    sig_t = fields[..., 0] - f * fields[..., 1]
+    np.testing.assert_allclose(medium.sig_t, sig_t, rtol=1e-13, atol=1e-13 * sig_t.max())
+    inside = sig_t > 1e-6 * sig_t.max()
+    np.testing.assert_allclose(medium.albedo[inside],
+                               ((1 - f) * fields[..., 1] / np.maximum(sig_t, 1e-12))[inside],
+                               rtol=1e-12)
+    assert np.ptp(medium.albedo[inside]) > (0.1 if mixed else -1.0)
+
+
+def test_an_empty_cloud_still_solves():
+    """No metaballs: no albedo to compare (the one-albedo test must not reduce an empty array);
+    the solve gives empty fields, as before."""
+    empty = cm.Metaballs(np.zeros((0, 3)), np.zeros(0))
+    with np.errstate(invalid="ignore"):
+        light = ms.solve_light(empty, cm.DirectionalLight((0.0, 0.0, -1.0)))
+    assert light.fluence.shape == (0,) and light.flux.shape == (0, 3)
