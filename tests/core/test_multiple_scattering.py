@@ -779,3 +779,34 @@ def test_the_evaluation_camera_frames_the_image_as_the_truth_does(name):
     jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     np.testing.assert_allclose(x, jj.ravel(), atol=1e-6)
     np.testing.assert_allclose(y, ii.ravel(), atol=1e-6)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="the oracle's depth loops need numba")
+def test_the_beam_oracles_exact_depth_is_the_truths_half_line_depth():
+    """benchmarks.ms_beam_oracle's exact optical depth toward the sun (docs/evaluation.md item
+    16) is benchmarks.refs.clouds.halfline_optical_depth at each centre, its gradient that
+    depth's central difference, and the split prototype (far blobs on maps) within 2 % (its
+    gradient for 99 % of the centres: the maps' bilinear read blurs a few sharp ones)."""
+    from benchmarks.evaluate import make_cloud, metaballs
+    from benchmarks.ms_beam_oracle import sun_depths, sun_depths_split
+    from benchmarks.refs import clouds
+
+    c, mb = make_cloud("cumulus_b"), metaballs("cumulus_b")
+    toward = np.array([0.3, 0.8, 0.52])
+    toward /= np.linalg.norm(toward)
+    pick = np.argsort(mb.centers @ toward)[::97]  # deep to shallow along the sun
+    tau, grad = sun_depths(mb.centers, mb.radii, mb.density, toward)
+    ref = clouds.halfline_optical_depth(c, mb.centers[pick], toward)
+    assert ref.max() > 4.0 and ref.min() < 0.5
+    np.testing.assert_allclose(tau[pick], ref, rtol=2e-3, atol=1e-3)
+    h = 1e-3
+    for axis in range(3):
+        dp = np.zeros(3)
+        dp[axis] = h
+        fd = (clouds.halfline_optical_depth(c, mb.centers[pick] + dp, toward)
+              - clouds.halfline_optical_depth(c, mb.centers[pick] - dp, toward)) / (2 * h)
+        np.testing.assert_allclose(grad[pick, axis], fd, rtol=5e-3, atol=5e-3)
+    tau_s, grad_s = sun_depths_split(mb.centers, mb.radii, mb.density, toward)
+    np.testing.assert_allclose(tau_s, tau, rtol=0.02, atol=1e-3)
+    off = np.linalg.norm(grad_s - grad, axis=1) / np.linalg.norm(grad, axis=1).max()
+    assert np.quantile(off, 0.99) < 0.02

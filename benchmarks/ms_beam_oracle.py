@@ -1,0 +1,368 @@
+"""Issue 14: what the first pass's beam would reach with the exact optical depth toward the sun.
+
+docs/evaluation.md item 16. The shipped model's beam D (the recording matrix's, per metaball), its
+ramp ``cm_beam_grad`` (least squares over the neighbours' log D) and the forward peak's weight
+(the forward series on the solve's grid depth, less D HG(1)) are replaced, one piece at a time, by
+the exact ones from the analytic optical depth of the Gaussian blobs toward the sun
+(:func:`sun_depths`), and every image of the 128-px set is scored through the shipped first pass
+and compositor against the truth (the beam and the peak composited with their own ramps; the
+composite is linear in the colours). Issue 14's rule on the training clouds (worst + 0.1 x mean)
+says which would be chosen. ``--cost``: the exact depth's time against a cold shipped first pass
+on bench_first_pass's 24 000-metaball clouds.
+
+    CLOUDMATRIX_REFS_CACHE=/work/refs-cache CLOUDMATRIX_REFS_TRUTH=/work/refs-cache-hi \\
+        python -m benchmarks.ms_beam_oracle --out docs/ms_beam_oracle.json [--cost]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import math
+import time
+
+import numpy as np
+
+import cloudmatrix as cm
+from cloudmatrix import kernels
+from cloudmatrix import multiple_scattering as ms
+from cloudmatrix.first_pass import point_attributes
+from cloudmatrix.light_gradient import light_gradients
+
+from . import ms_terms_fit as mt
+from .evaluate import camera, load_truth, metaballs
+from .refs import scene
+
+TRAIN = ("cumulus_a", "thin", "dense", "ridge", "tower")
+TEST = ("cumulus_b", "cumulus_c")
+#: a blob counts where its column is above 1e-4 of its peak; one more than DOWN sigma
+#: downstream of the point adds nothing (1 + erf(-4 / sqrt 2) = 6e-5)
+CUT, DOWN = 2.0 * math.log(1e4), 4.0
+
+#: name: (D: matrix / exact, the peak's depth: grid / exact / exact8 (the grid's where the exact
+#: is over 8, if shallower) / matrix (-log D), the beam's ramp: lsq (of its D) / exact, the
+#: peak's ramp: same (the beam's, as shipped) / lsq (of its weight) / exact / series
+#: (d log series / d tau x grad tau, for both))
+VARIANTS = {
+    "shipped": ("matrix", "grid", "lsq", "same"),
+    "exact D alone": ("exact", "grid", "lsq", "same"),
+    "exact gradient alone": ("matrix", "grid", "exact", "same"),
+    "exact D and gradient": ("exact", "grid", "exact", "same"),
+    "exact D, beam and peak ramped apart": ("exact", "grid", "exact", "exact"),
+    "+ peak on the exact depth": ("exact", "exact", "exact", "exact"),
+    "+ the grid's depth beyond tau 8": ("exact", "exact8", "exact", "exact"),
+    "exact8, least-squares ramps apart": ("exact", "exact8", "lsq", "lsq"),
+    "exact8, one ramp (the series')": ("exact", "exact8", "series", "same"),
+    "peak on the matrix's depth": ("matrix", "matrix", "lsq", "same"),
+}
+
+
+def _depth_loop(pu, pv, pt, sigma, amp, order, first, cell, nu, nv, reach, out):
+    """Per point i: tau and d tau / d(u, v, t) summed over the blobs of the cells within reach."""
+    for i in range(pu.shape[0]):
+        cu, cv = int(pu[i] / cell), int(pv[i] / cell)
+        tau = gu = gv = gt = 0.0
+        for a in range(max(cu - reach, 0), min(cu + reach + 1, nu)):
+            for b in range(max(cv - reach, 0), min(cv + reach + 1, nv)):
+                for k in range(first[a * nv + b], first[a * nv + b + 1]):
+                    j = order[k]
+                    s = sigma[j]
+                    t0 = pt[j] - pt[i]
+                    du, dv = pu[j] - pu[i], pv[j] - pv[i]
+                    rho2 = du * du + dv * dv
+                    if t0 < -DOWN * s or rho2 > CUT * s * s:
+                        continue
+                    g = amp[j] * math.exp(-rho2 / (2.0 * s * s))
+                    e = 1.0 + math.erf(t0 / (s * math.sqrt(2.0)))
+                    tau += g * e
+                    gu += g * e * du / (s * s)
+                    gv += g * e * dv / (s * s)
+                    gt -= g * math.sqrt(2.0 / math.pi) / s * math.exp(-t0 * t0 / (2.0 * s * s))
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = tau, gu, gv, gt
+
+
+def sun_depths(centers, radii, density, toward) -> tuple[np.ndarray, np.ndarray]:
+    """(tau (N,), grad tau (N, 3)): each centre's exact optical depth toward ``toward`` (the
+    direction to the sun) through every blob (optics.py: sigma = radius / 2), summed as
+    ``benchmarks.refs.clouds.halfline_optical_depth`` does, and its gradient; a 2-D hash across
+    the sun's direction finds the blobs."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    sigma = 0.5 * np.asarray(radii, np.float64)
+    amp = np.asarray(density, np.float64) * sigma * math.sqrt(math.pi / 2.0)
+    w = np.asarray(toward, np.float64) / np.linalg.norm(toward)
+    u = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    pu, pv, pt = c @ u, c @ v, c @ w
+    pu, pv = pu - pu.min(), pv - pv.min()
+    cell = max(0.5 * math.sqrt(CUT) * float(sigma.max()), 1e-12)
+    nu, nv = int(pu.max() / cell) + 1, int(pv.max() / cell) + 1
+    keys = (pu / cell).astype(np.int64) * nv + (pv / cell).astype(np.int64)
+    first = np.zeros(nu * nv + 1, np.int64)
+    np.cumsum(np.bincount(keys, minlength=nu * nv), out=first[1:])
+    out = np.zeros((len(c), 4))
+    loop = kernels.compiled(_depth_loop) or _depth_loop
+    loop(pu, pv, pt, sigma, amp, np.argsort(keys, kind="stable"), first, cell, nu, nv, 2, out)
+    return out[:, 0], out[:, 1:2] * u + out[:, 2:3] * v + out[:, 3:4] * w
+
+
+def _split_loop(pu, pv, pt, sigma, amp, h, nu, nv, order_pts, order_far, far_key, cell_first,
+                cell_order, cell, ncu, ncv, smax, out):
+    """:func:`_depth_loop`'s sums, the far blobs (more than DOWN sigma upstream, erf = 1) splatted
+    into maps across the sun (tau and its gradient) in the sun's order and read bilinearly."""
+    tmap = np.zeros((nu, nv))
+    umap = np.zeros((nu, nv))
+    vmap = np.zeros((nu, nv))
+    q = 0
+    nb = pu.shape[0]
+    eb = np.zeros(nv)
+    db = np.zeros(nv)
+    for ii in range(order_pts.shape[0]):
+        i = order_pts[ii]
+        ti = pt[i]
+        while q < nb and far_key[order_far[q]] > ti:  # j: far upstream of every later point
+            j = order_far[q]
+            q += 1
+            s = sigma[j]
+            rr = math.sqrt(CUT) * s
+            a0 = max(int((pu[j] - rr) / h), 0)
+            a1 = min(int((pu[j] + rr) / h) + 1, nu - 1)
+            b0 = max(int((pv[j] - rr) / h), 0)
+            b1 = min(int((pv[j] + rr) / h) + 1, nv - 1)
+            inv = 1.0 / (2.0 * s * s)
+            inv_s2 = 1.0 / (s * s)
+            for b in range(b0, b1 + 1):
+                dv = b * h - pv[j]
+                eb[b - b0] = math.exp(-dv * dv * inv)
+                db[b - b0] = dv * inv_s2
+            for a in range(a0, a1 + 1):
+                du = a * h - pu[j]
+                ea = 2.0 * amp[j] * math.exp(-du * du * inv)
+                dua = du * inv_s2
+                for b in range(b0, b1 + 1):
+                    g = ea * eb[b - b0]
+                    tmap[a, b] += g
+                    umap[a, b] -= g * dua  # d/dp: + (c - p) / s^2, c - p = -(du, dv)
+                    vmap[a, b] -= g * db[b - b0]
+        # bilinear read
+        x, y = pu[i] / h, pv[i] / h
+        a, b = int(x), int(y)
+        fx, fy = x - a, y - b
+        a = min(a, nu - 2)
+        b = min(b, nv - 2)
+        w00, w10, w01, w11 = (1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy
+        tau = (w00 * tmap[a, b] + w10 * tmap[a + 1, b] + w01 * tmap[a, b + 1]
+               + w11 * tmap[a + 1, b + 1])
+        gu = (w00 * umap[a, b] + w10 * umap[a + 1, b] + w01 * umap[a, b + 1]
+              + w11 * umap[a + 1, b + 1])
+        gv = (w00 * vmap[a, b] + w10 * vmap[a + 1, b] + w01 * vmap[a, b + 1]
+              + w11 * vmap[a + 1, b + 1])
+        gt = 0.0
+        # near blobs: not yet splatted (far_key <= ti), within DOWN sigma downstream
+        cu, cv = int(pu[i] / cell), int(pv[i] / cell)
+        for ca in range(max(cu - 2, 0), min(cu + 3, ncu)):
+            for cb in range(max(cv - 2, 0), min(cv + 3, ncv)):
+                key = ca * ncv + cb
+                lo, hi = cell_first[key], cell_first[key + 1]
+                # blobs of a cell are sorted by t: start where t >= ti - DOWN smax
+                tlo = ti - DOWN * smax
+                left, right = lo, hi
+                while left < right:
+                    m = (left + right) // 2
+                    if pt[cell_order[m]] < tlo:
+                        left = m + 1
+                    else:
+                        right = m
+                for k in range(left, hi):
+                    j = cell_order[k]
+                    s = sigma[j]
+                    t0 = pt[j] - ti
+                    if t0 > DOWN * smax:
+                        break
+                    if far_key[j] > ti or t0 < -DOWN * s:
+                        continue  # splatted already, or downstream
+                    du, dv = pu[j] - pu[i], pv[j] - pv[i]
+                    rho2 = du * du + dv * dv
+                    if rho2 > CUT * s * s:
+                        continue
+                    g = amp[j] * math.exp(-rho2 / (2.0 * s * s))
+                    e = 1.0 + math.erf(t0 / (s * math.sqrt(2.0)))
+                    tau += g * e
+                    gu += g * e * du / (s * s)
+                    gv += g * e * dv / (s * s)
+                    gt -= g * math.sqrt(2.0 / math.pi) / s * math.exp(-t0 * t0 / (2.0 * s * s))
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = tau, gu, gv, gt
+
+
+def sun_depths_split(centers, radii, density, toward, step=0.5):
+    """:func:`sun_depths` with the far blobs on maps of ``step`` x the smallest sigma (within 1 %
+    of it on the 128-px set's clouds): a prototype of a cheaper exact depth, timed by --cost."""
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    sigma = 0.5 * np.asarray(radii, np.float64)
+    amp = np.asarray(density, np.float64) * sigma * math.sqrt(math.pi / 2.0)
+    w = np.asarray(toward, np.float64) / np.linalg.norm(toward)
+    u = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    pu, pv, pt = c @ u, c @ v, c @ w
+    smax = float(sigma.max())
+    margin = math.sqrt(CUT) * smax + 1e-9
+    pu, pv = pu - pu.min() + margin, pv - pv.min() + margin
+    h = step * float(sigma.min())
+    nu, nv = int((pu.max() + margin) / h) + 2, int((pv.max() + margin) / h) + 2
+    far_key = pt - DOWN * sigma
+    cell = 0.5 * math.sqrt(CUT) * smax
+    ncu, ncv = int(pu.max() / cell) + 1, int(pv.max() / cell) + 1
+    keys = (pu / cell).astype(np.int64) * ncv + (pv / cell).astype(np.int64)
+    first = np.zeros(ncu * ncv + 1, np.int64)
+    np.cumsum(np.bincount(keys, minlength=ncu * ncv), out=first[1:])
+    out = np.zeros((len(c), 4))
+    kernels.compiled(_split_loop)(pu, pv, pt, sigma, amp, h, nu, nv, np.argsort(-pt, kind="stable"),
+                                  np.argsort(-far_key, kind="stable"), far_key, first,
+                                  np.lexsort((pt, keys)), cell, ncu, ncv, smax, out)
+    return out[:, 0], out[:, 1:2] * u + out[:, 2:3] * v + out[:, 3:4] * w
+
+
+def _series_dlog(tau, mb, model, peak: bool) -> np.ndarray:
+    """d log / d tau of the forward series (peak: less the beam's D HG(1), the peak's weight)."""
+    def f(t):
+        s = ms.forward_peak(t, mb.albedo, model)
+        if peak:
+            s = s - np.exp(-t) * float(ms.henyey_greenstein(1.0, model.g))
+        return np.log(np.maximum(s, 1e-30))
+    h, lo = 1e-3, np.maximum(tau - 1e-3, 0.0)
+    return (f(tau + h) - f(lo)) / (tau + h - lo)
+
+
+def _variant(res, mb, light, exact, spec):
+    """(result, beam ramp, peak ramp) of one VARIANTS row."""
+    d_src, p_src, b_ramp, p_ramp = spec
+    tau, grad = exact  # grad of tau; the log-gradient of D is -grad
+    sc0 = res.scattering[0]
+    model, f = sc0.model, sc0.model.forward_share
+    rx = copy.copy(res)
+    rx.parts = [copy.copy(p) for p in res.parts]
+    if d_src == "exact":
+        d = (np.exp(-tau)[:, None] * np.asarray(light.rgb, float)[None]).astype(np.float32)
+        rx.parts[0].rgb = rx.parts[0].direct = d
+    grid = ms._grid_depth(sc0, mb, model)
+    matrix = -np.log(np.maximum(point_attributes(res, mb).direct.mean(1).astype(float), 1e-30))
+    peak_tau = {"grid": None, "exact": tau, "matrix": matrix,
+                "exact8": np.where(tau > 8.0, np.minimum(grid, tau), tau)}[p_src]
+    if peak_tau is not None:
+        rx.scattering = [dataclasses.replace(s, beam=np.exp(-(1 - f * mb.albedo) * peak_tau))
+                         for s in res.scattering]
+    pa = point_attributes(rx, mb)
+    # grad log f(tau) = f'/f grad tau (the beam's f = exp(-tau): -grad tau)
+    ramps = {"lsq": pa.beam_grad, "exact": -grad,
+             "series": _series_dlog(tau, mb, model, False)[:, None] * grad}
+    beam = ramps[b_ramp]
+    peak = {"same": beam, "lsq": light_gradients(mb.centers, mb.radii, pa.beam_extra),
+            "exact": _series_dlog(tau, mb, model, True)[:, None] * grad}[p_ramp]
+    return rx, pa, beam, peak
+
+
+def render(mb, res, cam, pa, lobe_grad, beam_grad, peak_grad) -> np.ndarray:
+    """The shipped pass two's image / 4 pi, the beam and the peak each with its own ramp."""
+    cols = mt.term_colours(mb, res, -cam.forward, pa)
+    zero = np.zeros((len(mb), 3))
+    img = cm.composite(mb, res, cam, colours=cols["vmf"] + cols["iso"] + cols["p1"],
+                       gradients=lobe_grad, beam_colours=cols["beam"], beam_gradients=beam_grad)
+    peak = cm.composite(mb, res, cam, colours=zero, gradients=lobe_grad,
+                        beam_colours=cols["peak"], beam_gradients=peak_grad)
+    img[..., :3] = (img[..., :3] + peak[..., :3]) / (4 * math.pi)
+    return img
+
+
+def _summary(per: dict) -> dict:
+    tr = {k: v[0] for k, v in per.items() if k.split("/")[0] in TRAIN}
+    te = {k: v[0] for k, v in per.items() if k.split("/")[0] in TEST}
+    dn = [v[0] for k, v in per.items() if k.startswith("dense/")]
+    return dict(objective=max(tr.values()) + 0.1 * float(np.mean(list(tr.values()))),
+                train_mean=float(np.mean(list(tr.values()))), train_worst=max(tr.values()),
+                train_worst_image=max(tr, key=tr.get), test_mean=float(np.mean(list(te.values()))),
+                test_worst=max(te.values()), test_worst_image=max(te, key=te.get),
+                dense_mean=float(np.mean(dn)), dense_worst=max(dn))
+
+
+def score(log=print, images=None) -> dict:
+    """{variant: {"images": {name/sun: (error, bias)}, summary}} over the training and test
+    clouds' cached images; ``images``: {(name, sun): {variant: image}} to keep, filled."""
+    truth = load_truth(128)
+    rows = {v: {} for v in VARIANTS}
+    for name, sun in sorted(k for k in truth if k[0] in TRAIN + TEST):
+        mb, ref = metaballs(name), truth[(name, sun)][0]
+        cam = camera(name, ref.shape[1])
+        light = cm.DirectionalLight(scene.sun_direction(sun))
+        res = cm.first_pass(mb, [light], pixel_size=float(np.median(mb.radii)) / 10.0,
+                            scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS)
+        lobe_grad = point_attributes(res, mb).light_grad
+        exact = sun_depths(mb.centers, mb.radii, mb.density, -np.asarray(light.direction))
+        for v, spec in VARIANTS.items():
+            rx, pa, bg, pg = _variant(res, mb, light, exact, spec)
+            img = render(mb, rx, cam, pa, lobe_grad, bg, pg)
+            e = scene.block_error(img, ref)
+            rows[v][f"{name}/{sun}"] = (e["mae_rel"], e["bias_rel"])
+            if images is not None and (name, sun) in images:
+                images[(name, sun)][v] = img
+        log(f"{name}/{sun}: " + " ".join(f"{r[f'{name}/{sun}'][0]:.3f}" for r in rows.values()))
+    return {v: {"images": r, **_summary(r)} for v, r in rows.items()}
+
+
+def cost(repeats=3, log=print) -> dict:
+    """ms of the exact depths (:func:`sun_depths`, :func:`sun_depths_split`) against the shipped
+    first pass (cold: a new cloud each call) on bench_first_pass's 24 000-metaball clouds,
+    fastest and median, in one process."""
+    from cloudmatrix import shapes
+    out = {}
+    sun = cm.DirectionalLight(scene.sun_direction("deg45"))
+    toward = -np.asarray(sun.direction)
+    for name, width in (("cumulus", 24.0), ("compact", 12.0)):
+        c = shapes.cumulus(24_000, seed=1, width=width)
+        for f in (sun_depths, sun_depths_split):  # compile
+            f(c.centers[:10], c.radii[:10], c.density[:10], toward)
+        times = {"first_pass": [], "sun_depths": [], "sun_depths_split": []}
+        for k in range(repeats):
+            cloud = cm.Metaballs(c.centers + 1e-9 * (k + 1), c.radii, density=c.density,
+                                 albedo=c.albedo)
+            t0 = time.perf_counter()
+            cm.first_pass(cloud, [sun], **cm.presets.PHYSICAL_FIRST_PASS)
+            times["first_pass"].append(time.perf_counter() - t0)
+            for f in (sun_depths, sun_depths_split):
+                t0 = time.perf_counter()
+                f(c.centers, c.radii, c.density, toward)
+                times[f.__name__].append(time.perf_counter() - t0)
+        out[name] = {k: dict(fastest_ms=1e3 * min(t), median_ms=1e3 * float(np.median(t)))
+                     for k, t in times.items()}
+        log(f"{name}: " + ", ".join(f"{k} {v['fastest_ms']:.0f} / {v['median_ms']:.0f} ms"
+                                    for k, v in out[name].items()))
+    with open("/proc/loadavg") as f:
+        out["loadavg"] = f.read().split()[:3]
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="docs/ms_beam_oracle.json")
+    ap.add_argument("--cost", action="store_true", help="also time the exact depth")
+    ap.add_argument("--cost-only", action="store_true", help="only time it")
+    args = ap.parse_args(argv)
+    if args.cost_only:
+        print(json.dumps(cost(), indent=1))
+        return
+    report = {"variants": {k: list(v) for k, v in VARIANTS.items()}, "rows": score()}
+    if args.cost:
+        report["cost"] = cost()
+    for v, r in sorted(report["rows"].items(), key=lambda kv: kv[1]["objective"]):
+        print(f"{v:<38} rule {r['objective']:.4f}  train {r['train_mean']:.3f} / "
+              f"{r['train_worst']:.3f} ({r['train_worst_image']})  test {r['test_mean']:.3f} / "
+              f"{r['test_worst']:.3f} ({r['test_worst_image']})  dense {r['dense_mean']:.3f} / "
+              f"{r['dense_worst']:.3f}")
+    with open(args.out, "w") as f:
+        json.dump(report, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
