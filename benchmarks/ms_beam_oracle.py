@@ -30,6 +30,7 @@ from cloudmatrix import kernels
 from cloudmatrix import multiple_scattering as ms
 from cloudmatrix.first_pass import point_attributes
 from cloudmatrix.light_gradient import light_gradients
+from cloudmatrix.optics import luminance
 
 from . import ms_terms_fit as mt
 from .evaluate import camera, load_truth, metaballs
@@ -289,10 +290,12 @@ def _summary(per: dict) -> dict:
 
 def score(log=print, images=None) -> dict:
     """{variant: {"images": {name/sun: (error, bias)}, summary}} over the training and test
-    clouds' cached images; ``images``: {(name, sun): {variant: image}} to keep, filled."""
+    clouds' cached images; ``images``: {(name, sun): {variant: image}} to keep, filled (then
+    only those images are scored)."""
     truth = load_truth(128)
     rows = {v: {} for v in VARIANTS}
-    for name, sun in sorted(k for k in truth if k[0] in TRAIN + TEST):
+    keys = sorted(k for k in truth if k[0] in TRAIN + TEST and (images is None or k in images))
+    for name, sun in keys:
         mb, ref = metaballs(name), truth[(name, sun)][0]
         cam = camera(name, ref.shape[1])
         light = cm.DirectionalLight(scene.sun_direction(sun))
@@ -305,10 +308,36 @@ def score(log=print, images=None) -> dict:
             img = render(mb, rx, cam, pa, lobe_grad, bg, pg)
             e = scene.block_error(img, ref)
             rows[v][f"{name}/{sun}"] = (e["mae_rel"], e["bias_rel"])
-            if images is not None and (name, sun) in images:
+            if images is not None:
                 images[(name, sun)][v] = img
+        if images is not None:
+            images[(name, sun)]["truth"] = ref
         log(f"{name}/{sun}: " + " ".join(f"{r[f'{name}/{sun}'][0]:.3f}" for r in rows.values()))
     return {v: {"images": r, **_summary(r)} for v, r in rows.items()}
+
+
+def figure(path, shown=("cumulus_b", "cumulus_a", "dense"), row="+ the grid's depth beyond tau 8"):
+    """Luminance of the shipped model, ``row`` and the truth, back-lit
+    (docs/beam_oracle_back.png)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    images = {(name, "back"): {} for name in shown}
+    score(log=lambda *_: None, images=images)
+    fig, axes = plt.subplots(len(shown), 3, figsize=(9, 2.6 * len(shown)))
+    for ax, name in zip(axes, shown, strict=True):
+        got = images[(name, "back")]
+        lum = {k: luminance(got[k][..., :3]) for k in ("shipped", row, "truth")}
+        top = np.percentile(lum["truth"], 99.5)
+        for a, (k, im) in zip(ax, lum.items(), strict=True):
+            a.imshow(np.clip(im / top, 0, 1) ** (1 / 2.2), cmap="gray", vmin=0, vmax=1)
+            a.set_title(f"{name} back: {'exact depth, item 16 row 7' if k == row else k}",
+                        fontsize=8)
+            a.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=64)
 
 
 def cost(repeats=3, log=print) -> dict:
@@ -348,7 +377,11 @@ def main(argv=None):
     ap.add_argument("--out", default="docs/ms_beam_oracle.json")
     ap.add_argument("--cost", action="store_true", help="also time the exact depth")
     ap.add_argument("--cost-only", action="store_true", help="only time it")
+    ap.add_argument("--png", help="only draw the back-lit figure (docs/beam_oracle_back.png)")
     args = ap.parse_args(argv)
+    if args.png:
+        figure(args.png)
+        return
     if args.cost_only:
         print(json.dumps(cost(), indent=1))
         return
