@@ -340,6 +340,40 @@ def figure(path, shown=("cumulus_b", "cumulus_a", "dense"), row="+ the grid's de
     fig.savefig(path, dpi=64)
 
 
+def tolerance(log=print) -> dict:
+    """Row 7 (``+ the grid's depth beyond tau 8``) with a less exact tau: the split prototype at
+    twice the smallest sigma, tau (and its gradient) x 0.9 / 1.1, the gradient x 0.7; the
+    summaries as :func:`score`'s."""
+    truth = load_truth(128)
+    spec = VARIANTS["+ the grid's depth beyond tau 8"]
+    forms = {"exact": lambda t, g, mb, w: (t, g),
+             "split, step 2": lambda t, g, mb, w: sun_depths_split(mb.centers, mb.radii,
+                                                                    mb.density, w, step=2.0),
+             "tau x 0.9": lambda t, g, mb, w: (0.9 * t, 0.9 * g),
+             "tau x 1.1": lambda t, g, mb, w: (1.1 * t, 1.1 * g),
+             "gradient x 0.7": lambda t, g, mb, w: (t, 0.7 * g)}
+    rows = {v: {} for v in forms}
+    for name, sun in sorted(k for k in truth if k[0] in TRAIN + TEST):
+        mb, ref = metaballs(name), truth[(name, sun)][0]
+        cam = camera(name, ref.shape[1])
+        light = cm.DirectionalLight(scene.sun_direction(sun))
+        res = cm.first_pass(mb, [light], pixel_size=float(np.median(mb.radii)) / 10.0,
+                            scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS)
+        lobe_grad = point_attributes(res, mb).light_grad
+        toward = -np.asarray(light.direction)
+        tau, grad = sun_depths(mb.centers, mb.radii, mb.density, toward)
+        for v, form in forms.items():
+            rx, pa, bg, pg = _variant(res, mb, light, form(tau, grad, mb, toward), spec)
+            e = scene.block_error(render(mb, rx, cam, pa, lobe_grad, bg, pg), ref)
+            rows[v][f"{name}/{sun}"] = (e["mae_rel"], e["bias_rel"])
+    out = {v: _summary(r) for v, r in rows.items()}
+    for v, r in out.items():
+        log(f"{v:<16} rule {r['objective']:.4f}  train {r['train_mean']:.3f} / "
+            f"{r['train_worst']:.3f}  test {r['test_mean']:.3f} / {r['test_worst']:.3f}  dense "
+            f"{r['dense_mean']:.3f} / {r['dense_worst']:.3f}")
+    return out
+
+
 def cost(repeats=3, log=print) -> dict:
     """ms of the exact depths (:func:`sun_depths`, :func:`sun_depths_split`) against the shipped
     first pass (cold: a new cloud each call) on bench_first_pass's 24 000-metaball clouds,
@@ -378,7 +412,12 @@ def main(argv=None):
     ap.add_argument("--cost", action="store_true", help="also time the exact depth")
     ap.add_argument("--cost-only", action="store_true", help="only time it")
     ap.add_argument("--png", help="only draw the back-lit figure (docs/beam_oracle_back.png)")
+    ap.add_argument("--tolerance", action="store_true",
+                    help="only row 7 with a less exact tau (printed)")
     args = ap.parse_args(argv)
+    if args.tolerance:
+        tolerance()
+        return
     if args.png:
         figure(args.png)
         return
