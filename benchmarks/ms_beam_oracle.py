@@ -8,7 +8,9 @@ the exact ones from the analytic optical depth of the Gaussian blobs toward the 
 and compositor against the truth (the beam and the peak composited with their own ramps; the
 composite is linear in the colours). Issue 14's rule on the training clouds (worst + 0.1 x mean)
 says which would be chosen. ``--cost``: the exact depth's time against a cold shipped first pass
-on bench_first_pass's 24 000-metaball clouds.
+on bench_first_pass's 24 000-metaball clouds. ``--matrix OUT.json``: row 7 with a cheap depth
+from a second, additive recording matrix (:func:`sun_depths_matrix`, item 16 row 11);
+``--matrix-cost``: its loops' time.
 
     CLOUDMATRIX_REFS_CACHE=/work/refs-cache CLOUDMATRIX_REFS_TRUTH=/work/refs-cache-hi \\
         python -m benchmarks.ms_beam_oracle --out docs/ms_beam_oracle.json [--cost]
@@ -226,6 +228,303 @@ def sun_depths_split(centers, radii, density, toward, step=0.5):
     return out[:, 0], out[:, 1:2] * u + out[:, 2:3] * v + out[:, 3:4] * w
 
 
+def _matrix_loop(x, y, z, order, tau0, sig, rad, half, gauss, inv_h, reach, m, rec, at, out):
+    """The additive recording matrix: per metaball in ``order`` (nearest the light first) the
+    seen depth and its slope read bilinearly at its centre (``out[i]``: tau, d/dx, d/dy in
+    elements), then its column written over its stencil, summed: a Gaussian ``tau0 exp(-d^2 /
+    2 sig^2)`` out to ``reach`` sigma, its mass kept (``gauss``), or the transmittance write's
+    mean depth over the anti-aliased footprint (``half``: tau0 / 2 x disc / covered area). Soft
+    order (``inv_h`` > 0): each element keeps its recent writes' depth ``rec`` decayed to the last
+    write's depth ``at``; a reader at z sees ``m - rec exp(-(z - at) / h)``."""
+    for ii in range(order.shape[0]):
+        i = order[ii]
+        a, b = int(x[i]), int(y[i])
+        fx, fy = x[i] - a, y[i] - b
+        s = np.zeros(4)
+        for k in range(4):
+            ea, eb = a + k % 2, b + k // 2
+            v = m[ea, eb]
+            if inv_h > 0.0:
+                v -= rec[ea, eb] * math.exp(max((at[ea, eb] - z[i]) * inv_h, -40.0))
+            s[k] = v
+        out[i, 0] = ((1 - fx) * (1 - fy) * s[0] + fx * (1 - fy) * s[1] + (1 - fx) * fy * s[2]
+                     + fx * fy * s[3])
+        out[i, 1] = (1 - fy) * (s[1] - s[0]) + fy * (s[3] - s[2])
+        out[i, 2] = (1 - fx) * (s[2] - s[0]) + fx * (s[3] - s[1])
+        rr = reach * sig[i] if gauss else rad[i] + 0.5
+        a0, a1 = max(int(x[i] - rr), 0), min(int(x[i] + rr) + 1, m.shape[0] - 1)
+        b0, b1 = max(int(y[i] - rr), 0), min(int(y[i] + rr) + 1, m.shape[1] - 1)
+        total = 0.0
+        for ea in range(a0, a1 + 1):  # the write's weights, for its mass
+            for eb in range(b0, b1 + 1):
+                d2 = (ea - x[i]) ** 2 + (eb - y[i]) ** 2
+                if gauss:
+                    total += math.exp(-d2 / (2.0 * sig[i] ** 2)) if d2 <= rr * rr else 0.0
+                else:
+                    total += min(max(rad[i] + 0.5 - math.sqrt(d2), 0.0), 1.0)
+        if total <= 0.0:
+            total = 1.0
+        scale = (tau0[i] * 2.0 * math.pi * sig[i] ** 2 if gauss
+                 else half[i] * math.pi * rad[i] ** 2) / total
+        for ea in range(a0, a1 + 1):
+            for eb in range(b0, b1 + 1):
+                d2 = (ea - x[i]) ** 2 + (eb - y[i]) ** 2
+                if gauss:
+                    w = math.exp(-d2 / (2.0 * sig[i] ** 2)) if d2 <= rr * rr else 0.0
+                else:
+                    w = min(max(rad[i] + 0.5 - math.sqrt(d2), 0.0), 1.0)
+                if w == 0.0:
+                    continue
+                val = scale * w
+                m[ea, eb] += val
+                if inv_h > 0.0:
+                    rec[ea, eb] = rec[ea, eb] * math.exp(
+                        max((at[ea, eb] - z[i]) * inv_h, -40.0)) + val
+                    at[ea, eb] = z[i]
+
+
+def _matrix_loop_separable(x, y, z, order, tau0, sig, reach, inv_h, m, rec, at, ex, ey, out):
+    """:func:`_matrix_loop`'s Gaussian write over the square of half-width ``reach`` sigma (its
+    corners exp(-reach^2) of the peak), the weight separable (one exp per row and column, as a
+    kernel's per-class tables would hold it): a kernel-like loop, for the time only."""
+    for ii in range(order.shape[0]):
+        i = order[ii]
+        a, b = int(x[i]), int(y[i])
+        fx, fy = x[i] - a, y[i] - b
+        s0 = s1 = s2 = s3 = 0.0
+        for k in range(4):
+            ea, eb = a + k % 2, b + k // 2
+            v = m[ea, eb]
+            if inv_h > 0.0:
+                v -= rec[ea, eb] * math.exp(max((at[ea, eb] - z[i]) * inv_h, -40.0))
+            if k == 0:
+                s0 = v
+            elif k == 1:
+                s1 = v
+            elif k == 2:
+                s2 = v
+            else:
+                s3 = v
+        out[i, 0] = (1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2 + fx * fy * s3
+        out[i, 1] = (1 - fy) * (s1 - s0) + fy * (s3 - s2)
+        out[i, 2] = (1 - fx) * (s2 - s0) + fx * (s3 - s1)
+        rr = reach * sig[i]
+        a0, a1 = max(int(x[i] - rr), 0), min(int(x[i] + rr) + 1, m.shape[0] - 1)
+        b0, b1 = max(int(y[i] - rr), 0), min(int(y[i] + rr) + 1, m.shape[1] - 1)
+        inv = 1.0 / (2.0 * sig[i] ** 2)
+        sa = sb = 0.0
+        for ea in range(a0, a1 + 1):
+            ex[ea - a0] = math.exp(-(ea - x[i]) ** 2 * inv)
+            sa += ex[ea - a0]
+        for eb in range(b0, b1 + 1):
+            ey[eb - b0] = math.exp(-(eb - y[i]) ** 2 * inv)
+            sb += ey[eb - b0]
+        scale = tau0[i] * 2.0 * math.pi * sig[i] ** 2 / max(sa * sb, 1e-300)
+        for ea in range(a0, a1 + 1):
+            wa = scale * ex[ea - a0]
+            for eb in range(b0, b1 + 1):
+                val = wa * ey[eb - b0]
+                m[ea, eb] += val
+                if inv_h > 0.0:
+                    rec[ea, eb] = rec[ea, eb] * math.exp(
+                        max((at[ea, eb] - z[i]) * inv_h, -40.0)) + val
+                    at[ea, eb] = z[i]
+
+
+def _matrix_loop_factored(x, y, z, order, tau0, sig, reach, inv_h, m, rec, ex, ey, out):
+    """:func:`_matrix_loop_separable` with the soft order's decay factored out of the elements:
+    the depth adds, so ``sum_k val_k exp(-(z - z_k) / h) = exp(-(z - z_ref) / h) sum_k val_k
+    exp((z_k - z_ref) / h)``; ``rec`` holds the sum (one exp per metaball, none per element), the
+    whole matrix rescaled when z passes z_ref by 300 h. The same values to rounding."""
+    z_ref = z[order[0]] if order.shape[0] else 0.0
+    for ii in range(order.shape[0]):
+        i = order[ii]
+        if (z[i] - z_ref) * inv_h > 300.0:
+            f = math.exp((z_ref - z[i]) * inv_h)
+            for ea in range(rec.shape[0]):
+                for eb in range(rec.shape[1]):
+                    rec[ea, eb] *= f
+            z_ref = z[i]
+        seen = math.exp((z_ref - z[i]) * inv_h)
+        a, b = int(x[i]), int(y[i])
+        fx, fy = x[i] - a, y[i] - b
+        s0 = m[a, b] - seen * rec[a, b]
+        s1 = m[a + 1, b] - seen * rec[a + 1, b]
+        s2 = m[a, b + 1] - seen * rec[a, b + 1]
+        s3 = m[a + 1, b + 1] - seen * rec[a + 1, b + 1]
+        out[i, 0] = (1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2 + fx * fy * s3
+        out[i, 1] = (1 - fy) * (s1 - s0) + fy * (s3 - s2)
+        out[i, 2] = (1 - fx) * (s2 - s0) + fx * (s3 - s1)
+        rr = reach * sig[i]
+        a0, a1 = max(int(x[i] - rr), 0), min(int(x[i] + rr) + 1, m.shape[0] - 1)
+        b0, b1 = max(int(y[i] - rr), 0), min(int(y[i] + rr) + 1, m.shape[1] - 1)
+        inv = 1.0 / (2.0 * sig[i] ** 2)
+        sa = sb = 0.0
+        for ea in range(a0, a1 + 1):
+            ex[ea - a0] = math.exp(-(ea - x[i]) ** 2 * inv)
+            sa += ex[ea - a0]
+        for eb in range(b0, b1 + 1):
+            ey[eb - b0] = math.exp(-(eb - y[i]) ** 2 * inv)
+            sb += ey[eb - b0]
+        scale = tau0[i] * 2.0 * math.pi * sig[i] ** 2 / max(sa * sb, 1e-300)
+        back = 1.0 / seen
+        for ea in range(a0, a1 + 1):
+            wa = scale * ex[ea - a0]
+            for eb in range(b0, b1 + 1):
+                val = wa * ey[eb - b0]
+                m[ea, eb] += val
+                rec[ea, eb] += val * back
+
+
+def _extinction_loop(pu, pv, pt, sigma, dens, order, first, cell, nu, nv, reach, out):
+    """Per point i: the extinction coefficient at its centre (the blobs within sqrt(CUT) sigma),
+    -d tau / dt of the depth toward the sun: the near pairs' sum, as own_layer's pass has them."""
+    for i in range(pu.shape[0]):
+        cu, cv = int(pu[i] / cell), int(pv[i] / cell)
+        acc = 0.0
+        for a in range(max(cu - reach, 0), min(cu + reach + 1, nu)):
+            for b in range(max(cv - reach, 0), min(cv + reach + 1, nv)):
+                for k in range(first[a * nv + b], first[a * nv + b + 1]):
+                    j = order[k]
+                    s = sigma[j]
+                    d2 = (pu[j] - pu[i]) ** 2 + (pv[j] - pv[i]) ** 2 + (pt[j] - pt[i]) ** 2
+                    if d2 < CUT * s * s:
+                        acc += dens[j] * math.exp(-d2 / (2.0 * s * s))
+        out[i] = acc
+
+
+def sun_depths_matrix(centers, radii, density, toward, profile="gauss", soft=True, scale=0.5,
+                      hidden=True, reach=3.0):
+    """(tau, grad tau): the cheap depth of docs/evaluation.md item 16 row 11, a second recording
+    matrix of the first pass's element size (median radius / 10 / ``scale``) and order that sums
+    each metaball's column (``profile`` "gauss" or "tophat", :func:`_matrix_loop`), read at the
+    centre bilinearly, plus the metaball's own half column tau0 / 2 and own_layer's hidden depth
+    of its neighbours (``hidden``, at the first pass's soft depth; ``soft``: the same soft order
+    on the matrix, else sharp and no hidden depth); the gradient from the matrix's slope across
+    the sun and the extinction at the centre along it."""
+    from cloudmatrix.first_pass import ORDER_SOFTNESS
+    from cloudmatrix.optics import peak_optical_depth
+    from cloudmatrix.own_layer import hidden_depth
+
+    c = np.asarray(centers, np.float64).reshape(-1, 3)
+    r = np.asarray(radii, np.float64)
+    sigma = 0.5 * r
+    tau0 = peak_optical_depth(density, r)
+    w = np.asarray(toward, np.float64) / np.linalg.norm(toward)
+    u = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    elem = float(np.median(r)) / 10.0 / scale
+    pad = reach * float(sigma.max()) / elem + 3.0
+    x, y = c @ u / elem, c @ v / elem
+    x, y = x - x.min() + pad, y - y.min() + pad
+    z = -(c @ w)  # depth from the light
+    h = ORDER_SOFTNESS * float(np.median(r)) if soft else 0.0
+    shape = (int(x.max() + pad) + 2, int(y.max() + pad) + 2)
+    m, rec, at = np.zeros(shape), np.zeros(shape), np.full(shape, -1e30)
+    out = np.zeros((len(c), 3))
+    kernels.compiled(_matrix_loop)(x, y, z, np.argsort(z, kind="stable"), tau0, sigma / elem,
+                                   r / elem, 0.5 * tau0, profile == "gauss",
+                                   1.0 / h if h > 0 else 0.0, reach, m, rec, at, out)
+    tau = out[:, 0] + 0.5 * tau0
+    if hidden and soft:
+        tau = tau + hidden_depth(c, r, tau0, -w, h)
+    # the extinction at the centre, by a 2-D hash across the sun as sun_depths
+    pu, pv, pt = c @ u, c @ v, c @ w
+    pu, pv = pu - pu.min(), pv - pv.min()
+    cell = max(0.5 * math.sqrt(CUT) * float(sigma.max()), 1e-12)
+    nu, nv = int(pu.max() / cell) + 1, int(pv.max() / cell) + 1
+    keys = (pu / cell).astype(np.int64) * nv + (pv / cell).astype(np.int64)
+    first = np.zeros(nu * nv + 1, np.int64)
+    np.cumsum(np.bincount(keys, minlength=nu * nv), out=first[1:])
+    ext = np.zeros(len(c))
+    kernels.compiled(_extinction_loop)(pu, pv, pt, sigma, np.asarray(density, np.float64),
+                                       np.argsort(keys, kind="stable"), first, cell, nu, nv, 2,
+                                       ext)
+    grad = (out[:, 1:2] * u + out[:, 2:3] * v) / elem - ext[:, None] * w
+    return tau, grad
+
+
+#: the cheap depths scored by --matrix: (profile, soft order + hidden depth, the Gaussian's reach
+#: in sigma: 3 = 1.5 footprint radii, 2 = the footprint)
+MATRIX_FORMS = {"matrix, Gaussian write, soft + hidden": ("gauss", True, 3.0),
+                "matrix, Gaussian write, sharp": ("gauss", False, 3.0),
+                "matrix, footprint (top-hat) write, soft + hidden": ("tophat", True, 3.0),
+                "matrix, Gaussian write to 2 sigma, soft + hidden": ("gauss", True, 2.0),
+                "matrix, Gaussian write to 2 sigma, sharp": ("gauss", False, 2.0)}
+BANDS = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, np.inf)
+
+
+def _band_stats(tau_e, grad_e, tau_m, grad_m) -> list[dict]:
+    """Per exact-depth band: count, the depth ratio's 10/50/90th percentiles, the gradient's
+    slope ratio (its projection on the exact one over the exact's length) and its relative
+    error |g - g_exact| / |g_exact|, medians."""
+    rows = []
+    for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True):
+        sel = (tau_e >= lo) & (tau_e < hi)
+        if sel.sum() < 5:
+            continue
+        ge, gm = grad_e[sel], grad_m[sel]
+        n2 = np.maximum((ge * ge).sum(1), 1e-30)
+        q = np.percentile(tau_m[sel] / np.maximum(tau_e[sel], 1e-12), [10, 50, 90])
+        rows.append(dict(band=[lo, None if np.isinf(hi) else hi], n=int(sel.sum()),
+                         tau_ratio_p10=q[0], tau_ratio_p50=q[1], tau_ratio_p90=q[2],
+                         slope_ratio_p50=float(np.median((ge * gm).sum(1) / n2)),
+                         grad_rel_err_p50=float(np.median(np.sqrt(((gm - ge) ** 2).sum(1) / n2)))))
+    return rows
+
+
+def matrix_probe(log=print) -> dict:
+    """Row 7 with the cheap depth of :func:`sun_depths_matrix` in place of the exact one: its
+    ratio to the exact by depth band (all images' centres pooled), the summaries as
+    :func:`score`'s, and its time per image against the shipped first pass."""
+    truth = load_truth(128)
+    spec = VARIANTS["+ the grid's depth beyond tau 8"]
+    names = ["exact"] + list(MATRIX_FORMS)
+    rows = {v: {} for v in names}
+    pooled = {v: [] for v in MATRIX_FORMS}
+    secs = {v: 0.0 for v in ["first_pass", *MATRIX_FORMS]}
+    for name, sun in sorted(k for k in truth if k[0] in TRAIN + TEST):
+        mb, ref = metaballs(name), truth[(name, sun)][0]
+        cam = camera(name, ref.shape[1])
+        light = cm.DirectionalLight(scene.sun_direction(sun))
+        t0 = time.perf_counter()
+        res = cm.first_pass(mb, [light], pixel_size=float(np.median(mb.radii)) / 10.0,
+                            scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS)
+        secs["first_pass"] += time.perf_counter() - t0
+        lobe_grad = point_attributes(res, mb).light_grad
+        toward = -np.asarray(light.direction)
+        exact = sun_depths(mb.centers, mb.radii, mb.density, toward)
+        got = {"exact": exact}
+        for v, (prof, soft, reach) in MATRIX_FORMS.items():
+            t0 = time.perf_counter()
+            got[v] = sun_depths_matrix(mb.centers, mb.radii, mb.density, toward, prof, soft,
+                                       reach=reach)
+            secs[v] += time.perf_counter() - t0
+            pooled[v].append((exact[0], exact[1], *got[v]))
+        for v, est in got.items():
+            rx, pa, bg, pg = _variant(res, mb, light, est, spec)
+            e = scene.block_error(render(mb, rx, cam, pa, lobe_grad, bg, pg), ref)
+            rows[v][f"{name}/{sun}"] = (e["mae_rel"], e["bias_rel"])
+        log(f"{name}/{sun}: " + " ".join(f"{r[f'{name}/{sun}'][0]:.3f}" for r in rows.values()))
+    out = {"rows": {v: {"images": r, **_summary(r)} for v, r in rows.items()},
+           "bands": {v: _band_stats(*(np.concatenate([p[k] for p in ps]) for k in range(4)))
+                     for v, ps in pooled.items()},
+           "seconds_all_images": secs}
+    for v, r in out["rows"].items():
+        log(f"{v:<48} rule {r['objective']:.4f}  train {r['train_mean']:.3f} / "
+            f"{r['train_worst']:.3f} ({r['train_worst_image']})  test {r['test_mean']:.3f} / "
+            f"{r['test_worst']:.3f} ({r['test_worst_image']})  dense {r['dense_mean']:.3f} / "
+            f"{r['dense_worst']:.3f}")
+    for v, bands in out["bands"].items():
+        log(v)
+        for b in bands:
+            log(f"  tau {b['band'][0]}-{b['band'][1]}: n {b['n']}  tau ratio "
+                f"{b['tau_ratio_p10']:.2f} / {b['tau_ratio_p50']:.2f} / {b['tau_ratio_p90']:.2f}"
+                f"  slope {b['slope_ratio_p50']:.2f}  grad err {b['grad_rel_err_p50']:.2f}")
+    return out
+
+
 def _series_dlog(tau, mb, model, peak: bool) -> np.ndarray:
     """d log / d tau of the forward series (peak: less the beam's D HG(1), the peak's weight)."""
     def f(t):
@@ -406,6 +705,90 @@ def cost(repeats=3, log=print) -> dict:
     return out
 
 
+def matrix_cost(repeats=5, log=print) -> dict:
+    """ms of :func:`sun_depths_matrix`'s two loops (the additive matrix, Gaussian write out to 3 /
+    2 sigma; the extinction at the centres) against the shipped cold first pass and its sun's
+    beam-only sweep (``timings["sweep"]``) on bench_first_pass's 24 000-metaball clouds, fastest
+    and median, in one process. The prototype loop takes two exps per stencil entry; the
+    kernel's per-class tables would take none."""
+    from cloudmatrix import shapes
+    from cloudmatrix.optics import peak_optical_depth
+    out = {}
+    sun = cm.DirectionalLight(scene.sun_direction("deg45"))
+    w = -np.asarray(sun.direction)
+    for name, width in (("cumulus", 24.0), ("compact", 12.0)):
+        c = shapes.cumulus(24_000, seed=1, width=width)
+        sun_depths_matrix(c.centers[:50], c.radii[:50], c.density[:50], w)  # compile
+        times = {"first_pass": [], "its sun sweep": [], "matrix 3 sigma": [],
+                 "matrix 2 sigma": [], "separable 3 sigma": [], "separable 3 sigma, sharp": [],
+                 "separable 2 sigma": [], "factored 3 sigma": [], "factored 2 sigma": [],
+                 "extinction": []}
+        r, sigma = np.asarray(c.radii, float), 0.5 * np.asarray(c.radii, float)
+        u = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(w, u)
+        elem = float(np.median(r)) / 10.0 / 0.5
+        for k in range(repeats):
+            cloud = cm.Metaballs(c.centers + 1e-9 * (k + 1), c.radii, density=c.density,
+                                 albedo=c.albedo)
+            t0 = time.perf_counter()
+            res = cm.first_pass(cloud, [sun], **cm.presets.PHYSICAL_FIRST_PASS)
+            times["first_pass"].append(time.perf_counter() - t0)
+            times["its sun sweep"].append(1e-3 * res.timings["sweep"])
+            for reach in (3.0, 2.0):
+                pad = reach * float(sigma.max()) / elem + 3.0
+                x, y = c.centers @ u / elem, c.centers @ v / elem
+                x, y = x - x.min() + pad, y - y.min() + pad
+                z = -(c.centers @ w)
+                shape = (int(x.max() + pad) + 2, int(y.max() + pad) + 2)
+                m, rec, at = np.zeros(shape), np.zeros(shape), np.full(shape, -1e30)
+                got = np.zeros((len(r), 3))
+                tau0 = peak_optical_depth(c.density, r)
+                order = np.argsort(z, kind="stable")  # the layout's, outside its sweep's time
+                t0 = time.perf_counter()
+                kernels.compiled(_matrix_loop)(x, y, z, order, tau0,
+                                               sigma / elem, r / elem, 0.5 * tau0, True,
+                                               1.0 / (0.25 * float(np.median(r))), reach, m,
+                                               rec, at, got)
+                times[f"matrix {reach:.0f} sigma"].append(time.perf_counter() - t0)
+                for soft in (True, False) if reach == 3.0 else (True,):
+                    m, rec, at = np.zeros(shape), np.zeros(shape), np.full(shape, -1e30)
+                    side = np.zeros(int(2 * reach * sigma.max() / elem) + 4)
+                    t0 = time.perf_counter()
+                    kernels.compiled(_matrix_loop_separable)(
+                        x, y, z, order, tau0, sigma / elem, reach,
+                        1.0 / (0.25 * float(np.median(r))) if soft else 0.0, m, rec, at, side,
+                        side.copy(), got)
+                    key = f"separable {reach:.0f} sigma" + ("" if soft else ", sharp")
+                    times[key].append(time.perf_counter() - t0)
+                m, rec = np.zeros(shape), np.zeros(shape)
+                t0 = time.perf_counter()
+                kernels.compiled(_matrix_loop_factored)(
+                    x, y, z, order, tau0, sigma / elem, reach, 1.0 / (0.25 * float(np.median(r))),
+                    m, rec, side, side.copy(), got)
+                times[f"factored {reach:.0f} sigma"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            pu, pv, pt = c.centers @ u, c.centers @ v, c.centers @ w
+            pu, pv = pu - pu.min(), pv - pv.min()
+            cell = 0.5 * math.sqrt(CUT) * float(sigma.max())
+            nu, nv = int(pu.max() / cell) + 1, int(pv.max() / cell) + 1
+            keys = (pu / cell).astype(np.int64) * nv + (pv / cell).astype(np.int64)
+            first = np.zeros(nu * nv + 1, np.int64)
+            np.cumsum(np.bincount(keys, minlength=nu * nv), out=first[1:])
+            ext = np.zeros(len(r))
+            kernels.compiled(_extinction_loop)(pu, pv, pt, sigma, np.asarray(c.density, float),
+                                               np.argsort(keys, kind="stable"), first, cell,
+                                               nu, nv, 2, ext)
+            times["extinction"].append(time.perf_counter() - t0)
+        out[name] = {k: dict(fastest_ms=1e3 * min(t), median_ms=1e3 * float(np.median(t)))
+                     for k, t in times.items()}
+        log(f"{name}: " + ", ".join(f"{k} {v['fastest_ms']:.0f} / {v['median_ms']:.0f} ms"
+                                    for k, v in out[name].items()))
+    with open("/proc/loadavg") as f:
+        out["loadavg"] = f.read().split()[:3]
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="docs/ms_beam_oracle.json")
@@ -414,7 +797,17 @@ def main(argv=None):
     ap.add_argument("--png", help="only draw the back-lit figure (docs/beam_oracle_back.png)")
     ap.add_argument("--tolerance", action="store_true",
                     help="only row 7 with a less exact tau (printed)")
+    ap.add_argument("--matrix", help="only row 7 with the additive matrix's depth (json here)")
+    ap.add_argument("--matrix-cost", action="store_true",
+                    help="only time the additive matrix's loops")
     args = ap.parse_args(argv)
+    if args.matrix_cost:
+        print(json.dumps(matrix_cost(), indent=1))
+        return
+    if args.matrix:
+        with open(args.matrix, "w") as f:
+            json.dump(matrix_probe(), f, indent=1)
+        return
     if args.tolerance:
         tolerance()
         return

@@ -810,3 +810,30 @@ def test_the_beam_oracles_exact_depth_is_the_truths_half_line_depth():
     np.testing.assert_allclose(tau_s, tau, rtol=0.02, atol=1e-3)
     off = np.linalg.norm(grad_s - grad, axis=1) / np.linalg.norm(grad, axis=1).max()
     assert np.quantile(off, 0.99) < 0.02
+
+
+@pytest.mark.skipif(not kernels.available(), reason="the oracle's depth loops need numba")
+def test_the_additive_matrixs_depth_is_near_the_exact_and_a_top_hat_write_flattens_its_slope():
+    """benchmarks.ms_beam_oracle's cheap depth (docs/evaluation.md item 16, the additive
+    matrix): each metaball's Gaussian column summed on a second matrix in the sweep order, read
+    bilinearly at the centre, plus its own half column and the hidden neighbours' depth, is within
+    5 % of the exact depth at 80 % of the centres deeper than 0.5 and keeps the gradient's slope
+    (median 0.9-1.1); written as the transmittance write's top hat its slope falls below."""
+    from benchmarks.evaluate import metaballs
+    from benchmarks.ms_beam_oracle import sun_depths, sun_depths_matrix
+
+    mb = metaballs("cumulus_b")
+    toward = np.array([0.3, 0.8, 0.52])
+    toward /= np.linalg.norm(toward)
+    tau, grad = sun_depths(mb.centers, mb.radii, mb.density, toward)
+    deep = tau > 0.5
+    n2 = (grad[deep] ** 2).sum(1)
+
+    def slope(g):
+        return float(np.median((g[deep] * grad[deep]).sum(1) / n2))
+
+    est, g_est = sun_depths_matrix(mb.centers, mb.radii, mb.density, toward)
+    assert np.quantile(np.abs(est[deep] / tau[deep] - 1.0), 0.8) < 0.05
+    assert 0.9 < slope(g_est) < 1.1
+    _, g_hat = sun_depths_matrix(mb.centers, mb.radii, mb.density, toward, profile="tophat")
+    assert slope(g_hat) < 0.9
