@@ -394,14 +394,14 @@ def _extinction_loop(pu, pv, pt, sigma, dens, order, first, cell, nu, nv, reach,
 
 
 def sun_depths_matrix(centers, radii, density, toward, profile="gauss", soft=True, scale=0.5,
-                      hidden=True, reach=3.0):
+                      hidden=True, reach=3.0, along=True):
     """(tau, grad tau): the cheap depth of docs/evaluation.md item 16 row 11, a second recording
     matrix of the first pass's element size (median radius / 10 / ``scale``) and order that sums
     each metaball's column (``profile`` "gauss" or "tophat", :func:`_matrix_loop`), read at the
     centre bilinearly, plus the metaball's own half column tau0 / 2 and own_layer's hidden depth
     of its neighbours (``hidden``, at the first pass's soft depth; ``soft``: the same soft order
     on the matrix, else sharp and no hidden depth); the gradient from the matrix's slope across
-    the sun and the extinction at the centre along it."""
+    the sun and the extinction at the centre along it (none with ``along`` False)."""
     from cloudmatrix.first_pass import ORDER_SOFTNESS
     from cloudmatrix.optics import peak_optical_depth
     from cloudmatrix.own_layer import hidden_depth
@@ -429,6 +429,8 @@ def sun_depths_matrix(centers, radii, density, toward, profile="gauss", soft=Tru
     tau = out[:, 0] + 0.5 * tau0
     if hidden and soft:
         tau = tau + hidden_depth(c, r, tau0, -w, h)
+    if not along:
+        return tau, (out[:, 1:2] * u + out[:, 2:3] * v) / elem
     # the extinction at the centre, by a 2-D hash across the sun as sun_depths
     pu, pv, pt = c @ u, c @ v, c @ w
     pu, pv = pu - pu.min(), pv - pv.min()
@@ -451,7 +453,9 @@ MATRIX_FORMS = {"matrix, Gaussian write, soft + hidden": ("gauss", True, 3.0),
                 "matrix, Gaussian write, sharp": ("gauss", False, 3.0),
                 "matrix, footprint (top-hat) write, soft + hidden": ("tophat", True, 3.0),
                 "matrix, Gaussian write to 2 sigma, soft + hidden": ("gauss", True, 2.0),
-                "matrix, Gaussian write to 2 sigma, sharp": ("gauss", False, 2.0)}
+                "matrix, Gaussian write to 2 sigma, sharp": ("gauss", False, 2.0),
+                "matrix, Gaussian write, soft + hidden, no gradient along the sun":
+                    ("gauss", True, 3.0, False)}
 BANDS = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, np.inf)
 
 
@@ -496,10 +500,10 @@ def matrix_probe(log=print) -> dict:
         toward = -np.asarray(light.direction)
         exact = sun_depths(mb.centers, mb.radii, mb.density, toward)
         got = {"exact": exact}
-        for v, (prof, soft, reach) in MATRIX_FORMS.items():
+        for v, (prof, soft, reach, *along) in MATRIX_FORMS.items():
             t0 = time.perf_counter()
             got[v] = sun_depths_matrix(mb.centers, mb.radii, mb.density, toward, prof, soft,
-                                       reach=reach)
+                                       reach=reach, along=bool(along[0]) if along else True)
             secs[v] += time.perf_counter() - t0
             pooled[v].append((exact[0], exact[1], *got[v]))
         for v, est in got.items():
