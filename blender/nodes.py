@@ -129,7 +129,11 @@ from . import properties
 #:     into one mesh sorted far to near along the camera's axis, with a material reading the packs
 #:     as GEOMETRY attributes (the centre stored as CENTRE): the demo's look-dev frame ~1.9x
 #:     cheaper in CPU; the viewport keeps the instances (docs/rendering.md, "Realized in renders")
-VERSION = 19
+#: 20: the realized mesh carries each vertex's terms of the fragment that are linear across its
+#:     billboard (FRAGMENT_PACKS: the quad coordinates, the ramps' G . (P - c)) and the ramps'
+#:     gradients times the quad's side; the realized material interpolates them (no centre, no
+#:     object transform, no logarithm per fragment) [branch s4]
+VERSION = 20
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -196,6 +200,11 @@ VIEW_TOLERANCE = 1e-5
 INSTANCED_INPUT = "Instanced in Renders"
 #: each billboard's centre (the cloud's space), stored on the points for the realized material
 CENTRE = "cm_centre"
+#: the realized mesh's per-vertex fragment terms (_fragment_terms), RGB + alpha each: the
+#: fragment's quad coordinates q (0 in B) + the light ramp's G . (P - c); cm_light_grad x the
+#: quad's side + the beam ramp's G . (P - c); the beam gradient x the side + ln(max(tau, 1)) / 32
+FRAG_Q, FRAG_LIGHT, FRAG_BEAM = "cm_frag_q", "cm_frag_light", "cm_frag_beam"
+FRAGMENT_PACKS = (FRAG_Q, FRAG_LIGHT, FRAG_BEAM)
 #: the point vectors the shading formula reads (cloudmatrix.shading's vector inputs)
 FORMULA_VECTORS = tuple(f"cm_{name}" for name in shading.VECTOR_INPUTS)
 
@@ -306,8 +315,8 @@ def _build_group(ng, material, realized_material) -> None:
           "Geometry")
     pick = _realize_switch(ng, gin)
     ng.links.new(instanced(points, 0).outputs[0], pick.inputs["False"])
-    ng.links.new(with_material(realized, realized_material, -300).outputs[0],
-                 pick.inputs["True"])
+    ng.links.new(with_material(_fragment_terms(ng, realized), realized_material, -300)
+                 .outputs[0], pick.inputs["True"])
     _link(ng, pick, "Output", gout, "Geometry")
 
 
@@ -348,6 +357,93 @@ def _far_to_near(ng, points, view_axis):
     _link(ng, store, "Geometry", order, "Geometry")
     _link(ng, depth, "Value", order, "Sort Weight")
     return order
+
+
+def _fragment_terms(ng, realized):
+    """``realized`` (the Realize Instances node) with FRAGMENT_PACKS stored on its vertices:
+    what the realized material's fragment needs that is linear across a billboard's plane
+    (the quad coordinates q = (cm_uv - 0.5) x the shape's size, and each ramp's G . (P - c), P - c
+    turned to world space by the cloud's transform), which the rasterizer's perspective-correct
+    interpolation gives back exactly at every fragment, and per billboard the gradients times
+    the quad's side in world units and ln(max(tau, 1)) / (2 QUAD_SIZE^2): with b^2 = |q|^2 the
+    visible height over the side is sqrt(max(that - b^2, 0)) (``_view_depth``'s h)."""
+    n = ng.nodes
+    node = functools.partial(_new_node, n)
+    me = node("GeometryNodeSelfObject", 2100, -1900)
+    info = node("GeometryNodeObjectInfo", 2300, -1900)
+    info.transform_space = "ORIGINAL"
+    _link(ng, me, "Self Object", info, "Object")
+
+    def attr(name, kind, y):
+        return _named_attribute(n, name, kind, 2100, y)
+
+    light, colour = attr(LIGHT_PACK, "FLOAT_COLOR", -2100), attr(COLOUR_PACK, "FLOAT_COLOR", -2250)
+    grads = (attr("cm_light_grad", "FLOAT_VECTOR", -2400), (light[0], "Attribute"))
+    uv = attr("cm_uv", "FLOAT_VECTOR", -2550)
+    centred = node("ShaderNodeVectorMath", 2300, -2550, "SUBTRACT")
+    centred.inputs[1].default_value = (0.5, 0.5, 0.0)
+    _link(ng, *uv, centred, 0)
+    shape = node("FunctionNodeSeparateColor", 2300, -2250)
+    _link(ng, *colour, shape, "Color")
+    q = node("ShaderNodeVectorMath", 2500, -2550, "SCALE")
+    _link(ng, centred, "Vector", q, 0)
+    _link(ng, shape, "Alpha", q, "Scale")
+    pos = node("GeometryNodeInputPosition", 2100, -2700)
+    offset = node("ShaderNodeVectorMath", 2300, -2700, "SUBTRACT")
+    _link(ng, pos, "Position", offset, 0)
+    _link(ng, *attr(CENTRE, "FLOAT_VECTOR", -2850), offset, 1)
+    world = node("FunctionNodeTransformDirection", 2500, -2700)
+    _link(ng, offset, "Vector", world, "Direction")
+    _link(ng, info, "Transform", world, "Transform")
+    normal = node("FunctionNodeTransformDirection", 2500, -2000)
+    normal.inputs["Direction"].default_value = (0.0, 0.0, 1.0)
+    _link(ng, info, "Transform", normal, "Transform")
+    scale = node("ShaderNodeVectorMath", 2700, -2000, "LENGTH")
+    _link(ng, normal, "Direction", scale, 0)
+    side = node("ShaderNodeMath", 2900, -2000, "MULTIPLY")
+    _link(ng, *attr("cm_radius", "FLOAT", -2000), side, 0)
+    _link(ng, scale, "Value", side, 1)
+    side_world = node("ShaderNodeMath", 3100, -2000, "MULTIPLY")
+    side_world.inputs[1].default_value = QUAD_SIZE
+    _link(ng, side, "Value", side_world, 0)
+    across = []
+    for i, grad in enumerate(grads):
+        dot = node("ShaderNodeVectorMath", 2700, -2400 - 150 * i, "DOT_PRODUCT")
+        _link(ng, *grad, dot, 0)
+        _link(ng, world, "Direction", dot, 1)
+        across.append((dot, "Value"))
+    tau = node("FunctionNodeSeparateColor", 2300, -2100)
+    _link(ng, *light, tau, "Color")
+    tau1 = node("ShaderNodeMath", 2500, -2100, "MAXIMUM")
+    tau1.inputs[1].default_value = 1.0
+    _link(ng, tau, "Alpha", tau1, 0)
+    ln_tau = node("ShaderNodeMath", 2700, -2100, "LOGARITHM")
+    ln_tau.inputs[1].default_value = math.e
+    _link(ng, tau1, "Value", ln_tau, 0)
+    reach = node("ShaderNodeMath", 2900, -2100, "DIVIDE")
+    reach.inputs[1].default_value = 2.0 * QUAD_SIZE ** 2
+    _link(ng, ln_tau, "Value", reach, 0)
+    values = [((q, "Vector"), across[0])]
+    for i, grad in enumerate(grads):
+        scaled = node("ShaderNodeVectorMath", 2900, -2400 - 150 * i, "SCALE")
+        _link(ng, *grad, scaled, 0)
+        _link(ng, side_world, "Value", scaled, "Scale")
+        values.append(((scaled, "Vector"), across[1] if i == 0 else (reach, "Value")))
+    geometry = realized
+    for i, (name, (rgb, alpha)) in enumerate(zip(FRAGMENT_PACKS, values, strict=True)):
+        xyz = node("ShaderNodeSeparateXYZ", 3100, -2400 - 150 * i)
+        _link(ng, *rgb, xyz, 0)
+        rgba = node("FunctionNodeCombineColor", 3300, -2400 - 150 * i)
+        for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
+            _link(ng, xyz, axis, rgba, channel)
+        _link(ng, *alpha, rgba, "Alpha")
+        store = node("GeometryNodeStoreNamedAttribute", 3500, -2400 - 150 * i)
+        store.data_type, store.domain = "FLOAT_COLOR", "POINT"
+        store.inputs["Name"].default_value = name
+        ng.links.new(geometry.outputs[0], store.inputs["Geometry"])
+        _link(ng, rgba, "Color", store, "Value")
+        geometry = store
+    return geometry
 
 
 def _kept_packs(ng, gin, camera, evaluated):
@@ -738,8 +834,8 @@ def _near_fade(ng, geometry, to_cam, radius):
 
 def _build_material(mat, realized=False) -> None:
     """The billboard material: the instances' (``INSTANCER`` reads, each instance's transform
-    and location) or, ``realized``, the realized mesh's (the same values as ``GEOMETRY`` point
-    attributes, the centre ``CENTRE``, the shape's size COLOUR_PACK's alpha)."""
+    and location) or, ``realized``, the realized mesh's (``_realized_fragment``: the same values
+    as ``GEOMETRY`` point attributes, the terms linear across a billboard interpolated)."""
     if mat.node_tree is None:  # 5.0 materials always have a tree; use_nodes is deprecated
         mat.use_nodes = True
     mat.surface_render_method = "BLENDED"
@@ -769,10 +865,12 @@ def _build_material(mat, realized=False) -> None:
         m.location = (x, y)
         return m
 
+    if realized:
+        return _realized_fragment(nt, attr, math, vmath)
     uv = attr("cm_uv", "GEOMETRY", -500)
     # the colours the group computed per billboard (the shading formula, _point_colour), the
     # near-faded optical depth (LIGHT_PACK's alpha) and the two gradients across it
-    kind = "GEOMETRY" if realized else "INSTANCER"
+    kind = "INSTANCER"
     packed = attr(COLOUR_PACK, kind, 1300)
     color = packed, "Vector"
     beam_color = attr(BEAM_PACK, kind, 1450), "Vector"
@@ -781,32 +879,40 @@ def _build_material(mat, realized=False) -> None:
     grad = attr("cm_light_grad", kind, 1000), "Vector"
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
-    # shape's size s (instanced: the instance's scale in its plane over its scale along its
-    # normal, the quad's side; _shape_scale) and the quad's side in world units
-    if realized:
-        shape, size, centre = _realized_sides(nt, (packed, "Alpha"),
-                                              (attr("cm_radius", kind, 850), "Fac"),
-                                              (attr(CENTRE, kind, 700), "Vector"))
-    else:
-        side, size = _instance_sides(nt)
-        shape = math("DIVIDE", -700, -1200)
-        _link(nt, side, "Value", shape, 0)
-        _link(nt, size, "Value", shape, 1)
-        shape, centre = (shape, "Value"), (_new_node(n, "ShaderNodeObjectInfo", 1200, -600),
-                                           "Location")
+    # shape's size s (the instance's scale in its plane over its scale along its normal, the
+    # quad's side; _shape_scale) and the quad's side in world units
+    side, size = _instance_sides(nt)
+    shape = math("DIVIDE", -700, -1200)
+    _link(nt, side, "Value", shape, 0)
+    _link(nt, size, "Value", shape, 1)
+    shape, centre = (shape, "Value"), (_new_node(n, "ShaderNodeObjectInfo", 1200, -600),
+                                       "Location")
     offset = vmath("SUBTRACT", -500, -1200)
     offset.inputs[1].default_value = (0.5, 0.5, 0.0)
     _link(nt, uv, "Vector", offset, 0)
     centred = vmath("SCALE", -500, -1000)
     _link(nt, offset, "Vector", centred, 0)
     _link(nt, *shape, centred, "Scale")
-    # Gaussian opacity: 1 - exp(-tau exp(-b^2 / (2 sigma^2))); the quad spans 4 sigma each way,
-    # so b / sigma = 8 |uv - 0.5| and b^2 / (2 sigma^2) = 32 |uv - 0.5|^2.
     b2 = vmath("DOT_PRODUCT", -500, -800)
     _link(nt, centred, "Vector", b2, 0)
     _link(nt, centred, "Vector", b2, 1)
+    alpha = _opacity(nt, math, (b2, "Value"), tau)
+    # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
+    # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
+    both = vmath("ADD", 300, 3100)
+    view = _view_depth(nt, tau, (size, "Value"), centre)
+    _link(nt, *_light_across(nt, color, grad, view), both, 0)
+    _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400, shading.BEAM_LOG_CLAMP),
+          both, 1)
+    _emit_over(nt, (both, "Vector"), alpha)
+
+
+def _opacity(nt, math, b2, tau):
+    """The Gaussian's opacity, 1 - exp(-tau exp(-b^2 / (2 sigma^2))), and 0 where its optical
+    depth is below TAU_CUTOFF; ``b2`` ((node, output)): |q|^2, q the fragment in the quad's
+    coordinates (centred, side 1): the quad spans 4 sigma each way, so b / sigma = 8 |q|."""
     arg = math("MULTIPLY", -500, -600, -32.0)
-    _link(nt, b2, "Value", arg, 0)
+    _link(nt, *b2, arg, 0)
     gauss = math("EXPONENT", -500, -400)
     _link(nt, arg, "Value", gauss, 0)
     depth = math("MULTIPLY", -400, -200)
@@ -828,28 +934,69 @@ def _build_material(mat, realized=False) -> None:
     alpha = math("MULTIPLY", -400, 600)
     _link(nt, opacity, "Value", alpha, 0)
     _link(nt, inside, "Value", alpha, 1)
+    return alpha, "Value"
 
+
+def _emit_over(nt, colour, alpha):
+    """The material's output: ``colour``'s emission mixed over transparency by ``alpha``."""
+    n = nt.nodes
     emit = n.new("ShaderNodeEmission")
     emit.location = (1800, 300)
     emit.inputs["Strength"].default_value = 1.0
-    # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
-    # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
-    both = vmath("ADD", 300, 3100)
-    view = _view_depth(nt, tau, (size, "Value"), centre)
-    _link(nt, *_light_across(nt, color, grad, view), both, 0)
-    _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400, shading.BEAM_LOG_CLAMP),
-          both, 1)
-    _link(nt, both, "Vector", emit, "Color")
+    _link(nt, *colour, emit, "Color")
     transparent = n.new("ShaderNodeBsdfTransparent")
     transparent.location = (1800, 0)
     mix = n.new("ShaderNodeMixShader")
     mix.location = (2000, 100)
-    _link(nt, alpha, "Value", mix, "Fac")
+    _link(nt, *alpha, mix, "Fac")
     _link(nt, transparent, "BSDF", mix, 1)
     _link(nt, emit, "Emission", mix, 2)
     out = n.new("ShaderNodeOutputMaterial")
     out.location = (2200, 100)
     _link(nt, mix, "Shader", out, "Surface")
+
+
+def _realized_fragment(nt, attr, math, vmath):
+    """The realized billboards' fragment (``_build_material``'s, from the mesh's attributes,
+    FRAGMENT_PACKS interpolated from the vertices, _fragment_terms): the instanced one's
+    opacity and two light ramps with the terms linear across the billboard read, not computed:
+    colour x exp(clamp((G s . to eye) sqrt(max(L - |q|^2, 0)) + G . (P - c), +-limit)) per ramp,
+    G s a gradient times the quad's side s, L = ln(max(tau, 1)) / (2 QUAD_SIZE^2)."""
+    kind = "GEOMETRY"
+    q, light, beam = (attr(name, kind, 700 - 150 * i) for i, name in enumerate(FRAGMENT_PACKS))
+    b2 = vmath("DOT_PRODUCT", -500, -800)
+    _link(nt, q, "Vector", b2, 0)
+    _link(nt, q, "Vector", b2, 1)
+    alpha = _opacity(nt, math, (b2, "Value"), (attr(LIGHT_PACK, kind, 1150), "Alpha"))
+    ahead2 = math("SUBTRACT", -800, 1400)
+    _link(nt, beam, "Alpha", ahead2, 0)
+    _link(nt, b2, "Value", ahead2, 1)
+    ahead2_pos = math("MAXIMUM", -800, 1550, 0.0)
+    _link(nt, ahead2, "Value", ahead2_pos, 0)
+    ahead = math("SQRT", -800, 1700)
+    _link(nt, ahead2_pos, "Value", ahead, 0)
+    geo = _new_node(nt.nodes, "ShaderNodeNewGeometry", 1200, -400)
+    both = vmath("ADD", 300, 3100)
+    ramps = ((COLOUR_PACK, (light, "Vector"), (q, "Alpha"), LOG_CLAMP),
+             (BEAM_PACK, (beam, "Vector"), (light, "Alpha"), shading.BEAM_LOG_CLAMP))
+    for i, (colour, grad, across, limit) in enumerate(ramps):
+        toward = vmath("DOT_PRODUCT", -1000 - 300 * i, 1550)
+        _link(nt, *grad, toward, 0)
+        _link(nt, geo, "Incoming", toward, 1)
+        change = math("MULTIPLY_ADD", -1000 - 300 * i, 2450)
+        _link(nt, toward, "Value", change, 0)
+        _link(nt, ahead, "Value", change, 1)
+        _link(nt, *across, change, 2)
+        clamp = _new_node(nt.nodes, "ShaderNodeClamp", 2600, -1000 - 300 * i)
+        clamp.inputs["Min"].default_value, clamp.inputs["Max"].default_value = -limit, limit
+        _link(nt, change, "Value", clamp, "Value")
+        factor = math("EXPONENT", -1000 - 300 * i, 2750)
+        _link(nt, clamp, "Result", factor, 0)
+        scaled = vmath("SCALE", -1000 - 300 * i, 2900)
+        _link(nt, attr(colour, kind, 1300 + 150 * i), "Vector", scaled, 0)
+        _link(nt, factor, "Value", scaled, "Scale")
+        _link(nt, scaled, "Vector", both, i)
+    _emit_over(nt, (both, "Vector"), alpha)
 
 
 def _formula_nodes(nt, steps, sources: dict, result: str, dy=0):
@@ -884,29 +1031,6 @@ def _instance_sides(nt):
         _link(nt, unit, "Vector", length, 0)
         out.append(length)
     return tuple(out)
-
-
-def _realized_sides(nt, shape, radius, centre):
-    """(shape size, quad side, centre) of a realized billboard's fragment as the material's
-    sockets: ``shape`` (COLOUR_PACK's alpha), ``radius`` (cm_radius) x QUAD_SIZE x the cloud's
-    scale (its object-to-world z axis' length; the instance's scale along its normal is this
-    for a uniformly scaled cloud) and ``centre`` (CENTRE, the cloud's space) in world space."""
-    n = nt.nodes
-    unit = _new_node(n, "ShaderNodeVectorTransform", -1200, -1550)
-    unit.vector_type, unit.convert_from, unit.convert_to = "VECTOR", "OBJECT", "WORLD"
-    unit.inputs["Vector"].default_value = (0.0, 0.0, 1.0)
-    length = _new_node(n, "ShaderNodeVectorMath", -1000, -1550, "LENGTH")
-    _link(nt, unit, "Vector", length, 0)
-    side = _new_node(n, "ShaderNodeMath", -800, -1550, "MULTIPLY")
-    _link(nt, *radius, side, 0)
-    _link(nt, length, "Value", side, 1)
-    size = _new_node(n, "ShaderNodeMath", -600, -1550, "MULTIPLY")
-    size.inputs[1].default_value = QUAD_SIZE
-    _link(nt, side, "Value", size, 0)
-    world = _new_node(n, "ShaderNodeVectorTransform", 1200, -600)
-    world.vector_type, world.convert_from, world.convert_to = "POINT", "OBJECT", "WORLD"
-    _link(nt, *centre, world, "Vector")
-    return shape, size, (world, "Vector")
 
 
 def _view_depth(nt, tau, size, centre):

@@ -273,15 +273,15 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     assert inputs == ["Geometry"] + [label for _name, label, _default in nodes.CLOUD_CONSTANTS] + [
         label for label, _type in nodes.VIEW_INPUTS] + [nodes.INSTANCED_INPUT]  # and the view
     # of a baked frame's packs, and whether renders draw the billboards instanced
-    # the realized billboards' material (renders) reads the same values from the mesh's points,
-    # with the billboard's radius and centre (a realized mesh has no instance transform)
+    # the realized billboards' material (renders) reads the colours and the optical depth from
+    # the mesh's points, and the terms linear across a billboard that the group stored on its
+    # vertices (a realized mesh has no instance transform)
     realized = nodes.ensure_material(realized=True)
     reads = {(n.attribute_name, n.attribute_type) for n in realized.node_tree.nodes
              if n.bl_idname == "ShaderNodeAttribute"}
     assert {kind for _name, kind in reads} == {"GEOMETRY"}, reads
     assert {name for name, _kind in reads} == {nodes.COLOUR_PACK, nodes.BEAM_PACK,
-                                               nodes.LIGHT_PACK, "cm_light_grad", "cm_uv",
-                                               "cm_radius", nodes.CENTRE}, reads
+                                               nodes.LIGHT_PACK, *nodes.FRAGMENT_PACKS}, reads
 
 
 def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):
