@@ -36,6 +36,7 @@ import importlib.util
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -48,7 +49,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def load_tree(path: str, name: str = "cloudmatrix_base"):
-    """Another checkout's ``cloudmatrix`` package, imported as ``name``."""
+    """Another checkout's ``cloudmatrix`` package, imported as ``name``. Kernels compiled from
+    here on cache in a folder of their own: cached beside that checkout's sources under
+    ``name``, a later plain ``import cloudmatrix`` there loaded them and failed ("No module
+    named 'cloudmatrix_base'"). This tree's kernels, decorated at its import, keep theirs."""
+    _own_kernel_cache()
     init = Path(path) / "cloudmatrix" / "__init__.py"
     spec = importlib.util.spec_from_file_location(
         name, init, submodule_search_locations=[str(init.parent)])
@@ -56,6 +61,14 @@ def load_tree(path: str, name: str = "cloudmatrix_base"):
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def _own_kernel_cache() -> None:
+    try:
+        import numba
+    except ImportError:
+        return  # the NumPy path: nothing is cached
+    numba.config.CACHE_DIR = tempfile.mkdtemp(prefix="cloudmatrix-base-kernels-")
 
 
 def drop_grid(ms, centers, model=None) -> None:
