@@ -191,15 +191,23 @@ def merged_metaballs(mbs):
                         density=np.concatenate([m.density for m in mbs]))
 
 
-def medium_from_clouds(scene, folder: Path, max_voxels=6e6):
-    """One VDB with every cloud's Gaussian field; returns (path, voxel)."""
+#: how many sigmas out each metaball's Gaussian is splatted into the look-dev medium (a cube of
+#: that half side; ``cm.shapes.splat``'s default). The billboards draw out to where the optical
+#: depth falls to TAU_CUTOFF, up to 4 sigma, so a dense metaball's outer ring (3-4 sigma, optical
+#: depth 1e-2 - 3e-4 of its peak) is drawn by EEVEE and not in Cycles (``--splat-cutoff``)
+SPLAT_CUTOFF = 3.0
+
+
+def medium_from_clouds(scene, folder: Path, max_voxels=6e6, cutoff=SPLAT_CUTOFF):
+    """One VDB with every cloud's Gaussian field, each cut ``cutoff`` sigmas out; returns (path,
+    voxel)."""
     import cloudmatrix as cm
 
     mb = merged_metaballs([cloud_metaballs(c) for c in clouds(scene)])
     lo = (mb.centers - 1.5 * mb.radii[:, None]).min(0)
     hi = (mb.centers + 1.5 * mb.radii[:, None]).max(0)
     voxel = max(float(np.median(mb.radii)) / 3.0, float(np.prod(hi - lo) / max_voxels) ** (1 / 3))
-    values, origin = cm.shapes.splat(mb, voxel)
+    values, origin = cm.shapes.splat(mb, voxel, pad_sigmas=max(3.0, cutoff), cutoff=cutoff)
     return common.write_vdb(folder / "medium.vdb", values, origin, voxel), voxel
 
 
@@ -315,6 +323,18 @@ def coverage(rgba, ref) -> dict:
             "coverage_iou": float((a & b).sum() / union) if union else 1.0}
 
 
+def edge_width(rgba) -> float:
+    """How soft the silhouette is: the pixels of the alpha ramp (0.1 < alpha < 0.9) per pixel
+    of the outline (the alpha >= 0.5 mask's pixels with a 4-neighbour outside it), in pixels; 0
+    without an outline."""
+    alpha = rgba[..., 3]
+    mask = np.pad(alpha >= 0.5, 1)
+    inner = mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
+    outline = int((mask[1:-1, 1:-1] & ~inner).sum())
+    ramp = int(((alpha > 0.1) & (alpha < 0.9)).sum())
+    return ramp / outline if outline else 0.0
+
+
 def side_by_side(images, labels, path: Path) -> None:
     from PIL import Image, ImageDraw
 
@@ -361,11 +381,12 @@ def render_cloudmatrix(scene, out: Path) -> dict:
             "metaballs": sum(len(bpy.data.objects[n].data.vertices) for n in names)}
 
 
-def render_cycles(scene, out: Path, *, spp, fast_spp, medium, color, g) -> dict:
+def render_cycles(scene, out: Path, *, spp, fast_spp, medium, color, g,
+                  splat_cutoff=SPLAT_CUTOFF) -> dict:
     """The medium written and rendered in Cycles: two converged halves and the fast render."""
     names = [c.name for c in clouds(scene)]
     if medium == "cloud":
-        vdb, voxel = medium_from_clouds(scene, out)
+        vdb, voxel = medium_from_clouds(scene, out, cutoff=splat_cutoff)
         add_medium(scene, vdb, color, g)
     else:
         voxel = None
@@ -386,7 +407,7 @@ def render_cycles(scene, out: Path, *, spp, fast_spp, medium, color, g) -> dict:
 
 
 def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="cloud",
-            reference_from: Path | None = None) -> dict:
+            reference_from: Path | None = None, splat_cutoff=SPLAT_CUTOFF) -> dict:
     """One look-dev run of ``blend`` into ``out``; with ``reference_from`` (an earlier run's
     folder) its Cycles renders are reused, after checking they saw this medium and setup
     (:func:`reuse_cycles`), and only CloudMatrix is rendered."""
@@ -394,6 +415,7 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     if reference_from is not None:
         ref_res, ref_setup = reference_of(Path(reference_from), out)
         size, frame, medium = tuple(ref_res["size"]), ref_res["frame"], ref_res["medium"]
+        splat_cutoff = ref_res.get("splat_cutoff", SPLAT_CUTOFF)
     out.mkdir(parents=True, exist_ok=True)
     scene, sky = open_scene(blend, size, frame)
     color, g = cycles_optics(clouds(scene)[0])  # one medium: the first cloud's optics
@@ -401,15 +423,16 @@ def lookdev(blend: Path, out: Path, *, size, spp, fast_spp, frame=None, medium="
     if reference_from is not None:
         check_same(ref_setup, setup, "the setup", reference_from)
         warm_first_pass(sys.modules[common.EXT_MODULE], scene, [c.name for c in clouds(scene)])
-        check_same_medium(scene, out, Path(reference_from), ref_res)
+        check_same_medium(scene, out, Path(reference_from), ref_res, splat_cutoff)
     cm = render_cloudmatrix(scene, out)
     if reference_from is None:
-        cy = render_cycles(scene, out, spp=spp, fast_spp=fast_spp, medium=medium, color=color, g=g)
+        cy = render_cycles(scene, out, spp=spp, fast_spp=fast_spp, medium=medium, color=color, g=g,
+                           splat_cutoff=splat_cutoff)
     else:
         cy = reuse_cycles(Path(reference_from), out, ref_res)
     res = score(scene, out, sky, cm, cy)
     res.update({"blend": str(blend), "frame": scene.frame_current, "size": list(size),
-                "medium": medium, "metaballs": cm["metaballs"], "albedo": float(luminance(color)),
+                "medium": medium, "splat_cutoff": splat_cutoff, "metaballs": cm["metaballs"], "albedo": float(luminance(color)),
                 "color": color.tolist(), "g": g, "sky": sky.tolist(), "shadowed_lights": True,
                 "world_probe": scene.world.probe_resolution, "setup": setup})
     if reference_from is not None:
@@ -588,10 +611,11 @@ def medium_differences(ref: Path, now: Path) -> list[str]:
     return out
 
 
-def check_same_medium(scene, out: Path, folder: Path, ref_res: dict) -> None:
+def check_same_medium(scene, out: Path, folder: Path, ref_res: dict,
+                      cutoff=SPLAT_CUTOFF) -> None:
     """Today's clouds splatted as a full run would (``OUT/medium.vdb``) against the run's
     ``medium.vdb``: the same voxels or a clear error saying what differs."""
-    _, voxel = medium_from_clouds(scene, out)
+    _, voxel = medium_from_clouds(scene, out, cutoff=cutoff)
     n = sum(len(c.data.vertices) for c in clouds(scene))
     diff = medium_differences(folder / "medium.vdb", out / "medium.vdb")
     if diff and n != ref_res["metaballs"]:
@@ -695,6 +719,8 @@ def main(argv=None):
     ap.add_argument("--fast-spp", type=int, default=16)
     ap.add_argument("--frame", type=int)
     ap.add_argument("--medium", choices=("cloud", "source"), default="cloud")
+    ap.add_argument("--splat-cutoff", type=float, default=SPLAT_CUTOFF, metavar="SIGMAS",
+                    help="each metaball's Gaussian splatted this many sigmas out (--medium cloud)")
     ap.add_argument("--quick", action="store_true", help="the sample's --quick build")
     ap.add_argument("--reference-from", type=Path, metavar="RUN_FOLDER",
                     help="reuse this run's Cycles renders (same medium, camera, lights and optics "
@@ -726,7 +752,8 @@ def main(argv=None):
     else:
         blend = Path(args.scene).resolve()
     res = lookdev(blend, out, size=args.size, spp=args.spp, fast_spp=args.fast_spp,
-                  frame=args.frame, medium=args.medium, reference_from=args.reference_from)
+                  frame=args.frame, medium=args.medium, reference_from=args.reference_from,
+                  splat_cutoff=args.splat_cutoff)
     row = markdown_row(name, res)
     (out / "row.md").write_text(HEADER + "\n" + row + "\n")
     print(HEADER)

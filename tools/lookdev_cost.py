@@ -9,19 +9,27 @@ Variants: ``as run`` (the look-dev's constant world at the probe it gave it), ``
 ``1 sample`` / ``2 samples`` (EEVEE's render samples), ``cloud hidden`` (the frame's fixed cost), ``flat
 emission`` (the billboard material's output replaced by a constant emission with the same
 opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels), ``no
-world`` (the scene without a world: no light probe to extract), ``instanced`` (the billboards
+world`` (the scene without a world: no light probe to extract), ``cull hidden`` (the
+billboards hidden whole behind a transmittance under 1/255 drawn empty), ``instanced`` (the billboards
 drawn as instances, Instanced in Renders on: the viewport's way and nodes 18's renders), ``cycles
-16`` (Cycles at 16 samples as the look-dev renders it, for the ratio in the same run). Each
-variant's CPU seconds plus the first pass's (timed once a repetition after a warm relight) over
-Cycles-16's is the ratio issue 13 asks for (20x). Each
+16`` (Cycles at 16 samples as the look-dev renders it, for the ratio in the same run);
+``--budgets F...`` adds ``budget F`` (every cloud's fixed budget times F, refilled: its fill mode
+and adaptive detail as the file has them) and ``--cutoffs T...`` adds ``cutoff T`` (the
+billboards drawn out to optical depth T instead of ``TAU_CUTOFF``: the group's shape and the
+materials' opacity cut). Each variant's CPU seconds plus its first pass's (timed after a warm
+relight with the variant applied) over Cycles-16's is the ratio issue 13 asks for (20x). Each
 image's NVIDIA FLIP against ``as run`` says what the change does to the picture, and against the
-run's converged Cycles (``cycles_converged.png``) whether it costs accuracy.
+run's converged Cycles (``cycles_converged.png``, and each of its two halves: the reference's
+grain) whether it costs accuracy. ``cost/sheet.png``: the converged Cycles and every variant.
+
+    .venv/bin/python -m tools.lookdev_cost NAME --only "as run" "cycles 16" --budgets 0.7 0.5
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -121,6 +129,107 @@ def _cycles_16(folder):
     return apply
 
 
+def _budget(fraction):
+    """Every cloud's fixed budget times ``fraction``, refilled (the first relight after it reads
+    the source again; the undo refills at the file's budget)."""
+    def apply(scene):
+        ext = sys.modules[common.EXT_MODULE]
+        obs = ld.clouds(scene)
+        kept = {ob.name: ob.cloudmatrix.budget for ob in obs}
+        for ob in obs:
+            if ob.cloudmatrix.budget_mode != "FIXED":
+                raise SystemExit(f"budget {fraction}: cloud '{ob.name}' has an automatic budget")
+            ob.cloudmatrix.budget = max(1, round(kept[ob.name] * fraction))
+        ld.warm_first_pass(ext, scene, list(kept))
+
+        def undo():
+            for name, n in kept.items():
+                bpy.data.objects[name].cloudmatrix.budget = n
+            ld.warm_first_pass(ext, scene, list(kept))
+        return undo
+    return apply
+
+
+def _cutoff_nodes():
+    """(node, shipped value) of every node that compares the optical depth with TAU_CUTOFF: the
+    group's shape size (a division) and the materials' opacity cut (greater than)."""
+    tau = sys.modules[common.EXT_MODULE].blender.nodes.TAU_CUTOFF
+    trees = [ng for ng in bpy.data.node_groups] + [
+        m.node_tree for m in bpy.data.materials if m.node_tree is not None]
+    out = []
+    for nt in trees:
+        for nd in nt.nodes:
+            if nd.type == "MATH" and nd.operation in ("DIVIDE", "GREATER_THAN") and math.isclose(
+                    nd.inputs[1].default_value, tau, rel_tol=1e-4):
+                out.append((nd, nd.inputs[1].default_value))
+    return out
+
+
+def _cutoff(value):
+    """The billboards drawn out to where their optical depth falls to ``value`` (their octagon
+    and their opacity's cut), instead of TAU_CUTOFF."""
+    def apply(scene):
+        found = _cutoff_nodes()
+        if len(found) < 2:
+            raise SystemExit(f"cutoff {value}: found {len(found)} TAU_CUTOFF nodes, not the "
+                             "shape's and the materials'")
+        for nd, _ in found:
+            nd.inputs[1].default_value = value
+        for ob in ld.clouds(scene):
+            ob.update_tag()
+
+        def undo():
+            for nd, v in found:
+                nd.inputs[1].default_value = v
+            for ob in ld.clouds(scene):
+                ob.update_tag()
+        return undo
+    return apply
+
+
+def _cull_hidden(scene):
+    """Nothing to change before the first pass: :func:`_culled` acts after it."""
+    return lambda: None
+
+
+def _culled(scene):
+    """After the first pass: every billboard whose fragments all lie behind a transmittance
+    under 1/255 (the core's billboards composited front to back, ``tools.lookdev_overdraw``)
+    gets optical depth 0, so the group draws it empty (no fragments), as a renderer that culled
+    them would; the light they add is under 1/255 of the brightest billboard's."""
+    from tools import lookdev_overdraw as over
+
+    obs = ld.clouds(scene)
+    mbs = [ld.cloud_metaballs(ob) for ob in obs]
+    frags, hidden, _ = over.hidden_billboards(ld.merged_metaballs(mbs), terms.core_camera(scene))
+    gone = (frags > 0) & (hidden == frags)
+    kept = []
+    start = 0
+    for ob, mb in zip(obs, mbs, strict=True):
+        att = ob.data.attributes["cm_tau"]
+        tau = np.zeros(len(att.data), np.float32)
+        att.data.foreach_get("value", tau)
+        kept.append((ob.name, tau.copy()))
+        tau[gone[start:start + len(mb)]] = 0.0
+        start += len(mb)
+        att.data.foreach_set("value", tau)
+        ob.data.update()
+        ob.update_tag()
+    print(f"cull hidden: {int(gone.sum())} of {len(gone)} billboards, "
+          f"{int(frags[gone].sum())} of {int(frags.sum())} fragments", flush=True)
+
+    def undo():
+        for name, tau in kept:
+            me = bpy.data.objects[name].data
+            me.attributes["cm_tau"].data.foreach_set("value", tau)
+            me.update()
+            bpy.data.objects[name].update_tag()
+    return undo
+
+
+_cull_hidden.after_first_pass = _culled
+
+
 def _no_world(scene):
     """No world at all: nothing for EEVEE to extract a light probe from (the look-dev's film is
     transparent, so the world shows nowhere in its CloudMatrix image)."""
@@ -138,7 +247,7 @@ def _half(scene):
 VARIANTS = {"as run": lambda scene: (lambda: None), "probe 1024": _probe("1024"),
             "probe 128": _probe("128"), "1 sample": _samples(1), "2 samples": _samples(2), "cloud hidden": _hidden,
             "flat emission": _flat, "half size": _half, "no world": _no_world,
-            "instanced": _instanced, "cycles 16": None}
+            "instanced": _instanced, "cull hidden": _cull_hidden, "cycles 16": None}
 
 
 def timed(scene, path: Path) -> tuple[float, float, np.ndarray]:
@@ -153,6 +262,10 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=Path("out/lookdev"))
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--only", nargs="+", choices=list(VARIANTS), help="these variants only")
+    ap.add_argument("--budgets", nargs="+", type=float, default=[], metavar="F",
+                    help="variants 'budget F': every cloud's fixed budget times F")
+    ap.add_argument("--cutoffs", nargs="+", type=float, default=[], metavar="T",
+                    help="variants 'cutoff T': the billboards cut at optical depth T")
     args = ap.parse_args(argv)
     flip = ld.flip_module()
     common.ensure_addon()
@@ -164,35 +277,50 @@ def main(argv=None):
     tmp = folder / "cost"
     tmp.mkdir(exist_ok=True)
     names = args.only or list(VARIANTS)
-    names = ["as run"] + [n for n in names if n != "as run"]
     variants = {**VARIANTS, "cycles 16": _cycles_16(folder)}
+    for f in args.budgets:
+        variants[f"budget {f:g}"] = _budget(f)
+    for t in args.cutoffs:
+        variants[f"cutoff {t:g}"] = _cutoff(t)
+    names = ["as run"] + [n for n in names if n != "as run"] + [
+        f"budget {f:g}" for f in args.budgets] + [f"cutoff {t:g}" for t in args.cutoffs]
     ext = sys.modules[common.EXT_MODULE]
     clouds = [ob.name for ob in ld.clouds(scene)]
     ld.render_rgba(scene, tmp / "warm.exr")
     ld.warm_first_pass(ext, scene, clouds)  # a process's first relight compiles the kernels
     runs = {n: [] for n in names}
-    first_cpu = []
+    firsts = {n: [] for n in names}  # each variant's first pass, CPU s (warm, after it applies)
+    counts = {}
     images = {}
     for _ in range(args.repeat):
-        c0 = time.process_time()
-        ld.warm_first_pass(ext, scene, clouds)
-        first_cpu.append(round(time.process_time() - c0, 3))
         for n in names:
             undo = variants[n](scene)
+            c0 = time.process_time()
+            ld.warm_first_pass(ext, scene, clouds)
+            firsts[n].append(round(time.process_time() - c0, 3))
+            counts[n] = sum(len(bpy.data.objects[c].data.vertices) for c in clouds)
+            after = getattr(variants[n], "after_first_pass", None)
+            undo_after = after(scene) if after else None
             wall, cpu, img = timed(scene, tmp / "v.exr")
+            if undo_after:
+                undo_after()
             undo()
             runs[n].append([round(wall, 3), round(cpu, 3), round(os.getloadavg()[0], 2)])
             images[n] = img
+    first_cpu = firsts["as run"]
     first = min(first_cpu)
     print(f"first pass CPU {first:.3f} s  runs {first_cpu}", flush=True)
     base = ld.to_png(scene, images["as run"], sky, tmp / "as_run.png")
     converged = folder / "cycles_converged.png"  # the run's reference, where it wrote one
-    truth = np.asarray(Image.open(converged).convert("RGB"), np.float32) / 255.0 \
-        if converged.is_file() else None
+    truth = _png(converged)
+    halves = [_png(folder / f"cycles_half_{h}.png") for h in "ab"]
     rows = {}
+    sheet = [] if truth is None else [(truth, f"Cycles {run.get('spp', '')} spp")]
     for n in names:
+        own_first = min(firsts[n]) if n != "cycles 16" else 0.0
         row = {"wall_s": min(r[0] for r in runs[n]), "cpu_s": min(r[1] for r in runs[n]),
-               "runs": runs[n]}
+               "runs": runs[n], "first_pass_cpu_s": own_first, "first_pass_runs": firsts[n],
+               "metaballs": counts[n], "edge_width_px": ld.edge_width(images[n])}
         same = images[n].shape == images["as run"].shape
         png = base if n == "as run" else (
             ld.to_png(scene, images[n], sky, tmp / f"{n.replace(' ', '_')}.png") if same else None)
@@ -200,19 +328,37 @@ def main(argv=None):
             row["flip_vs_as_run"] = float(flip.evaluate(base, png, "LDR")[1])
         if same and truth is not None and truth.shape == png.shape:
             row["flip_vs_converged"] = float(flip.evaluate(truth, png, "LDR")[1])
+            row["flip_vs_halves"] = [float(flip.evaluate(h, png, "LDR")[1]) for h in halves
+                                     if h is not None and h.shape == png.shape]
+            sheet.append((png, f"{n} {counts[n]}: {row['flip_vs_converged']:.4f}"))
         if "cycles 16" in runs and n != "cycles 16":  # Cycles-16's CPU over the frame's
-            row["x_cycles_16"] = min(r[1] for r in runs["cycles 16"]) / (row["cpu_s"] + first)
+            row["x_cycles_16"] = min(r[1] for r in runs["cycles 16"]) / (row["cpu_s"] + own_first)
             row["x_cycles_16_median"] = float(np.median([r[1] for r in runs["cycles 16"]]) / (
-                np.median([r[1] for r in runs[n]]) + np.median(first_cpu)))
+                np.median([r[1] for r in runs[n]]) + np.median(firsts[n])))
         rows[n] = row
         ratio = (f"  x Cycles-16 {row['x_cycles_16']:.1f} (median {row['x_cycles_16_median']:.1f})"
                  if "x_cycles_16" in row else "")
-        print(f"{n:14s} wall {row['wall_s']:6.2f} s  CPU {row['cpu_s']:6.2f} s  FLIP vs as run "
+        print(f"{n:14s} {counts[n]:6d} mb  first {own_first:.3f} s  wall {row['wall_s']:6.2f} s"
+              f"  CPU {row['cpu_s']:6.2f} s  FLIP vs as run "
               f"{row.get('flip_vs_as_run', 0.0):.4f}  vs converged "
               f"{row.get('flip_vs_converged', float('nan')):.4f}{ratio}  runs {runs[n]}",
               flush=True)
     rows["first pass"] = {"cpu_s": first, "runs": first_cpu}
+    halves_exr = [folder / f"cycles_half_{h}.exr" for h in "ab"]
+    if all(p.is_file() for p in halves_exr):  # the converged reference's silhouette
+        ref = sum(terms.refscene.load_exr(str(p)) for p in halves_exr) / 2.0
+        rows["converged"] = {"edge_width_px": ld.edge_width(ref)}
+    print("edge width px: " + ", ".join(f"{n} {r['edge_width_px']:.2f}" for n, r in rows.items()
+                                        if "edge_width_px" in r), flush=True)
     (folder / "cost.json").write_text(json.dumps(rows, indent=1))
+    if len(sheet) > 1:
+        ld.side_by_side([im for im, _ in sheet], [label for _, label in sheet], tmp / "sheet.png")
+
+
+def _png(path: Path):
+    """An RGB PNG in [0, 1] for FLIP, or None where the run did not write it."""
+    return np.asarray(Image.open(path).convert("RGB"), np.float32) / 255.0 if path.is_file() \
+        else None
 
 
 if __name__ == "__main__":
