@@ -1,9 +1,10 @@
 """Chart of ``tools.lookdev_cost``'s budget and cutoff variants over several samples (their
 ``cost.json``): FLIP against the converged Cycles over Cycles-16's (under 1 meets issue 13's
-FLIP part; the bars span FLIP against each converged half alone) and Cycles-16's CPU over the
+FLIP part; the bars span the same ratio against each converged half alone: the reference's
+grain) and Cycles-16's CPU over the
 frame's (20x is the goal), against the metaball count (over the file's) and against the cutoff.
 
-    .venv/bin/python -m tools.lookdev_chart RUN_FOLDER... --out docs/images/lookdev/budget.png
+    .venv/bin/python -m tools.lookdev_chart RUN_FOLDER_OR_COST_JSON... --out docs/images/lookdev/budget.png
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ def series(rows: dict, prefix: str):
     """[(x, FLIP ratio, (low, high) ratio, x Cycles-16)] of the ``as run`` row and the rows named
     ``prefix X``, sorted by x (the budget fraction or the cutoff; the file's is 1 and 1e-3)."""
     c16 = rows["cycles 16"]["flip_vs_converged"]
+    c16_halves = rows["cycles 16"].get("flip_vs_halves") or [c16]
     out = []
     for name, row in rows.items():
         if name == "as run":
@@ -25,8 +27,9 @@ def series(rows: dict, prefix: str):
             x = float(name.split()[1])
         else:
             continue
-        halves = row.get("flip_vs_halves") or [row["flip_vs_converged"]]
-        out.append((x, row["flip_vs_converged"] / c16, (min(halves) / c16, max(halves) / c16),
+        halves = [a / b for a, b in zip(row.get("flip_vs_halves") or [row["flip_vs_converged"]],
+                                        c16_halves, strict=False)]
+        out.append((x, row["flip_vs_converged"] / c16, (min(halves), max(halves)),
                     row["x_cycles_16"], row["metaballs"]))
     return sorted(out)
 
@@ -42,8 +45,9 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
     fig, axes = plt.subplots(2, 2, figsize=(10, 7))
-    for folder in args.runs:
-        rows = json.loads((folder / "cost.json").read_text())
+    for path in args.runs:
+        folder = path.parent if path.is_file() else path  # a folder: its cost.json
+        rows = json.loads((path if path.is_file() else path / "cost.json").read_text())
         for r, (prefix, label) in enumerate((("budget", "metaballs over the sample's"),
                                              ("cutoff", "billboard cutoff (optical depth)"))):
             pts = series(rows, prefix)
@@ -51,8 +55,9 @@ def main(argv=None):
                 continue
             xs = [p[0] for p in pts]
             ys = [p[1] for p in pts]
-            err = [[p[1] - p[2][0] for p in pts], [p[2][1] - p[1] for p in pts]]
-            axes[r, 0].errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=folder.name)
+            line, = axes[r, 0].plot(xs, ys, marker="o", label=folder.name)
+            axes[r, 0].vlines(xs, [p[2][0] for p in pts], [p[2][1] for p in pts],
+                              color=line.get_color(), alpha=0.5, lw=3)
             axes[r, 1].plot(xs, [p[3] for p in pts], marker="o", label=folder.name)
             for ax in axes[r]:
                 ax.set_xlabel(label)

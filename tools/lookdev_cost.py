@@ -20,7 +20,8 @@ materials' opacity cut). Each variant's CPU seconds plus its first pass's (timed
 relight with the variant applied) over Cycles-16's is the ratio issue 13 asks for (20x). Each
 image's NVIDIA FLIP against ``as run`` says what the change does to the picture, and against the
 run's converged Cycles (``cycles_converged.png``, and each of its two halves: the reference's
-grain) whether it costs accuracy. ``cost/sheet.png``: the converged Cycles and every variant.
+grain) whether it costs accuracy. ``--combine "budget 0.7 + cull hidden"`` applies variants
+together. ``cost/sheet.png``: the converged Cycles and every variant.
 
     .venv/bin/python -m tools.lookdev_cost NAME --only "as run" "cycles 16" --budgets 0.7 0.5
 """
@@ -230,6 +231,21 @@ def _culled(scene):
 _cull_hidden.after_first_pass = _culled
 
 
+def _combined(parts):
+    """Several variants applied in order (undone in reverse); their after-first-pass steps too."""
+    def apply(scene):
+        undos = [p(scene) for p in parts]
+        return lambda: [u() for u in reversed(undos)]
+
+    afters = [a for a in (getattr(p, "after_first_pass", None) for p in parts) if a]
+    if afters:
+        def after(scene):
+            undos = [a(scene) for a in afters]
+            return lambda: [u() for u in reversed(undos)]
+        apply.after_first_pass = after
+    return apply
+
+
 def _no_world(scene):
     """No world at all: nothing for EEVEE to extract a light probe from (the look-dev's film is
     transparent, so the world shows nowhere in its CloudMatrix image)."""
@@ -266,6 +282,8 @@ def main(argv=None):
                     help="variants 'budget F': every cloud's fixed budget times F")
     ap.add_argument("--cutoffs", nargs="+", type=float, default=[], metavar="T",
                     help="variants 'cutoff T': the billboards cut at optical depth T")
+    ap.add_argument("--combine", nargs="+", default=[], metavar="'A + B'",
+                    help="variants made of others applied together, e.g. 'budget 0.7 + cull hidden'")
     args = ap.parse_args(argv)
     flip = ld.flip_module()
     common.ensure_addon()
@@ -284,6 +302,13 @@ def main(argv=None):
         variants[f"cutoff {t:g}"] = _cutoff(t)
     names = ["as run"] + [n for n in names if n != "as run"] + [
         f"budget {f:g}" for f in args.budgets] + [f"cutoff {t:g}" for t in args.cutoffs]
+    for combo in args.combine:
+        parts = [p.strip() for p in combo.split("+")]
+        unknown = [p for p in parts if p not in variants or variants[p] is None]
+        if unknown:
+            ap.error(f"--combine {combo!r}: no variant {unknown} (give --budgets / --cutoffs)")
+        variants[combo] = _combined([variants[p] for p in parts])
+        names.append(combo)
     ext = sys.modules[common.EXT_MODULE]
     clouds = [ob.name for ob in ld.clouds(scene)]
     ld.render_rgba(scene, tmp / "warm.exr")
