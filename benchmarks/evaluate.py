@@ -445,6 +445,7 @@ def sun_chart(rows, path):
 _FAMILY = {"cloudmatrix split": "tab:blue", "cloudmatrix hg": "tab:cyan",
            "cloudmatrix split, 128-px set": "tab:blue",
            "cloudmatrix multiple scattering": "tab:pink",
+           "cloudmatrix multiple scattering, the matrix's beam (before item 17)": "tab:gray",
            "cloudmatrix multiple scattering, one light ramp (before item 11)": "tab:red",
            "cloudmatrix multiple scattering, beam only": "tab:purple",
            "cloudmatrix multiple scattering as first shipped": "magenta",
@@ -587,22 +588,27 @@ def _transport_models():
     beam = dict(forward_fraction=0.0, ring_factor=None, sample_depth=1.0, exact_mass=True,
                 own_layer=True)
     ms = dict(cm.presets.PHYSICAL_FIRST_PASS)  # the shipped first pass (no sky here)
+    # the shipped model before item 17: the recording matrix's beam, the peak on the grid's depth
+    before = MultipleScattering(sun_depth=False)
+    old = dict(ms, multiple_scattering=before)
     return [("cloudmatrix split, 128-px set", "fast, scale 0.5 (shipped before issue 14)", 0.5,
              split, cm.SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9))] + [
         ("cloudmatrix multiple scattering", f"fast, scale {s}, 128-px set", s, ms,
          cm.MultipleScatteringPhase()) for s in (1.0, 0.5, 0.25)] + [
+        ("cloudmatrix multiple scattering, the matrix's beam (before item 17)",
+         "fast, scale 0.5, 128-px set", 0.5, old, cm.MultipleScatteringPhase()),
         ("cloudmatrix multiple scattering, one light ramp (before item 11)",
-         "fast, scale 0.5, 128-px set", 0.5, ms, cm.MultipleScatteringPhase(), True),
+         "fast, scale 0.5, 128-px set", 0.5, old, cm.MultipleScatteringPhase(), True),
         ("cloudmatrix multiple scattering, beam only", "forward fraction 0, scale 0.5, 128-px set",
          0.5, dict(beam, multiple_scattering=MultipleScattering()), cm.MultipleScatteringPhase()),
         ("cloudmatrix multiple scattering, before the lobe fit",
          "moments' lobe (lobe_fit None), scale 0.5, 128-px set", 0.5,
-         dict(split, multiple_scattering=MultipleScattering(lobe_fit=None)),
+         dict(split, multiple_scattering=MultipleScattering(lobe_fit=None, sun_depth=False)),
          cm.MultipleScatteringPhase()),
         ("cloudmatrix multiple scattering as first shipped",
          "peak weight D' - D, moments' lobe, scale 0.5, 128-px set", 0.5,
          dict(split, multiple_scattering=MultipleScattering(forward_weight=False,
-                                                            lobe_fit=None)),
+                                                            lobe_fit=None, sun_depth=False)),
          cm.MultipleScatteringPhase())]
 
 

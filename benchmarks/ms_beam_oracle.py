@@ -38,6 +38,10 @@ from . import ms_terms_fit as mt
 from .evaluate import camera, load_truth, metaballs
 from .refs import scene
 
+#: the first pass the variants start from: the shipped one before item 17 (the recording
+#: matrix's beam, the peak on the grid's depth), so that row 1 stays the model they replace
+BEFORE = {**cm.presets.PHYSICAL_FIRST_PASS,
+          "multiple_scattering": ms.MultipleScattering(sun_depth=False)}
 TRAIN = ("cumulus_a", "thin", "dense", "ridge", "tower")
 TEST = ("cumulus_b", "cumulus_c")
 #: a blob counts where its column is above 1e-4 of its peak; one more than DOWN sigma
@@ -494,7 +498,7 @@ def matrix_probe(log=print) -> dict:
         light = cm.DirectionalLight(scene.sun_direction(sun))
         t0 = time.perf_counter()
         res = cm.first_pass(mb, [light], pixel_size=float(np.median(mb.radii)) / 10.0,
-                            scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS)
+                            scale=0.5, **BEFORE)
         secs["first_pass"] += time.perf_counter() - t0
         lobe_grad = point_attributes(res, mb).light_grad
         toward = -np.asarray(light.direction)
@@ -603,7 +607,7 @@ def score(log=print, images=None) -> dict:
         cam = camera(name, ref.shape[1])
         light = cm.DirectionalLight(scene.sun_direction(sun))
         res = cm.first_pass(mb, [light], pixel_size=float(np.median(mb.radii)) / 10.0,
-                            scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS)
+                            scale=0.5, **BEFORE)
         lobe_grad = point_attributes(res, mb).light_grad
         exact = sun_depths(mb.centers, mb.radii, mb.density, -np.asarray(light.direction))
         for v, spec in VARIANTS.items():
@@ -617,6 +621,35 @@ def score(log=print, images=None) -> dict:
             images[(name, sun)]["truth"] = ref
         log(f"{name}/{sun}: " + " ".join(f"{r[f'{name}/{sun}'][0]:.3f}" for r in rows.values()))
     return {v: {"images": r, **_summary(r)} for v, r in rows.items()}
+
+
+def shipped(log=print) -> dict:
+    """The shipped path (first_pass(**PHYSICAL_FIRST_PASS), composite(phase=PHYSICAL_PHASE),
+    image / 4 pi) on every training and test image, and the same with the model before item 17
+    (:data:`BEFORE`): {row: {"images": {name/sun: (error, bias)}, summary}} (docs/evaluation.md
+    item 17: row 7 wired, scored as shipped)."""
+    truth = load_truth(128)
+    forms = {"shipped (item 17)": cm.presets.PHYSICAL_FIRST_PASS, "before item 17": BEFORE}
+    rows = {v: {} for v in forms}
+    for name, sun in sorted(k for k in truth if k[0] in TRAIN + TEST):
+        mb, ref = metaballs(name), truth[(name, sun)][0]
+        cam = camera(name, ref.shape[1])
+        light = cm.DirectionalLight(scene.sun_direction(sun))
+        for v, kw in forms.items():
+            res = cm.first_pass(mb, [light], pixel_size=float(np.median(mb.radii)) / 10.0,
+                                scale=0.5, **kw)
+            img = cm.composite(mb, res, cam, phase=cm.presets.PHYSICAL_PHASE)
+            img[..., :3] /= 4 * math.pi
+            e = scene.block_error(img, ref)
+            rows[v][f"{name}/{sun}"] = (e["mae_rel"], e["bias_rel"])
+        log(f"{name}/{sun}: " + " ".join(f"{r[f'{name}/{sun}'][0]:.3f}" for r in rows.values()))
+    out = {v: {"images": r, **_summary(r)} for v, r in rows.items()}
+    for v, r in out.items():
+        log(f"{v:<20} rule {r['objective']:.4f}  train {r['train_mean']:.3f} / "
+            f"{r['train_worst']:.3f} ({r['train_worst_image']})  test {r['test_mean']:.3f} / "
+            f"{r['test_worst']:.3f} ({r['test_worst_image']})  dense {r['dense_mean']:.3f} / "
+            f"{r['dense_worst']:.3f}")
+    return out
 
 
 def figure(path, shown=("cumulus_b", "cumulus_a", "dense"), row="+ the grid's depth beyond tau 8"):
@@ -661,7 +694,7 @@ def tolerance(log=print) -> dict:
         cam = camera(name, ref.shape[1])
         light = cm.DirectionalLight(scene.sun_direction(sun))
         res = cm.first_pass(mb, [light], pixel_size=float(np.median(mb.radii)) / 10.0,
-                            scale=0.5, **cm.presets.PHYSICAL_FIRST_PASS)
+                            scale=0.5, **BEFORE)
         lobe_grad = point_attributes(res, mb).light_grad
         toward = -np.asarray(light.direction)
         tau, grad = sun_depths(mb.centers, mb.radii, mb.density, toward)
@@ -804,7 +837,13 @@ def main(argv=None):
     ap.add_argument("--matrix", help="only row 7 with the additive matrix's depth (json here)")
     ap.add_argument("--matrix-cost", action="store_true",
                     help="only time the additive matrix's loops")
+    ap.add_argument("--shipped", help="only the shipped path and the model before item 17 "
+                    "on every image (json here)")
     args = ap.parse_args(argv)
+    if args.shipped:
+        with open(args.shipped, "w") as f:
+            json.dump(shipped(), f, indent=1)
+        return
     if args.matrix_cost:
         print(json.dumps(matrix_cost(), indent=1))
         return

@@ -106,6 +106,9 @@ class LightPart:
     layout: Layout
     n_batches: int = 0
     direct: np.ndarray | None = None  # (N, 3) float32 unscattered share of rgb (direct=True)
+    #: a directional sun's optical depth toward it per metaball and its gradient across it
+    #: (cloudmatrix.sun_depth.SunDepth), found where the multiple-scattering solve is on
+    sun_depth: object | None = None
 
 
 @dataclass
@@ -363,6 +366,13 @@ def first_pass(
             own, own_beam = sky_job.sun_and_sky_pass(optics, layout, travel)
         else:
             own, own_beam = optics.sample_factor(layout, travel)
+        depth, depth_s = None, 0.0
+        if solves is not None and multiple_scattering.sun_depth and isinstance(
+                light, DirectionalLight):
+            t3 = time.perf_counter()
+            depth = _sun_depth(metaballs, light, layout, optics.hidden_of(layout))
+            depth_s = time.perf_counter() - t3
+            timings["sun_depth"] = timings.get("sun_depth", 0.0) + depth_s * 1e3
         if not isinstance(value, tuple):
             value = value * own
             beam_value = value if one else None
@@ -372,7 +382,7 @@ def first_pass(
             beam_value = beam_value * (sample_depth * own_beam
                                        + (1 - sample_depth) / np.maximum(trans, 1e-12))
         value = value * _falloff(light, metaballs)
-        timings["setup"] += (t1 - t0 + time.perf_counter() - t2) * 1e3
+        timings["setup"] += (t1 - t0 + time.perf_counter() - t2 - depth_s) * 1e3
         timings["sweep"] += (t2 - t1) * 1e3
         lum = value * light.strength
         # A weaker light only adds where it is brighter than what the metaball already has.
@@ -384,7 +394,7 @@ def first_pass(
         parts[i] = LightPart(
             light, part_rgb.astype(np.float32), value,
             matrix.reshape(layout.shape), layout,
-            sweeper.plan.n_batches if sweeper.plan else n,
+            sweeper.plan.n_batches if sweeper.plan else n, sun_depth=depth,
         )
         if direct:  # the unscattered share of what this light added
             d = beam_value * _falloff(light, metaballs)
@@ -430,6 +440,14 @@ def first_pass(
     )
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     return result
+
+
+def _sun_depth(metaballs, light, layout, hidden):
+    """:func:`cloudmatrix.sun_depth.sun_depth` on the sun's own layout, with the hidden depth
+    its own-layer pass found (None: found there)."""
+    from .sun_depth import sun_depth  # (it reads this module's constants)
+
+    return sun_depth(metaballs, light, layout, hidden=hidden)
 
 
 class _Solves:
@@ -484,7 +502,7 @@ class _Optics:
         self.half = 0.5 * peak_optical_depth(metaballs.density, metaballs.radii)
         self.tau0 = 2.0 * self.half
         self.sky_soft_depth = sky_soft_depth  # a sun's reverse sweep is then needed too
-        self._mean, self._back = {}, {}
+        self._mean, self._back, self._hidden = {}, {}, {}
 
     def with_forward(self, forward):
         """These optics with the forward fraction ``forward`` (the sky's own), sharing the caches
@@ -535,19 +553,26 @@ class _Optics:
         if reverse:
             hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, -np.asarray(axis), h,
                                   overlap=shown)
-        elif self.sky_soft_depth is not None and np.ndim(axis) == 1:  # both ways in one pass
+            return self._factors(layout, hidden)
+        if self.sky_soft_depth is not None and np.ndim(axis) == 1:  # both ways in one pass
             hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h,
-                                        self.sky_soft_depth, overlap=shown)
-            self._back[(id(layout), self.sky_soft_depth)] = (layout, back)
+                                        self.sky_soft_depth)
+            self._back[(id(layout), self.sky_soft_depth)] = (layout, as_shown(back, shown))
         else:
-            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h,
-                                  overlap=shown)
-        return self._factors(layout, hidden)
+            hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h)
+        return self.sample_factor_of(layout, hidden)
 
     def sample_factor_of(self, layout, hidden):
         """:meth:`sample_factor` (forward) from the ``hidden`` depth its pass found, not yet as
-        shown."""
+        shown (kept for :meth:`hidden_of`)."""
+        self._hidden[id(layout)] = (layout, hidden)
         return self._factors(layout, as_shown(hidden, footprint_overlap(layout)))
+
+    def hidden_of(self, layout):
+        """The hidden depth (not as shown) the forward sample factor of ``layout`` found, or
+        None (no own layer, or not found yet)."""
+        found = self._hidden.get(id(layout))
+        return found[1] if found is not None and found[0] is layout else None
 
     def _factors(self, layout, hidden, beam=True):
         """(light, beam) factors for the ``hidden`` depth; the beam's None unless ``beam``."""
@@ -1005,37 +1030,52 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     multiple-scattering solve its beam, forward peak, scattered fluence and sky, not the first
     pass's light, whose forward-scattered part that model never shows (docs/algorithm.md, "The
     same look at any detail"); without it the first pass's light). With the solve the beam and
-    its forward peak, whose light goes on along the beam's line, have a ramp of their own,
-    ``beam_grad``, the gradient of the beam: the whole light's, mostly the smooth fluence's,
-    took the light off a dense back-lit rim, which is the beam's (docs/evaluation.md item 11).
-    Not the beam's gradient for all the light: it drew a lattice of bright dots over the demo
-    cloud's lit face (docs/evaluation.md item 9)."""
+    its forward peak, whose light goes on along the beam's line, have ramps of their own,
+    ``beam_grad`` and ``peak_grad``: the whole light's, mostly the smooth fluence's, took the
+    light off a dense back-lit rim, which is the beam's (docs/evaluation.md item 11). Not the
+    beam's gradient for all the light: it drew a lattice of bright dots over the demo cloud's
+    lit face (docs/evaluation.md item 9).
+
+    A directional sun with its sun depth (``LightPart.sun_depth``, the solve's
+    ``MultipleScattering.sun_depth``) gives its beam as exp(-tau) x its rgb, ramped with -grad
+    tau, and its peak's weight on :func:`multiple_scattering.peak_depth`, ramped with d ln w /
+    d tau x grad tau (docs/evaluation.md item 17); any other part (a point light, whose cube map
+    has no depth matrix) keeps the recording matrix's beam, both ramped with the least-squares
+    gradient of that beam's log. Several parts: each ramp is the gradient of the log of the
+    summed light, each part's gradient weighted by its share of the luminance."""
     n = len(metaballs)
     light = np.zeros((n, 3), np.float32)
     direct = np.zeros((n, 3), np.float32)
     light_dir = np.tile(np.array([0.0, 0.0, -1.0], np.float32), (n, 1))
     best = np.full(n, -1.0)
-    for part in result.parts:
+    solved = getattr(result, "scattering", None)
+    for part, sc in zip(result.parts, solved or [None] * len(result.parts), strict=True):
         rgb = np.asarray(part.rgb, np.float32).reshape(n, 3)
+        beam = part.direct
+        if beam is None and result.forward_fraction == 0.0:  # nothing scattered forward: the
+            beam = rgb                                         # light is the beam
+        if _multiple_scattering.depth_read(part, sc):  # the beam from its depth (_beam_ramps)
+            if beam is rgb:
+                rgb = (_multiple_scattering.unit_beam(part, sc.model)[:, None]
+                       * np.asarray(part.light.rgb, np.float64)).astype(np.float32)
+            beam = None
+        if beam is not None:
+            direct += np.asarray(beam, np.float32).reshape(n, 3)
         light += rgb
-        if part.direct is not None:
-            direct += np.asarray(part.direct, np.float32).reshape(n, 3)
-        elif result.forward_fraction == 0.0:  # nothing scattered forward: the light is the beam
-            direct += rgb
         lum = luminance(rgb)
         win = lum > best
         travel = _travel(part.light, metaballs.centers)
         light_dir[win] = travel[win] if travel.ndim == 2 else travel
         best = np.where(win, lum, best)
     ambient = np.zeros((n, 3), np.float32) if result.ambient is None else result.ambient
-    if getattr(result, "scattering", None) or getattr(result, "sky_scattering", None):
+    ramps = np.zeros((n, 3), np.float32), np.zeros((n, 3), np.float32)
+    if solved or getattr(result, "sky_scattering", None):
         ms_terms = _multiple_scattering.point_terms(metaballs, result)
+        direct, ramps = _beam_ramps(result, metaballs, direct, ms_terms[0])
         shown = direct + ms_terms[0] + ms_terms[1] + ambient  # what pass two shows
-        beam_grad = light_gradients(metaballs.centers, metaballs.radii, direct)
     else:
         ms_terms = tuple(np.zeros((n, 3), np.float32) for _ in range(3))
         shown = result.intensity
-        beam_grad = np.zeros((n, 3), np.float32)
     return PointAttributes(
         radius=metaballs.radii,
         tau=peak_optical_depth(metaballs.density, metaballs.radii),
@@ -1043,6 +1083,31 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         ambient=np.asarray(ambient, np.float32).reshape(n, 3),
         light_grad=light_gradients(metaballs.centers, metaballs.radii, shown),
         beam_extra=ms_terms[0], scattered=ms_terms[1], scattered_flux=ms_terms[2],
-        beam_grad=np.asarray(beam_grad, np.float32),
-        peak_grad=np.array(beam_grad, np.float32),
+        beam_grad=np.asarray(ramps[0], np.float32), peak_grad=np.asarray(ramps[1], np.float32),
     )
+
+
+def _beam_ramps(result, metaballs, direct, beam_extra) -> tuple:
+    """(the beam D (N, 3) float32, (beam_grad, peak_grad)) with the solve: the suns with a
+    depth (:func:`multiple_scattering.beam_terms`) their exact ones, the other parts (their
+    matrix beams summed in ``direct``) the least-squares gradient of their beam's log for both,
+    each ramp the parts' gradients weighted by their luminance."""
+    centers, radii = metaballs.centers, metaballs.radii
+    suns = _multiple_scattering.beam_terms(metaballs, result)
+    if suns is None:  # no depth: the matrix's beam, one gradient for the beam and the peak
+        grad = light_gradients(centers, radii, direct)
+        return direct, (grad, grad)
+    d, d_grad, w, w_grad = suns
+    rest = np.asarray(direct, np.float64)
+    rest_w = np.maximum(np.asarray(beam_extra, np.float64) - w, 0.0)
+    if not (rest.any() or rest_w.any()):
+        return d.astype(np.float32), (d_grad, w_grad)
+    rest_grad = light_gradients(centers, radii, rest)
+    return (d + rest).astype(np.float32), (_weighted(d, d_grad, rest, rest_grad),
+                                           _weighted(w, w_grad, rest_w, rest_grad))
+
+
+def _weighted(a, a_grad, b, b_grad) -> np.ndarray:
+    """The gradient of log(a + b) from each one's: weighted by their luminance."""
+    la, lb = luminance(a), luminance(b)
+    return (la[:, None] * a_grad + lb[:, None] * b_grad) / np.maximum(la + lb, 1e-300)[:, None]

@@ -85,7 +85,12 @@ class MultipleScattering:
     (:func:`fit_lobe`; 0: plain least squares, 2: relative errors; None: the solve's moments,
     the model before; 1 chosen on the training clouds: docs/evaluation.md item 10);
     cell_depth: the most optical depth (sigma_t' x cell size) a piece's densest cell may hold
-    before its grid is refined (:func:`depth_factor`; None: never; docs/evaluation.md 12c)."""
+    before its grid is refined (:func:`depth_factor`; None: never; docs/evaluation.md 12c);
+    sun_depth: each directional sun's beam and forward peak from its optical depth tau by the
+    additive depth matrix (:mod:`cloudmatrix.sun_depth`): D = exp(-tau), the peak's weight on
+    :func:`peak_depth`, each with its own exact log-gradient (docs/evaluation.md item 17; False:
+    the recording matrix's D and the grid's depth, the model before); peak_start, peak_end: the
+    deep-core switch of the peak's depth from tau to the grid's (:func:`peak_depth`)."""
 
     resolution: int = 16
     iterations: int = 8
@@ -96,6 +101,9 @@ class MultipleScattering:
     max_pieces: int = 8
     lobe_fit: float | None = 1.0
     cell_depth: float | None = 3.4
+    sun_depth: bool = True
+    peak_start: float = 8.0
+    peak_end: float = 8.0
 
     @property
     def forward_share(self) -> float:
@@ -120,6 +128,10 @@ class MultipleScattering:
         if self.cell_depth is not None and not self.cell_depth > 0.0:
             raise ValueError(f"MultipleScattering.cell_depth = {self.cell_depth}: must be None "
                              "or > 0")
+        if not (np.isfinite(self.peak_start) and np.isfinite(self.peak_end)
+                and 0.0 <= self.peak_start <= self.peak_end):
+            raise ValueError(f"MultipleScattering.peak_start, peak_end = {self.peak_start}, "
+                             f"{self.peak_end}: need 0 <= peak_start <= peak_end, finite")
         if not (isinstance(self.max_pieces, int) and self.max_pieces >= 1):
             raise ValueError(f"MultipleScattering.max_pieces = {self.max_pieces!r}: need an int "
                              ">= 1")
@@ -1459,19 +1471,57 @@ def forward_peak(tau, albedo, model: MultipleScattering) -> np.ndarray:
     return out
 
 
+def peak_depth(tau, grid, start: float, end: float) -> np.ndarray:
+    """The optical depth the forward peak's weight is taken on (docs/evaluation.md item 16 row
+    7, item 17): the depth toward the sun ``tau``, but the solve's grid depth ``grid`` where tau
+    is deep and the grid shallower (a dense core's back-lit light is wide multiple scattering
+    that the scattered lobe does not carry; the grid's shallow depth lets the peak carry it):
+    tau + s (min(grid, tau) - tau), s = clip((tau - start) / (end - start), 0, 1); start == end
+    is the hard step (s = 1 where tau > start)."""
+    tau = np.asarray(tau, np.float64)
+    if end > start:
+        s = np.clip((tau - start) / (end - start), 0.0, 1.0)
+    else:
+        s = (tau > start).astype(np.float64)
+    return tau + s * (np.minimum(np.asarray(grid, np.float64), tau) - tau)
+
+
+def _peak_on(depth, unit_beam, albedo, model) -> np.ndarray:
+    """w = max(series(depth, 1) - D HG(1, g), 0) / peak(1), D = ``unit_beam``."""
+    series = forward_peak(depth, albedo, model)
+    single = unit_beam * float(henyey_greenstein(1.0, model.g))
+    return np.maximum(series - single, 0.0) / float(peak_lobe(1.0, model))
+
+
 def peak_weight(scattered: ScatteredLight, part, metaballs: Metaballs,
                 model: MultipleScattering) -> np.ndarray:
     """(N,) the forward peak's weight w per unit irradiance (``beam_extra`` / rgb): pass two's
-    beam terms D HG(cos, g) + w peak(cos) equal the forward series on the grid's optical depth in
-    the forward direction (cos = 1), w = max(series(tau, 1) - D HG(1, g), 0) / peak(1), with D
-    the matrix's beam. One lobe at every depth (the shipped peak's, peak_g) but weighted by
-    depth: near the lit side of a rim the peak's light is as sharp as the beam's, deep inside it
-    has spread (docs/evaluation.md item 9, "Where the back-lit error comes from")."""
+    beam terms D HG(cos, g) + w peak(cos) equal the forward series in the forward direction
+    (cos = 1), w = max(series(tau_p, 1) - D HG(1, g), 0) / peak(1), with D the beam
+    (:func:`unit_beam`). With the part's sun depth (``LightPart.sun_depth``, ``model.sun_depth``)
+    tau_p is :func:`peak_depth` of it and the grid's depth, D = exp(-tau); else tau_p is the
+    grid's depth and D the matrix's beam. One lobe at every depth (the shipped peak's, peak_g)
+    but weighted by depth: near the lit side of a rim the peak's light is as sharp as the
+    beam's, deep inside it has spread (docs/evaluation.md item 9, "Where the back-lit error
+    comes from")."""
     if not model.forward_weight:
-        return np.maximum(scattered.beam - _unit_beam(part), 0.0)
-    series = forward_peak(_grid_depth(scattered, metaballs, model), metaballs.albedo, model)
-    single = _unit_beam(part) * float(henyey_greenstein(1.0, model.g))
-    return np.maximum(series - single, 0.0) / float(peak_lobe(1.0, model))
+        return np.maximum(scattered.beam - unit_beam(part, model), 0.0)
+    grid = _grid_depth(scattered, metaballs, model)
+    depth = _part_depth(part, model)
+    if depth is not None:
+        grid = peak_depth(depth.tau, grid, model.peak_start, model.peak_end)
+    return _peak_on(grid, unit_beam(part, model), metaballs.albedo, model)
+
+
+def peak_log_slope(tau, albedo, model: MultipleScattering) -> np.ndarray:
+    """d ln w / d tau of the peak's weight w(tau) = series(tau, 1) - exp(-tau) HG(1, g) (its
+    depth and its beam on the same tau; docs/evaluation.md item 16 row 7: the peak's ramp is
+    this times grad tau), by a difference over +-1e-3 (one-sided at 0)."""
+    def log_w(t):
+        return np.log(np.maximum(_peak_on(t, np.exp(-t), albedo, model), 1e-30))
+    tau = np.asarray(tau, np.float64)
+    lo, hi = np.maximum(tau - 1e-3, 0.0), tau + 1e-3
+    return (log_w(hi) - log_w(lo)) / (hi - lo)
 
 
 def _beam_weight(form, sc, part, metaballs, model) -> np.ndarray:
@@ -1481,11 +1531,62 @@ def _beam_weight(form, sc, part, metaballs, model) -> np.ndarray:
     return peak_weight(sc, part, metaballs, model)
 
 
-def _unit_beam(part) -> np.ndarray:
-    """The matrix's beam D at each metaball per unit irradiance (its mean over the channels)."""
+def _part_depth(part, model):
+    """The part's sun depth where this model's beam reads it (else None)."""
+    depth = getattr(part, "sun_depth", None)
+    return depth if depth is not None and model.sun_depth else None
+
+
+def depth_read(part, scattered) -> bool:
+    """Whether the part's beam and peak come from its sun depth (:func:`beam_terms`): a solved
+    part (``scattered``, its ScatteredLight or None) with a depth its model reads."""
+    return scattered is not None and _part_depth(part, scattered.model) is not None
+
+
+def unit_beam(part, model: MultipleScattering | None = None) -> np.ndarray:
+    """(N,) the beam D at each metaball per unit irradiance: exp(-tau) of the part's sun depth
+    where ``model`` reads it (:attr:`MultipleScattering.sun_depth`), else the matrix's (its mean
+    over the channels)."""
+    depth = _part_depth(part, model or MultipleScattering())
+    if depth is not None:
+        return np.exp(-np.asarray(depth.tau, np.float64))
     beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
     rgb = np.asarray(part.light.rgb, np.float64)
     return beam.mean(1) / max(float(rgb.mean()), 1e-12)
+
+
+def beam_terms(metaballs: Metaballs, result) -> tuple | None:
+    """The beam and peak terms of the suns whose beam comes from their sun depth
+    (:func:`unit_beam`): (D (N, 3), its log-gradient (N, 3), the peak weights' rgb sum (N, 3),
+    its log-gradient (N, 3)), each sun's gradient weighted by its share of the luminance (the
+    gradient of the log of the sum); None where no part has one. D = exp(-tau) rgb, its
+    gradient -grad tau; the peak's w rgb, its gradient d ln w / d tau x grad tau
+    (:func:`peak_log_slope`; docs/evaluation.md items 16-17)."""
+    n = len(metaballs)
+    d, d_grad, w, w_grad = (np.zeros((n, 3)) for _ in range(4))
+    d_lum, w_lum = np.zeros(n), np.zeros(n)
+    found = False
+    for part, sc in zip(result.parts, getattr(result, "scattering", None) or [], strict=True):
+        if not depth_read(part, sc):
+            continue
+        depth = part.sun_depth
+        found = True
+        rgb = np.asarray(part.light.rgb, np.float64)
+        lum = float(luminance(rgb))
+        grad = np.asarray(depth.gradient, np.float64)
+        beam = unit_beam(part, sc.model)
+        weight = peak_weight(sc, part, metaballs, sc.model)
+        d += beam[:, None] * rgb
+        w += weight[:, None] * rgb
+        d_grad -= (beam * lum)[:, None] * grad
+        slope = peak_log_slope(depth.tau, metaballs.albedo, sc.model)
+        w_grad += (weight * lum * slope)[:, None] * grad
+        d_lum += beam * lum
+        w_lum += weight * lum
+    if not found:
+        return None
+    return (d, d_grad / np.maximum(d_lum, 1e-300)[:, None], w,
+            w_grad / np.maximum(w_lum, 1e-300)[:, None])
 
 
 def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None = None) -> tuple:
@@ -1562,6 +1663,8 @@ def colours(metaballs: Metaballs, result, eye_dir, model: MultipleScattering | N
     out = np.zeros((len(metaballs), 3))
     for part, sc in zip(result.parts, scattering, strict=True):
         beam = (part.direct if part.direct is not None else part.rgb).astype(np.float64)
+        if sc is not None and _part_depth(part, model) is not None:  # exp(-tau) x rgb
+            beam = unit_beam(part, model)[:, None] * np.asarray(part.light.rgb, np.float64)
         travel = (np.asarray(part.light.direction, np.float64)
                   if isinstance(part.light, DirectionalLight)
                   else metaballs.centers - np.asarray(part.light.position, np.float64))

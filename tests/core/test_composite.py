@@ -168,10 +168,11 @@ def test_a_dense_billboard_is_cut_at_the_quads_inscribed_octagon(kernel, tau):
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_the_beams_ramp_has_a_clamp_of_its_own(kernel):
     """The beam's and the forward peak's parts of a billboard ramp within
-    +-shading.BEAM_LOG_CLAMP, the rest within +-LOG_CLAMP (docs/evaluation.md item 13; the material's second ramp reads the same
-    constant). One billboard under a steep gradient: each pixel's light factor (its colour over
-    alpha x the centre colour) spans exactly exp(+-clamp). Catches the beam's clamp lost in
-    either kernel, or applied to the other part."""
+    +-shading.BEAM_LOG_CLAMP, the rest within +-LOG_CLAMP (docs/evaluation.md item 13; the
+    material's second ramp reads the same constant). One billboard under a steep gradient:
+    each pixel's light factor (its colour over alpha x the centre colour) spans exactly
+    exp(+-clamp). Catches the beam's clamp lost in either kernel, or applied to the other
+    part."""
     from cloudmatrix import light_gradient, shading
 
     mb = cm.Metaballs(np.zeros((1, 3)), np.ones(1), density=np.full(1, 3.0), albedo=1.0)
@@ -194,9 +195,9 @@ def test_the_beams_ramp_has_a_clamp_of_its_own(kernel):
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_the_forward_peak_ramps_with_its_own_gradient(kernel):
     """The forward peak's part of a billboard (``peak_colours``) ramps with ``peak_gradients``
-    (``cm_peak_grad``), the beam's with ``beam_gradients``: two overlapping billboards under opposite gradients for the beam and
-    the peak give, in either kernel, the sum of the two parts composited alone, and the peak
-    alone brightens along its own gradient. Catches the peak ramped with the beam's gradient
+    (``cm_peak_grad``), the beam's with ``beam_gradients``: two overlapping billboards under
+    opposite gradients for the beam and the peak give, in either kernel, the sum of the two
+    parts composited alone, and the peak alone brightens along its own gradient. Catches the peak ramped with the beam's gradient
     (or with the rest's), or its part dropped."""
     mb = cm.Metaballs(np.array([[0.0, 0.0, 0.0], [0.6, 0.5, 0.2]]), np.ones(2),
                       density=np.full(2, 3.0), albedo=1.0)

@@ -219,8 +219,15 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     shown = pa.direct + pa.beam_extra + pa.scattered + pa.ambient
     want = light_gradients(cloud.centers, cloud.radii, shown)
     np.testing.assert_allclose(pa.light_grad, want, rtol=1e-6)
-    beam = light_gradients(cloud.centers, cloud.radii, pa.direct)
-    np.testing.assert_allclose(pa.beam_grad, beam, rtol=1e-6)
+    # the beam's ramp is its exact log-gradient, -grad tau of the sun depth (docs/evaluation.md
+    # item 17); the model before took the least-squares gradient of the matrix's beam
+    beam = -res.parts[0].sun_depth.gradient
+    np.testing.assert_allclose(pa.beam_grad, beam, rtol=1e-5, atol=1e-6)
+    before = cm.first_pass(cloud, [light], scale=0.5, ambient=cm.Ambient(0.3), **{
+        **MODEL_FIRST_PASS, "multiple_scattering": ms.MultipleScattering(sun_depth=False)})
+    pb = cm.point_attributes(before, cloud)
+    np.testing.assert_allclose(pb.beam_grad, light_gradients(cloud.centers, cloud.radii,
+                                                             pb.direct), rtol=1e-6)
     for other in (res.intensity, pa.direct.astype(np.float64) + res.ambient):
         assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, other), rtol=0.05)
     assert not np.allclose(beam, want, rtol=0.05)
@@ -410,10 +417,13 @@ def test_beam_terms_equal_the_forward_series_straight_ahead(cloud):
     """The shipped weight of the peak lobe (beam_extra / rgb): looking straight into the sun
     (cos = 1) the beam's two terms, D HG(1, g) + w peak(1), are the forward series on the grid's
     optical depth wherever that exceeds the matrix's single scattering. The model as first
-    shipped (w = D' - D, delta-M's excess) was off by up to 178 % there."""
-    model = ms.MultipleScattering()
+    shipped (w = D' - D, delta-M's excess) was off by up to 178 % there. (The model before
+    item 17, whose beam is the matrix's and whose peak is on the grid's depth; the shipped one's
+    weight on its sun depth: tests/core/test_sun_depth.py.)"""
+    model = ms.MultipleScattering(sun_depth=False)
     light = cm.DirectionalLight((0.3, -1.0, -0.2), color=(1.0, 0.8, 0.6))
-    res = cm.first_pass(cloud, [light], scale=0.5, **MODEL_FIRST_PASS)
+    res = cm.first_pass(cloud, [light], scale=0.5, **{**MODEL_FIRST_PASS,
+                                                      "multiple_scattering": model})
     pa = cm.point_attributes(res, cloud)
     rgb = np.asarray(light.rgb)
     w = pa.beam_extra / rgb
@@ -429,8 +439,9 @@ def test_beam_terms_equal_the_forward_series_straight_ahead(cloud):
     res = cm.first_pass(cloud, [light], scale=0.5, **{**MODEL_FIRST_PASS,
                                                       "multiple_scattering": first})
     pa = cm.point_attributes(res, cloud)
+    matrix_beam = ms.unit_beam(res.parts[0], model)
     np.testing.assert_allclose(pa.beam_extra[:, 0] / rgb[0], np.maximum(
-        res.scattering[0].beam - ms._unit_beam(res.parts[0]), 0.0), rtol=1e-5, atol=1e-7)
+        res.scattering[0].beam - matrix_beam, 0.0), rtol=1e-5, atol=1e-7)
 
 
 def test_peak_weight_spreads_with_depth(cloud):
@@ -441,7 +452,8 @@ def test_peak_weight_spreads_with_depth(cloud):
     model = ms.MultipleScattering()
     res = cm.first_pass(cloud, [sun(0.0, 60.0)], scale=0.5, **MODEL_FIRST_PASS)
     sc = res.scattering[0]
-    excess = np.maximum(sc.beam - ms._unit_beam(res.parts[0]), 0.0)
+    matrix_beam = ms.unit_beam(res.parts[0], ms.MultipleScattering(sun_depth=False))
+    excess = np.maximum(sc.beam - matrix_beam, 0.0)
     w = ms.peak_weight(sc, res.parts[0], cloud, model)
     tau = ms._grid_depth(sc, cloud, model)
     ok = excess > 1e-3
