@@ -97,12 +97,13 @@ _EXP_MAX = 600.0
 @dataclass
 class LightPart:
     """One light's contribution. rgb: (N, 3) float32; scalar: (N,) matrix value at each metaball
-    (1 = unattenuated light); matrix: the final recording matrix (rows, cols)."""
+    (1 = unattenuated light); matrix: the final recording matrix (rows, cols), None for a sun
+    whose sweep nothing read (its light from its depth, ``sun_depth``: exp(-tau) in scalar)."""
 
     light: object
     rgb: np.ndarray
     scalar: np.ndarray
-    matrix: np.ndarray
+    matrix: np.ndarray | None
     layout: Layout
     n_batches: int = 0
     direct: np.ndarray | None = None  # (N, 3) float32 unscattered share of rgb (direct=True)
@@ -347,6 +348,16 @@ def first_pass(
         elem = _element_size(light, metaballs, pixel_size, scale)
         layout = make_layout(metaballs.centers, metaballs.radii, light, elem, ring_factor,
                              soft_depth)
+        deep = solves is not None and multiple_scattering.sun_depth and isinstance(
+            light, DirectionalLight)
+        if deep and forward_fraction == 0.0 and sample_depth == 1.0 and (
+                ambient is None or fixed_sky):  # nothing reads the sun's sweep: its depth alone
+            parts[i], added = _depth_part(metaballs, light, layout, optics, rank, sky_job,
+                                          total_lum, timings, t0)
+            parts[i].direct = parts[i].rgb if direct else None
+            total_lum += added
+            rgb_total += parts[i].rgb
+            continue
         trans, scatter = optics.sweep_terms(layout)
         sweeper = _Sweeper(layout, trans, scatter, kernel)
         t1 = time.perf_counter()
@@ -367,8 +378,7 @@ def first_pass(
         else:
             own, own_beam = optics.sample_factor(layout, travel)
         depth, depth_s = None, 0.0
-        if solves is not None and multiple_scattering.sun_depth and isinstance(
-                light, DirectionalLight):
+        if deep:
             t3 = time.perf_counter()
             depth = _sun_depth(metaballs, light, layout, optics.hidden_of(layout))
             depth_s = time.perf_counter() - t3
@@ -440,6 +450,30 @@ def first_pass(
     )
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     return result
+
+
+def _depth_part(metaballs, light, layout, optics, rank, sky_job, total_lum, timings, t0):
+    """(a sun's LightPart from its depth alone, the luminance it adds): where nothing reads the
+    sun's sweep (the beam alone, taken after each metaball, the sky's own sweeps or none) its
+    light is exp(-tau) (docs/evaluation.md item 17) and the sweep is not run: the own-layer pass
+    (for the hidden depth, and the fixed sky's with it), the depth, the paper's rule for a
+    weaker light. ``LightPart.matrix`` is None, ``scalar`` exp(-tau)."""
+    travel = _travel(light, metaballs.centers)
+    if rank == 0 and sky_job is not None and sky_job.takes_sun(optics, layout, travel):
+        sky_job.sun_and_sky_pass(optics, layout, travel)
+    else:
+        optics.sample_factor(layout, travel)
+    t1 = time.perf_counter()
+    depth = _sun_depth(metaballs, light, layout, optics.hidden_of(layout))
+    t2 = time.perf_counter()
+    value = np.exp(-depth.tau)
+    lum = value * light.strength
+    added = lum if rank == 0 else np.maximum(lum - total_lum, 0.0)
+    share = np.divide(added, light.strength, out=np.zeros(len(value)), where=light.strength > 0)
+    rgb = (share[:, None] * light.rgb).astype(np.float32)
+    timings["sun_depth"] = timings.get("sun_depth", 0.0) + (t2 - t1) * 1e3
+    timings["setup"] += (t1 - t0 + time.perf_counter() - t2) * 1e3
+    return LightPart(light, rgb, value, None, layout, 0, sun_depth=depth), added
 
 
 def _sun_depth(metaballs, light, layout, hidden):
@@ -1055,7 +1089,7 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         if beam is None and result.forward_fraction == 0.0:  # nothing scattered forward: the
             beam = rgb                                         # light is the beam
         if _multiple_scattering.depth_read(part, sc):  # the beam from its depth (_beam_ramps)
-            if beam is rgb:
+            if result.forward_fraction == 0.0:  # and the light, which is the beam
                 rgb = (_multiple_scattering.unit_beam(part, sc.model)[:, None]
                        * np.asarray(part.light.rgb, np.float64)).astype(np.float32)
             beam = None

@@ -1,9 +1,12 @@
 """Model constants fitted against path-traced ground truth.
 
-The shipped model (issue 14): the recording matrix's beam for the shadows and the scattered light
-solved on a coarse grid (cloudmatrix.multiple_scattering), rendered from per-point terms
-(cloudmatrix.MultipleScatteringPhase); one constant (peak_g) chosen on the training clouds, the
-figures against Mitsuba 3 in docs/evaluation.md item 9. Use it as::
+The shipped model (issue 14): each sun's beam for the shadows from its optical depth by the
+additive depth matrix (cloudmatrix.sun_depth; the recording matrix's beam before
+docs/evaluation.md item 17) and the scattered light solved on a coarse grid
+(cloudmatrix.multiple_scattering), rendered from per-point terms
+(cloudmatrix.MultipleScatteringPhase); peak_g and the peak depth's deep-core switch (8) chosen on
+the training clouds, the figures against Mitsuba 3 in docs/evaluation.md items 9, 16 and 17. Use
+it as::
 
     res = cm.first_pass(cloud, [sun], **cm.presets.PHYSICAL_FIRST_PASS)
     img = cm.composite(cloud, res, camera, phase=cm.presets.PHYSICAL_PHASE)
@@ -34,8 +37,10 @@ SPLIT_PHASE = SplitPhase(direct_g=0.85, diffuse_g=0.5, diffuse_gain=4.9)
 
 #: the shipped first pass: the suns' beam alone (forward_fraction 0: their unscattered beam D is
 #: this model's single scattering, and pass two shows nothing of Eq. 3's scattered term, which
-#: the solve replaces), each sun's scattered light solved on a 16-cell grid (8 source
-#: iterations; docs/algorithm.md, "Multiple scattering in pass two"), and the split model's sky,
+#: the solve replaces), each sun's D = exp(-tau) from its depth toward it (the additive depth
+#: matrix, MultipleScattering.sun_depth; docs/evaluation.md item 17), each sun's scattered light
+#: solved on a 16-cell grid (8 source iterations; docs/algorithm.md, "Multiple scattering in
+#: pass two"), and the split model's sky,
 #: whose sweeps keep their forward share (sky_forward_fraction: HG g = 0.85 in a 15-degree cone;
 #: with the beam alone the sky inside a dense cloud fell to 0.45x the brute-force sky,
 #: tests/core/test_sky_directions.py). The images are those of the split model's sweep under the
@@ -45,8 +50,9 @@ PHYSICAL_FIRST_PASS = {**SPLIT_FIRST_PASS, "forward_fraction": 0.0,
                        "sky_forward_fraction": hg_forward_fraction(0.85, 15.0),
                        "multiple_scattering": MultipleScattering()}
 
-#: its pass two: the beam with the medium's lobe (g 0.85), delta-M's forward peak (peak_g 0.7,
-#: the one constant chosen on the training clouds; its weight per point matched to the forward
-#: series in the forward direction, multiple_scattering.peak_weight, docs/evaluation.md item 9)
-#: and the solved scattered light as a lobe of its fluence and mean direction.
+#: its pass two: the beam with the medium's lobe (g 0.85) ramped with -grad tau, delta-M's
+#: forward peak (peak_g 0.7, chosen on the training clouds; its weight per point matched to the
+#: forward series in the forward direction on the peak's depth, multiple_scattering.peak_weight
+#: and peak_depth, docs/evaluation.md items 9 and 17) ramped with its own log-gradient, and the
+#: solved scattered light as a lobe of its fluence and mean direction.
 PHYSICAL_PHASE = MultipleScatteringPhase(g=0.85, peak_g=0.7)

@@ -191,7 +191,7 @@ def test_the_shipped_beam_and_peak_come_from_the_sun_depth():
     rgb = np.asarray(sun.rgb)
     np.testing.assert_allclose(pa.direct, np.exp(-depth.tau)[:, None] * rgb, rtol=1e-5,
                                atol=1e-8)
-    assert np.abs(pa.direct - part.rgb).max() > 0.05  # not the matrix's
+    np.testing.assert_allclose(pa.light, pa.direct, rtol=1e-6)  # the sun's light is its beam
     np.testing.assert_allclose(pa.beam_grad, -depth.gradient, rtol=1e-5, atol=1e-6)
     model = sc.model
     grid = ms._grid_depth(sc, mb, model)
@@ -204,9 +204,11 @@ def test_the_shipped_beam_and_peak_come_from_the_sun_depth():
     np.testing.assert_allclose(pa.peak_grad, slope[:, None] * depth.gradient, rtol=1e-4,
                                atol=1e-5)
     assert np.abs(pa.peak_grad - pa.beam_grad).max() > 0.1
-    before = cm.point_attributes(_lit(mb, [sun], multiple_scattering=ms.MultipleScattering(
-        sun_depth=False)), mb)  # the model before: the matrix's beam, one ramp for both
-    np.testing.assert_allclose(before.direct, part.rgb, rtol=1e-6)
+    old = _lit(mb, [sun], multiple_scattering=ms.MultipleScattering(sun_depth=False))
+    before = cm.point_attributes(old, mb)  # the model before: the matrix's beam, one ramp
+    assert old.parts[0].sun_depth is None and old.parts[0].matrix is not None
+    np.testing.assert_allclose(before.direct, old.parts[0].rgb, rtol=1e-6)
+    assert np.abs(pa.direct - before.direct).max() > 0.05  # not the matrix's
     np.testing.assert_array_equal(before.peak_grad, before.beam_grad)
 
 
@@ -283,4 +285,25 @@ def test_the_wired_terms_are_the_same_with_either_kernel():
     for name in ("direct", "beam_extra", "beam_grad", "peak_grad"):
         a, b = getattr(got["numba"], name), getattr(got["numpy"], name)
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * max(np.abs(b).max(), 1e-9),
+                                   err_msg=name)
+
+
+def test_the_suns_sweep_is_left_out_where_nothing_reads_it():
+    """With the depth wired in, the shipped first pass (the beam alone, the fixed sky's own
+    sweeps) reads nothing of the sun's sweep, so it does not run it: the part has no matrix, its
+    light is exp(-tau) rgb, and the beam terms are those of a first pass that must sweep the sun
+    (the paper's supplement sky reads its final matrix). Catches the sweep run for nothing, or
+    a skipped sweep that changes the beam."""
+    mb = _cloud(n=200, density=2.0)
+    sky = cm.Ambient(0.4)
+    skipped = _lit(mb, [SUN], ambient=sky, sky="transmitted")
+    swept = _lit(mb, [SUN], ambient=sky, sky="supplement")
+    part = skipped.parts[0]
+    assert part.matrix is None and skipped.timings["sweep"] == 0.0
+    assert swept.parts[0].matrix is not None and swept.timings["sweep"] > 0.0
+    np.testing.assert_allclose(part.rgb, np.exp(-part.sun_depth.tau)[:, None] * SUN.rgb,
+                               rtol=1e-6)
+    a, b = cm.point_attributes(skipped, mb), cm.point_attributes(swept, mb)
+    for name in ("direct", "light", "beam_extra", "beam_grad", "peak_grad"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-5, atol=1e-7,
                                    err_msg=name)
