@@ -9,7 +9,8 @@ one process: per repeat the first pass of the model before item 17 (no depth), t
 hair's cloud the shipped one (the depth wired in, docs/evaluation.md item 17), fastest and
 median; and the pieces: the wired depth (``timings["sun_depth"]``), the depth matrix's loop at
 the layout's element and at 2x it (``coarsen``), the hidden depth's pass (the first pass hands
-its own over), the sun's beam-only sweep (``timings["sweep"]``).
+its own over), the sun's beam-only sweep of the model before (``timings["sweep"]``; the shipped
+pass runs none: docs/evaluation.md item 17).
 
 ``--accuracy``: every training and test cloud of item 15 at the nine suns, at evaluate's element
 (median radius / 10 / 0.5): the depth's ratio to the exact (``ms_beam_oracle.sun_depths``) by
@@ -50,7 +51,8 @@ def cost(repeats=7, log=print) -> dict:
     before it (``MultipleScattering(sun_depth=False)``: no depth), A/B interleaved in one
     process, per cloud; and the pieces: the wired depth (``timings["sun_depth"]``), the depth
     matrix's loop at the layout's element and at 2x it (``coarsen``), the hidden depth's pass
-    (handed over by the first pass: not paid there), the sun's beam-only sweep."""
+    (handed over by the first pass: not paid there), the model before's beam-only sun sweep
+    (the shipped pass leaves it out)."""
     before = MultipleScattering(sun_depth=False)
     out = {}
     for name, mb in clouds(24_000).items():
@@ -65,14 +67,14 @@ def cost(repeats=7, log=print) -> dict:
         for k in range(repeats):
             cloud = moved(2 * k + 1)
             t0 = time.perf_counter()
-            light(cloud, multiple_scattering=before)
+            old = light(cloud, multiple_scattering=before)
             t["before item 17"].append(1e3 * (time.perf_counter() - t0))
+            t["its sun sweep"].append(old.timings["sweep"])  # (the shipped pass runs none)
             cloud = moved(2 * k + 2)
             t0 = time.perf_counter()
             res = light(cloud)
             t["shipped"].append(1e3 * (time.perf_counter() - t0))
             t["its depth"].append(res.timings["sun_depth"])
-            t["its sun sweep"].append(res.timings["sweep"])
             layout = res.parts[0].layout
             tau0 = peak_optical_depth(cloud.density, cloud.radii)
             t0 = time.perf_counter()

@@ -623,15 +623,16 @@ def score(log=print, images=None) -> dict:
     return {v: {"images": r, **_summary(r)} for v, r in rows.items()}
 
 
-def shipped(log=print) -> dict:
+def shipped(log=print, images=None) -> dict:
     """The shipped path (first_pass(**PHYSICAL_FIRST_PASS), composite(phase=PHYSICAL_PHASE),
     image / 4 pi) on every training and test image, and the same with the model before item 17
     (:data:`BEFORE`): {row: {"images": {name/sun: (error, bias)}, summary}} (docs/evaluation.md
-    item 17: row 7 wired, scored as shipped)."""
+    item 17: row 7 wired, scored as shipped). ``images``: as :func:`score`'s."""
     truth = load_truth(128)
     forms = {"shipped (item 17)": cm.presets.PHYSICAL_FIRST_PASS, "before item 17": BEFORE}
     rows = {v: {} for v in forms}
-    for name, sun in sorted(k for k in truth if k[0] in TRAIN + TEST):
+    keys = sorted(k for k in truth if k[0] in TRAIN + TEST and (images is None or k in images))
+    for name, sun in keys:
         mb, ref = metaballs(name), truth[(name, sun)][0]
         cam = camera(name, ref.shape[1])
         light = cm.DirectionalLight(scene.sun_direction(sun))
@@ -642,7 +643,13 @@ def shipped(log=print) -> dict:
             img[..., :3] /= 4 * math.pi
             e = scene.block_error(img, ref)
             rows[v][f"{name}/{sun}"] = (e["mae_rel"], e["bias_rel"])
+            if images is not None:
+                images[(name, sun)][v] = img
+        if images is not None:
+            images[(name, sun)]["truth"] = ref
         log(f"{name}/{sun}: " + " ".join(f"{r[f'{name}/{sun}'][0]:.3f}" for r in rows.values()))
+    if images is not None:
+        return {}
     out = {v: {"images": r, **_summary(r)} for v, r in rows.items()}
     for v, r in out.items():
         log(f"{v:<20} rule {r['objective']:.4f}  train {r['train_mean']:.3f} / "
@@ -652,25 +659,32 @@ def shipped(log=print) -> dict:
     return out
 
 
-def figure(path, shown=("cumulus_b", "cumulus_a", "dense"), row="+ the grid's depth beyond tau 8"):
+def figure(path, shown=("cumulus_b", "cumulus_a", "dense"), row="+ the grid's depth beyond tau 8",
+           wired=False):
     """Luminance of the shipped model, ``row`` and the truth, back-lit
-    (docs/beam_oracle_back.png)."""
+    (docs/beam_oracle_back.png); ``wired``: the model before item 17, the shipped one and the
+    truth through the shipped path (:func:`shipped`; docs/sun_depth_back.png)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     images = {(name, "back"): {} for name in shown}
-    score(log=lambda *_: None, images=images)
+    if wired:
+        shipped(log=lambda *_: None, images=images)
+        first, row = "before item 17", "shipped (item 17)"
+    else:
+        score(log=lambda *_: None, images=images)
+        first = "shipped"
     fig, axes = plt.subplots(len(shown), 3, figsize=(9, 2.6 * len(shown)))
     for ax, name in zip(axes, shown, strict=True):
         got = images[(name, "back")]
-        lum = {k: luminance(got[k][..., :3]) for k in ("shipped", row, "truth")}
+        lum = {k: luminance(got[k][..., :3]) for k in (first, row, "truth")}
         top = np.percentile(lum["truth"], 99.5)
         for a, (k, im) in zip(ax, lum.items(), strict=True):
             a.imshow(np.clip(im / top, 0, 1) ** (1 / 2.2), cmap="gray", vmin=0, vmax=1)
-            a.set_title(f"{name} back: {'exact depth, item 16 row 7' if k == row else k}",
-                        fontsize=8)
+            label = k if wired or k != row else "exact depth, item 16 row 7"
+            a.set_title(f"{name} back: {label}", fontsize=8)
             a.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=64)
@@ -839,7 +853,11 @@ def main(argv=None):
                     help="only time the additive matrix's loops")
     ap.add_argument("--shipped", help="only the shipped path and the model before item 17 "
                     "on every image (json here)")
+    ap.add_argument("--shipped-png", help="only their back-lit figure (docs/sun_depth_back.png)")
     args = ap.parse_args(argv)
+    if args.shipped_png:
+        figure(args.shipped_png, wired=True)
+        return
     if args.shipped:
         with open(args.shipped, "w") as f:
             json.dump(shipped(), f, indent=1)

@@ -129,12 +129,17 @@ def test_compiled_and_python_loops_agree(monkeypatch):
 
 def test_option_is_off_by_default_and_adds_without_changing_the_sweep(cloud):
     """first_pass is unchanged unless asked (the shipped model keeps its figures), the option
-    does not alter the sweep's light, and it refuses a first pass without the beam."""
+    without its sun depth does not alter the sweep's light (with it the sun's light is
+    exp(-tau) of its depth, docs/evaluation.md item 17), and it refuses a first pass without
+    the beam."""
     light = sun(0.0)
     plain = cm.first_pass(cloud, [light], scale=0.5, forward_fraction=0.0)
     assert plain.scattering is None
-    res, _ = lit(cloud, light)
+    res, _ = lit(cloud, light, ms.MultipleScattering(sun_depth=False))
     np.testing.assert_array_equal(res.intensity, plain.intensity)
+    res, _ = lit(cloud, light)
+    np.testing.assert_allclose(res.intensity, np.exp(-res.parts[0].sun_depth.tau)[:, None]
+                               * light.rgb, rtol=1e-6)
     with pytest.raises(ValueError, match="direct=True"):
         cm.first_pass(cloud, [light], scale=0.5, multiple_scattering=ms.MultipleScattering())
     with pytest.raises(ValueError, match="multiple_scattering"):

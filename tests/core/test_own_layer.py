@@ -102,7 +102,8 @@ def test_the_matrix_carries_the_metaballs_column_mass(radius_elements):
     r = 1.0
     mb = cm.Metaballs([[0.0, 0.0, 0.0]], [r], density=0.02)
     res = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=r / radius_elements,
-                        scale=1.0, **{**cm.presets.PHYSICAL_FIRST_PASS, "exact_mass": True})
+                        scale=1.0, **{**cm.presets.PHYSICAL_FIRST_PASS, "exact_mass": True,
+                                      "multiple_scattering": None})  # (with it: no sun sweep)
     part = res.parts[0]
     element = part.layout.element_size
     tau0 = 2 * -np.log1p(-mb.extinction[0])

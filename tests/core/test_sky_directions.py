@@ -101,7 +101,14 @@ def test_the_shipped_suns_sweep_the_beam_alone_and_the_sky_keeps_its_share(wide_
                           **cm.presets.SPLIT_FIRST_PASS)
     np.testing.assert_allclose(res.ambient, split.ambient, rtol=1e-9, atol=1e-12)
     np.testing.assert_array_equal(res.parts[0].rgb, res.parts[0].direct)  # the light: the beam
-    np.testing.assert_allclose(res.parts[0].direct, split.parts[0].direct, rtol=1e-6, atol=1e-9)
+    # the beam the sweep gives is the split pass's; the shipped model takes it from the sun's
+    # depth and leaves the sweep out (docs/evaluation.md item 17)
+    before = cm.first_pass(wide_slab, [sun], ambient=cm.Ambient(1.0), scale=0.5, **{
+        **preset, "multiple_scattering": cm.multiple_scattering.MultipleScattering(
+            sun_depth=False)})
+    np.testing.assert_allclose(before.parts[0].direct, split.parts[0].direct, rtol=1e-6,
+                               atol=1e-9)
+    assert res.parts[0].matrix is None and res.parts[0].sun_depth is not None
     c = wide_slab.centers
     inside = (np.abs(c[:, 0]) < 2) & (np.abs(c[:, 1]) < 2) & (c[:, 2] == 1.0)
     beam_sky = _sky(wide_slab, sun, sky_forward_fraction=0.0)
