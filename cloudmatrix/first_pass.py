@@ -457,22 +457,32 @@ def _depth_part(metaballs, light, layout, optics, rank, sky_job, total_lum, timi
     sun's sweep (the beam alone, taken after each metaball, the sky's own sweeps or none) its
     light is exp(-tau) (docs/evaluation.md item 17) and the sweep is not run: the own-layer pass
     (for the hidden depth, and the fixed sky's with it), the depth, the paper's rule for a
-    weaker light. ``LightPart.matrix`` is None, ``scalar`` exp(-tau)."""
+    weaker light. ``LightPart.matrix`` is None, ``scalar`` exp(-tau). The depth matrix first
+    (it needs no pairs: on a cold frame the fixed sky's worker searches them meanwhile, as it
+    did beside the sun's sweep), its hidden depth added after the own-layer pass (the same sum,
+    in the same order, as :func:`sun_depth` with it given)."""
+    t1 = time.perf_counter()
+    depth = _sun_depth(metaballs, light, layout, np.zeros(len(metaballs)))
+    t2 = time.perf_counter()
     travel = _travel(light, metaballs.centers)
     if rank == 0 and sky_job is not None and sky_job.takes_sun(optics, layout, travel):
         sky_job.sun_and_sky_pass(optics, layout, travel)
     else:
         optics.sample_factor(layout, travel)
-    t1 = time.perf_counter()
-    depth = _sun_depth(metaballs, light, layout, optics.hidden_of(layout))
-    t2 = time.perf_counter()
+    hidden = optics.hidden_of(layout)
+    if hidden is not None:
+        depth.tau = depth.tau + hidden
+    elif layout.soft_depth > 0:  # (no own layer: the depth's own pass)
+        t3 = time.perf_counter()
+        depth = _sun_depth(metaballs, light, layout, None)
+        t2 += time.perf_counter() - t3
     value = np.exp(-depth.tau)
     lum = value * light.strength
     added = lum if rank == 0 else np.maximum(lum - total_lum, 0.0)
     share = np.divide(added, light.strength, out=np.zeros(len(value)), where=light.strength > 0)
     rgb = (share[:, None] * light.rgb).astype(np.float32)
     timings["sun_depth"] = timings.get("sun_depth", 0.0) + (t2 - t1) * 1e3
-    timings["setup"] += (t1 - t0 + time.perf_counter() - t2) * 1e3
+    timings["setup"] += (time.perf_counter() - t0 - (t2 - t1)) * 1e3
     return LightPart(light, rgb, value, None, layout, 0, sun_depth=depth), added
 
 

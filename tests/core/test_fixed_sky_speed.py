@@ -307,26 +307,34 @@ def test_the_sky_worker_searches_the_pairs_while_the_sun_sweeps(monkeypatch):
     """On a cold frame with two threads the fixed sky's worker searches the own layer's
     neighbour pairs first (the caller's sun sweeps meanwhile and takes its own-layer factor
     after the sweep), once, and the result is the one-thread result to the bit (catches the
-    search back on the caller, a second search, or a factor taken before its pairs)."""
+    search back on the caller, a second search, or a factor taken before its pairs). The
+    shipped model, whose sun is not swept (its depth: docs/evaluation.md item 17), searches
+    once too, on whichever thread asks first, with the same result as on one thread."""
     import threading
 
     from cloudmatrix import own_layer
+    from cloudmatrix.multiple_scattering import MultipleScattering
 
     kernels.select("numba")
     mb = shapes.cumulus(600, seed=5)
-    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    shipped = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    swept = {**shipped, "multiple_scattering": MultipleScattering(sun_depth=False)}
     sun = cm.DirectionalLight((0.3, 0.2, -1.0))
     searched, search = [], own_layer._searched_pairs
     kernels.select_threads(1)
-    own_layer._PAIRS.clear()
-    one = cm.first_pass(mb, [sun], **kw)
+    ones = []
+    for kw in (swept, shipped):
+        own_layer._PAIRS.clear()
+        ones.append(cm.first_pass(mb, [sun], **kw))
     monkeypatch.setattr(own_layer, "_searched_pairs", lambda *a: searched.append(
         threading.current_thread().name) or search(*a))
     kernels.select_threads(2)
-    for _ in range(2):
-        fp.clear_sky_cache()
-        own_layer._PAIRS.clear()
-        two = cm.first_pass(mb, [sun], **kw)
-        np.testing.assert_array_equal(two.intensity, one.intensity)
-        np.testing.assert_array_equal(two.ambient, one.ambient)
-    assert len(searched) == 2 and all(name.startswith("cloudmatrix-sky") for name in searched)
+    for kw, one in zip((swept, shipped), ones, strict=True):
+        for _ in range(2):
+            fp.clear_sky_cache()
+            own_layer._PAIRS.clear()
+            two = cm.first_pass(mb, [sun], **kw)
+            np.testing.assert_array_equal(two.intensity, one.intensity)
+            np.testing.assert_array_equal(two.ambient, one.ambient)
+    assert len(searched) == 4
+    assert all(name.startswith("cloudmatrix-sky") for name in searched[:2])
