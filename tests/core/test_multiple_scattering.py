@@ -129,12 +129,17 @@ def test_compiled_and_python_loops_agree(monkeypatch):
 
 def test_option_is_off_by_default_and_adds_without_changing_the_sweep(cloud):
     """first_pass is unchanged unless asked (the shipped model keeps its figures), the option
-    does not alter the sweep's light, and it refuses a first pass without the beam."""
+    without its sun depth does not alter the sweep's light (with it the sun's light is
+    exp(-tau) of its depth, docs/evaluation.md item 17), and it refuses a first pass without
+    the beam."""
     light = sun(0.0)
     plain = cm.first_pass(cloud, [light], scale=0.5, forward_fraction=0.0)
     assert plain.scattering is None
-    res, _ = lit(cloud, light)
+    res, _ = lit(cloud, light, ms.MultipleScattering(sun_depth=False))
     np.testing.assert_array_equal(res.intensity, plain.intensity)
+    res, _ = lit(cloud, light)
+    np.testing.assert_allclose(res.intensity, np.exp(-res.parts[0].sun_depth.tau)[:, None]
+                               * light.rgb, rtol=1e-6)
     with pytest.raises(ValueError, match="direct=True"):
         cm.first_pass(cloud, [light], scale=0.5, multiple_scattering=ms.MultipleScattering())
     with pytest.raises(ValueError, match="multiple_scattering"):
@@ -219,8 +224,15 @@ def test_point_terms_are_the_solves_fields_at_the_metaballs(cloud):
     shown = pa.direct + pa.beam_extra + pa.scattered + pa.ambient
     want = light_gradients(cloud.centers, cloud.radii, shown)
     np.testing.assert_allclose(pa.light_grad, want, rtol=1e-6)
-    beam = light_gradients(cloud.centers, cloud.radii, pa.direct)
-    np.testing.assert_allclose(pa.beam_grad, beam, rtol=1e-6)
+    # the beam's ramp is its exact log-gradient, -grad tau of the sun depth (docs/evaluation.md
+    # item 17); the model before took the least-squares gradient of the matrix's beam
+    beam = -res.parts[0].sun_depth.gradient
+    np.testing.assert_allclose(pa.beam_grad, beam, rtol=1e-5, atol=1e-6)
+    before = cm.first_pass(cloud, [light], scale=0.5, ambient=cm.Ambient(0.3), **{
+        **MODEL_FIRST_PASS, "multiple_scattering": ms.MultipleScattering(sun_depth=False)})
+    pb = cm.point_attributes(before, cloud)
+    np.testing.assert_allclose(pb.beam_grad, light_gradients(cloud.centers, cloud.radii,
+                                                             pb.direct), rtol=1e-6)
     for other in (res.intensity, pa.direct.astype(np.float64) + res.ambient):
         assert not np.allclose(want, light_gradients(cloud.centers, cloud.radii, other), rtol=0.05)
     assert not np.allclose(beam, want, rtol=0.05)
@@ -410,10 +422,13 @@ def test_beam_terms_equal_the_forward_series_straight_ahead(cloud):
     """The shipped weight of the peak lobe (beam_extra / rgb): looking straight into the sun
     (cos = 1) the beam's two terms, D HG(1, g) + w peak(1), are the forward series on the grid's
     optical depth wherever that exceeds the matrix's single scattering. The model as first
-    shipped (w = D' - D, delta-M's excess) was off by up to 178 % there."""
-    model = ms.MultipleScattering()
+    shipped (w = D' - D, delta-M's excess) was off by up to 178 % there. (The model before
+    item 17, whose beam is the matrix's and whose peak is on the grid's depth; the shipped one's
+    weight on its sun depth: tests/core/test_sun_depth.py.)"""
+    model = ms.MultipleScattering(sun_depth=False)
     light = cm.DirectionalLight((0.3, -1.0, -0.2), color=(1.0, 0.8, 0.6))
-    res = cm.first_pass(cloud, [light], scale=0.5, **MODEL_FIRST_PASS)
+    res = cm.first_pass(cloud, [light], scale=0.5, **{**MODEL_FIRST_PASS,
+                                                      "multiple_scattering": model})
     pa = cm.point_attributes(res, cloud)
     rgb = np.asarray(light.rgb)
     w = pa.beam_extra / rgb
@@ -429,8 +444,9 @@ def test_beam_terms_equal_the_forward_series_straight_ahead(cloud):
     res = cm.first_pass(cloud, [light], scale=0.5, **{**MODEL_FIRST_PASS,
                                                       "multiple_scattering": first})
     pa = cm.point_attributes(res, cloud)
+    matrix_beam = ms.unit_beam(res.parts[0], model)
     np.testing.assert_allclose(pa.beam_extra[:, 0] / rgb[0], np.maximum(
-        res.scattering[0].beam - ms._unit_beam(res.parts[0]), 0.0), rtol=1e-5, atol=1e-7)
+        res.scattering[0].beam - matrix_beam, 0.0), rtol=1e-5, atol=1e-7)
 
 
 def test_peak_weight_spreads_with_depth(cloud):
@@ -441,7 +457,8 @@ def test_peak_weight_spreads_with_depth(cloud):
     model = ms.MultipleScattering()
     res = cm.first_pass(cloud, [sun(0.0, 60.0)], scale=0.5, **MODEL_FIRST_PASS)
     sc = res.scattering[0]
-    excess = np.maximum(sc.beam - ms._unit_beam(res.parts[0]), 0.0)
+    matrix_beam = ms.unit_beam(res.parts[0], ms.MultipleScattering(sun_depth=False))
+    excess = np.maximum(sc.beam - matrix_beam, 0.0)
     w = ms.peak_weight(sc, res.parts[0], cloud, model)
     tau = ms._grid_depth(sc, cloud, model)
     ok = excess > 1e-3
@@ -651,8 +668,9 @@ def test_fitted_lobe_is_nearer_the_solves_radiance_than_the_moments(cloud):
 
 
 def test_beam_and_its_peak_ramp_with_the_beams_gradient():
-    """The shipped path's billboards: the beam and its forward peak (shade_terms' beam part)
-    ramp with PointAttributes.beam_grad, the rest with light_grad, in one composite; a dense
+    """The shipped path's billboards: the beam and its forward peak (shade_terms' beam and peak
+    parts) ramp with PointAttributes.beam_grad and peak_grad, the rest with light_grad, in one
+    composite; a dense
     cloud seen toward the sun gets a brighter rim than with the one ramp shipped before
     (docs/evaluation.md item 11: the dense back-lit silver lining was drawn flat). Catches the
     second ramp lost (the two images equal) or applied to the wrong part."""
@@ -666,15 +684,17 @@ def test_beam_and_its_peak_ramp_with_the_beams_gradient():
                                                   if k != "sky"})
     pa = cm.point_attributes(res, mb)
     shipped = cm.composite(mb, res, cam, phase=MODEL_PHASE)
-    rest, beam = cm.shade_terms(mb, res, -cam.forward, phase=MODEL_PHASE, orthographic=True,
-                                attributes=pa)
-    np.testing.assert_allclose(rest + beam, cm.shade(mb, res, -cam.forward, phase=MODEL_PHASE,
-                                                     orthographic=True, attributes=pa))
-    explicit = cm.composite(mb, res, cam, colours=rest, beam_colours=beam,
-                            gradients=pa.light_grad, beam_gradients=pa.beam_grad)
+    rest, beam, peak = cm.shade_terms(mb, res, -cam.forward, phase=MODEL_PHASE,
+                                      orthographic=True, attributes=pa)
+    np.testing.assert_allclose(rest + beam + peak, cm.shade(
+        mb, res, -cam.forward, phase=MODEL_PHASE, orthographic=True, attributes=pa))
+    explicit = cm.composite(mb, res, cam, colours=rest, beam_colours=beam, peak_colours=peak,
+                            gradients=pa.light_grad, beam_gradients=pa.beam_grad,
+                            peak_gradients=pa.peak_grad)
     np.testing.assert_allclose(shipped, explicit, rtol=1e-5, atol=1e-7)
-    one = cm.composite(mb, res, cam, phase=MODEL_PHASE, beam_gradients=pa.light_grad)
-    np.testing.assert_allclose(one, cm.composite(mb, res, cam, colours=rest + beam,
+    one = cm.composite(mb, res, cam, phase=MODEL_PHASE, beam_gradients=pa.light_grad,
+                       peak_gradients=pa.light_grad)
+    np.testing.assert_allclose(one, cm.composite(mb, res, cam, colours=rest + beam + peak,
                                                  gradients=pa.light_grad), rtol=1e-5, atol=1e-7)
     np.testing.assert_array_equal(shipped[..., 3], one[..., 3])  # the ramps move no opacity
     rim = (shipped[..., 3] > 0.05) & (shipped[..., 3] < 0.6)
@@ -699,23 +719,27 @@ def test_composite_is_linear_in_per_point_weights_of_a_term(cloud, kernel):
     cam = cm.Camera(c + np.array([0.0, -40.0, 0.0]), c, width=64, height=48, ortho_width=1.3
                     * float(np.ptp(cloud.centers[:, 0]) + 4 * cloud.radii.max()))
     pa = cm.point_attributes(res, cloud)
-    rest, beam = cm.shade_terms(cloud, res, -cam.forward, phase=MODEL_PHASE, orthographic=True,
-                                attributes=pa)
+    rest, beam, peak = cm.shade_terms(cloud, res, -cam.forward, phase=MODEL_PHASE,
+                                      orthographic=True, attributes=pa)
     rng = np.random.default_rng(4)
     w1, w2 = rng.uniform(0.0, 2.0, (2, len(cloud), 1))
     zero = np.zeros_like(beam)
 
-    def comp(colours, beam_colours):
+    def comp(colours, beam_colours, peak_colours=zero):
         return cm.composite(cloud, res, cam, colours=colours, beam_colours=beam_colours,
-                            gradients=pa.light_grad, beam_gradients=pa.beam_grad, kernel=kernel)
+                            peak_colours=peak_colours, gradients=pa.light_grad,
+                            beam_gradients=pa.beam_grad, peak_gradients=pa.peak_grad,
+                            kernel=kernel)
 
-    for weighted in (lambda w: (zero, beam * w), lambda w: (rest * w, zero)):
+    for weighted in (lambda w: (zero, beam * w), lambda w: (rest * w, zero),
+                     lambda w: (zero, zero, peak * w)):
         both = comp(*weighted(w1 + w2))[..., :3]
         parts = comp(*weighted(w1))[..., :3] + comp(*weighted(w2))[..., :3]
         np.testing.assert_allclose(both, parts, rtol=1e-5, atol=1e-6 * both.max())
         assert both.max() > 0
     shipped = cm.composite(cloud, res, cam, phase=MODEL_PHASE, kernel=kernel)[..., :3]
-    np.testing.assert_allclose(comp(zero, beam)[..., :3] + comp(rest, zero)[..., :3], shipped,
+    np.testing.assert_allclose(comp(zero, beam)[..., :3] + comp(rest, zero)[..., :3]
+                               + comp(zero, zero, peak)[..., :3], shipped,
                                rtol=1e-5, atol=1e-6 * shipped.max())
 
 
