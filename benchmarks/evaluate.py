@@ -628,8 +628,9 @@ def transport_rows(width=128, repeats=3, log=print, clouds=TEST, truth=None, mod
                     res = cm.first_pass(mb, [light], pixel_size=pixel, scale=scale, **kw)
                     fp.append(time.perf_counter() - t0)
                 ramp = {}
-                if one_ramp:  # the beam's part ramped with the whole light's gradient
-                    ramp["beam_gradients"] = cm.point_attributes(res, mb).light_grad
+                if one_ramp:  # the beam's and the peak's parts ramped with the whole light's
+                    ramp["beam_gradients"] = ramp["peak_gradients"] = cm.point_attributes(
+                        res, mb).light_grad
                 img = cm.composite(mb, res, camera(name, width), phase=phase, **ramp)
                 img[..., :3] /= 4 * math.pi
                 t0 = time.perf_counter()

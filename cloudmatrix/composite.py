@@ -141,7 +141,8 @@ def _part_values(phase, g):
 
 
 def _scattering_lit(phase, metaballs, result, to_eye, attributes=None):
-    """(``lit``, ``beam_lit``) of the multiple-scattering model from the per-point terms (``attributes``, else
+    """(``lit``, ``beam_lit``, ``peak_lit``) of the multiple-scattering model from the per-point
+    terms (``attributes``, else
     :func:`point_attributes`), one light direction per metaball (the dominant part's), as the
     billboard shader computes it."""
     if getattr(result, "scattering", None) is None:  # ([] without lights: the sky alone)
@@ -180,19 +181,20 @@ def shade(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh
     ``orthographic``: ``eye`` is the direction toward the eye (an orthographic camera's), not a
     point. ``attributes``: :func:`point_attributes` of ``result``, where the caller has them
     (the multiple-scattering phase reads them; computed here otherwise). Returns (N, 3) float32,
-    the whole colour (a flat billboard's: :func:`shade_terms`' two parts summed).
+    the whole colour (a flat billboard's: :func:`shade_terms`' three parts summed).
     The formula is cloudmatrix.shading's (the node group's too)."""
-    colour, beam = shade_terms(metaballs, result, eye, phase=phase, g=g,
-                               orthographic=orthographic, attributes=attributes)
-    return colour + beam
+    colour, beam, peak = shade_terms(metaballs, result, eye, phase=phase, g=g,
+                                     orthographic=orthographic, attributes=attributes)
+    return colour + beam + peak
 
 
 def shade_terms(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="rayleigh", g=0.0,
                 orthographic: bool = False, attributes=None) -> tuple:
-    """:func:`shade`'s colour in its two parts (each (N, 3) float32): the beam's (the
-    multiple-scattering model's beam and forward peak, which a billboard ramps with
-    ``PointAttributes.beam_grad``; zeros in the other models) and the rest (ramped with
-    ``light_grad``), returned as (rest, beam)."""
+    """:func:`shade`'s colour in its three parts (each (N, 3) float32): the rest (ramped with
+    ``light_grad``), the beam's (the multiple-scattering model's beam, which a billboard ramps
+    with ``PointAttributes.beam_grad``) and its forward peak's (ramped with
+    ``PointAttributes.peak_grad``), the last two zeros in the other models; returned as
+    (rest, beam, peak)."""
     centers = metaballs.centers
     if orthographic:  # one direction toward the eye for all, as a shader sees it
         to_eye = np.broadcast_to(np.asarray(eye, dtype=np.float64), centers.shape).copy()
@@ -200,17 +202,16 @@ def shade_terms(metaballs: Metaballs, result: FirstPassResult, eye, *, phase="ra
         to_eye = np.asarray(eye, dtype=np.float64) - centers
     to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-12)
     if isinstance(phase, MultipleScatteringPhase):
-        lit, beam_lit = _scattering_lit(phase, metaballs, result, to_eye, attributes)
+        lit, beam_lit, peak_lit = _scattering_lit(phase, metaballs, result, to_eye, attributes)
     else:
         values = None if callable(phase) else _part_values(phase, g)
-        lit, beam_lit = np.zeros((len(metaballs), 3)), np.zeros(3)
+        lit, beam_lit, peak_lit = np.zeros((len(metaballs), 3)), np.zeros(3), np.zeros(3)
         for part in result.parts:
             cos = np.einsum("ij,ij->i", _light_travel(part.light, centers), to_eye)
             lit += _part_lit(phase, values, part, cos)
-    colour, beam = shading.finish_terms(lit, beam_lit, result.ambient, metaballs.albedo)
+    terms = shading.finish_terms(lit, beam_lit, peak_lit, result.ambient, metaballs.albedo)
     n = len(metaballs)
-    return (np.broadcast_to(colour, (n, 3)).astype(np.float32),
-            np.broadcast_to(beam, (n, 3)).astype(np.float32))
+    return tuple(np.broadcast_to(t, (n, 3)).astype(np.float32) for t in terms)
 
 
 def near_fade(distance, radius):
@@ -295,7 +296,7 @@ def billboard_tiles(metaballs: Metaballs, camera: Camera, front_to_back: bool = 
 CHUNK_ENTRIES = 1 << 21
 
 
-def _splat_numpy(img, bb, colours, grads, beam_colours, beam_grads):
+def _splat_numpy(img, bb, colours, grads, beam_colours, beam_grads, peak_colours, peak_grads):
     """Back-to-front "over" of every billboard without a Python loop per billboard: runs of
     billboards (about CHUNK_ENTRIES pixels each), back to front, each composited as one layer."""
     order, px, py, sigma, tau0, reach = bb
@@ -311,18 +312,21 @@ def _splat_numpy(img, bb, colours, grads, beam_colours, beam_grads):
     for ks in np.split(np.arange(len(order)), cuts):
         if not count[ks].sum():
             continue
-        rgb, depth = _layer(ks, count, x0, y0, bw, bb, colours[order], grads, h * w, w,
-                            beam_colours[order], beam_grads)
+        ramps = ((colours[order], grads, light_gradient.LOG_CLAMP),
+                 (beam_colours[order], beam_grads, shading.BEAM_LOG_CLAMP),
+                 (peak_colours[order], peak_grads, shading.BEAM_LOG_CLAMP))
+        rgb, depth = _layer(ks, count, x0, y0, bw, bb, h * w, w, ramps)
         behind = np.exp(-depth)
         flat[:, :3] = flat[:, :3] * behind[:, None] + rgb
         flat[:, 3] = 1.0 - (1.0 - flat[:, 3]) * behind
 
 
-def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w, beam_colours, beam_grads):
+def _layer(ks, count, x0, y0, bw, bb, n_pixels, w, ramps):
     """Billboards ``ks`` (back to front) as one layer: (premultiplied RGB, optical depth) per
-    pixel. Per pixel, each billboard adds (colour x its light factor + beam colour x the beam's
-    light factor) x opacity x the transmittance of the billboards in front of it (their optical
-    depths summed front to back after one sort)."""
+    pixel. Per pixel, each billboard adds the sum over ``ramps`` ((colours, screen gradients,
+    clamp): the rest, the beam, the forward peak) of colour x its light factor, times opacity x
+    the transmittance of the billboards in front of it (their optical depths summed front to
+    back after one sort)."""
     _order, px, py, sigma, tau0, reach = bb
     ks = ks[::-1]  # front first: a stable sort by pixel keeps that order inside each pixel
     cnt = count[ks]
@@ -343,22 +347,25 @@ def _layer(ks, count, x0, y0, bw, bb, colours, grads, n_pixels, w, beam_colours,
     h = visible_height(dx**2 + dy**2, sigma[k], tau0[k])
     opacity = -np.expm1(-depth) * np.exp(-before)
     rgb = np.zeros((n_pixels, 3))
-    for cols, g, clamp in ((colours, grads, light_gradient.LOG_CLAMP),
-                           (beam_colours, beam_grads, shading.BEAM_LOG_CLAMP)):
+    for cols, g, clamp in ramps:
+        if not cols.any():
+            continue
         t = g[0][k] * dx + g[1][k] * dy + g[2][k] * h
         weight = opacity * np.exp(np.clip(t, -clamp, clamp))
         rgb += np.stack([np.bincount(pixel, weight * cols[k, c], n_pixels) for c in range(3)], 1)
     return rgb, np.bincount(pixel, depth, n_pixels)
 
 
-def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, clamp, beam_clamp):
+def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, peak_colours, peak_grads,
+                clamp, beam_clamp):
     """The same as a plain loop (compiled with numba when it is installed). The Gaussian is
     separable: exp(-(dx^2 + dy^2) / 2 sigma^2) is a column factor times a row factor; the light
-    factors exp(clamp(gx dx + gy dy + gz h)) are not (the clamp; ``beam_clamp`` the beam's), so
-    they are taken per pixel."""
+    factors exp(clamp(gx dx + gy dy + gz h)) are not (the clamp; ``beam_clamp`` the beam's and
+    the forward peak's), so they are taken per pixel."""
     order, px, py, sigma, tau0, reach = bb
     gx, gy, gz = grads
     bx, by, bz = beam_grads
+    qx, qy, qz = peak_grads
     h, w = img.shape[:2]
     column = np.empty(w)
     for k in range(len(order)):
@@ -367,7 +374,9 @@ def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, clamp, beam_c
         inv = 1.0 / (2.0 * sigma[k] ** 2)
         c = colours[order[k]]
         cb = beam_colours[order[k]]
+        cp = peak_colours[order[k]]
         beam = cb[0] != 0.0 or cb[1] != 0.0 or cb[2] != 0.0
+        peak = cp[0] != 0.0 or cp[1] != 0.0 or cp[2] != 0.0
         for x in range(x0, x1):
             column[x] = np.exp(-((x + 0.5 - px[k]) ** 2) * inv)
         flat = gx[k] == 0.0 and gy[k] == 0.0 and gz[k] == 0.0
@@ -381,9 +390,9 @@ def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, clamp, beam_c
                             or abs(dx) + abs(dy) > _DIAGONAL * sigma[k]):
                     continue
                 a = 1.0 - np.exp(-row * column[x])
-                f, fb = 1.0, 0.0
+                f, fb, fp = 1.0, 0.0, 0.0
                 ahead = 0.0
-                if not flat or beam:
+                if not flat or beam or peak:
                     ahead = np.sqrt(max(front2 - dx * dx - dy * dy, 0.0))
                 if not flat:
                     t = gx[k] * dx + gy[k] * dy + gz[k] * ahead
@@ -391,8 +400,12 @@ def _splat_loop(img, bb, colours, grads, beam_colours, beam_grads, clamp, beam_c
                 if beam:
                     t = bx[k] * dx + by[k] * dy + bz[k] * ahead
                     fb = np.exp(min(max(t, -beam_clamp), beam_clamp))
+                if peak:
+                    t = qx[k] * dx + qy[k] * dy + qz[k] * ahead
+                    fp = np.exp(min(max(t, -beam_clamp), beam_clamp))
                 for ch in range(3):
-                    img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * (f * c[ch] + fb * cb[ch])
+                    img[y, x, ch] = img[y, x, ch] * (1.0 - a) + a * (f * c[ch] + fb * cb[ch]
+                                                                     + fp * cp[ch])
                 img[y, x, 3] = img[y, x, 3] * (1.0 - a) + a
 
 
@@ -404,7 +417,7 @@ def _compiled_loop():
 def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
               phase="rayleigh", g=0.0, colours=None, kernel: str = "auto",
               gradients=None, smooth_light: bool = True, beam_colours=None,
-              beam_gradients=None) -> np.ndarray:
+              beam_gradients=None, peak_colours=None, peak_gradients=None) -> np.ndarray:
     """Render the lit metaballs as Gaussian billboards. Returns (H, W, 4) float32 premultiplied
     linear RGBA, row 0 at the top; composite over a background B as RGB + (1 - A) * B.
 
@@ -417,11 +430,13 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     metaball's log-light gradient (the cloud's ``cm_light_grad``); by default
     :func:`point_attributes`' (the gradient of the light pass two shows, with the
     multiple-scattering phase that of its scattered light and sky); the multiple-scattering
-    phase's beam and forward peak ramp with ``beam_gradients`` (``cm_beam_grad``; by default
-    ``PointAttributes.beam_grad``), as the shader does (:func:`shade_terms`; given
-    ``colours``, ``beam_colours`` (N, 3) are the part ramped with ``beam_gradients``, none by
-    default); ``smooth_light=False`` paints each billboard with its centre's colour (a flat
-    disc)."""
+    phase's beam ramps with ``beam_gradients`` (``cm_beam_grad``; by default
+    ``PointAttributes.beam_grad``) and its forward peak with ``peak_gradients``
+    (``cm_peak_grad``; by default ``PointAttributes.peak_grad``), as the shader does
+    (:func:`shade_terms`; given ``colours``, ``beam_colours`` and ``peak_colours`` (N, 3) are
+    the parts ramped with ``beam_gradients`` and ``peak_gradients``, none by default; each
+    ramp clamped at ``shading.BEAM_LOG_CLAMP``); ``smooth_light=False`` paints each billboard
+    with its centre's colour (a flat disc)."""
     if len(result.intensity) != len(metaballs):
         raise ValueError(
             f"composite: result has {len(result.intensity)} metaballs, the cloud {len(metaballs)}"
@@ -432,15 +447,17 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
     attributes = point_attributes(result, metaballs) if isinstance(result, FirstPassResult) and (
         (colours is None and isinstance(phase, MultipleScatteringPhase))
         or (smooth_light and gradients is None)) else None
-    beam = beam_colours
+    beam, peak = beam_colours, peak_colours
     if colours is None:
         ortho = camera.ortho_width is not None  # then the eye is a direction, -forward
-        colours, beam = shade_terms(metaballs, result,
-                                    -camera.forward if ortho else camera.position, phase=phase,
-                                    g=g, orthographic=ortho, attributes=attributes)
+        colours, beam, peak = shade_terms(metaballs, result,
+                                          -camera.forward if ortho else camera.position,
+                                          phase=phase, g=g, orthographic=ortho,
+                                          attributes=attributes)
     colours = np.ascontiguousarray(colours, dtype=np.float64)
     n = len(metaballs)
-    beam = np.zeros((n, 3)) if beam is None else np.ascontiguousarray(beam, dtype=np.float64)
+    beam, peak = (np.zeros((n, 3)) if c is None else np.ascontiguousarray(c, dtype=np.float64)
+                  for c in (beam, peak))
     img = np.zeros((camera.height, camera.width, 4))
     bb = _billboards(metaballs, camera)
     if not smooth_light:
@@ -451,19 +468,21 @@ def composite(metaballs: Metaballs, result: FirstPassResult, camera: Camera, *,
         gradients = light_gradient.light_gradients(metaballs.centers, metaballs.radii,
                                                    result.intensity)
     if not smooth_light:
-        beam_gradients = gradients
-    elif beam_gradients is None:
+        beam_gradients = peak_gradients = gradients
+    if beam_gradients is None:
         beam_gradients = attributes.beam_grad if attributes is not None else gradients
-    grads = _screen_gradients(metaballs, camera, bb[0], gradients)
-    beam_grads = _screen_gradients(metaballs, camera, bb[0], beam_gradients)
+    if peak_gradients is None:
+        peak_gradients = attributes.peak_grad if attributes is not None else gradients
+    grads, beam_grads, peak_grads = (_screen_gradients(metaballs, camera, bb[0], g)
+                                     for g in (gradients, beam_gradients, peak_gradients))
     if kernel == "auto":
         kernel = os.environ.get("CLOUDMATRIX_KERNEL", "auto")
     loop = _compiled_loop() if kernel in ("auto", "numba") else None
     if kernel == "numba" and loop is None:
         raise ValueError("kernel = 'numba': numba is not installed (use 'numpy' or 'auto')")
     if loop is not None:
-        loop(img, bb, colours, grads, beam, beam_grads, light_gradient.LOG_CLAMP,
-             shading.BEAM_LOG_CLAMP)
+        loop(img, bb, colours, grads, beam, beam_grads, peak, peak_grads,
+             light_gradient.LOG_CLAMP, shading.BEAM_LOG_CLAMP)
     else:
-        _splat_numpy(img, bb, colours, grads, beam, beam_grads)
+        _splat_numpy(img, bb, colours, grads, beam, beam_grads, peak, peak_grads)
     return img.astype(np.float32)

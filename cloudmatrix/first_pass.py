@@ -980,9 +980,12 @@ class PointAttributes:
     beam_extra: np.ndarray      # w x rgb: the weight of delta-M's forward peak (peak_weight)
     scattered: np.ndarray       # phi x rgb: the scattered light's fluence
     scattered_flux: np.ndarray  # its mean direction, flux / fluence (world; |.| <= 0.95)
-    # the gradient of log(direct), 1 / world units, with which the billboard ramps the beam and
-    # its forward peak (with the solve; zeros without, where light_grad ramps all the light)
+    # the gradient of log(direct), 1 / world units, with which the billboard ramps the beam
+    # (with the solve; zeros without, where light_grad ramps all the light)
     beam_grad: np.ndarray
+    # the log-gradient with which the billboard ramps the forward peak (beam_extra's part;
+    # cm_peak_grad): with the solve beam_grad's, zeros without
+    peak_grad: np.ndarray
 
 
 def _travel(light, centers) -> np.ndarray:
@@ -1041,4 +1044,5 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
         light_grad=light_gradients(metaballs.centers, metaballs.radii, shown),
         beam_extra=ms_terms[0], scattered=ms_terms[1], scattered_flux=ms_terms[2],
         beam_grad=np.asarray(beam_grad, np.float32),
+        peak_grad=np.array(beam_grad, np.float32),
     )

@@ -21,11 +21,14 @@ Inputs (per metaball; a scalar may also be one float for all):
   fluence, and its mean direction M (flux / fluence) dotted with the direction toward the eye
   (``flux_e`` = M . to_eye) and its length (``flux_mu`` = |M| <= 0.95)
 
-:data:`PHASE` gives ``lit`` and ``beam_lit`` for one light (summed over the lights); :data:`FINISH`
-turns the sums into ``colour`` = albedo * (lit + ambient) and ``beam_colour`` = albedo * beam_lit.
-``beam_lit`` is the multiple-scattering model's beam and its forward peak (zero in the other
-models), which a billboard ramps with the beam's own light gradient (``PointAttributes.beam_grad``;
-docs/algorithm.md, "Light across a billboard"); a flat billboard shows colour + beam_colour.
+:data:`PHASE` gives ``lit``, ``beam_lit`` and ``peak_lit`` for one light (summed over the
+lights); :data:`FINISH` turns the sums into ``colour`` = albedo * (lit + ambient), ``beam_colour``
+= albedo * beam_lit and ``peak_colour`` = albedo * peak_lit. ``beam_lit`` is the
+multiple-scattering model's beam, which a billboard ramps with the beam's own light gradient
+(``PointAttributes.beam_grad``, ``cm_beam_grad``), and ``peak_lit`` its forward peak, ramped with
+the peak's (``PointAttributes.peak_grad``, ``cm_peak_grad``); both zero in the other models
+(docs/algorithm.md, "Light across a billboard"). A flat billboard shows colour + beam_colour +
+peak_colour.
 """
 
 from __future__ import annotations
@@ -36,9 +39,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: the clamp of the beam's light ramp across a billboard (``beam_colour`` x exp(clamp(G . (p - c),
-#: +-this)), G = ``cm_beam_grad``; the other light's ramp keeps ``light_gradient.LOG_CLAMP``):
-#: cm.composite and the material's second ramp (blender/nodes.py) both read it
+#: the clamp of the beam's and the forward peak's light ramps across a billboard (``beam_colour``
+#: x exp(clamp(G . (p - c), +-this)), G = ``cm_beam_grad``; ``peak_colour`` the same with
+#: ``cm_peak_grad``; the other light's ramp keeps ``light_gradient.LOG_CLAMP``): cm.composite and
+#: the material's beam and peak ramps (blender/nodes.py) all read it
 #: (docs/evaluation.md item 13: chosen on the training clouds)
 BEAM_LOG_CLAMP = 2.0
 
@@ -68,7 +72,8 @@ kappa = flux_mu * widen
 lobe = (2 * kappa + 1e-6) * exp(flux_e * widen - kappa) / (1 - exp(-2 * kappa) + 1e-6)
 right_angle = 1 - {RIGHT_ANGLE!r} * (1 - cos * cos)
 ms_shape = (forward_share * lobe + (1 - forward_share) * (1 + 3 * g_prime * flux_e)) * right_angle
-ms_beam = direct * hg_direct + beam_extra * peak
+ms_beam = direct * hg_direct
+ms_peak = beam_extra * peak
 ms_lit = scattered * ms_shape
 """
 
@@ -83,13 +88,16 @@ single_lit = split_lit * split + light * (rayleigh * (1 - split))
 {MULTIPLE}
 lit = single_lit * (1 - multiple) + ms_lit * multiple
 beam_lit = ms_beam * multiple
+peak_lit = ms_peak * multiple
 """
 
-#: the lights' summed ``lit`` plus ambient, times albedo; the beam's part apart (``beam_colour``:
-#: the billboard ramps it with the beam's own gradient, ``colour`` with the scattered light's)
+#: the lights' summed ``lit`` plus ambient, times albedo; the beam's and the forward peak's parts
+#: apart (the billboard ramps ``beam_colour`` with the beam's own gradient, ``peak_colour`` with
+#: the peak's, ``colour`` with the scattered light's)
 FINISH = """
 colour = (lit + ambient) * albedo
 beam_colour = beam_lit * albedo
+peak_colour = peak_lit * albedo
 """
 
 SCALAR_INPUTS = ("cos", "split", "rayleigh_weight", "g_direct", "g_diffuse", "diffuse_gain",
@@ -190,7 +198,9 @@ def compile_formula(text: str, vectors=VECTOR_INPUTS) -> tuple[Step, ...]:
 
 #: the compiled formula: PHASE's steps (inputs -> ``lit``), FINISH's (``lit`` -> ``colour``)
 PHASE_STEPS = compile_formula(PHASE)
-FINISH_STEPS = compile_formula(FINISH, vectors=VECTOR_INPUTS + ("lit", "beam_lit"))
+FINISH_STEPS = compile_formula(FINISH, vectors=VECTOR_INPUTS + ("lit", "beam_lit", "peak_lit"))
+#: the formula's outputs (FINISH's), in the order :func:`finish_terms` returns them
+RESULTS = ("colour", "beam_colour", "peak_colour")
 
 #: a vector step's result that :func:`specialise` found to be zero
 ZERO = (0.0, 0.0, 0.0)
@@ -269,27 +279,27 @@ def evaluate(steps, values: dict) -> dict:
 
 
 def phase_terms(values: dict) -> tuple:
-    """One light's (``lit``, ``beam_lit``), each (N, 3), from the PHASE inputs."""
+    """One light's (``lit``, ``beam_lit``, ``peak_lit``), each (N, 3), from the PHASE inputs."""
     env = evaluate(PHASE_STEPS, values)
-    return env["lit"], env["beam_lit"]
+    return env["lit"], env["beam_lit"], env["peak_lit"]
 
 
 def phase_lit(values: dict) -> np.ndarray:
-    """One light's whole light toward the eye (N, 3), ``lit`` + ``beam_lit`` (a flat
-    billboard's), from the PHASE inputs."""
-    lit, beam_lit = phase_terms(values)
-    return lit + beam_lit
+    """One light's whole light toward the eye (N, 3), ``lit`` + ``beam_lit`` + ``peak_lit`` (a
+    flat billboard's), from the PHASE inputs."""
+    lit, beam_lit, peak_lit = phase_terms(values)
+    return lit + beam_lit + peak_lit
 
 
-def finish_terms(lit, beam_lit, ambient, albedo) -> tuple:
-    """(``colour``, ``beam_colour``), each (N, 3): albedo * (lit + ambient), albedo * beam_lit;
-    ``ambient`` None adds nothing."""
+def finish_terms(lit, beam_lit, peak_lit, ambient, albedo) -> tuple:
+    """(``colour``, ``beam_colour``, ``peak_colour``), each (N, 3): albedo * (lit + ambient),
+    albedo * beam_lit, albedo * peak_lit; ``ambient`` None adds nothing."""
     ambient = np.zeros(3) if ambient is None else ambient
-    env = evaluate(FINISH_STEPS, {"lit": lit, "beam_lit": beam_lit, "ambient": ambient,
-                                  "albedo": albedo})
-    return env["colour"], env["beam_colour"]
+    env = evaluate(FINISH_STEPS, {"lit": lit, "beam_lit": beam_lit, "peak_lit": peak_lit,
+                                  "ambient": ambient, "albedo": albedo})
+    return tuple(env[r] for r in RESULTS)
 
 
 def finish(lit, ambient, albedo) -> np.ndarray:
     """``colour`` (N, 3) = albedo * (lit + ambient); ``ambient`` None adds nothing."""
-    return finish_terms(lit, np.zeros(3), ambient, albedo)[0]
+    return finish_terms(lit, np.zeros(3), np.zeros(3), ambient, albedo)[0]

@@ -109,10 +109,13 @@ def core_images(cloud, camera) -> dict:
             if label not in ("all", t):
                 v[t] = np.zeros_like(v[t])
         # the beam and its forward peak ramp with cm_beam_grad, the rest with cm_light_grad
-        colour, beam = shading.finish_terms(*shading.phase_terms(v), v["ambient"], mb.albedo)
+        colour, beam, peak = shading.finish_terms(*shading.phase_terms(v), v["ambient"],
+                                                  mb.albedo)
         out[label] = cm.composite(mb, res, camera, colours=colour.astype(np.float32),
                                   gradients=grads, beam_colours=beam.astype(np.float32),
-                                  beam_gradients=beam_grads)
+                                  beam_gradients=beam_grads,
+                                  peak_colours=peak.astype(np.float32),
+                                  peak_gradients=beam_grads)
     return out
 
 

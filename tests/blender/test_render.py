@@ -89,8 +89,9 @@ def _check_colours(cloud, scene, shader):
         "cm_direct", "cm_beam_extra", "cm_scattered", "cm_split", "cm_multiple",
         "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
     values["light"] = shader.get("cm_light", h.attr(cloud, "cm_light", 3))
-    lit, beam_lit = shading.phase_terms(values)
-    colour, beam = shading.finish_terms(lit, beam_lit, shader["cm_ambient"], shader["cm_albedo"])
+    lit, beam_lit, peak_lit = shading.phase_terms(values)
+    colour, beam, _peak = shading.finish_terms(lit, beam_lit, peak_lit, shader["cm_ambient"],
+                                               shader["cm_albedo"])
     nodes = sys.modules[EXT_MODULE + ".blender.nodes"]
     for pack, expected in ((nodes.COLOUR_PACK, colour), (nodes.BEAM_PACK, beam)):
         stored = h.instance_attr(cloud, pack, 4)

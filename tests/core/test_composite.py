@@ -167,8 +167,8 @@ def test_a_dense_billboard_is_cut_at_the_quads_inscribed_octagon(kernel, tau):
 
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_the_beams_ramp_has_a_clamp_of_its_own(kernel):
-    """The beam's part of a billboard ramps within +-shading.BEAM_LOG_CLAMP, the rest within
-    +-LOG_CLAMP (docs/evaluation.md item 13; the material's second ramp reads the same
+    """The beam's and the forward peak's parts of a billboard ramp within
+    +-shading.BEAM_LOG_CLAMP, the rest within +-LOG_CLAMP (docs/evaluation.md item 13; the material's second ramp reads the same
     constant). One billboard under a steep gradient: each pixel's light factor (its colour over
     alpha x the centre colour) spans exactly exp(+-clamp). Catches the beam's clamp lost in
     either kernel, or applied to the other part."""
@@ -179,11 +179,83 @@ def test_the_beams_ramp_has_a_clamp_of_its_own(kernel):
     cam = cm.Camera((0.0, -10.0, 0.0), (0.0, 0.0, 0.0), width=40, height=40, ortho_width=4.0)
     steep = np.array([[20.0, 0.0, 0.0]])  # log-light change 20 per unit across the image
     one, zero = np.ones((1, 3)), np.zeros((1, 3))
-    for colours, beam, clamp in ((one, zero, light_gradient.LOG_CLAMP),
-                                 (zero, one, shading.BEAM_LOG_CLAMP)):
-        img = cm.composite(mb, res, cam, colours=colours, beam_colours=beam, gradients=steep,
-                           beam_gradients=steep, kernel=kernel).astype(np.float64)
+    for colours, beam, peak, clamp in ((one, zero, zero, light_gradient.LOG_CLAMP),
+                                       (zero, one, zero, shading.BEAM_LOG_CLAMP),
+                                       (zero, zero, one, shading.BEAM_LOG_CLAMP)):
+        img = cm.composite(mb, res, cam, colours=colours, beam_colours=beam, peak_colours=peak,
+                           gradients=steep, beam_gradients=steep, peak_gradients=steep,
+                           kernel=kernel).astype(np.float64)
         seen = img[..., 3] > 1e-3
         factor = img[..., 0][seen] / img[..., 3][seen]
         np.testing.assert_allclose([factor.min(), factor.max()], np.exp([-clamp, clamp]),
                                    rtol=1e-5)
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_the_forward_peak_ramps_with_its_own_gradient(kernel):
+    """The forward peak's part of a billboard (``peak_colours``) ramps with ``peak_gradients``
+    (``cm_peak_grad``), the beam's with ``beam_gradients``: two overlapping billboards under opposite gradients for the beam and
+    the peak give, in either kernel, the sum of the two parts composited alone, and the peak
+    alone brightens along its own gradient. Catches the peak ramped with the beam's gradient
+    (or with the rest's), or its part dropped."""
+    mb = cm.Metaballs(np.array([[0.0, 0.0, 0.0], [0.6, 0.5, 0.2]]), np.ones(2),
+                      density=np.full(2, 3.0), albedo=1.0)
+    res = cm.first_pass(mb, [cm.DirectionalLight((0.0, 0.0, -1.0))])
+    cam = cm.Camera((0.0, -10.0, 0.0), (0.0, 0.0, 0.0), width=40, height=40, ortho_width=5.0)
+    rng = np.random.default_rng(2)
+    rest, beam, peak = rng.uniform(0.2, 1.0, (3, 2, 3))
+    g_beam = np.array([[-1.5, 0.0, 0.3], [-1.0, 0.4, 0.0]])
+    g_peak = np.array([[1.5, 0.2, 0.0], [2.0, -0.4, 0.5]])
+    g_rest = np.array([[0.0, 0.8, 0.0], [0.1, -0.2, 0.0]])
+    zero = np.zeros((2, 3))
+
+    def comp(c, b, p, gb=g_beam, gp=g_peak):
+        return cm.composite(mb, res, cam, colours=c, beam_colours=b, peak_colours=p,
+                            gradients=g_rest, beam_gradients=gb, peak_gradients=gp,
+                            kernel=kernel).astype(np.float64)
+
+    whole = comp(rest, beam, peak)
+    # the peak alone, drawn as the beam's part with the peak's gradient
+    peak_alone = comp(zero, peak, zero, gb=g_peak)
+    parts = comp(rest, beam, zero)[..., :3] + peak_alone[..., :3]
+    np.testing.assert_allclose(whole[..., :3], parts, rtol=1e-6, atol=1e-9)
+    wrong = comp(rest, beam, peak, gp=g_beam)  # the peak on the beam's ramp
+    assert np.abs(wrong[..., :3] - whole[..., :3]).max() > 0.05 * whole[..., :3].max()
+    np.testing.assert_array_equal(whole[..., 3], wrong[..., 3])  # ramps move no opacity
+    only = comp(zero, zero, peak)
+    np.testing.assert_allclose(only, peak_alone, rtol=1e-6, atol=1e-9)
+    row = only[20, :, 0] / np.maximum(only[20, :, 3], 1e-12)
+    seen = only[20, :, 3] > 1e-2
+    # brighter along +x, the peak's gradient (flat where the clamp holds it)
+    assert np.all(np.diff(row[seen]) > -1e-6) and row[seen][-1] > 2.0 * row[seen][0]
+
+
+def test_the_forward_peak_takes_point_attributes_peak_grad_by_default(monkeypatch):
+    """composite(phase=MultipleScatteringPhase) ramps the forward peak with
+    PointAttributes.peak_grad unless told otherwise: with a peak_grad made unlike beam_grad the
+    default image is the explicit one with that peak_grad, not the one with beam_grad. Catches
+    the default peak ramp read from beam_grad."""
+    import importlib
+
+    comp_mod = importlib.import_module("cloudmatrix.composite")  # (the package's name: a function)
+    cloud = shapes.cumulus(300, seed=4)
+    res = cm.first_pass(cloud, [cm.DirectionalLight((0.1, -0.9, -0.4))], scale=0.5,
+                        **{k: v for k, v in cm.presets.PHYSICAL_FIRST_PASS.items()
+                           if k != "sky"})
+    pa = cm.point_attributes(res, cloud)
+    pa.peak_grad = (-2.0 * pa.beam_grad + np.array([0.3, 0.0, 0.2])).astype(np.float32)
+    monkeypatch.setattr(comp_mod, "point_attributes", lambda result, metaballs: pa)
+    c = cloud.centers.mean(0)
+    cam = cm.Camera(c + np.array([0.0, -40.0, 0.0]), c, width=64, height=48, ortho_width=1.3
+                    * float(np.ptp(cloud.centers[:, 0]) + 4 * cloud.radii.max()))
+    phase = cm.presets.PHYSICAL_PHASE
+    shipped = cm.composite(cloud, res, cam, phase=phase).astype(np.float64)
+    rest, beam, peak = cm.shade_terms(cloud, res, -cam.forward, phase=phase, orthographic=True,
+                                      attributes=pa)
+    assert np.abs(peak).max() > 0
+    kw = dict(colours=rest, beam_colours=beam, peak_colours=peak, gradients=pa.light_grad,
+              beam_gradients=pa.beam_grad)
+    explicit = cm.composite(cloud, res, cam, peak_gradients=pa.peak_grad, **kw)
+    np.testing.assert_allclose(shipped, explicit, rtol=1e-5, atol=1e-7)
+    on_beam = cm.composite(cloud, res, cam, peak_gradients=pa.beam_grad, **kw)
+    assert np.abs(on_beam - shipped)[..., :3].max() > 1e-3 * shipped[..., :3].max()

@@ -651,8 +651,9 @@ def test_fitted_lobe_is_nearer_the_solves_radiance_than_the_moments(cloud):
 
 
 def test_beam_and_its_peak_ramp_with_the_beams_gradient():
-    """The shipped path's billboards: the beam and its forward peak (shade_terms' beam part)
-    ramp with PointAttributes.beam_grad, the rest with light_grad, in one composite; a dense
+    """The shipped path's billboards: the beam and its forward peak (shade_terms' beam and peak
+    parts) ramp with PointAttributes.beam_grad and peak_grad, the rest with light_grad, in one
+    composite; a dense
     cloud seen toward the sun gets a brighter rim than with the one ramp shipped before
     (docs/evaluation.md item 11: the dense back-lit silver lining was drawn flat). Catches the
     second ramp lost (the two images equal) or applied to the wrong part."""
@@ -666,15 +667,17 @@ def test_beam_and_its_peak_ramp_with_the_beams_gradient():
                                                   if k != "sky"})
     pa = cm.point_attributes(res, mb)
     shipped = cm.composite(mb, res, cam, phase=MODEL_PHASE)
-    rest, beam = cm.shade_terms(mb, res, -cam.forward, phase=MODEL_PHASE, orthographic=True,
-                                attributes=pa)
-    np.testing.assert_allclose(rest + beam, cm.shade(mb, res, -cam.forward, phase=MODEL_PHASE,
-                                                     orthographic=True, attributes=pa))
-    explicit = cm.composite(mb, res, cam, colours=rest, beam_colours=beam,
-                            gradients=pa.light_grad, beam_gradients=pa.beam_grad)
+    rest, beam, peak = cm.shade_terms(mb, res, -cam.forward, phase=MODEL_PHASE,
+                                      orthographic=True, attributes=pa)
+    np.testing.assert_allclose(rest + beam + peak, cm.shade(
+        mb, res, -cam.forward, phase=MODEL_PHASE, orthographic=True, attributes=pa))
+    explicit = cm.composite(mb, res, cam, colours=rest, beam_colours=beam, peak_colours=peak,
+                            gradients=pa.light_grad, beam_gradients=pa.beam_grad,
+                            peak_gradients=pa.peak_grad)
     np.testing.assert_allclose(shipped, explicit, rtol=1e-5, atol=1e-7)
-    one = cm.composite(mb, res, cam, phase=MODEL_PHASE, beam_gradients=pa.light_grad)
-    np.testing.assert_allclose(one, cm.composite(mb, res, cam, colours=rest + beam,
+    one = cm.composite(mb, res, cam, phase=MODEL_PHASE, beam_gradients=pa.light_grad,
+                       peak_gradients=pa.light_grad)
+    np.testing.assert_allclose(one, cm.composite(mb, res, cam, colours=rest + beam + peak,
                                                  gradients=pa.light_grad), rtol=1e-5, atol=1e-7)
     np.testing.assert_array_equal(shipped[..., 3], one[..., 3])  # the ramps move no opacity
     rim = (shipped[..., 3] > 0.05) & (shipped[..., 3] < 0.6)
@@ -699,23 +702,27 @@ def test_composite_is_linear_in_per_point_weights_of_a_term(cloud, kernel):
     cam = cm.Camera(c + np.array([0.0, -40.0, 0.0]), c, width=64, height=48, ortho_width=1.3
                     * float(np.ptp(cloud.centers[:, 0]) + 4 * cloud.radii.max()))
     pa = cm.point_attributes(res, cloud)
-    rest, beam = cm.shade_terms(cloud, res, -cam.forward, phase=MODEL_PHASE, orthographic=True,
-                                attributes=pa)
+    rest, beam, peak = cm.shade_terms(cloud, res, -cam.forward, phase=MODEL_PHASE,
+                                      orthographic=True, attributes=pa)
     rng = np.random.default_rng(4)
     w1, w2 = rng.uniform(0.0, 2.0, (2, len(cloud), 1))
     zero = np.zeros_like(beam)
 
-    def comp(colours, beam_colours):
+    def comp(colours, beam_colours, peak_colours=zero):
         return cm.composite(cloud, res, cam, colours=colours, beam_colours=beam_colours,
-                            gradients=pa.light_grad, beam_gradients=pa.beam_grad, kernel=kernel)
+                            peak_colours=peak_colours, gradients=pa.light_grad,
+                            beam_gradients=pa.beam_grad, peak_gradients=pa.peak_grad,
+                            kernel=kernel)
 
-    for weighted in (lambda w: (zero, beam * w), lambda w: (rest * w, zero)):
+    for weighted in (lambda w: (zero, beam * w), lambda w: (rest * w, zero),
+                     lambda w: (zero, zero, peak * w)):
         both = comp(*weighted(w1 + w2))[..., :3]
         parts = comp(*weighted(w1))[..., :3] + comp(*weighted(w2))[..., :3]
         np.testing.assert_allclose(both, parts, rtol=1e-5, atol=1e-6 * both.max())
         assert both.max() > 0
     shipped = cm.composite(cloud, res, cam, phase=MODEL_PHASE, kernel=kernel)[..., :3]
-    np.testing.assert_allclose(comp(zero, beam)[..., :3] + comp(rest, zero)[..., :3], shipped,
+    np.testing.assert_allclose(comp(zero, beam)[..., :3] + comp(rest, zero)[..., :3]
+                               + comp(zero, zero, peak)[..., :3], shipped,
                                rtol=1e-5, atol=1e-6 * shipped.max())
 
 

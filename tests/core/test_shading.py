@@ -154,17 +154,18 @@ def test_a_models_own_steps_give_the_whole_formulas_colours_exactly(split, multi
     values.update(split=split, multiple=multiple)
     whole = shading.evaluate(steps, values)
     own, results = shading.specialise(steps, {"split": split, "multiple": multiple},
-                                      ("colour", "beam_colour"))
+                                      shading.RESULTS)
     assert len(own) < len(steps)
     assert not {"split", "multiple"} & {a for s in own for a in s.args if isinstance(a, str)}
     got = shading.evaluate(own, {k: v for k, v in values.items() if k not in ("split", "multiple")})
-    for name in ("colour", "beam_colour"):
+    for name in shading.RESULTS:
         value = results[name]
         if isinstance(value, str):
             np.testing.assert_array_equal(got[value], whole[name], err_msg=name)
         else:
             assert value == shading.ZERO and not np.any(whole[name]), name
     assert isinstance(results["beam_colour"], str) == (multiple == 1.0)
+    assert isinstance(results["peak_colour"], str) == (multiple == 1.0)
 
 
 def test_specialise_keeps_a_blend_of_models():
@@ -172,9 +173,8 @@ def test_specialise_keeps_a_blend_of_models():
     models is the whole formula's."""
     steps = shading.PHASE_STEPS + shading.FINISH_STEPS
     known = {"split": 0.5, "multiple": 0.25}
-    own, results = shading.specialise(steps, known, ("colour", "beam_colour"))
-    assert len(own) >= len(steps) - 2 and results == {"colour": "colour",
-                                                      "beam_colour": "beam_colour"}
+    own, results = shading.specialise(steps, known, shading.RESULTS)
+    assert len(own) >= len(steps) - 2 and results == {r: r for r in shading.RESULTS}
     values = {"cos": COS, "light": LIGHT, "direct": DIRECT, "rayleigh_weight": 0.4,
               "g_direct": 0.8, "g_diffuse": 0.3, "diffuse_gain": 0.9, "albedo": 0.93,
               "ambient": np.zeros(3), **SCATTERING}
