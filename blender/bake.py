@@ -64,7 +64,10 @@ from .readers import is_animated
 #: 12: one scanline a part (were rows of 4096 metaballs), so each channel's values lie contiguous
 #:     in the file and a read is one ``numpy.fromfile`` (:func:`_file_channels`), the header
 #:     padded (``PAD_KEY``) so the values are 4-byte aligned
-FORMAT_VERSION = 12
+#: 13: cm_peak_grad (the gradient the multiple-scattering model's forward peak ramps with: 35
+#:     channels in the points' part, 32 before; format 9's 35 counted wrong) and the peak
+#:     colour's pack (``nodes.PEAK_PACK``: 4 packs; nodes version 21)
+FORMAT_VERSION = 13
 #: header key of the node tree version (``nodes.VERSION``) a frame was baked for: its packs are
 #: what that tree computed, so a file of another tree version is reported, never read
 NODES_KEY = "cloudmatrix_nodes"

@@ -479,6 +479,7 @@ def light_cloud(props, smp: sources.Sample, lights, ambient, timings=None) -> tu
         "cm_scattered": pa.scattered * tint,
         "cm_scattered_flux": pa.scattered_flux,  # a mean direction: its length counts, no tint
         "cm_beam_grad": pa.beam_grad,  # a log gradient: no tint
+        "cm_peak_grad": pa.peak_grad,  # the forward peak's log gradient: no tint
     }
     if timings is not None:
         timings["first_pass_ms"] = (t1 - t0) * 1e3

@@ -19,7 +19,8 @@ per metaball.
 - ``cm_beam_extra``, ``cm_scattered`` vectors, linear RGB; ``cm_scattered_flux`` vector, world
   space: the multiple-scattering terms (``cm.PointAttributes``; zeros without multiple scattering)
 - ``cm_beam_grad`` vector, 1 / world units: gradient of log(beam); with multiple scattering the
-  beam and its forward peak ramp with it and the rest with ``cm_light_grad`` (zeros without)
+  beam ramps with it, its forward peak with ``cm_peak_grad`` (the peak's log-gradient) and the
+  rest with ``cm_light_grad`` (zeros without)
 
 Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 :func:`set_constants`, saved with the modifier):
@@ -36,19 +37,20 @@ Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 
 The group evaluates the shading formula once per point from these and the point vectors
 (``_point_colour``, toward the eye from the point's centre, as cm.composite) and stores its two
-outputs (``cloudmatrix.shading``): ``colour`` as ``cm_pack_colour`` (``COLOUR_PACK``) and
-``beam_colour``, the multiple-scattering model's beam and forward peak (zero in the other models),
-as ``cm_pack_beam_colour`` (``BEAM_PACK``). The shader reads four ``INSTANCER`` attributes (EEVEE
-allows eight): the two colours, ``cm_pack_light`` (``LIGHT_PACK``: in RGB ``cm_light``, or with
-multiple scattering ``cm_beam_grad``, and the near-faded ``cm_tau`` in alpha) and
-``cm_light_grad``; it ramps the colour with ``cm_light_grad`` and the beam colour with
-``cm_beam_grad`` across the billboard (each clamped, then summed, as cm.composite) and applies the
-Gaussian's opacity. The group evaluates only the steps of the cloud's model (``MODELS``,
-``shading.specialise``), and removes the point attributes the material does not read before
-instancing (``UNREAD_ON_INSTANCES``): the instances carry the three packs, ``cm_light_grad`` and
-``cm_radius``.
+outputs (``cloudmatrix.shading``): ``colour`` as ``cm_pack_colour`` (``COLOUR_PACK``),
+``beam_colour``, the multiple-scattering model's beam (zero in the other models), as
+``cm_pack_beam_colour`` (``BEAM_PACK``) and ``peak_colour``, its forward peak (zero in the other
+models), as ``cm_pack_peak_colour`` (``PEAK_PACK``). The shader reads six ``INSTANCER`` attributes
+(EEVEE allows eight): the three colours, ``cm_pack_light`` (``LIGHT_PACK``: in RGB ``cm_light``,
+or with multiple scattering ``cm_beam_grad``, and the near-faded ``cm_tau`` in alpha),
+``cm_light_grad`` and ``cm_peak_grad``; it ramps the colour with ``cm_light_grad``, the beam
+colour with ``cm_beam_grad`` and the peak colour with ``cm_peak_grad`` across the billboard (each
+clamped, then summed, as cm.composite) and applies the Gaussian's opacity. The group evaluates
+only the steps of the cloud's model (``MODELS``, ``shading.specialise``), and removes the point
+attributes the material does not read before instancing (``UNREAD_ON_INSTANCES``): the instances
+carry the four packs, ``cm_light_grad``, ``cm_peak_grad`` and ``cm_radius``.
 
-A baked frame brings the three packs back as the group stored them at the bake (``PACKS``, with
+A baked frame brings the four packs back as the group stored them at the bake (``PACKS``, with
 the view they were made for: ``VIEW_INPUTS`` on the modifier, :func:`set_baked_view`); while the
 camera in the cloud's space and the cloud's rotation are that view, a Switch (``_kept_packs``)
 passes the points through with them and the near fade and the formula are not evaluated. The
@@ -133,7 +135,12 @@ from . import properties
 #:     billboard (FRAGMENT_PACKS: the quad coordinates, the ramps' G . (P - c)) and the ramps'
 #:     gradients times the quad's side; the realized material interpolates them (no centre, no
 #:     object transform, no logarithm per fragment) [branch s4]
-VERSION = 20
+#: 21: the forward peak ramps on its own (issue 14, docs/evaluation.md item 16): the formula's
+#:     third output peak_colour stored as PEAK_PACK (beam_colour is the beam alone now), ramped
+#:     with cm_peak_grad (an INSTANCER read as it is; clamp shading.BEAM_LOG_CLAMP) in both
+#:     materials, the realized mesh's FRAG_PEAK its linear terms; a baked frame keeps PEAK_PACK
+#:     (bake format 13) [branch s3]
+VERSION = 21
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -146,7 +153,8 @@ QUAD_SIZE = 4.0
 
 POINT_FLOATS = ("cm_radius", "cm_tau")
 POINT_VECTORS = ("cm_light", "cm_light_dir", "cm_ambient", "cm_direct", "cm_light_grad",
-                 "cm_beam_extra", "cm_scattered", "cm_scattered_flux", "cm_beam_grad")
+                 "cm_beam_extra", "cm_scattered", "cm_scattered_flux", "cm_beam_grad",
+                 "cm_peak_grad")
 #: per-cloud constants: (attribute the group stores on the points, modifier input, default)
 CLOUD_CONSTANTS = (
     ("cm_albedo", "Albedo", 0.99),
@@ -165,27 +173,35 @@ OBSOLETE_POINT_FLOATS = ("cm_albedo", "cm_phase", "cm_split", "cm_g_direct", "cm
                          "cm_diffuse_gain")
 
 #: EEVEE allows a material at most 8 instancer attributes (GPU_MAX_UNIFORM_ATTR in Blender's gpu
-#: module; more are silently dropped, reading 0). The shader reads four: COLOUR_PACK, BEAM_PACK,
-#: cm_light_grad as it is (a FLOAT_VECTOR instance attribute arrives as RGB, alpha 1, in EEVEE
-#: and Cycles) and LIGHT_PACK, which the group stores on the points: in RGB cm_light, or
-#: cm_beam_grad where the cloud's model is multiple scattering (cm_multiple > 0.5: the others
-#: have no beam colour to ramp), and cm_tau after the near fade in alpha (an instance attribute
-#: is read as a colour, alpha included).
+#: module; more are silently dropped, reading 0). The shader reads six: COLOUR_PACK, BEAM_PACK,
+#: PEAK_PACK, cm_light_grad and cm_peak_grad as they are (a FLOAT_VECTOR instance attribute
+#: arrives as RGB, alpha 1, in EEVEE and Cycles) and LIGHT_PACK, which the group stores on the
+#: points: in RGB cm_light, or cm_beam_grad where the cloud's model is multiple scattering
+#: (cm_multiple > 0.5: the others have no beam colour to ramp), and cm_tau after the near fade
+#: in alpha (an instance attribute is read as a colour, alpha included).
 LIGHT_PACK = "cm_pack_light"
 #: the point vectors LIGHT_PACK's RGB carries; INSTANCE_VECTORS: the others, which the group's
-#: formula reads as they are (of them the instances carry cm_light_grad alone)
+#: formula reads as they are (of them the instances carry RAMP_GRADIENTS alone)
 PACKED_VECTORS = ("cm_light", "cm_beam_grad")
 INSTANCE_VECTORS = tuple(v for v in POINT_VECTORS if v not in PACKED_VECTORS)
+#: the light ramps' gradients the instanced material reads as they are (INSTANCER)
+RAMP_GRADIENTS = ("cm_light_grad", "cm_peak_grad")
 #: the billboard's colour (cloudmatrix.shading's ``colour``, toward the camera from the point),
 #: stored on the points by the group; the material ramps it with cm_light_grad
 COLOUR_PACK = "cm_pack_colour"
-#: the billboard's beam colour (cloudmatrix.shading's ``beam_colour``: multiple scattering's beam
-#: and forward peak, zero in the other models), stored likewise; the material ramps it with
-#: cm_beam_grad (LIGHT_PACK's RGB)
+#: the billboard's beam colour (cloudmatrix.shading's ``beam_colour``: multiple scattering's beam,
+#: zero in the other models), stored likewise; the material ramps it with cm_beam_grad
+#: (LIGHT_PACK's RGB)
 BEAM_PACK = "cm_pack_beam_colour"
+#: the billboard's peak colour (cloudmatrix.shading's ``peak_colour``: multiple scattering's
+#: forward peak, zero in the other models), stored likewise; the material ramps it with
+#: cm_peak_grad
+PEAK_PACK = "cm_pack_peak_colour"
+#: the packs the group stores the shading formula's results as (shading.RESULTS' order)
+COLOUR_PACKS = (COLOUR_PACK, BEAM_PACK, PEAK_PACK)
 #: what the group stores on the points for the material: a baked frame brings them back as
 #: they were stored at the bake, for the view they were made for (VIEW_INPUTS, _kept_packs)
-PACKS = (COLOUR_PACK, BEAM_PACK, LIGHT_PACK)
+PACKS = (*COLOUR_PACKS, LIGHT_PACK)
 #: modifier inputs (label, socket type) of the view a baked frame's PACKS were made for
 #: (set_baked_view): Baked Packs 1 where the points carry them; the camera's location in the
 #: cloud's space and the cloud's rotation (XYZ Euler angles, radians) at the bake
@@ -202,9 +218,10 @@ INSTANCED_INPUT = "Instanced in Renders"
 CENTRE = "cm_centre"
 #: the realized mesh's per-vertex fragment terms (_fragment_terms), RGB + alpha each: the
 #: fragment's quad coordinates q (0 in B) + the light ramp's G . (P - c); cm_light_grad x the
-#: quad's side + the beam ramp's G . (P - c); the beam gradient x the side + ln(max(tau, 1)) / 32
-FRAG_Q, FRAG_LIGHT, FRAG_BEAM = "cm_frag_q", "cm_frag_light", "cm_frag_beam"
-FRAGMENT_PACKS = (FRAG_Q, FRAG_LIGHT, FRAG_BEAM)
+#: quad's side + the beam ramp's G . (P - c); the beam gradient x the side + ln(max(tau, 1)) / 32;
+#: cm_peak_grad x the side + the peak ramp's G . (P - c)
+FRAG_Q, FRAG_LIGHT, FRAG_BEAM, FRAG_PEAK = (f"cm_frag_{k}" for k in ("q", "light", "beam", "peak"))
+FRAGMENT_PACKS = (FRAG_Q, FRAG_LIGHT, FRAG_BEAM, FRAG_PEAK)
 #: the point vectors the shading formula reads (cloudmatrix.shading's vector inputs)
 FORMULA_VECTORS = tuple(f"cm_{name}" for name in shading.VECTOR_INPUTS)
 
@@ -366,7 +383,8 @@ def _fragment_terms(ng, realized):
     turned to world space by the cloud's transform), which the rasterizer's perspective-correct
     interpolation gives back exactly at every fragment, and per billboard the gradients times
     the quad's side in world units and ln(max(tau, 1)) / (2 QUAD_SIZE^2): with b^2 = |q|^2 the
-    visible height over the side is sqrt(max(that - b^2, 0)) (``_view_depth``'s h)."""
+    visible height over the side is sqrt(max(that - b^2, 0)) (``_view_depth``'s h). The three
+    ramps' gradients: cm_light_grad, cm_beam_grad (LIGHT_PACK's RGB), cm_peak_grad."""
     n = ng.nodes
     node = functools.partial(_new_node, n)
     me = node("GeometryNodeSelfObject", 2100, -1900)
@@ -378,7 +396,8 @@ def _fragment_terms(ng, realized):
         return _named_attribute(n, name, kind, 2100, y)
 
     light, colour = attr(LIGHT_PACK, "FLOAT_COLOR", -2100), attr(COLOUR_PACK, "FLOAT_COLOR", -2250)
-    grads = (attr("cm_light_grad", "FLOAT_VECTOR", -2400), (light[0], "Attribute"))
+    grads = (attr("cm_light_grad", "FLOAT_VECTOR", -2400), (light[0], "Attribute"),
+             attr("cm_peak_grad", "FLOAT_VECTOR", -3000))
     uv = attr("cm_uv", "FLOAT_VECTOR", -2550)
     centred = node("ShaderNodeVectorMath", 2300, -2550, "SUBTRACT")
     centred.inputs[1].default_value = (0.5, 0.5, 0.0)
@@ -424,11 +443,13 @@ def _fragment_terms(ng, realized):
     reach.inputs[1].default_value = 2.0 * QUAD_SIZE ** 2
     _link(ng, ln_tau, "Value", reach, 0)
     values = [((q, "Vector"), across[0])]
+    # each gradient x the side; in alpha the beam ramp's G . (P - c), the reach, the peak's
+    alphas = (across[1], (reach, "Value"), across[2])
     for i, grad in enumerate(grads):
         scaled = node("ShaderNodeVectorMath", 2900, -2400 - 150 * i, "SCALE")
         _link(ng, *grad, scaled, 0)
         _link(ng, side_world, "Value", scaled, "Scale")
-        values.append(((scaled, "Vector"), across[1] if i == 0 else (reach, "Value")))
+        values.append(((scaled, "Vector"), alphas[i]))
     geometry = realized
     for i, (name, (rgb, alpha)) in enumerate(zip(FRAGMENT_PACKS, values, strict=True)):
         xyz = node("ShaderNodeSeparateXYZ", 3100, -2400 - 150 * i)
@@ -494,8 +515,8 @@ def _kept_packs(ng, gin, camera, evaluated):
 
 
 def _point_colour(ng, geometry, gin, to_cam):
-    """Store COLOUR_PACK and BEAM_PACK on the points: the shading formula's ``colour`` and
-    ``beam_colour`` (``cloudmatrix.shading``'s steps, the nodes the CPU compositor's NumPy runs)
+    """Store COLOUR_PACKS on the points: the shading formula's results, ``colour``,
+    ``beam_colour`` and ``peak_colour`` (``cloudmatrix.shading``'s steps, the nodes the CPU compositor's NumPy runs)
     with the direction toward the eye from the point's centre (``to_cam``, the cloud's space,
     turned to world space as the first pass's vectors are), the point vectors and the group's
     per-cloud constants."""
@@ -529,13 +550,13 @@ def _point_colour(ng, geometry, gin, to_cam):
                    flux_e=toward_eye(attr["cm_scattered_flux"], -3050),
                    flux_mu=(flux_mu, "Value"), rayleigh_weight=sources.pop("phase"))
     outputs = _model_formulas(ng, gin, sources)
-    # one Capture Attribute evaluates both outputs' fields at once (two stores fed from the
+    # one Capture Attribute evaluates the outputs' fields at once (two stores fed from the
     # formula each evaluate the nodes their output reads: 5 % slower, docs/rendering.md); the
     # stores then copy the captured values
     capture = node("GeometryNodeCaptureAttribute", 500, -1600)
     capture.domain = "POINT"
     _link(ng, geometry, "Geometry", capture, "Geometry")
-    for name, output in zip((COLOUR_PACK, BEAM_PACK), outputs, strict=True):
+    for name, output in zip(COLOUR_PACKS, outputs, strict=True):
         capture.capture_items.new("VECTOR", name)
         _link(ng, *output, capture, name)
     geometry = capture
@@ -547,8 +568,9 @@ def _point_colour(ng, geometry, gin, to_cam):
     for axis, channel in zip("XYZ", ("Red", "Green", "Blue"), strict=True):
         _link(ng, rgb, axis, colour, channel)
     _link(ng, *_shape_size(ng), colour, "Alpha")
-    values = {COLOUR_PACK: (colour, "Color"), BEAM_PACK: (capture, BEAM_PACK)}
-    for i, name in enumerate((COLOUR_PACK, BEAM_PACK)):
+    values = {name: (capture, name) for name in COLOUR_PACKS}
+    values[COLOUR_PACK] = (colour, "Color")
+    for i, name in enumerate(COLOUR_PACKS):
         store = node("GeometryNodeStoreNamedAttribute", 700 + 200 * i, -1600)
         store.data_type, store.domain = "FLOAT_COLOR", "POINT"
         store.inputs["Name"].default_value = name
@@ -565,12 +587,12 @@ MODELS = tuple(itertools.product((0.0, 1.0), repeat=2))
 
 
 def _model_formulas(ng, gin, sources):
-    """(colour, beam colour) sockets: two Index Switches picking the formula of the cloud's
+    """shading.RESULTS' sockets: an Index Switch each picking the formula of the cloud's
     model (MODELS, by the Split Phase and Multiple Scattering inputs), or the whole formula
     where either input is neither 0 nor 1. A switch with a single-value index evaluates only the
     input it picks, so a cloud runs its model's steps alone, with the same result (the other
     models' terms enter the whole formula multiplied by 0)."""
-    steps, results = shading.PHASE_STEPS + shading.FINISH_STEPS, ("colour", "beam_colour")
+    steps, results = shading.PHASE_STEPS + shading.FINISH_STEPS, shading.RESULTS
     formulas = [(steps, {r: r for r in results})]
     formulas += [shading.specialise(steps, {"split": split, "multiple": multiple}, results)
                  for split, multiple in MODELS]
@@ -591,7 +613,7 @@ def _model_formulas(ng, gin, sources):
             value = out[result]
             if isinstance(value, str):
                 ng.links.new(built[value][0].outputs[built[value][1]], switch.inputs[k + 1])
-            else:  # the model's result is a constant (zero: no beam colour but multiple's)
+            else:  # the model's result is a constant (zero: no beam or peak but multiple's)
                 switch.inputs[k + 1].default_value = value
     return tuple((switch, "Output") for switch in switches)
 
@@ -630,12 +652,12 @@ def _model_index(ng, gin):
 
 #: the point attributes the instances need not carry: the material reads none of them and the
 #: group has read them (cm_radius stays: the instances' scale reads it on the points)
-UNREAD_ON_INSTANCES = tuple(v for v in (*POINT_VECTORS, "cm_tau") if v != "cm_light_grad")
+UNREAD_ON_INSTANCES = tuple(v for v in (*POINT_VECTORS, "cm_tau") if v not in RAMP_GRADIENTS)
 
 
 def _unread_removed(ng, points):
     """Remove UNREAD_ON_INSTANCES from ``points`` so that Instance on Points does not copy them
-    to every instance (the material reads only the packs and cm_light_grad)."""
+    to every instance (the material reads only the packs and RAMP_GRADIENTS)."""
     for i, name in enumerate(UNREAD_ON_INSTANCES):
         drop = _new_node(ng.nodes, "GeometryNodeRemoveAttribute", 800 + 150 * i, -1400)
         drop.inputs["Name"].default_value = name
@@ -869,14 +891,13 @@ def _build_material(mat, realized=False) -> None:
         return _realized_fragment(nt, attr, math, vmath)
     uv = attr("cm_uv", "GEOMETRY", -500)
     # the colours the group computed per billboard (the shading formula, _point_colour), the
-    # near-faded optical depth (LIGHT_PACK's alpha) and the two gradients across it
+    # near-faded optical depth (LIGHT_PACK's alpha) and the three gradients across it
     kind = "INSTANCER"
-    packed = attr(COLOUR_PACK, kind, 1300)
-    color = packed, "Vector"
-    beam_color = attr(BEAM_PACK, kind, 1450), "Vector"
+    colours = [(attr(name, kind, 1300 + 150 * i), "Vector") for i, name in enumerate(COLOUR_PACKS)]
     light = attr(LIGHT_PACK, kind, 1150)
     tau, beam_grad = (light, "Alpha"), (light, "Vector")
-    grad = attr("cm_light_grad", kind, 1000), "Vector"
+    light_grad, peak_grad = ((attr(name, kind, 1000 - 150 * i), "Vector")
+                             for i, name in enumerate(RAMP_GRADIENTS))
 
     # The fragment in the quad's coordinates (centred, side 1): the shape's cm_uv - 0.5 times the
     # shape's size s (the instance's scale in its plane over its scale along its normal, the
@@ -897,14 +918,25 @@ def _build_material(mat, realized=False) -> None:
     _link(nt, centred, "Vector", b2, 0)
     _link(nt, centred, "Vector", b2, 1)
     alpha = _opacity(nt, math, (b2, "Value"), tau)
-    # the colour ramped with cm_light_grad, the beam's part (multiple scattering's beam and
-    # forward peak; zeros in the other models) with cm_beam_grad, LIGHT_PACK's RGB there
-    both = vmath("ADD", 300, 3100)
+    # the colour ramped with cm_light_grad, multiple scattering's beam with cm_beam_grad
+    # (LIGHT_PACK's RGB there) and its forward peak with cm_peak_grad (zeros in the other models)
     view = _view_depth(nt, tau, (size, "Value"), centre)
-    _link(nt, *_light_across(nt, color, grad, view), both, 0)
-    _link(nt, *_light_across(nt, beam_color, beam_grad, view, -1400, shading.BEAM_LOG_CLAMP),
-          both, 1)
-    _emit_over(nt, (both, "Vector"), alpha)
+    ramps = ((light_grad, LOG_CLAMP), (beam_grad, shading.BEAM_LOG_CLAMP),
+             (peak_grad, shading.BEAM_LOG_CLAMP))
+    ramped = [_light_across(nt, colour, grad, view, -1400 * i, limit)
+              for i, (colour, (grad, limit)) in enumerate(zip(colours, ramps, strict=True))]
+    _emit_over(nt, _summed(nt, ramped), alpha)
+
+
+def _summed(nt, vectors):
+    """(node, output): the sum of ``vectors`` ((node, output) each) by Vector Math ADDs."""
+    total = vectors[0]
+    for i, v in enumerate(vectors[1:]):
+        add = _new_node(nt.nodes, "ShaderNodeVectorMath", 3100, 300 - 150 * i, "ADD")
+        _link(nt, *total, add, 0)
+        _link(nt, *v, add, 1)
+        total = add, "Vector"
+    return total
 
 
 def _opacity(nt, math, b2, tau):
@@ -959,11 +991,11 @@ def _emit_over(nt, colour, alpha):
 def _realized_fragment(nt, attr, math, vmath):
     """The realized billboards' fragment (``_build_material``'s, from the mesh's attributes,
     FRAGMENT_PACKS interpolated from the vertices, _fragment_terms): the instanced one's
-    opacity and two light ramps with the terms linear across the billboard read, not computed:
+    opacity and three light ramps with the terms linear across the billboard read, not computed:
     colour x exp(clamp((G s . to eye) sqrt(max(L - |q|^2, 0)) + G . (P - c), +-limit)) per ramp,
     G s a gradient times the quad's side s, L = ln(max(tau, 1)) / (2 QUAD_SIZE^2)."""
     kind = "GEOMETRY"
-    q, light, beam = (attr(name, kind, 700 - 150 * i) for i, name in enumerate(FRAGMENT_PACKS))
+    q, light, beam, peak = (attr(name, kind, 700 - 150 * i) for i, name in enumerate(FRAGMENT_PACKS))
     b2 = vmath("DOT_PRODUCT", -500, -800)
     _link(nt, q, "Vector", b2, 0)
     _link(nt, q, "Vector", b2, 1)
@@ -976,9 +1008,10 @@ def _realized_fragment(nt, attr, math, vmath):
     ahead = math("SQRT", -800, 1700)
     _link(nt, ahead2_pos, "Value", ahead, 0)
     geo = _new_node(nt.nodes, "ShaderNodeNewGeometry", 1200, -400)
-    both = vmath("ADD", 300, 3100)
     ramps = ((COLOUR_PACK, (light, "Vector"), (q, "Alpha"), LOG_CLAMP),
-             (BEAM_PACK, (beam, "Vector"), (light, "Alpha"), shading.BEAM_LOG_CLAMP))
+             (BEAM_PACK, (beam, "Vector"), (light, "Alpha"), shading.BEAM_LOG_CLAMP),
+             (PEAK_PACK, (peak, "Vector"), (peak, "Alpha"), shading.BEAM_LOG_CLAMP))
+    ramped = []
     for i, (colour, grad, across, limit) in enumerate(ramps):
         toward = vmath("DOT_PRODUCT", -1000 - 300 * i, 1550)
         _link(nt, *grad, toward, 0)
@@ -995,8 +1028,8 @@ def _realized_fragment(nt, attr, math, vmath):
         scaled = vmath("SCALE", -1000 - 300 * i, 2900)
         _link(nt, attr(colour, kind, 1300 + 150 * i), "Vector", scaled, 0)
         _link(nt, factor, "Value", scaled, "Scale")
-        _link(nt, scaled, "Vector", both, i)
-    _emit_over(nt, (both, "Vector"), alpha)
+        ramped.append((scaled, "Vector"))
+    _emit_over(nt, _summed(nt, ramped), alpha)
 
 
 def _formula_nodes(nt, steps, sources: dict, result: str, dy=0):
@@ -1082,11 +1115,12 @@ def _view_depth(nt, tau, size, centre):
 
 def _light_across(nt, color, grad, view, dy=0, limit=LOG_CLAMP):
     """``color`` ((node, output)) x exp(clamp(G . (P - c) + (G . to eye) h, +-limit)), G a
-    light gradient (``grad``, (node, output): cm_light_grad, or cm_beam_grad for the beam's
-    part): the light where the eye sees the metaball, as cm.composite. ``view``: the fragment's
-    (Geometry node, P - c, h) from :func:`_view_depth`, shared by the ramps. ``dy``: the nodes'
-    offset in the editor (a second ramp below the first). ``limit``: the clamp (LOG_CLAMP;
-    the beam's ramp shading.BEAM_LOG_CLAMP, as cm.composite)."""
+    light gradient (``grad``, (node, output): cm_light_grad, cm_beam_grad for the beam's part,
+    cm_peak_grad for its forward peak): the light where the eye sees the metaball, as
+    cm.composite. ``view``: the fragment's (Geometry node, P - c, h) from :func:`_view_depth`,
+    shared by the ramps. ``dy``: the nodes' offset in the editor (a ramp below the one before).
+    ``limit``: the clamp (LOG_CLAMP; the beam's and the peak's shading.BEAM_LOG_CLAMP, as
+    cm.composite)."""
     n = nt.nodes
 
     def node(kind, x, y, op=None):

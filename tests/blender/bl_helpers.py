@@ -211,16 +211,17 @@ def instance_attr(ob, name, width=1) -> np.ndarray:
 def shader_inputs(ob) -> dict:
     """What the billboard shading reads, by attribute name: per instance ``nodes.LIGHT_PACK`` (its
     RGB ``cm_light`` (N, 3), or ``cm_beam_grad`` where ``cm_multiple`` is 1, and the near-faded
-    ``cm_tau`` (N,)) and ``cm_light_grad`` as the evaluated instances carry them (the material
-    reads them there); the other point vectors (N, 3) as the group's formula reads them, the
-    mesh's; the per-cloud constants from the modifier's inputs, broadcast to (N,)."""
+    ``cm_tau`` (N,)) and the ramps' gradients ``nodes.RAMP_GRADIENTS`` (``cm_light_grad``,
+    ``cm_peak_grad``) as the evaluated instances carry them (the material reads them there); the
+    other point vectors (N, 3) as the group's formula reads them, the mesh's; the per-cloud
+    constants from the modifier's inputs, broadcast to (N,)."""
     nodes = sys.modules[EXT_MODULE].blender.nodes
     rgba = instance_attr(ob, nodes.LIGHT_PACK, 4).astype(np.float64)
     n = len(rgba)
-    out = {"cm_tau": rgba[:, 3], "cm_light_grad": instance_attr(ob, "cm_light_grad", 3).astype(np.float64)}
+    out = {"cm_tau": rgba[:, 3]}
     for name in nodes.INSTANCE_VECTORS:
-        if name != "cm_light_grad":
-            out[name] = attr(ob, name, 3).astype(np.float64)
+        out[name] = (instance_attr(ob, name, 3) if name in nodes.RAMP_GRADIENTS
+                     else attr(ob, name, 3)).astype(np.float64)
     out.update((k, np.full(n, v)) for k, v in nodes.get_constants(ob).items())
     multiple = n and out["cm_multiple"][0] == 1.0
     out["cm_beam_grad" if multiple else "cm_light"] = rgba[:, :3]

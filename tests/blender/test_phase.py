@@ -254,17 +254,19 @@ NEW_ATTRS = {"cm_pack_colour", "cm_pack_beam_colour"}
 
 def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     """EEVEE gives a material at most 8 instancer (uniform) attributes (GPU_MAX_UNIFORM_ATTR);
-    beyond that it renders wrong. The shader reads per instance the colour and the beam colour
-    the group computed (the shading formula runs once per billboard, in the group), the light
-    pack (the beam's gradient with multiple scattering, the near-faded tau) and the light's
-    gradient; of the shape mesh (GEOMETRY) only its quad coordinates."""
+    beyond that it renders wrong. The shader reads per instance the colour, the beam colour and
+    the peak colour the group computed (the shading formula runs once per billboard, in the
+    group), the light pack (the beam's gradient with multiple scattering, the near-faded tau),
+    the light's gradient and the peak's; of the shape mesh (GEOMETRY) only its quad
+    coordinates."""
     nodes = ext.blender.nodes
     mat = nodes.ensure_material()
     reads = {(n.attribute_name, n.attribute_type) for n in mat.node_tree.nodes
              if n.bl_idname == "ShaderNodeAttribute"}
     inst = {name for name, kind in reads if kind == "INSTANCER"}
     assert len(inst) <= 8, inst
-    assert inst == {nodes.COLOUR_PACK, nodes.BEAM_PACK, nodes.LIGHT_PACK, "cm_light_grad"}, inst
+    assert inst == {nodes.COLOUR_PACK, nodes.BEAM_PACK, nodes.PEAK_PACK, nodes.LIGHT_PACK,
+                    "cm_light_grad", "cm_peak_grad"}, inst
     assert {name for name, kind in reads if kind == "GEOMETRY"} == {"cm_uv"}
     assert set(nodes.INSTANCE_VECTORS) | set(nodes.PACKED_VECTORS) == set(nodes.POINT_VECTORS)
     # every constant is an input of the group (its formula reads them there)
@@ -280,8 +282,8 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     reads = {(n.attribute_name, n.attribute_type) for n in realized.node_tree.nodes
              if n.bl_idname == "ShaderNodeAttribute"}
     assert {kind for _name, kind in reads} == {"GEOMETRY"}, reads
-    assert {name for name, _kind in reads} == {nodes.COLOUR_PACK, nodes.BEAM_PACK,
-                                               nodes.LIGHT_PACK, *nodes.FRAGMENT_PACKS}, reads
+    assert {name for name, _kind in reads} == {*nodes.COLOUR_PACKS, nodes.LIGHT_PACK,
+                                               *nodes.FRAGMENT_PACKS}, reads
 
 
 def test_old_material_is_upgraded_on_load(ext, ball, tmp_path):

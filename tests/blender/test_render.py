@@ -35,12 +35,14 @@ def _core_camera(scene):
     )
 
 
-def _expected_image(cloud, scene):
+def _expected_image(cloud, scene, peak_gradients=None):
     """What the billboards should look like, from the cloud's attributes and the core compositor,
     shaded by the core's steps of the shading formula (cloudmatrix.shading) that the material's
     nodes were generated from: catches a step translated wrongly into nodes (a swapped operand,
     a wrong socket, a constant lost) and an attribute that does not reach the shader; the light
-    across each billboard from the written cm_light_grad."""
+    across each billboard from the written cm_light_grad (the beam's with cm_beam_grad, its
+    forward peak's with cm_peak_grad, or ``peak_gradients`` (N, 3) where given: a wrong one for
+    a test to tell apart)."""
     p = h.positions(cloud).astype(np.float64)
     radius = h.attr(cloud, "cm_radius").astype(np.float64)
     tau = h.attr(cloud, "cm_tau").astype(np.float64)
@@ -60,22 +62,28 @@ def _expected_image(cloud, scene):
     density = tau / (0.5 * radius * math.sqrt(2 * math.pi))
     mb = cm.Metaballs(p, radius, density=density, albedo=albedo)
     cam = _core_camera(scene)
-    colour, beam = _check_colours(cloud, scene, shader)
+    colour, beam, peak = _check_colours(cloud, scene, shader)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     # the light across each billboard from the gradients the add-on wrote (cm_light_grad; the
-    # multiple-scattering model's beam part with cm_beam_grad, the shader's LIGHT_PACK RGB)
+    # multiple-scattering model's beam part with cm_beam_grad, the shader's LIGHT_PACK RGB, its
+    # forward peak with cm_peak_grad, read on the instances)
     grads = h.attr(cloud, "cm_light_grad", 3)
     beam_grads = shader.get("cm_beam_grad", np.zeros_like(grads))
     if "cm_beam_grad" in shader:
         np.testing.assert_allclose(beam_grads, h.attr(cloud, "cm_beam_grad", 3), rtol=1e-6,
                                    atol=1e-9)
+    np.testing.assert_array_equal(shader["cm_peak_grad"], h.attr(cloud, "cm_peak_grad", 3))
+    if peak_gradients is None:
+        peak_gradients = shader["cm_peak_grad"]
     return cm.composite(mb, res, cam, colours=colour.astype(np.float32), gradients=grads,
-                        beam_colours=beam.astype(np.float32), beam_gradients=beam_grads)
+                        beam_colours=beam.astype(np.float32), beam_gradients=beam_grads,
+                        peak_colours=peak.astype(np.float32), peak_gradients=peak_gradients)
 
 
 def _check_colours(cloud, scene, shader):
-    """The core's (colour, beam colour) of each billboard from ``shader`` (the shading's inputs,
-    h.shader_inputs), checked against the two the group stored on the instances (nodes 13: the
+    """The core's (colour, beam colour, peak colour) of each billboard from ``shader`` (the
+    shading's inputs, h.shader_inputs), checked against the three the group stored on the
+    instances (nodes 13: the
     formula toward the eye from the point's centre, evaluated in the group; nodes 14: the
     cloud's model's steps alone); and the instances carry nothing the material does not read."""
     p = h.positions(cloud).astype(np.float64)
@@ -90,17 +98,17 @@ def _check_colours(cloud, scene, shader):
         "cm_g_direct", "cm_g_diffuse", "cm_diffuse_gain", "cm_peak_g")})
     values["light"] = shader.get("cm_light", h.attr(cloud, "cm_light", 3))
     lit, beam_lit, peak_lit = shading.phase_terms(values)
-    colour, beam, _peak = shading.finish_terms(lit, beam_lit, peak_lit, shader["cm_ambient"],
-                                               shader["cm_albedo"])
+    terms = shading.finish_terms(lit, beam_lit, peak_lit, shader["cm_ambient"],
+                                 shader["cm_albedo"])
     nodes = sys.modules[EXT_MODULE + ".blender.nodes"]
-    for pack, expected in ((nodes.COLOUR_PACK, colour), (nodes.BEAM_PACK, beam)):
+    for pack, expected in zip(nodes.COLOUR_PACKS, terms, strict=True):
         stored = h.instance_attr(cloud, pack, 4)
         np.testing.assert_allclose(stored[:, :3], expected, rtol=2e-4, atol=1e-6, err_msg=pack)
     dg = bpy.context.evaluated_depsgraph_get()
     geometry = cloud.evaluated_get(dg).evaluated_geometry()
     carried = set(geometry.instances_pointcloud().attributes.keys())
     assert not carried & set(nodes.UNREAD_ON_INSTANCES), carried
-    return colour, beam
+    return terms
 
 
 def test_blended_model_inputs_run_the_whole_formula(ext, cloud_scene):
@@ -119,7 +127,7 @@ def test_blended_model_inputs_run_the_whole_formula(ext, cloud_scene):
     bpy.context.view_layer.update()
     shader = h.shader_inputs(cloud)
     assert shader["cm_split"][0] == 0.5 and shader["cm_multiple"][0] == 0.25
-    colour, beam = _check_colours(cloud, scene, shader)
+    _colour, beam, _peak = _check_colours(cloud, scene, shader)
     assert np.abs(beam).max() > 0  # the multiple-scattering model's share
     for label, value in (("Split Phase", 0.0), ("Multiple Scattering", 0.0)):  # Rayleigh's
         mod[items[label].identifier] = value
@@ -223,7 +231,8 @@ def _grid_arrays(x, y, z, radius, tau, light):
             "cm_direct": 0.5 * rgb, "cm_light_dir": np.tile([0.0, 0.0, -1.0], (n, 1)),
             "cm_ambient": 0.1 * rgb, "cm_light_grad": np.zeros((n, 3)),
             "cm_beam_extra": np.zeros((n, 3)), "cm_scattered": np.zeros((n, 3)),
-            "cm_scattered_flux": np.zeros((n, 3)), "cm_beam_grad": np.zeros((n, 3))}
+            "cm_scattered_flux": np.zeros((n, 3)), "cm_beam_grad": np.zeros((n, 3)),
+            "cm_peak_grad": np.zeros((n, 3))}
 
 
 def test_eevee_draws_faint_billboards_as_the_core(ext, cloud_scene, tmp_path):
