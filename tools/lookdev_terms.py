@@ -64,7 +64,8 @@ def core_camera(scene):
 
 
 def cloud_values(cloud, camera):
-    """(metaballs, shading inputs, light gradients) of ``cloud`` from its written attributes and
+    """(metaballs, shading inputs, the three ramps' gradients: cm_light_grad, cm_beam_grad,
+    cm_peak_grad) of ``cloud`` from its written attributes and
     its per-cloud constants; positions and radii in world space as ``tools.lookdev`` takes them,
     the vectors as written (the first pass's, world space)."""
     import cloudmatrix as cm
@@ -83,7 +84,7 @@ def cloud_values(cloud, camera):
                       albedo=const["cm_albedo"])
     vec = {k: ld._attr(me, f"cm_{k}", 3).astype(float) for k in
            ("light", "direct", "beam_extra", "scattered", "ambient", "light_dir",
-            "scattered_flux", "light_grad", "beam_grad")}
+            "scattered_flux", "light_grad", "beam_grad", "peak_grad")}
     to_eye = camera.position - p
     to_eye /= np.linalg.norm(to_eye, axis=1)[:, None]
     values = {k: vec[k] for k in ("light", "direct", "beam_extra", "scattered")}
@@ -92,7 +93,7 @@ def cloud_values(cloud, camera):
                   flux_mu=np.linalg.norm(vec["scattered_flux"], axis=1),
                   rayleigh_weight=const["cm_phase"], ambient=vec["ambient"])
     values.update({k[3:]: v for k, v in const.items() if k not in ("cm_albedo", "cm_phase")})
-    return mb, values, vec["light_grad"], vec["beam_grad"]
+    return mb, values, vec["light_grad"], vec["beam_grad"], vec["peak_grad"]
 
 
 def core_images(cloud, camera) -> dict:
@@ -100,7 +101,7 @@ def core_images(cloud, camera) -> dict:
     import cloudmatrix as cm
     from cloudmatrix import shading
 
-    mb, values, grads, beam_grads = cloud_values(cloud, camera)
+    mb, values, grads, beam_grads, peak_grads = cloud_values(cloud, camera)
     res = cm.first_pass(mb, [cm.DirectionalLight()])  # only its length is used with colours=
     out = {}
     for label in ("all", *TERMS):
@@ -108,14 +109,15 @@ def core_images(cloud, camera) -> dict:
         for t in TERMS:
             if label not in ("all", t):
                 v[t] = np.zeros_like(v[t])
-        # the beam and its forward peak ramp with cm_beam_grad, the rest with cm_light_grad
+        # the beam ramps with cm_beam_grad, its forward peak with cm_peak_grad, the rest with
+        # cm_light_grad (as the material)
         colour, beam, peak = shading.finish_terms(*shading.phase_terms(v), v["ambient"],
                                                   mb.albedo)
         out[label] = cm.composite(mb, res, camera, colours=colour.astype(np.float32),
                                   gradients=grads, beam_colours=beam.astype(np.float32),
                                   beam_gradients=beam_grads,
                                   peak_colours=peak.astype(np.float32),
-                                  peak_gradients=beam_grads)
+                                  peak_gradients=peak_grads)
     return out
 
 
