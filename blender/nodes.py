@@ -36,8 +36,8 @@ Per-cloud constants are inputs of the modifier (``CLOUD_CONSTANTS``; set by
 - ``cm_peak_g``   float: the lobe of the light delta-M keeps in the beam (multiple scattering)
 
 The group evaluates the shading formula once per point from these and the point vectors
-(``_point_colour``, toward the eye from the point's centre, as cm.composite) and stores its two
-outputs (``cloudmatrix.shading``): ``colour`` as ``cm_pack_colour`` (``COLOUR_PACK``),
+(``_point_colour``, toward the eye from the point's centre, as cm.composite) and stores its
+three outputs (``cloudmatrix.shading``): ``colour`` as ``cm_pack_colour`` (``COLOUR_PACK``),
 ``beam_colour``, the multiple-scattering model's beam (zero in the other models), as
 ``cm_pack_beam_colour`` (``BEAM_PACK``) and ``peak_colour``, its forward peak (zero in the other
 models), as ``cm_pack_peak_colour`` (``PEAK_PACK``). The shader reads six ``INSTANCER`` attributes
@@ -516,10 +516,10 @@ def _kept_packs(ng, gin, camera, evaluated):
 
 def _point_colour(ng, geometry, gin, to_cam):
     """Store COLOUR_PACKS on the points: the shading formula's results, ``colour``,
-    ``beam_colour`` and ``peak_colour`` (``cloudmatrix.shading``'s steps, the nodes the CPU compositor's NumPy runs)
-    with the direction toward the eye from the point's centre (``to_cam``, the cloud's space,
-    turned to world space as the first pass's vectors are), the point vectors and the group's
-    per-cloud constants."""
+    ``beam_colour`` and ``peak_colour`` (``cloudmatrix.shading``'s steps, the nodes the CPU
+    compositor's NumPy runs) with the direction toward the eye from the point's centre
+    (``to_cam``, the cloud's space, turned to world space as the first pass's vectors are), the
+    point vectors and the group's per-cloud constants."""
     n = ng.nodes
     node = functools.partial(_new_node, n)
     me = node("GeometryNodeSelfObject", -900, -1600)
@@ -995,7 +995,8 @@ def _realized_fragment(nt, attr, math, vmath):
     colour x exp(clamp((G s . to eye) sqrt(max(L - |q|^2, 0)) + G . (P - c), +-limit)) per ramp,
     G s a gradient times the quad's side s, L = ln(max(tau, 1)) / (2 QUAD_SIZE^2)."""
     kind = "GEOMETRY"
-    q, light, beam, peak = (attr(name, kind, 700 - 150 * i) for i, name in enumerate(FRAGMENT_PACKS))
+    q, light, beam, peak = (attr(name, kind, 700 - 150 * i)
+                            for i, name in enumerate(FRAGMENT_PACKS))
     b2 = vmath("DOT_PRODUCT", -500, -800)
     _link(nt, q, "Vector", b2, 0)
     _link(nt, q, "Vector", b2, 1)
