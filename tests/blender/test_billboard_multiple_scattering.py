@@ -100,13 +100,14 @@ def test_eevee_renders_the_cores_multiple_scattering(ext, ms_cloud, tmp_path):
     dense = ref[..., 3] > 0.5
     to_ms, to_split = (np.abs(img - r)[dense, :3].mean() for r in (ref, split))
     assert to_ms < 0.3 * to_split, (to_ms, to_split)
-    # the beam's own ramp reaches the material (docs/evaluation.md item 11): EEVEE is nearer the
-    # core's two ramps than the one ramp shipped before (the beam's part ramped with light_grad);
-    # this scene is not back-lit, so the two differ little (measured 0.00091 against 0.00136:
-    # a material without the second ramp would score about the reverse)
+    # the beam's and the peak's own ramps reach the material (docs/evaluation.md items 11, 17):
+    # EEVEE is nearer the core's three ramps than the one ramp shipped before (the beam and its
+    # peak ramped with light_grad): measured 0.00042 against 0.00122 with nodes 21 (ramping only
+    # the beam with light_grad, the peak keeping its own, scored 0.00044: too close to test)
     mb, res = _core_result(ext, cloud, scene)
+    light_grad = ext.cloudmatrix.point_attributes(res, mb).light_grad
     one = ext.cloudmatrix.composite(mb, res, _core_camera(scene), phase=phase,
-                                    beam_gradients=ext.cloudmatrix.point_attributes(res, mb).light_grad)
+                                    beam_gradients=light_grad, peak_gradients=light_grad)
     to_one = np.abs(img - one)[dense, :3].mean()
     assert to_ms < 0.8 * to_one, (to_ms, to_one)
 
