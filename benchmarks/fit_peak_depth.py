@@ -128,8 +128,13 @@ def _depth_loop_smooth(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, rec,
 
 
 def depth_of(mb, light, pixel, slope="bilinear"):
-    """``cloudmatrix.sun_depth`` as ``bench_sun_depth --score`` calls it (evaluate's element);
-    ``slope`` "smooth": with :func:`_depth_loop_smooth`'s slope (needs numba)."""
+    """``cloudmatrix.sun_depth`` as ``bench_sun_depth --score`` calls it (evaluate's element).
+    ``slope``: "bilinear" (the module's read), "smooth" (:func:`_depth_loop_smooth`'s; needs
+    numba) or "exact" (the module's depth, the exact gradient's part across the sun:
+    ``ms_beam_oracle.sun_depths``; a diagnosis)."""
+    if slope == "exact":
+        d = sun_depth(mb, light, pixel_size=pixel, scale=0.5)
+        return SlopeSwap(d.tau, _exact_across(mb, light))
     if slope == "bilinear":
         return sun_depth(mb, light, pixel_size=pixel, scale=0.5)
     if kernels.active() != "numba":
@@ -140,6 +145,47 @@ def depth_of(mb, light, pixel, slope="bilinear"):
         return sun_depth(mb, light, pixel_size=pixel, scale=0.5)
     finally:
         sd._depth_loop = keep
+
+
+@dataclasses.dataclass
+class SlopeSwap:
+    """A depth and a gradient in sun_depth's result's names."""
+
+    tau: np.ndarray
+    gradient: np.ndarray
+
+
+def _exact_across(mb, light) -> np.ndarray:
+    """(N, 3) the exact depth's gradient less its part along the sun."""
+    w = -np.asarray(light.direction, np.float64)
+    _, grad = oracle.sun_depths(mb.centers, mb.radii, mb.density, w)
+    return grad - (grad @ w)[:, None] * w
+
+
+def slope_accuracy(log=print) -> dict:
+    """The two slopes against the exact gradient across the sun, by exact-depth band
+    (``bench_sun_depth``'s bands), the centres of every training and test cloud at the nine
+    suns pooled."""
+    from .bench_sun_depth import _bands
+
+    pooled = {"bilinear": [], "smooth": []}
+    for name in oracle.TRAIN + oracle.TEST:
+        mb = metaballs(name)
+        pixel = float(np.median(mb.radii)) / 10.0
+        for sun in scene.ALL_SUNS:
+            light = cm.DirectionalLight(scene.sun_direction(sun))
+            w = -np.asarray(light.direction, np.float64)
+            exact, grad = oracle.sun_depths(mb.centers, mb.radii, mb.density, w)
+            across = grad - (grad @ w)[:, None] * w
+            for slope, parts in pooled.items():
+                d = depth_of(mb, light, pixel, slope)
+                parts.append((exact, across, d.tau, d.gradient))
+    out = {}
+    for slope, parts in pooled.items():
+        out[slope] = _bands(*(np.concatenate([p[k] for p in parts]) for k in range(4)))
+        log(slope + ": " + ", ".join(f"tau {b['band'][0]}-{b['band'][1]} slope {b['slope']:.2f} "
+                                     f"err {b['grad_err']:.2f}" for b in out[slope]))
+    return out
 
 
 def peak_depth(tau, grid, start, end, form="linear"):
@@ -400,14 +446,66 @@ def smooth(sweeps: dict, label: str) -> bool:
                for k in ("mean_ratio", "p99_ratio"))
 
 
+def slim(report: dict) -> dict:
+    """The json kept in docs/: per setting its summary and the dense cloud's images' errors only
+    (the test section keeps every image's error and bias), floats to 4 decimals."""
+    def keep(rows):
+        for r in rows.values():
+            r["images"] = {k: v[0] if isinstance(v, list | tuple) else v
+                           for k, v in r["images"].items() if k.startswith("dense/")}
+
+    def rounded(x):
+        if isinstance(x, float):
+            return round(x, 4)
+        if isinstance(x, dict):
+            return {k: rounded(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [rounded(v) for v in x]
+        return x
+
+    for rep in (v for k, v in report.items() if k in ("bilinear", "smooth")):
+        keep(rep["score"]["settings"])
+        keep(rep["score"]["peak_g"])
+        keep({"shipped": rep["score"]["shipped"]})
+    return rounded(report)
+
+
+def dumps(x, depth=0, levels=4) -> str:
+    """JSON with the first ``levels`` levels of dicts on lines of their own, the rest inline."""
+    if isinstance(x, dict) and x and depth < levels:
+        pad = " " * (depth + 1)
+        items = ",\n".join(f"{pad}{json.dumps(k)}: {dumps(v, depth + 1, levels)}"
+                           for k, v in x.items())
+        return "{\n" + items + "\n" + " " * depth + "}"
+    return json.dumps(x)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="docs/fit_peak_depth.json")
     ap.add_argument("--top", type=int, default=8, help="settings swept: the best by the rule")
     ap.add_argument("--slopes", nargs="+", default=["bilinear", "smooth"],
-                    choices=["bilinear", "smooth"], help="the depth's slope (depth_of)")
+                    choices=["bilinear", "smooth", "exact"], help="the depth's slope (depth_of)")
+    ap.add_argument("--sweep-only", nargs="+", metavar="SETTING",
+                    help="only the sweeps of these settings with each of --slopes (may be "
+                         "exact), added to --out's json")
+    ap.add_argument("--accuracy", action="store_true",
+                    help="only the two slopes against the exact gradient, added to --out's json")
     args = ap.parse_args(argv)
     hard = "linear 8-8"
+    if args.sweep_only or args.accuracy:
+        try:
+            with open(args.out) as f:
+                report = json.load(f)
+        except FileNotFoundError:
+            report = {}
+        for slope in args.slopes if args.sweep_only else ():
+            report[f"sweep only, {slope} slope"] = sweep(args.sweep_only, slope)
+        if args.accuracy:
+            report["slope accuracy"] = slope_accuracy()
+        with open(args.out, "w") as f:
+            f.write(dumps(slim(report)) + "\n")
+        return
     report, picks = {}, []
     for slope in args.slopes:
         print(f"# {slope} slope")
@@ -432,7 +530,7 @@ def main(argv=None):
         report["loadavg"] = f.read().split()[:3]
     print("load", " ".join(report["loadavg"]))
     with open(args.out, "w") as f:
-        json.dump(report, f, indent=1)
+        f.write(dumps(slim(report)) + "\n")
 
 
 if __name__ == "__main__":
