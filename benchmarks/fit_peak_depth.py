@@ -188,6 +188,48 @@ def slope_accuracy(log=print) -> dict:
     return out
 
 
+def slope_cost(repeats=7, log=print) -> dict:
+    """ms of ``sun_depth`` with the module's read and with :func:`_depth_loop_smooth`'s, on
+    bench_first_pass's 24 000-metaball clouds with the first pass's layout and hidden depth, A/B
+    interleaved in one process (a first call of each to compile), fastest and median."""
+    from cloudmatrix import own_layer
+    from cloudmatrix.optics import peak_optical_depth
+
+    from .bench_first_pass import SUN, clouds, light
+
+    out = {}
+    for name, mb in clouds(24_000).items():
+        layout = light(mb).parts[0].layout
+        tau0 = peak_optical_depth(mb.density, mb.radii)
+        hidden = own_layer.hidden_depth(mb.centers, mb.radii, tau0, SUN.direction,
+                                        layout.soft_depth)
+        loops = {"bilinear": sd._depth_loop, "smooth": _depth_loop_smooth}
+        t = {k: [] for k in loops}
+        for k in range(repeats + 1):
+            for key, loop in loops.items():
+                keep = sd._depth_loop
+                sd._depth_loop = loop
+                try:
+                    t0 = time.perf_counter()
+                    sun_depth(mb, SUN, layout, hidden=hidden)
+                    dt = time.perf_counter() - t0
+                finally:
+                    sd._depth_loop = keep
+                if k:
+                    t[key].append(1e3 * dt)
+        out[name] = {k: dict(fastest_ms=min(v), median_ms=float(np.median(v)))
+                     for k, v in t.items()}
+        out[name]["ratio"] = dict(fastest=min(t["smooth"]) / min(t["bilinear"]),
+                                  median=float(np.median(t["smooth"]) / np.median(t["bilinear"])))
+        log(f"{name}: " + ", ".join(f"{k} {v['fastest_ms']:.1f} / {v['median_ms']:.1f} ms"
+                                    for k, v in out[name].items() if k != "ratio")
+            + f"; smooth / bilinear {out[name]['ratio']['fastest']:.2f} / "
+              f"{out[name]['ratio']['median']:.2f}")
+    with open("/proc/loadavg") as f:
+        out["loadavg"] = f.read().split()[:3]
+    return out
+
+
 def peak_depth(tau, grid, start, end, form="linear"):
     """The peak's depth: tau where tau <= start, blended toward min(grid, tau) up to ``end``.
     form "linear": s = clip((tau - start) / (end - start), 0, 1) (start == end: the step tau >
@@ -491,9 +533,11 @@ def main(argv=None):
                          "exact), added to --out's json")
     ap.add_argument("--accuracy", action="store_true",
                     help="only the two slopes against the exact gradient, added to --out's json")
+    ap.add_argument("--cost", action="store_true",
+                    help="only the two slopes' sun_depth time, added to --out's json")
     args = ap.parse_args(argv)
     hard = "linear 8-8"
-    if args.sweep_only or args.accuracy:
+    if args.sweep_only or args.accuracy or args.cost:
         try:
             with open(args.out) as f:
                 report = json.load(f)
@@ -503,6 +547,8 @@ def main(argv=None):
             report[f"sweep only, {slope} slope"] = sweep(args.sweep_only, slope)
         if args.accuracy:
             report["slope accuracy"] = slope_accuracy()
+        if args.cost:
+            report["slope cost"] = [*report.get("slope cost", []), slope_cost()]
         with open(args.out, "w") as f:
             f.write(dumps(slim(report)) + "\n")
         return
