@@ -512,6 +512,36 @@ def slim(report: dict) -> dict:
     return rounded(report)
 
 
+def figure(path, shown=(("dense", "back"), ("dense", "low15_back"), ("cumulus_b", "back")),
+           pick="linear 3-9"):
+    """Luminance of the shipped model, row 7's step at 8 and ``pick`` (both with the continuous
+    slope) and the truth, as ms_beam_oracle's figure (docs/fit_peak_depth_back.png)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cloudmatrix.optics import luminance
+
+    truth = load_truth(128)
+    spec = settings()
+    fig, axes = plt.subplots(len(shown), 4, figsize=(12, 2.6 * len(shown)))
+    for ax, (name, sun) in zip(axes, shown, strict=True):
+        ref = truth[(name, sun)][0]
+        p = prepare(name, sun, camera(name, ref.shape[1]), ref, shipped=True, slope="smooth")
+        got = {"shipped": p.shipped, "step at 8": p.image(_depth(p, spec["linear 8-8"])),
+               pick: p.image(_depth(p, spec[pick])), "truth": ref}
+        top = np.percentile(luminance(ref[..., :3]), 99.5)
+        for a, (k, im) in zip(ax, got.items(), strict=True):
+            err = "" if k == "truth" else f" ({_error(im, ref)[0]:.3f})"
+            a.imshow(np.clip(luminance(im[..., :3]) / top, 0, 1) ** (1 / 2.2), cmap="gray",
+                     vmin=0, vmax=1)
+            a.set_title(f"{name} {sun}: {k}{err}", fontsize=8)
+            a.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=64)
+
+
 def dumps(x, depth=0, levels=4) -> str:
     """JSON with the first ``levels`` levels of dicts on lines of their own, the rest inline."""
     if isinstance(x, dict) and x and depth < levels:
@@ -533,10 +563,14 @@ def main(argv=None):
                          "exact), added to --out's json")
     ap.add_argument("--accuracy", action="store_true",
                     help="only the two slopes against the exact gradient, added to --out's json")
+    ap.add_argument("--png", help="only draw the back-lit figure (docs/fit_peak_depth_back.png)")
     ap.add_argument("--cost", action="store_true",
                     help="only the two slopes' sun_depth time, added to --out's json")
     args = ap.parse_args(argv)
     hard = "linear 8-8"
+    if args.png:
+        figure(args.png)
+        return
     if args.sweep_only or args.accuracy or args.cost:
         try:
             with open(args.out) as f:
