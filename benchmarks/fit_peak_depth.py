@@ -17,8 +17,9 @@ the peak's weight's per metaball, the half step's over the whole step's (smooth:
 docs/evaluation.md, "Sun sweep: half the step, half the change"), for the shipped model, row 7
 hard and the best-scored settings; the pick is the best by the rule of those smooth on every
 sweep. All of it twice (``--slopes``): with the depth's slope as ``cloudmatrix.sun_depth`` reads
-it (bilinear: constant within an element, so it jumps where a centre crosses an element's edge)
-and with a continuous one (:func:`_depth_loop_smooth`, a prototype; the module is not changed).
+it before item 17b's port (bilinear: constant within an element, so it jumps where a centre
+crosses an element's edge; :func:`_depth_loop_bilinear` keeps that loop for the comparison) and
+with the module's continuous one (the difference of two reads half an element either side).
 The test clouds are scored at the end for the shipped model, row 7 hard, the best by the rule
 and the pick.
 
@@ -63,12 +64,11 @@ SWEEP_DEGREES, SWEEP_STEPS = 12.0, 24
 SMOOTH = (0.4, 0.6)
 
 
-def _depth_loop_smooth(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, rec, ex, ey, out):
-    """``cloudmatrix.sun_depth._depth_loop`` with a continuous slope: the bilinear read's value
-    as there, its slope the difference of the bilinear read half an element either side,
-    (f(x + 1/2) - f(x - 1/2)), the slope box-filtered over one element, so it no longer jumps
-    where a centre crosses an element's edge (the bilinear slope is constant within an element).
-    The write is the module's, line for line."""
+def _depth_loop_bilinear(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, rec, ex, ey, out):
+    """``cloudmatrix.sun_depth._depth_loop`` as it was before item 17b's port: the slope the
+    bilinear read's own, constant within an element, so it jumps where a centre crosses an
+    element's edge (the module's slope is the difference of two reads half an element either
+    side). The depth and the write are the module's, line for line (the comparison's only)."""
     z_ref = z[order[0]]
     for ii in range(order.shape[0]):
         i = order[ii]
@@ -79,27 +79,16 @@ def _depth_loop_smooth(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, rec,
                     rec[ea, eb] *= f
             z_ref = z[i]
         seen = math.exp((z_ref - z[i]) * inv_h) if inv_h > 0.0 else 0.0
-        for k in range(5):  # the point, then x -/+ 1/2, then y -/+ 1/2
-            px = x[i] + (0.5 if k == 2 else -0.5 if k == 1 else 0.0)
-            py = y[i] + (0.5 if k == 4 else -0.5 if k == 3 else 0.0)
-            a, b = int(px), int(py)
-            fx, fy = px - a, py - b
-            s0 = m[a, b] - seen * rec[a, b]
-            s1 = m[a + 1, b] - seen * rec[a + 1, b]
-            s2 = m[a, b + 1] - seen * rec[a, b + 1]
-            s3 = m[a + 1, b + 1] - seen * rec[a + 1, b + 1]
-            val = ((1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2
-                   + fx * fy * s3)
-            if k == 0:
-                out[i, 0] = val
-            elif k == 1:
-                out[i, 1] = -val
-            elif k == 2:
-                out[i, 1] += val
-            elif k == 3:
-                out[i, 2] = -val
-            else:
-                out[i, 2] += val
+        a, b = int(x[i]), int(y[i])
+        s0 = m[a, b] - seen * rec[a, b]
+        s1 = m[a + 1, b] - seen * rec[a + 1, b]
+        s2 = m[a, b + 1] - seen * rec[a, b + 1]
+        s3 = m[a + 1, b + 1] - seen * rec[a + 1, b + 1]
+        fx, fy = x[i] - a, y[i] - b
+        out[i, 0] = ((1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2
+                     + fx * fy * s3)
+        out[i, 1] = (1 - fy) * (s1 - s0) + fy * (s3 - s2)
+        out[i, 2] = (1 - fx) * (s2 - s0) + fx * (s3 - s1)
         s = sig[i]
         rr = reach * s
         inv = 1.0 / (2.0 * s * s)
@@ -129,18 +118,18 @@ def _depth_loop_smooth(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, rec,
 
 def depth_of(mb, light, pixel, slope="bilinear"):
     """``cloudmatrix.sun_depth`` as ``bench_sun_depth --score`` calls it (evaluate's element).
-    ``slope``: "bilinear" (the module's read), "smooth" (:func:`_depth_loop_smooth`'s; needs
-    numba) or "exact" (the module's depth, the exact gradient's part across the sun:
+    ``slope``: "smooth" (the module's read), "bilinear" (:func:`_depth_loop_bilinear`'s, the
+    read before the port; needs numba) or "exact" (the module's depth, the exact gradient's part across the sun:
     ``ms_beam_oracle.sun_depths``; a diagnosis)."""
     if slope == "exact":
         d = sun_depth(mb, light, pixel_size=pixel, scale=0.5)
         return SlopeSwap(d.tau, _exact_across(mb, light))
-    if slope == "bilinear":
+    if slope == "smooth":
         return sun_depth(mb, light, pixel_size=pixel, scale=0.5)
     if kernels.active() != "numba":
-        raise RuntimeError("the smooth slope's prototype is a numba loop only")
+        raise RuntimeError("the bilinear slope's loop is kept as a numba loop only")
     keep = sd._depth_loop
-    sd._depth_loop = _depth_loop_smooth
+    sd._depth_loop = _depth_loop_bilinear
     try:
         return sun_depth(mb, light, pixel_size=pixel, scale=0.5)
     finally:
@@ -189,7 +178,7 @@ def slope_accuracy(log=print) -> dict:
 
 
 def slope_cost(repeats=7, log=print) -> dict:
-    """ms of ``sun_depth`` with the module's read and with :func:`_depth_loop_smooth`'s, on
+    """ms of ``sun_depth`` with the module's read and with :func:`_depth_loop_bilinear`'s, on
     bench_first_pass's 24 000-metaball clouds with the first pass's layout and hidden depth, A/B
     interleaved in one process (a first call of each to compile), fastest and median."""
     from cloudmatrix import own_layer
@@ -203,7 +192,7 @@ def slope_cost(repeats=7, log=print) -> dict:
         tau0 = peak_optical_depth(mb.density, mb.radii)
         hidden = own_layer.hidden_depth(mb.centers, mb.radii, tau0, SUN.direction,
                                         layout.soft_depth)
-        loops = {"bilinear": sd._depth_loop, "smooth": _depth_loop_smooth}
+        loops = {"bilinear": _depth_loop_bilinear, "smooth": sd._depth_loop}
         t = {k: [] for k in loops}
         for k in range(repeats + 1):
             for key, loop in loops.items():

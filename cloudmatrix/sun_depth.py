@@ -2,10 +2,11 @@
 
 docs/evaluation.md item 16 ("The kernel, built"; row 11 the measure). A second matrix across the
 sun, in the first pass's own processing order, that *adds* optical depth instead of blending
-transmittances: each metaball, nearest the sun first, reads the depth and its slope at its
-centre by a bilinear point sample (four elements), then writes its own Gaussian column
-``tau0 exp(-d^2 / 2 sigma^2)`` over its stencil out to :data:`REACH` sigma, its mass kept. To the
-read go the metaball's own half column tau0 / 2 and the depth of its neighbours at its own depth
+transmittances: each metaball, nearest the sun first, reads the depth at its centre by a
+bilinear point sample (four elements) and its slope as the difference of two such reads half an
+element either side (continuous where a centre crosses an element's edge: item 17b), then
+writes its own Gaussian column ``tau0 exp(-d^2 / 2 sigma^2)`` over its stencil out to
+:data:`REACH` sigma, its mass kept. To the read go the metaball's own half column tau0 / 2 and the depth of its neighbours at its own depth
 that the soft order hides from it (:func:`cloudmatrix.own_layer.hidden_depth`).
 
 The soft order carries over exactly because depths add: an element keeps the writes a reader at
@@ -156,12 +157,27 @@ def _matrix_depth(centers, layout, u, v, tau0, elem) -> np.ndarray:
     return out
 
 
-def _bilinear(s0, s1, s2, s3, fx, fy, out_row):
-    """The bilinear value and its x / y slope of the four elements around a point."""
-    out_row[0] = ((1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2
-                  + fx * fy * s3)
-    out_row[1] = (1 - fy) * (s1 - s0) + fy * (s3 - s2)
-    out_row[2] = (1 - fx) * (s2 - s0) + fx * (s3 - s1)
+def _bilinear(m, rec, seen, px, py) -> float:
+    """The bilinear read of the seen depth (``m - seen rec``) at the point (px, py)."""
+    a, b = int(px), int(py)
+    fx, fy = px - a, py - b
+    s0 = m[a, b] - seen * rec[a, b]
+    s1 = m[a + 1, b] - seen * rec[a + 1, b]
+    s2 = m[a, b + 1] - seen * rec[a, b + 1]
+    s3 = m[a + 1, b + 1] - seen * rec[a + 1, b + 1]
+    return ((1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2
+            + fx * fy * s3)
+
+
+def _read(m, rec, seen, px, py, out_row) -> None:
+    """The depth at a centre and its x / y slope: the bilinear read there, the slope the
+    difference of the bilinear reads half an element either side. That is the bilinear slope
+    box-filtered over one element: continuous as the centre crosses an element's edge (the
+    bilinear slope itself is constant within an element and jumps there, which a turning sun
+    shows as popping; docs/evaluation.md item 17b)."""
+    out_row[0] = _bilinear(m, rec, seen, px, py)
+    out_row[1] = -_bilinear(m, rec, seen, px - 0.5, py) + _bilinear(m, rec, seen, px + 0.5, py)
+    out_row[2] = -_bilinear(m, rec, seen, px, py - 0.5) + _bilinear(m, rec, seen, px, py + 0.5)
 
 
 def _depth_loop(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, rec, ex, ey, out):
@@ -177,16 +193,23 @@ def _depth_loop(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, rec, ex, ey
                     rec[ea, eb] *= f
             z_ref = z[i]
         seen = math.exp((z_ref - z[i]) * inv_h) if inv_h > 0.0 else 0.0
-        a, b = int(x[i]), int(y[i])
-        s0 = m[a, b] - seen * rec[a, b]
-        s1 = m[a + 1, b] - seen * rec[a + 1, b]
-        s2 = m[a, b + 1] - seen * rec[a, b + 1]
-        s3 = m[a + 1, b + 1] - seen * rec[a + 1, b + 1]
-        fx, fy = x[i] - a, y[i] - b
-        out[i, 0] = ((1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2
-                     + fx * fy * s3)
-        out[i, 1] = (1 - fy) * (s1 - s0) + fy * (s3 - s2)
-        out[i, 2] = (1 - fx) * (s2 - s0) + fx * (s3 - s1)
+        for k in range(5):  # the centre, then x -/+ 1/2, then y -/+ 1/2 (see _read)
+            px = x[i] + (0.5 if k == 2 else -0.5 if k == 1 else 0.0)
+            py = y[i] + (0.5 if k == 4 else -0.5 if k == 3 else 0.0)
+            a, b = int(px), int(py)
+            fx, fy = px - a, py - b
+            s0 = m[a, b] - seen * rec[a, b]
+            s1 = m[a + 1, b] - seen * rec[a + 1, b]
+            s2 = m[a, b + 1] - seen * rec[a, b + 1]
+            s3 = m[a + 1, b + 1] - seen * rec[a + 1, b + 1]
+            val = ((1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2
+                   + fx * fy * s3)
+            if k == 0:
+                out[i, 0] = val
+            elif k % 2 == 1:
+                out[i, (k + 1) // 2] = -val
+            else:
+                out[i, k // 2] += val
         s = sig[i]
         rr = reach * s
         inv = 1.0 / (2.0 * s * s)
@@ -233,9 +256,7 @@ def _depth_numpy(x, y, z, order, tau0, sig, inv_h, shape, out):
             rec *= math.exp((z_ref - z[i]) * inv_h)
             z_ref = z[i]
         seen = math.exp((z_ref - z[i]) * inv_h) if inv_h > 0.0 else 0.0
-        a, b = int(x[i]), int(y[i])
-        s = m[a:a + 2, b:b + 2] - seen * rec[a:a + 2, b:b + 2]
-        _bilinear(s[0, 0], s[1, 0], s[0, 1], s[1, 1], x[i] - a, y[i] - b, out[i])
+        _read(m, rec, seen, x[i], y[i], out[i])
         rr = REACH * sig[i]
         a0, b0 = int(x[i] - rr), int(y[i] - rr)
         w = _write_weights(np.arange(a0, int(x[i] + rr) + 2) - x[i],

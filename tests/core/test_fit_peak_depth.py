@@ -1,5 +1,5 @@
 """benchmarks/fit_peak_depth.py (docs/evaluation.md item 17b): the peak depth's switch forms, its
-cached render against ms_beam_oracle's row 7, and the prototype of a continuous depth slope."""
+cached render against ms_beam_oracle's row 7, and the bilinear slope kept for the comparison."""
 
 import numpy as np
 import pytest
@@ -63,8 +63,9 @@ def test_the_cached_render_is_the_oracles_row_7_and_row_6():
 @needs_numba
 def test_the_smooth_slope_keeps_the_depth_and_does_not_jump_at_element_edges():
     """A probe far downstream of a cloud, moved across the sun by 1/50 element at a time: the
-    bilinear read's slope jumps where the probe crosses an element's edge, the smooth slope's
-    changes by a small step; both read the same depth."""
+    bilinear read's slope (the loop before item 17b's port) jumps where the probe crosses an
+    element's edge, the module's smooth slope changes by a small step; both read the same depth
+    (test_sun_depth.py checks the module's alone)."""
     from cloudmatrix import shapes
 
     cloud = shapes.cumulus(400, seed=3)

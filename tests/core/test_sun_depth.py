@@ -163,6 +163,34 @@ def test_a_turning_sun_changes_the_depth_smoothly(monkeypatch):
     assert largest_step() > 3e-3
 
 
+def test_the_slope_does_not_jump_where_a_centre_crosses_an_elements_edge():
+    """A probe far downstream of a cloud, moved across the sun 1/50 element at a time over three
+    elements (docs/evaluation.md item 17b): the slope (two bilinear reads half an element either
+    side) changes by at most 5 % of its range per step (1.2 % here). The bilinear read's own
+    slope, constant within an element, jumps by 44 % of the range at an edge (the loop before
+    the port: benchmarks.fit_peak_depth._depth_loop_bilinear, test_fit_peak_depth.py)."""
+    from cloudmatrix import shapes
+
+    cloud = shapes.cumulus(400, seed=3)
+    sun = cm.DirectionalLight((0.2, 0.1, -1.0))
+    pixel = float(np.median(cloud.radii)) / 10.0
+    elem = 2.0 * pixel  # the layout's element at scale 0.5
+    u = np.cross(sun.direction, (1.0, 0.0, 0.0))
+    u /= np.linalg.norm(u)
+    below = cloud.centers.mean(0) + 3.0 * np.ptp(cloud.centers, 0).max() * np.asarray(
+        sun.direction) / np.linalg.norm(sun.direction)
+    reads = []
+    for k in range(150):
+        mb = cm.Metaballs(np.vstack([cloud.centers, below + (k / 50.0) * elem * u]),
+                          np.append(cloud.radii, 0.01), density=np.append(cloud.density, 1e-6))
+        got = sd.sun_depth(mb, sun, pixel_size=pixel, scale=0.5)
+        reads.append((got.tau[-1], *got.gradient[-1]))
+    reads = np.array(reads)
+    spread = np.abs(reads[:, 1:]).max()
+    assert reads[:, 0].min() > 0.5 and spread > 1.0  # in the cloud's shadow, a real slope
+    assert np.abs(np.diff(reads[:, 1:], axis=0)).max() < 0.05 * spread
+
+
 # ------------------------------------------------------------------ wired into the first pass
 # (docs/evaluation.md item 17: row 7 of item 16 with this depth, the shipped model)
 
@@ -214,8 +242,8 @@ def test_the_shipped_beam_and_peak_come_from_the_sun_depth():
 
 def test_the_peak_depth_switches_to_the_grids_depth_where_tau_is_deep():
     """peak_depth: tau where it is shallow, min(grid, tau) past the switch (hard at start ==
-    end: row 7's step at 8), a straight blend between; MultipleScattering refuses a switch that
-    ends before it starts."""
+    end: row 7's step at 8), a straight blend between (shipped: 3 to 9, item 17b);
+    MultipleScattering refuses a switch that ends before it starts."""
     from cloudmatrix import multiple_scattering as ms
 
     tau = np.array([1.0, 8.0, 8.5, 12.0, 20.0])
@@ -224,7 +252,8 @@ def test_the_peak_depth_switches_to_the_grids_depth_where_tau_is_deep():
     blend = ms.peak_depth(tau, grid, 8.0, 16.0)
     np.testing.assert_allclose(blend, [1.0, 8.0, 8.5 + (8.5 - 8.0) / 8 * (3.0 - 8.5), 12.0,
                                        10.0])
-    assert ms.MultipleScattering().peak_start == ms.MultipleScattering().peak_end == 8.0
+    shipped = ms.MultipleScattering()  # item 17b's refit: a ramp from 3 to 9
+    assert (shipped.peak_start, shipped.peak_end) == (3.0, 9.0)
     for bad in (dict(peak_start=9.0, peak_end=8.0), dict(peak_start=-1.0),
                 dict(peak_end=float("nan"))):
         with pytest.raises(ValueError, match="peak_start"):
