@@ -90,7 +90,9 @@ class MultipleScattering:
     additive depth matrix (:mod:`cloudmatrix.sun_depth`): D = exp(-tau), the peak's weight on
     :func:`peak_depth`, each with its own exact log-gradient (docs/evaluation.md item 17; False:
     the recording matrix's D and the grid's depth, the model before); peak_start, peak_end: the
-    deep-core switch of the peak's depth from tau to the grid's (:func:`peak_depth`)."""
+    deep-core switch of the peak's depth from tau to the grid's (:func:`peak_depth`), a linear
+    ramp from tau 3 to 9 (refitted by issue 14's rule among the settings smooth under a turning
+    sun: docs/evaluation.md item 17b; row 7's hard step at 8 before)."""
 
     resolution: int = 16
     iterations: int = 8
@@ -102,8 +104,8 @@ class MultipleScattering:
     lobe_fit: float | None = 1.0
     cell_depth: float | None = 3.4
     sun_depth: bool = True
-    peak_start: float = 8.0
-    peak_end: float = 8.0
+    peak_start: float = 3.0
+    peak_end: float = 9.0
 
     @property
     def forward_share(self) -> float:

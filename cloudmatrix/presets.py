@@ -4,9 +4,9 @@ The shipped model (issue 14): each sun's beam for the shadows from its optical d
 additive depth matrix (cloudmatrix.sun_depth; the recording matrix's beam before
 docs/evaluation.md item 17) and the scattered light solved on a coarse grid
 (cloudmatrix.multiple_scattering), rendered from per-point terms
-(cloudmatrix.MultipleScatteringPhase); peak_g and the peak depth's deep-core switch (8) chosen on
-the training clouds, the figures against Mitsuba 3 in docs/evaluation.md items 9, 16 and 17. Use
-it as::
+(cloudmatrix.MultipleScatteringPhase); peak_g and the peak depth's deep-core switch (a ramp from
+tau 3 to 9) chosen on the training clouds, the figures against Mitsuba 3 in docs/evaluation.md
+items 9, 16, 17 and 17b. Use it as::
 
     res = cm.first_pass(cloud, [sun], **cm.presets.PHYSICAL_FIRST_PASS)
     img = cm.composite(cloud, res, camera, phase=cm.presets.PHYSICAL_PHASE)
