@@ -470,6 +470,53 @@ def sweep(labels, slope="bilinear", log=print) -> dict:
     return out
 
 
+def _product_frame(mb, light, cam, model, bilinear) -> np.ndarray:
+    """The product's image: first_pass(**PHYSICAL_FIRST_PASS) with ``model`` as its solve,
+    composite(phase=PHYSICAL_PHASE), / 4 pi; ``bilinear``: the depth's slope read as before
+    item 17b's port (:func:`_depth_loop_bilinear`)."""
+    keep = sd._depth_loop
+    if bilinear:
+        sd._depth_loop = _depth_loop_bilinear
+    try:
+        res = cm.first_pass(mb, [light], pixel_size=float(np.median(mb.radii)) / 10.0,
+                            scale=0.5, **{**cm.presets.PHYSICAL_FIRST_PASS,
+                                          "multiple_scattering": model})
+    finally:
+        sd._depth_loop = keep
+    img = cm.composite(mb, res, cam, phase=cm.presets.PHYSICAL_PHASE)
+    img[..., :3] /= 4 * math.pi
+    return img
+
+
+def shipped_sweep(sweeps=SWEEPS, log=print) -> dict:
+    """The turning sun of :func:`sweep` through the product's own path (first pass, composite)
+    for the shipped model (the module's slope, ``MultipleScattering()``'s switch) and item 17's
+    wiring before it (the bilinear slope, the step at 8), A/B per frame in one process:
+    :func:`_halving` of the composite's cloud pixels, per sweep and model."""
+    models = {"shipped": (ms.MultipleScattering(), False),
+              "item 17 (bilinear slope, step 8)": (
+                  ms.MultipleScattering(peak_start=8.0, peak_end=8.0), True)}
+    out = {}
+    for name, sun in sweeps:
+        mb, cam = metaballs(name), camera(name, 128)
+        frames = {k: [] for k in models}
+        for k in range(SWEEP_STEPS + 1):
+            deg = -0.5 * SWEEP_DEGREES + k * SWEEP_DEGREES / SWEEP_STEPS
+            light = cm.DirectionalLight(turned(sun, deg))
+            for label, (model, bilinear) in models.items():
+                frames[label].append(_product_frame(mb, light, cam, model, bilinear))
+        mask = frames["shipped"][0][..., 3] > 0.05
+        res = out[f"{name}/{sun}"] = {}
+        for label, f in frames.items():
+            px = res[label] = _halving(np.array(f)[..., :3].sum(-1), mask)
+            log(f"{name}/{sun} {label:<34} mean {px['mean_ratio']:.3f} p99 "
+                f"{px['p99_ratio']:.3f} worst half {px['worst_half']:.2f} p99 change "
+                f"{px['p99_change']:.4f}")
+    with open("/proc/loadavg") as f:
+        out["loadavg"] = f.read().split()[:3]
+    return out
+
+
 def smooth(sweeps: dict, label: str) -> bool:
     """Both ratios within :data:`SMOOTH` on every sweep."""
     lo, hi = SMOOTH
@@ -553,6 +600,9 @@ def main(argv=None):
     ap.add_argument("--accuracy", action="store_true",
                     help="only the two slopes against the exact gradient, added to --out's json")
     ap.add_argument("--png", help="only draw the back-lit figure (docs/fit_peak_depth_back.png)")
+    ap.add_argument("--shipped-sweep", action="store_true",
+                    help="only the turning sun through the product's path (shipped_sweep), "
+                         "added to --out's json")
     ap.add_argument("--cost", action="store_true",
                     help="only the two slopes' sun_depth time, added to --out's json")
     args = ap.parse_args(argv)
@@ -560,7 +610,7 @@ def main(argv=None):
     if args.png:
         figure(args.png)
         return
-    if args.sweep_only or args.accuracy or args.cost:
+    if args.sweep_only or args.accuracy or args.cost or args.shipped_sweep:
         try:
             with open(args.out) as f:
                 report = json.load(f)
@@ -572,6 +622,8 @@ def main(argv=None):
             report["slope accuracy"] = slope_accuracy()
         if args.cost:
             report["slope cost"] = [*report.get("slope cost", []), slope_cost()]
+        if args.shipped_sweep:
+            report["shipped sweep"] = shipped_sweep()
         with open(args.out, "w") as f:
             f.write(dumps(slim(report)) + "\n")
         return

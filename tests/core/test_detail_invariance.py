@@ -554,22 +554,15 @@ def _metaball_look(el, cap, density, surface=True):
                      cm.multiple_scattering.gaussian_mass(mb).sum()])
 
 
-@pytest.mark.parametrize("density", [
-    SPHERE_DENSITY,
-    pytest.param(3 * SPHERE_DENSITY, marks=pytest.mark.xfail(strict=True, reason=(
-        "not reached since the sun's beam and peak come from its depth (docs/evaluation.md item "
-        "17): brightness +3.1 % (1 000 -> 8 000; +2.0 % with the matrix's beam), the rest's part "
-        "(lobe and sky, ramped with light_grad of the light shown) +1.4 -> +2.9 %: light_grad "
-        "follows the new beam and peak; without the peak in it +2.6 %, but the dense cloud's "
-        "back view 0.283 -> 0.288"))),
-])
+@pytest.mark.parametrize("density", [SPHERE_DENSITY, 3 * SPHERE_DENSITY])
 def test_a_metaball_object_looks_alike_at_two_budgets_where_neither_holds_the_camera_skin(
         density):
     """A metaball object is a hard surface too (its density a step at the threshold): filled
     as the reader now does (the skin of ``budget.surface_skin``, the rest inside, kept inside
     the field's surface), at 1 000 and 8 000 metaballs seen at 320 x 240 its coverage, mean
     alpha and brightness are within 3 %, its optical mass within 2 % (measured -1.0 / -0.0 /
-    +0.6 %, -0.9 / +0.1 / +2.0 %, mass -0.0 %). Its fill before, the budget's lattice
+    +0.6 %, -0.9 / +0.1 / +2.8 %, mass -0.0 %; at three times Convert's Density +3.1 % with
+    item 17's hard step at 8 for the peak's depth, +2.8 % with item 17b's ramp from 3 to 9). Its fill before, the budget's lattice
     unfitted, moved by -11.3 / -6.1 / -4.3 % and -13.2 / -8.8 / -6.9 %, mass +0.5 %: checked
     here, so the test sees what it fixes."""
     el = _metaball_cloud()
