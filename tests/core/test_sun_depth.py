@@ -68,7 +68,8 @@ def _off(tau, grad, exact, exact_grad):
 @pytest.mark.parametrize("softness", [0.25, 0.0])
 def test_the_compiled_loop_and_the_numpy_path_agree(softness):
     """The same depth and gradient from both kernels, soft order and sharp, the factored decay
-    rescaled on the way (a cloud deeper than RESCALE soft depths)."""
+    rescaled on the way (a cloud deeper than RESCALE soft depths); 1e-12 (measured 2e-15 for
+    the depth, 4e-14 for the slope, of 6.5 and 10)."""
     mb = _cloud(density=2.0)
     mb = cm.Metaballs(mb.centers * [1, 1, 20.0], mb.radii, density=2.0)
     layout = sd._sun_layout(mb, SUN, None, 1.0, softness)
@@ -77,8 +78,8 @@ def test_the_compiled_loop_and_the_numpy_path_agree(softness):
     got = _with_kernel("numba", lambda: sd.sun_depth(mb, SUN, layout))
     ref = _with_kernel("numpy", lambda: sd.sun_depth(mb, SUN, layout))
     assert got.tau.max() > 1.0
-    np.testing.assert_allclose(got.tau, ref.tau, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(got.across, ref.across, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got.tau, ref.tau, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.across, ref.across, rtol=0, atol=1e-12)
 
 
 def test_the_depth_is_near_the_exact_and_neither_a_top_hat_nor_a_missing_half_column_is(
@@ -204,8 +205,8 @@ def _lit(mb, lights, **kw):
 def test_the_shipped_beam_and_peak_come_from_the_sun_depth():
     """With the solve, each sun's part carries its depth (the same as sun_depth on that part's
     layout), and the per-point terms are row 7's: D = exp(-tau) rgb, the beam's ramp -grad tau,
-    the peak's weight on peak_depth(tau, the grid's depth) with D = exp(-tau), its ramp d ln w /
-    d tau x grad tau. Catches the matrix's D or the grid's depth left in, or a ramp swapped."""
+    the peak's weight on peak_depth(tau, the grid's depth) (the ramp from 3 to 9) with D =
+    exp(-tau), its ramp d ln w / d tau x grad tau. Catches the matrix's D or the grid's depth left in, or a ramp swapped."""
     from cloudmatrix import multiple_scattering as ms
 
     mb = _cloud(n=200, density=2.5)
@@ -214,7 +215,8 @@ def test_the_shipped_beam_and_peak_come_from_the_sun_depth():
     part, sc = res.parts[0], res.scattering[0]
     depth = sd.sun_depth(mb, sun, part.layout)
     np.testing.assert_allclose(part.sun_depth.tau, depth.tau, rtol=0, atol=1e-12)
-    assert depth.tau.max() > 8.0 and depth.tau.min() < 1.0  # both sides of the switch
+    tau = depth.tau  # below, inside and past the switch's ramp (3 to 9, item 17b)
+    assert tau.max() > 9.0 and tau.min() < 1.0 and ((tau > 3.0) & (tau < 9.0)).sum() > 10
     pa = cm.point_attributes(res, mb)
     rgb = np.asarray(sun.rgb)
     np.testing.assert_allclose(pa.direct, np.exp(-depth.tau)[:, None] * rgb, rtol=1e-5,
@@ -223,7 +225,8 @@ def test_the_shipped_beam_and_peak_come_from_the_sun_depth():
     np.testing.assert_allclose(pa.beam_grad, -depth.gradient, rtol=1e-5, atol=1e-6)
     model = sc.model
     grid = ms._grid_depth(sc, mb, model)
-    tau_p = np.where(depth.tau > 8.0, np.minimum(grid, depth.tau), depth.tau)
+    share = np.clip((tau - 3.0) / 6.0, 0.0, 1.0)
+    tau_p = tau + share * (np.minimum(grid, tau) - tau)
     w = (np.maximum(ms.forward_peak(tau_p, mb.albedo, model) - np.exp(-depth.tau)
                     * float(cm.optics.henyey_greenstein(1.0, model.g)), 0.0)
          / float(ms.peak_lobe(1.0, model)))
