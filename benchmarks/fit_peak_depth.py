@@ -116,7 +116,7 @@ def _depth_loop_bilinear(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, re
                 rec[ea, eb] += val * back
 
 
-def depth_of(mb, light, pixel, slope="bilinear"):
+def depth_of(mb, light, pixel, slope="smooth"):
     """``cloudmatrix.sun_depth`` as ``bench_sun_depth --score`` calls it (evaluate's element).
     ``slope``: "smooth" (the module's read), "bilinear" (:func:`_depth_loop_bilinear`'s, the
     read before the port; needs numba) or "exact" (the module's depth, the exact gradient's part across the sun:
@@ -296,7 +296,7 @@ class Prepared:
         return img
 
 
-def prepare(name, sun, cam, ref=None, direction=None, shipped=False, slope="bilinear") -> Prepared:
+def prepare(name, sun, cam, ref=None, direction=None, shipped=False, slope="smooth") -> Prepared:
     """:class:`Prepared` of ``name`` under ``sun`` (a name, or ``direction``: the light's travel),
     as ms_beam_oracle.score and bench_sun_depth --score make row 7; ``shipped``: also the
     shipped model's image (row 1)."""
@@ -356,7 +356,7 @@ def _depth(p: Prepared, spec) -> np.ndarray:
     return peak_depth(p.tau, p.grid, start, end, form)
 
 
-def score(slope="bilinear", log=print) -> dict:
+def score(slope="smooth", log=print) -> dict:
     """Every setting of :func:`settings` (peak_g 0.7) on the training images, the depth's slope
     ``slope`` (:func:`depth_of`), then peak_g at the best three: {"settings": {name:
     {"spec", "images", rule...}}, "peak_g": {...}, "shipped": {...}}."""
@@ -430,7 +430,7 @@ def _halving(frames: np.ndarray, mask: np.ndarray) -> dict:
     return out
 
 
-def sweep(labels, slope="bilinear", log=print) -> dict:
+def sweep(labels, slope="smooth", log=print) -> dict:
     """Per sweep of :data:`SWEEPS`, for the shipped model and each setting in ``labels``:
     :func:`_halving` of the composite's cloud pixels (``pixels``) and of the peak's weight per
     metaball (``weights``), and how many centres' tau crosses the setting's start during it."""
