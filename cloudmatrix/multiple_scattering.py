@@ -434,83 +434,158 @@ def _register_helpers() -> None:
     register_jitable(_moments_of)
 
 
+#: metaballs whose widths, windows and weights the splat takes together, before their adds
+SPLAT_CHUNK = 256
+
+
 def _splat_loop(centers, sigma, values, origin, h, out):
     """Adds values[i, k] x metaball i's Gaussian (sigma widened by half a cell) to out[..., k],
     the weights of each metaball summing to 1 (mass kept), per unit cell volume. Each axis's
     weights by recurrence from its first cell's (one exponential an axis and one a metaball,
-    not one a cell: 10 -> 4 a metaball, the splat 30 % faster; within 1e-14 of the weights
-    taken one by one, :func:`_splat_numpy`). The two fields' runs of 3 and 4 cells along z
-    (every metaball smaller than a cell) are unrolled: the loop's exit, mispredicted on such
-    short runs, was a fifth of the splat."""
+    not one a cell; within 1e-14 of the weights taken one by one, :func:`_splat_numpy`).
+    Chunks of SPLAT_CHUNK metaballs: their widths, windows, exponentials and weights each in a
+    loop of its own, then their adds (one metaball's chain of square root, divisions, floors,
+    exponentials and recurrence, taken alone, kept the CPU waiting). A window of at most 4 cells
+    an axis (every metaball smaller than a cell: 3 or 4) is added as a fixed 4 x 4 x 4 block,
+    its weights 0.0 in the cells beyond it (the block moved inside the grid at its faces): no
+    trip count to mispredict, and x + 0.0 * v is x, so the same bits as its cells alone. A run
+    of metaballs of one width (a look-dev sample has two widths) takes its first's exponential."""
     nk = out.shape[3]
     ny, nz = out.shape[1], out.shape[2]
     flat, unk = out.reshape(out.size), np.uint64(nk)  # out C-contiguous
     inv_vol = 1.0 / (h * h * h)
+    n = centers.shape[0]
+    se_c, inv_c, c2_c, f0_c = (np.empty(SPLAT_CHUNK), np.empty(SPLAT_CHUNK),
+                               np.empty(SPLAT_CHUNK), np.empty(SPLAT_CHUNK))
+    lo_c, cnt_c = np.empty((SPLAT_CHUNK, 3), np.int64), np.empty((SPLAT_CHUNK, 3), np.int64)
+    base_c = np.empty((SPLAT_CHUNK, 3), np.int64)
+    r_c = np.empty((SPLAT_CHUNK, 3))
+    w4 = np.zeros((SPLAT_CHUNK, 3, 4))
+    block = np.empty(SPLAT_CHUNK, np.bool_)
     w = np.zeros((3, 64))
-    lo = np.zeros(3, np.int64)
-    cnt = np.zeros(3, np.int64)
     one = np.uint64(1)
-    for i in range(centers.shape[0]):
-        se2 = sigma[i] * sigma[i] + 0.25 * h * h
-        se = math.sqrt(se2)
-        inv = 0.5 / se2
-        c2 = math.exp(-2.0 * h * h * inv)  # the ratio of two successive cells' ratios
-        norm = 1.0
-        for a in range(3):
-            lo[a] = max(int(math.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
-            hi = min(int(math.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
-                     out.shape[a])
-            cnt[a] = min(max(hi - lo[a], 0), 64)
-            # exp(-d_j^2 inv) over the first cell's (normalised below, so its factor drops):
-            # cell j + 1 over cell j is r c2^j, r = exp(-(2 d_0 + h) h inv)
-            d0 = origin[a] + (lo[a] + 0.5) * h - centers[i, a]
-            r = math.exp(-(2.0 * d0 + h) * h * inv)
-            v, total = 1.0, 0.0
-            for j in range(cnt[a]):
-                w[a, j] = v
-                total += v
-                v *= r
-                r *= c2
-            norm *= total
-        if norm <= 0.0:
-            continue
-        f0 = inv_vol / norm
-        lx, ly, lz, cx, cy, cz = lo[0], lo[1], lo[2], cnt[0], cnt[1], cnt[2]
-        w0, w1, w2, w3 = w[2, 0], w[2, 1], w[2, 2], w[2, 3]
-        for x in range(cx):
-            fx = f0 * w[0, x]
-            for y in range(cy):
-                fxy = fx * w[1, y]
-                p = np.uint64((((lx + x) * ny + ly + y) * nz + lz) * nk)
-                if nk == 2 and (cz == 3 or cz == 4):  # extinction, scattering side by side
-                    v0, v1 = values[i, 0], values[i, 1]
-                    f = fxy * w0
-                    flat[p] += v0 * f
-                    flat[p + one] += v1 * f
-                    f = fxy * w1
-                    flat[p + np.uint64(2)] += v0 * f
-                    flat[p + np.uint64(3)] += v1 * f
-                    f = fxy * w2
-                    flat[p + np.uint64(4)] += v0 * f
-                    flat[p + np.uint64(5)] += v1 * f
-                    if cz == 4:
-                        f = fxy * w3
-                        flat[p + np.uint64(6)] += v0 * f
-                        flat[p + np.uint64(7)] += v1 * f
+    for start in range(0, n, SPLAT_CHUNK):
+        m = min(SPLAT_CHUNK, n - start)
+        for q in range(m):
+            se2 = sigma[start + q] * sigma[start + q] + 0.25 * h * h
+            se_c[q] = math.sqrt(se2)
+            inv_c[q] = 0.5 / se2
+        for q in range(m):  # the ratio of two successive cells' ratios
+            if q > 0 and inv_c[q] == inv_c[q - 1]:
+                c2_c[q] = c2_c[q - 1]
+            else:
+                c2_c[q] = math.exp(-2.0 * h * h * inv_c[q])
+        for q in range(m):  # each axis's window and the exponent of its first ratio
+            i = start + q
+            se, inv = se_c[q], inv_c[q]
+            fits = True
+            for a in range(3):
+                lo = max(int(math.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
+                hi = min(int(math.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
+                         out.shape[a])
+                c = min(max(hi - lo, 0), 64)
+                lo_c[q, a], cnt_c[q, a] = lo, c
+                fits = fits and c <= 4 and out.shape[a] >= 4
+                # exp(-d_j^2 inv) over the first cell's (normalised below, so its factor
+                # drops): cell j + 1 over cell j is r c2^j, r = exp(-(2 d_0 + h) h inv)
+                d0 = origin[a] + (lo + 0.5) * h - centers[i, a]
+                r_c[q, a] = -(2.0 * d0 + h) * h * inv
+            block[q] = fits
+        for q in range(m):
+            for a in range(3):
+                r_c[q, a] = math.exp(r_c[q, a])
+        for q in range(m):  # the blocks' weights and normalisation
+            if not block[q]:
+                continue
+            c2, norm = c2_c[q], 1.0
+            for a in range(3):
+                lo, k, r = lo_c[q, a], cnt_c[q, a], r_c[q, a]
+                b = min(lo, out.shape[a] - 4)
+                base_c[q, a] = b
+                for j in range(4):
+                    w4[q, a, j] = 0.0
+                v, total = 1.0, 0.0
+                for j in range(4):
+                    if j < k:
+                        w4[q, a, lo - b + j] = v
+                        total += v
+                    v *= r
+                    r *= c2
+                norm *= total
+            f0_c[q] = inv_vol / norm if norm > 0.0 else 0.0
+            if not norm > 0.0:  # nothing to add (an empty window)
+                cnt_c[q, 0] = 0
+        for q in range(m):
+            i = start + q
+            if block[q]:
+                if cnt_c[q, 0] == 0:
                     continue
-                if nk == 1 and (cz == 3 or cz == 4):  # one field (one albedo: _make_medium)
+                f0, bx, by, bz = f0_c[q], base_c[q, 0], base_c[q, 1], base_c[q, 2]
+                if nk == 1:  # one field (one albedo: _make_medium)
                     v0 = values[i, 0]
-                    flat[p] += v0 * (fxy * w0)
-                    flat[p + one] += v0 * (fxy * w1)
-                    flat[p + np.uint64(2)] += v0 * (fxy * w2)
-                    if cz == 4:
-                        flat[p + np.uint64(3)] += v0 * (fxy * w3)
-                    continue
-                for z in range(np.uint64(cz)):  # unsigned: no wraparound test (np.uint64
-                    # of each index: plain Python's int - uint64 is a float)
-                    f = fxy * w[2, z]
-                    for k in range(unk):
-                        flat[p + np.uint64(z) * unk + np.uint64(k)] += values[i, k] * f
+                    for x in range(4):
+                        fx = f0 * w4[q, 0, x]
+                        for y in range(4):
+                            fxy = fx * w4[q, 1, y]
+                            p = np.uint64(((bx + x) * ny + by + y) * nz + bz)
+                            flat[p] += v0 * (fxy * w4[q, 2, 0])
+                            flat[p + one] += v0 * (fxy * w4[q, 2, 1])
+                            flat[p + np.uint64(2)] += v0 * (fxy * w4[q, 2, 2])
+                            flat[p + np.uint64(3)] += v0 * (fxy * w4[q, 2, 3])
+                elif nk == 2:  # extinction, scattering side by side
+                    v0, v1 = values[i, 0], values[i, 1]
+                    for x in range(4):
+                        fx = f0 * w4[q, 0, x]
+                        for y in range(4):
+                            fxy = fx * w4[q, 1, y]
+                            p = np.uint64((((bx + x) * ny + by + y) * nz + bz) * 2)
+                            f = fxy * w4[q, 2, 0]
+                            flat[p] += v0 * f
+                            flat[p + one] += v1 * f
+                            f = fxy * w4[q, 2, 1]
+                            flat[p + np.uint64(2)] += v0 * f
+                            flat[p + np.uint64(3)] += v1 * f
+                            f = fxy * w4[q, 2, 2]
+                            flat[p + np.uint64(4)] += v0 * f
+                            flat[p + np.uint64(5)] += v1 * f
+                            f = fxy * w4[q, 2, 3]
+                            flat[p + np.uint64(6)] += v0 * f
+                            flat[p + np.uint64(7)] += v1 * f
+                else:
+                    for x in range(4):
+                        fx = f0 * w4[q, 0, x]
+                        for y in range(4):
+                            fxy = fx * w4[q, 1, y]
+                            p = np.uint64((((bx + x) * ny + by + y) * nz + bz) * nk)
+                            for z in range(np.uint64(4)):
+                                f = fxy * w4[q, 2, z]
+                                for k in range(unk):
+                                    flat[p + z * unk + np.uint64(k)] += values[i, k] * f
+                continue
+            # a wider window (a metaball wider than a cell, or a grid under 4 cells an axis)
+            c2, norm = c2_c[q], 1.0
+            for a in range(3):
+                r = r_c[q, a]
+                v, total = 1.0, 0.0
+                for j in range(cnt_c[q, a]):
+                    w[a, j] = v
+                    total += v
+                    v *= r
+                    r *= c2
+                norm *= total
+            if norm <= 0.0:
+                continue
+            f0 = inv_vol / norm
+            lx, ly, lz = lo_c[q, 0], lo_c[q, 1], lo_c[q, 2]
+            for x in range(cnt_c[q, 0]):
+                fx = f0 * w[0, x]
+                for y in range(cnt_c[q, 1]):
+                    fxy = fx * w[1, y]
+                    p = np.uint64((((lx + x) * ny + ly + y) * nz + lz) * nk)
+                    for z in range(np.uint64(cnt_c[q, 2])):  # unsigned: no wraparound test
+                        f = fxy * w[2, z]
+                        for k in range(unk):
+                            flat[p + z * unk + np.uint64(k)] += values[i, k] * f
     return out
 
 

@@ -299,12 +299,15 @@ def _splat_cell_by_cell(centers, sigma, values, origin, h, out):
     return out
 
 
-@pytest.mark.parametrize("fields", [2, 3])
+@pytest.mark.parametrize("fields", [1, 2, 3])
 def test_splat_runs_unrolled_bitwise(fields):
-    """The splat's runs of 3 and 4 cells along z unrolled for the solve's two fields: the bits of
-    the cell-by-cell loop, for metaballs from a tenth of a cell to three cells wide (runs of 1 to
-    13 cells), some cut by the grid's faces (a run's cell or field swapped, a fourth cell added
-    to a run of 3, a product regrouped)."""
+    """The splat's windows of up to 4 cells an axis added as a fixed 4 x 4 x 4 block (zero
+    weights beyond the window, the block moved inside at the grid's faces), its metaballs'
+    widths and weights taken a chunk at a time: the bits of the cell-by-cell loop, for one, two
+    (the solve's) and three fields, metaballs from a tenth of a cell to three cells wide (runs
+    of 1 to 13 cells), some cut by the grid's faces, runs of equal widths (a zero weight left
+    non-zero, a block not moved at a face, a cell or field swapped, a product regrouped, an
+    exponential reused across widths)."""
     import numba
 
     rng = np.random.default_rng(5 + fields)
@@ -312,6 +315,7 @@ def test_splat_runs_unrolled_bitwise(fields):
     hi = grid.origin + np.asarray(grid.shape) * grid.h
     centers = rng.uniform(grid.origin - 0.5, hi + 0.5, (600, 3))
     sigma = grid.h * np.exp(rng.uniform(np.log(0.1), np.log(3.0), 600))
+    sigma[100:400:3] = sigma[99:399:3]  # runs of one width (a look-dev sample has two widths)
     values = rng.uniform(0.1, 2.0, (600, fields))
     before = kernels.active()
     kernels.select("numba")
