@@ -897,36 +897,71 @@ def sun_phase(direction, g_prime) -> np.ndarray:
 def _gather_loop(fields, origin, h, points, out):
     """Trilinear value of each cell-centred field at each point (0 outside the grid): each
     point's eight corner weights and cells taken once for all the fields (the same products
-    and sums per field as :func:`_trilinear`: the same bits)."""
+    and sums per field as :func:`_trilinear`: the same bits). A chunk of SPLAT_CHUNK points at a
+    time: their cell units, corners and weights each in a loop of its own (vectorised, not one
+    point's chain of division, floor and products at a time), then their sums; a point whose
+    eight corners are not all inside takes them one by one."""
     nf, nx, ny, nz = fields.shape
     flat = fields.reshape(nf, nx * ny * nz)
     w = np.empty(8)
     cell = np.empty(8, np.int64)
-    for i in range(points.shape[0]):
-        u0 = (points[i, 0] - origin[0]) / h - 0.5
-        u1 = (points[i, 1] - origin[1]) / h - 0.5
-        u2 = (points[i, 2] - origin[2]) / h - 0.5
-        i0, j0, k0 = int(math.floor(u0)), int(math.floor(u1)), int(math.floor(u2))
-        f0, f1, f2 = u0 - i0, u1 - j0, u2 - k0
-        m = 0  # the corners inside the grid, in _trilinear's order
-        for dx in range(2):
-            x = i0 + dx
-            wx = f0 if dx else 1.0 - f0
-            for dy in range(2):
-                y = j0 + dy
-                wy = f1 if dy else 1.0 - f1
-                for dz in range(2):
-                    z = k0 + dz
-                    if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
-                        continue
-                    w[m] = wx * wy * (f2 if dz else 1.0 - f2)
-                    cell[m] = (x * ny + y) * nz + z
-                    m += 1
-        for f in range(nf):
-            value = 0.0
-            for c in range(m):
-                value += w[c] * flat[f, cell[c]]
-            out[i, f] += value
+    u = np.empty((3, SPLAT_CHUNK))
+    lo = np.empty((3, SPLAT_CHUNK), np.int64)
+    wc = np.empty((8, SPLAT_CHUNK))
+    cc = np.empty((8, SPLAT_CHUNK), np.int64)
+    inside = np.empty(SPLAT_CHUNK, np.bool_)
+    plane = ny * nz
+    for start in range(0, points.shape[0], SPLAT_CHUNK):
+        m = min(SPLAT_CHUNK, points.shape[0] - start)
+        for a in range(3):
+            o = origin[a]
+            for q in range(m):
+                u[a, q] = (points[start + q, a] - o) / h - 0.5
+            for q in range(m):
+                lo[a, q] = int(math.floor(u[a, q]))
+        for q in range(m):
+            inside[q] = (0 <= lo[0, q] < nx - 1 and 0 <= lo[1, q] < ny - 1
+                         and 0 <= lo[2, q] < nz - 1)
+        for q in range(m):  # the corners in _trilinear's order: x, then y, then z
+            f0, f1, f2 = u[0, q] - lo[0, q], u[1, q] - lo[1, q], u[2, q] - lo[2, q]
+            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+            a00, a01, a10, a11 = g0 * g1, g0 * f1, f0 * g1, f0 * f1
+            wc[0, q], wc[1, q], wc[2, q], wc[3, q] = a00 * g2, a00 * f2, a01 * g2, a01 * f2
+            wc[4, q], wc[5, q], wc[6, q], wc[7, q] = a10 * g2, a10 * f2, a11 * g2, a11 * f2
+            c = (lo[0, q] * ny + lo[1, q]) * nz + lo[2, q]
+            cc[0, q], cc[1, q], cc[2, q], cc[3, q] = c, c + 1, c + nz, c + nz + 1
+            c += plane
+            cc[4, q], cc[5, q], cc[6, q], cc[7, q] = c, c + 1, c + nz, c + nz + 1
+        for q in range(m):
+            i = start + q
+            if inside[q]:
+                for f in range(nf):
+                    value = 0.0
+                    for c in range(8):
+                        value += wc[c, q] * flat[f, cc[c, q]]
+                    out[i, f] += value
+                continue
+            i0, j0, k0 = lo[0, q], lo[1, q], lo[2, q]
+            f0, f1, f2 = u[0, q] - i0, u[1, q] - j0, u[2, q] - k0
+            k = 0  # the corners inside the grid, in _trilinear's order
+            for dx in range(2):
+                x = i0 + dx
+                wx = f0 if dx else 1.0 - f0
+                for dy in range(2):
+                    y = j0 + dy
+                    wy = f1 if dy else 1.0 - f1
+                    for dz in range(2):
+                        z = k0 + dz
+                        if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
+                            continue
+                        w[k] = wx * wy * (f2 if dz else 1.0 - f2)
+                        cell[k] = (x * ny + y) * nz + z
+                        k += 1
+            for f in range(nf):
+                value = 0.0
+                for c in range(k):
+                    value += w[c] * flat[f, cell[c]]
+                out[i, f] += value
     return out
 
 

@@ -225,14 +225,16 @@ def test_source_iteration_on_the_transposed_grid_bitwise(shape):
 
 
 def test_gather_takes_each_trilinear_value_bitwise():
-    """The gather's corner weights taken once per point for all fields: each field's value the
-    bits of the one-field stencil ``_trilinear`` (points inside, on the faces and outside the
-    grid), and the NumPy form's to 1e-12."""
+    """The gather's corner weights taken once per point for all fields, a chunk of points at a
+    time (three chunks, the last part-full): each field's value the bits of the one-field
+    stencil ``_trilinear`` (points inside, on the faces and outside the grid: the corners one by
+    one), and the NumPy form's to 1e-12 (a corner's cell or weight swapped, a point of another
+    chunk's slot)."""
     rng = np.random.default_rng(11)
     grid = ms.Grid(np.array([-1.0, 0.5, -2.0]), 0.6, (5, 4, 7))
     fields = rng.uniform(-1, 1, (5,) + grid.shape)
     hi = grid.origin + np.asarray(grid.shape) * grid.h
-    pts = rng.uniform(grid.origin - 1.0, hi + 1.0, (400, 3))
+    pts = rng.uniform(grid.origin - 1.0, hi + 1.0, (2 * ms.SPLAT_CHUNK + 100, 3))
     got, want = _compiled_and_numpy(ms.gather, list(fields), grid, pts)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
     u = (pts - grid.origin) / grid.h - 0.5
