@@ -179,12 +179,13 @@ MIN_THIN_CELLS = 4
 MAX_THIN_FACTOR = 3
 
 
-def make_grid(metaballs: Metaballs, model: MultipleScattering, finer: float = 1.0) -> Grid:
+def make_grid(metaballs: Metaballs, model: MultipleScattering, finer: float = 1.0,
+              bounds: tuple | None = None) -> Grid:
     """Cubic cells around every metaball's 3 sigma, ``resolution`` along the longest axis, finer
     where the box is thin: at least MIN_THIN_CELLS across its thinnest axis; the cell then
     divided by ``finer`` (:func:`depth_factor`); at most MAX_THIN_FACTOR x ``resolution`` along
-    the longest."""
-    lo, hi = _bounds(metaballs)
+    the longest. ``bounds``: the metaballs' box (:func:`_bounds`) where it is known."""
+    lo, hi = _bounds(metaballs) if bounds is None else bounds
     longest = max(float((hi - lo).max()), 1e-12)
     h = longest / model.resolution
     h = max(min(h, float((hi - lo).min()) / MIN_THIN_CELLS) / finer,
@@ -222,12 +223,15 @@ def _bounds(metaballs: Metaballs) -> tuple:
 
 def _bounds_loop(centers, sigma, lo, hi):
     """lo, hi: the least centre - 3 sigma and the greatest centre + 3 sigma per axis (one pass,
-    the same bits as NumPy's reductions: min and max round nothing)."""
+    the same bits as NumPy's reductions: min and max round nothing; six running values in
+    registers, not in lo and hi: 3x faster)."""
+    l0, l1, l2, h0, h1, h2 = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
     for i in range(centers.shape[0]):
         r = 3 * sigma[i]
-        for a in range(3):
-            lo[a] = min(lo[a], centers[i, a] - r)
-            hi[a] = max(hi[a], centers[i, a] + r)
+        x, y, z = centers[i, 0], centers[i, 1], centers[i, 2]
+        l0, l1, l2 = min(l0, x - r), min(l1, y - r), min(l2, z - r)
+        h0, h1, h2 = max(h0, x + r), max(h1, y + r), max(h2, z + r)
+    lo[0], lo[1], lo[2], hi[0], hi[1], hi[2] = l0, l1, l2, h0, h1, h2
     return lo
 
 
@@ -321,18 +325,21 @@ MAX_LABEL_CELLS = 2e7
 
 def _cells_loop(centers, c, flat):
     """Bins the centres in cells of size c from the lowest (an empty cell on every side): each
-    one's flat cell index into ``flat`` (left alone past MAX_LABEL_CELLS); returns the shape."""
+    one's flat cell index into ``flat`` (left alone past MAX_LABEL_CELLS); returns the shape.
+    The running least centre and greatest cell kept in registers (not in arrays)."""
     n = centers.shape[0]
-    lo = np.full(3, np.inf)
+    lo0 = lo1 = lo2 = np.inf
     for i in range(n):
-        for a in range(3):
-            lo[a] = min(lo[a], centers[i, a])
+        lo0, lo1, lo2 = min(lo0, centers[i, 0]), min(lo1, centers[i, 1]), min(lo2, centers[i, 2])
     cell = np.zeros((n, 3), np.int64)
-    shape = np.zeros(3, np.int64)
+    s0 = s1 = s2 = 0
     for i in range(n):
-        for a in range(3):
-            cell[i, a] = int(math.floor((centers[i, a] - lo[a]) / c)) + 1
-            shape[a] = max(shape[a], cell[i, a] + 2)
+        x = int(math.floor((centers[i, 0] - lo0) / c)) + 1
+        y = int(math.floor((centers[i, 1] - lo1) / c)) + 1
+        z = int(math.floor((centers[i, 2] - lo2) / c)) + 1
+        cell[i, 0], cell[i, 1], cell[i, 2] = x, y, z
+        s0, s1, s2 = max(s0, x + 2), max(s1, y + 2), max(s2, z + 2)
+    shape = np.array([s0, s1, s2], np.int64)
     if float(shape[0]) * shape[1] * shape[2] <= MAX_LABEL_CELLS:
         for i in range(n):
             flat[i] = (cell[i, 0] * shape[1] + cell[i, 1]) * shape[2] + cell[i, 2]
@@ -601,7 +608,9 @@ def _march_loop(sig, src, s, h, entering, out):
     """Radiance along the travel direction s through every cell: slab by slab along s's
     dominant axis, L = L_up T + (S_up + S) / 2 (1 - T) with T = exp(-(sig_up + sig) / 2 dt),
     the upwind point's L, S and sig bilinear in the previous slab; outside the grid, the
-    current cell's ``entering`` (a field of the grid's shape: read on the upwind faces only)."""
+    current cell's ``entering`` (a field of the grid's shape: read on the upwind faces only).
+    Flat cell indices from the axes' strides (every array C-contiguous), not a 3-index array
+    written and read per cell and corner: the same arithmetic, 2-3x faster."""
     n = sig.shape
     ax = 0
     for a in range(3):
@@ -611,47 +620,57 @@ def _march_loop(sig, src, s, h, entering, out):
     dt = h / abs(s[ax])
     step = 1 if s[ax] > 0 else -1
     q1, q2 = -s[b1] * dt / h, -s[b2] * dt / h
-    idx = np.zeros(3, np.int64)
-    for m in range(n[ax]):
-        i = m if step > 0 else n[ax] - 1 - m
+    strides = (n[1] * n[2], n[2], 1)
+    sa, s1_, s2_ = strides[ax], strides[b1], strides[b2]
+    na, n1, n2 = n[ax], n[b1], n[b2]
+    sg, sr, en, ou = sig.reshape(sig.size), src.reshape(src.size), \
+        entering.reshape(entering.size), out.reshape(out.size)
+    for m in range(na):
+        i = m if step > 0 else na - 1 - m
         iu = i - step
-        for j in range(n[b1]):
-            for k in range(n[b2]):
-                idx[ax], idx[b1], idx[b2] = i, j, k
-                s1 = sig[idx[0], idx[1], idx[2]]
-                j1 = src[idx[0], idx[1], idx[2]]
-                e1 = entering[idx[0], idx[1], idx[2]]
+        up = 0 <= iu < na
+        for j in range(n1):
+            u1 = j + q1
+            j0i = int(math.floor(u1))
+            f1 = u1 - j0i
+            for k in range(n2):
+                c = i * sa + j * s1_ + k * s2_
+                s1 = sg[c]
+                j1 = sr[c]
+                e1 = en[c]
                 l0, s0, j0 = e1, s1, j1
-                if 0 <= iu < n[ax]:
-                    u1, u2 = j + q1, k + q2
-                    j0i, k0i = int(math.floor(u1)), int(math.floor(u2))
-                    f1, f2 = u1 - j0i, u2 - k0i
+                if up:
+                    u2 = k + q2
+                    k0i = int(math.floor(u2))
+                    f2 = u2 - k0i
                     l0, s0, j0 = 0.0, 0.0, 0.0
                     for dj in range(2):
+                        jj = j0i + dj
+                        wj = f1 if dj else 1.0 - f1
                         for dk in range(2):
-                            jj, kk = j0i + dj, k0i + dk
-                            w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
-                            if 0 <= jj < n[b1] and 0 <= kk < n[b2]:
-                                idx[ax], idx[b1], idx[b2] = iu, jj, kk
-                                l0 += w * out[idx[0], idx[1], idx[2]]
-                                s0 += w * sig[idx[0], idx[1], idx[2]]
-                                j0 += w * src[idx[0], idx[1], idx[2]]
+                            kk = k0i + dk
+                            w = wj * (f2 if dk else 1.0 - f2)
+                            if 0 <= jj < n1 and 0 <= kk < n2:
+                                cu = iu * sa + jj * s1_ + kk * s2_
+                                l0 += w * ou[cu]
+                                s0 += w * sg[cu]
+                                j0 += w * sr[cu]
                             else:
                                 l0 += w * e1
                                 s0 += w * s1
                                 j0 += w * j1
                 t = math.exp(-0.5 * (s0 + s1) * dt)
-                idx[ax], idx[b1], idx[b2] = i, j, k
-                out[idx[0], idx[1], idx[2]] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
+                ou[c] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
     return out
 
 
 def march(sig, src, direction, h, entering=0.0) -> np.ndarray:
     """Radiance along ``direction`` through every cell; ``entering``: what comes in from
     outside the grid (a number, or a field of the grid's shape, per cell it enters)."""
+    sig = np.ascontiguousarray(sig)
     out = np.zeros_like(sig)
     entering = np.ascontiguousarray(np.broadcast_to(np.asarray(entering, np.float64), sig.shape))
-    return _loop(_march_loop)(np.ascontiguousarray(sig), np.ascontiguousarray(src),
+    return _loop(_march_loop)(sig, np.ascontiguousarray(src),
                               np.asarray(direction, np.float64), float(h), entering, out)
 
 
@@ -1036,7 +1055,8 @@ def medium_scalars(model: MultipleScattering) -> tuple:
 
 def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScattering) -> _Medium:
     part = metaballs if len(index) == len(metaballs) else metaballs.subset(index)
-    grid, f = make_grid(part, model), model.forward_share
+    box, f = _bounds(part), model.forward_share
+    grid = make_grid(part, model, bounds=box)
     mass = gaussian_mass(part)
     one = len(part) > 0 and part.albedo.min() == part.albedo.max()  # splat the extinction alone
     amounts = mass[:, None] if one else np.stack([mass, mass * part.albedo], 1)
@@ -1044,7 +1064,7 @@ def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScatter
     sig_t = ext - f * sca
     finer = depth_factor(sig_t, grid.h, model)
     if finer > 1.0:  # its densest cells too deep to resolve their shadow: splat once more
-        grid = make_grid(part, model, finer)
+        grid = make_grid(part, model, finer, box)
         ext, sca = _densities(part, grid, amounts)
         sig_t = ext - f * sca
     albedo = (1.0 - f) * sca / np.maximum(sig_t, 1e-12)  # sigma_s' / sigma_t'

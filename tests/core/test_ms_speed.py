@@ -420,3 +420,77 @@ def test_an_empty_cloud_still_solves():
     with np.errstate(invalid="ignore"):
         light = ms.solve_light(empty, cm.DirectionalLight((0.0, 0.0, -1.0)))
     assert light.fluence.shape == (0,) and light.flux.shape == (0, 3)
+
+
+def _march_by_index(sig, src, s, h, entering, out):
+    """The beam's march as it was before its flat indices: each cell and upwind corner read
+    through a 3-index array (compiled below; the shipped loop must give its bits)."""
+    n = sig.shape
+    ax = 0
+    for a in range(3):
+        if abs(s[a]) > abs(s[ax]):
+            ax = a
+    b1, b2 = (ax + 1) % 3, (ax + 2) % 3
+    dt = h / abs(s[ax])
+    step = 1 if s[ax] > 0 else -1
+    q1, q2 = -s[b1] * dt / h, -s[b2] * dt / h
+    idx = np.zeros(3, np.int64)
+    for m in range(n[ax]):
+        i = m if step > 0 else n[ax] - 1 - m
+        iu = i - step
+        for j in range(n[b1]):
+            for k in range(n[b2]):
+                idx[ax], idx[b1], idx[b2] = i, j, k
+                s1 = sig[idx[0], idx[1], idx[2]]
+                j1 = src[idx[0], idx[1], idx[2]]
+                e1 = entering[idx[0], idx[1], idx[2]]
+                l0, s0, j0 = e1, s1, j1
+                if 0 <= iu < n[ax]:
+                    u1, u2 = j + q1, k + q2
+                    j0i, k0i = int(np.floor(u1)), int(np.floor(u2))
+                    f1, f2 = u1 - j0i, u2 - k0i
+                    l0, s0, j0 = 0.0, 0.0, 0.0
+                    for dj in range(2):
+                        for dk in range(2):
+                            jj, kk = j0i + dj, k0i + dk
+                            w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
+                            if 0 <= jj < n[b1] and 0 <= kk < n[b2]:
+                                idx[ax], idx[b1], idx[b2] = iu, jj, kk
+                                l0 += w * out[idx[0], idx[1], idx[2]]
+                                s0 += w * sig[idx[0], idx[1], idx[2]]
+                                j0 += w * src[idx[0], idx[1], idx[2]]
+                            else:
+                                l0 += w * e1
+                                s0 += w * s1
+                                j0 += w * j1
+                t = np.exp(-0.5 * (s0 + s1) * dt)
+                idx[ax], idx[b1], idx[b2] = i, j, k
+                out[idx[0], idx[1], idx[2]] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
+    return out
+
+
+@pytest.mark.parametrize("shape", [(7, 6, 5), (2, 9, 4), (5, 1, 3)])
+def test_march_by_flat_indices_bitwise(shape):
+    """The march toward the sun (and the sky's 26) on flat indices from the axes' strides: the
+    bits of the 3-index loop, along every lattice direction and four oblique ones, each axis
+    dominant either way, on grids one or two cells thin, with an entering field (an upwind
+    corner's cell or stride swapped, a weight's factors regrouped, a face's outside rule
+    lost)."""
+    import numba
+
+    rng = np.random.default_rng(sum(shape))
+    sig = rng.uniform(0.0, 3.0, shape) * (rng.uniform(size=shape) < 0.7)
+    src, entering = rng.uniform(0, 1, shape), rng.uniform(0.2, 1.0, shape)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        shipped = ms._loop(ms._march_loop)
+        reference = numba.njit(_march_by_index)
+    finally:
+        kernels.select(before)
+    oblique = [(0.3, 0.2, -0.9), (-0.7, 0.6, 0.1), (0.1, -0.95, 0.3), (0.5, 0.5, 0.45)]
+    for s in [*ms.DIRECTIONS, *(np.array(o) / np.linalg.norm(o) for o in oblique)]:
+        args = (sig, src, np.asarray(s, np.float64), 0.7, entering)
+        got, want = shipped(*args, np.zeros(shape)), reference(*args, np.zeros(shape))
+        assert got.tobytes() == want.tobytes(), s
+    assert (got > 0).all()  # every cell lit from the entering field
