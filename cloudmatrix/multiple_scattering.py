@@ -439,6 +439,7 @@ def _register_helpers() -> None:
     register_jitable(_source)
     register_jitable(_moments)
     register_jitable(_moments_of)
+    register_jitable(_sources_of)
 
 
 #: metaballs whose widths, windows and weights the splat takes together, before their adds
@@ -739,10 +740,10 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     iteration's moments in the source and gathers the new moments (fluence, flux) in mom (its
     moments on entry are the start; every array C-contiguous). The source's per-cell
     coefficients are taken once per iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1,
-    c2, c3); per direction its source (buf_s) and radiance one flat loop each
-    (:func:`_upwind_rows`), the moments of up to three steps of one layout added after their
-    sweeps in one pass (:func:`_moments_of`: the iteration 0.83-0.90x; buf_l is no longer
-    used). The 8 steps that do not cross x (ox = 0) are swept on the grid laid out (y, z, x),
+    c2, c3); the sources of up to three steps of one layout in one pass (:func:`_sources_of`),
+    each step's radiance one flat loop (:func:`_upwind_rows`), their moments added after their
+    sweeps in one pass (:func:`_moments_of`: the iteration 0.83-0.90x; buf_l and buf_s are no
+    longer used). The 8 steps that do not cross x (ox = 0) are swept on the grid laid out (y, z, x),
     where they cross its leading axis (slabs of whole planes) or run along its rows of nx cells
     (a step along z alone), not along rows of nz cells (one chain a row for z alone): those
     sweeps 4x faster for the transposes' cost.
@@ -754,8 +755,8 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     tr = trans.reshape(nd, n)
     al = alb.reshape(n)
     m = mom.reshape(4, n)
-    src = buf_s.reshape(n)
     rg = np.empty((3, n))  # the radiance of up to three steps whose moments are added at once
+    sg = np.empty((3, n))  # and their sources, taken in one pass
     c = np.empty((4, n))
     nx, ny, nz = alb.shape
     # (y, z, x): the flat cells read as (nx, ny nz) transposed; there the coefficients, the
@@ -797,14 +798,16 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
             e = d + 1  # the next steps of this layout, up to three, swept before their moments
             while e < nd and e - d < 3 and (offsets[e, 0] == 0) == laid:
                 e += 1
+            if laid:
+                _sources_of(cp, qp, dirs, p_sun, d, e - d, sg)
+            else:
+                _sources_of(c, q, dirs, p_sun, d, e - d, sg)
             for g in range(e - d):
                 ox, oy, oz = offsets[d + g, 0], offsets[d + g, 1], offsets[d + g, 2]
                 if laid:
-                    _source(cp, qp, dirs[d + g], p_sun[d + g], src)
-                    _upwind_rows(rg[g], src, tp[slot[d + g]], (ny, nz, nx), oy, oz, 0)
+                    _upwind_rows(rg[g], sg[g], tp[slot[d + g]], (ny, nz, nx), oy, oz, 0)
                 else:
-                    _source(c, q, dirs[d + g], p_sun[d + g], src)
-                    _upwind_rows(rg[g], src, tr[d + g], alb.shape, ox, oy, oz)
+                    _upwind_rows(rg[g], sg[g], tr[d + g], alb.shape, ox, oy, oz)
             _moments_of(mp if laid else m, rg, omega, dirs, d, e - d)
             d = e
         if laid:
@@ -818,6 +821,29 @@ def _source(c, q, w, ps, src):
     wx, wy, wz = w[0], w[1], w[2]
     for i in range(src.shape[0]):
         src[i] = c[0, i] + wx * c[1, i] + wy * c[2, i] + wz * c[3, i] + q[i] * ps
+
+
+def _sources_of(c, q, dirs, p_sun, d, count, sg):
+    """sg[g]: the source of step d + g (g < count <= 3), each cell's the bits of one
+    :func:`_source` a step; the coefficients and q read once for up to three steps, not once a
+    step."""
+    if count == 1:
+        _source(c, q, dirs[d], p_sun[d], sg[0])
+        return
+    ax, ay, az, pa = dirs[d, 0], dirs[d, 1], dirs[d, 2], p_sun[d]
+    bx, by, bz, pb = dirs[d + 1, 0], dirs[d + 1, 1], dirs[d + 1, 2], p_sun[d + 1]
+    s0, s1, c0, c1, c2, c3 = sg[0], sg[1], c[0], c[1], c[2], c[3]
+    if count == 2:
+        for i in range(q.shape[0]):
+            s0[i] = c0[i] + ax * c1[i] + ay * c2[i] + az * c3[i] + q[i] * pa
+            s1[i] = c0[i] + bx * c1[i] + by * c2[i] + bz * c3[i] + q[i] * pb
+        return
+    cx, cy, cz, pc = dirs[d + 2, 0], dirs[d + 2, 1], dirs[d + 2, 2], p_sun[d + 2]
+    s2 = sg[2]
+    for i in range(q.shape[0]):
+        s0[i] = c0[i] + ax * c1[i] + ay * c2[i] + az * c3[i] + q[i] * pa
+        s1[i] = c0[i] + bx * c1[i] + by * c2[i] + bz * c3[i] + q[i] * pb
+        s2[i] = c0[i] + cx * c1[i] + cy * c2[i] + cz * c3[i] + q[i] * pc
 
 
 def _moments(m, r, om, w):
@@ -1327,22 +1353,27 @@ def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
     w, t, fr = np.empty(nd), np.empty(nd), np.empty(nd)
     j = np.empty(nd, np.int64)
     tab = np.ascontiguousarray(table.T).ravel()  # (cosines, |M|): the candidates side by side
-    st, ss = np.empty(nm), np.empty(nm)
+    st, ss, gain = np.empty(nm), np.empty(nm), np.empty(nm)
     unm = np.uint64(nm)
     for q in range(cells.shape[0]):
         x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
+        ux, uy, uz = unit[0, x, y, z], unit[1, x, y, z], unit[2, x, y, z]
+        for d in range(nd):
+            t[d] = target[d, x, y, z]
         mean = 0.0
         for d in range(nd):
-            c = dirs[d, 0] * unit[0, x, y, z] + dirs[d, 1] * unit[1, x, y, z] \
-                + dirs[d, 2] * unit[2, x, y, z]
+            c = dirs[d, 0] * ux + dirs[d, 1] * uy + dirs[d, 2] * uz
             u = (min(max(c, -1.0), 1.0) + 1.0) * 0.5 * (nc - 1)
             j[d] = min(int(u), nc - 2)
             fr[d] = u - j[d]
-            t[d] = target[d, x, y, z]
             mean += omega[d] * abs(t[d])
         floor = max(LOBE_FLOOR * mean / (4.0 * math.pi), 1e-300)
-        for d in range(nd):  # (x ** 1 is x: the shipped power without pow's cost)
-            w[d] = omega[d] / (max(t[d], floor) if power == 1.0 else max(t[d], floor) ** power)
+        if power == 1.0:  # x ** 1 is x: the shipped power without pow's cost (its own loop,
+            for d in range(nd):  # the divisions side by side)
+                w[d] = omega[d] / max(t[d], floor)
+        else:
+            for d in range(nd):
+                w[d] = omega[d] / max(t[d], floor) ** power
         st[:] = 0.0
         ss[:] = 0.0
         for d in range(nd):  # every candidate at once (its sums in the same order; unsigned
@@ -1354,11 +1385,15 @@ def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
                 v = tab[lo + u] + f * (tab[hi + u] - tab[lo + u])
                 st[i] += wd * v * td
                 ss[i] += wd * v * v
-        best, best_p, best_m = -1.0, 0.0, 0.0
+        for i in range(nm):  # the residual's fall (sum w t^2 - gain), the divisions side by side
+            gain[i] = st[i] * st[i] / max(ss[i], 1e-300)
+        best, pick = -1.0, -1
         for i in range(nm):
-            gain = st[i] * st[i] / max(ss[i], 1e-300)  # the residual's fall: sum w t^2 - gain
-            if gain > best:
-                best, best_p, best_m = gain, st[i] / max(ss[i], 1e-300), mus[i]
+            if gain[i] > best:
+                best, pick = gain[i], i
+        best_p, best_m = 0.0, 0.0
+        if pick >= 0:
+            best_p, best_m = st[pick] / max(ss[pick], 1e-300), mus[pick]
         out[0, x, y, z] = best_p
         for k in range(3):
             out[k + 1, x, y, z] = best_p * best_m * unit[k, x, y, z]
