@@ -12,6 +12,16 @@ on an unchanged cloud (the media kept) and cold (its grid dropped: ``bench_ms_co
 alone (``solve_light``, turned). Prints JSON: ms (fastest, median), the ratio to the plain
 first pass of the same run and, for the first passes with the solve, the solve's share of each
 call's own total (``FirstPassResult.timings``: lowest, median).
+
+    nice -n 10 .venv/bin/python -m benchmarks.bench_ms_pieces --profile compact [--repeats 9]
+
+``--profile CLOUD``: instead, the solve's pieces on one cloud (``compact`` / ``cumulus``:
+bench_first_pass's 24 000-metaball clouds, ``cumulus_b``: the study's, or a ``.npz`` of
+metaballs with ``centers``, ``radii``, ``density``, ``albedo``, a trailing ``0`` allowed, as the
+look-dev samples' dumps): the preset's first pass cold (the cloud's grid dropped) and with the
+sun turned, one thread, CPU time (``time.process_time``), each compiled loop and the solve's
+Python steps timed on their own (fastest / median ms per call, calls per frame), beside the
+plain first pass and the preset without its solve.
 """
 
 from __future__ import annotations
@@ -73,10 +83,94 @@ def cases(mb) -> dict:
     return out
 
 
+#: the solve's Python steps the profile times (besides every compiled loop)
+PROFILED = ("solve_light", "_make_medium", "pieces", "make_grid", "splat", "_read_cells",
+            "_step_transmittance", "march", "fit_lobe", "gather")
+
+
+def profile_cloud(name: str):
+    """(metaballs, pixel size) of ``--profile``'s cloud."""
+    if name.endswith(".npz"):
+        z = np.load(name)
+        get = lambda k: z[k] if k in z else z[k + "0"]  # noqa: E731
+        return cm.Metaballs(get("centers"), get("radii"), density=get("density"),
+                            albedo=get("albedo")), 0.25
+    if name == "cumulus_b":
+        from benchmarks.bench_ms_cost import study_cloud
+        mb = study_cloud()
+        return mb, float(np.median(mb.radii)) / 10.0
+    from benchmarks.bench_first_pass import clouds
+    return clouds(24_000)[name], None
+
+
+def profile(name: str, repeats: int) -> dict:
+    """The solve's pieces (``--profile``): CPU ms fastest / median per call and calls per frame."""
+    mb, px = profile_cloud(name)
+    cm.kernels.select("numba")
+    cm.kernels.select_threads(1)
+    spent: dict = {}
+    loop, wrapped = ms._loop, {}
+
+    def timed(fn, key):
+        def call(*a, **k):
+            t0 = time.process_time()
+            out = fn(*a, **k)
+            spent.setdefault(key, []).append(1e3 * (time.process_time() - t0))
+            return out
+        return call
+
+    def timed_loop(fn):
+        return timed(loop(fn), fn.__name__)
+
+    for step in PROFILED:
+        wrapped[step] = getattr(ms, step)
+        setattr(ms, step, timed(wrapped[step], step))
+    ms._loop = timed_loop
+    preset = cm.presets.PHYSICAL_FIRST_PASS
+    runs = {"plain first pass": {}, "preset without its solve": {**preset,
+                                                                 "multiple_scattering": None},
+            "shipped, cold": preset, "shipped, sun turned": preset}
+    suns = [cm.DirectionalLight((0.35 + 0.01 * k, 0.25, -1.0)) for k in range(2)]
+    out = {"cloud": name, "metaballs": len(mb), "repeats": repeats}
+    try:
+        for case, kw in runs.items():
+            totals = []
+            for r in range(repeats + 1):  # the first: compile, warm
+                if r == 1:
+                    spent.clear()
+                if case == "shipped, cold":
+                    drop_grid(ms, mb.centers)
+                t0 = time.process_time()
+                cm.first_pass(mb, [suns[r % 2]], scale=0.5, pixel_size=px, **kw)
+                if r:
+                    totals.append(1e3 * (time.process_time() - t0))
+            row = {"ms": [round(min(totals), 2), round(float(np.median(totals)), 2)]}
+            if "shipped" in case:
+                row["pieces"] = {k: {"ms": [round(min(v), 3), round(float(np.median(v)), 3)],
+                                     "calls": len(v) // repeats}
+                                 for k, v in sorted(spent.items(),
+                                                    key=lambda kv: -float(np.median(kv[1]))
+                                                    * len(kv[1]))}
+            out[case] = row
+    finally:
+        ms._loop = loop
+        for step, fn in wrapped.items():
+            setattr(ms, step, fn)
+    out["grids"] = [list(m.grid.shape) for m in ms._medium(mb, preset["multiple_scattering"])]
+    with open("/proc/loadavg") as f:
+        out["loadavg"] = f.read().split()[:3]
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--profile", metavar="CLOUD",
+                    help="the solve's pieces on one cloud: compact, cumulus, cumulus_b or a .npz")
     args = ap.parse_args(argv)
+    if args.profile:
+        print(json.dumps(profile(args.profile, args.repeats), indent=1))
+        return
     mb = sunset_cloud()
     fns = cases(mb)
     for fn in fns.values():
