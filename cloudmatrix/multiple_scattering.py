@@ -1293,21 +1293,39 @@ def solve_sky(metaballs: Metaballs, model: MultipleScattering = MultipleScatteri
 
 def _radiance_loop(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
     """rad[d]: the radiance along lattice direction d in every cell, one upwind sweep per
-    direction of the source from the moments mom (the source iteration's sweep, kept)."""
+    direction of the source from the moments mom (the source iteration's sweep, kept); the
+    sources of three directions at a time in one pass (the albedo, moments and q read once for
+    three, each cell's source the same expression: the same bits)."""
     nd = offsets.shape[0]
     n = alb.size
     inv4pi = 1.0 / (4.0 * math.pi)
     tr, out = trans.reshape(nd, n), rad.reshape(nd, n)
     al, q = alb.reshape(n), qs.reshape(n)
     m0, m1, m2, m3 = mom[0].reshape(n), mom[1].reshape(n), mom[2].reshape(n), mom[3].reshape(n)
-    src = np.empty(n)
-    for d in range(nd):
-        wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
-        ps = p_sun[d]
-        for i in range(n):
-            src[i] = al[i] * inv4pi * (m0[i] + g3 * (wx * m1[i] + wy * m2[i] + wz * m3[i])) \
-                + q[i] * ps
-        _upwind_rows(out[d], src, tr[d], alb.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
+    sg = np.empty((3, n))
+    for d in range(0, nd, 3):
+        count = min(3, nd - d)
+        if count < 3:  # the last one or two
+            for g in range(count):
+                wx, wy, wz, ps = dirs[d + g, 0], dirs[d + g, 1], dirs[d + g, 2], p_sun[d + g]
+                sr = sg[g]
+                for i in range(n):
+                    sr[i] = al[i] * inv4pi * (m0[i] + g3 * (wx * m1[i] + wy * m2[i]
+                                                            + wz * m3[i])) + q[i] * ps
+        else:
+            ax, ay, az, pa = dirs[d, 0], dirs[d, 1], dirs[d, 2], p_sun[d]
+            bx, by, bz, pb = dirs[d + 1, 0], dirs[d + 1, 1], dirs[d + 1, 2], p_sun[d + 1]
+            cx, cy, cz, pc = dirs[d + 2, 0], dirs[d + 2, 1], dirs[d + 2, 2], p_sun[d + 2]
+            s0, s1, s2 = sg[0], sg[1], sg[2]
+            for i in range(n):
+                a = al[i] * inv4pi
+                s0[i] = a * (m0[i] + g3 * (ax * m1[i] + ay * m2[i] + az * m3[i])) + q[i] * pa
+                s1[i] = a * (m0[i] + g3 * (bx * m1[i] + by * m2[i] + bz * m3[i])) + q[i] * pb
+                s2[i] = a * (m0[i] + g3 * (cx * m1[i] + cy * m2[i] + cz * m3[i])) + q[i] * pc
+        for g in range(count):
+            e = d + g
+            _upwind_rows(out[e], sg[g], tr[e], alb.shape, offsets[e, 0], offsets[e, 1],
+                         offsets[e, 2])
     return rad
 
 
