@@ -944,8 +944,10 @@ def _gather_loop(fields, origin, h, points, out):
     point's eight corner weights and cells taken once for all the fields (the same products
     and sums per field as :func:`_trilinear`: the same bits). A chunk of SPLAT_CHUNK points at a
     time: their cell units, corners and weights each in a loop of its own (vectorised, not one
-    point's chain of division, floor and products at a time), then their sums; a point whose
-    eight corners are not all inside takes them one by one."""
+    point's chain of division, floor and products at a time), then their sums (the solves' five
+    fields' five sums side by side, each in its corners' order: 0.63x, not one field's chain of
+    eight adds after another's); a point whose eight corners are not all inside takes them one
+    by one."""
     nf, nx, ny, nz = fields.shape
     flat = fields.reshape(nf, nx * ny * nz)
     w = np.empty(8)
@@ -979,6 +981,21 @@ def _gather_loop(fields, origin, h, points, out):
             cc[4, q], cc[5, q], cc[6, q], cc[7, q] = c, c + 1, c + nz, c + nz + 1
         for q in range(m):
             i = start + q
+            if inside[q] and nf == 5:  # the solves' five fields: five sums side by side
+                v0 = v1 = v2 = v3 = v4 = 0.0
+                for c in range(8):
+                    wq, k = wc[c, q], cc[c, q]
+                    v0 += wq * flat[0, k]
+                    v1 += wq * flat[1, k]
+                    v2 += wq * flat[2, k]
+                    v3 += wq * flat[3, k]
+                    v4 += wq * flat[4, k]
+                out[i, 0] += v0
+                out[i, 1] += v1
+                out[i, 2] += v2
+                out[i, 3] += v3
+                out[i, 4] += v4
+                continue
             if inside[q]:
                 for f in range(nf):
                     value = 0.0

@@ -224,15 +224,17 @@ def test_source_iteration_on_the_transposed_grid_bitwise(shape):
     np.testing.assert_array_equal(run(shipped), run(in_place))
 
 
-def test_gather_takes_each_trilinear_value_bitwise():
+@pytest.mark.parametrize("count", [5, 3])
+def test_gather_takes_each_trilinear_value_bitwise(count):
     """The gather's corner weights taken once per point for all fields, a chunk of points at a
-    time (three chunks, the last part-full): each field's value the bits of the one-field
-    stencil ``_trilinear`` (points inside, on the faces and outside the grid: the corners one by
-    one), and the NumPy form's to 1e-12 (a corner's cell or weight swapped, a point of another
-    chunk's slot)."""
+    time (three chunks, the last part-full), the solves' five fields summed side by side and
+    any other count one after another: each field's value the bits of the one-field stencil
+    ``_trilinear`` (points inside, on the faces and outside the grid: the corners one by one),
+    and the NumPy form's to 1e-12 (a corner's cell or weight swapped, a point of another
+    chunk's slot, two fields' sums crossed)."""
     rng = np.random.default_rng(11)
     grid = ms.Grid(np.array([-1.0, 0.5, -2.0]), 0.6, (5, 4, 7))
-    fields = rng.uniform(-1, 1, (5,) + grid.shape)
+    fields = rng.uniform(-1, 1, (count,) + grid.shape)
     hi = grid.origin + np.asarray(grid.shape) * grid.h
     pts = rng.uniform(grid.origin - 1.0, hi + 1.0, (2 * ms.SPLAT_CHUNK + 100, 3))
     got, want = _compiled_and_numpy(ms.gather, list(fields), grid, pts)
