@@ -496,3 +496,112 @@ def test_march_by_flat_indices_bitwise(shape):
         got, want = shipped(*args, np.zeros(shape)), reference(*args, np.zeros(shape))
         assert got.tobytes() == want.tobytes(), s
     assert (got > 0).all()  # every cell lit from the entering field
+
+
+def _radiance_per_direction(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
+    """The radiance sweep as it was before three directions' sources were taken in one pass:
+    each direction's source in a loop of its own (compiled below; the shipped loop must give
+    its bits)."""
+    nd = offsets.shape[0]
+    n = alb.size
+    inv4pi = 1.0 / (4.0 * np.pi)
+    tr, out = trans.reshape(nd, n), rad.reshape(nd, n)
+    al, q = alb.reshape(n), qs.reshape(n)
+    m0, m1, m2, m3 = mom[0].reshape(n), mom[1].reshape(n), mom[2].reshape(n), mom[3].reshape(n)
+    src = np.empty(n)
+    for d in range(nd):
+        wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
+        ps = p_sun[d]
+        for i in range(n):
+            src[i] = al[i] * inv4pi * (m0[i] + g3 * (wx * m1[i] + wy * m2[i] + wz * m3[i])) \
+                + q[i] * ps
+        ms._upwind_rows(out[d], src, tr[d], alb.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
+    return rad
+
+
+def _fit_lobe_one_pass(target, unit, cells, dirs, omega, power, table, mus, out):
+    """The lobe fit as it was before its weights and gains had loops of their own (compiled
+    below; the shipped loop must give its bits)."""
+    nd = dirs.shape[0]
+    nm, nc = ms.LOBE_MUS, table.shape[1]
+    w, t, fr = np.empty(nd), np.empty(nd), np.empty(nd)
+    j = np.empty(nd, np.int64)
+    tab = np.ascontiguousarray(table.T).ravel()  # (cosines, |M|): the candidates side by side
+    st, ss = np.empty(nm), np.empty(nm)
+    unm = np.uint64(nm)
+    for q in range(cells.shape[0]):
+        x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
+        mean = 0.0
+        for d in range(nd):
+            c = dirs[d, 0] * unit[0, x, y, z] + dirs[d, 1] * unit[1, x, y, z] \
+                + dirs[d, 2] * unit[2, x, y, z]
+            u = (min(max(c, -1.0), 1.0) + 1.0) * 0.5 * (nc - 1)
+            j[d] = min(int(u), nc - 2)
+            fr[d] = u - j[d]
+            t[d] = target[d, x, y, z]
+            mean += omega[d] * abs(t[d])
+        floor = max(ms.LOBE_FLOOR * mean / (4.0 * np.pi), 1e-300)
+        for d in range(nd):  # (x ** 1 is x: the shipped power without pow's cost)
+            w[d] = omega[d] / (max(t[d], floor) if power == 1.0 else max(t[d], floor) ** power)
+        st[:] = 0.0
+        ss[:] = 0.0
+        for d in range(nd):  # every candidate at once (its sums in the same order; unsigned
+            # indices: no wraparound test, the loop vectorised)
+            lo, f, wd, td = np.uint64(j[d] * nm), fr[d], w[d], t[d]
+            hi = lo + unm
+            for i in range(unm):
+                u = np.uint64(i)
+                v = tab[lo + u] + f * (tab[hi + u] - tab[lo + u])
+                st[i] += wd * v * td
+                ss[i] += wd * v * v
+        best, best_p, best_m = -1.0, 0.0, 0.0
+        for i in range(nm):
+            gain = st[i] * st[i] / max(ss[i], 1e-300)  # the residual's fall: sum w t^2 - gain
+            if gain > best:
+                best, best_p, best_m = gain, st[i] / max(ss[i], 1e-300), mus[i]
+        out[0, x, y, z] = best_p
+        for k in range(3):
+            out[k + 1, x, y, z] = best_p * best_m * unit[k, x, y, z]
+    return out
+
+
+_CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
+
+
+@pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (7, 6, 5)])
+def test_radiance_sweep_and_lobe_fit_bitwise(shape):
+    """The radiance sweep (three directions' sources a pass) and the lobe fit (its weights and
+    gains each in a loop of their own), compiled: the bits of the loops as they were, on grids
+    one cell thin and odd, for the shipped power 1 and another (a source of the wrong
+    direction, a weight's power dropped, a gain picked from the wrong candidate)."""
+    import numba
+
+    rng = np.random.default_rng(3 + sum(shape))
+    sig, alb, q = (rng.uniform(lo, hi, shape) for lo, hi in ((0.0, 3.0), (0.5, 1.0), (0, 1)))
+    trans = ms._step_transmittance(sig, 0.7)
+    p_sun = ms.sun_phase((0.3, 0.2, -0.9), 0.46)
+    mom = rng.uniform(0, 1, (4,) + shape)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        radiance, fit = ms._loop(ms._radiance_loop), ms._loop(ms._fit_lobe_loop)
+    finally:
+        kernels.select(before)
+    old_radiance, old_fit = numba.njit(_radiance_per_direction), numba.njit(_fit_lobe_one_pass)
+
+    def rad(fn):
+        return fn(trans, alb, q, p_sun, ms.DIRECTIONS, ms.OFFSETS, 1.4, mom,
+                  np.zeros((26,) + shape))
+
+    got = rad(radiance)
+    assert got.tobytes() == rad(old_radiance).tobytes()
+    cells = np.argwhere(rng.uniform(size=shape) < 0.7)
+    unit = rng.normal(size=(3,) + shape)
+    unit /= np.linalg.norm(unit, axis=0)
+    target = np.maximum(got, 0.0) + rng.uniform(0.0, 0.1, got.shape)
+    for power in (1.0, 2.0):
+        args = (target, unit, cells, ms.DIRECTIONS, ms.solid_angles(), power,
+                ms._lobe_table(0.7225, 0.46), ms._LOBE_MUS_GRID)
+        new, old = fit(*args, np.zeros((4,) + shape)), old_fit(*args, np.zeros((4,) + shape))
+        assert new.tobytes() == old.tobytes()
+        assert (new[0][tuple(cells.T)] > 0).all()
