@@ -193,12 +193,13 @@ MIN_THIN_CELLS = 4
 MAX_THIN_FACTOR = 3
 
 
-def make_grid(metaballs: Metaballs, model: MultipleScattering, finer: float = 1.0) -> Grid:
+def make_grid(metaballs: Metaballs, model: MultipleScattering, finer: float = 1.0,
+              bounds: tuple | None = None) -> Grid:
     """Cubic cells around every metaball's 3 sigma, ``resolution`` along the longest axis, finer
     where the box is thin: at least MIN_THIN_CELLS across its thinnest axis; the cell then
     divided by ``finer`` (:func:`depth_factor`); at most MAX_THIN_FACTOR x ``resolution`` along
-    the longest."""
-    lo, hi = _bounds(metaballs)
+    the longest. ``bounds``: the metaballs' box (:func:`_bounds`) where it is known."""
+    lo, hi = _bounds(metaballs) if bounds is None else bounds
     longest = max(float((hi - lo).max()), 1e-12)
     h = longest / model.resolution
     h = max(min(h, float((hi - lo).min()) / MIN_THIN_CELLS) / finer,
@@ -236,12 +237,15 @@ def _bounds(metaballs: Metaballs) -> tuple:
 
 def _bounds_loop(centers, sigma, lo, hi):
     """lo, hi: the least centre - 3 sigma and the greatest centre + 3 sigma per axis (one pass,
-    the same bits as NumPy's reductions: min and max round nothing)."""
+    the same bits as NumPy's reductions: min and max round nothing; six running values in
+    registers, not in lo and hi: 3x faster)."""
+    l0, l1, l2, h0, h1, h2 = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
     for i in range(centers.shape[0]):
         r = 3 * sigma[i]
-        for a in range(3):
-            lo[a] = min(lo[a], centers[i, a] - r)
-            hi[a] = max(hi[a], centers[i, a] + r)
+        x, y, z = centers[i, 0], centers[i, 1], centers[i, 2]
+        l0, l1, l2 = min(l0, x - r), min(l1, y - r), min(l2, z - r)
+        h0, h1, h2 = max(h0, x + r), max(h1, y + r), max(h2, z + r)
+    lo[0], lo[1], lo[2], hi[0], hi[1], hi[2] = l0, l1, l2, h0, h1, h2
     return lo
 
 
@@ -335,18 +339,21 @@ MAX_LABEL_CELLS = 2e7
 
 def _cells_loop(centers, c, flat):
     """Bins the centres in cells of size c from the lowest (an empty cell on every side): each
-    one's flat cell index into ``flat`` (left alone past MAX_LABEL_CELLS); returns the shape."""
+    one's flat cell index into ``flat`` (left alone past MAX_LABEL_CELLS); returns the shape.
+    The running least centre and greatest cell kept in registers (not in arrays)."""
     n = centers.shape[0]
-    lo = np.full(3, np.inf)
+    lo0 = lo1 = lo2 = np.inf
     for i in range(n):
-        for a in range(3):
-            lo[a] = min(lo[a], centers[i, a])
+        lo0, lo1, lo2 = min(lo0, centers[i, 0]), min(lo1, centers[i, 1]), min(lo2, centers[i, 2])
     cell = np.zeros((n, 3), np.int64)
-    shape = np.zeros(3, np.int64)
+    s0 = s1 = s2 = 0
     for i in range(n):
-        for a in range(3):
-            cell[i, a] = int(math.floor((centers[i, a] - lo[a]) / c)) + 1
-            shape[a] = max(shape[a], cell[i, a] + 2)
+        x = int(math.floor((centers[i, 0] - lo0) / c)) + 1
+        y = int(math.floor((centers[i, 1] - lo1) / c)) + 1
+        z = int(math.floor((centers[i, 2] - lo2) / c)) + 1
+        cell[i, 0], cell[i, 1], cell[i, 2] = x, y, z
+        s0, s1, s2 = max(s0, x + 2), max(s1, y + 2), max(s2, z + 2)
+    shape = np.array([s0, s1, s2], np.int64)
     if float(shape[0]) * shape[1] * shape[2] <= MAX_LABEL_CELLS:
         for i in range(n):
             flat[i] = (cell[i, 0] * shape[1] + cell[i, 1]) * shape[2] + cell[i, 2]
@@ -446,85 +453,161 @@ def _register_helpers() -> None:
     register_jitable(_source)
     register_jitable(_moments)
     register_jitable(_moments_of)
+    register_jitable(_sources_of)
+
+
+#: metaballs whose widths, windows and weights the splat takes together, before their adds
+SPLAT_CHUNK = 256
 
 
 def _splat_loop(centers, sigma, values, origin, h, out):
     """Adds values[i, k] x metaball i's Gaussian (sigma widened by half a cell) to out[..., k],
     the weights of each metaball summing to 1 (mass kept), per unit cell volume. Each axis's
     weights by recurrence from its first cell's (one exponential an axis and one a metaball,
-    not one a cell: 10 -> 4 a metaball, the splat 30 % faster; within 1e-14 of the weights
-    taken one by one, :func:`_splat_numpy`). The two fields' runs of 3 and 4 cells along z
-    (every metaball smaller than a cell) are unrolled: the loop's exit, mispredicted on such
-    short runs, was a fifth of the splat."""
+    not one a cell; within 1e-14 of the weights taken one by one, :func:`_splat_numpy`).
+    Chunks of SPLAT_CHUNK metaballs: their widths, windows, exponentials and weights each in a
+    loop of its own, then their adds (one metaball's chain of square root, divisions, floors,
+    exponentials and recurrence, taken alone, kept the CPU waiting). A window of at most 4 cells
+    an axis (every metaball smaller than a cell: 3 or 4) is added as a fixed 4 x 4 x 4 block,
+    its weights 0.0 in the cells beyond it (the block moved inside the grid at its faces): no
+    trip count to mispredict, and x + 0.0 * v is x, so the same bits as its cells alone. A run
+    of metaballs of one width (a look-dev sample has two widths) takes its first's exponential."""
     nk = out.shape[3]
     ny, nz = out.shape[1], out.shape[2]
     flat, unk = out.reshape(out.size), np.uint64(nk)  # out C-contiguous
     inv_vol = 1.0 / (h * h * h)
+    n = centers.shape[0]
+    se_c, inv_c, c2_c, f0_c = (np.empty(SPLAT_CHUNK), np.empty(SPLAT_CHUNK),
+                               np.empty(SPLAT_CHUNK), np.empty(SPLAT_CHUNK))
+    lo_c, cnt_c = np.empty((SPLAT_CHUNK, 3), np.int64), np.empty((SPLAT_CHUNK, 3), np.int64)
+    base_c = np.empty((SPLAT_CHUNK, 3), np.int64)
+    r_c = np.empty((SPLAT_CHUNK, 3))
+    w4 = np.zeros((SPLAT_CHUNK, 3, 4))
+    block = np.empty(SPLAT_CHUNK, np.bool_)
     w = np.zeros((3, 64))
-    lo = np.zeros(3, np.int64)
-    cnt = np.zeros(3, np.int64)
     one = np.uint64(1)
-    for i in range(centers.shape[0]):
-        se2 = sigma[i] * sigma[i] + 0.25 * h * h
-        se = math.sqrt(se2)
-        inv = 0.5 / se2
-        c2 = math.exp(-2.0 * h * h * inv)  # the ratio of two successive cells' ratios
-        norm = 1.0
-        for a in range(3):
-            lo[a] = max(int(math.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
-            hi = min(int(math.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
-                     out.shape[a])
-            cnt[a] = min(max(hi - lo[a], 0), 64)
-            # exp(-d_j^2 inv) over the first cell's (normalised below, so its factor drops):
-            # cell j + 1 over cell j is r c2^j, r = exp(-(2 d_0 + h) h inv)
-            d0 = origin[a] + (lo[a] + 0.5) * h - centers[i, a]
-            r = math.exp(-(2.0 * d0 + h) * h * inv)
-            v, total = 1.0, 0.0
-            for j in range(cnt[a]):
-                w[a, j] = v
-                total += v
-                v *= r
-                r *= c2
-            norm *= total
-        if norm <= 0.0:
-            continue
-        f0 = inv_vol / norm
-        lx, ly, lz, cx, cy, cz = lo[0], lo[1], lo[2], cnt[0], cnt[1], cnt[2]
-        w0, w1, w2, w3 = w[2, 0], w[2, 1], w[2, 2], w[2, 3]
-        for x in range(cx):
-            fx = f0 * w[0, x]
-            for y in range(cy):
-                fxy = fx * w[1, y]
-                p = np.uint64((((lx + x) * ny + ly + y) * nz + lz) * nk)
-                if nk == 2 and (cz == 3 or cz == 4):  # extinction, scattering side by side
-                    v0, v1 = values[i, 0], values[i, 1]
-                    f = fxy * w0
-                    flat[p] += v0 * f
-                    flat[p + one] += v1 * f
-                    f = fxy * w1
-                    flat[p + np.uint64(2)] += v0 * f
-                    flat[p + np.uint64(3)] += v1 * f
-                    f = fxy * w2
-                    flat[p + np.uint64(4)] += v0 * f
-                    flat[p + np.uint64(5)] += v1 * f
-                    if cz == 4:
-                        f = fxy * w3
-                        flat[p + np.uint64(6)] += v0 * f
-                        flat[p + np.uint64(7)] += v1 * f
+    for start in range(0, n, SPLAT_CHUNK):
+        m = min(SPLAT_CHUNK, n - start)
+        for q in range(m):
+            se2 = sigma[start + q] * sigma[start + q] + 0.25 * h * h
+            se_c[q] = math.sqrt(se2)
+            inv_c[q] = 0.5 / se2
+        for q in range(m):  # the ratio of two successive cells' ratios
+            if q > 0 and inv_c[q] == inv_c[q - 1]:
+                c2_c[q] = c2_c[q - 1]
+            else:
+                c2_c[q] = math.exp(-2.0 * h * h * inv_c[q])
+        for q in range(m):  # each axis's window and the exponent of its first ratio
+            i = start + q
+            se, inv = se_c[q], inv_c[q]
+            fits = True
+            for a in range(3):
+                lo = max(int(math.floor((centers[i, a] - 2.0 * se - origin[a]) / h)), 0)
+                hi = min(int(math.floor((centers[i, a] + 2.0 * se - origin[a]) / h)) + 1,
+                         out.shape[a])
+                c = min(max(hi - lo, 0), 64)
+                lo_c[q, a], cnt_c[q, a] = lo, c
+                fits = fits and c <= 4 and out.shape[a] >= 4
+                # exp(-d_j^2 inv) over the first cell's (normalised below, so its factor
+                # drops): cell j + 1 over cell j is r c2^j, r = exp(-(2 d_0 + h) h inv)
+                d0 = origin[a] + (lo + 0.5) * h - centers[i, a]
+                r_c[q, a] = -(2.0 * d0 + h) * h * inv
+            block[q] = fits
+        for q in range(m):
+            for a in range(3):
+                r_c[q, a] = math.exp(r_c[q, a])
+        for q in range(m):  # the blocks' weights and normalisation
+            if not block[q]:
+                continue
+            c2, norm = c2_c[q], 1.0
+            for a in range(3):
+                lo, k, r = lo_c[q, a], cnt_c[q, a], r_c[q, a]
+                b = min(lo, out.shape[a] - 4)
+                base_c[q, a] = b
+                for j in range(4):
+                    w4[q, a, j] = 0.0
+                v, total = 1.0, 0.0
+                for j in range(4):
+                    if j < k:
+                        w4[q, a, lo - b + j] = v
+                        total += v
+                    v *= r
+                    r *= c2
+                norm *= total
+            f0_c[q] = inv_vol / norm if norm > 0.0 else 0.0
+            if not norm > 0.0:  # nothing to add (an empty window)
+                cnt_c[q, 0] = 0
+        for q in range(m):
+            i = start + q
+            if block[q]:
+                if cnt_c[q, 0] == 0:
                     continue
-                if nk == 1 and (cz == 3 or cz == 4):  # one field (one albedo: _make_medium)
+                f0, bx, by, bz = f0_c[q], base_c[q, 0], base_c[q, 1], base_c[q, 2]
+                if nk == 1:  # one field (one albedo: _make_medium)
                     v0 = values[i, 0]
-                    flat[p] += v0 * (fxy * w0)
-                    flat[p + one] += v0 * (fxy * w1)
-                    flat[p + np.uint64(2)] += v0 * (fxy * w2)
-                    if cz == 4:
-                        flat[p + np.uint64(3)] += v0 * (fxy * w3)
-                    continue
-                for z in range(np.uint64(cz)):  # unsigned: no wraparound test (np.uint64
-                    # of each index: plain Python's int - uint64 is a float)
-                    f = fxy * w[2, z]
-                    for k in range(unk):
-                        flat[p + np.uint64(z) * unk + np.uint64(k)] += values[i, k] * f
+                    for x in range(4):
+                        fx = f0 * w4[q, 0, x]
+                        for y in range(4):
+                            fxy = fx * w4[q, 1, y]
+                            p = np.uint64(((bx + x) * ny + by + y) * nz + bz)
+                            flat[p] += v0 * (fxy * w4[q, 2, 0])
+                            flat[p + one] += v0 * (fxy * w4[q, 2, 1])
+                            flat[p + np.uint64(2)] += v0 * (fxy * w4[q, 2, 2])
+                            flat[p + np.uint64(3)] += v0 * (fxy * w4[q, 2, 3])
+                elif nk == 2:  # extinction, scattering side by side
+                    v0, v1 = values[i, 0], values[i, 1]
+                    for x in range(4):
+                        fx = f0 * w4[q, 0, x]
+                        for y in range(4):
+                            fxy = fx * w4[q, 1, y]
+                            p = np.uint64((((bx + x) * ny + by + y) * nz + bz) * 2)
+                            f = fxy * w4[q, 2, 0]
+                            flat[p] += v0 * f
+                            flat[p + one] += v1 * f
+                            f = fxy * w4[q, 2, 1]
+                            flat[p + np.uint64(2)] += v0 * f
+                            flat[p + np.uint64(3)] += v1 * f
+                            f = fxy * w4[q, 2, 2]
+                            flat[p + np.uint64(4)] += v0 * f
+                            flat[p + np.uint64(5)] += v1 * f
+                            f = fxy * w4[q, 2, 3]
+                            flat[p + np.uint64(6)] += v0 * f
+                            flat[p + np.uint64(7)] += v1 * f
+                else:
+                    for x in range(4):
+                        fx = f0 * w4[q, 0, x]
+                        for y in range(4):
+                            fxy = fx * w4[q, 1, y]
+                            p = np.uint64((((bx + x) * ny + by + y) * nz + bz) * nk)
+                            for z in range(np.uint64(4)):
+                                f = fxy * w4[q, 2, z]
+                                for k in range(unk):
+                                    flat[p + z * unk + np.uint64(k)] += values[i, k] * f
+                continue
+            # a wider window (a metaball wider than a cell, or a grid under 4 cells an axis)
+            c2, norm = c2_c[q], 1.0
+            for a in range(3):
+                r = r_c[q, a]
+                v, total = 1.0, 0.0
+                for j in range(cnt_c[q, a]):
+                    w[a, j] = v
+                    total += v
+                    v *= r
+                    r *= c2
+                norm *= total
+            if norm <= 0.0:
+                continue
+            f0 = inv_vol / norm
+            lx, ly, lz = lo_c[q, 0], lo_c[q, 1], lo_c[q, 2]
+            for x in range(cnt_c[q, 0]):
+                fx = f0 * w[0, x]
+                for y in range(cnt_c[q, 1]):
+                    fxy = fx * w[1, y]
+                    p = np.uint64((((lx + x) * ny + ly + y) * nz + lz) * nk)
+                    for z in range(np.uint64(cnt_c[q, 2])):  # unsigned: no wraparound test
+                        f = fxy * w[2, z]
+                        for k in range(unk):
+                            flat[p + z * unk + np.uint64(k)] += values[i, k] * f
     return out
 
 
@@ -540,7 +623,9 @@ def _march_loop(sig, src, s, h, entering, out):
     """Radiance along the travel direction s through every cell: slab by slab along s's
     dominant axis, L = L_up T + (S_up + S) / 2 (1 - T) with T = exp(-(sig_up + sig) / 2 dt),
     the upwind point's L, S and sig bilinear in the previous slab; outside the grid, the
-    current cell's ``entering`` (a field of the grid's shape: read on the upwind faces only)."""
+    current cell's ``entering`` (a field of the grid's shape: read on the upwind faces only).
+    Flat cell indices from the axes' strides (every array C-contiguous), not a 3-index array
+    written and read per cell and corner: the same arithmetic, 2-3x faster."""
     n = sig.shape
     ax = 0
     for a in range(3):
@@ -550,47 +635,57 @@ def _march_loop(sig, src, s, h, entering, out):
     dt = h / abs(s[ax])
     step = 1 if s[ax] > 0 else -1
     q1, q2 = -s[b1] * dt / h, -s[b2] * dt / h
-    idx = np.zeros(3, np.int64)
-    for m in range(n[ax]):
-        i = m if step > 0 else n[ax] - 1 - m
+    strides = (n[1] * n[2], n[2], 1)
+    sa, s1_, s2_ = strides[ax], strides[b1], strides[b2]
+    na, n1, n2 = n[ax], n[b1], n[b2]
+    sg, sr, en, ou = sig.reshape(sig.size), src.reshape(src.size), \
+        entering.reshape(entering.size), out.reshape(out.size)
+    for m in range(na):
+        i = m if step > 0 else na - 1 - m
         iu = i - step
-        for j in range(n[b1]):
-            for k in range(n[b2]):
-                idx[ax], idx[b1], idx[b2] = i, j, k
-                s1 = sig[idx[0], idx[1], idx[2]]
-                j1 = src[idx[0], idx[1], idx[2]]
-                e1 = entering[idx[0], idx[1], idx[2]]
+        up = 0 <= iu < na
+        for j in range(n1):
+            u1 = j + q1
+            j0i = int(math.floor(u1))
+            f1 = u1 - j0i
+            for k in range(n2):
+                c = i * sa + j * s1_ + k * s2_
+                s1 = sg[c]
+                j1 = sr[c]
+                e1 = en[c]
                 l0, s0, j0 = e1, s1, j1
-                if 0 <= iu < n[ax]:
-                    u1, u2 = j + q1, k + q2
-                    j0i, k0i = int(math.floor(u1)), int(math.floor(u2))
-                    f1, f2 = u1 - j0i, u2 - k0i
+                if up:
+                    u2 = k + q2
+                    k0i = int(math.floor(u2))
+                    f2 = u2 - k0i
                     l0, s0, j0 = 0.0, 0.0, 0.0
                     for dj in range(2):
+                        jj = j0i + dj
+                        wj = f1 if dj else 1.0 - f1
                         for dk in range(2):
-                            jj, kk = j0i + dj, k0i + dk
-                            w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
-                            if 0 <= jj < n[b1] and 0 <= kk < n[b2]:
-                                idx[ax], idx[b1], idx[b2] = iu, jj, kk
-                                l0 += w * out[idx[0], idx[1], idx[2]]
-                                s0 += w * sig[idx[0], idx[1], idx[2]]
-                                j0 += w * src[idx[0], idx[1], idx[2]]
+                            kk = k0i + dk
+                            w = wj * (f2 if dk else 1.0 - f2)
+                            if 0 <= jj < n1 and 0 <= kk < n2:
+                                cu = iu * sa + jj * s1_ + kk * s2_
+                                l0 += w * ou[cu]
+                                s0 += w * sg[cu]
+                                j0 += w * sr[cu]
                             else:
                                 l0 += w * e1
                                 s0 += w * s1
                                 j0 += w * j1
                 t = math.exp(-0.5 * (s0 + s1) * dt)
-                idx[ax], idx[b1], idx[b2] = i, j, k
-                out[idx[0], idx[1], idx[2]] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
+                ou[c] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
     return out
 
 
 def march(sig, src, direction, h, entering=0.0) -> np.ndarray:
     """Radiance along ``direction`` through every cell; ``entering``: what comes in from
     outside the grid (a number, or a field of the grid's shape, per cell it enters)."""
+    sig = np.ascontiguousarray(sig)
     out = np.zeros_like(sig)
     entering = np.ascontiguousarray(np.broadcast_to(np.asarray(entering, np.float64), sig.shape))
-    return _loop(_march_loop)(np.ascontiguousarray(sig), np.ascontiguousarray(src),
+    return _loop(_march_loop)(sig, np.ascontiguousarray(src),
                               np.asarray(direction, np.float64), float(h), entering, out)
 
 
@@ -659,10 +754,10 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     iteration's moments in the source and gathers the new moments (fluence, flux) in mom (its
     moments on entry are the start; every array C-contiguous). The source's per-cell
     coefficients are taken once per iteration: albedo (phi + g3 F . w) / 4 pi = c0 + w . (c1,
-    c2, c3); per direction its source (buf_s) and radiance one flat loop each
-    (:func:`_upwind_rows`), the moments of up to three steps of one layout added after their
-    sweeps in one pass (:func:`_moments_of`: the iteration 0.83-0.90x; buf_l is no longer
-    used). The 8 steps that do not cross x (ox = 0) are swept on the grid laid out (y, z, x),
+    c2, c3); the sources of up to three steps of one layout in one pass (:func:`_sources_of`),
+    each step's radiance one flat loop (:func:`_upwind_rows`), their moments added after their
+    sweeps in one pass (:func:`_moments_of`: the iteration 0.83-0.90x; buf_l and buf_s are no
+    longer used). The 8 steps that do not cross x (ox = 0) are swept on the grid laid out (y, z, x),
     where they cross its leading axis (slabs of whole planes) or run along its rows of nx cells
     (a step along z alone), not along rows of nz cells (one chain a row for z alone): those
     sweeps 4x faster for the transposes' cost.
@@ -674,8 +769,8 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
     tr = trans.reshape(nd, n)
     al = alb.reshape(n)
     m = mom.reshape(4, n)
-    src = buf_s.reshape(n)
     rg = np.empty((3, n))  # the radiance of up to three steps whose moments are added at once
+    sg = np.empty((3, n))  # and their sources, taken in one pass
     c = np.empty((4, n))
     nx, ny, nz = alb.shape
     # (y, z, x): the flat cells read as (nx, ny nz) transposed; there the coefficients, the
@@ -717,14 +812,16 @@ def _iterate_loop(trans, alb, qs, p_sun, dirs, omega, offsets, g3, iterations, m
             e = d + 1  # the next steps of this layout, up to three, swept before their moments
             while e < nd and e - d < 3 and (offsets[e, 0] == 0) == laid:
                 e += 1
+            if laid:
+                _sources_of(cp, qp, dirs, p_sun, d, e - d, sg)
+            else:
+                _sources_of(c, q, dirs, p_sun, d, e - d, sg)
             for g in range(e - d):
                 ox, oy, oz = offsets[d + g, 0], offsets[d + g, 1], offsets[d + g, 2]
                 if laid:
-                    _source(cp, qp, dirs[d + g], p_sun[d + g], src)
-                    _upwind_rows(rg[g], src, tp[slot[d + g]], (ny, nz, nx), oy, oz, 0)
+                    _upwind_rows(rg[g], sg[g], tp[slot[d + g]], (ny, nz, nx), oy, oz, 0)
                 else:
-                    _source(c, q, dirs[d + g], p_sun[d + g], src)
-                    _upwind_rows(rg[g], src, tr[d + g], alb.shape, ox, oy, oz)
+                    _upwind_rows(rg[g], sg[g], tr[d + g], alb.shape, ox, oy, oz)
             _moments_of(mp if laid else m, rg, omega, dirs, d, e - d)
             d = e
         if laid:
@@ -738,6 +835,29 @@ def _source(c, q, w, ps, src):
     wx, wy, wz = w[0], w[1], w[2]
     for i in range(src.shape[0]):
         src[i] = c[0, i] + wx * c[1, i] + wy * c[2, i] + wz * c[3, i] + q[i] * ps
+
+
+def _sources_of(c, q, dirs, p_sun, d, count, sg):
+    """sg[g]: the source of step d + g (g < count <= 3), each cell's the bits of one
+    :func:`_source` a step; the coefficients and q read once for up to three steps, not once a
+    step."""
+    if count == 1:
+        _source(c, q, dirs[d], p_sun[d], sg[0])
+        return
+    ax, ay, az, pa = dirs[d, 0], dirs[d, 1], dirs[d, 2], p_sun[d]
+    bx, by, bz, pb = dirs[d + 1, 0], dirs[d + 1, 1], dirs[d + 1, 2], p_sun[d + 1]
+    s0, s1, c0, c1, c2, c3 = sg[0], sg[1], c[0], c[1], c[2], c[3]
+    if count == 2:
+        for i in range(q.shape[0]):
+            s0[i] = c0[i] + ax * c1[i] + ay * c2[i] + az * c3[i] + q[i] * pa
+            s1[i] = c0[i] + bx * c1[i] + by * c2[i] + bz * c3[i] + q[i] * pb
+        return
+    cx, cy, cz, pc = dirs[d + 2, 0], dirs[d + 2, 1], dirs[d + 2, 2], p_sun[d + 2]
+    s2 = sg[2]
+    for i in range(q.shape[0]):
+        s0[i] = c0[i] + ax * c1[i] + ay * c2[i] + az * c3[i] + q[i] * pa
+        s1[i] = c0[i] + bx * c1[i] + by * c2[i] + bz * c3[i] + q[i] * pb
+        s2[i] = c0[i] + cx * c1[i] + cy * c2[i] + cz * c3[i] + q[i] * pc
 
 
 def _moments(m, r, om, w):
@@ -836,36 +956,88 @@ def sun_phase(direction, g_prime) -> np.ndarray:
 def _gather_loop(fields, origin, h, points, out):
     """Trilinear value of each cell-centred field at each point (0 outside the grid): each
     point's eight corner weights and cells taken once for all the fields (the same products
-    and sums per field as :func:`_trilinear`: the same bits)."""
+    and sums per field as :func:`_trilinear`: the same bits). A chunk of SPLAT_CHUNK points at a
+    time: their cell units, corners and weights each in a loop of its own (vectorised, not one
+    point's chain of division, floor and products at a time), then their sums (the solves' five
+    fields' five sums side by side, each in its corners' order: 0.63x, not one field's chain of
+    eight adds after another's); a point whose eight corners are not all inside takes them one
+    by one."""
     nf, nx, ny, nz = fields.shape
     flat = fields.reshape(nf, nx * ny * nz)
     w = np.empty(8)
     cell = np.empty(8, np.int64)
-    for i in range(points.shape[0]):
-        u0 = (points[i, 0] - origin[0]) / h - 0.5
-        u1 = (points[i, 1] - origin[1]) / h - 0.5
-        u2 = (points[i, 2] - origin[2]) / h - 0.5
-        i0, j0, k0 = int(math.floor(u0)), int(math.floor(u1)), int(math.floor(u2))
-        f0, f1, f2 = u0 - i0, u1 - j0, u2 - k0
-        m = 0  # the corners inside the grid, in _trilinear's order
-        for dx in range(2):
-            x = i0 + dx
-            wx = f0 if dx else 1.0 - f0
-            for dy in range(2):
-                y = j0 + dy
-                wy = f1 if dy else 1.0 - f1
-                for dz in range(2):
-                    z = k0 + dz
-                    if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
-                        continue
-                    w[m] = wx * wy * (f2 if dz else 1.0 - f2)
-                    cell[m] = (x * ny + y) * nz + z
-                    m += 1
-        for f in range(nf):
-            value = 0.0
-            for c in range(m):
-                value += w[c] * flat[f, cell[c]]
-            out[i, f] += value
+    u = np.empty((3, SPLAT_CHUNK))
+    lo = np.empty((3, SPLAT_CHUNK), np.int64)
+    wc = np.empty((8, SPLAT_CHUNK))
+    cc = np.empty((8, SPLAT_CHUNK), np.int64)
+    inside = np.empty(SPLAT_CHUNK, np.bool_)
+    plane = ny * nz
+    for start in range(0, points.shape[0], SPLAT_CHUNK):
+        m = min(SPLAT_CHUNK, points.shape[0] - start)
+        for a in range(3):
+            o = origin[a]
+            for q in range(m):
+                u[a, q] = (points[start + q, a] - o) / h - 0.5
+            for q in range(m):
+                lo[a, q] = int(math.floor(u[a, q]))
+        for q in range(m):
+            inside[q] = (0 <= lo[0, q] < nx - 1 and 0 <= lo[1, q] < ny - 1
+                         and 0 <= lo[2, q] < nz - 1)
+        for q in range(m):  # the corners in _trilinear's order: x, then y, then z
+            f0, f1, f2 = u[0, q] - lo[0, q], u[1, q] - lo[1, q], u[2, q] - lo[2, q]
+            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+            a00, a01, a10, a11 = g0 * g1, g0 * f1, f0 * g1, f0 * f1
+            wc[0, q], wc[1, q], wc[2, q], wc[3, q] = a00 * g2, a00 * f2, a01 * g2, a01 * f2
+            wc[4, q], wc[5, q], wc[6, q], wc[7, q] = a10 * g2, a10 * f2, a11 * g2, a11 * f2
+            c = (lo[0, q] * ny + lo[1, q]) * nz + lo[2, q]
+            cc[0, q], cc[1, q], cc[2, q], cc[3, q] = c, c + 1, c + nz, c + nz + 1
+            c += plane
+            cc[4, q], cc[5, q], cc[6, q], cc[7, q] = c, c + 1, c + nz, c + nz + 1
+        for q in range(m):
+            i = start + q
+            if inside[q] and nf == 5:  # the solves' five fields: five sums side by side
+                v0 = v1 = v2 = v3 = v4 = 0.0
+                for c in range(8):
+                    wq, k = wc[c, q], cc[c, q]
+                    v0 += wq * flat[0, k]
+                    v1 += wq * flat[1, k]
+                    v2 += wq * flat[2, k]
+                    v3 += wq * flat[3, k]
+                    v4 += wq * flat[4, k]
+                out[i, 0] += v0
+                out[i, 1] += v1
+                out[i, 2] += v2
+                out[i, 3] += v3
+                out[i, 4] += v4
+                continue
+            if inside[q]:
+                for f in range(nf):
+                    value = 0.0
+                    for c in range(8):
+                        value += wc[c, q] * flat[f, cc[c, q]]
+                    out[i, f] += value
+                continue
+            i0, j0, k0 = lo[0, q], lo[1, q], lo[2, q]
+            f0, f1, f2 = u[0, q] - i0, u[1, q] - j0, u[2, q] - k0
+            k = 0  # the corners inside the grid, in _trilinear's order
+            for dx in range(2):
+                x = i0 + dx
+                wx = f0 if dx else 1.0 - f0
+                for dy in range(2):
+                    y = j0 + dy
+                    wy = f1 if dy else 1.0 - f1
+                    for dz in range(2):
+                        z = k0 + dz
+                        if x < 0 or y < 0 or z < 0 or x >= nx or y >= ny or z >= nz:
+                            continue
+                        w[k] = wx * wy * (f2 if dz else 1.0 - f2)
+                        cell[k] = (x * ny + y) * nz + z
+                        k += 1
+            for f in range(nf):
+                value = 0.0
+                for c in range(k):
+                    value += w[c] * flat[f, cell[c]]
+                out[i, f] += value
     return out
 
 
@@ -940,7 +1112,8 @@ def medium_scalars(model: MultipleScattering) -> tuple:
 
 def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScattering) -> _Medium:
     part = metaballs if len(index) == len(metaballs) else metaballs.subset(index)
-    grid, f = make_grid(part, model), model.forward_share
+    box, f = _bounds(part), model.forward_share
+    grid = make_grid(part, model, bounds=box)
     mass = gaussian_mass(part)
     one = len(part) > 0 and part.albedo.min() == part.albedo.max()  # splat the extinction alone
     amounts = mass[:, None] if one else np.stack([mass, mass * part.albedo], 1)
@@ -948,7 +1121,7 @@ def _make_medium(metaballs: Metaballs, index: np.ndarray, model: MultipleScatter
     sig_t = ext - f * sca
     finer = depth_factor(sig_t, grid.h, model)
     if finer > 1.0:  # its densest cells too deep to resolve their shadow: splat once more
-        grid = make_grid(part, model, finer)
+        grid = make_grid(part, model, finer, box)
         ext, sca = _densities(part, grid, amounts)
         sig_t = ext - f * sca
     albedo = (1.0 - f) * sca / np.maximum(sig_t, 1e-12)  # sigma_s' / sigma_t'
@@ -1151,21 +1324,39 @@ def solve_sky(metaballs: Metaballs, model: MultipleScattering = MultipleScatteri
 
 def _radiance_loop(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
     """rad[d]: the radiance along lattice direction d in every cell, one upwind sweep per
-    direction of the source from the moments mom (the source iteration's sweep, kept)."""
+    direction of the source from the moments mom (the source iteration's sweep, kept); the
+    sources of three directions at a time in one pass (the albedo, moments and q read once for
+    three, each cell's source the same expression: the same bits)."""
     nd = offsets.shape[0]
     n = alb.size
     inv4pi = 1.0 / (4.0 * math.pi)
     tr, out = trans.reshape(nd, n), rad.reshape(nd, n)
     al, q = alb.reshape(n), qs.reshape(n)
     m0, m1, m2, m3 = mom[0].reshape(n), mom[1].reshape(n), mom[2].reshape(n), mom[3].reshape(n)
-    src = np.empty(n)
-    for d in range(nd):
-        wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
-        ps = p_sun[d]
-        for i in range(n):
-            src[i] = al[i] * inv4pi * (m0[i] + g3 * (wx * m1[i] + wy * m2[i] + wz * m3[i])) \
-                + q[i] * ps
-        _upwind_rows(out[d], src, tr[d], alb.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
+    sg = np.empty((3, n))
+    for d in range(0, nd, 3):
+        count = min(3, nd - d)
+        if count < 3:  # the last one or two
+            for g in range(count):
+                wx, wy, wz, ps = dirs[d + g, 0], dirs[d + g, 1], dirs[d + g, 2], p_sun[d + g]
+                sr = sg[g]
+                for i in range(n):
+                    sr[i] = al[i] * inv4pi * (m0[i] + g3 * (wx * m1[i] + wy * m2[i]
+                                                            + wz * m3[i])) + q[i] * ps
+        else:
+            ax, ay, az, pa = dirs[d, 0], dirs[d, 1], dirs[d, 2], p_sun[d]
+            bx, by, bz, pb = dirs[d + 1, 0], dirs[d + 1, 1], dirs[d + 1, 2], p_sun[d + 1]
+            cx, cy, cz, pc = dirs[d + 2, 0], dirs[d + 2, 1], dirs[d + 2, 2], p_sun[d + 2]
+            s0, s1, s2 = sg[0], sg[1], sg[2]
+            for i in range(n):
+                a = al[i] * inv4pi
+                s0[i] = a * (m0[i] + g3 * (ax * m1[i] + ay * m2[i] + az * m3[i])) + q[i] * pa
+                s1[i] = a * (m0[i] + g3 * (bx * m1[i] + by * m2[i] + bz * m3[i])) + q[i] * pb
+                s2[i] = a * (m0[i] + g3 * (cx * m1[i] + cy * m2[i] + cz * m3[i])) + q[i] * pc
+        for g in range(count):
+            e = d + g
+            _upwind_rows(out[e], sg[g], tr[e], alb.shape, offsets[e, 0], offsets[e, 1],
+                         offsets[e, 2])
     return rad
 
 
@@ -1211,22 +1402,27 @@ def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
     w, t, fr = np.empty(nd), np.empty(nd), np.empty(nd)
     j = np.empty(nd, np.int64)
     tab = np.ascontiguousarray(table.T).ravel()  # (cosines, |M|): the candidates side by side
-    st, ss = np.empty(nm), np.empty(nm)
+    st, ss, gain = np.empty(nm), np.empty(nm), np.empty(nm)
     unm = np.uint64(nm)
     for q in range(cells.shape[0]):
         x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
+        ux, uy, uz = unit[0, x, y, z], unit[1, x, y, z], unit[2, x, y, z]
+        for d in range(nd):
+            t[d] = target[d, x, y, z]
         mean = 0.0
         for d in range(nd):
-            c = dirs[d, 0] * unit[0, x, y, z] + dirs[d, 1] * unit[1, x, y, z] \
-                + dirs[d, 2] * unit[2, x, y, z]
+            c = dirs[d, 0] * ux + dirs[d, 1] * uy + dirs[d, 2] * uz
             u = (min(max(c, -1.0), 1.0) + 1.0) * 0.5 * (nc - 1)
             j[d] = min(int(u), nc - 2)
             fr[d] = u - j[d]
-            t[d] = target[d, x, y, z]
             mean += omega[d] * abs(t[d])
         floor = max(LOBE_FLOOR * mean / (4.0 * math.pi), 1e-300)
-        for d in range(nd):  # (x ** 1 is x: the shipped power without pow's cost)
-            w[d] = omega[d] / (max(t[d], floor) if power == 1.0 else max(t[d], floor) ** power)
+        if power == 1.0:  # x ** 1 is x: the shipped power without pow's cost (its own loop,
+            for d in range(nd):  # the divisions side by side)
+                w[d] = omega[d] / max(t[d], floor)
+        else:
+            for d in range(nd):
+                w[d] = omega[d] / max(t[d], floor) ** power
         st[:] = 0.0
         ss[:] = 0.0
         for d in range(nd):  # every candidate at once (its sums in the same order; unsigned
@@ -1238,11 +1434,15 @@ def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
                 v = tab[lo + u] + f * (tab[hi + u] - tab[lo + u])
                 st[i] += wd * v * td
                 ss[i] += wd * v * v
-        best, best_p, best_m = -1.0, 0.0, 0.0
+        for i in range(nm):  # the residual's fall (sum w t^2 - gain), the divisions side by side
+            gain[i] = st[i] * st[i] / max(ss[i], 1e-300)
+        best, pick = -1.0, -1
         for i in range(nm):
-            gain = st[i] * st[i] / max(ss[i], 1e-300)  # the residual's fall: sum w t^2 - gain
-            if gain > best:
-                best, best_p, best_m = gain, st[i] / max(ss[i], 1e-300), mus[i]
+            if gain[i] > best:
+                best, pick = gain[i], i
+        best_p, best_m = 0.0, 0.0
+        if pick >= 0:
+            best_p, best_m = st[pick] / max(ss[pick], 1e-300), mus[pick]
         out[0, x, y, z] = best_p
         for k in range(3):
             out[k + 1, x, y, z] = best_p * best_m * unit[k, x, y, z]

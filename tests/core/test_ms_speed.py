@@ -224,15 +224,19 @@ def test_source_iteration_on_the_transposed_grid_bitwise(shape):
     np.testing.assert_array_equal(run(shipped), run(in_place))
 
 
-def test_gather_takes_each_trilinear_value_bitwise():
-    """The gather's corner weights taken once per point for all fields: each field's value the
-    bits of the one-field stencil ``_trilinear`` (points inside, on the faces and outside the
-    grid), and the NumPy form's to 1e-12."""
+@pytest.mark.parametrize("count", [5, 3])
+def test_gather_takes_each_trilinear_value_bitwise(count):
+    """The gather's corner weights taken once per point for all fields, a chunk of points at a
+    time (three chunks, the last part-full), the solves' five fields summed side by side and
+    any other count one after another: each field's value the bits of the one-field stencil
+    ``_trilinear`` (points inside, on the faces and outside the grid: the corners one by one),
+    and the NumPy form's to 1e-12 (a corner's cell or weight swapped, a point of another
+    chunk's slot, two fields' sums crossed)."""
     rng = np.random.default_rng(11)
     grid = ms.Grid(np.array([-1.0, 0.5, -2.0]), 0.6, (5, 4, 7))
-    fields = rng.uniform(-1, 1, (5,) + grid.shape)
+    fields = rng.uniform(-1, 1, (count,) + grid.shape)
     hi = grid.origin + np.asarray(grid.shape) * grid.h
-    pts = rng.uniform(grid.origin - 1.0, hi + 1.0, (400, 3))
+    pts = rng.uniform(grid.origin - 1.0, hi + 1.0, (2 * ms.SPLAT_CHUNK + 100, 3))
     got, want = _compiled_and_numpy(ms.gather, list(fields), grid, pts)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
     u = (pts - grid.origin) / grid.h - 0.5
@@ -299,12 +303,15 @@ def _splat_cell_by_cell(centers, sigma, values, origin, h, out):
     return out
 
 
-@pytest.mark.parametrize("fields", [2, 3])
+@pytest.mark.parametrize("fields", [1, 2, 3])
 def test_splat_runs_unrolled_bitwise(fields):
-    """The splat's runs of 3 and 4 cells along z unrolled for the solve's two fields: the bits of
-    the cell-by-cell loop, for metaballs from a tenth of a cell to three cells wide (runs of 1 to
-    13 cells), some cut by the grid's faces (a run's cell or field swapped, a fourth cell added
-    to a run of 3, a product regrouped)."""
+    """The splat's windows of up to 4 cells an axis added as a fixed 4 x 4 x 4 block (zero
+    weights beyond the window, the block moved inside at the grid's faces), its metaballs'
+    widths and weights taken a chunk at a time: the bits of the cell-by-cell loop, for one, two
+    (the solve's) and three fields, metaballs from a tenth of a cell to three cells wide (runs
+    of 1 to 13 cells), some cut by the grid's faces, runs of equal widths (a zero weight left
+    non-zero, a block not moved at a face, a cell or field swapped, a product regrouped, an
+    exponential reused across widths)."""
     import numba
 
     rng = np.random.default_rng(5 + fields)
@@ -312,6 +319,7 @@ def test_splat_runs_unrolled_bitwise(fields):
     hi = grid.origin + np.asarray(grid.shape) * grid.h
     centers = rng.uniform(grid.origin - 0.5, hi + 0.5, (600, 3))
     sigma = grid.h * np.exp(rng.uniform(np.log(0.1), np.log(3.0), 600))
+    sigma[100:400:3] = sigma[99:399:3]  # runs of one width (a look-dev sample has two widths)
     values = rng.uniform(0.1, 2.0, (600, fields))
     before = kernels.active()
     kernels.select("numba")
@@ -414,3 +422,186 @@ def test_an_empty_cloud_still_solves():
     with np.errstate(invalid="ignore"):
         light = ms.solve_light(empty, cm.DirectionalLight((0.0, 0.0, -1.0)))
     assert light.fluence.shape == (0,) and light.flux.shape == (0, 3)
+
+
+def _march_by_index(sig, src, s, h, entering, out):
+    """The beam's march as it was before its flat indices: each cell and upwind corner read
+    through a 3-index array (compiled below; the shipped loop must give its bits)."""
+    n = sig.shape
+    ax = 0
+    for a in range(3):
+        if abs(s[a]) > abs(s[ax]):
+            ax = a
+    b1, b2 = (ax + 1) % 3, (ax + 2) % 3
+    dt = h / abs(s[ax])
+    step = 1 if s[ax] > 0 else -1
+    q1, q2 = -s[b1] * dt / h, -s[b2] * dt / h
+    idx = np.zeros(3, np.int64)
+    for m in range(n[ax]):
+        i = m if step > 0 else n[ax] - 1 - m
+        iu = i - step
+        for j in range(n[b1]):
+            for k in range(n[b2]):
+                idx[ax], idx[b1], idx[b2] = i, j, k
+                s1 = sig[idx[0], idx[1], idx[2]]
+                j1 = src[idx[0], idx[1], idx[2]]
+                e1 = entering[idx[0], idx[1], idx[2]]
+                l0, s0, j0 = e1, s1, j1
+                if 0 <= iu < n[ax]:
+                    u1, u2 = j + q1, k + q2
+                    j0i, k0i = int(np.floor(u1)), int(np.floor(u2))
+                    f1, f2 = u1 - j0i, u2 - k0i
+                    l0, s0, j0 = 0.0, 0.0, 0.0
+                    for dj in range(2):
+                        for dk in range(2):
+                            jj, kk = j0i + dj, k0i + dk
+                            w = (f1 if dj else 1.0 - f1) * (f2 if dk else 1.0 - f2)
+                            if 0 <= jj < n[b1] and 0 <= kk < n[b2]:
+                                idx[ax], idx[b1], idx[b2] = iu, jj, kk
+                                l0 += w * out[idx[0], idx[1], idx[2]]
+                                s0 += w * sig[idx[0], idx[1], idx[2]]
+                                j0 += w * src[idx[0], idx[1], idx[2]]
+                            else:
+                                l0 += w * e1
+                                s0 += w * s1
+                                j0 += w * j1
+                t = np.exp(-0.5 * (s0 + s1) * dt)
+                idx[ax], idx[b1], idx[b2] = i, j, k
+                out[idx[0], idx[1], idx[2]] = l0 * t + 0.5 * (j0 + j1) * (1.0 - t)
+    return out
+
+
+@pytest.mark.parametrize("shape", [(7, 6, 5), (2, 9, 4), (5, 1, 3)])
+def test_march_by_flat_indices_bitwise(shape):
+    """The march toward the sun (and the sky's 26) on flat indices from the axes' strides: the
+    bits of the 3-index loop, along every lattice direction and four oblique ones, each axis
+    dominant either way, on grids one or two cells thin, with an entering field (an upwind
+    corner's cell or stride swapped, a weight's factors regrouped, a face's outside rule
+    lost)."""
+    import numba
+
+    rng = np.random.default_rng(sum(shape))
+    sig = rng.uniform(0.0, 3.0, shape) * (rng.uniform(size=shape) < 0.7)
+    src, entering = rng.uniform(0, 1, shape), rng.uniform(0.2, 1.0, shape)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        shipped = ms._loop(ms._march_loop)
+        reference = numba.njit(_march_by_index)
+    finally:
+        kernels.select(before)
+    oblique = [(0.3, 0.2, -0.9), (-0.7, 0.6, 0.1), (0.1, -0.95, 0.3), (0.5, 0.5, 0.45)]
+    for s in [*ms.DIRECTIONS, *(np.array(o) / np.linalg.norm(o) for o in oblique)]:
+        args = (sig, src, np.asarray(s, np.float64), 0.7, entering)
+        got, want = shipped(*args, np.zeros(shape)), reference(*args, np.zeros(shape))
+        assert got.tobytes() == want.tobytes(), s
+    assert (got > 0).all()  # every cell lit from the entering field
+
+
+def _radiance_per_direction(trans, alb, qs, p_sun, dirs, offsets, g3, mom, rad):
+    """The radiance sweep as it was before three directions' sources were taken in one pass:
+    each direction's source in a loop of its own (compiled below; the shipped loop must give
+    its bits)."""
+    nd = offsets.shape[0]
+    n = alb.size
+    inv4pi = 1.0 / (4.0 * np.pi)
+    tr, out = trans.reshape(nd, n), rad.reshape(nd, n)
+    al, q = alb.reshape(n), qs.reshape(n)
+    m0, m1, m2, m3 = mom[0].reshape(n), mom[1].reshape(n), mom[2].reshape(n), mom[3].reshape(n)
+    src = np.empty(n)
+    for d in range(nd):
+        wx, wy, wz = dirs[d, 0], dirs[d, 1], dirs[d, 2]
+        ps = p_sun[d]
+        for i in range(n):
+            src[i] = al[i] * inv4pi * (m0[i] + g3 * (wx * m1[i] + wy * m2[i] + wz * m3[i])) \
+                + q[i] * ps
+        ms._upwind_rows(out[d], src, tr[d], alb.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
+    return rad
+
+
+def _fit_lobe_one_pass(target, unit, cells, dirs, omega, power, table, mus, out):
+    """The lobe fit as it was before its weights and gains had loops of their own (compiled
+    below; the shipped loop must give its bits)."""
+    nd = dirs.shape[0]
+    nm, nc = ms.LOBE_MUS, table.shape[1]
+    w, t, fr = np.empty(nd), np.empty(nd), np.empty(nd)
+    j = np.empty(nd, np.int64)
+    tab = np.ascontiguousarray(table.T).ravel()  # (cosines, |M|): the candidates side by side
+    st, ss = np.empty(nm), np.empty(nm)
+    unm = np.uint64(nm)
+    for q in range(cells.shape[0]):
+        x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
+        mean = 0.0
+        for d in range(nd):
+            c = dirs[d, 0] * unit[0, x, y, z] + dirs[d, 1] * unit[1, x, y, z] \
+                + dirs[d, 2] * unit[2, x, y, z]
+            u = (min(max(c, -1.0), 1.0) + 1.0) * 0.5 * (nc - 1)
+            j[d] = min(int(u), nc - 2)
+            fr[d] = u - j[d]
+            t[d] = target[d, x, y, z]
+            mean += omega[d] * abs(t[d])
+        floor = max(ms.LOBE_FLOOR * mean / (4.0 * np.pi), 1e-300)
+        for d in range(nd):  # (x ** 1 is x: the shipped power without pow's cost)
+            w[d] = omega[d] / (max(t[d], floor) if power == 1.0 else max(t[d], floor) ** power)
+        st[:] = 0.0
+        ss[:] = 0.0
+        for d in range(nd):  # every candidate at once (its sums in the same order; unsigned
+            # indices: no wraparound test, the loop vectorised)
+            lo, f, wd, td = np.uint64(j[d] * nm), fr[d], w[d], t[d]
+            hi = lo + unm
+            for i in range(unm):
+                u = np.uint64(i)
+                v = tab[lo + u] + f * (tab[hi + u] - tab[lo + u])
+                st[i] += wd * v * td
+                ss[i] += wd * v * v
+        best, best_p, best_m = -1.0, 0.0, 0.0
+        for i in range(nm):
+            gain = st[i] * st[i] / max(ss[i], 1e-300)  # the residual's fall: sum w t^2 - gain
+            if gain > best:
+                best, best_p, best_m = gain, st[i] / max(ss[i], 1e-300), mus[i]
+        out[0, x, y, z] = best_p
+        for k in range(3):
+            out[k + 1, x, y, z] = best_p * best_m * unit[k, x, y, z]
+    return out
+
+
+_CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
+
+
+@pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (7, 6, 5)])
+def test_radiance_sweep_and_lobe_fit_bitwise(shape):
+    """The radiance sweep (three directions' sources a pass) and the lobe fit (its weights and
+    gains each in a loop of their own), compiled: the bits of the loops as they were, on grids
+    one cell thin and odd, for the shipped power 1 and another (a source of the wrong
+    direction, a weight's power dropped, a gain picked from the wrong candidate)."""
+    import numba
+
+    rng = np.random.default_rng(3 + sum(shape))
+    sig, alb, q = (rng.uniform(lo, hi, shape) for lo, hi in ((0.0, 3.0), (0.5, 1.0), (0, 1)))
+    trans = ms._step_transmittance(sig, 0.7)
+    p_sun = ms.sun_phase((0.3, 0.2, -0.9), 0.46)
+    mom = rng.uniform(0, 1, (4,) + shape)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        radiance, fit = ms._loop(ms._radiance_loop), ms._loop(ms._fit_lobe_loop)
+    finally:
+        kernels.select(before)
+    old_radiance, old_fit = numba.njit(_radiance_per_direction), numba.njit(_fit_lobe_one_pass)
+
+    def rad(fn):
+        return fn(trans, alb, q, p_sun, ms.DIRECTIONS, ms.OFFSETS, 1.4, mom,
+                  np.zeros((26,) + shape))
+
+    got = rad(radiance)
+    assert got.tobytes() == rad(old_radiance).tobytes()
+    cells = np.argwhere(rng.uniform(size=shape) < 0.7)
+    unit = rng.normal(size=(3,) + shape)
+    unit /= np.linalg.norm(unit, axis=0)
+    target = np.maximum(got, 0.0) + rng.uniform(0.0, 0.1, got.shape)
+    for power in (1.0, 2.0):
+        args = (target, unit, cells, ms.DIRECTIONS, ms.solid_angles(), power,
+                ms._lobe_table(0.7225, 0.46), ms._LOBE_MUS_GRID)
+        new, old = fit(*args, np.zeros((4,) + shape)), old_fit(*args, np.zeros((4,) + shape))
+        assert new.tobytes() == old.tobytes()
+        assert (new[0][tuple(cells.T)] > 0).all()
