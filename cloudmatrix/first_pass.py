@@ -237,7 +237,9 @@ def first_pass(
     direct: also sweep the unscattered beam (Eq. 3 without its scattering term) so that pass
     two can give it the true single-scattering phase (``LightPart.direct``); ~1.5x the sweep.
     sample_depth: where inside a metaball its light is taken for pass two: 1 = after it (the
-    paper's I_p, also what the matrix carries on), 0 = as it arrives (I_{p-1}).
+    paper's I_p, also what the matrix carries on), 0 = as it arrives (I_{p-1}); a sun with
+    the sun's depth (``MultipleScattering.sun_depth``) takes its beam at each centre whatever
+    this says (the fitted model, docs/evaluation.md item 17).
     order_softness: depth, in median metaball radii, over which a metaball nearer the light
     shades the next one in full (0 = the paper's sharp order; then a turning light flickers
     where neighbours trade places in the order).
@@ -350,8 +352,9 @@ def first_pass(
                              soft_depth)
         deep = solves is not None and multiple_scattering.sun_depth and isinstance(
             light, DirectionalLight)
-        if deep and forward_fraction == 0.0 and sample_depth == 1.0 and (
-                ambient is None or fixed_sky):  # nothing reads the sun's sweep: its depth alone
+        # nothing reads the sun's sweep: its depth alone (which takes the beam at each centre,
+        # whatever sample_depth says: that is for the lights the sweep lights, docs/algorithm.md)
+        if deep and forward_fraction == 0.0 and (ambient is None or fixed_sky):
             parts[i], added = _depth_part(metaballs, light, layout, optics, rank, sky_job,
                                           total_lum, timings, t0)
             parts[i].direct = parts[i].rgb if direct else None

@@ -257,7 +257,11 @@ def draw_advanced(layout, cloud) -> None:
     if lighting.multiple_scattering_model() is None:  # the solve replaces the diffuse lobe
         col.prop(p, "diffuse_g", slider=True)
         col.prop(p, "diffuse_gain")
-    col.prop(p, "sample_depth", slider=True)
+    model = lighting.multiple_scattering_model()
+    if model is not None and model.sun_depth:  # suns take their beam at each centre
+        col.prop(p, "sample_depth", slider=True, text="Sample Depth (Point Lights)")
+    else:
+        col.prop(p, "sample_depth", slider=True)
 
 
 def draw_detail(layout, cloud) -> None:

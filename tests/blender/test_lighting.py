@@ -50,9 +50,19 @@ def test_lit_side_faces_the_sun(ext, ball):
     # forward_fraction 0, the solve's scattered light shown beside it) 0.196; with Eq. 3's
     # forward share kept on the path (the split model) 0.43 (0.5-0.6 before the own layer, read
     # after the whole metaball); the far side much less
+    # With the sun's depth (the shipped model, docs/evaluation.md item 17) the beam is taken at
+    # each centre: exp(-(tau0 / 2 + the depth over it)), at most its own half column's
+    # exp(-tau0 / 2); measured 0.064 against 0.113 at the brightest (tau0 4.37: this coarse
+    # fill's surface metaballs are optically thick)
     lum = _lum(cloud) * ext.blender.lighting.PHASE_SPHERE
-    beam_only = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS.get("forward_fraction") == 0.0
-    assert (0.15 if beam_only else 0.35) < lum.max() <= 1.0
+    preset = ext.cloudmatrix.presets.PHYSICAL_FIRST_PASS
+    model = preset.get("multiple_scattering")
+    if model is not None and model.sun_depth:
+        own = float(np.exp(-0.5 * h.attr(cloud, "cm_tau", 1)[int(np.argmax(lum))]))
+        assert 0.3 * own < lum.max() <= own * (1 + 1e-4), (lum.max(), own)
+    else:
+        beam_only = preset.get("forward_fraction") == 0.0
+        assert (0.15 if beam_only else 0.35) < lum.max() <= 1.0
     assert lum.min() < 0.5 * lum.max()
 
 

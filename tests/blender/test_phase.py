@@ -120,9 +120,14 @@ def test_switching_phase_model_relights_and_changes_the_signature(ext, ball):
         assert handlers.flush_pending() == {cloud.name: "relit"}, name
         assert _sig(ext, cloud) != before, name
     # sample_depth 0.5 takes the light halfway into each metaball: more than after it (the
-    # default, 1: the paper's I_p)
+    # default, 1: the paper's I_p); with the sun's depth (the shipped model) a sun takes its beam
+    # at each centre whatever it says (sample_depth is the sweep's, for point lights)
     assert cloudmatrix_default_depth(ext) == 1.0
-    assert h.attr(cloud, "cm_light", 3).sum() > split_light.sum()
+    model = ext.blender.lighting.multiple_scattering_model()
+    if model is not None and model.sun_depth:
+        np.testing.assert_array_equal(h.attr(cloud, "cm_light", 3), split_light)
+    else:
+        assert h.attr(cloud, "cm_light", 3).sum() > split_light.sum()
 
 
 def test_the_phase_models_light_differs_by_the_detail_fix_only(ext, ball, monkeypatch):

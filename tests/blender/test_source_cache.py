@@ -52,7 +52,10 @@ def test_sun_only_relight_does_not_read_the_source(ext, meta_cloud):
     assert _relight(ext, cloud)
     assert _reads(ext) == reads
     np.testing.assert_array_equal(h.positions(cloud), pts)
-    assert np.abs(h.attr(cloud, "cm_light", 3) - light).max() > 1e-2
+    turned = h.attr(cloud, "cm_light", 3)
+    # by a tenth of the brightest light at least (measured 0.86 of it with the sun's depth:
+    # 0.0079 of 0.0092; an absolute 1e-2 held only for the brighter beam before it)
+    assert np.abs(turned - light).max() > 0.1 * max(light.max(), turned.max())
     cloud.cloudmatrix.albedo = 0.5  # a lighting setting: relit, not read
     assert _relight(ext, cloud)
     assert _reads(ext) == reads

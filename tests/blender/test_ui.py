@@ -645,6 +645,11 @@ def test_color_tints_the_scattered_light(ext, fresh_scene, tmp_path):
     src = h.add_mesh_sphere(radius=1.5)
     assert bpy.ops.cloudmatrix.convert(source=src.name, hide_source=True) == {"FINISHED"}
     cloud = h.cloud_of(src.name)
+    # thin enough that the render's light is well above EEVEE's half-float film precision:
+    # at Density 1 this coarse fill (32 metaballs, each tau0 7.3) lights its centres with the
+    # sun's depth exp(-tau) ~ 1e-3 and the frame's pixels ~1e-8 (quantised: the ratio read 0.43)
+    cloud.cloudmatrix.density = 0.1
+    assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
     grey = h.attr(cloud, "cm_light", 3).astype(np.float64)
     cloud.cloudmatrix.color = (1.0, 0.5, 0.25)
     assert bpy.ops.cloudmatrix.relight() == {"FINISHED"}
