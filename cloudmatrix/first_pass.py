@@ -397,11 +397,7 @@ def first_pass(
         value = value * _falloff(light, metaballs)
         timings["setup"] += (t1 - t0 + time.perf_counter() - t2 - depth_s) * 1e3
         timings["sweep"] += (t2 - t1) * 1e3
-        lum = value * light.strength
-        # A weaker light only adds where it is brighter than what the metaball already has.
-        added = lum if rank == 0 else np.maximum(lum - total_lum, 0.0)
-        share = np.divide(added, light.strength, out=np.zeros(n), where=light.strength > 0)
-        part_rgb = share[:, None] * light.rgb
+        added, part_rgb = _added_light(value, light, rank, total_lum)
         total_lum += added
         rgb_total += part_rgb
         parts[i] = LightPart(
@@ -457,7 +453,7 @@ def first_pass(
 
 def _depth_part(metaballs, light, layout, optics, rank, sky_job, total_lum, timings, t0):
     """(a sun's LightPart from its depth alone, the luminance it adds): where nothing reads the
-    sun's sweep (the beam alone, taken after each metaball, the sky's own sweeps or none) its
+    sun's sweep (the beam alone, taken at each centre, the sky's own sweeps or none) its
     light is exp(-tau) (docs/evaluation.md item 17) and the sweep is not run: the own-layer pass
     (for the hidden depth, and the fixed sky's with it), the depth, the paper's rule for a
     weaker light. ``LightPart.matrix`` is None, ``scalar`` exp(-tau). The depth matrix first
@@ -480,13 +476,20 @@ def _depth_part(metaballs, light, layout, optics, rank, sky_job, total_lum, timi
         depth = _sun_depth(metaballs, light, layout, None)
         t2 += time.perf_counter() - t3
     value = np.exp(-depth.tau)
-    lum = value * light.strength
-    added = lum if rank == 0 else np.maximum(lum - total_lum, 0.0)
-    share = np.divide(added, light.strength, out=np.zeros(len(value)), where=light.strength > 0)
-    rgb = (share[:, None] * light.rgb).astype(np.float32)
+    added, rgb = _added_light(value, light, rank, total_lum)
+    rgb = rgb.astype(np.float32)
     timings["sun_depth"] = timings.get("sun_depth", 0.0) + (t2 - t1) * 1e3
     timings["setup"] += (time.perf_counter() - t0 - (t2 - t1)) * 1e3
     return LightPart(light, rgb, value, None, layout, 0, sun_depth=depth), added
+
+
+def _added_light(value, light, rank, total_lum):
+    """(the luminance a light adds, its rgb (N, 3) float64) for its matrix value ``value``: a
+    weaker light (rank > 0) only adds where it is brighter than what the metaball already has."""
+    lum = value * light.strength
+    added = lum if rank == 0 else np.maximum(lum - total_lum, 0.0)
+    share = np.divide(added, light.strength, out=np.zeros(len(value)), where=light.strength > 0)
+    return added, share[:, None] * light.rgb
 
 
 def _sun_depth(metaballs, light, layout, hidden):
