@@ -1,15 +1,17 @@
 """Where a baked frame change goes: the frame handler against Blender evaluating the cloud's node
-group, and that evaluation with parts of the group left out.
+group.
 
     .venv/bin/python benchmarks/profile_baked_frame.py [--budget 24000] [--repeat 21] [--blend F]
 
 The demo cloud (``sample_scenes/animation.py``) at a fixed budget, relit, frames 1-2 baked; then,
 in one process: ``frame_set`` between the baked frames (handler on), ``frame_set`` with the
 handler off, the handler's own time (``cache_ms``), and the evaluation alone (the baked arrays
-written with ``lighting.write_cloud``, then ``view_layer.update()``) for the shipped group and for
-variants of it built with one part left out (:func:`variants`), and a group that passes the mesh
-through. Fastest / median ms each (the evaluation also as CPU time, ``time.process_time``); the variants interleaved, so a change of the machine's load
-hits them all alike. ``--blend`` reuses a file an earlier run baked (printed; in /tmp).
+written with ``lighting.write_cloud``, then ``view_layer.update()``) for the shipped group (the
+baked packs kept), the same group built again (its modifier inputs at their defaults, so it
+evaluates the packs) and a group that passes the mesh through. Fastest / median ms each (the
+evaluation also as CPU time, ``time.process_time``); the groups interleaved, so a change of the
+machine's load hits them all alike. (Until nodes 19 it also built variants with parts of the
+group left out: tag ``exp/baked-frame-variants``.) ``--blend`` reuses a file an earlier run baked (printed; in /tmp).
 """
 
 from __future__ import annotations
@@ -37,74 +39,12 @@ def fm(values) -> str:
     return f"{min(values):7.2f} / {statistics.median(values):7.2f}"
 
 
-def variants(nodes):
-    """name -> (patched builders, post-edit) for a group with one part left out or changed."""
-    return {
-        "shipped": ({}, None),
-        # the one store over the points (cm_pack_light: cm_light and the near-faded tau; the
-        # shape sizes then read no tau: every shape the empty one)
-        # nodes 14's two changes undone: the whole formula (every model's steps, blended by the
-        # constants), and the instances carrying every point attribute
-        "whole formula": ({"_model_formulas": lambda ng, gin, sources: nodes._formula_nodes(
-            ng, nodes.shading.PHASE_STEPS + nodes.shading.FINISH_STEPS, sources,
-            ("colour", "beam_colour"))}, None),
-        "instances carry all": ({"_unread_removed": lambda ng, points: points}, None),
-        "both (nodes 13's work)": ({"_model_formulas": lambda ng, gin, sources: nodes._formula_nodes(
-            ng, nodes.shading.PHASE_STEPS + nodes.shading.FINISH_STEPS, sources,
-            ("colour", "beam_colour")), "_unread_removed": lambda ng, points: points}, None),
-        "no light pack": ({"_near_fade": lambda ng, gin, to_cam, radius: gin}, None),
-        "no off-plane": ({"_off_plane": lambda ng, points, axis, radius: points}, None),
-        # nodes 12's shading formula per point (cm_pack_colour; the material then reads zeros;
-        # since nodes 17 the shape's size rides in its alpha, so the instances get scale 0 and
-        # this variant also drops the shapes' work: an upper bound on the formula's share)
-        "no per-point colour": ({"_point_colour": lambda ng, geometry, gin, to_cam: geometry},
-                                None),
-        # nodes 13 stores colour and beam colour from one Capture Attribute: the two stores fed
-        # from the formula's nodes instead, and only the colour's store (nodes 12 of branch s4)
-        "colour stores, no capture": ({}, "uncaptured"),
-        "no beam colour store": ({}, "no beam"),
-        "no shape sizes (all 1)": ({}, "unsized"),
-        "no instancing": ({}, "points out"),
-    }
-
-
-def build_variant(nodes, name, patches, post, material):
-    ng = bpy.data.node_groups.new(f"profile {name}", "GeometryNodeTree")
-    saved = {k: getattr(nodes, k) for k in patches}
-    try:
-        for k, f in patches.items():
-            setattr(nodes, k, f)
-        nodes._build_group(ng, material)
-    finally:
-        for k, f in saved.items():
-            setattr(nodes, k, f)
-    inst = next(m for m in ng.nodes if m.bl_idname == "GeometryNodeInstanceOnPoints")
-    if post == "unsized":  # the instance's scale one number, the quad's side
-        size = inst.inputs["Scale"].links[0].from_node.inputs["Z"].links[0].from_socket
-        ng.links.new(size, inst.inputs["Scale"])
-    elif post in ("uncaptured", "no beam"):
-        _uncapture(ng, nodes, post == "no beam")
-    elif post == "points out":  # the stored points are the output
-        out = next(m for m in ng.nodes if m.bl_idname == "NodeGroupOutput")
-        ng.links.new(inst.inputs["Points"].links[0].from_socket, out.inputs[0])
+def rebuilt_group(nodes):
+    """The shipped group built again under another name: it evaluates the packs (its modifier
+    has no baked view), where the shipped one keeps a baked frame's."""
+    ng = bpy.data.node_groups.new("profile shipped", "GeometryNodeTree")
+    nodes._build_group(ng, nodes.ensure_material(), nodes.ensure_material(realized=True))
     return ng
-
-
-def _uncapture(ng, nodes, drop_beam: bool) -> None:
-    """Feed _point_colour's stores from the formula's nodes (no Capture Attribute); with
-    ``drop_beam`` leave BEAM_PACK's store out."""
-    cap = next(m for m in ng.nodes if m.bl_idname == "GeometryNodeCaptureAttribute")
-    stores = {m.inputs["Name"].default_value: m for m in ng.nodes
-              if m.bl_idname == "GeometryNodeStoreNamedAttribute"}
-    colour, beam = stores[nodes.COLOUR_PACK], stores[nodes.BEAM_PACK]
-    ng.links.new(cap.inputs["Geometry"].links[0].from_socket, colour.inputs["Geometry"])
-    for name in (nodes.COLOUR_PACK, nodes.BEAM_PACK):
-        ng.links.new(cap.inputs[name].links[0].from_socket, stores[name].inputs["Value"])
-    if drop_beam:
-        for link in list(beam.outputs["Geometry"].links):
-            ng.links.new(colour.outputs["Geometry"], link.to_socket)
-        ng.nodes.remove(beam)
-    ng.nodes.remove(cap)
 
 
 def bake_demo(budget: int, tmp: Path) -> None:
@@ -163,9 +103,7 @@ def main(argv=None) -> int:
     evaluated = {f: {k: v for k, v in a.items() if k != "view"} for f, a in arrays.items()}
     mod = cloud.modifiers[nodes.MODIFIER_NAME]
     shipped = mod.node_group
-    material = nodes.ensure_material()
-    groups = {name: build_variant(nodes, name, p, post, material)
-              for name, (p, post) in variants(nodes).items()}
+    groups = {"shipped, packs evaluated": rebuilt_group(nodes)}
     empty = bpy.data.node_groups.new("profile empty", "GeometryNodeTree")
     empty.is_modifier = True
     empty.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
