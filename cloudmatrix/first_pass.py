@@ -464,10 +464,11 @@ def _depth_part(metaballs, light, layout, optics, rank, sky_job, total_lum, timi
     depth = _sun_depth(metaballs, light, layout, np.zeros(len(metaballs)))
     t2 = time.perf_counter()
     travel = _travel(light, metaballs.centers)
+    # the hidden depth alone: the sample factors, which no sweep reads here, are not taken
     if rank == 0 and sky_job is not None and sky_job.takes_sun(optics, layout, travel):
-        sky_job.sun_and_sky_pass(optics, layout, travel)
+        sky_job.sun_and_sky_pass(optics, layout, travel, False)  # (no factors)
     else:
-        optics.sample_factor(layout, travel)
+        optics.find_hidden(layout, travel)
     hidden = optics.hidden_of(layout)
     if hidden is not None:
         depth.tau = depth.tau + hidden
@@ -612,10 +613,22 @@ class _Optics:
             hidden = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, h)
         return self.sample_factor_of(layout, hidden)
 
+    def find_hidden(self, layout, axis) -> None:
+        """The hidden depth :meth:`sample_factor` finds (forward, along ``axis``, the layout's
+        soft depth), kept for :meth:`hidden_of`, without the factors (a sun whose light is its
+        depth reads none); nothing without ``own_layer``."""
+        if self.own:
+            self.keep_hidden(layout, hidden_depth(self.mb.centers, self.mb.radii, self.tau0,
+                                                  axis, layout.soft_depth))
+
+    def keep_hidden(self, layout, hidden) -> None:
+        """Keep ``hidden`` (not yet as shown), the forward pass's, for :meth:`hidden_of`."""
+        self._hidden[id(layout)] = (layout, hidden)
+
     def sample_factor_of(self, layout, hidden):
         """:meth:`sample_factor` (forward) from the ``hidden`` depth its pass found, not yet as
         shown (kept for :meth:`hidden_of`)."""
-        self._hidden[id(layout)] = (layout, hidden)
+        self.keep_hidden(layout, hidden)
         return self._factors(layout, as_shown(hidden, footprint_overlap(layout)))
 
     def hidden_of(self, layout):
@@ -856,8 +869,9 @@ class _FixedSkyJob:
             self._next_axis = len(SKY_AXES)
         return True
 
-    def sun_and_sky_pass(self, optics, layout, travel) -> tuple:
-        """The sun's (light, beam) factors (:meth:`_Optics.sample_factor`) and this sky's
+    def sun_and_sky_pass(self, optics, layout, travel, factors=True) -> tuple | None:
+        """The sun's (light, beam) factors (:meth:`_Optics.sample_factor`; without ``factors``
+        None, its hidden depth only kept: :meth:`_Optics.keep_hidden`) and this sky's
         depths both ways along each axis from one pass over the neighbour pairs
         (:func:`cloudmatrix.own_layer.hidden_depths`: each the same to the bit as its own pass;
         0.84x of the four passes on the compact 24k cloud); the sky's become factors when its
@@ -871,16 +885,20 @@ class _FixedSkyJob:
             raise
         finally:
             self._factors_found.set()
+        if not factors:
+            optics.keep_hidden(layout, forward[0])
+            return None
         return optics.sample_factor_of(layout, forward[0])
 
-    def _own_factors(self, wait=True) -> list | None:
+    def _own_factors(self, wait=True, given=True) -> list | None:
         """The own layer's factors of the sky's sweeps (:meth:`_Optics.both_ways`, one pass
         over the neighbour pairs per axis), each axis found once, by whichever thread takes it
         first: on a cold frame the caller, done with its lights, takes axes while the worker
         still sweeps (the passes cost the compact 24k cloud about as much as its sky's
         sweeps); where the sun's pass found the depths, turns them into factors axis by axis
-        as well (:meth:`_take_given`). Returns them when all are found (None at once, not
-        ``wait``: once this thread has none left to take)."""
+        as well (:meth:`_take_given`; not without ``given``: then None once this thread has
+        no axis left to take). Returns them when all are found (None at once, not ``wait``:
+        once this thread has none left to take)."""
         _metaballs, optics, *_unused, soft_depth = self.args
         sweepers, codes = self._sweepers
         try:
@@ -900,6 +918,8 @@ class _FixedSkyJob:
             self._factors_found.set()
             self._factors_done.set()
             raise
+        if not given:
+            return None
         self._factors_found.wait()
         self._raise_failed()
         self._take_given(optics, sweepers, codes)
@@ -971,8 +991,12 @@ class _FixedSkyJob:
             if self.future is not None:
                 self._prepared.wait()
                 if self._sweepers is not None:  # (else the worker failed: its error below)
-                    self._own_factors(wait=False)
+                    # the longest tasks first, the shortest last (either thread's last task
+                    # is what the other may wait for): the axes' passes, the sweeps (~7 ms
+                    # each on the compact 24k cloud), the factors from the sun's pass (~2 ms)
+                    self._own_factors(wait=False, given=False)
                     self._take_sweeps()
+                    self._own_factors(wait=False)
                 self.total = self.future.result()
             else:
                 self.total = self._sweep()

@@ -225,15 +225,20 @@ def test_the_skys_last_tasks_go_to_whichever_thread_is_free(monkeypatch, task):
 
 @needs_numba
 @pytest.mark.parametrize("exact_mass", [False, True])
-def test_the_sky_layouts_share_one_stencil_set(exact_mass):
-    """A cold frame builds two stencil sets, the sun's and the sky's (each sky layout alone
-    lacks a few classes of the others: five sets a frame overran the four-set cache, and every
-    frame rebuilt them; with ``exact_mass`` the footprint areas took the layouts' own sets)."""
+@pytest.mark.parametrize("preset", ["PHYSICAL_FIRST_PASS", "SPLIT_FIRST_PASS"])
+def test_the_sky_layouts_share_one_stencil_set(exact_mass, preset):
+    """A cold frame builds one stencil set for the sky (each sky layout alone lacks a few
+    classes of the others: five sets a frame overran the four-set cache, and every frame
+    rebuilt them; with ``exact_mass`` the footprint areas took the layouts' own sets) and one
+    for a sun that sweeps (the split model's); the shipped model's sun, its light from its
+    depth, none (its own-layer pass once took the sample factors that no sweep reads, and
+    built the sun's set for them)."""
     kernels.select("numba")
     sweep._STENCILS.clear()
+    fp.clear_sky_cache()  # cold: the other presets' sky is this one's
     cm.first_pass(shapes.cumulus(2000, seed=1), [SUN], ambient=SKY,
-                  **{**cm.presets.PHYSICAL_FIRST_PASS, "exact_mass": exact_mass})
-    assert len(sweep._STENCILS) == 2
+                  **{**getattr(cm.presets, preset), "exact_mass": exact_mass})
+    assert len(sweep._STENCILS) == (1 if preset == "PHYSICAL_FIRST_PASS" else 2)
 
 
 @needs_numba
