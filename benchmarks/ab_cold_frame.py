@@ -2,12 +2,12 @@
 and the first pass, in one process (no pass/fail).
 
     .venv/bin/python benchmarks/ab_cold_frame.py [--base REV] [--rounds 3] [--threads 1]
-        [--reference]
+        [--reference] [--size 24000]
 
 Loads ``cloudmatrix/first_pass.py``, ``cloudmatrix/own_layer.py``, the compiled sweeps of
 ``cloudmatrix/_numba_sweep.py`` and the shipped keywords of ``cloudmatrix/presets.py`` as they
 were at ``REV`` (``git show``; the rest of the package is the working tree's) beside the working
-tree's and lights the 24k clouds of ``bench_first_pass`` with
+tree's and lights the 24k clouds of ``bench_first_pass`` (``--size``: of another size) with
 each, a new cloud every run (moved by a hair: nothing cached), in interleaved rounds, so the
 machine's load falls on both alike. Prints fastest / median wall and process CPU time, their
 ratios (now / base), whether the float32 intensity and sky are identical, and on two threads
@@ -109,6 +109,8 @@ def main(argv=None):
     ap.add_argument("--base", default="a29afe2", help="the revision to compare with")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--size", type=int, default=24_000,
+                    help="metaballs of bench_first_pass's two clouds (default 24 000)")
     ap.add_argument("--reference", action="store_true",
                     help="also time the paper's loop once per cloud (~15-40 s each)")
     args = ap.parse_args(argv)
@@ -119,10 +121,10 @@ def main(argv=None):
         worker: list = []
         for module in (base, now):
             timed_worker(module, worker)
-        print(f"# cold frame, 24k, {args.threads} thread(s), base {args.base}; load "
+        print(f"# cold frame, {args.size}, {args.threads} thread(s), base {args.base}; load "
               f"{' '.join(f'{x:.1f}' for x in os.getloadavg())}")
         turn = 0
-        for cloud, mb in bench.clouds(24_000).items():
+        for cloud, mb in bench.clouds(args.size).items():
             for module in (base, now):  # compiled, and the caches at their steady size
                 light(module, bench.moved(mb, 999))
                 light(module, bench.moved(mb, 998))
