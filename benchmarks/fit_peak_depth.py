@@ -64,7 +64,7 @@ SWEEP_DEGREES, SWEEP_STEPS = 12.0, 24
 SMOOTH = (0.4, 0.6)
 
 
-def _depth_loop_bilinear(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, rec, ex, ey, out):
+def _depth_loop_bilinear(x, y, z, order, tau0, sig, inv_h, reach, rescale, mr, ex, ey, out):
     """``cloudmatrix.sun_depth._depth_loop`` as it was before item 17b's port: the slope the
     bilinear read's own, constant within an element, so it jumps where a centre crosses an
     element's edge (the module's slope is the difference of two reads half an element either
@@ -74,16 +74,16 @@ def _depth_loop_bilinear(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, re
         i = order[ii]
         if inv_h > 0.0 and (z[i] - z_ref) * inv_h > rescale:
             f = math.exp((z_ref - z[i]) * inv_h)
-            for ea in range(rec.shape[0]):
-                for eb in range(rec.shape[1]):
-                    rec[ea, eb] *= f
+            for ea in range(mr.shape[0]):
+                for eb in range(mr.shape[1]):
+                    mr[ea, eb, 1] *= f
             z_ref = z[i]
         seen = math.exp((z_ref - z[i]) * inv_h) if inv_h > 0.0 else 0.0
         a, b = int(x[i]), int(y[i])
-        s0 = m[a, b] - seen * rec[a, b]
-        s1 = m[a + 1, b] - seen * rec[a + 1, b]
-        s2 = m[a, b + 1] - seen * rec[a, b + 1]
-        s3 = m[a + 1, b + 1] - seen * rec[a + 1, b + 1]
+        s0 = mr[a, b, 0] - seen * mr[a, b, 1]
+        s1 = mr[a + 1, b, 0] - seen * mr[a + 1, b, 1]
+        s2 = mr[a, b + 1, 0] - seen * mr[a, b + 1, 1]
+        s3 = mr[a + 1, b + 1, 0] - seen * mr[a + 1, b + 1, 1]
         fx, fy = x[i] - a, y[i] - b
         out[i, 0] = ((1 - fx) * (1 - fy) * s0 + fx * (1 - fy) * s1 + (1 - fx) * fy * s2
                      + fx * fy * s3)
@@ -110,10 +110,11 @@ def _depth_loop_bilinear(x, y, z, order, tau0, sig, inv_h, reach, rescale, m, re
             wa = scale * ex[ea - a0]
             if wa == 0.0:
                 continue
+            row = mr[ea]
             for eb in range(b0, b1 + 1):
                 val = wa * ey[eb - b0]
-                m[ea, eb] += val
-                rec[ea, eb] += val * back
+                row[eb, 0] += val
+                row[eb, 1] += val * back
 
 
 def depth_of(mb, light, pixel, slope="smooth"):
