@@ -217,7 +217,15 @@ def _project(centers, axis) -> np.ndarray:
 
 def directional_layout(centers, radii, light: DirectionalLight, element_size, ring_factor,
                        soft_depth=0.0):
-    """Orthographic matrix perpendicular to a sun, just large enough for every read disc."""
+    """Orthographic matrix perpendicular to a sun, just large enough for every read disc (where
+    numba is installed, its per-metaball arithmetic in two compiled loops,
+    :func:`_directional_compiled`: the same layout, ~0.6x of the NumPy steps' time at 24 000)."""
+    plain = (len(centers) and np.asarray(centers).dtype == np.float64
+             and np.asarray(radii).dtype == np.float64)  # (else NumPy's own promotions)
+    loops = _layout_loops() if kernels.active() == "numba" and plain else None
+    if loops is not None:
+        return _directional_compiled(loops, centers, radii, light, element_size, ring_factor,
+                                     soft_depth)
     u, v = light_basis(light.direction)
     x = _project(centers, u) / element_size
     y = _project(centers, v) / element_size
@@ -237,6 +245,78 @@ def directional_layout(centers, radii, light: DirectionalLight, element_size, ri
     rows = int(np.max(row + reach)) + 2 if len(y) else 1
     _check_size(rows, cols, f"element size {element_size:.4g}")
     lay.shape, lay.row, lay.col, lay.phase = (rows, cols), row, col, px + PHASES * py
+    lay.order = _processing_order(depth, x, y, radii)
+    return lay
+
+
+def _grid_loop(centers, radii, u, v, w, element_size, ring_factor, x, y, depth, key, reach):
+    """Per metaball its matrix coordinates x, y (elements), its depth along ``w``, its radius
+    key and its reach (:meth:`Layout.reach`), in :func:`directional_layout`'s arithmetic, step
+    for step; returns the lowest x and y less their reach and one element."""
+    x0 = np.inf
+    y0 = np.inf
+    for i in range(centers.shape[0]):
+        c0, c1, c2 = centers[i, 0], centers[i, 1], centers[i, 2]
+        x[i] = (c0 * u[0] + c1 * u[1] + c2 * u[2]) / element_size
+        y[i] = (c0 * v[0] + c1 * v[1] + c2 * v[2]) / element_size
+        depth[i] = c0 * w[0] + c1 * w[1] + c2 * w[2]
+        k = np.int64(np.round(min(radii[i] / element_size, MAX_FOOTPRINT) * QUANT))
+        key[i] = k
+        r = np.float64(k) / QUANT
+        reach[i] = np.int64(np.floor(r + max(1.0, ring_factor * r) + 0.5 + MAX_OFFSET))
+        x0 = min(x0, x[i] - (np.float64(reach[i]) + 1.0))
+        y0 = min(y0, y[i] - (np.float64(reach[i]) + 1.0))
+    return x0, y0
+
+
+def _snap_loop(x, x0, steps_of, key, reach, cells, phase, weight):
+    """:func:`_snap` of ``x - x0`` with each metaball's steps (``steps_of[key]``): the element
+    into ``cells``, the phase times ``weight`` added to ``phase``; returns the largest element
+    plus its reach and one (the matrix's extent along x, less 2)."""
+    top = -np.inf
+    for i in range(x.shape[0]):
+        at = x[i] - x0
+        cell = np.floor(at)
+        frac = min(max(at - cell, 0.0), 1.0 - 1e-12)
+        steps = steps_of[key[i]]
+        coarse = min(np.int64(frac * steps), steps - 1)
+        stride = PHASES // steps
+        cells[i] = np.int64(cell)
+        phase[i] += (coarse * stride + stride // 2) * weight
+        top = max(top, cell + (np.float64(reach[i]) + 1.0))
+    return top
+
+
+_LAYOUT_LOOPS: list = []
+
+
+def _layout_loops():
+    """(:func:`_grid_loop`, :func:`_snap_loop`) compiled (once), or None without numba."""
+    if not _LAYOUT_LOOPS:
+        grid, snap = kernels.compiled(_grid_loop), kernels.compiled(_snap_loop)
+        _LAYOUT_LOOPS.append(None if grid is None or snap is None else (grid, snap))
+    return _LAYOUT_LOOPS[0]
+
+
+def _directional_compiled(loops, centers, radii, light, element_size, ring_factor, soft_depth):
+    """:func:`directional_layout` with its per-metaball steps in compiled loops: the same
+    arithmetic in the same order (tests/core/test_layout_compiled.py checks the two to the
+    bit)."""
+    grid, snap = loops
+    u, v = light_basis(light.direction)
+    n = len(centers)
+    centers, radii = np.ascontiguousarray(centers), np.ascontiguousarray(radii)
+    x, y, depth = np.empty(n), np.empty(n), np.empty(n)
+    key, reach = np.empty(n, np.int64), np.empty(n, np.int64)
+    x0, y0 = grid(centers, radii, u, v, np.asarray(light.direction, np.float64),
+                  float(element_size), float(ring_factor), x, y, depth, key, reach)
+    steps_of = phase_steps(np.arange(int(key.max()) + 1))
+    col, row, phase = np.empty(n, np.int64), np.empty(n, np.int64), np.zeros(n, np.int64)
+    cols = int(snap(x, x0, steps_of, key, reach, col, phase, 1)) + 2
+    rows = int(snap(y, y0, steps_of, key, reach, row, phase, PHASES)) + 2
+    _check_size(rows, cols, f"element size {element_size:.4g}")
+    lay = Layout((rows, cols), row, col, phase, key, ring_factor, np.empty(0, np.int64), depth,
+                 element_size, float(soft_depth), radii / element_size)
     lay.order = _processing_order(depth, x, y, radii)
     return lay
 
