@@ -5,8 +5,10 @@ and the first pass, in one process (no pass/fail).
         [--reference] [--size 24000]
 
 Loads ``cloudmatrix/first_pass.py``, ``cloudmatrix/own_layer.py``, the compiled sweeps of
-``cloudmatrix/_numba_sweep.py`` and the shipped keywords of ``cloudmatrix/presets.py`` as they
-were at ``REV`` (``git show``; the rest of the package is the working tree's) beside the working
+``cloudmatrix/_numba_sweep.py``, the shipped keywords of ``cloudmatrix/presets.py`` and, where
+``REV`` has them, the layouts of ``cloudmatrix/layout.py`` and the depth matrix of
+``cloudmatrix/sun_depth.py`` as they were at ``REV`` (``git show``; the rest of the package is
+the working tree's) beside the working
 tree's and lights the 24k clouds of ``bench_first_pass`` (``--size``: of another size) with
 each, a new cloud every run (moved by a hair: nothing cached), in interleaved rounds, so the
 machine's load falls on both alike. Prints fastest / median wall and process CPU time, their
@@ -75,6 +77,23 @@ def load_base(rev: str, folder: Path):
     if hasattr(modules["first_pass"], "own_layer_pairs"):  # its worker's search: rev's, not
         # the tree's (else rev's frame searched twice, the tree's cache and then its own)
         modules["first_pass"].own_layer_pairs = modules["own_layer"].pairs
+    for name in ("layout", "sun_depth"):  # rev's layouts and depth matrix too, where it has
+        shown = subprocess.run(["git", "show", f"{rev}:cloudmatrix/{name}.py"], cwd=ROOT,
+                               capture_output=True, text=True)  # them (else the tree's)
+        if shown.returncode == 0:
+            path = folder / f"{name}.py"
+            path.write_text(shown.stdout)
+            full = f"cloudmatrix._base_{name}"
+            spec = importlib.util.spec_from_file_location(full, path)
+            modules[name] = importlib.util.module_from_spec(spec)
+            sys.modules[full] = modules[name]
+            spec.loader.exec_module(modules[name])
+    if "layout" in modules:
+        modules["first_pass"].make_layout = modules["layout"].make_layout
+    if "sun_depth" in modules and hasattr(modules["first_pass"], "_sun_depth"):
+        depth = modules["sun_depth"].sun_depth
+        modules["first_pass"]._sun_depth = (
+            lambda metaballs, light, layout, hidden: depth(metaballs, light, layout, hidden=hidden))
     modules["first_pass"].preset = modules["presets"].PHYSICAL_FIRST_PASS
     if not hasattr(modules["_numba_sweep"], "LANES"):  # the tree's plan widens rev's scratch
         modules["_numba_sweep"].LANES = 1  # by LANES - 1: by nothing, as rev's did
