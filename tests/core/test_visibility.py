@@ -75,10 +75,10 @@ def _pair(depth_behind):
 
 @pytest.mark.parametrize("kernel", KERNELS)
 def test_behind_a_dense_billboard_hidden_beside_it_not(kernel):
-    """A small billboard a little behind a dense one's core is hidden; at the same depth (a tie:
-    the group may draw either first) or a hair nearer it is not. Catches ties taken as an
-    order."""
-    for behind, expect in ((0.01, True), (0.0, False), (-0.01, False)):
+    """A small billboard a little behind a dense one's core is hidden; at the same depth, within
+    float32 rounding of it (a tie: the group may draw either first) or nearer, it is not.
+    Catches ties taken as an order."""
+    for behind, expect in ((0.01, True), (5e-5, False), (0.0, False), (-0.01, False)):
         centers, radii, tau, camera = _pair(behind)
         hidden = vis.hidden_billboards(centers, radii, tau, camera, kernel=kernel)
         assert list(hidden) == [False, expect], behind
