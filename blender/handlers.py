@@ -4,7 +4,10 @@
   sequences are current): every cloud is brought up to date with ``lighting.update_cloud``, which
   skips clouds whose source, lights and settings did not change (a camera-only move costs hashes,
   no first pass) and reads the bake cache where valid; each cloud's ``CloudUpdate`` goes to the
-  callables in :data:`FRAME_LISTENERS`. Writing the point attributes there is picked
+  callables in :data:`FRAME_LISTENERS`. Given a render's depsgraph (the frame a render draws: F12
+  and batch renders run this handler for it), each cloud's billboards hidden from the scene
+  camera are then marked for the render to leave out (``culling.update_scene``). Writing the
+  point attributes there is picked
   up by the render of that frame (Blender re-evaluates after post handlers); nothing here calls
   ``depsgraph.update()`` or ``view_layer.update()``.
 - ``depsgraph_update_post`` (viewport only; never while rendering): when a light, the world or a
@@ -31,7 +34,7 @@ import time
 import bpy
 from bpy.app.handlers import persistent
 
-from . import bake, lighting, nodes, properties, render_checks, source_visibility, sources
+from . import bake, culling, lighting, nodes, properties, render_checks, source_visibility, sources
 
 _suspend = 0
 _pending = False
@@ -99,6 +102,8 @@ def on_frame_change(scene, depsgraph=None):
     # In a render or in background mode every frame must be right; in the viewport `live` decides.
     interactive = not (bpy.app.background or _rendering())
     updates = update_clouds(scene, depsgraph, live_only=interactive)
+    if culling.is_render(depsgraph):  # the frame a render draws: its hidden billboards
+        culling.update_scene(scene, depsgraph)
     for listener in FRAME_LISTENERS:
         listener(scene, updates)
 

@@ -314,11 +314,13 @@ def write_cloud(cloud, arrays: dict, depsgraph=None) -> None:
     space as the mesh holds them; from ``P`` the written ``co`` is added to ``arrays`` (what a
     bake stores). A baked frame's ``view`` and packs (``bake.view_packs``: what the group stored
     at the bake, for that view) are written too and the modifier told the view
-    (``nodes.set_baked_view``); without them any packs left on the mesh are removed."""
+    (``nodes.set_baked_view``); without them any packs left on the mesh are removed. The mark
+    of the billboards a render culls (``nodes.HIDDEN``, the old points') is removed: the next
+    render's frame finds them again (``culling``)."""
     mesh = cloud.data
     attrs = mesh.attributes
-    for name in nodes.OBSOLETE_POINT_FLOATS:  # a version-2 file kept them per point
-        if name in attrs:
+    for name in (*nodes.OBSOLETE_POINT_FLOATS, nodes.HIDDEN):  # a version-2 file's per-point
+        if name in attrs:  # constants; the culled billboards of the points written before
             attrs.remove(attrs[name])
     if "P" in arrays:
         pw = np.asarray(arrays["P"], np.float64).reshape(-1, 3)

@@ -62,7 +62,11 @@ to near along the camera's axis with their centre stored (``CENTRE``, ``_far_to_
 instances realized into one mesh with a second material that reads the same values as
 ``GEOMETRY`` attributes (``_realize_switch``; ``ensure_material(realized=True)``): EEVEE draws a
 realized mesh in index order, and its cost no longer grows with instancer attributes. The
-viewport (the bake's and a camera move's evaluation) keeps the instances.
+viewport (the bake's and a camera move's evaluation) keeps the instances. Before they are
+sorted, a render leaves out the points ``HIDDEN`` marks (hidden whole behind the cloud: the
+``culling`` module finds them for each rendered frame's camera) while the view is the one they
+were found for (``CULL_INPUTS`` on the modifier, :func:`set_cull_view`; ``_culled``); any other
+view (a camera moved since, another camera, another aspect) draws them all.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -140,7 +144,11 @@ from . import properties
 #:     with cm_peak_grad (an INSTANCER read as it is; clamp shading.BEAM_LOG_CLAMP) in both
 #:     materials, the realized mesh's FRAG_PEAK its linear terms; a baked frame keeps PEAK_PACK
 #:     (bake format 13) [branch s3]
-VERSION = 21
+#: 22: renders leave out the billboards hidden whole behind the cloud (HIDDEN, set per rendered
+#:     frame by ``culling``) while the view is the one they were found for (CULL_INPUTS: the camera
+#:     in the cloud's space, its axes, the cloud's scale, the camera's projection); any other
+#:     view draws them all (_culled) [branch s3]
+VERSION = 22
 TAG = "cloudmatrix_kind"
 VERSION_KEY = "cloudmatrix_version"
 GROUP_NAME = "CloudMatrix Billboards"
@@ -214,6 +222,18 @@ VIEW_TOLERANCE = 1e-5
 #: off, renders draw the billboards realized into one mesh, sorted far to near
 #: (``_realize_switch``, ``_far_to_near``); on, instanced as the viewport draws them
 INSTANCED_INPUT = "Instanced in Renders"
+#: point attribute (Boolean): the billboard is hidden whole behind the cloud for the view in
+#: CULL_INPUTS (``culling``, each rendered frame); renders leave it out while that is the view
+HIDDEN = "cm_hidden"
+#: modifier inputs (label, socket type) of the view HIDDEN was found for (set_cull_view): Cull
+#: View 1 where it holds; the camera's location, +Z and +Y axes in the cloud's space (its
+#: relative transform: the billboards' depth order and near fade), the cloud's scale, and the
+#: camera's projection (Camera Info's matrix: lens, sensor fit, shift, the render's aspect) and
+#: clip range: (P[0][0], P[1][1], P[0][2]), (P[1][2], clip start, clip end)
+CULL_INPUTS = (("Cull View", "NodeSocketFloat"), ("Cull Camera", "NodeSocketVector"),
+               ("Cull Axis", "NodeSocketVector"), ("Cull Up", "NodeSocketVector"),
+               ("Cull Scale", "NodeSocketVector"), ("Cull Lens", "NodeSocketVector"),
+               ("Cull Clip", "NodeSocketVector"))
 #: each billboard's centre (the cloud's space), stored on the points for the realized material
 CENTRE = "cm_centre"
 #: the realized mesh's per-vertex fragment terms (_fragment_terms), RGB + alpha each: the
@@ -266,6 +286,8 @@ def _build_group(ng, material, realized_material) -> None:
     for label, socket_type in VIEW_INPUTS:
         ng.interface.new_socket(label, in_out="INPUT", socket_type=socket_type)
     ng.interface.new_socket(INSTANCED_INPUT, in_out="INPUT", socket_type="NodeSocketBool")
+    for label, socket_type in CULL_INPUTS:
+        ng.interface.new_socket(label, in_out="INPUT", socket_type=socket_type)
     n = ng.nodes
     gin = n.new("NodeGroupInput")
     gin.location = (-900, 0)
@@ -308,7 +330,9 @@ def _build_group(ng, material, realized_material) -> None:
 
     coloured = _point_colour(ng, _near_fade(ng, gin, to_cam, radius), gin, to_cam)
     coloured = _kept_packs(ng, gin, info, coloured)
-    points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
+    placed = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
+    points = _removed(ng, placed, HIDDEN, (1500, -1400))
+    drawn = _removed(ng, _culled(ng, gin, info, view_axis, placed), HIDDEN, (1300, -400))
     scale = _shape_scale(ng, size)
 
     def instanced(points, y):
@@ -328,13 +352,95 @@ def _build_group(ng, material, realized_material) -> None:
     # the realized mesh gets its material after Realize Instances (one slot; realized from
     # shapes that carried it, the mesh listed an empty slot before it)
     realized = _new_node(n, "GeometryNodeRealizeInstances", 2100, -300)
-    _link(ng, instanced(_far_to_near(ng, points, view_axis), -300), "Instances", realized,
+    _link(ng, instanced(_far_to_near(ng, drawn, view_axis), -300), "Instances", realized,
           "Geometry")
     pick = _realize_switch(ng, gin)
     ng.links.new(instanced(points, 0).outputs[0], pick.inputs["False"])
     ng.links.new(with_material(_fragment_terms(ng, realized), realized_material, -300)
                  .outputs[0], pick.inputs["True"])
     _link(ng, pick, "Output", gout, "Geometry")
+
+
+def _removed(ng, points, name, at):
+    """``points`` without the attribute ``name`` (a Remove Named Attribute at ``at``)."""
+    drop = _new_node(ng.nodes, "GeometryNodeRemoveAttribute", *at)
+    drop.inputs["Name"].default_value = name
+    ng.links.new(points.outputs[0], drop.inputs["Geometry"])
+    return drop
+
+
+def _culled(ng, gin, camera, view_axis, points):
+    """A Switch (its output 0 the geometry): ``points`` without those HIDDEN marks where the
+    view is the one it was found for (CULL_INPUTS, within VIEW_TOLERANCE: the camera's
+    location, +Z (``view_axis``) and +Y in the cloud's space from ``camera``, the Active Camera's
+    relative Object Info; the cloud's scale; Camera Info's projection and clip range; a
+    perspective camera), else ``points`` as they are (only the pick is evaluated)."""
+    n = ng.nodes
+    node = functools.partial(_new_node, n)
+    me = node("GeometryNodeSelfObject", 900, 1500)
+    own = node("GeometryNodeObjectInfo", 1100, 1500)
+    own.transform_space = "ORIGINAL"
+    _link(ng, me, "Self Object", own, "Object")
+    active = node("GeometryNodeInputActiveCamera", 900, 1300)
+    lens = node("GeometryNodeCameraInfo", 1100, 1300)
+    _link(ng, active, "Active Camera", lens, "Camera")
+    matrix = node("FunctionNodeSeparateMatrix", 1300, 1300)
+    _link(ng, lens, "Projection Matrix", matrix, "Matrix")
+    up = node("FunctionNodeRotateVector", 1100, 1100)
+    up.inputs["Vector"].default_value = (0.0, 1.0, 0.0)
+    _link(ng, camera, "Rotation", up, "Rotation")
+    now = {"Cull Camera": (camera, "Location"), "Cull Axis": (view_axis, "Vector"),
+           "Cull Up": (up, "Vector"), "Cull Scale": (own, "Scale")}
+    for label, outputs in (("Cull Lens", ((matrix, "Column 1 Row 1"), (matrix, "Column 2 Row 2"),
+                                          (matrix, "Column 3 Row 1"))),
+                           ("Cull Clip", ((matrix, "Column 3 Row 2"), (lens, "Clip Start"),
+                                          (lens, "Clip End")))):
+        xyz = node("ShaderNodeCombineXYZ", 1500, 1300 - 200 * len(now))
+        for axis, out in zip("XYZ", outputs, strict=True):
+            _link(ng, *out, xyz, axis)
+        now[label] = (xyz, "Vector")
+    same = node("ShaderNodeMath", 1700, 1700, "GREATER_THAN")
+    same.inputs[1].default_value = 0.5
+    _link(ng, gin, "Cull View", same, 0)
+    flat = node("ShaderNodeMath", 1700, 1600, "LESS_THAN")  # Is Orthographic off
+    flat.inputs[1].default_value = 0.5
+    _link(ng, lens, "Is Orthographic", flat, 0)
+    factors = [(same, "Value"), (flat, "Value")]
+    for i, (label, value) in enumerate(now.items()):
+        y = 1500 - 120 * i
+        apart = node("ShaderNodeVectorMath", 1700, y, "DISTANCE")
+        _link(ng, *value, apart, 0)
+        _link(ng, gin, label, apart, 1)
+        reach = node("ShaderNodeVectorMath", 1700, y - 60, "LENGTH")
+        _link(ng, gin, label, reach, 0)
+        tolerance = node("ShaderNodeMath", 1900, y, "MULTIPLY_ADD")  # relative, plus 1
+        tolerance.inputs[1].default_value = tolerance.inputs[2].default_value = VIEW_TOLERANCE
+        _link(ng, reach, "Value", tolerance, 0)
+        near = node("ShaderNodeMath", 2100, y, "LESS_THAN")
+        _link(ng, apart, "Value", near, 0)
+        _link(ng, tolerance, "Value", near, 1)
+        factors.append((near, "Value"))
+    all_same = factors[0]
+    for i, factor in enumerate(factors[1:]):
+        both = node("ShaderNodeMath", 2300, 1700 - 100 * i, "MULTIPLY")
+        _link(ng, *all_same, both, 0)
+        _link(ng, *factor, both, 1)
+        all_same = (both, "Value")
+    holds = node("FunctionNodeCompare", 2500, 1700, "GREATER_THAN")
+    holds.data_type = "FLOAT"
+    holds.inputs["B"].default_value = 0.5
+    _link(ng, *all_same, holds, "A")
+    hidden = _named_attribute(n, HIDDEN, "BOOLEAN", 1100, -500)
+    drop = node("GeometryNodeDeleteGeometry", 1100, -400)
+    drop.domain = "POINT"
+    ng.links.new(points.outputs[0], drop.inputs["Geometry"])
+    _link(ng, *hidden, drop, "Selection")
+    switch = node("GeometryNodeSwitch", 1300, -300)
+    switch.input_type = "GEOMETRY"
+    _link(ng, holds, "Result", switch, "Switch")
+    ng.links.new(points.outputs[0], switch.inputs["False"])
+    _link(ng, drop, "Geometry", switch, "True")
+    return switch
 
 
 def _realize_switch(ng, gin):
@@ -1242,11 +1348,12 @@ def _carry_inputs(ng, kept, old_version) -> None:
     """Give every modifier of the rebuilt group its old input values by name (identifier for an
     input the user renamed); an input with no old value gets its default, with a note. The
     baked view (VIEW_INPUTS) is not carried: the group evaluates the packs until the next write
-    sets the view (packs of an older tree are not this one's)."""
+    sets the view (packs of an older tree are not this one's); nor is the cull's view
+    (CULL_INPUTS): renders draw every billboard until the next render finds the hidden ones."""
     REBUILD_NOTES.clear()
     if not kept["mods"]:
         return
-    view = dict(VIEW_INPUTS)
+    view = {**dict(VIEW_INPUTS), **dict(CULL_INPUTS)}
     sources = {item.name: None if item.name in view else _source_of(
         item.name, item.socket_type, kept) for item in _inputs(ng)}
     misfits = set()
@@ -1301,11 +1408,11 @@ def group_builds() -> int:
 
 
 def _has_constant_inputs(ng) -> bool:
-    """Every ``CLOUD_CONSTANTS`` and ``VIEW_INPUTS`` input is there (a user may have removed or
-    renamed one)."""
+    """Every ``CLOUD_CONSTANTS``, ``VIEW_INPUTS`` and ``CULL_INPUTS`` input is there (a user may
+    have removed or renamed one)."""
     items = ng.interface.items_tree
     return all(label in items for label in (*CONSTANT_LABELS.values(), *dict(VIEW_INPUTS),
-                                            INSTANCED_INPUT))
+                                            INSTANCED_INPUT, *dict(CULL_INPUTS)))
 
 
 def ensure_modifier(obj: bpy.types.Object) -> bpy.types.Modifier:
@@ -1339,6 +1446,20 @@ def set_baked_view(obj: bpy.types.Object, view) -> bool:
     if view is not None:
         values.update({"Baked Camera": [float(v) for v in view[0]],
                        "Baked Turn": [float(v) for v in view[1]]})
+    return _set_inputs(obj, mod, values)
+
+
+def set_cull_view(obj: bpy.types.Object, view: dict | None) -> bool:
+    """Set the modifier's CULL_INPUTS: ``view`` {label: 3 floats} (every one but Cull View) the
+    points' HIDDEN was found for, or None (renders draw every billboard). True if any changed
+    (the object is then tagged)."""
+    mod = obj.modifiers.get(MODIFIER_NAME)
+    if mod is None or mod.node_group is None or not all(
+            label in mod.node_group.interface.items_tree for label, _type in CULL_INPUTS):
+        mod = ensure_modifier(obj)
+    values = {"Cull View": 0.0 if view is None else 1.0}
+    if view is not None:
+        values.update({label: [float(v) for v in view[label]] for label, _t in CULL_INPUTS[1:]})
     return _set_inputs(obj, mod, values)
 
 

@@ -486,6 +486,13 @@ class CloudMatrixSceneProperties(bpy.types.PropertyGroup):
         step=1,
         precision=3,
     )
+    cull_hidden: BoolProperty(
+        name="Cull Hidden Billboards",
+        description="Renders leave out the billboards hidden whole behind the cloud from the "
+        "scene camera (they add under 1/255 of the light to any pixel); found again for each "
+        "rendered frame, never in the viewport",
+        default=True,
+    )
     # the throttle in milliseconds as files saved before Live Throttle had a unit stored it;
     # read once on load (upgrade_throttle), never drawn
     throttle_ms: IntProperty(default=100, min=0, max=5000, options={"HIDDEN"})

@@ -326,6 +326,7 @@ def draw_lighting(layout, cloud, scene) -> None:
     sub = col.column()
     sub.active = cloud.cloudmatrix.live
     sub.prop(scene.cloudmatrix, "live_throttle")
+    col.prop(scene.cloudmatrix, "cull_hidden")
 
 
 def draw_bake(layout, cloud, scene) -> None:

@@ -278,8 +278,9 @@ def test_material_fits_eevee_uniform_attribute_limit(ext, fresh_scene):
     ng = nodes.ensure_group()
     inputs = [i.name for i in ng.interface.items_tree if i.in_out == "INPUT"]
     assert inputs == ["Geometry"] + [label for _name, label, _default in nodes.CLOUD_CONSTANTS] + [
-        label for label, _type in nodes.VIEW_INPUTS] + [nodes.INSTANCED_INPUT]  # and the view
-    # of a baked frame's packs, and whether renders draw the billboards instanced
+        label for label, _type in nodes.VIEW_INPUTS] + [nodes.INSTANCED_INPUT] + [
+        label for label, _type in nodes.CULL_INPUTS]  # and the view of a baked frame's packs,
+    # whether renders draw the billboards instanced, and the view of the culled billboards
     # the realized billboards' material (renders) reads the colours and the optical depth from
     # the mesh's points, and the terms linear across a billboard that the group stored on its
     # vertices (a realized mesh has no instance transform)
