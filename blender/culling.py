@@ -67,6 +67,13 @@ def camera_view(scene, depsgraph):
                         "Cull Clip": (p[1, 2], *clip)}
 
 
+def filter_width(scene) -> float:
+    """Pixels beyond the image a border pixel's samples may come from: the wider of EEVEE's
+    filter size and Cycles' filter width, plus one."""
+    cycles = getattr(scene, "cycles", None)
+    return 1.0 + max(scene.render.filter_size, getattr(cycles, "filter_width", 0.0))
+
+
 def drawn_billboards(cloud, depsgraph, camera: Camera):
     """(centres (N, 3) world, radii (N,) world, optical depths (N,)) of the cloud's points as the
     group draws them for ``camera``, or None where the cloud is scaled unevenly."""
@@ -136,7 +143,7 @@ def update_cloud(cloud, scene, depsgraph, view) -> int | None:
         stats.update(culled=None, cull_ms=0.0)
         return None
     camera, clip, projection = view
-    hidden = visibility.hidden_billboards(*drawn, camera, clip=clip)
+    hidden = visibility.hidden_billboards(*drawn, camera, clip=clip, border=filter_width(scene))
     _write_hidden(cloud, hidden)
     nodes.set_cull_view(cloud, cull_view(cloud, scene, depsgraph, projection))
     stats.update(culled=int(hidden.sum()), cull_ms=(time.perf_counter() - t0) * 1e3)

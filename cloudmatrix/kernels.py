@@ -149,6 +149,7 @@ def warm_up() -> float:
     everything the first pass can sweep; returns the seconds it took (0.0 on "numpy")."""
     if active() != "numba":
         return 0.0
+    from .composite import Camera
     from .first_pass import first_pass
     from .lights import Ambient, DirectionalLight, PointLight
     from .metaballs import Metaballs
@@ -173,4 +174,8 @@ def warm_up() -> float:
     from .fill import box_means_warm_up
 
     box_means_warm_up()  # the volume fills' compiled box means
+    from .visibility import hidden_billboards
+
+    camera = Camera((0.0, -5.0, 0.0), (0.0, 0.0, 0.0), width=8, height=8)
+    hidden_billboards(cloud.centers, cloud.radii, [50.0, 1.0], camera)  # renders' culling
     return time.perf_counter() - t0

@@ -49,14 +49,16 @@ def cell_size(width: int, height: int, max_cells: int = MAX_CELLS) -> float:
 
 
 def hidden_billboards(centers, radii, tau, camera: Camera, *, cell: float | None = None,
-                      clip=(0.0, np.inf), kernel: str = "auto") -> np.ndarray:
+                      clip=(0.0, np.inf), border: float = 0.0,
+                      kernel: str = "auto") -> np.ndarray:
     """(N,) bool: the billboards hidden whole (module docstring) for ``camera``.
 
     ``centers`` (N, 3) world space as drawn, ``radii`` (N,) world units (sigma = radius / 2),
     ``tau`` (N,) the peak optical depths as drawn (after any near fade). ``cell``: pixels per grid
     cell (default :func:`cell_size`). ``clip``: (start, end) of the camera's depth range; a
     billboard outside it is not drawn, so it hides nothing (and is not reported hidden).
-    ``kernel``: "numba", "numpy" or "auto" (as :func:`cloudmatrix.composite.composite`); both
+    ``border``: pixels beyond the image's edges tested too (a pixel filter's samples there: a
+    renderer's filter width). ``kernel``: "numba", "numpy" or "auto" (as :func:`cloudmatrix.composite.composite`); both
     give the same answer."""
     centers = np.asarray(centers, np.float64).reshape(-1, 3)
     radii = np.asarray(radii, np.float64).reshape(-1)
@@ -67,8 +69,8 @@ def hidden_billboards(centers, radii, tau, camera: Camera, *, cell: float | None
     if kernel not in kernels.NAMES:
         raise ValueError(f"kernel = {kernel!r}: expected one of {kernels.NAMES}")
     cell = cell_size(camera.width, camera.height) if cell is None else float(cell)
-    if cell <= 0:
-        raise ValueError(f"hidden_billboards: cell = {cell} must be > 0")
+    if cell <= 0 or border < 0:
+        raise ValueError(f"hidden_billboards: cell = {cell} must be > 0, border = {border} >= 0")
     hidden = np.zeros(len(tau), bool)
     px, py, depth, scale = camera.project(centers)
     drawn = ((depth > clip[0]) & (depth < clip[1]) & (tau > TAU_CUTOFF) & np.isfinite(px)
@@ -78,11 +80,12 @@ def hidden_billboards(centers, radii, tau, camera: Camera, *, cell: float | None
         return hidden
     order = idx[np.argsort(depth[idx], kind="stable")]  # front to back
     sigma = 0.5 * radii[order] * scale[order] / cell  # in cells
-    gx, gy = px[order] / cell, py[order] / cell
+    gx, gy = (px[order] + border) / cell, (py[order] + border) / cell
     tie = TIE * (np.linalg.norm(centers[order] - camera.position, axis=1)
                  + np.linalg.norm(centers[order], axis=1))
     args = (gx, gy, sigma, tau[order], depth[order], tie,
-            int(np.ceil(camera.width / cell)), int(np.ceil(camera.height / cell)), 1.0 / cell)
+            int(np.ceil((camera.width + 2.0 * border) / cell)),
+            int(np.ceil((camera.height + 2.0 * border) / cell)), 1.0 / cell)
     loop = _compiled_loop() if kernel in ("auto", "numba") else None
     if kernel == "numba" and loop is None:
         raise ValueError("kernel = 'numba': numba is not installed (use 'numpy' or 'auto')")

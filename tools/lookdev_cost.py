@@ -9,8 +9,10 @@ Variants: ``as run`` (the look-dev's constant world at the probe it gave it), ``
 ``1 sample`` / ``2 samples`` (EEVEE's render samples), ``cloud hidden`` (the frame's fixed cost), ``flat
 emission`` (the billboard material's output replaced by a constant emission with the same
 opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels), ``no
-world`` (the scene without a world: no light probe to extract), ``cull hidden`` (the
-billboards hidden whole behind a transmittance under 1/255 drawn empty), ``instanced`` (the billboards
+world`` (the scene without a world: no light probe to extract), ``no cull`` (the renders'
+cull of the billboards hidden behind the cloud off: ``blender.culling``, on in the file as run),
+``cull hidden`` (instead of it, the billboards hidden whole behind a transmittance under 1/255 at
+the pixel centres drawn empty: the exact test, in Python), ``instanced`` (the billboards
 drawn as instances, Instanced in Renders on: the viewport's way and nodes 18's renders), ``cycles
 16`` (Cycles at 16 samples as the look-dev renders it, for the ratio in the same run);
 ``--budgets F...`` adds ``budget F`` (every cloud's fixed budget times F, refilled: its fill mode
@@ -189,8 +191,17 @@ def _cutoff(value):
 
 
 def _cull_hidden(scene):
-    """Nothing to change before the first pass: :func:`_culled` acts after it."""
-    return lambda: None
+    """The shipped cull off (:func:`_no_cull`); :func:`_culled` acts after the first pass."""
+    return _no_cull(scene)
+
+
+def _no_cull(scene):
+    """Renders draw every billboard: the scene's Cull Hidden Billboards off (``blender.culling``:
+    the billboards hidden whole behind the cloud, found per rendered frame, on by default)."""
+    sp = scene.cloudmatrix
+    keep = sp.cull_hidden
+    sp.cull_hidden = False
+    return lambda: setattr(sp, "cull_hidden", keep)
 
 
 def _culled(scene):
@@ -263,7 +274,8 @@ def _half(scene):
 VARIANTS = {"as run": lambda scene: (lambda: None), "probe 1024": _probe("1024"),
             "probe 128": _probe("128"), "1 sample": _samples(1), "2 samples": _samples(2), "cloud hidden": _hidden,
             "flat emission": _flat, "half size": _half, "no world": _no_world,
-            "instanced": _instanced, "cull hidden": _cull_hidden, "cycles 16": None}
+            "instanced": _instanced, "cull hidden": _cull_hidden, "no cull": _no_cull,
+            "cycles 16": None}
 
 
 def timed(scene, path: Path) -> tuple[float, float, np.ndarray]:
@@ -316,6 +328,7 @@ def main(argv=None):
     runs = {n: [] for n in names}
     firsts = {n: [] for n in names}  # each variant's first pass, CPU s (warm, after it applies)
     counts = {}
+    culled = {}  # the billboards each cloud's render culled (blender.culling; None: none)
     images = {}
     for _ in range(args.repeat):
         for n in names:
@@ -327,6 +340,7 @@ def main(argv=None):
             after = getattr(variants[n], "after_first_pass", None)
             undo_after = after(scene) if after else None
             wall, cpu, img = timed(scene, tmp / "v.exr")
+            culled[n] = [ext.blender.lighting.STATS.get(c, {}).get("culled") for c in clouds]
             if undo_after:
                 undo_after()
             undo()
@@ -345,7 +359,8 @@ def main(argv=None):
         own_first = min(firsts[n]) if n != "cycles 16" else 0.0
         row = {"wall_s": min(r[0] for r in runs[n]), "cpu_s": min(r[1] for r in runs[n]),
                "runs": runs[n], "first_pass_cpu_s": own_first, "first_pass_runs": firsts[n],
-               "metaballs": counts[n], "edge_width_px": ld.edge_width(images[n])}
+               "metaballs": counts[n], "culled": culled[n],
+               "edge_width_px": ld.edge_width(images[n])}
         same = images[n].shape == images["as run"].shape
         png = base if n == "as run" else (
             ld.to_png(scene, images[n], sky, tmp / f"{n.replace(' ', '_')}.png") if same else None)
@@ -363,7 +378,7 @@ def main(argv=None):
         rows[n] = row
         ratio = (f"  x Cycles-16 {row['x_cycles_16']:.1f} (median {row['x_cycles_16_median']:.1f})"
                  if "x_cycles_16" in row else "")
-        print(f"{n:14s} {counts[n]:6d} mb  first {own_first:.3f} s  wall {row['wall_s']:6.2f} s"
+        print(f"{n:14s} {counts[n]:6d} mb  culled {culled[n]}  first {own_first:.3f} s  wall {row['wall_s']:6.2f} s"
               f"  CPU {row['cpu_s']:6.2f} s  FLIP vs as run "
               f"{row.get('flip_vs_as_run', 0.0):.4f}  vs converged "
               f"{row.get('flip_vs_converged', float('nan')):.4f}{ratio}  runs {runs[n]}",

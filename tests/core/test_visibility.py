@@ -95,6 +95,18 @@ def test_a_billboard_outside_the_clip_range_hides_nothing(kernel):
     assert not clipped.any()
 
 
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_a_border_keeps_what_a_filter_sees_past_the_edge(kernel):
+    """A billboard hidden behind a dense one whose disc reaches past the image's edge is kept
+    when the border takes in where the occluder no longer covers it (its edge outside the
+    image, the small one's disc reaching it): a pixel filter's samples beyond the edge."""
+    _centers, radii, tau, camera = _pair(0.01)
+    # the dense one's core ends 1-2 px past the image's left edge, the small one 3 px from it
+    centers = np.array([[1.5, 0.0, 0.0], [4.9, 0.0, 0.01]])
+    assert vis.hidden_billboards(centers, radii, tau, camera, kernel=kernel)[1]
+    assert not vis.hidden_billboards(centers, radii, tau, camera, border=3.0, kernel=kernel)[1]
+
+
 def test_cell_size_and_errors():
     assert vis.cell_size(200, 150) == 1.0
     assert vis.cell_size(1920, 1080) == pytest.approx(1920 / vis.MAX_CELLS)
@@ -105,3 +117,5 @@ def test_cell_size_and_errors():
         vis.hidden_billboards(centers, radii, tau, camera, kernel="gpu")
     with pytest.raises(ValueError, match="cell"):
         vis.hidden_billboards(centers, radii, tau, camera, cell=0.0)
+    with pytest.raises(ValueError, match="border"):
+        vis.hidden_billboards(centers, radii, tau, camera, border=-1.0)
