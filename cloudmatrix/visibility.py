@@ -143,13 +143,20 @@ def _hidden_loop(gx, gy, sigma, tau, depth, tie, w, h, pixel):
                     if b > TAU_CUTOFF:
                         ahead[y, x] += b
             done += 1
-        s = sigma[k]
-        reach = s * min(np.sqrt(2.0 * max(np.log(tau[k]) - cutoff, 0.0)), EDGE) + PAD * (s + pixel)
-        x0, x1 = max(int(np.floor(gx[k] - reach)), 0), min(int(np.ceil(gx[k] + reach)), w)
-        y0, y1 = max(int(np.floor(gy[k] - reach)), 0), min(int(np.ceil(gy[k] + reach)), h)
+        s, cx, cy = sigma[k], gx[k], gy[k]
+        grow = PAD * (s + pixel)
+        disc = s * np.sqrt(2.0 * max(np.log(tau[k]) - cutoff, 0.0)) + grow
+        reach = min(disc, EDGE * s + grow)
+        x0, x1 = max(int(np.floor(cx - reach)), 0), min(int(np.ceil(cx + reach)), w)
+        y0, y1 = max(int(np.floor(cy - reach)), 0), min(int(np.ceil(cy + reach)), h)
         seen = x0 >= x1 or y0 >= y1  # off the image: nothing to cull
         for y in range(y0, y1):
+            dy = max(y - cy, cy - (y + 1.0), 0.0)  # the cell's near side
             for x in range(x0, x1):
+                dx = max(x - cx, cx - (x + 1.0), 0.0)
+                if (dx * dx + dy * dy > disc * disc or max(dx, dy) > EDGE * s + grow
+                        or dx + dy > _DIAGONAL * s + 2.0 * grow):
+                    continue  # the drawn disc does not reach into the cell
                 if ahead[y, x] <= LIMIT:
                     seen = True
                     break
@@ -174,11 +181,27 @@ def _hidden_numpy(gx, gy, sigma, tau, depth, tie, w, h, pixel):
         while done < k and depth[done] < depth[k] - tie[k]:
             _occlude_tile(ahead, gx[done], gy[done], sigma[done], tau[done], w, h, pixel)
             done += 1
-        reach = _reach(sigma[k], tau[k]) + PAD * (sigma[k] + pixel)
-        x0, x1 = max(int(np.floor(gx[k] - reach)), 0), min(int(np.ceil(gx[k] + reach)), w)
-        y0, y1 = max(int(np.floor(gy[k] - reach)), 0), min(int(np.ceil(gy[k] + reach)), h)
-        hidden[k] = x0 < x1 and y0 < y1 and not (ahead[y0:y1, x0:x1] <= LIMIT).any()
+        hidden[k] = _hidden_tile(ahead, gx[k], gy[k], sigma[k], tau[k], w, h, pixel)
     return hidden
+
+
+def _hidden_tile(ahead, cx, cy, sigma, tau, w, h, pixel) -> bool:
+    """One test of :func:`_hidden_loop` on a NumPy tile of ``ahead``: every cell the drawn disc
+    reaches into (its near side inside the disc and the octagon) past LIMIT."""
+    grow = PAD * (sigma + pixel)
+    disc = sigma * np.sqrt(2.0 * max(np.log(tau) - np.log(TAU_CUTOFF), 0.0)) + grow
+    reach = min(disc, EDGE * sigma + grow)
+    x0, x1 = max(int(np.floor(cx - reach)), 0), min(int(np.ceil(cx + reach)), w)
+    y0, y1 = max(int(np.floor(cy - reach)), 0), min(int(np.ceil(cy + reach)), h)
+    if x0 >= x1 or y0 >= y1:
+        return False
+    xs = np.arange(x0, x1, dtype=np.float64)
+    ys = np.arange(y0, y1, dtype=np.float64)
+    dx = np.maximum(np.maximum(xs - cx, cx - (xs + 1.0)), 0.0)
+    dy = np.maximum(np.maximum(ys - cy, cy - (ys + 1.0)), 0.0)[:, None]
+    reached = ((dx * dx + dy * dy <= disc * disc) & (np.maximum(dx, dy) <= EDGE * sigma + grow)
+               & (dx + dy <= _DIAGONAL * sigma + 2.0 * grow))
+    return not (reached & (ahead[y0:y1, x0:x1] <= LIMIT)).any()
 
 
 def _occlude_tile(ahead, cx, cy, sigma, tau, w, h, pixel):
