@@ -4,8 +4,8 @@
 
 A dense cumulus (``shapes.cumulus``, its optical depths x 4: peak ~4, as the look-dev samples'
 dense clouds) seen from its side at the look-dev's 200 x 150 (1 px cells) and at 1920 x 1080
-(the default grid: 3.75 px cells); per size, the fastest and median seconds of the whole call
-(projection, sort and loop; numba, and with ``--numpy`` the NumPy tiles once), how many
+(the default grid: the billboards' median sigma 1.5 cells); per size, the fastest and median seconds of the whole call
+(projection, sort and loop, CPU seconds; numba, and with ``--numpy`` the NumPy tiles once), how many
 billboards it culls, and the share the exact test at the pixel centres culls (the tiles of
 ``cloudmatrix.composite``, front to back; at 200 x 150 only). The load average is printed.
 """
@@ -52,11 +52,13 @@ def cloud(n: int):
 
 
 def timed(fn, repeat):
+    """(result, fastest, median) of ``repeat`` calls, in CPU seconds of this process (the wall's
+    under a load of 4-6 on 2 cores is about twice that)."""
     out, times = None, []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return out, min(times), float(np.median(times))
 
 
@@ -76,8 +78,10 @@ def main(argv=None):
             cull(camera, kernel="numba")  # compiled, or from numba's cache
             hidden, fast, median = timed(functools.partial(cull, camera, kernel="numba"),
                                          args.repeat)
-            line = (f"{n:6d} billboards {w}x{h} (cell {visibility.cell_size(w, h):.2f} px): "
-                    f"numba {fast * 1e3:.1f} ms fastest, {median * 1e3:.1f} median; "
+            sigma = mb.sigma * camera.project(mb.centers)[3]
+            line = (f"{n:6d} billboards {w}x{h} (cell "
+                    f"{visibility.cell_size(w, h, sigma):.2f} px): "
+                    f"numba {fast * 1e3:.1f} CPU ms fastest, {median * 1e3:.1f} median; "
                     f"culled {int(hidden.sum())} ({hidden.mean():.1%})")
             if (w, h) == SIZES[0]:  # (one that covers no pixel centre: no fragment to keep)
                 exact, drawn = exact_hidden(mb, camera)
@@ -85,7 +89,7 @@ def main(argv=None):
                 line += f"; the exact test {int(exact.sum())} ({exact.mean():.1%})"
             if args.numpy:
                 same, slow, _ = timed(functools.partial(cull, camera, kernel="numpy"), 1)
-                line += f"; numpy {slow:.2f} s, " + (
+                line += f"; numpy {slow:.2f} CPU s, " + (
                     "the same" if np.array_equal(same, hidden) else "DIFFERENT")
             print(line + f"  (load {os.getloadavg()[0]:.2f})", flush=True)
 

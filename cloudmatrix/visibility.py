@@ -38,14 +38,20 @@ TIE = 1e-5
 #: (a view within the glue's tolerance of the one computed for), each occluder's optical depth
 #: shrinks by the factor 1 - PAD (the GPU's float32)
 PAD = 1e-3
-#: the grid's longer side at most this many cells, by default (see :func:`cell_size`)
-MAX_CELLS = 512
+#: the default grid: the billboards' median sigma this many cells (a billboard's disc then
+#: spans ~12 cells across, whatever the render's size: the work per billboard is about fixed) ...
+SIGMA_CELLS = 1.5
+#: ... and the grid's longer side at most this many cells
+MAX_CELLS = 1024
 
 
-def cell_size(width: int, height: int, max_cells: int = MAX_CELLS) -> float:
-    """Pixels per cell side: 1 up to ``max_cells`` pixels on the image's longer side, else the
-    longer side over ``max_cells`` (a 1920 x 1080 render: 3.75 px cells)."""
-    return max(1.0, max(width, height) / float(max_cells))
+def cell_size(width: int, height: int, sigma_px=None) -> float:
+    """Pixels per cell side: the median of ``sigma_px`` (the billboards' sigma in pixels) over
+    SIGMA_CELLS, at least the image's longer side over MAX_CELLS (without ``sigma_px``: 1)."""
+    finest = max(width, height) / float(MAX_CELLS)
+    if sigma_px is None or not len(sigma_px):
+        return max(1.0, finest)
+    return max(float(np.median(sigma_px)) / SIGMA_CELLS, finest)
 
 
 def hidden_billboards(centers, radii, tau, camera: Camera, *, cell: float | None = None,
@@ -55,11 +61,11 @@ def hidden_billboards(centers, radii, tau, camera: Camera, *, cell: float | None
 
     ``centers`` (N, 3) world space as drawn, ``radii`` (N,) world units (sigma = radius / 2),
     ``tau`` (N,) the peak optical depths as drawn (after any near fade). ``cell``: pixels per grid
-    cell (default :func:`cell_size`). ``clip``: (start, end) of the camera's depth range; a
+    cell (default :func:`cell_size` of the drawn billboards). ``clip``: (start, end) of the camera's depth range; a
     billboard outside it is not drawn, so it hides nothing (and is not reported hidden).
     ``border``: pixels beyond the image's edges tested too (a pixel filter's samples there: a
-    renderer's filter width). ``kernel``: "numba", "numpy" or "auto" (as :func:`cloudmatrix.composite.composite`); both
-    give the same answer."""
+    renderer's filter width). ``kernel``: "numba", "numpy" or "auto" (as
+    :func:`cloudmatrix.composite.composite`); both give the same answer."""
     centers = np.asarray(centers, np.float64).reshape(-1, 3)
     radii = np.asarray(radii, np.float64).reshape(-1)
     tau = np.asarray(tau, np.float64).reshape(-1)
@@ -68,8 +74,7 @@ def hidden_billboards(centers, radii, tau, camera: Camera, *, cell: float | None
                          f"{len(tau)} optical depths")
     if kernel not in kernels.NAMES:
         raise ValueError(f"kernel = {kernel!r}: expected one of {kernels.NAMES}")
-    cell = cell_size(camera.width, camera.height) if cell is None else float(cell)
-    if cell <= 0 or border < 0:
+    if (cell is not None and cell <= 0) or border < 0:
         raise ValueError(f"hidden_billboards: cell = {cell} must be > 0, border = {border} >= 0")
     hidden = np.zeros(len(tau), bool)
     px, py, depth, scale = camera.project(centers)
@@ -79,7 +84,9 @@ def hidden_billboards(centers, radii, tau, camera: Camera, *, cell: float | None
     if not len(idx):
         return hidden
     order = idx[np.argsort(depth[idx], kind="stable")]  # front to back
-    sigma = 0.5 * radii[order] * scale[order] / cell  # in cells
+    sigma = 0.5 * radii[order] * scale[order]  # pixels
+    cell = cell_size(camera.width, camera.height, sigma) if cell is None else float(cell)
+    sigma = sigma / cell  # in cells
     gx, gy = (px[order] + border) / cell, (py[order] + border) / cell
     tie = TIE * (np.linalg.norm(centers[order] - camera.position, axis=1)
                  + np.linalg.norm(centers[order], axis=1))
@@ -113,7 +120,8 @@ def _hidden_loop(gx, gy, sigma, tau, depth, tie, w, h, pixel):
     margins' PAD pixels). A billboard adds to the optical depth bound ``ahead`` (h, w), once the
     next one tested is behind it by more than that one's ``tie``, its least optical depth over
     each cell it covers whole (at the cell's far corner: the Gaussian is separable, a column
-    factor times a row factor); a cell already past LIMIT is left as it is (it stays past)."""
+    factor times a row factor); a cell already past LIMIT is left as it is (it stays past), and
+    a hidden billboard adds nothing (every cell it reaches into is past LIMIT)."""
     n = len(gx)
     ahead = np.zeros((h, w))
     hidden = np.zeros(n, np.bool_)
@@ -122,6 +130,9 @@ def _hidden_loop(gx, gy, sigma, tau, depth, tie, w, h, pixel):
     cutoff = np.log(TAU_CUTOFF)
     for k in range(n):
         while done < k and depth[done] < depth[k] - tie[k]:
+            if hidden[done]:  # every cell it reaches is past LIMIT already: nothing to add
+                done += 1
+                continue
             s, cx, cy = sigma[done], gx[done], gy[done]  # occlude with the billboard `done`
             reach = s * min(np.sqrt(2.0 * max(np.log(tau[done]) - cutoff, 0.0)), EDGE)
             grow, inv = PAD * (s + pixel), 1.0 / (2.0 * s * s)
@@ -179,7 +190,8 @@ def _hidden_numpy(gx, gy, sigma, tau, depth, tie, w, h, pixel):
     done = 0
     for k in range(n):
         while done < k and depth[done] < depth[k] - tie[k]:
-            _occlude_tile(ahead, gx[done], gy[done], sigma[done], tau[done], w, h, pixel)
+            if not hidden[done]:
+                _occlude_tile(ahead, gx[done], gy[done], sigma[done], tau[done], w, h, pixel)
             done += 1
         hidden[k] = _hidden_tile(ahead, gx[k], gy[k], sigma[k], tau[k], w, h, pixel)
     return hidden

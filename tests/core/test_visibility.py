@@ -109,7 +109,8 @@ def test_a_border_keeps_what_a_filter_sees_past_the_edge(kernel):
 
 def test_cell_size_and_errors():
     assert vis.cell_size(200, 150) == 1.0
-    assert vis.cell_size(1920, 1080) == pytest.approx(1920 / vis.MAX_CELLS)
+    assert vis.cell_size(200, 150, [0.5, 0.6, 3.0]) == pytest.approx(0.6 / vis.SIGMA_CELLS)
+    assert vis.cell_size(200, 150, [0.01]) == pytest.approx(200 / vis.MAX_CELLS)
     centers, radii, tau, camera = _pair(0.01)
     with pytest.raises(ValueError, match="optical depths"):
         vis.hidden_billboards(centers, radii, tau[:1], camera)
