@@ -152,7 +152,15 @@ def update_cloud(cloud, scene, depsgraph, view) -> int | None:
 
 def update_scene(scene, depsgraph) -> dict:
     """Every cloud of ``scene`` for a render's frame (:func:`update_cloud`): {name: count or
-    None}; nothing culled anywhere with the scene's Cull Hidden Billboards off."""
+    None}; nothing culled anywhere with the scene's Cull Hidden Billboards off. A cloud whose
+    pass fails is drawn whole (its Cull View off) and the error printed: the render goes on."""
     view = camera_view(scene, depsgraph) if scene.cloudmatrix.cull_hidden else None
-    return {cloud.name: update_cloud(cloud, scene, depsgraph, view)
-            for cloud in lighting.clouds(scene)}
+    out = {}
+    for cloud in lighting.clouds(scene):
+        try:
+            out[cloud.name] = update_cloud(cloud, scene, depsgraph, view)
+        except (ValueError, RuntimeError) as e:
+            clear(cloud)
+            out[cloud.name] = None
+            print(f"CloudMatrix: cloud '{cloud.name}': hidden billboards not culled ({e})")
+    return out

@@ -81,3 +81,24 @@ def test_a_view_other_than_the_culls_draws_every_billboard(ext, block, tmp_path)
         h.look_at(scene.camera, location=(-0.4, 9.0, 0.6))
         stale = h.render_still(scene, tmp_path / "stale.exr")
     np.testing.assert_array_equal(stale, behind)
+
+
+def test_a_saved_file_reopens_and_renders_the_same(ext, block, tmp_path):
+    """The file saved after a culled render keeps the mark and its view; reopened (every cached
+    state forgotten), its render culls the same billboards and gives the same image, and the
+    scene's setting comes back as saved. Catches a mark or a view input that is not saved, or a
+    load that leaves a stale one for the next render."""
+    scene, cloud = block
+    cloud.cloudmatrix.source = None  # the reopened file's render must not relight the block
+    first = _render(scene, tmp_path / "first.exr")
+    marks = h.attr(cloud, ext.blender.nodes.HIDDEN).astype(bool)
+    assert marks.sum() >= 20
+    path = tmp_path / "culled.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    scene, cloud = bpy.context.scene, bpy.data.objects[cloud.name]
+    np.testing.assert_array_equal(h.attr(cloud, ext.blender.nodes.HIDDEN).astype(bool), marks)
+    assert scene.cloudmatrix.cull_hidden
+    again = h.render_still(scene, tmp_path / "again.exr")
+    np.testing.assert_array_equal(h.attr(cloud, ext.blender.nodes.HIDDEN).astype(bool), marks)
+    np.testing.assert_array_equal(again, first)
