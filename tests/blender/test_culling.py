@@ -93,10 +93,10 @@ def test_a_saved_file_reopens_and_renders_the_same(ext, block, tmp_path):
     first = _render(scene, tmp_path / "first.exr")
     marks = h.attr(cloud, ext.blender.nodes.HIDDEN).astype(bool)
     assert marks.sum() >= 20
-    path = tmp_path / "culled.blend"
+    path, name = tmp_path / "culled.blend", cloud.name
     bpy.ops.wm.save_as_mainfile(filepath=str(path))
     bpy.ops.wm.open_mainfile(filepath=str(path))
-    scene, cloud = bpy.context.scene, bpy.data.objects[cloud.name]
+    scene, cloud = bpy.context.scene, bpy.data.objects[name]
     np.testing.assert_array_equal(h.attr(cloud, ext.blender.nodes.HIDDEN).astype(bool), marks)
     assert scene.cloudmatrix.cull_hidden
     again = h.render_still(scene, tmp_path / "again.exr")

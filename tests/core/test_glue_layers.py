@@ -26,6 +26,7 @@ LAYERS = (
     ("scene translation", ("blender/sources.py", "blender/nodes.py")),
     ("cache format", ("blender/bake.py",)),
     ("lighting", ("blender/lighting.py",)),
+    ("renders' culling", ("blender/culling.py",)),
     ("handlers", ("blender/handlers.py", "blender/render_checks.py")),
     ("baking", ("blender/baking.py",)),
     ("user interface", ("operators", "panels")),
