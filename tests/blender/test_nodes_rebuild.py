@@ -33,11 +33,16 @@ def two_clouds(ext, fresh_scene):
 
 
 def _values(ext, ob) -> dict:
-    """The modifier's input values by name (vectors as lists)."""
-    mod = ob.modifiers[ext.blender.nodes.MODIFIER_NAME]
+    """The modifier's input values by name (vectors as lists), but the view of the billboards a
+    render culled (``nodes.CULL_INPUTS``: a rebuild drops it, and the next render finds them
+    again, as it drops the baked view)."""
+    nodes = ext.blender.nodes
+    mod = ob.modifiers[nodes.MODIFIER_NAME]
+    cull = dict(nodes.CULL_INPUTS)
     out = {}
     for item in mod.node_group.interface.items_tree:
-        if item.item_type == "SOCKET" and item.in_out == "INPUT" and item.identifier in mod:
+        if (item.item_type == "SOCKET" and item.in_out == "INPUT" and item.identifier in mod
+                and item.name not in cull):
             value = mod[item.identifier]
             out[item.name] = value.to_list() if hasattr(value, "to_list") else value
     return out
