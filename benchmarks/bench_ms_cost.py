@@ -12,6 +12,15 @@ of bench_first_pass (default pixel size) and the study's cumulus_b (3000 metabal
 its median radius / 10); ``--sunset``: also bench_ms_pieces's cloudscape under its own low sun.
 Also the preset without its solve and the split model's first pass.
 
+``--sample cumulonimbus weak_light``: also the look-dev samples' metaballs as the add-on lights
+them (``benchmarks.sample_metaballs``: the sample scene built with Blender's ``bpy``, its
+cloud's sample and ``blender.lighting.first_pass_inputs``; kept under build/samples, made where
+missing, again with ``--rebuild``): their count (24 118 and 22 194), their pixel size, albedo
+and the solve's g as the relight passes them, the sample's sun and that sun turned a degree
+about z; their solve grids are refined (``multiple_scattering.depth_factor``: 18 x 14 x 12 ->
+27 x 20 x 17 and 18 x 12 x 11 -> 26 x 16 x 14). ``--only-samples``: without the two clouds
+above.
+
 ``--frames``: instead, bench_first_pass's rows on both of its 24 000-metaball clouds (cumulus and
 compact): the shipped preset with its sun and sky, numba, "sun turned" (the sun 0.1 degree
 further each run, the cloud's caches kept) and "cloud changed" (moved by a hair each run:
@@ -32,9 +41,11 @@ both; ratios are to each tree's own plain first pass. Prints JSON: per tree and 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.util
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -89,13 +100,18 @@ def study_cloud():
     return evaluate.metaballs("cumulus_b")
 
 
-def cases(pkg, centers, radii, density, pixel_size, sun_dirs=None) -> dict:
-    """The timed calls of one tree on one cloud (rebuilt in that tree's own types)."""
+def cases(pkg, centers, radii, density, pixel_size, sun_dirs=None, albedo=0.99,
+          g=None) -> dict:
+    """The timed calls of one tree on one cloud (rebuilt in that tree's own types); ``g``: the
+    solve's anisotropy where the cloud's own differs from the preset's (a sample's, as the
+    add-on sets it)."""
     ms = importlib.import_module(pkg.__name__ + ".multiple_scattering")
-    mb = pkg.Metaballs(centers, radii, density=density, albedo=0.99)
+    mb = pkg.Metaballs(centers, radii, density=density, albedo=albedo)
     sun_dirs = sun_dirs or [(0.35 + 0.01 * k, 0.25, -1.0) for k in range(2)]
     suns = [pkg.DirectionalLight(d) for d in sun_dirs]
     preset = dict(pkg.presets.PHYSICAL_FIRST_PASS)
+    if g is not None:
+        preset["multiple_scattering"] = dataclasses.replace(preset["multiple_scattering"], g=g)
     split = {k: v for k, v in pkg.presets.SPLIT_FIRST_PASS.items()}
     turn = iter(range(10**9))
 
@@ -116,24 +132,59 @@ def cases(pkg, centers, radii, density, pixel_size, sun_dirs=None) -> dict:
     }
 
 
+#: where ``--sample`` keeps the look-dev samples' metaballs (``benchmarks.sample_metaballs``)
+SAMPLES = ROOT / "build" / "samples"
+
+
+def sample_cloud(name: str, rebuild: bool = False) -> dict:
+    """A look-dev sample's metaballs and first-pass inputs as the add-on lights them (its .npz
+    under SAMPLES, made by ``benchmarks.sample_metaballs`` with Blender's ``bpy`` where missing
+    or ``rebuild``): ``mb``, ``pixel_size``, ``suns`` (its sun and the sun turned a degree about
+    z), ``albedo``, ``g``, ``scale``."""
+    path = SAMPLES / f"{name}.npz"
+    if rebuild or not path.is_file():
+        subprocess.run([sys.executable, "-m", "benchmarks.sample_metaballs", name, "--out",
+                        str(SAMPLES)], cwd=ROOT, check=True)
+    z = np.load(path)
+    sun = z["sun"][0]
+    a = np.radians(1.0)
+    turned = (sun[0] * np.cos(a) - sun[1] * np.sin(a), sun[0] * np.sin(a) + sun[1] * np.cos(a),
+              sun[2])
+    return {"mb": cm.Metaballs(z["centers"], z["radii"], density=z["density"],
+                               albedo=float(z["albedo"])),
+            "pixel_size": float(z["pixel_size"]), "suns": [tuple(sun), turned],
+            "albedo": float(z["albedo"]), "g": float(z["g"]), "scale": float(z["scale"])}
+
+
 def measure(trees: dict, repeats: int, sunset: bool = False, clock=time.perf_counter,
-            compact: bool = False) -> dict:
-    clouds = {"cumulus 24000 (bench_first_pass)": (shapes.cumulus(24_000, seed=1), None, None)}
+            compact: bool = False, samples=(), rebuild: bool = False,
+            studied: bool = True) -> dict:
+    clouds = {}
+    if studied:
+        clouds["cumulus 24000 (bench_first_pass)"] = (shapes.cumulus(24_000, seed=1), None, None)
     if compact:  # its densest cells are deep: the solve's grid refined (docs/evaluation.md 12c)
         from benchmarks.bench_first_pass import clouds as bench_clouds
         clouds["compact 24000 (bench_first_pass)"] = (bench_clouds(24_000)["compact"], None, None)
-    study = study_cloud()
-    clouds["cumulus_b 3000 (study)"] = (study, float(np.median(study.radii)) / 10.0, None)
+    if studied:
+        study = study_cloud()
+        clouds["cumulus_b 3000 (study)"] = (study, float(np.median(study.radii)) / 10.0, None)
     if sunset:  # bench_ms_pieces's cloudscape (five grids) under its low sun, turned a degree
         from benchmarks.bench_ms_pieces import sunset_cloud, sunset_sun
         mb = sunset_cloud()
         clouds[f"sunset {len(mb)} (bench_ms_pieces)"] = (
             mb, None, [tuple(sunset_sun(t).direction) for t in (0.0, 1.0)])
+    extra = {}
+    for name in samples:  # the add-on's own inputs: its pixel size, sun, albedo and g
+        smp = sample_cloud(name, rebuild)
+        cloud = f"{name} sample {len(smp['mb'])} (sample_metaballs)"
+        clouds[cloud] = (smp["mb"], smp["pixel_size"], smp["suns"])
+        extra[cloud] = {"albedo": smp["albedo"], "g": smp["g"]}
     calls = {}
     for tree, pkg in trees.items():
         pkg.kernels.select("numba")
         for cloud, (mb, px, suns) in clouds.items():
-            for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px, suns).items():
+            for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px, suns,
+                                  **extra.get(cloud, {})).items():
                 calls[(tree, cloud, case)] = fn
     times, out = _interleaved(calls, repeats, clock)
     for (tree, cloud, case), ts in times.items():
@@ -212,6 +263,14 @@ def main(argv=None):
                     help="also the sunset sample's cloudscape (~36 000 metaballs, five grids)")
     ap.add_argument("--compact", action="store_true",
                     help="also bench_first_pass's compact cloud (24 000 metaballs, a refined grid)")
+    ap.add_argument("--sample", nargs="+", default=[], metavar="NAME",
+                    help="also these look-dev samples' metaballs as the add-on lights them "
+                    "(cumulonimbus, weak_light, ...: benchmarks.sample_metaballs, kept in "
+                    "build/samples)")
+    ap.add_argument("--rebuild", action="store_true",
+                    help="build the samples' metaballs again (Blender) even where kept")
+    ap.add_argument("--only-samples", action="store_true",
+                    help="the samples alone, without cumulus 24 000 and cumulus_b")
     ap.add_argument("--cpu", action="store_true",
                     help="process CPU time, every solve on the timed thread (select_threads(1))")
     args = ap.parse_args(argv)
@@ -224,7 +283,8 @@ def main(argv=None):
         for pkg in trees.values():
             pkg.kernels.select_threads(1)
     out = frames(trees, args.repeats, clock) if args.frames else measure(
-        trees, args.repeats, args.sunset, clock, args.compact)
+        trees, args.repeats, args.sunset, clock, args.compact, args.sample, args.rebuild,
+        not args.only_samples)
     print(json.dumps(out, indent=1))
 
 
