@@ -93,8 +93,9 @@ def profile_cloud(name: str):
     if name.endswith(".npz"):
         z = np.load(name)
         get = lambda k: z[k] if k in z else z[k + "0"]  # noqa: E731
+        px = float(z["pixel_size"]) if "pixel_size" in z else 0.25  # a sample_metaballs dump
         return cm.Metaballs(get("centers"), get("radii"), density=get("density"),
-                            albedo=get("albedo")), 0.25
+                            albedo=get("albedo")), px
     if name == "cumulus_b":
         from benchmarks.bench_ms_cost import study_cloud
         mb = study_cloud()

@@ -454,6 +454,8 @@ def _register_helpers() -> None:
     register_jitable(_moments)
     register_jitable(_moments_of)
     register_jitable(_sources_of)
+    register_jitable(_fit_work)
+    register_jitable(_fit_cell)
 
 
 #: metaballs whose widths, windows and weights the splat takes together, before their adds
@@ -1072,7 +1074,20 @@ def gather(fields, grid: Grid, points) -> np.ndarray:
 
 def gaussian_mass(metaballs: Metaballs) -> np.ndarray:
     """Each metaball's extinction integrated over space: d (2 pi)^1.5 sigma^3."""
-    return metaballs.density * (2 * math.pi) ** 1.5 * metaballs.sigma ** 3
+    return metaballs.density * (2 * math.pi) ** 1.5 * _cubes(metaballs.sigma)
+
+
+def _cubes(x: np.ndarray) -> np.ndarray:
+    """x ** 3 (N,), the power taken once per run of equal values where the runs are few (a
+    look-dev sample's metaballs come in runs of two widths; libm's pow costs ~20 ns a value:
+    0.53 of 0.58 ms for 24 000): each value the bits of its own power."""
+    if len(x) < 2:
+        return x ** 3
+    change = x[1:] != x[:-1]
+    if np.count_nonzero(change) > len(x) // 8:
+        return x ** 3
+    starts = np.flatnonzero(np.concatenate(([True], change)))
+    return np.repeat(x[starts] ** 3, np.diff(np.append(starts, len(x))))
 
 
 @dataclass(frozen=True)
@@ -1260,8 +1275,21 @@ def solve_light(metaballs: Metaballs, light: DirectionalLight,
         else:
             at[medium.index] = values
         solved.append(piece)
-    return ScatteredLight(light, tuple(solved), at[:, 0], at[:, 1],
-                          np.ascontiguousarray(at[:, 2:5]), model)
+    return ScatteredLight(light, tuple(solved), at[:, 0], at[:, 1], _flux_of(at), model)
+
+
+def _flux_of(at: np.ndarray) -> np.ndarray:
+    """(N, 3) C-contiguous: columns 2-4 of the gathered (N, 5) values (a compiled copy: NumPy's
+    copy of rows of 3 strided by 5 took 0.19-0.27 ms at 24 000 metaballs)."""
+    return _loop(_columns_loop)(at, 2, np.empty((len(at), 3)))
+
+
+def _columns_loop(a, first, out):
+    """out[i, k] = a[i, first + k]."""
+    for i in range(out.shape[0]):
+        for k in range(out.shape[1]):
+            out[i, k] = a[i, first + k]
+    return out
 
 
 #: the sky's scattered light of the last few clouds (:func:`solve_sky`): it does not depend on
@@ -1316,8 +1344,7 @@ def solve_sky(metaballs: Metaballs, model: MultipleScattering = MultipleScatteri
         solved.append(PieceLight(medium.index, medium.grid, medium.sig_t, medium.albedo, zero,
                                  total))
         at[medium.index] = gather([first, *total], medium.grid, metaballs.centers[medium.index])
-    out = ScatteredLight(None, tuple(solved), at[:, 0], at[:, 1],
-                         np.ascontiguousarray(at[:, 2:5]), model)
+    out = ScatteredLight(None, tuple(solved), at[:, 0], at[:, 1], _flux_of(at), model)
     _SKIES.put(key, scalars, out)
     return out
 
@@ -1396,57 +1423,96 @@ def _fit_lobe_loop(target, unit, cells, dirs, omega, power, table, mus, out):
     cell's mean)^power), M along unit; table: LOBE_MUS candidates (a count fixed when compiled:
     its loops 12 % faster than over one read at run time)."""
     nd = dirs.shape[0]
-    nm, nc = LOBE_MUS, table.shape[1]
     if table.shape[0] != LOBE_MUS:
         raise ValueError("_fit_lobe_loop: the table needs LOBE_MUS rows")
-    w, t, fr = np.empty(nd), np.empty(nd), np.empty(nd)
-    j = np.empty(nd, np.int64)
-    tab = np.ascontiguousarray(table.T).ravel()  # (cosines, |M|): the candidates side by side
-    st, ss, gain = np.empty(nm), np.empty(nm), np.empty(nm)
-    unm = np.uint64(nm)
+    t = np.empty(nd)
+    work = _fit_work(nd, table)
     for q in range(cells.shape[0]):
         x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
-        ux, uy, uz = unit[0, x, y, z], unit[1, x, y, z], unit[2, x, y, z]
         for d in range(nd):
             t[d] = target[d, x, y, z]
-        mean = 0.0
-        for d in range(nd):
-            c = dirs[d, 0] * ux + dirs[d, 1] * uy + dirs[d, 2] * uz
-            u = (min(max(c, -1.0), 1.0) + 1.0) * 0.5 * (nc - 1)
-            j[d] = min(int(u), nc - 2)
-            fr[d] = u - j[d]
-            mean += omega[d] * abs(t[d])
-        floor = max(LOBE_FLOOR * mean / (4.0 * math.pi), 1e-300)
-        if power == 1.0:  # x ** 1 is x: the shipped power without pow's cost (its own loop,
-            for d in range(nd):  # the divisions side by side)
-                w[d] = omega[d] / max(t[d], floor)
-        else:
-            for d in range(nd):
-                w[d] = omega[d] / max(t[d], floor) ** power
-        st[:] = 0.0
-        ss[:] = 0.0
-        for d in range(nd):  # every candidate at once (its sums in the same order; unsigned
-            # indices: no wraparound test, the loop vectorised)
-            lo, f, wd, td = np.uint64(j[d] * nm), fr[d], w[d], t[d]
-            hi = lo + unm
-            for i in range(unm):
-                u = np.uint64(i)
-                v = tab[lo + u] + f * (tab[hi + u] - tab[lo + u])
-                st[i] += wd * v * td
-                ss[i] += wd * v * v
-        for i in range(nm):  # the residual's fall (sum w t^2 - gain), the divisions side by side
-            gain[i] = st[i] * st[i] / max(ss[i], 1e-300)
-        best, pick = -1.0, -1
-        for i in range(nm):
-            if gain[i] > best:
-                best, pick = gain[i], i
-        best_p, best_m = 0.0, 0.0
-        if pick >= 0:
-            best_p, best_m = st[pick] / max(ss[pick], 1e-300), mus[pick]
-        out[0, x, y, z] = best_p
-        for k in range(3):
-            out[k + 1, x, y, z] = best_p * best_m * unit[k, x, y, z]
+        _fit_cell(t, unit[0, x, y, z], unit[1, x, y, z], unit[2, x, y, z], dirs, omega, power,
+                  mus, work, out, x, y, z)
     return out
+
+
+def _fit_lobe_of_loop(radiance, mom, cells, dirs, omega, power, table, mus, f, gp, out):
+    """:func:`_fit_lobe_loop` on the targets and unit flux of :func:`_fit_target_loop`, each
+    cell's taken where it is fitted (the same expressions: the same bits), not written to a
+    (26, ...) array and read back."""
+    nd = dirs.shape[0]
+    if table.shape[0] != LOBE_MUS:
+        raise ValueError("_fit_lobe_of_loop: the table needs LOBE_MUS rows")
+    a, b, c = 4 * math.pi * f, 1 - f, 3.0 * gp
+    t = np.empty(nd)
+    work = _fit_work(nd, table)
+    for q in range(cells.shape[0]):
+        x, y, z = cells[q, 0], cells[q, 1], cells[q, 2]
+        m0, m1, m2, m3 = mom[0, x, y, z], mom[1, x, y, z], mom[2, x, y, z], mom[3, x, y, z]
+        for d in range(nd):
+            p1 = m0 + c * (dirs[d, 0] * m1 + dirs[d, 1] * m2 + dirs[d, 2] * m3)
+            t[d] = max(a * radiance[d, x, y, z] + b * p1, 0.0)
+        norm = math.sqrt(m1 * m1 + m2 * m2 + m3 * m3)
+        ux = m1 / max(norm, 1e-300) if norm > 0 else 0.0
+        uy = m2 / max(norm, 1e-300) if norm > 0 else 0.0
+        uz = m3 / max(norm, 1e-300) if norm > 0 else 0.0
+        _fit_cell(t, ux, uy, uz, dirs, omega, power, mus, work, out, x, y, z)
+    return out
+
+
+def _fit_work(nd, table):
+    """The lobe fit's scratch: (weights, fractions, cosine rows, candidates side by side
+    (cosines, |M|), their two sums, their gains)."""
+    nm = LOBE_MUS
+    return (np.empty(nd), np.empty(nd), np.empty(nd, np.int64),
+            np.ascontiguousarray(table.T).ravel(), np.empty(nm), np.empty(nm), np.empty(nm))
+
+
+def _fit_cell(t, ux, uy, uz, dirs, omega, power, mus, work, out, x, y, z):
+    """One cell's fit (:func:`_fit_lobe_loop`): its targets t (26,), its unit flux (ux, uy,
+    uz); out[:, x, y, z] the fluence and flux."""
+    w, fr, j, tab, st, ss, gain = work
+    nd, nm = dirs.shape[0], LOBE_MUS
+    nc = tab.shape[0] // nm
+    unm = np.uint64(nm)
+    mean = 0.0
+    for d in range(nd):
+        c = dirs[d, 0] * ux + dirs[d, 1] * uy + dirs[d, 2] * uz
+        u = (min(max(c, -1.0), 1.0) + 1.0) * 0.5 * (nc - 1)
+        j[d] = min(int(u), nc - 2)
+        fr[d] = u - j[d]
+        mean += omega[d] * abs(t[d])
+    floor = max(LOBE_FLOOR * mean / (4.0 * math.pi), 1e-300)
+    if power == 1.0:  # x ** 1 is x: the shipped power without pow's cost (its own loop,
+        for d in range(nd):  # the divisions side by side)
+            w[d] = omega[d] / max(t[d], floor)
+    else:
+        for d in range(nd):
+            w[d] = omega[d] / max(t[d], floor) ** power
+    st[:] = 0.0
+    ss[:] = 0.0
+    for d in range(nd):  # every candidate at once (its sums in the same order; unsigned
+        # indices: no wraparound test, the loop vectorised)
+        lo, f, wd, td = np.uint64(j[d] * nm), fr[d], w[d], t[d]
+        hi = lo + unm
+        for i in range(unm):
+            u = np.uint64(i)
+            v = tab[lo + u] + f * (tab[hi + u] - tab[lo + u])
+            st[i] += wd * v * td
+            ss[i] += wd * v * v
+    for i in range(nm):  # the residual's fall (sum w t^2 - gain), the divisions side by side
+        gain[i] = st[i] * st[i] / max(ss[i], 1e-300)
+    best, pick = -1.0, -1
+    for i in range(nm):
+        if gain[i] > best:
+            best, pick = gain[i], i
+    best_p, best_m = 0.0, 0.0
+    if pick >= 0:
+        best_p, best_m = st[pick] / max(ss[pick], 1e-300), mus[pick]
+    out[0, x, y, z] = best_p
+    out[1, x, y, z] = best_p * best_m * ux
+    out[2, x, y, z] = best_p * best_m * uy
+    out[3, x, y, z] = best_p * best_m * uz
 
 
 _CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.int64)
@@ -1489,14 +1555,10 @@ def fit_lobe(piece: PieceLight, trans, sun_dir, model: MultipleScattering, cells
     f, gp = model.forward_share, model.g_prime
     mom = piece.moments
     radiance = directional_radiance(piece, trans, sun_dir, gp)
-    target = np.empty(radiance.shape)  # set at the fitted cells only
-    unit = np.empty((3,) + mom.shape[1:])
-    _loop(_fit_target_loop)(radiance, np.ascontiguousarray(mom), cells, DIRECTIONS, f, gp,
-                            target, unit)
     out = np.zeros_like(mom)
-    return _loop(_fit_lobe_loop)(target, unit, cells, DIRECTIONS, solid_angles(),
-                                 float(model.lobe_fit), _lobe_table(f, gp),
-                                 _LOBE_MUS_GRID, out)
+    return _loop(_fit_lobe_of_loop)(radiance, np.ascontiguousarray(mom), cells, DIRECTIONS,
+                                    solid_angles(), float(model.lobe_fit), _lobe_table(f, gp),
+                                    _LOBE_MUS_GRID, f, gp, out)
 
 
 def _fit_target_loop(radiance, mom, cells, dirs, f, gp, target, unit):
@@ -2044,6 +2106,12 @@ def _fit_target_numpy(radiance, mom, cells, dirs, f, gp, target, unit):
     return target
 
 
+def _fit_lobe_of_numpy(radiance, mom, cells, dirs, omega, power, table, mus, f, gp, out):
+    target, unit = np.empty(radiance.shape), np.empty((3,) + mom.shape[1:])
+    _fit_target_numpy(radiance, mom, cells, dirs, f, gp, target, unit)
+    return _fit_lobe_numpy(target, unit, cells, dirs, omega, power, table, mus, out)
+
+
 def _fit_lobe_numpy(target, unit, cells, dirs, omega, power, table, mus, out):
     x, y, z = cells.T
     t = target[:, x, y, z]                                  # (26, M)
@@ -2113,10 +2181,15 @@ def _label_numpy(grid, offsets, root):
 
 
 #: the loops' NumPy forms (:func:`_loop`)
-_NUMPY_FORMS = {"_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
+def _columns_numpy(a, first, out):
+    out[:] = a[:, first:first + out.shape[1]]
+    return out
+
+
+_NUMPY_FORMS = {"_columns_loop": _columns_numpy, "_splat_loop": _splat_numpy, "_march_loop": _march_numpy,
                 "_iterate_loop": _iterate_numpy, "_gather_loop": _gather_numpy,
                 "_cells_loop": _cells_numpy, "_label_loop": _label_numpy,
-                "_fit_lobe_loop": _fit_lobe_numpy, "_radiance_loop": _radiance_numpy,
+                "_fit_lobe_loop": _fit_lobe_numpy, "_fit_lobe_of_loop": _fit_lobe_of_numpy, "_radiance_loop": _radiance_numpy,
                 "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy,
                 "_mark_loop": _mark_numpy, "_depth_loop": _depth_numpy,
                 "_bounds_loop": _bounds_numpy, "_number_loop": _number_numpy,

@@ -605,3 +605,62 @@ def test_radiance_sweep_and_lobe_fit_bitwise(shape):
         new, old = fit(*args, np.zeros((4,) + shape)), old_fit(*args, np.zeros((4,) + shape))
         assert new.tobytes() == old.tobytes()
         assert (new[0][tuple(cells.T)] > 0).all()
+
+
+@pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (7, 6, 5)])
+def test_lobe_fit_takes_its_targets_in_place_bitwise(shape):
+    """The lobe fit with each cell's targets and unit flux taken where it is fitted: the bits of
+    the targets' loop then the fit's, compiled, for the shipped power 1 and another, with a
+    cell of zero flux and targets clipped at 0 (a target's term, sign or clip dropped, the
+    unit flux of the wrong axis); its NumPy form equal to rounding."""
+    rng = np.random.default_rng(5 + sum(shape))
+    radiance = rng.uniform(-0.05, 1.0, (26,) + shape)
+    mom = rng.uniform(-1.0, 1.0, (4,) + shape)
+    mom[0] = np.abs(mom[0]) + 0.1
+    mom[1:, 0, 0, 0] = 0.0  # no flux: a unit of 0
+    cells = np.concatenate([[[0, 0, 0]], np.argwhere(rng.uniform(size=shape) < 0.7)])
+    f, gp = 0.7225, 0.46
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        targets, fit = ms._loop(ms._fit_target_loop), ms._loop(ms._fit_lobe_loop)
+        in_place = ms._loop(ms._fit_lobe_of_loop)
+    finally:
+        kernels.select(before)
+    for power in (1.0, 2.0):
+        target, unit = np.zeros((26,) + shape), np.zeros((3,) + shape)
+        targets(radiance, mom, cells, ms.DIRECTIONS, f, gp, target, unit)
+        assert (target[:, 0, 0, 0] >= 0).all() and (target == 0).any()
+        rest = (ms.DIRECTIONS, ms.solid_angles(), power, ms._lobe_table(f, gp), ms._LOBE_MUS_GRID)
+        want = fit(target, unit, cells, *rest, np.zeros((4,) + shape))
+        got = in_place(radiance, mom, cells, *rest, f, gp, np.zeros((4,) + shape))
+        assert got.tobytes() == want.tobytes()
+        assert (got[0][tuple(cells.T)] > 0).all()
+        np.testing.assert_allclose(
+            ms._fit_lobe_of_numpy(radiance, mom, cells, *rest, f, gp, np.zeros((4,) + shape)),
+            got, rtol=1e-12, atol=1e-15)
+
+
+def test_cubes_by_runs_bitwise():
+    """Metaballs' sigma ** 3 taken once per run of equal widths (a look-dev sample's two) and
+    one by one where the runs are many: every value the bits of its own power, also for one
+    width, one metaball and none."""
+    rng = np.random.default_rng(2)
+    runs = np.repeat(rng.uniform(0.1, 2.0, 7), rng.integers(1, 900, 7))
+    for x in (runs, rng.uniform(0.1, 2.0, 5000), np.full(3000, 0.8825), np.array([0.3]),
+              np.zeros(0)):
+        assert ms._cubes(x).tobytes() == (x ** 3).tobytes()
+
+
+def test_gathered_flux_copied_bitwise():
+    """The solve's flux, columns 2-4 of its gathered values, copied by the compiled loop and by
+    NumPy: the same (N, 3) C-contiguous bits."""
+    at = np.random.default_rng(4).normal(size=(1001, 5))
+    before = kernels.active()
+    for kernel in ("numba", "numpy"):
+        kernels.select(kernel)
+        try:
+            got = ms._flux_of(at)
+        finally:
+            kernels.select(before)
+        assert got.flags.c_contiguous and got.tobytes() == np.ascontiguousarray(at[:, 2:5]).tobytes()
