@@ -179,14 +179,20 @@ def measure(trees: dict, repeats: int, sunset: bool = False, clock=time.perf_cou
         cloud = f"{name} sample {len(smp['mb'])} (sample_metaballs)"
         clouds[cloud] = (smp["mb"], smp["pixel_size"], smp["suns"])
         extra[cloud] = {"albedo": smp["albedo"], "g": smp["g"]}
-    calls = {}
-    for tree, pkg in trees.items():
+    for pkg in trees.values():
         pkg.kernels.select("numba")
-        for cloud, (mb, px, suns) in clouds.items():
-            for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px, suns,
-                                  **extra.get(cloud, {})).items():
-                calls[(tree, cloud, case)] = fn
-    times, out = _interleaved(calls, repeats, clock)
+    times, loads = {}, []
+    for cloud, (mb, px, suns) in clouds.items():
+        # one cloud at a time, both trees' rounds interleaved: five clouds' grids cycled through
+        # the solve's four kept media (and the first pass's per-cloud caches), so each "sun
+        # turned" row found its grid dropped when all were interleaved
+        calls = {(tree, cloud, case): fn for tree, pkg in trees.items()
+                 for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px, suns,
+                                       **extra.get(cloud, {})).items()}
+        got, head = _interleaved(calls, repeats, clock)
+        times.update(got)
+        loads += head["load_1min"]
+    out = {**head, "load_1min": [min(loads), max(loads)]}
     for (tree, cloud, case), ts in times.items():
         plain = times[(tree, cloud, "plain first pass")]
         out.setdefault(tree, {}).setdefault(cloud, {})[case] = {
