@@ -181,18 +181,7 @@ def measure(trees: dict, repeats: int, sunset: bool = False, clock=time.perf_cou
         extra[cloud] = {"albedo": smp["albedo"], "g": smp["g"]}
     for pkg in trees.values():
         pkg.kernels.select("numba")
-    times, loads = {}, []
-    for cloud, (mb, px, suns) in clouds.items():
-        # one cloud at a time, both trees' rounds interleaved: five clouds' grids cycled through
-        # the solve's four kept media (and the first pass's per-cloud caches), so each "sun
-        # turned" row found its grid dropped when all were interleaved
-        calls = {(tree, cloud, case): fn for tree, pkg in trees.items()
-                 for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px, suns,
-                                       **extra.get(cloud, {})).items()}
-        got, head = _interleaved(calls, repeats, clock)
-        times.update(got)
-        loads += head["load_1min"]
-    out = {**head, "load_1min": [min(loads), max(loads)]}
+    times, out = cloud_by_cloud(trees, clouds, extra, repeats, clock)
     for (tree, cloud, case), ts in times.items():
         plain = times[(tree, cloud, "plain first pass")]
         out.setdefault(tree, {}).setdefault(cloud, {})[case] = {
@@ -200,6 +189,23 @@ def measure(trees: dict, repeats: int, sunset: bool = False, clock=time.perf_cou
             "x_plain": [round(min(ts) / min(plain), 2),
                         round(float(np.median(ts) / np.median(plain)), 2)]}
     return out
+
+
+def cloud_by_cloud(trees: dict, clouds: dict, extra: dict, repeats: int,
+                   clock=time.perf_counter) -> tuple:
+    """:func:`cases`' times per (tree, cloud, case) and the report's head: one cloud at a time,
+    both trees' rounds interleaved. (All clouds interleaved, five clouds' grids cycled through
+    the solve's four kept media, and every "sun turned" row found its grid dropped.) ``clouds``:
+    name -> (metaballs, pixel size, sun directions); ``extra``: name -> more of cases' keywords."""
+    times, loads, head = {}, [], {}
+    for cloud, (mb, px, suns) in clouds.items():
+        calls = {(tree, cloud, case): fn for tree, pkg in trees.items()
+                 for case, fn in cases(pkg, mb.centers, mb.radii, mb.density, px, suns,
+                                       **extra.get(cloud, {})).items()}
+        got, head = _interleaved(calls, repeats, clock)
+        times.update(got)
+        loads += head["load_1min"]
+    return times, {**head, "load_1min": [min(loads, default=0.0), max(loads, default=0.0)]}
 
 
 def _interleaved(calls: dict, repeats: int, clock=time.perf_counter):
@@ -280,6 +286,8 @@ def main(argv=None):
     ap.add_argument("--cpu", action="store_true",
                     help="process CPU time, every solve on the timed thread (select_threads(1))")
     args = ap.parse_args(argv)
+    if args.only_samples and not args.sample:
+        ap.error("--only-samples needs --sample NAME ...")
     trees = {"this tree": cm}
     if args.base:
         trees = {"base": load_tree(args.base), **trees}

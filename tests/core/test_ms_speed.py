@@ -664,3 +664,29 @@ def test_gathered_flux_copied_bitwise():
         finally:
             kernels.select(before)
         assert got.flags.c_contiguous and got.tobytes() == np.ascontiguousarray(at[:, 2:5]).tobytes()
+
+
+def test_the_benchmarks_turned_rows_keep_their_grid():
+    """bench_ms_cost times five clouds (with the two samples) one at a time: each cloud's grid
+    is built once for its warm-up and once per cold row, never for a "sun turned" row (all
+    clouds interleaved, five cycled through the four kept media and every turned row was cold)."""
+    from benchmarks.bench_ms_cost import cloud_by_cloud
+
+    clouds = {f"cloud {k}": (shapes.cumulus(120, seed=k), None, None) for k in range(5)}
+    assert len(clouds) > ms._MEDIA.kept
+    built, put = [], ms._MEDIA.put
+
+    def counted(*args):
+        built.append(args[0][0])
+        return put(*args)
+
+    ms._MEDIA.clear()
+    ms._MEDIA.put = counted
+    try:
+        times, _head = cloud_by_cloud({"this tree": cm}, clouds, {}, repeats=2)
+    finally:
+        del ms._MEDIA.put
+        ms._MEDIA.clear()
+    assert len(times) == 5 * 5
+    for mb, _px, _suns in clouds.values():
+        assert sum(np.array_equal(c, mb.centers) for c in built) == 1 + 1 + 2
