@@ -863,39 +863,55 @@ def _sources_of(c, q, dirs, p_sun, d, count, sg):
 
 
 def _moments(m, r, om, w):
-    """Adds one direction's radiance r to the moments (one stream each: vectorised)."""
-    omx, omy, omz = om * w[0], om * w[1], om * w[2]
+    """Adds one direction's radiance r to the moments (one stream each: vectorised); a moment
+    whose weight is 0 (a lattice step has none across its axis) is left as it is: a moment is
+    never -0 (it starts at +0 and x + y is -0 only for two -0), so x + 0 r is x for every
+    finite r, the same bits."""
     n = r.shape[0]
-    for i in range(n):
-        m[0, i] += om * r[i]
-    for i in range(n):
-        m[1, i] += omx * r[i]
-    for i in range(n):
-        m[2, i] += omy * r[i]
-    for i in range(n):
-        m[3, i] += omz * r[i]
+    for k in range(4):
+        a = om if k == 0 else om * w[k - 1]
+        if a == 0.0:
+            continue
+        mk = m[k]
+        for i in range(n):
+            mk[i] += a * r[i]
 
 
 def _moments_of(m, rg, omega, dirs, d, count):
     """Adds the radiance rg[g] of steps d + g (g < count <= 3) to the moments, each cell's adds
     in the order of the steps (the bits of one :func:`_moments` a step): the moments read and
-    written once for up to three steps, not once a step (the sweep's costliest streams)."""
+    written once for up to three steps, not once a step (the sweep's costliest streams). The
+    steps whose weight is 0 for a moment are left out of its sum (:func:`_moments`: the same
+    bits; 80 of the 104 terms of 26 steps remain)."""
     if count == 1:
         _moments(m, rg[0], omega[d], dirs[d])
         return
     n = rg.shape[1]
     for k in range(4):
-        a0 = omega[d] if k == 0 else omega[d] * dirs[d, k - 1]
-        a1 = omega[d + 1] if k == 0 else omega[d + 1] * dirs[d + 1, k - 1]
-        r0, r1, mk = rg[0], rg[1], m[k]
-        if count == 2:
-            for i in range(n):
-                mk[i] = mk[i] + a0 * r0[i] + a1 * r1[i]
-        else:
-            a2 = omega[d + 2] if k == 0 else omega[d + 2] * dirs[d + 2, k - 1]
-            r2 = rg[2]
+        a0 = a1 = a2 = 0.0
+        r0, r1, r2 = rg[0], rg[0], rg[0]
+        terms = 0
+        for g in range(count):  # the nonzero weights, in the steps' order
+            a = omega[d + g] if k == 0 else omega[d + g] * dirs[d + g, k - 1]
+            if a == 0.0:
+                continue
+            if terms == 0:
+                a0, r0 = a, rg[g]
+            elif terms == 1:
+                a1, r1 = a, rg[g]
+            else:
+                a2, r2 = a, rg[g]
+            terms += 1
+        mk = m[k]
+        if terms == 3:
             for i in range(n):
                 mk[i] = mk[i] + a0 * r0[i] + a1 * r1[i] + a2 * r2[i]
+        elif terms == 2:
+            for i in range(n):
+                mk[i] = mk[i] + a0 * r0[i] + a1 * r1[i]
+        elif terms == 1:
+            for i in range(n):
+                mk[i] = mk[i] + a0 * r0[i]
 
 
 def _transpose(a, out, rows, cols):

@@ -224,6 +224,37 @@ def test_source_iteration_on_the_transposed_grid_bitwise(shape):
     np.testing.assert_array_equal(run(shipped), run(in_place))
 
 
+@pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (7, 6, 5), (3, 9, 4)])
+def test_moments_without_their_zero_weights_bitwise(shape):
+    """The moments' sums leave out each lattice step's terms of weight 0 (its components
+    across its axis): the bits of every term added, also with moments and radiances of
+    either sign, cells of albedo 0 and a sky's start (no sun: q 0), where a +0 and a -0 meet
+    (a term of weight 0 kept or one of weight not 0 dropped fails)."""
+    import numba
+
+    rng = np.random.default_rng(7 + sum(shape))
+    sig, alb, q = (rng.uniform(lo, hi, shape) for lo, hi in ((0.0, 3.0), (0.0, 1.0), (0, 1)))
+    alb[rng.uniform(size=shape) < 0.3] = 0.0
+    sig[rng.uniform(size=shape) < 0.2] = 0.0
+    trans = ms._step_transmittance(sig, 0.7)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        shipped = ms._loop(ms._iterate_loop)
+        every_term = numba.njit(_iterate_in_place)
+    finally:
+        kernels.select(before)
+    for qs, p_sun, start in ((q, ms.sun_phase((0.3, 0.2, -0.9), 0.46), np.zeros((4,) + shape)),
+                             (np.zeros(shape), np.zeros(26), rng.uniform(-1, 1, (4,) + shape))):
+        def run(fn, qs=qs, p_sun=p_sun, start=start):
+            return fn(trans, alb, qs, p_sun, ms.DIRECTIONS, ms.solid_angles(), ms.OFFSETS, 1.4,
+                      3, start.copy(), np.zeros(shape), np.zeros(shape))
+
+        got = run(shipped)
+        assert got.tobytes() == run(every_term).tobytes()
+        assert (got[1:] < 0).any() and (got[1:] > 0).any()
+
+
 @pytest.mark.parametrize("count", [5, 3])
 def test_gather_takes_each_trilinear_value_bitwise(count):
     """The gather's corner weights taken once per point for all fields, a chunk of points at a
