@@ -224,6 +224,37 @@ def test_source_iteration_on_the_transposed_grid_bitwise(shape):
     np.testing.assert_array_equal(run(shipped), run(in_place))
 
 
+@pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (7, 6, 5), (3, 9, 4)])
+def test_moments_without_their_zero_weights_bitwise(shape):
+    """The moments' sums leave out each lattice step's terms of weight 0 (its components
+    across its axis): the bits of every term added, also with moments and radiances of
+    either sign, cells of albedo 0 and a sky's start (no sun: q 0), where a +0 and a -0 meet
+    (a term of weight 0 kept or one of weight not 0 dropped fails)."""
+    import numba
+
+    rng = np.random.default_rng(7 + sum(shape))
+    sig, alb, q = (rng.uniform(lo, hi, shape) for lo, hi in ((0.0, 3.0), (0.0, 1.0), (0, 1)))
+    alb[rng.uniform(size=shape) < 0.3] = 0.0
+    sig[rng.uniform(size=shape) < 0.2] = 0.0
+    trans = ms._step_transmittance(sig, 0.7)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        shipped = ms._loop(ms._iterate_loop)
+        every_term = numba.njit(_iterate_in_place)
+    finally:
+        kernels.select(before)
+    for qs, p_sun, start in ((q, ms.sun_phase((0.3, 0.2, -0.9), 0.46), np.zeros((4,) + shape)),
+                             (np.zeros(shape), np.zeros(26), rng.uniform(-1, 1, (4,) + shape))):
+        def run(fn, qs=qs, p_sun=p_sun, start=start):
+            return fn(trans, alb, qs, p_sun, ms.DIRECTIONS, ms.solid_angles(), ms.OFFSETS, 1.4,
+                      3, start.copy(), np.zeros(shape), np.zeros(shape))
+
+        got = run(shipped)
+        assert got.tobytes() == run(every_term).tobytes()
+        assert (got[1:] < 0).any() and (got[1:] > 0).any()
+
+
 @pytest.mark.parametrize("count", [5, 3])
 def test_gather_takes_each_trilinear_value_bitwise(count):
     """The gather's corner weights taken once per point for all fields, a chunk of points at a
@@ -605,3 +636,88 @@ def test_radiance_sweep_and_lobe_fit_bitwise(shape):
         new, old = fit(*args, np.zeros((4,) + shape)), old_fit(*args, np.zeros((4,) + shape))
         assert new.tobytes() == old.tobytes()
         assert (new[0][tuple(cells.T)] > 0).all()
+
+
+@pytest.mark.parametrize("shape", [(4, 3, 2), (1, 5, 6), (7, 6, 5)])
+def test_lobe_fit_takes_its_targets_in_place_bitwise(shape):
+    """The lobe fit with each cell's targets and unit flux taken where it is fitted: the bits of
+    the targets' loop then the fit's, compiled, for the shipped power 1 and another, with a
+    cell of zero flux and targets clipped at 0 (a target's term, sign or clip dropped, the
+    unit flux of the wrong axis); its NumPy form equal to rounding."""
+    rng = np.random.default_rng(5 + sum(shape))
+    radiance = rng.uniform(-0.05, 1.0, (26,) + shape)
+    mom = rng.uniform(-1.0, 1.0, (4,) + shape)
+    mom[0] = np.abs(mom[0]) + 0.1
+    mom[1:, 0, 0, 0] = 0.0  # no flux: a unit of 0
+    cells = np.concatenate([[[0, 0, 0]], np.argwhere(rng.uniform(size=shape) < 0.7)])
+    f, gp = 0.7225, 0.46
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        targets, fit = ms._loop(ms._fit_target_loop), ms._loop(ms._fit_lobe_loop)
+        in_place = ms._loop(ms._fit_lobe_of_loop)
+    finally:
+        kernels.select(before)
+    for power in (1.0, 2.0):
+        target, unit = np.zeros((26,) + shape), np.zeros((3,) + shape)
+        targets(radiance, mom, cells, ms.DIRECTIONS, f, gp, target, unit)
+        assert (target[:, 0, 0, 0] >= 0).all() and (target == 0).any()
+        rest = (ms.DIRECTIONS, ms.solid_angles(), power, ms._lobe_table(f, gp), ms._LOBE_MUS_GRID)
+        want = fit(target, unit, cells, *rest, np.zeros((4,) + shape))
+        got = in_place(radiance, mom, cells, *rest, f, gp, np.zeros((4,) + shape))
+        assert got.tobytes() == want.tobytes()
+        assert (got[0][tuple(cells.T)] > 0).all()
+        np.testing.assert_allclose(
+            ms._fit_lobe_of_numpy(radiance, mom, cells, *rest, f, gp, np.zeros((4,) + shape)),
+            got, rtol=1e-12, atol=1e-15)
+
+
+def test_cubes_by_runs_bitwise():
+    """Metaballs' sigma ** 3 taken once per run of equal widths (a look-dev sample's two) and
+    one by one where the runs are many: every value the bits of its own power, also for one
+    width, one metaball and none."""
+    rng = np.random.default_rng(2)
+    runs = np.repeat(rng.uniform(0.1, 2.0, 7), rng.integers(1, 900, 7))
+    for x in (runs, rng.uniform(0.1, 2.0, 5000), np.full(3000, 0.8825), np.array([0.3]),
+              np.zeros(0)):
+        assert ms._cubes(x).tobytes() == (x ** 3).tobytes()
+
+
+def test_gathered_flux_copied_bitwise():
+    """The solve's flux, columns 2-4 of its gathered values, copied by the compiled loop and by
+    NumPy: the same (N, 3) C-contiguous bits."""
+    at = np.random.default_rng(4).normal(size=(1001, 5))
+    before = kernels.active()
+    for kernel in ("numba", "numpy"):
+        kernels.select(kernel)
+        try:
+            got = ms._flux_of(at)
+        finally:
+            kernels.select(before)
+        assert got.flags.c_contiguous and got.tobytes() == np.ascontiguousarray(at[:, 2:5]).tobytes()
+
+
+def test_the_benchmarks_turned_rows_keep_their_grid():
+    """bench_ms_cost times five clouds (with the two samples) one at a time: each cloud's grid
+    is built once for its warm-up and once per cold row, never for a "sun turned" row (all
+    clouds interleaved, five cycled through the four kept media and every turned row was cold)."""
+    from benchmarks.bench_ms_cost import cloud_by_cloud
+
+    clouds = {f"cloud {k}": (shapes.cumulus(120, seed=k), None, None) for k in range(5)}
+    assert len(clouds) > ms._MEDIA.kept
+    built, put = [], ms._MEDIA.put
+
+    def counted(*args):
+        built.append(args[0][0])
+        return put(*args)
+
+    ms._MEDIA.clear()
+    ms._MEDIA.put = counted
+    try:
+        times, _head = cloud_by_cloud({"this tree": cm}, clouds, {}, repeats=2)
+    finally:
+        del ms._MEDIA.put
+        ms._MEDIA.clear()
+    assert len(times) == 5 * 5
+    for mb, _px, _suns in clouds.values():
+        assert sum(np.array_equal(c, mb.centers) for c in built) == 1 + 1 + 2
