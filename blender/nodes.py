@@ -62,7 +62,10 @@ to near along the camera's axis with their centre stored (``CENTRE``, ``_far_to_
 instances realized into one mesh with a second material that reads the same values as
 ``GEOMETRY`` attributes (``_realize_switch``; ``ensure_material(realized=True)``): EEVEE draws a
 realized mesh in index order, and its cost no longer grows with instancer attributes. The
-viewport (the bake's and a camera move's evaluation) keeps the instances.
+viewport (the bake's and a camera move's evaluation) keeps the instances. A render's billboard
+is a triangle around its disc, or the quad where it is cut at the octagon, whose corners the
+realized material cuts (``_pick_render_shape``, ``_octagon_cut``): fewer triangles, the same
+picture.
 
 The billboard shape is one octagon mesh (``_billboard_shape``, the quad's inscribed octagon)
 carrying ``cm_uv`` (corner domain, its [0, 1]^2 quad coordinates) read as a ``GEOMETRY``
@@ -311,10 +314,10 @@ def _build_group(ng, material, realized_material) -> None:
     points = _unread_removed(ng, _off_plane(ng, coloured, view_axis, radius))
     scale = _shape_scale(ng, size)
 
-    def instanced(points, y):
+    def instanced(points, y, shapes=(shape, "Geometry")):
         inst = _new_node(n, "GeometryNodeInstanceOnPoints", 1900, y)
         ng.links.new(points.outputs[0], inst.inputs["Points"])
-        _link(ng, shape, "Geometry", inst, "Instance")
+        _link(ng, *shapes, inst, "Instance")
         _link(ng, align, "Rotation", inst, "Rotation")
         _link(ng, *scale, inst, "Scale")
         return inst
@@ -328,8 +331,10 @@ def _build_group(ng, material, realized_material) -> None:
     # the realized mesh gets its material after Realize Instances (one slot; realized from
     # shapes that carried it, the mesh listed an empty slot before it)
     realized = _new_node(n, "GeometryNodeRealizeInstances", 2100, -300)
-    _link(ng, instanced(_far_to_near(ng, points, view_axis), -300), "Instances", realized,
-          "Geometry")
+    shapes = _render_shapes(ng, material)
+    render_inst = instanced(_far_to_near(ng, points, view_axis), -300, shapes)
+    _pick_render_shape(ng, render_inst)
+    _link(ng, render_inst, "Instances", realized, "Geometry")
     pick = _realize_switch(ng, gin)
     ng.links.new(instanced(points, 0).outputs[0], pick.inputs["False"])
     ng.links.new(with_material(_fragment_terms(ng, realized), realized_material, -300)
@@ -351,6 +356,36 @@ def _realize_switch(ng, gin):
     pick.input_type = "GEOMETRY"
     _link(ng, render, "Boolean", pick, "Switch")
     return pick
+
+
+def _render_shapes(ng, material):
+    """(node, output): the render branch's two billboard shapes as instances, for
+    :func:`_pick_render_shape`: the triangle (index 0) and the quad (index 1) of the octagon's
+    inradius (1/2), each carrying ``cm_uv`` as the octagon does (:func:`_billboard_shape`)."""
+    both = _new_node(ng.nodes, "GeometryNodeGeometryToInstance", -200, 900)
+    # a multi-input socket lists its newest link first: the quad, then the triangle
+    for sides, y in ((4, 800), (3, 1100)):
+        _link(ng, _billboard_shape(ng, material, sides, y), "Geometry", both, "Geometry")
+    return both, "Instances"
+
+
+def _pick_render_shape(ng, inst):
+    """The render branch's Instance on Points ``inst`` picks each billboard's shape: the quad
+    where it is cut at the quad's inscribed octagon (the shape's size 1: tau > TAU_CUTOFF e^8,
+    as cm.composite cuts it; the realized material cuts the quad's corners, _octagon_cut), else
+    the triangle around its disc (nothing is drawn outside the disc). llvmpipe's cost follows
+    the triangles where a billboard covers a few pixels: 1 or 2 and 3 or 4 vertices in place of
+    the octagon's 6 and 8 (docs/lookdev.md, "The sunset's frame")."""
+    n = ng.nodes
+    pack = _named_attribute(n, COLOUR_PACK, "FLOAT_COLOR", 1300, -1300)
+    size = _new_node(n, "FunctionNodeSeparateColor", 1500, -1300)
+    _link(ng, *pack, size, "Color")
+    cut = _new_node(n, "FunctionNodeCompare", 1700, -1300, "GREATER_THAN")
+    cut.data_type = "FLOAT"
+    cut.inputs["B"].default_value = 1.0 - 0.5 / SHAPE_LEVELS
+    _link(ng, size, "Alpha", cut, "A")
+    inst.inputs["Pick Instance"].default_value = True
+    _link(ng, cut, "Result", inst, "Instance Index")
 
 
 def _far_to_near(ng, points, view_axis):
@@ -717,32 +752,35 @@ _OCTAGON_INRADIUS = math.cos(math.pi / 8)
 SHAPE_EMPTY = 1e-4
 
 
-def _billboard_shape(ng, material):
+def _billboard_shape(ng, material, sides=8, y=400):
     """The one mesh every point instances: the quad's inscribed octagon (inradius 1/2 in the unit
     quad's plane and coordinates, side 1, centred; edges facing +-x, +-y and the diagonals),
     carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map). Each instance scales it in
     its plane by the size :func:`_shape_scale` picks and along its normal by the quad's side,
-    from which the material recovers the quad's coordinates (``_build_material``)."""
+    from which the material recovers the quad's coordinates (``_build_material``). ``sides``:
+    a regular polygon of that many sides and the same inradius instead (renders' triangle,
+    :func:`_render_shapes`); ``y``: its nodes' place in the editor."""
     n = ng.nodes
     node = functools.partial(_new_node, n)
-    octagon = node("GeometryNodeMeshCircle", -1500, 400)
+    octagon = node("GeometryNodeMeshCircle", -1500, y)
     octagon.fill_type = "NGON"
-    octagon.inputs["Vertices"].default_value = 8
-    octagon.inputs["Radius"].default_value = 0.5 / _OCTAGON_INRADIUS  # inradius 1/2
-    turn = node("GeometryNodeTransform", -1300, 400)  # edges facing +-x, +-y, and diagonals
-    turn.inputs["Rotation"].default_value = (0.0, 0.0, math.pi / 8)
+    octagon.inputs["Vertices"].default_value = sides
+    inradius = _OCTAGON_INRADIUS if sides == 8 else math.cos(math.pi / sides)
+    octagon.inputs["Radius"].default_value = 0.5 / inradius  # inradius 1/2
+    turn = node("GeometryNodeTransform", -1300, y)  # edges facing +-x, +-y, and diagonals
+    turn.inputs["Rotation"].default_value = (0.0, 0.0, math.pi / sides)
     _link(ng, octagon, "Mesh", turn, "Geometry")
-    pos = node("GeometryNodeInputPosition", -1300, 250)
-    uv = node("ShaderNodeVectorMath", -1100, 250, "ADD")
+    pos = node("GeometryNodeInputPosition", -1300, y - 150)
+    uv = node("ShaderNodeVectorMath", -1100, y - 150, "ADD")
     uv.inputs[1].default_value = (0.5, 0.5, 0.0)
     _link(ng, pos, "Position", uv, 0)
-    store = node("GeometryNodeStoreNamedAttribute", -1100, 400)
+    store = node("GeometryNodeStoreNamedAttribute", -1100, y)
     store.data_type = "FLOAT2"
     store.domain = "CORNER"
     store.inputs["Name"].default_value = "cm_uv"
     _link(ng, turn, "Geometry", store, "Geometry")
     _link(ng, uv, "Vector", store, "Value")
-    setmat = node("GeometryNodeSetMaterial", -400, 400)
+    setmat = node("GeometryNodeSetMaterial", -400, y)
     setmat.inputs["Material"].default_value = material
     _link(ng, store, "Geometry", setmat, "Geometry")
     return setmat
@@ -1001,6 +1039,7 @@ def _realized_fragment(nt, attr, math, vmath):
     _link(nt, q, "Vector", b2, 0)
     _link(nt, q, "Vector", b2, 1)
     alpha = _opacity(nt, math, (b2, "Value"), (attr(LIGHT_PACK, kind, 1150), "Alpha"))
+    alpha = _octagon_cut(nt, math, vmath, (q, "Vector"), alpha)
     ahead2 = math("SUBTRACT", -800, 1400)
     _link(nt, beam, "Alpha", ahead2, 0)
     _link(nt, b2, "Value", ahead2, 1)
@@ -1031,6 +1070,29 @@ def _realized_fragment(nt, attr, math, vmath):
         _link(nt, factor, "Value", scaled, "Scale")
         ramped.append((scaled, "Vector"))
     _emit_over(nt, _summed(nt, ramped), alpha)
+
+
+#: the quad's inscribed octagon's diagonal edges in the unit quad's coordinates: |x| + |y| there
+_OCTAGON_DIAGONAL = math.sqrt(0.5)
+
+
+def _octagon_cut(nt, math, vmath, q, alpha):
+    """(node, output): ``alpha`` and 0 where the fragment lies past the quad's inscribed
+    octagon's diagonal edges, |q_x| + |q_y| > sqrt(1/2) (``q`` (node, output): the quad's
+    coordinates, 0 in z): a quad (renders' shape of a billboard cut at the octagon,
+    :func:`_pick_render_shape`) drawn as that octagon; inside every smaller shape's disc it
+    changes nothing."""
+    size = vmath("ABSOLUTE", -1100, -800)
+    _link(nt, *q, size, 0)
+    taxicab = vmath("DOT_PRODUCT", -1100, -600)
+    _link(nt, size, "Vector", taxicab, 0)
+    taxicab.inputs[1].default_value = (1.0, 1.0, 0.0)
+    inside = math("LESS_THAN", -1100, -400, _OCTAGON_DIAGONAL)
+    _link(nt, taxicab, "Value", inside, 0)
+    cut = math("MULTIPLY", -1100, -200)
+    _link(nt, *alpha, cut, 0)
+    _link(nt, inside, "Value", cut, 1)
+    return cut, "Value"
 
 
 def _formula_nodes(nt, steps, sources: dict, result: str, dy=0):

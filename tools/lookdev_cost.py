@@ -11,7 +11,9 @@ emission`` (the billboard material's output replaced by a constant emission with
 opacity: what the per-fragment formula costs), ``half size`` (a quarter of the pixels), ``no
 world`` (the scene without a world: no light probe to extract), ``cull hidden`` (the
 billboards hidden whole behind a transmittance under 1/255 drawn empty), ``instanced`` (the billboards
-drawn as instances, Instanced in Renders on: the viewport's way and nodes 18's renders), ``cycles
+drawn as instances, Instanced in Renders on: the viewport's way and nodes 18's renders), ``quad
+shape`` / ``triangle shape`` (every billboard shape of the group a quad or a triangle of the
+octagon's inradius: what the triangles cost against the fragments), ``cycles
 16`` (Cycles at 16 samples as the look-dev renders it, for the ratio in the same run);
 ``--budgets F...`` adds ``budget F`` (every cloud's fixed budget times F, refilled: its fill mode
 and adaptive detail as the file has them) and ``--cutoffs T...`` adds ``cutoff T`` (the
@@ -246,6 +248,37 @@ def _combined(parts):
     return apply
 
 
+def _polygon(sides):
+    """Every billboard shape of the group (the octagon; in renders also the triangle and the
+    quad) a regular ``sides``-gon of the octagon's inradius (1/2 of the unit quad, edges facing
+    +-x and +-y where ``sides`` is 4): vertices and triangles a billboard against fragments
+    (those outside the disc are drawn empty; only a billboard cut at the quad's octagon, tau >
+    TAU_CUTOFF e^8, changes the picture: its Gaussian's tails past the octagon drawn or cut)."""
+    def apply(scene):
+        ng = bpy.data.node_groups[sys.modules[common.EXT_MODULE].blender.nodes.GROUP_NAME]
+        kept = []
+        for circle in (nd for nd in ng.nodes if nd.bl_idname == "GeometryNodeMeshCircle"):
+            turn = circle.outputs["Mesh"].links[0].to_node
+            kept.append((circle, turn, circle.inputs["Vertices"].default_value,
+                         circle.inputs["Radius"].default_value,
+                         tuple(turn.inputs["Rotation"].default_value)))
+            circle.inputs["Vertices"].default_value = sides
+            circle.inputs["Radius"].default_value = 0.5 / math.cos(math.pi / sides)
+            turn.inputs["Rotation"].default_value = (0.0, 0.0, math.pi / sides)
+        for ob in ld.clouds(scene):
+            ob.update_tag()
+
+        def undo():
+            for circle, turn, count, radius, rotation in kept:
+                circle.inputs["Vertices"].default_value = count
+                circle.inputs["Radius"].default_value = radius
+                turn.inputs["Rotation"].default_value = rotation
+            for ob in ld.clouds(scene):
+                ob.update_tag()
+        return undo
+    return apply
+
+
 def _no_world(scene):
     """No world at all: nothing for EEVEE to extract a light probe from (the look-dev's film is
     transparent, so the world shows nowhere in its CloudMatrix image)."""
@@ -263,7 +296,8 @@ def _half(scene):
 VARIANTS = {"as run": lambda scene: (lambda: None), "probe 1024": _probe("1024"),
             "probe 128": _probe("128"), "1 sample": _samples(1), "2 samples": _samples(2), "cloud hidden": _hidden,
             "flat emission": _flat, "half size": _half, "no world": _no_world,
-            "instanced": _instanced, "cull hidden": _cull_hidden, "cycles 16": None}
+            "instanced": _instanced, "cull hidden": _cull_hidden, "quad shape": _polygon(4),
+            "triangle shape": _polygon(3), "cycles 16": None}
 
 
 def timed(scene, path: Path) -> tuple[float, float, np.ndarray]:

@@ -163,3 +163,77 @@ def test_trimmed_billboards_render_as_untrimmed_octagons(ext, graded_cloud, tmp_
     diff = np.abs(trimmed - full)
     assert diff.max() < 2e-3, diff.max()  # half-float steps
     assert diff.mean() < 1e-5, diff.mean()
+
+
+def _render_branch_mesh(ext, cloud):
+    """The mesh a render draws for ``cloud`` (the group's realized branch), evaluated in the
+    viewport through a copy of the group whose Is Viewport is unlinked (the switch picks the
+    render's branch); returns (corners per face, the shape's size per face: COLOUR_PACK's
+    alpha at the face's first vertex)."""
+    mod = next(m for m in cloud.modifiers if m.type == "NODES")
+    render = mod.node_group.copy()
+    viewport = next(nd for nd in render.nodes if nd.bl_idname == "GeometryNodeIsViewport")
+    for link in list(viewport.outputs[0].links):
+        link.to_socket.default_value = False
+        render.links.remove(link)
+    group = mod.node_group
+    mod.node_group = render
+    try:
+        bpy.context.view_layer.update()
+        ev = cloud.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        me = ev.to_mesh()
+        corners = np.zeros(len(me.polygons), np.int32)
+        me.polygons.foreach_get("loop_total", corners)
+        starts = np.zeros(len(me.polygons), np.int32)
+        me.polygons.foreach_get("loop_start", starts)
+        verts = np.zeros(len(me.loops), np.int32)
+        me.loops.foreach_get("vertex_index", verts)
+        pack = np.zeros(4 * len(me.vertices), np.float32)
+        me.attributes[ext.blender.nodes.COLOUR_PACK].data.foreach_get("color", pack)
+        size = pack.reshape(-1, 4)[verts[starts], 3]
+        ev.to_mesh_clear()
+    finally:
+        mod.node_group = group
+        bpy.data.node_groups.remove(render)
+        bpy.context.view_layer.update()
+    return corners, size
+
+
+def test_renders_draw_triangles_and_quads(ext, graded_cloud):
+    """A render draws each billboard as one triangle around its disc, or, where it is cut at
+    the quad's inscribed octagon (the shape's size 1), as the quad (the realized material cuts
+    its corners): 1-2 triangles and 3-4 vertices where the octagon had 6 and 8 (llvmpipe's cost
+    follows the triangles where billboards cover a few pixels, docs/lookdev.md). Catches the
+    octagon in renders and a pick that gives a dense billboard the triangle (it would cut the
+    octagon's vertices off)."""
+    _scene, cloud = graded_cloud
+    corners, size = _render_branch_mesh(ext, cloud)
+    assert len(corners) == len(TAUS)
+    dense = size == 1.0
+    assert dense.sum() >= 4 and (~dense).sum() >= 4, size  # (the fixture reaches both)
+    np.testing.assert_array_equal(corners, np.where(dense, 4, 3))
+
+
+def test_renders_draw_the_octagons_image(ext, graded_cloud, tmp_path):
+    """The render's triangles and quads give the image of the viewport's octagons (the
+    instanced branch, Instanced in Renders on), the densest billboards included: the realized
+    material draws nothing past the octagon's diagonal edges (the quad's corners) and nothing
+    outside a disc (the triangle's corners). Catches the quad's corners drawn (measured without
+    the cut: a Gaussian of tau 3000 is opaque past the octagon's edges)."""
+    scene, cloud = graded_cloud
+    mod = next(m for m in cloud.modifiers if m.type == "NODES")
+    nodes = ext.blender.nodes
+    key = mod.node_group.interface.items_tree[nodes.INSTANCED_INPUT].identifier
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(128, 96))
+    realized = h.render_still(scene, tmp_path / "realized.exr")
+    mod[key] = True
+    cloud.update_tag()
+    try:
+        instanced = h.render_still(scene, tmp_path / "instanced.exr")
+    finally:
+        mod[key] = False
+        cloud.update_tag()
+    assert instanced[..., 3].sum() > 50.0  # the billboards are in the picture
+    diff = np.abs(realized - instanced)
+    assert diff.mean() < 1e-5, diff.mean()
+    assert diff.max() < 2e-3, diff.max()
