@@ -17,6 +17,8 @@ from test_render import _grid_arrays
 #: peak optical depths from below the cutoff (nothing drawn) to past the quad's inscribed circle
 #: (tau > TAU_CUTOFF e^8: the quad's inscribed octagon), through every octagon size
 TAUS = np.geomspace(2e-4, 3e3, 20)
+#: test_renders_draw_the_octagons_image's render size (the fixture sets it)
+OCTAGONS_IMAGE_RES = (128, 96)
 
 
 @pytest.fixture
@@ -26,6 +28,9 @@ def graded_cloud(ext, fresh_scene):
     scene = fresh_scene
     h.add_sun(rotation=h.sun_from((1, -1, 1)))
     h.look_at(scene.camera, location=(0, -9, 0))
+    # the resolution of test_renders_draw_the_octagons_image before the conversion: set after
+    # it, the automatic budget's input changes and a render relights the cloud from its source
+    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=OCTAGONS_IMAGE_RES)
     src = h.add_metaball()
     src.hide_render = True
     assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
@@ -224,7 +229,6 @@ def test_renders_draw_the_octagons_image(ext, graded_cloud, tmp_path):
     mod = next(m for m in cloud.modifiers if m.type == "NODES")
     nodes = ext.blender.nodes
     key = mod.node_group.interface.items_tree[nodes.INSTANCED_INPUT].identifier
-    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(128, 96))
     realized = h.render_still(scene, tmp_path / "realized.exr")
     mod[key] = True
     cloud.update_tag()
@@ -234,6 +238,7 @@ def test_renders_draw_the_octagons_image(ext, graded_cloud, tmp_path):
         mod[key] = False
         cloud.update_tag()
     assert instanced[..., 3].sum() > 50.0  # the billboards are in the picture
+    np.testing.assert_allclose(h.attr(cloud, "cm_tau"), TAUS, rtol=1e-6)  # (not relit)
     diff = np.abs(realized - instanced)
     assert diff.mean() < 1e-5, diff.mean()
     assert diff.max() < 2e-3, diff.max()
