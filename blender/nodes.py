@@ -758,7 +758,7 @@ def _billboard_shape(ng, material, sides=8, y=400):
     carrying ``cm_uv`` = position + 0.5 (the unit quad's UV map). Each instance scales it in
     its plane by the size :func:`_shape_scale` picks and along its normal by the quad's side,
     from which the material recovers the quad's coordinates (``_build_material``). ``sides``:
-    a regular polygon of that many sides and the same inradius instead (renders' triangle,
+    a regular polygon of that many sides and the same inradius instead (renders' triangle and quad,
     :func:`_render_shapes`); ``y``: its nodes' place in the editor."""
     n = ng.nodes
     node = functools.partial(_new_node, n)
