@@ -411,41 +411,15 @@ def _culled(ng, gin, camera, view_axis, points):
     flat.inputs[1].default_value = 0.5
     _link(ng, lens, "Is Orthographic", flat, 0)
     factors = [(same, "Value"), (flat, "Value")]
-    for i, (label, value) in enumerate(now.items()):
-        y = 1500 - 120 * i
-        apart = node("ShaderNodeVectorMath", 1700, y, "DISTANCE")
-        _link(ng, *value, apart, 0)
-        _link(ng, gin, label, apart, 1)
-        reach = node("ShaderNodeVectorMath", 1700, y - 60, "LENGTH")
-        _link(ng, gin, label, reach, 0)
-        tolerance = node("ShaderNodeMath", 1900, y, "MULTIPLY_ADD")  # relative, plus 1
-        tolerance.inputs[1].default_value = tolerance.inputs[2].default_value = VIEW_TOLERANCE
-        _link(ng, reach, "Value", tolerance, 0)
-        near = node("ShaderNodeMath", 2100, y, "LESS_THAN")
-        _link(ng, apart, "Value", near, 0)
-        _link(ng, tolerance, "Value", near, 1)
-        factors.append((near, "Value"))
-    all_same = factors[0]
-    for i, factor in enumerate(factors[1:]):
-        both = node("ShaderNodeMath", 2300, 1700 - 100 * i, "MULTIPLY")
-        _link(ng, *all_same, both, 0)
-        _link(ng, *factor, both, 1)
-        all_same = (both, "Value")
-    holds = node("FunctionNodeCompare", 2500, 1700, "GREATER_THAN")
-    holds.data_type = "FLOAT"
-    holds.inputs["B"].default_value = 0.5
-    _link(ng, *all_same, holds, "A")
+    for i, (label, value) in enumerate(now.items()):  # each relative, plus VIEW_TOLERANCE
+        factors.append(_matches_input(ng, gin, value, label, True, 1700, 1500 - 120 * i))
     hidden = _named_attribute(n, HIDDEN, "BOOLEAN", 1100, -500)
     drop = node("GeometryNodeDeleteGeometry", 1100, -400)
     drop.domain = "POINT"
     ng.links.new(points.outputs[0], drop.inputs["Geometry"])
     _link(ng, *hidden, drop, "Selection")
-    switch = node("GeometryNodeSwitch", 1300, -300)
-    switch.input_type = "GEOMETRY"
-    _link(ng, holds, "Result", switch, "Switch")
-    ng.links.new(points.outputs[0], switch.inputs["False"])
-    _link(ng, drop, "Geometry", switch, "True")
-    return switch
+    return _switch_where_all(ng, factors, points.outputs[0], drop.outputs["Geometry"], (2300, 1700),
+                             (1300, -300))
 
 
 def _realize_switch(ng, gin):
@@ -624,34 +598,57 @@ def _kept_packs(ng, gin, camera, evaluated):
     same = node("ShaderNodeMath", -300, 900, "GREATER_THAN")
     same.inputs[1].default_value = 0.5
     _link(ng, gin, "Baked Packs", same, 0)
-    reach = node("ShaderNodeVectorMath", -500, 800, "LENGTH")
-    _link(ng, gin, "Baked Camera", reach, 0)
-    for i, (now, label) in enumerate(((camera, "Location"), (turn, "Euler"))):
-        apart = node("ShaderNodeVectorMath", -300, 800 - 100 * i, "DISTANCE")
-        _link(ng, now, label, apart, 0)
-        _link(ng, gin, ("Baked Camera", "Baked Turn")[i], apart, 1)
-        tolerance = node("ShaderNodeMath", -150, 800 - 100 * i, "MULTIPLY_ADD")
-        tolerance.inputs[1].default_value = tolerance.inputs[2].default_value = VIEW_TOLERANCE
-        if i == 0:  # relative to the camera's distance from the cloud's origin
-            _link(ng, reach, "Value", tolerance, 0)
-        else:
-            tolerance.inputs[0].default_value = 0.0
-        near = node("ShaderNodeMath", 0, 800 - 100 * i, "LESS_THAN")
-        _link(ng, apart, "Value", near, 0)
-        _link(ng, tolerance, "Value", near, 1)
-        both = node("ShaderNodeMath", 150, 900 - 100 * i, "MULTIPLY")
-        _link(ng, same, "Value", both, 0)
-        _link(ng, near, "Value", both, 1)
-        same = both
-    kept = node("FunctionNodeCompare", 300, 900, "GREATER_THAN")
-    kept.data_type = "FLOAT"
-    kept.inputs["B"].default_value = 0.5
-    _link(ng, same, "Value", kept, "A")
-    switch = node("GeometryNodeSwitch", 1100, -1400)
+    # the camera relative to its distance from the cloud's origin, the rotation absolute
+    factors = [(same, "Value"),
+               _matches_input(ng, gin, (camera, "Location"), "Baked Camera", True, -500, 800),
+               _matches_input(ng, gin, (turn, "Euler"), "Baked Turn", False, -500, 700)]
+    return _switch_where_all(ng, factors, evaluated.outputs[0], gin.outputs["Geometry"], (150, 900),
+                             (1100, -1400))
+
+
+def _matches_input(ng, gin, value, label, relative: bool, x, y):
+    """(node, output): 1 where the vector ``value`` (node, output) is the group input ``label``
+    within VIEW_TOLERANCE, relative to the input's length where ``relative``, plus
+    VIEW_TOLERANCE; else 0."""
+    node = functools.partial(_new_node, ng.nodes)
+    apart = node("ShaderNodeVectorMath", x + 200, y, "DISTANCE")
+    _link(ng, *value, apart, 0)
+    _link(ng, gin, label, apart, 1)
+    tolerance = node("ShaderNodeMath", x + 350, y, "MULTIPLY_ADD")
+    tolerance.inputs[1].default_value = tolerance.inputs[2].default_value = VIEW_TOLERANCE
+    if relative:
+        reach = node("ShaderNodeVectorMath", x, y - 60, "LENGTH")
+        _link(ng, gin, label, reach, 0)
+        _link(ng, reach, "Value", tolerance, 0)
+    else:
+        tolerance.inputs[0].default_value = 0.0
+    near = node("ShaderNodeMath", x + 500, y, "LESS_THAN")
+    _link(ng, apart, "Value", near, 0)
+    _link(ng, tolerance, "Value", near, 1)
+    return near, "Value"
+
+
+def _switch_where_all(ng, factors, otherwise, then, at, switch_at):
+    """A Geometry Switch: the socket ``then`` where every one of ``factors`` ((node, output),
+    each 0 or 1) is 1, else the socket ``otherwise``; their product and its test at ``at``, the
+    Switch at ``switch_at``."""
+    node = functools.partial(_new_node, ng.nodes)
+    x, y = at
+    product = factors[0]
+    for i, factor in enumerate(factors[1:]):
+        both = node("ShaderNodeMath", x, y - 100 * i, "MULTIPLY")
+        _link(ng, *product, both, 0)
+        _link(ng, *factor, both, 1)
+        product = (both, "Value")
+    holds = node("FunctionNodeCompare", x + 200, y, "GREATER_THAN")
+    holds.data_type = "FLOAT"
+    holds.inputs["B"].default_value = 0.5
+    _link(ng, *product, holds, "A")
+    switch = node("GeometryNodeSwitch", *switch_at)
     switch.input_type = "GEOMETRY"
-    _link(ng, kept, "Result", switch, "Switch")
-    ng.links.new(evaluated.outputs[0], switch.inputs["False"])
-    _link(ng, gin, "Geometry", switch, "True")
+    _link(ng, holds, "Result", switch, "Switch")
+    ng.links.new(otherwise, switch.inputs["False"])
+    ng.links.new(then, switch.inputs["True"])
     return switch
 
 
