@@ -15,7 +15,8 @@ total less that. The decay is factored out of the elements, ``exp(-(z - z_ref) /
 exp((z_k - z_ref) / h)``, so a metaball pays one exp, not one per element; the sums are rescaled
 when z passes z_ref by :data:`RESCALE` h.
 
-The write is separable (one exp per stencil row and column) and each axis's weight is the
+The write is separable (the compiled loop pays three exps per axis, its Gaussian's ratio between
+neighbouring elements a geometric sequence) and each axis's weight is the
 Gaussian less its value at the stencil's edge, so an element entering or leaving a stencil as a
 metaball moves does so at weight 0 (the depth is continuous in the sun's direction).
 
@@ -218,15 +219,26 @@ def _depth_loop(x, y, z, order, tau0, sig, inv_h, reach, rescale, mr, ex, ey, ou
         edge = math.exp(-reach * reach * 0.5)
         a0, a1 = int(x[i] - rr), int(x[i] + rr) + 1
         b0, b1 = int(y[i] - rr), int(y[i] + rr) + 1
+        step = math.exp(-2.0 * inv)
         sa = sb = 0.0
-        for ea in range(a0, a1 + 1):
-            w = max(math.exp(-(ea - x[i]) ** 2 * inv) - edge, 0.0)
-            ex[ea - a0] = w
-            sa += w
-        for eb in range(b0, b1 + 1):
-            w = max(math.exp(-(eb - y[i]) ** 2 * inv) - edge, 0.0)
-            ey[eb - b0] = w
-            sb += w
+        # Each axis's weights max(exp(-d^2 inv) - edge, 0) at d = d0, d0 + 1, ...: three exps,
+        # not one an element. The Gaussian at d + 1 is its value at d times a ratio that is
+        # itself multiplied by exp(-2 inv) each element (within ~5e-15 of an exp per element
+        # on a 20-element stencil, the NumPy path's; the cold frame's depth matrix 0.64x).
+        for axis in range(2):
+            w, d, count = (ex, a0 - x[i], a1 - a0 + 1) if axis == 0 else (ey, b0 - y[i],
+                                                                          b1 - b0 + 1)
+            g, ratio, total = math.exp(-d * d * inv), math.exp(-(2.0 * d + 1.0) * inv), 0.0
+            for k in range(count):
+                value = max(g - edge, 0.0)
+                w[k] = value
+                total += value
+                g *= ratio
+                ratio *= step
+            if axis == 0:
+                sa = total
+            else:
+                sb = total
         scale = tau0[i] * 2.0 * math.pi * s * s / max(sa * sb, 1e-300)
         back = 1.0 / seen if inv_h > 0.0 else 0.0
         for ea in range(a0, a1 + 1):
