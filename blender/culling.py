@@ -108,8 +108,9 @@ def cull_view(cloud, scene, depsgraph, projection: dict) -> dict:
             "Cull Scale": np.array(mc.to_scale()), **projection}
 
 
-def _write_hidden(cloud, hidden: np.ndarray) -> bool:
-    """``hidden`` as the cloud's HIDDEN point attribute; True where it changed."""
+def _write_hidden(cloud, hidden: np.ndarray) -> None:
+    """``hidden`` as the cloud's HIDDEN point attribute (left as it is, and the mesh not
+    updated, where it already holds these values)."""
     attrs = cloud.data.attributes
     a = attrs.get(nodes.HIDDEN)
     if a is not None and (a.data_type != "BOOLEAN" or a.domain != "POINT"):
@@ -119,12 +120,11 @@ def _write_hidden(cloud, hidden: np.ndarray) -> bool:
         old = np.zeros(len(hidden), bool)
         a.data.foreach_get("value", old)
         if np.array_equal(old, hidden):
-            return False
+            return
     else:
         a = attrs.new(nodes.HIDDEN, "BOOLEAN", "POINT")
     a.data.foreach_set("value", hidden)
     cloud.data.update()
-    return True
 
 
 def clear(cloud) -> None:
