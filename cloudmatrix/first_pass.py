@@ -754,11 +754,13 @@ def clear_sky_cache() -> None:
 
 
 def _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth):
-    """Everything the fixed sky depends on, as values: (arrays, scalars)."""
+    """Everything the fixed sky depends on, as values: (arrays, scalars). The active kernel
+    as well as the sweep's: the reference loop's own layer is the active kernel's (numba's and
+    NumPy's 1e-7 apart: the compiled pass's pair shares are float32)."""
     arrays = (metaballs.centers, metaballs.radii, metaballs.density, metaballs.albedo,
               SKY_AXES)
     scalars = (float(element_size), float(ring_factor), float(soft_depth), kernel,
-               optics.forward, bool(optics.exact), bool(optics.own))
+               kernels.active(), optics.forward, bool(optics.exact), bool(optics.own))
     return arrays, scalars
 
 

@@ -55,9 +55,9 @@ EXP_FLOOR = 44.0
 #: P x), x >= 0; the same in the NumPy path and the compiled loop.
 _ERF_P = 0.3275911
 _ERF_A = (0.254829592, -0.284496736, 1.421413741, -1.453152027, 1.061405429)
-#: The pass's vector width in pairs (AVX2: four doubles): each reader's pairs are passed in
-#: whole vectors (:func:`_hidden_loop`).
-LANES = 4
+#: The pass's vector width in pairs (AVX2: eight floats, its pair terms are float32): each
+#: reader's pairs are passed in whole vectors (:func:`_hidden_loop`).
+LANES = 8
 
 
 def _reader_pairs_loop(centers, radii, ijk, dims, cell, first, limit, taper, s0, p0, start,
@@ -524,30 +524,89 @@ def _tail(t, lateral):
         max(-lateral - t * t, -EXP_FLOOR))
 
 
-def _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back, axis, tau_i, width_i,
-                 inv_h, tau_j, width_j):
-    """One reader's pairs ``lo:wide`` (``count`` of them live) along ``axis`` (3,): returns
-    (its forward sum, its reverse sum) and overwrites its partners' tau0 and width, gathered in
-    ``tau_j`` and ``width_j``, with their forward and reverse sums from it (:func:`_hidden_loop`).
-    Unsigned indices: bounds LLVM can check, so it vectorises."""
+#: The compiled pass's per-pair terms in single precision (eight lanes of AVX2, not four): its
+#: constants as float32 (a float64 one would widen the arithmetic it meets). The terms are
+#: A&S's 1.5e-7 approximations of float32 inputs already; each reader's sums and its partners'
+#: stay double (docs/performance.md, "The own layer's pair terms in float32").
+_F32 = np.float32
+_ERF_P32 = _F32(_ERF_P)
+_ERF_A32 = tuple(_F32(a) for a in _ERF_A)
+_FLOOR32 = _F32(EXP_FLOOR)
+#: exp(x) for -EXP_FLOOR <= x <= 0 in float32: x = k log 2 + r, k = round(x / log 2) (x <= 0:
+#: truncating x / log 2 - 1/2 rounds it, an int32 conversion AVX2 makes in vectors), exp(r) = 1 +
+#: r + r^2 P(r) with Cephes expf's P of degree 5 (~1 ulp for |r| <= log(2) / 2), 2^k added to
+#: the exponent bits. log 2 as one float32 (fastmath folds a two-part split back into it): its
+#: error 1.9e-9 times k, within 3e-8 for x > -10, 1.2e-7 at x = -44 (where exp(x) < 1e-19).
+_LOG2E32 = _F32(1.4426950408889634)
+_LN2_32 = _F32(math.log(2.0))
+_EXP_P32 = tuple(_F32(c) for c in (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3,
+                                   4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1))
+_HALF32, _ONE32, _ZERO32 = _F32(0.5), _F32(1.0), _F32(0.0)
+
+
+def _exp32(x):
+    """exp(x), x float32 in [-EXP_FLOOR, 0] (:data:`_EXP_P32`), float32 (within 2e-7
+    relative)."""
+    k = np.int32(x * _LOG2E32 - _HALF32)
+    kf = _F32(k)
+    r = x - kf * _LN2_32
+    c = _EXP_P32
+    q = ((((c[0] * r + c[1]) * r + c[2]) * r + c[3]) * r + c[4]) * r + c[5]
+    p = _F32(q * r * r + r + _ONE32)
+    return np.int32(p.view(np.int32) + (k << np.int32(23))).view(np.float32)
+
+
+def _tail32(t, lateral):
+    """:func:`_tail` in float32 (t and lateral float32, >= 0)."""
+    a1, a2, a3, a4, a5 = _ERF_A32
+    k = _ONE32 / (_ONE32 + _ERF_P32 * t)
+    return _HALF32 * ((((a5 * k + a4) * k + a3) * k + a2) * k + a1) * k * _exp32(
+        max(-lateral - t * t, -_FLOOR32))
+
+
+def _pair_shares(lo, wide, count, x, y, z, inv_wide, amp, amp_back, axis, width_i, inv_h,
+                 width_j, fwd, rev, fwd_j, rev_j):
+    """One reader's pairs ``lo:wide`` (``count`` of them live) along ``axis`` (3,), all float32:
+    into ``fwd``, ``rev`` j's hidden share on i times its amplitude (the forward sweep's, the
+    reverse's), into ``fwd_j``, ``rev_j`` i's on j, per pair from 0 (``width_j``: the
+    partners' widths, gathered). No double in it, so it vectorises eight pairs wide."""
     u0, u1, u2 = axis[0], axis[1], axis[2]
-    total = 0.0
-    total_back = 0.0
     for p in range(lo, wide):
         e, q = np.uint64(p), np.uint64(p - lo)
-        live = np.float64(q < count)
-        x0, x1, x2 = np.float64(x[e]), np.float64(y[e]), np.float64(z[e])
+        live = _F32(q < count)
+        x0, x1, x2 = x[e], y[e], z[e]
         a = x0 * u0 + x1 * u1 + x2 * u2  # > 0: j nearer the light than i
-        lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, 0.0) * np.float64(inv_wide[e])
-        shown = _exp(max(-lateral - abs(a) * inv_h, -EXP_FLOOR))
-        tail = _tail(abs(a) * width_j[q], lateral)  # j's column on i
-        tail_j = _tail(abs(a) * width_i, lateral)  # i's on j
-        weight = tau_j[q] * (np.float64(amp[e]) * live)
-        weight_j = tau_i * (np.float64(amp_back[e]) * live)
-        total += weight * (shown - tail if a > 0 else tail)
-        total_back += weight * (shown - tail if a < 0 else tail)
-        tau_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
-        width_j[q] = weight_j * (shown - tail_j if a > 0 else tail_j)
+        lateral = max(x0 * x0 + x1 * x1 + x2 * x2 - a * a, _ZERO32) * inv_wide[e]
+        shown = _exp32(max(-lateral - abs(a) * inv_h, -_FLOOR32))
+        tail = _tail32(abs(a) * width_j[q], lateral)  # j's column on i
+        tail_j = _tail32(abs(a) * width_i, lateral)  # i's on j
+        weight = amp[e] * live
+        weight_j = amp_back[e] * live
+        fwd[q] = weight * (shown - tail if a > 0 else tail)
+        rev[q] = weight * (shown - tail if a < 0 else tail)
+        fwd_j[q] = weight_j * (shown - tail_j if a < 0 else tail_j)
+        rev_j[q] = weight_j * (shown - tail_j if a > 0 else tail_j)
+
+
+def _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back, axis, tau_i, width_i,
+                 inv_h, tau_j, width_j, shares, sum_j, back_j):
+    """One reader's pairs ``lo:wide`` (``count`` of them live) along ``axis`` (3,) float32:
+    returns (its forward sum, its reverse sum) and writes its partners' forward and reverse
+    sums from it into ``sum_j`` and ``back_j`` (:func:`_hidden_loop`; ``tau_j``, ``width_j``
+    the partners' tau0 and widths, gathered). The pairs' shares in float32
+    (:func:`_pair_shares`, into ``shares`` (4, widest reader) float32), then the sums in double
+    in a loop of their own. Unsigned indices: bounds LLVM can check, so both vectorise."""
+    fwd, rev, fwd_j, rev_j = shares[0], shares[1], shares[2], shares[3]
+    _pair_shares(lo, wide, count, x, y, z, inv_wide, amp, amp_back, axis, width_i, inv_h,
+                 width_j, fwd, rev, fwd_j, rev_j)
+    total = 0.0
+    total_back = 0.0
+    for p in range(wide - lo):
+        q = np.uint64(p)
+        total += tau_j[q] * np.float64(fwd[q])
+        total_back += tau_j[q] * np.float64(rev[q])
+        sum_j[q] = tau_i * np.float64(fwd_j[q])
+        back_j[q] = tau_i * np.float64(rev_j[q])
     return total, total_back
 
 
@@ -557,88 +616,101 @@ def _vector_end(lo, hi, m):
     return min(lo + (hi - lo + LANES - 1) // LANES * LANES, m)
 
 
+def _gather(lo, wide, src, tau0, width, tau_j, width_j):
+    """The partners' tau0 and widths of pairs ``lo:wide`` into ``tau_j``, ``width_j`` from 0."""
+    for p in range(lo, wide):
+        tau_j[p - lo] = tau0[src[p]]
+        width_j[p - lo] = width[src[p]]
+
+
 def _hidden_loop(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0, inv_h, out,
-                 back, scratch):
+                 back, scratch, shares):
     """Adds to ``out[i]`` the sum of i's writers' hidden columns and to ``back[i]`` the same for
     the sweep the other way with the same soft depth (the reverse's nearer writers are the
     forward's deeper ones: the same exps), visiting each unordered pair once (pairs
     ``start[i]:start[i + 1]``, partners j > i): the two directions share a, the lateral
     distance and the soft order's exp (three exps a pair for both ways of both, four before).
-    Per reader three loops: j's tau0 and width gathered into ``scratch`` (2, widest reader),
-    the terms (:func:`_reader_sums`: it vectorises, no gather, and its only stores, j's two
-    sums, overwrite the scratch it reads), then j's sums added to j. Double precision, as
-    :func:`_hidden_numpy`."""
-    tau_j, width_j = scratch[0], scratch[1]  # then j's forward and reverse sums
+    Per reader: j's tau0 and width gathered (``scratch`` (3, widest reader) double, its first
+    row, and ``shares`` (5, widest reader) float32, its last), the terms
+    (:func:`_reader_sums`: they vectorise, no gather; j's two sums into scratch rows 1 and 2),
+    then j's sums added to j. Each pair's shares in float32, the sums in double
+    (:func:`_hidden_numpy` all in double: within 1e-6, docs/performance.md)."""
+    tau_j, sum_j, back_j, width_j = scratch[0], scratch[1], scratch[2], shares[4]
     m = src.shape[0]
+    axis32, inv_h32 = axis[0].astype(np.float32), _F32(inv_h)
     for i in range(out.shape[0]):
         lo, hi = start[i], start[i + 1]
         wide = _vector_end(lo, hi, m)
-        for p in range(lo, wide):
-            tau_j[p - lo] = tau0[src[p]]
-            width_j[p - lo] = width[src[p]]
+        _gather(lo, wide, src, tau0, width, tau_j, width_j)
         total, total_back = _reader_sums(lo, wide, np.uint64(hi - lo), x, y, z, inv_wide, amp,
-                                         amp_back, axis[0], tau0[i], np.float64(width[i]),
-                                         inv_h, tau_j, width_j)
+                                         amp_back, axis32, tau0[i], width[i], inv_h32, tau_j,
+                                         width_j, shares, sum_j, back_j)
         out[i] += total
         for p in range(lo, hi):
-            out[src[p]] += tau_j[p - lo]
+            out[src[p]] += sum_j[p - lo]
         if back is not None:  # None: compiled without the reverse sums (a sun's pass)
             back[i] += total_back
             for p in range(lo, hi):
-                back[src[p]] += width_j[p - lo]
+                back[src[p]] += back_j[p - lo]
 
 
 def _hidden_loop_four(start, src, x, y, z, inv_wide, amp, amp_back, width, axes, tau0, inv_h,
-                      out, back, scratch):
+                      out, back, scratch, shares):
     """:func:`_hidden_loop` along four shared axes at once (``axes`` (4, 3); ``out`` and
-    ``back`` (4, N); ``scratch`` (8, widest reader)): a cold frame's sun and the fixed sky's
-    three axes. Each reader's partners gathered once and their sums added in one loop; each
-    axis's terms in a loop of its own, as in the one-axis pass, so each axis's sums are the
-    same to the bit (0.84x of four passes on the compact 24k cloud; a loop over the axes
-    instead of four written out stopped it vectorising)."""
-    t0, w0, t1, w1 = scratch[0], scratch[1], scratch[2], scratch[3]
-    t2, w2, t3, w3 = scratch[4], scratch[5], scratch[6], scratch[7]
+    ``back`` (4, N); ``scratch`` (9, widest reader) double: the partners' tau0, then their two
+    sums per axis; ``shares`` as there): a cold frame's sun and the fixed sky's three axes.
+    Each reader's partners gathered once and their sums added in one loop; each axis's terms
+    in loops of their own, as in the one-axis pass, so each axis's sums are the same to the bit
+    (0.84x of four passes on the compact 24k cloud; a loop over the axes instead of four
+    written out stopped it vectorising)."""
+    tau_j, width_j = scratch[0], shares[4]
+    s0, b0, s1, b1 = scratch[1], scratch[2], scratch[3], scratch[4]
+    s2, b2, s3, b3 = scratch[5], scratch[6], scratch[7], scratch[8]
     m = src.shape[0]
+    axes32, inv_h32 = axes.astype(np.float32), _F32(inv_h)
     for i in range(out.shape[1]):
         lo, hi = start[i], start[i + 1]
         wide = _vector_end(lo, hi, m)
-        for p in range(lo, wide):
-            q, tau, wid = p - lo, tau0[src[p]], width[src[p]]
-            t0[q], t1[q], t2[q], t3[q] = tau, tau, tau, tau
-            w0[q], w1[q], w2[q], w3[q] = wid, wid, wid, wid
-        count, tau_i, width_i = np.uint64(hi - lo), tau0[i], np.float64(width[i])
+        _gather(lo, wide, src, tau0, width, tau_j, width_j)
+        count, tau_i, width_i = np.uint64(hi - lo), tau0[i], width[i]
         total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
-                                         axes[0], tau_i, width_i, inv_h, t0, w0)
+                                         axes32[0], tau_i, width_i, inv_h32, tau_j, width_j,
+                                         shares, s0, b0)
         out[0, i] += total
         back[0, i] += total_back
         total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
-                                         axes[1], tau_i, width_i, inv_h, t1, w1)
+                                         axes32[1], tau_i, width_i, inv_h32, tau_j, width_j,
+                                         shares, s1, b1)
         out[1, i] += total
         back[1, i] += total_back
         total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
-                                         axes[2], tau_i, width_i, inv_h, t2, w2)
+                                         axes32[2], tau_i, width_i, inv_h32, tau_j, width_j,
+                                         shares, s2, b2)
         out[2, i] += total
         back[2, i] += total_back
         total, total_back = _reader_sums(lo, wide, count, x, y, z, inv_wide, amp, amp_back,
-                                         axes[3], tau_i, width_i, inv_h, t3, w3)
+                                         axes32[3], tau_i, width_i, inv_h32, tau_j, width_j,
+                                         shares, s3, b3)
         out[3, i] += total
         back[3, i] += total_back
         for p in range(lo, hi):
             j, q = src[p], p - lo
-            out[0, j] += t0[q]
-            back[0, j] += w0[q]
-            out[1, j] += t1[q]
-            back[1, j] += w1[q]
-            out[2, j] += t2[q]
-            back[2, j] += w2[q]
-            out[3, j] += t3[q]
-            back[3, j] += w3[q]
+            out[0, j] += s0[q]
+            back[0, j] += b0[q]
+            out[1, j] += s1[q]
+            back[1, j] += b1[q]
+            out[2, j] += s2[q]
+            back[2, j] += b2[q]
+            out[3, j] += s3[q]
+            back[3, j] += b3[q]
 
 
 def _hidden_loop_per_ball(start, src, x, y, z, inv_wide, amp, amp_back, width, axis, tau0,
-                          inv_h, out, back, scratch):
+                          inv_h, out, back, scratch, shares):
     """:func:`_hidden_loop` with an axis per reader (a point light's): the two directions of a
-    pair see it along different axes, so they share nothing but the pair's terms."""
+    pair see it along different axes, so they share nothing but the pair's terms. In double
+    (it does not vectorise: each pair gathers j's axis); ``scratch`` and ``shares`` unused
+    (the shared-axis pass's)."""
     for i in range(out.shape[0]):
         tau_i, width_i = tau0[i], np.float64(width[i])
         total = 0.0
@@ -731,11 +803,13 @@ def _compile_hidden_loop():
 
     from . import _numba_sweep
 
-    global _exp, _tail, _reader_sums, _vector_end
+    global _exp, _tail, _reader_sums, _vector_end, _exp32, _tail32
     _exp = _numba_sweep._exp_in_range
     inline = numba.njit(inline="always", fastmath=True, error_model="numpy")
-    _tail, _reader_sums, _vector_end = (inline(getattr(f, "py_func", f))
-                                        for f in (_tail, _reader_sums, _vector_end))
+    global _pair_shares, _gather
+    _tail, _reader_sums, _vector_end, _exp32, _tail32, _pair_shares, _gather = (
+        inline(getattr(f, "py_func", f))
+        for f in (_tail, _reader_sums, _vector_end, _exp32, _tail32, _pair_shares, _gather))
     jit = numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
     return jit(_hidden_loop), jit(_hidden_loop_per_ball), jit(_hidden_loop_four)
 
@@ -788,9 +862,8 @@ def hidden_depths(centers, radii, tau0, axes, soft_depth):
         loops = _compiled()
         if loops is not None and kernels.active() == "numba" and len(axes) == 4:
             given = (found.start, found.src, *found.terms, found.width)
-            scratch = np.empty((8, int(np.diff(found.start).max(initial=0)) + LANES))
             got = np.zeros((4, n)), np.zeros((4, n))
-            loops[2](*given, axes, tau0[found.order], inv_h, *got, scratch)
+            loops[2](*given, axes, tau0[found.order], inv_h, *got, *_scratch(found, 9))
         else:
             sums = [_hidden_in_order(found, axis[None], tau0[found.order], inv_h, inv_h)
                     for axis in axes]
@@ -809,13 +882,20 @@ def _hidden_in_order(found, axis, tau0, inv_h, inv_back):
     if loops is not None and kernels.active() == "numba":
         loop = loops[len(axis) > 1]
         given = (found.start, found.src, *found.terms, found.width)
-        scratch = np.empty((2, int(np.diff(found.start).max(initial=0)) + LANES))
-        loop(*given, axis, tau0, inv_h, out, back if inv_back == inv_h else None, scratch)
+        scratch = _scratch(found, 3)
+        loop(*given, axis, tau0, inv_h, out, back if inv_back == inv_h else None, *scratch)
         if inv_back is not None and inv_back != inv_h:  # its own pass, the axis turned
-            loop(*given, -axis, tau0, inv_back, back, None, scratch)
+            loop(*given, -axis, tau0, inv_back, back, None, *scratch)
         return out, back
     out, got = _hidden_numpy(found, axis, tau0, inv_h, inv_back, n)
     return out, back if got is None else got
+
+
+def _scratch(found, rows):
+    """The compiled passes' scratch: (``rows`` double, 5 float32) rows as wide as the widest
+    reader's pairs and a vector more (:func:`_hidden_loop`)."""
+    wide = int(np.diff(found.start).max(initial=0)) + LANES
+    return np.empty((rows, wide)), np.empty((5, wide), np.float32)
 
 
 def as_shown(hidden, overlap):

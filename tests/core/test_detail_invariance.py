@@ -93,15 +93,17 @@ def test_light_never_grows_down_a_column(spacing, factor):
     not cm.kernels.available(), reason="numba cannot be imported here"))])
 def test_column_write_bound_matches_the_reference_loop(kernel):
     """The soft write's bound (sweep.SOFT_MAX_WRITE) binds on this slab; the numba kernel and the
-    NumPy path must bound it as the reference loop does (the float64 light per metaball and the final matrix, 1e-9 of the incident light)."""
+    NumPy path must bound it as the reference loop does (the float64 light per metaball and the final matrix, 1e-9 of the incident light).
+    The reference with the same kernel: its own-layer term is the kernel's (numba's takes each
+    pair's shares in float32, 8.9e-9 relative apart from NumPy's here)."""
     cm.kernels.select(kernel)
     try:
         _, _, fast, mb = _layer_beams(0.25)
+        ref = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
+                            scale=SCALE, method="reference", **DETAIL_FIX)
     finally:
         cm.kernels.select(os.environ.get(cm.kernels.ENV_VAR) or "auto")
     assert fast.kernel == kernel
-    ref = cm.first_pass(mb, [cm.DirectionalLight((0, 0, -1))], pixel_size=PIXEL_SIZE,
-                        scale=SCALE, method="reference", **DETAIL_FIX)
     # atol 1e-10 of the incident light: the soft kernel's log domain rounds to ~1e-9 relative
     # (4e-11 absolute here) where the light has fallen to a few percent
     np.testing.assert_allclose(fast.parts[0].scalar, ref.parts[0].scalar, rtol=1e-9, atol=1e-10)

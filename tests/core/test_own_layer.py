@@ -37,7 +37,10 @@ def _with_kernel(name, fn):
 @needs_numba
 def test_numpy_and_numba_give_the_same_pairs_and_hidden_depth(monkeypatch):
     """The NumPy pair finder and the compiled one find the same pairs, and both paths of the
-    hidden depth agree to 1e-9 (catches a path that drifts from the other)."""
+    hidden depth agree to 1e-6 of the largest depth (catches a path that drifts from the
+    other). The compiled pass takes each pair's shares in float32 (the NumPy path in double):
+    measured 1.3e-7 of the largest (1.9e-7 of 1.51), 8.8e-6 relative where the depth > 1e-3
+    (sums of both signs); a 1e-4 error in its exp's r^2 coefficient fails it."""
     mb = _cloud()
     own_layer._PAIRS.clear()
     fast = own_layer.pairs(mb.centers, mb.radii).by_index()
@@ -52,7 +55,33 @@ def test_numpy_and_numba_give_the_same_pairs_and_hidden_depth(monkeypatch):
     h_numba = _with_kernel("numba", lambda: _hidden(mb, axis))
     h_numpy = _with_kernel("numpy", lambda: _hidden(mb, axis))
     assert h_numba.max() > 0.1
-    np.testing.assert_allclose(h_numba, h_numpy, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(h_numba, h_numpy, rtol=1e-6, atol=1e-6 * h_numpy.max())
+
+
+@needs_numba
+def test_the_compiled_float32_exp_is_exp():
+    """The shared-axis passes' float32 exp (own_layer._exp32, compiled as they inline it)
+    within 2.5e-7 relative of exp over its whole range [-EXP_FLOOR, 0] (measured: 1.8e-7 at
+    -43.7, the float32 value of log 2 off by 1.9e-9 times k = -63; 1.2e-7 on [-1, 0], as
+    numpy's float32 exp: 2.0e-7), exactly 1 at 0 (catches a wrong coefficient, a k rounded the
+    wrong way or 2^k put into the wrong bits)."""
+    from numba import njit
+
+    own_layer._compiled()
+    exp32 = own_layer._exp32
+
+    @njit(fastmath=True, error_model="numpy")
+    def each(xs, out):
+        for i in range(xs.shape[0]):
+            out[i] = exp32(xs[i])
+
+    xs = np.concatenate([np.linspace(-own_layer.EXP_FLOOR, 0.0, 400_001, dtype=np.float32),
+                         (np.arange(-126, 1) * np.log(2) / 2).astype(np.float32)])
+    got = np.empty_like(xs)
+    each(xs, got)
+    want = np.exp(xs.astype(np.float64))
+    assert got[400_000] == 1.0
+    assert np.abs(got / want - 1).max() < 2.5e-7
 
 
 def test_shuffling_only_permutes_the_hidden_depth():
@@ -350,7 +379,9 @@ def test_each_pair_once_equals_the_ordered_pass(kernel, per_ball):
     the writer's width or amplitude swapped), a pair dropped or counted twice by the half
     search, j's share lost in the scatter, and the compiled pass's lanes past a reader's last
     pair (whole vectors: :data:`own_layer.LANES`) not weighed 0; the arrays copied to end where
-    the pairs do, as a trimmed search leaves them."""
+    the pairs do, as a trimmed search leaves them. The compiled shared-axis pass to 1e-6 of
+    the largest sum (its pairs' shares in float32: measured 1.2-1.3e-7 of it), the rest to
+    1e-12."""
     mb = _cloud(600, seed=8)
     tau0 = -2 * np.log1p(-mb.extinction)
     axis = np.array([[0.3, -0.2, -1.0]]) / np.linalg.norm([0.3, -0.2, -1.0])
@@ -377,4 +408,5 @@ def test_each_pair_once_equals_the_ordered_pass(kernel, per_ball):
     for got, want in out:
         for g, w in zip(got, want, strict=True):
             assert w.max() > 0.5 and (w < 0).any()  # sums of both signs: a real cancellation
-            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12 * np.abs(w).max())
+            tol = 1e-6 if kernel == "numba" and not per_ball else 1e-12
+            np.testing.assert_allclose(g, w, rtol=tol, atol=tol * np.abs(w).max())

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import cloudmatrix as cm
+from cloudmatrix import own_layer
 from cloudmatrix import sun_depth as sd
 
 needs_numba = pytest.mark.skipif(not cm.kernels.available(), reason="numba cannot be imported")
@@ -69,14 +70,19 @@ def _off(tau, grad, exact, exact_grad):
 def test_the_compiled_loop_and_the_numpy_path_agree(softness):
     """The same depth and gradient from both kernels, soft order and sharp, the factored decay
     rescaled on the way (a cloud deeper than RESCALE soft depths); 1e-12 (measured 2e-15 for
-    the depth, 4e-14 for the slope, of 6.5 and 10)."""
+    the depth, 4e-14 for the slope, of 6.5 and 10). Both with the same own-layer hidden depth
+    (NumPy's: the compiled own layer's pair shares are float32, test_own_layer.py)."""
     mb = _cloud(density=2.0)
     mb = cm.Metaballs(mb.centers * [1, 1, 20.0], mb.radii, density=2.0)
     layout = sd._sun_layout(mb, SUN, None, 1.0, softness)
+    hidden = None
     if softness:
         assert np.ptp(layout.distance) > 2 * sd.RESCALE * layout.soft_depth
-    got = _with_kernel("numba", lambda: sd.sun_depth(mb, SUN, layout))
-    ref = _with_kernel("numpy", lambda: sd.sun_depth(mb, SUN, layout))
+        tau0 = sd.peak_optical_depth(mb.density, mb.radii)
+        hidden = _with_kernel("numpy", lambda: own_layer.hidden_depth(
+            mb.centers, mb.radii, tau0, SUN.direction, layout.soft_depth))
+    got = _with_kernel("numba", lambda: sd.sun_depth(mb, SUN, layout, hidden=hidden))
+    ref = _with_kernel("numpy", lambda: sd.sun_depth(mb, SUN, layout, hidden=hidden))
     assert got.tau.max() > 1.0
     np.testing.assert_allclose(got.tau, ref.tau, rtol=0, atol=1e-12)
     np.testing.assert_allclose(got.across, ref.across, rtol=0, atol=1e-12)
