@@ -8,8 +8,9 @@ each cloud's pairs once (the tree's finder; the base's cache gets the same array
 streams through them, and two copies of them ran at different speeds) and runs
 ``hidden_depths`` along bench_first_pass's sun and the sky's three axes with each, interleaved,
 on one thread (the pass is the caller's), with the tau0, axes and soft depth a cold frame gives
-it (``bench_first_pass.cold``, recorded). Prints fastest / median thread time of the pass and
-the ratio (now / base), then per cloud (bench_first_pass's two 24k clouds and a few small ones)
+it (``bench_first_pass.cold``, recorded), and the sun's axis alone (a turned sun's one-axis
+pass, ``hidden_depth``). Prints fastest / median thread time of each and the ratio (now /
+base), then per cloud (bench_first_pass's two 24k clouds and a few small ones)
 the depths' differences (the largest relative one where the base's depth exceeds 1e-3, the
 largest absolute one) and the cold frame's float32 intensity and ambient with the base's own
 layer against the tree's (the largest relative change of any element above 1e-6 of the
@@ -83,6 +84,12 @@ def depths(module, given):
     return np.concatenate([forward, back])
 
 
+def sun_alone(module, given):
+    """A turned sun's pass: its axis alone, forward (``hidden_depth``, the one-axis loop)."""
+    centers, radii, tau0, axes_, soft_depth = given
+    return module.hidden_depth(centers, radii, tau0, axes_[0], soft_depth)
+
+
 def apart(now, base):
     """(largest relative difference where base > 1e-3, largest absolute difference)."""
     deep = base > 1e-3
@@ -113,19 +120,21 @@ def main(argv=None):
             given = cold_frame(own_layer, mb)[1]
             shared = own_layer.pairs(*given[:2])  # the same memory for both passes
             base._PAIRS.put(tuple(given[:2]), (), base.Pairs(*shared))
-            times = {"base": [], "now": []}
-            for module in (base, own_layer):
-                depths(module, given)  # compiled, the pairs found
-            for _ in range(args.rounds):
-                for label, module in (("base", base), ("now", own_layer)):
-                    t0 = time.thread_time()
-                    depths(module, given)
-                    times[label].append(time.thread_time() - t0)
-            fast = {k: 1e3 * min(v) for k, v in times.items()}
-            mid = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
-            print(f"{name:>8} {len(mb)}: pass base {fast['base']:.1f} / {mid['base']:.1f} ms, "
-                  f"now {fast['now']:.1f} / {mid['now']:.1f} ms (fastest / median thread time), "
-                  f"now / base {fast['now'] / fast['base']:.3f} / {mid['now'] / mid['base']:.3f}")
+            for label, run in (("four axes", depths), ("sun alone", sun_alone)):
+                times = {"base": [], "now": []}
+                for module in (base, own_layer):
+                    run(module, given)  # compiled, the pairs found
+                for _ in range(args.rounds):
+                    for key, module in (("base", base), ("now", own_layer)):
+                        t0 = time.thread_time()
+                        run(module, given)
+                        times[key].append(time.thread_time() - t0)
+                fast = {k: 1e3 * min(v) for k, v in times.items()}
+                mid = {k: 1e3 * float(np.median(v)) for k, v in times.items()}
+                print(f"{name:>8} {len(mb)} {label}: base {fast['base']:.1f} / "
+                      f"{mid['base']:.1f} ms, now {fast['now']:.1f} / {mid['now']:.1f} ms "
+                      f"(fastest / median thread time), now / base "
+                      f"{fast['now'] / fast['base']:.3f} / {mid['now'] / mid['base']:.3f}")
         small = {"cumulus 3000": shapes.cumulus(3000),
                  "dense box 1500": shapes.box(1500, (3.0, 3.0, 3.0), seed=1, extinction=0.9),
                  "slab 1500": shapes.box(1500, (8.0, 8.0, 0.6), seed=1)}
