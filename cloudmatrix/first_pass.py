@@ -436,7 +436,7 @@ def first_pass(
         timings["ambient"] = (time.perf_counter() - t0) * 1e3
         if sky_job is not None and sky_job.future is not None:  # swept beside the lights
             timings["sky_wait"], timings["ambient"] = timings["ambient"], sky_job.ms
-            timings["sky_setup"] = sky_job.prepare_ms  # its layouts, on its thread
+            timings["sky_setup"] = sky_job.prepare_ms  # its layouts (on its thread or the caller's)
 
     first = parts[ranked[0]] if lights else None
     shape = first.layout.shape if first else (0, 0)
@@ -463,6 +463,8 @@ def _depth_part(metaballs, light, layout, optics, rank, sky_job, total_lum, timi
     t1 = time.perf_counter()
     depth = _sun_depth(metaballs, light, layout, np.zeros(len(metaballs)))
     t2 = time.perf_counter()
+    if rank == 0 and sky_job is not None:
+        sky_job.prepare_while_searching()
     travel = _travel(light, metaballs.centers)
     # the hidden depth alone: the sample factors, which no sweep reads here, are not taken
     if rank == 0 and sky_job is not None and sky_job.takes_sun(optics, layout, travel):
@@ -816,6 +818,7 @@ class _FixedSkyJob:
         SKY_CACHE_STATS["misses"] += 1
         self.args = (metaballs, optics, element_size, ring_factor, kernel, soft_depth)
         self._prepared, self._factor_lock = threading.Event(), threading.Lock()
+        self._prepare_lock, self._pairs_found = threading.Lock(), threading.Event()
         self._sweepers, self._error = None, None
         self._axis_factors, self._next_axis = [None] * len(SKY_AXES), 0
         self._given = None  # the sky's depths from the sun's pass (:meth:`sun_and_sky_pass`)
@@ -829,26 +832,42 @@ class _FixedSkyJob:
         # the worker then first searches the own layer's neighbour pairs (cached for the
         # caller, whose sun sweeps meanwhile: its own-layer pass waits for them), then builds
         # the sky's layouts (on the caller before the four-axis pass: its busier thread by 11
-        # ms on the compact 24k cloud)
+        # ms on the compact 24k cloud), unless a caller with nothing to sweep has built them
+        # meanwhile (:meth:`prepare_while_searching`)
         self.search_first = beside and optics.own and len(metaballs) > 1
         if beside:
             self.future = _worker("sky").submit(self._sweep)
 
     def _prepare(self) -> None:
-        """The sky's layouts (one per axis) and their sweepers (:func:`_sky_sweepers`)."""
-        t0 = time.perf_counter()
-        try:
-            self._sweepers = _sky_sweepers(*self.args)
-        finally:
-            self._prepared.set()
-            self.prepare_ms = (time.perf_counter() - t0) * 1e3
+        """The sky's layouts (one per axis) and their sweepers (:func:`_sky_sweepers`), once:
+        by whichever thread asks first, the other waiting for them."""
+        with self._prepare_lock:
+            if self._prepared.is_set():
+                return
+            t0 = time.perf_counter()
+            try:
+                self._sweepers = _sky_sweepers(*self.args)
+            finally:
+                self._prepared.set()
+                self.prepare_ms = (time.perf_counter() - t0) * 1e3
+
+    def prepare_while_searching(self) -> None:
+        """Builds the sky's layouts on the caller's thread where the worker is still searching
+        the neighbour pairs the caller's own-layer pass waits for (a cold frame whose sun is
+        lit from its depth: its depth matrix leaves the caller idle before the pairs are
+        found), so the worker, the frame's longer thread, goes on to its sweeps at once."""
+        if self.future is not None and self.search_first and not self._pairs_found.is_set():
+            self._prepare()
 
     def _sweep(self) -> np.ndarray:
         t0 = time.perf_counter()
         metaballs, _optics, *_unused, kernel, soft_depth = self.args
         if self.search_first:
             own_layer_pairs(metaballs.centers, metaballs.radii)
+            self._pairs_found.set()
         self._prepare()
+        if self._sweepers is None:  # (built on the caller's thread, which failed and raised)
+            raise RuntimeError("the fixed sky's layouts failed")
         swept = _sky_swept(self._sweepers, kernel, soft_depth,
                            self if self.future is not None else None)
         total = _sky_total(self._own_factors(), self._swept_by_all() if swept is None else swept)

@@ -343,3 +343,45 @@ def test_the_sky_worker_searches_the_pairs_while_the_sun_sweeps(monkeypatch):
             np.testing.assert_array_equal(two.ambient, one.ambient)
     assert len(searched) == 4
     assert all(name.startswith("cloudmatrix-sky") for name in searched[:2])
+
+
+@needs_numba
+def test_the_caller_builds_the_sky_layouts_while_the_worker_searches_the_pairs(monkeypatch):
+    """The shipped model's sun is lit from its depth (no sweep), so on a cold frame with two
+    threads the caller, done with its depth matrix before the worker has found the pairs,
+    builds the fixed sky's layouts meanwhile: once, on the caller's thread (the worker, the
+    frame's longer thread, goes on to its sweeps), the result the one-thread result to the bit.
+    The worker's search is held here until the layouts are built (without the caller building
+    them it waits out its timeout and builds them itself, which the test catches)."""
+    import threading
+
+    from cloudmatrix import own_layer
+
+    kernels.select("numba")
+    mb = shapes.cumulus(600, seed=6)
+    shipped = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    kernels.select_threads(1)
+    own_layer._PAIRS.clear()
+    one = cm.first_pass(mb, [sun], **shipped)
+    built, ready = [], threading.Event()
+    search, sweepers = own_layer._searched_pairs, fp._sky_sweepers
+
+    def held_search(*args):
+        ready.wait(5.0)
+        return search(*args)
+
+    def recorded(*args):
+        built.append(threading.current_thread().name)
+        ready.set()
+        return sweepers(*args)
+
+    monkeypatch.setattr(own_layer, "_searched_pairs", held_search)
+    monkeypatch.setattr(fp, "_sky_sweepers", recorded)
+    kernels.select_threads(2)
+    fp.clear_sky_cache()
+    own_layer._PAIRS.clear()
+    two = cm.first_pass(mb, [sun], **shipped)
+    assert built == ["MainThread"], built
+    np.testing.assert_array_equal(two.intensity, one.intensity)
+    np.testing.assert_array_equal(two.ambient, one.ambient)
