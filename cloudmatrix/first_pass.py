@@ -895,8 +895,8 @@ class _FixedSkyJob:
         None, its hidden depth only kept: :meth:`_Optics.keep_hidden`) and this sky's
         depths both ways along each axis from one pass over the neighbour pairs
         (:func:`cloudmatrix.own_layer.hidden_depths`: each the same to the bit as its own pass;
-        0.84x of the four passes on the compact 24k cloud); the sky's become factors when its
-        layouts are there (:meth:`_own_factors`)."""
+        0.93x of the four passes on the compact 24k cloud, 0.84x when they were double); the
+        sky's become factors when its layouts are there (:meth:`_own_factors`)."""
         try:
             forward, back = hidden_depths(optics.mb.centers, optics.mb.radii, optics.tau0,
                                           np.vstack([travel, -SKY_AXES]), self.args[-1])

@@ -661,8 +661,8 @@ def _hidden_loop_four(start, src, x, y, z, inv_wide, amp, amp_back, width, axes,
     sums per axis; ``shares`` as there): a cold frame's sun and the fixed sky's three axes.
     Each reader's partners gathered once and their sums added in one loop; each axis's terms
     in loops of their own, as in the one-axis pass, so each axis's sums are the same to the bit
-    (0.84x of four passes on the compact 24k cloud; a loop over the axes instead of four
-    written out stopped it vectorising)."""
+    (0.93x of four passes on the compact 24k cloud, 0.84x when they were double; a loop over
+    the axes instead of four written out stopped it vectorising)."""
     tau_j, width_j = scratch[0], shares[4]
     s0, b0, s1, b1 = scratch[1], scratch[2], scratch[3], scratch[4]
     s2, b2, s3, b3 = scratch[5], scratch[6], scratch[7], scratch[8]
