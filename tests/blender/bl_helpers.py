@@ -146,6 +146,21 @@ def metaball_cloud(budget=300):
     return cloud
 
 
+def written_cloud(scene, res):
+    """A cloud whose points a test writes itself (not lit live): a sun toward (1, -1, 1), EEVEE
+    at 1 sample and ``res`` set before the conversion (set after it, the automatic budget's
+    input changes and the first render relights the cloud from its source over the points
+    written), the default metaball (hidden in renders) converted, live off."""
+    add_sun(rotation=sun_from((1, -1, 1)))
+    setup_render(scene, "BLENDER_EEVEE", samples=1, res=res)
+    src = add_metaball()
+    src.hide_render = True
+    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
+    cloud = cloud_of(src.name)
+    cloud.cloudmatrix.live = False
+    return cloud
+
+
 def cloud_of(source_name: str):
     return bpy.data.objects[f"{source_name} Cloud"]
 

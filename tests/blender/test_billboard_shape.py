@@ -26,16 +26,9 @@ def graded_cloud(ext, fresh_scene):
     """20 billboards of one radius in a row of optical depths TAUS, far from the camera (no near
     fade), written directly (not lit live)."""
     scene = fresh_scene
-    h.add_sun(rotation=h.sun_from((1, -1, 1)))
     h.look_at(scene.camera, location=(0, -9, 0))
-    # the resolution of test_renders_draw_the_octagons_image before the conversion: set after
-    # it, the automatic budget's input changes and a render relights the cloud from its source
-    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=OCTAGONS_IMAGE_RES)
-    src = h.add_metaball()
-    src.hide_render = True
-    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
-    cloud = h.cloud_of(src.name)
-    cloud.cloudmatrix.live = False
+    # at the resolution of test_renders_draw_the_octagons_image
+    cloud = h.written_cloud(scene, OCTAGONS_IMAGE_RES)
     arrays = _grid_arrays(np.linspace(-2.4, 2.4, 5), [0.0], np.linspace(-1.8, 1.8, 4), 0.25, 1.0,
                           0.3)
     arrays["cm_tau"] = TAUS.copy()

@@ -16,13 +16,7 @@ def block(ext, fresh_scene):
     """A dense block of 125 billboards (peak optical depth 30), each its own colour, written
     directly (not lit live); EEVEE, 1 sample, 64 x 48; the camera on -y."""
     scene = fresh_scene
-    h.add_sun(rotation=h.sun_from((1, -1, 1)))
-    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(64, 48))
-    src = h.add_metaball()
-    src.hide_render = True
-    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
-    cloud = h.cloud_of(src.name)
-    cloud.cloudmatrix.live = False
+    cloud = h.written_cloud(scene, (64, 48))
     side = np.linspace(-1.0, 1.0, 5)
     arrays = _grid_arrays(side, side, side, 0.5, 30.0, 0.5)
     rgb = np.random.default_rng(0).uniform(0.05, 0.9, (len(arrays["P"]), 3))

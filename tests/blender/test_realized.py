@@ -26,16 +26,7 @@ def pair(ext, fresh_scene):
     """Two opaque billboards on the y axis, index 0 at y = -1 (bright), index 1 at y = +1
     (dark), written directly (not lit live), the camera on -y looking at them."""
     scene = fresh_scene
-    h.add_sun(rotation=h.sun_from((1, -1, 1)))
-    # the render's resolution before the conversion: set after it, the automatic budget's input
-    # changes and the first render relights the cloud from its source over the points written
-    # here (test_point_count_render)
-    h.setup_render(scene, "BLENDER_EEVEE", samples=1, res=(32, 24))
-    src = h.add_metaball()
-    src.hide_render = True
-    assert bpy.ops.cloudmatrix.convert(source=src.name) == {"FINISHED"}
-    cloud = h.cloud_of(src.name)
-    cloud.cloudmatrix.live = False
+    cloud = h.written_cloud(scene, (32, 24))  # (its resolution first: test_point_count_render)
     arrays = _grid_arrays([0.0], [-1.0, 1.0], [0.0], 0.5, 50.0, 1.0)
     arrays["cm_light"][1] = arrays["cm_direct"][1] = arrays["cm_ambient"][1] = 0.02
     return scene, cloud, arrays
