@@ -146,8 +146,9 @@ def update_cloud(cloud, scene, depsgraph, view) -> int | None:
     hidden = visibility.hidden_billboards(*drawn, camera, clip=clip, border=filter_width(scene))
     _write_hidden(cloud, hidden)
     nodes.set_cull_view(cloud, cull_view(cloud, scene, depsgraph, projection))
-    stats.update(culled=int(hidden.sum()), cull_ms=(time.perf_counter() - t0) * 1e3)
-    return int(hidden.sum())
+    culled = int(hidden.sum())
+    stats.update(culled=culled, cull_ms=(time.perf_counter() - t0) * 1e3)
+    return culled
 
 
 def update_scene(scene, depsgraph) -> dict:

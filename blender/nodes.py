@@ -1497,10 +1497,7 @@ def set_baked_view(obj: bpy.types.Object, view) -> bool:
     cloud's XYZ Euler angles) that the PACKS the points carry were made for, or None (the group
     evaluates them). True if any changed (the object is then tagged). The modifier's group as it
     is where it has these inputs (``set_constants`` has made it the current one)."""
-    mod = obj.modifiers.get(MODIFIER_NAME)
-    if mod is None or mod.node_group is None or not all(
-            label in mod.node_group.interface.items_tree for label, _type in VIEW_INPUTS):
-        mod = ensure_modifier(obj)
+    mod = _modifier_with(obj, VIEW_INPUTS)
     values = {"Baked Packs": 0.0 if view is None else 1.0}
     if view is not None:
         values.update({"Baked Camera": [float(v) for v in view[0]],
@@ -1512,14 +1509,21 @@ def set_cull_view(obj: bpy.types.Object, view: dict | None) -> bool:
     """Set the modifier's CULL_INPUTS: ``view`` {label: 3 floats} (every one but Cull View) the
     points' HIDDEN was found for, or None (renders draw every billboard). True if any changed
     (the object is then tagged)."""
-    mod = obj.modifiers.get(MODIFIER_NAME)
-    if mod is None or mod.node_group is None or not all(
-            label in mod.node_group.interface.items_tree for label, _type in CULL_INPUTS):
-        mod = ensure_modifier(obj)
+    mod = _modifier_with(obj, CULL_INPUTS)
     values = {"Cull View": 0.0 if view is None else 1.0}
     if view is not None:
         values.update({label: [float(v) for v in view[label]] for label, _t in CULL_INPUTS[1:]})
     return _set_inputs(obj, mod, values)
+
+
+def _modifier_with(obj, inputs) -> bpy.types.Modifier:
+    """The cloud's modifier as it is where its group has every one of ``inputs`` ((label,
+    socket type)), else :func:`ensure_modifier`'s (the current group's)."""
+    mod = obj.modifiers.get(MODIFIER_NAME)
+    if mod is None or mod.node_group is None or not all(
+            label in mod.node_group.interface.items_tree for label, _type in inputs):
+        mod = ensure_modifier(obj)
+    return mod
 
 
 def _set_inputs(obj, mod, values: dict) -> bool:

@@ -803,10 +803,9 @@ def _compile_hidden_loop():
 
     from . import _numba_sweep
 
-    global _exp, _tail, _reader_sums, _vector_end, _exp32, _tail32
+    global _exp, _tail, _reader_sums, _vector_end, _exp32, _tail32, _pair_shares, _gather
     _exp = _numba_sweep._exp_in_range
     inline = numba.njit(inline="always", fastmath=True, error_model="numpy")
-    global _pair_shares, _gather
     _tail, _reader_sums, _vector_end, _exp32, _tail32, _pair_shares, _gather = (
         inline(getattr(f, "py_func", f))
         for f in (_tail, _reader_sums, _vector_end, _exp32, _tail32, _pair_shares, _gather))
