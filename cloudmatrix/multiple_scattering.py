@@ -446,6 +446,9 @@ def _register_helpers() -> None:
     from numba.extending import register_jitable
 
     register_jitable(_outside)
+    register_jitable(_entering)
+    register_jitable(_beam_run)
+    register_jitable(_beam_rows)
     register_jitable(_trilinear)
     register_jitable(_upwind_run)
     register_jitable(_upwind_rows)
@@ -742,6 +745,62 @@ def _upwind_run(r, src, t, start, stop, off):
         u = np.uint64(i)  # (plain Python's int - uint64 would be a float)
         j = u - uo if off > 0 else u + uo
         r[i] = r[j] * t[i] + 0.5 * (src[j] + src[i]) * (1.0 - t[i])
+
+
+def _beam_rows(r, t, shape, ox, oy, oz):
+    """r (flat, the grid's cells): one lattice step's unscattered beam, 1 where it enters: L =
+    L_up t, and t where the upwind cell is outside; the cells and order of
+    :func:`_upwind_rows`."""
+    nx, ny, nz = shape
+    plane = ny * nz
+    off = ox * plane + oy * nz + oz
+    if ox != 0:
+        shift = oy * nz + oz
+        for a in range(nx):
+            x = a if ox > 0 else nx - 1 - a
+            base = x * plane
+            if not 0 <= x - ox < nx:
+                _entering(r, t, base, base + plane, 1)
+                continue
+            _beam_run(r, t, base + max(shift, 0), base + plane + min(shift, 0), off)
+            if oy != 0:  # the row whose upwind row is outside
+                row = base + (0 if oy > 0 else ny - 1) * nz
+                _entering(r, t, row, row + nz, 1)
+            if oz != 0:  # the column whose upwind column is outside
+                col = base + (0 if oz > 0 else nz - 1)
+                _entering(r, t, col, col + plane, nz)
+        return
+    z_lo, z_hi = max(oz, 0), nz + min(oz, 0)  # the cells whose upwind z is inside
+    for x in range(nx):
+        for b in range(ny):
+            y = b if oy >= 0 else ny - 1 - b
+            row = (x * ny + y) * nz
+            if not 0 <= y - oy < ny:
+                _entering(r, t, row, row + nz, 1)
+                continue
+            _entering(r, t, row, row + z_lo, 1)
+            _entering(r, t, row + z_hi, row + nz, 1)
+            if oy == 0 and oz < 0:  # the row is its own upwind: downward
+                for i in range(row + z_hi - 1, row + z_lo - 1, -1):
+                    r[i] = r[i + 1] * t[i]
+            else:
+                _beam_run(r, t, row + z_lo, row + z_hi, off)
+
+
+def _beam_run(r, t, start, stop, off):
+    """The cells start .. stop - 1 of :func:`_beam_rows`, each from the cell off before it."""
+    uo = np.uint64(abs(off))
+    for i in range(np.uint64(start), np.uint64(stop)):
+        u = np.uint64(i)
+        j = u - uo if off > 0 else u + uo
+        r[i] = r[j] * t[i]
+
+
+def _entering(r, t, start, stop, step):
+    """The cells start, start + step, .. < stop of :func:`_beam_rows` whose upwind cell is
+    outside: the beam 1 times the cell's step."""
+    for i in range(np.uint64(start), np.uint64(stop), np.uint64(step)):
+        r[i] = t[i]
 
 
 def _outside(r, src, t, start, stop, step):
@@ -1318,11 +1377,36 @@ def sky_moments(medium: _Medium) -> np.ndarray:
     1: radiance 1 / 4 pi from every direction) on the piece's grid, unscattered: its reduced
     beam D' marched in from every lattice direction, weighted by the direction's solid angle
     (the other pieces' shadows are left out)."""
-    sig = medium.sig_t
-    mom = np.zeros((4,) + sig.shape)
+    sig = np.ascontiguousarray(medium.sig_t)
+    return _loop(_sky_beam_loop)(sig, float(medium.grid.h), medium.trans, DIRECTIONS,
+                                 solid_angles() / (4 * math.pi), OFFSETS,
+                                 np.zeros((4,) + sig.shape))
+
+
+def _sky_beam_loop(sig, h, trans, dirs, weight, offsets, mom):
+    """Adds to ``mom`` each lattice direction's unscattered beam, 1 where it enters the grid,
+    times its ``weight`` (solid angle over 4 pi), and its flux: the beam cell by cell as the
+    product of the steps' transmittances (``trans``, :func:`_step_transmittance`; within ~1e-14
+    of the march's exponential a step, :func:`_sky_beam_numpy`, which reads sig and h
+    instead), each direction one flat upwind loop (:func:`_beam_rows`), no exp: 26 marches
+    cost the sky's solve ~4 ms of a compact 24k cloud's ~11."""
+    nd = offsets.shape[0]
+    n = sig.size
+    tr = trans.reshape(nd, n)
+    m = mom.reshape(4, n)
+    r = np.empty(n)
+    for d in range(nd):
+        _beam_rows(r, tr[d], sig.shape, offsets[d, 0], offsets[d, 1], offsets[d, 2])
+        _moments(m, r, weight[d], dirs[d])
+    return mom
+
+
+def _sky_beam_numpy(sig, h, trans, dirs, weight, offsets, mom):
+    """:func:`_sky_beam_loop` by a march a direction (its trilinear upwind point and
+    exponential)."""
     zero = np.zeros_like(sig)
-    for w, omega in zip(DIRECTIONS, solid_angles(), strict=True):
-        beam = march(sig, zero, w, medium.grid.h, 1.0) * (omega / (4 * math.pi))
+    for w, share in zip(dirs, weight, strict=True):
+        beam = march(sig, zero, w, h, 1.0) * share
         mom[0] += beam
         mom[1:] += w[:, None, None, None] * beam
     return mom
@@ -2209,4 +2293,4 @@ _NUMPY_FORMS = {"_columns_loop": _columns_numpy, "_splat_loop": _splat_numpy, "_
                 "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy,
                 "_mark_loop": _mark_numpy, "_depth_loop": _depth_numpy,
                 "_bounds_loop": _bounds_numpy, "_number_loop": _number_numpy,
-                "_rank_loop": _rank_numpy}
+                "_rank_loop": _rank_numpy, "_sky_beam_loop": _sky_beam_numpy}

@@ -114,6 +114,33 @@ def test_compiled_sweeps_on_small_grids(shape):
     np.testing.assert_allclose(rad(radiance), rad(ms._radiance_numpy), rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.parametrize("shape", [(4, 3, 2), (2, 5, 6), (6, 6, 6)])
+def test_compiled_sky_beam_on_small_grids(shape):
+    """The sky's unscattered fluence and flux (every lattice direction's beam from the step
+    transmittances, compiled) against its NumPy form's marches, on grids a step crosses in one
+    or two cells, with empty cells among them: to 1e-12 of each cell's own value (a face's
+    entering rule dropped, a row run the wrong way or a step read from the wrong cell moves
+    cells by far more)."""
+    rng = np.random.default_rng(7 + sum(shape))
+    sig = rng.uniform(0.0, 3.0, shape) * (rng.uniform(0, 1, shape) > 0.2)
+    trans = ms._step_transmittance(sig, 0.7)
+    weight = ms.solid_angles() / (4 * np.pi)
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        beam = ms._loop(ms._sky_beam_loop)
+    finally:
+        kernels.select(before)
+
+    def run(fn):
+        return fn(sig, 0.7, trans, ms.DIRECTIONS, weight, ms.OFFSETS, np.zeros((4,) + shape))
+
+    got, want = run(beam), run(ms._sky_beam_numpy)
+    assert want[0].min() > 0.0
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-12)
+    np.testing.assert_allclose(got[1:], want[1:], rtol=1e-12, atol=1e-12 * want[0].max())
+
+
 def _compiled_and_numpy(fn, *args):
     """fn(*args) with the numba kernel active and with the NumPy forms."""
     before = kernels.active()
