@@ -21,7 +21,7 @@ from .light_gradient import light_gradients
 from .lights import Ambient, DirectionalLight, PointLight
 from .metaballs import Metaballs
 from .optics import hg_forward_fraction, luminance, peak_optical_depth
-from .own_layer import as_shown, hidden_depth, hidden_depths
+from .own_layer import as_shown, hidden_depth, hidden_depths, shown_sky_factors
 from .own_layer import pairs as own_layer_pairs
 from .sweep import (
     DTYPE,
@@ -658,8 +658,9 @@ class _Optics:
     def both_ways_of(self, layout, hidden, back, codes=None):
         """:meth:`both_ways` from the depths its pass found (:func:`own_layer.hidden_depths`),
         not yet as shown."""
-        shown = footprint_overlap(layout, codes)
-        return self._sky_factors(layout, as_shown(hidden, shown), as_shown(back, shown))
+        kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
+        return shown_sky_factors(hidden, back, footprint_overlap(layout, codes),
+                                 self.mean_depth(layout), kept, _EXP_MAX)
 
     def _sky_factors(self, layout, *hidden) -> tuple:
         """The sky's light factors for each ``hidden`` depth. Its own write counts as the mean

@@ -907,6 +907,76 @@ def as_shown(hidden, overlap):
     return -np.log1p(-overlap * -np.expm1(-hidden / overlap))
 
 
+def shown_sky_factors(hidden, back, overlap, tau, kept, cap):
+    """A sky axis's light factors (forward, reverse) from its pass's hidden depths ``hidden`` and
+    ``back`` (not yet as shown): ``faces exp(min(kept (tau - as_shown(h, overlap)), cap))``,
+    faces = (1 + exp(-kept tau)) / 2 (its own write as the mean of its two faces:
+    ``first_pass._Optics._sky_factors``); ``tau`` (the write's mean depth) and ``kept`` (the
+    share of a depth the light keeps) per metaball or one number. With numba one loop
+    (:func:`_sky_factors_loop`; NumPy's seven passes of exps and logs cost a compact 24k
+    cloud's cold frame ~1.7 ms an axis, three axes at its end), else those passes."""
+    loop = _compiled_factors() if kernels.active() == "numba" and overlap is not None else None
+    if loop is None:
+        faces = 0.5 * (1.0 + np.exp(-kept * tau))
+        return tuple(faces * np.exp(np.minimum(kept * (tau - as_shown(h, overlap)), cap))
+                     for h in (hidden, back))
+    n = len(hidden)
+    out, out_back = np.empty(n), np.empty(n)
+
+    def per_ball(a):
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(a, np.float64), (n,)))
+
+    loop(per_ball(hidden), per_ball(back), per_ball(overlap), per_ball(tau), per_ball(kept),
+         float(cap), out, out_back)
+    return out, out_back
+
+
+def _sky_factors_loop(hidden, back, overlap, tau, kept, cap, out, out_back):
+    """:func:`shown_sky_factors`' factors into ``out`` and ``out_back``, as_shown taken as
+    -log((1 - q) + q exp(-h / q)) (the same value as -log1p(-q expm1(-h / q)), no cancellation
+    where h is large and q near 1), by the sweep's exp and log (no library call: the loop
+    vectorises; each within ~1e-15 of libm's, their arguments clamped to +-EXP_SWEEP_RANGE,
+    where the factors are 0 or ~1e-304 either way)."""
+    floor = -_EXP_SWEEP_RANGE
+    for i in range(hidden.shape[0]):
+        q, k, t = overlap[i], kept[i], tau[i]
+        faces = 0.5 * (1.0 + _exp(max(-k * t, floor)))
+        shown = -_log(1.0 - q + q * _exp(max(-hidden[i] / q, floor)))
+        shown_back = -_log(1.0 - q + q * _exp(max(-back[i] / q, floor)))
+        out[i] = faces * _exp(max(min(k * (t - shown), cap), floor))
+        out_back[i] = faces * _exp(max(min(k * (t - shown_back), cap), floor))
+
+
+#: the sweep's exp's range (:data:`cloudmatrix._numba_sweep.EXP_RANGE`)
+_EXP_SWEEP_RANGE = 700.0
+_FACTORS: list = []
+
+
+def _log(x):
+    return math.log(x)
+
+
+def _compiled_factors():
+    """:func:`_sky_factors_loop` compiled (once per process) with the sweep's exp and log, or
+    None where numba cannot be imported."""
+    _compiled()  # the sweep's exp as _exp
+    with _LOOP_LOCK:
+        if not _FACTORS:
+            _FACTORS.append(_compile_factors() if kernels.available() else None)
+        return _FACTORS[0]
+
+
+def _compile_factors():
+    import numba
+
+    from . import _numba_sweep
+
+    global _log
+    _log = _numba_sweep._log_positive
+    jit = numba.njit(cache=True, nogil=True, fastmath=True, error_model="numpy")
+    return jit(_sky_factors_loop)
+
+
 def _sharp_is_zero(hidden, soft_depth):
     """Clamped at >= 0; nothing hidden by the sharp order."""
     return np.zeros(len(hidden)) if soft_depth <= 0 else np.maximum(hidden, 0.0)

@@ -84,6 +84,34 @@ def test_the_compiled_float32_exp_is_exp():
     assert np.abs(got / want - 1).max() < 2.5e-7
 
 
+@needs_numba
+def test_the_compiled_sky_factors_are_numpys():
+    """The sky axis's light factors from its hidden depths (own_layer.shown_sky_factors), one
+    compiled loop with the sweep's exp and log, against NumPy's passes: within 1e-13 relative
+    over the depths and overlaps a cloud gives (measured ~8e-15); and where NumPy's form loses
+    the depth (expm1 rounds to -1 at overlap 1 past a depth of ~37, giving factor 0), the
+    compiled one keeps the exact value, overlap 1 showing a depth as itself. Catches a wrong
+    formula, a swapped row or a clamp that cuts real depths."""
+    rng = np.random.default_rng(5)
+    n = 5000
+    hidden, back = rng.exponential(1.0, n), rng.exponential(2.5, n)
+    hidden[::7] = 0.0
+    overlap, tau = rng.uniform(0.3, 1.0, n), rng.uniform(0.0, 6.0, n)
+    kept = rng.uniform(0.3, 1.0, n)
+    want = _with_kernel("numpy", lambda: own_layer.shown_sky_factors(
+        hidden, back, overlap, tau, kept, 600.0))
+    got = _with_kernel("numba", lambda: own_layer.shown_sky_factors(
+        hidden, back, overlap, tau, kept, 600.0))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-13)
+    deep = np.array([0.0, 0.5, 40.0, 120.0])
+    one = np.ones(4)
+    got, _ = _with_kernel("numba", lambda: own_layer.shown_sky_factors(
+        deep, deep, one, 2.0, 0.5, 600.0))
+    want = 0.5 * (1 + np.exp(-1.0)) * np.exp(0.5 * (2.0 - deep))
+    np.testing.assert_allclose(got, want, rtol=1e-13)
+
+
 def test_shuffling_only_permutes_the_hidden_depth():
     """Order-free: the term depends on the pairs, not on the input or processing order."""
     mb = _cloud()
