@@ -3,13 +3,16 @@
 Why a subprocess: Mantaflow in the PyPI bpy module needs the test-only workaround in
 ``mantaflow_workaround.py``, and a process that evaluated a fluid domain aborts at exit (code 134,
 Mantaflow's grid cache). Each case runs here with the extension installed into a temporary user
-folder, prints one ``FLUID_RESULT <json>`` line and leaves with ``os._exit`` (0: done, 1: the
-case raised; its traceback is printed), so pytest's own exit code stays right. The assertions are
+folder (run by hand), prints one ``FLUID_RESULT <json>`` line and leaves with ``os._exit`` (0: done, 1: the
+case raised; its traceback is printed), so pytest's own exit code stays right. Run from the
+test session, it enables the extension the session installed (its user folder inherited: the
+kernels numba compiled there are loaded, not compiled again). The assertions are
 in ``test_fluid_sources.py``; a case only builds the scene with Blender's operators and measures.
 """
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import shutil
@@ -23,10 +26,31 @@ HERE = Path(__file__).resolve().parent
 EXT_MODULE = "bl_ext.user_default.cloudmatrix"
 
 
+#: the user folder this process made (removed by main() before os._exit, which skips atexit: each
+#: run left 256 MB in /tmp), None where it runs in the test session's
+_OWN_USER_DIR: list = []
+
+
+def _session_user_dir() -> Path | None:
+    """The test session's user folder (tests/blender/conftest.py, inherited) where the extension
+    is installed there already: the workers enable that one, so they load the kernels numba
+    compiled there (its cache keys on the installed files' paths and times: a fresh install
+    compiled them again, ~40 s a worker)."""
+    folder = os.environ.get("BLENDER_USER_RESOURCES")
+    if folder and (Path(folder) / "extensions" / "user_default" / "cloudmatrix"
+                   / "blender_manifest.toml").is_file():
+        return Path(folder)
+    return None
+
+
 def _start(zip_path: str, workaround: bool = True):
-    # removed by main() before os._exit, which skips atexit (each run left 256 MB in /tmp)
-    os.environ["BLENDER_USER_RESOURCES"] = tempfile.mkdtemp(prefix="cloudmatrix-fluid-user-")
+    shared = _session_user_dir()
+    if shared is None:
+        _OWN_USER_DIR.append(tempfile.mkdtemp(prefix="cloudmatrix-fluid-user-"))
+        os.environ["BLENDER_USER_RESOURCES"] = _OWN_USER_DIR[0]
     import bpy
+
+    addon_utils = importlib.import_module("addon_utils")  # (importable once bpy is)
 
     sys.path.insert(0, str(HERE))
     import mantaflow_workaround
@@ -34,15 +58,20 @@ def _start(zip_path: str, workaround: bool = True):
     bpy.ops.wm.read_homefile(app_template="")
     if workaround:
         mantaflow_workaround.apply()
-    res = bpy.ops.extensions.package_install_files(
-        filepath=zip_path, repo="user_default", enable_on_install=True
-    )
-    assert res == {"FINISHED"}, res
-    import importlib
-
+    if shared is None:
+        res = bpy.ops.extensions.package_install_files(
+            filepath=zip_path, repo="user_default", enable_on_install=True
+        )
+        assert res == {"FINISHED"}, res
+    else:
+        addon_utils.enable(EXT_MODULE, default_set=True, handle_error=_raise)
     for sub in ("blender.fluid", "blender.grid_choice", "blender.material_optics", "panels.draw"):
         importlib.import_module(f"{EXT_MODULE}.{sub}")  # some are imported lazily by the add-on
     return sys.modules[EXT_MODULE]
+
+
+def _raise(ex):
+    raise ex
 
 
 def _empty_scene():
@@ -312,7 +341,8 @@ def main() -> None:
         traceback.print_exc()
     sys.stdout.flush()
     sys.stderr.flush()
-    shutil.rmtree(os.environ["BLENDER_USER_RESOURCES"], ignore_errors=True)
+    for folder in _OWN_USER_DIR:
+        shutil.rmtree(folder, ignore_errors=True)
     os._exit(code)
 
 
