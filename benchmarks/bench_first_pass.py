@@ -16,7 +16,8 @@ run, the cloud unchanged, so the fixed sky comes from its cache: what a drag of 
 and "cloud changed" (each run a new cloud, moved by a hair: nothing cached, what a frame of an
 animated cloud costs; with numba the fixed sky is swept on a second thread beside the sun,
 ``kernels.threads()``), and numba a third, "1 thread": cloud changed on one thread. Ratio = reference / row, for the fastest and for the median run, all
-measured in the same run. Then sizes 2k-200k on numba (cold, linear growth), the scaling factor,
+measured in the same run; "paired": the median of each run's ratio to its own round's loop
+(run seconds before it: the machine's speed moves within minutes). Then sizes 2k-200k on numba (cold, linear growth), the scaling factor,
 numba's first compile and its load from the cache.
 """
 
@@ -94,15 +95,19 @@ class Runs:
     load spreads over all of them; keeps the fastest run's result."""
 
     def __init__(self):
-        self.ms, self.best = [], None
+        self.ms, self.best, self.paired = [], None, []
 
-    def run(self, fn):
+    def run(self, fn, reference_ms=None):
+        """One timed run; ``reference_ms``: the paper's loop of this round, which the run's
+        paired ratio is taken against."""
         t = time.perf_counter()
         out = fn()
         ms = (time.perf_counter() - t) * 1e3
         if not self.ms or ms < min(self.ms):
             self.best = out
         self.ms.append(ms)
+        if reference_ms is not None:
+            self.paired.append(reference_ms / ms)
 
     @property
     def fastest(self):
@@ -146,7 +151,7 @@ def against_reference(reps, ref_reps, names):
     print("\n# 24 000 metaballs: shipped model vs the paper's loop (sky_axes='sun'; "
           "ratio = reference / row)")
     print(f"{'cloud':>8} {'kernel':>9} {'case':>13} {'fastest':>9} {'median':>9} "
-          f"{'x fastest':>10} {'x median':>9}  parts ms (fastest run)")
+          f"{'x fastest':>10} {'x median':>9} {'paired':>7}  parts ms (fastest run)")
     per_round = -(-reps // ref_reps)
     for cloud, mb in clouds(24_000).items():
         ref = Runs()
@@ -157,26 +162,30 @@ def against_reference(reps, ref_reps, names):
             for name in names:
                 kernels.select(name)
                 cold(mb)  # this kernel's sky in the cache: the drag starts from a lit cloud
+                loop = ref.ms[-1]  # this round's: each run's paired ratio
                 for _ in range(per_round):
                     turn += 1
                     sun, new_cloud = turned_sun(turn), moved(mb, turn)
-                    fast[name, CASES[0]].run(lambda mb=mb, sun=sun: light(mb, sun=sun))
-                    fast[name, CASES[1]].run(lambda m=new_cloud: light(m))
+                    fast[name, CASES[0]].run(lambda mb=mb, sun=sun: light(mb, sun=sun), loop)
+                    fast[name, CASES[1]].run(lambda m=new_cloud: light(m), loop)
                     if name == "numba":
                         other = moved(mb, 100_000 + turn)  # new to every cache too
-                        fast[name, CASES[2]].run(lambda m=other: one_thread(lambda: light(m)))
+                        fast[name, CASES[2]].run(lambda m=other: one_thread(lambda: light(m)),
+                                                 loop)
         print(f"{cloud:>8} {'reference':>9} {'paper loop':>13} {ref.fastest:>9.0f} "
               f"{ref.median:>9.0f}")
         for (name, case), runs in fast.items():
             res = runs.best
             parts = {k: round(v, 1) for k, v in res.timings.items()}
             x_min, x_med = ref.fastest / runs.fastest, ref.median / runs.median
+            x_paired = float(np.median(runs.paired))
             print(f"{cloud:>8} {name:>9} {case:>13} {runs.fastest:>9.1f} {runs.median:>9.1f} "
-                  f"{x_min:>10.1f} {x_med:>9.1f}  {parts}")
+                  f"{x_min:>10.1f} {x_med:>9.1f} {x_paired:>7.1f}  {parts}")
             rows.append(dict(cloud=cloud, kernel=res.kernel, case=case, fastest_ms=runs.fastest,
                              median_ms=runs.median, reference_fastest_ms=ref.fastest,
                              reference_median_ms=ref.median, ratio_fastest=x_min,
-                             ratio_median=x_med, matrix=res.matrix_shape,
+                             ratio_median=x_med, ratio_paired_median=x_paired,
+                             matrix=res.matrix_shape,
                              batches=res.parts[0].n_batches, parts_ms=parts))
     kernels.select("auto")
     print("(both kernels equal the loop to 1e-9: tests/core/test_kernels.py)")

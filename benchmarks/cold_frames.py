@@ -10,7 +10,10 @@ Per frame: the wall, the process's CPU time and its minor page faults. Shows wha
 the other benchmarks mix: the first frames' fresh memory (the caches filling) and the machine's
 own speed moving between frames (the CPU time rises with no faults). ``--reference ROUNDS``:
 that many rounds of the paper's loop (``bench_first_pass.paper_loop``) once and ``--frames``
-frames after it, and the ratios loop / frame, fastest and median, all in this run.
+frames after it, and the ratios loop / frame, fastest and median, all in this run; then each
+frame's ratio to the loop of its own round, their largest and median (the machine's speed moves
+within minutes: a frame set against the loop run seconds before it, not against the median of
+loops run minutes apart).
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ def main(argv=None) -> None:
     mb = bench.clouds(24_000)[args.cloud]
     for k in range(4):
         bench.light(bench.moved(mb, 10**6 + k))
-    loops, walls, turn = [], [], 0
+    loops, walls, paired, turn = [], [], [], 0
     for _ in range(max(args.reference, 1)):
         if args.reference:
             t = time.perf_counter()
@@ -59,10 +62,14 @@ def main(argv=None) -> None:
         for _ in range(args.frames):
             turn += 1
             walls.append(frame(bench.moved(mb, turn)))
+            if loops:
+                paired.append(loops[-1] / walls[-1])
     if loops:
         fast, mid = min(loops) / min(walls), float(np.median(loops) / np.median(walls))
         print(f"{args.cloud}: loop {min(loops):.2f} / {np.median(loops):.2f} s, frames "
               f"{min(walls) * 1e3:.1f} / {np.median(walls) * 1e3:.1f} ms: {fast:.1f}x / {mid:.1f}x")
+        print(f"{args.cloud}, each frame against its own round's loop (seconds before it): "
+              f"{max(paired):.1f}x / {np.median(paired):.1f}x (fastest / median)")
 
 
 if __name__ == "__main__":

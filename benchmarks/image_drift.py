@@ -45,16 +45,19 @@ def main(argv=None) -> None:
     ap.add_argument("--width", type=int, default=128)
     args = ap.parse_args(argv)
     base = load_tree(args.base)
-    worst = 0.0
+    worst = widest = 0.0
     for name in TEST:
         for sun in scene.ALL_SUNS:
             now, was = image(cm, name, sun, args.width), image(base, name, sun, args.width)
             lit = was > 1e-3 * was.max()
             rel = float(np.max(np.abs(now - was)[lit] / was[lit])) if lit.any() else 0.0
             mean = float(now.mean() / was.mean() - 1.0)
-            worst = max(worst, rel)
-            print(f"{name:>10} {sun:>12}: largest relative change {rel:.2e}, mean {mean:+.2e}")
-    print(f"largest relative change over every image: {worst:.2e}")
+            spread = float(np.abs(now - was).mean() / was.mean())
+            worst, widest = max(worst, rel), max(widest, spread)
+            print(f"{name:>10} {sun:>12}: largest relative change {rel:.2e}, mean {mean:+.2e}, "
+                  f"mean |change| / mean {spread:.2e}")
+    print(f"largest relative change over every image: {worst:.2e}; largest mean |change| over "
+          f"the image's mean: {widest:.2e}")
 
 
 if __name__ == "__main__":
