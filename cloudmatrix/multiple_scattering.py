@@ -750,7 +750,8 @@ def _upwind_run(r, src, t, start, stop, off):
 def _beam_rows(r, t, shape, ox, oy, oz):
     """r (flat, the grid's cells): one lattice step's unscattered beam, 1 where it enters: L =
     L_up t, and t where the upwind cell is outside; the cells and order of
-    :func:`_upwind_rows`."""
+    :func:`_upwind_rows` (its traversal written twice: one with the cell's rule as an argument
+    cost the source iteration's sweeps 2-6 %, the same bits)."""
     nx, ny, nz = shape
     plane = ny * nz
     off = ox * plane + oy * nz + oz

@@ -43,6 +43,16 @@ def _solved(kernel, fn, *args):
         ms._SKIES.clear()
 
 
+def _compiled(*loops) -> tuple:
+    """The loops as the numba kernel compiles them (ms._loop with numba selected)."""
+    before = kernels.active()
+    kernels.select("numba")
+    try:
+        return tuple(ms._loop(fn) for fn in loops)
+    finally:
+        kernels.select(before)
+
+
 def _fields(sc) -> dict:
     out = {"beam": sc.beam, "fluence": sc.fluence, "flux": sc.flux}
     for i, piece in enumerate(sc.pieces):
@@ -93,13 +103,7 @@ def test_compiled_sweeps_on_small_grids(shape):
                                                               np.empty_like(trans)), rtol=1e-12)
     p_sun = ms.sun_phase((0.3, 0.2, -0.9), 0.46)
     start = rng.uniform(0, 1, (4,) + shape)
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        iterate = ms._loop(ms._iterate_loop)
-        radiance = ms._loop(ms._radiance_loop)
-    finally:
-        kernels.select(before)
+    iterate, radiance = _compiled(ms._iterate_loop, ms._radiance_loop)
 
     def run(fn):
         return fn(trans, alb, q, p_sun, ms.DIRECTIONS, ms.solid_angles(), ms.OFFSETS, 1.4, 3,
@@ -125,12 +129,7 @@ def test_compiled_sky_beam_on_small_grids(shape):
     sig = rng.uniform(0.0, 3.0, shape) * (rng.uniform(0, 1, shape) > 0.2)
     trans = ms._step_transmittance(sig, 0.7)
     weight = ms.solid_angles() / (4 * np.pi)
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        beam = ms._loop(ms._sky_beam_loop)
-    finally:
-        kernels.select(before)
+    (beam,) = _compiled(ms._sky_beam_loop)
 
     def run(fn):
         return fn(sig, 0.7, trans, ms.DIRECTIONS, weight, ms.OFFSETS, np.zeros((4,) + shape))
@@ -236,13 +235,7 @@ def test_source_iteration_on_the_transposed_grid_bitwise(shape):
     trans = ms._step_transmittance(sig, 0.7)
     p_sun = ms.sun_phase((0.3, 0.2, -0.9), 0.46)
     start = rng.uniform(0, 1, (4,) + shape)
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        shipped = ms._loop(ms._iterate_loop)
-        in_place = numba.njit(_iterate_in_place)
-    finally:
-        kernels.select(before)
+    (shipped,), in_place = _compiled(ms._iterate_loop), numba.njit(_iterate_in_place)
 
     def run(fn):
         return fn(trans, alb, q, p_sun, ms.DIRECTIONS, ms.solid_angles(), ms.OFFSETS, 1.4, 3,
@@ -264,13 +257,7 @@ def test_moments_without_their_zero_weights_bitwise(shape):
     alb[rng.uniform(size=shape) < 0.3] = 0.0
     sig[rng.uniform(size=shape) < 0.2] = 0.0
     trans = ms._step_transmittance(sig, 0.7)
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        shipped = ms._loop(ms._iterate_loop)
-        every_term = numba.njit(_iterate_in_place)
-    finally:
-        kernels.select(before)
+    (shipped,), every_term = _compiled(ms._iterate_loop), numba.njit(_iterate_in_place)
     for qs, p_sun, start in ((q, ms.sun_phase((0.3, 0.2, -0.9), 0.46), np.zeros((4,) + shape)),
                              (np.zeros(shape), np.zeros(26), rng.uniform(-1, 1, (4,) + shape))):
         def run(fn, qs=qs, p_sun=p_sun, start=start):
@@ -379,13 +366,7 @@ def test_splat_runs_unrolled_bitwise(fields):
     sigma = grid.h * np.exp(rng.uniform(np.log(0.1), np.log(3.0), 600))
     sigma[100:400:3] = sigma[99:399:3]  # runs of one width (a look-dev sample has two widths)
     values = rng.uniform(0.1, 2.0, (600, fields))
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        shipped = ms._loop(ms._splat_loop)
-        reference = numba.njit(_splat_cell_by_cell)
-    finally:
-        kernels.select(before)
+    (shipped,), reference = _compiled(ms._splat_loop), numba.njit(_splat_cell_by_cell)
 
     def run(fn):
         return fn(centers, sigma, values, grid.origin, grid.h, np.zeros(grid.shape + (fields,)))
@@ -410,12 +391,7 @@ def test_labels_on_the_forward_steps():
     cells = np.full((16, 13, 11), -1, np.int64)
     inner = rng.uniform(size=(14, 11, 9)) < 0.12
     cells[1:-1, 1:-1, 1:-1][inner] = np.arange(inner.sum())
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        label = ms._loop(ms._label_loop)
-    finally:
-        kernels.select(before)
+    (label,) = _compiled(ms._label_loop)
     every = label(cells, ms.OFFSETS, np.zeros(inner.sum(), np.int64))
     forward = label(cells, ms.OFFSETS[13:], np.zeros(inner.sum(), np.int64))
     np.testing.assert_array_equal(forward, every)
@@ -541,13 +517,7 @@ def test_march_by_flat_indices_bitwise(shape):
     rng = np.random.default_rng(sum(shape))
     sig = rng.uniform(0.0, 3.0, shape) * (rng.uniform(size=shape) < 0.7)
     src, entering = rng.uniform(0, 1, shape), rng.uniform(0.2, 1.0, shape)
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        shipped = ms._loop(ms._march_loop)
-        reference = numba.njit(_march_by_index)
-    finally:
-        kernels.select(before)
+    (shipped,), reference = _compiled(ms._march_loop), numba.njit(_march_by_index)
     oblique = [(0.3, 0.2, -0.9), (-0.7, 0.6, 0.1), (0.1, -0.95, 0.3), (0.5, 0.5, 0.45)]
     for s in [*ms.DIRECTIONS, *(np.array(o) / np.linalg.norm(o) for o in oblique)]:
         args = (sig, src, np.asarray(s, np.float64), 0.7, entering)
@@ -639,12 +609,7 @@ def test_radiance_sweep_and_lobe_fit_bitwise(shape):
     trans = ms._step_transmittance(sig, 0.7)
     p_sun = ms.sun_phase((0.3, 0.2, -0.9), 0.46)
     mom = rng.uniform(0, 1, (4,) + shape)
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        radiance, fit = ms._loop(ms._radiance_loop), ms._loop(ms._fit_lobe_loop)
-    finally:
-        kernels.select(before)
+    radiance, fit = _compiled(ms._radiance_loop, ms._fit_lobe_loop)
     old_radiance, old_fit = numba.njit(_radiance_per_direction), numba.njit(_fit_lobe_one_pass)
 
     def rad(fn):
@@ -678,13 +643,8 @@ def test_lobe_fit_takes_its_targets_in_place_bitwise(shape):
     mom[1:, 0, 0, 0] = 0.0  # no flux: a unit of 0
     cells = np.concatenate([[[0, 0, 0]], np.argwhere(rng.uniform(size=shape) < 0.7)])
     f, gp = 0.7225, 0.46
-    before = kernels.active()
-    kernels.select("numba")
-    try:
-        targets, fit = ms._loop(ms._fit_target_loop), ms._loop(ms._fit_lobe_loop)
-        in_place = ms._loop(ms._fit_lobe_of_loop)
-    finally:
-        kernels.select(before)
+    targets, fit, in_place = _compiled(ms._fit_target_loop, ms._fit_lobe_loop,
+                                       ms._fit_lobe_of_loop)
     for power in (1.0, 2.0):
         target, unit = np.zeros((26,) + shape), np.zeros((3,) + shape)
         targets(radiance, mom, cells, ms.DIRECTIONS, f, gp, target, unit)
