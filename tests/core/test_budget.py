@@ -1,5 +1,7 @@
 """cloudmatrix.budget: the one place that decides how many metaballs a cloud gets."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -137,6 +139,7 @@ _SUN = cm.DirectionalLight((-2 / 3, 1 / 3, -2 / 3), intensity=0.0796)
 _SKY = cm.Ambient(1.0, (0.0509,) * 3)
 
 
+@functools.cache  # the brightness and the coverage tests render the same clouds
 def _particle_render(count, cap, pixel_size, gather=True, edge=True):
     """Mean brightness of ``count`` particles of size 0.08 jittered through a cube of side 3
     (one at random in each cell of a lattice, as Blender's Jittered volume emission spreads
