@@ -1167,7 +1167,7 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     ramps = np.zeros((n, 3), np.float32), np.zeros((n, 3), np.float32)
     if solved or getattr(result, "sky_scattering", None):
         ms_terms = _multiple_scattering.point_terms(metaballs, result)
-        direct, ramps = _beam_ramps(result, metaballs, direct, ms_terms[0])
+        direct, ramps = _beam_ramps(result, metaballs, direct)
         shown = direct + ms_terms[0] + ms_terms[1] + ambient  # what pass two shows
     else:
         ms_terms = tuple(np.zeros((n, 3), np.float32) for _ in range(3))
@@ -1183,7 +1183,7 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     )
 
 
-def _beam_ramps(result, metaballs, direct, beam_extra) -> tuple:
+def _beam_ramps(result, metaballs, direct) -> tuple:
     """(the beam D (N, 3) float32, (beam_grad, peak_grad)) with the solve: the suns with a
     depth (:func:`multiple_scattering.beam_terms`) their exact ones, the other parts (their
     matrix beams summed in ``direct``) the least-squares gradient of their beam's log for both,
@@ -1195,9 +1195,14 @@ def _beam_ramps(result, metaballs, direct, beam_extra) -> tuple:
         return direct, (grad, grad)
     d, d_grad, w, w_grad = suns
     rest = np.asarray(direct, np.float64)
-    rest_w = np.maximum(np.asarray(beam_extra, np.float64) - w, 0.0)
-    if not (rest.any() or rest_w.any()):
+    # the other parts' peaks by their own sum: taken as beam_extra (float32) less w, a sun alone
+    # left w's rounding (~6e-8 of it) on half the metaballs, which took it through the gradients
+    # of a zero light (~6 ms of a 24k relight's 20 ms of point attributes)
+    rest_w = _multiple_scattering.other_peaks(metaballs, result)
+    if not rest.any() and rest_w is None:
         return d.astype(np.float32), (d_grad, w_grad)
+    if rest_w is None:
+        rest_w = np.zeros_like(w)
     rest_grad = light_gradients(centers, radii, rest)
     return (d + rest).astype(np.float32), (_weighted(d, d_grad, rest, rest_grad),
                                            _weighted(w, w_grad, rest_w, rest_grad))

@@ -1920,6 +1920,20 @@ def unit_beam(part, model: MultipleScattering | None = None) -> np.ndarray:
     return beam.mean(1) / max(float(rgb.mean()), 1e-12)
 
 
+def other_peaks(metaballs: Metaballs, result) -> np.ndarray | None:
+    """The peak weights' rgb sum (N, 3) of the solved parts whose beam does not come from their
+    sun depth (what :func:`point_terms`' beam_extra holds beyond :func:`beam_terms`' w), None
+    where there are none."""
+    total = None
+    for part, sc in zip(result.parts, getattr(result, "scattering", None) or [], strict=True):
+        if sc is None or depth_read(part, sc):
+            continue
+        rgb = np.asarray(part.light.rgb, np.float64)
+        weight = peak_weight(sc, part, metaballs, sc.model)[:, None] * rgb
+        total = weight if total is None else total + weight
+    return total
+
+
 def beam_terms(metaballs: Metaballs, result) -> tuple | None:
     """The beam and peak terms of the suns whose beam comes from their sun depth
     (:func:`unit_beam`): (D (N, 3), its log-gradient (N, 3), the peak weights' rgb sum (N, 3),

@@ -861,3 +861,28 @@ def test_the_additive_matrixs_depth_is_near_the_exact_and_a_top_hat_write_flatte
     assert 0.9 < slope(g_est) < 1.1
     _, g_hat = sun_depths_matrix(mb.centers, mb.radii, mb.density, toward, profile="tophat")
     assert slope(g_hat) < 0.9
+
+
+def test_the_peak_ramp_blends_only_the_peaks_of_suns_without_a_depth(cloud, monkeypatch):
+    """PointAttributes.peak_grad: a sun lit from its depth alone ramps its forward peak with
+    beam_terms' own log-gradient, exactly (its float32 beam_extra less w left w's rounding on
+    half the metaballs, which took it through the gradients of a zero light); a second sun
+    whose depth is not read (depth_read patched off for it) has its peaks in other_peaks,
+    which equal beam_extra less w to float32's rounding, and its ramp blended in."""
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    res = cm.first_pass(cloud, [sun], **MODEL_FIRST_PASS)
+    assert ms.other_peaks(cloud, res) is None
+    _d, _d_grad, w, w_grad = ms.beam_terms(cloud, res)
+    pa = cm.point_attributes(res, cloud)
+    np.testing.assert_array_equal(pa.peak_grad, np.asarray(w_grad, np.float32))
+    other = cm.DirectionalLight((-0.6, 0.1, -0.8), 0.7)
+    both = cm.first_pass(cloud, [sun, other], **MODEL_FIRST_PASS)
+    read = ms.depth_read
+    monkeypatch.setattr(ms, "depth_read", lambda part, sc: read(part, sc)
+                        and part.light is not both.parts[1].light)
+    peaks = ms.other_peaks(cloud, both)
+    assert peaks is not None and peaks.max() > 0
+    extra = ms.point_terms(cloud, both)[0].astype(np.float64)
+    _d, _d_grad, w_sun, w_sun_grad = ms.beam_terms(cloud, both)
+    np.testing.assert_allclose(w_sun + peaks, extra, rtol=1e-6, atol=1e-9 * extra.max())
+    assert not np.allclose(cm.point_attributes(both, cloud).peak_grad, w_sun_grad, atol=1e-4)
