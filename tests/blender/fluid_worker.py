@@ -2,12 +2,12 @@
 
 Why a subprocess: Mantaflow in the PyPI bpy module needs the test-only workaround in
 ``mantaflow_workaround.py``, and a process that evaluated a fluid domain aborts at exit (code 134,
-Mantaflow's grid cache). Each case runs here with the extension installed into a temporary user
-folder (run by hand), prints one ``FLUID_RESULT <json>`` line and leaves with ``os._exit`` (0: done, 1: the
-case raised; its traceback is printed), so pytest's own exit code stays right. Run from the
-test session, it enables the extension the session installed (its user folder inherited: the
-kernels numba compiled there are loaded, not compiled again). The assertions are
-in ``test_fluid_sources.py``; a case only builds the scene with Blender's operators and measures.
+Mantaflow's grid cache). Each case prints one ``FLUID_RESULT <json>`` line and leaves with
+``os._exit`` (0: done, 1: the case raised; its traceback is printed), so pytest's own exit code
+stays right. Run from the test session, a case enables the extension the session installed (its
+user folder inherited: the kernels numba compiled there are loaded, not compiled again); run by
+hand, it installs the zip into a temporary user folder. The assertions are in
+``test_fluid_sources.py``; a case only builds the scene with Blender's operators and measures.
 """
 
 from __future__ import annotations
