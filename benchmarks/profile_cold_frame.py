@@ -62,7 +62,7 @@ PIECES = (
     (own_layer, "_pair_arrays", "pair search: new arrays"),
     (own_layer, "_widths", "pair search: widths"),
     (own_layer, "as_shown", "own layer: as shown"),
-    (fp._Optics, "_sky_factors", "own layer: sky factor exps"),
+    (fp, "shown_sky_factors", "own layer: sky factor exps"),
     (fp._Optics, "_factors", "own layer: sun factor exps"),
     (sweep, "footprint_overlap", "footprint overlap"),
     (_numba_sweep, "sweep_soft", "sky sweeps: kernel"),

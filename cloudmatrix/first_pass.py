@@ -90,7 +90,7 @@ SKY_COARSENING = 3.0
 #: Default soft order: a nearer metaball's shadow fades in over this share of the median radius
 #: of depth (docs/algorithm.md, "Smooth under a turning light").
 ORDER_SOFTNESS = 0.25
-#: the largest exponent :meth:`_Optics._sky_factors` takes back (exp(600) is finite in float64)
+#: the largest exponent :meth:`_Optics.both_ways_of` takes back (exp(600) is finite in float64)
 _EXP_MAX = 600.0
 
 
@@ -586,7 +586,7 @@ class _Optics:
         tau = self.mean_depth(layout, codes)
         trans = np.exp(-tau)
         if self.exact:
-            return trans, np.exp(-(1.0 - self.mb.albedo * self.forward) * tau) - trans
+            return trans, np.exp(-self.kept * tau) - trans
         return trans, (1.0 - trans) * self.mb.albedo * self.forward
 
     def sample_factor(self, layout, axis, reverse=False, soft_depth=None):
@@ -642,8 +642,7 @@ class _Optics:
     def _factors(self, layout, hidden, beam=True):
         """(light, beam) factors for the ``hidden`` depth; the beam's None unless ``beam``."""
         missed = hidden - 0.5 * self.mean_depth(layout)  # the sample: the middle of its write
-        kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
-        return np.exp(-kept * missed), np.exp(-missed) if beam else None
+        return np.exp(-self.kept * missed), np.exp(-missed) if beam else None
 
     def both_ways(self, layout, axis, soft_depth, codes=None):
         """The light factors of a sweep along ``axis`` and of its reverse sweep, both with
@@ -652,27 +651,25 @@ class _Optics:
         if not self.own:
             return 1.0, 1.0
         hidden, back = hidden_depth(self.mb.centers, self.mb.radii, self.tau0, axis, soft_depth,
-                                    soft_depth, overlap=footprint_overlap(layout, codes))
-        return self._sky_factors(layout, hidden, back)
+                                    soft_depth)
+        return self.both_ways_of(layout, hidden, back, codes)
 
     def both_ways_of(self, layout, hidden, back, codes=None):
         """:meth:`both_ways` from the depths its pass found (:func:`own_layer.hidden_depths`),
-        not yet as shown."""
-        kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
+        not yet as shown: the sky's light factors (:func:`own_layer.shown_sky_factors`). Its own
+        write counts as the mean of its two faces, (1 + exp(-k tau)) / 2 for a write of depth
+        tau (k: the kept share), not as its middle, exp(-k tau / 2): the same to first order,
+        but an opaque metaball shows its surface, which one half of the sky reaches, not its
+        dark middle (the sweep's value has passed the whole write: exp(k tau) takes it back;
+        docs/algorithm.md, "Ambient light")."""
         return shown_sky_factors(hidden, back, footprint_overlap(layout, codes),
-                                 self.mean_depth(layout), kept, _EXP_MAX)
+                                 self.mean_depth(layout), self.kept, _EXP_MAX)
 
-    def _sky_factors(self, layout, *hidden) -> tuple:
-        """The sky's light factors for each ``hidden`` depth. Its own write counts as the mean
-        of its two faces, (1 + exp(-k tau)) / 2 for a write of depth tau (k: the kept share),
-        not as its middle, exp(-k tau / 2): the same to first order, but an opaque metaball
-        shows its surface, which one half of the sky reaches, not its dark middle (the sweep's
-        value has passed the whole write: exp(k tau) takes it back; docs/algorithm.md, "Ambient
-        light")."""
-        tau = self.mean_depth(layout)
-        kept = 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
-        faces = 0.5 * (1.0 + np.exp(-kept * tau))
-        return tuple(faces * np.exp(np.minimum(kept * (tau - h), _EXP_MAX)) for h in hidden)
+    @property
+    def kept(self):
+        """The share of an optical depth the light keeps on its path: 1 - albedo r with
+        ``exact_mass`` (its forward-scattered part stays, as Eq. 3's), else 1."""
+        return 1.0 - self.mb.albedo * self.forward if self.exact else 1.0
 
 
 class _SkySweep(NamedTuple):

@@ -911,7 +911,7 @@ def shown_sky_factors(hidden, back, overlap, tau, kept, cap):
     """A sky axis's light factors (forward, reverse) from its pass's hidden depths ``hidden`` and
     ``back`` (not yet as shown): ``faces exp(min(kept (tau - as_shown(h, overlap)), cap))``,
     faces = (1 + exp(-kept tau)) / 2 (its own write as the mean of its two faces:
-    ``first_pass._Optics._sky_factors``); ``tau`` (the write's mean depth) and ``kept`` (the
+    ``first_pass._Optics.both_ways_of``); ``tau`` (the write's mean depth) and ``kept`` (the
     share of a depth the light keeps) per metaball or one number. With numba one loop
     (:func:`_sky_factors_loop`; NumPy's seven passes of exps and logs cost a compact 24k
     cloud's cold frame ~1.7 ms an axis, three axes at its end), else those passes."""
