@@ -27,7 +27,7 @@ EXT_MODULE = "bl_ext.user_default.cloudmatrix"
 
 
 #: the user folder this process made (removed by main() before os._exit, which skips atexit: each
-#: run left 256 MB in /tmp), None where it runs in the test session's
+#: run left 256 MB in /tmp); empty where it runs in the test session's
 _OWN_USER_DIR: list = []
 
 
