@@ -1163,8 +1163,9 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     ambient = np.zeros((n, 3), np.float32) if result.ambient is None else result.ambient
     ramps = np.zeros((n, 3), np.float32), np.zeros((n, 3), np.float32)
     if solved or getattr(result, "sky_scattering", None):
-        ms_terms = _multiple_scattering.point_terms(metaballs, result)
-        direct, ramps = _beam_ramps(result, metaballs, direct)
+        weights = _multiple_scattering.peak_weights(metaballs, result)  # shared by the three
+        ms_terms = _multiple_scattering.point_terms(metaballs, result, weights=weights)
+        direct, ramps = _beam_ramps(result, metaballs, direct, weights)
         shown = direct + ms_terms[0] + ms_terms[1] + ambient  # what pass two shows
     else:
         ms_terms = tuple(np.zeros((n, 3), np.float32) for _ in range(3))
@@ -1180,13 +1181,14 @@ def point_attributes(result: FirstPassResult, metaballs: Metaballs) -> PointAttr
     )
 
 
-def _beam_ramps(result, metaballs, direct) -> tuple:
+def _beam_ramps(result, metaballs, direct, weights=None) -> tuple:
     """(the beam D (N, 3) float32, (beam_grad, peak_grad)) with the solve: the suns with a
     depth (:func:`multiple_scattering.beam_terms`) their exact ones, the other parts (their
     matrix beams summed in ``direct``) the least-squares gradient of their beam's log for both,
-    each ramp the parts' gradients weighted by their luminance."""
+    each ramp the parts' gradients weighted by their luminance (``weights``: the parts' peak
+    weights, :func:`multiple_scattering.peak_weights`, where the caller has them)."""
     centers, radii = metaballs.centers, metaballs.radii
-    suns = _multiple_scattering.beam_terms(metaballs, result)
+    suns = _multiple_scattering.beam_terms(metaballs, result, weights)
     if suns is None:  # no depth: the matrix's beam, one gradient for the beam and the peak
         grad = light_gradients(centers, radii, direct)
         return direct, (grad, grad)
@@ -1195,7 +1197,7 @@ def _beam_ramps(result, metaballs, direct) -> tuple:
     # the other parts' peaks by their own sum: taken as beam_extra (float32) less w, a sun alone
     # left w's rounding (~6e-8 of it) on half the metaballs, which took it through the gradients
     # of a zero light (~6 ms of a 24k relight's 20 ms of point attributes)
-    rest_w = _multiple_scattering.other_peaks(metaballs, result)
+    rest_w = _multiple_scattering.other_peaks(metaballs, result, weights)
     if not rest.any() and rest_w is None:
         return d.astype(np.float32), (d_grad, w_grad)
     if rest_w is None:

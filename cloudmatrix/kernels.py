@@ -150,7 +150,7 @@ def warm_up() -> float:
     if active() != "numba":
         return 0.0
     from .composite import Camera
-    from .first_pass import first_pass
+    from .first_pass import first_pass, point_attributes
     from .lights import Ambient, DirectionalLight, PointLight
     from .metaballs import Metaballs
     from .presets import PHYSICAL_FIRST_PASS
@@ -161,8 +161,9 @@ def warm_up() -> float:
     first_pass(cloud, [sun], ambient=Ambient(0.3), direct=True)  # the sky sweeps without beam
     # the shipped model's own loops too (the own layer's pair finder and passes: ~6 s to
     # compile), a point light's pass (an axis per metaball) as well
-    first_pass(cloud, [sun, PointLight((0.0, 0.0, 3.0), 0.5)], ambient=Ambient(0.3),
-               **PHYSICAL_FIRST_PASS)
+    shipped = first_pass(cloud, [sun, PointLight((0.0, 0.0, 3.0), 0.5)], ambient=Ambient(0.3),
+                         **PHYSICAL_FIRST_PASS)
+    point_attributes(shipped, cloud)  # a relight's packing (the forward peak's table lookup)
     from .own_layer import hidden_depth, hidden_depths
 
     # the passes whichever thread's order a cloud this small left out: a sun's alone (a turned

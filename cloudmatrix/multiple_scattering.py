@@ -1818,21 +1818,61 @@ def _forward_row(g: float, peak_g: float, albedo_step: int) -> np.ndarray:
 
 def forward_peak(tau, albedo, model: MultipleScattering) -> np.ndarray:
     """forward_series(tau, 1, model, albedo) per point, bilinear in a table (computed once per g
-    and albedo step; each point's exact series would cost ~400 exponentials)."""
+    and albedo step; each point's exact series would cost ~400 exponentials). The lookup is one
+    compiled loop where numba is active (:func:`_forward_peak_loop`; NumPy's fancy indexing
+    over the albedo steps took ~1.5 ms at 24 000 points, four calls a relight's point
+    attributes); the same arithmetic, so the same values."""
     tau = np.clip(np.asarray(tau, np.float64), 0.0, TABLE_TAU)
     albedo = np.broadcast_to(np.clip(np.asarray(albedo, np.float64), 0.0, 1.0), tau.shape)
+    steps = _albedo_steps(albedo)
+    rows = np.stack([np.stack([_forward_row(model.g, model.peak_g, int(step) + k)
+                               for k in (0, 1)]) for step in steps])
+    row_of = np.full(TABLE_ALBEDOS, -1, np.int64)
+    row_of[steps] = np.arange(len(steps))
+    out = np.zeros(tau.shape)
+    _loop(_forward_peak_loop)(tau.ravel(), np.ascontiguousarray(albedo).ravel(), rows, row_of,
+                              out.reshape(-1))
+    return out
+
+
+def _albedo_steps(albedo) -> np.ndarray:
+    """The table's albedo steps ``albedo`` (clipped to 0..1) falls in, sorted, each once (one
+    without a sort where all points share an albedo: a cloud's usual case)."""
+    if albedo.size and albedo.min() == albedo.max():
+        albedo = albedo.reshape(-1)[:1]
+    return np.unique(np.minimum(np.floor(albedo * TABLE_ALBEDOS).astype(np.int64),
+                                TABLE_ALBEDOS - 1))
+
+
+def _forward_peak_loop(tau, albedo, rows, row_of, out):
+    """out[p]: the table bilinear at depth tau[p] (clipped) and albedo albedo[p] (clipped);
+    ``rows`` (steps, 2, TABLE_STEPS + 1): each step's row and the next's, ``row_of`` each
+    step's index in it."""
+    scale = TABLE_STEPS / TABLE_TAU
+    for p in range(tau.shape[0]):
+        u = albedo[p] * TABLE_ALBEDOS
+        lo = min(np.int64(np.floor(u)), TABLE_ALBEDOS - 1)
+        frac = u - lo
+        t = tau[p] * scale
+        i = min(np.int64(np.floor(t)), TABLE_STEPS - 1)
+        ft = t - i
+        k = row_of[lo]
+        below = rows[k, 0, i] + ft * (rows[k, 0, i + 1] - rows[k, 0, i])
+        above = rows[k, 1, i] + ft * (rows[k, 1, i + 1] - rows[k, 1, i])
+        out[p] = below + frac * (above - below)
+
+
+def _forward_peak_numpy(tau, albedo, rows, row_of, out):
     u = albedo * TABLE_ALBEDOS
-    lo = np.minimum(np.floor(u).astype(int), TABLE_ALBEDOS - 1)
+    lo = np.minimum(np.floor(u).astype(np.int64), TABLE_ALBEDOS - 1)
     frac = u - lo
     t = tau * (TABLE_STEPS / TABLE_TAU)  # the depths are evenly spaced: no search
-    i = np.minimum(np.floor(t).astype(int), TABLE_STEPS - 1)
+    i = np.minimum(np.floor(t).astype(np.int64), TABLE_STEPS - 1)
     ft = t - i
-    out = np.zeros(tau.shape)
     for step in np.unique(lo):
         at = lo == step
         ia, fa = i[at], ft[at]
-        rows = [_forward_row(model.g, model.peak_g, int(step) + k) for k in (0, 1)]
-        below, above = ((row[ia] + fa * (row[ia + 1] - row[ia])) for row in rows)
+        below, above = ((row[ia] + fa * (row[ia + 1] - row[ia])) for row in rows[row_of[step]])
         out[at] = below + frac[at] * (above - below)
     return out
 
@@ -1921,32 +1961,55 @@ def unit_beam(part, model: MultipleScattering | None = None) -> np.ndarray:
     return beam.mean(1) / max(float(rgb.mean()), 1e-12)
 
 
-def other_peaks(metaballs: Metaballs, result) -> np.ndarray | None:
+def peak_weights(metaballs: Metaballs, result) -> list:
+    """Each part's :func:`peak_weight` with its solve's model (None where it was not solved),
+    for :func:`point_terms`, :func:`beam_terms` and :func:`other_peaks` to share: a relight's
+    point attributes asked each sun's twice (~2.5 ms a sun at 24 000 metaballs). Passed, not
+    kept: a weight cached on its ScatteredLight was served stale where a part's depth changed
+    (docs/performance.md, twentieth session)."""
+    return [None if sc is None else peak_weight(sc, part, metaballs, sc.model)
+            for part, sc in _solved_parts(result)]
+
+
+def _solved_parts(result):
+    return zip(result.parts, getattr(result, "scattering", None) or [None] * len(result.parts),
+               strict=True)
+
+
+def _weight_of(k, sc, part, metaballs, weights, model=None) -> np.ndarray:
+    """Part k's peak weight: from ``weights`` (:func:`peak_weights`) where given, else its own."""
+    if weights is not None:
+        return weights[k]
+    return peak_weight(sc, part, metaballs, model or sc.model)
+
+
+def other_peaks(metaballs: Metaballs, result, weights=None) -> np.ndarray | None:
     """The peak weights' rgb sum (N, 3) of the solved parts whose beam does not come from their
     sun depth (what :func:`point_terms`' beam_extra holds beyond :func:`beam_terms`' w), None
-    where there are none."""
+    where there are none. ``weights``: :func:`peak_weights`, where the caller has them."""
     total = None
-    for part, sc in zip(result.parts, getattr(result, "scattering", None) or [], strict=True):
+    for k, (part, sc) in enumerate(_solved_parts(result)):
         if sc is None or depth_read(part, sc):
             continue
         rgb = np.asarray(part.light.rgb, np.float64)
-        weight = peak_weight(sc, part, metaballs, sc.model)[:, None] * rgb
+        weight = _weight_of(k, sc, part, metaballs, weights)[:, None] * rgb
         total = weight if total is None else total + weight
     return total
 
 
-def beam_terms(metaballs: Metaballs, result) -> tuple | None:
+def beam_terms(metaballs: Metaballs, result, weights=None) -> tuple | None:
     """The beam and peak terms of the suns whose beam comes from their sun depth
     (:func:`unit_beam`): (D (N, 3), its log-gradient (N, 3), the peak weights' rgb sum (N, 3),
     its log-gradient (N, 3)), each sun's gradient weighted by its share of the luminance (the
     gradient of the log of the sum); None where no part has one. D = exp(-tau) rgb, its
     gradient -grad tau; the peak's w rgb, its gradient d ln w / d tau x grad tau
-    (:func:`peak_log_slope`; docs/evaluation.md items 16-17)."""
+    (:func:`peak_log_slope`; docs/evaluation.md items 16-17). ``weights``: :func:`peak_weights`,
+    where the caller has them."""
     n = len(metaballs)
     d, d_grad, w, w_grad = (np.zeros((n, 3)) for _ in range(4))
     d_lum, w_lum = np.zeros(n), np.zeros(n)
     found = False
-    for part, sc in zip(result.parts, getattr(result, "scattering", None) or [], strict=True):
+    for k, (part, sc) in enumerate(_solved_parts(result)):
         if not depth_read(part, sc):
             continue
         depth = part.sun_depth
@@ -1955,7 +2018,7 @@ def beam_terms(metaballs: Metaballs, result) -> tuple | None:
         lum = float(luminance(rgb))
         grad = np.asarray(depth.gradient, np.float64)
         beam = unit_beam(part, sc.model)
-        weight = peak_weight(sc, part, metaballs, sc.model)
+        weight = _weight_of(k, sc, part, metaballs, weights)
         d += beam[:, None] * rgb
         w += weight[:, None] * rgb
         d_grad -= (beam * lum)[:, None] * grad
@@ -1969,22 +2032,26 @@ def beam_terms(metaballs: Metaballs, result) -> tuple | None:
             w_grad / np.maximum(w_lum, 1e-300)[:, None])
 
 
-def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None = None) -> tuple:
+def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None = None,
+                weights=None) -> tuple:
     """(beam_extra, scattered, scattered_flux), each (N, 3) float32, summed over the sun parts
     (``cloudmatrix.PointAttributes``'s fields): the peak's weight (:func:`peak_weight`) x rgb,
     phi x rgb (with the sky's scattered light, ``result.sky_scattering``, where it was solved),
     and the mean direction sum F lum(rgb) / sum phi lum(rgb) (shortened to MU_MAX;
-    0 where phi = 0). ``model``: the settings of the peak's weight (default: each solve's)."""
+    0 where phi = 0). ``model``: the settings of the peak's weight (default: each solve's);
+    ``weights``: :func:`peak_weights` (each solve's model), where the caller has them."""
+    if weights is not None and model is not None:
+        raise ValueError("point_terms: weights are each solve's own; pass model or weights")
     n = len(metaballs)
     beam_extra, scattered = np.zeros((n, 3)), np.zeros((n, 3))
     flux, fluence = np.zeros((n, 3)), np.zeros(n)
-    for part, sc in zip(result.parts, getattr(result, "scattering", None) or [], strict=True):
+    for k, (part, sc) in enumerate(_solved_parts(result)):
         if sc is None:
             continue
         rgb = np.asarray(part.light.rgb, np.float64)
         lum = float(luminance(rgb))
         phi, F = sc.fluence, sc.flux
-        beam_extra += peak_weight(sc, part, metaballs, model or sc.model)[:, None] * rgb
+        beam_extra += _weight_of(k, sc, part, metaballs, weights, model)[:, None] * rgb
         scattered += phi[:, None] * rgb
         flux += F * lum
         fluence += phi * lum
@@ -2309,4 +2376,5 @@ _NUMPY_FORMS = {"_columns_loop": _columns_numpy, "_splat_loop": _splat_numpy, "_
                 "_transmittance_loop": _transmittance_numpy, "_fit_target_loop": _fit_target_numpy,
                 "_mark_loop": _mark_numpy, "_depth_loop": _depth_numpy,
                 "_bounds_loop": _bounds_numpy, "_number_loop": _number_numpy,
-                "_rank_loop": _rank_numpy, "_sky_beam_loop": _sky_beam_numpy}
+                "_rank_loop": _rank_numpy, "_sky_beam_loop": _sky_beam_numpy,
+                "_forward_peak_loop": _forward_peak_numpy}

@@ -269,3 +269,18 @@ def test_warm_up_compiles_the_own_layers_loops(monkeypatch):
         kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
     assert own_layer._FINDER and own_layer._FINDER[0].signatures
     assert own_layer._LOOP and all(loop.signatures for loop in own_layer._LOOP[0])
+
+
+@needs_numba
+def test_warm_up_compiles_the_relights_peak_lookup(monkeypatch):
+    """Catches a warm-up that leaves a relight's point attributes (the forward peak's compiled
+    table lookup) to the first relight in Blender, which then compiled it."""
+    from cloudmatrix import multiple_scattering as ms
+
+    monkeypatch.setattr(kernels, "_COMPILED", {})
+    try:
+        kernels.select("numba")
+        kernels.warm_up()
+    finally:
+        kernels.select(os.environ.get(kernels.ENV_VAR) or "auto")
+    assert kernels._COMPILED[ms._forward_peak_loop].signatures

@@ -886,3 +886,44 @@ def test_the_peak_ramp_blends_only_the_peaks_of_suns_without_a_depth(cloud, monk
     _d, _d_grad, w_sun, w_sun_grad = ms.beam_terms(cloud, both)
     np.testing.assert_allclose(w_sun + peaks, extra, rtol=1e-6, atol=1e-9 * extra.max())
     assert not np.allclose(cm.point_attributes(both, cloud).peak_grad, w_sun_grad, atol=1e-4)
+
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
+def test_the_compiled_forward_peak_lookup_is_numpys(monkeypatch):
+    """forward_peak's compiled lookup gives NumPy's values to the bit: depths past the table and
+    below 0 (clipped), albedos over many table steps, at 0 and 1 (the last step's row and the
+    next), and one albedo for all (one step, found without a sort)."""
+    model = ms.MultipleScattering()
+    rng = np.random.default_rng(3)
+    tau = np.concatenate([rng.uniform(0.0, 70.0, 3000), [0.0, 64.0, 64.5, 1e9, -2.0]])
+    mixed = rng.uniform(0.0, 1.0, tau.shape)
+    mixed[:4] = (0.0, 1.0, 0.999, 0.5)
+    for albedo in (mixed, np.where(mixed > 0.5, 1.0, 0.0), 0.99, np.full(tau.shape, 0.9)):
+        monkeypatch.setattr(kernels, "active", lambda: "numpy")
+        want = ms.forward_peak(tau, albedo, model)
+        monkeypatch.setattr(kernels, "active", lambda: "numba")
+        got = ms.forward_peak(tau, albedo, model)
+        np.testing.assert_array_equal(got, want)
+        assert len(np.unique(got)) > 2000  # the points read their own places in the table
+
+
+def test_point_terms_share_the_peak_weights_they_are_given(cloud):
+    """point_terms, beam_terms and other_peaks given peak_weights (what point_attributes
+    passes, computed once) give what they compute on their own, and read what they are given
+    (a weight doubled doubles beam_extra and w); a model beside weights is refused."""
+    suns = [cm.DirectionalLight((0.3, 0.2, -1.0)), cm.DirectionalLight((-0.6, 0.1, -0.8), 0.7)]
+    res = cm.first_pass(cloud, suns, **MODEL_FIRST_PASS)
+    weights = ms.peak_weights(cloud, res)
+    assert len(weights) == 2 and all(w.max() > 0 for w in weights)
+    for own, shared in ((ms.point_terms(cloud, res), ms.point_terms(cloud, res, weights=weights)),
+                        (ms.beam_terms(cloud, res), ms.beam_terms(cloud, res, weights))):
+        for a, b in zip(own, shared, strict=True):
+            np.testing.assert_array_equal(a, b)
+    doubled = [2.0 * w for w in weights]
+    np.testing.assert_allclose(ms.point_terms(cloud, res, weights=doubled)[0],
+                               2.0 * ms.point_terms(cloud, res)[0], rtol=1e-6)
+    np.testing.assert_allclose(ms.beam_terms(cloud, res, doubled)[2],
+                               2.0 * ms.beam_terms(cloud, res)[2], rtol=1e-12)
+    with pytest.raises(ValueError, match="model or weights"):
+        ms.point_terms(cloud, res, model=ms.MultipleScattering(), weights=weights)
