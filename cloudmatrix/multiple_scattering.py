@@ -2006,7 +2006,7 @@ def beam_terms(metaballs: Metaballs, result, weights=None) -> tuple | None:
     (:func:`peak_log_slope`; docs/evaluation.md items 16-17). ``weights``: :func:`peak_weights`,
     where the caller has them."""
     n = len(metaballs)
-    d, d_grad, w, w_grad = (np.zeros((n, 3)) for _ in range(4))
+    d, d_grad, w, w_grad = (np.zeros((3, n)) for _ in range(4))  # by channel (_by_channel)
     d_lum, w_lum = np.zeros(n), np.zeros(n)
     found = False
     for k, (part, sc) in enumerate(_solved_parts(result)):
@@ -2016,20 +2016,27 @@ def beam_terms(metaballs: Metaballs, result, weights=None) -> tuple | None:
         found = True
         rgb = np.asarray(part.light.rgb, np.float64)
         lum = float(luminance(rgb))
-        grad = np.asarray(depth.gradient, np.float64)
+        grad = np.asarray(depth.gradient, np.float64).T
         beam = unit_beam(part, sc.model)
         weight = _weight_of(k, sc, part, metaballs, weights)
-        d += beam[:, None] * rgb
-        w += weight[:, None] * rgb
-        d_grad -= (beam * lum)[:, None] * grad
+        d += rgb[:, None] * beam
+        w += rgb[:, None] * weight
+        d_grad -= (beam * lum) * grad
         slope = peak_log_slope(depth.tau, metaballs.albedo, sc.model)
-        w_grad += (weight * lum * slope)[:, None] * grad
+        w_grad += (weight * lum * slope) * grad
         d_lum += beam * lum
         w_lum += weight * lum
     if not found:
         return None
-    return (d, d_grad / np.maximum(d_lum, 1e-300)[:, None], w,
-            w_grad / np.maximum(w_lum, 1e-300)[:, None])
+    return tuple(_by_point(a) for a in (d, d_grad / np.maximum(d_lum, 1e-300), w,
+                                        w_grad / np.maximum(w_lum, 1e-300)))
+
+
+def _by_point(by_channel, dtype=np.float64) -> np.ndarray:
+    """(N, 3) C-ordered from a (3, N) sum. point_terms and beam_terms sum each channel as one
+    contiguous row: a per-point column times an rgb, (N, 1) x (3,) into (N, 3), cost ~0.5 ms
+    a term at 24 000 points against ~0.08 by row (the same products, so the same values)."""
+    return np.ascontiguousarray(by_channel.T, dtype)
 
 
 def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None = None,
@@ -2043,7 +2050,7 @@ def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None =
     if weights is not None and model is not None:
         raise ValueError("point_terms: weights are each solve's own; pass model or weights")
     n = len(metaballs)
-    beam_extra, scattered = np.zeros((n, 3)), np.zeros((n, 3))
+    beam_extra, scattered = np.zeros((3, n)), np.zeros((3, n))  # by channel (_by_point)
     flux, fluence = np.zeros((n, 3)), np.zeros(n)
     for k, (part, sc) in enumerate(_solved_parts(result)):
         if sc is None:
@@ -2051,20 +2058,47 @@ def point_terms(metaballs: Metaballs, result, model: MultipleScattering | None =
         rgb = np.asarray(part.light.rgb, np.float64)
         lum = float(luminance(rgb))
         phi, F = sc.fluence, sc.flux
-        beam_extra += _weight_of(k, sc, part, metaballs, weights, model)[:, None] * rgb
-        scattered += phi[:, None] * rgb
+        beam_extra += rgb[:, None] * _weight_of(k, sc, part, metaballs, weights, model)
+        scattered += rgb[:, None] * phi
         flux += F * lum
         fluence += phi * lum
     sky = getattr(result, "sky_scattering", None)
     if sky is not None:  # the sky's scattered light (solve_sky), per unit Ambient.rgb
         rgb = np.asarray(sky.light.rgb, np.float64)
         lum = float(luminance(rgb))
-        scattered += sky.fluence[:, None] * rgb
+        scattered += rgb[:, None] * sky.fluence
         flux += sky.flux * lum
         fluence += sky.fluence * lum
+    return (_by_point(beam_extra, np.float32), _by_point(scattered, np.float32),
+            mean_direction(flux, fluence).astype(np.float32))
+
+
+def mean_direction(flux, fluence) -> np.ndarray:
+    """(N, 3) the mean direction flux / fluence shortened to MU_MAX (:func:`_limited`), 0
+    where the fluence is 0: one compiled loop where numba is active (NumPy's where, norm and
+    broadcasts ~2 ms at 24 000 points), the same arithmetic."""
+    out = np.empty((len(fluence), 3))
+    _loop(_mean_direction_loop)(np.ascontiguousarray(flux, np.float64),
+                                np.ascontiguousarray(fluence, np.float64), MU_MAX, out)
+    return out
+
+
+def _mean_direction_loop(flux, fluence, mu_max, out):
+    for i in range(fluence.shape[0]):
+        m0 = m1 = m2 = 0.0
+        if fluence[i] > 0:
+            phi = max(fluence[i], 1e-300)
+            m0, m1, m2 = flux[i, 0] / phi, flux[i, 1] / phi, flux[i, 2] / phi
+        mu = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+        shorten = min(1.0, mu_max / max(mu, 1e-30))
+        out[i, 0], out[i, 1], out[i, 2] = m0 * shorten, m1 * shorten, m2 * shorten
+
+
+def _mean_direction_numpy(flux, fluence, mu_max, out):
     mean_dir = np.where(fluence[:, None] > 0, flux / np.maximum(fluence, 1e-300)[:, None], 0.0)
-    return (beam_extra.astype(np.float32), scattered.astype(np.float32),
-            _limited(mean_dir).astype(np.float32))
+    mu = np.linalg.norm(mean_dir, axis=-1, keepdims=True)
+    out[:] = mean_dir * np.minimum(1.0, mu_max / np.maximum(mu, 1e-30))
+    return out
 
 
 def _eye_term(form, sc, metaballs, e, model, cos=0.0) -> np.ndarray:
@@ -2078,7 +2112,7 @@ def _eye_term(form, sc, metaballs, e, model, cos=0.0) -> np.ndarray:
     phi, F = sc.fluence, sc.flux
     if form == "p1":
         return phi + 3 * model.g * (F @ e)
-    mean_dir = _limited(np.where(phi[:, None] > 0, F / np.maximum(phi, 1e-300)[:, None], 0.0))
+    mean_dir = mean_direction(F, phi)
     right = 1.0 - shading.RIGHT_ANGLE * (1.0 - np.asarray(cos) ** 2)
     return phi * (f * lobe_radiance(mean_dir, e) + (1 - f) * (1 + 3 * gp * (mean_dir @ e))) * right
 
@@ -2377,4 +2411,5 @@ _NUMPY_FORMS = {"_columns_loop": _columns_numpy, "_splat_loop": _splat_numpy, "_
                 "_mark_loop": _mark_numpy, "_depth_loop": _depth_numpy,
                 "_bounds_loop": _bounds_numpy, "_number_loop": _number_numpy,
                 "_rank_loop": _rank_numpy, "_sky_beam_loop": _sky_beam_numpy,
-                "_forward_peak_loop": _forward_peak_numpy}
+                "_forward_peak_loop": _forward_peak_numpy,
+                "_mean_direction_loop": _mean_direction_numpy}

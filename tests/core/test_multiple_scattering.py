@@ -927,3 +927,23 @@ def test_point_terms_share_the_peak_weights_they_are_given(cloud):
                                2.0 * ms.beam_terms(cloud, res)[2], rtol=1e-12)
     with pytest.raises(ValueError, match="model or weights"):
         ms.point_terms(cloud, res, model=ms.MultipleScattering(), weights=weights)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
+def test_the_compiled_mean_direction_is_numpys(monkeypatch):
+    """mean_direction's compiled loop gives NumPy's where / norm / shortening to the bit: zero
+    and negative fluence (0), a fluence below 1e-300, directions longer than MU_MAX (shortened
+    to it) and shorter (kept)."""
+    rng = np.random.default_rng(5)
+    flux = rng.normal(size=(4000, 3))
+    fluence = rng.uniform(0.0, 3.0, 4000)
+    fluence[:4] = (0.0, -1.0, 1e-310, 1e-300)
+    flux[:4] *= 1e-300  # a flux as faint as its fluence (no overflow in NumPy's norm)
+    monkeypatch.setattr(kernels, "active", lambda: "numpy")
+    want = ms.mean_direction(flux, fluence)
+    monkeypatch.setattr(kernels, "active", lambda: "numba")
+    got = ms.mean_direction(flux, fluence)
+    np.testing.assert_array_equal(got, want)
+    length = np.linalg.norm(got, axis=1)
+    assert np.all(got[:2] == 0.0) and np.isclose(length.max(), ms.MU_MAX)
+    assert np.any(length < 0.5 * ms.MU_MAX)
