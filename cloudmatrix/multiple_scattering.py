@@ -2006,7 +2006,7 @@ def beam_terms(metaballs: Metaballs, result, weights=None) -> tuple | None:
     (:func:`peak_log_slope`; docs/evaluation.md items 16-17). ``weights``: :func:`peak_weights`,
     where the caller has them."""
     n = len(metaballs)
-    d, d_grad, w, w_grad = (np.zeros((3, n)) for _ in range(4))  # by channel (_by_channel)
+    d, d_grad, w, w_grad = (np.zeros((3, n)) for _ in range(4))  # by channel (_by_point)
     d_lum, w_lum = np.zeros(n), np.zeros(n)
     found = False
     for k, (part, sc) in enumerate(_solved_parts(result)):
@@ -2079,25 +2079,25 @@ def mean_direction(flux, fluence) -> np.ndarray:
     broadcasts ~2 ms at 24 000 points), the same arithmetic."""
     out = np.empty((len(fluence), 3))
     _loop(_mean_direction_loop)(np.ascontiguousarray(flux, np.float64),
-                                np.ascontiguousarray(fluence, np.float64), MU_MAX, out)
+                                np.ascontiguousarray(fluence, np.float64), out)
     return out
 
 
-def _mean_direction_loop(flux, fluence, mu_max, out):
+def _mean_direction_loop(flux, fluence, out):
+    """out[i]: :func:`_mean_direction_numpy`'s where, norm and shortening, point by point."""
     for i in range(fluence.shape[0]):
         m0 = m1 = m2 = 0.0
         if fluence[i] > 0:
             phi = max(fluence[i], 1e-300)
             m0, m1, m2 = flux[i, 0] / phi, flux[i, 1] / phi, flux[i, 2] / phi
         mu = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
-        shorten = min(1.0, mu_max / max(mu, 1e-30))
+        shorten = min(1.0, MU_MAX / max(mu, 1e-30))
         out[i, 0], out[i, 1], out[i, 2] = m0 * shorten, m1 * shorten, m2 * shorten
 
 
-def _mean_direction_numpy(flux, fluence, mu_max, out):
-    mean_dir = np.where(fluence[:, None] > 0, flux / np.maximum(fluence, 1e-300)[:, None], 0.0)
-    mu = np.linalg.norm(mean_dir, axis=-1, keepdims=True)
-    out[:] = mean_dir * np.minimum(1.0, mu_max / np.maximum(mu, 1e-30))
+def _mean_direction_numpy(flux, fluence, out):
+    out[:] = _limited(np.where(fluence[:, None] > 0,
+                               flux / np.maximum(fluence, 1e-300)[:, None], 0.0))
     return out
 
 
