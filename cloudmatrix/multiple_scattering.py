@@ -1869,7 +1869,7 @@ def _forward_peak_numpy(tau, albedo, rows, row_of, out):
     t = tau * (TABLE_STEPS / TABLE_TAU)  # the depths are evenly spaced: no search
     i = np.minimum(np.floor(t).astype(np.int64), TABLE_STEPS - 1)
     ft = t - i
-    for step in np.unique(lo):
+    for step in np.flatnonzero(row_of >= 0):  # the steps forward_peak found (_albedo_steps)
         at = lo == step
         ia, fa = i[at], ft[at]
         below, above = ((row[ia] + fa * (row[ia + 1] - row[ia])) for row in rows[row_of[step]])
