@@ -126,6 +126,10 @@ def peak_mb(fn):
     return peak / 2**20
 
 
+#: New clouds lit before the timed runs: the caches (pairs, fixed sky: four clouds each) filled,
+#: so a timed run's arrays are the spare ones a dropped cloud left, not fresh memory (the first
+#: round's first cloud-changed runs cost the compact cloud 83-113 ms against 73-77 after).
+WARM_CLOUDS = 4
 CASES = ("sun turned", "cloud changed", "1 thread")
 #: "1 thread": cloud changed with kernels.select_threads(1), the fixed sky swept after the sun
 #: instead of beside it on a second core (numba only: the NumPy path never uses a thread)
@@ -156,6 +160,10 @@ def against_reference(reps, ref_reps, names):
     for cloud, mb in clouds(24_000).items():
         ref = Runs()
         fast = {(name, case): Runs() for name in names for case in cases_of(name)}
+        for name in names:  # the caches at their steady size, as from an animation's fifth
+            kernels.select(name)  # frame on (its first frames' fresh memory: cold_frames)
+            for k in range(WARM_CLOUDS):
+                light(moved(mb, 10**6 + k))
         turn = 0  # each run a new sun angle and a new cloud, built outside the timing
         for _ in range(ref_reps):
             ref.run(lambda mb=mb: paper_loop(mb))

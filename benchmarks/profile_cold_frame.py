@@ -134,7 +134,7 @@ def main(argv=None):
         return fp.first_pass(bench.moved(mb, k), [bench.SUN], ambient=bench.SKY,
                              scale=bench.SCALE, **presets.PHYSICAL_FIRST_PASS)
 
-    for k in (999, 998):  # compiled, caches at their steady size
+    for k in (999, 998, 997, 996):  # compiled, the caches at their steady size (four clouds)
         light(k)
     spent = defaultdict(lambda: [0.0, 0])
     for owner, name, label in PIECES:

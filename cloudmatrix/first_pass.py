@@ -330,16 +330,19 @@ def first_pass(
     # Strongest first; sorted() is stable, so equal lights keep the caller's order.
     ranked = sorted(range(len(lights)), key=lambda i: -lights[i].strength)
     timings = {"setup": 0.0, "sweep": 0.0, "ambient": 0.0}
-    sky_job = None  # the fixed sky, swept beside the lights where it can be
-    if fixed_sky and ambient.strength > 0:
-        sky_job = _FixedSkyJob(metaballs, sky_optics, SKY_COARSENING * pixel_size / scale,
-                               ring_factor, kernel, sky_order_softness * median_radius)
     solves = None  # the multiple-scattering solves, run beside the sweeps where they can be
     if multiple_scattering is not None:
         if lights and not direct and forward_fraction != 0.0:
             raise ValueError(_multiple_scattering.BEAM_NEEDED)
         solves = _Solves(metaballs, lights, multiple_scattering, sky == "transmitted"
-                         and ambient is not None and ambient.strength > 0, kernel)
+                         and ambient is not None and ambient.strength > 0)
+    sky_job = None  # the fixed sky, swept beside the lights where it can be
+    if fixed_sky and ambient.strength > 0:
+        sky_job = _FixedSkyJob(metaballs, sky_optics, SKY_COARSENING * pixel_size / scale,
+                               ring_factor, kernel, sky_order_softness * median_radius,
+                               solves=solves)
+    if solves is not None:
+        solves.start(kernel, beside=sky_job is not None and sky_job.solves is solves)
     total_lum = np.zeros(n)
     rgb_total = np.zeros((n, 3))
     parts: list[LightPart | None] = [None] * len(lights)
@@ -416,7 +419,8 @@ def first_pass(
     scattering = sky_scattering = None
     if solves is not None:  # before the sky: on the caller's thread (no worker), the solves
         # run while the fixed sky's worker thread still sweeps (a cold frame)
-        scattering, sky_scattering = solves.result(timings)
+        scattering, sky_scattering = solves.result(
+            timings, None if sky_job is None or sky_job.solves is None else sky_job.take_sweeps)
         if sky_scattering is not None:  # the sky's light scattered on inside the cloud
             sky_scattering = dataclasses.replace(sky_scattering, light=ambient)
     ambient_rgb = None
@@ -465,6 +469,9 @@ def _depth_part(metaballs, light, layout, optics, rank, sky_job, total_lum, timi
     t2 = time.perf_counter()
     if rank == 0 and sky_job is not None:
         sky_job.prepare_while_searching()
+        if sky_job.pairs_pending():  # the own-layer pass waits for the worker's pairs: sky
+            # sweeps meanwhile (its layouts are built), each begun only while it still waits
+            sky_job.take_sweeps(sky_job.pairs_pending)
     travel = _travel(light, metaballs.centers)
     # the hidden depth alone: the sample factors, which no sweep reads here, are not taken
     if rank == 0 and sky_job is not None and sky_job.takes_sun(optics, layout, travel):
@@ -505,42 +512,66 @@ def _sun_depth(metaballs, light, layout, hidden):
 
 class _Solves:
     """A first pass's multiple-scattering solves: each sun's (:func:`multiple_scattering.
-    solve_lights`) and, with ``sky``, the sky's (``solve_sky``, kept per cloud). They read the
+    solve_lights`) and, with ``sky``, the sky's (``solve_sky``, kept per cloud; it reuses the
+    suns' grid, so both are one task: on two threads at once each built it). They read the
     cloud and the lights' directions, nothing of the sweeps, so with numba and
-    :func:`kernels.threads` > 1 they run on a worker thread of their own while the caller sweeps
-    (the kernels release the GIL; the same arithmetic, the same result to the bit); else, or
-    when the worker has not begun them by then, on the caller's thread when :meth:`result`
-    asks."""
+    :func:`kernels.threads` > 1 they are taken by whichever thread is free first (the kernels
+    release the GIL; the same arithmetic, the same result to the bit): beside a fixed sky swept
+    on its worker, that worker, once it has searched the pairs, or the caller (no third thread
+    taking a core from the pair search both wait for: :meth:`_FixedSkyJob._sweep`); else a
+    worker of their own while the caller sweeps; the caller when :meth:`result` asks and no
+    thread has begun them."""
 
-    def __init__(self, metaballs, lights, model, sky: bool, kernel: str):
+    def __init__(self, metaballs, lights, model, sky: bool):
         self.metaballs, self.lights, self.model, self.sky = metaballs, lights, model, sky
         self.ms = self.sky_ms = 0.0
-        self.future = None
-        if kernel == "numba" and kernels.threads() > 1:
-            self.future = _worker("solve").submit(self._run)
+        self._lock, self._begun, self._done = threading.Lock(), False, threading.Event()
+        self._out, self._error, self.future = (None, None), None, None
 
-    def _run(self) -> tuple:
-        t0 = time.perf_counter()
-        suns = _multiple_scattering.solve_lights(self.metaballs, self.lights, self.model)
-        t1 = time.perf_counter()
-        sky_light = (_multiple_scattering.solve_sky(self.metaballs, self.model) if self.sky
-                     else None)
-        self.ms, self.sky_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
-        return suns, sky_light
+    def start(self, kernel: str, beside: bool) -> None:
+        """Hands the solves to a worker of their own (numba, two threads), unless a fixed sky's
+        worker takes them (``beside``)."""
+        if kernel == "numba" and kernels.threads() > 1 and not beside:
+            self.future = _worker("solve").submit(self.take)
 
-    def result(self, timings: dict) -> tuple:
+    def take(self) -> None:
+        """Runs the solves on this thread unless a thread has begun them; an error is kept for
+        :meth:`result` (a worker's would otherwise be lost)."""
+        with self._lock:
+            if self._begun:
+                return
+            self._begun = True
+        try:
+            t0 = time.perf_counter()
+            suns = _multiple_scattering.solve_lights(self.metaballs, self.lights, self.model)
+            t1 = time.perf_counter()
+            sky_light = (_multiple_scattering.solve_sky(self.metaballs, self.model)
+                         if self.sky else None)
+            self.ms, self.sky_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+            self._out = (suns, sky_light)
+        except BaseException as exc:  # noqa: BLE001 (raised by result, on the caller)
+            self._error = exc
+        finally:
+            self._done.set()
+
+    def result(self, timings: dict, meanwhile=None) -> tuple:
         """(the suns' ScatteredLight or None per light, the sky's or None); adds the solves' ms
-        to ``timings`` (and ``ms_wait``, the caller's wait for the worker)."""
+        to ``timings`` (and ``ms_wait``, the caller's wait for another thread). ``meanwhile``:
+        what the caller does while another thread finishes them."""
         t0 = time.perf_counter()
-        if self.future is None or self.future.cancel():  # not begun (a busy machine): here
-            out = self._run()
-        else:
-            out = self.future.result()
+        self.take()
+        waited = not self._done.is_set()
+        if waited and meanwhile is not None:
+            meanwhile()
+        self._done.wait()
+        if self._error is not None:
+            raise self._error
+        if waited or self.future is not None:
             timings["ms_wait"] = (time.perf_counter() - t0) * 1e3
         timings["multiple_scattering"] = self.ms
         if self.sky:
             timings["sky_scattering"] = self.sky_ms
-        return out
+        return self._out
 
 
 class _Optics:
@@ -778,8 +809,8 @@ _WORKERS_LOCK = threading.Lock()
 
 def _worker(kind: str) -> ThreadPoolExecutor:
     """The one worker thread of ``kind``, started on first use: "sky" sweeps the fixed sky
-    beside the lights (:class:`_FixedSkyJob`), "solve" the multiple-scattering solves
-    (:class:`_Solves`)."""
+    beside the lights (:class:`_FixedSkyJob`), "solve" the multiple-scattering solves where
+    no fixed sky's worker takes them (:class:`_Solves`: a relight whose sky is cached)."""
     with _WORKERS_LOCK:
         if kind not in _WORKERS:
             _WORKERS[kind] = ThreadPoolExecutor(1, thread_name_prefix=f"cloudmatrix-{kind}")
@@ -799,16 +830,19 @@ class _FixedSkyJob:
     numba and :func:`kernels.threads` > 1 (``beside``), it is swept on a worker thread while
     the caller sweeps the lights (the kernels release the GIL), the worker first searching the
     own layer's neighbour pairs that both threads' factors need (the caller's sweep does not),
-    then building the sky's layouts (the caller's sun pass finds the sky's depths too:
-    :meth:`sun_and_sky_pass`); :meth:`result` waits for it, meanwhile computing the own
-    layer's factors the worker has not begun and sweeping the sky's sweeps it has not begun
-    (:meth:`_take_sweeps`). The same arithmetic in the same order either way, so the same
-    result to the bit."""
+    then taking the first pass's multiple-scattering solves (``solves``, :class:`_Solves`)
+    unless the caller has, then building the sky's layouts (the caller's sun pass finds the
+    sky's depths too: :meth:`sun_and_sky_pass`); :meth:`result` waits for it, meanwhile
+    computing the own layer's factors the worker has not begun and sweeping the sky's sweeps it
+    has not begun (:meth:`_take_sweeps`; as does the caller's own-layer pass while it waits for
+    the pairs: :meth:`take_sweeps`). The same arithmetic in the same order either way, so the
+    same result to the bit."""
 
     def __init__(self, metaballs, optics, element_size, ring_factor, kernel, soft_depth,
-                 beside=True):
+                 beside=True, solves=None):
         self.key = _sky_key(metaballs, optics, element_size, ring_factor, kernel, soft_depth)
         self.total, self.future = _SKY_CACHE.get(*self.key), None
+        self.solves = None  # the first pass's solves where this worker takes them
         self.ms = self.prepare_ms = 0.0
         if self.total is not None:
             SKY_CACHE_STATS["hits"] += 1
@@ -834,7 +868,12 @@ class _FixedSkyJob:
         # meanwhile (:meth:`prepare_while_searching`)
         self.search_first = beside and optics.own and len(metaballs) > 1
         if beside:
+            self.solves = solves
             self.future = _worker("sky").submit(self._sweep)
+
+    def pairs_pending(self) -> bool:
+        """Whether this job's worker is still searching the own layer's pairs."""
+        return self.future is not None and self.search_first and not self._pairs_found.is_set()
 
     def _prepare(self) -> None:
         """The sky's layouts (one per axis) and their sweepers (:func:`_sky_sweepers`), once:
@@ -861,8 +900,12 @@ class _FixedSkyJob:
         t0 = time.perf_counter()
         metaballs, _optics, *_unused, kernel, soft_depth = self.args
         if self.search_first:
-            own_layer_pairs(metaballs.centers, metaballs.radii)
-            self._pairs_found.set()
+            try:
+                own_layer_pairs(metaballs.centers, metaballs.radii)
+            finally:
+                self._pairs_found.set()
+        if self.solves is not None:  # the longest task left, the first a free thread takes
+            self.solves.take()
         self._prepare()
         if self._sweepers is None:  # (built on the caller's thread, which failed and raised)
             raise RuntimeError("the fixed sky's layouts failed")
@@ -974,14 +1017,14 @@ class _FixedSkyJob:
         if self._error is not None:
             raise RuntimeError("the fixed sky's own-layer factors failed") from self._error
 
-    def _take_sweeps(self) -> None:
+    def _take_sweeps(self, while_=None) -> None:
         """Sweeps the sky's sweeps no thread has begun, one at a time (the same code on either
-        thread, so the same values to the bit); the last one done lets :meth:`_swept_by_all`
-        return."""
+        thread, so the same values to the bit), each only while ``while_()`` (if given) holds;
+        the last one done lets :meth:`_swept_by_all` return."""
         _metaballs, _optics, *_unused, soft_depth = self.args
         sweepers, _codes = self._sweepers
         try:
-            while True:
+            while while_ is None or while_():
                 with self._factor_lock:
                     at, self._next_sweep = self._next_sweep, self._next_sweep + 1
                 if at >= len(self._swept):
@@ -997,6 +1040,13 @@ class _FixedSkyJob:
             self._error = exc
             self._all_swept.set()
             raise
+
+    def take_sweeps(self, while_=None) -> None:
+        """The sweeps no thread has begun, on this thread (once the layouts are there), each
+        only while ``while_()`` (if given) holds."""
+        self._prepared.wait()
+        if self._sweepers is not None:
+            self._take_sweeps(while_)
 
     def _swept_by_all(self) -> list:
         """The sky's sweeps' values once every one is done, by either thread."""

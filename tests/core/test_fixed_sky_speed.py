@@ -259,34 +259,28 @@ def test_the_compiled_sort_orders_as_numpy():
     assert kernels.compiled(layout._radix_argsort_loop) is not None  # the compiled sort ran
 
 
-@needs_numba
-def test_multiple_scattering_is_solved_while_the_fixed_sky_is_swept_beside(monkeypatch):
-    """On two threads the multiple-scattering solves (suns' and sky's) are handed to their own
-    worker before the sweeps, run once, and give the one-thread result to the bit (catches the
-    solves back on the caller after the sweeps, a second solve, or reading a part the sky
-    changes). Which thread finally runs them depends on the machine's load (the caller takes
-    them back when the worker has not begun), so that is not asserted."""
-    from cloudmatrix import multiple_scattering
-    from cloudmatrix.first_pass import point_attributes
+def _counted_solves(monkeypatch):
+    """(what is handed to the solves' own worker, each solve's (name, thread)) from here on."""
+    import threading
 
-    kernels.select("numba")
-    mb = shapes.cumulus(600, seed=4)
-    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
-    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
-    kernels.select_threads(1)
-    one = cm.first_pass(mb, [sun], **kw)
-    events = []
+    from cloudmatrix import multiple_scattering
+
+    submitted, events = [], []
     solve_lights, solve_sky = multiple_scattering.solve_lights, multiple_scattering.solve_sky
-    monkeypatch.setattr(multiple_scattering, "solve_lights",
-                        lambda *a: events.append("suns") or solve_lights(*a))
-    monkeypatch.setattr(multiple_scattering, "solve_sky",
-                        lambda *a: events.append("sky") or solve_sky(*a))
-    worker, submitted = fp._worker, []
+
+    def recorded(name, solve):
+        def run(*args):
+            events.append((name, threading.current_thread().name))
+            return solve(*args)
+        return run
+
+    monkeypatch.setattr(multiple_scattering, "solve_lights", recorded("suns", solve_lights))
+    monkeypatch.setattr(multiple_scattering, "solve_sky", recorded("sky", solve_sky))
+    worker = fp._worker
 
     class _Counting:  # counts what is handed to the solves' worker
         def __init__(self, kind):
-            self.pool = worker(kind)
-            self.kind = kind
+            self.pool, self.kind = worker(kind), kind
 
         def submit(self, fn):
             if self.kind == "solve":
@@ -294,17 +288,178 @@ def test_multiple_scattering_is_solved_while_the_fixed_sky_is_swept_beside(monke
             return self.pool.submit(fn)
 
     monkeypatch.setattr(fp, "_worker", _Counting)
+    return submitted, events
+
+
+@needs_numba
+def test_multiple_scattering_is_solved_once_by_a_free_thread(monkeypatch):
+    """On two threads the multiple-scattering solves (suns' and then sky's) run once and give
+    the one-thread result to the bit. On a cold frame they go to no thread of their own (a
+    third thread took a core from the pair search both others wait for: docs/performance.md)
+    but to the fixed sky's worker or the caller, whichever is free first; on a relight whose
+    sky is cached, to their own worker while the caller lights the sun (catches a second
+    solve, the solves on a third thread beside the sky's worker, or a part the sky changes
+    read). Which thread finally runs them depends on the machine's load, so that is not
+    asserted here."""
+    from cloudmatrix.first_pass import point_attributes
+
+    kernels.select("numba")
+    mb = shapes.cumulus(600, seed=4)
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun, turned = cm.DirectionalLight((0.3, 0.2, -1.0)), cm.DirectionalLight((0.2, 0.3, -1.0))
+    kernels.select_threads(1)
+    one, one_turned = cm.first_pass(mb, [sun], **kw), cm.first_pass(mb, [turned], **kw)
+    submitted, events = _counted_solves(monkeypatch)
     kernels.select_threads(2)
     fp.clear_sky_cache()
     two = cm.first_pass(mb, [sun], **kw)
-    assert len(submitted) == 1 and events == ["suns", "sky"], (submitted, events)
-    assert two.scattering is not None and "multiple_scattering" in two.timings
-    assert "sky_scattering" in two.timings
+    assert not submitted and [name for name, _ in events] == ["suns", "sky"], events
+    assert not any(thread.startswith("cloudmatrix-solve") for _, thread in events), events
+    assert "multiple_scattering" in two.timings and "sky_scattering" in two.timings
     np.testing.assert_array_equal(two.intensity, one.intensity)
     a, b = point_attributes(one, mb), point_attributes(two, mb)
     for name in ("beam_extra", "scattered", "scattered_flux"):
         np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
     assert np.abs(a.scattered).max() > 0  # the solve really ran
+    events.clear()
+    two_turned = cm.first_pass(mb, [turned], **kw)  # the sky cached (its solve kept too)
+    assert len(submitted) == 1 and [name for name, _ in events] == ["suns", "sky"], events
+    np.testing.assert_array_equal(two_turned.intensity, one_turned.intensity)
+
+
+@needs_numba
+def test_the_sky_worker_takes_the_solves_once_it_has_the_pairs(monkeypatch):
+    """On a cold frame the fixed sky's worker, done with the pairs, takes the solves, the
+    longest task left, while the caller runs its own-layer pass (held here until the solves
+    have begun: without the worker taking them the caller's hold times out and it solves them
+    itself after the pass, which the test catches); the result is the one-thread result to
+    the bit."""
+    import threading
+
+    kernels.select("numba")
+    mb = shapes.cumulus(600, seed=7)
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    kernels.select_threads(1)
+    one = cm.first_pass(mb, [sun], **kw)
+    submitted, events = _counted_solves(monkeypatch)
+    solving, real_pass = threading.Event(), fp._FixedSkyJob.sun_and_sky_pass
+    from cloudmatrix import multiple_scattering
+    solve_lights = multiple_scattering.solve_lights
+
+    def marked(*args):
+        solving.set()
+        return solve_lights(*args)
+
+    def held_pass(self, *args, **kwargs):
+        solving.wait(10.0)
+        return real_pass(self, *args, **kwargs)
+
+    monkeypatch.setattr(multiple_scattering, "solve_lights", marked)
+    monkeypatch.setattr(fp._FixedSkyJob, "sun_and_sky_pass", held_pass)
+    kernels.select_threads(2)
+    fp.clear_sky_cache()
+    two = cm.first_pass(mb, [sun], **kw)
+    assert not submitted
+    assert [thread.split("_")[0] for _, thread in events] == ["cloudmatrix-sky"] * 2, events
+    np.testing.assert_array_equal(two.intensity, one.intensity)
+    np.testing.assert_array_equal(two.ambient, one.ambient)
+
+
+@needs_numba
+def test_the_caller_sweeps_the_sky_while_its_pass_waits_for_the_pairs(monkeypatch):
+    """The shipped model's caller, done with its depth matrix and the sky's layouts before the
+    worker has found the pairs its own-layer pass needs, sweeps sky sweeps meanwhile, each
+    begun only while the pairs are still missing. The worker's search is held here until the
+    caller has begun one (without it the hold times out and the caller's first sweep comes
+    after the pairs, which the test catches); each sweep once, the result the one-thread
+    result to the bit."""
+    import threading
+
+    from cloudmatrix import own_layer
+
+    kernels.select("numba")
+    mb = shapes.cumulus(600, seed=8)
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    kernels.select_threads(1)
+    own_layer._PAIRS.clear()
+    one = cm.first_pass(mb, [sun], **kw)
+    swept, began, found = [], threading.Event(), threading.Event()
+    search, real_sweepers, real_run = own_layer._searched_pairs, fp._sky_sweepers, fp._Sweeper.run
+
+    def held_search(*args):
+        began.wait(10.0)
+        try:
+            return search(*args)
+        finally:
+            found.set()
+
+    def marked(*args):
+        sweepers, codes = real_sweepers(*args)
+        for sw in sweepers:
+            sw.sky = True
+        return sweepers, codes
+
+    def run(self, *args, **kwargs):
+        if getattr(self, "sky", False):
+            caller = threading.current_thread() is threading.main_thread()
+            swept.append((id(self), kwargs.get("reverse"), caller, found.is_set()))
+            if caller:
+                began.set()
+        return real_run(self, *args, **kwargs)
+
+    monkeypatch.setattr(own_layer, "_searched_pairs", held_search)
+    monkeypatch.setattr(fp, "_sky_sweepers", marked)
+    monkeypatch.setattr(fp._Sweeper, "run", run)
+    kernels.select_threads(2)
+    fp.clear_sky_cache()
+    own_layer._PAIRS.clear()
+    two = cm.first_pass(mb, [sun], **kw)
+    assert len({key[:2] for key in swept}) == len(swept) == 2 * len(fp.SKY_AXES), swept
+    assert swept[0][2:] == (True, False), swept  # the caller's, before the pairs
+    np.testing.assert_array_equal(two.intensity, one.intensity)
+    np.testing.assert_array_equal(two.ambient, one.ambient)
+
+
+@needs_numba
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_failed_solve_is_raised_by_the_first_pass(monkeypatch, threads):
+    """A solve that fails on either thread (on two, the fixed sky's worker takes it) is raised
+    by first_pass as itself, not lost with the worker nor left waiting for, and the workers
+    light the next cloud as before."""
+    import threading
+
+    from cloudmatrix import multiple_scattering
+
+    kernels.select("numba")
+    kernels.select_threads(threads)
+    mb = shapes.cumulus(400, seed=9)
+    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    solve_lights = multiple_scattering.solve_lights
+
+    def failing(*args):
+        raise ArithmeticError("the solve failed here")
+
+    monkeypatch.setattr(multiple_scattering, "solve_lights", failing)
+    raised = []
+
+    def light():
+        try:
+            cm.first_pass(mb, [sun], **kw)
+        except ArithmeticError as exc:
+            raised.append(exc)
+
+    fp.clear_sky_cache()
+    caller = threading.Thread(target=light, daemon=True)
+    caller.start()
+    caller.join(120.0)
+    assert not caller.is_alive(), "first_pass waits for a solve that failed"
+    assert len(raised) == 1 and "solve failed here" in str(raised[0])
+    monkeypatch.setattr(multiple_scattering, "solve_lights", solve_lights)
+    fp.clear_sky_cache()
+    assert cm.first_pass(mb, [sun], **kw).scattering is not None
 
 
 @needs_numba
