@@ -902,6 +902,9 @@ class _FixedSkyJob:
         if self.search_first:
             try:
                 own_layer_pairs(metaballs.centers, metaballs.radii)
+            except BaseException:  # no layouts from here: the caller's waits for them end,
+                self._prepared.set()  # and its result() raises this (the future's error)
+                raise
             finally:
                 self._pairs_found.set()
         if self.solves is not None:  # the longest task left, the first a free thread takes

@@ -540,3 +540,48 @@ def test_the_caller_builds_the_sky_layouts_while_the_worker_searches_the_pairs(m
     assert built == ["MainThread"], built
     np.testing.assert_array_equal(two.intensity, one.intensity)
     np.testing.assert_array_equal(two.ambient, one.ambient)
+
+
+@needs_numba
+@pytest.mark.parametrize("preset", ["PHYSICAL_FIRST_PASS", "SPLIT_FIRST_PASS"])
+def test_a_pair_search_failing_on_the_worker_is_raised_not_waited_for(monkeypatch, preset):
+    """The fixed sky's worker searching the pairs first: where its search fails (memory, say)
+    and the caller's own works, the worker builds no sky, and first_pass raises its error
+    instead of the caller waiting for the sky's layouts (which it did); the next cloud is lit
+    as before."""
+    import threading
+
+    from cloudmatrix import own_layer
+
+    kernels.select("numba")
+    kernels.select_threads(2)
+    mb = shapes.cumulus(400, seed=10)
+    kw = {**getattr(cm.presets, preset), "ambient": cm.Ambient(0.3)}
+    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
+    search = own_layer._searched_pairs
+
+    def failing_on_the_worker(*args):
+        if threading.current_thread().name.startswith("cloudmatrix-sky"):
+            raise MemoryError("the worker's search failed here")
+        return search(*args)
+
+    monkeypatch.setattr(own_layer, "_searched_pairs", failing_on_the_worker)
+    raised = []
+
+    def light():
+        try:
+            cm.first_pass(mb, [sun], **kw)
+        except MemoryError as exc:
+            raised.append(exc)
+
+    fp.clear_sky_cache()
+    own_layer._PAIRS.clear()
+    caller = threading.Thread(target=light, daemon=True)
+    caller.start()
+    caller.join(120.0)
+    assert not caller.is_alive(), "first_pass waits for a sky its worker never built"
+    assert len(raised) == 1 and "search failed here" in str(raised[0])
+    monkeypatch.setattr(own_layer, "_searched_pairs", search)
+    fp.clear_sky_cache()
+    own_layer._PAIRS.clear()
+    assert cm.first_pass(mb, [sun], **kw).ambient.max() > 0
