@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import cloudmatrix as cm
-from cloudmatrix import kernels, layout, shapes, sweep
+from cloudmatrix import kernels, layout, own_layer, shapes, sweep
 from cloudmatrix.optics import hg_forward_fraction
 
 fp = importlib.import_module("cloudmatrix.first_pass")  # the name is also the function's
@@ -154,6 +154,33 @@ def test_each_sky_axis_factor_is_found_once_by_either_thread(monkeypatch, worker
     np.testing.assert_array_equal(two.ambient, one.ambient)
 
 
+#: The shipped model with a sky, and a sun from the side: the threads' tests' frame.
+SHIPPED = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
+SIDE_SUN = cm.DirectionalLight((0.3, 0.2, -1.0))
+
+
+def _one_thread(mb, kw=SHIPPED):
+    """numba on one thread, no pairs kept: first_pass(mb, [SIDE_SUN], **kw), the reference the
+    two-thread frames must equal to the bit."""
+    kernels.select("numba")
+    kernels.select_threads(1)
+    own_layer._PAIRS.clear()
+    return cm.first_pass(mb, [SIDE_SUN], **kw)
+
+
+def _mark_sky_sweepers(monkeypatch):
+    """From here on the fixed sky's sweepers carry ``sky = True`` (a sun's do not)."""
+    real = fp._sky_sweepers
+
+    def marked(*args):
+        sweepers, codes = real(*args)
+        for sw in sweepers:
+            sw.sky = True
+        return sweepers, codes
+
+    monkeypatch.setattr(fp, "_sky_sweepers", marked)
+
+
 @needs_numba
 @pytest.mark.parametrize("task", ["sweep", "factor"])
 def test_the_skys_last_tasks_go_to_whichever_thread_is_free(monkeypatch, task):
@@ -182,14 +209,8 @@ def test_the_skys_last_tasks_go_to_whichever_thread_is_free(monkeypatch, task):
         if first:
             assert began[not caller].wait(timeout=60.0), "the other thread took none"
 
-    real_sweepers, real_run = fp._sky_sweepers, fp._Sweeper.run
+    real_run = fp._Sweeper.run
     real_of, real_pass = fp._Optics.both_ways_of, fp._FixedSkyJob.sun_and_sky_pass
-
-    def marked(*args):
-        sweepers, codes = real_sweepers(*args)
-        for sw in sweepers:
-            sw.sky = True
-        return sweepers, codes
 
     def run(self, *args, **kwargs):
         if getattr(self, "sky", False):
@@ -209,7 +230,7 @@ def test_the_skys_last_tasks_go_to_whichever_thread_is_free(monkeypatch, task):
         finally:
             sun_pass.set()
 
-    monkeypatch.setattr(fp, "_sky_sweepers", marked)
+    _mark_sky_sweepers(monkeypatch)
     monkeypatch.setattr(fp._Sweeper, "run", run)
     monkeypatch.setattr(fp._Optics, "both_ways_of", factors_of)
     monkeypatch.setattr(fp._FixedSkyJob, "sun_and_sky_pass", with_sun)
@@ -336,12 +357,8 @@ def test_the_sky_worker_takes_the_solves_once_it_has_the_pairs(monkeypatch):
     the bit."""
     import threading
 
-    kernels.select("numba")
     mb = shapes.cumulus(600, seed=7)
-    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
-    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
-    kernels.select_threads(1)
-    one = cm.first_pass(mb, [sun], **kw)
+    one = _one_thread(mb)
     submitted, events = _counted_solves(monkeypatch)
     solving, real_pass = threading.Event(), fp._FixedSkyJob.sun_and_sky_pass
     from cloudmatrix import multiple_scattering
@@ -359,7 +376,7 @@ def test_the_sky_worker_takes_the_solves_once_it_has_the_pairs(monkeypatch):
     monkeypatch.setattr(fp._FixedSkyJob, "sun_and_sky_pass", held_pass)
     kernels.select_threads(2)
     fp.clear_sky_cache()
-    two = cm.first_pass(mb, [sun], **kw)
+    two = cm.first_pass(mb, [SIDE_SUN], **SHIPPED)
     assert not submitted
     assert [thread.split("_")[0] for _, thread in events] == ["cloudmatrix-sky"] * 2, events
     np.testing.assert_array_equal(two.intensity, one.intensity)
@@ -376,17 +393,10 @@ def test_the_caller_sweeps_the_sky_while_its_pass_waits_for_the_pairs(monkeypatc
     result to the bit."""
     import threading
 
-    from cloudmatrix import own_layer
-
-    kernels.select("numba")
     mb = shapes.cumulus(600, seed=8)
-    kw = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
-    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
-    kernels.select_threads(1)
-    own_layer._PAIRS.clear()
-    one = cm.first_pass(mb, [sun], **kw)
+    one = _one_thread(mb)
     swept, began, found = [], threading.Event(), threading.Event()
-    search, real_sweepers, real_run = own_layer._searched_pairs, fp._sky_sweepers, fp._Sweeper.run
+    search, real_run = own_layer._searched_pairs, fp._Sweeper.run
 
     def held_search(*args):
         began.wait(10.0)
@@ -394,12 +404,6 @@ def test_the_caller_sweeps_the_sky_while_its_pass_waits_for_the_pairs(monkeypatc
             return search(*args)
         finally:
             found.set()
-
-    def marked(*args):
-        sweepers, codes = real_sweepers(*args)
-        for sw in sweepers:
-            sw.sky = True
-        return sweepers, codes
 
     def run(self, *args, **kwargs):
         if getattr(self, "sky", False):
@@ -410,16 +414,37 @@ def test_the_caller_sweeps_the_sky_while_its_pass_waits_for_the_pairs(monkeypatc
         return real_run(self, *args, **kwargs)
 
     monkeypatch.setattr(own_layer, "_searched_pairs", held_search)
-    monkeypatch.setattr(fp, "_sky_sweepers", marked)
+    _mark_sky_sweepers(monkeypatch)
     monkeypatch.setattr(fp._Sweeper, "run", run)
     kernels.select_threads(2)
     fp.clear_sky_cache()
     own_layer._PAIRS.clear()
-    two = cm.first_pass(mb, [sun], **kw)
+    two = cm.first_pass(mb, [SIDE_SUN], **SHIPPED)
     assert len({key[:2] for key in swept}) == len(swept) == 2 * len(fp.SKY_AXES), swept
     assert swept[0][2:] == (True, False), swept  # the caller's, before the pairs
     np.testing.assert_array_equal(two.intensity, one.intensity)
     np.testing.assert_array_equal(two.ambient, one.ambient)
+
+
+def _raised_in_time(error, mb, sun, kw, seconds=120.0):
+    """The ``error`` first_pass(mb, [sun], **kw) raises, called on a thread of its own (a
+    first pass left waiting for a worker fails the test instead of hanging the run)."""
+    import threading
+
+    raised = []
+
+    def light():
+        try:
+            cm.first_pass(mb, [sun], **kw)
+        except error as exc:
+            raised.append(exc)
+
+    caller = threading.Thread(target=light, daemon=True)
+    caller.start()
+    caller.join(seconds)
+    assert not caller.is_alive(), "first_pass waits for a worker that failed"
+    assert len(raised) == 1, "first_pass did not raise the worker's error"
+    return raised[0]
 
 
 @needs_numba
@@ -428,7 +453,6 @@ def test_a_failed_solve_is_raised_by_the_first_pass(monkeypatch, threads):
     """A solve that fails on either thread (on two, the fixed sky's worker takes it) is raised
     by first_pass as itself, not lost with the worker nor left waiting for, and the workers
     light the next cloud as before."""
-    import threading
 
     from cloudmatrix import multiple_scattering
 
@@ -443,20 +467,8 @@ def test_a_failed_solve_is_raised_by_the_first_pass(monkeypatch, threads):
         raise ArithmeticError("the solve failed here")
 
     monkeypatch.setattr(multiple_scattering, "solve_lights", failing)
-    raised = []
-
-    def light():
-        try:
-            cm.first_pass(mb, [sun], **kw)
-        except ArithmeticError as exc:
-            raised.append(exc)
-
     fp.clear_sky_cache()
-    caller = threading.Thread(target=light, daemon=True)
-    caller.start()
-    caller.join(120.0)
-    assert not caller.is_alive(), "first_pass waits for a solve that failed"
-    assert len(raised) == 1 and "solve failed here" in str(raised[0])
+    assert "solve failed here" in str(_raised_in_time(ArithmeticError, mb, sun, kw))
     monkeypatch.setattr(multiple_scattering, "solve_lights", solve_lights)
     fp.clear_sky_cache()
     assert cm.first_pass(mb, [sun], **kw).scattering is not None
@@ -510,15 +522,8 @@ def test_the_caller_builds_the_sky_layouts_while_the_worker_searches_the_pairs(m
     them it waits out its timeout and builds them itself, which the test catches)."""
     import threading
 
-    from cloudmatrix import own_layer
-
-    kernels.select("numba")
     mb = shapes.cumulus(600, seed=6)
-    shipped = {**cm.presets.PHYSICAL_FIRST_PASS, "ambient": cm.Ambient(0.3)}
-    sun = cm.DirectionalLight((0.3, 0.2, -1.0))
-    kernels.select_threads(1)
-    own_layer._PAIRS.clear()
-    one = cm.first_pass(mb, [sun], **shipped)
+    one = _one_thread(mb)
     built, ready = [], threading.Event()
     search, sweepers = own_layer._searched_pairs, fp._sky_sweepers
 
@@ -536,7 +541,7 @@ def test_the_caller_builds_the_sky_layouts_while_the_worker_searches_the_pairs(m
     kernels.select_threads(2)
     fp.clear_sky_cache()
     own_layer._PAIRS.clear()
-    two = cm.first_pass(mb, [sun], **shipped)
+    two = cm.first_pass(mb, [SIDE_SUN], **SHIPPED)
     assert built == ["MainThread"], built
     np.testing.assert_array_equal(two.intensity, one.intensity)
     np.testing.assert_array_equal(two.ambient, one.ambient)
@@ -566,21 +571,9 @@ def test_a_pair_search_failing_on_the_worker_is_raised_not_waited_for(monkeypatc
         return search(*args)
 
     monkeypatch.setattr(own_layer, "_searched_pairs", failing_on_the_worker)
-    raised = []
-
-    def light():
-        try:
-            cm.first_pass(mb, [sun], **kw)
-        except MemoryError as exc:
-            raised.append(exc)
-
     fp.clear_sky_cache()
     own_layer._PAIRS.clear()
-    caller = threading.Thread(target=light, daemon=True)
-    caller.start()
-    caller.join(120.0)
-    assert not caller.is_alive(), "first_pass waits for a sky its worker never built"
-    assert len(raised) == 1 and "search failed here" in str(raised[0])
+    assert "search failed here" in str(_raised_in_time(MemoryError, mb, sun, kw))
     monkeypatch.setattr(own_layer, "_searched_pairs", search)
     fp.clear_sky_cache()
     own_layer._PAIRS.clear()
