@@ -417,8 +417,8 @@ def first_pass(
             dominant = (sweeper, matrix, light.strength, value / _falloff(light, metaballs))
 
     scattering = sky_scattering = None
-    if solves is not None:  # before the sky: on the caller's thread (no worker), the solves
-        # run while the fixed sky's worker thread still sweeps (a cold frame)
+    if solves is not None:  # before the sky: the solves no thread has begun, here; while
+        # another thread finishes them, the fixed sky's sweeps it has not begun (a cold frame)
         scattering, sky_scattering = solves.result(
             timings, None if sky_job is None or sky_job.solves is None else sky_job.take_sweeps)
         if sky_scattering is not None:  # the sky's light scattered on inside the cloud
@@ -549,7 +549,7 @@ class _Solves:
                          if self.sky else None)
             self.ms, self.sky_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
             self._out = (suns, sky_light)
-        except BaseException as exc:  # noqa: BLE001 (raised by result, on the caller)
+        except BaseException as exc:  # raised by result, on the caller
             self._error = exc
         finally:
             self._done.set()
