@@ -892,7 +892,7 @@ class _FixedSkyJob:
         """Builds the sky's layouts on the caller's thread where the worker is still searching
         the neighbour pairs the caller's own-layer pass waits for (a cold frame whose sun is
         lit from its depth: its depth matrix leaves the caller idle before the pairs are
-        found), so the worker, the frame's longer thread, goes on to its sweeps at once."""
+        found), so the worker goes on to the solves and its sweeps at once."""
         if self.future is not None and self.search_first and not self._pairs_found.is_set():
             self._prepare()
 
