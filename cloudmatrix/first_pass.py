@@ -468,10 +468,7 @@ def _depth_part(metaballs, light, layout, optics, rank, sky_job, total_lum, timi
     depth = _sun_depth(metaballs, light, layout, np.zeros(len(metaballs)))
     t2 = time.perf_counter()
     if rank == 0 and sky_job is not None:
-        sky_job.prepare_while_searching()
-        if sky_job.pairs_pending():  # the own-layer pass waits for the worker's pairs: sky
-            # sweeps meanwhile (its layouts are built), each begun only while it still waits
-            sky_job.take_sweeps(sky_job.pairs_pending)
+        sky_job.work_while_searching()
     travel = _travel(light, metaballs.centers)
     # the hidden depth alone: the sample factors, which no sweep reads here, are not taken
     if rank == 0 and sky_job is not None and sky_job.takes_sun(optics, layout, travel):
@@ -865,7 +862,7 @@ class _FixedSkyJob:
         # caller, whose sun sweeps meanwhile: its own-layer pass waits for them), then builds
         # the sky's layouts (on the caller before the four-axis pass: its busier thread by 11
         # ms on the compact 24k cloud), unless a caller with nothing to sweep has built them
-        # meanwhile (:meth:`prepare_while_searching`)
+        # meanwhile (:meth:`work_while_searching`)
         self.search_first = beside and optics.own and len(metaballs) > 1
         if beside:
             self.solves = solves
@@ -888,13 +885,15 @@ class _FixedSkyJob:
                 self._prepared.set()
                 self.prepare_ms = (time.perf_counter() - t0) * 1e3
 
-    def prepare_while_searching(self) -> None:
-        """Builds the sky's layouts on the caller's thread where the worker is still searching
-        the neighbour pairs the caller's own-layer pass waits for (a cold frame whose sun is
-        lit from its depth: its depth matrix leaves the caller idle before the pairs are
-        found), so the worker goes on to the solves and its sweeps at once."""
-        if self.future is not None and self.search_first and not self._pairs_found.is_set():
+    def work_while_searching(self) -> None:
+        """Where the worker is still searching the neighbour pairs the caller's own-layer pass
+        waits for (a cold frame whose sun is lit from its depth: its depth matrix leaves the
+        caller idle before the pairs are found), the caller builds the sky's layouts, so the
+        worker goes on to the solves and its sweeps at once, and then sweeps sky sweeps, each
+        begun only while the pairs are still missing."""
+        if self.pairs_pending():
             self._prepare()
+            self.take_sweeps(self.pairs_pending)
 
     def _sweep(self) -> np.ndarray:
         t0 = time.perf_counter()
