@@ -888,7 +888,6 @@ def test_the_peak_ramp_blends_only_the_peaks_of_suns_without_a_depth(cloud, monk
     assert not np.allclose(cm.point_attributes(both, cloud).peak_grad, w_sun_grad, atol=1e-4)
 
 
-
 @pytest.mark.skipif(not kernels.available(), reason="numba cannot be imported here")
 def test_the_compiled_forward_peak_lookup_is_numpys(monkeypatch):
     """forward_peak's compiled lookup gives NumPy's values to the bit: depths past the table and
